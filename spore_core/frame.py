@@ -1,0 +1,70 @@
+"""One observed frame: the refiner's whole input, middleware-free."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# YCB-Video camera (most sequences), from the dataset's meta files.
+YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
+YCBV_SIZE = (480, 640)  # (height, width)
+
+
+@dataclass
+class Frame:
+    """A depth frame with its instance labels and the poses of the objects in it.
+
+    Attributes:
+        depth: (H, W) float32 depth in metres; 0 means no measurement (NaN/inf are mapped to 0 by readers).
+        K: (3, 3) float64 pinhole intrinsics of the depth camera.
+        labels: (H, W) integer label image, pixel value = object id, 0 = background.
+        object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array).
+        init_poses: (M, 4, 4) float64 initial camera-from-object poses in metres.
+        gt_poses: (M, 4, 4) ground-truth poses when known, else None.
+        visib_fract: (M,) visible fraction per object when known (generated scenes), else None.
+        stamp_ns: acquisition time in nanoseconds (ROS header stamp), 0 when unknown.
+        frame_id: the optical frame of the depth camera.
+        meta: free-form provenance (scene id, image id, init source...).
+    """
+
+    depth: np.ndarray
+    K: np.ndarray
+    labels: np.ndarray
+    object_ids: np.ndarray
+    init_poses: np.ndarray
+    gt_poses: np.ndarray | None = None
+    visib_fract: np.ndarray | None = None
+    stamp_ns: int = 0
+    frame_id: str = "camera_depth_optical_frame"
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(height, width)."""
+        return int(self.depth.shape[0]), int(self.depth.shape[1])
+
+    def object_mask(self, obj_id: int) -> np.ndarray:
+        """(H, W) bool mask of one object's pixels."""
+        return self.labels == obj_id
+
+    def points_of(self, obj_id: int) -> np.ndarray:
+        """(N, 3) back-projected observed points (camera frame, metres) of one object's valid pixels."""
+        return backproject(self.depth, self.K, self.object_mask(obj_id))
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Back-project valid depth pixels (optionally within ``mask``) -> (N, 3) points in metres.
+
+    Args:
+        depth: (H, W) metres, 0 / non-finite = invalid.
+        K: (3, 3) intrinsics.
+        mask: (H, W) bool, or None for all pixels.
+    """
+    valid = np.isfinite(depth) & (depth > 0)
+    if mask is not None:
+        valid &= mask
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=-1)

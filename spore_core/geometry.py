@@ -1,0 +1,159 @@
+"""Rigid-transform helpers on numpy arrays.
+
+Conventions used everywhere in spore:
+- poses are (..., 4, 4) homogeneous matrices, camera-from-object (``T_cam_obj``), metres;
+- rotations are (..., 3, 3) orthonormal matrices; Euler angles are extrinsic XYZ, i.e.
+  ``R = Rz(c) @ Ry(b) @ Rx(a)`` for angles ``(a, b, c)`` in radians (the policy's ``R <- dR R`` update);
+- quaternions are (..., 4) in ROS order ``(x, y, z, w)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _check_last(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
+    if a.shape[a.ndim - len(shape):] != shape:
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), got {a.shape}")
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4) pose."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    _check_last(R, (3, 3), "R")
+    _check_last(t, (3,), "t")
+    batch = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = np.zeros(batch + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 4, 4) rigid transforms, without a general matrix inverse."""
+    T = np.asarray(T, dtype=np.float64)
+    _check_last(T, (4, 4), "T")
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    return make_pose(Rt, -np.einsum("...ij,...j->...i", Rt, t))
+
+
+def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Apply (..., 4, 4) transforms to (..., N, 3) points -> (..., N, 3)."""
+    T = np.asarray(T)
+    p = np.asarray(p)
+    _check_last(T, (4, 4), "T")
+    _check_last(p, (3,), "p")
+    return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
+
+
+def rotate_vectors(T_or_R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate (..., N, 3) vectors (e.g. normals) by the rotation part of (..., 4, 4) or (..., 3, 3)."""
+    R = np.asarray(T_or_R)[..., :3, :3]
+    return np.asarray(v) @ np.swapaxes(R, -1, -2)
+
+
+def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
+    """Rodrigues: (..., 3) axis (need not be unit) and (...) angle in radians -> (..., 3, 3)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    _check_last(axis, (3,), "axis")
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    if np.any(n == 0):
+        raise ValueError("rotation axis must be non-zero")
+    k = axis / n
+    angle = np.asarray(angle, dtype=np.float64)[..., None, None]
+    K = np.zeros(k.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -k[..., 2], k[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = k[..., 2], -k[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -k[..., 1], k[..., 0]
+    eye = np.broadcast_to(np.eye(3), K.shape)
+    return eye + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+
+
+def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
+    """(..., 3) extrinsic XYZ angles (radians) -> (..., 3, 3) ``Rz @ Ry @ Rx``."""
+    a = np.asarray(angles, dtype=np.float64)
+    _check_last(a, (3,), "angles")
+    cx, cy, cz = np.cos(a[..., 0]), np.cos(a[..., 1]), np.cos(a[..., 2])
+    sx, sy, sz = np.sin(a[..., 0]), np.sin(a[..., 1]), np.sin(a[..., 2])
+    R = np.empty(a.shape[:-1] + (3, 3))
+    R[..., 0, 0] = cy * cz
+    R[..., 0, 1] = cz * sx * sy - cx * sz
+    R[..., 0, 2] = cx * cz * sy + sx * sz
+    R[..., 1, 0] = cy * sz
+    R[..., 1, 1] = cx * cz + sx * sy * sz
+    R[..., 1, 2] = cx * sy * sz - cz * sx
+    R[..., 2, 0] = -sy
+    R[..., 2, 1] = cy * sx
+    R[..., 2, 2] = cx * cy
+    return R
+
+
+def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation -> (..., 3) extrinsic XYZ angles, inverse of :func:`euler_xyz_to_matrix`.
+
+    At gimbal lock (|R[2,0]| = 1) the x angle is set to 0 and z absorbs the rotation.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    _check_last(R, (3, 3), "R")
+    sy = np.clip(-R[..., 2, 0], -1.0, 1.0)
+    b = np.arcsin(sy)
+    cy = np.sqrt(R[..., 0, 0] ** 2 + R[..., 1, 0] ** 2)
+    regular = cy > 1e-9
+    a = np.where(regular, np.arctan2(R[..., 2, 1], R[..., 2, 2]), 0.0)
+    c = np.where(regular, np.arctan2(R[..., 1, 0], R[..., 0, 0]), np.arctan2(-R[..., 0, 1], R[..., 1, 1]))
+    return np.stack([a, b, c], axis=-1)
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """Angle in radians of (..., 3, 3) rotations, acos input clamped."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (x, y, z, w) -> (..., 3, 3). Raises on non-finite or zero norm."""
+    q = np.asarray(q, dtype=np.float64)
+    _check_last(q, (4,), "q")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("quaternion has non-finite components")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("quaternion has zero norm")
+    x, y, z, w = np.moveaxis(q / n, -1, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (x, y, z, w) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    _check_last(R, (3, 3), "R")
+    m = R
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cand = np.stack(
+        [
+            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
+            np.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
+            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
+            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1], m[..., 1, 0] - m[..., 0, 1]], -1),
+        ],
+        axis=-2,
+    )  # (..., 4 candidates, 4); pick the numerically largest, as in Shepperd's method
+    diag = np.stack([1 + tr, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], 1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], 1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1]], -1)
+    idx = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cand, idx[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0, -q, q)
