@@ -1,0 +1,89 @@
+"""Property tests of the rigid-transform helpers and the symmetry sets."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from spore_core import geometry as g
+from spore_core.symmetry import SYMMETRY_CLASSES, closest_symmetric_pose, symmetry_rotations, symmetry_transforms
+
+finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
+angles = arrays(np.float64, (3,), elements=st.floats(-3.1, 3.1))
+quats = arrays(np.float64, (4,), elements=st.floats(-1, 1)).filter(lambda q: np.linalg.norm(q) > 1e-3)
+
+
+@given(angles, arrays(np.float64, (3,), elements=finite))
+def test_invert_pose_is_inverse(a, t):
+    T = g.make_pose(g.euler_xyz_to_matrix(a), t)
+    np.testing.assert_allclose(T @ g.invert_pose(T), np.eye(4), atol=1e-9)
+
+
+@given(angles)
+def test_euler_round_trip(a):
+    R = g.euler_xyz_to_matrix(a)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(g.euler_xyz_to_matrix(g.matrix_to_euler_xyz(R)), R, atol=1e-7)
+
+
+def test_euler_is_extrinsic_xyz():
+    a = np.array([0.3, -0.2, 0.5])
+    Rx = g.axis_angle_to_matrix(np.array([1.0, 0, 0]), a[0])
+    Ry = g.axis_angle_to_matrix(np.array([0, 1.0, 0]), a[1])
+    Rz = g.axis_angle_to_matrix(np.array([0, 0, 1.0]), a[2])
+    np.testing.assert_allclose(g.euler_xyz_to_matrix(a), Rz @ Ry @ Rx, atol=1e-12)
+
+
+@given(quats)
+def test_quaternion_round_trip(q):
+    R = g.quaternion_to_matrix(q)
+    q2 = g.matrix_to_quaternion(R)
+    qn = q / np.linalg.norm(q)
+    assert min(np.abs(q2 - qn).max(), np.abs(q2 + qn).max()) < 1e-7
+    np.testing.assert_allclose(g.quaternion_to_matrix(q2), R, atol=1e-9)
+
+
+@pytest.mark.parametrize("q", [[0, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 1]])
+def test_bad_quaternion_raises(q):
+    with pytest.raises(ValueError, match="quaternion"):
+        g.quaternion_to_matrix(np.array(q, dtype=float))
+
+
+def test_bad_shapes_name_the_argument():
+    with pytest.raises(ValueError, match="T must have shape"):
+        g.invert_pose(np.eye(3))
+
+
+@settings(max_examples=30)
+@given(angles, arrays(np.float64, (5, 3), elements=finite))
+def test_transform_points_matches_homogeneous(a, p):
+    T = g.make_pose(g.euler_xyz_to_matrix(a), np.array([0.1, -0.2, 0.3]))
+    ph = np.concatenate([p, np.ones((5, 1))], axis=1) @ T.T
+    np.testing.assert_allclose(g.transform_points(T, p), ph[:, :3], atol=1e-9)
+
+
+@pytest.mark.parametrize("cls", sorted(SYMMETRY_CLASSES))
+def test_symmetry_sets_are_groups_of_rotations(cls):
+    R = symmetry_rotations(cls)
+    np.testing.assert_allclose(R[0], np.eye(3))
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    # closed under composition: every product is (close to) a member
+    for i in range(0, len(R), max(1, len(R) // 7)):
+        for j in range(0, len(R), max(1, len(R) // 5)):
+            d = np.abs(R[None] - (R[i] @ R[j])[None]).reshape(len(R), -1).max(axis=1)
+            assert d.min() < 1e-6, (cls, i, j)
+
+
+def test_symmetry_sizes():
+    sizes = {c: len(symmetry_rotations(c)) for c in SYMMETRY_CLASSES}
+    assert sizes == {"none": 1, "rotational": 72, "cylinder": 144, "box": 4, "cuboid": 8, "front_back": 2}
+
+
+def test_closest_symmetric_pose_picks_nearest_equivalent():
+    S = symmetry_transforms("front_back")
+    T_gt = g.make_pose(g.euler_xyz_to_matrix(np.array([0.1, 0.2, 0.3])), np.array([0.0, 0.0, 1.0]))
+    # an estimate close to the flipped ground truth must be matched with the flipped one
+    T_est = T_gt @ S[1] @ g.make_pose(g.euler_xyz_to_matrix(np.array([0.0, 0.0, 0.05])), np.zeros(3))
+    T_sym = closest_symmetric_pose(T_est, T_gt, S)
+    np.testing.assert_allclose(T_sym, T_gt @ S[1], atol=1e-12)
+    assert g.rotation_angle(T_sym[:3, :3].T @ T_est[:3, :3]) == pytest.approx(0.05, abs=1e-9)
