@@ -1,0 +1,111 @@
+"""Ray-cast rendering: depth at known poses, normals, crop windows, z-buffer and the table plane."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.frame import YCBV_K, YCBV_SIZE
+from spore_core.geometry import euler_xyz_to_matrix, make_pose
+from spore_core.registry import make_object_model
+from spore_core.render import ObjectRaycaster, project_bbox, raycaster_for, render_scene
+
+BOX = make_object_model(1, "box", trimesh.creation.box((0.1, 0.06, 0.04)), "box", n_points=256)
+CYL = make_object_model(2, "cyl", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48), "none",
+                        n_points=256)
+
+
+def _pixel_of(p: np.ndarray) -> tuple[int, int]:
+    u = YCBV_K[0, 0] * p[0] / p[2] + YCBV_K[0, 2]
+    v = YCBV_K[1, 1] * p[1] / p[2] + YCBV_K[1, 2]
+    return int(round(v)), int(round(u))
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    z=st.floats(0.4, 1.5),
+    x=st.floats(-0.1, 0.1),
+    y=st.floats(-0.08, 0.08),
+    yaw=st.floats(-np.pi, np.pi),
+)
+def test_box_depth_at_centre_pixel(z: float, x: float, y: float, yaw: float) -> None:
+    # Box face of half-thickness 0.02 facing the camera: the centre pixel sees z - 0.02 (yaw about the
+    # optical axis keeps that face fronto-parallel).
+    T = make_pose(euler_xyz_to_matrix(np.array([0.0, 0.0, yaw])), np.array([x, y, z]))
+    v, u = _pixel_of(T[:3, 3])
+    depth, normals = raycaster_for(BOX).cast(T[None], YCBV_K, None, YCBV_SIZE)
+    assert depth.shape == (1,) + YCBV_SIZE and normals.shape == (1,) + YCBV_SIZE + (3,)
+    assert abs(depth[0, v, u] - (z - 0.02)) < 1e-3
+    np.testing.assert_allclose(normals[0, v, u], [0, 0, -1], atol=1e-5)
+
+
+def test_normals_face_camera_and_are_unit() -> None:
+    T = make_pose(euler_xyz_to_matrix(np.array([0.5, -0.7, 0.3])), np.array([0.02, -0.01, 0.7]))
+    win = project_bbox(CYL, T, YCBV_K, YCBV_SIZE, margin_px=3)
+    depth, normals = ObjectRaycaster(CYL).cast(T, YCBV_K, win, YCBV_SIZE)
+    hit = depth[0] > 0
+    assert hit.sum() > 500
+    v0, v1, u0, u1 = win
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    rays = np.stack([(uu - YCBV_K[0, 2]) / YCBV_K[0, 0], (vv - YCBV_K[1, 2]) / YCBV_K[1, 1], np.ones_like(uu)], -1)
+    n = normals[0][hit]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-4)
+    assert np.all(np.einsum("ni,ni->n", n, rays[hit]) <= 1e-6)
+    assert np.all(normals[0][~hit] == 0)
+
+
+def test_crop_window_equals_full_render_region_and_batch() -> None:
+    poses = np.stack([
+        make_pose(euler_xyz_to_matrix(np.array([0.3 * i, 0.2, -0.4 * i])), np.array([0.01 * i, 0.0, 0.6 + 0.1 * i]))
+        for i in range(3)
+    ])
+    rc = raycaster_for(BOX)
+    full_d, full_n = rc.cast(poses, YCBV_K, None, YCBV_SIZE)
+    win = (150, 330, 200, 430)
+    crop_d, crop_n = rc.cast(poses, YCBV_K, win, YCBV_SIZE)
+    np.testing.assert_array_equal(crop_d, full_d[:, 150:330, 200:430])
+    np.testing.assert_array_equal(crop_n, full_n[:, 150:330, 200:430])
+    for i in range(3):  # batched poses render as they would one by one
+        single, _ = rc.cast(poses[i], YCBV_K, win, YCBV_SIZE)
+        np.testing.assert_array_equal(single[0], crop_d[i])
+    # the projected bbox window contains every hit pixel
+    for i in range(3):
+        v0, v1, u0, u1 = project_bbox(BOX, poses[i], YCBV_K, YCBV_SIZE, margin_px=0)
+        mask = np.zeros(YCBV_SIZE, bool)
+        mask[v0:v1, u0:u1] = True
+        assert not np.any((full_d[i] > 0) & ~mask)
+
+
+def test_render_scene_zbuffer_plane_and_visibility() -> None:
+    # Camera looking straight down at a table 1 m away; the cylinder stands on it, the box floats in front.
+    plane = np.array([0.0, 0.0, -1.0, 1.0])  # z = 1, normal towards the camera
+    T_cyl = make_pose(np.eye(3), np.array([0.0, 0.0, 0.95]))
+    T_box = make_pose(np.eye(3), np.array([0.03, 0.0, 0.8]))
+    r = render_scene([CYL, BOX], np.stack([T_cyl, T_box]), YCBV_K, YCBV_SIZE, plane=plane, plane_extent=0.25)
+    assert r.labels.dtype == np.int32 and r.depth.dtype == np.float32
+    v, u = _pixel_of(np.array([-0.2, 0.12, 1.0]))  # bare table
+    assert r.labels[v, u] == 0 and abs(r.depth[v, u] - 1.0) < 1e-4
+    np.testing.assert_allclose(r.normals[v, u], [0, 0, -1], atol=1e-6)
+    assert r.depth[0, 0] == 0  # beyond the finite table: nothing
+    v, u = _pixel_of(np.array([0.03, 0.0, 0.78]))
+    assert r.labels[v, u] == 2 and abs(r.depth[v, u] - 0.78) < 1e-3
+    v, u = _pixel_of(np.array([-0.025, 0.0, 0.9]))
+    assert r.labels[v, u] == 1 and abs(r.depth[v, u] - 0.9) < 1e-3
+    assert r.visible_px[1] == r.full_px[1]  # nothing in front of the box
+    assert 0 < r.visible_px[0] < r.full_px[0]  # the box hides part of the cylinder
+    assert np.all((r.visib_fract > 0) & (r.visib_fract <= 1))
+    assert np.sum(r.labels == 1) == r.visible_px[0]
+
+
+def test_bad_input_raises() -> None:
+    rc = raycaster_for(BOX)
+    with pytest.raises(ValueError, match="T_cam_obj"):
+        rc.cast(np.eye(3), YCBV_K, None, YCBV_SIZE)
+    with pytest.raises(ValueError, match="K must be"):
+        rc.cast(np.eye(4), np.eye(4), None, YCBV_SIZE)
+    with pytest.raises(ValueError, match="window"):
+        rc.cast(np.eye(4), YCBV_K, (0, 500, 0, 10), YCBV_SIZE)
+    with pytest.raises(ValueError, match="poses"):
+        render_scene([BOX], np.eye(4)[None].repeat(2, 0), YCBV_K, YCBV_SIZE)
