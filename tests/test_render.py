@@ -90,13 +90,13 @@ def test_render_scene_zbuffer_plane_and_visibility() -> None:
     np.testing.assert_allclose(r.normals[v, u], [0, 0, -1], atol=1e-6)
     assert r.depth[0, 0] == 0  # beyond the finite table: nothing
     v, u = _pixel_of(np.array([0.03, 0.0, 0.78]))
-    assert r.labels[v, u] == 2 and abs(r.depth[v, u] - 0.78) < 1e-3
+    assert r.labels[v, u] == BOX.id and abs(r.depth[v, u] - 0.78) < 1e-3
     v, u = _pixel_of(np.array([-0.025, 0.0, 0.9]))
-    assert r.labels[v, u] == 1 and abs(r.depth[v, u] - 0.9) < 1e-3
+    assert r.labels[v, u] == CYL.id and abs(r.depth[v, u] - 0.9) < 1e-3
     assert r.visible_px[1] == r.full_px[1]  # nothing in front of the box
     assert 0 < r.visible_px[0] < r.full_px[0]  # the box hides part of the cylinder
     assert np.all((r.visib_fract > 0) & (r.visib_fract <= 1))
-    assert np.sum(r.labels == 1) == r.visible_px[0]
+    assert np.sum(r.labels == CYL.id) == r.visible_px[0]
 
 
 def test_bad_input_raises() -> None:
