@@ -1,0 +1,158 @@
+"""Pose-error metrics against hand-computed cases and their invariants."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.geometry import axis_angle_to_matrix, make_pose, transform_points
+from spore_core.metrics import (
+    YCBV_AD_SYMMETRIC_IDS,
+    ad,
+    add,
+    adi,
+    auc,
+    mean_class_auc,
+    pose_errors,
+    recall,
+    summarize,
+)
+from spore_core.registry import ObjectRegistry, make_object_model
+
+
+@pytest.fixture(scope="module")
+def box_model():
+    # three distinct side lengths: the "box" class maps it onto itself by 180 deg about x, y, z
+    return make_object_model(2, "box", trimesh.creation.box(extents=(0.10, 0.06, 0.03)), "box", n_points=512)
+
+
+@pytest.fixture(scope="module")
+def plain_model():
+    mesh = trimesh.creation.box(extents=(0.08, 0.05, 0.02))
+    return make_object_model(10, "plain", mesh, "none", n_points=512)
+
+
+def _pose(axis, angle, t):
+    return make_pose(axis_angle_to_matrix(np.asarray(axis, float), angle), np.asarray(t, float))
+
+
+def test_identity_is_zero_and_auc_100(box_model):
+    T = _pose((0, 1, 0), 0.3, (0.1, -0.05, 0.8))
+    assert add(T, T, box_model.points) == pytest.approx(0.0, abs=1e-12)
+    assert adi(T, T, box_model.points) == pytest.approx(0.0, abs=1e-12)
+    assert auc(np.zeros(7)) == pytest.approx(100.0)
+
+
+def test_pure_translation_gives_its_length(plain_model):
+    T_gt = _pose((1, 0, 0), 0.4, (0.0, 0.0, 0.7))
+    T_est = T_gt.copy()
+    T_est[:3, 3] += (0.003, -0.004, 0.0)  # 5 mm
+    assert add(T_est, T_gt, plain_model.points) == pytest.approx(0.005, rel=1e-9)
+    assert adi(T_est, T_gt, plain_model.points) <= 0.005 + 1e-12
+
+
+def test_symmetric_rotation_zero_adi_positive_add(box_model):
+    T_gt = _pose((0, 0, 1), 0.2, (0.05, 0.0, 0.9))
+    S = box_model.symmetries[1]  # a 180 deg symmetry of the box (an involution)
+    T_est = T_gt @ S
+    # a point set closed under S: each point's symmetric image is in the set, so ADI is exactly 0
+    closed = np.concatenate([box_model.points, transform_points(S, box_model.points)])
+    assert adi(T_est, T_gt, closed) == pytest.approx(0.0, abs=1e-12)
+    assert add(T_est, T_gt, closed) > 0.01
+    # on the model's own samples ADI is only the sampling gap (~6 mm spacing at 512 points), far below ADD
+    assert adi(T_est, T_gt, box_model.points) < 0.005
+    assert add(T_est, T_gt, box_model.points) > 0.01
+    assert ad(T_est, T_gt, box_model) == adi(T_est, T_gt, box_model.points)
+    assert ad(T_est, T_gt, box_model, symmetric=False) == add(T_est, T_gt, box_model.points)
+    # on YCB-V the box id 2 is NOT in the ADI list, so AD = ADD there
+    assert ad(T_est, T_gt, box_model, symmetric=box_model.id in YCBV_AD_SYMMETRIC_IDS) > 0.01
+
+
+def test_auc_of_known_error_list():
+    # sorted [.02, .04, inf, inf], accuracy [.25, .5, .75, 1]:
+    # VOCap area = .02*.25 + .02*.5 + .06*.5 = .045, times 10 -> 45 %
+    assert auc(np.array([0.2, 0.04, 0.02, 0.5])) == pytest.approx(45.0)
+    assert auc(np.array([0.11, 0.3])) == 0.0
+    # the toolbox's right-end rule: [0, .05] -> 100 (accuracy 1 taken over the whole (0, .05] step)
+    assert auc(np.array([0.0, 0.05])) == pytest.approx(100.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.0, 0.2, allow_nan=False), min_size=1, max_size=60))
+def test_auc_is_the_step_integral_up_to_one_over_n(errors):
+    e = np.array(errors)
+    exact = 100.0 * np.mean(np.clip(0.1 - e, 0.0, None)) / 0.1  # area under the empirical CDF
+    a = auc(e)
+    assert exact - 1e-9 <= a <= exact + 100.0 / len(e) + 1e-9
+
+
+def test_mean_class_auc_averages_classes_not_objects():
+    errors = np.array([0.0, 0.0, 0.0, 0.2])
+    classes = np.array([1, 1, 1, 2])
+    assert mean_class_auc(errors, classes) == pytest.approx(50.0)
+    assert auc(errors) == pytest.approx(75.0)
+
+
+def test_recall_thresholds():
+    errors = np.array([0.001, 0.004, 0.009, 0.02])
+    diam = np.full(4, 0.1)
+    assert recall(errors, diam, 0.1) == pytest.approx(75.0)
+    assert recall(errors, diam, 0.05) == pytest.approx(50.0)
+    assert recall(errors, diam, 0.02) == pytest.approx(25.0)
+
+
+def test_summarize_keys_and_batch(box_model, plain_model):
+    reg = ObjectRegistry()
+    reg.add(box_model)
+    reg.add(plain_model)
+    T_gt = np.stack([_pose((0, 0, 1), 0.1, (0, 0, 0.8)), _pose((1, 0, 0), 0.2, (0.1, 0, 0.9))])
+    T_est = T_gt.copy()
+    T_est[0, :3, 3] += (0.0, 0.008, 0.0)
+    T_est[1, :3, 3] += (0.0, 0.0, 0.02)
+    err = pose_errors(T_est, T_gt, [2, 10], reg, ad_symmetric_ids=YCBV_AD_SYMMETRIC_IDS)
+    np.testing.assert_allclose(err.add, [0.008, 0.02], rtol=1e-9)
+    np.testing.assert_array_equal(err.ad, err.add)  # neither id is in the YCB-V ADI list
+    assert err.adi[0] < err.add[0]  # the box slides along its own faces under ADI
+    s = summarize(err)
+    assert set(s) == {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d"}
+    # one object per class: the toolbox's right-end rule gives 100 per class
+    assert s["add_auc"] == pytest.approx(100.0)
+    # pooled: .008 * .5 + .012 * 1 + .08 * 1 = .096 -> 96 %
+    assert summarize(err, per_class=False)["add_auc"] == pytest.approx(96.0)
+    # box diameter ~12 cm: 8 mm passes 0.1d (12 mm) but not 0.05d (6 mm); 20 mm on the ~9.6 cm box fails both
+    assert (s["ad_recall_01d"], s["ad_recall_005d"], s["ad_recall_002d"]) == (50.0, 0.0, 0.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda a: np.linalg.norm(a) > 1e-3),
+    st.floats(-np.pi, np.pi),
+    st.tuples(*[st.floats(-0.05, 0.05)] * 3),
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda a: np.linalg.norm(a) > 1e-3),
+    st.floats(-np.pi, np.pi),
+)
+def test_adi_below_add_and_invariant_to_common_motion(axis, angle, dt, axis2, angle2):
+    pts = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 3))
+    T_gt = _pose((0, 0, 1), 0.0, (0, 0, 0.8))
+    T_est = _pose(axis, angle, np.array(dt) + (0, 0, 0.8))
+    a, s = add(T_est, T_gt, pts), adi(T_est, T_gt, pts)
+    assert s <= a + 1e-12
+    W = _pose(axis2, angle2, (0.3, -0.2, 0.1))  # the same rigid motion of the camera applied to both poses
+    assert add(W @ T_est, W @ T_gt, pts) == pytest.approx(a, abs=1e-9)
+    assert adi(W @ T_est, W @ T_gt, pts) == pytest.approx(s, abs=1e-9)
+
+
+def test_bad_input_raises(box_model):
+    T = np.eye(4)
+    with pytest.raises(ValueError, match="shape"):
+        add(np.eye(3), T, box_model.points)
+    with pytest.raises(ValueError, match="empty"):
+        adi(T, T, np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="non-negative"):
+        auc(np.array([-0.1]))
+    with pytest.raises(ValueError, match="empty"):
+        auc(np.array([]))
+    with pytest.raises(ValueError, match="same length"):
+        recall(np.zeros(3), np.zeros(2), 0.1)
