@@ -16,7 +16,12 @@ Policy (close to message_filters' ApproximateTime, with the failure modes of its
 - otherwise a message not newer than the last stamp its input contributed to a set can never be matched
   without publishing stamps out of order: it is rejected (``out_of_order``). Late messages newer than that are
   queued normally, so arrival order within an input does not matter inside the queue window;
-- the user callback runs after the lock is released, so a slow consumer never blocks producers.
+- the user callback runs after the lock is released, so a slow consumer never blocks producers; so does the
+  optional ``on_discard(index, msg, why, missing)`` hook, told about every message that leaves without a set
+  (``why`` in :data:`DISCARD_REASONS`), so that the owner can classify lost frames instead of losing them.
+
+:class:`KeepLatestWorker` is the consumer side: one worker thread, one pending slot; a newer item replaces the
+pending one and the replaced item is counted and handed to a hook, never dropped silently.
 """
 from __future__ import annotations
 
@@ -27,6 +32,9 @@ from typing import Any, Callable, Sequence
 
 #: One emitted set: the messages in input order.
 MatchedSet = tuple[Any, ...]
+
+#: why a message left the synchroniser without being part of a set
+DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset")
 
 
 @dataclass
@@ -63,6 +71,7 @@ class ApproximateTimeSync:
         slop_ns: int = 50_000_000,
         reset_backwards_ns: int = 1_000_000_000,
         callback: Callable[..., None] | None = None,
+        on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None,
     ) -> None:
         """Args:
         n_inputs: number of streams (>= 2).
@@ -71,6 +80,9 @@ class ApproximateTimeSync:
         reset_backwards_ns: a stamp further back than this (ns, >= 0) on any input resets all buffers;
             smaller backward steps are rejected as out of order.
         callback: called as ``callback(*messages)`` for each emitted set, outside the lock.
+        on_discard: called as ``on_discard(index, msg, why, missing)`` for each message leaving without a set,
+            outside the lock, before ``callback`` of the same arrival; ``missing`` are the inputs that had no
+            queued message within ``slop_ns`` of it (what kept it from matching).
         """
         if n_inputs < 2:
             raise ValueError(f"n_inputs must be >= 2, got {n_inputs}")
@@ -85,6 +97,8 @@ class ApproximateTimeSync:
         self.slop_ns = int(slop_ns)
         self.reset_backwards_ns = int(reset_backwards_ns)
         self.callback = callback
+        self.on_discard = on_discard
+        self._discarded: list[tuple[int, Any, str, tuple[int, ...]]] = []  # filled under the lock, emptied by add()
         self._lock = threading.Lock()
         # per input: sorted stamps and the stamp -> message map
         self._stamps: list[list[int]] = [[] for _ in range(n_inputs)]
@@ -111,7 +125,19 @@ class ApproximateTimeSync:
         with self._lock:
             self._clear()
 
-    def _clear(self) -> None:
+    def _discard(self, index: int, stamp: int, msg: Any, why: str) -> None:
+        """Queue the ``on_discard`` report of one message (lock held), naming the inputs without a partner."""
+        missing = tuple(
+            j for j, q in enumerate(self._stamps)
+            if j != index and bisect.bisect_right(q, stamp + self.slop_ns) == bisect.bisect_left(q, stamp - self.slop_ns)
+        )
+        self._discarded.append((index, msg, why, missing))
+
+    def _clear(self, why: str | None = None) -> None:
+        if why is not None:
+            for i in range(self.n_inputs):
+                for t in self._stamps[i]:
+                    self._discard(i, t, self._msgs[i][t], why)
         for i in range(self.n_inputs):
             self._stamps[i].clear()
             self._msgs[i].clear()
@@ -128,6 +154,10 @@ class ApproximateTimeSync:
         stamp_ns = int(stamp_ns)
         with self._lock:
             matched = self._add_locked(index, stamp_ns, msg)
+            discarded, self._discarded = self._discarded, []
+        if self.on_discard is not None:
+            for d in discarded:
+                self.on_discard(*d)
         if matched is not None and self.callback is not None:
             self.callback(*matched)  # outside the lock: the consumer may be slow
         return matched
@@ -135,32 +165,40 @@ class ApproximateTimeSync:
     def _add_locked(self, index: int, stamp: int, msg: Any) -> MatchedSet | None:
         newest = self._newest[index]
         if newest is not None and newest - stamp > self.reset_backwards_ns:
-            self._clear()
+            self._clear("reset")
             self._stats.resets += 1
         floor = self._floor[index]
         if floor is not None and stamp <= floor:
             self._stats.out_of_order[index] += 1
+            self._discard(index, stamp, msg, "out_of_order")
             return None
         self._newest[index] = stamp if self._newest[index] is None else max(self._newest[index], stamp)
         stamps, msgs = self._stamps[index], self._msgs[index]
         if stamp in msgs:
             self._stats.duplicates[index] += 1
+            self._discard(index, stamp, msgs[stamp], "duplicate")
+            msgs[stamp] = msg
         else:
             bisect.insort(stamps, stamp)
+            msgs[stamp] = msg
             if len(stamps) > self.queue_size:
-                oldest = stamps.pop(0)
-                del msgs[oldest]
+                oldest = stamps[0]
+                self._discard(index, oldest, msgs[oldest], "overflow")
+                del stamps[0], msgs[oldest]
                 self._stats.dropped[index] += 1
-        msgs[stamp] = msg
-        if stamp not in msgs:  # the new message itself was the oldest and got evicted
-            return None
+                if oldest == stamp:  # the new message itself was the oldest
+                    return None
         chosen = self._best_set(index, stamp)
         if chosen is None:
             return None
         out = tuple(self._msgs[i][t] for i, t in enumerate(chosen))
-        for i, t in enumerate(chosen):
+        cut = [bisect.bisect_right(q, t) for q, t in zip(self._stamps, chosen)]  # matched and older ones leave
+        for i, (t, k) in enumerate(zip(chosen, cut)):
+            for old in self._stamps[i][:k]:
+                if old != t:
+                    self._discard(i, old, self._msgs[i][old], "passed_over")
+        for i, (t, k) in enumerate(zip(chosen, cut)):
             q = self._stamps[i]
-            k = bisect.bisect_right(q, t)  # the matched stamp and all older ones leave
             for old in q[:k]:
                 del self._msgs[i][old]
             self._stats.dropped[i] += k - 1
@@ -214,3 +252,94 @@ def describe_stats(stats: SyncStats, names: Sequence[str]) -> dict[str, int]:
         for name, n in zip(names, getattr(stats, key)):
             out[f"{key}.{name}"] = int(n)
     return out
+
+
+class KeepLatestWorker:
+    """Runs ``process(item)`` on one background thread, keeping at most one item pending.
+
+    :meth:`submit` never blocks on ``process``: while an item is being processed, a newer submission replaces
+    the pending one, and the replaced item is counted (:attr:`replaced`) and handed to ``on_replaced`` (called
+    on the submitting thread, outside the lock). Exceptions from ``process`` are handed to ``on_error`` and
+    the worker keeps going: one bad frame must not stop the node.
+    """
+
+    def __init__(
+        self,
+        process: Callable[[Any], None],
+        *,
+        on_replaced: Callable[[Any], None] | None = None,
+        on_error: Callable[[Any, BaseException], None] | None = None,
+        name: str = "keep-latest-worker",
+    ) -> None:
+        self._process = process
+        self._on_replaced = on_replaced
+        self._on_error = on_error
+        self._cv = threading.Condition()
+        self._pending: list[Any] = []  # zero or one item
+        self._busy = False
+        self._stop = False
+        self.submitted = 0
+        self.processed = 0
+        self.replaced = 0
+        self.failed = 0
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, item: Any) -> None:
+        """Make ``item`` the pending one (replacing, and reporting, any older pending item)."""
+        with self._cv:
+            if self._stop:
+                raise RuntimeError("worker is stopped")
+            old = self._pending[:]
+            self._pending[:] = [item]
+            self.submitted += 1
+            self.replaced += len(old)
+            self._cv.notify()
+        if old and self._on_replaced is not None:
+            self._on_replaced(old[0])
+
+    def idle(self) -> bool:
+        """True when nothing is pending or being processed."""
+        with self._cv:
+            return not self._pending and not self._busy
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until :meth:`idle` or ``timeout_s`` seconds pass; returns :meth:`idle`."""
+        with self._cv:
+            return self._cv.wait_for(lambda: not self._pending and not self._busy, timeout=timeout_s)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Finish the item in progress, discard the pending one (reported as replaced) and join the thread."""
+        with self._cv:
+            self._stop = True
+            old = self._pending[:]
+            self._pending.clear()
+            self.replaced += len(old)
+            self._cv.notify_all()
+        if old and self._on_replaced is not None:
+            self._on_replaced(old[0])
+        self._thread.join(timeout_s)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._pending or self._stop)
+                if self._stop:
+                    self._busy = False
+                    self._cv.notify_all()
+                    return
+                item = self._pending.pop()
+                self._busy = True
+            try:
+                self._process(item)  # no lock held: submit() keeps working meanwhile
+                with self._cv:
+                    self.processed += 1
+            except Exception as err:  # noqa: BLE001 - reported, and the worker must survive it
+                with self._cv:
+                    self.failed += 1
+                if self._on_error is not None:
+                    self._on_error(item, err)
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()

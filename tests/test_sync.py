@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_ros.sync import ApproximateTimeSync, describe_stats, stamp_to_ns
+from spore_ros.sync import ApproximateTimeSync, KeepLatestWorker, describe_stats, stamp_to_ns
 
 # Each case: (name, n_inputs, queue_size, slop_ns, reset_backwards_ns, arrivals, expected sets, expected stats).
 # An arrival is (input, stamp) or (input, stamp, tag); a message is its (input, stamp, tag) tuple, so an emitted
@@ -220,3 +220,67 @@ def test_stamp_and_stats_helpers():
     assert flat["matched"] == 1 and flat["dropped.depth"] == 0 and "out_of_order.masks" in flat
     with pytest.raises(ValueError, match="names"):
         describe_stats(sync.stats(), ["depth"])
+
+
+def test_discard_hook_names_what_was_missing():
+    """A frame passed over because camera_info never came is reported with input 1 missing."""
+    reports: list[tuple] = []
+    sync = ApproximateTimeSync(3, slop_ns=10, on_discard=lambda i, m, why, missing: reports.append((i, m, why, missing)))
+    for i in (0, 2):  # frame 0 without input 1
+        sync.add(i, 0, f"f0-{i}")
+    for i in (0, 1, 2):
+        sync.add(i, 100, f"f1-{i}")
+    assert sorted(reports) == [(0, "f0-0", "passed_over", (1,)), (2, "f0-2", "passed_over", (1,))]
+    reports.clear()
+    sync.add(0, 100, "again")  # already matched: stale
+    sync.add(1, 300, "x")
+    sync.add(1, 300, "y")  # duplicate replaces x
+    assert reports == [(0, "again", "out_of_order", (1, 2)), (1, "x", "duplicate", (0, 2))]
+    reports.clear()
+    sync.add(0, 10**12, "far")
+    sync.add(0, 0, "looped")  # backwards jump: everything queued is reported as reset
+    assert {r[1] for r in reports} == {"y", "far"} and {r[2] for r in reports} == {"reset"}
+
+
+def test_keep_latest_worker_replaces_and_counts():
+    gate = threading.Event()
+    started = threading.Event()
+    done: list[int] = []
+    replaced: list[int] = []
+
+    def process(x: int) -> None:
+        started.set()
+        gate.wait(10)
+        done.append(x)
+
+    w = KeepLatestWorker(process, on_replaced=replaced.append)
+    w.submit(0)
+    assert started.wait(10)
+    for x in (1, 2, 3):  # 0 is in progress: 1 and 2 get replaced, 3 stays pending
+        w.submit(x)
+    assert replaced == [1, 2] and not w.idle()
+    gate.set()
+    assert w.wait_idle(10)
+    assert done == [0, 3]
+    assert (w.submitted, w.processed, w.replaced) == (4, 2, 2)
+    w.stop()
+    with pytest.raises(RuntimeError, match="stopped"):
+        w.submit(9)
+
+
+def test_keep_latest_worker_survives_errors():
+    errors: list[str] = []
+    done: list[int] = []
+
+    def process(x: int) -> None:
+        if x < 0:
+            raise ValueError("bad frame")
+        done.append(x)
+
+    w = KeepLatestWorker(process, on_error=lambda item, err: errors.append(f"{item}:{err}"))
+    w.submit(-1)
+    assert w.wait_idle(10)
+    w.submit(5)
+    assert w.wait_idle(10)
+    w.stop()
+    assert errors == ["-1:bad frame"] and done == [5] and w.failed == 1

@@ -1,0 +1,39 @@
+# Parameters of the spore refiner node (spore_ros/params.py holds the descriptions and ranges).
+# Load with: refiner --ros-args --params-file config/refiner.yaml   (the node loads this file by default)
+/**:
+  ros__parameters:
+    objects:
+      registry: "ycbv"
+    refiner:
+      backend: "icp"  # icp | spore | init
+      device: "cpu"
+      weights: ""
+      iterations: 10  # [1, 100]
+    sync:
+      queue_size: 5  # [1, 100]
+      slop_s: 0.05  # [0.0, 10.0]
+      reset_backwards_s: 1.0  # [0.0, 86400.0]
+    limits:
+      max_pixels: 4194304  # [1, 1073741824]
+      min_mask_pixels: 50  # [0, 16777216]
+    watchdog:
+      timeout_s: 3.0  # [0.1, 3600.0]
+    diagnostics:
+      period_s: 1.0  # [0.05, 60.0]
+    outputs:
+      markers: true
+      plane: true
+      qos_depth: 5  # [1, 1000]
+    qos:
+      depth:
+        reliability: "reliable"  # reliable | best_effort
+        depth: 5  # [1, 1000]
+      camera_info:
+        reliability: "reliable"  # reliable | best_effort
+        depth: 5  # [1, 1000]
+      masks:
+        reliability: "reliable"  # reliable | best_effort
+        depth: 5  # [1, 1000]
+      initial_poses:
+        reliability: "reliable"  # reliable | best_effort
+        depth: 5  # [1, 1000]

@@ -1,0 +1,144 @@
+"""QoS profiles from parameters, incompatible-QoS reporting and the input watchdog.
+
+A QoS mismatch between a publisher and a subscription is silent in ROS 2 (no callback, no warning), the
+complaint users raise most about perception nodes. Everything here exists to make it loud: the event callbacks
+name the topic and the disagreeing policy, and the watchdog names inputs that went quiet, with their publisher
+count, so "no publisher" and "publishers but nothing arrives (QoS?)" read differently.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSPolicyKind,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_policy_name_from_kind,
+)
+
+#: parameter value -> rclpy reliability
+RELIABILITY: dict[str, ReliabilityPolicy] = {
+    "reliable": ReliabilityPolicy.RELIABLE,
+    "best_effort": ReliabilityPolicy.BEST_EFFORT,
+}
+
+
+def make_qos(reliability: str, depth: int) -> QoSProfile:
+    """Keep-last QoS with ``depth`` (>= 1) and ``reliability`` in :data:`RELIABILITY`, volatile durability."""
+    if reliability not in RELIABILITY:
+        raise ValueError(f"reliability must be one of {sorted(RELIABILITY)}, got {reliability!r}")
+    if int(depth) < 1:
+        raise ValueError(f"QoS depth must be >= 1, got {depth}")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=int(depth),
+        reliability=RELIABILITY[reliability],
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+def policy_name(kind: Any) -> str:
+    """rmw policy kind (int or QoSPolicyKind) -> readable name such as ``"RELIABILITY"``."""
+    try:
+        return str(qos_policy_name_from_kind(QoSPolicyKind(int(kind))))
+    except (ValueError, TypeError):
+        return f"policy kind {kind}"
+
+
+@dataclass
+class QosIncidents:
+    """Thread-safe count of incompatible-QoS events per topic, with the last policy named."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    last_policy: dict[str, str] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def record(self, topic: str, policy: str, n: int) -> None:
+        with self._lock:
+            self.counts[topic] = self.counts.get(topic, 0) + max(1, int(n))
+            self.last_policy[topic] = policy
+
+    def snapshot(self) -> dict[str, tuple[int, str]]:
+        with self._lock:
+            return {t: (c, self.last_policy.get(t, "")) for t, c in self.counts.items()}
+
+
+def subscription_events(
+    topic: str, warn: Callable[[str], None], incidents: QosIncidents | None = None
+) -> SubscriptionEventCallbacks:
+    """Event callbacks for a subscription on ``topic`` that warn on a requested-incompatible QoS."""
+
+    def on_incompatible(info: Any) -> None:
+        name = policy_name(info.last_policy_kind)
+        if incidents is not None:
+            incidents.record(topic, name, info.total_count_change)
+        warn(
+            f"incompatible QoS on input '{topic}': a publisher offers a {name} policy this subscription cannot "
+            f"accept ({info.total_count} incompatible publisher(s) so far); set the qos.* parameters of this "
+            f"input to match the publisher (e.g. best_effort for sensor-data publishers)"
+        )
+
+    return SubscriptionEventCallbacks(incompatible_qos=on_incompatible)
+
+
+def publisher_events(
+    topic: str, warn: Callable[[str], None], incidents: QosIncidents | None = None
+) -> PublisherEventCallbacks:
+    """Event callbacks for a publisher on ``topic`` that warn on an offered-incompatible QoS."""
+
+    def on_incompatible(info: Any) -> None:
+        name = policy_name(info.last_policy_kind)
+        if incidents is not None:
+            incidents.record(topic, name, info.total_count_change)
+        warn(
+            f"incompatible QoS on output '{topic}': a subscription requests a {name} policy this publisher does "
+            f"not offer ({info.total_count} incompatible subscription(s) so far)"
+        )
+
+    return PublisherEventCallbacks(incompatible_qos=on_incompatible)
+
+
+class InputWatchdog:
+    """Remembers when each input last delivered a message and names the ones silent for too long.
+
+    Times are seconds of a monotonic clock (``time.monotonic`` by default) so that a simulated or replayed
+    ROS clock cannot fake liveness.
+    """
+
+    def __init__(self, topics: Iterable[str], timeout_s: float, clock: Callable[[], float] = time.monotonic):
+        if not timeout_s > 0:
+            raise ValueError(f"watchdog timeout must be > 0 s, got {timeout_s}")
+        self.timeout_s = float(timeout_s)
+        self._clock = clock
+        start = clock()
+        self._last: dict[str, float] = {t: start for t in topics}
+        self._count: dict[str, int] = {t: 0 for t in self._last}
+        self._lock = threading.Lock()
+        if not self._last:
+            raise ValueError("watchdog needs at least one topic")
+
+    def note(self, topic: str) -> None:
+        """Record a message on ``topic`` (one of the watched topics)."""
+        if topic not in self._last:
+            raise ValueError(f"topic {topic!r} is not watched (watched: {sorted(self._last)})")
+        now = self._clock()
+        with self._lock:
+            self._last[topic] = now
+            self._count[topic] += 1
+
+    def silent(self) -> dict[str, float]:
+        """Topic -> seconds since its last message (or since start), for topics silent longer than the timeout."""
+        now = self._clock()
+        with self._lock:
+            return {t: now - s for t, s in self._last.items() if now - s > self.timeout_s}
+
+    def counts(self) -> dict[str, int]:
+        """Topic -> messages received so far."""
+        with self._lock:
+            return dict(self._count)
