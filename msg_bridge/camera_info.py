@@ -1,0 +1,75 @@
+"""``sensor_msgs/CameraInfo`` <-> intrinsics K (3, 3) and image size, with validation."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .types import MsgTypes
+
+
+class CameraInfoError(ValueError):
+    """Camera intrinsics that cannot be used.
+
+    Attributes:
+        code: "bad_intrinsics" (non-finite, fx/fy <= 0, principal point outside the image, zero size) or
+            "size_mismatch" (CameraInfo size differs from the image it should describe).
+    """
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def camera_info_to_K(msg: Any) -> tuple[np.ndarray, tuple[int, int]]:
+    """CameraInfo -> (K (3, 3) float64, (height, width)); not validated (see :func:`validate_intrinsics`)."""
+    k = np.asarray(list(msg.k), dtype=np.float64)
+    if k.size != 9:
+        raise CameraInfoError("bad_intrinsics", f"CameraInfo.k has {k.size} values, expected 9")
+    return k.reshape(3, 3), (int(msg.height), int(msg.width))
+
+
+def validate_intrinsics(
+    K: np.ndarray, size: tuple[int, int], image_size: tuple[int, int] | None = None
+) -> None:
+    """Raise :class:`CameraInfoError` unless K is a usable pinhole matrix for an image of ``size`` (H, W).
+
+    Checks: all finite, fx > 0, fy > 0, 0 <= cx < W and 0 <= cy < H, H, W > 0, and ``size == image_size``
+    when the size of the image the intrinsics belong to is given.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    h, w = int(size[0]), int(size[1])
+    if K.shape != (3, 3):
+        raise CameraInfoError("bad_intrinsics", f"K must be (3, 3), got {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise CameraInfoError("bad_intrinsics", f"K has non-finite values: {K.ravel().tolist()}")
+    if h <= 0 or w <= 0:
+        raise CameraInfoError("bad_intrinsics", f"camera info size is zero ({w} x {h})")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx <= 0 or fy <= 0:
+        raise CameraInfoError("bad_intrinsics", f"focal lengths must be > 0, got fx={fx} fy={fy}")
+    if not (0 <= cx < w and 0 <= cy < h):
+        raise CameraInfoError("bad_intrinsics", f"principal point ({cx}, {cy}) lies outside the {w} x {h} image")
+    if image_size is not None and (int(image_size[0]), int(image_size[1])) != (h, w):
+        raise CameraInfoError(
+            "size_mismatch", f"camera info is {w} x {h} but the depth image is {image_size[1]} x {image_size[0]}"
+        )
+
+
+def K_to_camera_info(types: MsgTypes, K: np.ndarray, size: tuple[int, int], header: Any) -> Any:
+    """K (3, 3) and (height, width) -> CameraInfo (plumb_bob, zero distortion, P = [K | 0], R = I)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be (3, 3), got {K.shape}")
+    P = np.concatenate([K, np.zeros((3, 1))], axis=1)
+    return types.new(
+        "sensor_msgs/msg/CameraInfo",
+        header=header,
+        height=int(size[0]),
+        width=int(size[1]),
+        distortion_model="plumb_bob",
+        d=types.float64_array(np.zeros(5)),
+        k=types.float64_array(K),
+        r=types.float64_array(np.eye(3)),
+        p=types.float64_array(P),
+    )
