@@ -203,6 +203,7 @@ class PipelineResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     plausibility: list[Any] | None = None
     plane: np.ndarray | None = None
+    source: Any = field(default=None, repr=False)  # the RefinePipeline that made it (for build_outputs)
 
 
 class _Reject(Exception):
@@ -239,6 +240,12 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
     else:
         raise BackendError(f"unknown backend {name!r}; expected one of 'spore', 'icp', 'init'")
     params = inspect.signature(cls).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}  # None = "use the backend's default"
+    ignored = sorted(k for k in kwargs if k not in params and not takes_any)
+    if ignored:  # node-wide options (e.g. weights) that this backend has no use for
+        log.info("backend %s ignores option(s) %s", name, ignored)
+        kwargs = {k: v for k, v in kwargs.items() if k not in ignored}
     if "registry" in params:
         kwargs.setdefault("registry", registry)
     if "device" in params:
@@ -278,7 +285,7 @@ class RefinePipeline:
         """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises."""
         t0 = time.perf_counter()
         self.stats.frames_in += 1
-        res = PipelineResult(ok=False)
+        res = PipelineResult(ok=False, source=self)
         try:
             self._process(res, depth_msg, info_msg, mask_msg, poses_msg)
             res.ok = True
@@ -524,3 +531,10 @@ class RefinePipeline:
             anchor = res.result.poses[:, :3, 3].mean(axis=0)
             out[TOPIC_PLANE] = plane_marker(types, header, res.plane, anchor)
         return out
+
+
+def build_outputs(res: PipelineResult, types: MsgTypes) -> dict[str, Any]:
+    """Output messages of ``res`` (see :meth:`RefinePipeline.build_outputs`) built by the pipeline that made it."""
+    if res.source is None:
+        raise ValueError("this PipelineResult was not produced by RefinePipeline.process")
+    return res.source.build_outputs(res, types)
