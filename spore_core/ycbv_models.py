@@ -189,9 +189,10 @@ def _bowl() -> trimesh.Trimesh:
 
 
 def _mug() -> trimesh.Trimesh:
-    cup = _revolve([(0.0, 0.0), (0.04, 0.0), (0.04, 0.08), (0.036, 0.08), (0.036, 0.006), (0.0, 0.006)])
+    # solid cup + handle, then the cavity (taller than the cup, so no coincident faces for the boolean)
+    cup = _cylinder(0.04, 0.08, (0.0, 0.0, 0.04))
     handle = _torus(0.024, 0.0065, (0.045, 0.0, 0.042), axis=(1, 0, 0), deg=90)
-    cavity = _cylinder(0.036, 0.08, (0.0, 0.0, 0.046))
+    cavity = _cylinder(0.036, 0.09, (0.0, 0.0, 0.051))
     return _difference(_union(cup, handle), cavity)
 
 
@@ -267,7 +268,6 @@ def ycbv_mesh(obj_id: int) -> trimesh.Trimesh:
     return mesh
 
 
-@functools.lru_cache(maxsize=8)
 def ycbv_registry(n_points: int = N_SURFACE_POINTS) -> ObjectRegistry:
     """The 21 YCB-Video stand-ins (ids, names and symmetry classes as YCB-Video), built once per ``n_points``.
 
@@ -275,6 +275,12 @@ def ycbv_registry(n_points: int = N_SURFACE_POINTS) -> ObjectRegistry:
     """
     if n_points < 1:
         raise ValueError(f"n_points must be positive, got {n_points}")
+    return _cached_registry(int(n_points))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_registry(n_points: int) -> ObjectRegistry:
+    # keyed on the plain int, so ycbv_registry() and ycbv_registry(4096) share one build
     reg = ObjectRegistry()
     for obj_id, name in YCBV_NAMES.items():
         reg.add(make_object_model(obj_id, name, ycbv_mesh(obj_id), YCBV_SYMMETRY[obj_id], n_points=n_points))

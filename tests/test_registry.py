@@ -61,12 +61,18 @@ def test_ids_names_classes_match_seed_facts(reg):
 
 def test_registry_is_cached(reg):
     assert ycbv_registry() is reg
+    assert ycbv_registry(4096) is reg
+    with pytest.raises(ValueError, match="n_points must be positive"):
+        ycbv_registry(0)
 
 
 def test_every_mesh_is_a_volume_centred_on_its_bounding_box(reg):
     for model in reg.values():
         assert model.mesh.is_volume, model.name
         assert model.mesh.volume > 0, model.name
+        merged = model.mesh.copy()
+        merged.merge_vertices()  # what loading an exported file does: must not expose touching sheets
+        assert merged.is_volume and len(merged.vertices) == len(model.mesh.vertices), model.name
         np.testing.assert_allclose(np.asarray(model.mesh.bounds).mean(axis=0), 0.0, atol=1e-9, err_msg=model.name)
         if model.symmetry in ("box", "cuboid", "cylinder"):  # solid primitives: centre of mass inside
             assert model.mesh.contains(model.centroid[None])[0], model.name
