@@ -122,9 +122,10 @@ class PipelineParams:
 def load_params_yaml(path: str | Path) -> tuple[PipelineParams, dict[str, Any]]:
     """Read a ROS 2 parameter file (``node: {ros__parameters: {...}}``) or a flat YAML mapping.
 
-    Nested keys are flattened with "." (``pipeline.min_mask_pixels``); keys naming a :class:`PipelineParams`
-    field, with or without a ``pipeline.`` prefix, set it. Returns (params, all flattened parameters) so that
-    callers can read the others (e.g. ``backend``).
+    Nested keys are flattened with "." (``limits.min_mask_pixels``); a key whose last component names a
+    :class:`PipelineParams` field sets it, and the node's ``outputs.markers`` (bool) / ``outputs.plane`` (bool)
+    map to ``marker_mode`` ("mesh" / "none") and ``publish_plane``. Returns (params, all flattened parameters)
+    so that callers can read the others (e.g. ``refiner.backend``).
     """
     import yaml
 
@@ -148,11 +149,15 @@ def load_params_yaml(path: str | Path) -> tuple[PipelineParams, dict[str, Any]]:
 
     walk("", doc)
     names = {f.name for f in fields(PipelineParams)}
-    chosen = {}
+    chosen: dict[str, Any] = {}
     for key, value in flat.items():
         short = key.split(".")[-1]
-        if short in names and (key == short or key.startswith("pipeline.")):
+        if short in names:
             chosen[short] = value
+    if "outputs.markers" in flat and "marker_mode" not in chosen:
+        chosen["marker_mode"] = "mesh" if bool(flat["outputs.markers"]) else "none"
+    if "outputs.plane" in flat:
+        chosen["publish_plane"] = bool(flat["outputs.plane"])
     return PipelineParams.from_dict(chosen), flat
 
 

@@ -1,0 +1,133 @@
+"""`spore replay IN.mcap --out OUT.mcap`: run the refinement pipeline on every frame of a bag.
+
+The output bag holds the inputs and every output the node would publish (same topics and types, stamped
+with the input stamps), so it can be inspected in Foxglove. With ground truth in the bag, ADD / AD / ADI AUC
+of the initial and the refined poses are printed (objects pooled, YCB-V AD convention).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP, print per-frame lines and AUCs"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
+    parser.add_argument("--out", type=Path, required=True, help="output .mcap")
+    parser.add_argument("--backend", choices=("icp", "spore", "init"), default=None,
+                        help="refinement backend (default: refiner.backend of --params, else icp)")
+    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
+    parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
+    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+
+
+def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, ad
+
+    changes = [
+        ad(poses[i], frame.init_poses[i], registry[int(o)], symmetric=int(o) in YCBV_AD_SYMMETRIC_IDS)
+        for i, o in enumerate(frame.object_ids)
+    ]
+    return float(np.mean(changes)) * 1000.0 if changes else 0.0
+
+
+def run(args: argparse.Namespace) -> int:
+    from msg_bridge.types import rosbags_types
+    from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, iter_messages, read_frames, read_metadata
+    from spore_ros.pipeline import BackendError, PipelineParams, RefinePipeline, build_outputs, load_params_yaml
+
+    flat: dict[str, Any] = {}
+    params = PipelineParams()
+    if args.params is not None:
+        try:
+            params, flat = load_params_yaml(args.params)
+        except (OSError, ValueError) as err:
+            print(f"spore replay: cannot use --params {args.params}: {err}", file=sys.stderr)
+            return 2
+    backend_name = args.backend or flat.get("refiner.backend") or "icp"
+    device = args.device or flat.get("refiner.device") or "cpu"
+    try:
+        metadata = read_metadata(args.bag)
+    except BagError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 1
+
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize
+    from spore_core.ycbv_models import ycbv_registry
+    from spore_ros.pipeline import make_backend
+
+    registry = ycbv_registry()
+    kwargs: dict[str, Any] = {}
+    if backend_name == "spore":
+        kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")}
+    try:
+        backend = make_backend(backend_name, registry, device=device, **kwargs)
+    except BackendError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 2
+    pipeline = RefinePipeline(registry, backend, params)
+    types = rosbags_types()
+    errors_init: list[PoseErrors] = []
+    errors_ref: list[PoseErrors] = []
+    n_frames = n_ok = 0
+    failure: BagError | None = None
+    t_start = time.perf_counter()
+    with BagWriter(args.out, types) as out:
+        for name, records in metadata.items():
+            for rec in records:
+                out.add_metadata(name, rec)
+        out.add_metadata("spore.replay", {"input": str(args.bag), "backend": backend_name, "params": str(args.params)})
+        try:
+            for bm in iter_messages(args.bag, [BAG_TOPICS["tf_static"]], types):
+                out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
+            for bf in read_frames(args.bag, types=types):
+                if args.max_frames and n_frames >= args.max_frames:
+                    break
+                n_frames += 1
+                for role, msg in bf.messages():
+                    out.write(BAG_TOPICS[role], msg, bf.stamp_ns)
+                res = pipeline.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+                for topic, msg in build_outputs(res, types).items():
+                    out.write(OUTPUT_TOPICS[topic], msg, bf.stamp_ns)
+                ms = res.timings_ms.get("total", 0.0)
+                if not res.ok:
+                    print(f"{bf.stamp_ns}  objects {len(res.object_ids):2d}  REJECTED {res.reason}: {res.detail}"
+                          f"  {ms:7.1f} ms")
+                    continue
+                n_ok += 1
+                frame, poses = res.frame, res.result.poses
+                passed = sum(f != "" for f in res.per_object_flags)
+                print(f"{bf.stamp_ns}  objects {len(frame.object_ids):2d}  ok"
+                      f"{f' ({passed} passed through)' if passed else ''}  {ms:7.1f} ms"
+                      f"  mean AD change {_mean_ad_change_mm(frame, poses, registry):6.2f} mm")
+                if bf.ground_truth_poses is not None:
+                    from msg_bridge.poses import pose_array_to_matrices
+
+                    gt = pose_array_to_matrices(bf.ground_truth_poses)
+                    if len(gt) == len(frame.object_ids):
+                        ids = frame.object_ids
+                        errors_init.append(pose_errors(frame.init_poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+                        errors_ref.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+        except BagError as err:
+            failure = err
+    elapsed = time.perf_counter() - t_start
+    stats = pipeline.stats.as_dict()
+    print(f"{n_frames} frames, {n_ok} refined, rejected {stats['rejected'] or 'none'}, backend {backend_name}, "
+          f"{elapsed:.1f} s; wrote {args.out}")
+    if errors_ref:
+        ei, er = PoseErrors.concatenate(errors_init), PoseErrors.concatenate(errors_ref)
+        si, sr = summarize(ei, per_class=False), summarize(er, per_class=False)
+        print(f"AUC (%, {len(er.add)} objects pooled)   ADD    AD     ADI")
+        print(f"  init                       {si['add_auc']:5.1f}  {si['ad_auc']:5.1f}  {si['adi_auc']:5.1f}")
+        print(f"  {backend_name:<26} {sr['add_auc']:5.1f}  {sr['ad_auc']:5.1f}  {sr['adi_auc']:5.1f}")
+    if failure is not None:
+        print(f"spore replay: {failure}; the {n_frames} frames before the damage were processed and written",
+              file=sys.stderr)
+        return 1
+    return 0
