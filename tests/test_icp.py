@@ -98,3 +98,27 @@ def test_config_loader(tmp_path):
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError):
         IcpRefiner(**{"threshold_frac": 0.1, **kwargs})
+
+
+@pytest.mark.slow  # generates two full-resolution scenes with pybullet settling and runs plausibility
+def test_bench_refine_end_to_end(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "refine.py"
+    spec = importlib.util.spec_from_file_location("bench_refine", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "refine.json"
+    assert bench.main(["--frames", "2", "--seed", "5", "--methods", "init,icp", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert set(data) == {"machine", "frames", "objects", "methods"}
+    assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"]
+    assert list(data["methods"]) == ["init", "icp"]
+    keys = {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
+            "plausible_rate", "ms_per_frame", "ms_per_object"}
+    for row in data["methods"].values():
+        assert set(row) == keys
+        assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate", "ms_per_frame", "ms_per_object"})
+        assert row["plausible_rate"] is None or 0.0 <= row["plausible_rate"] <= 100.0

@@ -1,0 +1,163 @@
+"""Benchmark refinement backends on a held-out synthetic set: accuracy, plausibility and latency per method.
+
+    python bench/refine.py [--frames N] [--seed S] [--methods init,icp,...] [--out FILE] [--objects ycbv]
+
+The frames are generated at run time from ``--seed`` (never stored), and every method runs on the SAME frames in
+one run. Columns: ADD / AD / ADI AUC (YCB-V toolbox VOCap to 10 cm, mean over object classes), AD recall at
+0.1d / 0.05d / 0.02d, rate of physically plausible objects (when ``spore_core.plausibility`` exists), mean
+latency per frame and per object. All accuracy and plausibility columns are percent.
+
+A new row is a new entry of :data:`METHODS` (name -> zero-argument factory returning a ``Refiner``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a source checkout
+    sys.path.insert(0, str(ROOT))
+
+from spore_core.frame import Frame  # noqa: E402
+from spore_core.icp import IcpRefiner  # noqa: E402
+from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize  # noqa: E402
+from spore_core.refine_api import InitRefiner, Refiner  # noqa: E402
+from spore_core.registry import ObjectRegistry  # noqa: E402
+
+#: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
+DEFAULT_FRAMES = 50
+DEFAULT_SEED = 2022
+MIN_OBJECTS_PER_FRAME = 5
+DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
+
+#: method name -> factory; later issues add "spore" and ablations here.
+METHODS: dict[str, Callable[[], Refiner]] = {
+    "init": InitRefiner,
+    "icp": IcpRefiner.from_config,
+}
+
+COLUMNS = (
+    "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
+    "plausible_rate", "ms_per_frame", "ms_per_object",
+)
+
+
+def machine_description() -> str:
+    """CPU model, core count and torch's intra-op thread count, e.g. "Intel Xeon (2 cores), torch 2 threads"."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import torch
+
+        threads = f"torch {torch.get_num_threads()} threads"
+    except ImportError:
+        threads = "torch not installed"
+    return f"{cpu} ({os.cpu_count()} cores), {threads}"
+
+
+def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
+    """The held-out frames: ``n_frames`` generated scenes of the ``objects`` set with PoseCNN-like inits."""
+    from spore_core.scene_gen import generate_frames, registry_for
+
+    registry = registry_for(objects, seed)
+    frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
+    return registry, frames
+
+
+def _plausibility_rate(frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]) -> float | None:
+    """Percent of objects whose pose is physically plausible, None until spore_core.plausibility exists."""
+    try:
+        from spore_core.plausibility import evaluate_frame
+    except ImportError:
+        return None
+    flags = []
+    for frame, P in zip(frames, poses):
+        flags += [rec.plausible is True for rec in evaluate_frame(frame, registry, P)]
+    return float(100.0 * np.mean(flags)) if flags else None
+
+
+def evaluate_method(
+    refiner: Refiner,
+    frames: list[Frame],
+    registry: ObjectRegistry,
+    ad_symmetric_ids: frozenset[int] | None,
+    plausibility: bool = True,
+) -> dict[str, float | None]:
+    """One row of the table: accuracy (percent), plausible rate (percent or None) and latency (ms)."""
+    errors: list[PoseErrors] = []
+    poses: list[np.ndarray] = []
+    total_s = 0.0
+    for frame in frames:
+        t0 = time.perf_counter()
+        result = refiner.refine(frame, registry)
+        total_s += time.perf_counter() - t0
+        poses.append(result.poses)
+        errors.append(pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry, ad_symmetric_ids))
+    all_errors = PoseErrors.concatenate(errors)
+    row: dict[str, float | None] = dict(summarize(all_errors))
+    row["plausible_rate"] = _plausibility_rate(frames, registry, poses) if plausibility else None
+    row["ms_per_frame"] = 1e3 * total_s / max(len(frames), 1)
+    row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
+    return row
+
+
+def format_table(methods: dict[str, dict[str, float | None]]) -> str:
+    """Markdown table of the rows."""
+    head = "| method | " + " | ".join(COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 1)]
+    for name, row in methods.items():
+        cells = ["n/a" if row[c] is None else f"{row[c]:.1f}" for c in COLUMNS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="number of generated frames")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="generation seed of the held-out set")
+    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {sorted(METHODS)}")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
+    parser.add_argument("--objects", default="ycbv", help="object set: ycbv | random | mixed")
+    parser.add_argument("--no-plausibility", action="store_true", help="skip the plausible-rate column")
+    args = parser.parse_args(argv)
+    if args.frames < 1:
+        parser.error("--frames must be >= 1")
+    names = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in names if m not in METHODS]
+    if unknown or not names:
+        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
+
+    t0 = time.perf_counter()
+    registry, frames = benchmark_frames(args.objects, args.frames, args.seed)
+    n_objects = int(sum(len(f.object_ids) for f in frames))
+    print(f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}) "
+          f"generated in {time.perf_counter() - t0:.1f} s")
+    sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
+    rows = {}
+    for name in names:
+        rows[name] = evaluate_method(METHODS[name](), frames, registry, sym_ids, not args.no_plausibility)
+        print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
+    print(format_table(rows))
+    result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, "methods": rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
