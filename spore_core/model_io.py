@@ -40,7 +40,9 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
         raise ValueError(f"{where}: cannot read mesh {path}: {err}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{where}: mesh {path} has no triangles")
-    mesh.apply_scale(scale)
+    # geometry only: textured files split vertices along UV seams, which would make a closed mesh look open
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale, np.asarray(mesh.faces),
+                           process=True)
     return mesh
 
 

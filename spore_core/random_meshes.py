@@ -65,8 +65,8 @@ def _mesh_path(name: str) -> Path:
 def load_random_mesh(name: str, diameter: float) -> trimesh.Trimesh:
     """One random mesh as a watertight volume (metres), origin at its bounding-box centre.
 
-    The OBJ's parts are merged; a mesh that is not a volume after that is replaced by its convex hull (the
-    plausibility module needs inside tests). Scaled so that its diameter (largest distance between two hull
+    The OBJ's parts are merged and small holes filled; a mesh that is still not a volume is replaced by its
+    convex hull (the plausibility module needs inside tests). Scaled so that its diameter (largest distance between two hull
     vertices) equals ``diameter`` (m).
     """
     if not diameter > 0:
@@ -78,6 +78,8 @@ def load_random_mesh(name: str, diameter: float) -> trimesh.Trimesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"random mesh {name!r} ({path}) has no triangles")
     mesh.merge_vertices()
+    if not mesh.is_volume:
+        mesh.fill_holes()  # cheap fix for a few missing triangles
     if not mesh.is_volume:
         mesh = mesh.convex_hull
     mesh.apply_translation(-np.asarray(mesh.bounds).mean(axis=0))

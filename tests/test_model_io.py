@@ -136,8 +136,12 @@ def test_bop_bad_inputs(tmp_path):
 # -------------------------------------------------------------------------------------------------- YCB-Video
 def test_ycbv_loader_textured_obj_and_points_only(tmp_path):
     box = trimesh.creation.box(extents=(0.16, 0.06, 0.21))
+    # a textured OBJ whose every triangle corner has its own UV (seams everywhere): must still load as a volume
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in box.vertices]
+    lines += [f"vt {u:.4f} {u * 0.5:.4f}" for u in np.linspace(0.0, 1.0, 36)]
+    lines += ["f " + " ".join(f"{v + 1}/{3 * k + c + 1}" for c, v in enumerate(face)) for k, face in enumerate(box.faces)]
     (tmp_path / "003_cracker_box").mkdir()
-    box.export(tmp_path / "003_cracker_box" / "textured.obj")
+    (tmp_path / "003_cracker_box" / "textured.obj").write_text("\n".join(lines) + "\n")
     # an egg-like closed surface known only through a point sample (metres), as points.xyz
     blob = trimesh.creation.icosphere(subdivisions=3)
     blob.apply_scale((0.045, 0.035, 0.03))
@@ -151,6 +155,7 @@ def test_ycbv_loader_textured_obj_and_points_only(tmp_path):
     cracker, banana = reg[2], reg[10]
     assert cracker.name == "003_cracker_box" and cracker.symmetry == "box" and len(cracker.symmetries) == 4
     np.testing.assert_allclose(cracker.mesh.extents, (0.16, 0.06, 0.21), atol=1e-6)
+    assert cracker.mesh.is_volume and len(cracker.mesh.vertices) == 8
     assert banana.name == "011_banana" and banana.symmetry == "none"
     np.testing.assert_allclose(banana.mesh.extents, blob.extents, atol=0.003)
     assert (np.abs(blob.nearest.signed_distance(banana.points))).max() < 0.002  # surface close to the truth
