@@ -20,7 +20,7 @@ from spore_core.model_io import (
     mesh_from_points,
     write_bop_models,
 )
-from spore_core.registry import ObjectRegistry, make_object_model
+from spore_core.registry import ObjectRegistry
 from spore_core.ycbv_models import ycbv_registry
 
 REPO = Path(__file__).resolve().parents[1]
