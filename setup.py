@@ -9,11 +9,12 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["spore_core*", "msg_bridge*", "spore_ros*"]),
-    package_data={"spore_core": ["weights/*.safetensors"]},
+    package_data={"spore_core": ["weights/*.safetensors", "weights/*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config/meshes", glob("config/meshes/*")),
         ("share/" + package_name + "/launch", glob("launch/*.py")),
         ("share/" + package_name + "/bags", glob("bags/*.mcap")),
     ],
