@@ -1,0 +1,136 @@
+"""Rendering-based pose scores on a table scene rendered here, and observed normals of analytic depth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from spore_core.frame import YCBV_K, YCBV_SIZE, Frame
+from spore_core.geometry import axis_angle_to_matrix, make_pose
+from spore_core.observed_normals import observed_normals, smooth_depth
+from spore_core.render import render_scene
+from spore_core.scoring import observe, scene_score, score_candidates
+from spore_core.ycbv_models import ycbv_registry
+
+IDS = [1, 2, 5, 13, 15, 21]
+REG = ycbv_registry()
+
+
+def _table_scene(seed: int, pitch_deg: float = -130.0):
+    """Six YCB-V stand-ins standing apart on a table seen from above; noisy depth, clean labels."""
+    reg = REG
+    rng = np.random.default_rng(seed)
+    T_cam_table = make_pose(axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(pitch_deg)), np.array([0, 0.05, 0.9]))
+    n = T_cam_table[:3, 2]
+    plane = np.append(n, -n @ T_cam_table[:3, 3])
+    models = [reg[i] for i in IDS]
+    poses = []
+    for k, m in enumerate(models):
+        lo = m.mesh.bounds[0]
+        R = axis_angle_to_matrix(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi))
+        xy = np.array([(k % 3 - 1) * 0.17, (k // 3 - 0.5) * 0.18]) + rng.uniform(-0.02, 0.02, 2)
+        poses.append(T_cam_table @ make_pose(R, np.array([*xy, -lo[2]])))
+    poses = np.stack(poses)
+    sr = render_scene(models, poses, YCBV_K, YCBV_SIZE, plane=plane)
+    depth = np.where(sr.depth > 0, sr.depth + rng.normal(0, 0.002, sr.depth.shape), 0).astype(np.float32)
+    frame = Frame(depth=depth, K=YCBV_K, labels=sr.labels, object_ids=np.array(IDS), init_poses=poses, gt_poses=poses)
+    return frame, models, poses
+
+
+def _perturbations(models, poses, rng, n: int, trans_m: float = 0.02, rot_deg: float = 10.0) -> np.ndarray:
+    """(n, M, 4, 4): alternately a `trans_m` shift in a random direction and a `rot_deg` turn about a random axis
+    through the object's centroid."""
+    out = np.repeat(poses[None], n, axis=0)
+    for c in range(n):
+        for j, (m, T) in enumerate(zip(models, poses)):
+            if c % 2 == 0:
+                d = rng.normal(size=3)
+                out[c, j, :3, 3] += trans_m * d / np.linalg.norm(d)
+            else:
+                R = axis_angle_to_matrix(rng.normal(size=3), np.deg2rad(rot_deg))
+                ctr = T[:3, :3] @ m.centroid + T[:3, 3]
+                out[c, j, :3, :3] = R @ T[:3, :3]
+                out[c, j, :3, 3] = R @ (T[:3, 3] - ctr) + ctr
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ground_truth_beats_every_perturbation(seed: int) -> None:
+    frame, models, poses = _table_scene(seed)
+    obs = observe(frame)
+    cands = np.concatenate([poses[None], _perturbations(models, poses, np.random.default_rng(seed), 8)])
+    s = score_candidates(obs, models, cands)
+    assert s.shape == (9, len(IDS))
+    assert np.all((s >= 0) & (s <= 1))
+    assert np.all(s[0] > 0.8)
+    wins = (s[0][None] > s[1:]).all(axis=0)
+    assert wins.mean() >= 0.95, s
+    sc = scene_score(s)
+    assert sc.shape == (9,) and np.argmax(sc) == 0
+
+
+def test_score_falls_with_the_error_and_object_order_is_free() -> None:
+    frame, models, poses = _table_scene(2)
+    obs = observe(frame)
+    rng = np.random.default_rng(0)
+    scores = [score_candidates(obs, models, _perturbations(models, poses, rng, 1, trans_m=t))[0] for t in (0.0, 0.005, 0.03)]
+    assert np.all(scores[0] >= scores[1] - 0.02) and np.all(scores[1] > scores[2])
+    perm = [3, 0, 5, 1, 4, 2]
+    s_perm = score_candidates(obs, [models[i] for i in perm], poses[perm][None])
+    np.testing.assert_allclose(s_perm[0], scores[0][perm])
+
+
+def test_occluded_pixels_do_not_penalise() -> None:
+    # the same object, rendered alone, is partly hidden behind a box put in front of it: the hidden part
+    # is labelled with the box, whose observed depth lies in front -> the ground truth still scores high
+    reg = REG
+    can, box = reg[1], reg[2]
+    T_can = make_pose(np.eye(3), np.array([0.0, 0.0, 0.8]))
+    T_box = make_pose(np.eye(3), np.array([0.06, 0.0, 0.6]))
+    sr = render_scene([can, box], np.stack([T_can, T_box]), YCBV_K, YCBV_SIZE)
+    assert 0 < sr.visib_fract[0] < 0.9
+    s = score_candidates((sr.depth, YCBV_K, sr.labels), [can], T_can[None, None])
+    assert s[0, 0] > 0.8  # not 1: the blurred observed normals smear across the occluding edge
+    # without the label of the occluder, the same pixels count against it
+    labels = np.where(sr.labels == box.id, 0, sr.labels)
+    s_bg = score_candidates((sr.depth, YCBV_K, labels), [can], T_can[None, None])
+    assert s_bg[0, 0] < s[0, 0] - 0.05
+
+
+@settings(max_examples=10, deadline=None)
+@given(ax=st.floats(-40, 40), ay=st.floats(-40, 40), dist=st.floats(0.5, 1.5))
+def test_observed_normals_of_a_plane(ax: float, ay: float, dist: float) -> None:
+    n = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(ax)) @ axis_angle_to_matrix(
+        np.array([0, 1.0, 0]), np.deg2rad(ay)) @ np.array([0, 0, -1.0])
+    H, W = YCBV_SIZE
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(uu - YCBV_K[0, 2]) / YCBV_K[0, 0], (vv - YCBV_K[1, 2]) / YCBV_K[1, 1], np.ones((H, W))], -1)
+    depth = (dist / -(rays @ n)).astype(np.float32)
+    depth[200:220, 300:340] = 0.0  # a hole: inpainted
+    nrm = observed_normals(depth, YCBV_K)
+    keep = np.zeros((H, W), bool)
+    keep[20:-20, 20:-20] = True
+    keep[190:230, 290:350] = False  # the inpainted hole and the blur around it: no observed depth there
+    inner = nrm[keep]
+    cos = inner @ n
+    assert np.all(cos > np.cos(np.deg2rad(2.0)))
+    assert np.allclose(np.linalg.norm(inner, axis=1), 1.0, atol=1e-4)
+    assert np.all(smooth_depth(depth)[205:215, 310:330] > 0)
+
+
+def test_bad_input_raises() -> None:
+    frame, models, poses = _table_scene(0)
+    with pytest.raises(ValueError, match="candidate_poses"):
+        score_candidates(frame, models, poses[None, :2])
+    with pytest.raises(ValueError, match="finite"):
+        score_candidates(frame, models, np.full((1, 6, 4, 4), np.nan))
+    with pytest.raises(ValueError, match="tau"):
+        score_candidates(frame, models, poses, tau_d=0.0)
+    with pytest.raises(ValueError, match="labels"):
+        observe((frame.depth, frame.K, frame.labels[:10]))
+    with pytest.raises(ValueError, match="Frame"):
+        observe(frame.depth)
+    with pytest.raises(ValueError, match="K"):
+        observed_normals(frame.depth, np.eye(2))
+    with pytest.raises(ValueError, match="weights"):
+        scene_score(np.ones((2, 3)), np.zeros(3))
