@@ -1,0 +1,41 @@
+"""`spore demo`: replay the bundled YCB-Video-like bag through the refiner and print what happened.
+
+This is what `make demo` runs. It uses the learned backend when shipped weights are present, ICP otherwise,
+and writes the refined bag (inputs + every output topic, viewable in Foxglove) to ``out/demo_refined.mcap``.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "replay the bundled demo bag through the refiner (learned backend if weights ship, else ICP)"
+
+REPO_BAG = Path(__file__).resolve().parents[2] / "bags" / "demo.mcap"
+
+
+def _default_backend() -> str:
+    try:
+        from spore_core.spore_refiner import default_weights_path
+    except ImportError:
+        return "icp"
+    return "spore" if default_weights_path().is_file() else "icp"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bag", type=Path, default=REPO_BAG, help="input bag (default: bags/demo.mcap)")
+    parser.add_argument("--out", type=Path, default=Path("out/demo_refined.mcap"), help="output bag")
+    parser.add_argument("--backend", choices=("spore", "icp", "init"), default=None,
+                        help="refinement backend (default: spore when its weights ship, else icp)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from spore_ros.commands import replay
+
+    backend = args.backend or _default_backend()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"spore demo: replaying {args.bag} with backend '{backend}' -> {args.out}")
+    ns = argparse.Namespace(bag=args.bag, out=args.out, backend=backend, params=None, device="cpu", max_frames=0)
+    rc = replay.run(ns)
+    if rc == 0:
+        print(f"spore demo: open {args.out} in Foxglove to see depth, masks, refined poses and plausibility markers")
+    return rc
