@@ -48,6 +48,7 @@ REST_LIN_M_S = 0.005  #: an object rests below this linear speed ...
 REST_ANG_RAD_S = 0.05  #: ... and this angular speed
 MIN_VISIB_FRACT = 0.1
 MIN_VISIBLE_PX = 100
+P_DROP_ON_TOP = 0.35  #: probability to drop an object right above an earlier one
 DROP_RADIUS_M = 0.09  #: objects are dropped over a disc of this radius around the table centre
 CONVEX_RATIO = 0.9  #: volume / hull volume above which the convex hull is the collision shape
 CELL_M = 0.02  #: smallest cell size of the concave compound decomposition
@@ -186,6 +187,8 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
             while np.hypot(*xy) > 1:
                 xy = rng.uniform(-1, 1, 2)
             xy *= DROP_RADIUS_M
+            if spheres and rng.random() < P_DROP_ON_TOP:  # straight above an earlier object: it may stay on it
+                xy = spheres[int(rng.integers(len(spheres)))][0][:2] + rng.normal(0.0, 0.01, 2)
             z = r + 0.005
             for c, rc in spheres:  # lowest height where the bounding spheres do not overlap
                 dxy = np.hypot(*(xy - c[:2]))
