@@ -1,0 +1,347 @@
+"""RefinePipeline on frames of the bundled demo bag: refinement, order/header, every rejection reason, recovery."""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
+from msg_bridge.headers import ns_to_stamp, stamp_to_ns
+from msg_bridge.images import labels_to_image
+from msg_bridge.poses import pose_array_to_matrices
+from msg_bridge.types import RCLPY_TYPES, rosbags_types
+from spore_core.metrics import add
+from spore_core.refine_api import RefineResult
+from spore_ros.bag_io import bag_frame_to_frame, frame_messages, read_frames
+from spore_ros.pipeline import (
+    FLAG_TINY_MASK,
+    REASONS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_MARKERS,
+    TOPIC_REFINED_POSES,
+    BackendError,
+    PipelineParams,
+    RefinePipeline,
+    build_outputs,
+    load_params_yaml,
+    make_backend,
+)
+
+DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
+ROSBAGS = rosbags_types()
+
+
+class RecordingRefiner:
+    """Pass-through backend that records what it was given and moves every pose 1 mm along x (so that
+    "refined" is observable), or raises when ``fail`` is set."""
+
+    name = "recording"
+
+    def __init__(self) -> None:
+        self.calls: list = []
+        self.fail = False
+
+    def refine(self, frame, registry):
+        self.calls.append(frame)
+        if self.fail:
+            raise RuntimeError("backend exploded")
+        poses = np.array(frame.init_poses, copy=True)
+        poses[:, 0, 3] += 0.001
+        m = len(frame.object_ids)
+        return RefineResult(poses=poses, chosen_iteration=np.full(m, 3), scores=np.full(m, 0.5),
+                            refined_mask=np.ones(m, bool), notes=[""] * m)
+
+
+@pytest.fixture(scope="module")
+def registry():
+    from spore_core.ycbv_models import ycbv_registry
+
+    return ycbv_registry()
+
+
+@pytest.fixture(scope="module")
+def bag_frames():
+    frames = list(read_frames(DEMO_BAG))
+    assert len(frames) >= 2 and all(f.complete for f in frames)
+    return frames
+
+
+def msgs_of(bf):
+    return [copy.deepcopy(m) for m in (bf.depth, bf.camera_info, bf.masks, bf.initial_poses)]
+
+
+def with_stamp(msgs, stamp_ns):
+    out = [copy.deepcopy(m) for m in msgs]
+    for m in out:
+        if m is not None:
+            m.header.stamp = ns_to_stamp(ROSBAGS, stamp_ns)
+    return out
+
+
+def fast_pipeline(registry, **params):
+    params.setdefault("evaluate_plausibility", False)
+    return RefinePipeline(registry, RecordingRefiner(), PipelineParams(**params))
+
+
+def test_icp_refines_a_demo_frame_and_keeps_order_and_header(registry, bag_frames):
+    bf = bag_frames[0]
+    frame = bag_frame_to_frame(bf)
+    pipe = RefinePipeline(registry, make_backend("icp", registry), PipelineParams())
+    res = pipe.process(*msgs_of(bf))
+    assert res.ok, (res.reason, res.detail)
+    np.testing.assert_array_equal(res.object_ids, frame.object_ids)
+    refined = [i for i, f in enumerate(res.per_object_flags) if f == ""]
+    assert refined, res.per_object_flags
+    err_init = [add(frame.init_poses[i], frame.gt_poses[i], registry[int(frame.object_ids[i])].points) for i in refined]
+    err_ref = [add(res.result.poses[i], frame.gt_poses[i], registry[int(frame.object_ids[i])].points) for i in refined]
+    assert np.mean(err_ref) < np.mean(err_init)
+    assert res.plausibility is not None and len(res.plausibility) == len(frame.object_ids)
+
+    out = build_outputs(res, ROSBAGS)
+    poses_msg = out[TOPIC_REFINED_POSES]
+    assert stamp_to_ns(poses_msg.header.stamp) == stamp_to_ns(bf.initial_poses.header.stamp)
+    assert poses_msg.header.frame_id == bf.initial_poses.header.frame_id
+    np.testing.assert_allclose(pose_array_to_matrices(poses_msg), res.result.poses, atol=1e-9)
+    diag = diagnostics_to_dicts(out[TOPIC_DIAGNOSTICS])
+    assert [int(d["values"]["object_id"]) for d in diag[1:]] == frame.object_ids.tolist()
+    assert [d["values"]["plausibility"] for d in diag[1:]] == [p.status for p in res.plausibility]
+    markers = out[TOPIC_MARKERS].markers
+    assert [m.id for m in markers[1:]] == frame.object_ids.tolist()
+    assert all(len(m.points) <= 3 * 2000 for m in markers[1:])
+
+
+def test_rclpy_messages_give_the_same_frame(registry, bag_frames):
+    frame = bag_frame_to_frame(bag_frames[1])
+    rclpy_msgs = frame_messages(RCLPY_TYPES, frame)
+    pipe = fast_pipeline(registry)
+    res = pipe.process(rclpy_msgs.depth, rclpy_msgs.camera_info, rclpy_msgs.masks, rclpy_msgs.initial_poses)
+    assert res.ok, res.detail
+    np.testing.assert_array_equal(res.frame.labels, frame.labels)
+    np.testing.assert_allclose(res.frame.depth, frame.depth, atol=1e-6)
+    np.testing.assert_allclose(res.frame.init_poses, frame.init_poses, atol=1e-9)
+    out = build_outputs(res, RCLPY_TYPES)
+    assert type(out[TOPIC_REFINED_POSES]).__module__.startswith("geometry_msgs")
+    np.testing.assert_allclose(pose_array_to_matrices(out[TOPIC_REFINED_POSES]), res.result.poses, atol=1e-9)
+
+
+# ------------------------------------------------------------------ rejections
+def _depth(msgs, **over):
+    for k, v in over.items():
+        setattr(msgs[0], k, ROSBAGS.uint8_array(v) if k == "data" else v)
+    return msgs
+
+
+def _info_k(msgs, index, value):
+    k = np.array(msgs[1].k, dtype=np.float64)
+    k[index] = value
+    msgs[1].k = k
+    return msgs
+
+
+def _drop_last_pose(msgs):
+    msgs[3].poses = msgs[3].poses[:-1]
+    return msgs
+
+
+def _unknown_id(msgs):
+    from msg_bridge.images import image_to_labels
+
+    labels = image_to_labels(msgs[2])
+    labels[:5, :5] = 99
+    msgs[2] = labels_to_image(ROSBAGS, labels, msgs[2].header)
+    msgs[3].poses = list(msgs[3].poses) + [copy.deepcopy(msgs[3].poses[0])]
+    return msgs
+
+
+def _quat(msgs, w):
+    msgs[3].poses[1].orientation.w = w
+    return msgs
+
+
+def _nan_position(msgs):
+    msgs[3].poses[0].position.y = float("nan")
+    return msgs
+
+
+def _no_objects(msgs):
+    from msg_bridge.images import image_to_labels
+
+    msgs[2] = labels_to_image(ROSBAGS, np.zeros_like(image_to_labels(msgs[2])), msgs[2].header)
+    msgs[3].poses = []
+    return msgs
+
+
+def _small_mask(msgs):
+    from msg_bridge.images import image_to_labels
+
+    msgs[2] = labels_to_image(ROSBAGS, image_to_labels(msgs[2])[:240, :320], msgs[2].header)
+    return msgs
+
+
+def _zero_quat(msgs):
+    q = msgs[3].poses[1].orientation
+    q.x = q.y = q.z = q.w = 0.0
+    return msgs
+
+
+def _none(i):
+    def f(msgs):
+        msgs[i] = None
+        return msgs
+    return f
+
+
+CASES = [
+    ("missing_depth", _none(0), "depth"),
+    ("missing_camera_info", _none(1), "camera info"),
+    ("missing_mask", _none(2), "mask"),
+    ("missing_poses", _none(3), "initial_poses"),
+    ("bad_encoding", lambda m: _depth(m, encoding="bgr8"), "'bgr8'"),
+    ("bad_data_length", lambda m: _depth(m, data=bytes(100)), "100 bytes"),
+    ("empty_image", lambda m: _depth(m, height=0, data=b""), "zero size"),
+    ("too_many_pixels", lambda m: _depth(m, height=65537, width=65536, step=131072), "exceeds the limit"),
+    ("size_mismatch", _small_mask, "mask is 320 x 240"),
+    ("size_mismatch", lambda m: setattr(m[1], "height", 240) or m, "camera_info is 640 x 240"),
+    ("bad_intrinsics", lambda m: _info_k(m, 0, 0.0), "fx=0"),
+    ("bad_intrinsics", lambda m: _info_k(m, 2, 900.0), "principal point"),
+    ("bad_intrinsics", lambda m: _info_k(m, 4, float("nan")), "non-finite"),
+    ("pose_count_mismatch", _drop_last_pose, "but initial_poses has"),
+    ("unknown_ids", _unknown_id, "[99]"),
+    ("bad_quaternion", lambda m: _quat(m, 2.0), "pose 1"),
+    ("bad_quaternion", _zero_quat, "pose 1"),
+    ("non_finite_pose", _nan_position, "pose 0"),
+    ("no_objects", _no_objects, "no object ids"),
+]
+
+
+
+@pytest.mark.parametrize("reason,mangle,needle", CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(CASES)])
+def test_bad_input_is_rejected_and_the_next_frame_refined(registry, bag_frames, reason, mangle, needle):
+    pipe = fast_pipeline(registry)
+    good = msgs_of(bag_frames[0])
+    res = pipe.process(*mangle(msgs_of(bag_frames[0])))
+    assert not res.ok and res.reason == reason, (res.reason, res.detail)
+    assert reason in REASONS and needle in res.detail, res.detail
+    assert pipe.refiner.calls == []
+    if res.header is not None:
+        out = build_outputs(res, ROSBAGS)
+        assert list(out) == [TOPIC_DIAGNOSTICS]
+        node = diagnostics_to_dicts(out[TOPIC_DIAGNOSTICS])[0]
+        assert node["level"] == ERROR and node["message"].startswith(reason)
+    after = pipe.process(*good)
+    assert after.ok, after.detail
+    assert len(pipe.refiner.calls) == 1
+    np.testing.assert_allclose(after.result.poses[:, 0, 3] - after.frame.init_poses[:, 0, 3], 0.001, atol=1e-12)
+    assert pipe.stats.frames_in == 2 and pipe.stats.frames_ok == 1 and pipe.stats.rejected == {reason: 1}
+
+
+def test_pose_count_mismatch_names_ids_and_counts(registry, bag_frames):
+    bf = bag_frames[0]
+    ids = bag_frame_to_frame(bf).object_ids.tolist()
+    res = fast_pipeline(registry).process(*_drop_last_pose(msgs_of(bf)))
+    assert res.detail == f"mask has {len(ids)} object ids {ids} but initial_poses has {len(ids) - 1} poses"
+
+
+def test_stamp_out_of_order_then_recovers(registry, bag_frames):
+    pipe = fast_pipeline(registry)
+    msgs = msgs_of(bag_frames[0])
+    s = stamp_to_ns(msgs[0].header.stamp)
+    assert pipe.process(*with_stamp(msgs, s + 10**9)).ok
+    res = pipe.process(*with_stamp(msgs, s))
+    assert res.reason == "stamp_out_of_order" and str(s) in res.detail
+    assert pipe.process(*with_stamp(msgs, s + 2 * 10**9)).ok
+    pipe.reset()  # a looped bag: the node resets on the clock jump and takes old stamps again
+    assert pipe.process(*with_stamp(msgs, s)).ok
+
+
+def test_refiner_error_is_caught_logged_and_reported(registry, bag_frames, caplog):
+    pipe = fast_pipeline(registry)
+    pipe.refiner.fail = True
+    res = pipe.process(*msgs_of(bag_frames[0]))
+    assert res.reason == "refiner_error" and "backend exploded" in res.detail
+    assert any("Traceback" in (r.exc_text or "") or r.exc_info for r in caplog.records)
+    pipe.refiner.fail = False
+    assert pipe.process(*msgs_of(bag_frames[0])).ok
+
+
+def test_backend_returning_garbage_is_a_refiner_error(registry, bag_frames):
+    pipe = fast_pipeline(registry)
+
+    class Garbage(RecordingRefiner):
+        def refine(self, frame, registry):
+            r = super().refine(frame, registry)
+            r.poses[0, 0, 0] = np.nan
+            return r
+
+    pipe.refiner = Garbage()
+    res = pipe.process(*msgs_of(bag_frames[0]))
+    assert res.reason == "refiner_error" and "finite" in res.detail
+
+
+def test_tiny_mask_object_is_passed_through_not_rejected(registry, bag_frames):
+    from msg_bridge.images import image_to_labels
+
+    msgs = msgs_of(bag_frames[0])
+    labels = image_to_labels(msgs[2])
+    ids = np.unique(labels)[1:]
+    victim = int(ids[0])
+    v, u = np.nonzero(labels == victim)
+    labels[v[10:], u[10:]] = 0  # keep 10 pixels of the first object
+    msgs[2] = labels_to_image(ROSBAGS, labels, msgs[2].header)
+    pipe = fast_pipeline(registry, min_mask_pixels=50)
+    res = pipe.process(*msgs)
+    assert res.ok, res.detail
+    assert res.per_object_flags == [FLAG_TINY_MASK] + [""] * (len(ids) - 1)
+    np.testing.assert_array_equal(res.result.poses[0], res.frame.init_poses[0])
+    assert not res.result.refined_mask[0] and res.result.refined_mask[1:].all()
+    assert pipe.refiner.calls[0].object_ids.tolist() == ids[1:].tolist()
+    diag = diagnostics_to_dicts(build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS])
+    assert diag[1]["values"]["refined"] == "false" and "min_mask_pixels 50" in diag[1]["values"]["note"]
+    assert pipe.stats.objects_passed_through == 1
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    field=st.sampled_from(["height", "width", "step", "is_bigendian", "encoding", "data"]),
+    which=st.integers(0, 2),
+    value=st.one_of(st.integers(0, 2**20), st.sampled_from(["", "32FC1", "mono8", "rgb8", "16UC1"])),
+)
+def test_fuzzed_images_never_raise(registry, bag_frames, field, which, value):
+    pipe = fast_pipeline(registry)
+    msgs = msgs_of(bag_frames[1])
+    target = msgs[2 if which == 2 else 0]
+    if field == "encoding":
+        target.encoding = str(value)
+    elif field == "data":
+        target.data = ROSBAGS.uint8_array(bytes(int(value) % 5000 if isinstance(value, int) else 3))
+    elif isinstance(value, int):
+        setattr(target, field, value if field != "is_bigendian" else value % 2)
+    res = pipe.process(*msgs)
+    assert res.ok or res.reason in REASONS
+    assert pipe.process(*msgs_of(bag_frames[1])).ok
+
+
+def test_params_validation_and_yaml(tmp_path):
+    with pytest.raises(ValueError, match="marker_mode"):
+        PipelineParams(marker_mode="fancy")
+    with pytest.raises(ValueError, match="min_mask_pixels"):
+        PipelineParams(min_mask_pixels=-1)
+    with pytest.raises(ValueError, match="unknown pipeline parameter"):
+        PipelineParams.from_dict({"min_mask_pixel": 3})
+    path = tmp_path / "p.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    refiner: {backend: init}\n    limits: {min_mask_pixels: 7}\n"
+                    "    outputs: {markers: false, plane: false}\n")
+    params, flat = load_params_yaml(path)
+    assert params.min_mask_pixels == 7 and params.marker_mode == "none" and not params.publish_plane
+    assert flat["refiner.backend"] == "init"
+
+
+def test_make_backend(registry):
+    assert make_backend("init", registry).name == "init"
+    assert make_backend("icp", registry, weights=None, device="cpu").name == "icp"
+    with pytest.raises(BackendError, match="unknown backend"):
+        make_backend("magic", registry)
