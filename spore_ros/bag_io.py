@@ -18,7 +18,8 @@ complete frame before :class:`BagError` reports the damage, naming the file.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Iterator
+import logging
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
+log = logging.getLogger("spore_ros.bag_io")
 
 
 class BagError(RuntimeError):
@@ -163,12 +165,13 @@ class BagWriter:
         self.close()
 
 
-def frame_messages(types: MsgTypes, frame: Frame) -> BagFrame:
-    """The bag messages of a :class:`Frame` (depth 16UC1 mm, masks mono16, poses, ground truth when known)."""
+def frame_messages(types: MsgTypes, frame: Frame, depth_encoding: str = "16UC1") -> BagFrame:
+    """The bag messages of a :class:`Frame` (depth 16UC1 mm or 32FC1 m, masks mono16, poses, ground truth
+    when known)."""
     h = make_header(types, frame.stamp_ns, frame.frame_id)
     return BagFrame(
         stamp_ns=int(frame.stamp_ns),
-        depth=depth_to_image(types, frame.depth, h, "16UC1"),
+        depth=depth_to_image(types, frame.depth, h, depth_encoding),
         camera_info=K_to_camera_info(types, frame.K, frame.size, h),
         masks=labels_to_image(types, frame.labels, h, "mono16"),
         initial_poses=matrices_to_pose_array(types, frame.init_poses, h),
@@ -185,8 +188,14 @@ def write_frames(
     init_source: str,
     generator: str = "",
     types: MsgTypes | None = None,
+    depth_encoding: str = "16UC1",
+    extra_metadata: dict[str, Any] | None = None,
 ) -> int:
-    """Write frames (stamps must increase) with /tf_static and metadata records; returns the frame count."""
+    """Write frames (stamps must increase) with /tf_static and metadata records; returns the frame count.
+
+    ``depth_encoding`` "32FC1" keeps depth finer than 1 mm (e.g. YCB-Video's 0.1 mm PNG steps) exactly;
+    ``extra_metadata`` entries are added to the ``spore.bag`` record (e.g. a converter's seed and options).
+    """
     types = types or rosbags_types()
     frames = list(frames)
     stamps = [int(f.stamp_ns) for f in frames]
@@ -196,7 +205,7 @@ def write_frames(
         bag.add_metadata(
             "spore.bag",
             {"dataset": dataset, "scene": scene, "frames": len(frames), "init_source": init_source,
-             "generator": generator, "topics": json.dumps(BAG_TOPICS)},
+             "generator": generator, "topics": json.dumps(BAG_TOPICS), **(extra_metadata or {})},
         )
         for i, frame in enumerate(frames):
             if i == 0:
@@ -204,7 +213,7 @@ def write_frames(
                 T = make_pose(R_BODY_OPTICAL, np.zeros(3))
                 bag.write(BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T),
                           frame.stamp_ns)
-            bf = frame_messages(types, frame)
+            bf = frame_messages(types, frame, depth_encoding)
             for role, msg in bf.messages():
                 bag.write(BAG_TOPICS[role], msg, frame.stamp_ns)
             meta = {
@@ -248,6 +257,27 @@ def read_metadata(path: str | Path) -> dict[str, list[dict[str, str]]]:
     return out
 
 
+def _register_schema(types: MsgTypes, schema: Any) -> bool:
+    """Teach the typestore a ``ros2msg`` schema (main definition + "MSG: pkg/Name" blocks); False if impossible."""
+    from rosbags.typesys import get_types_from_msg
+
+    try:
+        text = schema.data.decode()
+        blocks = [b.strip("\n") for b in text.split("=" * 80)]
+        defs = get_types_from_msg(blocks[0], schema.name)
+        for block in blocks[1:]:
+            first, _, body = block.partition("\n")
+            name = first.removeprefix("MSG:").strip()
+            if name.count("/") == 1:
+                name = name.replace("/", "/msg/")
+            defs.update(get_types_from_msg(body, name))
+        types.typestore.register(defs)
+        return True
+    except Exception:
+        log.warning("cannot decode type %s of a bag topic; skipping it", schema.name)
+        return False
+
+
 def iter_messages(
     path: str | Path, topics: Iterable[str] | None = None, types: MsgTypes | None = None
 ) -> Iterator[BagMessage]:
@@ -266,6 +296,8 @@ def iter_messages(
                     continue
                 if schema is None or channel.message_encoding != "cdr":
                     raise BagError(f"{path}: topic {channel.topic} is not CDR with a ros2msg schema")
+                if schema.name not in types.typestore.types and not _register_schema(types, schema):
+                    continue  # a foreign type we cannot decode: not one of ours, skip it
                 msg = types.typestore.deserialize_cdr(message.data, schema.name)
                 n += 1
                 yield BagMessage(channel.topic, schema.name, int(message.log_time), msg)
@@ -276,12 +308,18 @@ def iter_messages(
             raise BagError(f"{path}: truncated or corrupt MCAP after {n} readable messages ({why})") from err
 
 
-def read_frames(path: str | Path, topics: dict[str, str] | None = None, types: MsgTypes | None = None) -> Iterator[BagFrame]:
+def read_frames(
+    path: str | Path,
+    topics: dict[str, str] | None = None,
+    types: MsgTypes | None = None,
+    on_other: Callable[[BagMessage], None] | None = None,
+) -> Iterator[BagFrame]:
     """Input frames grouped by header stamp, in stamp order of completion.
 
     A frame is yielded once a message with a later stamp arrives (or at the end), complete or not: a frame
-    missing e.g. its camera_info is still yielded so that the caller can report it. Raises :class:`BagError`
-    after the last complete frame of a damaged bag.
+    missing e.g. its camera_info is still yielded so that the caller can report it. Messages of other
+    topics (e.g. /tf_static) go to ``on_other`` in file order when given (one pass over the file). Raises
+    :class:`BagError` after the last complete frame of a damaged bag.
     """
     path = Path(path)
     topics = topics or BAG_TOPICS
@@ -294,7 +332,11 @@ def read_frames(path: str | Path, topics: dict[str, str] | None = None, types: M
             if before is None or stamp < before:
                 yield pending.pop(stamp)
 
-    for bm in iter_messages(path, role_of, types):
+    for bm in iter_messages(path, None if on_other is not None else role_of, types):
+        if bm.topic not in role_of:
+            if on_other is not None:
+                on_other(bm)
+            continue
         stamp = stamp_to_ns(bm.msg.header.stamp)
         yield from flush(stamp)
         bf = pending.setdefault(stamp, BagFrame(stamp_ns=stamp, meta=metas.get(stamp, {})))

@@ -39,7 +39,7 @@ def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
 
 def run(args: argparse.Namespace) -> int:
     from msg_bridge.types import rosbags_types
-    from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, iter_messages, read_frames, read_metadata
+    from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames, read_metadata
     from spore_ros.pipeline import BackendError, PipelineParams, RefinePipeline, build_outputs, load_params_yaml
 
     flat: dict[str, Any] = {}
@@ -84,9 +84,10 @@ def run(args: argparse.Namespace) -> int:
                 out.add_metadata(name, rec)
         out.add_metadata("spore.replay", {"input": str(args.bag), "backend": backend_name, "params": str(args.params)})
         try:
-            for bm in iter_messages(args.bag, [BAG_TOPICS["tf_static"]], types):
+            def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
                 out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
-            for bf in read_frames(args.bag, types=types):
+
+            for bf in read_frames(args.bag, types=types, on_other=copy_other):
                 if args.max_frames and n_frames >= args.max_frames:
                     break
                 n_frames += 1
