@@ -41,6 +41,7 @@ TUNED_THRESHOLD_FRAC = 0.1
 TUNED_ITERATIONS = 30
 TUNED_VISIBLE_ONLY = True
 TUNED_ESTIMATOR = "point_to_plane"
+TUNED_PASSES = 1
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
 #: degenerate on a single visible planar face (it slides along it), which box-shaped objects often show.
@@ -79,6 +80,7 @@ def load_icp_config(path: str | Path | None = None) -> dict[str, Any]:
         "iterations": TUNED_ITERATIONS,
         "visible_only": TUNED_VISIBLE_ONLY,
         "estimator": TUNED_ESTIMATOR,
+        "passes": TUNED_PASSES,
     }
     p = Path(path) if path is not None else config_path()
     if p is None:
@@ -113,6 +115,7 @@ class IcpRefiner:
         outlier_nb, outlier_std: statistical outlier removal (neighbours, std ratio); outlier_nb = 0 disables it.
         max_source_points: cap on source points (random subset, fixed seed).
         estimator: "point_to_plane" (the paper's P2Pl-ICP) or "generalized" (Open3D generalized ICP).
+        passes: ICP runs of ``iterations`` each; every pass re-renders the visible source at the current pose.
     """
 
     name = "icp"
@@ -129,7 +132,10 @@ class IcpRefiner:
         outlier_std: float = 2.0,
         max_source_points: int = 4096,
         estimator: str = TUNED_ESTIMATOR,
+        passes: int = TUNED_PASSES,
     ) -> None:
+        if int(passes) < 1:
+            raise ValueError(f"passes must be >= 1, got {passes}")
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
         if not threshold_frac > 0:
@@ -149,6 +155,7 @@ class IcpRefiner:
         self.outlier_std = float(outlier_std)
         self.max_source_points = int(max_source_points)
         self.estimator = estimator
+        self.passes = int(passes)
 
     @classmethod
     def from_config(cls, path: str | Path | None = None, **overrides: Any) -> "IcpRefiner":
@@ -160,7 +167,7 @@ class IcpRefiner:
     def __repr__(self) -> str:
         return (
             f"IcpRefiner(threshold_frac={self.threshold_frac}, iterations={self.iterations}, "
-            f"visible_only={self.visible_only}, estimator={self.estimator!r})"
+            f"visible_only={self.visible_only}, estimator={self.estimator!r}, passes={self.passes})"
         )
 
     # -- the two clouds -------------------------------------------------------------------------------------
@@ -204,24 +211,28 @@ class IcpRefiner:
         n_obs = len(target.points)
         if n_obs < self.min_points:
             return T_init.copy(), f"too few observed points ({n_obs} < {self.min_points})"
-        source = _to_o3d(self.source_points(model, T_init, frame))
         reg = o3d.pipelines.registration
-        args = (
-            source,
-            target,
-            self.threshold_frac * model.diameter,
-            np.ascontiguousarray(T_init, dtype=np.float64),
-        )
         criteria = reg.ICPConvergenceCriteria(max_iteration=self.iterations)
-        if self.estimator == "generalized":
-            result = reg.registration_generalized_icp(*args, reg.TransformationEstimationForGeneralizedICP(), criteria)
-        else:
-            result = reg.registration_icp(*args, reg.TransformationEstimationPointToPlane(), criteria)
-        T = np.asarray(result.transformation, dtype=np.float64)
-        if result.fitness <= 0.0:
-            return T_init.copy(), "icp found no correspondences; kept init"
-        if not np.all(np.isfinite(T)) or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
-            return T_init.copy(), "icp diverged (non-rigid or non-finite result); kept init"
+        T = np.ascontiguousarray(T_init, dtype=np.float64)
+        for _ in range(self.passes):
+            # each pass re-renders the visible surface at the current pose: the first pass aligns what the
+            # (wrong) initial pose shows, which is not quite the surface the camera saw
+            source = _to_o3d(self.source_points(model, T, frame))
+            args = (source, target, self.threshold_frac * model.diameter, T)
+            if self.estimator == "generalized":
+                result = reg.registration_generalized_icp(
+                    *args, reg.TransformationEstimationForGeneralizedICP(), criteria
+                )
+            else:
+                result = reg.registration_icp(*args, reg.TransformationEstimationPointToPlane(), criteria)
+            T_new = np.asarray(result.transformation, dtype=np.float64)
+            if result.fitness <= 0.0:
+                return T_init.copy(), "icp found no correspondences; kept init"
+            if not np.all(np.isfinite(T_new)) or abs(np.linalg.det(T_new[:3, :3]) - 1.0) > 1e-3:
+                return T_init.copy(), "icp diverged (non-rigid or non-finite result); kept init"
+            T = np.ascontiguousarray(T_new)
+            if not self.visible_only:  # the source does not depend on the pose: another pass changes nothing
+                break
         return T, ""
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
@@ -237,7 +248,7 @@ class IcpRefiner:
             notes.append(note)
         return RefineResult(
             poses=poses,
-            chosen_iteration=np.where(refined, self.iterations, 0).astype(np.int64),
+            chosen_iteration=np.where(refined, self.iterations * self.passes, 0).astype(np.int64),
             refined_mask=refined,
             notes=notes,
             timings_ms={"icp": 1e3 * (time.perf_counter() - t0)},

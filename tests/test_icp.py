@@ -82,7 +82,8 @@ def test_config_loader(tmp_path):
     cfg = tmp_path / "icp.yaml"
     cfg.write_text("threshold_frac: 0.07\niterations: 12\nvisible_only: false\nsweep: []\n")
     assert load_icp_config(cfg) == {
-        "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": "point_to_plane"
+        "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": "point_to_plane",
+        "passes": 1,
     }
     r = IcpRefiner.from_config(cfg, iterations=5)
     assert (r.threshold_frac, r.iterations, r.visible_only) == (0.07, 5, False)
@@ -94,7 +95,7 @@ def test_config_loader(tmp_path):
         load_icp_config(bad)
 
 
-@pytest.mark.parametrize("kwargs", [{"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}])
+@pytest.mark.parametrize("kwargs", [{"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}, {"passes": 0}])
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError):
         IcpRefiner(**{"threshold_frac": 0.1, **kwargs})
