@@ -12,13 +12,19 @@ import numpy as np
 INPAINT_RADIUS = 3
 BLUR_KSIZE = 9
 BLUR_SIGMA = 10.0
+MAX_HOLE_PX = 1500  # larger holes are not surfaces to inpaint but missing background
 # Prewitt: central difference averaged over 3 rows; /6 makes it a per-pixel derivative
 _PREWITT_U = np.array([[-1.0, 0.0, 1.0]] * 3, dtype=np.float32) / 6.0
 _PREWITT_V = _PREWITT_U.T.copy()
 
 
-def smooth_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float32: holes (depth <= 0 or non-finite) inpainted, then Gaussian-blurred. Metres."""
+def smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> np.ndarray:
+    """(H, W) float32 metres: holes (depth <= 0 or non-finite) inpainted, then Gaussian-blurred.
+
+    Holes of up to ``max_hole_px`` connected pixels (dropouts, edges, specular spots) are inpainted; larger ones
+    (the void beyond the table, say) are left at 0 and kept out of the blur by normalising it with the blurred
+    validity, so they neither cost inpainting time nor bleed zeros into the depth next to them.
+    """
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
@@ -26,35 +32,71 @@ def smooth_depth(depth: np.ndarray) -> np.ndarray:
     holes = (d <= 0).astype(np.uint8)
     if holes.all():
         return d
+    big = np.zeros(d.shape, bool)
     if holes.any():
-        d = cv2.inpaint(d, holes, INPAINT_RADIUS, cv2.INPAINT_NS)
-    return cv2.GaussianBlur(d, (BLUR_KSIZE, BLUR_KSIZE), BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
+        large = np.nonzero(stats[:, cv2.CC_STAT_AREA] > max_hole_px)[0]
+        large = large[large > 0]  # component 0 is the valid depth
+        if len(large):
+            big = np.isin(comp, large)
+        small = holes.astype(bool) & ~big
+        if small.any():
+            # inpaint needs a reference around a hole; the big holes' zeros are masked out of it as well
+            d = cv2.inpaint(d, (small | big).astype(np.uint8), INPAINT_RADIUS, cv2.INPAINT_NS)
+            d[big] = 0.0
+    k = (BLUR_KSIZE, BLUR_KSIZE)
+    if not big.any():
+        return cv2.GaussianBlur(d, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+    w = (~big).astype(np.float32)
+    num = cv2.GaussianBlur(d * w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+    den = cv2.GaussianBlur(w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+    return np.where(big, 0.0, num / np.maximum(den, 1e-6)).astype(np.float32)
 
 
-def observed_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+def observed_normals(
+    depth: np.ndarray, K: np.ndarray, window: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
     """Camera-frame unit normals (H, W, 3) float32 of a depth image, facing the camera; 0 where undefined.
 
     Args:
         depth: (H, W) metres, 0 = invalid (those pixels get an inpainted normal, used only if a caller asks).
         K: (3, 3) intrinsics.
+        window: (v0, v1, u0, u1) to compute only there (0 outside): inpainting costs grow with the hole area,
+            and the depth beyond a table is one big hole nobody scores.
     """
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must be (3, 3), got {K.shape}")
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got {depth.shape}")
+    if window is not None:
+        v0, v1, u0, u1 = (int(x) for x in window)
+        if not (0 <= v0 <= v1 <= depth.shape[0] and 0 <= u0 <= u1 <= depth.shape[1]):
+            raise ValueError(f"window {window} is not inside the image {depth.shape}")
+        out = np.zeros(depth.shape + (3,), np.float32)
+        if v1 > v0 and u1 > u0:
+            Kw = K.copy()
+            Kw[0, 2], Kw[1, 2] = K[0, 2] - u0, K[1, 2] - v0  # the crop is a camera with a shifted centre
+            out[v0:v1, u0:u1] = observed_normals(depth[v0:v1, u0:u1], Kw)
+        return out
     z = smooth_depth(depth)
     H, W = z.shape
     zu = cv2.filter2D(z, cv2.CV_32F, _PREWITT_U, borderType=cv2.BORDER_REPLICATE)
     zv = cv2.filter2D(z, cv2.CV_32F, _PREWITT_V, borderType=cv2.BORDER_REPLICATE)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = (np.arange(W, dtype=np.float32) - cx)[None, :]
-    v = (np.arange(H, dtype=np.float32) - cy)[:, None]
-    # X(u, v) = ((u - cx) z / fx, (v - cy) z / fy, z): tangents dX/du and dX/dv
-    tu = np.stack([((u * zu) + z) / fx, v * zu / fy, zu], axis=-1)
-    tv = np.stack([u * zv / fx, (v * zv + z) / fy, zv], axis=-1)
-    n = np.cross(tu, tv)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), 0.0)
-    ray = np.stack(np.broadcast_arrays(u / fx, v / fy, np.ones_like(u)), axis=-1)
-    n = np.where((np.sum(n * ray, axis=-1, keepdims=True) > 0), -n, n)  # face the camera
+    fx, fy, cx, cy = (np.float32(x) for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    u = (np.arange(W, dtype=np.float32) - cx)[None, :] / fx  # ray x / z
+    v = (np.arange(H, dtype=np.float32) - cy)[:, None] / fy  # ray y / z
+    # X(u, v) = (u z, v z, z) per pixel: tangents a = dX/du = (u zu + z/fx, v zu, zu), b = dX/dv = (u zv, v zv + z/fy, zv)
+    ax, ay, az = u * zu + z / fx, v * zu, zu
+    bx, by, bz = u * zv, v * zv + z / fy, zv
+    n = np.empty((H, W, 3), np.float32)
+    n[..., 0] = ay * bz - az * by
+    n[..., 1] = az * bx - ax * bz
+    n[..., 2] = ax * by - ay * bx
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
+    facing = n[..., 0] * u + n[..., 1] * v + n[..., 2]  # dot with the viewing ray (u, v, 1)
+    scale = np.where(norm > 1e-12, np.where(facing > 0, -1.0, 1.0) / np.maximum(norm, 1e-12), 0.0)
+    n *= scale[..., None].astype(np.float32)
     n[z <= 0] = 0.0
-    return n.astype(np.float32)
+    return n

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frame import backproject
 
 
 @dataclass(frozen=True)
@@ -19,7 +18,8 @@ class PlaneFit:
 
     Attributes:
         plane: (4,) ``[nx, ny, nz, d]``, unit normal towards the camera, metres.
-        inliers: number of background points within the inlier threshold (on the points the fit used).
+        inliers: number of background points within the inlier threshold, among the (at most ``max_points``)
+            points the fit used.
         residual_m: RMS point-to-plane distance of the inliers, metres.
         ok: True when the plane is plausible enough to reason about gravity with.
         reason: why ``ok`` is False ("" when ok; "given" for an externally supplied plane).
@@ -98,8 +98,8 @@ def fit_plane(
     seed: int | np.random.Generator | None = 0,
     *,
     threshold_m: float = 0.01,
-    iterations: int = 256,
-    max_points: int = 4000,
+    iterations: int = 200,
+    max_points: int = 2000,
     min_inliers: int = 300,
     min_inlier_fraction: float = 0.1,
     max_residual_m: float = 0.0045,
@@ -134,13 +134,22 @@ def fit_plane(
     if threshold_m <= 0 or iterations < 1 or max_points < 3:
         raise ValueError("threshold_m must be > 0, iterations >= 1, max_points >= 3")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    mask = None if labels is None else (np.asarray(labels) == 0)
-    pts = backproject(depth, K, mask)
+    # a regular pixel grid first: enough candidates for the subsample at a fraction of the mask cost
+    step = max(1, int(np.sqrt(depth.size / (8.0 * max_points))))
+    d_grid = depth[::step, ::step]
+    valid = np.isfinite(d_grid) & (d_grid > 0)
+    if labels is not None:
+        valid &= np.asarray(labels)[::step, ::step] == 0
+    v, u = np.nonzero(valid)
+    v, u = v * step, u * step
     empty = np.zeros(4)
-    if len(pts) < max(3, min_inliers):
-        return PlaneFit(empty, 0, float("inf"), False, f"only {len(pts)} background points")
-    if len(pts) > max_points:
-        pts = pts[rng.choice(len(pts), max_points, replace=False)]
+    if len(v) < max(3, min_inliers):
+        return PlaneFit(empty, 0, float("inf"), False, f"only {len(v)} background points")
+    if len(v) > max_points:  # subsample pixels before back-projecting: the image has ~300k of them
+        keep = rng.choice(len(v), max_points, replace=False)
+        v, u = v[keep], u[keep]
+    z = depth[v, u].astype(np.float64)
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
     n_pts = len(pts)
 
     # All hypotheses at once: (I, 3) triples -> (I, 3) normals -> (I, N) distances.

@@ -174,6 +174,8 @@ def evaluate_poses(
         why = "no plane given" if fit is None else f"no plausible plane: {fit.reason}"
         return FramePlausibility([_unknown(m.id, m.name) for m in models], fit, eps, [why])
     pts, nrm = sample_model_points(models, poses, n_points, with_normals=True)
+    # the classes only look at |d| < eps, so farther object distances need not be exact
+    contact_kwargs.setdefault("cutoff_m", 2.0 * eps)
     sc = scene_contacts(pts, models, poses, fit.plane, eps=eps, normals=nrm, **contact_kwargs)
     basis = plane_basis(fit.plane)  # (2, 3): projecting along the normal = along gravity
     records = []

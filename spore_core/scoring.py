@@ -69,7 +69,9 @@ def observe(frame: Frame | ObservedScene | tuple) -> ObservedScene:
     if depth.ndim != 2 or labels.shape != depth.shape:
         raise ValueError(f"depth {depth.shape} must be (H, W) and labels {labels.shape} the same size")
     if normals is None:
-        normals = observed_normals(depth, K)
+        # only around the labelled objects (where scores look), grown by the blur and crop margins
+        win = _window(labels > 0, 0.25, 24)
+        normals = observed_normals(depth, K, win if win is not None else (0, 0, 0, 0))
     elif np.shape(normals) != depth.shape + (3,):
         raise ValueError(f"normals must be (H, W, 3) = {depth.shape + (3,)}, got {np.shape(normals)}")
     return ObservedScene(depth=depth, K=K, labels=labels, normals=np.asarray(normals, dtype=np.float32))

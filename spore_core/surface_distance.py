@@ -8,8 +8,8 @@ policy's 7th observation channel and what the plausibility classes are built on.
 
 Two implementations with the same rule:
 - :func:`scene_contacts` / :func:`surface_distance`: numpy + scipy k-d trees (one per model, built once, queried in
-  the model frame), for the CPU plausibility path; object pairs whose bounding spheres are further apart than
-  ``cutoff_m`` are skipped, so the scene distance is exact wherever it is below ``cutoff_m`` (and at least
+  the model frame), for the CPU plausibility path; points outside another object's bounding box grown by
+  ``cutoff_m`` are skipped (a bounding-box test in the other model's frame), so the scene distance is exact wherever it is below ``cutoff_m`` (and at least
   ``cutoff_m`` elsewhere; the plane term is always exact).
 - :func:`surface_distance_torch`: dense cdist + topk on (B, N, 3) tensors for the batched policy, on any device.
 """
@@ -30,6 +30,7 @@ DEFAULT_QUORUM = 0.8
 DEFAULT_EPS_M = 0.01
 DEFAULT_CUTOFF_M = 0.1
 DEFAULT_SUPPORT_ANGLE_DEG = 20.0
+DEFAULT_EDGE_BAND_M = 0.002
 
 _TREES: "weakref.WeakKeyDictionary[ObjectModel, cKDTree]" = weakref.WeakKeyDictionary()
 
@@ -99,6 +100,8 @@ def scene_contacts(
     cutoff_m: float = DEFAULT_CUTOFF_M,
     normals: np.ndarray | None = None,
     support_angle_deg: float = DEFAULT_SUPPORT_ANGLE_DEG,
+    object_support_angle_deg: float | None = None,
+    edge_band_m: float = DEFAULT_EDGE_BAND_M,
 ) -> SceneContacts:
     """Scene distances and support of every query point (numpy / k-d tree path).
 
@@ -110,12 +113,17 @@ def scene_contacts(
         plane: (4,) table plane ``n . x + d = 0`` with n towards the camera, or None (objects only).
         eps: contact tolerance, metres.
         k: neighbours per other object; quorum: fraction of them that must agree (strictly more than).
-        cutoff_m: other objects whose bounding sphere is further than this from a point are ignored for it.
+        cutoff_m: other objects whose bounding box (grown by this) does not contain a point are ignored for it.
         normals: (M, N, 3) outward camera-frame normals of the query points, or None. When given, a point
-            supports only where its surface faces the supporting surface (normals anti-parallel within
-            ``support_angle_deg``): a contact carries weight only there, and without this the eps band of a
-            tilted face (2 cm deep at 30 deg for eps = 1 cm) would pass for a support polygon.
+            supports on the table only where its surface faces the table (normal within ``support_angle_deg``
+            of gravity) or where it is within ``edge_band_m`` of the table (edges and rims an object leans on):
+            a flat table carries weight only there, and without this the eps band of a tilted face (2 cm deep at
+            30 deg for eps = 1 cm) would pass for a support polygon.
         support_angle_deg: that tolerance, degrees.
+        edge_band_m: the height below which any point touches the table, metres.
+        object_support_angle_deg: the same test against the mean normal of the supporting object's neighbours,
+            or None to skip it (the default: object surfaces are sampled every few mm and often curved, so
+            their local normals are too noisy for it; the up-quorum alone decides, as in the reference).
     """
     points, poses = _check_inputs(points, models, poses)
     if k < 1 or not 0.0 <= quorum < 1.0 or eps <= 0:
@@ -126,6 +134,7 @@ def scene_contacts(
         if normals.shape != points.shape:
             raise ValueError(f"normals {normals.shape} must match points {points.shape}")
     cos_face = float(np.cos(np.deg2rad(support_angle_deg)))
+    cos_obj = None if object_support_angle_deg is None else float(np.cos(np.deg2rad(object_support_angle_deg)))
     if plane is not None:
         plane = np.asarray(plane, dtype=np.float64)
         if plane.shape != (4,):
@@ -134,40 +143,44 @@ def scene_contacts(
         d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
         supported = np.abs(d_plane) < eps  # the table always supports
         if normals is not None:
-            supported &= normals @ n_up < -cos_face
+            supported &= (normals @ n_up < -cos_face) | (np.abs(d_plane) < edge_band_m)
     else:
         n_up = None
         d_plane = np.full((M, N), np.inf)
         supported = np.zeros((M, N), dtype=bool)
     d_obj = np.full((M, N), np.inf)
     need = int(np.floor(quorum * k)) + 1  # "more than quorum * k"
-    centres = np.stack([poses[j, :3, :3] @ m.centroid + poses[j, :3, 3] for j, m in enumerate(models)]) if M else np.zeros((0, 3))
     for j, mj in enumerate(models):
         kk = min(k, len(mj.points))
         R, t = poses[j, :3, :3], poses[j, :3, 3]
-        reach = mj.radius + cutoff_m
-        for i in range(M):
-            if i == j:
-                continue
-            near = np.linalg.norm(points[i] - centres[j], axis=1) < reach
-            if not np.any(near):
-                continue
-            x = (points[i, near] - t) @ R  # into object j's frame: R^T (x - t)
-            dist, idx = _tree_for(mj).query(x, k=kk)
-            dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
-            y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
-            inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
-            d = np.where(inside, -dist[:, 0], dist[:, 0])
-            cur = d_obj[i, near]
-            d_obj[i, near] = np.minimum(cur, d)
-            if n_up is not None:
-                up = (ny @ (R.T @ n_up) > 0).sum(axis=1) >= min(need, kk)
-                ok = up & (np.abs(d) < eps)
-                if normals is not None:  # facing the neighbours' mean normal (object j frame)
-                    mean_n = ny.mean(axis=1)
-                    mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
-                    ok &= np.einsum("nc,nc->n", normals[i, near] @ R, mean_n) < -cos_face
-                supported[i, near] |= ok
+        lo, hi = np.asarray(mj.mesh.bounds, dtype=np.float64)
+        lo, hi = lo - cutoff_m, hi + cutoff_m
+        others = [i for i in range(M) if i != j]
+        if not others:
+            continue
+        # All other objects' points in object j's frame at once; only those in j's grown bounding box can be
+        # within cutoff_m of it, and in cluttered scenes that is a small fraction.
+        x_all = (points[others] - t) @ R  # (M-1, N, 3) = R^T (x - t)
+        near = np.all((x_all > lo) & (x_all < hi), axis=-1)
+        if not np.any(near):
+            continue
+        oi, pi = np.nonzero(near)
+        x = x_all[oi, pi]
+        dist, idx = _tree_for(mj).query(x, k=kk)
+        dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
+        y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
+        inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
+        d = np.where(inside, -dist[:, 0], dist[:, 0])
+        qi = np.asarray(others)[oi]
+        np.minimum.at(d_obj, (qi, pi), d)
+        if n_up is not None:
+            up = (ny @ (R.T @ n_up) > 0).sum(axis=1) >= min(need, kk)
+            ok = up & (np.abs(d) < eps)
+            if normals is not None and cos_obj is not None:  # facing the neighbours' mean normal (j frame)
+                mean_n = ny.mean(axis=1)
+                mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
+                ok &= np.einsum("nc,nc->n", normals[qi, pi] @ R, mean_n) < -cos_obj
+            supported[qi[ok], pi[ok]] = True
     distance = np.minimum(d_plane, d_obj)
     return SceneContacts(distance=distance, plane_distance=d_plane, object_distance=d_obj, supported=supported, eps=eps)
 
