@@ -41,7 +41,8 @@ DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
 #: method name -> factory; later issues add "spore" and ablations here.
 METHODS: dict[str, Callable[[], Refiner]] = {
     "init": InitRefiner,
-    "icp": IcpRefiner.from_config,
+    "icp": IcpRefiner.from_config,  # the tuned setting of config/icp.yaml (whichever estimator won)
+    "icp_p2pl": lambda: IcpRefiner.from_config(estimator="point_to_plane"),  # the paper's P2Pl-ICP row
 }
 
 COLUMNS = (

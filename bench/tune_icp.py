@@ -61,6 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {est:15s} visible_only={vis!s:5s} frac={frac:<5} ADD {entry['add_auc']:5.1f} "
               f"AD {entry['ad_auc']:5.1f} ADI {entry['adi_auc']:5.1f}  ({time.perf_counter() - t0:.0f} s)")
     best = max(sweep, key=lambda e: e["add_auc"])
+    per_estimator = {
+        est: {k: b[k] for k in ("threshold_frac", "visible_only", "add_auc")}
+        for est in estimators
+        for b in [max((e for e in sweep if e["estimator"] == est), key=lambda e: e["add_auc"])]
+    }
 
     lines = ["| estimator | visible_only | threshold_frac | ADD AUC | AD AUC | ADI AUC | ms/object |", "|---" * 7 + "|"]
     lines += [f"| {e['estimator']} | {e['visible_only']} | {e['threshold_frac']} | {e['add_auc']:.1f} | "
@@ -71,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         "iterations": args.iterations,
         "visible_only": best["visible_only"],
         "estimator": best["estimator"],
+        "per_estimator": per_estimator,
         "validation": {"objects": args.objects, "seed": args.seed, "frames": len(frames), "n_objects": n_obj,
                        "init_add_auc": round(float(init["add_auc"]), 2), "machine": bench_refine.machine_description()},
         "sweep": sweep,
@@ -81,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"best: {best}\nwrote {args.out}")
     print("paste into spore_core/icp.py:\n"
           f"TUNED_THRESHOLD_FRAC = {best['threshold_frac']}\nTUNED_ITERATIONS = {args.iterations}\n"
-          f"TUNED_VISIBLE_ONLY = {best['visible_only']}\nTUNED_ESTIMATOR = {best['estimator']!r}")
+          f"TUNED_VISIBLE_ONLY = {best['visible_only']}\nTUNED_ESTIMATOR = {best['estimator']!r}\n"
+          "TUNED_PER_ESTIMATOR = "
+          + repr({e: {k: v[k] for k in ("threshold_frac", "visible_only")} for e, v in per_estimator.items()}))
     return 0
 
 

@@ -42,6 +42,11 @@ TUNED_ITERATIONS = 30
 TUNED_VISIBLE_ONLY = True
 TUNED_ESTIMATOR = "point_to_plane"
 TUNED_PASSES = 1
+#: best setting of each estimator on the same sweep (for the point-to-plane row next to the tuned one)
+TUNED_PER_ESTIMATOR = {
+    "point_to_plane": {"threshold_frac": 0.05, "visible_only": True},
+    "generalized": {"threshold_frac": 0.1, "visible_only": True},
+}
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
 #: degenerate on a single visible planar face (it slides along it), which box-shaped objects often show.
@@ -67,14 +72,18 @@ def config_path() -> Path | None:
     return None
 
 
-def load_icp_config(path: str | Path | None = None) -> dict[str, Any]:
-    """Constructor keyword arguments from ``icp.yaml`` (keys threshold_frac, iterations, visible_only).
+def load_icp_config(path: str | Path | None = None, estimator: str | None = None) -> dict[str, Any]:
+    """Constructor keyword arguments from ``icp.yaml`` (threshold_frac, iterations, visible_only, estimator, passes).
 
     Args:
-        path: the yaml file; None searches :func:`config_path` and returns the module constants if none exists.
+        path: the yaml file; None searches :func:`config_path` and uses the module constants if none exists.
+        estimator: None for the overall best setting; "point_to_plane" or "generalized" for the best setting of
+            that estimator (the file's ``per_estimator`` section, else :data:`TUNED_PER_ESTIMATOR`).
     """
     import yaml
 
+    if estimator is not None and estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
     cfg: dict[str, Any] = {
         "threshold_frac": TUNED_THRESHOLD_FRAC,
         "iterations": TUNED_ITERATIONS,
@@ -83,16 +92,19 @@ def load_icp_config(path: str | Path | None = None) -> dict[str, Any]:
         "passes": TUNED_PASSES,
     }
     p = Path(path) if path is not None else config_path()
-    if p is None:
-        return cfg
-    if not p.is_file():
-        raise ValueError(f"ICP config {p} does not exist")
-    data = yaml.safe_load(p.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ValueError(f"ICP config {p} must be a mapping, got {type(data).__name__}")
+    data: dict[str, Any] = {}
+    if p is not None:
+        if not p.is_file():
+            raise ValueError(f"ICP config {p} does not exist")
+        data = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"ICP config {p} must be a mapping, got {type(data).__name__}")
     for key in cfg:
         if key in data:
             cfg[key] = type(cfg[key])(data[key])
+    if estimator is not None and estimator != cfg["estimator"]:
+        per = (data.get("per_estimator") or {}).get(estimator) or TUNED_PER_ESTIMATOR[estimator]
+        cfg.update(estimator=estimator, **{k: type(cfg[k])(per[k]) for k in ("threshold_frac", "visible_only")})
     return cfg
 
 
@@ -158,9 +170,11 @@ class IcpRefiner:
         self.passes = int(passes)
 
     @classmethod
-    def from_config(cls, path: str | Path | None = None, **overrides: Any) -> "IcpRefiner":
+    def from_config(
+        cls, path: str | Path | None = None, estimator: str | None = None, **overrides: Any
+    ) -> "IcpRefiner":
         """Build from ``config/icp.yaml`` (see :func:`load_icp_config`); keyword overrides win."""
-        cfg = load_icp_config(path)
+        cfg = load_icp_config(path, estimator)
         cfg.update(overrides)
         return cls(**cfg)
 

@@ -89,6 +89,15 @@ def test_config_loader(tmp_path):
     assert (r.threshold_frac, r.iterations, r.visible_only) == (0.07, 5, False)
     with pytest.raises(ValueError, match="does not exist"):
         load_icp_config(tmp_path / "missing.yaml")
+    both = tmp_path / "both.yaml"
+    both.write_text(
+        "threshold_frac: 0.2\nestimator: generalized\n"
+        "per_estimator:\n  point_to_plane: {threshold_frac: 0.03, visible_only: false, add_auc: 80.0}\n"
+    )
+    assert load_icp_config(both)["estimator"] == "generalized"
+    p2pl = load_icp_config(both, estimator="point_to_plane")
+    assert (p2pl["estimator"], p2pl["threshold_frac"], p2pl["visible_only"]) == ("point_to_plane", 0.03, False)
+    assert load_icp_config(both, estimator="generalized")["threshold_frac"] == 0.2
     bad = tmp_path / "bad.yaml"
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(ValueError, match="mapping"):
