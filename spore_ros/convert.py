@@ -125,13 +125,14 @@ def perturbed_init(frame: Frame, models: Sequence[ObjectModel], seed: int, scene
     return sample_init_poses(frame.gt_poses, list(models), rng, profile="posecnn")
 
 
-def posecnn_result_path(results_dir: Path, ref: YcbvFrameRef, key_index: int | None) -> Path:
-    """The PoseCNN ``.mat`` of a frame: ``<dir>/<key index:06d>.mat`` when converting a keyframe list (the
-    released results are numbered by keyframe line), else ``<dir>/<seq>/<frame>.mat`` or ``<dir>/<frame>.mat``."""
-    if key_index is not None and (results_dir / f"{key_index:06d}.mat").is_file():
-        return results_dir / f"{key_index:06d}.mat"
-    nested = results_dir / ref.seq / f"{ref.frame}.mat"
-    return nested if nested.is_file() else results_dir / f"{ref.frame}.mat"
+def posecnn_result_paths(results_dir: Path, ref: YcbvFrameRef, key_index: int | None) -> list[Path]:
+    """Where the PoseCNN ``.mat`` of a frame may be, in order: ``<dir>/<key index:06d>.mat`` when converting a
+    keyframe list (the released results are numbered by keyframe line), ``<dir>/<seq>/<frame>.mat``,
+    ``<dir>/<frame>.mat``."""
+    out = [results_dir / f"{key_index:06d}.mat"] if key_index is not None else []
+    if ref.seq:
+        out.append(results_dir / ref.seq / f"{ref.frame}.mat")
+    return out + [results_dir / f"{ref.frame}.mat"]
 
 
 # ----------------------------------------------------------------------------------------------- frame checks
@@ -336,7 +337,7 @@ def convert_ycbv(
         data_dir: the ``data`` folder.
         out_dir: where the bags and the manifest go.
         registry: id -> model; object ids outside it are errors, and its models scale perturbed inits.
-        posecnn_dir: PoseCNN results folder (see :func:`posecnn_result_path`).
+        posecnn_dir: PoseCNN results folder (see :func:`posecnn_result_paths`).
         results_csv: BOP results CSV (scene id = int(sequence), image id = int(frame)).
         keyframes: a keyframe list; only those frames are converted (and PoseCNN files are numbered by it).
         seed: seed of perturbed inits (used when neither results source is given).
@@ -358,9 +359,11 @@ def convert_ycbv(
 
         def lookup(frame: Frame, scene: str, index: int) -> dict[int, np.ndarray]:
             ref = refs_by_key[frame.meta["frame_name"]]
-            path = posecnn_result_path(pdir, ref, key_index.get(ref.key))
-            if not path.is_file():
-                raise ConvertError(f"{ref.path(META_SUFFIX)}: no PoseCNN result {path}")
+            candidates = posecnn_result_paths(pdir, ref, key_index.get(ref.key))
+            path = next((p for p in candidates if p.is_file()), None)
+            if path is None:
+                raise ConvertError(f"{ref.path(META_SUFFIX)}: no PoseCNN result (looked for "
+                                   f"{', '.join(str(p) for p in candidates)})")
             try:
                 return read_posecnn_result(path)
             except YcbvFormatError as err:

@@ -1,0 +1,223 @@
+"""Converters to MCAP: tiny YCB-Video and BOP folders written from generated frames, converted, read back and
+replayed; inits from PoseCNN files, a results CSV or seeded perturbation; resume; bad input."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from spore_core.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
+from spore_core.frame import Frame
+from spore_core.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
+from spore_ros.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
+from spore_ros.cli import main
+from spore_ros.convert import (
+    MANIFEST,
+    ConvertError,
+    choose_depth_encoding,
+    convert_bop,
+    convert_ycbv,
+    perturbed_init,
+)
+
+ATOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def registry():
+    from spore_core.ycbv_models import ycbv_registry
+
+    return ycbv_registry()
+
+
+@pytest.fixture(scope="module")
+def frames(registry) -> list[Frame]:
+    from spore_core.scene_gen import generate_frames
+
+    return generate_frames(registry, 3, 5, n_objects=(2, 3), noise=False)
+
+
+def _ycbv_folder(root: Path, frames: list[Frame], posecnn: bool = True) -> tuple[Path, Path]:
+    """data/0001/00000{1,2}, data/0002/000001 and a PoseCNN results folder holding each frame's init poses."""
+    where = [("0001", "000001"), ("0001", "000002"), ("0002", "000001")]
+    for (seq, name), f in zip(where, frames):
+        write_ycbv_frame(root / "data" / seq, name, f)
+        if posecnn:
+            write_posecnn_result(root / "posecnn" / seq / f"{name}.mat", f.object_ids, f.init_poses)
+    return root / "data", root / "posecnn"
+
+
+def _bag_frames(path: Path) -> list[Frame]:
+    return [bag_frame_to_frame(bf) for bf in read_frames(path)]
+
+
+def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, frames)
+    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
+    assert [(s.scene, s.frames) for s in rep.scenes] == [("0001", 2), ("0002", 1)]
+    ref_frames = {"0001": frames[:2], "0002": frames[2:]}
+    for scene, src in ref_frames.items():
+        bag = tmp_path / "out" / f"{scene}.mcap"
+        back = _bag_frames(bag)
+        assert len(back) == len(src)
+        for f, b in zip(src, back):
+            depth_png = np.round(f.depth.astype(np.float64) * 10000.0)  # the dataset's 0.1 mm steps
+            np.testing.assert_array_equal(b.depth, (depth_png / 10000.0).astype(np.float32))
+            np.testing.assert_array_equal(b.labels, f.labels)
+            np.testing.assert_array_equal(b.object_ids, f.object_ids)
+            np.testing.assert_array_equal(b.K, f.K)
+            np.testing.assert_allclose(b.gt_poses, f.gt_poses, rtol=0, atol=ATOL)
+            np.testing.assert_allclose(b.init_poses, f.init_poses, rtol=0, atol=ATOL)
+        meta = read_metadata(bag)
+        info = meta["spore.bag"][0]
+        assert info["dataset"] == "ycbv" and info["scene"] == scene and info["init_kind"] == "posecnn"
+        assert info["depth_encoding"] == "32FC1" and int(info["frames"]) == len(src)
+        assert json.loads(info["frame_names"])[0] == f"{scene}/000001"
+        assert [m["scene_id"] for m in meta["spore.frame"]] == [scene] * len(src)
+        tf = list(iter_messages(bag, [BAG_TOPICS["tf_static"]]))
+        assert len(tf) == 1 and tf[0].msg.transforms[0].child_frame_id == frames[0].frame_id
+    manifest = json.loads((tmp_path / "out" / MANIFEST).read_text())
+    assert sorted(manifest["scenes"]) == ["0001", "0002"]
+    # resume: complete scenes are left alone; a scene whose bag vanished is converted again
+    mtime = (tmp_path / "out" / "0001.mcap").stat().st_mtime_ns
+    (tmp_path / "out" / "0002.mcap").unlink()
+    rep2 = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
+    assert [s.resumed for s in rep2.scenes] == [True, False]
+    assert (tmp_path / "out" / "0001.mcap").stat().st_mtime_ns == mtime
+    assert rep2.frames == 3 and len(_bag_frames(tmp_path / "out" / "0002.mcap")) == 1
+    # other options (seeded perturbation instead of PoseCNN) invalidate the finished scenes
+    rep3 = convert_ycbv(data, tmp_path / "out", registry=registry, seed=4, progress=False)
+    assert rep3.resumed == 0
+    assert read_metadata(tmp_path / "out" / "0001.mcap")["spore.bag"][0]["init_seed"] == "4"
+
+
+def test_perturbed_init_is_seeded_and_recorded(frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, _ = _ycbv_folder(tmp_path, frames[:2], posecnn=False)
+    convert_ycbv(data, tmp_path / "a", registry=registry, seed=7, progress=False)
+    convert_ycbv(data, tmp_path / "b", registry=registry, seed=7, progress=False)
+    convert_ycbv(data, tmp_path / "c", registry=registry, seed=8, progress=False)
+    a, b, c = (_bag_frames(tmp_path / d / "0001.mcap") for d in "abc")
+    info = read_metadata(tmp_path / "a" / "0001.mcap")["spore.bag"][0]
+    assert info["init_kind"] == "perturbed" and info["init_seed"] == "7" and "seed 7" in info["init_source"]
+    for k, (fa, fb, fc) in enumerate(zip(a, b, c)):
+        np.testing.assert_array_equal(fa.init_poses, fb.init_poses)
+        assert np.abs(fa.init_poses - fc.init_poses).max() > 1e-4
+        assert np.abs(fa.init_poses - fa.gt_poses).max() > 1e-4
+        expect = perturbed_init(fa, [registry[int(i)] for i in fa.object_ids], 7, "0001", k)
+        np.testing.assert_allclose(fa.init_poses, expect, rtol=0, atol=ATOL)
+
+
+def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_path: Path) -> None:
+    split = tmp_path / "test"
+    write_bop_scene(split / "000048", frames[:2])
+    write_bop_scene(split / "000049", frames[2:])
+    csv = tmp_path / "init.csv"
+    write_bop_results_csv(csv, [(i, f.object_ids, f.init_poses) for i, f in enumerate(frames[:2])], 48)
+    write_bop_results_csv(csv, [(0, frames[2].object_ids, frames[2].init_poses)], 49, append=True)
+    rep = convert_bop(split, tmp_path / "out", registry=registry, results_csv=csv, progress=False)
+    assert [(s.scene, s.frames) for s in rep.scenes] == [("000048", 2), ("000049", 1)]
+    for scene in ("000048", "000049"):
+        src = read_bop_scene(split / scene)
+        back = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
+        for f, b, g in zip(src, back, frames if scene == "000048" else frames[2:]):
+            np.testing.assert_array_equal(b.depth, f.depth)  # the BOP PNG at depth_scale 0.1 mm, exactly
+            np.testing.assert_array_equal(b.labels, f.labels)
+            np.testing.assert_array_equal(b.K, g.K)
+            np.testing.assert_allclose(b.gt_poses, g.gt_poses, rtol=0, atol=ATOL)
+            np.testing.assert_allclose(b.init_poses, g.init_poses, rtol=0, atol=1e-7)  # CSV: mm in text
+        assert read_metadata(tmp_path / "out" / f"{scene}.mcap")["spore.bag"][0]["init_kind"] == "csv"
+    # a BOP scene with only full masks: nearer objects win where the masks overlap
+    scene = split / "000048"
+    shutil.rmtree(scene / "labels")
+    shutil.rmtree(scene / "mask_visib")
+    (scene / "mask").mkdir()
+    full = np.zeros(frames[0].size, np.uint8)
+    full[10:30, 10:40] = 255
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    for im in ("0", "1"):
+        for inst in range(len(gt[im])):
+            cv2.imwrite(str(scene / "mask" / f"{int(im):06d}_{inst:06d}.png"), full)
+    rep = convert_bop(scene, tmp_path / "out_full", registry=registry, progress=False, seed=1)
+    back = _bag_frames(tmp_path / "out_full" / "000048.mcap")
+    nearest = min(gt["0"], key=lambda e: e["cam_t_m2c"][2])["obj_id"]
+    assert np.all(back[0].labels[10:30, 10:40] == nearest) and np.all(back[0].labels[:10] == 0)
+    # objects hidden behind the nearest one have no pixel left: dropped from the frame and counted
+    assert rep.scenes[0].dropped_objects == sum(len(gt[im]) - 1 for im in ("0", "1"))
+
+
+def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, frames)
+    bad = data / "0001" / f"000002{LABEL_SUFFIX}"
+    lab = cv2.imread(str(bad), -1)
+    lab[0, :5] = 99  # an id the registry does not know
+    cv2.imwrite(str(bad), lab)
+    with pytest.raises(ConvertError, match=r"000002-meta.mat: unknown object ids \[99\]"):
+        convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
+    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, skip_bad=True,
+                       progress=False)
+    assert rep.frames == 2 and rep.skipped == 1 and "unknown object ids [99]" in rep.scenes[0].skipped[0]
+    assert len(_bag_frames(tmp_path / "out" / "0001.mcap")) == 1
+    # a meta file without poses, and a missing PoseCNN result, name their files
+    import scipy.io
+
+    meta = data / "0002" / f"000001{META_SUFFIX}"
+    m = {k: v for k, v in scipy.io.loadmat(str(meta)).items() if not k.startswith("__") and k != "poses"}
+    scipy.io.savemat(str(meta), m)
+    with pytest.raises(ConvertError, match="0002/000001-meta.mat: no 'poses' entry"):
+        convert_ycbv(data / "0002", tmp_path / "o2", registry=registry, progress=False)
+    (posecnn / "0001" / "000001.mat").unlink()
+    with pytest.raises(ConvertError, match="0001/000001-meta.mat: no PoseCNN result .*0001/000001.mat"):
+        convert_ycbv(data, tmp_path / "o3", registry=registry, posecnn_dir=posecnn, progress=False)
+    with pytest.raises(ConvertError, match="no such folder"):
+        convert_ycbv(tmp_path / "nope", tmp_path / "o4", registry=registry, progress=False)
+    with pytest.raises(ConvertError, match="neither a BOP scene folder"):
+        convert_bop(tmp_path / "data", tmp_path / "o5", registry=registry, progress=False)
+
+
+def test_depth_encoding_choice(frames: list[Frame]) -> None:
+    f = frames[0]
+    mm = Frame(depth=(np.round(f.depth * 1000.0) / 1000.0).astype(np.float32), K=f.K, labels=f.labels,
+               object_ids=f.object_ids, init_poses=f.init_poses)
+    assert choose_depth_encoding([mm]) == "16UC1"
+    sub = Frame(depth=(mm.depth + np.float32(0.0004)) * (mm.depth > 0), K=f.K, labels=f.labels,
+                object_ids=f.object_ids, init_poses=f.init_poses)
+    assert choose_depth_encoding([mm, sub]) == "32FC1"
+
+
+def test_cli_convert_then_replay(frames: list[Frame], tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, frames[:1])
+    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
+                 "--no-progress"]) == 0
+    assert "1 frames in 1 scene(s)" in capsys.readouterr().out
+    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
+                 "--no-progress"]) == 0
+    assert "(1 already done)" in capsys.readouterr().out
+    assert main(["convert", "bop", str(data), "--out", str(tmp_path / "x"), "--posecnn", str(posecnn)]) == 2
+    out = tmp_path / "replayed.mcap"
+    assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(out), "--backend", "init"]) == 0
+    refined = [m.msg for m in iter_messages(out, ["/refined_poses"])]
+    assert len(refined) == 1
+    from msg_bridge.poses import pose_array_to_matrices
+
+    np.testing.assert_allclose(pose_array_to_matrices(refined[0]), frames[0].init_poses, rtol=0, atol=ATOL)
+
+
+def test_keyframe_list_selects_frames_and_numbers_posecnn_results(frames: list[Frame], registry,
+                                                                  tmp_path: Path) -> None:
+    data, _ = _ycbv_folder(tmp_path, frames, posecnn=False)
+    kf = tmp_path / "keyframe.txt"
+    kf.write_text("0002/000001\n0001/000002\n")
+    # the released PoseCNN results are numbered by keyframe line: 000000.mat is 0002/000001
+    write_posecnn_result(tmp_path / "res" / "000000.mat", frames[2].object_ids, frames[2].init_poses)
+    write_posecnn_result(tmp_path / "res" / "000001.mat", frames[1].object_ids, frames[1].init_poses)
+    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=tmp_path / "res", keyframes=kf,
+                       progress=False)
+    assert [(s.scene, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
+    for scene, f in (("0002", frames[2]), ("0001", frames[1])):
+        (b,) = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
+        np.testing.assert_allclose(b.init_poses, f.init_poses, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(b.gt_poses, f.gt_poses, rtol=0, atol=ATOL)
