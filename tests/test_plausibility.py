@@ -179,3 +179,116 @@ def test_bad_input_raises() -> None:
         scene_contacts(np.zeros((4, 10, 3)), models, poses, None, quorum=1.5)
     with pytest.raises(ValueError, match="others"):
         surface_distance_torch(torch.zeros(2, 5, 3), torch.zeros(3, 1, 4, 3), torch.zeros(3, 1, 4, 3))
+
+
+# ------------------------------------------------------------------------------------- generated settled scenes
+@pytest.fixture(scope="module")
+def settled():  # ~10 s of pybullet settling on an idle machine
+    """Three generated frames of six settled YCB-V stand-ins (pybullet), with their models and true planes."""
+    from spore_core.scene_gen import generate_frames
+    from spore_core.ycbv_models import ycbv_registry
+
+    reg = ycbv_registry()
+    frames = generate_frames(reg, 3, seed=0, n_objects=(6, 6))
+    return reg, frames
+
+
+def _true_plane(frame):
+    p = frame.meta["plane_cam"]
+    return plane_from_param(p[:3], p[3])
+
+
+@pytest.mark.slow
+def test_generated_ground_truth_is_plausible_and_ransac_finds_the_table(settled) -> None:
+    from spore_core.plausibility import evaluate_frame
+
+    reg, frames = settled
+    n_ok = n = 0
+    for f in frames:
+        fit = fit_plane(f.depth, f.K, f.labels, seed=0)
+        true = _true_plane(f)
+        assert fit.ok, fit.reason
+        assert np.degrees(np.arccos(min(1.0, fit.normal @ true.normal))) < 1.0
+        assert abs(fit.plane[3] - true.plane[3]) < 0.005
+        fp = evaluate_frame(f, reg, f.gt_poses)  # RANSAC plane, default eps
+        n_ok += fp.n_plausible
+        n += len(fp)
+    assert n >= 12 and n_ok / n >= 0.9  # the >= 95 % figure over 100 frames comes from bench/plausibility.py
+
+
+@pytest.mark.slow
+def test_generated_objects_moved_down_intersect_and_lone_ones_moved_up_float(settled) -> None:
+    reg, frames = settled
+    for f in frames:
+        models = [reg[int(i)] for i in f.object_ids]
+        plane = _true_plane(f)
+        gt = evaluate_poses(models, f.gt_poses, plane)
+        pts = sample_model_points(models, f.gt_poses, 1024)
+        on_table = plane.height(pts).min(axis=1) < 0.01
+        for i in range(len(models)):
+            if gt[i].status != "plausible":
+                continue
+            down = f.gt_poses.copy()
+            down[i, :3, 3] -= 0.03 * plane.normal  # into the table, or into what it rests on
+            assert evaluate_poses(models, down, plane)[i].status == "intersecting"
+            if on_table[i]:  # alone on the table: 3 cm up leaves nothing to touch
+                up = f.gt_poses[i : i + 1].copy()
+                up[0, :3, 3] += 0.03 * plane.normal
+                assert evaluate_poses([models[i]], up, plane)[0].status == "floating"
+
+
+@pytest.mark.slow
+def test_generated_objects_tilted_30deg_about_an_edge_are_not_stable(settled) -> None:
+    from spore_core.plane import plane_basis
+
+    reg, frames = settled
+    checked = 0
+    for f in frames:
+        plane = _true_plane(f)
+        B = plane_basis(plane.plane)
+        for oid, T in zip(f.object_ids, f.gt_poses):
+            m = reg[int(oid)]
+            pts = sample_model_points([m], T[None], 1024)[0]
+            h = plane.height(pts)
+            if h.min() > 0.005 or not evaluate_poses([m], T[None], plane)[0].stable:
+                continue  # only objects standing on the table by themselves
+            # edge: the lowest points furthest along a horizontal direction; tilt about the horizontal axis there
+            along = B[0]
+            foot = pts[(h < 0.005)]
+            pivot = foot[np.argmax(foot @ along)]
+            axis = np.cross(plane.normal, along)  # horizontal; turning by +30 deg lifts the -along side
+            R = axis_angle_to_matrix(axis, np.deg2rad(30.0))
+            tilted = T.copy()
+            tilted[:3, :3] = R @ T[:3, :3]
+            tilted[:3, 3] = R @ (T[:3, 3] - pivot) + pivot
+            tp = sample_model_points([m], tilted[None], 1024)[0]
+            th = plane.height(tp)
+            tilted[:3, 3] -= th.min() * plane.normal  # held in place, touching the table
+            touching = tp[th - th.min() < 0.01] - pivot
+            off_axis = np.linalg.norm(touching - np.outer(touching @ axis, axis), axis=1)
+            if off_axis.max() > 0.03:
+                continue  # it came to lean on another part of itself (a handle, a spout): a real support
+            rec = evaluate_poses([m], tilted[None], plane)[0]
+            assert not rec.stable and rec.status in ("unstable", "floating"), (m.name, rec)
+            checked += 1
+    assert checked >= 5
+
+
+@pytest.mark.slow
+def test_generated_stacks_are_supported_by_the_object_below(settled) -> None:
+    reg, frames = settled
+    stacked = 0
+    for f in frames:
+        models = [reg[int(i)] for i in f.object_ids]
+        plane = _true_plane(f)
+        pts, nrm = sample_model_points(models, f.gt_poses, 1024, with_normals=True)
+        sc = scene_contacts(pts, models, f.gt_poses, plane.plane, normals=nrm, cutoff_m=0.02)
+        fp = evaluate_poses(models, f.gt_poses, plane)
+        for i in range(len(models)):
+            if plane.height(pts[i]).min() > 0.02 and fp[i].plausible:
+                # off the table and still stable: its support can only come from objects below it
+                assert sc.supported[i].any() and np.all(sc.plane_distance[i][sc.supported[i]] > 0.01)
+                # and without those objects it floats
+                assert evaluate_poses([models[i]], f.gt_poses[i : i + 1], plane)[0].status == "floating"
+                stacked += 1
+    assert stacked >= 1
