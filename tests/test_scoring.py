@@ -134,3 +134,20 @@ def test_bad_input_raises() -> None:
         observed_normals(frame.depth, np.eye(2))
     with pytest.raises(ValueError, match="weights"):
         scene_score(np.ones((2, 3)), np.zeros(3))
+
+
+@pytest.mark.slow
+def test_generated_frames_ground_truth_wins() -> None:
+    # settled, mutually occluding objects with depth noise and mask errors (scene_gen's defaults)
+    from spore_core.scene_gen import generate_frames
+
+    frames = generate_frames(REG, 2, seed=5, n_objects=(6, 6))
+    rng = np.random.default_rng(0)
+    wins = n = 0
+    for f in frames:
+        models = [REG[int(i)] for i in f.object_ids]
+        cands = np.concatenate([f.gt_poses[None], _perturbations(models, f.gt_poses, rng, 9)])
+        s = score_candidates(f, models, cands)
+        wins += int(np.sum(np.all(s[0][None] > s[1:], axis=0)))
+        n += len(models)
+    assert n >= 8 and wins / n >= 0.9  # the >= 95 % figure over 50 frames comes from bench/plausibility.py
