@@ -219,7 +219,7 @@ def scene_surface_distance(
     frac = (behind & voters).sum(-1).float() / voters.sum(-1).clamp(min=1).float()
     sd = torch.where(frac > INSIDE_QUORUM, -dmin, dmin).clamp(max=far_m)
     obj = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
-    obj = obj.index_reduce(0, pi, sd, "amin", include_self=True)
+    obj = obj.scatter_reduce(0, pi[:, None].expand(-1, N), sd, "amin", include_self=True)
     return torch.minimum(out, obj)
 
 

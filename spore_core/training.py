@@ -641,3 +641,17 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
         if args.max_minutes and state["minutes"] >= args.max_minutes:
             break
     return state
+
+
+def train_args_help() -> dict[str, str]:
+    """Field -> its docstring in :class:`TrainArgs` (the command line's help texts, from one source)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(TrainArgs))
+    body = tree.body[0].body
+    out = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            out[node.target.id] = str(nxt.value.value)
+    return out
