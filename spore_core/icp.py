@@ -37,15 +37,15 @@ from .registry import ObjectModel, ObjectRegistry
 from .render import project_bbox, raycaster_for
 
 # Tuned on a validation split by bench/tune_icp.py (see config/icp.yaml for the sweep table).
-TUNED_THRESHOLD_FRAC = 0.1
+TUNED_THRESHOLD_FRAC = 0.05
 TUNED_ITERATIONS = 30
 TUNED_VISIBLE_ONLY = True
-TUNED_ESTIMATOR = "point_to_plane"
+TUNED_ESTIMATOR = "generalized"
 TUNED_PASSES = 1
 #: best setting of each estimator on the same sweep (for the point-to-plane row next to the tuned one)
 TUNED_PER_ESTIMATOR = {
-    "point_to_plane": {"threshold_frac": 0.05, "visible_only": True},
-    "generalized": {"threshold_frac": 0.1, "visible_only": True},
+    "point_to_plane": {"threshold_frac": 0.02, "visible_only": True},
+    "generalized": {"threshold_frac": 0.05, "visible_only": True},
 }
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
