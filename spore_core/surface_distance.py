@@ -8,9 +8,9 @@ policy's 7th observation channel and what the plausibility classes are built on.
 
 Two implementations with the same rule:
 - :func:`scene_contacts` / :func:`surface_distance`: numpy + scipy k-d trees (one per model, built once, queried in
-  the model frame), for the CPU plausibility path; points outside another object's bounding box grown by
-  ``cutoff_m`` are skipped (a bounding-box test in the other model's frame), so the scene distance is exact wherever it is below ``cutoff_m`` (and at least
-  ``cutoff_m`` elsewhere; the plane term is always exact).
+  the model frame), for the CPU plausibility path. Points outside another object's bounding box grown by
+  ``cutoff_m`` (tested in that object's frame) skip it, so the scene distance is exact wherever it is below
+  ``cutoff_m`` and at least ``cutoff_m`` elsewhere (the plane term is always exact).
 - :func:`surface_distance_torch`: dense cdist + topk on (B, N, 3) tensors for the batched policy, on any device.
 """
 from __future__ import annotations
