@@ -7,7 +7,7 @@ import trimesh
 
 from spore_core.frame import YCBV_K, Frame
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.icp import IcpRefiner, load_icp_config
+from spore_core.icp import TUNED_ESTIMATOR, IcpRefiner, load_icp_config
 from spore_core.metrics import pose_errors
 from spore_core.registry import ObjectRegistry, make_object_model
 from spore_core.render import render_scene
@@ -82,7 +82,7 @@ def test_config_loader(tmp_path):
     cfg = tmp_path / "icp.yaml"
     cfg.write_text("threshold_frac: 0.07\niterations: 12\nvisible_only: false\nsweep: []\n")
     assert load_icp_config(cfg) == {
-        "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": "point_to_plane",
+        "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": TUNED_ESTIMATOR,
         "passes": 1,
     }
     r = IcpRefiner.from_config(cfg, iterations=5)
