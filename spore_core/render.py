@@ -18,6 +18,9 @@ import open3d as o3d
 
 from .registry import ObjectModel
 
+#: Open3D ray-casting threads of new ray casters (0 = all cores); benchmarks set it to pin the core count
+DEFAULT_NTHREADS = 0
+
 Window = tuple[int, int, int, int]  # (v0, v1, u0, u1), half-open rows v0..v1-1 and columns u0..u1-1
 
 
@@ -66,15 +69,15 @@ class ObjectRaycaster:
 
     Args:
         model: the object; its mesh (metres, object frame) is loaded once.
-        nthreads: Open3D ray-casting threads (0 = all cores).
+        nthreads: Open3D ray-casting threads (0 = all cores), default :data:`DEFAULT_NTHREADS`.
     """
 
-    def __init__(self, model: ObjectModel, nthreads: int = 0) -> None:
+    def __init__(self, model: ObjectModel, nthreads: int | None = None) -> None:
         mesh = model.mesh
         if len(mesh.faces) == 0:
             raise ValueError(f"object {model.id}: mesh has no faces")
         self.obj_id = int(model.id)
-        self.nthreads = int(nthreads)
+        self.nthreads = int(DEFAULT_NTHREADS if nthreads is None else nthreads)
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as pb
 import trimesh
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 from scipy.spatial.transform import Rotation
 
 from .depth_noise import DepthNoiseConfig, add_depth_noise
@@ -46,6 +46,8 @@ TIME_STEP_S = 1.0 / 240.0
 MAX_SETTLE_S = 6.0
 REST_LIN_M_S = 0.005  #: an object rests below this linear speed ...
 REST_ANG_RAD_S = 0.05  #: ... and this angular speed
+SOLVER_ITERATIONS = 50
+MAX_SETTLE_ROUNDS = 4  #: simulate / remove rounds (the last round removes every object still moving)
 MIN_VISIB_FRACT = 0.1
 MIN_VISIBLE_PX = 100
 P_DROP_ON_TOP = 0.35  #: probability to drop an object right above an earlier one
@@ -54,7 +56,9 @@ CONVEX_RATIO = 0.9  #: volume / hull volume above which the convex hull is the c
 CELL_M = 0.02  #: smallest cell size of the concave compound decomposition
 MAX_PARTS = 100  #: target number of cells over the bounding box of a concave object
 DENSITY_KG_M3 = 400.0
-COLLISION_MARGIN_M = 0.0002  #: Bullet's contact margin; its 1 mm default leaves objects floating by it
+#: Bullet's contact margin around convex shapes (smaller ones make resting contacts jitter); the hulls are shrunk
+#: by it so that the collision surface stays on the mesh
+COLLISION_MARGIN_M = 0.001
 
 
 @dataclass
@@ -92,8 +96,29 @@ def collision_parts(model: ObjectModel) -> list[np.ndarray]:
         parts = [np.asarray(hull.vertices, dtype=np.float64)]
     else:
         parts = _cell_hulls(mesh)
+    parts = [shrink_hull(p, COLLISION_MARGIN_M) for p in parts]
     _PARTS[model] = parts
     return parts
+
+
+def shrink_hull(verts: np.ndarray, offset: float) -> np.ndarray:
+    """Vertices (V', 3) of the convex hull of ``verts`` (V, 3) with every face moved inwards by ``offset``.
+
+    Pieces thinner than about twice the offset are returned unchanged (their hull vertices).
+    """
+    hull = ConvexHull(verts)
+    eq = hull.equations.copy()  # rows (n, c) with n . x + c <= 0 inside, |n| = 1
+    eq[:, 3] += offset
+    inner = verts[hull.vertices].mean(axis=0)
+    if np.max(eq[:, :3] @ inner + eq[:, 3]) >= -1e-6:
+        return verts[hull.vertices]
+    try:
+        pts = HalfspaceIntersection(eq, inner).intersections
+        if len(pts) < 4 or ConvexHull(pts).volume < 1e-12:
+            return verts[hull.vertices]
+        return np.asarray(ConvexHull(pts).points[ConvexHull(pts).vertices])
+    except QhullError:
+        return verts[hull.vertices]
 
 
 def _cell_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
@@ -168,7 +193,7 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
     cid = pb.connect(pb.DIRECT)
     try:
         pb.setGravity(0, 0, -9.81, physicsClientId=cid)
-        pb.setPhysicsEngineParameter(fixedTimeStep=TIME_STEP_S, numSolverIterations=50, deterministicOverlappingPairs=1,
+        pb.setPhysicsEngineParameter(fixedTimeStep=TIME_STEP_S, numSolverIterations=SOLVER_ITERATIONS, deterministicOverlappingPairs=1,
                                      physicsClientId=cid)
         table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.05], physicsClientId=cid)
         table = pb.createMultiBody(0.0, table_col, basePosition=[0, 0, -0.05], physicsClientId=cid)
@@ -205,20 +230,23 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
                               collisionMargin=COLLISION_MARGIN_M, physicsClientId=cid)
             bodies.append(body)
         alive = list(range(len(models)))
-        for _ in range(3):
-            resting = _simulate(cid, [bodies[i] for i in alive])
-            keep = []
-            for i, ok in zip(alive, resting):
+        for round_ in range(MAX_SETTLE_ROUNDS):
+            resting, speed = _simulate(cid, [bodies[i] for i in alive])
+            on_table = []
+            for i in alive:
                 pos, _ = pb.getBasePositionAndOrientation(bodies[i], physicsClientId=cid)
-                on_table = pos[2] > 0 and abs(pos[0]) < half[0] and abs(pos[1]) < half[1]
-                if ok and on_table:
-                    keep.append(i)
-                else:
-                    _LOG.debug("object %d removed: %s at %s", models[i].id, "on table" if on_table else "off table", pos)
-                    pb.removeBody(bodies[i], physicsClientId=cid)
-            if len(keep) == len(alive):
+                on_table.append(pos[2] > 0 and abs(pos[0]) < half[0] and abs(pos[1]) < half[1])
+            if all(resting) and all(on_table):
                 break
-            alive = keep
+            last = round_ == MAX_SETTLE_ROUNDS - 1
+            if not all(on_table) or last:  # fallen objects (and, at the end, any mover) go
+                drop = [i for i, ok, on in zip(alive, resting, on_table) if not on or (last and not ok)]
+            else:  # remove the worst jitter source only: the others often calm down without it
+                drop = [alive[int(np.argmax(speed))]]
+            for i in drop:
+                _LOG.debug("object %d removed (round %d)", models[i].id, round_)
+                pb.removeBody(bodies[i], physicsClientId=cid)
+            alive = [i for i in alive if i not in drop]
         T = np.zeros((len(alive), 4, 4))
         for k, i in enumerate(alive):
             pos, quat = pb.getBasePositionAndOrientation(bodies[i], physicsClientId=cid)
@@ -229,12 +257,20 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
         pb.disconnect(physicsClientId=cid)
 
 
-def _simulate(cid: int, bodies: list[int]) -> list[bool]:
-    """Step until every body rests (checked every 0.1 s, twice in a row) -> whether each one rests."""
+def _simulate(cid: int, bodies: list[int]) -> tuple[list[bool], list[float]]:
+    """Step until every body rests (checked every 0.1 s, twice in a row) -> whether each one rests, and its
+    last speed (m/s + 0.05 m x rad/s)."""
     chunk = 24
+    ramp = {int(round(t / (chunk * TIME_STEP_S))): d for t, d in ((2.0, 0.9), (4.0, 0.99))}  # sim time -> damping
     calm_before = np.zeros(len(bodies), bool)
     resting = np.zeros(len(bodies), bool)
-    for _ in range(int(MAX_SETTLE_S / (chunk * TIME_STEP_S))):
+    for k in range(int(MAX_SETTLE_S / (chunk * TIME_STEP_S))):
+        if k in ramp:
+            # Still moving: contact jitter (thin shapes, compound pieces) rather than falling. More damping
+            # removes kinetic energy without moving the resting equilibrium.
+            damping = ramp[k]
+            for b in bodies:
+                pb.changeDynamics(b, -1, linearDamping=damping, angularDamping=damping, physicsClientId=cid)
         for _ in range(chunk):
             pb.stepSimulation(physicsClientId=cid)
         calm = np.array([
@@ -242,12 +278,15 @@ def _simulate(cid: int, bodies: list[int]) -> list[bool]:
             for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)
         ], bool)
         # A body below the table top has fallen off: nothing to wait for (it is rejected by the caller).
-        fallen = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] < -0.05 for b in bodies])
+        fallen = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] < -0.05 for b in bodies],
+                          bool)
         resting = (calm & calm_before) | fallen
+        speed = np.array([np.linalg.norm(v[0]) + 0.05 * np.linalg.norm(v[1])
+                          for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)])
         calm_before = calm
         if resting.all():
             break
-    return resting.tolist()
+    return resting.tolist(), speed.tolist()
 
 
 # --------------------------------------------------------------------------- camera and frame

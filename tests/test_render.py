@@ -35,10 +35,10 @@ def test_box_depth_at_centre_pixel(z: float, x: float, y: float, yaw: float) -> 
     # optical axis keeps that face fronto-parallel).
     T = make_pose(euler_xyz_to_matrix(np.array([0.0, 0.0, yaw])), np.array([x, y, z]))
     v, u = _pixel_of(T[:3, 3])
-    depth, normals = raycaster_for(BOX).cast(T[None], YCBV_K, None, YCBV_SIZE)
-    assert depth.shape == (1,) + YCBV_SIZE and normals.shape == (1,) + YCBV_SIZE + (3,)
-    assert abs(depth[0, v, u] - (z - 0.02)) < 1e-3
-    np.testing.assert_allclose(normals[0, v, u], [0, 0, -1], atol=1e-5)
+    depth, normals = raycaster_for(BOX).cast(T[None], YCBV_K, (v - 2, v + 3, u - 2, u + 3), YCBV_SIZE)
+    assert depth.shape == (1, 5, 5) and normals.shape == (1, 5, 5, 3)
+    assert abs(depth[0, 2, 2] - (z - 0.02)) < 1e-3
+    np.testing.assert_allclose(normals[0, 2, 2], [0, 0, -1], atol=1e-5)
 
 
 def test_normals_face_camera_and_are_unit() -> None:
