@@ -128,14 +128,17 @@ def _load_json(path: Path) -> dict:
 def read_bop_scene(
     scene_dir: str | os.PathLike,
     init_results: dict[tuple[int, int], dict[int, np.ndarray]] | None = None,
+    im_ids: Iterable[int] | None = None,
 ) -> list[Frame]:
-    """Read every image of a BOP scene folder into :class:`Frame` objects (ordered by image id).
+    """Read every image of a BOP scene folder (or those in ``im_ids``) into :class:`Frame` objects (ordered by
+    image id).
 
     Args:
         scene_dir: the scene folder (its name, if numeric, is the scene id).
         init_results: optional ``read_bop_results_csv`` output; the frames' ``init_poses`` come from it (a
             missing object raises). Without it, ``init_poses`` is a copy of the ground truth and
             ``meta["init_source"]`` says so.
+        im_ids: only these image ids (an id the scene lacks raises), so that long scenes can be read in parts.
     Returns:
         frames with ``meta`` keys "scene_id", "im_id", "labels_gt" (merged mask_visib, when present) and, when
         written by :func:`write_bop_scene` from generated frames, "T_cam_world" and "plane_cam".
@@ -148,7 +151,14 @@ def read_bop_scene(
     infos = _load_json(info_path) if info_path.exists() else {}
     scene_id = int(scene_dir.name) if scene_dir.name.isdigit() else -1
     frames = []
-    for im_key in sorted(cams, key=int):
+    keys = sorted(cams, key=int)
+    if im_ids is not None:
+        wanted = sorted({int(i) for i in im_ids})
+        missing = [i for i in wanted if str(i) not in cams]
+        if missing:
+            raise BopFormatError(f"{scene_dir}/scene_camera.json has no image ids {missing}")
+        keys = [str(i) for i in wanted]
+    for im_key in keys:
         im_id = int(im_key)
         cam = cams[im_key]
         try:

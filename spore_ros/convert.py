@@ -64,14 +64,16 @@ class SceneReport:
     """What happened to one scene.
 
     Attributes:
-        scene: scene name (the bag is ``<scene>.mcap``).
+        name: the bag's stem: the scene name, or ``<scene>_part<k>`` for a part of a long scene.
+        scene: the scene (sequence) it belongs to.
         bag: the bag path, "" when nothing was written (every frame skipped).
         frames: frames written; skipped: the error message of each frame left out (``skip_bad``).
         dropped_objects: annotated objects without a label pixel, dropped from their frames.
         resumed: True when the manifest already had the scene complete (nothing rewritten).
     """
 
-    scene: str
+    name: str
+    scene: str = ""
     bag: str = ""
     frames: int = 0
     skipped: list[str] = field(default_factory=list)
@@ -223,6 +225,17 @@ def _is_done(entry: dict | None, bag: Path, options: dict[str, Any]) -> bool:
 
 # -------------------------------------------------------------------------------------------------- the driver
 FrameLoader = Callable[[], Frame]
+#: frames per bag: a longer scene is split into ``<scene>_part<k>.mcap`` so that a part fits in memory
+#: (a 640 x 480 frame holds about 4 MB while it waits to be written and verified)
+MAX_FRAMES_PER_BAG = 200
+
+
+def _parts(scene: str, loaders: Sequence[tuple[str, FrameLoader]], per_bag: int
+           ) -> list[tuple[str, int, Sequence[tuple[str, FrameLoader]]]]:
+    """(bag stem, index of its first frame in the scene, loaders) of each part of a scene."""
+    if len(loaders) <= per_bag:
+        return [(scene, 0, loaders)]
+    return [(f"{scene}_part{k // per_bag:03d}", k, loaders[k:k + per_bag]) for k in range(0, len(loaders), per_bag)]
 
 
 def _convert_scenes(
@@ -235,60 +248,68 @@ def _convert_scenes(
     init: InitSource,
     skip_bad: bool,
     progress: bool,
+    max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
 ) -> ConvertReport:
     """Convert scenes given as (name, [(where, load)]) where ``where`` names the frame's files in errors."""
     from tqdm import tqdm
 
     from spore_ros.bag_io import write_frames
 
+    if max_frames_per_bag < 1:
+        raise ValueError(f"max_frames_per_bag must be >= 1, got {max_frames_per_bag}")
+    options = {**options, "max_frames_per_bag": max_frames_per_bag}
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(out_dir)
     manifest["dataset"] = dataset
     report = ConvertReport(dataset, str(out_dir))
     bar = tqdm(total=sum(len(f) for _, f in scenes), unit="frame", desc=f"convert {dataset}", disable=not progress)
-    for scene, loaders in scenes:
-        bag = out_dir / f"{scene}.mcap"
-        rep = SceneReport(scene)
-        if _is_done(manifest["scenes"].get(scene), bag, options):
-            entry = manifest["scenes"][scene]
-            rep.bag, rep.frames, rep.resumed = str(bag), int(entry["frames"]), True
-            rep.skipped, rep.dropped_objects = list(entry.get("skipped", [])), int(entry.get("dropped_objects", 0))
-            report.scenes.append(rep)
-            bar.update(len(loaders))
-            continue
-        frames: list[Frame] = []
-        for index, (where, load) in enumerate(loaders):
-            bar.update(1)
-            try:
-                f = load()
-                _check_ids(f, known, where)
-                f.init_poses, f.meta["init_source"] = init_for(f, scene, index)
-                rep.dropped_objects += _keep_visible(f)
-            except (ConvertError, YcbvFormatError, BopFormatError) as err:
-                if not skip_bad:
-                    raise ConvertError(str(err)) from err
-                rep.skipped.append(str(err))
+    for scene, all_loaders in scenes:
+        for name, first, loaders in _parts(scene, all_loaders, max_frames_per_bag):
+            bag = out_dir / f"{name}.mcap"
+            rep = SceneReport(name, scene=scene)
+            if _is_done(manifest["scenes"].get(name), bag, options):
+                entry = manifest["scenes"][name]
+                rep.bag, rep.frames, rep.resumed = str(bag), int(entry["frames"]), True
+                rep.skipped, rep.dropped_objects = list(entry.get("skipped", [])), int(entry.get("dropped_objects", 0))
+                report.scenes.append(rep)
+                bar.update(len(loaders))
                 continue
-            f.stamp_ns = BASE_STAMP_NS + len(frames) * FRAME_PERIOD_NS
-            f.meta["scene_id"] = scene
-            frames.append(f)
-        manifest["scenes"].pop(scene, None)
-        if frames:
-            part = bag.with_name(bag.name + ".part")
-            encoding = choose_depth_encoding(frames)
-            write_frames(part, frames, dataset=dataset, scene=scene, init_source=init.describe(),
-                         generator="spore_ros.convert", depth_encoding=encoding,
-                         extra_metadata={**init.metadata(), "depth_encoding": encoding,
-                                         "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
-                                         "skipped_frames": len(rep.skipped)})
-            verify_bag(part, frames)
-            os.replace(part, bag)
-            rep.bag, rep.frames = str(bag), len(frames)
-            manifest["scenes"][scene] = {"bag": bag.name, "frames": rep.frames, "skipped": rep.skipped,
-                                         "dropped_objects": rep.dropped_objects, "bytes": bag.stat().st_size,
-                                         "options": options}
-        report.manifest = str(_write_manifest(out_dir, manifest))
-        report.scenes.append(rep)
+            frames: list[Frame] = []
+            for index, (where, load) in enumerate(loaders, start=first):
+                bar.update(1)
+                try:
+                    f = load()
+                    _check_ids(f, known, where)
+                    f.init_poses, f.meta["init_source"] = init_for(f, scene, index)
+                    rep.dropped_objects += _keep_visible(f)
+                except (ConvertError, YcbvFormatError, BopFormatError) as err:
+                    if not skip_bad:
+                        raise ConvertError(str(err)) from err
+                    rep.skipped.append(str(err))
+                    continue
+                # stamps from the frame's place in the scene: parts of a scene replay in order, and a skipped
+                # frame leaves a gap instead of shifting the rest
+                f.stamp_ns = BASE_STAMP_NS + index * FRAME_PERIOD_NS
+                f.meta["scene_id"] = scene
+                frames.append(f)
+            manifest["scenes"].pop(name, None)
+            if frames:
+                part = bag.with_name(bag.name + ".part")
+                encoding = choose_depth_encoding(frames)
+                write_frames(part, frames, dataset=dataset, scene=scene, init_source=init.describe(),
+                             generator="spore_ros.convert", depth_encoding=encoding,
+                             extra_metadata={**init.metadata(), "depth_encoding": encoding, "part": name,
+                                             "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
+                                             "skipped_frames": len(rep.skipped)})
+                verify_bag(part, frames)
+                os.replace(part, bag)
+                rep.bag, rep.frames = str(bag), len(frames)
+                manifest["scenes"][name] = {"bag": bag.name, "scene": scene, "frames": rep.frames,
+                                            "skipped": rep.skipped, "dropped_objects": rep.dropped_objects,
+                                            "bytes": bag.stat().st_size, "options": options}
+            del frames  # before the next part is loaded
+            report.manifest = str(_write_manifest(out_dir, manifest))
+            report.scenes.append(rep)
     bar.close()
     report.manifest = str(_write_manifest(out_dir, manifest))
     return report
@@ -330,6 +351,7 @@ def convert_ycbv(
     seed: int = 0,
     skip_bad: bool = False,
     progress: bool = True,
+    max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
 ) -> ConvertReport:
     """Convert YCB-Video ``data/`` (``<seq>/`` folders or flat frames) into one bag per sequence.
 
@@ -342,6 +364,7 @@ def convert_ycbv(
         keyframes: a keyframe list; only those frames are converted (and PoseCNN files are numbered by it).
         seed: seed of perturbed inits (used when neither results source is given).
         skip_bad: skip and count bad frames instead of raising.
+        max_frames_per_bag: longer sequences are split into parts (``<seq>_part<k>.mcap``).
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if posecnn_dir is not None and results_csv is not None:
@@ -392,11 +415,18 @@ def convert_ycbv(
         scenes.setdefault(r.seq or data_dir.name, []).append((str(r.path(META_SUFFIX)), lambda r=r: read_ycbv_frame(r)))
     options = {"dataset": "ycbv", "init": asdict(init), "keyframes": str(keyframes or ""), "skip_bad": skip_bad}
     return _convert_scenes("ycbv", list(scenes.items()), out_dir, _init_function(init, registry, lookup),
-                           registry, options, init, skip_bad, progress)
+                           registry, options, init, skip_bad, progress, max_frames_per_bag)
 
 
-def _raise(err: Exception) -> Frame:
-    raise err
+def _load_bop_frame(scene_dir: Path, im_id: int) -> Frame:
+    """One image of a BOP scene (read alone, so that a long scene never sits in memory whole)."""
+    (f,) = read_bop_scene(scene_dir, im_ids=[im_id])
+    f.meta["image_id"] = im_id
+    f.meta["frame_name"] = f"{scene_dir.name}/{im_id:06d}"
+    if not (scene_dir / "labels").is_dir() and not (scene_dir / "mask_visib").is_dir():
+        _merge_full_masks(scene_dir, f)
+    f.meta.pop("labels_gt", None)
+    return f
 
 
 def _bop_scene_dirs(root: Path) -> list[Path]:
@@ -436,6 +466,7 @@ def convert_bop(
     skip_bad: bool = False,
     progress: bool = True,
     dataset: str = "bop",
+    max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
 ) -> ConvertReport:
     """Convert BOP scenes (one scene folder, or a split folder holding them) into one bag per scene.
 
@@ -459,21 +490,12 @@ def convert_bop(
     scenes = []
     for d in dirs:
         try:
-            frames = read_bop_scene(d)  # a scene's JSON files are read once; frames are then handed out
-        except BopFormatError as err:
-            if not skip_bad:
-                raise ConvertError(str(err)) from err
-            scenes.append((d.name, [(str(d), lambda err=err: _raise(err))]))
-            continue
-        loaders = []
-        for f in frames:
-            f.meta["image_id"] = f.meta["im_id"]
-            f.meta["frame_name"] = f"{d.name}/{f.meta['im_id']:06d}"
-            if not (d / "labels").is_dir() and not (d / "mask_visib").is_dir():
-                _merge_full_masks(d, f)
-            f.meta.pop("labels_gt", None)
-            loaders.append((f"{d}/depth/{f.meta['im_id']:06d}.png", lambda f=f: f))
+            cams = json.loads((d / "scene_camera.json").read_text())
+            im_ids = sorted(int(k) for k in cams)
+        except (OSError, ValueError) as err:
+            raise ConvertError(f"{d}/scene_camera.json: cannot read the image list ({err})") from err
+        loaders = [(f"{d}/depth/{i:06d}.png", lambda d=d, i=i: _load_bop_frame(d, i)) for i in im_ids]
         scenes.append((d.name, loaders))
     options = {"dataset": dataset, "init": asdict(init), "skip_bad": skip_bad}
     return _convert_scenes(dataset, scenes, out_dir, _init_function(init, registry, lookup), registry, options,
-                           init, skip_bad, progress)
+                           init, skip_bad, progress, max_frames_per_bag)

@@ -16,6 +16,7 @@ from spore_core.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, 
 from spore_ros.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
 from spore_ros.cli import main
 from spore_ros.convert import (
+    FRAME_PERIOD_NS,
     MANIFEST,
     ConvertError,
     choose_depth_encoding,
@@ -58,7 +59,7 @@ def _bag_frames(path: Path) -> list[Frame]:
 def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_path: Path) -> None:
     data, posecnn = _ycbv_folder(tmp_path, frames)
     rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
-    assert [(s.scene, s.frames) for s in rep.scenes] == [("0001", 2), ("0002", 1)]
+    assert [(s.name, s.frames) for s in rep.scenes] == [("0001", 2), ("0002", 1)]
     ref_frames = {"0001": frames[:2], "0002": frames[2:]}
     for scene, src in ref_frames.items():
         bag = tmp_path / "out" / f"{scene}.mcap"
@@ -119,7 +120,7 @@ def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_pa
     write_bop_results_csv(csv, [(i, f.object_ids, f.init_poses) for i, f in enumerate(frames[:2])], 48)
     write_bop_results_csv(csv, [(0, frames[2].object_ids, frames[2].init_poses)], 49, append=True)
     rep = convert_bop(split, tmp_path / "out", registry=registry, results_csv=csv, progress=False)
-    assert [(s.scene, s.frames) for s in rep.scenes] == [("000048", 2), ("000049", 1)]
+    assert [(s.name, s.frames) for s in rep.scenes] == [("000048", 2), ("000049", 1)]
     for scene in ("000048", "000049"):
         src = read_bop_scene(split / scene)
         back = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
@@ -192,7 +193,7 @@ def test_cli_convert_then_replay(frames: list[Frame], tmp_path: Path, capsys: py
     data, posecnn = _ycbv_folder(tmp_path, frames[:1])
     assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
                  "--no-progress"]) == 0
-    assert "1 frames in 1 scene(s)" in capsys.readouterr().out
+    assert "1 frames in 1 bag(s)" in capsys.readouterr().out
     assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
                  "--no-progress"]) == 0
     assert "(1 already done)" in capsys.readouterr().out
@@ -216,8 +217,25 @@ def test_keyframe_list_selects_frames_and_numbers_posecnn_results(frames: list[F
     write_posecnn_result(tmp_path / "res" / "000001.mat", frames[1].object_ids, frames[1].init_poses)
     rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=tmp_path / "res", keyframes=kf,
                        progress=False)
-    assert [(s.scene, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
+    assert [(s.name, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
     for scene, f in (("0002", frames[2]), ("0001", frames[1])):
         (b,) = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
         np.testing.assert_allclose(b.init_poses, f.init_poses, rtol=0, atol=ATOL)
         np.testing.assert_allclose(b.gt_poses, f.gt_poses, rtol=0, atol=ATOL)
+
+
+def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: Path) -> None:
+    split = tmp_path / "test"
+    write_bop_scene(split / "000007", frames)
+    (split / "000007" / "depth" / "000001.png").unlink()  # a bad frame in the middle: skipped, leaves a gap
+    with pytest.raises(ConvertError, match="000007/depth/000001.png"):
+        convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2)
+    rep = convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2,
+                      skip_bad=True)
+    assert [(s.name, s.scene, s.frames, len(s.skipped)) for s in rep.scenes] == [
+        ("000007_part000", "000007", 1, 1), ("000007_part001", "000007", 1, 0)]
+    stamps = [bf.stamp_ns for s in rep.scenes for bf in read_frames(s.bag)]
+    assert stamps[1] - stamps[0] == 2 * FRAME_PERIOD_NS  # frame 2 keeps its place after the gap
+    back = _bag_frames(Path(rep.scenes[1].bag))[0]
+    np.testing.assert_allclose(back.gt_poses, frames[2].gt_poses, rtol=0, atol=ATOL)
+    assert read_metadata(rep.scenes[1].bag)["spore.bag"][0]["part"] == "000007_part001"

@@ -28,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--results", type=Path, default=None, help="BOP results CSV with the initial poses")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)")
+    parser.add_argument("--max-frames-per-bag", type=int, default=None,
+                        help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)")
     parser.add_argument("--skip-bad", action="store_true", help="skip and count bad frames instead of stopping")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -40,6 +42,12 @@ def run(args: argparse.Namespace) -> int:
     if args.format == "bop" and (args.posecnn or args.keyframes):
         print("spore convert: --posecnn and --keyframes apply to the ycbv layout only", file=sys.stderr)
         return 2
+    from spore_ros.convert import MAX_FRAMES_PER_BAG
+
+    per_bag = MAX_FRAMES_PER_BAG if args.max_frames_per_bag is None else args.max_frames_per_bag
+    if per_bag < 1:
+        print(f"spore convert: --max-frames-per-bag must be >= 1, got {per_bag}", file=sys.stderr)
+        return 2
     try:
         registry = load_registry(args.objects)
     except ValueError as err:
@@ -49,10 +57,11 @@ def run(args: argparse.Namespace) -> int:
         if args.format == "ycbv":
             rep = convert_ycbv(args.src, args.out, registry=registry, posecnn_dir=args.posecnn,
                                results_csv=args.results, keyframes=args.keyframes, seed=args.seed,
-                               skip_bad=args.skip_bad, progress=not args.no_progress)
+                               skip_bad=args.skip_bad, progress=not args.no_progress,
+                               max_frames_per_bag=per_bag)
         else:
             rep = convert_bop(args.src, args.out, registry=registry, results_csv=args.results, seed=args.seed,
-                              skip_bad=args.skip_bad, progress=not args.no_progress)
+                              skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag)
     except (ConvertError, BagError, ValueError) as err:
         print(f"spore convert: {err}", file=sys.stderr)
         return 1
@@ -60,9 +69,9 @@ def run(args: argparse.Namespace) -> int:
         state = "already complete" if s.resumed else ("written" if s.bag else "nothing to write")
         extra = f", {len(s.skipped)} skipped" if s.skipped else ""
         extra += f", {s.dropped_objects} unseen objects dropped" if s.dropped_objects else ""
-        print(f"  scene {s.scene}: {s.frames} frames{extra} ({state}) {s.bag}")
+        print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
         for msg in s.skipped[:5]:
             print(f"    skipped: {msg}")
-    print(f"{rep.frames} frames in {len(rep.scenes)} scene(s) ({rep.resumed} already done), {rep.skipped} skipped; "
+    print(f"{rep.frames} frames in {len(rep.scenes)} bag(s) ({rep.resumed} already done), {rep.skipped} skipped; "
           f"manifest {rep.manifest}")
     return 0
