@@ -152,12 +152,15 @@ def _keep_visible(frame: Frame) -> int:
 
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
-    if known is None:
-        return
-    ids = set(int(i) for i in frame.object_ids) | (set(np.unique(frame.labels).tolist()) - {0})
-    unknown = sorted(i for i in ids if i not in known)
-    if unknown:
-        raise ConvertError(f"{where}: unknown object ids {unknown} (known: {sorted(int(k) for k in known)})")
+    posed = set(int(i) for i in frame.object_ids)
+    in_labels = set(np.unique(frame.labels).tolist()) - {0}
+    if known is not None:
+        unknown = sorted(i for i in posed | in_labels if i not in known)
+        if unknown:
+            raise ConvertError(f"{where}: unknown object ids {unknown} (known: {sorted(int(k) for k in known)})")
+    unposed = sorted(in_labels - posed)
+    if unposed:  # the bag takes its object list from the mask: these would have no pose at all
+        raise ConvertError(f"{where}: label image holds object ids {unposed} that have no ground-truth pose")
 
 
 def choose_depth_encoding(frames: Iterable[Frame]) -> str:

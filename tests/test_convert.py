@@ -173,6 +173,12 @@ def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path
     (posecnn / "0001" / "000001.mat").unlink()
     with pytest.raises(ConvertError, match="0001/000001-meta.mat: no PoseCNN result .*0001/000001.mat"):
         convert_ycbv(data, tmp_path / "o3", registry=registry, posecnn_dir=posecnn, progress=False)
+    lab = frames[2].labels.astype(np.uint8)
+    lab[-1, -3:] = 17 if 17 not in frames[2].object_ids else 18  # a known id without a pose in meta.mat
+    write_ycbv_frame(data / "0003", "000001", frames[2])
+    cv2.imwrite(str(data / "0003" / f"000001{LABEL_SUFFIX}"), lab)
+    with pytest.raises(ConvertError, match="0003/000001-meta.mat: label image holds object ids .* no ground-truth"):
+        convert_ycbv(data / "0003", tmp_path / "o6", registry=registry, progress=False)
     with pytest.raises(ConvertError, match="no such folder"):
         convert_ycbv(tmp_path / "nope", tmp_path / "o4", registry=registry, progress=False)
     with pytest.raises(ConvertError, match="neither a BOP scene folder"):
