@@ -6,9 +6,9 @@ tested without a ROS graph. :meth:`RefinePipeline.process` never raises: a bad f
 next good frame is processed normally.
 
 Rejection reasons (stable codes, :data:`REASONS`): missing_depth, missing_camera_info, missing_mask,
-missing_poses, bad_encoding, bad_data_length, empty_image, too_many_pixels, size_mismatch, bad_intrinsics,
-pose_count_mismatch, unknown_ids, bad_quaternion, non_finite_pose, stamp_out_of_order, no_objects,
-refiner_error, internal_error.
+missing_poses, bad_stamp, bad_encoding, bad_data_length, empty_image, too_many_pixels, size_mismatch,
+bad_intrinsics, pose_count_mismatch, unknown_ids, bad_quaternion, non_finite_pose, stamp_out_of_order,
+no_objects, refiner_error, internal_error.
 
 No rclpy import here (nor in anything this module imports at load time).
 """
@@ -26,7 +26,7 @@ import numpy as np
 
 from msg_bridge.camera_info import CameraInfoError, camera_info_to_K, validate_intrinsics
 from msg_bridge.diagnostics import ERROR, OK, WARN, ObjectDiagnostic, build_diagnostics
-from msg_bridge.headers import copy_header, stamp_to_ns
+from msg_bridge.headers import copy_header, make_header, stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.markers import MAX_TRIANGLES, ObjectMarker, build_markers, decimate_mesh, plane_marker
 from msg_bridge.poses import PoseError, matrices_to_pose_array, pose_array_to_matrices
@@ -43,6 +43,7 @@ REASONS = (
     "missing_camera_info",
     "missing_mask",
     "missing_poses",
+    "bad_stamp",
     "bad_encoding",
     "bad_data_length",
     "empty_image",
@@ -218,6 +219,20 @@ class _Reject(Exception):
         self.detail = detail
 
 
+_MAX_STAMP_NS = (2**31) * 1_000_000_000  # builtin_interfaces/Time.sec is int32; outputs must be stampable
+
+
+def _checked_stamp_ns(header: Any, what: str) -> int:
+    """Header stamp in ns, or a ``bad_stamp`` rejection (nanosec outside [0, 1e9), negative or past 2^31 s)."""
+    try:
+        ns = stamp_to_ns(header.stamp)
+    except (ValueError, TypeError, AttributeError) as err:
+        raise _Reject("bad_stamp", f"{what} header stamp is unusable: {err}") from err
+    if not 0 <= ns < _MAX_STAMP_NS:
+        raise _Reject("bad_stamp", f"{what} header stamp {ns} ns is outside [0, 2^31) seconds")
+    return ns
+
+
 class BackendError(RuntimeError):
     """A refinement backend that cannot be created (unknown name, missing module or weights)."""
 
@@ -321,7 +336,8 @@ class RefinePipeline:
             if msg is None:
                 raise _Reject(reason, f"no {what} message for this frame")
         res.header = poses_msg.header
-        res.stamp_ns = stamp_to_ns(depth_msg.header.stamp)
+        res.stamp_ns = _checked_stamp_ns(depth_msg.header, "depth")
+        _checked_stamp_ns(poses_msg.header, "initial_poses")
         if (
             self.params.reject_out_of_order
             and self._last_stamp_ns is not None
@@ -510,7 +526,10 @@ class RefinePipeline:
         }
         if res.header is None:
             return {}
-        header = copy_header(types, res.header)
+        try:
+            header = copy_header(types, res.header)
+        except (ValueError, TypeError, AttributeError):  # a bad_stamp rejection still has to be reported
+            header = make_header(types, 0, str(getattr(res.header, "frame_id", "")))
         if not res.ok:
             node_values["reason"] = res.reason
             diag = build_diagnostics(
