@@ -116,11 +116,12 @@ def scene_contacts(
         cutoff_m: other objects whose bounding box (grown by this) does not contain a point are ignored for it.
         normals: (M, N, 3) outward camera-frame normals of the query points, or None. When given, a point
             supports on the table only where its surface faces the table (normal within ``support_angle_deg``
-            of gravity) or where it is within ``edge_band_m`` of the table (edges and rims an object leans on):
+            of gravity) or where it is within ``edge_band_m`` of the object's lowest point (the edge or rim a
+            tilted object stands on):
             a flat table carries weight only there, and without this the eps band of a tilted face (2 cm deep at
             30 deg for eps = 1 cm) would pass for a support polygon.
         support_angle_deg: that tolerance, degrees.
-        edge_band_m: the height below which any point touches the table, metres.
+        edge_band_m: that band above the lowest point, metres.
         object_support_angle_deg: the same test against the mean normal of the supporting object's neighbours,
             or None to skip it (the default: object surfaces are sampled every few mm and often curved, so
             their local normals are too noisy for it; the up-quorum alone decides, as in the reference).
@@ -143,7 +144,10 @@ def scene_contacts(
         d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
         supported = np.abs(d_plane) < eps  # the table always supports
         if normals is not None:
-            supported &= (normals @ n_up < -cos_face) | (np.abs(d_plane) < edge_band_m)
+            # an object's lowest samples are where it touches the table (its edge or rim when tilted); they
+            # sit up to a few mm above the true contact because the samples are a few mm apart
+            lowest = d_plane - d_plane.min(axis=1, keepdims=True) < edge_band_m
+            supported &= (normals @ n_up < -cos_face) | lowest
     else:
         n_up = None
         d_plane = np.full((M, N), np.inf)
