@@ -49,7 +49,7 @@ class TrainArgs:
     """output directory: log.csv, checkpoint.safetensors + state.json (resume), best/final weights"""
     seed: int = 1
     """seeds numpy and torch; every epoch derives its own generator from it, so a resumed run continues identically"""
-    epochs: int = 20
+    epochs: int = 8
     """passes over the training scenes"""
     train_frames: int = 600
     """generated training scenes (cached under cache_dir)"""
@@ -73,9 +73,15 @@ class TrainArgs:
     """objects collected before each update"""
     batch_objects: int = 32
     """objects per gradient step (each with all its steps)"""
+    replay_passes: int = 2
+    """passes over each collected buffer (the expert labels stay valid, so reuse is cheap sample efficiency)"""
+    expert_mix: float = 0.5
+    """DAgger beta at the start: probability to execute the expert's action; decays linearly to 0 at mid-training"""
+    scenes_per_epoch: int = 150
+    """training scenes rolled out per epoch (the cache is cycled through; validation after each epoch)"""
     lr: float = 1e-3
     """Adam (amsgrad) learning rate"""
-    lr_halve_every: int = 5
+    lr_halve_every: int = 3
     """halve the learning rate every this many epochs"""
     alpha: float = 0.2
     """weight of the PPO terms against imitation"""
@@ -392,8 +398,13 @@ def scene_setup(
 def rollout_scene(
     policy: SporePolicy, rec: SceneRecord, registry: ObjectRegistry, args: TrainArgs, rng: np.random.Generator,
     gen: torch.Generator,
+    expert_mix: float = 0.0,
 ) -> list[Episode]:
-    """Roll the stochastic policy out on all objects of one scene together; the expert labels every state."""
+    """Roll the stochastic policy out on all objects of one scene together; the expert labels every state.
+
+    With probability ``expert_mix`` per object and step the expert's action is executed instead of the sampled
+    one (DAgger's beta): early in training the sampled actions alone never reach the fine steps near the goal.
+    """
     st, models = scene_setup(rec, registry, args, rng)
     M = len(models)
     T0 = st.T0.cpu().numpy()
@@ -422,6 +433,10 @@ def rollout_scene(
         a = torch.multinomial(probs, 1, generator=gen).reshape(M, 6)
         lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
         e = expert_actions(T_rel.cpu().numpy(), T0, rec.gt_poses, syms, cen, rad)
+        if expert_mix > 0:
+            use_e = torch.rand(M, 1, generator=gen) < expert_mix
+            a = torch.where(use_e, torch.as_tensor(e, device=a.device), a)
+            lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
         T_rel = apply_actions(T_rel, a, st.centroid.double(), st.radius.double())
         sd = st.surface_distance(T_rel)
         cd_new = chamfer(cloud(T_rel), gt_cloud)
@@ -462,10 +477,10 @@ def update(
     values = torch.stack([e.values for e in buffer])
     adv, ret = gae(rewards, values, args.gamma, args.gae_lambda)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    order = torch.randperm(len(buffer), generator=gen)
+    order = torch.cat([torch.randperm(len(buffer), generator=gen) for _ in range(args.replay_passes)])
     logs: dict[str, list[float]] = {k: [] for k in ("loss", "il", "ppo", "value", "entropy", "expert_acc")}
     T = args.iterations
-    for start in range(0, len(buffer), args.batch_objects):
+    for start in range(0, len(order), args.batch_objects):
         idx = order[start:start + args.batch_objects].tolist()
         B = len(idx)
         tgt = torch.stack([buffer[i].target for i in idx])
@@ -490,7 +505,7 @@ def update(
         acc = (logits.argmax(-1) == experts).float().mean()
         for k, val in zip(logs, (loss, il, ppo, vloss, entropy, acc)):
             logs[k].append(float(val.detach()) * B)
-    return {k: sum(v) / len(buffer) for k, v in logs.items()}
+    return {k: sum(v) / len(order) for k, v in logs.items()}
 
 
 # ------------------------------------------------------------------------------------------------- validation
@@ -601,14 +616,20 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
             g["lr"] = lr
         rng = np.random.default_rng([args.seed, epoch])
         gen = torch.Generator().manual_seed(args.seed * 1000 + epoch)
-        order = rng.permutation(len(train_recs))
+        # cycle through the cache: epoch e takes the next scenes_per_epoch scenes of a per-cycle permutation
+        n_rec = len(train_recs)
+        first = (epoch - 1) * args.scenes_per_epoch
+        cycles = range(first // n_rec, (first + args.scenes_per_epoch - 1) // n_rec + 1)
+        perms = {c: np.random.default_rng([args.seed, c]).permutation(n_rec) for c in cycles}
+        order = np.array([perms[k // n_rec][k % n_rec] for k in range(first, first + args.scenes_per_epoch)])
+        beta = args.expert_mix * max(0.0, 1.0 - (epoch - 1) / max(1.0, args.epochs / 2))
         buffer: list[Episode] = []
         sums: dict[str, float] = {}
         n_updates = 0
         rewards = []
         bar = tqdm(order, desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
         for s in bar:
-            buffer += rollout_scene(policy, train_recs[s], registry, args, rng, gen)
+            buffer += rollout_scene(policy, train_recs[s], registry, args, rng, gen, beta)
             if len(buffer) >= args.replay_objects:
                 rewards.append(float(torch.stack([e.rewards for e in buffer]).mean()))
                 logs = update(policy, optim, buffer, args, gen)
