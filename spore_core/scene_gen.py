@@ -43,7 +43,7 @@ from .render import render_scene
 _LOG = logging.getLogger(__name__)
 
 TIME_STEP_S = 1.0 / 240.0
-MAX_SETTLE_S = 6.0
+MAX_SETTLE_S = 4.0
 REST_LIN_M_S = 0.005  #: an object rests below this linear speed ...
 REST_ANG_RAD_S = 0.05  #: ... and this angular speed
 SOLVER_ITERATIONS = 50
@@ -261,7 +261,7 @@ def _simulate(cid: int, bodies: list[int]) -> tuple[list[bool], list[float]]:
     """Step until every body rests (checked every 0.1 s, twice in a row) -> whether each one rests, and its
     last speed (m/s + 0.05 m x rad/s)."""
     chunk = 24
-    ramp = {int(round(t / (chunk * TIME_STEP_S))): d for t, d in ((2.0, 0.9), (4.0, 0.99))}  # sim time -> damping
+    ramp = {int(round(t / (chunk * TIME_STEP_S))): d for t, d in ((1.5, 0.9), (3.0, 0.99))}  # sim time -> damping
     calm_before = np.zeros(len(bodies), bool)
     resting = np.zeros(len(bodies), bool)
     for k in range(int(MAX_SETTLE_S / (chunk * TIME_STEP_S))):
