@@ -19,20 +19,29 @@ _PREWITT_V = _PREWITT_U.T.copy()
 
 
 def smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> np.ndarray:
-    """(H, W) float32 metres: holes (depth <= 0 or non-finite) inpainted, then Gaussian-blurred.
+    """(H, W) float32 metres: holes inpainted and the depth blurred (see :func:`_smooth_depth`); 0 in big holes."""
+    z, big = _smooth_depth(depth, max_hole_px)
+    z[big] = 0.0
+    return z
+
+
+def _smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Inpainted, blurred depth (H, W) float32 and the (H, W) bool mask of big holes.
 
     Holes of up to ``max_hole_px`` connected pixels (dropouts, edges, specular spots) are inpainted; larger ones
-    (the void beyond the table, say) are left at 0 and kept out of the blur by normalising it with the blurred
-    validity, so they neither cost inpainting time nor bleed zeros into the depth next to them.
+    (the void beyond the table, say) are kept out of the blur by normalising it with the blurred validity, so
+    they neither cost inpainting time nor bleed zeros into the depth next to them. Inside a big hole the result
+    is that normalised average of the valid depth nearby (a smooth extension the derivatives at its border can
+    use), 0 further than the blur reaches.
     """
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     holes = (d <= 0).astype(np.uint8)
-    if holes.all():
-        return d
     big = np.zeros(d.shape, bool)
+    if holes.all():
+        return d, holes.astype(bool)
     if holes.any():
         n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
         large = np.nonzero(stats[:, cv2.CC_STAT_AREA] > max_hole_px)[0]
@@ -46,11 +55,11 @@ def smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> np.ndarra
             d[big] = 0.0
     k = (BLUR_KSIZE, BLUR_KSIZE)
     if not big.any():
-        return cv2.GaussianBlur(d, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+        return cv2.GaussianBlur(d, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE), big
     w = (~big).astype(np.float32)
     num = cv2.GaussianBlur(d * w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
     den = cv2.GaussianBlur(w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
-    return np.where(big, 0.0, num / np.maximum(den, 1e-6)).astype(np.float32)
+    return np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32), big
 
 
 def observed_normals(
@@ -80,7 +89,7 @@ def observed_normals(
             Kw[0, 2], Kw[1, 2] = K[0, 2] - u0, K[1, 2] - v0  # the crop is a camera with a shifted centre
             out[v0:v1, u0:u1] = observed_normals(depth[v0:v1, u0:u1], Kw)
         return out
-    z = smooth_depth(depth)
+    z, big = _smooth_depth(depth)
     H, W = z.shape
     zu = cv2.filter2D(z, cv2.CV_32F, _PREWITT_U, borderType=cv2.BORDER_REPLICATE)
     zv = cv2.filter2D(z, cv2.CV_32F, _PREWITT_V, borderType=cv2.BORDER_REPLICATE)
@@ -98,5 +107,5 @@ def observed_normals(
     facing = n[..., 0] * u + n[..., 1] * v + n[..., 2]  # dot with the viewing ray (u, v, 1)
     scale = np.where(norm > 1e-12, np.where(facing > 0, -1.0, 1.0) / np.maximum(norm, 1e-12), 0.0)
     n *= scale[..., None].astype(np.float32)
-    n[z <= 0] = 0.0
+    n[(z <= 0) | big] = 0.0
     return n

@@ -118,6 +118,23 @@ def test_observed_normals_of_a_plane(ax: float, ay: float, dist: float) -> None:
     assert np.all(smooth_depth(depth)[205:215, 310:330] > 0)
 
 
+def test_big_holes_are_masked_not_inpainted_and_windows_match() -> None:
+    # the void beyond a table edge: normals next to it stay right, inside it they are 0
+    n = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(30.0)) @ np.array([0, 0, -1.0])
+    H, W = YCBV_SIZE
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    rays = np.stack([(uu - YCBV_K[0, 2]) / YCBV_K[0, 0], (vv - YCBV_K[1, 2]) / YCBV_K[1, 1], np.ones((H, W))], -1)
+    depth = (0.8 / -(rays @ n)).astype(np.float32)
+    depth[:150] = 0.0
+    nrm = observed_normals(depth, YCBV_K)
+    assert np.all(nrm[:150] == 0)
+    assert np.all(nrm[150:155, 20:-20].reshape(-1, 3) @ n > np.cos(np.deg2rad(20.0)))  # the blur's reach
+    assert np.all(nrm[155:-20, 20:-20].reshape(-1, 3) @ n > np.cos(np.deg2rad(1.0)))  # exact past it
+    win = (200, 300, 100, 400)
+    nw = observed_normals(depth, YCBV_K, win)
+    assert np.all(nw[:200] == 0) and np.allclose(nw[210:290, 110:390], nrm[210:290, 110:390], atol=1e-3)
+
+
 def test_bad_input_raises() -> None:
     frame, models, poses = _table_scene(0)
     with pytest.raises(ValueError, match="candidate_poses"):
@@ -132,6 +149,8 @@ def test_bad_input_raises() -> None:
         observe(frame.depth)
     with pytest.raises(ValueError, match="K"):
         observed_normals(frame.depth, np.eye(2))
+    with pytest.raises(ValueError, match="window"):
+        observed_normals(frame.depth, frame.K, (0, 1000, 0, 10))
     with pytest.raises(ValueError, match="weights"):
         scene_score(np.ones((2, 3)), np.zeros(3))
 
