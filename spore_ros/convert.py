@@ -1,6 +1,7 @@
 """Dataset recordings to MCAP bags: YCB-Video (original layout) and BOP scenes, one bag per scene.
 
-Output folder: ``<scene>.mcap`` per scene (topics and metadata of :mod:`spore_ros.bag_io`) and
+Output folder: ``<scene>.mcap`` per scene, or ``<scene>_part<k>.mcap`` parts of at most
+:data:`MAX_FRAMES_PER_BAG` frames for longer scenes (topics and metadata of :mod:`spore_ros.bag_io`), and
 ``manifest.json``, which lists every finished scene with its frame counts, file size and the options that made
 it. A bag is first written as ``<scene>.mcap.part``, read back and compared with the frames it came from
 (poses, intrinsics, depth and labels), and only then renamed and entered in the manifest, so a run that is

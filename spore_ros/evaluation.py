@@ -17,7 +17,7 @@ Numbers (all percent except latency):
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,6 +65,7 @@ class EvalRun:
     bags: list[str]
     n_without_gt: int = 0
     wall_s: float = 0.0
+    errors: list[str] = field(default_factory=list)  # BagError messages of damaged bags (frames before kept)
 
 
 def _latency(values: Sequence[float]) -> dict[str, float]:
@@ -79,8 +80,7 @@ def _per_class(errors: PoseErrors, registry: Mapping[int, ObjectModel]) -> dict[
     out = {}
     for c in np.unique(errors.object_ids):
         sel = errors.object_ids == c
-        model = registry.get(int(c)) if hasattr(registry, "get") else registry[int(c)]
-        out[str(int(c))] = {"name": getattr(model, "name", str(c)), "objects": int(sel.sum()),
+        out[str(int(c))] = {"name": registry[int(c)].name, "objects": int(sel.sum()),
                             "add_auc": auc(errors.add[sel]), "ad_auc": auc(errors.ad[sel]),
                             "adi_auc": auc(errors.adi[sel])}
     return out
@@ -104,6 +104,17 @@ def summarize_method(rec: MethodRecord, registry: Mapping[int, ObjectModel]) -> 
     return out
 
 
+def _frames_until_damage(bag: str | Path, errors: list[str]) -> Iterator[Any]:
+    """Frames of ``bag`` (streamed) up to the damage of a bad bag, whose :class:`BagError` message goes to
+    ``errors``."""
+    from spore_ros.bag_io import BagError, read_frames
+
+    try:
+        yield from read_frames(bag)
+    except BagError as err:
+        errors.append(str(err))
+
+
 def evaluate_bags(
     bags: Iterable[str | Path],
     registry: Mapping[int, ObjectModel],
@@ -124,11 +135,13 @@ def evaluate_bags(
         device: torch device of the spore backend.
         backend_kwargs: extra backend constructor options (e.g. weights).
         max_frames: stop after this many frames over all bags (0 = all).
+    A damaged bag (truncated, wrong schema, missing topics) does not stop the run: the frames before the
+    damage are evaluated and the :class:`spore_ros.bag_io.BagError` message is kept in ``EvalRun.errors``.
     Raises:
-        :class:`spore_ros.bag_io.BagError` for an unreadable bag; ``spore_ros.pipeline.BackendError``.
+        ``spore_ros.pipeline.BackendError``.
     """
     from msg_bridge.poses import pose_array_to_matrices
-    from spore_ros.bag_io import bag_frame_to_frame, read_frames
+    from spore_ros.bag_io import bag_frame_to_frame
     from spore_ros.pipeline import RefinePipeline, make_backend
 
     if max_frames < 0:
@@ -142,15 +155,21 @@ def evaluate_bags(
     for bag in run.bags:
         for p in pipelines.values():
             p.reset()  # every bag restarts its clock
-        for bf in read_frames(bag):
+        for bf in _frames_until_damage(bag, run.errors):
             if max_frames and len(run.frames) >= max_frames:
                 break
-            if not bf.complete:
-                for rec in records.values():
-                    rec.rejected["incomplete_frame"] = rec.rejected.get("incomplete_frame", 0) + 1
+            try:
+                frame = bag_frame_to_frame(bf) if bf.complete else None
+            except ValueError:  # undecodable images / poses: the pipelines below say why
+                frame = None
+            if frame is None:
+                for name, pipe in pipelines.items():
+                    res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+                    reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
+                    records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
                 continue
             k = len(run.frames)
-            run.frames.append(bag_frame_to_frame(bf))
+            run.frames.append(frame)
             gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
             has_gt = False
             for name, pipe in pipelines.items():
@@ -188,18 +207,21 @@ def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
     }
 
 
+def _fmt(value: Any) -> str:
+    return f"{value:6.1f}" if isinstance(value, (int, float)) else f"{'-':>6}"
+
+
 def format_table(rep: Mapping[str, Any]) -> str:
     """Human-readable summary of :func:`report` output (one row per method, then per-class AD AUC)."""
     lines = [f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
              f"{rep['frames_without_ground_truth']} without ground truth"]
     lines.append(f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
                  f"{'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
-    fmt = lambda v: f"{v:6.1f}" if isinstance(v, (int, float)) and v is not None else f"{'-':>6}"  # noqa: E731
     for name, m in rep["methods"].items():
         pr = m["plausibility"]["rate"]
         lat = m["latency_ms"]["total"]
-        lines.append(f"{name:<8} {fmt(m.get('add_auc'))} {fmt(m.get('ad_auc'))} {fmt(m.get('adi_auc'))} "
-                     f"{fmt(m.get('ad_recall_01d'))} {fmt(m.get('ad_recall_005d'))} {fmt(m.get('ad_recall_002d'))} "
+        lines.append(f"{name:<8} {_fmt(m.get('add_auc'))} {_fmt(m.get('ad_auc'))} {_fmt(m.get('adi_auc'))} "
+                     f"{_fmt(m.get('ad_recall_01d'))} {_fmt(m.get('ad_recall_005d'))} {_fmt(m.get('ad_recall_002d'))} "
                      f"{(f'{pr:7.1f}' if pr is not None else '      -')} {lat['mean']:8.1f} {lat['p90']:7.1f}")
     first = next(iter(rep["methods"].values()), {})
     if first.get("per_class"):

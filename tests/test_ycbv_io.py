@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import scipy.io
@@ -77,7 +78,7 @@ def test_depth_factor_and_poses_round_trip(tmp_path: Path, seed: int, factor: fl
     rng = np.random.default_rng(seed)
     f = _small_frame(rng, ids)
     ref = write_ycbv_frame(tmp_path / "flat", f"{seed % 1000:06d}", f, factor_depth=factor)
-    png = __import__("cv2").imread(str(ref.path(DEPTH_SUFFIX)), -1)
+    png = cv2.imread(str(ref.path(DEPTH_SUFFIX)), cv2.IMREAD_UNCHANGED)
     assert png.dtype == np.uint16
     g = read_ycbv_frame(ref)
     np.testing.assert_array_equal(g.depth, (png / factor).astype(np.float32))
