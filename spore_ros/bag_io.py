@@ -51,6 +51,16 @@ OUTPUT_TOPICS: dict[str, str] = {
     "plane": "/plane",
 }
 FRAME_ROLES = ("depth", "camera_info", "masks", "initial_poses", "ground_truth_poses")
+#: the four roles a refiner frame needs (a bag without any of them cannot be replayed)
+REQUIRED_ROLES = ("depth", "camera_info", "masks", "initial_poses")
+#: role -> the message type its topic must carry
+ROLE_TYPES: dict[str, str] = {
+    "depth": "sensor_msgs/msg/Image",
+    "camera_info": "sensor_msgs/msg/CameraInfo",
+    "masks": "sensor_msgs/msg/Image",
+    "initial_poses": "geometry_msgs/msg/PoseArray",
+    "ground_truth_poses": "geometry_msgs/msg/PoseArray",
+}
 CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -332,16 +342,29 @@ def read_frames(
             if before is None or stamp < before:
                 yield pending.pop(stamp)
 
+    seen: set[str] = set()
     for bm in iter_messages(path, None if on_other is not None else role_of, types):
         if bm.topic not in role_of:
             if on_other is not None:
                 on_other(bm)
             continue
-        stamp = stamp_to_ns(bm.msg.header.stamp)
+        role = role_of[bm.topic]
+        if bm.typename != ROLE_TYPES[role]:  # a wrong schema would otherwise fail far from the cause
+            yield from flush(None)
+            raise BagError(f"{path}: topic {bm.topic} carries {bm.typename}, expected {ROLE_TYPES[role]} (wrong schema)")
+        try:
+            stamp = stamp_to_ns(bm.msg.header.stamp)
+        except ValueError as err:
+            yield from flush(None)
+            raise BagError(f"{path}: message on {bm.topic} at log time {bm.log_time_ns} ns: {err}") from err
+        seen.add(role)
         yield from flush(stamp)
         bf = pending.setdefault(stamp, BagFrame(stamp_ns=stamp, meta=metas.get(stamp, {})))
-        setattr(bf, role_of[bm.topic], bm.msg)
+        setattr(bf, role, bm.msg)
     yield from flush(None)
+    missing = [topics[r] for r in REQUIRED_ROLES if r in topics and r not in seen]
+    if missing:
+        raise BagError(f"{path}: no messages on required topic(s) {missing} (every frame lacks them)")
 
 
 def bag_frame_to_frame(bf: BagFrame) -> Frame:

@@ -327,6 +327,9 @@ class RefinePipeline:
         return res
 
     def _process(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> None:
+        # outputs copy the poses header; without poses, any input's header still lets the rejection be published
+        present = [m for m in (poses_msg, depth_msg, mask_msg, info_msg) if m is not None]
+        res.header = getattr(present[0], "header", None) if present else None
         for msg, reason, what in (
             (depth_msg, "missing_depth", "depth image"),
             (info_msg, "missing_camera_info", "camera info"),

@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(rep))
     args.out.mkdir(parents=True, exist_ok=True)
     rep["backend"] = backend
+    rep["bag_errors"] = list(result.errors)
     rep["plots"] = []
     errors = {n: r.all_errors() for n, r in result.methods.items()}
     if any(len(e.add) for e in errors.values()):
@@ -94,4 +95,8 @@ def run(args: argparse.Namespace) -> int:
     json_path = args.out / "eval.json"
     json_path.write_text(json.dumps(rep, indent=1, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
     print(f"wrote {json_path} and {len(rep['plots'])} plot(s) to {args.out}")
+    if result.errors:  # damaged bags: what was readable is in the report, but the run is not complete
+        for msg in result.errors:
+            print(f"spore eval: {msg}; the frames before the damage were evaluated", file=sys.stderr)
+        return 1
     return 0

@@ -1,0 +1,121 @@
+"""Fuzz RefinePipeline.process with >= 10 000 hypothesis-generated input sets; print the tally per reason.
+
+Each case is a valid frame, then the fuzzed frame (``spore_ros.fuzz_strategies.fuzz_specs``), then a valid
+recovery frame, on a long-lived pipeline per backend (as in the node). Counted: reasons of the fuzzed frames,
+exceptions raised out of ``process`` or ``build_outputs`` (must be 0), ``internal_error`` results (must be 0)
+and recovery frames not refined (must be 0). Exit status 1 when any of those is non-zero.
+
+    .venv/bin/python bench/fuzz.py                      # 10 000 cases, bench/results/fuzz.json
+    .venv/bin/python bench/fuzz.py --cases 200 --out /tmp/fuzz.json   # CI-sized profile
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", type=int, default=10_000, help="fuzzed input sets (default 10000)")
+    ap.add_argument("--backends", default="init,icp", help="comma-separated backends, cycled over cases")
+    ap.add_argument("--seed", type=int, default=0, help="hypothesis seed (same seed, same cases)")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "fuzz.json")
+    args = ap.parse_args(argv)
+    if args.cases < 1:
+        ap.error("--cases must be >= 1")
+
+    from hypothesis import HealthCheck, Phase, given, seed, settings
+    from hypothesis import strategies as st
+
+    from msg_bridge.types import RCLPY_TYPES, rosbags_types
+    from spore_core.ycbv_models import ycbv_registry
+    from spore_ros.fuzz_strategies import build_case, fuzz_specs, valid_specs
+    from spore_ros.pipeline import REASONS, TOPIC_DIAGNOSTICS, PipelineParams, RefinePipeline, build_outputs, make_backend
+
+    logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
+    registry = ycbv_registry()
+    names = [b.strip() for b in args.backends.split(",") if b.strip()]
+    pipes = {n: RefinePipeline(registry, make_backend(n, registry), PipelineParams(marker_mode="points")) for n in names}
+    tally: dict[str, Counter] = {n: Counter() for n in names}
+    by_field: dict[str, Counter] = {}
+    failures: list[dict[str, str]] = []
+    counters = Counter()
+    t0 = time.perf_counter()
+
+    @seed(args.seed)
+    @settings(max_examples=args.cases, deadline=None, database=None, phases=[Phase.generate],
+              suppress_health_check=list(HealthCheck))
+    @given(spec=fuzz_specs(), good=valid_specs())
+    def one(spec, good) -> None:
+        name = names[counters["cases"] % len(names)]
+        pipe = pipes[name]
+        counters["cases"] += 1
+        types = RCLPY_TYPES if spec.flavour == "rclpy" else rosbags_types()
+        pipe.reset()
+        try:
+            first = build_case(good, previous_stamp_ns=900_000_000)
+            pipe.process(*first.messages())
+            case = build_case(spec, previous_stamp_ns=first.stamp_ns)
+            res = pipe.process(*case.messages())
+            out = build_outputs(res, types)
+            reason = "ok" if res.ok else str(res.reason)
+            if reason not in REASONS and reason != "ok":
+                counters["unknown_reason"] += 1
+            if TOPIC_DIAGNOSTICS not in out:
+                counters["no_diagnostics"] += 1
+            if case.refused:
+                counters["refused_by_message_class"] += 1
+            tally[name][reason] += 1
+            broken = spec.broken() or ["none"]
+            for b in broken:
+                by_field.setdefault(b.split("=")[0], Counter())[reason] += 1
+            if reason == "internal_error":
+                failures.append({"spec": repr(spec), "detail": res.detail})
+            recovery = build_case(good, previous_stamp_ns=10**12)
+            if not pipe.process(*recovery.messages()).ok:
+                counters["recovery_failed"] += 1
+                failures.append({"spec": repr(spec), "detail": "recovery frame not refined"})
+        except Exception as err:  # exactly what must never happen in the node
+            counters["raised"] += 1
+            failures.append({"spec": repr(spec), "detail": f"{type(err).__name__}: {err}"})
+
+    one()
+    wall = time.perf_counter() - t0
+    reasons = sorted({r for c in tally.values() for r in c}, key=lambda r: (r != "ok", r))
+    print(f"fuzz: {counters['cases']} cases, {wall:.1f} s ({wall / max(counters['cases'], 1) * 1000:.1f} ms/case), "
+          f"seed {args.seed}")
+    print(f"{'reason':<22}" + "".join(f"{n:>10}" for n in names) + f"{'total':>10}")
+    for r in reasons:
+        row = [tally[n][r] for n in names]
+        print(f"{r:<22}" + "".join(f"{v:>10}" for v in row) + f"{sum(row):>10}")
+    bad = {k: counters[k] for k in ("raised", "recovery_failed", "unknown_reason", "no_diagnostics")}
+    bad["internal_error"] = sum(tally[n]["internal_error"] for n in names)
+    print("must be zero: " + ", ".join(f"{k} {v}" for k, v in bad.items()))
+    print(f"corruptions the message class refused (rclpy field checks): {counters['refused_by_message_class']}")
+    result = {
+        "cases": counters["cases"],
+        "seed": args.seed,
+        "wall_s": round(wall, 2),
+        "backends": names,
+        "tally": {n: dict(tally[n]) for n in names},
+        "by_broken_field": {k: dict(v) for k, v in sorted(by_field.items())},
+        "must_be_zero": bad,
+        "refused_by_message_class": counters["refused_by_message_class"],
+        "failures": failures[:50],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+    return 1 if any(bad.values()) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
