@@ -1,4 +1,4 @@
-"""Point-to-plane ICP baseline (Open3D), per object, as the SporeAgent paper's "P2Pl-ICP" row.
+"""ICP baseline (Open3D), per object: the SporeAgent paper's "P2Pl-ICP" row and a tuned generalized-ICP variant.
 
 Per object of a frame:
 
@@ -9,8 +9,10 @@ Per object of a frame:
    :mod:`spore_core.render` and the hit points are taken back into the object frame (the rest of the model has
    no counterpart in the observation and would only pull the fit); ``visible_only=False`` uses all surface
    samples instead;
-3. ``o3d.pipelines.registration.registration_icp`` with ``TransformationEstimationPointToPlane``, correspondence
-   threshold ``threshold_frac * model.diameter``; source in the object frame and the initial pose as the initial
+3. ``o3d.pipelines.registration.registration_icp`` with ``TransformationEstimationPointToPlane`` (the paper's
+   baseline) or ``registration_generalized_icp`` (``estimator="generalized"``, which won the validation sweep:
+   point-to-plane slides along a single visible planar face), correspondence threshold
+   ``threshold_frac * model.diameter``; source in the object frame and the initial pose as the initial
    transformation, so the result is directly the refined camera-from-object pose.
 
 Objects with fewer than ``min_points`` observed points, and fits that found no correspondences (fitness 0) or are
