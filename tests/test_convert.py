@@ -185,6 +185,15 @@ def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path
         convert_bop(tmp_path / "data", tmp_path / "o5", registry=registry, progress=False)
 
 
+def test_bop_reader_selects_images(frames: list[Frame], tmp_path: Path) -> None:
+    write_bop_scene(tmp_path / "000003", frames)
+    (f,) = read_bop_scene(tmp_path / "000003", im_ids=[2])
+    assert f.meta["im_id"] == 2
+    np.testing.assert_array_equal(f.object_ids, frames[2].object_ids)
+    with pytest.raises(ValueError, match=r"has no image ids \[7\]"):
+        read_bop_scene(tmp_path / "000003", im_ids=[1, 7])
+
+
 def test_depth_encoding_choice(frames: list[Frame]) -> None:
     f = frames[0]
     mm = Frame(depth=(np.round(f.depth * 1000.0) / 1000.0).astype(np.float32), K=f.K, labels=f.labels,
@@ -195,7 +204,7 @@ def test_depth_encoding_choice(frames: list[Frame]) -> None:
     assert choose_depth_encoding([mm, sub]) == "32FC1"
 
 
-def test_cli_convert_then_replay(frames: list[Frame], tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     data, posecnn = _ycbv_folder(tmp_path, frames[:1])
     assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
                  "--no-progress"]) == 0
@@ -211,6 +220,15 @@ def test_cli_convert_then_replay(frames: list[Frame], tmp_path: Path, capsys: py
     from msg_bridge.poses import pose_array_to_matrices
 
     np.testing.assert_allclose(pose_array_to_matrices(refined[0]), frames[0].init_poses, rtol=0, atol=ATOL)
+    # replay with the models from a folder (as with a real download) instead of the built-in stand-ins
+    from spore_core.model_io import write_bop_models
+
+    write_bop_models({int(i): registry[int(i)] for i in frames[0].object_ids}, tmp_path / "models")
+    assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(tmp_path / "r2.mcap"),
+                 "--backend", "init", "--objects", str(tmp_path / "models")]) == 0
+    assert len(list(iter_messages(tmp_path / "r2.mcap", ["/refined_poses"]))) == 1
+    assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(tmp_path / "r3.mcap"),
+                 "--objects", str(tmp_path / "nope.yaml")]) == 2
 
 
 def test_keyframe_list_selects_frames_and_numbers_posecnn_results(frames: list[Frame], registry,

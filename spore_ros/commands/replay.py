@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
     parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
     parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    parser.add_argument("--objects", default="ycbv",
+                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
 
 
 def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
@@ -62,7 +64,16 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.ycbv_models import ycbv_registry
     from spore_ros.pipeline import make_backend
 
-    registry = ycbv_registry()
+    if getattr(args, "objects", "ycbv") == "ycbv":
+        registry = ycbv_registry()
+    else:
+        from spore_core.model_io import load_registry
+
+        try:
+            registry = load_registry(args.objects)
+        except ValueError as err:
+            print(f"spore replay: --objects {args.objects}: {err}", file=sys.stderr)
+            return 2
     kwargs: dict[str, Any] = {}
     if backend_name == "spore":
         kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")}
