@@ -231,7 +231,8 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
             bodies.append(body)
         alive = list(range(len(models)))
         for round_ in range(MAX_SETTLE_ROUNDS):
-            resting, speed = _simulate(cid, [bodies[i] for i in alive])
+            # later rounds start from damped, nearly resting bodies: a short budget is enough
+            resting, speed = _simulate(cid, [bodies[i] for i in alive], MAX_SETTLE_S if round_ == 0 else 1.0)
             on_table = []
             for i in alive:
                 pos, _ = pb.getBasePositionAndOrientation(bodies[i], physicsClientId=cid)
@@ -257,14 +258,14 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
         pb.disconnect(physicsClientId=cid)
 
 
-def _simulate(cid: int, bodies: list[int]) -> tuple[list[bool], list[float]]:
+def _simulate(cid: int, bodies: list[int], max_s: float = MAX_SETTLE_S) -> tuple[list[bool], list[float]]:
     """Step until every body rests (checked every 0.1 s, twice in a row) -> whether each one rests, and its
     last speed (m/s + 0.05 m x rad/s)."""
     chunk = 24
     ramp = {int(round(t / (chunk * TIME_STEP_S))): d for t, d in ((1.5, 0.9), (3.0, 0.99))}  # sim time -> damping
     calm_before = np.zeros(len(bodies), bool)
     resting = np.zeros(len(bodies), bool)
-    for k in range(int(MAX_SETTLE_S / (chunk * TIME_STEP_S))):
+    for k in range(int(round(max_s / (chunk * TIME_STEP_S)))):
         if k in ramp:
             # Still moving: contact jitter (thin shapes, compound pieces) rather than falling. More damping
             # removes kinetic energy without moving the resting equilibrium.
