@@ -41,7 +41,7 @@ class MethodRecord:
         statuses: plausibility status of every returned object pose (:data:`plausibility.STATUSES`).
         total_ms / refine_ms: per processed frame, milliseconds.
         rejected: {reason: frames} the pipeline refused.
-        poses: (M, 4, 4) returned poses per processed frame, by frame index (kept for the overlays).
+        poses: (M, 4, 4) returned poses of the kept frames (``EvalRun.frames``), by frame index.
     """
 
     name: str
@@ -58,11 +58,12 @@ class MethodRecord:
 
 @dataclass
 class EvalRun:
-    """Result of :func:`evaluate_bags`: per-method records, the frames (for overlays) and frame counts."""
+    """Result of :func:`evaluate_bags`: per-method records, the first frames (for overlays) and frame counts."""
 
     methods: dict[str, MethodRecord]
     frames: list[Frame]
     bags: list[str]
+    n_frames: int = 0
     n_without_gt: int = 0
     wall_s: float = 0.0
     errors: list[str] = field(default_factory=list)  # BagError messages of damaged bags (frames before kept)
@@ -124,6 +125,7 @@ def evaluate_bags(
     device: str = "cpu",
     backend_kwargs: Mapping[str, Any] | None = None,
     max_frames: int = 0,
+    keep_frames: int = 3,
 ) -> EvalRun:
     """Run "init" and ``backend`` over every frame of ``bags`` (in order) and record what they return.
 
@@ -135,6 +137,8 @@ def evaluate_bags(
         device: torch device of the spore backend.
         backend_kwargs: extra backend constructor options (e.g. weights).
         max_frames: stop after this many frames over all bags (0 = all).
+        keep_frames: keep the first this many frames and their poses (for overlays; the rest are dropped so
+            that a whole test set never sits in memory).
     A damaged bag (truncated, wrong schema, missing topics) does not stop the run: the frames before the
     damage are evaluated and the :class:`spore_ros.bag_io.BagError` message is kept in ``EvalRun.errors``.
     Raises:
@@ -144,8 +148,8 @@ def evaluate_bags(
     from spore_ros.bag_io import bag_frame_to_frame
     from spore_ros.pipeline import RefinePipeline, make_backend
 
-    if max_frames < 0:
-        raise ValueError(f"max_frames must be >= 0, got {max_frames}")
+    if max_frames < 0 or keep_frames < 0:
+        raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
     names = [METHOD_INIT] + ([backend] if backend != METHOD_INIT else [])
     pipelines = {n: RefinePipeline(registry, make_backend(n, registry, device=device, **(
         dict(backend_kwargs or {}) if n != METHOD_INIT else {})), params) for n in names}
@@ -156,7 +160,7 @@ def evaluate_bags(
         for p in pipelines.values():
             p.reset()  # every bag restarts its clock
         for bf in _frames_until_damage(bag, run.errors):
-            if max_frames and len(run.frames) >= max_frames:
+            if max_frames and run.n_frames >= max_frames:
                 break
             try:
                 frame = bag_frame_to_frame(bf) if bf.complete else None
@@ -168,8 +172,10 @@ def evaluate_bags(
                     reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
                     records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
                 continue
-            k = len(run.frames)
-            run.frames.append(frame)
+            k = run.n_frames
+            run.n_frames += 1
+            if k < keep_frames:
+                run.frames.append(frame)
             gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
             has_gt = False
             for name, pipe in pipelines.items():
@@ -181,7 +187,8 @@ def evaluate_bags(
                 rec.total_ms.append(float(res.timings_ms.get("total", 0.0)))
                 rec.refine_ms.append(float(res.timings_ms.get("refine", 0.0)))
                 ids, poses = res.frame.object_ids, res.result.poses
-                rec.poses[k] = poses
+                if k < keep_frames:
+                    rec.poses[k] = poses
                 plaus = res.plausibility or []
                 rec.statuses.extend(getattr(p, "status", "unknown") for p in plaus)
                 rec.statuses.extend("unknown" for _ in range(len(ids) - len(plaus)))
@@ -200,7 +207,7 @@ def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
     """The JSON report of a run: bags, frame counts and :func:`summarize_method` per method."""
     return {
         "bags": run.bags,
-        "frames": len(run.frames),
+        "frames": run.n_frames,
         "frames_without_ground_truth": run.n_without_gt,
         "wall_s": run.wall_s,
         "methods": {n: summarize_method(r, registry) for n, r in run.methods.items()},

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         if backend == "spore" else {}
     try:
         result = evaluate_bags(bags, registry, backend, params=params, device=device, backend_kwargs=kwargs,
-                               max_frames=args.max_frames)
+                               max_frames=args.max_frames, keep_frames=args.overlays)
     except (BagError, BackendError) as err:
         print(f"spore eval: {err}", file=sys.stderr)
         return 1
