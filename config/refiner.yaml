@@ -1,5 +1,6 @@
-# Parameters of the spore refiner node (spore_ros/params.py holds the descriptions and ranges).
-# Load with: refiner --ros-args --params-file config/refiner.yaml   (the node loads this file by default)
+# Parameters of the spore refiner node; spore_ros/params.py holds their descriptions and ranges
+# (`ros2 param describe` shows them). The node loads this file from its share directory unless another
+# --params-file is given; `-p name:=value` overrides either.
 /**:
   ros__parameters:
     objects:
@@ -8,20 +9,19 @@
       backend: "icp"  # icp | spore | init
       device: "cpu"
       weights: ""
-      iterations: 10  # [1, 100]
     sync:
       queue_size: 5  # [1, 100]
       slop_s: 0.05  # [0.0, 10.0]
       reset_backwards_s: 1.0  # [0.0, 86400.0]
     limits:
-      max_pixels: 4194304  # [1, 1073741824]
+      max_pixels: 16777216  # [1, 1073741824]
       min_mask_pixels: 50  # [0, 16777216]
     watchdog:
       timeout_s: 3.0  # [0.1, 3600.0]
     diagnostics:
       period_s: 1.0  # [0.05, 60.0]
     outputs:
-      markers: true
+      marker_mode: "mesh"  # mesh | points | none
       plane: true
       qos_depth: 5  # [1, 1000]
     qos:

@@ -19,6 +19,7 @@ INPUTS: tuple[str, ...] = ("depth", "camera_info", "masks", "initial_poses")
 
 BACKENDS: tuple[str, ...] = ("icp", "spore", "init")
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
+MARKER_MODES: tuple[str, ...] = ("mesh", "points", "none")
 
 
 @dataclass(frozen=True)
@@ -49,19 +50,20 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("refiner.backend", "icp", "refinement backend", choices=BACKENDS),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
         ParamSpec("refiner.weights", "", "safetensors weights of the spore backend ('' = the bundled ones)"),
-        ParamSpec("refiner.iterations", 10, "refinement iterations per frame", 1, 100),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,
                   "a stamp this far (s) behind the newest on its input clears the buffers (looped bag replay)",
                   0.0, 86400.0),
-        ParamSpec("limits.max_pixels", 4_194_304, "images with more pixels than this are rejected", 1, 1 << 30),
+        ParamSpec("limits.max_pixels", 4096 * 4096, "images with more pixels than this are rejected", 1, 1 << 30),
         ParamSpec("limits.min_mask_pixels", 50,
                   "objects with fewer valid mask pixels pass through unrefined and flagged", 0, 1 << 24),
         ParamSpec("watchdog.timeout_s", 3.0, "warn when an input has had no message for this long, seconds",
                   0.1, 3600.0),
         ParamSpec("diagnostics.period_s", 1.0, "period of the node status on /diagnostics, seconds", 0.05, 60.0),
-        ParamSpec("outputs.markers", True, "publish refined_markers (MarkerArray)"),
+        ParamSpec("outputs.marker_mode", "mesh",
+                  "refined_markers: each object as a mesh (TRIANGLE_LIST), its surface points, or not at all",
+                  choices=MARKER_MODES),
         ParamSpec("outputs.plane", True, "publish the support plane marker on 'plane'"),
         ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
     ]
@@ -92,7 +94,6 @@ class NodeParams:
     backend: str
     device: str
     weights: str
-    iterations: int
     queue_size: int
     slop_s: float
     reset_backwards_s: float
@@ -100,7 +101,7 @@ class NodeParams:
     min_mask_pixels: int
     watchdog_timeout_s: float
     diagnostics_period_s: float
-    publish_markers: bool
+    marker_mode: str
     publish_plane: bool
     output_qos_depth: int
     qos: dict[str, InputQos]
@@ -141,7 +142,6 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         backend=v["refiner.backend"],
         device=v["refiner.device"],
         weights=v["refiner.weights"],
-        iterations=v["refiner.iterations"],
         queue_size=v["sync.queue_size"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],
@@ -149,7 +149,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         min_mask_pixels=v["limits.min_mask_pixels"],
         watchdog_timeout_s=v["watchdog.timeout_s"],
         diagnostics_period_s=v["diagnostics.period_s"],
-        publish_markers=v["outputs.markers"],
+        marker_mode=v["outputs.marker_mode"],
         publish_plane=v["outputs.plane"],
         output_qos_depth=v["outputs.qos_depth"],
         qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
@@ -183,7 +183,7 @@ def share_dir() -> Path:
 
         try:
             return Path(get_package_share_directory(PACKAGE))
-        except (PackageNotFoundError, ValueError, LookupError):
+        except (PackageNotFoundError, ValueError, LookupError, OSError):  # OSError: AMENT_PREFIX_PATH unset
             pass
     except ImportError:
         pass

@@ -1,0 +1,372 @@
+"""The ``refiner`` ROS 2 node: synchronised depth + camera_info + masks + initial_poses in, refined poses,
+per-object diagnostics and markers out.
+
+The node holds no pose math and no message conversion: it wires rclpy to
+:class:`spore_ros.pipeline.RefinePipeline` (the same object ``spore replay`` runs) through
+
+- :class:`spore_ros.sync.ApproximateTimeSync` (approximate-time matching by stamp, reset on backwards jumps),
+- :class:`spore_ros.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame, replaced
+  frames counted and reported),
+- :mod:`spore_ros.qos` (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
+- :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
+
+Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
+reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``).
+Outputs carry the input header (stamp and frame id), never ``now()``.
+
+Run: ``python -m spore_ros.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or ``ros2 run spore_ros refiner``.
+``config/refiner.yaml`` from the package share directory is loaded first unless ``--params-file`` is given.
+"""
+from __future__ import annotations
+
+import collections
+import sys
+import threading
+import time
+from typing import Any, Sequence
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
+from msg_bridge.headers import make_header
+from msg_bridge.types import RCLPY_TYPES
+
+from . import params as node_params
+from .qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
+from .sync import ApproximateTimeSync, KeepLatestWorker, stamp_to_ns
+
+NODE_NAME = "spore_refiner"
+
+#: input name (relative topic) -> message class, in synchroniser order
+INPUT_TYPES: dict[str, type] = {
+    "depth": Image,
+    "camera_info": CameraInfo,
+    "masks": Image,
+    "initial_poses": PoseArray,
+}
+DEPTH, CAMERA_INFO = 0, 1
+
+#: output topic -> message class
+OUTPUT_TYPES: dict[str, type] = {
+    "refined_poses": PoseArray,
+    "/diagnostics": DiagnosticArray,
+    "refined_markers": MarkerArray,
+    "plane": Marker,
+}
+
+
+class RefinerNode(Node):
+    """The refiner node; parameters as in :data:`spore_ros.params.PARAM_SPECS`.
+
+    Args:
+        node_name: ROS node name (remappable with ``-r __node:=...``).
+        registry: object registry to use instead of loading ``objects.registry`` (tests, embedding).
+        backend: refinement backend to use instead of building ``refiner.backend``.
+        **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``).
+
+    Raises:
+        ValueError: bad parameter values or combinations, or an object registry that cannot be loaded.
+    """
+
+    def __init__(self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None,
+                 **node_kwargs: Any) -> None:
+        super().__init__(node_name, **node_kwargs)
+        from .pipeline import RefinePipeline, make_backend  # heavy imports after rclpy init
+
+        self.params = node_params.declare(self)
+        p = self.params
+        log = self.get_logger()
+        t0 = time.monotonic()
+        if registry is None:
+            from spore_core.model_io import load_registry
+
+            spec = node_params.resolve_registry(p.registry)
+            registry = load_registry(spec)
+            log.info(f"objects.registry {p.registry!r} -> {spec}: {len(registry)} object models")
+        self.registry = registry
+        if backend is None:
+            backend = make_backend(p.backend, registry, **_backend_kwargs(p))
+        self.pipeline = RefinePipeline(registry, backend, _pipeline_params(p, self.get_name()))
+        self._pipeline_epoch = 0  # synchroniser resets seen by the worker (see _process)
+        log.info(f"backend {getattr(backend, 'name', p.backend)!r} ready in {time.monotonic() - t0:.1f} s")
+
+        self._lock = threading.Lock()  # guards the counters below
+        self._frames_in = 0
+        self._refined = 0
+        self._rejected: collections.Counter[str] = collections.Counter()
+        self._last_rejection: tuple[str, str, int] | None = None  # reason, detail, stamp_ns
+        self._lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
+        self._arrivals: collections.deque[float] = collections.deque(maxlen=200)  # depth receive times, s
+        self._latency_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self._refine_ms: collections.deque[float] = collections.deque(maxlen=100)
+
+        names = list(INPUT_TYPES)
+        self._sync = ApproximateTimeSync(
+            len(names),
+            queue_size=p.queue_size,
+            slop_ns=int(round(p.slop_s * 1e9)),
+            reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)),
+            callback=self._on_matched,
+            on_discard=self._on_discard,
+        )
+        self._worker = KeepLatestWorker(self._process, on_replaced=self._on_replaced,
+                                        on_error=self._on_worker_error, name="spore-refine")
+        self._watchdog = InputWatchdog(names, p.watchdog_timeout_s)
+        self._incidents = QosIncidents()
+        warn = log.warning
+
+        self._subs = {}
+        for i, (name, cls) in enumerate(INPUT_TYPES.items()):
+            q = p.qos[name]
+            self._subs[name] = self.create_subscription(
+                cls, name, lambda msg, i=i, name=name: self._on_input(i, name, msg),
+                make_qos(q.reliability, q.depth),
+                event_callbacks=subscription_events(name, warn, self._incidents),
+            )
+        out_qos = make_qos("reliable", p.output_qos_depth)
+        self._pubs = {}
+        for topic, cls in OUTPUT_TYPES.items():
+            if (topic == "refined_markers" and p.marker_mode == "none") or (topic == "plane" and not p.publish_plane):
+                continue
+            self._pubs[topic] = self.create_publisher(
+                cls, topic, out_qos, event_callbacks=publisher_events(topic, warn, self._incidents))
+        self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
+        self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
+        log.info(f"share dir {node_params.share_dir()}; module {__file__}")
+        log.info(
+            f"subscribed {', '.join(self._subs[n].topic_name for n in names)}; publishing "
+            f"{', '.join(pub.topic_name for pub in self._pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}"
+        )
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _on_input(self, index: int, name: str, msg: Any) -> None:
+        self._watchdog.note(name)
+        if index == DEPTH:
+            with self._lock:
+                self._frames_in += 1
+                self._arrivals.append(time.monotonic())
+        self._sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+
+    def _on_matched(self, depth: Any, info: Any, masks: Any, poses: Any) -> None:
+        # runs on the executor thread, outside the synchroniser's lock; the worker does the refinement
+        self._worker.submit((depth, info, masks, poses, time.monotonic(), self._sync.stats().resets))
+
+    def _on_discard(self, index: int, msg: Any, why: str, missing: tuple[int, ...]) -> None:
+        names = list(INPUT_TYPES)
+        if index != DEPTH:
+            with self._lock:
+                self._lost_inputs[f"{names[index]}.{why}"] += 1
+            return
+        stamp = stamp_to_ns(msg.header.stamp)
+        if why == "out_of_order":
+            self._reject("stamp_out_of_order", f"depth stamp {stamp} ns is not newer than the last frame used", stamp)
+        elif why == "duplicate":
+            self._reject("duplicate_stamp", f"a second depth image with stamp {stamp} ns replaced the first", stamp)
+        elif why == "reset":
+            self._reject("stamp_reset", "stamps jumped backwards (looped replay?): synchroniser buffers cleared",
+                         stamp)
+        elif CAMERA_INFO in missing:
+            self._reject("missing_camera_info",
+                         f"no camera_info within {self.params.slop_s} s of depth stamp {stamp} ns", stamp)
+        else:
+            lacking = ", ".join(names[j] for j in missing) or "none (a better match won)"
+            self._reject("unsynchronised", f"depth stamp {stamp} ns left the queue ({why}); missing: {lacking}",
+                         stamp)
+
+    def _on_replaced(self, item: Any) -> None:
+        stamp = stamp_to_ns(item[0].header.stamp)
+        self._reject("replaced", f"frame {stamp} ns replaced by a newer one while refining", stamp, log=False)
+
+    def _on_worker_error(self, item: Any, err: BaseException) -> None:
+        stamp = stamp_to_ns(item[0].header.stamp)
+        self._reject("internal_error", f"{type(err).__name__}: {err}", stamp)
+
+    def _reject(self, reason: str, detail: str, stamp_ns: int, log: bool = True) -> None:
+        with self._lock:
+            self._rejected[reason] += 1
+            self._last_rejection = (reason, detail, stamp_ns)
+        if log:
+            self.get_logger().warning(f"frame {stamp_ns} ns rejected [{reason}]: {detail}",
+                                      throttle_duration_sec=1.0)
+
+    # ------------------------------------------------------------------------------------------ worker
+    def _process(self, item: tuple[Any, Any, Any, Any, float, int]) -> None:
+        depth, info, masks, poses, t_matched, epoch = item
+        if epoch != self._pipeline_epoch:
+            # stamps jumped back (looped bag): the pipeline must forget the old last stamp, and only the worker
+            # may tell it, after the frame of the old epoch it may still have been refining
+            self.pipeline.reset()
+            self._pipeline_epoch = epoch
+        t0 = time.monotonic()
+        res = self.pipeline.process(depth, info, masks, poses)
+        refine_ms = (time.monotonic() - t0) * 1e3
+        if not res.ok:
+            self._reject(str(res.reason), str(res.detail), stamp_to_ns(depth.header.stamp))
+        outputs = self.pipeline.build_outputs(res, RCLPY_TYPES)
+        if res.ok:
+            with self._lock:
+                self._refined += 1
+                self._refine_ms.append(refine_ms)
+                self._latency_ms.append((time.monotonic() - t_matched) * 1e3)
+        for topic, msg in outputs.items():
+            pub = self._pubs.get(topic)
+            if pub is not None and msg is not None:
+                if topic == "/diagnostics":
+                    self._merge_node_values(msg)
+                pub.publish(msg)
+        if not res.ok and "/diagnostics" not in outputs:
+            self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
+
+    def _merge_node_values(self, msg: Any) -> None:
+        """Add the node's counters to the pipeline's node status of a per-frame DiagnosticArray."""
+        _, _, values = self._node_summary()
+        for status in msg.status:
+            if status.name == self.get_name():
+                have = {kv.key for kv in status.values}
+                extra = node_status(RCLPY_TYPES, self.get_name(), OK, "",
+                                    {k: v for k, v in values.items() if k not in have})
+                status.values = list(status.values) + list(extra.values)
+                return
+
+    # ------------------------------------------------------------------------------------------ status
+    def _node_summary(self) -> tuple[int, str, dict[str, Any]]:
+        sync = self._sync.stats()
+        with self._lock:
+            now = time.monotonic()
+            recent = [t for t in self._arrivals if now - t <= 5.0]
+            rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 and recent[-1] > recent[0] else 0.0
+            values: dict[str, Any] = {
+                "frames_in": self._frames_in,
+                "frames_refined": self._refined,
+                "frames_rejected": sum(self._rejected.values()),
+                "frames_replaced": self._rejected.get("replaced", 0),
+                "input_rate_hz": f"{rate:.2f}",
+                "latency_ms_mean": f"{_mean(self._latency_ms):.1f}",
+                "latency_ms_last": f"{self._latency_ms[-1]:.1f}" if self._latency_ms else "",
+                "refine_ms_mean": f"{_mean(self._refine_ms):.1f}",
+                "sync_matched": sync.matched,
+                "sync_resets": sync.resets,
+            }
+            for reason, n in sorted(self._rejected.items()):
+                values[f"rejected.{reason}"] = n
+            for key, n in sorted(self._lost_inputs.items()):
+                values[f"lost.{key}"] = n
+            last = self._last_rejection
+        for name, n in zip(INPUT_TYPES, sync.dropped):
+            values[f"dropped.{name}"] = n
+        for topic, (n, policy) in sorted(self._incidents.snapshot().items()):
+            values[f"qos_incompatible.{topic}"] = f"{n} ({policy})"
+        silent = sorted(self._watchdog.silent())
+        values["silent_inputs"] = ",".join(silent)
+        if last is not None:
+            values["last_rejection.reason"], values["last_rejection.detail"], values["last_rejection.stamp_ns"] = (
+                last[0], last[1], last[2])
+        if self._incidents.snapshot():
+            return ERROR, "incompatible QoS on " + ", ".join(sorted(self._incidents.snapshot())), values
+        if silent:
+            return WARN, "no input on " + ", ".join(silent), values
+        if last is not None and last[0] != "replaced":
+            return WARN, f"last frame rejected: {last[0]}", values
+        return OK, "running", values
+
+    def _publish_node_status(self) -> None:
+        pub = self._pubs.get("/diagnostics")
+        if pub is None:
+            return
+        level, message, values = self._node_summary()
+        # not derived from an input frame, so the node clock is the right stamp here (as diagnostic_updater)
+        header = make_header(RCLPY_TYPES, self.get_clock().now().nanoseconds, "")
+        msg = DiagnosticArray(header=header, status=[node_status(RCLPY_TYPES, self.get_name(), level, message,
+                                                                 values)])
+        pub.publish(msg)
+
+    def _check_inputs(self) -> None:
+        silent = self._watchdog.silent()
+        if not silent:
+            return
+        counts = self._watchdog.counts()
+        parts = []
+        for name, age in sorted(silent.items()):
+            topic = self._subs[name].topic_name
+            n_pub = self.count_publishers(topic)
+            if n_pub == 0:
+                why = "no publisher"
+            elif counts[name] == 0:
+                why = f"{n_pub} publisher(s) but nothing received yet (QoS, type or stamps?)"
+            else:
+                why = f"{n_pub} publisher(s), {counts[name]} message(s) received before"
+            since = "since start" if counts[name] == 0 else "since the last one"
+            parts.append(f"'{topic}' silent for {age:.1f} s {since}: {why}")
+        self.get_logger().warning("inputs without messages: " + "; ".join(parts),
+                                  throttle_duration_sec=self.params.watchdog_timeout_s)
+
+    def destroy_node(self) -> None:
+        self._worker.stop()
+        super().destroy_node()
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(sum(values) / len(values)) if values else 0.0
+
+
+def _backend_kwargs(p: node_params.NodeParams) -> dict[str, Any]:
+    # backend-specific settings (ICP iterations, thresholds) live in the backends' own config files
+    kwargs: dict[str, Any] = {"device": p.device}
+    if p.weights:
+        kwargs["weights"] = p.weights
+    return kwargs
+
+
+def _pipeline_params(p: node_params.NodeParams, node_name: str) -> Any:
+    from .pipeline import PipelineParams
+
+    return PipelineParams(
+        max_pixels=p.max_pixels,
+        min_mask_pixels=p.min_mask_pixels,
+        marker_mode=p.marker_mode,
+        publish_plane=p.publish_plane,
+        node_name=node_name,
+    )
+
+
+def with_default_params(argv: list[str]) -> list[str]:
+    """``argv`` with ``--ros-args --params-file <share>/config/refiner.yaml --`` inserted after the program
+    name, unless ``argv`` already names a params file or the default file is missing. Later params files and
+    ``-p`` overrides take precedence, so user arguments still win."""
+    if "--params-file" in argv:
+        return list(argv)
+    default = node_params.default_params_file()
+    if not default.is_file():
+        return list(argv)
+    return list(argv[:1]) + ["--ros-args", "--params-file", str(default), "--"] + list(argv[1:])
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``refiner`` / ``python -m spore_ros.refiner``; returns the exit status."""
+    argv = list(sys.argv if args is None else args)
+    rclpy.init(args=with_default_params(argv))
+    node = None
+    try:
+        try:
+            node = RefinerNode()
+        except Exception as err:  # noqa: BLE001 - any start-up failure is a configuration error to the user
+            print(f"refiner: cannot start: {type(err).__name__}: {err}", file=sys.stderr)
+            return 2
+        rclpy.spin(node)  # callbacks only queue work: refinement runs on the node's worker thread
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,213 @@
+"""Test harness for the real-middleware tests: an isolated ROS graph (LOCALHOST discovery, a random domain id),
+the refiner started as a separate process, and an in-test rclpy node that plays bag frames into it and
+records what comes back.
+
+Bag messages (rosbags dataclasses) are re-serialised to CDR and deserialised as rclpy messages, so the node
+receives byte-for-byte what the bag holds; bad inputs are made by editing those rclpy messages.
+"""
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import CameraInfo, Image
+
+from msg_bridge.diagnostics import diagnostics_to_dicts
+from spore_ros.qos import make_qos
+
+ROOT = Path(__file__).resolve().parents[1]
+BAG = Path(os.environ.get("SPORE_DEMO_BAG", ROOT / "bags" / "demo.mcap"))
+NODE_NAME = "spore_refiner"
+INPUT_CLASSES = {"depth": Image, "camera_info": CameraInfo, "masks": Image, "initial_poses": PoseArray}
+
+
+def pick_domain_id() -> int:
+    """A random ROS domain id (1..100) so that concurrent test runs on this machine do not hear each other."""
+    return random.SystemRandom().randint(1, 100)
+
+
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment for a child ROS process on the isolated graph."""
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    env.pop("ROS_STATIC_PEERS", None)
+    return env
+
+
+def bag_frames(path: Path = BAG) -> list[Any]:
+    """Complete :class:`spore_ros.bag_io.BagFrame` s of the bundled bag, in stamp order."""
+    from spore_ros.bag_io import read_frames
+
+    frames = [f for f in read_frames(path) if f.complete]
+    if not frames:
+        raise AssertionError(f"{path} has no complete frames")
+    return frames
+
+
+def to_rclpy(msg: Any, cls: type) -> Any:
+    """rosbags message -> rclpy message of ``cls`` via CDR (the bytes a bag player would send)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    return deserialize_message(bytes(store.serialize_cdr(msg, msg.__msgtype__)), cls)
+
+
+def frame_msgs(bf: Any) -> dict[str, Any]:
+    """role -> rclpy message for the four inputs of a bag frame (plus ground_truth_poses when present)."""
+    out = {role: to_rclpy(getattr(bf, role), cls) for role, cls in INPUT_CLASSES.items()}
+    if bf.ground_truth_poses is not None:
+        out["ground_truth_poses"] = to_rclpy(bf.ground_truth_poses, PoseArray)
+    return out
+
+
+def set_stamp(msgs: dict[str, Any], stamp_ns: int) -> dict[str, Any]:
+    """Give every message of a frame the header stamp ``stamp_ns`` (in place; returns ``msgs``)."""
+    for m in msgs.values():
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return msgs
+
+
+def stamp_ns(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+class RefinerProcess:
+    """``python -m spore_ros.refiner`` as a child process with its output in a log file."""
+
+    def __init__(self, log_path: Path, env: dict[str, str], ros_args: list[str], cmd: list[str] | None = None,
+                 shell_prefix: str | None = None) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        argv = (cmd or [sys.executable, "-m", "spore_ros.refiner"]) + ["--ros-args", *ros_args]
+        if shell_prefix is not None:  # e.g. "source install/setup.bash &&"
+            import shlex
+
+            argv = ["bash", "-c", f"{shell_prefix} exec {' '.join(shlex.quote(a) for a in argv)}"]
+        self.proc = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT),
+                                     start_new_session=True)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_log(self, pattern: str, timeout_s: float) -> re.Match:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = re.search(pattern, self.log())
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                raise AssertionError(f"refiner exited with {self.proc.returncode} before {pattern!r}:\n{self.log()}")
+            time.sleep(0.2)
+        raise AssertionError(f"no {pattern!r} in the refiner log within {timeout_s} s:\n{self.log()}")
+
+    def stop(self, timeout_s: float = 15.0) -> int:
+        """SIGINT (as Ctrl-C), then SIGKILL if it hangs; returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        return int(self.proc.returncode)
+
+
+class Harness:
+    """In-test ROS node on its own context: input publishers and output recorders."""
+
+    def __init__(self, domain_id: int, namespace: str = "") -> None:
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node("spore_test_harness", namespace=namespace or None, context=self.ctx)
+        qos = make_qos("reliable", 10)
+        self.pubs = {r: self.node.create_publisher(c, r, qos) for r, c in INPUT_CLASSES.items()}
+        self._lock = threading.RLock()  # wait() predicates call the accessors below, which take it again
+        self.poses: list[Any] = []
+        self.diagnostics: list[Any] = []
+        self.node.create_subscription(PoseArray, "refined_poses", self._rec(self.poses), qos)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._rec(self.diagnostics), qos)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def _rec(self, into: list) -> Callable[[Any], None]:
+        def cb(msg: Any) -> None:
+            with self._lock:
+                into.append(msg)
+
+        return cb
+
+    def wait(self, pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                got = pred()
+            if got:
+                return got
+            time.sleep(0.05)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+    def wait_connected(self, timeout_s: float = 30.0) -> None:
+        """Until the refiner subscribes every input and publishes refined_poses and /diagnostics to us."""
+        def ready() -> bool:
+            return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                    and self.node.count_publishers("/refined_poses") > 0)
+
+        self.wait(ready, timeout_s, "the refiner's subscriptions")
+
+    def publish(self, msgs: dict[str, Any], roles: tuple[str, ...] = tuple(INPUT_CLASSES)) -> None:
+        for r in roles:
+            self.pubs[r].publish(msgs[r])
+
+    def poses_at(self, stamp: int) -> Any:
+        return next((m for m in self.poses if stamp_ns(m) == stamp), None)
+
+    def frame_diagnostics(self, stamp: int) -> list[dict[str, Any]] | None:
+        """Statuses of the per-frame DiagnosticArray of ``stamp`` (node status first), or None."""
+        for m in self.diagnostics:
+            if stamp_ns(m) == stamp and len(m.status) > 1:
+                return diagnostics_to_dicts(m)
+        return None
+
+    def node_values(self) -> dict[str, str]:
+        """Values of the newest node status on /diagnostics ({} before the first)."""
+        with self._lock:
+            msgs = list(self.diagnostics)
+        for m in reversed(msgs):
+            for st in diagnostics_to_dicts(m):
+                if st["name"] == NODE_NAME and "frames_in" in st["values"] and "silent_inputs" in st["values"]:
+                    return st["values"]
+        return {}
+
+    def counter(self, key: str) -> int:
+        return int(self.node_values().get(key, 0))
+
+    def wait_counter(self, key: str, at_least: int, timeout_s: float) -> dict[str, str]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            vals = self.node_values()
+            if int(vals.get(key, 0)) >= at_least:
+                return vals
+            time.sleep(0.1)
+        raise AssertionError(f"{key} did not reach {at_least} within {timeout_s} s; last status {self.node_values()}")
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)

@@ -1,0 +1,285 @@
+"""The refiner node on a real middleware: started as a separate process (``python -m spore_ros.refiner``) on an
+isolated LOCALHOST graph, fed the bundled bag's frames by an in-test publisher.
+
+One node process serves the whole module (start-up costs seconds); tests run in file order and use strictly
+increasing stamps (:func:`next_stamp`) so that each one starts from a synchroniser in a known state.
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+
+import numpy as np
+import pytest
+import yaml
+
+from msg_bridge.poses import pose_array_to_matrices
+from ros_harness import (
+    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, pick_domain_id, ros_env, set_stamp, stamp_ns,
+)
+from spore_core.metrics import ad
+from spore_core.ycbv_models import ycbv_registry
+from spore_ros.params import PARAM_SPECS, params_from_values
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+RESULT_TIMEOUT_S = 60.0
+_stamps = itertools.count()
+
+
+def next_stamp(frames) -> int:
+    """Fresh stamps, 1 s apart, after every stamp of the bag."""
+    return max(f.stamp_ns for f in frames) + (10 + next(_stamps)) * 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return bag_frames()
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory, frames):
+    """(harness, refiner process): the node runs the ICP backend with a pixel limit of exactly one frame."""
+    h, w = int(frames[0].depth.height), int(frames[0].depth.width)
+    domain = pick_domain_id()
+    harness = Harness(domain)
+    proc = RefinerProcess(
+        tmp_path_factory.mktemp("node") / "refiner.log", ros_env(domain),
+        ["-p", "refiner.backend:=icp", "-p", f"limits.max_pixels:={h * w}", "-p", "diagnostics.period_s:=0.2",
+         "-p", "watchdog.timeout_s:=2.0"],
+    )
+    try:
+        proc.wait_log(r"subscribed /depth", 90)
+        harness.wait_connected(30)
+        yield harness, proc
+    finally:
+        harness.close()
+        code = proc.stop()
+        log = proc.log()
+        assert code == 0, f"refiner exited with {code}:\n{log}"
+        assert "Traceback" not in log, log
+
+
+def refine(ros, msgs, stamp: int):
+    """Publish one complete frame and wait for its refined_poses."""
+    harness, _ = ros
+    set_stamp(msgs, stamp)
+    harness.publish(msgs)
+    return harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"refined_poses at {stamp}")
+
+
+def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
+    harness, proc = ros
+    registry = ycbv_registry()
+    n_before = harness.counter("frames_refined")
+    err_init, err_ref = [], []
+    for bf in frames:
+        msgs = frame_msgs(bf)
+        harness.publish(msgs)  # the bag's own stamps
+        out = harness.wait(lambda: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, f"frame {bf.stamp_ns}")
+        assert out.header.frame_id == msgs["initial_poses"].header.frame_id
+        assert len(out.poses) == len(msgs["initial_poses"].poses)
+        diag = harness.wait(lambda: harness.frame_diagnostics(bf.stamp_ns), 10, "per-frame diagnostics")
+        objects = [s for s in diag if s["name"] != NODE_NAME]
+        ids = [int(i) for i in np.unique(_mask_ids(msgs)) if i != 0]
+        assert [int(s["values"]["object_id"]) for s in objects] == ids  # one status per object, mask-id order
+        for s in objects:
+            assert {"name", "plausibility", "score", "chosen_iteration", "translation_change_mm"} <= set(s["values"])
+        T_init = pose_array_to_matrices(msgs["initial_poses"])
+        T_ref = pose_array_to_matrices(out)
+        T_gt = pose_array_to_matrices(msgs["ground_truth_poses"])
+        for obj_id, a, b, g in zip(ids, T_init, T_ref, T_gt):
+            err_init.append(ad(a, g, registry[obj_id]))
+            err_ref.append(ad(b, g, registry[obj_id]))
+    print(f"mean AD over {len(err_init)} objects: init {1e3 * np.mean(err_init):.1f} mm -> "
+          f"refined {1e3 * np.mean(err_ref):.1f} mm")
+    assert np.mean(err_ref) < np.mean(err_init)
+    vals = harness.wait_counter("frames_refined", n_before + len(frames), 10)
+    assert int(vals["frames_rejected"]) == 0
+
+
+def test_node_status_reports_rate_latency_and_counts(ros):
+    harness, _ = ros
+    vals = harness.node_values()
+    for key in ("input_rate_hz", "latency_ms_mean", "frames_in", "frames_refined", "frames_rejected",
+                "frames_replaced", "dropped.depth", "silent_inputs"):
+        assert key in vals, key
+    assert float(vals["latency_ms_mean"]) > 0
+
+
+def _mask_ids(msgs) -> np.ndarray:
+    m = msgs["masks"]
+    dt = np.dtype(np.uint8 if m.encoding in ("mono8", "8UC1") else np.uint16 if m.encoding in ("mono16", "16UC1")
+                  else np.int32)
+    dt = dt.newbyteorder(">" if m.is_bigendian else "<")
+    return np.frombuffer(bytes(m.data), dt).reshape(m.height, -1)[:, : m.width]
+
+
+def _set_mask(msgs, labels: np.ndarray) -> None:
+    m = msgs["masks"]
+    dt = np.dtype(np.uint16 if m.encoding in ("mono16", "16UC1") else np.uint8)
+    m.encoding, m.is_bigendian, m.step = ("mono16" if dt == np.uint16 else "mono8"), 0, labels.shape[1] * dt.itemsize
+    m.height, m.width = labels.shape
+    m.data = np.ascontiguousarray(labels.astype(dt)).tobytes()
+
+
+def _drop_pose(msgs):
+    msgs["initial_poses"].poses = msgs["initial_poses"].poses[:-1]
+
+
+def _unknown_id(msgs):
+    labels = _mask_ids(msgs).copy()
+    labels[:8, :8] = 99  # id 99 is not a YCB-Video object
+    _set_mask(msgs, labels)
+    msgs["initial_poses"].poses = list(msgs["initial_poses"].poses) + [copy.deepcopy(msgs["initial_poses"].poses[-1])]
+
+
+def _crop_mask(msgs):
+    _set_mask(msgs, _mask_ids(msgs)[: msgs["masks"].height // 2, : msgs["masks"].width // 2].copy())
+
+
+def _bad_encoding(msgs):
+    msgs["depth"].encoding = "rgb8"
+
+
+def _short_data(msgs):
+    msgs["depth"].data = bytes(msgs["depth"].data)[: -msgs["depth"].step]
+
+
+def _too_many_pixels(msgs):
+    d = msgs["depth"]  # one column more than max_pixels (= one frame) allows, with consistent data
+    img = np.frombuffer(bytes(d.data), np.uint16).reshape(d.height, d.width)
+    d.data = np.ascontiguousarray(np.pad(img, ((0, 0), (0, 1)))).tobytes()
+    d.width, d.step = d.width + 1, (d.width + 1) * 2
+
+
+def _nan_quaternion(msgs):
+    msgs["initial_poses"].poses[0].orientation.x = float("nan")
+
+
+def _non_unit_quaternion(msgs):
+    q = msgs["initial_poses"].poses[0].orientation
+    q.x, q.y, q.z, q.w = 2 * q.x, 2 * q.y, 2 * q.z, 2 * q.w
+
+
+BAD_INPUTS = [
+    ("pose_count_mismatch", _drop_pose, None),
+    ("unknown_ids", _unknown_id, None),
+    ("size_mismatch", _crop_mask, None),
+    ("bad_encoding", _bad_encoding, None),
+    ("bad_data_length", _short_data, None),
+    ("too_many_pixels", _too_many_pixels, None),
+    ("non_finite_pose", _nan_quaternion, None),
+    ("bad_quaternion", _non_unit_quaternion, None),
+    ("missing_camera_info", None, ("depth", "masks", "initial_poses")),
+]
+
+
+@pytest.mark.parametrize("reason,mangle,roles", BAD_INPUTS, ids=[c[0] for c in BAD_INPUTS])
+def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangle, roles):
+    harness, _ = ros
+    good = frames[0]
+    before = harness.counter(f"rejected.{reason}")
+    bad = set_stamp(frame_msgs(good), next_stamp(frames))
+    if mangle is not None:
+        mangle(bad)
+    harness.publish(bad, roles or tuple(harness.pubs))
+    if reason != "missing_camera_info":  # that one is only known once a later frame passes it over
+        vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
+        assert vals["last_rejection.reason"] == reason
+        assert int(vals["last_rejection.stamp_ns"]) == stamp_ns(bad["depth"])
+    refine(ros, frame_msgs(good), next_stamp(frames))
+    vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
+    assert int(vals[f"rejected.{reason}"]) == before + 1
+    assert harness.poses_at(stamp_ns(bad["depth"])) is None  # a rejected frame publishes no poses
+
+
+def test_stamp_out_of_order_is_reported(ros, frames):
+    harness, _ = ros
+    before = harness.counter("rejected.stamp_out_of_order")
+    t = next_stamp(frames)
+    refine(ros, frame_msgs(frames[0]), t)
+    late = t - 500_000_000  # half a second back: out of order, too small to be a looped replay
+    harness.publish(set_stamp(frame_msgs(frames[0]), late))
+    vals = harness.wait_counter("rejected.stamp_out_of_order", before + 1, 30)
+    assert vals["last_rejection.reason"] == "stamp_out_of_order"
+    refine(ros, frame_msgs(frames[0]), next_stamp(frames))
+    assert harness.poses_at(late) is None
+
+
+def test_tiny_mask_object_passes_through_flagged(ros, frames):
+    harness, _ = ros
+    msgs = frame_msgs(frames[0])
+    labels = _mask_ids(msgs).copy()
+    ids = [int(i) for i in np.unique(labels) if i]
+    victim = ids[0]
+    ys, xs = np.nonzero(labels == victim)
+    keep = np.zeros(labels.shape, bool)
+    keep[ys[:5], xs[:5]] = True  # five pixels left: below min_mask_pixels (50)
+    labels[(labels == victim) & ~keep] = 0
+    _set_mask(msgs, labels)
+    stamp = next_stamp(frames)
+    out = refine(ros, msgs, stamp)
+    T_in = pose_array_to_matrices(msgs["initial_poses"])
+    T_out = pose_array_to_matrices(out)
+    np.testing.assert_allclose(T_out[0], T_in[0], atol=1e-9)  # passed through unrefined
+    diag = harness.wait(lambda: harness.frame_diagnostics(stamp), 10, "diagnostics")
+    status = next(s for s in diag if s["values"].get("object_id") == str(victim))
+    assert status["values"]["refined"] == "false" and "min_mask_pixels" in status["values"]["note"]
+    assert status["level"] == 1  # WARN
+    refine(ros, frame_msgs(frames[0]), next_stamp(frames))
+
+
+def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
+    harness, _ = ros
+    before = harness.node_values()
+    stamps = [next_stamp(frames) for _ in frames]
+    for bf, t in zip(frames, stamps):  # back to back: far faster than one refinement
+        harness.publish(set_stamp(frame_msgs(bf), t))
+    harness.wait(lambda: harness.poses_at(stamps[-1]), RESULT_TIMEOUT_S, "the newest frame")  # never replaced
+    n_in = int(before["frames_in"]) + len(frames)
+    vals = harness.wait_counter("frames_in", n_in, 10)
+    vals = harness.wait(
+        lambda: (v := harness.node_values()) and int(v["frames_refined"]) + int(v["frames_rejected"]) == n_in and v,
+        30, "every frame refined or rejected")
+    assert int(vals["frames_replaced"]) > int(before["frames_replaced"])
+    assert int(vals["rejected.replaced"]) == int(vals["frames_replaced"])
+
+
+def test_looped_replay_resets_and_keeps_refining(ros, frames):
+    harness, _ = ros
+    resets = harness.counter("sync_resets")
+    bf = frames[0]
+    msgs = frame_msgs(bf)  # the bag's first stamp again: far behind everything sent so far
+    harness.publish(msgs)
+    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) >= 2, RESULT_TIMEOUT_S,
+                 "the looped frame refined again")
+    assert harness.counter("sync_resets") >= resets + 1
+
+
+def test_config_file_matches_parameter_table():
+    """config/refiner.yaml (loaded by default) holds exactly the declared parameters, at their defaults."""
+    doc = yaml.safe_load((ROOT / "config" / "refiner.yaml").read_text())
+    flat = {}
+
+    def walk(prefix, d):
+        for k, v in d.items():
+            walk(f"{prefix}{k}.", v) if isinstance(v, dict) else flat.__setitem__(prefix + k, v)
+
+    walk("", doc["/**"]["ros__parameters"])
+    assert flat == {s.name: s.default for s in PARAM_SPECS}
+    params_from_values(flat)  # and they validate
+
+
+@pytest.mark.parametrize("values,match", [
+    ({"refiner.backend": "magic"}, "refiner.backend"),
+    ({"sync.queue_size": 0}, r"sync.queue_size must be in \[1"),
+    ({"sync.slop_s": "fast"}, "sync.slop_s must be float"),
+    ({"sync.slop_s": 0.5, "sync.reset_backwards_s": 0.1}, "reset_backwards_s"),
+    ({"qos.depth.reliability": "sometimes"}, "qos.depth.reliability"),
+    ({"objects.registry": " "}, "objects.registry"),
+    ({"no.such": 1}, "unknown parameter"),
+])
+def test_bad_parameters_are_rejected_with_the_name(values, match):
+    with pytest.raises(ValueError, match=match):
+        params_from_values(values)
