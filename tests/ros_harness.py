@@ -88,15 +88,15 @@ class RefinerProcess:
     """``python -m spore_ros.refiner`` as a child process with its output in a log file."""
 
     def __init__(self, log_path: Path, env: dict[str, str], ros_args: list[str], cmd: list[str] | None = None,
-                 shell_prefix: str | None = None) -> None:
+                 shell_prefix: str | None = None, cwd: Path = ROOT) -> None:
         self.log_path = log_path
         self._log = open(log_path, "wb")
-        argv = (cmd or [sys.executable, "-m", "spore_ros.refiner"]) + ["--ros-args", *ros_args]
+        argv = (cmd or [sys.executable, "-m", "spore_ros.refiner"]) + (["--ros-args", *ros_args] if ros_args else [])
         if shell_prefix is not None:  # e.g. "source install/setup.bash &&"
             import shlex
 
             argv = ["bash", "-c", f"{shell_prefix} exec {' '.join(shlex.quote(a) for a in argv)}"]
-        self.proc = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(ROOT),
+        self.proc = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(cwd),
                                      start_new_session=True)
 
     def log(self) -> str:
