@@ -38,12 +38,38 @@ DEFAULT_SEED = 2022
 MIN_OBJECTS_PER_FRAME = 5
 DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
 
+def _spore(**kw) -> Callable[[], Refiner]:
+    """Factory of the learned refiner (shipped weights) with ``kw`` options; imported lazily (torch)."""
+    def make() -> Refiner:
+        from spore_core.spore_refiner import SporeRefiner
+
+        return SporeRefiner(**kw)
+
+    return make
+
+
 #: method name -> factory; later issues add "spore" and ablations here.
 METHODS: dict[str, Callable[[], Refiner]] = {
     "init": InitRefiner,
     "icp": IcpRefiner.from_config,  # the tuned setting of config/icp.yaml (whichever estimator won)
     "icp_p2pl": lambda: IcpRefiner.from_config(estimator="point_to_plane"),  # the paper's P2Pl-ICP row
+    # issue 4: the learned refiner and its ablations (same weights; the ablations switch a part off)
+    "spore": _spore(),
+    "spore_no_plausibility": _spore(use_plausibility_channel=False),
+    "spore_no_scoring": _spore(use_scoring=False),
+    "spore_it1": _spore(iterations=1),
+    "spore_it2": _spore(iterations=2),
+    "spore_it5": _spore(iterations=5),
+    "spore_icp": _spore(polish_icp=True),
 }
+
+#: rows on frames of meshes no method was trained or tuned on (pybullet's held-out random meshes)
+HELDOUT_METHODS: dict[str, Callable[[], Refiner]] = {
+    "init_heldout_meshes": InitRefiner,
+    "icp_heldout_meshes": IcpRefiner.from_config,
+    "spore_heldout_meshes": _spore(),
+}
+DEFAULT_HELDOUT_FRAMES = 20
 
 COLUMNS = (
     "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
@@ -75,6 +101,16 @@ def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegi
     from spore_core.scene_gen import generate_frames, registry_for
 
     registry = registry_for(objects, seed)
+    frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
+    return registry, frames
+
+
+def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
+    """Frames of 21 meshes of the held-out split of the pybullet random meshes (ids 101...)."""
+    from spore_core.random_meshes import random_mesh_registry
+    from spore_core.scene_gen import generate_frames
+
+    registry = random_mesh_registry("heldout", 21, seed, 101)
     frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
     return registry, frames
 
@@ -134,13 +170,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
     parser.add_argument("--objects", default="ycbv", help="object set: ycbv | random | mixed")
     parser.add_argument("--no-plausibility", action="store_true", help="skip the plausible-rate column")
+    parser.add_argument("--heldout-frames", type=int, default=DEFAULT_HELDOUT_FRAMES,
+                        help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)")
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be >= 1")
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in names if m not in METHODS]
+    unknown = [m for m in names if m not in METHODS and m not in HELDOUT_METHODS]
     if unknown or not names:
-        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
+        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS) + sorted(HELDOUT_METHODS)}")
+    heldout_names = [m for m in names if m in HELDOUT_METHODS]
+    if args.methods == ",".join(METHODS) and args.heldout_frames > 0:  # the default run includes them
+        heldout_names = list(HELDOUT_METHODS)
+    names = [m for m in names if m in METHODS]
 
     t0 = time.perf_counter()
     registry, frames = benchmark_frames(args.objects, args.frames, args.seed)
@@ -152,8 +194,16 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         rows[name] = evaluate_method(METHODS[name](), frames, registry, sym_ids, not args.no_plausibility)
         print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
+    result_extra = {}
+    if heldout_names and args.heldout_frames > 0:
+        h_registry, h_frames = heldout_mesh_frames(args.heldout_frames, args.seed)
+        result_extra = {"heldout_frames": len(h_frames), "heldout_objects": int(sum(len(f.object_ids) for f in h_frames))}
+        for name in heldout_names:
+            rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None, not args.no_plausibility)
+            print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
     print(format_table(rows))
-    result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, "methods": rows}
+    result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, **result_extra,
+              "methods": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

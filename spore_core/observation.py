@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .frame import backproject
 from .registry import ObjectModel
 
 #: observed points farther than this many model radii from the observation's median are outliers
@@ -77,14 +76,35 @@ def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def observed_normal_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+def observed_normal_image(
+    depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48
+) -> np.ndarray:
     """(H, W, 3) observed normals: :mod:`spore_core.observed_normals` (inpainting, blur, derivatives) when
-    available, else :func:`depth_normals`."""
+    available, else :func:`depth_normals`.
+
+    Args:
+        roi: (H, W) bool pixels that need normals (e.g. ``labels > 0``): only their bounding box grown by
+            ``margin_px`` is processed (the blur and derivatives are local, so inside it nothing changes except
+            within a blur radius of the crop border), zeros elsewhere. None = the whole image.
+    """
     try:
-        from .observed_normals import observed_normals
+        from .observed_normals import observed_normals as estimate
     except ImportError:
-        return depth_normals(depth, K)
-    return np.asarray(observed_normals(depth, K), dtype=np.float32)
+        estimate = depth_normals
+    if roi is None:
+        return np.asarray(estimate(depth, K), dtype=np.float32)
+    out = np.zeros(depth.shape + (3,), np.float32)
+    v, u = np.nonzero(roi)
+    if len(v) == 0:
+        return out
+    H, W = depth.shape
+    v0, v1 = max(0, v.min() - margin_px), min(H, v.max() + 1 + margin_px)
+    u0, u1 = max(0, u.min() - margin_px), min(W, u.max() + 1 + margin_px)
+    Kc = np.array(K, dtype=np.float64, copy=True)
+    Kc[0, 2] -= u0
+    Kc[1, 2] -= v0
+    out[v0:v1, u0:u1] = estimate(np.ascontiguousarray(depth[v0:v1, u0:u1]), Kc)
+    return out
 
 
 def robust_inliers(points: np.ndarray, radius: float) -> np.ndarray:
@@ -132,19 +152,20 @@ def extract_targets(
     pts = np.zeros((M, n_points, 3), dtype=np.float32)
     nrm = np.zeros((M, n_points, 3), dtype=np.float32)
     counts = np.zeros(M, dtype=np.int64)
-    valid = np.isfinite(depth) & (depth > 0)
+    # one pass over the image: the labelled valid pixels, then per object a selection of those
+    fg_v, fg_u = np.nonzero(np.isin(labels, object_ids) & np.isfinite(depth) & (depth > 0))
+    fg_lab = labels[fg_v, fg_u]
     for i, (oid, model) in enumerate(zip(object_ids, models)):
-        mask = (labels == oid) & valid
-        v, u = np.nonzero(mask)
+        sel = np.nonzero(fg_lab == oid)[0]
+        v, u = fg_v[sel], fg_u[sel]
         if keep_fraction is not None and len(v) > 0:
             keep = rng.random(len(v)) < keep_fraction[i]
             v, u = v[keep], u[keep]
         if len(v) == 0:
             continue
-        sub = np.zeros_like(mask)
-        sub[v, u] = True
-        p = backproject(depth, K, sub)
-        n = normal_image[np.nonzero(sub)]
+        z = depth[v, u].astype(np.float64)
+        p = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+        n = normal_image[v, u]
         inl = robust_inliers(p, model.radius)
         p, n = p[inl], n[inl]
         counts[i] = len(p)

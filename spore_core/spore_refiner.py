@@ -131,7 +131,7 @@ def refine(
     n_points = params.n_points or policy.config.n_points
     rng = np.random.default_rng(params.seed)
 
-    normals_img = observed_normal_image(frame.depth, frame.K)
+    normals_img = observed_normal_image(frame.depth, frame.K, roi=np.isin(frame.labels, frame.object_ids))
     lap("observed_normals")
     plane = _frame_plane(frame, params)
     lap("plane")

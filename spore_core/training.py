@@ -53,7 +53,7 @@ class TrainArgs:
     """passes over the training scenes"""
     train_frames: int = 600
     """generated training scenes (cached under cache_dir)"""
-    val_frames: int = 40
+    val_frames: int = 20
     """held-out validation scenes (other seed), evaluated greedily after every epoch"""
     dataset: str = "mixed"
     """registry of the scenes: "ycbv" stand-ins, "random" pybullet meshes, or "mixed" (both)"""
@@ -71,13 +71,13 @@ class TrainArgs:
     """refinement steps per episode"""
     replay_objects: int = 128
     """objects collected before each update"""
-    batch_objects: int = 32
+    batch_objects: int = 4
     """objects per gradient step (each with all its steps)"""
     replay_passes: int = 2
     """passes over each collected buffer (the expert labels stay valid, so reuse is cheap sample efficiency)"""
     expert_mix: float = 0.5
     """DAgger beta at the start: probability to execute the expert's action; decays linearly to 0 at mid-training"""
-    scenes_per_epoch: int = 150
+    scenes_per_epoch: int = 120
     """training scenes rolled out per epoch (the cache is cycled through; validation after each epoch)"""
     lr: float = 1e-3
     """Adam (amsgrad) learning rate"""
@@ -269,6 +269,11 @@ def make_records(
         path = Path(cache_dir) / f"{tag}_seed{seed}_n{n_frames}_v{views_per_scene}.npz"
         if path.exists():
             return load_records(path)
+        # scene s only depends on (seed, s): a larger cache of the same seed holds these frames first
+        for other in sorted(Path(cache_dir).glob(f"{tag}_seed{seed}_n*_v{views_per_scene}.npz")):
+            n_other = int(other.stem.split("_n")[-1].split("_v")[0])
+            if n_other >= n_frames:
+                return load_records(other)[:n_frames]
     try:
         from .scene_gen import generate_scene_frames
     except ImportError:
@@ -295,13 +300,16 @@ def make_records(
 
 # --------------------------------------------------------------------------------------------------- augmentation
 def perturb_poses(
-    gt: np.ndarray, models: list[ObjectModel], rng: np.random.Generator, max_angle_deg: float, max_trans_radii: float
+    gt: np.ndarray, models: list[ObjectModel], rng: np.random.Generator, max_angle_deg: float, max_trans_radii: float,
+    profile: str = "train",
 ) -> np.ndarray:
-    """(M, 4, 4) initial poses: ground truth rotated about its centroid by a uniform angle about a random axis and
-    shifted by a uniform fraction of the radius in a random direction."""
+    """(M, 4, 4) initial poses (``init_error.sample_init_poses``): for "train" the ground truth rotated about its
+    centroid by a uniform angle about a random axis and shifted by a uniform fraction of the radius; "posecnn"
+    is the evaluation's PoseCNN-like error distribution."""
     from .init_error import sample_init_poses
 
-    return sample_init_poses(gt, models, rng, profile="train", max_angle_deg=max_angle_deg, max_trans_radii=max_trans_radii)
+    return sample_init_poses(gt, models, rng, profile=profile, max_angle_deg=max_angle_deg,
+                             max_trans_radii=max_trans_radii)
 
 
 def jitter_plane(plane: np.ndarray, rng: np.random.Generator, max_deg: float, max_m: float) -> np.ndarray:
@@ -382,11 +390,11 @@ class Episode:
 
 
 def scene_setup(
-    rec: SceneRecord, registry: ObjectRegistry, args: TrainArgs, rng: np.random.Generator
+    rec: SceneRecord, registry: ObjectRegistry, args: TrainArgs, rng: np.random.Generator, init_profile: str = "train"
 ) -> tuple[SceneTensors, list[ObjectModel]]:
     """Augment one scene record into the policy's constant per-scene tensors."""
     models = [registry[int(i)] for i in rec.object_ids]
-    T0 = perturb_poses(rec.gt_poses, models, rng, args.max_angle_deg, args.max_trans_radii)
+    T0 = perturb_poses(rec.gt_poses, models, rng, args.max_angle_deg, args.max_trans_radii, init_profile)
     plane = jitter_plane(rec.plane, rng, args.plane_jitter_deg, args.plane_jitter_m)
     targets = augmented_targets(rec, args.n_points, rng, args.keep_min)
     use_sd = rng.random() >= args.plausibility_dropout
@@ -528,16 +536,17 @@ def greedy_refine(
 def validate(
     policy: SporePolicy, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs, seed: int = 12345
 ) -> dict[str, float]:
-    """ADD and AD AUC (percent, 10 cm) of the greedy policy's last iteration and of the init, fixed augmentation."""
+    """ADD and AD AUC (percent, 10 cm) of the greedy policy's last iteration and of the init: PoseCNN-like initial
+    errors (the benchmark's), fixed seed, no other augmentation."""
     from .metrics import auc, pose_errors
 
     rng = np.random.default_rng(seed)
     vargs = TrainArgs(**{**asdict(args), "plausibility_dropout": 0.0, "keep_min": 1.0, "plane_jitter_deg": 0.0,
-                         "plane_jitter_m": 0.0, "max_angle_deg": 30.0, "max_trans_radii": 0.3})
+                         "plane_jitter_m": 0.0})
     policy.eval()
     errs_init, errs_last = [], []
     for rec in records:
-        st, models = scene_setup(rec, registry, vargs, rng)
+        st, models = scene_setup(rec, registry, vargs, rng, init_profile="posecnn")
         poses = greedy_refine(policy, st, args.iterations)
         errs_init.append(pose_errors(poses[0].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))
         errs_last.append(pose_errors(poses[-1].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))

@@ -1,0 +1,110 @@
+"""The learned refiner end to end: the shipped checkpoint on generated held-out frames."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from spore_core.metrics import auc, pose_errors
+from spore_core.refine_api import Refiner
+from spore_core.spore_refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, refine
+
+
+@pytest.fixture(scope="module")
+def heldout():
+    """Frames the shipped policy never saw (another seed than its training and validation scenes), YCB-V
+    stand-ins, PoseCNN-like initial errors."""
+    from spore_core.scene_gen import generate_frames, registry_for
+
+    reg = registry_for("ycbv", 0)
+    return reg, generate_frames(reg, 3, seed=424242, n_objects=(3, 5))
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    return SporeRefiner()
+
+
+def test_shipped_weights_are_small_safetensors_with_config():
+    assert DEFAULT_WEIGHTS.exists() and DEFAULT_WEIGHTS.stat().st_size <= 20 * 2**20
+    meta = json.loads(DEFAULT_WEIGHTS.with_name(DEFAULT_WEIGHTS.name + ".json").read_text())
+    assert {"widths", "n_points"} <= set(meta["policy"])
+
+
+def test_is_a_refiner_backend(refiner):
+    assert isinstance(refiner, Refiner) and refiner.name == "spore"
+
+
+def test_shipped_checkpoint_beats_init(heldout, refiner):
+    reg, frames = heldout
+    e_init, e_ref = [], []
+    for f in frames:
+        r = refiner.refine(f, reg)
+        e_init.append(pose_errors(f.init_poses, f.gt_poses, f.object_ids, reg).ad)
+        e_ref.append(pose_errors(r.poses, f.gt_poses, f.object_ids, reg).ad)
+    e_init, e_ref = np.concatenate(e_init), np.concatenate(e_ref)
+    assert auc(e_ref) > auc(e_init) + 2.0, (auc(e_init), auc(e_ref))
+    assert np.median(e_ref) < np.median(e_init)
+
+
+def test_result_contract_and_best_score_choice(heldout, refiner):
+    reg, frames = heldout
+    f = frames[0]
+    M = len(f.object_ids)
+    r = refiner.refine(f, reg)
+    assert r.poses.shape == (M, 4, 4) and r.iteration_scores.shape == (11, M)
+    np.testing.assert_allclose(r.poses[:, 3], np.tile([0, 0, 0, 1.0], (M, 1)))
+    np.testing.assert_allclose(np.linalg.det(r.poses[:, :3, :3]), 1.0, atol=1e-6)
+    # the chosen iteration is the best-scoring one, and iteration 0 is the initial pose
+    np.testing.assert_array_equal(r.chosen_iteration, np.argmax(r.iteration_scores, axis=0))
+    np.testing.assert_allclose(r.scores, r.iteration_scores.max(axis=0))
+    zero = r.chosen_iteration == 0
+    np.testing.assert_allclose(r.poses[zero], f.init_poses[zero])
+    assert r.plausibility is not None and len(r.plausibility) == M
+    assert {"policy", "surface_distance", "scoring", "total"} <= set(r.timings_ms)
+
+
+def test_ablations_and_point_counts_run(heldout, refiner):
+    reg, frames = heldout
+    f = frames[1]
+    for params in (RefineParams(use_scoring=False, evaluate_plausibility=False),
+                   RefineParams(use_plausibility_channel=False, iterations=2, evaluate_plausibility=False),
+                   RefineParams(n_points=512, iterations=2, evaluate_plausibility=False),
+                   RefineParams(iterations=0, evaluate_plausibility=False)):
+        r = refine(f, reg, params=params, policy=refiner.policy)
+        assert r.poses.shape == f.init_poses.shape and np.all(np.isfinite(r.poses))
+        if params.iterations == 0:
+            np.testing.assert_allclose(r.poses, f.init_poses)
+        if not params.use_scoring:
+            assert r.iteration_scores is None and np.all(r.chosen_iteration == params.iterations)
+
+
+def test_deterministic(heldout, refiner):
+    reg, frames = heldout
+    a = refiner.refine(frames[2], reg)
+    b = refiner.refine(frames[2], reg)
+    np.testing.assert_array_equal(a.poses, b.poses)
+
+
+def test_objects_without_observation_pass_through(heldout, refiner):
+    reg, frames = heldout
+    f = frames[0]
+    labels = f.labels.copy()
+    labels[labels == f.object_ids[0]] = 0  # the first object loses its mask
+    g = type(f)(**{**f.__dict__, "labels": labels})
+    r = refine(g, reg, params=RefineParams(iterations=2, evaluate_plausibility=False), policy=refiner.policy)
+    assert not r.refined_mask[0] and "too few" in r.notes[0]
+    np.testing.assert_allclose(r.poses[0], f.init_poses[0])
+    assert r.refined_mask[1:].all()
+
+
+def test_bad_input_raises(heldout, refiner):
+    reg, frames = heldout
+    f = frames[0]
+    with pytest.raises(ValueError, match="initial_poses"):
+        refine(f, reg, initial_poses=np.eye(4)[None], policy=refiner.policy)
+    with pytest.raises(ValueError, match="finite"):
+        refine(f, reg, initial_poses=np.full_like(f.init_poses, np.nan), policy=refiner.policy)
+    with pytest.raises(ValueError, match="iterations"):
+        RefineParams(iterations=-1)
