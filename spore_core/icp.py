@@ -11,12 +11,17 @@ Per object of a frame:
    samples instead;
 3. ``o3d.pipelines.registration.registration_icp`` with ``TransformationEstimationPointToPlane`` (the paper's
    baseline) or ``registration_generalized_icp`` (``estimator="generalized"``, which won the validation sweep:
-   point-to-plane slides along a single visible planar face), correspondence threshold
-   ``threshold_frac * model.diameter``; source in the object frame and the initial pose as the initial
-   transformation, so the result is directly the refined camera-from-object pose.
+   point-to-plane slides along a single visible planar face), fine correspondence threshold
+   ``threshold_frac * model.diameter``; source in the object frame and the current pose as the initial
+   transformation, so the result is directly the refined camera-from-object pose;
+4. optionally coarse to fine (``schedule``, e.g. ``(4, 2, 1)``: stages at 4x, 2x and 1x the fine threshold, the
+   ``iterations`` budget split across them so the total stays that of a single threshold; the visible source is
+   re-rendered at the current pose before each stage; a stage that finds no correspondence is skipped, the next
+   one goes on), optionally after moving the translation so that the visible source's centroid meets the observed
+   points' centroid (``centroid_init``). Without them an init 1-3 cm off sees nothing within a 5 mm threshold.
 
-Objects with fewer than ``min_points`` observed points, and fits that found no correspondences (fitness 0) or are
-not finite, keep their initial pose with a note in :attr:`RefineResult.notes`.
+Objects with fewer than ``min_points`` observed points, fits for which no stage found correspondences (fitness 0),
+and non-finite fits keep their initial pose with a note in :attr:`RefineResult.notes`.
 
 Configuration: the tuned defaults are the module constants below (``bench/tune_icp.py`` prints the line to paste);
 ``IcpRefiner.from_config()`` reads ``config/icp.yaml`` (written by the same script) from the source tree or from an
@@ -27,7 +32,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -44,6 +49,8 @@ TUNED_ITERATIONS = 30
 TUNED_VISIBLE_ONLY = True
 TUNED_ESTIMATOR = "generalized"
 TUNED_PASSES = 1
+TUNED_SCHEDULE: tuple[float, ...] = (1.0,)
+TUNED_CENTROID_INIT = False
 #: best setting of each estimator on the same sweep (for the point-to-plane row next to the tuned one)
 TUNED_PER_ESTIMATOR = {
     "point_to_plane": {"threshold_frac": 0.02, "visible_only": True},
@@ -75,12 +82,15 @@ def config_path() -> Path | None:
 
 
 def load_icp_config(path: str | Path | None = None, estimator: str | None = None) -> dict[str, Any]:
-    """Constructor keyword arguments from ``icp.yaml`` (threshold_frac, iterations, visible_only, estimator, passes).
+    """Constructor keyword arguments from ``icp.yaml`` (threshold_frac, iterations, visible_only, estimator,
+    passes, schedule, centroid_init).
 
     Args:
         path: the yaml file; None searches :func:`config_path` and uses the module constants if none exists.
-        estimator: None for the overall best setting; "point_to_plane" or "generalized" for the best setting of
-            that estimator (the file's ``per_estimator`` section, else :data:`TUNED_PER_ESTIMATOR`).
+        estimator: None for the overall best setting (top level of the file); "point_to_plane" or "generalized"
+            for the best SINGLE-THRESHOLD setting of that estimator (no schedule, no centroid init: the paper's
+            P2Pl-ICP row for "point_to_plane"), from the file's ``per_estimator`` section, else
+            :data:`TUNED_PER_ESTIMATOR`.
     """
     import yaml
 
@@ -92,6 +102,8 @@ def load_icp_config(path: str | Path | None = None, estimator: str | None = None
         "visible_only": TUNED_VISIBLE_ONLY,
         "estimator": TUNED_ESTIMATOR,
         "passes": TUNED_PASSES,
+        "schedule": TUNED_SCHEDULE,
+        "centroid_init": TUNED_CENTROID_INIT,
     }
     p = Path(path) if path is not None else config_path()
     data: dict[str, Any] = {}
@@ -101,12 +113,21 @@ def load_icp_config(path: str | Path | None = None, estimator: str | None = None
         data = yaml.safe_load(p.read_text()) or {}
         if not isinstance(data, dict):
             raise ValueError(f"ICP config {p} must be a mapping, got {type(data).__name__}")
+
+    def cast(key: str, value: Any) -> Any:
+        if key == "schedule":
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"ICP config schedule must be a list of multipliers, got {value!r}")
+            return tuple(float(v) for v in value)
+        return type(cfg[key])(value)
+
     for key in cfg:
         if key in data:
-            cfg[key] = type(cfg[key])(data[key])
-    if estimator is not None and estimator != cfg["estimator"]:
+            cfg[key] = cast(key, data[key])
+    if estimator is not None:
         per = (data.get("per_estimator") or {}).get(estimator) or TUNED_PER_ESTIMATOR[estimator]
-        cfg.update(estimator=estimator, **{k: type(cfg[k])(per[k]) for k in ("threshold_frac", "visible_only")})
+        cfg.update(estimator=estimator, schedule=(1.0,), centroid_init=False,
+                   **{k: cast(k, per[k]) for k in ("threshold_frac", "visible_only")})
     return cfg
 
 
@@ -117,11 +138,11 @@ def _to_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
 
 
 class IcpRefiner:
-    """Per-object point-to-plane ICP (implements :class:`spore_core.refine_api.Refiner`).
+    """Per-object ICP, point-to-plane or generalized (implements :class:`spore_core.refine_api.Refiner`).
 
     Args:
-        threshold_frac: correspondence distance as a fraction of each model's diameter (> 0).
-        iterations: ICP iterations (the paper: 30).
+        threshold_frac: fine correspondence distance as a fraction of each model's diameter (> 0).
+        iterations: ICP iterations per object and pass, split across the schedule stages (the paper: 30).
         visible_only: source = the model surface visible under the initial pose (True) or all of it.
         min_points: objects with fewer observed points are passed through.
         voxel_m: voxel size in metres used to thin target and source (0 = no thinning); 2.5 mm keeps roughly one
@@ -130,6 +151,9 @@ class IcpRefiner:
         max_source_points: cap on source points (random subset, fixed seed).
         estimator: "point_to_plane" (the paper's P2Pl-ICP) or "generalized" (Open3D generalized ICP).
         passes: ICP runs of ``iterations`` each; every pass re-renders the visible source at the current pose.
+        schedule: multipliers of the fine threshold, coarse to fine (non-increasing, > 0); ``(1.0,)`` is the
+            single-threshold ICP of the paper.
+        centroid_init: move the translation onto the observed centroid before the first stage.
     """
 
     name = "icp"
@@ -147,7 +171,16 @@ class IcpRefiner:
         max_source_points: int = 4096,
         estimator: str = TUNED_ESTIMATOR,
         passes: int = TUNED_PASSES,
+        schedule: Sequence[float] = TUNED_SCHEDULE,
+        centroid_init: bool = TUNED_CENTROID_INIT,
     ) -> None:
+        schedule = tuple(float(m) for m in schedule)
+        if not schedule or not all(np.isfinite(m) and m > 0 for m in schedule):
+            raise ValueError(f"schedule must be a non-empty sequence of positive multipliers, got {schedule}")
+        if list(schedule) != sorted(schedule, reverse=True):
+            raise ValueError(f"schedule must go from coarse to fine (non-increasing), got {schedule}")
+        if int(iterations) < len(schedule):
+            raise ValueError(f"iterations ({iterations}) must be >= the number of schedule stages ({len(schedule)})")
         if int(passes) < 1:
             raise ValueError(f"passes must be >= 1, got {passes}")
         if estimator not in ESTIMATORS:
@@ -170,6 +203,8 @@ class IcpRefiner:
         self.max_source_points = int(max_source_points)
         self.estimator = estimator
         self.passes = int(passes)
+        self.schedule = schedule
+        self.centroid_init = bool(centroid_init)
 
     @classmethod
     def from_config(
@@ -183,7 +218,8 @@ class IcpRefiner:
     def __repr__(self) -> str:
         return (
             f"IcpRefiner(threshold_frac={self.threshold_frac}, iterations={self.iterations}, "
-            f"visible_only={self.visible_only}, estimator={self.estimator!r}, passes={self.passes})"
+            f"visible_only={self.visible_only}, estimator={self.estimator!r}, passes={self.passes}, "
+            f"schedule={self.schedule}, centroid_init={self.centroid_init})"
         )
 
     # -- the two clouds -------------------------------------------------------------------------------------
@@ -221,34 +257,67 @@ class IcpRefiner:
         return pts
 
     # -- one object and the frame ------------------------------------------------------------------------
+    def stage_iterations(self) -> list[int]:
+        """ICP iterations of each schedule stage: ``iterations`` split across the stages (earlier ones get the
+        remainder), so a schedule spends the same total as a single threshold."""
+        n = len(self.schedule)
+        base, extra = divmod(self.iterations, n)
+        return [base + (1 if k < extra else 0) for k in range(n)]
+
+    def stage_thresholds(self, model: ObjectModel) -> list[float]:
+        """Correspondence distance in metres of each schedule stage (coarse to fine)."""
+        return [m * self.threshold_frac * model.diameter for m in self.schedule]
+
     def refine_object(self, frame: Frame, model: ObjectModel, T_init: np.ndarray) -> tuple[np.ndarray, str]:
-        """Refine one (4, 4) pose; returns the pose and a note ("" when refined)."""
+        """Refine one (4, 4) pose; returns the pose and a note ("" when refined).
+
+        With ``centroid_init`` the translation is first moved so that the centroid of the visible source matches
+        the centroid of the observed points. Then every schedule stage runs ``stage_iterations()`` ICP
+        iterations at its threshold, re-rendering the visible source at the current pose; a stage that finds no
+        correspondence leaves the pose as it is and the next stage goes on from there. Only when no stage of
+        any pass found correspondences (or a fit is not rigid / not finite) is the initial pose kept.
+        """
         target = self.target_cloud(frame, model.id)
         n_obs = len(target.points)
         if n_obs < self.min_points:
             return T_init.copy(), f"too few observed points ({n_obs} < {self.min_points})"
         reg = o3d.pipelines.registration
-        criteria = reg.ICPConvergenceCriteria(max_iteration=self.iterations)
         T = np.ascontiguousarray(T_init, dtype=np.float64)
-        for _ in range(self.passes):
-            # each pass re-renders the visible surface at the current pose: the first pass aligns what the
-            # (wrong) initial pose shows, which is not quite the surface the camera saw
-            source = _to_o3d(self.source_points(model, T, frame))
-            args = (source, target, self.threshold_frac * model.diameter, T)
-            if self.estimator == "generalized":
-                result = reg.registration_generalized_icp(
-                    *args, reg.TransformationEstimationForGeneralizedICP(), criteria
-                )
-            else:
-                result = reg.registration_icp(*args, reg.TransformationEstimationPointToPlane(), criteria)
-            T_new = np.asarray(result.transformation, dtype=np.float64)
-            if result.fitness <= 0.0:
-                return T_init.copy(), "icp found no correspondences; kept init"
-            if not np.all(np.isfinite(T_new)) or abs(np.linalg.det(T_new[:3, :3]) - 1.0) > 1e-3:
-                return T_init.copy(), "icp diverged (non-rigid or non-finite result); kept init"
-            T = np.ascontiguousarray(T_new)
+        src = self.source_points(model, T, frame)
+        if self.centroid_init:
+            # a PoseCNN-like init is mostly off in translation: moving the visible surface onto the observed
+            # points' centroid brings it within reach of the fine thresholds (the rotation is left alone)
+            T = T.copy()
+            T[:3, 3] += np.asarray(target.points).mean(axis=0) - transform_points(T, src).mean(axis=0)
+            src = None
+        matched = False
+        thresholds = self.stage_thresholds(model)
+        iterations = self.stage_iterations()
+        for p in range(self.passes):
+            for k, (dist, n_it) in enumerate(zip(thresholds, iterations)):
+                # each stage (and pass) re-renders the visible surface at the current pose: the initial pose
+                # shows a slightly different surface than the one the camera saw
+                if src is None or (self.visible_only and (p > 0 or k > 0)):
+                    src = self.source_points(model, T, frame)
+                criteria = reg.ICPConvergenceCriteria(max_iteration=n_it)
+                args = (_to_o3d(src), target, dist, T)
+                if self.estimator == "generalized":
+                    result = reg.registration_generalized_icp(
+                        *args, reg.TransformationEstimationForGeneralizedICP(), criteria
+                    )
+                else:
+                    result = reg.registration_icp(*args, reg.TransformationEstimationPointToPlane(), criteria)
+                if result.fitness <= 0.0:  # nothing within this threshold: the next stage may still see it
+                    continue
+                T_new = np.asarray(result.transformation, dtype=np.float64)
+                if not np.all(np.isfinite(T_new)) or abs(np.linalg.det(T_new[:3, :3]) - 1.0) > 1e-3:
+                    return T_init.copy(), "icp diverged (non-rigid or non-finite result); kept init"
+                T = np.ascontiguousarray(T_new)
+                matched = True
             if not self.visible_only:  # the source does not depend on the pose: another pass changes nothing
                 break
+        if not matched:
+            return T_init.copy(), "icp found no correspondences; kept init"
         return T, ""
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:

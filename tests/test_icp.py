@@ -7,7 +7,18 @@ import trimesh
 
 from spore_core.frame import YCBV_K, Frame
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.icp import TUNED_ESTIMATOR, IcpRefiner, load_icp_config
+import open3d as o3d
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.icp import (
+    TUNED_CENTROID_INIT,
+    TUNED_ESTIMATOR,
+    TUNED_PER_ESTIMATOR,
+    TUNED_SCHEDULE,
+    IcpRefiner,
+    load_icp_config,
+)
 from spore_core.metrics import pose_errors
 from spore_core.registry import ObjectRegistry, make_object_model
 from spore_core.render import render_scene
@@ -78,12 +89,72 @@ def test_empty_mask_and_off_target_are_passed_through(registry):
     assert result.poses.shape == (3, 4, 4) and result.chosen_iteration.tolist()[1:] == [0, 0]
 
 
+@pytest.mark.parametrize("estimator", ["generalized", "point_to_plane"])
+def test_coarse_to_fine_recovers_what_a_fine_threshold_cannot(registry, estimator):
+    # 3 cm / 10 deg off: a 5 % x diameter threshold (4-8 mm) sees no observed point; 4x, 2x, 1x pull it in
+    frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
+    before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
+    fine = IcpRefiner(threshold_frac=0.05, estimator=estimator).refine(frame, registry)
+    assert not fine.refined_mask.any() and all("no correspondences" in n for n in fine.notes)
+    np.testing.assert_array_equal(fine.poses, frame.init_poses)
+    ctf = IcpRefiner(threshold_frac=0.05, estimator=estimator, schedule=(4.0, 2.0, 1.0), centroid_init=True)
+    result = ctf.refine(frame, registry)
+    after = pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry).add
+    assert result.refined_mask.sum() >= 2, result.notes
+    assert np.median(after) < 0.1 * np.median(before), (before, after)
+
+
+def test_generalized_schedule_alone_recovers_the_same_error(registry):
+    frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
+    before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
+    result = IcpRefiner(threshold_frac=0.05, schedule=(4.0, 2.0, 1.0), estimator="generalized").refine(frame, registry)
+    after = pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry).add
+    assert result.refined_mask.all() and np.all(after < 0.2 * before), (before, after, result.notes)
+
+
+@pytest.mark.parametrize("estimator,name", [("generalized", "registration_generalized_icp"),
+                                            ("point_to_plane", "registration_icp")])
+def test_schedule_is_honoured_and_an_empty_stage_is_skipped(registry, monkeypatch, estimator, name):
+    frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
+    reg = o3d.pipelines.registration
+    real = getattr(reg, name)
+    calls: list[tuple[float, int]] = []
+
+    def spy(source, target, dist, init, estimation, criteria):
+        calls.append((dist, criteria.max_iteration))
+        if len(calls) == 1:  # the first (coarsest) stage "finds nothing": the later stages must still run
+            return reg.RegistrationResult()
+        return real(source, target, dist, init, estimation, criteria)
+
+    monkeypatch.setattr(reg, name, spy)
+    refiner = IcpRefiner(threshold_frac=0.1, iterations=31, schedule=(3.0, 1.5, 1.0), estimator=estimator)
+    model = registry[2]  # an irregular hull: point-to-plane may slide along the box's single visible face
+    T, note = refiner.refine_object(frame, model, frame.init_poses[1])
+    assert note == ""
+    assert refiner.stage_iterations() == [11, 10, 10]  # the total budget (31) split, remainder first
+    expected = [(m * 0.1 * model.diameter, n) for m, n in zip((3.0, 1.5, 1.0), (11, 10, 10))]
+    assert [c[1] for c in calls] == [e[1] for e in expected]
+    np.testing.assert_allclose([c[0] for c in calls], [e[0] for e in expected])
+    err = pose_errors(np.stack([frame.init_poses[1], T]), frame.gt_poses[[1, 1]], np.array([2, 2]), registry)
+    assert err.add[1] < 0.5 * err.add[0]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(0.1, 10.0), min_size=1, max_size=5), st.integers(5, 60), st.floats(0.01, 0.5))
+def test_stage_split_property(multipliers, iterations, frac):
+    schedule = sorted(multipliers, reverse=True)
+    r = IcpRefiner(threshold_frac=frac, iterations=iterations, schedule=schedule)
+    its = r.stage_iterations()
+    assert sum(its) == iterations and len(its) == len(schedule) and max(its) - min(its) <= 1
+    assert r.schedule == tuple(schedule)
+
+
 def test_config_loader(tmp_path):
     cfg = tmp_path / "icp.yaml"
     cfg.write_text("threshold_frac: 0.07\niterations: 12\nvisible_only: false\nsweep: []\n")
     assert load_icp_config(cfg) == {
         "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": TUNED_ESTIMATOR,
-        "passes": 1,
+        "passes": 1, "schedule": TUNED_SCHEDULE, "centroid_init": TUNED_CENTROID_INIT,
     }
     r = IcpRefiner.from_config(cfg, iterations=5)
     assert (r.threshold_frac, r.iterations, r.visible_only) == (0.07, 5, False)
@@ -91,20 +162,33 @@ def test_config_loader(tmp_path):
         load_icp_config(tmp_path / "missing.yaml")
     both = tmp_path / "both.yaml"
     both.write_text(
-        "threshold_frac: 0.2\nestimator: generalized\n"
+        "threshold_frac: 0.2\nestimator: point_to_plane\nschedule: [4, 2, 1]\ncentroid_init: true\n"
         "per_estimator:\n  point_to_plane: {threshold_frac: 0.03, visible_only: false, add_auc: 80.0}\n"
     )
-    assert load_icp_config(both)["estimator"] == "generalized"
+    best = load_icp_config(both)
+    assert (best["estimator"], best["schedule"], best["centroid_init"]) == ("point_to_plane", (4.0, 2.0, 1.0), True)
+    # a named estimator is its single-threshold setting (the paper's P2Pl-ICP row), even when it is the best one
     p2pl = load_icp_config(both, estimator="point_to_plane")
     assert (p2pl["estimator"], p2pl["threshold_frac"], p2pl["visible_only"]) == ("point_to_plane", 0.03, False)
-    assert load_icp_config(both, estimator="generalized")["threshold_frac"] == 0.2
+    assert (p2pl["schedule"], p2pl["centroid_init"]) == ((1.0,), False)
+    gicp = load_icp_config(both, estimator="generalized")  # not in the file: the module's tuned constants
+    assert gicp["threshold_frac"] == TUNED_PER_ESTIMATOR["generalized"]["threshold_frac"]
+    assert IcpRefiner.from_config(both, estimator="point_to_plane").schedule == (1.0,)
+    no_list = tmp_path / "no_list.yaml"
+    no_list.write_text("schedule: 4\n")
+    with pytest.raises(ValueError, match="schedule must be a list"):
+        load_icp_config(no_list)
     bad = tmp_path / "bad.yaml"
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(ValueError, match="mapping"):
         load_icp_config(bad)
 
 
-@pytest.mark.parametrize("kwargs", [{"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}, {"passes": 0}])
+@pytest.mark.parametrize("kwargs", [
+    {"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}, {"passes": 0},
+    {"schedule": ()}, {"schedule": (2.0, 0.0)}, {"schedule": (1.0, 2.0)}, {"schedule": (4.0, float("nan"))},
+    {"schedule": (4.0, 2.0, 1.0), "iterations": 2},
+])
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError):
         IcpRefiner(**{"threshold_frac": 0.1, **kwargs})
