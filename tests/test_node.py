@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import time
 
 import numpy as np
 import pytest
@@ -232,18 +233,51 @@ def test_tiny_mask_object_passes_through_flagged(ros, frames):
 
 def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
     harness, _ = ros
-    before = harness.node_values()
+
+    def settled(at_least: int):
+        v = harness.node_values()
+        n = int(v.get("frames_in", -1))
+        return v if n >= at_least and int(v["frames_refined"]) + int(v["frames_rejected"]) == n else None
+
+    time.sleep(0.5)  # > 2 status periods: the newest status postdates the previous test's last frame
+    before = harness.wait(lambda: settled(0), 30, "a settled node status")
     stamps = [next_stamp(frames) for _ in frames]
     for bf, t in zip(frames, stamps):  # back to back: far faster than one refinement
         harness.publish(set_stamp(frame_msgs(bf), t))
     harness.wait(lambda: harness.poses_at(stamps[-1]), RESULT_TIMEOUT_S, "the newest frame")  # never replaced
     n_in = int(before["frames_in"]) + len(frames)
-    vals = harness.wait_counter("frames_in", n_in, 10)
-    vals = harness.wait(
-        lambda: (v := harness.node_values()) and int(v["frames_refined"]) + int(v["frames_rejected"]) == n_in and v,
-        30, "every frame refined or rejected")
+    try:  # every frame in is refined or counted under a reason
+        vals = harness.wait(lambda: settled(n_in), 30, "every frame refined or rejected")
+    except AssertionError as err:
+        raise AssertionError(f"{err}: {harness.node_values()}") from None
+    assert int(vals["frames_in"]) == n_in
     assert int(vals["frames_replaced"]) > int(before["frames_replaced"])
     assert int(vals["rejected.replaced"]) == int(vals["frames_replaced"])
+
+
+def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
+    harness, proc = ros
+    from sensor_msgs.msg import Image
+
+    from spore_ros.qos import make_qos
+
+    # a sensor-data style publisher: best effort cannot serve the node's reliable subscription
+    pub = harness.node.create_publisher(Image, "depth", make_qos("best_effort", 5))
+    try:
+        proc.wait_log(r"incompatible QoS on input 'depth'.*RELIABILITY", 30)
+        vals = harness.wait_counter("frames_in", 0, 1)
+        harness.wait(lambda: "qos_incompatible.depth" in harness.node_values(), 10, "qos_incompatible on /diagnostics")
+    finally:
+        harness.node.destroy_publisher(pub)
+    assert vals
+
+
+def test_watchdog_names_silent_inputs(ros):
+    _, proc = ros
+    # nothing has been published for a while: the watchdog (timeout 2 s here) names the inputs
+    m = proc.wait_log(r"inputs without messages: .*'/camera_info' silent for [0-9.]+ s since the last one: "
+                      r"(\d+) publisher\(s\)", 30)
+    assert int(m.group(1)) >= 1
 
 
 def test_looped_replay_resets_and_keeps_refining(ros, frames):
