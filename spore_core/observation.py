@@ -230,17 +230,33 @@ def scene_surface_distance(
     pi, pj = ii[near], jj[near]
     if len(pi) == 0:
         return out
-    q = query[pi]  # (P, N, 3)
+    # Per pair only the query points inside j's bounding sphere grown by far_m can come closer than far_m to
+    # j's surface (every other point saturates anyway): gather those, padded to the pair with the most.
+    if centroids is not None and radii is not None:
+        cand = (query[pi] - centroids[pj][:, None]).norm(dim=-1) < (radii[pj] + far_m)[:, None]  # (P, N)
+    else:
+        cand = torch.ones((len(pi), N), dtype=torch.bool, device=query.device)
+    n_cand = cand.sum(-1)
+    C = int(n_cand.max())
+    if C == 0:
+        return out
+    # stable sort puts the candidates first, in their original order
+    idx = torch.sort((~cand).to(torch.uint8), dim=-1, stable=True).indices[:, :C]  # (P, C)
+    valid = torch.arange(C, device=query.device)[None] < n_cand[:, None]
+    q = torch.gather(query[pi], 1, idx[..., None].expand(-1, -1, 3))  # (P, C, 3)
     y, ny = ref_points[pj], ref_normals[pj]  # (P, R, 3)
-    d = torch.cdist(q, y)  # (P, N, R)
+    d = torch.cdist(q, y)  # (P, C, R)
     dmin = d.min(dim=-1).values
     # dot(n_y, x - y) < 0 <=> x lies behind the surface at y; as one matmul over all pairs
     behind = (q @ ny.transpose(1, 2)) < (y * ny).sum(-1)[:, None, :]
     voters = d <= dmin[..., None] + vote_band_m
     frac = (behind & voters).sum(-1).float() / voters.sum(-1).clamp(min=1).float()
     sd = torch.where(frac > INSIDE_QUORUM, -dmin, dmin).clamp(max=far_m)
+    sd = torch.where(valid, sd, torch.full_like(sd, float(far_m)))
+    per_pair = torch.full((len(pi), N), float(far_m), dtype=query.dtype, device=query.device)
+    per_pair = per_pair.scatter(1, idx, sd)  # padded slots point at non-candidates and write far_m there
     obj = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
-    obj = obj.scatter_reduce(0, pi[:, None].expand(-1, N), sd, "amin", include_self=True)
+    obj = obj.scatter_reduce(0, pi[:, None].expand(-1, N), per_pair, "amin", include_self=True)
     return torch.minimum(out, obj)
 
 

@@ -234,7 +234,8 @@ def save_records(path: Path, records: list[SceneRecord]) -> None:
 
 def load_records(path: Path) -> list[SceneRecord]:
     """Inverse of :func:`save_records`."""
-    z = np.load(path, allow_pickle=False)
+    with np.load(path, allow_pickle=False) as f:
+        z = {k: f[k] for k in f.files}  # an NpzFile decompresses on every access: read each array once
     obj_off = np.concatenate([[0], np.cumsum(z["n_obj"])])
     pt_off = np.concatenate([[0], np.cumsum(z["n_pts"])])
     out = []
