@@ -278,6 +278,29 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
         ) from err
 
 
+#: grid (metres / quaternion units) refined poses are reported on, see :func:`snap_poses`
+POSE_GRID = 1e-7
+
+
+def snap_poses(T: np.ndarray, grid: float = POSE_GRID) -> np.ndarray:
+    """(M, 4, 4) rigid poses -> the same poses with translation and (w >= 0) quaternion rounded to ``grid``.
+
+    Backends are not bit-reproducible: Open3D's generalized ICP sums its normal equations in thread order, so
+    two runs on one frame differ by ~1e-13. Reporting poses on a 1e-7 grid (0.1 um, ~1e-5 deg) makes replays
+    byte-identical (a value would need to sit within 1e-13 of a grid midpoint to flip).
+    """
+    from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
+
+    T = np.asarray(T, dtype=np.float64)
+    if len(T) == 0:
+        return T.copy()
+    q = matrix_to_quaternion(T[:, :3, :3])
+    q = np.where(q[:, 3:4] < 0, -q, q)  # q and -q are one rotation: pick one before rounding
+    q = np.round(q / grid) * grid
+    t = np.round(T[:, :3, 3] / grid) * grid
+    return make_pose(quaternion_to_matrix(q / np.linalg.norm(q, axis=-1, keepdims=True)), t)
+
+
 def _pose_change(T_init: np.ndarray, T_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(M, 4, 4) x2 -> (translation change mm (M,), rotation change deg (M,))."""
     dt = np.linalg.norm(T_new[:, :3, 3] - T_init[:, :3, 3], axis=-1) * 1000.0
@@ -431,7 +454,7 @@ class RefinePipeline:
                 log.exception("refiner backend %s failed", getattr(self.refiner, "name", "?"))
                 raise _Reject("refiner_error", f"backend {getattr(self.refiner, 'name', '?')}: {type(err).__name__}: {err}") from err
             idx = np.nonzero(keep)[0]
-            poses[idx] = sub_poses
+            poses[idx] = snap_poses(sub_poses)
             chosen[idx] = np.asarray(sub_result.chosen_iteration, dtype=np.int64).reshape(-1)
             if sub_result.scores is not None:
                 scores[idx] = np.asarray(sub_result.scores, dtype=np.float64).reshape(-1)

@@ -20,6 +20,7 @@ Run: ``python -m spore_ros.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or 
 from __future__ import annotations
 
 import collections
+import os
 import sys
 import threading
 import time
@@ -214,6 +215,8 @@ class RefinerNode(Node):
                 self._refined += 1
                 self._refine_ms.append(refine_ms)
                 self._latency_ms.append((time.monotonic() - t_matched) * 1e3)
+        if not self.context.ok():  # shut down while refining: nothing can be published any more
+            return
         for topic, msg in outputs.items():
             pub = self._pubs.get(topic)
             if pub is not None and msg is not None:
@@ -307,7 +310,11 @@ class RefinerNode(Node):
                                   throttle_duration_sec=self.params.watchdog_timeout_s)
 
     def destroy_node(self) -> None:
-        self._worker.stop()
+        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker is a
+        # daemon thread, and a frame still refining after 0.5 s is dropped (its publishers are gone anyway)
+        self._worker.stop(timeout_s=0.5)
+        if not self._worker.idle():
+            self.get_logger().warning("shutting down while a frame is being refined: its result is dropped")
         super().destroy_node()
 
 
@@ -369,4 +376,9 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    # skip interpreter teardown (1-2 s with Open3D / torch loaded, and a daemon worker may still be inside
+    # native code): everything that must be flushed or closed was, in main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

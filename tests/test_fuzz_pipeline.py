@@ -18,6 +18,7 @@ from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_ros.fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
 from spore_ros.pipeline import (
     FLAG_TINY_MASK,
+    POSE_GRID,
     REASONS,
     TOPIC_DIAGNOSTICS,
     TOPIC_REFINED_POSES,
@@ -156,10 +157,24 @@ def test_valid_specs_decode_to_the_scene_they_describe(registry, spec):
     assert res.object_ids.tolist() == sorted(spec.ids)
     assert res.frame.depth.shape == (spec.height, spec.width)
     assert np.all((res.frame.depth > 0.8) & (res.frame.depth < 1.25))  # the generated table and objects, metres
-    np.testing.assert_allclose(
-        res.result.poses, res.frame.init_poses, atol=0)  # init backend returns what it was given
+    # the init backend returns what it was given, reported on the pipeline's 1e-7 pose grid
+    np.testing.assert_allclose(res.result.poses, res.frame.init_poses, rtol=0, atol=5 * POSE_GRID)
 
 
 def test_build_case_rejects_an_empty_image_size():
     with pytest.raises(ValueError, match="image size"):
         build_case(FuzzSpec(height=0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3),
+       angle=st.floats(-np.pi, np.pi), t=st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
+    from spore_core.geometry import axis_angle_to_matrix, make_pose
+    from spore_ros.pipeline import snap_poses
+
+    T = make_pose(axis_angle_to_matrix(np.array(axis), angle), np.array(t))[None]
+    S = snap_poses(T)
+    np.testing.assert_allclose(S, T, rtol=0, atol=5 * POSE_GRID)
+    np.testing.assert_allclose(S[0, :3, :3] @ S[0, :3, :3].T, np.eye(3), atol=1e-12)
+    np.testing.assert_array_equal(snap_poses(S), S)  # a snapped pose is a fixed point: replays stay stable

@@ -235,7 +235,7 @@ def test_bad_input_is_rejected_and_the_next_frame_refined(registry, bag_frames, 
     after = pipe.process(*good)
     assert after.ok, after.detail
     assert len(pipe.refiner.calls) == 1
-    np.testing.assert_allclose(after.result.poses[:, 0, 3] - after.frame.init_poses[:, 0, 3], 0.001, atol=1e-12)
+    np.testing.assert_allclose(after.result.poses[:, 0, 3] - after.frame.init_poses[:, 0, 3], 0.001, atol=5e-7)  # 1e-7 pose grid
     assert pipe.stats.frames_in == 2 and pipe.stats.frames_ok == 1 and pipe.stats.rejected == {reason: 1}
 
 

@@ -7,6 +7,7 @@ of the initial and the refined poses are printed (objects pooled, YCB-V AD conve
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,8 +42,8 @@ def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
 
 def run(args: argparse.Namespace) -> int:
     from msg_bridge.types import rosbags_types
-    from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames, read_metadata
-    from spore_ros.pipeline import BackendError, PipelineParams, RefinePipeline, build_outputs, load_params_yaml
+    from spore_ros.bag_io import BagError, read_metadata
+    from spore_ros.pipeline import BackendError, PipelineParams, RefinePipeline, load_params_yaml
 
     flat: dict[str, Any] = {}
     params = PipelineParams()
@@ -60,7 +61,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"spore replay: {err}", file=sys.stderr)
         return 1
 
-    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize
     from spore_core.ycbv_models import ycbv_registry
     from spore_ros.pipeline import make_backend
 
@@ -84,11 +84,52 @@ def run(args: argparse.Namespace) -> int:
         return 2
     pipeline = RefinePipeline(registry, backend, params)
     types = rosbags_types()
-    errors_init: list[PoseErrors] = []
-    errors_ref: list[PoseErrors] = []
+    errors_init: list[Any] = []
+    errors_ref: list[Any] = []
+    t_start = time.perf_counter()
+    interrupted = _exit_on_sigterm()
+    try:
+        n_frames, n_ok, failure = _replay_into(args, metadata, types, pipeline, registry, backend_name,
+                                               errors_init, errors_ref)
+    except KeyboardInterrupt:  # SIGINT, or SIGTERM via _exit_on_sigterm: the BagWriter has finished the file
+        print(f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed "
+              f"so far", file=sys.stderr)
+        # exit now: the bag is finished, and interpreter teardown with Open3D / torch loaded takes 1-2 s,
+        # longer than a supervisor's stop timeout should have to wait
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    elapsed = time.perf_counter() - t_start
+    return _summary(args, pipeline, backend_name, n_frames, n_ok, failure, elapsed, errors_init, errors_ref)
+
+
+def _exit_on_sigterm() -> Any:
+    """Turn SIGTERM into KeyboardInterrupt (so ``with`` blocks finish the output bag); returns a function that
+    names the signal received ("" when none)."""
+    import signal
+
+    got: list[str] = []
+
+    def handler(signum: int, _frame: Any) -> None:
+        got.append(signal.Signals(signum).name)
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (embedded use): keep the default
+        pass
+    return lambda: got[-1] if got else ""
+
+
+def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: Any, registry: Any,
+                 backend_name: str, errors_init: list, errors_ref: list) -> tuple[int, int, Any]:
+    """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
+    from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
+    from spore_ros.pipeline import build_outputs
+
     n_frames = n_ok = 0
     failure: BagError | None = None
-    t_start = time.perf_counter()
     with BagWriter(args.out, types) as out:
         for name, records in metadata.items():
             for rec in records:
@@ -128,7 +169,13 @@ def run(args: argparse.Namespace) -> int:
                         errors_ref.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
         except BagError as err:
             failure = err
-    elapsed = time.perf_counter() - t_start
+    return n_frames, n_ok, failure
+
+
+def _summary(args: argparse.Namespace, pipeline: Any, backend_name: str, n_frames: int, n_ok: int, failure: Any,
+             elapsed: float, errors_init: list, errors_ref: list) -> int:
+    from spore_core.metrics import PoseErrors, summarize
+
     stats = pipeline.stats.as_dict()
     print(f"{n_frames} frames, {n_ok} refined, rejected {stats['rejected'] or 'none'}, backend {backend_name}, "
           f"{elapsed:.1f} s; wrote {args.out}")

@@ -1,0 +1,84 @@
+"""Replaying the same bag twice gives byte-identical refined poses (CDR bytes of every /refined_poses message).
+
+The two replays run as separate processes with different hash seeds and thread counts, so that nothing that
+varies between runs (dict order of hashed keys, thread scheduling in BLAS / torch reductions) can leak into
+the poses. Parametrised over the backends available at collection time: icp always, spore once its
+weights ship (a separate test insists on them as soon as the learned backend module exists).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from spore_ros.bag_io import OUTPUT_TOPICS
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_BAG = ROOT / "bags" / "demo.mcap"
+SPORE_MODULE = ROOT / "spore_core" / "spore_refiner.py"
+MAX_FRAMES = 2
+
+
+def _spore_weights() -> Path | None:
+    if not SPORE_MODULE.exists():
+        return None
+    from spore_core.spore_refiner import DEFAULT_WEIGHTS
+
+    return Path(DEFAULT_WEIGHTS)
+
+
+def available_backends() -> list[str]:
+    backends = ["init", "icp"]
+    weights = _spore_weights()
+    if weights is not None and weights.exists():
+        backends.append("spore")
+    return backends
+
+
+def _replay(out: Path, backend: str, hash_seed: str, threads: str) -> None:
+    env = dict(os.environ, PYTHONHASHSEED=hash_seed, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
+    cmd = [sys.executable, "-c", "import sys; from spore_ros.cli import main; sys.exit(main(sys.argv[1:]))",
+           "replay", str(DEMO_BAG), "--out", str(out), "--backend", backend, "--max-frames", str(MAX_FRAMES)]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _refined_pose_bytes(path: Path) -> list[tuple[int, bytes]]:
+    """(log time ns, raw CDR bytes) of every /refined_poses message, in file order."""
+    with open(path, "rb") as fh:
+        return [(m.log_time, bytes(m.data)) for _, ch, m in make_reader(fh).iter_messages(
+            topics=[OUTPUT_TOPICS["refined_poses"]], log_time_order=False)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", available_backends())
+def test_replaying_twice_gives_byte_identical_refined_poses(tmp_path, backend):
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    _replay(a, backend, hash_seed="1", threads="1")
+    _replay(b, backend, hash_seed="12345", threads="2")
+    pa, pb = _refined_pose_bytes(a), _refined_pose_bytes(b)
+    assert len(pa) == MAX_FRAMES, pa
+    assert [t for t, _ in pa] == [t for t, _ in pb]
+    for (t, x), (_, y) in zip(pa, pb):
+        assert x == y, f"refined poses of frame {t} differ between two replays ({backend})"
+
+
+def test_refined_poses_bytes_change_when_the_poses_do(tmp_path):
+    """The comparison above can fail: different backends give different bytes for the same frames."""
+    a, b = tmp_path / "init.mcap", tmp_path / "icp.mcap"
+    _replay(a, "init", hash_seed="0", threads="1")
+    _replay(b, "icp", hash_seed="0", threads="1")
+    assert [x for _, x in _refined_pose_bytes(a)] != [x for _, x in _refined_pose_bytes(b)]
+
+
+def test_learned_backend_ships_its_weights():
+    """Once spore_core/spore_refiner.py exists, the default weights must exist too, so that the spore
+    determinism case above is collected rather than silently left out."""
+    weights = _spore_weights()
+    if weights is None:
+        return  # the learned backend module is not in the tree: nothing to ship yet
+    assert weights.exists(), f"{weights} is missing: the spore backend cannot run and is not determinism-tested"
