@@ -13,6 +13,7 @@ INPAINT_RADIUS = 3
 BLUR_KSIZE = 9
 BLUR_SIGMA = 10.0
 MAX_HOLE_PX = 1500  # larger holes are not surfaces to inpaint but missing background
+_BLOCK_PX = 16384  # pixels per block of the per-pixel normal arithmetic (fits in cache)
 # Prewitt: central difference averaged over 3 rows; /6 makes it a per-pixel derivative
 _PREWITT_U = np.array([[-1.0, 0.0, 1.0]] * 3, dtype=np.float32) / 6.0
 _PREWITT_V = _PREWITT_U.T.copy()
@@ -96,16 +97,42 @@ def observed_normals(
     fx, fy, cx, cy = (np.float32(x) for x in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
     u = (np.arange(W, dtype=np.float32) - cx)[None, :] / fx  # ray x / z
     v = (np.arange(H, dtype=np.float32) - cy)[:, None] / fy  # ray y / z
+    n = np.empty((H, W, 3), np.float32)
+    undefined = (z <= 0) | big
+    # Blocks of rows: the per-pixel arithmetic is the same, but a dozen full-image temporaries (1.2 MB each at
+    # 640 x 480) cost more in page faults than in arithmetic.
+    rows = max(1, _BLOCK_PX // max(W, 1))
+    for r0 in range(0, H, rows):
+        r1 = min(H, r0 + rows)
+        _normals_rows(z[r0:r1], zu[r0:r1], zv[r0:r1], u, v[r0:r1], fx, fy, n[r0:r1])
+    n[undefined] = 0.0
+    return n
+
+
+def _normals_rows(
+    z: np.ndarray,
+    zu: np.ndarray,
+    zv: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    fx: np.float32,
+    fy: np.float32,
+    out: np.ndarray,
+) -> None:
+    """Unit normals of rows of a depth image into ``out`` (h, W, 3) float32, facing the camera (0 if degenerate).
+
+    Args:
+        z: (h, W) smoothed depth, metres; zu, zv: (h, W) its per-pixel derivatives along u and v.
+        u: (1, W) and v: (h, 1) ray slopes ``(u - cx) / fx`` and ``(v - cy) / fy`` of the pixels.
+        fx, fy: focal lengths, pixels.
+    """
     # X(u, v) = (u z, v z, z) per pixel: tangents a = dX/du = (u zu + z/fx, v zu, zu), b = dX/dv = (u zv, v zv + z/fy, zv)
     ax, ay, az = u * zu + z / fx, v * zu, zu
     bx, by, bz = u * zv, v * zv + z / fy, zv
-    n = np.empty((H, W, 3), np.float32)
-    n[..., 0] = ay * bz - az * by
-    n[..., 1] = az * bx - ax * bz
-    n[..., 2] = ax * by - ay * bx
-    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
-    facing = n[..., 0] * u + n[..., 1] * v + n[..., 2]  # dot with the viewing ray (u, v, 1)
+    out[..., 0] = ay * bz - az * by
+    out[..., 1] = az * bx - ax * bz
+    out[..., 2] = ax * by - ay * bx
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", out, out))
+    facing = out[..., 0] * u + out[..., 1] * v + out[..., 2]  # dot with the viewing ray (u, v, 1)
     scale = np.where(norm > 1e-12, np.where(facing > 0, -1.0, 1.0) / np.maximum(norm, 1e-12), 0.0)
-    n *= scale[..., None].astype(np.float32)
-    n[(z <= 0) | big] = 0.0
-    return n
+    out *= scale[..., None].astype(np.float32)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+_CONSENSUS_BLOCK = 512  # points per block of the RANSAC consensus count
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,18 @@ def _ls_plane(pts: np.ndarray) -> tuple[np.ndarray, float]:
     return _orient(n, -float(n @ c))
 
 
+def _consensus(pts: np.ndarray, normals: np.ndarray, offsets: np.ndarray, threshold_m: float) -> np.ndarray:
+    """(I,) number of the (N, 3) points within ``threshold_m`` of each of the (I,) planes ``normals . x + offsets``.
+
+    Blocks of points keep the (block, I) distance table in cache: the whole (N, I) table (3 MB for 2000 x 200)
+    costs page faults that made this several times slower than the arithmetic.
+    """
+    counts = np.zeros(len(normals), dtype=np.int64)
+    for s in range(0, len(pts), _CONSENSUS_BLOCK):
+        counts += (np.abs(pts[s : s + _CONSENSUS_BLOCK] @ normals.T + offsets) < threshold_m).sum(axis=0)
+    return counts
+
+
 def fit_plane(
     depth: np.ndarray,
     K: np.ndarray,
@@ -161,7 +174,7 @@ def fit_plane(
         return PlaneFit(empty, 0, float("inf"), False, "degenerate background (collinear points)")
     normals = normals[good] / norms[good, None]
     offsets = -np.einsum("ij,ij->i", normals, tri[good, 0])
-    counts = (np.abs(pts @ normals.T + offsets) < threshold_m).sum(axis=0)
+    counts = _consensus(pts, normals, offsets, threshold_m)
     best = int(np.argmax(counts))
     n, d = normals[best], float(offsets[best])
 

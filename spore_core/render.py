@@ -122,21 +122,21 @@ class ObjectRaycaster:
         # Ray o + s d in camera -> R^T (o - t) + s R^T d in the object frame; s is unchanged, and since d has
         # z = 1 in the camera frame, s at the hit is the camera-frame depth.
         origin_obj = -np.einsum("pji,pj->pi", R, t)  # (P, 3)
-        d_obj = np.einsum("pji,nj->pni", R, d_cam)  # (P, n, 3)
         rays = np.empty((P, d_cam.shape[0], 6), dtype=np.float32)
         rays[..., :3] = origin_obj[:, None, :]
-        rays[..., 3:] = d_obj
+        rays[..., 3:] = d_cam @ R  # (P, n, 3) = R^T d per pose; matmul is several times faster than einsum here
         out = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
         s = out["t_hit"].numpy()  # (P, n), inf on a miss
         hit = np.isfinite(s)
         depth = np.where(hit, s, 0.0).astype(np.float32)
         n_obj = out["primitive_normals"].numpy().astype(np.float64)  # (P, n, 3)
-        n_cam = np.einsum("pij,pnj->pni", R, n_obj)
+        n_cam = n_obj @ R.transpose(0, 2, 1)  # (P, n, 3) = R n per pose
         # Face the camera: open meshes and inconsistent winding would otherwise give back-facing normals.
         flip = np.einsum("pni,ni->pn", n_cam, d_cam) > 0
-        n_cam[flip] *= -1.0
-        n_cam[~hit] = 0.0
-        return depth.reshape(P, h, w), n_cam.astype(np.float32).reshape(P, h, w, 3)
+        sign = np.where(flip, np.float32(-1.0), np.float32(1.0)) * hit  # 0 on a miss
+        n_cam32 = n_cam.astype(np.float32)
+        n_cam32 *= sign[..., None]
+        return depth.reshape(P, h, w), n_cam32.reshape(P, h, w, 3)
 
 
 _CACHE: "weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster]" = weakref.WeakKeyDictionary()

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from .frame import Frame
@@ -78,13 +79,16 @@ def observe(frame: Frame | ObservedScene | tuple) -> ObservedScene:
 
 
 def _window(mask: np.ndarray, margin_frac: float, margin_px: int) -> tuple[int, int, int, int] | None:
-    vs, us = np.nonzero(mask)
-    if len(vs) == 0:
+    """(v0, v1, u0, u1) bounding box of the (H, W) bool ``mask`` grown by ``margin_frac`` of its size plus
+    ``margin_px`` pixels on every side and clipped to the image; None for an empty mask."""
+    # cv2.boundingRect scans the mask once in C: np.nonzero materialised every index (2 ms for a full image)
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
+    if w == 0 or h == 0:
         return None
     H, W = mask.shape
-    mv = int(margin_px + margin_frac * (vs.max() - vs.min() + 1))
-    mu = int(margin_px + margin_frac * (us.max() - us.min() + 1))
-    return max(0, vs.min() - mv), min(H, vs.max() + 1 + mv), max(0, us.min() - mu), min(W, us.max() + 1 + mu)
+    mv = int(margin_px + margin_frac * h)
+    mu = int(margin_px + margin_frac * w)
+    return max(0, y - mv), min(H, y + h + mv), max(0, x - mu), min(W, x + w + mu)
 
 
 def score_candidates(
