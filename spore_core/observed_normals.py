@@ -126,13 +126,21 @@ def _normals_rows(
         u: (1, W) and v: (h, 1) ray slopes ``(u - cx) / fx`` and ``(v - cy) / fy`` of the pixels.
         fx, fy: focal lengths, pixels.
     """
-    # X(u, v) = (u z, v z, z) per pixel: tangents a = dX/du = (u zu + z/fx, v zu, zu), b = dX/dv = (u zv, v zv + z/fy, zv)
-    ax, ay, az = u * zu + z / fx, v * zu, zu
-    bx, by, bz = u * zv, v * zv + z / fy, zv
-    out[..., 0] = ay * bz - az * by
-    out[..., 1] = az * bx - ax * bz
-    out[..., 2] = ax * by - ay * bx
-    norm = np.sqrt(np.einsum("hwc,hwc->hw", out, out))
-    facing = out[..., 0] * u + out[..., 1] * v + out[..., 2]  # dot with the viewing ray (u, v, 1)
-    scale = np.where(norm > 1e-12, np.where(facing > 0, -1.0, 1.0) / np.maximum(norm, 1e-12), 0.0)
-    out *= scale[..., None].astype(np.float32)
+    # X(u, v) = (u z, v z, z) per pixel has tangents a = dX/du = (u zu + z/fx, v zu, zu) and
+    # b = dX/dv = (u zv, v zv + z/fy, zv); their cross product expands to
+    # a x b = z / (fx fy) * (-fx zu, -fy zv, fx u zu + fy v zv + z), and only its direction matters
+    # (z > 0 wherever a normal is kept), so the bracket is normalised: a third of the arithmetic of the cross
+    # product, and no cancellation between its terms.
+    fzu = fx * zu
+    fzv = fy * zv
+    nz = u * fzu
+    nz += v * fzv
+    nz += z
+    out[..., 0] = -fzu
+    out[..., 1] = -fzv
+    out[..., 2] = nz
+    norm = np.sqrt(fzu * fzu + fzv * fzv + nz * nz)
+    # dot with the viewing ray (u, v, 1) is -(fx u zu + fy v zv) + nz = z > 0 wherever z is valid, so the
+    # bracket always faces away from the camera there: flip it
+    scale = np.where(norm > 0, np.float32(-1.0) / np.maximum(norm, np.float32(1e-30)), np.float32(0.0))
+    out *= scale[..., None]
