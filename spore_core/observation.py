@@ -48,49 +48,18 @@ class TargetClouds:
     n_observed: np.ndarray
 
 
-def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H, W) depth (metres) -> (H, W, 3) camera-frame unit normals by central differences of back-projected
-    points, oriented towards the camera; zero where a neighbour is missing.
-
-    Private fallback used when the scoring module (image-space normals with inpainting and blur) is absent.
-    """
-    H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W]
-    z = depth.astype(np.float64)
-    P = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
-    du = np.zeros_like(P)
-    dv = np.zeros_like(P)
-    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dv[1:-1] = P[2:] - P[:-2]
-    n = np.cross(du, dv)
-    valid = z > 0
-    ok = valid.copy()
-    ok[:, 1:-1] &= valid[:, 2:] & valid[:, :-2]
-    ok[1:-1] &= valid[2:] & valid[:-2]
-    ok[[0, -1]] = False
-    ok[:, [0, -1]] = False
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.where(ok[..., None] & (norm > 0), n / np.maximum(norm, 1e-12), 0.0)
-    flip = np.sum(n * P, axis=-1) > 0  # normals must face the camera (P is the viewing ray)
-    n[flip] *= -1.0
-    return n.astype(np.float32)
-
-
 def observed_normal_image(
     depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48
 ) -> np.ndarray:
-    """(H, W, 3) observed normals: :mod:`spore_core.observed_normals` (inpainting, blur, derivatives) when
-    available, else :func:`depth_normals`.
+    """(H, W, 3) observed camera-frame normals of :mod:`spore_core.observed_normals` (inpainting, blur, derivatives).
 
     Args:
         roi: (H, W) bool pixels that need normals (e.g. ``labels > 0``): only their bounding box grown by
             ``margin_px`` is processed (the blur and derivatives are local, so inside it nothing changes except
             within a blur radius of the crop border), zeros elsewhere. None = the whole image.
     """
-    try:
-        from .observed_normals import observed_normals as estimate
-    except ImportError:
-        estimate = depth_normals
+    from .observed_normals import observed_normals as estimate
+
     if roi is None:
         return np.asarray(estimate(depth, K), dtype=np.float32)
     out = np.zeros(depth.shape + (3,), np.float32)
@@ -245,13 +214,22 @@ def scene_surface_distance(
     valid = torch.arange(C, device=query.device)[None] < n_cand[:, None]
     q = torch.gather(query[pi], 1, idx[..., None].expand(-1, -1, 3))  # (P, C, 3)
     y, ny = ref_points[pj], ref_normals[pj]  # (P, R, 3)
-    d = torch.cdist(q, y)  # (P, C, R)
-    dmin = d.min(dim=-1).values
-    # dot(n_y, x - y) < 0 <=> x lies behind the surface at y; as one matmul over all pairs
-    behind = (q @ ny.transpose(1, 2)) < (y * ny).sum(-1)[:, None, :]
-    voters = d <= dmin[..., None] + vote_band_m
-    frac = (behind & voters).sum(-1).float() / voters.sum(-1).clamp(min=1).float()
-    sd = torch.where(frac > INSIDE_QUORUM, -dmin, dmin).clamp(max=far_m)
+    R = y.shape[1]
+    # One matmul gives both |x - y|^2 - |x|^2 = |y|^2 - 2 x.y and the side n_y . (x - y) of every pair:
+    # [x, 1] @ [[-2 y, n_y], [|y|^2, -n_y . y]]
+    q1 = torch.cat([q, torch.ones_like(q[..., :1])], dim=-1)  # (P, C, 4)
+    rhs = torch.cat([torch.cat([-2.0 * y, ny], dim=1), torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)], dim=1)[..., None]],
+                    dim=-1).transpose(1, 2)  # (P, 4, 2R)
+    both = q1 @ rhs  # (P, C, 2R)
+    d2 = both[..., :R] + (q * q).sum(-1, keepdim=True)
+    d2min = d2.min(dim=-1).values.clamp(min=0.0)
+    dmin = d2min.sqrt()
+    # Votes as 0/1 floats: reducing bool tensors makes torch copy them to int64 first, which dominated here.
+    voter = (((dmin + vote_band_m) ** 2)[..., None] - d2).clamp(min=0.0).sign_()  # within the band of the nearest
+    behind = (-both[..., R:]).clamp(min=0.0).sign_()  # n_y . (x - y) < 0: x lies behind the surface at y
+    n_vote = voter.sum(-1)
+    n_in = (voter * behind).sum(-1)
+    sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
     sd = torch.where(valid, sd, torch.full_like(sd, float(far_m)))
     per_pair = torch.full((len(pi), N), float(far_m), dtype=query.dtype, device=query.device)
     per_pair = per_pair.scatter(1, idx, sd)  # padded slots point at non-candidates and write far_m there

@@ -20,7 +20,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -133,54 +133,10 @@ class SceneRecord:
 
 
 def scene_registry(dataset: str, seed: int) -> ObjectRegistry:
-    """The registry the scenes are drawn from (``scene_gen.registry_for``; YCB-V stand-ins until it exists)."""
-    try:
-        from .scene_gen import registry_for
-    except ImportError:
-        from .ycbv_models import ycbv_registry
+    """The registry the scenes are drawn from (``scene_gen.registry_for``)."""
+    from .scene_gen import registry_for
 
-        return ycbv_registry()
     return registry_for(dataset, seed)
-
-
-def _fallback_frames(registry: ObjectRegistry, n_frames: int, seed: int) -> list[Frame]:
-    """Private stand-in for ``scene_gen.generate_frames``: 3-6 upright objects, random yaw, on a table seen from
-    40-70 degrees elevation, rendered with :func:`spore_core.render.render_scene`. No physics, no noise."""
-    from .frame import YCBV_K, YCBV_SIZE
-    from .geometry import make_pose
-    from .render import render_scene
-
-    rng = np.random.default_rng(seed)
-    ids = list(registry)
-    frames = []
-    for _ in range(n_frames):
-        elev = np.deg2rad(rng.uniform(40, 70))
-        dist = rng.uniform(0.6, 0.9)
-        # camera-from-table: table z axis up, camera looking at the table origin
-        R_ct = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.pi / 2 + elev)
-        T_ct = make_pose(R_ct, np.array([0.0, 0.0, dist]))
-        chosen = rng.choice(ids, size=int(rng.integers(3, 7)), replace=False)
-        models = [registry[int(i)] for i in sorted(chosen)]
-        placed: list[tuple[np.ndarray, float]] = []
-        poses = []
-        for m in models:
-            for _try in range(30):
-                xy = rng.uniform(-0.18, 0.18, 2)
-                r_fp = 0.8 * m.radius
-                if all(np.linalg.norm(xy - q) > r_fp + rq for q, rq in placed):
-                    break
-            placed.append((xy, r_fp))
-            Rz = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
-            zmin = float(np.min(np.asarray(m.mesh.vertices) @ Rz[2]))
-            poses.append(T_ct @ make_pose(Rz, np.array([xy[0], xy[1], -zmin + 1e-4])))
-        poses = np.stack(poses)
-        n = T_ct[:3, 2]
-        plane = np.concatenate([n, [-n @ T_ct[:3, 3]]])
-        sr = render_scene(models, poses, YCBV_K, YCBV_SIZE, plane=plane, plane_extent=0.5)
-        frames.append(Frame(depth=sr.depth, K=YCBV_K.copy(), labels=sr.labels,
-                            object_ids=np.array([m.id for m in models]), init_poses=poses.copy(), gt_poses=poses,
-                            visib_fract=sr.visib_fract, meta={"plane_cam": plane}))
-    return frames
 
 
 def frame_plane(frame: Frame) -> np.ndarray:
@@ -275,11 +231,8 @@ def make_records(
             n_other = int(other.stem.split("_n")[-1].split("_v")[0])
             if n_other >= n_frames:
                 return load_records(other)[:n_frames]
-    try:
-        from .scene_gen import generate_scene_frames
-    except ImportError:
-        def generate_scene_frames(reg, rng, n_views):  # noqa: ANN001 - private stand-in until scene_gen exists
-            return _fallback_frames(reg, n_views, int(rng.integers(1 << 31)))
+    from .scene_gen import generate_scene_frames
+
     rng = np.random.default_rng([seed, 7])
     records: list[SceneRecord] = []
     bar = tqdm(total=n_frames, desc=f"generate {tag}", disable=not progress)
