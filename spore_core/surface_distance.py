@@ -154,12 +154,19 @@ def scene_contacts(
         supported = np.zeros((M, N), dtype=bool)
     d_obj = np.full((M, N), np.inf)
     need = int(np.floor(quorum * k)) + 1  # "more than quorum * k"
+    # Bounding spheres of each object's query points: a pair whose spheres are apart has no point in the other's
+    # grown box, so it is skipped before any per-point work (most pairs of a scene).
+    q_ctr = 0.5 * (points.min(axis=1) + points.max(axis=1)) if N else np.zeros((M, 3))  # (M, 3)
+    q_rad = np.linalg.norm(points - q_ctr[:, None], axis=-1).max(axis=1) if N else np.zeros(M)  # (M,)
     for j, mj in enumerate(models):
         kk = min(k, len(mj.points))
         R, t = poses[j, :3, :3], poses[j, :3, 3]
         lo, hi = np.asarray(mj.mesh.bounds, dtype=np.float64)
         lo, hi = lo - cutoff_m, hi + cutoff_m
-        others = [i for i in range(M) if i != j]
+        box_ctr = R @ (0.5 * (lo + hi)) + t
+        box_rad = 0.5 * float(np.linalg.norm(hi - lo))
+        reach = np.linalg.norm(q_ctr - box_ctr, axis=1) - q_rad  # lower bound on a point's distance to box_ctr
+        others = [i for i in range(M) if i != j and reach[i] <= box_rad * (1.0 + 1e-9) + 1e-12]
         if not others:
             continue
         # All other objects' points in object j's frame at once; only those in j's grown bounding box can be
