@@ -134,3 +134,17 @@ def test_fit_plane_rejects_bad_shapes() -> None:
     with pytest.raises(ValueError, match="PlaneFit"):
         as_plane_fit(np.zeros(3))
     assert isinstance(as_plane_fit(np.array([0.0, 0.0, -1.0, 1.0])), PlaneFit)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 1500), st.integers(1, 40), st.integers(0, 2**31 - 1))
+def test_blocked_consensus_counts_like_the_whole_distance_table(n_pts: int, n_planes: int, seed: int) -> None:
+    from spore_core.plane import _consensus
+
+    rng = np.random.default_rng(seed)
+    pts = rng.normal(scale=0.05, size=(n_pts, 3))
+    normals = rng.normal(size=(n_planes, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    offsets = rng.normal(scale=0.02, size=n_planes)
+    ref = (np.abs(pts @ normals.T + offsets) < 0.01).sum(axis=0)
+    np.testing.assert_array_equal(_consensus(pts, normals, offsets, 0.01), ref)

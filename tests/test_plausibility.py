@@ -292,3 +292,49 @@ def test_generated_stacks_are_supported_by_the_object_below(settled) -> None:
                 assert evaluate_poses([models[i]], f.gt_poses[i : i + 1], plane)[0].status == "floating"
                 stacked += 1
     assert stacked >= 1
+
+
+def _reference_contacts(points, normals, models, poses, plane, eps, k=10, quorum=0.8, edge_band_m=0.002,
+                        support_angle_deg=20.0):
+    """The documented rule, straightforwardly: every point against every other object (k-d tree, no pruning)."""
+    from scipy.spatial import cKDTree
+
+    M, N, _ = points.shape
+    n_up = plane[:3] / np.linalg.norm(plane[:3])
+    d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
+    lowest = d_plane - d_plane.min(axis=1, keepdims=True) < edge_band_m
+    supported = (np.abs(d_plane) < eps) & ((normals @ n_up < -np.cos(np.deg2rad(support_angle_deg))) | lowest)
+    d_obj = np.full((M, N), np.inf)
+    need = int(np.floor(quorum * k)) + 1
+    for i in range(M):
+        for j in range(M):
+            if i == j:
+                continue
+            R, t = poses[j, :3, :3], poses[j, :3, 3]
+            x = (points[i] - t) @ R
+            dist, idx = cKDTree(models[j].points).query(x, k=k)
+            y, ny = models[j].points[idx], models[j].normals[idx]
+            inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= need
+            d = np.where(inside, -dist[:, 0], dist[:, 0])
+            d_obj[i] = np.minimum(d_obj[i], d)
+            up = (ny @ (R.T @ n_up) > 0).sum(axis=1) >= need
+            supported[i] |= up & (np.abs(d) < eps)
+    return np.minimum(d_plane, d_obj), supported
+
+
+@pytest.mark.slow
+def test_pruned_scene_contacts_match_the_unpruned_reference(settled) -> None:
+    # the fast path prunes by bounding spheres and grown boxes; within the cutoff it must agree exactly
+    reg, frames = settled
+    eps, cutoff = 0.01, 0.02
+    for f in frames:
+        models = [reg[int(i)] for i in f.object_ids]
+        fit = fit_plane(f.depth, f.K, f.labels, seed=0)
+        for poses in (f.gt_poses, f.init_poses):
+            pts, nrm = sample_model_points(models, poses, 1024, with_normals=True)
+            sc = scene_contacts(pts, models, poses, fit.plane, eps=eps, normals=nrm, cutoff_m=cutoff)
+            ref_d, ref_sup = _reference_contacts(pts, nrm, models, poses, fit.plane, eps)
+            close = ref_d < cutoff
+            np.testing.assert_allclose(sc.distance[close], ref_d[close], rtol=0, atol=1e-12)
+            assert np.all(sc.distance[~close] >= cutoff)
+            np.testing.assert_array_equal(sc.supported & (np.abs(sc.distance) < eps), ref_sup & (np.abs(ref_d) < eps))

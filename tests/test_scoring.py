@@ -155,18 +155,93 @@ def test_bad_input_raises() -> None:
         scene_score(np.ones((2, 3)), np.zeros(3))
 
 
-@pytest.mark.slow
-def test_generated_frames_ground_truth_wins() -> None:
-    # settled, mutually occluding objects with depth noise and mask errors (scene_gen's defaults)
+@pytest.fixture(scope="module")
+def generated():
+    """Two generated frames (settled, mutually occluding objects, depth noise and mask errors: scene_gen's defaults)."""
     from spore_core.scene_gen import generate_frames
 
-    frames = generate_frames(REG, 2, seed=5, n_objects=(6, 6))
+    return generate_frames(REG, 2, seed=5, n_objects=(6, 6))
+
+
+@pytest.mark.slow
+def test_generated_frames_ground_truth_wins(generated) -> None:
     rng = np.random.default_rng(0)
     wins = n = 0
-    for f in frames:
+    for f in generated:
         models = [REG[int(i)] for i in f.object_ids]
         cands = np.concatenate([f.gt_poses[None], _perturbations(models, f.gt_poses, rng, 9)])
         s = score_candidates(f, models, cands)
         wins += int(np.sum(np.all(s[0][None] > s[1:], axis=0)))
         n += len(models)
     assert n >= 8 and wins / n >= 0.9  # the >= 95 % figure over 50 frames comes from bench/plausibility.py
+
+
+def _reference_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Observed normals the long way: the cross product of the back-projected tangents, pixel by pixel formula."""
+    import cv2
+
+    from spore_core.observed_normals import _PREWITT_U, _PREWITT_V, _smooth_depth
+
+    z, big = _smooth_depth(depth)
+    z64 = z.astype(np.float64)
+    zu = cv2.filter2D(z, cv2.CV_32F, _PREWITT_U, borderType=cv2.BORDER_REPLICATE).astype(np.float64)
+    zv = cv2.filter2D(z, cv2.CV_32F, _PREWITT_V, borderType=cv2.BORDER_REPLICATE).astype(np.float64)
+    H, W = z.shape
+    u = ((np.arange(W) - K[0, 2]) / K[0, 0])[None, :] * np.ones((H, 1))
+    v = ((np.arange(H) - K[1, 2]) / K[1, 1])[:, None] * np.ones((1, W))
+    a = np.stack([u * zu + z64 / K[0, 0], v * zu, zu], -1)
+    b = np.stack([u * zv, v * zv + z64 / K[1, 1], zv], -1)
+    n = np.cross(a, b)
+    ray = np.stack([u, v, np.ones_like(u)], -1)
+    n *= np.where(np.sum(n * ray, -1) > 0, -1.0, 1.0)[..., None]
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 1e-12, n / np.maximum(norm, 1e-12), 0.0)
+    n[(z <= 0) | big] = 0.0
+    return n
+
+
+def _reference_scores(frame: Frame, models, cands: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(C, M) scores the long way: one full-resolution ray cast per candidate and object, per-pixel formulas,
+    restricted to the crop and stride score_candidates documents (the mask box grown by 25 % + 8 px)."""
+    from spore_core.render import ObjectRaycaster
+
+    H, W = frame.depth.shape
+    out = np.zeros(cands.shape[:2])
+    for j, m in enumerate(models):
+        vs, us = np.nonzero(frame.labels == m.id)
+        if len(vs) == 0:
+            continue
+        mv, mu = int(8 + 0.25 * (vs.max() - vs.min() + 1)), int(8 + 0.25 * (us.max() - us.min() + 1))
+        v0, v1 = max(0, vs.min() - mv), min(H, vs.max() + 1 + mv)
+        u0, u1 = max(0, us.min() - mu), min(W, us.max() + 1 + mu)
+        s = max(1, int(np.ceil(np.sqrt((v1 - v0) * (u1 - u0) / 1600))))
+        rc = ObjectRaycaster(m)
+        for c in range(len(cands)):
+            rd, rn = rc.cast(cands[c, j], frame.K, (v0, v1, u0, u1), (H, W))
+            rd, rn = rd[0, ::s, ::s].astype(np.float64), rn[0, ::s, ::s].astype(np.float64)
+            od = frame.depth[v0:v1:s, u0:u1:s].astype(np.float64)
+            on = normals[v0:v1:s, u0:u1:s]
+            lab = frame.labels[v0:v1:s, u0:u1:s]
+            own, rendered = lab == m.id, rd > 0
+            occluded = rendered & (lab > 0) & ~own & (od < rd - 0.02)
+            use = (rendered | own) & (od > 0) & ~occluded
+            f_d = np.where(rendered, 1.0 - np.minimum(1.0, np.abs(rd - od) / 0.02), 0.0)
+            cos = np.maximum(0.0, np.sum(rn * on, axis=-1))
+            f_n = np.where(rendered, 1.0 - np.minimum(1.0, (1.0 - cos) / 0.7), 0.0)
+            out[c, j] = 0.5 * (f_d[use].mean() + f_n[use].mean()) if use.any() else 0.0
+    return out
+
+
+@pytest.mark.slow
+def test_fast_scores_and_normals_match_the_long_way(generated) -> None:
+    rng = np.random.default_rng(1)
+    for f in generated:
+        models = [REG[int(i)] for i in f.object_ids]
+        ref_n = _reference_normals(f.depth, f.K)
+        obs = observe((f.depth, f.K, f.labels, observed_normals(f.depth, f.K)))
+        np.testing.assert_allclose(obs.normals, ref_n, rtol=0, atol=2e-5)
+        cands = np.concatenate([f.gt_poses[None], _perturbations(models, f.gt_poses, rng, 3)])
+        fast = score_candidates(obs, models, cands)
+        ref = _reference_scores(f, models, cands, ref_n)
+        np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-5)
+        np.testing.assert_array_equal(np.argmax(fast, axis=0), np.argmax(ref, axis=0))
