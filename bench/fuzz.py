@@ -1,7 +1,7 @@
 """Fuzz RefinePipeline.process with >= 10 000 hypothesis-generated input sets; print the tally per reason.
 
-Each case is a valid frame, then the fuzzed frame (``spore_ros.fuzz_strategies.fuzz_specs``), then a valid
-recovery frame, on a long-lived pipeline per backend (as in the node). Counted: reasons of the fuzzed frames,
+Each case is the fuzzed frame (``spore_ros.fuzz_strategies.fuzz_specs``), then a valid recovery frame, on a
+long-lived pipeline per backend (as in the node: stamps are judged against the last accepted frame). Counted: reasons of the fuzzed frames,
 exceptions raised out of ``process`` or ``build_outputs`` (must be 0), ``internal_error`` results (must be 0)
 and recovery frames not refined (must be 0). Exit status 1 when any of those is non-zero.
 
@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backends", default="init,icp", help="comma-separated backends, cycled over cases")
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed (same seed, same cases)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "fuzz.json")
+    ap.add_argument("--max-minutes", type=float, default=0.0,
+                    help="stop early after this many minutes (0 = no limit); the JSON says how many cases ran")
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
@@ -37,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from msg_bridge.types import RCLPY_TYPES, rosbags_types
     from spore_core.ycbv_models import ycbv_registry
-    from spore_ros.fuzz_strategies import build_case, fuzz_specs, valid_specs
+    from spore_ros.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
     from spore_ros.pipeline import REASONS, TOPIC_DIAGNOSTICS, PipelineParams, RefinePipeline, build_outputs, make_backend
 
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
@@ -48,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     by_field: dict[str, Counter] = {}
     failures: list[dict[str, str]] = []
     counters = Counter()
+    last_ok = {n: 1_000_000_000 for n in names}  # stamp of the last frame each pipeline accepted
+    for n, pipe in pipes.items():  # warm-up frame (plane fit and backend imports) and the first accepted stamp
+        pipe.process(*build_case(FuzzSpec(), previous_stamp_ns=last_ok[n] - 100_000_000).messages())
     t0 = time.perf_counter()
 
     @seed(args.seed)
@@ -55,15 +60,19 @@ def main(argv: list[str] | None = None) -> int:
               suppress_health_check=list(HealthCheck))
     @given(spec=fuzz_specs(), good=valid_specs())
     def one(spec, good) -> None:
+        if args.max_minutes and time.perf_counter() - t0 > 60.0 * args.max_minutes:
+            counters["skipped_over_budget"] += 1
+            return
         name = names[counters["cases"] % len(names)]
         pipe = pipes[name]
         counters["cases"] += 1
+        if counters["cases"] % 1000 == 0:
+            print(f"  {counters['cases']} cases, {time.perf_counter() - t0:.0f} s", flush=True)
         types = RCLPY_TYPES if spec.flavour == "rclpy" else rosbags_types()
-        pipe.reset()
         try:
-            first = build_case(good, previous_stamp_ns=900_000_000)
-            pipe.process(*first.messages())
-            case = build_case(spec, previous_stamp_ns=first.stamp_ns)
+            # long-lived pipeline as in the node: the previous case's recovery frame is this case's "last
+            # accepted" frame, so stamps going backwards are judged against a real history
+            case = build_case(spec, previous_stamp_ns=last_ok[name])
             res = pipe.process(*case.messages())
             out = build_outputs(res, types)
             reason = "ok" if res.ok else str(res.reason)
@@ -79,8 +88,12 @@ def main(argv: list[str] | None = None) -> int:
                 by_field.setdefault(b.split("=")[0], Counter())[reason] += 1
             if reason == "internal_error":
                 failures.append({"spec": repr(spec), "detail": res.detail})
-            recovery = build_case(good, previous_stamp_ns=10**12)
-            if not pipe.process(*recovery.messages()).ok:
+            if res.ok:
+                last_ok[name] = case.stamp_ns
+            recovery = build_case(good, previous_stamp_ns=max(last_ok[name], case.stamp_ns, 0))
+            if pipe.process(*recovery.messages()).ok:
+                last_ok[name] = recovery.stamp_ns
+            else:
                 counters["recovery_failed"] += 1
                 failures.append({"spec": repr(spec), "detail": "recovery frame not refined"})
         except Exception as err:  # exactly what must never happen in the node
@@ -102,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"corruptions the message class refused (rclpy field checks): {counters['refused_by_message_class']}")
     result = {
         "cases": counters["cases"],
+        "cases_requested": args.cases,
         "seed": args.seed,
         "wall_s": round(wall, 2),
         "backends": names,

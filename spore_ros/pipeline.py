@@ -283,7 +283,9 @@ POSE_GRID = 1e-7
 
 
 def snap_poses(T: np.ndarray, grid: float = POSE_GRID) -> np.ndarray:
-    """(M, 4, 4) rigid poses -> the same poses with translation and (w >= 0) quaternion rounded to ``grid``.
+    """(M, 4, 4) rigid poses -> the same poses with translation and (w >= 0) quaternion rounded to ``grid``
+
+    Applied by :meth:`RefinePipeline.process` to the poses a backend moved (unchanged ones stay bit-exact).
 
     Backends are not bit-reproducible: Open3D's generalized ICP sums its normal equations in thread order, so
     two runs on one frame differ by ~1e-13. Reporting poses on a 1e-7 grid (0.1 um, ~1e-5 deg) makes replays
@@ -444,7 +446,7 @@ class RefinePipeline:
             )
             try:
                 sub_result = self.refiner.refine(sub, self.registry)
-                sub_poses = np.asarray(sub_result.poses, dtype=np.float64)
+                sub_poses = np.array(sub_result.poses, dtype=np.float64)  # a copy: snapped in place below
                 if sub_poses.shape != (int(keep.sum()), 4, 4) or not np.all(np.isfinite(sub_poses)):
                     raise ValueError(
                         f"backend returned poses of shape {sub_poses.shape} (finite: {np.all(np.isfinite(sub_poses))}),"
@@ -454,7 +456,9 @@ class RefinePipeline:
                 log.exception("refiner backend %s failed", getattr(self.refiner, "name", "?"))
                 raise _Reject("refiner_error", f"backend {getattr(self.refiner, 'name', '?')}: {type(err).__name__}: {err}") from err
             idx = np.nonzero(keep)[0]
-            poses[idx] = snap_poses(sub_poses)
+            moved = ~np.all(sub_poses == init[keep], axis=(1, 2))  # poses a backend left alone stay bit-exact
+            sub_poses[moved] = snap_poses(sub_poses[moved])
+            poses[idx] = sub_poses
             chosen[idx] = np.asarray(sub_result.chosen_iteration, dtype=np.int64).reshape(-1)
             if sub_result.scores is not None:
                 scores[idx] = np.asarray(sub_result.scores, dtype=np.float64).reshape(-1)
