@@ -9,8 +9,9 @@ On N generated frames of 6 objects (generated at run time from ``--seed``), meas
   ground truth scores higher than every perturbation;
 - plausible rates (fitted plane) of the initial, ICP and ground-truth poses, and of the ground truth against
   the true table plane.
-Prints a table and writes JSON (default ``bench/results/plausibility.json``). Times are wall-clock on this
-machine and depend on its load, which is recorded.
+Prints a table and writes JSON (default ``bench/results/plausibility.json``). ``ms_*`` times are wall-clock on
+this machine and depend on its load, which is recorded; ``cpu_ms_*`` are the process CPU time (all threads,
+``time.process_time``) of the same calls, which a shared machine inflates much less.
 """
 from __future__ import annotations
 
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = {k: [0, 0] for k in ("gt", "gt_true_plane", "init", "icp")}
     statuses: dict[str, int] = {}
     ms_plaus, ms_score, ms_normals, wins, n_obj = [], [], [], 0, 0
+    cpu_plaus, cpu_score, cpu_normals = [], [], []  # process CPU time (all threads): robust to a shared machine
     plane_err_deg, plane_err_mm, plane_ok = [], [], 0
     # warm-up (k-d trees, ray-casting scenes are built once per model)
     for f in frames[:1]:
@@ -86,10 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         score_candidates(f, models, f.gt_poses[None])
     for f in frames:
         models = [reg[int(i)] for i in f.object_ids]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fit = fit_plane(f.depth, f.K, f.labels, seed=0)
         fp = evaluate_poses(models, f.gt_poses, fit)
         ms_plaus.append(1e3 * (time.perf_counter() - t))
+        cpu_plaus.append(1e3 * (time.process_time() - c))
         true = f.meta["plane_cam"]
         plane_ok += fit.ok
         plane_err_deg.append(float(np.degrees(np.arccos(np.clip(fit.plane[:3] @ true[:3], -1, 1)))))
@@ -105,12 +108,14 @@ def main(argv: list[str] | None = None) -> int:
             statuses[o.status] = statuses.get(o.status, 0) + 1
 
         cands = np.concatenate([f.gt_poses[None], perturbations(models, f.gt_poses, rng, args.candidates - 1)])
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         obs = observe(f)
-        t_n = time.perf_counter()
+        t_n, c_n = time.perf_counter(), time.process_time()
         s = score_candidates(obs, models, cands)
         ms_score.append(1e3 * (time.perf_counter() - t))
+        cpu_score.append(1e3 * (time.process_time() - c))
         ms_normals.append(1e3 * (t_n - t))
+        cpu_normals.append(1e3 * (c_n - c))
         wins += int(np.sum(np.all(s[0][None] > s[1:], axis=0)))
         n_obj += len(models)
 
@@ -133,6 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         "ms_scoring_per_frame": float(np.mean(ms_score)),
         "ms_scoring_per_frame_median": float(np.median(ms_score)),
         "ms_observed_normals_per_frame": float(np.mean(ms_normals)),
+        "cpu_ms_plausibility_per_frame": float(np.mean(cpu_plaus)),
+        "cpu_ms_plausibility_per_frame_median": float(np.median(cpu_plaus)),
+        "cpu_ms_scoring_per_frame": float(np.mean(cpu_score)),
+        "cpu_ms_scoring_per_frame_median": float(np.median(cpu_score)),
+        "cpu_ms_observed_normals_per_frame": float(np.mean(cpu_normals)),
+        "target_ms_plausibility_per_frame": 20.0,
+        "target_ms_scoring_per_frame": 40.0,
         "plane_ok_rate": plane_ok / args.frames,
         "plane_error_deg_max": float(np.max(plane_err_deg)),
         "plane_error_mm_max": float(np.max(plane_err_mm)),
@@ -140,12 +152,12 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0],
     }
-    print(f"{'quantity':34s} value")
+    print(f"{'quantity':38s} value")
     for k, v in result.items():
         if isinstance(v, float):
-            print(f"{k:34s} {v:.3f}")
+            print(f"{k:38s} {v:.3f}")
         else:
-            print(f"{k:34s} {v}")
+            print(f"{k:38s} {v}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
