@@ -149,3 +149,32 @@ def expert_actions(
     target_rel = invert_pose(T0) @ target
     dt, dr = pose_error_deltas(T_rel, target_rel, centroid, radius)
     return np.concatenate([deltas_to_classes(dt), deltas_to_classes(dr)], axis=-1)
+
+
+#: how per-axis class probabilities become actions at inference
+DECODINGS = ("greedy", "confident", "expected")
+
+
+def decode_actions(logits: torch.Tensor, mode: str = "expected", threshold: float = 0.5) -> torch.Tensor:
+    """(B, 6, 11) per-axis logits -> (B, 6) long class indices.
+
+    Modes:
+        "greedy": the most likely class per axis.
+        "confident": the most likely class where its probability is at least ``threshold``, else "stay".
+        "expected": the class whose step is nearest to the expected step under the distribution, so that an
+            uncertain axis (mass split between + and -) hedges towards small steps instead of committing to a
+            large one; the action stays one of the 11 discrete steps.
+    """
+    if logits.ndim != 3 or logits.shape[1:] != (6, N_CLASSES):
+        raise ValueError(f"logits must have shape (B, 6, {N_CLASSES}), got {tuple(logits.shape)}")
+    if mode == "greedy":
+        return logits.argmax(-1)
+    probs = torch.softmax(logits, -1)
+    if mode == "confident":
+        best = probs.max(-1)
+        return torch.where(best.values >= threshold, best.indices, torch.full_like(best.indices, STAY))
+    if mode == "expected":
+        values = torch.as_tensor(STEP_VALUES, dtype=probs.dtype, device=probs.device)
+        mean = (probs * values).sum(-1, keepdim=True)  # (B, 6, 1)
+        return (values - mean).abs().argmin(-1)
+    raise ValueError(f"unknown decoding {mode!r}; expected one of {DECODINGS}")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .actions import STAY, apply_actions
+from .actions import DECODINGS, STAY, apply_actions, decode_actions
 from .frame import Frame
 from .observation import build_scene_tensors, extract_targets, observed_normal_image
 from .policy import SporePolicy, action_logits, load_policy
@@ -43,6 +43,9 @@ class RefineParams:
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
         seed: seed of the point resampling (the refiner is deterministic for a given seed).
+        decoding: how the per-axis class probabilities become a step (:func:`spore_core.actions.decode_actions`);
+            "expected" (nearest discrete step to the expected one) beats "greedy" argmax clearly for a policy
+            trained on a CPU budget, because an unsure axis then takes a small step instead of a large one.
     """
 
     iterations: int = 10
@@ -55,8 +58,11 @@ class RefineParams:
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
     seed: int = 0
+    decoding: str = "expected"
 
     def __post_init__(self) -> None:
+        if self.decoding not in DECODINGS:
+            raise ValueError(f"decoding must be one of {DECODINGS}, got {self.decoding!r}")
         if self.iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {self.iterations}")
         if self.n_points is not None and self.n_points < 16:
@@ -153,7 +159,7 @@ def refine(
             sd = st.surface_distance(T_rel) if params.use_plausibility_channel else None
             lap("surface_distance")
             lt, lr, _ = policy.heads(policy.embed(st.source(T_rel, sd)), tgt_feat)
-            actions = action_logits(lt, lr).argmax(-1)
+            actions = decode_actions(action_logits(lt, lr), params.decoding)
             actions = torch.where(active_t[:, None], actions, torch.full_like(actions, STAY))
             T_rel = apply_actions(T_rel, actions, st.centroid.double(), st.radius.double())
             history.append(st.poses(T_rel))

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .actions import N_CLASSES, apply_actions, expert_actions
+from .actions import N_CLASSES, apply_actions, decode_actions, expert_actions
 from .frame import Frame
 from .geometry import axis_angle_to_matrix
 from .observation import SceneTensors, TargetClouds, build_scene_tensors, observed_normal_image, robust_inliers
@@ -107,6 +107,8 @@ class TrainArgs:
     """plane offset jitter, metres"""
     plausibility_dropout: float = 0.1
     """probability to zero the distance channel of a scene, so the ablation runs on the same weights"""
+    val_decoding: str = "expected"
+    """how validation turns probabilities into steps (spore_core.actions.decode_actions), as the refiner does"""
     threads: int = 1
     """torch intra-op threads (the machine is shared)"""
     max_minutes: float = 0.0
@@ -473,16 +475,18 @@ def update(
 # ------------------------------------------------------------------------------------------------- validation
 @torch.inference_mode()
 def greedy_refine(
-    policy: SporePolicy, st: SceneTensors, iterations: int
+    policy: SporePolicy, st: SceneTensors, iterations: int, decoding: str = "expected"
 ) -> list[torch.Tensor]:
-    """Greedy rollout: (T+1) camera-from-object pose tensors (M, 4, 4), index 0 = the initial poses."""
+    """Deterministic rollout (``decode_actions`` mode ``decoding``): (T+1) camera-from-object pose tensors
+    (M, 4, 4), index 0 = the initial poses."""
     M = st.T0.shape[0]
     T_rel = torch.eye(4, dtype=torch.float64, device=st.T0.device).repeat(M, 1, 1)
     tgt_feat = policy.embed(st.target_input())
     poses = [st.poses(T_rel)]
     for _ in range(iterations):
         lt, lr, _ = policy.heads(policy.embed(st.source(T_rel)), tgt_feat)
-        T_rel = apply_actions(T_rel, action_logits(lt, lr).argmax(-1), st.centroid.double(), st.radius.double())
+        T_rel = apply_actions(T_rel, decode_actions(action_logits(lt, lr), decoding), st.centroid.double(),
+                              st.radius.double())
         poses.append(st.poses(T_rel))
     return poses
 
@@ -501,7 +505,7 @@ def validate(
     errs_init, errs_last = [], []
     for rec in records:
         st, models = scene_setup(rec, registry, vargs, rng, init_profile="posecnn")
-        poses = greedy_refine(policy, st, args.iterations)
+        poses = greedy_refine(policy, st, args.iterations, args.val_decoding)
         errs_init.append(pose_errors(poses[0].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))
         errs_last.append(pose_errors(poses[-1].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))
     policy.train()

@@ -155,3 +155,24 @@ def test_expert_rejects_mismatched_batches(models):
     with pytest.raises(ValueError, match="same batch size"):
         expert_actions(np.eye(4)[None], np.eye(4)[None].repeat(2, 0), np.eye(4)[None], [m.symmetries],
                        m.centroid[None], np.array([m.radius]))
+
+
+def test_decodings():
+    from spore_core.actions import decode_actions
+
+    logits = torch.full((1, 6, N_CLASSES), -10.0)
+    logits[0, 0, N_CLASSES - 1] = 5.0  # sure: +0.27
+    logits[0, 1, 0] = 1.0  # torn between -0.27 and +0.27
+    logits[0, 1, N_CLASSES - 1] = 1.0
+    logits[0, 2:, STAY + 2] = 3.0  # fairly sure: +0.01
+    g = decode_actions(logits, "greedy")[0]
+    e = decode_actions(logits, "expected")[0]
+    c = decode_actions(logits, "confident", 0.6)[0]
+    assert g[0] == e[0] == c[0] == N_CLASSES - 1
+    assert g[1] in (0, N_CLASSES - 1)  # greedy commits to a large step either way
+    assert e[1] == STAY and c[1] == STAY  # the hedging decodings stay
+    assert torch.all(e[2:] == STAY + 2)
+    with pytest.raises(ValueError, match="decoding"):
+        decode_actions(logits, "sample")
+    with pytest.raises(ValueError, match="logits"):
+        decode_actions(logits[:, :3], "greedy")
