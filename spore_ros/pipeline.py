@@ -283,7 +283,7 @@ POSE_GRID = 1e-7
 
 
 def snap_poses(T: np.ndarray, grid: float = POSE_GRID) -> np.ndarray:
-    """(M, 4, 4) rigid poses -> the same poses with translation and (w >= 0) quaternion rounded to ``grid``
+    """(M, 4, 4) rigid poses -> the same poses with translation and (w >= 0) quaternion rounded to ``grid``.
 
     Applied by :meth:`RefinePipeline.process` to the poses a backend moved (unchanged ones stay bit-exact).
 
