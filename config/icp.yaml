@@ -3,216 +3,484 @@ threshold_frac: 0.05
 iterations: 30
 visible_only: true
 estimator: generalized
+schedule:
+- 8.0
+- 4.0
+- 2.0
+- 1.0
+centroid_init: false
 per_estimator:
   point_to_plane:
-    threshold_frac: 0.02
-    visible_only: true
-    add_auc: 88.7
-  generalized:
     threshold_frac: 0.05
     visible_only: true
-    add_auc: 91.19
+    add_auc: 89.88
+  generalized:
+    threshold_frac: 0.1
+    visible_only: true
+    add_auc: 91.93
 validation:
   objects: ycbv
   seed: 7
   frames: 15
-  n_objects: 88
-  init_add_auc: 82.13
+  n_objects: 83
+  init_add_auc: 81.65
+  iterations_total: 30
+  iterations_note: split across the schedule stages
   machine: Intel(R) Xeon(R) Processor (2 cores), torch 2 threads
 sweep:
 - estimator: point_to_plane
   visible_only: true
   threshold_frac: 0.02
-  add_auc: 88.7
-  ad_auc: 91.36
-  adi_auc: 97.34
-  ms_per_object: 122.8
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 88.73
+  ad_auc: 91.4
+  adi_auc: 97.32
+  ms_per_object: 207.5
+  kept_init: 22
 - estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.05
-  add_auc: 88.64
-  ad_auc: 91.67
-  adi_auc: 97.8
-  ms_per_object: 105.7
-- estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.1
-  add_auc: 86.57
-  ad_auc: 91.02
-  adi_auc: 97.88
-  ms_per_object: 180.1
-- estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.15
-  add_auc: 86.81
-  ad_auc: 91.14
-  adi_auc: 97.35
-  ms_per_object: 195.13
-- estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.2
-  add_auc: 88.06
-  ad_auc: 91.36
-  adi_auc: 97.44
-  ms_per_object: 169.04
-- estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.3
-  add_auc: 87.48
-  ad_auc: 90.7
-  adi_auc: 97.1
-  ms_per_object: 103.45
-- estimator: point_to_plane
-  visible_only: true
-  threshold_frac: 0.5
-  add_auc: 86.39
-  ad_auc: 90.64
-  adi_auc: 96.97
-  ms_per_object: 86.58
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.02
-  add_auc: 87.77
-  ad_auc: 90.59
-  adi_auc: 97.03
-  ms_per_object: 145.59
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.05
-  add_auc: 86.96
-  ad_auc: 89.97
-  adi_auc: 96.85
-  ms_per_object: 180.18
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.1
-  add_auc: 80.85
-  ad_auc: 87.83
-  adi_auc: 96.01
-  ms_per_object: 223.89
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.15
-  add_auc: 79.49
-  ad_auc: 83.38
-  adi_auc: 94.53
-  ms_per_object: 145.82
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.2
-  add_auc: 81.16
-  ad_auc: 83.53
-  adi_auc: 93.51
-  ms_per_object: 145.94
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.3
-  add_auc: 75.53
-  ad_auc: 80.89
-  adi_auc: 92.67
-  ms_per_object: 236.22
-- estimator: point_to_plane
-  visible_only: false
-  threshold_frac: 0.5
-  add_auc: 75.99
-  ad_auc: 81.53
-  adi_auc: 92.71
-  ms_per_object: 202.01
-- estimator: generalized
   visible_only: true
   threshold_frac: 0.02
-  add_auc: 87.79
-  ad_auc: 90.54
-  adi_auc: 96.7
-  ms_per_object: 255.88
-- estimator: generalized
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 89.9
+  ad_auc: 92.28
+  adi_auc: 98.11
+  ms_per_object: 272.33
+  kept_init: 10
+- estimator: point_to_plane
   visible_only: true
-  threshold_frac: 0.05
-  add_auc: 91.19
-  ad_auc: 93.85
-  adi_auc: 98.21
-  ms_per_object: 336.58
-- estimator: generalized
+  threshold_frac: 0.02
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 89.68
+  ad_auc: 92.04
+  adi_auc: 98.27
+  ms_per_object: 475.2
+  kept_init: 13
+- estimator: point_to_plane
   visible_only: true
-  threshold_frac: 0.1
-  add_auc: 90.3
-  ad_auc: 92.9
+  threshold_frac: 0.02
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 90.22
+  ad_auc: 92.79
   adi_auc: 98.41
-  ms_per_object: 431.23
-- estimator: generalized
+  ms_per_object: 415.35
+  kept_init: 7
+- estimator: point_to_plane
   visible_only: true
-  threshold_frac: 0.15
-  add_auc: 90.59
-  ad_auc: 93.27
-  adi_auc: 98.46
-  ms_per_object: 501.22
-- estimator: generalized
-  visible_only: true
-  threshold_frac: 0.2
-  add_auc: 89.8
-  ad_auc: 92.5
-  adi_auc: 98.44
-  ms_per_object: 309.56
-- estimator: generalized
-  visible_only: true
-  threshold_frac: 0.3
-  add_auc: 89.83
-  ad_auc: 92.47
-  adi_auc: 98.55
-  ms_per_object: 400.17
-- estimator: generalized
-  visible_only: true
-  threshold_frac: 0.5
-  add_auc: 90.11
-  ad_auc: 92.74
-  adi_auc: 98.7
-  ms_per_object: 300.72
-- estimator: generalized
-  visible_only: false
   threshold_frac: 0.02
-  add_auc: 87.7
-  ad_auc: 90.77
-  adi_auc: 96.86
-  ms_per_object: 384.68
-- estimator: generalized
-  visible_only: false
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 89.94
+  ad_auc: 92.29
+  adi_auc: 98.49
+  ms_per_object: 350.84
+  kept_init: 8
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 91.07
+  ad_auc: 93.61
+  adi_auc: 98.61
+  ms_per_object: 315.33
+  kept_init: 5
+- estimator: point_to_plane
+  visible_only: true
   threshold_frac: 0.05
-  add_auc: 89.15
-  ad_auc: 91.98
-  adi_auc: 97.53
-  ms_per_object: 425.32
-- estimator: generalized
-  visible_only: false
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 89.88
+  ad_auc: 92.51
+  adi_auc: 97.83
+  ms_per_object: 182.86
+  kept_init: 18
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 90.94
+  ad_auc: 93.44
+  adi_auc: 98.4
+  ms_per_object: 247.18
+  kept_init: 10
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 89.52
+  ad_auc: 91.88
+  adi_auc: 98.15
+  ms_per_object: 207.0
+  kept_init: 11
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 89.57
+  ad_auc: 92.0
+  adi_auc: 98.29
+  ms_per_object: 260.3
+  kept_init: 8
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 88.31
+  ad_auc: 90.8
+  adi_auc: 98.21
+  ms_per_object: 238.48
+  kept_init: 8
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 88.08
+  ad_auc: 90.45
+  adi_auc: 98.35
+  ms_per_object: 264.02
+  kept_init: 6
+- estimator: point_to_plane
+  visible_only: true
   threshold_frac: 0.1
-  add_auc: 88.56
-  ad_auc: 92.91
-  adi_auc: 97.91
-  ms_per_object: 267.01
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 89.85
+  ad_auc: 92.31
+  adi_auc: 97.83
+  ms_per_object: 123.33
+  kept_init: 15
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 88.42
+  ad_auc: 90.99
+  adi_auc: 97.76
+  ms_per_object: 156.81
+  kept_init: 12
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 87.21
+  ad_auc: 89.88
+  adi_auc: 97.77
+  ms_per_object: 177.3
+  kept_init: 10
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 87.38
+  ad_auc: 89.87
+  adi_auc: 97.95
+  ms_per_object: 186.59
+  kept_init: 9
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 84.1
+  ad_auc: 87.96
+  adi_auc: 97.72
+  ms_per_object: 257.7
+  kept_init: 10
+- estimator: point_to_plane
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 87.48
+  ad_auc: 90.07
+  adi_auc: 97.83
+  ms_per_object: 235.84
+  kept_init: 9
 - estimator: generalized
-  visible_only: false
-  threshold_frac: 0.15
-  add_auc: 88.78
-  ad_auc: 91.67
-  adi_auc: 97.47
-  ms_per_object: 325.01
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 87.34
+  ad_auc: 90.46
+  adi_auc: 96.96
+  ms_per_object: 258.5
+  kept_init: 15
 - estimator: generalized
-  visible_only: false
-  threshold_frac: 0.2
-  add_auc: 86.67
-  ad_auc: 89.5
-  adi_auc: 95.67
-  ms_per_object: 323.05
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 88.4
+  ad_auc: 91.11
+  adi_auc: 97.78
+  ms_per_object: 249.85
+  kept_init: 5
 - estimator: generalized
-  visible_only: false
-  threshold_frac: 0.3
-  add_auc: 82.14
-  ad_auc: 85.26
-  adi_auc: 94.98
-  ms_per_object: 372.06
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 89.61
+  ad_auc: 92.02
+  adi_auc: 98.22
+  ms_per_object: 277.86
+  kept_init: 5
 - estimator: generalized
-  visible_only: false
-  threshold_frac: 0.5
-  add_auc: 82.43
-  ad_auc: 86.25
-  adi_auc: 94.9
-  ms_per_object: 368.82
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 91.23
+  ad_auc: 93.63
+  adi_auc: 98.65
+  ms_per_object: 312.6
+  kept_init: 4
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 91.68
+  ad_auc: 94.08
+  adi_auc: 99.0
+  ms_per_object: 399.1
+  kept_init: 3
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.02
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 91.94
+  ad_auc: 94.4
+  adi_auc: 98.93
+  ms_per_object: 357.56
+  kept_init: 0
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 90.37
+  ad_auc: 92.93
+  adi_auc: 98.26
+  ms_per_object: 234.57
+  kept_init: 13
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 90.98
+  ad_auc: 93.44
+  adi_auc: 98.67
+  ms_per_object: 243.25
+  kept_init: 7
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 92.34
+  ad_auc: 94.83
+  adi_auc: 99.09
+  ms_per_object: 288.4
+  kept_init: 4
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 90.94
+  ad_auc: 94.62
+  adi_auc: 98.94
+  ms_per_object: 340.93
+  kept_init: 2
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 92.42
+  ad_auc: 94.9
+  adi_auc: 99.1
+  ms_per_object: 346.76
+  kept_init: 2
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.05
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 90.41
+  ad_auc: 94.14
+  adi_auc: 98.87
+  ms_per_object: 328.57
+  kept_init: 1
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 1.0
+  centroid_init: false
+  add_auc: 91.93
+  ad_auc: 94.4
+  adi_auc: 98.75
+  ms_per_object: 188.59
+  kept_init: 8
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 1.0
+  centroid_init: true
+  add_auc: 91.97
+  ad_auc: 94.5
+  adi_auc: 98.81
+  ms_per_object: 198.22
+  kept_init: 7
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 92.25
+  ad_auc: 94.83
+  adi_auc: 99.04
+  ms_per_object: 418.46
+  kept_init: 2
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 91.13
+  ad_auc: 93.72
+  adi_auc: 98.7
+  ms_per_object: 394.56
+  kept_init: 1
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: false
+  add_auc: 91.99
+  ad_auc: 94.53
+  adi_auc: 99.05
+  ms_per_object: 453.2
+  kept_init: 1
+- estimator: generalized
+  visible_only: true
+  threshold_frac: 0.1
+  schedule:
+  - 8.0
+  - 4.0
+  - 2.0
+  - 1.0
+  centroid_init: true
+  add_auc: 91.09
+  ad_auc: 93.71
+  adi_auc: 98.7
+  ms_per_object: 481.41
+  kept_init: 1

@@ -43,18 +43,22 @@ from .refine_api import RefineResult
 from .registry import ObjectModel, ObjectRegistry
 from .render import project_bbox, raycaster_for
 
-# Tuned on a validation split by bench/tune_icp.py (see config/icp.yaml for the sweep table).
+# Tuned on a validation split by bench/tune_icp.py (seed 7, 15 frames, 83 objects; see config/icp.yaml for the
+# sweep table). The coarse-to-fine schedule won for generalized ICP (ADD AUC 92.4 vs 90.4 single-threshold at the
+# same fine threshold; 4,2,1 gave 92.3), with the same 30-iteration total; centroid init helped single thresholds
+# only and is off.
 TUNED_THRESHOLD_FRAC = 0.05
 TUNED_ITERATIONS = 30
 TUNED_VISIBLE_ONLY = True
 TUNED_ESTIMATOR = "generalized"
 TUNED_PASSES = 1
-TUNED_SCHEDULE: tuple[float, ...] = (1.0,)
+TUNED_SCHEDULE: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
 TUNED_CENTROID_INIT = False
-#: best setting of each estimator on the same sweep (for the point-to-plane row next to the tuned one)
+#: best SINGLE-THRESHOLD setting of each estimator on the same sweep (no schedule, no centroid init): the paper's
+#: P2Pl-ICP row next to the tuned one
 TUNED_PER_ESTIMATOR = {
-    "point_to_plane": {"threshold_frac": 0.02, "visible_only": True},
-    "generalized": {"threshold_frac": 0.05, "visible_only": True},
+    "point_to_plane": {"threshold_frac": 0.05, "visible_only": True},
+    "generalized": {"threshold_frac": 0.1, "visible_only": True},
 }
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
@@ -317,7 +321,7 @@ class IcpRefiner:
             if not self.visible_only:  # the source does not depend on the pose: another pass changes nothing
                 break
         if not matched:
-            return T_init.copy(), "icp found no correspondences; kept init"
+            return T_init.copy(), "icp found no correspondences at any stage (or drifted off them); kept init"
         return T, ""
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:

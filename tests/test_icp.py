@@ -94,7 +94,7 @@ def test_coarse_to_fine_recovers_what_a_fine_threshold_cannot(registry, estimato
     # 3 cm / 10 deg off: a 5 % x diameter threshold (4-8 mm) sees no observed point; 4x, 2x, 1x pull it in
     frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
     before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
-    fine = IcpRefiner(threshold_frac=0.05, estimator=estimator).refine(frame, registry)
+    fine = IcpRefiner(threshold_frac=0.05, estimator=estimator, schedule=(1.0,)).refine(frame, registry)
     assert not fine.refined_mask.any() and all("no correspondences" in n for n in fine.notes)
     np.testing.assert_array_equal(fine.poses, frame.init_poses)
     ctf = IcpRefiner(threshold_frac=0.05, estimator=estimator, schedule=(4.0, 2.0, 1.0), centroid_init=True)
@@ -104,10 +104,14 @@ def test_coarse_to_fine_recovers_what_a_fine_threshold_cannot(registry, estimato
     assert np.median(after) < 0.1 * np.median(before), (before, after)
 
 
-def test_generalized_schedule_alone_recovers_the_same_error(registry):
+@pytest.mark.parametrize("make", [
+    lambda: IcpRefiner(threshold_frac=0.05, schedule=(4.0, 2.0, 1.0), estimator="generalized"),
+    IcpRefiner,  # the tuned default (a schedule, no centroid init)
+])
+def test_generalized_schedule_alone_recovers_the_same_error(registry, make):
     frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
     before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
-    result = IcpRefiner(threshold_frac=0.05, schedule=(4.0, 2.0, 1.0), estimator="generalized").refine(frame, registry)
+    result = make().refine(frame, registry)
     after = pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry).add
     assert result.refined_mask.all() and np.all(after < 0.2 * before), (before, after, result.notes)
 
