@@ -48,11 +48,14 @@ def _smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> tuple[np
         large = np.nonzero(stats[:, cv2.CC_STAT_AREA] > max_hole_px)[0]
         large = large[large > 0]  # component 0 is the valid depth
         if len(large):
-            big = np.isin(comp, large)
-        small = holes.astype(bool) & ~big
-        if small.any():
-            # inpaint needs a reference around a hole; the big holes' zeros are masked out of it as well
-            d = cv2.inpaint(d, (small | big).astype(np.uint8), INPAINT_RADIUS, cv2.INPAINT_NS)
+            lut = np.zeros(n, bool)
+            lut[large] = True
+            big = lut[comp]  # a table lookup: np.isin sorts the whole label image
+        n_small = int(stats[1:, cv2.CC_STAT_AREA].sum() - stats[large, cv2.CC_STAT_AREA].sum())
+        if n_small:
+            # inpaint needs a reference around a hole; the big holes' zeros are masked out of it as well, so the
+            # mask is every hole
+            d = cv2.inpaint(d, holes, INPAINT_RADIUS, cv2.INPAINT_NS)
             d[big] = 0.0
     k = (BLUR_KSIZE, BLUR_KSIZE)
     if not big.any():
@@ -105,7 +108,7 @@ def observed_normals(
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
         _normals_rows(z[r0:r1], zu[r0:r1], zv[r0:r1], u, v[r0:r1], fx, fy, n[r0:r1])
-    n[undefined] = 0.0
+        n[r0:r1][undefined[r0:r1]] = 0.0
     return n
 
 
