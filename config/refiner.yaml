@@ -9,6 +9,7 @@
       backend: "icp"  # icp | spore | init
       device: "cpu"
       weights: ""
+      worker: "process"  # process | thread
     sync:
       queue_size: 5  # [1, 100]
       slop_s: 0.05  # [0.0, 10.0]

@@ -20,6 +20,7 @@ INPUTS: tuple[str, ...] = ("depth", "camera_info", "masks", "initial_poses")
 BACKENDS: tuple[str, ...] = ("icp", "spore", "init")
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
 MARKER_MODES: tuple[str, ...] = ("mesh", "points", "none")
+WORKER_MODES: tuple[str, ...] = ("process", "thread")
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,10 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("refiner.backend", "icp", "refinement backend", choices=BACKENDS),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
         ParamSpec("refiner.weights", "", "safetensors weights of the spore backend ('' = the bundled ones)"),
+        ParamSpec("refiner.worker", "process",
+                  "where refinement runs: a spawned worker process (the executor keeps taking messages while a "
+                  "CPU-heavy backend holds the GIL) or a thread of the node process (debugging)",
+                  choices=WORKER_MODES),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,
@@ -94,6 +99,7 @@ class NodeParams:
     backend: str
     device: str
     weights: str
+    worker: str
     queue_size: int
     slop_s: float
     reset_backwards_s: float
@@ -142,6 +148,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         backend=v["refiner.backend"],
         device=v["refiner.device"],
         weights=v["refiner.weights"],
+        worker=v["refiner.worker"],
         queue_size=v["sync.queue_size"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],

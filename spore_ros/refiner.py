@@ -7,11 +7,16 @@ The node holds no pose math and no message conversion: it wires rclpy to
 - :class:`spore_ros.sync.ApproximateTimeSync` (approximate-time matching by stamp, reset on backwards jumps),
 - :class:`spore_ros.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame, replaced
   frames counted and reported),
+- :class:`spore_ros.refine_process.ProcessRefiner` (``refiner.worker: process``, the default: the pipeline runs
+  in a spawned worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking
+  messages; a dead worker is logged, its frame rejected as ``worker_died``, and the worker respawned),
 - :mod:`spore_ros.qos` (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
 - :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
-reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``).
+reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``), so that
+``frames_in == frames_refined + frames_rejected`` once the node is idle. ``received.<input>`` counts every
+message each subscription delivered: a publisher's count minus it is what the middleware lost.
 Outputs carry the input header (stamp and frame id), never ``now()``.
 
 Run: ``python -m spore_ros.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or ``ros2 run spore_ros refiner``.
@@ -24,6 +29,7 @@ import os
 import sys
 import threading
 import time
+from dataclasses import asdict
 from typing import Any, Sequence
 
 import rclpy
@@ -40,6 +46,7 @@ from msg_bridge.types import RCLPY_TYPES
 
 from . import params as node_params
 from .qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
+from .refine_process import ProcessRefiner, WorkerConfig, WorkerDied, WorkerStopped
 from .sync import ApproximateTimeSync, KeepLatestWorker, stamp_to_ns
 
 NODE_NAME = "spore_refiner"
@@ -68,7 +75,8 @@ class RefinerNode(Node):
     Args:
         node_name: ROS node name (remappable with ``-r __node:=...``).
         registry: object registry to use instead of loading ``objects.registry`` (tests, embedding).
-        backend: refinement backend to use instead of building ``refiner.backend``.
+        backend: refinement backend to use instead of building ``refiner.backend``. Objects given here live in
+            this process, so either one implies ``refiner.worker: thread``.
         **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``).
 
     Raises:
@@ -84,18 +92,31 @@ class RefinerNode(Node):
         p = self.params
         log = self.get_logger()
         t0 = time.monotonic()
-        if registry is None:
-            from spore_core.model_io import load_registry
-
+        self.worker_mode = "thread" if (registry is not None or backend is not None) else p.worker
+        self.pipeline = None
+        self._refiner_proc: ProcessRefiner | None = None
+        if self.worker_mode == "process":
             spec = node_params.resolve_registry(p.registry)
-            registry = load_registry(spec)
-            log.info(f"objects.registry {p.registry!r} -> {spec}: {len(registry)} object models")
+            self._refiner_proc = ProcessRefiner(
+                WorkerConfig(spec, p.backend, _backend_kwargs(p), asdict(_pipeline_params(p, self.get_name()))),
+                log=log.info)
+            info = self._refiner_proc.start()  # ValueError (bad registry / backend) -> start-up error
+            log.info(f"objects.registry {p.registry!r} -> {spec}: {info['objects']} object models")
+            backend_name = info["backend"]
+        else:
+            if registry is None:
+                from spore_core.model_io import load_registry
+
+                spec = node_params.resolve_registry(p.registry)
+                registry = load_registry(spec)
+                log.info(f"objects.registry {p.registry!r} -> {spec}: {len(registry)} object models")
+            if backend is None:
+                backend = make_backend(p.backend, registry, **_backend_kwargs(p))
+            self.pipeline = RefinePipeline(registry, backend, _pipeline_params(p, self.get_name()))
+            backend_name = getattr(backend, "name", p.backend)
         self.registry = registry
-        if backend is None:
-            backend = make_backend(p.backend, registry, **_backend_kwargs(p))
-        self.pipeline = RefinePipeline(registry, backend, _pipeline_params(p, self.get_name()))
         self._pipeline_epoch = 0  # synchroniser resets seen by the worker (see _process)
-        log.info(f"backend {getattr(backend, 'name', p.backend)!r} ready in {time.monotonic() - t0:.1f} s")
+        log.info(f"backend {backend_name!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self._lock = threading.Lock()  # guards the counters below
         self._frames_in = 0
@@ -103,6 +124,8 @@ class RefinerNode(Node):
         self._rejected: collections.Counter[str] = collections.Counter()
         self._last_rejection: tuple[str, str, int] | None = None  # reason, detail, stamp_ns
         self._lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
+        self._received: collections.Counter[str] = collections.Counter()  # messages per input, as delivered
+        self._worker_deaths = 0
         self._arrivals: collections.deque[float] = collections.deque(maxlen=200)  # depth receive times, s
         self._latency_ms: collections.deque[float] = collections.deque(maxlen=100)
         self._refine_ms: collections.deque[float] = collections.deque(maxlen=100)
@@ -148,8 +171,9 @@ class RefinerNode(Node):
     # ------------------------------------------------------------------------------------------ inputs
     def _on_input(self, index: int, name: str, msg: Any) -> None:
         self._watchdog.note(name)
-        if index == DEPTH:
-            with self._lock:
+        with self._lock:
+            self._received[name] += 1
+            if index == DEPTH:
                 self._frames_in += 1
                 self._arrivals.append(time.monotonic())
         self._sync.add(index, stamp_to_ns(msg.header.stamp), msg)
@@ -199,18 +223,25 @@ class RefinerNode(Node):
     # ------------------------------------------------------------------------------------------ worker
     def _process(self, item: tuple[Any, Any, Any, Any, float, int]) -> None:
         depth, info, masks, poses, t_matched, epoch = item
-        if epoch != self._pipeline_epoch:
-            # stamps jumped back (looped bag): the pipeline must forget the old last stamp, and only the worker
-            # may tell it, after the frame of the old epoch it may still have been refining
-            self.pipeline.reset()
-            self._pipeline_epoch = epoch
-        t0 = time.monotonic()
-        res = self.pipeline.process(depth, info, masks, poses)
-        refine_ms = (time.monotonic() - t0) * 1e3
-        if not res.ok:
-            self._reject(str(res.reason), str(res.detail), stamp_to_ns(depth.header.stamp))
-        outputs = self.pipeline.build_outputs(res, RCLPY_TYPES)
-        if res.ok:
+        if self._refiner_proc is not None:
+            got = self._refine_in_process((depth, info, masks, poses), epoch)
+            if got is None:
+                return
+            ok, reason, detail, refine_ms, outputs = got
+        else:
+            if epoch != self._pipeline_epoch:
+                # stamps jumped back (looped bag): the pipeline must forget the old last stamp, and only the
+                # worker may tell it, after the frame of the old epoch it may still have been refining
+                self.pipeline.reset()
+                self._pipeline_epoch = epoch
+            t0 = time.monotonic()
+            res = self.pipeline.process(depth, info, masks, poses)
+            refine_ms = (time.monotonic() - t0) * 1e3
+            ok, reason, detail = res.ok, res.reason, res.detail
+            outputs = self.pipeline.build_outputs(res, RCLPY_TYPES)
+        if not ok:
+            self._reject(str(reason), str(detail), stamp_to_ns(depth.header.stamp))
+        else:
             with self._lock:
                 self._refined += 1
                 self._refine_ms.append(refine_ms)
@@ -223,8 +254,49 @@ class RefinerNode(Node):
                 if topic == "/diagnostics":
                     self._merge_node_values(msg)
                 pub.publish(msg)
-        if not res.ok and "/diagnostics" not in outputs:
+        if not ok and "/diagnostics" not in outputs:
             self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
+
+    def _refine_in_process(self, msgs: tuple[Any, Any, Any, Any], epoch: int
+                           ) -> tuple[bool, str | None, str, float, dict[str, Any]] | None:
+        """One frame through the worker process: (ok, reason, detail, refine_ms, outputs), or None when there is
+        nothing to publish: the node is shutting down (the frame is dropped with its publishers), or the worker
+        died with the frame (rejected here as ``worker_died``, and the worker respawned)."""
+        from rclpy.serialization import deserialize_message
+
+        worker = self._refiner_proc
+        stamp = stamp_to_ns(msgs[0].header.stamp)
+        try:
+            if not worker.alive():
+                if worker.pid is not None:  # died between frames: no frame lost, but a death all the same
+                    with self._lock:
+                        self._worker_deaths += 1
+                    self.get_logger().error(f"refinement worker {worker.pid} died while idle (exit code "
+                                            f"{worker.exitcode}); respawning it")
+                worker.start()  # also retries a respawn that failed after an earlier death
+            reply = worker.process(msgs, epoch)
+        except WorkerStopped:
+            return None
+        except (WorkerDied, ValueError) as err:
+            with self._lock:
+                self._worker_deaths += 1
+            self.get_logger().error(f"refinement worker died with frame {stamp} ns ({err}); respawning it")
+            self._reject("worker_died", str(err), stamp, log=False)  # counted before the (seconds long) respawn
+            if self.context.ok():
+                self._publish_node_status()
+            try:
+                worker.start()
+            except WorkerStopped:
+                pass
+            except Exception as start_err:  # noqa: BLE001 - retried with the next frame
+                self.get_logger().error(f"refinement worker respawn failed: {start_err}")
+            return None
+        outputs = {}
+        for topic, blob in reply.outputs.items():
+            cls = OUTPUT_TYPES.get(topic)
+            if cls is not None:
+                outputs[topic] = deserialize_message(blob, cls)
+        return reply.ok, reply.reason, reply.detail, reply.refine_ms, outputs
 
     def _merge_node_values(self, msg: Any) -> None:
         """Add the node's counters to the pipeline's node status of a per-frame DiagnosticArray."""
@@ -255,7 +327,13 @@ class RefinerNode(Node):
                 "refine_ms_mean": f"{_mean(self._refine_ms):.1f}",
                 "sync_matched": sync.matched,
                 "sync_resets": sync.resets,
+                "worker": self.worker_mode,
+                "worker_starts": self._refiner_proc.starts if self._refiner_proc is not None else 0,
+                "worker_pid": (self._refiner_proc.pid or 0) if self._refiner_proc is not None else os.getpid(),
+                "worker_deaths": self._worker_deaths,
             }
+            for name in INPUT_TYPES:
+                values[f"received.{name}"] = self._received.get(name, 0)
             for reason, n in sorted(self._rejected.items()):
                 values[f"rejected.{reason}"] = n
             for key, n in sorted(self._lost_inputs.items()):
@@ -310,8 +388,11 @@ class RefinerNode(Node):
                                   throttle_duration_sec=self.params.watchdog_timeout_s)
 
     def destroy_node(self) -> None:
-        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker is a
-        # daemon thread, and a frame still refining after 0.5 s is dropped (its publishers are gone anyway)
+        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker process
+        # is told to stop and killed after 0.3 s, the worker thread is a daemon, and a frame still refining is
+        # dropped (its publishers are gone anyway)
+        if self._refiner_proc is not None:
+            self._refiner_proc.close(timeout_s=0.3)
         self._worker.stop(timeout_s=0.5)
         if not self._worker.idle():
             self.get_logger().warning("shutting down while a frame is being refined: its result is dropped")
@@ -365,7 +446,7 @@ def main(args: list[str] | None = None) -> int:
         except Exception as err:  # noqa: BLE001 - any start-up failure is a configuration error to the user
             print(f"refiner: cannot start: {type(err).__name__}: {err}", file=sys.stderr)
             return 2
-        rclpy.spin(node)  # callbacks only queue work: refinement runs on the node's worker thread
+        rclpy.spin(node)  # callbacks only queue work: refinement runs in the worker process (or thread)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

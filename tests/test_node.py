@@ -255,6 +255,47 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
     assert int(vals["rejected.replaced"]) == int(vals["frames_replaced"])
 
 
+def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames):
+    harness, proc = ros
+    before = harness.node_values()
+    stamp = next_stamp(frames)
+    refine(ros, frame_msgs(frames[0]), stamp)
+    vals = harness.wait(lambda: (v := harness.node_values()) and int(v["received.initial_poses"]) >
+                        int(before["received.initial_poses"]) and v, 10, "received counts after a frame")
+    assert vals["worker"] == "process"
+    pid = int(vals["worker_pid"])
+    assert pid > 0 and pid != proc.proc.pid  # the pipeline is not in the node process
+    for name in ("depth", "camera_info", "masks", "initial_poses"):  # one frame = one message on every input
+        assert int(vals[f"received.{name}"]) >= int(before[f"received.{name}"]) + 1, name
+    assert int(vals["received.depth"]) == int(vals["frames_in"])
+
+
+def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, frames):
+    import os
+    import signal
+
+    harness, proc = ros
+    vals = harness.node_values()
+    pid, deaths, starts = int(vals["worker_pid"]), int(vals["worker_deaths"]), int(vals["worker_starts"])
+    died = int(vals.get("rejected.worker_died", 0))
+    stamp = next_stamp(frames)
+    harness.publish(set_stamp(frame_msgs(frames[0]), stamp))
+    harness.wait_counter("frames_in", int(vals["frames_in"]) + 1, 30)
+    time.sleep(0.3)  # the frame is in the worker now (ICP takes about a second)
+    os.kill(pid, signal.SIGKILL)
+    harness.publish(set_stamp(frame_msgs(frames[0]), next_stamp(frames)))  # finds the worker dead if stamp was done
+    after = harness.wait(lambda: (v := harness.node_values()) and int(v["worker_deaths"]) > deaths
+                         and int(v["worker_starts"]) > starts and v, 90, "the death counted and a new worker")
+    assert int(after["worker_deaths"]) == deaths + 1
+    assert int(after["worker_pid"]) != pid
+    if harness.poses_at(stamp) is None:  # killed with the frame in it (the usual case): rejected, not lost
+        assert int(after["rejected.worker_died"]) == died + 1
+        proc.wait_log(rf"refinement worker died with frame {stamp} ns", 10)
+    else:  # the frame was done before the kill: the next frame finds a dead worker, no frame is lost
+        proc.wait_log(rf"refinement worker {pid} died while idle", 10)
+    refine(ros, frame_msgs(frames[0]), next_stamp(frames))  # the respawned worker refines the next frame
+
+
 def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     harness, proc = ros
     from sensor_msgs.msg import Image
