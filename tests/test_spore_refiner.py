@@ -33,7 +33,8 @@ def test_shipped_weights_are_small_safetensors_with_config():
 
 
 def test_is_a_refiner_backend(refiner):
-    assert isinstance(refiner, Refiner) and refiner.name == "spore"
+    backend: Refiner = refiner  # structural: a name and refine(frame, registry) -> RefineResult
+    assert backend.name == "spore" and callable(backend.refine)
 
 
 def test_shipped_checkpoint_beats_init(heldout, refiner):
