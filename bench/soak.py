@@ -7,8 +7,11 @@ domain id), plays the demo bag's frames in a loop with fresh, increasing stamps,
 - drops from the node's own counters on /diagnostics: ``frames_replaced`` (keep-latest worker) and
   ``frames_rejected`` (all reasons), and the balance ``frames_in == refined + rejected`` (replaced is one of
   the rejection reasons) after a drain period,
+- transport: messages published per input against the node's ``received.<input>`` counts (what the middleware
+  lost before any callback ran) and the node's own estimate ``frames_without_depth`` (frames whose other inputs
+  arrived but whose depth image never did),
 - latency (publish -> refined_poses received, per stamp) p50 / p99,
-- resident memory of the node process every few seconds, and its growth after warm-up (median of the last
+- resident memory of the node process (plus its worker process) every few seconds, and its growth after warm-up (median of the last
   quarter minus median of the first quarter; must stay < 50 MB).
 
     .venv/bin/python bench/soak.py                 # 10 minutes, bench/results/soak.json
@@ -43,6 +46,12 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def tree_rss_mb(pid: int, worker_pid: int) -> float:
+    """RSS of the node plus its refinement worker process (``worker_pid`` from /diagnostics; the node's own pid
+    or 0 in thread mode), MiB."""
+    return rss_mb(pid) + (rss_mb(worker_pid) if worker_pid not in (0, pid) else 0.0)
+
+
 def percentile(values: list[float], q: float) -> float:
     if not values:
         return float("nan")
@@ -55,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=600.0, help="publishing time (default 600 = 10 minutes)")
     ap.add_argument("--rate", type=float, default=10.0, help="input frames per second (default 10)")
     ap.add_argument("--backend", default="icp", help="refiner.backend of the node (default icp)")
+    ap.add_argument("--worker", default="process", choices=("process", "thread"),
+                    help="refiner.worker of the node (default process)")
     ap.add_argument("--warmup", type=float, default=None, help="seconds before the memory baseline (default 20%%)")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
@@ -87,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     log_fh = open(log_path, "wb")
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "spore_ros.refiner", "--ros-args", "-p", f"refiner.backend:={args.backend}"],
+        [sys.executable, "-m", "spore_ros.refiner", "--ros-args", "-p", f"refiner.backend:={args.backend}",
+         "-p", f"refiner.worker:={args.worker}"],
         env=env, stdout=log_fh, stderr=subprocess.STDOUT, cwd=str(ROOT), start_new_session=True)
 
     ctx = rclpy.Context()
@@ -115,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
                 with lock:
                     node_values.clear()
                     node_values.update(st["values"])
+
+    def worker_pid() -> int:
+        with lock:
+            return int(node_values.get("worker_pid", 0))
 
     node.create_subscription(PoseArray, "refined_poses", on_poses, qos)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos)
@@ -151,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 pubs[r].publish(msgs[r])
             n_pub += 1
             if now >= next_mem:
-                memory.append((round(now - t0, 1), round(rss_mb(node_proc.pid), 1)))
+                memory.append((round(now - t0, 1), round(tree_rss_mb(node_proc.pid, worker_pid()), 1)))
                 next_mem = now + max(2.0, args.seconds / 100.0)
             if node_proc.poll() is not None:
                 raise RuntimeError(f"the refiner died (exit {node_proc.returncode}); see {log_path}")
@@ -165,11 +181,12 @@ def main(argv: list[str] | None = None) -> int:
             with lock:
                 v = dict(node_values)
             n_in = int(v.get("frames_in", -1))
-            settled = n_in >= 0 and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
+            settled = (n_in >= 0 and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
+                       and all(int(v.get(f"received.{r}", -1)) >= n_pub for r in classes))
             if settled and v == last_values:  # two equal statuses in a row: nothing more in flight
                 break
             last_values = v
-        memory.append((round(time.monotonic() - t0, 1), round(rss_mb(node_proc.pid), 1)))
+        memory.append((round(time.monotonic() - t0, 1), round(tree_rss_mb(node_proc.pid, worker_pid()), 1)))
     finally:
         if node_proc.poll() is None:
             node_proc.send_signal(signal.SIGINT)
@@ -197,18 +214,28 @@ def main(argv: list[str] | None = None) -> int:
     quarter = max(1, len(after) // 4)
     growth = (percentile(after[-quarter:], 50) - percentile(after[:quarter], 50)) if len(after) >= 2 else 0.0
     peak = (max(after) - after[0]) if after else 0.0
-    # the node's books must balance; frames the middleware dropped before the node saw them (publisher history
-    # overwritten while the machine is saturated) are reported separately as lost in transport
-    balanced = refined + rejected == n_in and n_out == refined
+    # the node's books must balance, and so must transport: every input message published reached a callback
+    # (received.<input>), or the difference is reported per input as lost in transport
+    received = {r: int(v.get(f"received.{r}", 0)) for r in classes}
+    lost_by_input = {r: n_pub - n for r, n in received.items()}
+    balanced = refined + rejected == n_in and n_out == refined and received["depth"] == n_in
+    no_transport_loss = all(n == 0 for n in lost_by_input.values())
     result = {
         "seconds": args.seconds,
         "backend": args.backend,
+        "worker": args.worker,
         "rate_hz_target": args.rate,
         "frames_published": n_pub,
         "input_rate_hz": round(n_pub / t_pub, 2),
         "output_rate_hz": round(n_out / t_pub, 2),
         "node_frames_in": n_in,
         "lost_in_transport": n_pub - n_in,
+        "received_by_input": received,
+        "lost_in_transport_by_input": lost_by_input,
+        "no_transport_loss": no_transport_loss,
+        "node_frames_without_depth": int(v.get("frames_without_depth", 0)),
+        "worker_starts": int(v.get("worker_starts", 0)),
+        "worker_deaths": int(v.get("worker_deaths", 0)),
         "node_frames_refined": refined,
         "refined_poses_received": n_out,
         "node_frames_rejected": rejected,
@@ -227,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'input rate':<28}{result['input_rate_hz']:>10} Hz   ({n_pub} frames published)")
     print(f"{'output rate':<28}{result['output_rate_hz']:>10} Hz   ({n_out} refined_poses received)")
     print(f"{'node in / refined':<28}{n_in:>10} / {refined}   (lost in transport {n_pub - n_in})")
+    print(f"{'received per input':<28}{' / '.join(str(n) for n in received.values()):>10}   "
+          f"(lost in transport {lost_by_input}; node saw {v.get('frames_without_depth', 0)} frames without depth)")
     print(f"{'dropped: replaced':<28}{replaced:>10}")
     print(f"{'dropped: rejected (all)':<28}{rejected:>10}   {result['rejected_by_reason']}")
     print(f"{'in == refined + rejected':<28}{str(balanced):>10}")
@@ -234,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'RSS start / end':<28}{memory[0][1] if memory else 0:>10} / {memory[-1][1] if memory else 0} MiB")
     print(f"{'RSS growth after warm-up':<28}{growth:>10.1f} MiB (limit {MAX_GROWTH_MB:g}; peak +{peak:.1f})")
     print(f"wrote {args.out}")
+    # transport loss is reported (per input), not a failure: the node cannot prevent it, only count it
     if not balanced or growth >= MAX_GROWTH_MB or node_proc.returncode != 0:
         rc = 1
     return rc

@@ -10,6 +10,7 @@
       device: "cpu"
       weights: ""
       worker: "process"  # process | thread
+      worker_nice: 10  # [0, 19]
     sync:
       queue_size: 5  # [1, 100]
       slop_s: 0.05  # [0.0, 10.0]

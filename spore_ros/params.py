@@ -55,6 +55,9 @@ def _specs() -> tuple[ParamSpec, ...]:
                   "where refinement runs: a spawned worker process (the executor keeps taking messages while a "
                   "CPU-heavy backend holds the GIL) or a thread of the node process (debugging)",
                   choices=WORKER_MODES),
+        ParamSpec("refiner.worker_nice", 10,
+                  "niceness added to the worker process: on a saturated CPU the node's middleware threads keep "
+                  "taking (and acknowledging) input messages ahead of refinement", 0, 19),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,
@@ -100,6 +103,7 @@ class NodeParams:
     device: str
     weights: str
     worker: str
+    worker_nice: int
     queue_size: int
     slop_s: float
     reset_backwards_s: float
@@ -149,6 +153,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         device=v["refiner.device"],
         weights=v["refiner.weights"],
         worker=v["refiner.worker"],
+        worker_nice=v["refiner.worker_nice"],
         queue_size=v["sync.queue_size"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],

@@ -20,6 +20,7 @@ jump; the child then resets its pipeline before that frame.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import threading
 import time
@@ -40,12 +41,15 @@ class WorkerConfig:
         backend: backend name (``pipeline.make_backend``).
         backend_kwargs: keyword arguments of ``make_backend`` (device, weights).
         pipeline: ``PipelineParams`` fields.
+        nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
+            threads, which must keep acknowledging incoming messages, win over refinement.
     """
 
     registry: str
     backend: str
     backend_kwargs: dict[str, Any] = field(default_factory=dict)
     pipeline: dict[str, Any] = field(default_factory=dict)
+    nice: int = 0
 
 
 @dataclass
@@ -86,6 +90,8 @@ def _child_main(conn: Any, config: WorkerConfig) -> None:
     """Worker process entry point (module level: 'spawn' pickles it by name)."""
     # Ctrl-C reaches the whole process group; the parent decides when the worker ends (stop / terminate)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if config.nice > 0:
+        os.nice(config.nice)
     try:
         from rclpy.serialization import deserialize_message, serialize_message
 

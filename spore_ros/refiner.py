@@ -58,7 +58,7 @@ INPUT_TYPES: dict[str, type] = {
     "masks": Image,
     "initial_poses": PoseArray,
 }
-DEPTH, CAMERA_INFO = 0, 1
+DEPTH, CAMERA_INFO, POSES = 0, 1, 3
 
 #: output topic -> message class
 OUTPUT_TYPES: dict[str, type] = {
@@ -98,7 +98,8 @@ class RefinerNode(Node):
         if self.worker_mode == "process":
             spec = node_params.resolve_registry(p.registry)
             self._refiner_proc = ProcessRefiner(
-                WorkerConfig(spec, p.backend, _backend_kwargs(p), asdict(_pipeline_params(p, self.get_name()))),
+                WorkerConfig(spec, p.backend, _backend_kwargs(p), asdict(_pipeline_params(p, self.get_name())),
+                             nice=p.worker_nice),
                 log=log.info)
             info = self._refiner_proc.start()  # ValueError (bad registry / backend) -> start-up error
             log.info(f"objects.registry {p.registry!r} -> {spec}: {info['objects']} object models")
@@ -126,6 +127,7 @@ class RefinerNode(Node):
         self._lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
         self._received: collections.Counter[str] = collections.Counter()  # messages per input, as delivered
         self._worker_deaths = 0
+        self._depthless = 0  # initial_poses that left unmatched with no depth near their stamp
         self._arrivals: collections.deque[float] = collections.deque(maxlen=200)  # depth receive times, s
         self._latency_ms: collections.deque[float] = collections.deque(maxlen=100)
         self._refine_ms: collections.deque[float] = collections.deque(maxlen=100)
@@ -187,6 +189,10 @@ class RefinerNode(Node):
         if index != DEPTH:
             with self._lock:
                 self._lost_inputs[f"{names[index]}.{why}"] += 1
+                if index == POSES and DEPTH in missing and why not in ("duplicate", "out_of_order"):
+                    # one initial_poses per frame: its depth image never reached this node (lost in
+                    # transport, or never sent). Not in frames_in, so counted on its own.
+                    self._depthless += 1
             return
         stamp = stamp_to_ns(msg.header.stamp)
         if why == "out_of_order":
@@ -291,11 +297,12 @@ class RefinerNode(Node):
             except Exception as start_err:  # noqa: BLE001 - retried with the next frame
                 self.get_logger().error(f"refinement worker respawn failed: {start_err}")
             return None
-        outputs = {}
-        for topic, blob in reply.outputs.items():
-            cls = OUTPUT_TYPES.get(topic)
-            if cls is not None:
-                outputs[topic] = deserialize_message(blob, cls)
+        # outputs stay CDR bytes (published raw): turning a mesh MarkerArray back into Python objects here would
+        # hold this process's GIL for tens of ms per frame, time the executor needs for taking input messages.
+        # Only /diagnostics is decoded, to add the node's counters.
+        outputs: dict[str, Any] = dict(reply.outputs)
+        if "/diagnostics" in outputs:
+            outputs["/diagnostics"] = deserialize_message(outputs["/diagnostics"], DiagnosticArray)
         return reply.ok, reply.reason, reply.detail, reply.refine_ms, outputs
 
     def _merge_node_values(self, msg: Any) -> None:
@@ -331,6 +338,7 @@ class RefinerNode(Node):
                 "worker_starts": self._refiner_proc.starts if self._refiner_proc is not None else 0,
                 "worker_pid": (self._refiner_proc.pid or 0) if self._refiner_proc is not None else os.getpid(),
                 "worker_deaths": self._worker_deaths,
+                "frames_without_depth": self._depthless,
             }
             for name in INPUT_TYPES:
                 values[f"received.{name}"] = self._received.get(name, 0)

@@ -29,5 +29,11 @@ def test_short_soak_counts_every_drop_and_keeps_memory_flat(tmp_path):
     assert r["node_frames_rejected"] == sum(r["rejected_by_reason"].values()), r
     assert r["node_frames_replaced"] == r["rejected_by_reason"].get("replaced", 0), r
     assert r["refined_poses_received"] == r["node_frames_refined"], r
+    # transport: every depth image the node counts as a frame is one its depth subscription delivered, and no
+    # input delivered more messages than were published (lost ones are reported per input)
+    assert r["worker"] == "process" and r["worker_deaths"] == 0, r
+    assert r["received_by_input"]["depth"] == r["node_frames_in"], r
+    assert all(0 <= r["lost_in_transport_by_input"][k] == r["frames_published"] - n
+               for k, n in r["received_by_input"].items()), r
     assert r["rss_growth_after_warmup_mb"] < 50.0, r["rss_mb"]
     assert r["node_exit_code"] == 0 and proc.returncode == 0, proc.stdout + proc.stderr
