@@ -257,7 +257,7 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
 
 def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames):
     harness, proc = ros
-    before = harness.node_values()
+    before = harness.wait(lambda: (v := harness.node_values()) and "received.depth" in v and v, 10, "a node status")
     stamp = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), stamp)
     vals = harness.wait(lambda: (v := harness.node_values()) and int(v["received.initial_poses"]) >
