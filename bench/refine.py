@@ -110,7 +110,7 @@ def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[
     from spore_core.random_meshes import random_mesh_registry
     from spore_core.scene_gen import generate_frames
 
-    registry = random_mesh_registry("heldout", 21, seed, 101)
+    registry = random_mesh_registry("held_out", 21, seed, 101)
     frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
     return registry, frames
 

@@ -105,7 +105,9 @@ def test_short_training_improves_validation_and_resumes(tmp_path):
     args = TrainArgs(out=str(tmp_path / "run"), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3,
                      train_frames=8, views_per_scene=2, val_frames=4, epochs=1, scenes_per_epoch=8, n_points=128,
                      widths=(32, 64, 128), head_hidden=(128,), replay_objects=32, batch_objects=16, replay_passes=2,
-                     expert_mix=1.0, lr_halve_every=100)
+                     expert_mix=1.0, lr_halve_every=100, val_decoding="greedy")
+    # greedy decoding: an untrained policy then takes large random steps (the hedging "expected" decoding would
+    # keep it near the init and hide what was learned)
     train(args, progress=False)
     args.epochs = 3
     state = train(args, progress=False)
