@@ -306,14 +306,16 @@ class RefinerNode(Node):
         return reply.ok, reply.reason, reply.detail, reply.refine_ms, outputs
 
     def _merge_node_values(self, msg: Any) -> None:
-        """Add the node's counters to the pipeline's node status of a per-frame DiagnosticArray."""
+        """Add the node's counters to the pipeline's node status of a per-frame DiagnosticArray.
+
+        Keys both report (``frames_in``) take the node's value: the pipeline (in the worker) only counts the
+        frames that reached it, and one node status must not mean two things depending on who published it."""
         _, _, values = self._node_summary()
         for status in msg.status:
             if status.name == self.get_name():
-                have = {kv.key for kv in status.values}
-                extra = node_status(RCLPY_TYPES, self.get_name(), OK, "",
-                                    {k: v for k, v in values.items() if k not in have})
-                status.values = list(status.values) + list(extra.values)
+                kept = [kv for kv in status.values if kv.key not in values]
+                extra = node_status(RCLPY_TYPES, self.get_name(), OK, "", values)
+                status.values = kept + list(extra.values)
                 return
 
     # ------------------------------------------------------------------------------------------ status
