@@ -38,10 +38,12 @@ def _check_actions(actions: torch.Tensor | np.ndarray) -> None:
         raise ValueError(f"action classes must lie in 0..{N_CLASSES - 1}, got {int(actions.min())}..{int(actions.max())}")
 
 
-def actions_to_deltas(actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def actions_to_deltas(
+    actions: torch.Tensor, dtype: torch.dtype = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 6) long class indices -> (B, 3) translation in normalised units and (B, 3) Euler XYZ angles (rad)."""
     _check_actions(actions)
-    values = torch.as_tensor(STEP_VALUES, dtype=torch.float32, device=actions.device)[actions]
+    values = torch.as_tensor(STEP_VALUES, dtype=dtype, device=actions.device)[actions]
     return values[:, :3], values[:, 3:]
 
 
@@ -80,8 +82,8 @@ def apply_actions(
             f"batch mismatch: T_rel {tuple(T_rel.shape)}, actions {tuple(actions.shape)}, "
             f"centroid {tuple(centroid.shape)}, radius {tuple(radius.shape)}"
         )
-    dt, angles = actions_to_deltas(actions)
-    dR = euler_xyz_to_matrix_torch(angles.to(T_rel.dtype))
+    dt, angles = actions_to_deltas(actions, T_rel.dtype)  # float64 poses get float64 steps: exact updates
+    dR = euler_xyz_to_matrix_torch(angles)
     R = T_rel[:, :3, :3]
     c_now = (R @ centroid.to(T_rel.dtype)[:, :, None])[:, :, 0] + T_rel[:, :3, 3]
     R_new = dR @ R
