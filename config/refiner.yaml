@@ -6,7 +6,7 @@
     objects:
       registry: "ycbv"
     refiner:
-      backend: "icp"  # icp | spore | init
+      backend: "icp"  # spore_icp | spore | icp | init
       device: "cpu"
       weights: ""
       worker: "process"  # process | thread

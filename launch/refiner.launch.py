@@ -1,6 +1,6 @@
 """Launch the spore refiner node on a ROS 2 install: ``ros2 launch spore_ros refiner.launch.py``.
 
-Arguments: ``params_file`` (default: the installed config/refiner.yaml), ``backend`` (icp | spore | init),
+Arguments: ``params_file`` (default: the installed config/refiner.yaml), ``backend`` (spore_icp | spore | icp | init),
 ``registry`` (ycbv or an objects YAML), ``namespace``, and the four input topics to remap (``depth``,
 ``camera_info``, ``masks``, ``initial_poses``), e.g. ``depth:=/camera/depth/image_rect_raw``.
 """
@@ -20,7 +20,7 @@ def generate_launch_description() -> LaunchDescription:
             default_value=PathJoinSubstitution([FindPackageShare("spore_ros"), "config", "refiner.yaml"]),
             description="ROS parameter file of the node",
         ),
-        DeclareLaunchArgument("backend", default_value="icp", description="refiner.backend: icp | spore | init"),
+        DeclareLaunchArgument("backend", default_value="icp", description="refiner.backend: spore_icp | spore | icp | init"),
         DeclareLaunchArgument("registry", default_value="ycbv", description="objects.registry: ycbv | objects.yaml"),
         DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
     ] + [DeclareLaunchArgument(t, default_value=t, description=f"topic of the '{t}' input") for t in INPUTS]

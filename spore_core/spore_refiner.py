@@ -209,7 +209,8 @@ def refine(
 
 
 class SporeRefiner:
-    """The learned refiner as a :class:`spore_core.refine_api.Refiner` backend (name "spore").
+    """The learned refiner as a :class:`spore_core.refine_api.Refiner` backend (name "spore", or "spore_icp"
+    with the ICP polish).
 
     Args:
         weights: safetensors checkpoint (with its ``.json`` sidecar); None = the shipped default.
@@ -234,6 +235,7 @@ class SporeRefiner:
         params: RefineParams | None = None,
     ) -> None:
         self.device = torch.device(device)
+        self.name = "spore_icp" if polish_icp else "spore"
         self.params = replace(
             params or RefineParams(),
             iterations=iterations,

@@ -12,12 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from spore_ros.pipeline import BACKENDS
+
 PACKAGE = "spore_ros"
 
 #: the four synchronised inputs, in synchroniser order
 INPUTS: tuple[str, ...] = ("depth", "camera_info", "masks", "initial_poses")
 
-BACKENDS: tuple[str, ...] = ("icp", "spore", "init")
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
 MARKER_MODES: tuple[str, ...] = ("mesh", "points", "none")
 WORKER_MODES: tuple[str, ...] = ("process", "thread")

@@ -237,8 +237,14 @@ class BackendError(RuntimeError):
     """A refinement backend that cannot be created (unknown name, missing module or weights)."""
 
 
+#: backend names, most accurate first (bench/results/refine.json): the learned policy followed by a short ICP
+#: polish, the learned policy alone, ICP alone, and the pass-through
+BACKENDS: tuple[str, ...] = ("spore_icp", "spore", "icp", "init")
+
+
 def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwargs: Any) -> Refiner:
-    """Create a backend by name: "init" (pass-through), "icp" or "spore" (the learned policy).
+    """Create a backend by name (see :data:`BACKENDS`): "init" (pass-through), "icp", "spore" (the learned
+    policy) or "spore_icp" (the learned policy, then a short ICP polish of each object).
 
     ``kwargs`` go to the backend constructor; ``registry`` / ``device`` are passed when it takes them.
     Raises :class:`BackendError` with the fix when the backend is unavailable.
@@ -251,14 +257,16 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
         except ImportError as err:
             raise BackendError(f"icp backend unavailable: {err}") from err
         cls = IcpRefiner
-    elif name == "spore":
+    elif name in ("spore", "spore_icp"):
+        if name == "spore_icp":
+            kwargs["polish_icp"] = True
         try:
             from spore_core.spore_refiner import SporeRefiner
         except ImportError as err:
             raise BackendError(f"spore backend unavailable ({err}); use backend 'icp' or 'init'") from err
         cls = SporeRefiner
     else:
-        raise BackendError(f"unknown backend {name!r}; expected one of 'spore', 'icp', 'init'")
+        raise BackendError(f"unknown backend {name!r}; expected one of {', '.join(map(repr, BACKENDS))}")
     params = inspect.signature(cls).parameters
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     kwargs = {k: v for k, v in kwargs.items() if v is not None}  # None = "use the backend's default"

@@ -343,5 +343,11 @@ def test_params_validation_and_yaml(tmp_path):
 def test_make_backend(registry):
     assert make_backend("init", registry).name == "init"
     assert make_backend("icp", registry, weights=None, device="cpu").name == "icp"
-    with pytest.raises(BackendError, match="unknown backend"):
+    with pytest.raises(BackendError, match="unknown backend 'magic'; expected one of 'spore_icp', 'spore'"):
         make_backend("magic", registry)
+
+
+def test_make_backend_spore_icp_is_the_policy_with_its_icp_polish(registry):
+    spore, polished = make_backend("spore", registry), make_backend("spore_icp", registry)
+    assert (spore.name, spore.params.polish_icp) == ("spore", False)
+    assert (polished.name, polished.params.polish_icp) == ("spore_icp", True)

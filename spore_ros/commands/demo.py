@@ -1,6 +1,7 @@
 """`spore demo`: replay the bundled YCB-Video-like bag through the refiner and print what happened.
 
-This is what `make demo` runs. It uses the learned backend when shipped weights are present, ICP otherwise,
+This is what `make demo` runs. It uses the learned backend with its ICP polish (``spore_icp``, the most accurate
+in bench/results/refine.json) when shipped weights are present, ICP otherwise,
 and writes the refined bag (inputs + every output topic, viewable in Foxglove) to ``out/demo_refined.mcap``.
 """
 from __future__ import annotations
@@ -8,24 +9,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = "replay the bundled demo bag through the refiner (learned backend if weights ship, else ICP)"
+from spore_ros.pipeline import BACKENDS
+
+HELP = "replay the bundled demo bag through the refiner (learned backend + ICP polish if weights ship, else ICP)"
 
 REPO_BAG = Path(__file__).resolve().parents[2] / "bags" / "demo.mcap"
 
 
 def _default_backend() -> str:
-    try:
-        from spore_core.spore_refiner import default_weights_path
-    except ImportError:
-        return "icp"
-    return "spore" if default_weights_path().is_file() else "icp"
+    import spore_core
+
+    # the path spore_core.spore_refiner.DEFAULT_WEIGHTS names, without importing torch for the check
+    weights = Path(spore_core.__file__).resolve().parent / "weights" / "spore_default.safetensors"
+    return "spore_icp" if weights.is_file() else "icp"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", type=Path, default=REPO_BAG, help="input bag (default: bags/demo.mcap)")
     parser.add_argument("--out", type=Path, default=Path("out/demo_refined.mcap"), help="output bag")
-    parser.add_argument("--backend", choices=("spore", "icp", "init"), default=None,
-                        help="refinement backend (default: spore when its weights ship, else icp)")
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
+                        help="refinement backend (default: spore_icp when the weights ship, else icp)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""`spore eval BAG... [--backend spore|icp|init]`: accuracy, plausibility and latency of a refiner on bags.
+"""`spore eval BAG... [--backend spore_icp|spore|icp|init]`: accuracy, plausibility and latency of a refiner on bags.
 
 Prints ADD / AD / ADI AUC (YCB-Video toolbox style, class mean, and per class), AD recalls, plausibility
 rates and latency for the initial poses and the backend; writes ``OUT/eval.json``, ``OUT/accuracy_curves.png``
@@ -12,12 +12,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from spore_ros.pipeline import BACKENDS
+
 HELP = "evaluate a backend on MCAP bags: AUCs, AD recalls, plausibility, latency; JSON + PNG plots"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bags", type=Path, nargs="+", help=".mcap files, or folders of them (e.g. spore convert --out)")
-    parser.add_argument("--backend", choices=("spore", "icp", "init"), default=None,
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
                         help="refinement backend (default: refiner.backend of --params, else icp)")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="folder for eval.json and PNGs")
     parser.add_argument("--objects", default="ycbv",

@@ -15,13 +15,15 @@ from typing import Any
 
 import numpy as np
 
+from spore_ros.pipeline import BACKENDS
+
 HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP, print per-frame lines and AUCs"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
     parser.add_argument("--out", type=Path, required=True, help="output .mcap")
-    parser.add_argument("--backend", choices=("icp", "spore", "init"), default=None,
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
                         help="refinement backend (default: refiner.backend of --params, else icp)")
     parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
     parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
