@@ -286,6 +286,31 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
         ) from err
 
 
+@dataclass
+class ToolOptions:
+    """What a command-line tool (`spore replay`, `spore eval`) runs the pipeline with."""
+
+    params: PipelineParams
+    backend: str
+    device: str
+    backend_kwargs: dict[str, Any]
+
+
+def tool_options(params_file: str | Path | None, backend: str | None, device: str | None) -> ToolOptions:
+    """Options of a command-line tool: explicit arguments win over ``params_file`` (a node parameter file such
+    as config/refiner.yaml, so a bag is replayed exactly as the node would refine it), which wins over defaults.
+
+    Raises:
+        OSError, ValueError: ``params_file`` cannot be read or holds invalid values.
+    """
+    params, flat = (PipelineParams(), {}) if params_file is None else load_params_yaml(params_file)
+    name = backend or flat.get("refiner.backend") or "icp"
+    kwargs: dict[str, Any] = {}
+    if name in ("spore", "spore_icp"):  # the learned backends' node parameters
+        kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")}
+    return ToolOptions(params, name, device or flat.get("refiner.device") or "cpu", kwargs)
+
+
 #: grid (metres / quaternion units) refined poses are reported on, see :func:`snap_poses`
 POSE_GRID = 1e-7
 

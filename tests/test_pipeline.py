@@ -351,3 +351,16 @@ def test_make_backend_spore_icp_is_the_policy_with_its_icp_polish(registry):
     spore, polished = make_backend("spore", registry), make_backend("spore_icp", registry)
     assert (spore.name, spore.params.polish_icp) == ("spore", False)
     assert (polished.name, polished.params.polish_icp) == ("spore_icp", True)
+
+
+def test_tool_options_explicit_arguments_win_over_the_params_file(tmp_path):
+    from spore_ros.pipeline import tool_options
+
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    refiner:\n      backend: spore_icp\n      weights: w.safetensors\n")
+    from_file = tool_options(f, None, None)
+    assert (from_file.backend, from_file.device) == ("spore_icp", "cpu")
+    assert from_file.backend_kwargs["weights"] == "w.safetensors"  # the learned backends get the node's weights
+    explicit = tool_options(f, "icp", "cpu")
+    assert (explicit.backend, explicit.backend_kwargs) == ("icp", {})
+    assert tool_options(None, None, None).backend == "icp"

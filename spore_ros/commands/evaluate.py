@@ -10,7 +10,6 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 from spore_ros.pipeline import BACKENDS
 
@@ -44,21 +43,17 @@ def run(args: argparse.Namespace) -> int:
     from spore_ros.bag_io import BagError
     from spore_ros.eval_plots import plot_accuracy_curves, plot_pose_overlay
     from spore_ros.evaluation import evaluate_bags, format_table, report
-    from spore_ros.pipeline import BackendError, PipelineParams, load_params_yaml
+    from spore_ros.pipeline import BackendError, tool_options
 
     if args.max_frames < 0 or args.overlays < 0:
         print("spore eval: --max-frames and --overlays must be >= 0", file=sys.stderr)
         return 2
-    flat: dict[str, Any] = {}
-    params = PipelineParams()
-    if args.params is not None:
-        try:
-            params, flat = load_params_yaml(args.params)
-        except (OSError, ValueError) as err:
-            print(f"spore eval: cannot use --params {args.params}: {err}", file=sys.stderr)
-            return 2
-    backend = args.backend or flat.get("refiner.backend") or "icp"
-    device = args.device or flat.get("refiner.device") or "cpu"
+    try:
+        opts = tool_options(args.params, args.backend, args.device)
+    except (OSError, ValueError) as err:
+        print(f"spore eval: cannot use --params {args.params}: {err}", file=sys.stderr)
+        return 2
+    params, backend, device = opts.params, opts.backend, opts.device
     bags = _bag_files(args.bags)
     if not bags:
         print(f"spore eval: no .mcap files in {[str(p) for p in args.bags]}", file=sys.stderr)
@@ -68,10 +63,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"spore eval: --objects {args.objects}: {err}", file=sys.stderr)
         return 2
-    kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")} \
-        if backend == "spore" else {}
     try:
-        result = evaluate_bags(bags, registry, backend, params=params, device=device, backend_kwargs=kwargs,
+        result = evaluate_bags(bags, registry, backend, params=params, device=device, backend_kwargs=opts.backend_kwargs,
                                max_frames=args.max_frames, keep_frames=args.overlays)
     except (BagError, BackendError) as err:
         print(f"spore eval: {err}", file=sys.stderr)

@@ -45,18 +45,14 @@ def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
 def run(args: argparse.Namespace) -> int:
     from msg_bridge.types import rosbags_types
     from spore_ros.bag_io import BagError, read_metadata
-    from spore_ros.pipeline import BackendError, PipelineParams, RefinePipeline, load_params_yaml
+    from spore_ros.pipeline import BackendError, RefinePipeline, tool_options
 
-    flat: dict[str, Any] = {}
-    params = PipelineParams()
-    if args.params is not None:
-        try:
-            params, flat = load_params_yaml(args.params)
-        except (OSError, ValueError) as err:
-            print(f"spore replay: cannot use --params {args.params}: {err}", file=sys.stderr)
-            return 2
-    backend_name = args.backend or flat.get("refiner.backend") or "icp"
-    device = args.device or flat.get("refiner.device") or "cpu"
+    try:
+        opts = tool_options(args.params, args.backend, args.device)
+    except (OSError, ValueError) as err:
+        print(f"spore replay: cannot use --params {args.params}: {err}", file=sys.stderr)
+        return 2
+    params, backend_name, device = opts.params, opts.backend, opts.device
     try:
         metadata = read_metadata(args.bag)
     except BagError as err:
@@ -76,11 +72,8 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as err:
             print(f"spore replay: --objects {args.objects}: {err}", file=sys.stderr)
             return 2
-    kwargs: dict[str, Any] = {}
-    if backend_name == "spore":
-        kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")}
     try:
-        backend = make_backend(backend_name, registry, device=device, **kwargs)
+        backend = make_backend(backend_name, registry, device=device, **opts.backend_kwargs)
     except BackendError as err:
         print(f"spore replay: {err}", file=sys.stderr)
         return 2
