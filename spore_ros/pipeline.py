@@ -329,11 +329,19 @@ def snap_poses(T: np.ndarray, grid: float = POSE_GRID) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if len(T) == 0:
         return T.copy()
-    q = matrix_to_quaternion(T[:, :3, :3])
-    q = np.where(q[:, 3:4] < 0, -q, q)  # q and -q are one rotation: pick one before rounding
-    q = np.round(q / grid) * grid
     t = np.round(T[:, :3, 3] / grid) * grid
-    return make_pose(quaternion_to_matrix(q / np.linalg.norm(q, axis=-1, keepdims=True)), t)
+    q = matrix_to_quaternion(T[:, :3, :3])
+    # Normalising the rounded quaternion can move it off the grid again; iterate to the fixed point (one or
+    # two rounds in practice) so that snapping a snapped pose changes nothing: re-replays stay byte-identical.
+    for _ in range(8):
+        q = np.where(q[:, 3:4] < 0, -q, q)  # q and -q are one rotation: pick one before rounding
+        q_grid = np.round(q / grid) * grid
+        q_unit = q_grid / np.linalg.norm(q_grid, axis=-1, keepdims=True)
+        q_back = matrix_to_quaternion(quaternion_to_matrix(q_unit))
+        if np.array_equal(np.round(np.where(q_back[:, 3:4] < 0, -q_back, q_back) / grid) * grid, q_grid):
+            break
+        q = q_unit
+    return make_pose(quaternion_to_matrix(q_unit), t)
 
 
 def _pose_change(T_init: np.ndarray, T_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
@@ -169,6 +169,7 @@ def test_build_case_rejects_an_empty_image_size():
 @settings(max_examples=60, deadline=None)
 @given(axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3),
        angle=st.floats(-np.pi, np.pi), t=st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+@example(axis=[0.0, 1.0, 1.0], angle=1.0546875, t=[0.0, 0.0, 0.0])  # normalising moved the quaternion off grid
 def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
     from spore_core.geometry import axis_angle_to_matrix, make_pose
     from spore_ros.pipeline import snap_poses

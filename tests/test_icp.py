@@ -105,8 +105,10 @@ def test_coarse_to_fine_recovers_what_a_fine_threshold_cannot(registry, estimato
 
 
 @pytest.mark.parametrize("make", [
-    lambda: IcpRefiner(threshold_frac=0.05, schedule=(4.0, 2.0, 1.0), estimator="generalized"),
-    IcpRefiner,  # the tuned default (a schedule, no centroid init)
+    # a 3 cm error on a 9 cm object needs a first stage wider than it: 8 x 0.05 d = 3.6 cm (4 x is 1.8 cm, and
+    # then whether an object is caught depends on float noise in its visible points)
+    lambda: IcpRefiner(threshold_frac=0.05, schedule=(8.0, 4.0, 2.0, 1.0), estimator="generalized"),
+    IcpRefiner,  # the tuned default (a schedule, no centroid init), whatever the tuning chose
 ])
 def test_generalized_schedule_alone_recovers_the_same_error(registry, make):
     frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
