@@ -344,6 +344,15 @@ def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
     return init_for
 
 
+def _csv_init(results_csv: str | Path) -> tuple[dict, InitSource]:
+    """Initial poses from a BOP results CSV: {(scene_id, im_id): {obj_id: (4, 4)}} and their source record."""
+    try:
+        table = read_bop_results_csv(results_csv)
+    except (OSError, BopFormatError) as err:
+        raise ConvertError(f"cannot read results {results_csv}: {err}") from err
+    return table, InitSource("csv", str(results_csv))
+
+
 def convert_ycbv(
     data_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -396,11 +405,7 @@ def convert_ycbv(
             except YcbvFormatError as err:
                 raise ConvertError(str(err)) from err
     elif results_csv is not None:
-        try:
-            table = read_bop_results_csv(results_csv)
-        except (OSError, BopFormatError) as err:
-            raise ConvertError(f"cannot read results {results_csv}: {err}") from err
-        init = InitSource("csv", str(results_csv))
+        table, init = _csv_init(results_csv)
 
         def lookup(frame: Frame, scene: str, index: int) -> dict[int, np.ndarray] | None:
             sid, iid = frame.meta["scene_id"], frame.meta["image_id"]
@@ -480,11 +485,7 @@ def convert_bop(
     bop_dir, out_dir = Path(bop_dir), Path(out_dir)
     dirs = _bop_scene_dirs(bop_dir)
     if results_csv is not None:
-        try:
-            table = read_bop_results_csv(results_csv)
-        except (OSError, BopFormatError) as err:
-            raise ConvertError(f"cannot read results {results_csv}: {err}") from err
-        init = InitSource("csv", str(results_csv))
+        table, init = _csv_init(results_csv)
     else:
         table, init = {}, InitSource("perturbed", seed=int(seed))
 

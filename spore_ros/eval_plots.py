@@ -26,6 +26,16 @@ METRICS = ("add", "ad", "adi")
 COLOURS = {"ground truth": "#2ca02c", "init": "#d62728", "icp": "#1f77b4", "spore": "#ff7f0e"}
 
 
+def _save(fig: plt.Figure, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; returns the PNG path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def accuracy_curve(errors_m: np.ndarray, thresholds_m: np.ndarray) -> np.ndarray:
     """(T,) percent of ``errors_m`` (n,) at or below each threshold (T,), metres."""
     e = np.sort(np.asarray(errors_m, dtype=np.float64).ravel())
@@ -53,12 +63,7 @@ def plot_accuracy_curves(errors: Mapping[str, PoseErrors], path: str | Path, n_t
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
     axes[0].set_ylabel("accuracy [%]")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def project(K: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +114,4 @@ def plot_pose_overlay(
     ax.set_title(title or f"frame {frame.meta.get('image_id', '')}", fontsize=9)
     ax.legend(loc="upper right", fontsize=7, markerscale=6)
     ax.set_axis_off()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
