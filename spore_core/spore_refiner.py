@@ -37,8 +37,13 @@ class RefineParams:
         use_scoring: pick the best-scoring iteration per object (False: the last one).
         use_plausibility_channel: feed the signed surface distance (False zeroes it: the ablation).
         n_points: points per cloud; None = what the weights were trained with.
-        polish_icp: run a short point-to-plane ICP from the chosen poses.
-        polish_iterations: ICP iterations of the polish.
+        polish_icp: run a short ICP from the chosen poses (the ``spore_icp`` backend).
+        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``.
+        polish_schedule: correspondence-threshold multipliers of the polish, coarse to fine (of 0.05 x diameter,
+            generalized ICP on the visible model side, as the tuned baseline). The learned refiner leaves errors of
+            a few millimetres, so the baseline's wide 8 x stage is not needed.
+        polish_select: keep the polished pose only when its rendering score is at least the refined pose's (an
+            ICP that slides off onto a neighbour or the table is then undone).
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
@@ -53,7 +58,9 @@ class RefineParams:
     use_plausibility_channel: bool = True
     n_points: int | None = None
     polish_icp: bool = False
-    polish_iterations: int = 10
+    polish_iterations: int = 20
+    polish_schedule: tuple[float, ...] = (2.0, 1.0)
+    polish_select: bool = True
     evaluate_plausibility: bool = True
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
@@ -67,6 +74,10 @@ class RefineParams:
             raise ValueError(f"iterations must be >= 0, got {self.iterations}")
         if self.n_points is not None and self.n_points < 16:
             raise ValueError(f"n_points must be >= 16, got {self.n_points}")
+        object.__setattr__(self, "polish_schedule", tuple(float(m) for m in self.polish_schedule))
+        if self.polish_iterations < len(self.polish_schedule):
+            raise ValueError(f"polish_iterations ({self.polish_iterations}) must be >= the number of "
+                             f"polish_schedule stages ({len(self.polish_schedule)})")
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
 
@@ -166,12 +177,12 @@ def refine(
             lap("policy")
     candidates = torch.stack(history).cpu().numpy()  # (T+1, M, 4, 4)
 
+    from .scoring import ObservedScene, score_candidates
+
+    obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img)
     iteration_scores = None
     chosen = np.full(M, T, dtype=np.int64)
     if params.use_scoring and T > 0:
-        from .scoring import ObservedScene, score_candidates
-
-        obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img)
         iteration_scores = score_candidates(obs, models, candidates)
         chosen = np.argmax(iteration_scores, axis=0).astype(np.int64)  # ties -> the earliest iteration
         lap("scoring")
@@ -182,11 +193,20 @@ def refine(
     if params.polish_icp:
         from .icp import IcpRefiner
 
-        icp = IcpRefiner(iterations=params.polish_iterations)
+        icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
+                         estimator="generalized", threshold_frac=0.05, visible_only=True)
+        polished = poses.copy()
         for i in np.nonzero(active)[0]:
             T_icp, note = icp.refine_object(frame, models[i], poses[i])
             if note == "":
-                poses[i] = T_icp
+                polished[i] = T_icp
+        if params.polish_select:
+            both = score_candidates(obs, models, np.stack([poses, polished]))  # (2, M)
+            take = both[1] >= both[0]
+            poses = np.where(take[:, None, None], polished, poses)
+            scores = np.where(take, both[1], both[0])
+        else:
+            poses = polished
         lap("icp_polish")
 
     plausibility = None

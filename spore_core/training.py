@@ -32,7 +32,7 @@ from .frame import Frame
 from .geometry import axis_angle_to_matrix
 from .observation import SceneTensors, TargetClouds, build_scene_tensors, observed_normal_image, robust_inliers
 from .observation import resample_indices
-from .policy import PolicyConfig, SporePolicy, action_logits, save_weights
+from .policy import PolicyConfig, SporePolicy, action_logits, load_policy, save_weights
 from .registry import ObjectModel, ObjectRegistry
 
 #: contact / intersection tolerance of the stability reward, metres (seed facts: eps = 1 cm)
@@ -75,6 +75,12 @@ class TrainArgs:
     """objects per gradient step (each with all its steps)"""
     replay_passes: int = 2
     """passes over each collected buffer (the expert labels stay valid, so reuse is cheap sample efficiency)"""
+    rollout_decoding: str = "sample"
+    """how rollouts choose actions: "sample" from the policy (PPO's on-policy choice), or a decoding of
+    spore_core.actions.decode_actions ("expected", as the refiner does) so that training visits the states the
+    deployed policy visits; then ``explore`` of the object-steps still sample"""
+    explore: float = 0.2
+    """with a decoding rollout: probability per object and step to sample from the policy instead"""
     expert_mix: float = 0.5
     """DAgger beta at the start: probability to execute the expert's action; decays linearly to 0 at mid-training"""
     scenes_per_epoch: int = 120
@@ -99,6 +105,10 @@ class TrainArgs:
     """initial rotation error, uniform up to this"""
     max_trans_radii: float = 0.75
     """initial translation error, uniform up to this many model radii"""
+    posecnn_init_frac: float = 0.0
+    """fraction of training scenes whose initial error follows the PoseCNN-like profile of
+    spore_core.init_error (mostly 1-3 cm / 5-15 deg) instead of the uniform one above: the uniform 75 deg draws
+    alone leave few states near the goal, where the fine steps are learnt"""
     keep_min: float = 0.8
     """foreground resampling: keep a uniform 80-100 % of each object's observed pixels"""
     plane_jitter_deg: float = 5.0
@@ -115,6 +125,9 @@ class TrainArgs:
     """stop after this wall time (0 = no limit); the last checkpoint stays resumable"""
     device: str = "cpu"
     """torch device"""
+    init_weights: str = ""
+    """start a new run from these weights (safetensors + .json sidecar of the same network) instead of a random
+    initialisation; ignored when resuming from a checkpoint in ``out``"""
 
 
 # --------------------------------------------------------------------------------------------------------- data
@@ -369,7 +382,8 @@ def rollout_scene(
     With probability ``expert_mix`` per object and step the expert's action is executed instead of the sampled
     one (DAgger's beta): early in training the sampled actions alone never reach the fine steps near the goal.
     """
-    st, models = scene_setup(rec, registry, args, rng)
+    profile = "posecnn" if rng.random() < args.posecnn_init_frac else "train"
+    st, models = scene_setup(rec, registry, args, rng, init_profile=profile)
     M = len(models)
     T0 = st.T0.cpu().numpy()
     syms = [m.symmetries for m in models]
@@ -395,12 +409,16 @@ def rollout_scene(
         logits = action_logits(lt, lr)  # (M, 6, 11)
         probs = torch.softmax(logits, -1).reshape(-1, N_CLASSES)
         a = torch.multinomial(probs, 1, generator=gen).reshape(M, 6)
-        lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
+        if args.rollout_decoding != "sample":
+            # sampled actions alone rarely converge, so the buffer would hold almost only large-error states
+            # while the refiner's decoding spends most steps near the goal: train where the refiner goes
+            use_det = torch.rand(M, 1, generator=gen) >= args.explore
+            a = torch.where(use_det, decode_actions(logits, args.rollout_decoding), a)
         e = expert_actions(T_rel.cpu().numpy(), T0, rec.gt_poses, syms, cen, rad)
         if expert_mix > 0:
             use_e = torch.rand(M, 1, generator=gen) < expert_mix
             a = torch.where(use_e, torch.as_tensor(e, device=a.device), a)
-            lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
+        lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
         T_rel = apply_actions(T_rel, a, st.centroid.double(), st.radius.double())
         sd = st.surface_distance(T_rel)
         cd_new = chamfer(cloud(T_rel), gt_cloud)
@@ -556,6 +574,12 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
     """Train (or resume training in ``args.out``); returns the final state (epoch, best validation AUC)."""
     from tqdm import tqdm
 
+    from .actions import DECODINGS
+
+    if args.rollout_decoding not in ("sample", *DECODINGS):
+        raise ValueError(f"rollout_decoding must be 'sample' or one of {DECODINGS}, got {args.rollout_decoding!r}")
+    if not 0.0 <= args.explore <= 1.0:
+        raise ValueError(f"explore must be in [0, 1], got {args.explore}")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -565,6 +589,12 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
                               args.views_per_scene)
     val_recs = make_records(registry, args.val_frames, args.seed + 1000, args.cache_dir, f"val_{args.dataset}", progress)
     policy = SporePolicy(policy_config(args)).to(torch.device(args.device))
+    if args.init_weights and not (out / "checkpoint.safetensors").exists():
+        start = load_policy(args.init_weights)
+        if start.config.to_dict() != policy.config.to_dict():
+            raise ValueError(f"--init-weights {args.init_weights} is a {start.config.to_dict()} network, "
+                             f"the arguments ask for {policy.config.to_dict()}")
+        policy.load_state_dict(start.state_dict())
     optim = torch.optim.Adam(policy.parameters(), lr=args.lr, amsgrad=True)
     state = {"epoch": 0, "objects": 0, "minutes": 0.0, "best_val_add_auc": -1.0, "args": asdict(args)}
     log_path = out / "log.csv"

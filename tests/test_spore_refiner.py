@@ -109,3 +109,22 @@ def test_bad_input_raises(heldout, refiner):
         refine(f, reg, initial_poses=np.full_like(f.init_poses, np.nan), policy=refiner.policy)
     with pytest.raises(ValueError, match="iterations"):
         RefineParams(iterations=-1)
+
+
+def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
+    """spore_icp: each object ends at its polished pose only when the polish does not lower its rendering
+    score; without the selection every polished object moves."""
+    reg, frames = heldout
+    f = frames[0]
+    base = refine(f, reg, params=RefineParams(evaluate_plausibility=False), policy=refiner.policy)
+    sel = refine(f, reg, params=RefineParams(polish_icp=True, evaluate_plausibility=False), policy=refiner.policy)
+    raw = refine(f, reg, params=RefineParams(polish_icp=True, polish_select=False, evaluate_plausibility=False),
+                 policy=refiner.policy)
+    assert np.all(sel.scores >= base.scores - 1e-12)
+    # open3d's generalized ICP differs run to run by ~1e-13 (see the pipeline's pose snapping)
+    kept = np.all(np.isclose(sel.poses, base.poses, atol=1e-9, rtol=0), axis=(1, 2))
+    took = np.all(np.isclose(sel.poses, raw.poses, atol=1e-9, rtol=0), axis=(1, 2))
+    assert np.all(kept | took)
+    assert not np.allclose(raw.poses, base.poses)  # the polish does move the poses
+    with pytest.raises(ValueError, match="polish_iterations"):
+        RefineParams(polish_iterations=1, polish_schedule=(2.0, 1.0))

@@ -119,3 +119,56 @@ def test_short_training_improves_validation_and_resumes(tmp_path):
     best = max(float(r["val_add_auc"]) for r in rows[1:])
     assert best > untrained + 5.0, rows
     assert (tmp_path / "run" / "best.safetensors").exists()
+
+
+def _tiny_args(tmp_path, **kw) -> TrainArgs:
+    base = dict(out=str(tmp_path / "run"), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3, train_frames=2,
+                views_per_scene=2, val_frames=1, epochs=1, scenes_per_epoch=2, replay_objects=4, n_points=64,
+                widths=(16, 32), head_hidden=(32,))
+    return TrainArgs(**{**base, **kw})
+
+
+def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
+    """rollout_decoding="expected" with no exploration executes exactly what the refiner would."""
+    from spore_core.actions import decode_actions
+    from spore_core.policy import SporePolicy, action_logits
+    from spore_core.training import make_records, policy_config, rollout_scene, scene_registry
+
+    args = _tiny_args(tmp_path, rollout_decoding="expected", explore=0.0, expert_mix=0.0)
+    reg = scene_registry(args.dataset, args.seed)
+    rec = make_records(reg, 1, args.seed, args.cache_dir, "t", views_per_scene=2)[0]
+    torch.manual_seed(0)
+    policy = SporePolicy(policy_config(args))
+    eps = rollout_scene(policy, rec, reg, args, np.random.default_rng(0), torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for e in eps:
+            lt, lr, _ = policy.heads(policy.embed(e.sources), policy.embed(e.target[None]).repeat(len(e.sources), 1))
+            assert torch.equal(e.actions, decode_actions(action_logits(lt, lr), "expected"))
+
+
+def test_init_weights_start_a_run_and_must_match_the_network(tmp_path):
+    from spore_core.policy import SporePolicy, save_weights
+    from spore_core.training import policy_config, train
+
+    args = _tiny_args(tmp_path, lr=0.0)  # lr 0: the checkpoint after one epoch holds the starting weights
+    torch.manual_seed(1)
+    start = SporePolicy(policy_config(args))
+    save_weights(start, tmp_path / "start.safetensors")
+    train(TrainArgs(**{**args.__dict__, "init_weights": str(tmp_path / "start.safetensors")}), progress=False)
+    from spore_core.training import _load_checkpoint
+
+    probe = SporePolicy(policy_config(args))
+    _load_checkpoint(tmp_path / "run", probe, torch.optim.Adam(probe.parameters()))
+    for (k, a), b in zip(start.state_dict().items(), probe.state_dict().values()):
+        assert torch.equal(a, b), k
+    fresh = _tiny_args(tmp_path, lr=0.0)
+    fresh.out = str(tmp_path / "fresh")
+    train(fresh, progress=False)
+    _load_checkpoint(tmp_path / "fresh", probe, torch.optim.Adam(probe.parameters()))
+    assert not torch.equal(next(iter(start.state_dict().values())), next(iter(probe.state_dict().values())))
+    other = _tiny_args(tmp_path, widths=(16, 48))
+    other.out = str(tmp_path / "run2")
+    with pytest.raises(ValueError, match="init-weights"):
+        train(TrainArgs(**{**other.__dict__, "init_weights": str(tmp_path / "start.safetensors")}), progress=False)
+    with pytest.raises(ValueError, match="rollout_decoding"):
+        train(_tiny_args(tmp_path, rollout_decoding="argmax"), progress=False)
