@@ -179,7 +179,8 @@ def refine(
 
     from .scoring import ObservedScene, score_candidates
 
-    obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img)
+    needs_scores = (params.use_scoring and T > 0) or (params.polish_icp and params.polish_select)
+    obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img) if needs_scores else None
     iteration_scores = None
     chosen = np.full(M, T, dtype=np.int64)
     if params.use_scoring and T > 0:
