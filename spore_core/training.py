@@ -93,6 +93,10 @@ class TrainArgs:
     """weight of the PPO terms against imitation"""
     clip: float = 0.2
     """PPO ratio clip"""
+    dual_clip: float = 0.0
+    """dual-clip PPO bound c (0 = off, plain PPO as in the paper): for negative advantages the objective is kept
+    above c x advantage. Needed when rollouts execute actions the policy gives little probability (a decoding
+    rollout or the expert mix): their ratio can explode, and a run of the larger network diverged that way"""
     gamma: float = 0.99
     """discount"""
     gae_lambda: float = 0.95
@@ -451,6 +455,16 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -
     return adv, adv + values
 
 
+def ppo_objective(ratio: torch.Tensor, adv: torch.Tensor, clip: float, dual_clip: float = 0.0) -> torch.Tensor:
+    """Clipped PPO loss (to minimise) of (K,) probability ratios and advantages; with ``dual_clip`` = c > 1 the
+    objective of negative advantages is bounded below by c x advantage (dual-clip PPO), so one action the old
+    policy found improbable cannot dominate the batch."""
+    obj = torch.minimum(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
+    if dual_clip > 0:
+        obj = torch.where(adv < 0, torch.maximum(obj, dual_clip * adv), obj)
+    return -obj.mean()
+
+
 def update(
     policy: SporePolicy, optim: torch.optim.Optimizer, buffer: list[Episode], args: TrainArgs, gen: torch.Generator
 ) -> dict[str, float]:
@@ -477,7 +491,7 @@ def update(
         lp = logsm.gather(-1, actions[..., None])[..., 0].sum(-1)
         ratio = torch.exp(lp - torch.cat([buffer[i].logp for i in idx]))
         a = adv[idx].reshape(-1)
-        ppo = -torch.minimum(ratio * a, ratio.clamp(1 - args.clip, 1 + args.clip) * a).mean()
+        ppo = ppo_objective(ratio, a, args.clip, args.dual_clip)
         vloss = ((v - ret[idx].reshape(-1)) ** 2).mean()
         entropy = -(logsm.exp() * logsm).sum(-1).mean()
         loss = il + args.alpha * (ppo + args.value_coef * vloss - args.entropy_coef * entropy)
@@ -578,6 +592,8 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
 
     if args.rollout_decoding not in ("sample", *DECODINGS):
         raise ValueError(f"rollout_decoding must be 'sample' or one of {DECODINGS}, got {args.rollout_decoding!r}")
+    if args.dual_clip and args.dual_clip <= 1.0:
+        raise ValueError(f"dual_clip must be 0 (off) or > 1, got {args.dual_clip}")
     if not 0.0 <= args.explore <= 1.0:
         raise ValueError(f"explore must be in [0, 1], got {args.explore}")
     torch.set_num_threads(args.threads)

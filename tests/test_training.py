@@ -18,6 +18,7 @@ from spore_core.training import (
     chamfer,
     gae,
     load_records,
+    ppo_objective,
     save_records,
     stable_mask,
     train,
@@ -172,3 +173,19 @@ def test_init_weights_start_a_run_and_must_match_the_network(tmp_path):
         train(TrainArgs(**{**other.__dict__, "init_weights": str(tmp_path / "start.safetensors")}), progress=False)
     with pytest.raises(ValueError, match="rollout_decoding"):
         train(_tiny_args(tmp_path, rollout_decoding="argmax"), progress=False)
+
+
+@settings(max_examples=50, deadline=None)
+@given(log_ratio=st.floats(-30.0, 30.0), adv=st.floats(-5.0, 5.0), c=st.floats(1.5, 10.0))
+def test_dual_clip_bounds_the_loss_of_negative_advantages(log_ratio, adv, c):
+    """Plain clipped PPO is unbounded for a negative advantage and a large ratio (how the larger network's run
+    diverged); dual clip caps that loss at c x |advantage| and changes nothing for positive advantages."""
+    ratio, a = torch.tensor([np.exp(log_ratio)]), torch.tensor([adv])
+    plain, dual = float(ppo_objective(ratio, a, 0.2)), float(ppo_objective(ratio, a, 0.2, c))
+    if adv >= 0:
+        assert dual == plain
+    else:
+        assert dual <= c * abs(adv) * (1 + 1e-6) + 1e-9 and dual <= plain * (1 + 1e-6) + 1e-9
+        if ratio.item() > c:  # plain PPO pays ratio x |adv|, dual clip pays exactly c x |adv|
+            assert np.isclose(plain, ratio.item() * abs(adv), rtol=1e-5)
+            assert np.isclose(dual, c * abs(adv), rtol=1e-5)
