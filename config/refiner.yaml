@@ -6,7 +6,7 @@
     objects:
       registry: "ycbv"
     refiner:
-      backend: "icp"  # spore_icp | spore | icp | init
+      backend: "spore_icp"  # spore_icp | spore | icp | init
       device: "cpu"
       weights: ""
       worker: "process"  # process | thread

@@ -20,7 +20,7 @@ def generate_launch_description() -> LaunchDescription:
             default_value=PathJoinSubstitution([FindPackageShare("spore_ros"), "config", "refiner.yaml"]),
             description="ROS parameter file of the node",
         ),
-        DeclareLaunchArgument("backend", default_value="icp", description="refiner.backend: spore_icp | spore | icp | init"),
+        DeclareLaunchArgument("backend", default_value="spore_icp", description="refiner.backend: spore_icp | spore | icp | init"),
         DeclareLaunchArgument("registry", default_value="ycbv", description="objects.registry: ycbv | objects.yaml"),
         DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
     ] + [DeclareLaunchArgument(t, default_value=t, description=f"topic of the '{t}' input") for t in INPUTS]

@@ -49,7 +49,7 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("objects.registry", "ycbv",
                   "object set: 'ycbv' (built-in YCB-Video models) or a path to an objects YAML (ids, names, mesh "
                   "files, units, symmetry classes); relative paths are resolved against the package share dir"),
-        ParamSpec("refiner.backend", "icp", "refinement backend", choices=BACKENDS),
+        ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKENDS),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
         ParamSpec("refiner.weights", "", "safetensors weights of the spore backend ('' = the bundled ones)"),
         ParamSpec("refiner.worker", "process",

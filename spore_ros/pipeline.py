@@ -304,7 +304,7 @@ def tool_options(params_file: str | Path | None, backend: str | None, device: st
         OSError, ValueError: ``params_file`` cannot be read or holds invalid values.
     """
     params, flat = (PipelineParams(), {}) if params_file is None else load_params_yaml(params_file)
-    name = backend or flat.get("refiner.backend") or "icp"
+    name = backend or flat.get("refiner.backend") or "spore_icp"  # the node's default
     kwargs: dict[str, Any] = {}
     if name in ("spore", "spore_icp"):  # the learned backends' node parameters
         kwargs = {"weights": flat.get("refiner.weights") or None, "iterations": flat.get("refiner.iterations")}

@@ -363,4 +363,4 @@ def test_tool_options_explicit_arguments_win_over_the_params_file(tmp_path):
     assert from_file.backend_kwargs["weights"] == "w.safetensors"  # the learned backends get the node's weights
     explicit = tool_options(f, "icp", "cpu")
     assert (explicit.backend, explicit.backend_kwargs) == ("icp", {})
-    assert tool_options(None, None, None).backend == "icp"
+    assert tool_options(None, None, None).backend == "spore_icp"  # the node's default
