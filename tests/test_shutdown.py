@@ -48,6 +48,19 @@ def test_replay_interrupted_while_refining_finalises_its_output(tmp_path, sig):
     assert n_written >= 1
 
 
+def test_replay_stops_at_the_next_frame_when_the_interrupt_itself_was_lost(tmp_path):
+    """A KeyboardInterrupt raised inside a finaliser or a C callback is printed and dropped by Python; the replay
+    also records the signal and stops at the next frame boundary. Simulated: the record says SIGTERM from the
+    start, no exception ever arrives, and the replay must still exit 130 with a finished, empty output bag."""
+    out = tmp_path / "out.mcap"
+    code = ("import sys; import spore_ros.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
+            "from spore_ros.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([sys.executable, "-c", code, "replay", str(DEMO_BAG), "--out", str(out), "--backend", "init"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and "interrupted (SIGTERM)" in proc.stderr, (proc.returncode, proc.stderr)
+    assert sum(1 for _ in iter_messages(out, [OUTPUT_TOPICS["/diagnostics"]])) == 0  # readable, no frame refined
+
+
 @pytest.mark.slow
 @pytest.mark.ros
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

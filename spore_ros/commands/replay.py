@@ -82,11 +82,11 @@ def run(args: argparse.Namespace) -> int:
     errors_init: list[Any] = []
     errors_ref: list[Any] = []
     t_start = time.perf_counter()
-    interrupted = _exit_on_sigterm()
+    interrupted = _interrupt_on_signals()
     try:
         n_frames, n_ok, failure = _replay_into(args, metadata, types, pipeline, registry, backend_name,
-                                               errors_init, errors_ref)
-    except KeyboardInterrupt:  # SIGINT, or SIGTERM via _exit_on_sigterm: the BagWriter has finished the file
+                                               errors_init, errors_ref, interrupted)
+    except KeyboardInterrupt:  # SIGINT / SIGTERM via _interrupt_on_signals: the BagWriter has finished the file
         print(f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed "
               f"so far", file=sys.stderr)
         # exit now: the bag is finished, and interpreter teardown with Open3D / torch loaded takes 1-2 s,
@@ -98,9 +98,13 @@ def run(args: argparse.Namespace) -> int:
     return _summary(args, pipeline, backend_name, n_frames, n_ok, failure, elapsed, errors_init, errors_ref)
 
 
-def _exit_on_sigterm() -> Any:
-    """Turn SIGTERM into KeyboardInterrupt (so ``with`` blocks finish the output bag); returns a function that
-    names the signal received ("" when none)."""
+def _interrupt_on_signals() -> Any:
+    """Turn SIGINT and SIGTERM into KeyboardInterrupt (so ``with`` blocks finish the output bag); returns a
+    function that names the signal received ("" when none).
+
+    The name is also recorded because a KeyboardInterrupt raised while the interpreter runs a finaliser or a
+    callback from C (garbage collection, a library's hook) is printed as "Exception ignored" and lost: the frame
+    loop checks the record, so such a signal still stops the replay at the next frame."""
     import signal
 
     got: list[str] = []
@@ -109,15 +113,17 @@ def _exit_on_sigterm() -> Any:
         got.append(signal.Signals(signum).name)
         raise KeyboardInterrupt
 
-    try:
-        signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread (embedded use): keep the default
-        pass
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, handler)
+        except ValueError:  # not the main thread (embedded use): keep the default
+            pass
     return lambda: got[-1] if got else ""
 
 
 def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: Any, registry: Any,
-                 backend_name: str, errors_init: list, errors_ref: list) -> tuple[int, int, Any]:
+                 backend_name: str, errors_init: list, errors_ref: list,
+                 interrupted: Any = lambda: "") -> tuple[int, int, Any]:
     """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
     from spore_ros.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
@@ -135,6 +141,8 @@ def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: 
                 out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
 
             for bf in read_frames(args.bag, types=types, on_other=copy_other):
+                if interrupted():  # a signal whose KeyboardInterrupt was swallowed (see _interrupt_on_signals)
+                    raise KeyboardInterrupt
                 if args.max_frames and n_frames >= args.max_frames:
                     break
                 n_frames += 1
