@@ -11,6 +11,7 @@
       weights: ""
       worker: "process"  # process | thread
       worker_nice: 10  # [0, 19]
+      worker_threads: 0  # [0, 256], 0 = the libraries' defaults
     sync:
       queue_size: 5  # [1, 100]
       slop_s: 0.05  # [0.0, 10.0]

@@ -59,6 +59,10 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("refiner.worker_nice", 10,
                   "niceness added to the worker process: on a saturated CPU the node's middleware threads keep "
                   "taking (and acknowledging) input messages ahead of refinement", 0, 19),
+        ParamSpec("refiner.worker_threads", 0,
+                  "CPU threads of the worker process's numeric libraries (torch intra-op, OpenMP of Open3D and "
+                  "BLAS); 0 = the libraries' defaults (all cores). On a machine shared with the camera driver and "
+                  "the middleware, 1 often refines faster than all cores fighting them", 0, 256),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,
@@ -105,6 +109,7 @@ class NodeParams:
     weights: str
     worker: str
     worker_nice: int
+    worker_threads: int
     queue_size: int
     slop_s: float
     reset_backwards_s: float
@@ -155,6 +160,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         weights=v["refiner.weights"],
         worker=v["refiner.worker"],
         worker_nice=v["refiner.worker_nice"],
+        worker_threads=v["refiner.worker_threads"],
         queue_size=v["sync.queue_size"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],

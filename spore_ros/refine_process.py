@@ -43,6 +43,8 @@ class WorkerConfig:
         pipeline: ``PipelineParams`` fields.
         nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
             threads, which must keep acknowledging incoming messages, win over refinement.
+        threads: threads of the child's numeric libraries (0 = their defaults). Set through the OpenMP / BLAS
+            environment before the child imports them (they read it once, at load) and torch.set_num_threads.
     """
 
     registry: str
@@ -50,6 +52,11 @@ class WorkerConfig:
     backend_kwargs: dict[str, Any] = field(default_factory=dict)
     pipeline: dict[str, Any] = field(default_factory=dict)
     nice: int = 0
+    threads: int = 0
+
+
+#: environment variables the OpenMP runtime (Open3D) and the BLAS libraries read when they load
+THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass
@@ -86,13 +93,28 @@ def _import_class(module: str, name: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
+def _torch_threads() -> int:
+    """torch's intra-op thread count in this process (0 when torch is not loaded)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    return int(torch.get_num_threads()) if torch is not None else 0
+
+
 def _child_main(conn: Any, config: WorkerConfig) -> None:
     """Worker process entry point (module level: 'spawn' pickles it by name)."""
     # Ctrl-C reaches the whole process group; the parent decides when the worker ends (stop / terminate)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if config.nice > 0:
         os.nice(config.nice)
+    if config.threads > 0:  # Open3D (OpenMP) loads with the backend below, after this; torch is set explicitly
+        for var in THREAD_ENV_VARS:
+            os.environ[var] = str(config.threads)
     try:
+        if config.threads > 0:
+            import torch
+
+            torch.set_num_threads(config.threads)
         from rclpy.serialization import deserialize_message, serialize_message
 
         from msg_bridge.types import RCLPY_TYPES
@@ -108,7 +130,8 @@ def _child_main(conn: Any, config: WorkerConfig) -> None:
         conn.send(("error", f"{type(err).__name__}: {err}"))
         conn.close()
         return
-    conn.send(("ready", {"backend": str(getattr(backend, "name", config.backend)), "objects": len(registry)}))
+    conn.send(("ready", {"backend": str(getattr(backend, "name", config.backend)), "objects": len(registry),
+                         "threads": _torch_threads()}))
     epoch = 0
     while True:
         try:

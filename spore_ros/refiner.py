@@ -99,7 +99,7 @@ class RefinerNode(Node):
             spec = node_params.resolve_registry(p.registry)
             self._refiner_proc = ProcessRefiner(
                 WorkerConfig(spec, p.backend, _backend_kwargs(p), asdict(_pipeline_params(p, self.get_name())),
-                             nice=p.worker_nice),
+                             nice=p.worker_nice, threads=p.worker_threads),
                 log=log.info)
             info = self._refiner_proc.start()  # ValueError (bad registry / backend) -> start-up error
             log.info(f"objects.registry {p.registry!r} -> {spec}: {info['objects']} object models")
