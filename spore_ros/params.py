@@ -61,8 +61,9 @@ def _specs() -> tuple[ParamSpec, ...]:
                   "taking (and acknowledging) input messages ahead of refinement", 0, 19),
         ParamSpec("refiner.worker_threads", 0,
                   "CPU threads of the worker process's numeric libraries (torch intra-op, OpenMP of Open3D and "
-                  "BLAS); 0 = the libraries' defaults (all cores). On a machine shared with the camera driver and "
-                  "the middleware, 1 often refines faster than all cores fighting them", 0, 256),
+                  "BLAS; refiner.worker 'process' only); 0 = the libraries' defaults (all cores). On a machine "
+                  "shared with the camera driver and the middleware, 1 can refine faster than all cores fighting "
+                  "them", 0, 256),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,

@@ -43,8 +43,8 @@ class WorkerConfig:
         pipeline: ``PipelineParams`` fields.
         nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
             threads, which must keep acknowledging incoming messages, win over refinement.
-        threads: threads of the child's numeric libraries (0 = their defaults). Set through the OpenMP / BLAS
-            environment before the child imports them (they read it once, at load) and torch.set_num_threads.
+        threads: threads of the child's numeric libraries (0 = their defaults): torch.set_num_threads, and the
+            OpenMP / BLAS environment, which Open3D's OpenMP runtime reads when the backend loads it.
     """
 
     registry: str
