@@ -103,6 +103,22 @@ def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
     return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
 
 
+def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]``, else ``poses[i]``.
+
+    Args:
+        obs: :class:`spore_core.scoring.ObservedScene` of the frame; models: the M objects.
+        poses, candidates: (M, 4, 4) camera-from-object poses (each set scored as a whole scene).
+    Returns:
+        (M, 4, 4) kept poses and their (M,) scores.
+    """
+    from .scoring import score_candidates
+
+    both = score_candidates(obs, models, np.stack([poses, candidates]))  # (2, M)
+    take = both[1] >= both[0]
+    return np.where(take[:, None, None], candidates, poses), np.where(take, both[1], both[0])
+
+
 def refine(
     frame: Frame,
     registry: ObjectRegistry,
@@ -202,10 +218,7 @@ def refine(
             if note == "":
                 polished[i] = T_icp
         if params.polish_select:
-            both = score_candidates(obs, models, np.stack([poses, polished]))  # (2, M)
-            take = both[1] >= both[0]
-            poses = np.where(take[:, None, None], polished, poses)
-            scores = np.where(take, both[1], both[0])
+            poses, scores = keep_better_scoring(obs, models, poses, polished)
         else:
             poses = polished
         lap("icp_polish")

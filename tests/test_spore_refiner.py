@@ -8,7 +8,7 @@ import pytest
 
 from spore_core.metrics import auc, pose_errors
 from spore_core.refine_api import Refiner
-from spore_core.spore_refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, refine
+from spore_core.spore_refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
 
 
 @pytest.fixture(scope="module")
@@ -128,3 +128,23 @@ def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
     assert not np.allclose(raw.poses, base.poses)  # the polish does move the poses
     with pytest.raises(ValueError, match="polish_iterations"):
         RefineParams(polish_iterations=1, polish_schedule=(2.0, 1.0))
+
+
+def test_score_selection_keeps_the_better_pose_per_object(heldout):
+    """Candidates: ground truth for the first object (scores higher than the init), the init moved 5 cm for the
+    second (scores lower); the selection takes the first, keeps the init for the second."""
+    from spore_core.observation import observed_normal_image
+    from spore_core.scoring import ObservedScene
+
+    reg, frames = heldout
+    f = frames[1]
+    models = [reg[int(i)] for i in f.object_ids]
+    obs = ObservedScene(f.depth, f.K, f.labels, observed_normal_image(f.depth, f.K))
+    cand = f.init_poses.copy()
+    cand[0] = f.gt_poses[0]
+    cand[1, :3, 3] += [0.05, 0.0, 0.0]
+    kept, scores = keep_better_scoring(obs, models, f.init_poses, cand)
+    np.testing.assert_array_equal(kept[0], f.gt_poses[0])
+    np.testing.assert_array_equal(kept[1], f.init_poses[1])
+    np.testing.assert_array_equal(kept[2:], cand[2:])  # the objects left alone stay where they were
+    assert scores.shape == (len(models),)
