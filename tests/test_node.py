@@ -241,11 +241,12 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
 
     time.sleep(0.5)  # > 2 status periods: the newest status postdates the previous test's last frame
     before = harness.wait(lambda: settled(0), 30, "a settled node status")
-    stamps = [next_stamp(frames) for _ in frames]
-    for bf, t in zip(frames, stamps):  # back to back: far faster than one refinement
+    burst = frames + frames  # back to back: far faster than one refinement, even when the transport is slow
+    stamps = [next_stamp(frames) for _ in burst]
+    for bf, t in zip(burst, stamps):
         harness.publish(set_stamp(frame_msgs(bf), t))
     harness.wait(lambda: harness.poses_at(stamps[-1]), RESULT_TIMEOUT_S, "the newest frame")  # never replaced
-    n_in = int(before["frames_in"]) + len(frames)
+    n_in = int(before["frames_in"]) + len(burst)
     try:  # every frame in is refined or counted under a reason
         vals = harness.wait(lambda: settled(n_in), 30, "every frame refined or rejected")
     except AssertionError as err:
@@ -288,8 +289,16 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
                          and int(v["worker_starts"]) > starts and v, 90, "the death counted and a new worker")
     assert int(after["worker_deaths"]) == deaths + 1
     assert int(after["worker_pid"]) != pid
-    if harness.poses_at(stamp) is None:  # killed with the frame in it (the usual case): rejected, not lost
-        assert int(after["rejected.worker_died"]) == died + 1
+
+    def outcome():  # the refined poses may still be on their way when the death is already counted
+        v = harness.node_values()
+        if int(v.get("rejected.worker_died", 0)) > died:
+            return ("died", v)
+        return ("done", v) if harness.poses_at(stamp) is not None else None
+
+    kind, vals = harness.wait(outcome, 30, "the killed frame rejected or its result")
+    if kind == "died":  # killed with the frame in it (the usual case): rejected, not lost
+        assert int(vals["rejected.worker_died"]) == died + 1
         proc.wait_log(rf"refinement worker died with frame {stamp} ns", 10)
     else:  # the frame was done before the kill: the next frame finds a dead worker, no frame is lost
         proc.wait_log(rf"refinement worker {pid} died while idle", 10)
