@@ -18,7 +18,7 @@ $(STAMP): requirements.lock setup.py
 	@touch $@
 
 demo: $(STAMP)
-	$(PY) -m spore_ros.cli demo
+	$(PY) -m spore_ros.tools.cli demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS) tests

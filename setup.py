@@ -9,7 +9,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["spore_core*", "msg_bridge*", "spore_ros*"]),
-    package_data={"spore_core": ["weights/*.safetensors", "weights/*.json"]},
+    package_data={"spore_core.agent": ["weights/*.safetensors", "weights/*.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
@@ -26,8 +26,8 @@ setup(
     license="MIT",
     entry_points={
         "console_scripts": [
-            "refiner = spore_ros.refiner:main",
-            "spore = spore_ros.cli:main",
+            "refiner = spore_ros.node.refiner:main",
+            "spore = spore_ros.tools.cli:main",
         ],
     },
 )

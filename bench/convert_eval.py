@@ -3,8 +3,8 @@
     python bench/convert_eval.py [--frames N] [--seed S] [--backend icp] [--out FILE]
 
 Generated frames (640 x 480, from ``--seed``) are written in the YCB-Video layout and in BOP format in a
-temporary folder, then converted (`spore_ros.convert`, read-back verification included) and evaluated
-(`spore_ros.evaluation`, "init" and ``--backend``). Prints a table, writes JSON (default
+temporary folder, then converted (`spore_ros.tools.convert`, read-back verification included) and evaluated
+(`spore_ros.tools.evaluation`, "init" and ``--backend``). Prints a table, writes JSON (default
 bench/results/convert_eval.json).
 """
 from __future__ import annotations
@@ -33,12 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
 
-    from spore_core.bop_io import write_bop_scene
-    from spore_core.scene_gen import generate_frames
-    from spore_core.ycbv_io import write_posecnn_result, write_ycbv_frame
-    from spore_core.ycbv_models import ycbv_registry
-    from spore_ros.convert import convert_bop, convert_ycbv
-    from spore_ros.evaluation import evaluate_bags, report
+    from spore_core.datasets.bop_io import write_bop_scene
+    from spore_core.synthesis.scene_gen import generate_frames
+    from spore_core.datasets.ycbv_io import write_posecnn_result, write_ycbv_frame
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_ros.tools.convert import convert_bop, convert_ycbv
+    from spore_ros.tools.evaluation import evaluate_bags, report
 
     registry = ycbv_registry()
     frames = generate_frames(registry, args.frames, args.seed)

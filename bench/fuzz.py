@@ -1,6 +1,6 @@
 """Fuzz RefinePipeline.process with >= 10 000 hypothesis-generated input sets; print the tally per reason.
 
-Each case is the fuzzed frame (``spore_ros.fuzz_strategies.fuzz_specs``), then a valid recovery frame, on a
+Each case is the fuzzed frame (``tests.fuzz_strategies.fuzz_specs``), then a valid recovery frame, on a
 long-lived pipeline per backend (as in the node: stamps are judged against the last accepted frame). Counted: reasons of the fuzzed frames,
 exceptions raised out of ``process`` or ``build_outputs`` (must be 0), ``internal_error`` results (must be 0)
 and recovery frames not refined (must be 0). Exit status 1 when any of those is non-zero.
@@ -38,8 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     from hypothesis import strategies as st
 
     from msg_bridge.types import RCLPY_TYPES, rosbags_types
-    from spore_core.ycbv_models import ycbv_registry
-    from spore_ros.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from tests.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
     from spore_ros.pipeline import REASONS, TOPIC_DIAGNOSTICS, PipelineParams, RefinePipeline, build_outputs, make_backend
 
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point

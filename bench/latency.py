@@ -4,7 +4,7 @@
                             [--device cpu] [--weights PATH] [--out bench/results/latency.json]
 
 Generated frames with exactly ``--objects`` YCB-V stand-ins; each frame is refined once to warm up, then
-``--repeats`` timed times. Reports the mean per stage of :func:`spore_core.spore_refiner.refine` (observed normals,
+``--repeats`` timed times. Reports the mean per stage of :func:`spore_core.agent.refiner.refine` (observed normals,
 plane, target extraction, policy forward passes, surface distance, scoring, ICP polish, plausibility) plus the
 network alone (one batched forward of all objects, per iteration), as a table and as JSON.
 """
@@ -24,7 +24,7 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
-from spore_core.spore_refiner import RefineParams, default_policy, refine  # noqa: E402
+from spore_core.agent.refiner import RefineParams, default_policy, refine  # noqa: E402
 
 TARGET_MS = 250.0  # issue 4: 6 objects x 10 iterations with scoring and plausibility on these 2 CPU cores
 
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--frames, --repeats and --objects must be >= 1")
     torch.set_num_threads(args.threads)
 
-    from spore_core.scene_gen import generate_frames, registry_for
+    from spore_core.synthesis.scene_gen import generate_frames, registry_for
 
     registry = registry_for("ycbv", 0)
     frames = generate_frames(registry, args.frames, args.seed, n_objects=(args.objects, args.objects))

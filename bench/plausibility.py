@@ -29,12 +29,12 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
 from spore_core.geometry import axis_angle_to_matrix  # noqa: E402
-from spore_core.icp import IcpRefiner  # noqa: E402
-from spore_core.plane import fit_plane, plane_from_param  # noqa: E402
-from spore_core.plausibility import evaluate_poses  # noqa: E402
-from spore_core.scene_gen import generate_frames  # noqa: E402
-from spore_core.scoring import observe, score_candidates  # noqa: E402
-from spore_core.ycbv_models import ycbv_registry  # noqa: E402
+from spore_core.icp.refiner import IcpRefiner  # noqa: E402
+from spore_core.scene.plane import fit_plane, plane_from_param  # noqa: E402
+from spore_core.assessment.plausibility import evaluate_poses  # noqa: E402
+from spore_core.synthesis.scene_gen import generate_frames  # noqa: E402
+from spore_core.assessment.scoring import observe, score_candidates  # noqa: E402
+from spore_core.objects.ycbv_models import ycbv_registry  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "plausibility.json"
 

@@ -4,7 +4,7 @@
 
 The frames are generated at run time from ``--seed`` (never stored), and every method runs on the SAME frames in
 one run. Columns: ADD / AD / ADI AUC (YCB-V toolbox VOCap to 10 cm, mean over object classes), AD recall at
-0.1d / 0.05d / 0.02d, rate of physically plausible objects (when ``spore_core.plausibility`` exists), mean
+0.1d / 0.05d / 0.02d, rate of physically plausible objects (when ``spore_core.assessment.plausibility`` exists), mean
 latency per frame and per object. All accuracy and plausibility columns are percent.
 
 A new row is a new entry of :data:`METHODS` (name -> zero-argument factory returning a ``Refiner``).
@@ -27,10 +27,10 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.icp import IcpRefiner  # noqa: E402
+from spore_core.icp.refiner import IcpRefiner  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize  # noqa: E402
-from spore_core.refine_api import InitRefiner, Refiner  # noqa: E402
-from spore_core.registry import ObjectRegistry  # noqa: E402
+from spore_core.refine.api import InitRefiner, Refiner  # noqa: E402
+from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 
 #: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
 DEFAULT_FRAMES = 50
@@ -41,7 +41,7 @@ DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
 def _spore(**kw) -> Callable[[], Refiner]:
     """Factory of the learned refiner (shipped weights) with ``kw`` options; imported lazily (torch)."""
     def make() -> Refiner:
-        from spore_core.spore_refiner import SporeRefiner
+        from spore_core.agent.refiner import SporeRefiner
 
         return SporeRefiner(**kw)
 
@@ -98,7 +98,7 @@ def machine_description() -> str:
 
 def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
     """The held-out frames: ``n_frames`` generated scenes of the ``objects`` set with PoseCNN-like inits."""
-    from spore_core.scene_gen import generate_frames, registry_for
+    from spore_core.synthesis.scene_gen import generate_frames, registry_for
 
     registry = registry_for(objects, seed)
     frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
@@ -107,8 +107,8 @@ def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegi
 
 def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
     """Frames of 21 meshes of the held-out split of the pybullet random meshes (ids 101...)."""
-    from spore_core.random_meshes import random_mesh_registry
-    from spore_core.scene_gen import generate_frames
+    from spore_core.objects.random_meshes import random_mesh_registry
+    from spore_core.synthesis.scene_gen import generate_frames
 
     registry = random_mesh_registry("held_out", 21, seed, 101)
     frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
@@ -116,9 +116,9 @@ def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[
 
 
 def _plausibility_rate(frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]) -> float | None:
-    """Percent of objects whose pose is physically plausible, None until spore_core.plausibility exists."""
+    """Percent of objects whose pose is physically plausible, None until spore_core.assessment.plausibility exists."""
     try:
-        from spore_core.plausibility import evaluate_frame
+        from spore_core.assessment.plausibility import evaluate_frame
     except ImportError:
         return None
     flags = []

@@ -27,7 +27,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="Open3D ray-casting threads (0 = all cores)")
     args = ap.parse_args()
 
-    from spore_core import render, scene_gen
+    from spore_core.scene import render
+    from spore_core.synthesis import scene_gen
 
     render.DEFAULT_NTHREADS = args.threads  # benchmark on the stated core count
     t0 = time.perf_counter()

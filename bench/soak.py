@@ -1,6 +1,6 @@
 """Soak the refiner node through rclpy: frames at 10 Hz (heavier than it can refine) for --seconds.
 
-Starts ``python -m spore_ros.refiner`` as a child process on an isolated graph (LOCALHOST discovery, random
+Starts ``python -m spore_ros.node.refiner`` as a child process on an isolated graph (LOCALHOST discovery, random
 domain id), plays the demo bag's frames in a loop with fresh, increasing stamps, and records
 
 - input rate (frames published), output rate (refined_poses received),
@@ -83,8 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     from sensor_msgs.msg import CameraInfo, Image
 
     from msg_bridge.diagnostics import diagnostics_to_dicts
-    from spore_ros.bag_io import read_frames
-    from spore_ros.qos import make_qos
+    from spore_ros.tools.bag_io import read_frames
+    from spore_ros.node.qos import make_qos
 
     classes = {"depth": Image, "camera_info": CameraInfo, "masks": Image, "initial_poses": PoseArray}
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     log_fh = open(log_path, "wb")
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "spore_ros.refiner", "--ros-args", "-p", f"refiner.backend:={args.backend}",
+        [sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", "-p", f"refiner.backend:={args.backend}",
          "-p", f"refiner.worker:={args.worker}"],
         env=env, stdout=log_fh, stderr=subprocess.STDOUT, cwd=str(ROOT), start_new_session=True)
 

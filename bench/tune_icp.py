@@ -11,7 +11,7 @@ setting, so it is fixed by default) on frames generated with a seed different fr
 every setting: a schedule splits it across its stages. Picks the setting with the best ADD AUC, writes it with the
 sweep table to ``--out`` (read by ``IcpRefiner.from_config()``; its ``per_estimator`` section holds the best
 single-threshold setting of each estimator, the paper's P2Pl-ICP row for point-to-plane) and prints the table and
-the lines to paste into spore_core/icp.py's constants. "kept init" counts the objects a setting left unrefined
+the lines to paste into spore_core/icp/refiner.py's constants. "kept init" counts the objects a setting left unrefined
 (too few observed points, or no stage found correspondences / the fit drifted off all of them).
 """
 from __future__ import annotations
@@ -29,9 +29,9 @@ sys.path.insert(0, str(BENCH))
 import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.refine_api import RefineResult  # noqa: E402
-from spore_core.registry import ObjectRegistry  # noqa: E402
-from spore_core.icp import ESTIMATORS, TUNED_ITERATIONS, IcpRefiner  # noqa: E402
+from spore_core.refine.api import RefineResult  # noqa: E402
+from spore_core.objects.registry import ObjectRegistry  # noqa: E402
+from spore_core.icp.refiner import ESTIMATORS, TUNED_ITERATIONS, IcpRefiner  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
 
 DEFAULT_FRACS = (0.02, 0.05, 0.1)
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     header = "# ICP baseline settings, written by bench/tune_icp.py (best ADD AUC on the validation split).\n"
     args.out.write_text(header + yaml.safe_dump(config, sort_keys=False))
     print(f"best: {best}\nwrote {args.out}")
-    print("paste into spore_core/icp.py:\n"
+    print("paste into spore_core/icp/refiner.py:\n"
           f"TUNED_THRESHOLD_FRAC = {best['threshold_frac']}\nTUNED_ITERATIONS = {args.iterations}\n"
           f"TUNED_VISIBLE_ONLY = {best['visible_only']}\nTUNED_ESTIMATOR = {best['estimator']!r}\n"
           f"TUNED_SCHEDULE = {tuple(best['schedule'])!r}\nTUNED_CENTROID_INIT = {best['centroid_init']}\n"

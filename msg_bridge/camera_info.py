@@ -5,7 +5,7 @@ from typing import Any
 
 import numpy as np
 
-from .types import MsgTypes
+from msg_bridge.types import MsgTypes
 
 
 class CameraInfoError(ValueError):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .types import MsgTypes
+from msg_bridge.types import MsgTypes
 
 _NS = 1_000_000_000
 _INT32_MAX = 2**31 - 1

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .types import MsgTypes, uint8_buffer
+from msg_bridge.types import MsgTypes, uint8_buffer
 
 #: default upper bound on width * height; a corrupt header must not make us allocate gigabytes
 MAX_PIXELS = 4096 * 4096

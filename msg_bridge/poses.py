@@ -12,7 +12,7 @@ import numpy as np
 
 from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 
-from .types import MsgTypes
+from msg_bridge.types import MsgTypes
 
 QUAT_NORM_TOL = 1e-3
 

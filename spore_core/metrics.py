@@ -20,8 +20,8 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import transform_points
-from .registry import ObjectModel, ObjectRegistry
+from spore_core.geometry import transform_points
+from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
 #: YCB-Video ids evaluated with ADI inside AD (bowl, wood block, the two clamps, foam brick), as PoseCNN does.
 YCBV_AD_SYMMETRIC_IDS = frozenset({13, 16, 19, 20, 21})

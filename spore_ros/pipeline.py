@@ -1,6 +1,6 @@
 """Middleware-free refinement pipeline: ROS messages in, a checked :class:`Frame`, a backend call, messages out.
 
-The rclpy node (:mod:`spore_ros.refiner`) and ``spore replay`` share this class, so every input check is
+The rclpy node (:mod:`spore_ros.node.refiner`) and ``spore replay`` share this class, so every input check is
 tested without a ROS graph. :meth:`RefinePipeline.process` never raises: a bad frame becomes a
 :class:`PipelineResult` with ``ok=False``, a stable machine-readable ``reason`` and a human ``detail``; the
 next good frame is processed normally.
@@ -33,8 +33,8 @@ from msg_bridge.poses import PoseError, matrices_to_pose_array, pose_array_to_ma
 from msg_bridge.types import MsgTypes
 from spore_core.frame import Frame
 from spore_core.geometry import rotation_angle
-from spore_core.refine_api import InitRefiner, RefineResult, Refiner
-from spore_core.registry import ObjectRegistry
+from spore_core.refine.api import InitRefiner, RefineResult, Refiner
+from spore_core.objects.registry import ObjectRegistry
 
 log = logging.getLogger("spore_ros.pipeline")
 
@@ -253,7 +253,7 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
         return InitRefiner()
     if name == "icp":
         try:
-            from spore_core.icp import IcpRefiner
+            from spore_core.icp.refiner import IcpRefiner
         except ImportError as err:
             raise BackendError(f"icp backend unavailable: {err}") from err
         cls = IcpRefiner
@@ -261,7 +261,7 @@ def make_backend(name: str, registry: ObjectRegistry, device: str = "cpu", **kwa
         if name == "spore_icp":
             kwargs["polish_icp"] = True
         try:
-            from spore_core.spore_refiner import SporeRefiner
+            from spore_core.agent.refiner import SporeRefiner
         except ImportError as err:
             raise BackendError(f"spore backend unavailable ({err}); use backend 'icp' or 'init'") from err
         cls = SporeRefiner
@@ -534,7 +534,7 @@ class RefinePipeline:
 
     def _plausibility(self, frame: Frame, poses: np.ndarray) -> tuple[list[Any] | None, np.ndarray | None]:
         try:
-            from spore_core.plausibility import evaluate_frame
+            from spore_core.assessment.plausibility import evaluate_frame
 
             fp = evaluate_frame(frame, self.registry, poses)
         except Exception:  # plausibility is a report, never a reason to lose the refined poses

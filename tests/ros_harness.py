@@ -26,7 +26,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 from msg_bridge.diagnostics import diagnostics_to_dicts
-from spore_ros.qos import make_qos
+from spore_ros.node.qos import make_qos
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = Path(os.environ.get("SPORE_DEMO_BAG", ROOT / "bags" / "demo.mcap"))
@@ -48,8 +48,8 @@ def ros_env(domain_id: int) -> dict[str, str]:
 
 
 def bag_frames(path: Path = BAG) -> list[Any]:
-    """Complete :class:`spore_ros.bag_io.BagFrame` s of the bundled bag, in stamp order."""
-    from spore_ros.bag_io import read_frames
+    """Complete :class:`spore_ros.tools.bag_io.BagFrame` s of the bundled bag, in stamp order."""
+    from spore_ros.tools.bag_io import read_frames
 
     frames = [f for f in read_frames(path) if f.complete]
     if not frames:
@@ -85,13 +85,13 @@ def stamp_ns(msg: Any) -> int:
 
 
 class RefinerProcess:
-    """``python -m spore_ros.refiner`` as a child process with its output in a log file."""
+    """``python -m spore_ros.node.refiner`` as a child process with its output in a log file."""
 
     def __init__(self, log_path: Path, env: dict[str, str], ros_args: list[str], cmd: list[str] | None = None,
                  shell_prefix: str | None = None, cwd: Path = ROOT) -> None:
         self.log_path = log_path
         self._log = open(log_path, "wb")
-        argv = (cmd or [sys.executable, "-m", "spore_ros.refiner"]) + (["--ros-args", *ros_args] if ros_args else [])
+        argv = (cmd or [sys.executable, "-m", "spore_ros.node.refiner"]) + (["--ros-args", *ros_args] if ros_args else [])
         if shell_prefix is not None:  # e.g. "source install/setup.bash &&"
             import shlex
 

@@ -8,7 +8,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.actions import (
+from spore_core.agent.actions import (
     N_CLASSES,
     STAY,
     STEP_VALUES,
@@ -20,8 +20,8 @@ from spore_core.actions import (
     expert_actions,
 )
 from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
-from spore_core.registry import make_object_model
-from spore_core.symmetry import closest_symmetric_pose
+from spore_core.objects.registry import make_object_model
+from spore_core.objects.symmetry import closest_symmetric_pose
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +158,7 @@ def test_expert_rejects_mismatched_batches(models):
 
 
 def test_decodings():
-    from spore_core.actions import decode_actions
+    from spore_core.agent.actions import decode_actions
 
     logits = torch.full((1, 6, N_CLASSES), -10.0)
     logits[0, 0, N_CLASSES - 1] = 5.0  # sure: +0.27

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from spore_core.bop_io import (
+from spore_core.datasets.bop_io import (
     BopFormatError,
     decode_depth,
     encode_depth,
@@ -24,9 +24,9 @@ from spore_core.bop_io import (
     write_bop_scene,
 )
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
-from spore_core.registry import ObjectRegistry, make_object_model
-from spore_core.scene_gen import generate_scene_frames
-from spore_ros.cli import main as spore_main
+from spore_core.objects.registry import ObjectRegistry, make_object_model
+from spore_core.synthesis.scene_gen import generate_scene_frames
+from spore_ros.tools.cli import main as spore_main
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from spore_core.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
+from spore_core.datasets.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
 from spore_core.frame import Frame
-from spore_core.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
-from spore_ros.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
-from spore_ros.cli import main
-from spore_ros.convert import (
+from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
+from spore_ros.tools.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
+from spore_ros.tools.cli import main
+from spore_ros.tools.convert import (
     FRAME_PERIOD_NS,
     MANIFEST,
     ConvertError,
@@ -30,14 +30,14 @@ ATOL = 1e-9
 
 @pytest.fixture(scope="module")
 def registry():
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     return ycbv_registry()
 
 
 @pytest.fixture(scope="module")
 def frames(registry) -> list[Frame]:
-    from spore_core.scene_gen import generate_frames
+    from spore_core.synthesis.scene_gen import generate_frames
 
     return generate_frames(registry, 3, 5, n_objects=(2, 3), noise=False)
 
@@ -221,7 +221,7 @@ def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, 
 
     np.testing.assert_allclose(pose_array_to_matrices(refined[0]), frames[0].init_poses, rtol=0, atol=ATOL)
     # replay with the models from a folder (as with a real download) instead of the built-in stand-ins
-    from spore_core.model_io import write_bop_models
+    from spore_core.objects.model_io import write_bop_models
 
     write_bop_models({int(i): registry[int(i)] for i in frames[0].object_ids}, tmp_path / "models")
     assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(tmp_path / "r2.mcap"),

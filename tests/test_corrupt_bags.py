@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from mcap.writer import Writer
 
-from spore_ros.bag_io import (
+from spore_ros.tools.bag_io import (
     BAG_TOPICS,
     OUTPUT_TOPICS,
     BagError,
@@ -18,7 +18,7 @@ from spore_ros.bag_io import (
     iter_messages,
     read_frames,
 )
-from spore_ros.cli import main
+from spore_ros.tools.cli import main
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 FRAME_LINE = re.compile(r"^\d+ +objects +\d+ ")

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from spore_ros.bag_io import OUTPUT_TOPICS
+from spore_ros.tools.bag_io import OUTPUT_TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_BAG = ROOT / "bags" / "demo.mcap"
@@ -26,7 +26,7 @@ MAX_FRAMES = 2
 def _spore_weights() -> Path | None:
     if not SPORE_MODULE.exists():
         return None
-    from spore_core.spore_refiner import DEFAULT_WEIGHTS
+    from spore_core.agent.refiner import DEFAULT_WEIGHTS
 
     return Path(DEFAULT_WEIGHTS)
 
@@ -41,7 +41,7 @@ def available_backends() -> list[str]:
 
 def _replay(out: Path, backend: str, hash_seed: str, threads: str) -> None:
     env = dict(os.environ, PYTHONHASHSEED=hash_seed, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
-    cmd = [sys.executable, "-c", "import sys; from spore_ros.cli import main; sys.exit(main(sys.argv[1:]))",
+    cmd = [sys.executable, "-c", "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
            "replay", str(DEMO_BAG), "--out", str(out), "--backend", backend, "--max-frames", str(MAX_FRAMES)]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -76,7 +76,7 @@ def test_refined_poses_bytes_change_when_the_poses_do(tmp_path):
 
 
 def test_learned_backend_ships_its_weights():
-    """Once spore_core/spore_refiner.py exists, the default weights must exist too, so that the spore
+    """Once spore_core/agent/refiner.py exists, the default weights must exist too, so that the spore
     determinism case above is collected rather than silently left out."""
     weights = _spore_weights()
     if weights is None:

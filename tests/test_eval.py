@@ -11,25 +11,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.bop_io import write_bop_results_csv, write_bop_scene
+from spore_core.datasets.bop_io import write_bop_results_csv, write_bop_scene
 from spore_core.frame import Frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, mean_class_auc, pose_errors
-from spore_ros.cli import main
-from spore_ros.convert import convert_bop
-from spore_ros.eval_plots import accuracy_curve, project
-from spore_ros.evaluation import evaluate_bags, format_table, report
+from spore_ros.tools.cli import main
+from spore_ros.tools.convert import convert_bop
+from spore_ros.tools.eval_plots import accuracy_curve, project
+from spore_ros.tools.evaluation import evaluate_bags, format_table, report
 
 
 @pytest.fixture(scope="module")
 def registry():
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     return ycbv_registry()
 
 
 @pytest.fixture(scope="module")
 def frames(registry) -> list[Frame]:
-    from spore_core.scene_gen import generate_frames
+    from spore_core.synthesis.scene_gen import generate_frames
 
     return generate_frames(registry, 2, 21, n_objects=(3, 4), noise=False)
 
@@ -68,7 +68,7 @@ def test_numbers_match_metrics_on_the_frames(bags: dict[str, Path], registry, fr
     run = evaluate_bags([bags["noisy"]], registry, "init")
     m = report(run, registry)["methods"]["init"]
     # independent path: errors of the bag's init poses against the generated ground truth
-    from spore_ros.bag_io import bag_frame_to_frame, read_frames
+    from spore_ros.tools.bag_io import bag_frame_to_frame, read_frames
 
     back = [bag_frame_to_frame(bf) for bf in read_frames(bags["noisy"])]
     err = PoseErrors.concatenate([pose_errors(b.init_poses, f.gt_poses, f.object_ids, registry,

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
-from spore_ros.fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
+from fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
 from spore_ros.pipeline import (
     FLAG_TINY_MASK,
     POSE_GRID,
@@ -35,7 +35,7 @@ FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCh
 
 @pytest.fixture(scope="module")
 def registry():
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     return ycbv_registry()
 

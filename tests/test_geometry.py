@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from spore_core import geometry as g
-from spore_core.symmetry import SYMMETRY_CLASSES, closest_symmetric_pose, symmetry_rotations, symmetry_transforms
+from spore_core.objects.symmetry import SYMMETRY_CLASSES, closest_symmetric_pose, symmetry_rotations, symmetry_transforms
 
 finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
 angles = arrays(np.float64, (3,), elements=st.floats(-3.1, 3.1))

@@ -11,7 +11,7 @@ import open3d as o3d
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.icp import (
+from spore_core.icp.refiner import (
     TUNED_CENTROID_INIT,
     TUNED_ESTIMATOR,
     TUNED_PER_ESTIMATOR,
@@ -20,8 +20,8 @@ from spore_core.icp import (
     load_icp_config,
 )
 from spore_core.metrics import pose_errors
-from spore_core.registry import ObjectRegistry, make_object_model
-from spore_core.render import render_scene
+from spore_core.objects.registry import ObjectRegistry, make_object_model
+from spore_core.scene.render import render_scene
 
 SIZE = (240, 320)
 K = YCBV_K * np.array([[0.5], [0.5], [1.0]])  # half resolution keeps the test fast

@@ -19,7 +19,7 @@ from spore_core.metrics import (
     recall,
     summarize,
 )
-from spore_core.registry import ObjectRegistry, make_object_model
+from spore_core.objects.registry import ObjectRegistry, make_object_model
 
 
 @pytest.fixture(scope="module")

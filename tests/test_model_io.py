@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from spore_core.geometry import axis_angle_to_matrix
-from spore_core.model_io import (
+from spore_core.objects.model_io import (
     bop_symmetry_transforms,
     load_bop_models,
     load_registry,
@@ -20,8 +20,8 @@ from spore_core.model_io import (
     mesh_from_points,
     write_bop_models,
 )
-from spore_core.registry import ObjectRegistry
-from spore_core.ycbv_models import ycbv_registry
+from spore_core.objects.registry import ObjectRegistry
+from spore_core.objects.ycbv_models import ycbv_registry
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -87,7 +87,7 @@ def test_bop_discrete_symmetry_translation_is_converted_from_mm(tmp_path):
 
 
 def test_bop_continuous_symmetry_rotates_about_the_offset(tmp_path):
-    from spore_core.ycbv_models import _cylinder
+    from spore_core.objects.ycbv_models import _cylinder
 
     can = _cylinder(30.0, 50.0, (5.0, -7.0, 2.0))  # mm, 72 sections: 5-degree steps map vertices onto vertices
     info = {"diameter": 78.1, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [5.0, -7.0, 2.0]}]}

@@ -335,7 +335,7 @@ def test_diagnostics_bad_level_and_byte_values():
 
 # ---------------------------------------------------------------- markers
 def test_decimate_keeps_a_real_mesh_under_the_budget():
-    from spore_core.ycbv_models import ycbv_mesh
+    from spore_core.objects.ycbv_models import ycbv_mesh
 
     mesh = max((ycbv_mesh(i) for i in (1, 5, 14)), key=lambda m: len(m.faces))
     mesh = mesh.subdivide() if len(mesh.faces) <= 2000 else mesh  # make sure decimation has work to do

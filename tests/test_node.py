@@ -1,4 +1,4 @@
-"""The refiner node on a real middleware: started as a separate process (``python -m spore_ros.refiner``) on an
+"""The refiner node on a real middleware: started as a separate process (``python -m spore_ros.node.refiner``) on an
 isolated LOCALHOST graph, fed the bundled bag's frames by an in-test publisher.
 
 One node process serves the whole module (start-up costs seconds); tests run in file order and use strictly
@@ -19,8 +19,8 @@ from ros_harness import (
     NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, pick_domain_id, ros_env, set_stamp, stamp_ns,
 )
 from spore_core.metrics import ad
-from spore_core.ycbv_models import ycbv_registry
-from spore_ros.params import PARAM_SPECS, params_from_values
+from spore_core.objects.ycbv_models import ycbv_registry
+from spore_ros.node.params import PARAM_SPECS, params_from_values
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -309,7 +309,7 @@ def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     harness, proc = ros
     from sensor_msgs.msg import Image
 
-    from spore_ros.qos import make_qos
+    from spore_ros.node.qos import make_qos
 
     # a sensor-data style publisher: best effort cannot serve the node's reliable subscription
     pub = harness.node.create_publisher(Image, "depth", make_qos("best_effort", 5))

@@ -15,8 +15,8 @@ from msg_bridge.images import labels_to_image
 from msg_bridge.poses import pose_array_to_matrices
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
-from spore_core.refine_api import RefineResult
-from spore_ros.bag_io import bag_frame_to_frame, frame_messages, read_frames
+from spore_core.refine.api import RefineResult
+from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
 from spore_ros.pipeline import (
     FLAG_TINY_MASK,
     REASONS,
@@ -58,7 +58,7 @@ class RecordingRefiner:
 
 @pytest.fixture(scope="module")
 def registry():
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     return ycbv_registry()
 

@@ -7,7 +7,7 @@ from hypothesis import given, settings, strategies as st
 
 from spore_core.frame import YCBV_K, YCBV_SIZE
 from spore_core.geometry import axis_angle_to_matrix
-from spore_core.plane import PlaneFit, as_plane_fit, fit_plane, plane_basis, plane_from_param
+from spore_core.scene.plane import PlaneFit, as_plane_fit, fit_plane, plane_basis, plane_from_param
 
 
 def _plane_depth(n: np.ndarray, d: float, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -139,7 +139,7 @@ def test_fit_plane_rejects_bad_shapes() -> None:
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 1500), st.integers(1, 40), st.integers(0, 2**31 - 1))
 def test_blocked_consensus_counts_like_the_whole_distance_table(n_pts: int, n_planes: int, seed: int) -> None:
-    from spore_core.plane import _consensus
+    from spore_core.scene.plane import _consensus
 
     rng = np.random.default_rng(seed)
     pts = rng.normal(scale=0.05, size=(n_pts, 3))

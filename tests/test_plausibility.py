@@ -8,10 +8,10 @@ import trimesh
 from hypothesis import given, settings, strategies as st
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.plane import fit_plane, plane_from_param
-from spore_core.plausibility import evaluate_poses, sample_model_points, support_margin
-from spore_core.registry import make_object_model
-from spore_core.surface_distance import scene_contacts, surface_distance, surface_distance_torch
+from spore_core.scene.plane import fit_plane, plane_from_param
+from spore_core.assessment.plausibility import evaluate_poses, sample_model_points, support_margin
+from spore_core.objects.registry import make_object_model
+from spore_core.scene.surface_distance import scene_contacts, surface_distance, surface_distance_torch
 
 BOX = make_object_model(1, "box", trimesh.creation.box((0.10, 0.06, 0.04)), "box", n_points=2048)
 CUBE = make_object_model(2, "cube", trimesh.creation.box((0.08, 0.08, 0.05)), "box", n_points=2048)
@@ -185,8 +185,8 @@ def test_bad_input_raises() -> None:
 @pytest.fixture(scope="module")
 def settled():  # ~10 s of pybullet settling on an idle machine
     """Three generated frames of six settled YCB-V stand-ins (pybullet), with their models and true planes."""
-    from spore_core.scene_gen import generate_frames
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     reg = ycbv_registry()
     frames = generate_frames(reg, 3, seed=0, n_objects=(6, 6))
@@ -200,7 +200,7 @@ def _true_plane(frame):
 
 @pytest.mark.slow
 def test_generated_ground_truth_is_plausible_and_ransac_finds_the_table(settled) -> None:
-    from spore_core.plausibility import evaluate_frame
+    from spore_core.assessment.plausibility import evaluate_frame
 
     reg, frames = settled
     n_ok = n = 0
@@ -239,7 +239,7 @@ def test_generated_objects_moved_down_intersect_and_lone_ones_moved_up_float(set
 
 @pytest.mark.slow
 def test_generated_objects_tilted_30deg_about_an_edge_are_not_stable(settled) -> None:
-    from spore_core.plane import plane_basis
+    from spore_core.scene.plane import plane_basis
 
     reg, frames = settled
     checked = 0

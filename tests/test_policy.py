@@ -11,9 +11,9 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.actions import N_CLASSES
+from spore_core.agent.actions import N_CLASSES
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
-from spore_core.observation import (
+from spore_core.agent.observation import (
     FAR_M,
     TargetClouds,
     build_scene_tensors,
@@ -22,8 +22,8 @@ from spore_core.observation import (
     source_observation,
     target_observation,
 )
-from spore_core.policy import PolicyConfig, SporePolicy, greedy_actions, load_policy, save_weights
-from spore_core.registry import make_object_model
+from spore_core.agent.policy import PolicyConfig, SporePolicy, greedy_actions, load_policy, save_weights
+from spore_core.objects.registry import make_object_model
 
 
 @pytest.fixture(scope="module")
@@ -175,8 +175,8 @@ def test_scene_distance_signs(gap_m):
 
 
 def test_scene_distance_agrees_with_the_plausibility_module():
-    """The fast kernel (pruned pairs, band vote) matches spore_core.surface_distance on penetrating cubes."""
-    from spore_core.surface_distance import surface_distance
+    """The fast kernel (pruned pairs, band vote) matches spore_core.scene.surface_distance on penetrating cubes."""
+    from spore_core.scene.surface_distance import surface_distance
 
     m, poses, plane = _two_boxes(-0.02)
     ref = surface_distance(np.stack([m.points @ T[:3, :3].T + T[:3, 3] for T in poses]), None, [m, m], poses, plane)

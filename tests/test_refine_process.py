@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from spore_ros.refine_process import ProcessRefiner, WorkerConfig
+from spore_ros.node.worker import ProcessRefiner, WorkerConfig
 
 
 @pytest.mark.slow

@@ -11,16 +11,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.random_meshes import (
+from spore_core.objects.random_meshes import (
     DIAMETER_RANGE_M,
     load_random_mesh,
     random_mesh_names,
     random_mesh_registry,
     random_mesh_split,
 )
-from spore_core.registry import make_object_model
-from spore_core.symmetry import YCBV_SYMMETRY, symmetry_rotations
-from spore_core.ycbv_models import YCBV_NAMES, ycbv_mesh, ycbv_registry
+from spore_core.objects.registry import make_object_model
+from spore_core.objects.symmetry import YCBV_SYMMETRY, symmetry_rotations
+from spore_core.objects.ycbv_models import YCBV_NAMES, ycbv_mesh, ycbv_registry
 
 SEED_NAMES = (
     "1 002_master_chef_can, 2 003_cracker_box, 3 004_sugar_box, 4 005_tomato_soup_can, 5 006_mustard_bottle, "

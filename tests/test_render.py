@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from spore_core.frame import YCBV_K, YCBV_SIZE
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
-from spore_core.registry import make_object_model
-from spore_core.render import ObjectRaycaster, project_bbox, raycaster_for, render_scene
+from spore_core.objects.registry import make_object_model
+from spore_core.scene.render import ObjectRaycaster, project_bbox, raycaster_for, render_scene
 
 BOX = make_object_model(1, "box", trimesh.creation.box((0.1, 0.06, 0.04)), "box", n_points=256)
 CYL = make_object_model(2, "cyl", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48), "none",

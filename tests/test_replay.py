@@ -10,7 +10,7 @@ import pytest
 
 from msg_bridge.diagnostics import diagnostics_to_dicts
 from msg_bridge.poses import pose_array_to_matrices
-from spore_ros.bag_io import (
+from spore_ros.tools.bag_io import (
     BAG_TOPICS,
     OUTPUT_TOPICS,
     BagError,
@@ -20,7 +20,7 @@ from spore_ros.bag_io import (
     read_metadata,
     write_frames,
 )
-from spore_ros.cli import main
+from spore_ros.tools.cli import main
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 FRAME_LINE = re.compile(r"^\d+ +objects +\d+ ")

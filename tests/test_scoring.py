@@ -7,10 +7,10 @@ from hypothesis import given, settings, strategies as st
 
 from spore_core.frame import YCBV_K, YCBV_SIZE, Frame
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.observed_normals import observed_normals, smooth_depth
-from spore_core.render import render_scene
-from spore_core.scoring import observe, scene_score, score_candidates
-from spore_core.ycbv_models import ycbv_registry
+from spore_core.scene.observed_normals import observed_normals, smooth_depth
+from spore_core.scene.render import render_scene
+from spore_core.assessment.scoring import observe, scene_score, score_candidates
+from spore_core.objects.ycbv_models import ycbv_registry
 
 IDS = [1, 2, 5, 13, 15, 21]
 REG = ycbv_registry()
@@ -158,7 +158,7 @@ def test_bad_input_raises() -> None:
 @pytest.fixture(scope="module")
 def generated():
     """Two generated frames (settled, mutually occluding objects, depth noise and mask errors: scene_gen's defaults)."""
-    from spore_core.scene_gen import generate_frames
+    from spore_core.synthesis.scene_gen import generate_frames
 
     return generate_frames(REG, 2, seed=5, n_objects=(6, 6))
 
@@ -180,7 +180,7 @@ def _reference_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Observed normals the long way: the cross product of the back-projected tangents, pixel by pixel formula."""
     import cv2
 
-    from spore_core.observed_normals import _PREWITT_U, _PREWITT_V, _smooth_depth
+    from spore_core.scene.observed_normals import _PREWITT_U, _PREWITT_V, _smooth_depth
 
     z, big = _smooth_depth(depth)
     z64 = z.astype(np.float64)
@@ -203,7 +203,7 @@ def _reference_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 def _reference_scores(frame: Frame, models, cands: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(C, M) scores the long way: one full-resolution ray cast per candidate and object, per-pixel formulas,
     restricted to the crop and stride score_candidates documents (the mask box grown by 25 % + 8 px)."""
-    from spore_core.render import ObjectRaycaster
+    from spore_core.scene.render import ObjectRaycaster
 
     H, W = frame.depth.shape
     out = np.zeros(cands.shape[:2])

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from spore_ros.bag_io import OUTPUT_TOPICS, iter_messages
+from spore_ros.tools.bag_io import OUTPUT_TOPICS, iter_messages
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_BAG = ROOT / "bags" / "demo.mcap"
@@ -33,7 +33,7 @@ def _wait_exit(proc: subprocess.Popen, sig: int) -> tuple[int, float]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_replay_interrupted_while_refining_finalises_its_output(tmp_path, sig):
     out = tmp_path / "out.mcap"
-    cmd = [sys.executable, "-u", "-c", "import sys; from spore_ros.cli import main; sys.exit(main(sys.argv[1:]))",
+    cmd = [sys.executable, "-u", "-c", "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
            "replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = proc.stdout.readline()  # the first frame is done: the second one is being refined now
@@ -53,8 +53,8 @@ def test_replay_stops_at_the_next_frame_when_the_interrupt_itself_was_lost(tmp_p
     also records the signal and stops at the next frame boundary. Simulated: the record says SIGTERM from the
     start, no exception ever arrives, and the replay must still exit 130 with a finished, empty output bag."""
     out = tmp_path / "out.mcap"
-    code = ("import sys; import spore_ros.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
-            "from spore_ros.cli import main; sys.exit(main(sys.argv[1:]))")
+    code = ("import sys; import spore_ros.tools.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
+            "from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))")
     proc = subprocess.run([sys.executable, "-c", code, "replay", str(DEMO_BAG), "--out", str(out), "--backend", "init"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 130 and "interrupted (SIGTERM)" in proc.stderr, (proc.returncode, proc.stderr)

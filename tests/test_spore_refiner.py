@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from spore_core.metrics import auc, pose_errors
-from spore_core.refine_api import Refiner
-from spore_core.spore_refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
+from spore_core.refine.api import Refiner
+from spore_core.agent.refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
 
 
 @pytest.fixture(scope="module")
 def heldout():
     """Frames the shipped policy never saw (another seed than its training and validation scenes), YCB-V
     stand-ins, PoseCNN-like initial errors."""
-    from spore_core.scene_gen import generate_frames, registry_for
+    from spore_core.synthesis.scene_gen import generate_frames, registry_for
 
     reg = registry_for("ycbv", 0)
     return reg, generate_frames(reg, 3, seed=424242, n_objects=(3, 5))
@@ -133,8 +133,8 @@ def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
 def test_score_selection_keeps_the_better_pose_per_object(heldout):
     """Candidates: ground truth for the first object (scores higher than the init), the init moved 5 cm for the
     second (scores lower); the selection takes the first, keeps the init for the second."""
-    from spore_core.observation import observed_normal_image
-    from spore_core.scoring import ObservedScene
+    from spore_core.agent.observation import observed_normal_image
+    from spore_core.assessment.scoring import ObservedScene
 
     reg, frames = heldout
     f = frames[1]

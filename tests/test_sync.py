@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_ros.sync import ApproximateTimeSync, KeepLatestWorker, describe_stats, stamp_to_ns
+from spore_ros.node.sync import ApproximateTimeSync, KeepLatestWorker, describe_stats, stamp_to_ns
 
 # Each case: (name, n_inputs, queue_size, slop_ns, reset_backwards_ns, arrivals, expected sets, expected stats).
 # An arrival is (input, stamp) or (input, stamp, tag); a message is its (input, stamp, tag) tuple, so an emitted

@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
-from spore_core.registry import make_object_model
-from spore_core.training import (
+from spore_core.objects.registry import make_object_model
+from spore_core.training.train import (
     SceneRecord,
     TrainArgs,
     chamfer,
@@ -131,9 +131,9 @@ def _tiny_args(tmp_path, **kw) -> TrainArgs:
 
 def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
     """rollout_decoding="expected" with no exploration executes exactly what the refiner would."""
-    from spore_core.actions import decode_actions
-    from spore_core.policy import SporePolicy, action_logits
-    from spore_core.training import make_records, policy_config, rollout_scene, scene_registry
+    from spore_core.agent.actions import decode_actions
+    from spore_core.agent.policy import SporePolicy, action_logits
+    from spore_core.training.train import make_records, policy_config, rollout_scene, scene_registry
 
     args = _tiny_args(tmp_path, rollout_decoding="expected", explore=0.0, expert_mix=0.0)
     reg = scene_registry(args.dataset, args.seed)
@@ -148,15 +148,15 @@ def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
 
 
 def test_init_weights_start_a_run_and_must_match_the_network(tmp_path):
-    from spore_core.policy import SporePolicy, save_weights
-    from spore_core.training import policy_config, train
+    from spore_core.agent.policy import SporePolicy, save_weights
+    from spore_core.training.train import policy_config, train
 
     args = _tiny_args(tmp_path, lr=0.0)  # lr 0: the checkpoint after one epoch holds the starting weights
     torch.manual_seed(1)
     start = SporePolicy(policy_config(args))
     save_weights(start, tmp_path / "start.safetensors")
     train(TrainArgs(**{**args.__dict__, "init_weights": str(tmp_path / "start.safetensors")}), progress=False)
-    from spore_core.training import _load_checkpoint
+    from spore_core.training.train import _load_checkpoint
 
     probe = SporePolicy(policy_config(args))
     _load_checkpoint(tmp_path / "run", probe, torch.optim.Adam(probe.parameters()))

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from spore_core.frame import YCBV_K, Frame
 from spore_core.geometry import make_pose, quaternion_to_matrix
-from spore_core.ycbv_io import (
+from spore_core.datasets.ycbv_io import (
     DEPTH_SUFFIX,
     LABEL_SUFFIX,
     META_SUFFIX,
@@ -29,8 +29,8 @@ from spore_core.ycbv_io import (
 
 @pytest.fixture(scope="module")
 def frames() -> list[Frame]:
-    from spore_core.scene_gen import generate_frames
-    from spore_core.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
+    from spore_core.objects.ycbv_models import ycbv_registry
 
     return generate_frames(ycbv_registry(), 2, 11, n_objects=(2, 3))
 

@@ -1,0 +1,409 @@
+"""The policy's observation: per object a target cloud (observed) and a source cloud (model), 7 channels each.
+
+Both clouds are expressed in the object's *reference frame* (the object frame under the initial pose, see
+:mod:`spore_core.agent.actions`), centred on the model centroid and scaled by the model radius, so one network handles
+objects of any size. Channels: xyz (3), normal (3), signed surface distance to the rest of the scene (1):
+
+- target: the segmented observed points, outlier-robust (points far from the median are dropped), with normals
+  estimated on the depth image; its distance channel is the height above the supporting plane. The target does
+  not move between iterations, so its features are computed once per frame.
+- source: model surface points under the current pose; its distance channel is the signed distance of each
+  point to the plane and to the other objects under *their* current poses, recomputed after every step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from spore_core.objects.registry import ObjectModel
+
+#: observed points farther than this many model radii from the observation's median are outliers
+OUTLIER_RADII = 1.2
+#: quorum of the inside/outside vote against other objects (seed facts: 80 %)
+INSIDE_QUORUM = 0.8
+#: the distance channel is clamped to +- this many radii (far objects carry no extra information)
+SD_CLAMP = 2.0
+#: the distance channel saturates here (contacts and intersections are what it is for), metres
+FAR_M = 0.05
+#: neighbours voting on inside/outside: reference points within this of the nearest one, metres
+VOTE_BAND_M = 0.01
+#: model points per object used as the *reference* set of the scene distance (queries use all source points)
+N_REFERENCE_POINTS = 256
+
+
+@dataclass
+class TargetClouds:
+    """Observed points of the M objects of a frame, resampled to a fixed count.
+
+    Attributes:
+        points: (M, N, 3) float32 camera-frame points, metres.
+        normals: (M, N, 3) float32 camera-frame unit normals (towards the camera).
+        n_observed: (M,) int number of distinct inlier points before resampling (0 = no observation).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    n_observed: np.ndarray
+
+
+def observed_normal_image(
+    depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48
+) -> np.ndarray:
+    """(H, W, 3) observed camera-frame normals of :mod:`spore_core.scene.observed_normals` (inpainting, blur, derivatives).
+
+    Args:
+        roi: (H, W) bool pixels that need normals (e.g. ``labels > 0``): only their bounding box grown by
+            ``margin_px`` is processed (the blur and derivatives are local, so inside it nothing changes except
+            within a blur radius of the crop border), zeros elsewhere. None = the whole image.
+    """
+    from spore_core.scene.observed_normals import observed_normals as estimate
+
+    if roi is None:
+        return np.asarray(estimate(depth, K), dtype=np.float32)
+    out = np.zeros(depth.shape + (3,), np.float32)
+    v, u = np.nonzero(roi)
+    if len(v) == 0:
+        return out
+    H, W = depth.shape
+    v0, v1 = max(0, v.min() - margin_px), min(H, v.max() + 1 + margin_px)
+    u0, u1 = max(0, u.min() - margin_px), min(W, u.max() + 1 + margin_px)
+    Kc = np.array(K, dtype=np.float64, copy=True)
+    Kc[0, 2] -= u0
+    Kc[1, 2] -= v0
+    out[v0:v1, u0:u1] = estimate(np.ascontiguousarray(depth[v0:v1, u0:u1]), Kc)
+    return out
+
+
+def robust_inliers(points: np.ndarray, radius: float) -> np.ndarray:
+    """(N, 3) points -> (N,) bool, False for points farther than ``OUTLIER_RADII * radius`` from the median."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    med = np.median(points, axis=0)
+    return np.linalg.norm(points - med, axis=-1) <= OUTLIER_RADII * radius
+
+
+def resample_indices(n_available: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of ``n`` samples out of ``n_available``: without replacement when possible, else with."""
+    if n_available <= 0:
+        raise ValueError("cannot resample from an empty set")
+    if n_available >= n:
+        return rng.choice(n_available, size=n, replace=False)
+    return np.concatenate([np.arange(n_available), rng.integers(0, n_available, size=n - n_available)])
+
+
+def extract_targets(
+    depth: np.ndarray,
+    K: np.ndarray,
+    labels: np.ndarray,
+    object_ids: np.ndarray,
+    models: list[ObjectModel],
+    n_points: int,
+    rng: np.random.Generator,
+    normal_image: np.ndarray | None = None,
+    keep_fraction: np.ndarray | None = None,
+) -> TargetClouds:
+    """Segment, clean and resample the observed points of every object of a frame.
+
+    Args:
+        depth: (H, W) metres, 0 = invalid; K: (3, 3); labels: (H, W) object id per pixel.
+        object_ids: (M,) ids; models: their M models (for the outlier radius).
+        n_points: points per cloud.
+        normal_image: (H, W, 3) observed normals, computed here when None.
+        keep_fraction: (M,) fraction of each object's pixels kept (training augmentation), None = all.
+    """
+    if n_points < 1:
+        raise ValueError(f"n_points must be positive, got {n_points}")
+    if normal_image is None:
+        normal_image = observed_normal_image(depth, K)
+    M = len(object_ids)
+    pts = np.zeros((M, n_points, 3), dtype=np.float32)
+    nrm = np.zeros((M, n_points, 3), dtype=np.float32)
+    counts = np.zeros(M, dtype=np.int64)
+    # one pass over the image: the labelled valid pixels, then per object a selection of those
+    fg_v, fg_u = np.nonzero(np.isin(labels, object_ids) & np.isfinite(depth) & (depth > 0))
+    fg_lab = labels[fg_v, fg_u]
+    for i, (oid, model) in enumerate(zip(object_ids, models)):
+        sel = np.nonzero(fg_lab == oid)[0]
+        v, u = fg_v[sel], fg_u[sel]
+        if keep_fraction is not None and len(v) > 0:
+            keep = rng.random(len(v)) < keep_fraction[i]
+            v, u = v[keep], u[keep]
+        if len(v) == 0:
+            continue
+        z = depth[v, u].astype(np.float64)
+        p = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+        n = normal_image[v, u]
+        inl = robust_inliers(p, model.radius)
+        p, n = p[inl], n[inl]
+        counts[i] = len(p)
+        if len(p) == 0:
+            continue
+        idx = resample_indices(len(p), n_points, rng)
+        pts[i] = p[idx]
+        nrm[i] = n[idx]
+    return TargetClouds(points=pts, normals=nrm, n_observed=counts)
+
+
+def plane_distance(points: torch.Tensor, plane: torch.Tensor | None) -> torch.Tensor | None:
+    """Signed height above the plane ``n . p + d = 0`` (n towards the camera side): (..., N, 3) -> (..., N)."""
+    if plane is None:
+        return None
+    return points @ plane[:3].to(points.dtype) + plane[3].to(points.dtype)
+
+
+def scene_surface_distance(
+    query: torch.Tensor,
+    ref_points: torch.Tensor,
+    ref_normals: torch.Tensor,
+    plane: torch.Tensor | None,
+    centroids: torch.Tensor | None = None,
+    radii: torch.Tensor | None = None,
+    far_m: float = FAR_M,
+    vote_band_m: float = VOTE_BAND_M,
+) -> torch.Tensor:
+    """Signed distance of each object's query points to the plane and the *other* objects of one scene.
+
+    The definition of :mod:`spore_core.scene.surface_distance` (nearest surface sample of every other object; negative
+    inside it, decided by an 80 % quorum of neighbours seeing the point behind their outward normal), made cheap
+    enough for 10 iterations per frame:
+
+    - only object pairs whose bounding spheres come closer than ``far_m`` are compared (the result is clipped
+      at ``far_m`` anyway, so the pruning changes nothing);
+    - the voting neighbours are the reference points within ``vote_band_m`` of the nearest one instead of exactly
+      k = 10, so no top-k is needed (on these CPUs top-k costs ~10x the distance matrix itself).
+
+    Args:
+        query: (M, N, 3) camera-frame points of the M objects under their current poses, metres.
+        ref_points: (M, R, 3) camera-frame reference surface points of the same objects; ref_normals: (M, R, 3).
+        plane: (4,) plane coefficients in the camera frame, or None.
+        centroids: (M, 3) camera-frame centres and radii: (M,) metres of the bounding spheres (None = no pruning).
+        far_m: clip from above, and the value where neither a plane nor a near object exists.
+    Returns:
+        (M, N) metres, at most ``far_m``.
+    """
+    M, N, _ = query.shape
+    out = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
+    h = plane_distance(query, plane)
+    if h is not None:
+        out = torch.minimum(out, h)
+    if M < 2:
+        return out
+    ar = torch.arange(M, device=query.device)
+    ii, jj = torch.meshgrid(ar, ar, indexing="ij")
+    near = ii != jj
+    if centroids is not None and radii is not None:
+        gap = torch.cdist(centroids[None], centroids[None])[0] - radii[:, None] - radii[None, :]
+        near &= gap < far_m
+    pi, pj = ii[near], jj[near]
+    if len(pi) == 0:
+        return out
+    # Per pair only the query points inside j's bounding sphere grown by far_m can come closer than far_m to
+    # j's surface (every other point saturates anyway): gather those, padded to the pair with the most.
+    if centroids is not None and radii is not None:
+        cand = (query[pi] - centroids[pj][:, None]).norm(dim=-1) < (radii[pj] + far_m)[:, None]  # (P, N)
+    else:
+        cand = torch.ones((len(pi), N), dtype=torch.bool, device=query.device)
+    n_cand = cand.sum(-1)
+    C = int(n_cand.max())
+    if C == 0:
+        return out
+    # stable sort puts the candidates first, in their original order
+    idx = torch.sort((~cand).to(torch.uint8), dim=-1, stable=True).indices[:, :C]  # (P, C)
+    valid = torch.arange(C, device=query.device)[None] < n_cand[:, None]
+    q = torch.gather(query[pi], 1, idx[..., None].expand(-1, -1, 3))  # (P, C, 3)
+    y, ny = ref_points[pj], ref_normals[pj]  # (P, R, 3)
+    R = y.shape[1]
+    # One matmul gives both |x - y|^2 - |x|^2 = |y|^2 - 2 x.y and the side n_y . (x - y) of every pair:
+    # [x, 1] @ [[-2 y, n_y], [|y|^2, -n_y . y]]
+    q1 = torch.cat([q, torch.ones_like(q[..., :1])], dim=-1)  # (P, C, 4)
+    rhs = torch.cat([torch.cat([-2.0 * y, ny], dim=1), torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)], dim=1)[..., None]],
+                    dim=-1).transpose(1, 2)  # (P, 4, 2R)
+    both = q1 @ rhs  # (P, C, 2R)
+    d2 = both[..., :R] + (q * q).sum(-1, keepdim=True)
+    d2min = d2.min(dim=-1).values.clamp(min=0.0)
+    dmin = d2min.sqrt()
+    # Votes as 0/1 floats: reducing bool tensors makes torch copy them to int64 first, which dominated here.
+    voter = (((dmin + vote_band_m) ** 2)[..., None] - d2).clamp(min=0.0).sign_()  # within the band of the nearest
+    behind = (-both[..., R:]).clamp(min=0.0).sign_()  # n_y . (x - y) < 0: x lies behind the surface at y
+    n_vote = voter.sum(-1)
+    n_in = (voter * behind).sum(-1)
+    sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
+    sd = torch.where(valid, sd, torch.full_like(sd, float(far_m)))
+    per_pair = torch.full((len(pi), N), float(far_m), dtype=query.dtype, device=query.device)
+    per_pair = per_pair.scatter(1, idx, sd)  # padded slots point at non-candidates and write far_m there
+    obj = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
+    obj = obj.scatter_reduce(0, pi[:, None].expand(-1, N), per_pair, "amin", include_self=True)
+    return torch.minimum(out, obj)
+
+
+def surface_distance_channel(
+    T_cam: torch.Tensor,
+    model_points: torch.Tensor,
+    ref_points: torch.Tensor,
+    ref_normals: torch.Tensor,
+    radius: torch.Tensor,
+    plane: torch.Tensor | None,
+    centroid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The source's 7th channel for one scene: (M, N) signed distance in radii, clamped to +-SD_CLAMP.
+
+    Args:
+        T_cam: (M, 4, 4) current camera-from-object poses.
+        model_points: (M, N, 3) source points (object frame); ref_points / ref_normals: (M, R, 3) object frame.
+        radius: (M,) metres; plane: (4,) camera-frame plane or None.
+        centroid: (M, 3) object-frame centroids; given, far object pairs are skipped (bounding spheres).
+    """
+    R, t = T_cam[:, :3, :3], T_cam[:, :3, 3]
+    q = model_points @ R.transpose(1, 2) + t[:, None]
+    rp = ref_points @ R.transpose(1, 2) + t[:, None]
+    rn = ref_normals @ R.transpose(1, 2)
+    c = t + (R @ centroid[:, :, None])[:, :, 0] if centroid is not None else None
+    sd = scene_surface_distance(q, rp, rn, plane, c, radius if centroid is not None else None)
+    return (sd / radius[:, None]).clamp(-SD_CLAMP, SD_CLAMP)
+
+
+def target_observation(
+    points_cam: torch.Tensor,
+    normals_cam: torch.Tensor,
+    T0: torch.Tensor,
+    centroid: torch.Tensor,
+    radius: torch.Tensor,
+    plane: torch.Tensor | None,
+) -> torch.Tensor:
+    """(M, N, 7) normalised target observation in the reference frames ``T0`` (constant over iterations).
+
+    Args:
+        points_cam, normals_cam: (M, N, 3) camera frame; T0: (M, 4, 4) camera-from-reference;
+        centroid: (M, 3) object frame metres; radius: (M,) metres; plane: (4,) camera frame or None.
+    """
+    R0, t0 = T0[:, :3, :3], T0[:, :3, 3]
+    p_ref = (points_cam - t0[:, None]) @ R0  # R0^T (p - t0), row-vector form
+    n_ref = normals_cam @ R0
+    xyz = (p_ref - centroid[:, None]) / radius[:, None, None]
+    h = plane_distance(points_cam, plane)
+    # the same saturation as the source channel, so both clouds speak the same units
+    sd = torch.full_like(xyz[..., 0], FAR_M) if h is None else h.clamp(max=FAR_M)
+    sd = (sd / radius[:, None]).clamp(-SD_CLAMP, SD_CLAMP)
+    return torch.cat([xyz, n_ref, sd[..., None]], dim=-1)
+
+
+def source_observation(
+    T_rel: torch.Tensor,
+    model_points: torch.Tensor,
+    model_normals: torch.Tensor,
+    centroid: torch.Tensor,
+    radius: torch.Tensor,
+    surface_distance: torch.Tensor,
+) -> torch.Tensor:
+    """(M, N, 7) normalised source observation: model points under ``T_rel`` in the reference frame.
+
+    Args:
+        T_rel: (M, 4, 4) reference-from-object; model_points / model_normals: (M, N, 3) object frame;
+        centroid: (M, 3); radius: (M,); surface_distance: (M, N) in radii (see :func:`surface_distance_channel`).
+    """
+    R, t = T_rel[:, :3, :3], T_rel[:, :3, 3]
+    p = model_points @ R.transpose(1, 2) + t[:, None]
+    n = model_normals @ R.transpose(1, 2)
+    xyz = (p - centroid[:, None]) / radius[:, None, None]
+    return torch.cat([xyz, n, surface_distance[..., None]], dim=-1)
+
+
+@dataclass
+class SceneTensors:
+    """Everything the policy needs about one scene that does not change between iterations.
+
+    Attributes:
+        T0: (M, 4, 4) camera-from-reference (initial) poses, float64.
+        model_points / model_normals: (M, N, 3) source samples in the object frame, float32.
+        ref_points / ref_normals: (M, R, 3) object-frame samples used as the scene-distance reference set.
+        centroid: (M, 3) float32 metres; radius: (M,) float32 metres.
+        plane: (4,) float32 camera-frame plane or None.
+        target: (M, N, 7) normalised target observation (constant).
+        use_plausibility_channel: False zeroes the 7th channel of both clouds (the ablation).
+    """
+
+    T0: torch.Tensor
+    model_points: torch.Tensor
+    model_normals: torch.Tensor
+    ref_points: torch.Tensor
+    ref_normals: torch.Tensor
+    centroid: torch.Tensor
+    radius: torch.Tensor
+    plane: torch.Tensor | None
+    target: torch.Tensor
+    use_plausibility_channel: bool = True
+
+    def poses(self, T_rel: torch.Tensor) -> torch.Tensor:
+        """(M, 4, 4) camera-from-object poses for reference-from-object ``T_rel``."""
+        return self.T0 @ T_rel.to(self.T0.dtype)
+
+    def surface_distance(self, T_rel: torch.Tensor) -> torch.Tensor:
+        """(M, N) source distance channel in radii under the current poses of all objects."""
+        return surface_distance_channel(
+            self.poses(T_rel).float(), self.model_points, self.ref_points, self.ref_normals, self.radius, self.plane,
+            self.centroid,
+        )
+
+    def source(self, T_rel: torch.Tensor, sd: torch.Tensor | None = None) -> torch.Tensor:
+        """(M, N, 7) normalised source observation under ``T_rel`` (distance channel recomputed if not given)."""
+        if sd is None:
+            sd = self.surface_distance(T_rel) if self.use_plausibility_channel else None
+        if sd is None or not self.use_plausibility_channel:
+            sd = torch.zeros(self.model_points.shape[:2], dtype=torch.float32, device=self.model_points.device)
+        return source_observation(T_rel.float(), self.model_points, self.model_normals, self.centroid, self.radius, sd)
+
+    def target_input(self) -> torch.Tensor:
+        """(M, N, 7) target observation, 7th channel zeroed for the ablation."""
+        if self.use_plausibility_channel:
+            return self.target
+        t = self.target.clone()
+        t[..., 6] = 0.0
+        return t
+
+
+def build_scene_tensors(
+    targets: TargetClouds,
+    models: list[ObjectModel],
+    T0: np.ndarray,
+    plane: np.ndarray | None,
+    n_points: int,
+    rng: np.random.Generator,
+    device: torch.device | str = "cpu",
+    use_plausibility_channel: bool = True,
+    n_reference: int = N_REFERENCE_POINTS,
+) -> SceneTensors:
+    """Assemble :class:`SceneTensors` for M objects.
+
+    Args:
+        targets: the observed clouds (``targets.points`` (M, n_points, 3)).
+        models: the M object models; T0: (M, 4, 4) initial camera-from-object poses.
+        plane: (4,) camera-frame plane or None; n_points: source points per object.
+        rng: picks the model surface samples.
+    """
+    M = len(models)
+    if T0.shape != (M, 4, 4) or targets.points.shape[:2] != (M, n_points):
+        raise ValueError(
+            f"expected T0 (M={M}, 4, 4) and targets (M, {n_points}, 3), got {T0.shape} and {targets.points.shape}"
+        )
+    dev = torch.device(device)
+    mp, mn, rp, rn = [], [], [], []
+    for m in models:
+        i = rng.choice(len(m.points), size=n_points, replace=len(m.points) < n_points)
+        j = rng.choice(len(m.points), size=n_reference, replace=len(m.points) < n_reference)
+        mp.append(m.points[i]), mn.append(m.normals[i]), rp.append(m.points[j]), rn.append(m.normals[j])
+
+    def f32(a) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=dev)
+
+    centroid = f32([m.centroid for m in models])
+    radius = f32([m.radius for m in models])
+    T0_t = torch.as_tensor(T0, dtype=torch.float64, device=dev)
+    plane_t = None if plane is None else f32(plane)
+    target = target_observation(f32(targets.points), f32(targets.normals), T0_t.float(), centroid, radius, plane_t)
+    return SceneTensors(
+        T0=T0_t, model_points=f32(np.stack(mp)), model_normals=f32(np.stack(mn)), ref_points=f32(np.stack(rp)),
+        ref_normals=f32(np.stack(rn)), centroid=centroid, radius=radius, plane=plane_t, target=target,
+        use_plausibility_channel=use_plausibility_channel,
+    )

@@ -1,0 +1,289 @@
+"""The learned SporeAgent refiner: all objects of a frame refined together by the trained policy.
+
+Per frame: observed normals and the supporting plane once; per object the target cloud once (and its embedding);
+then ``iterations`` steps, each one batched forward pass over all objects, after which every object's surface
+distance to the plane and the others' *new* poses is recomputed. The pose returned per object is the one of the
+best rendering-based score over the iterations (iteration 0 = the initial pose included), optionally polished by
+a short ICP, and its physical plausibility is evaluated on the returned poses.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from spore_core.agent.actions import DECODINGS, STAY, apply_actions, decode_actions
+from spore_core.frame import Frame
+from spore_core.agent.observation import build_scene_tensors, extract_targets, observed_normal_image
+from spore_core.agent.policy import SporePolicy, action_logits, load_policy
+from spore_core.refine.api import RefineResult
+from spore_core.objects.registry import ObjectRegistry
+
+#: the shipped checkpoint (safetensors + ``.json`` sidecar with its config)
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "spore_default.safetensors"
+#: objects with fewer observed points than this are passed through unrefined
+MIN_OBSERVED_POINTS = 20
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """Options of :func:`refine`.
+
+    Attributes:
+        iterations: policy steps (10 as in the paper).
+        use_scoring: pick the best-scoring iteration per object (False: the last one).
+        use_plausibility_channel: feed the signed surface distance (False zeroes it: the ablation).
+        n_points: points per cloud; None = what the weights were trained with.
+        polish_icp: run a short ICP from the chosen poses (the ``spore_icp`` backend).
+        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``.
+        polish_schedule: correspondence-threshold multipliers of the polish, coarse to fine (of 0.05 x diameter,
+            generalized ICP on the visible model side, as the tuned baseline). The learned refiner leaves errors of
+            a few millimetres, so the baseline's wide 8 x stage is not needed.
+        polish_select: keep the polished pose only when its rendering score is at least the refined pose's (an
+            ICP that slides off onto a neighbour or the table is then undone).
+        evaluate_plausibility: attach plausibility records of the returned poses.
+        min_points: objects with fewer observed inlier points are passed through.
+        plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
+        seed: seed of the point resampling (the refiner is deterministic for a given seed).
+        decoding: how the per-axis class probabilities become a step (:func:`spore_core.agent.actions.decode_actions`);
+            "expected" (nearest discrete step to the expected one) beats "greedy" argmax clearly for a policy
+            trained on a CPU budget, because an unsure axis then takes a small step instead of a large one.
+    """
+
+    iterations: int = 10
+    use_scoring: bool = True
+    use_plausibility_channel: bool = True
+    n_points: int | None = None
+    polish_icp: bool = False
+    polish_iterations: int = 20
+    polish_schedule: tuple[float, ...] = (2.0, 1.0)
+    polish_select: bool = True
+    evaluate_plausibility: bool = True
+    min_points: int = MIN_OBSERVED_POINTS
+    plane: tuple[float, float, float, float] | None = None
+    seed: int = 0
+    decoding: str = "expected"
+
+    def __post_init__(self) -> None:
+        if self.decoding not in DECODINGS:
+            raise ValueError(f"decoding must be one of {DECODINGS}, got {self.decoding!r}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.n_points is not None and self.n_points < 16:
+            raise ValueError(f"n_points must be >= 16, got {self.n_points}")
+        object.__setattr__(self, "polish_schedule", tuple(float(m) for m in self.polish_schedule))
+        if self.polish_iterations < len(self.polish_schedule):
+            raise ValueError(f"polish_iterations ({self.polish_iterations}) must be >= the number of "
+                             f"polish_schedule stages ({len(self.polish_schedule)})")
+        if self.min_points < 1:
+            raise ValueError(f"min_points must be >= 1, got {self.min_points}")
+
+
+_POLICY_CACHE: dict[tuple[str, str], SporePolicy] = {}
+
+
+def default_policy(device: torch.device | str = "cpu", weights: str | Path | None = None) -> SporePolicy:
+    """The policy of ``weights`` (default: the shipped checkpoint), loaded once per path and device."""
+    path = Path(weights) if weights is not None else DEFAULT_WEIGHTS
+    key = (str(path.resolve()), str(torch.device(device)))
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE[key] = load_policy(path, device)
+    return _POLICY_CACHE[key]
+
+
+def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
+    if params.plane is not None:
+        return np.asarray(params.plane, dtype=np.float64)
+    from spore_core.scene.plane import fit_plane
+
+    fit = fit_plane(frame.depth, frame.K, frame.labels, params.seed)
+    return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
+
+
+def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]``, else ``poses[i]``.
+
+    Args:
+        obs: :class:`spore_core.assessment.scoring.ObservedScene` of the frame; models: the M objects.
+        poses, candidates: (M, 4, 4) camera-from-object poses (each set scored as a whole scene).
+    Returns:
+        (M, 4, 4) kept poses and their (M,) scores.
+    """
+    from spore_core.assessment.scoring import score_candidates
+
+    both = score_candidates(obs, models, np.stack([poses, candidates]))  # (2, M)
+    take = both[1] >= both[0]
+    return np.where(take[:, None, None], candidates, poses), np.where(take, both[1], both[0])
+
+
+def refine(
+    frame: Frame,
+    registry: ObjectRegistry,
+    initial_poses: np.ndarray | None = None,
+    params: RefineParams | None = None,
+    policy: SporePolicy | None = None,
+    device: torch.device | str = "cpu",
+) -> RefineResult:
+    """Refine all objects of ``frame`` together with the learned policy.
+
+    Args:
+        frame: depth (H, W) metres, K, labels, object_ids (M,).
+        registry: id -> model (any mesh; no retraining needed).
+        initial_poses: (M, 4, 4) camera-from-object starts; default ``frame.init_poses``.
+        params: :class:`RefineParams` (defaults: 10 iterations, scoring, plausibility channel).
+        policy: the network; default the shipped weights on ``device``.
+        device: torch device of the computation.
+    Returns:
+        :class:`RefineResult` with poses (M, 4, 4), iteration_scores (T+1, M), chosen_iteration (M,), scores,
+        plausibility records and per-stage timings in milliseconds.
+    """
+    params = params or RefineParams()
+    dev = torch.device(device)
+    policy = policy if policy is not None else default_policy(dev)
+    timings: dict[str, float] = {}
+    t_all = t = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + 1e3 * (now - t)
+        t = now
+
+    T_init = np.asarray(frame.init_poses if initial_poses is None else initial_poses, dtype=np.float64)
+    M = len(frame.object_ids)
+    if T_init.shape != (M, 4, 4):
+        raise ValueError(f"initial_poses must be (M={M}, 4, 4), got {T_init.shape}")
+    if not np.all(np.isfinite(T_init)):
+        raise ValueError("initial_poses must be finite")
+    if M == 0:
+        return RefineResult(poses=T_init.copy(), chosen_iteration=np.zeros(0, np.int64), refined_mask=np.zeros(0, bool))
+    models = [registry[int(i)] for i in frame.object_ids]
+    n_points = params.n_points or policy.config.n_points
+    rng = np.random.default_rng(params.seed)
+
+    normals_img = observed_normal_image(frame.depth, frame.K, roi=np.isin(frame.labels, frame.object_ids))
+    lap("observed_normals")
+    plane = _frame_plane(frame, params)
+    lap("plane")
+    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng, normals_img)
+    active = targets.n_observed >= params.min_points
+    notes = ["" if a else f"too few observed points ({n} < {params.min_points})"
+             for a, n in zip(active, targets.n_observed)]
+    st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
+    lap("targets")
+
+    T = params.iterations
+    with torch.inference_mode():
+        active_t = torch.as_tensor(active, device=dev)
+        T_rel = torch.eye(4, dtype=torch.float64, device=dev).repeat(M, 1, 1)
+        tgt_feat = policy.embed(st.target_input())  # constant over the iterations
+        history = [st.poses(T_rel)]
+        lap("policy")
+        for _ in range(T):
+            sd = st.surface_distance(T_rel) if params.use_plausibility_channel else None
+            lap("surface_distance")
+            lt, lr, _ = policy.heads(policy.embed(st.source(T_rel, sd)), tgt_feat)
+            actions = decode_actions(action_logits(lt, lr), params.decoding)
+            actions = torch.where(active_t[:, None], actions, torch.full_like(actions, STAY))
+            T_rel = apply_actions(T_rel, actions, st.centroid.double(), st.radius.double())
+            history.append(st.poses(T_rel))
+            lap("policy")
+    candidates = torch.stack(history).cpu().numpy()  # (T+1, M, 4, 4)
+
+    from spore_core.assessment.scoring import ObservedScene, score_candidates
+
+    needs_scores = (params.use_scoring and T > 0) or (params.polish_icp and params.polish_select)
+    obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img) if needs_scores else None
+    iteration_scores = None
+    chosen = np.full(M, T, dtype=np.int64)
+    if params.use_scoring and T > 0:
+        iteration_scores = score_candidates(obs, models, candidates)
+        chosen = np.argmax(iteration_scores, axis=0).astype(np.int64)  # ties -> the earliest iteration
+        lap("scoring")
+    chosen = np.where(active, chosen, 0)
+    poses = candidates[chosen, np.arange(M)]
+    scores = None if iteration_scores is None else iteration_scores[chosen, np.arange(M)]
+
+    if params.polish_icp:
+        from spore_core.icp.refiner import IcpRefiner
+
+        icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
+                         estimator="generalized", threshold_frac=0.05, visible_only=True)
+        polished = poses.copy()
+        for i in np.nonzero(active)[0]:
+            T_icp, note = icp.refine_object(frame, models[i], poses[i])
+            if note == "":
+                polished[i] = T_icp
+        if params.polish_select:
+            poses, scores = keep_better_scoring(obs, models, poses, polished)
+        else:
+            poses = polished
+        lap("icp_polish")
+
+    plausibility = None
+    if params.evaluate_plausibility:
+        from spore_core.assessment.plausibility import evaluate_frame
+
+        plausibility = evaluate_frame(frame, registry, poses, plane=plane).objects if plane is not None else None
+        lap("plausibility")
+    timings["total"] = 1e3 * (time.perf_counter() - t_all)
+    return RefineResult(
+        poses=poses,
+        chosen_iteration=chosen,
+        scores=scores,
+        iteration_scores=iteration_scores,
+        plausibility=plausibility,
+        refined_mask=active.copy(),
+        notes=notes,
+        timings_ms=timings,
+    )
+
+
+class SporeRefiner:
+    """The learned refiner as a :class:`spore_core.refine.api.Refiner` backend (name "spore", or "spore_icp"
+    with the ICP polish).
+
+    Args:
+        weights: safetensors checkpoint (with its ``.json`` sidecar); None = the shipped default.
+        device: torch device (e.g. "cpu", "cuda:0").
+        iterations, use_scoring, use_plausibility_channel, n_points, polish_icp: see :class:`RefineParams`.
+        threads: torch intra-op threads for the forward passes (None = leave torch's setting).
+        params: further :class:`RefineParams` fields (overridden by the explicit arguments above).
+    """
+
+    name = "spore"
+
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        device: torch.device | str = "cpu",
+        iterations: int = 10,
+        use_scoring: bool = True,
+        use_plausibility_channel: bool = True,
+        n_points: int | None = None,
+        polish_icp: bool = False,
+        threads: int | None = None,
+        params: RefineParams | None = None,
+    ) -> None:
+        self.device = torch.device(device)
+        self.name = "spore_icp" if polish_icp else "spore"
+        self.params = replace(
+            params or RefineParams(),
+            iterations=iterations,
+            use_scoring=use_scoring,
+            use_plausibility_channel=use_plausibility_channel,
+            n_points=n_points,
+            polish_icp=polish_icp,
+        )
+        if threads is not None:
+            if threads < 1:
+                raise ValueError(f"threads must be >= 1, got {threads}")
+            torch.set_num_threads(int(threads))
+        self.policy = default_policy(self.device, weights)
+
+    def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
+        """Refine ``frame.init_poses`` of all objects in ``frame`` together."""
+        return refine(frame, registry, None, self.params, self.policy, self.device)

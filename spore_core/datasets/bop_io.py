@@ -1,0 +1,296 @@
+"""Scenes and results in the BOP format (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md).
+
+A scene folder holds:
+- ``scene_camera.json``: per image id ``cam_K`` (9 values, row-major) and ``depth_scale`` (depth PNG value x
+  depth_scale = millimetres); for generated scenes also ``cam_R_w2c`` / ``cam_t_w2c`` (world -> camera, mm) and,
+  our addition, ``plane_cam_mm`` (the table plane ``[nx, ny, nz, d]`` in the camera frame, d in mm).
+- ``scene_gt.json``: per image a list of ``{"obj_id", "cam_R_m2c" (9, row-major), "cam_t_m2c" (3, mm)}``.
+- ``scene_gt_info.json``: per image and instance ``visib_fract`` and ``px_count_visib``.
+- ``depth/{im_id:06d}.png``: uint16 depth, value x depth_scale = mm (0 = missing).
+- ``mask_visib/{im_id:06d}_{inst:06d}.png``: uint8 visible mask of each instance (255 inside), in scene_gt order.
+- ``labels/{im_id:06d}.png`` (our addition, absent from BOP datasets): uint16 label image (pixel = object id,
+  0 = background) as seen by the refiner, i.e. with segmentation errors; without it, readers merge the
+  ground-truth ``mask_visib`` masks.
+
+A frame holds each object id at most once (ids are label values), so instances are sorted by ``obj_id`` and a
+repeated id is an error. Results CSV (BOP challenge): ``scene_id,im_id,obj_id,score,R,t,time`` with R 9
+space-separated values row-major, t 3 values in mm, time in seconds per image (-1 if unknown).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from spore_core.frame import Frame
+
+
+class BopFormatError(ValueError):
+    """A BOP file is missing or malformed."""
+
+
+def encode_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """(H, W) metres -> (H, W) uint16 PNG values (value x depth_scale = mm); raises if out of range."""
+    if depth_scale <= 0:
+        raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
+    d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    v = np.round(d * 1000.0 / depth_scale)
+    if v.min(initial=0) < 0 or v.max(initial=0) > 65535:
+        raise ValueError(f"depth up to {d.max():.3f} m does not fit uint16 at depth_scale {depth_scale} mm")
+    return v.astype(np.uint16)
+
+
+def decode_depth(png: np.ndarray, depth_scale: float) -> np.ndarray:
+    """(H, W) uint16 PNG values -> (H, W) float32 metres."""
+    return (np.asarray(png, dtype=np.float64) * (depth_scale / 1000.0)).astype(np.float32)
+
+
+def quantize_depth(depth: np.ndarray, depth_scale: float = 0.1) -> np.ndarray:
+    """What ``depth`` (metres) reads back as after a BOP write at ``depth_scale``: (H, W) float32."""
+    return decode_depth(encode_depth(depth, depth_scale), depth_scale)
+
+
+def _pose_entry(T: np.ndarray, obj_id: int) -> dict:
+    return {
+        "cam_R_m2c": [float(x) for x in T[:3, :3].reshape(-1)],
+        "cam_t_m2c": [float(x) * 1000.0 for x in T[:3, 3]],
+        "obj_id": int(obj_id),
+    }
+
+
+def _pose_from(R: Sequence[float], t_mm: Sequence[float]) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    T[:3, 3] = np.asarray(t_mm, dtype=np.float64) / 1000.0
+    return T
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"could not write {path}")
+
+
+def write_bop_scene(scene_dir: str | os.PathLike, frames: Sequence[Frame], depth_scale: float = 0.1) -> None:
+    """Write frames as images 0..N-1 of one BOP scene folder (created if needed; files overwritten).
+
+    Ground-truth poses and masks are written when the frames have ``gt_poses``; ``mask_visib`` comes from
+    ``meta["labels_gt"]`` when present (generated frames), else from ``labels``.
+    """
+    scene_dir = Path(scene_dir)
+    for sub in ("depth", "mask_visib", "labels"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    cams, gts, infos = {}, {}, {}
+    for im_id, f in enumerate(frames):
+        ids = np.asarray(f.object_ids)
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError(f"frame {im_id}: object ids must be distinct, got {ids.tolist()}")
+        cam = {"cam_K": [float(x) for x in np.asarray(f.K).reshape(-1)], "depth_scale": float(depth_scale)}
+        if "T_cam_world" in f.meta:
+            Tcw = np.asarray(f.meta["T_cam_world"], dtype=np.float64)
+            cam["cam_R_w2c"] = [float(x) for x in Tcw[:3, :3].reshape(-1)]
+            cam["cam_t_w2c"] = [float(x) * 1000.0 for x in Tcw[:3, 3]]
+        if "plane_cam" in f.meta:
+            p = np.asarray(f.meta["plane_cam"], dtype=np.float64)
+            cam["plane_cam_mm"] = [float(p[0]), float(p[1]), float(p[2]), float(p[3]) * 1000.0]
+        cams[str(im_id)] = cam
+        _write_png(scene_dir / "depth" / f"{im_id:06d}.png", encode_depth(f.depth, depth_scale))
+        _write_png(scene_dir / "labels" / f"{im_id:06d}.png", np.asarray(f.labels).astype(np.uint16))
+        if f.gt_poses is not None:
+            gts[str(im_id)] = [_pose_entry(T, i) for T, i in zip(f.gt_poses, ids)]
+            vis_labels = np.asarray(f.meta.get("labels_gt", f.labels))
+            info = []
+            for inst, obj_id in enumerate(ids):
+                mask = vis_labels == obj_id
+                _write_png(scene_dir / "mask_visib" / f"{im_id:06d}_{inst:06d}.png", mask.astype(np.uint8) * 255)
+                vf = float(f.visib_fract[inst]) if f.visib_fract is not None else -1.0
+                info.append({"visib_fract": vf, "px_count_visib": int(mask.sum())})
+            infos[str(im_id)] = info
+    (scene_dir / "scene_camera.json").write_text(json.dumps(cams, indent=1))
+    if gts:
+        (scene_dir / "scene_gt.json").write_text(json.dumps(gts, indent=1))
+        (scene_dir / "scene_gt_info.json").write_text(json.dumps(infos, indent=1))
+
+
+def _load_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise BopFormatError(f"missing {path}") from err
+    except json.JSONDecodeError as err:
+        raise BopFormatError(f"{path} is not valid JSON: {err}") from err
+
+
+def read_bop_scene(
+    scene_dir: str | os.PathLike,
+    init_results: dict[tuple[int, int], dict[int, np.ndarray]] | None = None,
+    im_ids: Iterable[int] | None = None,
+) -> list[Frame]:
+    """Read every image of a BOP scene folder (or those in ``im_ids``) into :class:`Frame` objects (ordered by
+    image id).
+
+    Args:
+        scene_dir: the scene folder (its name, if numeric, is the scene id).
+        init_results: optional ``read_bop_results_csv`` output; the frames' ``init_poses`` come from it (a
+            missing object raises). Without it, ``init_poses`` is a copy of the ground truth and
+            ``meta["init_source"]`` says so.
+        im_ids: only these image ids (an id the scene lacks raises), so that long scenes can be read in parts.
+    Returns:
+        frames with ``meta`` keys "scene_id", "im_id", "labels_gt" (merged mask_visib, when present) and, when
+        written by :func:`write_bop_scene` from generated frames, "T_cam_world" and "plane_cam".
+    """
+    scene_dir = Path(scene_dir)
+    cams = _load_json(scene_dir / "scene_camera.json")
+    gt_path = scene_dir / "scene_gt.json"
+    gts = _load_json(gt_path) if gt_path.exists() else {}
+    info_path = scene_dir / "scene_gt_info.json"
+    infos = _load_json(info_path) if info_path.exists() else {}
+    scene_id = int(scene_dir.name) if scene_dir.name.isdigit() else -1
+    frames = []
+    keys = sorted(cams, key=int)
+    if im_ids is not None:
+        wanted = sorted({int(i) for i in im_ids})
+        missing = [i for i in wanted if str(i) not in cams]
+        if missing:
+            raise BopFormatError(f"{scene_dir}/scene_camera.json has no image ids {missing}")
+        keys = [str(i) for i in wanted]
+    for im_key in keys:
+        im_id = int(im_key)
+        cam = cams[im_key]
+        try:
+            K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+            depth_scale = float(cam.get("depth_scale", 1.0))
+        except (KeyError, ValueError) as err:
+            raise BopFormatError(f"{scene_dir}/scene_camera.json image {im_id}: bad camera entry") from err
+        png = cv2.imread(str(scene_dir / "depth" / f"{im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+        if png is None:
+            raise BopFormatError(f"missing or unreadable depth image {scene_dir}/depth/{im_id:06d}.png")
+        depth = decode_depth(png, depth_scale)
+        insts = gts.get(im_key, [])
+        obj_ids = np.array([int(e["obj_id"]) for e in insts], np.int64)
+        if len(np.unique(obj_ids)) != len(obj_ids):
+            raise BopFormatError(f"{scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} "
+                                 "(a Frame holds each object once)")
+        order = np.argsort(obj_ids, kind="stable")
+        gt = np.stack([_pose_from(insts[i]["cam_R_m2c"], insts[i]["cam_t_m2c"]) for i in order]) if len(
+            insts) else np.zeros((0, 4, 4))
+        info = infos.get(im_key)
+        visib = np.array([float(info[i]["visib_fract"]) for i in order]) if info else None
+        labels_gt = None
+        if len(insts):
+            labels_gt = np.zeros(depth.shape, np.int32)
+            for inst in range(len(insts)):
+                m = cv2.imread(str(scene_dir / "mask_visib" / f"{im_id:06d}_{inst:06d}.png"), cv2.IMREAD_UNCHANGED)
+                if m is not None:
+                    labels_gt[m > 0] = obj_ids[inst]
+        lab_png = cv2.imread(str(scene_dir / "labels" / f"{im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+        if lab_png is not None:
+            labels = lab_png.astype(np.int32)
+        elif labels_gt is not None:
+            labels = labels_gt.copy()
+        else:
+            labels = np.zeros(depth.shape, np.int32)
+        meta: dict = {"scene_id": scene_id, "im_id": im_id}
+        if labels_gt is not None:
+            meta["labels_gt"] = labels_gt
+        if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
+            meta["T_cam_world"] = _pose_from(cam["cam_R_w2c"], cam["cam_t_w2c"])
+        if "plane_cam_mm" in cam:
+            p = np.asarray(cam["plane_cam_mm"], dtype=np.float64)
+            meta["plane_cam"] = np.array([p[0], p[1], p[2], p[3] / 1000.0])
+        ids_sorted = obj_ids[order]
+        if init_results is not None:
+            est = init_results.get((scene_id, im_id), {})
+            missing = [int(i) for i in ids_sorted if int(i) not in est]
+            if missing:
+                raise BopFormatError(f"scene {scene_id} image {im_id}: no initial pose for objects {missing}")
+            init = np.stack([est[int(i)] for i in ids_sorted]) if len(ids_sorted) else np.zeros((0, 4, 4))
+            meta["init_source"] = "results csv"
+        else:
+            init = gt.copy()
+            meta["init_source"] = "ground truth (no results given)"
+        frames.append(Frame(depth=depth, K=K, labels=labels, object_ids=ids_sorted, init_poses=init,
+                            gt_poses=gt if gts else None, visib_fract=visib, meta=meta))
+    return frames
+
+
+def write_bop_results_csv(
+    path: str | os.PathLike,
+    frames_and_poses: Iterable[tuple],
+    scene_id: int,
+    method_time: float | Sequence[float] = -1.0,
+    append: bool = False,
+) -> int:
+    """Write pose estimates in the BOP challenge CSV format.
+
+    Args:
+        path: output file.
+        frames_and_poses: items ``(frame, poses)`` (the image id is ``frame.meta["im_id"]`` or the item's
+            index; object ids from ``frame.object_ids``) or ``(im_id, object_ids (M,), poses (M, 4, 4))``,
+            optionally followed by ``scores (M,)`` (default 1.0).
+        scene_id: BOP scene id of every row.
+        method_time: seconds per image (one value for all, or one per item); -1 = unknown.
+        append: add rows to an existing file (the header is written only to a new or empty file).
+    Returns:
+        number of rows written.
+    """
+    path = Path(path)
+    new = not (append and path.exists() and path.stat().st_size > 0)
+    rows = 0
+    with open(path, "w" if not append else "a", newline="") as fh:
+        w = csv.writer(fh)
+        if new:
+            w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for k, item in enumerate(frames_and_poses):
+            if isinstance(item[0], Frame):
+                f, poses = item[0], item[1]
+                im_id, ids, scores = int(f.meta.get("im_id", k)), f.object_ids, (item[2] if len(item) > 2 else None)
+            else:
+                im_id, ids, poses = int(item[0]), item[1], item[2]
+                scores = item[3] if len(item) > 3 else None
+            poses = np.asarray(poses, dtype=np.float64)
+            ids = np.asarray(ids)
+            if poses.shape != (len(ids), 4, 4):
+                raise ValueError(f"item {k}: poses must be (M={len(ids)}, 4, 4), got {poses.shape}")
+            t_img = method_time[k] if isinstance(method_time, Sequence) else method_time
+            for j, (obj_id, T) in enumerate(zip(ids, poses)):
+                score = 1.0 if scores is None else float(scores[j])
+                R = " ".join(repr(float(x)) for x in T[:3, :3].reshape(-1))
+                t = " ".join(repr(float(x) * 1000.0) for x in T[:3, 3])
+                w.writerow([int(scene_id), im_id, int(obj_id), repr(score), R, t, repr(float(t_img))])
+                rows += 1
+    return rows
+
+
+def read_bop_results_csv(path: str | os.PathLike) -> dict[tuple[int, int], dict[int, np.ndarray]]:
+    """Read a BOP results CSV -> {(scene_id, im_id): {obj_id: (4, 4) pose in metres}}.
+
+    When an object appears several times in one image, the row with the highest score is kept.
+    """
+    out: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+    best: dict[tuple[int, int, int], float] = {}
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        need = {"scene_id", "im_id", "obj_id", "score", "R", "t"}
+        if reader.fieldnames is None or not need <= set(reader.fieldnames):
+            raise BopFormatError(f"{path}: header must contain {sorted(need)}, got {reader.fieldnames}")
+        for line, row in enumerate(reader, start=2):
+            try:
+                key = (int(row["scene_id"]), int(row["im_id"]))
+                obj_id = int(row["obj_id"])
+                score = float(row["score"])
+                R = [float(x) for x in row["R"].split()]
+                t = [float(x) for x in row["t"].split()]
+            except (TypeError, ValueError) as err:
+                raise BopFormatError(f"{path}:{line}: malformed row") from err
+            if len(R) != 9 or len(t) != 3:
+                raise BopFormatError(f"{path}:{line}: R needs 9 and t 3 values, got {len(R)} and {len(t)}")
+            if score < best.get(key + (obj_id,), -np.inf):
+                continue
+            best[key + (obj_id,)] = score
+            out.setdefault(key, {})[obj_id] = _pose_from(R, t)
+    return out

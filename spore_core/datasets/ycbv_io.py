@@ -1,0 +1,256 @@
+"""YCB-Video in its original layout: reader, and a writer for tests and tools.
+
+Layout (as downloaded, https://rse-lab.cs.washington.edu/projects/posecnn/):
+- ``data/<seq>/<frame>-depth.png``: uint16 depth, value / ``factor_depth`` = metres (10000 in YCB-Video, 0 =
+  missing); frames may also sit flat in one folder (``data/<frame>-depth.png``).
+- ``<frame>-label.png``: class id per pixel (0 = background), uint8 in YCB-Video (uint16 is accepted).
+- ``<frame>-meta.mat``: ``cls_indexes`` (N, 1) class ids, ``poses`` (3, 4, N) camera-from-object in metres,
+  ``intrinsic_matrix`` (3, 3), ``factor_depth`` (1, 1).
+- ``keyframe.txt`` style lists: one ``<seq>/<frame>`` per line (the test key frames).
+- PoseCNN results (``results_PoseCNN_RSS2018/``): one ``.mat`` per key frame with ``rois`` (N, >= 2; column 1
+  the class id, column 6 the score when present) and ``poses`` (N, 7): quaternion w, x, y, z then translation
+  in metres, camera from object.
+
+Frames hold each class at most once (class ids are label values), so objects are sorted by id and a repeated
+id is an error naming the file.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.io
+
+from spore_core.frame import Frame
+from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
+
+#: YCB-Video's depth PNG factor: value / 10000 = metres (0.1 mm steps)
+YCBV_FACTOR_DEPTH = 10000.0
+DEPTH_SUFFIX = "-depth.png"
+LABEL_SUFFIX = "-label.png"
+META_SUFFIX = "-meta.mat"
+
+
+class YcbvFormatError(ValueError):
+    """A YCB-Video file is missing or malformed; the message names the file."""
+
+
+@dataclass(frozen=True)
+class YcbvFrameRef:
+    """Where one frame's files are: ``<folder>/<frame>-depth.png`` etc.
+
+    Attributes:
+        seq: sequence name ("0048"), "" for frames flat in one folder.
+        frame: frame name ("000001").
+        folder: the folder holding the files.
+    """
+
+    seq: str
+    frame: str
+    folder: Path
+
+    def path(self, suffix: str) -> Path:
+        """The file with ``suffix`` (e.g. :data:`DEPTH_SUFFIX`)."""
+        return self.folder / f"{self.frame}{suffix}"
+
+    @property
+    def key(self) -> str:
+        """``<seq>/<frame>`` (or ``<frame>`` when flat): the keyframe-list spelling."""
+        return f"{self.seq}/{self.frame}" if self.seq else self.frame
+
+
+def _frames_in(folder: Path, seq: str) -> list[YcbvFrameRef]:
+    names = sorted(p.name[: -len(DEPTH_SUFFIX)] for p in folder.glob(f"*{DEPTH_SUFFIX}"))
+    return [YcbvFrameRef(seq, n, folder) for n in names]
+
+
+def list_ycbv_frames(data_dir: str | os.PathLike) -> list[YcbvFrameRef]:
+    """Every frame with a depth PNG under ``data_dir``: flat files first, then ``<seq>/`` folders, sorted.
+
+    Raises :class:`YcbvFormatError` when the folder is missing or holds no frame.
+    """
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise YcbvFormatError(f"{data_dir}: no such folder (expected YCB-Video data/ with <seq>/<frame>-depth.png)")
+    refs = _frames_in(data_dir, "")
+    for sub in sorted(p for p in data_dir.iterdir() if p.is_dir()):
+        refs.extend(_frames_in(sub, sub.name))
+    if not refs:
+        raise YcbvFormatError(f"{data_dir}: no *{DEPTH_SUFFIX} files in it or its sub-folders")
+    return refs
+
+
+def read_keyframes(path: str | os.PathLike, data_dir: str | os.PathLike) -> list[YcbvFrameRef]:
+    """Frames listed in a keyframe file (``<seq>/<frame>`` per line, blank lines ignored), in file order."""
+    path, data_dir = Path(path), Path(data_dir)
+    try:
+        lines = [ln.strip() for ln in path.read_text().splitlines()]
+    except OSError as err:
+        raise YcbvFormatError(f"cannot read keyframe list {path}: {err}") from err
+    refs = []
+    for n, ln in enumerate(lines, start=1):
+        if not ln:
+            continue
+        seq, _, frame = ln.rpartition("/")
+        if not frame:
+            raise YcbvFormatError(f"{path}:{n}: expected <seq>/<frame>, got {ln!r}")
+        refs.append(YcbvFrameRef(seq, frame, data_dir / seq if seq else data_dir))
+    return refs
+
+
+def _loadmat(path: Path) -> dict:
+    if not path.is_file():
+        raise YcbvFormatError(f"missing {path}")
+    try:
+        return scipy.io.loadmat(str(path))
+    except Exception as err:  # scipy raises several types (ValueError, MatReadError, OSError) for bad files
+        raise YcbvFormatError(f"{path} is not a readable .mat file: {err}") from err
+
+
+def read_ycbv_meta(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Read a ``-meta.mat`` -> (ids (N,) int64 ascending, poses (N, 4, 4) metres, K (3, 3), factor_depth)."""
+    path = Path(path)
+    m = _loadmat(path)
+    for key in ("cls_indexes", "poses", "intrinsic_matrix", "factor_depth"):
+        if key not in m:
+            raise YcbvFormatError(f"{path}: no {key!r} entry (has {sorted(k for k in m if not k.startswith('__'))})")
+    ids = np.asarray(m["cls_indexes"]).reshape(-1)
+    if not np.all(np.isfinite(ids)) or np.any(ids != np.round(ids)) or np.any(ids < 1):
+        raise YcbvFormatError(f"{path}: cls_indexes must be positive integers, got {ids.tolist()}")
+    ids = ids.astype(np.int64)
+    poses = np.asarray(m["poses"], dtype=np.float64)
+    if poses.ndim == 2 and poses.shape == (3, 4):  # savemat / MATLAB drop a trailing singleton axis
+        poses = poses[:, :, None]
+    if poses.ndim != 3 or poses.shape[:2] != (3, 4) or poses.shape[2] != len(ids):
+        raise YcbvFormatError(f"{path}: poses must be (3, 4, N={len(ids)}), got {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise YcbvFormatError(f"{path}: poses contain non-finite values")
+    if len(np.unique(ids)) != len(ids):
+        raise YcbvFormatError(f"{path}: repeated class ids {ids.tolist()} (a frame holds each class once)")
+    K = np.asarray(m["intrinsic_matrix"], dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise YcbvFormatError(f"{path}: intrinsic_matrix must be a (3, 3) pinhole matrix, got {K.tolist()}")
+    factor = np.asarray(m["factor_depth"], dtype=np.float64).reshape(-1)
+    if factor.size != 1 or not factor[0] > 0:
+        raise YcbvFormatError(f"{path}: factor_depth must be one positive number, got {factor.tolist()}")
+    order = np.argsort(ids, kind="stable")
+    T = np.tile(np.eye(4), (len(ids), 1, 1))
+    T[:, :3, :4] = np.transpose(poses, (2, 0, 1))
+    return ids[order], T[order], K, float(factor[0])
+
+
+def _read_png(path: Path, what: str) -> np.ndarray:
+    if not path.is_file():
+        raise YcbvFormatError(f"missing {what} image {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise YcbvFormatError(f"{path}: not a one-channel {what} PNG")
+    return img
+
+
+def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
+    """Read one frame (depth, label, meta) into a :class:`Frame` whose ``init_poses`` are the ground truth.
+
+    ``meta``: "scene_id" (the sequence), "image_id" (int frame number, else the name), "frame_name",
+    "factor_depth", "init_source" ("ground truth").
+    """
+    ids, gt, K, factor = read_ycbv_meta(ref.path(META_SUFFIX))
+    png = _read_png(ref.path(DEPTH_SUFFIX), "depth")
+    if png.dtype != np.uint16:
+        raise YcbvFormatError(f"{ref.path(DEPTH_SUFFIX)}: depth PNG must be uint16, got {png.dtype}")
+    labels = _read_png(ref.path(LABEL_SUFFIX), "label").astype(np.int64)
+    if labels.shape != png.shape:
+        raise YcbvFormatError(f"{ref.path(LABEL_SUFFIX)}: size {labels.shape} differs from the depth's {png.shape}")
+    depth = (png.astype(np.float64) / factor).astype(np.float32)
+    meta = {"scene_id": ref.seq, "image_id": int(ref.frame) if ref.frame.isdigit() else ref.frame,
+            "frame_name": ref.key, "factor_depth": factor, "init_source": "ground truth"}
+    return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=gt.copy(), gt_poses=gt, meta=meta)
+
+
+def write_ycbv_frame(folder: str | os.PathLike, name: str, frame: Frame,
+                     factor_depth: float = YCBV_FACTOR_DEPTH) -> YcbvFrameRef:
+    """Write ``frame`` (ground truth required) as ``<folder>/<name>-{depth.png,label.png,meta.mat}``.
+
+    Depth is rounded to steps of 1 / ``factor_depth`` m; labels are uint8 when ids fit, else uint16.
+    Returns the frame's reference (its ``seq`` is the folder name).
+    """
+    if frame.gt_poses is None:
+        raise ValueError("write_ycbv_frame needs frame.gt_poses (meta.mat holds the ground truth)")
+    if not factor_depth > 0:
+        raise ValueError(f"factor_depth must be > 0, got {factor_depth}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    d = np.nan_to_num(np.asarray(frame.depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    v = np.round(np.clip(d, 0.0, None) * factor_depth)
+    if v.max(initial=0) > 65535:
+        raise ValueError(f"depth up to {d.max():.3f} m does not fit uint16 at factor_depth {factor_depth}")
+    labels = np.asarray(frame.labels)
+    if labels.min(initial=0) < 0 or labels.max(initial=0) > 65535:
+        raise ValueError(f"label ids must be in [0, 65535], got [{labels.min()}, {labels.max()}]")
+    lab = labels.astype(np.uint8 if labels.max(initial=0) < 256 else np.uint16)
+    ref = YcbvFrameRef(folder.name, name, folder)
+    for suffix, img in ((DEPTH_SUFFIX, v.astype(np.uint16)), (LABEL_SUFFIX, lab)):
+        if not cv2.imwrite(str(ref.path(suffix)), img):
+            raise OSError(f"could not write {ref.path(suffix)}")
+    ids = np.asarray(frame.object_ids, dtype=np.float64).reshape(-1, 1)
+    poses = np.transpose(np.asarray(frame.gt_poses, dtype=np.float64)[:, :3, :4], (1, 2, 0))
+    scipy.io.savemat(str(ref.path(META_SUFFIX)), {
+        "cls_indexes": ids, "poses": poses, "intrinsic_matrix": np.asarray(frame.K, dtype=np.float64),
+        "factor_depth": np.array([[float(factor_depth)]]),
+    })
+    return ref
+
+
+def read_posecnn_result(path: str | os.PathLike) -> dict[int, np.ndarray]:
+    """One PoseCNN results ``.mat`` -> {class id: (4, 4) camera-from-object pose, metres}.
+
+    A class detected twice keeps its highest-scoring roi (score = rois column 6 when present, else the first).
+    """
+    path = Path(path)
+    m = _loadmat(path)
+    if "rois" not in m or "poses" not in m:
+        raise YcbvFormatError(f"{path}: a PoseCNN result needs 'rois' and 'poses'")
+    rois = np.asarray(m["rois"], dtype=np.float64)
+    poses = np.asarray(m["poses"], dtype=np.float64)
+    if rois.size == 0:
+        return {}
+    rois = rois.reshape(rois.shape[0], -1) if rois.ndim == 2 else rois.reshape(1, -1)
+    poses = poses.reshape(-1, 7) if poses.size % 7 == 0 else poses
+    if rois.shape[1] < 2 or poses.ndim != 2 or poses.shape != (len(rois), 7):
+        raise YcbvFormatError(f"{path}: rois (N, >=2) and poses (N, 7) expected, got {rois.shape} and {poses.shape}")
+    out: dict[int, np.ndarray] = {}
+    best: dict[int, float] = {}
+    for roi, p in zip(rois, poses):
+        cls = int(round(roi[1]))
+        score = float(roi[6]) if rois.shape[1] > 6 else 0.0
+        if cls in best and score <= best[cls]:
+            continue
+        q = np.asarray(p[:4])
+        if not np.all(np.isfinite(p)) or np.linalg.norm(q) < 1e-9:
+            raise YcbvFormatError(f"{path}: roi of class {cls} has a degenerate pose {p.tolist()}")
+        best[cls] = score
+        # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w
+        out[cls] = make_pose(quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]]) / np.linalg.norm(q)), p[4:])
+    return out
+
+
+def write_posecnn_result(path: str | os.PathLike, object_ids: Sequence[int], poses: np.ndarray,
+                         scores: Sequence[float] | None = None) -> None:
+    """Write PoseCNN-style ``rois`` (N, 7: batch, class, x1, y1, x2, y2, score; box left 0) and ``poses`` (N, 7)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    ids = np.asarray(object_ids, dtype=np.float64).reshape(-1)
+    if poses.shape != (len(ids), 4, 4):
+        raise ValueError(f"poses must be (N={len(ids)}, 4, 4), got {poses.shape}")
+    rois = np.zeros((len(ids), 7))
+    rois[:, 1] = ids
+    rois[:, 6] = 1.0 if scores is None else np.asarray(scores, dtype=np.float64)
+    out = np.zeros((len(ids), 7))
+    for i, T in enumerate(poses):
+        x, y, z, w = matrix_to_quaternion(T[:3, :3])
+        out[i] = [w, x, y, z, *T[:3, 3]]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(str(path), {"rois": rois, "poses": out})

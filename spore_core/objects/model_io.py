@@ -1,0 +1,294 @@
+"""Reading and writing object-model sets: BOP ``models/`` folders, YCB-Video ``models/<name>/``, YAML lists.
+
+Units are always explicit: BOP models are in millimetres, YCB-Video models in metres, and a YAML entry must say
+``units: m`` or ``units: mm``. Everything returned is in metres.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+import trimesh
+import yaml
+
+from spore_core.geometry import axis_angle_to_matrix, make_pose
+from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
+from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
+
+#: length unit name -> metres per unit
+UNITS = {"m": 1.0, "mm": 1e-3}
+
+#: non-standard models_info.json key written by :func:`write_bop_models` so a round trip keeps the class
+SYMMETRY_CLASS_KEY = "spore_symmetry_class"
+
+
+def _unit_scale(units: str, where: str) -> float:
+    if units not in UNITS:
+        raise ValueError(f"{where}: units must be one of {sorted(UNITS)}, got {units!r}")
+    return UNITS[units]
+
+
+def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
+    """Any trimesh-loadable mesh file as one Trimesh scaled to metres (scenes are merged)."""
+    if not path.is_file():
+        raise ValueError(f"{where}: mesh file {path} does not exist")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as err:  # trimesh raises many types for unreadable files
+        raise ValueError(f"{where}: cannot read mesh {path}: {err}") from err
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{where}: mesh {path} has no triangles")
+    # geometry only: textured files split vertices along UV seams, which would make a closed mesh look open
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale, np.asarray(mesh.faces),
+                           process=True)
+    return mesh
+
+
+# ------------------------------------------------------------------------------------------------------ BOP
+def bop_symmetry_transforms(info: Mapping[str, Any], scale: float = 1e-3,
+                            step_deg: float = CONTINUOUS_STEP_DEG) -> np.ndarray:
+    """(S, 4, 4) symmetry transforms (metres) of one models_info.json entry, identity first.
+
+    As the BOP toolkit does: the discrete set (plus identity) is combined with every sample of each continuous
+    symmetry (rotation about ``axis`` through ``offset``, every ``step_deg``); translations are scaled by
+    ``scale`` (model units -> metres).
+    """
+    discrete = [np.eye(4)]
+    for flat in info.get("symmetries_discrete", []):
+        T = np.asarray(flat, dtype=np.float64).reshape(4, 4).copy()
+        T[:3, 3] *= scale
+        discrete.append(T)
+    continuous = [np.eye(4)]
+    for sym in info.get("symmetries_continuous", []):
+        axis = np.asarray(sym["axis"], dtype=np.float64)
+        offset = np.asarray(sym.get("offset", [0.0, 0.0, 0.0]), dtype=np.float64) * scale
+        for k in range(1, int(round(360.0 / step_deg))):
+            R = axis_angle_to_matrix(axis / np.linalg.norm(axis), np.deg2rad(k * step_deg))
+            continuous.append(make_pose(R, offset - R @ offset))
+    out = [C @ D for D in discrete for C in continuous]  # identity @ identity comes first
+    return np.stack(out)
+
+
+def load_bop_models(
+    models_dir: str | Path,
+    units: str = "mm",
+    ids: Iterable[int] | None = None,
+    n_points: int = N_SURFACE_POINTS,
+    symmetry: Mapping[int, str] | None = None,
+    names: Mapping[int, str] | None = None,
+) -> ObjectRegistry:
+    """Load a BOP ``models/`` folder (``obj_000001.ply`` ... and ``models_info.json``).
+
+    Args:
+        models_dir: the folder.
+        units: unit of the PLY coordinates and of the symmetry translations ("mm" for BOP).
+        ids: object ids to load; None loads every id listed in models_info.json.
+        n_points: surface samples per model.
+        symmetry: id -> symmetry class; default the class stored by :func:`write_bop_models`, else "none".
+            The transforms always come from models_info.json.
+        names: id -> name; default "obj_000001" style.
+    """
+    models_dir = Path(models_dir)
+    scale = _unit_scale(units, str(models_dir))
+    info_path = models_dir / "models_info.json"
+    if not info_path.is_file():
+        raise ValueError(f"{models_dir}: no models_info.json")
+    try:
+        infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
+    except (json.JSONDecodeError, ValueError) as err:
+        raise ValueError(f"{info_path}: not a BOP models_info.json: {err}") from err
+    wanted = sorted(infos) if ids is None else [int(i) for i in ids]
+    reg = ObjectRegistry()
+    for obj_id in wanted:
+        if obj_id not in infos:
+            raise ValueError(f"{info_path}: object id {obj_id} is not listed (known: {sorted(infos)})")
+        info = infos[obj_id]
+        where = f"{info_path} object {obj_id}"
+        mesh = _load_mesh(models_dir / f"obj_{obj_id:06d}.ply", scale, where)
+        sym_class = (symmetry or {}).get(obj_id, info.get(SYMMETRY_CLASS_KEY, "none"))
+        if sym_class not in SYMMETRY_CLASSES:
+            raise ValueError(f"{where}: unknown symmetry class {sym_class!r}")
+        name = (names or {}).get(obj_id, f"obj_{obj_id:06d}")
+        reg.add(make_object_model(obj_id, name, mesh, sym_class, symmetries=bop_symmetry_transforms(info, scale),
+                                  n_points=n_points))
+    return reg
+
+
+def _bop_symmetry_entries(model: ObjectModel) -> dict[str, list]:
+    """models_info.json symmetry keys (mm) for a model: continuous form for the classes that have one."""
+    c_mm = (np.asarray(model.mesh.bounds).mean(axis=0) * 1e3).tolist()
+    if model.symmetry in ("cylinder", "rotational") and len(model.symmetries) == len(
+            symmetry_transforms(model.symmetry, model.mesh)) and np.allclose(
+            model.symmetries, symmetry_transforms(model.symmetry, model.mesh)):
+        discrete = model.symmetries[len(model.symmetries) // 2:][:1] if model.symmetry == "cylinder" else []
+        entries: dict[str, list] = {"symmetries_continuous": [{"axis": [0.0, 0.0, 1.0], "offset": c_mm}]}
+    else:
+        discrete = model.symmetries[1:]
+        entries = {}
+    flat = []
+    for T in discrete:
+        T_mm = np.array(T, dtype=np.float64)
+        T_mm[:3, 3] *= 1e3
+        flat.append(T_mm.reshape(-1).tolist())
+    if flat:
+        entries["symmetries_discrete"] = flat
+    return entries
+
+
+def write_bop_models(registry: Mapping[int, ObjectModel], models_dir: str | Path) -> Path:
+    """Write ``registry`` as a BOP models folder: ``obj_%06d.ply`` in mm and ``models_info.json``.
+
+    Returns the folder. Symmetries are written in BOP form (mm); the class goes under
+    :data:`SYMMETRY_CLASS_KEY` so that :func:`load_bop_models` restores it.
+    """
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    infos: dict[str, dict] = {}
+    for obj_id in registry:
+        model = registry[obj_id]
+        mesh_mm = model.mesh.copy()
+        mesh_mm.apply_scale(1e3)
+        mesh_mm.export(models_dir / f"obj_{obj_id:06d}.ply", file_type="ply", encoding="binary")
+        lo, hi = np.asarray(mesh_mm.bounds)
+        infos[str(obj_id)] = {
+            "diameter": model.diameter * 1e3,
+            "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
+            "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2],
+            **_bop_symmetry_entries(model),
+            SYMMETRY_CLASS_KEY: model.symmetry,
+        }
+    (models_dir / "models_info.json").write_text(json.dumps(infos, indent=1))
+    return models_dir
+
+
+# -------------------------------------------------------------------------------------------------- YCB-Video
+def mesh_from_points(points: np.ndarray, poisson_depth: int = 7) -> trimesh.Trimesh:
+    """Surface from an (N, 3) point sample of a closed object (metres): Poisson reconstruction.
+
+    Normals are estimated from neighbourhoods (radius 5 % of the extent, at most 30 points) and turned to point
+    away from the centroid, which is right for the convex-ish YCB objects; the result is cropped to the points'
+    bounding box (padded by 2 %) so Poisson's far-away spurious surface is dropped.
+    """
+    import open3d as o3d  # heavy: only needed for this path
+
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20:
+        raise ValueError(f"need (N>=20, 3) points, got shape {points.shape}")
+    extent = float(np.max(points.max(0) - points.min(0)))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
+    normals = np.asarray(pcd.normals)
+    flip = np.einsum("ij,ij->i", normals, points - points.mean(0)) < 0
+    normals[flip] *= -1
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=poisson_depth)
+    pad = 0.02 * extent
+    box = o3d.geometry.AxisAlignedBoundingBox(points.min(0) - pad, points.max(0) + pad)
+    mesh = mesh.crop(box)
+    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
+    if len(out.faces) == 0:
+        raise ValueError("surface reconstruction produced no triangles")
+    return out
+
+
+def load_ycbv_models(
+    models_dir: str | Path,
+    names: Mapping[int, str] | None = None,
+    units: str = "m",
+    n_points: int = N_SURFACE_POINTS,
+) -> ObjectRegistry:
+    """Load YCB-Video ``models/<name>/textured.obj`` (or ``points.xyz`` when that is all there is).
+
+    Args:
+        models_dir: folder holding one sub-folder per object name.
+        names: id -> folder name to load; None loads every YCB-Video object whose folder exists.
+        units: unit of the files ("m" for YCB-Video).
+        n_points: surface samples per model.
+    Symmetry classes come from :data:`spore_core.objects.symmetry.YCBV_SYMMETRY` ("none" for other ids).
+    """
+    from spore_core.objects.ycbv_models import YCBV_NAMES  # local: the stand-in module is not needed to read real models
+
+    models_dir = Path(models_dir)
+    scale = _unit_scale(units, str(models_dir))
+    if not models_dir.is_dir():
+        raise ValueError(f"{models_dir} is not a folder")
+    explicit = names is not None
+    wanted = dict(names) if explicit else {i: n for i, n in YCBV_NAMES.items() if (models_dir / n).is_dir()}
+    if not wanted:
+        raise ValueError(f"{models_dir}: no YCB-Video object folders found (expected e.g. {YCBV_NAMES[1]}/)")
+    reg = ObjectRegistry()
+    for obj_id, name in sorted(wanted.items()):
+        folder = models_dir / name
+        where = f"{models_dir} object {obj_id} ({name})"
+        if (folder / "textured.obj").is_file():
+            mesh = _load_mesh(folder / "textured.obj", scale, where)
+        elif (folder / "points.xyz").is_file():
+            try:
+                pts = np.loadtxt(folder / "points.xyz", dtype=np.float64, ndmin=2)[:, :3] * scale
+            except ValueError as err:
+                raise ValueError(f"{where}: cannot read points.xyz: {err}") from err
+            mesh = mesh_from_points(pts)
+        else:
+            raise ValueError(f"{where}: neither textured.obj nor points.xyz in {folder}")
+        reg.add(make_object_model(obj_id, name, mesh, YCBV_SYMMETRY.get(obj_id, "none"), n_points=n_points))
+    return reg
+
+
+# ------------------------------------------------------------------------------------------------------ YAML
+def _load_yaml_registry(path: Path, n_points: int) -> ObjectRegistry:
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ValueError(f"{path}: invalid YAML: {err}") from err
+    if not isinstance(doc, dict) or not isinstance(doc.get("objects"), list) or not doc["objects"]:
+        raise ValueError(f"{path}: expected a top-level 'objects:' list with at least one entry")
+    reg = ObjectRegistry()
+    for k, entry in enumerate(doc["objects"]):
+        where = f"{path}: objects[{k}]"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where}: expected a mapping with id, name, mesh, units, got {entry!r}")
+        missing = [key for key in ("id", "name", "mesh", "units") if key not in entry]
+        if missing:
+            raise ValueError(f"{where}: missing required key(s) {missing}")
+        unknown = set(entry) - {"id", "name", "mesh", "units", "symmetry"}
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}")
+        obj_id = entry["id"]
+        if isinstance(obj_id, bool) or not isinstance(obj_id, int) or obj_id <= 0:
+            raise ValueError(f"{where}: id must be a positive integer (0 is the background label), got {obj_id!r}")
+        where = f"{where} (id {obj_id})"
+        if obj_id in reg.models:
+            raise ValueError(f"{where}: duplicate id {obj_id}")
+        sym = entry.get("symmetry", "none")
+        if sym not in SYMMETRY_CLASSES:
+            raise ValueError(f"{where}: unknown symmetry {sym!r}; expected one of {sorted(SYMMETRY_CLASSES)}")
+        scale = _unit_scale(str(entry["units"]), where)
+        mesh = _load_mesh(path.parent / str(entry["mesh"]), scale, where)
+        reg.add(make_object_model(obj_id, str(entry["name"]), mesh, sym, n_points=n_points))
+    return reg
+
+
+def load_registry(spec: str | Path, n_points: int = N_SURFACE_POINTS) -> ObjectRegistry:
+    """Object registry from a spec string.
+
+    - ``"ycbv"``: the built-in YCB-Video stand-ins (:func:`spore_core.objects.ycbv_models.ycbv_registry`).
+    - a ``.yaml``/``.yml`` file: ``objects: [{id, name, mesh, units: m|mm, symmetry}]``, mesh paths relative
+      to the file, ids unique, symmetry optional (default "none").
+    - a folder with ``models_info.json``: BOP models (mm); any other folder: YCB-Video models (m).
+    """
+    if str(spec) == "ycbv":
+        from spore_core.objects.ycbv_models import ycbv_registry
+
+        return ycbv_registry(n_points)
+    path = Path(spec)
+    if path.is_dir():
+        if (path / "models_info.json").is_file():
+            return load_bop_models(path, units="mm", n_points=n_points)
+        return load_ycbv_models(path, n_points=n_points)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        if not path.is_file():
+            raise ValueError(f"object registry file {path} does not exist")
+        return _load_yaml_registry(path, n_points)
+    raise ValueError(f"object registry spec {str(spec)!r}: expected 'ycbv', a .yaml file or a models folder")

@@ -1,0 +1,134 @@
+"""Object models and the registry that maps ids to them.
+
+An :class:`ObjectModel` holds everything the refiner, the plausibility module and the metrics need about one
+object: its mesh in its canonical frame (metres), sampled surface points with normals, diameter, volume
+centroid, symmetry class and the discrete set of symmetry transforms.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Mapping
+
+import numpy as np
+import trimesh
+
+from spore_core.objects.symmetry import SYMMETRY_CLASSES, symmetry_transforms
+
+N_SURFACE_POINTS = 4096  # as the reference code samples each model
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectModel:
+    """One rigid object.
+
+    Attributes:
+        id: object id as in the label image (YCB-Video class id for the built-ins).
+        name: e.g. "002_master_chef_can".
+        mesh: watertight-ish trimesh in the canonical object frame, metres.
+        symmetry: one of :data:`spore_core.objects.symmetry.SYMMETRY_CLASSES`.
+        symmetries: (S, 4, 4) object-from-object transforms mapping the mesh onto itself, identity first.
+        points: (N, 3) surface points (object frame, metres), fixed seed.
+        normals: (N, 3) outward unit normals at ``points``.
+        diameter: largest distance between two surface points, metres.
+        centroid: (3,) volume centroid (centre of mass at uniform density), metres.
+        radius: largest distance of a surface point from ``centroid``, metres (the policy's normaliser).
+    """
+
+    id: int
+    name: str
+    mesh: trimesh.Trimesh
+    symmetry: str
+    symmetries: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    diameter: float
+    centroid: np.ndarray
+    radius: float
+
+    @property
+    def is_symmetric(self) -> bool:
+        return len(self.symmetries) > 1
+
+
+def make_object_model(
+    obj_id: int,
+    name: str,
+    mesh: trimesh.Trimesh,
+    symmetry: str = "none",
+    symmetries: np.ndarray | None = None,
+    n_points: int = N_SURFACE_POINTS,
+    seed: int = 0,
+) -> ObjectModel:
+    """Build an :class:`ObjectModel` from a mesh in metres.
+
+    ``symmetries`` overrides the transforms derived from ``symmetry`` (e.g. those listed in a BOP
+    models_info.json); they are taken as given, identity is prepended if missing.
+    """
+    if symmetry not in SYMMETRY_CLASSES:
+        raise ValueError(f"unknown symmetry class {symmetry!r}; expected one of {sorted(SYMMETRY_CLASSES)}")
+    if len(mesh.faces) == 0:
+        raise ValueError(f"object {obj_id} ({name}): mesh has no faces")
+    rng = np.random.default_rng(seed)
+    pts, face_idx = trimesh.sample.sample_surface_even(mesh, n_points, seed=int(rng.integers(1 << 31)))
+    if len(pts) < n_points:  # sample_surface_even can return fewer; top up uniformly
+        extra, extra_idx = trimesh.sample.sample_surface(mesh, n_points - len(pts), seed=int(rng.integers(1 << 31)))
+        pts = np.concatenate([pts, extra])
+        face_idx = np.concatenate([face_idx, extra_idx])
+    normals = mesh.face_normals[face_idx]
+    if mesh.is_volume:
+        centroid = np.asarray(mesh.center_mass, dtype=np.float64)
+    else:  # open meshes (scanned models): the hull's centroid is the best stand-in for the centre of mass
+        centroid = np.asarray(mesh.convex_hull.center_mass, dtype=np.float64)
+    hull = mesh.convex_hull.vertices
+    diameter = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1))) if len(hull) < 3000 else float(
+        np.linalg.norm(mesh.extents)
+    )
+    radius = float(np.max(np.linalg.norm(np.asarray(mesh.vertices) - centroid, axis=-1)))
+    if symmetries is None:
+        symmetries = symmetry_transforms(symmetry, mesh)
+    else:
+        symmetries = np.asarray(symmetries, dtype=np.float64).reshape(-1, 4, 4)
+        if not np.allclose(symmetries[0], np.eye(4)):
+            symmetries = np.concatenate([np.eye(4)[None], symmetries])
+    return ObjectModel(
+        id=int(obj_id),
+        name=name,
+        mesh=mesh,
+        symmetry=symmetry,
+        symmetries=symmetries,
+        points=np.asarray(pts, dtype=np.float64),
+        normals=np.asarray(normals, dtype=np.float64),
+        diameter=diameter,
+        centroid=centroid,
+        radius=radius,
+    )
+
+
+@dataclass
+class ObjectRegistry(Mapping[int, ObjectModel]):
+    """Ids -> :class:`ObjectModel`. Behaves as a read-only mapping."""
+
+    models: dict[int, ObjectModel] = field(default_factory=dict)
+
+    def __getitem__(self, obj_id: int) -> ObjectModel:
+        try:
+            return self.models[int(obj_id)]
+        except KeyError:
+            raise KeyError(f"object id {obj_id} is not in the registry (known: {sorted(self.models)})") from None
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(sorted(self.models))
+
+    def __len__(self) -> int:
+        return len(self.models)
+
+    def add(self, model: ObjectModel) -> None:
+        if model.id in self.models:
+            raise ValueError(f"duplicate object id {model.id}")
+        self.models[model.id] = model
+
+    def by_name(self, name: str) -> ObjectModel:
+        for m in self.models.values():
+            if m.name == name:
+                return m
+        raise KeyError(f"no object named {name!r}")

@@ -1,0 +1,94 @@
+"""Symmetry classes and their discrete transform sets.
+
+Canonical frame convention for every class: the symmetry axis (cylinders, bowls) is the object z axis, box
+faces are normal to x, y, z, and the front-back flip is 180 degrees about z. Rotations are taken about the
+centre of the mesh's axis-aligned bounding box, so a model does not need to be centred on its origin.
+Continuous symmetries are sampled every 5 degrees (as the reference code does).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from spore_core.geometry import axis_angle_to_matrix, make_pose
+
+CONTINUOUS_STEP_DEG = 5.0
+
+#: class -> what maps the object onto itself
+SYMMETRY_CLASSES = {
+    "none": "no symmetry",
+    "cylinder": "continuous about z, plus 180 deg flip about x",
+    "rotational": "continuous about z, no flip (e.g. bowl)",
+    "box": "180 deg about x, y and z (three distinct side lengths)",
+    "cuboid": "90 deg steps about z, plus 180 deg flip about x (square cross-section)",
+    "front_back": "180 deg about z",
+}
+
+#: YCB-Video class id -> symmetry class (seed facts: the reference code's labels)
+YCBV_SYMMETRY = {
+    **{i: "cylinder" for i in (1, 4, 6, 18)},
+    **{i: "box" for i in (2, 3, 7, 8, 9)},
+    **{i: "front_back" for i in (5, 19, 20)},
+    **{i: "cuboid" for i in (16, 21)},
+    13: "rotational",
+    **{i: "none" for i in (10, 11, 12, 14, 15, 17)},
+}
+
+
+def _rot(axis: tuple[float, float, float], deg: float) -> np.ndarray:
+    return axis_angle_to_matrix(np.array(axis, dtype=np.float64), np.deg2rad(deg))
+
+
+def symmetry_rotations(symmetry: str, step_deg: float = CONTINUOUS_STEP_DEG) -> np.ndarray:
+    """(S, 3, 3) rotations of a class about the origin, identity first."""
+    if symmetry not in SYMMETRY_CLASSES:
+        raise ValueError(f"unknown symmetry class {symmetry!r}")
+    z_steps = np.arange(0.0, 360.0, step_deg)
+    flip_x = _rot((1, 0, 0), 180)
+    if symmetry == "none":
+        rots = [np.eye(3)]
+    elif symmetry == "rotational":
+        rots = [_rot((0, 0, 1), a) for a in z_steps]
+    elif symmetry == "cylinder":
+        about_z = [_rot((0, 0, 1), a) for a in z_steps]
+        rots = about_z + [flip_x @ r for r in about_z]
+    elif symmetry == "box":
+        rots = [np.eye(3), flip_x, _rot((0, 1, 0), 180), _rot((0, 0, 1), 180)]
+    elif symmetry == "cuboid":
+        about_z = [_rot((0, 0, 1), a) for a in (0, 90, 180, 270)]
+        rots = about_z + [flip_x @ r for r in about_z]
+    else:  # front_back
+        rots = [np.eye(3), _rot((0, 0, 1), 180)]
+    out = np.stack(rots)
+    out[0] = np.eye(3)
+    return out
+
+
+def symmetry_transforms(symmetry: str, mesh=None, step_deg: float = CONTINUOUS_STEP_DEG) -> np.ndarray:
+    """(S, 4, 4) object-from-object symmetry transforms, rotating about the mesh's bounding-box centre.
+
+    Args:
+        symmetry: class name.
+        mesh: trimesh whose bounds give the rotation centre; None rotates about the origin.
+    """
+    R = symmetry_rotations(symmetry, step_deg)
+    c = np.zeros(3) if mesh is None else np.asarray(mesh.bounds, dtype=np.float64).mean(axis=0)
+    # T = translate(c) @ R @ translate(-c)  ->  t = c - R c
+    t = c[None] - np.einsum("sij,j->si", R, c)
+    return make_pose(R, t)
+
+
+def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
+    """Among the symmetric equivalents ``T_gt @ S`` of the ground truth, the one nearest ``T_est`` in rotation.
+
+    Args:
+        T_est: (..., 4, 4) current estimates.
+        T_gt: (..., 4, 4) ground truth.
+        symmetries: (S, 4, 4) symmetry transforms of the object.
+    Returns:
+        (..., 4, 4) symmetric ground truth with the smallest rotation angle to ``T_est``.
+    """
+    cands = T_gt[..., None, :, :] @ symmetries  # (..., S, 4, 4)
+    Rrel = np.swapaxes(T_est[..., None, :3, :3], -1, -2) @ cands[..., :3, :3]
+    cos = (np.trace(Rrel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    best = np.argmax(cos, axis=-1)
+    return np.take_along_axis(cands, best[..., None, None, None], axis=-3)[..., 0, :, :]

@@ -1,0 +1,279 @@
+"""Signed distance of object points to the rest of the scene (the table plane and the other objects).
+
+For a point x of object i and another object j, the k nearest surface samples y_1..y_k of j (with outward normals
+n_1..n_k) decide: x is inside j when more than ``quorum * k`` of them satisfy ``n . (y - x) > 0`` (x lies behind
+their tangent planes). The distance magnitude is that to the nearest sample, negative inside. The plane distance is
+the height ``n_p . x + d``. The scene distance is the minimum over the plane and all other objects; it is the
+policy's 7th observation channel and what the plausibility classes are built on.
+
+Two implementations with the same rule:
+- :func:`scene_contacts` / :func:`surface_distance`: numpy + scipy k-d trees (one per model, built once, queried in
+  the model frame), for the CPU plausibility path. Points outside another object's bounding box grown by
+  ``cutoff_m`` (tested in that object's frame) skip it, so the scene distance is exact wherever it is below
+  ``cutoff_m`` and at least ``cutoff_m`` elsewhere (the plane term is always exact).
+- :func:`surface_distance_torch`: dense cdist + topk on (B, N, 3) tensors for the batched policy, on any device.
+"""
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from spore_core.objects.registry import ObjectModel
+
+DEFAULT_K = 10
+DEFAULT_QUORUM = 0.8
+DEFAULT_EPS_M = 0.01
+DEFAULT_CUTOFF_M = 0.1
+DEFAULT_SUPPORT_ANGLE_DEG = 20.0
+DEFAULT_EDGE_BAND_M = 0.002
+
+_TREES: "weakref.WeakKeyDictionary[ObjectModel, cKDTree]" = weakref.WeakKeyDictionary()
+
+
+def _tree_for(model: ObjectModel) -> cKDTree:
+    """The model's k-d tree over its object-frame surface samples (cached per model object)."""
+    tree = _TREES.get(model)
+    if tree is None:
+        tree = cKDTree(np.asarray(model.points, dtype=np.float64))
+        _TREES[model] = tree
+    return tree
+
+
+@dataclass
+class SceneContacts:
+    """Per-point scene distances of M objects with N query points each.
+
+    Attributes:
+        distance: (M, N) signed distance to the scene (min over plane and other objects), metres.
+        plane_distance: (M, N) signed height above the plane, metres (+inf without a plane).
+        object_distance: (M, N) min signed distance to the other objects, metres (+inf when none is near).
+        supported: (M, N) bool: in contact (|d| < eps) with the plane, or with another object whose k nearest
+            normals point against gravity by the quorum.
+        eps: the contact tolerance used, metres.
+    """
+
+    distance: np.ndarray
+    plane_distance: np.ndarray
+    object_distance: np.ndarray
+    supported: np.ndarray
+    eps: float
+
+    @property
+    def contact(self) -> np.ndarray:
+        """(M, N) bool |d| < eps."""
+        return np.abs(self.distance) < self.eps
+
+    @property
+    def intersecting(self) -> np.ndarray:
+        """(M, N) bool d < -eps."""
+        return self.distance < -self.eps
+
+
+def _check_inputs(points: np.ndarray, models: Sequence[ObjectModel], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise ValueError(f"points must be (M, N, 3), got {points.shape}")
+    if poses.shape != (points.shape[0], 4, 4):
+        raise ValueError(f"poses must be (M={points.shape[0]}, 4, 4), got {poses.shape}")
+    if len(models) != points.shape[0]:
+        raise ValueError(f"got {len(models)} models for {points.shape[0]} point sets")
+    if not np.all(np.isfinite(points)) or not np.all(np.isfinite(poses)):
+        raise ValueError("points and poses must be finite")
+    return points, poses
+
+
+def scene_contacts(
+    points: np.ndarray,
+    models: Sequence[ObjectModel],
+    poses: np.ndarray,
+    plane: np.ndarray | None,
+    *,
+    eps: float = DEFAULT_EPS_M,
+    k: int = DEFAULT_K,
+    quorum: float = DEFAULT_QUORUM,
+    cutoff_m: float = DEFAULT_CUTOFF_M,
+    normals: np.ndarray | None = None,
+    support_angle_deg: float = DEFAULT_SUPPORT_ANGLE_DEG,
+    object_support_angle_deg: float | None = None,
+    edge_band_m: float = DEFAULT_EDGE_BAND_M,
+) -> SceneContacts:
+    """Scene distances and support of every query point (numpy / k-d tree path).
+
+    Args:
+        points: (M, N, 3) query points of each object in the camera frame, metres (usually its model samples
+            under its pose).
+        models: the M objects (their surface samples and normals represent them as obstacles).
+        poses: (M, 4, 4) camera-from-object poses of those objects.
+        plane: (4,) table plane ``n . x + d = 0`` with n towards the camera, or None (objects only).
+        eps: contact tolerance, metres.
+        k: neighbours per other object; quorum: fraction of them that must agree (strictly more than).
+        cutoff_m: other objects whose bounding box (grown by this) does not contain a point are ignored for it.
+        normals: (M, N, 3) outward camera-frame normals of the query points, or None. When given, a point
+            supports on the table only where its surface faces the table (normal within ``support_angle_deg``
+            of gravity) or where it is within ``edge_band_m`` of the object's lowest point (the edge or rim a
+            tilted object stands on):
+            a flat table carries weight only there, and without this the eps band of a tilted face (2 cm deep at
+            30 deg for eps = 1 cm) would pass for a support polygon.
+        support_angle_deg: that tolerance, degrees.
+        edge_band_m: that band above the lowest point, metres.
+        object_support_angle_deg: the same test against the mean normal of the supporting object's neighbours,
+            or None to skip it (the default: object surfaces are sampled every few mm and often curved, so
+            their local normals are too noisy for it; the up-quorum alone decides, as in the reference).
+    """
+    points, poses = _check_inputs(points, models, poses)
+    if k < 1 or not 0.0 <= quorum < 1.0 or eps <= 0:
+        raise ValueError(f"need k >= 1, 0 <= quorum < 1, eps > 0; got k={k}, quorum={quorum}, eps={eps}")
+    M, N, _ = points.shape
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != points.shape:
+            raise ValueError(f"normals {normals.shape} must match points {points.shape}")
+    cos_face = float(np.cos(np.deg2rad(support_angle_deg)))
+    cos_obj = None if object_support_angle_deg is None else float(np.cos(np.deg2rad(object_support_angle_deg)))
+    if plane is not None:
+        plane = np.asarray(plane, dtype=np.float64)
+        if plane.shape != (4,):
+            raise ValueError(f"plane must be (4,), got {plane.shape}")
+        n_up = plane[:3] / np.linalg.norm(plane[:3])
+        d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
+        supported = np.abs(d_plane) < eps  # the table always supports
+        if normals is not None:
+            # an object's lowest samples are where it touches the table (its edge or rim when tilted); they
+            # sit up to a few mm above the true contact because the samples are a few mm apart
+            lowest = d_plane - d_plane.min(axis=1, keepdims=True) < edge_band_m
+            supported &= (normals @ n_up < -cos_face) | lowest
+    else:
+        n_up = None
+        d_plane = np.full((M, N), np.inf)
+        supported = np.zeros((M, N), dtype=bool)
+    d_obj = np.full((M, N), np.inf)
+    need = int(np.floor(quorum * k)) + 1  # "more than quorum * k"
+    # Bounding spheres of each object's query points: a pair whose spheres are apart has no point in the other's
+    # grown box, so it is skipped before any per-point work (most pairs of a scene).
+    q_ctr = 0.5 * (points.min(axis=1) + points.max(axis=1)) if N else np.zeros((M, 3))  # (M, 3)
+    q_rad = np.linalg.norm(points - q_ctr[:, None], axis=-1).max(axis=1) if N else np.zeros(M)  # (M,)
+    for j, mj in enumerate(models):
+        kk = min(k, len(mj.points))
+        R, t = poses[j, :3, :3], poses[j, :3, 3]
+        lo, hi = np.asarray(mj.mesh.bounds, dtype=np.float64)
+        lo, hi = lo - cutoff_m, hi + cutoff_m
+        box_ctr = R @ (0.5 * (lo + hi)) + t
+        box_rad = 0.5 * float(np.linalg.norm(hi - lo))
+        reach = np.linalg.norm(q_ctr - box_ctr, axis=1) - q_rad  # lower bound on a point's distance to box_ctr
+        others = [i for i in range(M) if i != j and reach[i] <= box_rad * (1.0 + 1e-9) + 1e-12]
+        if not others:
+            continue
+        # All other objects' points in object j's frame at once; only those in j's grown bounding box can be
+        # within cutoff_m of it, and in cluttered scenes that is a small fraction.
+        x_all = (points[others] - t) @ R  # (M-1, N, 3) = R^T (x - t)
+        near = np.all((x_all > lo) & (x_all < hi), axis=-1)
+        if not np.any(near):
+            continue
+        oi, pi = np.nonzero(near)
+        x = x_all[oi, pi]
+        dist, idx = _tree_for(mj).query(x, k=kk)
+        dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
+        y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
+        inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
+        d = np.where(inside, -dist[:, 0], dist[:, 0])
+        qi = np.asarray(others)[oi]
+        np.minimum.at(d_obj, (qi, pi), d)
+        if n_up is not None:
+            up = (ny @ (R.T @ n_up) > 0).sum(axis=1) >= min(need, kk)
+            ok = up & (np.abs(d) < eps)
+            if normals is not None and cos_obj is not None:  # facing the neighbours' mean normal (j frame)
+                mean_n = ny.mean(axis=1)
+                mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
+                ok &= np.einsum("nc,nc->n", normals[qi, pi] @ R, mean_n) < -cos_obj
+            supported[qi[ok], pi[ok]] = True
+    distance = np.minimum(d_plane, d_obj)
+    return SceneContacts(distance=distance, plane_distance=d_plane, object_distance=d_obj, supported=supported, eps=eps)
+
+
+def surface_distance(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    models: Sequence[ObjectModel],
+    poses: np.ndarray,
+    plane: np.ndarray | None,
+    **kwargs,
+) -> np.ndarray:
+    """(M, N) signed distance in metres of each object's points to the scene (see :func:`scene_contacts`).
+
+    ``normals`` (M, N, 3) of the query points are accepted (the policy passes its source cloud whole) but the
+    sign comes from the *other* surfaces' normals, so they may be None.
+    """
+    if normals is not None and np.shape(normals) != np.shape(points):
+        raise ValueError(f"normals {np.shape(normals)} must match points {np.shape(points)}")
+    return scene_contacts(points, models, poses, plane, **kwargs).distance
+
+
+def surface_distance_torch(
+    points: torch.Tensor,
+    others: torch.Tensor,
+    other_normals: torch.Tensor,
+    other_valid: torch.Tensor | None = None,
+    plane: torch.Tensor | None = None,
+    *,
+    k: int = DEFAULT_K,
+    quorum: float = DEFAULT_QUORUM,
+    far_m: float = DEFAULT_CUTOFF_M,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Batched scene signed distance for the policy's 7th channel.
+
+    Args:
+        points: (B, N, 3) query points per batch item (one object each), camera frame, metres.
+        others: (B, O, P, 3) surface samples of the O other objects of the same scene, camera frame.
+        other_normals: (B, O, P, 3) their outward unit normals.
+        other_valid: (B, O) bool, False for padding (scenes with fewer objects); None = all valid.
+        plane: (B, 4) plane per item ``n . x + d = 0`` (n towards the camera), or None.
+        k, quorum: as :func:`scene_contacts`.
+        far_m: value where no valid object or plane is present (and the clip of the result from above).
+        device: where to compute; default the device of ``points``.
+
+    Returns:
+        (B, N) signed distances in metres, on ``device``.
+    """
+    dev = torch.device(device) if device is not None else points.device
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+    B, N, _ = points.shape
+    if others.ndim != 4 or others.shape[0] != B or others.shape[-1] != 3:
+        raise ValueError(f"others must be (B={B}, O, P, 3), got {tuple(others.shape)}")
+    if other_normals.shape != others.shape:
+        raise ValueError(f"other_normals {tuple(other_normals.shape)} must match others {tuple(others.shape)}")
+    O, P = others.shape[1], others.shape[2]
+    x = points.to(dev)
+    out = torch.full((B, N), float(far_m), dtype=x.dtype, device=dev)
+    if O > 0 and P > 0:
+        y_all = others.to(dev, x.dtype)
+        n_all = other_normals.to(dev, x.dtype)
+        kk = min(k, P)
+        need = min(int(np.floor(quorum * k)) + 1, kk)
+        xq = x[:, None].expand(B, O, N, 3).reshape(B * O, N, 3)
+        yf = y_all.reshape(B * O, P, 3)
+        dist, idx = torch.cdist(xq, yf).topk(kk, dim=-1, largest=False)  # (BO, N, kk) ascending
+        gather = idx.reshape(B * O, N * kk, 1).expand(-1, -1, 3)
+        y = torch.gather(yf, 1, gather).reshape(B * O, N, kk, 3)
+        ny = torch.gather(n_all.reshape(B * O, P, 3), 1, gather).reshape(B * O, N, kk, 3)
+        inside = ((ny * (y - xq[:, :, None])).sum(-1) > 0).sum(-1) >= need
+        d = torch.where(inside, -dist[..., 0], dist[..., 0]).reshape(B, O, N)
+        if other_valid is not None:
+            valid = other_valid.to(dev).bool().reshape(B, O, 1)
+            d = torch.where(valid, d, torch.full_like(d, float(far_m)))
+        out = torch.minimum(out, d.min(dim=1).values)
+    if plane is not None:
+        pl = plane.to(dev, x.dtype)
+        if pl.shape != (B, 4):
+            raise ValueError(f"plane must be (B={B}, 4), got {tuple(plane.shape)}")
+        nrm = pl[:, :3].norm(dim=-1, keepdim=True)
+        h = (x * (pl[:, None, :3] / nrm[:, None])).sum(-1) + pl[:, 3:4] / nrm
+        out = torch.minimum(out, h)
+    return out

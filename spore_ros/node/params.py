@@ -1,0 +1,230 @@
+"""Parameters of the refiner node: one table of specs (name, default, description, range or choices), the
+validated :class:`NodeParams` they produce, and where ``config/refiner.yaml`` lives.
+
+The table is the single source of truth: :func:`declare` turns it into ROS parameters with descriptors (so
+``ros2 param describe`` shows ranges and rclpy rejects out-of-range overrides at start), and
+:func:`params_from_values` validates a plain mapping, which keeps the rules testable without ROS.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from spore_ros.pipeline import BACKENDS
+
+PACKAGE = "spore_ros"
+
+#: the four synchronised inputs, in synchroniser order
+INPUTS: tuple[str, ...] = ("depth", "camera_info", "masks", "initial_poses")
+
+RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
+MARKER_MODES: tuple[str, ...] = ("mesh", "points", "none")
+WORKER_MODES: tuple[str, ...] = ("process", "thread")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One declared parameter.
+
+    Attributes:
+        name: dotted ROS parameter name.
+        default: default value; its Python type is the parameter type (bool, int, float or str).
+        description: shown by ``ros2 param describe``.
+        lo, hi: inclusive numeric range, or None.
+        choices: allowed string values, or None.
+    """
+
+    name: str
+    default: bool | int | float | str
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+
+
+def _specs() -> tuple[ParamSpec, ...]:
+    specs = [
+        ParamSpec("objects.registry", "ycbv",
+                  "object set: 'ycbv' (built-in YCB-Video models) or a path to an objects YAML (ids, names, mesh "
+                  "files, units, symmetry classes); relative paths are resolved against the package share dir"),
+        ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKENDS),
+        ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
+        ParamSpec("refiner.weights", "", "safetensors weights of the spore backend ('' = the bundled ones)"),
+        ParamSpec("refiner.worker", "process",
+                  "where refinement runs: a spawned worker process (the executor keeps taking messages while a "
+                  "CPU-heavy backend holds the GIL) or a thread of the node process (debugging)",
+                  choices=WORKER_MODES),
+        ParamSpec("refiner.worker_nice", 10,
+                  "niceness added to the worker process: on a saturated CPU the node's middleware threads keep "
+                  "taking (and acknowledging) input messages ahead of refinement", 0, 19),
+        ParamSpec("refiner.worker_threads", 0,
+                  "CPU threads of the worker process's numeric libraries (torch intra-op, OpenMP of Open3D and "
+                  "BLAS; refiner.worker 'process' only); 0 = the libraries' defaults (all cores). On a machine "
+                  "shared with the camera driver and the middleware, 1 can refine faster than all cores fighting "
+                  "them", 0, 256),
+        ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
+        ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
+        ParamSpec("sync.reset_backwards_s", 1.0,
+                  "a stamp this far (s) behind the newest on its input clears the buffers (looped bag replay)",
+                  0.0, 86400.0),
+        ParamSpec("limits.max_pixels", 4096 * 4096, "images with more pixels than this are rejected", 1, 1 << 30),
+        ParamSpec("limits.min_mask_pixels", 50,
+                  "objects with fewer valid mask pixels pass through unrefined and flagged", 0, 1 << 24),
+        ParamSpec("watchdog.timeout_s", 3.0, "warn when an input has had no message for this long, seconds",
+                  0.1, 3600.0),
+        ParamSpec("diagnostics.period_s", 1.0, "period of the node status on /diagnostics, seconds", 0.05, 60.0),
+        ParamSpec("outputs.marker_mode", "mesh",
+                  "refined_markers: each object as a mesh (TRIANGLE_LIST), its surface points, or not at all",
+                  choices=MARKER_MODES),
+        ParamSpec("outputs.plane", True, "publish the support plane marker on 'plane'"),
+        ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
+    ]
+    for topic in INPUTS:
+        specs.append(ParamSpec(f"qos.{topic}.reliability", "reliable", f"QoS reliability of the '{topic}' input",
+                               choices=RELIABILITIES))
+        specs.append(ParamSpec(f"qos.{topic}.depth", 5, f"QoS history depth of the '{topic}' input", 1, 1000))
+    return tuple(specs)
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = _specs()
+SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+
+
+@dataclass(frozen=True)
+class InputQos:
+    """QoS of one input: ``reliability`` in :data:`RELIABILITIES`, history ``depth`` >= 1."""
+
+    reliability: str
+    depth: int
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """Validated node parameters (SI units: seconds)."""
+
+    registry: str
+    backend: str
+    device: str
+    weights: str
+    worker: str
+    worker_nice: int
+    worker_threads: int
+    queue_size: int
+    slop_s: float
+    reset_backwards_s: float
+    max_pixels: int
+    min_mask_pixels: int
+    watchdog_timeout_s: float
+    diagnostics_period_s: float
+    marker_mode: str
+    publish_plane: bool
+    output_qos_depth: int
+    qos: dict[str, InputQos]
+
+
+def _check(spec: ParamSpec, value: Any) -> Any:
+    want = type(spec.default)
+    if want is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)  # YAML writes 1 for 1.0
+    if type(value) is not want:
+        raise ValueError(f"parameter {spec.name} must be {want.__name__}, got {type(value).__name__} {value!r}")
+    if spec.choices is not None and value not in spec.choices:
+        raise ValueError(f"parameter {spec.name} must be one of {list(spec.choices)}, got {value!r}")
+    if spec.lo is not None and not spec.lo <= value <= spec.hi:
+        raise ValueError(f"parameter {spec.name} must be in [{spec.lo}, {spec.hi}], got {value!r}")
+    return value
+
+
+def params_from_values(values: Mapping[str, Any]) -> NodeParams:
+    """Validate ``{name: value}`` (missing names take their defaults) -> :class:`NodeParams`.
+
+    Raises ValueError naming the parameter for an unknown name, a wrong type, a value out of range or a bad
+    combination.
+    """
+    unknown = sorted(set(values) - set(SPEC_BY_NAME))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}; known: {sorted(SPEC_BY_NAME)}")
+    v = {s.name: _check(s, values.get(s.name, s.default)) for s in PARAM_SPECS}
+    if not v["objects.registry"].strip():
+        raise ValueError("parameter objects.registry must be 'ycbv' or a path to an objects YAML, got ''")
+    if v["sync.reset_backwards_s"] < v["sync.slop_s"]:
+        raise ValueError(
+            f"sync.reset_backwards_s ({v['sync.reset_backwards_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): "
+            "otherwise an ordinary late message inside the slop window would reset the synchroniser"
+        )
+    return NodeParams(
+        registry=v["objects.registry"],
+        backend=v["refiner.backend"],
+        device=v["refiner.device"],
+        weights=v["refiner.weights"],
+        worker=v["refiner.worker"],
+        worker_nice=v["refiner.worker_nice"],
+        worker_threads=v["refiner.worker_threads"],
+        queue_size=v["sync.queue_size"],
+        slop_s=v["sync.slop_s"],
+        reset_backwards_s=v["sync.reset_backwards_s"],
+        max_pixels=v["limits.max_pixels"],
+        min_mask_pixels=v["limits.min_mask_pixels"],
+        watchdog_timeout_s=v["watchdog.timeout_s"],
+        diagnostics_period_s=v["diagnostics.period_s"],
+        marker_mode=v["outputs.marker_mode"],
+        publish_plane=v["outputs.plane"],
+        output_qos_depth=v["outputs.qos_depth"],
+        qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
+    )
+
+
+def declare(node: Any) -> NodeParams:
+    """Declare every parameter of :data:`PARAM_SPECS` on an rclpy ``node`` (read-only, with descriptors) and
+    return the validated values. Out-of-range overrides raise rclpy's InvalidParameterValueException at
+    declaration; bad choices or combinations raise ValueError."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    values: dict[str, Any] = {}
+    for s in PARAM_SPECS:
+        desc = s.description
+        if s.choices is not None:
+            desc += f" (one of: {', '.join(s.choices)})"
+        d = ParameterDescriptor(description=desc, read_only=True)
+        if s.lo is not None and isinstance(s.default, int) and not isinstance(s.default, bool):
+            d.integer_range = [IntegerRange(from_value=int(s.lo), to_value=int(s.hi), step=0)]
+        elif s.lo is not None:
+            d.floating_point_range = [FloatingPointRange(from_value=float(s.lo), to_value=float(s.hi), step=0.0)]
+        values[s.name] = node.declare_parameter(s.name, s.default, d).value
+    return params_from_values(values)
+
+
+def share_dir() -> Path:
+    """The installed ``share/spore_ros`` (ament index) when the package is installed, else the source tree."""
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+        try:
+            return Path(get_package_share_directory(PACKAGE))
+        except (PackageNotFoundError, ValueError, LookupError, OSError):  # OSError: AMENT_PREFIX_PATH unset
+            pass
+    except ImportError:
+        pass
+    return Path(__file__).resolve().parents[2]
+
+
+def default_params_file() -> Path:
+    """``config/refiner.yaml`` of :func:`share_dir`."""
+    return share_dir() / "config" / "refiner.yaml"
+
+
+def resolve_registry(spec: str, base: Path | None = None) -> str:
+    """``'ycbv'`` stays; a relative YAML path is resolved against ``base`` (default :func:`share_dir`) when it
+    does not exist relative to the working directory. Raises ValueError when the file cannot be found."""
+    if spec == "ycbv":
+        return spec
+    p = Path(os.path.expanduser(spec))
+    if p.is_file():
+        return str(p.resolve())
+    if not p.is_absolute():
+        q = (base or share_dir()) / p
+        if q.is_file():
+            return str(q)
+    raise ValueError(f"objects.registry: no objects YAML at {spec!r} (nor under {base or share_dir()})")

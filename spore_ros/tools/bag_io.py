@@ -1,0 +1,391 @@
+"""MCAP bags of refiner inputs (and outputs): one ``.mcap`` file, ``ros2msg`` schemas, CDR messages.
+
+Container: the ``mcap`` library (single file, zstd-compressed chunks, indexed summary, metadata records), so
+that Foxglove, ``ros2 bag play`` (storage mcap) and ``mcap`` CLI read it. Serialisation: the ``rosbags``
+typestore (``Stores.ROS2_JAZZY``), so messages read back are rosbags dataclasses that :mod:`msg_bridge`
+decodes like rclpy ones.
+
+Topics (:data:`BAG_TOPICS`) are the node's default input names in the root namespace, so a recorded bag
+replays into a running node without remapping. Per frame: ``/depth`` (16UC1 mm), ``/camera_info``, ``/masks``
+(mono16), ``/initial_poses``, ``/ground_truth_poses`` (when known), all with the same header stamp; once:
+``/tf_static`` (camera_link -> optical frame). Metadata records: ``spore.bag`` (dataset, scene, frame count,
+init source, generator) and one ``spore.frame`` per frame (stamp_ns, scene_id, image_id, object_ids,
+visib_fract).
+
+Reading is a stream pass in file order (our writers write in time order), so a truncated bag yields every
+complete frame before :class:`BagError` reports the damage, naming the file.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from msg_bridge.camera_info import K_to_camera_info, camera_info_to_K
+from msg_bridge.headers import make_header, stamp_to_ns
+from msg_bridge.images import depth_to_image, image_to_depth, image_to_labels, labels_to_image
+from msg_bridge.poses import make_static_transform, matrices_to_pose_array, pose_array_to_matrices
+from msg_bridge.types import MsgTypes, rosbags_types
+from spore_core.frame import Frame
+from spore_core.geometry import make_pose
+
+#: role -> topic in bags (the node's relative input names, root namespace)
+BAG_TOPICS: dict[str, str] = {
+    "depth": "/depth",
+    "camera_info": "/camera_info",
+    "masks": "/masks",
+    "initial_poses": "/initial_poses",
+    "ground_truth_poses": "/ground_truth_poses",
+    "tf_static": "/tf_static",
+}
+#: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
+OUTPUT_TOPICS: dict[str, str] = {
+    "refined_poses": "/refined_poses",
+    "/diagnostics": "/diagnostics",
+    "refined_markers": "/refined_markers",
+    "plane": "/plane",
+}
+FRAME_ROLES = ("depth", "camera_info", "masks", "initial_poses", "ground_truth_poses")
+#: the four roles a refiner frame needs (a bag without any of them cannot be replayed)
+REQUIRED_ROLES = ("depth", "camera_info", "masks", "initial_poses")
+#: role -> the message type its topic must carry
+ROLE_TYPES: dict[str, str] = {
+    "depth": "sensor_msgs/msg/Image",
+    "camera_info": "sensor_msgs/msg/CameraInfo",
+    "masks": "sensor_msgs/msg/Image",
+    "initial_poses": "geometry_msgs/msg/PoseArray",
+    "ground_truth_poses": "geometry_msgs/msg/PoseArray",
+}
+CAMERA_BODY_FRAME = "camera_link"
+# REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+log = logging.getLogger("spore_ros.tools.bag_io")
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be read or written (missing, not MCAP, truncated, corrupt); the message names the file."""
+
+
+@dataclass
+class BagMessage:
+    """One deserialised message: topic, ROS type name, log time (ns) and the rosbags message."""
+
+    topic: str
+    typename: str
+    log_time_ns: int
+    msg: Any
+
+
+@dataclass
+class BagFrame:
+    """The input messages of one stamp (any may be None when the bag lacks it).
+
+    Attributes:
+        stamp_ns: the shared header stamp, nanoseconds.
+        depth, camera_info, masks, initial_poses, ground_truth_poses: rosbags messages or None.
+        meta: this frame's ``spore.frame`` metadata record (str -> str), {} when absent.
+    """
+
+    stamp_ns: int
+    depth: Any = None
+    camera_info: Any = None
+    masks: Any = None
+    initial_poses: Any = None
+    ground_truth_poses: Any = None
+    meta: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        """All four refiner inputs present."""
+        return all(getattr(self, r) is not None for r in ("depth", "camera_info", "masks", "initial_poses"))
+
+    def messages(self) -> list[tuple[str, Any]]:
+        """(role, message) pairs present, in :data:`FRAME_ROLES` order."""
+        return [(r, getattr(self, r)) for r in FRAME_ROLES if getattr(self, r) is not None]
+
+
+class BagWriter:
+    """Write rosbags messages to one MCAP file (zstd chunks). Use as a context manager.
+
+    On an exception inside the ``with`` block the file is still finished (summary written), so what was
+    written stays readable.
+    """
+
+    def __init__(self, path: str | Path, types: MsgTypes | None = None, chunk_size: int = 512 << 10) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.types = types or rosbags_types()
+        if self.types.kind != "rosbags":
+            raise ValueError("BagWriter serialises with a rosbags typestore; pass rosbags_types(...)")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "wb")
+        except OSError as err:
+            raise BagError(f"{self.path}: cannot create bag: {err}") from err
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="ros2", library="spore_ros.tools.bag_io")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._closed = False
+
+    def _channel(self, topic: str, typename: str) -> int:
+        if topic in self._channels:
+            cid, known = self._channels[topic]
+            if known != typename:
+                raise BagError(f"{self.path}: topic {topic} already has type {known}, not {typename}")
+            return cid
+        if typename not in self._schemas:
+            msgdef, _ = self.types.typestore.generate_msgdef(typename)
+            self._schemas[typename] = self._writer.register_schema(typename, "ros2msg", msgdef.encode())
+        cid = self._writer.register_channel(topic, "cdr", self._schemas[typename])
+        self._channels[topic] = (cid, typename)
+        return cid
+
+    def write(self, topic: str, msg: Any, log_time_ns: int, typename: str | None = None) -> None:
+        """Serialise ``msg`` (a rosbags message; type from ``msg.__msgtype__`` unless given) at ``log_time_ns``."""
+        typename = typename or getattr(msg, "__msgtype__", None)
+        if typename is None:
+            raise ValueError(f"cannot tell the message type of {type(msg).__name__}; pass typename")
+        data = self.types.typestore.serialize_cdr(msg, typename)
+        self._writer.add_message(self._channel(topic, typename), int(log_time_ns), bytes(data), int(log_time_ns))
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """A metadata record (values converted with ``str``)."""
+        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._fh.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def frame_messages(types: MsgTypes, frame: Frame, depth_encoding: str = "16UC1") -> BagFrame:
+    """The bag messages of a :class:`Frame` (depth 16UC1 mm or 32FC1 m, masks mono16, poses, ground truth
+    when known)."""
+    h = make_header(types, frame.stamp_ns, frame.frame_id)
+    return BagFrame(
+        stamp_ns=int(frame.stamp_ns),
+        depth=depth_to_image(types, frame.depth, h, depth_encoding),
+        camera_info=K_to_camera_info(types, frame.K, frame.size, h),
+        masks=labels_to_image(types, frame.labels, h, "mono16"),
+        initial_poses=matrices_to_pose_array(types, frame.init_poses, h),
+        ground_truth_poses=None if frame.gt_poses is None else matrices_to_pose_array(types, frame.gt_poses, h),
+    )
+
+
+def write_frames(
+    path: str | Path,
+    frames: Iterable[Frame],
+    *,
+    dataset: str,
+    scene: str,
+    init_source: str,
+    generator: str = "",
+    types: MsgTypes | None = None,
+    depth_encoding: str = "16UC1",
+    extra_metadata: dict[str, Any] | None = None,
+) -> int:
+    """Write frames (stamps must increase) with /tf_static and metadata records; returns the frame count.
+
+    ``depth_encoding`` "32FC1" keeps depth finer than 1 mm (e.g. YCB-Video's 0.1 mm PNG steps) exactly;
+    ``extra_metadata`` entries are added to the ``spore.bag`` record (e.g. a converter's seed and options).
+    """
+    types = types or rosbags_types()
+    frames = list(frames)
+    stamps = [int(f.stamp_ns) for f in frames]
+    if any(b <= a for a, b in zip(stamps, stamps[1:])):
+        raise ValueError(f"frame stamps must strictly increase, got {stamps}")
+    with BagWriter(path, types) as bag:
+        bag.add_metadata(
+            "spore.bag",
+            {"dataset": dataset, "scene": scene, "frames": len(frames), "init_source": init_source,
+             "generator": generator, "topics": json.dumps(BAG_TOPICS), **(extra_metadata or {})},
+        )
+        for i, frame in enumerate(frames):
+            if i == 0:
+                tf_header = make_header(types, frame.stamp_ns, CAMERA_BODY_FRAME)
+                T = make_pose(R_BODY_OPTICAL, np.zeros(3))
+                bag.write(BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T),
+                          frame.stamp_ns)
+            bf = frame_messages(types, frame, depth_encoding)
+            for role, msg in bf.messages():
+                bag.write(BAG_TOPICS[role], msg, frame.stamp_ns)
+            meta = {
+                "stamp_ns": frame.stamp_ns,
+                "scene_id": frame.meta.get("scene_id", scene),
+                "image_id": frame.meta.get("image_id", i),
+                "object_ids": ",".join(str(int(x)) for x in frame.object_ids),
+                "init_source": init_source,
+            }
+            if frame.visib_fract is not None:
+                meta["visib_fract"] = ",".join(f"{v:.4f}" for v in frame.visib_fract)
+            bag.add_metadata("spore.frame", meta)
+    return len(frames)
+
+
+def _open_checked(path: Path):
+    if not path.is_file():
+        raise BagError(f"{path}: no such bag file")
+    fh = open(path, "rb")
+    if fh.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+        fh.close()
+        raise BagError(f"{path}: not an MCAP file (bad magic)")
+    fh.seek(0)
+    return fh
+
+
+def read_metadata(path: str | Path) -> dict[str, list[dict[str, str]]]:
+    """Metadata records: name -> list of their data dicts, in file order."""
+    from mcap.reader import NonSeekingReader
+
+    path = Path(path)
+    out: dict[str, list[dict[str, str]]] = {}
+    with _open_checked(path) as fh:
+        try:
+            for rec in NonSeekingReader(fh).iter_metadata():
+                out.setdefault(rec.name, []).append(dict(rec.metadata))
+        except Exception as err:
+            if out:  # truncated after the records we have: keep them, the message reader reports the damage
+                return out
+            raise BagError(f"{path}: cannot read metadata (truncated or corrupt MCAP): {err}") from err
+    return out
+
+
+def _register_schema(types: MsgTypes, schema: Any) -> bool:
+    """Teach the typestore a ``ros2msg`` schema (main definition + "MSG: pkg/Name" blocks); False if impossible."""
+    from rosbags.typesys import get_types_from_msg
+
+    try:
+        text = schema.data.decode()
+        blocks = [b.strip("\n") for b in text.split("=" * 80)]
+        defs = get_types_from_msg(blocks[0], schema.name)
+        for block in blocks[1:]:
+            first, _, body = block.partition("\n")
+            name = first.removeprefix("MSG:").strip()
+            if name.count("/") == 1:
+                name = name.replace("/", "/msg/")
+            defs.update(get_types_from_msg(body, name))
+        types.typestore.register(defs)
+        return True
+    except Exception:
+        log.warning("cannot decode type %s of a bag topic; skipping it", schema.name)
+        return False
+
+
+def iter_messages(
+    path: str | Path, topics: Iterable[str] | None = None, types: MsgTypes | None = None
+) -> Iterator[BagMessage]:
+    """Deserialised messages in file order; raises :class:`BagError` (naming the file) on damage, after
+    yielding everything before it."""
+    from mcap.reader import NonSeekingReader
+
+    path = Path(path)
+    types = types or rosbags_types()
+    wanted = None if topics is None else set(topics)
+    n = 0
+    with _open_checked(path) as fh:
+        try:
+            for schema, channel, message in NonSeekingReader(fh, validate_crcs=True).iter_messages(log_time_order=False):
+                if wanted is not None and channel.topic not in wanted:
+                    continue
+                if schema is None or channel.message_encoding != "cdr":
+                    raise BagError(f"{path}: topic {channel.topic} is not CDR with a ros2msg schema")
+                if schema.name not in types.typestore.types and not _register_schema(types, schema):
+                    continue  # a foreign type we cannot decode: not one of ours, skip it
+                msg = types.typestore.deserialize_cdr(message.data, schema.name)
+                n += 1
+                yield BagMessage(channel.topic, schema.name, int(message.log_time), msg)
+        except BagError:
+            raise
+        except Exception as err:
+            why = "the file ends inside a record" if type(err).__name__ == "EndOfFile" else f"{type(err).__name__}: {err}"
+            raise BagError(f"{path}: truncated or corrupt MCAP after {n} readable messages ({why})") from err
+
+
+def read_frames(
+    path: str | Path,
+    topics: dict[str, str] | None = None,
+    types: MsgTypes | None = None,
+    on_other: Callable[[BagMessage], None] | None = None,
+) -> Iterator[BagFrame]:
+    """Input frames grouped by header stamp, in stamp order of completion.
+
+    A frame is yielded once a message with a later stamp arrives (or at the end), complete or not: a frame
+    missing e.g. its camera_info is still yielded so that the caller can report it. Messages of other
+    topics (e.g. /tf_static) go to ``on_other`` in file order when given (one pass over the file). Raises
+    :class:`BagError` after the last complete frame of a damaged bag.
+    """
+    path = Path(path)
+    topics = topics or BAG_TOPICS
+    role_of = {topics[r]: r for r in FRAME_ROLES if r in topics}
+    metas = {int(m.get("stamp_ns", -1)): m for m in read_metadata(path).get("spore.frame", [])}
+    pending: dict[int, BagFrame] = {}
+
+    def flush(before: int | None) -> Iterator[BagFrame]:
+        for stamp in sorted(pending):
+            if before is None or stamp < before:
+                yield pending.pop(stamp)
+
+    seen: set[str] = set()
+    for bm in iter_messages(path, None if on_other is not None else role_of, types):
+        if bm.topic not in role_of:
+            if on_other is not None:
+                on_other(bm)
+            continue
+        role = role_of[bm.topic]
+        if bm.typename != ROLE_TYPES[role]:  # a wrong schema would otherwise fail far from the cause
+            yield from flush(None)
+            raise BagError(f"{path}: topic {bm.topic} carries {bm.typename}, expected {ROLE_TYPES[role]} (wrong schema)")
+        try:
+            stamp = stamp_to_ns(bm.msg.header.stamp)
+        except ValueError as err:
+            yield from flush(None)
+            raise BagError(f"{path}: message on {bm.topic} at log time {bm.log_time_ns} ns: {err}") from err
+        seen.add(role)
+        yield from flush(stamp)
+        bf = pending.setdefault(stamp, BagFrame(stamp_ns=stamp, meta=metas.get(stamp, {})))
+        setattr(bf, role, bm.msg)
+    yield from flush(None)
+    missing = [topics[r] for r in REQUIRED_ROLES if r in topics and r not in seen]
+    if missing:
+        raise BagError(f"{path}: no messages on required topic(s) {missing} (every frame lacks them)")
+
+
+def bag_frame_to_frame(bf: BagFrame) -> Frame:
+    """Decode a complete :class:`BagFrame` into a :class:`Frame` (ids from the mask, ascending)."""
+    if not bf.complete:
+        missing = [r for r in ("depth", "camera_info", "masks", "initial_poses") if getattr(bf, r) is None]
+        raise ValueError(f"frame {bf.stamp_ns} lacks {missing}")
+    labels = image_to_labels(bf.masks)
+    ids = np.unique(labels)
+    ids = ids[ids != 0].astype(np.int64)
+    K, _ = camera_info_to_K(bf.camera_info)
+    vf = bf.meta.get("visib_fract")
+    return Frame(
+        depth=image_to_depth(bf.depth),
+        K=K,
+        labels=labels,
+        object_ids=ids,
+        init_poses=pose_array_to_matrices(bf.initial_poses),
+        gt_poses=None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses),
+        visib_fract=None if not vf else np.array([float(v) for v in vf.split(",")]),
+        stamp_ns=bf.stamp_ns,
+        frame_id=str(bf.depth.header.frame_id),
+        meta=dict(bf.meta),
+    )

@@ -1,0 +1,77 @@
+"""`spore convert ycbv|bop SRC --out DIR`: dataset recordings to MCAP bags (one per scene, resumable).
+
+See :mod:`spore_ros.tools.convert` for the bag contents, the manifest and how initial poses are chosen.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "convert YCB-Video (original layout) or BOP scenes to MCAP bags, one per scene, resumable"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("format", choices=("ycbv", "bop"), help="source layout")
+    parser.add_argument("src", type=Path,
+                        help="ycbv: the data/ folder (<seq>/<frame>-depth.png or flat); bop: a scene folder or a "
+                             "split folder of scenes (e.g. ycbv/test)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (<scene>.mcap + manifest.json)")
+    parser.add_argument("--objects", default="ycbv",
+                        help="object registry (ids and models for perturbed inits): 'ycbv' (stand-ins), a YCB-V "
+                             "models/ folder, a BOP models folder or a .yaml (default ycbv)")
+    parser.add_argument("--posecnn", type=Path, default=None,
+                        help="ycbv: PoseCNN results folder (.mat per frame, e.g. results_PoseCNN_RSS2018)")
+    parser.add_argument("--keyframes", type=Path, default=None,
+                        help="ycbv: keyframe list (<seq>/<frame> per line, e.g. image_sets/keyframe.txt): only "
+                             "these frames, and PoseCNN results numbered by its lines")
+    parser.add_argument("--results", type=Path, default=None, help="BOP results CSV with the initial poses")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)")
+    parser.add_argument("--max-frames-per-bag", type=int, default=None,
+                        help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)")
+    parser.add_argument("--skip-bad", action="store_true", help="skip and count bad frames instead of stopping")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from spore_core.objects.model_io import load_registry
+    from spore_ros.tools.bag_io import BagError
+    from spore_ros.tools.convert import ConvertError, convert_bop, convert_ycbv
+
+    if args.format == "bop" and (args.posecnn or args.keyframes):
+        print("spore convert: --posecnn and --keyframes apply to the ycbv layout only", file=sys.stderr)
+        return 2
+    from spore_ros.tools.convert import MAX_FRAMES_PER_BAG
+
+    per_bag = MAX_FRAMES_PER_BAG if args.max_frames_per_bag is None else args.max_frames_per_bag
+    if per_bag < 1:
+        print(f"spore convert: --max-frames-per-bag must be >= 1, got {per_bag}", file=sys.stderr)
+        return 2
+    try:
+        registry = load_registry(args.objects)
+    except ValueError as err:
+        print(f"spore convert: --objects {args.objects}: {err}", file=sys.stderr)
+        return 2
+    try:
+        if args.format == "ycbv":
+            rep = convert_ycbv(args.src, args.out, registry=registry, posecnn_dir=args.posecnn,
+                               results_csv=args.results, keyframes=args.keyframes, seed=args.seed,
+                               skip_bad=args.skip_bad, progress=not args.no_progress,
+                               max_frames_per_bag=per_bag)
+        else:
+            rep = convert_bop(args.src, args.out, registry=registry, results_csv=args.results, seed=args.seed,
+                              skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag)
+    except (ConvertError, BagError, ValueError) as err:
+        print(f"spore convert: {err}", file=sys.stderr)
+        return 1
+    for s in rep.scenes:
+        state = "already complete" if s.resumed else ("written" if s.bag else "nothing to write")
+        extra = f", {len(s.skipped)} skipped" if s.skipped else ""
+        extra += f", {s.dropped_objects} unseen objects dropped" if s.dropped_objects else ""
+        print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
+        for msg in s.skipped[:5]:
+            print(f"    skipped: {msg}")
+    print(f"{rep.frames} frames in {len(rep.scenes)} bag(s) ({rep.resumed} already done), {rep.skipped} skipped; "
+          f"manifest {rep.manifest}")
+    return 0

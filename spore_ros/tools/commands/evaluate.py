@@ -1,0 +1,97 @@
+"""`spore eval BAG... [--backend spore_icp|spore|icp|init]`: accuracy, plausibility and latency of a refiner on bags.
+
+Prints ADD / AD / ADI AUC (YCB-Video toolbox style, class mean, and per class), AD recalls, plausibility
+rates and latency for the initial poses and the backend; writes ``OUT/eval.json``, ``OUT/accuracy_curves.png``
+and ``OUT/overlay_<k>.png`` (initial, refined and ground-truth poses over the depth of a few frames).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from spore_ros.pipeline import BACKENDS
+
+HELP = "evaluate a backend on MCAP bags: AUCs, AD recalls, plausibility, latency; JSON + PNG plots"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bags", type=Path, nargs="+", help=".mcap files, or folders of them (e.g. spore convert --out)")
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
+                        help="refinement backend (default: refiner.backend of --params, else icp)")
+    parser.add_argument("--out", type=Path, default=Path("out/eval"), help="folder for eval.json and PNGs")
+    parser.add_argument("--objects", default="ycbv",
+                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
+    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
+    parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
+    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    parser.add_argument("--overlays", type=int, default=3, help="overlay images of the first N frames (0 = none)")
+
+
+def _bag_files(paths: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths:
+        out.extend(sorted(p.glob("*.mcap")) if p.is_dir() else [p])
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from spore_core.objects.model_io import load_registry
+    from spore_ros.tools.bag_io import BagError
+    from spore_ros.tools.eval_plots import plot_accuracy_curves, plot_pose_overlay
+    from spore_ros.tools.evaluation import evaluate_bags, format_table, report
+    from spore_ros.pipeline import BackendError, tool_options
+
+    if args.max_frames < 0 or args.overlays < 0:
+        print("spore eval: --max-frames and --overlays must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        opts = tool_options(args.params, args.backend, args.device)
+    except (OSError, ValueError) as err:
+        print(f"spore eval: cannot use --params {args.params}: {err}", file=sys.stderr)
+        return 2
+    params, backend, device = opts.params, opts.backend, opts.device
+    bags = _bag_files(args.bags)
+    if not bags:
+        print(f"spore eval: no .mcap files in {[str(p) for p in args.bags]}", file=sys.stderr)
+        return 2
+    try:
+        registry = load_registry(args.objects)
+    except ValueError as err:
+        print(f"spore eval: --objects {args.objects}: {err}", file=sys.stderr)
+        return 2
+    try:
+        result = evaluate_bags(bags, registry, backend, params=params, device=device, backend_kwargs=opts.backend_kwargs,
+                               max_frames=args.max_frames, keep_frames=args.overlays)
+    except (BagError, BackendError) as err:
+        print(f"spore eval: {err}", file=sys.stderr)
+        return 1
+    except KeyError as err:
+        print(f"spore eval: object id {err} is not in --objects {args.objects}", file=sys.stderr)
+        return 1
+    rep = report(result, registry)
+    print(format_table(rep))
+    args.out.mkdir(parents=True, exist_ok=True)
+    rep["backend"] = backend
+    rep["bag_errors"] = list(result.errors)
+    rep["plots"] = []
+    errors = {n: r.all_errors() for n, r in result.methods.items()}
+    if any(len(e.add) for e in errors.values()):
+        rep["plots"].append(str(plot_accuracy_curves(errors, args.out / "accuracy_curves.png")))
+    for k, frame in enumerate(result.frames[: args.overlays]):
+        poses = {n: r.poses[k] for n, r in result.methods.items() if k in r.poses}
+        if poses:
+            title = f"{frame.meta.get('scene_id', '')} / {frame.meta.get('image_id', k)}"
+            rep["plots"].append(str(plot_pose_overlay(frame, poses, registry, args.out / f"overlay_{k}.png",
+                                                      title=title)))
+    json_path = args.out / "eval.json"
+    json_path.write_text(json.dumps(rep, indent=1, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
+    print(f"wrote {json_path} and {len(rep['plots'])} plot(s) to {args.out}")
+    if result.errors:  # damaged bags: what was readable is in the report, but the run is not complete
+        for msg in result.errors:
+            print(f"spore eval: {msg}; the frames before the damage were evaluated", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,61 @@
+"""`spore make-bag`: write generated YCB-Video-like frames (with ground truth) to an MCAP bag."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HELP = "write generated YCB-Video-like frames with ground truth to an MCAP bag (spore replay's input)"
+
+#: first stamp of generated bags (2023-11-14T22:13:20Z): a realistic epoch time, not 0, so that tools that
+#: treat 0 as "unset" behave
+BASE_STAMP_NS = 1_700_000_000 * 1_000_000_000
+FRAME_PERIOD_NS = 100_000_000  # 10 Hz
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("bags/demo.mcap"), help="output .mcap file")
+    parser.add_argument("--frames", type=int, default=4, help="number of frames (>= 1)")
+    parser.add_argument("--seed", type=int, default=0, help="scene generator seed")
+    parser.add_argument("--max-objects", type=int, default=6, help="at most this many objects per frame")
+
+
+def make_frames(n_frames: int, seed: int, max_objects: int = 6) -> list:
+    """Generated frames with increasing stamps, poses restricted to the ids present in each mask."""
+    from spore_core.synthesis.scene_gen import generate_frames
+    from spore_core.objects.ycbv_models import ycbv_registry
+
+    frames = generate_frames(ycbv_registry(), n_frames, seed, n_objects=(3, max(3, max_objects)))
+    for i, f in enumerate(frames):
+        f.stamp_ns = BASE_STAMP_NS + i * FRAME_PERIOD_NS
+        present = set(np.unique(f.labels).tolist()) - {0}
+        keep = np.array([int(o) in present for o in f.object_ids])
+        if not keep.all():  # an object whose pixels all vanished would make the mask and the poses disagree
+            f.object_ids, f.init_poses = f.object_ids[keep], f.init_poses[keep]
+            f.gt_poses = None if f.gt_poses is None else f.gt_poses[keep]
+            f.visib_fract = None if f.visib_fract is None else f.visib_fract[keep]
+        f.meta = {"scene_id": f"generated-{seed}", "image_id": i, "init_source": f.meta.get("init_source", "")}
+    return frames
+
+
+def run(args: argparse.Namespace) -> int:
+    from spore_ros.tools.bag_io import BagError, write_frames
+
+    if args.frames < 1:
+        print(f"spore make-bag: --frames must be >= 1, got {args.frames}", file=sys.stderr)
+        return 2
+    frames = make_frames(args.frames, args.seed, args.max_objects)
+    init_source = frames[0].meta.get("init_source") or "generated"
+    try:
+        n = write_frames(args.out, frames, dataset="ycbv-generated", scene=f"generated-{args.seed}",
+                         init_source=init_source, generator=f"spore_core.synthesis.scene_gen seed={args.seed}")
+    except BagError as err:
+        print(f"spore make-bag: {err}", file=sys.stderr)
+        return 1
+    size_mb = args.out.stat().st_size / 1e6
+    ids = sorted({int(i) for f in frames for i in f.object_ids})
+    print(f"wrote {n} frames ({sum(len(f.object_ids) for f in frames)} objects, ids {ids}) to {args.out} "
+          f"({size_mb:.2f} MB)")
+    return 0

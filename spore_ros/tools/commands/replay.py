@@ -1,0 +1,195 @@
+"""`spore replay IN.mcap --out OUT.mcap`: run the refinement pipeline on every frame of a bag.
+
+The output bag holds the inputs and every output the node would publish (same topics and types, stamped
+with the input stamps), so it can be inspected in Foxglove. With ground truth in the bag, ADD / AD / ADI AUC
+of the initial and the refined poses are printed (objects pooled, YCB-V AD convention).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spore_ros.pipeline import BACKENDS
+
+HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP, print per-frame lines and AUCs"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
+    parser.add_argument("--out", type=Path, required=True, help="output .mcap")
+    parser.add_argument("--backend", choices=BACKENDS, default=None,
+                        help="refinement backend (default: refiner.backend of --params, else icp)")
+    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
+    parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
+    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    parser.add_argument("--objects", default="ycbv",
+                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
+
+
+def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, ad
+
+    changes = [
+        ad(poses[i], frame.init_poses[i], registry[int(o)], symmetric=int(o) in YCBV_AD_SYMMETRIC_IDS)
+        for i, o in enumerate(frame.object_ids)
+    ]
+    return float(np.mean(changes)) * 1000.0 if changes else 0.0
+
+
+def run(args: argparse.Namespace) -> int:
+    from msg_bridge.types import rosbags_types
+    from spore_ros.tools.bag_io import BagError, read_metadata
+    from spore_ros.pipeline import BackendError, RefinePipeline, tool_options
+
+    try:
+        opts = tool_options(args.params, args.backend, args.device)
+    except (OSError, ValueError) as err:
+        print(f"spore replay: cannot use --params {args.params}: {err}", file=sys.stderr)
+        return 2
+    params, backend_name, device = opts.params, opts.backend, opts.device
+    try:
+        metadata = read_metadata(args.bag)
+    except BagError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 1
+
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_ros.pipeline import make_backend
+
+    if getattr(args, "objects", "ycbv") == "ycbv":
+        registry = ycbv_registry()
+    else:
+        from spore_core.objects.model_io import load_registry
+
+        try:
+            registry = load_registry(args.objects)
+        except ValueError as err:
+            print(f"spore replay: --objects {args.objects}: {err}", file=sys.stderr)
+            return 2
+    try:
+        backend = make_backend(backend_name, registry, device=device, **opts.backend_kwargs)
+    except BackendError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 2
+    pipeline = RefinePipeline(registry, backend, params)
+    types = rosbags_types()
+    errors_init: list[Any] = []
+    errors_ref: list[Any] = []
+    t_start = time.perf_counter()
+    interrupted = _interrupt_on_signals()
+    try:
+        n_frames, n_ok, failure = _replay_into(args, metadata, types, pipeline, registry, backend_name,
+                                               errors_init, errors_ref, interrupted)
+    except KeyboardInterrupt:  # SIGINT / SIGTERM via _interrupt_on_signals: the BagWriter has finished the file
+        print(f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed "
+              f"so far", file=sys.stderr)
+        # exit now: the bag is finished, and interpreter teardown with Open3D / torch loaded takes 1-2 s,
+        # longer than a supervisor's stop timeout should have to wait
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    elapsed = time.perf_counter() - t_start
+    return _summary(args, pipeline, backend_name, n_frames, n_ok, failure, elapsed, errors_init, errors_ref)
+
+
+def _interrupt_on_signals() -> Any:
+    """Turn SIGINT and SIGTERM into KeyboardInterrupt (so ``with`` blocks finish the output bag); returns a
+    function that names the signal received ("" when none).
+
+    The name is also recorded because a KeyboardInterrupt raised while the interpreter runs a finaliser or a
+    callback from C (garbage collection, a library's hook) is printed as "Exception ignored" and lost: the frame
+    loop checks the record, so such a signal still stops the replay at the next frame."""
+    import signal
+
+    got: list[str] = []
+
+    def handler(signum: int, _frame: Any) -> None:
+        got.append(signal.Signals(signum).name)
+        raise KeyboardInterrupt
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, handler)
+        except ValueError:  # not the main thread (embedded use): keep the default
+            pass
+    return lambda: got[-1] if got else ""
+
+
+def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: Any, registry: Any,
+                 backend_name: str, errors_init: list, errors_ref: list,
+                 interrupted: Any = lambda: "") -> tuple[int, int, Any]:
+    """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
+    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
+    from spore_ros.pipeline import build_outputs
+
+    n_frames = n_ok = 0
+    failure: BagError | None = None
+    with BagWriter(args.out, types) as out:
+        for name, records in metadata.items():
+            for rec in records:
+                out.add_metadata(name, rec)
+        out.add_metadata("spore.replay", {"input": str(args.bag), "backend": backend_name, "params": str(args.params)})
+        try:
+            def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
+                out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
+
+            for bf in read_frames(args.bag, types=types, on_other=copy_other):
+                if interrupted():  # a signal whose KeyboardInterrupt was swallowed (see _interrupt_on_signals)
+                    raise KeyboardInterrupt
+                if args.max_frames and n_frames >= args.max_frames:
+                    break
+                n_frames += 1
+                for role, msg in bf.messages():
+                    out.write(BAG_TOPICS[role], msg, bf.stamp_ns)
+                res = pipeline.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+                for topic, msg in build_outputs(res, types).items():
+                    out.write(OUTPUT_TOPICS[topic], msg, bf.stamp_ns)
+                ms = res.timings_ms.get("total", 0.0)
+                if not res.ok:
+                    print(f"{bf.stamp_ns}  objects {len(res.object_ids):2d}  REJECTED {res.reason}: {res.detail}"
+                          f"  {ms:7.1f} ms")
+                    continue
+                n_ok += 1
+                frame, poses = res.frame, res.result.poses
+                passed = sum(f != "" for f in res.per_object_flags)
+                print(f"{bf.stamp_ns}  objects {len(frame.object_ids):2d}  ok"
+                      f"{f' ({passed} passed through)' if passed else ''}  {ms:7.1f} ms"
+                      f"  mean AD change {_mean_ad_change_mm(frame, poses, registry):6.2f} mm")
+                if bf.ground_truth_poses is not None:
+                    from msg_bridge.poses import pose_array_to_matrices
+
+                    gt = pose_array_to_matrices(bf.ground_truth_poses)
+                    if len(gt) == len(frame.object_ids):
+                        ids = frame.object_ids
+                        errors_init.append(pose_errors(frame.init_poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+                        errors_ref.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+        except BagError as err:
+            failure = err
+    return n_frames, n_ok, failure
+
+
+def _summary(args: argparse.Namespace, pipeline: Any, backend_name: str, n_frames: int, n_ok: int, failure: Any,
+             elapsed: float, errors_init: list, errors_ref: list) -> int:
+    from spore_core.metrics import PoseErrors, summarize
+
+    stats = pipeline.stats.as_dict()
+    print(f"{n_frames} frames, {n_ok} refined, rejected {stats['rejected'] or 'none'}, backend {backend_name}, "
+          f"{elapsed:.1f} s; wrote {args.out}")
+    if errors_ref:
+        ei, er = PoseErrors.concatenate(errors_init), PoseErrors.concatenate(errors_ref)
+        si, sr = summarize(ei, per_class=False), summarize(er, per_class=False)
+        print(f"AUC (%, {len(er.add)} objects pooled)   ADD    AD     ADI")
+        print(f"  init                       {si['add_auc']:5.1f}  {si['ad_auc']:5.1f}  {si['adi_auc']:5.1f}")
+        print(f"  {backend_name:<26} {sr['add_auc']:5.1f}  {sr['ad_auc']:5.1f}  {sr['adi_auc']:5.1f}")
+    if failure is not None:
+        print(f"spore replay: {failure}; the {n_frames} frames before the damage were processed and written",
+              file=sys.stderr)
+        return 1
+    return 0

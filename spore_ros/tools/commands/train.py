@@ -1,0 +1,60 @@
+"""`spore train --out DIR`: train the SporeAgent policy on generated scenes (CPU friendly, resumable, seeded).
+
+Every field of :class:`spore_core.training.train.TrainArgs` is an option (``--n-points 256``, ``--widths 32 64 256``).
+Progress goes to a tqdm bar, losses and the validation ADD AUC per epoch to ``DIR/log.csv``; running the same
+command again resumes from ``DIR/checkpoint.safetensors``. ``--export PATH`` copies the best weights (and their
+JSON sidecar) to PATH at the end, e.g. ``spore_core/agent/weights/spore_default.safetensors``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+HELP = "train the learned refiner (imitation + PPO) on generated scenes; resumable"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from spore_core.training.train import TrainArgs, train_args_help
+
+    helps = train_args_help()
+    defaults = TrainArgs()
+    for f in dataclasses.fields(TrainArgs):
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name)
+        h = f"{helps.get(f.name, '')} (default: {default})".replace("%", "%%")
+        if f.name == "out":
+            parser.add_argument(flag, required=True, help=helps.get("out", "").replace("%", "%%"))
+        elif isinstance(default, tuple):
+            parser.add_argument(flag, type=int, nargs="+", default=list(default), help=h)
+        else:
+            parser.add_argument(flag, type=type(default), default=default, help=h)
+    parser.add_argument("--export", default=None, help="copy the best weights (+ .json sidecar) here when done")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from spore_core.training.train import TrainArgs, train
+
+    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainArgs)}
+    for k in ("widths", "head_hidden"):
+        kw[k] = tuple(kw[k])
+    targs = TrainArgs(**kw)
+    state = train(targs, progress=not args.quiet)
+    out = Path(targs.out)
+    print(f"trained {state['epoch']} epochs, {state['objects']} objects, {state['minutes']:.1f} min; "
+          f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}")
+    if args.export:
+        dst = Path(args.export)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "best.safetensors", dst)
+        meta = json.loads((out / "best.safetensors.json").read_text())
+        meta["command"] = "spore " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+        Path(str(dst) + ".json").write_text(json.dumps(meta, indent=2, default=str))
+        print(f"exported {dst}")
+    return 0

@@ -1,0 +1,241 @@
+"""Evaluate refiners on recorded bags: accuracy (YCB-Video toolbox AUC), AD recalls, plausibility, latency.
+
+Every frame of the bags goes through :class:`spore_ros.pipeline.RefinePipeline` once per method, exactly as
+the node would process it; "init" (the bag's initial poses, through the same pipeline) is always a method so
+that the refiner is compared with its input. Accuracy needs ``/ground_truth_poses`` in the bag; frames without
+them count as such and only enter latency and plausibility.
+
+Numbers (all percent except latency):
+- ``add_auc`` / ``ad_auc`` / ``adi_auc``: mean over object classes of the VOCap AUC up to 10 cm (YCB-Video
+  tables; AD uses ADI for ids 13, 16, 19, 20, 21), and the same pooled over objects under ``pooled``;
+  ``per_class`` the per-class values.
+- ``ad_recall_01d`` / ``005d`` / ``002d``: share with AD below 10 / 5 / 2 % of the diameter.
+- ``plausibility``: share of objects whose returned pose is physically plausible among those with a known
+  status (a plane was found), and the count per status.
+- ``latency_ms``: the pipeline's total per frame (decode, refine, plausibility) and the refine stage alone.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spore_core.frame import Frame
+from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, pose_errors, summarize
+from spore_core.objects.registry import ObjectModel
+
+METHOD_INIT = "init"
+
+
+@dataclass
+class MethodRecord:
+    """Everything measured for one method over the evaluated frames.
+
+    Attributes:
+        name: method name ("init", "icp", "spore").
+        errors: per-frame pose errors (frames with ground truth only).
+        statuses: plausibility status of every returned object pose (:data:`plausibility.STATUSES`).
+        total_ms / refine_ms: per processed frame, milliseconds.
+        rejected: {reason: frames} the pipeline refused.
+        poses: (M, 4, 4) returned poses of the kept frames (``EvalRun.frames``), by frame index.
+    """
+
+    name: str
+    errors: list[PoseErrors] = field(default_factory=list)
+    statuses: list[str] = field(default_factory=list)
+    total_ms: list[float] = field(default_factory=list)
+    refine_ms: list[float] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)
+    poses: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def all_errors(self) -> PoseErrors:
+        return PoseErrors.concatenate(self.errors)
+
+
+@dataclass
+class EvalRun:
+    """Result of :func:`evaluate_bags`: per-method records, the first frames (for overlays) and frame counts."""
+
+    methods: dict[str, MethodRecord]
+    frames: list[Frame]
+    bags: list[str]
+    n_frames: int = 0
+    n_without_gt: int = 0
+    wall_s: float = 0.0
+    errors: list[str] = field(default_factory=list)  # BagError messages of damaged bags (frames before kept)
+
+
+def _latency(values: Sequence[float]) -> dict[str, float]:
+    if not values:
+        return {"mean": float("nan"), "median": float("nan"), "p90": float("nan"), "max": float("nan")}
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+            "max": float(v.max())}
+
+
+def _per_class(errors: PoseErrors, registry: Mapping[int, ObjectModel]) -> dict[str, dict[str, Any]]:
+    out = {}
+    for c in np.unique(errors.object_ids):
+        sel = errors.object_ids == c
+        out[str(int(c))] = {"name": registry[int(c)].name, "objects": int(sel.sum()),
+                            "add_auc": auc(errors.add[sel]), "ad_auc": auc(errors.ad[sel]),
+                            "adi_auc": auc(errors.adi[sel])}
+    return out
+
+
+def summarize_method(rec: MethodRecord, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
+    """JSON-ready numbers of one method (see the module docstring)."""
+    out: dict[str, Any] = {"frames": len(rec.total_ms), "rejected": dict(rec.rejected)}
+    err = rec.all_errors()
+    out["objects_with_gt"] = int(len(err.add))
+    if len(err.add):
+        out.update(summarize(err, per_class=True))
+        pooled = summarize(err, per_class=False)
+        out["pooled"] = {k: pooled[k] for k in ("add_auc", "ad_auc", "adi_auc")}
+        out["per_class"] = _per_class(err, registry)
+    counts = {s: rec.statuses.count(s) for s in sorted(set(rec.statuses))}
+    known = sum(n for s, n in counts.items() if s != "unknown")
+    out["plausibility"] = {"rate": 100.0 * counts.get("plausible", 0) / known if known else None,
+                           "known": known, "counts": counts}
+    out["latency_ms"] = {"total": _latency(rec.total_ms), "refine": _latency(rec.refine_ms)}
+    return out
+
+
+def _frames_until_damage(bag: str | Path, errors: list[str]) -> Iterator[Any]:
+    """Frames of ``bag`` (streamed) up to the damage of a bad bag, whose :class:`BagError` message goes to
+    ``errors``."""
+    from spore_ros.tools.bag_io import BagError, read_frames
+
+    try:
+        yield from read_frames(bag)
+    except BagError as err:
+        errors.append(str(err))
+
+
+def evaluate_bags(
+    bags: Iterable[str | Path],
+    registry: Mapping[int, ObjectModel],
+    backend: str = "icp",
+    *,
+    params: Any = None,
+    device: str = "cpu",
+    backend_kwargs: Mapping[str, Any] | None = None,
+    max_frames: int = 0,
+    keep_frames: int = 3,
+) -> EvalRun:
+    """Run "init" and ``backend`` over every frame of ``bags`` (in order) and record what they return.
+
+    Args:
+        bags: MCAP files as written by ``spore convert`` / ``spore make-bag``.
+        registry: id -> model of every object in the bags.
+        backend: "icp", "spore" or "init" (then only "init" is evaluated).
+        params: :class:`spore_ros.pipeline.PipelineParams` (None = defaults).
+        device: torch device of the spore backend.
+        backend_kwargs: extra backend constructor options (e.g. weights).
+        max_frames: stop after this many frames over all bags (0 = all).
+        keep_frames: keep the first this many frames and their poses (for overlays; the rest are dropped so
+            that a whole test set never sits in memory).
+    A damaged bag (truncated, wrong schema, missing topics) does not stop the run: the frames before the
+    damage are evaluated and the :class:`spore_ros.tools.bag_io.BagError` message is kept in ``EvalRun.errors``.
+    Raises:
+        ``spore_ros.pipeline.BackendError``.
+    """
+    from msg_bridge.poses import pose_array_to_matrices
+    from spore_ros.tools.bag_io import bag_frame_to_frame
+    from spore_ros.pipeline import RefinePipeline, make_backend
+
+    if max_frames < 0 or keep_frames < 0:
+        raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
+    names = [METHOD_INIT] + ([backend] if backend != METHOD_INIT else [])
+    pipelines = {n: RefinePipeline(registry, make_backend(n, registry, device=device, **(
+        dict(backend_kwargs or {}) if n != METHOD_INIT else {})), params) for n in names}
+    records = {n: MethodRecord(n) for n in names}
+    run = EvalRun(records, [], [str(b) for b in bags])
+    t0 = time.perf_counter()
+    for bag in run.bags:
+        for p in pipelines.values():
+            p.reset()  # every bag restarts its clock
+        for bf in _frames_until_damage(bag, run.errors):
+            if max_frames and run.n_frames >= max_frames:
+                break
+            try:
+                frame = bag_frame_to_frame(bf) if bf.complete else None
+            except ValueError:  # undecodable images / poses: the pipelines below say why
+                frame = None
+            if frame is None:
+                for name, pipe in pipelines.items():
+                    res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+                    reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
+                    records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
+                continue
+            k = run.n_frames
+            run.n_frames += 1
+            if k < keep_frames:
+                run.frames.append(frame)
+            gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
+            has_gt = False
+            for name, pipe in pipelines.items():
+                rec = records[name]
+                res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+                if not res.ok:
+                    rec.rejected[res.reason] = rec.rejected.get(res.reason, 0) + 1
+                    continue
+                rec.total_ms.append(float(res.timings_ms.get("total", 0.0)))
+                rec.refine_ms.append(float(res.timings_ms.get("refine", 0.0)))
+                ids, poses = res.frame.object_ids, res.result.poses
+                if k < keep_frames:
+                    rec.poses[k] = poses
+                plaus = res.plausibility or []
+                rec.statuses.extend(getattr(p, "status", "unknown") for p in plaus)
+                rec.statuses.extend("unknown" for _ in range(len(ids) - len(plaus)))
+                if gt is not None and len(gt) == len(ids):
+                    has_gt = True
+                    rec.errors.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+            run.n_without_gt += not has_gt
+        else:
+            continue
+        break  # max_frames reached inside a bag
+    run.wall_s = time.perf_counter() - t0
+    return run
+
+
+def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
+    """The JSON report of a run: bags, frame counts and :func:`summarize_method` per method."""
+    return {
+        "bags": run.bags,
+        "frames": run.n_frames,
+        "frames_without_ground_truth": run.n_without_gt,
+        "wall_s": run.wall_s,
+        "methods": {n: summarize_method(r, registry) for n, r in run.methods.items()},
+    }
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:6.1f}" if isinstance(value, (int, float)) else f"{'-':>6}"
+
+
+def format_table(rep: Mapping[str, Any]) -> str:
+    """Human-readable summary of :func:`report` output (one row per method, then per-class AD AUC)."""
+    lines = [f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
+             f"{rep['frames_without_ground_truth']} without ground truth"]
+    lines.append(f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
+                 f"{'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
+    for name, m in rep["methods"].items():
+        pr = m["plausibility"]["rate"]
+        lat = m["latency_ms"]["total"]
+        lines.append(f"{name:<8} {_fmt(m.get('add_auc'))} {_fmt(m.get('ad_auc'))} {_fmt(m.get('adi_auc'))} "
+                     f"{_fmt(m.get('ad_recall_01d'))} {_fmt(m.get('ad_recall_005d'))} {_fmt(m.get('ad_recall_002d'))} "
+                     f"{(f'{pr:7.1f}' if pr is not None else '      -')} {lat['mean']:8.1f} {lat['p90']:7.1f}")
+    first = next(iter(rep["methods"].values()), {})
+    if first.get("per_class"):
+        names = list(rep["methods"])
+        lines.append("per class AD AUC: " + "  ".join(names))
+        for c, info in first["per_class"].items():
+            vals = "  ".join(f"{rep['methods'][n].get('per_class', {}).get(c, {}).get('ad_auc', float('nan')):5.1f}"
+                             for n in names)
+            lines.append(f"  {int(c):3d} {info['name']:<24} n={info['objects']:<4d} {vals}")
+    return "\n".join(lines)
