@@ -1,4 +1,4 @@
-# Parameters of the spore refiner node; spore_ros/node/params.py holds their descriptions and ranges
+# Parameters of the spore refiner node; spore_ros/params.py holds their descriptions and ranges
 # (`ros2 param describe` shows them). The node loads this file from its share directory unless another
 # --params-file is given; `-p name:=value` overrides either.
 /**:

@@ -633,3 +633,27 @@ def build_outputs(res: PipelineResult, types: MsgTypes) -> dict[str, Any]:
     if res.source is None:
         raise ValueError("this PipelineResult was not produced by RefinePipeline.process")
     return res.source.build_outputs(res, types)
+
+
+def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = None,
+                  backend: Refiner | None = None) -> RefinePipeline:
+    """The pipeline of node parameters ``p`` (:class:`spore_ros.params.NodeParams`): the one way the node, its
+    worker process and the tools build it. ``registry`` / ``backend`` given replace the ones ``p`` names.
+
+    Raises:
+        ValueError: the object registry cannot be loaded; BackendError: the backend cannot be made.
+    """
+    if registry is None:
+        from spore_core.objects.model_io import load_registry
+        from spore_ros.params import resolve_registry
+
+        registry = load_registry(resolve_registry(p.registry))
+    if backend is None:
+        kwargs: dict[str, Any] = {"device": p.device}
+        if p.weights:
+            kwargs["weights"] = p.weights
+        backend = make_backend(p.backend, registry, **kwargs)
+    params = PipelineParams(max_pixels=p.max_pixels, min_mask_pixels=p.min_mask_pixels, marker_mode=p.marker_mode,
+                            publish_plane=p.publish_plane, node_name=node_name)
+    return RefinePipeline(registry, backend, params)
+

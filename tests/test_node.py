@@ -20,7 +20,7 @@ from ros_harness import (
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
-from spore_ros.node.params import PARAM_SPECS, params_from_values
+from spore_ros.params import PARAM_SPECS, params_from_values
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

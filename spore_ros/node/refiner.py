@@ -11,7 +11,7 @@ The node holds no pose math and no message conversion: it wires rclpy to
   in a spawned worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking
   messages; a dead worker is logged, its frame rejected as ``worker_died``, and the worker respawned),
 - :mod:`spore_ros.node.qos` (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
-- :mod:`spore_ros.node.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
+- :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
 reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``), so that
@@ -44,7 +44,7 @@ from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
 from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
 
-from spore_ros.node import params as node_params
+from spore_ros import params as node_params
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
 from spore_ros.node.worker import ProcessRefiner, WorkerConfig, WorkerDied, WorkerStopped
 from spore_ros.node.sync import ApproximateTimeSync, KeepLatestWorker, stamp_to_ns
@@ -70,7 +70,7 @@ OUTPUT_TYPES: dict[str, type] = {
 
 
 class RefinerNode(Node):
-    """The refiner node; parameters as in :data:`spore_ros.node.params.PARAM_SPECS`.
+    """The refiner node; parameters as in :data:`spore_ros.params.PARAM_SPECS`.
 
     Args:
         node_name: ROS node name (remappable with ``-r __node:=...``).

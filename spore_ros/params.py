@@ -207,7 +207,7 @@ def share_dir() -> Path:
             pass
     except ImportError:
         pass
-    return Path(__file__).resolve().parents[2]
+    return Path(__file__).resolve().parents[1]
 
 
 def default_params_file() -> Path:

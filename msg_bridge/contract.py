@@ -1,0 +1,43 @@
+"""The node's topic contract, in one place: every input and output topic with its ROS 2 message type.
+
+Names are relative to the node's namespace (remappable) except ``/diagnostics``, which is global by convention.
+The rclpy node, the worker process, the bag reader and writer, the replay, the benchmarks and the tests all
+take their topic names and types from here; ``MsgTypes.cls(type_name)`` gives the class for either world.
+"""
+from __future__ import annotations
+
+#: the four synchronised inputs, in synchroniser order: name -> message type
+INPUTS: dict[str, str] = {
+    "depth": "sensor_msgs/msg/Image",
+    "camera_info": "sensor_msgs/msg/CameraInfo",
+    "masks": "sensor_msgs/msg/Image",
+    "initial_poses": "geometry_msgs/msg/PoseArray",
+}
+#: indices of the inputs in synchroniser order
+DEPTH, CAMERA_INFO, MASKS, INITIAL_POSES = range(4)
+
+TOPIC_REFINED_POSES = "refined_poses"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+TOPIC_MARKERS = "refined_markers"
+TOPIC_PLANE = "plane"
+
+#: every output: topic -> message type (``build_outputs`` keys)
+OUTPUTS: dict[str, str] = {
+    TOPIC_REFINED_POSES: "geometry_msgs/msg/PoseArray",
+    TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    TOPIC_MARKERS: "visualization_msgs/msg/MarkerArray",
+    TOPIC_PLANE: "visualization_msgs/msg/Marker",
+}
+
+#: bag-only topics (recordings and replays): ground truth and the static camera transform
+GROUND_TRUTH = "ground_truth_poses"
+TF_STATIC = "/tf_static"
+BAG_EXTRAS: dict[str, str] = {
+    GROUND_TRUTH: "geometry_msgs/msg/PoseArray",
+    TF_STATIC: "tf2_msgs/msg/TFMessage",
+}
+
+
+def bag_topic(name: str) -> str:
+    """The topic a bag stores ``name`` under: relative names go to the root namespace (``depth`` -> ``/depth``)."""
+    return name if name.startswith("/") else "/" + name
