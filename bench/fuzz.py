@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     from msg_bridge.types import RCLPY_TYPES, rosbags_types
     from spore_core.objects.ycbv_models import ycbv_registry
     from tests.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
-    from spore_ros.pipeline import REASONS, TOPIC_DIAGNOSTICS, PipelineParams, RefinePipeline, build_outputs, make_backend
+    from msg_bridge.contract import TOPIC_DIAGNOSTICS
+    from spore_core.refine.backends import make_backend
+    from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs
 
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
     registry = ycbv_registry()

@@ -29,7 +29,7 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
 from spore_core.geometry import axis_angle_to_matrix  # noqa: E402
-from spore_core.icp.refiner import IcpRefiner  # noqa: E402
+from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
 from spore_core.scene.plane import fit_plane, plane_from_param  # noqa: E402
 from spore_core.assessment.plausibility import evaluate_poses  # noqa: E402
 from spore_core.synthesis.scene_gen import generate_frames  # noqa: E402
@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.objects_per_frame
     frames = generate_frames(reg, args.frames, args.seed, n_objects=(n, n))
     gen_s = time.perf_counter() - t0
-    icp = None if args.no_icp else IcpRefiner.from_config()
+    icp = None if args.no_icp else make_backend("icp", reg, settings=load_backend_settings(
+        ROOT / "config" / "backends.yaml")["icp"])
     rng = np.random.default_rng(args.seed)
 
     counts = {k: [0, 0] for k in ("gt", "gt_true_plane", "init", "icp")}

@@ -27,9 +27,9 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.icp.refiner import IcpRefiner  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize  # noqa: E402
-from spore_core.refine.api import InitRefiner, Refiner  # noqa: E402
+from spore_core.refine.api import Refiner  # noqa: E402
+from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 
 #: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
@@ -38,36 +38,41 @@ DEFAULT_SEED = 2022
 MIN_OBJECTS_PER_FRAME = 5
 DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
 
-def _spore(**kw) -> Callable[[], Refiner]:
-    """Factory of the learned refiner (shipped weights) with ``kw`` options; imported lazily (torch)."""
-    def make() -> Refiner:
-        from spore_core.agent.refiner import SporeRefiner
+#: the backends' settings: the file the node and the tools read (spore_core.refine.backends)
+BACKEND_CONFIG = ROOT / "config" / "backends.yaml"
 
-        return SporeRefiner(**kw)
+
+def backend(name: str, **overrides) -> Callable[[], Refiner]:
+    """Factory of backend ``name`` of the registry with the settings of :data:`BACKEND_CONFIG` and ``overrides``
+    (ablations switch a part off); built lazily (torch, weights)."""
+    def make() -> Refiner:
+        from spore_core.objects.ycbv_models import ycbv_registry
+
+        settings = load_backend_settings(BACKEND_CONFIG)[name]
+        return make_backend(name, ycbv_registry(), settings=settings, **overrides)
 
     return make
 
 
-#: method name -> factory; later issues add "spore" and ablations here.
+#: method name -> factory: every backend of the registry, and ablations of the learned one (same weights)
 METHODS: dict[str, Callable[[], Refiner]] = {
-    "init": InitRefiner,
-    "icp": IcpRefiner.from_config,  # the tuned setting of config/icp.yaml (whichever estimator won)
-    "icp_p2pl": lambda: IcpRefiner.from_config(estimator="point_to_plane"),  # the paper's P2Pl-ICP row
-    # issue 4: the learned refiner and its ablations (same weights; the ablations switch a part off)
-    "spore": _spore(),
-    "spore_no_plausibility": _spore(use_plausibility_channel=False),
-    "spore_no_scoring": _spore(use_scoring=False),
-    "spore_it1": _spore(iterations=1),
-    "spore_it2": _spore(iterations=2),
-    "spore_it5": _spore(iterations=5),
-    "spore_icp": _spore(polish_icp=True),
+    "init": backend("init"),
+    "icp": backend("icp"),  # the tuned setting (bench/tune_icp.py)
+    "icp_p2pl": backend("icp_p2pl"),  # the paper's P2Pl-ICP row
+    "spore": backend("spore"),
+    "spore_no_plausibility": backend("spore", use_plausibility_channel=False),
+    "spore_no_scoring": backend("spore", use_scoring=False),
+    "spore_it1": backend("spore", iterations=1),
+    "spore_it2": backend("spore", iterations=2),
+    "spore_it5": backend("spore", iterations=5),
+    "spore_icp": backend("spore_icp"),
 }
 
 #: rows on frames of meshes no method was trained or tuned on (pybullet's held-out random meshes)
 HELDOUT_METHODS: dict[str, Callable[[], Refiner]] = {
-    "init_heldout_meshes": InitRefiner,
-    "icp_heldout_meshes": IcpRefiner.from_config,
-    "spore_heldout_meshes": _spore(),
+    "init_heldout_meshes": backend("init"),
+    "icp_heldout_meshes": backend("icp"),
+    "spore_heldout_meshes": backend("spore"),
 }
 DEFAULT_HELDOUT_FRAMES = 20
 

@@ -1,7 +1,7 @@
-"""Tune the ICP baseline on a VALIDATION split and write config/icp.yaml.
+"""Tune the ICP baseline on a VALIDATION split; write the sweep to bench/results/tune_icp.json.
 
     python bench/tune_icp.py [--frames 15] [--seed 7] [--fracs 0.02,0.05,0.1] [--schedules "1;4,2,1;8,4,2,1"]
-                             [--centroid 0,1] [--visible 1] [--out config/icp.yaml]
+                             [--centroid 0,1] [--visible 1] [--out bench/results/tune_icp.json]
 
 Sweeps the fine correspondence threshold (fraction of the model diameter) x the coarse-to-fine schedule
 (multipliers of the fine threshold; "1" = a single threshold) x centroid initialisation x the estimator (and,
@@ -9,9 +9,9 @@ optionally, whole-model vs visible-surface source: the first sweep found the vis
 setting, so it is fixed by default) on frames generated with a seed different from the benchmark's
 (bench/refine.py uses 2022). The total ICP iteration budget (``--iterations``, 30 as the paper) is the same for
 every setting: a schedule splits it across its stages. Picks the setting with the best ADD AUC, writes it with the
-sweep table to ``--out`` (read by ``IcpRefiner.from_config()``; its ``per_estimator`` section holds the best
-single-threshold setting of each estimator, the paper's P2Pl-ICP row for point-to-plane) and prints the table and
-the lines to paste into spore_core/icp/refiner.py's constants. "kept init" counts the objects a setting left unrefined
+sweep table to ``--out`` (its ``per_estimator`` section holds the best single-threshold setting of each estimator,
+the paper's P2Pl-ICP row for point-to-plane) and prints the table and the ``icp`` / ``icp_p2pl`` sections to
+paste into config/backends.yaml, the file every tool and the node read. "kept init" counts the objects a setting left unrefined
 (too few observed points, or no stage found correspondences / the fit drifted off all of them).
 """
 from __future__ import annotations
@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+import json
+
 import yaml
 
 BENCH = Path(__file__).resolve().parent
@@ -31,7 +33,7 @@ import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluatio
 from spore_core.frame import Frame  # noqa: E402
 from spore_core.refine.api import RefineResult  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
-from spore_core.icp.refiner import ESTIMATORS, TUNED_ITERATIONS, IcpRefiner  # noqa: E402
+from spore_core.icp.refiner import ESTIMATORS, IcpRefiner, IcpSettings  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
 
 DEFAULT_FRACS = (0.02, 0.05, 0.1)
@@ -62,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--schedules", default=DEFAULT_SCHEDULES, help="';'-separated, each a ','-separated list")
     parser.add_argument("--centroid", default="0,1", help="centroid initialisation values to try (0/1)")
     parser.add_argument("--visible", default="1", help="visible_only values to try (0/1)")
-    parser.add_argument("--iterations", type=int, default=TUNED_ITERATIONS, help="total per object, all stages")
-    parser.add_argument("--out", type=Path, default=BENCH.parent / "config" / "icp.yaml")
+    parser.add_argument("--iterations", type=int, default=IcpSettings().iterations, help="total per object, all stages")
+    parser.add_argument("--out", type=Path, default=BENCH / "results" / "tune_icp.json")
     args = parser.parse_args(argv)
     if args.seed == bench_refine.DEFAULT_SEED:
         parser.error(f"--seed {args.seed} is the benchmark's held-out seed; tune on another split")
@@ -77,13 +79,13 @@ def main(argv: list[str] | None = None) -> int:
     n_obj = sum(len(f.object_ids) for f in frames)
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     print(f"validation: {len(frames)} frames, {n_obj} objects ({args.objects}, seed {args.seed})")
-    init = bench_refine.evaluate_method(bench_refine.InitRefiner(), frames, registry, sym_ids, plausibility=False)
+    init = bench_refine.evaluate_method(bench_refine.METHODS["init"](), frames, registry, sym_ids, plausibility=False)
     print(f"init: ADD AUC {init['add_auc']:.1f}, AD AUC {init['ad_auc']:.1f}, ADI AUC {init['adi_auc']:.1f}")
 
     sweep = []
     for est, vis, frac, sch, cen in itertools.product(estimators, visibles, fracs, schedules, centroids):
         t0 = time.perf_counter()
-        refiner = _CountingRefiner(IcpRefiner(frac, args.iterations, vis, estimator=est, schedule=sch,
+        refiner = _CountingRefiner(IcpRefiner(threshold_frac=frac, iterations=args.iterations, visible_only=vis, estimator=est, schedule=sch,
                                               centroid_init=cen))
         row = bench_refine.evaluate_method(refiner, frames, registry, sym_ids, plausibility=False)
         entry = {"estimator": est, "visible_only": vis, "threshold_frac": frac, "schedule": list(sch),
@@ -123,15 +125,16 @@ def main(argv: list[str] | None = None) -> int:
         "sweep": sweep,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    header = "# ICP baseline settings, written by bench/tune_icp.py (best ADD AUC on the validation split).\n"
-    args.out.write_text(header + yaml.safe_dump(config, sort_keys=False))
+    args.out.write_text(json.dumps(config, indent=1))
     print(f"best: {best}\nwrote {args.out}")
-    print("paste into spore_core/icp/refiner.py:\n"
-          f"TUNED_THRESHOLD_FRAC = {best['threshold_frac']}\nTUNED_ITERATIONS = {args.iterations}\n"
-          f"TUNED_VISIBLE_ONLY = {best['visible_only']}\nTUNED_ESTIMATOR = {best['estimator']!r}\n"
-          f"TUNED_SCHEDULE = {tuple(best['schedule'])!r}\nTUNED_CENTROID_INIT = {best['centroid_init']}\n"
-          "TUNED_PER_ESTIMATOR = "
-          + repr({e: {k: v[k] for k in ("threshold_frac", "visible_only")} for e, v in per_estimator.items()}))
+    p2pl = per_estimator.get("point_to_plane")
+    sections = {"icp": {k: config[k] for k in ("estimator", "threshold_frac", "schedule", "iterations",
+                                               "visible_only", "centroid_init")}}
+    if p2pl is not None:
+        sections["icp_p2pl"] = {"estimator": "point_to_plane", "threshold_frac": p2pl["threshold_frac"],
+                                "schedule": [1.0], "iterations": args.iterations,
+                                "visible_only": p2pl["visible_only"], "centroid_init": False}
+    print("paste into config/backends.yaml:\n" + yaml.safe_dump(sections, sort_keys=False))
     return 0
 
 

@@ -6,7 +6,8 @@
     objects:
       registry: "ycbv"
     refiner:
-      backend: "spore_icp"  # spore_icp | spore | icp | init
+      backend: "spore_icp"  # spore_icp | spore | icp | icp_p2pl | init
+      backend_config: "config/backends.yaml"  # settings of every backend
       device: "cpu"
       weights: ""
       worker: "process"  # process | thread

@@ -6,6 +6,9 @@ take their topic names and types from here; ``MsgTypes.cls(type_name)`` gives th
 """
 from __future__ import annotations
 
+#: the node's default name, also the name of its own status on /diagnostics (replays use it too)
+NODE_NAME = "spore_refiner"
+
 #: the four synchronised inputs, in synchroniser order: name -> message type
 INPUTS: dict[str, str] = {
     "depth": "sensor_msgs/msg/Image",

@@ -12,15 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-from spore_ros.pipeline import BACKENDS
+from msg_bridge import contract
+from msg_bridge.outputs import MARKER_MODES
+from spore_core.refine.backends import BACKEND_NAMES
 
 PACKAGE = "spore_ros"
 
-#: the four synchronised inputs, in synchroniser order
-INPUTS: tuple[str, ...] = ("depth", "camera_info", "masks", "initial_poses")
+#: the four synchronised inputs, in synchroniser order (:data:`msg_bridge.contract.INPUTS`)
+INPUTS: tuple[str, ...] = tuple(contract.INPUTS)
 
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
-MARKER_MODES: tuple[str, ...] = ("mesh", "points", "none")
 WORKER_MODES: tuple[str, ...] = ("process", "thread")
 
 
@@ -49,9 +50,13 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("objects.registry", "ycbv",
                   "object set: 'ycbv' (built-in YCB-Video models) or a path to an objects YAML (ids, names, mesh "
                   "files, units, symmetry classes); relative paths are resolved against the package share dir"),
-        ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKENDS),
+        ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKEND_NAMES),
+        ParamSpec("refiner.backend_config", "config/backends.yaml",
+                  "settings of every backend (YAML: backend name -> settings); relative paths are resolved "
+                  "against the package share dir"),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
-        ParamSpec("refiner.weights", "", "safetensors weights of the spore backend ('' = the bundled ones)"),
+        ParamSpec("refiner.weights", "",
+                  "safetensors weights of the learned backends ('' = those of refiner.backend_config)"),
         ParamSpec("refiner.worker", "process",
                   "where refinement runs: a spawned worker process (the executor keeps taking messages while a "
                   "CPU-heavy backend holds the GIL) or a thread of the node process (debugging)",
@@ -106,6 +111,7 @@ class NodeParams:
 
     registry: str
     backend: str
+    backend_config: str
     device: str
     weights: str
     worker: str
@@ -157,6 +163,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
     return NodeParams(
         registry=v["objects.registry"],
         backend=v["refiner.backend"],
+        backend_config=v["refiner.backend_config"],
         device=v["refiner.device"],
         weights=v["refiner.weights"],
         worker=v["refiner.worker"],
@@ -215,11 +222,10 @@ def default_params_file() -> Path:
     return share_dir() / "config" / "refiner.yaml"
 
 
-def resolve_registry(spec: str, base: Path | None = None) -> str:
-    """``'ycbv'`` stays; a relative YAML path is resolved against ``base`` (default :func:`share_dir`) when it
-    does not exist relative to the working directory. Raises ValueError when the file cannot be found."""
-    if spec == "ycbv":
-        return spec
+def resolve_file(spec: str, what: str, base: Path | None = None) -> str:
+    """A file parameter's path: as given when it exists relative to the working directory, else relative to
+    ``base`` (default :func:`share_dir`, so an installed node finds its ``config/`` files). Raises ValueError
+    naming the parameter ``what`` when neither exists."""
     p = Path(os.path.expanduser(spec))
     if p.is_file():
         return str(p.resolve())
@@ -227,4 +233,56 @@ def resolve_registry(spec: str, base: Path | None = None) -> str:
         q = (base or share_dir()) / p
         if q.is_file():
             return str(q)
-    raise ValueError(f"objects.registry: no objects YAML at {spec!r} (nor under {base or share_dir()})")
+    raise ValueError(f"{what}: no file at {spec!r} (nor under {base or share_dir()})")
+
+
+def resolve_registry(spec: str, base: Path | None = None) -> str:
+    """``objects.registry``: ``'ycbv'`` stays, a YAML path is resolved by :func:`resolve_file`."""
+    return spec if spec == "ycbv" else resolve_file(spec, "objects.registry", base)
+
+
+def flatten(doc: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mapping -> ``{"a.b.c": value}`` (ROS parameter names)."""
+    flat: dict[str, Any] = {}
+    for k, v in doc.items():
+        if isinstance(v, Mapping):
+            flat.update(flatten(v, f"{prefix}{k}."))
+        else:
+            flat[f"{prefix}{k}"] = v
+    return flat
+
+
+def read_params_file(path: str | Path) -> dict[str, Any]:
+    """The parameters of a ROS 2 parameter file (``<node or /**>: {ros__parameters: {...}}``; a plain mapping is
+    taken as the parameters themselves), flattened to ROS names. Raises OSError / ValueError."""
+    from spore_core.yaml_io import read_yaml
+
+    doc = read_yaml(path)
+    doc = {} if doc is None else doc
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a YAML mapping, got {type(doc).__name__}")
+    sections = [v["ros__parameters"] for v in doc.values() if isinstance(v, dict) and "ros__parameters" in v]
+    if len(sections) > 1:
+        raise ValueError(f"{path}: parameters for {len(sections)} nodes; give a file with one")
+    params = sections[0] if sections else doc
+    if not isinstance(params, dict):
+        raise ValueError(f"{path}: ros__parameters must be a mapping")
+    return flatten(params)
+
+
+def tool_params(params_file: str | Path | None, backend: str | None = None, device: str | None = None) -> NodeParams:
+    """Node parameters for a command-line tool (``spore replay`` / ``eval`` / ``demo``): ``params_file`` (a node
+    parameter file such as config/refiner.yaml, so that a bag is refined exactly as the node would; validated
+    like the node's: an unknown or wrong-typed name is a ValueError naming it), then the explicit ``backend`` /
+    ``device`` on top.
+
+    Raises:
+        OSError: the file cannot be read; ValueError: invalid values.
+    """
+    from dataclasses import replace
+
+    p = params_from_values(read_params_file(params_file) if params_file is not None else {})
+    overrides = {k: v for k, v in (("backend", backend), ("device", device)) if v is not None}
+    if "backend" in overrides and overrides["backend"] not in BACKEND_NAMES:
+        raise ValueError(f"unknown backend {backend!r}; expected one of {list(BACKEND_NAMES)}")
+    return replace(p, **overrides)

@@ -16,17 +16,10 @@ from hypothesis import strategies as st
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
-from spore_ros.pipeline import (
-    FLAG_TINY_MASK,
-    POSE_GRID,
-    REASONS,
-    TOPIC_DIAGNOSTICS,
-    TOPIC_REFINED_POSES,
-    PipelineParams,
-    RefinePipeline,
-    build_outputs,
-    make_backend,
-)
+from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
+from spore_core.refine.backends import make_backend
+from spore_core.refine.frame_refine import FLAG_TINY_MASK, POSE_GRID
+from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs
 
 FIRST_NS = 1_000_000_000
 LATE_NS = 10**12  # later than any stamp a fuzzed case can carry: the recovery frame is never out of order
@@ -172,7 +165,7 @@ def test_build_case_rejects_an_empty_image_size():
 @example(axis=[0.0, 1.0, 1.0], angle=1.0546875, t=[0.0, 0.0, 0.0])  # normalising moved the quaternion off grid
 def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
     from spore_core.geometry import axis_angle_to_matrix, make_pose
-    from spore_ros.pipeline import snap_poses
+    from spore_core.refine.frame_refine import snap_poses
 
     T = make_pose(axis_angle_to_matrix(np.array(axis), angle), np.array(t))[None]
     S = snap_poses(T)

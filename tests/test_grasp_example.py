@@ -17,7 +17,8 @@ from geometry_msgs.msg import PoseArray
 from msg_bridge.types import RCLPY_TYPES
 from ros_harness import ROOT, bag_frames, pick_domain_id, ros_env
 from spore_core.objects.ycbv_models import ycbv_registry
-from spore_ros.pipeline import RefinePipeline, make_backend
+from spore_core.refine.backends import make_backend
+from spore_ros.pipeline import RefinePipeline
 from spore_ros.node.qos import make_qos
 
 spec = importlib.util.spec_from_file_location("grasp_target", ROOT / "examples" / "grasp_target.py")

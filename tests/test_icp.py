@@ -11,14 +11,10 @@ import open3d as o3d
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.icp.refiner import (
-    TUNED_CENTROID_INIT,
-    TUNED_ESTIMATOR,
-    TUNED_PER_ESTIMATOR,
-    TUNED_SCHEDULE,
-    IcpRefiner,
-    load_icp_config,
-)
+from pathlib import Path
+
+from spore_core.icp.refiner import IcpRefiner, IcpSettings
+from spore_core.refine.backends import BackendError, load_backend_settings, make_backend
 from spore_core.metrics import pose_errors
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.scene.render import render_scene
@@ -155,39 +151,54 @@ def test_stage_split_property(multipliers, iterations, frac):
     assert r.schedule == tuple(schedule)
 
 
-def test_config_loader(tmp_path):
-    cfg = tmp_path / "icp.yaml"
-    cfg.write_text("threshold_frac: 0.07\niterations: 12\nvisible_only: false\nsweep: []\n")
-    assert load_icp_config(cfg) == {
-        "threshold_frac": 0.07, "iterations": 12, "visible_only": False, "estimator": TUNED_ESTIMATOR,
-        "passes": 1, "schedule": TUNED_SCHEDULE, "centroid_init": TUNED_CENTROID_INIT,
-    }
-    r = IcpRefiner.from_config(cfg, iterations=5)
+def test_backend_settings_loader(tmp_path):
+    cfg = tmp_path / "backends.yaml"
+    cfg.write_text("icp:\n  threshold_frac: 0.07\n  iterations: 12\n  visible_only: false\n")
+    s = load_backend_settings(cfg)
+    assert s["icp"] == IcpSettings(threshold_frac=0.07, iterations=12, visible_only=False)
+    assert (s["icp"].estimator, s["icp"].schedule, s["icp"].centroid_init) == ("generalized", (8.0, 4.0, 2.0, 1.0),
+                                                                               False)
+    r = make_backend("icp", {}, settings=s["icp"], iterations=5)
     assert (r.threshold_frac, r.iterations, r.visible_only) == (0.07, 5, False)
-    with pytest.raises(ValueError, match="does not exist"):
-        load_icp_config(tmp_path / "missing.yaml")
+    with pytest.raises(BackendError, match="missing.yaml"):
+        load_backend_settings(tmp_path / "missing.yaml")
     both = tmp_path / "both.yaml"
-    both.write_text(
-        "threshold_frac: 0.2\nestimator: point_to_plane\nschedule: [4, 2, 1]\ncentroid_init: true\n"
-        "per_estimator:\n  point_to_plane: {threshold_frac: 0.03, visible_only: false, add_auc: 80.0}\n"
-    )
-    best = load_icp_config(both)
-    assert (best["estimator"], best["schedule"], best["centroid_init"]) == ("point_to_plane", (4.0, 2.0, 1.0), True)
-    # a named estimator is its single-threshold setting (the paper's P2Pl-ICP row), even when it is the best one
-    p2pl = load_icp_config(both, estimator="point_to_plane")
-    assert (p2pl["estimator"], p2pl["threshold_frac"], p2pl["visible_only"]) == ("point_to_plane", 0.03, False)
-    assert (p2pl["schedule"], p2pl["centroid_init"]) == ((1.0,), False)
-    gicp = load_icp_config(both, estimator="generalized")  # not in the file: the module's tuned constants
-    assert gicp["threshold_frac"] == TUNED_PER_ESTIMATOR["generalized"]["threshold_frac"]
-    assert IcpRefiner.from_config(both, estimator="point_to_plane").schedule == (1.0,)
+    both.write_text("icp:\n  threshold_frac: 0.2\n  estimator: point_to_plane\n  schedule: [4, 2, 1]\n"
+                    "  centroid_init: true\nicp_p2pl: {threshold_frac: 0.03, visible_only: false}\n")
+    best = load_backend_settings(both)["icp"]
+    assert (best.estimator, best.schedule, best.centroid_init) == ("point_to_plane", (4.0, 2.0, 1.0), True)
+    # icp_p2pl is the single-threshold point-to-plane setting (the paper's P2Pl-ICP row) whatever the file adds
+    p2pl = load_backend_settings(both)["icp_p2pl"]
+    assert (p2pl.estimator, p2pl.threshold_frac, p2pl.visible_only) == ("point_to_plane", 0.03, False)
+    assert (p2pl.schedule, p2pl.centroid_init) == ((1.0,), False)
+    assert make_backend("icp_p2pl", {}, settings=p2pl).schedule == (1.0,)
     no_list = tmp_path / "no_list.yaml"
-    no_list.write_text("schedule: 4\n")
-    with pytest.raises(ValueError, match="schedule must be a list"):
-        load_icp_config(no_list)
+    no_list.write_text("icp: {schedule: 4}\n")
+    with pytest.raises(BackendError, match="schedule must be a non-empty list"):
+        load_backend_settings(no_list)
     bad = tmp_path / "bad.yaml"
     bad.write_text("- 1\n- 2\n")
-    with pytest.raises(ValueError, match="mapping"):
-        load_icp_config(bad)
+    with pytest.raises(BackendError, match="mapping"):
+        load_backend_settings(bad)
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("icp: {threshold: 0.1}\n")
+    with pytest.raises(BackendError, match=r"backend 'icp': unknown setting\(s\) \['threshold'\]"):
+        load_backend_settings(typo)
+    other = tmp_path / "other.yaml"
+    other.write_text("icpp: {}\n")
+    with pytest.raises(BackendError, match=r"unknown backend\(s\) \['icpp'\]"):
+        load_backend_settings(other)
+
+
+def test_the_shipped_backend_settings_are_the_tuned_defaults():
+    """config/backends.yaml (what the node, the tools and bench read) holds the tuned ICP settings of
+    IcpSettings' defaults, and the learned backends' defaults of RefineParams (spore_icp: with its polish)."""
+    from spore_core.agent.refiner import RefineParams
+
+    shipped = load_backend_settings(Path(__file__).resolve().parents[1] / "config" / "backends.yaml")
+    assert shipped["icp"] == IcpSettings()
+    assert shipped["spore"].refine == RefineParams() and shipped["spore"].weights == ""
+    assert shipped["spore_icp"].refine == RefineParams(polish_icp=True)
 
 
 @pytest.mark.parametrize("kwargs", [

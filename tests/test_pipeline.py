@@ -17,19 +17,10 @@ from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
 from spore_core.refine.api import RefineResult
 from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
-from spore_ros.pipeline import (
-    FLAG_TINY_MASK,
-    REASONS,
-    TOPIC_DIAGNOSTICS,
-    TOPIC_MARKERS,
-    TOPIC_REFINED_POSES,
-    BackendError,
-    PipelineParams,
-    RefinePipeline,
-    build_outputs,
-    load_params_yaml,
-    make_backend,
-)
+from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_REFINED_POSES
+from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
+from spore_core.refine.frame_refine import FLAG_TINY_MASK
+from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs, make_pipeline
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 ROSBAGS = rosbags_types()
@@ -325,7 +316,9 @@ def test_fuzzed_images_never_raise(registry, bag_frames, field, which, value):
     assert pipe.process(*msgs_of(bag_frames[1])).ok
 
 
-def test_params_validation_and_yaml(tmp_path):
+def test_params_validation_and_params_file(tmp_path, registry):
+    from spore_ros.params import tool_params
+
     with pytest.raises(ValueError, match="marker_mode"):
         PipelineParams(marker_mode="fancy")
     with pytest.raises(ValueError, match="min_mask_pixels"):
@@ -334,10 +327,27 @@ def test_params_validation_and_yaml(tmp_path):
         PipelineParams.from_dict({"min_mask_pixel": 3})
     path = tmp_path / "p.yaml"
     path.write_text("/**:\n  ros__parameters:\n    refiner: {backend: init}\n    limits: {min_mask_pixels: 7}\n"
-                    "    outputs: {markers: false, plane: false}\n")
-    params, flat = load_params_yaml(path)
-    assert params.min_mask_pixels == 7 and params.marker_mode == "none" and not params.publish_plane
-    assert flat["refiner.backend"] == "init"
+                    "    outputs: {marker_mode: none, plane: false}\n")
+    p = tool_params(path)
+    assert p.min_mask_pixels == 7 and p.marker_mode == "none" and not p.publish_plane
+    assert p.backend == "init"
+    pipe = make_pipeline(p, "n", registry=registry)
+    assert (pipe.params.min_mask_pixels, pipe.params.marker_mode, pipe.params.publish_plane) == (7, "none", False)
+
+
+@pytest.mark.parametrize("body, named", [
+    ("outputs: {markers: false}", "outputs.markers"),  # a key the node does not have (was: silently mapped)
+    ("limits: {slop_s: 0.1}", "limits.slop_s"),  # a known last segment under the wrong section
+    ("refiner: {iterations: 5}", "refiner.iterations"),  # never a node parameter
+    ("sync: {slop_s: fast}", "sync.slop_s"),  # wrong type
+])
+def test_params_file_with_an_unknown_or_bad_key_is_an_error_naming_it(tmp_path, body, named):
+    from spore_ros.params import tool_params
+
+    path = tmp_path / "p.yaml"
+    path.write_text(f"/**:\n  ros__parameters:\n    {body}\n")
+    with pytest.raises(ValueError, match=named.replace(".", r"\.")):
+        tool_params(path)
 
 
 def test_make_backend(registry):
@@ -353,14 +363,49 @@ def test_make_backend_spore_icp_is_the_policy_with_its_icp_polish(registry):
     assert (polished.name, polished.params.polish_icp) == ("spore_icp", True)
 
 
-def test_tool_options_explicit_arguments_win_over_the_params_file(tmp_path):
-    from spore_ros.pipeline import tool_options
+def test_tool_params_explicit_arguments_win_over_the_params_file(tmp_path):
+    from spore_core.refine.backends import SporeSettings
+    from spore_ros.params import tool_params
+    from spore_ros.pipeline import backend_settings
 
     f = tmp_path / "p.yaml"
     f.write_text("/**:\n  ros__parameters:\n    refiner:\n      backend: spore_icp\n      weights: w.safetensors\n")
-    from_file = tool_options(f, None, None)
+    from_file = tool_params(f, None, None)
     assert (from_file.backend, from_file.device) == ("spore_icp", "cpu")
-    assert from_file.backend_kwargs["weights"] == "w.safetensors"  # the learned backends get the node's weights
-    explicit = tool_options(f, "icp", "cpu")
-    assert (explicit.backend, explicit.backend_kwargs) == ("icp", {})
-    assert tool_options(None, None, None).backend == "spore_icp"  # the node's default
+    settings = backend_settings(from_file)
+    assert isinstance(settings, SporeSettings) and settings.weights == "w.safetensors"  # the node's weights
+    assert settings.refine.polish_icp  # spore_icp's section of config/backends.yaml
+    explicit = tool_params(f, "icp", "cpu")
+    assert explicit.backend == "icp" and not isinstance(backend_settings(explicit), SporeSettings)
+    assert tool_params(None, None, None).backend == "spore_icp"  # the node's default
+
+
+@pytest.mark.parametrize("name", BACKEND_NAMES)
+def test_every_backend_publishes_every_output_topic_of_the_contract(registry, bag_frames, name):
+    """The node's default parameters (markers and plane on) on a demo frame with a table: each backend's
+    outputs are exactly the contract's topics, each of its type, stamped with the input header, and the plane
+    marker is the plane the plausibility was judged against (the learned backends once lost it: their result
+    type had no plane, so 'plane' was never published)."""
+    from msg_bridge.contract import OUTPUTS, TOPIC_PLANE
+    from spore_ros.params import tool_params
+
+    pipe = make_pipeline(tool_params(None, name), "spore_refiner", registry=registry)
+    bf = bag_frames[0]
+    res = pipe.process(*msgs_of(bf))
+    assert res.ok, (res.reason, res.detail)
+    assert res.plane is not None and res.result.plane is not None
+    assert res.plausibility is not None and len(res.plausibility) == len(res.object_ids)
+    out = build_outputs(res, ROSBAGS)
+    assert set(out) == set(OUTPUTS)
+    for topic, msg in out.items():
+        assert msg.__msgtype__ == OUTPUTS[topic], topic
+        header = msg.header if hasattr(msg, "header") else msg.markers[0].header
+        assert stamp_to_ns(header.stamp) == stamp_to_ns(bf.initial_poses.header.stamp), topic
+        assert header.frame_id == bf.initial_poses.header.frame_id, topic
+    centre = out[TOPIC_PLANE].pose.position  # the marker lies on the plane the objects were judged against
+    n, d = res.plane[:3] / np.linalg.norm(res.plane[:3]), res.plane[3] / np.linalg.norm(res.plane[:3])
+    assert abs(n @ [centre.x, centre.y, centre.z] + d) < 1e-6
+    values = {kv.key: kv.value for kv in out[TOPIC_DIAGNOSTICS].status[0].values}
+    assert values["backend"] == name
+    if name != "init":  # every refining backend's plausibility time is reported, wherever it was computed
+        assert float(values["ms_plausibility"]) > 0.0

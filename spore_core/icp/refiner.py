@@ -23,15 +23,13 @@ Per object of a frame:
 Objects with fewer than ``min_points`` observed points, fits for which no stage found correspondences (fitness 0),
 and non-finite fits keep their initial pose with a note in :attr:`RefineResult.notes`.
 
-Configuration: the tuned defaults are the module constants below (``bench/tune_icp.py`` prints the line to paste);
-``IcpRefiner.from_config()`` reads ``config/icp.yaml`` (written by the same script) from the source tree or from an
-installed ``share/spore_ros/config``, falling back to the constants when no file is found.
+Configuration: :class:`IcpSettings` (defaults: the setting tuned by ``bench/tune_icp.py``); the node and the tools
+take the values of ``config/backends.yaml`` through :mod:`spore_core.refine.backends`.
 """
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -43,24 +41,6 @@ from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.scene.render import project_bbox, raycaster_for
 
-# Tuned on a validation split by bench/tune_icp.py (seed 7, 15 frames, 83 objects; see config/icp.yaml for the
-# sweep table). The coarse-to-fine schedule won for generalized ICP (ADD AUC 92.4 vs 90.4 single-threshold at the
-# same fine threshold; 4,2,1 gave 92.3), with the same 30-iteration total; centroid init helped single thresholds
-# only and is off.
-TUNED_THRESHOLD_FRAC = 0.05
-TUNED_ITERATIONS = 30
-TUNED_VISIBLE_ONLY = True
-TUNED_ESTIMATOR = "generalized"
-TUNED_PASSES = 1
-TUNED_SCHEDULE: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
-TUNED_CENTROID_INIT = False
-#: best SINGLE-THRESHOLD setting of each estimator on the same sweep (no schedule, no centroid init): the paper's
-#: P2Pl-ICP row next to the tuned one
-TUNED_PER_ESTIMATOR = {
-    "point_to_plane": {"threshold_frac": 0.05, "visible_only": True},
-    "generalized": {"threshold_frac": 0.1, "visible_only": True},
-}
-
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
 #: degenerate on a single visible planar face (it slides along it), which box-shaped objects often show.
 ESTIMATORS = ("point_to_plane", "generalized")
@@ -68,71 +48,71 @@ ESTIMATORS = ("point_to_plane", "generalized")
 MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
-CONFIG_NAME = "icp.yaml"
 
 
-def config_path() -> Path | None:
-    """Where ``icp.yaml`` is: the source tree's ``config/`` first, then ``<prefix>/share/spore_ros/config/``."""
-    here = Path(__file__).resolve()
-    candidates = [here.parents[2] / "config" / CONFIG_NAME]
-    # setup.py installs config/*.yaml into <prefix>/share/spore_ros/config; with colcon this file sits at
-    # <prefix>/lib/pythonX.Y/site-packages/spore_core/icp.py, i.e. <prefix> = parents[5]
-    prefixes = [Path(sys.prefix)] + ([here.parents[5]] if len(here.parents) > 5 else [])
-    candidates += [pre / "share" / "spore_ros" / "config" / CONFIG_NAME for pre in prefixes]
-    for c in candidates:
-        if c.is_file():
-            return c
-    return None
+@dataclass(frozen=True)
+class IcpSettings:
+    """Settings of :class:`IcpRefiner`. The defaults are the setting tuned by ``bench/tune_icp.py`` on its
+    validation split (seed 7, 15 frames, 83 objects: generalized ICP, coarse to fine 8-4-2-1 x 0.05 diameter,
+    ADD AUC 92.4 against 90.4 for the best single threshold); ``config/backends.yaml`` holds the values the node
+    and the tools use.
 
-
-def load_icp_config(path: str | Path | None = None, estimator: str | None = None) -> dict[str, Any]:
-    """Constructor keyword arguments from ``icp.yaml`` (threshold_frac, iterations, visible_only, estimator,
-    passes, schedule, centroid_init).
-
-    Args:
-        path: the yaml file; None searches :func:`config_path` and uses the module constants if none exists.
-        estimator: None for the overall best setting (top level of the file); "point_to_plane" or "generalized"
-            for the best SINGLE-THRESHOLD setting of that estimator (no schedule, no centroid init: the paper's
-            P2Pl-ICP row for "point_to_plane"), from the file's ``per_estimator`` section, else
-            :data:`TUNED_PER_ESTIMATOR`.
+    Attributes:
+        threshold_frac: fine correspondence distance as a fraction of each model's diameter (> 0).
+        iterations: ICP iterations per object and pass, split across the schedule stages (the paper: 30).
+        visible_only: source = the model surface visible under the initial pose (True) or all of it.
+        min_points: objects with fewer observed points are passed through (>= 3).
+        voxel_m: voxel size in metres used to thin target and source (0 = no thinning); 2.5 mm keeps roughly one
+            point per 2-3 pixels at YCB-V distances, far more than point-to-plane needs.
+        outlier_nb, outlier_std: statistical outlier removal (neighbours, std ratio); outlier_nb = 0 disables it.
+        max_source_points: cap on source points (random subset, fixed seed).
+        estimator: "point_to_plane" (the paper's P2Pl-ICP) or "generalized" (Open3D generalized ICP).
+        passes: ICP runs of ``iterations`` each; every pass re-renders the visible source at the current pose.
+        schedule: multipliers of the fine threshold, coarse to fine (non-increasing, > 0); ``(1.0,)`` is the
+            single-threshold ICP of the paper.
+        centroid_init: move the translation onto the observed centroid before the first stage.
     """
-    import yaml
 
-    if estimator is not None and estimator not in ESTIMATORS:
-        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-    cfg: dict[str, Any] = {
-        "threshold_frac": TUNED_THRESHOLD_FRAC,
-        "iterations": TUNED_ITERATIONS,
-        "visible_only": TUNED_VISIBLE_ONLY,
-        "estimator": TUNED_ESTIMATOR,
-        "passes": TUNED_PASSES,
-        "schedule": TUNED_SCHEDULE,
-        "centroid_init": TUNED_CENTROID_INIT,
-    }
-    p = Path(path) if path is not None else config_path()
-    data: dict[str, Any] = {}
-    if p is not None:
-        if not p.is_file():
-            raise ValueError(f"ICP config {p} does not exist")
-        data = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"ICP config {p} must be a mapping, got {type(data).__name__}")
+    threshold_frac: float = 0.05
+    iterations: int = 30
+    visible_only: bool = True
+    min_points: int = MIN_OBSERVED_POINTS
+    voxel_m: float = 0.0025
+    outlier_nb: int = 20
+    outlier_std: float = 2.0
+    max_source_points: int = 4096
+    estimator: str = "generalized"
+    passes: int = 1
+    schedule: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
+    centroid_init: bool = False
 
-    def cast(key: str, value: Any) -> Any:
-        if key == "schedule":
-            if not isinstance(value, (list, tuple)):
-                raise ValueError(f"ICP config schedule must be a list of multipliers, got {value!r}")
-            return tuple(float(v) for v in value)
-        return type(cfg[key])(value)
-
-    for key in cfg:
-        if key in data:
-            cfg[key] = cast(key, data[key])
-    if estimator is not None:
-        per = (data.get("per_estimator") or {}).get(estimator) or TUNED_PER_ESTIMATOR[estimator]
-        cfg.update(estimator=estimator, schedule=(1.0,), centroid_init=False,
-                   **{k: cast(k, per[k]) for k in ("threshold_frac", "visible_only")})
-    return cfg
+    def __post_init__(self) -> None:
+        schedule = tuple(float(m) for m in self.schedule) if isinstance(self.schedule, (list, tuple)) else None
+        if not schedule or not all(np.isfinite(m) and m > 0 for m in schedule):
+            raise ValueError(f"schedule must be a non-empty list of positive multipliers, got {self.schedule!r}")
+        if list(schedule) != sorted(schedule, reverse=True):
+            raise ValueError(f"schedule must go from coarse to fine (non-increasing), got {schedule}")
+        if int(self.iterations) < len(schedule):
+            raise ValueError(f"iterations ({self.iterations}) must be >= the number of schedule stages "
+                             f"({len(schedule)})")
+        if int(self.passes) < 1:
+            raise ValueError(f"passes must be >= 1, got {self.passes}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if not self.threshold_frac > 0:
+            raise ValueError(f"threshold_frac must be positive, got {self.threshold_frac}")
+        if int(self.iterations) < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if int(self.min_points) < 3:
+            raise ValueError(f"min_points must be >= 3 (point-to-plane needs a non-degenerate fit), got "
+                             f"{self.min_points}")
+        if self.voxel_m < 0:
+            raise ValueError(f"voxel_m must be >= 0, got {self.voxel_m}")
+        for name, cast in (("threshold_frac", float), ("iterations", int), ("visible_only", bool),
+                           ("min_points", int), ("voxel_m", float), ("outlier_nb", int), ("outlier_std", float),
+                           ("max_source_points", int), ("passes", int), ("centroid_init", bool)):
+            object.__setattr__(self, name, cast(getattr(self, name)))
+        object.__setattr__(self, "schedule", schedule)
 
 
 def _to_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -145,79 +125,19 @@ class IcpRefiner:
     """Per-object ICP, point-to-plane or generalized (implements :class:`spore_core.refine.api.Refiner`).
 
     Args:
-        threshold_frac: fine correspondence distance as a fraction of each model's diameter (> 0).
-        iterations: ICP iterations per object and pass, split across the schedule stages (the paper: 30).
-        visible_only: source = the model surface visible under the initial pose (True) or all of it.
-        min_points: objects with fewer observed points are passed through.
-        voxel_m: voxel size in metres used to thin target and source (0 = no thinning); 2.5 mm keeps roughly one
-            point per 2-3 pixels at YCB-V distances, far more than point-to-plane needs.
-        outlier_nb, outlier_std: statistical outlier removal (neighbours, std ratio); outlier_nb = 0 disables it.
-        max_source_points: cap on source points (random subset, fixed seed).
-        estimator: "point_to_plane" (the paper's P2Pl-ICP) or "generalized" (Open3D generalized ICP).
-        passes: ICP runs of ``iterations`` each; every pass re-renders the visible source at the current pose.
-        schedule: multipliers of the fine threshold, coarse to fine (non-increasing, > 0); ``(1.0,)`` is the
-            single-threshold ICP of the paper.
-        centroid_init: move the translation onto the observed centroid before the first stage.
+        settings: :class:`IcpSettings` (default: the tuned ones).
+        **overrides: :class:`IcpSettings` fields replacing those of ``settings``.
     """
 
     name = "icp"
 
-    def __init__(
-        self,
-        threshold_frac: float = TUNED_THRESHOLD_FRAC,
-        iterations: int = TUNED_ITERATIONS,
-        visible_only: bool = TUNED_VISIBLE_ONLY,
-        *,
-        min_points: int = MIN_OBSERVED_POINTS,
-        voxel_m: float = 0.0025,
-        outlier_nb: int = 20,
-        outlier_std: float = 2.0,
-        max_source_points: int = 4096,
-        estimator: str = TUNED_ESTIMATOR,
-        passes: int = TUNED_PASSES,
-        schedule: Sequence[float] = TUNED_SCHEDULE,
-        centroid_init: bool = TUNED_CENTROID_INIT,
-    ) -> None:
-        schedule = tuple(float(m) for m in schedule)
-        if not schedule or not all(np.isfinite(m) and m > 0 for m in schedule):
-            raise ValueError(f"schedule must be a non-empty sequence of positive multipliers, got {schedule}")
-        if list(schedule) != sorted(schedule, reverse=True):
-            raise ValueError(f"schedule must go from coarse to fine (non-increasing), got {schedule}")
-        if int(iterations) < len(schedule):
-            raise ValueError(f"iterations ({iterations}) must be >= the number of schedule stages ({len(schedule)})")
-        if int(passes) < 1:
-            raise ValueError(f"passes must be >= 1, got {passes}")
-        if estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
-        if not threshold_frac > 0:
-            raise ValueError(f"threshold_frac must be positive, got {threshold_frac}")
-        if int(iterations) < 1:
-            raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if int(min_points) < 3:
-            raise ValueError(f"min_points must be >= 3 (point-to-plane needs a non-degenerate fit), got {min_points}")
-        if voxel_m < 0:
-            raise ValueError(f"voxel_m must be >= 0, got {voxel_m}")
-        self.threshold_frac = float(threshold_frac)
-        self.iterations = int(iterations)
-        self.visible_only = bool(visible_only)
-        self.min_points = int(min_points)
-        self.voxel_m = float(voxel_m)
-        self.outlier_nb = int(outlier_nb)
-        self.outlier_std = float(outlier_std)
-        self.max_source_points = int(max_source_points)
-        self.estimator = estimator
-        self.passes = int(passes)
-        self.schedule = schedule
-        self.centroid_init = bool(centroid_init)
-
-    @classmethod
-    def from_config(
-        cls, path: str | Path | None = None, estimator: str | None = None, **overrides: Any
-    ) -> "IcpRefiner":
-        """Build from ``config/icp.yaml`` (see :func:`load_icp_config`); keyword overrides win."""
-        cfg = load_icp_config(path, estimator)
-        cfg.update(overrides)
-        return cls(**cfg)
+    def __init__(self, settings: IcpSettings | None = None, **overrides: Any) -> None:
+        s = replace(settings or IcpSettings(), **overrides)  # TypeError names an unknown keyword
+        self.settings = s
+        self.threshold_frac, self.iterations, self.visible_only = s.threshold_frac, s.iterations, s.visible_only
+        self.min_points, self.voxel_m, self.max_source_points = s.min_points, s.voxel_m, s.max_source_points
+        self.outlier_nb, self.outlier_std = s.outlier_nb, s.outlier_std
+        self.estimator, self.passes, self.schedule, self.centroid_init = s.estimator, s.passes, s.schedule, s.centroid_init
 
     def __repr__(self) -> str:
         return (

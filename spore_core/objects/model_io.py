@@ -11,10 +11,10 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 import trimesh
-import yaml
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
+from spore_core.yaml_io import read_yaml
 from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 
 #: length unit name -> metres per unit
@@ -238,10 +238,7 @@ def load_ycbv_models(
 
 # ------------------------------------------------------------------------------------------------------ YAML
 def _load_yaml_registry(path: Path, n_points: int) -> ObjectRegistry:
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
-        raise ValueError(f"{path}: invalid YAML: {err}") from err
+    doc = read_yaml(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("objects"), list) or not doc["objects"]:
         raise ValueError(f"{path}: expected a top-level 'objects:' list with at least one entry")
     reg = ObjectRegistry()

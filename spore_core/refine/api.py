@@ -28,6 +28,8 @@ class RefineResult:
         refined_mask: (M,) bool, False for objects passed through unrefined (e.g. too few observed points).
         notes: (M,) str, why an object was passed through ("" when refined).
         timings_ms: stage -> milliseconds for this frame.
+        plane: (4,) camera-frame supporting plane ``[n, d]`` (n . p_cam + d = 0, n up, metres) the backend used,
+            or None.
     """
 
     poses: np.ndarray
@@ -38,6 +40,22 @@ class RefineResult:
     refined_mask: np.ndarray | None = None
     notes: list[str] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    plane: np.ndarray | None = None
+
+
+class FrameError(ValueError):
+    """A frame that cannot be refined: ``reason`` is a stable machine-readable code (see
+    ``spore_ros.pipeline.REASONS``), the message (``detail``) names the numbers and inputs involved.
+
+    ``stamp_ns`` (depth stamp, 0 when not known yet) and ``object_ids`` (mask ids, empty when not decoded yet)
+    say how far decoding got, for the rejection's report."""
+
+    def __init__(self, reason: str, detail: str, *, stamp_ns: int = 0, object_ids: np.ndarray | None = None) -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+        self.stamp_ns = int(stamp_ns)
+        self.object_ids = np.zeros(0, dtype=np.int64) if object_ids is None else object_ids
 
 
 class Refiner(Protocol):

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from msg_bridge.contract import NODE_NAME
 from spore_core.frame import Frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, pose_errors, summarize
 from spore_core.objects.registry import ObjectModel
@@ -119,42 +120,39 @@ def _frames_until_damage(bag: str | Path, errors: list[str]) -> Iterator[Any]:
 def evaluate_bags(
     bags: Iterable[str | Path],
     registry: Mapping[int, ObjectModel],
-    backend: str = "icp",
+    params: Any = "icp",
     *,
-    params: Any = None,
-    device: str = "cpu",
-    backend_kwargs: Mapping[str, Any] | None = None,
     max_frames: int = 0,
     keep_frames: int = 3,
 ) -> EvalRun:
-    """Run "init" and ``backend`` over every frame of ``bags`` (in order) and record what they return.
+    """Run "init" and the backend of ``params`` over every frame of ``bags`` (in order) and record what they return.
 
     Args:
         bags: MCAP files as written by ``spore convert`` / ``spore make-bag``.
         registry: id -> model of every object in the bags.
-        backend: "icp", "spore" or "init" (then only "init" is evaluated).
-        params: :class:`spore_ros.pipeline.PipelineParams` (None = defaults).
-        device: torch device of the spore backend.
-        backend_kwargs: extra backend constructor options (e.g. weights).
+        params: node parameters (:class:`spore_ros.params.NodeParams`: backend, its settings file, device,
+            limits) the frames are refined with, exactly as the node would; a backend name takes the node's
+            defaults for the rest ("init" alone evaluates only "init").
         max_frames: stop after this many frames over all bags (0 = all).
         keep_frames: keep the first this many frames and their poses (for overlays; the rest are dropped so
             that a whole test set never sits in memory).
     A damaged bag (truncated, wrong schema, missing topics) does not stop the run: the frames before the
     damage are evaluated and the :class:`spore_ros.tools.bag_io.BagError` message is kept in ``EvalRun.errors``.
     Raises:
-        ``spore_ros.pipeline.BackendError``.
+        ``spore_core.refine.backends.BackendError``; ValueError (a settings file that cannot be found).
     """
-    from msg_bridge.poses import pose_array_to_matrices
-    from spore_ros.tools.bag_io import bag_frame_to_frame
-    from spore_ros.pipeline import RefinePipeline, make_backend
+    from dataclasses import replace
+
+    from spore_ros.params import tool_params
+    from spore_ros.pipeline import make_pipeline
 
     if max_frames < 0 or keep_frames < 0:
         raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
-    names = [METHOD_INIT] + ([backend] if backend != METHOD_INIT else [])
-    pipelines = {n: RefinePipeline(registry, make_backend(n, registry, device=device, **(
-        dict(backend_kwargs or {}) if n != METHOD_INIT else {})), params) for n in names}
-    records = {n: MethodRecord(n) for n in names}
-    run = EvalRun(records, [], [str(b) for b in bags])
+    if isinstance(params, str):
+        params = tool_params(None, params)
+    names = [METHOD_INIT] + ([params.backend] if params.backend != METHOD_INIT else [])
+    pipelines = {n: make_pipeline(replace(params, backend=n), NODE_NAME, registry=registry) for n in names}
+    run = EvalRun({n: MethodRecord(n) for n in names}, [], [str(b) for b in bags])
     t0 = time.perf_counter()
     for bag in run.bags:
         for p in pipelines.values():
@@ -162,45 +160,55 @@ def evaluate_bags(
         for bf in _frames_until_damage(bag, run.errors):
             if max_frames and run.n_frames >= max_frames:
                 break
-            try:
-                frame = bag_frame_to_frame(bf) if bf.complete else None
-            except ValueError:  # undecodable images / poses: the pipelines below say why
-                frame = None
-            if frame is None:
-                for name, pipe in pipelines.items():
-                    res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
-                    reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
-                    records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
-                continue
-            k = run.n_frames
-            run.n_frames += 1
-            if k < keep_frames:
-                run.frames.append(frame)
-            gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
-            has_gt = False
-            for name, pipe in pipelines.items():
-                rec = records[name]
-                res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
-                if not res.ok:
-                    rec.rejected[res.reason] = rec.rejected.get(res.reason, 0) + 1
-                    continue
-                rec.total_ms.append(float(res.timings_ms.get("total", 0.0)))
-                rec.refine_ms.append(float(res.timings_ms.get("refine", 0.0)))
-                ids, poses = res.frame.object_ids, res.result.poses
-                if k < keep_frames:
-                    rec.poses[k] = poses
-                plaus = res.plausibility or []
-                rec.statuses.extend(getattr(p, "status", "unknown") for p in plaus)
-                rec.statuses.extend("unknown" for _ in range(len(ids) - len(plaus)))
-                if gt is not None and len(gt) == len(ids):
-                    has_gt = True
-                    rec.errors.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
-            run.n_without_gt += not has_gt
+            _evaluate_frame(bf, pipelines, run, registry, keep_frames)
         else:
             continue
         break  # max_frames reached inside a bag
     run.wall_s = time.perf_counter() - t0
     return run
+
+
+def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], run: EvalRun, registry: Mapping[int, ObjectModel],
+                    keep_frames: int) -> None:
+    """One bag frame through every method's pipeline, recorded in ``run``."""
+    from msg_bridge.poses import pose_array_to_matrices
+    from spore_ros.tools.bag_io import bag_frame_to_frame
+
+    records = run.methods
+    try:
+        frame = bag_frame_to_frame(bf) if bf.complete else None
+    except ValueError:  # undecodable images / poses: the pipelines below say why
+        frame = None
+    if frame is None:
+        for name, pipe in pipelines.items():
+            res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+            reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
+            records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
+        return
+    k = run.n_frames
+    run.n_frames += 1
+    if k < keep_frames:
+        run.frames.append(frame)
+    gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
+    has_gt = False
+    for name, pipe in pipelines.items():
+        rec = records[name]
+        res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
+        if not res.ok:
+            rec.rejected[res.reason] = rec.rejected.get(res.reason, 0) + 1
+            continue
+        rec.total_ms.append(float(res.timings_ms.get("total", 0.0)))
+        rec.refine_ms.append(float(res.timings_ms.get("refine", 0.0)))
+        ids, poses = res.frame.object_ids, res.result.poses
+        if k < keep_frames:
+            rec.poses[k] = poses
+        plaus = res.plausibility or []
+        rec.statuses.extend(getattr(p, "status", "unknown") for p in plaus)
+        rec.statuses.extend("unknown" for _ in range(len(ids) - len(plaus)))
+        if gt is not None and len(gt) == len(ids):
+            has_gt = True
+            rec.errors.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+    run.n_without_gt += not has_gt
 
 
 def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:

@@ -1,0 +1,42 @@
+"""The ``spore`` sub-commands (one module each) and what several of them share."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--backend``, ``--params``, ``--device`` and ``--objects``: how a tool refines, as the node would."""
+    from spore_core.refine.backends import BACKEND_NAMES
+
+    parser.add_argument("--backend", choices=BACKEND_NAMES, default=None,
+                        help="refinement backend (default: refiner.backend of --params, else the node's default)")
+    parser.add_argument("--params", type=Path, default=None,
+                        help="ROS parameter file of the node, e.g. config/refiner.yaml (unknown names are errors)")
+    parser.add_argument("--device", default=None, help="torch device of the learned backends (default cpu)")
+    parser.add_argument("--objects", default="ycbv",
+                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
+
+
+def tool_params(tool: str, args: argparse.Namespace) -> Any:
+    """The node parameters of ``args`` (:func:`spore_ros.params.tool_params`), or None after printing why not."""
+    from spore_ros.params import tool_params as read
+
+    try:
+        return read(args.params, args.backend, args.device)
+    except (OSError, ValueError) as err:
+        print(f"spore {tool}: cannot use --params {args.params}: {err}", file=sys.stderr)
+        return None
+
+
+def tool_registry(tool: str, args: argparse.Namespace) -> Any:
+    """The object registry of ``--objects``, or None after printing why not."""
+    from spore_core.objects.model_io import load_registry
+
+    try:
+        return load_registry(args.objects)
+    except ValueError as err:
+        print(f"spore {tool}: --objects {args.objects}: {err}", file=sys.stderr)
+        return None

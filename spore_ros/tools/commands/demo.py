@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from spore_ros.pipeline import BACKENDS
+from spore_core.refine.backends import BACKEND_NAMES
 
 HELP = "replay the bundled demo bag through the refiner (learned backend + ICP polish if weights ship, else ICP)"
 
@@ -27,7 +27,7 @@ def _default_backend() -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", type=Path, default=REPO_BAG, help="input bag (default: bags/demo.mcap)")
     parser.add_argument("--out", type=Path, default=Path("out/demo_refined.mcap"), help="output bag")
-    parser.add_argument("--backend", choices=BACKENDS, default=None,
+    parser.add_argument("--backend", choices=BACKEND_NAMES, default=None,
                         help="refinement backend (default: spore_icp when the weights ship, else icp)")
 
 
@@ -37,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
     backend = args.backend or _default_backend()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     print(f"spore demo: replaying {args.bag} with backend '{backend}' -> {args.out}")
-    ns = argparse.Namespace(bag=args.bag, out=args.out, backend=backend, params=None, device="cpu", max_frames=0)
+    ns = argparse.Namespace(bag=args.bag, out=args.out, backend=backend, params=None, device="cpu", max_frames=0,
+                            objects="ycbv")
     rc = replay.run(ns)
     if rc == 0:
         print(f"spore demo: open {args.out} in Foxglove to see depth, masks, refined poses and plausibility markers")

@@ -11,20 +11,15 @@ import json
 import sys
 from pathlib import Path
 
-from spore_ros.pipeline import BACKENDS
+from spore_ros.tools.commands import add_pipeline_arguments, tool_params, tool_registry
 
 HELP = "evaluate a backend on MCAP bags: AUCs, AD recalls, plausibility, latency; JSON + PNG plots"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bags", type=Path, nargs="+", help=".mcap files, or folders of them (e.g. spore convert --out)")
-    parser.add_argument("--backend", choices=BACKENDS, default=None,
-                        help="refinement backend (default: refiner.backend of --params, else icp)")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="folder for eval.json and PNGs")
-    parser.add_argument("--objects", default="ycbv",
-                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
-    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
-    parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
+    add_pipeline_arguments(parser)
     parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
     parser.add_argument("--overlays", type=int, default=3, help="overlay images of the first N frames (0 = none)")
 
@@ -39,34 +34,28 @@ def _bag_files(paths: list[Path]) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from spore_core.objects.model_io import load_registry
+    from spore_core.refine.backends import BackendError
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.eval_plots import plot_accuracy_curves, plot_pose_overlay
     from spore_ros.tools.evaluation import evaluate_bags, format_table, report
-    from spore_ros.pipeline import BackendError, tool_options
 
     if args.max_frames < 0 or args.overlays < 0:
         print("spore eval: --max-frames and --overlays must be >= 0", file=sys.stderr)
         return 2
-    try:
-        opts = tool_options(args.params, args.backend, args.device)
-    except (OSError, ValueError) as err:
-        print(f"spore eval: cannot use --params {args.params}: {err}", file=sys.stderr)
+    params = tool_params("eval", args)
+    if params is None:
         return 2
-    params, backend, device = opts.params, opts.backend, opts.device
+    backend = params.backend
     bags = _bag_files(args.bags)
     if not bags:
         print(f"spore eval: no .mcap files in {[str(p) for p in args.bags]}", file=sys.stderr)
         return 2
-    try:
-        registry = load_registry(args.objects)
-    except ValueError as err:
-        print(f"spore eval: --objects {args.objects}: {err}", file=sys.stderr)
+    registry = tool_registry("eval", args)
+    if registry is None:
         return 2
     try:
-        result = evaluate_bags(bags, registry, backend, params=params, device=device, backend_kwargs=opts.backend_kwargs,
-                               max_frames=args.max_frames, keep_frames=args.overlays)
-    except (BagError, BackendError) as err:
+        result = evaluate_bags(bags, registry, params, max_frames=args.max_frames, keep_frames=args.overlays)
+    except (BagError, BackendError, ValueError) as err:
         print(f"spore eval: {err}", file=sys.stderr)
         return 1
     except KeyError as err:

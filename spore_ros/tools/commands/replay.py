@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from spore_ros.pipeline import BACKENDS
+from spore_ros.tools.commands import add_pipeline_arguments, tool_params, tool_registry
 
 HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP, print per-frame lines and AUCs"
 
@@ -23,13 +23,8 @@ HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
     parser.add_argument("--out", type=Path, required=True, help="output .mcap")
-    parser.add_argument("--backend", choices=BACKENDS, default=None,
-                        help="refinement backend (default: refiner.backend of --params, else icp)")
-    parser.add_argument("--params", type=Path, default=None, help="ROS parameter file, e.g. config/refiner.yaml")
-    parser.add_argument("--device", default=None, help="torch device for the spore backend (default cpu)")
+    add_pipeline_arguments(parser)
     parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
-    parser.add_argument("--objects", default="ycbv",
-                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
 
 
 def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
@@ -43,41 +38,29 @@ def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    from msg_bridge.contract import NODE_NAME
     from msg_bridge.types import rosbags_types
+    from spore_core.refine.backends import BackendError
+    from spore_ros.pipeline import make_pipeline
     from spore_ros.tools.bag_io import BagError, read_metadata
-    from spore_ros.pipeline import BackendError, RefinePipeline, tool_options
 
-    try:
-        opts = tool_options(args.params, args.backend, args.device)
-    except (OSError, ValueError) as err:
-        print(f"spore replay: cannot use --params {args.params}: {err}", file=sys.stderr)
+    params = tool_params("replay", args)
+    if params is None:
         return 2
-    params, backend_name, device = opts.params, opts.backend, opts.device
+    backend_name = params.backend
     try:
         metadata = read_metadata(args.bag)
     except BagError as err:
         print(f"spore replay: {err}", file=sys.stderr)
         return 1
-
-    from spore_core.objects.ycbv_models import ycbv_registry
-    from spore_ros.pipeline import make_backend
-
-    if getattr(args, "objects", "ycbv") == "ycbv":
-        registry = ycbv_registry()
-    else:
-        from spore_core.objects.model_io import load_registry
-
-        try:
-            registry = load_registry(args.objects)
-        except ValueError as err:
-            print(f"spore replay: --objects {args.objects}: {err}", file=sys.stderr)
-            return 2
+    registry = tool_registry("replay", args)
+    if registry is None:
+        return 2
     try:
-        backend = make_backend(backend_name, registry, device=device, **opts.backend_kwargs)
-    except BackendError as err:
+        pipeline = make_pipeline(params, NODE_NAME, registry=registry)
+    except (BackendError, ValueError) as err:
         print(f"spore replay: {err}", file=sys.stderr)
         return 2
-    pipeline = RefinePipeline(registry, backend, params)
     types = rosbags_types()
     errors_init: list[Any] = []
     errors_ref: list[Any] = []

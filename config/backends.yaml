@@ -1,0 +1,35 @@
+# Settings of every refinement backend: the one place the node (refiner.backend_config), `spore replay`,
+# `spore eval`, `spore demo` and bench/ read them from. Field meanings: spore_core/icp/refiner.py IcpSettings
+# and spore_core/agent/refiner.py RefineParams (+ weights). A key a backend does not have is an error.
+spore_icp:  # the learned policy, then a short generalized-ICP polish per object (most accurate)
+  weights: ""  # "" = the shipped spore_core/agent/weights/spore_default.safetensors
+  iterations: 10
+  decoding: expected
+  use_scoring: true
+  use_plausibility_channel: true
+  polish_icp: true
+  polish_iterations: 20
+  polish_schedule: [2.0, 1.0]  # x 0.05 model diameter, coarse to fine
+  polish_select: true
+spore:  # the learned policy alone
+  weights: ""
+  iterations: 10
+  decoding: expected
+  use_scoring: true
+  use_plausibility_channel: true
+  polish_icp: false
+icp:  # tuned by bench/tune_icp.py (seed 7, 15 frames: ADD AUC 92.42; sweep in bench/results/tune_icp.json)
+  estimator: generalized
+  threshold_frac: 0.05  # x model diameter, the finest stage
+  schedule: [8.0, 4.0, 2.0, 1.0]
+  iterations: 30  # split across the schedule stages
+  visible_only: true
+  centroid_init: false
+icp_p2pl:  # the paper's P2Pl-ICP row: best single-threshold point-to-plane of the same sweep (ADD AUC 89.88)
+  estimator: point_to_plane
+  threshold_frac: 0.05
+  schedule: [1.0]
+  iterations: 30
+  visible_only: true
+  centroid_init: false
+init: {}  # pass-through

@@ -1,0 +1,124 @@
+"""Step 3 of a frame's path: a :class:`spore_core.refine.frame_refine.FrameResult` (or a rejection) -> the
+output messages of the contract (:mod:`msg_bridge.contract`), for rclpy or ``rosbags`` alike (:class:`MsgTypes`).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES
+from msg_bridge.diagnostics import ERROR, OK, WARN, ObjectDiagnostic, build_diagnostics
+from msg_bridge.headers import copy_header, make_header
+from msg_bridge.markers import MAX_TRIANGLES, ObjectMarker, build_markers, decimate_mesh, plane_marker
+from msg_bridge.poses import matrices_to_pose_array
+from msg_bridge.types import MsgTypes
+from spore_core.geometry import rotation_angle
+from spore_core.objects.registry import ObjectRegistry
+from spore_core.refine.frame_refine import FrameResult
+
+MARKER_MODES = ("mesh", "points", "none")
+
+
+def pose_change(T_cam_init: np.ndarray, T_cam_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 4, 4) camera-from-object poses before and after -> translation change (M,) millimetres and rotation
+    change (M,) degrees."""
+    dt = np.linalg.norm(T_cam_new[:, :3, 3] - T_cam_init[:, :3, 3], axis=-1) * 1000.0
+    dR = T_cam_new[:, :3, :3] @ np.swapaxes(T_cam_init[:, :3, :3], -1, -2)
+    return dt, np.degrees(rotation_angle(dR))
+
+
+def output_header_copy(types: MsgTypes, header: Any) -> Any:
+    """A copy of the input ``header`` for the outputs; a header whose stamp cannot be copied (a ``bad_stamp``
+    rejection still has to be reported) becomes stamp 0 with the same frame id."""
+    try:
+        return copy_header(types, header)
+    except (ValueError, TypeError, AttributeError):
+        return make_header(types, 0, str(getattr(header, "frame_id", "")))
+
+
+class OutputBuilder:
+    """Builds the output messages; caches each object's marker geometry.
+
+    Args:
+        registry: id -> object model (names, meshes).
+        node_name: name of the node's own diagnostic status.
+        marker_mode: "mesh" (TRIANGLE_LIST), "points" (POINTS of the surface samples) or "none".
+        max_marker_triangles: mesh markers are decimated to at most this many triangles per object.
+        marker_points: surface points per object in "points" mode.
+        publish_plane: build the supporting-plane marker when a plausible plane is known.
+    """
+
+    def __init__(self, registry: ObjectRegistry, *, node_name: str, marker_mode: str = "mesh",
+                 max_marker_triangles: int = MAX_TRIANGLES, marker_points: int = 512,
+                 publish_plane: bool = True) -> None:
+        if marker_mode not in MARKER_MODES:
+            raise ValueError(f"marker_mode must be one of {MARKER_MODES}, got {marker_mode!r}")
+        self.registry = registry
+        self.node_name = node_name
+        self.marker_mode = marker_mode
+        self.max_marker_triangles = int(max_marker_triangles)
+        self.marker_points = int(marker_points)
+        self.publish_plane = bool(publish_plane)
+        self._geometry: dict[int, tuple[np.ndarray | None, np.ndarray | None]] = {}
+
+    def _marker_geometry(self, obj_id: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(triangles or None, points or None) of the object's marker, object frame, metres."""
+        if obj_id not in self._geometry:
+            model = self.registry[obj_id]
+            if self.marker_mode == "mesh":
+                tri = decimate_mesh(model.mesh.vertices, model.mesh.faces, self.max_marker_triangles)
+                self._geometry[obj_id] = (tri, None)
+            else:
+                step = max(1, len(model.points) // self.marker_points)
+                self._geometry[obj_id] = (None, model.points[::step][: self.marker_points])
+        return self._geometry[obj_id]
+
+    def object_diagnostics(self, fr: FrameResult) -> list[ObjectDiagnostic]:
+        """Per-object diagnostics, in ``fr.frame.object_ids`` order."""
+        r = fr.result
+        dt, dr = pose_change(fr.frame.init_poses, r.poses)
+        out = []
+        for i, obj_id in enumerate(fr.frame.object_ids):
+            status = r.plausibility[i].status if r.plausibility is not None else "unknown"
+            score = None if r.scores is None or np.isnan(r.scores[i]) else float(r.scores[i])
+            out.append(ObjectDiagnostic(
+                obj_id=int(obj_id), name=self.registry[int(obj_id)].name, plausibility=str(status), score=score,
+                chosen_iteration=int(r.chosen_iteration[i]), translation_change_mm=float(dt[i]),
+                rotation_change_deg=float(dr[i]), refined=fr.flags[i] == "",
+                note=r.notes[i] if i < len(r.notes) else "",
+            ))
+        return out
+
+    def rejection(self, types: MsgTypes, header: Any, reason: str, detail: str,
+                  node_values: Mapping[str, Any]) -> dict[str, Any]:
+        """A rejected frame's outputs: /diagnostics with an ERROR node status naming the reason."""
+        values = {**node_values, "reason": reason}
+        diag = build_diagnostics(types, output_header_copy(types, header), [], self.node_name, ERROR,
+                                 f"{reason}: {detail}", values)
+        return {TOPIC_DIAGNOSTICS: diag}
+
+    def refined(self, types: MsgTypes, header: Any, fr: FrameResult, node_values: Mapping[str, Any]
+                ) -> dict[str, Any]:
+        """A refined frame's outputs: refined_poses (the input header and order), /diagnostics, refined_markers
+        (unless marker_mode is "none") and plane (when known and enabled)."""
+        header = output_header_copy(types, header)
+        objs = self.object_diagnostics(fr)
+        passed = sum(not o.refined for o in objs)
+        message = f"{len(objs)} objects refined by {fr.backend}" + (f", {passed} passed through" if passed else "")
+        values = {**node_values, "objects": len(objs)}
+        poses = fr.result.poses
+        out = {
+            TOPIC_REFINED_POSES: matrices_to_pose_array(types, poses, header),
+            TOPIC_DIAGNOSTICS: build_diagnostics(types, header, objs, self.node_name, WARN if passed else OK,
+                                                 message, values),
+        }
+        if self.marker_mode != "none":
+            markers = []
+            for o, T in zip(objs, poses):
+                tri, pts = self._marker_geometry(o.obj_id)
+                markers.append(ObjectMarker(o.obj_id, T, o.plausibility, triangles=tri, points=pts))
+            out[TOPIC_MARKERS] = build_markers(types, header, markers)
+        if self.publish_plane and fr.result.plane is not None:
+            out[TOPIC_PLANE] = plane_marker(types, header, fr.result.plane, poses[:, :3, 3].mean(axis=0))
+        return out
