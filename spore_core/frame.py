@@ -16,11 +16,12 @@ class Frame:
 
     Attributes:
         depth: (H, W) float32 depth in metres; 0 means no measurement (NaN/inf are mapped to 0 by readers).
-        K: (3, 3) float64 pinhole intrinsics of the depth camera.
+        K: (3, 3) float64 pinhole intrinsics of the depth camera, pixels (:func:`backproject_pixels`).
         labels: (H, W) integer label image, pixel value = object id, 0 = background.
         object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array).
-        init_poses: (M, 4, 4) float64 initial camera-from-object poses in metres.
-        gt_poses: (M, 4, 4) ground-truth poses when known, else None.
+        init_poses: (M, 4, 4) float64 initial poses ``T_cam_obj`` (camera from object, the optical frame
+            ``frame_id``), translation in metres.
+        gt_poses: (M, 4, 4) ground-truth ``T_cam_obj`` when known, else None.
         visib_fract: (M,) visible fraction per object when known (generated scenes), else None.
         stamp_ns: acquisition time in nanoseconds (ROS header stamp), 0 when unknown.
         frame_id: the optical frame of the depth camera.
@@ -40,31 +41,50 @@ class Frame:
 
     @property
     def size(self) -> tuple[int, int]:
-        """(height, width)."""
+        """(height, width) of the depth image, pixels."""
         return int(self.depth.shape[0]), int(self.depth.shape[1])
 
     def object_mask(self, obj_id: int) -> np.ndarray:
-        """(H, W) bool mask of one object's pixels."""
+        """(H, W) bool mask of the pixels labelled ``obj_id`` (valid depth or not)."""
         return self.labels == obj_id
 
     def points_of(self, obj_id: int) -> np.ndarray:
-        """(N, 3) back-projected observed points (camera frame, metres) of one object's valid pixels."""
+        """(N, 3) float64 points ``p_cam`` (camera frame, metres) back-projected from one object's valid pixels,
+        in row-major pixel order (see :func:`backproject`)."""
         return backproject(self.depth, self.K, self.object_mask(obj_id))
 
 
-def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Back-project valid depth pixels (optionally within ``mask``) -> (N, 3) points in metres.
+def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole back-projection of given pixels: the one place spore turns pixels and depths into points.
+
+    Pixel (v, u) at depth z is ``p_cam = ((u - cx) z / fx, (v - cy) z / fy, z)`` in the camera (optical) frame:
+    x right, y down, z forward along the optical axis; pixel centres at integer coordinates.
 
     Args:
-        depth: (H, W) metres, 0 / non-finite = invalid.
-        K: (3, 3) intrinsics.
+        u: (...) pixel columns and v: (...) pixel rows (integer or float; float grids give ray points).
+        z: (...) depths along the optical axis, metres (taken as float64; z = 1 gives the rays with unit z).
+        K: (3, 3) intrinsics, pixels (fx = K[0, 0], fy = K[1, 1], cx = K[0, 2], cy = K[1, 2]).
+    Returns:
+        (..., 3) float64 points ``p_cam``, metres.
+    """
+    z = np.asarray(z, dtype=np.float64)
+    x = (u - K[0, 2]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=-1)
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Back-project the valid depth pixels (optionally within ``mask``) -> (N, 3) float64 points ``p_cam``.
+
+    Args:
+        depth: (H, W) depth along the optical axis, metres; 0 / non-finite = invalid.
+        K: (3, 3) intrinsics of that depth image, pixels.
         mask: (H, W) bool, or None for all pixels.
+    Returns:
+        (N, 3) camera-frame points in metres (:func:`backproject_pixels`), in row-major pixel order.
     """
     valid = np.isfinite(depth) & (depth > 0)
     if mask is not None:
         valid &= mask
     v, u = np.nonzero(valid)
-    z = depth[v, u].astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=-1)
+    return backproject_pixels(u, v, depth[v, u], K)

@@ -1,7 +1,10 @@
 """Rigid-transform helpers on numpy arrays.
 
 Conventions used everywhere in spore:
-- poses are (..., 4, 4) homogeneous matrices, camera-from-object (``T_cam_obj``), metres;
+- poses are (..., 4, 4) homogeneous matrices named by their frames: ``T_a_b`` maps frame-b coordinates to
+  frame a, ``p_a = T_a_b @ p_b`` (so ``T_cam_obj`` is camera-from-object and ``T_a_c = T_a_b @ T_b_c``);
+  translations and points in metres; the camera frame is the optical frame (x right, y down, z forward);
+- points ``p_a`` are (..., N, 3) row vectors in frame a, metres; directions (normals) ``n_a`` likewise, unitless;
 - rotations are (..., 3, 3) orthonormal matrices; Euler angles are extrinsic XYZ, i.e.
   ``R = Rz(c) @ Ry(b) @ Rx(a)`` for angles ``(a, b, c)`` in radians (the policy's ``R <- dR R`` update);
 - quaternions are (..., 4) in ROS order ``(x, y, z, w)``.
@@ -17,7 +20,14 @@ def _check_last(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4) pose."""
+    """Assemble a pose ``T_a_b`` from its rotation and translation.
+
+    Args:
+        R: (..., 3, 3) rotation ``R_a_b`` (frame-b axes in frame a).
+        t: (..., 3) translation ``t_a_b`` (frame b's origin in frame a), metres; broadcast against ``R``.
+    Returns:
+        (..., 4, 4) float64 ``T_a_b``.
+    """
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     _check_last(R, (3, 3), "R")
@@ -31,7 +41,13 @@ def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def invert_pose(T: np.ndarray) -> np.ndarray:
-    """Inverse of (..., 4, 4) rigid transforms, without a general matrix inverse."""
+    """Inverse of rigid transforms, without a general matrix inverse.
+
+    Args:
+        T: (..., 4, 4) ``T_a_b``, translation in metres.
+    Returns:
+        (..., 4, 4) float64 ``T_b_a`` (e.g. ``T_obj_cam`` from ``T_cam_obj``).
+    """
     T = np.asarray(T, dtype=np.float64)
     _check_last(T, (4, 4), "T")
     R = T[..., :3, :3]
@@ -40,23 +56,45 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     return make_pose(Rt, -np.einsum("...ij,...j->...i", Rt, t))
 
 
-def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Apply (..., 4, 4) transforms to (..., N, 3) points -> (..., N, 3)."""
-    T = np.asarray(T)
-    p = np.asarray(p)
-    _check_last(T, (4, 4), "T")
-    _check_last(p, (3,), "p")
+def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
+    """Map points from frame b to frame a: ``p_a = R_a_b p_b + t_a_b``.
+
+    Args:
+        T_a_b: (..., 4, 4) poses (e.g. ``T_cam_obj``), metres.
+        p_b: (..., N, 3) points in frame b (e.g. model samples ``p_obj``), metres; the batch dimensions
+            broadcast against those of ``T_a_b``.
+    Returns:
+        (..., N, 3) points ``p_a`` (e.g. ``p_cam``), metres, in the dtype numpy promotes the inputs to.
+    """
+    T = np.asarray(T_a_b)
+    p = np.asarray(p_b)
+    _check_last(T, (4, 4), "T_a_b")
+    _check_last(p, (3,), "p_b")
     return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
-def rotate_vectors(T_or_R: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate (..., N, 3) vectors (e.g. normals) by the rotation part of (..., 4, 4) or (..., 3, 3)."""
-    R = np.asarray(T_or_R)[..., :3, :3]
-    return np.asarray(v) @ np.swapaxes(R, -1, -2)
+def rotate_vectors(T_a_b: np.ndarray, v_b: np.ndarray) -> np.ndarray:
+    """Map directions (e.g. normals) from frame b to frame a: ``v_a = R_a_b v_b`` (no translation).
+
+    Args:
+        T_a_b: (..., 4, 4) pose or (..., 3, 3) rotation ``R_a_b``; only the rotation part is used.
+        v_b: (..., N, 3) vectors in frame b (unit normals stay unit).
+    Returns:
+        (..., N, 3) vectors ``v_a``, in the units of ``v_b``.
+    """
+    R = np.asarray(T_a_b)[..., :3, :3]
+    return np.asarray(v_b) @ np.swapaxes(R, -1, -2)
 
 
 def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
-    """Rodrigues: (..., 3) axis (need not be unit) and (...) angle in radians -> (..., 3, 3)."""
+    """Rotation about an axis (Rodrigues), right-handed.
+
+    Args:
+        axis: (..., 3) rotation axis in the frame the rotation acts in (need not be unit; zero raises).
+        angle: (...) or scalar angle, radians, broadcast against the axis batch.
+    Returns:
+        (..., 3, 3) float64 rotation matrices.
+    """
     axis = np.asarray(axis, dtype=np.float64)
     _check_last(axis, (3,), "axis")
     n = np.linalg.norm(axis, axis=-1, keepdims=True)
@@ -73,7 +111,13 @@ def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray | float) -> np.ndar
 
 
 def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
-    """(..., 3) extrinsic XYZ angles (radians) -> (..., 3, 3) ``Rz @ Ry @ Rx``."""
+    """Rotation of extrinsic XYZ Euler angles: first about x, then the fixed y, then the fixed z axis.
+
+    Args:
+        angles: (..., 3) angles (a, b, c) about x, y, z, radians.
+    Returns:
+        (..., 3, 3) float64 ``Rz(c) @ Ry(b) @ Rx(a)``.
+    """
     a = np.asarray(angles, dtype=np.float64)
     _check_last(a, (3,), "angles")
     cx, cy, cz = np.cos(a[..., 0]), np.cos(a[..., 1]), np.cos(a[..., 2])
@@ -92,9 +136,13 @@ def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation -> (..., 3) extrinsic XYZ angles, inverse of :func:`euler_xyz_to_matrix`.
+    """Extrinsic XYZ Euler angles of rotations, the inverse of :func:`euler_xyz_to_matrix`.
 
-    At gimbal lock (|R[2,0]| = 1) the x angle is set to 0 and z absorbs the rotation.
+    Args:
+        R: (..., 3, 3) rotation matrices.
+    Returns:
+        (..., 3) float64 angles (a, b, c) in radians, b in [-pi/2, pi/2], a and c in (-pi, pi]. At gimbal lock
+        (|R[2, 0]| = 1) the x angle is set to 0 and z absorbs the rotation.
     """
     R = np.asarray(R, dtype=np.float64)
     _check_last(R, (3, 3), "R")
@@ -108,14 +156,26 @@ def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
-    """Angle in radians of (..., 3, 3) rotations, acos input clamped."""
+    """Rotation angle of rotation matrices (e.g. of ``R_a_b`` relative to identity, or of ``R1.T @ R2``).
+
+    Args:
+        R: (..., 3, 3) rotation matrices.
+    Returns:
+        (...) float64 angles in radians, in [0, pi] (the acos input is clamped).
+    """
     R = np.asarray(R, dtype=np.float64)
     tr = np.trace(R, axis1=-2, axis2=-1)
     return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) unit quaternions (x, y, z, w) -> (..., 3, 3). Raises on non-finite or zero norm."""
+    """Rotation matrices of quaternions in ROS order.
+
+    Args:
+        q: (..., 4) quaternions (x, y, z, w), normalised here; non-finite or zero-norm ones raise ValueError.
+    Returns:
+        (..., 3, 3) float64 rotations (a quaternion of a pose ``T_a_b`` gives ``R_a_b``).
+    """
     q = np.asarray(q, dtype=np.float64)
     _check_last(q, (4,), "q")
     if not np.all(np.isfinite(q)):
@@ -138,7 +198,13 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 4) unit quaternions (x, y, z, w) with w >= 0."""
+    """Quaternions of rotation matrices (Shepperd's method), the inverse of :func:`quaternion_to_matrix`.
+
+    Args:
+        R: (..., 3, 3) rotation matrices (e.g. ``R_a_b``).
+    Returns:
+        (..., 4) float64 unit quaternions (x, y, z, w) in ROS order, sign chosen so that w >= 0.
+    """
     R = np.asarray(R, dtype=np.float64)
     _check_last(R, (3, 3), "R")
     m = R

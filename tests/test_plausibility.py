@@ -11,7 +11,8 @@ from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.scene.plane import fit_plane, plane_from_param
 from spore_core.assessment.plausibility import evaluate_poses, sample_model_points, support_margin
 from spore_core.objects.registry import make_object_model
-from spore_core.scene.surface_distance import scene_contacts, surface_distance, surface_distance_torch
+from spore_core.agent.observation import scene_surface_distance
+from spore_core.scene.surface_distance import scene_contacts, surface_distance
 
 BOX = make_object_model(1, "box", trimesh.creation.box((0.10, 0.06, 0.04)), "box", n_points=2048)
 CUBE = make_object_model(2, "cube", trimesh.creation.box((0.08, 0.08, 0.05)), "box", n_points=2048)
@@ -128,33 +129,28 @@ def test_inside_outside_sign_of_object_distance(u: tuple[float, float, float], s
 
 
 def test_torch_matches_numpy_and_runs_batched() -> None:
+    """The policy's batched torch kernel, in float64 on the same samples, is the k-d tree path to rounding."""
     models, poses = resting_scene()
     # 3 mm gap under the top cube: exactly coplanar touching faces would leave the inside test to rounding
     poses[3, :3, 3] += 0.003 * PLANE.normal
     pts = sample_model_points(models, poses, 300)
     ref = scene_contacts(pts, models, poses, PLANE.plane, cutoff_m=10.0).distance
     M = len(models)
-    others, others_n, valid = [], [], []
-    for i in range(M):
-        js = [j for j in range(M) if j != i]
-        others.append(np.stack([models[j].points @ poses[j, :3, :3].T + poses[j, :3, 3] for j in js]))
-        others_n.append(np.stack([models[j].normals @ poses[j, :3, :3].T for j in js]))
-    out = surface_distance_torch(
-        torch.as_tensor(pts), torch.as_tensor(np.stack(others)), torch.as_tensor(np.stack(others_n)),
-        torch.ones(M, M - 1, dtype=torch.bool), torch.as_tensor(np.tile(PLANE.plane, (M, 1))),
-        far_m=10.0, device="cpu",
-    )
+    f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+    ref_pts = f([m.points @ T[:3, :3].T + T[:3, 3] for m, T in zip(models, poses)])  # (M, R, 3) camera frame
+    ref_nrm = f([m.normals @ T[:3, :3].T for m, T in zip(models, poses)])
+    centres = f([T[:3, :3] @ m.centroid + T[:3, 3] for m, T in zip(models, poses)])
+    radii = f([m.radius for m in models])
+    out = scene_surface_distance(f(pts), ref_pts, ref_nrm, f(PLANE.plane), centres, radii, far_m=10.0)
     assert out.shape == (M, pts.shape[1])
     np.testing.assert_allclose(out.numpy(), ref, atol=1e-9)
-    # padding an invalid far-away "object" changes nothing
-    pad = torch.as_tensor(np.stack(others))
-    pad[:, 0] = 0.0
-    out2 = surface_distance_torch(
-        torch.as_tensor(pts), pad, torch.as_tensor(np.stack(others_n)),
-        torch.tensor([[False] + [True] * (M - 2)] * M), None, far_m=10.0,
-    )
+    # the bounding-sphere pruning changes nothing
+    unpruned = scene_surface_distance(f(pts), ref_pts, ref_nrm, f(PLANE.plane), far_m=10.0)
+    np.testing.assert_allclose(unpruned.numpy(), out.numpy(), atol=1e-12)
+    # leaving an object out of the scene (the first) can only raise the others' distances
+    out2 = scene_surface_distance(f(pts[1:]), ref_pts[1:], ref_nrm[1:], None, centres[1:], radii[1:], far_m=10.0)
     ref2 = scene_contacts(pts, models, poses, None, cutoff_m=10.0).distance
-    assert np.all(out2.numpy() >= ref2 - 1e-9)
+    assert np.all(out2.numpy() >= ref2[1:] - 1e-9)
 
 
 def test_support_margin_geometry() -> None:
@@ -177,8 +173,8 @@ def test_bad_input_raises() -> None:
         scene_contacts(np.full((4, 10, 3), np.nan), models, poses, None)
     with pytest.raises(ValueError, match="quorum"):
         scene_contacts(np.zeros((4, 10, 3)), models, poses, None, quorum=1.5)
-    with pytest.raises(ValueError, match="others"):
-        surface_distance_torch(torch.zeros(2, 5, 3), torch.zeros(3, 1, 4, 3), torch.zeros(3, 1, 4, 3))
+    with pytest.raises(ValueError, match="ref_points"):
+        scene_surface_distance(torch.zeros(2, 5, 3), torch.zeros(3, 4, 3), torch.zeros(3, 4, 3), None)
 
 
 # ------------------------------------------------------------------------------------- generated settled scenes

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from spore_core.frame import backproject_pixels
 from spore_core.objects.registry import ObjectModel
 
 #: observed points farther than this many model radii from the observation's median are outliers
@@ -132,8 +133,7 @@ def extract_targets(
             v, u = v[keep], u[keep]
         if len(v) == 0:
             continue
-        z = depth[v, u].astype(np.float64)
-        p = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+        p = backproject_pixels(u, v, depth[v, u], K)
         n = normal_image[v, u]
         inl = robust_inliers(p, model.radius)
         p, n = p[inl], n[inl]
@@ -167,7 +167,12 @@ def scene_surface_distance(
 
     The definition of :mod:`spore_core.scene.surface_distance` (nearest surface sample of every other object; negative
     inside it, decided by an 80 % quorum of neighbours seeing the point behind their outward normal), made cheap
-    enough for 10 iterations per frame:
+    enough for 10 iterations per frame. Why a second implementation next to the k-d tree one
+    (:func:`spore_core.scene.surface_distance.scene_contacts`, float64 on the full model samples, once per frame
+    for the plausibility classes): this one runs after every policy step for all objects at once, batched in
+    torch on the policy's device and dtype (float32) on its few hundred reference samples per object, where a
+    k-d tree per step is not available on the GPU and too slow to rebuild. tests/test_surface_distance.py checks
+    that both agree on the same scene and samples. The differences:
 
     - only object pairs whose bounding spheres come closer than ``far_m`` are compared (the result is clipped
       at ``far_m`` anyway, so the pruning changes nothing);
@@ -177,13 +182,19 @@ def scene_surface_distance(
     Args:
         query: (M, N, 3) camera-frame points of the M objects under their current poses, metres.
         ref_points: (M, R, 3) camera-frame reference surface points of the same objects; ref_normals: (M, R, 3).
-        plane: (4,) plane coefficients in the camera frame, or None.
+        plane: (4,) camera-frame plane ``n . p + d = 0`` with a unit normal n (not normalised here), or None.
         centroids: (M, 3) camera-frame centres and radii: (M,) metres of the bounding spheres (None = no pruning).
         far_m: clip from above, and the value where neither a plane nor a near object exists.
     Returns:
         (M, N) metres, at most ``far_m``.
     """
+    if query.ndim != 3 or query.shape[-1] != 3:
+        raise ValueError(f"query must be (M, N, 3), got {tuple(query.shape)}")
     M, N, _ = query.shape
+    if ref_points.ndim != 3 or ref_points.shape[0] != M or ref_points.shape[-1] != 3:
+        raise ValueError(f"ref_points must be (M={M}, R, 3), got {tuple(ref_points.shape)}")
+    if ref_normals.shape != ref_points.shape:
+        raise ValueError(f"ref_normals {tuple(ref_normals.shape)} must match ref_points {tuple(ref_points.shape)}")
     out = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
     h = plane_distance(query, plane)
     if h is not None:

@@ -11,16 +11,18 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from spore_core.agent.actions import DECODINGS, STAY, apply_actions, decode_actions
+from spore_core.agent.actions import DECODINGS, decode_actions
+from spore_core.agent.observation import SceneTensors, build_scene_tensors, extract_targets, observed_normal_image
+from spore_core.agent.policy import SporePolicy, load_policy
+from spore_core.agent.rollout import rollout
 from spore_core.frame import Frame
-from spore_core.agent.observation import build_scene_tensors, extract_targets, observed_normal_image
-from spore_core.agent.policy import SporePolicy, action_logits, load_policy
 from spore_core.refine.api import RefineResult
-from spore_core.objects.registry import ObjectRegistry
+from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
 #: the shipped checkpoint (safetensors + ``.json`` sidecar with its config)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "spore_default.safetensors"
@@ -119,6 +121,64 @@ def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray) 
     return np.where(take[:, None, None], candidates, poses), np.where(take, both[1], both[0])
 
 
+class _Laps:
+    """Per-stage wall times in milliseconds: ``lap(name)`` adds the time since the previous lap to ``name``."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self.start = self.last = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + 1e3 * (now - self.last)
+        self.last = now
+
+    def total(self) -> dict[str, float]:
+        """The stage timings with "total" (since construction) added."""
+        self.timings["total"] = 1e3 * (time.perf_counter() - self.start)
+        return self.timings
+
+
+def _initial_poses(frame: Frame, initial_poses: np.ndarray | None) -> np.ndarray:
+    """(M, 4, 4) float64 camera-from-object starts (default ``frame.init_poses``), checked."""
+    T_init = np.asarray(frame.init_poses if initial_poses is None else initial_poses, dtype=np.float64)
+    M = len(frame.object_ids)
+    if T_init.shape != (M, 4, 4):
+        raise ValueError(f"initial_poses must be (M={M}, 4, 4), got {T_init.shape}")
+    if not np.all(np.isfinite(T_init)):
+        raise ValueError("initial_poses must be finite")
+    return T_init
+
+
+def _policy_candidates(
+    policy: SporePolicy, st: SceneTensors, active: np.ndarray, params: RefineParams, lap: _Laps
+) -> np.ndarray:
+    """(T+1, M, 4, 4) camera-from-object poses of the decoded rollout; index 0 = the initial poses."""
+    dev = st.T0.device
+    with torch.inference_mode():
+        history = rollout(
+            policy, st, params.iterations, lambda logits, T_rel: decode_actions(logits, params.decoding),
+            active=torch.as_tensor(active, device=dev), lap=lap,
+        )
+    return torch.stack(history).cpu().numpy()
+
+
+def _polish(
+    frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams
+) -> np.ndarray:
+    """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start)."""
+    from spore_core.icp.refiner import IcpRefiner
+
+    icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
+                     estimator="generalized", threshold_frac=0.05, visible_only=True)
+    polished = poses.copy()
+    for i in np.nonzero(active)[0]:
+        T_icp, note = icp.refine_object(frame, models[i], poses[i])
+        if note == "":
+            polished[i] = T_icp
+    return polished
+
+
 def refine(
     frame: Frame,
     registry: ObjectRegistry,
@@ -143,21 +203,9 @@ def refine(
     params = params or RefineParams()
     dev = torch.device(device)
     policy = policy if policy is not None else default_policy(dev)
-    timings: dict[str, float] = {}
-    t_all = t = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + 1e3 * (now - t)
-        t = now
-
-    T_init = np.asarray(frame.init_poses if initial_poses is None else initial_poses, dtype=np.float64)
+    lap = _Laps()
+    T_init = _initial_poses(frame, initial_poses)
     M = len(frame.object_ids)
-    if T_init.shape != (M, 4, 4):
-        raise ValueError(f"initial_poses must be (M={M}, 4, 4), got {T_init.shape}")
-    if not np.all(np.isfinite(T_init)):
-        raise ValueError("initial_poses must be finite")
     if M == 0:
         return RefineResult(poses=T_init.copy(), chosen_iteration=np.zeros(0, np.int64), refined_mask=np.zeros(0, bool))
     models = [registry[int(i)] for i in frame.object_ids]
@@ -174,27 +222,11 @@ def refine(
              for a, n in zip(active, targets.n_observed)]
     st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
     lap("targets")
-
-    T = params.iterations
-    with torch.inference_mode():
-        active_t = torch.as_tensor(active, device=dev)
-        T_rel = torch.eye(4, dtype=torch.float64, device=dev).repeat(M, 1, 1)
-        tgt_feat = policy.embed(st.target_input())  # constant over the iterations
-        history = [st.poses(T_rel)]
-        lap("policy")
-        for _ in range(T):
-            sd = st.surface_distance(T_rel) if params.use_plausibility_channel else None
-            lap("surface_distance")
-            lt, lr, _ = policy.heads(policy.embed(st.source(T_rel, sd)), tgt_feat)
-            actions = decode_actions(action_logits(lt, lr), params.decoding)
-            actions = torch.where(active_t[:, None], actions, torch.full_like(actions, STAY))
-            T_rel = apply_actions(T_rel, actions, st.centroid.double(), st.radius.double())
-            history.append(st.poses(T_rel))
-            lap("policy")
-    candidates = torch.stack(history).cpu().numpy()  # (T+1, M, 4, 4)
+    candidates = _policy_candidates(policy, st, active, params, lap)  # (T+1, M, 4, 4)
 
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
+    T = params.iterations
     needs_scores = (params.use_scoring and T > 0) or (params.polish_icp and params.polish_select)
     obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img) if needs_scores else None
     iteration_scores = None
@@ -206,17 +238,8 @@ def refine(
     chosen = np.where(active, chosen, 0)
     poses = candidates[chosen, np.arange(M)]
     scores = None if iteration_scores is None else iteration_scores[chosen, np.arange(M)]
-
     if params.polish_icp:
-        from spore_core.icp.refiner import IcpRefiner
-
-        icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
-                         estimator="generalized", threshold_frac=0.05, visible_only=True)
-        polished = poses.copy()
-        for i in np.nonzero(active)[0]:
-            T_icp, note = icp.refine_object(frame, models[i], poses[i])
-            if note == "":
-                polished[i] = T_icp
+        polished = _polish(frame, models, poses, active, params)
         if params.polish_select:
             poses, scores = keep_better_scoring(obs, models, poses, polished)
         else:
@@ -229,17 +252,9 @@ def refine(
 
         plausibility = evaluate_frame(frame, registry, poses, plane=plane).objects if plane is not None else None
         lap("plausibility")
-    timings["total"] = 1e3 * (time.perf_counter() - t_all)
-    return RefineResult(
-        poses=poses,
-        chosen_iteration=chosen,
-        scores=scores,
-        iteration_scores=iteration_scores,
-        plausibility=plausibility,
-        refined_mask=active.copy(),
-        notes=notes,
-        timings_ms=timings,
-    )
+    return RefineResult(poses=poses, chosen_iteration=chosen, scores=scores, iteration_scores=iteration_scores,
+                        plausibility=plausibility, refined_mask=active.copy(), notes=notes, timings_ms=lap.total(),
+                        plane=plane)
 
 
 class SporeRefiner:
@@ -249,9 +264,9 @@ class SporeRefiner:
     Args:
         weights: safetensors checkpoint (with its ``.json`` sidecar); None = the shipped default.
         device: torch device (e.g. "cpu", "cuda:0").
-        iterations, use_scoring, use_plausibility_channel, n_points, polish_icp: see :class:`RefineParams`.
+        params: :class:`RefineParams` (None = its defaults).
         threads: torch intra-op threads for the forward passes (None = leave torch's setting).
-        params: further :class:`RefineParams` fields (overridden by the explicit arguments above).
+        **overrides: :class:`RefineParams` fields replacing those of ``params`` (e.g. ``iterations=5``).
     """
 
     name = "spore"
@@ -260,24 +275,13 @@ class SporeRefiner:
         self,
         weights: str | Path | None = None,
         device: torch.device | str = "cpu",
-        iterations: int = 10,
-        use_scoring: bool = True,
-        use_plausibility_channel: bool = True,
-        n_points: int | None = None,
-        polish_icp: bool = False,
-        threads: int | None = None,
         params: RefineParams | None = None,
+        threads: int | None = None,
+        **overrides: Any,
     ) -> None:
         self.device = torch.device(device)
-        self.name = "spore_icp" if polish_icp else "spore"
-        self.params = replace(
-            params or RefineParams(),
-            iterations=iterations,
-            use_scoring=use_scoring,
-            use_plausibility_channel=use_plausibility_channel,
-            n_points=n_points,
-            polish_icp=polish_icp,
-        )
+        self.params = replace(params or RefineParams(), **overrides)  # TypeError names an unknown field
+        self.name = "spore_icp" if self.params.polish_icp else "spore"
         if threads is not None:
             if threads < 1:
                 raise ValueError(f"threads must be >= 1, got {threads}")

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from spore_core.frame import backproject_pixels
+
 _CONSENSUS_BLOCK = 512  # points per block of the RANSAC consensus count
 
 
@@ -161,8 +163,7 @@ def fit_plane(
     if len(v) > max_points:  # subsample pixels before back-projecting: the image has ~300k of them
         keep = rng.choice(len(v), max_points, replace=False)
         v, u = v[keep], u[keep]
-    z = depth[v, u].astype(np.float64)
-    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    pts = backproject_pixels(u, v, depth[v, u], K)
     n_pts = len(pts)
 
     # All hypotheses at once: (I, 3) triples -> (I, 3) normals -> (I, N) distances.

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from spore_core.frame import backproject_pixels
 from spore_core.objects.registry import ObjectModel
 
 #: Open3D ray-casting threads of new ray casters (0 = all cores); benchmarks set it to pin the core count
@@ -57,11 +58,7 @@ def camera_rays(K: np.ndarray, window: Window) -> np.ndarray:
     u = np.arange(u0, u1, dtype=np.float64)
     v = np.arange(v0, v1, dtype=np.float64)
     uu, vv = np.meshgrid(u, v)
-    d = np.empty(uu.shape + (3,))
-    d[..., 0] = (uu - K[0, 2]) / K[0, 0]
-    d[..., 1] = (vv - K[1, 2]) / K[1, 1]
-    d[..., 2] = 1.0
-    return d
+    return backproject_pixels(uu, vv, np.ones_like(uu), K)  # the points at depth 1 m (x * 1.0 is exact)
 
 
 class ObjectRaycaster:

@@ -6,12 +6,19 @@ their tangent planes). The distance magnitude is that to the nearest sample, neg
 the height ``n_p . x + d``. The scene distance is the minimum over the plane and all other objects; it is the
 policy's 7th observation channel and what the plausibility classes are built on.
 
-Two implementations with the same rule:
-- :func:`scene_contacts` / :func:`surface_distance`: numpy + scipy k-d trees (one per model, built once, queried in
-  the model frame), for the CPU plausibility path. Points outside another object's bounding box grown by
-  ``cutoff_m`` (tested in that object's frame) skip it, so the scene distance is exact wherever it is below
-  ``cutoff_m`` and at least ``cutoff_m`` elsewhere (the plane term is always exact).
-- :func:`surface_distance_torch`: dense cdist + topk on (B, N, 3) tensors for the batched policy, on any device.
+Two implementations of this rule exist, for two different jobs (tests/test_surface_distance.py checks they agree):
+- here, :func:`scene_contacts` / :func:`surface_distance`: numpy float64 + scipy k-d trees (one per model, built
+  once, queried in the model frame) over the *full* model samples, exact k nearest neighbours, plus the support
+  flags the plausibility classes need (the neighbours' normals against gravity). Run once per frame on the CPU by
+  :mod:`spore_core.assessment.plausibility`. Points outside another object's bounding box grown by ``cutoff_m``
+  (tested in that object's frame) skip it, so the scene distance is exact wherever it is below ``cutoff_m`` and at
+  least ``cutoff_m`` elsewhere (the plane term is always exact).
+- :func:`spore_core.agent.observation.scene_surface_distance`: the policy's 7th channel, recomputed after every
+  one of the ~10 steps per frame for all objects at once, batched torch (float32, on the policy's device) on the
+  policy's few hundred reference samples per object. A k-d tree cannot be rebuilt and queried per step on the
+  GPU, and on the CPU a top-k over the distance matrix costs ~10x the matrix itself, so it votes with the samples
+  within a band of the nearest one instead of exactly k. Same nearest-sample magnitude; the inside vote can
+  differ within a few millimetres of a surface.
 """
 from __future__ import annotations
 
@@ -20,7 +27,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
 from spore_core.objects.registry import ObjectModel
@@ -104,6 +110,12 @@ def scene_contacts(
     edge_band_m: float = DEFAULT_EDGE_BAND_M,
 ) -> SceneContacts:
     """Scene distances and support of every query point (numpy / k-d tree path).
+
+    The plausibility path: float64, exact k nearest neighbours among all of a model's samples, support flags, once
+    per frame on the CPU. The policy's channel, recomputed after every step for all objects at once on the
+    policy's device, is the batched torch kernel :func:`spore_core.agent.observation.scene_surface_distance` (no
+    k-d tree per step there, and a band vote instead of a top-k); tests/test_surface_distance.py checks that both
+    agree on the same scene.
 
     Args:
         points: (M, N, 3) query points of each object in the camera frame, metres (usually its model samples
@@ -206,74 +218,9 @@ def surface_distance(
 ) -> np.ndarray:
     """(M, N) signed distance in metres of each object's points to the scene (see :func:`scene_contacts`).
 
-    ``normals`` (M, N, 3) of the query points are accepted (the policy passes its source cloud whole) but the
-    sign comes from the *other* surfaces' normals, so they may be None.
+    ``normals`` (M, N, 3) of the query points are accepted but unused: the sign comes from the *other* surfaces'
+    normals, so they may be None.
     """
     if normals is not None and np.shape(normals) != np.shape(points):
         raise ValueError(f"normals {np.shape(normals)} must match points {np.shape(points)}")
     return scene_contacts(points, models, poses, plane, **kwargs).distance
-
-
-def surface_distance_torch(
-    points: torch.Tensor,
-    others: torch.Tensor,
-    other_normals: torch.Tensor,
-    other_valid: torch.Tensor | None = None,
-    plane: torch.Tensor | None = None,
-    *,
-    k: int = DEFAULT_K,
-    quorum: float = DEFAULT_QUORUM,
-    far_m: float = DEFAULT_CUTOFF_M,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
-    """Batched scene signed distance for the policy's 7th channel.
-
-    Args:
-        points: (B, N, 3) query points per batch item (one object each), camera frame, metres.
-        others: (B, O, P, 3) surface samples of the O other objects of the same scene, camera frame.
-        other_normals: (B, O, P, 3) their outward unit normals.
-        other_valid: (B, O) bool, False for padding (scenes with fewer objects); None = all valid.
-        plane: (B, 4) plane per item ``n . x + d = 0`` (n towards the camera), or None.
-        k, quorum: as :func:`scene_contacts`.
-        far_m: value where no valid object or plane is present (and the clip of the result from above).
-        device: where to compute; default the device of ``points``.
-
-    Returns:
-        (B, N) signed distances in metres, on ``device``.
-    """
-    dev = torch.device(device) if device is not None else points.device
-    if points.ndim != 3 or points.shape[-1] != 3:
-        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
-    B, N, _ = points.shape
-    if others.ndim != 4 or others.shape[0] != B or others.shape[-1] != 3:
-        raise ValueError(f"others must be (B={B}, O, P, 3), got {tuple(others.shape)}")
-    if other_normals.shape != others.shape:
-        raise ValueError(f"other_normals {tuple(other_normals.shape)} must match others {tuple(others.shape)}")
-    O, P = others.shape[1], others.shape[2]
-    x = points.to(dev)
-    out = torch.full((B, N), float(far_m), dtype=x.dtype, device=dev)
-    if O > 0 and P > 0:
-        y_all = others.to(dev, x.dtype)
-        n_all = other_normals.to(dev, x.dtype)
-        kk = min(k, P)
-        need = min(int(np.floor(quorum * k)) + 1, kk)
-        xq = x[:, None].expand(B, O, N, 3).reshape(B * O, N, 3)
-        yf = y_all.reshape(B * O, P, 3)
-        dist, idx = torch.cdist(xq, yf).topk(kk, dim=-1, largest=False)  # (BO, N, kk) ascending
-        gather = idx.reshape(B * O, N * kk, 1).expand(-1, -1, 3)
-        y = torch.gather(yf, 1, gather).reshape(B * O, N, kk, 3)
-        ny = torch.gather(n_all.reshape(B * O, P, 3), 1, gather).reshape(B * O, N, kk, 3)
-        inside = ((ny * (y - xq[:, :, None])).sum(-1) > 0).sum(-1) >= need
-        d = torch.where(inside, -dist[..., 0], dist[..., 0]).reshape(B, O, N)
-        if other_valid is not None:
-            valid = other_valid.to(dev).bool().reshape(B, O, 1)
-            d = torch.where(valid, d, torch.full_like(d, float(far_m)))
-        out = torch.minimum(out, d.min(dim=1).values)
-    if plane is not None:
-        pl = plane.to(dev, x.dtype)
-        if pl.shape != (B, 4):
-            raise ValueError(f"plane must be (B={B}, 4), got {tuple(plane.shape)}")
-        nrm = pl[:, :3].norm(dim=-1, keepdim=True)
-        h = (x * (pl[:, None, :3] / nrm[:, None])).sum(-1) + pl[:, 3:4] / nrm
-        out = torch.minimum(out, h)
-    return out

@@ -27,12 +27,13 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from spore_core.agent.actions import N_CLASSES, apply_actions, decode_actions, expert_actions
-from spore_core.frame import Frame
+from spore_core.agent.actions import N_CLASSES, decode_actions, expert_actions
+from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import axis_angle_to_matrix
 from spore_core.agent.observation import SceneTensors, TargetClouds, build_scene_tensors, observed_normal_image, robust_inliers
 from spore_core.agent.observation import resample_indices
 from spore_core.agent.policy import PolicyConfig, SporePolicy, action_logits, load_policy, save_weights
+from spore_core.agent.rollout import RolloutStep, identity_T_rel, rollout
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
 #: contact / intersection tolerance of the stability reward, metres (seed facts: eps = 1 cm)
@@ -177,8 +178,7 @@ def frame_to_record(frame: Frame, registry: ObjectRegistry, rng: np.random.Gener
         v, u = np.nonzero(mask)
         if len(v) < 30:  # too few pixels to learn from
             continue
-        z = frame.depth[v, u].astype(np.float64)
-        p = np.stack([(u - frame.K[0, 2]) * z / frame.K[0, 0], (v - frame.K[1, 2]) * z / frame.K[1, 1], z], -1)
+        p = backproject_pixels(u, v, frame.depth[v, u], frame.K)
         n = normals_img[v, u]
         inl = robust_inliers(p, registry[int(oid)].radius)
         p, n = p[inl], n[inl]
@@ -381,7 +381,8 @@ def rollout_scene(
     gen: torch.Generator,
     expert_mix: float = 0.0,
 ) -> list[Episode]:
-    """Roll the stochastic policy out on all objects of one scene together; the expert labels every state.
+    """Roll the stochastic policy out on all objects of one scene together (:func:`spore_core.agent.rollout.rollout`
+    with sampled actions); the expert labels every state.
 
     With probability ``expert_mix`` per object and step the expert's action is executed instead of the sampled
     one (DAgger's beta): early in training the sampled actions alone never reach the fine steps near the goal.
@@ -397,20 +398,16 @@ def rollout_scene(
     cham_pts = st.ref_points[:, :128]
     gt_cloud = cham_pts @ gt_t[:, :3, :3].transpose(1, 2) + gt_t[:, None, :3, 3]
 
-    def cloud(T_rel: torch.Tensor) -> torch.Tensor:
-        T = st.poses(T_rel).float()
+    def cloud(T_cam_obj: torch.Tensor) -> torch.Tensor:
+        T = T_cam_obj.float()
         return cham_pts @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
 
     tgt = st.target_input()
-    tgt_feat = policy.embed(tgt)
-    T_rel = torch.eye(4, dtype=torch.float64, device=st.T0.device).repeat(M, 1, 1)
-    sd = st.surface_distance(T_rel)
-    cd = chamfer(cloud(T_rel), gt_cloud)
-    rec_src, rec_a, rec_e, rec_lp, rec_v, rec_r = [], [], [], [], [], []
-    for _ in range(args.iterations):
-        src = st.source(T_rel, sd)
-        lt, lr, v = policy.heads(policy.embed(src), tgt_feat)
-        logits = action_logits(lt, lr)  # (M, 6, 11)
+    cd = chamfer(cloud(st.poses(identity_T_rel(st))), gt_cloud)
+    rec_src, rec_a, rec_e, rec_lp, rec_v, rec_r = [], [], [], [], [], []  # per step, (M, ...) each
+
+    def choose(logits: torch.Tensor, T_rel: torch.Tensor) -> torch.Tensor:
+        """Sample (or decode, exploring), then execute the expert's action with probability ``expert_mix``."""
         probs = torch.softmax(logits, -1).reshape(-1, N_CLASSES)
         a = torch.multinomial(probs, 1, generator=gen).reshape(M, 6)
         if args.rollout_decoding != "sample":
@@ -419,23 +416,29 @@ def rollout_scene(
             use_det = torch.rand(M, 1, generator=gen) >= args.explore
             a = torch.where(use_det, decode_actions(logits, args.rollout_decoding), a)
         e = expert_actions(T_rel.cpu().numpy(), T0, rec.gt_poses, syms, cen, rad)
+        rec_e.append(torch.as_tensor(e))
         if expert_mix > 0:
             use_e = torch.rand(M, 1, generator=gen) < expert_mix
             a = torch.where(use_e, torch.as_tensor(e, device=a.device), a)
-        lp = torch.log_softmax(logits, -1).gather(-1, a[..., None])[..., 0].sum(-1)
-        T_rel = apply_actions(T_rel, a, st.centroid.double(), st.radius.double())
-        sd = st.surface_distance(T_rel)
-        cd_new = chamfer(cloud(T_rel), gt_cloud)
+        return a
+
+    def record(step: RolloutStep) -> None:
+        """Log-probability, value and reward of the executed step: Chamfer progress and the stability proxy."""
+        nonlocal cd
+        lp = torch.log_softmax(step.logits, -1).gather(-1, step.actions[..., None])[..., 0].sum(-1)
+        cd_new = chamfer(cloud(step.pose), gt_cloud)
         align = torch.where(cd_new < cd - 1e-6, 0.5, torch.where(cd_new > cd + 1e-6, -0.6, -0.1))
         cd = cd_new
-        T_cam = st.poses(T_rel).cpu().numpy()
+        T_cam = step.pose.cpu().numpy()
         pts_cam = np.einsum("mij,mnj->mni", T_cam[:, :3, :3], st.model_points.cpu().numpy()) + T_cam[:, None, :3, 3]
         cen_cam = np.einsum("mij,mj->mi", T_cam[:, :3, :3], cen) + T_cam[:, :3, 3]
-        sd_m = (sd * st.radius[:, None]).cpu().numpy()
+        sd_m = (step.surface_distance * st.radius[:, None]).cpu().numpy()
         stable = torch.as_tensor(stable_mask(sd_m, pts_cam, cen_cam, st.plane.cpu().numpy()), dtype=torch.float32)
         reward = (align.cpu() + 0.5 * stable - 0.5) / 2.0
-        rec_src.append(src), rec_a.append(a), rec_e.append(torch.as_tensor(e)), rec_lp.append(lp), rec_v.append(v)
+        rec_src.append(step.source), rec_a.append(step.actions), rec_lp.append(lp), rec_v.append(step.value)
         rec_r.append(reward)
+
+    rollout(policy, st, args.iterations, choose, on_step=record, distance_every_step=True)
     S = torch.stack(rec_src, 1)
     A, E = torch.stack(rec_a, 1), torch.stack(rec_e, 1)
     LP, V, R = torch.stack(rec_lp, 1), torch.stack(rec_v, 1), torch.stack(rec_r, 1)
@@ -511,16 +514,7 @@ def greedy_refine(
 ) -> list[torch.Tensor]:
     """Deterministic rollout (``decode_actions`` mode ``decoding``): (T+1) camera-from-object pose tensors
     (M, 4, 4), index 0 = the initial poses."""
-    M = st.T0.shape[0]
-    T_rel = torch.eye(4, dtype=torch.float64, device=st.T0.device).repeat(M, 1, 1)
-    tgt_feat = policy.embed(st.target_input())
-    poses = [st.poses(T_rel)]
-    for _ in range(iterations):
-        lt, lr, _ = policy.heads(policy.embed(st.source(T_rel)), tgt_feat)
-        T_rel = apply_actions(T_rel, decode_actions(action_logits(lt, lr), decoding), st.centroid.double(),
-                              st.radius.double())
-        poses.append(st.poses(T_rel))
-    return poses
+    return rollout(policy, st, iterations, lambda logits, T_rel: decode_actions(logits, decoding))
 
 
 def validate(
