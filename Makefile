@@ -21,6 +21,7 @@ demo: $(STAMP)
 	$(PY) -m spore_ros.tools.cli demo
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache --no-logo .importlinter
 	$(PY) -m pytest -q $(PYTEST_ARGS) tests
 
 test-fast: $(STAMP)

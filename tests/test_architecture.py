@@ -1,0 +1,145 @@
+"""Architecture rules (issue 11): the layer contracts in .importlinter and the size limits.
+
+* Layers: spore_ros > msg_bridge > spore_core; spore_core imports nothing ROS (no msg_bridge,
+  spore_ros, rclpy, rosbags, mcap_ros2 or message packages); msg_bridge never imports
+  spore_ros. `make test` runs `lint-imports` first; the tests here check that the contracts
+  hold on the real tree and that they really fail on an injected violation.
+* Size: no function or method longer than MAX_FUNCTION_LINES in spore_ros/, msg_bridge/ and
+  the refinement path of spore_core/; spore_ros/node/refiner.py at most MAX_NODE_LINES lines.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / ".importlinter"
+PACKAGES = ("spore_core", "msg_bridge", "spore_ros")
+LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
+
+MAX_FUNCTION_LINES = 80
+MAX_NODE_LINES = 300
+NODE_FILE = REPO / "spore_ros" / "node" / "refiner.py"
+
+# contract names, as in .importlinter
+CORE = "spore_core imports neither msg_bridge, spore_ros nor any ROS package"
+BRIDGE = "msg_bridge does not import spore_ros"
+LAYERS = "Layers: spore_ros > msg_bridge > spore_core"
+
+
+def _lint_imports(root: Path) -> subprocess.CompletedProcess:
+    """Run lint-imports on the packages under `root` with `root`/.importlinter."""
+    if not LINT_IMPORTS.exists():
+        pytest.fail(f"{LINT_IMPORTS} missing: run `make install` (import-linter is in requirements.lock)")
+    env = dict(os.environ)
+    # the copy in `root` must shadow the editable install of the real tree
+    env["PYTHONPATH"] = os.pathsep.join([str(root)] + [p for p in [env.get("PYTHONPATH")] if p])
+    return subprocess.run(
+        [str(LINT_IMPORTS), "--no-cache", "--no-logo", str(root / ".importlinter")],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def _copy_tree(dst: Path) -> None:
+    for pkg in PACKAGES:
+        shutil.copytree(
+            REPO / pkg,
+            dst / pkg,
+            ignore=lambda d, names: [n for n in names if n == "__pycache__" or (
+                not n.endswith(".py") and not (Path(d) / n).is_dir())],
+        )
+    shutil.copy(CONFIG, dst / ".importlinter")
+
+
+def test_real_tree_keeps_the_import_contracts():
+    result = _lint_imports(REPO)
+    out = result.stdout + result.stderr
+    assert result.returncode == 0, out
+    for name in (CORE, BRIDGE, LAYERS):
+        assert f"{name} KEPT" in out, out
+
+
+@pytest.mark.parametrize(
+    "module, line, broken, kept",
+    [
+        # the core reaching up into the node layer breaks the core contract and the layers (and
+        # the bridge contract too, indirectly, while msg_bridge imports spore_core.geometry)
+        ("spore_core/geometry.py", "import spore_ros.params", {CORE, LAYERS}, set()),
+        # the core reaching ROS directly, through a namespace package's submodule
+        ("spore_core/geometry.py", "from rosbags.typesys import Stores", {CORE}, {BRIDGE, LAYERS}),
+        # a lazy import inside a function counts too
+        ("spore_core/refine/api.py", "def _late():\n    import rclpy\n", {CORE}, {BRIDGE, LAYERS}),
+        # the bridge reaching up into the node layer
+        ("msg_bridge/types.py", "import spore_ros.pipeline", {BRIDGE, LAYERS}, {CORE}),
+        # the core reaching up into the bridge
+        ("spore_core/metrics.py", "import msg_bridge.poses", {CORE, LAYERS}, {BRIDGE}),
+    ],
+)
+def test_injected_violation_is_caught(tmp_path, module, line, broken, kept):
+    _copy_tree(tmp_path)
+    target = tmp_path / module
+    target.write_text(target.read_text() + "\n" + line + "\n")
+    result = _lint_imports(tmp_path)
+    out = result.stdout + result.stderr
+    assert result.returncode != 0, out
+    for name in broken:
+        assert f"{name} BROKEN" in out, out
+    for name in kept:
+        assert f"{name} KEPT" in out, out
+
+
+# ---------------------------------------------------------------------------------------------
+# size rules
+
+def _size_checked_files() -> list[Path]:
+    files: list[Path] = []
+    for pkg in ("spore_ros", "msg_bridge", "spore_core/refine"):
+        files += sorted((REPO / pkg).rglob("*.py"))
+    for name in ("refiner.py", "rollout.py"):  # rollout.py only once it exists
+        path = REPO / "spore_core" / "agent" / name
+        if path.exists():
+            files.append(path)
+    return [f for f in files if "__pycache__" not in f.parts]
+
+
+def _long_functions(path: Path) -> list[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    rel = path.relative_to(REPO)
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            # from the `def` line to the last line of the body (decorators not counted)
+            length = node.end_lineno - node.lineno + 1
+            if length > MAX_FUNCTION_LINES:
+                found.append((node.lineno, f"{rel}:{node.lineno} {node.name}() is {length} lines"))
+    return [text for _, text in sorted(found)]
+
+
+def test_size_rules_cover_the_refinement_path():
+    files = {f.relative_to(REPO).as_posix() for f in _size_checked_files()}
+    assert "spore_ros/node/refiner.py" in files
+    assert "spore_core/agent/refiner.py" in files
+    assert "spore_core/refine/api.py" in files
+
+
+def test_no_function_longer_than_the_limit():
+    offenders = [text for path in _size_checked_files() for text in _long_functions(path)]
+    assert not offenders, (
+        f"functions longer than {MAX_FUNCTION_LINES} lines:\n  " + "\n  ".join(offenders))
+
+
+def test_node_module_size():
+    lines = len(NODE_FILE.read_text().splitlines())
+    assert lines <= MAX_NODE_LINES, (
+        f"{NODE_FILE.relative_to(REPO)} is {lines} lines (limit {MAX_NODE_LINES})")
