@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -75,18 +76,19 @@ def main(argv: list[str] | None = None) -> int:
     warmup = args.warmup if args.warmup is not None else 0.2 * args.seconds
 
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import PoseArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.serialization import deserialize_message
     from rosbags.typesys import Stores, get_typestore
-    from sensor_msgs.msg import CameraInfo, Image
 
+    from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
     from msg_bridge.diagnostics import diagnostics_to_dicts
+    from msg_bridge.types import RCLPY_TYPES
     from spore_ros.tools.bag_io import read_frames
     from spore_ros.node.qos import make_qos
 
-    classes = {"depth": Image, "camera_info": CameraInfo, "masks": Image, "initial_poses": PoseArray}
+    classes = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
+    poses_cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES])
+    diagnostics_cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS])
     store = get_typestore(Stores.ROS2_JAZZY)
     frames = [{r: deserialize_message(bytes(store.serialize_cdr(getattr(bf, r), getattr(bf, r).__msgtype__)), c)
                for r, c in classes.items()} for bf in read_frames(args.bag) if bf.complete]
@@ -113,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     received: list[float] = []
     node_values: dict[str, str] = {}
 
-    def on_poses(msg: PoseArray) -> None:
+    def on_poses(msg: Any) -> None:
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with lock:
             t = sent.pop(stamp, None)
@@ -121,9 +123,9 @@ def main(argv: list[str] | None = None) -> int:
             if t is not None:
                 latencies.append((time.monotonic() - t) * 1000.0)
 
-    def on_diag(msg: DiagnosticArray) -> None:
+    def on_diag(msg: Any) -> None:
         for st in diagnostics_to_dicts(msg):
-            if st["name"] == "spore_refiner" and "silent_inputs" in st["values"]:
+            if st["name"] == NODE_NAME and "silent_inputs" in st["values"]:
                 with lock:
                     node_values.clear()
                     node_values.update(st["values"])
@@ -132,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
         with lock:
             return int(node_values.get("worker_pid", 0))
 
-    node.create_subscription(PoseArray, "refined_poses", on_poses, qos)
-    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos)
+    node.create_subscription(poses_cls, TOPIC_REFINED_POSES, on_poses, qos)
+    node.create_subscription(diagnostics_cls, TOPIC_DIAGNOSTICS, on_diag, qos)
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)

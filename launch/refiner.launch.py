@@ -10,7 +10,7 @@ from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
-INPUTS = ("depth", "camera_info", "masks", "initial_poses")
+from msg_bridge.contract import INPUTS  # the node's input names (installed with the package)
 
 
 def generate_launch_description() -> LaunchDescription:

@@ -19,19 +19,20 @@ from pathlib import Path
 from typing import Any, Callable
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import CameraInfo, Image
 
+from msg_bridge.contract import (
+    BAG_EXTRAS, GROUND_TRUTH, INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES,
+)
 from msg_bridge.diagnostics import diagnostics_to_dicts
+from msg_bridge.types import RCLPY_TYPES
 from spore_ros.node.qos import make_qos
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = Path(os.environ.get("SPORE_DEMO_BAG", ROOT / "bags" / "demo.mcap"))
-NODE_NAME = "spore_refiner"
-INPUT_CLASSES = {"depth": Image, "camera_info": CameraInfo, "masks": Image, "initial_poses": PoseArray}
+#: input name -> rclpy message class, in synchroniser order (from the topic contract)
+INPUT_CLASSES: dict[str, type] = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
 
 
 def pick_domain_id() -> int:
@@ -69,7 +70,7 @@ def frame_msgs(bf: Any) -> dict[str, Any]:
     """role -> rclpy message for the four inputs of a bag frame (plus ground_truth_poses when present)."""
     out = {role: to_rclpy(getattr(bf, role), cls) for role, cls in INPUT_CLASSES.items()}
     if bf.ground_truth_poses is not None:
-        out["ground_truth_poses"] = to_rclpy(bf.ground_truth_poses, PoseArray)
+        out[GROUND_TRUTH] = to_rclpy(bf.ground_truth_poses, RCLPY_TYPES.cls(BAG_EXTRAS[GROUND_TRUTH]))
     return out
 
 
@@ -139,8 +140,8 @@ class Harness:
         self._lock = threading.RLock()  # wait() predicates call the accessors below, which take it again
         self.poses: list[Any] = []
         self.diagnostics: list[Any] = []
-        self.node.create_subscription(PoseArray, "refined_poses", self._rec(self.poses), qos)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._rec(self.diagnostics), qos)
+        for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics)):
+            self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -167,7 +168,7 @@ class Harness:
         """Until the refiner subscribes every input and publishes refined_poses and /diagnostics to us."""
         def ready() -> bool:
             return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                    and self.node.count_publishers("/refined_poses") > 0)
+                    and self.node.count_publishers("/" + TOPIC_REFINED_POSES) > 0)
 
         self.wait(ready, timeout_s, "the refiner's subscriptions")
 

@@ -367,3 +367,29 @@ def test_config_file_matches_parameter_table():
 def test_bad_parameters_are_rejected_with_the_name(values, match):
     with pytest.raises(ValueError, match=match):
         params_from_values(values)
+
+
+def test_thread_worker_refines_in_the_node_process_and_resets_on_a_loop(tmp_path, frames):
+    """``refiner.worker: thread``: the same code path as the process worker, with the pipeline in the node."""
+    domain = pick_domain_id()
+    harness = Harness(domain)
+    proc = RefinerProcess(tmp_path / "thread.log", ros_env(domain),
+                          ["-p", "refiner.backend:=init", "-p", "refiner.worker:=thread",
+                           "-p", "diagnostics.period_s:=0.2"])
+    try:
+        proc.wait_log(r"\(worker: thread\)", 90)
+        harness.wait_connected(30)
+        stamp = next_stamp(frames)
+        refine((harness, proc), frame_msgs(frames[0]), stamp)
+        bf = frames[0]  # the bag's own stamp: far behind, so the synchroniser resets and the pipeline with it
+        harness.publish(frame_msgs(bf))
+        harness.wait(lambda: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, "the looped frame refined")
+        vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 2 and v, 10,
+                            "both frames counted")
+        assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
+        assert int(vals["worker_starts"]) == 0 and int(vals["sync_resets"]) >= 1
+        assert int(vals["frames_in"]) == int(vals["frames_refined"]) + int(vals["frames_rejected"])
+    finally:
+        harness.close()
+        code = proc.stop()
+    assert code == 0 and "Traceback" not in proc.log(), proc.log()

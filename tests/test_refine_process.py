@@ -1,18 +1,110 @@
-"""The spawned worker process: its numeric libraries run on the thread count the node asks for."""
+"""The refinement workers without a ROS graph: the spawned worker process runs its numeric libraries on the
+thread count the node asks for, and both workers (thread and process) give the same replies for the same
+frames, reset their pipeline on a new epoch, and report a dead process."""
 from __future__ import annotations
 
-import pytest
+import os
 
-from spore_ros.node.worker import ProcessRefiner, WorkerConfig
+import pytest
+from rclpy.serialization import deserialize_message
+
+from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
+from msg_bridge.types import RCLPY_TYPES
+from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
+from spore_ros.node.worker import ProcessWorker, ThreadWorker, WorkerConfig, WorkerDied, WorkerStopped, make_worker
+from spore_ros.params import params_from_values
+
+
+def _config(backend: str, **extra) -> WorkerConfig:
+    p = params_from_values({"refiner.backend": backend, **extra})
+    return WorkerConfig.of(p, "spore_refiner")
+
+
+def _msgs(stamp_ns: int) -> tuple:
+    msgs = set_stamp(frame_msgs(bag_frames()[0]), stamp_ns)
+    return tuple(msgs[name] for name in INPUT_CLASSES)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("threads", [1, 2])
 def test_worker_threads_reach_the_child_libraries(threads):
     """1 differs from torch's default on this 2-core machine, so the parameter, not the default, is measured."""
-    proc = ProcessRefiner(WorkerConfig("ycbv", "spore", threads=threads))
+    proc = ProcessWorker(_config("spore", **{"refiner.worker_threads": threads}))
     try:
         info = proc.start()
     finally:
         proc.close()
     assert info["backend"] == "spore" and info["threads"] == threads
+
+
+def test_make_worker_picks_the_implementation():
+    p = params_from_values({"refiner.backend": "init"})
+    assert isinstance(make_worker("process", p, "n"), ProcessWorker)
+    assert isinstance(make_worker("thread", p, "n"), ThreadWorker)
+    assert isinstance(make_worker("process", p, "n", registry=object()), ThreadWorker)  # objects live here
+    with pytest.raises(ValueError, match="refiner.worker"):
+        make_worker("fork", p, "n")
+    cfg = WorkerConfig.of(params_from_values({"refiner.worker_nice": 3, "refiner.worker_threads": 2}), "n")
+    assert (cfg.nice, cfg.threads, cfg.node_name) == (3, 2, "n")
+
+
+def test_thread_worker_refines_resets_on_a_new_epoch_and_stops():
+    w = ThreadWorker(_config("init"))
+    assert not w.alive() and w.pid is None
+    info = w.start()
+    assert info["backend"] == "init" and info["objects"] > 0 and info["registry"] == "ycbv"
+    assert w.alive() and w.pid == os.getpid() and w.starts == 0 and w.mode == "thread"
+    stamp = 1_800_000_000_000_000_000
+    first = w.process(_msgs(stamp), 0)
+    assert first.ok and first.stamp_ns == stamp and first.refine_ms > 0
+    assert isinstance(first.outputs[TOPIC_REFINED_POSES], RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES]))
+    older = w.process(_msgs(stamp - 10**9), 0)  # same epoch: an older stamp is out of order
+    assert not older.ok and older.reason == "stamp_out_of_order"
+    again = w.process(_msgs(stamp - 10**9), 1)  # new epoch (synchroniser reset): the pipeline forgot the stamp
+    assert again.ok, again.detail
+    w.close()
+    with pytest.raises(WorkerStopped):
+        w.process(_msgs(stamp + 10**9), 1)
+    with pytest.raises(WorkerStopped):
+        w.start()
+
+
+@pytest.mark.slow
+def test_process_worker_matches_the_thread_worker_and_reports_its_death():
+    stamp = 1_800_000_000_000_000_000
+    thread = ThreadWorker(_config("init"))
+    thread.start()
+    proc = ProcessWorker(_config("init"))
+    try:
+        info = proc.start()
+        assert info["backend"] == "init" and info["registry"] == "ycbv" and proc.starts == 1
+        assert proc.alive() and proc.pid not in (None, os.getpid()) and proc.mode == "process"
+        for epoch, s in ((0, stamp), (0, stamp - 10**9), (1, stamp - 10**9)):
+            a, b = thread.process(_msgs(s), epoch), proc.process(_msgs(s), epoch)
+            assert (a.ok, a.reason, a.stamp_ns) == (b.ok, b.reason, b.stamp_ns)
+            assert set(a.outputs) == set(b.outputs)
+            # outputs come back as CDR bytes, except /diagnostics, decoded for the node's counters
+            assert all(isinstance(m, bytes) for t, m in b.outputs.items() if t != TOPIC_DIAGNOSTICS)
+            assert isinstance(b.outputs[TOPIC_DIAGNOSTICS], RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS]))
+            if a.ok:
+                poses_cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES])
+                assert deserialize_message(b.outputs[TOPIC_REFINED_POSES], poses_cls) == a.outputs[TOPIC_REFINED_POSES]
+        pid = proc.pid
+        os.kill(pid, 9)
+        with pytest.raises(WorkerDied):
+            proc.process(_msgs(stamp + 10**9), 1)
+        assert not proc.alive()
+        proc.start()  # respawn
+        assert proc.starts == 2 and proc.pid != pid and proc.process(_msgs(stamp + 2 * 10**9), 1).ok
+    finally:
+        proc.close()
+        thread.close()
+    assert not proc.alive()
+    with pytest.raises(WorkerStopped):
+        proc.start()
+
+
+def test_bad_backend_is_a_start_up_error():
+    w = ThreadWorker(_config("init", **{"objects.registry": "/nonexistent/objects.yaml"}))
+    with pytest.raises(ValueError, match="objects.registry"):
+        w.start()

@@ -142,3 +142,25 @@ class InputWatchdog:
         """Topic -> messages received so far."""
         with self._lock:
             return dict(self._count)
+
+    def report(self, topic_of: Callable[[str], str], publishers: Callable[[str], int]) -> str | None:
+        """One warning line naming every silent input with its resolved topic (``topic_of(name)``) and its
+        publisher count (``publishers(topic)``), so that "no publisher" and "publishers but nothing arrives
+        (QoS?)" read differently; None when no input is silent."""
+        silent = self.silent()
+        if not silent:
+            return None
+        counts = self.counts()
+        parts = []
+        for name, age in sorted(silent.items()):
+            topic = topic_of(name)
+            n_pub = publishers(topic)
+            if n_pub == 0:
+                why = "no publisher"
+            elif counts[name] == 0:
+                why = f"{n_pub} publisher(s) but nothing received yet (QoS, type or stamps?)"
+            else:
+                why = f"{n_pub} publisher(s), {counts[name]} message(s) received before"
+            since = "since start" if counts[name] == 0 else "since the last one"
+            parts.append(f"'{topic}' silent for {age:.1f} s {since}: {why}")
+        return "inputs without messages: " + "; ".join(parts)

@@ -1,4 +1,14 @@
-"""Refinement in a spawned worker process, so that CPU-heavy backends never starve the node's executor.
+"""Where the node's frames are refined: one :class:`Worker` interface, two implementations.
+
+- :class:`ThreadWorker` (``refiner.worker: thread``, and whenever the node is given a registry or backend object):
+  the pipeline runs in the node's own process, on the caller's thread; outputs are message objects.
+- :class:`ProcessWorker` (``refiner.worker: process``, the default): the pipeline runs in a spawned worker
+  process, so that CPU-heavy backends never starve the node's executor; outputs are CDR bytes (published raw),
+  except ``/diagnostics``, decoded here so that the node can add its counters.
+
+Both build their pipeline with :func:`spore_ros.pipeline.make_pipeline` from the node's
+:class:`~spore_ros.params.NodeParams` and node name, and both reset it themselves when ``epoch`` (the number of
+synchroniser resets, i.e. clock jumps backwards) changes, before refining that frame.
 
 Why a process: Open3D ICP, numpy and torch hold the GIL for long stretches. In a worker *thread* they kept the
 executor thread from taking messages, so the middleware's KEEP_LAST reader queues overflowed and frames were
@@ -7,15 +17,14 @@ node's thread that waits for it sits in ``Connection.poll`` (GIL released).
 
 Protocol over one ``multiprocessing`` pipe ('spawn' context: a fresh interpreter, no forked rclpy / DDS state):
 
-- child -> parent once at start: ``("ready", {"backend": name, "objects": n})`` or ``("error", text)``;
+- child -> parent once at start: ``("ready", info)`` (see :meth:`Worker.start`) or ``("error", text)``;
 - parent -> child per frame: ``("frame", epoch, [cdr_depth, cdr_info, cdr_masks, cdr_poses])`` (the four
-  input messages serialised to CDR bytes by rclpy);
+  input messages of :data:`msg_bridge.contract.INPUTS` serialised to CDR bytes by rclpy);
 - child -> parent per frame: ``("result", WorkerReply)``, whose outputs are CDR bytes per output topic;
 - parent -> child ``("stop",)`` or a closed pipe ends the child.
 
-The child loads the registry and backend once (startup) and keeps its :class:`RefinePipeline` across frames
-(out-of-order checks, marker geometry cache). ``epoch`` changes when the node's synchroniser reset on a clock
-jump; the child then resets its pipeline before that frame.
+The child builds its pipeline once (startup) and keeps it across frames (out-of-order checks, marker geometry
+cache).
 """
 from __future__ import annotations
 
@@ -24,36 +33,10 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
 
-#: input classes in synchroniser order, by import path (the child imports them itself)
-_INPUT_CLASSES = (("sensor_msgs.msg", "Image"), ("sensor_msgs.msg", "CameraInfo"),
-                  ("sensor_msgs.msg", "Image"), ("geometry_msgs.msg", "PoseArray"))
-
-
-@dataclass(frozen=True)
-class WorkerConfig:
-    """What the child needs to build its pipeline (picklable).
-
-    Attributes:
-        registry: resolved ``objects.registry`` spec ("ycbv" or an absolute YAML path).
-        backend: backend name (``pipeline.make_backend``).
-        backend_kwargs: keyword arguments of ``make_backend`` (device, weights).
-        pipeline: ``PipelineParams`` fields.
-        nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
-            threads, which must keep acknowledging incoming messages, win over refinement.
-        threads: threads of the child's numeric libraries (0 = their defaults): torch.set_num_threads, and the
-            OpenMP / BLAS environment, which Open3D's OpenMP runtime reads when the backend loads it.
-    """
-
-    registry: str
-    backend: str
-    backend_kwargs: dict[str, Any] = field(default_factory=dict)
-    pipeline: dict[str, Any] = field(default_factory=dict)
-    nice: int = 0
-    threads: int = 0
-
+from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
 
 #: environment variables the OpenMP runtime (Open3D) and the BLAS libraries read when they load
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -61,14 +44,15 @@ THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 @dataclass
 class WorkerReply:
-    """Outcome of one frame in the child.
+    """Outcome of one frame.
 
     Attributes:
         ok: the frame was refined.
         reason, detail: rejection reason code (``pipeline.REASONS``) and message when not ok.
         stamp_ns: depth stamp, nanoseconds (0 when unknown).
-        refine_ms: wall time of ``RefinePipeline.process`` in the child, milliseconds.
-        outputs: output topic -> CDR-serialised message (``RefinePipeline.build_outputs``).
+        refine_ms: wall time of ``RefinePipeline.process``, milliseconds.
+        outputs: output topic -> message (``RefinePipeline.build_outputs``): message objects, or CDR bytes from
+            the worker process (``/diagnostics`` always a message object once it reaches the node).
     """
 
     ok: bool
@@ -76,7 +60,7 @@ class WorkerReply:
     detail: str
     stamp_ns: int
     refine_ms: float
-    outputs: dict[str, bytes]
+    outputs: dict[str, Any]
 
 
 class WorkerDied(RuntimeError):
@@ -84,13 +68,74 @@ class WorkerDied(RuntimeError):
 
 
 class WorkerStopped(RuntimeError):
-    """:meth:`ProcessRefiner.process` was abandoned because the refiner is closing."""
+    """:meth:`Worker.process` or :meth:`Worker.start` was abandoned because the worker is closing."""
 
 
-def _import_class(module: str, name: str) -> type:
-    import importlib
+class Worker(Protocol):
+    """What the node needs from a refinement worker. :meth:`process` has one caller (the node's keep-latest
+    thread); :meth:`close` may be called from any thread.
 
-    return getattr(importlib.import_module(module), name)
+    Attributes:
+        mode: ``refiner.worker`` value of this implementation ("process" or "thread").
+        starts: worker processes started so far (0: no process, the thread worker).
+    """
+
+    mode: str
+    starts: int
+
+    @property
+    def pid(self) -> int | None:
+        """Process id refining the frames (None: no process running)."""
+
+    @property
+    def exitcode(self) -> int | None:
+        """Exit code of a worker process that has exited, else None."""
+
+    def alive(self) -> bool:
+        """Ready to refine (False: not started yet, or its process died)."""
+
+    def start(self) -> dict[str, Any]:
+        """(Re)build the pipeline; returns ``{"backend", "objects", "registry", "threads"}`` (backend name, object
+        models, resolved ``objects.registry`` or "" when given as an object, torch threads or 0).
+
+        Raises:
+            ValueError: bad registry, backend or weights. WorkerDied: a process that did not start.
+            WorkerStopped: :meth:`close` was called.
+        """
+
+    def process(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
+        """Refine one frame (the four rclpy input messages); ``epoch`` changes reset the pipeline first.
+
+        Raises:
+            WorkerDied: the worker process died with the frame. WorkerStopped: :meth:`close` was called.
+        """
+
+    def close(self, timeout_s: float = 0.5) -> None:
+        """Stop: a running :meth:`process` is abandoned (WorkerStopped) within ``timeout_s`` or so."""
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """What a worker builds (picklable: the worker process gets it).
+
+    Attributes:
+        params: the node's parameters (registry, backend, device, weights, limits, outputs).
+        node_name: name of the node's own diagnostic status.
+        nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
+            threads, which must keep acknowledging incoming messages, win over refinement.
+        threads: threads of the child's numeric libraries (0 = their defaults): torch.set_num_threads, and the
+            OpenMP / BLAS environment, which Open3D's OpenMP runtime reads when the backend loads it.
+    """
+
+    params: Any  # spore_ros.params.NodeParams (not imported here: the child's environment is set up first)
+    node_name: str = NODE_NAME
+    nice: int = 0
+    threads: int = 0
+
+    @classmethod
+    def of(cls, params: Any, node_name: str) -> WorkerConfig:
+        """The config of node parameters ``params`` (``refiner.worker_nice`` / ``refiner.worker_threads``)."""
+        return cls(params, node_name, nice=params.worker_nice, threads=params.worker_threads)
 
 
 def _torch_threads() -> int:
@@ -101,38 +146,127 @@ def _torch_threads() -> int:
     return int(torch.get_num_threads()) if torch is not None else 0
 
 
-def _child_main(conn: Any, config: WorkerConfig) -> None:
-    """Worker process entry point (module level: 'spawn' pickles it by name)."""
+class _FrameRunner:
+    """A pipeline, the epoch it last saw, and how messages get in and out (shared by both workers)."""
+
+    def __init__(self, config: WorkerConfig, registry: Any = None, backend: Any = None,
+                 decode: Callable[[Any, type], Any] | None = None,
+                 encode: Callable[[Any], Any] | None = None) -> None:
+        from msg_bridge.types import RCLPY_TYPES
+        from spore_ros.params import resolve_registry
+        from spore_ros.pipeline import make_pipeline
+
+        p = config.params
+        spec = resolve_registry(p.registry) if registry is None else ""
+        self.pipeline = make_pipeline(p, config.node_name, registry=registry, backend=backend)
+        self.types = RCLPY_TYPES
+        self.classes = [RCLPY_TYPES.cls(t) for t in INPUTS.values()]
+        self._decode = decode
+        self._encode = encode
+        self.epoch = 0
+        # RefinePipeline keeps what it was built from; fall back to the parameters if that ever changes
+        backend_obj = getattr(self.pipeline, "refiner", None)
+        objects = getattr(self.pipeline, "registry", None)
+        self.info = {"backend": str(getattr(backend_obj, "name", p.backend)),
+                     "objects": len(objects) if objects is not None else 0,
+                     "registry": spec, "threads": _torch_threads()}
+
+    def run(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
+        """One frame; never raises (a failure to decode or build outputs is an ``internal_error`` reply)."""
+        if epoch != self.epoch:
+            # stamps jumped back (looped bag): the pipeline must forget the old last stamp, and only the
+            # worker may tell it, after the frame of the old epoch it may still have been refining
+            self.pipeline.reset()
+            self.epoch = epoch
+        t0 = time.monotonic()
+        try:
+            if self._decode is not None:
+                msgs = [None if m is None else self._decode(m, c) for m, c in zip(msgs, self.classes)]
+            res = self.pipeline.process(*msgs)
+            refine_ms = (time.monotonic() - t0) * 1e3
+            outputs = {t: m if self._encode is None else self._encode(m)
+                       for t, m in self.pipeline.build_outputs(res, self.types).items() if m is not None}
+            return WorkerReply(bool(res.ok), res.reason, str(res.detail), int(res.stamp_ns), refine_ms, outputs)
+        except Exception as err:  # noqa: BLE001 - process() never raises; decoding / building still might
+            return WorkerReply(False, "internal_error", f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
+
+
+class ThreadWorker:
+    """The pipeline in this process, run on the calling thread (``refiner.worker: thread``).
+
+    Args:
+        config: what to build (``nice`` / ``threads`` do not apply: this is the node's own process).
+        registry, backend: objects to use instead of the ones ``config.params`` names.
+    """
+
+    mode = "thread"
+    starts = 0  # no worker process, ever
+
+    def __init__(self, config: WorkerConfig, *, registry: Any = None, backend: Any = None) -> None:
+        self.config = config
+        self._registry, self._backend = registry, backend
+        self._runner: _FrameRunner | None = None
+        self._closing = threading.Event()
+        self.info: dict[str, Any] = {}
+
+    @property
+    def pid(self) -> int | None:
+        return os.getpid() if self._runner is not None else None
+
+    @property
+    def exitcode(self) -> int | None:
+        return None
+
+    def alive(self) -> bool:
+        return self._runner is not None
+
+    def start(self) -> dict[str, Any]:
+        if self._closing.is_set():
+            raise WorkerStopped("closing")
+        if self._runner is None:
+            self._runner = _FrameRunner(self.config, self._registry, self._backend)
+            self.info = dict(self._runner.info)
+        return self.info
+
+    def process(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
+        if self._closing.is_set():
+            raise WorkerStopped("closing")
+        if self._runner is None:
+            raise WorkerDied("thread worker was not started")
+        reply = self._runner.run(msgs, epoch)
+        if self._closing.is_set():  # closed while refining: the result is dropped with the publishers
+            raise WorkerStopped("closing")
+        return reply
+
+    def close(self, timeout_s: float = 0.5) -> None:
+        self._closing.set()
+
+
+def _child_setup(config: WorkerConfig) -> None:
     # Ctrl-C reaches the whole process group; the parent decides when the worker ends (stop / terminate)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if config.nice > 0:
         os.nice(config.nice)
-    if config.threads > 0:  # Open3D (OpenMP) loads with the backend below, after this; torch is set explicitly
+    if config.threads > 0:  # Open3D (OpenMP) loads with the backend, after this; torch is set explicitly
         for var in THREAD_ENV_VARS:
             os.environ[var] = str(config.threads)
-    try:
-        if config.threads > 0:
-            import torch
+        import torch
 
-            torch.set_num_threads(config.threads)
+        torch.set_num_threads(config.threads)
+
+
+def _child_main(conn: Any, config: WorkerConfig) -> None:
+    """Worker process entry point (module level: 'spawn' pickles it by name)."""
+    try:
+        _child_setup(config)
         from rclpy.serialization import deserialize_message, serialize_message
 
-        from msg_bridge.types import RCLPY_TYPES
-        from spore_core.objects.model_io import load_registry
-
-        from spore_ros.pipeline import PipelineParams, RefinePipeline, make_backend
-
-        registry = load_registry(config.registry)
-        backend = make_backend(config.backend, registry, **config.backend_kwargs)
-        pipeline = RefinePipeline(registry, backend, PipelineParams(**config.pipeline))
-        classes = [_import_class(m, n) for m, n in _INPUT_CLASSES]
+        runner = _FrameRunner(config, decode=deserialize_message, encode=serialize_message)
     except Exception as err:  # noqa: BLE001 - reported to the parent, which turns it into a start-up error
         conn.send(("error", f"{type(err).__name__}: {err}"))
         conn.close()
         return
-    conn.send(("ready", {"backend": str(getattr(backend, "name", config.backend)), "objects": len(registry),
-                         "threads": _torch_threads()}))
-    epoch = 0
+    conn.send(("ready", runner.info))
     while True:
         try:
             msg = conn.recv()
@@ -140,27 +274,14 @@ def _child_main(conn: Any, config: WorkerConfig) -> None:
             return
         if msg[0] == "stop":
             return
-        _, frame_epoch, blobs = msg
-        if frame_epoch != epoch:
-            pipeline.reset()
-            epoch = frame_epoch
-        t0 = time.monotonic()
+        _, epoch, blobs = msg
         try:
-            msgs = [None if b is None else deserialize_message(b, c) for b, c in zip(blobs, classes)]
-            res = pipeline.process(*msgs)
-            refine_ms = (time.monotonic() - t0) * 1e3
-            outputs = {t: serialize_message(m) for t, m in pipeline.build_outputs(res, RCLPY_TYPES).items()
-                       if m is not None}
-            reply = WorkerReply(bool(res.ok), res.reason, str(res.detail), int(res.stamp_ns), refine_ms, outputs)
-        except Exception as err:  # noqa: BLE001 - process() never raises; decoding / building still might
-            reply = WorkerReply(False, "internal_error", f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
-        try:
-            conn.send(("result", reply))
+            conn.send(("result", runner.run(blobs, epoch)))
         except (BrokenPipeError, OSError):
             return
 
 
-class ProcessRefiner:
+class ProcessWorker:
     """Parent side of the worker process: start it, hand it frames one at a time, restart it when it dies.
 
     Not thread-safe for :meth:`process` (one caller: the node's keep-latest worker thread); :meth:`close` may
@@ -173,6 +294,8 @@ class ProcessRefiner:
         poll_s: how often a waiting :meth:`process` checks for shutdown and for a dead child, seconds.
         log: ``log(text)`` for starts and deaths (e.g. a ROS logger's ``info``).
     """
+
+    mode = "process"
 
     def __init__(self, config: WorkerConfig, *, start_timeout_s: float = 180.0, poll_s: float = 0.05,
                  log: Callable[[str], None] | None = None) -> None:
@@ -191,25 +314,20 @@ class ProcessRefiner:
 
     @property
     def pid(self) -> int | None:
-        """Process id of the running child, or None."""
         return None if self._proc is None else self._proc.pid
 
     @property
     def exitcode(self) -> int | None:
-        """Exit code of the child once it has exited (negative: killed by that signal), else None."""
+        """Negative: killed by that signal."""
         return None if self._proc is None else self._proc.exitcode
 
     def alive(self) -> bool:
         return self._proc is not None and self._proc.is_alive()
 
     def start(self) -> dict[str, Any]:
-        """Spawn the child and wait until it has built its pipeline; returns its ready info.
-
-        Raises:
-            ValueError: the child could not build the pipeline (bad registry, backend, weights): its message.
-            WorkerDied: the child exited or did not report within ``start_timeout_s``.
-            WorkerStopped: :meth:`close` was called meanwhile.
-        """
+        """Spawn the child and wait until it has built its pipeline (see :meth:`Worker.start`)."""
+        if self._closing.is_set():
+            raise WorkerStopped("closing")
         self._kill()
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(target=_child_main, args=(child, self.config), name="spore-refine-worker",
@@ -240,19 +358,25 @@ class ProcessRefiner:
         return self.info
 
     def process(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
-        """Refine one frame (four rclpy input messages) in the child; blocks until its reply.
-
-        Raises:
-            WorkerDied: the child died with the frame (it is not restarted here: call :meth:`start`).
-            WorkerStopped: :meth:`close` was called meanwhile.
-        """
-        from rclpy.serialization import serialize_message
+        """Refine one frame in the child; blocks until its reply. A dead child is not restarted here."""
+        from rclpy.serialization import deserialize_message, serialize_message
 
         if self._closing.is_set():
             raise WorkerStopped("closing")
         if not self.alive():
             raise WorkerDied("worker process is not running")
-        blobs = [None if m is None else serialize_message(m) for m in msgs]
+        reply = self._exchange([None if m is None else serialize_message(m) for m in msgs], epoch)
+        # outputs stay CDR bytes (published raw): turning a mesh MarkerArray back into Python objects here would
+        # hold this process's GIL for tens of ms per frame, time the executor needs for taking input messages.
+        # Only /diagnostics is decoded, for the node's counters.
+        if TOPIC_DIAGNOSTICS in reply.outputs:
+            from msg_bridge.types import RCLPY_TYPES
+
+            cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS])
+            reply.outputs[TOPIC_DIAGNOSTICS] = deserialize_message(reply.outputs[TOPIC_DIAGNOSTICS], cls)
+        return reply
+
+    def _exchange(self, blobs: list[bytes | None], epoch: int) -> WorkerReply:
         proc, conn = self._proc, self._conn
         try:
             conn.send(("frame", int(epoch), blobs))
@@ -261,7 +385,7 @@ class ProcessRefiner:
                     raise WorkerStopped("closing")
                 if not proc.is_alive():
                     break
-            kind, reply = conn.recv()
+            _, reply = conn.recv()
         except (EOFError, OSError, BrokenPipeError) as err:
             if self._closing.is_set():
                 raise WorkerStopped("closing") from err
@@ -270,7 +394,7 @@ class ProcessRefiner:
         return reply
 
     def close(self, timeout_s: float = 0.5) -> None:
-        """Stop the child: ask it to leave, then terminate / kill it if it is still busy after ``timeout_s``."""
+        """Ask the child to leave, then terminate / kill it if it is still busy after ``timeout_s``."""
         self._closing.set()
         proc, conn = self._proc, self._conn
         if proc is None:
@@ -295,3 +419,15 @@ class ProcessRefiner:
         if proc.is_alive():
             proc.kill()
             proc.join(0.3)
+
+
+def make_worker(mode: str, params: Any, node_name: str, *, registry: Any = None, backend: Any = None,
+                log: Callable[[str], None] | None = None) -> Worker:
+    """The worker of ``refiner.worker`` ``mode`` ("process" or "thread"); objects given (``registry``,
+    ``backend``) live in this process, so either one means a :class:`ThreadWorker`. Not started yet."""
+    config = WorkerConfig.of(params, node_name)
+    if mode == "thread" or registry is not None or backend is not None:
+        return ThreadWorker(config, registry=registry, backend=backend)
+    if mode != "process":
+        raise ValueError(f"refiner.worker must be 'process' or 'thread', got {mode!r}")
+    return ProcessWorker(config, log=log)

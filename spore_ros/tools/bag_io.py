@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from msg_bridge import contract
 from msg_bridge.camera_info import K_to_camera_info, camera_info_to_K
 from msg_bridge.headers import make_header, stamp_to_ns
 from msg_bridge.images import depth_to_image, image_to_depth, image_to_labels, labels_to_image
@@ -34,33 +35,17 @@ from msg_bridge.types import MsgTypes, rosbags_types
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose
 
-#: role -> topic in bags (the node's relative input names, root namespace)
-BAG_TOPICS: dict[str, str] = {
-    "depth": "/depth",
-    "camera_info": "/camera_info",
-    "masks": "/masks",
-    "initial_poses": "/initial_poses",
-    "ground_truth_poses": "/ground_truth_poses",
-    "tf_static": "/tf_static",
-}
-#: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
-OUTPUT_TOPICS: dict[str, str] = {
-    "refined_poses": "/refined_poses",
-    "/diagnostics": "/diagnostics",
-    "refined_markers": "/refined_markers",
-    "plane": "/plane",
-}
-FRAME_ROLES = ("depth", "camera_info", "masks", "initial_poses", "ground_truth_poses")
-#: the four roles a refiner frame needs (a bag without any of them cannot be replayed)
-REQUIRED_ROLES = ("depth", "camera_info", "masks", "initial_poses")
+#: the four roles a refiner frame needs (a bag without any of them cannot be replayed): the node's inputs
+REQUIRED_ROLES: tuple[str, ...] = tuple(contract.INPUTS)
+#: per-frame roles: the inputs plus ground truth (when known)
+FRAME_ROLES: tuple[str, ...] = REQUIRED_ROLES + (contract.GROUND_TRUTH,)
 #: role -> the message type its topic must carry
-ROLE_TYPES: dict[str, str] = {
-    "depth": "sensor_msgs/msg/Image",
-    "camera_info": "sensor_msgs/msg/CameraInfo",
-    "masks": "sensor_msgs/msg/Image",
-    "initial_poses": "geometry_msgs/msg/PoseArray",
-    "ground_truth_poses": "geometry_msgs/msg/PoseArray",
-}
+ROLE_TYPES: dict[str, str] = {**contract.INPUTS, contract.GROUND_TRUTH: contract.BAG_EXTRAS[contract.GROUND_TRUTH]}
+#: role -> topic in bags (the node's relative input names, root namespace); /tf_static's role is "tf_static"
+BAG_TOPICS: dict[str, str] = {name.lstrip("/"): contract.bag_topic(name) for name in (*contract.INPUTS,
+                                                                                       *contract.BAG_EXTRAS)}
+#: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
+OUTPUT_TOPICS: dict[str, str] = {topic: contract.bag_topic(topic) for topic in contract.OUTPUTS}
 CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -103,7 +88,7 @@ class BagFrame:
     @property
     def complete(self) -> bool:
         """All four refiner inputs present."""
-        return all(getattr(self, r) is not None for r in ("depth", "camera_info", "masks", "initial_poses"))
+        return all(getattr(self, r) is not None for r in REQUIRED_ROLES)
 
     def messages(self) -> list[tuple[str, Any]]:
         """(role, message) pairs present, in :data:`FRAME_ROLES` order."""
@@ -370,7 +355,7 @@ def read_frames(
 def bag_frame_to_frame(bf: BagFrame) -> Frame:
     """Decode a complete :class:`BagFrame` into a :class:`Frame` (ids from the mask, ascending)."""
     if not bf.complete:
-        missing = [r for r in ("depth", "camera_info", "masks", "initial_poses") if getattr(bf, r) is None]
+        missing = [r for r in REQUIRED_ROLES if getattr(bf, r) is None]
         raise ValueError(f"frame {bf.stamp_ns} lacks {missing}")
     labels = image_to_labels(bf.masks)
     ids = np.unique(labels)

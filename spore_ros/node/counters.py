@@ -1,0 +1,185 @@
+"""The refiner node's bookkeeping, without ROS: what came in, what was refined, what was rejected and why.
+
+Every frame in (a ``depth`` message, :meth:`NodeCounters.received`) ends as refined (:meth:`NodeCounters.refined`)
+or rejected with a reason code (:meth:`NodeCounters.rejected`), so that ``frames_in == frames_refined +
+frames_rejected`` once the node is idle. :meth:`NodeCounters.summary` turns the counters into the node status
+of ``/diagnostics`` (level, message, key -> value); :func:`depth_rejection` names the reason of a depth image
+that left the synchroniser without a set, :func:`merge_node_values` adds the node's values to a per-frame
+DiagnosticArray built by the pipeline.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS
+from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
+
+#: seconds of depth arrivals the input rate is computed over
+RATE_WINDOW_S = 5.0
+
+
+def _mean(values: Sequence[float]) -> float:
+    return float(sum(values) / len(values)) if values else 0.0
+
+
+class NodeCounters:
+    """Thread-safe counters of one node (every method takes the lock).
+
+    Args:
+        inputs: input names in synchroniser order (default :data:`msg_bridge.contract.INPUTS`).
+        worker: worker mode reported as ``worker`` ("process" or "thread").
+        clock: monotonic seconds (tests pass a fake one).
+    """
+
+    def __init__(self, inputs: Sequence[str] = tuple(INPUTS), worker: str = "process",
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.inputs = tuple(inputs)
+        self.worker = worker
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.frames_in = 0
+        self.frames_refined = 0
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.last_rejection: tuple[str, str, int] | None = None  # reason, detail, stamp_ns
+        self.lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
+        self.received_by_input: collections.Counter[str] = collections.Counter()  # messages per input, delivered
+        self.worker_deaths = 0
+        self.depthless = 0  # initial_poses that left unmatched with no depth near their stamp
+        self.arrivals: collections.deque[float] = collections.deque(maxlen=200)  # depth receive times, s
+        self.latency_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self.refine_ms: collections.deque[float] = collections.deque(maxlen=100)
+
+    # ------------------------------------------------------------------------------------------ events
+    def received(self, index: int) -> None:
+        """A message of input ``index`` was delivered; a depth image is a frame in."""
+        with self._lock:
+            self.received_by_input[self.inputs[index]] += 1
+            if index == DEPTH:
+                self.frames_in += 1
+                self.arrivals.append(self._clock())
+
+    def refined(self, refine_ms: float, latency_ms: float) -> None:
+        with self._lock:
+            self.frames_refined += 1
+            self.refine_ms.append(float(refine_ms))
+            self.latency_ms.append(float(latency_ms))
+
+    def rejected(self, reason: str, detail: str, stamp_ns: int) -> None:
+        with self._lock:
+            self.rejections[reason] += 1
+            self.last_rejection = (reason, detail, int(stamp_ns))
+
+    def lost(self, index: int, why: str, missing: Sequence[int]) -> None:
+        """A message of a non-depth input ``index`` left the synchroniser without a set (``why``, ``missing``
+        as ``ApproximateTimeSync``'s ``on_discard``)."""
+        with self._lock:
+            self.lost_inputs[f"{self.inputs[index]}.{why}"] += 1
+            if index == INITIAL_POSES and DEPTH in missing and why not in ("duplicate", "out_of_order"):
+                # one initial_poses per frame: its depth image never reached this node (lost in transport, or
+                # never sent). Not in frames_in, so counted on its own.
+                self.depthless += 1
+
+    def worker_died(self) -> None:
+        with self._lock:
+            self.worker_deaths += 1
+
+    # ------------------------------------------------------------------------------------------ status
+    def input_rate_hz(self) -> float:
+        """Depth images per second over the last :data:`RATE_WINDOW_S` seconds (0 with fewer than two)."""
+        with self._lock:
+            return self._rate_locked()
+
+    def _rate_locked(self) -> float:
+        now = self._clock()
+        recent = [t for t in self.arrivals if now - t <= RATE_WINDOW_S]
+        if len(recent) > 1 and recent[-1] > recent[0]:
+            return (len(recent) - 1) / (recent[-1] - recent[0])
+        return 0.0
+
+    def summary(self, sync_stats: Any, incidents: Mapping[str, tuple[int, str]], silent: Sequence[str],
+                worker_starts: int = 0, worker_pid: int = 0) -> tuple[int, str, dict[str, Any]]:
+        """The node status: (level, message, values).
+
+        Args:
+            sync_stats: the synchroniser's ``SyncStats`` (matched, resets, dropped per input).
+            incidents: incompatible-QoS incidents, topic -> (count, policy) (``QosIncidents.snapshot``).
+            silent: inputs the watchdog finds silent.
+            worker_starts, worker_pid: of the refinement worker (0 when there is none).
+        """
+        with self._lock:
+            values = self._values_locked(sync_stats, worker_starts, worker_pid)
+            last = self.last_rejection
+        for name, n in zip(self.inputs, sync_stats.dropped):
+            values[f"dropped.{name}"] = n
+        for topic, (n, policy) in sorted(incidents.items()):
+            values[f"qos_incompatible.{topic}"] = f"{n} ({policy})"
+        silent = sorted(silent)
+        values["silent_inputs"] = ",".join(silent)
+        if last is not None:
+            values["last_rejection.reason"], values["last_rejection.detail"], values["last_rejection.stamp_ns"] = last
+        if incidents:
+            return ERROR, "incompatible QoS on " + ", ".join(sorted(incidents)), values
+        if silent:
+            return WARN, "no input on " + ", ".join(silent), values
+        if last is not None and last[0] != "replaced":
+            return WARN, f"last frame rejected: {last[0]}", values
+        return OK, "running", values
+
+    def _values_locked(self, sync: Any, worker_starts: int, worker_pid: int) -> dict[str, Any]:
+        values: dict[str, Any] = {
+            "frames_in": self.frames_in,
+            "frames_refined": self.frames_refined,
+            "frames_rejected": sum(self.rejections.values()),
+            "frames_replaced": self.rejections.get("replaced", 0),
+            "input_rate_hz": f"{self._rate_locked():.2f}",
+            "latency_ms_mean": f"{_mean(self.latency_ms):.1f}",
+            "latency_ms_last": f"{self.latency_ms[-1]:.1f}" if self.latency_ms else "",
+            "refine_ms_mean": f"{_mean(self.refine_ms):.1f}",
+            "sync_matched": sync.matched,
+            "sync_resets": sync.resets,
+            "worker": self.worker,
+            "worker_starts": worker_starts,
+            "worker_pid": worker_pid,
+            "worker_deaths": self.worker_deaths,
+            "frames_without_depth": self.depthless,
+        }
+        for name in self.inputs:
+            values[f"received.{name}"] = self.received_by_input.get(name, 0)
+        for reason, n in sorted(self.rejections.items()):
+            values[f"rejected.{reason}"] = n
+        for key, n in sorted(self.lost_inputs.items()):
+            values[f"lost.{key}"] = n
+        return values
+
+
+def depth_rejection(why: str, missing: Sequence[int], stamp_ns: int, slop_s: float,
+                    inputs: Sequence[str] = tuple(INPUTS)) -> tuple[str, str]:
+    """(reason, detail) of a depth image that left the synchroniser without a set (``why`` and ``missing`` as
+    ``ApproximateTimeSync``'s ``on_discard``)."""
+    stamp = stamp_ns
+    if why == "out_of_order":
+        return "stamp_out_of_order", f"depth stamp {stamp} ns is not newer than the last frame used"
+    if why == "duplicate":
+        return "duplicate_stamp", f"a second depth image with stamp {stamp} ns replaced the first"
+    if why == "reset":
+        return "stamp_reset", "stamps jumped backwards (looped replay?): synchroniser buffers cleared"
+    if CAMERA_INFO in missing:
+        return "missing_camera_info", f"no camera_info within {slop_s} s of depth stamp {stamp} ns"
+    lacking = ", ".join(inputs[j] for j in missing) or "none (a better match won)"
+    return "unsynchronised", f"depth stamp {stamp} ns left the queue ({why}); missing: {lacking}"
+
+
+def merge_node_values(msg: Any, node_name: str, values: Mapping[str, Any], types: Any) -> None:
+    """Add the node's ``values`` to the node status ``node_name`` of a per-frame DiagnosticArray ``msg``.
+
+    Keys both report (``frames_in``) take the node's value: the pipeline (in the worker) only counts the frames
+    that reached it, and one node status must not mean two things depending on who published it."""
+    for status in msg.status:
+        if status.name == node_name:
+            kept = [kv for kv in status.values if kv.key not in values]
+            extra = node_status(types, node_name, OK, "", values)
+            status.values = kept + list(extra.values)
+            return
