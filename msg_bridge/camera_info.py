@@ -8,6 +8,12 @@ import numpy as np
 from msg_bridge.types import MsgTypes
 
 
+#: accepted focal lengths, pixels: below 1 px a pixel spans more than 53 degrees; 1e7 px is a 1920-pixel-wide
+#: image with a 0.01 degree field of view. Outside, back-projected points reach 1e9 m and more (Open3D refuses them)
+MIN_FOCAL_PX = 1.0
+MAX_FOCAL_PX = 1e7
+
+
 class CameraInfoError(ValueError):
     """Camera intrinsics that cannot be used.
 
@@ -34,8 +40,10 @@ def validate_intrinsics(
 ) -> None:
     """Raise :class:`CameraInfoError` unless K is a usable pinhole matrix for an image of ``size`` (H, W).
 
-    Checks: all finite, fx > 0, fy > 0, 0 <= cx < W and 0 <= cy < H, H, W > 0, and ``size == image_size``
-    when the size of the image the intrinsics belong to is given.
+    Checks: all finite, a pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (no skew, last row exactly
+    ``0 0 1``), fx and fy in [:data:`MIN_FOCAL_PX`, :data:`MAX_FOCAL_PX`] (no subnormals, no 1e12),
+    0 <= cx < W and 0 <= cy < H, H, W > 0, and ``size == image_size`` when the size of the image the
+    intrinsics belong to is given.
     """
     K = np.asarray(K, dtype=np.float64)
     h, w = int(size[0]), int(size[1])
@@ -48,6 +56,12 @@ def validate_intrinsics(
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if fx <= 0 or fy <= 0:
         raise CameraInfoError("bad_intrinsics", f"focal lengths must be > 0, got fx={fx} fy={fy}")
+    if min(fx, fy) < MIN_FOCAL_PX or max(fx, fy) > MAX_FOCAL_PX:
+        raise CameraInfoError("bad_intrinsics", f"focal lengths must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] "
+                                                f"pixels, got fx={fx} fy={fy}")
+    if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise CameraInfoError("bad_intrinsics", "K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
+                                                f"(no skew), got {K.ravel().tolist()}")
     if not (0 <= cx < w and 0 <= cy < h):
         raise CameraInfoError("bad_intrinsics", f"principal point ({cx}, {cy}) lies outside the {w} x {h} image")
     if image_size is not None and (int(image_size[0]), int(image_size[1])) != (h, w):

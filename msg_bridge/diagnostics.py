@@ -1,7 +1,8 @@
 """``diagnostic_msgs/DiagnosticArray``: one status per refined object plus one status for the node.
 
 Key names are stable (tools parse them): ``object_id``, ``name``, ``plausibility``, ``score``,
-``chosen_iteration``, ``translation_change_mm``, ``rotation_change_deg``, ``refined``, ``note``.
+``chosen_iteration``, ``translation_change_mm``, ``rotation_change_deg``, ``refined``, ``note``,
+``init_in_mask``, ``warnings``.
 """
 from __future__ import annotations
 
@@ -32,6 +33,9 @@ class ObjectDiagnostic:
         rotation_change_deg: angle of R_refined R_init^T in degrees.
         refined: False when the object was passed through unrefined.
         note: why it was passed through ("" otherwise).
+        init_in_mask: share of the model projected under the initial pose that falls inside the object's mask
+            (None when unknown).
+        warnings: codes of what looks wrong with the input of this object (e.g. "init_outside_mask").
     """
 
     obj_id: int
@@ -43,6 +47,8 @@ class ObjectDiagnostic:
     rotation_change_deg: float
     refined: bool = True
     note: str = ""
+    init_in_mask: float | None = None
+    warnings: tuple[str, ...] = ()
 
 
 def _kv(types: MsgTypes, key: str, value: Any) -> Any:
@@ -50,9 +56,12 @@ def _kv(types: MsgTypes, key: str, value: Any) -> Any:
 
 
 def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any:
-    """One ``DiagnosticStatus`` named "<node_name>: object <id> <name>"; WARN unless refined and plausible."""
-    level = OK if obj.refined and obj.plausibility in ("plausible", "unknown") else WARN
+    """One ``DiagnosticStatus`` named "<node_name>: object <id> <name>"; WARN unless refined, plausible and
+    without warnings."""
+    fine = obj.refined and obj.plausibility in ("plausible", "unknown") and not obj.warnings
+    level = OK if fine else WARN
     message = f"{obj.plausibility}" + ("" if obj.refined else f", not refined ({obj.note})")
+    message += "".join(f", {w}" for w in obj.warnings)
     values = [
         _kv(types, "object_id", obj.obj_id),
         _kv(types, "name", obj.name),
@@ -63,6 +72,8 @@ def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any
         _kv(types, "rotation_change_deg", f"{obj.rotation_change_deg:.3f}"),
         _kv(types, "refined", str(bool(obj.refined)).lower()),
         _kv(types, "note", obj.note),
+        _kv(types, "init_in_mask", "" if obj.init_in_mask is None else f"{obj.init_in_mask:.3f}"),
+        _kv(types, "warnings", ",".join(obj.warnings)),
     ]
     return types.new(
         "diagnostic_msgs/msg/DiagnosticStatus",

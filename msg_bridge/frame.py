@@ -1,14 +1,16 @@
 """Step 1 of a frame's path: the four synchronised input messages -> a checked :class:`spore_core.frame.Frame`.
 
 Every check of the input contract is here, and each failure is one :class:`spore_core.refine.api.FrameError`
-with a stable reason code (missing_*, bad_stamp, stamp_out_of_order, the image / camera-info / pose codes of
-:mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info` and :mod:`msg_bridge.poses`, size_mismatch, no_objects,
-pose_count_mismatch, unknown_ids). Messages are read by attribute only: rclpy, ``rosbags`` and ``mcap_ros2``
+with a stable reason code (missing_*, bad_stamp, stamp_out_of_order, frame_mismatch, the image / camera-info /
+pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info` and :mod:`msg_bridge.poses`,
+size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object registry does not know are
+not a rejection: the refinement passes those objects through, flagged. Every message text derived from the
+input is bounded (:func:`ids_text`). Messages are read by attribute only: rclpy, ``rosbags`` and ``mcap_ros2``
 messages alike.
 """
 from __future__ import annotations
 
-from typing import Any, Container
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +23,19 @@ from spore_core.refine.api import FrameError
 
 #: builtin_interfaces/Time.sec is int32: a stamp must fit it for the outputs to be stampable
 MAX_STAMP_NS = (2**31) * 1_000_000_000
+#: most objects accepted in one frame: a label image can hold millions of ids (a 32SC1 mask of noise), and every
+#: object costs a refinement and a diagnostics status; YCB-Video scenes hold at most 9, BOP scenes a few dozen
+MAX_OBJECTS = 64
+#: ids listed by name in a message before "... (N in all)"
+IDS_SHOWN = 8
+
+
+def ids_text(ids: Any, shown: int = IDS_SHOWN) -> str:
+    """``[1, 5, 7]``, or ``[1, 5, ..., 9] (16777215 ids)`` for long lists: bounded whatever the input."""
+    flat = np.asarray(ids).ravel()
+    if len(flat) <= shown:
+        return str([int(i) for i in flat])
+    return f"[{', '.join(str(int(i)) for i in flat[:shown])}, ...] ({len(flat)} ids)"
 
 
 def output_header(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> Any:
@@ -78,31 +93,56 @@ def mask_ids(labels: np.ndarray) -> np.ndarray:
     return ids[ids != 0].astype(np.int64)
 
 
-def _check_ids(ids: np.ndarray, n_poses: int, known: Container[int]) -> None:
-    """The mask ids against the pose count and the known ids."""
+def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
+    """The mask ids against the object limit and the pose count."""
     if len(ids) == 0:
         raise FrameError("no_objects", f"mask has no object ids (initial_poses has {n_poses} poses)")
+    if len(ids) > max_objects:
+        raise FrameError("too_many_objects",
+                         f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}")
     if n_poses != len(ids):
         raise FrameError("pose_count_mismatch",
-                         f"mask has {len(ids)} object ids {ids.tolist()} but initial_poses has {n_poses} poses")
-    unknown = [int(i) for i in ids if int(i) not in known]
-    if unknown:
-        raise FrameError("unknown_ids", f"mask ids {unknown} are not in the object registry (known {list(known)})")
+                         f"mask has {len(ids)} object ids {ids_text(ids)} but initial_poses has {n_poses} poses")
 
 
-def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, *, known_ids: Container[int],
-                        max_pixels: int = MAX_PIXELS, not_before_ns: int | None = None) -> Frame:
+def _check_frame_ids(depth_msg: Any, info_msg: Any, poses_msg: Any) -> None:
+    """camera_info and initial_poses must be in the depth image's frame (an empty frame_id is accepted): poses
+    in another frame would be refined as camera-frame values and published under the wrong label."""
+    depth_frame = str(depth_msg.header.frame_id)
+    for msg, what in ((info_msg, "camera_info"), (poses_msg, "initial_poses")):
+        other = str(msg.header.frame_id)
+        if other and depth_frame and other != depth_frame:
+            raise FrameError("frame_mismatch", f"{what} frame_id {bounded_repr(other)} differs from the depth "
+                                               f"image's {bounded_repr(depth_frame)}")
+
+
+def bounded_repr(text: str, limit: int = 64) -> str:
+    """``repr`` of an input string, cut to ``limit`` characters."""
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
+def distortion_of(info_msg: Any) -> np.ndarray:
+    """The CameraInfo's distortion coefficients (D,) float64 (may be empty); the refiner uses the pinhole K only."""
+    try:
+        return np.asarray(list(info_msg.d), dtype=np.float64)
+    except (TypeError, ValueError):
+        return np.zeros(0)
+
+
+def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, *, max_pixels: int = MAX_PIXELS,
+                        max_objects: int = MAX_OBJECTS, not_before_ns: int | None = None) -> Frame:
     """Decode and check one synchronised input set.
 
     Args:
         depth_msg: sensor_msgs/Image 16UC1 (millimetres) or 32FC1 (metres); info_msg: sensor_msgs/CameraInfo;
         mask_msg: sensor_msgs/Image label image (pixel value = object id, 0 = background);
         poses_msg: geometry_msgs/PoseArray of camera-from-object poses, one per mask id in ascending id order.
-        known_ids: the object ids the registry holds.
         max_pixels: largest accepted width x height of an image.
+        max_objects: most object ids accepted in the mask.
         not_before_ns: reject a depth stamp older than this (``stamp_out_of_order``); None = no check.
     Returns:
-        The :class:`Frame` (depth metres, K, labels, ascending object ids, init poses (M, 4, 4) T_cam_obj).
+        The :class:`Frame` (depth metres, K, labels, ascending object ids, init poses (M, 4, 4) T_cam_obj);
+        ``meta["distortion"]`` holds non-zero distortion coefficients the pinhole model ignores.
     Raises:
         FrameError: the reason code and a message naming the inputs and numbers; ``stamp_ns`` / ``object_ids``
         set as far as they were decoded.
@@ -112,12 +152,13 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
     ids = None
     try:
         checked_stamp_ns(poses_msg.header, "initial_poses")
+        _check_frame_ids(depth_msg, info_msg, poses_msg)
         if not_before_ns is not None and stamp_ns < not_before_ns:
             raise FrameError("stamp_out_of_order",
                              f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
         ids = mask_ids(labels)
-        _check_ids(ids, len(poses_msg.poses), known_ids)
+        _check_ids(ids, len(poses_msg.poses), max_objects)
         try:
             init = pose_array_to_matrices(poses_msg)
         except PoseError as err:
@@ -127,5 +168,9 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
         if ids is not None:
             err.object_ids = ids
         raise
+    meta: dict[str, Any] = {"source": "ros"}
+    dist = distortion_of(info_msg)
+    if np.any(dist != 0):
+        meta["distortion"] = dist
     return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=init, stamp_ns=stamp_ns,
-                 frame_id=str(depth_msg.header.frame_id), meta={"source": "ros"})
+                 frame_id=str(depth_msg.header.frame_id), meta=meta)

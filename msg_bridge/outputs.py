@@ -18,6 +18,10 @@ from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.frame_refine import FrameResult
 
 MARKER_MODES = ("mesh", "points", "none")
+#: default share of a model that must project into its own mask under the initial pose (below: a warning). A
+#: correct pose of an object occluded by 80 % still puts about 0.2 there; a pose given to the wrong object ~0.
+MIN_INIT_IN_MASK = 0.1
+INIT_OUTSIDE_MASK = "init_outside_mask"
 
 
 def pose_change(T_cam_init: np.ndarray, T_cam_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,11 +51,13 @@ class OutputBuilder:
         max_marker_triangles: mesh markers are decimated to at most this many triangles per object.
         marker_points: surface points per object in "points" mode.
         publish_plane: build the supporting-plane marker when a plausible plane is known.
+        min_init_in_mask: an object whose initial pose puts less of its model inside its mask than this share
+            is reported with the warning ``init_outside_mask`` (poses sent in the wrong order, or far off).
     """
 
     def __init__(self, registry: ObjectRegistry, *, node_name: str, marker_mode: str = "mesh",
                  max_marker_triangles: int = MAX_TRIANGLES, marker_points: int = 512,
-                 publish_plane: bool = True) -> None:
+                 publish_plane: bool = True, min_init_in_mask: float = MIN_INIT_IN_MASK) -> None:
         if marker_mode not in MARKER_MODES:
             raise ValueError(f"marker_mode must be one of {MARKER_MODES}, got {marker_mode!r}")
         self.registry = registry
@@ -60,6 +66,7 @@ class OutputBuilder:
         self.max_marker_triangles = int(max_marker_triangles)
         self.marker_points = int(marker_points)
         self.publish_plane = bool(publish_plane)
+        self.min_init_in_mask = float(min_init_in_mask)
         self._geometry: dict[int, tuple[np.ndarray | None, np.ndarray | None]] = {}
 
     def _marker_geometry(self, obj_id: int) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -78,15 +85,19 @@ class OutputBuilder:
         """Per-object diagnostics, in ``fr.frame.object_ids`` order."""
         r = fr.result
         dt, dr = pose_change(fr.frame.init_poses, r.poses)
+        in_mask = fr.init_in_mask if fr.init_in_mask is not None else np.full(len(fr.frame.object_ids), np.nan)
         out = []
         for i, obj_id in enumerate(fr.frame.object_ids):
             status = r.plausibility[i].status if r.plausibility is not None else "unknown"
             score = None if r.scores is None or np.isnan(r.scores[i]) else float(r.scores[i])
+            frac = None if np.isnan(in_mask[i]) else float(in_mask[i])
+            model = self.registry.get(int(obj_id))
             out.append(ObjectDiagnostic(
-                obj_id=int(obj_id), name=self.registry[int(obj_id)].name, plausibility=str(status), score=score,
-                chosen_iteration=int(r.chosen_iteration[i]), translation_change_mm=float(dt[i]),
+                obj_id=int(obj_id), name=model.name if model is not None else "", plausibility=str(status),
+                score=score, chosen_iteration=int(r.chosen_iteration[i]), translation_change_mm=float(dt[i]),
                 rotation_change_deg=float(dr[i]), refined=fr.flags[i] == "",
-                note=r.notes[i] if i < len(r.notes) else "",
+                note=r.notes[i] if i < len(r.notes) else "", init_in_mask=frac,
+                warnings=(INIT_OUTSIDE_MASK,) if frac is not None and frac < self.min_init_in_mask else (),
             ))
         return out
 
@@ -116,6 +127,8 @@ class OutputBuilder:
         if self.marker_mode != "none":
             markers = []
             for o, T in zip(objs, poses):
+                if o.obj_id not in self.registry:  # an unknown id has no model to draw
+                    continue
                 tri, pts = self._marker_geometry(o.obj_id)
                 markers.append(ObjectMarker(o.obj_id, T, o.plausibility, triangles=tri, points=pts))
             out[TOPIC_MARKERS] = build_markers(types, header, markers)

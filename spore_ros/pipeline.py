@@ -11,8 +11,10 @@ becomes a :class:`PipelineResult` with ``ok=False``, a stable machine-readable `
 
 Rejection reasons (stable codes, :data:`REASONS`): missing_depth, missing_camera_info, missing_mask,
 missing_poses, bad_stamp, bad_encoding, bad_data_length, empty_image, too_many_pixels, size_mismatch,
-bad_intrinsics, pose_count_mismatch, unknown_ids, bad_quaternion, non_finite_pose, stamp_out_of_order,
-no_objects, refiner_error, internal_error.
+bad_intrinsics, pose_count_mismatch, bad_quaternion, non_finite_pose, stamp_out_of_order, frame_mismatch,
+no_objects, too_many_objects, internal_error. Per-object problems (an id the registry does not know, too little
+depth, a backend failing on an object) are not rejections: those objects keep their initial pose, flagged
+(``spore_core.refine.frame_refine.FLAGS``), and the others are refined.
 
 No rclpy import here (nor in anything this module imports at load time).
 """
@@ -28,16 +30,16 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.contract import NODE_NAME
-from msg_bridge.frame import frame_from_messages, output_header
+from msg_bridge.frame import MAX_OBJECTS, frame_from_messages, output_header
 from msg_bridge.images import MAX_PIXELS
 from msg_bridge.markers import MAX_TRIANGLES
-from msg_bridge.outputs import MARKER_MODES, OutputBuilder
+from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK, OutputBuilder
 from msg_bridge.types import MsgTypes
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.api import FrameError, RefineResult, Refiner
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
-from spore_core.refine.frame_refine import refine_frame
+from spore_core.refine.frame_refine import FrameResult, refine_frame
 
 log = logging.getLogger("spore_ros.pipeline")
 
@@ -54,12 +56,12 @@ REASONS = (
     "size_mismatch",
     "bad_intrinsics",
     "pose_count_mismatch",
-    "unknown_ids",
     "bad_quaternion",
     "non_finite_pose",
     "stamp_out_of_order",
+    "frame_mismatch",
     "no_objects",
-    "refiner_error",
+    "too_many_objects",
     "internal_error",
 )
 
@@ -72,6 +74,7 @@ class PipelineParams:
         min_mask_pixels: an object whose mask has fewer pixels with valid depth is passed through unrefined
             and flagged ``tiny_mask`` (not a frame rejection).
         max_pixels: largest accepted width x height of an input image (guards against corrupt headers).
+        max_objects: most object ids accepted in one mask (``too_many_objects`` beyond).
         reject_out_of_order: reject a frame whose depth stamp is older than the last accepted one
             (call :meth:`RefinePipeline.reset` on a clock jump, e.g. a looped bag).
         evaluate_plausibility: classify the returned poses (plane fit + contacts) when the backend did not.
@@ -79,17 +82,21 @@ class PipelineParams:
         max_marker_triangles: mesh markers are decimated to at most this many triangles per object.
         marker_points: surface points per object in "points" mode.
         publish_plane: build the supporting-plane marker when a plausible plane is known.
+        min_init_in_mask: below this share of its model projected inside its own mask, an object's initial
+            pose is reported ``init_outside_mask`` (a warning on its diagnostics).
         node_name: name of the node's own diagnostic status.
     """
 
     min_mask_pixels: int = 50
     max_pixels: int = MAX_PIXELS
+    max_objects: int = MAX_OBJECTS
     reject_out_of_order: bool = True
     evaluate_plausibility: bool = True
     marker_mode: str = "mesh"
     max_marker_triangles: int = MAX_TRIANGLES
     marker_points: int = 512
     publish_plane: bool = True
+    min_init_in_mask: float = MIN_INIT_IN_MASK
     node_name: str = NODE_NAME
 
     def __post_init__(self) -> None:
@@ -114,18 +121,36 @@ class PipelineParams:
 
 @dataclass
 class PipelineStats:
-    """Counters over the pipeline's lifetime."""
+    """Counters over the pipeline's lifetime.
+
+    Attributes:
+        frames_in, frames_ok: frames processed and refined.
+        rejected: reason -> frames rejected.
+        objects_refined, objects_passed_through: objects of refined frames.
+        passed_through: flag (``FLAGS``) -> objects passed through for it.
+        warnings: warning code (``init_outside_mask``, ``distortion_ignored``) -> objects / frames it concerned.
+    """
 
     frames_in: int = 0
     frames_ok: int = 0
     rejected: Counter = field(default_factory=Counter)
     objects_refined: int = 0
     objects_passed_through: int = 0
+    passed_through: Counter = field(default_factory=Counter)
+    warnings: Counter = field(default_factory=Counter)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d["rejected"] = dict(self.rejected)
+        for k in ("rejected", "passed_through", "warnings"):
+            d[k] = dict(getattr(self, k))
         return d
+
+    def values(self) -> dict[str, int]:
+        """The non-zero per-flag and per-warning counts as diagnostics values (``passed_through.<flag>``,
+        ``warnings.<code>``)."""
+        out = {f"passed_through.{k}": n for k, n in sorted(self.passed_through.items()) if n}
+        out.update({f"warnings.{k}": n for k, n in sorted(self.warnings.items()) if n})
+        return out
 
 
 @dataclass
@@ -162,6 +187,7 @@ class PipelineResult:
     plane: np.ndarray | None = None
     source: Any = field(default=None, repr=False)  # the RefinePipeline that made it (for build_outputs)
     backend: str = "?"
+    frame_result: FrameResult | None = field(default=None, repr=False)  # the core step's result, when ok
 
 
 class RefinePipeline:
@@ -176,7 +202,7 @@ class RefinePipeline:
         p = self.params
         self.outputs = OutputBuilder(registry, node_name=p.node_name, marker_mode=p.marker_mode,
                                      max_marker_triangles=p.max_marker_triangles, marker_points=p.marker_points,
-                                     publish_plane=p.publish_plane)
+                                     publish_plane=p.publish_plane, min_init_in_mask=p.min_init_in_mask)
 
     def reset(self) -> None:
         """Forget the last stamp (call on a clock jump backwards, e.g. a looped bag)."""
@@ -205,13 +231,13 @@ class RefinePipeline:
     def _refine(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> None:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
-        frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, known_ids=self.registry,
-                                    max_pixels=self.params.max_pixels, not_before_ns=not_before)
+        frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, max_pixels=self.params.max_pixels,
+                                    max_objects=self.params.max_objects, not_before_ns=not_before)
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
         fr = refine_frame(frame, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
                           evaluate_plausibility=self.params.evaluate_plausibility)
-        res.result, res.per_object_flags = fr.result, fr.flags
+        res.result, res.per_object_flags, res.frame_result = fr.result, fr.flags, fr
         res.plausibility, res.plane = fr.result.plausibility, fr.result.plane
         res.timings_ms.update(fr.timings_ms)
 
@@ -222,9 +248,30 @@ class RefinePipeline:
             refined = sum(f == "" for f in res.per_object_flags)
             self.stats.objects_refined += refined
             self.stats.objects_passed_through += len(res.per_object_flags) - refined
+            self.stats.passed_through.update(f for f in res.per_object_flags if f)
+            self._count_warnings(res)
         else:
             self.stats.rejected[res.reason] += 1
             log.warning("frame %d rejected: %s: %s", res.stamp_ns, res.reason, res.detail)
+
+    def _count_warnings(self, res: PipelineResult) -> None:
+        """Input that is used but looks wrong: counted, and logged once per kind (the counters go on)."""
+        frac = res.frame_result.init_in_mask
+        outside = [int(i) for i, f in zip(res.object_ids, frac) if f < self.params.min_init_in_mask]
+        if outside:
+            self._warn_once(INIT_OUTSIDE_MASK, len(outside),
+                            f"frame {res.stamp_ns}: initial poses of ids {outside[:8]} put less than "
+                            f"{self.params.min_init_in_mask:.0%} of their model inside their own mask "
+                            "(poses in the wrong order, or far off?)")
+        if "distortion" in res.frame.meta:
+            d = res.frame.meta["distortion"]
+            self._warn_once("distortion_ignored", 1, f"camera_info has non-zero distortion {d[:5].tolist()}: the "
+                                                     "refiner uses the pinhole K only (rectified depth expected)")
+
+    def _warn_once(self, code: str, n: int, text: str) -> None:
+        if not self.stats.warnings[code]:
+            log.warning("%s (counted as warnings.%s from now on, logged once)", text, code)
+        self.stats.warnings[code] += n
 
     # ----------------------------------------------------------------- output
     def object_diagnostics(self, res: PipelineResult) -> list[Any]:
@@ -247,6 +294,7 @@ class RefinePipeline:
             "frames_ok": self.stats.frames_ok,
             "rejected": sum(self.stats.rejected.values()),
             **{f"ms_{k}": f"{v:.1f}" for k, v in res.timings_ms.items()},
+            **self.stats.values(),
         }
         fr = _frame_result(res)
         if fr is None:
@@ -254,13 +302,9 @@ class RefinePipeline:
         return self.outputs.refined(types, res.header, fr, node_values)
 
 
-def _frame_result(res: PipelineResult) -> Any:
-    """The core FrameResult view of an ok PipelineResult, None for a rejection."""
-    from spore_core.refine.frame_refine import FrameResult
-
-    if not res.ok or res.result is None or res.frame is None:
-        return None
-    return FrameResult(res.frame, res.result, res.per_object_flags, res.timings_ms, res.backend)
+def _frame_result(res: PipelineResult) -> FrameResult | None:
+    """The core step's result of an ok PipelineResult, None for a rejection."""
+    return res.frame_result if res.ok else None
 
 
 def build_outputs(res: PipelineResult, types: MsgTypes) -> dict[str, Any]:

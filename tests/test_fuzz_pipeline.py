@@ -91,7 +91,7 @@ def expected_reason(spec: FuzzSpec, field: str) -> str | None:
     if field == "size_mismatch":
         return "size_mismatch"
     if field == "intrinsics":
-        return None if value in ("tiny_f", "huge_f") else "bad_intrinsics"
+        return "bad_intrinsics"  # tiny_f (1e-9 px) and huge_f (1e12 px) included: outside [1, 1e7] px
     if field == "pose_count_delta":
         return "pose_count_mismatch"
     if field == "quat":
@@ -103,7 +103,7 @@ def expected_reason(spec: FuzzSpec, field: str) -> str | None:
     if field == "mask_kind":
         return "no_objects" if value == "empty" else None
     if field == "ids":
-        return "unknown_ids"
+        return None  # an unknown id is passed through, flagged: not a rejection
     return None  # depth_fill (any values: unusable depth only flags objects), tiny images
 
 

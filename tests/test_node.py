@@ -135,6 +135,10 @@ def _unknown_id(msgs):
     msgs["initial_poses"].poses = list(msgs["initial_poses"].poses) + [copy.deepcopy(msgs["initial_poses"].poses[-1])]
 
 
+def _poses_in_another_frame(msgs):
+    msgs["initial_poses"].header.frame_id = "base_link"  # camera-frame values labelled base_link
+
+
 def _crop_mask(msgs):
     _set_mask(msgs, _mask_ids(msgs)[: msgs["masks"].height // 2, : msgs["masks"].width // 2].copy())
 
@@ -165,7 +169,7 @@ def _non_unit_quaternion(msgs):
 
 BAD_INPUTS = [
     ("pose_count_mismatch", _drop_pose, None),
-    ("unknown_ids", _unknown_id, None),
+    ("frame_mismatch", _poses_in_another_frame, None),
     ("size_mismatch", _crop_mask, None),
     ("bad_encoding", _bad_encoding, None),
     ("bad_data_length", _short_data, None),
@@ -193,6 +197,23 @@ def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangl
     vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
     assert int(vals[f"rejected.{reason}"]) == before + 1
     assert harness.poses_at(stamp_ns(bad["depth"])) is None  # a rejected frame publishes no poses
+
+
+def test_an_unknown_id_is_passed_through_and_the_known_objects_refined(ros, frames):
+    harness, _ = ros
+    good = frames[0]
+    msgs = frame_msgs(good)
+    _unknown_id(msgs)
+    stamp = next_stamp(frames)
+    out = refine(ros, msgs, stamp)
+    init = pose_array_to_matrices(msgs["initial_poses"])
+    got = pose_array_to_matrices(out)
+    assert got.shape == init.shape  # every object of the frame comes back, in the input order
+    np.testing.assert_array_equal(got[-1], init[-1])  # id 99 (the last, highest id) unchanged
+    assert not np.allclose(got[:-1], init[:-1])  # the known objects refined
+    diag = harness.wait(lambda: harness.frame_diagnostics(stamp), RESULT_TIMEOUT_S, f"diagnostics at {stamp}")
+    assert int(diag[0]["values"]["passed_through.unknown_id"]) >= 1
+    assert diag[-1]["values"]["object_id"] == "99" and diag[-1]["values"]["refined"] == "false"
 
 
 def test_stamp_out_of_order_is_reported(ros, frames):

@@ -19,7 +19,7 @@ from spore_core.refine.api import RefineResult
 from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
 from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_REFINED_POSES
 from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
-from spore_core.refine.frame_refine import FLAG_TINY_MASK
+from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
 from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs, make_pipeline
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
@@ -138,6 +138,15 @@ def _drop_last_pose(msgs):
     return msgs
 
 
+def _many_ids(msgs, n):
+    from msg_bridge.images import image_to_labels
+
+    labels = image_to_labels(msgs[2])
+    labels[0, :n] = np.arange(100, 100 + n)
+    msgs[2] = labels_to_image(ROSBAGS, labels, msgs[2].header)
+    return msgs
+
+
 def _unknown_id(msgs):
     from msg_bridge.images import image_to_labels
 
@@ -201,7 +210,12 @@ CASES = [
     ("bad_intrinsics", lambda m: _info_k(m, 2, 900.0), "principal point"),
     ("bad_intrinsics", lambda m: _info_k(m, 4, float("nan")), "non-finite"),
     ("pose_count_mismatch", _drop_last_pose, "but initial_poses has"),
-    ("unknown_ids", _unknown_id, "[99]"),
+    ("bad_intrinsics", lambda m: _info_k(m, 1, 1e308), "no skew"),
+    ("bad_intrinsics", lambda m: _info_k(m, 8, 0.0), "no skew"),
+    ("bad_intrinsics", lambda m: _info_k(_info_k(m, 0, 5e-324), 4, 5e-324), "focal lengths must be in"),
+    ("frame_mismatch", lambda m: setattr(m[3].header, "frame_id", "base_link") or m, "'base_link'"),
+    ("frame_mismatch", lambda m: setattr(m[1].header, "frame_id", "other_cam") or m, "camera_info frame_id"),
+    ("too_many_objects", lambda m: _many_ids(m, 70), "ids), more than limits.max_objects 64"),
     ("bad_quaternion", lambda m: _quat(m, 2.0), "pose 1"),
     ("bad_quaternion", _zero_quat, "pose 1"),
     ("non_finite_pose", _nan_position, "pose 0"),
@@ -249,28 +263,107 @@ def test_stamp_out_of_order_then_recovers(registry, bag_frames):
     assert pipe.process(*with_stamp(msgs, s)).ok
 
 
-def test_refiner_error_is_caught_logged_and_reported(registry, bag_frames, caplog):
+def test_a_failing_backend_passes_the_objects_through_logged_and_flagged(registry, bag_frames, caplog):
     pipe = fast_pipeline(registry)
     pipe.refiner.fail = True
     res = pipe.process(*msgs_of(bag_frames[0]))
-    assert res.reason == "refiner_error" and "backend exploded" in res.detail
+    assert res.ok, res.detail  # the frame is not lost: every object keeps its initial pose, flagged
+    assert res.per_object_flags == [FLAG_BACKEND_FAILED] * len(res.object_ids)
+    np.testing.assert_array_equal(res.result.poses, res.frame.init_poses)
+    assert all("backend exploded" in n for n in res.result.notes)
     assert any("Traceback" in (r.exc_text or "") or r.exc_info for r in caplog.records)
+    assert pipe.stats.passed_through[FLAG_BACKEND_FAILED] == len(res.object_ids)
     pipe.refiner.fail = False
-    assert pipe.process(*msgs_of(bag_frames[0])).ok
+    res = pipe.process(*msgs_of(bag_frames[1]))
+    assert res.ok and all(f == "" for f in res.per_object_flags)
 
 
-def test_backend_returning_garbage_is_a_refiner_error(registry, bag_frames):
+def test_one_object_the_backend_fails_on_does_not_cost_the_others(registry, bag_frames):
+    """The backend returns garbage whenever one given id is in its frame: retried object by object, that
+    object keeps its initial pose (flagged, with the backend's message), the others are refined together."""
     pipe = fast_pipeline(registry)
+    victim = int(bag_frame_to_frame(bag_frames[0]).object_ids[1])
 
-    class Garbage(RecordingRefiner):
+    class GarbageOnOne(RecordingRefiner):
         def refine(self, frame, registry):
             r = super().refine(frame, registry)
-            r.poses[0, 0, 0] = np.nan
+            if victim in frame.object_ids:
+                r.poses[list(frame.object_ids).index(victim), 0, 0] = np.nan
             return r
 
-    pipe.refiner = Garbage()
+    pipe.refiner = GarbageOnOne()
     res = pipe.process(*msgs_of(bag_frames[0]))
-    assert res.reason == "refiner_error" and "finite" in res.detail
+    assert res.ok, res.detail
+    i = list(res.object_ids).index(victim)
+    assert res.per_object_flags[i] == FLAG_BACKEND_FAILED and "finite" in res.result.notes[i]
+    np.testing.assert_array_equal(res.result.poses[i], res.frame.init_poses[i])
+    others = [j for j in range(len(res.object_ids)) if j != i]
+    assert all(res.per_object_flags[j] == "" for j in others)
+    assert not np.allclose(res.result.poses[others], res.frame.init_poses[others])  # refined (moved 1 mm)
+    assert pipe.refiner.calls[-1].object_ids.tolist() == res.object_ids[others].tolist()  # together again
+
+
+def test_an_unknown_id_is_passed_through_and_the_known_objects_refined(registry, bag_frames):
+    pipe = RefinePipeline(registry, RecordingRefiner(), PipelineParams())  # with plausibility and markers
+    res = pipe.process(*_unknown_id(msgs_of(bag_frames[0])))
+    assert res.ok, res.detail
+    assert res.object_ids[-1] == 99 and res.per_object_flags[-1] == FLAG_UNKNOWN_ID
+    assert res.result.notes[-1] == "id 99 is not in the object registry"
+    np.testing.assert_array_equal(res.result.poses[-1], res.frame.init_poses[-1])
+    assert all(f == "" for f in res.per_object_flags[:-1])
+    assert 99 not in pipe.refiner.calls[0].object_ids
+    assert res.plausibility[-1].status == "unknown" and len(res.plausibility) == len(res.object_ids)
+    out = build_outputs(res, ROSBAGS)
+    diag = diagnostics_to_dicts(out[TOPIC_DIAGNOSTICS])
+    assert diag[-1]["values"]["object_id"] == "99" and diag[-1]["values"]["refined"] == "false"
+    assert [m.id for m in out[TOPIC_MARKERS].markers[1:]] == res.object_ids[:-1].tolist()  # no model to draw
+    assert pipe.stats.passed_through[FLAG_UNKNOWN_ID] == 1
+    assert diag[0]["values"]["passed_through.unknown_id"] == "1"
+
+
+def test_poses_in_the_wrong_order_warn_init_outside_mask(registry, bag_frames):
+    msgs = msgs_of(bag_frames[0])
+    pipe = fast_pipeline(registry)
+    res = pipe.process(*msgs)
+    fine = res.frame_result.init_in_mask
+    assert np.all(fine > 0.2), fine  # the demo's inits lie on their objects (0.28 for the most occluded one)
+    diag = diagnostics_to_dicts(build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS])
+    assert all(d["values"]["warnings"] == "" for d in diag[1:])
+    swapped = with_stamp(msgs, stamp_to_ns(msgs[0].header.stamp) + 10**8)
+    poses = list(swapped[3].poses)
+    swapped[3].poses = poses[1:] + poses[:1]  # every pose given to another object
+    res = pipe.process(*swapped)
+    assert res.ok
+    frac = res.frame_result.init_in_mask
+    diag = diagnostics_to_dicts(build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS])
+    flagged = [d["values"]["warnings"] == "init_outside_mask" for d in diag[1:]]
+    assert flagged == [f < 0.1 for f in frac] and sum(flagged) >= len(frac) - 1, frac
+    assert pipe.stats.warnings["init_outside_mask"] == sum(flagged)
+
+
+def test_distortion_is_counted_and_warned_once(registry, bag_frames, caplog):
+    pipe = fast_pipeline(registry)
+    for k in range(2):
+        msgs = with_stamp(msgs_of(bag_frames[0]), stamp_to_ns(bag_frames[0].depth.header.stamp) + k)
+        msgs[1].d = np.array([0.1, -0.02, 0.0, 0.0, 0.0])
+        assert pipe.process(*msgs).ok
+    assert pipe.stats.warnings["distortion_ignored"] == 2
+    assert sum("non-zero distortion" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_a_huge_label_image_gives_a_bounded_rejection(registry, bag_frames):
+    """A 32SC1 mask of a million distinct labels: rejected too_many_objects with a detail of bounded size,
+    and the /diagnostics message stays small."""
+    from msg_bridge.images import image_to_labels
+
+    msgs = msgs_of(bag_frames[0])
+    labels = np.arange(1, image_to_labels(msgs[2]).size + 1, dtype=np.int32).reshape(image_to_labels(msgs[2]).shape)
+    msgs[2] = labels_to_image(ROSBAGS, labels, msgs[2].header, encoding="32SC1")
+    pipe = fast_pipeline(registry)
+    res = pipe.process(*msgs)
+    assert res.reason == "too_many_objects" and len(res.detail) < 300, res.detail
+    diag = build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS]
+    assert len(ROSBAGS.typestore.serialize_cdr(diag, diag.__msgtype__)) < 2000
 
 
 def test_tiny_mask_object_is_passed_through_not_rejected(registry, bag_frames):

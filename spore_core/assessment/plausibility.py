@@ -123,7 +123,8 @@ def _main_dir(centred: np.ndarray) -> np.ndarray:
     return np.linalg.svd(centred, full_matrices=False)[2][0]
 
 
-def _unknown(obj_id: int, name: str) -> ObjectPlausibility:
+def unknown_plausibility(obj_id: int, name: str) -> ObjectPlausibility:
+    """The record of an object whose plausibility is not known (no plane, or not evaluated)."""
     return ObjectPlausibility(obj_id, name, "unknown", None, None, None, None, None, 0, 0, 0, float("nan"), float("nan"))
 
 
@@ -172,7 +173,7 @@ def evaluate_poses(
     fit = None if plane is None else as_plane_fit(plane)
     if fit is None or not fit.ok:
         why = "no plane given" if fit is None else f"no plausible plane: {fit.reason}"
-        return FramePlausibility([_unknown(m.id, m.name) for m in models], fit, eps, [why])
+        return FramePlausibility([unknown_plausibility(m.id, m.name) for m in models], fit, eps, [why])
     pts, nrm = sample_model_points(models, poses, n_points, with_normals=True)
     # the classes only look at |d| < eps, so farther object distances need not be exact
     contact_kwargs.setdefault("cutoff_m", 2.0 * eps)

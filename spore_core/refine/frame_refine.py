@@ -24,9 +24,16 @@ from spore_core.refine.api import FrameError, RefineResult, Refiner
 
 log = logging.getLogger("spore_core.refine")
 
-#: per-object flags (:attr:`FrameResult.flags`): "" = refined
-FLAG_TINY_MASK = "tiny_mask"
-FLAG_NOT_REFINED = "not_refined"
+#: per-object flags (:attr:`FrameResult.flags`): "" = refined; every other object keeps its initial pose
+FLAG_TINY_MASK = "tiny_mask"  # too few mask pixels with valid depth
+FLAG_NOT_REFINED = "not_refined"  # the backend left it (e.g. too few observed points)
+FLAG_UNKNOWN_ID = "unknown_id"  # its id is not in the object registry
+FLAG_BACKEND_FAILED = "backend_failed"  # the backend raised or returned unusable poses for it
+FLAGS = ("", FLAG_TINY_MASK, FLAG_NOT_REFINED, FLAG_UNKNOWN_ID, FLAG_BACKEND_FAILED)
+#: model surface points projected per object for :func:`init_mask_fraction`
+MASK_FRACTION_POINTS = 256
+#: longest text of an exception kept in a note (a backend's message can hold whole arrays)
+MAX_NOTE_CHARS = 200
 
 #: grid (metres / quaternion units) refined poses are reported on, see :func:`snap_poses`
 POSE_GRID = 1e-7
@@ -69,7 +76,9 @@ class FrameResult:
         result: the merged :class:`RefineResult`: poses (M, 4, 4) camera-from-object (metres),
             chosen_iteration (M,), scores (M,) or None, refined_mask (M,), notes (M,), plausibility records of
             the returned poses or None, and the supporting plane (4,) or None.
-        flags: (M,) "" (refined), :data:`FLAG_TINY_MASK` or :data:`FLAG_NOT_REFINED`.
+        flags: (M,) one of :data:`FLAGS` ("" = refined).
+        init_in_mask: (M,) share of each model's surface points that, projected under the initial pose, fall
+            inside the object's own mask (:func:`init_mask_fraction`); NaN for unknown ids.
         timings_ms: "refine" and "plausibility" wall times, milliseconds (the backend's own stages are in
             ``result.timings_ms``).
         backend: the backend's name.
@@ -80,6 +89,7 @@ class FrameResult:
     flags: list[str]
     timings_ms: dict[str, float] = field(default_factory=dict)
     backend: str = "?"
+    init_in_mask: np.ndarray | None = None
 
 
 def _observed_pixels(frame: Frame) -> np.ndarray:
@@ -88,34 +98,110 @@ def _observed_pixels(frame: Frame) -> np.ndarray:
     return np.array([np.count_nonzero((frame.labels == i) & valid) for i in frame.object_ids])
 
 
-def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry) -> RefineResult:
-    """The backend's result on the objects ``keep`` of ``frame``; a failure is a ``refiner_error`` FrameError."""
-    name = getattr(backend, "name", "?")
+def bounded(text: str, limit: int = MAX_NOTE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters (with an ellipsis): strings from input or backends stay small."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _backend_result(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry) -> RefineResult:
+    """The backend's result on the objects ``keep`` of ``frame``, checked; raises what the backend raised or a
+    ValueError for unusable poses."""
     init = frame.init_poses[keep]
     sub = Frame(depth=frame.depth, K=frame.K, labels=frame.labels, object_ids=frame.object_ids[keep],
                 init_poses=init, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id, meta=frame.meta)
-    try:
-        result = backend.refine(sub, registry)
-        poses = np.array(result.poses, dtype=np.float64)  # a copy: snapped in place below
-        if poses.shape != (len(init), 4, 4) or not np.all(np.isfinite(poses)):
-            raise ValueError(f"backend returned poses of shape {poses.shape} (finite: "
-                             f"{np.all(np.isfinite(poses))}), expected ({len(init)}, 4, 4) finite")
-    except Exception as err:
-        log.exception("refiner backend %s failed", name)
-        raise FrameError("refiner_error", f"backend {name}: {type(err).__name__}: {err}") from err
+    result = backend.refine(sub, registry)
+    poses = np.array(result.poses, dtype=np.float64)  # a copy: snapped in place below
+    if poses.shape != (len(init), 4, 4) or not np.all(np.isfinite(poses)):
+        raise ValueError(f"backend returned poses of shape {poses.shape} (finite: "
+                         f"{np.all(np.isfinite(poses))}), expected ({len(init)}, 4, 4) finite")
     moved = ~np.all(poses == init, axis=(1, 2))  # poses a backend left alone stay bit-exact
     poses[moved] = snap_poses(poses[moved])
     result.poses = poses
     return result
 
 
-def _merge(frame: Frame, keep: np.ndarray, pixels: np.ndarray, min_mask_pixels: int,
-           sub: RefineResult | None) -> tuple[RefineResult, list[str]]:
-    """All objects' RefineResult (the unrefined ones at their initial pose) and their flags."""
+def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry
+                  ) -> tuple[RefineResult | None, np.ndarray, list[str]]:
+    """The backend on the objects ``keep`` together; when that fails, on each alone, so that one object the
+    backend cannot handle does not cost the others. Returns (result on the objects that worked or None,
+    (M,) bool those objects, (M,) failure notes ("" where none))."""
+    name = getattr(backend, "name", "?")
+    failed = [""] * len(keep)
+    try:
+        return _backend_result(backend, frame, keep, registry), keep, failed
+    except Exception as err:  # noqa: BLE001 - a backend bug must not lose the frame
+        log.exception("refiner backend %s failed on frame %d; retrying object by object", name, frame.stamp_ns)
+        if keep.sum() == 1:
+            failed[int(np.argmax(keep))] = bounded(f"backend {name} failed: {type(err).__name__}: {err}")
+            return None, np.zeros_like(keep), failed
+    ok = keep.copy()
+    for i in np.nonzero(keep)[0]:
+        one = np.zeros_like(keep)
+        one[i] = True
+        try:
+            _backend_result(backend, frame, one, registry)
+        except Exception as err:  # noqa: BLE001
+            ok[i] = False
+            failed[i] = bounded(f"backend {name} failed: {type(err).__name__}: {err}")
+    if not ok.any():
+        return None, ok, failed
+    try:  # the objects that work alone, together again (the scene context of a joint refinement)
+        return _backend_result(backend, frame, ok, registry), ok, failed
+    except Exception as err:  # noqa: BLE001 - they fail only together: keep all of them unrefined
+        log.exception("refiner backend %s failed on the objects that work alone", name)
+        note = bounded(f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}")
+        return None, np.zeros_like(keep), [note if k else f for k, f in zip(keep, failed)]
+
+
+def init_mask_fraction(frame: Frame, registry: ObjectRegistry, n_points: int = MASK_FRACTION_POINTS) -> np.ndarray:
+    """(M,) share of each object's model surface points that, projected with ``frame.K`` under its initial pose
+    ``T_cam_obj``, land on a pixel of its own mask (points behind the camera or outside the image count as
+    outside). About the visible share of the silhouette for a good initial pose; near 0 for a pose given to the
+    wrong object (poses sent in the wrong order) or far off. NaN for ids not in ``registry``."""
+    out = np.full(len(frame.object_ids), np.nan)
+    h, w = frame.labels.shape
+    for i, (obj_id, T) in enumerate(zip(frame.object_ids, frame.init_poses)):
+        if int(obj_id) not in registry:
+            continue
+        pts = registry[int(obj_id)].points
+        p_obj = pts[:: max(1, len(pts) // n_points)]
+        p_cam = p_obj @ T[:3, :3].T + T[:3, 3]
+        z = p_cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            uf = frame.K[0, 0] * p_cam[:, 0] / z + frame.K[0, 2] + 0.5
+            vf = frame.K[1, 1] * p_cam[:, 1] / z + frame.K[1, 2] + 0.5
+        inside = (z > 1e-6) & (uf >= 0) & (uf < w) & (vf >= 0) & (vf < h)  # False for NaN / inf
+        hit = np.zeros(len(z), bool)
+        hit[inside] = frame.labels[vf[inside].astype(np.int64), uf[inside].astype(np.int64)] == obj_id
+        out[i] = float(hit.mean()) if len(z) else np.nan
+    return out
+
+
+def _initial_flags(frame: Frame, known: np.ndarray, pixels: np.ndarray, min_mask_pixels: int,
+                   failed: list[str]) -> tuple[list[str], list[str]]:
+    """(M,) flags and notes of the objects not given to (or lost by) the backend; "" for the others."""
+    flags, notes = [], []
+    for obj_id, k, p, f in zip(frame.object_ids, known, pixels, failed):
+        if not k:
+            flags.append(FLAG_UNKNOWN_ID)
+            notes.append(f"id {int(obj_id)} is not in the object registry")
+        elif p < min_mask_pixels:
+            flags.append(FLAG_TINY_MASK)
+            notes.append(f"{p} mask pixels with depth < min_mask_pixels {min_mask_pixels}")
+        elif f:
+            flags.append(FLAG_BACKEND_FAILED)
+            notes.append(f)
+        else:
+            flags.append("")
+            notes.append("")
+    return flags, notes
+
+
+def _merge(frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str],
+           sub: RefineResult | None) -> RefineResult:
+    """All objects' RefineResult (the ones not in ``keep`` at their initial pose); ``flags`` / ``notes`` of the
+    objects the backend passed through are set here."""
     m = len(frame.object_ids)
-    flags = ["" if k else FLAG_TINY_MASK for k in keep]
-    notes = ["" if k else f"{p} mask pixels with depth < min_mask_pixels {min_mask_pixels}"
-             for k, p in zip(keep, pixels)]
     poses = np.array(frame.init_poses, dtype=np.float64, copy=True)
     chosen = np.zeros(m, dtype=np.int64)
     scores = np.full(m, np.nan)
@@ -133,23 +219,28 @@ def _merge(frame: Frame, keep: np.ndarray, pixels: np.ndarray, min_mask_pixels: 
             if not rm[j]:
                 flags[i] = FLAG_NOT_REFINED
                 notes[i] = sub_notes[j] or "backend did not refine it"
-    merged = RefineResult(poses=poses, chosen_iteration=chosen, scores=None if np.all(np.isnan(scores)) else scores,
-                          refined_mask=refined, notes=notes, timings_ms=dict(sub.timings_ms) if sub else {})
-    return merged, flags
+    return RefineResult(poses=poses, chosen_iteration=chosen, scores=None if np.all(np.isnan(scores)) else scores,
+                        refined_mask=refined, notes=notes, timings_ms=dict(sub.timings_ms) if sub else {})
 
 
-def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray) -> tuple[list[Any] | None,
-                                                                                     np.ndarray | None]:
-    """Plausibility records of ``poses`` and the plane they were judged against; (None, None) on failure."""
+def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray
+                  ) -> tuple[list[Any] | None, np.ndarray | None]:
+    """Plausibility records of ``poses`` (objects of unknown ids: "unknown") and the plane they were judged
+    against; (None, None) on failure."""
     try:
-        from spore_core.assessment.plausibility import evaluate_frame
+        from spore_core.assessment.plausibility import evaluate_frame, unknown_plausibility
 
-        fp = evaluate_frame(frame, registry, poses)
+        sub = Frame(depth=frame.depth, K=frame.K, labels=frame.labels, object_ids=frame.object_ids[known],
+                    init_poses=frame.init_poses[known], stamp_ns=frame.stamp_ns, frame_id=frame.frame_id,
+                    meta=frame.meta)
+        fp = evaluate_frame(sub, registry, poses[known])
     except Exception:  # plausibility is a report, never a reason to lose the refined poses
         log.exception("plausibility evaluation failed")
         return None, None
+    records = iter(fp.objects)
+    out = [next(records) if k else unknown_plausibility(int(i), "") for i, k in zip(frame.object_ids, known)]
     plane = fp.plane.plane if fp.plane is not None and fp.plane.ok else None
-    return list(fp.objects), plane
+    return out, plane
 
 
 def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, min_mask_pixels: int = 50,
@@ -164,24 +255,28 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
             :data:`FLAG_TINY_MASK` (a flag, not a rejection).
         evaluate_plausibility: classify the returned poses (plane fit + contacts) when the backend did not
             classify all of them.
-    Raises:
-        FrameError: ``refiner_error`` when the backend fails or returns unusable poses.
+    Objects whose id is not in ``registry``, objects with too little depth, and objects the backend fails on
+    (it raises or returns unusable poses: the backend is then retried object by object) keep their initial pose,
+    flagged; the others are refined. Never raises for a backend failure.
     """
+    known = np.array([int(i) in registry for i in frame.object_ids], dtype=bool)
     pixels = _observed_pixels(frame)
-    keep = pixels >= min_mask_pixels
+    keep = known & (pixels >= min_mask_pixels)
     t = time.perf_counter()
-    sub = _call_backend(backend, frame, keep, registry) if keep.any() else None
-    merged, flags = _merge(frame, keep, pixels, min_mask_pixels, sub)
+    sub, keep, failed = _call_backend(backend, frame, keep, registry) if keep.any() else (None, keep, [""] * len(keep))
+    flags, notes = _initial_flags(frame, known, pixels, min_mask_pixels, failed)
+    merged = _merge(frame, keep, flags, notes, sub)
     timings = {"refine": (time.perf_counter() - t) * 1000.0}
     t = time.perf_counter()
     plane = None
     if sub is not None and sub.plausibility is not None and keep.all():
         merged.plausibility = list(sub.plausibility)
         timings["plausibility"] = float(sub.timings_ms.get("plausibility", 0.0))  # the backend's own run
-    elif evaluate_plausibility:
-        merged.plausibility, plane = _plausibility(frame, registry, merged.poses)
+    elif evaluate_plausibility and known.any():
+        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, known)
     if plane is None and sub is not None and sub.plane is not None:
         plane = np.asarray(sub.plane, dtype=np.float64)
     merged.plane = plane
     timings["plausibility"] = timings.get("plausibility", 0.0) + (time.perf_counter() - t) * 1000.0
-    return FrameResult(frame, merged, flags, timings, str(getattr(backend, "name", "?")))
+    return FrameResult(frame, merged, flags, timings, str(getattr(backend, "name", "?")),
+                       init_mask_fraction(frame, registry))
