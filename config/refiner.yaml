@@ -20,6 +20,8 @@
     limits:
       max_pixels: 16777216  # [1, 1073741824]
       min_mask_pixels: 50  # [0, 16777216]
+      max_objects: 64  # [1, 4096]
+      min_init_in_mask: 0.1  # [0.0, 1.0]
     watchdog:
       timeout_s: 3.0  # [0.1, 3600.0]
     diagnostics:

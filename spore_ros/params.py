@@ -77,6 +77,11 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("limits.max_pixels", 4096 * 4096, "images with more pixels than this are rejected", 1, 1 << 30),
         ParamSpec("limits.min_mask_pixels", 50,
                   "objects with fewer valid mask pixels pass through unrefined and flagged", 0, 1 << 24),
+        ParamSpec("limits.max_objects", 64, "frames whose mask holds more object ids are rejected (too_many_objects)",
+                  1, 4096),
+        ParamSpec("limits.min_init_in_mask", 0.1,
+                  "an object whose initial pose projects less than this share of its model into its own mask is "
+                  "reported init_outside_mask (poses in the wrong order, or far off)", 0.0, 1.0),
         ParamSpec("watchdog.timeout_s", 3.0, "warn when an input has had no message for this long, seconds",
                   0.1, 3600.0),
         ParamSpec("diagnostics.period_s", 1.0, "period of the node status on /diagnostics, seconds", 0.05, 60.0),
@@ -122,6 +127,8 @@ class NodeParams:
     reset_backwards_s: float
     max_pixels: int
     min_mask_pixels: int
+    max_objects: int
+    min_init_in_mask: float
     watchdog_timeout_s: float
     diagnostics_period_s: float
     marker_mode: str
@@ -174,6 +181,8 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         reset_backwards_s=v["sync.reset_backwards_s"],
         max_pixels=v["limits.max_pixels"],
         min_mask_pixels=v["limits.min_mask_pixels"],
+        max_objects=v["limits.max_objects"],
+        min_init_in_mask=v["limits.min_init_in_mask"],
         watchdog_timeout_s=v["watchdog.timeout_s"],
         diagnostics_period_s=v["diagnostics.period_s"],
         marker_mode=v["outputs.marker_mode"],
