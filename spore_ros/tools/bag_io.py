@@ -127,7 +127,9 @@ class BagWriter:
                 raise BagError(f"{self.path}: topic {topic} already has type {known}, not {typename}")
             return cid
         if typename not in self._schemas:
-            msgdef, _ = self.types.typestore.generate_msgdef(typename)
+            # ros_version=2: ROS 2 ``ros2msg`` text (builtin_interfaces/Time, not ROS 1 ``time``), as mcap_ros2,
+            # Foxglove and ros2 bag expect; rosbags' default is the ROS 1 spelling
+            msgdef, _ = self.types.typestore.generate_msgdef(typename, ros_version=2)
             self._schemas[typename] = self._writer.register_schema(typename, "ros2msg", msgdef.encode())
         cid = self._writer.register_channel(topic, "cdr", self._schemas[typename])
         self._channels[topic] = (cid, typename)
