@@ -32,6 +32,14 @@ OUTPUTS: dict[str, str] = {
     TOPIC_PLANE: "visualization_msgs/msg/Marker",
 }
 
+TOPIC_DETECTIONS = "refined_detections"
+#: outputs whose message package may be missing (vision_msgs has no wheel; a ROS install has
+#: ros-jazzy-vision-msgs): the node publishes them when the type imports and says once at start when it cannot;
+#: bags always carry them (the types are defined for rosbags from the message definitions)
+OPTIONAL_OUTPUTS: dict[str, str] = {
+    TOPIC_DETECTIONS: "vision_msgs/msg/Detection3DArray",
+}
+
 #: bag-only topics (recordings and replays): ground truth and the static camera transform
 GROUND_TRUTH = "ground_truth_poses"
 TF_STATIC = "/tf_static"
