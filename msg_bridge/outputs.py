@@ -7,7 +7,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES
+from msg_bridge.contract import (
+    OPTIONAL_OUTPUTS, TOPIC_DETECTIONS, TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES,
+)
+from msg_bridge.detections import available, detections_message
 from msg_bridge.diagnostics import ERROR, OK, WARN, ObjectDiagnostic, build_diagnostics
 from msg_bridge.headers import copy_header, make_header
 from msg_bridge.markers import MAX_TRIANGLES, ObjectMarker, build_markers, decimate_mesh, plane_marker
@@ -68,6 +71,8 @@ class OutputBuilder:
         self.publish_plane = bool(publish_plane)
         self.min_init_in_mask = float(min_init_in_mask)
         self._geometry: dict[int, tuple[np.ndarray | None, np.ndarray | None]] = {}
+        self._boxes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._can_detect: dict[int, tuple[MsgTypes, bool]] = {}
 
     def _marker_geometry(self, obj_id: int) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(triangles or None, points or None) of the object's marker, object frame, metres."""
@@ -80,6 +85,39 @@ class OutputBuilder:
                 step = max(1, len(model.points) // self.marker_points)
                 self._geometry[obj_id] = (None, model.points[::step][: self.marker_points])
         return self._geometry[obj_id]
+
+    def _box(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (3,), extents (3,)) of the object's mesh axis-aligned bounding box, object frame, metres;
+        zeros (a box of no size at the pose) for an id the registry does not know."""
+        if obj_id not in self._boxes:
+            model = self.registry.get(obj_id)
+            if model is None:
+                self._boxes[obj_id] = (np.zeros(3), np.zeros(3))
+            else:
+                v = np.asarray(model.mesh.vertices, dtype=np.float64)
+                lo, hi = v.min(axis=0), v.max(axis=0)
+                self._boxes[obj_id] = ((lo + hi) / 2.0, hi - lo)
+        return self._boxes[obj_id]
+
+    def detections_available(self, types: MsgTypes) -> bool:
+        """Whether ``types`` can build ``refined_detections`` (always for rosbags stores from
+        :func:`msg_bridge.types.rosbags_types`; for rclpy only when vision_msgs imports), asked once per types."""
+        known = self._can_detect.get(id(types))
+        if known is None or known[0] is not types:
+            known = (types, available(types, OPTIONAL_OUTPUTS[TOPIC_DETECTIONS]))
+            self._can_detect[id(types)] = known
+        return known[1]
+
+    def detections(self, types: MsgTypes, header: Any, fr: FrameResult) -> Any:
+        """``refined_detections`` (vision_msgs/Detection3DArray) of a refined frame: class_id the registry name
+        (``str(id)`` when unknown), score the rendering score (0.0 when not scored), the refined pose, the mesh
+        bounding box."""
+        ids = [int(i) for i in fr.frame.object_ids]
+        names = [m.name if (m := self.registry.get(i)) is not None else str(i) for i in ids]
+        boxes = [self._box(i) for i in ids]
+        return detections_message(types, header, ids, names, fr.result.poses, fr.result.scores,
+                                  np.array([b[0] for b in boxes]).reshape(-1, 3),
+                                  np.array([b[1] for b in boxes]).reshape(-1, 3))
 
     def object_diagnostics(self, fr: FrameResult) -> list[ObjectDiagnostic]:
         """Per-object diagnostics, in ``fr.frame.object_ids`` order."""
@@ -112,7 +150,8 @@ class OutputBuilder:
     def refined(self, types: MsgTypes, header: Any, fr: FrameResult, node_values: Mapping[str, Any]
                 ) -> dict[str, Any]:
         """A refined frame's outputs: refined_poses (the input header and order), /diagnostics, refined_markers
-        (unless marker_mode is "none") and plane (when known and enabled)."""
+        (unless marker_mode is "none"), plane (when known and enabled) and refined_detections (when ``types``
+        can build vision_msgs: :meth:`detections_available`)."""
         header = output_header_copy(types, header)
         objs = self.object_diagnostics(fr)
         passed = sum(not o.refined for o in objs)
@@ -134,4 +173,6 @@ class OutputBuilder:
             out[TOPIC_MARKERS] = build_markers(types, header, markers)
         if self.publish_plane and fr.result.plane is not None:
             out[TOPIC_PLANE] = plane_marker(types, header, fr.result.plane, poses[:, :3, 3].mean(axis=0))
+        if self.detections_available(types):
+            out[TOPIC_DETECTIONS] = self.detections(types, header, fr)
         return out

@@ -155,15 +155,25 @@ _ROSBAGS_CACHE: dict[int, MsgTypes] = {}
 
 
 def rosbags_types(typestore: Any = None) -> MsgTypes:
-    """Message classes of a rosbags typestore (default: ``Stores.ROS2_JAZZY``), one :class:`MsgTypes` per store."""
+    """Message classes of a rosbags typestore (default: ``Stores.ROS2_JAZZY``), one :class:`MsgTypes` per store.
+
+    The vision_msgs 4.1 types of the detections output (:mod:`msg_bridge.vision_msgs_defs`) are registered in
+    the store first, so bags written with it carry ``vision_msgs/msg/Detection3DArray`` with its ``ros2msg``
+    schema; a store that already holds a different vision_msgs definition keeps it (no detections are built).
+    """
+    from msg_bridge.vision_msgs_defs import register
+
     if typestore is None:
         from rosbags.typesys import Stores, get_typestore
 
         key = -1
         if key not in _ROSBAGS_CACHE:
-            _ROSBAGS_CACHE[key] = MsgTypes("rosbags", get_typestore(Stores.ROS2_JAZZY))
+            store = get_typestore(Stores.ROS2_JAZZY)
+            register(store)
+            _ROSBAGS_CACHE[key] = MsgTypes("rosbags", store)
         return _ROSBAGS_CACHE[key]
     key = id(typestore)
     if key not in _ROSBAGS_CACHE or _ROSBAGS_CACHE[key].typestore is not typestore:
+        register(typestore)
         _ROSBAGS_CACHE[key] = MsgTypes("rosbags", typestore)
     return _ROSBAGS_CACHE[key]

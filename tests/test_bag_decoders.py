@@ -25,9 +25,14 @@ INPUT_TOPICS = {BAG_TOPICS[r] for r in (*contract.INPUTS, contract.GROUND_TRUTH)
 
 
 def _typestore():
+    """A Jazzy store of this test's own, plus the vision_msgs 4.1 definitions (no rosbags store has them)."""
     from rosbags.typesys import Stores, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    from msg_bridge.vision_msgs_defs import register
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    assert register(store)
+    return store
 
 
 def _assert_same(mine: Any, theirs: Any, where: str, store: Any) -> None:
@@ -130,15 +135,17 @@ def test_replay_outputs_decode_with_both(made_bag: Path, backend: str, tmp_path:
     out = tmp_path / f"replayed_{backend}.mcap"
     assert main(["replay", str(made_bag), "--out", str(out), "--backend", backend]) == 0
     decoded = decode_both(out)
-    outputs = {OUTPUT_TOPICS[t] for t in contract.OUTPUTS}
+    every_output = {**contract.OUTPUTS, **contract.OPTIONAL_OUTPUTS}  # replays build the optional ones too
+    outputs = {OUTPUT_TOPICS[t] for t in every_output}
     assert set(decoded) == INPUT_TOPICS | outputs, sorted(decoded)
     _check_inputs(out, decoded)
-    for topic, typename in contract.OUTPUTS.items():  # typed as the contract says, one message per frame
+    for topic, typename in every_output.items():  # typed as the contract says, one message per frame
         msgs = decoded[OUTPUT_TOPICS[topic]]
         assert len(msgs) == len(decoded["/depth"]), topic
         assert all(type(m).__name__ == typename.rsplit("/", 1)[1] and r.__msgtype__ == typename for m, r in msgs)
     stamps = [_stamp(m.header) for m, _ in decoded["/depth"]]
-    for topic in (OUTPUT_TOPICS[contract.TOPIC_REFINED_POSES], OUTPUT_TOPICS[contract.TOPIC_DIAGNOSTICS]):
+    for topic in (OUTPUT_TOPICS[contract.TOPIC_REFINED_POSES], OUTPUT_TOPICS[contract.TOPIC_DIAGNOSTICS],
+                  OUTPUT_TOPICS[contract.TOPIC_DETECTIONS]):
         assert [_stamp(m.header) for m, _ in decoded[topic]] == stamps, topic
     for (pose_in, _), (pose_out, _) in zip(decoded["/initial_poses"], decoded["/refined_poses"]):
         assert len(pose_in.poses) == len(pose_out.poses) >= 1

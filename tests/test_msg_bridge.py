@@ -388,4 +388,4 @@ def test_msg_types_reject_unknown_fields_and_names():
     with pytest.raises(ValueError, match="pkg/msg/Name"):
         RCLPY_TYPES.cls("sensor_msgs/Image")
     with pytest.raises(ValueError, match="not in the rosbags typestore"):
-        ROSBAGS.cls("vision_msgs/msg/Detection3DArray")
+        ROSBAGS.cls("foo_msgs/msg/Bar")

@@ -478,8 +478,9 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
     """The node's default parameters (markers and plane on) on a demo frame with a table: each backend's
     outputs are exactly the contract's topics, each of its type, stamped with the input header, and the plane
     marker is the plane the plausibility was judged against (the learned backends once lost it: their result
-    type had no plane, so 'plane' was never published)."""
-    from msg_bridge.contract import OUTPUTS, TOPIC_PLANE
+    type had no plane, so 'plane' was never published). rosbags types also build the optional outputs
+    (refined_detections: vision_msgs is defined for rosbags)."""
+    from msg_bridge.contract import OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_PLANE
     from spore_ros.params import tool_params
 
     pipe = make_pipeline(tool_params(None, name), "spore_refiner", registry=registry)
@@ -489,9 +490,10 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
     assert res.plane is not None and res.result.plane is not None
     assert res.plausibility is not None and len(res.plausibility) == len(res.object_ids)
     out = build_outputs(res, ROSBAGS)
-    assert set(out) == set(OUTPUTS)
+    expected = {**OUTPUTS, **OPTIONAL_OUTPUTS}
+    assert set(out) == set(expected)
     for topic, msg in out.items():
-        assert msg.__msgtype__ == OUTPUTS[topic], topic
+        assert msg.__msgtype__ == expected[topic], topic
         header = msg.header if hasattr(msg, "header") else msg.markers[0].header
         assert stamp_to_ns(header.stamp) == stamp_to_ns(bf.initial_poses.header.stamp), topic
         assert header.frame_id == bf.initial_poses.header.frame_id, topic

@@ -45,7 +45,7 @@ ROLE_TYPES: dict[str, str] = {**contract.INPUTS, contract.GROUND_TRUTH: contract
 BAG_TOPICS: dict[str, str] = {name.lstrip("/"): contract.bag_topic(name) for name in (*contract.INPUTS,
                                                                                        *contract.BAG_EXTRAS)}
 #: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
-OUTPUT_TOPICS: dict[str, str] = {topic: contract.bag_topic(topic) for topic in contract.OUTPUTS}
+OUTPUT_TOPICS: dict[str, str] = {t: contract.bag_topic(t) for t in (*contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS)}
 CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
