@@ -14,7 +14,7 @@ import trimesh
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
-from spore_core.yaml_io import read_yaml
+from spore_core.yaml_io import read_yaml, short_repr
 from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 
 #: length unit name -> metres per unit
@@ -24,20 +24,100 @@ UNITS = {"m": 1.0, "mm": 1e-3}
 SYMMETRY_CLASS_KEY = "spore_symmetry_class"
 
 
-def _unit_scale(units: str, where: str) -> float:
-    if units not in UNITS:
-        raise ValueError(f"{where}: units must be one of {sorted(UNITS)}, got {units!r}")
+def _unit_scale(units: Any, where: str) -> float:
+    if not isinstance(units, str) or units not in UNITS:
+        raise ValueError(f"{where}: units must be one of {sorted(UNITS)}, got {short_repr(units)}")
     return UNITS[units]
 
 
+#: Largest mesh (or points.xyz) file read, bytes. Real object models are far smaller (YCB-Video textured.obj and
+#: BOP models: 1-30 MB); a mesh at the count limits below is ~80 MB as binary PLY, ~160 MB as OBJ text.
+MAX_MESH_BYTES = 256 << 20
+#: Most vertices a mesh file may declare (PLY header, STL triangle count x 3, OBJ ``v`` lines). The refiner
+#: samples a few thousand surface points; 2 M vertices (48 MB as float64) already is a very dense scan.
+MAX_MESH_VERTICES = 2_000_000
+#: Most triangles (faces) a mesh file may declare; twice the vertices, as in a closed triangle mesh.
+MAX_MESH_FACES = 4_000_000
+#: Largest PLY header read when looking for ``end_header`` (real headers are a few hundred bytes).
+MAX_PLY_HEADER_BYTES = 64 << 10
+#: Largest BOP models_info.json read (30 objects with discrete symmetries: ~50 KB).
+MAX_MODELS_INFO_BYTES = 16 << 20
+
+
+def _ply_counts(path: Path, head: bytes) -> dict[str, int]:
+    """``element name count`` lines of a PLY header (``head``: the file's first bytes)."""
+    end = head.find(b"end_header")
+    if end < 0:
+        raise ValueError(f"PLY header of {path} has no end_header within {MAX_PLY_HEADER_BYTES} bytes")
+    counts: dict[str, int] = {}
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "element":
+            try:
+                counts[parts[1]] = int(parts[2])
+            except ValueError:
+                raise ValueError(f"PLY header of {path}: bad element line {line[:80]!r}") from None
+    return counts
+
+
+def _obj_counts(path: Path) -> dict[str, int]:
+    """``v`` and ``f`` lines of an OBJ file, counted in 1 MiB blocks (the file is at most MAX_MESH_BYTES)."""
+    n_v = n_f = 0
+    tail = b"\n"
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 20):
+            text = tail + block
+            n_v += text.count(b"\nv ") + text.count(b"\nv\t")
+            n_f += text.count(b"\nf ") + text.count(b"\nf\t")
+            tail = block[-2:]  # a 3-byte pattern split between blocks is found (once) in the next one
+    return {"vertex": n_v, "face": n_f}
+
+
+def check_mesh_file(path: Path) -> None:
+    """Refuse a mesh file too large to load (:data:`MAX_MESH_BYTES`, :data:`MAX_MESH_VERTICES`,
+    :data:`MAX_MESH_FACES`), from its size and the counts its header declares, before anything is allocated.
+
+    Raises:
+        ValueError: naming ``path``, the count and the limit.
+    """
+    size = path.stat().st_size
+    if size > MAX_MESH_BYTES:
+        raise ValueError(f"mesh file {path} is {size} bytes, larger than the limit of {MAX_MESH_BYTES} bytes")
+    suffix = path.suffix.lower()
+    with open(path, "rb") as fh:
+        head = fh.read(MAX_PLY_HEADER_BYTES)
+    if suffix == ".ply" or head.startswith(b"ply"):
+        counts = _ply_counts(path, head)
+    elif suffix == ".obj":
+        counts = _obj_counts(path)
+    elif suffix == ".stl" and not head.lstrip().startswith(b"solid") and len(head) >= 84:
+        n = int.from_bytes(head[80:84], "little")  # binary STL: triangle count after the 80-byte header
+        counts = {"face": n, "vertex": 3 * n}
+    else:
+        counts = {}
+    for kind, limit in (("vertex", MAX_MESH_VERTICES), ("face", MAX_MESH_FACES)):
+        n = counts.get(kind, 0)
+        if n > limit:
+            word = "vertices" if kind == "vertex" else "faces"
+            raise ValueError(f"mesh file {path} declares {n} {word}, more than the limit {limit}")
+
+
 def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
-    """Any trimesh-loadable mesh file as one Trimesh scaled to metres (scenes are merged)."""
+    """Any trimesh-loadable mesh file as one Trimesh scaled to metres (scenes are merged), after
+    :func:`check_mesh_file`. Materials and textures are not read (geometry only)."""
     if not path.is_file():
         raise ValueError(f"{where}: mesh file {path} does not exist")
     try:
-        mesh = trimesh.load(path, force="mesh", process=True)
-    except Exception as err:  # trimesh raises many types for unreadable files
+        check_mesh_file(path)
+    except OSError as err:
         raise ValueError(f"{where}: cannot read mesh {path}: {err}") from err
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from err
+    extra = {"skip_materials": True} if path.suffix.lower() in (".obj", ".ply") else {}
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True, **extra)
+    except Exception as err:  # trimesh raises many types for unreadable files
+        raise ValueError(f"{where}: cannot read mesh {path}: {str(err)[:300]}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{where}: mesh {path} has no triangles")
     # geometry only: textured files split vertices along UV seams, which would make a closed mesh look open
@@ -95,10 +175,12 @@ def load_bop_models(
     info_path = models_dir / "models_info.json"
     if not info_path.is_file():
         raise ValueError(f"{models_dir}: no models_info.json")
+    if info_path.stat().st_size > MAX_MODELS_INFO_BYTES:
+        raise ValueError(f"{info_path}: larger than the limit of {MAX_MODELS_INFO_BYTES} bytes")
     try:
         infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
-    except (json.JSONDecodeError, ValueError) as err:
-        raise ValueError(f"{info_path}: not a BOP models_info.json: {err}") from err
+    except (json.JSONDecodeError, ValueError, AttributeError, RecursionError) as err:
+        raise ValueError(f"{info_path}: not a BOP models_info.json: {str(err)[:300]}") from err
     wanted = sorted(infos) if ids is None else [int(i) for i in ids]
     reg = ObjectRegistry()
     for obj_id in wanted:
@@ -108,8 +190,8 @@ def load_bop_models(
         where = f"{info_path} object {obj_id}"
         mesh = _load_mesh(models_dir / f"obj_{obj_id:06d}.ply", scale, where)
         sym_class = (symmetry or {}).get(obj_id, info.get(SYMMETRY_CLASS_KEY, "none"))
-        if sym_class not in SYMMETRY_CLASSES:
-            raise ValueError(f"{where}: unknown symmetry class {sym_class!r}")
+        if not isinstance(sym_class, str) or sym_class not in SYMMETRY_CLASSES:
+            raise ValueError(f"{where}: unknown symmetry class {short_repr(sym_class)}")
         name = (names or {}).get(obj_id, f"obj_{obj_id:06d}")
         reg.add(make_object_model(obj_id, name, mesh, sym_class, symmetries=bop_symmetry_transforms(info, scale),
                                   n_points=n_points))
@@ -226,9 +308,10 @@ def load_ycbv_models(
             mesh = _load_mesh(folder / "textured.obj", scale, where)
         elif (folder / "points.xyz").is_file():
             try:
+                check_mesh_file(folder / "points.xyz")  # the file size limit (no header to check)
                 pts = np.loadtxt(folder / "points.xyz", dtype=np.float64, ndmin=2)[:, :3] * scale
             except ValueError as err:
-                raise ValueError(f"{where}: cannot read points.xyz: {err}") from err
+                raise ValueError(f"{where}: cannot read points.xyz: {str(err)[:300]}") from err
             mesh = mesh_from_points(pts)
         else:
             raise ValueError(f"{where}: neither textured.obj nor points.xyz in {folder}")
@@ -245,23 +328,27 @@ def _load_yaml_registry(path: Path, n_points: int) -> ObjectRegistry:
     for k, entry in enumerate(doc["objects"]):
         where = f"{path}: objects[{k}]"
         if not isinstance(entry, dict):
-            raise ValueError(f"{where}: expected a mapping with id, name, mesh, units, got {entry!r}")
+            raise ValueError(f"{where}: expected a mapping with id, name, mesh, units, got {short_repr(entry)}")
         missing = [key for key in ("id", "name", "mesh", "units") if key not in entry]
         if missing:
             raise ValueError(f"{where}: missing required key(s) {missing}")
         unknown = set(entry) - {"id", "name", "mesh", "units", "symmetry"}
         if unknown:
-            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}")
+            raise ValueError(f"{where}: unknown key(s) {short_repr(sorted(map(str, unknown)))}")
         obj_id = entry["id"]
         if isinstance(obj_id, bool) or not isinstance(obj_id, int) or obj_id <= 0:
-            raise ValueError(f"{where}: id must be a positive integer (0 is the background label), got {obj_id!r}")
+            raise ValueError(f"{where}: id must be a positive integer (0 is the background label), "
+                             f"got {short_repr(obj_id)}")
         where = f"{where} (id {obj_id})"
         if obj_id in reg.models:
             raise ValueError(f"{where}: duplicate id {obj_id}")
         sym = entry.get("symmetry", "none")
-        if sym not in SYMMETRY_CLASSES:
-            raise ValueError(f"{where}: unknown symmetry {sym!r}; expected one of {sorted(SYMMETRY_CLASSES)}")
-        scale = _unit_scale(str(entry["units"]), where)
+        if not isinstance(sym, str) or sym not in SYMMETRY_CLASSES:
+            raise ValueError(f"{where}: unknown symmetry {short_repr(sym)}; expected one of {sorted(SYMMETRY_CLASSES)}")
+        for key in ("name", "mesh"):
+            if not isinstance(entry[key], (str, int)) or isinstance(entry[key], bool):
+                raise ValueError(f"{where}: {key} must be a string, got {short_repr(entry[key])}")
+        scale = _unit_scale(entry["units"], where)
         mesh = _load_mesh(path.parent / str(entry["mesh"]), scale, where)
         reg.add(make_object_model(obj_id, str(entry["name"]), mesh, sym, n_points=n_points))
     return reg

@@ -50,6 +50,23 @@ class ObjectModel:
         return len(self.symmetries) > 1
 
 
+#: a surface area this many times its bounding box's marks a mesh of overlapping or crumpled triangles (real
+#: object models: 0.3 to 1.5); even sampling's neighbour search on such a mesh grows with the square of the sample
+#: count (a 200 KB PLY of 10k random triangles took 900 MB, a 13 MB one 3 GB), so it is sampled uniformly
+MAX_AREA_TO_BOX_AREA = 10.0
+
+
+def _surface_samples(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """About ``n`` evenly spread surface points (object frame, metres) and their face indices; uniform random
+    samples for meshes of overlapping triangles (:data:`MAX_AREA_TO_BOX_AREA`), whose even sampling is
+    unbounded in memory."""
+    a, b, c = (float(x) for x in mesh.extents)
+    box_area = 2.0 * (a * b + b * c + c * a)
+    if box_area <= 0 or mesh.area > MAX_AREA_TO_BOX_AREA * box_area:
+        return trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return trimesh.sample.sample_surface_even(mesh, n, seed=seed)
+
+
 def make_object_model(
     obj_id: int,
     name: str,
@@ -69,7 +86,7 @@ def make_object_model(
     if len(mesh.faces) == 0:
         raise ValueError(f"object {obj_id} ({name}): mesh has no faces")
     rng = np.random.default_rng(seed)
-    pts, face_idx = trimesh.sample.sample_surface_even(mesh, n_points, seed=int(rng.integers(1 << 31)))
+    pts, face_idx = _surface_samples(mesh, n_points, int(rng.integers(1 << 31)))
     if len(pts) < n_points:  # sample_surface_even can return fewer; top up uniformly
         extra, extra_idx = trimesh.sample.sample_surface(mesh, n_points - len(pts), seed=int(rng.integers(1 << 31)))
         pts = np.concatenate([pts, extra])
