@@ -223,3 +223,28 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     q = np.take_along_axis(cand, idx[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def project_to_so3(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest rotation (in the Frobenius norm) of 3 x 3 matrices that are almost rotations, e.g. read from files.
+
+    ``R = U S V^T`` (SVD) gives ``R_proj = U diag(1, 1, det(U V^T)) V^T``: orthonormal with det +1, the nearest
+    rotation of ``R`` whenever ``det R > 0``; a rotation maps to itself (to float64 rounding), so projecting twice
+    changes nothing.
+
+    Args:
+        R: (..., 3, 3) finite matrices (e.g. ``R_cam_obj`` printed with 6 decimals); non-finite ones raise.
+    Returns:
+        ``(R_proj, deviation)``: (..., 3, 3) float64 rotations and (...) float64 ``max |R_proj - R|`` over the
+        nine entries (unitless; about the ``max |R R^T - I|`` of ``R`` for small errors, >= 1 for reflections).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    _check_last(R, (3, 3), "R")
+    if not np.all(np.isfinite(R)):
+        raise ValueError("rotation matrix has non-finite entries")
+    U, _, Vt = np.linalg.svd(R)
+    sign = np.where(np.linalg.det(U @ Vt) < 0, -1.0, 1.0)
+    U = U.copy()
+    U[..., :, 2] *= sign[..., None]
+    R_proj = U @ Vt
+    return R_proj, np.abs(R_proj - R).max(axis=(-2, -1))

@@ -1,8 +1,10 @@
-"""BOP scene and results CSV round trips, and the `spore generate` command."""
+"""BOP scene and results CSV round trips (exact, and as imprecise as real files: 6-decimal R, 1e-6 rotations,
+duplicates and low scores), and the `spore generate` command."""
 from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -23,10 +25,12 @@ from spore_core.datasets.bop_io import (
     write_bop_results_csv,
     write_bop_scene,
 )
-from spore_core.geometry import euler_xyz_to_matrix, make_pose
+from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION
+from spore_core.geometry import euler_xyz_to_matrix, make_pose, project_to_so3
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.synthesis.scene_gen import generate_scene_frames
 from spore_ros.tools.cli import main as spore_main
+from test_ycbv_io import imprecise
 
 
 @pytest.fixture(scope="module")
@@ -107,13 +111,52 @@ def test_results_csv_round_trip_and_best_score(tmp_path: Path, box_frames: list)
     assert set(res) == {(5, 0), (5, 1), (6, 1)}
     for im_id, (f, P) in enumerate(zip(box_frames, poses)):
         for obj_id, T in zip(f.object_ids, P):
-            np.testing.assert_allclose(res[(5, im_id)][int(obj_id)], T, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(res[(5, im_id)].poses[int(obj_id)], T, rtol=0, atol=1e-12)
+    assert res[(5, 0)].duplicates == 1 and res[(5, 0)].scores[oid] == 1.0
     write_bop_results_csv(path, [(0, [oid], dup_high[None], [2.0])], scene_id=5, append=True)
-    np.testing.assert_allclose(read_bop_results_csv(path)[(5, 0)][oid], dup_high, atol=1e-12)
+    np.testing.assert_allclose(read_bop_results_csv(path)[(5, 0)].poses[oid], dup_high, atol=1e-12)
+    # with a minimum score above the low duplicate and below the rest, the best one is the same
+    best = read_bop_results_csv(path, min_score=1.5)[(5, 0)]
+    assert list(best.poses) == [oid] and best.below_min_score == len(box_frames[0].object_ids) + 1
     # init poses from the CSV go into the frames
     write_bop_scene(tmp_path / "000005", box_frames)
     frames = read_bop_scene(tmp_path / "000005", init_results=read_bop_results_csv(path))
     np.testing.assert_allclose(frames[1].init_poses, poses[1], atol=1e-12)
+
+
+def test_six_decimal_csv_and_imprecise_scene_gt_are_projected(tmp_path: Path, box_frames: list) -> None:
+    rng = np.random.default_rng(1)
+    gts = [imprecise(f.gt_poses, rng) for f in box_frames]
+    frames = [replace(f, gt_poses=G) for f, G in zip(box_frames, gts)]  # the module's frames stay exact
+    path = tmp_path / "res.csv"
+    write_bop_results_csv(path, [(i, f.object_ids, P) for i, (f, P) in enumerate(zip(frames, gts))], scene_id=2,
+                          decimals=6)
+    first_R = path.read_text().splitlines()[1].split(",")[4].split()
+    assert all(len(x.split(".")[1]) == 6 for x in first_R)  # as real results files print R
+    res = read_bop_results_csv(path)
+    for im_id, (f, P) in enumerate(zip(frames, gts)):
+        est = res[(2, im_id)]
+        for obj_id, T in zip(f.object_ids, P):
+            R = est.poses[int(obj_id)][:3, :3]
+            np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-14)
+            # 6 decimals of R (and of t in mm): the nearest rotation of what the file says
+            np.testing.assert_allclose(R, project_to_so3(T[:3, :3])[0], atol=1e-6)
+            np.testing.assert_allclose(est.poses[int(obj_id)][:3, 3], T[:3, 3], atol=1e-9)
+        assert 1e-7 < est.deviation < 1e-5
+    # scene_gt.json with 1e-6 imprecise rotations reads back projected, the deviation in the frame's meta
+    write_bop_scene(tmp_path / "000002", frames)
+    for f, b in zip(frames, read_bop_scene(tmp_path / "000002")):
+        np.testing.assert_allclose(b.gt_poses[:, :3, :3], project_to_so3(f.gt_poses[:, :3, :3])[0], atol=1e-15)
+        assert 1e-7 < b.meta["rotation_deviation"] < 2e-6
+    # a row whose R is no rotation names the line and the object
+    lines = path.read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[4] = " ".join(["1.1", "0", "0", "0", "1", "0", "0", "0", "1"])
+    lines[2] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(BopFormatError, match=rf"res.csv:3: scene 2 image \d+ object {cells[2]}: not a rotation"):
+        read_bop_results_csv(path)
+    assert MAX_ROTATION_DEVIATION == 1e-3
 
 
 def test_malformed_inputs_raise(tmp_path: Path) -> None:

@@ -1,5 +1,6 @@
-"""Converters to MCAP: tiny YCB-Video and BOP folders written from generated frames, converted, read back and
-replayed; inits from PoseCNN files, a results CSV or seeded perturbation; resume; bad input."""
+"""Converters to MCAP: tiny YCB-Video and BOP folders written from generated frames (rotations as imprecise as
+in real files), converted, read back and replayed; inits from PoseCNN files, a results CSV or seeded
+perturbation; missing and low-score detections; resume; bad input."""
 from __future__ import annotations
 
 import json
@@ -13,6 +14,7 @@ import pytest
 from spore_core.datasets.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
 from spore_core.frame import Frame
 from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
+from spore_core.geometry import matrix_to_quaternion, project_to_so3, quaternion_to_matrix
 from spore_ros.tools.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
 from spore_ros.tools.cli import main
 from spore_ros.tools.convert import (
@@ -24,8 +26,23 @@ from spore_ros.tools.convert import (
     convert_ycbv,
     perturbed_init,
 )
+from test_ycbv_io import imprecise, orthonormality_error
 
 ATOL = 1e-9
+
+
+def so3(T: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) poses as a reader makes of them when a file holds their matrices: rotations projected."""
+    T = np.array(T, dtype=np.float64, copy=True)
+    T[:, :3, :3] = project_to_so3(T[:, :3, :3])[0]
+    return T
+
+
+def via_quaternion(T: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) poses as a reader makes of them when a file (PoseCNN) holds their quaternions."""
+    T = np.array(T, dtype=np.float64, copy=True)
+    T[:, :3, :3] = quaternion_to_matrix(matrix_to_quaternion(T[:, :3, :3]))
+    return T
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +56,11 @@ def registry():
 def frames(registry) -> list[Frame]:
     from spore_core.synthesis.scene_gen import generate_frames
 
-    return generate_frames(registry, 3, 5, n_objects=(2, 3), noise=False)
+    frames = generate_frames(registry, 3, 5, n_objects=(2, 3), noise=False)
+    rng = np.random.default_rng(12)
+    for f in frames:  # orthonormal to about 1e-6 only, as real meta.mat rotations and inits derived from them
+        f.gt_poses, f.init_poses = imprecise(f.gt_poses, rng), imprecise(f.init_poses, rng)
+    return frames
 
 
 def _ycbv_folder(root: Path, frames: list[Frame], posecnn: bool = True) -> tuple[Path, Path]:
@@ -71,8 +92,9 @@ def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_p
             np.testing.assert_array_equal(b.labels, f.labels)
             np.testing.assert_array_equal(b.object_ids, f.object_ids)
             np.testing.assert_array_equal(b.K, f.K)
-            np.testing.assert_allclose(b.gt_poses, f.gt_poses, rtol=0, atol=ATOL)
-            np.testing.assert_allclose(b.init_poses, f.init_poses, rtol=0, atol=ATOL)
+            np.testing.assert_allclose(b.gt_poses, so3(f.gt_poses), rtol=0, atol=ATOL)
+            np.testing.assert_allclose(b.init_poses, via_quaternion(f.init_poses), rtol=0, atol=ATOL)
+            assert orthonormality_error(b.gt_poses).max() < 1e-12 < orthonormality_error(f.gt_poses).min()
         meta = read_metadata(bag)
         info = meta["spore.bag"][0]
         assert info["dataset"] == "ycbv" and info["scene"] == scene and info["init_kind"] == "posecnn"
@@ -83,6 +105,11 @@ def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_p
         assert len(tf) == 1 and tf[0].msg.transforms[0].child_frame_id == frames[0].frame_id
     manifest = json.loads((tmp_path / "out" / MANIFEST).read_text())
     assert sorted(manifest["scenes"]) == ["0001", "0002"]
+    # the largest rotation deviation from SO(3), per scene and overall (the meta files' 1e-6 imprecision)
+    devs = [manifest["scenes"][k]["rotation_deviation"] for k in ("0001", "0002")]
+    assert all(1e-7 < d < 2e-6 for d in devs) and manifest["rotation_deviation"] == max(devs)
+    assert manifest["rotation_tolerance"] == 1e-3 and rep.rotation_deviation == max(devs)
+    assert float(info["rotation_deviation"]) == devs[1]
     # resume: complete scenes are left alone; a scene whose bag vanished is converted again
     mtime = (tmp_path / "out" / "0001.mcap").stat().st_mtime_ns
     (tmp_path / "out" / "0002.mcap").unlink()
@@ -128,8 +155,8 @@ def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_pa
             np.testing.assert_array_equal(b.depth, f.depth)  # the BOP PNG at depth_scale 0.1 mm, exactly
             np.testing.assert_array_equal(b.labels, f.labels)
             np.testing.assert_array_equal(b.K, g.K)
-            np.testing.assert_allclose(b.gt_poses, g.gt_poses, rtol=0, atol=ATOL)
-            np.testing.assert_allclose(b.init_poses, g.init_poses, rtol=0, atol=1e-7)  # CSV: mm in text
+            np.testing.assert_allclose(b.gt_poses, so3(g.gt_poses), rtol=0, atol=ATOL)
+            np.testing.assert_allclose(b.init_poses, so3(g.init_poses), rtol=0, atol=1e-7)  # CSV: mm in text
         assert read_metadata(tmp_path / "out" / f"{scene}.mcap")["spore.bag"][0]["init_kind"] == "csv"
     # a BOP scene with only full masks: nearer objects win where the masks overlap
     scene = split / "000048"
@@ -219,7 +246,8 @@ def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, 
     assert len(refined) == 1
     from msg_bridge.poses import pose_array_to_matrices
 
-    np.testing.assert_allclose(pose_array_to_matrices(refined[0]), frames[0].init_poses, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(pose_array_to_matrices(refined[0]), via_quaternion(frames[0].init_poses), rtol=0,
+                               atol=ATOL)
     # replay with the models from a folder (as with a real download) instead of the built-in stand-ins
     from spore_core.objects.model_io import write_bop_models
 
@@ -244,8 +272,8 @@ def test_keyframe_list_selects_frames_and_numbers_posecnn_results(frames: list[F
     assert [(s.name, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
     for scene, f in (("0002", frames[2]), ("0001", frames[1])):
         (b,) = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
-        np.testing.assert_allclose(b.init_poses, f.init_poses, rtol=0, atol=ATOL)
-        np.testing.assert_allclose(b.gt_poses, f.gt_poses, rtol=0, atol=ATOL)
+        np.testing.assert_allclose(b.init_poses, via_quaternion(f.init_poses), rtol=0, atol=ATOL)
+        np.testing.assert_allclose(b.gt_poses, so3(f.gt_poses), rtol=0, atol=ATOL)
 
 
 def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: Path) -> None:
@@ -261,5 +289,77 @@ def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: P
     stamps = [bf.stamp_ns for s in rep.scenes for bf in read_frames(s.bag)]
     assert stamps[1] - stamps[0] == 2 * FRAME_PERIOD_NS  # frame 2 keeps its place after the gap
     back = _bag_frames(Path(rep.scenes[1].bag))[0]
-    np.testing.assert_allclose(back.gt_poses, frames[2].gt_poses, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(back.gt_poses, so3(frames[2].gt_poses), rtol=0, atol=ATOL)
     assert read_metadata(rep.scenes[1].bag)["spore.bag"][0]["part"] == "000007_part001"
+
+
+def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame], registry, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    f = frames[0]
+    a, b, c = (int(i) for i in f.object_ids[:3])
+    data, _ = _ycbv_folder(tmp_path, [f], posecnn=False)
+    other = next(i for i in registry if i not in f.object_ids)
+    far = f.init_poses[1].copy()
+    far[:3, 3] += 0.3
+    # object a not detected; b twice (the low-score one 30 cm off); c only with a low score; a false positive
+    write_posecnn_result(tmp_path / "res" / "0001" / "000001.mat", [b, b, c, other],
+                         np.stack([far, f.init_poses[1], f.init_poses[2], f.init_poses[0]]), [0.05, 0.9, 0.08, 0.7])
+    res = tmp_path / "res"
+    with pytest.raises(ConvertError, match=rf"frame 0001/000001: .*000001.mat has no pose for objects \[{a}\] "
+                                           r"\(--missing-init skip"):
+        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False)
+    with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}, {c}\]; 2 instance\(s\) below the minimum"):
+        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, min_score=0.1)
+    for min_score, dropped in ((None, [a]), (0.1, [a, c])):
+        out = tmp_path / f"skip_{min_score}"
+        rep = convert_ycbv(data, out, registry=registry, posecnn_dir=res, progress=False, missing_init="skip",
+                           min_score=min_score)
+        (back,) = _bag_frames(out / "0001.mcap")
+        keep = [i for i in (a, b, c) if i not in dropped]
+        assert back.object_ids.tolist() == keep and rep.objects_without_init == len(dropped)
+        expect_labels = np.where(np.isin(f.labels, dropped), 0, f.labels)  # their mask pixels: background
+        np.testing.assert_array_equal(back.labels, expect_labels)
+        sel = [list(f.object_ids).index(i) for i in keep]
+        np.testing.assert_allclose(back.init_poses, via_quaternion(f.init_poses[sel]), rtol=0, atol=ATOL)  # b: 0.9
+        np.testing.assert_allclose(back.gt_poses, so3(f.gt_poses[sel]), rtol=0, atol=ATOL)
+        entry = json.loads((out / MANIFEST).read_text())["scenes"]["0001"]
+        assert entry["objects_without_init"] == len(dropped)
+        assert entry["options"]["missing_init"] == "skip" and entry["options"]["min_score"] == min_score
+    # another minimum score is another conversion; the CLI takes both options
+    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "skip_None"), "--posecnn", str(res),
+                 "--missing-init", "skip", "--min-score", "0.1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "2 objects without initial pose dropped (written)" in out and "largest rotation deviation" in out
+    # a frame none of whose objects was detected: skipped it is a frame without objects
+    write_posecnn_result(tmp_path / "none" / "0001" / "000001.mat", [other], f.init_poses[:1])
+    rep = convert_ycbv(data, tmp_path / "o3", registry=registry, posecnn_dir=tmp_path / "none", progress=False,
+                       missing_init="skip")
+    (back,) = _bag_frames(tmp_path / "o3" / "0001.mcap")
+    assert rep.objects_without_init == len(f.object_ids) and len(back.object_ids) == 0 and not back.labels.any()
+    # BOP results CSV, a missing row
+    write_bop_scene(tmp_path / "bop" / "000001", [f])
+    write_bop_results_csv(tmp_path / "r.csv", [(0, f.object_ids[1:], f.init_poses[1:])], 1, decimals=6)
+    with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}\]"):
+        convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
+                    progress=False)
+    rep = convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
+                      progress=False, missing_init="skip")
+    assert rep.objects_without_init == 1 and 1e-7 < rep.rotation_deviation < 1e-5  # 6 decimals of R
+    with pytest.raises(ValueError, match="missing_init must be one of"):
+        convert_bop(tmp_path / "bop", tmp_path / "o5", registry=registry, missing_init="drop")
+
+
+def test_rotation_beyond_tolerance_is_a_clear_error(frames: list[Frame], registry, tmp_path: Path) -> None:
+    import scipy.io
+
+    data, _ = _ycbv_folder(tmp_path, frames[:2], posecnn=False)
+    meta = data / "0001" / f"000002{META_SUFFIX}"
+    m = {k: v for k, v in scipy.io.loadmat(str(meta)).items() if not k.startswith("__")}
+    m["poses"][:, :3, 0] *= 1.01  # not an imprecise rotation: a scaled one
+    scipy.io.savemat(str(meta), m)
+    cls = int(m["cls_indexes"][0, 0])
+    with pytest.raises(ConvertError, match=rf"0001/000002-meta.mat: pose of class {cls} \(poses\[:, :, 0\]\): not "
+                                           r"a rotation \(deviation 0.0097"):
+        convert_ycbv(data, tmp_path / "out", registry=registry, progress=False)
+    rep = convert_ycbv(data, tmp_path / "out", registry=registry, progress=False, skip_bad=True)
+    assert rep.frames == 1 and "not a rotation" in rep.scenes[0].skipped[0]

@@ -87,3 +87,40 @@ def test_closest_symmetric_pose_picks_nearest_equivalent():
     T_sym = closest_symmetric_pose(T_est, T_gt, S)
     np.testing.assert_allclose(T_sym, T_gt @ S[1], atol=1e-12)
     assert g.rotation_angle(T_sym[:3, :3].T @ T_est[:3, :3]) == pytest.approx(0.05, abs=1e-9)
+
+
+rotations = angles.map(g.euler_xyz_to_matrix)
+noise = arrays(np.float64, (3, 3), elements=st.floats(-1e-4, 1e-4))
+
+
+@given(rotations, noise, st.floats(1e-3, 10.0))
+def test_project_to_so3_is_orthonormal_idempotent_and_nearest(R0, E, scale):
+    M = R0 + E  # a rotation read from a file with a few decimals (or 1e-6 imprecise, as real meta.mat files)
+    R, dev = g.project_to_so3(M)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    assert dev == pytest.approx(np.abs(R - M).max(), abs=0) and dev <= 3 * np.abs(E).max() + 1e-15
+    R2, dev2 = g.project_to_so3(R)
+    np.testing.assert_allclose(R2, R, atol=1e-14)
+    assert dev2 < 1e-14
+    # nearest rotation: no rotation near it (nor the one M came from) is closer to M in the Frobenius norm
+    d = np.linalg.norm(R - M)
+    assert d <= np.linalg.norm(R0 - M) + 1e-15
+    for axis in np.eye(3):
+        for a in (1e-5, -1e-5):
+            assert d <= np.linalg.norm(R @ g.axis_angle_to_matrix(axis, a) - M) + 1e-15
+    # the projection of a scaled rotation is the rotation (SVD ignores the singular values)
+    np.testing.assert_allclose(g.project_to_so3(scale * R0)[0], R0, atol=1e-12)
+
+
+def test_project_to_so3_batches_and_rejects_reflections_by_deviation():
+    R0 = g.euler_xyz_to_matrix(np.array([[0.1, 0.2, 0.3], [1.0, -2.0, 0.5]]))
+    R, dev = g.project_to_so3(R0)
+    assert R.shape == (2, 3, 3) and dev.shape == (2,) and dev.max() < 1e-14
+    F = R0[0] @ np.diag([1.0, 1.0, -1.0])  # a reflection: its nearest rotation is far away
+    Rf, devf = g.project_to_so3(F)
+    assert np.linalg.det(Rf) == pytest.approx(1.0) and devf >= 1.0
+    with pytest.raises(ValueError, match="non-finite"):
+        g.project_to_so3(np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="R must have shape"):
+        g.project_to_so3(np.eye(4))

@@ -14,7 +14,10 @@ A scene folder holds:
 
 A frame holds each object id at most once (ids are label values), so instances are sorted by ``obj_id`` and a
 repeated id is an error. Results CSV (BOP challenge): ``scene_id,im_id,obj_id,score,R,t,time`` with R 9
-space-separated values row-major, t 3 values in mm, time in seconds per image (-1 if unknown).
+space-separated values row-major, t 3 values in mm, time in seconds per image (-1 if unknown); real ones print
+R with 6 to 9 decimals, hold several instances of an object (low-score false positives) and miss objects.
+Every rotation read (``cam_R_m2c``, ``cam_R_w2c``, the CSV's R) is projected onto SO(3) at reading
+(:mod:`spore_core.datasets.pose_files`).
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from spore_core.datasets.pose_files import Estimates, pose_from_file
 from spore_core.frame import Frame
 
 
@@ -63,11 +67,13 @@ def _pose_entry(T: np.ndarray, obj_id: int) -> dict:
     }
 
 
-def _pose_from(R: Sequence[float], t_mm: Sequence[float]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    T[:3, 3] = np.asarray(t_mm, dtype=np.float64) / 1000.0
-    return T
+def _pose_from(R: Sequence[float], t_mm: Sequence[float], where: str) -> tuple[np.ndarray, float]:
+    """(4, 4) pose in metres (rotation projected onto SO(3)) and its rotation deviation; ``where`` names it."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t_mm, dtype=np.float64)
+    if R.size != 9 or t.size != 3:
+        raise BopFormatError(f"{where}: R needs 9 and t 3 values, got {R.size} and {t.size}")
+    return pose_from_file(R.reshape(3, 3), t / 1000.0, where, BopFormatError)
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -125,9 +131,19 @@ def _load_json(path: Path) -> dict:
         raise BopFormatError(f"{path} is not valid JSON: {err}") from err
 
 
+def _gt_pose(gt_path: Path, im_id: int, inst: int, entry: dict) -> tuple[np.ndarray, float]:
+    where = f"{gt_path} image {im_id} instance {inst} (object {entry.get('obj_id')})"
+    try:
+        return _pose_from(entry["cam_R_m2c"], entry["cam_t_m2c"], where)
+    except (KeyError, TypeError, ValueError) as err:
+        if isinstance(err, BopFormatError):
+            raise
+        raise BopFormatError(f"{where}: needs cam_R_m2c (9 values) and cam_t_m2c (3 values)") from err
+
+
 def read_bop_scene(
     scene_dir: str | os.PathLike,
-    init_results: dict[tuple[int, int], dict[int, np.ndarray]] | None = None,
+    init_results: dict[tuple[int, int], Estimates] | None = None,
     im_ids: Iterable[int] | None = None,
 ) -> list[Frame]:
     """Read every image of a BOP scene folder (or those in ``im_ids``) into :class:`Frame` objects (ordered by
@@ -140,8 +156,9 @@ def read_bop_scene(
             ``meta["init_source"]`` says so.
         im_ids: only these image ids (an id the scene lacks raises), so that long scenes can be read in parts.
     Returns:
-        frames with ``meta`` keys "scene_id", "im_id", "labels_gt" (merged mask_visib, when present) and, when
-        written by :func:`write_bop_scene` from generated frames, "T_cam_world" and "plane_cam".
+        frames with ``meta`` keys "scene_id", "im_id", "rotation_deviation" (largest of the image's rotations),
+        "labels_gt" (merged mask_visib, when present) and, when written by :func:`write_bop_scene` from
+        generated frames, "T_cam_world" and "plane_cam".
     """
     scene_dir = Path(scene_dir)
     cams = _load_json(scene_dir / "scene_camera.json")
@@ -176,8 +193,9 @@ def read_bop_scene(
             raise BopFormatError(f"{scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} "
                                  "(a Frame holds each object once)")
         order = np.argsort(obj_ids, kind="stable")
-        gt = np.stack([_pose_from(insts[i]["cam_R_m2c"], insts[i]["cam_t_m2c"]) for i in order]) if len(
-            insts) else np.zeros((0, 4, 4))
+        read = [_gt_pose(gt_path, im_id, i, insts[i]) for i in order]
+        gt = np.stack([T for T, _ in read]) if read else np.zeros((0, 4, 4))
+        deviation = max((d for _, d in read), default=0.0)
         info = infos.get(im_key)
         visib = np.array([float(info[i]["visib_fract"]) for i in order]) if info else None
         labels_gt = None
@@ -198,13 +216,16 @@ def read_bop_scene(
         if labels_gt is not None:
             meta["labels_gt"] = labels_gt
         if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-            meta["T_cam_world"] = _pose_from(cam["cam_R_w2c"], cam["cam_t_w2c"])
+            meta["T_cam_world"], dev = _pose_from(cam["cam_R_w2c"], cam["cam_t_w2c"],
+                                                  f"{scene_dir}/scene_camera.json image {im_id} camera")
+            deviation = max(deviation, dev)
+        meta["rotation_deviation"] = deviation
         if "plane_cam_mm" in cam:
             p = np.asarray(cam["plane_cam_mm"], dtype=np.float64)
             meta["plane_cam"] = np.array([p[0], p[1], p[2], p[3] / 1000.0])
         ids_sorted = obj_ids[order]
         if init_results is not None:
-            est = init_results.get((scene_id, im_id), {})
+            est = init_results[(scene_id, im_id)].poses if (scene_id, im_id) in init_results else {}
             missing = [int(i) for i in ids_sorted if int(i) not in est]
             if missing:
                 raise BopFormatError(f"scene {scene_id} image {im_id}: no initial pose for objects {missing}")
@@ -218,12 +239,17 @@ def read_bop_scene(
     return frames
 
 
+def _num(x: float, decimals: int | None) -> str:
+    return repr(x) if decimals is None else f"{x:.{int(decimals)}f}"
+
+
 def write_bop_results_csv(
     path: str | os.PathLike,
     frames_and_poses: Iterable[tuple],
     scene_id: int,
     method_time: float | Sequence[float] = -1.0,
     append: bool = False,
+    decimals: int | None = None,
 ) -> int:
     """Write pose estimates in the BOP challenge CSV format.
 
@@ -235,6 +261,8 @@ def write_bop_results_csv(
         scene_id: BOP scene id of every row.
         method_time: seconds per image (one value for all, or one per item); -1 = unknown.
         append: add rows to an existing file (the header is written only to a new or empty file).
+        decimals: print R and t (mm) with this many decimals, as real method outputs do (R then is orthonormal
+            only to about 10**-decimals); None: exactly (``repr``).
     Returns:
         number of rows written.
     """
@@ -259,20 +287,22 @@ def write_bop_results_csv(
             t_img = method_time[k] if isinstance(method_time, Sequence) else method_time
             for j, (obj_id, T) in enumerate(zip(ids, poses)):
                 score = 1.0 if scores is None else float(scores[j])
-                R = " ".join(repr(float(x)) for x in T[:3, :3].reshape(-1))
-                t = " ".join(repr(float(x) * 1000.0) for x in T[:3, 3])
+                R = " ".join(_num(float(x), decimals) for x in T[:3, :3].reshape(-1))
+                t = " ".join(_num(float(x) * 1000.0, decimals) for x in T[:3, 3])
                 w.writerow([int(scene_id), im_id, int(obj_id), repr(score), R, t, repr(float(t_img))])
                 rows += 1
     return rows
 
 
-def read_bop_results_csv(path: str | os.PathLike) -> dict[tuple[int, int], dict[int, np.ndarray]]:
-    """Read a BOP results CSV -> {(scene_id, im_id): {obj_id: (4, 4) pose in metres}}.
+def read_bop_results_csv(path: str | os.PathLike, min_score: float | None = None
+                         ) -> dict[tuple[int, int], Estimates]:
+    """Read a BOP results CSV -> {(scene_id, im_id): the image's estimates (obj_id -> (4, 4) pose in metres)}.
 
-    When an object appears several times in one image, the row with the highest score is kept.
+    Per object and image the highest-scoring row at or above ``min_score`` is kept (see
+    :class:`~spore_core.datasets.pose_files.Estimates`); every R is projected onto SO(3), and one further than
+    :data:`~spore_core.datasets.pose_files.MAX_ROTATION_DEVIATION` from it raises, naming the line and object.
     """
-    out: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-    best: dict[tuple[int, int, int], float] = {}
+    out: dict[tuple[int, int], Estimates] = {}
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         need = {"scene_id", "im_id", "obj_id", "score", "R", "t"}
@@ -285,12 +315,9 @@ def read_bop_results_csv(path: str | os.PathLike) -> dict[tuple[int, int], dict[
                 score = float(row["score"])
                 R = [float(x) for x in row["R"].split()]
                 t = [float(x) for x in row["t"].split()]
-            except (TypeError, ValueError) as err:
+            except (AttributeError, TypeError, ValueError) as err:
                 raise BopFormatError(f"{path}:{line}: malformed row") from err
-            if len(R) != 9 or len(t) != 3:
-                raise BopFormatError(f"{path}:{line}: R needs 9 and t 3 values, got {len(R)} and {len(t)}")
-            if score < best.get(key + (obj_id,), -np.inf):
-                continue
-            best[key + (obj_id,)] = score
-            out.setdefault(key, {})[obj_id] = _pose_from(R, t)
+            where = f"{path}:{line}: scene {key[0]} image {key[1]} object {obj_id}"
+            T, dev = _pose_from(R, t, where)
+            out.setdefault(key, Estimates(source=str(path), min_score=min_score)).offer(obj_id, score, T, dev)
     return out

@@ -9,10 +9,12 @@ Layout (as downloaded, https://rse-lab.cs.washington.edu/projects/posecnn/):
 - ``keyframe.txt`` style lists: one ``<seq>/<frame>`` per line (the test key frames).
 - PoseCNN results (``results_PoseCNN_RSS2018/``): one ``.mat`` per key frame with ``rois`` (N, >= 2; column 1
   the class id, column 6 the score when present) and ``poses`` (N, 7): quaternion w, x, y, z then translation
-  in metres, camera from object.
+  in metres, camera from object. Several rois may name one class (low-score false positives): the
+  highest-scoring one at or above ``min_score`` is kept (:class:`spore_core.datasets.pose_files.Estimates`).
 
 Frames hold each class at most once (class ids are label values), so objects are sorted by id and a repeated
-id is an error naming the file.
+id is an error naming the file. Rotations are projected onto SO(3) at reading
+(:mod:`spore_core.datasets.pose_files`): real ``meta.mat`` rotations are orthonormal to about 1e-6 only.
 """
 from __future__ import annotations
 
@@ -20,13 +22,15 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 import scipy.io
 
+from spore_core.datasets.pose_files import Estimates, check_deviation, pose_from_file, rotations_from_file
 from spore_core.frame import Frame
-from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
+from spore_core.geometry import matrix_to_quaternion, quaternion_to_matrix
 
 #: YCB-Video's depth PNG factor: value / 10000 = metres (0.1 mm steps)
 YCBV_FACTOR_DEPTH = 10000.0
@@ -111,8 +115,20 @@ def _loadmat(path: Path) -> dict:
         raise YcbvFormatError(f"{path} is not a readable .mat file: {err}") from err
 
 
-def read_ycbv_meta(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Read a ``-meta.mat`` -> (ids (N,) int64 ascending, poses (N, 4, 4) metres, K (3, 3), factor_depth)."""
+class YcbvMeta(NamedTuple):
+    """A ``-meta.mat``: ids (N,) int64 ascending, poses (N, 4, 4) camera-from-object in metres (rotations
+    projected onto SO(3)), K (3, 3), factor_depth, and the largest rotation deviation of the file."""
+
+    ids: np.ndarray
+    poses: np.ndarray
+    K: np.ndarray
+    factor_depth: float
+    rotation_deviation: float
+
+
+def read_ycbv_meta(path: str | os.PathLike) -> YcbvMeta:
+    """Read a ``-meta.mat`` (see :class:`YcbvMeta`); a rotation further than
+    :data:`~spore_core.datasets.pose_files.MAX_ROTATION_DEVIATION` from SO(3) raises, naming the object."""
     path = Path(path)
     m = _loadmat(path)
     for key in ("cls_indexes", "poses", "intrinsic_matrix", "factor_depth"):
@@ -140,7 +156,9 @@ def read_ycbv_meta(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.
     order = np.argsort(ids, kind="stable")
     T = np.tile(np.eye(4), (len(ids), 1, 1))
     T[:, :3, :4] = np.transpose(poses, (2, 0, 1))
-    return ids[order], T[order], K, float(factor[0])
+    T[:, :3, :3], deviation = rotations_from_file(
+        T[:, :3, :3], lambda k: f"{path}: pose of class {ids[k]} (poses[:, :, {k}])", YcbvFormatError)
+    return YcbvMeta(ids[order], T[order], K, float(factor[0]), deviation)
 
 
 def _read_png(path: Path, what: str) -> np.ndarray:
@@ -156,9 +174,9 @@ def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
     """Read one frame (depth, label, meta) into a :class:`Frame` whose ``init_poses`` are the ground truth.
 
     ``meta``: "scene_id" (the sequence), "image_id" (int frame number, else the name), "frame_name",
-    "factor_depth", "init_source" ("ground truth").
+    "factor_depth", "init_source" ("ground truth"), "rotation_deviation" (of the meta file's rotations).
     """
-    ids, gt, K, factor = read_ycbv_meta(ref.path(META_SUFFIX))
+    ids, gt, K, factor, deviation = read_ycbv_meta(ref.path(META_SUFFIX))
     png = _read_png(ref.path(DEPTH_SUFFIX), "depth")
     if png.dtype != np.uint16:
         raise YcbvFormatError(f"{ref.path(DEPTH_SUFFIX)}: depth PNG must be uint16, got {png.dtype}")
@@ -167,7 +185,8 @@ def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
         raise YcbvFormatError(f"{ref.path(LABEL_SUFFIX)}: size {labels.shape} differs from the depth's {png.shape}")
     depth = (png.astype(np.float64) / factor).astype(np.float32)
     meta = {"scene_id": ref.seq, "image_id": int(ref.frame) if ref.frame.isdigit() else ref.frame,
-            "frame_name": ref.key, "factor_depth": factor, "init_source": "ground truth"}
+            "frame_name": ref.key, "factor_depth": factor, "init_source": "ground truth",
+            "rotation_deviation": deviation}
     return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=gt.copy(), gt_poses=gt, meta=meta)
 
 
@@ -205,10 +224,12 @@ def write_ycbv_frame(folder: str | os.PathLike, name: str, frame: Frame,
     return ref
 
 
-def read_posecnn_result(path: str | os.PathLike) -> dict[int, np.ndarray]:
-    """One PoseCNN results ``.mat`` -> {class id: (4, 4) camera-from-object pose, metres}.
+def read_posecnn_result(path: str | os.PathLike, min_score: float | None = None) -> Estimates:
+    """One PoseCNN results ``.mat`` -> the estimates of its frame (class id -> (4, 4) camera-from-object pose).
 
-    A class detected twice keeps its highest-scoring roi (score = rois column 6 when present, else the first).
+    A class detected several times keeps its highest-scoring roi (score = rois column 6; without that column
+    every roi scores 0 and the first wins); rois scoring below ``min_score`` are ignored (which needs the score
+    column). A quaternion's deviation is ``| |q| - 1 |`` (it is normalised, the rotation then projected).
     """
     path = Path(path)
     m = _loadmat(path)
@@ -216,26 +237,27 @@ def read_posecnn_result(path: str | os.PathLike) -> dict[int, np.ndarray]:
         raise YcbvFormatError(f"{path}: a PoseCNN result needs 'rois' and 'poses'")
     rois = np.asarray(m["rois"], dtype=np.float64)
     poses = np.asarray(m["poses"], dtype=np.float64)
+    est = Estimates(source=str(path), min_score=min_score)
     if rois.size == 0:
-        return {}
+        return est
     rois = rois.reshape(rois.shape[0], -1) if rois.ndim == 2 else rois.reshape(1, -1)
     poses = poses.reshape(-1, 7) if poses.size % 7 == 0 else poses
     if rois.shape[1] < 2 or poses.ndim != 2 or poses.shape != (len(rois), 7):
         raise YcbvFormatError(f"{path}: rois (N, >=2) and poses (N, 7) expected, got {rois.shape} and {poses.shape}")
-    out: dict[int, np.ndarray] = {}
-    best: dict[int, float] = {}
-    for roi, p in zip(rois, poses):
+    if min_score is not None and rois.shape[1] < 7:
+        raise YcbvFormatError(f"{path}: rois {rois.shape} have no score column (6), so no minimum score applies")
+    for k, (roi, p) in enumerate(zip(rois, poses)):
         cls = int(round(roi[1]))
-        score = float(roi[6]) if rois.shape[1] > 6 else 0.0
-        if cls in best and score <= best[cls]:
-            continue
+        where = f"{path}: roi {k} (class {cls})"
         q = np.asarray(p[:4])
         if not np.all(np.isfinite(p)) or np.linalg.norm(q) < 1e-9:
-            raise YcbvFormatError(f"{path}: roi of class {cls} has a degenerate pose {p.tolist()}")
-        best[cls] = score
+            raise YcbvFormatError(f"{where}: degenerate pose {p.tolist()}")
+        dev = check_deviation(abs(float(np.linalg.norm(q)) - 1.0), f"{where} quaternion", YcbvFormatError)
         # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w
-        out[cls] = make_pose(quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]]) / np.linalg.norm(q)), p[4:])
-    return out
+        T, dev_R = pose_from_file(quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]])), p[4:], where,
+                                  YcbvFormatError)
+        est.offer(cls, float(roi[6]) if rois.shape[1] > 6 else 0.0, T, max(dev, dev_R))
+    return est
 
 
 def write_posecnn_result(path: str | os.PathLike, object_ids: Sequence[int], poses: np.ndarray,

@@ -16,10 +16,19 @@ generator seeded by ``(seed, crc32(scene), frame index)``; the bag's ``spore.bag
 Depth goes into the bag as 16UC1 millimetres when that is lossless, else as 32FC1 metres (YCB-Video's
 0.1 mm steps), so the bag's depth equals the dataset's depth PNG / factor exactly.
 
+Results files (PoseCNN ``.mat``, BOP CSV) are real detector output: several instances of an object (the
+highest-scoring one at or above ``min_score`` is kept) and missing objects, which ``missing_init`` "error"
+(the default) reports and "skip" drops from their frame (their mask pixels become background), counted.
+
+Rotations are projected onto SO(3) once, where they are read (:mod:`spore_core.datasets.pose_files`); the
+largest deviation of a scene's rotations from the projected ones is in its manifest entry and the bag's
+``spore.bag`` record (``rotation_deviation``), the largest of all at the manifest's top level, and the
+read-back check compares the bag with the projected poses.
+
 Objects listed in the annotations but with no pixel in the label image are dropped from the frame (the bag
-format takes the object ids from the mask) and counted. Bad frames (missing files, unknown ids, meta without
-poses, no initial pose) raise :class:`ConvertError` naming the file, or with ``skip_bad`` are skipped and
-counted with their reason.
+format takes the object ids from the mask) before initial poses are looked up, and counted. Bad frames
+(missing files, unknown ids, meta without poses, no initial pose) raise :class:`ConvertError` naming the file,
+or with ``skip_bad`` are skipped and counted with their reason.
 """
 from __future__ import annotations
 
@@ -34,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, read_bop_scene
+from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION, Estimates
 from spore_core.frame import Frame
 from spore_core.synthesis.init_error import sample_init_poses
 from spore_core.objects.registry import ObjectModel
@@ -54,6 +64,8 @@ BASE_STAMP_NS = 1_700_000_000 * 1_000_000_000
 FRAME_PERIOD_NS = 100_000_000
 #: largest |pose difference| tolerated by the read-back check (quaternion round trip, float64)
 POSE_ATOL = 1e-9
+#: what to do with an object the init source (results file) has no pose for: stop, or drop it from its frame
+MISSING_INIT = ("error", "skip")
 
 
 class ConvertError(ValueError):
@@ -70,6 +82,8 @@ class SceneReport:
         bag: the bag path, "" when nothing was written (every frame skipped).
         frames: frames written; skipped: the error message of each frame left out (``skip_bad``).
         dropped_objects: annotated objects without a label pixel, dropped from their frames.
+        objects_without_init: objects the results file has no pose for, dropped (``missing_init`` "skip").
+        rotation_deviation: largest deviation of the rotations read (ground truth and inits) from SO(3).
         resumed: True when the manifest already had the scene complete (nothing rewritten).
     """
 
@@ -79,6 +93,8 @@ class SceneReport:
     frames: int = 0
     skipped: list[str] = field(default_factory=list)
     dropped_objects: int = 0
+    objects_without_init: int = 0
+    rotation_deviation: float = 0.0
     resumed: bool = False
 
 
@@ -102,6 +118,14 @@ class ConvertReport:
     @property
     def resumed(self) -> int:
         return sum(s.resumed for s in self.scenes)
+
+    @property
+    def objects_without_init(self) -> int:
+        return sum(s.objects_without_init for s in self.scenes)
+
+    @property
+    def rotation_deviation(self) -> float:
+        return max((s.rotation_deviation for s in self.scenes), default=0.0)
 
 
 # ------------------------------------------------------------------------------------------------- init poses
@@ -139,10 +163,8 @@ def posecnn_result_paths(results_dir: Path, ref: YcbvFrameRef, key_index: int | 
 
 
 # ----------------------------------------------------------------------------------------------- frame checks
-def _keep_visible(frame: Frame) -> int:
-    """Drop objects without a label pixel (in place); returns how many were dropped."""
-    present = set(np.unique(frame.labels).tolist()) - {0}
-    keep = np.array([int(o) in present for o in frame.object_ids], dtype=bool)
+def _keep_objects(frame: Frame, keep: np.ndarray) -> int:
+    """Keep the objects where ``keep`` (M,) is True (in place); returns how many were dropped."""
     if keep.all():
         return 0
     frame.object_ids = frame.object_ids[keep]
@@ -150,6 +172,19 @@ def _keep_visible(frame: Frame) -> int:
     frame.gt_poses = None if frame.gt_poses is None else frame.gt_poses[keep]
     frame.visib_fract = None if frame.visib_fract is None else frame.visib_fract[keep]
     return int((~keep).sum())
+
+
+def _keep_visible(frame: Frame) -> int:
+    """Drop objects without a label pixel (in place); returns how many were dropped."""
+    present = set(np.unique(frame.labels).tolist()) - {0}
+    return _keep_objects(frame, np.array([int(o) in present for o in frame.object_ids], dtype=bool))
+
+
+def _drop_objects(frame: Frame, ids: Sequence[int]) -> int:
+    """Drop objects ``ids`` from the frame (in place), their label pixels made background; returns the count."""
+    gone = np.isin(frame.labels, np.asarray(ids, dtype=np.int64))
+    frame.labels = np.where(gone, 0, frame.labels).astype(np.asarray(frame.labels).dtype)
+    return _keep_objects(frame, ~np.isin(frame.object_ids, np.asarray(ids, dtype=np.int64)))
 
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
@@ -174,8 +209,25 @@ def choose_depth_encoding(frames: Iterable[Frame]) -> str:
     return "16UC1"
 
 
+def _pose_mismatch(a: np.ndarray | None, b: np.ndarray | None, ids: np.ndarray, what: str) -> str | None:
+    """None when the (M, 4, 4) poses agree to POSE_ATOL, else which object differs and by how much."""
+    if a is None or b is None:
+        return None if a is None and b is None else f"{what}: {'absent' if b is None else 'present'} in the bag"
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        return f"{what}: shape {a.shape} -> {b.shape}"
+    if not len(a):
+        return None
+    diff = np.abs(a - b).max(axis=(1, 2))
+    k = int(np.argmax(diff))
+    return None if diff[k] <= POSE_ATOL else f"{what} of object {int(ids[k])}: off by {diff[k]:.3g} > {POSE_ATOL:g}"
+
+
 def verify_bag(path: Path, frames: Sequence[Frame]) -> None:
-    """Read ``path`` back and compare with ``frames`` (ids, labels, depth and K exactly; poses to POSE_ATOL)."""
+    """Read ``path`` back and compare with ``frames`` (ids, labels, depth and K exactly; poses to POSE_ATOL).
+
+    The frames hold the poses as read, i.e. projected onto SO(3), so the quaternions of the bag reproduce them.
+    """
     from spore_ros.tools.bag_io import bag_frame_to_frame, read_frames
 
     back = [bag_frame_to_frame(bf) for bf in read_frames(path)]
@@ -191,13 +243,13 @@ def verify_bag(path: Path, frames: Sequence[Frame]) -> None:
             what = "depth"
         elif not np.array_equal(np.asarray(a.K, dtype=np.float64), b.K):
             what = "intrinsics"
-        elif not np.allclose(a.init_poses, b.init_poses, rtol=0, atol=POSE_ATOL):
-            what = "initial poses"
-        elif (a.gt_poses is None) != (b.gt_poses is None) or (
-                a.gt_poses is not None and not np.allclose(a.gt_poses, b.gt_poses, rtol=0, atol=POSE_ATOL)):
-            what = "ground-truth poses"
+        else:
+            what = (_pose_mismatch(a.init_poses, b.init_poses, a.object_ids, "initial poses")
+                    or _pose_mismatch(a.gt_poses, b.gt_poses, a.object_ids, "ground-truth poses"))
         if what:
-            raise ConvertError(f"{path}: frame {i} does not read back as written ({what})")
+            name = a.meta.get("frame_name", "")
+            raise ConvertError(f"{path}: frame {i}{f' ({name})' if name else ''} does not read back as written "
+                               f"({what})")
 
 
 # ---------------------------------------------------------------------------------------------------- manifest
@@ -242,11 +294,69 @@ def _parts(scene: str, loaders: Sequence[tuple[str, FrameLoader]], per_bag: int
     return [(f"{scene}_part{k // per_bag:03d}", k, loaders[k:k + per_bag]) for k in range(0, len(loaders), per_bag)]
 
 
+InitFunction = Callable[[Frame, str, int], tuple[float, int]]
+
+
+def _prepare_frame(load: FrameLoader, where: str, known: Mapping[int, Any] | None, init_for: InitFunction,
+                   scene: str, index: int, rep: SceneReport) -> Frame:
+    """Load one frame, check its ids, drop unseen objects, set its initial poses; counted in ``rep`` once the
+    frame is good (a bad one raises and leaves ``rep`` as it was)."""
+    f = load()
+    _check_ids(f, known, where)
+    dropped = _keep_visible(f)
+    deviation, without_init = init_for(f, scene, index)
+    rep.dropped_objects += dropped
+    rep.objects_without_init += without_init
+    rep.rotation_deviation = max(rep.rotation_deviation, float(f.meta.get("rotation_deviation", 0.0)), deviation)
+    # stamps from the frame's place in the scene: parts of a scene replay in order, and a skipped frame leaves
+    # a gap instead of shifting the rest
+    f.stamp_ns = BASE_STAMP_NS + index * FRAME_PERIOD_NS
+    f.meta["scene_id"] = scene
+    return f
+
+
+def _write_part(bag: Path, frames: list[Frame], rep: SceneReport, dataset: str, init: InitSource,
+                options: dict[str, Any]) -> dict[str, Any]:
+    """Write, verify and rename one bag; returns its manifest entry."""
+    from spore_ros.tools.bag_io import write_frames
+
+    part = bag.with_name(bag.name + ".part")
+    encoding = choose_depth_encoding(frames)
+    write_frames(part, frames, dataset=dataset, scene=rep.scene, init_source=init.describe(),
+                 generator="spore_ros.tools.convert", depth_encoding=encoding,
+                 extra_metadata={**init.metadata(), "depth_encoding": encoding, "part": rep.name,
+                                 "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
+                                 "skipped_frames": len(rep.skipped), "missing_init": options["missing_init"],
+                                 "objects_without_init": rep.objects_without_init,
+                                 "rotation_deviation": repr(rep.rotation_deviation)})
+    verify_bag(part, frames)
+    os.replace(part, bag)
+    rep.bag, rep.frames = str(bag), len(frames)
+    return {"bag": bag.name, "scene": rep.scene, "frames": rep.frames, "skipped": rep.skipped,
+            "dropped_objects": rep.dropped_objects, "objects_without_init": rep.objects_without_init,
+            "rotation_deviation": rep.rotation_deviation, "bytes": bag.stat().st_size, "options": options}
+
+
+def _resumed(name: str, scene: str, bag: Path, entry: dict[str, Any]) -> SceneReport:
+    return SceneReport(name, scene=scene, bag=str(bag), frames=int(entry["frames"]), resumed=True,
+                       skipped=list(entry.get("skipped", [])), dropped_objects=int(entry.get("dropped_objects", 0)),
+                       objects_without_init=int(entry.get("objects_without_init", 0)),
+                       rotation_deviation=float(entry.get("rotation_deviation", 0.0)))
+
+
+def _save_manifest(out_dir: Path, manifest: dict[str, Any]) -> str:
+    """Write the manifest with its top-level ``rotation_deviation`` (largest of its scenes) and tolerance."""
+    manifest["rotation_deviation"] = max((float(e.get("rotation_deviation", 0.0))
+                                          for e in manifest["scenes"].values()), default=0.0)
+    manifest["rotation_tolerance"] = MAX_ROTATION_DEVIATION
+    return str(_write_manifest(out_dir, manifest))
+
+
 def _convert_scenes(
     dataset: str,
     scenes: Sequence[tuple[str, Sequence[tuple[str, FrameLoader]]]],
     out_dir: Path,
-    init_for: Callable[[Frame, str, int], tuple[np.ndarray, str]],
+    init_for: InitFunction,
     known: Mapping[int, Any] | None,
     options: dict[str, Any],
     init: InitSource,
@@ -256,8 +366,6 @@ def _convert_scenes(
 ) -> ConvertReport:
     """Convert scenes given as (name, [(where, load)]) where ``where`` names the frame's files in errors."""
     from tqdm import tqdm
-
-    from spore_ros.tools.bag_io import write_frames
 
     if max_frames_per_bag < 1:
         raise ValueError(f"max_frames_per_bag must be >= 1, got {max_frames_per_bag}")
@@ -270,52 +378,28 @@ def _convert_scenes(
     for scene, all_loaders in scenes:
         for name, first, loaders in _parts(scene, all_loaders, max_frames_per_bag):
             bag = out_dir / f"{name}.mcap"
-            rep = SceneReport(name, scene=scene)
             if _is_done(manifest["scenes"].get(name), bag, options):
-                entry = manifest["scenes"][name]
-                rep.bag, rep.frames, rep.resumed = str(bag), int(entry["frames"]), True
-                rep.skipped, rep.dropped_objects = list(entry.get("skipped", [])), int(entry.get("dropped_objects", 0))
-                report.scenes.append(rep)
+                report.scenes.append(_resumed(name, scene, bag, manifest["scenes"][name]))
                 bar.update(len(loaders))
                 continue
+            rep = SceneReport(name, scene=scene)
             frames: list[Frame] = []
             for index, (where, load) in enumerate(loaders, start=first):
                 bar.update(1)
                 try:
-                    f = load()
-                    _check_ids(f, known, where)
-                    f.init_poses, f.meta["init_source"] = init_for(f, scene, index)
-                    rep.dropped_objects += _keep_visible(f)
+                    frames.append(_prepare_frame(load, where, known, init_for, scene, index, rep))
                 except (ConvertError, YcbvFormatError, BopFormatError) as err:
                     if not skip_bad:
                         raise ConvertError(str(err)) from err
                     rep.skipped.append(str(err))
-                    continue
-                # stamps from the frame's place in the scene: parts of a scene replay in order, and a skipped
-                # frame leaves a gap instead of shifting the rest
-                f.stamp_ns = BASE_STAMP_NS + index * FRAME_PERIOD_NS
-                f.meta["scene_id"] = scene
-                frames.append(f)
             manifest["scenes"].pop(name, None)
             if frames:
-                part = bag.with_name(bag.name + ".part")
-                encoding = choose_depth_encoding(frames)
-                write_frames(part, frames, dataset=dataset, scene=scene, init_source=init.describe(),
-                             generator="spore_ros.tools.convert", depth_encoding=encoding,
-                             extra_metadata={**init.metadata(), "depth_encoding": encoding, "part": name,
-                                             "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
-                                             "skipped_frames": len(rep.skipped)})
-                verify_bag(part, frames)
-                os.replace(part, bag)
-                rep.bag, rep.frames = str(bag), len(frames)
-                manifest["scenes"][name] = {"bag": bag.name, "scene": scene, "frames": rep.frames,
-                                            "skipped": rep.skipped, "dropped_objects": rep.dropped_objects,
-                                            "bytes": bag.stat().st_size, "options": options}
+                manifest["scenes"][name] = _write_part(bag, frames, rep, dataset, init, options)
             del frames  # before the next part is loaded
-            report.manifest = str(_write_manifest(out_dir, manifest))
+            report.manifest = _save_manifest(out_dir, manifest)
             report.scenes.append(rep)
     bar.close()
-    report.manifest = str(_write_manifest(out_dir, manifest))
+    report.manifest = _save_manifest(out_dir, manifest)
     return report
 
 
@@ -326,31 +410,51 @@ def _models_of(frame: Frame, registry: Mapping[int, ObjectModel] | None, where: 
 
 
 def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
-                   lookup: Callable[[Frame, str, int], dict[int, np.ndarray] | None]
-                   ) -> Callable[[Frame, str, int], tuple[np.ndarray, str]]:
-    def init_for(frame: Frame, scene: str, index: int) -> tuple[np.ndarray, str]:
+                   lookup: Callable[[Frame, str, int], Estimates | None], missing_init: str = "error"
+                   ) -> InitFunction:
+    """``init_for(frame, scene, index)``: sets the frame's ``init_poses`` and ``meta["init_source"]`` (dropping
+    objects without an estimate when ``missing_init`` is "skip"); returns (rotation deviation of the estimates,
+    objects dropped)."""
+
+    def init_for(frame: Frame, scene: str, index: int) -> tuple[float, int]:
         where = f"scene {scene} frame {frame.meta.get('frame_name') or frame.meta.get('image_id', index)}"
-        if frame.gt_poses is None and init.kind == "perturbed":
-            raise ConvertError(f"{where}: no ground truth to perturb into initial poses")
+        frame.meta["init_source"] = init.describe()
         if init.kind == "perturbed":
-            return perturbed_init(frame, _models_of(frame, registry, where), init.seed, scene, index), init.describe()
-        est = lookup(frame, scene, index) or {}
-        missing = [int(i) for i in frame.object_ids if int(i) not in est]
-        if missing:
-            raise ConvertError(f"{where}: {init.describe()} has no pose for objects {missing}")
-        poses = np.stack([est[int(i)] for i in frame.object_ids]) if len(frame.object_ids) else np.zeros((0, 4, 4))
-        return poses, init.describe()
+            if frame.gt_poses is None:
+                raise ConvertError(f"{where}: no ground truth to perturb into initial poses")
+            frame.init_poses = perturbed_init(frame, _models_of(frame, registry, where), init.seed, scene, index)
+            return 0.0, 0
+        est = lookup(frame, scene, index) or Estimates(source=init.path)
+        missing = [int(i) for i in frame.object_ids if int(i) not in est.poses]
+        if missing and missing_init == "error":
+            low = f"; {est.below_min_score} instance(s) below the minimum score ignored" if est.below_min_score else ""
+            raise ConvertError(f"{where}: {est.source or init.describe()} has no pose for objects {missing}{low} "
+                               "(--missing-init skip drops such objects from their frames)")
+        dropped = _drop_objects(frame, missing) if missing else 0
+        ids = [int(i) for i in frame.object_ids]
+        frame.init_poses = np.stack([est.poses[i] for i in ids]) if ids else np.zeros((0, 4, 4))
+        return est.deviation, dropped
 
     return init_for
 
 
-def _csv_init(results_csv: str | Path) -> tuple[dict, InitSource]:
-    """Initial poses from a BOP results CSV: {(scene_id, im_id): {obj_id: (4, 4)}} and their source record."""
+def _csv_init(results_csv: str | Path, min_score: float | None = None
+              ) -> tuple[dict[tuple[int, int], Estimates], InitSource]:
+    """Initial poses from a BOP results CSV: {(scene_id, im_id): estimates} and their source record."""
     try:
-        table = read_bop_results_csv(results_csv)
+        table = read_bop_results_csv(results_csv, min_score=min_score)
     except (OSError, BopFormatError) as err:
         raise ConvertError(f"cannot read results {results_csv}: {err}") from err
     return table, InitSource("csv", str(results_csv))
+
+
+def _result_options(missing_init: str, min_score: float | None) -> dict[str, Any]:
+    """The manifest options of how results files are read (checked)."""
+    if missing_init not in MISSING_INIT:
+        raise ValueError(f"missing_init must be one of {MISSING_INIT}, got {missing_init!r}")
+    if min_score is not None and not np.isfinite(min_score):
+        raise ValueError(f"min_score must be a finite number, got {min_score}")
+    return {"missing_init": missing_init, "min_score": None if min_score is None else float(min_score)}
 
 
 def convert_ycbv(
@@ -365,6 +469,8 @@ def convert_ycbv(
     skip_bad: bool = False,
     progress: bool = True,
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
+    missing_init: str = "error",
+    min_score: float | None = None,
 ) -> ConvertReport:
     """Convert YCB-Video ``data/`` (``<seq>/`` folders or flat frames) into one bag per sequence.
 
@@ -378,10 +484,14 @@ def convert_ycbv(
         seed: seed of perturbed inits (used when neither results source is given).
         skip_bad: skip and count bad frames instead of raising.
         max_frames_per_bag: longer sequences are split into parts (``<seq>_part<k>.mcap``).
+        missing_init: an object the results have no pose for: "error" (raise) or "skip" (dropped from its
+            frame, its label pixels made background, counted).
+        min_score: results instances scoring below it are ignored (None: none is).
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if posecnn_dir is not None and results_csv is not None:
         raise ValueError("give posecnn_dir or results_csv, not both")
+    result_options = _result_options(missing_init, min_score)
     try:
         refs = read_keyframes(keyframes, data_dir) if keyframes is not None else list_ycbv_frames(data_dir)
     except YcbvFormatError as err:
@@ -393,7 +503,7 @@ def convert_ycbv(
             raise ConvertError(f"{pdir}: no such PoseCNN results folder")
         init = InitSource("posecnn", str(pdir))
 
-        def lookup(frame: Frame, scene: str, index: int) -> dict[int, np.ndarray]:
+        def lookup(frame: Frame, scene: str, index: int) -> Estimates:
             ref = refs_by_key[frame.meta["frame_name"]]
             candidates = posecnn_result_paths(pdir, ref, key_index.get(ref.key))
             path = next((p for p in candidates if p.is_file()), None)
@@ -401,13 +511,13 @@ def convert_ycbv(
                 raise ConvertError(f"{ref.path(META_SUFFIX)}: no PoseCNN result (looked for "
                                    f"{', '.join(str(p) for p in candidates)})")
             try:
-                return read_posecnn_result(path)
+                return read_posecnn_result(path, min_score=min_score)
             except YcbvFormatError as err:
                 raise ConvertError(str(err)) from err
     elif results_csv is not None:
-        table, init = _csv_init(results_csv)
+        table, init = _csv_init(results_csv, min_score)
 
-        def lookup(frame: Frame, scene: str, index: int) -> dict[int, np.ndarray] | None:
+        def lookup(frame: Frame, scene: str, index: int) -> Estimates | None:
             sid, iid = frame.meta["scene_id"], frame.meta["image_id"]
             if not (str(sid).isdigit() and isinstance(iid, int)):
                 raise ConvertError(f"frame {frame.meta['frame_name']}: a results CSV needs numeric sequence and "
@@ -422,9 +532,11 @@ def convert_ycbv(
     scenes: dict[str, list[tuple[str, FrameLoader]]] = {}
     for r in refs:
         scenes.setdefault(r.seq or data_dir.name, []).append((str(r.path(META_SUFFIX)), lambda r=r: read_ycbv_frame(r)))
-    options = {"dataset": "ycbv", "init": asdict(init), "keyframes": str(keyframes or ""), "skip_bad": skip_bad}
-    return _convert_scenes("ycbv", list(scenes.items()), out_dir, _init_function(init, registry, lookup),
-                           registry, options, init, skip_bad, progress, max_frames_per_bag)
+    options = {"dataset": "ycbv", "init": asdict(init), "keyframes": str(keyframes or ""), "skip_bad": skip_bad,
+               **result_options}
+    return _convert_scenes("ycbv", list(scenes.items()), out_dir,
+                           _init_function(init, registry, lookup, missing_init), registry, options, init, skip_bad,
+                           progress, max_frames_per_bag)
 
 
 def _load_bop_frame(scene_dir: Path, im_id: int) -> Frame:
@@ -476,20 +588,24 @@ def convert_bop(
     progress: bool = True,
     dataset: str = "bop",
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
+    missing_init: str = "error",
+    min_score: float | None = None,
 ) -> ConvertReport:
     """Convert BOP scenes (one scene folder, or a split folder holding them) into one bag per scene.
 
     Labels: ``labels/`` (spore's own addition), else the merged ``mask_visib/``, else ``mask/`` (nearest
-    object wins). Inits from ``results_csv`` when given, else perturbed ground truth (``seed``).
+    object wins). Inits from ``results_csv`` when given, else perturbed ground truth (``seed``);
+    ``missing_init`` and ``min_score`` as in :func:`convert_ycbv`.
     """
     bop_dir, out_dir = Path(bop_dir), Path(out_dir)
+    result_options = _result_options(missing_init, min_score)
     dirs = _bop_scene_dirs(bop_dir)
     if results_csv is not None:
-        table, init = _csv_init(results_csv)
+        table, init = _csv_init(results_csv, min_score)
     else:
         table, init = {}, InitSource("perturbed", seed=int(seed))
 
-    def lookup(frame: Frame, scene: str, index: int) -> dict[int, np.ndarray] | None:
+    def lookup(frame: Frame, scene: str, index: int) -> Estimates | None:
         return table.get((int(frame.meta["scene_id"]), int(frame.meta["im_id"])))
 
     scenes = []
@@ -501,6 +617,6 @@ def convert_bop(
             raise ConvertError(f"{d}/scene_camera.json: cannot read the image list ({err})") from err
         loaders = [(f"{d}/depth/{i:06d}.png", lambda d=d, i=i: _load_bop_frame(d, i)) for i in im_ids]
         scenes.append((d.name, loaders))
-    options = {"dataset": dataset, "init": asdict(init), "skip_bad": skip_bad}
-    return _convert_scenes(dataset, scenes, out_dir, _init_function(init, registry, lookup), registry, options,
-                           init, skip_bad, progress, max_frames_per_bag)
+    options = {"dataset": dataset, "init": asdict(init), "skip_bad": skip_bad, **result_options}
+    return _convert_scenes(dataset, scenes, out_dir, _init_function(init, registry, lookup, missing_init), registry,
+                           options, init, skip_bad, progress, max_frames_per_bag)

@@ -26,6 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ycbv: keyframe list (<seq>/<frame> per line, e.g. image_sets/keyframe.txt): only "
                              "these frames, and PoseCNN results numbered by its lines")
     parser.add_argument("--results", type=Path, default=None, help="BOP results CSV with the initial poses")
+    parser.add_argument("--missing-init", choices=("error", "skip"), default="error",
+                        help="an object the results (--posecnn / --results) have no pose for: stop with an error "
+                             "(default), or skip it: dropped from its frame, its mask pixels made background, "
+                             "counted in the manifest")
+    parser.add_argument("--min-score", type=float, default=None,
+                        help="ignore results instances scoring below this (of several instances of an object the "
+                             "highest-scoring one is kept)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)")
     parser.add_argument("--max-frames-per-bag", type=int, default=None,
@@ -42,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if args.format == "bop" and (args.posecnn or args.keyframes):
         print("spore convert: --posecnn and --keyframes apply to the ycbv layout only", file=sys.stderr)
         return 2
+    from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION
     from spore_ros.tools.convert import MAX_FRAMES_PER_BAG
 
     per_bag = MAX_FRAMES_PER_BAG if args.max_frames_per_bag is None else args.max_frames_per_bag
@@ -58,10 +66,11 @@ def run(args: argparse.Namespace) -> int:
             rep = convert_ycbv(args.src, args.out, registry=registry, posecnn_dir=args.posecnn,
                                results_csv=args.results, keyframes=args.keyframes, seed=args.seed,
                                skip_bad=args.skip_bad, progress=not args.no_progress,
-                               max_frames_per_bag=per_bag)
+                               max_frames_per_bag=per_bag, missing_init=args.missing_init, min_score=args.min_score)
         else:
             rep = convert_bop(args.src, args.out, registry=registry, results_csv=args.results, seed=args.seed,
-                              skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag)
+                              skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag,
+                              missing_init=args.missing_init, min_score=args.min_score)
     except (ConvertError, BagError, ValueError) as err:
         print(f"spore convert: {err}", file=sys.stderr)
         return 1
@@ -69,9 +78,11 @@ def run(args: argparse.Namespace) -> int:
         state = "already complete" if s.resumed else ("written" if s.bag else "nothing to write")
         extra = f", {len(s.skipped)} skipped" if s.skipped else ""
         extra += f", {s.dropped_objects} unseen objects dropped" if s.dropped_objects else ""
+        extra += f", {s.objects_without_init} objects without initial pose dropped" if s.objects_without_init else ""
         print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
         for msg in s.skipped[:5]:
             print(f"    skipped: {msg}")
     print(f"{rep.frames} frames in {len(rep.scenes)} bag(s) ({rep.resumed} already done), {rep.skipped} skipped; "
-          f"manifest {rep.manifest}")
+          f"largest rotation deviation from SO(3) {rep.rotation_deviation:.2g} (projected; tolerance "
+          f"{MAX_ROTATION_DEVIATION:g}); manifest {rep.manifest}")
     return 0
