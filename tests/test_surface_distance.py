@@ -20,7 +20,7 @@ import pytest
 import torch
 import trimesh
 
-from spore_core.agent.observation import FAR_M, scene_surface_distance
+from spore_core.agent.observation import FAR_M, INSIDE_QUORUM, VOTE_BAND_M, scene_surface_distance
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model
 from spore_core.scene.surface_distance import scene_contacts
@@ -73,3 +73,90 @@ def test_kd_tree_and_policy_kernel_agree(scene: str, dtype: torch.dtype, atol: f
     assert np.mean(np.sign(ours[near]) == np.sign(ref[near])) > 0.9
     if scene == "penetrating":
         assert (ref[deep] < 0).sum() > 150  # the test sees many points well inside another object
+
+
+# --------------------------------------------------------------- the policy kernel against its plain definition
+def _reference_kernel(query, ref_points, ref_normals, plane, centroids=None, radii=None, far_m=FAR_M,
+                      vote_band_m=VOTE_BAND_M):
+    """The policy channel as one plain loop over object pairs, in the arithmetic the kernel had before issue 14
+    (camera frame, float32, ``|x - y|^2 = |x|^2 + |y|^2 - 2 x.y`` from one matmul; voters within ``vote_band_m``
+    of the nearest sample, inside by more than INSIDE_QUORUM of them). Kept here, not next to the kernel: it is
+    the reference the faster kernel must reproduce, not a second code path to maintain."""
+    M, N, _ = query.shape
+    out = torch.full((M, N), float(far_m), dtype=query.dtype)
+    if plane is not None:
+        out = torch.minimum(out, query @ plane[:3] + plane[3])
+    for i in range(M):
+        for j in range(M):
+            if i == j:
+                continue
+            if centroids is not None:
+                gap = torch.linalg.norm(centroids[i] - centroids[j]) - radii[i] - radii[j]
+                if not gap < far_m:
+                    continue
+                cand = torch.nonzero((query[i] - centroids[j]).norm(dim=-1) < radii[j] + far_m)[:, 0]
+            else:
+                cand = torch.arange(N)
+            if len(cand) == 0:
+                continue
+            x, y, ny = query[i, cand], ref_points[j], ref_normals[j]
+            R = len(y)
+            x1 = torch.cat([x, torch.ones_like(x[:, :1])], dim=-1)
+            rhs = torch.cat([torch.cat([-2.0 * y, ny], dim=0),
+                             torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)])[:, None]], dim=-1).t()  # (4, 2R)
+            both = x1 @ rhs
+            d2 = both[:, :R] + (x * x).sum(-1, keepdim=True)
+            dmin = d2.min(dim=-1).values.clamp(min=0.0).sqrt()
+            voter = d2 < ((dmin + vote_band_m) ** 2)[:, None]
+            behind = both[:, R:] < 0
+            n_vote, n_in = voter.sum(-1).to(query.dtype), (voter & behind).sum(-1).to(query.dtype)
+            sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
+            out[i, cand] = torch.minimum(out[i, cand], sd)
+    return out
+
+
+@pytest.fixture(scope="module")
+def kernel_calls():
+    """Every call of the policy kernel while the shipped policy refines two generated 6-object frames (the frames
+    of bench/latency.py): its arguments and its result."""
+    import spore_core.agent.observation as observation
+    from spore_core.agent.refiner import refine
+    from spore_core.synthesis.scene_gen import generate_frames, registry_for
+
+    reg = registry_for("ycbv", 0)
+    frames = [f for f in generate_frames(reg, 4, 77, n_objects=(6, 6)) if len(f.object_ids) == 6][:2]
+    calls = []
+    kernel = observation.scene_surface_distance
+
+    def recording(*args, **kwargs):
+        out = kernel(*args, **kwargs)
+        calls.append((tuple(a.clone() if torch.is_tensor(a) else a for a in args), out.clone()))
+        return out
+
+    observation.scene_surface_distance = recording
+    try:
+        for f in frames:
+            refine(f, reg)
+    finally:
+        observation.scene_surface_distance = kernel
+    assert len(calls) == 10 * len(frames) and len(frames) == 2
+    return calls
+
+
+def test_policy_kernel_reproduces_its_plain_definition_on_generated_frames(kernel_calls) -> None:
+    """Within 1e-6 m (it is the same arithmetic, so in practice bit for bit) on every step of real rollouts,
+    pruned as the refiner calls it and unpruned, with and without the plane, on a subset of the points."""
+    n_close = 0
+    for args, out in kernel_calls:
+        q, rp, rn, plane, c, r = args
+        ref = _reference_kernel(q, rp, rn, plane, c, r)
+        np.testing.assert_allclose(out.numpy(), ref.numpy(), rtol=0, atol=1e-6)
+        n_close += int((ref.abs() < FAR_M).sum())
+    assert n_close > 1000  # the frames have many points near the plane and the neighbours
+    for args, _ in kernel_calls[::7]:
+        q, rp, rn, plane, c, r = args
+        for a in [(q, rp, rn, None), (q[:, ::3], rp, rn, plane, c, r), (q[:1], rp[:1], rn[:1], plane, c[:1], r[:1])]:
+            np.testing.assert_allclose(scene_surface_distance(*a).numpy(), _reference_kernel(*a).numpy(), rtol=0,
+                                       atol=1e-6)
+    inside = sum(int((out < -0.002).sum()) for _, out in kernel_calls)
+    assert inside > 0  # the vote is exercised (points inside another object or below the plane)

@@ -104,6 +104,7 @@ def extract_targets(
     rng: np.random.Generator,
     normal_image: np.ndarray | None = None,
     keep_fraction: np.ndarray | None = None,
+    labelled: np.ndarray | None = None,
 ) -> TargetClouds:
     """Segment, clean and resample the observed points of every object of a frame.
 
@@ -113,6 +114,7 @@ def extract_targets(
         n_points: points per cloud.
         normal_image: (H, W, 3) observed normals, computed here when None.
         keep_fraction: (M,) fraction of each object's pixels kept (training augmentation), None = all.
+        labelled: (H, W) bool ``np.isin(labels, object_ids)`` when the caller has it already (None: computed).
     """
     if n_points < 1:
         raise ValueError(f"n_points must be positive, got {n_points}")
@@ -123,7 +125,9 @@ def extract_targets(
     nrm = np.zeros((M, n_points, 3), dtype=np.float32)
     counts = np.zeros(M, dtype=np.int64)
     # one pass over the image: the labelled valid pixels, then per object a selection of those
-    fg_v, fg_u = np.nonzero(np.isin(labels, object_ids) & np.isfinite(depth) & (depth > 0))
+    if labelled is None:
+        labelled = np.isin(labels, object_ids)
+    fg_v, fg_u = np.nonzero(labelled & np.isfinite(depth) & (depth > 0))
     fg_lab = labels[fg_v, fg_u]
     for i, (oid, model) in enumerate(zip(object_ids, models)):
         sel = np.nonzero(fg_lab == oid)[0]
@@ -179,6 +183,13 @@ def scene_surface_distance(
     - the voting neighbours are the reference points within ``vote_band_m`` of the nearest one instead of exactly
       k = 10, so no top-k is needed (on these CPUs top-k costs ~10x the distance matrix itself).
 
+    How it is cheap (issue 14; the same arithmetic as before, so the same numbers bit for bit:
+    tests/test_surface_distance.py checks them on generated frames against a plain per-pair loop): the candidate
+    query points of all pairs (those inside the obstacle's bounding sphere grown by ``far_m``) are flattened and
+    grouped by obstacle, no padding; each obstacle's block is one matmul against its reference matrix and then a
+    few in-place float passes small enough to stay in the L2 cache; the inside vote counts as float 0/1 sums
+    (bool reductions and ``torch.where`` over the block cost several times more on these CPUs).
+
     Args:
         query: (M, N, 3) camera-frame points of the M objects under their current poses, metres.
         ref_points: (M, R, 3) camera-frame reference surface points of the same objects; ref_normals: (M, R, 3).
@@ -201,52 +212,74 @@ def scene_surface_distance(
         out = torch.minimum(out, h)
     if M < 2:
         return out
-    ar = torch.arange(M, device=query.device)
-    ii, jj = torch.meshgrid(ar, ar, indexing="ij")
+    qi, n_idx, counts = _candidates(query, centroids, radii, far_m)
+    if len(qi) == 0:
+        return out
+    x = query[qi, n_idx]  # (K, 3) candidate points, grouped by obstacle (counts[j] rows for obstacle j)
+    xx = (x * x).sum(-1, keepdim=True)
+    x1 = torch.cat([x, torch.ones_like(x[:, :1])], dim=-1)  # (K, 4)
+    y, ny = ref_points, ref_normals
+    R = y.shape[1]
+    # One matmul per obstacle gives both |x - y|^2 - |x|^2 = |y|^2 - 2 x.y and n_y . (y - x) of every pair:
+    # [x, 1] @ [[-2 y, -n_y], [|y|^2, n_y . y]]
+    last_row = torch.cat([(y * y).sum(-1), (y * ny).sum(-1)], dim=1)[..., None]
+    rhs = torch.cat([torch.cat([-2.0 * y, -ny], dim=1), last_row], dim=-1).transpose(1, 2)  # (M, 4, 2R)
+    parts, s = [], 0
+    for j, c in enumerate(counts):
+        if c:
+            parts.append(_nearest_and_vote(x1[s:s + c], xx[s:s + c], rhs[j], R, vote_band_m))
+            s += c
+    dmin, n_in, n_vote = (torch.cat(p) if len(p) > 1 else p[0] for p in zip(*parts))
+    sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
+    obj = torch.full((M * N,), float(far_m), dtype=query.dtype, device=query.device)
+    obj = obj.scatter_reduce(0, qi * N + n_idx, sd, "amin", include_self=True).view(M, N)
+    return torch.minimum(out, obj)
+
+
+def _candidates(
+    query: torch.Tensor, centroids: torch.Tensor | None, radii: torch.Tensor | None, far_m: float
+) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """The (query object i, point n) rows of :func:`scene_surface_distance` that need point pairs, by obstacle j.
+
+    Pairs i != j whose bounding spheres come closer than ``far_m``; of those, the points of i inside j's sphere
+    grown by ``far_m`` (every other point saturates at ``far_m``). None centroids / radii = all pairs, all points.
+    Returns (K,) object and (K,) point indices ordered by obstacle, and per obstacle its row count (M ints).
+    """
+    M, N, _ = query.shape
+    dev = query.device
+    ar = torch.arange(M, device=dev)
+    jj, ii = torch.meshgrid(ar, ar, indexing="ij")  # pairs ordered by the obstacle j, then i
     near = ii != jj
-    if centroids is not None and radii is not None:
+    pruned = centroids is not None and radii is not None
+    if pruned:
         gap = torch.cdist(centroids[None], centroids[None])[0] - radii[:, None] - radii[None, :]
-        near &= gap < far_m
+        near &= gap.t() < far_m
     pi, pj = ii[near], jj[near]
     if len(pi) == 0:
-        return out
-    # Per pair only the query points inside j's bounding sphere grown by far_m can come closer than far_m to
-    # j's surface (every other point saturates anyway): gather those, padded to the pair with the most.
-    if centroids is not None and radii is not None:
+        empty = torch.zeros(0, dtype=torch.long, device=dev)
+        return empty, empty, [0] * M
+    if pruned:
         cand = (query[pi] - centroids[pj][:, None]).norm(dim=-1) < (radii[pj] + far_m)[:, None]  # (P, N)
     else:
-        cand = torch.ones((len(pi), N), dtype=torch.bool, device=query.device)
-    n_cand = cand.sum(-1)
-    C = int(n_cand.max())
-    if C == 0:
-        return out
-    # stable sort puts the candidates first, in their original order
-    idx = torch.sort((~cand).to(torch.uint8), dim=-1, stable=True).indices[:, :C]  # (P, C)
-    valid = torch.arange(C, device=query.device)[None] < n_cand[:, None]
-    q = torch.gather(query[pi], 1, idx[..., None].expand(-1, -1, 3))  # (P, C, 3)
-    y, ny = ref_points[pj], ref_normals[pj]  # (P, R, 3)
-    R = y.shape[1]
-    # One matmul gives both |x - y|^2 - |x|^2 = |y|^2 - 2 x.y and the side n_y . (x - y) of every pair:
-    # [x, 1] @ [[-2 y, n_y], [|y|^2, -n_y . y]]
-    q1 = torch.cat([q, torch.ones_like(q[..., :1])], dim=-1)  # (P, C, 4)
-    rhs = torch.cat([torch.cat([-2.0 * y, ny], dim=1), torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)], dim=1)[..., None]],
-                    dim=-1).transpose(1, 2)  # (P, 4, 2R)
-    both = q1 @ rhs  # (P, C, 2R)
-    d2 = both[..., :R] + (q * q).sum(-1, keepdim=True)
-    d2min = d2.min(dim=-1).values.clamp(min=0.0)
-    dmin = d2min.sqrt()
-    # Votes as 0/1 floats: reducing bool tensors makes torch copy them to int64 first, which dominated here.
-    voter = (((dmin + vote_band_m) ** 2)[..., None] - d2).clamp(min=0.0).sign_()  # within the band of the nearest
-    behind = (-both[..., R:]).clamp(min=0.0).sign_()  # n_y . (x - y) < 0: x lies behind the surface at y
-    n_vote = voter.sum(-1)
-    n_in = (voter * behind).sum(-1)
-    sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
-    sd = torch.where(valid, sd, torch.full_like(sd, float(far_m)))
-    per_pair = torch.full((len(pi), N), float(far_m), dtype=query.dtype, device=query.device)
-    per_pair = per_pair.scatter(1, idx, sd)  # padded slots point at non-candidates and write far_m there
-    obj = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
-    obj = obj.scatter_reduce(0, pi[:, None].expand(-1, N), per_pair, "amin", include_self=True)
-    return torch.minimum(out, obj)
+        cand = torch.ones((len(pi), N), dtype=torch.bool, device=dev)
+    p_idx, n_idx = torch.nonzero(cand, as_tuple=True)  # ordered by pair, so by obstacle
+    return pi[p_idx], n_idx, torch.bincount(pj[p_idx], minlength=M).tolist()
+
+
+def _nearest_and_vote(
+    x1: torch.Tensor, xx: torch.Tensor, rhs: torch.Tensor, R: int, vote_band_m: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One obstacle's block: (c, 4) ``[x, 1]`` rows, (c, 1) ``|x|^2``, its (4, 2R) reference matrix ->
+    (c,) nearest distance, (c,) voters behind the surface, (c,) voters (float counts)."""
+    both = x1 @ rhs  # (c, 2R)
+    d2 = both[:, :R].add_(xx)
+    dmin = d2.amin(dim=-1).clamp_(min=0.0).sqrt_()
+    # Votes as 0/1 floats written in place (one pass each): d2 < (dmin + band)^2 (within the band of the nearest)
+    # and n_y . (y - x) > 0 (x lies behind the surface at y); reducing bools or torch.where would cost several
+    # times more here.
+    voter = d2.lt_(((dmin + vote_band_m) ** 2)[:, None])
+    behind = both[:, R:].gt_(0.0)
+    return dmin, behind.mul_(voter).sum(-1), voter.sum(-1)
 
 
 def surface_distance_channel(

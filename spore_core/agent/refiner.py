@@ -212,11 +212,13 @@ def refine(
     n_points = params.n_points or policy.config.n_points
     rng = np.random.default_rng(params.seed)
 
-    normals_img = observed_normal_image(frame.depth, frame.K, roi=np.isin(frame.labels, frame.object_ids))
+    labelled = np.isin(frame.labels, frame.object_ids)
+    normals_img = observed_normal_image(frame.depth, frame.K, roi=labelled)
     lap("observed_normals")
     plane = _frame_plane(frame, params)
     lap("plane")
-    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng, normals_img)
+    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng, normals_img,
+                              labelled=labelled)
     active = targets.n_observed >= params.min_points
     notes = ["" if a else f"too few observed points ({n} < {params.min_points})"
              for a, n in zip(active, targets.n_observed)]
