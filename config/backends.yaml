@@ -11,6 +11,8 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish per object
   polish_iterations: 20
   polish_schedule: [2.0, 1.0]  # x 0.05 model diameter, coarse to fine
   polish_select: true
+  polish_max_source_points: 1024  # visible-source points per object
+  polish_render_stride: 2  # the visible source is ray-cast at every 2nd pixel
 spore:  # the learned policy alone
   weights: ""
   iterations: 10

@@ -204,7 +204,7 @@ def test_the_shipped_backend_settings_are_the_tuned_defaults():
 @pytest.mark.parametrize("kwargs", [
     {"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}, {"passes": 0},
     {"schedule": ()}, {"schedule": (2.0, 0.0)}, {"schedule": (1.0, 2.0)}, {"schedule": (4.0, float("nan"))},
-    {"schedule": (4.0, 2.0, 1.0), "iterations": 2},
+    {"schedule": (4.0, 2.0, 1.0), "iterations": 2}, {"render_stride": 0},
 ])
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError):
@@ -233,3 +233,82 @@ def test_bench_refine_end_to_end(tmp_path):
         assert set(row) == keys
         assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate", "ms_per_frame", "ms_per_object"})
         assert row["plausible_rate"] is None or 0.0 <= row["plausible_rate"] <= 100.0
+
+
+# -- the batched generalized ICP (all objects of a frame at once: the spore_icp polish) ----------------------
+def _rotation_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    cos = (np.einsum("nij,nij->n", A[:, :3, :3], B[:, :3, :3]) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("seed,t_err,r_err,schedule", [(0, 0.01, 5.0, (2.0, 1.0)), (4, 0.03, 10.0, (8.0, 4.0, 2.0, 1.0))])
+def test_batched_gicp_converges_and_agrees_with_the_per_object_path(registry, seed, t_err, r_err, schedule):
+    frame = _scene(registry, seed, t_err=t_err, r_err_deg=r_err)
+    models = [registry[int(i)] for i in frame.object_ids]
+    icp = IcpRefiner(threshold_frac=0.05, iterations=30, schedule=schedule, estimator="generalized")
+    batched, notes = icp.refine_objects(frame, models, frame.init_poses)
+    per_object = np.stack([icp.refine_object(frame, m, T)[0] for m, T in zip(models, frame.init_poses)])
+    assert notes == ["", "", ""]
+    before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
+    after = pose_errors(batched, frame.gt_poses, frame.object_ids, registry).add
+    assert np.all(after < 0.2 * before) and after.mean() < 0.003, (before, after)
+    # the same estimator, correspondences and stopping rule: round-off apart (Open3D sums in thread order)
+    assert np.abs(batched[:, :3, 3] - per_object[:, :3, 3]).max() < 2e-4
+    assert _rotation_deg(batched, per_object).max() < 0.2
+
+
+def test_batched_gicp_passes_through_what_the_per_object_path_passes_through(registry):
+    frame = _scene(registry, 3, t_err=0.01, r_err_deg=5.0)
+    frame.labels[frame.labels == 2] = 0  # object 2 has no observed pixel
+    frame.init_poses[2, :3, 3] += (0.0, 0.0, 5.0)  # object 3 initialised 5 m behind its observation
+    icp = IcpRefiner(threshold_frac=0.1)
+    models = [registry[int(i)] for i in frame.object_ids]
+    poses, notes = icp.refine_objects(frame, models, frame.init_poses)
+    assert notes == [icp.refine_object(frame, m, T)[1] for m, T in zip(models, frame.init_poses)]
+    assert notes[0] == "" and "too few observed points (0 < 30)" in notes[1] and "no correspondences" in notes[2]
+    np.testing.assert_array_equal(poses[1:], frame.init_poses[1:])
+    with pytest.raises(ValueError, match="generalized ICP only"):
+        IcpRefiner(estimator="point_to_plane").refine_objects(frame, models, frame.init_poses)
+
+
+def test_batched_normal_equations_match_a_direct_construction():
+    """One Gauss-Newton step of batched_gicp = the solve of J^T M^-1 J x = -J^T M^-1 d built point by point."""
+    from spore_core.icp.batched import SceneTargets, _gauss_newton_step, plane_covariances, vector6_to_pose
+
+    rng = np.random.default_rng(3)
+    tgt = rng.normal(size=(200, 3)) * 0.05
+    n_t = rng.normal(size=(200, 3))
+    n_t /= np.linalg.norm(n_t, axis=1, keepdims=True)
+    p = tgt + rng.normal(size=tgt.shape) * 0.003
+    n_s = rng.normal(size=(200, 3))
+    n_s /= np.linalg.norm(n_s, axis=1, keepdims=True)
+    seg = np.zeros(200, np.int64)
+    idx = np.arange(200)
+    update = _gauss_newton_step(p, n_s, seg, idx, SceneTargets([tgt], [n_t]), 1)[0]
+    A, b = np.zeros((6, 6)), np.zeros(6)
+    for k in range(200):
+        Minv = np.linalg.inv(plane_covariances(n_s[k:k + 1])[0] + plane_covariances(n_t[k:k + 1])[0])
+        x, y, z = p[k]
+        J = np.hstack([-np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]]), np.eye(3)])
+        A += J.T @ Minv @ J
+        b += J.T @ Minv @ (p[k] - tgt[k])
+    np.testing.assert_allclose(update, vector6_to_pose(-np.linalg.solve(A, b)[None])[0], atol=1e-12)
+    np.testing.assert_allclose(vector6_to_pose(np.array([[0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]]))[0],
+                               [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]], atol=1e-12)
+
+
+def test_strided_visible_source_is_every_other_pixel_of_the_full_rendering(registry):
+    from spore_core.scene.render import project_bbox, raycaster_for
+
+    frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
+    model, T = registry[2], frame.init_poses[1]
+    window = project_bbox(model, T, frame.K, frame.size)
+    rc = raycaster_for(model)
+    full = rc.cast(T, frame.K, window, frame.size)[0][0]
+    np.testing.assert_array_equal(rc.cast_depth(T, frame.K, window, frame.size), full)  # the same rays
+    np.testing.assert_array_equal(rc.cast_depth(T, frame.K, window, frame.size, 2), full[::2, ::2])
+    dense = IcpRefiner(voxel_m=0.0).source_points(model, T, frame)
+    strided = IcpRefiner(voxel_m=0.0, render_stride=2).source_points(model, T, frame)
+    # a subset of the same surface points (the hits of every 2nd row and column), a quarter of them
+    assert 0.2 * len(dense) < len(strided) < 0.3 * len(dense)
+    assert (np.abs(dense[None, :, :] - strided[:, None, :]).max(axis=2).min(axis=1) < 1e-12).all()

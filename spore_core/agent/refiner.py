@@ -46,6 +46,10 @@ class RefineParams:
             a few millimetres, so the baseline's wide 8 x stage is not needed.
         polish_select: keep the polished pose only when its rendering score is at least the refined pose's (an
             ICP that slides off onto a neighbour or the table is then undone).
+        polish_max_source_points: visible-source points per object in the polish (random subset, fixed seed).
+        polish_render_stride: the polish ray-casts its visible source at every n-th pixel. It starts near the
+            solution: 1024 points cast at every 2nd pixel (still denser than the 2.5 mm voxels) keep the bench's
+            ADD AUC (93.3 against 93.4 for every pixel and 4096 points; 512 points gave 92.7) at half the work.
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
@@ -63,6 +67,8 @@ class RefineParams:
     polish_iterations: int = 20
     polish_schedule: tuple[float, ...] = (2.0, 1.0)
     polish_select: bool = True
+    polish_max_source_points: int = 1024
+    polish_render_stride: int = 2
     evaluate_plausibility: bool = True
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
@@ -166,16 +172,19 @@ def _policy_candidates(
 def _polish(
     frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams
 ) -> np.ndarray:
-    """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start)."""
+    """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
+    of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`)."""
     from spore_core.icp.refiner import IcpRefiner
 
     icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
-                     estimator="generalized", threshold_frac=0.05, visible_only=True)
+                     estimator="generalized", threshold_frac=0.05, visible_only=True,
+                     max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride)
     polished = poses.copy()
-    for i in np.nonzero(active)[0]:
-        T_icp, note = icp.refine_object(frame, models[i], poses[i])
-        if note == "":
-            polished[i] = T_icp
+    idx = np.nonzero(active)[0]
+    if len(idx):
+        T_icp, notes = icp.refine_objects(frame, [models[i] for i in idx], poses[idx])
+        ok = np.array([n == "" for n in notes])
+        polished[idx[ok]] = T_icp[ok]
     return polished
 
 

@@ -35,7 +35,7 @@ from typing import Any, Sequence
 import numpy as np
 import open3d as o3d
 
-from spore_core.frame import Frame, backproject
+from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import invert_pose, transform_points
 from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
@@ -71,6 +71,8 @@ class IcpSettings:
         schedule: multipliers of the fine threshold, coarse to fine (non-increasing, > 0); ``(1.0,)`` is the
             single-threshold ICP of the paper.
         centroid_init: move the translation onto the observed centroid before the first stage.
+        render_stride: the visible source is ray-cast at every ``render_stride``-th pixel row and column (1 = all;
+            2 casts a quarter of the rays, still denser than ``voxel_m`` at YCB-V distances: the polish uses it).
     """
 
     threshold_frac: float = 0.05
@@ -85,6 +87,7 @@ class IcpSettings:
     passes: int = 1
     schedule: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     centroid_init: bool = False
+    render_stride: int = 1
 
     def __post_init__(self) -> None:
         schedule = tuple(float(m) for m in self.schedule) if isinstance(self.schedule, (list, tuple)) else None
@@ -95,6 +98,8 @@ class IcpSettings:
         if int(self.iterations) < len(schedule):
             raise ValueError(f"iterations ({self.iterations}) must be >= the number of schedule stages "
                              f"({len(schedule)})")
+        if int(self.render_stride) < 1:
+            raise ValueError(f"render_stride must be >= 1, got {self.render_stride}")
         if int(self.passes) < 1:
             raise ValueError(f"passes must be >= 1, got {self.passes}")
         if self.estimator not in ESTIMATORS:
@@ -110,7 +115,8 @@ class IcpSettings:
             raise ValueError(f"voxel_m must be >= 0, got {self.voxel_m}")
         for name, cast in (("threshold_frac", float), ("iterations", int), ("visible_only", bool),
                            ("min_points", int), ("voxel_m", float), ("outlier_nb", int), ("outlier_std", float),
-                           ("max_source_points", int), ("passes", int), ("centroid_init", bool)):
+                           ("max_source_points", int), ("passes", int), ("centroid_init", bool),
+                           ("render_stride", int)):
             object.__setattr__(self, name, cast(getattr(self, name)))
         object.__setattr__(self, "schedule", schedule)
 
@@ -119,6 +125,16 @@ def _to_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
     return pc
+
+
+def _knn_normals(points: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3) unit normals from the 20 nearest neighbours (what Open3D's generalized ICP estimates for
+    a cloud without normals; the sign does not matter to the plane covariances)."""
+    if len(points) < 3:
+        return np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    pc = _to_o3d(points)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    return np.asarray(pc.normals)
 
 
 class IcpRefiner:
@@ -138,6 +154,7 @@ class IcpRefiner:
         self.min_points, self.voxel_m, self.max_source_points = s.min_points, s.voxel_m, s.max_source_points
         self.outlier_nb, self.outlier_std = s.outlier_nb, s.outlier_std
         self.estimator, self.passes, self.schedule, self.centroid_init = s.estimator, s.passes, s.schedule, s.centroid_init
+        self.render_stride = s.render_stride
 
     def __repr__(self) -> str:
         return (
@@ -168,10 +185,12 @@ class IcpRefiner:
             v0, v1, u0, u1 = window
             pts = np.zeros((0, 3))
             if v1 > v0 and u1 > u0:
-                depth, _ = raycaster_for(model).cast(T_init, frame.K, window, frame.size)
-                full = np.zeros(frame.size, np.float32)
-                full[v0:v1, u0:u1] = depth[0]
-                pts = transform_points(invert_pose(T_init), backproject(full, frame.K))
+                k = self.render_stride
+                depth = raycaster_for(model).cast_depth(T_init, frame.K, window, frame.size, k)
+                # the hits only, in the row-major pixel order of the full image (as backproject gives)
+                v, u = np.nonzero(depth > 0)
+                p_cam = backproject_pixels(k * u + u0, k * v + v0, depth[v, u], frame.K)
+                pts = transform_points(invert_pose(T_init), p_cam)
             if len(pts) < self.min_points:  # off-screen or behind the camera: nothing visible to align
                 pts = model.points
         if self.voxel_m > 0:
@@ -243,6 +262,62 @@ class IcpRefiner:
         if not matched:
             return T_init.copy(), "icp found no correspondences at any stage (or drifted off them); kept init"
         return T, ""
+
+    def refine_objects(
+        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray
+    ) -> tuple[np.ndarray, list[str]]:
+        """All objects of a frame at once (generalized ICP only): :meth:`refine_object`'s schedule, passes,
+        re-rendered visible source and notes, with every stage one batched Gauss-Newton over all objects
+        (:func:`spore_core.icp.batched.batched_gicp`, each target's k-NN index built once) instead of one Open3D
+        call per object. Agrees with :meth:`refine_object` to round-off, not bit for bit.
+
+        Args:
+            models: the M objects; poses: (M, 4, 4) camera-from-object starts.
+        Returns:
+            (M, 4, 4) poses and M notes ("" when refined; a note = the start kept, as :meth:`refine_object`).
+        """
+        from spore_core.icp.batched import SceneTargets, batched_gicp
+
+        if self.estimator != "generalized":
+            raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
+        T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
+        clouds = [self.target_cloud(frame, model.id) for model in models]
+        n_obs = np.array([len(c.points) for c in clouds])
+        notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
+                 for n in n_obs]
+        live = n_obs >= self.min_points
+        scene = SceneTargets([np.asarray(c.points) if ok else np.zeros((0, 3)) for c, ok in zip(clouds, live)],
+                             [np.asarray(c.normals) if ok else np.zeros((0, 3)) for c, ok in zip(clouds, live)])
+        T = T_init.copy()
+        if self.centroid_init:
+            for i in np.nonzero(live)[0]:
+                T[i, :3, 3] += (np.asarray(clouds[i].points).mean(axis=0)
+                                - transform_points(T[i], self.source_points(models[i], T[i], frame)).mean(axis=0))
+        matched = np.zeros(len(models), dtype=bool)
+        src = None
+        for p in range(self.passes):
+            for k, (mult, n_it) in enumerate(zip(self.schedule, self.stage_iterations())):
+                if src is None or (self.visible_only and (p > 0 or k > 0)):
+                    src = [self.source_points(model, T[i], frame) if live[i] else np.zeros((0, 3))
+                           for i, model in enumerate(models)]
+                    src_normals = [_knn_normals(s) for s in src]
+                dist = np.array([mult * self.threshold_frac * model.diameter for model in models])
+                result = batched_gicp(src, src_normals, scene, T, dist, n_it)
+                hit = live & (result.fitness > 0.0)  # nothing within this threshold: the next stage may see it
+                T[hit] = result.poses[hit]
+                matched |= hit
+            if not self.visible_only:
+                break
+        for i in np.nonzero(live)[0]:
+            if not matched[i]:
+                notes[i] = "icp found no correspondences at any stage (or drifted off them); kept init"
+            elif not np.all(np.isfinite(T[i])) or abs(np.linalg.det(T[i, :3, :3]) - 1.0) > 1e-3:
+                notes[i] = "icp diverged (non-rigid or non-finite result); kept init"
+            else:
+                continue
+            T[i] = T_init[i]
+        T[~live] = T_init[~live]
+        return T, notes
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
         """Refine every object of ``frame`` independently (ICP has no scene reasoning)."""

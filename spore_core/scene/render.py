@@ -52,11 +52,12 @@ def _check_window(window: Window | None, size: tuple[int, int]) -> Window:
     return v0, v1, u0, u1
 
 
-def camera_rays(K: np.ndarray, window: Window) -> np.ndarray:
-    """Camera-frame ray directions with z = 1 for the pixels of ``window`` -> (h, w, 3) float64."""
+def camera_rays(K: np.ndarray, window: Window, stride: int = 1) -> np.ndarray:
+    """Camera-frame ray directions with z = 1 for the pixels of ``window`` -> (h, w, 3) float64 (every
+    ``stride``-th row and column from (v0, u0) with ``stride`` > 1: (ceil(h / stride), ceil(w / stride), 3))."""
     v0, v1, u0, u1 = window
-    u = np.arange(u0, u1, dtype=np.float64)
-    v = np.arange(v0, v1, dtype=np.float64)
+    u = np.arange(u0, u1, stride, dtype=np.float64)
+    v = np.arange(v0, v1, stride, dtype=np.float64)
     uu, vv = np.meshgrid(u, v)
     return backproject_pixels(uu, vv, np.ones_like(uu), K)  # the points at depth 1 m (x * 1.0 is exact)
 
@@ -134,6 +135,31 @@ class ObjectRaycaster:
         n_cam32 = n_cam.astype(np.float32)
         n_cam32 *= sign[..., None]
         return depth.reshape(P, h, w), n_cam32.reshape(P, h, w, 3)
+
+
+    def cast_depth(
+        self, T_cam_obj: np.ndarray, K: np.ndarray, window: Window | None, size: tuple[int, int], stride: int = 1
+    ) -> np.ndarray:
+        """Depth only of ONE pose (4, 4) in ``window``, every ``stride``-th row and column from its corner ->
+        (ceil(h / stride), ceil(w / stride)) float32, 0 on a miss; with ``stride`` 1 exactly :meth:`cast`'s depth
+        (the same rays), without its normals (what the ICP's visible source needs)."""
+        T = np.asarray(T_cam_obj, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_cam_obj must be (4, 4), got {T.shape}")
+        if int(stride) < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        K = _check_K(K)
+        v0, v1, u0, u1 = _check_window(window, _check_size(size))
+        rays_cam = camera_rays(K, (v0, v1, u0, u1), int(stride))
+        shape = rays_cam.shape[:2]
+        if rays_cam.size == 0:
+            return np.zeros(shape, np.float32)
+        R, t = T[None, :3, :3], T[None, :3, 3]  # the same operations as cast (bit-identical rays)
+        rays = np.empty((1, shape[0] * shape[1], 6), dtype=np.float32)
+        rays[..., :3] = -np.einsum("pji,pj->pi", R, t)[:, None, :]  # the camera centre in the object frame
+        rays[..., 3:] = rays_cam.reshape(-1, 3) @ R
+        s = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()[0]
+        return np.where(np.isfinite(s), s, 0.0).astype(np.float32).reshape(shape)
 
 
 _CACHE: "weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster]" = weakref.WeakKeyDictionary()
