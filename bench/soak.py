@@ -1,7 +1,8 @@
 """Soak the refiner node through rclpy: frames at 10 Hz (heavier than it can refine) for --seconds.
 
 Starts ``python -m spore_ros.node.refiner`` as a child process on an isolated graph (LOCALHOST discovery, random
-domain id), plays the demo bag's frames in a loop with fresh, increasing stamps, and records
+domain id), plays the demo bag's frames in a loop with fresh, increasing stamps (the wall clock: the node drops
+inputs older than ``sync.max_input_age_s``), and records
 
 - input rate (frames published), output rate (refined_poses received),
 - drops from the node's own counters on /diagnostics: ``frames_replaced`` (keep-latest worker) and
@@ -13,6 +14,9 @@ domain id), plays the demo bag's frames in a loop with fresh, increasing stamps,
 - latency (publish -> refined_poses received, per stamp) p50 / p99,
 - resident memory of the node process (plus its worker process) every few seconds, and its growth after warm-up (median of the last
   quarter minus median of the first quarter; must stay < 50 MB).
+
+The pieces (graph environment, node process, the publishing and collecting rclpy node, bag frames as rclpy
+messages) are shared with bench/transport.py.
 
     .venv/bin/python bench/soak.py                 # 10 minutes, bench/results/soak.json
     .venv/bin/python bench/soak.py --seconds 20 --out /tmp/soak.json
@@ -34,6 +38,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 MAX_GROWTH_MB = 50.0
+#: the node's Fast DDS profile; the publishing side needs it too (its shared-memory segment carries the images)
+FASTDDS_PROFILE = ROOT / "config" / "fastdds.xml"
+
+from spore_ros.node.counters import percentile  # noqa: E402  (one percentile for the node and the benches)
 
 
 def rss_mb(pid: int) -> float:
@@ -53,11 +61,141 @@ def tree_rss_mb(pid: int, worker_pid: int) -> float:
     return rss_mb(pid) + (rss_mb(worker_pid) if worker_pid not in (0, pid) else 0.0)
 
 
-def percentile(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    s = sorted(values)
-    return s[min(len(s) - 1, int(round(q / 100.0 * (len(s) - 1))))]
+def graph_env(domain: int, profile: Path | str | None = FASTDDS_PROFILE) -> dict[str, str]:
+    """Environment of a process on the isolated graph: LOCALHOST discovery, domain ``domain``, and the Fast DDS
+    profile ``profile`` (None: Fast DDS's defaults; the node is told so by an empty variable)."""
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    for var in ("FASTDDS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS", "ROS_STATIC_PEERS"):
+        env.pop(var, None)
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = "" if profile is None else str(profile)
+    return env
+
+
+def start_node(ros_args: list[str], env: dict[str, str], log_path: Path) -> tuple[subprocess.Popen, Any]:
+    """``python -m spore_ros.node.refiner --ros-args <ros_args>``; (process, its log file handle)."""
+    log_fh = open(log_path, "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args], env=env,
+                            stdout=log_fh, stderr=subprocess.STDOUT, cwd=str(ROOT), start_new_session=True)
+    return proc, log_fh
+
+
+def stop_node(proc: subprocess.Popen, timeout_s: float = 10.0) -> bool:
+    """SIGINT, then SIGKILL; True when it exited by itself."""
+    if proc.poll() is not None:
+        return True
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout_s)
+        return True
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+        return False
+
+
+def bag_frames_rclpy(bag: Path) -> list[dict[str, Any]]:
+    """The bag's complete frames as rclpy messages, input name -> message (re-serialised through CDR)."""
+    from rclpy.serialization import deserialize_message
+    from rosbags.typesys import Stores, get_typestore
+
+    from msg_bridge.contract import INPUTS
+    from msg_bridge.types import RCLPY_TYPES
+    from spore_ros.tools.bag_io import read_frames
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    classes = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
+    return [{r: deserialize_message(bytes(store.serialize_cdr(getattr(bf, r), getattr(bf, r).__msgtype__)), c)
+             for r, c in classes.items()} for bf in read_frames(bag) if bf.complete]
+
+
+class Client:
+    """The other end of the node, as a camera driver plus a consumer would be: one rclpy node on its own context
+    with a publisher per input (``reliability``) and subscriptions to refined_poses and /diagnostics; it keeps
+    every refined_poses arrival (time.time_ns, stamp) and the newest node status."""
+
+    def __init__(self, domain: int, name: str, reliability: str = "reliable", depth: int = 10) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        from msg_bridge.contract import INPUTS, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
+        from msg_bridge.types import RCLPY_TYPES
+        from spore_ros.node.qos import make_qos
+
+        if os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") == "":  # graph_env's "no profile": Fast DDS defaults
+            os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE")
+        self._rclpy = rclpy
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.ctx)
+        pub_qos = make_qos(reliability, depth)
+        self.pubs = {r: self.node.create_publisher(RCLPY_TYPES.cls(t), r, pub_qos) for r, t in INPUTS.items()}
+        self.lock = threading.Lock()
+        self.outputs: list[tuple[int, int]] = []  # (receive time ns, stamp ns) per refined_poses
+        self.values: dict[str, str] = {}
+        self.status_count = 0
+        out_qos = make_qos("reliable", 10)
+        self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES]), TOPIC_REFINED_POSES,
+                                      self._on_poses, out_qos)
+        self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS]), TOPIC_DIAGNOSTICS, self._on_diag,
+                                      out_qos)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+
+    def _on_poses(self, msg: Any) -> None:
+        now = time.time_ns()
+        with self.lock:
+            self.outputs.append((now, msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec))
+
+    def _on_diag(self, msg: Any) -> None:
+        from msg_bridge.contract import NODE_NAME
+        from msg_bridge.diagnostics import diagnostics_to_dicts
+
+        for st in diagnostics_to_dicts(msg):
+            if st["name"] == NODE_NAME and "silent_inputs" in st["values"]:
+                with self.lock:
+                    self.values = dict(st["values"])
+                    self.status_count += 1
+
+    def node_values(self) -> dict[str, str]:
+        with self.lock:
+            return dict(self.values)
+
+    def wait_connected(self, node_proc: subprocess.Popen, timeout_s: float, what: str) -> None:
+        """Until the node subscribes every input and publishes refined_poses; RuntimeError naming ``what``."""
+        deadline = time.monotonic() + timeout_s
+        while not (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                   and self.node.count_publishers("/refined_poses") > 0):
+            if time.monotonic() > deadline or node_proc.poll() is not None:
+                raise RuntimeError(f"the refiner did not come up; see {what}")
+            time.sleep(0.2)
+
+    def publish(self, msgs: dict[str, Any], stamp_ns: int) -> None:
+        """Stamp every message of a frame with ``stamp_ns`` and publish it on its input."""
+        for m in msgs.values():
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        for r, pub in self.pubs.items():
+            pub.publish(msgs[r])
+
+    def wait_settled(self, timeout_s: float, done: Any = None) -> dict[str, str]:
+        """The node status once two statuses in a row are equal (and ``done(values)``, if given, holds), or the
+        last one after ``timeout_s``: nothing more in flight."""
+        deadline = time.monotonic() + timeout_s
+        last: dict[str, str] = {}
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            v = self.node_values()
+            if v and v == last and (done is None or done(v)):
+                return v
+            last = v
+        return self.node_values()
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=2)
+        self._spin.join(5)
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.ctx)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,139 +213,59 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--seconds and --rate must be > 0")
     warmup = args.warmup if args.warmup is not None else 0.2 * args.seconds
 
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.serialization import deserialize_message
-    from rosbags.typesys import Stores, get_typestore
+    from msg_bridge.contract import INPUTS
 
-    from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
-    from msg_bridge.diagnostics import diagnostics_to_dicts
-    from msg_bridge.types import RCLPY_TYPES
-    from spore_ros.tools.bag_io import read_frames
-    from spore_ros.node.qos import make_qos
-
-    classes = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
-    poses_cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES])
-    diagnostics_cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS])
-    store = get_typestore(Stores.ROS2_JAZZY)
-    frames = [{r: deserialize_message(bytes(store.serialize_cdr(getattr(bf, r), getattr(bf, r).__msgtype__)), c)
-               for r, c in classes.items()} for bf in read_frames(args.bag) if bf.complete]
-
+    frames = bag_frames_rclpy(args.bag)
     domain = random.SystemRandom().randint(101, 200)
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = graph_env(domain)
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTRTPS_DEFAULT_PROFILES_FILE=str(FASTDDS_PROFILE))
     log_path = args.out.with_suffix(".node.log")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    log_fh = open(log_path, "wb")
-    node_proc = subprocess.Popen(
-        [sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", "-p", f"refiner.backend:={args.backend}",
-         "-p", f"refiner.worker:={args.worker}"],
-        env=env, stdout=log_fh, stderr=subprocess.STDOUT, cwd=str(ROOT), start_new_session=True)
-
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    node = rclpy.create_node("spore_soak", context=ctx)
-    qos = make_qos("reliable", 10)
-    pubs = {r: node.create_publisher(c, r, qos) for r, c in classes.items()}
-    lock = threading.Lock()
-    sent: dict[int, float] = {}
-    latencies: list[float] = []
-    received: list[float] = []
-    node_values: dict[str, str] = {}
-
-    def on_poses(msg: Any) -> None:
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        with lock:
-            t = sent.pop(stamp, None)
-            received.append(time.monotonic())
-            if t is not None:
-                latencies.append((time.monotonic() - t) * 1000.0)
-
-    def on_diag(msg: Any) -> None:
-        for st in diagnostics_to_dicts(msg):
-            if st["name"] == NODE_NAME and "silent_inputs" in st["values"]:
-                with lock:
-                    node_values.clear()
-                    node_values.update(st["values"])
-
-    def worker_pid() -> int:
-        with lock:
-            return int(node_values.get("worker_pid", 0))
-
-    node.create_subscription(poses_cls, TOPIC_REFINED_POSES, on_poses, qos)
-    node.create_subscription(diagnostics_cls, TOPIC_DIAGNOSTICS, on_diag, qos)
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-    spin = threading.Thread(target=executor.spin, daemon=True)
-    spin.start()
-
+    node_proc, log_fh = start_node(["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"],
+                                   env, log_path)
+    client = Client(domain, "spore_soak")
     rc = 0
     memory: list[tuple[float, float]] = []
     n_pub = 0
     try:
-        deadline = time.monotonic() + 120.0
-        while not (all(p.get_subscription_count() > 0 for p in pubs.values())
-                   and node.count_publishers("/refined_poses") > 0):
-            if time.monotonic() > deadline or node_proc.poll() is not None:
-                raise RuntimeError(f"the refiner did not come up; see {log_path}")
-            time.sleep(0.2)
+        client.wait_connected(node_proc, 120.0, str(log_path))
         time.sleep(1.0)  # let the reliable publishers match before the first frame
         print(f"soak: node up (pid {node_proc.pid}, domain {domain}), publishing {args.rate:g} Hz for "
               f"{args.seconds:g} s with backend {args.backend}")
         t0 = time.monotonic()
-        stamp = 1_800_000_000_000_000_000
+        stamp = 0
         period = 1.0 / args.rate
         next_mem = t0
         while (now := time.monotonic()) - t0 < args.seconds:
-            msgs = frames[n_pub % len(frames)]
-            stamp += int(period * 1e9)
-            for m in msgs.values():
-                m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-            with lock:
-                sent[stamp] = time.monotonic()
-            for r in classes:
-                pubs[r].publish(msgs[r])
+            stamp = max(stamp + 1, time.time_ns())  # the publish time (wall clock, as the node's clock)
+            client.publish(frames[n_pub % len(frames)], stamp)
             n_pub += 1
             if now >= next_mem:
-                memory.append((round(now - t0, 1), round(tree_rss_mb(node_proc.pid, worker_pid()), 1)))
+                worker_pid = int(client.node_values().get("worker_pid", 0))
+                memory.append((round(now - t0, 1), round(tree_rss_mb(node_proc.pid, worker_pid), 1)))
                 next_mem = now + max(2.0, args.seconds / 100.0)
             if node_proc.poll() is not None:
                 raise RuntimeError(f"the refiner died (exit {node_proc.returncode}); see {log_path}")
             time.sleep(max(0.0, t0 + n_pub * period - time.monotonic()))
         t_pub = time.monotonic() - t0
-        # drain: the frame being refined finishes, the node's status (published every second) catches up
-        drain_deadline = time.monotonic() + 30.0
-        last_values: dict[str, str] = {}
-        while time.monotonic() < drain_deadline:
-            time.sleep(1.0)
-            with lock:
-                v = dict(node_values)
+
+        def drained(v: dict[str, str]) -> bool:  # the frame being refined finished, the status caught up
             n_in = int(v.get("frames_in", -1))
-            settled = (n_in >= 0 and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
-                       and all(int(v.get(f"received.{r}", -1)) >= n_pub for r in classes))
-            if settled and v == last_values:  # two equal statuses in a row: nothing more in flight
-                break
-            last_values = v
-        memory.append((round(time.monotonic() - t0, 1), round(tree_rss_mb(node_proc.pid, worker_pid()), 1)))
+            return (n_in >= 0 and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
+                    and all(int(v.get(f"received.{r}", -1)) >= n_pub for r in INPUTS))
+
+        v = client.wait_settled(30.0, drained)
+        memory.append((round(time.monotonic() - t0, 1),
+                       round(tree_rss_mb(node_proc.pid, int(v.get("worker_pid", 0))), 1)))
     finally:
-        if node_proc.poll() is None:
-            node_proc.send_signal(signal.SIGINT)
-            try:
-                node_proc.wait(10)
-            except subprocess.TimeoutExpired:
-                node_proc.kill()
-                node_proc.wait(5)
-                rc = 1
-        executor.shutdown(timeout_sec=2)
-        spin.join(5)
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
+        rc = 0 if stop_node(node_proc) else 1
+        with client.lock:
+            outputs = list(client.outputs)
+        client.close()
         log_fh.close()
 
-    with lock:
-        v = dict(node_values)
-        lat = list(latencies)
-        n_out = len(received)
+    lat = [(t - s) * 1e-6 for t, s in outputs]  # publish (= stamp) -> refined_poses received, ms
+    n_out = len(outputs)
     n_in = int(v.get("frames_in", 0))
     refined, rejected, replaced = (int(v.get(k, 0)) for k in ("frames_refined", "frames_rejected", "frames_replaced"))
     after = [m for t, m in memory if t >= warmup]
@@ -218,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     peak = (max(after) - after[0]) if after else 0.0
     # the node's books must balance, and so must transport: every input message published reached a callback
     # (received.<input>), or the difference is reported per input as lost in transport
-    received = {r: int(v.get(f"received.{r}", 0)) for r in classes}
+    received = {r: int(v.get(f"received.{r}", 0)) for r in INPUTS}
     lost_by_input = {r: n_pub - n for r, n in received.items()}
     balanced = refined + rejected == n_in and n_out == refined and received["depth"] == n_in
     no_transport_loss = all(n == 0 for n in lost_by_input.values())
@@ -246,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         "balanced": balanced,
         "latency_ms_p50": round(percentile(lat, 50), 1),
         "latency_ms_p99": round(percentile(lat, 99), 1),
+        "node_stamp_latency_ms_p50": v.get("stamp_latency_ms_p50", ""),
+        "node_stamp_latency_ms_p99": v.get("stamp_latency_ms_p99", ""),
         "rss_mb": memory,
         "warmup_s": warmup,
         "rss_growth_after_warmup_mb": round(growth, 1),

@@ -13,12 +13,15 @@
       worker: "process"  # process | thread
       worker_nice: 10  # [0, 19]
       worker_threads: 0  # [0, 256], 0 = the libraries' defaults
+      frame_timeout_s: 30.0  # [0.0, 86400.0], per-frame budget (0 = none): the worker process is killed past it
     sync:
       queue_size: 5  # [1, 100]
       slop_s: 0.05  # [0.0, 10.0]
       reset_backwards_s: 1.0  # [0.0, 86400.0]
+      max_input_age_s: 5.0  # [0.0, 86400.0], inputs older on arrival are dropped (0 = off: bags without sim time)
+      camera_info: "latest"  # latest (newest per frame_id) | stamp (matched by stamp)
     limits:
-      max_pixels: 16777216  # [1, 1073741824]
+      max_pixels: 2304000  # [1, 1073741824], 1920 x 1200
       min_mask_pixels: 50  # [0, 16777216]
       max_objects: 64  # [1, 4096]
       min_init_in_mask: 0.1  # [0.0, 1.0]
@@ -32,14 +35,14 @@
       qos_depth: 5  # [1, 1000]
     qos:
       depth:
-        reliability: "reliable"  # reliable | best_effort
+        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       camera_info:
-        reliability: "reliable"  # reliable | best_effort
+        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       masks:
-        reliability: "reliable"  # reliable | best_effort
+        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       initial_poses:
-        reliability: "reliable"  # reliable | best_effort
+        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]

@@ -23,6 +23,10 @@ INPUTS: tuple[str, ...] = tuple(contract.INPUTS)
 
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
 WORKER_MODES: tuple[str, ...] = ("process", "thread")
+CAMERA_INFO_MODES: tuple[str, ...] = ("latest", "stamp")
+#: parameters every rclpy node may be given that are not the refiner's own (REP / rclpy standard)
+ROS_STANDARD_PARAMS: tuple[str, ...] = ("use_sim_time", "start_type_description_service")
+ROS_STANDARD_PREFIXES: tuple[str, ...] = ("qos_overrides.",)
 
 
 @dataclass(frozen=True)
@@ -69,12 +73,26 @@ def _specs() -> tuple[ParamSpec, ...]:
                   "BLAS; refiner.worker 'process' only); 0 = the libraries' defaults (all cores). On a machine "
                   "shared with the camera driver and the middleware, 1 can refine faster than all cores fighting "
                   "them", 0, 256),
+        ParamSpec("refiner.frame_timeout_s", 30.0,
+                  "per-frame time budget, seconds (0 = none): a process worker still refining after this is killed "
+                  "and respawned, the frame counted 'timeout'; a thread worker cannot be killed, its frame is "
+                  "counted in frames_late", 0.0, 86400.0),
         ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
         ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
         ParamSpec("sync.reset_backwards_s", 1.0,
-                  "a stamp this far (s) behind the newest on its input clears the buffers (looped bag replay)",
-                  0.0, 86400.0),
-        ParamSpec("limits.max_pixels", 4096 * 4096, "images with more pixels than this are rejected", 1, 1 << 30),
+                  "stamps this far (s) behind the last matched frame are backwards: a run of them (3 in a row, or "
+                  "lasting this long in wall time) clears the buffers (looped bag replay); a single one is dropped "
+                  "as out of order", 0.0, 86400.0),
+        ParamSpec("sync.max_input_age_s", 5.0,
+                  "inputs whose stamp is older than this on arrival (node clock now - stamp, seconds) are dropped "
+                  "and counted (rejected.stale, lost.<input>.stale); 0 = no limit (replaying a bag without "
+                  "use_sim_time)", 0.0, 86400.0),
+        ParamSpec("sync.camera_info", "latest",
+                  "'latest': the newest camera_info received for the depth image's frame_id is used (static or "
+                  "slower camera_info); 'stamp': camera_info is matched by stamp like the other inputs",
+                  choices=CAMERA_INFO_MODES),
+        ParamSpec("limits.max_pixels", 1920 * 1200,
+                  "images with more pixels than this are rejected (default: 1920 x 1200 depth cameras)", 1, 1 << 30),
         ParamSpec("limits.min_mask_pixels", 50,
                   "objects with fewer valid mask pixels pass through unrefined and flagged", 0, 1 << 24),
         ParamSpec("limits.max_objects", 64, "frames whose mask holds more object ids are rejected (too_many_objects)",
@@ -92,8 +110,9 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
     ]
     for topic in INPUTS:
-        specs.append(ParamSpec(f"qos.{topic}.reliability", "reliable", f"QoS reliability of the '{topic}' input",
-                               choices=RELIABILITIES))
+        specs.append(ParamSpec(f"qos.{topic}.reliability", "best_effort",
+                               f"QoS reliability of the '{topic}' input (best_effort, as REP 2003's sensor-data QoS, "
+                               "accepts reliable and best-effort publishers)", choices=RELIABILITIES))
         specs.append(ParamSpec(f"qos.{topic}.depth", 5, f"QoS history depth of the '{topic}' input", 1, 1000))
     return tuple(specs)
 
@@ -122,9 +141,12 @@ class NodeParams:
     worker: str
     worker_nice: int
     worker_threads: int
+    frame_timeout_s: float
     queue_size: int
     slop_s: float
     reset_backwards_s: float
+    max_input_age_s: float
+    camera_info: str
     max_pixels: int
     min_mask_pixels: int
     max_objects: int
@@ -176,9 +198,12 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         worker=v["refiner.worker"],
         worker_nice=v["refiner.worker_nice"],
         worker_threads=v["refiner.worker_threads"],
+        frame_timeout_s=v["refiner.frame_timeout_s"],
         queue_size=v["sync.queue_size"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],
+        max_input_age_s=v["sync.max_input_age_s"],
+        camera_info=v["sync.camera_info"],
         max_pixels=v["limits.max_pixels"],
         min_mask_pixels=v["limits.min_mask_pixels"],
         max_objects=v["limits.max_objects"],
@@ -192,13 +217,107 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
     )
 
 
-def declare(node: Any) -> NodeParams:
-    """Declare every parameter of :data:`PARAM_SPECS` on an rclpy ``node`` (read-only, with descriptors) and
-    return the validated values. Out-of-range overrides raise rclpy's InvalidParameterValueException at
-    declaration; bad choices or combinations raise ValueError."""
-    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+def _type_ok(spec: ParamSpec, value: Any) -> bool:
+    want = type(spec.default)
+    if want is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return type(value) is want
+
+
+def _standard(name: str) -> bool:
+    return name in ROS_STANDARD_PARAMS or name.startswith(ROS_STANDARD_PREFIXES)
+
+
+def check_given(given: Mapping[str, Any], source: str = "") -> tuple[dict[str, Any], list[str]]:
+    """Sort parameter values given to the node (``name -> value``: its overrides) into the refiner's own, with
+    the int that YAML writes for a whole float turned into that float, and the problems: names the refiner does not
+    declare (with the nearest known name) and values of the wrong type. ROS-standard names (``use_sim_time``,
+    ``qos_overrides.*``) are left to rclpy. ``source`` prefixes each problem (e.g. ``"-p "``)."""
+    import difflib
 
     values: dict[str, Any] = {}
+    problems: list[str] = []
+    for name, value in given.items():
+        spec = SPEC_BY_NAME.get(name)
+        if spec is None:
+            if not _standard(name):
+                near = difflib.get_close_matches(name, list(SPEC_BY_NAME), n=1)
+                hint = f" (did you mean {near[0]}?)" if near else ""
+                problems.append(f"{source}unknown parameter {name}{hint}")
+            continue
+        if not _type_ok(spec, value):
+            problems.append(f"{source}parameter {name} must be {type(spec.default).__name__}, "
+                            f"got {type(value).__name__} {_short(value)}")
+            continue
+        values[name] = float(value) if isinstance(spec.default, float) else value
+    return values, problems
+
+
+def _short(value: Any, n: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _rcl_value(text: str) -> Any:
+    """A ``-p name:=value`` value typed as rcl types it (YAML scalars: bool words, integers, floats such as
+    ``1e-2`` or ``.inf``, quoted or other text as strings, ``[...]`` as a list)."""
+    import re
+
+    t = text.strip()
+    if t[:1] in ("'", '"'):
+        return t[1:-1]
+    if t[:1] == "[":
+        return [t]
+    if t.lower() in ("true", "yes", "on"):
+        return True
+    if t.lower() in ("false", "no", "off"):
+        return False
+    if re.fullmatch(r"[+-]?\d+", t):
+        return int(t)
+    try:
+        return float(t.replace(".inf", "inf").replace(".nan", "nan"))
+    except ValueError:
+        return t
+
+
+def command_line_problems(argv: list[str], node_name: str = contract.NODE_NAME) -> list[str]:
+    """Problems of the ``-p`` / ``--param`` overrides in ``argv`` (inside ``--ros-args``) that apply to
+    ``node_name``: unknown names and wrong types. Checked here because rcl drops a ``-p`` whose type differs from
+    the same parameter in a params file without a word (``-p sync.slop_s:=fast`` with config/refiner.yaml)."""
+    given: dict[str, Any] = {}
+    in_ros, expect = False, False
+    for arg in argv:
+        if expect:
+            expect = False
+            target, sep, value = arg.partition(":=")
+            node, colon, name = target.rpartition(":")
+            if sep and (not colon or node.lstrip("/").split("/")[-1] == node_name):
+                given[name] = _rcl_value(value)
+        elif arg == "--ros-args":
+            in_ros = True
+        elif arg == "--":
+            in_ros = False
+        elif in_ros and arg in ("-p", "--param"):
+            expect = True
+    return check_given(given, "-p ")[1]
+
+
+def declare(node: Any) -> NodeParams:
+    """Declare every parameter of :data:`PARAM_SPECS` on an rclpy ``node`` (read-only, with descriptors) and
+    return the validated values.
+
+    The node must be created with ``automatically_declare_parameters_from_overrides=True``, so that every
+    parameter it was given (params files, ``-p``, ``parameter_overrides``) is visible through the public
+    ``get_parameters_by_prefix``: names the refiner does not know, wrong types, values out of range and bad
+    combinations all raise one ValueError naming every offending parameter. The given values are then declared
+    again with their descriptors (typed, ranged, read-only)."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    given = {name: param.value for name, param in node.get_parameters_by_prefix("").items()}
+    values, problems = check_given(given)
+    if problems:
+        raise ValueError("bad parameters: " + "; ".join(problems))
+    result = params_from_values(values)
     for s in PARAM_SPECS:
         desc = s.description
         if s.choices is not None:
@@ -208,8 +327,10 @@ def declare(node: Any) -> NodeParams:
             d.integer_range = [IntegerRange(from_value=int(s.lo), to_value=int(s.hi), step=0)]
         elif s.lo is not None:
             d.floating_point_range = [FloatingPointRange(from_value=float(s.lo), to_value=float(s.hi), step=0.0)]
-        values[s.name] = node.declare_parameter(s.name, s.default, d).value
-    return params_from_values(values)
+        if node.has_parameter(s.name):
+            node.undeclare_parameter(s.name)  # declared from the overrides, untyped: declared again, typed
+        node.declare_parameter(s.name, values.get(s.name, s.default), d, ignore_override=True)
+    return result
 
 
 def share_dir() -> Path:

@@ -31,6 +31,13 @@ from spore_ros.node.qos import make_qos
 
 ROOT = Path(__file__).resolve().parents[1]
 BAG = Path(os.environ.get("SPORE_DEMO_BAG", ROOT / "bags" / "demo.mcap"))
+#: the node's Fast DDS profile (large shared-memory segment). The segment belongs to the *sending* participant, so
+#: the in-test publishers need it as much as the node: without it a best-effort subscription loses 20-60 % of
+#: 600 KB+ images (docs/ros_interface.md). Fast DDS reads it once per process, at the first participant, so it is
+#: set when this module is imported (collection time, before any test creates a participant); child processes
+#: inherit it through ros_env().
+FASTDDS_PROFILE = ROOT / "config" / "fastdds.xml"
+os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
 #: input name -> rclpy message class, in synchroniser order (from the topic contract)
 INPUT_CLASSES: dict[str, type] = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
 
@@ -83,6 +90,17 @@ def set_stamp(msgs: dict[str, Any], stamp_ns: int) -> dict[str, Any]:
 
 def stamp_ns(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def run_refiner(env: dict[str, str], ros_args: list[str], timeout_s: float = 90.0) -> subprocess.CompletedProcess:
+    """``python -m spore_ros.node.refiner --ros-args ...`` run to its end (a start-up error), output captured."""
+    return subprocess.run([sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args], env=env,
+                          cwd=str(ROOT), capture_output=True, text=True, timeout=timeout_s)
+
+
+def now_ns() -> int:
+    """The node's clock (system time, no use_sim_time) in nanoseconds: stamps that are not stale."""
+    return time.time_ns()
 
 
 class RefinerProcess:

@@ -16,7 +16,8 @@ import yaml
 
 from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
-    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, pick_domain_id, ros_env, set_stamp, stamp_ns,
+    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, ros_env, run_refiner,
+    set_stamp, stamp_ns,
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
@@ -40,14 +41,17 @@ def frames():
 
 @pytest.fixture(scope="module")
 def ros(tmp_path_factory, frames):
-    """(harness, refiner process): the node runs the ICP backend with a pixel limit of exactly one frame."""
+    """(harness, refiner process): the node runs the ICP backend with a pixel limit of exactly one frame, no input
+    age limit (the tests use the bag's 2023 stamps) and a reliable camera_info subscription (the QoS-mismatch
+    test offers it a best-effort publisher); the other inputs keep the default, best effort."""
     h, w = int(frames[0].depth.height), int(frames[0].depth.width)
     domain = pick_domain_id()
     harness = Harness(domain)
     proc = RefinerProcess(
         tmp_path_factory.mktemp("node") / "refiner.log", ros_env(domain),
         ["-p", "refiner.backend:=icp", "-p", f"limits.max_pixels:={h * w}", "-p", "diagnostics.period_s:=0.2",
-         "-p", "watchdog.timeout_s:=2.0"],
+         "-p", "watchdog.timeout_s:=2.0", "-p", "sync.max_input_age_s:=0.0",
+         "-p", "qos.camera_info.reliability:=reliable"],
     )
     try:
         proc.wait_log(r"subscribed /depth", 90)
@@ -103,9 +107,12 @@ def test_node_status_reports_rate_latency_and_counts(ros):
     harness, _ = ros
     vals = harness.node_values()
     for key in ("input_rate_hz", "latency_ms_mean", "frames_in", "frames_refined", "frames_rejected",
-                "frames_replaced", "dropped.depth", "silent_inputs"):
+                "frames_replaced", "dropped.depth", "silent_inputs", "stamp_latency_ms_p50", "stamp_latency_ms_p99",
+                "frames_late"):
         assert key in vals, key
     assert float(vals["latency_ms_mean"]) > 0
+    # the bag's stamps are years old: what a user would see as stamp-to-publish latency says so
+    assert float(vals["stamp_latency_ms_p99"]) >= float(vals["stamp_latency_ms_p50"]) > 1e3
 
 
 def _mask_ids(msgs) -> np.ndarray:
@@ -167,6 +174,11 @@ def _non_unit_quaternion(msgs):
     q.x, q.y, q.z, q.w = 2 * q.x, 2 * q.y, 2 * q.z, 2 * q.w
 
 
+def _camera_never_seen(msgs):
+    for role in ("depth", "masks", "initial_poses"):  # no camera_info has ever come for this frame_id
+        msgs[role].header.frame_id = "another_camera_optical_frame"
+
+
 BAD_INPUTS = [
     ("pose_count_mismatch", _drop_pose, None),
     ("frame_mismatch", _poses_in_another_frame, None),
@@ -176,7 +188,7 @@ BAD_INPUTS = [
     ("too_many_pixels", _too_many_pixels, None),
     ("non_finite_pose", _nan_quaternion, None),
     ("bad_quaternion", _non_unit_quaternion, None),
-    ("missing_camera_info", None, ("depth", "masks", "initial_poses")),
+    ("missing_camera_info", _camera_never_seen, ("depth", "masks", "initial_poses")),
 ]
 
 
@@ -189,10 +201,10 @@ def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangl
     if mangle is not None:
         mangle(bad)
     harness.publish(bad, roles or tuple(harness.pubs))
-    if reason != "missing_camera_info":  # that one is only known once a later frame passes it over
-        vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
-        assert vals["last_rejection.reason"] == reason
-        assert int(vals["last_rejection.stamp_ns"]) == stamp_ns(bad["depth"])
+    vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
+    assert vals["last_rejection.reason"] == reason
+    assert int(vals["last_rejection.stamp_ns"]) == stamp_ns(bad["depth"])
+    assert len(vals["last_rejection.detail"]) <= 256
     refine(ros, frame_msgs(good), next_stamp(frames))
     vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
     assert int(vals[f"rejected.{reason}"]) == before + 1
@@ -214,6 +226,45 @@ def test_an_unknown_id_is_passed_through_and_the_known_objects_refined(ros, fram
     diag = harness.wait(lambda: harness.frame_diagnostics(stamp), RESULT_TIMEOUT_S, f"diagnostics at {stamp}")
     assert int(diag[0]["values"]["passed_through.unknown_id"]) >= 1
     assert diag[-1]["values"]["object_id"] == "99" and diag[-1]["values"]["refined"] == "false"
+
+
+def test_a_frame_without_camera_info_uses_the_latest_one(ros, frames):
+    harness, _ = ros
+    msgs = set_stamp(frame_msgs(frames[0]), next_stamp(frames))
+    harness.publish(msgs, ("depth", "masks", "initial_poses"))  # sync.camera_info: latest (the default)
+    stamp = stamp_ns(msgs["depth"])
+    harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, "the frame refined without its camera_info")
+
+
+def _one_pixel_depth(msgs, stamp: int):
+    d = copy.deepcopy(msgs["depth"])
+    d.height, d.width, d.step, d.data = 1, 1, 2, b"\x01\x00"
+    d.header.stamp.sec, d.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+    return d
+
+
+def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(ros, frames):
+    harness, _ = ros
+    resets = harness.counter("sync_resets")
+    future = 2_100_000_000 * 1_000_000_000  # the year 2036 (stamp seconds are int32)
+    for k in range(8):  # more than sync.queue_size (5): the strays must not crowd the real frames out
+        msgs = frame_msgs(frames[0])
+        harness.pubs["depth"].publish(_one_pixel_depth(msgs, future + k))
+        refine(ros, msgs, next_stamp(frames))
+    assert harness.counter("sync_resets") == resets
+    # the strays still queued leave with the next reset (a looped frame), each counted as a rejection
+    bf = frames[0]
+    n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
+    harness.publish(frame_msgs(bf))
+    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S,
+                 "the looped frame")
+
+    def balanced():
+        v = harness.node_values()
+        return v if int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"]) else None
+
+    vals = harness.wait(balanced, 10, "every frame, stray or real, refined or rejected")
+    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, str(sorted(k for k in vals if k.startswith("rejected.")))
 
 
 def test_stamp_out_of_order_is_reported(ros, frames):
@@ -328,16 +379,18 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
 
 def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     harness, proc = ros
-    from sensor_msgs.msg import Image
-
     from spore_ros.node.qos import make_qos
 
-    # a sensor-data style publisher: best effort cannot serve the node's reliable subscription
-    pub = harness.node.create_publisher(Image, "depth", make_qos("best_effort", 5))
+    from sensor_msgs.msg import CameraInfo
+
+    # a best-effort publisher cannot serve a reliable subscription (the fixture's camera_info: the default,
+    # best effort, accepts both)
+    pub = harness.node.create_publisher(CameraInfo, "camera_info", make_qos("best_effort", 5))
     try:
-        proc.wait_log(r"incompatible QoS on input 'depth'.*RELIABILITY", 30)
+        proc.wait_log(r"incompatible QoS on input 'camera_info'.*RELIABILITY", 30)
         vals = harness.wait_counter("frames_in", 0, 1)
-        harness.wait(lambda: "qos_incompatible.depth" in harness.node_values(), 10, "qos_incompatible on /diagnostics")
+        harness.wait(lambda: "qos_incompatible.camera_info" in harness.node_values(), 10,
+                     "qos_incompatible on /diagnostics")
     finally:
         harness.node.destroy_publisher(pub)
     assert vals
@@ -345,21 +398,24 @@ def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
 
 def test_watchdog_names_silent_inputs(ros):
     _, proc = ros
-    # nothing has been published for a while: the watchdog (timeout 2 s here) names the inputs
-    m = proc.wait_log(r"inputs without messages: .*'/camera_info' silent for [0-9.]+ s since the last one: "
-                      r"(\d+) publisher\(s\)", 30)
-    assert int(m.group(1)) >= 1
+    # nothing has been published for a while: the watchdog (timeout 2 s here) names the inputs, but not
+    # camera_info, which with sync.camera_info: latest may be published once (latched) and never again
+    m = proc.wait_log(r"inputs without messages: .*'/depth' silent for [0-9.]+ s since the last one: "
+                      r"(\d+) publisher\(s\)[^\n]*", 30)
+    assert int(m.group(1)) >= 1 and "/camera_info" not in m.group(0)
 
 
 def test_looped_replay_resets_and_keeps_refining(ros, frames):
     harness, _ = ros
-    resets = harness.counter("sync_resets")
     bf = frames[0]
+    refine(ros, frame_msgs(bf), next_stamp(frames))
+    resets = harness.counter("sync_resets")
     msgs = frame_msgs(bf)  # the bag's first stamp again: far behind everything sent so far
+    n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
     harness.publish(msgs)
-    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) >= 2, RESULT_TIMEOUT_S,
+    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S,
                  "the looped frame refined again")
-    assert harness.counter("sync_resets") >= resets + 1
+    harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, 10, "the reset counted")
 
 
 def test_config_file_matches_parameter_table():
@@ -382,6 +438,8 @@ def test_config_file_matches_parameter_table():
     ({"sync.slop_s": "fast"}, "sync.slop_s must be float"),
     ({"sync.slop_s": 0.5, "sync.reset_backwards_s": 0.1}, "reset_backwards_s"),
     ({"qos.depth.reliability": "sometimes"}, "qos.depth.reliability"),
+    ({"sync.camera_info": "sometimes"}, "sync.camera_info"),
+    ({"sync.max_input_age_s": -1.0}, "sync.max_input_age_s"),
     ({"objects.registry": " "}, "objects.registry"),
     ({"no.such": 1}, "unknown parameter"),
 ])
@@ -390,27 +448,104 @@ def test_bad_parameters_are_rejected_with_the_name(values, match):
         params_from_values(values)
 
 
-def test_thread_worker_refines_in_the_node_process_and_resets_on_a_loop(tmp_path, frames):
-    """``refiner.worker: thread``: the same code path as the process worker, with the pipeline in the node."""
+def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and_reset_on_a_loop(tmp_path, frames):
+    """The node at its defaults (but backend ``init`` and ``refiner.worker: thread``, the same code path as the
+    process worker with the pipeline in the node): best-effort subscriptions (REP 2003) hear reliable and
+    best-effort publishers, camera_info is the latest per frame_id, inputs older than 5 s are dropped and counted,
+    and a looped stream (stamps 3 s back, a run of backwards stamps) resets the synchroniser and the pipeline."""
+    from spore_ros.node.qos import make_qos
+
     domain = pick_domain_id()
     harness = Harness(domain)
-    proc = RefinerProcess(tmp_path / "thread.log", ros_env(domain),
+    proc = RefinerProcess(tmp_path / "defaults.log", ros_env(domain),
                           ["-p", "refiner.backend:=init", "-p", "refiner.worker:=thread",
                            "-p", "diagnostics.period_s:=0.2"])
+    best_effort = {r: harness.node.create_publisher(type(m), r, make_qos("best_effort", 5))
+                   for r, m in frame_msgs(frames[0]).items() if r in harness.pubs}
     try:
         proc.wait_log(r"\(worker: thread\)", 90)
         harness.wait_connected(30)
-        stamp = next_stamp(frames)
-        refine((harness, proc), frame_msgs(frames[0]), stamp)
-        bf = frames[0]  # the bag's own stamp: far behind, so the synchroniser resets and the pipeline with it
-        harness.publish(frame_msgs(bf))
-        harness.wait(lambda: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, "the looped frame refined")
-        vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 2 and v, 10,
-                            "both frames counted")
+        t0 = now_ns()
+        refine((harness, proc), frame_msgs(frames[0]), t0)  # a reliable publisher
+        msgs = set_stamp(frame_msgs(frames[1]), t0 + 100_000_000)
+        for r, pub in best_effort.items():  # a sensor-data (best-effort) publisher
+            pub.publish(msgs[r])
+        harness.wait(lambda: harness.poses_at(t0 + 100_000_000), RESULT_TIMEOUT_S, "the best-effort frame")
+        no_info = set_stamp(frame_msgs(frames[0]), t0 + 200_000_000)
+        harness.publish(no_info, ("depth", "masks", "initial_poses"))  # camera_info: the latest one
+        harness.wait(lambda: harness.poses_at(t0 + 200_000_000), RESULT_TIMEOUT_S, "the frame without camera_info")
+
+        harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
+        vals = harness.wait_counter("rejected.stale", 1, 30)
+        harness.wait(lambda: int(harness.node_values().get("lost.masks.stale", 0)) >= 1, 10, "lost.masks.stale")
+        assert vals["last_rejection.reason"] == "stale" and "sync.max_input_age_s" in vals["last_rejection.detail"]
+
+        looped = t0 - 3_000_000_000  # 3 s back: backwards (> reset_backwards_s), not stale (< 5 s)
+        refine((harness, proc), frame_msgs(frames[0]), looped)
+        vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10,
+                            "four frames counted")
         assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
         assert int(vals["worker_starts"]) == 0 and int(vals["sync_resets"]) >= 1
         assert int(vals["frames_in"]) == int(vals["frames_refined"]) + int(vals["frames_rejected"])
+        assert not any(k.startswith("qos_incompatible.") for k in vals)
+        assert float(vals["stamp_latency_ms_p50"]) < 5000.0
+        assert harness.poses_at(frames[0].stamp_ns) is None  # the stale frame published nothing
     finally:
         harness.close()
         code = proc.stop()
-    assert code == 0 and "Traceback" not in proc.log(), proc.log()
+    log = proc.log()
+    assert code == 0 and "Traceback" not in log, log
+    import importlib.util
+
+    if importlib.util.find_spec("vision_msgs") is None:  # no wheel: said once, at start
+        assert log.count("vision_msgs not installed: not publishing refined_detections") == 1, log
+    else:
+        assert "/refined_detections" in log
+    assert "camera_info latest" in log and "QoS best_effort" in log and "Fast DDS" in log
+
+
+def _params_file(tmp_path, text: str):
+    path = tmp_path / "params.yaml"
+    path.write_text("/**:\n  ros__parameters:\n" + text)
+    return path
+
+
+@pytest.mark.parametrize("case", ["typo in a params file", "wrong-typed -p over the default file",
+                                  "wrong-typed value in a params file"])
+def test_unknown_or_wrong_typed_parameters_stop_the_node_naming_them(tmp_path, case):
+    if case == "typo in a params file":
+        args, name = ["--params-file", str(_params_file(tmp_path, "    sync:\n      slop_sec: 0.1\n"))], "slop_sec"
+    elif case == "wrong-typed -p over the default file":  # rcl alone drops this -p without a word
+        args, name = ["-p", "sync.slop_s:=fast"], "sync.slop_s"
+    else:
+        args, name = ["--params-file", str(_params_file(tmp_path, "    limits:\n      max_objects: many\n"))], \
+            "limits.max_objects"
+    res = run_refiner(ros_env(pick_domain_id()), ["-p", "refiner.backend:=init", *args])
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert name in res.stderr and "cannot start" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("given,problem", [
+    ({"sync.slop_sec": 0.1}, "unknown parameter sync.slop_sec (did you mean sync.slop_s?)"),
+    ({"sync.slop_s": "fast"}, "parameter sync.slop_s must be float, got str 'fast'"),
+    ({"outputs.plane": 1}, "parameter outputs.plane must be bool"),
+    ({"sync.queue_size": 2.5}, "parameter sync.queue_size must be int"),
+])
+def test_check_given_names_unknown_and_wrong_typed_parameters(given, problem):
+    from spore_ros.params import check_given
+
+    values, problems = check_given(given)
+    assert values == {} and len(problems) == 1 and problem in problems[0]
+
+
+def test_check_given_allows_ros_standard_names_and_ints_for_floats():
+    from spore_ros.params import check_given, command_line_problems
+
+    values, problems = check_given({"use_sim_time": True, "qos_overrides./depth.subscription.depth": 3,
+                                    "sync.slop_s": 1, "sync.camera_info": "stamp"})
+    assert problems == [] and values == {"sync.slop_s": 1.0, "sync.camera_info": "stamp"}
+    assert isinstance(values["sync.slop_s"], float)
+    argv = ["refiner", "--ros-args", "-p", "sync.slop_s:=1e-2", "-p", "other_node:bogus:=1", "-p",
+            "spore_refiner:limits.max_objects:=many", "--", "-p", "not.ros:=1"]
+    assert command_line_problems(argv) == ["-p parameter limits.max_objects must be int, got str 'many'"]

@@ -9,7 +9,10 @@ import pytest
 from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS
 from msg_bridge.diagnostics import ERROR, OK, WARN, diagnostics_to_dicts, node_status
 from msg_bridge.types import rosbags_types
-from spore_ros.node.counters import NodeCounters, depth_rejection, merge_node_values
+from spore_ros.node.counters import (
+    LAST_REJECTION_TTL_S, LATENCY_WINDOW_S, MAX_DETAIL_CHARS, NodeCounters, bounded, depth_rejection,
+    merge_node_values, percentile,
+)
 from spore_ros.node.sync import SyncStats
 
 NAMES = tuple(INPUTS)
@@ -39,7 +42,7 @@ def test_every_frame_in_is_refined_or_rejected_with_a_reason():
         c.received(CAMERA_INFO)
     c.received(MASKS)
     for ms in (10.0, 30.0):
-        c.refined(refine_ms=ms, latency_ms=ms + 5)
+        c.refined(refine_ms=ms, latency_ms=ms + 5, worker_ms=ms + 2)
     c.rejected("replaced", "newer frame", 1)
     c.rejected("replaced", "newer frame", 2)
     c.rejected("bad_encoding", "rgb8", 3)
@@ -54,6 +57,7 @@ def test_every_frame_in_is_refined_or_rejected_with_a_reason():
     assert (v["received.depth"], v["received.camera_info"], v["received.masks"], v["received.initial_poses"]) == (
         7, 7, 1, 0)
     assert v["refine_ms_mean"] == "20.0" and v["latency_ms_mean"] == "25.0" and v["latency_ms_last"] == "35.0"
+    assert v["worker_ms_mean"] == "22.0"  # the worker's whole time per frame, outputs included
     assert (v["worker"], v["worker_starts"], v["worker_pid"]) == ("process", 3, 4242)
     # the last rejection is reported in full and makes the status a warning
     assert (v["last_rejection.reason"], v["last_rejection.detail"], v["last_rejection.stamp_ns"]) == (
@@ -66,7 +70,8 @@ def test_status_keys_and_levels():
     level, message, v = _summary(c, sync=_stats(matched=4, resets=1, dropped=[1, 0, 2, 0]))
     assert (level, message) == (OK, "running")
     expected = ["frames_in", "frames_refined", "frames_rejected", "frames_replaced", "input_rate_hz",
-                "latency_ms_mean", "latency_ms_last", "refine_ms_mean", "sync_matched", "sync_resets", "worker",
+                "latency_ms_mean", "latency_ms_last", "refine_ms_mean", "worker_ms_mean", "stamp_latency_ms_p50", "stamp_latency_ms_p99",
+                "frames_late", "sync_matched", "sync_resets", "worker",
                 "worker_starts", "worker_pid", "worker_deaths", "frames_without_depth"]
     expected += [f"received.{n}" for n in NAMES] + [f"dropped.{n}" for n in NAMES] + ["silent_inputs"]
     assert list(v) == expected  # the order /diagnostics shows them in
@@ -128,6 +133,62 @@ def test_lost_inputs_and_frames_without_depth():
 def test_depth_rejection_reasons(why, missing, reason, needle):
     got, detail = depth_rejection(why, missing, 123, 0.05)
     assert got == reason and needle in detail
+
+
+def test_a_depth_without_any_camera_info_for_its_frame_id_is_missing_camera_info():
+    reason, detail = depth_rejection("no_static", (CAMERA_INFO,), 123, 0.05, frame_id="cam_optical")
+    assert reason == "missing_camera_info" and "'cam_optical'" in detail and "latest" in detail
+
+
+def test_stamp_latency_percentiles_over_a_window():
+    clock = FakeClock()
+    c = NodeCounters(NAMES, clock=clock)
+    assert (_summary(c)[2]["stamp_latency_ms_p50"], _summary(c)[2]["stamp_latency_ms_p99"]) == ("", "")
+    for ms in range(1, 101):  # 1 .. 100 ms
+        c.published(float(ms))
+    v = _summary(c)[2]
+    assert (v["stamp_latency_ms_p50"], v["stamp_latency_ms_p99"]) == ("51.0", "99.0")
+    clock.t += LATENCY_WINDOW_S + 1  # a quiet stretch: old frames leave the window
+    c.published(3000.0)  # one stall
+    v = _summary(c)[2]
+    assert v["stamp_latency_ms_p50"] == v["stamp_latency_ms_p99"] == "3000.0"
+    assert percentile([], 50) != percentile([], 50)  # NaN
+
+
+def test_stale_inputs_are_counted_per_input_and_as_rejected_frames():
+    c = NodeCounters(NAMES)
+    c.received(DEPTH)
+    c.rejected("stale", "depth stamp 1 ns is 3e+08 s old on arrival", 1)
+    c.received(MASKS)
+    c.lost(MASKS, "stale", ())
+    c.received(INITIAL_POSES)
+    c.lost(INITIAL_POSES, "stale", ())  # no missing depth named: not a frame whose depth never came
+    v = _summary(c)[2]
+    assert v["rejected.stale"] == 1 and v["lost.masks.stale"] == 1 and v["lost.initial_poses.stale"] == 1
+    assert v["frames_in"] == v["frames_rejected"] == 1 and v["frames_without_depth"] == 0
+
+
+def test_rejection_detail_is_bounded_and_leaves_the_status_after_a_while():
+    clock = FakeClock()
+    c = NodeCounters(NAMES, clock=clock)
+    huge = "ids " + ", ".join(str(i) for i in range(1_000_000))  # what a mask of a million labels could make
+    c.received(DEPTH)
+    c.rejected("too_many_objects", huge, 7)
+    level, message, v = _summary(c)
+    assert len(v["last_rejection.detail"]) <= MAX_DETAIL_CHARS and v["last_rejection.detail"].startswith("ids 0, 1")
+    assert f"({len(huge)} chars)" in v["last_rejection.detail"]
+    assert (level, message) == (WARN, "last frame rejected: too_many_objects")
+    clock.t += LAST_REJECTION_TTL_S + 0.1  # not re-published for ever: the counters stay, the detail goes
+    level, message, v = _summary(c)
+    assert not any(k.startswith("last_rejection.") for k in v) and v["rejected.too_many_objects"] == 1
+    assert (level, message) == (OK, "running")
+    assert bounded("short") == "short" and len(bounded("x" * 1000, 50)) == 50
+
+
+def test_late_frames_are_counted():
+    c = NodeCounters(NAMES, worker="thread")
+    c.late()
+    assert _summary(c)[2]["frames_late"] == 1
 
 
 def test_counters_are_thread_safe():

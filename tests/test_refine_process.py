@@ -4,6 +4,8 @@ frames, reset their pipeline on a new epoch, and report a dead process."""
 from __future__ import annotations
 
 import os
+import time
+from dataclasses import replace
 
 import pytest
 from rclpy.serialization import deserialize_message
@@ -11,7 +13,9 @@ from rclpy.serialization import deserialize_message
 from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from msg_bridge.types import RCLPY_TYPES
 from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
-from spore_ros.node.worker import ProcessWorker, ThreadWorker, WorkerConfig, WorkerDied, WorkerStopped, make_worker
+from spore_ros.node.worker import (
+    ProcessWorker, ThreadWorker, WorkerConfig, WorkerDied, WorkerStopped, WorkerTimeout, make_worker,
+)
 from spore_ros.params import params_from_values
 
 
@@ -44,8 +48,10 @@ def test_make_worker_picks_the_implementation():
     assert isinstance(make_worker("process", p, "n", registry=object()), ThreadWorker)  # objects live here
     with pytest.raises(ValueError, match="refiner.worker"):
         make_worker("fork", p, "n")
-    cfg = WorkerConfig.of(params_from_values({"refiner.worker_nice": 3, "refiner.worker_threads": 2}), "n")
-    assert (cfg.nice, cfg.threads, cfg.node_name) == (3, 2, "n")
+    cfg = WorkerConfig.of(params_from_values({"refiner.worker_nice": 3, "refiner.worker_threads": 2,
+                                              "refiner.frame_timeout_s": 7}), "n")
+    assert (cfg.nice, cfg.threads, cfg.node_name, cfg.frame_timeout_s) == (3, 2, "n", 7.0)
+    assert WorkerConfig.of(params_from_values({}), "n").frame_timeout_s == 30.0  # the default budget
 
 
 def test_thread_worker_refines_resets_on_a_new_epoch_and_stops():
@@ -108,3 +114,34 @@ def test_bad_backend_is_a_start_up_error():
     w = ThreadWorker(_config("init", **{"objects.registry": "/nonexistent/objects.yaml"}))
     with pytest.raises(ValueError, match="objects.registry"):
         w.start()
+
+
+@pytest.mark.slow
+def test_process_worker_past_the_frame_budget_is_killed_and_respawns():
+    """``refiner.frame_timeout_s``: a frame still refining after the budget (ICP takes ~1 s; the budget here is
+    10 ms) kills the worker process (WorkerTimeout, a WorkerDied the node counts as ``timeout``)."""
+    proc = ProcessWorker(replace(_config("icp"), frame_timeout_s=0.01))
+    try:
+        proc.start()
+        pid = proc.pid
+        t0 = time.monotonic()
+        with pytest.raises(WorkerTimeout, match="frame_timeout_s"):
+            proc.process(_msgs(1_800_000_000_000_000_000), 0)
+        assert time.monotonic() - t0 < 5.0 and not proc.alive()
+        proc.start()
+        assert proc.alive() and proc.pid != pid and proc.starts == 2
+    finally:
+        proc.close()
+
+
+def test_thread_worker_cannot_be_killed_so_a_frame_over_the_budget_is_marked_late():
+    stamp = 1_800_000_000_000_000_000
+    w = ThreadWorker(replace(_config("init"), frame_timeout_s=1e-6))
+    w.start()
+    reply = w.process(_msgs(stamp), 0)
+    assert reply.ok and reply.late  # refined and published all the same, but counted (frames_late)
+    w.close()
+    on_time = ThreadWorker(_config("init"))  # the default budget: 30 s
+    on_time.start()
+    assert not on_time.process(_msgs(stamp), 0).late
+    on_time.close()

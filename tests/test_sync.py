@@ -9,7 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_ros.node.sync import ApproximateTimeSync, KeepLatestWorker, describe_stats, stamp_to_ns
+from spore_ros.node.sync import (
+    ApproximateTimeSync, KeepLatestWorker, LatestPerKey, StaticInputSync, describe_stats, stamp_to_ns,
+)
 
 # Each case: (name, n_inputs, queue_size, slop_ns, reset_backwards_ns, arrivals, expected sets, expected stats).
 # An arrival is (input, stamp) or (input, stamp, tag); a message is its (input, stamp, tag) tuple, so an emitted
@@ -60,21 +62,42 @@ CASES = [
      [(0, 10), (0, 0), (1, 0), (1, 10)],
      [(0, 0), (10, 10)],
      {"out_of_order": [0, 0], "dropped": [0, 0]}),
-    ("backwards jump resets (looped bag)", 2, 5, 0, 1000,
-     [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0)],
-     [(5000, 5000), (0, 0)],
+    ("a run of three backwards stamps resets (looped bag), and the run's frame is kept", 2, 5, 0, 1000,
+     [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0), (0, 100), (1, 100)],
+     [(5000, 5000), (0, 0), (100, 100)],
      {"resets": 1, "out_of_order": [0, 0]}),
     ("small backwards step is rejected, not a reset", 2, 5, 0, 1000,
      [(0, 5000), (1, 5000), (0, 4500), (1, 4500), (0, 6000), (1, 6000)],
      [(5000, 5000), (6000, 6000)],
      {"resets": 0, "out_of_order": [1, 1]}),
+    ("one far-backwards stamp is rejected, not a reset", 2, 5, 0, 1000,
+     [(0, 5000), (1, 5000), (0, 0), (0, 6000), (1, 6000)],
+     [(5000, 5000), (6000, 6000)],
+     {"resets": 0, "out_of_order": [1, 0]}),
+    ("two backwards stamps between real frames are no run", 2, 5, 0, 1000,
+     [(0, 5000), (1, 5000), (0, 0), (1, 0), (0, 6000), (1, 6000), (0, 1), (0, 7000), (1, 7000)],
+     [(5000, 5000), (6000, 6000), (7000, 7000)],
+     {"resets": 0, "out_of_order": [2, 1]}),
+    ("a far-future stamp before each frame neither resets nor crowds the queue out", 2, 2, 0, 1000,
+     [(0, 10**12), (0, 0), (1, 0), (0, 10**12 + 1), (0, 100), (1, 100), (0, 10**12 + 2), (0, 200), (1, 200),
+      (0, 10**12 + 3), (0, 300), (1, 300)],
+     [(0, 0), (100, 100), (200, 200), (300, 300)],
+     {"resets": 0, "matched": 4, "dropped": [3, 0]}),
 ]
+
+
+class FakeClock:
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
 
 
 def _run(n: int, q: int, slop: int, reset: int, arrivals: list[tuple]) -> tuple[list[tuple], ApproximateTimeSync]:
     got: list[tuple] = []
     sync = ApproximateTimeSync(n, queue_size=q, slop_ns=slop, reset_backwards_ns=reset,
-                               callback=lambda *msgs: got.append(msgs))
+                               callback=lambda *msgs: got.append(msgs), clock=FakeClock())  # time stands still
     for a in arrivals:
         i, t = a[0], a[1]
         tag = a[2] if len(a) > 2 else None
@@ -237,9 +260,88 @@ def test_discard_hook_names_what_was_missing():
     sync.add(1, 300, "y")  # duplicate replaces x
     assert reports == [(0, "again", "out_of_order", (1, 2)), (1, "x", "duplicate", (0, 2))]
     reports.clear()
-    sync.add(0, 10**12, "far")
-    sync.add(0, 0, "looped")  # backwards jump: everything queued is reported as reset
-    assert {r[1] for r in reports} == {"y", "far"} and {r[2] for r in reports} == {"reset"}
+    sync.add(0, 10**12, "far")  # far future: queued, but no reference for what is backwards
+    sync.add(0, 50, "late")  # behind the last set (100), not far: out of order, no reset
+    assert reports == [(0, "late", "out_of_order", (1, 2))]
+    reports.clear()
+    sync.add(2, 300, "z")  # input 2's floor is 100: a set (300, 300, ...) needs input 0
+    for i, tag in ((0, "l0"), (1, "l1"), (2, "l2")):  # stamp 0: looped far behind? no: 100 ns is not > 1 s
+        sync.add(i, -2 * 10**9, tag)  # two seconds before the floor: backwards; the third in a row resets
+    assert {r[1] for r in reports} == {"y", "far", "z"} and {r[2] for r in reports} == {"reset"}
+    assert sync.stats().resets == 1 and sync.pending() == [0, 0, 0]  # the run's frame matched afresh
+
+
+def test_a_run_of_backwards_stamps_also_resets_after_reset_backwards_s_of_wall_time():
+    clock = FakeClock()
+    got: list[tuple] = []
+    sync = ApproximateTimeSync(2, slop_ns=0, reset_backwards_ns=10**9, callback=lambda *m: got.append(m),
+                               clock=clock)
+    sync.add(0, 10 * 10**9, "a")
+    sync.add(1, 10 * 10**9, "b")
+    sync.add(0, 0, "loop0")  # backwards, held
+    assert sync.stats().resets == 0
+    clock.t += 1.5  # a slow stream: the second backwards message comes 1.5 s later (> reset_backwards_s)
+    sync.add(1, 0, "loop1")
+    assert sync.stats().resets == 1 and got[-1] == ("loop0", "loop1")
+
+
+def _node_like_frames(n: int, future_before_each: bool) -> list[tuple[int, int, str]]:
+    out = []
+    for k in range(n):
+        t = (k + 1) * 100_000_000
+        if future_before_each:
+            out.append((0, 4 * 10**18 + k, f"future{k}"))  # a 1-pixel depth stamped far in the future
+        out += [(i, t, f"f{k}-{i}") for i in range(4)]
+    return out
+
+
+def test_far_future_depth_before_each_real_frame_does_not_discard_the_real_frames():
+    got: list[tuple] = []
+    reports: list[tuple] = []
+    sync = ApproximateTimeSync(4, queue_size=5, slop_ns=50_000_000, reset_backwards_ns=10**9,
+                               callback=lambda *m: got.append(m), on_discard=lambda *r: reports.append(r))
+    for i, t, tag in _node_like_frames(20, future_before_each=True):
+        sync.add(i, t, tag)
+    assert [s[0] for s in got] == [f"f{k}-0" for k in range(20)]  # every real frame, in order
+    assert sync.stats().resets == 0
+    assert {r[2] for r in reports} == {"overflow"} and all(r[1].startswith("future") for r in reports)
+
+
+def test_static_input_sync_uses_the_latest_camera_info_per_frame_id():
+    got: list[tuple] = []
+    reports: list[tuple] = []
+    sync = StaticInputSync(4, static=1, key=0, frame_id=lambda m: m[0], slop_ns=0,
+                           callback=lambda *m: got.append(m), on_discard=lambda *r: reports.append(r))
+    depth = lambda t, fid="cam": (fid, "depth", t)  # noqa: E731
+    for i in (0, 2, 3):  # a frame before any camera_info: reported, not emitted
+        sync.add(i, 0, depth(0) if i == 0 else ("cam", i, 0))
+    assert got == [] and reports == [(0, depth(0), "no_static", (1,))]
+    sync.add(1, 12345, ("cam", "info-a"))  # its stamp does not matter
+    sync.add(1, 1, ("other", "info-other"))
+    for k in range(1, 4):  # three frames, one camera_info: all matched with it
+        for i in (0, 2, 3):
+            sync.add(i, k, depth(k) if i == 0 else ("cam", i, k))
+    assert [s[1] for s in got] == [("cam", "info-a")] * 3 and [s[0][2] for s in got] == [1, 2, 3]
+    sync.add(1, 0, ("cam", "info-b"))  # a newer one replaces it
+    for i in (0, 2, 3):
+        sync.add(i, 4, depth(4) if i == 0 else ("cam", i, 4))
+    assert got[-1][1] == ("cam", "info-b") and len(got[-1]) == 4
+    st_ = sync.stats()
+    assert st_.matched == 5 and len(st_.dropped) == 4 and st_.dropped[1] == 0
+    assert sync.pending() == [0, 2, 0, 0]  # two frame_ids remembered
+
+
+def test_latest_per_key_fallbacks_and_bound():
+    latest = LatestPerKey(max_keys=2)
+    assert latest.get("cam") is None
+    latest.put("", "anon")
+    assert latest.get("cam") == "anon"  # an empty frame_id is accepted for any frame
+    latest.put("a", 1)
+    latest.put("b", 2)  # three keys > 2: the least recently updated ("") is forgotten
+    assert len(latest) == 2 and latest.get("cam") is None and latest.get("a") == 1
+    assert latest.get("") == 2  # an empty depth frame_id takes the newest of any
+    with pytest.raises(ValueError):
+        LatestPerKey(0)
 
 
 def test_keep_latest_worker_replaces_and_counts():

@@ -19,6 +19,30 @@ from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
 
 #: seconds of depth arrivals the input rate is computed over
 RATE_WINDOW_S = 5.0
+#: seconds of published frames the stamp-to-publish percentiles are computed over
+LATENCY_WINDOW_S = 10.0
+#: seconds a rejection stays on the node status as ``last_rejection.*`` (the counters stay for good)
+LAST_REJECTION_TTL_S = 30.0
+#: longest text derived from an input that the node publishes or logs (``last_rejection.detail``)
+MAX_DETAIL_CHARS = 256
+
+
+def bounded(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
+    """``text`` cut to at most ``limit`` characters, saying how long it was: strings derived from a hostile input
+    (a mask with millions of labels) must not make megabyte messages."""
+    text = str(text)
+    if len(text) <= limit:
+        return text
+    tail = f"... ({len(text)} chars)"
+    return text[: max(0, limit - len(tail))] + tail
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """Nearest-rank ``q``-th percentile (0..100) of ``values``; NaN when there are none."""
+    if not values:
+        return float("nan")
+    s = sorted(values)
+    return float(s[min(len(s) - 1, int(round(q / 100.0 * (len(s) - 1))))])
 
 
 def _mean(values: Sequence[float]) -> float:
@@ -43,7 +67,9 @@ class NodeCounters:
         self.frames_in = 0
         self.frames_refined = 0
         self.rejections: collections.Counter[str] = collections.Counter()
-        self.last_rejection: tuple[str, str, int] | None = None  # reason, detail, stamp_ns
+        self.last_rejection: tuple[str, str, int] | None = None  # reason, detail (bounded), stamp_ns
+        self.last_rejection_at = 0.0  # clock time of last_rejection
+        self.frames_late = 0  # refined (thread worker) after refiner.frame_timeout_s
         self.lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
         self.received_by_input: collections.Counter[str] = collections.Counter()  # messages per input, delivered
         self.worker_deaths = 0
@@ -51,6 +77,9 @@ class NodeCounters:
         self.arrivals: collections.deque[float] = collections.deque(maxlen=200)  # depth receive times, s
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=100)
         self.refine_ms: collections.deque[float] = collections.deque(maxlen=100)
+        self.worker_ms: collections.deque[float] = collections.deque(maxlen=100)
+        # (clock time, now - header.stamp in ms) of each refined frame at publish
+        self.stamp_latency: collections.deque[tuple[float, float]] = collections.deque(maxlen=2000)
 
     # ------------------------------------------------------------------------------------------ events
     def received(self, index: int) -> None:
@@ -61,16 +90,31 @@ class NodeCounters:
                 self.frames_in += 1
                 self.arrivals.append(self._clock())
 
-    def refined(self, refine_ms: float, latency_ms: float) -> None:
+    def refined(self, refine_ms: float, latency_ms: float, worker_ms: float | None = None) -> None:
+        """A frame was refined: ``refine_ms`` in the pipeline, ``worker_ms`` in the worker in all (frame sent,
+        refined, outputs built and returned: how long the worker is busy per frame), ``latency_ms`` from the
+        matched set to its outputs."""
         with self._lock:
             self.frames_refined += 1
             self.refine_ms.append(float(refine_ms))
+            self.worker_ms.append(float(refine_ms if worker_ms is None else worker_ms))
             self.latency_ms.append(float(latency_ms))
+
+    def published(self, stamp_latency_ms: float) -> None:
+        """A refined frame is being published ``stamp_latency_ms`` after its header stamp (node clock)."""
+        with self._lock:
+            self.stamp_latency.append((self._clock(), float(stamp_latency_ms)))
+
+    def late(self) -> None:
+        """A frame took longer than the frame budget but could not be stopped (thread worker)."""
+        with self._lock:
+            self.frames_late += 1
 
     def rejected(self, reason: str, detail: str, stamp_ns: int) -> None:
         with self._lock:
             self.rejections[reason] += 1
-            self.last_rejection = (reason, detail, int(stamp_ns))
+            self.last_rejection = (reason, bounded(detail), int(stamp_ns))
+            self.last_rejection_at = self._clock()
 
     def lost(self, index: int, why: str, missing: Sequence[int]) -> None:
         """A message of a non-depth input ``index`` left the synchroniser without a set (``why``, ``missing``
@@ -111,7 +155,8 @@ class NodeCounters:
         """
         with self._lock:
             values = self._values_locked(sync_stats, worker_starts, worker_pid)
-            last = self.last_rejection
+            fresh = self._clock() - self.last_rejection_at <= LAST_REJECTION_TTL_S
+            last = self.last_rejection if fresh else None  # one bad frame is not re-published for ever
         for name, n in zip(self.inputs, sync_stats.dropped):
             values[f"dropped.{name}"] = n
         for topic, (n, policy) in sorted(incidents.items()):
@@ -128,6 +173,11 @@ class NodeCounters:
             return WARN, f"last frame rejected: {last[0]}", values
         return OK, "running", values
 
+    def _stamp_latency_locked(self) -> dict[str, str]:
+        now = self._clock()
+        recent = [ms for t, ms in self.stamp_latency if now - t <= LATENCY_WINDOW_S]
+        return {f"stamp_latency_ms_p{q}": f"{percentile(recent, q):.1f}" if recent else "" for q in (50, 99)}
+
     def _values_locked(self, sync: Any, worker_starts: int, worker_pid: int) -> dict[str, Any]:
         values: dict[str, Any] = {
             "frames_in": self.frames_in,
@@ -138,6 +188,9 @@ class NodeCounters:
             "latency_ms_mean": f"{_mean(self.latency_ms):.1f}",
             "latency_ms_last": f"{self.latency_ms[-1]:.1f}" if self.latency_ms else "",
             "refine_ms_mean": f"{_mean(self.refine_ms):.1f}",
+            "worker_ms_mean": f"{_mean(self.worker_ms):.1f}",
+            **self._stamp_latency_locked(),
+            "frames_late": self.frames_late,
             "sync_matched": sync.matched,
             "sync_resets": sync.resets,
             "worker": self.worker,
@@ -156,10 +209,14 @@ class NodeCounters:
 
 
 def depth_rejection(why: str, missing: Sequence[int], stamp_ns: int, slop_s: float,
-                    inputs: Sequence[str] = tuple(INPUTS)) -> tuple[str, str]:
+                    inputs: Sequence[str] = tuple(INPUTS), frame_id: str = "") -> tuple[str, str]:
     """(reason, detail) of a depth image that left the synchroniser without a set (``why`` and ``missing`` as
-    ``ApproximateTimeSync``'s ``on_discard``)."""
+    ``ApproximateTimeSync``'s ``on_discard``; ``why`` ``no_static``: matched, but no camera_info has been
+    received for its ``frame_id``, with ``sync.camera_info: latest``)."""
     stamp = stamp_ns
+    if why == "no_static":  # sync.camera_info: latest, and none received for this frame_id
+        return "missing_camera_info", bounded(f"no camera_info received yet for frame_id {frame_id!r} "
+                                              f"(depth stamp {stamp} ns; sync.camera_info: latest)")
     if why == "out_of_order":
         return "stamp_out_of_order", f"depth stamp {stamp} ns is not newer than the last frame used"
     if why == "duplicate":

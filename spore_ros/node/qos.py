@@ -108,10 +108,12 @@ class InputWatchdog:
     """Remembers when each input last delivered a message and names the ones silent for too long.
 
     Times are seconds of a monotonic clock (``time.monotonic`` by default) so that a simulated or replayed
-    ROS clock cannot fake liveness.
+    ROS clock cannot fake liveness. Topics in ``once`` need one message only (camera_info with
+    ``sync.camera_info: latest``: drivers publish it latched or rarely): silent only until their first message.
     """
 
-    def __init__(self, topics: Iterable[str], timeout_s: float, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, topics: Iterable[str], timeout_s: float, clock: Callable[[], float] = time.monotonic,
+                 once: Iterable[str] = ()):
         if not timeout_s > 0:
             raise ValueError(f"watchdog timeout must be > 0 s, got {timeout_s}")
         self.timeout_s = float(timeout_s)
@@ -119,9 +121,12 @@ class InputWatchdog:
         start = clock()
         self._last: dict[str, float] = {t: start for t in topics}
         self._count: dict[str, int] = {t: 0 for t in self._last}
+        self._once = frozenset(once)
         self._lock = threading.Lock()
         if not self._last:
             raise ValueError("watchdog needs at least one topic")
+        if not self._once <= set(self._last):
+            raise ValueError(f"once topics {sorted(self._once - set(self._last))} are not watched")
 
     def note(self, topic: str) -> None:
         """Record a message on ``topic`` (one of the watched topics)."""
@@ -136,7 +141,8 @@ class InputWatchdog:
         """Topic -> seconds since its last message (or since start), for topics silent longer than the timeout."""
         now = self._clock()
         with self._lock:
-            return {t: now - s for t, s in self._last.items() if now - s > self.timeout_s}
+            return {t: now - s for t, s in self._last.items()
+                    if now - s > self.timeout_s and not (t in self._once and self._count[t] > 0)}
 
     def counts(self) -> dict[str, int]:
         """Topic -> messages received so far."""

@@ -3,7 +3,7 @@ per-object diagnostics and markers out (topics and types: :mod:`msg_bridge.contr
 
 The node holds no pose math and no message conversion: it wires rclpy to a refinement worker through
 
-- :class:`spore_ros.node.sync.ApproximateTimeSync` (approximate-time matching by stamp, reset on backwards jumps),
+- :func:`spore_ros.node.sync.make_input_sync` (matching by stamp, camera_info the latest per frame_id, resets),
 - :class:`spore_ros.node.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame, replaced
   frames counted and reported),
 - :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default, runs the pipeline in a spawned
@@ -17,10 +17,13 @@ Every frame in (a ``depth`` message) ends as a published result or as a counted,
 reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``), so that
 ``frames_in == frames_refined + frames_rejected`` once the node is idle. ``received.<input>`` counts every
 message each subscription delivered: a publisher's count minus it is what the middleware lost.
-Outputs carry the input header (stamp and frame id), never ``now()``.
+Outputs carry the input header (stamp and frame id), never ``now()``. Inputs older than ``sync.max_input_age_s``
+on arrival are dropped (``rejected.stale``, ``lost.<input>.stale``);
+``stamp_latency_ms_p50`` / ``_p99`` (node status) are what a user sees: node clock at publish minus input stamp.
 
 Run: ``python -m spore_ros.node.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or ``ros2 run spore_ros refiner``.
-``config/refiner.yaml`` from the package share directory is loaded first unless ``--params-file`` is given.
+``config/refiner.yaml`` from the package share directory is loaded first unless ``--params-file`` is given, and
+``config/fastdds.xml`` is the Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`).
 """
 from __future__ import annotations
 
@@ -34,16 +37,20 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from msg_bridge.contract import DEPTH, INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE
+from msg_bridge.contract import (
+    CAMERA_INFO, DEPTH, INPUTS, NODE_NAME, OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE,
+    TOPIC_REFINED_POSES,
+)
 from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
 
 from spore_ros import params as node_params
-from spore_ros.node.counters import NodeCounters, depth_rejection, merge_node_values
+from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
-from spore_ros.node.sync import ApproximateTimeSync, KeepLatestWorker, stamp_to_ns
-from spore_ros.node.worker import WorkerDied, WorkerReply, WorkerStopped, make_worker
+from spore_ros.node.startup import use_fastdds_profile, with_default_params
+from spore_ros.node.sync import KeepLatestWorker, make_input_sync, stamp_to_ns
+from spore_ros.node.worker import WorkerDied, WorkerReply, WorkerStopped, WorkerTimeout, make_worker
 
 
 class RefinerNode(Node):
@@ -54,14 +61,18 @@ class RefinerNode(Node):
         registry: object registry to use instead of loading ``objects.registry`` (tests, embedding).
         backend: refinement backend to use instead of building ``refiner.backend``. Objects given here live in
             this process, so either one implies ``refiner.worker: thread``.
-        **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``).
+        **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``); the overrides are
+            always declared (``automatically_declare_parameters_from_overrides``) so that unknown names and wrong
+            types are found.
 
     Raises:
-        ValueError: bad parameter values or combinations, or an object registry that cannot be loaded.
+        ValueError: unknown or wrong-typed parameters, bad values or combinations, or an object registry that
+            cannot be loaded.
     """
 
     def __init__(self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None,
                  **node_kwargs: Any) -> None:
+        node_kwargs["automatically_declare_parameters_from_overrides"] = True
         super().__init__(node_name, **node_kwargs)
         self.params = p = node_params.declare(self)
         log = self.get_logger()
@@ -74,13 +85,12 @@ class RefinerNode(Node):
         log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
-        self._sync = ApproximateTimeSync(
-            len(INPUTS), queue_size=p.queue_size, slop_ns=int(round(p.slop_s * 1e9)),
-            reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)),
-            callback=self._on_matched, on_discard=self._on_discard)
+        self._sync = make_input_sync(p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched,
+                                     on_discard=self._on_discard)
         self._queue = KeepLatestWorker(self._process, on_replaced=self._on_replaced,
                                        on_error=self._on_worker_error, name="spore-refine")
-        self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s)
+        once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
+        self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
         warn = log.warning
         self._subs = {
@@ -92,26 +102,48 @@ class RefinerNode(Node):
         }
         skip = {TOPIC_MARKERS} if p.marker_mode == "none" else set()
         skip |= set() if p.publish_plane else {TOPIC_PLANE}
-        out_qos = make_qos("reliable", p.output_qos_depth)
-        self._pubs = {
-            topic: self.create_publisher(RCLPY_TYPES.cls(typename), topic, out_qos,
-                                         event_callbacks=publisher_events(topic, warn, self._incidents))
-            for topic, typename in OUTPUTS.items() if topic not in skip
-        }
+        pubs = {t: self._publisher(t, ty) for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items() if t not in skip}
+        self._pubs = {topic: pub for topic, pub in pubs.items() if pub is not None}  # optional ones may be None
         self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
         self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
         log.info(f"share dir {node_params.share_dir()}; module {__file__}")
         log.info(
             f"subscribed {', '.join(self._subs[n].topic_name for n in INPUTS)}; publishing "
-            f"{', '.join(pub.topic_name for pub in self._pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}"
+            f"{', '.join(pub.topic_name for pub in self._pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}, "
+            f"camera_info {p.camera_info}, max input age {p.max_input_age_s} s, QoS "
+            f"{', '.join(sorted({q.reliability for q in p.qos.values()}))}"
         )
+
+    def _publisher(self, topic: str, typename: str) -> Any:
+        """A reliable publisher of ``topic``, or None (logged) for an optional output without its message package."""
+        try:
+            cls = RCLPY_TYPES.cls(typename)
+        except ImportError:
+            if topic not in OPTIONAL_OUTPUTS:
+                raise
+            self.get_logger().info(f"{typename.split('/')[0]} not installed: not publishing {topic}")
+            return None
+        qos, events = make_qos("reliable", self.params.output_qos_depth), publisher_events(
+            topic, self.get_logger().warning, self._incidents)
+        return self.create_publisher(cls, topic, qos, event_callbacks=events)
 
     # ------------------------------------------------------------------------------------------ inputs
     def _on_input(self, index: int, msg: Any) -> None:
         name = self.counters.inputs[index]
         self._watchdog.note(name)
         self.counters.received(index)
-        self._sync.add(index, stamp_to_ns(msg.header.stamp), msg)
+        stamp = stamp_to_ns(msg.header.stamp)
+        age_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        if 0 < self.params.max_input_age_s < age_s:  # dropped on arrival: refining it would only add latency
+            text = (f"{name} stamp {stamp} ns is {age_s:.3g} s old on arrival (sync.max_input_age_s "
+                    f"{self.params.max_input_age_s} s; a bag replayed without use_sim_time?)")
+            if index == DEPTH:
+                self._reject("stale", text, stamp)
+            else:
+                self.counters.lost(index, "stale", ())
+                self.get_logger().warning(text, throttle_duration_sec=1.0)
+            return
+        self._sync.add(index, stamp, msg)
 
     def _on_matched(self, *msgs: Any) -> None:
         # runs on the executor thread, outside the synchroniser's lock; the worker does the refinement
@@ -122,7 +154,8 @@ class RefinerNode(Node):
             self.counters.lost(index, why, missing)
             return
         stamp = stamp_to_ns(msg.header.stamp)
-        reason, detail = depth_rejection(why, missing, stamp, self.params.slop_s, self.counters.inputs)
+        reason, detail = depth_rejection(why, missing, stamp, self.params.slop_s, self.counters.inputs,
+                                         frame_id=bounded(msg.header.frame_id, 64))
         self._reject(reason, detail, stamp)
 
     def _on_replaced(self, item: Any) -> None:
@@ -136,21 +169,28 @@ class RefinerNode(Node):
     def _reject(self, reason: str, detail: str, stamp_ns: int, log: bool = True) -> None:
         self.counters.rejected(reason, detail, stamp_ns)
         if log:
-            self.get_logger().warning(f"frame {stamp_ns} ns rejected [{reason}]: {detail}",
+            self.get_logger().warning(f"frame {stamp_ns} ns rejected [{reason}]: {bounded(detail)}",
                                       throttle_duration_sec=1.0)
 
     # ------------------------------------------------------------------------------------------ worker
     def _process(self, item: tuple[tuple[Any, ...], float, int]) -> None:
         msgs, t_matched, epoch = item
+        t0 = time.monotonic()
         reply = self._refine(msgs, epoch)
         if reply is None:
             return
+        stamp = stamp_to_ns(msgs[DEPTH].header.stamp)
+        if reply.late:
+            self.counters.late()
         if reply.ok:
-            self.counters.refined(reply.refine_ms, (time.monotonic() - t_matched) * 1e3)
+            now = time.monotonic()
+            self.counters.refined(reply.refine_ms, (now - t_matched) * 1e3, worker_ms=(now - t0) * 1e3)
         else:
-            self._reject(str(reply.reason), str(reply.detail), stamp_to_ns(msgs[DEPTH].header.stamp))
+            self._reject(str(reply.reason), str(reply.detail), stamp)
         if not self.context.ok():  # shut down while refining: nothing can be published any more
             return
+        if reply.ok and TOPIC_REFINED_POSES in self._pubs:  # what the user sees: stamp to publish, node clock
+            self.counters.published((self.get_clock().now().nanoseconds - stamp) * 1e-6)
         for topic, msg in reply.outputs.items():
             pub = self._pubs.get(topic)
             if pub is not None and msg is not None:
@@ -177,9 +217,12 @@ class RefinerNode(Node):
         except WorkerStopped:
             return None
         except (WorkerDied, ValueError) as err:
-            self.counters.worker_died()
-            log.error(f"refinement worker died with frame {stamp} ns ({err}); respawning it")
-            self._reject("worker_died", str(err), stamp, log=False)  # counted before the (seconds long) respawn
+            timeout = isinstance(err, WorkerTimeout)  # killed by the frame budget, not dead of its own
+            if not timeout:
+                self.counters.worker_died()
+            log.error(f"refinement worker {'killed' if timeout else 'died'} with frame {stamp} ns ({err}); "
+                      "respawning it")
+            self._reject("timeout" if timeout else "worker_died", str(err), stamp, log=False)  # before the respawn
             if self.context.ok():
                 self._publish_node_status()
         try:
@@ -221,21 +264,14 @@ class RefinerNode(Node):
         super().destroy_node()
 
 
-def with_default_params(argv: list[str]) -> list[str]:
-    """``argv`` with ``--ros-args --params-file <share>/config/refiner.yaml --`` inserted after the program
-    name, unless ``argv`` already names a params file or the default file is missing. Later params files and
-    ``-p`` overrides take precedence, so user arguments still win."""
-    if "--params-file" in argv:
-        return list(argv)
-    default = node_params.default_params_file()
-    if not default.is_file():
-        return list(argv)
-    return list(argv[:1]) + ["--ros-args", "--params-file", str(default), "--"] + list(argv[1:])
-
-
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``refiner`` / ``python -m spore_ros.node.refiner``; returns the exit status."""
     argv = list(sys.argv if args is None else args)
+    problems = node_params.command_line_problems(argv)  # rcl itself drops some of them without a word
+    if problems:
+        print(f"refiner: cannot start: bad parameters: {'; '.join(problems)}", file=sys.stderr)
+        return 2
+    profile = use_fastdds_profile()  # before the first participant: Fast DDS reads its profile there
     rclpy.init(args=with_default_params(argv))
     node = None
     try:
@@ -244,6 +280,7 @@ def main(args: list[str] | None = None) -> int:
         except Exception as err:  # noqa: BLE001 - any start-up failure is a configuration error to the user
             print(f"refiner: cannot start: {type(err).__name__}: {err}", file=sys.stderr)
             return 2
+        node.get_logger().info(profile)
         rclpy.spin(node)  # callbacks only queue work: refinement runs in the worker process (or thread)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

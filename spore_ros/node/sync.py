@@ -3,7 +3,8 @@
 Policy (close to message_filters' ApproximateTime, with the failure modes of its Python version fixed):
 
 - each input keeps a queue of at most ``queue_size`` messages ordered by stamp (nanoseconds); overflow evicts
-  the oldest, counted as ``dropped`` for that input;
+  the one that arrived first (as a KEEP_LAST history does), counted as ``dropped`` for that input, so that a
+  stray far-future stamp leaves the queue after ``queue_size`` arrivals instead of crowding out real frames;
 - matching is tried on every arrival, over sets that contain the arriving message: among all sets with one
   message per input and spread ``max(stamp) - min(stamp) <= slop_ns`` (inclusive, so that equal slop matches),
   the one with the smallest spread wins (ties: the earliest set). At most one set is emitted per arrival;
@@ -11,14 +12,21 @@ Policy (close to message_filters' ApproximateTime, with the failure modes of its
   later), counted as ``dropped``;
 - a message with the same stamp as one already queued on its input replaces it (``duplicates``: a double
   publish yields one set, with the newer message);
-- a message further back than ``reset_backwards_ns`` behind the newest stamp seen on its input clears all
-  buffers and histories (looped bag replay, simulated clock reset; counted in ``resets``) and is queued afresh;
-- otherwise a message not newer than the last stamp its input contributed to a set can never be matched
+- a message not newer than the last stamp its input contributed to a set (its floor) can never be matched
   without publishing stamps out of order: it is rejected (``out_of_order``). Late messages newer than that are
   queued normally, so arrival order within an input does not matter inside the queue window;
+- a message further than ``reset_backwards_ns`` behind its floor is *backwards*. One alone is rejected as out of
+  order (a single bad stamp must not throw away the frames queued around it); a run of :data:`RESET_RUN`
+  backwards arrivals in a row, or a run lasting ``reset_backwards_ns`` of wall time, clears all buffers and
+  histories (looped bag replay, simulated clock reset; counted in ``resets``) and the run's messages are queued
+  afresh. The reference is the floor, i.e. stamps that made a set, never the newest stamp seen: an unmatched
+  far-future stamp cannot make the real stream look backwards;
 - the user callback runs after the lock is released, so a slow consumer never blocks producers; so does the
   optional ``on_discard(index, msg, why, missing)`` hook, told about every message that leaves without a set
   (``why`` in :data:`DISCARD_REASONS`), so that the owner can classify lost frames instead of losing them.
+
+:class:`StaticInputSync` matches all inputs but one by stamp and attaches the newest message of that one (per
+frame_id) to each set: ``sync.camera_info: latest``, for drivers that publish camera_info latched or slower.
 
 :class:`KeepLatestWorker` is the consumer side: one worker thread, one pending slot; a newer item replaces the
 pending one and the replaced item is counted and handed to a hook, never dropped silently.
@@ -26,7 +34,9 @@ pending one and the replaced item is counted and handed to a hook, never dropped
 from __future__ import annotations
 
 import bisect
+import collections
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -34,7 +44,10 @@ from typing import Any, Callable, Sequence
 MatchedSet = tuple[Any, ...]
 
 #: why a message left the synchroniser without being part of a set
-DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset")
+#: (``no_static``: :class:`StaticInputSync` matched a set but holds no message of the static input for it)
+DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static")
+#: backwards arrivals in a row that reset the synchroniser
+RESET_RUN = 3
 
 
 @dataclass
@@ -72,17 +85,20 @@ class ApproximateTimeSync:
         reset_backwards_ns: int = 1_000_000_000,
         callback: Callable[..., None] | None = None,
         on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         """Args:
         n_inputs: number of streams (>= 2).
         queue_size: per-input queue length (>= 1).
         slop_ns: largest accepted spread of a set, nanoseconds (>= 0).
-        reset_backwards_ns: a stamp further back than this (ns, >= 0) on any input resets all buffers;
-            smaller backward steps are rejected as out of order.
+        reset_backwards_ns: stamps further back than this (ns, >= 0) behind their input's floor are backwards: a
+            run of them resets all buffers (:data:`RESET_RUN` in a row, or lasting this long in seconds of
+            ``clock``); smaller backward steps, and a lone backwards stamp, are rejected as out of order.
         callback: called as ``callback(*messages)`` for each emitted set, outside the lock.
         on_discard: called as ``on_discard(index, msg, why, missing)`` for each message leaving without a set,
             outside the lock, before ``callback`` of the same arrival; ``missing`` are the inputs that had no
             queued message within ``slop_ns`` of it (what kept it from matching).
+        clock: monotonic seconds (wall time of a run of backwards stamps; tests pass a fake one).
         """
         if n_inputs < 2:
             raise ValueError(f"n_inputs must be >= 2, got {n_inputs}")
@@ -98,13 +114,19 @@ class ApproximateTimeSync:
         self.reset_backwards_ns = int(reset_backwards_ns)
         self.callback = callback
         self.on_discard = on_discard
+        self._clock = clock
         self._discarded: list[tuple[int, Any, str, tuple[int, ...]]] = []  # filled under the lock, emptied by add()
         self._lock = threading.Lock()
         # per input: sorted stamps and the stamp -> message map
         self._stamps: list[list[int]] = [[] for _ in range(n_inputs)]
         self._msgs: list[dict[int, Any]] = [{} for _ in range(n_inputs)]
-        self._newest: list[int | None] = [None] * n_inputs  # newest stamp seen per input (reset detection)
+        # arrival order per input: (arrival number, stamp); entries whose number is not _seq[i][stamp] are stale
+        self._arrivals: list[collections.deque[tuple[int, int]]] = [collections.deque() for _ in range(n_inputs)]
+        self._seq: list[dict[int, int]] = [{} for _ in range(n_inputs)]
+        self._n_arrivals = 0
         self._floor: list[int | None] = [None] * n_inputs  # last stamp per input that left in a set
+        self._run: list[tuple[int, int, Any]] = []  # the current run of backwards arrivals (index, stamp, msg)
+        self._run_start = 0.0  # clock time of the run's first arrival
         self._stats = SyncStats(
             dropped=[0] * n_inputs, duplicates=[0] * n_inputs, out_of_order=[0] * n_inputs
         )
@@ -124,6 +146,7 @@ class ApproximateTimeSync:
         """Clear all queues and stamp histories (counters are kept)."""
         with self._lock:
             self._clear()
+            self._run = []
 
     def _discard(self, index: int, stamp: int, msg: Any, why: str) -> None:
         """Queue the ``on_discard`` report of one message (lock held), naming the inputs without a partner."""
@@ -141,13 +164,15 @@ class ApproximateTimeSync:
         for i in range(self.n_inputs):
             self._stamps[i].clear()
             self._msgs[i].clear()
-            self._newest[i] = None
+            self._arrivals[i].clear()
+            self._seq[i].clear()
             self._floor[i] = None
 
     def add(self, index: int, stamp_ns: int, msg: Any) -> MatchedSet | None:
         """Offer one message of input ``index`` stamped ``stamp_ns`` (nanoseconds).
 
-        Returns the emitted set (also passed to the callback) or None.
+        Returns the (last) emitted set, also passed to the callback, or None. Only the arrival that completes a
+        run of backwards stamps can emit more than one set (the run's messages are queued afresh).
         """
         if not 0 <= index < self.n_inputs:
             raise ValueError(f"input index {index} out of range [0, {self.n_inputs})")
@@ -158,22 +183,49 @@ class ApproximateTimeSync:
         if self.on_discard is not None:
             for d in discarded:
                 self.on_discard(*d)
-        if matched is not None and self.callback is not None:
-            self.callback(*matched)  # outside the lock: the consumer may be slow
-        return matched
+        if self.callback is not None:
+            for m in matched:
+                self.callback(*m)  # outside the lock: the consumer may be slow
+        return matched[-1] if matched else None
 
-    def _add_locked(self, index: int, stamp: int, msg: Any) -> MatchedSet | None:
-        newest = self._newest[index]
-        if newest is not None and newest - stamp > self.reset_backwards_ns:
-            self._clear("reset")
-            self._stats.resets += 1
+    def _add_locked(self, index: int, stamp: int, msg: Any) -> list[MatchedSet]:
         floor = self._floor[index]
+        if floor is not None and floor - stamp > self.reset_backwards_ns:
+            return self._backwards(index, stamp, msg)
+        self._end_run()
         if floor is not None and stamp <= floor:
             self._stats.out_of_order[index] += 1
             self._discard(index, stamp, msg, "out_of_order")
-            return None
-        self._newest[index] = stamp if self._newest[index] is None else max(self._newest[index], stamp)
+            return []
+        matched = self._insert(index, stamp, msg)
+        return [] if matched is None else [matched]
+
+    def _backwards(self, index: int, stamp: int, msg: Any) -> list[MatchedSet]:
+        """A backwards arrival: held until the run is long enough to mean a clock jump, then a reset."""
+        now = self._clock()
+        if not self._run:
+            self._run_start = now
+        self._run.append((index, stamp, msg))
+        if len(self._run) < RESET_RUN and now - self._run_start < self.reset_backwards_ns * 1e-9:
+            return []
+        run, self._run = self._run, []
+        self._clear("reset")
+        self._stats.resets += 1
+        sets = [self._insert(i, t, m) for i, t, m in run]
+        return [m for m in sets if m is not None]
+
+    def _end_run(self) -> None:
+        """A forward arrival ends a run of backwards ones: those were lone bad stamps, rejected out of order."""
+        for i, t, m in self._run:
+            self._stats.out_of_order[i] += 1
+            self._discard(i, t, m, "out_of_order")
+        self._run = []
+
+    def _insert(self, index: int, stamp: int, msg: Any) -> MatchedSet | None:
         stamps, msgs = self._stamps[index], self._msgs[index]
+        self._n_arrivals += 1
+        self._seq[index][stamp] = self._n_arrivals
+        self._arrivals[index].append((self._n_arrivals, stamp))
         if stamp in msgs:
             self._stats.duplicates[index] += 1
             self._discard(index, stamp, msgs[stamp], "duplicate")
@@ -182,11 +234,11 @@ class ApproximateTimeSync:
             bisect.insort(stamps, stamp)
             msgs[stamp] = msg
             if len(stamps) > self.queue_size:
-                oldest = stamps[0]
-                self._discard(index, oldest, msgs[oldest], "overflow")
-                del stamps[0], msgs[oldest]
+                first = self._first_arrival(index)
+                self._discard(index, first, msgs[first], "overflow")
+                self._remove(index, first)
                 self._stats.dropped[index] += 1
-                if oldest == stamp:  # the new message itself was the oldest
+                if first == stamp:  # the new message itself arrived first (cannot happen: it is the newest)
                     return None
         chosen = self._best_set(index, stamp)
         if chosen is None:
@@ -198,14 +250,28 @@ class ApproximateTimeSync:
                 if old != t:
                     self._discard(i, old, self._msgs[i][old], "passed_over")
         for i, (t, k) in enumerate(zip(chosen, cut)):
-            q = self._stamps[i]
-            for old in q[:k]:
-                del self._msgs[i][old]
+            for old in list(self._stamps[i][:k]):
+                self._remove(i, old)
             self._stats.dropped[i] += k - 1
-            del q[:k]
             self._floor[i] = t
         self._stats.matched += 1
         return out
+
+    def _first_arrival(self, index: int) -> int:
+        """Stamp of the queued message of ``index`` that arrived first (stale arrival entries are skipped)."""
+        order, seq = self._arrivals[index], self._seq[index]
+        while order and seq.get(order[0][1]) != order[0][0]:
+            order.popleft()
+        return order[0][1]
+
+    def _remove(self, index: int, stamp: int) -> None:
+        q = self._stamps[index]
+        del q[bisect.bisect_left(q, stamp)]
+        del self._msgs[index][stamp]
+        del self._seq[index][stamp]
+        if len(self._arrivals[index]) > 4 * self.queue_size + 16:  # drop stale entries now and then
+            self._arrivals[index] = collections.deque(
+                (n, t) for n, t in self._arrivals[index] if self._seq[index].get(t) == n)
 
     def _best_set(self, index: int, stamp: int) -> list[int] | None:
         """Stamps (one per input) of the smallest-spread set containing ``stamp`` on ``index``, or None.
@@ -236,6 +302,115 @@ class ApproximateTimeSync:
                 if spread <= self.slop_ns and (best is None or spread < best[0]):
                     best = (spread, lo, chosen)
         return None if best is None else best[2]
+
+
+class LatestPerKey:
+    """The newest message received per key (a frame_id), for at most ``max_keys`` keys (the least recently
+    updated key is forgotten first: a publisher cycling through random frame_ids cannot grow it). Thread-safe."""
+
+    def __init__(self, max_keys: int = 16) -> None:
+        if max_keys < 1:
+            raise ValueError(f"max_keys must be >= 1, got {max_keys}")
+        self.max_keys = int(max_keys)
+        self._lock = threading.Lock()
+        self._latest: collections.OrderedDict[str, Any] = collections.OrderedDict()
+
+    def put(self, key: str, msg: Any) -> None:
+        with self._lock:
+            self._latest.pop(key, None)
+            self._latest[key] = msg
+            while len(self._latest) > self.max_keys:
+                self._latest.popitem(last=False)
+
+    def get(self, key: str) -> Any:
+        """The newest message of ``key``; else the newest with an empty key (no frame_id says nothing against
+        it); else, for an empty ``key``, the newest of any key; else None."""
+        with self._lock:
+            if key in self._latest:
+                return self._latest[key]
+            if "" in self._latest:
+                return self._latest[""]
+            if key == "" and self._latest:
+                return next(reversed(self._latest.values()))
+            return None
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._latest)
+
+
+class StaticInputSync:
+    """:class:`ApproximateTimeSync` over every input but ``static`` (camera_info with ``sync.camera_info:
+    latest``), whose newest message for the frame_id of input ``key``'s message (depth) is attached to each
+    matched set instead of one matched by stamp. Same interface and index space as :class:`ApproximateTimeSync`
+    (``n_inputs`` inputs; counters of ``static`` stay 0). A set for which no ``static`` message has been
+    received is not emitted: ``on_discard(key, msg, "no_static", (static,))`` reports its ``key`` message.
+
+    Args:
+        n_inputs, static, key: number of inputs, the static input, the input whose frame_id picks it.
+        frame_id: ``frame_id(msg)`` of a message (default ``msg.header.frame_id``).
+        max_frame_ids: frame_ids remembered (:class:`LatestPerKey`).
+        callback, on_discard, **kwargs: as :class:`ApproximateTimeSync` (``queue_size``, ``slop_ns``, ...).
+    """
+
+    def __init__(self, n_inputs: int, *, static: int, key: int, frame_id: Callable[[Any], str] | None = None,
+                 max_frame_ids: int = 16, callback: Callable[..., None] | None = None,
+                 on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None, **kwargs: Any) -> None:
+        if not (0 <= static < n_inputs and 0 <= key < n_inputs and static != key):
+            raise ValueError(f"static {static} and key {key} must be distinct inputs of {n_inputs}")
+        self.n_inputs, self.static, self.key = int(n_inputs), int(static), int(key)
+        self._others = [i for i in range(n_inputs) if i != static]
+        self._frame_id = frame_id or (lambda m: str(m.header.frame_id))
+        self.latest = LatestPerKey(max_frame_ids)
+        self.callback, self.on_discard = callback, on_discard
+        self._local = threading.local()  # the set add() returns, per calling thread
+        self._sync = ApproximateTimeSync(n_inputs - 1, callback=self._on_set, on_discard=self._discarded, **kwargs)
+
+    def add(self, index: int, stamp_ns: int, msg: Any) -> MatchedSet | None:
+        """As :meth:`ApproximateTimeSync.add`; a ``static`` message is only remembered."""
+        if not 0 <= index < self.n_inputs:
+            raise ValueError(f"input index {index} out of range [0, {self.n_inputs})")
+        if index == self.static:
+            self.latest.put(self._frame_id(msg), msg)
+            return None
+        self._local.last = None
+        self._sync.add(self._others.index(index), stamp_ns, msg)
+        return self._local.last
+
+    def _on_set(self, *part: Any) -> None:
+        key_msg = part[self._others.index(self.key)]
+        info = self.latest.get(self._frame_id(key_msg))
+        if info is None:
+            if self.on_discard is not None:
+                self.on_discard(self.key, key_msg, "no_static", (self.static,))
+            return
+        full = list(part)
+        full.insert(self.static, info)
+        self._local.last = tuple(full)
+        if self.callback is not None:
+            self.callback(*full)
+
+    def _discarded(self, j: int, msg: Any, why: str, missing: tuple[int, ...]) -> None:
+        if self.on_discard is not None:
+            self.on_discard(self._others[j], msg, why, tuple(self._others[k] for k in missing))
+
+    def _widen(self, values: list[int]) -> list[int]:
+        out = list(values)
+        out.insert(self.static, 0)
+        return out
+
+    def stats(self) -> SyncStats:
+        s = self._sync.stats()
+        return SyncStats(s.matched, self._widen(s.dropped), self._widen(s.duplicates), self._widen(s.out_of_order),
+                         s.resets)
+
+    def pending(self) -> list[int]:
+        out = self._widen(self._sync.pending())
+        out[self.static] = len(self.latest)
+        return out
+
+    def reset(self) -> None:
+        self._sync.reset()
 
 
 def stamp_to_ns(stamp: Any) -> int:
@@ -343,3 +518,15 @@ class KeepLatestWorker:
                 with self._cv:
                     self._busy = False
                     self._cv.notify_all()
+
+
+def make_input_sync(p: Any, n_inputs: int, static: int, key: int, *, callback: Callable[..., None],
+                    on_discard: Callable[[int, Any, str, tuple[int, ...]], None]) -> ApproximateTimeSync | StaticInputSync:
+    """The node's synchroniser from its parameters ``p`` (``queue_size``, ``slop_s``, ``reset_backwards_s`` and
+    ``camera_info``: ``latest`` -> :class:`StaticInputSync` with ``static`` (camera_info) picked by the frame_id of
+    ``key`` (depth); ``stamp`` -> :class:`ApproximateTimeSync` over all inputs)."""
+    kwargs = dict(queue_size=p.queue_size, slop_ns=int(round(p.slop_s * 1e9)),
+                  reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)), callback=callback, on_discard=on_discard)
+    if p.camera_info == "latest":
+        return StaticInputSync(n_inputs, static=static, key=key, **kwargs)
+    return ApproximateTimeSync(n_inputs, **kwargs)

@@ -53,6 +53,7 @@ class WorkerReply:
         refine_ms: wall time of ``RefinePipeline.process``, milliseconds.
         outputs: output topic -> message (``RefinePipeline.build_outputs``): message objects, or CDR bytes from
             the worker process (``/diagnostics`` always a message object once it reaches the node).
+        late: the frame took longer than the frame budget (thread worker: it could not be stopped).
     """
 
     ok: bool
@@ -61,10 +62,16 @@ class WorkerReply:
     stamp_ns: int
     refine_ms: float
     outputs: dict[str, Any]
+    late: bool = False
 
 
 class WorkerDied(RuntimeError):
     """The worker process exited (crash, OOM kill, signal) while a frame was in it, or could not start."""
+
+
+class WorkerTimeout(WorkerDied):
+    """The worker process was still refining a frame after the frame budget (``refiner.frame_timeout_s``) and was
+    killed; it is respawned like a dead one."""
 
 
 class WorkerStopped(RuntimeError):
@@ -125,17 +132,22 @@ class WorkerConfig:
             threads, which must keep acknowledging incoming messages, win over refinement.
         threads: threads of the child's numeric libraries (0 = their defaults): torch.set_num_threads, and the
             OpenMP / BLAS environment, which Open3D's OpenMP runtime reads when the backend loads it.
+        frame_timeout_s: per-frame budget, seconds (0 = none): a process worker past it is killed
+            (:class:`WorkerTimeout`); a thread worker's reply is marked ``late``.
     """
 
     params: Any  # spore_ros.params.NodeParams (not imported here: the child's environment is set up first)
     node_name: str = NODE_NAME
     nice: int = 0
     threads: int = 0
+    frame_timeout_s: float = 0.0
 
     @classmethod
     def of(cls, params: Any, node_name: str) -> WorkerConfig:
-        """The config of node parameters ``params`` (``refiner.worker_nice`` / ``refiner.worker_threads``)."""
-        return cls(params, node_name, nice=params.worker_nice, threads=params.worker_threads)
+        """The config of node parameters ``params`` (``refiner.worker_nice`` / ``worker_threads`` /
+        ``frame_timeout_s``)."""
+        return cls(params, node_name, nice=params.worker_nice, threads=params.worker_threads,
+                   frame_timeout_s=float(getattr(params, "frame_timeout_s", 0.0)))
 
 
 def _torch_threads() -> int:
@@ -236,6 +248,8 @@ class ThreadWorker:
         reply = self._runner.run(msgs, epoch)
         if self._closing.is_set():  # closed while refining: the result is dropped with the publishers
             raise WorkerStopped("closing")
+        budget = self.config.frame_timeout_s
+        reply.late = budget > 0 and reply.refine_ms > budget * 1e3  # a thread cannot be killed: counted late
         return reply
 
     def close(self, timeout_s: float = 0.5) -> None:
@@ -378,6 +392,8 @@ class ProcessWorker:
 
     def _exchange(self, blobs: list[bytes | None], epoch: int) -> WorkerReply:
         proc, conn = self._proc, self._conn
+        budget = self.config.frame_timeout_s
+        deadline = time.monotonic() + budget if budget > 0 else float("inf")
         try:
             conn.send(("frame", int(epoch), blobs))
             while not conn.poll(self.poll_s):
@@ -385,6 +401,10 @@ class ProcessWorker:
                     raise WorkerStopped("closing")
                 if not proc.is_alive():
                     break
+                if time.monotonic() > deadline:
+                    self._kill()
+                    raise WorkerTimeout(f"frame not refined within refiner.frame_timeout_s = {budget:g} s: worker "
+                                        f"process {proc.pid} killed")
             _, reply = conn.recv()
         except (EOFError, OSError, BrokenPipeError) as err:
             if self._closing.is_set():

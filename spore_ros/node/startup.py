@@ -1,0 +1,66 @@
+"""What the ``refiner`` entry point sets up before ``rclpy.init``: the default parameter file, the check of the
+``-p`` overrides, and the shipped Fast DDS profile.
+
+Fast DDS reads its XML profiles (``FASTRTPS_DEFAULT_PROFILES_FILE``, the name this Fast DDS 2.14 build reads;
+``FASTDDS_DEFAULT_PROFILES_FILE`` is Fast DDS 3's) once per process, when the first participant is created
+(measured: the variable set after ``import rclpy``, and even after ``rclpy.init``, is still read at the first
+node), so setting it at the top of ``main`` is early enough. The shipped profile (``config/fastdds.xml``) gives
+the participant a shared-memory segment that holds several 1280 x 720 32FC1 depth + mask frames: with Fast DDS's
+default (512 KiB) a large best-effort sample is lost whenever the segment is full (docs/ros_interface.md has the
+measurements). The segment belongs to the *sending* participant, so the driver that publishes the images needs
+the profile too (the launch file sets it for everything it starts).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import MutableMapping
+
+from spore_ros import params as node_params
+
+#: environment variables that name a user's own Fast DDS configuration; any of them set: the node keeps out
+PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")
+
+
+def default_profile() -> Path:
+    """``config/fastdds.xml`` of the package share directory."""
+    return node_params.share_dir() / "config" / "fastdds.xml"
+
+
+def use_fastdds_profile(env: MutableMapping[str, str] | None = None, profile: Path | None = None) -> str:
+    """Point Fast DDS at the shipped profile unless the user chose their own; returns what was done (logged).
+
+    - one of :data:`PROFILE_VARS` set to a value: left alone (the user's profile or builtin transports);
+    - ``FASTRTPS_DEFAULT_PROFILES_FILE`` set but empty: no profile at all (removed, so that Fast DDS does not
+      complain about an empty path): Fast DDS's defaults;
+    - another RMW than Fast DDS (``RMW_IMPLEMENTATION``): nothing to do;
+    - otherwise ``FASTRTPS_DEFAULT_PROFILES_FILE`` = ``profile`` (default :func:`default_profile`), if it exists.
+    """
+    env = os.environ if env is None else env
+    for var in PROFILE_VARS:
+        if env.get(var):
+            return f"Fast DDS configuration from {var}={env[var]}"
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" in env or "FASTDDS_DEFAULT_PROFILES_FILE" in env:
+        env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
+        return "Fast DDS defaults (FASTRTPS_DEFAULT_PROFILES_FILE set empty)"
+    rmw = env.get("RMW_IMPLEMENTATION", "")
+    if rmw and not rmw.startswith("rmw_fastrtps"):
+        return f"no Fast DDS profile ({rmw})"
+    path = default_profile() if profile is None else Path(profile)
+    if not path.is_file():
+        return f"Fast DDS defaults (no profile at {path})"
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(path)
+    return f"Fast DDS profile {path} (shipped; set FASTRTPS_DEFAULT_PROFILES_FILE to use another)"
+
+
+def with_default_params(argv: list[str]) -> list[str]:
+    """``argv`` with ``--ros-args --params-file <share>/config/refiner.yaml --`` inserted after the program
+    name, unless ``argv`` already names a params file or the default file is missing. Later params files and
+    ``-p`` overrides take precedence, so user arguments still win."""
+    if "--params-file" in argv:
+        return list(argv)
+    default = node_params.default_params_file()
+    if not default.is_file():
+        return list(argv)
+    return list(argv[:1]) + ["--ros-args", "--params-file", str(default), "--"] + list(argv[1:])
