@@ -20,6 +20,7 @@ from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_l
 from msg_bridge.poses import PoseError, pose_array_to_matrices
 from spore_core.frame import Frame
 from spore_core.refine.api import FrameError
+from spore_core.text import bounded
 
 #: builtin_interfaces/Time.sec is int32: a stamp must fit it for the outputs to be stampable
 MAX_STAMP_NS = (2**31) * 1_000_000_000
@@ -112,13 +113,8 @@ def _check_frame_ids(depth_msg: Any, info_msg: Any, poses_msg: Any) -> None:
     for msg, what in ((info_msg, "camera_info"), (poses_msg, "initial_poses")):
         other = str(msg.header.frame_id)
         if other and depth_frame and other != depth_frame:
-            raise FrameError("frame_mismatch", f"{what} frame_id {bounded_repr(other)} differs from the depth "
-                                               f"image's {bounded_repr(depth_frame)}")
-
-
-def bounded_repr(text: str, limit: int = 64) -> str:
-    """``repr`` of an input string, cut to ``limit`` characters."""
-    return repr(text if len(text) <= limit else text[:limit] + "...")
+            raise FrameError("frame_mismatch", f"{what} frame_id {repr(bounded(other, 64))} differs from the depth "
+                                               f"image's {repr(bounded(depth_frame, 64))}")
 
 
 def distortion_of(info_msg: Any) -> np.ndarray:

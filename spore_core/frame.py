@@ -44,6 +44,15 @@ class Frame:
         """(height, width) of the depth image, pixels."""
         return int(self.depth.shape[0]), int(self.depth.shape[1])
 
+    def subset(self, keep: np.ndarray) -> Frame:
+        """The same observation with only the objects ``keep`` ((M,) bool or indices) and their poses; depth,
+        labels and K are shared, not copied."""
+        pick = lambda a: None if a is None else a[keep]  # noqa: E731
+        return Frame(depth=self.depth, K=self.K, labels=self.labels, object_ids=self.object_ids[keep],
+                     init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
+                     visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
+                     meta=self.meta)
+
     def object_mask(self, obj_id: int) -> np.ndarray:
         """(H, W) bool mask of the pixels labelled ``obj_id`` (valid depth or not)."""
         return self.labels == obj_id

@@ -7,9 +7,10 @@ file into an error message.
 """
 from __future__ import annotations
 
-import reprlib
 from pathlib import Path
 from typing import Any
+
+from spore_core.text import short_repr
 
 #: Largest YAML file read (bytes). The project's files are a few KB (config/refiner.yaml 1.5 KB, backends.yaml
 #: 1.5 KB; an object registry is ~100 B per object, so 1000 objects are 100 KB): 1 MiB leaves a factor of 10
@@ -18,18 +19,6 @@ MAX_YAML_BYTES = 1 << 20
 #: Deepest nesting of mappings and sequences accepted. Our files nest 3 levels (node: ros__parameters: name);
 #: the limit is met before Python's recursion limit in the composer, which would be a RecursionError.
 MAX_YAML_DEPTH = 64
-
-_REPR = reprlib.Repr()
-_REPR.maxstring = _REPR.maxother = 80
-_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
-_REPR.maxlevel = 3
-
-
-def short_repr(value: Any) -> str:
-    """``repr(value)`` bounded to a few hundred characters (long strings, lists, mappings and deep nesting are
-    elided with "..."), for error messages about values read from files."""
-    return _REPR.repr(value)
-
 
 def _bounded_loader(text: str) -> Any:
     """A ``yaml.SafeLoader`` for ``text`` that refuses aliases and nesting deeper than :data:`MAX_YAML_DEPTH`."""

@@ -162,32 +162,47 @@ class PipelineResult:
         reason: None when ok, else one of :data:`REASONS`.
         detail: human message naming the numbers / topics involved ("" when ok and nothing to say).
         frame: the decoded :class:`Frame` (all objects), None when rejected before decoding completed.
-        result: the merged :class:`RefineResult` (all objects, ``frame.object_ids`` order; its ``plane`` is the
-            supporting plane when known), None unless ok.
         stamp_ns: depth header stamp in nanoseconds (0 when unknown).
         header: the input poses header (any message flavour), to copy onto the outputs.
         object_ids: (M,) ids from the mask, ascending (empty when unknown).
-        per_object_flags: (M,) "" (refined), "tiny_mask" or "not_refined".
         timings_ms: stage -> milliseconds ("decode", "refine", "plausibility", "total").
-        plausibility: per-object records (``ObjectPlausibility``) of the returned poses, or None.
-        plane: (4,) ``[n, d]`` supporting plane when a plausible one is known, else None.
+        backend: the backend's name.
+        frame_result: the core step's :class:`FrameResult` when the frame was refined, else None; ``result``,
+            ``per_object_flags``, ``plausibility`` and ``plane`` are views of it.
     """
 
     ok: bool
     reason: str | None = None
     detail: str = ""
     frame: Frame | None = None
-    result: RefineResult | None = None
     stamp_ns: int = 0
     header: Any = None
     object_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    per_object_flags: list[str] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
-    plausibility: list[Any] | None = None
-    plane: np.ndarray | None = None
     source: Any = field(default=None, repr=False)  # the RefinePipeline that made it (for build_outputs)
     backend: str = "?"
-    frame_result: FrameResult | None = field(default=None, repr=False)  # the core step's result, when ok
+    frame_result: FrameResult | None = field(default=None, repr=False)
+
+    @property
+    def result(self) -> RefineResult | None:
+        """The merged :class:`RefineResult` (all objects, ``frame.object_ids`` order), None unless refined."""
+        return None if self.frame_result is None else self.frame_result.result
+
+    @property
+    def per_object_flags(self) -> list[str]:
+        """(M,) "" (refined) or the flag (``spore_core.refine.frame_refine.FLAGS``) of each object; [] unless
+        refined."""
+        return [] if self.frame_result is None else self.frame_result.flags
+
+    @property
+    def plausibility(self) -> list[Any] | None:
+        """Per-object plausibility records of the returned poses, or None."""
+        return None if self.frame_result is None else self.frame_result.result.plausibility
+
+    @property
+    def plane(self) -> np.ndarray | None:
+        """(4,) ``[n, d]`` supporting plane when a plausible one is known, else None."""
+        return None if self.frame_result is None else self.frame_result.result.plane
 
 
 class RefinePipeline:
@@ -237,8 +252,7 @@ class RefinePipeline:
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
         fr = refine_frame(frame, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
                           evaluate_plausibility=self.params.evaluate_plausibility)
-        res.result, res.per_object_flags, res.frame_result = fr.result, fr.flags, fr
-        res.plausibility, res.plane = fr.result.plausibility, fr.result.plane
+        res.frame_result = fr
         res.timings_ms.update(fr.timings_ms)
 
     def _count(self, res: PipelineResult) -> None:

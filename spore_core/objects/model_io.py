@@ -14,7 +14,8 @@ import trimesh
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
-from spore_core.yaml_io import read_yaml, short_repr
+from spore_core.text import short_repr
+from spore_core.yaml_io import read_yaml
 from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 
 #: length unit name -> metres per unit

@@ -21,6 +21,7 @@ from spore_core.frame import Frame
 from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.api import FrameError, RefineResult, Refiner
+from spore_core.text import bounded
 
 log = logging.getLogger("spore_core.refine")
 
@@ -98,17 +99,11 @@ def _observed_pixels(frame: Frame) -> np.ndarray:
     return np.array([np.count_nonzero((frame.labels == i) & valid) for i in frame.object_ids])
 
 
-def bounded(text: str, limit: int = MAX_NOTE_CHARS) -> str:
-    """``text`` cut to ``limit`` characters (with an ellipsis): strings from input or backends stay small."""
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _backend_result(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry) -> RefineResult:
     """The backend's result on the objects ``keep`` of ``frame``, checked; raises what the backend raised or a
     ValueError for unusable poses."""
-    init = frame.init_poses[keep]
-    sub = Frame(depth=frame.depth, K=frame.K, labels=frame.labels, object_ids=frame.object_ids[keep],
-                init_poses=init, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id, meta=frame.meta)
+    sub = frame.subset(keep)
+    init = sub.init_poses
     result = backend.refine(sub, registry)
     poses = np.array(result.poses, dtype=np.float64)  # a copy: snapped in place below
     if poses.shape != (len(init), 4, 4) or not np.all(np.isfinite(poses)):
@@ -132,7 +127,7 @@ def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: Ob
     except Exception as err:  # noqa: BLE001 - a backend bug must not lose the frame
         log.exception("refiner backend %s failed on frame %d; retrying object by object", name, frame.stamp_ns)
         if keep.sum() == 1:
-            failed[int(np.argmax(keep))] = bounded(f"backend {name} failed: {type(err).__name__}: {err}")
+            failed[int(np.argmax(keep))] = bounded(f"backend {name} failed: {type(err).__name__}: {err}", MAX_NOTE_CHARS)
             return None, np.zeros_like(keep), failed
     ok = keep.copy()
     for i in np.nonzero(keep)[0]:
@@ -142,14 +137,15 @@ def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: Ob
             _backend_result(backend, frame, one, registry)
         except Exception as err:  # noqa: BLE001
             ok[i] = False
-            failed[i] = bounded(f"backend {name} failed: {type(err).__name__}: {err}")
+            failed[i] = bounded(f"backend {name} failed: {type(err).__name__}: {err}", MAX_NOTE_CHARS)
     if not ok.any():
         return None, ok, failed
     try:  # the objects that work alone, together again (the scene context of a joint refinement)
         return _backend_result(backend, frame, ok, registry), ok, failed
     except Exception as err:  # noqa: BLE001 - they fail only together: keep all of them unrefined
         log.exception("refiner backend %s failed on the objects that work alone", name)
-        note = bounded(f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}")
+        note = bounded(f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}",
+                       MAX_NOTE_CHARS)
         return None, np.zeros_like(keep), [note if k else f for k, f in zip(keep, failed)]
 
 
@@ -230,10 +226,7 @@ def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, kno
     try:
         from spore_core.assessment.plausibility import evaluate_frame, unknown_plausibility
 
-        sub = Frame(depth=frame.depth, K=frame.K, labels=frame.labels, object_ids=frame.object_ids[known],
-                    init_poses=frame.init_poses[known], stamp_ns=frame.stamp_ns, frame_id=frame.frame_id,
-                    meta=frame.meta)
-        fp = evaluate_frame(sub, registry, poses[known])
+        fp = evaluate_frame(frame.subset(known), registry, poses[known])
     except Exception:  # plausibility is a report, never a reason to lose the refined poses
         log.exception("plausibility evaluation failed")
         return None, None

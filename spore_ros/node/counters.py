@@ -16,6 +16,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS
 from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
+from spore_core.text import MAX_TEXT_CHARS, bounded
 
 #: seconds of depth arrivals the input rate is computed over
 RATE_WINDOW_S = 5.0
@@ -24,17 +25,7 @@ LATENCY_WINDOW_S = 10.0
 #: seconds a rejection stays on the node status as ``last_rejection.*`` (the counters stay for good)
 LAST_REJECTION_TTL_S = 30.0
 #: longest text derived from an input that the node publishes or logs (``last_rejection.detail``)
-MAX_DETAIL_CHARS = 256
-
-
-def bounded(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
-    """``text`` cut to at most ``limit`` characters, saying how long it was: strings derived from a hostile input
-    (a mask with millions of labels) must not make megabyte messages."""
-    text = str(text)
-    if len(text) <= limit:
-        return text
-    tail = f"... ({len(text)} chars)"
-    return text[: max(0, limit - len(tail))] + tail
+MAX_DETAIL_CHARS = MAX_TEXT_CHARS
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -113,7 +104,7 @@ class NodeCounters:
     def rejected(self, reason: str, detail: str, stamp_ns: int) -> None:
         with self._lock:
             self.rejections[reason] += 1
-            self.last_rejection = (reason, bounded(detail), int(stamp_ns))
+            self.last_rejection = (reason, bounded(detail, MAX_DETAIL_CHARS), int(stamp_ns))
             self.last_rejection_at = self._clock()
 
     def lost(self, index: int, why: str, missing: Sequence[int]) -> None:

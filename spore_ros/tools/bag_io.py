@@ -42,6 +42,7 @@ from msg_bridge.poses import make_static_transform, matrices_to_pose_array, pose
 from msg_bridge.types import MsgTypes, rosbags_types
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose
+from spore_core.text import bounded
 
 #: the four roles a refiner frame needs (a bag without any of them cannot be replayed): the node's inputs
 REQUIRED_ROLES: tuple[str, ...] = tuple(contract.INPUTS)
@@ -463,12 +464,6 @@ class _McapRecords:
         return records
 
 
-def _clip(text: Any, n: int = 200) -> str:
-    """``str(text)`` cut to ``n`` characters: names read from a file (topics, types) in error messages."""
-    text = str(text)
-    return text if len(text) <= n else text[:n] + f"... ({len(text)} characters)"
-
-
 def _open_checked(path: Path):
     if not path.is_file():
         raise BagError(f"{path}: no such bag file")
@@ -512,7 +507,7 @@ def _register_schema(types: MsgTypes, schema: Any) -> bool:
         types.typestore.register(defs)
         return True
     except Exception:
-        log.warning("cannot decode type %s of a bag topic; skipping it", _clip(schema.name))
+        log.warning("cannot decode type %s of a bag topic; skipping it", bounded(schema.name, 200))
         return False
 
 
@@ -548,7 +543,7 @@ def iter_messages(
                     continue
                 schema = schemas.get(channel.schema_id)
                 if schema is None or channel.message_encoding != "cdr":
-                    raise BagError(f"{path}: topic {_clip(channel.topic)} is not CDR with a ros2msg schema")
+                    raise BagError(f"{path}: topic {bounded(channel.topic, 200)} is not CDR with a ros2msg schema")
                 if schema.name not in types.typestore.types and not _register_schema(types, schema):
                     continue  # a foreign type we cannot decode: not one of ours, skip it
                 msg = types.typestore.deserialize_cdr(rec.data, schema.name)
@@ -618,7 +613,7 @@ def read_frames(
         role = role_of[bm.topic]
         if bm.typename != ROLE_TYPES[role]:  # a wrong schema would otherwise fail far from the cause
             yield from flush(None)
-            raise BagError(f"{path}: topic {bm.topic} carries {_clip(bm.typename)}, expected {ROLE_TYPES[role]} "
+            raise BagError(f"{path}: topic {bm.topic} carries {bounded(bm.typename, 200)}, expected {ROLE_TYPES[role]} "
                            "(wrong schema)")
         try:
             stamp = stamp_to_ns(bm.msg.header.stamp)
