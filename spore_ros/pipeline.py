@@ -288,11 +288,6 @@ class RefinePipeline:
         self.stats.warnings[code] += n
 
     # ----------------------------------------------------------------- output
-    def object_diagnostics(self, res: PipelineResult) -> list[Any]:
-        """Per-object diagnostics of an ok result, in ``res.object_ids`` order ([] when rejected)."""
-        fr = _frame_result(res)
-        return [] if fr is None else self.outputs.object_diagnostics(fr)
-
     def build_outputs(self, res: PipelineResult, types: MsgTypes) -> dict[str, Any]:
         """Output messages of ``res``: topic (:mod:`msg_bridge.contract`) -> message.
 
