@@ -13,6 +13,7 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish per object
   polish_select: true
   polish_max_source_points: 1024  # visible-source points per object
   polish_render_stride: 2  # the visible source is ray-cast at every 2nd pixel
+  polish_voxel_m: 0.004  # target and source voxels of the polish (the baseline's 2.5 mm costs 1.5x; bench/tune_voxel.py)
 spore:  # the learned policy alone
   weights: ""
   iterations: 10

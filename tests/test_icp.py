@@ -272,27 +272,32 @@ def test_batched_gicp_passes_through_what_the_per_object_path_passes_through(reg
 
 
 def test_batched_normal_equations_match_a_direct_construction():
-    """One Gauss-Newton step of batched_gicp = the solve of J^T M^-1 J x = -J^T M^-1 d built point by point."""
+    """One Gauss-Newton step of batched_gicp = per object the solve of J^T M^-1 J x = -J^T M^-1 d built point by
+    point; objects are summed apart (object 1 has no points and gets the identity)."""
     from spore_core.icp.batched import SceneTargets, _gauss_newton_step, plane_covariances, vector6_to_pose
 
     rng = np.random.default_rng(3)
-    tgt = rng.normal(size=(200, 3)) * 0.05
-    n_t = rng.normal(size=(200, 3))
+    tgt = rng.normal(size=(300, 3)) * 0.05 + [0.0, 0.0, 0.7]
+    n_t = rng.normal(size=(300, 3))
     n_t /= np.linalg.norm(n_t, axis=1, keepdims=True)
     p = tgt + rng.normal(size=tgt.shape) * 0.003
-    n_s = rng.normal(size=(200, 3))
+    n_s = rng.normal(size=(300, 3))
     n_s /= np.linalg.norm(n_s, axis=1, keepdims=True)
-    seg = np.zeros(200, np.int64)
-    idx = np.arange(200)
-    update = _gauss_newton_step(p, n_s, seg, idx, SceneTargets([tgt], [n_t]), 1)[0]
-    A, b = np.zeros((6, 6)), np.zeros(6)
-    for k in range(200):
+    seg = np.repeat([0, 2], [120, 180])
+    idx = np.arange(300)
+    idx[::7] = -1  # points without a correspondence do not count
+    targets = SceneTargets([tgt[:120], np.zeros((0, 3)), tgt[120:]], [n_t[:120], np.zeros((0, 3)), n_t[120:]])
+    update = _gauss_newton_step(p, n_s, seg, idx, targets, 3)
+    A, b = np.zeros((3, 6, 6)), np.zeros((3, 6))
+    for k in np.nonzero(idx >= 0)[0]:
         Minv = np.linalg.inv(plane_covariances(n_s[k:k + 1])[0] + plane_covariances(n_t[k:k + 1])[0])
         x, y, z = p[k]
         J = np.hstack([-np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]]), np.eye(3)])
-        A += J.T @ Minv @ J
-        b += J.T @ Minv @ (p[k] - tgt[k])
-    np.testing.assert_allclose(update, vector6_to_pose(-np.linalg.solve(A, b)[None])[0], atol=1e-12)
+        A[seg[k]] += J.T @ Minv @ J
+        b[seg[k]] += J.T @ Minv @ (p[k] - tgt[k])
+    for o in (0, 2):
+        np.testing.assert_allclose(update[o], vector6_to_pose(-np.linalg.solve(A[o], b[o])[None])[0], atol=1e-12)
+    np.testing.assert_array_equal(update[1], np.eye(4))
     np.testing.assert_allclose(vector6_to_pose(np.array([[0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]]))[0],
                                [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]], atol=1e-12)
 

@@ -50,6 +50,10 @@ class RefineParams:
         polish_render_stride: the polish ray-casts its visible source at every n-th pixel. It starts near the
             solution: 1024 points cast at every 2nd pixel (still denser than the 2.5 mm voxels) keep the bench's
             ADD AUC (93.3 against 93.4 for every pixel and 4096 points; 512 points gave 92.7) at half the work.
+        polish_voxel_m: voxel size (metres) thinning the polish's observed target and visible source. 4 mm
+            instead of the ICP baseline's 2.5 mm: on the validation split (``bench/tune_voxel.py``, seed 7) the polish
+            is as accurate with 4 or 5 mm (ADD AUC 94.6 / 94.7 against 94.5) at 0.65 / 0.55 of the CPU time,
+            while the baseline, which starts farther off, loses 1.2 AUC at 4 mm; the smaller of the two is taken.
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
@@ -69,6 +73,7 @@ class RefineParams:
     polish_select: bool = True
     polish_max_source_points: int = 1024
     polish_render_stride: int = 2
+    polish_voxel_m: float = 0.004
     evaluate_plausibility: bool = True
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
@@ -178,7 +183,8 @@ def _polish(
 
     icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
-                     max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride)
+                     max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
+                     voxel_m=params.polish_voxel_m)
     polished = poses.copy()
     idx = np.nonzero(active)[0]
     if len(idx):

@@ -39,20 +39,6 @@ def plane_covariances(normals: np.ndarray, epsilon: float = GICP_EPSILON) -> np.
     return np.eye(3) + (epsilon - 1.0) * nn
 
 
-def _inv3(M: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) -> (N, 3, 3) inverses by the adjugate (the matrices are SPD, far from singular)."""
-    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
-    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    out = np.empty_like(M)
-    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = A, B, C
-    out[:, 0, 1], out[:, 1, 1], out[:, 2, 1] = c * h - b * i, a * i - c * g, b * g - a * h
-    out[:, 0, 2], out[:, 1, 2], out[:, 2, 2] = b * f - c * e, c * d - a * f, a * e - b * d
-    return out / det[:, None, None]
-
-
 def vector6_to_pose(x: np.ndarray) -> np.ndarray:
     """(M, 6) [rx, ry, rz, tx, ty, tz] -> (M, 4, 4) ``Rz(rz) Ry(ry) Rx(rx)`` with translation (Open3D's
     ``TransformVector6dToMatrix4d``)."""
@@ -132,12 +118,63 @@ def _fitness(seg: np.ndarray, idx: np.ndarray, d2: np.ndarray, n_src: np.ndarray
 
 
 def _segment_sums(values: np.ndarray, seg: np.ndarray, m: int) -> np.ndarray:
-    """Sum of ``values`` (N, K) per object of the sorted ``seg`` (N,) -> (m, K)."""
-    out = np.zeros((m, values.shape[1]))
+    """Sum of ``values`` (K, N) (one row per quantity: contiguous per row, which reduceat runs fastest on) per
+    object of the sorted ``seg`` (N,) -> (m, K)."""
+    out = np.zeros((m, values.shape[0]))
     if len(seg):
         starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-        out[seg[starts]] = np.add.reduceat(values, starts, axis=0)
+        out[seg[starts]] = np.add.reduceat(values, starts, axis=1).T
     return out
+
+
+def _normal_equations(p: np.ndarray, n_s: np.ndarray, n_t: np.ndarray, d: np.ndarray, seg: np.ndarray,
+                      m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The 6 x 6 Gauss-Newton system ``A x = -g`` of every object on ``sum d^T (C_s + C_t)^-1 d``.
+
+    Args:
+        p: (n, 3) source points placed in the camera frame; n_s, n_t: (n, 3) unit normals of each point and of its
+            corresponding target point (camera frame); d: (n, 3) residuals ``p - target``; seg: (n,) sorted object
+            index of each point; m: number of objects.
+    Returns:
+        A: (m, 6, 6) and g: (m, 6), summed over each object's points (zeros for an object without points).
+
+    Per point, with ``M = C_s + C_t = 2 I + (eps - 1) (n_s n_s^T + n_t n_t^T)`` (:func:`plane_covariances` of
+    both normals), ``Mi = M^-1`` (symmetric, by the adjugate), the Jacobian ``J = [-S, I]`` of the left update
+    (``S`` = skew(p), ``S^T = -S``): ``J^T Mi J = [[S Mi S^T, S Mi], [Mi S^T, Mi]]`` and ``J^T Mi d = [p x Mi d,
+    Mi d]``. The 27 distinct entries (6 of ``S Mi S^T``, 9 of ``S Mi``, 6 of ``Mi``, 6 of the gradient) are
+    computed component-wise over all points at once: a few length-n vector operations each, instead of (n, 3, 3)
+    matrix products, then summed per object.
+    """
+    e = GICP_EPSILON - 1.0
+    ax, ay, az = np.ascontiguousarray(n_s.T)
+    bx, by, bz = np.ascontiguousarray(n_t.T)
+    m00, m11, m22 = 2.0 + e * (ax * ax + bx * bx), 2.0 + e * (ay * ay + by * by), 2.0 + e * (az * az + bz * bz)
+    m01, m02, m12 = e * (ax * ay + bx * by), e * (ax * az + bx * bz), e * (ay * az + by * bz)
+    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11  # adjugate of M
+    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+    r = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+    i00, i01, i02, i11, i12, i22 = c00 * r, c01 * r, c02 * r, c11 * r, c12 * r, c22 * r  # Mi
+    x, y, z = np.ascontiguousarray(p.T)
+    # S Mi, with S = [[0, -z, y], [z, 0, -x], [-y, x, 0]]
+    s00, s01, s02 = y * i02 - z * i01, y * i12 - z * i11, y * i22 - z * i12
+    s10, s11, s12 = z * i00 - x * i02, z * i01 - x * i12, z * i02 - x * i22
+    s20, s21, s22 = x * i01 - y * i00, x * i11 - y * i01, x * i12 - y * i02
+    # (S Mi) S^T, symmetric: entry (i, j) = row i of S Mi . row j of S
+    r00, r01, r02 = y * s02 - z * s01, z * s00 - x * s02, x * s01 - y * s00
+    r11, r12, r22 = z * s10 - x * s12, x * s11 - y * s10, x * s21 - y * s20
+    dx, dy, dz = np.ascontiguousarray(d.T)
+    g3, g4, g5 = i00 * dx + i01 * dy + i02 * dz, i01 * dx + i11 * dy + i12 * dz, i02 * dx + i12 * dy + i22 * dz
+    g0, g1, g2 = y * g5 - z * g4, z * g3 - x * g5, x * g4 - y * g3  # p x (Mi d)
+    rows = np.array([r00, r01, r02, r11, r12, r22, s00, s01, s02, s10, s11, s12, s20, s21, s22,
+                     i00, i01, i02, i11, i12, i22, g0, g1, g2, g3, g4, g5])  # (27, n)
+    sums = _segment_sums(rows, seg, m)  # (m, 27)
+    A = np.empty((m, 6, 6))
+    for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        A[:, i, j] = A[:, j, i] = sums[:, k]
+        A[:, 3 + i, 3 + j] = A[:, 3 + j, 3 + i] = sums[:, 15 + k]
+    A[:, :3, 3:] = sums[:, 6:15].reshape(m, 3, 3)
+    A[:, 3:, :3] = sums[:, 6:15].reshape(m, 3, 3).transpose(0, 2, 1)
+    return A, sums[:, 21:27]
 
 
 def _gauss_newton_step(p: np.ndarray, n_s: np.ndarray, seg: np.ndarray, idx: np.ndarray,
@@ -146,27 +183,7 @@ def _gauss_newton_step(p: np.ndarray, n_s: np.ndarray, seg: np.ndarray, idx: np.
     without correspondences or with a singular system)."""
     ok = idx >= 0
     p, seg, j = p[ok], seg[ok], idx[ok]
-    # C_s + C_t = 2 I + (eps - 1) (n_s n_s^T + n_t n_t^T) (plane_covariances of both normals)
-    a, b = n_s[ok], targets.normals[j]
-    M = (GICP_EPSILON - 1.0) * (a[:, :, None] * a[:, None, :] + b[:, :, None] * b[:, None, :])
-    M[:, [0, 1, 2], [0, 1, 2]] += 2.0
-    Minv = _inv3(M)  # (n, 3, 3), symmetric
-    d = p - targets.points[j]
-    # J = [-S, I], S = skew(p), S^T = -S: J^T Minv J = [[-S Minv S, S Minv], [-Minv S, Minv]],
-    # J^T Minv d = [S Minv d, Minv d]
-    S = np.zeros((len(p), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
-    SM = S @ Minv  # (n, 3, 3); Minv S = -(S M)^T
-    rows = np.empty((len(p), 6, 6))
-    rows[:, :3, :3] = SM @ S.transpose(0, 2, 1)  # S Minv S^T = -S Minv S
-    rows[:, :3, 3:] = SM
-    rows[:, 3:, :3] = SM.transpose(0, 2, 1)  # (S Minv)^T = Minv S^T = -Minv S
-    rows[:, 3:, 3:] = Minv
-    Md = np.einsum("nij,nj->ni", Minv, d)
-    rhs = np.concatenate([np.cross(p, Md), Md], axis=1)  # S Minv d = p x (Minv d)
-    A = _segment_sums(rows.reshape(-1, 36), seg, m).reshape(m, 6, 6)
-    b = _segment_sums(rhs, seg, m)
+    A, b = _normal_equations(p, n_s[ok], targets.normals[j], p - targets.points[j], seg, m)
     x = np.zeros((m, 6))
     for o in np.unique(seg):
         try:
