@@ -234,6 +234,22 @@ def recall(errors_m: np.ndarray, diameters_m: np.ndarray, frac: float) -> float:
     return float(100.0 * np.mean(errors < frac * diam))
 
 
+def share_above(errors_m: np.ndarray, diameters_m: np.ndarray, frac: float) -> float:
+    """Share of objects with ``error > frac * diameter``, percent: the failures a :func:`recall` counts the other
+    way (``share_above(ad, d, 0.1)``: objects with AD above 0.1 d, the benchmark's tail column).
+
+    Args:
+        errors_m: (n,) errors in metres; diameters_m: (n,) object diameters in metres; frac: diameter fraction.
+    """
+    errors = np.asarray(errors_m, dtype=np.float64).ravel()
+    diam = np.asarray(diameters_m, dtype=np.float64).ravel()
+    if errors.shape != diam.shape or len(errors) == 0:
+        raise ValueError(f"need as many errors {errors.shape} as diameters {diam.shape}, at least one")
+    if not frac > 0:
+        raise ValueError(f"frac must be positive, got {frac}")
+    return float(100.0 * np.mean(errors > frac * diam))
+
+
 @dataclass
 class MethodMetrics:
     """The accuracy columns of one method's benchmark row (all percent)."""

@@ -100,3 +100,55 @@ def test_bad_input_raises() -> None:
         sample_init_poses(gt[0], models, rng)
     with pytest.raises(ValueError, match="non-negative"):
         sample_init_poses(gt, models, rng, max_angle_deg=-1.0)
+
+
+# An asymmetric model (an off-centre L of two boxes): every flip about its principal axes changes its geometry.
+ELL = make_object_model(3, "ell", trimesh.util.concatenate([trimesh.creation.box((0.12, 0.04, 0.03)),
+                                                            trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0])]),
+                        "none", n_points=256)
+
+
+def _sym_rotation_error_deg(gt: np.ndarray, init: np.ndarray, models: list) -> np.ndarray:
+    """(n,) rotation error to the closest symmetric ground truth, degrees."""
+    from spore_core.objects.symmetry import closest_symmetric_pose
+
+    best = np.stack([closest_symmetric_pose(T, G, m.symmetries) for T, G, m in zip(init, gt, models)])
+    return np.rad2deg(rotation_angle(init[:, :3, :3] @ np.swapaxes(best[:, :3, :3], -1, -2)))
+
+
+def test_heavy_profile_has_the_configured_share_of_large_errors() -> None:
+    from spore_core.synthesis.init_error import HEAVY_MISS_RADII, HEAVY_SHARES
+
+    rng = np.random.default_rng(5)
+    n = 2000
+    models = [BOX if i % 2 else ELL for i in range(n)]
+    gt = make_pose(euler_xyz_to_matrix(rng.uniform(-np.pi, np.pi, (n, 3))),
+                   np.c_[rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.3, n)])
+    init = sample_init_poses(gt, models, np.random.default_rng(6), profile="heavy")
+    rot = _sym_rotation_error_deg(gt, init, models)
+    _, _, d_rel = _errors(gt, init, models)
+    # flips (180 deg, or a quarter turn for the box whose flips are symmetries) and 45-75 deg rotations
+    large = HEAVY_SHARES["flip"] + HEAVY_SHARES["large_rotation"]
+    assert abs((rot > 40.0).mean() - large) < 0.04
+    assert abs((d_rel > 0.7).mean() - HEAVY_SHARES["miss"]) < 0.025  # misses; every other mode stays < 4 cm
+    assert d_rel.max() <= HEAVY_MISS_RADII[1] + 1e-9
+    assert abs(((rot < 20.5) & (d_rel < 0.7)).mean() - HEAVY_SHARES["bulk"]) < 0.04
+    # the box's flips about its axes are symmetries: its gross errors are quarter turns, 90 +- the bulk error
+    box = np.array([m is BOX for m in models]) & (rot > 76.0)
+    assert box.sum() > 50 and np.all(np.abs(rot[box] - 90.0) < 21.0)
+
+
+def test_heavy_tail_frames_keep_the_scenes_and_redraw_only_the_inits() -> None:
+    from spore_core.frame import YCBV_K, Frame
+    from spore_core.synthesis.init_error import with_init_profile
+
+    gt, models = _scene(6, np.random.default_rng(9))
+    frame = Frame(depth=np.ones((4, 4), np.float32), K=YCBV_K.copy(), labels=np.zeros((4, 4), np.int32),
+                  object_ids=np.arange(1, 7), init_poses=gt.copy(), gt_poses=gt, meta={"init_source": "posecnn"})
+    a, b = (with_init_profile([frame], lambda f: models, "heavy", 3)[0] for _ in range(2))
+    np.testing.assert_array_equal(a.init_poses, b.init_poses)  # seeded per frame
+    assert a.depth is frame.depth and a.gt_poses is frame.gt_poses and a.meta["init_source"] == "heavy"
+    assert frame.meta["init_source"] == "posecnn" and not np.allclose(a.init_poses, gt)
+    with pytest.raises(ValueError, match="ground truth"):
+        with_init_profile([Frame(frame.depth, frame.K, frame.labels, frame.object_ids, gt)], lambda f: models,
+                          "heavy", 3)

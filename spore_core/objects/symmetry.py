@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from spore_core.geometry import axis_angle_to_matrix, make_pose
+from spore_core.geometry import axis_angle_to_matrix, make_pose, rotation_angle
 
 CONTINUOUS_STEP_DEG = 5.0
 
@@ -92,3 +92,60 @@ def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, symmetries: np.n
     cos = (np.trace(Rrel, axis1=-2, axis2=-1) - 1.0) / 2.0
     best = np.argmax(cos, axis=-1)
     return np.take_along_axis(cands, best[..., None, None, None], axis=-3)[..., 0, :, :]
+
+
+#: two rotations closer than this (degrees) map the object onto the same geometry for the purpose of
+#: :func:`distinct_axis_rotations`: wider than the 5-degree sampling of continuous symmetries, far narrower than
+#: the 90 / 180 degree rotations tested against them
+SAME_ROTATION_TOL_DEG = 10.0
+
+
+def principal_axes(points: np.ndarray, symmetry: str) -> np.ndarray:
+    """(3, 3) right-handed principal axes of a model as columns, in the object frame.
+
+    For a symmetric class the canonical frame's axes (the class convention above: the symmetry axis is z, box
+    faces normal to x, y, z); a point-cloud PCA of a near-isotropic can or box would pick arbitrary axes there.
+    For ``"none"`` the eigenvectors of the surface samples' covariance, largest variance first.
+
+    Args:
+        points: (N, 3) object-frame surface samples, metres.
+        symmetry: the model's class.
+    """
+    if symmetry not in SYMMETRY_CLASSES:
+        raise ValueError(f"unknown symmetry class {symmetry!r}")
+    if symmetry != "none":
+        return np.eye(3)
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
+        raise ValueError(f"points must be (N >= 3, 3), got {p.shape}")
+    _, vecs = np.linalg.eigh(np.cov((p - p.mean(axis=0)).T))
+    axes = vecs[:, ::-1].copy()
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] = -axes[:, 2]
+    return axes
+
+
+def distinct_axis_rotations(axes: np.ndarray, centre: np.ndarray, symmetries: np.ndarray,
+                            angles_deg: tuple[float, ...]) -> np.ndarray:
+    """(n, 4, 4) object-from-object rotations by ``angles_deg`` about each of the three ``axes`` through
+    ``centre``, leaving out those that change nothing a depth image can tell: a rotation R is left out when
+    ``R = K S`` (within :data:`SAME_ROTATION_TOL_DEG`) for a symmetry S of the object and K the identity or an
+    earlier entry (the object under R looks as under K). Order: angle-major, then axis.
+
+    Args:
+        axes: (3, 3) axes as columns (:func:`principal_axes`); centre: (3,) object-frame point, metres.
+        symmetries: (S, 4, 4) the object's symmetry transforms (identity first).
+        angles_deg: rotation angles, degrees (e.g. (180,) for flips, (90, -90) for quarter turns).
+    """
+    sym_R = np.asarray(symmetries, dtype=np.float64)[:, :3, :3]
+    c = np.asarray(centre, dtype=np.float64)
+    tol = np.deg2rad(SAME_ROTATION_TOL_DEG)
+    kept: list[np.ndarray] = []
+    for angle in angles_deg:
+        for a in range(3):
+            R = axis_angle_to_matrix(np.asarray(axes[:, a], dtype=np.float64), np.deg2rad(angle))
+            looks_same = [Kr @ sym_R for Kr in [np.eye(3)] + [k[:3, :3] for k in kept]]  # each (S, 3, 3)
+            if any(np.min(rotation_angle(np.swapaxes(G, -1, -2) @ R)) < tol for G in looks_same):
+                continue
+            kept.append(make_pose(R, c - R @ c))
+    return np.stack(kept) if kept else np.zeros((0, 4, 4))
