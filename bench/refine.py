@@ -1,11 +1,19 @@
 """Benchmark refinement backends on a held-out synthetic set: accuracy, plausibility and latency per method.
 
     python bench/refine.py [--frames N] [--seed S] [--methods init,icp,...] [--out FILE] [--objects ycbv]
+                           [--tail heavy] [--hypotheses K]
 
 The frames are generated at run time from ``--seed`` (never stored), and every method runs on the SAME frames in
 one run. Columns: ADD / AD / ADI AUC (YCB-V toolbox VOCap to 10 cm, mean over object classes), AD recall at
 0.1d / 0.05d / 0.02d, rate of physically plausible objects (when ``spore_core.assessment.plausibility`` exists), mean
-latency per frame and per object. All accuracy and plausibility columns are percent.
+latency per frame and per object, and ``share_ad_over_01d`` (objects with AD above 0.1 d: the tail). All accuracy
+and plausibility columns are percent.
+
+``--tail heavy`` redraws the initial poses of the same frames from the heavy-tail profile
+(:func:`spore_core.synthesis.init_error.heavy_init_pose`: flips the geometry can tell, 45-75 degree rotations,
+detector-like misses) and writes ``bench/results/refine_heavy.json``. Rows ``<backend>_mh`` refine
+``--hypotheses`` starting poses per object (:mod:`spore_core.refine.hypotheses`); the default method list of
+``--tail heavy`` holds every backend with and without them.
 
 A new row is a new entry of :data:`METHODS` (name -> zero-argument factory returning a ``Refiner``).
 """
@@ -27,9 +35,10 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize  # noqa: E402
+from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, share_above, summarize  # noqa: E402
 from spore_core.refine.api import Refiner  # noqa: E402
 from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
+from spore_core.refine.hypotheses import DEFAULT_HYPOTHESES  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 
 #: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
@@ -37,19 +46,25 @@ DEFAULT_FRAMES = 50
 DEFAULT_SEED = 2022
 MIN_OBJECTS_PER_FRAME = 5
 DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
+DEFAULT_HEAVY_OUT = ROOT / "bench" / "results" / "refine_heavy.json"
+#: seed offset of the heavy-tail initial poses (drawn per frame from (seed + offset, i), scenes unchanged)
+HEAVY_SEED_OFFSET = 1
+TAILS = ("default", "heavy")
 
 #: the backends' settings: the file the node and the tools read (spore_core.refine.backends)
 BACKEND_CONFIG = ROOT / "config" / "backends.yaml"
 
 
-def backend(name: str, **overrides) -> Callable[[], Refiner]:
+def backend(name: str, multi: bool = False, **overrides) -> Callable[..., Refiner]:
     """Factory of backend ``name`` of the registry with the settings of :data:`BACKEND_CONFIG` and ``overrides``
-    (ablations switch a part off); built lazily (torch, weights)."""
-    def make() -> Refiner:
+    (ablations switch a part off); built lazily (torch, weights). With ``multi`` the factory's ``hypotheses``
+    argument is the number of starting poses per object (``<backend>_mh`` rows), else it is ignored."""
+    def make(hypotheses: int = DEFAULT_HYPOTHESES) -> Refiner:
         from spore_core.objects.ycbv_models import ycbv_registry
 
         settings = load_backend_settings(BACKEND_CONFIG)[name]
-        return make_backend(name, ycbv_registry(), settings=settings, **overrides)
+        return make_backend(name, ycbv_registry(), settings=settings, hypotheses=hypotheses if multi else 1,
+                            **overrides)
 
     return make
 
@@ -68,6 +83,13 @@ METHODS: dict[str, Callable[[], Refiner]] = {
     "spore_icp": backend("spore_icp"),
 }
 
+#: the backends that refine, each with ``--hypotheses`` starting poses per object
+MH_METHODS: dict[str, Callable[..., Refiner]] = {
+    f"{name}_mh": backend(name, multi=True) for name in ("icp", "icp_p2pl", "spore", "spore_icp")
+}
+#: the default rows of ``--tail heavy``: every backend with and without hypotheses
+HEAVY_METHODS = ("init", "icp", "icp_p2pl", "spore", "spore_icp", *MH_METHODS)
+
 #: rows on frames of meshes no method was trained or tuned on (pybullet's held-out random meshes)
 HELDOUT_METHODS: dict[str, Callable[[], Refiner]] = {
     "init_heldout_meshes": backend("init"),
@@ -78,7 +100,7 @@ DEFAULT_HELDOUT_FRAMES = 20
 
 COLUMNS = (
     "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-    "plausible_rate", "ms_per_frame", "ms_per_object",
+    "plausible_rate", "ms_per_frame", "ms_per_object", "share_ad_over_01d",
 )
 
 
@@ -108,6 +130,14 @@ def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegi
     registry = registry_for(objects, seed)
     frames = generate_frames(registry, n_frames, seed, n_objects=(MIN_OBJECTS_PER_FRAME, MIN_OBJECTS_PER_FRAME + 3))
     return registry, frames
+
+
+def heavy_tail(frames: list[Frame], registry: ObjectRegistry, seed: int) -> list[Frame]:
+    """The same frames with heavy-tail initial poses (``--tail heavy``)."""
+    from spore_core.synthesis.init_error import with_init_profile
+
+    return with_init_profile(frames, lambda f: [registry[int(i)] for i in f.object_ids], "heavy",
+                             seed + HEAVY_SEED_OFFSET)
 
 
 def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
@@ -154,6 +184,7 @@ def evaluate_method(
     row["plausible_rate"] = _plausibility_rate(frames, registry, poses) if plausibility else None
     row["ms_per_frame"] = 1e3 * total_s / max(len(frames), 1)
     row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
+    row["share_ad_over_01d"] = share_above(all_errors.ad, all_errors.diameters, 0.1)
     return row
 
 
@@ -167,48 +198,74 @@ def format_table(methods: dict[str, dict[str, float | None]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str], list[str]]:
+    """The arguments, the rows of the benchmark frames and the rows of the held-out-mesh frames."""
+    rows = {**METHODS, **MH_METHODS}
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="number of generated frames")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="generation seed of the held-out set")
-    parser.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {sorted(METHODS)}")
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON result file")
+    parser.add_argument("--methods", default=None,
+                        help=f"comma-separated, from {sorted(rows) + sorted(HELDOUT_METHODS)} (default: "
+                             f"{','.join(METHODS)} and the held-out-mesh rows; with --tail heavy {','.join(HEAVY_METHODS)})")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"JSON result file (default {DEFAULT_OUT.name}, {DEFAULT_HEAVY_OUT.name} with --tail heavy)")
     parser.add_argument("--objects", default="ycbv", help="object set: ycbv | random | mixed")
     parser.add_argument("--no-plausibility", action="store_true", help="skip the plausible-rate column")
     parser.add_argument("--heldout-frames", type=int, default=DEFAULT_HELDOUT_FRAMES,
                         help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)")
+    parser.add_argument("--tail", choices=TAILS, default="default",
+                        help="initial errors: the PoseCNN-like profile of the generated frames, or 'heavy' "
+                             "(the same frames with heavy-tail initial poses)")
+    parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
+                        help="starting poses per object of the *_mh rows")
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be >= 1")
+    if args.hypotheses < 2:
+        parser.error("--hypotheses must be >= 2 (the rows without _mh are the single-hypothesis ones)")
+    default_run = args.methods is None
+    if default_run:
+        args.methods = ",".join(HEAVY_METHODS if args.tail == "heavy" else METHODS)
+    if args.out is None:
+        args.out = DEFAULT_HEAVY_OUT if args.tail == "heavy" else DEFAULT_OUT
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in names if m not in METHODS and m not in HELDOUT_METHODS]
+    unknown = [m for m in names if m not in rows and m not in HELDOUT_METHODS]
     if unknown or not names:
-        parser.error(f"unknown methods {unknown}; choose from {sorted(METHODS) + sorted(HELDOUT_METHODS)}")
+        parser.error(f"unknown methods {unknown}; choose from {sorted(rows) + sorted(HELDOUT_METHODS)}")
     heldout_names = [m for m in names if m in HELDOUT_METHODS]
-    if args.methods == ",".join(METHODS) and args.heldout_frames > 0:  # the default run includes them
+    if default_run and args.tail == "default" and args.heldout_frames > 0:  # the default run includes them
         heldout_names = list(HELDOUT_METHODS)
-    names = [m for m in names if m in METHODS]
+    return args, [m for m in names if m in rows], heldout_names
 
+
+def main(argv: list[str] | None = None) -> int:
+    args, names, heldout_names = _parse(argv)
+    rows_of = {**METHODS, **MH_METHODS}
     t0 = time.perf_counter()
     registry, frames = benchmark_frames(args.objects, args.frames, args.seed)
+    if args.tail == "heavy":
+        frames = heavy_tail(frames, registry, args.seed)
     n_objects = int(sum(len(f.object_ids) for f in frames))
-    print(f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}) "
+    print(f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}, {args.tail} tail) "
           f"generated in {time.perf_counter() - t0:.1f} s")
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     rows = {}
     for name in names:
-        rows[name] = evaluate_method(METHODS[name](), frames, registry, sym_ids, not args.no_plausibility)
+        rows[name] = evaluate_method(rows_of[name](args.hypotheses), frames, registry, sym_ids,
+                                     not args.no_plausibility)
         print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
     result_extra = {}
     if heldout_names and args.heldout_frames > 0:
         h_registry, h_frames = heldout_mesh_frames(args.heldout_frames, args.seed)
+        if args.tail == "heavy":
+            h_frames = heavy_tail(h_frames, h_registry, args.seed)
         result_extra = {"heldout_frames": len(h_frames), "heldout_objects": int(sum(len(f.object_ids) for f in h_frames))}
         for name in heldout_names:
             rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None, not args.no_plausibility)
             print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
     print(format_table(rows))
     result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, **result_extra,
-              "methods": rows}
+              "tail": args.tail, "hypotheses": args.hypotheses, "methods": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

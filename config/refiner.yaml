@@ -8,6 +8,7 @@
     refiner:
       backend: "spore_icp"  # spore_icp | spore | icp | icp_p2pl | init
       backend_config: "config/backends.yaml"  # settings of every backend
+      hypotheses: 1  # [1, 16], starting poses per object (1 = the initial pose; 4 adds flips / quarter turns)
       device: "cpu"
       weights: ""
       worker: "process"  # process | thread

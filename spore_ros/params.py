@@ -58,6 +58,11 @@ def _specs() -> tuple[ParamSpec, ...]:
         ParamSpec("refiner.backend_config", "config/backends.yaml",
                   "settings of every backend (YAML: backend name -> settings); relative paths are resolved "
                   "against the package share dir"),
+        ParamSpec("refiner.hypotheses", 1,
+                  "starting poses refined per object (1 = the initial pose only); more adds its flips and quarter "
+                  "turns about the model's principal axes, refined as that many scenes, the scene chosen by "
+                  "rendering score with intersecting combinations losing (spore_core/refine/hypotheses.py); each "
+                  "one more backend call per frame", 1, 16),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
         ParamSpec("refiner.weights", "",
                   "safetensors weights of the learned backends ('' = those of refiner.backend_config)"),
@@ -157,6 +162,7 @@ class NodeParams:
     publish_plane: bool
     output_qos_depth: int
     qos: dict[str, InputQos]
+    hypotheses: int = 1
 
 
 def _check(spec: ParamSpec, value: Any) -> Any:
@@ -214,6 +220,7 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         publish_plane=v["outputs.plane"],
         output_qos_depth=v["outputs.qos_depth"],
         qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
+        hypotheses=v["refiner.hypotheses"],
     )
 
 

@@ -352,7 +352,8 @@ def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = N
 
         registry = load_registry(resolve_registry(p.registry))
     if backend is None:
-        backend = make_backend(p.backend, registry, device=p.device, settings=backend_settings(p))
+        backend = make_backend(p.backend, registry, device=p.device, settings=backend_settings(p),
+                               hypotheses=p.hypotheses)
     params = PipelineParams(max_pixels=p.max_pixels, min_mask_pixels=p.min_mask_pixels, max_objects=p.max_objects,
                             min_init_in_mask=p.min_init_in_mask, marker_mode=p.marker_mode,
                             publish_plane=p.publish_plane, node_name=node_name)

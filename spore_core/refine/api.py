@@ -30,6 +30,8 @@ class RefineResult:
         timings_ms: stage -> milliseconds for this frame.
         plane: (4,) camera-frame supporting plane ``[n, d]`` (n . p_cam + d = 0, n up, metres) the backend used,
             or None.
+        hypothesis: (M,) int index of the chosen starting hypothesis per object (0 = the initial pose) when
+            several were refined (:mod:`spore_core.refine.hypotheses`), else None.
     """
 
     poses: np.ndarray
@@ -41,6 +43,7 @@ class RefineResult:
     notes: list[str] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
     plane: np.ndarray | None = None
+    hypothesis: np.ndarray | None = None
 
 
 class FrameError(ValueError):

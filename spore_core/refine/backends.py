@@ -185,9 +185,11 @@ def load_backend_settings(path: str | Path) -> dict[str, Any]:
 
 
 def make_backend(name: str, registry: ObjectRegistry, *, device: str = "cpu", settings: Any = None,
-                 **overrides: Any) -> Refiner:
+                 hypotheses: int = 1, **overrides: Any) -> Refiner:
     """The backend ``name`` built from ``settings`` (one entry of :func:`load_backend_settings`; None = the
-    defaults), with ``overrides`` (setting -> value; None values are ignored) applied on top.
+    defaults), with ``overrides`` (setting -> value; None values are ignored) applied on top, refining
+    ``hypotheses`` starting poses per object (:mod:`spore_core.refine.hypotheses`; 1 = the backend itself, named
+    ``name``; more = a :class:`~spore_core.refine.hypotheses.MultiHypothesisRefiner` named ``name + "_mh"``).
 
     Raises:
         BackendError: unknown name or setting, invalid value, or weights that cannot be loaded.
@@ -202,7 +204,12 @@ def make_backend(name: str, registry: ObjectRegistry, *, device: str = "cpu", se
     except ImportError as err:
         raise BackendError(f"{name} backend unavailable ({err}); use backend 'icp' or 'init'") from err
     backend.name = name  # what the user selected, reported on /diagnostics (icp_p2pl is an IcpRefiner)
-    return backend
+    from spore_core.refine.hypotheses import with_hypotheses
+
+    try:
+        return with_hypotheses(backend, hypotheses)
+    except ValueError as err:
+        raise BackendError(f"backend {name!r}: {err}") from err
 
 
 def _override(name: str, settings: Any, overrides: Mapping[str, Any]) -> Any:

@@ -1,0 +1,138 @@
+"""Multi-hypothesis refinement: the hypotheses, the scene-level choice, the wrapper and its parameter."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
+from spore_core.objects.registry import ObjectRegistry, make_object_model
+from spore_core.refine.api import InitRefiner
+from spore_core.refine.hypotheses import (MultiHypothesisRefiner, choose_combination, hypotheses,
+                                          object_alternatives, with_hypotheses)
+from spore_core.scene.plane import plane_from_param
+
+ELL = make_object_model(1, "ell", trimesh.util.concatenate([
+    trimesh.creation.box((0.12, 0.04, 0.03)),
+    trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0])]), "none", n_points=512)
+CAN = make_object_model(2, "can", trimesh.creation.cylinder(0.03, 0.1).apply_translation([0, 0, 0.05]), "cylinder",
+                        n_points=512)
+BOX = make_object_model(3, "box", trimesh.creation.box((0.16, 0.06, 0.21)), "box", n_points=512)
+BOWL = make_object_model(4, "bowl", trimesh.creation.cone(0.06, 0.05), "rotational", n_points=512)
+CLAMP = make_object_model(5, "clamp", trimesh.creation.box((0.12, 0.05, 0.02)), "front_back", n_points=512)
+MODELS = [ELL, CAN, BOX, BOWL, CLAMP]
+
+
+def _min_angle_to(R: np.ndarray, group: np.ndarray) -> float:
+    """Smallest rotation angle (degrees) between R (3, 3) and any of ``group`` (S, 3, 3)."""
+    return float(np.rad2deg(rotation_angle(np.swapaxes(group, -1, -2) @ R).min()))
+
+
+@settings(max_examples=25, deadline=None)
+@given(k=st.integers(1, 8), euler=st.lists(st.floats(-3.1, 3.1), min_size=3, max_size=3),
+       t=st.lists(st.floats(-0.3, 0.3), min_size=2, max_size=2), order=st.permutations(range(len(MODELS))))
+def test_hypotheses_are_rigid_distinct_up_to_symmetry_and_start_with_the_init(k, euler, t, order) -> None:
+    models = [MODELS[i] for i in order]
+    T0 = np.stack([make_pose(euler_xyz_to_matrix(np.array(euler) + 0.1 * i), np.array([*t, 0.8 + 0.05 * i]))
+                   for i in range(len(models))])
+    H = hypotheses(T0, models, k)
+    assert H.shape == (k, len(models), 4, 4)
+    np.testing.assert_array_equal(H[0], T0)  # row 0 is the init exactly (k = 1: nothing else)
+    R = H[..., :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    np.testing.assert_array_equal(H[..., 3, :], np.broadcast_to([0.0, 0.0, 0.0, 1.0], H.shape[:2] + (4,)))
+    for i, m in enumerate(models):
+        c0 = T0[i, :3, :3] @ m.centroid + T0[i, :3, 3]
+        starts = [T0[i]] + [H[j, i] for j in range(1, k) if not np.array_equal(H[j, i], T0[i])]
+        for a, Ta in enumerate(starts):  # rotations about the centroid, no two alike up to the class's symmetries
+            np.testing.assert_allclose(Ta[:3, :3] @ m.centroid + Ta[:3, 3], c0, atol=1e-9)
+            for Tb in starts[:a]:
+                looks = (Tb[None] @ m.symmetries)[:, :3, :3]
+                assert _min_angle_to(Ta[:3, :3], looks) > 10.0
+
+
+def test_alternatives_follow_the_symmetry_class() -> None:
+    n_flips = {}
+    for m in MODELS:
+        alt = object_alternatives(m)
+        angles = np.rad2deg(rotation_angle(alt[:, :3, :3]))
+        n_flips[m.symmetry] = int(np.sum(angles > 179.0))
+        assert len(alt) >= 2 and np.all((np.abs(angles - 180) < 1e-6) | (np.abs(angles - 90) < 1e-6))
+    # asymmetric: all three flips; front-back / bowl: upside down only (one flip up to symmetry); can / box: every
+    # flip is a symmetry, so only quarter turns (lying vs standing, face swaps)
+    assert n_flips == {"none": 3, "front_back": 1, "rotational": 1, "cylinder": 0, "box": 0}
+
+
+def test_bad_hypothesis_counts_are_rejected() -> None:
+    with pytest.raises(ValueError, match="hypotheses"):
+        hypotheses(np.eye(4)[None], [ELL], 0)
+    with pytest.raises(ValueError, match="hypotheses"):
+        with_hypotheses(InitRefiner(), 17)
+    with pytest.raises(ValueError, match="k in"):
+        MultiHypothesisRefiner(InitRefiner(), 1)
+
+
+# Two boxes on a table (camera 0.8 m away, looking down at 45 degrees; table z up).
+T_CAM_TABLE = make_pose(axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.deg2rad(-135.0)), np.array([0.0, 0.1, 0.8]))
+PLANE = plane_from_param(T_CAM_TABLE[:3, 2], -float(T_CAM_TABLE[:3, 2] @ T_CAM_TABLE[:3, 3])).plane
+CUBE = make_object_model(6, "cube", trimesh.creation.box((0.08, 0.08, 0.08)), "box", n_points=1024)
+
+
+def _on_table(x: float, y: float, z: float = 0.04) -> np.ndarray:
+    return T_CAM_TABLE @ make_pose(np.eye(3), np.array([x, y, z]))
+
+
+def test_choice_rejects_combinations_where_objects_intersect() -> None:
+    models = [CUBE, CUBE]
+    # (K = 2 candidates, M = 2 objects): object 0's candidate 0 overlaps object 1 by 4 cm and scores best, its
+    # candidate 1 stands apart; object 1 has one pose
+    cands = np.stack([[_on_table(0.04, 0.0), _on_table(0.0, 0.0)], [_on_table(0.2, 0.0), _on_table(0.0, 0.0)]])
+    scores = np.array([[0.9, 0.8], [0.7, 0.8]])
+    assert list(choose_combination(scores, cands, models, PLANE)) == [1, 0]
+    # apart: the best scores win
+    apart = cands.copy()
+    apart[0, 0] = _on_table(-0.2, 0.0)  # object 0's best candidate, now apart
+    assert list(choose_combination(scores, apart, models, PLANE)) == [0, 0]
+    # sunk 3 cm into the table loses against standing on it, though it scores better
+    sunk = np.stack([[_on_table(0.0, 0.0, 0.01)], [_on_table(0.0, 0.0)]])
+    assert list(choose_combination(np.array([[0.9], [0.6]]), sunk, [CUBE], PLANE)) == [1]
+    # a candidate that may not be chosen is not, however it scores
+    allowed = np.array([[True, True], [False, True]])  # (K, M): object 0 may not take candidate 1
+    assert list(choose_combination(scores, cands, models, PLANE, allowed)) == [0, 0]
+
+
+def test_one_hypothesis_is_the_backend_itself_and_unrefined_objects_keep_their_init() -> None:
+    from spore_core.refine.backends import make_backend
+    from spore_ros.params import params_from_values
+
+    backend = InitRefiner()
+    assert with_hypotheses(backend, 1) is backend
+    assert params_from_values({}).hypotheses == 1
+    registry = ObjectRegistry({1: ELL})
+    assert type(make_backend("icp", registry)) is type(make_backend("icp", registry, hypotheses=1))
+    assert make_backend("init", registry, hypotheses=3).name == "init_mh"
+
+
+def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
+    """A generated frame, one asymmetric object's init flipped: ICP alone stays flipped; with 2 hypotheses the
+    flip of the flip (its ground truth) is refined and chosen; the other objects keep a good pose."""
+    from spore_core.metrics import pose_errors
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.refine.backends import make_backend
+    from spore_core.synthesis.scene_gen import generate_frames
+
+    registry = ycbv_registry()
+    frame = generate_frames(registry, 1, 3, n_objects=(4, 4), object_ids=[10, 14, 2, 4])[0]  # banana, mug, box, can
+    i = int(np.nonzero(frame.object_ids == 14)[0][0])  # the mug: no symmetry
+    init = frame.gt_poses.copy()
+    init[i] = frame.gt_poses[i] @ object_alternatives(registry[14])[0]
+    frame.init_poses = init
+    single = make_backend("icp", registry).refine(frame, registry)
+    multi = make_backend("icp", registry, hypotheses=2).refine(frame, registry)
+    err = [pose_errors(r.poses, frame.gt_poses, frame.object_ids, registry).ad / registry[14].diameter
+           for r in (single, multi)]
+    assert err[0][i] > 0.1 and err[1][i] < 0.05
+    assert multi.hypothesis[i] == 1 and np.all(err[1] < 0.1)
