@@ -1,7 +1,7 @@
 """Latency per frame of every backend, and where the time goes: wall and process CPU time per stage.
 
     python bench/latency.py [--frames 4] [--repeats 2] [--objects 6] [--backends init,icp,spore,spore_icp]
-                            [--threads 1] [--label after] [--out bench/results/latency.json]
+                            [--threads 1] [--hypotheses 1,2,4] [--label after] [--out bench/results/latency.json]
 
 Generated frames with exactly ``--objects`` YCB-V stand-ins, turned into the node's four input messages (rosbags
 types) and run through the node's own path, per backend (``make_backend`` with ``config/backends.yaml``):
@@ -106,10 +106,15 @@ def run_frame(pipe, msgs, types, laps: list) -> dict[str, tuple[float, float]]:
     proc_wall, proc_cpu = c.ms()
     assert res.ok, res.detail
     backend_wall = dict(res.result.timings_ms)
-    backend_cpu = dict(laps[-1].cpu) if len(laps) > n_laps else {}
+    backend_cpu: dict[str, float] = {}
+    for lap in laps[n_laps:]:  # one per refine call: K of them with K hypotheses
+        for k, v in lap.cpu.items():
+            backend_cpu[k] = backend_cpu.get(k, 0.0) + v
     b_wall = backend_wall.pop("total", sum(backend_wall.values()))
     b_cpu = backend_cpu.pop("total", None)
     call_wall, call_cpu = pipe.refiner.last_call_ms
+    if len(laps) - n_laps > 1:  # several calls and the hypothesis choice: the whole call's CPU clock
+        b_cpu = call_cpu
     if b_cpu is None:  # no CPU laps (icp, init): the backend call's own clocks
         b_wall, b_cpu = call_wall, call_cpu
     for k, v in backend_wall.items():
@@ -124,13 +129,14 @@ def run_frame(pipe, msgs, types, laps: list) -> dict[str, tuple[float, float]]:
     return out
 
 
-def bench_backend(name: str, registry, messages, types, repeats: int, laps: list) -> dict:
-    """Mean (wall, cpu) ms per stage of backend ``name`` over the frames x repeats."""
+def bench_backend(name: str, registry, messages, types, repeats: int, laps: list, hypotheses: int = 1) -> dict:
+    """Mean (wall, cpu) ms per stage of backend ``name`` (``hypotheses`` starts per object) over the frames x
+    repeats."""
     from spore_core.refine.backends import load_backend_settings, make_backend
     from spore_ros.pipeline import RefinePipeline
 
     settings = load_backend_settings(ROOT / "config" / "backends.yaml")[name]
-    backend = make_backend(name, registry, settings=settings)
+    backend = make_backend(name, registry, settings=settings, hypotheses=hypotheses)
     plain_refine = backend.refine
 
     def timed_refine(*a, **kw):
@@ -197,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backends", default=",".join(BACKENDS))
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (1: on a shared 2-core machine a second thread waits)")
+    parser.add_argument("--hypotheses", default="1",
+                        help="comma-separated starting poses per object (spore_core/refine/hypotheses.py); rows "
+                             "of K > 1 are named <backend>_mh<K>")
     parser.add_argument("--seed", type=int, default=77)
     parser.add_argument("--label", default="after", help="key of this run under 'runs' in the JSON")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "latency.json")
@@ -218,7 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()
     per_backend = {}
     for name in [b.strip() for b in args.backends.split(",") if b.strip()]:
-        per_backend[name] = bench_backend(name, registry, messages, types, args.repeats, laps)
+        for k in [int(h) for h in args.hypotheses.split(",")]:
+            row = name if k == 1 else f"{name}_mh{k}"
+            per_backend[row] = bench_backend(name, registry, messages, types, args.repeats, laps, k)
     load_after = os.getloadavg()
     net = network_ms(args.objects, args.threads)
 

@@ -197,6 +197,7 @@ class MultiHypothesisRefiner:
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
         """Refine the K hypothesis scenes of ``frame`` with the base backend and choose per object."""
+        t_call = time.perf_counter()
         models = [registry[int(i)] for i in frame.object_ids]
         M = len(models)
         H = hypotheses(frame.init_poses, models, self.k)
@@ -221,6 +222,7 @@ class MultiHypothesisRefiner:
             for stage, ms in r.timings_ms.items():
                 timings[stage] = timings.get(stage, 0.0) + ms
         timings["hypothesis_choice"] = 1e3 * (time.perf_counter() - t0)
+        timings["total"] = 1e3 * (time.perf_counter() - t_call)  # the K backend calls and the choice
         chosen_it = np.stack([np.asarray(r.chosen_iteration, dtype=np.int64).reshape(M) for r in results])
         notes = [results[c].notes[i] if len(results[c].notes) == M else "" for i, c in enumerate(choice)]
         return RefineResult(poses=P[choice, idx], chosen_iteration=chosen_it[choice, idx],
