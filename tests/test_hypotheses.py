@@ -136,3 +136,19 @@ def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
            for r in (single, multi)]
     assert err[0][i] > 0.1 and err[1][i] < 0.05
     assert multi.hypothesis[i] == 1 and np.all(err[1] < 0.1)
+
+
+def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_path) -> None:
+    from spore_ros.params import tool_params
+    from spore_ros.pipeline import make_pipeline
+
+    registry = ObjectRegistry({1: ELL})
+    path = tmp_path / "p.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    refiner: {backend: init, hypotheses: 3}\n")
+    pipe = make_pipeline(tool_params(path), "n", registry=registry)
+    assert isinstance(pipe.refiner, MultiHypothesisRefiner) and pipe.refiner.k == 3
+    assert pipe.refiner.name == "init_mh"
+    assert type(make_pipeline(tool_params(None), "n", registry=registry).refiner) is not MultiHypothesisRefiner
+    path.write_text("/**:\n  ros__parameters:\n    refiner: {hypotheses: 0}\n")
+    with pytest.raises(ValueError, match="refiner.hypotheses"):
+        tool_params(path)
