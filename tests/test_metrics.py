@@ -156,3 +156,17 @@ def test_bad_input_raises(box_model):
         auc(np.array([]))
     with pytest.raises(ValueError, match="same length"):
         recall(np.zeros(3), np.zeros(2), 0.1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.2), st.floats(0.05, 0.3)), min_size=1, max_size=30))
+def test_share_above_counts_the_objects_recall_misses(pairs) -> None:
+    from spore_core.metrics import recall, share_above
+
+    e, d = np.array(pairs).T
+    on_edge = np.isclose(e, 0.1 * d, rtol=0, atol=1e-15)
+    if not on_edge.any():  # an error exactly at 0.1 d is in neither
+        assert abs(share_above(e, d, 0.1) + recall(e, d, 0.1) - 100.0) < 1e-9
+    assert share_above(np.array([0.011, 0.009]), np.array([0.1, 0.1]), 0.1) == 50.0
+    with pytest.raises(ValueError):
+        share_above(np.zeros(0), np.zeros(0), 0.1)
