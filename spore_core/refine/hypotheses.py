@@ -14,7 +14,8 @@ the rendering score with physical plausibility as the scene term.
    consistent scene. The K scenes are K calls of the backend on the same frame.
 3. **Choice** (:func:`choose_combination`): every candidate (K per object) is scored by rendering
    (:func:`spore_core.assessment.scoring.score_candidates`, one call for all); the combination maximises
-   ``sum of scores - INTERSECTION_PENALTY x (objects that intersect the table or another object)``. The
+   ``sum of scores - INTERSECTION_PENALTY x (objects that intersect the table or another object)``, where a
+   hypothesis other than the init counts ``HYPOTHESIS_MARGIN`` less (ties keep the detector's pose). The
    penalty exceeds any score difference (scores lie in [0, 1]), so a combination in which objects intersect loses
    against any in which they do not. Search: start from the best-scoring candidate of every object, then best
    improvement by one object's switch at a time until none improves (coordinate ascent; intersections of
@@ -40,6 +41,10 @@ DEFAULT_HYPOTHESES = 4
 MAX_HYPOTHESES = 16
 #: score cost of one intersecting object in the choice; > 1 = the largest score difference of one object
 INTERSECTION_PENALTY = 2.0
+#: score an alternative hypothesis must gain over the initial pose's to be chosen: the init carries what the
+#: detector saw (texture), which a depth rendering cannot tell between symmetric equivalents; without it ties
+#: went to an alternative at random (15-frame heavy-tail run without it: ADI AUC up, ADD AUC down)
+HYPOTHESIS_MARGIN = 0.03
 #: model samples per object of the intersection test (as the plausibility classes use)
 CHOICE_POINTS = 1024
 #: candidates of one object closer than this (metres of translation, degrees of rotation) are one candidate
@@ -136,7 +141,7 @@ def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Seque
     """(M,) candidate index per object of the best combination (see the module docstring).
 
     Args:
-        scores: (K, M) rendering scores in [0, 1]; candidates: (K, M, 4, 4) camera-from-object poses, metres.
+        scores: (K, M) rendering scores in [0, 1] (rows 1.. count :data:`HYPOTHESIS_MARGIN` less); candidates: (K, M, 4, 4) camera-from-object poses, metres.
         models: the M objects; plane: (4,) camera-frame table plane ``[n, d]`` or None (objects only).
         allowed: (K, M) bool candidates that may be chosen (None = all); candidate 0 always may.
         eps: intersection depth, metres (default: the plausibility classes' contact tolerance).
@@ -144,8 +149,9 @@ def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Seque
     """
     from spore_core.scene.surface_distance import DEFAULT_EPS_M
 
-    S = np.asarray(scores, dtype=np.float64)
+    S = np.asarray(scores, dtype=np.float64).copy()
     K, M = S.shape
+    S[1:] -= HYPOTHESIS_MARGIN
     ok = np.ones((K, M), bool) if allowed is None else np.asarray(allowed, bool).copy()
     ok[0] = True
     for i in range(M):  # a candidate equal to an earlier one of the same object adds nothing
