@@ -33,6 +33,17 @@
       marker_mode: "mesh"  # mesh | points | none
       plane: true
       qos_depth: 5  # [1, 1000]
+    tracking:  # docs/ros_interface.md "Tracking"
+      enabled: false
+      backend: ""  # "" = refiner.backend, or a backend name (the one of frames without detections)
+      mask_dilation_px: 3  # [0, 100]
+      mask_depth_gate_m: 0.03  # [0.001, 10.0]
+      min_score: 0.35  # [0.0, 1.0]
+      max_step_m: 0.04  # [0.001, 10.0]
+      max_step_deg: 25.0  # [0.1, 180.0]
+      lost_statuses: "intersecting"  # comma-separated: intersecting, floating, unstable ("" = none)
+      lost_after: 2  # [1, 1000]
+      sync_wait_s: 0.1  # [0.0, 10.0]
     qos:
       depth:
         reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable

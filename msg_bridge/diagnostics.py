@@ -2,7 +2,8 @@
 
 Key names are stable (tools parse them): ``object_id``, ``name``, ``plausibility``, ``score``,
 ``chosen_iteration``, ``translation_change_mm``, ``rotation_change_deg``, ``refined``, ``note``,
-``init_in_mask``, ``warnings``.
+``init_in_mask``, ``warnings``, and ``track_state`` (tracking on only: ``tracking``, ``lost`` or
+``reinitialised``; a lost object's status is WARN).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ class ObjectDiagnostic:
         init_in_mask: share of the model projected under the initial pose that falls inside the object's mask
             (None when unknown).
         warnings: codes of what looks wrong with the input of this object (e.g. "init_outside_mask").
+        track_state: tracking state ("tracking", "lost", "reinitialised"), "" with tracking off.
     """
 
     obj_id: int
@@ -49,6 +51,7 @@ class ObjectDiagnostic:
     note: str = ""
     init_in_mask: float | None = None
     warnings: tuple[str, ...] = ()
+    track_state: str = ""
 
 
 def _kv(types: MsgTypes, key: str, value: Any) -> Any:
@@ -59,8 +62,9 @@ def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any
     """One ``DiagnosticStatus`` named "<node_name>: object <id> <name>"; WARN unless refined, plausible and
     without warnings."""
     fine = obj.refined and obj.plausibility in ("plausible", "unknown") and not obj.warnings
-    level = OK if fine else WARN
-    message = f"{obj.plausibility}" + ("" if obj.refined else f", not refined ({obj.note})")
+    level = OK if fine and obj.track_state != "lost" else WARN
+    message = ("lost, " if obj.track_state == "lost" else "") + f"{obj.plausibility}"
+    message += "" if obj.refined else f", not refined ({obj.note})"
     message += "".join(f", {w}" for w in obj.warnings)
     values = [
         _kv(types, "object_id", obj.obj_id),
@@ -75,6 +79,8 @@ def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any
         _kv(types, "init_in_mask", "" if obj.init_in_mask is None else f"{obj.init_in_mask:.3f}"),
         _kv(types, "warnings", ",".join(obj.warnings)),
     ]
+    if obj.track_state:
+        values.append(_kv(types, "track_state", obj.track_state))
     return types.new(
         "diagnostic_msgs/msg/DiagnosticStatus",
         level=types.byte(level),

@@ -68,10 +68,10 @@ def _require(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> No
 
 def _decode_images(depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(depth (H, W) metres, labels (H, W), K (3, 3)) checked against each other."""
+    """(depth (H, W) metres, labels (H, W), K (3, 3)) checked against each other; no mask -> labels all 0."""
     try:
         depth = image_to_depth(depth_msg, max_pixels)
-        labels = image_to_labels(mask_msg, max_pixels)
+        labels = image_to_labels(mask_msg, max_pixels) if mask_msg is not None else np.zeros(depth.shape, np.int32)
         K, info_size = camera_info_to_K(info_msg)
     except (ImageError, CameraInfoError) as err:
         raise FrameError(err.code, str(err)) from err
@@ -170,3 +170,43 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
         meta["distortion"] = dist
     return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=init, stamp_ns=stamp_ns,
                  frame_id=str(depth_msg.header.frame_id), meta=meta)
+
+
+def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = None, *, max_pixels: int = MAX_PIXELS,
+                              max_objects: int = MAX_OBJECTS, not_before_ns: int | None = None) -> Frame:
+    """Decode a tracking frame without initial poses (``tracking.enabled``): depth and camera_info, the mask when
+    one came (else labels all 0), checked as :func:`frame_from_messages` checks them.
+
+    Returns:
+        A :class:`Frame` with no objects (``object_ids`` (0,), ``init_poses`` (0, 4, 4)): the tracker
+        (:meth:`spore_core.tracking.Tracker.compose`) adds its tracks.
+    Raises:
+        FrameError: missing_depth, missing_camera_info, bad_stamp, stamp_out_of_order, frame_mismatch, the image
+        and camera-info codes, size_mismatch, too_many_objects.
+    """
+    for msg, reason, what in ((depth_msg, "missing_depth", "depth image"),
+                              (info_msg, "missing_camera_info", "camera info")):
+        if msg is None:
+            raise FrameError(reason, f"no {what} message for this frame")
+    stamp_ns = checked_stamp_ns(depth_msg.header, "depth")
+    try:
+        if mask_msg is not None:
+            checked_stamp_ns(mask_msg.header, "mask")
+        _check_frame_ids(depth_msg, info_msg, info_msg)
+        if not_before_ns is not None and stamp_ns < not_before_ns:
+            raise FrameError("stamp_out_of_order",
+                             f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
+        depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
+        ids = mask_ids(labels)
+        if len(ids) > max_objects:
+            raise FrameError("too_many_objects", f"mask has {len(ids)} object ids {ids_text(ids)}, more than "
+                                                 f"limits.max_objects {max_objects}")
+    except FrameError as err:
+        err.stamp_ns = stamp_ns
+        raise
+    meta: dict[str, Any] = {"source": "ros"}
+    dist = distortion_of(info_msg)
+    if np.any(dist != 0):
+        meta["distortion"] = dist
+    return Frame(depth=depth, K=K, labels=labels, object_ids=np.zeros(0, np.int64), init_poses=np.zeros((0, 4, 4)),
+                 stamp_ns=stamp_ns, frame_id=str(depth_msg.header.frame_id), meta=meta)

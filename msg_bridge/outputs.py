@@ -16,7 +16,7 @@ from msg_bridge.headers import copy_header, make_header
 from msg_bridge.markers import MAX_TRIANGLES, ObjectMarker, build_markers, decimate_mesh, plane_marker
 from msg_bridge.poses import matrices_to_pose_array
 from msg_bridge.types import MsgTypes
-from spore_core.geometry import rotation_angle
+from spore_core.geometry import pose_change as geometry_pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.frame_refine import FrameResult
 
@@ -29,10 +29,9 @@ INIT_OUTSIDE_MASK = "init_outside_mask"
 
 def pose_change(T_cam_init: np.ndarray, T_cam_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(M, 4, 4) camera-from-object poses before and after -> translation change (M,) millimetres and rotation
-    change (M,) degrees."""
-    dt = np.linalg.norm(T_cam_new[:, :3, 3] - T_cam_init[:, :3, 3], axis=-1) * 1000.0
-    dR = T_cam_new[:, :3, :3] @ np.swapaxes(T_cam_init[:, :3, :3], -1, -2)
-    return dt, np.degrees(rotation_angle(dR))
+    change (M,) degrees (:func:`spore_core.geometry.pose_change` in mm)."""
+    dt_m, dr_deg = geometry_pose_change(T_cam_init, T_cam_new)
+    return dt_m * 1000.0, dr_deg
 
 
 def output_header_copy(types: MsgTypes, header: Any) -> Any:
@@ -110,8 +109,8 @@ class OutputBuilder:
 
     def detections(self, types: MsgTypes, header: Any, fr: FrameResult) -> Any:
         """``refined_detections`` (vision_msgs/Detection3DArray) of a refined frame: class_id the registry name
-        (``str(id)`` when unknown), score the rendering score (0.0 when not scored), the refined pose, the mesh
-        bounding box."""
+        (``str(id)`` when unknown), score the rendering score (0.0 when not scored; with tracking on every object
+        is scored and 0.0 marks a lost object), the refined pose, the mesh bounding box."""
         ids = [int(i) for i in fr.frame.object_ids]
         names = [m.name if (m := self.registry.get(i)) is not None else str(i) for i in ids]
         boxes = [self._box(i) for i in ids]
@@ -119,8 +118,8 @@ class OutputBuilder:
                                   np.array([b[0] for b in boxes]).reshape(-1, 3),
                                   np.array([b[1] for b in boxes]).reshape(-1, 3))
 
-    def object_diagnostics(self, fr: FrameResult) -> list[ObjectDiagnostic]:
-        """Per-object diagnostics, in ``fr.frame.object_ids`` order."""
+    def object_diagnostics(self, fr: FrameResult, track_states: list[str] | None = None) -> list[ObjectDiagnostic]:
+        """Per-object diagnostics, in ``fr.frame.object_ids`` order (``track_states``: (M,) with tracking on)."""
         r = fr.result
         dt, dr = pose_change(fr.frame.init_poses, r.poses)
         in_mask = fr.init_in_mask if fr.init_in_mask is not None else np.full(len(fr.frame.object_ids), np.nan)
@@ -136,6 +135,7 @@ class OutputBuilder:
                 rotation_change_deg=float(dr[i]), refined=fr.flags[i] == "",
                 note=r.notes[i] if i < len(r.notes) else "", init_in_mask=frac,
                 warnings=(INIT_OUTSIDE_MASK,) if frac is not None and frac < self.min_init_in_mask else (),
+                track_state=track_states[i] if track_states is not None else "",
             ))
         return out
 
@@ -147,13 +147,14 @@ class OutputBuilder:
                                  f"{reason}: {detail}", values)
         return {TOPIC_DIAGNOSTICS: diag}
 
-    def refined(self, types: MsgTypes, header: Any, fr: FrameResult, node_values: Mapping[str, Any]
-                ) -> dict[str, Any]:
+    def refined(self, types: MsgTypes, header: Any, fr: FrameResult, node_values: Mapping[str, Any],
+                track_states: list[str] | None = None) -> dict[str, Any]:
         """A refined frame's outputs: refined_poses (the input header and order), /diagnostics, refined_markers
         (unless marker_mode is "none"), plane (when known and enabled) and refined_detections (when ``types``
-        can build vision_msgs: :meth:`detections_available`)."""
+        can build vision_msgs: :meth:`detections_available`); ``track_states`` (tracking on) go to the per-object
+        diagnostics."""
         header = output_header_copy(types, header)
-        objs = self.object_diagnostics(fr)
+        objs = self.object_diagnostics(fr, track_states)
         passed = sum(not o.refined for o in objs)
         message = f"{len(objs)} objects refined by {fr.backend}" + (f", {passed} passed through" if passed else "")
         values = {**node_values, "objects": len(objs)}

@@ -168,6 +168,15 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
 
 
+def pose_change(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 4, 4) camera-from-object poses before (``T_a``) and after (``T_b``) -> translation change (M,) metres
+    and rotation change (M,) degrees (the angle of ``R_b R_a^T``)."""
+    T_a, T_b = np.asarray(T_a, dtype=np.float64), np.asarray(T_b, dtype=np.float64)
+    dt = np.linalg.norm(T_b[..., :3, 3] - T_a[..., :3, 3], axis=-1)
+    dR = T_b[..., :3, :3] @ np.swapaxes(T_a[..., :3, :3], -1, -2)
+    return dt, np.degrees(rotation_angle(dR))
+
+
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices of quaternions in ROS order.
 

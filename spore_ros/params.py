@@ -15,6 +15,7 @@ from typing import Any, Mapping
 from msg_bridge import contract
 from msg_bridge.outputs import MARKER_MODES
 from spore_core.refine.backends import BACKEND_NAMES
+from spore_core.tracking import TrackingParams
 
 PACKAGE = "spore_ros"
 
@@ -108,6 +109,7 @@ def _specs() -> tuple[ParamSpec, ...]:
                   choices=MARKER_MODES),
         ParamSpec("outputs.plane", True, "publish the support plane marker on 'plane'"),
         ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
+        *_tracking_specs(),
     ]
     for topic in INPUTS:
         specs.append(ParamSpec(f"qos.{topic}.reliability", "best_effort",
@@ -115,6 +117,53 @@ def _specs() -> tuple[ParamSpec, ...]:
                                "accepts reliable and best-effort publishers)", choices=RELIABILITIES))
         specs.append(ParamSpec(f"qos.{topic}.depth", 5, f"QoS history depth of the '{topic}' input", 1, 1000))
     return tuple(specs)
+
+
+def _tracking_specs() -> list[ParamSpec]:
+    """``tracking.*`` (spore_core.tracking.TrackingParams; docs/ros_interface.md "Tracking")."""
+    d = TrackingParams()
+    return [
+        ParamSpec("tracking.enabled", False,
+                  "track between detections: a depth frame without initial_poses is refined from each object's last "
+                  "pose (mask rendered from the last poses when none comes), initial_poses re-initialise the ids they "
+                  "name, and each object is reported tracking / lost / reinitialised"),
+        ParamSpec("tracking.backend", "", "backend of frames without detections ('' = refiner.backend)",
+                  choices=("",) + tuple(BACKEND_NAMES)),
+        ParamSpec("tracking.mask_dilation_px", d.mask_dilation_px,
+                  "pixels each silhouette rendered from the last poses grows by", 0, 100),
+        ParamSpec("tracking.mask_depth_gate_m", d.mask_depth_gate_m,
+                  "rendered-mask pixels are kept where the observed depth is within this of the rendering, metres",
+                  0.001, 10.0),
+        ParamSpec("tracking.min_score", d.min_score, "a tracked pose with a lower rendering score is suspect",
+                  0.0, 1.0),
+        ParamSpec("tracking.max_step_m", d.max_step_m, "a larger per-frame translation of a tracked object is "
+                  "suspect, metres", 0.001, 10.0),
+        ParamSpec("tracking.max_step_deg", d.max_step_deg, "a larger per-frame rotation of a tracked object is "
+                  "suspect, degrees", 0.1, 180.0),
+        ParamSpec("tracking.lost_statuses", ",".join(d.lost_statuses),
+                  "comma-separated plausibility statuses that make a tracked pose suspect (intersecting, floating, "
+                  "unstable; '' = none)"),
+        ParamSpec("tracking.lost_after", d.lost_after, "suspect frames in a row after which an object is lost",
+                  1, 1000),
+        ParamSpec("tracking.sync_wait_s", 0.1,
+                  "the node processes a depth frame without masks / initial_poses once a depth frame this much "
+                  "newer arrived (seconds of stamp) and nothing matched it", 0.0, 10.0),
+    ]
+
+
+def tracking_params(v: Mapping[str, Any]) -> TrackingParams | None:
+    """TrackingParams of validated ``tracking.*`` values; None when ``tracking.enabled`` is false."""
+    if not v["tracking.enabled"]:
+        return None
+    statuses = tuple(x.strip() for x in v["tracking.lost_statuses"].split(",") if x.strip())
+    bad = sorted(set(statuses) - {"intersecting", "floating", "unstable"})
+    if bad:
+        raise ValueError(f"parameter tracking.lost_statuses: unknown status(es) {bad}; use intersecting, floating, "
+                         "unstable")
+    return TrackingParams(mask_dilation_px=v["tracking.mask_dilation_px"],
+                          mask_depth_gate_m=v["tracking.mask_depth_gate_m"], min_score=v["tracking.min_score"],
+                          max_step_m=v["tracking.max_step_m"], max_step_deg=v["tracking.max_step_deg"],
+                          lost_statuses=statuses, lost_after=v["tracking.lost_after"])
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = _specs()
@@ -157,6 +206,9 @@ class NodeParams:
     publish_plane: bool
     output_qos_depth: int
     qos: dict[str, InputQos]
+    tracking: TrackingParams | None = None  #: None = tracking off
+    tracking_backend: str = ""  #: "" = backend
+    tracking_sync_wait_s: float = 0.1
 
 
 def _check(spec: ParamSpec, value: Any) -> Any:
@@ -214,6 +266,9 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         publish_plane=v["outputs.plane"],
         output_qos_depth=v["outputs.qos_depth"],
         qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
+        tracking=tracking_params(v),
+        tracking_backend=v["tracking.backend"],
+        tracking_sync_wait_s=v["tracking.sync_wait_s"],
     )
 
 

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.contract import NODE_NAME
-from msg_bridge.frame import MAX_OBJECTS, frame_from_messages, output_header
+from msg_bridge.frame import MAX_OBJECTS, frame_from_messages, observation_from_messages, output_header
 from msg_bridge.images import MAX_PIXELS
 from msg_bridge.markers import MAX_TRIANGLES
 from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK, OutputBuilder
@@ -40,6 +40,7 @@ from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.api import FrameError, RefineResult, Refiner
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
 from spore_core.refine.frame_refine import FrameResult, refine_frame
+from spore_core.tracking import TRACK_STATES, Tracker, TrackingParams
 
 log = logging.getLogger("spore_ros.pipeline")
 
@@ -85,6 +86,8 @@ class PipelineParams:
         min_init_in_mask: below this share of its model projected inside its own mask, an object's initial
             pose is reported ``init_outside_mask`` (a warning on its diagnostics).
         node_name: name of the node's own diagnostic status.
+        tracking: tracking settings (``tracking.*``), None = tracking off. With tracking on, a frame without
+            initial_poses (and without a mask) is refined from the last poses (:mod:`spore_core.tracking`).
     """
 
     min_mask_pixels: int = 50
@@ -98,6 +101,7 @@ class PipelineParams:
     publish_plane: bool = True
     min_init_in_mask: float = MIN_INIT_IN_MASK
     node_name: str = NODE_NAME
+    tracking: TrackingParams | None = None
 
     def __post_init__(self) -> None:
         if int(self.min_mask_pixels) < 0:
@@ -167,6 +171,8 @@ class PipelineResult:
         object_ids: (M,) ids from the mask, ascending (empty when unknown).
         timings_ms: stage -> milliseconds ("decode", "refine", "plausibility", "total").
         backend: the backend's name.
+        track_states: (M,) tracking state of each object (:data:`spore_core.tracking.TRACK_STATES`), None with
+            tracking off.
         frame_result: the core step's :class:`FrameResult` when the frame was refined, else None; ``result``,
             ``per_object_flags``, ``plausibility`` and ``plane`` are views of it.
     """
@@ -182,6 +188,7 @@ class PipelineResult:
     source: Any = field(default=None, repr=False)  # the RefinePipeline that made it (for build_outputs)
     backend: str = "?"
     frame_result: FrameResult | None = field(default=None, repr=False)
+    track_states: list[str] | None = None
 
     @property
     def result(self) -> RefineResult | None:
@@ -208,10 +215,14 @@ class PipelineResult:
 class RefinePipeline:
     """Check and decode one synchronised input set, refine it with a backend, build the output messages."""
 
-    def __init__(self, registry: ObjectRegistry, refiner: Refiner, params: PipelineParams | None = None) -> None:
+    def __init__(self, registry: ObjectRegistry, refiner: Refiner, params: PipelineParams | None = None,
+                 tracking_refiner: Refiner | None = None) -> None:
         self.registry = registry
         self.refiner = refiner
         self.params = params or PipelineParams()
+        #: the tracker (tracking on) and the backend of frames without detections (default: ``refiner``)
+        self.tracker = None if self.params.tracking is None else Tracker(registry, self.params.tracking)
+        self.tracking_refiner = tracking_refiner or refiner
         self.stats = PipelineStats()
         self._last_stamp_ns: int | None = None
         p = self.params
@@ -220,8 +231,10 @@ class RefinePipeline:
                                      publish_plane=p.publish_plane, min_init_in_mask=p.min_init_in_mask)
 
     def reset(self) -> None:
-        """Forget the last stamp (call on a clock jump backwards, e.g. a looped bag)."""
+        """Forget the last stamp and the tracks (call on a clock jump backwards, e.g. a looped bag)."""
         self._last_stamp_ns = None
+        if self.tracker is not None:
+            self.tracker.reset()
 
     def process(self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> PipelineResult:
         """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises."""
@@ -246,14 +259,43 @@ class RefinePipeline:
     def _refine(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> None:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
-        frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, max_pixels=self.params.max_pixels,
-                                    max_objects=self.params.max_objects, not_before_ns=not_before)
+        kw = dict(max_pixels=self.params.max_pixels, max_objects=self.params.max_objects, not_before_ns=not_before)
+        if self.tracker is not None and poses_msg is None:
+            frame = observation_from_messages(depth_msg, info_msg, mask_msg, **kw)
+        else:
+            frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **kw)
+        backend = self.refiner
+        if self.tracker is not None:
+            frame, detected, ignored = self.tracker.compose(frame)
+            if ignored:
+                self._warn_once("untracked_mask_id", ignored, f"frame {frame.stamp_ns}: {ignored} mask id(s) with "
+                                "neither initial poses nor a track were ignored")
+            if len(frame.object_ids) == 0:
+                raise FrameError("no_objects", "tracking: no initial poses yet and nothing tracked",
+                                 stamp_ns=frame.stamp_ns)
+            backend = self.refiner if detected.any() else self.tracking_refiner
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
-        fr = refine_frame(frame, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
-                          evaluate_plausibility=self.params.evaluate_plausibility)
+        fr = refine_frame(frame, backend, self.registry, min_mask_pixels=self.params.min_mask_pixels,
+                          evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None)
         res.frame_result = fr
         res.timings_ms.update(fr.timings_ms)
+        if self.tracker is not None:
+            t = time.perf_counter()
+            self._track(res, fr, detected)
+            res.timings_ms["track"] = (time.perf_counter() - t) * 1000.0
+
+    def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
+        """Advance the tracks; lost objects are reported at their last trusted pose, the tracker's scores fill
+        the ones the backend did not give."""
+        r = fr.result
+        statuses = [p.status for p in r.plausibility] if r.plausibility is not None else ["unknown"] * len(detected)
+        up = self.tracker.update(fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected)
+        r.poses = up.poses
+        scores = np.full(len(detected), np.nan) if r.scores is None else np.asarray(r.scores, dtype=np.float64)
+        scores = np.where(np.isnan(scores), up.scores, scores)
+        r.scores = np.where(np.array(up.states) == "lost", 0.0, scores)
+        res.track_states = up.states
 
     def _count(self, res: PipelineResult) -> None:
         if res.ok:
@@ -304,11 +346,22 @@ class RefinePipeline:
             "rejected": sum(self.stats.rejected.values()),
             **{f"ms_{k}": f"{v:.1f}" for k, v in res.timings_ms.items()},
             **self.stats.values(),
+            **self._tracking_values(res),
         }
         fr = _frame_result(res)
         if fr is None:
             return self.outputs.rejection(types, res.header, str(res.reason), res.detail, node_values)
-        return self.outputs.refined(types, res.header, fr, node_values)
+        return self.outputs.refined(types, res.header, fr, node_values, res.track_states)
+
+    def _tracking_values(self, res: PipelineResult) -> dict[str, int]:
+        """Node status values of tracking: objects per state in this frame (``track.<state>``) and, over the
+        pipeline's life, ``track.losses`` (objects that became lost) and ``track.reinits``."""
+        if self.tracker is None:
+            return {}
+        states = res.track_states or []
+        out = {f"track.{s}": sum(x == s for x in states) for s in TRACK_STATES}
+        out.update({"track.losses": self.tracker.losses, "track.reinits": self.tracker.reinits})
+        return out
 
 
 def _frame_result(res: PipelineResult) -> FrameResult | None:
@@ -353,7 +406,13 @@ def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = N
         registry = load_registry(resolve_registry(p.registry))
     if backend is None:
         backend = make_backend(p.backend, registry, device=p.device, settings=backend_settings(p))
+    tracking = getattr(p, "tracking", None)
+    track_name = getattr(p, "tracking_backend", "")
+    tracking_backend = None
+    if tracking is not None and track_name and track_name != p.backend:
+        tracking_backend = make_backend(track_name, registry, device=p.device,
+                                        settings=backend_settings(replace(p, backend=track_name)))
     params = PipelineParams(max_pixels=p.max_pixels, min_mask_pixels=p.min_mask_pixels, max_objects=p.max_objects,
                             min_init_in_mask=p.min_init_in_mask, marker_mode=p.marker_mode,
-                            publish_plane=p.publish_plane, node_name=node_name)
-    return RefinePipeline(registry, backend, params)
+                            publish_plane=p.publish_plane, node_name=node_name, tracking=tracking)
+    return RefinePipeline(registry, backend, params, tracking_refiner=tracking_backend)

@@ -1,0 +1,199 @@
+"""Benchmark tracking between detections on generated sequences (a camera orbiting a settled scene at 15 Hz).
+
+    nice -n 10 python bench/tracking.py [--sequences N] [--frames F] [--detect-every K] [--seed S] [--out FILE]
+
+Sequences are generated at run time from ``--seed`` (spore_core.synthesis.sequence; never stored): a third each
+with no event, one object moved, one object removed mid-sequence. Detector inits (the PoseCNN-like error model)
+come every K-th frame; the other frames carry depth and camera_info only, as ``spore make-bag --sequence`` writes.
+Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the SAME messages:
+
+- ``track``: tracking on (spore_core.tracking), ``--backend`` on detection frames, ``--track-backend`` between;
+- ``hold``: tracking off, ``--backend`` on detection frames only, each object's last refined pose held between;
+- ``icp_track``: tracking on, ``--backend`` on detection frames, the ``icp`` backend from each last pose between.
+
+ADD AUC (YCB-V VOCap to 10 cm, objects pooled) over every frame and every ground-truth object of it (an object a
+method has no pose for yet counts as a miss). Loss detection (``track``): an event is flagged when the moved /
+removed object is reported ``lost`` within 3 frames of it (recall); ``false_rate`` is the share of the other
+objects' tracked frames reported lost; ``frames_to_flag_p90`` the 90th percentile of frames from the event to
+the flag (events never flagged count as the frames left). ``ms_per_tracked_frame``: mean pipeline time of the
+frames without detections (``track``).
+
+Writes ``{"methods": {"track": {"add_auc": ...}, "hold": {...}, "icp_track": {...}}, "loss": {"recall": ...,
+"false_rate": ..., "frames_to_flag_p90": ...}, "ms_per_tracked_frame": ...}`` (plus the run's settings).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a source checkout
+    sys.path.insert(0, str(ROOT))
+
+from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, auc, pose_errors  # noqa: E402
+from spore_core.synthesis.sequence import EVENTS, SequenceConfig, generate_sequence  # noqa: E402
+from spore_core.tracking import LOST  # noqa: E402
+
+DEFAULT_OUT = ROOT / "bench" / "results" / "tracking.json"
+MISS_M = 1.0  #: ADD of an object a method has no pose for (beyond the AUC's 10 cm)
+FLAG_WITHIN = 3  #: an event counts as detected when flagged lost within this many frames (event frame included)
+
+
+def sequence_messages(seq, types) -> list[tuple]:
+    """(depth, camera_info, masks or None, initial_poses or None) per frame of ``seq``."""
+    from spore_ros.tools.bag_io import frame_messages
+
+    out = []
+    for f in seq.frames:
+        bf = frame_messages(types, f)
+        det = bool(f.meta.get("detection", True))
+        out.append((bf.depth, bf.camera_info, bf.masks if det else None, bf.initial_poses if det else None))
+    return out
+
+
+def make_pipeline_for(registry, backend: str, tracking: bool, track_backend: str | None):
+    """The node's pipeline (config/refiner.yaml defaults) with ``backend``, tracking on or off."""
+    from msg_bridge.contract import NODE_NAME
+    from spore_ros.params import params_from_values
+    from spore_ros.pipeline import make_pipeline
+
+    values = {"refiner.backend": backend, "refiner.backend_config": str(ROOT / "config" / "backends.yaml"),
+              "tracking.enabled": tracking, "outputs.marker_mode": "none"}
+    if tracking and track_backend:
+        values["tracking.backend"] = track_backend
+    return make_pipeline(params_from_values(values), NODE_NAME, registry=registry)
+
+
+def run_method(pipe, seq, msgs) -> dict:
+    """Run ``pipe`` over one sequence -> per-frame estimates {id: pose}, states {id: state}, ms, tracked flag."""
+    pipe.reset()
+    held: dict[int, np.ndarray] = {}
+    per_frame = []
+    for f, m in zip(seq.frames, msgs):
+        res = pipe.process(*m)
+        det = m[3] is not None
+        states = {}
+        if res.ok:
+            if pipe.tracker is None:
+                held = {int(i): T for i, T in zip(res.object_ids, res.result.poses)}  # hold: a detection replaces
+            else:
+                held = {int(i): T for i, T in zip(res.object_ids, res.result.poses)}
+                states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
+        per_frame.append({"poses": dict(held), "states": states, "ms": res.timings_ms.get("total", 0.0),
+                          "detection": det, "ok": res.ok, "objects": len(res.object_ids)})
+    return {"frames": per_frame}
+
+
+def add_errors(seq, run, registry) -> np.ndarray:
+    """ADD (metres) of every ground-truth object of every frame; :data:`MISS_M` where the method has no pose."""
+    out = []
+    for f, pf in zip(seq.frames, run["frames"]):
+        ids = [int(i) for i in f.object_ids]
+        est = np.stack([pf["poses"].get(i, np.full((4, 4), np.nan)) for i in ids]) if ids else np.zeros((0, 4, 4))
+        have = ~np.isnan(est).any(axis=(1, 2))
+        err = np.full(len(ids), MISS_M)
+        if have.any():
+            e = pose_errors(est[have], f.gt_poses[have], np.array(ids)[have], registry, YCBV_AD_SYMMETRIC_IDS)
+            err[have] = np.minimum(e.add, MISS_M)
+        out.append(err)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def loss_events(seq, run) -> tuple[int | None, int, int]:
+    """(frames from the event to the first lost flag of its object (None = never), lost flags of the other
+    objects, their tracked object-frames) of one sequence."""
+    flag = None
+    false_lost = n_other = 0
+    for j, (f, pf) in enumerate(zip(seq.frames, run["frames"])):
+        for obj_id, state in pf["states"].items():
+            if obj_id == seq.event_id and seq.event != "none" and j >= seq.event_frame:
+                if state == LOST and flag is None:
+                    flag = j - seq.event_frame
+                continue
+            if not pf["detection"]:
+                n_other += 1
+                false_lost += state == LOST
+    return flag, false_lost, n_other
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sequences", type=int, default=6, help="sequences (a third each: none, move, remove)")
+    ap.add_argument("--frames", type=int, default=45, help="frames per sequence (15 Hz)")
+    ap.add_argument("--detect-every", type=int, default=10, help="detector inits every N-th frame")
+    ap.add_argument("--objects", type=int, default=6, help="objects dropped per scene")
+    ap.add_argument("--seed", type=int, default=1600)
+    ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
+    ap.add_argument("--track-backend", default="spore", help="backend between detections ('' = --backend)")
+    ap.add_argument("--methods", default="track,hold,icp_track")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    args = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from msg_bridge.types import rosbags_types
+    from spore_core.objects.ycbv_models import ycbv_registry
+
+    registry, types = ycbv_registry(), rosbags_types()
+    methods = {"track": (args.backend, True, args.track_backend), "hold": (args.backend, False, None),
+               "icp_track": (args.backend, True, "icp")}
+    chosen = [m for m in args.methods.split(",") if m]
+    pipes = {m: make_pipeline_for(registry, *methods[m]) for m in chosen}
+    errors: dict[str, list] = {m: [] for m in chosen}
+    flags, false_lost, n_other, track_ms, objs = [], 0, 0, [], []
+    t0 = time.perf_counter()
+    for k in range(args.sequences):
+        event = EVENTS[k % 3]
+        cfg = SequenceConfig(n_frames=args.frames, detect_every=args.detect_every, event=event,
+                             n_objects=(args.objects, args.objects))
+        seq = generate_sequence(registry, args.seed + k, cfg)
+        msgs = sequence_messages(seq, types)
+        line = [f"seq {k} ({event:6s} id {seq.event_id:2d} @ {seq.event_frame:3d}, "
+                f"{np.mean([len(f.object_ids) for f in seq.frames]):.1f} obj)"]
+        for m in chosen:
+            run = run_method(pipes[m], seq, msgs)
+            e = add_errors(seq, run, registry)
+            errors[m].append(e)
+            line.append(f"{m} {auc(e):5.1f}")
+            if m == "track":
+                tracked = [pf for pf in run["frames"] if not pf["detection"] and pf["ok"]]
+                track_ms += [pf["ms"] for pf in tracked]
+                objs += [pf["objects"] for pf in tracked]
+                fl, fo, no = loss_events(seq, run)
+                false_lost, n_other = false_lost + fo, n_other + no
+                if event != "none":
+                    flags.append(fl if fl is not None else args.frames - seq.event_frame)
+                    line.append(f"flag +{fl}")
+        print("  ".join(line), f"[{time.perf_counter() - t0:.0f} s]", flush=True)
+    result = {"methods": {m: {"add_auc": auc(np.concatenate(errors[m]))} for m in chosen}}
+    if "track" in chosen:
+        f = np.array(flags, dtype=float)
+        result["loss"] = {
+            "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
+            "false_rate": false_lost / n_other if n_other else None,
+            "frames_to_flag_p90": float(np.percentile(f, 90)) if len(f) else None,
+            "events": len(f),
+        }
+        result["ms_per_tracked_frame"] = float(np.mean(track_ms)) if track_ms else None
+        result["objects_per_tracked_frame"] = float(np.mean(objs)) if objs else None
+    from bench.refine import machine_description
+
+    result["settings"] = {"sequences": args.sequences, "frames": args.frames, "detect_every": args.detect_every,
+                          "objects": args.objects, "seed": args.seed, "backend": args.backend,
+                          "track_backend": args.track_backend, "rate_hz": 15.0, "threads": args.threads,
+                          "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M")}
+    print(json.dumps(result, indent=1))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

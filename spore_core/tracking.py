@@ -1,0 +1,294 @@
+"""Tracking between detections: refine each object from its last refined pose, detect loss, re-initialise by id.
+
+    observation (depth, K, the detector's mask and poses when this frame has them)
+      --Tracker.compose--> Frame: detected objects at their detector poses, the other tracked objects at their
+                           last poses, labelled by the given mask or by a mask rendered from the last poses
+      --refine_frame--> FrameResult
+      --Tracker.update--> per-object state (tracking / lost / reinitialised), the tracks' new poses
+
+Middleware-free: the node and ``spore replay`` run it through :class:`spore_ros.pipeline.RefinePipeline`.
+
+Per-object state (:func:`next_state`): an object named by a detection is ``reinitialised`` (its track restarts
+from the detector's pose); a tracked object whose refined pose is *suspect* (:func:`is_suspect`: rendering score
+below ``min_score``, a per-frame pose step above ``max_step_m`` / ``max_step_deg``, a plausibility status in
+``lost_statuses``, or no observed depth in its mask) for ``lost_after`` frames in a row is ``lost``; otherwise
+``tracking``. ``lost`` holds until a detection names the object again: a lost object is still reported, at its
+last trusted pose, flagged, and is no longer refined (its rendered mask is left out).
+
+Rendered masks (:func:`render_track_labels`): the tracked objects' models ray-cast at their last poses
+(:func:`spore_core.scene.render.render_scene`, z-buffered), each silhouette dilated by ``mask_dilation_px`` into
+unlabelled pixels and kept where the observed depth lies within ``mask_depth_gate_m`` of the rendered surface
+(so a removed object's mask is empty rather than the table behind it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from spore_core.frame import Frame
+from spore_core.geometry import pose_change
+from spore_core.objects.registry import ObjectRegistry
+from spore_core.scene.render import render_scene
+
+TRACKING, LOST, REINITIALISED = "tracking", "lost", "reinitialised"
+#: per-object tracking states, as published (diagnostics key ``track_state``)
+TRACK_STATES = (TRACKING, LOST, REINITIALISED)
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    """Tracking settings (node parameters ``tracking.*``).
+
+    Attributes:
+        mask_dilation_px: pixels each rendered silhouette grows by (camera motion between frames).
+        mask_depth_gate_m: a rendered-mask pixel is kept where |observed - rendered depth| is below this, metres.
+        min_score: a refined pose whose rendering score (0..1) is below this is suspect.
+        max_step_m, max_step_deg: a per-frame pose change above either is suspect (metres, degrees).
+        lost_statuses: plausibility statuses that make a pose suspect (e.g. ("intersecting",)).
+        lost_after: suspect frames in a row that make an object lost (>= 1).
+        min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).
+    """
+
+    mask_dilation_px: int = 3
+    mask_depth_gate_m: float = 0.03
+    min_score: float = 0.35
+    max_step_m: float = 0.04
+    max_step_deg: float = 25.0
+    lost_statuses: tuple[str, ...] = ("intersecting",)
+    lost_after: int = 2
+    min_mask_pixels: int = 50
+
+    def __post_init__(self) -> None:
+        if self.mask_dilation_px < 0 or self.mask_depth_gate_m <= 0 or self.lost_after < 1:
+            raise ValueError(f"need mask_dilation_px >= 0, mask_depth_gate_m > 0, lost_after >= 1; got {self}")
+        if not 0.0 <= self.min_score <= 1.0 or self.max_step_m <= 0 or self.max_step_deg <= 0:
+            raise ValueError(f"need min_score in [0, 1], max_step_m > 0, max_step_deg > 0; got {self}")
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What one frame says about a tracked object's refined pose.
+
+    Attributes:
+        score: rendering score in [0, 1] (NaN = not scored).
+        step_m, step_deg: pose change from its last pose, metres and degrees.
+        plausibility: plausibility status of the refined pose ("unknown" when not evaluated).
+        observed: False when the object had too little observed depth to be refined.
+    """
+
+    score: float
+    step_m: float
+    step_deg: float
+    plausibility: str = "unknown"
+    observed: bool = True
+
+
+@dataclass
+class Track:
+    """One tracked object.
+
+    Attributes:
+        obj_id: its id (the mask id).
+        T_cam_obj: (4, 4) its pose in the last processed frame (the next frame's initial pose), metres.
+        state: one of :data:`TRACK_STATES`.
+        suspect_run: suspect frames in a row.
+        T_trusted: (4, 4) its last pose that was not suspect (reported while lost).
+        stamp_ns: stamp of the last frame that updated it.
+    """
+
+    obj_id: int
+    T_cam_obj: np.ndarray
+    state: str = REINITIALISED
+    suspect_run: int = 0
+    T_trusted: np.ndarray = field(default_factory=lambda: np.eye(4))
+    stamp_ns: int = 0
+
+
+def is_suspect(ev: Evidence, p: TrackingParams) -> bool:
+    """Whether ``ev`` makes a tracked pose untrustworthy (see the module docstring)."""
+    if not ev.observed:
+        return True
+    if not np.isnan(ev.score) and ev.score < p.min_score:
+        return True
+    if not (ev.step_m <= p.max_step_m and ev.step_deg <= p.max_step_deg):  # NaN steps are suspect too
+        return True
+    return ev.plausibility in p.lost_statuses
+
+
+def next_state(state: str, suspect_run: int, ev: Evidence | None, p: TrackingParams,
+               reinit: bool = False) -> tuple[str, int]:
+    """(state, suspect_run) after one frame: ``reinit`` (a detection names the object) -> reinitialised; a lost
+    object stays lost; otherwise lost once ``lost_after`` suspect frames came in a row, else tracking.
+    ``ev`` None (reinit or lost only) is accepted."""
+    if state not in TRACK_STATES:
+        raise ValueError(f"state must be one of {TRACK_STATES}, got {state!r}")
+    if reinit:
+        return REINITIALISED, 0
+    if state == LOST:
+        return LOST, suspect_run
+    if ev is None:
+        raise ValueError("a tracked object needs evidence to update its state")
+    run = suspect_run + 1 if is_suspect(ev, p) else 0
+    return (LOST, run) if run >= p.lost_after else (TRACKING, run)
+
+
+def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return mask
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+
+
+def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
+                        p: TrackingParams) -> np.ndarray:
+    """(H, W) int32 labels of objects ``ids`` (K,) at ``poses`` (K, 4, 4) rendered with ``frame.K``: z-buffered
+    silhouettes, each dilated by ``p.mask_dilation_px`` into unlabelled pixels (nearer objects first), kept where
+    ``frame.depth`` is valid and within ``p.mask_depth_gate_m`` of the (dilated) rendered depth."""
+    H, W = frame.size
+    out = np.zeros((H, W), np.int32)
+    if len(ids) == 0:
+        return out
+    models = [registry[int(i)] for i in ids]
+    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W))
+    obs = frame.depth
+    kernel_px = int(p.mask_dilation_px)
+    order = np.argsort([np.median(r.depth[r.labels == m.id]) if r.visible_px[j] else np.inf
+                        for j, m in enumerate(models)])
+    for j in order:
+        if r.visible_px[j] == 0:
+            continue
+        own = r.labels == models[j].id
+        grown = _dilate(own, kernel_px) & ((out == 0) & ((r.labels == 0) | own))
+        ref = np.where(own, r.depth, 0.0).astype(np.float32)
+        if kernel_px > 0:  # the ring takes the nearest rendered depth around it
+            ref_far = np.where(own, r.depth, 0.0).astype(np.float32)
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * kernel_px + 1, 2 * kernel_px + 1))
+            ref = np.where(own, ref, cv2.dilate(ref_far, k))
+        keep = grown & (obs > 0) & (np.abs(obs - ref) < p.mask_depth_gate_m)
+        out[keep] = models[j].id
+    return out
+
+
+class Tracker:
+    """Tracks of the objects of one camera stream (see the module docstring).
+
+    Args:
+        registry: id -> model (only ids it knows are tracked).
+        params: :class:`TrackingParams`.
+    """
+
+    def __init__(self, registry: ObjectRegistry, params: TrackingParams | None = None) -> None:
+        self.registry = registry
+        self.params = params or TrackingParams()
+        self.tracks: dict[int, Track] = {}
+        self.losses = 0  # transitions to lost
+        self.reinits = 0  # objects re-initialised by a detection
+
+    def reset(self) -> None:
+        """Forget every track (a clock jump: the scene may have changed)."""
+        self.tracks.clear()
+
+    def compose(self, obs: Frame) -> tuple[Frame, np.ndarray, int]:
+        """The frame to refine from an observation.
+
+        Args:
+            obs: depth, K, labels (the given mask, or all 0 without one), and the detections of this frame as
+                ``object_ids`` / ``init_poses`` (empty without an initial_poses message).
+        Returns:
+            (frame, detected (M,) bool, ignored): the frame holds the detected objects at their detector poses and
+            every other track at its last pose (lost ones too, unlabelled, so they pass through); tracked objects
+            the given mask does not label get their rendered mask where it is 0; ``ignored`` counts mask ids
+            with neither a detection nor a track (their pixels are cleared).
+        """
+        det = {int(i): T for i, T in zip(obs.object_ids, obs.init_poses)}
+        labels = np.asarray(obs.labels).astype(np.int32, copy=True)
+        given = set(np.unique(labels).tolist()) - {0}
+        tracked = {i: t for i, t in self.tracks.items() if i not in det}
+        stray = [i for i in given if i not in det and (i not in tracked or tracked[i].state == LOST)]
+        if stray:
+            labels[np.isin(labels, stray)] = 0
+        render = [i for i, t in sorted(tracked.items()) if t.state != LOST and i not in given and i in self.registry]
+        if render:
+            r = render_track_labels(obs, self.registry, np.array(render),
+                                    np.stack([tracked[i].T_cam_obj for i in render]), self.params)
+            free = labels == 0
+            labels[free] = r[free]
+        ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
+        init = np.stack([det[i] if i in det else tracked[i].T_cam_obj for i in ids]) if len(ids) else np.zeros((0, 4, 4))
+        detected = np.array([int(i) in det for i in ids], dtype=bool)
+        frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
+                      stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta))
+        n_ignored = sum(1 for i in stray if i not in tracked)
+        return frame, detected, n_ignored
+
+    def update(self, frame: Frame, poses: np.ndarray, statuses: list[str], refined: np.ndarray,
+               detected: np.ndarray) -> TrackUpdate:
+        """Advance every object of ``frame`` by one frame.
+
+        Args:
+            frame: the composed frame (:meth:`compose`); poses: (M, 4, 4) refined poses, metres.
+            statuses: (M,) plausibility statuses of ``poses``; refined: (M,) bool, objects the backend refined;
+            detected: (M,) bool, objects named by a detection.
+        Returns:
+            the :class:`TrackUpdate`: states, the poses to report (a lost object's last trusted pose) and the
+            rendering scores of the tracked objects (:func:`track_scores`).
+        """
+        p = self.params
+        out_poses = np.array(poses, dtype=np.float64, copy=True)
+        step_m, step_deg = pose_change(frame.init_poses, out_poses)
+        live = np.array([not d and int(i) in self.tracks and self.tracks[int(i)].state != LOST
+                         for i, d in zip(frame.object_ids, detected)], dtype=bool)
+        scores = track_scores(frame, self.registry, out_poses, live)
+        states = []
+        for i, obj_id in enumerate(int(x) for x in frame.object_ids):
+            tr = self.tracks.get(obj_id)
+            if detected[i] or tr is None:
+                if obj_id not in self.registry:
+                    states.append(REINITIALISED)
+                    continue
+                tr = self.tracks[obj_id] = Track(obj_id, out_poses[i].copy(), T_trusted=out_poses[i].copy())
+                self.reinits += 1
+                state, run = next_state(tr.state, 0, None, p, reinit=True)
+            else:
+                ev = Evidence(float(scores[i]), float(step_m[i]), float(step_deg[i]), str(statuses[i]),
+                              bool(refined[i]))
+                state, run = next_state(tr.state, tr.suspect_run, None if tr.state == LOST else ev, p)
+                if state == LOST:
+                    self.losses += tr.state != LOST
+                    out_poses[i] = tr.T_trusted
+                elif run == 0:
+                    tr.T_trusted = out_poses[i].copy()
+            tr.state, tr.suspect_run, tr.stamp_ns = state, run, frame.stamp_ns
+            tr.T_cam_obj = out_poses[i].copy()
+            states.append(state)
+        return TrackUpdate(states, out_poses, scores)
+
+
+@dataclass
+class TrackUpdate:
+    """One frame's tracking outcome, in ``frame.object_ids`` order.
+
+    Attributes:
+        states: (M,) one of :data:`TRACK_STATES`.
+        poses: (M, 4, 4) poses to report, metres (lost objects: their last trusted pose).
+        scores: (M,) rendering scores of the tracked objects' refined poses, NaN for the others.
+    """
+
+    states: list[str]
+    poses: np.ndarray
+    scores: np.ndarray
+
+
+def track_scores(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """(M,) rendering scores (:func:`spore_core.assessment.scoring.score_candidates`) of ``poses`` (M, 4, 4) for
+    the objects ``which`` (M,) bool, NaN for the others: the same score whatever the backend."""
+    from spore_core.assessment.scoring import score_candidates
+
+    out = np.full(len(frame.object_ids), np.nan)
+    idx = np.nonzero(which)[0]
+    if len(idx):
+        models = [registry[int(frame.object_ids[i])] for i in idx]
+        out[idx] = score_candidates(frame, models, poses[idx][None])[0]
+    return out
