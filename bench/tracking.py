@@ -7,9 +7,11 @@ with no event, one object moved, one object removed mid-sequence. Detector inits
 come every K-th frame; the other frames carry depth and camera_info only, as ``spore make-bag --sequence`` writes.
 Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the SAME messages:
 
-- ``track``: tracking on (spore_core.tracking), ``--backend`` on detection frames, ``--track-backend`` between;
+- ``track``: tracking on (spore_core.tracking) with the node's tracking defaults (``--backend`` between
+  detections too, with ``tracking.iterations`` / ``tracking.polish_iterations``);
 - ``hold``: tracking off, ``--backend`` on detection frames only, each object's last refined pose held between;
-- ``icp_track``: tracking on, ``--backend`` on detection frames, the ``icp`` backend from each last pose between.
+- ``icp_track``: tracking on, ``--backend`` on detection frames, the tuned ``icp`` backend (its own iterations)
+  from each last pose between.
 
 ADD AUC (YCB-V VOCap to 10 cm, objects pooled) over every frame and every ground-truth object of it (an object a
 method has no pose for yet counts as a miss). Loss detection (``track``): an event is flagged when the moved /
@@ -56,8 +58,9 @@ def sequence_messages(seq, types) -> list[tuple]:
     return out
 
 
-def make_pipeline_for(registry, backend: str, tracking: bool, track_backend: str | None):
-    """The node's pipeline (config/refiner.yaml defaults) with ``backend``, tracking on or off."""
+def make_pipeline_for(registry, backend: str, tracking: bool, track_backend: str | None, **extra):
+    """The node's pipeline (the node's parameter defaults) with ``backend``, tracking on or off, ``extra``
+    parameter values (``tracking.iterations``...)."""
     from msg_bridge.contract import NODE_NAME
     from spore_ros.params import params_from_values
     from spore_ros.pipeline import make_pipeline
@@ -66,6 +69,7 @@ def make_pipeline_for(registry, backend: str, tracking: bool, track_backend: str
               "tracking.enabled": tracking, "outputs.marker_mode": "none"}
     if tracking and track_backend:
         values["tracking.backend"] = track_backend
+    values.update({k.replace("__", "."): v for k, v in extra.items()})
     return make_pipeline(params_from_values(values), NODE_NAME, registry=registry)
 
 
@@ -104,18 +108,29 @@ def add_errors(seq, run, registry) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def loss_events(seq, run) -> tuple[int | None, int, int]:
-    """(frames from the event to the first lost flag of its object (None = never), lost flags of the other
-    objects, their tracked object-frames) of one sequence."""
+def loss_events(seq, run, registry) -> tuple[int | None, int, int]:
+    """(frames from the event to the first lost flag of its object (None = never), false losses, the object-frames
+    they are counted over) of one sequence. A false loss: an object in view and unchanged (not the event object
+    from its event on), tracked in a frame without detections from a pose that was right (ADD of the previous
+    frame's pose below 10 % of the diameter), reported lost."""
     flag = None
     false_lost = n_other = 0
     for j, (f, pf) in enumerate(zip(seq.frames, run["frames"])):
+        prev = run["frames"][j - 1] if j else None
+        gt_prev = {int(i): T for i, T in zip(seq.frames[j - 1].object_ids, seq.frames[j - 1].gt_poses)} if j else {}
+        visible = {int(i) for i in f.object_ids}
         for obj_id, state in pf["states"].items():
             if obj_id == seq.event_id and seq.event != "none" and j >= seq.event_frame:
                 if state == LOST and flag is None:
                     flag = j - seq.event_frame
                 continue
-            if not pf["detection"]:
+            if pf["detection"] or obj_id not in visible or prev is None or obj_id not in gt_prev:
+                continue
+            if prev["states"].get(obj_id) in (None, LOST) or obj_id not in prev["poses"]:
+                continue
+            e = pose_errors(prev["poses"][obj_id][None], gt_prev[obj_id][None], [obj_id], registry,
+                            YCBV_AD_SYMMETRIC_IDS)
+            if e.add[0] < 0.1 * e.diameters[0]:
                 n_other += 1
                 false_lost += state == LOST
     return flag, false_lost, n_other
@@ -129,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", type=int, default=6, help="objects dropped per scene")
     ap.add_argument("--seed", type=int, default=1600)
     ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
-    ap.add_argument("--track-backend", default="spore", help="backend between detections ('' = --backend)")
+    ap.add_argument("--track-backend", default="", help="backend between detections ('' = --backend)")
     ap.add_argument("--methods", default="track,hold,icp_track")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -145,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     methods = {"track": (args.backend, True, args.track_backend), "hold": (args.backend, False, None),
                "icp_track": (args.backend, True, "icp")}
     chosen = [m for m in args.methods.split(",") if m]
-    pipes = {m: make_pipeline_for(registry, *methods[m]) for m in chosen}
+    own = {"tracking__iterations": 0, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
+    pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
     errors: dict[str, list] = {m: [] for m in chosen}
     flags, false_lost, n_other, track_ms, objs = [], 0, 0, [], []
     t0 = time.perf_counter()
@@ -166,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                 tracked = [pf for pf in run["frames"] if not pf["detection"] and pf["ok"]]
                 track_ms += [pf["ms"] for pf in tracked]
                 objs += [pf["objects"] for pf in tracked]
-                fl, fo, no = loss_events(seq, run)
+                fl, fo, no = loss_events(seq, run, registry)
                 false_lost, n_other = false_lost + fo, n_other + no
                 if event != "none":
                     flags.append(fl if fl is not None else args.frames - seq.event_frame)

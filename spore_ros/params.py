@@ -129,6 +129,11 @@ def _tracking_specs() -> list[ParamSpec]:
                   "name, and each object is reported tracking / lost / reinitialised"),
         ParamSpec("tracking.backend", "", "backend of frames without detections ('' = refiner.backend)",
                   choices=("",) + tuple(BACKEND_NAMES)),
+        ParamSpec("tracking.iterations", 3,
+                  "iterations of the tracking backend between detections (the policy's for spore / spore_icp, ICP's "
+                  "for icp; 0 = the backend's own): a pose from the last frame is close already", 0, 1000),
+        ParamSpec("tracking.polish_iterations", 6,
+                  "ICP polish iterations of spore_icp between detections (0 = the backend's own)", 0, 1000),
         ParamSpec("tracking.mask_dilation_px", d.mask_dilation_px,
                   "pixels each silhouette rendered from the last poses grows by", 0, 100),
         ParamSpec("tracking.mask_depth_gate_m", d.mask_depth_gate_m,
@@ -208,6 +213,8 @@ class NodeParams:
     qos: dict[str, InputQos]
     tracking: TrackingParams | None = None  #: None = tracking off
     tracking_backend: str = ""  #: "" = backend
+    tracking_iterations: int = 0  #: 0 = the backend's own
+    tracking_polish_iterations: int = 0  #: 0 = the backend's own
     tracking_sync_wait_s: float = 0.1
 
 
@@ -268,6 +275,8 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
         tracking=tracking_params(v),
         tracking_backend=v["tracking.backend"],
+        tracking_iterations=v["tracking.iterations"],
+        tracking_polish_iterations=v["tracking.polish_iterations"],
         tracking_sync_wait_s=v["tracking.sync_wait_s"],
     )
 

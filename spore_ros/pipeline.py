@@ -391,6 +391,20 @@ def backend_settings(p: Any) -> Any:
     return settings
 
 
+def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:
+    """The backend of frames without detections: ``tracking.backend`` ('' = ``refiner.backend``) with
+    ``tracking.iterations`` / ``tracking.polish_iterations`` (0 = its own) where it has those settings."""
+    name = p.tracking_backend or p.backend
+    settings = backend_settings(replace(p, backend=name))
+    has = {f.name for f in fields(getattr(settings, "refine", None) or settings)} if name != "init" else set()
+    overrides = {k: v for k, v in (("iterations", p.tracking_iterations),
+                                   ("polish_iterations", p.tracking_polish_iterations)) if v and k in has}
+    if name == "spore_icp" and "polish_iterations" in overrides:  # one ICP stage per two iterations at least
+        stages = len(settings.refine.polish_schedule)
+        overrides["polish_iterations"] = max(overrides["polish_iterations"], stages)
+    return make_backend(name, registry, device=p.device, settings=settings, **overrides)
+
+
 def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = None,
                   backend: Refiner | None = None) -> RefinePipeline:
     """The pipeline of node parameters ``p`` (:class:`spore_ros.params.NodeParams`): the one way the node, its
@@ -407,11 +421,7 @@ def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = N
     if backend is None:
         backend = make_backend(p.backend, registry, device=p.device, settings=backend_settings(p))
     tracking = getattr(p, "tracking", None)
-    track_name = getattr(p, "tracking_backend", "")
-    tracking_backend = None
-    if tracking is not None and track_name and track_name != p.backend:
-        tracking_backend = make_backend(track_name, registry, device=p.device,
-                                        settings=backend_settings(replace(p, backend=track_name)))
+    tracking_backend = None if tracking is None else _tracking_backend(p, registry)
     params = PipelineParams(max_pixels=p.max_pixels, min_mask_pixels=p.min_mask_pixels, max_objects=p.max_objects,
                             min_init_in_mask=p.min_init_in_mask, marker_mode=p.marker_mode,
                             publish_plane=p.publish_plane, node_name=node_name, tracking=tracking)

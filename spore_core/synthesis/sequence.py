@@ -137,10 +137,17 @@ def removed_scene(scene: SettledScene, k: int) -> SettledScene:
     return SettledScene([scene.models[i] for i in keep], scene.T_world_obj[keep], scene.table_half_extents)
 
 
+def _top_z(scene: SettledScene, k: int) -> float:
+    v = np.asarray(scene.models[k].mesh.vertices)
+    T = scene.T_world_obj[k]
+    return float((v @ T[:3, :3].T + T[:3, 3])[:, 2].max())
+
+
 def _event_object(scene: SettledScene, visible_ids: np.ndarray) -> int:
-    """Index of the object to move / remove: the visible one highest on the table (nothing rests on it)."""
-    tops = [(_lowest_z(scene, i, scene.T_world_obj[i]), i) for i, m in enumerate(scene.models)
-            if int(m.id) in set(visible_ids.tolist())]
+    """Index of the object to move / remove: of the visible ones, the one reaching highest above the table (a
+    flat object taken away leaves depth within a centimetre of where it lay: no depth-only signal can tell)."""
+    seen = set(int(i) for i in visible_ids)
+    tops = [(_top_z(scene, i), i) for i, m in enumerate(scene.models) if int(m.id) in seen]
     return max(tops)[1] if tops else 0
 
 

@@ -4,8 +4,7 @@ per-object diagnostics and markers out (topics and types: :mod:`msg_bridge.contr
 The node holds no pose math and no message conversion: it wires rclpy to a refinement worker through
 
 - :func:`spore_ros.node.sync.make_input_sync` (matching by stamp, camera_info the latest per frame_id, resets),
-- :class:`spore_ros.node.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame, replaced
-  frames counted and reported),
+- :class:`spore_ros.node.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame),
 - :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default, runs the pipeline in a spawned
   worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead
   worker is logged, its frame rejected as ``worker_died``, and the worker respawned. ``thread`` runs it here),
@@ -14,12 +13,11 @@ The node holds no pose math and no message conversion: it wires rclpy to a refin
 - :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
-reason code appears on ``/diagnostics`` (``rejected.<reason>`` counters and ``last_rejection.*``), so that
-``frames_in == frames_refined + frames_rejected`` once the node is idle. ``received.<input>`` counts every
-message each subscription delivered: a publisher's count minus it is what the middleware lost.
-Outputs carry the input header (stamp and frame id), never ``now()``. Inputs older than ``sync.max_input_age_s``
-on arrival are dropped (``rejected.stale``, ``lost.<input>.stale``);
-``stamp_latency_ms_p50`` / ``_p99`` (node status) are what a user sees: node clock at publish minus input stamp.
+reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined + frames_rejected`` once idle
+(``tracking.enabled``: a depth frame nothing matched is refined alone after ``tracking.sync_wait_s``).
+``received.<input>`` counts every message each subscription delivered (a publisher's count minus it was lost).
+Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
+(``rejected.stale``); ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
 
 Run: ``python -m spore_ros.node.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or ``ros2 run spore_ros refiner``.
 ``config/refiner.yaml`` from the package share directory is loaded first unless ``--params-file`` is given, and
@@ -38,8 +36,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from msg_bridge.contract import (
-    CAMERA_INFO, DEPTH, INPUTS, NODE_NAME, OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE,
-    TOPIC_REFINED_POSES,
+    CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS, NODE_NAME, OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_DIAGNOSTICS,
+    TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES,
 )
 from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
@@ -144,6 +142,8 @@ class RefinerNode(Node):
                 self.get_logger().warning(text, throttle_duration_sec=1.0)
             return
         self._sync.add(index, stamp, msg)
+        if self.params.tracking is not None and index == DEPTH:  # tracking: a depth frame needs no detection
+            self._sync.release(DEPTH, stamp - int(self.params.tracking_sync_wait_s * 1e9), (MASKS, INITIAL_POSES))
 
     def _on_matched(self, *msgs: Any) -> None:
         # runs on the executor thread, outside the synchroniser's lock; the worker does the refinement

@@ -21,6 +21,9 @@ Policy (close to message_filters' ApproximateTime, with the failure modes of its
   histories (looped bag replay, simulated clock reset; counted in ``resets``) and the run's messages are queued
   afresh. The reference is the floor, i.e. stamps that made a set, never the newest stamp seen: an unmatched
   far-future stamp cannot make the real stream look backwards;
+- :meth:`ApproximateTimeSync.release` (tracking on) emits the queued messages of one input that no full set took
+  once they are old enough, as partial sets with None for the optional inputs (depth frames without masks /
+  initial_poses), moving the floors as a matched set does;
 - the user callback runs after the lock is released, so a slow consumer never blocks producers; so does the
   optional ``on_discard(index, msg, why, missing)`` hook, told about every message that leaves without a set
   (``why`` in :data:`DISCARD_REASONS`), so that the owner can classify lost frames instead of losing them.
@@ -61,6 +64,7 @@ class SyncStats:
         out_of_order: (N,) messages rejected because their stamp is not newer than the last one their input
             contributed to a set.
         resets: times the buffers were cleared because stamps jumped backwards.
+        released: partial sets emitted by :meth:`ApproximateTimeSync.release`.
     """
 
     matched: int = 0
@@ -68,6 +72,7 @@ class SyncStats:
     duplicates: list[int] = field(default_factory=list)
     out_of_order: list[int] = field(default_factory=list)
     resets: int = 0
+    released: int = 0
 
 
 class ApproximateTimeSync:
@@ -135,7 +140,8 @@ class ApproximateTimeSync:
         """A consistent copy of the counters."""
         with self._lock:
             s = self._stats
-            return SyncStats(s.matched, list(s.dropped), list(s.duplicates), list(s.out_of_order), s.resets)
+            return SyncStats(s.matched, list(s.dropped), list(s.duplicates), list(s.out_of_order), s.resets,
+                             s.released)
 
     def pending(self) -> list[int]:
         """(N,) number of queued messages per input."""
@@ -180,13 +186,41 @@ class ApproximateTimeSync:
         with self._lock:
             matched = self._add_locked(index, stamp_ns, msg)
             discarded, self._discarded = self._discarded, []
+        self._dispatch(discarded, matched)
+        return matched[-1] if matched else None
+
+    def _dispatch(self, discarded: list, matched: list[MatchedSet]) -> None:
         if self.on_discard is not None:
             for d in discarded:
                 self.on_discard(*d)
         if self.callback is not None:
             for m in matched:
                 self.callback(*m)  # outside the lock: the consumer may be slow
-        return matched[-1] if matched else None
+
+    def release(self, index: int, up_to_ns: int, optional: Sequence[int]) -> list[MatchedSet]:
+        """Emit the queued messages of input ``index`` stamped at most ``up_to_ns`` as partial sets: each with the
+        closest queued message within ``slop_ns`` of every input not in ``optional`` (without one it stays queued)
+        and None for the ``optional`` inputs. A released set leaves like a matched one (older messages of the
+        inputs it took are passed over, their floors move), so a late message of an optional input for it is out
+        of order. Returns the sets, also passed to the callback (counted in ``released``)."""
+        with self._lock:
+            sets = []
+            for stamp in [t for t in self._stamps[index] if t <= up_to_ns]:
+                chosen: list[int | None] = []
+                for i, q in enumerate(self._stamps):
+                    near = [t for t in q if abs(t - stamp) <= self.slop_ns] if i not in optional else []
+                    if i == index or i in optional:
+                        chosen.append(stamp if i == index else None)
+                    elif near:
+                        chosen.append(min(near, key=lambda t: (abs(t - stamp), t)))
+                    else:
+                        break
+                else:
+                    sets.append(self._take(chosen))
+                    self._stats.released += 1
+            discarded, self._discarded = self._discarded, []
+        self._dispatch(discarded, sets)
+        return sets
 
     def _add_locked(self, index: int, stamp: int, msg: Any) -> list[MatchedSet]:
         floor = self._floor[index]
@@ -243,18 +277,25 @@ class ApproximateTimeSync:
         chosen = self._best_set(index, stamp)
         if chosen is None:
             return None
-        out = tuple(self._msgs[i][t] for i, t in enumerate(chosen))
-        cut = [bisect.bisect_right(q, t) for q, t in zip(self._stamps, chosen)]  # matched and older ones leave
+        self._stats.matched += 1
+        return self._take(chosen)
+
+    def _take(self, chosen: Sequence[int | None]) -> MatchedSet:
+        """The set of stamps ``chosen`` (None: that input left out); its messages and every older one of the same
+        inputs leave (the older ones passed over), and those inputs' floors move to it."""
+        out = tuple(None if t is None else self._msgs[i][t] for i, t in enumerate(chosen))
+        cut = [0 if t is None else bisect.bisect_right(q, t) for q, t in zip(self._stamps, chosen)]
         for i, (t, k) in enumerate(zip(chosen, cut)):
             for old in self._stamps[i][:k]:
                 if old != t:
                     self._discard(i, old, self._msgs[i][old], "passed_over")
         for i, (t, k) in enumerate(zip(chosen, cut)):
+            if t is None:
+                continue
             for old in list(self._stamps[i][:k]):
                 self._remove(i, old)
             self._stats.dropped[i] += k - 1
             self._floor[i] = t
-        self._stats.matched += 1
         return out
 
     def _first_arrival(self, index: int) -> int:
@@ -377,6 +418,13 @@ class StaticInputSync:
         self._sync.add(self._others.index(index), stamp_ns, msg)
         return self._local.last
 
+    def release(self, index: int, up_to_ns: int, optional: Sequence[int]) -> list[MatchedSet]:
+        """As :meth:`ApproximateTimeSync.release` (``static`` attached as for a matched set)."""
+        self._local.last = None
+        inner = [self._others.index(i) for i in optional if i != self.static]
+        n = len(self._sync.release(self._others.index(index), up_to_ns, inner))
+        return [self._local.last] if n and self._local.last is not None else []
+
     def _on_set(self, *part: Any) -> None:
         key_msg = part[self._others.index(self.key)]
         info = self.latest.get(self._frame_id(key_msg))
@@ -402,7 +450,7 @@ class StaticInputSync:
     def stats(self) -> SyncStats:
         s = self._sync.stats()
         return SyncStats(s.matched, self._widen(s.dropped), self._widen(s.duplicates), self._widen(s.out_of_order),
-                         s.resets)
+                         s.resets, s.released)
 
     def pending(self) -> list[int]:
         out = self._widen(self._sync.pending())

@@ -201,6 +201,9 @@ def write_frames(
 ) -> int:
     """Write frames (stamps must increase) with /tf_static and metadata records; returns the frame count.
 
+    A frame whose ``meta["detection"]`` is False (a tracking sequence between detections) gets depth, camera_info
+    and ground truth only: no masks, no initial_poses.
+
     ``depth_encoding`` "32FC1" keeps depth finer than 1 mm (e.g. YCB-Video's 0.1 mm PNG steps) exactly;
     ``extra_metadata`` entries are added to the ``spore.bag`` record (e.g. a converter's seed and options).
     """
@@ -222,6 +225,8 @@ def write_frames(
                 bag.write(BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T),
                           frame.stamp_ns)
             bf = frame_messages(types, frame, depth_encoding)
+            if not frame.meta.get("detection", True):  # a tracking sequence's frame between detections
+                bf.masks = bf.initial_poses = None
             for role, msg in bf.messages():
                 bag.write(BAG_TOPICS[role], msg, frame.stamp_ns)
             meta = {

@@ -20,6 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=4, help="number of frames (>= 1)")
     parser.add_argument("--seed", type=int, default=0, help="scene generator seed")
     parser.add_argument("--max-objects", type=int, default=6, help="at most this many objects per frame")
+    parser.add_argument("--sequence", action="store_true",
+                        help="a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and initial "
+                             "poses only every --detect-every-th frame (default --out bags/sequence.mcap)")
+    parser.add_argument("--detect-every", type=int, default=6, help="--sequence: detector frames every N-th frame")
+    parser.add_argument("--event", choices=("none", "move", "remove"), default="remove",
+                        help="--sequence: one object moved or removed mid-sequence")
+    parser.add_argument("--scale", type=float, default=0.5, help="--sequence: image scale (0.5 = 320 x 240)")
 
 
 def make_frames(n_frames: int, seed: int, max_objects: int = 6) -> list:
@@ -40,17 +47,37 @@ def make_frames(n_frames: int, seed: int, max_objects: int = 6) -> list:
     return frames
 
 
+def make_sequence(args: argparse.Namespace) -> tuple[list, dict[str, str]]:
+    """The frames of ``--sequence`` (spore_core.synthesis.sequence) and the bag metadata naming its event."""
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
+
+    cfg = SequenceConfig(n_frames=args.frames, detect_every=args.detect_every, event=args.event, scale=args.scale,
+                         n_objects=(3, max(3, args.max_objects)))
+    seq = generate_sequence(ycbv_registry(), args.seed, cfg, base_stamp_ns=BASE_STAMP_NS)
+    extra = {"sequence": "true", "rate_hz": str(seq.rate_hz), "detect_every": str(args.detect_every),
+             "event": seq.event, "event_frame": str(seq.event_frame), "event_id": str(seq.event_id)}
+    return seq.frames, extra
+
+
 def run(args: argparse.Namespace) -> int:
     from spore_ros.tools.bag_io import BagError, write_frames
 
-    if args.frames < 1:
-        print(f"spore make-bag: --frames must be >= 1, got {args.frames}", file=sys.stderr)
+    if args.frames < 1 or (args.sequence and args.frames < 2):
+        print(f"spore make-bag: --frames must be >= {2 if args.sequence else 1}, got {args.frames}", file=sys.stderr)
         return 2
-    frames = make_frames(args.frames, args.seed, args.max_objects)
+    extra: dict[str, str] = {}
+    if args.sequence:
+        if args.out == Path("bags/demo.mcap"):
+            args.out = Path("bags/sequence.mcap")
+        frames, extra = make_sequence(args)
+    else:
+        frames = make_frames(args.frames, args.seed, args.max_objects)
     init_source = frames[0].meta.get("init_source") or "generated"
+    generator = "spore_core.synthesis.sequence" if args.sequence else "spore_core.synthesis.scene_gen"
     try:
         n = write_frames(args.out, frames, dataset="ycbv-generated", scene=f"generated-{args.seed}",
-                         init_source=init_source, generator=f"spore_core.synthesis.scene_gen seed={args.seed}")
+                         init_source=init_source, generator=f"{generator} seed={args.seed}", extra_metadata=extra)
     except BagError as err:
         print(f"spore make-bag: {err}", file=sys.stderr)
         return 1

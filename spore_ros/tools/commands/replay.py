@@ -149,13 +149,34 @@ def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: 
                     from msg_bridge.poses import pose_array_to_matrices
 
                     gt = pose_array_to_matrices(bf.ground_truth_poses)
-                    if len(gt) == len(frame.object_ids):
-                        ids = frame.object_ids
-                        errors_init.append(pose_errors(frame.init_poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
-                        errors_ref.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
+                    pick = _gt_order(bf.meta.get("object_ids", ""), frame.object_ids, len(gt))
+                    if pick is not None:  # tracking: the frame's objects are the tracks, matched to gt by id
+                        ids = frame.object_ids[pick[0]]
+                        errors_init.append(pose_errors(frame.init_poses[pick[0]], gt[pick[1]], ids, registry,
+                                                       YCBV_AD_SYMMETRIC_IDS))
+                        errors_ref.append(pose_errors(poses[pick[0]], gt[pick[1]], ids, registry,
+                                                      YCBV_AD_SYMMETRIC_IDS))
         except BagError as err:
             failure = err
     return n_frames, n_ok, failure
+
+
+def _gt_order(meta_ids: str, ids: np.ndarray, n_gt: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(indices into ``ids``, indices into the ground truth) of the objects both hold: the ground truth in the
+    frame's own order when it has as many poses, else in the order of the frame record's ``object_ids``."""
+    if n_gt == len(ids) and not meta_ids:
+        return np.arange(n_gt), np.arange(n_gt)
+    try:
+        gt_ids = [int(x) for x in meta_ids.split(",") if x]
+    except ValueError:
+        return None
+    if len(gt_ids) != n_gt:
+        return (np.arange(n_gt), np.arange(n_gt)) if n_gt == len(ids) else None
+    where = {g: k for k, g in enumerate(gt_ids)}
+    mine = [i for i, o in enumerate(ids) if int(o) in where]
+    if not mine:
+        return None
+    return np.array(mine, dtype=np.int64), np.array([where[int(ids[i])] for i in mine], dtype=np.int64)
 
 
 def _summary(args: argparse.Namespace, pipeline: Any, backend_name: str, n_frames: int, n_ok: int, failure: Any,

@@ -1,0 +1,165 @@
+"""Tracking between detections (spore_core.tracking): the state machine, rendered masks, re-initialisation by id,
+and the pipeline on generated sequences (spore_core.synthesis.sequence) and on the shipped sequence bag."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.tracking import (
+    LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, is_suspect, next_state,
+    render_track_labels,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SEQUENCE_BAG = ROOT / "bags" / "sequence.mcap"
+
+evidence = st.builds(Evidence, score=st.one_of(st.floats(0, 1), st.just(float("nan"))), step_m=st.floats(0, 0.2),
+                     step_deg=st.floats(0, 90), plausibility=st.sampled_from(["plausible", "unstable", "floating",
+                                                                                "intersecting", "unknown"]),
+                     observed=st.booleans())
+params = st.builds(TrackingParams, min_score=st.floats(0, 1), lost_after=st.integers(1, 5))
+
+
+@given(st.sampled_from(TRACK_STATES), st.integers(0, 10), st.one_of(st.none(), evidence), params)
+def test_a_detection_always_reinitialises(state, run, ev, p):
+    assert next_state(state, run, ev, p, reinit=True) == (REINITIALISED, 0)
+
+
+@given(st.integers(0, 10), st.one_of(st.none(), evidence), params)
+def test_lost_holds_until_a_detection(run, ev, p):
+    assert next_state(LOST, run, ev, p)[0] == LOST
+
+
+@given(st.lists(evidence, min_size=1, max_size=12), params)
+def test_lost_exactly_when_lost_after_suspect_frames_come_in_a_row(evs, p):
+    state, run, streak = REINITIALISED, 0, 0
+    for ev in evs:
+        was_lost = state == LOST
+        state, run = next_state(state, run, ev, p)
+        streak = streak + 1 if is_suspect(ev, p) else 0
+        if was_lost:
+            assert state == LOST
+            break
+        assert state == (LOST if streak >= p.lost_after else TRACKING)
+        assert run == streak
+
+
+@given(evidence, params, st.floats(0, 1))
+def test_a_lower_score_is_never_more_trusted(ev, p, lower):
+    if np.isnan(ev.score):
+        return
+    worse = Evidence(min(ev.score, lower), ev.step_m, ev.step_deg, ev.plausibility, ev.observed)
+    assert is_suspect(worse, p) or not is_suspect(ev, p)
+
+
+def test_bad_state_and_params_are_refused():
+    with pytest.raises(ValueError, match="state must be"):
+        next_state("drifting", 0, None, TrackingParams())
+    with pytest.raises(ValueError, match="lost_after"):
+        TrackingParams(lost_after=0)
+
+
+# ------------------------------------------------------------------------------------------ on generated data
+@pytest.fixture(scope="module")
+def registry():
+    from spore_core.objects.ycbv_models import ycbv_registry
+
+    return ycbv_registry()
+
+
+@pytest.fixture(scope="module")
+def removal(registry):
+    """A small sequence (320 x 240, 14 frames, detections every 7th) whose most exposed object is removed at 9."""
+    from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
+
+    cfg = SequenceConfig(n_frames=14, detect_every=7, event="remove", event_frame=9, scale=0.5, n_objects=(4, 4),
+                         orbit_deg_s=30.0)
+    return generate_sequence(registry, 5, cfg)
+
+
+def test_rendered_mask_covers_the_object_and_is_empty_once_it_is_gone(registry, removal):
+    f = removal.frames[0]
+    p = TrackingParams()
+    labels = render_track_labels(f, registry, f.object_ids, f.gt_poses, p)
+    gt = f.meta["labels_gt"]
+    import cv2
+
+    ring = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * p.mask_dilation_px + 3,) * 2)
+    for i in f.object_ids:
+        mine, true = labels == i, (gt == i) & (f.depth > 0)  # a pixel without depth says nothing
+        assert np.sum(mine & true) >= 0.8 * np.sum(true), i  # covers the object ...
+        near = cv2.dilate(true.astype(np.uint8), ring).astype(bool)
+        assert np.sum(mine & near) >= 0.95 * np.sum(mine), i  # ... and stays within the dilation around it
+    after = removal.frames[removal.event_frame]
+    k = int(np.flatnonzero(f.object_ids == removal.event_id)[0])
+    gone = render_track_labels(after, registry, f.object_ids[k:k + 1], f.gt_poses[k:k + 1], p)
+    assert np.sum(gone == removal.event_id) < 50  # the table behind is beyond the depth gate
+
+
+def test_a_detection_reinitialises_only_the_ids_it_names(registry, removal):
+    f = removal.frames[0]
+    tracker = Tracker(registry)
+    n = len(f.object_ids)
+    tracker.update(f, f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    named = f.subset(np.arange(n) == 0)  # a detection of the first object only, with its mask
+    named.labels = np.where(f.labels == f.object_ids[0], f.labels, 0)
+    frame, detected, ignored = tracker.compose(named)
+    assert list(frame.object_ids) == list(f.object_ids) and detected.tolist() == [True] + [False] * (n - 1)
+    assert ignored == 0
+    for i in f.object_ids[1:]:  # the others are labelled by their rendered masks
+        assert np.sum(frame.labels == i) > 50
+    up = tracker.update(frame, frame.init_poses, ["plausible"] * n, np.ones(n, bool), detected)
+    assert up.states == [REINITIALISED] + [TRACKING] * (n - 1)
+
+
+def _run(pipe, seq, types):
+    from bench.tracking import run_method, sequence_messages
+
+    return run_method(pipe, seq, sequence_messages(seq, types))
+
+
+@pytest.mark.slow
+def test_tracking_beats_holding_the_last_detection_and_flags_the_removed_object(registry, removal):
+    from bench.tracking import add_errors, make_pipeline_for
+    from msg_bridge.types import rosbags_types
+    from spore_core.metrics import auc
+
+    logging.getLogger("spore_ros.pipeline").setLevel(logging.ERROR)  # hold rejects the depth-only frames
+    types = rosbags_types()
+    track = _run(make_pipeline_for(registry, "spore_icp", True, None), removal, types)
+    hold = _run(make_pipeline_for(registry, "spore_icp", False, None), removal, types)
+    assert all(pf["ok"] for pf in track["frames"])  # depth-only frames are tracked, on rendered masks
+    a_track, a_hold = auc(add_errors(removal, track, registry)), auc(add_errors(removal, hold, registry))
+    assert a_track > a_hold + 5.0, (a_track, a_hold)
+    e, j = removal.event_id, removal.event_frame
+    flags = [pf["states"].get(e) for pf in track["frames"][j:j + 3]]
+    assert LOST in flags, flags
+    assert all(pf["states"][e] == LOST for pf in track["frames"][j + 3:])  # still reported, flagged
+    before = [s for pf in track["frames"][1:j] for s in pf["states"].values()]
+    assert before.count(LOST) <= len(before) // 10
+
+
+@pytest.mark.slow
+def test_replay_of_the_sequence_bag_with_tracking_reports_every_frame(tmp_path):
+    from msg_bridge.contract import TOPIC_DIAGNOSTICS
+    from msg_bridge.diagnostics import diagnostics_to_dicts
+    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, iter_messages
+    from spore_ros.tools.cli import main
+
+    params = tmp_path / "tracking.yaml"
+    params.write_text("refiner:\n  ros__parameters:\n    tracking:\n      enabled: true\n")
+    out = tmp_path / "out.mcap"
+    assert main(["replay", str(SEQUENCE_BAG), "--out", str(out), "--params", str(params)]) == 0
+    states = []
+    for bm in iter_messages(out):
+        if bm.topic == OUTPUT_TOPICS[TOPIC_DIAGNOSTICS]:
+            objs = [d for d in diagnostics_to_dicts(bm.msg) if "object_id" in d["values"]]
+            states.append({int(d["values"]["object_id"]): d["values"]["track_state"] for d in objs})
+    n_frames = sum(1 for _ in iter_messages(SEQUENCE_BAG, [BAG_TOPICS["depth"]]))
+    assert len(states) == n_frames and all(states)
+    assert any(s == TRACKING for frame in states for s in frame.values())
