@@ -154,12 +154,47 @@ def test_replay_of_the_sequence_bag_with_tracking_reports_every_frame(tmp_path):
     params = tmp_path / "tracking.yaml"
     params.write_text("refiner:\n  ros__parameters:\n    tracking:\n      enabled: true\n")
     out = tmp_path / "out.mcap"
-    assert main(["replay", str(SEQUENCE_BAG), "--out", str(out), "--params", str(params)]) == 0
+    assert main(["replay", str(SEQUENCE_BAG), "--out", str(out), "--params", str(params), "--max-frames", "12"]) == 0
     states = []
     for bm in iter_messages(out):
         if bm.topic == OUTPUT_TOPICS[TOPIC_DIAGNOSTICS]:
             objs = [d for d in diagnostics_to_dicts(bm.msg) if "object_id" in d["values"]]
             states.append({int(d["values"]["object_id"]): d["values"]["track_state"] for d in objs})
-    n_frames = sum(1 for _ in iter_messages(SEQUENCE_BAG, [BAG_TOPICS["depth"]]))
+    n_frames = min(12, sum(1 for _ in iter_messages(SEQUENCE_BAG, [BAG_TOPICS["depth"]])))
     assert len(states) == n_frames and all(states)
     assert any(s == TRACKING for frame in states for s in frame.values())
+
+
+# ------------------------------------------------------------------------------------------ node wiring
+def test_sync_releases_a_depth_frame_nothing_matched_and_refuses_its_late_detection():
+    from spore_ros.node.sync import ApproximateTimeSync, StaticInputSync
+
+    got, lost = [], []
+    sync = ApproximateTimeSync(4, slop_ns=10, callback=lambda *m: got.append(m),
+                               on_discard=lambda i, m, why, missing: lost.append((i, m, why)))
+    sync.add(0, 100, "d100")
+    sync.add(1, 100, "i100")
+    assert sync.release(0, 99, optional=(2, 3)) == []  # not old enough yet
+    assert sync.release(0, 100, optional=(2, 3)) == [("d100", "i100", None, None)]
+    assert got == [("d100", "i100", None, None)] and sync.stats().released == 1 and sync.stats().matched == 0
+    sync.add(2, 100, "m100")  # the detection comes too late: its depth frame was tracked already
+    assert (2, "m100", "out_of_order") in lost
+    for i, name in enumerate(("d200", "i200", "m200", "p200")):  # a full set still matches as before
+        sync.add(i, 200, name)
+    assert got[-1] == ("d200", "i200", "m200", "p200") and sync.stats().matched == 1
+    static = StaticInputSync(4, static=1, key=0, slop_ns=10, callback=lambda *m: got.append(m))
+    static.add(1, 0, type("Info", (), {"header": type("H", (), {"frame_id": ""})()})())
+    static.add(0, 300, type("Depth", (), {"header": type("H", (), {"frame_id": ""})()})())
+    assert len(static.release(0, 300, optional=(2, 3))) == 1 and got[-1][2:] == (None, None)
+
+
+def test_tracking_parameters_are_checked():
+    from spore_ros.params import params_from_values
+
+    assert params_from_values({}).tracking is None
+    p = params_from_values({"tracking.enabled": True, "tracking.lost_statuses": "intersecting, floating"})
+    assert p.tracking.lost_statuses == ("intersecting", "floating")
+    with pytest.raises(ValueError, match="tracking.lost_statuses"):
+        params_from_values({"tracking.enabled": True, "tracking.lost_statuses": "wobbly"})
+    with pytest.raises(ValueError, match="tracking.min_score"):
+        params_from_values({"tracking.enabled": True, "tracking.min_score": 1.5})

@@ -200,9 +200,9 @@ class ApproximateTimeSync:
     def release(self, index: int, up_to_ns: int, optional: Sequence[int]) -> list[MatchedSet]:
         """Emit the queued messages of input ``index`` stamped at most ``up_to_ns`` as partial sets: each with the
         closest queued message within ``slop_ns`` of every input not in ``optional`` (without one it stays queued)
-        and None for the ``optional`` inputs. A released set leaves like a matched one (older messages of the
-        inputs it took are passed over, their floors move), so a late message of an optional input for it is out
-        of order. Returns the sets, also passed to the callback (counted in ``released``)."""
+        and None for the ``optional`` inputs. A released set leaves like a matched one (older messages of every
+        input are passed over, all floors move to it), so a late message of an optional input for it is out of
+        order. Returns the sets, also passed to the callback (counted in ``released``)."""
         with self._lock:
             sets = []
             for stamp in [t for t in self._stamps[index] if t <= up_to_ns]:
@@ -216,7 +216,7 @@ class ApproximateTimeSync:
                     else:
                         break
                 else:
-                    sets.append(self._take(chosen))
+                    sets.append(self._take(chosen, at=stamp))
                     self._stats.released += 1
             discarded, self._discarded = self._discarded, []
         self._dispatch(discarded, sets)
@@ -280,21 +280,20 @@ class ApproximateTimeSync:
         self._stats.matched += 1
         return self._take(chosen)
 
-    def _take(self, chosen: Sequence[int | None]) -> MatchedSet:
-        """The set of stamps ``chosen`` (None: that input left out); its messages and every older one of the same
-        inputs leave (the older ones passed over), and those inputs' floors move to it."""
+    def _take(self, chosen: Sequence[int | None], at: int | None = None) -> MatchedSet:
+        """The set of stamps ``chosen`` (None: that input left out, cut at ``at`` instead); its messages and every
+        older one of the same inputs leave (the older ones passed over), and every input's floor moves to it."""
         out = tuple(None if t is None else self._msgs[i][t] for i, t in enumerate(chosen))
-        cut = [0 if t is None else bisect.bisect_right(q, t) for q, t in zip(self._stamps, chosen)]
+        upto = [at if t is None else t for t in chosen]
+        cut = [bisect.bisect_right(q, t) for q, t in zip(self._stamps, upto)]
         for i, (t, k) in enumerate(zip(chosen, cut)):
             for old in self._stamps[i][:k]:
                 if old != t:
                     self._discard(i, old, self._msgs[i][old], "passed_over")
-        for i, (t, k) in enumerate(zip(chosen, cut)):
-            if t is None:
-                continue
+        for i, (t, k) in enumerate(zip(upto, cut)):
             for old in list(self._stamps[i][:k]):
                 self._remove(i, old)
-            self._stats.dropped[i] += k - 1
+            self._stats.dropped[i] += k - (chosen[i] is not None)
             self._floor[i] = t
         return out
 
