@@ -18,7 +18,8 @@ method has no pose for yet counts as a miss). Loss detection (``track``): an eve
 removed object is reported ``lost`` within 3 frames of it (recall); ``false_rate`` is the share of the other
 objects' tracked frames reported lost; ``frames_to_flag_p90`` the 90th percentile of frames from the event to
 the flag (events never flagged count as the frames left). ``ms_per_tracked_frame``: mean pipeline time of the
-frames without detections (``track``).
+frames without detections (``track``; also its median and the process CPU time, which a loaded machine
+inflates less).
 
 Writes ``{"methods": {"track": {"add_auc": ...}, "hold": {...}, "icp_track": {...}}, "loss": {"recall": ...,
 "false_rate": ..., "frames_to_flag_p90": ...}, "ms_per_tracked_frame": ...}`` (plus the run's settings).
@@ -79,16 +80,19 @@ def run_method(pipe, seq, msgs) -> dict:
     held: dict[int, np.ndarray] = {}
     per_frame = []
     for f, m in zip(seq.frames, msgs):
+        c0 = time.process_time()
         res = pipe.process(*m)
+        cpu_ms = (time.process_time() - c0) * 1000.0
         det = m[3] is not None
         states = {}
         if res.ok:
-            if pipe.tracker is None:
-                held = {int(i): T for i, T in zip(res.object_ids, res.result.poses)}  # hold: a detection replaces
-            else:
-                held = {int(i): T for i, T in zip(res.object_ids, res.result.poses)}
+            # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
+            # reports every object it tracks (lost ones at their last trusted pose)
+            held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
+            if pipe.tracker is not None:
                 states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
         per_frame.append({"poses": dict(held), "states": states, "ms": res.timings_ms.get("total", 0.0),
+                          "cpu_ms": cpu_ms,
                           "detection": det, "ok": res.ok, "objects": len(res.object_ids)})
     return {"frames": per_frame}
 
@@ -139,14 +143,15 @@ def loss_events(seq, run, registry) -> tuple[int | None, int, int]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", type=int, default=6, help="sequences (a third each: none, move, remove)")
-    ap.add_argument("--frames", type=int, default=45, help="frames per sequence (15 Hz)")
+    ap.add_argument("--frames", type=int, default=30, help="frames per sequence (15 Hz)")
     ap.add_argument("--detect-every", type=int, default=10, help="detector inits every N-th frame")
     ap.add_argument("--objects", type=int, default=6, help="objects dropped per scene")
     ap.add_argument("--seed", type=int, default=1600)
     ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
     ap.add_argument("--track-backend", default="", help="backend between detections ('' = --backend)")
     ap.add_argument("--methods", default="track,hold,icp_track")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: on a shared 2-core machine a second "
+                    "thread waits for a busy core)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
 
@@ -163,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     own = {"tracking__iterations": 0, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
     pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
     errors: dict[str, list] = {m: [] for m in chosen}
-    flags, false_lost, n_other, track_ms, objs = [], 0, 0, [], []
+    flags, false_lost, n_other, track_ms, track_cpu, objs = [], 0, 0, [], [], []
     t0 = time.perf_counter()
     for k in range(args.sequences):
         event = EVENTS[k % 3]
@@ -181,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
             if m == "track":
                 tracked = [pf for pf in run["frames"] if not pf["detection"] and pf["ok"]]
                 track_ms += [pf["ms"] for pf in tracked]
+                track_cpu += [pf["cpu_ms"] for pf in tracked]
                 objs += [pf["objects"] for pf in tracked]
                 fl, fo, no = loss_events(seq, run, registry)
                 false_lost, n_other = false_lost + fo, n_other + no
@@ -198,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             "events": len(f),
         }
         result["ms_per_tracked_frame"] = float(np.mean(track_ms)) if track_ms else None
+        result["cpu_ms_per_tracked_frame"] = float(np.mean(track_cpu)) if track_cpu else None
+        result["ms_per_tracked_frame_p50"] = float(np.median(track_ms)) if track_ms else None
         result["objects_per_tracked_frame"] = float(np.mean(objs)) if objs else None
     from bench.refine import machine_description
 

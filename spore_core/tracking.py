@@ -216,7 +216,8 @@ class Tracker:
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
-        init = np.stack([det[i] if i in det else tracked[i].T_cam_obj for i in ids]) if len(ids) else np.zeros((0, 4, 4))
+        init = (np.stack([det[i] if i in det else tracked[i].T_cam_obj for i in ids]) if len(ids)
+                else np.zeros((0, 4, 4)))
         detected = np.array([int(i) in det for i in ids], dtype=bool)
         frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
                       stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta))
