@@ -124,12 +124,12 @@ def _run(pipe, seq, types):
 
 
 @pytest.mark.slow
-def test_tracking_beats_holding_the_last_detection_and_flags_the_removed_object(registry, removal):
+def test_tracking_beats_holding_the_last_detection_and_flags_the_removed_object(registry, removal, caplog):
     from bench.tracking import add_errors, make_pipeline_for
     from msg_bridge.types import rosbags_types
     from spore_core.metrics import auc
 
-    logging.getLogger("spore_ros.pipeline").setLevel(logging.ERROR)  # hold rejects the depth-only frames
+    caplog.set_level(logging.ERROR, logger="spore_ros.pipeline")  # hold rejects the depth-only frames (restored after)
     types = rosbags_types()
     track = _run(make_pipeline_for(registry, "spore_icp", True, None), removal, types)
     hold = _run(make_pipeline_for(registry, "spore_icp", False, None), removal, types)
