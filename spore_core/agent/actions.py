@@ -147,7 +147,13 @@ def expert_actions(
     if not (len(T0) == len(T_gt) == len(symmetries) == len(centroid) == len(radius) == B):
         raise ValueError("expert_actions: all inputs need the same batch size")
     T_cam = T0 @ T_rel
-    target = np.stack([closest_symmetric_pose(T_cam[b], T_gt[b], symmetries[b]) for b in range(B)])
+    if B == 0:
+        return np.zeros((0, 6), dtype=np.int64)
+    # all objects at once: each object's symmetries padded to the longest set with its first (the identity),
+    # which never wins over it (argmax takes the first of equal cosines)
+    S = max(len(sym) for sym in symmetries)
+    padded = np.stack([np.concatenate([sym, np.repeat(sym[:1], S - len(sym), axis=0)]) for sym in symmetries])
+    target = closest_symmetric_pose(T_cam, T_gt, padded)
     target_rel = invert_pose(T0) @ target
     dt, dr = pose_error_deltas(T_rel, target_rel, centroid, radius)
     return np.concatenate([deltas_to_classes(dt), deltas_to_classes(dr)], axis=-1)

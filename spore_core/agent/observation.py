@@ -166,6 +166,7 @@ def scene_surface_distance(
     radii: torch.Tensor | None = None,
     far_m: float = FAR_M,
     vote_band_m: float = VOTE_BAND_M,
+    scene_index: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Signed distance of each object's query points to the plane and the *other* objects of one scene.
 
@@ -196,6 +197,9 @@ def scene_surface_distance(
         plane: (4,) camera-frame plane ``n . p + d = 0`` with a unit normal n (not normalised here), or None.
         centroids: (M, 3) camera-frame centres and radii: (M,) metres of the bounding spheres (None = no pruning).
         far_m: clip from above, and the value where neither a plane nor a near object exists.
+        scene_index: (M,) long, non-decreasing: the objects of several scenes stacked (a training batch,
+            :func:`stack_scenes`); an object then meets only the objects and the plane of its own scene, and
+            ``plane`` is (S, 4), one row per scene. Each scene's result is bit-identical to its own call.
     Returns:
         (M, N) metres, at most ``far_m``.
     """
@@ -207,12 +211,18 @@ def scene_surface_distance(
     if ref_normals.shape != ref_points.shape:
         raise ValueError(f"ref_normals {tuple(ref_normals.shape)} must match ref_points {tuple(ref_points.shape)}")
     out = torch.full((M, N), float(far_m), dtype=query.dtype, device=query.device)
-    h = plane_distance(query, plane)
+    bounds = scene_bounds(scene_index) if scene_index is not None else None
+    if bounds is None:
+        h = plane_distance(query, plane)
+    elif plane is None:
+        h = None
+    else:  # per scene, so that every scene's arithmetic is that of its own call
+        h = torch.cat([plane_distance(query[a:b], plane[s]) for s, (a, b) in enumerate(bounds)])
     if h is not None:
         out = torch.minimum(out, h)
     if M < 2:
         return out
-    qi, n_idx, counts = _candidates(query, centroids, radii, far_m)
+    qi, n_idx, counts = _candidates(query, centroids, radii, far_m, bounds)
     if len(qi) == 0:
         return out
     x = query[qi, n_idx]  # (K, 3) candidate points, grouped by obstacle (counts[j] rows for obstacle j)
@@ -236,13 +246,24 @@ def scene_surface_distance(
     return torch.minimum(out, obj)
 
 
+def scene_bounds(scene_index: torch.Tensor) -> list[tuple[int, int]]:
+    """(M,) non-decreasing scene index of stacked objects -> per scene its object rows ``[a, b)``."""
+    counts = torch.bincount(scene_index).tolist()
+    if len(scene_index) > 1 and bool((scene_index[1:] < scene_index[:-1]).any()):
+        raise ValueError("scene_index must be non-decreasing (the scenes' objects stacked one after the other)")
+    ends = [int(e) for e in torch.tensor(counts).cumsum(0).tolist()]
+    return [(e - c, e) for c, e in zip(counts, ends)]
+
+
 def _candidates(
-    query: torch.Tensor, centroids: torch.Tensor | None, radii: torch.Tensor | None, far_m: float
+    query: torch.Tensor, centroids: torch.Tensor | None, radii: torch.Tensor | None, far_m: float,
+    bounds: list[tuple[int, int]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
     """The (query object i, point n) rows of :func:`scene_surface_distance` that need point pairs, by obstacle j.
 
     Pairs i != j whose bounding spheres come closer than ``far_m``; of those, the points of i inside j's sphere
     grown by ``far_m`` (every other point saturates at ``far_m``). None centroids / radii = all pairs, all points.
+    With ``bounds`` (stacked scenes, :func:`scene_bounds`) only pairs within one scene.
     Returns (K,) object and (K,) point indices ordered by obstacle, and per obstacle its row count (M ints).
     """
     M, N, _ = query.shape
@@ -250,9 +271,19 @@ def _candidates(
     ar = torch.arange(M, device=dev)
     jj, ii = torch.meshgrid(ar, ar, indexing="ij")  # pairs ordered by the obstacle j, then i
     near = ii != jj
+    if bounds is not None:
+        scene = torch.repeat_interleave(torch.arange(len(bounds), device=dev),
+                                        torch.tensor([b - a for a, b in bounds], device=dev))
+        near &= scene[ii] == scene[jj]
     pruned = centroids is not None and radii is not None
     if pruned:
-        gap = torch.cdist(centroids[None], centroids[None])[0] - radii[:, None] - radii[None, :]
+        if bounds is None:
+            gap = torch.cdist(centroids[None], centroids[None])[0] - radii[:, None] - radii[None, :]
+        else:  # per scene block (cdist switches kernels with the size; a scene must not see its batch)
+            gap = torch.full((M, M), float("inf"), dtype=centroids.dtype, device=dev)
+            for a, b in bounds:
+                c, r = centroids[a:b], radii[a:b]
+                gap[a:b, a:b] = torch.cdist(c[None], c[None])[0] - r[:, None] - r[None, :]
         near &= gap.t() < far_m
     pi, pj = ii[near], jj[near]
     if len(pi) == 0:
@@ -290,6 +321,7 @@ def surface_distance_channel(
     radius: torch.Tensor,
     plane: torch.Tensor | None,
     centroid: torch.Tensor | None = None,
+    scene_index: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The source's 7th channel for one scene: (M, N) signed distance in radii, clamped to +-SD_CLAMP.
 
@@ -298,13 +330,16 @@ def surface_distance_channel(
         model_points: (M, N, 3) source points (object frame); ref_points / ref_normals: (M, R, 3) object frame.
         radius: (M,) metres; plane: (4,) camera-frame plane or None.
         centroid: (M, 3) object-frame centroids; given, far object pairs are skipped (bounding spheres).
+        scene_index: (M,) scene of each object for stacked scenes (``plane`` then (S, 4)); see
+            :func:`scene_surface_distance`.
     """
     R, t = T_cam[:, :3, :3], T_cam[:, :3, 3]
     q = model_points @ R.transpose(1, 2) + t[:, None]
     rp = ref_points @ R.transpose(1, 2) + t[:, None]
     rn = ref_normals @ R.transpose(1, 2)
     c = t + (R @ centroid[:, :, None])[:, :, 0] if centroid is not None else None
-    sd = scene_surface_distance(q, rp, rn, plane, c, radius if centroid is not None else None)
+    sd = scene_surface_distance(q, rp, rn, plane, c, radius if centroid is not None else None,
+                                scene_index=scene_index)
     return (sd / radius[:, None]).clamp(-SD_CLAMP, SD_CLAMP)
 
 
@@ -356,7 +391,11 @@ def source_observation(
 
 @dataclass
 class SceneTensors:
-    """Everything the policy needs about one scene that does not change between iterations.
+    """Everything the policy needs about one scene (or a stack of scenes) that does not change between iterations.
+
+    A stack of S scenes (:func:`stack_scenes`, training's batched rollout) is one SceneTensors whose M objects are
+    those of all scenes one after the other, with ``scene_index`` set: the surface distance then stays within each
+    scene, ``plane`` holds one row per scene and ``channel_on`` the ablation per object.
 
     Attributes:
         T0: (M, 4, 4) camera-from-reference (initial) poses, float64.
@@ -365,7 +404,10 @@ class SceneTensors:
         centroid: (M, 3) float32 metres; radius: (M,) float32 metres.
         plane: (4,) float32 camera-frame plane or None.
         target: (M, N, 7) normalised target observation (constant).
-        use_plausibility_channel: False zeroes the 7th channel of both clouds (the ablation).
+        use_plausibility_channel: False zeroes the 7th channel of both clouds (the ablation); for a stack, True
+            when any of its scenes uses the channel.
+        scene_index: (M,) long scene of each object, non-decreasing (None = one scene); plane is then (S, 4).
+        channel_on: (M,) bool per object: the channel is on in its scene (None = ``use_plausibility_channel``).
     """
 
     T0: torch.Tensor
@@ -378,6 +420,8 @@ class SceneTensors:
     plane: torch.Tensor | None
     target: torch.Tensor
     use_plausibility_channel: bool = True
+    scene_index: torch.Tensor | None = None
+    channel_on: torch.Tensor | None = None
 
     def poses(self, T_rel: torch.Tensor) -> torch.Tensor:
         """(M, 4, 4) camera-from-object poses for reference-from-object ``T_rel``."""
@@ -387,7 +431,7 @@ class SceneTensors:
         """(M, N) source distance channel in radii under the current poses of all objects."""
         return surface_distance_channel(
             self.poses(T_rel).float(), self.model_points, self.ref_points, self.ref_normals, self.radius, self.plane,
-            self.centroid,
+            self.centroid, self.scene_index,
         )
 
     def source(self, T_rel: torch.Tensor, sd: torch.Tensor | None = None) -> torch.Tensor:
@@ -396,15 +440,51 @@ class SceneTensors:
             sd = self.surface_distance(T_rel) if self.use_plausibility_channel else None
         if sd is None or not self.use_plausibility_channel:
             sd = torch.zeros(self.model_points.shape[:2], dtype=torch.float32, device=self.model_points.device)
+        elif self.channel_on is not None:
+            sd = torch.where(self.channel_on[:, None], sd, torch.zeros_like(sd))
         return source_observation(T_rel.float(), self.model_points, self.model_normals, self.centroid, self.radius, sd)
 
     def target_input(self) -> torch.Tensor:
         """(M, N, 7) target observation, 7th channel zeroed for the ablation."""
-        if self.use_plausibility_channel:
+        if self.use_plausibility_channel and self.channel_on is None:
             return self.target
         t = self.target.clone()
-        t[..., 6] = 0.0
+        if self.channel_on is None:
+            t[..., 6] = 0.0
+        else:
+            t[~self.channel_on, :, 6] = 0.0
         return t
+
+
+def stack_scenes(scenes: list[SceneTensors]) -> SceneTensors:
+    """S one-scene :class:`SceneTensors` (the same point counts) -> one stack of all their objects, scene by scene.
+
+    A rollout of the stack computes for every scene what a rollout of that scene alone computes (the surface
+    distance stays within each scene; tests/test_batched_env.py checks it bit for bit). A scene without a plane
+    gets the row (0, 0, 0, FAR_M): its height is then FAR_M everywhere, which the channel's saturation at FAR_M
+    makes the same as no plane.
+    """
+    if not scenes:
+        raise ValueError("stack_scenes needs at least one scene")
+    if any(s.scene_index is not None for s in scenes):
+        raise ValueError("stack_scenes takes one-scene SceneTensors, not stacks")
+    dev = scenes[0].T0.device
+
+    def cat(name: str) -> torch.Tensor:
+        return torch.cat([getattr(s, name) for s in scenes])
+
+    counts = torch.tensor([len(s.T0) for s in scenes], device=dev)
+    no_plane = torch.tensor([0.0, 0.0, 0.0, FAR_M], dtype=torch.float32, device=dev)
+    planes = None
+    if any(s.plane is not None for s in scenes):
+        planes = torch.stack([no_plane if s.plane is None else s.plane.float() for s in scenes])
+    channel = torch.repeat_interleave(torch.tensor([s.use_plausibility_channel for s in scenes], device=dev), counts)
+    return SceneTensors(
+        T0=cat("T0"), model_points=cat("model_points"), model_normals=cat("model_normals"), ref_points=cat("ref_points"),
+        ref_normals=cat("ref_normals"), centroid=cat("centroid"), radius=cat("radius"), plane=planes,
+        target=cat("target"), use_plausibility_channel=bool(channel.any()),
+        scene_index=torch.repeat_interleave(torch.arange(len(scenes), device=dev), counts), channel_on=channel,
+    )
 
 
 def build_scene_tensors(

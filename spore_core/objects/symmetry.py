@@ -83,7 +83,7 @@ def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, symmetries: np.n
     Args:
         T_est: (..., 4, 4) current estimates.
         T_gt: (..., 4, 4) ground truth.
-        symmetries: (S, 4, 4) symmetry transforms of the object.
+        symmetries: (S, 4, 4) symmetry transforms of the object, or (..., S, 4, 4) one set per estimate.
     Returns:
         (..., 4, 4) symmetric ground truth with the smallest rotation angle to ``T_est``.
     """
