@@ -133,6 +133,10 @@ class TrainArgs:
     init_weights: str = ""
     """start a new run from these weights (safetensors + .json sidecar of the same network) instead of a random
     initialisation; ignored when resuming from a checkpoint in ``out``"""
+    env_batch: int = 1
+    """training scenes rolled out together, one batched step for all their objects
+    (spore_core.training.batched_env); 1 = one scene at a time (the path of the shipped weights). The same scenes
+    and augmentation either way; sampled actions draw in another order, so runs differ in their samples only"""
 
 
 # --------------------------------------------------------------------------------------------------------- data
@@ -590,6 +594,8 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
         raise ValueError(f"dual_clip must be 0 (off) or > 1, got {args.dual_clip}")
     if not 0.0 <= args.explore <= 1.0:
         raise ValueError(f"explore must be in [0, 1], got {args.explore}")
+    if args.env_batch < 1:
+        raise ValueError(f"env_batch must be >= 1, got {args.env_batch}")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -606,6 +612,11 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
                              f"the arguments ask for {policy.config.to_dict()}")
         policy.load_state_dict(start.state_dict())
     optim = torch.optim.Adam(policy.parameters(), lr=args.lr, amsgrad=True)
+    env = None
+    if args.env_batch > 1:
+        from spore_core.training.batched_env import BatchedEnv
+
+        env = BatchedEnv(train_recs, registry)
     state = {"epoch": 0, "objects": 0, "minutes": 0.0, "best_val_add_auc": -1.0, "args": asdict(args)}
     log_path = out / "log.csv"
     if (out / "checkpoint.safetensors").exists():
@@ -634,9 +645,13 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
         sums: dict[str, float] = {}
         n_updates = 0
         rewards = []
-        bar = tqdm(order, desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
-        for s in bar:
-            buffer += rollout_scene(policy, train_recs[s], registry, args, rng, gen, beta)
+        chunks = [order[i:i + args.env_batch] for i in range(0, len(order), args.env_batch)]
+        bar = tqdm(chunks, desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
+        for chunk in bar:
+            if env is None:
+                buffer += rollout_scene(policy, train_recs[chunk[0]], registry, args, rng, gen, beta)
+            else:
+                buffer += env.rollout(policy, chunk, args, rng, gen, beta)
             if len(buffer) >= args.replay_objects:
                 rewards.append(float(torch.stack([e.rewards for e in buffer]).mean()))
                 logs = update(policy, optim, buffer, args, gen)
