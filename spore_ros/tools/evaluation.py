@@ -16,6 +16,7 @@ Numbers (all percent except latency):
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.contract import NODE_NAME
+from spore_core.distributed import RayTarget, map_units
 from spore_core.frame import Frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, pose_errors, summarize
 from spore_core.objects.registry import ObjectModel
@@ -117,6 +119,79 @@ def _frames_until_damage(bag: str | Path, errors: list[str]) -> Iterator[Any]:
         errors.append(str(err))
 
 
+@dataclass
+class MethodFrame:
+    """One method on one frame: ``rejected`` the reason the pipeline refused it ("" when it was refined), else its
+    latency (ms), the plausibility status of every returned pose, the pose errors (frames with ground truth) and
+    the (M, 4, 4) returned poses (frames kept for overlays only)."""
+
+    rejected: str = ""
+    total_ms: float = 0.0
+    refine_ms: float = 0.0
+    statuses: list[str] = field(default_factory=list)
+    errors: PoseErrors | None = None
+    poses: np.ndarray | None = None
+
+
+@dataclass
+class FrameRecord:
+    """One bag frame through every method; ``decoded`` False for a frame that could not be decoded (it counts as
+    rejected only), ``frame`` the decoded frame when kept for overlays."""
+
+    methods: dict[str, MethodFrame]
+    decoded: bool = False
+    frame: Frame | None = None
+
+    @property
+    def has_gt(self) -> bool:
+        return any(m.errors is not None for m in self.methods.values())
+
+
+@dataclass
+class BagRecord:
+    """What :func:`evaluate_bag` measured on one bag: its frames in order, the damage message of a bad bag, and
+    ``truncated`` when it stopped at ``max_frames`` with frames left."""
+
+    bag: str
+    frames: list[FrameRecord] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    truncated: bool = False
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """What every bag of a run is evaluated with (:func:`evaluate_bag`): the registry, the node parameters, the
+    methods, the frame limit (per bag; the run's limit is applied when merging) and the frames kept per bag."""
+
+    registry: Mapping[int, ObjectModel]
+    params: Any
+    methods: tuple[str, ...]
+    max_frames: int = 0
+    keep_frames: int = 3
+
+
+def evaluate_bag(job: EvalJob, bag: str) -> BagRecord:
+    """Every frame of one bag through every method's pipeline (new pipelines: every bag starts its own clock).
+
+    The unit of :func:`evaluate_bags`, run here or as a Ray task: it depends only on ``job`` and ``bag``."""
+    from dataclasses import replace
+
+    from spore_ros.pipeline import make_pipeline
+
+    pipelines = {n: make_pipeline(replace(job.params, backend=n), NODE_NAME, registry=job.registry)
+                 for n in job.methods}
+    out = BagRecord(str(bag))
+    decoded = 0
+    for bf in _frames_until_damage(bag, out.errors):
+        if job.max_frames and decoded >= job.max_frames:
+            out.truncated = True
+            break
+        rec = _evaluate_frame(bf, pipelines, job.registry, keep=decoded < job.keep_frames)
+        decoded += rec.decoded
+        out.frames.append(rec)
+    return out
+
+
 def evaluate_bags(
     bags: Iterable[str | Path],
     registry: Mapping[int, ObjectModel],
@@ -124,6 +199,7 @@ def evaluate_bags(
     *,
     max_frames: int = 0,
     keep_frames: int = 3,
+    ray: RayTarget | None = None,
 ) -> EvalRun:
     """Run "init" and the backend of ``params`` over every frame of ``bags`` (in order) and record what they return.
 
@@ -136,79 +212,107 @@ def evaluate_bags(
         max_frames: stop after this many frames over all bags (0 = all).
         keep_frames: keep the first this many frames and their poses (for overlays; the rest are dropped so
             that a whole test set never sits in memory).
+        ray: None evaluates the bags here one after the other; a :class:`spore_core.distributed.RayTarget`
+            evaluates them as Ray tasks (one per bag), merged in bag order: the same report but for timings.
     A damaged bag (truncated, wrong schema, missing topics) does not stop the run: the frames before the
     damage are evaluated and the :class:`spore_ros.tools.bag_io.BagError` message is kept in ``EvalRun.errors``.
     Raises:
         ``spore_core.refine.backends.BackendError``; ValueError (a settings file that cannot be found).
     """
-    from dataclasses import replace
-
     from spore_ros.params import tool_params
-    from spore_ros.pipeline import make_pipeline
 
     if max_frames < 0 or keep_frames < 0:
         raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
     if isinstance(params, str):
         params = tool_params(None, params)
-    names = [METHOD_INIT] + ([params.backend] if params.backend != METHOD_INIT else [])
-    pipelines = {n: make_pipeline(replace(params, backend=n), NODE_NAME, registry=registry) for n in names}
+    names = (METHOD_INIT,) + ((params.backend,) if params.backend != METHOD_INIT else ())
     run = EvalRun({n: MethodRecord(n) for n in names}, [], [str(b) for b in bags])
     t0 = time.perf_counter()
-    for bag in run.bags:
-        for p in pipelines.values():
-            p.reset()  # every bag restarts its clock
-        for bf in _frames_until_damage(bag, run.errors):
-            if max_frames and run.n_frames >= max_frames:
-                break
-            _evaluate_frame(bf, pipelines, run, registry, keep_frames)
-        else:
-            continue
-        break  # max_frames reached inside a bag
+    job = EvalJob(registry, params, names, max_frames, keep_frames)
+    _make_pipelines_or_raise(job)
+    with contextlib.closing(map_units(evaluate_bag, run.bags, job, ray)) as records:
+        merge_bag_records(run, records, max_frames, keep_frames)
     run.wall_s = time.perf_counter() - t0
     return run
 
 
-def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], run: EvalRun, registry: Mapping[int, ObjectModel],
-                    keep_frames: int) -> None:
-    """One bag frame through every method's pipeline, recorded in ``run``."""
+def _make_pipelines_or_raise(job: EvalJob) -> None:
+    """Build the pipelines once here, so that a bad backend or settings file fails before any bag is read."""
+    from dataclasses import replace
+
+    from spore_ros.pipeline import make_pipeline
+
+    for n in job.methods:
+        make_pipeline(replace(job.params, backend=n), NODE_NAME, registry=job.registry)
+
+
+def merge_bag_records(run: EvalRun, records: Iterable[BagRecord], max_frames: int = 0, keep_frames: int = 3) -> None:
+    """Add bag records to ``run`` in order, as one pass over the bags would: stop after ``max_frames`` decoded
+    frames (0 = all), keep the first ``keep_frames`` frames and their poses, count rejections and damage."""
+    for bag in records:
+        for rec in bag.frames:
+            if max_frames and run.n_frames >= max_frames:
+                return
+            _add_frame(run, rec, keep_frames)
+        if bag.truncated:
+            return
+        run.errors.extend(bag.errors)
+
+
+def _add_frame(run: EvalRun, rec: FrameRecord, keep_frames: int) -> None:
+    """One frame record into the per-method records of ``run``."""
+    if rec.decoded:
+        k = run.n_frames
+        run.n_frames += 1
+        if k < keep_frames and rec.frame is not None:
+            run.frames.append(rec.frame)
+        run.n_without_gt += not rec.has_gt
+    for name, m in rec.methods.items():
+        r = run.methods[name]
+        if m.rejected:
+            r.rejected[m.rejected] = r.rejected.get(m.rejected, 0) + 1
+            continue
+        r.total_ms.append(m.total_ms)
+        r.refine_ms.append(m.refine_ms)
+        r.statuses.extend(m.statuses)
+        if m.errors is not None:
+            r.errors.append(m.errors)
+        if rec.decoded and m.poses is not None and run.n_frames - 1 < keep_frames:
+            r.poses[run.n_frames - 1] = m.poses
+
+
+def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int, ObjectModel],
+                    keep: bool) -> FrameRecord:
+    """One bag frame through every method's pipeline; the frame and the poses are kept when ``keep``."""
     from msg_bridge.poses import pose_array_to_matrices
     from spore_ros.tools.bag_io import bag_frame_to_frame
 
-    records = run.methods
     try:
         frame = bag_frame_to_frame(bf) if bf.complete else None
     except ValueError:  # undecodable images / poses: the pipelines below say why
         frame = None
+    out = FrameRecord({}, decoded=frame is not None, frame=frame if keep else None)
     if frame is None:
         for name, pipe in pipelines.items():
             res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
-            reason = "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
-            records[name].rejected[reason] = records[name].rejected.get(reason, 0) + 1
-        return
-    k = run.n_frames
-    run.n_frames += 1
-    if k < keep_frames:
-        run.frames.append(frame)
+            out.methods[name] = MethodFrame("incomplete_frame" if not bf.complete else
+                                            (res.reason or "undecodable_frame"))
+        return out
     gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
-    has_gt = False
     for name, pipe in pipelines.items():
-        rec = records[name]
         res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
         if not res.ok:
-            rec.rejected[res.reason] = rec.rejected.get(res.reason, 0) + 1
+            out.methods[name] = MethodFrame(res.reason)
             continue
-        rec.total_ms.append(float(res.timings_ms.get("total", 0.0)))
-        rec.refine_ms.append(float(res.timings_ms.get("refine", 0.0)))
         ids, poses = res.frame.object_ids, res.result.poses
-        if k < keep_frames:
-            rec.poses[k] = poses
         plaus = res.plausibility or []
-        rec.statuses.extend(getattr(p, "status", "unknown") for p in plaus)
-        rec.statuses.extend("unknown" for _ in range(len(ids) - len(plaus)))
+        m = MethodFrame("", float(res.timings_ms.get("total", 0.0)), float(res.timings_ms.get("refine", 0.0)),
+                        [getattr(p, "status", "unknown") for p in plaus] + ["unknown"] * (len(ids) - len(plaus)),
+                        poses=poses if keep else None)
         if gt is not None and len(gt) == len(ids):
-            has_gt = True
-            rec.errors.append(pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS))
-    run.n_without_gt += not has_gt
+            m.errors = pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS)
+        out.methods[name] = m
+    return out
 
 
 def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:

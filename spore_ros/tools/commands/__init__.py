@@ -40,3 +40,27 @@ def tool_registry(tool: str, args: argparse.Namespace) -> Any:
     except ValueError as err:
         print(f"spore {tool}: --objects {args.objects}: {err}", file=sys.stderr)
         return None
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser, unit: str) -> None:
+    """``--ray [auto|local|ADDRESS]`` and ``--ray-cpus``: run the units of a tool (``unit``: "bag", "scene") as
+    Ray tasks (:mod:`spore_core.distributed`); without ``--ray`` they run here, one after the other."""
+    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="auto|local|ADDRESS",
+                        help=f"one Ray task per {unit}, merged in order (same output as without): 'auto' (the "
+                             "default of a bare --ray) joins the running cluster (ray start / RAY_ADDRESS) or starts "
+                             "one on this machine, 'local' starts one here, ADDRESS (host:6379) joins that cluster")
+    parser.add_argument("--ray-cpus", type=int, default=None,
+                        help="CPUs of a Ray runtime started here (default: all of this machine's)")
+
+
+def ray_target(tool: str, args: argparse.Namespace) -> Any:
+    """(ok, the :class:`spore_core.distributed.RayTarget` of ``--ray`` or None); ok False after printing why."""
+    from spore_core.distributed import RayTarget
+
+    if args.ray is None:
+        return True, None
+    try:
+        return True, RayTarget(address=args.ray, num_cpus=args.ray_cpus)
+    except ValueError as err:
+        print(f"spore {tool}: --ray {args.ray}: {err}", file=sys.stderr)
+        return False, None

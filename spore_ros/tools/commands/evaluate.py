@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from spore_ros.tools.commands import add_pipeline_arguments, tool_params, tool_registry
+from spore_ros.tools.commands import add_pipeline_arguments, add_ray_arguments, ray_target, tool_params, tool_registry
 
 HELP = "evaluate a backend on MCAP bags: AUCs, AD recalls, plausibility, latency; JSON + PNG plots"
 
@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_pipeline_arguments(parser)
     parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
     parser.add_argument("--overlays", type=int, default=3, help="overlay images of the first N frames (0 = none)")
+    add_ray_arguments(parser, "bag")
 
 
 def _bag_files(paths: list[Path]) -> list[Path]:
@@ -34,6 +35,7 @@ def _bag_files(paths: list[Path]) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from spore_core.distributed import DistributedError
     from spore_core.refine.backends import BackendError
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.eval_plots import plot_accuracy_curves, plot_pose_overlay
@@ -51,11 +53,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"spore eval: no .mcap files in {[str(p) for p in args.bags]}", file=sys.stderr)
         return 2
     registry = tool_registry("eval", args)
-    if registry is None:
+    ok, ray = ray_target("eval", args)
+    if registry is None or not ok:
         return 2
     try:
-        result = evaluate_bags(bags, registry, params, max_frames=args.max_frames, keep_frames=args.overlays)
-    except (BagError, BackendError, ValueError) as err:
+        result = evaluate_bags(bags, registry, params, max_frames=args.max_frames, keep_frames=args.overlays,
+                               ray=ray)
+    except (BagError, BackendError, DistributedError, ValueError) as err:
         print(f"spore eval: {err}", file=sys.stderr)
         return 1
     except KeyError as err:
