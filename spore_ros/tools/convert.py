@@ -32,6 +32,7 @@ or with ``skip_bad`` are skipped and counted with their reason.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import zlib
@@ -44,6 +45,7 @@ import numpy as np
 
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, read_bop_scene
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION, Estimates
+from spore_core.distributed import RayTarget, map_units
 from spore_core.frame import Frame
 from spore_core.synthesis.init_error import sample_init_poses
 from spore_core.objects.registry import ObjectModel
@@ -352,6 +354,50 @@ def _save_manifest(out_dir: Path, manifest: dict[str, Any]) -> str:
     return str(_write_manifest(out_dir, manifest))
 
 
+@dataclass(frozen=True)
+class ConvertJob:
+    """What every part of a conversion is converted with (:func:`convert_part`)."""
+
+    dataset: str
+    out_dir: Path
+    init_for: InitFunction
+    known: Mapping[int, Any] | None
+    options: dict[str, Any]
+    init: InitSource
+    skip_bad: bool
+
+
+@dataclass(frozen=True)
+class PartUnit:
+    """One bag to write: its stem, its scene, the index of its first frame in the scene and the frames'
+    (where, load) pairs."""
+
+    name: str
+    scene: str
+    first: int
+    loaders: Sequence[tuple[str, FrameLoader]]
+
+
+def convert_part(job: ConvertJob, unit: PartUnit) -> tuple[SceneReport, dict[str, Any] | None]:
+    """Load, check, write and verify one bag; returns its report and its manifest entry (None: nothing written).
+
+    The unit of :func:`_convert_scenes`, run here or as a Ray task: it depends only on ``job`` and ``unit``
+    (initial poses are seeded by (seed, scene, frame index)), so the bag is the same byte for byte wherever it
+    runs. A bad frame raises :class:`ConvertError`, or with ``skip_bad`` is skipped and counted."""
+    rep = SceneReport(unit.name, scene=unit.scene)
+    frames: list[Frame] = []
+    for index, (where, load) in enumerate(unit.loaders, start=unit.first):
+        try:
+            frames.append(_prepare_frame(load, where, job.known, job.init_for, unit.scene, index, rep))
+        except (ConvertError, YcbvFormatError, BopFormatError) as err:
+            if not job.skip_bad:
+                raise ConvertError(str(err)) from err
+            rep.skipped.append(str(err))
+    if not frames:
+        return rep, None
+    return rep, _write_part(job.out_dir / f"{unit.name}.mcap", frames, rep, job.dataset, job.init, job.options)
+
+
 def _convert_scenes(
     dataset: str,
     scenes: Sequence[tuple[str, Sequence[tuple[str, FrameLoader]]]],
@@ -363,8 +409,11 @@ def _convert_scenes(
     skip_bad: bool,
     progress: bool,
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
+    ray: RayTarget | None = None,
 ) -> ConvertReport:
-    """Convert scenes given as (name, [(where, load)]) where ``where`` names the frame's files in errors."""
+    """Convert scenes given as (name, [(where, load)]) where ``where`` names the frame's files in errors: the
+    parts not already complete in the manifest go through :func:`convert_part` (here, or as Ray tasks with
+    ``ray``) and are entered in the manifest in order, the manifest saved after each."""
     from tqdm import tqdm
 
     if max_frames_per_bag < 1:
@@ -375,27 +424,25 @@ def _convert_scenes(
     manifest["dataset"] = dataset
     report = ConvertReport(dataset, str(out_dir))
     bar = tqdm(total=sum(len(f) for _, f in scenes), unit="frame", desc=f"convert {dataset}", disable=not progress)
+    order: list[tuple[int, SceneReport | PartUnit]] = []  # (frames, resumed report or part to convert), in order
     for scene, all_loaders in scenes:
         for name, first, loaders in _parts(scene, all_loaders, max_frames_per_bag):
             bag = out_dir / f"{name}.mcap"
-            if _is_done(manifest["scenes"].get(name), bag, options):
-                report.scenes.append(_resumed(name, scene, bag, manifest["scenes"][name]))
-                bar.update(len(loaders))
+            done = _is_done(manifest["scenes"].get(name), bag, options)
+            order.append((len(loaders), _resumed(name, scene, bag, manifest["scenes"][name]) if done else
+                          PartUnit(name, scene, first, loaders)))
+    job = ConvertJob(dataset, out_dir, init_for, known, options, init, skip_bad)
+    todo = [u for _, u in order if isinstance(u, PartUnit)]
+    with contextlib.closing(map_units(convert_part, todo, job, ray)) as converted:
+        for n_frames, item in order:
+            bar.update(n_frames)
+            if isinstance(item, SceneReport):
+                report.scenes.append(item)
                 continue
-            rep = SceneReport(name, scene=scene)
-            frames: list[Frame] = []
-            for index, (where, load) in enumerate(loaders, start=first):
-                bar.update(1)
-                try:
-                    frames.append(_prepare_frame(load, where, known, init_for, scene, index, rep))
-                except (ConvertError, YcbvFormatError, BopFormatError) as err:
-                    if not skip_bad:
-                        raise ConvertError(str(err)) from err
-                    rep.skipped.append(str(err))
-            manifest["scenes"].pop(name, None)
-            if frames:
-                manifest["scenes"][name] = _write_part(bag, frames, rep, dataset, init, options)
-            del frames  # before the next part is loaded
+            rep, entry = next(converted)
+            manifest["scenes"].pop(item.name, None)
+            if entry is not None:
+                manifest["scenes"][item.name] = entry
             report.manifest = _save_manifest(out_dir, manifest)
             report.scenes.append(rep)
     bar.close()
@@ -471,6 +518,7 @@ def convert_ycbv(
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
     missing_init: str = "error",
     min_score: float | None = None,
+    ray: RayTarget | None = None,
 ) -> ConvertReport:
     """Convert YCB-Video ``data/`` (``<seq>/`` folders or flat frames) into one bag per sequence.
 
@@ -487,6 +535,9 @@ def convert_ycbv(
         missing_init: an object the results have no pose for: "error" (raise) or "skip" (dropped from its
             frame, its label pixels made background, counted).
         min_score: results instances scoring below it are ignored (None: none is).
+        ray: None converts the bags here one after the other; a :class:`spore_core.distributed.RayTarget`
+            converts them as Ray tasks (one per bag, on a file system the workers share): the same bags, byte
+            for byte, and the same manifest.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if posecnn_dir is not None and results_csv is not None:
@@ -536,7 +587,7 @@ def convert_ycbv(
                **result_options}
     return _convert_scenes("ycbv", list(scenes.items()), out_dir,
                            _init_function(init, registry, lookup, missing_init), registry, options, init, skip_bad,
-                           progress, max_frames_per_bag)
+                           progress, max_frames_per_bag, ray)
 
 
 def _load_bop_frame(scene_dir: Path, im_id: int) -> Frame:
@@ -590,12 +641,13 @@ def convert_bop(
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
     missing_init: str = "error",
     min_score: float | None = None,
+    ray: RayTarget | None = None,
 ) -> ConvertReport:
     """Convert BOP scenes (one scene folder, or a split folder holding them) into one bag per scene.
 
     Labels: ``labels/`` (spore's own addition), else the merged ``mask_visib/``, else ``mask/`` (nearest
     object wins). Inits from ``results_csv`` when given, else perturbed ground truth (``seed``);
-    ``missing_init`` and ``min_score`` as in :func:`convert_ycbv`.
+    ``missing_init``, ``min_score`` and ``ray`` as in :func:`convert_ycbv`.
     """
     bop_dir, out_dir = Path(bop_dir), Path(out_dir)
     result_options = _result_options(missing_init, min_score)
@@ -619,4 +671,4 @@ def convert_bop(
         scenes.append((d.name, loaders))
     options = {"dataset": dataset, "init": asdict(init), "skip_bad": skip_bad, **result_options}
     return _convert_scenes(dataset, scenes, out_dir, _init_function(init, registry, lookup, missing_init), registry,
-                           options, init, skip_bad, progress, max_frames_per_bag)
+                           options, init, skip_bad, progress, max_frames_per_bag, ray)

@@ -8,6 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from spore_ros.tools.commands import add_ray_arguments, ray_target
+
 HELP = "convert YCB-Video (original layout) or BOP scenes to MCAP bags, one per scene, resumable"
 
 
@@ -39,9 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)")
     parser.add_argument("--skip-bad", action="store_true", help="skip and count bad frames instead of stopping")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_ray_arguments(parser, "bag (part of a scene)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from spore_core.distributed import DistributedError
     from spore_core.objects.model_io import load_registry
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.convert import ConvertError, convert_bop, convert_ycbv
@@ -61,17 +65,21 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"spore convert: --objects {args.objects}: {err}", file=sys.stderr)
         return 2
+    ok, ray = ray_target("convert", args)
+    if not ok:
+        return 2
     try:
         if args.format == "ycbv":
             rep = convert_ycbv(args.src, args.out, registry=registry, posecnn_dir=args.posecnn,
                                results_csv=args.results, keyframes=args.keyframes, seed=args.seed,
                                skip_bad=args.skip_bad, progress=not args.no_progress,
-                               max_frames_per_bag=per_bag, missing_init=args.missing_init, min_score=args.min_score)
+                               max_frames_per_bag=per_bag, missing_init=args.missing_init, min_score=args.min_score,
+                               ray=ray)
         else:
             rep = convert_bop(args.src, args.out, registry=registry, results_csv=args.results, seed=args.seed,
                               skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag,
-                              missing_init=args.missing_init, min_score=args.min_score)
-    except (ConvertError, BagError, ValueError) as err:
+                              missing_init=args.missing_init, min_score=args.min_score, ray=ray)
+    except (ConvertError, BagError, DistributedError, ValueError) as err:
         print(f"spore convert: {err}", file=sys.stderr)
         return 1
     for s in rep.scenes:

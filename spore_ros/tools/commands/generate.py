@@ -6,9 +6,14 @@ initial poses of every frame as a BOP results CSV (``spore eval`` and the refine
 from __future__ import annotations
 
 import argparse
+import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from spore_ros.tools.commands import add_ray_arguments, ray_target
 
 HELP = "generate synthetic table scenes (pybullet-settled, rendered, noisy) in BOP layout with init poses"
 
@@ -24,30 +29,66 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="camera views of each settled scene (>= 1)")
     parser.add_argument("--no-noise", action="store_true", help="clean depth and masks (init poses still noisy)")
     parser.add_argument("--first-scene-id", type=int, default=0, help="id of the first scene folder")
+    add_ray_arguments(parser, "scene")
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    """What every generated scene shares: the output folder, the object registry, the seed and the options."""
+
+    out: Path
+    registry: Any
+    seed: int
+    frames_per_scene: int
+    noise: bool
+    first_scene_id: int
+
+
+def generate_scene(job: SceneJob, k: int) -> tuple[int, list[tuple[int, np.ndarray, np.ndarray]], int]:
+    """Generate and write scene ``k`` (folder ``first_scene_id + k``); returns (scene id, its init-pose rows
+    (image id, ids (M,), poses (M, 4, 4)), object instances). The unit of ``spore generate``, here or as a Ray
+    task: scene ``k`` depends only on the child seed (seed, k), never on the worker or the order."""
+    from spore_core.datasets.bop_io import write_bop_scene
+    from spore_core.synthesis.scene_gen import generate_scene_frames
+
+    scene_id = job.first_scene_id + k
+    rng = np.random.default_rng([int(job.seed), k])  # child seed (seed, k): scene k alone reproduces it
+    frames = generate_scene_frames(job.registry, rng, n_views=job.frames_per_scene, noise=job.noise)
+    write_bop_scene(job.out / f"{scene_id:06d}", frames)
+    rows = [(i, f.object_ids, f.init_poses) for i, f in enumerate(frames)]
+    return scene_id, rows, sum(len(f.object_ids) for f in frames)
 
 
 def run(args: argparse.Namespace) -> int:
+    import contextlib
+
     from tqdm import tqdm
 
-    from spore_core.datasets.bop_io import write_bop_results_csv, write_bop_scene
-    from spore_core.synthesis.scene_gen import generate_scene_frames, registry_for
+    from spore_core.datasets.bop_io import write_bop_results_csv
+    from spore_core.distributed import DistributedError, map_units
+    from spore_core.synthesis.scene_gen import registry_for
 
     if args.scenes < 1 or args.frames_per_scene < 1:
         print("error: --scenes and --frames-per-scene must be >= 1")
         return 2
+    ok, ray = ray_target("generate", args)
+    if not ok:
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    registry = registry_for(args.objects, seed=args.seed)
+    job = SceneJob(args.out, registry_for(args.objects, seed=args.seed), args.seed, args.frames_per_scene,
+                   not args.no_noise, args.first_scene_id)
     csv_path = args.out / INIT_CSV
     n_frames = n_objects = 0
-    for k in tqdm(range(args.scenes), desc="scenes", unit="scene"):
-        scene_id = args.first_scene_id + k
-        rng = np.random.default_rng([int(args.seed), k])  # child seed (seed, k): scene k alone reproduces it
-        frames = generate_scene_frames(registry, rng, n_views=args.frames_per_scene, noise=not args.no_noise)
-        write_bop_scene(args.out / f"{scene_id:06d}", frames)
-        write_bop_results_csv(csv_path, [(i, f.object_ids, f.init_poses) for i, f in enumerate(frames)],
-                              scene_id, append=k > 0)
-        n_frames += len(frames)
-        n_objects += sum(len(f.object_ids) for f in frames)
+    try:
+        with contextlib.closing(map_units(generate_scene, range(args.scenes), job, ray)) as scenes:
+            for k, (scene_id, rows, objects) in enumerate(tqdm(scenes, total=args.scenes, desc="scenes",
+                                                                unit="scene")):
+                write_bop_results_csv(csv_path, rows, scene_id, append=k > 0)  # in scene order, as one pass writes
+                n_frames += len(rows)
+                n_objects += objects
+    except DistributedError as err:
+        print(f"spore generate: {err}", file=sys.stderr)
+        return 1
     print(f"wrote {args.scenes} scene(s), {n_frames} frame(s), {n_objects} object instance(s) "
           f"({args.objects} objects, seed {args.seed}) to {args.out}/<scene_id:06d>/ and init poses to {csv_path}")
     return 0
