@@ -65,7 +65,8 @@ class RayTarget:
 
 
 def _init_local(ray: Any, target: RayTarget) -> None:
-    ray.init(num_cpus=target.num_cpus or os.cpu_count() or 1, include_dashboard=False,
+    # address "local": a new runtime even when a `ray start` cluster runs here (ray.init() would join it)
+    ray.init(address="local", num_cpus=target.num_cpus or os.cpu_count() or 1, include_dashboard=False,
              object_store_memory=target.object_store_mb << 20, log_to_driver=False)
 
 

@@ -523,8 +523,7 @@ def convert_ycbv(
     """Convert YCB-Video ``data/`` (``<seq>/`` folders or flat frames) into one bag per sequence.
 
     Args:
-        data_dir: the ``data`` folder.
-        out_dir: where the bags and the manifest go.
+        data_dir: the ``data`` folder; out_dir: where the bags and the manifest go.
         registry: id -> model; object ids outside it are errors, and its models scale perturbed inits.
         posecnn_dir: PoseCNN results folder (see :func:`posecnn_result_paths`).
         results_csv: BOP results CSV (scene id = int(sequence), image id = int(frame)).
@@ -535,14 +534,12 @@ def convert_ycbv(
         missing_init: an object the results have no pose for: "error" (raise) or "skip" (dropped from its
             frame, its label pixels made background, counted).
         min_score: results instances scoring below it are ignored (None: none is).
-        ray: None converts the bags here one after the other; a :class:`spore_core.distributed.RayTarget`
-            converts them as Ray tasks (one per bag, on a file system the workers share): the same bags, byte
-            for byte, and the same manifest.
+        ray: a :class:`spore_core.distributed.RayTarget`: one Ray task per bag (on a file system the workers
+            share), the same bags byte for byte and the same manifest; None: here, one after the other.
     """
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    data_dir, out_dir, result_options = Path(data_dir), Path(out_dir), _result_options(missing_init, min_score)
     if posecnn_dir is not None and results_csv is not None:
         raise ValueError("give posecnn_dir or results_csv, not both")
-    result_options = _result_options(missing_init, min_score)
     try:
         refs = read_keyframes(keyframes, data_dir) if keyframes is not None else list_ycbv_frames(data_dir)
     except YcbvFormatError as err:
@@ -579,8 +576,7 @@ def convert_ycbv(
 
         def lookup(frame: Frame, scene: str, index: int) -> None:
             return None
-    refs_by_key = {r.key: r for r in refs}
-    scenes: dict[str, list[tuple[str, FrameLoader]]] = {}
+    refs_by_key, scenes = {r.key: r for r in refs}, {}
     for r in refs:
         scenes.setdefault(r.seq or data_dir.name, []).append((str(r.path(META_SUFFIX)), lambda r=r: read_ycbv_frame(r)))
     options = {"dataset": "ycbv", "init": asdict(init), "keyframes": str(keyframes or ""), "skip_bad": skip_bad,
