@@ -116,12 +116,30 @@ def map_units(fn: Callable[[Any, U], R], units: Iterable[U], shared: Any = None,
         return
     with ray_session(ray) as rt:
         task = rt.remote(num_cpus=ray.cpus_per_unit, max_retries=ray.max_retries,
-                         retry_exceptions=list(TRANSIENT_ERRORS))(fn)
-        yield from _ordered_results(rt, task, units, rt.put(shared), window)
+                         retry_exceptions=list(TRANSIENT_ERRORS))(_run_unit)
+        yield from _ordered_results(rt, task, fn, units, [rt.put(shared)], window)
 
 
-def _ordered_results(rt: Any, task: Any, units: list, shared_ref: Any, window: int | None) -> Iterator[Any]:
-    """Submit ``task`` over ``units`` (at most ``window`` ahead of the merge) and yield the results in order."""
+#: the worker's copy of the last ``shared`` object: (object id, value)
+_SHARED: dict[str, Any] = {}
+
+
+def _run_unit(fn: Callable[[Any, U], R], shared_ref: list, unit: U) -> R:
+    """A unit in a Ray worker: ``shared`` (a registry can be 10-100 MB of meshes) is fetched and unpickled once
+    per worker process, not once per unit (the reference comes in a list, so Ray does not resolve it)."""
+    import ray
+
+    key = shared_ref[0].hex()
+    if key not in _SHARED:
+        _SHARED.clear()
+        _SHARED[key] = ray.get(shared_ref[0])
+    return fn(_SHARED[key], unit)
+
+
+def _ordered_results(rt: Any, task: Any, fn: Callable, units: list, shared_ref: list, window: int | None
+                     ) -> Iterator[Any]:
+    """Submit ``task(fn, shared_ref, unit)`` over ``units`` (at most ``window`` ahead of the merge) and yield the
+    results in order."""
     from ray.exceptions import RayError, RayTaskError
 
     window = window or max(2, 4 * int(rt.cluster_resources().get("CPU", 1)))
@@ -130,7 +148,7 @@ def _ordered_results(rt: Any, task: Any, units: list, shared_ref: Any, window: i
     try:
         while nxt < len(units) or pending:
             while nxt < len(units) and len(pending) < window:
-                pending.append(task.remote(shared_ref, units[nxt]))
+                pending.append(task.remote(fn, shared_ref, units[nxt]))
                 nxt += 1
             index = nxt - len(pending)
             try:

@@ -99,9 +99,9 @@ def sha256s(folder: Path) -> dict[str, str]:
 def test_eval_on_ray_with_a_killed_worker_equals_serial(ray_runtime, bags, registry, tmp_path) -> None:
     serial = evaluate_bags(bags, registry, BACKEND, keep_frames=1)
     job = EvalJob(registry, serial_params(), ("init", BACKEND), 0, 1)
-    unit = dies_once(evaluate_bag, tmp_path, lambda job, bag: [str(b) for b in bags].index(str(bag)), victim=1)
+    unit = dies_once(evaluate_bag, tmp_path, lambda job, unit: unit[0], victim=1)
     run = EvalRun({n: MethodRecord(n) for n in job.methods}, [], [str(b) for b in bags])
-    merge_bag_records(run, map_units(unit, run.bags, job, ray_runtime), keep_frames=1)
+    merge_bag_records(run, map_units(unit, enumerate(run.bags), job, ray_runtime), keep_frames=1)
     attempts = {p.name: len(p.read_text().split()) for p in tmp_path.iterdir()}
     assert attempts == {"attempt_0": 1, "attempt_1": 2, "attempt_2": 1}  # the killed unit ran again, once
     assert run.n_frames == serial.n_frames == 6  # no frame lost or counted twice
@@ -154,6 +154,30 @@ def test_a_unit_error_is_raised_as_itself_and_not_retried(ray_runtime, tmp_path)
         list(map_units(bad, range(3), ray=ray_runtime))
     assert list(map_units(lambda s, k: (s, k * k), range(4), shared="x", ray=ray_runtime)) == [
         ("x", 0), ("x", 1), ("x", 4), ("x", 9)]
+
+
+def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tmp_path) -> None:
+    """Same seed, "scene" seeding: the first epoch (several updates, so the actors get new weights in between) gives
+    the same losses and the same weights with 2 Ray rollout actors as with the serial trainer."""
+    from safetensors.torch import load_file
+
+    from spore_core.training.ray_rollouts import RayRollouts
+    from spore_core.training.train import TrainArgs, train
+
+    def args(name: str) -> TrainArgs:
+        return TrainArgs(out=str(tmp_path / name), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3,
+                         train_frames=4, views_per_scene=2, val_frames=1, epochs=1, scenes_per_epoch=4,
+                         replay_objects=6, n_points=64, widths=(16, 32), head_hidden=(32,), iterations=3,
+                         rollout_seeds="scene")
+
+    serial = train(args("serial"), progress=False)
+    with RayRollouts(ray_runtime, n_workers=2) as collect:
+        assert train(args("ray"), progress=False, collect=collect)["objects"] == serial["objects"] >= 2 * 6
+    logs = [(tmp_path / n / "log.csv").read_text().splitlines() for n in ("serial", "ray")]
+    drop_minutes = [[",".join(c for k, c in enumerate(row.split(",")) if k != 2) for row in log] for log in logs]
+    assert len(logs[0]) == 3 and drop_minutes[0] == drop_minutes[1]
+    a, b = (load_file(str(tmp_path / n / "last.safetensors")) for n in ("serial", "ray"))
+    assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
 
 
 def _free_port() -> int:

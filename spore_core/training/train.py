@@ -20,6 +20,7 @@ import csv
 import json
 import os
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -133,6 +134,10 @@ class TrainArgs:
     init_weights: str = ""
     """start a new run from these weights (safetensors + .json sidecar of the same network) instead of a random
     initialisation; ignored when resuming from a checkpoint in ``out``"""
+    rollout_seeds: str = "stream"
+    """how rollouts draw their randomness: "stream" (one generator per epoch, scene after scene, shared with the
+    updates) or "scene" (generators of their own per (seed, epoch, scene slot), so that any worker can roll out
+    any scene: what ``spore train --ray`` runs, serially the same epochs)"""
 
 
 # --------------------------------------------------------------------------------------------------------- data
@@ -445,6 +450,37 @@ def rollout_scene(
     return [Episode(tgt[i], S[i], A[i], E[i], LP[i], V[i], R[i]) for i in range(M)]
 
 
+def scene_generators(seed: int, epoch: int, slot: int) -> tuple[np.random.Generator, torch.Generator]:
+    """The numpy and torch generators of the rollout of scene slot ``slot`` of ``epoch`` ("scene" seeding)."""
+    return (np.random.default_rng([seed, epoch, slot, 11]),
+            torch.Generator().manual_seed(int(np.random.default_rng([seed, epoch, slot, 13]).integers(2**62))))
+
+
+def collect_rollouts(policy: SporePolicy, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs,
+                     scenes: list[tuple[int, int]], epoch: int, expert_mix: float) -> list[Episode]:
+    """Episodes of ``scenes`` ((slot in the epoch, record index) pairs), in order, each scene rolled out with
+    its own :func:`scene_generators`: the seam where rollout workers (``spore_core.training.ray_rollouts``) take
+    over, giving the same episodes."""
+    out: list[Episode] = []
+    for slot, s in scenes:
+        rng, gen = scene_generators(args.seed, epoch, slot)
+        out += rollout_scene(policy, records[s], registry, args, rng, gen, expert_mix)
+    return out
+
+
+def scene_batches(order: np.ndarray, records: list[SceneRecord], replay_objects: int) -> list[list[tuple[int, int]]]:
+    """The epoch's scenes cut into the buffers of the updates: consecutive (slot, record index) pairs until
+    ``replay_objects`` objects are collected (a last, short batch would never be replayed and is left out)."""
+    batches, cur, n = [], [], 0
+    for slot, s in enumerate(order.tolist()):
+        cur.append((slot, int(s)))
+        n += len(records[s].object_ids)
+        if n >= replay_objects:
+            batches.append(cur)
+            cur, n = [], 0
+    return batches
+
+
 def gae(rewards: torch.Tensor, values: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, T) rewards and values of terminating episodes -> advantages and returns, (B, T) each."""
     B, T = rewards.shape
@@ -578,8 +614,25 @@ LOG_FIELDS = ["epoch", "objects", "minutes", "lr", "loss", "il", "ppo", "value",
               "mean_reward", "val_add_auc", "val_ad_auc", "init_add_auc", "init_ad_auc"]
 
 
-def train(args: TrainArgs, progress: bool = True) -> dict:
-    """Train (or resume training in ``args.out``); returns the final state (epoch, best validation AUC)."""
+def _rollouts(policy: SporePolicy, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs,
+              order: np.ndarray, epoch: int, beta: float, rng: np.random.Generator, gen: torch.Generator,
+              collect: Callable | None) -> Iterator[tuple[list[Episode], int]]:
+    """(episodes, scenes) of the epoch, lazily (each with the policy as the updates left it): scene by scene from
+    the epoch's stream, or with "scene" seeding one buffer per update from ``collect`` (default
+    :func:`collect_rollouts`)."""
+    if args.rollout_seeds == "scene":
+        for batch in scene_batches(order, records, args.replay_objects):
+            yield (collect or collect_rollouts)(policy, records, registry, args, batch, epoch, beta), len(batch)
+        return
+    for s in order:
+        yield rollout_scene(policy, records[s], registry, args, rng, gen, beta), 1
+
+
+def train(args: TrainArgs, progress: bool = True, collect: Callable | None = None) -> dict:
+    """Train (or resume training in ``args.out``); returns the final state (epoch, best validation AUC).
+
+    ``collect``: with ``rollout_seeds`` "scene", what rolls out each buffer (:func:`collect_rollouts`'s
+    signature; ``spore_core.training.ray_rollouts.RayRollouts`` for Ray actors); the learner is the same."""
     from tqdm import tqdm
 
     from spore_core.agent.actions import DECODINGS
@@ -590,6 +643,10 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
         raise ValueError(f"dual_clip must be 0 (off) or > 1, got {args.dual_clip}")
     if not 0.0 <= args.explore <= 1.0:
         raise ValueError(f"explore must be in [0, 1], got {args.explore}")
+    if args.rollout_seeds not in ("stream", "scene"):
+        raise ValueError(f"rollout_seeds must be 'stream' or 'scene', got {args.rollout_seeds!r}")
+    if collect is not None and args.rollout_seeds != "scene":
+        raise ValueError("a rollout collector needs rollout_seeds='scene' (the stream is one generator for all)")
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -634,9 +691,10 @@ def train(args: TrainArgs, progress: bool = True) -> dict:
         sums: dict[str, float] = {}
         n_updates = 0
         rewards = []
-        bar = tqdm(order, desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
-        for s in bar:
-            buffer += rollout_scene(policy, train_recs[s], registry, args, rng, gen, beta)
+        bar = tqdm(total=len(order), desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
+        for episodes, n_scenes in _rollouts(policy, train_recs, registry, args, order, epoch, beta, rng, gen, collect):
+            bar.update(n_scenes)
+            buffer += episodes
             if len(buffer) >= args.replay_objects:
                 rewards.append(float(torch.stack([e.rewards for e in buffer]).mean()))
                 logs = update(policy, optim, buffer, args, gen)

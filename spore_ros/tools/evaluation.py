@@ -170,23 +170,28 @@ class EvalJob:
     keep_frames: int = 3
 
 
-def evaluate_bag(job: EvalJob, bag: str) -> BagRecord:
-    """Every frame of one bag through every method's pipeline (new pipelines: every bag starts its own clock).
+def evaluate_bag(job: EvalJob, unit: tuple[int, str]) -> BagRecord:
+    """Every frame of bag ``unit`` = (index in the run, path) through every method's pipeline (new pipelines:
+    every bag starts its own clock). Frames for overlays are kept by the first ``job.keep_frames`` bags only
+    (so that a run over thousands of bags does not send thousands of images to the driver; the run's first
+    frames are among them unless one of those bags has no decodable frame).
 
-    The unit of :func:`evaluate_bags`, run here or as a Ray task: it depends only on ``job`` and ``bag``."""
+    The unit of :func:`evaluate_bags`, run here or as a Ray task: it depends only on ``job`` and ``unit``."""
     from dataclasses import replace
 
     from spore_ros.pipeline import make_pipeline
 
     pipelines = {n: make_pipeline(replace(job.params, backend=n), NODE_NAME, registry=job.registry)
                  for n in job.methods}
+    index, bag = unit
+    keep = job.keep_frames if index < job.keep_frames else 0
     out = BagRecord(str(bag))
     decoded = 0
     for bf in _frames_until_damage(bag, out.errors):
         if job.max_frames and decoded >= job.max_frames:
             out.truncated = True
             break
-        rec = _evaluate_frame(bf, pipelines, job.registry, keep=decoded < job.keep_frames)
+        rec = _evaluate_frame(bf, pipelines, job.registry, keep=decoded < keep)
         decoded += rec.decoded
         out.frames.append(rec)
     return out
@@ -230,7 +235,7 @@ def evaluate_bags(
     t0 = time.perf_counter()
     job = EvalJob(registry, params, names, max_frames, keep_frames)
     _make_pipelines_or_raise(job)
-    with contextlib.closing(map_units(evaluate_bag, run.bags, job, ray)) as records:
+    with contextlib.closing(map_units(evaluate_bag, enumerate(run.bags), job, ray)) as records:
         merge_bag_records(run, records, max_frames, keep_frames)
     run.wall_s = time.perf_counter() - t0
     return run

@@ -14,6 +14,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from spore_ros.tools.commands import add_ray_arguments, ray_target
+
 HELP = "train the learned refiner (imitation + PPO) on generated scenes; resumable"
 
 
@@ -34,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, type=type(default), default=default, help=h)
     parser.add_argument("--export", default=None, help="copy the best weights (+ .json sidecar) here when done")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_ray_arguments(parser, "rollout worker (actor; implies --rollout-seeds scene)")
+    parser.add_argument("--rollout-workers", type=int, default=2, help="rollout actors with --ray (default 2)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,8 +48,19 @@ def run(args: argparse.Namespace) -> int:
     kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainArgs)}
     for k in ("widths", "head_hidden"):
         kw[k] = tuple(kw[k])
+    ok, ray = ray_target("train", args)
+    if not ok:
+        return 2
+    if ray is not None:
+        kw["rollout_seeds"] = "scene"  # any actor may roll out any scene
     targs = TrainArgs(**kw)
-    state = train(targs, progress=not args.quiet)
+    if ray is None:
+        state = train(targs, progress=not args.quiet)
+    else:
+        from spore_core.training.ray_rollouts import RayRollouts
+
+        with RayRollouts(ray, args.rollout_workers) as collect:
+            state = train(targs, progress=not args.quiet, collect=collect)
     out = Path(targs.out)
     print(f"trained {state['epoch']} epochs, {state['objects']} objects, {state['minutes']:.1f} min; "
           f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}")
