@@ -161,7 +161,8 @@ class BagRecord:
 @dataclass(frozen=True)
 class EvalJob:
     """What every bag of a run is evaluated with (:func:`evaluate_bag`): the registry, the node parameters, the
-    methods, the frame limit (per bag; the run's limit is applied when merging) and the frames kept per bag."""
+    methods, the frame limit (per bag; the run's limit is applied when merging) and the frames kept for overlays
+    (by the first this many bags, see :func:`evaluate_bag`)."""
 
     registry: Mapping[int, ObjectModel]
     params: Any
