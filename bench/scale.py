@@ -27,15 +27,6 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
 os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "scale.json"
-TIMING_KEYS = {"latency_ms", "wall_s"}
-
-
-def without_timings(obj):
-    if isinstance(obj, dict):
-        return {k: without_timings(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [without_timings(v) for v in obj]
-    return obj
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_ros.tools.bag_io import write_frames
     from spore_ros.tools.commands.make_bag import make_frames
-    from spore_ros.tools.evaluation import evaluate_bags, report
+    from spore_ros.tools.evaluation import evaluate_bags, report, without_timings
 
     registry = ycbv_registry()
     load_before = os.getloadavg()

@@ -125,6 +125,13 @@ def distortion_of(info_msg: Any) -> np.ndarray:
         return np.zeros(0)
 
 
+def _check_not_before(stamp_ns: int, not_before_ns: int | None) -> None:
+    """FrameError ``stamp_out_of_order`` when the depth stamp is older than the last processed frame's."""
+    if not_before_ns is not None and stamp_ns < not_before_ns:
+        raise FrameError("stamp_out_of_order",
+                         f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
+
+
 def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, *, max_pixels: int = MAX_PIXELS,
                         max_objects: int = MAX_OBJECTS, not_before_ns: int | None = None) -> Frame:
     """Decode and check one synchronised input set.
@@ -149,9 +156,7 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
     try:
         checked_stamp_ns(poses_msg.header, "initial_poses")
         _check_frame_ids(depth_msg, info_msg, poses_msg)
-        if not_before_ns is not None and stamp_ns < not_before_ns:
-            raise FrameError("stamp_out_of_order",
-                             f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
+        _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
         ids = mask_ids(labels)
         _check_ids(ids, len(poses_msg.poses), max_objects)
@@ -193,9 +198,7 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
         if mask_msg is not None:
             checked_stamp_ns(mask_msg.header, "mask")
         _check_frame_ids(depth_msg, info_msg, info_msg)
-        if not_before_ns is not None and stamp_ns < not_before_ns:
-            raise FrameError("stamp_out_of_order",
-                             f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
+        _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
         ids = mask_ids(labels)
         if len(ids) > max_objects:

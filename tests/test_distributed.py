@@ -21,13 +21,12 @@ from spore_core.distributed import RayTarget, map_units
 from spore_ros.tools.cli import main
 from spore_ros.tools.convert import _bop_scene_dirs, _load_bop_frame, convert_bop
 from spore_ros.tools.evaluation import EvalJob, EvalRun, MethodRecord, evaluate_bag, evaluate_bags, merge_bag_records
-from spore_ros.tools.evaluation import report
+from spore_ros.tools.evaluation import report, without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY_ENV = {"RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
 #: deterministic backend for the equality checks (generalized ICP, "icp", is not: see docs/scale.md)
 BACKEND = "icp_p2pl"
-TIMING_KEYS = {"latency_ms", "wall_s"}
 
 
 @pytest.fixture(scope="module")
@@ -80,14 +79,6 @@ def dies_once(fn, state: Path, index_of, victim: int):
         return fn(*args)
 
     return wrapped
-
-
-def without_timings(obj):
-    if isinstance(obj, dict):
-        return {k: without_timings(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [without_timings(v) for v in obj]
-    return obj
 
 
 def sha256s(folder: Path) -> dict[str, str]:

@@ -224,11 +224,11 @@ def test_bench_refine_end_to_end(tmp_path):
     out = tmp_path / "refine.json"
     assert bench.main(["--frames", "2", "--seed", "5", "--methods", "init,icp", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert set(data) == {"machine", "frames", "objects", "methods"}
-    assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"]
+    assert set(data) == {"machine", "frames", "objects", "tail", "hypotheses", "methods"}
+    assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"] and data["tail"] == "default"
     assert list(data["methods"]) == ["init", "icp"]
     keys = {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-            "plausible_rate", "ms_per_frame", "ms_per_object"}
+            "plausible_rate", "ms_per_frame", "ms_per_object", "share_ad_over_01d"}
     for row in data["methods"].values():
         assert set(row) == keys
         assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate", "ms_per_frame", "ms_per_object"})

@@ -29,13 +29,13 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from spore_core.agent.actions import N_CLASSES, decode_actions, expert_actions
+from spore_core.agent.actions import decode_actions
 from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import axis_angle_to_matrix
 from spore_core.agent.observation import SceneTensors, TargetClouds, build_scene_tensors, observed_normal_image, robust_inliers
 from spore_core.agent.observation import resample_indices
 from spore_core.agent.policy import PolicyConfig, SporePolicy, action_logits, load_policy, save_weights
-from spore_core.agent.rollout import RolloutStep, identity_T_rel, rollout
+from spore_core.agent.rollout import rollout
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
 #: contact / intersection tolerance of the stability reward, metres (seed facts: eps = 1 cm)
@@ -385,7 +385,6 @@ def scene_setup(
     return st, models
 
 
-@torch.no_grad()
 def rollout_scene(
     policy: SporePolicy, rec: SceneRecord, registry: ObjectRegistry, args: TrainArgs, rng: np.random.Generator,
     gen: torch.Generator,
@@ -396,63 +395,12 @@ def rollout_scene(
 
     With probability ``expert_mix`` per object and step the expert's action is executed instead of the sampled
     one (DAgger's beta): early in training the sampled actions alone never reach the fine steps near the goal.
+    The batched environment with one scene (:class:`spore_core.training.batched_env.BatchedEnv`: the same draws,
+    bit for bit, as the one-scene code this replaced).
     """
-    profile = "posecnn" if rng.random() < args.posecnn_init_frac else "train"
-    st, models = scene_setup(rec, registry, args, rng, init_profile=profile)
-    M = len(models)
-    T0 = st.T0.cpu().numpy()
-    syms = [m.symmetries for m in models]
-    cen = np.array([m.centroid for m in models])
-    rad = np.array([m.radius for m in models])
-    gt_t = torch.as_tensor(rec.gt_poses, dtype=torch.float32, device=st.T0.device)
-    cham_pts = st.ref_points[:, :128]
-    gt_cloud = cham_pts @ gt_t[:, :3, :3].transpose(1, 2) + gt_t[:, None, :3, 3]
+    from spore_core.training.batched_env import BatchedEnv
 
-    def cloud(T_cam_obj: torch.Tensor) -> torch.Tensor:
-        T = T_cam_obj.float()
-        return cham_pts @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-
-    tgt = st.target_input()
-    cd = chamfer(cloud(st.poses(identity_T_rel(st))), gt_cloud)
-    rec_src, rec_a, rec_e, rec_lp, rec_v, rec_r = [], [], [], [], [], []  # per step, (M, ...) each
-
-    def choose(logits: torch.Tensor, T_rel: torch.Tensor) -> torch.Tensor:
-        """Sample (or decode, exploring), then execute the expert's action with probability ``expert_mix``."""
-        probs = torch.softmax(logits, -1).reshape(-1, N_CLASSES)
-        a = torch.multinomial(probs, 1, generator=gen).reshape(M, 6)
-        if args.rollout_decoding != "sample":
-            # sampled actions alone rarely converge, so the buffer would hold almost only large-error states
-            # while the refiner's decoding spends most steps near the goal: train where the refiner goes
-            use_det = torch.rand(M, 1, generator=gen) >= args.explore
-            a = torch.where(use_det, decode_actions(logits, args.rollout_decoding), a)
-        e = expert_actions(T_rel.cpu().numpy(), T0, rec.gt_poses, syms, cen, rad)
-        rec_e.append(torch.as_tensor(e))
-        if expert_mix > 0:
-            use_e = torch.rand(M, 1, generator=gen) < expert_mix
-            a = torch.where(use_e, torch.as_tensor(e, device=a.device), a)
-        return a
-
-    def record(step: RolloutStep) -> None:
-        """Log-probability, value and reward of the executed step: Chamfer progress and the stability proxy."""
-        nonlocal cd
-        lp = torch.log_softmax(step.logits, -1).gather(-1, step.actions[..., None])[..., 0].sum(-1)
-        cd_new = chamfer(cloud(step.pose), gt_cloud)
-        align = torch.where(cd_new < cd - 1e-6, 0.5, torch.where(cd_new > cd + 1e-6, -0.6, -0.1))
-        cd = cd_new
-        T_cam = step.pose.cpu().numpy()
-        pts_cam = np.einsum("mij,mnj->mni", T_cam[:, :3, :3], st.model_points.cpu().numpy()) + T_cam[:, None, :3, 3]
-        cen_cam = np.einsum("mij,mj->mi", T_cam[:, :3, :3], cen) + T_cam[:, :3, 3]
-        sd_m = (step.surface_distance * st.radius[:, None]).cpu().numpy()
-        stable = torch.as_tensor(stable_mask(sd_m, pts_cam, cen_cam, st.plane.cpu().numpy()), dtype=torch.float32)
-        reward = (align.cpu() + 0.5 * stable - 0.5) / 2.0
-        rec_src.append(step.source), rec_a.append(step.actions), rec_lp.append(lp), rec_v.append(step.value)
-        rec_r.append(reward)
-
-    rollout(policy, st, args.iterations, choose, on_step=record, distance_every_step=True)
-    S = torch.stack(rec_src, 1)
-    A, E = torch.stack(rec_a, 1), torch.stack(rec_e, 1)
-    LP, V, R = torch.stack(rec_lp, 1), torch.stack(rec_v, 1), torch.stack(rec_r, 1)
-    return [Episode(tgt[i], S[i], A[i], E[i], LP[i], V[i], R[i]) for i in range(M)]
+    return BatchedEnv([rec], registry).rollout(policy, [0], args, rng, gen, expert_mix)
 
 
 def scene_generators(seed: int, epoch: int, slot: int) -> tuple[np.random.Generator, torch.Generator]:

@@ -31,6 +31,20 @@ from spore_core.frame import Frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, pose_errors, summarize
 from spore_core.objects.registry import ObjectModel
 
+#: fields of an eval report (eval.json) that measure wall-clock time: they differ between any two runs
+TIMING_KEYS = frozenset({"latency_ms", "wall_s"})
+
+
+def without_timings(report: Any) -> Any:
+    """``report`` (nested dicts and lists, as eval.json) without its :data:`TIMING_KEYS` fields: what must be equal
+    between a serial and a ``--ray`` run."""
+    if isinstance(report, dict):
+        return {k: without_timings(v) for k, v in report.items() if k not in TIMING_KEYS}
+    if isinstance(report, list):
+        return [without_timings(v) for v in report]
+    return report
+
+
 METHOD_INIT = "init"
 
 
