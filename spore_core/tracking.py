@@ -145,29 +145,44 @@ def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray,
                         p: TrackingParams) -> np.ndarray:
     """(H, W) int32 labels of objects ``ids`` (K,) at ``poses`` (K, 4, 4) rendered with ``frame.K``: z-buffered
     silhouettes, each dilated by ``p.mask_dilation_px`` into unlabelled pixels (nearer objects first), kept where
-    ``frame.depth`` is valid and within ``p.mask_depth_gate_m`` of the (dilated) rendered depth."""
+    ``frame.depth`` is valid and within ``p.mask_depth_gate_m`` of the (dilated) rendered depth.
+
+    Each object is worked on inside its silhouette's bounding box grown by the dilation radius (nothing outside it
+    can change), not over the whole image."""
+    from scipy.ndimage import find_objects
+
     H, W = frame.size
     out = np.zeros((H, W), np.int32)
     if len(ids) == 0:
         return out
     models = [registry[int(i)] for i in ids]
-    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W))
-    obs = frame.depth
-    kernel_px = int(p.mask_dilation_px)
-    order = np.argsort([np.median(r.depth[r.labels == m.id]) if r.visible_px[j] else np.inf
-                        for j, m in enumerate(models)])
-    for j in order:
-        if r.visible_px[j] == 0:
+    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), with_normals=False)
+    boxes = find_objects(r.labels)  # boxes[id - 1]: the slices of label id, None where absent
+    px = int(p.mask_dilation_px)
+    windows, medians = [], []
+    for m in models:
+        box = boxes[m.id - 1] if m.id <= len(boxes) else None
+        if box is None:
+            windows.append(None)
+            medians.append(np.inf)
             continue
-        own = r.labels == models[j].id
-        grown = _dilate(own, kernel_px) & ((out == 0) & ((r.labels == 0) | own))
-        ref = np.where(own, r.depth, 0.0).astype(np.float32)
-        if kernel_px > 0:  # the ring takes the nearest rendered depth around it
-            ref_far = np.where(own, r.depth, 0.0).astype(np.float32)
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * kernel_px + 1, 2 * kernel_px + 1))
-            ref = np.where(own, ref, cv2.dilate(ref_far, k))
+        (v0, v1), (u0, u1) = (box[0].start, box[0].stop), (box[1].start, box[1].stop)
+        win = (slice(max(0, v0 - px), min(H, v1 + px)), slice(max(0, u0 - px), min(W, u1 + px)))
+        windows.append(win)
+        medians.append(np.median(r.depth[win][r.labels[win] == m.id]))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1)) if px > 0 else None
+    for j in np.argsort(medians):
+        win = windows[j]
+        if win is None:
+            continue
+        lab, dep, obs, dst = r.labels[win], r.depth[win], frame.depth[win], out[win]
+        own = lab == models[j].id
+        grown = _dilate(own, px) & ((dst == 0) & ((lab == 0) | own))
+        ref = np.where(own, dep, 0.0).astype(np.float32)
+        if kernel is not None:  # the ring takes the nearest rendered depth around it
+            ref = np.where(own, ref, cv2.dilate(ref, kernel))
         keep = grown & (obs > 0) & (np.abs(obs - ref) < p.mask_depth_gate_m)
-        out[keep] = models[j].id
+        dst[keep] = models[j].id
     return out
 
 

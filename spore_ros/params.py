@@ -156,8 +156,8 @@ def _tracking_specs() -> list[ParamSpec]:
         ParamSpec("tracking.lost_after", d.lost_after, "suspect frames in a row after which an object is lost",
                   1, 1000),
         ParamSpec("tracking.sync_wait_s", 0.1,
-                  "the node processes a depth frame without masks / initial_poses once a depth frame this much "
-                  "newer arrived (seconds of stamp) and nothing matched it", 0.0, 10.0),
+                  "the node processes a depth frame without masks / initial_poses this long (seconds) after it "
+                  "arrived when nothing matched it", 0.0, 10.0),
     ]
 
 

@@ -7,6 +7,7 @@ receives byte-for-byte what the bag holds; bad inputs are made by editing those 
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import re
@@ -16,7 +17,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -230,3 +231,22 @@ class Harness:
         self.executor.shutdown(timeout_sec=2)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
+
+
+@contextlib.contextmanager
+def refiner_session(log_dir: Path, ros_args: list[str]) -> Iterator[tuple[Harness, RefinerProcess]]:
+    """A refiner process (``ros_args``) on a fresh isolated graph and a :class:`Harness` connected to it; at the end
+    both are stopped, and the node must have exited 0 without a traceback."""
+    domain = pick_domain_id()
+    harness = Harness(domain)
+    proc = RefinerProcess(log_dir / "refiner.log", ros_env(domain), ros_args)
+    try:
+        proc.wait_log(r"subscribed /depth", 90)
+        harness.wait_connected(30)
+        yield harness, proc
+    finally:
+        harness.close()
+        code = proc.stop()
+        log = proc.log()
+        assert code == 0, f"refiner exited with {code}:\n{log}"
+        assert "Traceback" not in log, log

@@ -16,8 +16,8 @@ import yaml
 
 from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
-    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, ros_env, run_refiner,
-    set_stamp, stamp_ns,
+    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, refiner_session,
+    ros_env, run_refiner, set_stamp, stamp_ns,
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
@@ -45,24 +45,12 @@ def ros(tmp_path_factory, frames):
     age limit (the tests use the bag's 2023 stamps) and a reliable camera_info subscription (the QoS-mismatch
     test offers it a best-effort publisher); the other inputs keep the default, best effort."""
     h, w = int(frames[0].depth.height), int(frames[0].depth.width)
-    domain = pick_domain_id()
-    harness = Harness(domain)
-    proc = RefinerProcess(
-        tmp_path_factory.mktemp("node") / "refiner.log", ros_env(domain),
-        ["-p", "refiner.backend:=icp", "-p", f"limits.max_pixels:={h * w}", "-p", "diagnostics.period_s:=0.2",
-         "-p", "watchdog.timeout_s:=2.0", "-p", "sync.max_input_age_s:=0.0",
-         "-p", "qos.camera_info.reliability:=reliable"],
-    )
-    try:
-        proc.wait_log(r"subscribed /depth", 90)
-        harness.wait_connected(30)
-        yield harness, proc
-    finally:
-        harness.close()
-        code = proc.stop()
-        log = proc.log()
-        assert code == 0, f"refiner exited with {code}:\n{log}"
-        assert "Traceback" not in log, log
+    with refiner_session(tmp_path_factory.mktemp("node"), [
+        "-p", "refiner.backend:=icp", "-p", f"limits.max_pixels:={h * w}", "-p", "diagnostics.period_s:=0.2",
+        "-p", "watchdog.timeout_s:=2.0", "-p", "sync.max_input_age_s:=0.0",
+        "-p", "qos.camera_info.reliability:=reliable",
+    ]) as session:
+        yield session
 
 
 def refine(ros, msgs, stamp: int):

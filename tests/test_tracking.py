@@ -188,6 +188,33 @@ def test_sync_releases_a_depth_frame_nothing_matched_and_refuses_its_late_detect
     assert len(static.release(0, 300, optional=(2, 3))) == 1 and got[-1][2:] == (None, None)
 
 
+def test_sync_releases_a_waiting_depth_frame_by_its_arrival_time_without_a_newer_one():
+    """A paused or ended stream: nothing newer arrives, yet the last depth frame leaves after the wait."""
+    from spore_ros.node.sync import ApproximateTimeSync, StaticInputSync
+
+    now = [0.0]
+    got = []
+    sync = ApproximateTimeSync(4, slop_ns=10, callback=lambda *m: got.append(m), clock=lambda: now[0])
+    sync.add(0, 100, "d100")
+    sync.add(1, 100, "i100")
+    now[0] = 0.05
+    assert sync.release_waited(0, 0.1, optional=(2, 3)) == []  # waited 50 ms of 100
+    sync.add(0, 200, "d200")
+    sync.add(1, 200, "i200")
+    now[0] = 0.12
+    assert sync.release_waited(0, 0.1, optional=(2, 3)) == [("d100", "i100", None, None)]  # d200 waited 70 ms only
+    now[0] = 0.2
+    assert sync.release_waited(0, 0.1, optional=(2, 3)) == [("d200", "i200", None, None)]
+    assert got == [("d100", "i100", None, None), ("d200", "i200", None, None)] and sync.stats().released == 2
+    assert sync.release_waited(0, 0.1, optional=(2, 3)) == [] and sync.pending() == [0, 0, 0, 0]
+    hdr = type("H", (), {"frame_id": ""})()
+    static = StaticInputSync(4, static=1, key=0, slop_ns=10, callback=lambda *m: got.append(m), clock=lambda: now[0])
+    static.add(1, 0, type("Info", (), {"header": hdr})())
+    static.add(0, 300, type("Depth", (), {"header": hdr})())
+    now[0] = 0.5
+    assert len(static.release_waited(0, 0.1, optional=(2, 3))) == 1 and got[-1][2:] == (None, None)
+
+
 def test_tracking_parameters_are_checked():
     from spore_ros.params import params_from_values
 

@@ -294,6 +294,7 @@ def render_scene(
     plane: np.ndarray | None = None,
     plane_extent: float | tuple[float, float] = 1.0,
     T_cam_plane: np.ndarray | None = None,
+    with_normals: bool = True,
 ) -> SceneRender:
     """Z-buffer render of several objects (and optionally a finite table plane, label 0).
 
@@ -304,6 +305,8 @@ def render_scene(
         plane: (4,) table plane ``n . x + d = 0`` in the camera frame, or None for no table.
         plane_extent: half side length(s) of the table rectangle in metres (one value = a square).
         T_cam_plane: (4, 4) table frame (centre and in-plane axes); default :func:`plane_frame` of ``plane``.
+        with_normals: False leaves ``normals`` zero for the objects and casts depth only (the same depth and
+            labels, bit for bit, at less cost: what a rendered mask needs).
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.shape != (len(models), 4, 4):
@@ -325,15 +328,19 @@ def render_scene(
         v0, v1, u0, u1 = project_bbox(model, T, K, (H, W))
         if v1 <= v0 or u1 <= u0:
             continue
-        dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), (H, W))
-        dep, nor = dep[0], nor[0]
+        if with_normals:
+            dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), (H, W))
+            dep, nor = dep[0], nor[0]
+        else:
+            dep, nor = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), (H, W)), None
         hit = dep > 0
         full_px[i] = int(hit.sum())
         zb = zbuf[v0:v1, u0:u1]
         closer = hit & (dep < zb)
         zb[closer] = dep[closer]
         labels[v0:v1, u0:u1][closer] = model.id
-        normals[v0:v1, u0:u1][closer] = nor[closer]
+        if nor is not None:
+            normals[v0:v1, u0:u1][closer] = nor[closer]
     visible_px = np.array([int(np.sum(labels == m.id)) for m in models], np.int64)
     depth = np.where(np.isfinite(zbuf), zbuf, 0.0).astype(np.float32)
     return SceneRender(depth=depth, labels=labels, normals=normals, visible_px=visible_px, full_px=full_px)

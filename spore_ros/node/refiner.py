@@ -14,7 +14,7 @@ The node holds no pose math and no message conversion: it wires rclpy to a refin
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
 reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined + frames_rejected`` once idle
-(``tracking.enabled``: a depth frame nothing matched is refined alone after ``tracking.sync_wait_s``).
+(``tracking.enabled``: a depth frame nothing matched is refined alone ``tracking.sync_wait_s`` after it arrived).
 ``received.<input>`` counts every message each subscription delivered (a publisher's count minus it was lost).
 Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
 (``rejected.stale``); ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
@@ -98,12 +98,14 @@ class RefinerNode(Node):
                 event_callbacks=subscription_events(name, warn, self._incidents))
             for i, (name, typename) in enumerate(INPUTS.items())
         }
-        skip = {TOPIC_MARKERS} if p.marker_mode == "none" else set()
-        skip |= set() if p.publish_plane else {TOPIC_PLANE}
+        skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
         pubs = {t: self._publisher(t, ty) for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items() if t not in skip}
         self._pubs = {topic: pub for topic, pub in pubs.items() if pub is not None}  # optional ones may be None
         self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
         self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
+        if p.tracking is not None:  # a depth frame nothing matched is tracked alone sync_wait_s after it arrived
+            self._release_timer = self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), functools.partial(
+                self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)))
         log.info(f"share dir {node_params.share_dir()}; module {__file__}")
         log.info(
             f"subscribed {', '.join(self._subs[n].topic_name for n in INPUTS)}; publishing "
@@ -142,8 +144,6 @@ class RefinerNode(Node):
                 self.get_logger().warning(text, throttle_duration_sec=1.0)
             return
         self._sync.add(index, stamp, msg)
-        if self.params.tracking is not None and index == DEPTH:  # tracking: a depth frame needs no detection
-            self._sync.release(DEPTH, stamp - int(self.params.tracking_sync_wait_s * 1e9), (MASKS, INITIAL_POSES))
 
     def _on_matched(self, *msgs: Any) -> None:
         # runs on the executor thread, outside the synchroniser's lock; the worker does the refinement

@@ -128,6 +128,7 @@ class ApproximateTimeSync:
         # arrival order per input: (arrival number, stamp); entries whose number is not _seq[i][stamp] are stale
         self._arrivals: list[collections.deque[tuple[int, int]]] = [collections.deque() for _ in range(n_inputs)]
         self._seq: list[dict[int, int]] = [{} for _ in range(n_inputs)]
+        self._arrived_at: list[dict[int, float]] = [{} for _ in range(n_inputs)]  # stamp -> clock time of arrival
         self._n_arrivals = 0
         self._floor: list[int | None] = [None] * n_inputs  # last stamp per input that left in a set
         self._run: list[tuple[int, int, Any]] = []  # the current run of backwards arrivals (index, stamp, msg)
@@ -172,6 +173,7 @@ class ApproximateTimeSync:
             self._msgs[i].clear()
             self._arrivals[i].clear()
             self._seq[i].clear()
+            self._arrived_at[i].clear()
             self._floor[i] = None
 
     def add(self, index: int, stamp_ns: int, msg: Any) -> MatchedSet | None:
@@ -222,6 +224,15 @@ class ApproximateTimeSync:
         self._dispatch(discarded, sets)
         return sets
 
+    def release_waited(self, index: int, wait_s: float, optional: Sequence[int]) -> list[MatchedSet]:
+        """:meth:`release` of the queued messages of ``index`` that arrived at least ``wait_s`` seconds of
+        ``clock`` ago (and of every older stamp): a stream that pauses, or ends, still gets its last frames out
+        (stamp-based release needs a newer message to arrive). Called from a timer."""
+        with self._lock:
+            now = self._clock()
+            waited = [t for t, at in self._arrived_at[index].items() if now - at >= wait_s]
+        return self.release(index, max(waited), optional) if waited else []
+
     def _add_locked(self, index: int, stamp: int, msg: Any) -> list[MatchedSet]:
         floor = self._floor[index]
         if floor is not None and floor - stamp > self.reset_backwards_ns:
@@ -260,6 +271,7 @@ class ApproximateTimeSync:
         self._n_arrivals += 1
         self._seq[index][stamp] = self._n_arrivals
         self._arrivals[index].append((self._n_arrivals, stamp))
+        self._arrived_at[index][stamp] = self._clock()
         if stamp in msgs:
             self._stats.duplicates[index] += 1
             self._discard(index, stamp, msgs[stamp], "duplicate")
@@ -309,6 +321,7 @@ class ApproximateTimeSync:
         del q[bisect.bisect_left(q, stamp)]
         del self._msgs[index][stamp]
         del self._seq[index][stamp]
+        self._arrived_at[index].pop(stamp, None)
         if len(self._arrivals[index]) > 4 * self.queue_size + 16:  # drop stale entries now and then
             self._arrivals[index] = collections.deque(
                 (n, t) for n, t in self._arrivals[index] if self._seq[index].get(t) == n)
@@ -419,9 +432,16 @@ class StaticInputSync:
 
     def release(self, index: int, up_to_ns: int, optional: Sequence[int]) -> list[MatchedSet]:
         """As :meth:`ApproximateTimeSync.release` (``static`` attached as for a matched set)."""
+        return self._released(self._sync.release, index, up_to_ns, optional)
+
+    def release_waited(self, index: int, wait_s: float, optional: Sequence[int]) -> list[MatchedSet]:
+        """As :meth:`ApproximateTimeSync.release_waited` (``static`` attached as for a matched set)."""
+        return self._released(self._sync.release_waited, index, wait_s, optional)
+
+    def _released(self, how: Callable[..., list], index: int, arg: Any, optional: Sequence[int]) -> list[MatchedSet]:
         self._local.last = None
         inner = [self._others.index(i) for i in optional if i != self.static]
-        n = len(self._sync.release(self._others.index(index), up_to_ns, inner))
+        n = len(how(self._others.index(index), arg, inner))
         return [self._local.last] if n and self._local.last is not None else []
 
     def _on_set(self, *part: Any) -> None:

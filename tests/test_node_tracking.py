@@ -1,0 +1,89 @@
+"""Tracking mode of the refiner node on a real middleware (a separate ``python -m spore_ros.node.refiner`` process on
+an isolated LOCALHOST graph): a depth image with camera_info and nothing else, as a camera driver publishes between
+the detector's frames, comes back refined from the last poses, every object with its tracking state; a later
+detection re-initialises the objects it names.
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from msg_bridge.frame import mask_ids
+from msg_bridge.images import image_to_labels
+from msg_bridge.poses import pose_array_to_matrices
+from ros_harness import bag_frames, frame_msgs, refiner_session, set_stamp
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+RESULT_TIMEOUT_S = 60.0
+TRACK_STATES = {"tracking", "lost", "reinitialised"}
+
+
+@pytest.fixture(scope="module")
+def tracking_node(tmp_path_factory):
+    """(harness, refiner process, bag frames): tracking on, the learned backend (the fastest that refines)."""
+    frames = bag_frames()
+    h, w = int(frames[0].depth.height), int(frames[0].depth.width)
+    with refiner_session(tmp_path_factory.mktemp("tracking_node"), [
+        "-p", "tracking.enabled:=true", "-p", "refiner.backend:=spore", "-p", f"limits.max_pixels:={h * w}",
+        "-p", "diagnostics.period_s:=0.2", "-p", "sync.max_input_age_s:=0.0", "-p", "outputs.marker_mode:=none",
+    ]) as (harness, proc):
+        yield harness, proc, frames
+
+
+def _object_statuses(harness, stamp: int) -> list[dict]:
+    diag = harness.wait(lambda: harness.frame_diagnostics(stamp), RESULT_TIMEOUT_S, f"diagnostics at {stamp}")
+    return [d for d in diag if "track_state" in d["values"]]
+
+
+def _states(harness, stamp: int) -> dict[int, str]:
+    """object id -> tracking state in the diagnostics of ``stamp``."""
+    return {int(d["values"]["object_id"]): d["values"]["track_state"] for d in _object_statuses(harness, stamp)}
+
+
+def test_depth_only_frames_are_tracked_from_the_last_poses(tracking_node):
+    harness, _, frames = tracking_node
+    bf = frames[0]
+    base = max(f.stamp_ns for f in frames) + 10 * 1_000_000_000
+    stamps = [base + k * 66_666_667 for k in range(4)]  # 15 Hz
+    detection = set_stamp(frame_msgs(bf), stamps[0])
+    harness.publish(detection)
+    first = harness.wait(lambda: harness.poses_at(stamps[0]), RESULT_TIMEOUT_S, "the detection frame's poses")
+    n = len(first.poses)
+    assert n == len(detection["initial_poses"].poses) > 1
+    assert set(_states(harness, stamps[0]).values()) == {"reinitialised"}
+    for stamp in stamps[1:]:  # what a driver sends between detections: depth and camera_info only
+        harness.publish(set_stamp(frame_msgs(bf), stamp), roles=("depth", "camera_info"))
+        tracked = harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"tracked poses at {stamp}")
+        assert len(tracked.poses) == n and tracked.header.frame_id == first.header.frame_id
+        statuses = _object_statuses(harness, stamp)
+        assert len(statuses) == n and {d["values"]["track_state"] for d in statuses} <= TRACK_STATES
+    # the same depth image again and again: the tracked poses stay where the detection frame left them
+    T_first = pose_array_to_matrices(first)
+    T_last = pose_array_to_matrices(harness.poses_at(stamps[-1]))
+    assert np.abs(T_last[:, :3, 3] - T_first[:, :3, 3]).max() < 0.02
+    assert harness.wait(lambda: harness.counter("frames_refined") >= len(stamps), 10, "frames_refined")
+
+
+def test_a_new_detection_reinitialises_the_objects_it_names(tracking_node):
+    """The objects the detection names come back reinitialised; tracked objects it does not name (those of the
+    previous test's frame not in this one) are still reported, with a state of their own."""
+    harness, _, frames = tracking_node
+    bf = frames[1 % len(frames)]
+    named = set(mask_ids(image_to_labels(bf.masks)).tolist())
+    base = max(f.stamp_ns for f in frames) + 20 * 1_000_000_000
+    stamps = itertools.count(base, 66_666_667)
+    s0, s1, s2 = next(stamps), next(stamps), next(stamps)
+    harness.publish(set_stamp(frame_msgs(bf), s0))
+    harness.wait(lambda: harness.poses_at(s0), RESULT_TIMEOUT_S, "the first detection")
+    harness.publish(set_stamp(frame_msgs(bf), s1), roles=("depth", "camera_info"))
+    harness.wait(lambda: harness.poses_at(s1), RESULT_TIMEOUT_S, "the tracked frame")
+    tracked = _states(harness, s1)
+    assert named <= set(tracked) and "reinitialised" not in {tracked[i] for i in named}
+    harness.publish(set_stamp(frame_msgs(bf), s2))
+    harness.wait(lambda: harness.poses_at(s2), RESULT_TIMEOUT_S, "the second detection")
+    again = _states(harness, s2)
+    assert {again[i] for i in named} == {"reinitialised"}
+    assert set(tracked) <= set(again) and all(again[i] in TRACK_STATES for i in set(again) - named)
