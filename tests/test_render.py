@@ -97,6 +97,13 @@ def test_render_scene_zbuffer_plane_and_visibility() -> None:
     assert 0 < r.visible_px[0] < r.full_px[0]  # the box hides part of the cylinder
     assert np.all((r.visib_fract > 0) & (r.visib_fract <= 1))
     assert np.sum(r.labels == CYL.id) == r.visible_px[0]
+    # depth only (what rendered tracking masks use): the same depth, labels and pixel counts, no object normals
+    d = render_scene([CYL, BOX], np.stack([T_cyl, T_box]), YCBV_K, YCBV_SIZE, plane=plane, plane_extent=0.25,
+                     with_normals=False)
+    np.testing.assert_array_equal(d.depth, r.depth)
+    np.testing.assert_array_equal(d.labels, r.labels)
+    np.testing.assert_array_equal(d.full_px, r.full_px)
+    assert not d.normals[d.labels > 0].any() and np.array_equal(d.normals[d.labels == 0], r.normals[r.labels == 0])
 
 
 def test_bad_input_raises() -> None:

@@ -339,8 +339,7 @@ def render_scene(
         closer = hit & (dep < zb)
         zb[closer] = dep[closer]
         labels[v0:v1, u0:u1][closer] = model.id
-        if nor is not None:
-            normals[v0:v1, u0:u1][closer] = nor[closer]
+        normals[v0:v1, u0:u1][closer] = 0.0 if nor is None else nor[closer]
     visible_px = np.array([int(np.sum(labels == m.id)) for m in models], np.int64)
     depth = np.where(np.isfinite(zbuf), zbuf, 0.0).astype(np.float32)
     return SceneRender(depth=depth, labels=labels, normals=normals, visible_px=visible_px, full_px=full_px)
