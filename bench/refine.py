@@ -188,6 +188,13 @@ def evaluate_method(
     return row
 
 
+def write_result(path: Path, result: dict) -> None:
+    """Write a benchmark's JSON result (indented, the folder made) and say where."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
 def format_table(methods: dict[str, dict[str, float | None]]) -> str:
     """Markdown table of the rows."""
     head = "| method | " + " | ".join(COLUMNS) + " |"
@@ -266,9 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows))
     result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, **result_extra,
               "tail": args.tail, "hypotheses": args.hypotheses, "methods": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_result(args.out, result)
     return 0
 
 

@@ -13,7 +13,6 @@ CPU time per frame (all threads; the wall time is also given but depends on the 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -24,8 +23,8 @@ sys.path.insert(0, str(BENCH))
 import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
 
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
+from tune_icp import VALIDATION_SEED  # noqa: E402  (the split bench/tune_icp.py tunes the ICP baseline on)
 
-VALIDATION_SEED = 7
 #: backend -> the name of its voxel setting (IcpSettings / RefineParams)
 VOXEL_SETTING = {"icp": "voxel_m", "spore_icp": "polish_voxel_m"}
 
@@ -57,9 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"wall {row['ms_per_frame']:.0f} ms (load {row['load']:.1f})", flush=True)
     result = {"machine": bench_refine.machine_description(), "seed": args.seed, "frames": len(frames),
               "objects": int(sum(len(f.object_ids) for f in frames)), "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    bench_refine.write_result(args.out, result)
     return 0
 
 

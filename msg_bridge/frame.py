@@ -57,13 +57,25 @@ def checked_stamp_ns(header: Any, what: str) -> int:
     return ns
 
 
-def _require(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> None:
-    for msg, reason, what in ((depth_msg, "missing_depth", "depth image"),
-                              (info_msg, "missing_camera_info", "camera info"),
-                              (mask_msg, "missing_mask", "mask image"),
-                              (poses_msg, "missing_poses", "initial_poses")):
+#: (reason, what) of a missing input, in the order depth, camera_info, mask, initial_poses
+_MISSING = (("missing_depth", "depth image"), ("missing_camera_info", "camera info"),
+            ("missing_mask", "mask image"), ("missing_poses", "initial_poses"))
+
+
+def _require(*msgs: Any) -> None:
+    """FrameError for the first of ``msgs`` (depth, camera_info[, mask, initial_poses]) that is None."""
+    for msg, (reason, what) in zip(msgs, _MISSING):
         if msg is None:
             raise FrameError(reason, f"no {what} message for this frame")
+
+
+def _frame_meta(info_msg: Any) -> dict[str, Any]:
+    """The Frame's ``meta``: the source, and the camera's distortion coefficients when any is non-zero."""
+    meta: dict[str, Any] = {"source": "ros"}
+    dist = distortion_of(info_msg)
+    if np.any(dist != 0):
+        meta["distortion"] = dist
+    return meta
 
 
 def _decode_images(depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
@@ -98,12 +110,16 @@ def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
     """The mask ids against the object limit and the pose count."""
     if len(ids) == 0:
         raise FrameError("no_objects", f"mask has no object ids (initial_poses has {n_poses} poses)")
-    if len(ids) > max_objects:
-        raise FrameError("too_many_objects",
-                         f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}")
+    _check_object_limit(ids, max_objects)
     if n_poses != len(ids):
         raise FrameError("pose_count_mismatch",
                          f"mask has {len(ids)} object ids {ids_text(ids)} but initial_poses has {n_poses} poses")
+
+
+def _check_object_limit(ids: np.ndarray, max_objects: int) -> None:
+    if len(ids) > max_objects:
+        raise FrameError("too_many_objects",
+                         f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}")
 
 
 def _check_frame_ids(depth_msg: Any, info_msg: Any, poses_msg: Any) -> None:
@@ -169,12 +185,8 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
         if ids is not None:
             err.object_ids = ids
         raise
-    meta: dict[str, Any] = {"source": "ros"}
-    dist = distortion_of(info_msg)
-    if np.any(dist != 0):
-        meta["distortion"] = dist
     return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=init, stamp_ns=stamp_ns,
-                 frame_id=str(depth_msg.header.frame_id), meta=meta)
+                 frame_id=str(depth_msg.header.frame_id), meta=_frame_meta(info_msg))
 
 
 def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = None, *, max_pixels: int = MAX_PIXELS,
@@ -189,10 +201,7 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
         FrameError: missing_depth, missing_camera_info, bad_stamp, stamp_out_of_order, frame_mismatch, the image
         and camera-info codes, size_mismatch, too_many_objects.
     """
-    for msg, reason, what in ((depth_msg, "missing_depth", "depth image"),
-                              (info_msg, "missing_camera_info", "camera info")):
-        if msg is None:
-            raise FrameError(reason, f"no {what} message for this frame")
+    _require(depth_msg, info_msg)
     stamp_ns = checked_stamp_ns(depth_msg.header, "depth")
     try:
         if mask_msg is not None:
@@ -200,16 +209,9 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
         _check_frame_ids(depth_msg, info_msg, info_msg)
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
-        ids = mask_ids(labels)
-        if len(ids) > max_objects:
-            raise FrameError("too_many_objects", f"mask has {len(ids)} object ids {ids_text(ids)}, more than "
-                                                 f"limits.max_objects {max_objects}")
+        _check_object_limit(mask_ids(labels), max_objects)
     except FrameError as err:
         err.stamp_ns = stamp_ns
         raise
-    meta: dict[str, Any] = {"source": "ros"}
-    dist = distortion_of(info_msg)
-    if np.any(dist != 0):
-        meta["distortion"] = dist
     return Frame(depth=depth, K=K, labels=labels, object_ids=np.zeros(0, np.int64), init_poses=np.zeros((0, 4, 4)),
-                 stamp_ns=stamp_ns, frame_id=str(depth_msg.header.frame_id), meta=meta)
+                 stamp_ns=stamp_ns, frame_id=str(depth_msg.header.frame_id), meta=_frame_meta(info_msg))

@@ -215,6 +215,13 @@ def test_sync_releases_a_waiting_depth_frame_by_its_arrival_time_without_a_newer
     assert len(static.release_waited(0, 0.1, optional=(2, 3))) == 1 and got[-1][2:] == (None, None)
 
 
+def test_the_cli_offers_the_sequence_events_the_generator_knows():
+    from spore_core.synthesis.sequence import EVENTS
+    from spore_ros.tools.commands import SEQUENCE_EVENTS
+
+    assert SEQUENCE_EVENTS == EVENTS
+
+
 def test_tracking_parameters_are_checked():
     from spore_ros.params import params_from_values
 

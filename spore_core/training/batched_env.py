@@ -1,8 +1,8 @@
 """Batched training environment: B training scenes rolled out together, one batched step for all their objects.
 
-:func:`spore_core.training.train.rollout_scene` rolls one scene out at a time: per step one policy forward pass over
-its few objects (about 4 in the training set), one surface-distance call, one expert call, one reward. Here the
-scenes of a batch are stacked into one :class:`spore_core.agent.observation.SceneTensors`
+One scene at a time (:func:`spore_core.training.train.rollout_scene`, which is this environment with B = 1) a step
+is one policy forward pass over its few objects (about 4 in the training set), one surface-distance call, one expert
+call, one reward. Here the scenes of a batch are stacked into one :class:`spore_core.agent.observation.SceneTensors`
 (:func:`spore_core.agent.observation.stack_scenes`) and run through the core's one rollout
 (:func:`spore_core.agent.rollout.rollout`), so every step is one forward pass, one surface distance (pairs only
 within a scene, each scene's plane), one expert call and one reward over all objects of all B scenes.

@@ -20,6 +20,20 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
                         help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
 
 
+#: ``--event`` choices: :data:`spore_core.synthesis.sequence.EVENTS` (not imported here: it loads pybullet)
+SEQUENCE_EVENTS = ("none", "move", "remove")
+
+
+def add_sequence_arguments(parser: argparse.ArgumentParser, what: str, detect_every: int, event: str) -> None:
+    """``--sequence`` (help ``what``), ``--detect-every`` and ``--event``: tracking sequences
+    (:mod:`spore_core.synthesis.sequence`) instead of independent frames."""
+    parser.add_argument("--sequence", action="store_true", help=what)
+    parser.add_argument("--detect-every", type=int, default=detect_every,
+                        help="--sequence: detector frames every N-th frame")
+    parser.add_argument("--event", choices=SEQUENCE_EVENTS, default=event,
+                        help="--sequence: one object moved or removed mid-sequence")
+
+
 def tool_params(tool: str, args: argparse.Namespace) -> Any:
     """The node parameters of ``args`` (:func:`spore_ros.params.tool_params`), or None after printing why not."""
     from spore_ros.params import tool_params as read

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from spore_ros.tools.commands import add_ray_arguments, ray_target
+from spore_ros.tools.commands import add_ray_arguments, add_sequence_arguments, ray_target
 
 HELP = "generate synthetic table scenes (pybullet-settled, rendered, noisy) in BOP layout with init poses"
 
@@ -29,12 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="camera views of each settled scene (>= 1)")
     parser.add_argument("--no-noise", action="store_true", help="clean depth and masks (init poses still noisy)")
     parser.add_argument("--first-scene-id", type=int, default=0, help="id of the first scene folder")
-    parser.add_argument("--sequence", action="store_true",
-                        help="each scene a tracking sequence: a camera orbiting it at 15 Hz for --frames-per-scene "
-                             "frames, init poses only every --detect-every-th frame (spore_core.synthesis.sequence)")
-    parser.add_argument("--detect-every", type=int, default=10, help="--sequence: detector frames every N-th frame")
-    parser.add_argument("--event", choices=("none", "move", "remove"), default="none",
-                        help="--sequence: one object moved or removed mid-sequence")
+    add_sequence_arguments(parser, "each scene a tracking sequence: a camera orbiting it at 15 Hz for "
+                                   "--frames-per-scene frames, init poses only every --detect-every-th frame",
+                           detect_every=10, event="none")
     add_ray_arguments(parser, "scene")
 
 

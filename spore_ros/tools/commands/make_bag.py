@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from spore_ros.tools.commands import add_sequence_arguments
+
 HELP = "write generated YCB-Video-like frames with ground truth to an MCAP bag (spore replay's input)"
 
 #: first stamp of generated bags (2023-11-14T22:13:20Z): a realistic epoch time, not 0, so that tools that
@@ -20,12 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=4, help="number of frames (>= 1)")
     parser.add_argument("--seed", type=int, default=0, help="scene generator seed")
     parser.add_argument("--max-objects", type=int, default=6, help="at most this many objects per frame")
-    parser.add_argument("--sequence", action="store_true",
-                        help="a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and initial "
-                             "poses only every --detect-every-th frame (default --out bags/sequence.mcap)")
-    parser.add_argument("--detect-every", type=int, default=6, help="--sequence: detector frames every N-th frame")
-    parser.add_argument("--event", choices=("none", "move", "remove"), default="remove",
-                        help="--sequence: one object moved or removed mid-sequence")
+    add_sequence_arguments(parser, "a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and "
+                                   "initial poses only every --detect-every-th frame (default --out bags/sequence.mcap)",
+                           detect_every=6, event="remove")
     parser.add_argument("--scale", type=float, default=0.5, help="--sequence: image scale (0.5 = 320 x 240)")
 
 
