@@ -11,7 +11,11 @@ Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the
   detections too, with ``tracking.iterations`` / ``tracking.polish_iterations``);
 - ``hold``: tracking off, ``--backend`` on detection frames only, each object's last refined pose held between;
 - ``icp_track``: tracking on, ``--backend`` on detection frames, the tuned ``icp`` backend (its own iterations)
-  from each last pose between.
+  from each last pose between;
+- ``track_late``: ``track`` with every detection ``--detection-delay`` frames late, as a detector slower than
+  ``tracking.sync_wait_s`` delivers it: its frame is tracked without it, and its mask and poses come with a
+  later frame (the node's late-detection path, :meth:`spore_core.tracking.Tracker.late_detection`). Until the
+  first detection arrives there is nothing to track (those frames count as misses).
 
 ADD AUC (YCB-V VOCap to 10 cm, objects pooled) over every frame and every ground-truth object of it (an object a
 method has no pose for yet counts as a miss). Loss detection (``track``): an event is flagged when the moved /
@@ -56,6 +60,16 @@ def sequence_messages(seq, types) -> list[tuple]:
         bf = frame_messages(types, f)
         det = bool(f.meta.get("detection", True))
         out.append((bf.depth, bf.camera_info, bf.masks if det else None, bf.initial_poses if det else None))
+    return out
+
+
+def late_messages(msgs: list[tuple], delay: int) -> list[tuple]:
+    """``msgs`` with every detection ``delay`` frames late: each frame depth and camera_info only, plus the
+    (masks, initial_poses) of the frame ``delay`` earlier when that one had a detection (else None, None)."""
+    out = []
+    for k, (depth, info, _, _) in enumerate(msgs):
+        late = msgs[k - delay][2:] if k >= delay else (None, None)
+        out.append((depth, info, None, None, *late))
     return out
 
 
@@ -149,7 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1600)
     ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
     ap.add_argument("--track-backend", default="", help="backend between detections ('' = --backend)")
-    ap.add_argument("--methods", default="track,hold,icp_track")
+    ap.add_argument("--methods", default="track,hold,icp_track,track_late")
+    ap.add_argument("--detection-delay", type=int, default=3, help="frames a detection comes late in track_late "
+                    "(3 = 200 ms at 15 Hz)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: on a shared 2-core machine a second "
                     "thread waits for a busy core)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
@@ -163,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
 
     registry, types = ycbv_registry(), rosbags_types()
     methods = {"track": (args.backend, True, args.track_backend), "hold": (args.backend, False, None),
-               "icp_track": (args.backend, True, "icp")}
+               "icp_track": (args.backend, True, "icp"), "track_late": (args.backend, True, args.track_backend)}
     chosen = [m for m in args.methods.split(",") if m]
     own = {"tracking__iterations": 0, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
     pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
@@ -179,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         line = [f"seq {k} ({event:6s} id {seq.event_id:2d} @ {seq.event_frame:3d}, "
                 f"{np.mean([len(f.object_ids) for f in seq.frames]):.1f} obj)"]
         for m in chosen:
-            run = run_method(pipes[m], seq, msgs)
+            run = run_method(pipes[m], seq, late_messages(msgs, args.detection_delay) if m == "track_late" else msgs)
             e = add_errors(seq, run, registry)
             errors[m].append(e)
             line.append(f"{m} {auc(e):5.1f}")
@@ -212,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     result["settings"] = {"sequences": args.sequences, "frames": args.frames, "detect_every": args.detect_every,
                           "objects": args.objects, "seed": args.seed, "backend": args.backend,
                           "track_backend": args.track_backend, "rate_hz": 15.0, "threads": args.threads,
+                          "detection_delay": args.detection_delay,
                           "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M")}
     print(json.dumps(result, indent=1))
     args.out.parent.mkdir(parents=True, exist_ok=True)

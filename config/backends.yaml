@@ -8,12 +8,13 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish per object
   use_scoring: true
   use_plausibility_channel: true
   polish_icp: true
-  polish_iterations: 20
+  polish_iterations: 20  # split over the stages (bench/tune_polish.py --setting iterations)
   polish_schedule: [2.0, 1.0]  # x 0.05 model diameter, coarse to fine
   polish_select: true
   polish_max_source_points: 1024  # visible-source points per object
   polish_render_stride: 2  # the visible source is ray-cast at every 2nd pixel
-  polish_voxel_m: 0.004  # target and source voxels of the polish (the baseline's 2.5 mm costs 1.5x; bench/tune_voxel.py)
+  polish_voxel_m: 0.004  # target and source voxels of the polish (the baseline's 2.5 mm costs 1.5x; bench/tune_polish.py)
+  polish_outlier_nb: 0  # no statistical outlier removal of the polish target (bench/tune_polish.py --setting outlier_nb)
 spore:  # the learned policy alone
   weights: ""
   iterations: 10

@@ -46,6 +46,7 @@
       max_step_deg: 25.0  # [0.1, 180.0]
       lost_statuses: "intersecting"  # comma-separated: intersecting, floating, unstable ("" = none)
       lost_after: 2  # [1, 1000]
+      lost_timeout_s: 10.0  # [0.0, 86400.0], a lost object is forgotten after this long; 0 = never
       sync_wait_s: 0.1  # [0.0, 10.0]
     qos:
       depth:

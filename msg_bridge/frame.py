@@ -62,9 +62,10 @@ _MISSING = (("missing_depth", "depth image"), ("missing_camera_info", "camera in
             ("missing_mask", "mask image"), ("missing_poses", "initial_poses"))
 
 
-def _require(*msgs: Any) -> None:
-    """FrameError for the first of ``msgs`` (depth, camera_info[, mask, initial_poses]) that is None."""
-    for msg, (reason, what) in zip(msgs, _MISSING):
+def _require(*msgs: Any, first: int = 0) -> None:
+    """FrameError for the first of ``msgs`` (depth, camera_info[, mask, initial_poses], from the ``first``-th of
+    those on) that is None."""
+    for msg, (reason, what) in zip(msgs, _MISSING[first:]):
         if msg is None:
             raise FrameError(reason, f"no {what} message for this frame")
 
@@ -215,3 +216,32 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
         raise
     return Frame(depth=depth, K=K, labels=labels, object_ids=np.zeros(0, np.int64), init_poses=np.zeros((0, 4, 4)),
                  stamp_ns=stamp_ns, frame_id=str(depth_msg.header.frame_id), meta=_frame_meta(info_msg))
+
+
+def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *, max_pixels: int = MAX_PIXELS,
+                            max_objects: int = MAX_OBJECTS) -> tuple[int, np.ndarray, np.ndarray]:
+    """Decode a detection without its depth frame (a late one, ``tracking.enabled``): the mask's ids and the
+    poses, checked as :func:`frame_from_messages` checks them (``frame_id``: the depth frame's, "" = any).
+
+    Returns:
+        (stamp_ns of initial_poses, ids (M,) ascending, poses (M, 4, 4) T_cam_obj).
+    Raises:
+        FrameError: missing_mask, missing_poses, bad_stamp, frame_mismatch, the image codes, no_objects,
+        too_many_objects, pose_count_mismatch and the pose codes.
+    """
+    _require(mask_msg, poses_msg, first=2)
+    stamp_ns = checked_stamp_ns(poses_msg.header, "initial_poses")
+    checked_stamp_ns(mask_msg.header, "mask")
+    other = str(poses_msg.header.frame_id)
+    if other and frame_id and other != frame_id:
+        raise FrameError("frame_mismatch", f"initial_poses frame_id {repr(bounded(other, 64))} differs from the "
+                                           f"depth image's {repr(bounded(frame_id, 64))}", stamp_ns=stamp_ns)
+    try:
+        ids = mask_ids(image_to_labels(mask_msg, max_pixels))
+        _check_ids(ids, len(poses_msg.poses), max_objects)
+        return stamp_ns, ids, pose_array_to_matrices(poses_msg)
+    except ImageError as err:
+        raise FrameError(err.code, str(err), stamp_ns=stamp_ns) from err
+    except PoseError as err:
+        raise FrameError(err.code, f"initial_poses: {err}", stamp_ns=stamp_ns) from err
+

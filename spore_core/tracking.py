@@ -13,7 +13,15 @@ from the detector's pose); a tracked object whose refined pose is *suspect* (:fu
 below ``min_score``, a per-frame pose step above ``max_step_m`` / ``max_step_deg``, a plausibility status in
 ``lost_statuses``, or no observed depth in its mask) for ``lost_after`` frames in a row is ``lost``; otherwise
 ``tracking``. ``lost`` holds until a detection names the object again: a lost object is still reported, at its
-last trusted pose, flagged, and is no longer refined (its rendered mask is left out).
+last trusted pose, flagged, and is no longer refined (its rendered mask is left out). One lost for longer than
+``lost_timeout_s`` is reported a last time and then forgotten (counted in ``Tracker.expired``): an object taken
+away is not reported at its old place forever.
+
+Late detections (:meth:`Tracker.late_detection`): a detector is slower than the camera, so its poses of frame t
+usually arrive after frame t was tracked. They re-initialise the ids they name at the next frame, each moved by
+the object's own tracked motion since t: ``T_now @ inv(T_t) @ D_t`` (the tracker's error at t, ``inv(D_t) @ T_t``,
+is what the detection corrects, and it moves with the object). Without a tracked pose near t (a new object, one
+lost since, or t older than the kept history) the detection's pose is used as it is.
 
 Rendered masks (:func:`render_track_labels`): the tracked objects' models ray-cast at their last poses
 (:func:`spore_core.scene.render.render_scene`, z-buffered), each silhouette dilated by ``mask_dilation_px`` into
@@ -22,13 +30,14 @@ unlabelled pixels and kept where the observed depth lies within ``mask_depth_gat
 """
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from spore_core.frame import Frame
-from spore_core.geometry import pose_change
+from spore_core.geometry import invert_pose, pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.scene.render import render_scene
 
@@ -49,6 +58,11 @@ class TrackingParams:
         lost_statuses: plausibility statuses that make a pose suspect (e.g. ("intersecting",)).
         lost_after: suspect frames in a row that make an object lost (>= 1).
         min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).
+        lost_timeout_s: a lost object no detection names within this many seconds (of stamps) is forgotten after
+            being reported lost in that frame; 0 = never.
+        history: tracked poses kept per object for late detections (frames).
+        late_match_s: a late detection is carried forward from the tracked pose nearest its stamp when that pose
+            is at most this far from it, seconds.
     """
 
     mask_dilation_px: int = 3
@@ -59,10 +73,15 @@ class TrackingParams:
     lost_statuses: tuple[str, ...] = ("intersecting",)
     lost_after: int = 2
     min_mask_pixels: int = 50
+    lost_timeout_s: float = 10.0
+    history: int = 90
+    late_match_s: float = 0.05
 
     def __post_init__(self) -> None:
         if self.mask_dilation_px < 0 or self.mask_depth_gate_m <= 0 or self.lost_after < 1:
             raise ValueError(f"need mask_dilation_px >= 0, mask_depth_gate_m > 0, lost_after >= 1; got {self}")
+        if self.history < 1 or not self.late_match_s >= 0 or not self.lost_timeout_s >= 0:
+            raise ValueError(f"need history >= 1, late_match_s >= 0 and lost_timeout_s >= 0; got {self}")
         if not 0.0 <= self.min_score <= 1.0 or self.max_step_m <= 0 or self.max_step_deg <= 0:
             raise ValueError(f"need min_score in [0, 1], max_step_m > 0, max_step_deg > 0; got {self}")
 
@@ -96,6 +115,9 @@ class Track:
         suspect_run: suspect frames in a row.
         T_trusted: (4, 4) its last pose that was not suspect (reported while lost).
         stamp_ns: stamp of the last frame that updated it.
+        history: (stamp_ns, (4, 4) pose) of the frames it was not lost in, oldest first (late detections).
+        reinit_ns: stamp of the frame whose detection started it.
+        lost_ns: stamp of the frame it became lost in (0 while not lost).
     """
 
     obj_id: int
@@ -104,6 +126,16 @@ class Track:
     suspect_run: int = 0
     T_trusted: np.ndarray = field(default_factory=lambda: np.eye(4))
     stamp_ns: int = 0
+    history: collections.deque = field(default_factory=collections.deque)
+    reinit_ns: int = 0
+    lost_ns: int = 0
+
+    def pose_near(self, stamp_ns: int, within_ns: int) -> np.ndarray | None:
+        """The kept pose of the frame nearest ``stamp_ns`` when at most ``within_ns`` away, else None."""
+        if not self.history:
+            return None
+        t, T = min(self.history, key=lambda h: abs(h[0] - stamp_ns))
+        return T if abs(t - stamp_ns) <= within_ns else None
 
 
 def is_suspect(ev: Evidence, p: TrackingParams) -> bool:
@@ -200,10 +232,33 @@ class Tracker:
         self.tracks: dict[int, Track] = {}
         self.losses = 0  # transitions to lost
         self.reinits = 0  # objects re-initialised by a detection
+        self.late_reinits = 0  # of those, from a late detection
+        self.expired = 0  # lost objects forgotten after lost_timeout_s
+        self._late: dict[int, np.ndarray] = {}  # id -> pose for the next frame, from late detections
 
     def reset(self) -> None:
         """Forget every track (a clock jump: the scene may have changed)."""
         self.tracks.clear()
+        self._late.clear()
+
+    def late_detection(self, stamp_ns: int, ids: np.ndarray, poses: np.ndarray) -> int:
+        """Detector poses ``poses`` (K, 4, 4) of ids ``ids`` (K,) for an earlier frame stamped ``stamp_ns``: each
+        known id is re-initialised at the next :meth:`compose` (a detection of that frame itself wins) from its pose
+        carried forward by the track's motion since ``stamp_ns`` (module docstring). An id whose track a detection
+        of a frame at or after ``stamp_ns`` started is left alone (that detection is newer). Returns the number of
+        ids taken."""
+        within = int(self.params.late_match_s * 1e9)
+        taken = 0
+        for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
+            if obj_id not in self.registry:
+                continue
+            tr = self.tracks.get(obj_id)
+            if tr is not None and tr.reinit_ns >= stamp_ns:
+                continue
+            then = None if tr is None or tr.state == LOST else tr.pose_near(int(stamp_ns), within)
+            self._late[obj_id] = D.copy() if then is None else tr.T_cam_obj @ invert_pose(then) @ D
+            taken += 1
+        return taken
 
     def compose(self, obs: Frame) -> tuple[Frame, np.ndarray, int]:
         """The frame to refine from an observation.
@@ -214,20 +269,26 @@ class Tracker:
         Returns:
             (frame, detected (M,) bool, ignored): the frame holds the detected objects at their detector poses and
             every other track at its last pose (lost ones too, unlabelled, so they pass through); tracked objects
-            the given mask does not label get their rendered mask where it is 0; ``ignored`` counts mask ids
+            the given mask does not label get their rendered mask where it is 0 (so do late detections, at their
+            carried-forward pose, which count as detected); ``ignored`` counts mask ids
             with neither a detection nor a track (their pixels are cleared).
         """
         det = {int(i): T for i, T in zip(obs.object_ids, obs.init_poses)}
+        late = {i: T for i, T in self._late.items() if i not in det}  # this frame's own detection wins
+        self._late.clear()
+        self.late_reinits += len(late)
+        det.update(late)
         labels = np.asarray(obs.labels).astype(np.int32, copy=True)
         given = set(np.unique(labels).tolist()) - {0}
         tracked = {i: t for i, t in self.tracks.items() if i not in det}
         stray = [i for i in given if i not in det and (i not in tracked or tracked[i].state == LOST)]
         if stray:
             labels[np.isin(labels, stray)] = 0
-        render = [i for i, t in sorted(tracked.items()) if t.state != LOST and i not in given and i in self.registry]
+        start = {**{i: t.T_cam_obj for i, t in tracked.items() if t.state != LOST}, **late}
+        render = [i for i in sorted(start) if i not in given and i in self.registry]
         if render:
-            r = render_track_labels(obs, self.registry, np.array(render),
-                                    np.stack([tracked[i].T_cam_obj for i in render]), self.params)
+            r = render_track_labels(obs, self.registry, np.array(render), np.stack([start[i] for i in render]),
+                                    self.params)
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
@@ -264,7 +325,8 @@ class Tracker:
                 if obj_id not in self.registry:
                     states.append(REINITIALISED)
                     continue
-                tr = self.tracks[obj_id] = Track(obj_id, out_poses[i].copy(), T_trusted=out_poses[i].copy())
+                tr = self.tracks[obj_id] = Track(obj_id, out_poses[i].copy(), T_trusted=out_poses[i].copy(),
+                                                 reinit_ns=int(frame.stamp_ns))
                 self.reinits += 1
                 state, run = next_state(tr.state, 0, None, p, reinit=True)
             else:
@@ -272,12 +334,21 @@ class Tracker:
                               bool(refined[i]))
                 state, run = next_state(tr.state, tr.suspect_run, None if tr.state == LOST else ev, p)
                 if state == LOST:
-                    self.losses += tr.state != LOST
+                    if tr.state != LOST:
+                        self.losses += 1
+                        tr.lost_ns = int(frame.stamp_ns)
                     out_poses[i] = tr.T_trusted
                 elif run == 0:
                     tr.T_trusted = out_poses[i].copy()
             tr.state, tr.suspect_run, tr.stamp_ns = state, run, frame.stamp_ns
             tr.T_cam_obj = out_poses[i].copy()
+            if state != LOST:
+                tr.history.append((int(frame.stamp_ns), tr.T_cam_obj))
+                while len(tr.history) > p.history:
+                    tr.history.popleft()
+            elif p.lost_timeout_s > 0 and frame.stamp_ns - tr.lost_ns > p.lost_timeout_s * 1e9:
+                del self.tracks[obj_id]  # reported lost in this frame, then forgotten
+                self.expired += 1
             states.append(state)
         return TrackUpdate(states, out_poses, scores)
 

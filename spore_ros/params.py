@@ -155,6 +155,9 @@ def _tracking_specs() -> list[ParamSpec]:
                   "unstable; '' = none)"),
         ParamSpec("tracking.lost_after", d.lost_after, "suspect frames in a row after which an object is lost",
                   1, 1000),
+        ParamSpec("tracking.lost_timeout_s", d.lost_timeout_s,
+                  "a lost object no detection names for this long (seconds of stamps) is reported a last time and then "
+                  "forgotten (counted in track.expired); 0 = never", 0.0, 86400.0),
         ParamSpec("tracking.sync_wait_s", 0.1,
                   "the node processes a depth frame without masks / initial_poses this long (seconds) after it "
                   "arrived when nothing matched it", 0.0, 10.0),
@@ -173,7 +176,8 @@ def tracking_params(v: Mapping[str, Any]) -> TrackingParams | None:
     return TrackingParams(mask_dilation_px=v["tracking.mask_dilation_px"],
                           mask_depth_gate_m=v["tracking.mask_depth_gate_m"], min_score=v["tracking.min_score"],
                           max_step_m=v["tracking.max_step_m"], max_step_deg=v["tracking.max_step_deg"],
-                          lost_statuses=statuses, lost_after=v["tracking.lost_after"])
+                          lost_statuses=statuses, lost_after=v["tracking.lost_after"],
+                          lost_timeout_s=v["tracking.lost_timeout_s"])
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = _specs()

@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.contract import NODE_NAME
-from msg_bridge.frame import MAX_OBJECTS, frame_from_messages, observation_from_messages, output_header
+from msg_bridge.frame import (
+    MAX_OBJECTS, detection_from_messages, frame_from_messages, observation_from_messages, output_header,
+)
 from msg_bridge.images import MAX_PIXELS
 from msg_bridge.markers import MAX_TRIANGLES
 from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK, OutputBuilder
@@ -236,14 +238,19 @@ class RefinePipeline:
         if self.tracker is not None:
             self.tracker.reset()
 
-    def process(self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> PipelineResult:
-        """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises."""
+    def process(self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, late_mask: Any = None,
+                late_poses: Any = None) -> PipelineResult:
+        """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises.
+
+        Tracking on, ``late_mask`` / ``late_poses`` are a detection of an earlier frame that came after that frame
+        was tracked (:meth:`spore_core.tracking.Tracker.late_detection`); one that does not decode is counted as
+        ``warnings.late_detection_<reason>`` and the frame refined without it."""
         t0 = time.perf_counter()
         self.stats.frames_in += 1
         res = PipelineResult(ok=False, source=self, backend=str(getattr(self.refiner, "name", "?")),
                              header=output_header(depth_msg, info_msg, mask_msg, poses_msg))
         try:
-            self._refine(res, depth_msg, info_msg, mask_msg, poses_msg)
+            self._refine(res, depth_msg, info_msg, mask_msg, poses_msg, (late_mask, late_poses))
             res.ok = True
         except FrameError as rej:
             res.reason, res.detail = rej.reason, rej.detail
@@ -256,7 +263,8 @@ class RefinePipeline:
         self._count(res)
         return res
 
-    def _refine(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any) -> None:
+    def _refine(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any,
+                late: tuple[Any, Any] = (None, None)) -> None:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
         kw = dict(max_pixels=self.params.max_pixels, max_objects=self.params.max_objects, not_before_ns=not_before)
@@ -266,6 +274,8 @@ class RefinePipeline:
             frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **kw)
         backend = self.refiner
         if self.tracker is not None:
+            if late[1] is not None:
+                self._late_detection(*late, frame)
             frame, detected, ignored = self.tracker.compose(frame)
             if ignored:
                 self._warn_once("untracked_mask_id", ignored, f"frame {frame.stamp_ns}: {ignored} mask id(s) with "
@@ -284,6 +294,18 @@ class RefinePipeline:
             t = time.perf_counter()
             self._track(res, fr, detected)
             res.timings_ms["track"] = (time.perf_counter() - t) * 1000.0
+
+    def _late_detection(self, mask_msg: Any, poses_msg: Any, frame: Frame) -> None:
+        """Hand a late detection to the tracker; one that does not decode is counted and logged once per reason."""
+        try:
+            stamp_ns, ids, poses = detection_from_messages(mask_msg, poses_msg, frame.frame_id,
+                                                           max_pixels=self.params.max_pixels,
+                                                           max_objects=self.params.max_objects)
+        except FrameError as err:
+            self._warn_once(f"late_detection_{err.reason}", 1, f"frame {frame.stamp_ns}: late detection ignored: "
+                            f"{err.reason}: {err.detail}")
+            return
+        self.tracker.late_detection(stamp_ns, ids, poses)
 
     def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
         """Advance the tracks; lost objects are reported at their last trusted pose, the tracker's scores fill
@@ -355,12 +377,14 @@ class RefinePipeline:
 
     def _tracking_values(self, res: PipelineResult) -> dict[str, int]:
         """Node status values of tracking: objects per state in this frame (``track.<state>``) and, over the
-        pipeline's life, ``track.losses`` (objects that became lost) and ``track.reinits``."""
+        pipeline's life, ``track.losses`` (objects that became lost), ``track.reinits`` (of them
+        ``track.late_reinits`` from late detections) and ``track.expired`` (lost objects forgotten)."""
         if self.tracker is None:
             return {}
         states = res.track_states or []
         out = {f"track.{s}": sum(x == s for x in states) for s in TRACK_STATES}
-        out.update({"track.losses": self.tracker.losses, "track.reinits": self.tracker.reinits})
+        out.update({"track.losses": self.tracker.losses, "track.reinits": self.tracker.reinits,
+                    "track.late_reinits": self.tracker.late_reinits, "track.expired": self.tracker.expired})
         return out
 
 

@@ -87,3 +87,29 @@ def test_a_new_detection_reinitialises_the_objects_it_names(tracking_node):
     again = _states(harness, s2)
     assert {again[i] for i in named} == {"reinitialised"}
     assert set(tracked) <= set(again) and all(again[i] in TRACK_STATES for i in set(again) - named)
+
+
+def test_a_detection_that_comes_after_its_frame_was_tracked_reinitialises_at_the_next_frame(tracking_node):
+    """A detector slower than tracking.sync_wait_s: its mask and poses for frame s1 arrive after s1 was tracked
+    (refused by the synchroniser as out of order). They are held, not lost, and re-initialise the ids they name
+    at the next frame, s2; the node status counts them in track.late_reinits."""
+    harness, _, frames = tracking_node
+    bf = frames[2 % len(frames)]
+    named = set(mask_ids(image_to_labels(bf.masks)).tolist())
+    base = max(f.stamp_ns for f in frames) + 30 * 1_000_000_000
+    s0, s1, s2 = base, base + 66_666_667, base + 133_333_334
+    harness.publish(set_stamp(frame_msgs(bf), s0))
+    harness.wait(lambda: harness.poses_at(s0), RESULT_TIMEOUT_S, "the first detection")
+    before = harness.node_values()
+    harness.publish(set_stamp(frame_msgs(bf), s1), roles=("depth", "camera_info"))
+    harness.wait(lambda: harness.poses_at(s1), RESULT_TIMEOUT_S, "the tracked frame")
+    assert "reinitialised" not in {_states(harness, s1)[i] for i in named}
+    harness.publish(set_stamp(frame_msgs(bf), s1), roles=("masks", "initial_poses"))  # the detector, late
+    harness.publish(set_stamp(frame_msgs(bf), s2), roles=("depth", "camera_info"))
+    harness.wait(lambda: harness.poses_at(s2), RESULT_TIMEOUT_S, "the frame after the late detection")
+    assert {_states(harness, s2)[i] for i in named} == {"reinitialised"}
+    values = harness.frame_diagnostics(s2)[0]["values"]
+    assert int(values["track.late_reinits"]) - int(before.get("track.late_reinits", 0)) == len(named)
+    after = harness.node_values()
+    refused = [k for k in set(before) | set(after) if k.startswith("lost.") and ("out_of_order" in k or "late" in k)]
+    assert all(after.get(k) == before.get(k) for k in refused), (before, after)  # held and used, not lost

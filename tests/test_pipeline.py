@@ -504,3 +504,21 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
     assert values["backend"] == name
     if name != "init":  # every refining backend's plausibility time is reported, wherever it was computed
         assert float(values["ms_plausibility"]) > 0.0
+
+
+def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_costing_the_frame(registry, bag_frames):
+    """Tracking on: the late mask + poses of an earlier frame, given with a depth-only frame, re-initialise the
+    ids they name there; one whose pose count does not match its mask is counted as a warning and the frame is
+    tracked all the same."""
+    from spore_core.tracking import TrackingParams
+
+    pipe = fast_pipeline(registry, tracking=TrackingParams())
+    msgs = msgs_of(bag_frames[0])
+    n = len(msgs[3].poses)
+    assert pipe.process(*with_stamp(msgs, 1_000_000_000)).ok
+    depth_only = with_stamp(msgs, 1_066_666_667)[:2] + [None, None]
+    res = pipe.process(*depth_only, *_drop_last_pose(with_stamp(msgs, 1_033_333_333))[2:])
+    assert res.ok and set(res.track_states) <= {"tracking", "lost"}
+    assert pipe.stats.warnings["late_detection_pose_count_mismatch"] == 1
+    res = pipe.process(*with_stamp(msgs, 1_133_333_334)[:2], None, None, *with_stamp(msgs, 1_100_000_000)[2:])
+    assert res.ok and res.track_states == ["reinitialised"] * n and pipe.tracker.late_reinits == n

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from spore_core.geometry import euler_xyz_to_matrix, make_pose
 from spore_core.tracking import (
     LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, is_suspect, next_state,
     render_track_labels,
@@ -115,6 +116,64 @@ def test_a_detection_reinitialises_only_the_ids_it_names(registry, removal):
         assert np.sum(frame.labels == i) > 50
     up = tracker.update(frame, frame.init_poses, ["plausible"] * n, np.ones(n, bool), detected)
     assert up.states == [REINITIALISED] + [TRACKING] * (n - 1)
+
+
+poses = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.array(a)), np.array(t)),
+                  st.tuples(*[st.floats(-3.1, 3.1)] * 3), st.tuples(*[st.floats(-0.5, 0.5)] * 3))
+
+
+def _observation(f, stamp_ns: int):
+    """The depth of frame ``f`` with no mask and no detection (a depth-only frame)."""
+    from spore_core.frame import Frame
+
+    return Frame(depth=f.depth, K=f.K, labels=np.zeros_like(f.labels), object_ids=np.zeros(0, np.int64),
+                 init_poses=np.zeros((0, 4, 4)), stamp_ns=stamp_ns)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(poses, min_size=3, max_size=3), poses, st.integers(-20_000_000, 20_000_000))
+def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, removal, camera, error, jitter):
+    """The camera moves (object poses P0, P1, P2 at three frames), the track is off by the same object-frame
+    error E throughout (tracked Q = P E); the detector's exact pose of frame 0, arriving at frame 2 with a stamp
+    within late_match_s, re-initialises the object at the next frame exactly at P2."""
+    from collections import deque
+
+    from spore_core.tracking import Track
+
+    f = removal.frames[0]
+    obj_id = int(f.object_ids[0])
+    P = [f.gt_poses[0] @ c for c in camera]
+    tracker = Tracker(registry)
+    stamps = [1_000_000_000 + k * 66_666_667 for k in range(3)]
+    tracker.tracks[obj_id] = Track(obj_id, P[2] @ error, TRACKING, history=deque(
+        (t, p @ error) for t, p in zip(stamps, P)), reinit_ns=stamps[0] - 10**9)
+    assert tracker.late_detection(stamps[0] + jitter, np.array([obj_id, 999]), np.stack([P[0], P[0]])) == 1
+    frame, detected, _ = tracker.compose(_observation(f, stamps[2] + 66_666_667))
+    k = list(frame.object_ids).index(obj_id)
+    assert detected[k] and tracker.late_reinits == 1
+    np.testing.assert_allclose(frame.init_poses[k], P[2], atol=1e-9)
+    again, detected, _ = tracker.compose(_observation(f, stamps[2] + 133_333_334))  # used once
+    assert not detected.any()
+
+
+def test_a_late_detection_without_a_tracked_pose_near_its_stamp_or_older_than_the_track_is_taken_as_is_or_left(
+        registry, removal):
+    f = removal.frames[0]
+    tracker = Tracker(registry)
+    n = len(f.object_ids)
+    f0 = _observation(f, 2_000_000_000)
+    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
+    tracker.update(*tracker.compose(f0)[:1], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    D = f.gt_poses[:2].copy()
+    D[:, 0, 3] += 0.01
+    # stamp 1 s before any tracked pose: the detection's pose as it is; stamp before the track's own
+    # re-initialisation: left alone (the detection that started the track is newer)
+    assert tracker.late_detection(f0.stamp_ns - 1_000_000_000, f.object_ids[:2], D) == 0
+    tracker.tracks[int(f.object_ids[1])].reinit_ns = 0
+    assert tracker.late_detection(f0.stamp_ns - 1_000_000_000, f.object_ids[1:2], D[1:2]) == 1
+    frame, detected, _ = tracker.compose(_observation(f, f0.stamp_ns + 66_666_667))
+    assert detected.tolist() == [False, True] + [False] * (n - 2)
+    np.testing.assert_allclose(frame.init_poses[1], D[1])
 
 
 def _run(pipe, seq, types):
@@ -232,3 +291,55 @@ def test_tracking_parameters_are_checked():
         params_from_values({"tracking.enabled": True, "tracking.lost_statuses": "wobbly"})
     with pytest.raises(ValueError, match="tracking.min_score"):
         params_from_values({"tracking.enabled": True, "tracking.min_score": 1.5})
+
+
+def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_reported():
+    from types import SimpleNamespace
+
+    from spore_ros.node.sync import LateDetections
+
+    def msg(name: str, stamp: int):
+        return SimpleNamespace(name=name, header=SimpleNamespace(stamp=SimpleNamespace(sec=0, nanosec=stamp)))
+
+    passed = []
+    late = LateDetections(2, 3, slop_ns=10, keep=2, on_discard=lambda i, m, why, miss: passed.append((m.name, why)))
+    late.filter(2, msg("m100", 100), "out_of_order", ())
+    late.filter(3, msg("p95", 95), "out_of_order", ())
+    late.filter(3, msg("p50", 50), "passed_over", ())  # not late: the owner's to count
+    late.filter(0, msg("d10", 10), "out_of_order", ())  # a late depth frame is not a detection
+    assert passed == [("p50", "passed_over"), ("d10", "out_of_order")]
+    late.filter(2, msg("m200", 200), "out_of_order", ())
+    late.filter(2, msg("m300", 300), "out_of_order", ())  # three masks held, keep = 2: m100 leaves unpaired
+    assert passed[-1] == ("m100", "late_unpaired")
+    late.filter(3, msg("p205", 205), "out_of_order", ())
+    late.filter(3, msg("p305", 305), "out_of_order", ())
+    assert [m.name for m in late.take()] == ["m300", "p305"]  # the newest pair; the older ones leave
+    assert sorted(passed[-3:]) == [("m200", "late_unpaired"), ("p205", "late_unpaired"), ("p95", "late_unpaired")]
+    assert late.take() is None
+    assert late.attach(("d", "i", None, None)) == ("d", "i", None, None, None, None)
+    off = LateDetections(2, 3, slop_ns=10, enabled=False, on_discard=lambda *a: passed.append(a[2]))
+    off.filter(2, msg("m400", 400), "out_of_order", ())
+    assert passed[-1] == "out_of_order" and off.attach(("d",)) == ("d",)
+
+
+def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detection_brings_it_back(
+        registry, removal):
+    f = removal.frames[0]
+    n = len(f.object_ids)
+    tracker = Tracker(registry, TrackingParams(lost_after=1, lost_timeout_s=0.5))
+    t0 = 5_000_000_000
+    det = _observation(f, t0)
+    det.object_ids, det.init_poses, det.labels = f.object_ids, f.gt_poses, f.labels
+    frame, detected, _ = tracker.compose(det)
+    tracker.update(frame, f.gt_poses, ["plausible"] * n, np.ones(n, bool), detected)
+    unseen = np.zeros(n, bool)  # nothing observed any more: every object suspect, lost after one frame
+    seen = []
+    for dt in (0.1, 0.3, 0.6, 0.7, 0.8):
+        frame, detected, _ = tracker.compose(_observation(f, t0 + int(dt * 1e9)))
+        up = tracker.update(frame, frame.init_poses, ["plausible"] * len(frame.object_ids),
+                            unseen[:len(frame.object_ids)], detected)
+        seen.append((len(frame.object_ids), set(up.states)))
+    # lost at 0.1 s; reported at 0.3, 0.6 (0.5 s after the loss) and a last time at 0.7 s; then forgotten
+    assert seen[:4] == [(n, {LOST})] * 4 and seen[4] == (0, set()) and tracker.expired == n
+    frame, detected, _ = tracker.compose(det)
+    assert detected.all() and len(frame.object_ids) == n  # a detection brings them back

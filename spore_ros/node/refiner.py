@@ -19,9 +19,9 @@ reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined +
 Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
 (``rejected.stale``); ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
 
-Run: ``python -m spore_ros.node.refiner [--ros-args ...]``, ``.venv/bin/refiner`` or ``ros2 run spore_ros refiner``.
-``config/refiner.yaml`` from the package share directory is loaded first unless ``--params-file`` is given, and
-``config/fastdds.xml`` is the Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`).
+Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_ros.node.refiner``; the share
+directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
+Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`).
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ from spore_ros import params as node_params
 from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
 from spore_ros.node.startup import use_fastdds_profile, with_default_params
-from spore_ros.node.sync import KeepLatestWorker, make_input_sync, stamp_to_ns
+from spore_ros.node.sync import KeepLatestWorker, LateDetections, make_input_sync, stamp_to_ns
 from spore_ros.node.worker import WorkerDied, WorkerReply, WorkerStopped, WorkerTimeout, make_worker
 
 
@@ -83,19 +83,20 @@ class RefinerNode(Node):
         log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
+        self._late = LateDetections(MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard,
+                                    enabled=p.tracking is not None)  # detections after their frame was tracked
         self._sync = make_input_sync(p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched,
-                                     on_discard=self._on_discard)
+                                     on_discard=self._late.filter)
         self._queue = KeepLatestWorker(self._process, on_replaced=self._on_replaced,
                                        on_error=self._on_worker_error, name="spore-refine")
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
-        warn = log.warning
         self._subs = {
             name: self.create_subscription(
                 RCLPY_TYPES.cls(typename), name, functools.partial(self._on_input, i),
                 make_qos(p.qos[name].reliability, p.qos[name].depth),
-                event_callbacks=subscription_events(name, warn, self._incidents))
+                event_callbacks=subscription_events(name, log.warning, self._incidents))
             for i, (name, typename) in enumerate(INPUTS.items())
         }
         skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
@@ -175,6 +176,7 @@ class RefinerNode(Node):
     # ------------------------------------------------------------------------------------------ worker
     def _process(self, item: tuple[tuple[Any, ...], float, int]) -> None:
         msgs, t_matched, epoch = item
+        msgs = self._late.attach(msgs)  # tracking: with the newest late detection
         t0 = time.monotonic()
         reply = self._refine(msgs, epoch)
         if reply is None:
@@ -254,9 +256,8 @@ class RefinerNode(Node):
             self.get_logger().warning(text, throttle_duration_sec=self.params.watchdog_timeout_s)
 
     def destroy_node(self) -> None:
-        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker process
-        # is told to stop and killed after 0.3 s, the worker thread is a daemon, and a frame still refining is
-        # dropped (its publishers are gone anyway)
+        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker process is
+        # told to stop and killed after 0.3 s, the thread is a daemon, a frame still refining is dropped
         self.refiner.close(timeout_s=0.3)
         self._queue.stop(timeout_s=0.5)
         if not self._queue.idle():
@@ -295,6 +296,5 @@ if __name__ == "__main__":
     status = main()
     # skip interpreter teardown (1-2 s with Open3D / torch loaded, and a daemon worker may still be inside
     # native code): everything that must be flushed or closed was, in main()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    sys.stdout.flush(), sys.stderr.flush()
     os._exit(status)

@@ -48,7 +48,8 @@ MatchedSet = tuple[Any, ...]
 
 #: why a message left the synchroniser without being part of a set
 #: (``no_static``: :class:`StaticInputSync` matched a set but holds no message of the static input for it)
-DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static")
+#: (``late_unpaired``: :class:`LateDetections` let a late mask or initial_poses go without its partner)
+DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static", "late_unpaired")
 #: backwards arrivals in a row that reset the synchroniser
 RESET_RUN = 3
 
@@ -494,6 +495,63 @@ def describe_stats(stats: SyncStats, names: Sequence[str]) -> dict[str, int]:
         for name, n in zip(names, getattr(stats, key)):
             out[f"{key}.{name}"] = int(n)
     return out
+
+
+class LateDetections:
+    """Masks and initial_poses that came after their depth frame was processed (the synchroniser refused them out
+    of order), tracking on: paired by stamp within ``slop_ns``, the newest pair goes with the next processed frame
+    as a late detection (:meth:`attach`; :meth:`spore_core.tracking.Tracker.late_detection`).
+
+    It sits between the synchroniser's ``on_discard`` and the owner's (:meth:`filter`): every message it does not
+    hold goes on to ``on_discard``, and so does a held one that leaves unpaired (pushed out of the ``keep`` held
+    per input, or older than the pair taken), as ``late_unpaired``. ``enabled`` False (tracking off) holds
+    nothing. Thread-safe.
+
+    Args:
+        mask_index, poses_index: the input indices of masks and initial_poses.
+    """
+
+    def __init__(self, mask_index: int, poses_index: int, slop_ns: int, *,
+                 on_discard: Callable[[int, Any, str, tuple[int, ...]], None], enabled: bool = True,
+                 keep: int = 4) -> None:
+        self.indices = (int(mask_index), int(poses_index))
+        self.slop_ns, self.keep, self.enabled, self.on_discard = int(slop_ns), int(keep), bool(enabled), on_discard
+        self._held: dict[int, dict[int, Any]] = {i: {} for i in self.indices}  # index -> stamp -> msg
+        self._lock = threading.Lock()
+
+    def filter(self, index: int, msg: Any, why: str, missing: tuple[int, ...]) -> None:
+        """The synchroniser's ``on_discard``: hold a late mask or initial_poses (``out_of_order``), pass on the rest."""
+        if not (self.enabled and why == "out_of_order" and index in self.indices):
+            self.on_discard(index, msg, why, missing)
+            return
+        with self._lock:
+            held = self._held[index]
+            held[stamp_to_ns(msg.header.stamp)] = msg
+            out = [(index, held.pop(min(held)))] if len(held) > self.keep else []
+        self._unpaired(out)
+
+    def take(self) -> tuple[Any, Any] | None:
+        """The newest held (mask, initial_poses) pair, or None; held messages older than it leave unpaired."""
+        masks, poses = (self._held[i] for i in self.indices)
+        with self._lock:
+            pairs = [(tp, tm) for tp in poses for tm in masks if abs(tp - tm) <= self.slop_ns]
+            if not pairs:
+                return None
+            tp, tm = max(pairs)
+            pair = (masks.pop(tm), poses.pop(tp))
+            out = [(i, q.pop(t)) for i, q, cut in zip(self.indices, (masks, poses), (tm, tp))
+                   for t in sorted(q) if t < cut]
+        self._unpaired(out)
+        return pair
+
+    def attach(self, msgs: tuple[Any, ...]) -> tuple[Any, ...]:
+        """``msgs`` (one input set) + the late (mask, initial_poses) pair of :meth:`take` or (None, None); ``msgs``
+        as they are when not enabled."""
+        return msgs + (self.take() or (None, None)) if self.enabled else msgs
+
+    def _unpaired(self, out: list[tuple[int, Any]]) -> None:
+        for index, msg in out:
+            self.on_discard(index, msg, "late_unpaired", ())
 
 
 class KeepLatestWorker:

@@ -172,7 +172,8 @@ class _FrameRunner:
         spec = resolve_registry(p.registry) if registry is None else ""
         self.pipeline = make_pipeline(p, config.node_name, registry=registry, backend=backend)
         self.types = RCLPY_TYPES
-        self.classes = [RCLPY_TYPES.cls(t) for t in INPUTS.values()]
+        # the inputs, then a late detection's mask and initial_poses (tracking on)
+        self.classes = [RCLPY_TYPES.cls(t) for t in (*INPUTS.values(), INPUTS["masks"], INPUTS["initial_poses"])]
         self._decode = decode
         self._encode = encode
         self.epoch = 0
