@@ -7,7 +7,8 @@ The frames are generated at run time from ``--seed`` (never stored), and every m
 one run. Columns: ADD / AD / ADI AUC (YCB-V toolbox VOCap to 10 cm, mean over object classes), AD recall at
 0.1d / 0.05d / 0.02d, rate of physically plausible objects (when ``spore_core.assessment.plausibility`` exists), mean
 latency per frame and per object, and ``share_ad_over_01d`` (objects with AD above 0.1 d: the tail). All accuracy
-and plausibility columns are percent.
+and plausibility columns are percent; ``plausible_rate_gt`` counts only the objects whose ground-truth pose is
+plausible (a scene's piles and overhangs can make a correct pose unstable or floating).
 
 ``--tail heavy`` redraws the initial poses of the same frames from the heavy-tail profile
 (:func:`spore_core.synthesis.init_error.heavy_init_pose`: flips the geometry can tell, 45-75 degree rotations,
@@ -100,7 +101,7 @@ DEFAULT_HELDOUT_FRAMES = 20
 
 COLUMNS = (
     "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-    "plausible_rate", "ms_per_frame", "ms_per_object", "share_ad_over_01d",
+    "plausible_rate", "plausible_rate_gt", "ms_per_frame", "ms_per_object", "share_ad_over_01d",
 )
 
 
@@ -150,16 +151,19 @@ def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[
     return registry, frames
 
 
-def _plausibility_rate(frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]) -> float | None:
-    """Percent of objects whose pose is physically plausible, None until spore_core.assessment.plausibility exists."""
-    try:
-        from spore_core.assessment.plausibility import evaluate_frame
-    except ImportError:
-        return None
-    flags = []
+def _plausibility_rates(frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]
+                        ) -> tuple[float | None, float | None]:
+    """Percent of objects whose pose is physically plausible: of all objects, and of those whose ground-truth pose
+    is plausible (issue 15's measure: the others cannot be made plausible by a correct pose)."""
+    from spore_core.assessment.plausibility import evaluate_frame
+
+    flags, gt_flags = [], []
     for frame, P in zip(frames, poses):
         flags += [rec.plausible is True for rec in evaluate_frame(frame, registry, P)]
-    return float(100.0 * np.mean(flags)) if flags else None
+        gt_flags += [rec.plausible is True for rec in evaluate_frame(frame, registry, frame.gt_poses)]
+    flags, gt_flags = np.array(flags, bool), np.array(gt_flags, bool)
+    pct = lambda x: float(100.0 * np.mean(x)) if len(x) else None  # noqa: E731
+    return pct(flags), pct(flags[gt_flags])
 
 
 def evaluate_method(
@@ -181,7 +185,8 @@ def evaluate_method(
         errors.append(pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry, ad_symmetric_ids))
     all_errors = PoseErrors.concatenate(errors)
     row: dict[str, float | None] = dict(summarize(all_errors))
-    row["plausible_rate"] = _plausibility_rate(frames, registry, poses) if plausibility else None
+    row["plausible_rate"], row["plausible_rate_gt"] = (_plausibility_rates(frames, registry, poses) if plausibility
+                                                       else (None, None))
     row["ms_per_frame"] = 1e3 * total_s / max(len(frames), 1)
     row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
     row["share_ad_over_01d"] = share_above(all_errors.ad, all_errors.diameters, 0.1)

@@ -38,7 +38,7 @@
       enabled: false
       backend: ""  # "" = refiner.backend, or a backend name (the one of frames without detections)
       iterations: 3  # [0, 1000], the tracking backend's policy (or ICP) iterations; 0 = its own
-      polish_iterations: 6  # [0, 1000], spore_icp's ICP polish iterations between detections; 0 = its own
+      polish_iterations: 4  # [0, 1000], spore_icp's ICP polish iterations between detections (finest stage); 0 = its own
       mask_dilation_px: 3  # [0, 100]
       mask_depth_gate_m: 0.03  # [0.001, 10.0]
       min_score: 0.35  # [0.0, 1.0]

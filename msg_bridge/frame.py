@@ -18,7 +18,7 @@ from msg_bridge.camera_info import CameraInfoError, camera_info_to_K, validate_i
 from msg_bridge.headers import stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.poses import PoseError, pose_array_to_matrices
-from spore_core.frame import Frame
+from spore_core.frame import Frame, label_ids
 from spore_core.refine.api import FrameError
 from spore_core.text import bounded
 
@@ -101,10 +101,7 @@ def _decode_images(depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
     return depth, labels, K
 
 
-def mask_ids(labels: np.ndarray) -> np.ndarray:
-    """(M,) ascending non-zero ids of a label image, int64."""
-    ids = np.unique(labels)
-    return ids[ids != 0].astype(np.int64)
+mask_ids = label_ids  #: (M,) ascending non-zero ids of a label image (:func:`spore_core.frame.label_ids`)
 
 
 def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
@@ -219,12 +216,12 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
 
 
 def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *, max_pixels: int = MAX_PIXELS,
-                            max_objects: int = MAX_OBJECTS) -> tuple[int, np.ndarray, np.ndarray]:
+                            max_objects: int = MAX_OBJECTS) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Decode a detection without its depth frame (a late one, ``tracking.enabled``): the mask's ids and the
     poses, checked as :func:`frame_from_messages` checks them (``frame_id``: the depth frame's, "" = any).
 
     Returns:
-        (stamp_ns of initial_poses, ids (M,) ascending, poses (M, 4, 4) T_cam_obj).
+        (stamp_ns of initial_poses, labels (H, W), ids (M,) ascending, poses (M, 4, 4) T_cam_obj).
     Raises:
         FrameError: missing_mask, missing_poses, bad_stamp, frame_mismatch, the image codes, no_objects,
         too_many_objects, pose_count_mismatch and the pose codes.
@@ -237,9 +234,10 @@ def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *
         raise FrameError("frame_mismatch", f"initial_poses frame_id {repr(bounded(other, 64))} differs from the "
                                            f"depth image's {repr(bounded(frame_id, 64))}", stamp_ns=stamp_ns)
     try:
-        ids = mask_ids(image_to_labels(mask_msg, max_pixels))
+        labels = image_to_labels(mask_msg, max_pixels)
+        ids = mask_ids(labels)
         _check_ids(ids, len(poses_msg.poses), max_objects)
-        return stamp_ns, ids, pose_array_to_matrices(poses_msg)
+        return stamp_ns, labels, ids, pose_array_to_matrices(poses_msg)
     except ImageError as err:
         raise FrameError(err.code, str(err), stamp_ns=stamp_ns) from err
     except PoseError as err:

@@ -63,6 +63,13 @@ class Frame:
         return backproject(self.depth, self.K, self.object_mask(obj_id))
 
 
+def label_ids(labels: np.ndarray) -> np.ndarray:
+    """(M,) ascending non-zero ids of an (H, W) label image, int64 (the unique values of the labelled pixels only:
+    the background is most of an image, and sorting it costs more than everything else)."""
+    labels = np.asarray(labels)
+    return np.unique(labels[labels != 0]).astype(np.int64)
+
+
 def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pinhole back-projection of given pixels: the one place spore turns pixels and depths into points.
 

@@ -20,8 +20,9 @@ away is not reported at its old place forever.
 Late detections (:meth:`Tracker.late_detection`): a detector is slower than the camera, so its poses of frame t
 usually arrive after frame t was tracked. They re-initialise the ids they name at the next frame, each moved by
 the object's own tracked motion since t: ``T_now @ inv(T_t) @ D_t`` (the tracker's error at t, ``inv(D_t) @ T_t``,
-is what the detection corrects, and it moves with the object). Without a tracked pose near t (a new object, one
-lost since, or t older than the kept history) the detection's pose is used as it is.
+is what the detection corrects, and it moves with the object). An object without a tracked pose near t (new, or
+lost since) is moved by the scene's motion instead: the medoid of the other objects' motions, i.e. the camera's
+when most objects stand still; with nothing tracked at t the detection's pose is used as it is.
 
 Rendered masks (:func:`render_track_labels`): the tracked objects' models ray-cast at their last poses
 (:func:`spore_core.scene.render.render_scene`, z-buffered), each silhouette dilated by ``mask_dilation_px`` into
@@ -36,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from spore_core.frame import Frame
+from spore_core.frame import Frame, label_ids
 from spore_core.geometry import invert_pose, pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.scene.render import render_scene
@@ -173,6 +174,18 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
+def _medoid_motion(motions: list[np.ndarray]) -> np.ndarray | None:
+    """The (4, 4) motion of ``motions`` closest to all others (sum of translation metres + rotation radians x 0.1 m):
+    the camera's motion when most objects stand still, robust to a moved one; None for none."""
+    if not motions:
+        return None
+    M = np.stack(motions)
+    dt = np.linalg.norm(M[:, None, :3, 3] - M[None, :, :3, 3], axis=-1)
+    cos = (np.einsum("aij,bij->ab", M[:, :3, :3], M[:, :3, :3]) - 1.0) / 2.0
+    cost = dt + 0.1 * np.arccos(np.clip(cos, -1.0, 1.0))
+    return M[int(np.argmin(cost.sum(axis=1)))]
+
+
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
                         p: TrackingParams) -> np.ndarray:
     """(H, W) int32 labels of objects ``ids`` (K,) at ``poses`` (K, 4, 4) rendered with ``frame.K``: z-buffered
@@ -248,15 +261,19 @@ class Tracker:
         of a frame at or after ``stamp_ns`` started is left alone (that detection is newer). Returns the number of
         ids taken."""
         within = int(self.params.late_match_s * 1e9)
+        motion = {}  # id -> T_now inv(T_then) of the objects tracked at stamp_ns and now
+        for obj_id, tr in self.tracks.items():
+            then = None if tr.state == LOST else tr.pose_near(int(stamp_ns), within)
+            if then is not None:
+                motion[obj_id] = tr.T_cam_obj @ invert_pose(then)
+        scene = _medoid_motion(list(motion.values()))
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
-            if obj_id not in self.registry:
-                continue
             tr = self.tracks.get(obj_id)
-            if tr is not None and tr.reinit_ns >= stamp_ns:
+            if obj_id not in self.registry or (tr is not None and tr.reinit_ns >= stamp_ns):
                 continue
-            then = None if tr is None or tr.state == LOST else tr.pose_near(int(stamp_ns), within)
-            self._late[obj_id] = D.copy() if then is None else tr.T_cam_obj @ invert_pose(then) @ D
+            M = motion.get(obj_id, scene)
+            self._late[obj_id] = D.copy() if M is None else M @ D
             taken += 1
         return taken
 
@@ -279,7 +296,7 @@ class Tracker:
         self.late_reinits += len(late)
         det.update(late)
         labels = np.asarray(obs.labels).astype(np.int32, copy=True)
-        given = set(np.unique(labels).tolist()) - {0}
+        given = set(label_ids(labels).tolist())
         tracked = {i: t for i, t in self.tracks.items() if i not in det}
         stray = [i for i in given if i not in det and (i not in tracked or tracked[i].state == LOST)]
         if stray:
@@ -301,23 +318,30 @@ class Tracker:
         return frame, detected, n_ignored
 
     def update(self, frame: Frame, poses: np.ndarray, statuses: list[str], refined: np.ndarray,
-               detected: np.ndarray) -> TrackUpdate:
+               detected: np.ndarray, scores: np.ndarray | None = None) -> TrackUpdate:
         """Advance every object of ``frame`` by one frame.
 
         Args:
             frame: the composed frame (:meth:`compose`); poses: (M, 4, 4) refined poses, metres.
             statuses: (M,) plausibility statuses of ``poses``; refined: (M,) bool, objects the backend refined;
             detected: (M,) bool, objects named by a detection.
+            scores: (M,) rendering scores of ``poses`` the backend computed (the scene's, all objects rendered
+                together; NaN or None where it has none): the tracked objects without one are scored here
+                (:func:`track_scores`).
         Returns:
             the :class:`TrackUpdate`: states, the poses to report (a lost object's last trusted pose) and the
-            rendering scores of the tracked objects (:func:`track_scores`).
+            rendering scores of the tracked objects.
         """
         p = self.params
         out_poses = np.array(poses, dtype=np.float64, copy=True)
         step_m, step_deg = pose_change(frame.init_poses, out_poses)
         live = np.array([not d and int(i) in self.tracks and self.tracks[int(i)].state != LOST
                          for i, d in zip(frame.object_ids, detected)], dtype=bool)
-        scores = track_scores(frame, self.registry, out_poses, live)
+        given = np.full(len(live), np.nan) if scores is None else np.asarray(scores, dtype=np.float64)
+        scores = np.where(live, given, np.nan)
+        missing = live & np.isnan(scores)
+        if missing.any():
+            scores[missing] = track_scores(frame, self.registry, out_poses, missing)[missing]
         states = []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)

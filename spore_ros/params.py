@@ -137,8 +137,9 @@ def _tracking_specs() -> list[ParamSpec]:
         ParamSpec("tracking.iterations", 3,
                   "iterations of the tracking backend between detections (the policy's for spore / spore_icp, ICP's "
                   "for icp; 0 = the backend's own): a pose from the last frame is close already", 0, 1000),
-        ParamSpec("tracking.polish_iterations", 6,
-                  "ICP polish iterations of spore_icp between detections (0 = the backend's own)", 0, 1000),
+        ParamSpec("tracking.polish_iterations", 4,
+                  "ICP polish iterations of spore_icp between detections, at its finest threshold only (0 = the "
+                  "backend's own iterations and stages)", 0, 1000),
         ParamSpec("tracking.mask_dilation_px", d.mask_dilation_px,
                   "pixels each silhouette rendered from the last poses grows by", 0, 100),
         ParamSpec("tracking.mask_depth_gate_m", d.mask_depth_gate_m,

@@ -20,6 +20,7 @@ No rclpy import here (nor in anything this module imports at load time).
 """
 from __future__ import annotations
 
+import collections
 import logging
 import time
 from collections import Counter
@@ -67,6 +68,9 @@ REASONS = (
     "too_many_objects",
     "internal_error",
 )
+
+#: decoded observations kept (tracking on) for detections that come late: 16 frames = about 1 s at 15 Hz
+RECENT_FRAMES = 16
 
 
 @dataclass
@@ -225,6 +229,7 @@ class RefinePipeline:
         #: the tracker (tracking on) and the backend of frames without detections (default: ``refiner``)
         self.tracker = None if self.params.tracking is None else Tracker(registry, self.params.tracking)
         self.tracking_refiner = tracking_refiner or refiner
+        self._recent: collections.deque[Frame] = collections.deque(maxlen=RECENT_FRAMES)
         self.stats = PipelineStats()
         self._last_stamp_ns: int | None = None
         p = self.params
@@ -235,6 +240,7 @@ class RefinePipeline:
     def reset(self) -> None:
         """Forget the last stamp and the tracks (call on a clock jump backwards, e.g. a looped bag)."""
         self._last_stamp_ns = None
+        self._recent.clear()
         if self.tracker is not None:
             self.tracker.reset()
 
@@ -276,6 +282,7 @@ class RefinePipeline:
         if self.tracker is not None:
             if late[1] is not None:
                 self._late_detection(*late, frame)
+            self._recent.append(frame)  # the observation (depth, K), for a detection of it that comes late
             frame, detected, ignored = self.tracker.compose(frame)
             if ignored:
                 self._warn_once("untracked_mask_id", ignored, f"frame {frame.stamp_ns}: {ignored} mask id(s) with "
@@ -296,25 +303,35 @@ class RefinePipeline:
             res.timings_ms["track"] = (time.perf_counter() - t) * 1000.0
 
     def _late_detection(self, mask_msg: Any, poses_msg: Any, frame: Frame) -> None:
-        """Hand a late detection to the tracker; one that does not decode is counted and logged once per reason."""
+        """Hand a late detection to the tracker, refined first on its own frame's depth when that frame is one of
+        the recent ones kept (as it would have been on time: with its mask, by the detection backend); one that
+        does not decode is counted and logged once per reason."""
         try:
-            stamp_ns, ids, poses = detection_from_messages(mask_msg, poses_msg, frame.frame_id,
-                                                           max_pixels=self.params.max_pixels,
-                                                           max_objects=self.params.max_objects)
+            stamp_ns, labels, ids, poses = detection_from_messages(mask_msg, poses_msg, frame.frame_id,
+                                                                   max_pixels=self.params.max_pixels,
+                                                                   max_objects=self.params.max_objects)
         except FrameError as err:
             self._warn_once(f"late_detection_{err.reason}", 1, f"frame {frame.stamp_ns}: late detection ignored: "
                             f"{err.reason}: {err.detail}")
             return
+        within = self.params.tracking.late_match_s * 1e9
+        then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
+        if then is not None and abs(then.stamp_ns - stamp_ns) <= within and then.labels.shape == labels.shape:
+            det = Frame(depth=then.depth, K=then.K, labels=labels, object_ids=ids, init_poses=poses,
+                        stamp_ns=then.stamp_ns, frame_id=then.frame_id, meta=dict(then.meta))
+            poses = refine_frame(det, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
+                                 evaluate_plausibility=False).result.poses
         self.tracker.late_detection(stamp_ns, ids, poses)
 
     def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
-        """Advance the tracks; lost objects are reported at their last trusted pose, the tracker's scores fill
-        the ones the backend did not give."""
+        """Advance the tracks on the backend's scores (the tracker scores the objects it gave none); lost objects
+        are reported at their last trusted pose, with score 0."""
         r = fr.result
         statuses = [p.status for p in r.plausibility] if r.plausibility is not None else ["unknown"] * len(detected)
-        up = self.tracker.update(fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected)
-        r.poses = up.poses
         scores = np.full(len(detected), np.nan) if r.scores is None else np.asarray(r.scores, dtype=np.float64)
+        up = self.tracker.update(fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected,
+                                 scores=scores)
+        r.poses = up.poses
         scores = np.where(np.isnan(scores), up.scores, scores)
         r.scores = np.where(np.array(up.states) == "lost", 0.0, scores)
         res.track_states = up.states
@@ -417,15 +434,15 @@ def backend_settings(p: Any) -> Any:
 
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:
     """The backend of frames without detections: ``tracking.backend`` ('' = ``refiner.backend``) with
-    ``tracking.iterations`` / ``tracking.polish_iterations`` (0 = its own) where it has those settings."""
+    ``tracking.iterations`` / ``tracking.polish_iterations`` (0 = its own) where it has those settings; a
+    ``spore_icp`` polish with its own iteration count runs the finest threshold stage only."""
     name = p.tracking_backend or p.backend
     settings = backend_settings(replace(p, backend=name))
     has = {f.name for f in fields(getattr(settings, "refine", None) or settings)} if name != "init" else set()
     overrides = {k: v for k, v in (("iterations", p.tracking_iterations),
                                    ("polish_iterations", p.tracking_polish_iterations)) if v and k in has}
-    if name == "spore_icp" and "polish_iterations" in overrides:  # one ICP stage per two iterations at least
-        stages = len(settings.refine.polish_schedule)
-        overrides["polish_iterations"] = max(overrides["polish_iterations"], stages)
+    if name == "spore_icp" and "polish_iterations" in overrides:  # a pose from the last frame: the finest stage only
+        overrides["polish_schedule"] = settings.refine.polish_schedule[-1:]
     return make_backend(name, registry, device=p.device, settings=settings, **overrides)
 
 

@@ -228,11 +228,11 @@ def test_bench_refine_end_to_end(tmp_path):
     assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"] and data["tail"] == "default"
     assert list(data["methods"]) == ["init", "icp"]
     keys = {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-            "plausible_rate", "ms_per_frame", "ms_per_object", "share_ad_over_01d"}
+            "plausible_rate", "plausible_rate_gt", "ms_per_frame", "ms_per_object", "share_ad_over_01d"}
     for row in data["methods"].values():
         assert set(row) == keys
-        assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate", "ms_per_frame", "ms_per_object"})
-        assert row["plausible_rate"] is None or 0.0 <= row["plausible_rate"] <= 100.0
+        assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate_gt", "ms_per_frame", "ms_per_object"})
+        assert row["plausible_rate_gt"] is None or 0.0 <= row["plausible_rate_gt"] <= 100.0
 
 
 # -- the batched generalized ICP (all objects of a frame at once: the spore_icp polish) ----------------------

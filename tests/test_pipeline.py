@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.headers import ns_to_stamp, stamp_to_ns
-from msg_bridge.images import labels_to_image
+from msg_bridge.images import image_to_labels, labels_to_image
 from msg_bridge.poses import pose_array_to_matrices
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
@@ -507,9 +507,9 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
 
 
 def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_costing_the_frame(registry, bag_frames):
-    """Tracking on: the late mask + poses of an earlier frame, given with a depth-only frame, re-initialise the
-    ids they name there; one whose pose count does not match its mask is counted as a warning and the frame is
-    tracked all the same."""
+    """Tracking on: the late mask + poses of an earlier frame, given with a depth-only frame, are refined on that
+    earlier frame's depth with their own mask, and re-initialise the ids they name; one whose pose count does not
+    match its mask is counted as a warning and the frame is tracked all the same."""
     from spore_core.tracking import TrackingParams
 
     pipe = fast_pipeline(registry, tracking=TrackingParams())
@@ -520,5 +520,10 @@ def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_cost
     res = pipe.process(*depth_only, *_drop_last_pose(with_stamp(msgs, 1_033_333_333))[2:])
     assert res.ok and set(res.track_states) <= {"tracking", "lost"}
     assert pipe.stats.warnings["late_detection_pose_count_mismatch"] == 1
-    res = pipe.process(*with_stamp(msgs, 1_133_333_334)[:2], None, None, *with_stamp(msgs, 1_100_000_000)[2:])
+    calls = len(pipe.refiner.calls)
+    res = pipe.process(*with_stamp(msgs, 1_133_333_334)[:2], None, None, *with_stamp(msgs, 1_066_666_667)[2:])
     assert res.ok and res.track_states == ["reinitialised"] * n and pipe.tracker.late_reinits == n
+    late, now = pipe.refiner.calls[calls:]  # the late detection on its own frame, then this frame
+    assert (late.stamp_ns, now.stamp_ns) == (1_066_666_667, 1_133_333_334)
+    np.testing.assert_array_equal(late.labels, image_to_labels(msgs[2]))
+    np.testing.assert_allclose(late.init_poses, pose_array_to_matrices(msgs[3]))

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from spore_core.frame import label_ids
+
 
 @dataclass(frozen=True)
 class MaskNoiseConfig:
@@ -53,7 +55,7 @@ def perturb_labels(
     labels = np.asarray(labels)
     if labels.ndim != 2 or not np.issubdtype(labels.dtype, np.integer):
         raise ValueError(f"labels must be an (H, W) integer image, got {labels.shape} {labels.dtype}")
-    ids = np.unique(labels[labels > 0]) if object_ids is None else np.asarray(object_ids)
+    ids = label_ids(labels) if object_ids is None else np.asarray(object_ids)
     out = labels.copy()
     grown: list[tuple[int, np.ndarray]] = []
     for obj_id in rng.permutation(ids):

@@ -40,7 +40,7 @@ from msg_bridge.headers import make_header, stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, depth_to_image, image_to_depth, image_to_labels, labels_to_image
 from msg_bridge.poses import make_static_transform, matrices_to_pose_array, pose_array_to_matrices
 from msg_bridge.types import MsgTypes, rosbags_types
-from spore_core.frame import Frame
+from spore_core.frame import Frame, label_ids
 from spore_core.geometry import make_pose
 from spore_core.text import bounded
 
@@ -645,8 +645,7 @@ def bag_frame_to_frame(bf: BagFrame) -> Frame:
         missing = [r for r in REQUIRED_ROLES if getattr(bf, r) is None]
         raise ValueError(f"frame {bf.stamp_ns} lacks {missing}")
     labels = image_to_labels(bf.masks)
-    ids = np.unique(labels)
-    ids = ids[ids != 0].astype(np.int64)
+    ids = label_ids(labels)
     K, _ = camera_info_to_K(bf.camera_info)
     vf = bf.meta.get("visib_fract")
     return Frame(

@@ -46,7 +46,7 @@ import numpy as np
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, read_bop_scene
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION, Estimates
 from spore_core.distributed import RayTarget, map_units
-from spore_core.frame import Frame
+from spore_core.frame import Frame, label_ids
 from spore_core.synthesis.init_error import sample_init_poses
 from spore_core.objects.registry import ObjectModel
 from spore_core.datasets.ycbv_io import (
@@ -178,7 +178,7 @@ def _keep_objects(frame: Frame, keep: np.ndarray) -> int:
 
 def _keep_visible(frame: Frame) -> int:
     """Drop objects without a label pixel (in place); returns how many were dropped."""
-    present = set(np.unique(frame.labels).tolist()) - {0}
+    present = set(label_ids(frame.labels).tolist())
     return _keep_objects(frame, np.array([int(o) in present for o in frame.object_ids], dtype=bool))
 
 
@@ -191,7 +191,7 @@ def _drop_objects(frame: Frame, ids: Sequence[int]) -> int:
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
     posed = set(int(i) for i in frame.object_ids)
-    in_labels = set(np.unique(frame.labels).tolist()) - {0}
+    in_labels = set(label_ids(frame.labels).tolist())
     if known is not None:
         unknown = sorted(i for i in posed | in_labels if i not in known)
         if unknown:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spore_core.frame import label_ids
 from spore_ros.tools.commands import add_sequence_arguments
 
 HELP = "write generated YCB-Video-like frames with ground truth to an MCAP bag (spore replay's input)"
@@ -36,7 +37,7 @@ def make_frames(n_frames: int, seed: int, max_objects: int = 6) -> list:
     frames = generate_frames(ycbv_registry(), n_frames, seed, n_objects=(3, max(3, max_objects)))
     for i, f in enumerate(frames):
         f.stamp_ns = BASE_STAMP_NS + i * FRAME_PERIOD_NS
-        present = set(np.unique(f.labels).tolist()) - {0}
+        present = set(label_ids(f.labels).tolist())
         keep = np.array([int(o) in present for o in f.object_ids])
         if not keep.all():  # an object whose pixels all vanished would make the mask and the poses disagree
             f.object_ids, f.init_poses = f.object_ids[keep], f.init_poses[keep]
