@@ -180,10 +180,8 @@ def _medoid_motion(motions: list[np.ndarray]) -> np.ndarray | None:
     if not motions:
         return None
     M = np.stack(motions)
-    dt = np.linalg.norm(M[:, None, :3, 3] - M[None, :, :3, 3], axis=-1)
-    cos = (np.einsum("aij,bij->ab", M[:, :3, :3], M[:, :3, :3]) - 1.0) / 2.0
-    cost = dt + 0.1 * np.arccos(np.clip(cos, -1.0, 1.0))
-    return M[int(np.argmin(cost.sum(axis=1)))]
+    dt, ddeg = pose_change(M[:, None], M[None, :])
+    return M[int(np.argmin((dt + 0.1 * np.radians(ddeg)).sum(axis=1)))]
 
 
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
