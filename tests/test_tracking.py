@@ -343,3 +343,31 @@ def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detec
     assert seen[:4] == [(n, {LOST})] * 4 and seen[4] == (0, set()) and tracker.expired == n
     frame, detected, _ = tracker.compose(det)
     assert detected.all() and len(frame.object_ids) == n  # a detection brings them back
+
+
+@settings(max_examples=15, deadline=None)
+@given(poses, poses)
+def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera_motion(registry, removal, camera,
+                                                                                       moved):
+    """Three tracked objects stand still while the camera moves by ``camera`` (their tracked poses go from P to
+    camera @ P), a fourth was moved by the user; a late detection of a fifth, not tracked at its stamp, is carried
+    by the camera's motion (the medoid of the tracked objects' motions), whatever the moved one did."""
+    from collections import deque
+
+    from spore_core.tracking import Track
+
+    f = removal.frames[0]
+    ids = [int(i) for i in f.object_ids[:4]]
+    new_id = next(int(i) for i in registry if int(i) not in f.object_ids)
+    t0, t1 = 1_000_000_000, 1_200_000_000
+    tracker = Tracker(registry)
+    for k, obj_id in enumerate(ids):
+        P = f.gt_poses[k]
+        now = moved @ P if k == 3 else camera @ P
+        tracker.tracks[obj_id] = Track(obj_id, now, TRACKING, history=deque([(t0, P), (t1, now)]))
+    D = f.gt_poses[0] @ make_pose(np.eye(3), np.array([0.05, 0.0, 0.0]))
+    assert tracker.late_detection(t0, np.array([new_id]), D[None]) == 1
+    frame, detected, _ = tracker.compose(_observation(f, t1 + 66_666_667))
+    k = list(frame.object_ids).index(new_id)
+    assert detected[k] and not detected[np.arange(len(detected)) != k].any()
+    np.testing.assert_allclose(frame.init_poses[k], camera @ D, atol=1e-9)
