@@ -321,6 +321,10 @@ class RefinePipeline:
                         stamp_ns=then.stamp_ns, frame_id=then.frame_id, meta=dict(then.meta))
             poses = refine_frame(det, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
                                  evaluate_plausibility=False).result.poses
+        unknown = [int(i) for i in ids if int(i) not in self.registry]
+        if unknown:
+            self._warn_once("late_detection_unknown_id", len(unknown), f"frame {frame.stamp_ns}: late detection of "
+                            f"ids {unknown[:8]} the object registry does not know: not tracked")
         self.tracker.late_detection(stamp_ns, ids, poses)
 
     def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:

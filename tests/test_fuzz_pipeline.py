@@ -172,3 +172,26 @@ def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
     np.testing.assert_allclose(S, T, rtol=0, atol=5 * POSE_GRID)
     np.testing.assert_allclose(S[0, :3, :3] @ S[0, :3, :3].T, np.eye(3), atol=1e-12)
     np.testing.assert_array_equal(snap_poses(S), S)  # a snapped pose is a fixed point: replays stay stable
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(spec=fuzz_specs(), good=valid_specs())
+def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, spec, good):
+    """Tracking on: whatever a late mask + initial_poses hold (any encoding, size, ids, poses, stamp), the depth-only
+    frame they come with is tracked; a late detection that does not decode, or names an id the registry does not
+    know, is counted as a warning."""
+    from spore_core.tracking import TrackingParams
+
+    pipe = RefinePipeline(registry, make_backend("init", registry),
+                          PipelineParams(evaluate_plausibility=False, tracking=TrackingParams()))
+    first = build_case(good, previous_stamp_ns=FIRST_NS - 100_000_000)
+    assert pipe.process(*first.messages()).ok
+    late = build_case(spec, previous_stamp_ns=first.stamp_ns)
+    depth_only = build_case(good, previous_stamp_ns=LATE_NS)
+    warned = sum(v for k, v in pipe.stats.warnings.items() if k.startswith("late_detection_"))
+    res = pipe.process(depth_only.depth, depth_only.info, None, None, late.mask, late.poses)
+    assert res.ok, (res.reason, res.detail, spec)
+    _check_result(pipe, res, spec)
+    now_warned = sum(v for k, v in pipe.stats.warnings.items() if k.startswith("late_detection_"))
+    if pipe.tracker.late_reinits == 0:  # not used: it did not decode, named unknown ids, or is older than the track
+        assert now_warned > warned or late.stamp_ns <= first.stamp_ns or not spec.ids, (pipe.stats.warnings, spec)
