@@ -1,6 +1,7 @@
 """One observed frame: the refiner's whole input, middleware-free."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,6 +62,15 @@ class Frame:
         """(N, 3) float64 points ``p_cam`` (camera frame, metres) back-projected from one object's valid pixels,
         in row-major pixel order (see :func:`backproject`)."""
         return backproject(self.depth, self.K, self.object_mask(obj_id))
+
+    def points_by_id(self, ids: Sequence[int]) -> list[np.ndarray]:
+        """:meth:`points_of` of each of ``ids`` from one pass over the image: the same points in the same order
+        (the labelled pixels are found once, not once per object)."""
+        labelled = self.labels != 0
+        v, u = np.nonzero(np.isfinite(self.depth) & (self.depth > 0) & labelled)
+        lab = self.labels[v, u]
+        pts = backproject_pixels(u, v, self.depth[v, u], self.K)
+        return [pts[lab == i] for i in ids]
 
 
 def label_ids(labels: np.ndarray) -> np.ndarray:

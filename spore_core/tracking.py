@@ -25,14 +25,14 @@ lost since) is moved by the scene's motion instead: the medoid of the other obje
 when most objects stand still; with nothing tracked at t the detection's pose is used as it is.
 
 Rendered masks (:func:`render_track_labels`): the tracked objects' models ray-cast at their last poses
-(:func:`spore_core.scene.render.render_scene`, z-buffered), each silhouette dilated by ``mask_dilation_px`` into
+(:func:`spore_core.scene.render.render_scene`, z-buffered, at every ``mask_stride``-th pixel), each silhouette dilated by ``mask_dilation_px`` into
 unlabelled pixels and kept where the observed depth lies within ``mask_depth_gate_m`` of the rendered surface
 (so a removed object's mask is empty rather than the table behind it).
 """
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -59,6 +59,9 @@ class TrackingParams:
         lost_statuses: plausibility statuses that make a pose suspect (e.g. ("intersecting",)).
         lost_after: suspect frames in a row that make an object lost (>= 1).
         min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).
+        mask_stride: the masks are ray-cast at every n-th pixel row and column, each ray standing for its n x n
+            block (2: a quarter of the rays, finer than the dilation; ``bench/tracking.py`` 146 -> 121 ms per
+            tracked frame on 3 sequences, ADD AUC 89.0 -> 88.9, the same losses flagged).
         lost_timeout_s: a lost object no detection names within this many seconds (of stamps) is forgotten after
             being reported lost in that frame; 0 = never.
         history: tracked poses kept per object for late detections (frames).
@@ -74,6 +77,7 @@ class TrackingParams:
     lost_statuses: tuple[str, ...] = ("intersecting",)
     lost_after: int = 2
     min_mask_pixels: int = 50
+    mask_stride: int = 2
     lost_timeout_s: float = 10.0
     history: int = 90
     late_match_s: float = 0.05
@@ -81,8 +85,9 @@ class TrackingParams:
     def __post_init__(self) -> None:
         if self.mask_dilation_px < 0 or self.mask_depth_gate_m <= 0 or self.lost_after < 1:
             raise ValueError(f"need mask_dilation_px >= 0, mask_depth_gate_m > 0, lost_after >= 1; got {self}")
-        if self.history < 1 or not self.late_match_s >= 0 or not self.lost_timeout_s >= 0:
-            raise ValueError(f"need history >= 1, late_match_s >= 0 and lost_timeout_s >= 0; got {self}")
+        if self.history < 1 or self.mask_stride < 1 or not self.late_match_s >= 0 or not self.lost_timeout_s >= 0:
+            raise ValueError(f"need history >= 1, mask_stride >= 1, late_match_s >= 0 and lost_timeout_s >= 0; "
+                             f"got {self}")
         if not 0.0 <= self.min_score <= 1.0 or self.max_step_m <= 0 or self.max_step_deg <= 0:
             raise ValueError(f"need min_score in [0, 1], max_step_m > 0, max_step_deg > 0; got {self}")
 
@@ -184,6 +189,20 @@ def _medoid_motion(motions: list[np.ndarray]) -> np.ndarray | None:
     return M[int(np.argmin((dt + 0.1 * np.radians(ddeg)).sum(axis=1)))]
 
 
+def _render_strided(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], s: int):
+    """:func:`render_scene` (depth and labels) cast at every ``s``-th pixel row and column, each ray's result
+    standing for its s x s block: pixel u' of the coarse image is centred on full pixels s u' ... s u' + s - 1."""
+    H, W = size
+    if s == 1:
+        return render_scene(models, poses, K, (H, W), with_normals=False)
+    Ks = np.array(K, dtype=np.float64, copy=True)
+    Ks[:2, :2] /= s
+    Ks[:2, 2] = (Ks[:2, 2] - (s - 1) / 2.0) / s
+    r = render_scene(models, poses, Ks, (-(-H // s), -(-W // s)), with_normals=False)
+    up = lambda a: np.repeat(np.repeat(a, s, axis=0), s, axis=1)[:H, :W]  # noqa: E731
+    return replace(r, labels=up(r.labels), depth=up(r.depth))
+
+
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
                         p: TrackingParams) -> np.ndarray:
     """(H, W) int32 labels of objects ``ids`` (K,) at ``poses`` (K, 4, 4) rendered with ``frame.K``: z-buffered
@@ -199,7 +218,7 @@ def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray,
     if len(ids) == 0:
         return out
     models = [registry[int(i)] for i in ids]
-    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), with_normals=False)
+    r = _render_strided(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), int(p.mask_stride))
     boxes = find_objects(r.labels)  # boxes[id - 1]: the slices of label id, None where absent
     px = int(p.mask_dilation_px)
     windows, medians = [], []

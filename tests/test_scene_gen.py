@@ -105,6 +105,15 @@ def test_clean_frame_depth_matches_poses(registry: ObjectRegistry) -> None:
         assert np.median(dist) < 1e-3
 
 
+def test_points_by_id_gives_each_objects_points_of_exactly(registry: ObjectRegistry, frames: list) -> None:
+    for f in frames:
+        ids = [int(i) for i in f.object_ids] + [999]  # an id without pixels has no points
+        got = f.points_by_id(ids)
+        for i, pts in zip(ids, got):
+            np.testing.assert_array_equal(pts, f.points_of(i))
+        assert len(got[-1]) == 0 and sum(map(len, got)) > 0
+
+
 def test_same_seed_same_frames_and_prefix_stability(registry: ObjectRegistry, frames: list) -> None:
     again = generate_frames(registry, 2, seed=11)
     for a, b in zip(frames, again):

@@ -100,6 +100,10 @@ def test_rendered_mask_covers_the_object_and_is_empty_once_it_is_gone(registry, 
     k = int(np.flatnonzero(f.object_ids == removal.event_id)[0])
     gone = render_track_labels(after, registry, f.object_ids[k:k + 1], f.gt_poses[k:k + 1], p)
     assert np.sum(gone == removal.event_id) < 50  # the table behind is beyond the depth gate
+    full = render_track_labels(f, registry, f.object_ids, f.gt_poses, TrackingParams(mask_stride=1))
+    for i in f.object_ids:  # every 2nd ray, each standing for its 2 x 2 block: the same masks but for their rims
+        a, b = labels == i, full == i
+        assert np.sum(a & b) >= 0.9 * np.sum(a | b), i
 
 
 def test_a_detection_reinitialises_only_the_ids_it_names(registry, removal):

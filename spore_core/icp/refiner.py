@@ -164,9 +164,10 @@ class IcpRefiner:
         )
 
     # -- the two clouds -------------------------------------------------------------------------------------
-    def target_cloud(self, frame: Frame, obj_id: int) -> o3d.geometry.PointCloud:
-        """Observed points of one object (camera frame, metres), thinned, cleaned, with camera-facing normals."""
-        pc = _to_o3d(frame.points_of(obj_id))
+    def target_cloud(self, frame: Frame, obj_id: int, points: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+        """Observed points of one object (camera frame, metres; ``points``: ``frame.points_of(obj_id)`` when
+        already known), thinned, cleaned, with camera-facing normals."""
+        pc = _to_o3d(frame.points_of(obj_id) if points is None else points)
         if self.voxel_m > 0 and len(pc.points) > 0:
             pc = pc.voxel_down_sample(self.voxel_m)
         if self.outlier_nb > 0 and len(pc.points) > self.outlier_nb:
@@ -281,7 +282,8 @@ class IcpRefiner:
         if self.estimator != "generalized":
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
-        clouds = [self.target_cloud(frame, model.id) for model in models]
+        observed = frame.points_by_id([model.id for model in models])
+        clouds = [self.target_cloud(frame, model.id, pts) for model, pts in zip(models, observed)]
         n_obs = np.array([len(c.points) for c in clouds])
         notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
                  for n in n_obs]
