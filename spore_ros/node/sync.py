@@ -31,6 +31,9 @@ Policy (close to message_filters' ApproximateTime, with the failure modes of its
 :class:`StaticInputSync` matches all inputs but one by stamp and attaches the newest message of that one (per
 frame_id) to each set: ``sync.camera_info: latest``, for drivers that publish camera_info latched or slower.
 
+:class:`LateDetections` (tracking on) holds the masks and initial_poses refused out of order because their depth
+frame was already tracked, and hands the newest pair to the next processed frame instead of losing them.
+
 :class:`KeepLatestWorker` is the consumer side: one worker thread, one pending slot; a newer item replaces the
 pending one and the replaced item is counted and handed to a hook, never dropped silently.
 """
