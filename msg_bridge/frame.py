@@ -120,11 +120,11 @@ def _check_object_limit(ids: np.ndarray, max_objects: int) -> None:
                          f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}")
 
 
-def _check_frame_ids(depth_msg: Any, info_msg: Any, poses_msg: Any) -> None:
-    """camera_info and initial_poses must be in the depth image's frame (an empty frame_id is accepted): poses
-    in another frame would be refined as camera-frame values and published under the wrong label."""
-    depth_frame = str(depth_msg.header.frame_id)
-    for msg, what in ((info_msg, "camera_info"), (poses_msg, "initial_poses")):
+def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
+    """The messages of ``others`` ((message, what) pairs: camera_info, initial_poses) must be in the depth image's
+    frame ``depth_frame`` (an empty frame_id is accepted): poses in another frame would be refined as camera-frame
+    values and published under the wrong label."""
+    for msg, what in others:
         other = str(msg.header.frame_id)
         if other and depth_frame and other != depth_frame:
             raise FrameError("frame_mismatch", f"{what} frame_id {repr(bounded(other, 64))} differs from the depth "
@@ -169,7 +169,7 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
     ids = None
     try:
         checked_stamp_ns(poses_msg.header, "initial_poses")
-        _check_frame_ids(depth_msg, info_msg, poses_msg)
+        _check_frame_ids(str(depth_msg.header.frame_id), (info_msg, "camera_info"), (poses_msg, "initial_poses"))
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
         ids = mask_ids(labels)
@@ -204,7 +204,7 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
     try:
         if mask_msg is not None:
             checked_stamp_ns(mask_msg.header, "mask")
-        _check_frame_ids(depth_msg, info_msg, info_msg)
+        _check_frame_ids(str(depth_msg.header.frame_id), (info_msg, "camera_info"))
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
         _check_object_limit(mask_ids(labels), max_objects)
@@ -229,11 +229,8 @@ def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *
     _require(mask_msg, poses_msg, first=2)
     stamp_ns = checked_stamp_ns(poses_msg.header, "initial_poses")
     checked_stamp_ns(mask_msg.header, "mask")
-    other = str(poses_msg.header.frame_id)
-    if other and frame_id and other != frame_id:
-        raise FrameError("frame_mismatch", f"initial_poses frame_id {repr(bounded(other, 64))} differs from the "
-                                           f"depth image's {repr(bounded(frame_id, 64))}", stamp_ns=stamp_ns)
     try:
+        _check_frame_ids(frame_id, (poses_msg, "initial_poses"))
         labels = image_to_labels(mask_msg, max_pixels)
         ids = mask_ids(labels)
         _check_ids(ids, len(poses_msg.poses), max_objects)
@@ -242,4 +239,6 @@ def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *
         raise FrameError(err.code, str(err), stamp_ns=stamp_ns) from err
     except PoseError as err:
         raise FrameError(err.code, f"initial_poses: {err}", stamp_ns=stamp_ns) from err
-
+    except FrameError as err:
+        err.stamp_ns = stamp_ns
+        raise

@@ -66,8 +66,7 @@ class Frame:
     def points_by_id(self, ids: Sequence[int]) -> list[np.ndarray]:
         """:meth:`points_of` of each of ``ids`` from one pass over the image: the same points in the same order
         (the labelled pixels are found once, not once per object)."""
-        labelled = self.labels != 0
-        v, u = np.nonzero(np.isfinite(self.depth) & (self.depth > 0) & labelled)
+        v, u = valid_pixels(self.depth, self.labels != 0)
         lab = self.labels[v, u]
         pts = backproject_pixels(u, v, self.depth[v, u], self.K)
         return [pts[lab == i] for i in ids]
@@ -109,8 +108,13 @@ def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
     Returns:
         (N, 3) camera-frame points in metres (:func:`backproject_pixels`), in row-major pixel order.
     """
+    v, u = valid_pixels(depth, mask)
+    return backproject_pixels(u, v, depth[v, u], K)
+
+
+def valid_pixels(depth: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) row-major indices of the valid depth pixels (finite, > 0), optionally within the (H, W) bool ``mask``."""
     valid = np.isfinite(depth) & (depth > 0)
     if mask is not None:
         valid &= mask
-    v, u = np.nonzero(valid)
-    return backproject_pixels(u, v, depth[v, u], K)
+    return np.nonzero(valid)

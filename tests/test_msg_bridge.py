@@ -389,3 +389,24 @@ def test_msg_types_reject_unknown_fields_and_names():
         RCLPY_TYPES.cls("sensor_msgs/Image")
     with pytest.raises(ValueError, match="not in the rosbags typestore"):
         ROSBAGS.cls("foo_msgs/msg/Bar")
+
+
+def test_a_detection_alone_decodes_and_its_faults_name_the_reason_and_stamp():
+    from msg_bridge.frame import detection_from_messages
+    from spore_core.refine.api import FrameError
+
+    types = rosbags_types()
+    labels = np.zeros((4, 5), np.int32)
+    labels[1, 1], labels[2, 3] = 7, 3
+    mask = labels_to_image(types, labels, header(types))
+    poses = _pose_array(types, [(0.0, 0.0, 0.0, 1.0)] * 2)
+    stamp, got, ids, T = detection_from_messages(mask, poses, "cam")
+    assert stamp == 1_700_000_000_123_456_789 and ids.tolist() == [3, 7] and T.shape == (2, 4, 4)
+    np.testing.assert_array_equal(got, labels)
+    assert detection_from_messages(mask, poses, "")[2].tolist() == [3, 7]  # no depth frame_id: any is accepted
+    for args, reason in (((mask, poses, "other_cam"), "frame_mismatch"), ((mask, None, "cam"), "missing_poses"),
+                         ((mask, _pose_array(types, [(0.0, 0.0, 0.0, 1.0)]), "cam"), "pose_count_mismatch")):
+        with pytest.raises(FrameError) as err:
+            detection_from_messages(*args)
+        assert err.value.reason == reason
+        assert err.value.stamp_ns == (0 if reason == "missing_poses" else stamp)
