@@ -60,8 +60,8 @@ class TrackingParams:
         lost_after: suspect frames in a row that make an object lost (>= 1).
         min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).
         mask_stride: the masks are ray-cast at every n-th pixel row and column, each ray standing for its n x n
-            block (2: a quarter of the rays, finer than the dilation; ``bench/tracking.py`` 146 -> 121 ms per
-            tracked frame on 3 sequences, ADD AUC 89.0 -> 88.9, the same losses flagged).
+            block (2: a quarter of the rays, finer than the dilation; on 3 of ``bench/tracking.py``'s sequences, run
+            through its functions, 146 -> 121 ms per tracked frame, ADD AUC 89.0 -> 88.9, the same losses flagged).
         lost_timeout_s: a lost object no detection names within this many seconds (of stamps) is forgotten after
             being reported lost in that frame; 0 = never.
         history: tracked poses kept per object for late detections (frames).

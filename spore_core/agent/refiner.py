@@ -41,8 +41,8 @@ class RefineParams:
         n_points: points per cloud; None = what the weights were trained with.
         polish_icp: run a short ICP from the chosen poses (the ``spore_icp`` backend).
         polish_iterations: ICP iterations of the polish, split over ``polish_schedule``. 20: fewer are as accurate on
-            the validation split (``bench/tune_polish.py --setting iterations``: 10 to 20 within 0.3 ADD AUC) at up to
-            0.85 of the time, but 10 lost 0.7 on the benchmark seed, so the setting stays.
+            the validation split (``bench/tune_polish.py --setting iterations``, 60 frames: 10 to 20 within 0.2 ADD AUC) at
+            0.92 of the CPU time for 10, but 10 lost 0.7 on the benchmark seed, so the setting stays.
         polish_schedule: correspondence-threshold multipliers of the polish, coarse to fine (of 0.05 x diameter,
             generalized ICP on the visible model side, as the tuned baseline). The learned refiner leaves errors of
             a few millimetres, so the baseline's wide 8 x stage is not needed.
@@ -58,9 +58,9 @@ class RefineParams:
             while the baseline, which starts farther off, loses 1.2 AUC at 4 mm; the smaller of the two is taken.
         polish_outlier_nb: neighbours of the statistical outlier removal of the polish's observed target; 0 (none):
             the polish's thresholds (0.1 and 0.05 diameters) already leave the mask-edge points out, and on the
-            validation split (``bench/tune_polish.py --setting outlier_nb``) it is as accurate without the removal
-            (+0.1 to +0.2 ADD AUC), which costs 4-5 ms per object. The ICP baseline, which starts farther off with wide thresholds, keeps it (it loses
-            0.4 ADD AUC without).
+            validation split (``bench/tune_polish.py --setting outlier_nb``, 60 frames) it is as accurate without
+            the removal (ADD AUC 94.08 against 93.98), which costs about 2.5 ms per object (cProfile). The ICP
+            baseline, which starts farther off with wide thresholds, keeps it (it loses 0.64 ADD AUC without).
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
