@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     methods = {"track": (args.backend, True, args.track_backend), "hold": (args.backend, False, None),
                "icp_track": (args.backend, True, "icp"), "track_late": (args.backend, True, args.track_backend)}
     chosen = [m for m in args.methods.split(",") if m]
-    own = {"tracking__iterations": 0, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
+    own = {"tracking__iterations": -1, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
     pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
     errors: dict[str, list] = {m: [] for m in chosen}
     flags, false_lost, n_other, track_ms, track_cpu, objs = [], 0, 0, [], [], []

@@ -37,7 +37,7 @@
     tracking:  # docs/ros_interface.md "Tracking"
       enabled: false
       backend: ""  # "" = refiner.backend, or a backend name (the one of frames without detections)
-      iterations: 3  # [0, 1000], the tracking backend's policy (or ICP) iterations; 0 = its own
+      iterations: 0  # [-1, 1000], policy steps of spore / spore_icp between detections (0 = the polish alone), icp's iterations; -1 = its own
       polish_iterations: 4  # [0, 1000], spore_icp's ICP polish iterations between detections (finest stage); 0 = its own
       mask_dilation_px: 3  # [0, 100]
       mask_depth_gate_m: 0.03  # [0.001, 10.0]

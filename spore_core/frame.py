@@ -63,13 +63,21 @@ class Frame:
         in row-major pixel order (see :func:`backproject`)."""
         return backproject(self.depth, self.K, self.object_mask(obj_id))
 
-    def points_by_id(self, ids: Sequence[int]) -> list[np.ndarray]:
-        """:meth:`points_of` of each of ``ids`` from one pass over the image: the same points in the same order
-        (the labelled pixels are found once, not once per object)."""
+    def pixels_by_id(self, ids: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(v, u) row-major indices of each of ``ids``' valid depth pixels (:func:`valid_pixels` within its mask),
+        from one pass over the image (the labelled pixels are found once, not once per object)."""
         v, u = valid_pixels(self.depth, self.labels != 0)
         lab = self.labels[v, u]
-        pts = backproject_pixels(u, v, self.depth[v, u], self.K)
-        return [pts[lab == i] for i in ids]
+        return [(v[sel], u[sel]) for sel in (lab == i for i in ids)]
+
+    def points_by_id(self, ids: Sequence[int]) -> list[np.ndarray]:
+        """:meth:`points_of` of each of ``ids`` (the same points in the same order), from :meth:`pixels_by_id`."""
+        return [backproject_pixels(u, v, self.depth[v, u], self.K) for v, u in self.pixels_by_id(ids)]
+
+    def valid_pixel_counts(self) -> np.ndarray:
+        """(M,) int64 pixels of valid depth (:func:`valid_pixels`) labelled with each of ``object_ids``: the
+        lengths of :meth:`points_by_id`, without back-projecting (the labelled pixels found once)."""
+        return np.array([len(v) for v, _ in self.pixels_by_id(self.object_ids)], dtype=np.int64)
 
 
 def label_ids(labels: np.ndarray) -> np.ndarray:

@@ -2,7 +2,8 @@
 
     observation (depth, K, the detector's mask and poses when this frame has them)
       --Tracker.compose--> Frame: detected objects at their detector poses, the other tracked objects at their
-                           last poses, labelled by the given mask or by a mask rendered from the last poses
+                           last poses moved by the scene's last motion (Tracker.predicted), labelled by the
+                           given mask or by a mask rendered at those poses
       --refine_frame--> FrameResult
       --Tracker.update--> per-object state (tracking / lost / reinitialised), the tracks' new poses
 
@@ -38,7 +39,7 @@ import cv2
 import numpy as np
 
 from spore_core.frame import Frame, label_ids
-from spore_core.geometry import invert_pose, pose_change
+from spore_core.geometry import axis_angle_to_matrix, invert_pose, matrix_to_quaternion, pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.scene.render import render_scene
 
@@ -67,6 +68,10 @@ class TrackingParams:
         history: tracked poses kept per object for late detections (frames).
         late_match_s: a late detection is carried forward from the tracked pose nearest its stamp when that pose
             is at most this far from it, seconds.
+        predict_motion: start each tracked object at its last pose moved by the scene's last motion (the medoid of
+            the tracked objects' last frame-to-frame motions: the camera's when most objects stand still), scaled to
+            the time since; False: at its last pose. A camera orbiting at 30 deg/s moves a table object 3 cm a frame
+            at 15 Hz, more than the finest ICP threshold of a small object (5 % of its diameter).
     """
 
     mask_dilation_px: int = 3
@@ -78,6 +83,7 @@ class TrackingParams:
     lost_after: int = 2
     min_mask_pixels: int = 50
     mask_stride: int = 2
+    predict_motion: bool = True
     lost_timeout_s: float = 10.0
     history: int = 90
     late_match_s: float = 0.05
@@ -179,14 +185,28 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
-def _medoid_motion(motions: list[np.ndarray]) -> np.ndarray | None:
-    """The (4, 4) motion of ``motions`` closest to all others (sum of translation metres + rotation radians x 0.1 m):
-    the camera's motion when most objects stand still, robust to a moved one; None for none."""
+def _medoid(motions: list[np.ndarray]) -> int | None:
+    """Index of the (4, 4) motion of ``motions`` closest to all others (sum of translation metres + rotation
+    radians x 0.1 m): the camera's motion when most objects stand still, robust to a moved one; None for none."""
     if not motions:
         return None
     M = np.stack(motions)
     dt, ddeg = pose_change(M[:, None], M[None, :])
-    return M[int(np.argmin((dt + 0.1 * np.radians(ddeg)).sum(axis=1)))]
+    return int(np.argmin((dt + 0.1 * np.radians(ddeg)).sum(axis=1)))
+
+
+def _scaled_motion(M: np.ndarray, r: float) -> np.ndarray:
+    """(4, 4) rigid motion ``M`` (camera frame, left-multiplied) scaled to ``r`` times itself: rotation angle and
+    translation times ``r`` (exact for r = 1, first order otherwise; frames come at a steady rate)."""
+    if r == 1.0:
+        return M
+    q = matrix_to_quaternion(M[:3, :3])
+    s = np.linalg.norm(q[:3])
+    out = np.eye(4)
+    if s > 1e-12:
+        out[:3, :3] = axis_angle_to_matrix(q[:3] / s, r * 2.0 * np.arctan2(s, q[3]))
+    out[:3, 3] = r * M[:3, 3]
+    return out
 
 
 def _render_strided(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], s: int):
@@ -265,11 +285,23 @@ class Tracker:
         self.late_reinits = 0  # of those, from a late detection
         self.expired = 0  # lost objects forgotten after lost_timeout_s
         self._late: dict[int, np.ndarray] = {}  # id -> pose for the next frame, from late detections
+        self._motion: tuple[np.ndarray, int] | None = None  # the scene's last frame-to-frame motion, over ns
 
     def reset(self) -> None:
         """Forget every track (a clock jump: the scene may have changed)."""
         self.tracks.clear()
         self._late.clear()
+        self._motion = None
+
+    def predicted(self, track: Track, stamp_ns: int) -> np.ndarray:
+        """(4, 4) start of ``track`` at ``stamp_ns``: its last pose moved by the scene's last motion scaled to the
+        time since (:attr:`TrackingParams.predict_motion`), or the last pose (no motion yet, prediction off, or more
+        than 3 motion intervals since: a gap is no steady motion)."""
+        if not self.params.predict_motion or self._motion is None:
+            return track.T_cam_obj
+        M, dt = self._motion
+        r = (stamp_ns - track.stamp_ns) / dt
+        return _scaled_motion(M, r) @ track.T_cam_obj if 0.0 < r <= 3.0 else track.T_cam_obj
 
     def late_detection(self, stamp_ns: int, ids: np.ndarray, poses: np.ndarray) -> int:
         """Detector poses ``poses`` (K, 4, 4) of ids ``ids`` (K,) for an earlier frame stamped ``stamp_ns``: each
@@ -283,7 +315,8 @@ class Tracker:
             then = None if tr.state == LOST else tr.pose_near(int(stamp_ns), within)
             if then is not None:
                 motion[obj_id] = tr.T_cam_obj @ invert_pose(then)
-        scene = _medoid_motion(list(motion.values()))
+        k = _medoid(list(motion.values()))
+        scene = None if k is None else list(motion.values())[k]
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
             tr = self.tracks.get(obj_id)
@@ -302,7 +335,8 @@ class Tracker:
                 ``object_ids`` / ``init_poses`` (empty without an initial_poses message).
         Returns:
             (frame, detected (M,) bool, ignored): the frame holds the detected objects at their detector poses and
-            every other track at its last pose (lost ones too, unlabelled, so they pass through); tracked objects
+            every other track at its predicted pose (:meth:`predicted`; lost ones at their last pose, unlabelled,
+            so they pass through); tracked objects
             the given mask does not label get their rendered mask where it is 0 (so do late detections, at their
             carried-forward pose, which count as detected); ``ignored`` counts mask ids
             with neither a detection nor a track (their pixels are cleared).
@@ -318,7 +352,7 @@ class Tracker:
         stray = [i for i in given if i not in det and (i not in tracked or tracked[i].state == LOST)]
         if stray:
             labels[np.isin(labels, stray)] = 0
-        start = {**{i: t.T_cam_obj for i, t in tracked.items() if t.state != LOST}, **late}
+        start = {**{i: self.predicted(t, obs.stamp_ns) for i, t in tracked.items() if t.state != LOST}, **late}
         render = [i for i in sorted(start) if i not in given and i in self.registry]
         if render:
             r = render_track_labels(obs, self.registry, np.array(render), np.stack([start[i] for i in render]),
@@ -326,7 +360,7 @@ class Tracker:
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
-        init = (np.stack([det[i] if i in det else tracked[i].T_cam_obj for i in ids]) if len(ids)
+        init = (np.stack([det[i] if i in det else start.get(i, tracked[i].T_cam_obj) for i in ids]) if len(ids)
                 else np.zeros((0, 4, 4)))
         detected = np.array([int(i) in det for i in ids], dtype=bool)
         frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
@@ -359,7 +393,7 @@ class Tracker:
         missing = live & np.isnan(scores)
         if missing.any():
             scores[missing] = track_scores(frame, self.registry, out_poses, missing)[missing]
-        states = []
+        states, motions = [], []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)
             if detected[i] or tr is None:
@@ -381,6 +415,8 @@ class Tracker:
                     out_poses[i] = tr.T_trusted
                 elif run == 0:
                     tr.T_trusted = out_poses[i].copy()
+                if live[i] and state != LOST and frame.stamp_ns > tr.stamp_ns:  # tracked in both frames
+                    motions.append((out_poses[i] @ invert_pose(tr.T_cam_obj), frame.stamp_ns - tr.stamp_ns))
             tr.state, tr.suspect_run, tr.stamp_ns = state, run, frame.stamp_ns
             tr.T_cam_obj = out_poses[i].copy()
             if state != LOST:
@@ -391,6 +427,8 @@ class Tracker:
                 del self.tracks[obj_id]  # reported lost in this frame, then forgotten
                 self.expired += 1
             states.append(state)
+        if motions:  # a frame of re-initialised objects only (a detection) keeps the last motion
+            self._motion = motions[_medoid([m for m, _ in motions])]
         return TrackUpdate(states, out_poses, scores)
 
 

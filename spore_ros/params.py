@@ -134,9 +134,10 @@ def _tracking_specs() -> list[ParamSpec]:
                   "name, and each object is reported tracking / lost / reinitialised"),
         ParamSpec("tracking.backend", "", "backend of frames without detections ('' = refiner.backend)",
                   choices=("",) + tuple(BACKEND_NAMES)),
-        ParamSpec("tracking.iterations", 3,
-                  "iterations of the tracking backend between detections (the policy's for spore / spore_icp, ICP's "
-                  "for icp; 0 = the backend's own): a pose from the last frame is close already", 0, 1000),
+        ParamSpec("tracking.iterations", 0,
+                  "policy steps of spore / spore_icp between detections (0 = none: spore_icp polishes the last pose "
+                  "alone; -1 = the backend's own), ICP iterations of icp (0 or -1 = its own): a pose from the last "
+                  "frame is close already", -1, 1000),
         ParamSpec("tracking.polish_iterations", 4,
                   "ICP polish iterations of spore_icp between detections, at its finest threshold only (0 = the "
                   "backend's own iterations and stages)", 0, 1000),
@@ -224,7 +225,7 @@ class NodeParams:
     hypotheses: int = 1
     tracking: TrackingParams | None = None  #: None = tracking off
     tracking_backend: str = ""  #: "" = backend
-    tracking_iterations: int = 0  #: 0 = the backend's own
+    tracking_iterations: int = -1  #: -1 = the backend's own
     tracking_polish_iterations: int = 0  #: 0 = the backend's own
     tracking_sync_wait_s: float = 0.1
 

@@ -436,17 +436,29 @@ def backend_settings(p: Any) -> Any:
     return settings
 
 
+#: the spore_icp polish between detections, on top of ``tracking.polish_iterations`` at the finest threshold stage:
+#: the start is the last frame's pose moved by the scene's motion, a few millimetres off, so the targets take the observed-normal image the
+#: scoring computes anyway instead of a radius search, and 512 visible-source points do (bench/tracking.py: ADD AUC
+#: within 0.1 of the search and 1024 points, at 0.7 of the tracked frame's polish time)
+TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512}
+
+
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:
     """The backend of frames without detections: ``tracking.backend`` ('' = ``refiner.backend``) with
-    ``tracking.iterations`` / ``tracking.polish_iterations`` (0 = its own) where it has those settings; a
-    ``spore_icp`` polish with its own iteration count runs the finest threshold stage only."""
+    ``tracking.iterations`` (the policy's steps, 0 = none; ICP's for icp, where 0 = its own; -1 = the backend's
+    own) and ``tracking.polish_iterations`` (0 = its own) where it has those settings; a ``spore_icp`` polish with
+    its own iteration count runs the finest threshold stage only, with :data:`TRACKING_POLISH`."""
     name = p.tracking_backend or p.backend
     settings = backend_settings(replace(p, backend=name))
     has = {f.name for f in fields(getattr(settings, "refine", None) or settings)} if name != "init" else set()
-    overrides = {k: v for k, v in (("iterations", p.tracking_iterations),
-                                   ("polish_iterations", p.tracking_polish_iterations)) if v and k in has}
+    learned = isinstance(settings, SporeSettings)
+    overrides = {}
+    if "iterations" in has and p.tracking_iterations >= (0 if learned else 1):
+        overrides["iterations"] = p.tracking_iterations
+    if "polish_iterations" in has and p.tracking_polish_iterations > 0:
+        overrides["polish_iterations"] = p.tracking_polish_iterations
     if name == "spore_icp" and "polish_iterations" in overrides:  # a pose from the last frame: the finest stage only
-        overrides["polish_schedule"] = settings.refine.polish_schedule[-1:]
+        overrides.update(polish_schedule=settings.refine.polish_schedule[-1:], **TRACKING_POLISH)
     return make_backend(name, registry, device=p.device, settings=settings, **overrides)
 
 

@@ -257,6 +257,35 @@ def test_batched_gicp_converges_and_agrees_with_the_per_object_path(registry, se
     assert _rotation_deg(batched, per_object).max() < 0.2
 
 
+def test_batched_gicp_with_image_normals_for_the_targets_converges_like_the_radius_search(registry):
+    """target_normals="image": the observed-normal image at the target pixels, averaged in the voxels, replaces the
+    radius-search normals; from a close start it converges too, within a millimetre of the search's ADD (the image
+    normals are blurred, so a box's edges pull a little)."""
+    from spore_core.agent.observation import observed_normal_image
+
+    frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
+    models = [registry[int(i)] for i in frame.object_ids]
+    normals = observed_normal_image(frame.depth, frame.K, roi=frame.labels > 0)
+    pca = IcpRefiner(iterations=10, schedule=(1.0,))
+    image = IcpRefiner(iterations=10, schedule=(1.0,), target_normals="image")
+    T_pca, _ = pca.refine_objects(frame, models, frame.init_poses, normals)  # "pca" ignores the image
+    T_img, notes = image.refine_objects(frame, models, frame.init_poses, normals)
+    T_none, _ = image.refine_objects(frame, models, frame.init_poses)  # no image given: the radius search
+    np.testing.assert_array_equal(T_none, T_pca)
+    assert notes == ["", "", ""] and not np.allclose(T_img, T_pca)
+    before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
+    after = pose_errors(T_img, frame.gt_poses, frame.object_ids, registry).add
+    after_pca = pose_errors(T_pca, frame.gt_poses, frame.object_ids, registry).add
+    assert np.all(after < 0.3 * before) and after.mean() < after_pca.mean() + 1e-3, (before, after, after_pca)
+    cloud = image.target_cloud(frame, models[0].id, normals=normals[frame.labels == models[0].id][
+        (frame.depth[frame.labels == models[0].id] > 0)])
+    n = np.asarray(cloud.normals)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    assert np.all(np.einsum("ij,ij->i", n, np.asarray(cloud.points)) < 0)  # facing the camera
+    with pytest.raises(ValueError, match="target_normals"):
+        IcpSettings(target_normals="mesh")
+
+
 def test_batched_gicp_passes_through_what_the_per_object_path_passes_through(registry):
     frame = _scene(registry, 3, t_err=0.01, r_err_deg=5.0)
     frame.labels[frame.labels == 2] = 0  # object 2 has no observed pixel

@@ -112,6 +112,12 @@ def test_points_by_id_gives_each_objects_points_of_exactly(registry: ObjectRegis
         for i, pts in zip(ids, got):
             np.testing.assert_array_equal(pts, f.points_of(i))
         assert len(got[-1]) == 0 and sum(map(len, got)) > 0
+        pixels = f.pixels_by_id(ids)
+        for i, (v, u) in zip(ids, pixels):
+            vv, uu = np.nonzero((f.labels == i) & (f.depth > 0))
+            np.testing.assert_array_equal(v, vv)
+            np.testing.assert_array_equal(u, uu)
+        np.testing.assert_array_equal(f.valid_pixel_counts(), [len(f.points_of(int(i))) for i in f.object_ids])
 
 
 def test_same_seed_same_frames_and_prefix_stability(registry: ObjectRegistry, frames: list) -> None:

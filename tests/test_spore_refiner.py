@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -128,6 +129,31 @@ def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
     assert not np.allclose(raw.poses, base.poses)  # the polish does move the poses
     with pytest.raises(ValueError, match="polish_iterations"):
         RefineParams(polish_iterations=1, polish_schedule=(2.0, 1.0))
+
+
+def test_the_polish_alone_builds_no_clouds_and_refines_from_the_initial_poses(heldout, refiner):
+    """iterations=0 with the polish (spore_icp between detections): no observed clouds, no network; the ICP
+    polish starts at the initial poses, objects without observation pass through with a note."""
+    reg, frames = heldout
+    f = frames[1]
+    labels = f.labels.copy()
+    labels[labels == f.object_ids[0]] = 0  # the first object loses its mask
+    g = type(f)(**{**f.__dict__, "labels": labels})
+    params = RefineParams(iterations=0, polish_icp=True, polish_iterations=10, polish_schedule=(1.0,),
+                          evaluate_plausibility=False)
+    r = refine(g, reg, params=params, policy=refiner.policy)
+    assert not {"targets", "policy", "surface_distance"} & set(r.timings_ms) and "icp_polish" in r.timings_ms
+    assert not r.refined_mask[0] and "too few" in r.notes[0] and r.refined_mask[1:].all()
+    np.testing.assert_allclose(r.poses[0], f.init_poses[0])
+    assert np.all(r.chosen_iteration == 0) and r.iteration_scores is None
+    moved = ~np.all(np.isclose(r.poses, f.init_poses, atol=1e-9, rtol=0), axis=(1, 2))
+    assert moved[1:].any()
+    e0 = pose_errors(f.init_poses, f.gt_poses, f.object_ids, reg).add
+    e1 = pose_errors(r.poses, f.gt_poses, f.object_ids, reg).add
+    assert e1[1:].mean() < e0[1:].mean(), (e0, e1)
+    assert np.all(e1[moved] <= e0[moved] + 0.002)  # the score selection: kept only where it scores better
+    img = refine(g, reg, params=replace(params, polish_target_normals="image"), policy=refiner.policy)
+    assert pose_errors(img.poses, f.gt_poses, f.object_ids, reg).add[1:].mean() < e0[1:].mean()
 
 
 def test_score_selection_keeps_the_better_pose_per_object(heldout):

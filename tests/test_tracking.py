@@ -3,6 +3,7 @@ and the pipeline on generated sequences (spore_core.synthesis.sequence) and on t
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.geometry import euler_xyz_to_matrix, make_pose
+from spore_core.geometry import euler_xyz_to_matrix, make_pose, pose_change
 from spore_core.tracking import (
     LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, is_suspect, next_state,
     render_track_labels,
@@ -160,6 +161,41 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     assert not detected.any()
 
 
+small_motions = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(a)), np.array(t)),
+                          st.tuples(*[st.floats(-3.0, 3.0)] * 3), st.tuples(*[st.floats(-0.02, 0.02)] * 3))
+
+
+@settings(max_examples=25, deadline=None)
+@given(small_motions, small_motions)
+def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry, removal, camera, push):
+    """Every object moves by the camera's motion M between two frames, one of them pushed by ``push`` as well: the
+    next frame starts each tracked object at M (the medoid, not the pushed one's) applied to its last pose, scaled
+    to the time since; more than 3 motion intervals later, or with ``predict_motion`` off, at its last pose."""
+    f = removal.frames[0]
+    n, dt = len(f.object_ids), 66_666_667
+    tracker = Tracker(registry)
+    f0 = _observation(f, 10**9)
+    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
+    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    P1 = np.stack([camera @ T for T in f.gt_poses])
+    P1[0] = push @ P1[0]
+    frame, detected, _ = tracker.compose(_observation(f, 10**9 + dt))
+    np.testing.assert_allclose(frame.init_poses, f.gt_poses)  # no motion known yet: the last poses
+    tracker.update(frame, P1, ["plausible"] * n, np.ones(n, bool), detected, scores=np.ones(n))
+    frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
+    expected = np.stack([camera @ T for T in P1])
+    np.testing.assert_allclose(frame.init_poses[1:], expected[1:], atol=1e-9)  # the medoid: the camera's motion
+    np.testing.assert_allclose(frame.init_poses[0], expected[0], atol=1e-9)
+    frame, _, _ = tracker.compose(_observation(f, 10**9 + 3 * dt))  # a frame dropped: twice the motion
+    dt_m, ddeg = pose_change(frame.init_poses, np.stack([camera @ camera @ T for T in P1]))
+    assert dt_m.max() < 4e-3 and ddeg.max() < 1e-3  # the rotation exact (arccos round-off), the translation to first order
+    frame, _, _ = tracker.compose(_observation(f, 10**9 + 6 * dt))  # a gap, no steady motion
+    np.testing.assert_allclose(frame.init_poses, P1)
+    tracker.params = replace(tracker.params, predict_motion=False)
+    frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
+    np.testing.assert_allclose(frame.init_poses, P1)
+
+
 def test_a_late_detection_without_a_tracked_pose_near_its_stamp_or_older_than_the_track_is_taken_as_is_or_left(
         registry, removal):
     f = removal.frames[0]
@@ -295,6 +331,31 @@ def test_tracking_parameters_are_checked():
         params_from_values({"tracking.enabled": True, "tracking.lost_statuses": "wobbly"})
     with pytest.raises(ValueError, match="tracking.min_score"):
         params_from_values({"tracking.enabled": True, "tracking.min_score": 1.5})
+
+
+def test_the_tracking_backend_takes_the_tracking_iterations(registry):
+    """tracking.iterations 0 (the default): spore_icp polishes the last pose alone, at its finest stage with
+    TRACKING_POLISH; -1: the backend's own steps and stages; icp: 0 or -1 = its own iterations."""
+    from spore_ros.params import params_from_values
+    from spore_ros.pipeline import TRACKING_POLISH, make_pipeline
+
+    def tracking_refiner(**values):
+        p = params_from_values({"tracking.enabled": True, "outputs.marker_mode": "none", **values})
+        return make_pipeline(p, "refiner", registry=registry).tracking_refiner
+
+    detect = make_pipeline(params_from_values({}), "refiner", registry=registry).refiner.params
+    t = tracking_refiner().params
+    assert t.iterations == 0 and t.polish_iterations == 4 and t.polish_schedule == detect.polish_schedule[-1:]
+    assert {k: getattr(t, k) for k in TRACKING_POLISH} == TRACKING_POLISH
+    own = tracking_refiner(**{"tracking.iterations": -1, "tracking.polish_iterations": 0}).params
+    assert own == detect
+    assert tracking_refiner(**{"tracking.iterations": 2}).params.iterations == 2
+    for n in (0, -1):
+        icp = tracking_refiner(**{"tracking.backend": "icp", "tracking.iterations": n})
+        assert icp.iterations == 30
+    assert tracking_refiner(**{"tracking.backend": "icp", "tracking.iterations": 8}).iterations == 8
+    with pytest.raises(ValueError, match="tracking.iterations"):
+        params_from_values({"tracking.enabled": True, "tracking.iterations": -2})
 
 
 def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_reported():

@@ -35,7 +35,8 @@ class RefineParams:
     """Options of :func:`refine`.
 
     Attributes:
-        iterations: policy steps (10 as in the paper).
+        iterations: policy steps (10 as in the paper). 0: none, and no observed clouds are built (the polish
+            alone, from the initial poses; an object is then active with ``min_points`` valid mask pixels).
         use_scoring: pick the best-scoring iteration per object (False: the last one).
         use_plausibility_channel: feed the signed surface distance (False zeroes it: the ablation).
         n_points: points per cloud; None = what the weights were trained with.
@@ -61,6 +62,8 @@ class RefineParams:
             validation split (``bench/tune_polish.py --setting outlier_nb``, 60 frames) it is as accurate without
             the removal (ADD AUC 94.08 against 93.98), which costs about 2.5 ms per object (cProfile). The ICP
             baseline, which starts farther off with wide thresholds, keeps it (it loses 0.64 ADD AUC without).
+        polish_target_normals: normals of the polish's observed target, :attr:`spore_core.icp.refiner.IcpSettings.target_normals`:
+            "pca" (radius search) or "image" (the observed-normal image the scoring computes anyway).
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
@@ -82,6 +85,7 @@ class RefineParams:
     polish_render_stride: int = 2
     polish_voxel_m: float = 0.004
     polish_outlier_nb: int = 0
+    polish_target_normals: str = "pca"
     evaluate_plausibility: bool = True
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
@@ -182,21 +186,43 @@ def _policy_candidates(
     return torch.stack(history).cpu().numpy()
 
 
+def _policy_stage(
+    frame: Frame, models: list[ObjectModel], T_init: np.ndarray, plane: np.ndarray | None, normals_img: np.ndarray,
+    labelled: np.ndarray, params: RefineParams, policy: SporePolicy, dev: torch.device, lap: _Laps,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T+1, M, 4, 4) candidate poses of the policy's rollout (index 0 = ``T_init``) and (M,) observed points per
+    object. With ``params.iterations`` 0 (e.g. a polish from the last frame's poses) no cloud is built and no
+    network runs: the candidates are ``T_init`` alone, the observed points its valid mask pixels."""
+    if params.iterations == 0:
+        return T_init[None], frame.valid_pixel_counts()
+    n_points = params.n_points or policy.config.n_points
+    rng = np.random.default_rng(params.seed)
+    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng,
+                              normals_img, labelled=labelled)
+    active = targets.n_observed >= params.min_points
+    st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
+    lap("targets")
+    return _policy_candidates(policy, st, active, params, lap), targets.n_observed
+
+
 def _polish(
-    frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams
+    frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams,
+    normal_image: np.ndarray,
 ) -> np.ndarray:
     """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
-    of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`)."""
+    of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image``
+    (H, W, 3): the frame's observed normals."""
     from spore_core.icp.refiner import IcpRefiner
 
     icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
                      max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
-                     voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb)
+                     voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
+                     target_normals=params.polish_target_normals)
     polished = poses.copy()
     idx = np.nonzero(active)[0]
     if len(idx):
-        T_icp, notes = icp.refine_objects(frame, [models[i] for i in idx], poses[idx])
+        T_icp, notes = icp.refine_objects(frame, [models[i] for i in idx], poses[idx], normal_image)
         ok = np.array([n == "" for n in notes])
         polished[idx[ok]] = T_icp[ok]
     return polished
@@ -232,22 +258,16 @@ def refine(
     if M == 0:
         return RefineResult(poses=T_init.copy(), chosen_iteration=np.zeros(0, np.int64), refined_mask=np.zeros(0, bool))
     models = [registry[int(i)] for i in frame.object_ids]
-    n_points = params.n_points or policy.config.n_points
-    rng = np.random.default_rng(params.seed)
 
     labelled = np.isin(frame.labels, frame.object_ids)
     normals_img = observed_normal_image(frame.depth, frame.K, roi=labelled)
     lap("observed_normals")
     plane = _frame_plane(frame, params)
     lap("plane")
-    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng, normals_img,
-                              labelled=labelled)
-    active = targets.n_observed >= params.min_points
-    notes = ["" if a else f"too few observed points ({n} < {params.min_points})"
-             for a, n in zip(active, targets.n_observed)]
-    st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
-    lap("targets")
-    candidates = _policy_candidates(policy, st, active, params, lap)  # (T+1, M, 4, 4)
+    candidates, n_observed = _policy_stage(frame, models, T_init, plane, normals_img, labelled, params, policy, dev,
+                                           lap)
+    active = n_observed >= params.min_points
+    notes = ["" if a else f"too few observed points ({n} < {params.min_points})" for a, n in zip(active, n_observed)]
 
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
@@ -264,7 +284,7 @@ def refine(
     poses = candidates[chosen, np.arange(M)]
     scores = None if iteration_scores is None else iteration_scores[chosen, np.arange(M)]
     if params.polish_icp:
-        polished = _polish(frame, models, poses, active, params)
+        polished = _polish(frame, models, poses, active, params, normals_img)
         if params.polish_select:
             poses, scores = keep_better_scoring(obs, models, poses, polished)
         else:

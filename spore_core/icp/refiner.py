@@ -48,6 +48,7 @@ ESTIMATORS = ("point_to_plane", "generalized")
 MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
+TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,9 @@ class IcpSettings:
         centroid_init: move the translation onto the observed centroid before the first stage.
         render_stride: the visible source is ray-cast at every ``render_stride``-th pixel row and column (1 = all;
             2 casts a quarter of the rays, still denser than ``voxel_m`` at YCB-V distances: the polish uses it).
+        target_normals: the observed target's normals: "pca" (radius search, :data:`NORMAL_RADIUS_M`) or "image"
+            (the frame's observed-normal image at each pixel, averaged in the voxels: no search; needs the image,
+            :meth:`IcpRefiner.refine_objects`' ``normal_image``, else "pca").
     """
 
     threshold_frac: float = 0.05
@@ -88,8 +92,11 @@ class IcpSettings:
     schedule: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     centroid_init: bool = False
     render_stride: int = 1
+    target_normals: str = "pca"
 
     def __post_init__(self) -> None:
+        if self.target_normals not in TARGET_NORMALS:
+            raise ValueError(f"target_normals must be one of {TARGET_NORMALS}, got {self.target_normals!r}")
         schedule = tuple(float(m) for m in self.schedule) if isinstance(self.schedule, (list, tuple)) else None
         if not schedule or not all(np.isfinite(m) and m > 0 for m in schedule):
             raise ValueError(f"schedule must be a non-empty list of positive multipliers, got {self.schedule!r}")
@@ -164,15 +171,24 @@ class IcpRefiner:
         )
 
     # -- the two clouds -------------------------------------------------------------------------------------
-    def target_cloud(self, frame: Frame, obj_id: int, points: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    def target_cloud(self, frame: Frame, obj_id: int, points: np.ndarray | None = None,
+                     normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
         """Observed points of one object (camera frame, metres; ``points``: ``frame.points_of(obj_id)`` when
-        already known), thinned, cleaned, with camera-facing normals."""
+        already known), thinned, cleaned, with camera-facing normals: ``normals`` (N, 3) of the points, averaged
+        in the voxels, when given, else estimated (:data:`NORMAL_RADIUS_M`)."""
         pc = _to_o3d(frame.points_of(obj_id) if points is None else points)
+        if normals is not None:
+            pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
         if self.voxel_m > 0 and len(pc.points) > 0:
             pc = pc.voxel_down_sample(self.voxel_m)
         if self.outlier_nb > 0 and len(pc.points) > self.outlier_nb:
             pc, _ = pc.remove_statistical_outlier(nb_neighbors=self.outlier_nb, std_ratio=self.outlier_std)
-        if len(pc.points) >= 3:
+        if normals is not None:
+            n = np.asarray(pc.normals)
+            norm = np.linalg.norm(n, axis=1, keepdims=True)
+            towards_camera = -np.asarray(pc.points) / np.maximum(np.linalg.norm(pc.points, axis=1, keepdims=True), 1e-9)
+            pc.normals = o3d.utility.Vector3dVector(np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), towards_camera))
+        elif len(pc.points) >= 3:
             pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_M, max_nn=NORMAL_MAX_NN))
             pc.orient_normals_towards_camera_location(np.zeros(3))
         return pc
@@ -265,7 +281,7 @@ class IcpRefiner:
         return T, ""
 
     def refine_objects(
-        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray
+        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray, normal_image: np.ndarray | None = None
     ) -> tuple[np.ndarray, list[str]]:
         """All objects of a frame at once (generalized ICP only): :meth:`refine_object`'s schedule, passes,
         re-rendered visible source and notes, with every stage one batched Gauss-Newton over all objects
@@ -274,6 +290,9 @@ class IcpRefiner:
 
         Args:
             models: the M objects; poses: (M, 4, 4) camera-from-object starts.
+            normal_image: (H, W, 3) observed camera-frame normals of the frame
+                (:func:`spore_core.agent.observation.observed_normal_image`): the targets' normals where
+                :attr:`IcpSettings.target_normals` is "image".
         Returns:
             (M, 4, 4) poses and M notes ("" when refined; a note = the start kept, as :meth:`refine_object`).
         """
@@ -282,8 +301,11 @@ class IcpRefiner:
         if self.estimator != "generalized":
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
-        observed = frame.points_by_id([model.id for model in models])
-        clouds = [self.target_cloud(frame, model.id, pts) for model, pts in zip(models, observed)]
+        pixels = frame.pixels_by_id([model.id for model in models])
+        image_normals = normal_image is not None and self.settings.target_normals == "image"
+        clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
+                                    normal_image[v, u] if image_normals else None)
+                  for model, (v, u) in zip(models, pixels)]
         n_obs = np.array([len(c.points) for c in clouds])
         notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
                  for n in n_obs]

@@ -93,12 +93,6 @@ class FrameResult:
     init_in_mask: np.ndarray | None = None
 
 
-def _observed_pixels(frame: Frame) -> np.ndarray:
-    """(M,) mask pixels with valid depth per object."""
-    valid = frame.depth > 0
-    return np.array([np.count_nonzero((frame.labels == i) & valid) for i in frame.object_ids])
-
-
 def _backend_result(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry) -> RefineResult:
     """The backend's result on the objects ``keep`` of ``frame``, checked; raises what the backend raised or a
     ValueError for unusable poses."""
@@ -253,7 +247,7 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
     flagged; the others are refined. Never raises for a backend failure.
     """
     known = np.array([int(i) in registry for i in frame.object_ids], dtype=bool)
-    pixels = _observed_pixels(frame)
+    pixels = frame.valid_pixel_counts()
     keep = known & (pixels >= min_mask_pixels)
     t = time.perf_counter()
     sub, keep, failed = _call_backend(backend, frame, keep, registry) if keep.any() else (None, keep, [""] * len(keep))
