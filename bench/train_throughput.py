@@ -1,13 +1,15 @@
 """Training throughput: objects and gradient steps per minute, one scene at a time vs the batched environment.
 
-    python bench/train_throughput.py [--scenes 64] [--env-batch 8,16,32] [--repeats 2] [--profile]
-        [--widths 64 128 256 --head-hidden 256 128 --n-points 256]
+    python bench/train_throughput.py [--scenes 64] [--env-batch 8,16,32] [--update-states 0,2] [--repeats 2]
+        [--profile] [--widths 64 128 256 --head-hidden 256 128 --n-points 256]
 
 Same network, same process, same scenes, same recipe (stage 3 of docs/learned_refiner.md: decoded rollouts with
 20 % exploration, half PoseCNN-like initial errors, update every 128 objects, 4 objects per gradient step, 2
 passes; one torch thread). Each path starts from the same weights and rolls out the same ``--scenes`` training
 records, updating whenever 128 objects are collected; rollout (environment + policy forward) and update
 (forward-backward + Adam) are timed apart. Paths run interleaved ``--repeats`` times; the best repeat is reported (load only slows a run), medians in the JSON.
+Each batched path also runs with every ``--update-states`` k > 0 (``TrainArgs.update_states``: k random states of
+each object's 10 in its gradient step, ``batch_objects`` raised to 4 x 10 / k so that a step holds as many states).
 ``--profile`` adds the cProfile split of the one-scene path. Writes bench/results/train_throughput.json.
 """
 from __future__ import annotations
@@ -28,8 +30,14 @@ import torch
 BENCH = Path(__file__).resolve().parent
 
 
-def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int) -> dict:
-    """Roll out ``n_scenes`` records (env_batch 0 = one scene at a time) with updates every replay_objects."""
+def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int, update_states: int = 0) -> dict:
+    """Roll out ``n_scenes`` records (env_batch 0 = one scene at a time) with updates every replay_objects, each
+    object's gradient step on ``update_states`` of its states (0 = all, as trained so far)."""
+    from dataclasses import replace
+
+    if update_states:
+        args = replace(args, update_states=update_states,
+                       batch_objects=args.batch_objects * args.iterations // update_states)
     from spore_core.agent.policy import SporePolicy
     from spore_core.training.batched_env import BatchedEnv
     from spore_core.training.train import rollout_scene, update
@@ -101,6 +109,8 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=64, help="training records rolled out per path and repeat")
     ap.add_argument("--frames", type=int, default=48, help="training records generated (cached under out/)")
     ap.add_argument("--env-batch", default="8,16,32", help="comma-separated scenes per batched rollout")
+    ap.add_argument("--update-states", default="0,2", help="comma-separated states per object in its gradient "
+                    "step on the batched paths (0 = all)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile", action="store_true", help="add the cProfile split of the one-scene path")
     ap.add_argument("--widths", type=int, nargs="+", default=[64, 128, 256])
@@ -123,19 +133,21 @@ def main() -> None:
     torch.manual_seed(1)
     policy0 = SporePolicy(policy_config(args))
     batches = [int(b) for b in a.env_batch.split(",")]
-    runs: dict[int, list[dict]] = {b: [] for b in [0, *batches]}
+    states = [int(k) for k in a.update_states.split(",")]
+    runs: dict[tuple[int, int], list[dict]] = {(b, k): [] for b, k in [(0, 0)] + [(b, k) for b in batches for k in states]}
     load = [os.getloadavg()[0]]
     for _ in range(a.repeats):
-        for b in runs:
-            runs[b].append(run_path(policy0, recs, reg, args, a.scenes, b))
+        for b, k in runs:
+            runs[b, k].append(run_path(policy0, recs, reg, args, a.scenes, b, k))
             load.append(os.getloadavg()[0])
     # the best repeat (the shared machine's load only ever slows a run down); the medians go to the JSON too
     med = {b: max(rs, key=lambda r: r["objects_per_min"]) for b, rs in runs.items()}
     medians = {b: {k: statistics.median(r[k] for r in rs) for k in rs[0]} for b, rs in runs.items()}
-    base = med[0]
+    base = med[0, 0]
     rows = []
-    for b, m in med.items():
-        rows.append({"path": "one scene at a time" if b == 0 else f"batched, {b} scenes", "env_batch": b, **m,
+    for (b, k), m in med.items():
+        name = "one scene at a time" if b == 0 else f"batched, {b} scenes" + (f", {k} states per object" if k else "")
+        rows.append({"path": name, "env_batch": b, "update_states": k, **m,
                      "speedup_objects_per_min": m["objects_per_min"] / base["objects_per_min"],
                      "speedup_rollout": m["rollout_objects_per_min"] / base["rollout_objects_per_min"]})
     print(f"network widths {a.widths} heads {a.head_hidden}, {a.n_points} points, {sum(p.numel() for p in policy0.parameters())} "
@@ -150,7 +162,8 @@ def main() -> None:
               "load_average": [min(load), max(load)], "network": {"widths": a.widths, "head_hidden": a.head_hidden,
               "n_points": a.n_points}, "scenes_per_path": a.scenes, "repeats": a.repeats,
               "records_load_or_generate_s": gen_s, "rows": rows,
-              "medians": {str(b): m for b, m in medians.items()}, "all_runs": {str(b): rs for b, rs in runs.items()}}
+              "medians": {f"{b}/{k}": m for (b, k), m in medians.items()},
+              "all_runs": {f"{b}/{k}": rs for (b, k), rs in runs.items()}}
     if a.profile:
         prof = profile_split(policy0, recs, reg, args, a.scenes)
         print(f"\none-scene path, cProfile split ({prof['objects']} objects, {prof['total_s']:.2f} s):")

@@ -78,11 +78,14 @@ def test_stacked_scenes_do_not_see_each_other(data):
         stack_scenes([stack])
 
 
-def test_batched_training_steps_lower_the_imitation_loss(data):
+@pytest.mark.parametrize("update_states,batch_objects", [(0, 4), (2, 4)])
+def test_batched_training_steps_lower_the_imitation_loss(data, update_states, batch_objects):
     """Episodes of the batched environment (the expert executed), replayed for a few updates: the cross-entropy to
-    the expert on that fixed batch falls (2.40 -> 1.96 when written: assert at least 10 %)."""
+    the expert on that fixed batch, all states of every episode, falls (2.40 -> 1.96 when written: assert at least
+    10 %), also when each gradient step takes 2 random states per object (``update_states``)."""
     reg, recs = data
-    args = _args(replay_passes=1, batch_objects=4, lr=1e-2, alpha=0.0)  # imitation only: its loss must fall
+    args = _args(replay_passes=1, batch_objects=batch_objects, lr=1e-2, alpha=0.0,  # imitation only: it must fall
+                 update_states=update_states)
     torch.manual_seed(1)
     policy = SporePolicy(policy_config(args))
     gen = torch.Generator().manual_seed(1)
@@ -104,3 +107,10 @@ def test_batched_training_steps_lower_the_imitation_loss(data):
         update(policy, optim, buffer, args, gen)
     after = il_loss()
     assert after < 0.9 * before, (before, after)
+
+
+def test_update_states_beyond_the_episode_are_refused():
+    from spore_core.training.train import train
+
+    with pytest.raises(ValueError, match="update_states must be in"):
+        train(_args(update_states=5, out="unused"), progress=False)  # 5 of 4 iterations: before any data is made

@@ -78,6 +78,10 @@ class TrainArgs:
     """objects per gradient step (each with all its steps)"""
     replay_passes: int = 2
     """passes over each collected buffer (the expert labels stay valid, so reuse is cheap sample efficiency)"""
+    update_states: int = 0
+    """states of each object's episode in its gradient step: 0 = all ``iterations``; k = k of them drawn at random
+    per pass (the states of one episode are alike: fewer per object and more objects per step see more scenes for
+    the same forward-backward work; raise ``batch_objects`` by iterations / k to keep the states per step)"""
     rollout_decoding: str = "sample"
     """how rollouts choose actions: "sample" from the policy (PPO's on-policy choice), or a decoding of
     spore_core.agent.actions.decode_actions ("expected", as the refiner does) so that training visits the states the
@@ -468,23 +472,29 @@ def update(
     order = torch.cat([torch.randperm(len(buffer), generator=gen) for _ in range(args.replay_passes)])
     logs: dict[str, list[float]] = {k: [] for k in ("loss", "il", "ppo", "value", "entropy", "expert_acc")}
     T = args.iterations
+    n_states = args.update_states or T
     for start in range(0, len(order), args.batch_objects):
         idx = order[start:start + args.batch_objects].tolist()
         B = len(idx)
+        # (B, n_states) states of each object: all T in order, or n_states of them at random
+        steps = (torch.arange(T).expand(B, T) if n_states >= T
+                 else torch.stack([torch.randperm(T, generator=gen)[:n_states] for _ in idx]))
+        pick = lambda name: torch.stack([getattr(buffer[i], name)[s] for i, s in zip(idx, steps)])  # noqa: E731
         tgt = torch.stack([buffer[i].target for i in idx])
-        src = torch.cat([buffer[i].sources for i in idx])  # (B*T, N, 7)
-        tgt_feat = policy.embed(tgt).repeat_interleave(T, dim=0)  # the target is embedded once per object
+        src = pick("sources").flatten(0, 1)  # (B*n_states, N, 7)
+        tgt_feat = policy.embed(tgt).repeat_interleave(steps.shape[1], dim=0)  # the target embedded once per object
         lt, lr, v = policy.heads(policy.embed(src), tgt_feat)
-        logits = action_logits(lt, lr)  # (B*T, 6, 11)
+        logits = action_logits(lt, lr)  # (B*n_states, 6, 11)
         logsm = torch.log_softmax(logits, -1)
-        experts = torch.cat([buffer[i].experts for i in idx])
-        actions = torch.cat([buffer[i].actions for i in idx])
+        experts = pick("experts").flatten(0, 1)
+        actions = pick("actions").flatten(0, 1)
         il = -logsm.gather(-1, experts[..., None]).mean()
         lp = logsm.gather(-1, actions[..., None])[..., 0].sum(-1)
-        ratio = torch.exp(lp - torch.cat([buffer[i].logp for i in idx]))
-        a = adv[idx].reshape(-1)
+        ratio = torch.exp(lp - pick("logp").reshape(-1))
+        rows = torch.as_tensor(idx)[:, None]
+        a = adv[rows, steps].reshape(-1)
         ppo = ppo_objective(ratio, a, args.clip, args.dual_clip)
-        vloss = ((v - ret[idx].reshape(-1)) ** 2).mean()
+        vloss = ((v - ret[rows, steps].reshape(-1)) ** 2).mean()
         entropy = -(logsm.exp() * logsm).sum(-1).mean()
         loss = il + args.alpha * (ppo + args.value_coef * vloss - args.entropy_coef * entropy)
         optim.zero_grad()
@@ -606,6 +616,8 @@ def train(args: TrainArgs, progress: bool = True, collect: Callable | None = Non
         raise ValueError(f"env_batch must be >= 1, got {args.env_batch}")
     if args.rollout_seeds not in ("stream", "scene"):
         raise ValueError(f"rollout_seeds must be 'stream' or 'scene', got {args.rollout_seeds!r}")
+    if not 0 <= args.update_states <= args.iterations:
+        raise ValueError(f"update_states must be in [0, iterations={args.iterations}], got {args.update_states}")
     if collect is not None and args.rollout_seeds != "scene":
         raise ValueError("a rollout collector needs rollout_seeds='scene' (the stream is one generator for all)")
     if args.env_batch > 1 and args.rollout_seeds == "scene":
