@@ -11,7 +11,7 @@ Middleware-free: the node and ``spore replay`` run it through :class:`spore_ros.
 
 Per-object state (:func:`next_state`): an object named by a detection is ``reinitialised`` (its track restarts
 from the detector's pose); a tracked object whose refined pose is *suspect* (:func:`is_suspect`: rendering score
-below ``min_score``, a per-frame pose step above ``max_step_m`` / ``max_step_deg``, a plausibility status in
+below ``min_score``, a per-frame pose step (from its start, :meth:`Tracker.predicted`) above ``max_step_m`` / ``max_step_deg``, a plausibility status in
 ``lost_statuses``, or no observed depth in its mask) for ``lost_after`` frames in a row is ``lost``; otherwise
 ``tracking``. ``lost`` holds until a detection names the object again: a lost object is still reported, at its
 last trusted pose, flagged, and is no longer refined (its rendered mask is left out). One lost for longer than
@@ -56,7 +56,8 @@ class TrackingParams:
         mask_dilation_px: pixels each rendered silhouette grows by (camera motion between frames).
         mask_depth_gate_m: a rendered-mask pixel is kept where |observed - rendered depth| is below this, metres.
         min_score: a refined pose whose rendering score (0..1) is below this is suspect.
-        max_step_m, max_step_deg: a per-frame pose change above either is suspect (metres, degrees).
+        max_step_m, max_step_deg: a refined pose farther than either from its start (the last pose moved by the
+            scene's motion, :attr:`predict_motion`) is suspect (metres, degrees).
         lost_statuses: plausibility statuses that make a pose suspect (e.g. ("intersecting",)).
         lost_after: suspect frames in a row that make an object lost (>= 1).
         min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).

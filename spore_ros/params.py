@@ -148,9 +148,9 @@ def _tracking_specs() -> list[ParamSpec]:
                   0.001, 10.0),
         ParamSpec("tracking.min_score", d.min_score, "a tracked pose with a lower rendering score is suspect",
                   0.0, 1.0),
-        ParamSpec("tracking.max_step_m", d.max_step_m, "a larger per-frame translation of a tracked object is "
-                  "suspect, metres", 0.001, 10.0),
-        ParamSpec("tracking.max_step_deg", d.max_step_deg, "a larger per-frame rotation of a tracked object is "
+        ParamSpec("tracking.max_step_m", d.max_step_m, "a larger translation of a tracked object from its start (its "
+                  "last pose moved by the scene's motion) is suspect, metres", 0.001, 10.0),
+        ParamSpec("tracking.max_step_deg", d.max_step_deg, "a larger rotation of a tracked object from its start is "
                   "suspect, degrees", 0.1, 180.0),
         ParamSpec("tracking.lost_statuses", ",".join(d.lost_statuses),
                   "comma-separated plausibility statuses that make a tracked pose suspect (intersecting, floating, "
