@@ -161,6 +161,32 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     assert not detected.any()
 
 
+def test_the_tracker_decides_on_the_backends_scores_and_scores_only_the_objects_without_one(registry, removal,
+                                                                                             monkeypatch):
+    """Scores the backend gave are used as they are (a low one makes the pose suspect, lost after lost_after frames);
+    only the objects given NaN are scored by the tracker (track_scores)."""
+    import spore_core.tracking as tracking
+
+    f = removal.frames[0]
+    n = len(f.object_ids)
+    tracker = Tracker(registry, TrackingParams(lost_after=2))
+    tracker.update(f, f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    asked = []
+
+    def scores_of(frame, reg, poses, which):
+        asked.append(which.copy())
+        return np.where(which, 0.9, np.nan)
+
+    monkeypatch.setattr(tracking, "track_scores", scores_of)
+    given = np.array([0.1] + [0.9] * (n - 2) + [np.nan])  # the first scores low, the last has no score
+    for _ in range(2):
+        frame, detected, _ = tracker.compose(_observation(f, f.stamp_ns + 66_666_667 * (len(asked) + 1)))
+        up = tracker.update(frame, frame.init_poses, ["plausible"] * n, np.ones(n, bool), detected, scores=given)
+    assert up.states == [LOST] + [TRACKING] * (n - 1)
+    assert [a.tolist() for a in asked] == [[False] * (n - 1) + [True]] * 2
+    np.testing.assert_allclose(up.scores[1:], [0.9] * (n - 1))
+
+
 small_motions = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(a)), np.array(t)),
                           st.tuples(*[st.floats(-3.0, 3.0)] * 3), st.tuples(*[st.floats(-0.02, 0.02)] * 3))
 
