@@ -134,7 +134,8 @@ def main() -> None:
     policy0 = SporePolicy(policy_config(args))
     batches = [int(b) for b in a.env_batch.split(",")]
     states = [int(k) for k in a.update_states.split(",")]
-    runs: dict[tuple[int, int], list[dict]] = {(b, k): [] for b, k in [(0, 0)] + [(b, k) for b in batches for k in states]}
+    paths = [(0, 0)] + [(b, k) for b in batches for k in states]
+    runs: dict[tuple[int, int], list[dict]] = {path: [] for path in paths}
     load = [os.getloadavg()[0]]
     for _ in range(a.repeats):
         for b, k in runs:

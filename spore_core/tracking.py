@@ -11,8 +11,9 @@ Middleware-free: the node and ``spore replay`` run it through :class:`spore_ros.
 
 Per-object state (:func:`next_state`): an object named by a detection is ``reinitialised`` (its track restarts
 from the detector's pose); a tracked object whose refined pose is *suspect* (:func:`is_suspect`: rendering score
-below ``min_score``, a per-frame pose step (from its start, :meth:`Tracker.predicted`) above ``max_step_m`` / ``max_step_deg``, a plausibility status in
-``lost_statuses``, or no observed depth in its mask) for ``lost_after`` frames in a row is ``lost``; otherwise
+below ``min_score``, a per-frame pose step (from its start, :meth:`Tracker.predicted`) above ``max_step_m`` /
+``max_step_deg``, a plausibility status in ``lost_statuses``, or no observed depth in its mask) for ``lost_after``
+frames in a row is ``lost``; otherwise
 ``tracking``. ``lost`` holds until a detection names the object again: a lost object is still reported, at its
 last trusted pose, flagged, and is no longer refined (its rendered mask is left out). One lost for longer than
 ``lost_timeout_s`` is reported a last time and then forgotten (counted in ``Tracker.expired``): an object taken
@@ -316,8 +317,9 @@ class Tracker:
             then = None if tr.state == LOST else tr.pose_near(int(stamp_ns), within)
             if then is not None:
                 motion[obj_id] = tr.T_cam_obj @ invert_pose(then)
-        k = _medoid(list(motion.values()))
-        scene = None if k is None else list(motion.values())[k]
+        motions = list(motion.values())
+        k = _medoid(motions)
+        scene = None if k is None else motions[k]
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
             tr = self.tracks.get(obj_id)

@@ -103,10 +103,16 @@ def test_batched_training_steps_lower_the_imitation_loss(data, update_states, ba
 
     optim = torch.optim.Adam(policy.parameters(), lr=args.lr, amsgrad=True)
     before = il_loss()
+    embedded = []  # clouds per embedding call of the updates: each step's targets, then its states
+    embed = policy.embed
+    policy.embed = lambda cloud: embedded.append(len(cloud)) or embed(cloud)
     for _ in range(10):
         update(policy, optim, buffer, args, gen)
+    policy.embed = embed
     after = il_loss()
     assert after < 0.9 * before, (before, after)
+    per_object = update_states or args.iterations
+    assert embedded[1::2] == [per_object * n for n in embedded[0::2]], embedded[:8]
 
 
 def test_update_states_beyond_the_episode_are_refused():

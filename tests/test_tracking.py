@@ -214,7 +214,8 @@ def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry,
     np.testing.assert_allclose(frame.init_poses[0], expected[0], atol=1e-9)
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 3 * dt))  # a frame dropped: twice the motion
     dt_m, ddeg = pose_change(frame.init_poses, np.stack([camera @ camera @ T for T in P1]))
-    assert dt_m.max() < 4e-3 and ddeg.max() < 1e-3  # the rotation exact (arccos round-off), the translation to first order
+    # the rotation exact (but for arccos round-off), the translation to first order
+    assert dt_m.max() < 4e-3 and ddeg.max() < 1e-3
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 6 * dt))  # a gap, no steady motion
     np.testing.assert_allclose(frame.init_poses, P1)
     tracker.params = replace(tracker.params, predict_motion=False)

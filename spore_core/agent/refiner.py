@@ -62,8 +62,9 @@ class RefineParams:
             validation split (``bench/tune_polish.py --setting outlier_nb``, 60 frames) it is as accurate without
             the removal (ADD AUC 94.08 against 93.98), which costs about 2.5 ms per object (cProfile). The ICP
             baseline, which starts farther off with wide thresholds, keeps it (it loses 0.64 ADD AUC without).
-        polish_target_normals: normals of the polish's observed target, :attr:`spore_core.icp.refiner.IcpSettings.target_normals`:
-            "pca" (radius search) or "image" (the observed-normal image the scoring computes anyway).
+        polish_target_normals: normals of the polish's observed target
+            (:attr:`spore_core.icp.refiner.IcpSettings.target_normals`): "pca" (radius search) or "image" (the
+            observed-normal image the scoring computes anyway).
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
