@@ -27,6 +27,10 @@ class Frame:
         stamp_ns: acquisition time in nanoseconds (ROS header stamp), 0 when unknown.
         frame_id: the optical frame of the depth camera.
         meta: free-form provenance (scene id, image id, init source...).
+
+    The labelled pixels of valid depth are found once per (depth, labels) pair (:meth:`pixels_by_id`) and shared
+    by :meth:`subset`; those two arrays are made read-only then, so a change in place raises instead of leaving
+    the pixels stale (assign new arrays instead).
     """
 
     depth: np.ndarray
@@ -39,6 +43,8 @@ class Frame:
     stamp_ns: int = 0
     frame_id: str = "camera_depth_optical_frame"
     meta: dict = field(default_factory=dict)
+    #: (depth, labels, flat indices, their labels) of :meth:`_labelled_pixels`, for the arrays it was found on
+    _pixels: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -49,10 +55,12 @@ class Frame:
         """The same observation with only the objects ``keep`` ((M,) bool or indices) and their poses; depth,
         labels and K are shared, not copied."""
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
-        return Frame(depth=self.depth, K=self.K, labels=self.labels, object_ids=self.object_ids[keep],
-                     init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
-                     visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
-                     meta=self.meta)
+        sub = Frame(depth=self.depth, K=self.K, labels=self.labels, object_ids=self.object_ids[keep],
+                    init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
+                    visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
+                    meta=self.meta)
+        sub._pixels = self._pixels
+        return sub
 
     def object_mask(self, obj_id: int) -> np.ndarray:
         """(H, W) bool mask of the pixels labelled ``obj_id`` (valid depth or not)."""
@@ -63,12 +71,27 @@ class Frame:
         in row-major pixel order (see :func:`backproject`)."""
         return backproject(self.depth, self.K, self.object_mask(obj_id))
 
+    def _labelled_pixels(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) row-major flat indices of the labelled pixels of valid depth (finite, > 0) and (N,) their labels;
+        found once for the frame's depth and labels arrays (then read-only), and again only for new arrays."""
+        c = self._pixels
+        if c is None or c[0] is not self.depth or c[1] is not self.labels:
+            lab, d = np.asarray(self.labels).ravel(), np.asarray(self.depth).ravel()
+            idx = np.flatnonzero(lab != 0)
+            z = d[idx]
+            idx = idx[np.isfinite(z) & (z > 0)]
+            for a in (self.depth, self.labels):
+                if isinstance(a, np.ndarray):
+                    a.flags.writeable = False
+            c = self._pixels = (self.depth, self.labels, idx, lab[idx])
+        return c[2], c[3]
+
     def pixels_by_id(self, ids: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(v, u) row-major indices of each of ``ids``' valid depth pixels (:func:`valid_pixels` within its mask),
-        from one pass over the image (the labelled pixels are found once, not once per object)."""
-        v, u = valid_pixels(self.depth, self.labels != 0)
-        lab = self.labels[v, u]
-        return [(v[sel], u[sel]) for sel in (lab == i for i in ids)]
+        """(v, u) row-major indices of each of ``ids``' valid depth pixels (:func:`valid_pixels` within its mask);
+        the labelled pixels are found once per frame (:meth:`_labelled_pixels`), not once per object or call."""
+        idx, lab = self._labelled_pixels()
+        W = self.labels.shape[1]
+        return [np.divmod(idx[lab == i], W) for i in ids]
 
     def points_by_id(self, ids: Sequence[int]) -> list[np.ndarray]:
         """:meth:`points_of` of each of ``ids`` (the same points in the same order), from :meth:`pixels_by_id`."""
@@ -77,7 +100,8 @@ class Frame:
     def valid_pixel_counts(self) -> np.ndarray:
         """(M,) int64 pixels of valid depth (:func:`valid_pixels`) labelled with each of ``object_ids``: the
         lengths of :meth:`points_by_id`, without back-projecting (the labelled pixels found once)."""
-        return np.array([len(v) for v, _ in self.pixels_by_id(self.object_ids)], dtype=np.int64)
+        _, lab = self._labelled_pixels()
+        return np.array([np.count_nonzero(lab == i) for i in self.object_ids], dtype=np.int64)
 
 
 def label_ids(labels: np.ndarray) -> np.ndarray:

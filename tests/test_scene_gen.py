@@ -1,6 +1,8 @@
 """Synthetic scenes: physical resting contact, camera ranges, visibility filtering, determinism, noise models."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -118,6 +120,29 @@ def test_points_by_id_gives_each_objects_points_of_exactly(registry: ObjectRegis
             np.testing.assert_array_equal(v, vv)
             np.testing.assert_array_equal(u, uu)
         np.testing.assert_array_equal(f.valid_pixel_counts(), [len(f.points_of(int(i))) for i in f.object_ids])
+
+
+def test_the_pixels_found_once_follow_new_arrays_and_refuse_edits_in_place(frames: list) -> None:
+    """The labelled pixels are found once per (depth, labels) pair and shared with subsets; a frame given new
+    labels finds them again, and editing the arrays in place raises instead of leaving them stale."""
+    f = frames[0]
+    first = int(f.object_ids[0])
+    before = f.valid_pixel_counts()
+    sub = f.subset(np.arange(len(f.object_ids)) > 0)
+    np.testing.assert_array_equal(sub.valid_pixel_counts(), before[1:])
+    with pytest.raises(ValueError, match="read-only"):
+        f.labels[f.labels == first] = 0
+    with pytest.raises(ValueError, match="read-only"):
+        f.depth[0, 0] = 1.0
+    g = replace(f, labels=np.where(f.labels == first, 0, f.labels))
+    assert g.valid_pixel_counts()[0] == 0 and before[0] > 0
+    np.testing.assert_array_equal(g.valid_pixel_counts()[1:], before[1:])
+    assert len(g.pixels_by_id([first])[0][0]) == 0
+    np.testing.assert_array_equal(f.valid_pixel_counts(), before)  # the original keeps its own
+    sub.labels = g.labels  # a new array assigned to a frame that had found its pixels
+    assert sub.valid_pixel_counts()[0] == before[1]
+    sub.labels = np.where(f.labels == int(sub.object_ids[0]), 0, f.labels)
+    assert sub.valid_pixel_counts()[0] == 0
 
 
 def test_same_seed_same_frames_and_prefix_stability(registry: ObjectRegistry, frames: list) -> None:

@@ -94,7 +94,7 @@ def test_objects_without_observation_pass_through(heldout, refiner):
     f = frames[0]
     labels = f.labels.copy()
     labels[labels == f.object_ids[0]] = 0  # the first object loses its mask
-    g = type(f)(**{**f.__dict__, "labels": labels})
+    g = replace(f, labels=labels)
     r = refine(g, reg, params=RefineParams(iterations=2, evaluate_plausibility=False), policy=refiner.policy)
     assert not r.refined_mask[0] and "too few" in r.notes[0]
     np.testing.assert_allclose(r.poses[0], f.init_poses[0])
@@ -138,7 +138,7 @@ def test_the_polish_alone_builds_no_clouds_and_refines_from_the_initial_poses(he
     f = frames[1]
     labels = f.labels.copy()
     labels[labels == f.object_ids[0]] = 0  # the first object loses its mask
-    g = type(f)(**{**f.__dict__, "labels": labels})
+    g = replace(f, labels=labels)
     params = RefineParams(iterations=0, polish_icp=True, polish_iterations=10, polish_schedule=(1.0,),
                           evaluate_plausibility=False)
     r = refine(g, reg, params=params, policy=refiner.policy)
@@ -160,7 +160,7 @@ def test_score_selection_keeps_the_better_pose_per_object(heldout):
     """Candidates: ground truth for the first object (scores higher than the init), the init moved 5 cm for the
     second (scores lower); the selection takes the first, keeps the init for the second."""
     from spore_core.agent.observation import observed_normal_image
-    from spore_core.assessment.scoring import ObservedScene
+    from spore_core.assessment.scoring import ObservedScene, score_candidates
 
     reg, frames = heldout
     f = frames[1]
@@ -174,3 +174,10 @@ def test_score_selection_keeps_the_better_pose_per_object(heldout):
     np.testing.assert_array_equal(kept[1], f.init_poses[1])
     np.testing.assert_array_equal(kept[2:], cand[2:])  # the objects left alone stay where they were
     assert scores.shape == (len(models),)
+    # with the starts' scores known (the chosen iteration's), only the candidates are scored: the same choice
+    start = score_candidates(obs, models, f.init_poses)[0]
+    again, again_scores = keep_better_scoring(obs, models, f.init_poses, cand, start)
+    np.testing.assert_array_equal(again, kept)
+    np.testing.assert_array_equal(again_scores, scores)
+    lowered, _ = keep_better_scoring(obs, models, f.init_poses, cand, start - 1.0)  # the given scores are used
+    np.testing.assert_array_equal(lowered, cand)

@@ -8,7 +8,10 @@ a short ICP, and its physical plausibility is evaluated on the returned poses.
 """
 from __future__ import annotations
 
+import os
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -109,6 +112,16 @@ class RefineParams:
 
 
 _POLICY_CACHE: dict[tuple[str, str], SporePolicy] = {}
+_SECOND_CORE: dict[int, ThreadPoolExecutor] = {}  # process id -> its worker thread (a fork gets its own)
+
+
+def _second_core() -> ThreadPoolExecutor:
+    """This process's one worker thread for the stages :func:`refine` runs beside its own: one thread for the
+    process's life, so the thread pools OpenCV and Open3D keep per calling thread are made once, not per frame."""
+    pid = os.getpid()
+    if pid not in _SECOND_CORE:
+        _SECOND_CORE[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spore-refine")
+    return _SECOND_CORE[pid]
 
 
 def default_policy(device: torch.device | str = "cpu", weights: str | Path | None = None) -> SporePolicy:
@@ -129,20 +142,25 @@ def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
     return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
 
 
-def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray,
+                        pose_scores: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]``, else ``poses[i]``.
 
     Args:
         obs: :class:`spore_core.assessment.scoring.ObservedScene` of the frame; models: the M objects.
         poses, candidates: (M, 4, 4) camera-from-object poses (each set scored as a whole scene).
+        pose_scores: (M,) scores of ``poses`` when already known (only the candidates are scored then).
     Returns:
         (M, 4, 4) kept poses and their (M,) scores.
     """
     from spore_core.assessment.scoring import score_candidates
 
-    both = score_candidates(obs, models, np.stack([poses, candidates]))  # (2, M)
-    take = both[1] >= both[0]
-    return np.where(take[:, None, None], candidates, poses), np.where(take, both[1], both[0])
+    if pose_scores is None:
+        pose_scores, new = score_candidates(obs, models, np.stack([poses, candidates]))  # (2, M)
+    else:
+        new = score_candidates(obs, models, candidates)[0]
+    take = new >= pose_scores
+    return np.where(take[:, None, None], candidates, poses), np.where(take, new, pose_scores)
 
 
 class _Laps:
@@ -188,18 +206,20 @@ def _policy_candidates(
 
 
 def _policy_stage(
-    frame: Frame, models: list[ObjectModel], T_init: np.ndarray, plane: np.ndarray | None, normals_img: np.ndarray,
-    labelled: np.ndarray, params: RefineParams, policy: SporePolicy, dev: torch.device, lap: _Laps,
+    frame: Frame, models: list[ObjectModel], T_init: np.ndarray, plane: np.ndarray | None,
+    normal_image: Callable[[], np.ndarray], labelled: np.ndarray, params: RefineParams, policy: SporePolicy,
+    dev: torch.device, lap: _Laps,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T+1, M, 4, 4) candidate poses of the policy's rollout (index 0 = ``T_init``) and (M,) observed points per
-    object. With ``params.iterations`` 0 (e.g. a polish from the last frame's poses) no cloud is built and no
-    network runs: the candidates are ``T_init`` alone, the observed points its valid mask pixels."""
+    object; ``normal_image()``: the frame's (H, W, 3) observed normals. With ``params.iterations`` 0 (e.g. a
+    polish from the last frame's poses) no cloud is built, no network runs and the normals are not waited for:
+    the candidates are ``T_init`` alone, the observed points its valid mask pixels."""
     if params.iterations == 0:
         return T_init[None], frame.valid_pixel_counts()
     n_points = params.n_points or policy.config.n_points
     rng = np.random.default_rng(params.seed)
     targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng,
-                              normals_img, labelled=labelled)
+                              normal_image(), labelled=labelled)
     active = targets.n_observed >= params.min_points
     st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
     lap("targets")
@@ -208,11 +228,11 @@ def _policy_stage(
 
 def _polish(
     frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams,
-    normal_image: np.ndarray,
+    normal_image: Callable[[], np.ndarray],
 ) -> np.ndarray:
     """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
-    of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image``
-    (H, W, 3): the frame's observed normals."""
+    of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image()``:
+    the frame's (H, W, 3) observed normals (called once the visible sources are cast)."""
     from spore_core.icp.refiner import IcpRefiner
 
     icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
@@ -260,38 +280,51 @@ def refine(
         return RefineResult(poses=T_init.copy(), chosen_iteration=np.zeros(0, np.int64), refined_mask=np.zeros(0, bool))
     models = [registry[int(i)] for i in frame.object_ids]
 
-    labelled = np.isin(frame.labels, frame.object_ids)
-    normals_img = observed_normal_image(frame.depth, frame.K, roi=labelled)
-    lap("observed_normals")
-    plane = _frame_plane(frame, params)
-    lap("plane")
-    candidates, n_observed = _policy_stage(frame, models, T_init, plane, normals_img, labelled, params, policy, dev,
-                                           lap)
-    active = n_observed >= params.min_points
-    notes = ["" if a else f"too few observed points ({n} < {params.min_points})" for a, n in zip(active, n_observed)]
+    return _refine_models(frame, registry, models, T_init, params, policy, dev, lap, _second_core())
 
+
+def _refine_models(
+    frame: Frame, registry: ObjectRegistry, models: list[ObjectModel], T_init: np.ndarray, params: RefineParams,
+    policy: SporePolicy, dev: torch.device, lap: _Laps, second_core: ThreadPoolExecutor,
+) -> RefineResult:
+    """:func:`refine` of the M >= 1 ``models`` from ``T_init``.
+
+    The observed normals (OpenCV and numpy release the GIL) are computed on ``second_core`` while this thread fits
+    the plane and, without policy steps, casts the polish's visible sources; the first stage that needs them
+    waits ("observed_normals" times that wait). More stages there were slower on two cores (the plane fit, the
+    scores of the polish's starts: each costs the main thread more than it moves off it).
+    """
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
-    T = params.iterations
-    needs_scores = (params.use_scoring and T > 0) or (params.polish_icp and params.polish_select)
-    obs = ObservedScene(frame.depth, frame.K, frame.labels, normals_img) if needs_scores else None
+    M, T = len(models), params.iterations
+    labelled = np.isin(frame.labels, frame.object_ids)
+    normals = second_core.submit(observed_normal_image, frame.depth, frame.K, roi=labelled)
+    plane = _frame_plane(frame, params)
+    lap("plane")
+    if T > 0:  # the policy's clouds take their normals from the image
+        normals.result()
+        lap("observed_normals")
+    candidates, n_observed = _policy_stage(frame, models, T_init, plane, normals.result, labelled, params, policy,
+                                           dev, lap)
+    active = n_observed >= params.min_points
+    notes = ["" if a else f"too few observed points ({n} < {params.min_points})" for a, n in zip(active, n_observed)]
+    observed = lambda: ObservedScene(frame.depth, frame.K, frame.labels, normals.result())  # noqa: E731
     iteration_scores = None
     chosen = np.full(M, T, dtype=np.int64)
     if params.use_scoring and T > 0:
-        iteration_scores = score_candidates(obs, models, candidates)
+        iteration_scores = score_candidates(observed(), models, candidates)
         chosen = np.argmax(iteration_scores, axis=0).astype(np.int64)  # ties -> the earliest iteration
         lap("scoring")
     chosen = np.where(active, chosen, 0)
     poses = candidates[chosen, np.arange(M)]
     scores = None if iteration_scores is None else iteration_scores[chosen, np.arange(M)]
     if params.polish_icp:
-        polished = _polish(frame, models, poses, active, params, normals_img)
-        if params.polish_select:
-            poses, scores = keep_better_scoring(obs, models, poses, polished)
+        polished = _polish(frame, models, poses, active, params, normals.result)
+        if params.polish_select:  # the chosen iteration's scores are those of the polish's starts
+            poses, scores = keep_better_scoring(observed(), models, poses, polished, scores)
         else:
             poses = polished
         lap("icp_polish")
-
     plausibility = None
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame

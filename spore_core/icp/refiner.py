@@ -29,6 +29,7 @@ take the values of ``config/backends.yaml`` through :mod:`spore_core.refine.back
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
@@ -281,7 +282,8 @@ class IcpRefiner:
         return T, ""
 
     def refine_objects(
-        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray, normal_image: np.ndarray | None = None
+        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray,
+        normal_image: np.ndarray | Callable[[], np.ndarray] | None = None,
     ) -> tuple[np.ndarray, list[str]]:
         """All objects of a frame at once (generalized ICP only): :meth:`refine_object`'s schedule, passes,
         re-rendered visible source and notes, with every stage one batched Gauss-Newton over all objects
@@ -291,8 +293,9 @@ class IcpRefiner:
         Args:
             models: the M objects; poses: (M, 4, 4) camera-from-object starts.
             normal_image: (H, W, 3) observed camera-frame normals of the frame
-                (:func:`spore_core.agent.observation.observed_normal_image`): the targets' normals where
-                :attr:`IcpSettings.target_normals` is "image".
+                (:func:`spore_core.agent.observation.observed_normal_image`), or a function that returns them
+                (called after the first visible sources are cast: the caller may be computing them on another
+                thread): the targets' normals where :attr:`IcpSettings.target_normals` is "image".
         Returns:
             (M, 4, 4) poses and M notes ("" when refined; a note = the start kept, as :meth:`refine_object`).
         """
@@ -301,8 +304,15 @@ class IcpRefiner:
         if self.estimator != "generalized":
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
+        # the first stage's visible sources (and their normals) before the targets: they need no normal image
+        first = None
+        if not self.centroid_init:
+            first = [self.source_points(model, T, frame) for model, T in zip(models, T_init)]
+            first = (first, [_knn_normals(s) for s in first])
         pixels = frame.pixels_by_id([model.id for model in models])
         image_normals = normal_image is not None and self.settings.target_normals == "image"
+        if image_normals and callable(normal_image):
+            normal_image = normal_image()
         clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
                                     normal_image[v, u] if image_normals else None)
                   for model, (v, u) in zip(models, pixels)]
@@ -318,7 +328,9 @@ class IcpRefiner:
                 T[i, :3, 3] += (np.asarray(clouds[i].points).mean(axis=0)
                                 - transform_points(T[i], self.source_points(models[i], T[i], frame)).mean(axis=0))
         matched = np.zeros(len(models), dtype=bool)
-        src = None
+        src = src_normals = None
+        if first is not None:
+            src, src_normals = ([a if ok else np.zeros((0, 3)) for a, ok in zip(arrays, live)] for arrays in first)
         for p in range(self.passes):
             for k, (mult, n_it) in enumerate(zip(self.schedule, self.stage_iterations())):
                 if src is None or (self.visible_only and (p > 0 or k > 0)):
