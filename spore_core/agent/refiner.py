@@ -291,8 +291,9 @@ def _refine_models(
 
     The observed normals (OpenCV and numpy release the GIL) are computed on ``second_core`` while this thread fits
     the plane and, without policy steps, casts the polish's visible sources; the first stage that needs them
-    waits ("observed_normals" times that wait). More stages there were slower on two cores (the plane fit, the
-    scores of the polish's starts: each costs the main thread more than it moves off it).
+    waits ("observed_normals" times that wait). More stages there were slower on two cores: with the plane fit
+    or the polish's start scores on that thread as well, a tracked frame took 5-13 ms more (2026-12-19, runs of
+    the tracking bench's functions alternated with this layout).
     """
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 

@@ -305,10 +305,8 @@ class IcpRefiner:
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
         # the first stage's visible sources (and their normals) before the targets: they need no normal image
-        first = None
-        if not self.centroid_init:
-            first = [self.source_points(model, T, frame) for model, T in zip(models, T_init)]
-            first = (first, [_knn_normals(s) for s in first])
+        sources = None if self.centroid_init else [self.source_points(m, T, frame) for m, T in zip(models, T_init)]
+        source_normals = None if sources is None else [_knn_normals(s) for s in sources]
         pixels = frame.pixels_by_id([model.id for model in models])
         image_normals = normal_image is not None and self.settings.target_normals == "image"
         if image_normals and callable(normal_image):
@@ -329,8 +327,9 @@ class IcpRefiner:
                                 - transform_points(T[i], self.source_points(models[i], T[i], frame)).mean(axis=0))
         matched = np.zeros(len(models), dtype=bool)
         src = src_normals = None
-        if first is not None:
-            src, src_normals = ([a if ok else np.zeros((0, 3)) for a, ok in zip(arrays, live)] for arrays in first)
+        if sources is not None:  # the objects without a target have no source
+            src = [s if ok else np.zeros((0, 3)) for s, ok in zip(sources, live)]
+            src_normals = [n if ok else np.zeros((0, 3)) for n, ok in zip(source_normals, live)]
         for p in range(self.passes):
             for k, (mult, n_it) in enumerate(zip(self.schedule, self.stage_iterations())):
                 if src is None or (self.visible_only and (p > 0 or k > 0)):
