@@ -156,6 +156,47 @@ def test_the_polish_alone_builds_no_clouds_and_refines_from_the_initial_poses(he
     assert pose_errors(img.poses, f.gt_poses, f.object_ids, reg).add[1:].mean() < e0[1:].mean()
 
 
+class _OnThisThread:
+    """A stand-in for the refiner's helper thread that runs each submitted call at once, on the caller's thread."""
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        done = Future()
+        try:
+            done.set_result(fn(*args, **kwargs))
+        except Exception as err:  # noqa: BLE001 - handed to result(), as a thread pool does
+            done.set_exception(err)
+        return done
+
+
+@pytest.mark.parametrize("iterations, polish", [(3, True), (0, True), (3, False)])
+def test_the_helper_thread_changes_nothing_and_hands_its_errors_on(heldout, refiner, monkeypatch, iterations,
+                                                                   polish):
+    """The observed normals computed on the helper thread beside the plane fit and the polish's source casting:
+    the same poses, scores and plausibility as all on one thread; an error there is raised by refine()."""
+    import spore_core.agent.refiner as ar
+
+    reg, frames = heldout
+    f = frames[0]
+    params = RefineParams(iterations=iterations, polish_icp=polish, polish_iterations=4, polish_schedule=(1.0,),
+                          polish_target_normals="image")
+    threaded = refine(f, reg, params=params, policy=refiner.policy)
+    monkeypatch.setattr(ar, "_second_core", _OnThisThread)
+    inline = refine(f, reg, params=params, policy=refiner.policy)
+    np.testing.assert_array_equal(threaded.poses, inline.poses)
+    np.testing.assert_array_equal(threaded.scores, inline.scores)
+    assert [p.status for p in threaded.plausibility] == [p.status for p in inline.plausibility]
+    monkeypatch.undo()
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("normals failed")
+
+    monkeypatch.setattr(ar, "observed_normal_image", broken)
+    with pytest.raises(RuntimeError, match="normals failed"):
+        refine(f, reg, params=params, policy=refiner.policy)
+
+
 def test_score_selection_keeps_the_better_pose_per_object(heldout):
     """Candidates: ground truth for the first object (scores higher than the init), the init moved 5 cm for the
     second (scores lower); the selection takes the first, keeps the init for the second."""
