@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.types import MsgTypes, uint8_buffer
+from spore_core.frame import valid_depth
 
 #: default upper bound on width * height; a corrupt header must not make us allocate gigabytes
 MAX_PIXELS = 4096 * 4096
@@ -128,7 +129,7 @@ def depth_to_image(
     depth = _check_2d(depth, "depth").astype(np.float64)
     if encoding not in DEPTH_ENCODINGS:
         raise ValueError(f"depth encoding must be one of {sorted(DEPTH_ENCODINGS)}, got {encoding!r}")
-    valid = np.isfinite(depth) & (depth > 0)
+    valid = valid_depth(depth)
     if encoding == "16UC1":
         mm = np.where(valid, np.rint(depth * MM_PER_M), 0.0)
         mm[mm > np.iinfo(np.uint16).max] = 0.0  # not representable: "no measurement" beats a wrapped value

@@ -72,14 +72,14 @@ class Frame:
         return backproject(self.depth, self.K, self.object_mask(obj_id))
 
     def _labelled_pixels(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N,) row-major flat indices of the labelled pixels of valid depth (finite, > 0) and (N,) their labels;
-        found once for the frame's depth and labels arrays (then read-only), and again only for new arrays."""
+        """(N,) row-major flat indices of the labelled pixels of valid depth (:func:`valid_depth`) and (N,) their
+        labels; found once for the frame's depth and labels arrays (then read-only), and again only for new
+        arrays."""
         c = self._pixels
         if c is None or c[0] is not self.depth or c[1] is not self.labels:
             lab, d = np.asarray(self.labels).ravel(), np.asarray(self.depth).ravel()
             idx = np.flatnonzero(lab != 0)
-            z = d[idx]
-            idx = idx[np.isfinite(z) & (z > 0)]
+            idx = idx[valid_depth(d[idx])]
             for a in (self.depth, self.labels):
                 if isinstance(a, np.ndarray):
                     a.flags.writeable = False
@@ -144,9 +144,16 @@ def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
     return backproject_pixels(u, v, depth[v, u], K)
 
 
+def valid_depth(depth: np.ndarray) -> np.ndarray:
+    """(...) bool: depth values that are measurements (finite and > 0; 0, NaN, inf and negatives are not)."""
+    depth = np.asarray(depth)
+    return np.isfinite(depth) & (depth > 0)
+
+
 def valid_pixels(depth: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(v, u) row-major indices of the valid depth pixels (finite, > 0), optionally within the (H, W) bool ``mask``."""
-    valid = np.isfinite(depth) & (depth > 0)
+    """(v, u) row-major indices of the valid depth pixels (:func:`valid_depth`), optionally within the (H, W) bool
+    ``mask``."""
+    valid = valid_depth(depth)
     if mask is not None:
         valid &= mask
     return np.nonzero(valid)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from spore_core.frame import backproject_pixels
+from spore_core.frame import Frame, backproject_pixels
 from spore_core.objects.registry import ObjectModel
 
 #: observed points farther than this many model radii from the observation's median are outliers
@@ -52,7 +52,8 @@ class TargetClouds:
 def observed_normal_image(
     depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48
 ) -> np.ndarray:
-    """(H, W, 3) observed camera-frame normals of :mod:`spore_core.scene.observed_normals` (inpainting, blur, derivatives).
+    """(H, W, 3) observed camera-frame normals of :mod:`spore_core.scene.observed_normals` (hole fill, blur,
+    derivatives).
 
     Args:
         roi: (H, W) bool pixels that need normals (e.g. ``labels > 0``): only their bounding box grown by
@@ -95,43 +96,32 @@ def resample_indices(n_available: int, n: int, rng: np.random.Generator) -> np.n
 
 
 def extract_targets(
-    depth: np.ndarray,
-    K: np.ndarray,
-    labels: np.ndarray,
-    object_ids: np.ndarray,
+    frame: Frame,
     models: list[ObjectModel],
     n_points: int,
     rng: np.random.Generator,
     normal_image: np.ndarray | None = None,
     keep_fraction: np.ndarray | None = None,
-    labelled: np.ndarray | None = None,
 ) -> TargetClouds:
     """Segment, clean and resample the observed points of every object of a frame.
 
     Args:
-        depth: (H, W) metres, 0 = invalid; K: (3, 3); labels: (H, W) object id per pixel.
-        object_ids: (M,) ids; models: their M models (for the outlier radius).
+        frame: depth (H, W) metres, 0 = invalid; K (3, 3); labels (H, W) object id per pixel; object_ids (M,).
+        models: the M objects' models (for the outlier radius).
         n_points: points per cloud.
         normal_image: (H, W, 3) observed normals, computed here when None.
         keep_fraction: (M,) fraction of each object's pixels kept (training augmentation), None = all.
-        labelled: (H, W) bool ``np.isin(labels, object_ids)`` when the caller has it already (None: computed).
     """
     if n_points < 1:
         raise ValueError(f"n_points must be positive, got {n_points}")
+    depth, K = frame.depth, frame.K
     if normal_image is None:
         normal_image = observed_normal_image(depth, K)
-    M = len(object_ids)
+    M = len(frame.object_ids)
     pts = np.zeros((M, n_points, 3), dtype=np.float32)
     nrm = np.zeros((M, n_points, 3), dtype=np.float32)
     counts = np.zeros(M, dtype=np.int64)
-    # one pass over the image: the labelled valid pixels, then per object a selection of those
-    if labelled is None:
-        labelled = np.isin(labels, object_ids)
-    fg_v, fg_u = np.nonzero(labelled & np.isfinite(depth) & (depth > 0))
-    fg_lab = labels[fg_v, fg_u]
-    for i, (oid, model) in enumerate(zip(object_ids, models)):
-        sel = np.nonzero(fg_lab == oid)[0]
-        v, u = fg_v[sel], fg_u[sel]
+    for i, (model, (v, u)) in enumerate(zip(models, frame.pixels_by_id(frame.object_ids))):
         if keep_fraction is not None and len(v) > 0:
             keep = rng.random(len(v)) < keep_fraction[i]
             v, u = v[keep], u[keep]

@@ -207,8 +207,8 @@ def _policy_candidates(
 
 def _policy_stage(
     frame: Frame, models: list[ObjectModel], T_init: np.ndarray, plane: np.ndarray | None,
-    normal_image: Callable[[], np.ndarray], labelled: np.ndarray, params: RefineParams, policy: SporePolicy,
-    dev: torch.device, lap: _Laps,
+    normal_image: Callable[[], np.ndarray], params: RefineParams, policy: SporePolicy, dev: torch.device,
+    lap: _Laps,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T+1, M, 4, 4) candidate poses of the policy's rollout (index 0 = ``T_init``) and (M,) observed points per
     object; ``normal_image()``: the frame's (H, W, 3) observed normals. With ``params.iterations`` 0 (e.g. a
@@ -218,8 +218,7 @@ def _policy_stage(
         return T_init[None], frame.valid_pixel_counts()
     n_points = params.n_points or policy.config.n_points
     rng = np.random.default_rng(params.seed)
-    targets = extract_targets(frame.depth, frame.K, frame.labels, frame.object_ids, models, n_points, rng,
-                              normal_image(), labelled=labelled)
+    targets = extract_targets(frame, models, n_points, rng, normal_image())
     active = targets.n_observed >= params.min_points
     st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
     lap("targets")
@@ -305,8 +304,7 @@ def _refine_models(
     if T > 0:  # the policy's clouds take their normals from the image
         normals.result()
         lap("observed_normals")
-    candidates, n_observed = _policy_stage(frame, models, T_init, plane, normals.result, labelled, params, policy,
-                                           dev, lap)
+    candidates, n_observed = _policy_stage(frame, models, T_init, plane, normals.result, params, policy, dev, lap)
     active = n_observed >= params.min_points
     notes = ["" if a else f"too few observed points ({n} < {params.min_points})" for a, n in zip(active, n_observed)]
     observed = lambda: ObservedScene(frame.depth, frame.K, frame.labels, normals.result())  # noqa: E731

@@ -16,6 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from spore_core.frame import valid_depth
+
 BLUR_KSIZE = 9
 BLUR_SIGMA = 10.0
 MIN_WEIGHT = 1e-3  # blurred validity below which a pixel has no valid depth within the blur's reach
@@ -43,7 +45,7 @@ def _smooth_depth(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
-    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    d = np.where(valid_depth(depth), depth, 0.0).astype(np.float32)
     k = (BLUR_KSIZE, BLUR_KSIZE)
     blur = lambda a: cv2.GaussianBlur(a, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
     valid = d > 0

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spore_core.frame import backproject_pixels
+from spore_core.frame import backproject_pixels, valid_depth
 
 _CONSENSUS_BLOCK = 512  # points per block of the RANSAC consensus count
 
@@ -152,7 +152,7 @@ def fit_plane(
     # a regular pixel grid first: enough candidates for the subsample at a fraction of the mask cost
     step = max(1, int(np.sqrt(depth.size / (8.0 * max_points))))
     d_grid = depth[::step, ::step]
-    valid = np.isfinite(d_grid) & (d_grid > 0)
+    valid = valid_depth(d_grid)
     if labels is not None:
         valid &= np.asarray(labels)[::step, ::step] == 0
     v, u = np.nonzero(valid)

@@ -185,11 +185,8 @@ def frame_plane(frame: Frame) -> np.ndarray:
 def frame_to_record(frame: Frame, registry: ObjectRegistry, rng: np.random.Generator) -> SceneRecord | None:
     """Observed inlier points of every object of a generated frame; None when no object is visible."""
     normals_img = observed_normal_image(frame.depth, frame.K)
-    valid = frame.depth > 0
     keep_ids, keep_gt, pts, nrm = [], [], [], []
-    for oid, T in zip(frame.object_ids, frame.gt_poses):
-        mask = (frame.labels == oid) & valid
-        v, u = np.nonzero(mask)
+    for oid, T, (v, u) in zip(frame.object_ids, frame.gt_poses, frame.pixels_by_id(frame.object_ids)):
         if len(v) < 30:  # too few pixels to learn from
             continue
         p = backproject_pixels(u, v, frame.depth[v, u], frame.K)
