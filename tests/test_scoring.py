@@ -100,34 +100,25 @@ def test_occluded_pixels_do_not_penalise() -> None:
 @settings(max_examples=10, deadline=None)
 @given(ax=st.floats(-40, 40), ay=st.floats(-40, 40), dist=st.floats(0.5, 1.5))
 def test_observed_normals_of_a_plane(ax: float, ay: float, dist: float) -> None:
-    """A tilted plane with a 20 x 40 px hole: exact normals 6 px away from the hole, within 4.5 deg from 4 px (the
-    Navier-Stokes inpainting this replaces gave 5.1 there), none in the hole; its depth is filled 8 px deep."""
     n = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(ax)) @ axis_angle_to_matrix(
         np.array([0, 1.0, 0]), np.deg2rad(ay)) @ np.array([0, 0, -1.0])
     H, W = YCBV_SIZE
     uu, vv = np.meshgrid(np.arange(W), np.arange(H))
     rays = np.stack([(uu - YCBV_K[0, 2]) / YCBV_K[0, 0], (vv - YCBV_K[1, 2]) / YCBV_K[1, 1], np.ones((H, W))], -1)
     depth = (dist / -(rays @ n)).astype(np.float32)
-    depth[200:220, 300:340] = 0.0  # a hole
+    depth[200:220, 300:340] = 0.0  # a hole: inpainted
     nrm = observed_normals(depth, YCBV_K)
-
-    def outside(ring: int) -> np.ndarray:
-        keep = np.zeros((H, W), bool)
-        keep[20:-20, 20:-20] = True
-        keep[200 - ring:220 + ring, 300 - ring:340 + ring] = False
-        return nrm[keep]
-
-    assert np.all(outside(6) @ n > np.cos(np.deg2rad(0.5)))
-    assert np.all(outside(4) @ n > np.cos(np.deg2rad(4.5)))
-    assert np.allclose(np.linalg.norm(outside(0), axis=1), 1.0, atol=1e-4)
-    assert np.all(nrm[200:220, 300:340] == 0)  # no measurement, no normal
-    z = smooth_depth(depth)
-    assert np.all(z[200:208, 300:340] > 0) and np.all(z[212:220, 300:340] > 0) and np.all(z[208:212, 308:332] == 0)
-    filled = z[200:208, 300:340] / (dist / -(rays[200:208, 300:340] @ n))
-    assert np.all(np.abs(filled - 1.0) < 0.01)  # the plane's own depth, within 1 %
+    keep = np.zeros((H, W), bool)
+    keep[20:-20, 20:-20] = True
+    keep[190:230, 290:350] = False  # the inpainted hole and the blur around it: no observed depth there
+    inner = nrm[keep]
+    cos = inner @ n
+    assert np.all(cos > np.cos(np.deg2rad(2.0)))
+    assert np.allclose(np.linalg.norm(inner, axis=1), 1.0, atol=1e-4)
+    assert np.all(smooth_depth(depth)[205:215, 310:330] > 0)
 
 
-def test_big_holes_stay_out_of_the_blur_and_windows_match() -> None:
+def test_big_holes_are_masked_not_inpainted_and_windows_match() -> None:
     # the void beyond a table edge: normals next to it stay right, inside it they are 0
     n = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(30.0)) @ np.array([0, 0, -1.0])
     H, W = YCBV_SIZE

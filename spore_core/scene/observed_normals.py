@@ -1,15 +1,8 @@
 """Surface normals of an observed depth image (for the rendering-based pose score).
 
-As the SporeAgent reference does for YCB-Video: fill the depth holes, smooth with a 9 x 9 Gaussian of sigma
-10 px, take Prewitt derivatives, and cross the two image-space tangents of the back-projected surface. The
-reference fills the holes by Navier-Stokes inpainting (radius 3); here they are filled with the normalised blur
-of the valid depth around them, and holes wider than the blur (the void beyond a table) are kept out of the
-final blur by normalising it as well. Against the inpainting, measured 2026-12-19: on a tilted plane with a hole
-the normals are as exact 6 px from it and closer next to it (worst 4.0 against 5.1 deg at 4 px); on generated
-frames as close to the rendered ground truth (mean 8.8 against 8.7 deg) with the same discrimination
-(``bench/plausibility.py``: the ground truth outscores all perturbations for 99.3 % of objects either way), at
-17 against 37 ms per frame. Computed once per frame and shared by every candidate pose. Pixels without depth get
-no normal (0).
+As the SporeAgent reference does for YCB-Video: inpaint the depth holes (Navier-Stokes, radius 3), smooth with a
+9 x 9 Gaussian of sigma 10 px, take Prewitt derivatives, and cross the two image-space tangents of the
+back-projected surface. Computed once per frame and shared by every candidate pose.
 """
 from __future__ import annotations
 
@@ -18,48 +11,61 @@ import numpy as np
 
 from spore_core.frame import valid_depth
 
+INPAINT_RADIUS = 3
 BLUR_KSIZE = 9
 BLUR_SIGMA = 10.0
-MIN_WEIGHT = 1e-3  # blurred validity below which a pixel has no valid depth within the blur's reach
+MAX_HOLE_PX = 1500  # larger holes are not surfaces to inpaint but missing background
 _BLOCK_PX = 16384  # pixels per block of the per-pixel normal arithmetic (fits in cache)
 # Prewitt: central difference averaged over 3 rows; /6 makes it a per-pixel derivative
 _PREWITT_U = np.array([[-1.0, 0.0, 1.0]] * 3, dtype=np.float32) / 6.0
 _PREWITT_V = _PREWITT_U.T.copy()
 
 
-def smooth_depth(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float32 metres: holes filled and the depth blurred (see :func:`_smooth_depth`); 0 in the cores of
-    holes wider than 16 px."""
-    return _smooth_depth(depth)[0]
+def smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> np.ndarray:
+    """(H, W) float32 metres: holes inpainted and the depth blurred (see :func:`_smooth_depth`); 0 in big holes."""
+    z, big = _smooth_depth(depth, max_hole_px)
+    z[big] = 0.0
+    return z
 
 
-def _smooth_depth(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Filled and blurred depth (H, W) float32, and the (H, W) bool mask of the pixels without valid depth.
+def _smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> tuple[np.ndarray, np.ndarray]:
+    """Inpainted, blurred depth (H, W) float32 and the (H, W) bool mask of big holes.
 
-    Each hole pixel within the blur's reach (4 px) of valid depth is filled with the normalised Gaussian of the
-    valid depth (the blur of the depth with holes at 0 over the blur of the validity); the filled depth is then
-    blurred, normalised over the pixels that have a value, so a hole's farther core stays out of it (depth 0 where
-    no filled pixel is within reach either, 8 px into a hole). A valid pixel's blur thus sees only measured and
-    filled depth, never a hole's zeros.
+    Holes of up to ``max_hole_px`` connected pixels (dropouts, edges, specular spots) are inpainted; larger ones
+    (the void beyond the table, say) are kept out of the blur by normalising it with the blurred validity, so
+    they neither cost inpainting time nor bleed zeros into the depth next to them. Inside a big hole the result
+    is that normalised average of the valid depth nearby (a smooth extension the derivatives at its border can
+    use), 0 further than the blur reaches.
     """
     depth = np.asarray(depth)
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got {depth.shape}")
     d = np.where(valid_depth(depth), depth, 0.0).astype(np.float32)
+    holes = (d <= 0).astype(np.uint8)
+    big = np.zeros(d.shape, bool)
+    if holes.all():
+        return d, holes.astype(bool)
+    if holes.any():
+        n, comp, stats, _ = cv2.connectedComponentsWithStats(holes, connectivity=4)
+        large = np.nonzero(stats[:, cv2.CC_STAT_AREA] > max_hole_px)[0]
+        large = large[large > 0]  # component 0 is the valid depth
+        if len(large):
+            lut = np.zeros(n, bool)
+            lut[large] = True
+            big = lut[comp]  # a table lookup: np.isin sorts the whole label image
+        n_small = int(stats[1:, cv2.CC_STAT_AREA].sum() - stats[large, cv2.CC_STAT_AREA].sum())
+        if n_small:
+            # inpaint needs a reference around a hole; the big holes' zeros are masked out of it as well, so the
+            # mask is every hole
+            d = cv2.inpaint(d, holes, INPAINT_RADIUS, cv2.INPAINT_NS)
+            d[big] = 0.0
     k = (BLUR_KSIZE, BLUR_KSIZE)
-    blur = lambda a: cv2.GaussianBlur(a, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
-    valid = d > 0
-    if valid.all():
-        return blur(d), ~valid
-    # the holes filled with the normalised blur of the valid depth around them, then the filled depth blurred
-    # over the pixels that have a value (a linear surface keeps its depth in a hole that is filled evenly)
-    den = blur(valid.astype(np.float32))
-    reach = den > MIN_WEIGHT
-    d = np.where(valid, d, np.where(reach, blur(d) / np.maximum(den, MIN_WEIGHT), 0.0)).astype(np.float32)
-    if reach.all():
-        return blur(d), ~valid
-    den = blur(reach.astype(np.float32))  # d is 0 beyond the reach: the big holes stay out of the blur
-    return np.where(den > MIN_WEIGHT, blur(d) / np.maximum(den, MIN_WEIGHT), 0.0).astype(np.float32), ~valid
+    if not big.any():
+        return cv2.GaussianBlur(d, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE), big
+    w = (~big).astype(np.float32)
+    num = cv2.GaussianBlur(d * w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+    den = cv2.GaussianBlur(w, k, BLUR_SIGMA, borderType=cv2.BORDER_REPLICATE)
+    return np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32), big
 
 
 def observed_normals(
@@ -68,10 +74,10 @@ def observed_normals(
     """Camera-frame unit normals (H, W, 3) float32 of a depth image, facing the camera; 0 where undefined.
 
     Args:
-        depth: (H, W) metres, 0 = invalid (those pixels get normal 0).
+        depth: (H, W) metres, 0 = invalid (those pixels get an inpainted normal, used only if a caller asks).
         K: (3, 3) intrinsics.
-        window: (v0, v1, u0, u1) to compute only there (0 outside): the depth beyond a table, say, is one big
-            hole nobody scores.
+        window: (v0, v1, u0, u1) to compute only there (0 outside): inpainting costs grow with the hole area,
+            and the depth beyond a table is one big hole nobody scores.
     """
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
@@ -89,7 +95,7 @@ def observed_normals(
             Kw[0, 2], Kw[1, 2] = K[0, 2] - u0, K[1, 2] - v0  # the crop is a camera with a shifted centre
             out[v0:v1, u0:u1] = observed_normals(depth[v0:v1, u0:u1], Kw)
         return out
-    z, undefined = _smooth_depth(depth)
+    z, big = _smooth_depth(depth)
     H, W = z.shape
     zu = cv2.filter2D(z, cv2.CV_32F, _PREWITT_U, borderType=cv2.BORDER_REPLICATE)
     zv = cv2.filter2D(z, cv2.CV_32F, _PREWITT_V, borderType=cv2.BORDER_REPLICATE)
@@ -97,6 +103,7 @@ def observed_normals(
     u = (np.arange(W, dtype=np.float32) - cx)[None, :] / fx  # ray x / z
     v = (np.arange(H, dtype=np.float32) - cy)[:, None] / fy  # ray y / z
     n = np.empty((H, W, 3), np.float32)
+    undefined = (z <= 0) | big
     # Blocks of rows: the per-pixel arithmetic is the same, but a dozen full-image temporaries (1.2 MB each at
     # 640 x 480) cost more in page faults than in arithmetic.
     rows = max(1, _BLOCK_PX // max(W, 1))
