@@ -3,7 +3,9 @@ thread count the node asks for, and both workers (thread and process) give the s
 frames, reset their pipeline on a new epoch, and report a dead process."""
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
+import threading
 import time
 from dataclasses import replace
 
@@ -145,3 +147,59 @@ def test_thread_worker_cannot_be_killed_so_a_frame_over_the_budget_is_marked_lat
     on_time.start()
     assert not on_time.process(_msgs(stamp), 0).late
     on_time.close()
+
+
+class _ReaderThread(threading.Thread):
+    """Stands in for the worker process (``is_alive`` / ``join`` / ``terminate``) around a real pipe end: once
+    ``go`` is set it reads messages as the child's loop does, until "stop" or an error."""
+
+    pid, exitcode = 0, None
+
+    def __init__(self, conn) -> None:
+        super().__init__(daemon=True)
+        self.conn, self.go, self.got = conn, threading.Event(), []
+
+    def run(self) -> None:
+        self.go.wait(10.0)
+        try:
+            while not self.got or self.got[-1] != ("stop",):
+                self.got.append(self.conn.recv())
+        except Exception as err:  # noqa: BLE001 - what the child would die of is the result
+            self.got.append(err)
+
+    def terminate(self) -> None:
+        pass
+
+    kill = terminate
+
+
+def test_shutdown_stop_never_lands_inside_a_frame_being_sent():
+    """A frame is megabytes and a pipe holds 64 KiB: while the child has not read it all, the frame's send blocks.
+    The shutdown's ("stop",) sent meanwhile from another thread used to land inside it, and the child died
+    unpickling garbage (seen as a flaky SIGTERM test). Real pipe, real bytes; the child's reads start only once
+    both writers are waiting."""
+    parent, child = mp.get_context("spawn").Pipe(duplex=True)
+    reader = _ReaderThread(child)
+    reader.start()
+    w = ProcessWorker(_config("init"), poll_s=0.01)
+    w._proc, w._conn = reader, parent
+    blob = bytes(range(256)) * (16 * 1024)  # 4 MiB
+    outcome = []
+
+    def send_frame() -> None:
+        try:
+            w._exchange([blob], 3)
+        except Exception as err:  # noqa: BLE001
+            outcome.append(err)
+
+    sender = threading.Thread(target=send_frame, daemon=True)
+    sender.start()
+    time.sleep(0.2)  # the frame's send is blocked on the full pipe
+    closer = threading.Thread(target=w.close, kwargs={"timeout_s": 5.0}, daemon=True)
+    closer.start()
+    time.sleep(0.2)  # the close is waiting too
+    reader.go.set()
+    for t in (closer, sender, reader):
+        t.join(10.0)
+    assert reader.got == [("frame", 3, [blob]), ("stop",)]
+    assert len(outcome) == 1 and isinstance(outcome[0], WorkerStopped)

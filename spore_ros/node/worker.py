@@ -322,6 +322,9 @@ class ProcessWorker:
         self._log = log or (lambda text: None)
         self._ctx = mp.get_context("spawn")
         self._closing = threading.Event()
+        # a frame is megabytes, written in pieces: the shutdown's "stop" written meanwhile from another thread
+        # would land inside it and the child would unpickle garbage. One writer at a time.
+        self._send_lock = threading.Lock()
         self._proc: Any = None
         self._conn: Any = None
         self.starts = 0
@@ -396,7 +399,8 @@ class ProcessWorker:
         budget = self.config.frame_timeout_s
         deadline = time.monotonic() + budget if budget > 0 else float("inf")
         try:
-            conn.send(("frame", int(epoch), blobs))
+            with self._send_lock:
+                conn.send(("frame", int(epoch), blobs))
             while not conn.poll(self.poll_s):
                 if self._closing.is_set():
                     raise WorkerStopped("closing")
@@ -420,11 +424,15 @@ class ProcessWorker:
         proc, conn = self._proc, self._conn
         if proc is None:
             return
-        try:
-            conn.send(("stop",))
-        except (OSError, BrokenPipeError):
-            pass
-        proc.join(max(0.0, timeout_s))
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        if self._send_lock.acquire(timeout=max(0.0, timeout_s)):  # else a frame send is stuck: terminate
+            try:
+                conn.send(("stop",))
+            except (OSError, BrokenPipeError):
+                pass
+            finally:
+                self._send_lock.release()
+        proc.join(max(0.0, deadline - time.monotonic()))
         self._kill()
 
     def _kill(self) -> None:
