@@ -274,10 +274,18 @@ class RefinePipeline:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
         kw = dict(max_pixels=self.params.max_pixels, max_objects=self.params.max_objects, not_before_ns=not_before)
-        if self.tracker is not None and poses_msg is None:
-            frame = observation_from_messages(depth_msg, info_msg, mask_msg, **kw)
-        else:
-            frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **kw)
+        try:
+            if self.tracker is not None and poses_msg is None:
+                frame = observation_from_messages(depth_msg, info_msg, mask_msg, **kw)
+            else:
+                frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **kw)
+        except FrameError as err:
+            if late[1] is not None and self._recent:  # a detection is not lost with an unrelated bad frame
+                self._late_detection(*late, self._recent[-1])
+            elif late[1] is not None:
+                self._warn_once("late_detection_frame_rejected", 1, f"late detection ignored: the frame it came "
+                                f"with was rejected ({err.reason}) and no earlier frame is kept")
+            raise
         backend = self.refiner
         if self.tracker is not None:
             if late[1] is not None:
@@ -316,7 +324,14 @@ class RefinePipeline:
             return
         within = self.params.tracking.late_match_s * 1e9
         then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
-        if then is not None and abs(then.stamp_ns - stamp_ns) <= within and then.labels.shape == labels.shape:
+        if then is not None and abs(then.stamp_ns - stamp_ns) > within:
+            then = None  # its frame is no longer kept: the poses are used as they are
+        if then is not None and then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
+            self._warn_once("late_detection_size_mismatch", 1, f"frame {frame.stamp_ns}: late detection ignored: "
+                            f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
+                            f"{then.labels.shape[1]} x {then.labels.shape[0]}")
+            return
+        if then is not None:
             det = Frame(depth=then.depth, K=then.K, labels=labels, object_ids=ids, init_poses=poses,
                         stamp_ns=then.stamp_ns, frame_id=then.frame_id, meta=dict(then.meta))
             poses = refine_frame(det, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,

@@ -409,6 +409,10 @@ def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_re
     assert sorted(passed[-3:]) == [("m200", "late_unpaired"), ("p205", "late_unpaired"), ("p95", "late_unpaired")]
     assert late.take() is None
     assert late.attach(("d", "i", None, None)) == ("d", "i", None, None, None, None)
+    late.lost_with(("d", "i", None, None, msg("m400", 400), msg("p400", 400)))  # the worker died with the frame
+    assert passed[-2:] == [("m400", "late_frame_lost"), ("p400", "late_frame_lost")]
+    late.lost_with(("d", "i", None, None, None, None))  # no pair went with it
+    assert len(passed) == 8
     off = LateDetections(2, 3, slop_ns=10, enabled=False, on_discard=lambda *a: passed.append(a[2]))
     off.filter(2, msg("m400", 400), "out_of_order", ())
     assert passed[-1] == "out_of_order" and off.attach(("d",)) == ("d",)

@@ -222,9 +222,9 @@ class RefinerNode(Node):
             timeout = isinstance(err, WorkerTimeout)  # killed by the frame budget, not dead of its own
             if not timeout:
                 self.counters.worker_died()
-            log.error(f"refinement worker {'killed' if timeout else 'died'} with frame {stamp} ns ({err}); "
-                      "respawning it")
+            log.error(f"refinement worker {'killed' if timeout else 'died'} with frame {stamp} ns ({err}); respawning")
             self._reject("timeout" if timeout else "worker_died", str(err), stamp, log=False)  # before the respawn
+            self._late.lost_with(msgs)
             if self.context.ok():
                 self._publish_node_status()
         try:

@@ -52,7 +52,9 @@ MatchedSet = tuple[Any, ...]
 #: why a message left the synchroniser without being part of a set
 #: (``no_static``: :class:`StaticInputSync` matched a set but holds no message of the static input for it)
 #: (``late_unpaired``: :class:`LateDetections` let a late mask or initial_poses go without its partner)
-DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static", "late_unpaired")
+#: (``late_frame_lost``: the worker died with the frame a late pair went with, :meth:`LateDetections.lost_with`)
+DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static", "late_unpaired",
+                   "late_frame_lost")
 #: backwards arrivals in a row that reset the synchroniser
 RESET_RUN = 3
 
@@ -551,6 +553,14 @@ class LateDetections:
         """``msgs`` (one input set) + the late (mask, initial_poses) pair of :meth:`take` or (None, None); ``msgs``
         as they are when not enabled."""
         return msgs + (self.take() or (None, None)) if self.enabled else msgs
+
+    def lost_with(self, msgs: tuple[Any, ...]) -> None:
+        """The late pair :meth:`attach` gave ``msgs`` never reached the pipeline (the worker died with the frame, or
+        was killed by the frame budget): each of its messages goes on to ``on_discard`` as ``late_frame_lost``."""
+        if self.enabled:
+            for index, msg in zip(self.indices, msgs[-2:]):
+                if msg is not None:
+                    self.on_discard(index, msg, "late_frame_lost", ())
 
     def _unpaired(self, out: list[tuple[int, Any]]) -> None:
         for index, msg in out:
