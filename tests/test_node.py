@@ -61,6 +61,20 @@ def refine(ros, msgs, stamp: int):
     return harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"refined_poses at {stamp}")
 
 
+def publish_until(harness, publish, done, what: str, every_s: float = 5.0):
+    """``publish()`` (again every ``every_s``) until ``done()`` gives a result, for best-effort subscriptions: they
+    may lose a sample, or miss it because they have not matched the publisher yet (the two sides of discovery
+    complete at different times), which a camera's stream shrugs off by sending the next one."""
+    deadline = time.monotonic() + RESULT_TIMEOUT_S
+    while True:
+        publish()
+        try:
+            return harness.wait(done, min(every_s, max(0.1, deadline - time.monotonic())), what)
+        except AssertionError:
+            if time.monotonic() >= deadline:
+                raise
+
+
 def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
     harness, proc = ros
     registry = ycbv_registry()
@@ -454,14 +468,14 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         proc.wait_log(r"\(worker: thread\)", 90)
         harness.wait_connected(30)
         t0 = now_ns()
-        refine((harness, proc), frame_msgs(frames[0]), t0)  # a reliable publisher
+        first = set_stamp(frame_msgs(frames[0]), t0)
+        publish_until(harness, lambda: harness.publish(first), lambda: harness.poses_at(t0), "the reliable frame")
         msgs = set_stamp(frame_msgs(frames[1]), t0 + 100_000_000)
-        for r, pub in best_effort.items():  # a sensor-data (best-effort) publisher
-            pub.publish(msgs[r])
-        harness.wait(lambda: harness.poses_at(t0 + 100_000_000), RESULT_TIMEOUT_S, "the best-effort frame")
-        no_info = set_stamp(frame_msgs(frames[0]), t0 + 200_000_000)
-        harness.publish(no_info, ("depth", "masks", "initial_poses"))  # camera_info: the latest one
-        harness.wait(lambda: harness.poses_at(t0 + 200_000_000), RESULT_TIMEOUT_S, "the frame without camera_info")
+        publish_until(harness, lambda: [pub.publish(msgs[r]) for r, pub in best_effort.items()],  # sensor data
+                      lambda: harness.poses_at(t0 + 100_000_000), "the best-effort frame")
+        no_info = set_stamp(frame_msgs(frames[0]), t0 + 200_000_000)  # camera_info: the latest one
+        publish_until(harness, lambda: harness.publish(no_info, ("depth", "masks", "initial_poses")),
+                      lambda: harness.poses_at(t0 + 200_000_000), "the frame without camera_info")
 
         harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
         vals = harness.wait_counter("rejected.stale", 1, 30)
@@ -469,7 +483,8 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         assert vals["last_rejection.reason"] == "stale" and "sync.max_input_age_s" in vals["last_rejection.detail"]
 
         looped = t0 - 3_000_000_000  # 3 s back: backwards (> reset_backwards_s), not stale (< 5 s)
-        refine((harness, proc), frame_msgs(frames[0]), looped)
+        back = set_stamp(frame_msgs(frames[0]), looped)
+        publish_until(harness, lambda: harness.publish(back), lambda: harness.poses_at(looped), "the looped frame")
         vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10,
                             "four frames counted")
         assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
