@@ -116,3 +116,38 @@ def test_bad_input_raises() -> None:
         rc.cast(np.eye(4), YCBV_K, (0, 500, 0, 10), YCBV_SIZE)
     with pytest.raises(ValueError, match="poses"):
         render_scene([BOX], np.eye(4)[None].repeat(2, 0), YCBV_K, YCBV_SIZE)
+
+
+@settings(max_examples=60, deadline=None)
+@given(fx=st.floats(50.0, 2000.0), fy=st.floats(50.0, 2000.0), cx=st.floats(-50.0, 700.0),
+       cy=st.floats(-50.0, 500.0), v0=st.integers(0, 60), h=st.integers(0, 70), u0=st.integers(0, 80),
+       w=st.integers(0, 90), stride=st.integers(1, 4))
+def test_camera_rays_are_the_back_projected_pixel_grid_bit_for_bit(fx, fy, cx, cy, v0, h, u0, w, stride):
+    """The rays every renderer casts: exactly backproject_pixels of the window's (strided) pixel grid at z = 1."""
+    from spore_core.frame import backproject_pixels
+    from spore_core.scene.render import camera_rays
+
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    uu, vv = np.meshgrid(np.arange(u0, u0 + w, stride, dtype=np.float64),
+                         np.arange(v0, v0 + h, stride, dtype=np.float64))
+    rays = camera_rays(K, (v0, v0 + h, u0, u0 + w), stride)
+    assert rays.shape == uu.shape + (3,)
+    np.testing.assert_array_equal(rays, backproject_pixels(uu, vv, np.ones_like(uu), K))
+
+
+@settings(max_examples=60, deadline=None)
+@given(rx=st.floats(-3.2, 3.2), ry=st.floats(-3.2, 3.2), rz=st.floats(-3.2, 3.2), x=st.floats(-0.6, 0.6),
+       y=st.floats(-0.5, 0.5), z=st.floats(-0.2, 1.5), margin=st.integers(0, 5))
+def test_project_bbox_covers_every_projected_vertex_inside_the_image(rx, ry, rz, x, y, z, margin):
+    """The window holds the projection of every mesh vertex that lies in front of the camera and inside the image
+    (the whole image when the box reaches behind the camera), clipped to the image."""
+    T = make_pose(euler_xyz_to_matrix(np.array([rx, ry, rz])), np.array([x, y, z]))
+    v0, v1, u0, u1 = project_bbox(BOX, T, YCBV_K, YCBV_SIZE, margin_px=margin)
+    H, W = YCBV_SIZE
+    assert 0 <= v0 <= v1 <= H and 0 <= u0 <= u1 <= W
+    p = BOX.mesh.vertices @ T[:3, :3].T + T[:3, 3]
+    front = p[:, 2] > 1e-3
+    u = YCBV_K[0, 0] * p[front, 0] / p[front, 2] + YCBV_K[0, 2]
+    v = YCBV_K[1, 1] * p[front, 1] / p[front, 2] + YCBV_K[1, 2]
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    assert np.all((u[inside] >= u0) & (u[inside] < u1) & (v[inside] >= v0) & (v[inside] < v1))

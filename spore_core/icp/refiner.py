@@ -28,6 +28,7 @@ take the values of ``config/backends.yaml`` through :mod:`spore_core.refine.back
 """
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -135,6 +136,15 @@ def _to_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pc
 
 
+@functools.lru_cache(maxsize=1024)
+def _subsample(n: int, k: int) -> np.ndarray:
+    """(k,) indices of a fixed-seed random subset of ``range(n)`` (the same for the same n and k: remembered, as
+    drawing it again costs a permutation of n)."""
+    idx = np.random.default_rng(0).choice(n, k, replace=False)
+    idx.setflags(write=False)
+    return idx
+
+
 def _knn_normals(points: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N, 3) unit normals from the 20 nearest neighbours (what Open3D's generalized ICP estimates for
     a cloud without normals; the sign does not matter to the plane covariances)."""
@@ -214,7 +224,7 @@ class IcpRefiner:
         if self.voxel_m > 0:
             pts = np.asarray(_to_o3d(pts).voxel_down_sample(self.voxel_m).points)
         if len(pts) > self.max_source_points:
-            pts = pts[np.random.default_rng(0).choice(len(pts), self.max_source_points, replace=False)]
+            pts = pts[_subsample(len(pts), self.max_source_points)]
         return pts
 
     # -- one object and the frame ------------------------------------------------------------------------

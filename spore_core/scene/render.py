@@ -58,8 +58,13 @@ def camera_rays(K: np.ndarray, window: Window, stride: int = 1) -> np.ndarray:
     v0, v1, u0, u1 = window
     u = np.arange(u0, u1, stride, dtype=np.float64)
     v = np.arange(v0, v1, stride, dtype=np.float64)
-    uu, vv = np.meshgrid(u, v)
-    return backproject_pixels(uu, vv, np.ones_like(uu), K)  # the points at depth 1 m (x * 1.0 is exact)
+    # backproject_pixels of the (v, u) grid at depth 1 m, bit for bit (x * 1.0 is exact), built by broadcasting a
+    # row and a column instead of back-projecting a meshgrid (10x faster for a full image)
+    x = backproject_pixels(u, np.zeros_like(u), np.ones_like(u), K)[:, 0]
+    y = backproject_pixels(np.zeros_like(v), v, np.ones_like(v), K)[:, 1]
+    rays = np.empty((len(v), len(u), 3))
+    rays[..., 0], rays[..., 1], rays[..., 2] = x, y[:, None], 1.0
+    return rays
 
 
 class ObjectRaycaster:
@@ -174,6 +179,10 @@ def raycaster_for(model: ObjectModel) -> ObjectRaycaster:
     return rc
 
 
+#: (8, 3) which corners of a box take the upper bound per axis (x, y, z)
+_BOX_CORNERS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=bool)
+
+
 def project_bbox(
     model: ObjectModel, T: np.ndarray, K: np.ndarray, size: tuple[int, int], margin_px: int = 2
 ) -> Window:
@@ -194,16 +203,14 @@ def project_bbox(
     K = _check_K(K)
     H, W = _check_size(size)
     lo, hi = np.asarray(model.mesh.bounds, dtype=np.float64)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    pc = corners @ T[:3, :3].T + T[:3, 3]
+    pc = np.where(_BOX_CORNERS, hi, lo) @ T[:3, :3].T + T[:3, 3]  # (8, 3) box corners in the camera frame
     if np.any(pc[:, 2] <= 1e-3):
         return 0, H, 0, W
     u = K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]
     v = K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]
-    u0 = int(np.clip(np.floor(u.min()) - margin_px, 0, W))
-    u1 = int(np.clip(np.ceil(u.max()) + 1 + margin_px, 0, W))
-    v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, H))
-    v1 = int(np.clip(np.ceil(v.max()) + 1 + margin_px, 0, H))
+    clip = lambda x, n: int(min(max(x, 0.0), n))  # noqa: E731 - np.clip of one number costs more than the rest
+    u0, u1 = clip(np.floor(u.min()) - margin_px, W), clip(np.ceil(u.max()) + 1 + margin_px, W)
+    v0, v1 = clip(np.floor(v.min()) - margin_px, H), clip(np.ceil(v.max()) + 1 + margin_px, H)
     if u1 <= u0 or v1 <= v0:
         return 0, 0, 0, 0
     return v0, v1, u0, u1
