@@ -1,8 +1,9 @@
 """One observed frame: the refiner's whole input, middleware-free."""
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +46,9 @@ class Frame:
     meta: dict = field(default_factory=dict)
     #: (depth, labels, flat indices, their labels) of :meth:`_labelled_pixels`, for the arrays it was found on
     _pixels: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    #: key -> (depth, labels, K, value) of :meth:`memo` (None: nothing is kept), shared by :meth:`subset` and
+    #: :meth:`with_poses` copies
+    _memo: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -59,8 +63,35 @@ class Frame:
                     init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
                     visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
                     meta=self.meta)
-        sub._pixels = self._pixels
+        sub._pixels, sub._memo = self._pixels, self._memo
         return sub
+
+    def with_poses(self, init_poses: np.ndarray) -> Frame:
+        """The same observation with other (M, 4, 4) initial poses (e.g. one set of hypotheses): depth, labels, K
+        and what :meth:`memo` keeps are shared."""
+        out = replace(self, init_poses=np.asarray(init_poses, dtype=np.float64))
+        out._pixels, out._memo = self._pixels, self._memo
+        return out
+
+    def remembering(self) -> Frame:
+        """This frame with a :meth:`memo` of its own, for refining the same observation several times (the sets of
+        hypotheses, through :meth:`with_poses`). A plain frame keeps nothing: a benchmark that times backends on
+        the same frames must not see one backend's work in another's time."""
+        out = self.with_poses(self.init_poses)
+        out._memo = {}
+        return out
+
+    def memo(self, key: Any, make: Callable[[], Any]) -> Any:
+        """``make()``, made once per observation and ``key`` where this frame remembers (:meth:`remembering`), else
+        every time: for what depends on the depth, K and labels only (e.g. the observed normals). ``key``
+        (hashable) must name whatever else the value depends on (object ids, seeds). A value made for other depth,
+        labels or K arrays (replaced since) is made again."""
+        if self._memo is None:
+            return make()
+        entry = self._memo.get(key)
+        if entry is None or entry[0] is not self.depth or entry[1] is not self.labels or entry[2] is not self.K:
+            entry = self._memo[key] = (self.depth, self.labels, self.K, make())
+        return entry[3]
 
     def object_mask(self, obj_id: int) -> np.ndarray:
         """(H, W) bool mask of the pixels labelled ``obj_id`` (valid depth or not)."""

@@ -152,3 +152,59 @@ def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_pa
     path.write_text("/**:\n  ros__parameters:\n    refiner: {hypotheses: 0}\n")
     with pytest.raises(ValueError, match="refiner.hypotheses"):
         tool_params(path)
+
+
+def test_the_hypothesis_scenes_share_the_observation_and_give_the_poses_of_separate_calls(monkeypatch) -> None:
+    """spore_icp with 3 hypotheses on a generated frame: the observed normals and the table plane are computed
+    once for the 3 scenes (not 3 times), no scene evaluates plausibility, and every chosen pose is bit for bit the
+    pose the backend gives for that hypothesis set called on its own, with the score it returned for it."""
+    import spore_core.agent.refiner as agent
+    import spore_core.scene.plane as plane_mod
+    from dataclasses import replace
+
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.refine.backends import make_backend
+    from spore_core.synthesis.scene_gen import generate_frames
+
+    registry = ycbv_registry()
+    frame = generate_frames(registry, 1, 5, n_objects=(3, 3))[0]
+    base = make_backend("spore_icp", registry)
+    H = hypotheses(frame.init_poses, [registry[int(i)] for i in frame.object_ids], 3)
+    alone = [base.refine(replace(frame, init_poses=H[k]), registry) for k in range(3)]  # fresh frames each
+    calls = {"normals": 0, "plane": 0, "plausibility": 0}
+
+    def counted(name, f):
+        def g(*a, **kw):
+            calls[name] += 1
+            return f(*a, **kw)
+        return g
+
+    monkeypatch.setattr(agent, "observed_normal_image", counted("normals", agent.observed_normal_image))
+    monkeypatch.setattr(plane_mod, "fit_plane", counted("plane", plane_mod.fit_plane))
+    import spore_core.assessment.plausibility as plaus
+    monkeypatch.setattr(plaus, "evaluate_frame", counted("plausibility", plaus.evaluate_frame))
+    multi = MultiHypothesisRefiner(base, 3).refine(frame, registry)
+    assert calls == {"normals": 1, "plane": 1, "plausibility": 0}
+    assert base.params.evaluate_plausibility  # the wrapped backend itself is left as it was
+    idx = np.arange(len(frame.object_ids))
+    P = np.stack([r.poses for r in alone])
+    np.testing.assert_array_equal(multi.poses, P[multi.hypothesis, idx])
+    np.testing.assert_array_equal(multi.scores, np.stack([r.scores for r in alone])[multi.hypothesis, idx])
+    assert frame._memo is None  # the caller's frame keeps nothing
+
+
+def test_a_remembering_frame_makes_a_value_once_per_key_and_again_for_new_arrays() -> None:
+    from spore_core.synthesis.scene_gen import generate_frames
+    from spore_core.objects.ycbv_models import ycbv_registry
+
+    frame = generate_frames(ycbv_registry(), 1, 5, n_objects=(2, 2))[0]
+    made = []
+    make = lambda: made.append(1) or len(made)  # noqa: E731
+    assert frame.memo("a", make) == 1 and frame.memo("a", make) == 2  # a plain frame keeps nothing
+    shared = frame.remembering()
+    assert shared.memo("a", make) == 3
+    assert shared.with_poses(frame.init_poses[::-1]).memo("a", make) == 3  # another set of poses: kept
+    assert shared.subset(np.array([True, False])).memo("a", make) == 3
+    assert shared.memo("b", make) == 4  # another key
+    shared.labels = shared.labels.copy()  # replaced arrays: made again
+    assert shared.memo("a", make) == 5 and frame._memo is None

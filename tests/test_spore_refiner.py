@@ -127,6 +127,7 @@ def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
     took = np.all(np.isclose(sel.poses, raw.poses, atol=1e-9, rtol=0), axis=(1, 2))
     assert np.all(kept | took)
     assert not np.allclose(raw.poses, base.poses)  # the polish does move the poses
+    assert raw.scores is None  # its poses were not scored (their starts were): not reported as theirs
     with pytest.raises(ValueError, match="polish_iterations"):
         RefineParams(polish_iterations=1, polish_schedule=(2.0, 1.0))
 

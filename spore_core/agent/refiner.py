@@ -134,11 +134,12 @@ def default_policy(device: torch.device | str = "cpu", weights: str | Path | Non
 
 
 def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
+    """(4,) the given table plane, or the RANSAC fit of the frame's background (once per observation and seed)."""
     if params.plane is not None:
         return np.asarray(params.plane, dtype=np.float64)
     from spore_core.scene.plane import fit_plane
 
-    fit = fit_plane(frame.depth, frame.K, frame.labels, params.seed)
+    fit = frame.memo(("plane", params.seed), lambda: fit_plane(frame.depth, frame.K, frame.labels, params.seed))
     return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
 
 
@@ -218,7 +219,12 @@ def _policy_stage(
         return T_init[None], frame.valid_pixel_counts()
     n_points = params.n_points or policy.config.n_points
     rng = np.random.default_rng(params.seed)
-    targets = extract_targets(frame, models, n_points, rng, normal_image())
+
+    def observed() -> tuple:  # the clouds and where they leave the generator (the same for every start)
+        return extract_targets(frame, models, n_points, rng, normal_image()), rng.bit_generator.state
+
+    ids = tuple(int(i) for i in frame.object_ids)
+    targets, rng.bit_generator.state = frame.memo(("policy_targets", ids, n_points, params.seed), observed)
     active = targets.n_observed >= params.min_points
     st = build_scene_tensors(targets, models, T_init, plane, n_points, rng, dev, params.use_plausibility_channel)
     lap("targets")
@@ -297,8 +303,8 @@ def _refine_models(
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
     M, T = len(models), params.iterations
-    labelled = np.isin(frame.labels, frame.object_ids)
-    normals = second_core.submit(observed_normal_image, frame.depth, frame.K, roi=labelled)
+    normals = frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids)), lambda: second_core.submit(
+        observed_normal_image, frame.depth, frame.K, roi=np.isin(frame.labels, frame.object_ids)))
     plane = _frame_plane(frame, params)
     lap("plane")
     if T > 0:  # the policy's clouds take their normals from the image
@@ -321,8 +327,8 @@ def _refine_models(
         polished = _polish(frame, models, poses, active, params, normals.result)
         if params.polish_select:  # the chosen iteration's scores are those of the polish's starts
             poses, scores = keep_better_scoring(observed(), models, poses, polished, scores)
-        else:
-            poses = polished
+        else:  # the scores were those of the starts, not of the returned poses
+            poses, scores = polished, None
         lap("icp_polish")
     plausibility = None
     if params.evaluate_plausibility:

@@ -11,9 +11,13 @@ the rendering score with physical plausibility as the scene term.
    near-symmetric objects) and lying-versus-standing confusions.
 2. **Refinement** (:class:`MultiHypothesisRefiner`): hypothesis set k (the k-th hypothesis of every object) is one
    scene, refined by the wrapped backend as a whole, so the learned backend's surface-distance channel sees a
-   consistent scene. The K scenes are K calls of the backend on the same frame.
+   consistent scene. The K scenes are K calls of the backend on the same observation
+   (:meth:`spore_core.frame.Frame.remembering`): what depends on the depth image alone (the observed normals, the
+   table plane) is computed once, and no scene's plausibility is evaluated (the chosen combination is judged
+   once, by :func:`spore_core.refine.frame_refine.refine_frame`).
 3. **Choice** (:func:`choose_combination`): every candidate (K per object) is scored by rendering
-   (:func:`spore_core.assessment.scoring.score_candidates`, one call for all); the combination maximises
+   (:func:`spore_core.assessment.scoring.score_candidates`: the scores the backend returned with its poses, else
+   one call for all); the combination maximises
    ``sum of scores - INTERSECTION_PENALTY x (objects that intersect the table or another object)``, where a
    hypothesis other than the init counts ``HYPOTHESIS_MARGIN`` less (ties keep the detector's pose). The
    penalty exceeds any score difference (scores lie in [0, 1]), so a combination in which objects intersect loses
@@ -24,6 +28,7 @@ the rendering score with physical plausibility as the scene term.
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, replace
 from typing import Sequence
@@ -200,6 +205,7 @@ class MultiHypothesisRefiner:
         if not 2 <= self.k <= MAX_HYPOTHESES:
             raise ValueError(f"MultiHypothesisRefiner needs k in [2, {MAX_HYPOTHESES}], got {self.k}")
         self.name = f"{getattr(self.base, 'name', '?')}_mh"
+        self._scenes = _without_plausibility(self.base)
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
         """Refine the K hypothesis scenes of ``frame`` with the base backend and choose per object."""
@@ -207,8 +213,8 @@ class MultiHypothesisRefiner:
         models = [registry[int(i)] for i in frame.object_ids]
         M = len(models)
         H = hypotheses(frame.init_poses, models, self.k)
-        results = [self.base.refine(frame if k == 0 else replace(frame, init_poses=H[k]), registry)
-                   for k in range(self.k)]
+        shared = frame.remembering()
+        results = [self._scenes.refine(shared.with_poses(H[k]), registry) for k in range(self.k)]
         first = results[0]
         if M == 0:
             return first
@@ -217,9 +223,12 @@ class MultiHypothesisRefiner:
         refined = np.stack([np.ones(M, bool) if r.refined_mask is None else np.asarray(r.refined_mask, bool)
                             for r in results])  # (K, M)
         allowed = refined & refined[0]  # an object the backend left (in its own scene or at its init) keeps row 0
-        from spore_core.assessment.scoring import score_candidates
+        if all(r.scores is not None for r in results):  # of the poses returned (refine.api.RefineResult)
+            scores = np.stack([np.asarray(r.scores, dtype=np.float64).reshape(M) for r in results])
+        else:
+            from spore_core.assessment.scoring import score_candidates
 
-        scores = score_candidates(frame, models, P)
+            scores = score_candidates(frame, models, P)
         plane = first.plane if first.plane is not None else _fit_plane(frame)
         choice = choose_combination(scores, P, models, plane, allowed)
         idx = np.arange(M)
@@ -234,6 +243,17 @@ class MultiHypothesisRefiner:
         return RefineResult(poses=P[choice, idx], chosen_iteration=chosen_it[choice, idx],
                             scores=scores[choice, idx], refined_mask=refined[choice, idx], notes=notes,
                             timings_ms=timings, plane=first.plane, hypothesis=choice.astype(np.int64))
+
+
+def _without_plausibility(base: Refiner) -> Refiner:
+    """``base``, or a copy of it that does not evaluate plausibility (a learned backend's
+    ``params.evaluate_plausibility``): the K scenes' records would be thrown away."""
+    params = getattr(base, "params", None)
+    if not getattr(params, "evaluate_plausibility", False):
+        return base
+    quiet = copy.copy(base)
+    quiet.params = replace(params, evaluate_plausibility=False)
+    return quiet
 
 
 def _fit_plane(frame: Frame) -> np.ndarray | None:
