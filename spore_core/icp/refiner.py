@@ -171,7 +171,8 @@ class IcpRefiner:
         self.threshold_frac, self.iterations, self.visible_only = s.threshold_frac, s.iterations, s.visible_only
         self.min_points, self.voxel_m, self.max_source_points = s.min_points, s.voxel_m, s.max_source_points
         self.outlier_nb, self.outlier_std = s.outlier_nb, s.outlier_std
-        self.estimator, self.passes, self.schedule, self.centroid_init = s.estimator, s.passes, s.schedule, s.centroid_init
+        self.estimator, self.passes, self.schedule = s.estimator, s.passes, s.schedule
+        self.centroid_init = s.centroid_init
         self.render_stride = s.render_stride
 
     def __repr__(self) -> str:
@@ -317,19 +318,25 @@ class IcpRefiner:
         # the first stage's visible sources (and their normals) before the targets: they need no normal image
         sources = None if self.centroid_init else [self.source_points(m, T, frame) for m, T in zip(models, T_init)]
         source_normals = None if sources is None else [_knn_normals(s) for s in sources]
-        pixels = frame.pixels_by_id([model.id for model in models])
         image_normals = normal_image is not None and self.settings.target_normals == "image"
-        if image_normals and callable(normal_image):
-            normal_image = normal_image()
-        clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
-                                    normal_image[v, u] if image_normals else None)
-                  for model, (v, u) in zip(models, pixels)]
+
+        def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:  # the same for every start
+            normals = normal_image() if image_normals and callable(normal_image) else normal_image
+            pixels = frame.pixels_by_id([model.id for model in models])
+            clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
+                                        normals[v, u] if image_normals else None)
+                      for model, (v, u) in zip(models, pixels)]
+            ok = [len(c.points) >= self.min_points for c in clouds]
+            return clouds, SceneTargets([np.asarray(c.points) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)],
+                                        [np.asarray(c.normals) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)])
+
+        key = ("polish_targets", tuple(int(m.id) for m in models), self.voxel_m, self.outlier_nb, self.outlier_std,
+               self.settings.target_normals if image_normals else "pca")
+        clouds, scene = frame.memo(key, observed)  # a remembering frame (hypotheses): its observed normals
         n_obs = np.array([len(c.points) for c in clouds])
         notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
                  for n in n_obs]
         live = n_obs >= self.min_points
-        scene = SceneTargets([np.asarray(c.points) if ok else np.zeros((0, 3)) for c, ok in zip(clouds, live)],
-                             [np.asarray(c.normals) if ok else np.zeros((0, 3)) for c, ok in zip(clouds, live)])
         T = T_init.copy()
         if self.centroid_init:
             for i in np.nonzero(live)[0]:
