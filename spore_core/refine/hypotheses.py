@@ -12,9 +12,9 @@ the rendering score with physical plausibility as the scene term.
 2. **Refinement** (:class:`MultiHypothesisRefiner`): hypothesis set k (the k-th hypothesis of every object) is one
    scene, refined by the wrapped backend as a whole, so the learned backend's surface-distance channel sees a
    consistent scene. The K scenes are K calls of the backend on the same observation
-   (:meth:`spore_core.frame.Frame.remembering`): what depends on the depth image alone (the observed normals, the
-   table plane) is computed once, and no scene's plausibility is evaluated (the chosen combination is judged
-   once, by :func:`spore_core.refine.frame_refine.refine_frame`).
+   (:meth:`spore_core.frame.Frame.remembering`): what depends on the observation alone (the observed normals, the
+   table plane, the policy's observed clouds, the polish's targets) is computed once, and no scene's plausibility
+   is evaluated (the chosen combination is judged once, by :func:`spore_core.refine.frame_refine.refine_frame`).
 3. **Choice** (:func:`choose_combination`): every candidate (K per object) is scored by rendering
    (:func:`spore_core.assessment.scoring.score_candidates`: the scores the backend returned with its poses, else
    one call for all); the combination maximises
