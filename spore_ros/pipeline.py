@@ -230,6 +230,7 @@ class RefinePipeline:
         self.tracker = None if self.params.tracking is None else Tracker(registry, self.params.tracking)
         self.tracking_refiner = tracking_refiner or refiner
         self._recent: collections.deque[Frame] = collections.deque(maxlen=RECENT_FRAMES)
+        self.late_unrefined = 0  # late detections whose frame was no longer kept: used as they came
         self.stats = PipelineStats()
         self._last_stamp_ns: int | None = None
         p = self.params
@@ -324,8 +325,9 @@ class RefinePipeline:
             return
         within = self.params.tracking.late_match_s * 1e9
         then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
-        if then is not None and abs(then.stamp_ns - stamp_ns) > within:
-            then = None  # its frame is no longer kept: the poses are used as they are
+        if then is None or abs(then.stamp_ns - stamp_ns) > within:
+            then = None  # its frame is no longer kept: the poses are used as they are (and counted)
+            self.late_unrefined += 1
         if then is not None and then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
             self._warn_once("late_detection_size_mismatch", 1, f"frame {frame.stamp_ns}: late detection ignored: "
                             f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
@@ -414,13 +416,15 @@ class RefinePipeline:
     def _tracking_values(self, res: PipelineResult) -> dict[str, int]:
         """Node status values of tracking: objects per state in this frame (``track.<state>``) and, over the
         pipeline's life, ``track.losses`` (objects that became lost), ``track.reinits`` (of them
-        ``track.late_reinits`` from late detections) and ``track.expired`` (lost objects forgotten)."""
+        ``track.late_reinits`` from late detections), ``track.late_unrefined`` (late detections whose own frame was
+        no longer kept, used without the refinement on it) and ``track.expired`` (lost objects forgotten)."""
         if self.tracker is None:
             return {}
         states = res.track_states or []
         out = {f"track.{s}": sum(x == s for x in states) for s in TRACK_STATES}
         out.update({"track.losses": self.tracker.losses, "track.reinits": self.tracker.reinits,
-                    "track.late_reinits": self.tracker.late_reinits, "track.expired": self.tracker.expired})
+                    "track.late_reinits": self.tracker.late_reinits, "track.late_unrefined": self.late_unrefined,
+                    "track.expired": self.tracker.expired})
         return out
 
 

@@ -553,3 +553,8 @@ def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_f
     assert pipe.stats.warnings["late_detection_frame_rejected"] == 1  # taken, not counted
     res = pipe.process(*with_stamp(msgs, 1_166_666_667)[:2], None, None)
     assert res.ok and res.track_states == ["reinitialised"] * n and pipe.tracker.late_reinits == n
+    assert pipe.late_unrefined == 0  # each of them found its own frame
+    res = pipe.process(*with_stamp(msgs, 1_200_000_000)[:2], None, None, *with_stamp(msgs, 1_000)[2:])
+    assert res.ok and pipe.late_unrefined == 1  # its frame is long gone: handed over as it came, and counted
+    values = {kv.key: kv.value for kv in build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS].status[0].values}
+    assert values["track.late_unrefined"] == "1"
