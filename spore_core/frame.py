@@ -181,6 +181,21 @@ def valid_depth(depth: np.ndarray) -> np.ndarray:
     return np.isfinite(depth) & (depth > 0)
 
 
+def mask_window(mask: np.ndarray, margin_px: int = 0, margin_frac: float = 0.0) -> tuple[int, int, int, int] | None:
+    """(v0, v1, u0, u1) bounding box of the (H, W) bool ``mask`` grown by ``margin_frac`` of its size plus
+    ``margin_px`` pixels on every side and clipped to the image; None for an empty mask."""
+    import cv2  # here only: msg_bridge imports this module and needs no OpenCV
+
+    # cv2.boundingRect scans the mask once in C: np.nonzero materialised every index (2 ms for a full image)
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
+    if w == 0 or h == 0:
+        return None
+    H, W = mask.shape
+    mv = int(margin_px + margin_frac * h)
+    mu = int(margin_px + margin_frac * w)
+    return max(0, y - mv), min(H, y + h + mv), max(0, x - mu), min(W, x + w + mu)
+
+
 def valid_pixels(depth: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(v, u) row-major indices of the valid depth pixels (:func:`valid_depth`), optionally within the (H, W) bool
     ``mask``."""

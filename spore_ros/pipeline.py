@@ -326,14 +326,13 @@ class RefinePipeline:
         within = self.params.tracking.late_match_s * 1e9
         then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
         if then is None or abs(then.stamp_ns - stamp_ns) > within:
-            then = None  # its frame is no longer kept: the poses are used as they are (and counted)
-            self.late_unrefined += 1
-        if then is not None and then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
+            self.late_unrefined += 1  # its frame is no longer kept: the poses are used as they are
+        elif then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
             self._warn_once("late_detection_size_mismatch", 1, f"frame {frame.stamp_ns}: late detection ignored: "
                             f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
                             f"{then.labels.shape[1]} x {then.labels.shape[0]}")
             return
-        if then is not None:
+        else:
             det = Frame(depth=then.depth, K=then.K, labels=labels, object_ids=ids, init_poses=poses,
                         stamp_ns=then.stamp_ns, frame_id=then.frame_id, meta=dict(then.meta))
             poses = refine_frame(det, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,

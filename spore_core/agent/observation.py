@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from spore_core.frame import Frame, backproject_pixels
+from spore_core.frame import Frame, backproject_pixels, mask_window
 from spore_core.objects.registry import ObjectModel
 
 #: observed points farther than this many model radii from the observation's median are outliers
@@ -60,20 +60,15 @@ def observed_normal_image(
             ``margin_px`` is processed (the blur and derivatives are local, so inside it nothing changes except
             within a blur radius of the crop border), zeros elsewhere. None = the whole image.
     """
-    import cv2
-
     from spore_core.scene.observed_normals import observed_normals as estimate
 
     if roi is None:
         return np.asarray(estimate(depth, K), dtype=np.float32)
     out = np.zeros(depth.shape + (3,), np.float32)
-    # cv2.boundingRect scans the mask once in C (np.nonzero materialises every index: ~1 ms for a full image)
-    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(roi, dtype=bool).view(np.uint8))
-    if w == 0 or h == 0:
+    win = mask_window(roi, margin_px)
+    if win is None:
         return out
-    H, W = depth.shape
-    v0, v1 = max(0, y - margin_px), min(H, y + h + margin_px)
-    u0, u1 = max(0, x - margin_px), min(W, x + w + margin_px)
+    v0, v1, u0, u1 = win
     Kc = np.array(K, dtype=np.float64, copy=True)
     Kc[0, 2] -= u0
     Kc[1, 2] -= v0

@@ -17,10 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-import cv2
 import numpy as np
 
-from spore_core.frame import Frame
+from spore_core.frame import Frame, mask_window
 from spore_core.scene.observed_normals import observed_normals
 from spore_core.objects.registry import ObjectModel
 from spore_core.scene.render import project_bbox, raycaster_for
@@ -71,24 +70,11 @@ def observe(frame: Frame | ObservedScene | tuple) -> ObservedScene:
         raise ValueError(f"depth {depth.shape} must be (H, W) and labels {labels.shape} the same size")
     if normals is None:
         # only around the labelled objects (where scores look), grown by the blur and crop margins
-        win = _window(labels > 0, 0.25, 24)
+        win = mask_window(labels > 0, 24, 0.25)
         normals = observed_normals(depth, K, win if win is not None else (0, 0, 0, 0))
     elif np.shape(normals) != depth.shape + (3,):
         raise ValueError(f"normals must be (H, W, 3) = {depth.shape + (3,)}, got {np.shape(normals)}")
     return ObservedScene(depth=depth, K=K, labels=labels, normals=np.asarray(normals, dtype=np.float32))
-
-
-def _window(mask: np.ndarray, margin_frac: float, margin_px: int) -> tuple[int, int, int, int] | None:
-    """(v0, v1, u0, u1) bounding box of the (H, W) bool ``mask`` grown by ``margin_frac`` of its size plus
-    ``margin_px`` pixels on every side and clipped to the image; None for an empty mask."""
-    # cv2.boundingRect scans the mask once in C: np.nonzero materialised every index (2 ms for a full image)
-    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
-    if w == 0 or h == 0:
-        return None
-    H, W = mask.shape
-    mv = int(margin_px + margin_frac * h)
-    mu = int(margin_px + margin_frac * w)
-    return max(0, y - mv), min(H, y + h + mv), max(0, x - mu), min(W, x + w + mu)
 
 
 def score_candidates(
@@ -134,7 +120,7 @@ def score_candidates(
     scores = np.zeros((C, M))
     for j, model in enumerate(models):
         mask_full = obs.labels == model.id
-        win = _window(mask_full, margin_frac, margin_px)
+        win = mask_window(mask_full, margin_px, margin_frac)
         if win is None:  # fully occluded or unlabelled: look where the candidates project
             boxes = np.array([project_bbox(model, T, K, (H, W)) for T in P[:, j]])
             nonempty = (boxes[:, 1] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 2])

@@ -424,8 +424,9 @@ class ProcessWorker:
         proc, conn = self._proc, self._conn
         if proc is None:
             return
-        deadline = time.monotonic() + max(0.0, timeout_s)
-        if self._send_lock.acquire(timeout=max(0.0, timeout_s)):  # else a frame send is stuck: terminate
+        budget = max(0.0, timeout_s)
+        deadline = time.monotonic() + budget
+        if self._send_lock.acquire(timeout=budget):  # else a frame send is stuck: terminate
             try:
                 conn.send(("stop",))
             except (OSError, BrokenPipeError):
