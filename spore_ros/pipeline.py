@@ -457,8 +457,11 @@ def backend_settings(p: Any) -> Any:
 #: the spore_icp polish between detections, on top of ``tracking.polish_iterations`` at the finest threshold stage:
 #: the start is the last frame's pose moved by the scene's motion, a few millimetres off, so the targets take the
 #: observed-normal image the scoring computes anyway instead of a radius search, and 512 visible-source points do
-#: (bench/tracking.py: ADD AUC within 0.1 of the search and 1024 points, at 0.7 of the tracked frame's polish time)
-TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512}
+#: (bench/tracking.py: ADD AUC within 0.1 of the search and 1024 points, at 0.7 of the tracked frame's polish time);
+#: the targets take every 2nd pixel row and column (the 4 mm voxels stay filled) and the observed normals a box 16
+#: pixels around the masks, which are rendered at the start poses (README, "Tracking between detections")
+TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512, "polish_target_stride": 2,
+                   "normals_margin_px": 16}
 
 
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:

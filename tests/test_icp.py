@@ -286,6 +286,37 @@ def test_batched_gicp_with_image_normals_for_the_targets_converges_like_the_radi
         IcpSettings(target_normals="mesh")
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 3), stride=st.integers(1, 4))
+def test_a_strided_target_is_the_masks_pixels_on_every_nth_row_and_column(registry, seed, stride):
+    frame = _scene(registry, seed, t_err=0.01, r_err_deg=5.0)
+    icp = IcpRefiner(target_stride=stride)
+    ids = [int(i) for i in frame.object_ids]
+    for obj_id, (v, u), (v1, u1) in zip(ids, icp.target_pixels(frame, ids), frame.pixels_by_id(ids)):
+        every = {(a, b) for a, b in zip(v1.tolist(), u1.tolist()) if a % stride == 0 and b % stride == 0}
+        assert list(zip(v.tolist(), u.tolist())) == sorted(every)  # the same pixels, in row-major order
+        np.testing.assert_array_equal(icp.target_points(frame, obj_id),
+                                      frame.points_by_id([obj_id])[0][(v1 % stride == 0) & (u1 % stride == 0)])
+    if stride == 1:  # the target of the unstrided default is the frame's own points, bit for bit
+        np.testing.assert_array_equal(np.asarray(icp.target_cloud(frame, ids[0]).points),
+                                      np.asarray(icp.target_cloud(frame, ids[0], frame.points_of(ids[0])).points))
+
+
+def test_a_strided_target_converges_like_the_full_one(registry):
+    frame = _scene(registry, 1, t_err=0.01, r_err_deg=5.0)
+    models = [registry[int(i)] for i in frame.object_ids]
+    before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
+    after = {}
+    for stride in (1, 2):
+        icp = IcpRefiner(iterations=10, schedule=(1.0,), voxel_m=0.004, target_stride=stride)
+        poses, notes = icp.refine_objects(frame, models, frame.init_poses)
+        assert notes == [""] * len(models)
+        after[stride] = pose_errors(poses, frame.gt_poses, frame.object_ids, registry).add
+    assert np.all(after[2] < 0.3 * before) and after[2].mean() < after[1].mean() + 1e-3, (before, after)
+    with pytest.raises(ValueError, match="target_stride"):
+        IcpSettings(target_stride=0)
+
+
 def test_batched_gicp_passes_through_what_the_per_object_path_passes_through(registry):
     frame = _scene(registry, 3, t_err=0.01, r_err_deg=5.0)
     frame.labels[frame.labels == 2] = 0  # object 2 has no observed pixel

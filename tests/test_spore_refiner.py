@@ -157,6 +157,35 @@ def test_the_polish_alone_builds_no_clouds_and_refines_from_the_initial_poses(he
     assert pose_errors(img.poses, f.gt_poses, f.object_ids, reg).add[1:].mean() < e0[1:].mean()
 
 
+def test_the_normals_margin_bounds_the_observed_normals_and_the_strides_are_checked(heldout, refiner, monkeypatch):
+    """normals_margin_px is the margin of the box the observed normals are computed in (zeros beyond it); inside
+    the masks a smaller box changes them only near its border."""
+    import spore_core.agent.refiner as ar
+    from spore_core.frame import mask_window
+
+    reg, frames = heldout
+    f = frames[0]
+    seen = []
+    real = ar.observed_normal_image
+    monkeypatch.setattr(ar, "observed_normal_image",
+                        lambda *a, **kw: seen.append((kw["roi"], kw["margin_px"], real(*a, **kw))) or seen[-1][2])
+    for margin in (16, 48):
+        refine(f, reg, params=RefineParams(iterations=0, polish_icp=True, polish_iterations=2, polish_schedule=(1.0,),
+                                           polish_target_normals="image", normals_margin_px=margin,
+                                           evaluate_plausibility=False), policy=refiner.policy)
+    (roi, m16, n16), (_, m48, n48) = seen
+    assert (m16, m48) == (16, 48)
+    v0, v1, u0, u1 = mask_window(roi, 16)
+    outside = np.ones(roi.shape, bool)
+    outside[v0:v1, u0:u1] = False
+    assert not n16[outside].any() and n48[outside].any()
+    same = np.all(np.isclose(n16[roi], n48[roi], atol=1e-4), axis=-1)
+    assert same.mean() > 0.99, same.mean()
+    for bad in ({"normals_margin_px": -1}, {"polish_target_stride": 0}):
+        with pytest.raises(ValueError, match="normals_margin_px"):
+            RefineParams(**bad)
+
+
 class _OnThisThread:
     """A stand-in for the refiner's helper thread that runs each submitted call at once, on the caller's thread."""
 

@@ -68,6 +68,12 @@ class RefineParams:
         polish_target_normals: normals of the polish's observed target
             (:attr:`spore_core.icp.refiner.IcpSettings.target_normals`): "pca" (radius search) or "image" (the
             observed-normal image the scoring computes anyway).
+        polish_target_stride: the polish's observed target takes the mask's pixels on every n-th row and column
+            (:attr:`spore_core.icp.refiner.IcpSettings.target_stride`; 1 = all).
+        normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
+            this many pixels (zeros beyond it). 48 reaches past the scoring windows of the objects' masks; a
+            tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
+            them, and takes 16 (``spore_ros.pipeline.TRACKING_POLISH``).
         evaluate_plausibility: attach plausibility records of the returned poses.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
@@ -90,6 +96,8 @@ class RefineParams:
     polish_voxel_m: float = 0.004
     polish_outlier_nb: int = 0
     polish_target_normals: str = "pca"
+    polish_target_stride: int = 1
+    normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
@@ -109,6 +117,9 @@ class RefineParams:
                              f"polish_schedule stages ({len(self.polish_schedule)})")
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
+        if self.polish_target_stride < 1 or self.normals_margin_px < 0:
+            raise ValueError(f"need polish_target_stride >= 1 and normals_margin_px >= 0, got "
+                             f"{self.polish_target_stride} and {self.normals_margin_px}")
 
 
 _POLICY_CACHE: dict[tuple[str, str], SporePolicy] = {}
@@ -244,7 +255,7 @@ def _polish(
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
                      max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
                      voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
-                     target_normals=params.polish_target_normals)
+                     target_normals=params.polish_target_normals, target_stride=params.polish_target_stride)
     polished = poses.copy()
     idx = np.nonzero(active)[0]
     if len(idx):
@@ -303,8 +314,10 @@ def _refine_models(
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
     M, T = len(models), params.iterations
-    normals = frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids)), lambda: second_core.submit(
-        observed_normal_image, frame.depth, frame.K, roi=np.isin(frame.labels, frame.object_ids)))
+    normals = frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids), params.normals_margin_px),
+                         lambda: second_core.submit(observed_normal_image, frame.depth, frame.K,
+                                                    roi=np.isin(frame.labels, frame.object_ids),
+                                                    margin_px=params.normals_margin_px))
     plane = _frame_plane(frame, params)
     lap("plane")
     if T > 0:  # the policy's clouds take their normals from the image

@@ -79,6 +79,9 @@ class IcpSettings:
         target_normals: the observed target's normals: "pca" (radius search, :data:`NORMAL_RADIUS_M`) or "image"
             (the frame's observed-normal image at each pixel, averaged in the voxels: no search; needs the image,
             :meth:`IcpRefiner.refine_objects`' ``normal_image``, else "pca").
+        target_stride: the observed target takes the mask's pixels on every n-th row and column only (1 = all);
+            the voxels (``voxel_m``) thin it further, so a stride whose pixels stay denser than the voxels changes
+            little but the work (the tracking polish takes 2: see ``spore_ros.pipeline.TRACKING_POLISH``).
     """
 
     threshold_frac: float = 0.05
@@ -95,6 +98,7 @@ class IcpSettings:
     centroid_init: bool = False
     render_stride: int = 1
     target_normals: str = "pca"
+    target_stride: int = 1
 
     def __post_init__(self) -> None:
         if self.target_normals not in TARGET_NORMALS:
@@ -107,8 +111,9 @@ class IcpSettings:
         if int(self.iterations) < len(schedule):
             raise ValueError(f"iterations ({self.iterations}) must be >= the number of schedule stages "
                              f"({len(schedule)})")
-        if int(self.render_stride) < 1:
-            raise ValueError(f"render_stride must be >= 1, got {self.render_stride}")
+        for name in ("render_stride", "target_stride"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if int(self.passes) < 1:
             raise ValueError(f"passes must be >= 1, got {self.passes}")
         if self.estimator not in ESTIMATORS:
@@ -125,7 +130,7 @@ class IcpSettings:
         for name, cast in (("threshold_frac", float), ("iterations", int), ("visible_only", bool),
                            ("min_points", int), ("voxel_m", float), ("outlier_nb", int), ("outlier_std", float),
                            ("max_source_points", int), ("passes", int), ("centroid_init", bool),
-                           ("render_stride", int)):
+                           ("render_stride", int), ("target_stride", int)):
             object.__setattr__(self, name, cast(getattr(self, name)))
         object.__setattr__(self, "schedule", schedule)
 
@@ -173,7 +178,7 @@ class IcpRefiner:
         self.outlier_nb, self.outlier_std = s.outlier_nb, s.outlier_std
         self.estimator, self.passes, self.schedule = s.estimator, s.passes, s.schedule
         self.centroid_init = s.centroid_init
-        self.render_stride = s.render_stride
+        self.render_stride, self.target_stride = s.render_stride, s.target_stride
 
     def __repr__(self) -> str:
         return (
@@ -183,12 +188,30 @@ class IcpRefiner:
         )
 
     # -- the two clouds -------------------------------------------------------------------------------------
+    def target_pixels(self, frame: Frame, ids: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(v, u) pixels of each of ``ids`` that make its observed target: :meth:`Frame.pixels_by_id`, on every
+        :attr:`IcpSettings.target_stride`-th row and column."""
+        pixels = frame.pixels_by_id(ids)
+        k = self.target_stride
+        if k == 1:
+            return pixels
+        out = []
+        for v, u in pixels:
+            keep = (v % k == 0) & (u % k == 0)
+            out.append((v[keep], u[keep]))
+        return out
+
+    def target_points(self, frame: Frame, obj_id: int) -> np.ndarray:
+        """(N, 3) camera-frame observed points of ``obj_id`` at its :meth:`target_pixels`, metres."""
+        (v, u), = self.target_pixels(frame, [obj_id])
+        return backproject_pixels(u, v, frame.depth[v, u], frame.K)
+
     def target_cloud(self, frame: Frame, obj_id: int, points: np.ndarray | None = None,
                      normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
-        """Observed points of one object (camera frame, metres; ``points``: ``frame.points_of(obj_id)`` when
-        already known), thinned, cleaned, with camera-facing normals: ``normals`` (N, 3) of the points, averaged
-        in the voxels, when given, else estimated (:data:`NORMAL_RADIUS_M`)."""
-        pc = _to_o3d(frame.points_of(obj_id) if points is None else points)
+        """Observed points of one object (camera frame, metres; ``points``: :meth:`target_points` when already
+        known), thinned, cleaned, with camera-facing normals: ``normals`` (N, 3) of the points, averaged in the
+        voxels, when given, else estimated (:data:`NORMAL_RADIUS_M`)."""
+        pc = _to_o3d(self.target_points(frame, obj_id) if points is None else points)
         if normals is not None:
             pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
         if self.voxel_m > 0 and len(pc.points) > 0:
@@ -322,7 +345,7 @@ class IcpRefiner:
 
         def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:  # the same for every start
             normals = normal_image() if image_normals and callable(normal_image) else normal_image
-            pixels = frame.pixels_by_id([model.id for model in models])
+            pixels = self.target_pixels(frame, [model.id for model in models])
             clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
                                         normals[v, u] if image_normals else None)
                       for model, (v, u) in zip(models, pixels)]
@@ -331,7 +354,7 @@ class IcpRefiner:
                                         [np.asarray(c.normals) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)])
 
         key = ("polish_targets", tuple(int(m.id) for m in models), self.voxel_m, self.outlier_nb, self.outlier_std,
-               self.settings.target_normals if image_normals else "pca")
+               self.settings.target_normals if image_normals else "pca", self.target_stride)
         clouds, scene = frame.memo(key, observed)  # a remembering frame (hypotheses): its observed normals
         n_obs = np.array([len(c.points) for c in clouds])
         notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
