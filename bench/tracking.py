@@ -92,23 +92,24 @@ def run_method(pipe, seq, msgs) -> dict:
     """Run ``pipe`` over one sequence -> per-frame estimates {id: pose}, states {id: state}, ms, tracked flag."""
     pipe.reset()
     held: dict[int, np.ndarray] = {}
-    per_frame = []
-    for f, m in zip(seq.frames, msgs):
-        c0 = time.process_time()
-        res = pipe.process(*m)
-        cpu_ms = (time.process_time() - c0) * 1000.0
-        det = m[3] is not None
-        states = {}
-        if res.ok:
-            # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
-            # reports every object it tracks (lost ones at their last trusted pose)
-            held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
-            if pipe.tracker is not None:
-                states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
-        per_frame.append({"poses": dict(held), "states": states, "ms": res.timings_ms.get("total", 0.0),
-                          "cpu_ms": cpu_ms,
-                          "detection": det, "ok": res.ok, "objects": len(res.object_ids)})
-    return {"frames": per_frame}
+    return {"frames": [step(pipe, m, held) for m in msgs]}
+
+
+def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
+    """One frame's messages ``m`` through ``pipe`` -> its record in :func:`run_method`; ``held`` (id -> the last
+    pose reported) is updated."""
+    c0 = time.process_time()
+    res = pipe.process(*m)
+    cpu_ms = (time.process_time() - c0) * 1000.0
+    states = {}
+    if res.ok:
+        # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
+        # reports every object it tracks (lost ones at their last trusted pose)
+        held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
+        if pipe.tracker is not None:
+            states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
+    return {"poses": dict(held), "states": states, "ms": res.timings_ms.get("total", 0.0), "cpu_ms": cpu_ms,
+            "detection": m[3] is not None, "ok": res.ok, "objects": len(res.object_ids)}
 
 
 def add_errors(seq, run, registry) -> np.ndarray:
@@ -223,17 +224,21 @@ def main(argv: list[str] | None = None) -> int:
         result["cpu_ms_per_tracked_frame"] = float(np.mean(track_cpu)) if track_cpu else None
         result["ms_per_tracked_frame_p50"] = float(np.median(track_ms)) if track_ms else None
         result["objects_per_tracked_frame"] = float(np.mean(objs)) if objs else None
-    from bench.refine import machine_description
-
     result["settings"] = {"sequences": args.sequences, "frames": args.frames, "detect_every": args.detect_every,
                           "objects": args.objects, "seed": args.seed, "backend": args.backend,
                           "track_backend": args.track_backend, "rate_hz": 15.0, "threads": args.threads,
-                          "detection_delay": args.detection_delay,
-                          "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M")}
-    print(json.dumps(result, indent=1))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
+                          "detection_delay": args.detection_delay}
+    report(result, args.out)
     return 0
+
+
+def report(result: dict, out: Path) -> None:
+    """Print ``result`` and write it to ``out``, its settings stamped with the machine and the date."""
+    from bench.refine import machine_description, write_result
+
+    result.setdefault("settings", {}).update(machine=machine_description(), date=time.strftime("%Y-%m-%d %H:%M"))
+    print(json.dumps(result, indent=1))
+    write_result(out, result)
 
 
 if __name__ == "__main__":

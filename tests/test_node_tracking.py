@@ -113,3 +113,48 @@ def test_a_detection_that_comes_after_its_frame_was_tracked_reinitialises_at_the
     after = harness.node_values()
     refused = [k for k in set(before) | set(after) if k.startswith("lost.") and ("out_of_order" in k or "late" in k)]
     assert all(after.get(k) == before.get(k) for k in refused), (before, after)  # held and used, not lost
+
+
+def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(tracking_node):
+    """The worker is killed while it holds a depth frame that carries a late (mask, initial_poses) pair: the pair is
+    either used (it re-initialised its ids: track.late_reinits) or counted as lost with the frame
+    (lost.masks.late_frame_lost and lost.initial_poses.late_frame_lost); never neither. The node goes on tracking."""
+    import os
+    import signal
+
+    harness, _, frames = tracking_node
+    bf = frames[1 % len(frames)]
+    named = set(mask_ids(image_to_labels(bf.masks)).tolist())
+    base = max(f.stamp_ns for f in frames) + 60 * 1_000_000_000
+    s0, s1, s2, s3 = (base + k * 66_666_667 for k in range(4))
+    harness.publish(set_stamp(frame_msgs(bf), s0))
+    harness.wait(lambda: harness.poses_at(s0), RESULT_TIMEOUT_S, "the first detection")
+    harness.publish(set_stamp(frame_msgs(bf), s1), roles=("depth", "camera_info"))
+    harness.wait(lambda: harness.poses_at(s1), RESULT_TIMEOUT_S, "the tracked frame")
+    before = harness.node_values()
+    pid, deaths = int(before["worker_pid"]), int(before["worker_deaths"])
+    harness.publish(set_stamp(frame_msgs(bf), s1), roles=("masks", "initial_poses"))  # the detector, late
+    harness.publish(set_stamp(frame_msgs(bf), s2), roles=("depth", "camera_info"))  # takes the late pair along
+    harness.wait_counter("frames_in", int(before["frames_in"]) + 1, 30)
+    os.kill(pid, signal.SIGKILL)
+    harness.wait(lambda: int(harness.node_values()["worker_deaths"]) > deaths, 90, "the death counted")
+
+    def outcome():  # killed with the frame in it (the usual case), or after it was published
+        v = harness.node_values()
+        lost = [int(v.get(f"lost.{r}.late_frame_lost", 0)) - int(before.get(f"lost.{r}.late_frame_lost", 0))
+                for r in ("masks", "initial_poses")]
+        if any(lost):
+            return "lost", lost
+        return ("used", {_states(harness, s2)[i] for i in named}) if harness.poses_at(s2) is not None else None
+
+    kind, what = harness.wait(outcome, 30, "the late pair used or counted lost")
+    assert (kind, what) in (("lost", [1, 1]), ("used", {"reinitialised"})), (kind, what)
+    # the tracks lived in the dead worker: a depth-only frame finds nothing to track and is counted, and the next
+    # detection starts tracking again
+    rejected = int(harness.node_values().get("rejected.no_objects", 0))
+    harness.publish(set_stamp(frame_msgs(bf), s3), roles=("depth", "camera_info"))
+    harness.wait_counter("rejected.no_objects", rejected + 1, RESULT_TIMEOUT_S)
+    s4 = s3 + 66_666_667
+    harness.publish(set_stamp(frame_msgs(bf), s4))
+    harness.wait(lambda: harness.poses_at(s4), RESULT_TIMEOUT_S, "a detection refined by the new worker")
+    assert {_states(harness, s4)[i] for i in named} == {"reinitialised"}

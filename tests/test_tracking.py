@@ -467,3 +467,24 @@ def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera
     k = list(frame.object_ids).index(new_id)
     assert detected[k] and not detected[np.arange(len(detected)) != k].any()
     np.testing.assert_allclose(frame.init_poses[k], camera @ D, atol=1e-9)
+
+
+def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apart(registry):
+    """bench/tracking_ab.py: an arm's "params" / "polish" / "tracker" reach its pipeline; two arms of the same
+    setting run in lockstep give the same figures (nothing leaks from one arm's pipeline to the other's)."""
+    from bench.tracking_ab import make_arm, run
+    from msg_bridge.types import rosbags_types
+
+    arm = make_arm(registry, {"params": {"tracking.polish_iterations": 3}, "polish": {"polish_target_stride": 3},
+                              "tracker": {"mask_stride": 1}}, "spore_icp")
+    p = arm.tracking_refiner.params
+    assert (p.polish_iterations, p.polish_target_stride, arm.tracker.params.mask_stride) == (3, 3, 1)
+    with pytest.raises(ValueError, match="unknown arm keys"):
+        make_arm(registry, {"tracking": {}}, "spore_icp")
+    same = {"tracker": {"lost_after": TrackingParams().lost_after}}  # the default, spelt out
+    out = run(registry, rosbags_types(), {"base": {}, "variant": same}, 2, 5, "spore_icp", frames=6,
+              detect_every=3, objects=3, log=lambda _: None)
+    a, b = out["arms"]["base"], out["arms"]["variant"]
+    assert a["add_auc_per_sequence"] == b["add_auc_per_sequence"] and len(a["add_auc_per_sequence"]) == 2
+    assert a["false_rate"] == b["false_rate"] and a["loss_recall"] == b["loss_recall"]
+    assert a["ms_per_tracked_frame"] > 0 and out["ratio_ms_mean"] > 0
