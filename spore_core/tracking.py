@@ -15,7 +15,8 @@ below ``min_score``, a per-frame pose step (from its start, :meth:`Tracker.predi
 ``max_step_deg``, a plausibility status in ``lost_statuses``, or no observed depth in its mask) for ``lost_after``
 frames in a row is ``lost``; otherwise
 ``tracking``. ``lost`` holds until a detection names the object again: a lost object is still reported, at its
-last trusted pose, flagged, and is no longer refined (its rendered mask is left out). One lost for longer than
+last trusted pose moved by the scene's motion since (where it was in the scene while the camera moves), flagged,
+and is no longer refined (its rendered mask is left out). One lost for longer than
 ``lost_timeout_s`` is reported a last time and then forgotten (counted in ``Tracker.expired``): an object taken
 away is not reported at its old place forever.
 
@@ -127,7 +128,8 @@ class Track:
         T_cam_obj: (4, 4) its pose in the last processed frame (the next frame's initial pose), metres.
         state: one of :data:`TRACK_STATES`.
         suspect_run: suspect frames in a row.
-        T_trusted: (4, 4) its last pose that was not suspect (reported while lost).
+        T_trusted: (4, 4) its last pose that was not suspect, moved by the scene's motion since (reported while
+            lost).
         stamp_ns: stamp of the last frame that updated it.
         history: (stamp_ns, (4, 4) pose) of the frames it was not lost in, oldest first (late detections).
         reinit_ns: stamp of the frame whose detection started it.
@@ -338,8 +340,8 @@ class Tracker:
                 ``object_ids`` / ``init_poses`` (empty without an initial_poses message).
         Returns:
             (frame, detected (M,) bool, ignored): the frame holds the detected objects at their detector poses and
-            every other track at its predicted pose (:meth:`predicted`; lost ones at their last pose, unlabelled,
-            so they pass through); tracked objects
+            every other track at its predicted pose (:meth:`predicted`; lost ones unlabelled, so they pass
+            through); tracked objects
             the given mask does not label get their rendered mask where it is 0 (so do late detections, at their
             carried-forward pose, which count as detected); ``ignored`` counts mask ids
             with neither a detection nor a track (their pixels are cleared).
@@ -363,8 +365,8 @@ class Tracker:
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
-        init = (np.stack([det[i] if i in det else start.get(i, tracked[i].T_cam_obj) for i in ids]) if len(ids)
-                else np.zeros((0, 4, 4)))
+        init = (np.stack([det[i] if i in det else start[i] if i in start else self.predicted(tracked[i], obs.stamp_ns)
+                          for i in ids]) if len(ids) else np.zeros((0, 4, 4)))
         detected = np.array([int(i) in det for i in ids], dtype=bool)
         frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
                       stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta))
@@ -408,6 +410,8 @@ class Tracker:
                 self.reinits += 1
                 state, run = next_state(tr.state, 0, None, p, reinit=True)
             else:
+                # the last trusted pose moves with the scene, as the start did (a lost one is its start)
+                tr.T_trusted = frame.init_poses[i] @ invert_pose(tr.T_cam_obj) @ tr.T_trusted
                 ev = Evidence(float(scores[i]), float(step_m[i]), float(step_deg[i]), str(statuses[i]),
                               bool(refined[i]))
                 state, run = next_state(tr.state, tr.suspect_run, None if tr.state == LOST else ev, p)

@@ -488,3 +488,31 @@ def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apa
     assert a["add_auc_per_sequence"] == b["add_auc_per_sequence"] and len(a["add_auc_per_sequence"]) == 2
     assert a["false_rate"] == b["false_rate"] and a["loss_recall"] == b["loss_recall"]
     assert a["ms_per_tracked_frame"] > 0 and out["ratio_ms_mean"] > 0
+
+
+@settings(max_examples=15, deadline=None)
+@given(small_motions)
+def test_a_lost_object_is_reported_where_it_was_in_the_scene_while_the_camera_moves(registry, removal, camera):
+    """The camera moves by ``camera`` every frame and every object stands still (tracked poses go P, camera @ P, ...);
+    one object's pose turns suspect (a low score) and it is lost after lost_after frames: from then on it is
+    reported at its last trusted pose moved by the camera's motion, frame by frame, not held in the camera frame."""
+    f = removal.frames[0]
+    n, dt = len(f.object_ids), 66_666_667
+    tracker = Tracker(registry, TrackingParams(lost_after=2, max_step_m=10.0, max_step_deg=180.0))  # scores decide
+    f0 = _observation(f, 10**9)
+    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
+    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    P = f.gt_poses
+    for k in range(1, 7):
+        P = np.stack([camera @ T for T in P])
+        frame, detected, _ = tracker.compose(_observation(f, 10**9 + k * dt))
+        refined = P.copy()
+        scores = np.ones(n)
+        if k >= 2:  # from frame 2 on the first object's refinement is off and scores low
+            refined[0, :3, 3] += 0.05
+            scores[0] = 0.0
+        up = tracker.update(frame, refined, ["plausible"] * n, np.ones(n, bool), detected, scores=scores)
+        assert up.states[0] == (LOST if k >= 3 else TRACKING), (k, up.states)
+        if k >= 3:  # its last trusted pose (frame 1's) carried to frame k by the camera: where it stands
+            np.testing.assert_allclose(up.poses[0], P[0], atol=1e-9)
+        np.testing.assert_allclose(up.poses[1:], P[1:], atol=1e-12)
