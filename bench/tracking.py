@@ -104,7 +104,7 @@ def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
     states = {}
     if res.ok:
         # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
-        # reports every object it tracks (lost ones at their last trusted pose)
+        # reports every object it tracks (lost ones at their last trusted pose, moved by the scene's motion)
         held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
         if pipe.tracker is not None:
             states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
@@ -155,6 +155,32 @@ def loss_events(seq, run, registry) -> tuple[int | None, int, int]:
     return flag, false_lost, n_other
 
 
+class LossTally:
+    """Loss detection over sequences: add each sequence's run, then :meth:`figures`."""
+
+    def __init__(self) -> None:
+        self.flags: list[int] = []  # frames from each event to its flag (the frames left when never flagged)
+        self.false_lost = self.n_other = 0
+
+    def add(self, seq, run, registry) -> int | None:
+        """Count one sequence's run (:func:`loss_events`) -> frames from its event to the flag (None: never)."""
+        flag, false_lost, n_other = loss_events(seq, run, registry)
+        self.false_lost, self.n_other = self.false_lost + false_lost, self.n_other + n_other
+        if seq.event != "none":
+            self.flags.append(flag if flag is not None else len(seq.frames) - seq.event_frame)
+        return flag
+
+    def figures(self) -> dict:
+        """``{"recall", "false_rate", "frames_to_flag_p90", "events"}`` (None where nothing was counted)."""
+        f = np.array(self.flags, dtype=float)
+        return {
+            "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
+            "false_rate": self.false_lost / self.n_other if self.n_other else None,
+            "frames_to_flag_p90": float(np.percentile(f, 90)) if len(f) else None,
+            "events": len(f),
+        }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", type=int, default=6, help="sequences (a third each: none, move, remove)")
@@ -185,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     own = {"tracking__iterations": -1, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
     pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
     errors: dict[str, list] = {m: [] for m in chosen}
-    flags, false_lost, n_other, track_ms, track_cpu, objs = [], 0, 0, [], [], []
+    losses, track_ms, track_cpu, objs = LossTally(), [], [], []
     t0 = time.perf_counter()
     for k in range(args.sequences):
         event = EVENTS[k % 3]
@@ -205,21 +231,13 @@ def main(argv: list[str] | None = None) -> int:
                 track_ms += [pf["ms"] for pf in tracked]
                 track_cpu += [pf["cpu_ms"] for pf in tracked]
                 objs += [pf["objects"] for pf in tracked]
-                fl, fo, no = loss_events(seq, run, registry)
-                false_lost, n_other = false_lost + fo, n_other + no
+                fl = losses.add(seq, run, registry)
                 if event != "none":
-                    flags.append(fl if fl is not None else args.frames - seq.event_frame)
                     line.append(f"flag +{fl}")
         print("  ".join(line), f"[{time.perf_counter() - t0:.0f} s]", flush=True)
     result = {"methods": {m: {"add_auc": auc(np.concatenate(errors[m]))} for m in chosen}}
     if "track" in chosen:
-        f = np.array(flags, dtype=float)
-        result["loss"] = {
-            "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
-            "false_rate": false_lost / n_other if n_other else None,
-            "frames_to_flag_p90": float(np.percentile(f, 90)) if len(f) else None,
-            "events": len(f),
-        }
+        result["loss"] = losses.figures()
         result["ms_per_tracked_frame"] = float(np.mean(track_ms)) if track_ms else None
         result["cpu_ms_per_tracked_frame"] = float(np.mean(track_cpu)) if track_cpu else None
         result["ms_per_tracked_frame_p50"] = float(np.median(track_ms)) if track_ms else None

@@ -14,8 +14,8 @@ order, so both see the same phases of the machine. An arm is the node's defaults
 - ``"tracker"``: :class:`spore_core.tracking.TrackingParams` fields (``{"mask_stride": 3}``).
 
 Writes ``{"arms": {"base": {...}, "variant": {...}}, "ratio_ms_mean": ..., "ratio_ms_median": ...}``: per arm its
-settings, ADD AUC over all frames and per sequence, loss recall / false rate, and the pipeline's ms per tracked
-frame (mean, median); the ratios are variant / base.
+settings, ADD AUC over all frames and per sequence, the loss figures of ``bench/tracking.py`` ("loss"), and the
+pipeline's ms per tracked frame (mean, median); the ratios are variant / base.
 """
 from __future__ import annotations
 
@@ -32,8 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
-from bench.tracking import (FLAG_WITHIN, add_errors, loss_events, make_pipeline_for, report,  # noqa: E402
-                            sequence_messages, step)
+from bench.tracking import LossTally, add_errors, make_pipeline_for, report, sequence_messages, step  # noqa: E402
 from spore_core.metrics import auc  # noqa: E402
 from spore_core.synthesis.sequence import EVENTS, SequenceConfig, generate_sequence  # noqa: E402
 
@@ -64,8 +63,7 @@ def run(registry, types, arms: dict[str, dict], sequences: int, seed: int, backe
     names = list(pipes)
     errors = {n: [] for n in names}
     ms = {n: [] for n in names}
-    flags = {n: [] for n in names}
-    false = {n: [0, 0] for n in names}
+    losses = {n: LossTally() for n in names}
     t0 = time.perf_counter()
     for k in range(sequences):
         cfg = SequenceConfig(n_frames=frames, detect_every=detect_every, event=EVENTS[k % 3],
@@ -82,22 +80,16 @@ def run(registry, types, arms: dict[str, dict], sequences: int, seed: int, backe
         for n in names:
             errors[n].append(add_errors(seq, runs[n], registry))
             ms[n] += [pf["ms"] for pf in runs[n]["frames"] if not pf["detection"] and pf["ok"]]
-            fl, fo, no = loss_events(seq, runs[n], registry)
-            false[n][0] += fo
-            false[n][1] += no
-            if seq.event != "none":
-                flags[n].append(fl if fl is not None else len(seq.frames) - seq.event_frame)
+            losses[n].add(seq, runs[n], registry)
         log(f"seq {k} ({seq.event}): " + "  ".join(f"{n} {auc(errors[n][-1]):5.1f}" for n in names)
             + f" [{time.perf_counter() - t0:.0f} s]")
     out = {"arms": {}}
     for n in names:
-        f = np.array(flags[n], dtype=float)
         out["arms"][n] = {
             "settings": arms[n],
             "add_auc": auc(np.concatenate(errors[n])),
             "add_auc_per_sequence": [auc(e) for e in errors[n]],
-            "loss_recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
-            "false_rate": false[n][0] / false[n][1] if false[n][1] else None,
+            "loss": losses[n].figures(),
             "ms_per_tracked_frame": float(np.mean(ms[n])),
             "ms_per_tracked_frame_p50": float(np.median(ms[n])),
         }

@@ -117,8 +117,9 @@ def test_a_detection_that_comes_after_its_frame_was_tracked_reinitialises_at_the
 
 def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(tracking_node):
     """The worker is killed while it holds a depth frame that carries a late (mask, initial_poses) pair: the pair is
-    either used (it re-initialised its ids: track.late_reinits) or counted as lost with the frame
-    (lost.masks.late_frame_lost and lost.initial_poses.late_frame_lost); never neither. The node goes on tracking."""
+    either used (its ids are reinitialised in that frame's result) or counted as lost with the frame
+    (lost.masks.late_frame_lost and lost.initial_poses.late_frame_lost); never neither. The tracks die with the
+    worker: the next depth-only frame is rejected no_objects, and a detection starts tracking again."""
     import os
     import signal
 
@@ -126,7 +127,7 @@ def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(trac
     bf = frames[1 % len(frames)]
     named = set(mask_ids(image_to_labels(bf.masks)).tolist())
     base = max(f.stamp_ns for f in frames) + 60 * 1_000_000_000
-    s0, s1, s2, s3 = (base + k * 66_666_667 for k in range(4))
+    s0, s1, s2, s3, s4 = (base + k * 66_666_667 for k in range(5))
     harness.publish(set_stamp(frame_msgs(bf), s0))
     harness.wait(lambda: harness.poses_at(s0), RESULT_TIMEOUT_S, "the first detection")
     harness.publish(set_stamp(frame_msgs(bf), s1), roles=("depth", "camera_info"))
@@ -149,12 +150,9 @@ def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(trac
 
     kind, what = harness.wait(outcome, 30, "the late pair used or counted lost")
     assert (kind, what) in (("lost", [1, 1]), ("used", {"reinitialised"})), (kind, what)
-    # the tracks lived in the dead worker: a depth-only frame finds nothing to track and is counted, and the next
-    # detection starts tracking again
     rejected = int(harness.node_values().get("rejected.no_objects", 0))
     harness.publish(set_stamp(frame_msgs(bf), s3), roles=("depth", "camera_info"))
     harness.wait_counter("rejected.no_objects", rejected + 1, RESULT_TIMEOUT_S)
-    s4 = s3 + 66_666_667
     harness.publish(set_stamp(frame_msgs(bf), s4))
     harness.wait(lambda: harness.poses_at(s4), RESULT_TIMEOUT_S, "a detection refined by the new worker")
     assert {_states(harness, s4)[i] for i in named} == {"reinitialised"}

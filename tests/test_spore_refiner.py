@@ -165,10 +165,14 @@ def test_the_normals_margin_bounds_the_observed_normals_and_the_strides_are_chec
 
     reg, frames = heldout
     f = frames[0]
-    seen = []
+    seen = []  # (roi, margin_px, normals) of each call
     real = ar.observed_normal_image
-    monkeypatch.setattr(ar, "observed_normal_image",
-                        lambda *a, **kw: seen.append((kw["roi"], kw["margin_px"], real(*a, **kw))) or seen[-1][2])
+
+    def spy(*args, **kwargs):
+        seen.append((kwargs["roi"], kwargs["margin_px"], real(*args, **kwargs)))
+        return seen[-1][2]
+
+    monkeypatch.setattr(ar, "observed_normal_image", spy)
     for margin in (16, 48):
         refine(f, reg, params=RefineParams(iterations=0, polish_icp=True, polish_iterations=2, polish_schedule=(1.0,),
                                            polish_target_normals="image", normals_margin_px=margin,

@@ -486,7 +486,7 @@ def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apa
               detect_every=3, objects=3, log=lambda _: None)
     a, b = out["arms"]["base"], out["arms"]["variant"]
     assert a["add_auc_per_sequence"] == b["add_auc_per_sequence"] and len(a["add_auc_per_sequence"]) == 2
-    assert a["false_rate"] == b["false_rate"] and a["loss_recall"] == b["loss_recall"]
+    assert a["loss"] == b["loss"] and a["loss"]["events"] == 1  # one of the two sequences has an event
     assert a["ms_per_tracked_frame"] > 0 and out["ratio_ms_mean"] > 0
 
 
