@@ -12,6 +12,16 @@ YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0
 YCBV_SIZE = (480, 640)  # (height, width)
 
 
+@dataclass(frozen=True)
+class PrefetchedNormals:
+    """Observed normals of a frame started before its labels were final (a tracked frame's, while its masks are
+    rendered): ``result()`` waits for the (H, W, 3) float32 image, computed inside ``window`` (v0, v1, u0, u1)
+    only (zeros elsewhere)."""
+
+    window: tuple[int, int, int, int]
+    result: Callable[[], np.ndarray]
+
+
 @dataclass
 class Frame:
     """A depth frame with its instance labels and the poses of the objects in it.
@@ -28,6 +38,8 @@ class Frame:
         stamp_ns: acquisition time in nanoseconds (ROS header stamp), 0 when unknown.
         frame_id: the optical frame of the depth camera.
         meta: free-form provenance (scene id, image id, init source...).
+        normals: observed normals already started for this depth and K (:class:`PrefetchedNormals`), or None;
+            a refiner uses them where their window holds its objects' pixels grown by its margin.
 
     The labelled pixels of valid depth are found once per (depth, labels) pair (:meth:`pixels_by_id`) and shared
     by :meth:`subset`; those two arrays are made read-only then, so a change in place raises instead of leaving
@@ -44,6 +56,7 @@ class Frame:
     stamp_ns: int = 0
     frame_id: str = "camera_depth_optical_frame"
     meta: dict = field(default_factory=dict)
+    normals: PrefetchedNormals | None = field(default=None, repr=False, compare=False)
     #: (depth, labels, flat indices, their labels) of :meth:`_labelled_pixels`, for the arrays it was found on
     _pixels: tuple | None = field(default=None, init=False, repr=False, compare=False)
     #: key -> (depth, labels, K, value) of :meth:`memo` (None: nothing is kept), shared by :meth:`subset` and
@@ -62,7 +75,7 @@ class Frame:
         sub = Frame(depth=self.depth, K=self.K, labels=self.labels, object_ids=self.object_ids[keep],
                     init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
                     visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
-                    meta=self.meta)
+                    meta=self.meta, normals=self.normals)
         sub._pixels, sub._memo = self._pixels, self._memo
         return sub
 

@@ -24,26 +24,33 @@ Late detections (:meth:`Tracker.late_detection`): a detector is slower than the 
 usually arrive after frame t was tracked. They re-initialise the ids they name at the next frame, each moved by
 the object's own tracked motion since t: ``T_now @ inv(T_t) @ D_t`` (the tracker's error at t, ``inv(D_t) @ T_t``,
 is what the detection corrects, and it moves with the object). An object without a tracked pose near t (new, or
-lost since) is moved by the scene's motion instead: the medoid of the other objects' motions, i.e. the camera's
-when most objects stand still; with nothing tracked at t the detection's pose is used as it is.
+lost since) is moved by the scene's motion instead: that of the other objects' motions which best moves all their
+origins (:func:`_scene_motion`), i.e. the camera's when most objects stand still; with nothing tracked at t the
+detection's pose is used as it is.
 
 Rendered masks (:func:`render_track_labels`): the tracked objects' models ray-cast at their last poses
-(:func:`spore_core.scene.render.render_scene`, z-buffered, at every ``mask_stride``-th pixel), each silhouette dilated by ``mask_dilation_px`` into
-unlabelled pixels and kept where the observed depth lies within ``mask_depth_gate_m`` of the rendered surface
-(so a removed object's mask is empty rather than the table behind it).
+(:func:`spore_core.scene.render.render_scene`, z-buffered, at every ``mask_stride``-th pixel), each silhouette
+dilated by ``mask_dilation_px`` into unlabelled pixels and kept where the observed depth lies within
+``mask_depth_gate_m`` of the rendered surface (so a removed object's mask is empty rather than the table behind it).
+The casts are those of the ICP polish's visible sources at the same start poses (the same rays: the ray caster
+keeps its last casts, so the polish does not cast again), and :meth:`Tracker.compose` hands the window the masks
+can cover (:func:`render_window`) to a ``prefetch`` before rendering them: the pipeline starts the tracking
+backend's observed normals there on the other core meanwhile.
 """
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
 
-from spore_core.frame import Frame, label_ids
+from spore_core.frame import Frame, label_ids, mask_window
 from spore_core.geometry import axis_angle_to_matrix, invert_pose, matrix_to_quaternion, pose_change
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.scene.render import render_scene
+from spore_core.scene.render import project_bbox, render_scene
 
 TRACKING, LOST, REINITIALISED = "tracking", "lost", "reinitialised"
 #: per-object tracking states, as published (diagnostics key ``track_state``)
@@ -63,17 +70,20 @@ class TrackingParams:
         lost_statuses: plausibility statuses that make a pose suspect (e.g. ("intersecting",)).
         lost_after: suspect frames in a row that make an object lost (>= 1).
         min_mask_pixels: a tracked object with fewer rendered-mask pixels with depth is suspect (not observed).
-        mask_stride: the masks are ray-cast at every n-th pixel row and column, each ray standing for its n x n
-            block (2: a quarter of the rays, finer than the dilation; on 3 of ``bench/tracking.py``'s sequences, run
-            through its functions, 146 -> 121 ms per tracked frame, ADD AUC 89.0 -> 88.9, the same losses flagged).
+        mask_stride: the masks are ray-cast at every n-th pixel row and column of each object's window, each ray
+            standing for the n x n block below and right of it (2: a quarter of the rays, finer than the dilation;
+            on 3 of ``bench/tracking.py``'s sequences, run through its functions, 146 -> 121 ms per tracked frame,
+            ADD AUC 89.0 -> 88.9, the same losses flagged).
         lost_timeout_s: a lost object no detection names within this many seconds (of stamps) is forgotten after
             being reported lost in that frame; 0 = never.
         history: tracked poses kept per object for late detections (frames).
         late_match_s: a late detection is carried forward from the tracked pose nearest its stamp when that pose
             is at most this far from it, seconds.
-        predict_motion: start each tracked object at its last pose moved by the scene's last motion (the medoid of
-            the tracked objects' last frame-to-frame motions: the camera's when most objects stand still), scaled to
-            the time since; False: at its last pose. A camera orbiting at 30 deg/s moves a table object 3 cm a frame
+        predict_motion: start each tracked object at its last pose moved by the scene's last motion (of the
+            tracked objects' last frame-to-frame motions, the one that best moves all their origins,
+            :func:`_scene_motion`: the camera's when most objects stand still; objects scored below
+            ``min_score`` and those the backend left at their start do not vote), scaled to the time since; False:
+            at its last pose. A camera orbiting at 30 deg/s moves a table object 3 cm a frame
             at 15 Hz, more than the finest ICP threshold of a small object (5 % of its diameter).
     """
 
@@ -189,14 +199,19 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
 
 
-def _medoid(motions: list[np.ndarray]) -> int | None:
-    """Index of the (4, 4) motion of ``motions`` closest to all others (sum of translation metres + rotation
-    radians x 0.1 m): the camera's motion when most objects stand still, robust to a moved one; None for none."""
-    if not motions:
+def _scene_motion(before: np.ndarray, after: np.ndarray) -> int | None:
+    """Index of the object whose motion ``after[i] @ inv(before[i])`` best moves every object: the lowest median
+    distance, over the N objects, between its origin moved by that motion and where it is ``after`` (metres).
+
+    ``before`` and ``after`` are (N, 4, 4) camera-from-object poses of the same objects at two times; the scene's
+    motion is the camera's when most objects stand still. Scored on the objects' origins, so a spurious rotation
+    (a can turned about its axis, which its depth cannot show) swings the origins of the others by its angle times
+    their distance and loses, and a moved object, an outlier for the median, does not pull it. None for N = 0."""
+    if len(before) == 0:
         return None
-    M = np.stack(motions)
-    dt, ddeg = pose_change(M[:, None], M[None, :])
-    return int(np.argmin((dt + 0.1 * np.radians(ddeg)).sum(axis=1)))
+    M = after @ invert_pose(before)  # (N, 4, 4) candidates
+    moved = np.einsum("cij,nj->cni", M[:, :3, :3], before[:, :3, 3]) + M[:, None, :3, 3]  # (C, N, 3)
+    return int(np.argmin(np.median(np.linalg.norm(moved - after[None, :, :3, 3], axis=-1), axis=1)))
 
 
 def _scaled_motion(M: np.ndarray, r: float) -> np.ndarray:
@@ -213,18 +228,19 @@ def _scaled_motion(M: np.ndarray, r: float) -> np.ndarray:
     return out
 
 
-def _render_strided(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], s: int):
-    """:func:`render_scene` (depth and labels) cast at every ``s``-th pixel row and column, each ray's result
-    standing for its s x s block: pixel u' of the coarse image is centred on full pixels s u' ... s u' + s - 1."""
+def render_window(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                  p: TrackingParams) -> tuple[int, int, int, int] | None:
+    """(v0, v1, u0, u1) window holding every pixel :func:`render_track_labels` can label for ``models`` at
+    ``poses`` (K, 4, 4): their projected boxes (what :func:`render_scene` casts in) grown by ``mask_dilation_px``,
+    clipped to the image; None when every box is empty (off-screen)."""
     H, W = size
-    if s == 1:
-        return render_scene(models, poses, K, (H, W), with_normals=False)
-    Ks = np.array(K, dtype=np.float64, copy=True)
-    Ks[:2, :2] /= s
-    Ks[:2, 2] = (Ks[:2, 2] - (s - 1) / 2.0) / s
-    r = render_scene(models, poses, Ks, (-(-H // s), -(-W // s)), with_normals=False)
-    up = lambda a: np.repeat(np.repeat(a, s, axis=0), s, axis=1)[:H, :W]  # noqa: E731
-    return replace(r, labels=up(r.labels), depth=up(r.depth))
+    px = int(p.mask_dilation_px)
+    boxes = [project_bbox(m, T, K, size) for m, T in zip(models, poses)]
+    boxes = np.array([b for b in boxes if b[1] > b[0] and b[3] > b[2]]).reshape(-1, 4)
+    if len(boxes) == 0:
+        return None
+    return (max(0, int(boxes[:, 0].min()) - px), min(H, int(boxes[:, 1].max()) + px),
+            max(0, int(boxes[:, 2].min()) - px), min(W, int(boxes[:, 3].max()) + px))
 
 
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
@@ -242,7 +258,8 @@ def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray,
     if len(ids) == 0:
         return out
     models = [registry[int(i)] for i in ids]
-    r = _render_strided(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), int(p.mask_stride))
+    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), with_normals=False,
+                     stride=int(p.mask_stride))
     boxes = find_objects(r.labels)  # boxes[id - 1]: the slices of label id, None where absent
     px = int(p.mask_dilation_px)
     windows, medians = [], []
@@ -314,14 +331,14 @@ class Tracker:
         of a frame at or after ``stamp_ns`` started is left alone (that detection is newer). Returns the number of
         ids taken."""
         within = int(self.params.late_match_s * 1e9)
-        motion = {}  # id -> T_now inv(T_then) of the objects tracked at stamp_ns and now
+        motion, pairs = {}, []  # id -> T_now inv(T_then) of the objects tracked at stamp_ns and now
         for obj_id, tr in self.tracks.items():
             then = None if tr.state == LOST else tr.pose_near(int(stamp_ns), within)
             if then is not None:
                 motion[obj_id] = tr.T_cam_obj @ invert_pose(then)
-        motions = list(motion.values())
-        k = _medoid(motions)
-        scene = None if k is None else motions[k]
+                pairs.append((then, tr.T_cam_obj))
+        k = _scene_motion(*(np.array([p[j] for p in pairs]).reshape(-1, 4, 4) for j in (0, 1)))
+        scene = None if k is None else list(motion.values())[k]
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
             tr = self.tracks.get(obj_id)
@@ -332,12 +349,17 @@ class Tracker:
             taken += 1
         return taken
 
-    def compose(self, obs: Frame) -> tuple[Frame, np.ndarray, int]:
+    def compose(self, obs: Frame, prefetch: Callable[[Frame, tuple[int, int, int, int]], Any] | None = None
+                ) -> tuple[Frame, np.ndarray, int]:
         """The frame to refine from an observation.
 
         Args:
             obs: depth, K, labels (the given mask, or all 0 without one), and the detections of this frame as
                 ``object_ids`` / ``init_poses`` (empty without an initial_poses message).
+            prefetch: for a frame without detections whose masks are rendered, called as ``prefetch(obs, window)``
+                before rendering them, ``window`` (v0, v1, u0, u1) holding every pixel the frame will label; what
+                it returns (e.g. the tracking backend's :class:`spore_core.frame.PrefetchedNormals`, started on the
+                other core while this one renders) becomes the frame's ``normals``.
         Returns:
             (frame, detected (M,) bool, ignored): the frame holds the detected objects at their detector poses and
             every other track at its predicted pose (:meth:`predicted`; lost ones unlabelled, so they pass
@@ -359,9 +381,17 @@ class Tracker:
             labels[np.isin(labels, stray)] = 0
         start = {**{i: self.predicted(t, obs.stamp_ns) for i, t in tracked.items() if t.state != LOST}, **late}
         render = [i for i in sorted(start) if i not in given and i in self.registry]
+        normals = None
         if render:
-            r = render_track_labels(obs, self.registry, np.array(render), np.stack([start[i] for i in render]),
-                                    self.params)
+            poses = np.stack([start[i] for i in render])
+            if prefetch is not None and not det:
+                win = render_window([self.registry[i] for i in render], poses, obs.K, obs.size, self.params)
+                kept = mask_window(labels > 0)
+                wins = np.array([w for w in (win, kept) if w is not None]).reshape(-1, 4)
+                if len(wins):
+                    normals = prefetch(obs, (int(wins[:, 0].min()), int(wins[:, 1].max()), int(wins[:, 2].min()),
+                                             int(wins[:, 3].max())))
+            r = render_track_labels(obs, self.registry, np.array(render), poses, self.params)
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
@@ -369,7 +399,7 @@ class Tracker:
                           for i in ids]) if len(ids) else np.zeros((0, 4, 4)))
         detected = np.array([int(i) in det for i in ids], dtype=bool)
         frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
-                      stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta))
+                      stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta), normals=normals)
         n_ignored = sum(1 for i in stray if i not in tracked)
         return frame, detected, n_ignored
 
@@ -422,8 +452,11 @@ class Tracker:
                     out_poses[i] = tr.T_trusted
                 elif run == 0:
                     tr.T_trusted = out_poses[i].copy()
-                if live[i] and state != LOST and frame.stamp_ns > tr.stamp_ns:  # tracked in both frames
-                    motions.append((out_poses[i] @ invert_pose(tr.T_cam_obj), frame.stamp_ns - tr.stamp_ns))
+                # tracked in both frames, explaining the depth (its score), and moved by the backend: a pose it
+                # kept at its start repeats the predicted motion, and would vote for it again however wrong it was
+                if (live[i] and state != LOST and not scores[i] < p.min_score and frame.stamp_ns > tr.stamp_ns
+                        and not np.array_equal(out_poses[i], frame.init_poses[i])):
+                    motions.append((tr.T_cam_obj, out_poses[i], frame.stamp_ns - tr.stamp_ns))
             tr.state, tr.suspect_run, tr.stamp_ns = state, run, frame.stamp_ns
             tr.T_cam_obj = out_poses[i].copy()
             if state != LOST:
@@ -434,8 +467,10 @@ class Tracker:
                 del self.tracks[obj_id]  # reported lost in this frame, then forgotten
                 self.expired += 1
             states.append(state)
-        if motions:  # a frame of re-initialised objects only (a detection) keeps the last motion
-            self._motion = motions[_medoid([m for m, _ in motions])]
+        if motions:  # a frame of re-initialised (a detection) or unmoved objects only keeps the last motion
+            before, after, dt = motions[_scene_motion(np.stack([m[0] for m in motions]),
+                                                      np.stack([m[1] for m in motions]))]
+            self._motion = (after @ invert_pose(before), dt)
         return TrackUpdate(states, out_poses, scores)
 
 

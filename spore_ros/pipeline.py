@@ -292,7 +292,8 @@ class RefinePipeline:
             if late[1] is not None:
                 self._late_detection(*late, frame)
             self._recent.append(frame)  # the observation (depth, K), for a detection of it that comes late
-            frame, detected, ignored = self.tracker.compose(frame)
+            frame, detected, ignored = self.tracker.compose(frame, getattr(self.tracking_refiner, "prefetch_normals",
+                                                                           None))
             if ignored:
                 self._warn_once("untracked_mask_id", ignored, f"frame {frame.stamp_ns}: {ignored} mask id(s) with "
                                 "neither initial poses nor a track were ignored")

@@ -151,3 +151,57 @@ def test_project_bbox_covers_every_projected_vertex_inside_the_image(rx, ry, rz,
     v = YCBV_K[1, 1] * p[front, 1] / p[front, 2] + YCBV_K[1, 2]
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     assert np.all((u[inside] >= u0) & (u[inside] < u1) & (v[inside] >= v0) & (v[inside] < v1))
+
+
+@settings(max_examples=30, deadline=None)
+@given(rx=st.floats(-3.2, 3.2), ry=st.floats(-3.2, 3.2), rz=st.floats(-3.2, 3.2), x=st.floats(-0.15, 0.15),
+       y=st.floats(-0.1, 0.1), z=st.floats(0.4, 1.2), stride=st.integers(2, 4))
+def test_strided_scene_render_casts_each_window_grid_and_z_buffers_the_blocks(rx, ry, rz, x, y, z, stride):
+    """``render_scene(stride=s)``: an object alone is exactly the full render at the pixels (v0 + s i, u0 + s j)
+    of its window (the rays the ICP's visible source casts), every pixel of the s x s block below and right of
+    one taking its value; two objects take, per pixel, the nearer of their own strided renders."""
+    R = euler_xyz_to_matrix(np.array([rx, ry, rz]))
+    poses = np.stack([make_pose(R, np.array([x, y, z])), make_pose(R.T, np.array([x + 0.04, y - 0.02, z + 0.05]))])
+    H, W = YCBV_SIZE
+    alone = []
+    for model, T in zip((BOX, CYL), poses):
+        full = render_scene([model], T[None], YCBV_K, YCBV_SIZE, with_normals=False)
+        coarse = render_scene([model], T[None], YCBV_K, YCBV_SIZE, with_normals=False, stride=stride)
+        v0, v1, u0, u1 = project_bbox(model, T, YCBV_K, YCBV_SIZE)
+        grid = (slice(v0, v1, stride), slice(u0, u1, stride))
+        np.testing.assert_array_equal(coarse.depth[grid], full.depth[grid])
+        block = np.repeat(np.repeat(coarse.depth[grid], stride, 0), stride, 1)[: v1 - v0, : u1 - u0]
+        np.testing.assert_array_equal(coarse.depth[v0:v1, u0:u1], block)
+        assert not coarse.depth[:v0].any() and not coarse.depth[:, :u0].any()
+        alone.append(coarse.depth)
+    both = render_scene([BOX, CYL], poses, YCBV_K, YCBV_SIZE, with_normals=False, stride=stride)
+    a, b = alone
+    near = np.where((a > 0) & ((b == 0) | (a <= b)), a, b)
+    np.testing.assert_array_equal(both.depth, near)
+    np.testing.assert_array_equal(both.labels, np.where(near == 0, 0, np.where(near == a, BOX.id, CYL.id)))
+    with pytest.raises(ValueError, match="stride"):
+        render_scene([BOX], poses[:1], YCBV_K, YCBV_SIZE, stride=stride)  # strided casts have no normals
+
+
+def test_repeated_depth_cast_is_kept_read_only_and_equal_to_a_fresh_cast() -> None:
+    """A tracked frame's masks and the ICP's visible sources cast the same pose: the second call returns the kept
+    cast (the same read-only array); another pose, window or stride is cast anew; a new caster agrees."""
+    from spore_core.scene.render import RECENT_CASTS
+
+    rc = ObjectRaycaster(CYL)
+    T = make_pose(euler_xyz_to_matrix(np.array([0.4, -0.3, 0.2])), np.array([0.01, 0.02, 0.7]))
+    win = project_bbox(CYL, T, YCBV_K, YCBV_SIZE)
+    a = rc.cast_depth(T, YCBV_K, win, YCBV_SIZE, 2)
+    assert (a > 0).sum() > 100 and not a.flags.writeable
+    assert rc.cast_depth(T.copy(), YCBV_K.copy(), win, YCBV_SIZE, 2) is a
+    T2 = T.copy()
+    T2[0, 3] += 1e-3
+    b = rc.cast_depth(T2, YCBV_K, win, YCBV_SIZE, 2)
+    assert b is not a and not np.array_equal(a, b)
+    assert rc.cast_depth(T, YCBV_K, win, YCBV_SIZE, 1) is not a
+    np.testing.assert_array_equal(ObjectRaycaster(CYL).cast_depth(T, YCBV_K, win, YCBV_SIZE, 2), a)
+    for k in range(RECENT_CASTS):  # pushed out by as many other casts as are kept
+        T2[1, 3] += 1e-3
+        rc.cast_depth(T2, YCBV_K, win, YCBV_SIZE, 2)
+    c = rc.cast_depth(T, YCBV_K, win, YCBV_SIZE, 2)
+    assert c is not a and np.array_equal(c, a)

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose, pose_change
 from spore_core.tracking import (
     LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, is_suspect, next_state,
-    render_track_labels,
+    render_track_labels, render_window,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,7 +102,7 @@ def test_rendered_mask_covers_the_object_and_is_empty_once_it_is_gone(registry, 
     gone = render_track_labels(after, registry, f.object_ids[k:k + 1], f.gt_poses[k:k + 1], p)
     assert np.sum(gone == removal.event_id) < 50  # the table behind is beyond the depth gate
     full = render_track_labels(f, registry, f.object_ids, f.gt_poses, TrackingParams(mask_stride=1))
-    for i in f.object_ids:  # every 2nd ray, each standing for its 2 x 2 block: the same masks but for their rims
+    for i in f.object_ids:  # every 2nd ray, each standing for a 2 x 2 block: the same masks but for their rims
         a, b = labels == i, full == i
         assert np.sum(a & b) >= 0.9 * np.sum(a | b), i
 
@@ -121,6 +121,98 @@ def test_a_detection_reinitialises_only_the_ids_it_names(registry, removal):
         assert np.sum(frame.labels == i) > 50
     up = tracker.update(frame, frame.init_poses, ["plausible"] * n, np.ones(n, bool), detected)
     assert up.states == [REINITIALISED] + [TRACKING] * (n - 1)
+
+
+@settings(max_examples=15, deadline=None)
+@given(shift=st.tuples(st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(-0.1, 0.1)),
+       spin=st.floats(-0.15, 0.15), stride=st.integers(1, 3), dilation=st.integers(0, 9))
+def test_render_window_holds_every_pixel_the_rendered_masks_label(registry, removal, shift, spin, stride, dilation):
+    """What a tracked frame's observed normals are started on before its masks exist: every labelled pixel of
+    render_track_labels (objects moved off their truth, any stride and dilation) lies inside render_window. The
+    depth gate is opened so that every silhouette on screen labels pixels."""
+    f = removal.frames[0]
+    move = make_pose(euler_xyz_to_matrix(np.array([0.0, spin, 0.0])), np.array(shift))
+    poses = np.stack([move @ T for T in f.gt_poses])
+    p = TrackingParams(mask_stride=stride, mask_dilation_px=dilation, mask_depth_gate_m=10.0)  # no depth gate
+    labels = render_track_labels(f, registry, f.object_ids, poses, p)
+    win = render_window([registry[int(i)] for i in f.object_ids], poses, f.K, f.size, p)
+    if win is None:
+        assert not labels.any()
+        return
+    v0, v1, u0, u1 = win
+    inside = np.zeros(labels.shape, bool)
+    inside[v0:v1, u0:u1] = True
+    assert not labels[~inside].any()
+
+
+def test_render_window_of_a_face_on_box_is_its_dilated_silhouette(registry):
+    """A box seen face-on fills its projected bounding box, so the window must grow by the dilation: the mask of
+    a dilation of 9 px reaches past the box's own window and stays within the grown one."""
+    from spore_core.frame import YCBV_K, Frame
+
+    box = registry[2]  # cracker box
+    T = make_pose(np.eye(3), np.array([0.0, 0.0, 0.6]))
+    f = Frame(depth=np.full((480, 640), 0.6, np.float32), K=YCBV_K, labels=np.zeros((480, 640), np.int32),
+              object_ids=np.array([2]), init_poses=T[None])
+    p = TrackingParams(mask_dilation_px=9, mask_depth_gate_m=10.0)
+    labels = render_track_labels(f, registry, f.object_ids, T[None], p)
+    v0, v1, u0, u1 = render_window([box], T[None], f.K, f.size, p)
+    tight = render_window([box], T[None], f.K, f.size, replace(p, mask_dilation_px=0))
+    assert (tight[0] - v0, v1 - tight[1], tight[2] - u0, u1 - tight[3]) == (9, 9, 9, 9)
+    outside_tight = np.ones(labels.shape, bool)
+    outside_tight[tight[0]:tight[1], tight[2]:tight[3]] = False
+    assert labels[outside_tight].any() and not labels[:v0].any() and not labels[v1:].any()
+    assert not labels[:, :u0].any() and not labels[:, u1:].any()
+
+
+def test_compose_prefetches_only_frames_without_detections_over_their_labels(registry, removal):
+    """compose calls prefetch(obs, window) before it renders a depth-only frame's masks, with a window holding
+    every pixel the frame labels (rendered or given), and hands back what it returned as the frame's normals; a
+    frame with a detection is not prefetched (its backend is the detection one)."""
+    f = removal.frames[0]
+    tracker = Tracker(registry)
+    n = len(f.object_ids)
+    tracker.update(f, f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    calls = []
+
+    def prefetch(obs, window):
+        calls.append(window)
+        return ("normals of", window)
+
+    obs = _observation(removal.frames[1], removal.frames[1].stamp_ns)
+    obs.labels = np.where(removal.frames[1].labels == f.object_ids[0], f.object_ids[0], 0)  # one given mask
+    frame, detected, _ = tracker.compose(obs, prefetch)
+    assert len(calls) == 1 and frame.normals == ("normals of", calls[0]) and not detected.any()
+    v0, v1, u0, u1 = calls[0]
+    assert (frame.labels[v0:v1, u0:u1] > 0).sum() == (frame.labels > 0).sum() > 0
+    named = f.subset(np.arange(n) == 0)  # a detection of the first object: no prefetch
+    named.labels = np.where(f.labels == f.object_ids[0], f.labels, 0)
+    frame, detected, _ = tracker.compose(named, prefetch)
+    assert len(calls) == 1 and frame.normals is None and detected[0]
+
+
+def test_prefetched_normals_are_used_where_they_hold_the_objects(registry, removal, monkeypatch):
+    """The spore backend refines a frame with prefetched normals (PrefetchedNormals) from them, computing none of
+    its own, when their window holds the labelled pixels grown by its margin; otherwise it computes its own. The
+    poses equal those of a frame without the prefetch (the window only differs from its own near the border)."""
+    import spore_core.agent.refiner as ar
+    from spore_core.agent.refiner import SporeRefiner
+
+    backend = SporeRefiner(iterations=0, polish_icp=True, evaluate_plausibility=False)
+    f = removal.frames[0]
+    made = []
+    real = ar.observed_normal_image
+    monkeypatch.setattr(ar, "observed_normal_image", lambda *a, **k: made.append(k) or real(*a, **k))
+    plain = backend.refine(f, registry)
+    assert len(made) == 1 and "roi" in made[0]
+    pre = backend.prefetch_normals(f, (0, f.size[0], 0, f.size[1]))
+    assert pre.result().shape == f.size + (3,) and len(made) == 2 and made[1]["window"] == (0, f.size[0], 0, f.size[1])
+    with_pre = backend.refine(replace(f, normals=pre), registry)
+    assert len(made) == 2  # none computed: the prefetched ones were used
+    np.testing.assert_allclose(with_pre.poses, plain.poses, atol=1e-6)
+    small = backend.prefetch_normals(f, (0, 8, 0, 8))  # does not hold the objects: computed again
+    backend.refine(replace(f, normals=small), registry)
+    assert len(made) == 4 and "roi" in made[3]
 
 
 poses = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.array(a)), np.array(t)),
@@ -195,8 +287,9 @@ small_motions = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(
 @given(small_motions, small_motions)
 def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry, removal, camera, push):
     """Every object moves by the camera's motion M between two frames, one of them pushed by ``push`` as well: the
-    next frame starts each tracked object at M (the medoid, not the pushed one's) applied to its last pose, scaled
+    next frame starts each tracked object at M (not the pushed one's) applied to its last pose, scaled
     to the time since; more than 3 motion intervals later, or with ``predict_motion`` off, at its last pose."""
+    assume(np.linalg.norm(camera[:3, 3]) > 1e-3)  # at rest, the others are their starts: no motion to vote for
     f = removal.frames[0]
     n, dt = len(f.object_ids), 66_666_667
     tracker = Tracker(registry)
@@ -210,7 +303,7 @@ def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry,
     tracker.update(frame, P1, ["plausible"] * n, np.ones(n, bool), detected, scores=np.ones(n))
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
     expected = np.stack([camera @ T for T in P1])
-    np.testing.assert_allclose(frame.init_poses[1:], expected[1:], atol=1e-9)  # the medoid: the camera's motion
+    np.testing.assert_allclose(frame.init_poses[1:], expected[1:], atol=1e-9)  # the camera's motion
     np.testing.assert_allclose(frame.init_poses[0], expected[0], atol=1e-9)
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 3 * dt))  # a frame dropped: twice the motion
     dt_m, ddeg = pose_change(frame.init_poses, np.stack([camera @ camera @ T for T in P1]))
@@ -221,6 +314,31 @@ def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry,
     tracker.params = replace(tracker.params, predict_motion=False)
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
     np.testing.assert_allclose(frame.init_poses, P1)
+
+
+@settings(max_examples=25, deadline=None)
+@given(small_motions, st.floats(5.0, 40.0), st.integers(0, 3), st.integers(1, 3))
+def test_the_scenes_motion_ignores_a_spun_object_and_the_ones_kept_at_their_start(registry, removal, camera, spin_deg,
+                                                                                  spun, kept_from):
+    """The objects move by the camera's motion M; one is also spun about its own origin (a can turned about its
+    axis: depth cannot tell), and some the backend reported at their start (no motion known yet: their last
+    pose). The next frame starts every object at M applied to its pose: the spun one's motion would swing the
+    others' origins, and the kept ones' motion (none) only repeats the prediction, however wrong it was."""
+    assume(np.linalg.norm(camera[:3, 3]) > 1e-3)  # a camera at rest moves every object as the kept ones
+    f = removal.frames[0]
+    n, dt = len(f.object_ids), 66_666_667
+    tracker = Tracker(registry)
+    f0 = _observation(f, 10**9)
+    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
+    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    frame, detected, _ = tracker.compose(_observation(f, 10**9 + dt))
+    P1 = np.stack([camera @ T for T in f.gt_poses])
+    P1[spun] = P1[spun] @ make_pose(euler_xyz_to_matrix(np.radians([0.0, 0.0, spin_deg])), np.zeros(3))
+    kept = [i for i in range(kept_from, n) if i != spun][:2]  # up to two, never all but the spun one
+    P1[kept] = frame.init_poses[kept]
+    tracker.update(frame, P1, ["plausible"] * n, np.ones(n, bool), detected, scores=np.ones(n))
+    frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
+    np.testing.assert_allclose(frame.init_poses, np.stack([camera @ T for T in P1]), atol=1e-9)
 
 
 def test_a_late_detection_without_a_tracked_pose_near_its_stamp_or_older_than_the_track_is_taken_as_is_or_left(
@@ -447,7 +565,8 @@ def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera
                                                                                        moved):
     """Three tracked objects stand still while the camera moves by ``camera`` (their tracked poses go from P to
     camera @ P), a fourth was moved by the user; a late detection of a fifth, not tracked at its stamp, is carried
-    by the camera's motion (the medoid of the tracked objects' motions), whatever the moved one did."""
+    by the camera's motion (of the tracked objects' motions, the one that best moves all), whatever the moved one
+    did."""
     from collections import deque
 
     from spore_core.tracking import Track

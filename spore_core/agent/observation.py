@@ -50,7 +50,8 @@ class TargetClouds:
 
 
 def observed_normal_image(
-    depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48
+    depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48,
+    window: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
     """(H, W, 3) observed camera-frame normals of :mod:`spore_core.scene.observed_normals` (hole fill, blur,
     derivatives).
@@ -59,14 +60,15 @@ def observed_normal_image(
         roi: (H, W) bool pixels that need normals (e.g. ``labels > 0``): only their bounding box grown by
             ``margin_px`` is processed (the blur and derivatives are local, so inside it nothing changes except
             within a blur radius of the crop border), zeros elsewhere. None = the whole image.
+        window: (v0, v1, u0, u1) to process instead of ``roi``'s grown box (used as given).
     """
     from spore_core.scene.observed_normals import observed_normals as estimate
 
-    if roi is None:
+    if roi is None and window is None:
         return np.asarray(estimate(depth, K), dtype=np.float32)
     out = np.zeros(depth.shape + (3,), np.float32)
-    win = mask_window(roi, margin_px)
-    if win is None:
+    win = window if window is not None else mask_window(roi, margin_px)
+    if win is None or win[1] <= win[0] or win[3] <= win[2]:
         return out
     v0, v1, u0, u1 = win
     Kc = np.array(K, dtype=np.float64, copy=True)

@@ -23,7 +23,7 @@ from spore_core.agent.actions import DECODINGS, decode_actions
 from spore_core.agent.observation import SceneTensors, build_scene_tensors, extract_targets, observed_normal_image
 from spore_core.agent.policy import SporePolicy, load_policy
 from spore_core.agent.rollout import rollout
-from spore_core.frame import Frame
+from spore_core.frame import Frame, PrefetchedNormals, mask_window
 from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
@@ -133,6 +133,32 @@ def _second_core() -> ThreadPoolExecutor:
     if pid not in _SECOND_CORE:
         _SECOND_CORE[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spore-refine")
     return _SECOND_CORE[pid]
+
+
+def prefetch_normals(frame: Frame, window: tuple[int, int, int, int], params: RefineParams) -> PrefetchedNormals:
+    """Start the observed normals of ``frame``'s depth in ``window`` grown by ``params.normals_margin_px`` on the
+    second core (:meth:`spore_core.tracking.Tracker.compose` does while it renders a tracked frame's masks)."""
+    H, W = frame.size
+    m = int(params.normals_margin_px)
+    v0, v1, u0, u1 = window
+    grown = (max(0, v0 - m), min(H, v1 + m), max(0, u0 - m), min(W, u1 + m))
+    return PrefetchedNormals(grown, _second_core().submit(observed_normal_image, frame.depth, frame.K,
+                                                          window=grown).result)
+
+
+def _observed_normals(frame: Frame, params: RefineParams, second_core: ThreadPoolExecutor) -> Any:
+    """The frame's observed normals, a future-like ``.result()``: its :class:`PrefetchedNormals` where their window
+    holds the labelled pixels grown by the margin, else started on ``second_core`` (once per remembering frame)."""
+    pre = frame.normals
+    if pre is not None:
+        need = mask_window(frame.labels > 0, int(params.normals_margin_px))
+        v0, v1, u0, u1 = pre.window
+        if need is None or (v0 <= need[0] and need[1] <= v1 and u0 <= need[2] and need[3] <= u1):
+            return pre
+    return frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids), params.normals_margin_px),
+                      lambda: second_core.submit(observed_normal_image, frame.depth, frame.K,
+                                                 roi=np.isin(frame.labels, frame.object_ids),
+                                                 margin_px=params.normals_margin_px))
 
 
 def default_policy(device: torch.device | str = "cpu", weights: str | Path | None = None) -> SporePolicy:
@@ -314,10 +340,7 @@ def _refine_models(
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
     M, T = len(models), params.iterations
-    normals = frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids), params.normals_margin_px),
-                         lambda: second_core.submit(observed_normal_image, frame.depth, frame.K,
-                                                    roi=np.isin(frame.labels, frame.object_ids),
-                                                    margin_px=params.normals_margin_px))
+    normals = _observed_normals(frame, params, second_core)
     plane = _frame_plane(frame, params)
     lap("plane")
     if T > 0:  # the policy's clouds take their normals from the image
@@ -388,3 +411,7 @@ class SporeRefiner:
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
         """Refine ``frame.init_poses`` of all objects in ``frame`` together."""
         return refine(frame, registry, None, self.params, self.policy, self.device)
+
+    def prefetch_normals(self, frame: Frame, window: tuple[int, int, int, int]) -> PrefetchedNormals:
+        """:func:`prefetch_normals` with this backend's margin."""
+        return prefetch_normals(frame, window, self.params)

@@ -10,7 +10,9 @@ coordinate of the hit in the camera frame (not the ray length). 0 depth means no
 """
 from __future__ import annotations
 
+import threading
 import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +25,10 @@ from spore_core.objects.registry import ObjectModel
 DEFAULT_NTHREADS = 0
 
 Window = tuple[int, int, int, int]  # (v0, v1, u0, u1), half-open rows v0..v1-1 and columns u0..u1-1
+
+#: depth casts each ray caster keeps (:meth:`ObjectRaycaster.cast_depth`): a tracked frame's rendered masks and the
+#: ICP polish's visible sources cast the same object at the same start pose, and the second cast is then free
+RECENT_CASTS = 2
 
 
 def _check_K(K: np.ndarray) -> np.ndarray:
@@ -81,6 +87,8 @@ class ObjectRaycaster:
             raise ValueError(f"object {model.id}: mesh has no faces")
         self.obj_id = int(model.id)
         self.nthreads = int(DEFAULT_NTHREADS if nthreads is None else nthreads)
+        self._recent: OrderedDict[tuple, np.ndarray] = OrderedDict()  # the last RECENT_CASTS depth casts
+        self._lock = threading.Lock()
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
@@ -147,7 +155,10 @@ class ObjectRaycaster:
     ) -> np.ndarray:
         """Depth only of ONE pose (4, 4) in ``window``, every ``stride``-th row and column from its corner ->
         (ceil(h / stride), ceil(w / stride)) float32, 0 on a miss; with ``stride`` 1 exactly :meth:`cast`'s depth
-        (the same rays), without its normals (what the ICP's visible source needs)."""
+        (the same rays), without its normals (what the ICP's visible source needs).
+
+        The result is read-only: the last :data:`RECENT_CASTS` casts are kept and a repeated call (the same pose,
+        K, window and stride, bit for bit) returns the kept array without casting again."""
         T = np.asarray(T_cam_obj, dtype=np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"T_cam_obj must be (4, 4), got {T.shape}")
@@ -155,16 +166,28 @@ class ObjectRaycaster:
             raise ValueError(f"stride must be >= 1, got {stride}")
         K = _check_K(K)
         v0, v1, u0, u1 = _check_window(window, _check_size(size))
+        key = (T.tobytes(), K.tobytes(), (v0, v1, u0, u1), int(stride))
+        with self._lock:
+            if key in self._recent:
+                self._recent.move_to_end(key)
+                return self._recent[key]
         rays_cam = camera_rays(K, (v0, v1, u0, u1), int(stride))
         shape = rays_cam.shape[:2]
         if rays_cam.size == 0:
-            return np.zeros(shape, np.float32)
-        R, t = T[None, :3, :3], T[None, :3, 3]  # the same operations as cast (bit-identical rays)
-        rays = np.empty((1, shape[0] * shape[1], 6), dtype=np.float32)
-        rays[..., :3] = -np.einsum("pji,pj->pi", R, t)[:, None, :]  # the camera centre in the object frame
-        rays[..., 3:] = rays_cam.reshape(-1, 3) @ R
-        s = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()[0]
-        return np.where(np.isfinite(s), s, 0.0).astype(np.float32).reshape(shape)
+            depth = np.zeros(shape, np.float32)
+        else:
+            R, t = T[None, :3, :3], T[None, :3, 3]  # the same operations as cast (bit-identical rays)
+            rays = np.empty((1, shape[0] * shape[1], 6), dtype=np.float32)
+            rays[..., :3] = -np.einsum("pji,pj->pi", R, t)[:, None, :]  # the camera centre in the object frame
+            rays[..., 3:] = rays_cam.reshape(-1, 3) @ R
+            s = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()[0]
+            depth = np.where(np.isfinite(s), s, 0.0).astype(np.float32).reshape(shape)
+        depth.flags.writeable = False
+        with self._lock:
+            self._recent[key] = depth
+            while len(self._recent) > RECENT_CASTS:
+                self._recent.popitem(last=False)
+        return depth
 
 
 _CACHE: "weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster]" = weakref.WeakKeyDictionary()
@@ -302,6 +325,7 @@ def render_scene(
     plane_extent: float | tuple[float, float] = 1.0,
     T_cam_plane: np.ndarray | None = None,
     with_normals: bool = True,
+    stride: int = 1,
 ) -> SceneRender:
     """Z-buffer render of several objects (and optionally a finite table plane, label 0).
 
@@ -314,12 +338,19 @@ def render_scene(
         T_cam_plane: (4, 4) table frame (centre and in-plane axes); default :func:`plane_frame` of ``plane``.
         with_normals: False leaves ``normals`` zero for the objects and casts depth only (the same depth and
             labels, bit for bit, at less cost: what a rendered mask needs).
+        stride: objects cast at every ``stride``-th pixel row and column of their window (:func:`project_bbox`,
+            from its top-left corner: the rays the ICP's visible source casts), depth only (``with_normals``
+            False), each ray standing for the s x s block below and right of it; z-buffered per pixel. The table
+            plane stays analytic at every pixel.
     """
     poses = np.asarray(poses, dtype=np.float64)
     if poses.shape != (len(models), 4, 4):
         raise ValueError(f"poses must be (M={len(models)}, 4, 4), got {poses.shape}")
     K = _check_K(K)
     H, W = _check_size(size)
+    s = int(stride)
+    if s < 1 or (s > 1 and with_normals):
+        raise ValueError(f"stride must be >= 1, and 1 with normals; got {stride} (with_normals={with_normals})")
     zbuf = np.full((H, W), np.inf, np.float32)
     labels = np.zeros((H, W), np.int32)
     normals = np.zeros((H, W, 3), np.float32)
@@ -339,7 +370,9 @@ def render_scene(
             dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), (H, W))
             dep, nor = dep[0], nor[0]
         else:
-            dep, nor = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), (H, W)), None
+            dep, nor = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), (H, W), s), None
+            if s > 1:
+                dep = np.repeat(np.repeat(dep, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
         hit = dep > 0
         full_px[i] = int(hit.sum())
         zb = zbuf[v0:v1, u0:u1]
