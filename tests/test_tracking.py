@@ -283,6 +283,15 @@ small_motions = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(
                           st.tuples(*[st.floats(-3.0, 3.0)] * 3), st.tuples(*[st.floats(-0.02, 0.02)] * 3))
 
 
+def _detected_at_truth(tracker: Tracker, f) -> Tracker:
+    """``tracker`` after frame ``f`` (stamp 1 s) was detected at its ground truth, every object re-initialised."""
+    n = len(f.object_ids)
+    f0 = _observation(f, 10**9)
+    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
+    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    return tracker
+
+
 @settings(max_examples=25, deadline=None)
 @given(small_motions, small_motions)
 def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry, removal, camera, push):
@@ -292,10 +301,7 @@ def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry,
     assume(np.linalg.norm(camera[:3, 3]) > 1e-3)  # at rest, the others are their starts: no motion to vote for
     f = removal.frames[0]
     n, dt = len(f.object_ids), 66_666_667
-    tracker = Tracker(registry)
-    f0 = _observation(f, 10**9)
-    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
-    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    tracker = _detected_at_truth(Tracker(registry), f)
     P1 = np.stack([camera @ T for T in f.gt_poses])
     P1[0] = push @ P1[0]
     frame, detected, _ = tracker.compose(_observation(f, 10**9 + dt))
@@ -327,10 +333,7 @@ def test_the_scenes_motion_ignores_a_spun_object_and_the_ones_kept_at_their_star
     assume(np.linalg.norm(camera[:3, 3]) > 1e-3)  # a camera at rest moves every object as the kept ones
     f = removal.frames[0]
     n, dt = len(f.object_ids), 66_666_667
-    tracker = Tracker(registry)
-    f0 = _observation(f, 10**9)
-    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
-    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    tracker = _detected_at_truth(Tracker(registry), f)
     frame, detected, _ = tracker.compose(_observation(f, 10**9 + dt))
     P1 = np.stack([camera @ T for T in f.gt_poses])
     P1[spun] = P1[spun] @ make_pose(euler_xyz_to_matrix(np.radians([0.0, 0.0, spin_deg])), np.zeros(3))
@@ -617,10 +620,8 @@ def test_a_lost_object_is_reported_where_it_was_in_the_scene_while_the_camera_mo
     reported at its last trusted pose moved by the camera's motion, frame by frame, not held in the camera frame."""
     f = removal.frames[0]
     n, dt = len(f.object_ids), 66_666_667
-    tracker = Tracker(registry, TrackingParams(lost_after=2, max_step_m=10.0, max_step_deg=180.0))  # scores decide
-    f0 = _observation(f, 10**9)
-    f0.object_ids, f0.init_poses, f0.labels = f.object_ids, f.gt_poses, f.labels
-    tracker.update(tracker.compose(f0)[0], f.gt_poses, ["plausible"] * n, np.ones(n, bool), np.ones(n, bool))
+    tracker = _detected_at_truth(Tracker(registry, TrackingParams(lost_after=2, max_step_m=10.0, max_step_deg=180.0)),
+                                 f)  # the scores decide
     P = f.gt_poses
     for k in range(1, 7):
         P = np.stack([camera @ T for T in P])
