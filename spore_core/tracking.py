@@ -120,6 +120,8 @@ class Evidence:
         step_m, step_deg: pose change from its last pose, metres and degrees.
         plausibility: plausibility status of the refined pose ("unknown" when not evaluated).
         observed: False when the object had too little observed depth to be refined.
+        neighbour_to_blame: "intersecting" only with objects whose poses are worse (lower scores, or lost):
+            the status does not make this pose suspect (:func:`exonerated_by_neighbours`).
     """
 
     score: float
@@ -127,6 +129,7 @@ class Evidence:
     step_deg: float
     plausibility: str = "unknown"
     observed: bool = True
+    neighbour_to_blame: bool = False
 
 
 @dataclass
@@ -172,7 +175,33 @@ def is_suspect(ev: Evidence, p: TrackingParams) -> bool:
         return True
     if not (ev.step_m <= p.max_step_m and ev.step_deg <= p.max_step_deg):  # NaN steps are suspect too
         return True
-    return ev.plausibility in p.lost_statuses
+    return ev.plausibility in p.lost_statuses and not (ev.plausibility == "intersecting" and ev.neighbour_to_blame)
+
+
+def exonerated_by_neighbours(models: list, poses: np.ndarray, statuses: list[str], scores: np.ndarray,
+                      lost: np.ndarray) -> np.ndarray:
+    """(M,) bool: objects flagged "intersecting" whose every intersecting neighbour (another object flagged so,
+    their bounding spheres overlapping) is lost or scores lower: two objects refined into each other make both
+    "intersecting", and the one the depth explains worse is the one whose pose is wrong. An object with no such
+    neighbour (into the table, say) or with a better-scored one is not exonerated; NaN scores never compare lower.
+
+    Args:
+        models: the M objects; poses: (M, 4, 4) their poses, metres; statuses: (M,) plausibility statuses;
+        scores: (M,) rendering scores (NaN = none); lost: (M,) bool, objects whose pose is not trusted.
+    """
+    M = len(models)
+    out = np.zeros(M, dtype=bool)
+    inter = np.array([s == "intersecting" for s in statuses], dtype=bool)
+    if inter.sum() < 2:
+        return out
+    centre = np.stack([T[:3, :3] @ m.centroid + T[:3, 3] for m, T in zip(models, poses)])
+    radius = np.array([m.radius for m in models])  # about the centroid
+    near = np.linalg.norm(centre[:, None] - centre[None], axis=-1) < radius[:, None] + radius[None]
+    for i in np.nonzero(inter)[0]:
+        partners = np.nonzero(inter & near[i] & (np.arange(M) != i))[0]
+        worse = lost[partners] | (scores[partners] < scores[i])  # NaN compares False
+        out[i] = len(partners) > 0 and bool(worse.all())
+    return out
 
 
 def next_state(state: str, suspect_run: int, ev: Evidence | None, p: TrackingParams,
@@ -428,6 +457,12 @@ class Tracker:
         missing = live & np.isnan(scores)
         if missing.any():
             scores[missing] = track_scores(frame, self.registry, out_poses, missing)[missing]
+        lost = np.array([int(i) in self.tracks and self.tracks[int(i)].state == LOST for i in frame.object_ids], bool)
+        known = [int(i) in self.registry for i in frame.object_ids]
+        exonerated = np.zeros(len(live), dtype=bool)
+        if all(known):
+            exonerated = exonerated_by_neighbours([self.registry[int(i)] for i in frame.object_ids], out_poses,
+                                           [str(x) for x in statuses], scores, lost)
         states, motions = [], []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)
@@ -443,7 +478,7 @@ class Tracker:
                 # the last trusted pose moves with the scene, as the start did (a lost one is its start)
                 tr.T_trusted = frame.init_poses[i] @ invert_pose(tr.T_cam_obj) @ tr.T_trusted
                 ev = Evidence(float(scores[i]), float(step_m[i]), float(step_deg[i]), str(statuses[i]),
-                              bool(refined[i]))
+                              bool(refined[i]), bool(exonerated[i]))
                 state, run = next_state(tr.state, tr.suspect_run, None if tr.state == LOST else ev, p)
                 if state == LOST:
                     if tr.state != LOST:

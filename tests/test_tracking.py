@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose, pose_change
 from spore_core.tracking import (
-    LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, is_suspect, next_state,
-    render_track_labels, render_window,
+    LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, exonerated_by_neighbours,
+    is_suspect, next_state, render_track_labels, render_window,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +64,28 @@ def test_bad_state_and_params_are_refused():
         next_state("drifting", 0, None, TrackingParams())
     with pytest.raises(ValueError, match="lost_after"):
         TrackingParams(lost_after=0)
+
+
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.booleans())
+def test_of_two_objects_refined_into_each_other_the_worse_explained_one_is_to_blame(sa, sb, b_lost):
+    """Two overlapping objects flagged intersecting: the one scoring higher (or beside a lost one) is exonerated,
+    the other not; a third intersecting object far away (into the table, say) and a partner without a score
+    exonerate nobody."""
+    import trimesh
+
+    from spore_core.objects.registry import make_object_model
+
+    box = make_object_model(1, "box", trimesh.creation.box((0.1, 0.06, 0.04)), "box", n_points=64)
+    poses = np.stack([make_pose(np.eye(3), np.array(t)) for t in ([0, 0, 0.8], [0.05, 0, 0.8], [0.5, 0, 0.8])])
+    status = ["intersecting"] * 3
+    lost = np.array([False, b_lost, False])
+    out = exonerated_by_neighbours([box] * 3, poses, status, np.array([sa, sb, 1.0]), lost)
+    assert out[0] == (b_lost or sb < sa) and out[1] == (sa < sb) and not out[2]
+    assert not exonerated_by_neighbours([box] * 2, poses[:2], status[:2], np.array([sa, np.nan]), lost[:1].repeat(2))[0]
+    assert not exonerated_by_neighbours([box] * 2, poses[:2], ["intersecting", "plausible"], np.array([sa, 0.0]),
+                                        np.zeros(2, bool)).any()  # a partner must be flagged too
+    ev = Evidence(sa, 0.0, 0.0, "intersecting", True, neighbour_to_blame=True)
+    assert not is_suspect(ev, TrackingParams(min_score=0.0, lost_statuses=("intersecting",)))
 
 
 # ------------------------------------------------------------------------------------------ on generated data
@@ -342,6 +364,23 @@ def test_the_scenes_motion_ignores_a_spun_object_and_the_ones_kept_at_their_star
     tracker.update(frame, P1, ["plausible"] * n, np.ones(n, bool), detected, scores=np.ones(n))
     frame, _, _ = tracker.compose(_observation(f, 10**9 + 2 * dt))
     np.testing.assert_allclose(frame.init_poses, np.stack([camera @ T for T in P1]), atol=1e-9)
+
+
+def test_the_tracker_loses_only_the_worse_scored_of_two_objects_refined_into_each_other(registry, removal):
+    """Objects 0 and 1 refined into each other (the second put 1 cm beside the first), both "intersecting" frame
+    after frame: object 1, scored lower, is lost after lost_after frames; object 0 keeps tracking."""
+    f = removal.frames[0]
+    n, dt = len(f.object_ids), 66_666_667
+    tracker = _detected_at_truth(Tracker(registry, TrackingParams(max_step_m=10.0, max_step_deg=180.0)), f)
+    statuses = ["intersecting", "intersecting"] + ["plausible"] * (n - 2)
+    scores = np.array([0.9, 0.5] + [0.9] * (n - 2))
+    for k in range(1, 4):
+        frame, detected, _ = tracker.compose(_observation(f, 10**9 + k * dt))
+        refined = frame.init_poses.copy()
+        refined[:, 0, 3] += 1e-4 * k  # moved by the backend, a little
+        refined[1] = refined[0] @ make_pose(np.eye(3), np.array([0.01, 0.0, 0.0]))
+        up = tracker.update(frame, refined, statuses, np.ones(n, bool), detected, scores=scores)
+    assert up.states[0] == TRACKING and up.states[1] == LOST and set(up.states[2:]) == {TRACKING}
 
 
 def test_a_late_detection_without_a_tracked_pose_near_its_stamp_or_older_than_the_track_is_taken_as_is_or_left(
