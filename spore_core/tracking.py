@@ -50,7 +50,7 @@ import numpy as np
 from spore_core.frame import Frame, label_ids, mask_window
 from spore_core.geometry import axis_angle_to_matrix, invert_pose, matrix_to_quaternion, pose_change
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.scene.render import project_bbox, render_scene
+from spore_core.scene.render import project_bbox, render_scene, union_window
 
 TRACKING, LOST, REINITIALISED = "tracking", "lost", "reinitialised"
 #: per-object tracking states, as published (diagnostics key ``track_state``)
@@ -179,7 +179,7 @@ def is_suspect(ev: Evidence, p: TrackingParams) -> bool:
 
 
 def exonerated_by_neighbours(models: list, poses: np.ndarray, statuses: list[str], scores: np.ndarray,
-                      lost: np.ndarray) -> np.ndarray:
+                             lost: np.ndarray) -> np.ndarray:
     """(M,) bool: objects flagged "intersecting" whose every intersecting neighbour (another object flagged so,
     their bounding spheres overlapping) is lost or scores lower: two objects refined into each other make both
     "intersecting", and the one the depth explains worse is the one whose pose is wrong. An object with no such
@@ -264,12 +264,10 @@ def render_window(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[in
     clipped to the image; None when every box is empty (off-screen)."""
     H, W = size
     px = int(p.mask_dilation_px)
-    boxes = [project_bbox(m, T, K, size) for m, T in zip(models, poses)]
-    boxes = np.array([b for b in boxes if b[1] > b[0] and b[3] > b[2]]).reshape(-1, 4)
-    if len(boxes) == 0:
+    win = union_window(project_bbox(m, T, K, size) for m, T in zip(models, poses))
+    if win is None:
         return None
-    return (max(0, int(boxes[:, 0].min()) - px), min(H, int(boxes[:, 1].max()) + px),
-            max(0, int(boxes[:, 2].min()) - px), min(W, int(boxes[:, 3].max()) + px))
+    return max(0, win[0] - px), min(H, win[1] + px), max(0, win[2] - px), min(W, win[3] + px)
 
 
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
@@ -360,13 +358,14 @@ class Tracker:
         of a frame at or after ``stamp_ns`` started is left alone (that detection is newer). Returns the number of
         ids taken."""
         within = int(self.params.late_match_s * 1e9)
-        motion, pairs = {}, []  # id -> T_now inv(T_then) of the objects tracked at stamp_ns and now
+        then_now = {}  # id -> (T_then, T_now) of the objects tracked at stamp_ns and now
         for obj_id, tr in self.tracks.items():
             then = None if tr.state == LOST else tr.pose_near(int(stamp_ns), within)
             if then is not None:
-                motion[obj_id] = tr.T_cam_obj @ invert_pose(then)
-                pairs.append((then, tr.T_cam_obj))
-        k = _scene_motion(*(np.array([p[j] for p in pairs]).reshape(-1, 4, 4) for j in (0, 1)))
+                then_now[obj_id] = (then, tr.T_cam_obj)
+        motion = {i: now @ invert_pose(then) for i, (then, now) in then_now.items()}
+        k = _scene_motion(np.array([t for t, _ in then_now.values()]).reshape(-1, 4, 4),
+                          np.array([n for _, n in then_now.values()]).reshape(-1, 4, 4))
         scene = None if k is None else list(motion.values())[k]
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
@@ -413,13 +412,11 @@ class Tracker:
         normals = None
         if render:
             poses = np.stack([start[i] for i in render])
-            if prefetch is not None and not det:
-                win = render_window([self.registry[i] for i in render], poses, obs.K, obs.size, self.params)
-                kept = mask_window(labels > 0)
-                wins = np.array([w for w in (win, kept) if w is not None]).reshape(-1, 4)
-                if len(wins):
-                    normals = prefetch(obs, (int(wins[:, 0].min()), int(wins[:, 1].max()), int(wins[:, 2].min()),
-                                             int(wins[:, 3].max())))
+            if prefetch is not None and not det:  # the rendered masks and the given ones kept
+                win = union_window([render_window([self.registry[i] for i in render], poses, obs.K, obs.size,
+                                                  self.params), mask_window(labels > 0)])
+                if win is not None:
+                    normals = prefetch(obs, win)
             r = render_track_labels(obs, self.registry, np.array(render), poses, self.params)
             free = labels == 0
             labels[free] = r[free]
@@ -462,7 +459,7 @@ class Tracker:
         exonerated = np.zeros(len(live), dtype=bool)
         if all(known):
             exonerated = exonerated_by_neighbours([self.registry[int(i)] for i in frame.object_ids], out_poses,
-                                           [str(x) for x in statuses], scores, lost)
+                                                  [str(x) for x in statuses], scores, lost)
         states, motions = [], []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)

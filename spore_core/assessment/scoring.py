@@ -22,7 +22,7 @@ import numpy as np
 from spore_core.frame import Frame, mask_window
 from spore_core.scene.observed_normals import observed_normals
 from spore_core.objects.registry import ObjectModel
-from spore_core.scene.render import project_bbox, raycaster_for
+from spore_core.scene.render import project_bbox, raycaster_for, union_window
 
 TAU_D_M = 0.02
 TAU_N = 0.7
@@ -122,12 +122,9 @@ def score_candidates(
         mask_full = obs.labels == model.id
         win = mask_window(mask_full, margin_px, margin_frac)
         if win is None:  # fully occluded or unlabelled: look where the candidates project
-            boxes = np.array([project_bbox(model, T, K, (H, W)) for T in P[:, j]])
-            nonempty = (boxes[:, 1] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 2])
-            if not np.any(nonempty):
+            win = union_window(project_bbox(model, T, K, (H, W)) for T in P[:, j])
+            if win is None:
                 continue
-            b = boxes[nonempty]
-            win = (int(b[:, 0].min()), int(b[:, 1].max()), int(b[:, 2].min()), int(b[:, 3].max()))
         v0, v1, u0, u1 = win
         s = stride or max(1, int(np.ceil(np.sqrt((v1 - v0) * (u1 - u0) / max_pixels))))
         # Strided rendering = rendering with a camera whose pixels are s times larger: pixel (v', u') of the

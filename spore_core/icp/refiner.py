@@ -50,8 +50,7 @@ ESTIMATORS = ("point_to_plane", "generalized")
 MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
-TARGET_NORMALS = ("pca", "image", "knn")  #: :attr:`IcpSettings.target_normals`
-KNN_NORMALS = 20  #: neighbours of a k-NN normal (the sources' always, the targets' with target_normals "knn")
+TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
 
 
 @dataclass(frozen=True)
@@ -157,7 +156,7 @@ def _knn_normals(points: np.ndarray) -> np.ndarray:
     if len(points) < 3:
         return np.tile([0.0, 0.0, 1.0], (len(points), 1))
     pc = _to_o3d(points)
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(KNN_NORMALS))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     return np.asarray(pc.normals)
 
 
@@ -225,9 +224,7 @@ class IcpRefiner:
             towards_camera = -np.asarray(pc.points) / np.maximum(np.linalg.norm(pc.points, axis=1, keepdims=True), 1e-9)
             pc.normals = o3d.utility.Vector3dVector(np.where(norm > 1e-6, n / np.maximum(norm, 1e-12), towards_camera))
         elif len(pc.points) >= 3:
-            search = (o3d.geometry.KDTreeSearchParamKNN(KNN_NORMALS) if self.settings.target_normals == "knn" else
-                      o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_M, max_nn=NORMAL_MAX_NN))
-            pc.estimate_normals(search)
+            pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=NORMAL_RADIUS_M, max_nn=NORMAL_MAX_NN))
             pc.orient_normals_towards_camera_location(np.zeros(3))
         return pc
 
@@ -357,8 +354,7 @@ class IcpRefiner:
                                         [np.asarray(c.normals) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)])
 
         key = ("polish_targets", tuple(int(m.id) for m in models), self.voxel_m, self.outlier_nb, self.outlier_std,
-               self.settings.target_normals if image_normals or self.settings.target_normals == "knn" else "pca",
-               self.target_stride)
+               self.settings.target_normals if image_normals else "pca", self.target_stride)
         clouds, scene = frame.memo(key, observed)  # a remembering frame (hypotheses): its observed normals
         n_obs = np.array([len(c.points) for c in clouds])
         notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""

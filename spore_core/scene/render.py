@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import weakref
 from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,6 +238,15 @@ def project_bbox(
     if u1 <= u0 or v1 <= v0:
         return 0, 0, 0, 0
     return v0, v1, u0, u1
+
+
+def union_window(windows: Iterable[Window | None]) -> Window | None:
+    """The smallest window holding every non-empty one of ``windows`` (None entries and empty windows are
+    skipped); None when none is left."""
+    boxes = np.array([w for w in windows if w is not None and w[1] > w[0] and w[3] > w[2]]).reshape(-1, 4)
+    if len(boxes) == 0:
+        return None
+    return int(boxes[:, 0].min()), int(boxes[:, 1].max()), int(boxes[:, 2].min()), int(boxes[:, 3].max())
 
 
 @dataclass
