@@ -460,9 +460,11 @@ def backend_settings(p: Any) -> Any:
 #: observed-normal image the scoring computes anyway instead of a radius search, and 512 visible-source points do
 #: (bench/tracking.py: ADD AUC within 0.1 of the search and 1024 points, at 0.7 of the tracked frame's polish time);
 #: the targets take every 2nd pixel row and column (the 4 mm voxels stay filled) and the observed normals a box 16
-#: pixels around the masks, which are rendered at the start poses (README, "Tracking between detections")
+#: pixels around the masks, which are rendered at the start poses (README, "Tracking between detections"); the
+#: plausibility classifies 512 model samples per object instead of 1024 (half its k-d tree queries; the same loss
+#: flags on the tracking bench; its diagnostics' counts are then over 512 samples)
 TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512, "polish_target_stride": 2,
-                   "normals_margin_px": 16}
+                   "normals_margin_px": 16, "plausibility_points": 512}
 
 
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:

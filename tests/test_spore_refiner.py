@@ -190,6 +190,21 @@ def test_the_normals_margin_bounds_the_observed_normals_and_the_strides_are_chec
             RefineParams(**bad)
 
 
+def test_plausibility_points_are_the_samples_the_records_count(heldout, refiner):
+    """plausibility_points is the number of model samples per object the plausibility classifies: every count of
+    a record is over that many (with the default 1024, some object touches the table with more than 64)."""
+    reg, frames = heldout
+    f = frames[0]
+    counts = {}
+    for n in (64, RefineParams().plausibility_points):
+        r = refine(f, reg, params=RefineParams(iterations=0, plausibility_points=n), policy=refiner.policy)
+        counts[n] = [(p.n_contact, p.n_supported) for p in r.plausibility if p.status != "unknown"]
+    assert counts[64] and all(c <= 64 for pair in counts[64] for c in pair)
+    assert max(c for pair in counts[RefineParams().plausibility_points] for c in pair) > 64
+    with pytest.raises(ValueError, match="plausibility_points"):
+        RefineParams(plausibility_points=2)
+
+
 class _OnThisThread:
     """A stand-in for the refiner's helper thread that runs each submitted call at once, on the caller's thread."""
 

@@ -23,6 +23,7 @@ from spore_core.agent.actions import DECODINGS, decode_actions
 from spore_core.agent.observation import SceneTensors, build_scene_tensors, extract_targets, observed_normal_image
 from spore_core.agent.policy import SporePolicy, load_policy
 from spore_core.agent.rollout import rollout
+from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUSIBILITY_POINTS
 from spore_core.frame import Frame, PrefetchedNormals, mask_window
 from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
@@ -75,6 +76,10 @@ class RefineParams:
             tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
             them, and takes 16 (``spore_ros.pipeline.TRACKING_POLISH``).
         evaluate_plausibility: attach plausibility records of the returned poses.
+        plausibility_points: model surface samples per object the plausibility classifies
+            (:func:`spore_core.assessment.plausibility.evaluate_poses`' ``n_points``; its counts are over these).
+            A tracked frame takes 512 (``spore_ros.pipeline.TRACKING_POLISH``): half the k-d tree queries, and the
+            same loss flags on the tracking bench.
         min_points: objects with fewer observed inlier points are passed through.
         plane: (4,) camera-frame supporting plane to use instead of a RANSAC fit (e.g. from calibration).
         seed: seed of the point resampling (the refiner is deterministic for a given seed).
@@ -99,6 +104,7 @@ class RefineParams:
     polish_target_stride: int = 1
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
+    plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS
     min_points: int = MIN_OBSERVED_POINTS
     plane: tuple[float, float, float, float] | None = None
     seed: int = 0
@@ -117,6 +123,8 @@ class RefineParams:
                              f"polish_schedule stages ({len(self.polish_schedule)})")
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
+        if self.plausibility_points < 3:
+            raise ValueError(f"plausibility_points must be >= 3, got {self.plausibility_points}")
         if self.polish_target_stride < 1 or self.normals_margin_px < 0:
             raise ValueError(f"need polish_target_stride >= 1 and normals_margin_px >= 0, got "
                              f"{self.polish_target_stride} and {self.normals_margin_px}")
@@ -370,7 +378,8 @@ def _refine_models(
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame
 
-        plausibility = evaluate_frame(frame, registry, poses, plane=plane).objects if plane is not None else None
+        plausibility = (evaluate_frame(frame, registry, poses, plane=plane, n_points=params.plausibility_points).objects
+                        if plane is not None else None)
         lap("plausibility")
     return RefineResult(poses=poses, chosen_iteration=chosen, scores=scores, iteration_scores=iteration_scores,
                         plausibility=plausibility, refined_mask=active.copy(), notes=notes, timings_ms=lap.total(),

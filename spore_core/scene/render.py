@@ -365,7 +365,9 @@ def render_scene(
     labels = np.zeros((H, W), np.int32)
     normals = np.zeros((H, W, 3), np.float32)
     full_px = np.zeros(len(models), np.int64)
-    if plane is not None or T_cam_plane is not None:
+    windows: list[Window | None] = []
+    table = plane is not None or T_cam_plane is not None
+    if table:
         Tp = plane_frame(plane) if T_cam_plane is None else np.asarray(T_cam_plane, dtype=np.float64)
         ext = (plane_extent, plane_extent) if np.isscalar(plane_extent) else tuple(plane_extent)
         pd, pn = render_plane(Tp, (float(ext[0]), float(ext[1])), K, (H, W))
@@ -375,21 +377,29 @@ def render_scene(
     for i, (model, T) in enumerate(zip(models, poses)):
         v0, v1, u0, u1 = project_bbox(model, T, K, (H, W))
         if v1 <= v0 or u1 <= u0:
+            windows.append(None)
             continue
         if with_normals:
             dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), (H, W))
             dep, nor = dep[0], nor[0]
         else:
             dep, nor = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), (H, W), s), None
-            if s > 1:
-                dep = np.repeat(np.repeat(dep, s, axis=0), s, axis=1)[: v1 - v0, : u1 - u0]
+            if s > 1:  # each ray's depth fills its s x s block
+                h, w = dep.shape
+                dep = np.broadcast_to(dep[:, None, :, None], (h, s, w, s)).reshape(h * s, w * s)[: v1 - v0, : u1 - u0]
         hit = dep > 0
-        full_px[i] = int(hit.sum())
+        full_px[i] = int(np.count_nonzero(hit))
         zb = zbuf[v0:v1, u0:u1]
         closer = hit & (dep < zb)
         zb[closer] = dep[closer]
         labels[v0:v1, u0:u1][closer] = model.id
-        normals[v0:v1, u0:u1][closer] = 0.0 if nor is None else nor[closer]
-    visible_px = np.array([int(np.sum(labels == m.id)) for m in models], np.int64)
-    depth = np.where(np.isfinite(zbuf), zbuf, 0.0).astype(np.float32)
-    return SceneRender(depth=depth, labels=labels, normals=normals, visible_px=visible_px, full_px=full_px)
+        if nor is not None:
+            normals[v0:v1, u0:u1][closer] = nor[closer]
+        elif table:  # the object hides the table's normals
+            normals[v0:v1, u0:u1][closer] = 0.0
+        windows.append((v0, v1, u0, u1))
+    # an object's label is only ever written inside its own window
+    visible_px = np.array([0 if w is None else int(np.count_nonzero(labels[w[0]:w[1], w[2]:w[3]] == m.id))
+                           for m, w in zip(models, windows)], np.int64)
+    zbuf[np.isinf(zbuf)] = 0.0
+    return SceneRender(depth=zbuf, labels=labels, normals=normals, visible_px=visible_px, full_px=full_px)
