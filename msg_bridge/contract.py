@@ -52,3 +52,16 @@ BAG_EXTRAS: dict[str, str] = {
 def bag_topic(name: str) -> str:
     """The topic a bag stores ``name`` under: relative names go to the root namespace (``depth`` -> ``/depth``)."""
     return name if name.startswith("/") else "/" + name
+
+#: node status values the pipeline counts over its own life: it runs in the node's worker, so they restart with a
+#: respawned worker, and the node adds the earlier workers' counts (``spore_ros.node.counters.WorkerTotals``)
+LIFETIME_VALUES = frozenset({"frames_ok", "rejected", "track.losses", "track.reinits", "track.late_reinits",
+                             "track.late_unrefined", "track.expired"})
+#: ... and every value under these prefixes (per flag and per warning code)
+LIFETIME_PREFIXES = ("passed_through.", "warnings.")
+
+
+def is_lifetime_value(key: str) -> bool:
+    """Whether node status value ``key`` is one of the pipeline's lifetime counts (:data:`LIFETIME_VALUES`,
+    :data:`LIFETIME_PREFIXES`)."""
+    return key in LIFETIME_VALUES or key.startswith(LIFETIME_PREFIXES)

@@ -350,6 +350,10 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
     import signal
 
     harness, proc = ros
+    ok_stamp = next_stamp(frames)
+    refine(ros, frame_msgs(frames[0]), ok_stamp)  # the worker's pipeline has refined at least this one
+    ok_before = int(harness.wait(lambda: harness.frame_diagnostics(ok_stamp), 10, "its diagnostics")[0]["values"]
+                    ["frames_ok"])
     vals = harness.node_values()
     pid, deaths, starts = int(vals["worker_pid"]), int(vals["worker_deaths"]), int(vals["worker_starts"])
     died = int(vals.get("rejected.worker_died", 0))
@@ -376,7 +380,11 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
         proc.wait_log(rf"refinement worker died with frame {stamp} ns", 10)
     else:  # the frame was done before the kill: the next frame finds a dead worker, no frame is lost
         proc.wait_log(rf"refinement worker {pid} died while idle", 10)
-    refine(ros, frame_msgs(frames[0]), next_stamp(frames))  # the respawned worker refines the next frame
+    last = next_stamp(frames)
+    refine(ros, frame_msgs(frames[0]), last)  # the respawned worker refines the next frame
+    # and the pipeline's lifetime counts go on from the dead worker's (WorkerTotals), not from 0
+    node = harness.wait(lambda: harness.frame_diagnostics(last), 10, "its diagnostics")[0]["values"]
+    assert int(node["frames_ok"]) >= ok_before + 1, (ok_before, node["frames_ok"])
 
 
 def test_qos_mismatch_is_logged_with_topic_and_policy(ros):

@@ -11,7 +11,7 @@ from msg_bridge.diagnostics import ERROR, OK, WARN, diagnostics_to_dicts, node_s
 from msg_bridge.types import rosbags_types
 from spore_ros.node.counters import (
     LAST_REJECTION_TTL_S, LATENCY_WINDOW_S, MAX_DETAIL_CHARS, NodeCounters, bounded, depth_rejection,
-    merge_node_values, percentile,
+    WorkerTotals, merge_node_values, percentile,
 )
 from spore_ros.node.sync import SyncStats
 
@@ -221,3 +221,32 @@ def test_merge_node_values_overrides_the_pipelines_counts():
     assert mine["values"]["frames_in"] == "5" and mine["values"]["objects"] == "2"  # the node's count wins
     assert [kv.key for kv in msg.status[0].values].count("frames_in") == 1
     assert "silent_inputs" in mine["values"] and theirs["values"] == {"frames_in": "1"}
+
+
+def test_the_pipelines_lifetime_counts_go_on_over_worker_respawns():
+    """A respawned worker's pipeline counts from 0 again; the node adds the earlier workers' last counts to its
+    lifetime values (frames_ok, warnings.*, track.losses, ...), also to those the new worker has not counted yet,
+    and leaves the per-frame ones (track.tracking)."""
+    types = rosbags_types()
+
+    def frame_status(**values):
+        return types.new("diagnostic_msgs/msg/DiagnosticArray", status=[
+            node_status(types, "spore_refiner", OK, "", {k.replace("__", "."): v for k, v in values.items()}),
+            node_status(types, "spore_refiner/object_3", OK, "", {"frames_ok": 9})])
+
+    totals = WorkerTotals()
+    seen = []
+    for start, values in ((1, dict(frames_ok=4, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
+                          (1, dict(frames_ok=5, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
+                          (2, dict(frames_ok=1, track__losses=0, track__tracking=3)),  # respawned
+                          (2, dict(frames_ok=2, warnings__init_outside_mask=1, track__losses=1, track__tracking=4)),
+                          (3, dict(frames_ok=1, track__tracking=0))):  # and again
+        msg = frame_status(**values)
+        totals.add_earlier(msg, "spore_refiner", start, types)
+        mine, obj = diagnostics_to_dicts(msg)
+        assert obj["values"] == {"frames_ok": "9"}  # only the node status
+        seen.append({k: int(v) for k, v in mine["values"].items()})
+    assert [v["frames_ok"] for v in seen] == [4, 5, 6, 7, 8]
+    assert [v["warnings.init_outside_mask"] for v in seen] == [2, 2, 2, 3, 3]  # kept while the new one has none
+    assert [v["track.losses"] for v in seen[:4]] == [1, 1, 1, 2]
+    assert [v["track.tracking"] for v in seen] == [5, 5, 3, 4, 0]

@@ -14,7 +14,7 @@ import threading
 import time
 from typing import Any, Callable, Mapping, Sequence
 
-from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS
+from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, is_lifetime_value
 from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
 from spore_core.text import MAX_TEXT_CHARS, bounded
 
@@ -230,4 +230,41 @@ def merge_node_values(msg: Any, node_name: str, values: Mapping[str, Any], types
             kept = [kv for kv in status.values if kv.key not in values]
             extra = node_status(types, node_name, OK, "", values)
             status.values = kept + list(extra.values)
+            return
+
+
+class WorkerTotals:
+    """The pipeline's lifetime counts (:func:`msg_bridge.contract.is_lifetime_value`) on the node status across
+    worker respawns. The pipeline counts in the worker, so a respawned one starts from 0: :meth:`add_earlier` adds
+    the last counts of every earlier worker to what the current one reports. Used by the one thread that publishes
+    the worker's outputs.
+    """
+
+    def __init__(self) -> None:
+        self._earlier: collections.Counter[str] = collections.Counter()  # the ended workers' last counts
+        self._last: dict[str, int] = {}  # the current worker's last reported counts
+        self._worker: int | None = None  # which start of the worker reported them
+
+    def add_earlier(self, msg: Any, node_name: str, worker_start: int, types: Any) -> None:
+        """Add the earlier workers' counts to the node status ``node_name`` of a per-frame DiagnosticArray ``msg``
+        from worker start number ``worker_start`` (in place; a count the current worker has not reported yet is
+        added with the earlier value); remember this worker's counts."""
+        if worker_start != self._worker:
+            self._earlier.update(self._last)
+            self._last, self._worker = {}, worker_start
+        for status in msg.status:
+            if status.name != node_name:
+                continue
+            for kv in status.values:
+                if is_lifetime_value(kv.key):
+                    try:
+                        n = int(kv.value)
+                    except ValueError:
+                        continue
+                    self._last[kv.key] = n
+                    kv.value = str(n + self._earlier[kv.key])
+            have = {kv.key for kv in status.values}
+            missing = {k: n for k, n in sorted(self._earlier.items()) if n and k not in have}
+            if missing:
+                status.values = list(status.values) + list(node_status(types, node_name, OK, "", missing).values)
             return
