@@ -409,6 +409,29 @@ def _run(pipe, seq, types):
     return run_method(pipe, seq, sequence_messages(seq, types))
 
 
+def test_the_bench_counts_the_trusted_poses_that_are_wrong_and_leaves_out_the_lost_ones(registry, removal):
+    """bench.tracking.trusted_wrong: the ground truth reported trusted is never wrong; one object 2 cm off
+    (beyond 10 % of its diameter) is wrong in every frame it is trusted in, and not counted while it is lost."""
+    from bench.tracking import trusted_wrong
+    from spore_core.tracking import REINITIALISED, TRACKING
+
+    frames = [{"poses": {int(i): T for i, T in zip(f.object_ids, f.gt_poses)},
+               "states": {int(i): TRACKING if j else REINITIALISED for i in f.object_ids}}
+              for j, f in enumerate(removal.frames)]
+    run = {"frames": frames}
+    n = sum(len(f.object_ids) for f in removal.frames)
+    assert trusted_wrong(removal, run, registry) == (0, n)
+    obj = int(removal.frames[0].object_ids[0])
+    assert 0.02 >= 0.1 * registry[obj].diameter
+    with_obj = [pf for pf in frames if obj in pf["poses"]]
+    for pf in with_obj:
+        pf["poses"][obj] = pf["poses"][obj].copy()
+        pf["poses"][obj][0, 3] += 0.02
+    assert trusted_wrong(removal, run, registry) == (len(with_obj), n)
+    with_obj[0]["states"][obj] = LOST
+    assert trusted_wrong(removal, run, registry) == (len(with_obj) - 1, n - 1)
+
+
 @pytest.mark.slow
 def test_tracking_beats_holding_the_last_detection_and_flags_the_removed_object(registry, removal, caplog):
     from bench.tracking import add_errors, make_pipeline_for
