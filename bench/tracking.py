@@ -22,9 +22,9 @@ method has no pose for yet counts as a miss). Loss detection (``track``): an eve
 removed object is reported ``lost`` within 3 frames of it (recall); ``false_rate`` is the share of the other
 objects' tracked frames reported lost; ``frames_to_flag_p90`` the 90th percentile of frames from the event to
 the flag (events never flagged count as the frames left); ``trusted_wrong_rate`` the share of object-frames
-reported tracking or reinitialised whose ADD is at least 10 % of the diameter. ``ms_per_tracked_frame``: mean pipeline time of the
-frames without detections (``track``; also its median and the process CPU time, which a loaded machine
-inflates less).
+reported tracking or reinitialised whose ADD is at least 10 % of the diameter. ``ms_per_tracked_frame``: mean
+pipeline time of the frames without detections (``track``; also its median and the process CPU time, which a
+loaded machine inflates less).
 
 Writes ``{"methods": {"track": {"add_auc": ...}, "hold": {...}, "icp_track": {...}}, "loss": {"recall": ...,
 "false_rate": ..., "frames_to_flag_p90": ...}, "ms_per_tracked_frame": ...}`` (plus the run's settings).
