@@ -22,7 +22,8 @@ method has no pose for yet counts as a miss). Loss detection (``track``): an eve
 removed object is reported ``lost`` within 3 frames of it (recall); ``false_rate`` is the share of the other
 objects' tracked frames reported lost; ``frames_to_flag_p90`` the 90th percentile of frames from the event to
 the flag (events never flagged count as the frames left); ``trusted_wrong_rate`` the share of object-frames
-reported tracking or reinitialised whose ADD is at least 10 % of the diameter. ``ms_per_tracked_frame``: mean
+reported tracking or reinitialised whose ADD is at least 10 % of the diameter (``trusted_wrong_adi_rate``: and
+whose ADI is too, i.e. not a turn the shape maps onto itself). ``ms_per_tracked_frame``: mean
 pipeline time of the frames without detections (``track``; also its median and the process CPU time, which a
 loaded machine inflates less).
 
@@ -156,12 +157,13 @@ def loss_events(seq, run, registry) -> tuple[int | None, int, int]:
     return flag, false_lost, n_other
 
 
-def trusted_wrong(seq, run, registry) -> tuple[int, int]:
-    """(object-frames reported trusted whose pose is wrong, object-frames reported trusted) of one sequence:
-    trusted = in view and reported tracking or reinitialised (not lost); wrong = ADD of at least 10 % of the
-    diameter. What a grasping stack would act on wrongly: a wrong detector pose the refinement did not fix, or an
-    event not flagged yet."""
-    wrong = trusted = 0
+def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
+    """(object-frames reported trusted whose pose is wrong by ADD, of them those wrong by ADI as well, object-frames
+    reported trusted) of one sequence: trusted = in view and reported tracking or reinitialised (not lost); wrong =
+    an error of at least 10 % of the diameter. What a grasping stack would act on wrongly: a wrong detector pose
+    the refinement did not fix, or an event not flagged yet. Wrong by ADD only is a turn the shape maps onto itself
+    (a can about its axis, a box by a half turn): depth cannot tell it from the true pose, the print on it can."""
+    wrong = wrong_adi = trusted = 0
     for f, pf in zip(seq.frames, run["frames"]):
         ids = [int(i) for i in f.object_ids if pf["states"].get(int(i)) not in (None, LOST)]
         if not ids:
@@ -170,8 +172,9 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int]:
         e = pose_errors(np.stack([pf["poses"][i] for i in ids]), np.stack([gt[i] for i in ids]), ids, registry,
                         YCBV_AD_SYMMETRIC_IDS)
         wrong += int(np.sum(e.add >= 0.1 * e.diameters))
+        wrong_adi += int(np.sum((e.add >= 0.1 * e.diameters) & (e.adi >= 0.1 * e.diameters)))
         trusted += len(ids)
-    return wrong, trusted
+    return wrong, wrong_adi, trusted
 
 
 class LossTally:
@@ -180,22 +183,23 @@ class LossTally:
     def __init__(self) -> None:
         self.flags: list[int] = []  # frames from each event to its flag (the frames left when never flagged)
         self.false_lost = self.n_other = 0
-        self.wrong = self.trusted = 0
+        self.wrong = self.wrong_adi = self.trusted = 0
 
     def add(self, seq, run, registry) -> int | None:
         """Count one sequence's run (:func:`loss_events`, :func:`trusted_wrong`) -> frames from its event to the
         flag (None: never)."""
         flag, false_lost, n_other = loss_events(seq, run, registry)
         self.false_lost, self.n_other = self.false_lost + false_lost, self.n_other + n_other
-        wrong, trusted = trusted_wrong(seq, run, registry)
-        self.wrong, self.trusted = self.wrong + wrong, self.trusted + trusted
+        wrong, wrong_adi, trusted = trusted_wrong(seq, run, registry)
+        self.wrong, self.wrong_adi = self.wrong + wrong, self.wrong_adi + wrong_adi
+        self.trusted += trusted
         if seq.event != "none":
             self.flags.append(flag if flag is not None else len(seq.frames) - seq.event_frame)
         return flag
 
     def figures(self) -> dict:
-        """``{"recall", "false_rate", "frames_to_flag_p90", "events", "trusted_wrong_rate"}`` (None where nothing
-        was counted)."""
+        """``{"recall", "false_rate", "frames_to_flag_p90", "events", "trusted_wrong_rate",
+        "trusted_wrong_adi_rate"}`` (None where nothing was counted)."""
         f = np.array(self.flags, dtype=float)
         return {
             "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
@@ -203,6 +207,7 @@ class LossTally:
             "frames_to_flag_p90": float(np.percentile(f, 90)) if len(f) else None,
             "events": len(f),
             "trusted_wrong_rate": self.wrong / self.trusted if self.trusted else None,
+            "trusted_wrong_adi_rate": self.wrong_adi / self.trusted if self.trusted else None,
         }
 
 

@@ -410,9 +410,11 @@ def _run(pipe, seq, types):
 
 
 def test_the_bench_counts_the_trusted_poses_that_are_wrong_and_leaves_out_the_lost_ones(registry, removal):
-    """bench.tracking.trusted_wrong: the ground truth reported trusted is never wrong; one object 2 cm off
-    (beyond 10 % of its diameter) is wrong in every frame it is trusted in, and not counted while it is lost."""
+    """bench.tracking.trusted_wrong: the ground truth reported trusted is never wrong; an object moved by 0.3 of
+    its diameter is wrong by ADD and ADI in every frame it is trusted in, and not counted while it is lost; the
+    marker (a cylinder) turned by a symmetry of its shape is wrong by ADD only."""
     from bench.tracking import trusted_wrong
+    from spore_core.metrics import add
     from spore_core.tracking import REINITIALISED, TRACKING
 
     frames = [{"poses": {int(i): T for i, T in zip(f.object_ids, f.gt_poses)},
@@ -420,16 +422,30 @@ def test_the_bench_counts_the_trusted_poses_that_are_wrong_and_leaves_out_the_lo
               for j, f in enumerate(removal.frames)]
     run = {"frames": frames}
     n = sum(len(f.object_ids) for f in removal.frames)
-    assert trusted_wrong(removal, run, registry) == (0, n)
-    obj = int(removal.frames[0].object_ids[0])
-    assert 0.02 >= 0.1 * registry[obj].diameter
-    with_obj = [pf for pf in frames if obj in pf["poses"]]
-    for pf in with_obj:
-        pf["poses"][obj] = pf["poses"][obj].copy()
-        pf["poses"][obj][0, 3] += 0.02
-    assert trusted_wrong(removal, run, registry) == (len(with_obj), n)
-    with_obj[0]["states"][obj] = LOST
-    assert trusted_wrong(removal, run, registry) == (len(with_obj) - 1, n - 1)
+    assert trusted_wrong(removal, run, registry) == (0, 0, n)
+
+    def with_pose(obj: int, change) -> list[dict]:
+        out = [pf for pf in frames if obj in pf["poses"]]
+        for pf in out:
+            pf["poses"][obj] = change(pf["poses"][obj])
+        return out
+
+    shifted = next(int(i) for i in removal.frames[0].object_ids if int(i) != 18)
+    moved = with_pose(shifted, lambda T: _shifted(T, 0.3 * registry[shifted].diameter))
+    assert trusted_wrong(removal, run, registry) == (len(moved), len(moved), n)
+    moved[0]["states"][shifted] = LOST
+    assert trusted_wrong(removal, run, registry) == (len(moved) - 1, len(moved) - 1, n - 1)
+    marker = registry[18]  # 040_large_marker: its shape is symmetric, its ADD is not (not a YCB-V ADI class)
+    turn = max(marker.symmetries[1:], key=lambda S: add(S, np.eye(4), marker.points))
+    assert add(turn, np.eye(4), marker.points) >= 0.1 * marker.diameter
+    turned = with_pose(18, lambda T: T @ turn)
+    assert turned and trusted_wrong(removal, run, registry) == (len(moved) - 1 + len(turned), len(moved) - 1, n - 1)
+
+
+def _shifted(T: np.ndarray, dx: float) -> np.ndarray:
+    out = T.copy()
+    out[0, 3] += dx
+    return out
 
 
 @pytest.mark.slow
