@@ -53,6 +53,7 @@ def bag_topic(name: str) -> str:
     """The topic a bag stores ``name`` under: relative names go to the root namespace (``depth`` -> ``/depth``)."""
     return name if name.startswith("/") else "/" + name
 
+
 #: node status values the pipeline counts over its own life: it runs in the node's worker, so they restart with a
 #: respawned worker, and the node adds the earlier workers' counts (``spore_ros.node.counters.WorkerTotals``)
 LIFETIME_VALUES = frozenset({"frames_ok", "rejected", "track.losses", "track.reinits", "track.late_reinits",
