@@ -235,9 +235,9 @@ def merge_node_values(msg: Any, node_name: str, values: Mapping[str, Any], types
 
 class WorkerTotals:
     """The pipeline's lifetime counts (:func:`msg_bridge.contract.is_lifetime_value`) on the node status across
-    worker respawns. The pipeline counts in the worker, so a respawned one starts from 0: :meth:`add_earlier` adds
-    the last counts of every earlier worker to what the current one reports. Used by the one thread that publishes
-    the worker's outputs.
+    worker respawns. The pipeline counts in the worker process, so a respawned one starts from 0: :meth:`add_earlier`
+    adds the last counts of every earlier process to what the current one reports (the parent side of the worker,
+    :class:`spore_ros.node.worker.ProcessWorker`, calls it on each reply; one caller at a time).
     """
 
     def __init__(self) -> None:

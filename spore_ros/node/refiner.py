@@ -44,8 +44,7 @@ from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
 
 from spore_ros import params as node_params
-from spore_ros.node.counters import (NodeCounters, WorkerTotals, bounded, depth_rejection,
-                                     merge_node_values)
+from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
 from spore_ros.node.startup import use_fastdds_profile, with_default_params
 from spore_ros.node.sync import KeepLatestWorker, LateDetections, make_input_sync, stamp_to_ns
@@ -84,7 +83,6 @@ class RefinerNode(Node):
         log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
-        self._worker_totals = WorkerTotals()  # the pipeline's counts, carried over worker respawns
         self._late = LateDetections(MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard,
                                     enabled=p.tracking is not None)  # detections after their frame was tracked
         self._sync = make_input_sync(p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched,
@@ -199,7 +197,6 @@ class RefinerNode(Node):
             pub = self._pubs.get(topic)
             if pub is not None and msg is not None:
                 if topic == TOPIC_DIAGNOSTICS:
-                    self._worker_totals.add_earlier(msg, self.get_name(), self.refiner.starts, RCLPY_TYPES)
                     merge_node_values(msg, self.get_name(), self._node_summary()[2], RCLPY_TYPES)
                 pub.publish(msg)  # message objects, or CDR bytes from the worker process (published raw)
         if not reply.ok and TOPIC_DIAGNOSTICS not in reply.outputs:

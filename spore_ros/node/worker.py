@@ -329,6 +329,9 @@ class ProcessWorker:
         self._conn: Any = None
         self.starts = 0
         self.info: dict[str, Any] = {}
+        from spore_ros.node.counters import WorkerTotals  # here: the child imports this module before numpy
+
+        self._totals = WorkerTotals()  # the pipeline's lifetime counts go on over respawns
 
     @property
     def pid(self) -> int | None:
@@ -386,12 +389,13 @@ class ProcessWorker:
         reply = self._exchange([None if m is None else serialize_message(m) for m in msgs], epoch)
         # outputs stay CDR bytes (published raw): turning a mesh MarkerArray back into Python objects here would
         # hold this process's GIL for tens of ms per frame, time the executor needs for taking input messages.
-        # Only /diagnostics is decoded, for the node's counters.
+        # Only /diagnostics is decoded, for the node's counters and the earlier children's counts.
         if TOPIC_DIAGNOSTICS in reply.outputs:
             from msg_bridge.types import RCLPY_TYPES
 
             cls = RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS])
-            reply.outputs[TOPIC_DIAGNOSTICS] = deserialize_message(reply.outputs[TOPIC_DIAGNOSTICS], cls)
+            diag = reply.outputs[TOPIC_DIAGNOSTICS] = deserialize_message(reply.outputs[TOPIC_DIAGNOSTICS], cls)
+            self._totals.add_earlier(diag, self.config.node_name, self.starts, RCLPY_TYPES)
         return reply
 
     def _exchange(self, blobs: list[bytes | None], epoch: int) -> WorkerReply:
