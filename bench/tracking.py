@@ -171,8 +171,9 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
         gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
         e = pose_errors(np.stack([pf["poses"][i] for i in ids]), np.stack([gt[i] for i in ids]), ids, registry,
                         YCBV_AD_SYMMETRIC_IDS)
-        wrong += int(np.sum(e.add >= 0.1 * e.diameters))
-        wrong_adi += int(np.sum((e.add >= 0.1 * e.diameters) & (e.adi >= 0.1 * e.diameters)))
+        off = e.add >= 0.1 * e.diameters
+        wrong += int(np.sum(off))
+        wrong_adi += int(np.sum(off & (e.adi >= 0.1 * e.diameters)))
         trusted += len(ids)
     return wrong, wrong_adi, trusted
 

@@ -203,10 +203,18 @@ def mask_window(mask: np.ndarray, margin_px: int = 0, margin_frac: float = 0.0) 
     x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
     if w == 0 or h == 0:
         return None
-    H, W = mask.shape
-    mv = int(margin_px + margin_frac * h)
-    mu = int(margin_px + margin_frac * w)
-    return max(0, y - mv), min(H, y + h + mv), max(0, x - mu), min(W, x + w + mu)
+    return grow_window((y, y + h, x, x + w), int(margin_px + margin_frac * h), mask.shape,
+                       int(margin_px + margin_frac * w))
+
+
+def grow_window(window: tuple[int, int, int, int], px: int, size: tuple[int, int],
+                cols_px: int | None = None) -> tuple[int, int, int, int]:
+    """(v0, v1, u0, u1) ``window`` grown by ``px`` rows and ``cols_px`` (default ``px``) columns on every side,
+    clipped to the (H, W) image ``size``."""
+    H, W = size[:2]
+    v0, v1, u0, u1 = window
+    c = px if cols_px is None else cols_px
+    return max(0, v0 - px), min(H, v1 + px), max(0, u0 - c), min(W, u1 + c)
 
 
 def valid_pixels(depth: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from spore_core.frame import Frame, label_ids, mask_window
+from spore_core.frame import Frame, grow_window, label_ids, mask_window
 from spore_core.geometry import axis_angle_to_matrix, invert_pose, matrix_to_quaternion, pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.scene.render import project_bbox, render_scene, union_window
@@ -262,12 +262,8 @@ def render_window(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[in
     """(v0, v1, u0, u1) window holding every pixel :func:`render_track_labels` can label for ``models`` at
     ``poses`` (K, 4, 4): their projected boxes (what :func:`render_scene` casts in) grown by ``mask_dilation_px``,
     clipped to the image; None when every box is empty (off-screen)."""
-    H, W = size
-    px = int(p.mask_dilation_px)
     win = union_window(project_bbox(m, T, K, size) for m, T in zip(models, poses))
-    if win is None:
-        return None
-    return max(0, win[0] - px), min(H, win[1] + px), max(0, win[2] - px), min(W, win[3] + px)
+    return None if win is None else grow_window(win, int(p.mask_dilation_px), size)
 
 
 def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
@@ -296,8 +292,8 @@ def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray,
             windows.append(None)
             medians.append(np.inf)
             continue
-        (v0, v1), (u0, u1) = (box[0].start, box[0].stop), (box[1].start, box[1].stop)
-        win = (slice(max(0, v0 - px), min(H, v1 + px)), slice(max(0, u0 - px), min(W, u1 + px)))
+        v0, v1, u0, u1 = grow_window((box[0].start, box[0].stop, box[1].start, box[1].stop), px, (H, W))
+        win = (slice(v0, v1), slice(u0, u1))
         windows.append(win)
         medians.append(np.median(r.depth[win][r.labels[win] == m.id]))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1)) if px > 0 else None

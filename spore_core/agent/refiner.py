@@ -24,7 +24,7 @@ from spore_core.agent.observation import SceneTensors, build_scene_tensors, extr
 from spore_core.agent.policy import SporePolicy, load_policy
 from spore_core.agent.rollout import rollout
 from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUSIBILITY_POINTS
-from spore_core.frame import Frame, PrefetchedNormals, mask_window
+from spore_core.frame import Frame, PrefetchedNormals, grow_window, mask_window
 from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
@@ -146,10 +146,7 @@ def _second_core() -> ThreadPoolExecutor:
 def prefetch_normals(frame: Frame, window: tuple[int, int, int, int], params: RefineParams) -> PrefetchedNormals:
     """Start the observed normals of ``frame``'s depth in ``window`` grown by ``params.normals_margin_px`` on the
     second core (:meth:`spore_core.tracking.Tracker.compose` does while it renders a tracked frame's masks)."""
-    H, W = frame.size
-    m = int(params.normals_margin_px)
-    v0, v1, u0, u1 = window
-    grown = (max(0, v0 - m), min(H, v1 + m), max(0, u0 - m), min(W, u1 + m))
+    grown = grow_window(window, int(params.normals_margin_px), frame.size)
     return PrefetchedNormals(grown, _second_core().submit(observed_normal_image, frame.depth, frame.K,
                                                           window=grown).result)
 
