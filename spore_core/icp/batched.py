@@ -23,7 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d.core as o3c
+
+from spore_core.scene.knn import KnnIndex
 
 #: Open3D's TransformationEstimationForGeneralizedICP default epsilon (covariance along the normal)
 GICP_EPSILON = 1e-3
@@ -68,15 +69,9 @@ class SceneTargets:
                        else np.zeros((0, 3)))
         self.normals = (np.concatenate([np.asarray(n, np.float64).reshape(-1, 3) for n in normals]) if self.m
                         else np.zeros((0, 3)))
-        # Open3D's tensor k-NN (nanoflann) over each object's own cloud: exact, and a few times faster here than
-        # one scipy tree over all objects (kept apart along a 4th coordinate)
-        self.index: list[o3c.nns.NearestNeighborSearch | None] = []
-        for o in range(self.m):
-            nns = None
-            if counts[o] > 0:
-                nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(self.points[self.start[o]:self.start[o] + counts[o]]))
-                nns.knn_index()
-            self.index.append(nns)
+        # one k-NN index over each object's own cloud: exact, and a few times faster here than one scipy tree
+        # over all objects (kept apart along a 4th coordinate)
+        self.index = [KnnIndex(self.points[a:a + c]) if c else None for a, c in zip(self.start, counts)]
 
     def nearest(self, p_cam: np.ndarray, seg: np.ndarray, max_dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target point of each source point's own object (``seg``, sorted) within ``max_dist[seg]`` ->
@@ -90,8 +85,8 @@ class SceneTargets:
             o = int(seg[a])
             if self.index[o] is None:
                 continue
-            j, dd = self.index[o].knn_search(o3c.Tensor(np.ascontiguousarray(p_cam[a:b])), 1)
-            j, dd = j.numpy()[:, 0].astype(np.int64), dd.numpy()[:, 0]
+            j, dd = self.index[o].query(p_cam[a:b], 1)
+            j, dd = j[:, 0], dd[:, 0]
             ok = dd <= max_dist[o] ** 2
             idx[a:b] = np.where(ok, j + self.start[o], -1)
             d2[a:b] = np.where(ok, dd, np.inf)

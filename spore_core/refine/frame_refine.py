@@ -213,14 +213,15 @@ def _merge(frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str],
                         refined_mask=refined, notes=notes, timings_ms=dict(sub.timings_ms) if sub else {})
 
 
-def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray
-                  ) -> tuple[list[Any] | None, np.ndarray | None]:
+def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray,
+                  plane: np.ndarray | None = None) -> tuple[list[Any] | None, np.ndarray | None]:
     """Plausibility records of ``poses`` (objects of unknown ids: "unknown") and the plane they were judged
-    against; (None, None) on failure."""
+    against (``plane`` when given: the backend's, fitted on the same frame; else fitted); (None, None) on
+    failure."""
     try:
         from spore_core.assessment.plausibility import evaluate_frame, unknown_plausibility
 
-        fp = evaluate_frame(frame.subset(known), registry, poses[known])
+        fp = evaluate_frame(frame.subset(known), registry, poses[known], plane=plane)
     except Exception:  # plausibility is a report, never a reason to lose the refined poses
         log.exception("plausibility evaluation failed")
         return None, None
@@ -260,7 +261,8 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
         merged.plausibility = list(sub.plausibility)
         timings["plausibility"] = float(sub.timings_ms.get("plausibility", 0.0))  # the backend's own run
     elif evaluate_plausibility and known.any():
-        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, known)
+        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, known,
+                                                   None if sub is None else sub.plane)
     if plane is None and sub is not None and sub.plane is not None:
         plane = np.asarray(sub.plane, dtype=np.float64)
     merged.plane = plane
