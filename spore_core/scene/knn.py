@@ -1,10 +1,11 @@
 """Exact k nearest neighbours in a fixed point cloud: Open3D's tensor k-NN index (nanoflann).
 
-The one k-NN index of the per-frame paths: the polish's targets (:class:`spore_core.icp.batched.SceneTargets`)
-and the plausibility's obstacle samples (:func:`spore_core.scene.surface_distance.scene_contacts`). On this
-project's clouds (a few hundred queries into a few thousand points) it answers in about half the time of
-scipy's ``cKDTree.query`` with the same neighbours (2026-12-22, 181 queries of a tracked sequence: 0.29 against
-0.52 ms each, every distance and index equal).
+The polish's targets use it (:class:`spore_core.icp.batched.SceneTargets`): a few times faster there than one scipy
+tree over all objects. The plausibility's obstacle samples keep scipy's ``cKDTree``
+(:func:`spore_core.scene.surface_distance.scene_contacts`): this index answers their queries in about half the
+time in isolation (0.29 against 0.52 ms per query set of a tracked sequence, the same neighbours), but a tracked
+frame took 1.01x the time with it in place (2026-12-22, both variants alternated frame by frame over 6 sequences;
+a 2026-12-19 trial found 1.07x).
 """
 from __future__ import annotations
 

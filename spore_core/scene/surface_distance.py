@@ -7,10 +7,9 @@ the height ``n_p . x + d``. The scene distance is the minimum over the plane and
 policy's 7th observation channel and what the plausibility classes are built on.
 
 Two implementations of this rule exist, for two different jobs (tests/test_surface_distance.py checks they agree):
-- here, :func:`scene_contacts` / :func:`surface_distance`: numpy float64 + a k-NN index per model
-  (:class:`spore_core.scene.knn.KnnIndex`, built once, queried in the model frame) over the *full* model
-  samples, exact k nearest neighbours, plus the support flags the plausibility classes need (the neighbours'
-  normals against gravity). Run once per frame on the CPU by
+- here, :func:`scene_contacts` / :func:`surface_distance`: numpy float64 + scipy k-d trees (one per model, built
+  once, queried in the model frame) over the *full* model samples, exact k nearest neighbours, plus the support
+  flags the plausibility classes need (the neighbours' normals against gravity). Run once per frame on the CPU by
   :mod:`spore_core.assessment.plausibility`. Points outside another object's bounding box grown by ``cutoff_m``
   (tested in that object's frame) skip it, so the scene distance is exact wherever it is below ``cutoff_m`` and at
   least ``cutoff_m`` elsewhere (the plane term is always exact).
@@ -28,8 +27,9 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
+
 from spore_core.objects.registry import ObjectModel
-from spore_core.scene.knn import KnnIndex
 
 DEFAULT_K = 10
 DEFAULT_QUORUM = 0.8
@@ -38,16 +38,16 @@ DEFAULT_CUTOFF_M = 0.1
 DEFAULT_SUPPORT_ANGLE_DEG = 20.0
 DEFAULT_EDGE_BAND_M = 0.002
 
-_INDEX: "weakref.WeakKeyDictionary[ObjectModel, KnnIndex]" = weakref.WeakKeyDictionary()
+_TREES: "weakref.WeakKeyDictionary[ObjectModel, cKDTree]" = weakref.WeakKeyDictionary()
 
 
-def _index_for(model: ObjectModel) -> KnnIndex:
-    """The k-NN index of the model's object-frame surface samples (cached per model object)."""
-    index = _INDEX.get(model)
-    if index is None:
-        index = KnnIndex(model.points)
-        _INDEX[model] = index
-    return index
+def _tree_for(model: ObjectModel) -> cKDTree:
+    """The model's k-d tree over its object-frame surface samples (cached per model object)."""
+    tree = _TREES.get(model)
+    if tree is None:
+        tree = cKDTree(np.asarray(model.points, dtype=np.float64))
+        _TREES[model] = tree
+    return tree
 
 
 @dataclass
@@ -109,7 +109,7 @@ def scene_contacts(
     object_support_angle_deg: float | None = None,
     edge_band_m: float = DEFAULT_EDGE_BAND_M,
 ) -> SceneContacts:
-    """Scene distances and support of every query point (numpy / k-NN index path).
+    """Scene distances and support of every query point (numpy / k-d tree path).
 
     The plausibility path: float64, exact k nearest neighbours among all of a model's samples, support flags, once
     per frame on the CPU. The policy's channel, recomputed after every step for all objects at once on the
@@ -189,10 +189,11 @@ def scene_contacts(
             continue
         oi, pi = np.nonzero(near)
         x = x_all[oi, pi]
-        idx, d2 = _index_for(mj).query(x, kk)
+        dist, idx = _tree_for(mj).query(x, k=kk)
+        dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
         y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
         inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
-        d = np.sqrt(d2[:, 0]) * np.where(inside, -1.0, 1.0)
+        d = np.where(inside, -dist[:, 0], dist[:, 0])
         qi = np.asarray(others)[oi]
         np.minimum.at(d_obj, (qi, pi), d)
         if n_up is not None:
