@@ -7,7 +7,8 @@ the chosen object's position and orientation in the camera's optical frame plus 
 towards the camera along the line of sight.
 
 Choice: objects the refiner refined (``refined == "true"``) and classed ``plausible`` (feasible and stable on
-its support); among them the highest rendering score, then the one closest to the camera (shortest reach).
+its support); among them the highest rendering score, then the one closest to the camera (shortest reach). With
+tracking on, an object the refiner reports lost (``track_state == "lost"``) is ``refined: false``: never chosen.
 
 Run next to the refiner: ``python examples/grasp_target.py [--count N] [--ros-args ...]``.
 """

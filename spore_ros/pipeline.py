@@ -42,8 +42,8 @@ from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.api import FrameError, RefineResult, Refiner
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
-from spore_core.refine.frame_refine import FrameResult, refine_frame
-from spore_core.tracking import TRACK_STATES, Tracker, TrackingParams
+from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
+from spore_core.tracking import LOST, TRACK_STATES, Tracker, TrackingParams
 
 log = logging.getLogger("spore_ros.pipeline")
 
@@ -345,16 +345,27 @@ class RefinePipeline:
         self.tracker.late_detection(stamp_ns, ids, poses)
 
     def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
-        """Advance the tracks on the backend's scores (the tracker scores the objects it gave none); lost objects
-        are reported at their last trusted pose, with score 0."""
+        """Advance the tracks on the backend's scores (the tracker scores the objects it gave none). Lost objects
+        are reported at their last trusted pose, with score 0, flagged :data:`FLAG_LOST` (not refined: the pose
+        is not the backend's) and an "unknown" plausibility record (the classes judged another pose in the frame
+        an object is lost in, and a pose carried by the scene's motion after it, which nothing observes)."""
+        from spore_core.assessment.plausibility import unknown_plausibility
+
         r = fr.result
         statuses = [p.status for p in r.plausibility] if r.plausibility is not None else ["unknown"] * len(detected)
         scores = np.full(len(detected), np.nan) if r.scores is None else np.asarray(r.scores, dtype=np.float64)
         up = self.tracker.update(fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected,
                                  scores=scores)
+        lost = np.array(up.states) == LOST
+        for i in np.nonzero(lost)[0]:
+            if fr.flags[i] in ("", FLAG_TINY_MASK):  # refined and rejected, or left unlabelled by the tracker
+                fr.flags[i] = FLAG_LOST
+                r.notes[i] = "lost by tracking: reported at its last trusted pose, not refined"
+            if r.plausibility is not None:
+                r.plausibility[i] = unknown_plausibility(r.plausibility[i].obj_id, r.plausibility[i].name)
         r.poses = up.poses
         scores = np.where(np.isnan(scores), up.scores, scores)
-        r.scores = np.where(np.array(up.states) == "lost", 0.0, scores)
+        r.scores = np.where(lost, 0.0, scores)
         res.track_states = up.states
 
     def _count(self, res: PipelineResult) -> None:

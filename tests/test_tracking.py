@@ -714,3 +714,36 @@ def test_a_lost_object_is_reported_where_it_was_in_the_scene_while_the_camera_mo
         if k >= 3:  # its last trusted pose (frame 1's) carried to frame k by the camera: where it stands
             np.testing.assert_allclose(up.poses[0], P[0], atol=1e-9)
         np.testing.assert_allclose(up.poses[1:], P[1:], atol=1e-12)
+
+
+def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibility(registry):
+    """From the frame an object is lost in on (a moved object: refined there, its pose rejected), /diagnostics
+    reports it refined false (flag "lost", counted as passed_through.lost), score 0 and plausibility unknown: its
+    pose is the last trusted one, which neither the backend nor the classes judged in that frame. A grasping stack
+    taking refined, plausible objects (examples/grasp_target.py) never takes it."""
+    from bench.tracking import make_pipeline_for, sequence_messages
+    from msg_bridge.diagnostics import diagnostics_to_dicts
+    from msg_bridge.types import rosbags_types
+    from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
+
+    cfg = SequenceConfig(n_frames=14, detect_every=7, event="move", event_frame=9, scale=0.5, n_objects=(4, 4),
+                         orbit_deg_s=30.0)
+    seq = generate_sequence(registry, 5, cfg)
+    types = rosbags_types()
+    pipe = make_pipeline_for(registry, "spore_icp", True, None)
+    lost_frames, first = 0, None
+    for j, m in enumerate(sequence_messages(seq, types)):
+        res = pipe.process(*m)
+        assert res.ok, res.detail
+        objects = {int(s["values"]["object_id"]): s["values"] for s in
+                   diagnostics_to_dicts(pipe.build_outputs(res, types)["/diagnostics"]) if "object_id" in s["values"]}
+        for obj_id, state in zip(res.object_ids, res.track_states):
+            v = objects[int(obj_id)]
+            assert v["track_state"] == state
+            if state != LOST:
+                continue
+            lost_frames += 1
+            first = j if first is None and int(obj_id) == seq.event_id else first
+            assert (v["refined"], v["plausibility"], float(v["score"])) == ("false", "unknown", 0.0), (j, obj_id, v)
+    assert first is not None and first <= cfg.event_frame + 2, "the moved object was not lost"
+    assert pipe.stats.passed_through["lost"] == lost_frames > 0

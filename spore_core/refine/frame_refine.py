@@ -30,7 +30,8 @@ FLAG_TINY_MASK = "tiny_mask"  # too few mask pixels with valid depth
 FLAG_NOT_REFINED = "not_refined"  # the backend left it (e.g. too few observed points)
 FLAG_UNKNOWN_ID = "unknown_id"  # its id is not in the object registry
 FLAG_BACKEND_FAILED = "backend_failed"  # the backend raised or returned unusable poses for it
-FLAGS = ("", FLAG_TINY_MASK, FLAG_NOT_REFINED, FLAG_UNKNOWN_ID, FLAG_BACKEND_FAILED)
+FLAG_LOST = "lost"  # tracking reports it lost: at its last trusted pose, not the refined one (spore_core.tracking)
+FLAGS = ("", FLAG_TINY_MASK, FLAG_NOT_REFINED, FLAG_UNKNOWN_ID, FLAG_BACKEND_FAILED, FLAG_LOST)
 #: model surface points projected per object for :func:`init_mask_fraction`
 MASK_FRACTION_POINTS = 256
 #: longest text of an exception kept in a note (a backend's message can hold whole arrays)
