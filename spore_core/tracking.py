@@ -425,6 +425,10 @@ class Tracker:
         n_ignored = sum(1 for i in stray if i not in tracked)
         return frame, detected, n_ignored
 
+    def lost(self, ids: np.ndarray) -> np.ndarray:
+        """(M,) bool: which of the object ``ids`` (M,) are tracked and lost (before this frame's update)."""
+        return np.array([int(i) in self.tracks and self.tracks[int(i)].state == LOST for i in ids], dtype=bool)
+
     def update(self, frame: Frame, poses: np.ndarray, statuses: list[str], refined: np.ndarray,
                detected: np.ndarray, scores: np.ndarray | None = None) -> TrackUpdate:
         """Advance every object of ``frame`` by one frame.
@@ -450,7 +454,7 @@ class Tracker:
         missing = live & np.isnan(scores)
         if missing.any():
             scores[missing] = track_scores(frame, self.registry, out_poses, missing)[missing]
-        lost = np.array([int(i) in self.tracks and self.tracks[int(i)].state == LOST for i in frame.object_ids], bool)
+        lost = self.lost(frame.object_ids)
         known = [int(i) in self.registry for i in frame.object_ids]
         exonerated = np.zeros(len(live), dtype=bool)
         if all(known):

@@ -304,7 +304,8 @@ class RefinePipeline:
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
         fr = refine_frame(frame, backend, self.registry, min_mask_pixels=self.params.min_mask_pixels,
-                          evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None)
+                          evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None,
+                          unjudged=None if self.tracker is None else self.tracker.lost(frame.object_ids))
         res.frame_result = fr
         res.timings_ms.update(fr.timings_ms)
         if self.tracker is not None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -558,3 +559,26 @@ def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_f
     assert res.ok and pipe.late_unrefined == 1  # its frame is long gone: handed over as it came, and counted
     values = {kv.key: kv.value for kv in build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS].status[0].values}
     assert values["track.late_unrefined"] == "1"
+
+
+def test_an_unjudged_object_is_unknown_and_no_obstacle_of_the_others(registry, bag_frames):
+    """refine_frame(unjudged=...): tracking's lost objects (poses nothing observes) get "unknown" records and
+    change no other object's record, as if they were not in the frame; judged, the same object put into its
+    neighbour makes that neighbour intersect."""
+    from spore_core.refine.frame_refine import refine_frame
+
+    frame = bag_frame_to_frame(bag_frames[0])
+    size = [registry[int(i)].diameter for i in frame.object_ids]
+    ghost, target = int(np.argmax(size)), int(np.argmin(size))  # the largest, without a mask, put over the smallest
+    labels = np.where(frame.labels == frame.object_ids[ghost], 0, frame.labels)
+    poses = frame.init_poses.copy()
+    poses[ghost] = poses[target]
+    frame = replace(frame, labels=labels, init_poses=poses)
+    init = make_backend("init", registry)
+    mask = np.arange(len(frame.object_ids)) == ghost
+    left_out = refine_frame(frame, init, registry, unjudged=mask).result.plausibility
+    without = refine_frame(frame.subset(~mask), init, registry).result.plausibility
+    judged = refine_frame(frame, init, registry).result.plausibility
+    assert left_out[ghost].status == "unknown"
+    assert left_out[:ghost] + left_out[ghost + 1:] == without  # every record, counts and margins included
+    assert judged[ghost].status == "intersecting" and judged[target] != left_out[target]  # it touches the target

@@ -214,26 +214,33 @@ def _merge(frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str],
                         refined_mask=refined, notes=notes, timings_ms=dict(sub.timings_ms) if sub else {})
 
 
+def _unknown(registry: ObjectRegistry, obj_id: int) -> Any:
+    """The "unknown" plausibility record of ``obj_id`` (named when the registry knows it)."""
+    from spore_core.assessment.plausibility import unknown_plausibility
+
+    return unknown_plausibility(obj_id, registry[obj_id].name if obj_id in registry else "")
+
+
 def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray,
                   plane: np.ndarray | None = None) -> tuple[list[Any] | None, np.ndarray | None]:
-    """Plausibility records of ``poses`` (objects of unknown ids: "unknown") and the plane they were judged
-    against (``plane`` when given: the backend's, fitted on the same frame; else fitted); (None, None) on
-    failure."""
+    """Plausibility records of ``poses``, the objects ``known`` judged together (the others: "unknown"), and the
+    plane they were judged against (``plane`` when given: the backend's, fitted on the same frame; else fitted);
+    (None, None) on failure."""
     try:
-        from spore_core.assessment.plausibility import evaluate_frame, unknown_plausibility
+        from spore_core.assessment.plausibility import evaluate_frame
 
         fp = evaluate_frame(frame.subset(known), registry, poses[known], plane=plane)
     except Exception:  # plausibility is a report, never a reason to lose the refined poses
         log.exception("plausibility evaluation failed")
         return None, None
     records = iter(fp.objects)
-    out = [next(records) if k else unknown_plausibility(int(i), "") for i, k in zip(frame.object_ids, known)]
+    out = [next(records) if k else _unknown(registry, int(i)) for i, k in zip(frame.object_ids, known)]
     plane = fp.plane.plane if fp.plane is not None and fp.plane.ok else None
     return out, plane
 
 
 def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, min_mask_pixels: int = 50,
-                 evaluate_plausibility: bool = True) -> FrameResult:
+                 evaluate_plausibility: bool = True, unjudged: np.ndarray | None = None) -> FrameResult:
     """Refine every object of ``frame`` with ``backend``.
 
     Args:
@@ -244,6 +251,8 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
             :data:`FLAG_TINY_MASK` (a flag, not a rejection).
         evaluate_plausibility: classify the returned poses (plane fit + contacts) when the backend did not
             classify all of them.
+        unjudged: (M,) bool, objects not to classify and not to count as obstacles of the others (tracking's lost
+            objects, whose poses nothing observes): "unknown" records. None = none.
     Objects whose id is not in ``registry``, objects with too little depth, and objects the backend fails on
     (it raises or returns unusable poses: the backend is then retried object by object) keep their initial pose,
     flagged; the others are refined. Never raises for a backend failure.
@@ -258,11 +267,15 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
     timings = {"refine": (time.perf_counter() - t) * 1000.0}
     t = time.perf_counter()
     plane = None
-    if sub is not None and sub.plausibility is not None and keep.all():
-        merged.plausibility = list(sub.plausibility)
+    judged = known if unjudged is None else known & ~np.asarray(unjudged, dtype=bool)
+    if sub is not None and sub.plausibility is not None and (keep | ~judged).all():
+        # the backend classified every object to judge (together, without the others as obstacles)
+        records = iter(sub.plausibility)
+        merged.plausibility = [next(records) if k else _unknown(registry, int(i))
+                               for i, k in zip(frame.object_ids, keep)]
         timings["plausibility"] = float(sub.timings_ms.get("plausibility", 0.0))  # the backend's own run
-    elif evaluate_plausibility and known.any():
-        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, known,
+    elif evaluate_plausibility and judged.any():
+        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, judged,
                                                    None if sub is None else sub.plane)
     if plane is None and sub is not None and sub.plane is not None:
         plane = np.asarray(sub.plane, dtype=np.float64)
