@@ -564,17 +564,21 @@ def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_f
 def test_an_unjudged_object_is_unknown_and_no_obstacle_of_the_others(registry, bag_frames):
     """refine_frame(unjudged=...): tracking's lost objects (poses nothing observes) get "unknown" records and
     change no other object's record, as if they were not in the frame; judged, the same object put into its
-    neighbour makes that neighbour intersect."""
+    neighbour makes that neighbour intersect. One with its mask (given to the backend) is judged as any other."""
     from spore_core.refine.frame_refine import refine_frame
 
     frame = bag_frame_to_frame(bag_frames[0])
+    statuses = lambda fr: [p.status for p in fr.result.plausibility]  # noqa: E731
+    init = make_backend("init", registry)
+    everyone = np.ones(len(frame.object_ids), dtype=bool)
+    assert statuses(refine_frame(frame, init, registry, unjudged=everyone)) == statuses(refine_frame(frame, init,
+                                                                                                   registry))
     size = [registry[int(i)].diameter for i in frame.object_ids]
     ghost, target = int(np.argmax(size)), int(np.argmin(size))  # the largest, without a mask, put over the smallest
     labels = np.where(frame.labels == frame.object_ids[ghost], 0, frame.labels)
     poses = frame.init_poses.copy()
     poses[ghost] = poses[target]
     frame = replace(frame, labels=labels, init_poses=poses)
-    init = make_backend("init", registry)
     mask = np.arange(len(frame.object_ids)) == ghost
     left_out = refine_frame(frame, init, registry, unjudged=mask).result.plausibility
     without = refine_frame(frame.subset(~mask), init, registry).result.plausibility

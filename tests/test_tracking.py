@@ -720,18 +720,19 @@ def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibil
     """From the frame an object is lost in on (a moved object: refined there, its pose rejected), /diagnostics
     reports it refined false (flag "lost", counted as passed_through.lost), score 0 and plausibility unknown: its
     pose is the last trusted one, which neither the backend nor the classes judged in that frame. A grasping stack
-    taking refined, plausible objects (examples/grasp_target.py) never takes it."""
+    taking refined, plausible objects (examples/grasp_target.py) never takes it. The next detection brings it
+    back judged: refined, classified, scored."""
     from bench.tracking import make_pipeline_for, sequence_messages
     from msg_bridge.diagnostics import diagnostics_to_dicts
     from msg_bridge.types import rosbags_types
     from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
 
-    cfg = SequenceConfig(n_frames=14, detect_every=7, event="move", event_frame=9, scale=0.5, n_objects=(4, 4),
+    cfg = SequenceConfig(n_frames=15, detect_every=7, event="move", event_frame=9, scale=0.5, n_objects=(4, 4),
                          orbit_deg_s=30.0)
     seq = generate_sequence(registry, 5, cfg)
     types = rosbags_types()
     pipe = make_pipeline_for(registry, "spore_icp", True, None)
-    lost_frames, first = 0, None
+    lost_frames, first, back = 0, None, None
     for j, m in enumerate(sequence_messages(seq, types)):
         res = pipe.process(*m)
         assert res.ok, res.detail
@@ -740,6 +741,8 @@ def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibil
         for obj_id, state in zip(res.object_ids, res.track_states):
             v = objects[int(obj_id)]
             assert v["track_state"] == state
+            if int(obj_id) == seq.event_id and first is not None and state == REINITIALISED:
+                back = v
             if state != LOST:
                 continue
             lost_frames += 1
@@ -747,3 +750,5 @@ def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibil
             assert (v["refined"], v["plausibility"], float(v["score"])) == ("false", "unknown", 0.0), (j, obj_id, v)
     assert first is not None and first <= cfg.event_frame + 2, "the moved object was not lost"
     assert pipe.stats.passed_through["lost"] == lost_frames > 0
+    assert back is not None and back["refined"] == "true" and back["plausibility"] != "unknown", back
+    assert float(back["score"]) > 0.5, back

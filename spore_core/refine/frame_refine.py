@@ -251,8 +251,9 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
             :data:`FLAG_TINY_MASK` (a flag, not a rejection).
         evaluate_plausibility: classify the returned poses (plane fit + contacts) when the backend did not
             classify all of them.
-        unjudged: (M,) bool, objects not to classify and not to count as obstacles of the others (tracking's lost
-            objects, whose poses nothing observes): "unknown" records. None = none.
+        unjudged: (M,) bool, objects that, when not given to the backend, are neither classified nor obstacles of
+            the others (tracking's lost objects, whose poses nothing observes): "unknown" records. Given to the
+            backend (a detection names it again), an object is judged as any other. None = none.
     Objects whose id is not in ``registry``, objects with too little depth, and objects the backend fails on
     (it raises or returns unusable poses: the backend is then retried object by object) keep their initial pose,
     flagged; the others are refined. Never raises for a backend failure.
@@ -267,7 +268,7 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
     timings = {"refine": (time.perf_counter() - t) * 1000.0}
     t = time.perf_counter()
     plane = None
-    judged = known if unjudged is None else known & ~np.asarray(unjudged, dtype=bool)
+    judged = known if unjudged is None else known & ~(np.asarray(unjudged, dtype=bool) & ~keep)
     if sub is not None and sub.plausibility is not None and (keep | ~judged).all():
         # the backend classified every object to judge (together, without the others as obstacles)
         records = iter(sub.plausibility)
