@@ -14,8 +14,7 @@ import open3d.core as o3c
 
 
 class KnnIndex:
-    """An index over (N, 3) points (float64, metres; N >= 1), built once and queried many times; queries from
-    several threads at once are safe (the index is read only)."""
+    """An index over (N, 3) points (float64, metres; N >= 1), built once and queried many times."""
 
     def __init__(self, points: np.ndarray) -> None:
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
