@@ -119,7 +119,8 @@ def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(trac
     """The worker is killed while it holds a depth frame that carries a late (mask, initial_poses) pair: the pair is
     either used (its ids are reinitialised in that frame's result) or counted as lost with the frame
     (lost.masks.late_frame_lost and lost.initial_poses.late_frame_lost); never neither. The tracks die with the
-    worker: the next depth-only frame is rejected no_objects, and a detection starts tracking again."""
+    worker: the next depth-only frame is rejected no_objects (unless the worker died idle, before the frame reached it,
+    and its successor refined the frame), and a detection starts tracking again."""
     import os
     import signal
 
@@ -150,9 +151,16 @@ def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(trac
 
     kind, what = harness.wait(outcome, 30, "the late pair used or counted lost")
     assert (kind, what) in (("lost", [1, 1]), ("used", {"reinitialised"})), (kind, what)
+    # Used: by the old worker (killed after it replied: the tracks die with it), or by its successor (killed while
+    # idle, before the frame reached it: the node respawns it and hands it the frame, which starts the tracks anew)
+    by_successor = kind == "used" and int(harness.frame_diagnostics(s2)[0]["values"]["worker_pid"]) != pid
     rejected = int(harness.node_values().get("rejected.no_objects", 0))
     harness.publish(set_stamp(frame_msgs(bf), s3), roles=("depth", "camera_info"))
-    harness.wait_counter("rejected.no_objects", rejected + 1, RESULT_TIMEOUT_S)
+    if by_successor:
+        harness.wait(lambda: harness.poses_at(s3), RESULT_TIMEOUT_S, "the frame tracked by the successor")
+        assert {_states(harness, s3)[i] for i in named} <= {"tracking", "lost"}
+    else:
+        harness.wait_counter("rejected.no_objects", rejected + 1, RESULT_TIMEOUT_S)
     harness.publish(set_stamp(frame_msgs(bf), s4))
     harness.wait(lambda: harness.poses_at(s4), RESULT_TIMEOUT_S, "a detection refined by the new worker")
     assert {_states(harness, s4)[i] for i in named} == {"reinitialised"}
