@@ -16,8 +16,8 @@ import yaml
 
 from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
-    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, refiner_session,
-    ros_env, run_refiner, set_stamp, stamp_ns,
+    INPUT_CLASSES, NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id,
+    refiner_session, ros_env, run_refiner, set_stamp, stamp_ns,
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
@@ -61,15 +61,22 @@ def refine(ros, msgs, stamp: int):
     return harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"refined_poses at {stamp}")
 
 
-def publish_until(harness, publish, done, what: str, every_s: float = 5.0):
-    """``publish()`` (again every ``every_s``) until ``done()`` gives a result, for best-effort subscriptions: they
-    may lose a sample, or miss it because they have not matched the publisher yet (the two sides of discovery
-    complete at different times), which a camera's stream shrugs off by sending the next one."""
+INPUTS_BUT_INFO = ("depth", "masks", "initial_poses")
+
+
+def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
+    """``publish(t)`` of a frame stamped ``t`` = now, again with a fresh stamp every ``every_s``,
+    until refined_poses at ``t`` arrive; returns that ``t``. For best-effort subscriptions: they may lose a sample,
+    or miss it because they have not matched the publisher yet (the two sides of discovery complete at different
+    times), which a camera's stream shrugs off by sending the next frame, stamped anew (a frame sent again with its
+    old stamp would soon be older than ``sync.max_input_age_s`` and rejected stale)."""
     deadline = time.monotonic() + RESULT_TIMEOUT_S
     while True:
-        publish()
+        t = now_ns()
+        publish(t)
         try:
-            return harness.wait(done, min(every_s, max(0.1, deadline - time.monotonic())), what)
+            harness.wait(lambda: harness.poses_at(t), min(every_s, max(0.1, deadline - time.monotonic())), what)
+            return t
         except AssertionError:
             if time.monotonic() >= deadline:
                 raise
@@ -266,7 +273,8 @@ def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(
         return v if int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"]) else None
 
     vals = harness.wait(balanced, 10, "every frame, stray or real, refined or rejected")
-    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, str(sorted(k for k in vals if k.startswith("rejected.")))
+    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, \
+        str(sorted(k for k in vals if k.startswith("rejected.")))
 
 
 def test_stamp_out_of_order_is_reported(ros, frames):
@@ -475,24 +483,29 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
     try:
         proc.wait_log(r"\(worker: thread\)", 90)
         harness.wait_connected(30)
-        t0 = now_ns()
-        first = set_stamp(frame_msgs(frames[0]), t0)
-        publish_until(harness, lambda: harness.publish(first), lambda: harness.poses_at(t0), "the reliable frame")
-        msgs = set_stamp(frame_msgs(frames[1]), t0 + 100_000_000)
-        publish_until(harness, lambda: [pub.publish(msgs[r]) for r, pub in best_effort.items()],  # sensor data
-                      lambda: harness.poses_at(t0 + 100_000_000), "the best-effort frame")
-        no_info = set_stamp(frame_msgs(frames[0]), t0 + 200_000_000)  # camera_info: the latest one
-        publish_until(harness, lambda: harness.publish(no_info, ("depth", "masks", "initial_poses")),
-                      lambda: harness.poses_at(t0 + 200_000_000), "the frame without camera_info")
+
+        def best_effort_frame(t: int) -> None:  # sensor data
+            msgs = set_stamp(frame_msgs(frames[1]), t)
+            for r, pub in best_effort.items():
+                pub.publish(msgs[r])
+
+        def reliable_frame(t: int, roles: tuple[str, ...] = tuple(INPUT_CLASSES)) -> None:
+            harness.publish(set_stamp(frame_msgs(frames[0]), t), roles)
+
+        publish_until(harness, reliable_frame, "the reliable frame")
+        publish_until(harness, best_effort_frame, "the best-effort frame")
+        last = publish_until(harness, lambda t: reliable_frame(t, INPUTS_BUT_INFO),  # camera_info: the latest one
+                             "the frame without camera_info")
+
+        # the loop, right after: backwards by more than reset_backwards_s (1 s), yet not stale (under 5 s old)
+        looped = last - 3_000_000_000
+        reliable_frame(looped)
+        harness.wait(lambda: harness.poses_at(looped), RESULT_TIMEOUT_S, "the looped frame")
 
         harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
         vals = harness.wait_counter("rejected.stale", 1, 30)
         harness.wait(lambda: int(harness.node_values().get("lost.masks.stale", 0)) >= 1, 10, "lost.masks.stale")
         assert vals["last_rejection.reason"] == "stale" and "sync.max_input_age_s" in vals["last_rejection.detail"]
-
-        looped = t0 - 3_000_000_000  # 3 s back: backwards (> reset_backwards_s), not stale (< 5 s)
-        back = set_stamp(frame_msgs(frames[0]), looped)
-        publish_until(harness, lambda: harness.publish(back), lambda: harness.poses_at(looped), "the looped frame")
         vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10,
                             "four frames counted")
         assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
