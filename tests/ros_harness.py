@@ -159,8 +159,8 @@ class Harness:
         self._lock = threading.RLock()  # wait() predicates call the accessors below, which take it again
         self.poses: list[Any] = []
         self.diagnostics: list[Any] = []
-        for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics)):
-            self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
+        self.subs = [self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
+                     for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics))]
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -184,10 +184,13 @@ class Harness:
         raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
     def wait_connected(self, timeout_s: float = 30.0) -> None:
-        """Until the refiner subscribes every input and publishes refined_poses and /diagnostics to us."""
+        """Until our input publishers have matched the refiner's subscriptions, and our refined_poses and /diagnostics
+        subscriptions its publishers (matched, not only seen in the graph: a volatile publisher does not send a
+        reader it has not matched yet what it published before). That the refiner's subscriptions have matched our
+        publishers cannot be seen from here: the two sides of discovery complete at different times."""
         def ready() -> bool:
             return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                    and self.node.count_publishers("/" + TOPIC_REFINED_POSES) > 0)
+                    and all(s.get_publisher_count() > 0 for s in self.subs))
 
         self.wait(ready, timeout_s, "the refiner's subscriptions")
 
