@@ -16,8 +16,8 @@ import yaml
 
 from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
-    INPUT_CLASSES, NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id,
-    refiner_session, ros_env, run_refiner, set_stamp, stamp_ns,
+    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, refiner_session,
+    ros_env, run_refiner, set_stamp, stamp_ns,
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
@@ -61,15 +61,12 @@ def refine(ros, msgs, stamp: int):
     return harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"refined_poses at {stamp}")
 
 
-INPUTS_BUT_INFO = ("depth", "masks", "initial_poses")
-
-
 def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
-    """``publish(t)`` of a frame stamped ``t`` = now, again with a fresh stamp every ``every_s``,
-    until refined_poses at ``t`` arrive; returns that ``t``. For best-effort subscriptions: they may lose a sample,
-    or miss it because they have not matched the publisher yet (the two sides of discovery complete at different
-    times), which a camera's stream shrugs off by sending the next frame, stamped anew (a frame sent again with its
-    old stamp would soon be older than ``sync.max_input_age_s`` and rejected stale)."""
+    """``publish(t)`` of a frame stamped ``t`` = now, again with a fresh stamp every ``every_s``, until refined_poses
+    at ``t`` arrive; returns that ``t``. For best-effort subscriptions: they may lose a sample, or miss it because
+    they have not matched the publisher yet (the two sides of discovery complete at different times), which a
+    camera's stream shrugs off by sending the next frame, stamped anew (a frame sent again with its old stamp would
+    soon be older than ``sync.max_input_age_s`` and rejected stale)."""
     deadline = time.monotonic() + RESULT_TIMEOUT_S
     while True:
         t = now_ns()
@@ -489,18 +486,16 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
             for r, pub in best_effort.items():
                 pub.publish(msgs[r])
 
-        def reliable_frame(t: int, roles: tuple[str, ...] = tuple(INPUT_CLASSES)) -> None:
-            harness.publish(set_stamp(frame_msgs(frames[0]), t), roles)
+        def reliable_frame(t: int, roles: tuple[str, ...] = ()) -> None:
+            harness.publish(set_stamp(frame_msgs(frames[0]), t), roles or tuple(harness.pubs))
 
         publish_until(harness, reliable_frame, "the reliable frame")
         publish_until(harness, best_effort_frame, "the best-effort frame")
-        last = publish_until(harness, lambda t: reliable_frame(t, INPUTS_BUT_INFO),  # camera_info: the latest one
-                             "the frame without camera_info")
+        last = publish_until(harness, lambda t: reliable_frame(t, ("depth", "masks", "initial_poses")),
+                             "the frame without camera_info")  # camera_info: the latest one
 
         # the loop, right after: backwards by more than reset_backwards_s (1 s), yet not stale (under 5 s old)
-        looped = last - 3_000_000_000
-        reliable_frame(looped)
-        harness.wait(lambda: harness.poses_at(looped), RESULT_TIMEOUT_S, "the looped frame")
+        refine((harness, proc), frame_msgs(frames[0]), last - 3_000_000_000)
 
         harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
         vals = harness.wait_counter("rejected.stale", 1, 30)
