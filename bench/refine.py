@@ -16,6 +16,15 @@ detector-like misses) and writes ``bench/results/refine_heavy.json``. Rows ``<ba
 ``--hypotheses`` starting poses per object (:mod:`spore_core.refine.hypotheses`); the default method list of
 ``--tail heavy`` holds every backend with and without them.
 
+``--tail detector`` replaces the initial poses, masks and depth of the same scenes by what today's RGB pose
+estimators and real sensors hand over (:mod:`spore_core.synthesis.detector`: 1-4 cm mostly along the viewing ray,
+0.5-5 degrees, rare flips, missed objects left in the scene as clutter; flying pixels, dark patches without depth,
+disparity steps), once with the noisy ground-truth masks and once with masks rendered at the initial poses (rows
+``<method>_rendered_masks``), and writes ``bench/results/refine_detector.json``. Its baseline is ``icp_c2f``, the
+plain coarse-to-fine point-to-plane ICP; every row then also reports ``share_worse_init_5mm`` (objects whose AD
+ends more than 5 mm above their init's) and ``share_worse_best_5mm`` (more than 5 mm above the better of their
+init's and ``icp_c2f``'s), and ``mean_ad_mm``.
+
 A new row is a new entry of :data:`METHODS` (name -> zero-argument factory returning a ``Refiner``).
 """
 from __future__ import annotations
@@ -48,9 +57,14 @@ DEFAULT_SEED = 2022
 MIN_OBJECTS_PER_FRAME = 5
 DEFAULT_OUT = ROOT / "bench" / "results" / "refine.json"
 DEFAULT_HEAVY_OUT = ROOT / "bench" / "results" / "refine_heavy.json"
+DEFAULT_DETECTOR_OUT = ROOT / "bench" / "results" / "refine_detector.json"
 #: seed offset of the heavy-tail initial poses (drawn per frame from (seed + offset, i), scenes unchanged)
 HEAVY_SEED_OFFSET = 1
-TAILS = ("default", "heavy")
+#: seed offset of the detector-like poses, misses and sensor artefacts (frame i draws from (seed + offset, i))
+DETECTOR_SEED_OFFSET = 2
+TAILS = ("default", "heavy", "detector")
+#: a refined object "worse" than a reference ends more than this above its AD (metres)
+WORSE_M = 0.005
 
 #: the backends' settings: the file the node and the tools read (spore_core.refine.backends)
 BACKEND_CONFIG = ROOT / "config" / "backends.yaml"
@@ -75,6 +89,7 @@ METHODS: dict[str, Callable[[], Refiner]] = {
     "init": backend("init"),
     "icp": backend("icp"),  # the tuned setting (bench/tune_icp.py)
     "icp_p2pl": backend("icp_p2pl"),  # the paper's P2Pl-ICP row
+    "icp_c2f": backend("icp_c2f"),  # the plain coarse-to-fine point-to-plane ICP, the detector set's baseline
     "spore": backend("spore"),
     "spore_no_plausibility": backend("spore", use_plausibility_channel=False),
     "spore_no_scoring": backend("spore", use_scoring=False),
@@ -90,6 +105,9 @@ MH_METHODS: dict[str, Callable[..., Refiner]] = {
 }
 #: the default rows of ``--tail heavy``: every backend with and without hypotheses
 HEAVY_METHODS = ("init", "icp", "icp_p2pl", "spore", "spore_icp", *MH_METHODS)
+#: the default rows of ``--tail detector`` (each on both mask kinds); the baseline of its "worse" columns
+DETECTOR_METHODS = ("init", "icp_c2f", "icp", "icp_p2pl", "spore", "spore_icp")
+DETECTOR_BASELINE = "icp_c2f"
 
 #: rows on frames of meshes no method was trained or tuned on (pybullet's held-out random meshes)
 HELDOUT_METHODS: dict[str, Callable[[], Refiner]] = {
@@ -103,6 +121,7 @@ COLUMNS = (
     "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
     "plausible_rate", "plausible_rate_gt", "ms_per_frame", "ms_per_object", "share_ad_over_01d",
 )
+DETECTOR_COLUMNS = ("mean_ad_mm", "share_worse_init_5mm", "share_worse_best_5mm")
 
 
 def machine_description() -> str:
@@ -141,6 +160,24 @@ def heavy_tail(frames: list[Frame], registry: ObjectRegistry, seed: int) -> list
                              seed + HEAVY_SEED_OFFSET)
 
 
+def detector_tail(frames: list[Frame], registry: ObjectRegistry, seed: int) -> dict[str, list[Frame]]:
+    """The same scenes as an RGB detector on a real sensor hands them over, per mask kind (``--tail detector``):
+    {"noisy": ..., "rendered": ...}, both with the same poses, misses and artefacts."""
+    from spore_core.synthesis.detector import MASK_MODES, detector_frames
+
+    return {m: detector_frames(frames, registry, seed + DETECTOR_SEED_OFFSET, m) for m in MASK_MODES}
+
+
+def worse_shares(ad: np.ndarray, init_ad: np.ndarray, baseline_ad: np.ndarray | None) -> dict[str, float | None]:
+    """Percent of objects whose AD (metres, (N,)) ends more than :data:`WORSE_M` above their init's, and above the
+    better of their init's and the baseline's (None without a baseline); the mean AD in millimetres."""
+    pct = lambda x: float(100.0 * np.mean(x)) if len(x) else None  # noqa: E731
+    best = init_ad if baseline_ad is None else np.minimum(init_ad, baseline_ad)
+    return {"mean_ad_mm": float(1e3 * np.mean(ad)) if len(ad) else None,
+            "share_worse_init_5mm": pct(ad > init_ad + WORSE_M),
+            "share_worse_best_5mm": None if baseline_ad is None else pct(ad > best + WORSE_M)}
+
+
 def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
     """Frames of 21 meshes of the held-out split of the pybullet random meshes (ids 101...)."""
     from spore_core.objects.random_meshes import random_mesh_registry
@@ -172,8 +209,9 @@ def evaluate_method(
     registry: ObjectRegistry,
     ad_symmetric_ids: frozenset[int] | None,
     plausibility: bool = True,
-) -> dict[str, float | None]:
-    """One row of the table: accuracy (percent), plausible rate (percent or None) and latency (ms)."""
+) -> tuple[dict[str, float | None], PoseErrors]:
+    """One row of the table: accuracy (percent), plausible rate (percent or None) and latency (ms), and the
+    per-object errors it summarises."""
     errors: list[PoseErrors] = []
     poses: list[np.ndarray] = []
     total_s = 0.0
@@ -190,7 +228,7 @@ def evaluate_method(
     row["ms_per_frame"] = 1e3 * total_s / max(len(frames), 1)
     row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
     row["share_ad_over_01d"] = share_above(all_errors.ad, all_errors.diameters, 0.1)
-    return row
+    return row, all_errors
 
 
 def write_result(path: Path, result: dict) -> None:
@@ -201,11 +239,12 @@ def write_result(path: Path, result: dict) -> None:
 
 
 def format_table(methods: dict[str, dict[str, float | None]]) -> str:
-    """Markdown table of the rows."""
-    head = "| method | " + " | ".join(COLUMNS) + " |"
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 1)]
+    """Markdown table of the rows (with the detector columns where the rows have them)."""
+    columns = COLUMNS + tuple(c for c in DETECTOR_COLUMNS if any(c in row for row in methods.values()))
+    head = "| method | " + " | ".join(columns) + " |"
+    lines = [head, "|" + "---|" * (len(columns) + 1)]
     for name, row in methods.items():
-        cells = ["n/a" if row[c] is None else f"{row[c]:.1f}" for c in COLUMNS]
+        cells = ["n/a" if row.get(c) is None else f"{row[c]:.1f}" for c in columns]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -218,16 +257,19 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str], list[
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="generation seed of the held-out set")
     parser.add_argument("--methods", default=None,
                         help=f"comma-separated, from {sorted(rows) + sorted(HELDOUT_METHODS)} (default: "
-                             f"{','.join(METHODS)} and the held-out-mesh rows; with --tail heavy {','.join(HEAVY_METHODS)})")
+                             f"{','.join(METHODS)} and the held-out-mesh rows; with --tail heavy {','.join(HEAVY_METHODS)};"
+                             f" with --tail detector {','.join(DETECTOR_METHODS)})")
     parser.add_argument("--out", type=Path, default=None,
-                        help=f"JSON result file (default {DEFAULT_OUT.name}, {DEFAULT_HEAVY_OUT.name} with --tail heavy)")
+                        help=f"JSON result file (default {DEFAULT_OUT.name}; {DEFAULT_HEAVY_OUT.name} with --tail heavy, "
+                             f"{DEFAULT_DETECTOR_OUT.name} with --tail detector)")
     parser.add_argument("--objects", default="ycbv", help="object set: ycbv | random | mixed")
     parser.add_argument("--no-plausibility", action="store_true", help="skip the plausible-rate column")
     parser.add_argument("--heldout-frames", type=int, default=DEFAULT_HELDOUT_FRAMES,
                         help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)")
     parser.add_argument("--tail", choices=TAILS, default="default",
-                        help="initial errors: the PoseCNN-like profile of the generated frames, or 'heavy' "
-                             "(the same frames with heavy-tail initial poses)")
+                        help="initial errors: the PoseCNN-like profile of the generated frames, 'heavy' (the same "
+                             "frames with heavy-tail initial poses) or 'detector' (today's RGB estimators on a real "
+                             "sensor, both mask kinds)")
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help="starting poses per object of the *_mh rows")
     args = parser.parse_args(argv)
@@ -237,9 +279,9 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str], list[
         parser.error("--hypotheses must be >= 2 (the rows without _mh are the single-hypothesis ones)")
     default_run = args.methods is None
     if default_run:
-        args.methods = ",".join(HEAVY_METHODS if args.tail == "heavy" else METHODS)
+        args.methods = ",".join({"heavy": HEAVY_METHODS, "detector": DETECTOR_METHODS}.get(args.tail, METHODS))
     if args.out is None:
-        args.out = DEFAULT_HEAVY_OUT if args.tail == "heavy" else DEFAULT_OUT
+        args.out = {"heavy": DEFAULT_HEAVY_OUT, "detector": DEFAULT_DETECTOR_OUT}.get(args.tail, DEFAULT_OUT)
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = [m for m in names if m not in rows and m not in HELDOUT_METHODS]
     if unknown or not names:
@@ -255,17 +297,30 @@ def main(argv: list[str] | None = None) -> int:
     rows_of = {**METHODS, **MH_METHODS}
     t0 = time.perf_counter()
     registry, frames = benchmark_frames(args.objects, args.frames, args.seed)
+    sets = {"": frames}
     if args.tail == "heavy":
-        frames = heavy_tail(frames, registry, args.seed)
+        sets = {"": heavy_tail(frames, registry, args.seed)}
+    elif args.tail == "detector":
+        detector = detector_tail(frames, registry, args.seed)
+        sets = {"": detector["noisy"], "_rendered_masks": detector["rendered"]}
+    frames = sets[""]
     n_objects = int(sum(len(f.object_ids) for f in frames))
     print(f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}, {args.tail} tail) "
           f"generated in {time.perf_counter() - t0:.1f} s")
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     rows = {}
-    for name in names:
-        rows[name] = evaluate_method(rows_of[name](args.hypotheses), frames, registry, sym_ids,
-                                     not args.no_plausibility)
-        print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
+    for suffix, set_frames in sets.items():
+        errors: dict[str, PoseErrors] = {}
+        for name in names:
+            rows[name + suffix], errors[name] = evaluate_method(rows_of[name](args.hypotheses), set_frames, registry,
+                                                                sym_ids, not args.no_plausibility)
+            print(f"  {name + suffix}: ADD AUC {rows[name + suffix]['add_auc']:.1f}, "
+                  f"{rows[name + suffix]['ms_per_object']:.1f} ms/object")
+        if args.tail == "detector" and "init" in errors:
+            base = errors.get(DETECTOR_BASELINE)
+            for name in names:
+                rows[name + suffix].update(worse_shares(errors[name].ad, errors["init"].ad,
+                                                        None if base is None else base.ad))
     result_extra = {}
     if heldout_names and args.heldout_frames > 0:
         h_registry, h_frames = heldout_mesh_frames(args.heldout_frames, args.seed)
@@ -273,10 +328,14 @@ def main(argv: list[str] | None = None) -> int:
             h_frames = heavy_tail(h_frames, h_registry, args.seed)
         result_extra = {"heldout_frames": len(h_frames), "heldout_objects": int(sum(len(f.object_ids) for f in h_frames))}
         for name in heldout_names:
-            rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None, not args.no_plausibility)
+            rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None,
+                                         not args.no_plausibility)[0]
             print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
     print(format_table(rows))
-    result = {"machine": machine_description(), "frames": len(frames), "objects": n_objects, **result_extra,
+    if args.tail == "detector":
+        result_extra["missed_objects"] = int(sum(len(f.meta["missed_ids"]) for f in frames))
+    result = {"machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M"), "frames": len(frames),
+              "objects": n_objects, **result_extra,
               "tail": args.tail, "hypotheses": args.hypotheses, "methods": rows}
     write_result(args.out, result)
     return 0

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     n_obj = sum(len(f.object_ids) for f in frames)
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     print(f"validation: {len(frames)} frames, {n_obj} objects ({args.objects}, seed {args.seed})")
-    init = bench_refine.evaluate_method(bench_refine.METHODS["init"](), frames, registry, sym_ids, plausibility=False)
+    init = bench_refine.evaluate_method(bench_refine.METHODS["init"](), frames, registry, sym_ids, plausibility=False)[0]
     print(f"init: ADD AUC {init['add_auc']:.1f}, AD AUC {init['ad_auc']:.1f}, ADI AUC {init['adi_auc']:.1f}")
 
     sweep = []
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         refiner = _CountingRefiner(IcpRefiner(threshold_frac=frac, iterations=args.iterations, visible_only=vis, estimator=est, schedule=sch,
                                               centroid_init=cen))
-        row = bench_refine.evaluate_method(refiner, frames, registry, sym_ids, plausibility=False)
+        row = bench_refine.evaluate_method(refiner, frames, registry, sym_ids, plausibility=False)[0]
         entry = {"estimator": est, "visible_only": vis, "threshold_frac": frac, "schedule": list(sch),
                  "centroid_init": cen,
                  **{k: round(float(row[k]), 2) for k in ("add_auc", "ad_auc", "adi_auc", "ms_per_object")},

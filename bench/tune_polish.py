@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             refiner = bench_refine.backend(name, **{fields[name]: value})()
             refiner.refine(frames[0], registry)  # warm-up (ray-caster BVHs, weights) outside the clock
             c0 = time.process_time()
-            row = bench_refine.evaluate_method(refiner, frames, registry, YCBV_AD_SYMMETRIC_IDS, plausibility=False)
+            row = bench_refine.evaluate_method(refiner, frames, registry, YCBV_AD_SYMMETRIC_IDS, plausibility=False)[0]
             row = {"backend": name, fields[name]: value, **row,
                    "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / len(frames), "load": os.getloadavg()[0]}
             rows.append(row)

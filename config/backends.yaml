@@ -36,4 +36,10 @@ icp_p2pl:  # the paper's P2Pl-ICP row: best single-threshold point-to-plane of t
   iterations: 30
   visible_only: true
   centroid_init: false
+icp_c2f:  # the plain coarse-to-fine point-to-plane ICP a user writes first: Open3D, 4 -> 2 -> 1 cm, 30 iterations each
+  estimator: point_to_plane
+  thresholds_m: [0.04, 0.02, 0.01]
+  iterations: 90
+  visible_only: true
+  centroid_init: false
 init: {}  # pass-through

@@ -94,6 +94,11 @@ class Frame:
         out._memo = {}
         return out
 
+    @property
+    def remembers(self) -> bool:
+        """Whether :meth:`memo` keeps what it makes (a :meth:`remembering` frame or a copy of one)."""
+        return self._memo is not None
+
     def memo(self, key: Any, make: Callable[[], Any]) -> Any:
         """``make()``, made once per observation and ``key`` where this frame remembers (:meth:`remembering`), else
         every time: for what depends on the depth, K and labels only (e.g. the observed normals). ``key``

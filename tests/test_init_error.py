@@ -152,3 +152,25 @@ def test_heavy_tail_frames_keep_the_scenes_and_redraw_only_the_inits() -> None:
     with pytest.raises(ValueError, match="ground truth"):
         with_init_profile([Frame(frame.depth, frame.K, frame.labels, frame.object_ids, gt)], lambda f: models,
                           "heavy", 3)
+
+
+def test_detector_profile_is_mostly_along_the_viewing_ray() -> None:
+    from spore_core.synthesis.init_error import DETECTOR_ANGLE_DEG, DETECTOR_FLIP_SHARE, DETECTOR_RAY_M
+
+    rng = np.random.default_rng(4)
+    gt, models = _scene(3000, rng)
+    init = sample_init_poses(gt, models, np.random.default_rng(5), profile="detector")
+    rot, d, _ = _errors(gt, init, models)
+    flipped = rot > DETECTOR_ANGLE_DEG[1] + 1e-6
+    assert 0.5 * DETECTOR_FLIP_SHARE < flipped.mean() < 2.0 * DETECTOR_FLIP_SHARE
+    rot = rot[~flipped]
+    assert rot.min() >= DETECTOR_ANGLE_DEG[0] - 1e-6 and rot.max() <= DETECTOR_ANGLE_DEG[1] + 1e-6
+    c = np.stack([m.centroid for m in models])
+    c_gt = np.einsum("nij,nj->ni", gt[:, :3, :3], c) + gt[:, :3, 3]
+    c_in = np.einsum("nij,nj->ni", init[:, :3, :3], c) + init[:, :3, 3]
+    ray = c_gt / np.linalg.norm(c_gt, axis=1, keepdims=True)
+    along = np.abs(np.einsum("ni,ni->n", c_in - c_gt, ray))
+    across = np.sqrt(np.maximum(d ** 2 - along ** 2, 0.0))
+    assert along.min() >= DETECTOR_RAY_M[0] - 1e-9 and along.max() <= DETECTOR_RAY_M[1] + 1e-9
+    assert np.median(across / along) < 0.5  # mostly along the ray
+    assert 0.015 <= np.median(d) <= 0.035  # 1.5-3.5 cm off, as today's RGB estimators

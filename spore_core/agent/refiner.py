@@ -71,6 +71,11 @@ class RefineParams:
             observed-normal image the scoring computes anyway).
         polish_target_stride: the polish's observed target takes the mask's pixels on every n-th row and column
             (:attr:`spore_core.icp.refiner.IcpSettings.target_stride`; 1 = all).
+        init_icp_schedule: correspondence-threshold multipliers (of 0.05 x diameter, coarse to fine) of a second
+            batched generalized ICP that starts from the initial poses themselves; () = none. Its result competes
+            with the policy's (polished) pose per object by the rendering score, so a good init that the policy
+            moves off, or that a plain ICP refines further, is not given away (``bench/refine.py --tail detector``).
+        init_icp_iterations: ICP iterations of that second ICP, split over ``init_icp_schedule``.
         normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
             this many pixels (zeros beyond it). 48 reaches past the scoring windows of the objects' masks; a
             tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
@@ -102,6 +107,8 @@ class RefineParams:
     polish_outlier_nb: int = 0
     polish_target_normals: str = "pca"
     polish_target_stride: int = 1
+    init_icp_schedule: tuple[float, ...] = ()
+    init_icp_iterations: int = 20
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS
@@ -118,6 +125,10 @@ class RefineParams:
         if self.n_points is not None and self.n_points < 16:
             raise ValueError(f"n_points must be >= 16, got {self.n_points}")
         object.__setattr__(self, "polish_schedule", tuple(float(m) for m in self.polish_schedule))
+        object.__setattr__(self, "init_icp_schedule", tuple(float(m) for m in self.init_icp_schedule))
+        if self.init_icp_schedule and self.init_icp_iterations < len(self.init_icp_schedule):
+            raise ValueError(f"init_icp_iterations ({self.init_icp_iterations}) must be >= the number of "
+                             f"init_icp_schedule stages ({len(self.init_icp_schedule)})")
         if self.polish_iterations < len(self.polish_schedule):
             raise ValueError(f"polish_iterations ({self.polish_iterations}) must be >= the number of "
                              f"polish_schedule stages ({len(self.polish_schedule)})")
@@ -275,14 +286,16 @@ def _policy_stage(
 
 def _polish(
     frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams,
-    normal_image: Callable[[], np.ndarray],
+    normal_image: Callable[[], np.ndarray], schedule: tuple[float, ...] | None = None, iterations: int | None = None,
 ) -> np.ndarray:
     """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
     of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image()``:
-    the frame's (H, W, 3) observed normals (called once the visible sources are cast)."""
+    the frame's (H, W, 3) observed normals (called once the visible sources are cast). ``schedule`` and
+    ``iterations`` replace the polish's (the ICP from the initial poses); the targets are the same."""
     from spore_core.icp.refiner import IcpRefiner
 
-    icp = IcpRefiner(iterations=params.polish_iterations, schedule=params.polish_schedule,
+    icp = IcpRefiner(iterations=params.polish_iterations if iterations is None else iterations,
+                     schedule=params.polish_schedule if schedule is None else schedule,
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
                      max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
                      voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
@@ -345,6 +358,8 @@ def _refine_models(
     from spore_core.assessment.scoring import ObservedScene, score_candidates
 
     M, T = len(models), params.iterations
+    if params.init_icp_schedule and not frame.remembers:  # the two ICPs share the observed targets
+        frame = frame.remembering()
     normals = _observed_normals(frame, params, second_core)
     plane = _frame_plane(frame, params)
     lap("plane")
@@ -371,6 +386,11 @@ def _refine_models(
         else:  # the scores were those of the starts, not of the returned poses
             poses, scores = polished, None
         lap("icp_polish")
+    if params.init_icp_schedule:  # a plain ICP from the initial poses competes by the rendering score
+        from_init = _polish(frame, models, T_init, active, params, normals.result, params.init_icp_schedule,
+                            params.init_icp_iterations)
+        poses, scores = keep_better_scoring(observed(), models, poses, from_init, scores)
+        lap("init_icp")
     plausibility = None
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame

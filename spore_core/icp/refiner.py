@@ -82,6 +82,9 @@ class IcpSettings:
         target_stride: the observed target takes the mask's pixels on every n-th row and column only (1 = all);
             the voxels (``voxel_m``) thin it further, so a stride whose pixels stay denser than the voxels changes
             little but the work (the tracking polish takes 2: see ``spore_ros.pipeline.TRACKING_POLISH``).
+        thresholds_m: correspondence distances in metres of the stages, coarse to fine, the same for every object
+            (e.g. ``(0.04, 0.02, 0.01)``: the plain coarse-to-fine ICP a user writes first); when given they replace
+            ``schedule`` x ``threshold_frac`` x diameter.
     """
 
     threshold_frac: float = 0.05
@@ -99,8 +102,16 @@ class IcpSettings:
     render_stride: int = 1
     target_normals: str = "pca"
     target_stride: int = 1
+    thresholds_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        thresholds_m = tuple(float(t) for t in self.thresholds_m)
+        if thresholds_m:
+            if not all(np.isfinite(t) and t > 0 for t in thresholds_m) or list(thresholds_m) != sorted(
+                    thresholds_m, reverse=True):
+                raise ValueError(f"thresholds_m must be positive and coarse to fine, got {self.thresholds_m!r}")
+            object.__setattr__(self, "schedule", tuple(t / thresholds_m[-1] for t in thresholds_m))
+        object.__setattr__(self, "thresholds_m", thresholds_m)
         if self.target_normals not in TARGET_NORMALS:
             raise ValueError(f"target_normals must be one of {TARGET_NORMALS}, got {self.target_normals!r}")
         schedule = tuple(float(m) for m in self.schedule) if isinstance(self.schedule, (list, tuple)) else None
@@ -261,6 +272,8 @@ class IcpRefiner:
 
     def stage_thresholds(self, model: ObjectModel) -> list[float]:
         """Correspondence distance in metres of each schedule stage (coarse to fine)."""
+        if self.settings.thresholds_m:
+            return list(self.settings.thresholds_m)
         return [m * self.threshold_frac * model.diameter for m in self.schedule]
 
     def refine_object(self, frame: Frame, model: ObjectModel, T_init: np.ndarray) -> tuple[np.ndarray, str]:
@@ -371,12 +384,12 @@ class IcpRefiner:
             src = [s if ok else np.zeros((0, 3)) for s, ok in zip(sources, live)]
             src_normals = [n if ok else np.zeros((0, 3)) for n, ok in zip(source_normals, live)]
         for p in range(self.passes):
-            for k, (mult, n_it) in enumerate(zip(self.schedule, self.stage_iterations())):
+            for k, n_it in enumerate(self.stage_iterations()):
                 if src is None or (self.visible_only and (p > 0 or k > 0)):
                     src = [self.source_points(model, T[i], frame) if live[i] else np.zeros((0, 3))
                            for i, model in enumerate(models)]
                     src_normals = [_knn_normals(s) for s in src]
-                dist = np.array([mult * self.threshold_frac * model.diameter for model in models])
+                dist = np.array([self.stage_thresholds(model)[k] for model in models])
                 result = batched_gicp(src, src_normals, scene, T, dist, n_it)
                 hit = live & (result.fitness > 0.0)  # nothing within this threshold: the next stage may see it
                 T[hit] = result.poses[hit]

@@ -143,6 +143,9 @@ BACKENDS: dict[str, BackendSpec] = {
         BackendSpec("icp", "ICP per object (the tuned baseline)", _icp_parse, _build_icp),
         BackendSpec("icp_p2pl", "single-threshold point-to-plane ICP (the paper's P2Pl-ICP baseline)",
                     _icp_parse, _build_icp, {"estimator": "point_to_plane", "schedule": (1.0,)}),
+        BackendSpec("icp_c2f", "plain coarse-to-fine point-to-plane ICP, 4 -> 2 -> 1 cm (what a user tries first)",
+                    _icp_parse, _build_icp, {"estimator": "point_to_plane", "thresholds_m": (0.04, 0.02, 0.01),
+                                             "iterations": 90}),
         BackendSpec("init", "pass-through: the initial poses", _no_parse, _build_init),
     )
 }

@@ -17,6 +17,10 @@ Profiles:
   for classes whose flips are all symmetries (cans, boxes), with the bulk error on top; *large rotations* of
   45-75 degrees about a random axis; and *detector-like misses*, the pose displaced sideways (across the
   viewing ray) by 0.75-1.25 radii, beyond the training range, with a rotation up to 30 degrees.
+- ``"detector"``: today's RGB pose estimators (MegaPose, FoundationPose, GDRNPP, CosyPose class): the centroid
+  1-4 cm off, mostly along the viewing ray (depth is what an RGB estimator sees worst), a rotation of 0.5-5 degrees,
+  and now and then (:data:`DETECTOR_FLIP_SHARE`) a flip the geometry can tell, as above. Missed objects are a
+  property of the frame, not of a pose: :func:`spore_core.synthesis.detector.detector_frames`.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ from spore_core.geometry import axis_angle_to_matrix
 from spore_core.objects.registry import ObjectModel
 from spore_core.objects.symmetry import distinct_axis_rotations, principal_axes
 
-PROFILES = ("posecnn", "train", "heavy")
+PROFILES = ("posecnn", "train", "heavy", "detector")
 MAX_ANGLE_DEG = 75.0
 MAX_TRANS_RADII = 0.75
 
@@ -44,6 +48,12 @@ HEAVY_LARGE_ANGLE_DEG = (45.0, 75.0)
 #: overlapping its mask for most views) and the rotation cap of the same init, degrees
 HEAVY_MISS_RADII = (0.75, 1.25)
 HEAVY_MISS_MAX_ANGLE_DEG = 30.0
+#: ``"detector"`` profile: centroid error along the viewing ray (metres, either sign), the across-ray part as a
+#: fraction of it (Gaussian sigma per axis), the rotation range (degrees) and the share of geometric flips
+DETECTOR_RAY_M = (0.01, 0.04)
+DETECTOR_ACROSS_FRAC = 0.3
+DETECTOR_ANGLE_DEG = (0.5, 5.0)
+DETECTOR_FLIP_SHARE = 0.03
 
 
 def _unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -120,6 +130,35 @@ def heavy_init_pose(T_gt: np.ndarray, model: ObjectModel, rng: np.random.Generat
     return perturb_about_centroid(T_base, model.centroid, dR, t_mag * direction), mode
 
 
+def detector_init_pose(T_gt: np.ndarray, model: ObjectModel, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """One ``"detector"`` initial pose (4, 4) of ground truth ``T_gt`` and its mode ("bulk" or "flip").
+
+    The centroid moves by ``s`` along the viewing ray through it (``|s|`` uniform in :data:`DETECTOR_RAY_M`, either
+    sign) plus a Gaussian across the ray (sigma :data:`DETECTOR_ACROSS_FRAC` x ``|s|`` per axis); the rotation is
+    uniform in :data:`DETECTOR_ANGLE_DEG` about a random axis through the centroid.
+    """
+    flip = rng.random() < DETECTOR_FLIP_SHARE
+    axis = _unit_vectors(rng, 1)[0]
+    c_cam = T_gt[:3, :3] @ model.centroid + T_gt[:3, 3]
+    ray = c_cam / max(float(np.linalg.norm(c_cam)), 1e-9)
+    s = rng.uniform(*DETECTOR_RAY_M) * (1.0 if rng.random() < 0.5 else -1.0)
+    dt = s * ray + DETECTOR_ACROSS_FRAC * abs(s) * rng.normal(size=2) @ _across_basis(ray)
+    dR = axis_angle_to_matrix(axis, np.deg2rad(rng.uniform(*DETECTOR_ANGLE_DEG)))
+    T_base = T_gt
+    if flip:
+        flips = geometric_flips(model)
+        T_base = T_gt @ flips[int(rng.integers(len(flips)))]
+    return perturb_about_centroid(T_base, model.centroid, dR, dt), "flip" if flip else "bulk"
+
+
+def _across_basis(ray: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal rows spanning the plane perpendicular to the unit vector ``ray``."""
+    helper = np.eye(3)[int(np.argmin(np.abs(ray)))]
+    e1 = np.cross(ray, helper)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(ray, e1)])
+
+
 def sample_init_poses(
     gt_poses: np.ndarray,
     models: Sequence[ObjectModel],
@@ -135,8 +174,8 @@ def sample_init_poses(
         gt_poses: (M, 4, 4) camera-from-object ground truth, metres.
         models: the M objects (their centroid and radius scale the errors).
         rng: the only source of randomness.
-        profile: ``"posecnn"``, ``"train"`` or ``"heavy"`` (see the module docstring; ``"heavy"`` ignores the caps
-            and ``p_flip``: its modes have their own ranges).
+        profile: ``"posecnn"``, ``"train"``, ``"heavy"`` or ``"detector"`` (see the module docstring; ``"heavy"`` and
+            ``"detector"`` ignore the caps and ``p_flip``: their modes have their own ranges).
         max_angle_deg / max_trans_radii: caps of the error (the ``"train"`` profile's uniform range).
         p_flip: probability of a 180-degree flip (``"posecnn"`` only).
     Returns:
@@ -157,8 +196,8 @@ def sample_init_poses(
     axes = _unit_vectors(rng, M)
     dirs = _unit_vectors(rng, M)
     for i, (T, model) in enumerate(zip(gt, models)):
-        if profile == "heavy":
-            out[i] = heavy_init_pose(T, model, rng)[0]
+        if profile in ("heavy", "detector"):
+            out[i] = (heavy_init_pose if profile == "heavy" else detector_init_pose)(T, model, rng)[0]
             continue
         t_cap = max_trans_radii * model.radius
         if profile == "train":
