@@ -13,8 +13,13 @@ from spore_core.metrics import (
     ad,
     add,
     adi,
+    ar_mspd,
+    ar_mssd,
     auc,
+    average_recall,
     mean_class_auc,
+    mspd,
+    mssd,
     pose_errors,
     recall,
     summarize,
@@ -170,3 +175,100 @@ def test_share_above_counts_the_objects_recall_misses(pairs) -> None:
     assert share_above(np.array([0.011, 0.009]), np.array([0.1, 0.1]), 0.1) == 50.0
     with pytest.raises(ValueError):
         share_above(np.zeros(0), np.zeros(0), 0.1)
+
+
+# ------------------------------------------------------------------------------------------------ BOP MSSD / MSPD
+
+#: the 8 vertices of a 10 cm cube centred on the object origin
+CUBE = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
+K_VGA = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def test_mssd_of_a_translation_is_its_length():
+    T_gt = _pose((1, 0, 0), 0.4, (0.0, 0.0, 0.7))
+    T_est = T_gt.copy()
+    T_est[:3, 3] += (0.003, -0.004, 0.0)  # 5 mm
+    assert mssd(T_est, T_gt, CUBE, np.eye(4)[None]) == pytest.approx(0.005, rel=1e-12)
+
+
+def test_mssd_rotation_about_a_symmetry_axis_needs_the_symmetry():
+    cube = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    square = make_object_model(3, "cube", cube, "cuboid", n_points=64)  # 90 deg steps about z: in the set
+    flat = make_object_model(4, "cube", cube, "box", n_points=64)  # 180 deg about x, y, z only
+    T_gt = _pose((1, 0, 0), 0.3, (0.02, 0.0, 0.8))
+    T_est = T_gt @ _pose((0, 0, 1), np.pi / 2, (0, 0, 0))
+    vertices = np.asarray(cube.vertices)
+    # without the symmetry every vertex moves to its neighbour along an edge: exactly the 10 cm side
+    assert mssd(T_est, T_gt, vertices, np.eye(4)[None]) == pytest.approx(0.1, rel=1e-9)
+    assert mssd(T_est, T_gt, vertices, square.symmetries) == pytest.approx(0.0, abs=1e-9)
+    # the 180 deg set: 180 about z leaves a 90 deg difference (0.1 m), those about x / y move corners further
+    assert mssd(T_est, T_gt, vertices, flat.symmetries) == pytest.approx(0.1, rel=1e-9)
+
+
+def test_mspd_of_a_known_shift_in_pixels():
+    T_gt = _pose((0, 0, 1), 0.0, (0.0, 0.0, 1.0))
+    T_est = T_gt.copy()
+    T_est[0, 3] += 0.01  # 1 cm sideways: u moves by fx * 0.01 / z, most at the nearest vertices (z = 0.95 m)
+    assert mspd(T_est, T_gt, CUBE, np.eye(4)[None], K_VGA) == pytest.approx(500.0 * 0.01 / 0.95, rel=1e-12)
+    quarter = _pose((0, 0, 1), np.pi / 2, (0, 0, 0))
+    symmetries = np.stack([np.linalg.matrix_power(quarter, k) for k in range(4)])
+    assert mspd(T_gt @ quarter, T_gt, CUBE, symmetries, K_VGA) == pytest.approx(0.0, abs=1e-9)
+    assert mspd(T_gt @ quarter, T_gt, CUBE, np.eye(4)[None], K_VGA) > 40.0  # 10 cm at 1 m: ~50 px
+
+
+def test_average_recall_by_hand():
+    # MSSD / d = [.02, .12, .27, .6] below .05 .10 .15 ... .50: 1 1 2 2 2 3 3 3 3 3 of 4 -> 23 / 40
+    assert ar_mssd(np.array([0.004, 0.024, 0.054, 0.12]), np.full(4, 0.2)) == pytest.approx(57.5)
+    # 1280 px wide: thresholds 10 .. 100 px; [3, 12, 60, 95] px below them: 1 2 2 2 2 2 3 3 3 4 -> 24 / 40
+    assert ar_mspd(np.array([3.0, 12.0, 60.0, 95.0]), np.full(4, 1280.0)) == pytest.approx(60.0)
+    # correct means strictly below: 5 px at 640 px passes 10 .. 50 but not 5
+    assert ar_mspd(np.array([5.0]), np.array([640.0])) == pytest.approx(90.0)
+    assert average_recall(np.array([0.5, 1.5]), np.array([1.0, 2.0])) == pytest.approx(75.0)
+    with pytest.raises(ValueError):
+        average_recall(np.zeros(0), np.array([1.0]))
+    with pytest.raises(ValueError):
+        ar_mssd(np.zeros(2), np.zeros(2))
+
+
+def test_summarize_bop_recalls_class_mean_and_pooled(box_model, plain_model):
+    reg = ObjectRegistry()
+    reg.add(box_model)
+    reg.add(plain_model)
+    T_gt = np.stack([_pose((0, 0, 1), 0.1, (0, 0, 0.8)), _pose((0, 0, 1), 0.3, (0.05, 0, 0.9)),
+                     _pose((1, 0, 0), 0.2, (0.1, 0, 0.9))])
+    T_est = T_gt.copy()
+    T_est[0, :3, 3] += (0.0, 0.008, 0.0)  # box, d = |(.10, .06, .03)| = 12.04 cm: 0.066 d passes 9 of 10
+    T_est[2, :3, 3] += (0.0, 0.0, 0.02)  # plain, d = |(.08, .05, .02)| = 9.64 cm: 0.207 d passes 6 of 10
+    err = pose_errors(T_est, T_gt, [2, 2, 10], reg, K=K_VGA, image_width=640)  # the second box is exact
+    assert err.mssd == pytest.approx([0.008, 0.0, 0.02], abs=1e-12)
+    assert np.all(err.mspd[[0, 2]] > 1.0) and err.mspd[1] == pytest.approx(0.0, abs=1e-9)
+    s = summarize(err)
+    assert s["ar_mssd"] == pytest.approx(((90.0 + 100.0) / 2 + 60.0) / 2)  # box class 95, plain 60
+    assert summarize(err, per_class=False)["ar_mssd"] == pytest.approx(100.0 * 25 / 30)
+    assert summarize(err, per_class=False)["ar_mspd"] == pytest.approx(ar_mspd(err.mspd, np.full(3, 640.0)))
+    with pytest.raises(ValueError, match="together"):
+        pose_errors(T_est, T_gt, [2, 2, 10], reg, K=K_VGA)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)).filter(lambda a: np.linalg.norm(a) > 1e-3),
+    st.floats(-np.pi, np.pi),
+    st.tuples(*[st.floats(-0.03, 0.03)] * 3),
+)
+def test_mssd_mspd_equal_the_brute_force_minimum_over_symmetries(axis, angle, dt):
+    """The bound-ordered search over a cylinder's 144 symmetries finds exactly the minimum of all of them."""
+    model = make_object_model(1, "can", trimesh.creation.cylinder(0.04, 0.1, sections=64), "cylinder", n_points=64)
+    vertices = np.asarray(model.mesh.vertices)
+    T_gt = _pose((1, 0, 0), 0.5, (0.0, 0.0, 0.8))
+    T_est = _pose(axis, angle, np.array(dt) + (0, 0, 0.8))
+    p_est = transform_points(T_est, vertices)
+    p_sym = [transform_points(T_gt @ S, vertices) for S in model.symmetries]
+
+    def uv(p):
+        return (p @ K_VGA.T)[:, :2] / (p @ K_VGA.T)[:, 2:]
+
+    assert mssd(T_est, T_gt, vertices, model.symmetries) == pytest.approx(
+        min(np.linalg.norm(p_est - p, axis=1).max() for p in p_sym), rel=1e-12)
+    assert mspd(T_est, T_gt, vertices, model.symmetries, K_VGA) == pytest.approx(
+        min(np.linalg.norm(uv(p_est) - uv(p), axis=1).max() for p in p_sym), rel=1e-12)

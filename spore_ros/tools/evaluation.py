@@ -1,4 +1,4 @@
-"""Evaluate refiners on recorded bags: accuracy (YCB-Video toolbox AUC), AD recalls, plausibility, latency.
+"""Evaluate refiners on recorded bags: accuracy (YCB-Video toolbox AUC, BOP AR), AD recalls, plausibility, latency.
 
 Every frame of the bags goes through :class:`spore_ros.pipeline.RefinePipeline` once per method, exactly as
 the node would process it; "init" (the bag's initial poses, through the same pipeline) is always a method so
@@ -10,6 +10,9 @@ Numbers (all percent except latency):
   tables; AD uses ADI for ids 13, 16, 19, 20, 21), and the same pooled over objects under ``pooled``;
   ``per_class`` the per-class values.
 - ``ad_recall_01d`` / ``005d`` / ``002d``: share with AD below 10 / 5 / 2 % of the diameter.
+- ``ar_mssd`` / ``ar_mspd``: BOP 2019 average recall of MSSD (thresholds 0.05..0.50 of the diameter) and MSPD
+  (5..50 px at 640 px image width), mean over object classes; pooled over objects (BOP's own averaging) under
+  ``pooled``, and per class. VSD is not reported (it needs a rendering of every estimate at full resolution).
 - ``plausibility``: share of objects whose returned pose is physically plausible among those with a known
   status (a plane was found), and the count per status.
 - ``latency_ms``: the pipeline's total per frame (decode, refine, plausibility) and the refine stage alone.
@@ -17,6 +20,8 @@ Numbers (all percent except latency):
 from __future__ import annotations
 
 import contextlib
+import itertools
+import os
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -28,7 +33,7 @@ import numpy as np
 from msg_bridge.contract import NODE_NAME
 from spore_core.distributed import RayTarget, map_units
 from spore_core.frame import Frame
-from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, auc, pose_errors, summarize
+from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, ar_mspd, ar_mssd, auc, pose_errors, summarize
 from spore_core.objects.registry import ObjectModel
 
 #: fields of an eval report (eval.json) that measure wall-clock time: they differ between any two runs
@@ -49,6 +54,42 @@ METHOD_INIT = "init"
 
 
 @dataclass
+class ImageResult:
+    """One method's poses of one image, a BOP results CSV's rows (:func:`write_results_csv`).
+
+    Attributes:
+        scene_id, im_id: the image's BOP ids (:func:`bop_image_ids`).
+        object_ids: (M,) ids; poses: (M, 4, 4) returned camera-from-object poses, metres.
+        scores: (M,) rendering score of each pose, 1 where the backend gave none.
+        time_s: the pipeline's time for the image, seconds.
+    """
+
+    scene_id: int
+    im_id: int
+    object_ids: np.ndarray
+    poses: np.ndarray
+    scores: np.ndarray
+    time_s: float
+
+
+def bop_image_ids(meta: Mapping[str, str], bag_index: int, frame_index: int) -> tuple[int, int]:
+    """(scene_id, im_id) of a bag frame in a BOP results CSV.
+
+    Args:
+        meta: the frame's ``spore.frame`` record (``BagFrame.meta``): its "scene_id" and "image_id" as ``spore
+            convert bop`` / ``convert ycbv`` write them (the scene folder / sequence, e.g. "000048", and the
+            image number).
+        bag_index: the bag's place in the run, the scene id of a frame whose "scene_id" is missing or not a
+            non-negative integer (e.g. ``spore make-bag``'s "generated-0").
+        frame_index: the frame's place in its bag, the image id of a frame without an integer "image_id".
+    """
+    def number(text: Any, default: int) -> int:
+        return int(text) if isinstance(text, str) and text.isdigit() else default
+
+    return number(meta.get("scene_id"), bag_index), number(meta.get("image_id"), frame_index)
+
+
+@dataclass
 class MethodRecord:
     """Everything measured for one method over the evaluated frames.
 
@@ -59,6 +100,7 @@ class MethodRecord:
         total_ms / refine_ms: per processed frame, milliseconds.
         rejected: {reason: frames} the pipeline refused.
         poses: (M, 4, 4) returned poses of the kept frames (``EvalRun.frames``), by frame index.
+        results: the returned poses of every refined frame, in order (for the BOP results CSV).
     """
 
     name: str
@@ -68,6 +110,7 @@ class MethodRecord:
     refine_ms: list[float] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)
     poses: dict[int, np.ndarray] = field(default_factory=dict)
+    results: list[ImageResult] = field(default_factory=list)
 
     def all_errors(self) -> PoseErrors:
         return PoseErrors.concatenate(self.errors)
@@ -101,6 +144,9 @@ def _per_class(errors: PoseErrors, registry: Mapping[int, ObjectModel]) -> dict[
         out[str(int(c))] = {"name": registry[int(c)].name, "objects": int(sel.sum()),
                             "add_auc": auc(errors.add[sel]), "ad_auc": auc(errors.ad[sel]),
                             "adi_auc": auc(errors.adi[sel])}
+        if errors.mssd is not None and errors.mspd is not None and errors.image_widths is not None:
+            out[str(int(c))].update(ar_mssd=ar_mssd(errors.mssd[sel], errors.diameters[sel]),
+                                    ar_mspd=ar_mspd(errors.mspd[sel], errors.image_widths[sel]))
     return out
 
 
@@ -112,7 +158,7 @@ def summarize_method(rec: MethodRecord, registry: Mapping[int, ObjectModel]) -> 
     if len(err.add):
         out.update(summarize(err, per_class=True))
         pooled = summarize(err, per_class=False)
-        out["pooled"] = {k: pooled[k] for k in ("add_auc", "ad_auc", "adi_auc")}
+        out["pooled"] = {k: pooled[k] for k in ("add_auc", "ad_auc", "adi_auc", "ar_mssd", "ar_mspd") if k in pooled}
         out["per_class"] = _per_class(err, registry)
     counts = {s: rec.statuses.count(s) for s in sorted(set(rec.statuses))}
     known = sum(n for s, n in counts.items() if s != "unknown")
@@ -136,8 +182,8 @@ def _frames_until_damage(bag: str | Path, errors: list[str]) -> Iterator[Any]:
 @dataclass
 class MethodFrame:
     """One method on one frame: ``rejected`` the reason the pipeline refused it ("" when it was refined), else its
-    latency (ms), the plausibility status of every returned pose, the pose errors (frames with ground truth) and
-    the (M, 4, 4) returned poses (frames kept for overlays only)."""
+    latency (ms), the plausibility status of every returned pose, the pose errors (frames with ground truth),
+    the (M, 4, 4) returned poses (frames kept for overlays only) and the poses as results CSV rows."""
 
     rejected: str = ""
     total_ms: float = 0.0
@@ -145,6 +191,7 @@ class MethodFrame:
     statuses: list[str] = field(default_factory=list)
     errors: PoseErrors | None = None
     poses: np.ndarray | None = None
+    result: ImageResult | None = None
 
 
 @dataclass
@@ -202,11 +249,11 @@ def evaluate_bag(job: EvalJob, unit: tuple[int, str]) -> BagRecord:
     keep = job.keep_frames if index < job.keep_frames else 0
     out = BagRecord(str(bag))
     decoded = 0
-    for bf in _frames_until_damage(bag, out.errors):
+    for k, bf in enumerate(_frames_until_damage(bag, out.errors)):
         if job.max_frames and decoded >= job.max_frames:
             out.truncated = True
             break
-        rec = _evaluate_frame(bf, pipelines, job.registry, keep=decoded < keep)
+        rec = _evaluate_frame(bf, pipelines, job.registry, decoded < keep, bop_image_ids(bf.meta, index, k))
         decoded += rec.decoded
         out.frames.append(rec)
     return out
@@ -297,13 +344,16 @@ def _add_frame(run: EvalRun, rec: FrameRecord, keep_frames: int) -> None:
         r.statuses.extend(m.statuses)
         if m.errors is not None:
             r.errors.append(m.errors)
+        if m.result is not None:
+            r.results.append(m.result)
         if rec.decoded and m.poses is not None and run.n_frames - 1 < keep_frames:
             r.poses[run.n_frames - 1] = m.poses
 
 
 def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int, ObjectModel],
-                    keep: bool) -> FrameRecord:
-    """One bag frame through every method's pipeline; the frame and the poses are kept when ``keep``."""
+                    keep: bool, image_ids: tuple[int, int]) -> FrameRecord:
+    """One bag frame through every method's pipeline; the frame and the poses are kept when ``keep``;
+    ``image_ids``: the frame's (scene_id, im_id) in the results CSV rows."""
     from msg_bridge.poses import pose_array_to_matrices
     from spore_ros.tools.bag_io import bag_frame_to_frame
 
@@ -329,10 +379,37 @@ def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int
         m = MethodFrame("", float(res.timings_ms.get("total", 0.0)), float(res.timings_ms.get("refine", 0.0)),
                         [getattr(p, "status", "unknown") for p in plaus] + ["unknown"] * (len(ids) - len(plaus)),
                         poses=poses if keep else None)
+        scores = np.ones(len(ids)) if res.result.scores is None else np.asarray(res.result.scores, dtype=np.float64)
+        m.result = ImageResult(*image_ids, np.asarray(ids), np.asarray(poses, dtype=np.float64),
+                               np.where(np.isfinite(scores), scores, 1.0), m.total_ms / 1000.0)
         if gt is not None and len(gt) == len(ids):
-            m.errors = pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS)
+            m.errors = pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS, K=frame.K,
+                                   image_width=frame.size[1])
         out.methods[name] = m
     return out
+
+
+def write_results_csv(rec: MethodRecord, path: str | Path) -> Path:
+    """Write ``rec``'s poses as a BOP results CSV (``scene_id,im_id,obj_id,score,R,t,time``, the format
+    bop_toolkit's ``load_bop_results`` reads; R row-major, t in mm, time the image's pipeline seconds), one row per
+    returned object pose of every refined frame; atomically (a temporary file in the same folder, renamed).
+
+    Returns ``path``.
+    """
+    from spore_core.datasets.bop_io import write_bop_results_csv
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write_bop_results_csv(tmp, [], 0)  # the header, also for a method without a refined frame
+        for scene_id, group in itertools.groupby(rec.results, key=lambda r: r.scene_id):
+            images = list(group)
+            write_bop_results_csv(tmp, [(r.im_id, r.object_ids, r.poses, r.scores) for r in images], scene_id,
+                                  [r.time_s for r in images], append=True)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
@@ -355,12 +432,13 @@ def format_table(rep: Mapping[str, Any]) -> str:
     lines = [f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
              f"{rep['frames_without_ground_truth']} without ground truth"]
     lines.append(f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
-                 f"{'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
+                 f"{'ARmssd':>6} {'ARmspd':>6} {'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
     for name, m in rep["methods"].items():
         pr = m["plausibility"]["rate"]
         lat = m["latency_ms"]["total"]
         lines.append(f"{name:<8} {_fmt(m.get('add_auc'))} {_fmt(m.get('ad_auc'))} {_fmt(m.get('adi_auc'))} "
                      f"{_fmt(m.get('ad_recall_01d'))} {_fmt(m.get('ad_recall_005d'))} {_fmt(m.get('ad_recall_002d'))} "
+                     f"{_fmt(m.get('ar_mssd'))} {_fmt(m.get('ar_mspd'))} "
                      f"{(f'{pr:7.1f}' if pr is not None else '      -')} {lat['mean']:8.1f} {lat['p90']:7.1f}")
     first = next(iter(rep["methods"].values()), {})
     if first.get("per_class"):

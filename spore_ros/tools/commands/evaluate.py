@@ -2,7 +2,8 @@
 
 Prints ADD / AD / ADI AUC (YCB-Video toolbox style, class mean, and per class), AD recalls, plausibility
 rates and latency for the initial poses and the backend; writes ``OUT/eval.json``, ``OUT/accuracy_curves.png``
-and ``OUT/overlay_<k>.png`` (initial, refined and ground-truth poses over the depth of a few frames).
+and ``OUT/overlay_<k>.png`` (initial, refined and ground-truth poses over the depth of a few frames), and each
+method's poses as a BOP results CSV, ``OUT/results_<method>.csv``.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.refine.backends import BackendError
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.eval_plots import plot_accuracy_curves, plot_pose_overlay
-    from spore_ros.tools.evaluation import evaluate_bags, format_table, report
+    from spore_ros.tools.evaluation import evaluate_bags, format_table, report, write_results_csv
 
     if args.max_frames < 0 or args.overlays < 0:
         print("spore eval: --max-frames and --overlays must be >= 0", file=sys.stderr)
@@ -80,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
             title = f"{frame.meta.get('scene_id', '')} / {frame.meta.get('image_id', k)}"
             rep["plots"].append(str(plot_pose_overlay(frame, poses, registry, args.out / f"overlay_{k}.png",
                                                       title=title)))
+    rep["results_csv"] = {n: str(write_results_csv(r, args.out / f"results_{n}.csv"))
+                          for n, r in result.methods.items()}
     json_path = args.out / "eval.json"
     json_path.write_text(json.dumps(rep, indent=1, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
     print(f"wrote {json_path} and {len(rep['plots'])} plot(s) to {args.out}")
