@@ -15,6 +15,7 @@ from typing import Any, Mapping
 from msg_bridge import contract
 from msg_bridge.outputs import MARKER_MODES
 from spore_core.refine.backends import BACKEND_NAMES
+from spore_core.refine.hypotheses import MAX_HYPOTHESES
 from spore_core.tracking import TrackingParams
 
 PACKAGE = "spore_ros"
@@ -61,9 +62,10 @@ def _specs() -> tuple[ParamSpec, ...]:
                   "against the package share dir"),
         ParamSpec("refiner.hypotheses", 1,
                   "starting poses refined per object (1 = the initial pose only); more adds its flips and quarter "
-                  "turns about the model's principal axes, refined as that many scenes, the scene chosen by "
-                  "rendering score with intersecting combinations losing (spore_core/refine/hypotheses.py); each "
-                  "one more backend call per frame", 1, 16),
+                  "turns about the model's principal axes, refined as that many scenes, the pose chosen by "
+                  "rendering score per object, a candidate intersecting the table or an object all of whose "
+                  "hypotheses agree losing (spore_core/refine/hypotheses.py); each one more backend call per frame",
+                  1, MAX_HYPOTHESES),
         ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
         ParamSpec("refiner.weights", "",
                   "safetensors weights of the learned backends ('' = those of refiner.backend_config)"),
@@ -477,11 +479,12 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
     return flatten(params)
 
 
-def tool_params(params_file: str | Path | None, backend: str | None = None, device: str | None = None) -> NodeParams:
+def tool_params(params_file: str | Path | None, backend: str | None = None, device: str | None = None,
+                hypotheses: int | None = None) -> NodeParams:
     """Node parameters for a command-line tool (``spore replay`` / ``eval`` / ``demo``): ``params_file`` (a node
     parameter file such as config/refiner.yaml, so that a bag is refined exactly as the node would; validated
     like the node's: an unknown or wrong-typed name is a ValueError naming it), then the explicit ``backend`` /
-    ``device`` on top.
+    ``device`` / ``hypotheses`` (``refiner.hypotheses``) on top.
 
     Raises:
         OSError: the file cannot be read; ValueError: invalid values.
@@ -492,4 +495,6 @@ def tool_params(params_file: str | Path | None, backend: str | None = None, devi
     overrides = {k: v for k, v in (("backend", backend), ("device", device)) if v is not None}
     if "backend" in overrides and overrides["backend"] not in BACKEND_NAMES:
         raise ValueError(f"unknown backend {backend!r}; expected one of {list(BACKEND_NAMES)}")
+    if hypotheses is not None:
+        overrides["hypotheses"] = _check(SPEC_BY_NAME["refiner.hypotheses"], hypotheses)
     return replace(p, **overrides)

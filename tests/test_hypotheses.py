@@ -1,6 +1,8 @@
 """Multi-hypothesis refinement: the hypotheses, the scene-level choice, the wrapper and its parameter."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -10,8 +12,8 @@ from hypothesis import strategies as st
 from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.refine.api import InitRefiner
-from spore_core.refine.hypotheses import (MultiHypothesisRefiner, choose_combination, hypotheses,
-                                          object_alternatives, with_hypotheses)
+from spore_core.refine.hypotheses import (HYPOTHESIS_MARGIN, MAX_HYPOTHESES, MultiHypothesisRefiner,
+                                          choose_combination, hypotheses, object_alternatives, with_hypotheses)
 from spore_core.scene.plane import plane_from_param
 
 ELL = make_object_model(1, "ell", trimesh.util.concatenate([
@@ -85,10 +87,10 @@ def _on_table(x: float, y: float, z: float = 0.04) -> np.ndarray:
     return T_CAM_TABLE @ make_pose(np.eye(3), np.array([x, y, z]))
 
 
-def test_choice_rejects_combinations_where_objects_intersect() -> None:
+def test_choice_rejects_candidates_that_intersect_the_table_or_a_fixed_object() -> None:
     models = [CUBE, CUBE]
     # (K = 2 candidates, M = 2 objects): object 0's candidate 0 overlaps object 1 by 4 cm and scores best, its
-    # candidate 1 stands apart; object 1 has one pose
+    # candidate 1 stands apart; both hypotheses of object 1 refined to one pose (fixed)
     cands = np.stack([[_on_table(0.04, 0.0), _on_table(0.0, 0.0)], [_on_table(0.2, 0.0), _on_table(0.0, 0.0)]])
     scores = np.array([[0.9, 0.8], [0.7, 0.8]])
     assert list(choose_combination(scores, cands, models, PLANE)) == [1, 0]
@@ -102,6 +104,67 @@ def test_choice_rejects_combinations_where_objects_intersect() -> None:
     # a candidate that may not be chosen is not, however it scores
     allowed = np.array([[True, True], [False, True]])  # (K, M): object 0 may not take candidate 1
     assert list(choose_combination(scores, cands, models, PLANE, allowed)) == [0, 0]
+    # object 1 left at its init by the backend (its other candidate not allowed): the detector's pose, never
+    # fitted to the depth, is no reason for object 0 to leave its best score
+    left = cands.copy()
+    left[1, 1] = _on_table(0.0, 0.2)
+    assert list(choose_combination(scores, left, models, PLANE, np.array([[True, True], [True, False]]))) == [0, 0]
+    assert list(choose_combination(scores, left, models, PLANE)) == [0, 0]  # or with a choice of its own
+
+
+def test_intersections_between_objects_with_a_choice_never_cost_a_better_score() -> None:
+    """Three cubes standing on the table, three candidates each, packed into a 12 cm square so that they often
+    overlap, random scores: every object takes its best score (rows 1.. a margin less) whatever it intersects,
+    since every other object's pose is itself a choice. In some of the cases the best-scoring combination does
+    intersect (the plausibility classes say so), where a penalty on the pair would have moved one of them."""
+    from spore_core.assessment.plausibility import evaluate_poses
+
+    rng = np.random.default_rng(0)
+    models, idx, overlapping = [CUBE] * 3, np.arange(3), 0
+    for _ in range(20):
+        xy = rng.uniform(-0.06, 0.06, size=(3, 3, 2))  # (K, M, 2) table coordinates, metres
+        cands = np.stack([[_on_table(x, y) for x, y in row] for row in xy])
+        scores = rng.uniform(0.0, 1.0, size=(3, 3))
+        by_score = np.argmax(scores - HYPOTHESIS_MARGIN * (np.arange(3) > 0)[:, None], axis=0)
+        assert list(choose_combination(scores, cands, models, PLANE)) == list(by_score)
+        overlapping += any(o.intersecting for o in evaluate_poses(models, cands[by_score, idx], PLANE).objects)
+    assert overlapping >= 5
+
+
+def test_a_wrongly_placed_neighbour_with_a_choice_does_not_push_an_object_off_its_best_pose() -> None:
+    """A generated frame of a cracker box and a mug: the box's candidates are its ground truth and its three
+    alternatives, the mug's its four hypotheses about its ground truth moved 40 % of the way to the box (a
+    detector's miss: all wrong), scored by rendering. The mug's best candidate intersects the box's ground
+    truth, and a lower-scoring alternative of the box is clear of it and of the table: penalising that pair
+    would take the alternative. The box keeps its ground truth, the mug its best score."""
+    from spore_core.assessment.plausibility import evaluate_poses
+    from spore_core.assessment.scoring import score_candidates
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
+
+    registry = ycbv_registry()
+    frame = generate_frames(registry, 1, 3, n_objects=(2, 2), object_ids=[2, 14], noise=False)[0]
+    box, mug = (int(np.nonzero(frame.object_ids == i)[0][0]) for i in (2, 14))
+    models = [registry[int(i)] for i in frame.object_ids]
+    gt = frame.gt_poses
+    centre = [gt[k, :3, :3] @ models[k].centroid + gt[k, :3, 3] for k in range(2)]
+    init = gt.copy()
+    init[mug, :3, 3] += 0.4 * (centre[box] - centre[mug])
+    cands = hypotheses(init, models, 4)  # (K = 4, M = 2, 4, 4); the box's candidate 0 is its ground truth
+    scores = score_candidates(frame, models, cands)
+    plane = frame.meta["plane_cam"]
+    mug_best = int(np.argmax(scores[:, mug] - HYPOTHESIS_MARGIN * (np.arange(4) > 0)))
+
+    def intersect(box_k: int, mug_k: int) -> bool:
+        pair = np.zeros_like(gt)
+        pair[box], pair[mug] = cands[box_k, box], cands[mug_k, mug]
+        return any(o.intersecting for o in evaluate_poses(models, pair, plane).objects)
+
+    assert int(np.argmax(scores[:, box])) == 0 and scores[0, box] > scores[1:, box].max() + 0.3
+    assert intersect(0, mug_best)  # the mug's best candidate intersects the box's ground truth
+    assert any(not intersect(k, m) for k in range(1, 4) for m in range(4))  # a way out for the box
+    choice = choose_combination(scores, cands, models, plane)
+    assert choice[box] == 0 and choice[mug] == mug_best
 
 
 def test_one_hypothesis_is_the_backend_itself_and_unrefined_objects_keep_their_init() -> None:
@@ -149,9 +212,53 @@ def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_pa
     assert isinstance(pipe.refiner, MultiHypothesisRefiner) and pipe.refiner.k == 3
     assert pipe.refiner.name == "init_mh"
     assert type(make_pipeline(tool_params(None), "n", registry=registry).refiner) is not MultiHypothesisRefiner
+    assert tool_params(path, hypotheses=2).hypotheses == 2  # a tool's --hypotheses wins over the file
+    with pytest.raises(ValueError, match="refiner.hypotheses"):
+        tool_params(None, hypotheses=MAX_HYPOTHESES + 1)
     path.write_text("/**:\n  ros__parameters:\n    refiner: {hypotheses: 0}\n")
     with pytest.raises(ValueError, match="refiner.hypotheses"):
         tool_params(path)
+
+
+DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
+
+
+def test_replay_and_eval_refine_k_hypotheses_and_name_the_method_as_the_benchmark(tmp_path, capsys) -> None:
+    """``--hypotheses 2`` reaches the pipeline of `spore replay` (its diagnostics name the refiner icp_mh) and
+    of `spore eval` (the method icp_mh next to init); without it the backend is the backend itself."""
+    import json
+
+    from msg_bridge.diagnostics import diagnostics_to_dicts
+    from spore_ros.tools.bag_io import iter_messages
+    from spore_ros.tools.cli import main
+
+    out = tmp_path / "out.mcap"
+    assert main(["replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp", "--hypotheses", "2",
+                 "--max-frames", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "backend icp_mh" in text and any(ln.split()[:1] == ["icp_mh"] for ln in text.splitlines())
+    diags = [diagnostics_to_dicts(m.msg) for m in iter_messages(out, ["/diagnostics"])]
+    assert diags and all(d[0]["values"]["backend"] == "icp_mh" for d in diags)
+    assert main(["eval", str(DEMO_BAG), "--backend", "icp", "--hypotheses", "2", "--max-frames", "1",
+                 "--overlays", "0", "--out", str(tmp_path / "ev")]) == 0
+    assert set(json.loads((tmp_path / "ev" / "eval.json").read_text())["methods"]) == {"init", "icp_mh"}
+    assert main(["eval", str(DEMO_BAG), "--backend", "init", "--max-frames", "1", "--overlays", "0",
+                 "--out", str(tmp_path / "ev1")]) == 0
+    assert set(json.loads((tmp_path / "ev1" / "eval.json").read_text())["methods"]) == {"init"}
+
+
+@pytest.mark.parametrize("command", ["replay", "eval"])
+@pytest.mark.parametrize("value", ["0", "-2", str(MAX_HYPOTHESES + 1), "two"])
+def test_replay_and_eval_refuse_hypothesis_counts_out_of_range(command, value, tmp_path, capsys) -> None:
+    from spore_ros.tools.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([command, str(DEMO_BAG), "--out", str(tmp_path / "o.mcap"), "--hypotheses", value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"spore {command}: error: argument --hypotheses: expected an integer in "
+                       f"[1, {MAX_HYPOTHESES}], got '{value}'")
+    assert not (tmp_path / "o.mcap").exists()
 
 
 def test_the_hypothesis_scenes_share_the_observation_and_give_the_poses_of_separate_calls(monkeypatch) -> None:

@@ -5,10 +5,11 @@ the rendering score with physical plausibility as the scene term.
 
 1. **Hypotheses** (:func:`hypotheses`): per object the initial pose, then the poses a depth image can tell from it
    by a gross rotation about the model's principal axes through its centroid: 180-degree flips that are not
-   symmetries of its class, then quarter turns that are not (:func:`spore_core.objects.symmetry.distinct_axis_rotations`,
-   each rotation once up to the object's symmetries). An object with fewer than K - 1 of them fills the rest with
-   its initial pose. These are the tail of a real detector's init: flips (PoseCNN confuses the ends of
-   near-symmetric objects) and lying-versus-standing confusions.
+   symmetries of its class, then quarter turns that are not
+   (:func:`spore_core.objects.symmetry.distinct_axis_rotations`, each rotation once up to the object's symmetries).
+   An object with fewer than K - 1 of them fills the rest with its initial pose. These are the tail of a real
+   detector's init: flips (PoseCNN confuses the ends of near-symmetric objects) and lying-versus-standing
+   confusions.
 2. **Refinement** (:class:`MultiHypothesisRefiner`): hypothesis set k (the k-th hypothesis of every object) is one
    scene, refined by the wrapped backend as a whole, so the learned backend's surface-distance channel sees a
    consistent scene. The K scenes are K calls of the backend on the same observation
@@ -17,14 +18,17 @@ the rendering score with physical plausibility as the scene term.
    is evaluated (the chosen combination is judged once, by :func:`spore_core.refine.frame_refine.refine_frame`).
 3. **Choice** (:func:`choose_combination`): every candidate (K per object) is scored by rendering
    (:func:`spore_core.assessment.scoring.score_candidates`: the scores the backend returned with its poses, else
-   one call for all); the combination maximises
-   ``sum of scores - INTERSECTION_PENALTY x (objects that intersect the table or another object)``, where a
-   hypothesis other than the init counts ``HYPOTHESIS_MARGIN`` less (ties keep the detector's pose). The
-   penalty exceeds any score difference (scores lie in [0, 1]), so a combination in which objects intersect loses
-   against any in which they do not. Search: start from the best-scoring candidate of every object, then best
-   improvement by one object's switch at a time until none improves (coordinate ascent; intersections of
-   candidate pairs are computed once and cached). Objects the backend did not refine keep hypothesis 0 (their
-   initial pose), as with one hypothesis.
+   one call for all); every object takes the candidate of the highest ``score - INTERSECTION_PENALTY x
+   (intersects the table or a fixed object)``, where a hypothesis other than the init counts
+   ``HYPOTHESIS_MARGIN`` less (ties keep the detector's pose). A fixed object is one whose hypotheses all
+   refined to one pose: every start agrees on it and it is in every combination, so an intersection with it, as
+   with the observed table, is the candidate's own doing. The penalty exceeds any score difference (scores lie
+   in [0, 1]), so such a candidate loses against any that is clear of them. An object with a choice, or one the
+   backend left at its init (the detector's pose, never fitted to the depth), penalises no other: its pose may
+   be the wrong one, and a wrongly placed neighbour would otherwise push an object off its best-scoring pose (a
+   YCB-V cracker box that intersected a neighbour at its init and after every refinement was flipped to a pose
+   scoring 0.48-0.64 over the one at 0.86). With the pair terms confined to fixed objects the choice is one per
+   object. Objects the backend did not refine keep hypothesis 0 (their initial pose), as with one hypothesis.
 """
 from __future__ import annotations
 
@@ -44,7 +48,7 @@ from spore_core.refine.api import RefineResult, Refiner
 DEFAULT_HYPOTHESES = 4
 #: largest ``refiner.hypotheses``: each hypothesis is one more backend call per frame
 MAX_HYPOTHESES = 16
-#: score cost of one intersecting object in the choice; > 1 = the largest score difference of one object
+#: score cost of a candidate that intersects the table or a fixed object; > 1 = the largest score difference
 INTERSECTION_PENALTY = 2.0
 #: score an alternative hypothesis must gain over the initial pose's to be chosen: the init carries what the
 #: detector saw (texture), which a depth rendering cannot tell between symmetric equivalents; without it ties
@@ -91,66 +95,49 @@ def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
             and float(np.rad2deg(rotation_angle(a[:3, :3].T @ b[:3, :3]))) < SAME_POSE_DEG)
 
 
-class _Intersections:
-    """Whether object i under candidate a intersects the table, or object j under candidate b (cached)."""
+def _intersecting(models: Sequence[ObjectModel], candidates: np.ndarray, ok: np.ndarray, fixed: np.ndarray,
+                  plane: np.ndarray | None, eps: float) -> np.ndarray:
+    """(K, M) bool: candidate a of object i intersects the table, or (i with a choice) the candidate 0 of a
+    ``fixed`` object, by more than ``eps`` metres; False where ``ok`` is False.
 
-    def __init__(self, models: Sequence[ObjectModel], candidates: np.ndarray, plane: np.ndarray | None,
-                 eps: float) -> None:
-        from spore_core.assessment.plausibility import sample_model_points
+    Args:
+        models: the M objects; candidates: (K, M, 4, 4) camera-from-object poses, metres; ok: (K, M) bool
+            candidates that may be chosen; fixed: (M,) bool objects whose one candidate is candidate 0;
+            plane: (4,) camera-frame table plane ``[n, d]`` or None.
+    """
+    from spore_core.assessment.plausibility import sample_model_points
+    from spore_core.scene.surface_distance import scene_contacts
 
-        self.models, self.P, self.eps = models, candidates, eps
-        self.pts = np.stack([sample_model_points(models, P, CHOICE_POINTS) for P in candidates])  # (K, M, n, 3)
-        if plane is None:
-            self.table = np.zeros(candidates.shape[:2], dtype=bool)
-        else:
-            n = np.asarray(plane[:3], dtype=np.float64)
-            height = self.pts @ (n / np.linalg.norm(n)) + plane[3] / np.linalg.norm(n)
-            self.table = (height < -eps).any(axis=-1)  # (K, M)
-        ctr = 0.5 * (self.pts.min(axis=2) + self.pts.max(axis=2))  # (K, M, 3) bounding spheres
-        self.ctr, self.rad = ctr, np.linalg.norm(self.pts - ctr[:, :, None], axis=-1).max(axis=-1)
-        self.cache: dict[tuple[int, int, int, int], tuple[bool, bool]] = {}
-
-    def pair(self, i: int, a: int, j: int, b: int) -> tuple[bool, bool]:
-        """(i intersects j, j intersects i) under candidates a of i and b of j."""
-        key = (i, a, j, b)
-        if key not in self.cache:
-            from spore_core.scene.surface_distance import scene_contacts
-
-            gap = np.linalg.norm(self.ctr[a, i] - self.ctr[b, j]) - self.rad[a, i] - self.rad[b, j]
-            if gap > 2.0 * self.eps:
-                hit = (False, False)
-            else:
-                sc = scene_contacts(np.stack([self.pts[a, i], self.pts[b, j]]), [self.models[i], self.models[j]],
-                                    np.stack([self.P[a, i], self.P[b, j]]), None, eps=self.eps,
-                                    cutoff_m=2.0 * self.eps)
-                hit = tuple(bool(x) for x in (sc.object_distance < -self.eps).any(axis=1))
-            self.cache[key] = hit
-            self.cache[(j, b, i, a)] = (hit[1], hit[0])
-        return self.cache[key]
-
-    def count(self, choice: np.ndarray) -> int:
-        """Objects of the combination ``choice`` (M,) that intersect the table or another object."""
-        M = len(choice)
-        hit = self.table[choice, np.arange(M)].copy()
-        for i in range(M):
-            for j in range(i + 1, M):
-                hi, hj = self.pair(i, int(choice[i]), j, int(choice[j]))
-                hit[i] |= hi
-                hit[j] |= hj
-        return int(hit.sum())
+    pts = np.stack([sample_model_points(models, P, CHOICE_POINTS) for P in candidates])  # (K, M, n, 3)
+    hit = np.zeros(ok.shape, dtype=bool)
+    if plane is not None:
+        n = np.asarray(plane[:3], dtype=np.float64)
+        height = pts @ (n / np.linalg.norm(n)) + plane[3] / np.linalg.norm(n)
+        hit = (height < -eps).any(axis=-1)
+    ctr = 0.5 * (pts.min(axis=2) + pts.max(axis=2))  # (K, M, 3) bounding spheres
+    rad = np.linalg.norm(pts - ctr[:, :, None], axis=-1).max(axis=-1)
+    for a, i in zip(*np.nonzero(ok & (ok.sum(axis=0) > 1))):  # one candidate: its flag is in every combination
+        for j in np.nonzero(fixed)[0]:
+            if hit[a, i] or np.linalg.norm(ctr[a, i] - ctr[0, j]) - rad[a, i] - rad[0, j] > 2.0 * eps:
+                continue
+            sc = scene_contacts(np.stack([pts[a, i], pts[0, j]]), [models[i], models[j]],
+                                np.stack([candidates[a, i], candidates[0, j]]), None, eps=eps, cutoff_m=2.0 * eps)
+            hit[a, i] = bool((sc.object_distance < -eps).any())
+    return hit & ok
 
 
 def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Sequence[ObjectModel],
                        plane: np.ndarray | None, allowed: np.ndarray | None = None, *,
-                       eps: float | None = None, max_rounds: int = 32) -> np.ndarray:
+                       eps: float | None = None) -> np.ndarray:
     """(M,) candidate index per object of the best combination (see the module docstring).
 
     Args:
-        scores: (K, M) rendering scores in [0, 1] (rows 1.. count :data:`HYPOTHESIS_MARGIN` less); candidates: (K, M, 4, 4) camera-from-object poses, metres.
+        scores: (K, M) rendering scores in [0, 1] (rows 1.. count :data:`HYPOTHESIS_MARGIN` less);
+            candidates: (K, M, 4, 4) camera-from-object poses, metres.
         models: the M objects; plane: (4,) camera-frame table plane ``[n, d]`` or None (objects only).
-        allowed: (K, M) bool candidates that may be chosen (None = all); candidate 0 always may.
+        allowed: (K, M) bool candidates that may be chosen (None = all); candidate 0 always may, an object
+            with no other is one the backend left at its init.
         eps: intersection depth, metres (default: the plausibility classes' contact tolerance).
-        max_rounds: bound on the switches (each strictly improves the objective).
     """
     from spore_core.scene.surface_distance import DEFAULT_EPS_M
 
@@ -159,34 +146,15 @@ def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Seque
     S[1:] -= HYPOTHESIS_MARGIN
     ok = np.ones((K, M), bool) if allowed is None else np.asarray(allowed, bool).copy()
     ok[0] = True
+    refined = ok[1:].any(axis=0)  # (M,) hypotheses beyond the init were refined (not left at the init)
     for i in range(M):  # a candidate equal to an earlier one of the same object adds nothing
         for a in range(1, K):
             ok[a, i] &= not any(ok[b, i] and _same_pose(candidates[a, i], candidates[b, i]) for b in range(a))
-    choice = np.argmax(np.where(ok, S, -np.inf), axis=0)
-    if M == 0 or ok.sum() == M:
-        return choice
-    inter = _Intersections(models, np.asarray(candidates, dtype=np.float64), plane,
-                           DEFAULT_EPS_M if eps is None else eps)
-
-    def objective(c: np.ndarray) -> float:
-        return float(S[c, np.arange(M)].sum()) - INTERSECTION_PENALTY * inter.count(c)
-
-    best = objective(choice)
-    for _ in range(max_rounds):
-        trial_best, trial = best, None
-        for i in range(M):
-            for a in np.nonzero(ok[:, i])[0]:
-                if a == choice[i]:
-                    continue
-                c = choice.copy()
-                c[i] = a
-                value = objective(c)
-                if value > trial_best + 1e-12:
-                    trial_best, trial = value, c
-        if trial is None:
-            break
-        best, choice = trial_best, trial
-    return choice
+    if M > 0 and ok.sum() > M:
+        fixed = refined & (ok.sum(axis=0) == 1)  # every hypothesis refined to one pose
+        S -= INTERSECTION_PENALTY * _intersecting(models, np.asarray(candidates, dtype=np.float64), ok, fixed,
+                                                  plane, DEFAULT_EPS_M if eps is None else eps)
+    return np.argmax(np.where(ok, S, -np.inf), axis=0)
 
 
 @dataclass
@@ -204,7 +172,7 @@ class MultiHypothesisRefiner:
     def __post_init__(self) -> None:
         if not 2 <= self.k <= MAX_HYPOTHESES:
             raise ValueError(f"MultiHypothesisRefiner needs k in [2, {MAX_HYPOTHESES}], got {self.k}")
-        self.name = f"{getattr(self.base, 'name', '?')}_mh"
+        self.name = method_name(str(getattr(self.base, "name", "?")), self.k)
         self._scenes = _without_plausibility(self.base)
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
@@ -262,6 +230,12 @@ def _fit_plane(frame: Frame) -> np.ndarray | None:
 
     fit = fit_plane(frame.depth, frame.K, frame.labels, 0)
     return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
+
+
+def method_name(backend: str, k: int) -> str:
+    """The name of backend ``backend`` refining ``k`` hypotheses per object: its own for 1, else with "_mh" (the
+    ``*_mh`` rows of ``bench/refine.py``, :attr:`MultiHypothesisRefiner.name`)."""
+    return backend if int(k) == 1 else f"{backend}_mh"
 
 
 def with_hypotheses(backend: Refiner, k: int) -> Refiner:

@@ -239,11 +239,9 @@ def evaluate_bag(job: EvalJob, unit: tuple[int, str]) -> BagRecord:
     frames are among them unless one of those bags has no decodable frame).
 
     The unit of :func:`evaluate_bags`, run here or as a Ray task: it depends only on ``job`` and ``unit``."""
-    from dataclasses import replace
-
     from spore_ros.pipeline import make_pipeline
 
-    pipelines = {n: make_pipeline(replace(job.params, backend=n), NODE_NAME, registry=job.registry)
+    pipelines = {n: make_pipeline(_method_params(job.params, n), NODE_NAME, registry=job.registry)
                  for n in job.methods}
     index, bag = unit
     keep = job.keep_frames if index < job.keep_frames else 0
@@ -274,8 +272,9 @@ def evaluate_bags(
         bags: MCAP files as written by ``spore convert`` / ``spore make-bag``.
         registry: id -> model of every object in the bags.
         params: node parameters (:class:`spore_ros.params.NodeParams`: backend, its settings file, device,
-            limits) the frames are refined with, exactly as the node would; a backend name takes the node's
-            defaults for the rest ("init" alone evaluates only "init").
+            limits, hypotheses) the frames are refined with, exactly as the node would; a backend name takes the
+            node's defaults for the rest ("init" alone evaluates only "init"). The method is named as the
+            benchmark's rows (``spore_icp_mh`` with 2 or more hypotheses); "init" always takes one.
         max_frames: stop after this many frames over all bags (0 = all).
         keep_frames: keep the first this many frames and their poses (for overlays; the rest are dropped so
             that a whole test set never sits in memory).
@@ -286,13 +285,15 @@ def evaluate_bags(
     Raises:
         ``spore_core.refine.backends.BackendError``; ValueError (a settings file that cannot be found).
     """
+    from spore_core.refine.hypotheses import method_name
     from spore_ros.params import tool_params
 
     if max_frames < 0 or keep_frames < 0:
         raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
     if isinstance(params, str):
         params = tool_params(None, params)
-    names = (METHOD_INIT,) + ((params.backend,) if params.backend != METHOD_INIT else ())
+    names = (METHOD_INIT,) + ((method_name(params.backend, params.hypotheses),) if params.backend != METHOD_INIT
+                              else ())
     run = EvalRun({n: MethodRecord(n) for n in names}, [], [str(b) for b in bags])
     t0 = time.perf_counter()
     job = EvalJob(registry, params, names, max_frames, keep_frames)
@@ -303,14 +304,20 @@ def evaluate_bags(
     return run
 
 
-def _make_pipelines_or_raise(job: EvalJob) -> None:
-    """Build the pipelines once here, so that a bad backend or settings file fails before any bag is read."""
+def _method_params(params: Any, name: str) -> Any:
+    """The node parameters of method ``name`` of an evaluation of ``params``: "init" the initial poses as they
+    came (backend init, one hypothesis), the other method the backend and hypotheses of ``params``."""
     from dataclasses import replace
 
+    return replace(params, backend=METHOD_INIT, hypotheses=1) if name == METHOD_INIT else params
+
+
+def _make_pipelines_or_raise(job: EvalJob) -> None:
+    """Build the pipelines once here, so that a bad backend or settings file fails before any bag is read."""
     from spore_ros.pipeline import make_pipeline
 
     for n in job.methods:
-        make_pipeline(replace(job.params, backend=n), NODE_NAME, registry=job.registry)
+        make_pipeline(_method_params(job.params, n), NODE_NAME, registry=job.registry)
 
 
 def merge_bag_records(run: EvalRun, records: Iterable[BagRecord], max_frames: int = 0, keep_frames: int = 3) -> None:

@@ -8,16 +8,34 @@ from typing import Any
 
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--backend``, ``--params``, ``--device`` and ``--objects``: how a tool refines, as the node would."""
+    """``--backend``, ``--hypotheses``, ``--params``, ``--device`` and ``--objects``: how a tool refines, as the
+    node would."""
     from spore_core.refine.backends import BACKEND_NAMES
 
     parser.add_argument("--backend", choices=BACKEND_NAMES, default=None,
                         help="refinement backend (default: refiner.backend of --params, else the node's default)")
+    parser.add_argument("--hypotheses", type=hypothesis_count, default=None, metavar="K",
+                        help="starting poses refined per object, as the node's refiner.hypotheses (default: that of "
+                             "--params, else 1); K >= 2 names the method <backend>_mh, as bench/refine.py's rows")
     parser.add_argument("--params", type=Path, default=None,
                         help="ROS parameter file of the node, e.g. config/refiner.yaml (unknown names are errors)")
     parser.add_argument("--device", default=None, help="torch device of the learned backends (default cpu)")
     parser.add_argument("--objects", default="ycbv",
                         help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
+
+
+def hypothesis_count(text: str) -> int:
+    """``--hypotheses K``: an integer in [1, MAX_HYPOTHESES] (:mod:`spore_core.refine.hypotheses`), else an
+    argparse error naming the range."""
+    from spore_core.refine.hypotheses import MAX_HYPOTHESES
+
+    try:
+        k = int(text)
+    except ValueError:
+        k = 0  # refused below, with the range
+    if not 1 <= k <= MAX_HYPOTHESES:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, {MAX_HYPOTHESES}], got {text!r}")
+    return k
 
 
 #: ``--event`` choices: :data:`spore_core.synthesis.sequence.EVENTS` (not imported here: it loads pybullet)
@@ -39,7 +57,7 @@ def tool_params(tool: str, args: argparse.Namespace) -> Any:
     from spore_ros.params import tool_params as read
 
     try:
-        return read(args.params, args.backend, args.device)
+        return read(args.params, args.backend, args.device, args.hypotheses)
     except (OSError, ValueError) as err:
         print(f"spore {tool}: cannot use --params {args.params}: {err}", file=sys.stderr)
         return None

@@ -41,13 +41,14 @@ def run(args: argparse.Namespace) -> int:
     from msg_bridge.contract import NODE_NAME
     from msg_bridge.types import rosbags_types
     from spore_core.refine.backends import BackendError
+    from spore_core.refine.hypotheses import method_name
     from spore_ros.pipeline import make_pipeline
     from spore_ros.tools.bag_io import BagError, read_metadata
 
     params = tool_params("replay", args)
     if params is None:
         return 2
-    backend_name = params.backend
+    backend_name = method_name(params.backend, params.hypotheses)  # e.g. spore_icp_mh with --hypotheses 4
     try:
         metadata = read_metadata(args.bag)
     except BagError as err:
