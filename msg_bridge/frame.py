@@ -4,9 +4,11 @@ Every check of the input contract is here, and each failure is one :class:`spore
 with a stable reason code (missing_*, bad_stamp, stamp_out_of_order, frame_mismatch, the image / camera-info /
 pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info` and :mod:`msg_bridge.poses`,
 size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object registry does not know are
-not a rejection: the refinement passes those objects through, flagged. Every message text derived from the
-input is bounded (:func:`ids_text`). Messages are read by attribute only: rclpy, ``rosbags`` and ``mcap_ros2``
-messages alike.
+not a rejection: the refinement passes those objects through, flagged. Mask values in the clutter range
+(:data:`spore_core.frame.CLUTTER_LABEL_BASE` to ``CLUTTER_LABEL_MAX``, 32768..65535) are observed clutter,
+objects without an initial pose: they take no pose, are not object ids and count against no limit. Every
+message text derived from the input is bounded (:func:`ids_text`). Messages are read by attribute only: rclpy,
+``rosbags`` and ``mcap_ros2`` messages alike.
 """
 from __future__ import annotations
 
@@ -101,7 +103,8 @@ def _decode_images(depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
     return depth, labels, K
 
 
-mask_ids = label_ids  #: (M,) ascending non-zero ids of a label image (:func:`spore_core.frame.label_ids`)
+#: (M,) ascending object ids of a label image, clutter left out (:func:`spore_core.frame.label_ids`)
+mask_ids = label_ids
 
 
 def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
@@ -152,8 +155,10 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
 
     Args:
         depth_msg: sensor_msgs/Image 16UC1 (millimetres) or 32FC1 (metres); info_msg: sensor_msgs/CameraInfo;
-        mask_msg: sensor_msgs/Image label image (pixel value = object id, 0 = background);
-        poses_msg: geometry_msgs/PoseArray of camera-from-object poses, one per mask id in ascending id order.
+        mask_msg: sensor_msgs/Image label image (pixel value = object id, 0 = background, 32768..65535 =
+            clutter: :data:`spore_core.frame.CLUTTER_LABEL_BASE`);
+        poses_msg: geometry_msgs/PoseArray of camera-from-object poses, one per mask (object) id in ascending id
+            order; clutter takes none.
         max_pixels: largest accepted width x height of an image.
         max_objects: most object ids accepted in the mask.
         not_before_ns: reject a depth stamp older than this (``stamp_out_of_order``); None = no check.

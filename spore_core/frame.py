@@ -11,6 +11,16 @@ import numpy as np
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
 YCBV_SIZE = (480, 640)  # (height, width)
 
+#: Label values from CLUTTER_LABEL_BASE to CLUTTER_LABEL_MAX (the upper half of a 16-bit mask) mark observed
+#: *clutter*: pixels of an object that stands in the scene but has no initial pose (a missed detection, an object
+#: outside the registry). ``CLUTTER_LABEL_BASE + k`` is the clutter of object id k, ``CLUTTER_LABEL_BASE`` alone
+#: clutter of no known id. Clutter is not background (the table plane is fitted without it) and not an object
+#: (nothing refines or reports it); its observed depth is an obstacle of the objects' plausibility
+#: (:mod:`spore_core.scene.clutter`). Object ids are therefore below CLUTTER_LABEL_BASE (a registry holds no
+#: other); 32-bit labels above CLUTTER_LABEL_MAX stay object ids, unknown to every registry.
+CLUTTER_LABEL_BASE = 0x8000
+CLUTTER_LABEL_MAX = 0xFFFF
+
 
 @dataclass(frozen=True)
 class PrefetchedNormals:
@@ -29,8 +39,9 @@ class Frame:
     Attributes:
         depth: (H, W) float32 depth in metres; 0 means no measurement (NaN/inf are mapped to 0 by readers).
         K: (3, 3) float64 pinhole intrinsics of the depth camera, pixels (:func:`backproject_pixels`).
-        labels: (H, W) integer label image, pixel value = object id, 0 = background.
-        object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array).
+        labels: (H, W) integer label image, pixel value = object id, 0 = background, values in the clutter
+            range (:data:`CLUTTER_LABEL_BASE`) = observed clutter (:attr:`clutter_ids`, :meth:`with_clutter`).
+        object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array); never clutter.
         init_poses: (M, 4, 4) float64 initial poses ``T_cam_obj`` (camera from object, the optical frame
             ``frame_id``), translation in metres.
         gt_poses: (M, 4, 4) ground-truth ``T_cam_obj`` when known, else None.
@@ -111,6 +122,21 @@ class Frame:
             entry = self._memo[key] = (self.depth, self.labels, self.K, make())
         return entry[3]
 
+    @property
+    def clutter_ids(self) -> np.ndarray:
+        """(C,) ascending object ids of the clutter the labels hold (:func:`clutter_ids`; 0 = of no known id)."""
+        return clutter_ids(self.labels)
+
+    def with_clutter(self, ids: Sequence[int]) -> Frame:
+        """This observation with the objects ``ids`` turned into clutter: their pixels relabelled
+        (:func:`clutter_labels`), their entries (poses, ground truth, visible fraction) removed; depth and K are
+        shared."""
+        ids = np.asarray(ids, dtype=np.int64)
+        out = self.subset(~np.isin(self.object_ids, ids))
+        out.labels = clutter_labels(self.labels, ids)
+        out._pixels = out._memo = None
+        return out
+
     def object_mask(self, obj_id: int) -> np.ndarray:
         """(H, W) bool mask of the pixels labelled ``obj_id`` (valid depth or not)."""
         return self.labels == obj_id
@@ -154,10 +180,41 @@ class Frame:
 
 
 def label_ids(labels: np.ndarray) -> np.ndarray:
-    """(M,) ascending non-zero ids of an (H, W) label image, int64 (the unique values of the labelled pixels only:
-    the background is most of an image, and sorting it costs more than everything else)."""
+    """(M,) ascending object ids of an (H, W) label image, int64: its non-zero values outside the clutter range
+    (:data:`CLUTTER_LABEL_BASE`). The unique values of the labelled pixels only: the background is most of an
+    image, and sorting it costs more than everything else."""
     labels = np.asarray(labels)
-    return np.unique(labels[labels != 0]).astype(np.int64)
+    ids = np.unique(labels[labels != 0]).astype(np.int64)
+    return ids[~is_clutter(ids)]
+
+
+def is_clutter(labels: np.ndarray) -> np.ndarray:
+    """(...) bool: label values in the clutter range [:data:`CLUTTER_LABEL_BASE`, :data:`CLUTTER_LABEL_MAX`]."""
+    labels = np.asarray(labels)
+    return (labels >= CLUTTER_LABEL_BASE) & (labels <= CLUTTER_LABEL_MAX)
+
+
+def clutter_ids(labels: np.ndarray) -> np.ndarray:
+    """(C,) ascending object ids (int64) of the clutter an (H, W) label image holds: label - CLUTTER_LABEL_BASE
+    (0 for clutter of no known id)."""
+    labels = np.asarray(labels)
+    values = np.unique(labels[labels >= CLUTTER_LABEL_BASE]).astype(np.int64)
+    return values[is_clutter(values)] - CLUTTER_LABEL_BASE
+
+
+def clutter_labels(labels: np.ndarray, ids: Sequence[int]) -> np.ndarray:
+    """A copy of the (H, W) label image with the pixels of objects ``ids`` relabelled as their clutter
+    (``CLUTTER_LABEL_BASE + id``), in a dtype that holds the clutter range (int32 for narrower ones)."""
+    labels = np.asarray(labels)
+    ids = np.asarray(ids, dtype=np.int64)
+    if np.any((ids <= 0) | (ids >= CLUTTER_LABEL_BASE)):
+        raise ValueError(f"clutter object ids must be in [1, {CLUTTER_LABEL_BASE}), got {ids.tolist()}")
+    wide = np.issubdtype(labels.dtype, np.integer) and np.iinfo(labels.dtype).max >= CLUTTER_LABEL_MAX
+    dtype = labels.dtype if wide else np.int32
+    out = labels.astype(dtype, copy=True)
+    hit = np.isin(labels, ids)
+    out[hit] += CLUTTER_LABEL_BASE
+    return out
 
 
 def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ STAMP_KINDS = ("forward", "forward", "forward", "same", "backward", "zero", "bad
 FLAVOURS = ("rosbags", "rclpy")
 
 #: ids the mask may hold that the YCB-V registry does not know (0 is background)
-FOREIGN_IDS = (22, 99, 255, 1000, 65535)
+FOREIGN_IDS = (22, 99, 255, 1000, 32767)
 
 
 @dataclass(frozen=True)

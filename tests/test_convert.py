@@ -1,6 +1,6 @@
 """Converters to MCAP: tiny YCB-Video and BOP folders written from generated frames (rotations as imprecise as
 in real files), converted, read back and replayed; inits from PoseCNN files, a results CSV or seeded
-perturbation; missing and low-score detections; resume; bad input."""
+perturbation; missing (kept as clutter, skipped or refused) and low-score detections; resume; bad input."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from spore_core.datasets.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
-from spore_core.frame import Frame
+from spore_core.frame import CLUTTER_LABEL_BASE, Frame
 from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
 from spore_core.geometry import matrix_to_quaternion, project_to_so3, quaternion_to_matrix
 from spore_ros.tools.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
@@ -306,10 +306,11 @@ def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame
                          np.stack([far, f.init_poses[1], f.init_poses[2], f.init_poses[0]]), [0.05, 0.9, 0.08, 0.7])
     res = tmp_path / "res"
     with pytest.raises(ConvertError, match=rf"frame 0001/000001: .*000001.mat has no pose for objects \[{a}\] "
-                                           r"\(--missing-init skip"):
-        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False)
+                                           r"\(--missing-init keep"):
+        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, missing_init="error")
     with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}, {c}\]; 2 instance\(s\) below the minimum"):
-        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, min_score=0.1)
+        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, min_score=0.1,
+                     missing_init="error")
     for min_score, dropped in ((None, [a]), (0.1, [a, c])):
         out = tmp_path / f"skip_{min_score}"
         rep = convert_ycbv(data, out, registry=registry, posecnn_dir=res, progress=False, missing_init="skip",
@@ -341,12 +342,46 @@ def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame
     write_bop_results_csv(tmp_path / "r.csv", [(0, f.object_ids[1:], f.init_poses[1:])], 1, decimals=6)
     with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}\]"):
         convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
-                    progress=False)
+                    progress=False, missing_init="error")
     rep = convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
                       progress=False, missing_init="skip")
     assert rep.objects_without_init == 1 and 1e-7 < rep.rotation_deviation < 1e-5  # 6 decimals of R
     with pytest.raises(ValueError, match="missing_init must be one of"):
         convert_bop(tmp_path / "bop", tmp_path / "o5", registry=registry, missing_init="drop")
+
+
+def test_missed_detections_stay_in_the_masks_as_clutter_by_default(frames: list[Frame], registry, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture) -> None:
+    """The default --missing-init keep: an object the results miss keeps its pixels (relabelled clutter), has no
+    pose and no ground truth in the bag, and is counted; a dataset label image holding clutter values is refused."""
+    f = frames[0]
+    a = int(f.object_ids[0])
+    data, _ = _ycbv_folder(tmp_path, [f], posecnn=False)
+    write_posecnn_result(tmp_path / "res" / "0001" / "000001.mat", f.object_ids[1:], f.init_poses[1:])
+    for format_, src, init in (("ycbv", data, ["--posecnn", str(tmp_path / "res")]), ("bop", None, None)):
+        if format_ == "bop":
+            write_bop_scene(tmp_path / "bop" / "000001", [f])
+            write_bop_results_csv(tmp_path / "r.csv", [(0, f.object_ids[1:], f.init_poses[1:])], 1, decimals=9)
+            src, init = tmp_path / "bop", ["--results", str(tmp_path / "r.csv")]
+        out = tmp_path / f"keep_{format_}"
+        assert main(["convert", format_, str(src), "--out", str(out), *init, "--no-progress"]) == 0
+        assert "1 objects without initial pose kept as clutter (written)" in capsys.readouterr().out
+        (bag,) = out.glob("*.mcap")
+        (back,) = _bag_frames(bag)
+        assert back.object_ids.tolist() == f.object_ids[1:].tolist() and back.clutter_ids.tolist() == [a]
+        np.testing.assert_array_equal(back.labels, np.where(f.labels == a, CLUTTER_LABEL_BASE + a, f.labels))
+        assert np.count_nonzero(back.labels == 0) == np.count_nonzero(f.labels == 0)  # no pixel became background
+        assert len(back.init_poses) == len(back.gt_poses) == len(f.object_ids) - 1
+        np.testing.assert_allclose(back.gt_poses, so3(f.gt_poses[1:]), rtol=0, atol=ATOL)
+        entry = json.loads((out / MANIFEST).read_text())["scenes"][bag.stem]
+        assert entry["objects_without_init"] == 1 and entry["options"]["missing_init"] == "keep"
+        assert read_metadata(bag)["spore.bag"][0]["missing_init"] == "keep"
+    # the clutter range is the bags' own: a dataset's label image may not hold it
+    clash = Frame(depth=f.depth, K=f.K, labels=np.where(f.labels == a, CLUTTER_LABEL_BASE, f.labels),
+                  object_ids=f.object_ids[1:], init_poses=f.init_poses[1:], gt_poses=f.gt_poses[1:])
+    write_bop_scene(tmp_path / "clash" / "000001", [clash])
+    with pytest.raises(ConvertError, match="reserved for clutter"):
+        convert_bop(tmp_path / "clash", tmp_path / "o_clash", registry=registry, progress=False)
 
 
 def test_rotation_beyond_tolerance_is_a_clear_error(frames: list[Frame], registry, tmp_path: Path) -> None:

@@ -159,11 +159,12 @@ def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.Captu
     bags = tmp_path / "bags" / "ycbv_test"
     convert = ["convert", "ycbv", str(lay.data), "--out", str(bags), "--keyframes", str(lay.keyframes),
                "--posecnn", str(lay.posecnn), "--objects", str(lay.models), "--no-progress"]
-    # without --missing-init skip, the missed object stops the conversion, naming the frame and the result file
-    assert main(convert) == 1
+    # with --missing-init error, the missed object stops the conversion, naming the frame and the result file
+    assert main(convert + ["--missing-init", "error"]) == 1
     err = capsys.readouterr().err
-    assert "0049/000001" in err and "000002.mat has no pose for objects" in err and "--missing-init skip" in err
-    assert main(convert + ["--missing-init", "skip", "--min-score", str(MIN_SCORE)]) == 0
+    assert "0049/000001" in err and "000002.mat has no pose for objects" in err and "--missing-init keep" in err
+    # by default it stays in its frame as clutter
+    assert main(convert + ["--min-score", str(MIN_SCORE)]) == 0
     assert "4 frames in 2 bag(s)" in capsys.readouterr().out
     manifest = json.loads((bags / "manifest.json").read_text())
     assert sum(e["objects_without_init"] for e in manifest["scenes"].values()) == lay.without_init == 2
@@ -185,6 +186,7 @@ def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.Captu
 
     direct = direct_init_auc(lay, model_io.load_registry(lay.models))
     assert rep["frames"] == 4 and init["objects_with_gt"] == sum(len(ids) for ids, _, _ in lay.kept.values())
+    assert rep["objects_without_init"] == lay.without_init  # the missed objects: clutter, not scored
     for k in ("add_auc", "ad_auc", "adi_auc"):
         assert init[k] == pytest.approx(direct[k], abs=1e-4), k  # bags hold the projected poses: 1e-6 apart
     print(f"init AUC direct {direct['add_auc']:.4f} / {direct['ad_auc']:.4f} / {direct['adi_auc']:.4f}, via eval "

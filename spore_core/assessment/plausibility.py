@@ -1,12 +1,13 @@
 """Scene-level physical plausibility of object poses (SporeAgent's intersecting / floating / stable classes).
 
 Per object, from the scene distances of its model samples under its pose (:mod:`spore_core.scene.surface_distance`):
-- intersecting: any point deeper than eps inside the table or another object;
+- intersecting: any point deeper than eps inside the table, another object or the observed clutter (objects
+  without a pose, :mod:`spore_core.scene.clutter`);
 - floating: no point in contact (|d| < eps);
 - feasible: neither;
 - stable: feasible, and the centre of mass (the mesh's volume centroid) projected along gravity lies inside the
   2-D convex hull of the supported points, in the plane frame; a supported point is in contact with the table
-  or an upward-facing object surface *and faces it* (normals anti-parallel within 20 deg, see
+  or an upward-facing object (or clutter) surface *and faces it* (normals anti-parallel within 20 deg, see
   :func:`spore_core.scene.surface_distance.scene_contacts`);
 - plausible: feasible and stable.
 Without a plausible supporting plane there is no gravity, so every object is "unknown" (flags None).
@@ -22,6 +23,7 @@ from scipy.spatial import ConvexHull, QhullError
 from spore_core.frame import Frame
 from spore_core.scene.plane import PlaneFit, as_plane_fit, fit_plane, plane_basis
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
+from spore_core.scene.clutter import ClutterSurface, clutter_surface
 from spore_core.scene.surface_distance import DEFAULT_EPS_M, scene_contacts
 
 STATUSES = ("intersecting", "floating", "unstable", "plausible", "unknown")
@@ -152,6 +154,7 @@ def evaluate_poses(
     *,
     eps: float = DEFAULT_EPS_M,
     n_points: int = DEFAULT_N_POINTS,
+    clutter: ClutterSurface | None = None,
     **contact_kwargs,
 ) -> FramePlausibility:
     """Classify M object poses against a plane (see the module docstring).
@@ -160,6 +163,8 @@ def evaluate_poses(
         models: the M objects; poses: (M, 4, 4) camera-from-object, metres.
         plane: a :class:`PlaneFit`, a (4,) plane (taken as given), or None / a failed fit -> all "unknown".
         eps: contact tolerance, metres; n_points: model samples per object.
+        clutter: the observed clutter of the frame (:func:`spore_core.scene.clutter.clutter_surface`), an
+            obstacle as the other objects are, or None.
         contact_kwargs: forwarded to :func:`spore_core.scene.surface_distance.scene_contacts` (k, quorum, cutoff_m,
             support_angle_deg).
     """
@@ -177,7 +182,7 @@ def evaluate_poses(
     pts, nrm = sample_model_points(models, poses, n_points, with_normals=True)
     # the classes only look at |d| < eps, so farther object distances need not be exact
     contact_kwargs.setdefault("cutoff_m", 2.0 * eps)
-    sc = scene_contacts(pts, models, poses, fit.plane, eps=eps, normals=nrm, **contact_kwargs)
+    sc = scene_contacts(pts, models, poses, fit.plane, eps=eps, normals=nrm, clutter=clutter, **contact_kwargs)
     basis = plane_basis(fit.plane)  # (2, 3): projecting along the normal = along gravity
     records = []
     for i, m in enumerate(models):
@@ -223,9 +228,11 @@ def evaluate_frame(
     **contact_kwargs,
 ) -> FramePlausibility:
     """Plausibility of ``poses`` (M, 4, 4) of ``frame.object_ids``; the plane is fitted on the frame when None.
+    The frame's clutter (labels in the clutter range, :data:`spore_core.frame.CLUTTER_LABEL_BASE`) is excluded
+    from the plane fit and is an obstacle through its observed depth (:mod:`spore_core.scene.clutter`).
 
     Args:
-        frame: the observation (depth, K, labels used for the plane fit).
+        frame: the observation (depth, K, labels used for the plane fit and the clutter).
         registry: the object models.
         poses: (M, 4, 4) camera-from-object poses in ``frame.object_ids`` order, metres.
         plane: a given plane (:class:`PlaneFit` or (4,) array), or None to RANSAC it on the background.
@@ -236,4 +243,5 @@ def evaluate_frame(
     models = [registry[int(i)] for i in frame.object_ids]
     if plane is None:
         plane = fit_plane(frame.depth, frame.K, frame.labels, seed)
-    return evaluate_poses(models, poses, plane, eps=eps, n_points=n_points, **contact_kwargs)
+    clutter = frame.memo("clutter_surface", lambda: clutter_surface(frame.depth, frame.K, frame.labels))
+    return evaluate_poses(models, poses, plane, eps=eps, n_points=n_points, clutter=clutter, **contact_kwargs)

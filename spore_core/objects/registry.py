@@ -140,8 +140,15 @@ class ObjectRegistry(Mapping[int, ObjectModel]):
         return len(self.models)
 
     def add(self, model: ObjectModel) -> None:
+        """Add ``model``; its id must be new and below :data:`spore_core.frame.CLUTTER_LABEL_BASE` (larger mask
+        values are clutter, never an object's)."""
+        from spore_core.frame import CLUTTER_LABEL_BASE
+
         if model.id in self.models:
             raise ValueError(f"duplicate object id {model.id}")
+        if model.id >= CLUTTER_LABEL_BASE:
+            raise ValueError(f"object id {model.id} is not below {CLUTTER_LABEL_BASE} (mask values from there on "
+                             "are clutter)")
         self.models[model.id] = model
 
     def by_name(self, name: str) -> ObjectModel:

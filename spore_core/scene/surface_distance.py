@@ -3,8 +3,9 @@
 For a point x of object i and another object j, the k nearest surface samples y_1..y_k of j (with outward normals
 n_1..n_k) decide: x is inside j when more than ``quorum * k`` of them satisfy ``n . (y - x) > 0`` (x lies behind
 their tangent planes). The distance magnitude is that to the nearest sample, negative inside. The plane distance is
-the height ``n_p . x + d``. The scene distance is the minimum over the plane and all other objects; it is the
-policy's 7th observation channel and what the plausibility classes are built on.
+the height ``n_p . x + d``. The scene distance is the minimum over the plane and all other objects (and, for
+the plausibility classes, the observed clutter of :mod:`spore_core.scene.clutter`); it is the policy's 7th
+observation channel (objects and plane only) and what the plausibility classes are built on.
 
 Two implementations of this rule exist, for two different jobs (tests/test_surface_distance.py checks they agree):
 - here, :func:`scene_contacts` / :func:`surface_distance`: numpy float64 + scipy k-d trees (one per model, built
@@ -24,12 +25,15 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from spore_core.objects.registry import ObjectModel
+
+if TYPE_CHECKING:
+    from spore_core.scene.clutter import ClutterSurface
 
 DEFAULT_K = 10
 DEFAULT_QUORUM = 0.8
@@ -57,9 +61,10 @@ class SceneContacts:
     Attributes:
         distance: (M, N) signed distance to the scene (min over plane and other objects), metres.
         plane_distance: (M, N) signed height above the plane, metres (+inf without a plane).
-        object_distance: (M, N) min signed distance to the other objects, metres (+inf when none is near).
-        supported: (M, N) bool: in contact (|d| < eps) with the plane, or with another object whose k nearest
-            normals point against gravity by the quorum.
+        object_distance: (M, N) min signed distance to the other objects and the observed clutter, metres (+inf
+            when none is near).
+        supported: (M, N) bool: in contact (|d| < eps) with the plane, or with another object (or the clutter)
+            whose k nearest normals point against gravity by the quorum.
         eps: the contact tolerance used, metres.
     """
 
@@ -108,6 +113,7 @@ def scene_contacts(
     support_angle_deg: float = DEFAULT_SUPPORT_ANGLE_DEG,
     object_support_angle_deg: float | None = None,
     edge_band_m: float = DEFAULT_EDGE_BAND_M,
+    clutter: ClutterSurface | None = None,
 ) -> SceneContacts:
     """Scene distances and support of every query point (numpy / k-d tree path).
 
@@ -137,6 +143,8 @@ def scene_contacts(
         object_support_angle_deg: the same test against the mean normal of the supporting object's neighbours,
             or None to skip it (the default: object surfaces are sampled every few mm and often curved, so
             their local normals are too noisy for it; the up-quorum alone decides, as in the reference).
+        clutter: the observed surface of objects without a pose (:mod:`spore_core.scene.clutter`), one more
+            obstacle within ``cutoff_m`` (inside by its own rule, supporting by the up-quorum), or None.
     """
     points, poses = _check_inputs(points, models, poses)
     if k < 1 or not 0.0 <= quorum < 1.0 or eps <= 0:
@@ -204,6 +212,11 @@ def scene_contacts(
                 mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
                 ok &= np.einsum("nc,nc->n", normals[qi, pi] @ R, mean_n) < -cos_obj
             supported[qi[ok], pi[ok]] = True
+    if clutter is not None and M * N:
+        d_clu, up_clu = clutter.contacts(points.reshape(-1, 3), n_up, k=k, need=need, cutoff_m=cutoff_m)
+        d_clu, up_clu = d_clu.reshape(M, N), up_clu.reshape(M, N)
+        d_obj = np.minimum(d_obj, d_clu)
+        supported |= up_clu & (np.abs(d_clu) < eps)
     distance = np.minimum(d_plane, d_obj)
     return SceneContacts(distance=distance, plane_distance=d_plane, object_distance=d_obj, supported=supported, eps=eps)
 

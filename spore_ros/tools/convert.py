@@ -17,8 +17,10 @@ Depth goes into the bag as 16UC1 millimetres when that is lossless, else as 32FC
 0.1 mm steps), so the bag's depth equals the dataset's depth PNG / factor exactly.
 
 Results files (PoseCNN ``.mat``, BOP CSV) are real detector output: several instances of an object (the
-highest-scoring one at or above ``min_score`` is kept) and missing objects, which ``missing_init`` "error"
-(the default) reports and "skip" drops from their frame (their mask pixels become background), counted.
+highest-scoring one at or above ``min_score`` is kept) and missing objects. ``missing_init`` "keep" (the default)
+keeps a missing object in its frame as clutter (:data:`spore_core.frame.CLUTTER_LABEL_BASE` + its id in the masks:
+not background, not refined, no pose or ground truth in the bag), "skip" drops it (its mask pixels become
+background) and "error" stops the conversion; kept or dropped, they are counted.
 
 Rotations are projected onto SO(3) once, where they are read (:mod:`spore_core.datasets.pose_files`); the
 largest deviation of a scene's rotations from the projected ones is in its manifest entry and the bag's
@@ -46,7 +48,14 @@ import numpy as np
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, read_bop_scene
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION, Estimates
 from spore_core.distributed import RayTarget, map_units
-from spore_core.frame import Frame, label_ids
+from spore_core.frame import (
+    CLUTTER_LABEL_BASE,
+    CLUTTER_LABEL_MAX,
+    Frame,
+    clutter_labels,
+    is_clutter,
+    label_ids,
+)
 from spore_core.synthesis.init_error import sample_init_poses
 from spore_core.objects.registry import ObjectModel
 from spore_core.datasets.ycbv_io import (
@@ -66,8 +75,9 @@ BASE_STAMP_NS = 1_700_000_000 * 1_000_000_000
 FRAME_PERIOD_NS = 100_000_000
 #: largest |pose difference| tolerated by the read-back check (quaternion round trip, float64)
 POSE_ATOL = 1e-9
-#: what to do with an object the init source (results file) has no pose for: stop, or drop it from its frame
-MISSING_INIT = ("error", "skip")
+#: what to do with an object the init source (results file) has no pose for: keep it in its frame as clutter (the
+#: default), drop it from its frame (its pixels made background), or stop
+MISSING_INIT = ("keep", "skip", "error")
 
 
 class ConvertError(ValueError):
@@ -84,7 +94,7 @@ class SceneReport:
         bag: the bag path, "" when nothing was written (every frame skipped).
         frames: frames written; skipped: the error message of each frame left out (``skip_bad``).
         dropped_objects: annotated objects without a label pixel, dropped from their frames.
-        objects_without_init: objects the results file has no pose for, dropped (``missing_init`` "skip").
+        objects_without_init: objects the results file has no pose for (kept as clutter or dropped).
         rotation_deviation: largest deviation of the rotations read (ground truth and inits) from SO(3).
         resumed: True when the manifest already had the scene complete (nothing rewritten).
     """
@@ -182,14 +192,21 @@ def _keep_visible(frame: Frame) -> int:
     return _keep_objects(frame, np.array([int(o) in present for o in frame.object_ids], dtype=bool))
 
 
-def _drop_objects(frame: Frame, ids: Sequence[int]) -> int:
-    """Drop objects ``ids`` from the frame (in place), their label pixels made background; returns the count."""
-    gone = np.isin(frame.labels, np.asarray(ids, dtype=np.int64))
-    frame.labels = np.where(gone, 0, frame.labels).astype(np.asarray(frame.labels).dtype)
+def _drop_objects(frame: Frame, ids: Sequence[int], as_clutter: bool) -> int:
+    """Drop objects ``ids`` from the frame (in place), their label pixels made clutter (``as_clutter``) or
+    background; returns the count."""
+    if as_clutter:
+        frame.labels = clutter_labels(frame.labels, ids)
+    else:
+        gone = np.isin(frame.labels, np.asarray(ids, dtype=np.int64))
+        frame.labels = np.where(gone, 0, frame.labels).astype(np.asarray(frame.labels).dtype)
     return _keep_objects(frame, ~np.isin(frame.object_ids, np.asarray(ids, dtype=np.int64)))
 
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
+    if is_clutter(frame.labels).any():
+        raise ConvertError(f"{where}: label image holds values in [{CLUTTER_LABEL_BASE}, {CLUTTER_LABEL_MAX}], "
+                           "reserved for clutter (objects without an initial pose)")
     posed = set(int(i) for i in frame.object_ids)
     in_labels = set(label_ids(frame.labels).tolist())
     if known is not None:
@@ -457,11 +474,11 @@ def _models_of(frame: Frame, registry: Mapping[int, ObjectModel] | None, where: 
 
 
 def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
-                   lookup: Callable[[Frame, str, int], Estimates | None], missing_init: str = "error"
+                   lookup: Callable[[Frame, str, int], Estimates | None], missing_init: str = "keep"
                    ) -> InitFunction:
-    """``init_for(frame, scene, index)``: sets the frame's ``init_poses`` and ``meta["init_source"]`` (dropping
-    objects without an estimate when ``missing_init`` is "skip"); returns (rotation deviation of the estimates,
-    objects dropped)."""
+    """``init_for(frame, scene, index)``: sets the frame's ``init_poses`` and ``meta["init_source"]`` (objects
+    without an estimate made clutter with ``missing_init`` "keep", dropped with "skip"); returns (rotation
+    deviation of the estimates, objects without an estimate)."""
 
     def init_for(frame: Frame, scene: str, index: int) -> tuple[float, int]:
         where = f"scene {scene} frame {frame.meta.get('frame_name') or frame.meta.get('image_id', index)}"
@@ -476,8 +493,9 @@ def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
         if missing and missing_init == "error":
             low = f"; {est.below_min_score} instance(s) below the minimum score ignored" if est.below_min_score else ""
             raise ConvertError(f"{where}: {est.source or init.describe()} has no pose for objects {missing}{low} "
-                               "(--missing-init skip drops such objects from their frames)")
-        dropped = _drop_objects(frame, missing) if missing else 0
+                               "(--missing-init keep keeps such objects in their frames as clutter, skip drops "
+                               "them)")
+        dropped = _drop_objects(frame, missing, missing_init == "keep") if missing else 0
         ids = [int(i) for i in frame.object_ids]
         frame.init_poses = np.stack([est.poses[i] for i in ids]) if ids else np.zeros((0, 4, 4))
         return est.deviation, dropped
@@ -516,7 +534,7 @@ def convert_ycbv(
     skip_bad: bool = False,
     progress: bool = True,
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
-    missing_init: str = "error",
+    missing_init: str = "keep",
     min_score: float | None = None,
     ray: RayTarget | None = None,
 ) -> ConvertReport:
@@ -531,8 +549,8 @@ def convert_ycbv(
         seed: seed of perturbed inits (used when neither results source is given).
         skip_bad: skip and count bad frames instead of raising.
         max_frames_per_bag: longer sequences are split into parts (``<seq>_part<k>.mcap``).
-        missing_init: an object the results have no pose for: "error" (raise) or "skip" (dropped from its
-            frame, its label pixels made background, counted).
+        missing_init: an object the results have no pose for: "keep" (kept in its frame as clutter), "skip"
+            (dropped, its label pixels made background) or "error" (raise); see the module docstring.
         min_score: results instances scoring below it are ignored (None: none is).
         ray: a :class:`spore_core.distributed.RayTarget`: one Ray task per bag (on a file system the workers
             share), the same bags byte for byte and the same manifest; None: here, one after the other.
@@ -635,7 +653,7 @@ def convert_bop(
     progress: bool = True,
     dataset: str = "bop",
     max_frames_per_bag: int = MAX_FRAMES_PER_BAG,
-    missing_init: str = "error",
+    missing_init: str = "keep",
     min_score: float | None = None,
     ray: RayTarget | None = None,
 ) -> ConvertReport:

@@ -16,6 +16,10 @@ Numbers (all percent except latency):
 - ``plausibility``: share of objects whose returned pose is physically plausible among those with a known
   status (a plane was found), and the count per status.
 - ``latency_ms``: the pipeline's total per frame (decode, refine, plausibility) and the refine stage alone.
+
+Objects without an initial pose (clutter in the masks, :data:`spore_core.frame.CLUTTER_LABEL_BASE`: a detector's
+misses kept by ``spore convert``) are not refined and have no ground-truth pose in the bag, so they are not
+scored (not a refinement failure); the report counts them (``objects_without_init``).
 """
 from __future__ import annotations
 
@@ -125,6 +129,7 @@ class EvalRun:
     bags: list[str]
     n_frames: int = 0
     n_without_gt: int = 0
+    n_without_init: int = 0  # clutter objects (no initial pose) in the decoded frames
     wall_s: float = 0.0
     errors: list[str] = field(default_factory=list)  # BagError messages of damaged bags (frames before kept)
 
@@ -197,11 +202,13 @@ class MethodFrame:
 @dataclass
 class FrameRecord:
     """One bag frame through every method; ``decoded`` False for a frame that could not be decoded (it counts as
-    rejected only), ``frame`` the decoded frame when kept for overlays."""
+    rejected only), ``frame`` the decoded frame when kept for overlays, ``without_init`` its objects without an
+    initial pose (clutter)."""
 
     methods: dict[str, MethodFrame]
     decoded: bool = False
     frame: Frame | None = None
+    without_init: int = 0
 
     @property
     def has_gt(self) -> bool:
@@ -341,6 +348,7 @@ def _add_frame(run: EvalRun, rec: FrameRecord, keep_frames: int) -> None:
         if k < keep_frames and rec.frame is not None:
             run.frames.append(rec.frame)
         run.n_without_gt += not rec.has_gt
+        run.n_without_init += rec.without_init
     for name, m in rec.methods.items():
         r = run.methods[name]
         if m.rejected:
@@ -368,7 +376,8 @@ def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int
         frame = bag_frame_to_frame(bf) if bf.complete else None
     except ValueError:  # undecodable images / poses: the pipelines below say why
         frame = None
-    out = FrameRecord({}, decoded=frame is not None, frame=frame if keep else None)
+    out = FrameRecord({}, decoded=frame is not None, frame=frame if keep else None,
+                      without_init=0 if frame is None else len(frame.clutter_ids))
     if frame is None:
         for name, pipe in pipelines.items():
             res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
@@ -425,6 +434,7 @@ def report(run: EvalRun, registry: Mapping[int, ObjectModel]) -> dict[str, Any]:
         "bags": run.bags,
         "frames": run.n_frames,
         "frames_without_ground_truth": run.n_without_gt,
+        "objects_without_init": run.n_without_init,
         "wall_s": run.wall_s,
         "methods": {n: summarize_method(r, registry) for n, r in run.methods.items()},
     }
@@ -437,7 +447,8 @@ def _fmt(value: Any) -> str:
 def format_table(rep: Mapping[str, Any]) -> str:
     """Human-readable summary of :func:`report` output (one row per method, then per-class AD AUC)."""
     lines = [f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
-             f"{rep['frames_without_ground_truth']} without ground truth"]
+             f"{rep['frames_without_ground_truth']} without ground truth, "
+             f"{rep.get('objects_without_init', 0)} objects without initial pose (not scored)"]
     lines.append(f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
                  f"{'ARmssd':>6} {'ARmspd':>6} {'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
     for name, m in rep["methods"].items():

@@ -28,10 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ycbv: keyframe list (<seq>/<frame> per line, e.g. image_sets/keyframe.txt): only "
                              "these frames, and PoseCNN results numbered by its lines")
     parser.add_argument("--results", type=Path, default=None, help="BOP results CSV with the initial poses")
-    parser.add_argument("--missing-init", choices=("error", "skip"), default="error",
-                        help="an object the results (--posecnn / --results) have no pose for: stop with an error "
-                             "(default), or skip it: dropped from its frame, its mask pixels made background, "
-                             "counted in the manifest")
+    parser.add_argument("--missing-init", choices=("keep", "skip", "error"), default="keep",
+                        help="an object the results (--posecnn / --results) have no pose for: keep it in its "
+                             "frame as clutter (default: its mask pixels labelled 32768 + id, an obstacle the "
+                             "refiner does not refine and eval does not score), skip it (dropped from its frame, "
+                             "its mask pixels made background) or stop with an error; counted in the manifest")
     parser.add_argument("--min-score", type=float, default=None,
                         help="ignore results instances scoring below this (of several instances of an object the "
                              "highest-scoring one is kept)")
@@ -86,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         state = "already complete" if s.resumed else ("written" if s.bag else "nothing to write")
         extra = f", {len(s.skipped)} skipped" if s.skipped else ""
         extra += f", {s.dropped_objects} unseen objects dropped" if s.dropped_objects else ""
-        extra += f", {s.objects_without_init} objects without initial pose dropped" if s.objects_without_init else ""
+        kept = "kept as clutter" if args.missing_init == "keep" else "dropped"
+        extra += f", {s.objects_without_init} objects without initial pose {kept}" if s.objects_without_init else ""
         print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
         for msg in s.skipped[:5]:
             print(f"    skipped: {msg}")
