@@ -3,7 +3,9 @@
 The two replays run as separate processes with different hash seeds and thread counts, so that nothing that
 varies between runs (dict order of hashed keys, thread scheduling in BLAS / torch reductions) can leak into
 the poses. Parametrised over the backends available at collection time: icp always, spore once its
-weights ship (a separate test insists on them as soon as the learned backend module exists).
+weights ship (a separate test insists on them as soon as the learned backend module exists). With a YCB-Video
+models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag is the same
+but for the timings on /diagnostics.
 """
 from __future__ import annotations
 
@@ -15,12 +17,16 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from spore_ros.tools.bag_io import OUTPUT_TOPICS
+from spore_ros.tools.bag_io import OUTPUT_TOPICS, iter_messages
+from test_model_io import write_points_only_models
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_BAG = ROOT / "bags" / "demo.mcap"
-SPORE_MODULE = ROOT / "spore_core" / "spore_refiner.py"
+SPORE_MODULE = ROOT / "spore_core" / "agent" / "refiner.py"
 MAX_FRAMES = 2
+#: objects of the demo bag's first frame (the points-only replay refines that frame alone)
+FIRST_FRAME_IDS = [4, 5, 7, 8, 11, 18]
+DIAGNOSTICS = OUTPUT_TOPICS["/diagnostics"]
 
 
 def _spore_weights() -> Path | None:
@@ -39,10 +45,10 @@ def available_backends() -> list[str]:
     return backends
 
 
-def _replay(out: Path, backend: str, hash_seed: str, threads: str) -> None:
+def _replay(out: Path, backend: str, hash_seed: str, threads: str, *extra: str, frames: int = MAX_FRAMES) -> None:
     env = dict(os.environ, PYTHONHASHSEED=hash_seed, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
     cmd = [sys.executable, "-c", "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
-           "replay", str(DEMO_BAG), "--out", str(out), "--backend", backend, "--max-frames", str(MAX_FRAMES)]
+           "replay", str(DEMO_BAG), "--out", str(out), "--backend", backend, "--max-frames", str(frames), *extra]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
@@ -65,6 +71,38 @@ def test_replaying_twice_gives_byte_identical_refined_poses(tmp_path, backend):
     assert [t for t, _ in pa] == [t for t, _ in pb]
     for (t, x), (_, y) in zip(pa, pb):
         assert x == y, f"refined poses of frame {t} differ between two replays ({backend})"
+
+
+def _output_bag(path: Path) -> list[tuple[str, int, object]]:
+    """(topic, log time ns, content) of every message of ``path`` in file order: the raw CDR bytes, except on
+    /diagnostics, whose statuses are taken without their wall-clock values (``ms_*`` keys)."""
+    out: list[tuple[str, int, object]] = []
+    with open(path, "rb") as fh:
+        raw = [(ch.topic, m.log_time, bytes(m.data))
+               for _, ch, m in make_reader(fh).iter_messages(log_time_order=False)]
+    diagnostics = iter(iter_messages(path, [DIAGNOSTICS]))
+    for topic, t, data in raw:
+        if topic == DIAGNOSTICS:
+            msg = next(diagnostics).msg
+            data = [(s.level, s.name, s.message, s.hardware_id,
+                     [(v.key, v.value) for v in s.values if not v.key.startswith("ms_")]) for s in msg.status]
+        out.append((topic, t, data))
+    return out
+
+
+@pytest.mark.slow
+def test_replaying_twice_with_points_only_models_gives_the_same_bag(tmp_path):
+    """Every replay meshes the points.xyz models itself (Poisson reconstruction): both must get the same
+    meshes, hence the same refined poses, markers and detections."""
+    models = write_points_only_models(tmp_path / "models", FIRST_FRAME_IDS)
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    _replay(a, "icp", "3", "1", "--objects", str(models), frames=1)
+    _replay(b, "icp", "54321", "2", "--objects", str(models), frames=1)
+    ma, mb = _output_bag(a), _output_bag(b)
+    assert {t for t, _, _ in ma} >= {OUTPUT_TOPICS[k] for k in ("refined_poses", "/diagnostics", "refined_markers")}
+    assert [(t, s) for t, s, _ in ma] == [(t, s) for t, s, _ in mb]
+    for (topic, t, x), (_, _, y) in zip(ma, mb):
+        assert x == y, f"{topic} at {t} differs between two replays with points-only models"
 
 
 def test_refined_poses_bytes_change_when_the_poses_do(tmp_path):

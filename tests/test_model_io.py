@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +16,7 @@ from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
 from spore_core.geometry import axis_angle_to_matrix
+from spore_core.objects import model_io
 from spore_core.objects.model_io import (
     bop_symmetry_transforms,
     load_bop_models,
@@ -21,9 +26,28 @@ from spore_core.objects.model_io import (
     write_bop_models,
 )
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.objects.ycbv_models import ycbv_registry
+from spore_core.objects.ycbv_models import YCBV_NAMES, ycbv_registry
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def egg_points(n: int = 2500, seed: int = 1) -> tuple[np.ndarray, trimesh.Trimesh]:
+    """(n, 3) points (metres, 6 decimals as a points.xyz holds them) evenly on an egg-like closed surface, and
+    the surface."""
+    blob = trimesh.creation.icosphere(subdivisions=3)
+    blob.apply_scale((0.045, 0.035, 0.03))
+    pts, _ = trimesh.sample.sample_surface_even(blob, n, seed=seed)
+    return np.round(pts, 6), blob
+
+
+def write_points_only_models(folder: Path, ids: list[int], stride: int = 4) -> Path:
+    """A YCB-Video models folder of ``<name>/points.xyz`` only (metres, 6 decimals): every ``stride``-th surface
+    sample of the stand-in of each id (:func:`ycbv_registry`). Returns ``folder``."""
+    stand_ins = ycbv_registry()
+    for i in ids:
+        (folder / YCBV_NAMES[i]).mkdir(parents=True)
+        np.savetxt(folder / YCBV_NAMES[i] / "points.xyz", stand_ins[i].points[::stride], fmt="%.6f")
+    return folder
 
 
 def match_transforms(a: np.ndarray, b: np.ndarray, atol: float) -> bool:
@@ -143,9 +167,7 @@ def test_ycbv_loader_textured_obj_and_points_only(tmp_path):
     (tmp_path / "003_cracker_box").mkdir()
     (tmp_path / "003_cracker_box" / "textured.obj").write_text("\n".join(lines) + "\n")
     # an egg-like closed surface known only through a point sample (metres), as points.xyz
-    blob = trimesh.creation.icosphere(subdivisions=3)
-    blob.apply_scale((0.045, 0.035, 0.03))
-    pts, _ = trimesh.sample.sample_surface_even(blob, 2500, seed=1)
+    pts, blob = egg_points()
     (tmp_path / "011_banana").mkdir()
     np.savetxt(tmp_path / "011_banana" / "points.xyz", pts, fmt="%.6f")
     (tmp_path / "not_an_object").mkdir()
@@ -173,6 +195,68 @@ def test_ycbv_loader_textured_obj_and_points_only(tmp_path):
 def test_mesh_from_points_rejects_bad_shapes(shape):
     with pytest.raises(ValueError, match="points"):
         mesh_from_points(np.zeros(shape))
+
+
+#: meshes points.npy in a fresh process and saves its vertices and faces (argv: points.npy, out.npz, Open3D threads)
+MESH_IN_A_PROCESS = """
+import sys
+import numpy as np
+import open3d as o3d
+from spore_core.objects.model_io import mesh_from_points
+if int(sys.argv[3]):
+    o3d.utility.set_max_threads(int(sys.argv[3]))
+mesh = mesh_from_points(np.load(sys.argv[1]))
+np.savez(sys.argv[2], vertices=mesh.vertices, faces=mesh.faces)
+"""
+
+
+def test_mesh_from_points_is_byte_identical_in_other_processes_and_thread_settings(tmp_path):
+    pts, blob = egg_points(1500, seed=4)
+    np.save(tmp_path / "points.npy", pts)
+    meshes = []
+    for k, (omp, hash_seed, o3d_threads) in enumerate([("1", "1", 1), ("2", "987", 0)]):
+        env = dict(os.environ, OMP_NUM_THREADS=omp, MKL_NUM_THREADS=omp, PYTHONHASHSEED=hash_seed)
+        out = tmp_path / f"mesh{k}.npz"
+        done = subprocess.run([sys.executable, "-c", MESH_IN_A_PROCESS, str(tmp_path / "points.npy"), str(out),
+                               str(o3d_threads)], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        meshes.append(np.load(out))
+    a, b = meshes
+    assert len(a["faces"]) > 1000 and np.abs(blob.nearest.signed_distance(a["vertices"])).max() < 0.003
+    for key in ("vertices", "faces"):
+        assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+        assert a[key].tobytes() == b[key].tobytes(), f"{key} differ between two processes"
+
+
+def test_meshes_from_points_are_cached_by_content(tmp_path, monkeypatch):
+    calls = []
+    poisson = model_io._poisson_mesh
+
+    def counted(points, depth):
+        calls.append(len(points))
+        return poisson(points, depth)
+
+    monkeypatch.setattr(model_io, "_POINT_MESHES", OrderedDict())
+    monkeypatch.setattr(model_io, "_poisson_mesh", counted)
+    pts, _ = egg_points(800, seed=2)
+    first = mesh_from_points(pts)
+    assert mesh_from_points(pts.copy()) is first and len(calls) == 1  # equal points, another array: no meshing
+    other = mesh_from_points(pts[:-1])
+    assert other is not first and len(calls) == 2
+    assert mesh_from_points(pts, poisson_depth=6) is not first and len(calls) == 3
+
+    write_points_only_models(tmp_path, [1, 21])
+    reg = load_ycbv_models(tmp_path)
+    assert len(calls) == 5
+    again = load_ycbv_models(tmp_path)
+    assert len(calls) == 5 and all(again[i].mesh is reg[i].mesh for i in (1, 21))
+
+    monkeypatch.setattr(model_io, "MAX_CACHED_POINT_MESHES", 1)  # the oldest is dropped, then made again
+    mesh_from_points(pts[:-2])
+    assert len(model_io._POINT_MESHES) == 1 and len(calls) == 6
+    remade = mesh_from_points(pts)
+    assert remade is not first and len(calls) == 7
+    assert remade.vertices.tobytes() == first.vertices.tobytes() and remade.faces.tobytes() == first.faces.tobytes()
 
 
 # ------------------------------------------------------------------------------------------------------ YAML

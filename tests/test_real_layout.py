@@ -30,6 +30,7 @@ from spore_core.objects.ycbv_models import YCBV_NAMES, ycbv_registry
 from spore_core.synthesis.scene_gen import generate_scene_frames
 from spore_ros.tools.bag_io import iter_messages, read_metadata
 from spore_ros.tools.cli import main
+from test_model_io import write_points_only_models
 from test_ycbv_io import imprecise, orthonormality_error
 
 #: object sets of the real test videos 0048 and 0049, frames per sequence
@@ -106,9 +107,7 @@ def build_real_layout(root: Path, seed: int = 48) -> RealLayout:
             keys.append(key)
     lay.keyframes.parent.mkdir(parents=True)
     lay.keyframes.write_text("".join(f"{k}\n" for k in keys))
-    for i in sorted({i for ids, _ in SEQUENCES.values() for i in ids}):
-        (lay.models / YCBV_NAMES[i]).mkdir(parents=True)
-        np.savetxt(lay.models / YCBV_NAMES[i] / "points.xyz", stand_ins[i].points[::4], fmt="%.6f")
+    write_points_only_models(lay.models, sorted({i for ids, _ in SEQUENCES.values() for i in ids}))
     return lay
 
 
@@ -134,26 +133,7 @@ def test_files_look_like_the_real_ones(tmp_path: Path) -> None:
     assert len(lay.keyframes.read_text().splitlines()) == 4 and NOT_A_KEYFRAME not in lay.keyframes.read_text()
 
 
-@pytest.fixture
-def one_registry_load(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every ``--objects`` of the commands and the direct computation share one load of a models folder:
-    meshes reconstructed from points.xyz (Open3D Poisson) differ slightly from load to load, which moves the
-    AUCs by a few 1e-3 points, more than the conversion may; and one load instead of four saves ~10 s."""
-    from spore_core.objects import model_io
-
-    loaded: dict[str, object] = {}
-    load = model_io.load_registry
-
-    def load_once(spec, *args, **kw):
-        if str(spec) not in loaded:
-            loaded[str(spec)] = load(spec, *args, **kw)
-        return loaded[str(spec)]
-
-    monkeypatch.setattr(model_io, "load_registry", load_once)
-
-
 @pytest.mark.slow
-@pytest.mark.usefixtures("one_registry_load")
 def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     lay = build_real_layout(tmp_path)
     bags = tmp_path / "bags" / "ycbv_test"

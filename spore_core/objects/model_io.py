@@ -5,7 +5,9 @@ Units are always explicit: BOP models are in millimetres, YCB-Video models in me
 """
 from __future__ import annotations
 
+import hashlib
 import json
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -247,33 +249,65 @@ def write_bop_models(registry: Mapping[int, ObjectModel], models_dir: str | Path
 
 
 # -------------------------------------------------------------------------------------------------- YCB-Video
+#: meshes made from point samples by :func:`mesh_from_points`, (points' content key, Poisson depth) -> mesh
+_POINT_MESHES: OrderedDict[tuple[str, int], trimesh.Trimesh] = OrderedDict()
+#: most such meshes kept (YCB-Video has 21 objects; a mesh of a few thousand triangles is ~0.3 MB)
+MAX_CACHED_POINT_MESHES = 64
+
+
+def _points_key(points: np.ndarray) -> str:
+    """Content key of an (N, 3) C-ordered float64 array: its shape and the SHA-256 of its bytes."""
+    return f"{points.shape}:{hashlib.sha256(points.tobytes()).hexdigest()}"
+
+
+def _poisson_mesh(points: np.ndarray, poisson_depth: int) -> trimesh.Trimesh:
+    """Poisson surface of (N, 3) points (metres), reproducible bit for bit: see :func:`mesh_from_points`."""
+    import open3d as o3d  # heavy: only needed for this path
+
+    extent = float(np.max(points.max(0) - points.min(0)))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    # each point's normal comes from its own neighbourhood alone: the same on any thread count
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
+    normals = np.asarray(pcd.normals)
+    flip = np.einsum("ij,ij->i", normals, points - points.mean(0)) < 0
+    normals[flip] *= -1
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    # one thread: Open3D's multi-threaded Poisson gives a different surface (vertex order, even a triangle more
+    # or less) from run to run; on one thread it is byte-identical, and no slower for a few thousand points
+    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=poisson_depth, n_threads=1)
+    pad = 0.02 * extent
+    box = o3d.geometry.AxisAlignedBoundingBox(points.min(0) - pad, points.max(0) + pad)
+    mesh = mesh.crop(box)
+    return trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
+
+
 def mesh_from_points(points: np.ndarray, poisson_depth: int = 7) -> trimesh.Trimesh:
     """Surface from an (N, 3) point sample of a closed object (metres): Poisson reconstruction.
 
     Normals are estimated from neighbourhoods (radius 5 % of the extent, at most 30 points) and turned to point
     away from the centroid, which is right for the convex-ish YCB objects; the result is cropped to the points'
     bounding box (padded by 2 %) so Poisson's far-away spurious surface is dropped.
-    """
-    import open3d as o3d  # heavy: only needed for this path
 
-    points = np.asarray(points, dtype=np.float64)
+    Deterministic: the same points give a byte-identical mesh (vertices, faces) in every process of one install,
+    whatever its thread settings. Meshes are cached for the process by the points' content (at most
+    :data:`MAX_CACHED_POINT_MESHES`): the same points again return the same mesh object, shared, not to be
+    modified in place (copy it first).
+    """
+    points = np.array(points, dtype=np.float64, order="C")  # a copy: Open3D takes writable arrays only
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20:
         raise ValueError(f"need (N>=20, 3) points, got shape {points.shape}")
-    extent = float(np.max(points.max(0) - points.min(0)))
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
-    normals = np.asarray(pcd.normals)
-    flip = np.einsum("ij,ij->i", normals, points - points.mean(0)) < 0
-    normals[flip] *= -1
-    pcd.normals = o3d.utility.Vector3dVector(normals)
-    mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=poisson_depth)
-    pad = 0.02 * extent
-    box = o3d.geometry.AxisAlignedBoundingBox(points.min(0) - pad, points.max(0) + pad)
-    mesh = mesh.crop(box)
-    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
-    if len(out.faces) == 0:
-        raise ValueError("surface reconstruction produced no triangles")
-    return out
+    key = (_points_key(points), int(poisson_depth))
+    mesh = _POINT_MESHES.get(key)
+    if mesh is None:
+        mesh = _poisson_mesh(points, int(poisson_depth))
+        if len(mesh.faces) == 0:
+            raise ValueError("surface reconstruction produced no triangles")
+        _POINT_MESHES[key] = mesh
+        while len(_POINT_MESHES) > MAX_CACHED_POINT_MESHES:
+            _POINT_MESHES.popitem(last=False)
+    else:
+        _POINT_MESHES.move_to_end(key)
+    return mesh
 
 
 def load_ycbv_models(
