@@ -25,8 +25,10 @@ from spore_ros.tools.evaluation import report, without_timings
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY_ENV = {"RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-#: deterministic backend for the equality checks (generalized ICP, "icp", is not: see docs/scale.md)
-BACKEND = "icp_p2pl"
+#: backend of the equality checks: generalized ICP, whose Open3D fits follow thread scheduling unless Open3D runs
+#: on one thread, and which in a worker hands the registry's read-only arrays to Open3D (an object seen too small
+#: takes its whole model as source)
+BACKEND = "icp"
 
 
 @pytest.fixture(scope="module")
@@ -238,6 +240,11 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
     a, b = (json.loads((tmp_path / d / "eval.json").read_text()) for d in ("ev", "ev_ray"))
     b["bags"] = [s.replace(str(tmp_path / "bags"), str(bags[0].parent)) for s in b["bags"]]
     assert a["frames"] == 6 and a.pop("plots") and b.pop("plots")  # the plots of each run's own --out
+    csv_a, csv_b = a.pop("results_csv"), b.pop("results_csv")  # the same, as files of each run's own --out
+    assert csv_a.keys() == csv_b.keys() == {"init", BACKEND}
+    for name in csv_a:
+        rows = [[r.rsplit(",", 1)[0] for r in Path(c[name]).read_text().splitlines()] for c in (csv_a, csv_b)]
+        assert len(rows[0]) > 6 and rows[0] == rows[1], name  # every pose, without the time column
     assert without_timings(a) == without_timings(b)
 
 

@@ -11,9 +11,10 @@ import open3d as o3d
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import pickle
 from pathlib import Path
 
-from spore_core.icp.refiner import IcpRefiner, IcpSettings
+from spore_core.icp.refiner import OPEN3D_THREADS, IcpRefiner, IcpSettings
 from spore_core.refine.backends import BackendError, load_backend_settings, make_backend
 from spore_core.metrics import pose_errors
 from spore_core.objects.registry import ObjectRegistry, make_object_model
@@ -377,3 +378,38 @@ def test_strided_visible_source_is_every_other_pixel_of_the_full_rendering(regis
     # a subset of the same surface points (the hits of every 2nd row and column), a quarter of them
     assert 0.2 * len(dense) < len(strided) < 0.3 * len(dense)
     assert (np.abs(dense[None, :, :] - strided[:, None, :]).max(axis=2).min(axis=1) < 1e-12).all()
+
+
+def test_refining_twice_gives_the_same_bits_whatever_open3d_was_allowed(registry):
+    """Open3D on every core: a refiner pins it to one thread, whose sums come in one order; the raw poses (before
+    any grid) of two runs agree bit for bit (on several threads generalized ICP gave poses ~1e-14 apart)."""
+    frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
+    for estimator in ("generalized", "point_to_plane"):
+        o3d.utility.set_max_threads(0)  # no limit: all cores
+        runs = [IcpRefiner(threshold_frac=0.1, estimator=estimator).refine(frame, registry).poses for _ in range(3)]
+        assert o3d.utility.get_max_threads() == OPEN3D_THREADS
+        assert all(r.tobytes() == runs[0].tobytes() for r in runs[1:]), estimator
+        assert not np.array_equal(runs[0], frame.init_poses)
+
+
+def as_from_an_object_store(obj):
+    """``obj`` after pickle protocol 5 with its buffers handed back read-only: the read-only arrays a Ray worker
+    gets from the object store (``ray.get`` maps them without a copy)."""
+    buffers = []
+    data = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+    return pickle.loads(data, buffers=[memoryview(b.raw()).toreadonly() for b in buffers])
+
+
+def test_a_read_only_registry_refines_as_a_writable_one(registry):
+    """Object 3 initialised 5 m behind its observation shows too few rendered points: its whole model is the
+    source, a read-only array in a registry from the object store; Open3D needs a writable one."""
+    frame = _scene(registry, 3, t_err=0.01, r_err_deg=5.0)
+    frame.init_poses[2, :3, 3] += (0.0, 0.0, 5.0)
+    shared = as_from_an_object_store(registry)
+    assert not shared[3].points.flags.writeable
+    for estimator in ("generalized", "point_to_plane"):
+        icp = IcpRefiner(threshold_frac=0.1, estimator=estimator)
+        whole = IcpRefiner(threshold_frac=0.1, estimator=estimator, visible_only=False)
+        assert np.array_equal(*(r.source_points(registry[3], frame.init_poses[2], frame) for r in (icp, whole)))
+        a, b = icp.refine(frame, registry), icp.refine(frame, shared)
+        assert a.notes == b.notes and a.poses.tobytes() == b.poses.tobytes(), estimator

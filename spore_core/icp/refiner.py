@@ -51,6 +51,18 @@ MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
 TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
+#: Open3D (oneTBB) threads of a process that runs :meth:`IcpRefiner.refine_object`. Open3D's ICP sums its normal
+#: equations in a parallel reduction whose order follows thread scheduling: on several threads one input gives
+#: fits a round-off apart, which the iterations (a correspondence at the threshold, the convergence test) can grow
+#: to tenths of a millimetre, tens for a fit that converges elsewhere. On one thread every run, serial or in a Ray
+#: worker, gives the same bits.
+OPEN3D_THREADS = 1
+
+
+def pin_open3d_threads() -> None:
+    """Limit Open3D to :data:`OPEN3D_THREADS` threads, process-wide, for this and every later Open3D call."""
+    if o3d.utility.get_max_threads() != OPEN3D_THREADS:
+        o3d.utility.set_max_threads(OPEN3D_THREADS)
 
 
 @dataclass(frozen=True)
@@ -146,9 +158,16 @@ class IcpSettings:
         object.__setattr__(self, "schedule", schedule)
 
 
+def _vector3d(values: np.ndarray) -> o3d.utility.Vector3dVector:
+    """(N, 3) values (float64) as an Open3D vector, copied in. Open3D refuses a read-only array, which is what a
+    registry unpickled from Ray's object store holds: such an array is copied first."""
+    return o3d.utility.Vector3dVector(np.require(np.reshape(values, (-1, 3)), np.float64, ["C", "W"]))
+
+
 def _to_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
+    """(N, 3) points (metres) as an Open3D cloud."""
     pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    pc.points = _vector3d(points)
     return pc
 
 
@@ -224,7 +243,7 @@ class IcpRefiner:
         voxels, when given, else estimated (:data:`NORMAL_RADIUS_M`)."""
         pc = _to_o3d(self.target_points(frame, obj_id) if points is None else points)
         if normals is not None:
-            pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+            pc.normals = _vector3d(normals)
         if self.voxel_m > 0 and len(pc.points) > 0:
             pc = pc.voxel_down_sample(self.voxel_m)
         if self.outlier_nb > 0 and len(pc.points) > self.outlier_nb:
@@ -284,7 +303,9 @@ class IcpRefiner:
         iterations at its threshold, re-rendering the visible source at the current pose; a stage that finds no
         correspondence leaves the pose as it is and the next stage goes on from there. Only when no stage of
         any pass found correspondences (or a fit is not rigid / not finite) is the initial pose kept.
+        Runs Open3D on one thread from then on (:func:`pin_open3d_threads`): the same input gives the same pose.
         """
+        pin_open3d_threads()
         target = self.target_cloud(frame, model.id)
         n_obs = len(target.points)
         if n_obs < self.min_points:

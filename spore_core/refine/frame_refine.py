@@ -47,9 +47,10 @@ def snap_poses(T_cam_obj: np.ndarray, grid: float = POSE_GRID) -> np.ndarray:
 
     Applied by :func:`refine_frame` to the poses a backend moved (unchanged ones stay bit-exact).
 
-    Backends are not bit-reproducible: Open3D's generalized ICP sums its normal equations in thread order, so
-    two runs on one frame differ by ~1e-13. Reporting poses on a 1e-7 grid (0.1 um, ~1e-5 deg) makes replays
-    byte-identical (a value would need to sit within 1e-13 of a grid midpoint to flip).
+    Backends need not be bit-reproducible: a sum taken in thread order (Open3D's ICP on several threads, which
+    the ICP backends avoid by running it on one) makes two runs on one frame differ by ~1e-13. Reporting poses
+    on a 1e-7 grid (0.1 um, ~1e-5 deg) makes replays byte-identical (a value would need to sit within 1e-13 of
+    a grid midpoint to flip).
     """
     T = np.asarray(T_cam_obj, dtype=np.float64)
     if len(T) == 0:
