@@ -1,20 +1,23 @@
 # Settings of every refinement backend: the one place the node (refiner.backend_config), `spore replay`,
 # `spore eval`, `spore demo` and bench/ read them from. Field meanings: spore_core/icp/refiner.py IcpSettings
 # and spore_core/agent/refiner.py RefineParams (+ weights). A key a backend does not have is an error.
-spore_icp:  # the learned policy, then a short generalized-ICP polish per object (most accurate)
+spore_icp:  # the learned policy, then a short generalized-ICP polish, competing with an ICP from the initial poses
   weights: ""  # "" = the shipped spore_core/agent/weights/spore_default.safetensors
   iterations: 10
   decoding: expected
   use_scoring: true
   use_plausibility_channel: true
   polish_icp: true
-  polish_iterations: 20  # split over the stages (bench/tune_polish.py --setting iterations)
-  polish_schedule: [2.0, 1.0]  # x 0.05 model diameter, coarse to fine
+  polish_iterations: 8  # at the finest threshold (bench/refine.py, seed 7: as accurate as 12 over two stages)
+  polish_schedule: [1.0]  # x 0.05 model diameter
   polish_select: true
   polish_max_source_points: 1024  # visible-source points per object
   polish_render_stride: 2  # the visible source is ray-cast at every 2nd pixel
   polish_voxel_m: 0.004  # target and source voxels of the polish (the baseline's 2.5 mm costs 1.5x; bench/tune_polish.py)
-  polish_outlier_nb: 0  # no statistical outlier removal of the polish target (bench/tune_polish.py --setting outlier_nb)
+  polish_outlier_nb: 20  # outlier removal of the target, shared with the ICP from the inits (thin objects)
+  polish_source_normals: render  # the hit triangles' normals: no neighbour search per stage
+  init_icp_schedule: [8.0, 4.0, 2.0, 1.0]  # an ICP from the initial poses (bench/refine.py --tail detector)
+  init_icp_iterations: 12
 spore:  # the learned policy alone
   weights: ""
   iterations: 10

@@ -474,9 +474,11 @@ def backend_settings(p: Any) -> Any:
 #: the targets take every 2nd pixel row and column (the 4 mm voxels stay filled) and the observed normals a box 16
 #: pixels around the masks, which are rendered at the start poses (README, "Tracking between detections"); the
 #: plausibility classifies 512 model samples per object instead of 1024 (half its k-d tree queries; the same loss
-#: flags on the tracking bench; its diagnostics' counts are then over 512 samples)
+#: flags on the tracking bench; its diagnostics' counts are then over 512 samples); the tracking bench's target
+#: without outlier removal and with neighbour normals of the source, as measured (bench/results/tracking.json)
 TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512, "polish_target_stride": 2,
-                   "normals_margin_px": 16, "plausibility_points": 512}
+                   "normals_margin_px": 16, "plausibility_points": 512, "polish_outlier_nb": 0,
+                   "polish_source_normals": "knn"}
 
 
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from spore_core.frame import CLUTTER_LABEL_BASE
 from spore_core.synthesis.depth_noise import discontinuity_mask
 from spore_core.synthesis.detector import SensorArtefacts, add_sensor_artefacts, detector_frame, detector_frames
 
@@ -28,8 +29,10 @@ def test_missed_objects_keep_their_pixels_and_leave_the_pose_arrays(ycbv_frames_
     assert len(out.object_ids) >= 1 and len(out.object_ids) + len(missed) == len(f.object_ids)
     assert set(out.object_ids) | set(missed) == set(f.object_ids)
     assert out.init_poses.shape == (len(out.object_ids), 4, 4) and out.gt_poses.shape == out.init_poses.shape
-    for i in missed:  # observed clutter: labelled as before, never background
-        assert np.array_equal(out.labels == i, f.labels == i) and (f.labels == i).any()
+    assert set(out.clutter_ids) == set(missed)
+    for i in missed:  # observed clutter on the object's own pixels, never background
+        assert np.array_equal(out.labels == CLUTTER_LABEL_BASE + i, f.labels == i)
+        assert (f.labels == i).any()
 
 
 def test_rendered_masks_follow_the_initial_poses(ycbv_frames_small) -> None:

@@ -195,11 +195,13 @@ def test_the_shipped_backend_settings_are_the_tuned_defaults():
     """config/backends.yaml (what the node, the tools and bench read) holds the tuned ICP settings of
     IcpSettings' defaults, and the learned backends' defaults of RefineParams (spore_icp: with its polish)."""
     from spore_core.agent.refiner import RefineParams
+    from spore_core.refine.backends import BACKENDS, SPORE_ICP_INIT_SCHEDULE
 
     shipped = load_backend_settings(Path(__file__).resolve().parents[1] / "config" / "backends.yaml")
     assert shipped["icp"] == IcpSettings()
     assert shipped["spore"].refine == RefineParams() and shipped["spore"].weights == ""
-    assert shipped["spore_icp"].refine == RefineParams(polish_icp=True)
+    assert shipped["spore_icp"].refine == RefineParams(polish_icp=True, init_icp_schedule=SPORE_ICP_INIT_SCHEDULE)
+    assert BACKENDS["spore_icp"].settings().refine == shipped["spore_icp"].refine  # the file and the registry agree
 
 
 @pytest.mark.parametrize("kwargs", [
@@ -225,7 +227,7 @@ def test_bench_refine_end_to_end(tmp_path):
     out = tmp_path / "refine.json"
     assert bench.main(["--frames", "2", "--seed", "5", "--methods", "init,icp", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert set(data) == {"machine", "frames", "objects", "tail", "hypotheses", "methods"}
+    assert set(data) == {"machine", "date", "frames", "objects", "tail", "hypotheses", "methods"}
     assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"] and data["tail"] == "default"
     assert list(data["methods"]) == ["init", "icp"]
     keys = {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
@@ -413,3 +415,28 @@ def test_a_read_only_registry_refines_as_a_writable_one(registry):
         assert np.array_equal(*(r.source_points(registry[3], frame.init_poses[2], frame) for r in (icp, whole)))
         a, b = icp.refine(frame, registry), icp.refine(frame, shared)
         assert a.notes == b.notes and a.poses.tobytes() == b.poses.tobytes(), estimator
+
+
+@pytest.mark.slow  # generates a full-resolution scene with pybullet settling
+def test_bench_refine_detector_tail_reports_the_worse_shares(tmp_path):
+    """``--tail detector``: both mask kinds as rows, the baseline's and the init's AD as references."""
+    import importlib.util
+    import json
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "refine.py"
+    spec = importlib.util.spec_from_file_location("bench_refine_detector", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "detector.json"
+    assert bench.main(["--frames", "1", "--seed", "5", "--tail", "detector", "--methods", "init,icp_c2f",
+                       "--no-plausibility", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["tail"] == "detector" and data["missed_objects"] >= 0
+    assert list(data["methods"]) == ["init", "icp_c2f", "init_rendered_masks", "icp_c2f_rendered_masks"]
+    for name, row in data["methods"].items():
+        assert row["share_worse_init_5mm"] is not None and 0.0 <= row["share_worse_best_5mm"] <= 100.0
+        if name.startswith("init"):
+            assert row["share_worse_init_5mm"] == 0.0
+        else:  # the better of the init and itself is never more than 5 mm below itself
+            assert row["share_worse_best_5mm"] == 0.0
+    assert data["methods"]["init"]["mean_ad_mm"] == data["methods"]["init_rendered_masks"]["mean_ad_mm"]

@@ -271,3 +271,41 @@ def test_score_selection_keeps_the_better_pose_per_object(heldout):
     np.testing.assert_array_equal(again_scores, scores)
     lowered, _ = keep_better_scoring(obs, models, f.init_poses, cand, start - 1.0)  # the given scores are used
     np.testing.assert_array_equal(lowered, cand)
+
+
+def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs_nothing(heldout, refiner,
+                                                                                          monkeypatch):
+    """With ``init_icp_schedule`` every object ends at a score at least that of its initial pose and of the ICP
+    from it; a policy that walks away from good detector poses (here: every step 6 cm sideways, beyond the
+    polish's reach) then costs nothing: the result is as close to the truth as the ICP from the inits, where
+    without the second ICP it is not (no scoring of the policy's iterations: its last step is taken)."""
+    import spore_core.agent.refiner as agent_refiner
+    from spore_core.agent.observation import observed_normal_image
+    from spore_core.assessment.scoring import ObservedScene, score_candidates
+    from spore_core.synthesis.detector import detector_frame
+
+    reg, frames = heldout
+    f = detector_frame(frames[1], reg, np.random.default_rng(3), miss_share=0.0)
+    walk = agent_refiner._policy_candidates
+
+    def walking_off(*args, **kwargs):
+        history = walk(*args, **kwargs).copy()
+        history[1:, :, 0, 3] += 0.06
+        return history
+
+    monkeypatch.setattr(agent_refiner, "_policy_candidates", walking_off)
+    common = dict(polish_icp=True, use_scoring=False, evaluate_plausibility=False,
+                  init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=12)
+    both = refine(f, reg, params=RefineParams(**common), policy=refiner.policy)
+    alone = refine(f, reg, params=RefineParams(**{**common, "init_icp_schedule": ()}), policy=refiner.policy)
+    icp_only = refine(f, reg, params=RefineParams(**{**common, "iterations": 0, "polish_icp": False}),
+                      policy=refiner.policy)
+    models = [reg[int(i)] for i in f.object_ids]
+    obs = ObservedScene(f.depth, f.K, f.labels, observed_normal_image(f.depth, f.K))
+    s_init, s_icp, s_both = score_candidates(obs, models, np.stack([f.init_poses, icp_only.poses, both.poses]))
+    assert np.all(s_both >= s_init - 1e-9) and np.all(s_both >= s_icp - 1e-9)
+    err = lambda r: pose_errors(r.poses, f.gt_poses, f.object_ids, reg).ad  # noqa: E731
+    assert err(both).mean() <= err(icp_only).mean() + 1e-3
+    assert err(alone).mean() > err(both).mean() + 0.01
+    with pytest.raises(ValueError, match="init_icp_iterations"):
+        RefineParams(init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=3)

@@ -45,12 +45,13 @@ class RefineParams:
         use_plausibility_channel: feed the signed surface distance (False zeroes it: the ablation).
         n_points: points per cloud; None = what the weights were trained with.
         polish_icp: run a short ICP from the chosen poses (the ``spore_icp`` backend).
-        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``. 20: fewer are as accurate on
-            the validation split (``bench/tune_polish.py --setting iterations``, 60 frames: 10 to 20 within 0.2 ADD AUC) at
-            0.92 of the CPU time for 10, but 10 lost 0.7 on the benchmark seed, so the setting stays.
+        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``. 8 at the finest threshold
+            alone: with the ICP from the initial poses beside it (``init_icp_schedule``), as accurate on the
+            benchmark's validation seed (``bench/refine.py --seed 7``, 15 frames, PoseCNN-like and detector inits)
+            as 12 over the thresholds 2 and 1, at 0.94 of the frame's time.
         polish_schedule: correspondence-threshold multipliers of the polish, coarse to fine (of 0.05 x diameter,
             generalized ICP on the visible model side, as the tuned baseline). The learned refiner leaves errors of
-            a few millimetres, so the baseline's wide 8 x stage is not needed.
+            a few millimetres, so the baseline's wide stages are not needed.
         polish_select: keep the polished pose only when its rendering score is at least the refined pose's (an
             ICP that slides off onto a neighbour or the table is then undone).
         polish_max_source_points: visible-source points per object in the polish (random subset, fixed seed).
@@ -61,21 +62,26 @@ class RefineParams:
             instead of the ICP baseline's 2.5 mm: on the validation split (``bench/tune_polish.py --setting voxel``, seed 7) the polish
             is as accurate with 4 or 5 mm (ADD AUC 94.6 / 94.7 against 94.5) at 0.65 / 0.55 of the CPU time,
             while the baseline, which starts farther off, loses 1.2 AUC at 4 mm; the smaller of the two is taken.
-        polish_outlier_nb: neighbours of the statistical outlier removal of the polish's observed target; 0 (none):
-            the polish's thresholds (0.1 and 0.05 diameters) already leave the mask-edge points out, and on the
-            validation split (``bench/tune_polish.py --setting outlier_nb``, 60 frames) it is as accurate without
-            the removal (ADD AUC 94.08 against 93.98), which costs about 2.5 ms per object (cProfile). The ICP
-            baseline, which starts farther off with wide thresholds, keeps it (it loses 0.64 ADD AUC without).
+        polish_outlier_nb: neighbours of the statistical outlier removal of the polish's observed target (0 = none).
+            20: the target is shared with the ICP from the initial poses, whose wide first stages reach the mask-edge
+            flying pixels that pull a thin or flat object (a marker, scissors) off its surface; alone the polish
+            is as accurate without it (``bench/tune_polish.py --setting outlier_nb``), at 2.5 ms per object less.
         polish_target_normals: normals of the polish's observed target
             (:attr:`spore_core.icp.refiner.IcpSettings.target_normals`): "pca" (radius search) or "image" (the
             observed-normal image the scoring computes anyway).
         polish_target_stride: the polish's observed target takes the mask's pixels on every n-th row and column
             (:attr:`spore_core.icp.refiner.IcpSettings.target_stride`; 1 = all).
+        polish_source_normals: normals of the polish's visible source
+            (:attr:`spore_core.icp.refiner.IcpSettings.source_normals`): "render" (the hit triangles': exact, and
+            no neighbour search per stage, which took a third of the frame's ICP time) or "knn".
         init_icp_schedule: correspondence-threshold multipliers (of 0.05 x diameter, coarse to fine) of a second
             batched generalized ICP that starts from the initial poses themselves; () = none. Its result competes
             with the policy's (polished) pose per object by the rendering score, so a good init that the policy
             moves off, or that a plain ICP refines further, is not given away (``bench/refine.py --tail detector``).
+            It runs where the policy stepped or no polish runs (else the polish started from the same poses).
         init_icp_iterations: ICP iterations of that second ICP, split over ``init_icp_schedule``.
+        init_icp_outlier_nb: neighbours of the statistical outlier removal of that ICP's observed target (0 = none);
+            the same as ``polish_outlier_nb``, the two ICPs share one target.
         normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
             this many pixels (zeros beyond it). 48 reaches past the scoring windows of the objects' masks; a
             tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
@@ -98,17 +104,19 @@ class RefineParams:
     use_plausibility_channel: bool = True
     n_points: int | None = None
     polish_icp: bool = False
-    polish_iterations: int = 20
-    polish_schedule: tuple[float, ...] = (2.0, 1.0)
+    polish_iterations: int = 8
+    polish_schedule: tuple[float, ...] = (1.0,)
     polish_select: bool = True
     polish_max_source_points: int = 1024
     polish_render_stride: int = 2
     polish_voxel_m: float = 0.004
-    polish_outlier_nb: int = 0
+    polish_outlier_nb: int = 20
     polish_target_normals: str = "pca"
     polish_target_stride: int = 1
+    polish_source_normals: str = "render"
     init_icp_schedule: tuple[float, ...] = ()
-    init_icp_iterations: int = 20
+    init_icp_iterations: int = 12
+    init_icp_outlier_nb: int = 20
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS
@@ -286,20 +294,22 @@ def _policy_stage(
 
 def _polish(
     frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams,
-    normal_image: Callable[[], np.ndarray], schedule: tuple[float, ...] | None = None, iterations: int | None = None,
+    normal_image: Callable[[], np.ndarray], from_init: bool = False,
 ) -> np.ndarray:
     """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
     of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image()``:
-    the frame's (H, W, 3) observed normals (called once the visible sources are cast). ``schedule`` and
-    ``iterations`` replace the polish's (the ICP from the initial poses); the targets are the same."""
+    the frame's (H, W, 3) observed normals (called once the visible sources are cast). ``from_init``: the ICP
+    from the initial poses (``params.init_icp_*``) instead of the polish."""
     from spore_core.icp.refiner import IcpRefiner
 
-    icp = IcpRefiner(iterations=params.polish_iterations if iterations is None else iterations,
-                     schedule=params.polish_schedule if schedule is None else schedule,
+    icp = IcpRefiner(iterations=params.init_icp_iterations if from_init else params.polish_iterations,
+                     schedule=params.init_icp_schedule if from_init else params.polish_schedule,
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
                      max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
-                     voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
-                     target_normals=params.polish_target_normals, target_stride=params.polish_target_stride)
+                     voxel_m=params.polish_voxel_m,
+                     outlier_nb=params.init_icp_outlier_nb if from_init else params.polish_outlier_nb,
+                     target_normals=params.polish_target_normals, target_stride=params.polish_target_stride,
+                     source_normals=params.polish_source_normals)
     polished = poses.copy()
     idx = np.nonzero(active)[0]
     if len(idx):
@@ -386,9 +396,8 @@ def _refine_models(
         else:  # the scores were those of the starts, not of the returned poses
             poses, scores = polished, None
         lap("icp_polish")
-    if params.init_icp_schedule:  # a plain ICP from the initial poses competes by the rendering score
-        from_init = _polish(frame, models, T_init, active, params, normals.result, params.init_icp_schedule,
-                            params.init_icp_iterations)
+    if params.init_icp_schedule and (T > 0 or not params.polish_icp):  # without steps the polish started there
+        from_init = _polish(frame, models, T_init, active, params, normals.result, from_init=True)
         poses, scores = keep_better_scoring(observed(), models, poses, from_init, scores)
         lap("init_icp")
     plausibility = None

@@ -51,6 +51,7 @@ MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
 TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
+SOURCE_NORMALS = ("knn", "render")  #: :attr:`IcpSettings.source_normals`
 #: Open3D (oneTBB) threads of a process that runs :meth:`IcpRefiner.refine_object`. Open3D's ICP sums its normal
 #: equations in a parallel reduction whose order follows thread scheduling: on several threads one input gives
 #: fits a round-off apart, which the iterations (a correspondence at the threshold, the convergence test) can grow
@@ -97,6 +98,9 @@ class IcpSettings:
         thresholds_m: correspondence distances in metres of the stages, coarse to fine, the same for every object
             (e.g. ``(0.04, 0.02, 0.01)``: the plain coarse-to-fine ICP a user writes first); when given they replace
             ``schedule`` x ``threshold_frac`` x diameter.
+        source_normals: the visible source's normals in the batched ICP (:meth:`IcpRefiner.refine_objects`):
+            "knn" (20 nearest neighbours, what Open3D's generalized ICP estimates) or "render" (the normals of the
+            model triangles the rays hit, averaged in the voxels: exact and without a neighbour search).
     """
 
     threshold_frac: float = 0.05
@@ -115,8 +119,11 @@ class IcpSettings:
     target_normals: str = "pca"
     target_stride: int = 1
     thresholds_m: tuple[float, ...] = ()
+    source_normals: str = "knn"
 
     def __post_init__(self) -> None:
+        if self.source_normals not in SOURCE_NORMALS:
+            raise ValueError(f"source_normals must be one of {SOURCE_NORMALS}, got {self.source_normals!r}")
         thresholds_m = tuple(float(t) for t in self.thresholds_m)
         if thresholds_m:
             if not all(np.isfinite(t) and t > 0 for t in thresholds_m) or list(thresholds_m) != sorted(
@@ -260,26 +267,39 @@ class IcpRefiner:
 
     def source_points(self, model: ObjectModel, T_init: np.ndarray, frame: Frame) -> np.ndarray:
         """(N, 3) object-frame model points used as ICP source: visible under ``T_init`` or all samples."""
-        if not self.visible_only:
-            pts = model.points
-        else:
+        return self.source_cloud(model, T_init, frame, with_normals=False)[0]
+
+    def source_cloud(self, model: ObjectModel, T_init: np.ndarray, frame: Frame, with_normals: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(N, 3) object-frame source points (:meth:`source_points`) and, ``with_normals``, their (N, 3) object-frame
+        unit normals: those of the model's triangles the rays hit (averaged in the voxels), or of its surface
+        samples where all of it is the source."""
+        pts, normals = np.zeros((0, 3)), np.zeros((0, 3))
+        if self.visible_only:
             k = self.render_stride
             window = project_bbox(model, T_init, frame.K, frame.size)  # a tracked frame's mask casts these rays
             v0, v1, u0, u1 = window
-            pts = np.zeros((0, 3))
             if v1 > v0 and u1 > u0:
-                depth = raycaster_for(model).cast_depth(T_init, frame.K, window, frame.size, k)
+                depth, hit_normals = raycaster_for(model).cast_depth_normals(T_init, frame.K, window, frame.size, k)
                 # the hits only, in the row-major pixel order of the full image (as backproject gives)
                 v, u = np.nonzero(depth > 0)
                 p_cam = backproject_pixels(k * u + u0, k * v + v0, depth[v, u], frame.K)
-                pts = transform_points(invert_pose(T_init), p_cam)
-            if len(pts) < self.min_points:  # off-screen or behind the camera: nothing visible to align
-                pts = model.points
+                pts, normals = transform_points(invert_pose(T_init), p_cam), hit_normals[v, u].astype(np.float64)
+        if not self.visible_only or len(pts) < self.min_points:  # or off-screen / behind the camera
+            pts, normals = model.points, model.normals
         if self.voxel_m > 0:
-            pts = np.asarray(_to_o3d(pts).voxel_down_sample(self.voxel_m).points)
+            pc = _to_o3d(pts)
+            if with_normals:
+                pc.normals = _vector3d(normals)
+            pc = pc.voxel_down_sample(self.voxel_m)
+            pts, normals = np.asarray(pc.points), np.asarray(pc.normals) if with_normals else None
         if len(pts) > self.max_source_points:
-            pts = pts[_subsample(len(pts), self.max_source_points)]
-        return pts
+            pick = _subsample(len(pts), self.max_source_points)
+            pts, normals = pts[pick], None if normals is None else normals[pick]
+        if not with_normals:
+            return pts, None
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        return pts, np.where(norm > 1e-9, normals / np.maximum(norm, 1e-12), np.array([0.0, 0.0, 1.0]))
 
     # -- one object and the frame ------------------------------------------------------------------------
     def stage_iterations(self) -> list[int]:
@@ -373,8 +393,9 @@ class IcpRefiner:
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
         # the first stage's visible sources (and their normals) before the targets: they need no normal image
-        sources = None if self.centroid_init else [self.source_points(m, T, frame) for m, T in zip(models, T_init)]
-        source_normals = None if sources is None else [_knn_normals(s) for s in sources]
+        sources = source_normals = None
+        if not self.centroid_init:
+            sources, source_normals = self._sources(models, T_init, frame, np.ones(len(models), bool))
         image_normals = normal_image is not None and self.settings.target_normals == "image"
 
         def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:  # the same for every start
@@ -407,9 +428,7 @@ class IcpRefiner:
         for p in range(self.passes):
             for k, n_it in enumerate(self.stage_iterations()):
                 if src is None or (self.visible_only and (p > 0 or k > 0)):
-                    src = [self.source_points(model, T[i], frame) if live[i] else np.zeros((0, 3))
-                           for i, model in enumerate(models)]
-                    src_normals = [_knn_normals(s) for s in src]
+                    src, src_normals = self._sources(models, T, frame, live)
                 dist = np.array([self.stage_thresholds(model)[k] for model in models])
                 result = batched_gicp(src, src_normals, scene, T, dist, n_it)
                 hit = live & (result.fitness > 0.0)  # nothing within this threshold: the next stage may see it
@@ -427,6 +446,17 @@ class IcpRefiner:
             T[i] = T_init[i]
         T[~live] = T_init[~live]
         return T, notes
+
+    def _sources(self, models: Sequence[ObjectModel], poses: np.ndarray, frame: Frame, live: np.ndarray
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The visible sources of ``models`` at ``poses`` (M, 4, 4) and their normals (:attr:`IcpSettings.source_normals`);
+        empty for the objects not ``live``."""
+        empty = np.zeros((0, 3))
+        if self.settings.source_normals == "render":
+            clouds = [self.source_cloud(m, T, frame) if ok else (empty, empty) for m, T, ok in zip(models, poses, live)]
+            return [c[0] for c in clouds], [c[1] for c in clouds]
+        src = [self.source_points(m, T, frame) if ok else empty for m, T, ok in zip(models, poses, live)]
+        return src, [_knn_normals(s) for s in src]
 
     def refine(self, frame: Frame, registry: ObjectRegistry) -> RefineResult:
         """Refine every object of ``frame`` independently (ICP has no scene reasoning)."""

@@ -133,12 +133,15 @@ def _no_parse(backend: str, values: Mapping[str, Any]) -> NoSettings:
     return NoSettings()
 
 
+#: the ICP from the initial poses of ``spore_icp`` (``RefineParams.init_icp_schedule``), x 0.05 model diameter
+SPORE_ICP_INIT_SCHEDULE = (8.0, 4.0, 2.0, 1.0)
 #: name -> backend, most accurate first (bench/results/refine.json)
 BACKENDS: dict[str, BackendSpec] = {
     spec.name: spec
     for spec in (
-        BackendSpec("spore_icp", "the learned policy, then a short ICP polish per object (most accurate)",
-                    _spore_settings, _build_spore, {"polish_icp": True}),
+        BackendSpec("spore_icp", "the learned policy, then a short ICP polish per object, competing with an ICP "
+                    "from the initial poses (most accurate)",
+                    _spore_settings, _build_spore, {"polish_icp": True, "init_icp_schedule": SPORE_ICP_INIT_SCHEDULE}),
         BackendSpec("spore", "the learned SporeAgent policy alone", _spore_settings, _build_spore),
         BackendSpec("icp", "ICP per object (the tuned baseline)", _icp_parse, _build_icp),
         BackendSpec("icp_p2pl", "single-threshold point-to-plane ICP (the paper's P2Pl-ICP baseline)",

@@ -167,6 +167,20 @@ class ObjectRaycaster:
             raise ValueError(f"stride must be >= 1, got {stride}")
         K = _check_K(K)
         v0, v1, u0, u1 = _check_window(window, _check_size(size))
+        return self.cast_depth_normals(T_cam_obj, K, window, size, stride)[0]
+
+    def cast_depth_normals(
+        self, T_cam_obj: np.ndarray, K: np.ndarray, window: Window | None, size: tuple[int, int], stride: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`cast_depth` and the (h', w', 3) float32 OBJECT-frame unit normals of the hit triangles (0 on a
+        miss; the winding's sign), from the same rays and the same kept casts."""
+        T = np.asarray(T_cam_obj, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_cam_obj must be (4, 4), got {T.shape}")
+        if int(stride) < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        K = _check_K(K)
+        v0, v1, u0, u1 = _check_window(window, _check_size(size))
         key = (T.tobytes(), K.tobytes(), (v0, v1, u0, u1), int(stride))
         with self._lock:
             if key in self._recent:
@@ -175,20 +189,24 @@ class ObjectRaycaster:
         rays_cam = camera_rays(K, (v0, v1, u0, u1), int(stride))
         shape = rays_cam.shape[:2]
         if rays_cam.size == 0:
-            depth = np.zeros(shape, np.float32)
+            depth, normals = np.zeros(shape, np.float32), np.zeros(shape + (3,), np.float32)
         else:
             R, t = T[None, :3, :3], T[None, :3, 3]  # the same operations as cast (bit-identical rays)
             rays = np.empty((1, shape[0] * shape[1], 6), dtype=np.float32)
             rays[..., :3] = -np.einsum("pji,pj->pi", R, t)[:, None, :]  # the camera centre in the object frame
             rays[..., 3:] = rays_cam.reshape(-1, 3) @ R
-            s = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()[0]
-            depth = np.where(np.isfinite(s), s, 0.0).astype(np.float32).reshape(shape)
+            out = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+            s = out["t_hit"].numpy()[0]
+            hit = np.isfinite(s)
+            depth = np.where(hit, s, 0.0).astype(np.float32).reshape(shape)
+            normals = (out["primitive_normals"].numpy()[0] * hit[:, None]).astype(np.float32).reshape(shape + (3,))
         depth.flags.writeable = False
+        normals.flags.writeable = False
         with self._lock:
-            self._recent[key] = depth
+            self._recent[key] = (depth, normals)
             while len(self._recent) > RECENT_CASTS:
                 self._recent.popitem(last=False)
-        return depth
+        return depth, normals
 
 
 _CACHE: "weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster]" = weakref.WeakKeyDictionary()

@@ -6,11 +6,11 @@ From generated frames (:mod:`spore_core.synthesis.scene_gen`, whose depth alread
 1. **Initial poses** of the ``"detector"`` profile (:func:`spore_core.synthesis.init_error.detector_init_pose`:
    1-4 cm mostly along the viewing ray, 0.5-5 degrees, a rare geometric flip).
 2. **Missed objects**: each object is missed with probability ``miss_share`` (one object per frame is always
-   found): it leaves ``object_ids`` and the pose arrays, and its pixels keep their label, so that it stays in the
-   scene as observed clutter (:attr:`Frame.meta` ``"missed_ids"``).
-3. **Masks**: ``"noisy"`` keeps the frame's noisy ground-truth masks; ``"rendered"`` replaces them by the
-   silhouettes of the models at their initial poses (z-buffered, on valid depth only): what a stack without an
-   instance segmenter has. A missed object has no silhouette then.
+   found): it leaves ``object_ids`` and the pose arrays and stays in the scene as observed clutter
+   (:meth:`Frame.with_clutter`; :attr:`Frame.meta` ``"missed_ids"``).
+3. **Masks**: ``"noisy"`` keeps the frame's noisy ground-truth masks; ``"rendered"`` replaces the objects' masks
+   by the silhouettes of the models at their initial poses (z-buffered, on valid depth only): what a stack without
+   an instance segmenter has; the clutter keeps its pixels where no silhouette covers them.
 4. **Sensor artefacts** (:func:`add_sensor_artefacts`): flying pixels at depth discontinuities, missing depth on
    dark or shiny patches of objects, and the depth steps of a disparity sensor.
 """
@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from spore_core.frame import Frame
+from spore_core.frame import Frame, is_clutter
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.synthesis.depth_noise import discontinuity_mask
 from spore_core.synthesis.init_error import sample_init_poses
@@ -118,16 +118,16 @@ def detector_frame(frame: Frame, registry: ObjectRegistry, rng: np.random.Genera
     if M and not found.any():
         found[int(rng.integers(M))] = True
     missed = frame.object_ids[~found]
-    sub = frame.subset(found)
+    sub = frame.with_clutter(missed)
     init = sample_init_poses(sub.gt_poses, [registry[int(i)] for i in sub.object_ids], rng, profile="detector")
     depth = frame.depth if artefacts is None else add_sensor_artefacts(frame.depth, frame.labels, rng, artefacts)
-    out = Frame(depth=depth, K=frame.K, labels=frame.labels, object_ids=sub.object_ids, init_poses=init,
-                gt_poses=sub.gt_poses, visib_fract=sub.visib_fract, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id,
-                meta={**frame.meta, "init_source": "detector", "masks": masks,
-                      "missed_ids": missed.astype(np.int64)})
+    labels = sub.labels
     if masks == "rendered":
-        out = replace(out, labels=render_masks(out, registry, init))
-    return out
+        rendered = render_masks(replace(sub, depth=depth), registry, init)
+        labels = np.where(rendered > 0, rendered, np.where(is_clutter(labels), labels, 0)).astype(labels.dtype)
+    return Frame(depth=depth, K=frame.K, labels=labels, object_ids=sub.object_ids, init_poses=init,
+                 gt_poses=sub.gt_poses, visib_fract=sub.visib_fract, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id,
+                 meta={**frame.meta, "init_source": "detector", "masks": masks, "missed_ids": missed.astype(np.int64)})
 
 
 def detector_frames(frames: Sequence[Frame], registry: ObjectRegistry, seed: int, masks: str = "noisy",
