@@ -43,7 +43,7 @@ TARGET_MS = {"spore": 100.0, "spore_icp": 250.0}  # issue 14, on these 2 CPU cor
 BACKENDS = ("init", "icp", "spore", "spore_icp")
 #: row order of the table (stages a backend does not have are left blank)
 STAGES = ("decode", "observed_normals", "plane", "targets", "policy", "surface_distance", "scoring", "icp",
-          "icp_polish", "plausibility", "backend", "frame_plausibility", "build_outputs", "total")
+          "icp_polish", "init_icp", "plausibility", "backend", "frame_plausibility", "build_outputs", "total")
 
 
 class _Clock:

@@ -8,8 +8,8 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish, competing
   use_scoring: true
   use_plausibility_channel: true
   polish_icp: true
-  polish_iterations: 8  # at the finest threshold (bench/refine.py, seed 7: as accurate as 12 over two stages)
-  polish_schedule: [1.0]  # x 0.05 model diameter
+  polish_iterations: 12  # split over the stages (bench/refine.py --seed 7: as accurate as 20 beside the ICP from the inits)
+  polish_schedule: [2.0, 1.0]  # x 0.05 model diameter, coarse to fine
   polish_select: true
   polish_max_source_points: 1024  # visible-source points per object
   polish_render_stride: 2  # the visible source is ray-cast at every 2nd pixel
@@ -18,6 +18,7 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish, competing
   polish_source_normals: render  # the hit triangles' normals: no neighbour search per stage
   init_icp_schedule: [8.0, 4.0, 2.0, 1.0]  # an ICP from the initial poses (bench/refine.py --tail detector)
   init_icp_iterations: 12
+  init_icp_max_turn_deg: 10.0  # it competes only where it turned its start by at most this (gross inits: the policy's)
 spore:  # the learned policy alone
   weights: ""
   iterations: 10

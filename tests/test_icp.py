@@ -214,16 +214,22 @@ def test_bad_arguments(kwargs):
         IcpRefiner(**{"threshold_frac": 0.1, **kwargs})
 
 
-@pytest.mark.slow  # generates two full-resolution scenes with pybullet settling and runs plausibility
-def test_bench_refine_end_to_end(tmp_path):
+def _bench_refine():
+    """bench/refine.py as a module (it is a script, not a package member)."""
     import importlib.util
-    import json
-    from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "bench" / "refine.py"
     spec = importlib.util.spec_from_file_location("bench_refine", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+@pytest.mark.slow  # generates two full-resolution scenes with pybullet settling and runs plausibility
+def test_bench_refine_end_to_end(tmp_path):
+    import json
+
+    bench = _bench_refine()
     out = tmp_path / "refine.json"
     assert bench.main(["--frames", "2", "--seed", "5", "--methods", "init,icp", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
@@ -382,16 +388,23 @@ def test_strided_visible_source_is_every_other_pixel_of_the_full_rendering(regis
     assert (np.abs(dense[None, :, :] - strided[:, None, :]).max(axis=2).min(axis=1) < 1e-12).all()
 
 
-def test_refining_twice_gives_the_same_bits_whatever_open3d_was_allowed(registry):
-    """Open3D on every core: a refiner pins it to one thread, whose sums come in one order; the raw poses (before
-    any grid) of two runs agree bit for bit (on several threads generalized ICP gave poses ~1e-14 apart)."""
+def test_refining_twice_gives_the_same_bits_whatever_open3d_was_allowed(registry, monkeypatch):
+    """Open3D on every core: a refiner runs its ICP on one thread, whose sums come in one order; the raw poses
+    (before any grid) of two runs agree bit for bit (on several threads generalized ICP gave poses ~1e-14 apart),
+    and the process's limit is given back afterwards."""
     frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
+    seen = []
+    icp_call = o3d.pipelines.registration.registration_icp
+    monkeypatch.setattr(o3d.pipelines.registration, "registration_icp",
+                        lambda *a, **k: seen.append(o3d.utility.get_max_threads()) or icp_call(*a, **k))
     for estimator in ("generalized", "point_to_plane"):
         o3d.utility.set_max_threads(0)  # no limit: all cores
+        limit = o3d.utility.get_max_threads()
         runs = [IcpRefiner(threshold_frac=0.1, estimator=estimator).refine(frame, registry).poses for _ in range(3)]
-        assert o3d.utility.get_max_threads() == OPEN3D_THREADS
+        assert o3d.utility.get_max_threads() == limit
         assert all(r.tobytes() == runs[0].tobytes() for r in runs[1:]), estimator
         assert not np.array_equal(runs[0], frame.init_poses)
+    assert seen and set(seen) == {OPEN3D_THREADS}  # the point-to-plane calls ran on one thread
 
 
 def as_from_an_object_store(obj):
@@ -420,13 +433,9 @@ def test_a_read_only_registry_refines_as_a_writable_one(registry):
 @pytest.mark.slow  # generates a full-resolution scene with pybullet settling
 def test_bench_refine_detector_tail_reports_the_worse_shares(tmp_path):
     """``--tail detector``: both mask kinds as rows, the baseline's and the init's AD as references."""
-    import importlib.util
     import json
 
-    path = Path(__file__).resolve().parents[1] / "bench" / "refine.py"
-    spec = importlib.util.spec_from_file_location("bench_refine_detector", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _bench_refine()
     out = tmp_path / "detector.json"
     assert bench.main(["--frames", "1", "--seed", "5", "--tail", "detector", "--methods", "init,icp_c2f",
                        "--no-plausibility", "--out", str(out)]) == 0

@@ -309,3 +309,30 @@ def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs
     assert err(alone).mean() > err(both).mean() + 0.01
     with pytest.raises(ValueError, match="init_icp_iterations"):
         RefineParams(init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=3)
+
+
+def test_an_icp_from_the_initial_poses_that_turns_past_the_limit_leaves_the_policys_pose(heldout, refiner,
+                                                                                       monkeypatch):
+    """``init_icp_max_turn_deg``: a result of the ICP from the inits turned farther than the limit from its start
+    never replaces the policy's pose, however well it scores (here: the ground truth, 20 degrees from inits turned
+    off it); with a wider limit it competes and wins."""
+    import spore_core.agent.refiner as agent_refiner
+    from spore_core.geometry import axis_angle_to_matrix
+
+    reg, frames = heldout
+    turn = np.eye(4)
+    turn[:3, :3] = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), np.deg2rad(20.0))
+    f = replace(frames[0], init_poses=frames[0].gt_poses @ turn)
+    polish = agent_refiner._polish
+
+    def to_the_truth(frame, models, poses, active, params, normal_image, from_init=False):
+        return frame.gt_poses.copy() if from_init else polish(frame, models, poses, active, params, normal_image)
+
+    monkeypatch.setattr(agent_refiner, "_polish", to_the_truth)
+    params = dict(polish_icp=True, evaluate_plausibility=False, init_icp_schedule=(8.0, 4.0, 2.0, 1.0))
+    gated = refine(f, reg, params=RefineParams(**params, init_icp_max_turn_deg=10.0), policy=refiner.policy)
+    off = refine(f, reg, params=RefineParams(**{**params, "init_icp_schedule": ()}), policy=refiner.policy)
+    wide = refine(f, reg, params=RefineParams(**params, init_icp_max_turn_deg=30.0), policy=refiner.policy)
+    np.testing.assert_allclose(gated.poses, off.poses, atol=1e-9)
+    at_truth = lambda r: np.all(np.isclose(r.poses, f.gt_poses, atol=1e-12), axis=(1, 2))  # noqa: E731
+    assert at_truth(wide).any() and not at_truth(gated).any()

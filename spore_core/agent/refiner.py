@@ -25,6 +25,7 @@ from spore_core.agent.policy import SporePolicy, load_policy
 from spore_core.agent.rollout import rollout
 from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUSIBILITY_POINTS
 from spore_core.frame import Frame, PrefetchedNormals, grow_window, mask_window
+from spore_core.geometry import rotation_angle
 from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
@@ -45,10 +46,10 @@ class RefineParams:
         use_plausibility_channel: feed the signed surface distance (False zeroes it: the ablation).
         n_points: points per cloud; None = what the weights were trained with.
         polish_icp: run a short ICP from the chosen poses (the ``spore_icp`` backend).
-        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``. 8 at the finest threshold
-            alone: with the ICP from the initial poses beside it (``init_icp_schedule``), as accurate on the
-            benchmark's validation seed (``bench/refine.py --seed 7``, 15 frames, PoseCNN-like and detector inits)
-            as 12 over the thresholds 2 and 1, at 0.94 of the frame's time.
+        polish_iterations: ICP iterations of the polish, split over ``polish_schedule``. 12: with the ICP from the
+            initial poses beside it (``init_icp_schedule``) as accurate on the validation seed (``bench/refine.py
+            --seed 7``) as 20; the finest threshold alone (8 iterations) lost 0.9 ADD AUC on its heavy-tail set with
+            hypotheses (50 frames), whose policy poses are farther off.
         polish_schedule: correspondence-threshold multipliers of the polish, coarse to fine (of 0.05 x diameter,
             generalized ICP on the visible model side, as the tuned baseline). The learned refiner leaves errors of
             a few millimetres, so the baseline's wide stages are not needed.
@@ -80,6 +81,9 @@ class RefineParams:
             moves off, or that a plain ICP refines further, is not given away (``bench/refine.py --tail detector``).
             It runs where the policy stepped or no polish runs (else the polish started from the same poses).
         init_icp_iterations: ICP iterations of that second ICP, split over ``init_icp_schedule``.
+        init_icp_max_turn_deg: the ICP from the initial poses competes only where it turned its start by at most
+            this many degrees (0 = no limit): a detector-grade init is a few degrees off, and from a gross one
+            (45-75 degrees, a flip) the ICP reaches a pose that may score well and still be wrong.
         init_icp_outlier_nb: neighbours of the statistical outlier removal of that ICP's observed target (0 = none);
             the same as ``polish_outlier_nb``, the two ICPs share one target.
         normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
@@ -104,8 +108,8 @@ class RefineParams:
     use_plausibility_channel: bool = True
     n_points: int | None = None
     polish_icp: bool = False
-    polish_iterations: int = 8
-    polish_schedule: tuple[float, ...] = (1.0,)
+    polish_iterations: int = 12
+    polish_schedule: tuple[float, ...] = (2.0, 1.0)
     polish_select: bool = True
     polish_max_source_points: int = 1024
     polish_render_stride: int = 2
@@ -117,6 +121,7 @@ class RefineParams:
     init_icp_schedule: tuple[float, ...] = ()
     init_icp_iterations: int = 12
     init_icp_outlier_nb: int = 20
+    init_icp_max_turn_deg: float = 10.0
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS
@@ -398,6 +403,9 @@ def _refine_models(
         lap("icp_polish")
     if params.init_icp_schedule and (T > 0 or not params.polish_icp):  # without steps the polish started there
         from_init = _polish(frame, models, T_init, active, params, normals.result, from_init=True)
+        if params.init_icp_max_turn_deg > 0:  # a turn past the limit leaves the policy's pose
+            turn = np.rad2deg(rotation_angle(from_init[:, :3, :3] @ np.swapaxes(T_init[:, :3, :3], 1, 2)))
+            from_init = np.where((turn <= params.init_icp_max_turn_deg)[:, None, None], from_init, poses)
         poses, scores = keep_better_scoring(observed(), models, poses, from_init, scores)
         lap("init_icp")
     plausibility = None

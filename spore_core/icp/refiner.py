@@ -28,9 +28,10 @@ take the values of ``config/backends.yaml`` through :mod:`spore_core.refine.back
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
@@ -52,18 +53,26 @@ NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
 TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
 SOURCE_NORMALS = ("knn", "render")  #: :attr:`IcpSettings.source_normals`
-#: Open3D (oneTBB) threads of a process that runs :meth:`IcpRefiner.refine_object`. Open3D's ICP sums its normal
-#: equations in a parallel reduction whose order follows thread scheduling: on several threads one input gives
-#: fits a round-off apart, which the iterations (a correspondence at the threshold, the convergence test) can grow
-#: to tenths of a millimetre, tens for a fit that converges elsewhere. On one thread every run, serial or in a Ray
-#: worker, gives the same bits.
+#: Open3D (oneTBB) threads while :meth:`IcpRefiner.refine_object` runs. Open3D's ICP sums its normal equations in
+#: a parallel reduction whose order follows thread scheduling: on several threads one input gives fits a round-off
+#: apart, which the iterations (a correspondence at the threshold, the convergence test) can grow to tenths of a
+#: millimetre, tens for a fit that converges elsewhere. On one thread every run, serial or in a Ray worker, gives
+#: the same bits.
 OPEN3D_THREADS = 1
 
 
-def pin_open3d_threads() -> None:
-    """Limit Open3D to :data:`OPEN3D_THREADS` threads, process-wide, for this and every later Open3D call."""
-    if o3d.utility.get_max_threads() != OPEN3D_THREADS:
-        o3d.utility.set_max_threads(OPEN3D_THREADS)
+@contextlib.contextmanager
+def open3d_threads(n: int = OPEN3D_THREADS) -> Iterator[None]:
+    """Limit Open3D to ``n`` threads inside the block and give back the limit it had (the process's other Open3D
+    work, e.g. the k-NN searches of the batched polish, which are exact on any thread count, keeps its cores)."""
+    before = o3d.utility.get_max_threads()
+    if before != n:
+        o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            o3d.utility.set_max_threads(before)
 
 
 @dataclass(frozen=True)
@@ -323,9 +332,12 @@ class IcpRefiner:
         iterations at its threshold, re-rendering the visible source at the current pose; a stage that finds no
         correspondence leaves the pose as it is and the next stage goes on from there. Only when no stage of
         any pass found correspondences (or a fit is not rigid / not finite) is the initial pose kept.
-        Runs Open3D on one thread from then on (:func:`pin_open3d_threads`): the same input gives the same pose.
+        Runs Open3D on one thread meanwhile (:func:`open3d_threads`): the same input gives the same pose.
         """
-        pin_open3d_threads()
+        with open3d_threads():
+            return self._refine_object(frame, model, T_init)
+
+    def _refine_object(self, frame: Frame, model: ObjectModel, T_init: np.ndarray) -> tuple[np.ndarray, str]:
         target = self.target_cloud(frame, model.id)
         n_obs = len(target.points)
         if n_obs < self.min_points:

@@ -160,13 +160,6 @@ class ObjectRaycaster:
 
         The result is read-only: the last :data:`RECENT_CASTS` casts are kept and a repeated call (the same pose,
         K, window and stride, bit for bit) returns the kept array without casting again."""
-        T = np.asarray(T_cam_obj, dtype=np.float64)
-        if T.shape != (4, 4):
-            raise ValueError(f"T_cam_obj must be (4, 4), got {T.shape}")
-        if int(stride) < 1:
-            raise ValueError(f"stride must be >= 1, got {stride}")
-        K = _check_K(K)
-        v0, v1, u0, u1 = _check_window(window, _check_size(size))
         return self.cast_depth_normals(T_cam_obj, K, window, size, stride)[0]
 
     def cast_depth_normals(
