@@ -2,9 +2,9 @@
 
 The two replays run as separate processes with different hash seeds and thread counts, so that nothing that
 varies between runs (dict order of hashed keys, thread scheduling in BLAS / torch reductions) can leak into
-the poses. Parametrised over the backends available at collection time: icp always, spore once its
-weights ship (a separate test insists on them as soon as the learned backend module exists). With a YCB-Video
-models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag is the same
+the poses. Parametrised over the backends available at collection time: icp always, spore_icp (the policy and
+both ICPs) once its weights ship (a separate test insists on them as soon as the learned backend module exists).
+With a YCB-Video models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag is the same
 but for the timings on /diagnostics.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ def available_backends() -> list[str]:
     backends = ["init", "icp"]
     weights = _spore_weights()
     if weights is not None and weights.exists():
-        backends.append("spore")
+        backends.append("spore_icp")  # the default backend: the policy, its polish and the ICP from the inits
     return backends
 
 
