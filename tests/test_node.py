@@ -82,7 +82,20 @@ def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
 def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
     harness, proc = ros
     registry = ycbv_registry()
-    n_before = harness.counter("frames_refined")
+    # a first frame until one comes back (a best-effort sample sent before the node's subscriptions matched is
+    # lost), stamped anew each time but before the bag's, which then follow in order, each sent once
+    deadline = time.monotonic() + RESULT_TIMEOUT_S
+    for k in itertools.count():
+        t = frames[0].stamp_ns - 10_000_000_000 + k * 100_000_000
+        harness.publish(set_stamp(frame_msgs(frames[0]), t))
+        try:
+            harness.wait(lambda: harness.poses_at(t), min(5.0, max(0.1, deadline - time.monotonic())), "a first frame")
+            break
+        except AssertionError:
+            if time.monotonic() >= deadline:
+                raise
+    n_before = harness.wait_counter("frames_refined", 1, 10)["frames_refined"]
+    n_before, rejected_before = int(n_before), harness.counter("frames_rejected")
     err_init, err_ref = [], []
     for bf in frames:
         msgs = frame_msgs(bf)
@@ -106,7 +119,7 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
           f"refined {1e3 * np.mean(err_ref):.1f} mm")
     assert np.mean(err_ref) < np.mean(err_init)
     vals = harness.wait_counter("frames_refined", n_before + len(frames), 10)
-    assert int(vals["frames_rejected"]) == 0
+    assert int(vals["frames_rejected"]) == rejected_before
 
 
 def test_node_status_reports_rate_latency_and_counts(ros):
