@@ -130,3 +130,12 @@ def test_reader_learns_unknown_types_from_the_bag_schemas():
     frames = list(read_frames(DEMO_BAG, types=empty))
     assert frames and all(bf.complete for bf in frames)
     np.testing.assert_array_equal(bag_frame_to_frame(frames[0]).labels, bag_frame_to_frame(next(read_frames(DEMO_BAG))).labels)
+
+
+def test_demo_replays_the_bundled_bag_with_the_replay_defaults(tmp_path, capsys):
+    """``spore demo`` (what ``make demo`` runs) is ``spore replay`` of the bundled bag with every replay option at
+    its default: a replay option added later reaches it without the demo naming it."""
+    out = tmp_path / "demo_refined.mcap"
+    assert main(["demo", "--out", str(out), "--backend", "init"]) == 0
+    printed = capsys.readouterr().out
+    assert "backend 'init'" in printed and "Foxglove" in printed and out.stat().st_size > 0

@@ -37,9 +37,10 @@ def run(args: argparse.Namespace) -> int:
     backend = args.backend or _default_backend()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     print(f"spore demo: replaying {args.bag} with backend '{backend}' -> {args.out}")
-    ns = argparse.Namespace(bag=args.bag, out=args.out, backend=backend, params=None, device="cpu", max_frames=0,
-                            objects="ycbv")
-    rc = replay.run(ns)
+    replay_args = argparse.ArgumentParser()
+    replay.add_arguments(replay_args)  # every replay option at its default but these
+    rc = replay.run(replay_args.parse_args([str(args.bag), "--out", str(args.out), "--backend", backend,
+                                            "--device", "cpu"]))
     if rc == 0:
         print(f"spore demo: open {args.out} in Foxglove to see depth, masks, refined poses and plausibility markers")
     return rc
