@@ -80,12 +80,11 @@ class RefineParams:
             with the policy's (polished) pose per object by the rendering score, so a good init that the policy
             moves off, or that a plain ICP refines further, is not given away (``bench/refine.py --tail detector``).
             It runs where the policy stepped or no polish runs (else the polish started from the same poses).
-        init_icp_iterations: ICP iterations of that second ICP, split over ``init_icp_schedule``.
+        init_icp_iterations: ICP iterations of that second ICP, split over ``init_icp_schedule``; its observed
+            target is the polish's (``polish_*`` voxels, outlier removal, normals), made once per frame.
         init_icp_max_turn_deg: the ICP from the initial poses competes only where it turned its start by at most
             this many degrees (0 = no limit): a detector-grade init is a few degrees off, and from a gross one
             (45-75 degrees, a flip) the ICP reaches a pose that may score well and still be wrong.
-        init_icp_outlier_nb: neighbours of the statistical outlier removal of that ICP's observed target (0 = none);
-            the same as ``polish_outlier_nb``, the two ICPs share one target.
         normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
             this many pixels (zeros beyond it). 48 reaches past the scoring windows of the objects' masks; a
             tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
@@ -120,7 +119,6 @@ class RefineParams:
     polish_source_normals: str = "render"
     init_icp_schedule: tuple[float, ...] = ()
     init_icp_iterations: int = 12
-    init_icp_outlier_nb: int = 20
     init_icp_max_turn_deg: float = 10.0
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
@@ -311,8 +309,7 @@ def _polish(
                      schedule=params.init_icp_schedule if from_init else params.polish_schedule,
                      estimator="generalized", threshold_frac=0.05, visible_only=True,
                      max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
-                     voxel_m=params.polish_voxel_m,
-                     outlier_nb=params.init_icp_outlier_nb if from_init else params.polish_outlier_nb,
+                     voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
                      target_normals=params.polish_target_normals, target_stride=params.polish_target_stride,
                      source_normals=params.polish_source_normals)
     polished = poses.copy()

@@ -125,9 +125,8 @@ def detector_frame(frame: Frame, registry: ObjectRegistry, rng: np.random.Genera
     if masks == "rendered":
         rendered = render_masks(replace(sub, depth=depth), registry, init)
         labels = np.where(rendered > 0, rendered, np.where(is_clutter(labels), labels, 0)).astype(labels.dtype)
-    return Frame(depth=depth, K=frame.K, labels=labels, object_ids=sub.object_ids, init_poses=init,
-                 gt_poses=sub.gt_poses, visib_fract=sub.visib_fract, stamp_ns=frame.stamp_ns, frame_id=frame.frame_id,
-                 meta={**frame.meta, "init_source": "detector", "masks": masks, "missed_ids": missed.astype(np.int64)})
+    return replace(sub, depth=depth, labels=labels, init_poses=init,
+                   meta={**frame.meta, "init_source": "detector", "masks": masks, "missed_ids": missed.astype(np.int64)})
 
 
 def detector_frames(frames: Sequence[Frame], registry: ObjectRegistry, seed: int, masks: str = "noisy",
