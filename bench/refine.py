@@ -16,7 +16,7 @@ detector-like misses) and writes ``bench/results/refine_heavy.json``. Rows ``<ba
 ``--hypotheses`` starting poses per object (:mod:`spore_core.refine.hypotheses`); the default method list of
 ``--tail heavy`` holds every backend with and without them.
 
-``--tail detector`` replaces the initial poses, masks and depth of the same scenes by what today's RGB pose
+``--tail detector`` replaces the initial poses, masks and depth of the same scenes by what current RGB pose
 estimators and real sensors hand over (:mod:`spore_core.synthesis.detector`: 1-4 cm mostly along the viewing ray,
 0.5-5 degrees, rare flips, missed objects left in the scene as clutter; flying pixels, dark patches without depth,
 disparity steps), once with the noisy ground-truth masks and once with masks rendered at the initial poses (rows
@@ -268,7 +268,7 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str], list[
                         help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)")
     parser.add_argument("--tail", choices=TAILS, default="default",
                         help="initial errors: the PoseCNN-like profile of the generated frames, 'heavy' (the same "
-                             "frames with heavy-tail initial poses) or 'detector' (today's RGB estimators on a real "
+                             "frames with heavy-tail initial poses) or 'detector' (current RGB estimators on a real "
                              "sensor, both mask kinds)")
     parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
                         help="starting poses per object of the *_mh rows")

@@ -1,4 +1,4 @@
-"""Frames as today's RGB pose estimators hand them over (``bench/refine.py --tail detector``).
+"""Frames as current RGB pose estimators hand them over (``bench/refine.py --tail detector``).
 
 From generated frames (:mod:`spore_core.synthesis.scene_gen`, whose depth already carries the Kinect-like noise of
 :mod:`spore_core.synthesis.depth_noise` and whose masks the segmenter errors of :mod:`mask_noise`):

@@ -17,7 +17,7 @@ Profiles:
   for classes whose flips are all symmetries (cans, boxes), with the bulk error on top; *large rotations* of
   45-75 degrees about a random axis; and *detector-like misses*, the pose displaced sideways (across the
   viewing ray) by 0.75-1.25 radii, beyond the training range, with a rotation up to 30 degrees.
-- ``"detector"``: today's RGB pose estimators (MegaPose, FoundationPose, GDRNPP, CosyPose class): the centroid
+- ``"detector"``: current RGB pose estimators (MegaPose, FoundationPose, GDRNPP, CosyPose class): the centroid
   1-4 cm off, mostly along the viewing ray (depth is what an RGB estimator sees worst), a rotation of 0.5-5 degrees,
   and now and then (:data:`DETECTOR_FLIP_SHARE`) a flip the geometry can tell, as above. Missed objects are a
   property of the frame, not of a pose: :func:`spore_core.synthesis.detector.detector_frames`.
