@@ -1,4 +1,5 @@
 """ament_python package spore_ros: the SporeAgent refiner (spore_core), the ROS message bridge and the node."""
+
 from glob import glob
 
 from setuptools import find_packages, setup

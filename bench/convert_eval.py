@@ -7,6 +7,7 @@ temporary folder, then converted (`spore_ros.tools.convert`, read-back verificat
 (`spore_ros.tools.evaluation`, "init" and ``--backend``). Prints a table, writes JSON (default
 bench/results/convert_eval.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,8 +51,12 @@ def main(argv: list[str] | None = None) -> int:
             write_posecnn_result(root / "posecnn" / "0001" / f"{i + 1:06d}.mat", f.object_ids, f.init_poses)
         write_bop_scene(root / "bop" / "000001", frames)
         for name, convert in (
-            ("ycbv (posecnn)", lambda: convert_ycbv(root / "data", root / "out_y", registry=registry,
-                                                    posecnn_dir=root / "posecnn", progress=False)),
+            (
+                "ycbv (posecnn)",
+                lambda: convert_ycbv(
+                    root / "data", root / "out_y", registry=registry, posecnn_dir=root / "posecnn", progress=False
+                ),
+            ),
             ("bop (perturbed)", lambda: convert_bop(root / "bop", root / "out_b", registry=registry, progress=False)),
         ):
             t = time.perf_counter()
@@ -68,13 +73,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<18} {r['frames']:6d} {r['s_per_frame']:8.3f} {r['mb_per_frame']:9.2f}")
     print(f"\n{'eval method':<12} {'ADD':>6} {'AD':>6} {'ADI':>6} {'ms/frame':>9}")
     for name, m in ev["methods"].items():
-        print(f"{name:<12} {m['add_auc']:6.1f} {m['ad_auc']:6.1f} {m['adi_auc']:6.1f} "
-              f"{m['latency_ms']['total']['mean']:9.1f}")
+        print(
+            f"{name:<12} {m['add_auc']:6.1f} {m['ad_auc']:6.1f} {m['adi_auc']:6.1f} "
+            f"{m['latency_ms']['total']['mean']:9.1f}"
+        )
     print(f"eval wall time {eval_s:.1f} s for {ev['frames']} frames x {len(ev['methods'])} methods")
-    out = {"frames": args.frames, "seed": args.seed, "backend": args.backend, "conversion": rows,
-           "eval_wall_s": eval_s, "eval": {n: {k: m[k] for k in ("add_auc", "ad_auc", "adi_auc", "latency_ms")}
-                                           for n, m in ev["methods"].items()},
-           "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}}
+    out = {
+        "frames": args.frames,
+        "seed": args.seed,
+        "backend": args.backend,
+        "conversion": rows,
+        "eval_wall_s": eval_s,
+        "eval": {
+            n: {k: m[k] for k in ("add_auc", "ad_auc", "adi_auc", "latency_ms")} for n, m in ev["methods"].items()
+        },
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
     print(f"wrote {args.out}")

@@ -8,6 +8,7 @@ and recovery frames not refined (must be 0). Exit status 1 when any of those is 
     .venv/bin/python bench/fuzz.py                      # 10 000 cases, bench/results/fuzz.json
     .venv/bin/python bench/fuzz.py --cases 200 --out /tmp/fuzz.json   # CI-sized profile
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backends", default="init,icp", help="comma-separated backends, cycled over cases")
     ap.add_argument("--seed", type=int, default=0, help="hypothesis seed (same seed, same cases)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "fuzz.json")
-    ap.add_argument("--max-minutes", type=float, default=0.0,
-                    help="stop early after this many minutes (0 = no limit); the JSON says how many cases ran")
+    ap.add_argument(
+        "--max-minutes",
+        type=float,
+        default=0.0,
+        help="stop early after this many minutes (0 = no limit); the JSON says how many cases ran",
+    )
     args = ap.parse_args(argv)
     if args.cases < 1:
         ap.error("--cases must be >= 1")
@@ -47,7 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
     registry = ycbv_registry()
     names = [b.strip() for b in args.backends.split(",") if b.strip()]
-    pipes = {n: RefinePipeline(registry, make_backend(n, registry), PipelineParams(marker_mode="points")) for n in names}
+    pipes = {
+        n: RefinePipeline(registry, make_backend(n, registry), PipelineParams(marker_mode="points")) for n in names
+    }
     tally: dict[str, Counter] = {n: Counter() for n in names}
     by_field: dict[str, Counter] = {}
     failures: list[dict[str, str]] = []
@@ -58,8 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
 
     @seed(args.seed)
-    @settings(max_examples=args.cases, deadline=None, database=None, phases=[Phase.generate],
-              suppress_health_check=list(HealthCheck))
+    @settings(
+        max_examples=args.cases,
+        deadline=None,
+        database=None,
+        phases=[Phase.generate],
+        suppress_health_check=list(HealthCheck),
+    )
     @given(spec=fuzz_specs(), good=valid_specs())
     def one(spec, good) -> None:
         if args.max_minutes and time.perf_counter() - t0 > 60.0 * args.max_minutes:
@@ -105,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     one()
     wall = time.perf_counter() - t0
     reasons = sorted({r for c in tally.values() for r in c}, key=lambda r: (r != "ok", r))
-    print(f"fuzz: {counters['cases']} cases, {wall:.1f} s ({wall / max(counters['cases'], 1) * 1000:.1f} ms/case), "
-          f"seed {args.seed}")
+    print(
+        f"fuzz: {counters['cases']} cases, {wall:.1f} s ({wall / max(counters['cases'], 1) * 1000:.1f} ms/case), "
+        f"seed {args.seed}"
+    )
     print(f"{'reason':<22}" + "".join(f"{n:>10}" for n in names) + f"{'total':>10}")
     for r in reasons:
         row = [tally[n][r] for n in names]

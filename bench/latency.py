@@ -22,6 +22,7 @@ side by side: on a shared machine the wall time includes waiting for a core, the
 counts both cores when torch runs two threads). The result is printed as a Markdown table and stored under
 ``runs[--label]`` of the JSON (other labels in the file are kept, so "before" and "after" live side by side).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,8 +43,23 @@ import torch  # noqa: E402
 TARGET_MS = {"spore": 100.0, "spore_icp": 250.0}  # issue 14, on these 2 CPU cores
 BACKENDS = ("init", "icp", "spore", "spore_icp")
 #: row order of the table (stages a backend does not have are left blank)
-STAGES = ("decode", "observed_normals", "plane", "targets", "policy", "surface_distance", "scoring", "icp",
-          "icp_polish", "init_icp", "plausibility", "backend", "frame_plausibility", "build_outputs", "total")
+STAGES = (
+    "decode",
+    "observed_normals",
+    "plane",
+    "targets",
+    "policy",
+    "surface_distance",
+    "scoring",
+    "icp",
+    "icp_polish",
+    "init_icp",
+    "plausibility",
+    "backend",
+    "frame_plausibility",
+    "build_outputs",
+    "total",
+)
 
 
 class _Clock:
@@ -178,8 +194,7 @@ def network_ms(objects: int, threads: int) -> float:
 def table(per_backend: dict[str, dict]) -> str:
     """Markdown: one row per stage, per backend "wall (cpu)" ms per frame."""
     names = list(per_backend)
-    lines = ["| stage | " + " | ".join(f"{n} wall (cpu) ms" for n in names) + " |",
-             "|---|" + "---|" * len(names)]
+    lines = ["| stage | " + " | ".join(f"{n} wall (cpu) ms" for n in names) + " |", "|---|" + "---|" * len(names)]
     keys = [k for k in STAGES if any(k in r["wall_ms"] for r in per_backend.values())]
     for k in keys:
         cells = []
@@ -201,11 +216,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--backends", default=",".join(BACKENDS))
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch intra-op threads (1: on a shared 2-core machine a second thread waits)")
-    parser.add_argument("--hypotheses", default="1",
-                        help="comma-separated starting poses per object (spore_core/refine/hypotheses.py); rows "
-                             "of K > 1 are named <backend>_mh<K>")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (1: on a shared 2-core machine a second thread waits)",
+    )
+    parser.add_argument(
+        "--hypotheses",
+        default="1",
+        help="comma-separated starting poses per object (spore_core/refine/hypotheses.py); rows "
+        "of K > 1 are named <backend>_mh<K>",
+    )
     parser.add_argument("--seed", type=int, default=77)
     parser.add_argument("--label", default="after", help="key of this run under 'runs' in the JSON")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "latency.json")
@@ -235,15 +257,24 @@ def main(argv: list[str] | None = None) -> int:
 
     from bench.refine import machine_description  # the shared machine line
 
-    print(f"{len(frames)} frames x {args.repeats}, {args.objects} objects, {args.threads} torch threads; "
-          f"load average {load_before[0]:.2f} -> {load_after[0]:.2f}")
+    print(
+        f"{len(frames)} frames x {args.repeats}, {args.objects} objects, {args.threads} torch threads; "
+        f"load average {load_before[0]:.2f} -> {load_after[0]:.2f}"
+    )
     print(table(per_backend))
     print(f"network alone: {net:.2f} ms per batched iteration ({net / args.objects:.2f} ms per object-step)")
     run = {
-        "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine_description(),
-        "load_average_1min": [load_before[0], load_after[0]], "objects": args.objects, "threads": args.threads,
-        "frames": len(frames), "repeats": args.repeats, "seed": args.seed, "backends": per_backend,
-        "network_ms_per_iteration": net, "target_ms": TARGET_MS,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "machine": machine_description(),
+        "load_average_1min": [load_before[0], load_after[0]],
+        "objects": args.objects,
+        "threads": args.threads,
+        "frames": len(frames),
+        "repeats": args.repeats,
+        "seed": args.seed,
+        "backends": per_backend,
+        "network_ms_per_iteration": net,
+        "target_ms": TARGET_MS,
     }
     data = {}
     if args.out.exists():

@@ -13,6 +13,7 @@ Prints a table and writes JSON (default ``bench/results/plausibility.json``). ``
 this machine and depend on its load, which is recorded; ``cpu_ms_*`` are the process CPU time (all threads,
 ``time.process_time``) of the same calls, which a shared machine inflates much less.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -73,8 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     n = args.objects_per_frame
     frames = generate_frames(reg, args.frames, args.seed, n_objects=(n, n))
     gen_s = time.perf_counter() - t0
-    icp = None if args.no_icp else make_backend("icp", reg, settings=load_backend_settings(
-        ROOT / "config" / "backends.yaml")["icp"])
+    icp = (
+        None
+        if args.no_icp
+        else make_backend("icp", reg, settings=load_backend_settings(ROOT / "config" / "backends.yaml")["icp"])
+    )
     rng = np.random.default_rng(args.seed)
 
     counts = {k: [0, 0] for k in ("gt", "gt_true_plane", "init", "icp")}
@@ -98,8 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         plane_ok += fit.ok
         plane_err_deg.append(float(np.degrees(np.arccos(np.clip(fit.plane[:3] @ true[:3], -1, 1)))))
         plane_err_mm.append(1e3 * abs(fit.plane[3] - true[3]))
-        rows = {"gt": fp, "gt_true_plane": evaluate_poses(models, f.gt_poses, plane_from_param(true[:3], true[3])),
-                "init": evaluate_poses(models, f.init_poses, fit)}
+        rows = {
+            "gt": fp,
+            "gt_true_plane": evaluate_poses(models, f.gt_poses, plane_from_param(true[:3], true[3])),
+            "init": evaluate_poses(models, f.init_poses, fit),
+        }
         if icp is not None:
             rows["icp"] = evaluate_poses(models, icp.refine(f, reg).poses, fit)
         for k, r in rows.items():

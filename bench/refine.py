@@ -27,6 +27,7 @@ init's and ``icp_c2f``'s), and ``mean_ad_mm``.
 
 A new row is a new entry of :data:`METHODS` (name -> zero-argument factory returning a ``Refiner``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,12 +75,14 @@ def backend(name: str, multi: bool = False, **overrides) -> Callable[..., Refine
     """Factory of backend ``name`` of the registry with the settings of :data:`BACKEND_CONFIG` and ``overrides``
     (ablations switch a part off); built lazily (torch, weights). With ``multi`` the factory's ``hypotheses``
     argument is the number of starting poses per object (``<backend>_mh`` rows), else it is ignored."""
+
     def make(hypotheses: int = DEFAULT_HYPOTHESES) -> Refiner:
         from spore_core.objects.ycbv_models import ycbv_registry
 
         settings = load_backend_settings(BACKEND_CONFIG)[name]
-        return make_backend(name, ycbv_registry(), settings=settings, hypotheses=hypotheses if multi else 1,
-                            **overrides)
+        return make_backend(
+            name, ycbv_registry(), settings=settings, hypotheses=hypotheses if multi else 1, **overrides
+        )
 
     return make
 
@@ -118,8 +121,17 @@ HELDOUT_METHODS: dict[str, Callable[[], Refiner]] = {
 DEFAULT_HELDOUT_FRAMES = 20
 
 COLUMNS = (
-    "add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-    "plausible_rate", "plausible_rate_gt", "ms_per_frame", "ms_per_object", "share_ad_over_01d",
+    "add_auc",
+    "ad_auc",
+    "adi_auc",
+    "ad_recall_01d",
+    "ad_recall_005d",
+    "ad_recall_002d",
+    "plausible_rate",
+    "plausible_rate_gt",
+    "ms_per_frame",
+    "ms_per_object",
+    "share_ad_over_01d",
 )
 DETECTOR_COLUMNS = ("mean_ad_mm", "share_worse_init_5mm", "share_worse_best_5mm")
 
@@ -156,8 +168,9 @@ def heavy_tail(frames: list[Frame], registry: ObjectRegistry, seed: int) -> list
     """The same frames with heavy-tail initial poses (``--tail heavy``)."""
     from spore_core.synthesis.init_error import with_init_profile
 
-    return with_init_profile(frames, lambda f: [registry[int(i)] for i in f.object_ids], "heavy",
-                             seed + HEAVY_SEED_OFFSET)
+    return with_init_profile(
+        frames, lambda f: [registry[int(i)] for i in f.object_ids], "heavy", seed + HEAVY_SEED_OFFSET
+    )
 
 
 def detector_tail(frames: list[Frame], registry: ObjectRegistry, seed: int) -> dict[str, list[Frame]]:
@@ -173,9 +186,11 @@ def worse_shares(ad: np.ndarray, init_ad: np.ndarray, baseline_ad: np.ndarray | 
     better of their init's and the baseline's (None without a baseline); the mean AD in millimetres."""
     pct = lambda x: float(100.0 * np.mean(x)) if len(x) else None  # noqa: E731
     best = init_ad if baseline_ad is None else np.minimum(init_ad, baseline_ad)
-    return {"mean_ad_mm": float(1e3 * np.mean(ad)) if len(ad) else None,
-            "share_worse_init_5mm": pct(ad > init_ad + WORSE_M),
-            "share_worse_best_5mm": None if baseline_ad is None else pct(ad > best + WORSE_M)}
+    return {
+        "mean_ad_mm": float(1e3 * np.mean(ad)) if len(ad) else None,
+        "share_worse_init_5mm": pct(ad > init_ad + WORSE_M),
+        "share_worse_best_5mm": None if baseline_ad is None else pct(ad > best + WORSE_M),
+    }
 
 
 def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
@@ -188,8 +203,9 @@ def heldout_mesh_frames(n_frames: int, seed: int) -> tuple[ObjectRegistry, list[
     return registry, frames
 
 
-def _plausibility_rates(frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]
-                        ) -> tuple[float | None, float | None]:
+def _plausibility_rates(
+    frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]
+) -> tuple[float | None, float | None]:
     """Percent of objects whose pose is physically plausible: of all objects, and of those whose ground-truth pose
     is plausible (issue 15's measure: the others cannot be made plausible by a correct pose)."""
     from spore_core.assessment.plausibility import evaluate_frame
@@ -223,8 +239,9 @@ def evaluate_method(
         errors.append(pose_errors(result.poses, frame.gt_poses, frame.object_ids, registry, ad_symmetric_ids))
     all_errors = PoseErrors.concatenate(errors)
     row: dict[str, float | None] = dict(summarize(all_errors))
-    row["plausible_rate"], row["plausible_rate_gt"] = (_plausibility_rates(frames, registry, poses) if plausibility
-                                                       else (None, None))
+    row["plausible_rate"], row["plausible_rate_gt"] = (
+        _plausibility_rates(frames, registry, poses) if plausibility else (None, None)
+    )
     row["ms_per_frame"] = 1e3 * total_s / max(len(frames), 1)
     row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
     row["share_ad_over_01d"] = share_above(all_errors.ad, all_errors.diameters, 0.1)
@@ -255,23 +272,39 @@ def _parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str], list[
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="number of generated frames")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="generation seed of the held-out set")
-    parser.add_argument("--methods", default=None,
-                        help=f"comma-separated, from {sorted(rows) + sorted(HELDOUT_METHODS)} (default: "
-                             f"{','.join(METHODS)} and the held-out-mesh rows; with --tail heavy {','.join(HEAVY_METHODS)};"
-                             f" with --tail detector {','.join(DETECTOR_METHODS)})")
-    parser.add_argument("--out", type=Path, default=None,
-                        help=f"JSON result file (default {DEFAULT_OUT.name}; {DEFAULT_HEAVY_OUT.name} with --tail heavy, "
-                             f"{DEFAULT_DETECTOR_OUT.name} with --tail detector)")
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help=f"comma-separated, from {sorted(rows) + sorted(HELDOUT_METHODS)} (default: "
+        f"{','.join(METHODS)} and the held-out-mesh rows; with --tail heavy {','.join(HEAVY_METHODS)};"
+        f" with --tail detector {','.join(DETECTOR_METHODS)})",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help=f"JSON result file (default {DEFAULT_OUT.name}; {DEFAULT_HEAVY_OUT.name} with --tail heavy, "
+        f"{DEFAULT_DETECTOR_OUT.name} with --tail detector)",
+    )
     parser.add_argument("--objects", default="ycbv", help="object set: ycbv | random | mixed")
     parser.add_argument("--no-plausibility", action="store_true", help="skip the plausible-rate column")
-    parser.add_argument("--heldout-frames", type=int, default=DEFAULT_HELDOUT_FRAMES,
-                        help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)")
-    parser.add_argument("--tail", choices=TAILS, default="default",
-                        help="initial errors: the PoseCNN-like profile of the generated frames, 'heavy' (the same "
-                             "frames with heavy-tail initial poses) or 'detector' (current RGB estimators on a real "
-                             "sensor, both mask kinds)")
-    parser.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES,
-                        help="starting poses per object of the *_mh rows")
+    parser.add_argument(
+        "--heldout-frames",
+        type=int,
+        default=DEFAULT_HELDOUT_FRAMES,
+        help="frames of held-out meshes for the *_heldout_meshes rows (0 = skip them)",
+    )
+    parser.add_argument(
+        "--tail",
+        choices=TAILS,
+        default="default",
+        help="initial errors: the PoseCNN-like profile of the generated frames, 'heavy' (the same "
+        "frames with heavy-tail initial poses) or 'detector' (current RGB estimators on a real "
+        "sensor, both mask kinds)",
+    )
+    parser.add_argument(
+        "--hypotheses", type=int, default=DEFAULT_HYPOTHESES, help="starting poses per object of the *_mh rows"
+    )
     args = parser.parse_args(argv)
     if args.frames < 1:
         parser.error("--frames must be >= 1")
@@ -305,38 +338,55 @@ def main(argv: list[str] | None = None) -> int:
         sets = {"": detector["noisy"], "_rendered_masks": detector["rendered"]}
     frames = sets[""]
     n_objects = int(sum(len(f.object_ids) for f in frames))
-    print(f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}, {args.tail} tail) "
-          f"generated in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"{len(frames)} frames, {n_objects} objects ({args.objects}, seed {args.seed}, {args.tail} tail) "
+        f"generated in {time.perf_counter() - t0:.1f} s"
+    )
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     rows = {}
     for suffix, set_frames in sets.items():
         errors: dict[str, PoseErrors] = {}
         for name in names:
-            rows[name + suffix], errors[name] = evaluate_method(rows_of[name](args.hypotheses), set_frames, registry,
-                                                                sym_ids, not args.no_plausibility)
-            print(f"  {name + suffix}: ADD AUC {rows[name + suffix]['add_auc']:.1f}, "
-                  f"{rows[name + suffix]['ms_per_object']:.1f} ms/object")
+            rows[name + suffix], errors[name] = evaluate_method(
+                rows_of[name](args.hypotheses), set_frames, registry, sym_ids, not args.no_plausibility
+            )
+            print(
+                f"  {name + suffix}: ADD AUC {rows[name + suffix]['add_auc']:.1f}, "
+                f"{rows[name + suffix]['ms_per_object']:.1f} ms/object"
+            )
         if args.tail == "detector" and "init" in errors:
             base = errors.get(DETECTOR_BASELINE)
             for name in names:
-                rows[name + suffix].update(worse_shares(errors[name].ad, errors["init"].ad,
-                                                        None if base is None else base.ad))
+                rows[name + suffix].update(
+                    worse_shares(errors[name].ad, errors["init"].ad, None if base is None else base.ad)
+                )
     result_extra = {}
     if heldout_names and args.heldout_frames > 0:
         h_registry, h_frames = heldout_mesh_frames(args.heldout_frames, args.seed)
         if args.tail == "heavy":
             h_frames = heavy_tail(h_frames, h_registry, args.seed)
-        result_extra = {"heldout_frames": len(h_frames), "heldout_objects": int(sum(len(f.object_ids) for f in h_frames))}
+        result_extra = {
+            "heldout_frames": len(h_frames),
+            "heldout_objects": int(sum(len(f.object_ids) for f in h_frames)),
+        }
         for name in heldout_names:
-            rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None,
-                                         not args.no_plausibility)[0]
+            rows[name] = evaluate_method(HELDOUT_METHODS[name](), h_frames, h_registry, None, not args.no_plausibility)[
+                0
+            ]
             print(f"  {name}: ADD AUC {rows[name]['add_auc']:.1f}, {rows[name]['ms_per_object']:.1f} ms/object")
     print(format_table(rows))
     if args.tail == "detector":
         result_extra["missed_objects"] = int(sum(len(f.meta["missed_ids"]) for f in frames))
-    result = {"machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M"), "frames": len(frames),
-              "objects": n_objects, **result_extra,
-              "tail": args.tail, "hypotheses": args.hypotheses, "methods": rows}
+    result = {
+        "machine": machine_description(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "frames": len(frames),
+        "objects": n_objects,
+        **result_extra,
+        "tail": args.tail,
+        "hypotheses": args.hypotheses,
+        "methods": rows,
+    }
     write_result(args.out, result)
     return 0
 

@@ -9,6 +9,7 @@ time is given with and without the runtime start (``ray.init``, once per run of 
 pays the workers' imports (torch, Open3D). Checks that the Ray report equals the serial one but for timings.
 Prints a table, writes bench/results/scale.json with the machine and its load (``os.getloadavg``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,13 +52,23 @@ def main(argv: list[str] | None = None) -> int:
         bags = []
         for s in range(1, args.bags + 1):
             bags.append(Path(tmp) / f"b{s}.mcap")
-            write_frames(bags[-1], make_frames(args.frames, s), dataset="ycbv-generated", scene=f"generated-{s}",
-                         init_source="generated")
+            write_frames(
+                bags[-1],
+                make_frames(args.frames, s),
+                dataset="ycbv-generated",
+                scene=f"generated-{s}",
+                init_source="generated",
+            )
         import ray
 
         t = time.perf_counter()
-        ray.init(address="local", num_cpus=args.cpus, include_dashboard=False,
-                 object_store_memory=LOCAL_OBJECT_STORE_MB << 20, log_to_driver=False)
+        ray.init(
+            address="local",
+            num_cpus=args.cpus,
+            include_dashboard=False,
+            object_store_memory=LOCAL_OBJECT_STORE_MB << 20,
+            log_to_driver=False,
+        )
         ray_init_s = time.perf_counter() - t
         target = RayTarget("local", num_cpus=args.cpus)
         import torch
@@ -71,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
                     # serial_1thread: torch on one thread, as each Ray worker runs (OMP_NUM_THREADS=1)
                     torch.set_num_threads(1 if mode == "serial_1thread" else threads)
                     t = time.perf_counter()
-                    run = evaluate_bags(bags, registry, args.backend, keep_frames=0,
-                                        ray=target if mode == "ray" else None)
+                    run = evaluate_bags(
+                        bags, registry, args.backend, keep_frames=0, ray=target if mode == "ray" else None
+                    )
                     walls[mode].append(time.perf_counter() - t)
                     reports[mode] = report(run, registry)
         finally:
@@ -89,24 +101,45 @@ def main(argv: list[str] | None = None) -> int:
         f"serial (torch {threads} threads)": {"wall_s": serial, "speedup": 1.0, "vs_1thread": serial_1t / serial},
         "serial (torch 1 thread)": {"wall_s": serial_1t, "speedup": serial / serial_1t, "vs_1thread": 1.0},
         "ray (workers warm)": {"wall_s": ray_warm, "speedup": serial / ray_warm, "vs_1thread": serial_1t / ray_warm},
-        "ray (cold: ray.init + worker imports)": {"wall_s": ray_cold, "speedup": serial / ray_cold,
-                                                  "vs_1thread": serial_1t / ray_cold},
+        "ray (cold: ray.init + worker imports)": {
+            "wall_s": ray_cold,
+            "speedup": serial / ray_cold,
+            "vs_1thread": serial_1t / ray_cold,
+        },
     }
     equal = all(without_timings(reports[m]) == without_timings(reports["serial"]) for m in reports)
-    print(f"eval of {args.bags} bags x {args.frames} frames ({n_frames} frames), backend {args.backend}, "
-          f"{os.cpu_count()} cores, load {load_before[0]:.2f} -> {load_after[0]:.2f}")
+    print(
+        f"eval of {args.bags} bags x {args.frames} frames ({n_frames} frames), backend {args.backend}, "
+        f"{os.cpu_count()} cores, load {load_before[0]:.2f} -> {load_after[0]:.2f}"
+    )
     print(f"{'mode':<40} {'wall s':>8} {'s/frame':>8} {'speed-up':>9} {'vs 1 thr':>9}")
     for name, r in rows.items():
-        print(f"{name:<40} {r['wall_s']:8.2f} {r['wall_s'] / n_frames:8.3f} {r['speedup']:8.2f}x "
-              f"{r['vs_1thread']:8.2f}x")
-    print(f"ray.init {ray_init_s:.2f} s; per-frame pipeline ms (serial): "
-          + ", ".join(f"{n} {v:.1f}" for n, v in ms_frame.items()) + f"; reports equal but timings: {equal}")
+        print(
+            f"{name:<40} {r['wall_s']:8.2f} {r['wall_s'] / n_frames:8.3f} {r['speedup']:8.2f}x {r['vs_1thread']:8.2f}x"
+        )
+    print(
+        f"ray.init {ray_init_s:.2f} s; per-frame pipeline ms (serial): "
+        + ", ".join(f"{n} {v:.1f}" for n, v in ms_frame.items())
+        + f"; reports equal but timings: {equal}"
+    )
     out = {
-        "bags": args.bags, "frames_per_bag": args.frames, "frames": n_frames, "backend": args.backend,
-        "ray_cpus": args.cpus, "repeats": args.repeats, "walls_s": walls, "ray_init_s": ray_init_s, "rows": rows,
-        "ms_per_frame_serial": ms_frame, "reports_equal_except_timings": equal,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "loadavg_before": load_before,
-                    "loadavg_after": load_after},
+        "bags": args.bags,
+        "frames_per_bag": args.frames,
+        "frames": n_frames,
+        "backend": args.backend,
+        "ray_cpus": args.cpus,
+        "repeats": args.repeats,
+        "walls_s": walls,
+        "ray_init_s": ray_init_s,
+        "rows": rows,
+        "ms_per_frame_serial": ms_frame,
+        "reports_equal_except_timings": equal,
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "loadavg_before": load_before,
+            "loadavg_after": load_after,
+        },
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))

@@ -5,6 +5,7 @@
 One-off costs (building the registry, collision shapes and ray-casting scenes) are timed separately from the
 per-frame cost; the per-frame table splits physics settling from rendering + noise.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,22 +52,42 @@ def main() -> None:
         t = time.perf_counter()
         scene_gen.generate_frame(reg, np.random.default_rng([args.seed, i]))
         t_full = time.perf_counter() - t
-        rows.append({"frame": i, "objects": len(scene.models), "annotated": len(f.object_ids),
-                     "settle_s": t_settle, "render_noise_s": t_render, "generate_frame_s": t_full})
+        rows.append(
+            {
+                "frame": i,
+                "objects": len(scene.models),
+                "annotated": len(f.object_ids),
+                "settle_s": t_settle,
+                "render_noise_s": t_render,
+                "generate_frame_s": t_full,
+            }
+        )
     print(f"setup (registry + collision shapes + ray casters): {setup_s:.2f} s")
     print(f"{'frame':>5} {'objects':>7} {'annot':>5} {'settle s':>9} {'render s':>9} {'frame s':>8}")
     for r in rows:
-        print(f"{r['frame']:>5} {r['objects']:>7} {r['annotated']:>5} {r['settle_s']:>9.3f} "
-              f"{r['render_noise_s']:>9.3f} {r['generate_frame_s']:>8.3f}")
+        print(
+            f"{r['frame']:>5} {r['objects']:>7} {r['annotated']:>5} {r['settle_s']:>9.3f} "
+            f"{r['render_noise_s']:>9.3f} {r['generate_frame_s']:>8.3f}"
+        )
     full = np.array([r["generate_frame_s"] for r in rows])
     print(f"generate_frame: mean {full.mean():.3f} s, median {np.median(full):.3f} s, max {full.max():.3f} s")
     out = BENCH / "results" / "scene_gen.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus (shared)",
-        "objects": args.objects, "seed": args.seed, "threads": args.threads, "setup_s": setup_s,
-        "mean_frame_s": float(full.mean()), "median_frame_s": float(np.median(full)), "rows": rows,
-    }, indent=1))
+    out.write_text(
+        json.dumps(
+            {
+                "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus (shared)",
+                "objects": args.objects,
+                "seed": args.seed,
+                "threads": args.threads,
+                "setup_s": setup_s,
+                "mean_frame_s": float(full.mean()),
+                "median_frame_s": float(np.median(full)),
+                "rows": rows,
+            },
+            indent=1,
+        )
+    )
     print(f"wrote {out}")
 
 

@@ -21,6 +21,7 @@ messages) are shared with bench/transport.py.
     .venv/bin/python bench/soak.py                 # 10 minutes, bench/results/soak.json
     .venv/bin/python bench/soak.py --seconds 20 --out /tmp/soak.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,8 +75,14 @@ def graph_env(domain: int, profile: Path | str | None = FASTDDS_PROFILE) -> dict
 def start_node(ros_args: list[str], env: dict[str, str], log_path: Path) -> tuple[subprocess.Popen, Any]:
     """``python -m spore_ros.node.refiner --ros-args <ros_args>``; (process, its log file handle)."""
     log_fh = open(log_path, "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args], env=env,
-                            stdout=log_fh, stderr=subprocess.STDOUT, cwd=str(ROOT), start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args],
+        env=env,
+        stdout=log_fh,
+        stderr=subprocess.STDOUT,
+        cwd=str(ROOT),
+        start_new_session=True,
+    )
     return proc, log_fh
 
 
@@ -104,8 +111,14 @@ def bag_frames_rclpy(bag: Path) -> list[dict[str, Any]]:
 
     store = get_typestore(Stores.ROS2_JAZZY)
     classes = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
-    return [{r: deserialize_message(bytes(store.serialize_cdr(getattr(bf, r), getattr(bf, r).__msgtype__)), c)
-             for r, c in classes.items()} for bf in read_frames(bag) if bf.complete]
+    return [
+        {
+            r: deserialize_message(bytes(store.serialize_cdr(getattr(bf, r), getattr(bf, r).__msgtype__)), c)
+            for r, c in classes.items()
+        }
+        for bf in read_frames(bag)
+        if bf.complete
+    ]
 
 
 class Client:
@@ -134,10 +147,12 @@ class Client:
         self.values: dict[str, str] = {}
         self.status_count = 0
         out_qos = make_qos("reliable", 10)
-        self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES]), TOPIC_REFINED_POSES,
-                                      self._on_poses, out_qos)
-        self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS]), TOPIC_DIAGNOSTICS, self._on_diag,
-                                      out_qos)
+        self.node.create_subscription(
+            RCLPY_TYPES.cls(OUTPUTS[TOPIC_REFINED_POSES]), TOPIC_REFINED_POSES, self._on_poses, out_qos
+        )
+        self.node.create_subscription(
+            RCLPY_TYPES.cls(OUTPUTS[TOPIC_DIAGNOSTICS]), TOPIC_DIAGNOSTICS, self._on_diag, out_qos
+        )
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._spin = threading.Thread(target=self.executor.spin, daemon=True)
@@ -165,8 +180,10 @@ class Client:
     def wait_connected(self, node_proc: subprocess.Popen, timeout_s: float, what: str) -> None:
         """Until the node subscribes every input and publishes refined_poses; RuntimeError naming ``what``."""
         deadline = time.monotonic() + timeout_s
-        while not (all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                   and self.node.count_publishers("/refined_poses") > 0):
+        while not (
+            all(p.get_subscription_count() > 0 for p in self.pubs.values())
+            and self.node.count_publishers("/refined_poses") > 0
+        ):
             if time.monotonic() > deadline or node_proc.poll() is not None:
                 raise RuntimeError(f"the refiner did not come up; see {what}")
             time.sleep(0.2)
@@ -203,8 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=600.0, help="publishing time (default 600 = 10 minutes)")
     ap.add_argument("--rate", type=float, default=10.0, help="input frames per second (default 10)")
     ap.add_argument("--backend", default="icp", help="refiner.backend of the node (default icp)")
-    ap.add_argument("--worker", default="process", choices=("process", "thread"),
-                    help="refiner.worker of the node (default process)")
+    ap.add_argument(
+        "--worker",
+        default="process",
+        choices=("process", "thread"),
+        help="refiner.worker of the node (default process)",
+    )
     ap.add_argument("--warmup", type=float, default=None, help="seconds before the memory baseline (default 20%%)")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
@@ -221,8 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTRTPS_DEFAULT_PROFILES_FILE=str(FASTDDS_PROFILE))
     log_path = args.out.with_suffix(".node.log")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    node_proc, log_fh = start_node(["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"],
-                                   env, log_path)
+    node_proc, log_fh = start_node(
+        ["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"], env, log_path
+    )
     client = Client(domain, "spore_soak")
     rc = 0
     memory: list[tuple[float, float]] = []
@@ -230,8 +252,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         client.wait_connected(node_proc, 120.0, str(log_path))
         time.sleep(1.0)  # let the reliable publishers match before the first frame
-        print(f"soak: node up (pid {node_proc.pid}, domain {domain}), publishing {args.rate:g} Hz for "
-              f"{args.seconds:g} s with backend {args.backend}")
+        print(
+            f"soak: node up (pid {node_proc.pid}, domain {domain}), publishing {args.rate:g} Hz for "
+            f"{args.seconds:g} s with backend {args.backend}"
+        )
         t0 = time.monotonic()
         stamp = 0
         period = 1.0 / args.rate
@@ -251,12 +275,16 @@ def main(argv: list[str] | None = None) -> int:
 
         def drained(v: dict[str, str]) -> bool:  # the frame being refined finished, the status caught up
             n_in = int(v.get("frames_in", -1))
-            return (n_in >= 0 and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
-                    and all(int(v.get(f"received.{r}", -1)) >= n_pub for r in INPUTS))
+            return (
+                n_in >= 0
+                and int(v.get("frames_refined", 0)) + int(v.get("frames_rejected", 0)) == n_in
+                and all(int(v.get(f"received.{r}", -1)) >= n_pub for r in INPUTS)
+            )
 
         v = client.wait_settled(30.0, drained)
-        memory.append((round(time.monotonic() - t0, 1),
-                       round(tree_rss_mb(node_proc.pid, int(v.get("worker_pid", 0))), 1)))
+        memory.append(
+            (round(time.monotonic() - t0, 1), round(tree_rss_mb(node_proc.pid, int(v.get("worker_pid", 0))), 1))
+        )
     finally:
         rc = 0 if stop_node(node_proc) else 1
         with client.lock:
@@ -316,8 +344,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'input rate':<28}{result['input_rate_hz']:>10} Hz   ({n_pub} frames published)")
     print(f"{'output rate':<28}{result['output_rate_hz']:>10} Hz   ({n_out} refined_poses received)")
     print(f"{'node in / refined':<28}{n_in:>10} / {refined}   (lost in transport {n_pub - n_in})")
-    print(f"{'received per input':<28}{' / '.join(str(n) for n in received.values()):>10}   "
-          f"(lost in transport {lost_by_input}; node saw {v.get('frames_without_depth', 0)} frames without depth)")
+    print(
+        f"{'received per input':<28}{' / '.join(str(n) for n in received.values()):>10}   "
+        f"(lost in transport {lost_by_input}; node saw {v.get('frames_without_depth', 0)} frames without depth)"
+    )
     print(f"{'dropped: replaced':<28}{replaced:>10}")
     print(f"{'dropped: rejected (all)':<28}{rejected:>10}   {result['rejected_by_reason']}")
     print(f"{'in == refined + rejected':<28}{str(balanced):>10}")

@@ -30,6 +30,7 @@ loaded machine inflates less).
 Writes ``{"methods": {"track": {"add_auc": ...}, "hold": {...}, "icp_track": {...}}, "loss": {"recall": ...,
 "false_rate": ..., "frames_to_flag_p90": ...}, "ms_per_tracked_frame": ...}`` (plus the run's settings).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -82,8 +83,12 @@ def make_pipeline_for(registry, backend: str, tracking: bool, track_backend: str
     from spore_ros.params import params_from_values
     from spore_ros.pipeline import make_pipeline
 
-    values = {"refiner.backend": backend, "refiner.backend_config": str(ROOT / "config" / "backends.yaml"),
-              "tracking.enabled": tracking, "outputs.marker_mode": "none"}
+    values = {
+        "refiner.backend": backend,
+        "refiner.backend_config": str(ROOT / "config" / "backends.yaml"),
+        "tracking.enabled": tracking,
+        "outputs.marker_mode": "none",
+    }
     if tracking and track_backend:
         values["tracking.backend"] = track_backend
     values.update({k.replace("__", "."): v for k, v in extra.items()})
@@ -110,8 +115,15 @@ def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
         held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
         if pipe.tracker is not None:
             states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
-    return {"poses": dict(held), "states": states, "ms": res.timings_ms.get("total", 0.0), "cpu_ms": cpu_ms,
-            "detection": m[3] is not None, "ok": res.ok, "objects": len(res.object_ids)}
+    return {
+        "poses": dict(held),
+        "states": states,
+        "ms": res.timings_ms.get("total", 0.0),
+        "cpu_ms": cpu_ms,
+        "detection": m[3] is not None,
+        "ok": res.ok,
+        "objects": len(res.object_ids),
+    }
 
 
 def add_errors(seq, run, registry) -> np.ndarray:
@@ -149,8 +161,9 @@ def loss_events(seq, run, registry) -> tuple[int | None, int, int]:
                 continue
             if prev["states"].get(obj_id) in (None, LOST) or obj_id not in prev["poses"]:
                 continue
-            e = pose_errors(prev["poses"][obj_id][None], gt_prev[obj_id][None], [obj_id], registry,
-                            YCBV_AD_SYMMETRIC_IDS)
+            e = pose_errors(
+                prev["poses"][obj_id][None], gt_prev[obj_id][None], [obj_id], registry, YCBV_AD_SYMMETRIC_IDS
+            )
             if e.add[0] < 0.1 * e.diameters[0]:
                 n_other += 1
                 false_lost += state == LOST
@@ -169,8 +182,13 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
         if not ids:
             continue
         gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
-        e = pose_errors(np.stack([pf["poses"][i] for i in ids]), np.stack([gt[i] for i in ids]), ids, registry,
-                        YCBV_AD_SYMMETRIC_IDS)
+        e = pose_errors(
+            np.stack([pf["poses"][i] for i in ids]),
+            np.stack([gt[i] for i in ids]),
+            ids,
+            registry,
+            YCBV_AD_SYMMETRIC_IDS,
+        )
         off = e.add >= 0.1 * e.diameters
         wrong += int(np.sum(off))
         wrong_adi += int(np.sum(off & (e.adi >= 0.1 * e.diameters)))
@@ -222,10 +240,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
     ap.add_argument("--track-backend", default="", help="backend between detections ('' = --backend)")
     ap.add_argument("--methods", default="track,hold,icp_track,track_late")
-    ap.add_argument("--detection-delay", type=int, default=3, help="frames a detection comes late in track_late "
-                    "(3 = 200 ms at 15 Hz)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: on a shared 2-core machine a second "
-                    "thread waits for a busy core)")
+    ap.add_argument(
+        "--detection-delay",
+        type=int,
+        default=3,
+        help="frames a detection comes late in track_late (3 = 200 ms at 15 Hz)",
+    )
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (1: on a shared 2-core machine a second thread waits for a busy core)",
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = ap.parse_args(argv)
 
@@ -236,8 +262,12 @@ def main(argv: list[str] | None = None) -> int:
     from spore_core.objects.ycbv_models import ycbv_registry
 
     registry, types = ycbv_registry(), rosbags_types()
-    methods = {"track": (args.backend, True, args.track_backend), "hold": (args.backend, False, None),
-               "icp_track": (args.backend, True, "icp"), "track_late": (args.backend, True, args.track_backend)}
+    methods = {
+        "track": (args.backend, True, args.track_backend),
+        "hold": (args.backend, False, None),
+        "icp_track": (args.backend, True, "icp"),
+        "track_late": (args.backend, True, args.track_backend),
+    }
     chosen = [m for m in args.methods.split(",") if m]
     own = {"tracking__iterations": -1, "tracking__polish_iterations": 0}  # icp_track: the tuned icp as it is
     pipes = {m: make_pipeline_for(registry, *methods[m], **(own if m == "icp_track" else {})) for m in chosen}
@@ -246,12 +276,15 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     for k in range(args.sequences):
         event = EVENTS[k % 3]
-        cfg = SequenceConfig(n_frames=args.frames, detect_every=args.detect_every, event=event,
-                             n_objects=(args.objects, args.objects))
+        cfg = SequenceConfig(
+            n_frames=args.frames, detect_every=args.detect_every, event=event, n_objects=(args.objects, args.objects)
+        )
         seq = generate_sequence(registry, args.seed + k, cfg)
         msgs = sequence_messages(seq, types)
-        line = [f"seq {k} ({event:6s} id {seq.event_id:2d} @ {seq.event_frame:3d}, "
-                f"{np.mean([len(f.object_ids) for f in seq.frames]):.1f} obj)"]
+        line = [
+            f"seq {k} ({event:6s} id {seq.event_id:2d} @ {seq.event_frame:3d}, "
+            f"{np.mean([len(f.object_ids) for f in seq.frames]):.1f} obj)"
+        ]
         for m in chosen:
             run = run_method(pipes[m], seq, late_messages(msgs, args.detection_delay) if m == "track_late" else msgs)
             e = add_errors(seq, run, registry)
@@ -273,10 +306,18 @@ def main(argv: list[str] | None = None) -> int:
         result["cpu_ms_per_tracked_frame"] = float(np.mean(track_cpu)) if track_cpu else None
         result["ms_per_tracked_frame_p50"] = float(np.median(track_ms)) if track_ms else None
         result["objects_per_tracked_frame"] = float(np.mean(objs)) if objs else None
-    result["settings"] = {"sequences": args.sequences, "frames": args.frames, "detect_every": args.detect_every,
-                          "objects": args.objects, "seed": args.seed, "backend": args.backend,
-                          "track_backend": args.track_backend, "rate_hz": 15.0, "threads": args.threads,
-                          "detection_delay": args.detection_delay}
+    result["settings"] = {
+        "sequences": args.sequences,
+        "frames": args.frames,
+        "detect_every": args.detect_every,
+        "objects": args.objects,
+        "seed": args.seed,
+        "backend": args.backend,
+        "track_backend": args.track_backend,
+        "rate_hz": 15.0,
+        "threads": args.threads,
+        "detection_delay": args.detection_delay,
+    }
     report(result, args.out)
     return 0
 

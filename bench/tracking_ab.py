@@ -17,6 +17,7 @@ Writes ``{"arms": {"base": {...}, "variant": {...}}, "ratio_ms_mean": ..., "rati
 settings, ADD AUC over all frames and per sequence, the loss figures of ``bench/tracking.py`` ("loss"), and the
 pipeline's ms per tracked frame (mean, median); the ratios are variant / base.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,8 +46,9 @@ def make_arm(registry, spec: dict, backend: str):
     unknown = set(spec) - set(ARM_KEYS)
     if unknown:
         raise ValueError(f"unknown arm keys {sorted(unknown)}; expected {ARM_KEYS}")
-    pipe = make_pipeline_for(registry, backend, True, "",
-                             **{k.replace(".", "__"): v for k, v in spec.get("params", {}).items()})
+    pipe = make_pipeline_for(
+        registry, backend, True, "", **{k.replace(".", "__"): v for k, v in spec.get("params", {}).items()}
+    )
     if spec.get("polish"):
         pipe.tracking_refiner.params = replace(pipe.tracking_refiner.params, **spec["polish"])
     if spec.get("tracker"):
@@ -54,8 +56,18 @@ def make_arm(registry, spec: dict, backend: str):
     return pipe
 
 
-def run(registry, types, arms: dict[str, dict], sequences: int, seed: int, backend: str, frames: int = 30,
-        detect_every: int = 10, objects: int = 6, log=print) -> dict:
+def run(
+    registry,
+    types,
+    arms: dict[str, dict],
+    sequences: int,
+    seed: int,
+    backend: str,
+    frames: int = 30,
+    detect_every: int = 10,
+    objects: int = 6,
+    log=print,
+) -> dict:
     """Both arms over ``sequences`` generated sequences (``bench/tracking.py``'s, of ``frames`` frames with
     detections every ``detect_every``-th, ``objects`` objects) in lockstep -> the result dict of the module
     docstring."""
@@ -66,8 +78,9 @@ def run(registry, types, arms: dict[str, dict], sequences: int, seed: int, backe
     losses = {n: LossTally() for n in names}
     t0 = time.perf_counter()
     for k in range(sequences):
-        cfg = SequenceConfig(n_frames=frames, detect_every=detect_every, event=EVENTS[k % 3],
-                             n_objects=(objects, objects))
+        cfg = SequenceConfig(
+            n_frames=frames, detect_every=detect_every, event=EVENTS[k % 3], n_objects=(objects, objects)
+        )
         seq = generate_sequence(registry, seed + k, cfg)
         msgs = sequence_messages(seq, types)
         runs = {n: {"frames": []} for n in names}
@@ -75,14 +88,17 @@ def run(registry, types, arms: dict[str, dict], sequences: int, seed: int, backe
         for p in pipes.values():
             p.reset()
         for j, m in enumerate(msgs):
-            for n in (names if (j + k) % 2 == 0 else names[::-1]):
+            for n in names if (j + k) % 2 == 0 else names[::-1]:
                 runs[n]["frames"].append(step(pipes[n], m, held[n]))
         for n in names:
             errors[n].append(add_errors(seq, runs[n], registry))
             ms[n] += [pf["ms"] for pf in runs[n]["frames"] if not pf["detection"] and pf["ok"]]
             losses[n].add(seq, runs[n], registry)
-        log(f"seq {k} ({seq.event}): " + "  ".join(f"{n} {auc(errors[n][-1]):5.1f}" for n in names)
-            + f" [{time.perf_counter() - t0:.0f} s]")
+        log(
+            f"seq {k} ({seq.event}): "
+            + "  ".join(f"{n} {auc(errors[n][-1]):5.1f}" for n in names)
+            + f" [{time.perf_counter() - t0:.0f} s]"
+        )
     out = {"arms": {}}
     for n in names:
         out["arms"][n] = {
@@ -118,10 +134,20 @@ def main(argv: list[str] | None = None) -> int:
     from msg_bridge.types import rosbags_types
     from spore_core.objects.ycbv_models import ycbv_registry
 
-    result = run(ycbv_registry(), rosbags_types(), {"base": args.base, "variant": args.variant}, args.sequences,
-                 args.seed, args.backend)
-    result["settings"] = {"sequences": args.sequences, "seed": args.seed, "backend": args.backend,
-                          "threads": args.threads}
+    result = run(
+        ycbv_registry(),
+        rosbags_types(),
+        {"base": args.base, "variant": args.variant},
+        args.sequences,
+        args.seed,
+        args.backend,
+    )
+    result["settings"] = {
+        "sequences": args.sequences,
+        "seed": args.seed,
+        "backend": args.backend,
+        "threads": args.threads,
+    }
     report(result, args.out)
     return 0
 

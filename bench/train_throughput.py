@@ -12,6 +12,7 @@ Each batched path also runs with every ``--update-states`` k > 0 (``TrainArgs.up
 each object's 10 in its gradient step, ``batch_objects`` raised to 4 x 10 / k so that a step holds as many states).
 ``--profile`` adds the cProfile split of the one-scene path. Writes bench/results/train_throughput.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,9 @@ def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int, update_sta
     from dataclasses import replace
 
     if update_states:
-        args = replace(args, update_states=update_states,
-                       batch_objects=args.batch_objects * args.iterations // update_states)
+        args = replace(
+            args, update_states=update_states, batch_objects=args.batch_objects * args.iterations // update_states
+        )
     from spore_core.agent.policy import SporePolicy
     from spore_core.training.batched_env import BatchedEnv
     from spore_core.training.train import rollout_scene, update
@@ -57,7 +59,7 @@ def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int, update_sta
         if env_batch == 0:
             buffer += rollout_scene(policy, recs[order[k]], reg, args, rng, gen, 0.0)
         else:
-            buffer += env.rollout(policy, order[k:k + step], args, rng, gen, 0.0)
+            buffer += env.rollout(policy, order[k : k + step], args, rng, gen, 0.0)
         t_roll += time.perf_counter() - t
         if len(buffer) >= args.replay_objects:
             t = time.perf_counter()
@@ -68,9 +70,15 @@ def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int, update_sta
             buffer = []
     total = t_roll + t_upd
     rolled = objects + len(buffer)
-    return {"objects": objects, "gradient_steps": steps, "rollout_s": t_roll, "update_s": t_upd,
-            "objects_per_min": 60.0 * objects / total, "gradient_steps_per_min": 60.0 * steps / total,
-            "rollout_objects_per_min": 60.0 * rolled / t_roll}
+    return {
+        "objects": objects,
+        "gradient_steps": steps,
+        "rollout_s": t_roll,
+        "update_s": t_upd,
+        "objects_per_min": 60.0 * objects / total,
+        "gradient_steps_per_min": 60.0 * steps / total,
+        "rollout_objects_per_min": 60.0 * rolled / t_roll,
+    }
 
 
 #: cProfile functions (in spore_core) whose cumulative time makes each part of the split; "caller>name" counts only
@@ -109,8 +117,11 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=64, help="training records rolled out per path and repeat")
     ap.add_argument("--frames", type=int, default=48, help="training records generated (cached under out/)")
     ap.add_argument("--env-batch", default="8,16,32", help="comma-separated scenes per batched rollout")
-    ap.add_argument("--update-states", default="0,2", help="comma-separated states per object in its gradient "
-                    "step on the batched paths (0 = all)")
+    ap.add_argument(
+        "--update-states",
+        default="0,2",
+        help="comma-separated states per object in its gradient step on the batched paths (0 = all)",
+    )
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile", action="store_true", help="add the cProfile split of the one-scene path")
     ap.add_argument("--widths", type=int, nargs="+", default=[64, 128, 256])
@@ -124,8 +135,15 @@ def main() -> None:
     from spore_core.training.train import TrainArgs, make_records, policy_config, scene_registry
 
     torch.set_num_threads(a.threads)
-    args = TrainArgs(rollout_decoding="expected", explore=0.2, posecnn_init_frac=0.5, expert_mix=0.0,
-                     widths=tuple(a.widths), head_hidden=tuple(a.head_hidden), n_points=a.n_points)
+    args = TrainArgs(
+        rollout_decoding="expected",
+        explore=0.2,
+        posecnn_init_frac=0.5,
+        expert_mix=0.0,
+        widths=tuple(a.widths),
+        head_hidden=tuple(a.head_hidden),
+        n_points=a.n_points,
+    )
     reg = scene_registry("mixed", 1)
     t = time.perf_counter()
     recs = make_records(reg, a.frames, 1, "out/cache_bench", "train_mixed", views_per_scene=3)
@@ -148,23 +166,41 @@ def main() -> None:
     rows = []
     for (b, k), m in med.items():
         name = "one scene at a time" if b == 0 else f"batched, {b} scenes" + (f", {k} states per object" if k else "")
-        rows.append({"path": name, "env_batch": b, "update_states": k, **m,
-                     "speedup_objects_per_min": m["objects_per_min"] / base["objects_per_min"],
-                     "speedup_rollout": m["rollout_objects_per_min"] / base["rollout_objects_per_min"]})
-    print(f"network widths {a.widths} heads {a.head_hidden}, {a.n_points} points, {sum(p.numel() for p in policy0.parameters())} "
-          f"parameters; {a.scenes} scenes per path, best of {a.repeats}; load average {min(load):.1f}-{max(load):.1f}")
-    print("| path | objects / min | gradient steps / min | rollout objects / min | rollout s | update s | speedup | rollout speedup |")
+        rows.append(
+            {
+                "path": name,
+                "env_batch": b,
+                "update_states": k,
+                **m,
+                "speedup_objects_per_min": m["objects_per_min"] / base["objects_per_min"],
+                "speedup_rollout": m["rollout_objects_per_min"] / base["rollout_objects_per_min"],
+            }
+        )
+    print(
+        f"network widths {a.widths} heads {a.head_hidden}, {a.n_points} points, {sum(p.numel() for p in policy0.parameters())} "
+        f"parameters; {a.scenes} scenes per path, best of {a.repeats}; load average {min(load):.1f}-{max(load):.1f}"
+    )
+    print(
+        "| path | objects / min | gradient steps / min | rollout objects / min | rollout s | update s | speedup | rollout speedup |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['path']} | {r['objects_per_min']:.0f} | {r['gradient_steps_per_min']:.0f} | "
-              f"{r['rollout_objects_per_min']:.0f} | {r['rollout_s']:.2f} | {r['update_s']:.2f} | "
-              f"{r['speedup_objects_per_min']:.2f} | {r['speedup_rollout']:.2f} |")
-    result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {a.threads} torch thread(s)",
-              "load_average": [min(load), max(load)], "network": {"widths": a.widths, "head_hidden": a.head_hidden,
-              "n_points": a.n_points}, "scenes_per_path": a.scenes, "repeats": a.repeats,
-              "records_load_or_generate_s": gen_s, "rows": rows,
-              "medians": {f"{b}/{k}": m for (b, k), m in medians.items()},
-              "all_runs": {f"{b}/{k}": rs for (b, k), rs in runs.items()}}
+        print(
+            f"| {r['path']} | {r['objects_per_min']:.0f} | {r['gradient_steps_per_min']:.0f} | "
+            f"{r['rollout_objects_per_min']:.0f} | {r['rollout_s']:.2f} | {r['update_s']:.2f} | "
+            f"{r['speedup_objects_per_min']:.2f} | {r['speedup_rollout']:.2f} |"
+        )
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {a.threads} torch thread(s)",
+        "load_average": [min(load), max(load)],
+        "network": {"widths": a.widths, "head_hidden": a.head_hidden, "n_points": a.n_points},
+        "scenes_per_path": a.scenes,
+        "repeats": a.repeats,
+        "records_load_or_generate_s": gen_s,
+        "rows": rows,
+        "medians": {f"{b}/{k}": m for (b, k), m in medians.items()},
+        "all_runs": {f"{b}/{k}": rs for (b, k), rs in runs.items()},
+    }
     if a.profile:
         prof = profile_split(policy0, recs, reg, args, a.scenes)
         print(f"\none-scene path, cProfile split ({prof['objects']} objects, {prof['total_s']:.2f} s):")

@@ -20,6 +20,7 @@ sent, refined, outputs built and returned), not only ``refine_ms_mean`` (the pip
     .venv/bin/python bench/transport.py                        # ~7 minutes, bench/results/transport.json
     .venv/bin/python bench/transport.py --cells quick --seconds 5
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,14 @@ SETUPS = {  # name -> (node QoS / sync defaults "new" | "old", node has the prof
     "new, driver w/o profile": ("new", True, False),
     "old": ("old", False, False),
 }
-OLD_DEFAULTS = ["-p", "sync.camera_info:=stamp", "-p", "sync.max_input_age_s:=0.0",
-                "-p", "limits.max_pixels:=16777216"] + [
-    a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=reliable")]
+OLD_DEFAULTS = [
+    "-p",
+    "sync.camera_info:=stamp",
+    "-p",
+    "sync.max_input_age_s:=0.0",
+    "-p",
+    "limits.max_pixels:=16777216",
+] + [a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=reliable")]
 
 
 def cells(kind: str) -> list[dict[str, Any]]:
@@ -57,13 +63,23 @@ def cells(kind: str) -> list[dict[str, Any]]:
     rates, sizes = ((10, 30), tuple(SIZES)) if full else ((30,), ("1280x720",))
     # busy cells at the highest rate only, today's defaults with the reliable publisher they can hear (plus one
     # best-effort cell to show the mismatch): ~21 cells, about 7 minutes
-    groups = [("new", "init", rates, both, sizes), ("new, driver w/o profile", "init", (30,), both, ("1280x720",)),
-              ("new", "spore_icp", (30,), both, sizes), ("old", "init", rates, ("reliable",), sizes),
-              ("old", "init", (10,), ("best_effort",), ("640x480",)), ("old", "spore_icp", (30,), ("reliable",), sizes)]
+    groups = [
+        ("new", "init", rates, both, sizes),
+        ("new, driver w/o profile", "init", (30,), both, ("1280x720",)),
+        ("new", "spore_icp", (30,), both, sizes),
+        ("old", "init", rates, ("reliable",), sizes),
+        ("old", "init", (10,), ("best_effort",), ("640x480",)),
+        ("old", "spore_icp", (30,), ("reliable",), sizes),
+    ]
     if not full:
         groups = [g for g in groups if g[0] != "new, driver w/o profile"]
-    return [dict(setup=s, backend=b, rate=r, reliability=q, size=z)
-            for s, b, rs, qs, zs in groups for r in rs for q in qs for z in zs]
+    return [
+        dict(setup=s, backend=b, rate=r, reliability=q, size=z)
+        for s, b, rs, qs, zs in groups
+        for r in rs
+        for q in qs
+        for z in zs
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- the driver
@@ -112,8 +128,9 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
             for k in range(3):
                 client.publish(frames[k % len(frames)], time.time_ns())
                 time.sleep(0.5)
-            client.wait_settled(30.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"])
-                                + int(v["frames_rejected"]))
+            client.wait_settled(
+                30.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"])
+            )
         before = client.wait_settled(6.0)
         period, n, stamps = 1.0 / cfg["rate"], 0, []
         t0 = time.monotonic()
@@ -123,14 +140,22 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
             n += 1
             time.sleep(max(0.0, t0 + n * period - time.monotonic()))
         rate = n / (time.monotonic() - t0)
-        after = client.wait_settled(8.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"])
-                                    + int(v["frames_rejected"]))
+        after = client.wait_settled(
+            8.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"])
+        )
         with client.lock:
             outputs = [(t, s) for t, s in client.outputs if s in set(stamps)]
     finally:
         client.close()
-    return {"published": n, "rate_hz": round(rate, 2), "matched": matched, "outputs": outputs, "stamps": stamps,
-            "before": before, "after": after}
+    return {
+        "published": n,
+        "rate_hz": round(rate, 2),
+        "matched": matched,
+        "outputs": outputs,
+        "stamps": stamps,
+        "before": before,
+        "after": after,
+    }
 
 
 # ---------------------------------------------------------------------------------------------- one cell
@@ -147,16 +172,29 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
     stalls = [g for g in gaps if g > 2 * frame_ms]
     share = received / raw["published"] if raw["published"] else 0.0
     p99 = soak.percentile(lat, 99)
-    out = dict(cell, published=raw["published"], rate_hz=raw["rate_hz"], qos_matched=raw["matched"],
-               received_share=round(share, 3), outputs=len(outputs),
-               refined_share=round(len(outputs) / raw["published"], 3) if raw["published"] else 0.0,
-               stamp_latency_ms_p50=round(soak.percentile(lat, 50), 1), stamp_latency_ms_p99=round(p99, 1),
-               node_stamp_latency_ms_p50=after.get("stamp_latency_ms_p50", ""),
-               node_stamp_latency_ms_p99=after.get("stamp_latency_ms_p99", ""),
-               refine_ms_mean=refine_ms, worker_ms_mean=worker_ms, frame_ms=round(frame_ms, 1), stalls=len(stalls),
-               max_gap_ms=round(max(gaps), 1) if gaps else None,
-               rejected={k.split(".", 1)[1]: int(after[k]) - int(before.get(k, 0)) for k in after
-                         if k.startswith("rejected.") and int(after[k]) != int(before.get(k, 0))})
+    out = dict(
+        cell,
+        published=raw["published"],
+        rate_hz=raw["rate_hz"],
+        qos_matched=raw["matched"],
+        received_share=round(share, 3),
+        outputs=len(outputs),
+        refined_share=round(len(outputs) / raw["published"], 3) if raw["published"] else 0.0,
+        stamp_latency_ms_p50=round(soak.percentile(lat, 50), 1),
+        stamp_latency_ms_p99=round(p99, 1),
+        node_stamp_latency_ms_p50=after.get("stamp_latency_ms_p50", ""),
+        node_stamp_latency_ms_p99=after.get("stamp_latency_ms_p99", ""),
+        refine_ms_mean=refine_ms,
+        worker_ms_mean=worker_ms,
+        frame_ms=round(frame_ms, 1),
+        stalls=len(stalls),
+        max_gap_ms=round(max(gaps), 1) if gaps else None,
+        rejected={
+            k.split(".", 1)[1]: int(after[k]) - int(before.get(k, 0))
+            for k in after
+            if k.startswith("rejected.") and int(after[k]) != int(before.get(k, 0))
+        },
+    )
     idle = cell["backend"] == "init"
     out["target_received"] = (share >= 0.95) if idle and cell["setup"] != "old" else None
     out["target_no_stalls"] = not stalls and bool(outputs)
@@ -189,8 +227,13 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
             cfg = dict(cell, seconds=seconds, domain=domain, bag=str(bag), warmup=warmup)
             warmup = False
             env = soak.graph_env(domain, soak.FASTDDS_PROFILE if driver_profile else None)
-            proc = subprocess.run([sys.executable, str(Path(__file__)), "--driver", json.dumps(cfg)], env=env,
-                                  capture_output=True, text=True, timeout=seconds + 120)
+            proc = subprocess.run(
+                [sys.executable, str(Path(__file__)), "--driver", json.dumps(cfg)],
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=seconds + 120,
+            )
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
             if proc.returncode != 0 or not lines:
                 raise RuntimeError(f"driver failed for {cell}:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
@@ -204,24 +247,37 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
 
 
 # ---------------------------------------------------------------------------------------------- report
-HEADER = (f"{'setup':<24}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
-          f"{'p50 ms':>8}{'p99 ms':>8}{'frame ms':>9}{'stalls':>7}{'max gap':>8}  targets")
+HEADER = (
+    f"{'setup':<24}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
+    f"{'p50 ms':>8}{'p99 ms':>8}{'frame ms':>9}{'stalls':>7}{'max gap':>8}  targets"
+)
 
 
 def row(r: dict[str, Any]) -> str:
-    marks = "".join({True: "+", False: "-", None: "."}[r[k]]
-                    for k in ("target_received", "target_no_stalls", "target_p99"))
-    return (f"{r['setup']:<24}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
-            f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
-            f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{str(r['max_gap_ms']):>8}  {marks}")
+    marks = "".join(
+        {True: "+", False: "-", None: "."}[r[k]] for k in ("target_received", "target_no_stalls", "target_p99")
+    )
+    return (
+        f"{r['setup']:<24}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
+        f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{str(r['max_gap_ms']):>8}  {marks}"
+    )
 
 
 def machine() -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor())
+    cpu = next(
+        (
+            ln.split(":", 1)[1].strip()
+            for ln in Path("/proc/cpuinfo").read_text().splitlines()
+            if ln.startswith("model name")
+        ),
+        platform.processor(),
+    )
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    return f"{cpu}, {os.cpu_count()} cores, load average {load} at start; Python {platform.python_version()}, " \
-           f"rclpy 7.1 (Jazzy wheels), Fast DDS 2.14, rmw_fastrtps_cpp"
+    return (
+        f"{cpu}, {os.cpu_count()} cores, load average {load} at start; Python {platform.python_version()}, "
+        f"rclpy 7.1 (Jazzy wheels), Fast DDS 2.14, rmw_fastrtps_cpp"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,15 +302,31 @@ def main(argv: list[str] | None = None) -> int:
     log_dir = Path(tempfile.mkdtemp(prefix="spore_transport_"))  # the nodes' logs, not results
     results = run_cells(cells(args.cells), args.seconds, args.bag, log_dir)
     took = time.monotonic() - t0
+
     def met(rows: list[dict[str, Any]], key: str) -> bool | None:  # None: not applicable to these cells
         marks = [r[key] for r in rows if r[key] is not None]
         return all(marks) if marks else None
 
     groups = dict.fromkeys((r["setup"], r["backend"]) for r in results)
-    summary = {f"{s} / {b}": {k: met([r for r in results if (r["setup"], r["backend"]) == (s, b)], k)
-                              for k in ("target_received", "target_no_stalls", "target_p99")} for s, b in groups}
-    args.out.write_text(json.dumps({"machine": desc, "seconds_per_cell": args.seconds, "took_s": round(took, 1),
-                                    "targets_met": summary, "cells": results}, indent=1))
+    summary = {
+        f"{s} / {b}": {
+            k: met([r for r in results if (r["setup"], r["backend"]) == (s, b)], k)
+            for k in ("target_received", "target_no_stalls", "target_p99")
+        }
+        for s, b in groups
+    }
+    args.out.write_text(
+        json.dumps(
+            {
+                "machine": desc,
+                "seconds_per_cell": args.seconds,
+                "took_s": round(took, 1),
+                "targets_met": summary,
+                "cells": results,
+            },
+            indent=1,
+        )
+    )
     print("targets (+ met, - missed, . n/a): received >= 95 % when idle, no stalls, p99 <= 2 x frame + period")
     for name, met in summary.items():
         print(f"  {name:<34}{met}")

@@ -14,6 +14,7 @@ the paper's P2Pl-ICP row for point-to-plane) and prints the table and the ``icp`
 paste into config/backends.yaml, the file every tool and the node read. "kept init" counts the objects a setting left unrefined
 (too few observed points, or no stage found correspondences / the fit drifted off all of them).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,24 +80,41 @@ def main(argv: list[str] | None = None) -> int:
     n_obj = sum(len(f.object_ids) for f in frames)
     sym_ids = YCBV_AD_SYMMETRIC_IDS if args.objects == "ycbv" else None
     print(f"validation: {len(frames)} frames, {n_obj} objects ({args.objects}, seed {args.seed})")
-    init = bench_refine.evaluate_method(bench_refine.METHODS["init"](), frames, registry, sym_ids, plausibility=False)[0]
+    init = bench_refine.evaluate_method(bench_refine.METHODS["init"](), frames, registry, sym_ids, plausibility=False)[
+        0
+    ]
     print(f"init: ADD AUC {init['add_auc']:.1f}, AD AUC {init['ad_auc']:.1f}, ADI AUC {init['adi_auc']:.1f}")
 
     sweep = []
     for est, vis, frac, sch, cen in itertools.product(estimators, visibles, fracs, schedules, centroids):
         t0 = time.perf_counter()
-        refiner = _CountingRefiner(IcpRefiner(threshold_frac=frac, iterations=args.iterations, visible_only=vis, estimator=est, schedule=sch,
-                                              centroid_init=cen))
+        refiner = _CountingRefiner(
+            IcpRefiner(
+                threshold_frac=frac,
+                iterations=args.iterations,
+                visible_only=vis,
+                estimator=est,
+                schedule=sch,
+                centroid_init=cen,
+            )
+        )
         row = bench_refine.evaluate_method(refiner, frames, registry, sym_ids, plausibility=False)[0]
-        entry = {"estimator": est, "visible_only": vis, "threshold_frac": frac, "schedule": list(sch),
-                 "centroid_init": cen,
-                 **{k: round(float(row[k]), 2) for k in ("add_auc", "ad_auc", "adi_auc", "ms_per_object")},
-                 "kept_init": refiner.kept_init}
+        entry = {
+            "estimator": est,
+            "visible_only": vis,
+            "threshold_frac": frac,
+            "schedule": list(sch),
+            "centroid_init": cen,
+            **{k: round(float(row[k]), 2) for k in ("add_auc", "ad_auc", "adi_auc", "ms_per_object")},
+            "kept_init": refiner.kept_init,
+        }
         sweep.append(entry)
-        print(f"  {est:15s} visible_only={vis!s:5s} frac={frac:<5} schedule={','.join(map(str, sch)):12s} "
-              f"centroid={cen!s:5s} ADD {entry['add_auc']:5.1f} AD {entry['ad_auc']:5.1f} "
-              f"ADI {entry['adi_auc']:5.1f} kept init {refiner.kept_init:3d} ({time.perf_counter() - t0:.0f} s)",
-              flush=True)
+        print(
+            f"  {est:15s} visible_only={vis!s:5s} frac={frac:<5} schedule={','.join(map(str, sch)):12s} "
+            f"centroid={cen!s:5s} ADD {entry['add_auc']:5.1f} AD {entry['ad_auc']:5.1f} "
+            f"ADI {entry['adi_auc']:5.1f} kept init {refiner.kept_init:3d} ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
     best = max(sweep, key=lambda e: e["add_auc"])
     single = [e for e in sweep if e["schedule"] == [1.0] and not e["centroid_init"]]
     per_estimator = {
@@ -105,11 +123,17 @@ def main(argv: list[str] | None = None) -> int:
         for b in [max((e for e in single if e["estimator"] == est), key=lambda e: e["add_auc"])]
     }
 
-    lines = ["| estimator | visible_only | threshold_frac | schedule | centroid_init | ADD AUC | AD AUC | ADI AUC "
-             "| ms/object | kept init |", "|---" * 10 + "|"]
-    lines += [f"| {e['estimator']} | {e['visible_only']} | {e['threshold_frac']} | "
-              f"{','.join(map(str, e['schedule']))} | {e['centroid_init']} | {e['add_auc']:.1f} | "
-              f"{e['ad_auc']:.1f} | {e['adi_auc']:.1f} | {e['ms_per_object']:.1f} | {e['kept_init']} |" for e in sweep]
+    lines = [
+        "| estimator | visible_only | threshold_frac | schedule | centroid_init | ADD AUC | AD AUC | ADI AUC "
+        "| ms/object | kept init |",
+        "|---" * 10 + "|",
+    ]
+    lines += [
+        f"| {e['estimator']} | {e['visible_only']} | {e['threshold_frac']} | "
+        f"{','.join(map(str, e['schedule']))} | {e['centroid_init']} | {e['add_auc']:.1f} | "
+        f"{e['ad_auc']:.1f} | {e['adi_auc']:.1f} | {e['ms_per_object']:.1f} | {e['kept_init']} |"
+        for e in sweep
+    ]
     print("\n".join(lines))
     config = {
         "threshold_frac": best["threshold_frac"],
@@ -119,21 +143,37 @@ def main(argv: list[str] | None = None) -> int:
         "schedule": list(best["schedule"]),  # a copy: a shared list would be a yaml anchor
         "centroid_init": best["centroid_init"],
         "per_estimator": per_estimator,
-        "validation": {"objects": args.objects, "seed": args.seed, "frames": len(frames), "n_objects": n_obj,
-                       "init_add_auc": round(float(init["add_auc"]), 2),
-                       "iterations_total": args.iterations, "iterations_note": "split across the schedule stages", "machine": bench_refine.machine_description()},
+        "validation": {
+            "objects": args.objects,
+            "seed": args.seed,
+            "frames": len(frames),
+            "n_objects": n_obj,
+            "init_add_auc": round(float(init["add_auc"]), 2),
+            "iterations_total": args.iterations,
+            "iterations_note": "split across the schedule stages",
+            "machine": bench_refine.machine_description(),
+        },
         "sweep": sweep,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(config, indent=1))
     print(f"best: {best}\nwrote {args.out}")
     p2pl = per_estimator.get("point_to_plane")
-    sections = {"icp": {k: config[k] for k in ("estimator", "threshold_frac", "schedule", "iterations",
-                                               "visible_only", "centroid_init")}}
+    sections = {
+        "icp": {
+            k: config[k]
+            for k in ("estimator", "threshold_frac", "schedule", "iterations", "visible_only", "centroid_init")
+        }
+    }
     if p2pl is not None:
-        sections["icp_p2pl"] = {"estimator": "point_to_plane", "threshold_frac": p2pl["threshold_frac"],
-                                "schedule": [1.0], "iterations": args.iterations,
-                                "visible_only": p2pl["visible_only"], "centroid_init": False}
+        sections["icp_p2pl"] = {
+            "estimator": "point_to_plane",
+            "threshold_frac": p2pl["threshold_frac"],
+            "schedule": [1.0],
+            "iterations": args.iterations,
+            "visible_only": p2pl["visible_only"],
+            "centroid_init": False,
+        }
     print("paste into config/backends.yaml:\n" + yaml.safe_dump(sections, sort_keys=False))
     return 0
 

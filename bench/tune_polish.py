@@ -17,6 +17,7 @@ benchmark does not use (bench/refine.py: 2022), so the ICP baseline is offered e
 Columns: ADD / AD AUC, AD recall at 0.02 d, the share of objects with AD > 0.1 d, and the process CPU time per
 frame (all threads; the wall time is also given but depends on the machine's load).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,15 +63,29 @@ def main(argv: list[str] | None = None) -> int:
             refiner.refine(frames[0], registry)  # warm-up (ray-caster BVHs, weights) outside the clock
             c0 = time.process_time()
             row = bench_refine.evaluate_method(refiner, frames, registry, YCBV_AD_SYMMETRIC_IDS, plausibility=False)[0]
-            row = {"backend": name, fields[name]: value, **row,
-                   "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / len(frames), "load": os.getloadavg()[0]}
+            row = {
+                "backend": name,
+                fields[name]: value,
+                **row,
+                "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / len(frames),
+                "load": os.getloadavg()[0],
+            }
             rows.append(row)
-            print(f"{name:10s} {fields[name]} {value}: ADD {row['add_auc']:.2f} AD {row['ad_auc']:.2f} "
-                  f"r0.02d {row['ad_recall_002d']:.1f} share>0.1d {row['share_ad_over_01d']:.1f} "
-                  f"cpu {row['cpu_ms_per_frame']:.0f} ms wall {row['ms_per_frame']:.0f} ms "
-                  f"(load {row['load']:.1f})", flush=True)
-    result = {"machine": bench_refine.machine_description(), "seed": args.seed, "frames": len(frames),
-              "objects": int(sum(len(f.object_ids) for f in frames)), "setting": args.setting, "rows": rows}
+            print(
+                f"{name:10s} {fields[name]} {value}: ADD {row['add_auc']:.2f} AD {row['ad_auc']:.2f} "
+                f"r0.02d {row['ad_recall_002d']:.1f} share>0.1d {row['share_ad_over_01d']:.1f} "
+                f"cpu {row['cpu_ms_per_frame']:.0f} ms wall {row['ms_per_frame']:.0f} ms "
+                f"(load {row['load']:.1f})",
+                flush=True,
+            )
+    result = {
+        "machine": bench_refine.machine_description(),
+        "seed": args.seed,
+        "frames": len(frames),
+        "objects": int(sum(len(f.object_ids) for f in frames)),
+        "setting": args.setting,
+        "rows": rows,
+    }
     bench_refine.write_result(args.out or BENCH / "results" / f"tune_{args.setting}.json", result)
     return 0
 

@@ -12,6 +12,7 @@ tracking on, an object the refiner reports lost (``track_state == "lost"``) is `
 
 Run next to the refiner: ``python examples/grasp_target.py [--count N] [--ros-args ...]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,11 +50,14 @@ class GraspTarget:
     pregrasp: np.ndarray
 
     def describe(self) -> str:
-        p, q, g = (np.array2string(v, precision=4, separator=", ") for v in (self.position, self.orientation,
-                                                                           self.pregrasp))
+        p, q, g = (
+            np.array2string(v, precision=4, separator=", ") for v in (self.position, self.orientation, self.pregrasp)
+        )
         score = "unscored" if self.score is None else f"score {self.score:.3f}"
-        return (f"grasp target @ {self.stamp_ns}: object {self.obj_id} {self.name} (plausible, {score}) "
-                f"at {p} m in {self.frame_id}, q {q}, pre-grasp {g}")
+        return (
+            f"grasp target @ {self.stamp_ns}: object {self.obj_id} {self.name} (plausible, {score}) "
+            f"at {p} m in {self.frame_id}, q {q}, pre-grasp {g}"
+        )
 
 
 def _stamp_ns(msg: Any) -> int:

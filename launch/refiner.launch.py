@@ -11,6 +11,7 @@ SetEnvironmentVariable, i.e. for every process this launch starts: include the c
 (after this one) and its large images get the shared-memory segment they need (the segment belongs to the
 sending participant; docs/ros_interface.md has the measurements).
 """
+
 import os
 from pathlib import Path
 
@@ -49,13 +50,16 @@ def generate_launch_description() -> LaunchDescription:
             default_value=PathJoinSubstitution([FindPackageShare("spore_ros"), "config", "refiner.yaml"]),
             description="ROS parameter file of the node",
         ),
-        DeclareLaunchArgument("backend", default_value="spore_icp", description="refiner.backend: spore_icp | spore | icp | init"),
+        DeclareLaunchArgument(
+            "backend", default_value="spore_icp", description="refiner.backend: spore_icp | spore | icp | init"
+        ),
         DeclareLaunchArgument("registry", default_value="ycbv", description="objects.registry: ycbv | objects.yaml"),
         DeclareLaunchArgument("namespace", default_value="", description="node namespace"),
         DeclareLaunchArgument(
-            "fastdds_profile", default_value="",
+            "fastdds_profile",
+            default_value="",
             description="Fast DDS profile of every process of this launch: '' = the installed config/fastdds.xml "
-                        "unless the environment names one, a path, or 'none' (Fast DDS defaults)",
+            "unless the environment names one, a path, or 'none' (Fast DDS defaults)",
         ),
     ] + [DeclareLaunchArgument(t, default_value=t, description=f"topic of the '{t}' input") for t in INPUTS]
     node = Node(

@@ -1,4 +1,5 @@
 """``sensor_msgs/CameraInfo`` <-> intrinsics K (3, 3) and image size, with validation."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -35,9 +36,7 @@ def camera_info_to_K(msg: Any) -> tuple[np.ndarray, tuple[int, int]]:
     return k.reshape(3, 3), (int(msg.height), int(msg.width))
 
 
-def validate_intrinsics(
-    K: np.ndarray, size: tuple[int, int], image_size: tuple[int, int] | None = None
-) -> None:
+def validate_intrinsics(K: np.ndarray, size: tuple[int, int], image_size: tuple[int, int] | None = None) -> None:
     """Raise :class:`CameraInfoError` unless K is a usable pinhole matrix for an image of ``size`` (H, W).
 
     Checks: all finite, a pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` (no skew, last row exactly
@@ -57,11 +56,15 @@ def validate_intrinsics(
     if fx <= 0 or fy <= 0:
         raise CameraInfoError("bad_intrinsics", f"focal lengths must be > 0, got fx={fx} fy={fy}")
     if min(fx, fy) < MIN_FOCAL_PX or max(fx, fy) > MAX_FOCAL_PX:
-        raise CameraInfoError("bad_intrinsics", f"focal lengths must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] "
-                                                f"pixels, got fx={fx} fy={fy}")
+        raise CameraInfoError(
+            "bad_intrinsics",
+            f"focal lengths must be in [{MIN_FOCAL_PX:g}, {MAX_FOCAL_PX:g}] pixels, got fx={fx} fy={fy}",
+        )
     if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        raise CameraInfoError("bad_intrinsics", "K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
-                                                f"(no skew), got {K.ravel().tolist()}")
+        raise CameraInfoError(
+            "bad_intrinsics",
+            f"K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.ravel().tolist()}",
+        )
     if not (0 <= cx < w and 0 <= cy < h):
         raise CameraInfoError("bad_intrinsics", f"principal point ({cx}, {cy}) lies outside the {w} x {h} image")
     if image_size is not None and (int(image_size[0]), int(image_size[1])) != (h, w):

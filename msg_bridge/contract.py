@@ -4,6 +4,7 @@ Names are relative to the node's namespace (remappable) except ``/diagnostics``,
 The rclpy node, the worker process, the bag reader and writer, the replay, the benchmarks and the tests all
 take their topic names and types from here; ``MsgTypes.cls(type_name)`` gives the class for either world.
 """
+
 from __future__ import annotations
 
 #: the node's default name, also the name of its own status on /diagnostics (replays use it too)
@@ -56,8 +57,17 @@ def bag_topic(name: str) -> str:
 
 #: node status values the pipeline counts over its own life: it runs in the node's worker, so they restart with a
 #: respawned worker, and the node adds the earlier workers' counts (``spore_ros.node.counters.WorkerTotals``)
-LIFETIME_VALUES = frozenset({"frames_ok", "rejected", "track.losses", "track.reinits", "track.late_reinits",
-                             "track.late_unrefined", "track.expired"})
+LIFETIME_VALUES = frozenset(
+    {
+        "frames_ok",
+        "rejected",
+        "track.losses",
+        "track.reinits",
+        "track.late_reinits",
+        "track.late_unrefined",
+        "track.expired",
+    }
+)
 #: ... and every value under these prefixes (per flag and per warning code)
 LIFETIME_PREFIXES = ("passed_through.", "warnings.")
 

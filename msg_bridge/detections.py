@@ -4,6 +4,7 @@ it (the FoundationPose node): one detection per object with its class, score, po
 vision_msgs has no wheel: rosbags stores get the types from :mod:`msg_bridge.vision_msgs_defs` (always
 available); rclpy needs ``ros-jazzy-vision-msgs`` installed, so callers ask :func:`available` first.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -56,9 +57,16 @@ def _rows(name: str, values: Any, m: int, width: int) -> np.ndarray:
     return arr
 
 
-def detections_message(types: MsgTypes, header: Any, object_ids: Sequence[int], names: Sequence[str],
-                       T_cam_obj: np.ndarray, scores: np.ndarray | None, bbox_center_obj: np.ndarray,
-                       bbox_size: np.ndarray) -> Any:
+def detections_message(
+    types: MsgTypes,
+    header: Any,
+    object_ids: Sequence[int],
+    names: Sequence[str],
+    T_cam_obj: np.ndarray,
+    scores: np.ndarray | None,
+    bbox_center_obj: np.ndarray,
+    bbox_size: np.ndarray,
+) -> Any:
     """``vision_msgs/Detection3DArray`` with one ``Detection3D`` per object, in the given order.
 
     Args:
@@ -93,15 +101,28 @@ def detections_message(types: MsgTypes, header: Any, object_ids: Sequence[int], 
     for i in range(m):
         T_box = T[i].copy()
         T_box[:3, 3] = T[i, :3, :3] @ centres[i] + T[i, :3, 3]
-        hypothesis = types.new("vision_msgs/msg/ObjectHypothesis", class_id=str(names[i]),
-                               score=0.0 if np.isnan(s[i]) else float(s[i]))
-        pose = types.new("geometry_msgs/msg/PoseWithCovariance", pose=matrix_to_pose(types, T[i]),
-                         covariance=types.float64_array(np.zeros(36)))
-        bbox = types.new("vision_msgs/msg/BoundingBox3D", center=matrix_to_pose(types, T_box),
-                         size=types.new("geometry_msgs/msg/Vector3", x=float(sizes[i, 0]), y=float(sizes[i, 1]),
-                                        z=float(sizes[i, 2])))
-        detections.append(types.new(
-            "vision_msgs/msg/Detection3D", header=header, id=str(int(object_ids[i])), bbox=bbox,
-            results=[types.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=hypothesis, pose=pose)],
-        ))
+        hypothesis = types.new(
+            "vision_msgs/msg/ObjectHypothesis", class_id=str(names[i]), score=0.0 if np.isnan(s[i]) else float(s[i])
+        )
+        pose = types.new(
+            "geometry_msgs/msg/PoseWithCovariance",
+            pose=matrix_to_pose(types, T[i]),
+            covariance=types.float64_array(np.zeros(36)),
+        )
+        bbox = types.new(
+            "vision_msgs/msg/BoundingBox3D",
+            center=matrix_to_pose(types, T_box),
+            size=types.new(
+                "geometry_msgs/msg/Vector3", x=float(sizes[i, 0]), y=float(sizes[i, 1]), z=float(sizes[i, 2])
+            ),
+        )
+        detections.append(
+            types.new(
+                "vision_msgs/msg/Detection3D",
+                header=header,
+                id=str(int(object_ids[i])),
+                bbox=bbox,
+                results=[types.new("vision_msgs/msg/ObjectHypothesisWithPose", hypothesis=hypothesis, pose=pose)],
+            )
+        )
     return types.new(DETECTION3D_ARRAY, header=header, detections=detections)

@@ -5,6 +5,7 @@ Key names are stable (tools parse them): ``object_id``, ``name``, ``plausibility
 ``init_in_mask``, ``warnings``, and ``track_state`` (tracking on only: ``tracking``, ``lost`` or
 ``reinitialised``; a lost object's status is WARN).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -10,6 +10,7 @@ objects without an initial pose: they take no pose, are not object ids and count
 message text derived from the input is bounded (:func:`ids_text`). Messages are read by attribute only: rclpy,
 ``rosbags`` and ``mcap_ros2`` messages alike.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -60,8 +61,12 @@ def checked_stamp_ns(header: Any, what: str) -> int:
 
 
 #: (reason, what) of a missing input, in the order depth, camera_info, mask, initial_poses
-_MISSING = (("missing_depth", "depth image"), ("missing_camera_info", "camera info"),
-            ("missing_mask", "mask image"), ("missing_poses", "initial_poses"))
+_MISSING = (
+    ("missing_depth", "depth image"),
+    ("missing_camera_info", "camera info"),
+    ("missing_mask", "mask image"),
+    ("missing_poses", "initial_poses"),
+)
 
 
 def _require(*msgs: Any, first: int = 0) -> None:
@@ -81,8 +86,9 @@ def _frame_meta(info_msg: Any) -> dict[str, Any]:
     return meta
 
 
-def _decode_images(depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _decode_images(
+    depth_msg: Any, info_msg: Any, mask_msg: Any, max_pixels: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(depth (H, W) metres, labels (H, W), K (3, 3)) checked against each other; no mask -> labels all 0."""
     try:
         depth = image_to_depth(depth_msg, max_pixels)
@@ -113,14 +119,18 @@ def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
         raise FrameError("no_objects", f"mask has no object ids (initial_poses has {n_poses} poses)")
     _check_object_limit(ids, max_objects)
     if n_poses != len(ids):
-        raise FrameError("pose_count_mismatch",
-                         f"mask has {len(ids)} object ids {ids_text(ids)} but initial_poses has {n_poses} poses")
+        raise FrameError(
+            "pose_count_mismatch",
+            f"mask has {len(ids)} object ids {ids_text(ids)} but initial_poses has {n_poses} poses",
+        )
 
 
 def _check_object_limit(ids: np.ndarray, max_objects: int) -> None:
     if len(ids) > max_objects:
-        raise FrameError("too_many_objects",
-                         f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}")
+        raise FrameError(
+            "too_many_objects",
+            f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}",
+        )
 
 
 def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
@@ -130,8 +140,11 @@ def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
     for msg, what in others:
         other = str(msg.header.frame_id)
         if other and depth_frame and other != depth_frame:
-            raise FrameError("frame_mismatch", f"{what} frame_id {repr(bounded(other, 64))} differs from the depth "
-                                               f"image's {repr(bounded(depth_frame, 64))}")
+            raise FrameError(
+                "frame_mismatch",
+                f"{what} frame_id {repr(bounded(other, 64))} differs from the depth "
+                f"image's {repr(bounded(depth_frame, 64))}",
+            )
 
 
 def distortion_of(info_msg: Any) -> np.ndarray:
@@ -145,12 +158,21 @@ def distortion_of(info_msg: Any) -> np.ndarray:
 def _check_not_before(stamp_ns: int, not_before_ns: int | None) -> None:
     """FrameError ``stamp_out_of_order`` when the depth stamp is older than the last processed frame's."""
     if not_before_ns is not None and stamp_ns < not_before_ns:
-        raise FrameError("stamp_out_of_order",
-                         f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns")
+        raise FrameError(
+            "stamp_out_of_order", f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns"
+        )
 
 
-def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, *, max_pixels: int = MAX_PIXELS,
-                        max_objects: int = MAX_OBJECTS, not_before_ns: int | None = None) -> Frame:
+def frame_from_messages(
+    depth_msg: Any,
+    info_msg: Any,
+    mask_msg: Any,
+    poses_msg: Any,
+    *,
+    max_pixels: int = MAX_PIXELS,
+    max_objects: int = MAX_OBJECTS,
+    not_before_ns: int | None = None,
+) -> Frame:
     """Decode and check one synchronised input set.
 
     Args:
@@ -188,12 +210,27 @@ def frame_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg:
         if ids is not None:
             err.object_ids = ids
         raise
-    return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=init, stamp_ns=stamp_ns,
-                 frame_id=str(depth_msg.header.frame_id), meta=_frame_meta(info_msg))
+    return Frame(
+        depth=depth,
+        K=K,
+        labels=labels,
+        object_ids=ids,
+        init_poses=init,
+        stamp_ns=stamp_ns,
+        frame_id=str(depth_msg.header.frame_id),
+        meta=_frame_meta(info_msg),
+    )
 
 
-def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = None, *, max_pixels: int = MAX_PIXELS,
-                              max_objects: int = MAX_OBJECTS, not_before_ns: int | None = None) -> Frame:
+def observation_from_messages(
+    depth_msg: Any,
+    info_msg: Any,
+    mask_msg: Any = None,
+    *,
+    max_pixels: int = MAX_PIXELS,
+    max_objects: int = MAX_OBJECTS,
+    not_before_ns: int | None = None,
+) -> Frame:
     """Decode a tracking frame without initial poses (``tracking.enabled``): depth and camera_info, the mask when
     one came (else labels all 0), checked as :func:`frame_from_messages` checks them.
 
@@ -216,12 +253,21 @@ def observation_from_messages(depth_msg: Any, info_msg: Any, mask_msg: Any = Non
     except FrameError as err:
         err.stamp_ns = stamp_ns
         raise
-    return Frame(depth=depth, K=K, labels=labels, object_ids=np.zeros(0, np.int64), init_poses=np.zeros((0, 4, 4)),
-                 stamp_ns=stamp_ns, frame_id=str(depth_msg.header.frame_id), meta=_frame_meta(info_msg))
+    return Frame(
+        depth=depth,
+        K=K,
+        labels=labels,
+        object_ids=np.zeros(0, np.int64),
+        init_poses=np.zeros((0, 4, 4)),
+        stamp_ns=stamp_ns,
+        frame_id=str(depth_msg.header.frame_id),
+        meta=_frame_meta(info_msg),
+    )
 
 
-def detection_from_messages(mask_msg: Any, poses_msg: Any, frame_id: str = "", *, max_pixels: int = MAX_PIXELS,
-                            max_objects: int = MAX_OBJECTS) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+def detection_from_messages(
+    mask_msg: Any, poses_msg: Any, frame_id: str = "", *, max_pixels: int = MAX_PIXELS, max_objects: int = MAX_OBJECTS
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """Decode a detection without its depth frame (a late one, ``tracking.enabled``): the mask's ids and the
     poses, checked as :func:`frame_from_messages` checks them (``frame_id``: the depth frame's, "" = any).
 

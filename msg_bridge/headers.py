@@ -1,4 +1,5 @@
 """``std_msgs/Header`` and ``builtin_interfaces/Time`` <-> integer nanoseconds."""
+
 from __future__ import annotations
 
 from typing import Any

@@ -7,6 +7,7 @@ Depth: ``16UC1`` in millimetres or ``32FC1`` in metres; readers return (H, W) fl
 Readers honour ``step`` (row padding) and ``is_bigendian`` and never trust the metadata: every inconsistency
 raises :class:`ImageError` with a machine-readable ``code`` before any reshape could fail or allocate.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -87,7 +88,13 @@ def image_to_labels(msg: Any, max_pixels: int = MAX_PIXELS) -> np.ndarray:
 
 
 def _encode(
-    types: MsgTypes, array: np.ndarray, header: Any, encoding: str, dtype: np.dtype, is_bigendian: bool, row_padding: int
+    types: MsgTypes,
+    array: np.ndarray,
+    header: Any,
+    encoding: str,
+    dtype: np.dtype,
+    is_bigendian: bool,
+    row_padding: int,
 ) -> Any:
     if row_padding < 0:
         raise ValueError(f"row_padding must be >= 0, got {row_padding}")

@@ -4,6 +4,7 @@ Each object is a TRIANGLE_LIST of its mesh (object frame, decimated to at most `
 frame's markers stay a few hundred kB) or a POINTS marker of its surface samples, posed by the refined pose.
 The array starts with a DELETEALL marker so that objects that left the scene disappear in RViz / Foxglove.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

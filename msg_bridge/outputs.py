@@ -1,6 +1,7 @@
 """Step 3 of a frame's path: a :class:`spore_core.refine.frame_refine.FrameResult` (or a rejection) -> the
 output messages of the contract (:mod:`msg_bridge.contract`), for rclpy or ``rosbags`` alike (:class:`MsgTypes`).
 """
+
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -8,7 +9,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from msg_bridge.contract import (
-    OPTIONAL_OUTPUTS, TOPIC_DETECTIONS, TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES,
+    OPTIONAL_OUTPUTS,
+    TOPIC_DETECTIONS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_MARKERS,
+    TOPIC_PLANE,
+    TOPIC_REFINED_POSES,
 )
 from msg_bridge.detections import available, detections_message
 from msg_bridge.diagnostics import ERROR, OK, WARN, ObjectDiagnostic, build_diagnostics
@@ -57,9 +63,17 @@ class OutputBuilder:
             is reported with the warning ``init_outside_mask`` (poses sent in the wrong order, or far off).
     """
 
-    def __init__(self, registry: ObjectRegistry, *, node_name: str, marker_mode: str = "mesh",
-                 max_marker_triangles: int = MAX_TRIANGLES, marker_points: int = 512,
-                 publish_plane: bool = True, min_init_in_mask: float = MIN_INIT_IN_MASK) -> None:
+    def __init__(
+        self,
+        registry: ObjectRegistry,
+        *,
+        node_name: str,
+        marker_mode: str = "mesh",
+        max_marker_triangles: int = MAX_TRIANGLES,
+        marker_points: int = 512,
+        publish_plane: bool = True,
+        min_init_in_mask: float = MIN_INIT_IN_MASK,
+    ) -> None:
         if marker_mode not in MARKER_MODES:
             raise ValueError(f"marker_mode must be one of {MARKER_MODES}, got {marker_mode!r}")
         self.registry = registry
@@ -114,9 +128,16 @@ class OutputBuilder:
         ids = [int(i) for i in fr.frame.object_ids]
         names = [m.name if (m := self.registry.get(i)) is not None else str(i) for i in ids]
         boxes = [self._box(i) for i in ids]
-        return detections_message(types, header, ids, names, fr.result.poses, fr.result.scores,
-                                  np.array([b[0] for b in boxes]).reshape(-1, 3),
-                                  np.array([b[1] for b in boxes]).reshape(-1, 3))
+        return detections_message(
+            types,
+            header,
+            ids,
+            names,
+            fr.result.poses,
+            fr.result.scores,
+            np.array([b[0] for b in boxes]).reshape(-1, 3),
+            np.array([b[1] for b in boxes]).reshape(-1, 3),
+        )
 
     def object_diagnostics(self, fr: FrameResult, track_states: list[str] | None = None) -> list[ObjectDiagnostic]:
         """Per-object diagnostics, in ``fr.frame.object_ids`` order (``track_states``: (M,) with tracking on)."""
@@ -129,26 +150,42 @@ class OutputBuilder:
             score = None if r.scores is None or np.isnan(r.scores[i]) else float(r.scores[i])
             frac = None if np.isnan(in_mask[i]) else float(in_mask[i])
             model = self.registry.get(int(obj_id))
-            out.append(ObjectDiagnostic(
-                obj_id=int(obj_id), name=model.name if model is not None else "", plausibility=str(status),
-                score=score, chosen_iteration=int(r.chosen_iteration[i]), translation_change_mm=float(dt[i]),
-                rotation_change_deg=float(dr[i]), refined=fr.flags[i] == "",
-                note=r.notes[i] if i < len(r.notes) else "", init_in_mask=frac,
-                warnings=(INIT_OUTSIDE_MASK,) if frac is not None and frac < self.min_init_in_mask else (),
-                track_state=track_states[i] if track_states is not None else "",
-            ))
+            out.append(
+                ObjectDiagnostic(
+                    obj_id=int(obj_id),
+                    name=model.name if model is not None else "",
+                    plausibility=str(status),
+                    score=score,
+                    chosen_iteration=int(r.chosen_iteration[i]),
+                    translation_change_mm=float(dt[i]),
+                    rotation_change_deg=float(dr[i]),
+                    refined=fr.flags[i] == "",
+                    note=r.notes[i] if i < len(r.notes) else "",
+                    init_in_mask=frac,
+                    warnings=(INIT_OUTSIDE_MASK,) if frac is not None and frac < self.min_init_in_mask else (),
+                    track_state=track_states[i] if track_states is not None else "",
+                )
+            )
         return out
 
-    def rejection(self, types: MsgTypes, header: Any, reason: str, detail: str,
-                  node_values: Mapping[str, Any]) -> dict[str, Any]:
+    def rejection(
+        self, types: MsgTypes, header: Any, reason: str, detail: str, node_values: Mapping[str, Any]
+    ) -> dict[str, Any]:
         """A rejected frame's outputs: /diagnostics with an ERROR node status naming the reason."""
         values = {**node_values, "reason": reason}
-        diag = build_diagnostics(types, output_header_copy(types, header), [], self.node_name, ERROR,
-                                 f"{reason}: {detail}", values)
+        diag = build_diagnostics(
+            types, output_header_copy(types, header), [], self.node_name, ERROR, f"{reason}: {detail}", values
+        )
         return {TOPIC_DIAGNOSTICS: diag}
 
-    def refined(self, types: MsgTypes, header: Any, fr: FrameResult, node_values: Mapping[str, Any],
-                track_states: list[str] | None = None) -> dict[str, Any]:
+    def refined(
+        self,
+        types: MsgTypes,
+        header: Any,
+        fr: FrameResult,
+        node_values: Mapping[str, Any],
+        track_states: list[str] | None = None,
+    ) -> dict[str, Any]:
         """A refined frame's outputs: refined_poses (the input header and order), /diagnostics, refined_markers
         (unless marker_mode is "none"), plane (when known and enabled) and refined_detections (when ``types``
         can build vision_msgs: :meth:`detections_available`); ``track_states`` (tracking on) go to the per-object
@@ -161,8 +198,9 @@ class OutputBuilder:
         poses = fr.result.poses
         out = {
             TOPIC_REFINED_POSES: matrices_to_pose_array(types, poses, header),
-            TOPIC_DIAGNOSTICS: build_diagnostics(types, header, objs, self.node_name, WARN if passed else OK,
-                                                 message, values),
+            TOPIC_DIAGNOSTICS: build_diagnostics(
+                types, header, objs, self.node_name, WARN if passed else OK, message, values
+            ),
         }
         if self.marker_mode != "none":
             markers = []

@@ -4,6 +4,7 @@ Quaternions are ROS order (x, y, z, w). Slightly off-unit quaternions (|norm - 1
 as produced by float32 pipelines) are normalised; anything further off is an error rather than a silent
 rescaling, because it usually means a wrong field order or garbage.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -34,15 +35,15 @@ class PoseError(ValueError):
 def pose_to_matrix(pose: Any, index: int = 0) -> np.ndarray:
     """``geometry_msgs/Pose`` -> (4, 4) float64; ``index`` only names the pose in errors."""
     t = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
-    q = np.array(
-        [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w], dtype=np.float64
-    )
+    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w], dtype=np.float64)
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
         raise PoseError("non_finite_pose", index, f"pose {index} has non-finite values: t={t.tolist()} q={q.tolist()}")
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise PoseError(
-            "bad_quaternion", index, f"pose {index} quaternion {q.tolist()} has norm {norm:.6g}, expected 1 +- {QUAT_NORM_TOL}"
+            "bad_quaternion",
+            index,
+            f"pose {index} quaternion {q.tolist()} has norm {norm:.6g}, expected 1 +- {QUAT_NORM_TOL}",
         )
     return make_pose(quaternion_to_matrix(q / norm), t)
 

@@ -13,6 +13,7 @@ Building differs between the two worlds, and :class:`MsgTypes` hides the differe
   length-1 ``bytes`` in rclpy. :meth:`MsgTypes.uint8_array`, :meth:`MsgTypes.float64_array` and
   :meth:`MsgTypes.byte` convert.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -43,7 +44,7 @@ _NUMPY_OF_ROS = {
 
 
 def _split(typename: str) -> tuple[str, str]:
-    """"sensor_msgs/msg/Image" -> ("sensor_msgs.msg", "Image")."""
+    """ "sensor_msgs/msg/Image" -> ("sensor_msgs.msg", "Image")."""
     parts = typename.split("/")
     if len(parts) != 3 or parts[1] != "msg":
         raise ValueError(f"message type must look like 'pkg/msg/Name', got {typename!r}")

@@ -10,6 +10,7 @@ types ``vision_msgs/msg/Detection3DArray`` needs are here; everything else they 
 hands out), after which ``typestore.generate_msgdef(name, ros_version=2)`` gives the ``ros2msg`` schema text that
 bags carry and ``mcap_ros2`` / Foxglove parse.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache

@@ -14,6 +14,7 @@ are cancelled.
 Determinism is the unit function's job: whatever it draws must come from the run's seed and the unit's index
 (e.g. ``np.random.default_rng([seed, index])``), never from which worker runs it or when.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -60,14 +61,20 @@ class RayTarget:
         if self.num_cpus is not None and self.num_cpus < 1:
             raise ValueError(f"num_cpus must be >= 1, got {self.num_cpus}")
         if self.cpus_per_unit <= 0 or self.max_retries < 0:
-            raise ValueError(f"cpus_per_unit must be > 0 and max_retries >= 0, got {self.cpus_per_unit}, "
-                             f"{self.max_retries}")
+            raise ValueError(
+                f"cpus_per_unit must be > 0 and max_retries >= 0, got {self.cpus_per_unit}, {self.max_retries}"
+            )
 
 
 def _init_local(ray: Any, target: RayTarget) -> None:
     # address "local": a new runtime even when a `ray start` cluster runs here (ray.init() would join it)
-    ray.init(address="local", num_cpus=target.num_cpus or os.cpu_count() or 1, include_dashboard=False,
-             object_store_memory=target.object_store_mb << 20, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=target.num_cpus or os.cpu_count() or 1,
+        include_dashboard=False,
+        object_store_memory=target.object_store_mb << 20,
+        log_to_driver=False,
+    )
 
 
 @contextlib.contextmanager
@@ -98,8 +105,13 @@ def ray_session(target: RayTarget) -> Iterator[Any]:
         ray.shutdown()
 
 
-def map_units(fn: Callable[[Any, U], R], units: Iterable[U], shared: Any = None, ray: RayTarget | None = None,
-              window: int | None = None) -> Iterator[R]:
+def map_units(
+    fn: Callable[[Any, U], R],
+    units: Iterable[U],
+    shared: Any = None,
+    ray: RayTarget | None = None,
+    window: int | None = None,
+) -> Iterator[R]:
     """``fn(shared, unit)`` for every unit, yielded in unit order.
 
     Args:
@@ -115,8 +127,9 @@ def map_units(fn: Callable[[Any, U], R], units: Iterable[U], shared: Any = None,
             yield fn(shared, u)
         return
     with ray_session(ray) as rt:
-        task = rt.remote(num_cpus=ray.cpus_per_unit, max_retries=ray.max_retries,
-                         retry_exceptions=list(TRANSIENT_ERRORS))(_run_unit)
+        task = rt.remote(
+            num_cpus=ray.cpus_per_unit, max_retries=ray.max_retries, retry_exceptions=list(TRANSIENT_ERRORS)
+        )(_run_unit)
         yield from _ordered_results(rt, task, fn, units, [rt.put(shared)], window)
 
 
@@ -136,8 +149,9 @@ def _run_unit(fn: Callable[[Any, U], R], shared_ref: list, unit: U) -> R:
     return fn(_SHARED[key], unit)
 
 
-def _ordered_results(rt: Any, task: Any, fn: Callable, units: list, shared_ref: list, window: int | None
-                     ) -> Iterator[Any]:
+def _ordered_results(
+    rt: Any, task: Any, fn: Callable, units: list, shared_ref: list, window: int | None
+) -> Iterator[Any]:
     """Submit ``task(fn, shared_ref, unit)`` over ``units`` (at most ``window`` ahead of the merge) and yield the
     results in order."""
     from ray.exceptions import RayError, RayTaskError

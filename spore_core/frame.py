@@ -1,4 +1,5 @@
 """One observed frame: the refiner's whole input, middleware-free."""
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -83,10 +84,19 @@ class Frame:
         """The same observation with only the objects ``keep`` ((M,) bool or indices) and their poses; depth,
         labels and K are shared, not copied."""
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
-        sub = Frame(depth=self.depth, K=self.K, labels=self.labels, object_ids=self.object_ids[keep],
-                    init_poses=self.init_poses[keep], gt_poses=pick(self.gt_poses),
-                    visib_fract=pick(self.visib_fract), stamp_ns=self.stamp_ns, frame_id=self.frame_id,
-                    meta=self.meta, normals=self.normals)
+        sub = Frame(
+            depth=self.depth,
+            K=self.K,
+            labels=self.labels,
+            object_ids=self.object_ids[keep],
+            init_poses=self.init_poses[keep],
+            gt_poses=pick(self.gt_poses),
+            visib_fract=pick(self.visib_fract),
+            stamp_ns=self.stamp_ns,
+            frame_id=self.frame_id,
+            meta=self.meta,
+            normals=self.normals,
+        )
         sub._pixels, sub._memo = self._pixels, self._memo
         return sub
 
@@ -265,12 +275,14 @@ def mask_window(mask: np.ndarray, margin_px: int = 0, margin_frac: float = 0.0) 
     x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask, dtype=bool).view(np.uint8))
     if w == 0 or h == 0:
         return None
-    return grow_window((y, y + h, x, x + w), int(margin_px + margin_frac * h), mask.shape,
-                       int(margin_px + margin_frac * w))
+    return grow_window(
+        (y, y + h, x, x + w), int(margin_px + margin_frac * h), mask.shape, int(margin_px + margin_frac * w)
+    )
 
 
-def grow_window(window: tuple[int, int, int, int], px: int, size: tuple[int, int],
-                cols_px: int | None = None) -> tuple[int, int, int, int]:
+def grow_window(
+    window: tuple[int, int, int, int], px: int, size: tuple[int, int], cols_px: int | None = None
+) -> tuple[int, int, int, int]:
     """(v0, v1, u0, u1) ``window`` grown by ``px`` rows and ``cols_px`` (default ``px``) columns on every side,
     clipped to the (H, W) image ``size``."""
     H, W = size[:2]

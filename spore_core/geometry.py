@@ -9,13 +9,14 @@ Conventions used everywhere in spore:
   ``R = Rz(c) @ Ry(b) @ Rx(a)`` for angles ``(a, b, c)`` in radians (the policy's ``R <- dR R`` update);
 - quaternions are (..., 4) in ROS order ``(x, y, z, w)``.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 
 def _check_last(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
-    if a.shape[a.ndim - len(shape):] != shape:
+    if a.shape[a.ndim - len(shape) :] != shape:
         raise ValueError(f"{name} must have shape (..., {', '.join(map(str, shape))}), got {a.shape}")
 
 
@@ -220,14 +221,48 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     cand = np.stack(
         [
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1),
-            np.stack([1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] - m[..., 1, 2]], -1),
-            np.stack([m[..., 0, 1] + m[..., 1, 0], 1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1], m[..., 0, 2] - m[..., 2, 0]], -1),
-            np.stack([m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1], m[..., 1, 0] - m[..., 0, 1]], -1),
+            np.stack(
+                [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1], 1 + tr], -1
+            ),
+            np.stack(
+                [
+                    1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 2, 1] - m[..., 1, 2],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    m[..., 0, 2] - m[..., 2, 0],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1],
+                    m[..., 1, 0] - m[..., 0, 1],
+                ],
+                -1,
+            ),
         ],
         axis=-2,
     )  # (..., 4 candidates, 4); pick the numerically largest, as in Shepperd's method
-    diag = np.stack([1 + tr, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], 1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2], 1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1]], -1)
+    diag = np.stack(
+        [
+            1 + tr,
+            1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+            1 + m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2],
+            1 + m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1],
+        ],
+        -1,
+    )
     idx = np.argmax(diag, axis=-1)
     q = np.take_along_axis(cand, idx[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)

@@ -17,6 +17,7 @@ One small function per metric, named as in the papers:
 
 All distances are metres, projected distances pixels; all summaries are percent.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -115,8 +116,9 @@ def _symmetric_poses(T_gt: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
 _PROBE_POINTS = 64
 
 
-def _min_over_symmetries(p_est: np.ndarray, T_sym: np.ndarray, points: np.ndarray,
-                         image: Callable[[np.ndarray], np.ndarray]) -> float:
+def _min_over_symmetries(
+    p_est: np.ndarray, T_sym: np.ndarray, points: np.ndarray, image: Callable[[np.ndarray], np.ndarray]
+) -> float:
     """min over the (S, 4, 4) ``T_sym`` of the largest distance between ``p_est`` (N, D) and
     ``image(T_sym @ points)``: exact, with the symmetries taken in the order of a lower bound (the largest distance
     over a strided subset of the points) and stopped once that bound reaches the best error found."""
@@ -131,7 +133,7 @@ def _min_over_symmetries(p_est: np.ndarray, T_sym: np.ndarray, points: np.ndarra
     for k in np.argsort(bound, kind="stable"):
         if bound[k] >= best:
             break
-        best = min(best, float(worst(T_sym[k:k + 1], slice(None))[0]))
+        best = min(best, float(worst(T_sym[k : k + 1], slice(None))[0]))
     return best
 
 
@@ -146,8 +148,9 @@ def mssd(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, symmetries: np
             (``ObjectModel.symmetries``).
     """
     T_est, T_gt, points = _check_pose(T_est, "T_est"), _check_pose(T_gt, "T_gt"), _check_points(points)
-    return _min_over_symmetries(transform_points(T_est, points), _symmetric_poses(T_gt, symmetries), points,
-                                lambda p: p)
+    return _min_over_symmetries(
+        transform_points(T_est, points), _symmetric_poses(T_gt, symmetries), points, lambda p: p
+    )
 
 
 def _project(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray:
@@ -167,8 +170,12 @@ def mspd(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, symmetries: np
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise ValueError(f"K must be (3, 3), got {K.shape}")
-    return _min_over_symmetries(_project(K, transform_points(T_est, points)), _symmetric_poses(T_gt, symmetries),
-                                points, lambda p: _project(K, p))
+    return _min_over_symmetries(
+        _project(K, transform_points(T_est, points)),
+        _symmetric_poses(T_gt, symmetries),
+        points,
+        lambda p: _project(K, p),
+    )
 
 
 @dataclass
@@ -303,9 +310,7 @@ def auc(errors_m: np.ndarray, max_threshold: float = AUC_MAX_THRESHOLD_M) -> flo
     return 100.0 * vocap(d, accuracy)
 
 
-def mean_class_auc(
-    errors_m: np.ndarray, class_ids: np.ndarray, max_threshold: float = AUC_MAX_THRESHOLD_M
-) -> float:
+def mean_class_auc(errors_m: np.ndarray, class_ids: np.ndarray, max_threshold: float = AUC_MAX_THRESHOLD_M) -> float:
     """Mean over classes of the per-class :func:`auc`, percent (how the YCB-Video tables average).
 
     Args:

@@ -3,6 +3,7 @@
 An error or diagnostics text may quote what it was given; a hostile or damaged input (a mask with millions of
 labels, a megabyte topic name, a backend exception holding whole arrays) must not turn into a megabyte message.
 """
+
 from __future__ import annotations
 
 import reprlib

@@ -37,6 +37,7 @@ keeps its last casts, so the polish does not cast again), and :meth:`Tracker.com
 can cover (:func:`render_window`) to a ``prefetch`` before rendering them: the pipeline starts the tracking
 backend's observed normals there on the other core meanwhile.
 """
+
 from __future__ import annotations
 
 import collections
@@ -105,8 +106,9 @@ class TrackingParams:
         if self.mask_dilation_px < 0 or self.mask_depth_gate_m <= 0 or self.lost_after < 1:
             raise ValueError(f"need mask_dilation_px >= 0, mask_depth_gate_m > 0, lost_after >= 1; got {self}")
         if self.history < 1 or self.mask_stride < 1 or not self.late_match_s >= 0 or not self.lost_timeout_s >= 0:
-            raise ValueError(f"need history >= 1, mask_stride >= 1, late_match_s >= 0 and lost_timeout_s >= 0; "
-                             f"got {self}")
+            raise ValueError(
+                f"need history >= 1, mask_stride >= 1, late_match_s >= 0 and lost_timeout_s >= 0; got {self}"
+            )
         if not 0.0 <= self.min_score <= 1.0 or self.max_step_m <= 0 or self.max_step_deg <= 0:
             raise ValueError(f"need min_score in [0, 1], max_step_m > 0, max_step_deg > 0; got {self}")
 
@@ -178,8 +180,9 @@ def is_suspect(ev: Evidence, p: TrackingParams) -> bool:
     return ev.plausibility in p.lost_statuses and not (ev.plausibility == "intersecting" and ev.neighbour_to_blame)
 
 
-def exonerated_by_neighbours(models: list, poses: np.ndarray, statuses: list[str], scores: np.ndarray,
-                             lost: np.ndarray) -> np.ndarray:
+def exonerated_by_neighbours(
+    models: list, poses: np.ndarray, statuses: list[str], scores: np.ndarray, lost: np.ndarray
+) -> np.ndarray:
     """(M,) bool: objects flagged "intersecting" whose every intersecting neighbour (another object flagged so,
     their bounding spheres overlapping) is lost or scores lower: two objects refined into each other make both
     "intersecting", and the one the depth explains worse is the one whose pose is wrong. An object with no such
@@ -204,8 +207,9 @@ def exonerated_by_neighbours(models: list, poses: np.ndarray, statuses: list[str
     return out
 
 
-def next_state(state: str, suspect_run: int, ev: Evidence | None, p: TrackingParams,
-               reinit: bool = False) -> tuple[str, int]:
+def next_state(
+    state: str, suspect_run: int, ev: Evidence | None, p: TrackingParams, reinit: bool = False
+) -> tuple[str, int]:
     """(state, suspect_run) after one frame: ``reinit`` (a detection names the object) -> reinitialised; a lost
     object stays lost; otherwise lost once ``lost_after`` suspect frames came in a row, else tracking.
     ``ev`` None (reinit or lost only) is accepted."""
@@ -257,8 +261,9 @@ def _scaled_motion(M: np.ndarray, r: float) -> np.ndarray:
     return out
 
 
-def render_window(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                  p: TrackingParams) -> tuple[int, int, int, int] | None:
+def render_window(
+    models: list, poses: np.ndarray, K: np.ndarray, size: tuple[int, int], p: TrackingParams
+) -> tuple[int, int, int, int] | None:
     """(v0, v1, u0, u1) window holding every pixel :func:`render_track_labels` can label for ``models`` at
     ``poses`` (K, 4, 4): their projected boxes (what :func:`render_scene` casts in) grown by ``mask_dilation_px``,
     clipped to the image; None when every box is empty (off-screen)."""
@@ -266,8 +271,9 @@ def render_window(models: list, poses: np.ndarray, K: np.ndarray, size: tuple[in
     return None if win is None else grow_window(win, int(p.mask_dilation_px), size)
 
 
-def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray,
-                        p: TrackingParams) -> np.ndarray:
+def render_track_labels(
+    frame: Frame, registry: ObjectRegistry, ids: np.ndarray, poses: np.ndarray, p: TrackingParams
+) -> np.ndarray:
     """(H, W) int32 labels of objects ``ids`` (K,) at ``poses`` (K, 4, 4) rendered with ``frame.K``: z-buffered
     silhouettes, each dilated by ``p.mask_dilation_px`` into unlabelled pixels (nearer objects first), kept where
     ``frame.depth`` is valid and within ``p.mask_depth_gate_m`` of the (dilated) rendered depth.
@@ -281,8 +287,9 @@ def render_track_labels(frame: Frame, registry: ObjectRegistry, ids: np.ndarray,
     if len(ids) == 0:
         return out
     models = [registry[int(i)] for i in ids]
-    r = render_scene(models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), with_normals=False,
-                     stride=int(p.mask_stride))
+    r = render_scene(
+        models, np.asarray(poses, dtype=np.float64), frame.K, (H, W), with_normals=False, stride=int(p.mask_stride)
+    )
     boxes = find_objects(r.labels)  # boxes[id - 1]: the slices of label id, None where absent
     px = int(p.mask_dilation_px)
     windows, medians = [], []
@@ -360,8 +367,10 @@ class Tracker:
             if then is not None:
                 then_now[obj_id] = (then, tr.T_cam_obj)
         motion = {i: now @ invert_pose(then) for i, (then, now) in then_now.items()}
-        k = _scene_motion(np.array([t for t, _ in then_now.values()]).reshape(-1, 4, 4),
-                          np.array([n for _, n in then_now.values()]).reshape(-1, 4, 4))
+        k = _scene_motion(
+            np.array([t for t, _ in then_now.values()]).reshape(-1, 4, 4),
+            np.array([n for _, n in then_now.values()]).reshape(-1, 4, 4),
+        )
         scene = None if k is None else list(motion.values())[k]
         taken = 0
         for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
@@ -373,8 +382,9 @@ class Tracker:
             taken += 1
         return taken
 
-    def compose(self, obs: Frame, prefetch: Callable[[Frame, tuple[int, int, int, int]], Any] | None = None
-                ) -> tuple[Frame, np.ndarray, int]:
+    def compose(
+        self, obs: Frame, prefetch: Callable[[Frame, tuple[int, int, int, int]], Any] | None = None
+    ) -> tuple[Frame, np.ndarray, int]:
         """The frame to refine from an observation.
 
         Args:
@@ -409,19 +419,40 @@ class Tracker:
         if render:
             poses = np.stack([start[i] for i in render])
             if prefetch is not None and not det:  # the rendered masks and the given ones kept
-                win = union_window([render_window([self.registry[i] for i in render], poses, obs.K, obs.size,
-                                                  self.params), mask_window(labels > 0)])
+                win = union_window(
+                    [
+                        render_window([self.registry[i] for i in render], poses, obs.K, obs.size, self.params),
+                        mask_window(labels > 0),
+                    ]
+                )
                 if win is not None:
                     normals = prefetch(obs, win)
             r = render_track_labels(obs, self.registry, np.array(render), poses, self.params)
             free = labels == 0
             labels[free] = r[free]
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
-        init = (np.stack([det[i] if i in det else start[i] if i in start else self.predicted(tracked[i], obs.stamp_ns)
-                          for i in ids]) if len(ids) else np.zeros((0, 4, 4)))
+        init = (
+            np.stack(
+                [
+                    det[i] if i in det else start[i] if i in start else self.predicted(tracked[i], obs.stamp_ns)
+                    for i in ids
+                ]
+            )
+            if len(ids)
+            else np.zeros((0, 4, 4))
+        )
         detected = np.array([int(i) in det for i in ids], dtype=bool)
-        frame = Frame(depth=obs.depth, K=obs.K, labels=labels, object_ids=ids, init_poses=init,
-                      stamp_ns=obs.stamp_ns, frame_id=obs.frame_id, meta=dict(obs.meta), normals=normals)
+        frame = Frame(
+            depth=obs.depth,
+            K=obs.K,
+            labels=labels,
+            object_ids=ids,
+            init_poses=init,
+            stamp_ns=obs.stamp_ns,
+            frame_id=obs.frame_id,
+            meta=dict(obs.meta),
+            normals=normals,
+        )
         n_ignored = sum(1 for i in stray if i not in tracked)
         return frame, detected, n_ignored
 
@@ -429,8 +460,15 @@ class Tracker:
         """(M,) bool: which of the object ``ids`` (M,) are tracked and lost (before this frame's update)."""
         return np.array([int(i) in self.tracks and self.tracks[int(i)].state == LOST for i in ids], dtype=bool)
 
-    def update(self, frame: Frame, poses: np.ndarray, statuses: list[str], refined: np.ndarray,
-               detected: np.ndarray, scores: np.ndarray | None = None) -> TrackUpdate:
+    def update(
+        self,
+        frame: Frame,
+        poses: np.ndarray,
+        statuses: list[str],
+        refined: np.ndarray,
+        detected: np.ndarray,
+        scores: np.ndarray | None = None,
+    ) -> TrackUpdate:
         """Advance every object of ``frame`` by one frame.
 
         Args:
@@ -447,8 +485,13 @@ class Tracker:
         p = self.params
         out_poses = np.array(poses, dtype=np.float64, copy=True)
         step_m, step_deg = pose_change(frame.init_poses, out_poses)
-        live = np.array([not d and int(i) in self.tracks and self.tracks[int(i)].state != LOST
-                         for i, d in zip(frame.object_ids, detected)], dtype=bool)
+        live = np.array(
+            [
+                not d and int(i) in self.tracks and self.tracks[int(i)].state != LOST
+                for i, d in zip(frame.object_ids, detected)
+            ],
+            dtype=bool,
+        )
         given = np.full(len(live), np.nan) if scores is None else np.asarray(scores, dtype=np.float64)
         scores = np.where(live, given, np.nan)
         missing = live & np.isnan(scores)
@@ -458,8 +501,9 @@ class Tracker:
         known = [int(i) in self.registry for i in frame.object_ids]
         exonerated = np.zeros(len(live), dtype=bool)
         if all(known):
-            exonerated = exonerated_by_neighbours([self.registry[int(i)] for i in frame.object_ids], out_poses,
-                                                  [str(x) for x in statuses], scores, lost)
+            exonerated = exonerated_by_neighbours(
+                [self.registry[int(i)] for i in frame.object_ids], out_poses, [str(x) for x in statuses], scores, lost
+            )
         states, motions = [], []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)
@@ -467,15 +511,22 @@ class Tracker:
                 if obj_id not in self.registry:
                     states.append(REINITIALISED)
                     continue
-                tr = self.tracks[obj_id] = Track(obj_id, out_poses[i].copy(), T_trusted=out_poses[i].copy(),
-                                                 reinit_ns=int(frame.stamp_ns))
+                tr = self.tracks[obj_id] = Track(
+                    obj_id, out_poses[i].copy(), T_trusted=out_poses[i].copy(), reinit_ns=int(frame.stamp_ns)
+                )
                 self.reinits += 1
                 state, run = next_state(tr.state, 0, None, p, reinit=True)
             else:
                 # the last trusted pose moves with the scene, as the start did (a lost one is its start)
                 tr.T_trusted = frame.init_poses[i] @ invert_pose(tr.T_cam_obj) @ tr.T_trusted
-                ev = Evidence(float(scores[i]), float(step_m[i]), float(step_deg[i]), str(statuses[i]),
-                              bool(refined[i]), bool(exonerated[i]))
+                ev = Evidence(
+                    float(scores[i]),
+                    float(step_m[i]),
+                    float(step_deg[i]),
+                    str(statuses[i]),
+                    bool(refined[i]),
+                    bool(exonerated[i]),
+                )
                 state, run = next_state(tr.state, tr.suspect_run, None if tr.state == LOST else ev, p)
                 if state == LOST:
                     if tr.state != LOST:
@@ -486,8 +537,13 @@ class Tracker:
                     tr.T_trusted = out_poses[i].copy()
                 # tracked in both frames, explaining the depth (its score), and moved by the backend: a pose it
                 # kept at its start repeats the predicted motion, and would vote for it again however wrong it was
-                if (live[i] and state != LOST and not scores[i] < p.min_score and frame.stamp_ns > tr.stamp_ns
-                        and not np.array_equal(out_poses[i], frame.init_poses[i])):
+                if (
+                    live[i]
+                    and state != LOST
+                    and not scores[i] < p.min_score
+                    and frame.stamp_ns > tr.stamp_ns
+                    and not np.array_equal(out_poses[i], frame.init_poses[i])
+                ):
                     motions.append((tr.T_cam_obj, out_poses[i], frame.stamp_ns - tr.stamp_ns))
             tr.state, tr.suspect_run, tr.stamp_ns = state, run, frame.stamp_ns
             tr.T_cam_obj = out_poses[i].copy()
@@ -500,8 +556,9 @@ class Tracker:
                 self.expired += 1
             states.append(state)
         if motions:  # a frame of re-initialised (a detection) or unmoved objects only keeps the last motion
-            before, after, dt = motions[_scene_motion(np.stack([m[0] for m in motions]),
-                                                      np.stack([m[1] for m in motions]))]
+            before, after, dt = motions[
+                _scene_motion(np.stack([m[0] for m in motions]), np.stack([m[1] for m in motions]))
+            ]
             self._motion = (after @ invert_pose(before), dt)
         return TrackUpdate(states, out_poses, scores)
 

@@ -5,6 +5,7 @@ at most :data:`MAX_YAML_BYTES` are read, aliases (``*name``, the "billion laughs
 nesting deeper than :data:`MAX_YAML_DEPTH` is refused. :func:`short_repr` is for putting a value read from a
 file into an error message.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,6 +21,7 @@ MAX_YAML_BYTES = 1 << 20
 #: the limit is met before Python's recursion limit in the composer, which would be a RecursionError.
 MAX_YAML_DEPTH = 64
 
+
 def _bounded_loader(text: str) -> Any:
     """A ``yaml.SafeLoader`` for ``text`` that refuses aliases and nesting deeper than :data:`MAX_YAML_DEPTH`."""
     import yaml
@@ -30,8 +32,10 @@ def _bounded_loader(text: str) -> Any:
         def compose_node(self, parent: Any, index: Any) -> Any:
             if self.check_event(yaml.AliasEvent):
                 event = self.peek_event()
-                raise yaml.YAMLError(f"line {event.start_mark.line + 1}: YAML aliases (*{str(event.anchor)[:40]}) are "
-                                     "not accepted (anchors and aliases can expand a small file without bound)")
+                raise yaml.YAMLError(
+                    f"line {event.start_mark.line + 1}: YAML aliases (*{str(event.anchor)[:40]}) are "
+                    "not accepted (anchors and aliases can expand a small file without bound)"
+                )
             self.depth += 1
             if self.depth > MAX_YAML_DEPTH:
                 mark = self.peek_event().start_mark

@@ -18,6 +18,7 @@ depth, a backend failing on an object) are not rejections: those objects keep th
 
 No rclpy import here (nor in anything this module imports at load time).
 """
+
 from __future__ import annotations
 
 import collections
@@ -32,7 +33,11 @@ import numpy as np
 
 from msg_bridge.contract import NODE_NAME
 from msg_bridge.frame import (
-    MAX_OBJECTS, detection_from_messages, frame_from_messages, observation_from_messages, output_header,
+    MAX_OBJECTS,
+    detection_from_messages,
+    frame_from_messages,
+    observation_from_messages,
+    output_header,
 )
 from msg_bridge.images import MAX_PIXELS
 from msg_bridge.markers import MAX_TRIANGLES
@@ -221,8 +226,13 @@ class PipelineResult:
 class RefinePipeline:
     """Check and decode one synchronised input set, refine it with a backend, build the output messages."""
 
-    def __init__(self, registry: ObjectRegistry, refiner: Refiner, params: PipelineParams | None = None,
-                 tracking_refiner: Refiner | None = None) -> None:
+    def __init__(
+        self,
+        registry: ObjectRegistry,
+        refiner: Refiner,
+        params: PipelineParams | None = None,
+        tracking_refiner: Refiner | None = None,
+    ) -> None:
         self.registry = registry
         self.refiner = refiner
         self.params = params or PipelineParams()
@@ -234,9 +244,15 @@ class RefinePipeline:
         self.stats = PipelineStats()
         self._last_stamp_ns: int | None = None
         p = self.params
-        self.outputs = OutputBuilder(registry, node_name=p.node_name, marker_mode=p.marker_mode,
-                                     max_marker_triangles=p.max_marker_triangles, marker_points=p.marker_points,
-                                     publish_plane=p.publish_plane, min_init_in_mask=p.min_init_in_mask)
+        self.outputs = OutputBuilder(
+            registry,
+            node_name=p.node_name,
+            marker_mode=p.marker_mode,
+            max_marker_triangles=p.max_marker_triangles,
+            marker_points=p.marker_points,
+            publish_plane=p.publish_plane,
+            min_init_in_mask=p.min_init_in_mask,
+        )
 
     def reset(self) -> None:
         """Forget the last stamp and the tracks (call on a clock jump backwards, e.g. a looped bag)."""
@@ -245,8 +261,15 @@ class RefinePipeline:
         if self.tracker is not None:
             self.tracker.reset()
 
-    def process(self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, late_mask: Any = None,
-                late_poses: Any = None) -> PipelineResult:
+    def process(
+        self,
+        depth_msg: Any,
+        info_msg: Any,
+        mask_msg: Any,
+        poses_msg: Any,
+        late_mask: Any = None,
+        late_poses: Any = None,
+    ) -> PipelineResult:
         """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises.
 
         Tracking on, ``late_mask`` / ``late_poses`` are a detection of an earlier frame that came after that frame
@@ -254,8 +277,12 @@ class RefinePipeline:
         ``warnings.late_detection_<reason>`` and the frame refined without it."""
         t0 = time.perf_counter()
         self.stats.frames_in += 1
-        res = PipelineResult(ok=False, source=self, backend=str(getattr(self.refiner, "name", "?")),
-                             header=output_header(depth_msg, info_msg, mask_msg, poses_msg))
+        res = PipelineResult(
+            ok=False,
+            source=self,
+            backend=str(getattr(self.refiner, "name", "?")),
+            header=output_header(depth_msg, info_msg, mask_msg, poses_msg),
+        )
         try:
             self._refine(res, depth_msg, info_msg, mask_msg, poses_msg, (late_mask, late_poses))
             res.ok = True
@@ -270,8 +297,15 @@ class RefinePipeline:
         self._count(res)
         return res
 
-    def _refine(self, res: PipelineResult, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any,
-                late: tuple[Any, Any] = (None, None)) -> None:
+    def _refine(
+        self,
+        res: PipelineResult,
+        depth_msg: Any,
+        info_msg: Any,
+        mask_msg: Any,
+        poses_msg: Any,
+        late: tuple[Any, Any] = (None, None),
+    ) -> None:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
         kw = dict(max_pixels=self.params.max_pixels, max_objects=self.params.max_objects, not_before_ns=not_before)
@@ -284,28 +318,42 @@ class RefinePipeline:
             if late[1] is not None and self._recent:  # a detection is not lost with an unrelated bad frame
                 self._late_detection(*late, self._recent[-1])
             elif late[1] is not None:
-                self._warn_once("late_detection_frame_rejected", 1, f"late detection ignored: the frame it came "
-                                f"with was rejected ({err.reason}) and no earlier frame is kept")
+                self._warn_once(
+                    "late_detection_frame_rejected",
+                    1,
+                    f"late detection ignored: the frame it came "
+                    f"with was rejected ({err.reason}) and no earlier frame is kept",
+                )
             raise
         backend = self.refiner
         if self.tracker is not None:
             if late[1] is not None:
                 self._late_detection(*late, frame)
             self._recent.append(frame)  # the observation (depth, K), for a detection of it that comes late
-            frame, detected, ignored = self.tracker.compose(frame, getattr(self.tracking_refiner, "prefetch_normals",
-                                                                           None))
+            frame, detected, ignored = self.tracker.compose(
+                frame, getattr(self.tracking_refiner, "prefetch_normals", None)
+            )
             if ignored:
-                self._warn_once("untracked_mask_id", ignored, f"frame {frame.stamp_ns}: {ignored} mask id(s) with "
-                                "neither initial poses nor a track were ignored")
+                self._warn_once(
+                    "untracked_mask_id",
+                    ignored,
+                    f"frame {frame.stamp_ns}: {ignored} mask id(s) with neither initial poses nor a track were ignored",
+                )
             if len(frame.object_ids) == 0:
-                raise FrameError("no_objects", "tracking: no initial poses yet and nothing tracked",
-                                 stamp_ns=frame.stamp_ns)
+                raise FrameError(
+                    "no_objects", "tracking: no initial poses yet and nothing tracked", stamp_ns=frame.stamp_ns
+                )
             backend = self.refiner if detected.any() else self.tracking_refiner
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
-        fr = refine_frame(frame, backend, self.registry, min_mask_pixels=self.params.min_mask_pixels,
-                          evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None,
-                          unjudged=None if self.tracker is None else self.tracker.lost(frame.object_ids))
+        fr = refine_frame(
+            frame,
+            backend,
+            self.registry,
+            min_mask_pixels=self.params.min_mask_pixels,
+            evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None,
+            unjudged=None if self.tracker is None else self.tracker.lost(frame.object_ids),
+        )
         res.frame_result = fr
         res.timings_ms.update(fr.timings_ms)
         if self.tracker is not None:
@@ -318,31 +366,59 @@ class RefinePipeline:
         the recent ones kept (as it would have been on time: with its mask, by the detection backend); one that
         does not decode is counted and logged once per reason."""
         try:
-            stamp_ns, labels, ids, poses = detection_from_messages(mask_msg, poses_msg, frame.frame_id,
-                                                                   max_pixels=self.params.max_pixels,
-                                                                   max_objects=self.params.max_objects)
+            stamp_ns, labels, ids, poses = detection_from_messages(
+                mask_msg,
+                poses_msg,
+                frame.frame_id,
+                max_pixels=self.params.max_pixels,
+                max_objects=self.params.max_objects,
+            )
         except FrameError as err:
-            self._warn_once(f"late_detection_{err.reason}", 1, f"frame {frame.stamp_ns}: late detection ignored: "
-                            f"{err.reason}: {err.detail}")
+            self._warn_once(
+                f"late_detection_{err.reason}",
+                1,
+                f"frame {frame.stamp_ns}: late detection ignored: {err.reason}: {err.detail}",
+            )
             return
         within = self.params.tracking.late_match_s * 1e9
         then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
         if then is None or abs(then.stamp_ns - stamp_ns) > within:
             self.late_unrefined += 1  # its frame is no longer kept: the poses are used as they are
         elif then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
-            self._warn_once("late_detection_size_mismatch", 1, f"frame {frame.stamp_ns}: late detection ignored: "
-                            f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
-                            f"{then.labels.shape[1]} x {then.labels.shape[0]}")
+            self._warn_once(
+                "late_detection_size_mismatch",
+                1,
+                f"frame {frame.stamp_ns}: late detection ignored: "
+                f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
+                f"{then.labels.shape[1]} x {then.labels.shape[0]}",
+            )
             return
         else:
-            det = Frame(depth=then.depth, K=then.K, labels=labels, object_ids=ids, init_poses=poses,
-                        stamp_ns=then.stamp_ns, frame_id=then.frame_id, meta=dict(then.meta))
-            poses = refine_frame(det, self.refiner, self.registry, min_mask_pixels=self.params.min_mask_pixels,
-                                 evaluate_plausibility=False).result.poses
+            det = Frame(
+                depth=then.depth,
+                K=then.K,
+                labels=labels,
+                object_ids=ids,
+                init_poses=poses,
+                stamp_ns=then.stamp_ns,
+                frame_id=then.frame_id,
+                meta=dict(then.meta),
+            )
+            poses = refine_frame(
+                det,
+                self.refiner,
+                self.registry,
+                min_mask_pixels=self.params.min_mask_pixels,
+                evaluate_plausibility=False,
+            ).result.poses
         unknown = [int(i) for i in ids if int(i) not in self.registry]
         if unknown:
-            self._warn_once("late_detection_unknown_id", len(unknown), f"frame {frame.stamp_ns}: late detection of "
-                            f"ids {unknown[:8]} the object registry does not know: not tracked")
+            self._warn_once(
+                "late_detection_unknown_id",
+                len(unknown),
+                f"frame {frame.stamp_ns}: late detection of "
+                f"ids {unknown[:8]} the object registry does not know: not tracked",
+            )
         self.tracker.late_detection(stamp_ns, ids, poses)
 
     def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
@@ -355,8 +431,9 @@ class RefinePipeline:
         r = fr.result
         statuses = [p.status for p in r.plausibility] if r.plausibility is not None else ["unknown"] * len(detected)
         scores = np.full(len(detected), np.nan) if r.scores is None else np.asarray(r.scores, dtype=np.float64)
-        up = self.tracker.update(fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected,
-                                 scores=scores)
+        up = self.tracker.update(
+            fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected, scores=scores
+        )
         lost = np.array(up.states) == LOST
         for i in np.nonzero(lost)[0]:
             if fr.flags[i] in ("", FLAG_TINY_MASK):  # refined and rejected, or left unlabelled by the tracker
@@ -387,14 +464,21 @@ class RefinePipeline:
         frac = res.frame_result.init_in_mask
         outside = [int(i) for i, f in zip(res.object_ids, frac) if f < self.params.min_init_in_mask]
         if outside:
-            self._warn_once(INIT_OUTSIDE_MASK, len(outside),
-                            f"frame {res.stamp_ns}: initial poses of ids {outside[:8]} put less than "
-                            f"{self.params.min_init_in_mask:.0%} of their model inside their own mask "
-                            "(poses in the wrong order, or far off?)")
+            self._warn_once(
+                INIT_OUTSIDE_MASK,
+                len(outside),
+                f"frame {res.stamp_ns}: initial poses of ids {outside[:8]} put less than "
+                f"{self.params.min_init_in_mask:.0%} of their model inside their own mask "
+                "(poses in the wrong order, or far off?)",
+            )
         if "distortion" in res.frame.meta:
             d = res.frame.meta["distortion"]
-            self._warn_once("distortion_ignored", 1, f"camera_info has non-zero distortion {d[:5].tolist()}: the "
-                                                     "refiner uses the pinhole K only (rectified depth expected)")
+            self._warn_once(
+                "distortion_ignored",
+                1,
+                f"camera_info has non-zero distortion {d[:5].tolist()}: the "
+                "refiner uses the pinhole K only (rectified depth expected)",
+            )
 
     def _warn_once(self, code: str, n: int, text: str) -> None:
         if not self.stats.warnings[code]:
@@ -434,9 +518,15 @@ class RefinePipeline:
             return {}
         states = res.track_states or []
         out = {f"track.{s}": sum(x == s for x in states) for s in TRACK_STATES}
-        out.update({"track.losses": self.tracker.losses, "track.reinits": self.tracker.reinits,
-                    "track.late_reinits": self.tracker.late_reinits, "track.late_unrefined": self.late_unrefined,
-                    "track.expired": self.tracker.expired})
+        out.update(
+            {
+                "track.losses": self.tracker.losses,
+                "track.reinits": self.tracker.reinits,
+                "track.late_reinits": self.tracker.late_reinits,
+                "track.late_unrefined": self.late_unrefined,
+                "track.expired": self.tracker.expired,
+            }
+        )
         return out
 
 
@@ -476,9 +566,15 @@ def backend_settings(p: Any) -> Any:
 #: plausibility classifies 512 model samples per object instead of 1024 (half its k-d tree queries; the same loss
 #: flags on the tracking bench; its diagnostics' counts are then over 512 samples); the tracking bench's target
 #: without outlier removal and with neighbour normals of the source, as measured (bench/results/tracking.json)
-TRACKING_POLISH = {"polish_target_normals": "image", "polish_max_source_points": 512, "polish_target_stride": 2,
-                   "normals_margin_px": 16, "plausibility_points": 512, "polish_outlier_nb": 0,
-                   "polish_source_normals": "knn"}
+TRACKING_POLISH = {
+    "polish_target_normals": "image",
+    "polish_max_source_points": 512,
+    "polish_target_stride": 2,
+    "normals_margin_px": 16,
+    "plausibility_points": 512,
+    "polish_outlier_nb": 0,
+    "polish_source_normals": "knn",
+}
 
 
 def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:
@@ -500,8 +596,9 @@ def _tracking_backend(p: Any, registry: ObjectRegistry) -> Refiner:
     return make_backend(name, registry, device=p.device, settings=settings, **overrides)
 
 
-def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = None,
-                  backend: Refiner | None = None) -> RefinePipeline:
+def make_pipeline(
+    p: Any, node_name: str, *, registry: ObjectRegistry | None = None, backend: Refiner | None = None
+) -> RefinePipeline:
     """The pipeline of node parameters ``p`` (:class:`spore_ros.params.NodeParams`): the one way the node, its
     worker process and the tools build it. ``registry`` / ``backend`` given replace the ones ``p`` names.
 
@@ -514,11 +611,19 @@ def make_pipeline(p: Any, node_name: str, *, registry: ObjectRegistry | None = N
 
         registry = load_registry(resolve_registry(p.registry))
     if backend is None:
-        backend = make_backend(p.backend, registry, device=p.device, settings=backend_settings(p),
-                               hypotheses=p.hypotheses)
+        backend = make_backend(
+            p.backend, registry, device=p.device, settings=backend_settings(p), hypotheses=p.hypotheses
+        )
     tracking = getattr(p, "tracking", None)
     tracking_backend = None if tracking is None else _tracking_backend(p, registry)
-    params = PipelineParams(max_pixels=p.max_pixels, min_mask_pixels=p.min_mask_pixels, max_objects=p.max_objects,
-                            min_init_in_mask=p.min_init_in_mask, marker_mode=p.marker_mode,
-                            publish_plane=p.publish_plane, node_name=node_name, tracking=tracking)
+    params = PipelineParams(
+        max_pixels=p.max_pixels,
+        min_mask_pixels=p.min_mask_pixels,
+        max_objects=p.max_objects,
+        min_init_in_mask=p.min_init_in_mask,
+        marker_mode=p.marker_mode,
+        publish_plane=p.publish_plane,
+        node_name=node_name,
+        tracking=tracking,
+    )
     return RefinePipeline(registry, backend, params, tracking_refiner=tracking_backend)

@@ -10,6 +10,7 @@ refuse (or clean) exactly the inputs we want to send: NaN / inf / negative depth
 
 No rclpy import at load time; rclpy is only needed when a spec asks for the rclpy flavour.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -28,10 +29,21 @@ DEPTH_FILLS = ("plane", "plane", "plane", "zeros", "nan", "inf", "neg_inf", "neg
 MASK_KINDS = ("objects", "objects", "objects", "empty", "full", "one_pixel", "per_pixel_noise")
 QUAT_KINDS = ("ok", "ok", "ok", "zero", "nan", "inf", "scaled", "slightly_off")
 POSITION_KINDS = ("ok", "ok", "ok", "nan", "inf", "huge", "behind_camera", "origin")
-INTRINSIC_KINDS = ("ok", "ok", "ok", "fx_zero", "fy_negative", "cx_outside", "cy_negative", "nan", "inf",
-                   "short_k", "tiny_f", "huge_f")
-DATA_KINDS = ("ok", "ok", "ok", "ok", "truncate", "extend", "step_short", "step_padded_ok", "empty_data",
-              "bigendian")
+INTRINSIC_KINDS = (
+    "ok",
+    "ok",
+    "ok",
+    "fx_zero",
+    "fy_negative",
+    "cx_outside",
+    "cy_negative",
+    "nan",
+    "inf",
+    "short_k",
+    "tiny_f",
+    "huge_f",
+)
+DATA_KINDS = ("ok", "ok", "ok", "ok", "truncate", "extend", "step_short", "step_padded_ok", "empty_data", "bigendian")
 STAMP_KINDS = ("forward", "forward", "forward", "same", "backward", "zero", "bad_nanosec", "negative_sec")
 FLAVOURS = ("rosbags", "rclpy")
 
@@ -79,8 +91,17 @@ class FuzzSpec:
         """Names of the fields that deviate from a valid input (empty list = should be refined)."""
         good = FuzzSpec()
         out = []
-        for name in ("depth_fill", "mask_kind", "depth_data", "mask_data", "size_mismatch", "intrinsics",
-                     "quat", "position", "stamp"):
+        for name in (
+            "depth_fill",
+            "mask_kind",
+            "depth_data",
+            "mask_data",
+            "size_mismatch",
+            "intrinsics",
+            "quat",
+            "position",
+            "stamp",
+        ):
             value = getattr(self, name)
             if value not in (getattr(good, name), "ok", "plane", "objects", "forward", "step_padded_ok"):
                 out.append(f"{name}={value}")
@@ -115,8 +136,12 @@ BAD_VALUES: dict[str, tuple[Any, ...]] = {
 
 
 @st.composite
-def fuzz_specs(draw: Any, known_ids: tuple[int, ...] = tuple(range(1, 22)), flavours: tuple[str, ...] = FLAVOURS,
-               max_side: int = 48) -> FuzzSpec:
+def fuzz_specs(
+    draw: Any,
+    known_ids: tuple[int, ...] = tuple(range(1, 22)),
+    flavours: tuple[str, ...] = FLAVOURS,
+    max_side: int = 48,
+) -> FuzzSpec:
     """Strategy of :class:`FuzzSpec`: a valid input (see :func:`valid_specs`) with 0-3 of its fields broken
     (:data:`BAD_VALUES`), so that every check is reached both alone and in combination."""
     spec = draw(valid_specs(known_ids, flavours, max_side))
@@ -135,8 +160,9 @@ def fuzz_specs(draw: Any, known_ids: tuple[int, ...] = tuple(range(1, 22)), flav
     return replace(spec, **changes)
 
 
-def valid_specs(known_ids: tuple[int, ...] = tuple(range(1, 22)), flavours: tuple[str, ...] = FLAVOURS,
-                max_side: int = 48) -> Any:
+def valid_specs(
+    known_ids: tuple[int, ...] = tuple(range(1, 22)), flavours: tuple[str, ...] = FLAVOURS, max_side: int = 48
+) -> Any:
     """Strategy of specs that must be refined: good encodings, objects painted large enough, forward stamps."""
     return st.builds(
         FuzzSpec,
@@ -225,14 +251,24 @@ def _scene(spec: FuzzSpec, rng: np.random.Generator) -> tuple[np.ndarray, np.nda
     return depth, labels
 
 
-def _raw_image(types: MsgTypes, array: np.ndarray, dtype: np.dtype, encoding: str, header: Any, data_kind: str,
-               rng: np.random.Generator) -> tuple[Any, list[str]]:
+def _raw_image(
+    types: MsgTypes,
+    array: np.ndarray,
+    dtype: np.dtype,
+    encoding: str,
+    header: Any,
+    data_kind: str,
+    rng: np.random.Generator,
+) -> tuple[Any, list[str]]:
     """Image of ``array`` cast to ``dtype`` without cleaning, then ``data_kind`` applied to data / step."""
     big = data_kind == "bigendian"
     wire = dtype.newbyteorder(">" if big else "<") if dtype.itemsize > 1 else dtype
     with np.errstate(invalid="ignore", over="ignore"):
-        arr = array.astype(wire) if dtype.kind == "f" else np.clip(np.nan_to_num(array), np.iinfo(dtype).min,
-                                                                      np.iinfo(dtype).max).astype(wire)
+        arr = (
+            array.astype(wire)
+            if dtype.kind == "f"
+            else np.clip(np.nan_to_num(array), np.iinfo(dtype).min, np.iinfo(dtype).max).astype(wire)
+        )
     h, w = arr.shape
     pad = 3 if data_kind == "step_padded_ok" else 0
     rows = np.zeros((h, w * dtype.itemsize + pad), dtype=np.uint8)
@@ -247,8 +283,16 @@ def _raw_image(types: MsgTypes, array: np.ndarray, dtype: np.dtype, encoding: st
         step = max(0, w * dtype.itemsize - 1)
     elif data_kind == "empty_data":
         data = b""
-    msg = types.new("sensor_msgs/msg/Image", header=header, height=h, width=w, encoding=encoding,
-                    is_bigendian=int(big), step=step, data=types.uint8_array(data))
+    msg = types.new(
+        "sensor_msgs/msg/Image",
+        header=header,
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=int(big),
+        step=step,
+        data=types.uint8_array(data),
+    )
     return msg, []
 
 
@@ -263,7 +307,8 @@ def _depth_wire(spec: FuzzSpec, depth_m: np.ndarray) -> tuple[np.ndarray, np.dty
 
 def _mask_dtype(encoding: str) -> np.dtype:
     return {"mono8": np.dtype(np.uint8), "8UC1": np.dtype(np.uint8), "32SC1": np.dtype(np.int32)}.get(
-        encoding, np.dtype(np.uint16))
+        encoding, np.dtype(np.uint16)
+    )
 
 
 def _stamp(spec: FuzzSpec, previous_ns: int) -> tuple[int, int, int]:
@@ -293,8 +338,15 @@ def _set_stamp(header: Any, sec: int, nanosec: int) -> bool:
         return False
 
 
-def _poses(spec: FuzzSpec, types: MsgTypes, header: Any, K: np.ndarray, labels: np.ndarray,
-           depth: np.ndarray, rng: np.random.Generator) -> tuple[Any, list[str]]:
+def _poses(
+    spec: FuzzSpec,
+    types: MsgTypes,
+    header: Any,
+    K: np.ndarray,
+    labels: np.ndarray,
+    depth: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[Any, list[str]]:
     """PoseArray of one pose per mask id (+ ``pose_count_delta``), the ``bad_pose``-th one corrupted."""
     from msg_bridge.poses import matrices_to_pose_array
     from spore_core.geometry import axis_angle_to_matrix, make_pose
@@ -366,8 +418,9 @@ def build_case(spec: FuzzSpec, previous_stamp_ns: int = 1_000_000_000, frame_id:
     mask_labels = labels
     if spec.size_mismatch == "mask":
         mask_labels = np.concatenate([labels, labels[-1:]], axis=0)
-    mask_msg, _ = _raw_image(types, mask_labels, _mask_dtype(spec.mask_encoding), spec.mask_encoding, header(),
-                             spec.mask_data, rng)
+    mask_msg, _ = _raw_image(
+        types, mask_labels, _mask_dtype(spec.mask_encoding), spec.mask_encoding, header(), spec.mask_data, rng
+    )
     info_size = (spec.height + (spec.size_mismatch == "info"), spec.width)
     Kc = K.copy()
     kind = spec.intrinsics

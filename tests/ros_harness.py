@@ -5,6 +5,7 @@ records what comes back.
 Bag messages (rosbags dataclasses) are re-serialised to CDR and deserialised as rclpy messages, so the node
 receives byte-for-byte what the bag holds; bad inputs are made by editing those rclpy messages.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,7 +25,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message
 
 from msg_bridge.contract import (
-    BAG_EXTRAS, GROUND_TRUTH, INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES,
+    BAG_EXTRAS,
+    GROUND_TRUTH,
+    INPUTS,
+    NODE_NAME,
+    OUTPUTS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_REFINED_POSES,
 )
 from msg_bridge.diagnostics import diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES
@@ -95,8 +102,14 @@ def stamp_ns(msg: Any) -> int:
 
 def run_refiner(env: dict[str, str], ros_args: list[str], timeout_s: float = 90.0) -> subprocess.CompletedProcess:
     """``python -m spore_ros.node.refiner --ros-args ...`` run to its end (a start-up error), output captured."""
-    return subprocess.run([sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args], env=env,
-                          cwd=str(ROOT), capture_output=True, text=True, timeout=timeout_s)
+    return subprocess.run(
+        [sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args],
+        env=env,
+        cwd=str(ROOT),
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
 
 
 def now_ns() -> int:
@@ -107,17 +120,27 @@ def now_ns() -> int:
 class RefinerProcess:
     """``python -m spore_ros.node.refiner`` as a child process with its output in a log file."""
 
-    def __init__(self, log_path: Path, env: dict[str, str], ros_args: list[str], cmd: list[str] | None = None,
-                 shell_prefix: str | None = None, cwd: Path = ROOT) -> None:
+    def __init__(
+        self,
+        log_path: Path,
+        env: dict[str, str],
+        ros_args: list[str],
+        cmd: list[str] | None = None,
+        shell_prefix: str | None = None,
+        cwd: Path = ROOT,
+    ) -> None:
         self.log_path = log_path
         self._log = open(log_path, "wb")
-        argv = (cmd or [sys.executable, "-m", "spore_ros.node.refiner"]) + (["--ros-args", *ros_args] if ros_args else [])
+        argv = (cmd or [sys.executable, "-m", "spore_ros.node.refiner"]) + (
+            ["--ros-args", *ros_args] if ros_args else []
+        )
         if shell_prefix is not None:  # e.g. "source install/setup.bash &&"
             import shlex
 
             argv = ["bash", "-c", f"{shell_prefix} exec {' '.join(shlex.quote(a) for a in argv)}"]
-        self.proc = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(cwd),
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            argv, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=str(cwd), start_new_session=True
+        )
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -159,8 +182,10 @@ class Harness:
         self._lock = threading.RLock()  # wait() predicates call the accessors below, which take it again
         self.poses: list[Any] = []
         self.diagnostics: list[Any] = []
-        self.subs = [self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
-                     for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics))]
+        self.subs = [
+            self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
+            for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics))
+        ]
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
@@ -188,9 +213,11 @@ class Harness:
         subscriptions its publishers (matched, not only seen in the graph: a volatile publisher does not send a
         reader it has not matched yet what it published before). That the refiner's subscriptions have matched our
         publishers cannot be seen from here: the two sides of discovery complete at different times."""
+
         def ready() -> bool:
-            return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                    and all(s.get_publisher_count() > 0 for s in self.subs))
+            return all(p.get_subscription_count() > 0 for p in self.pubs.values()) and all(
+                s.get_publisher_count() > 0 for s in self.subs
+            )
 
         self.wait(ready, timeout_s, "the refiner's subscriptions")
 

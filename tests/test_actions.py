@@ -1,4 +1,5 @@
 """Discrete actions, the disentangled step and the symmetry-aware expert."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,8 +30,12 @@ def models():
     box = trimesh.creation.box((0.12, 0.07, 0.03))
     can = trimesh.creation.cylinder(radius=0.035, height=0.1, sections=48)
     # an L-shape: no symmetry, centroid away from the origin
-    ell = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.02, 0.02)),
-                                    trimesh.creation.box((0.02, 0.06, 0.02), transform=make_pose(np.eye(3), [0.04, 0.03, 0.0]))])
+    ell = trimesh.util.concatenate(
+        [
+            trimesh.creation.box((0.1, 0.02, 0.02)),
+            trimesh.creation.box((0.02, 0.06, 0.02), transform=make_pose(np.eye(3), [0.04, 0.03, 0.0])),
+        ]
+    )
     ell.apply_translation([0.02, 0.01, 0.005])
     return [
         make_object_model(1, "box", box, "box", n_points=512),
@@ -104,8 +109,12 @@ def test_known_action_moves_pose_exactly(models, seed, axis, cls):
     T_rel = make_pose(euler_xyz_to_matrix(rng.uniform(-1, 1, 3)), rng.normal(0, 0.05, 3))
     a = np.full((1, 6), STAY)
     a[0, axis] = cls
-    out = apply_actions(torch.as_tensor(T_rel[None]), torch.as_tensor(a), torch.as_tensor(m.centroid[None]),
-                        torch.tensor([m.radius], dtype=torch.float64))[0].numpy()
+    out = apply_actions(
+        torch.as_tensor(T_rel[None]),
+        torch.as_tensor(a),
+        torch.as_tensor(m.centroid[None]),
+        torch.tensor([m.radius], dtype=torch.float64),
+    )[0].numpy()
     c_before = T_rel[:3, :3] @ m.centroid + T_rel[:3, 3]
     c_after = out[:3, :3] @ m.centroid + out[:3, 3]
     step = STEP_VALUES[cls]
@@ -125,8 +134,9 @@ def test_known_action_moves_pose_exactly(models, seed, axis, cls):
 @given(st.lists(st.floats(-3.2, 3.2, allow_nan=False), min_size=3, max_size=3))
 def test_torch_euler_matches_numpy(angles):
     a = np.array(angles)
-    np.testing.assert_allclose(euler_xyz_to_matrix_torch(torch.as_tensor(a[None]))[0].numpy(), euler_xyz_to_matrix(a),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        euler_xyz_to_matrix_torch(torch.as_tensor(a[None]))[0].numpy(), euler_xyz_to_matrix(a), atol=1e-12
+    )
 
 
 def test_stay_is_identity_and_deltas_are_symmetric():
@@ -144,8 +154,12 @@ def test_bad_actions_raise(bad):
 
 def test_apply_actions_rejects_mismatched_batches():
     with pytest.raises(ValueError, match="batch mismatch"):
-        apply_actions(torch.eye(4, dtype=torch.float64)[None].repeat(2, 1, 1), torch.full((3, 6), STAY),
-                      torch.zeros(2, 3), torch.ones(2))
+        apply_actions(
+            torch.eye(4, dtype=torch.float64)[None].repeat(2, 1, 1),
+            torch.full((3, 6), STAY),
+            torch.zeros(2, 3),
+            torch.ones(2),
+        )
     with pytest.raises(ValueError, match="T_rel"):
         apply_actions(torch.eye(4)[None, :3], torch.full((1, 6), STAY), torch.zeros(1, 3), torch.ones(1))
 
@@ -153,8 +167,14 @@ def test_apply_actions_rejects_mismatched_batches():
 def test_expert_rejects_mismatched_batches(models):
     m = models[0]
     with pytest.raises(ValueError, match="same batch size"):
-        expert_actions(np.eye(4)[None], np.eye(4)[None].repeat(2, 0), np.eye(4)[None], [m.symmetries],
-                       m.centroid[None], np.array([m.radius]))
+        expert_actions(
+            np.eye(4)[None],
+            np.eye(4)[None].repeat(2, 0),
+            np.eye(4)[None],
+            [m.symmetries],
+            m.centroid[None],
+            np.array([m.radius]),
+        )
 
 
 def test_decodings():

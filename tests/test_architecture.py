@@ -56,8 +56,9 @@ def _copy_tree(dst: Path) -> None:
         shutil.copytree(
             REPO / pkg,
             dst / pkg,
-            ignore=lambda d, names: [n for n in names if n == "__pycache__" or (
-                not n.endswith(".py") and not (Path(d) / n).is_dir())],
+            ignore=lambda d, names: [
+                n for n in names if n == "__pycache__" or (not n.endswith(".py") and not (Path(d) / n).is_dir())
+            ],
         )
     shutil.copy(CONFIG, dst / ".importlinter")
 
@@ -102,6 +103,7 @@ def test_injected_violation_is_caught(tmp_path, module, line, broken, kept):
 # ---------------------------------------------------------------------------------------------
 # size rules
 
+
 def _size_checked_files() -> list[Path]:
     files: list[Path] = []
     for pkg in ("spore_ros", "msg_bridge", "spore_core/refine"):
@@ -135,11 +137,9 @@ def test_size_rules_cover_the_refinement_path():
 
 def test_no_function_longer_than_the_limit():
     offenders = [text for path in _size_checked_files() for text in _long_functions(path)]
-    assert not offenders, (
-        f"functions longer than {MAX_FUNCTION_LINES} lines:\n  " + "\n  ".join(offenders))
+    assert not offenders, f"functions longer than {MAX_FUNCTION_LINES} lines:\n  " + "\n  ".join(offenders)
 
 
 def test_node_module_size():
     lines = len(NODE_FILE.read_text().splitlines())
-    assert lines <= MAX_NODE_LINES, (
-        f"{NODE_FILE.relative_to(REPO)} is {lines} lines (limit {MAX_NODE_LINES})")
+    assert lines <= MAX_NODE_LINES, f"{NODE_FILE.relative_to(REPO)} is {lines} lines (limit {MAX_NODE_LINES})"

@@ -2,6 +2,7 @@
 project's, which parses the ``ros2msg`` schema text as Foxglove does) and ``rosbags`` (our reader), with equal
 values. Bags: ``spore make-bag``, ``spore convert ycbv`` / ``bop``, ``spore replay`` outputs and the shipped
 ``bags/demo.mcap``."""
+
 from __future__ import annotations
 
 from collections import Counter
@@ -91,7 +92,7 @@ def _check_inputs(path: Path, decoded: dict[str, list[tuple[Any, Any]]]) -> None
         assert depth.encoding in ("16UC1", "32FC1") and masks.encoding == "mono16"
         assert (depth.height, depth.width) == (masks.height, masks.width) == (info.height, info.width)
         assert len(depth.data) == depth.step * depth.height
-    (tf, _), = decoded[contract.TF_STATIC]
+    ((tf, _),) = decoded[contract.TF_STATIC]
     assert tf.transforms[0].child_frame_id == decoded["/depth"][0][0].header.frame_id
 
 
@@ -116,8 +117,10 @@ def test_demo_bag_decodes_with_both() -> None:
 
 def test_convert_ycbv_and_bop_decode_with_both(frames, tmp_path: Path) -> None:  # noqa: F811
     data, posecnn = _ycbv_folder(tmp_path / "ycbv", frames)
-    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "y"), "--posecnn", str(posecnn),
-                 "--no-progress"]) == 0
+    assert (
+        main(["convert", "ycbv", str(data), "--out", str(tmp_path / "y"), "--posecnn", str(posecnn), "--no-progress"])
+        == 0
+    )
     write_bop_scene(tmp_path / "bop" / "000048", frames)
     assert main(["convert", "bop", str(tmp_path / "bop"), "--out", str(tmp_path / "b"), "--no-progress"]) == 0
     bags = sorted((tmp_path / "y").glob("*.mcap")) + sorted((tmp_path / "b").glob("*.mcap"))
@@ -126,7 +129,7 @@ def test_convert_ycbv_and_bop_decode_with_both(frames, tmp_path: Path) -> None: 
         decoded = decode_both(bag)
         assert set(decoded) == INPUT_TOPICS
         _check_inputs(bag, decoded)
-    (_, depth), = decode_both(bags[1])["/depth"]  # 0002: one frame, YCB-V's 0.1 mm depth kept in 32FC1
+    ((_, depth),) = decode_both(bags[1])["/depth"]  # 0002: one frame, YCB-V's 0.1 mm depth kept in 32FC1
     assert depth.encoding == "32FC1" and (depth.height, depth.width) == frames[2].size
 
 
@@ -144,8 +147,11 @@ def test_replay_outputs_decode_with_both(made_bag: Path, backend: str, tmp_path:
         assert len(msgs) == len(decoded["/depth"]), topic
         assert all(type(m).__name__ == typename.rsplit("/", 1)[1] and r.__msgtype__ == typename for m, r in msgs)
     stamps = [_stamp(m.header) for m, _ in decoded["/depth"]]
-    for topic in (OUTPUT_TOPICS[contract.TOPIC_REFINED_POSES], OUTPUT_TOPICS[contract.TOPIC_DIAGNOSTICS],
-                  OUTPUT_TOPICS[contract.TOPIC_DETECTIONS]):
+    for topic in (
+        OUTPUT_TOPICS[contract.TOPIC_REFINED_POSES],
+        OUTPUT_TOPICS[contract.TOPIC_DIAGNOSTICS],
+        OUTPUT_TOPICS[contract.TOPIC_DETECTIONS],
+    ):
         assert [_stamp(m.header) for m, _ in decoded[topic]] == stamps, topic
     for (pose_in, _), (pose_out, _) in zip(decoded["/initial_poses"], decoded["/refined_poses"]):
         assert len(pose_in.poses) == len(pose_out.poses) >= 1
@@ -155,7 +161,8 @@ def test_replay_outputs_decode_with_both(made_bag: Path, backend: str, tmp_path:
         assert [d["name"] for d in dicts].count(contract.NODE_NAME) == 1 and len(dicts) == 1 + len(pose_in.poses)
         node = next(d for d in dicts if d["name"] == contract.NODE_NAME)["values"]
         assert node["backend"] == backend
-        assert all({"object_id", "plausibility", "score"} <= set(d["values"]) for d in dicts
-                   if d["name"] != contract.NODE_NAME)
+        assert all(
+            {"object_id", "plausibility", "score"} <= set(d["values"]) for d in dicts if d["name"] != contract.NODE_NAME
+        )
     assert all(m.markers for m, _ in decoded[OUTPUT_TOPICS[contract.TOPIC_MARKERS]])
     assert all(m.header.frame_id and m.ns for m, _ in decoded[OUTPUT_TOPICS[contract.TOPIC_PLANE]])

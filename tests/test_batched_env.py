@@ -1,5 +1,6 @@
 """The batched training environment (spore_core.training.batched_env): B scenes rolled out as one stack give the
 episodes of the one-scene path, scene by scene; a short training on its episodes lowers the imitation loss."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,8 +24,15 @@ def data(tmp_path_factory):
 
 
 def _args(**kw) -> TrainArgs:
-    base = dict(dataset="ycbv", n_points=64, widths=(16, 32), head_hidden=(32,), posecnn_init_frac=0.5,
-                plausibility_dropout=0.5, iterations=4)
+    base = dict(
+        dataset="ycbv",
+        n_points=64,
+        widths=(16, 32),
+        head_hidden=(32,),
+        posecnn_init_frac=0.5,
+        plausibility_dropout=0.5,
+        iterations=4,
+    )
     return TrainArgs(**{**base, **kw})
 
 
@@ -47,8 +55,9 @@ def test_batched_rollout_gives_the_one_scene_episodes(data, decoding, expert_mix
         a, b = torch.stack([getattr(e, f) for e in one]), torch.stack([getattr(e, f) for e in batched])
         assert torch.equal(a, b), f
     for f in ("logp", "values"):
-        torch.testing.assert_close(torch.stack([getattr(e, f) for e in batched]),
-                                   torch.stack([getattr(e, f) for e in one]), rtol=0, atol=1e-5)
+        torch.testing.assert_close(
+            torch.stack([getattr(e, f) for e in batched]), torch.stack([getattr(e, f) for e in one]), rtol=0, atol=1e-5
+        )
     channel_off = [bool(torch.all(e.sources[..., 6] == 0)) for e in batched]
     assert any(channel_off) and not all(channel_off)  # both the ablation and the channel were in the batch
     assert len({tuple(e.rewards.tolist()) for e in batched}) > 1
@@ -84,8 +93,13 @@ def test_batched_training_steps_lower_the_imitation_loss(data, update_states, ba
     the expert on that fixed batch, all states of every episode, falls (2.40 -> 1.96 when written: assert at least
     10 %), also when each gradient step takes 2 random states per object (``update_states``)."""
     reg, recs = data
-    args = _args(replay_passes=1, batch_objects=batch_objects, lr=1e-2, alpha=0.0,  # imitation only: it must fall
-                 update_states=update_states)
+    args = _args(
+        replay_passes=1,
+        batch_objects=batch_objects,
+        lr=1e-2,
+        alpha=0.0,  # imitation only: it must fall
+        update_states=update_states,
+    )
     torch.manual_seed(1)
     policy = SporePolicy(policy_config(args))
     gen = torch.Generator().manual_seed(1)

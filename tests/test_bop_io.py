@@ -1,5 +1,6 @@
 """BOP scene and results CSV round trips (exact, and as imprecise as real files: 6-decimal R, 1e-6 rotations,
 duplicates and low scores), and the `spore generate` command."""
+
 from __future__ import annotations
 
 import json
@@ -77,8 +78,7 @@ def test_labels_merged_from_mask_visib_without_labels_folder(tmp_path: Path, box
 
 
 @settings(max_examples=25, deadline=None)
-@given(depth=arrays(np.float32, (6, 7), elements=st.floats(0.0, 6.5, width=32)),
-       scale=st.sampled_from([0.1, 1.0]))
+@given(depth=arrays(np.float32, (6, 7), elements=st.floats(0.0, 6.5, width=32)), scale=st.sampled_from([0.1, 1.0]))
 def test_depth_quantisation_is_idempotent(depth: np.ndarray, scale: float) -> None:
     q = quantize_depth(depth, scale)
     np.testing.assert_array_equal(encode_depth(q, scale), encode_depth(depth, scale))
@@ -96,8 +96,13 @@ def test_depth_out_of_range_raises() -> None:
 
 def test_results_csv_round_trip_and_best_score(tmp_path: Path, box_frames: list) -> None:
     rng = np.random.default_rng(0)
-    poses = [make_pose(euler_xyz_to_matrix(rng.uniform(-3, 3, (len(f.object_ids), 3))),
-                       rng.uniform(-0.3, 1.2, (len(f.object_ids), 3))) for f in box_frames]
+    poses = [
+        make_pose(
+            euler_xyz_to_matrix(rng.uniform(-3, 3, (len(f.object_ids), 3))),
+            rng.uniform(-0.3, 1.2, (len(f.object_ids), 3)),
+        )
+        for f in box_frames
+    ]
     path = tmp_path / "res.csv"
     n = write_bop_results_csv(path, list(zip(box_frames, poses)), scene_id=5, method_time=0.25)
     assert n == sum(len(f.object_ids) for f in box_frames)
@@ -129,8 +134,9 @@ def test_six_decimal_csv_and_imprecise_scene_gt_are_projected(tmp_path: Path, bo
     gts = [imprecise(f.gt_poses, rng) for f in box_frames]
     frames = [replace(f, gt_poses=G) for f, G in zip(box_frames, gts)]  # the module's frames stay exact
     path = tmp_path / "res.csv"
-    write_bop_results_csv(path, [(i, f.object_ids, P) for i, (f, P) in enumerate(zip(frames, gts))], scene_id=2,
-                          decimals=6)
+    write_bop_results_csv(
+        path, [(i, f.object_ids, P) for i, (f, P) in enumerate(zip(frames, gts))], scene_id=2, decimals=6
+    )
     first_R = path.read_text().splitlines()[1].split(",")[4].split()
     assert all(len(x.split(".")[1]) == 6 for x in first_R)  # as real results files print R
     res = read_bop_results_csv(path)

@@ -1,6 +1,7 @@
 """Clutter: objects without an initial pose stay in the frame. A generated scene with one object turned into
 clutter keeps it out of the table-plane fit and out of the refined objects, and its observed depth is an obstacle
 of the others' plausibility; the ROS contract takes clutter labels without poses; eval counts it unscored."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -52,8 +53,9 @@ def test_clutter_labels_are_neither_object_ids_nor_background(frame: Frame, regi
     assert label_ids(cl.labels).tolist() == cl.object_ids.tolist()
     np.testing.assert_array_equal(cl.labels != 0, frame.labels != 0)  # not one pixel became background
     np.testing.assert_array_equal(is_clutter(cl.labels), frame.labels == CLUTTER)
-    np.testing.assert_array_equal(cl.valid_pixel_counts(), frame.subset(frame.object_ids != CLUTTER)
-                                  .valid_pixel_counts())
+    np.testing.assert_array_equal(
+        cl.valid_pixel_counts(), frame.subset(frame.object_ids != CLUTTER).valid_pixel_counts()
+    )
     # a narrow label image widens to hold the clutter range; ids in that range are no object's
     assert clutter_labels(np.array([[1, 2]], np.uint8), [2]).tolist() == [[1, CLUTTER_LABEL_BASE + 2]]
     with pytest.raises(ValueError, match="clutter object ids"):
@@ -111,10 +113,12 @@ def _placed_on(frame: Frame, registry, obj_id: int, clutter_id: int, clearance_m
     return poses
 
 
-@pytest.mark.parametrize("clearance_m, with_clutter, alone", [(-0.015, "intersecting", "floating"),
-                                                               (0.003, "plausible", "floating")])
-def test_clutter_is_an_obstacle_that_can_be_pierced_or_rest_on(frame: Frame, registry, clearance_m: float,
-                                                               with_clutter: str, alone: str) -> None:
+@pytest.mark.parametrize(
+    "clearance_m, with_clutter, alone", [(-0.015, "intersecting", "floating"), (0.003, "plausible", "floating")]
+)
+def test_clutter_is_an_obstacle_that_can_be_pierced_or_rest_on(
+    frame: Frame, registry, clearance_m: float, with_clutter: str, alone: str
+) -> None:
     """The tuna can pushed 1.5 cm into the wood block's top intersects the block's observed points, and 3 mm
     above it rests on them; with the block's pixels as background both float (nothing is there)."""
     from spore_core.assessment.plausibility import evaluate_frame

@@ -1,6 +1,7 @@
 """The ROS packaging is real: colcon builds the package in a temporary workspace, and the installed
 ``lib/spore_ros/refiner`` (what ``ros2 run spore_ros refiner`` starts) comes up after sourcing
 ``install/setup.bash`` with its default parameters and finds files through the installed share directory."""
+
 from __future__ import annotations
 
 import ast
@@ -19,8 +20,19 @@ from ros_harness import NODE_NAME, ROOT, Harness, RefinerProcess, pick_domain_id
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-SOURCES = ("spore_core", "msg_bridge", "spore_ros", "config", "launch", "resource", "bags",
-           "setup.py", "setup.cfg", "package.xml", "LICENSE")
+SOURCES = (
+    "spore_core",
+    "msg_bridge",
+    "spore_ros",
+    "config",
+    "launch",
+    "resource",
+    "bags",
+    "setup.py",
+    "setup.cfg",
+    "package.xml",
+    "LICENSE",
+)
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +51,9 @@ def workspace(tmp_path_factory) -> Path:
     for var in ("AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH", "PYTHONPATH"):
         env.pop(var, None)
     colcon = Path(sys.executable).parent / "colcon"
-    r = subprocess.run([str(colcon), "build", "--base-paths", "src"], cwd=ws, env=env, capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(
+        [str(colcon), "build", "--base-paths", "src"], cwd=ws, env=env, capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, f"colcon build failed:\n{r.stdout}\n{r.stderr}"
     return ws
 
@@ -58,8 +71,13 @@ def test_install_layout(workspace):
         assert (share / "config" / entry["mesh"]).is_file(), entry["mesh"]
     launch = share / "launch" / "refiner.launch.py"
     tree = ast.parse(launch.read_text())
-    calls = {kw.arg: kw.value.value for node in ast.walk(tree) if isinstance(node, ast.Call)
-             and getattr(node.func, "id", "") == "Node" for kw in node.keywords if isinstance(kw.value, ast.Constant)}
+    calls = {
+        kw.arg: kw.value.value
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "Node"
+        for kw in node.keywords
+        if isinstance(kw.value, ast.Constant)
+    }
     assert calls["package"] == "spore_ros" and calls["executable"] == "refiner"
 
 
@@ -67,9 +85,14 @@ def _start(workspace: Path, tmp_path: Path, domain: int, name: str, ros_args: li
     env = ros_env(domain)
     for var in ("AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH", "PYTHONPATH"):
         env.pop(var, None)
-    return RefinerProcess(tmp_path / f"{name}.log", env, ros_args,
-                          cmd=[str(workspace / "install" / "spore_ros" / "lib" / "spore_ros" / "refiner")],
-                          shell_prefix="source install/setup.bash &&", cwd=workspace)
+    return RefinerProcess(
+        tmp_path / f"{name}.log",
+        env,
+        ros_args,
+        cmd=[str(workspace / "install" / "spore_ros" / "lib" / "spore_ros" / "refiner")],
+        shell_prefix="source install/setup.bash &&",
+        cwd=workspace,
+    )
 
 
 def test_installed_node_comes_up_with_default_parameters(workspace, tmp_path):
@@ -90,8 +113,13 @@ def test_installed_node_comes_up_with_default_parameters(workspace, tmp_path):
         harness.wait(future.done, 30, "get_parameters")
         got = [rclpy.parameter.parameter_value_to_python(v) for v in future.result().values]
         doc = yaml.safe_load((share / "config" / "refiner.yaml").read_text())["/**"]["ros__parameters"]
-        want = [doc["objects"]["registry"], doc["refiner"]["backend"], doc["sync"]["slop_s"],
-                doc["sync"]["queue_size"], doc["qos"]["depth"]["reliability"]]
+        want = [
+            doc["objects"]["registry"],
+            doc["refiner"]["backend"],
+            doc["sync"]["slop_s"],
+            doc["sync"]["queue_size"],
+            doc["qos"]["depth"]["reliability"],
+        ]
         assert got == want
     finally:
         harness.close()
@@ -101,8 +129,13 @@ def test_installed_node_comes_up_with_default_parameters(workspace, tmp_path):
 
 def test_installed_node_finds_object_models_in_share(workspace, tmp_path):
     domain = pick_domain_id()
-    proc = _start(workspace, tmp_path, domain, "objects", ["-p", "objects.registry:=config/objects_example.yaml",
-                                                           "-p", "refiner.backend:=init"])
+    proc = _start(
+        workspace,
+        tmp_path,
+        domain,
+        "objects",
+        ["-p", "objects.registry:=config/objects_example.yaml", "-p", "refiner.backend:=init"],
+    )
     try:
         m = proc.wait_log(r"objects.registry 'config/objects_example.yaml' -> (\S+): (\d+) object models", 120)
         share = workspace / "install" / "spore_ros" / "share" / "spore_ros"

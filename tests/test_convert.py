@@ -1,6 +1,7 @@
 """Converters to MCAP: tiny YCB-Video and BOP folders written from generated frames (rotations as imprecise as
 in real files), converted, read back and replayed; inits from PoseCNN files, a results CSV or seeded
 perturbation; missing (kept as clutter, skipped or refused) and low-score detections; resume; bad input."""
+
 from __future__ import annotations
 
 import json
@@ -185,8 +186,7 @@ def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path
     cv2.imwrite(str(bad), lab)
     with pytest.raises(ConvertError, match=r"000002-meta.mat: unknown object ids \[99\]"):
         convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
-    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, skip_bad=True,
-                       progress=False)
+    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, skip_bad=True, progress=False)
     assert rep.frames == 2 and rep.skipped == 1 and "unknown object ids [99]" in rep.scenes[0].skipped[0]
     assert len(_bag_frames(tmp_path / "out" / "0001.mcap")) == 1
     # a meta file without poses, and a missing PoseCNN result, name their files
@@ -223,21 +223,39 @@ def test_bop_reader_selects_images(frames: list[Frame], tmp_path: Path) -> None:
 
 def test_depth_encoding_choice(frames: list[Frame]) -> None:
     f = frames[0]
-    mm = Frame(depth=(np.round(f.depth * 1000.0) / 1000.0).astype(np.float32), K=f.K, labels=f.labels,
-               object_ids=f.object_ids, init_poses=f.init_poses)
+    mm = Frame(
+        depth=(np.round(f.depth * 1000.0) / 1000.0).astype(np.float32),
+        K=f.K,
+        labels=f.labels,
+        object_ids=f.object_ids,
+        init_poses=f.init_poses,
+    )
     assert choose_depth_encoding([mm]) == "16UC1"
-    sub = Frame(depth=(mm.depth + np.float32(0.0004)) * (mm.depth > 0), K=f.K, labels=f.labels,
-                object_ids=f.object_ids, init_poses=f.init_poses)
+    sub = Frame(
+        depth=(mm.depth + np.float32(0.0004)) * (mm.depth > 0),
+        K=f.K,
+        labels=f.labels,
+        object_ids=f.object_ids,
+        init_poses=f.init_poses,
+    )
     assert choose_depth_encoding([mm, sub]) == "32FC1"
 
 
 def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     data, posecnn = _ycbv_folder(tmp_path, frames[:1])
-    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn), "--no-progress"]
+        )
+        == 0
+    )
     assert "1 frames in 1 bag(s)" in capsys.readouterr().out
-    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn),
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn), "--no-progress"]
+        )
+        == 0
+    )
     assert "(1 already done)" in capsys.readouterr().out
     assert main(["convert", "bop", str(data), "--out", str(tmp_path / "x"), "--posecnn", str(posecnn)]) == 2
     out = tmp_path / "replayed.mcap"
@@ -246,29 +264,56 @@ def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, 
     assert len(refined) == 1
     from msg_bridge.poses import pose_array_to_matrices
 
-    np.testing.assert_allclose(pose_array_to_matrices(refined[0]), via_quaternion(frames[0].init_poses), rtol=0,
-                               atol=ATOL)
+    np.testing.assert_allclose(
+        pose_array_to_matrices(refined[0]), via_quaternion(frames[0].init_poses), rtol=0, atol=ATOL
+    )
     # replay with the models from a folder (as with a real download) instead of the built-in stand-ins
     from spore_core.objects.model_io import write_bop_models
 
     write_bop_models({int(i): registry[int(i)] for i in frames[0].object_ids}, tmp_path / "models")
-    assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(tmp_path / "r2.mcap"),
-                 "--backend", "init", "--objects", str(tmp_path / "models")]) == 0
+    assert (
+        main(
+            [
+                "replay",
+                str(tmp_path / "bags" / "0001.mcap"),
+                "--out",
+                str(tmp_path / "r2.mcap"),
+                "--backend",
+                "init",
+                "--objects",
+                str(tmp_path / "models"),
+            ]
+        )
+        == 0
+    )
     assert len(list(iter_messages(tmp_path / "r2.mcap", ["/refined_poses"]))) == 1
-    assert main(["replay", str(tmp_path / "bags" / "0001.mcap"), "--out", str(tmp_path / "r3.mcap"),
-                 "--objects", str(tmp_path / "nope.yaml")]) == 2
+    assert (
+        main(
+            [
+                "replay",
+                str(tmp_path / "bags" / "0001.mcap"),
+                "--out",
+                str(tmp_path / "r3.mcap"),
+                "--objects",
+                str(tmp_path / "nope.yaml"),
+            ]
+        )
+        == 2
+    )
 
 
-def test_keyframe_list_selects_frames_and_numbers_posecnn_results(frames: list[Frame], registry,
-                                                                  tmp_path: Path) -> None:
+def test_keyframe_list_selects_frames_and_numbers_posecnn_results(
+    frames: list[Frame], registry, tmp_path: Path
+) -> None:
     data, _ = _ycbv_folder(tmp_path, frames, posecnn=False)
     kf = tmp_path / "keyframe.txt"
     kf.write_text("0002/000001\n0001/000002\n")
     # the released PoseCNN results are numbered by keyframe line: 000000.mat is 0002/000001
     write_posecnn_result(tmp_path / "res" / "000000.mat", frames[2].object_ids, frames[2].init_poses)
     write_posecnn_result(tmp_path / "res" / "000001.mat", frames[1].object_ids, frames[1].init_poses)
-    rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=tmp_path / "res", keyframes=kf,
-                       progress=False)
+    rep = convert_ycbv(
+        data, tmp_path / "out", registry=registry, posecnn_dir=tmp_path / "res", keyframes=kf, progress=False
+    )
     assert [(s.name, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
     for scene, f in (("0002", frames[2]), ("0001", frames[1])):
         (b,) = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
@@ -282,10 +327,11 @@ def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: P
     (split / "000007" / "depth" / "000001.png").unlink()  # a bad frame in the middle: skipped, leaves a gap
     with pytest.raises(ConvertError, match="000007/depth/000001.png"):
         convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2)
-    rep = convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2,
-                      skip_bad=True)
+    rep = convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2, skip_bad=True)
     assert [(s.name, s.scene, s.frames, len(s.skipped)) for s in rep.scenes] == [
-        ("000007_part000", "000007", 1, 1), ("000007_part001", "000007", 1, 0)]
+        ("000007_part000", "000007", 1, 1),
+        ("000007_part001", "000007", 1, 0),
+    ]
     stamps = [bf.stamp_ns for s in rep.scenes for bf in read_frames(s.bag)]
     assert stamps[1] - stamps[0] == 2 * FRAME_PERIOD_NS  # frame 2 keeps its place after the gap
     back = _bag_frames(Path(rep.scenes[1].bag))[0]
@@ -293,8 +339,9 @@ def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: P
     assert read_metadata(rep.scenes[1].bag)["spore.bag"][0]["part"] == "000007_part001"
 
 
-def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame], registry, tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture) -> None:
+def test_real_detector_output_missing_duplicate_and_low_score(
+    frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     f = frames[0]
     a, b, c = (int(i) for i in f.object_ids[:3])
     data, _ = _ycbv_folder(tmp_path, [f], posecnn=False)
@@ -302,19 +349,34 @@ def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame
     far = f.init_poses[1].copy()
     far[:3, 3] += 0.3
     # object a not detected; b twice (the low-score one 30 cm off); c only with a low score; a false positive
-    write_posecnn_result(tmp_path / "res" / "0001" / "000001.mat", [b, b, c, other],
-                         np.stack([far, f.init_poses[1], f.init_poses[2], f.init_poses[0]]), [0.05, 0.9, 0.08, 0.7])
+    write_posecnn_result(
+        tmp_path / "res" / "0001" / "000001.mat",
+        [b, b, c, other],
+        np.stack([far, f.init_poses[1], f.init_poses[2], f.init_poses[0]]),
+        [0.05, 0.9, 0.08, 0.7],
+    )
     res = tmp_path / "res"
-    with pytest.raises(ConvertError, match=rf"frame 0001/000001: .*000001.mat has no pose for objects \[{a}\] "
-                                           r"\(--missing-init keep"):
+    with pytest.raises(
+        ConvertError,
+        match=rf"frame 0001/000001: .*000001.mat has no pose for objects \[{a}\] "
+        r"\(--missing-init keep",
+    ):
         convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, missing_init="error")
     with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}, {c}\]; 2 instance\(s\) below the minimum"):
-        convert_ycbv(data, tmp_path / "o1", registry=registry, posecnn_dir=res, progress=False, min_score=0.1,
-                     missing_init="error")
+        convert_ycbv(
+            data,
+            tmp_path / "o1",
+            registry=registry,
+            posecnn_dir=res,
+            progress=False,
+            min_score=0.1,
+            missing_init="error",
+        )
     for min_score, dropped in ((None, [a]), (0.1, [a, c])):
         out = tmp_path / f"skip_{min_score}"
-        rep = convert_ycbv(data, out, registry=registry, posecnn_dir=res, progress=False, missing_init="skip",
-                           min_score=min_score)
+        rep = convert_ycbv(
+            data, out, registry=registry, posecnn_dir=res, progress=False, missing_init="skip", min_score=min_score
+        )
         (back,) = _bag_frames(out / "0001.mcap")
         keep = [i for i in (a, b, c) if i not in dropped]
         assert back.object_ids.tolist() == keep and rep.objects_without_init == len(dropped)
@@ -327,31 +389,62 @@ def test_real_detector_output_missing_duplicate_and_low_score(frames: list[Frame
         assert entry["objects_without_init"] == len(dropped)
         assert entry["options"]["missing_init"] == "skip" and entry["options"]["min_score"] == min_score
     # another minimum score is another conversion; the CLI takes both options
-    assert main(["convert", "ycbv", str(data), "--out", str(tmp_path / "skip_None"), "--posecnn", str(res),
-                 "--missing-init", "skip", "--min-score", "0.1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "convert",
+                "ycbv",
+                str(data),
+                "--out",
+                str(tmp_path / "skip_None"),
+                "--posecnn",
+                str(res),
+                "--missing-init",
+                "skip",
+                "--min-score",
+                "0.1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "2 objects without initial pose dropped (written)" in out and "largest rotation deviation" in out
     # a frame none of whose objects was detected: skipped it is a frame without objects
     write_posecnn_result(tmp_path / "none" / "0001" / "000001.mat", [other], f.init_poses[:1])
-    rep = convert_ycbv(data, tmp_path / "o3", registry=registry, posecnn_dir=tmp_path / "none", progress=False,
-                       missing_init="skip")
+    rep = convert_ycbv(
+        data, tmp_path / "o3", registry=registry, posecnn_dir=tmp_path / "none", progress=False, missing_init="skip"
+    )
     (back,) = _bag_frames(tmp_path / "o3" / "0001.mcap")
     assert rep.objects_without_init == len(f.object_ids) and len(back.object_ids) == 0 and not back.labels.any()
     # BOP results CSV, a missing row
     write_bop_scene(tmp_path / "bop" / "000001", [f])
     write_bop_results_csv(tmp_path / "r.csv", [(0, f.object_ids[1:], f.init_poses[1:])], 1, decimals=6)
     with pytest.raises(ConvertError, match=rf"no pose for objects \[{a}\]"):
-        convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
-                    progress=False, missing_init="error")
-    rep = convert_bop(tmp_path / "bop", tmp_path / "o4", registry=registry, results_csv=tmp_path / "r.csv",
-                      progress=False, missing_init="skip")
+        convert_bop(
+            tmp_path / "bop",
+            tmp_path / "o4",
+            registry=registry,
+            results_csv=tmp_path / "r.csv",
+            progress=False,
+            missing_init="error",
+        )
+    rep = convert_bop(
+        tmp_path / "bop",
+        tmp_path / "o4",
+        registry=registry,
+        results_csv=tmp_path / "r.csv",
+        progress=False,
+        missing_init="skip",
+    )
     assert rep.objects_without_init == 1 and 1e-7 < rep.rotation_deviation < 1e-5  # 6 decimals of R
     with pytest.raises(ValueError, match="missing_init must be one of"):
         convert_bop(tmp_path / "bop", tmp_path / "o5", registry=registry, missing_init="drop")
 
 
-def test_missed_detections_stay_in_the_masks_as_clutter_by_default(frames: list[Frame], registry, tmp_path: Path,
-                                                                 capsys: pytest.CaptureFixture) -> None:
+def test_missed_detections_stay_in_the_masks_as_clutter_by_default(
+    frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     """The default --missing-init keep: an object the results miss keeps its pixels (relabelled clutter), has no
     pose and no ground truth in the bag, and is counted; a dataset label image holding clutter values is refused."""
     f = frames[0]
@@ -377,8 +470,14 @@ def test_missed_detections_stay_in_the_masks_as_clutter_by_default(frames: list[
         assert entry["objects_without_init"] == 1 and entry["options"]["missing_init"] == "keep"
         assert read_metadata(bag)["spore.bag"][0]["missing_init"] == "keep"
     # the clutter range is the bags' own: a dataset's label image may not hold it
-    clash = Frame(depth=f.depth, K=f.K, labels=np.where(f.labels == a, CLUTTER_LABEL_BASE, f.labels),
-                  object_ids=f.object_ids[1:], init_poses=f.init_poses[1:], gt_poses=f.gt_poses[1:])
+    clash = Frame(
+        depth=f.depth,
+        K=f.K,
+        labels=np.where(f.labels == a, CLUTTER_LABEL_BASE, f.labels),
+        object_ids=f.object_ids[1:],
+        init_poses=f.init_poses[1:],
+        gt_poses=f.gt_poses[1:],
+    )
     write_bop_scene(tmp_path / "clash" / "000001", [clash])
     with pytest.raises(ConvertError, match="reserved for clutter"):
         convert_bop(tmp_path / "clash", tmp_path / "o_clash", registry=registry, progress=False)
@@ -393,8 +492,11 @@ def test_rotation_beyond_tolerance_is_a_clear_error(frames: list[Frame], registr
     m["poses"][:, :3, 0] *= 1.01  # not an imprecise rotation: a scaled one
     scipy.io.savemat(str(meta), m)
     cls = int(m["cls_indexes"][0, 0])
-    with pytest.raises(ConvertError, match=rf"0001/000002-meta.mat: pose of class {cls} \(poses\[:, :, 0\]\): not "
-                                           r"a rotation \(deviation 0.0097"):
+    with pytest.raises(
+        ConvertError,
+        match=rf"0001/000002-meta.mat: pose of class {cls} \(poses\[:, :, 0\]\): not "
+        r"a rotation \(deviation 0.0097",
+    ):
         convert_ycbv(data, tmp_path / "out", registry=registry, progress=False)
     rep = convert_ycbv(data, tmp_path / "out", registry=registry, progress=False, skip_bad=True)
     assert rep.frames == 1 and "not a rotation" in rep.scenes[0].skipped[0]

@@ -1,6 +1,7 @@
 """Damaged MCAP bags (cut in the middle, flipped bytes, wrong schema, missing topics) given to `spore replay`
 and `spore eval`: a clear error naming the file, a non-zero exit, and what was processed before the damage is
 written (replay: a finalised, readable output MCAP; eval: eval.json with the bag error)."""
+
 from __future__ import annotations
 
 import json
@@ -77,7 +78,7 @@ def test_replay_of_a_bag_cut_anywhere_fails_clearly_and_keeps_what_it_processed(
 def test_replay_of_a_bag_with_flipped_bytes_fails_clearly(tmp_path, capsys):
     data = bytearray(DEMO_BAG.read_bytes())
     mid = len(data) // 2
-    data[mid: mid + 64] = bytes(b ^ 0xFF for b in data[mid: mid + 64])
+    data[mid : mid + 64] = bytes(b ^ 0xFF for b in data[mid : mid + 64])
     bad = tmp_path / "flipped.mcap"
     bad.write_bytes(bytes(data))
     out = tmp_path / "out.mcap"
@@ -90,9 +91,14 @@ def test_wrong_schema_on_an_input_topic_is_named(tmp_path, capsys, demo_messages
     from msg_bridge.types import rosbags_types
 
     types = rosbags_types()
-    bad = _rewrite(tmp_path / "wrong_type.mcap", demo_messages,
-                   retype={BAG_TOPICS["camera_info"]: lambda m: types.new("std_msgs/msg/String", data="hello")})
-    with pytest.raises(BagError, match=r"/camera_info carries std_msgs/msg/String, expected sensor_msgs/msg/CameraInfo"):
+    bad = _rewrite(
+        tmp_path / "wrong_type.mcap",
+        demo_messages,
+        retype={BAG_TOPICS["camera_info"]: lambda m: types.new("std_msgs/msg/String", data="hello")},
+    )
+    with pytest.raises(
+        BagError, match=r"/camera_info carries std_msgs/msg/String, expected sensor_msgs/msg/CameraInfo"
+    ):
         list(read_frames(bad))
     out = tmp_path / "out.mcap"
     rc, text, err = _replay(bad, out, capsys)
@@ -122,8 +128,10 @@ def test_schema_that_does_not_match_the_data_is_a_corrupt_bag(tmp_path, capsys, 
     _assert_output_readable(out, 0)
 
 
-@pytest.mark.parametrize("role,reason", [("camera_info", "missing_camera_info"), ("initial_poses", "missing_poses"),
-                                         ("masks", "missing_mask")])
+@pytest.mark.parametrize(
+    "role,reason",
+    [("camera_info", "missing_camera_info"), ("initial_poses", "missing_poses"), ("masks", "missing_mask")],
+)
 def test_missing_topic_is_an_error_after_every_frame_was_reported(tmp_path, capsys, demo_messages, role, reason):
     bad = _rewrite(tmp_path / f"no_{role}.mcap", demo_messages, skip_topics={BAG_TOPICS[role]})
     out = tmp_path / "out.mcap"
@@ -144,8 +152,21 @@ def test_eval_of_a_damaged_bag_writes_what_it_evaluated_and_exits_non_zero(tmp_p
         for bf in read_frames(bad):
             n_readable += bf.complete
     out = tmp_path / "eval"
-    rc = main(["eval", str(bad), str(DEMO_BAG), "--backend", "init", "--out", str(out), "--overlays", "0",
-               "--max-frames", str(n_readable + 1)])
+    rc = main(
+        [
+            "eval",
+            str(bad),
+            str(DEMO_BAG),
+            "--backend",
+            "init",
+            "--out",
+            str(out),
+            "--overlays",
+            "0",
+            "--max-frames",
+            str(n_readable + 1),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and str(bad) in err and "truncated or corrupt" in err, err
     rep = json.loads((out / "eval.json").read_text())

@@ -2,6 +2,7 @@
 carried by replay bags with a ``ros2msg`` schema that ``mcap_ros2`` decodes, equal to what the other outputs say
 (ids, names, poses, scores, header), with the mesh bounding box around the posed mesh; absent, without an error,
 where the types cannot be built (rclpy without vision_msgs, a store with another vision_msgs)."""
+
 from __future__ import annotations
 
 import copy
@@ -77,7 +78,10 @@ def _check_detection(det: Any, obj_id: int, T_ref: np.ndarray, header: Any, regi
     """One Detection3D against the object it stands for."""
     assert det.id == str(obj_id)
     assert (det.header.stamp.sec, det.header.stamp.nanosec, det.header.frame_id) == (
-        header.stamp.sec, header.stamp.nanosec, header.frame_id)
+        header.stamp.sec,
+        header.stamp.nanosec,
+        header.frame_id,
+    )
     (res,) = det.results
     assert res.hypothesis.class_id == registry[obj_id].name
     assert res.hypothesis.score == score
@@ -101,24 +105,38 @@ def test_replay_bag_carries_detections_that_both_decoders_read(replayed: Path, r
     decoded, schemas = _decode(replayed)
     encoding, text = schemas[DETECTION3D_ARRAY]
     assert encoding == "ros2msg"
-    for needed in ("vision_msgs/Detection3D[] detections", "MSG: vision_msgs/Detection3D", "string id",
-                   "MSG: vision_msgs/ObjectHypothesisWithPose", "geometry_msgs/PoseWithCovariance pose",
-                   "MSG: vision_msgs/BoundingBox3D", "geometry_msgs/Vector3 size", "builtin_interfaces/Time stamp"):
+    for needed in (
+        "vision_msgs/Detection3D[] detections",
+        "MSG: vision_msgs/Detection3D",
+        "string id",
+        "MSG: vision_msgs/ObjectHypothesisWithPose",
+        "geometry_msgs/PoseWithCovariance pose",
+        "MSG: vision_msgs/BoundingBox3D",
+        "geometry_msgs/Vector3 size",
+        "builtin_interfaces/Time stamp",
+    ):
         assert needed in text, needed
     refined = decoded[OUTPUT_TOPICS[contract.TOPIC_REFINED_POSES]]
     dets = decoded[TOPIC]
     assert len(dets) == len(refined) == len(decoded["/depth"]) >= 2  # every refined frame of the demo bag
     frames = [bag_frame_to_frame(bf) for bf in read_frames(replayed)]
     diags = decoded[OUTPUT_TOPICS[contract.TOPIC_DIAGNOSTICS]]
-    for frame, (inp, _), (poses, _), (mine, theirs), (diag, _) in zip(frames, decoded["/initial_poses"], refined,
-                                                                     dets, diags):
+    for frame, (inp, _), (poses, _), (mine, theirs), (diag, _) in zip(
+        frames, decoded["/initial_poses"], refined, dets, diags
+    ):
         T_ref = pose_array_to_matrices(poses)
         assert len(mine.detections) == len(theirs.detections) == len(frame.object_ids) == len(T_ref)
-        scores = {int(d["values"]["object_id"]): d["values"]["score"] for d in diagnostics_to_dicts(diag)
-                  if d["name"] != contract.NODE_NAME}
+        scores = {
+            int(d["values"]["object_id"]): d["values"]["score"]
+            for d in diagnostics_to_dicts(diag)
+            if d["name"] != contract.NODE_NAME
+        }
         for msg in (mine, theirs):  # mcap_ros2 (the schema text) and rosbags (our definitions) alike
             assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (
-                inp.header.stamp.sec, inp.header.stamp.nanosec, inp.header.frame_id)
+                inp.header.stamp.sec,
+                inp.header.stamp.nanosec,
+                inp.header.frame_id,
+            )
             for det, obj_id, T in zip(msg.detections, frame.object_ids, T_ref):
                 expected = float(scores[int(obj_id)]) if scores[int(obj_id)] not in ("", None) else 0.0
                 _check_detection(det, int(obj_id), T, inp.header, registry, expected)
@@ -135,8 +153,13 @@ class ScoringRefiner:
         m = len(frame.object_ids)
         scores = 0.25 * np.arange(1, m + 1, dtype=np.float64)
         scores[1] = np.nan
-        return RefineResult(poses=poses, chosen_iteration=np.zeros(m, int), scores=np.minimum(scores, 1.0),
-                            refined_mask=np.ones(m, bool), notes=[""] * m)
+        return RefineResult(
+            poses=poses,
+            chosen_iteration=np.zeros(m, int),
+            scores=np.minimum(scores, 1.0),
+            refined_mask=np.ones(m, bool),
+            notes=[""] * m,
+        )
 
 
 def _process(registry: Any, bf: Any, **params: Any) -> Any:
@@ -178,11 +201,23 @@ def test_unknown_id_gets_its_number_and_a_box_of_no_size_at_the_pose() -> None:
     T = np.eye(4)[None].repeat(2, axis=0)
     T[1, :3, 3] = [0.1, -0.2, 0.8]
     header = make_header(ROSBAGS, 5_000_000_123, "cam")
-    msg = detections_message(ROSBAGS, header, [2, 99], ["002_master_chef_can", "99"], T, None,
-                             np.array([[0.0, 0.0, 0.01], [0.0, 0.0, 0.0]]), np.array([[0.1, 0.1, 0.14], [0, 0, 0]]))
+    msg = detections_message(
+        ROSBAGS,
+        header,
+        [2, 99],
+        ["002_master_chef_can", "99"],
+        T,
+        None,
+        np.array([[0.0, 0.0, 0.01], [0.0, 0.0, 0.0]]),
+        np.array([[0.1, 0.1, 0.14], [0, 0, 0]]),
+    )
     a, b = msg.detections
     assert (a.id, a.results[0].hypothesis.class_id, b.id, b.results[0].hypothesis.class_id) == (
-        "2", "002_master_chef_can", "99", "99")
+        "2",
+        "002_master_chef_can",
+        "99",
+        "99",
+    )
     assert a.results[0].hypothesis.score == b.results[0].hypothesis.score == 0.0  # no scores: 0.0
     np.testing.assert_allclose(_xyz(a.bbox.center.position), [0.0, 0.0, 0.01])  # the pose composed with it
     np.testing.assert_allclose(_xyz(b.bbox.size), 0.0)
@@ -194,8 +229,7 @@ def test_unknown_id_gets_its_number_and_a_box_of_no_size_at_the_pose() -> None:
         detections_message(ROSBAGS, header, [2], ["x"], T[:1], None, np.zeros((1, 3)), np.zeros((2, 3)))
     with pytest.raises(ValueError, match="names"):
         detections_message(ROSBAGS, header, [2, 3], ["x"], T, None, np.zeros((2, 3)), np.zeros((2, 3)))
-    empty = detections_message(ROSBAGS, header, [], [], np.zeros((0, 4, 4)), None, np.zeros((0, 3)),
-                               np.zeros((0, 3)))
+    empty = detections_message(ROSBAGS, header, [], [], np.zeros((0, 4, 4)), None, np.zeros((0, 3)), np.zeros((0, 3)))
     assert list(empty.detections) == []
 
 
@@ -229,8 +263,7 @@ def test_rclpy_without_vision_msgs_has_no_detections_topic(registry: Any, bag_fr
     assert set(out) == with_detections - {contract.TOPIC_DETECTIONS}
 
 
-def test_a_store_with_another_vision_msgs_keeps_it_and_builds_no_detections(registry: Any,
-                                                                             bag_frames: list) -> None:
+def test_a_store_with_another_vision_msgs_keeps_it_and_builds_no_detections(registry: Any, bag_frames: list) -> None:
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)  # vision_msgs 3.x: ObjectHypothesis had ``string id``, no class_id

@@ -1,4 +1,5 @@
 """Detector-like frames: missed objects stay as clutter, masks rendered at the inits, real-sensor depth artefacts."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -7,6 +7,7 @@ both ICPs) once its weights ship (a separate test insists on them as soon as the
 With a YCB-Video models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag is the same
 but for the timings on /diagnostics.
 """
+
 from __future__ import annotations
 
 import os
@@ -47,8 +48,20 @@ def available_backends() -> list[str]:
 
 def _replay(out: Path, backend: str, hash_seed: str, threads: str, *extra: str, frames: int = MAX_FRAMES) -> None:
     env = dict(os.environ, PYTHONHASHSEED=hash_seed, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
-    cmd = [sys.executable, "-c", "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
-           "replay", str(DEMO_BAG), "--out", str(out), "--backend", backend, "--max-frames", str(frames), *extra]
+    cmd = [
+        sys.executable,
+        "-c",
+        "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
+        "replay",
+        str(DEMO_BAG),
+        "--out",
+        str(out),
+        "--backend",
+        backend,
+        "--max-frames",
+        str(frames),
+        *extra,
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
@@ -56,8 +69,10 @@ def _replay(out: Path, backend: str, hash_seed: str, threads: str, *extra: str, 
 def _refined_pose_bytes(path: Path) -> list[tuple[int, bytes]]:
     """(log time ns, raw CDR bytes) of every /refined_poses message, in file order."""
     with open(path, "rb") as fh:
-        return [(m.log_time, bytes(m.data)) for _, ch, m in make_reader(fh).iter_messages(
-            topics=[OUTPUT_TOPICS["refined_poses"]], log_time_order=False)]
+        return [
+            (m.log_time, bytes(m.data))
+            for _, ch, m in make_reader(fh).iter_messages(topics=[OUTPUT_TOPICS["refined_poses"]], log_time_order=False)
+        ]
 
 
 @pytest.mark.slow
@@ -78,14 +93,23 @@ def _output_bag(path: Path) -> list[tuple[str, int, object]]:
     /diagnostics, whose statuses are taken without their wall-clock values (``ms_*`` keys)."""
     out: list[tuple[str, int, object]] = []
     with open(path, "rb") as fh:
-        raw = [(ch.topic, m.log_time, bytes(m.data))
-               for _, ch, m in make_reader(fh).iter_messages(log_time_order=False)]
+        raw = [
+            (ch.topic, m.log_time, bytes(m.data)) for _, ch, m in make_reader(fh).iter_messages(log_time_order=False)
+        ]
     diagnostics = iter(iter_messages(path, [DIAGNOSTICS]))
     for topic, t, data in raw:
         if topic == DIAGNOSTICS:
             msg = next(diagnostics).msg
-            data = [(s.level, s.name, s.message, s.hardware_id,
-                     [(v.key, v.value) for v in s.values if not v.key.startswith("ms_")]) for s in msg.status]
+            data = [
+                (
+                    s.level,
+                    s.name,
+                    s.message,
+                    s.hardware_id,
+                    [(v.key, v.value) for v in s.values if not v.key.startswith("ms_")],
+                )
+                for s in msg.status
+            ]
         out.append((topic, t, data))
     return out
 

@@ -1,6 +1,7 @@
 """`--ray`: convert, eval and generate as Ray tasks give the serial run's output (bags byte for byte, eval.json but
 for timings), also when a worker is killed mid-run; a real Ray runtime (``ray.init(num_cpus=2)``) and a real
 ``ray start --head`` cluster reached by its address, never a mock."""
+
 from __future__ import annotations
 
 import contextlib
@@ -37,8 +38,7 @@ def ray_runtime():
     os.environ.update({k: v for k, v in RAY_ENV.items() if k != "PYTHONPATH"})
     import ray
 
-    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=200 << 20,
-             log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=200 << 20, log_to_driver=False)
     try:
         yield RayTarget("local", num_cpus=2)
     finally:
@@ -85,8 +85,11 @@ def dies_once(fn, state: Path, index_of, victim: int):
 
 def sha256s(folder: Path) -> dict[str, str]:
     """Relative path -> SHA-256 of every file under ``folder``."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_eval_on_ray_with_a_killed_worker_equals_serial(ray_runtime, bags, registry, tmp_path) -> None:
@@ -111,8 +114,7 @@ def serial_params():
     return tool_params(None, BACKEND)
 
 
-def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, dataset, bags, registry,
-                                                               tmp_path) -> None:
+def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, dataset, bags, registry, tmp_path) -> None:
     """The second frame of scene 1 kills its worker on the first attempt: the bag part is converted again and
     every bag and the manifest equal the serial run's, byte for byte."""
     from spore_ros.tools import convert as conv
@@ -146,7 +148,11 @@ def test_a_unit_error_is_raised_as_itself_and_not_retried(ray_runtime, tmp_path)
     with pytest.raises(ValueError, match="unit 1 is bad input"):
         list(map_units(bad, range(3), ray=ray_runtime))
     assert list(map_units(lambda s, k: (s, k * k), range(4), shared="x", ray=ray_runtime)) == [
-        ("x", 0), ("x", 1), ("x", 4), ("x", 9)]
+        ("x", 0),
+        ("x", 1),
+        ("x", 4),
+        ("x", 9),
+    ]
 
 
 def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tmp_path) -> None:
@@ -158,10 +164,23 @@ def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tm
     from spore_core.training.train import TrainArgs, train
 
     def args(name: str) -> TrainArgs:
-        return TrainArgs(out=str(tmp_path / name), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3,
-                         train_frames=4, views_per_scene=2, val_frames=1, epochs=1, scenes_per_epoch=4,
-                         replay_objects=6, n_points=64, widths=(16, 32), head_hidden=(32,), iterations=3,
-                         rollout_seeds="scene")
+        return TrainArgs(
+            out=str(tmp_path / name),
+            cache_dir=str(tmp_path / "cache"),
+            dataset="ycbv",
+            seed=3,
+            train_frames=4,
+            views_per_scene=2,
+            val_frames=1,
+            epochs=1,
+            scenes_per_epoch=4,
+            replay_objects=6,
+            n_points=64,
+            widths=(16, 32),
+            head_hidden=(32,),
+            iterations=3,
+            rollout_seeds="scene",
+        )
 
     serial = train(args("serial"), progress=False)
     with RayRollouts(ray_runtime, n_workers=2) as collect:
@@ -188,11 +207,21 @@ def ray_cluster():
 
     port = _free_port()
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 characters
-    cmd = [str(Path(sys.executable).with_name("ray")), "start", "--head", f"--port={port}", "--num-cpus=2",
-           "--include-dashboard=false", f"--object-store-memory={200 << 20}", "--disable-usage-stats", "--block",
-           f"--temp-dir={temp}"]
-    head = subprocess.Popen(cmd, env={**os.environ, **RAY_ENV}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    cmd = [
+        str(Path(sys.executable).with_name("ray")),
+        "start",
+        "--head",
+        f"--port={port}",
+        "--num-cpus=2",
+        "--include-dashboard=false",
+        f"--object-store-memory={200 << 20}",
+        "--disable-usage-stats",
+        "--block",
+        f"--temp-dir={temp}",
+    ]
+    head = subprocess.Popen(
+        cmd, env={**os.environ, **RAY_ENV}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     try:
         address = f"127.0.0.1:{port}"
         deadline = time.monotonic() + 120
@@ -223,20 +252,43 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
     env = {**os.environ, **RAY_ENV}
 
     def spore(*args: str) -> None:
-        done = subprocess.run([sys.executable, "-m", "spore_ros.tools.cli", *args], env=env, capture_output=True,
-                              text=True, timeout=300)
+        done = subprocess.run(
+            [sys.executable, "-m", "spore_ros.tools.cli", *args], env=env, capture_output=True, text=True, timeout=300
+        )
         assert done.returncode == 0, done.stderr[-3000:]
 
     with ray_cluster() as address:
-        spore("generate", "--out", str(tmp_path / "gen"), "--scenes", "3", "--seed", "5", "--frames-per-scene", "2",
-              "--ray", address)
+        spore(
+            "generate",
+            "--out",
+            str(tmp_path / "gen"),
+            "--scenes",
+            "3",
+            "--seed",
+            "5",
+            "--frames-per-scene",
+            "2",
+            "--ray",
+            address,
+        )
         spore("convert", "bop", str(dataset), "--out", str(tmp_path / "bags"), "--no-progress", "--ray", address)
-        spore("eval", str(tmp_path / "bags"), "--backend", BACKEND, "--out", str(tmp_path / "ev_ray"), "--overlays",
-              "0", "--ray", address)
+        spore(
+            "eval",
+            str(tmp_path / "bags"),
+            "--backend",
+            BACKEND,
+            "--out",
+            str(tmp_path / "ev_ray"),
+            "--overlays",
+            "0",
+            "--ray",
+            address,
+        )
     assert sha256s(tmp_path / "gen") == sha256s(dataset)
     assert sha256s(tmp_path / "bags") == sha256s(bags[0].parent)
-    assert main(["eval", str(bags[0].parent), "--backend", BACKEND, "--out", str(tmp_path / "ev"), "--overlays",
-                 "0"]) == 0
+    assert (
+        main(["eval", str(bags[0].parent), "--backend", BACKEND, "--out", str(tmp_path / "ev"), "--overlays", "0"]) == 0
+    )
     a, b = (json.loads((tmp_path / d / "eval.json").read_text()) for d in ("ev", "ev_ray"))
     b["bags"] = [s.replace(str(tmp_path / "bags"), str(bags[0].parent)) for s in b["bags"]]
     assert a["frames"] == 6 and a.pop("plots") and b.pop("plots")  # the plots of each run's own --out
@@ -249,11 +301,14 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
 
 
 def test_without_ray_the_cli_does_not_import_ray(bags, tmp_path) -> None:
-    code = ("import sys; from spore_ros.tools.cli import main; "
-            f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'init', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
-            "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'")
-    done = subprocess.run([sys.executable, "-c", code], env={**os.environ, **RAY_ENV}, capture_output=True, text=True,
-                          timeout=120)
+    code = (
+        "import sys; from spore_ros.tools.cli import main; "
+        f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'init', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
+        "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], env={**os.environ, **RAY_ENV}, capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr[-2000:]
 
 

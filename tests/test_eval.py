@@ -1,5 +1,6 @@
 """Evaluation from bags: ground truth as input scores AUC 100, numbers match metrics computed directly from the
 frames, and `spore eval` writes its JSON and PNG plots."""
+
 from __future__ import annotations
 
 import csv
@@ -81,9 +82,14 @@ def test_numbers_match_metrics_on_the_frames(bags: dict[str, Path], registry, fr
     from spore_ros.tools.bag_io import bag_frame_to_frame, read_frames
 
     back = [bag_frame_to_frame(bf) for bf in read_frames(bags["noisy"])]
-    err = PoseErrors.concatenate([pose_errors(b.init_poses, f.gt_poses, f.object_ids, registry,
-                                              YCBV_AD_SYMMETRIC_IDS, K=f.K, image_width=f.size[1])
-                                  for b, f in zip(back, frames)])
+    err = PoseErrors.concatenate(
+        [
+            pose_errors(
+                b.init_poses, f.gt_poses, f.object_ids, registry, YCBV_AD_SYMMETRIC_IDS, K=f.K, image_width=f.size[1]
+            )
+            for b, f in zip(back, frames)
+        ]
+    )
     assert m["add_auc"] == pytest.approx(mean_class_auc(err.add, err.object_ids), abs=1e-9)
     assert m["pooled"]["ad_auc"] == pytest.approx(auc(err.ad), abs=1e-9)
     assert m["pooled"]["add_auc"] < 100.0  # the perturbation is visible
@@ -92,14 +98,27 @@ def test_numbers_match_metrics_on_the_frames(bags: dict[str, Path], registry, fr
     assert m["pooled"]["ar_mspd"] == pytest.approx(ar_mspd(err.mspd, err.image_widths), abs=1e-9)
     assert m["pooled"]["ar_mspd"] < 100.0
     classes = np.unique(err.object_ids)
-    assert m["ar_mssd"] == pytest.approx(np.mean([ar_mssd(err.mssd[err.object_ids == c],
-                                                          err.diameters[err.object_ids == c]) for c in classes]))
+    assert m["ar_mssd"] == pytest.approx(
+        np.mean([ar_mssd(err.mssd[err.object_ids == c], err.diameters[err.object_ids == c]) for c in classes])
+    )
 
 
 def test_cli_eval_writes_json_and_plots(bags: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "ev"
-    rc = main(["eval", str(bags["noisy"].parent), "--backend", "icp", "--out", str(out), "--max-frames", "1",
-               "--overlays", "1"])
+    rc = main(
+        [
+            "eval",
+            str(bags["noisy"].parent),
+            "--backend",
+            "icp",
+            "--out",
+            str(out),
+            "--max-frames",
+            "1",
+            "--overlays",
+            "1",
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "ADD" in text and "icp" in text
@@ -113,8 +132,10 @@ def test_cli_eval_writes_json_and_plots(bags: dict[str, Path], tmp_path: Path, c
         img = cv2.imread(p)
         assert img is not None and img.shape[0] > 200 and img.std() > 5  # drawn, not blank
     assert rep["results_csv"] == {n: str(out / f"results_{n}.csv") for n in ("init", "icp")}
-    assert sorted(p.name for p in out.iterdir() if p.suffix in (".csv", ".tmp")) == ["results_icp.csv",
-                                                                                      "results_init.csv"]
+    assert sorted(p.name for p in out.iterdir() if p.suffix in (".csv", ".tmp")) == [
+        "results_icp.csv",
+        "results_init.csv",
+    ]
 
 
 def _csv_rows(path: Path) -> list[dict[str, str]]:
@@ -138,7 +159,7 @@ def test_bop_results_csv_rows(bags: dict[str, Path], registry, tmp_path: Path) -
         assert len(rows) == sum(len(f.object_ids) for f in inputs)
         k = 0
         for im, frame in enumerate(inputs):
-            image_rows = rows[k:k + len(frame.object_ids)]
+            image_rows = rows[k : k + len(frame.object_ids)]
             k += len(frame.object_ids)
             assert {(r["scene_id"], r["im_id"]) for r in image_rows} == {("1", str(im))}  # scene 000001, image im
             assert [int(r["obj_id"]) for r in image_rows] == frame.object_ids.tolist()

@@ -6,6 +6,7 @@ background for the plane) must end in a refined result or one specific rejection
 ``internal_error`` (our own bug) never appears, the outputs can always be built, and the next good frame is
 refined. CI profile: 200 examples; ``bench/fuzz.py`` runs >= 10 000.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -112,7 +113,9 @@ def one_broken_field(draw):
     spec = draw(valid_specs())
     field = draw(st.sampled_from(sorted(BAD_VALUES)))
     if field == "ids":
-        spec = FuzzSpec(**{**spec.__dict__, "ids": tuple(sorted(set(spec.ids) | {draw(st.sampled_from((22, 99, 255)))}))})
+        spec = FuzzSpec(
+            **{**spec.__dict__, "ids": tuple(sorted(set(spec.ids) | {draw(st.sampled_from((22, 99, 255)))}))}
+        )
     elif field == "size":
         spec = FuzzSpec(**{**spec.__dict__, "height": draw(st.integers(1, 3)), "width": draw(st.integers(1, 3))})
     else:
@@ -134,8 +137,11 @@ def test_each_single_corruption_gives_its_own_reason(registry, case):
         return
     want = expected_reason(spec, field)
     assert res.reason == want, (res.reason, res.detail, field, spec)
-    if field == "depth_fill" and spec.depth_fill in ("zeros", "nan", "inf", "neg_inf", "negative") \
-            and spec.depth_encoding == "32FC1":
+    if (
+        field == "depth_fill"
+        and spec.depth_fill in ("zeros", "nan", "inf", "neg_inf", "negative")
+        and spec.depth_encoding == "32FC1"
+    ):
         assert res.per_object_flags == [FLAG_TINY_MASK] * len(res.object_ids)  # no valid depth: nothing refined
         np.testing.assert_array_equal(res.result.poses, res.frame.init_poses)
 
@@ -160,8 +166,11 @@ def test_build_case_rejects_an_empty_image_size():
 
 
 @settings(max_examples=60, deadline=None)
-@given(axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3),
-       angle=st.floats(-np.pi, np.pi), t=st.lists(st.floats(-5, 5), min_size=3, max_size=3))
+@given(
+    axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 1e-3),
+    angle=st.floats(-np.pi, np.pi),
+    t=st.lists(st.floats(-5, 5), min_size=3, max_size=3),
+)
 @example(axis=[0.0, 1.0, 1.0], angle=1.0546875, t=[0.0, 0.0, 0.0])  # normalising moved the quaternion off grid
 def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
     from spore_core.geometry import axis_angle_to_matrix, make_pose
@@ -182,8 +191,9 @@ def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, s
     know, is counted as a warning."""
     from spore_core.tracking import TrackingParams
 
-    pipe = RefinePipeline(registry, make_backend("init", registry),
-                          PipelineParams(evaluate_plausibility=False, tracking=TrackingParams()))
+    pipe = RefinePipeline(
+        registry, make_backend("init", registry), PipelineParams(evaluate_plausibility=False, tracking=TrackingParams())
+    )
     first = build_case(good, previous_stamp_ns=FIRST_NS - 100_000_000)
     assert pipe.process(*first.messages()).ok
     late = build_case(spec, previous_stamp_ns=first.stamp_ns)

@@ -1,4 +1,5 @@
 """Property tests of the rigid-transform helpers and the symmetry sets."""
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -6,7 +7,12 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from spore_core import geometry as g
-from spore_core.objects.symmetry import SYMMETRY_CLASSES, closest_symmetric_pose, symmetry_rotations, symmetry_transforms
+from spore_core.objects.symmetry import (
+    SYMMETRY_CLASSES,
+    closest_symmetric_pose,
+    symmetry_rotations,
+    symmetry_transforms,
+)
 
 finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
 angles = arrays(np.float64, (3,), elements=st.floats(-3.1, 3.1))

@@ -1,5 +1,6 @@
 """examples/grasp_target.py: the choice on real pipeline outputs of the bundled bag, and the example run as a
 ROS process that hears refined_poses + /diagnostics and prints the grasp target."""
+
 from __future__ import annotations
 
 import copy
@@ -51,8 +52,11 @@ def test_choice_is_a_refined_plausible_object(outputs):
     for poses, diag in outputs:
         statuses = grasp.object_statuses(diag)
         target = grasp.choose_target(poses, diag)
-        ok = [i for i, s in enumerate(statuses)
-              if s["values"]["plausibility"] == "plausible" and s["values"]["refined"] == "true"]
+        ok = [
+            i
+            for i, s in enumerate(statuses)
+            if s["values"]["plausibility"] == "plausible" and s["values"]["refined"] == "true"
+        ]
         if not ok:
             assert target is None
             continue
@@ -61,8 +65,10 @@ def test_choice_is_a_refined_plausible_object(outputs):
         assert i in ok
         p = poses.poses[i].position
         np.testing.assert_allclose(target.position, [p.x, p.y, p.z])
-        dists = [np.linalg.norm([poses.poses[j].position.x, poses.poses[j].position.y, poses.poses[j].position.z])
-                 for j in ok]
+        dists = [
+            np.linalg.norm([poses.poses[j].position.x, poses.poses[j].position.y, poses.poses[j].position.z])
+            for j in ok
+        ]
         if not statuses[i]["values"]["score"]:  # unscored backend: the nearest plausible object
             assert np.isclose(np.linalg.norm(target.position), min(dists))
         # the pre-grasp point is 10 cm closer to the camera on the line of sight
@@ -105,8 +111,13 @@ def test_example_process_prints_the_grasp_target(outputs, tmp_path):
     poses, diag = next((p, d) for p, d in outputs if grasp.choose_target(p, d) is not None)
     want = grasp.choose_target(poses, diag)
     domain = pick_domain_id()
-    proc = subprocess.Popen([sys.executable, str(ROOT / "examples" / "grasp_target.py"), "--count", "1"],
-                            env=ros_env(domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "examples" / "grasp_target.py"), "--count", "1"],
+        env=ros_env(domain),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = rclpy.create_node("grasp_test_publisher", context=ctx)

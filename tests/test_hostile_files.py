@@ -4,6 +4,7 @@ to the real entry points in a child process: a clear error naming the file, and 
 Each crafted file is small on disk (a few KB to a few MB, or sparse); the child is killed as soon as its RSS passes
 the limit, so that a regression fails fast instead of exhausting the machine.
 """
+
 from __future__ import annotations
 
 import os
@@ -50,8 +51,20 @@ def run_bounded(args: list[str], log: Path, timeout_s: float = 60.0) -> tuple[in
 
 
 def _replay(bag: Path, tmp_path: Path, *extra: str) -> tuple[int, str, int]:
-    return run_bounded(["-m", "spore_ros.tools.cli", "replay", str(bag), "--out", str(tmp_path / "out.mcap"),
-                        "--backend", "init", *extra], tmp_path / "child.log")
+    return run_bounded(
+        [
+            "-m",
+            "spore_ros.tools.cli",
+            "replay",
+            str(bag),
+            "--out",
+            str(tmp_path / "out.mcap"),
+            "--backend",
+            "init",
+            *extra,
+        ],
+        tmp_path / "child.log",
+    )
 
 
 def _assert_bounded(rc: int, text: str, peak: int, path: Path, *phrases: str) -> None:
@@ -73,8 +86,9 @@ def _string(s: str) -> bytes:
 def _bomb_mcap(path: Path, compression: str, data: bytes, declared: int, crc: int = 0) -> Path:
     """An MCAP whose only chunk holds ``data`` (compressed) declaring ``declared`` bytes uncompressed."""
     header = _record(0x01, _string("ros2") + _string("hostile"))
-    chunk = _record(0x06, struct.pack("<QQQI", 0, 0, declared, crc) + _string(compression)
-                    + struct.pack("<Q", len(data)) + data)
+    chunk = _record(
+        0x06, struct.pack("<QQQI", 0, 0, declared, crc) + _string(compression) + struct.pack("<Q", len(data)) + data
+    )
     body = _MAGIC + header + chunk
     data_end = _record(0x0F, struct.pack("<I", 0))
     footer = _record(0x02, struct.pack("<QQI", 0, 0, 0))
@@ -153,10 +167,12 @@ def _frames_going_back_in_time(path: Path, n: int, size: tuple[int, int] = (320,
         for i in range(n):
             stamp = (n - i) * 1_000_000
             hdr = make_header(types, stamp, "camera_optical")
-            for role, msg in (("depth", depth_to_image(types, depth, hdr, "16UC1")),
-                              ("camera_info", K_to_camera_info(types, K, (w, h), hdr)),
-                              ("masks", labels_to_image(types, labels, hdr, "mono16")),
-                              ("initial_poses", matrices_to_pose_array(types, np.eye(4)[None], hdr))):
+            for role, msg in (
+                ("depth", depth_to_image(types, depth, hdr, "16UC1")),
+                ("camera_info", K_to_camera_info(types, K, (w, h), hdr)),
+                ("masks", labels_to_image(types, labels, hdr, "mono16")),
+                ("initial_poses", matrices_to_pose_array(types, np.eye(4)[None], hdr)),
+            ):
                 bag.write(BAG_TOPICS[role], msg, stamp)
     return path
 
@@ -180,6 +196,7 @@ def test_a_few_frames_out_of_order_are_still_read():
 def _alias_bomb(path: Path, top: str, mapping: bool = False) -> Path:
     """The classic "billion laughs": nine levels of nine aliases (``a`` .. ``i``), 9^9 leaves when expanded, in
     under 1 KB; as lists, or as mappings (keys k1 .. k9) when ``mapping``."""
+
     def level(item: str) -> str:
         return "{" + ",".join(f"k{j}: {item}" for j in range(9)) + "}" if mapping else f"[{','.join([item] * 9)}]"
 
@@ -223,9 +240,11 @@ def test_yaml_reader_limits(tmp_path):
 def _sparse_ply(path: Path, vertices: int, size: int | None = None) -> Path:
     """A binary PLY of ``vertices`` zero vertices (x y z float) and no faces, sparse on disk; its length is what
     the header declares unless ``size`` is given."""
-    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {vertices}\nproperty float x\n"
-              "property float y\nproperty float z\nelement face 0\nproperty list uchar int vertex_indices\n"
-              "end_header\n").encode()
+    header = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {vertices}\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 0\nproperty list uchar int vertex_indices\n"
+        "end_header\n"
+    ).encode()
     with open(path, "wb") as fh:
         fh.write(header)
         fh.truncate(len(header) + 12 * vertices if size is None else size)
@@ -271,7 +290,13 @@ def test_a_10_mb_mesh_of_random_overlapping_triangles_loads_within_the_bound(tmp
     ply.write_bytes(mesh.export(file_type="ply"))
     assert ply.stat().st_size <= 10 << 20
     reg = _registry_yaml(tmp_path / "objects.yaml", ply)
-    rc, text, peak = run_bounded(["-c", "import sys; from spore_core.objects.model_io import load_registry; "
-                                  f"r = load_registry({str(reg)!r}); print(len(r[1].points))"], tmp_path / "log")
+    rc, text, peak = run_bounded(
+        [
+            "-c",
+            "import sys; from spore_core.objects.model_io import load_registry; "
+            f"r = load_registry({str(reg)!r}); print(len(r[1].points))",
+        ],
+        tmp_path / "log",
+    )
     assert peak < RSS_LIMIT, f"peak RSS {peak / 2**20:.0f} MiB\n{text[-2000:]}"
     assert rc == 0 and text.strip().splitlines()[-1] == "4096", text[-2000:]

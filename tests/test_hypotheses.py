@@ -1,4 +1,5 @@
 """Multi-hypothesis refinement: the hypotheses, the scene-level choice, the wrapper and its parameter."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,15 +13,32 @@ from hypothesis import strategies as st
 from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.refine.api import InitRefiner
-from spore_core.refine.hypotheses import (HYPOTHESIS_MARGIN, MAX_HYPOTHESES, MultiHypothesisRefiner,
-                                          choose_combination, hypotheses, object_alternatives, with_hypotheses)
+from spore_core.refine.hypotheses import (
+    HYPOTHESIS_MARGIN,
+    MAX_HYPOTHESES,
+    MultiHypothesisRefiner,
+    choose_combination,
+    hypotheses,
+    object_alternatives,
+    with_hypotheses,
+)
 from spore_core.scene.plane import plane_from_param
 
-ELL = make_object_model(1, "ell", trimesh.util.concatenate([
-    trimesh.creation.box((0.12, 0.04, 0.03)),
-    trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0])]), "none", n_points=512)
-CAN = make_object_model(2, "can", trimesh.creation.cylinder(0.03, 0.1).apply_translation([0, 0, 0.05]), "cylinder",
-                        n_points=512)
+ELL = make_object_model(
+    1,
+    "ell",
+    trimesh.util.concatenate(
+        [
+            trimesh.creation.box((0.12, 0.04, 0.03)),
+            trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0]),
+        ]
+    ),
+    "none",
+    n_points=512,
+)
+CAN = make_object_model(
+    2, "can", trimesh.creation.cylinder(0.03, 0.1).apply_translation([0, 0, 0.05]), "cylinder", n_points=512
+)
 BOX = make_object_model(3, "box", trimesh.creation.box((0.16, 0.06, 0.21)), "box", n_points=512)
 BOWL = make_object_model(4, "bowl", trimesh.creation.cone(0.06, 0.05), "rotational", n_points=512)
 CLAMP = make_object_model(5, "clamp", trimesh.creation.box((0.12, 0.05, 0.02)), "front_back", n_points=512)
@@ -33,12 +51,20 @@ def _min_angle_to(R: np.ndarray, group: np.ndarray) -> float:
 
 
 @settings(max_examples=25, deadline=None)
-@given(k=st.integers(1, 8), euler=st.lists(st.floats(-3.1, 3.1), min_size=3, max_size=3),
-       t=st.lists(st.floats(-0.3, 0.3), min_size=2, max_size=2), order=st.permutations(range(len(MODELS))))
+@given(
+    k=st.integers(1, 8),
+    euler=st.lists(st.floats(-3.1, 3.1), min_size=3, max_size=3),
+    t=st.lists(st.floats(-0.3, 0.3), min_size=2, max_size=2),
+    order=st.permutations(range(len(MODELS))),
+)
 def test_hypotheses_are_rigid_distinct_up_to_symmetry_and_start_with_the_init(k, euler, t, order) -> None:
     models = [MODELS[i] for i in order]
-    T0 = np.stack([make_pose(euler_xyz_to_matrix(np.array(euler) + 0.1 * i), np.array([*t, 0.8 + 0.05 * i]))
-                   for i in range(len(models))])
+    T0 = np.stack(
+        [
+            make_pose(euler_xyz_to_matrix(np.array(euler) + 0.1 * i), np.array([*t, 0.8 + 0.05 * i]))
+            for i in range(len(models))
+        ]
+    )
     H = hypotheses(T0, models, k)
     assert H.shape == (k, len(models), 4, 4)
     np.testing.assert_array_equal(H[0], T0)  # row 0 is the init exactly (k = 1: nothing else)
@@ -195,8 +221,10 @@ def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
     frame.init_poses = init
     single = make_backend("icp", registry).refine(frame, registry)
     multi = make_backend("icp", registry, hypotheses=2).refine(frame, registry)
-    err = [pose_errors(r.poses, frame.gt_poses, frame.object_ids, registry).ad / registry[14].diameter
-           for r in (single, multi)]
+    err = [
+        pose_errors(r.poses, frame.gt_poses, frame.object_ids, registry).ad / registry[14].diameter
+        for r in (single, multi)
+    ]
     assert err[0][i] > 0.1 and err[1][i] < 0.05
     assert multi.hypothesis[i] == 1 and np.all(err[1] < 0.1)
 
@@ -233,17 +261,51 @@ def test_replay_and_eval_refine_k_hypotheses_and_name_the_method_as_the_benchmar
     from spore_ros.tools.cli import main
 
     out = tmp_path / "out.mcap"
-    assert main(["replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp", "--hypotheses", "2",
-                 "--max-frames", "1"]) == 0
+    assert (
+        main(["replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp", "--hypotheses", "2", "--max-frames", "1"])
+        == 0
+    )
     text = capsys.readouterr().out
     assert "backend icp_mh" in text and any(ln.split()[:1] == ["icp_mh"] for ln in text.splitlines())
     diags = [diagnostics_to_dicts(m.msg) for m in iter_messages(out, ["/diagnostics"])]
     assert diags and all(d[0]["values"]["backend"] == "icp_mh" for d in diags)
-    assert main(["eval", str(DEMO_BAG), "--backend", "icp", "--hypotheses", "2", "--max-frames", "1",
-                 "--overlays", "0", "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(DEMO_BAG),
+                "--backend",
+                "icp",
+                "--hypotheses",
+                "2",
+                "--max-frames",
+                "1",
+                "--overlays",
+                "0",
+                "--out",
+                str(tmp_path / "ev"),
+            ]
+        )
+        == 0
+    )
     assert set(json.loads((tmp_path / "ev" / "eval.json").read_text())["methods"]) == {"init", "icp_mh"}
-    assert main(["eval", str(DEMO_BAG), "--backend", "init", "--max-frames", "1", "--overlays", "0",
-                 "--out", str(tmp_path / "ev1")]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(DEMO_BAG),
+                "--backend",
+                "init",
+                "--max-frames",
+                "1",
+                "--overlays",
+                "0",
+                "--out",
+                str(tmp_path / "ev1"),
+            ]
+        )
+        == 0
+    )
     assert set(json.loads((tmp_path / "ev1" / "eval.json").read_text())["methods"]) == {"init"}
 
 
@@ -256,8 +318,9 @@ def test_replay_and_eval_refuse_hypothesis_counts_out_of_range(command, value, t
         main([command, str(DEMO_BAG), "--out", str(tmp_path / "o.mcap"), "--hypotheses", value])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1] == (f"spore {command}: error: argument --hypotheses: expected an integer in "
-                       f"[1, {MAX_HYPOTHESES}], got '{value}'")
+    assert err[-1] == (
+        f"spore {command}: error: argument --hypotheses: expected an integer in [1, {MAX_HYPOTHESES}], got '{value}'"
+    )
     assert not (tmp_path / "o.mcap").exists()
 
 
@@ -284,11 +347,13 @@ def test_the_hypothesis_scenes_share_the_observation_and_give_the_poses_of_separ
         def g(*a, **kw):
             calls[name] += 1
             return f(*a, **kw)
+
         return g
 
     monkeypatch.setattr(agent, "observed_normal_image", counted("normals", agent.observed_normal_image))
     monkeypatch.setattr(plane_mod, "fit_plane", counted("plane", plane_mod.fit_plane))
     import spore_core.assessment.plausibility as plaus
+
     monkeypatch.setattr(plaus, "evaluate_frame", counted("plausibility", plaus.evaluate_frame))
     multi = MultiHypothesisRefiner(base, 3).refine(frame, registry)
     assert calls == {"normals": 1, "plane": 1, "plausibility": 0}

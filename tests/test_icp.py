@@ -1,4 +1,5 @@
 """Point-to-plane ICP baseline on frames rendered here from primitive meshes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,10 +41,12 @@ def _scene(registry: ObjectRegistry, seed: int, t_err: float, r_err_deg: float) 
     """Three objects at ~0.8 m rendered at their true poses; inits perturbed by t_err metres / r_err_deg."""
     rng = np.random.default_rng(seed)
     ids = np.array([1, 2, 3])
-    gt = np.stack([
-        make_pose(axis_angle_to_matrix(rng.normal(size=3), rng.uniform(0, np.pi)), np.array([x, 0.02, 0.8]))
-        for x in (-0.15, 0.0, 0.15)
-    ])
+    gt = np.stack(
+        [
+            make_pose(axis_angle_to_matrix(rng.normal(size=3), rng.uniform(0, np.pi)), np.array([x, 0.02, 0.8]))
+            for x in (-0.15, 0.0, 0.15)
+        ]
+    )
     render = render_scene([registry[i] for i in ids], gt, K, SIZE)
     init = gt.copy()
     for k in range(len(ids)):
@@ -101,12 +104,15 @@ def test_coarse_to_fine_recovers_what_a_fine_threshold_cannot(registry, estimato
     assert np.median(after) < 0.1 * np.median(before), (before, after)
 
 
-@pytest.mark.parametrize("make", [
-    # a 3 cm error on a 9 cm object needs a first stage wider than it: 8 x 0.05 d = 3.6 cm (4 x is 1.8 cm, and
-    # then whether an object is caught depends on float noise in its visible points)
-    lambda: IcpRefiner(threshold_frac=0.05, schedule=(8.0, 4.0, 2.0, 1.0), estimator="generalized"),
-    IcpRefiner,  # the tuned default (a schedule, no centroid init), whatever the tuning chose
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        # a 3 cm error on a 9 cm object needs a first stage wider than it: 8 x 0.05 d = 3.6 cm (4 x is 1.8 cm, and
+        # then whether an object is caught depends on float noise in its visible points)
+        lambda: IcpRefiner(threshold_frac=0.05, schedule=(8.0, 4.0, 2.0, 1.0), estimator="generalized"),
+        IcpRefiner,  # the tuned default (a schedule, no centroid init), whatever the tuning chose
+    ],
+)
 def test_generalized_schedule_alone_recovers_the_same_error(registry, make):
     frame = _scene(registry, 4, t_err=0.03, r_err_deg=10.0)
     before = pose_errors(frame.init_poses, frame.gt_poses, frame.object_ids, registry).add
@@ -115,8 +121,9 @@ def test_generalized_schedule_alone_recovers_the_same_error(registry, make):
     assert result.refined_mask.all() and np.all(after < 0.2 * before), (before, after, result.notes)
 
 
-@pytest.mark.parametrize("estimator,name", [("generalized", "registration_generalized_icp"),
-                                            ("point_to_plane", "registration_icp")])
+@pytest.mark.parametrize(
+    "estimator,name", [("generalized", "registration_generalized_icp"), ("point_to_plane", "registration_icp")]
+)
 def test_schedule_is_honoured_and_an_empty_stage_is_skipped(registry, monkeypatch, estimator, name):
     frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
     reg = o3d.pipelines.registration
@@ -157,15 +164,20 @@ def test_backend_settings_loader(tmp_path):
     cfg.write_text("icp:\n  threshold_frac: 0.07\n  iterations: 12\n  visible_only: false\n")
     s = load_backend_settings(cfg)
     assert s["icp"] == IcpSettings(threshold_frac=0.07, iterations=12, visible_only=False)
-    assert (s["icp"].estimator, s["icp"].schedule, s["icp"].centroid_init) == ("generalized", (8.0, 4.0, 2.0, 1.0),
-                                                                               False)
+    assert (s["icp"].estimator, s["icp"].schedule, s["icp"].centroid_init) == (
+        "generalized",
+        (8.0, 4.0, 2.0, 1.0),
+        False,
+    )
     r = make_backend("icp", {}, settings=s["icp"], iterations=5)
     assert (r.threshold_frac, r.iterations, r.visible_only) == (0.07, 5, False)
     with pytest.raises(BackendError, match="missing.yaml"):
         load_backend_settings(tmp_path / "missing.yaml")
     both = tmp_path / "both.yaml"
-    both.write_text("icp:\n  threshold_frac: 0.2\n  estimator: point_to_plane\n  schedule: [4, 2, 1]\n"
-                    "  centroid_init: true\nicp_p2pl: {threshold_frac: 0.03, visible_only: false}\n")
+    both.write_text(
+        "icp:\n  threshold_frac: 0.2\n  estimator: point_to_plane\n  schedule: [4, 2, 1]\n"
+        "  centroid_init: true\nicp_p2pl: {threshold_frac: 0.03, visible_only: false}\n"
+    )
     best = load_backend_settings(both)["icp"]
     assert (best.estimator, best.schedule, best.centroid_init) == ("point_to_plane", (4.0, 2.0, 1.0), True)
     # icp_p2pl is the single-threshold point-to-plane setting (the paper's P2Pl-ICP row) whatever the file adds
@@ -204,11 +216,22 @@ def test_the_shipped_backend_settings_are_the_tuned_defaults():
     assert BACKENDS["spore_icp"].settings().refine == shipped["spore_icp"].refine  # the file and the registry agree
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"threshold_frac": 0.0}, {"threshold_frac": -1}, {"iterations": 0}, {"estimator": "p2p"}, {"passes": 0},
-    {"schedule": ()}, {"schedule": (2.0, 0.0)}, {"schedule": (1.0, 2.0)}, {"schedule": (4.0, float("nan"))},
-    {"schedule": (4.0, 2.0, 1.0), "iterations": 2}, {"render_stride": 0},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"threshold_frac": 0.0},
+        {"threshold_frac": -1},
+        {"iterations": 0},
+        {"estimator": "p2p"},
+        {"passes": 0},
+        {"schedule": ()},
+        {"schedule": (2.0, 0.0)},
+        {"schedule": (1.0, 2.0)},
+        {"schedule": (4.0, float("nan"))},
+        {"schedule": (4.0, 2.0, 1.0), "iterations": 2},
+        {"render_stride": 0},
+    ],
+)
 def test_bad_arguments(kwargs):
     with pytest.raises(ValueError):
         IcpRefiner(**{"threshold_frac": 0.1, **kwargs})
@@ -236,8 +259,19 @@ def test_bench_refine_end_to_end(tmp_path):
     assert set(data) == {"machine", "date", "frames", "objects", "tail", "hypotheses", "methods"}
     assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"] and data["tail"] == "default"
     assert list(data["methods"]) == ["init", "icp"]
-    keys = {"add_auc", "ad_auc", "adi_auc", "ad_recall_01d", "ad_recall_005d", "ad_recall_002d",
-            "plausible_rate", "plausible_rate_gt", "ms_per_frame", "ms_per_object", "share_ad_over_01d"}
+    keys = {
+        "add_auc",
+        "ad_auc",
+        "adi_auc",
+        "ad_recall_01d",
+        "ad_recall_005d",
+        "ad_recall_002d",
+        "plausible_rate",
+        "plausible_rate_gt",
+        "ms_per_frame",
+        "ms_per_object",
+        "share_ad_over_01d",
+    }
     for row in data["methods"].values():
         assert set(row) == keys
         assert all(0.0 <= row[k] <= 100.0 for k in keys - {"plausible_rate_gt", "ms_per_frame", "ms_per_object"})
@@ -250,7 +284,9 @@ def _rotation_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-@pytest.mark.parametrize("seed,t_err,r_err,schedule", [(0, 0.01, 5.0, (2.0, 1.0)), (4, 0.03, 10.0, (8.0, 4.0, 2.0, 1.0))])
+@pytest.mark.parametrize(
+    "seed,t_err,r_err,schedule", [(0, 0.01, 5.0, (2.0, 1.0)), (4, 0.03, 10.0, (8.0, 4.0, 2.0, 1.0))]
+)
 def test_batched_gicp_converges_and_agrees_with_the_per_object_path(registry, seed, t_err, r_err, schedule):
     frame = _scene(registry, seed, t_err=t_err, r_err_deg=r_err)
     models = [registry[int(i)] for i in frame.object_ids]
@@ -286,8 +322,11 @@ def test_batched_gicp_with_image_normals_for_the_targets_converges_like_the_radi
     after = pose_errors(T_img, frame.gt_poses, frame.object_ids, registry).add
     after_pca = pose_errors(T_pca, frame.gt_poses, frame.object_ids, registry).add
     assert np.all(after < 0.3 * before) and after.mean() < after_pca.mean() + 1e-3, (before, after, after_pca)
-    cloud = image.target_cloud(frame, models[0].id, normals=normals[frame.labels == models[0].id][
-        (frame.depth[frame.labels == models[0].id] > 0)])
+    cloud = image.target_cloud(
+        frame,
+        models[0].id,
+        normals=normals[frame.labels == models[0].id][(frame.depth[frame.labels == models[0].id] > 0)],
+    )
     n = np.asarray(cloud.normals)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
     assert np.all(np.einsum("ij,ij->i", n, np.asarray(cloud.points)) < 0)  # facing the camera
@@ -304,11 +343,14 @@ def test_a_strided_target_is_the_masks_pixels_on_every_nth_row_and_column(regist
     for obj_id, (v, u), (v1, u1) in zip(ids, icp.target_pixels(frame, ids), frame.pixels_by_id(ids)):
         every = {(a, b) for a, b in zip(v1.tolist(), u1.tolist()) if a % stride == 0 and b % stride == 0}
         assert list(zip(v.tolist(), u.tolist())) == sorted(every)  # the same pixels, in row-major order
-        np.testing.assert_array_equal(icp.target_points(frame, obj_id),
-                                      frame.points_by_id([obj_id])[0][(v1 % stride == 0) & (u1 % stride == 0)])
+        np.testing.assert_array_equal(
+            icp.target_points(frame, obj_id), frame.points_by_id([obj_id])[0][(v1 % stride == 0) & (u1 % stride == 0)]
+        )
     if stride == 1:  # the target of the unstrided default is the frame's own points, bit for bit
-        np.testing.assert_array_equal(np.asarray(icp.target_cloud(frame, ids[0]).points),
-                                      np.asarray(icp.target_cloud(frame, ids[0], frame.points_of(ids[0])).points))
+        np.testing.assert_array_equal(
+            np.asarray(icp.target_cloud(frame, ids[0]).points),
+            np.asarray(icp.target_cloud(frame, ids[0], frame.points_of(ids[0])).points),
+        )
 
 
 def test_a_strided_target_converges_like_the_full_one(registry):
@@ -359,7 +401,7 @@ def test_batched_normal_equations_match_a_direct_construction():
     update = _gauss_newton_step(p, n_s, seg, idx, targets, 3)
     A, b = np.zeros((3, 6, 6)), np.zeros((3, 6))
     for k in np.nonzero(idx >= 0)[0]:
-        Minv = np.linalg.inv(plane_covariances(n_s[k:k + 1])[0] + plane_covariances(n_t[k:k + 1])[0])
+        Minv = np.linalg.inv(plane_covariances(n_s[k : k + 1])[0] + plane_covariances(n_t[k : k + 1])[0])
         x, y, z = p[k]
         J = np.hstack([-np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]]), np.eye(3)])
         A[seg[k]] += J.T @ Minv @ J
@@ -367,8 +409,11 @@ def test_batched_normal_equations_match_a_direct_construction():
     for o in (0, 2):
         np.testing.assert_allclose(update[o], vector6_to_pose(-np.linalg.solve(A[o], b[o])[None])[0], atol=1e-12)
     np.testing.assert_array_equal(update[1], np.eye(4))
-    np.testing.assert_allclose(vector6_to_pose(np.array([[0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]]))[0],
-                               [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(
+        vector6_to_pose(np.array([[0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]]))[0],
+        [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]],
+        atol=1e-12,
+    )
 
 
 def test_strided_visible_source_is_every_other_pixel_of_the_full_rendering(registry):
@@ -395,8 +440,11 @@ def test_refining_twice_gives_the_same_bits_whatever_open3d_was_allowed(registry
     frame = _scene(registry, 0, t_err=0.01, r_err_deg=5.0)
     seen = []
     icp_call = o3d.pipelines.registration.registration_icp
-    monkeypatch.setattr(o3d.pipelines.registration, "registration_icp",
-                        lambda *a, **k: seen.append(o3d.utility.get_max_threads()) or icp_call(*a, **k))
+    monkeypatch.setattr(
+        o3d.pipelines.registration,
+        "registration_icp",
+        lambda *a, **k: seen.append(o3d.utility.get_max_threads()) or icp_call(*a, **k),
+    )
     for estimator in ("generalized", "point_to_plane"):
         o3d.utility.set_max_threads(0)  # no limit: all cores
         limit = o3d.utility.get_max_threads()
@@ -437,8 +485,24 @@ def test_bench_refine_detector_tail_reports_the_worse_shares(tmp_path):
 
     bench = _bench_refine()
     out = tmp_path / "detector.json"
-    assert bench.main(["--frames", "1", "--seed", "5", "--tail", "detector", "--methods", "init,icp_c2f",
-                       "--no-plausibility", "--out", str(out)]) == 0
+    assert (
+        bench.main(
+            [
+                "--frames",
+                "1",
+                "--seed",
+                "5",
+                "--tail",
+                "detector",
+                "--methods",
+                "init,icp_c2f",
+                "--no-plausibility",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     data = json.loads(out.read_text())
     assert data["tail"] == "detector" and data["missed_objects"] >= 0
     assert list(data["methods"]) == ["init", "icp_c2f", "init_rendered_masks", "icp_c2f_rendered_masks"]

@@ -1,4 +1,5 @@
 """Initial pose error profiles: PoseCNN-like statistics, the uniform training range, centroid rotation."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,10 +13,12 @@ from spore_core.synthesis.init_error import perturb_about_centroid, sample_init_
 from spore_core.objects.registry import make_object_model
 
 # Off-centre meshes, so that rotating about the origin and about the centroid differ.
-BOX = make_object_model(1, "box", trimesh.creation.box((0.16, 0.06, 0.21)).apply_translation([0.02, 0, 0.1]), "box",
-                        n_points=256)
-CAN = make_object_model(2, "can", trimesh.creation.cylinder(0.03, 0.1).apply_translation([0, 0, 0.05]), "cylinder",
-                        n_points=256)
+BOX = make_object_model(
+    1, "box", trimesh.creation.box((0.16, 0.06, 0.21)).apply_translation([0.02, 0, 0.1]), "box", n_points=256
+)
+CAN = make_object_model(
+    2, "can", trimesh.creation.cylinder(0.03, 0.1).apply_translation([0, 0, 0.05]), "cylinder", n_points=256
+)
 
 
 def _errors(gt: np.ndarray, init: np.ndarray, models: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -30,8 +33,10 @@ def _errors(gt: np.ndarray, init: np.ndarray, models: list) -> tuple[np.ndarray,
 
 def _scene(n: int, rng: np.random.Generator) -> tuple[np.ndarray, list]:
     models = [BOX if i % 2 else CAN for i in range(n)]
-    gt = make_pose(euler_xyz_to_matrix(rng.uniform(-np.pi, np.pi, (n, 3))),
-                   np.c_[rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.3, n)])
+    gt = make_pose(
+        euler_xyz_to_matrix(rng.uniform(-np.pi, np.pi, (n, 3))),
+        np.c_[rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.3, n)],
+    )
     return gt, models
 
 
@@ -70,15 +75,18 @@ def test_same_generator_state_same_poses_and_caps_respected() -> None:
     c = sample_init_poses(gt, models, np.random.default_rng(8))
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
-    small = sample_init_poses(gt, models, np.random.default_rng(7), profile="train", max_angle_deg=5.0,
-                              max_trans_radii=0.1)
+    small = sample_init_poses(
+        gt, models, np.random.default_rng(7), profile="train", max_angle_deg=5.0, max_trans_radii=0.1
+    )
     rot, _, d_rel = _errors(gt, small, models)
     assert rot.max() <= 5.0 + 1e-6 and d_rel.max() <= 0.1 + 1e-9
 
 
 @settings(max_examples=30, deadline=None)
-@given(angles=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
-       dt=st.lists(st.floats(-0.1, 0.1), min_size=3, max_size=3))
+@given(
+    angles=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+    dt=st.lists(st.floats(-0.1, 0.1), min_size=3, max_size=3),
+)
 def test_perturb_rotates_about_centroid(angles: list[float], dt: list[float]) -> None:
     T = make_pose(euler_xyz_to_matrix(np.array([0.3, -1.0, 2.0])), np.array([0.1, 0.0, 0.8]))
     dR = euler_xyz_to_matrix(np.array(angles))
@@ -103,9 +111,18 @@ def test_bad_input_raises() -> None:
 
 
 # An asymmetric model (an off-centre L of two boxes): every flip about its principal axes changes its geometry.
-ELL = make_object_model(3, "ell", trimesh.util.concatenate([trimesh.creation.box((0.12, 0.04, 0.03)),
-                                                            trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0])]),
-                        "none", n_points=256)
+ELL = make_object_model(
+    3,
+    "ell",
+    trimesh.util.concatenate(
+        [
+            trimesh.creation.box((0.12, 0.04, 0.03)),
+            trimesh.creation.box((0.04, 0.08, 0.03)).apply_translation([0.04, 0.06, 0]),
+        ]
+    ),
+    "none",
+    n_points=256,
+)
 
 
 def _sym_rotation_error_deg(gt: np.ndarray, init: np.ndarray, models: list) -> np.ndarray:
@@ -122,8 +139,10 @@ def test_heavy_profile_has_the_configured_share_of_large_errors() -> None:
     rng = np.random.default_rng(5)
     n = 2000
     models = [BOX if i % 2 else ELL for i in range(n)]
-    gt = make_pose(euler_xyz_to_matrix(rng.uniform(-np.pi, np.pi, (n, 3))),
-                   np.c_[rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.3, n)])
+    gt = make_pose(
+        euler_xyz_to_matrix(rng.uniform(-np.pi, np.pi, (n, 3))),
+        np.c_[rng.uniform(-0.2, 0.2, (n, 2)), rng.uniform(0.5, 1.3, n)],
+    )
     init = sample_init_poses(gt, models, np.random.default_rng(6), profile="heavy")
     rot = _sym_rotation_error_deg(gt, init, models)
     _, _, d_rel = _errors(gt, init, models)
@@ -143,15 +162,23 @@ def test_heavy_tail_frames_keep_the_scenes_and_redraw_only_the_inits() -> None:
     from spore_core.synthesis.init_error import with_init_profile
 
     gt, models = _scene(6, np.random.default_rng(9))
-    frame = Frame(depth=np.ones((4, 4), np.float32), K=YCBV_K.copy(), labels=np.zeros((4, 4), np.int32),
-                  object_ids=np.arange(1, 7), init_poses=gt.copy(), gt_poses=gt, meta={"init_source": "posecnn"})
+    frame = Frame(
+        depth=np.ones((4, 4), np.float32),
+        K=YCBV_K.copy(),
+        labels=np.zeros((4, 4), np.int32),
+        object_ids=np.arange(1, 7),
+        init_poses=gt.copy(),
+        gt_poses=gt,
+        meta={"init_source": "posecnn"},
+    )
     a, b = (with_init_profile([frame], lambda f: models, "heavy", 3)[0] for _ in range(2))
     np.testing.assert_array_equal(a.init_poses, b.init_poses)  # seeded per frame
     assert a.depth is frame.depth and a.gt_poses is frame.gt_poses and a.meta["init_source"] == "heavy"
     assert frame.meta["init_source"] == "posecnn" and not np.allclose(a.init_poses, gt)
     with pytest.raises(ValueError, match="ground truth"):
-        with_init_profile([Frame(frame.depth, frame.K, frame.labels, frame.object_ids, gt)], lambda f: models,
-                          "heavy", 3)
+        with_init_profile(
+            [Frame(frame.depth, frame.K, frame.labels, frame.object_ids, gt)], lambda f: models, "heavy", 3
+        )
 
 
 def test_detector_profile_is_mostly_along_the_viewing_ray() -> None:
@@ -170,7 +197,7 @@ def test_detector_profile_is_mostly_along_the_viewing_ray() -> None:
     c_in = np.einsum("nij,nj->ni", init[:, :3, :3], c) + init[:, :3, 3]
     ray = c_gt / np.linalg.norm(c_gt, axis=1, keepdims=True)
     along = np.abs(np.einsum("ni,ni->n", c_in - c_gt, ray))
-    across = np.sqrt(np.maximum(d ** 2 - along ** 2, 0.0))
+    across = np.sqrt(np.maximum(d**2 - along**2, 0.0))
     assert along.min() >= DETECTOR_RAY_M[0] - 1e-9 and along.max() <= DETECTOR_RAY_M[1] + 1e-9
     assert np.median(across / along) < 0.5  # mostly along the ray
     assert 0.015 <= np.median(d) <= 0.035  # 1.5-3.5 cm off, as today's RGB estimators

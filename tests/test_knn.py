@@ -1,4 +1,5 @@
 """The k-NN index (spore_core.scene.knn) returns the exact k nearest points, nearest first, as a brute force does."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +11,13 @@ from spore_core.scene.knn import KnnIndex
 
 
 @settings(max_examples=40, deadline=None)
-@given(n=st.integers(1, 300), q=st.integers(0, 50), k=st.integers(1, 12), seed=st.integers(0, 2**31 - 1),
-       scale=st.sampled_from([1e-3, 0.1, 10.0]))
+@given(
+    n=st.integers(1, 300),
+    q=st.integers(0, 50),
+    k=st.integers(1, 12),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.sampled_from([1e-3, 0.1, 10.0]),
+)
 def test_knn_matches_brute_force(n: int, q: int, k: int, seed: int, scale: float) -> None:
     rng = np.random.default_rng(seed)
     pts, x = rng.normal(size=(n, 3)) * scale, rng.normal(size=(q, 3)) * scale

@@ -6,6 +6,7 @@ the part of their API it uses (actions, substitutions, launch_ros.actions.Node w
 rules), its description is "launched" by visiting its entities in order, and the command it would run is then
 run for real: the installed ``refiner`` console script with the shipped params file and Fast DDS profile.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -67,9 +68,17 @@ class LaunchDescription(_Entity):
 
 
 def _stub_modules() -> dict[str, types.ModuleType]:
-    mods = {name: types.ModuleType(name) for name in (
-        "launch", "launch.actions", "launch.substitutions", "launch_ros", "launch_ros.actions",
-        "launch_ros.substitutions")}
+    mods = {
+        name: types.ModuleType(name)
+        for name in (
+            "launch",
+            "launch.actions",
+            "launch.substitutions",
+            "launch_ros",
+            "launch_ros.actions",
+            "launch_ros.substitutions",
+        )
+    }
     mods["launch"].LaunchDescription = LaunchDescription
     for name in ("DeclareLaunchArgument", "OpaqueFunction", "SetEnvironmentVariable"):
         setattr(mods["launch.actions"], name, type(name, (_Entity,), {}))
@@ -140,7 +149,11 @@ def test_launch_declares_its_arguments_with_defaults(description):
     defaults = {name: perform(kw["default_value"], ctx) for name, kw in declared.items()}
     assert defaults["params_file"] == str(ROOT / "config" / "refiner.yaml")
     assert (defaults["backend"], defaults["registry"], defaults["namespace"], defaults["fastdds_profile"]) == (
-        "spore_icp", "ycbv", "", "")
+        "spore_icp",
+        "ycbv",
+        "",
+        "",
+    )
     assert all(defaults[t] == t for t in INPUTS)  # remap with depth:=/camera/...
 
 
@@ -161,12 +174,15 @@ def test_the_command_is_the_installed_refiner_with_the_shipped_params_and_fastdd
     assert re.search(r'"console_scripts".*"refiner = spore_ros\.node\.refiner:main"', setup, re.S)
 
 
-@pytest.mark.parametrize("environ,argument,want", [
-    ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/mine.xml"}, "", None),  # the user's own profile stays
-    ({"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}, "", None),  # so do their builtin transports
-    ({}, "/other.xml", "/other.xml"),  # the argument names another
-    ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/mine.xml"}, "none", ""),  # 'none': empty, Fast DDS's defaults
-])
+@pytest.mark.parametrize(
+    "environ,argument,want",
+    [
+        ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/mine.xml"}, "", None),  # the user's own profile stays
+        ({"FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}, "", None),  # so do their builtin transports
+        ({}, "/other.xml", "/other.xml"),  # the argument names another
+        ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/mine.xml"}, "none", ""),  # 'none': empty, Fast DDS's defaults
+    ],
+)
 def test_fastdds_profile_argument_and_the_users_environment(description, monkeypatch, environ, argument, want):
     env = _clean_env()
     for var in PROFILE_VARS:
@@ -186,8 +202,9 @@ def test_the_launched_command_starts_the_node_with_the_profile(description, monk
     for var in PROFILE_VARS:
         monkeypatch.delenv(var, raising=False)
     domain = pick_domain_id()
-    cmd, env = launch(description, {"backend": "init"}, {k: v for k, v in ros_env(domain).items()
-                                                         if k not in PROFILE_VARS})
+    cmd, env = launch(
+        description, {"backend": "init"}, {k: v for k, v in ros_env(domain).items() if k not in PROFILE_VARS}
+    )
     proc = RefinerProcess(tmp_path / "launched.log", env, [], cmd=cmd)
     try:
         proc.wait_log(r"subscribed /depth", 90)

@@ -1,4 +1,5 @@
 """Pose-error metrics against hand-computed cases and their invariants."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -234,8 +235,13 @@ def test_summarize_bop_recalls_class_mean_and_pooled(box_model, plain_model):
     reg = ObjectRegistry()
     reg.add(box_model)
     reg.add(plain_model)
-    T_gt = np.stack([_pose((0, 0, 1), 0.1, (0, 0, 0.8)), _pose((0, 0, 1), 0.3, (0.05, 0, 0.9)),
-                     _pose((1, 0, 0), 0.2, (0.1, 0, 0.9))])
+    T_gt = np.stack(
+        [
+            _pose((0, 0, 1), 0.1, (0, 0, 0.8)),
+            _pose((0, 0, 1), 0.3, (0.05, 0, 0.9)),
+            _pose((1, 0, 0), 0.2, (0.1, 0, 0.9)),
+        ]
+    )
     T_est = T_gt.copy()
     T_est[0, :3, 3] += (0.0, 0.008, 0.0)  # box, d = |(.10, .06, .03)| = 12.04 cm: 0.066 d passes 9 of 10
     T_est[2, :3, 3] += (0.0, 0.0, 0.02)  # plain, d = |(.08, .05, .02)| = 9.64 cm: 0.207 d passes 6 of 10
@@ -269,6 +275,8 @@ def test_mssd_mspd_equal_the_brute_force_minimum_over_symmetries(axis, angle, dt
         return (p @ K_VGA.T)[:, :2] / (p @ K_VGA.T)[:, 2:]
 
     assert mssd(T_est, T_gt, vertices, model.symmetries) == pytest.approx(
-        min(np.linalg.norm(p_est - p, axis=1).max() for p in p_sym), rel=1e-12)
+        min(np.linalg.norm(p_est - p, axis=1).max() for p in p_sym), rel=1e-12
+    )
     assert mspd(T_est, T_gt, vertices, model.symmetries, K_VGA) == pytest.approx(
-        min(np.linalg.norm(uv(p_est) - uv(p), axis=1).max() for p in p_sym), rel=1e-12)
+        min(np.linalg.norm(uv(p_est) - uv(p), axis=1).max() for p in p_sym), rel=1e-12
+    )

@@ -1,4 +1,5 @@
 """BOP / YCB-Video / YAML model loading and BOP export."""
+
 from __future__ import annotations
 
 import json
@@ -131,8 +132,9 @@ def test_bop_continuous_symmetry_rotates_about_the_offset(tmp_path):
 )
 @settings(max_examples=40, deadline=None)
 def test_bop_continuous_transforms_are_rigid_and_fix_the_axis(axis, offset, step):
-    Ts = bop_symmetry_transforms({"symmetries_continuous": [{"axis": list(axis), "offset": list(offset)}]},
-                                 scale=1e-3, step_deg=step)
+    Ts = bop_symmetry_transforms(
+        {"symmetries_continuous": [{"axis": list(axis), "offset": list(offset)}]}, scale=1e-3, step_deg=step
+    )
     assert len(Ts) == round(360 / step)
     assert np.allclose(Ts[0], np.eye(4))
     R = Ts[:, :3, :3]
@@ -163,7 +165,9 @@ def test_ycbv_loader_textured_obj_and_points_only(tmp_path):
     # a textured OBJ whose every triangle corner has its own UV (seams everywhere): must still load as a volume
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in box.vertices]
     lines += [f"vt {u:.4f} {u * 0.5:.4f}" for u in np.linspace(0.0, 1.0, 36)]
-    lines += ["f " + " ".join(f"{v + 1}/{3 * k + c + 1}" for c, v in enumerate(face)) for k, face in enumerate(box.faces)]
+    lines += [
+        "f " + " ".join(f"{v + 1}/{3 * k + c + 1}" for c, v in enumerate(face)) for k, face in enumerate(box.faces)
+    ]
     (tmp_path / "003_cracker_box").mkdir()
     (tmp_path / "003_cracker_box" / "textured.obj").write_text("\n".join(lines) + "\n")
     # an egg-like closed surface known only through a point sample (metres), as points.xyz
@@ -217,8 +221,14 @@ def test_mesh_from_points_is_byte_identical_in_other_processes_and_thread_settin
     for k, (omp, hash_seed, o3d_threads) in enumerate([("1", "1", 1), ("2", "987", 0)]):
         env = dict(os.environ, OMP_NUM_THREADS=omp, MKL_NUM_THREADS=omp, PYTHONHASHSEED=hash_seed)
         out = tmp_path / f"mesh{k}.npz"
-        done = subprocess.run([sys.executable, "-c", MESH_IN_A_PROCESS, str(tmp_path / "points.npy"), str(out),
-                               str(o3d_threads)], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+        done = subprocess.run(
+            [sys.executable, "-c", MESH_IN_A_PROCESS, str(tmp_path / "points.npy"), str(out), str(o3d_threads)],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr[-2000:]
         meshes.append(np.load(out))
     a, b = meshes
@@ -294,12 +304,24 @@ GOOD = "  - {id: 1, name: a, mesh: meshes/box.stl, units: mm}\n"
 @pytest.mark.parametrize(
     "entries,message",
     [
-        (GOOD + "  - {id: 2, name: b, mesh: meshes/nope.ply, units: mm}\n", r"objects\[1\] \(id 2\): mesh file .*nope.ply does not exist"),
+        (
+            GOOD + "  - {id: 2, name: b, mesh: meshes/nope.ply, units: mm}\n",
+            r"objects\[1\] \(id 2\): mesh file .*nope.ply does not exist",
+        ),
         (GOOD + "  - {id: 1, name: b, mesh: meshes/box.stl, units: mm}\n", r"objects\[1\] \(id 1\): duplicate id 1"),
-        (GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl, units: mm, symmetry: sphere}\n", r"objects\[1\] \(id 2\): unknown symmetry 'sphere'"),
+        (
+            GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl, units: mm, symmetry: sphere}\n",
+            r"objects\[1\] \(id 2\): unknown symmetry 'sphere'",
+        ),
         (GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl}\n", r"objects\[1\]: missing required key\(s\) \['units'\]"),
-        (GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl, units: cm}\n", r"objects\[1\] \(id 2\): units must be one of"),
-        (GOOD + "  - {id: 0, name: b, mesh: meshes/box.stl, units: m}\n", r"objects\[1\]: id must be a positive integer"),
+        (
+            GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl, units: cm}\n",
+            r"objects\[1\] \(id 2\): units must be one of",
+        ),
+        (
+            GOOD + "  - {id: 0, name: b, mesh: meshes/box.stl, units: m}\n",
+            r"objects\[1\]: id must be a positive integer",
+        ),
         (GOOD + "  - {id: 2, name: b, mesh: meshes/box.stl, units: m, colour: red}\n", r"objects\[1\]: unknown key"),
         (GOOD + "  - just a string\n", r"objects\[1\]: expected a mapping"),
     ],

@@ -1,4 +1,5 @@
 """msg_bridge: exact round trips on rclpy and rosbags messages, byte-level checks, every bad-input error."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -77,8 +78,13 @@ def test_depth_32fc1_round_trip_exact(types, shape, padding, big, seed):
 
 @pytest.mark.parametrize("types", TYPES, ids=IDS)
 @FAST
-@given(shape=image_shape, padding=st.integers(0, 5), big=st.booleans(), seed=st.integers(0, 2**31),
-       encoding=st.sampled_from(sorted(LABEL_ENCODINGS)))
+@given(
+    shape=image_shape,
+    padding=st.integers(0, 5),
+    big=st.booleans(),
+    seed=st.integers(0, 2**31),
+    encoding=st.sampled_from(sorted(LABEL_ENCODINGS)),
+)
 def test_labels_round_trip_exact(types, shape, padding, big, seed, encoding):
     top = 255 if LABEL_ENCODINGS[encoding].itemsize == 1 else 70000 if encoding == "32SC1" else 65535
     labels = np.random.default_rng(seed).integers(0, top + 1, shape)
@@ -103,8 +109,16 @@ def test_hand_built_big_endian_and_padded_image_decodes(types):
     # bytes written independently of the encoder: rows of 2 big-endian uint16 + 3 padding bytes
     values = np.array([[1000, 258], [65535, 0]], dtype=">u2")
     rows = [values[r].tobytes() + b"\xaa\xbb\xcc" for r in range(2)]
-    msg = types.new("sensor_msgs/msg/Image", header=header(types), height=2, width=2, encoding="16UC1",
-                    is_bigendian=1, step=7, data=types.uint8_array(b"".join(rows)))
+    msg = types.new(
+        "sensor_msgs/msg/Image",
+        header=header(types),
+        height=2,
+        width=2,
+        encoding="16UC1",
+        is_bigendian=1,
+        step=7,
+        data=types.uint8_array(b"".join(rows)),
+    )
     np.testing.assert_allclose(image_to_depth(msg), [[1.0, 0.258], [65.535, 0.0]], rtol=1e-6)
     msg.encoding = "mono16"
     np.testing.assert_array_equal(image_to_labels(msg), [[1000, 258], [65535, 0]])
@@ -114,14 +128,29 @@ def test_hand_built_big_endian_and_padded_image_decodes(types):
 def test_32fc1_nan_inf_negative_mean_no_measurement(types):
     raw = np.array([[np.nan, np.inf, -np.inf], [-1.0, 0.0, 0.75]], dtype=np.float32)
     data = raw.astype("<f4").tobytes()
-    msg = types.new("sensor_msgs/msg/Image", header=header(types), height=2, width=3, encoding="32FC1",
-                    is_bigendian=0, step=12, data=types.uint8_array(data))
+    msg = types.new(
+        "sensor_msgs/msg/Image",
+        header=header(types),
+        height=2,
+        width=3,
+        encoding="32FC1",
+        is_bigendian=0,
+        step=12,
+        data=types.uint8_array(data),
+    )
     np.testing.assert_array_equal(image_to_depth(msg), [[0, 0, 0], [0, 0, 0.75]])
 
 
 def _raw_image(types, **over):
-    fields = dict(header=header(types), height=2, width=3, encoding="16UC1", is_bigendian=0, step=6,
-                  data=types.uint8_array(bytes(12)))
+    fields = dict(
+        header=header(types),
+        height=2,
+        width=3,
+        encoding="16UC1",
+        is_bigendian=0,
+        step=6,
+        data=types.uint8_array(bytes(12)),
+    )
     fields.update(over)
     return types.new("sensor_msgs/msg/Image", **fields)
 
@@ -224,11 +253,18 @@ unit3 = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 
 
 @pytest.mark.parametrize("types", TYPES, ids=IDS)
 @FAST
-@given(axes=st.lists(unit3, min_size=0, max_size=5), angle=st.floats(0, np.pi),
-       t=st.tuples(*[st.floats(-3, 3)] * 3))
+@given(axes=st.lists(unit3, min_size=0, max_size=5), angle=st.floats(0, np.pi), t=st.tuples(*[st.floats(-3, 3)] * 3))
 def test_pose_array_round_trip(types, axes, angle, t):
-    T = np.stack([make_pose(axis_angle_to_matrix(np.array(a), angle * (i + 1) / 5), np.array(t) * i)
-                  for i, a in enumerate(axes)]) if axes else np.zeros((0, 4, 4))
+    T = (
+        np.stack(
+            [
+                make_pose(axis_angle_to_matrix(np.array(a), angle * (i + 1) / 5), np.array(t) * i)
+                for i, a in enumerate(axes)
+            ]
+        )
+        if axes
+        else np.zeros((0, 4, 4))
+    )
     msg = matrices_to_pose_array(types, T, header(types))
     if types is ROSBAGS:
         msg = cdr_round_trip(msg, "geometry_msgs/msg/PoseArray")
@@ -242,11 +278,13 @@ def _pose_array(types, quats, positions=None):
     poses = []
     for i, q in enumerate(quats):
         p = positions[i] if positions is not None else (0.0, 0.0, 1.0)
-        poses.append(types.new(
-            "geometry_msgs/msg/Pose",
-            position=types.new("geometry_msgs/msg/Point", x=p[0], y=p[1], z=p[2]),
-            orientation=types.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]),
-        ))
+        poses.append(
+            types.new(
+                "geometry_msgs/msg/Pose",
+                position=types.new("geometry_msgs/msg/Point", x=p[0], y=p[1], z=p[2]),
+                orientation=types.new("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]),
+            )
+        )
     return types.new("geometry_msgs/msg/PoseArray", header=header(types), poses=poses)
 
 
@@ -271,8 +309,9 @@ def test_slightly_off_unit_quaternion_is_normalised(types):
     ],
 )
 def test_bad_poses_name_the_index(types, quat, position, code):
-    msg = _pose_array(types, [(0, 0, 0, 1), (0, 0, 0, 1), quat],
-                      None if position is None else [(0, 0, 1), (0, 0, 1), position])
+    msg = _pose_array(
+        types, [(0, 0, 0, 1), (0, 0, 0, 1), quat], None if position is None else [(0, 0, 1), (0, 0, 1), position]
+    )
     with pytest.raises(PoseError, match="pose 2") as info:
         pose_array_to_matrices(msg)
     assert info.value.code == code and info.value.index == 2
@@ -310,8 +349,9 @@ OBJECTS = [
 
 @pytest.mark.parametrize("types", TYPES, ids=IDS)
 def test_diagnostics_round_trip(types):
-    msg = build_diagnostics(types, header(types), OBJECTS, "spore_refiner", WARN, "2 objects",
-                            {"frames_in": 3, "backend": "icp"})
+    msg = build_diagnostics(
+        types, header(types), OBJECTS, "spore_refiner", WARN, "2 objects", {"frames_in": 3, "backend": "icp"}
+    )
     if types is ROSBAGS:
         msg = cdr_round_trip(msg, "diagnostic_msgs/msg/DiagnosticArray")
     d = diagnostics_to_dicts(msg)
@@ -353,8 +393,11 @@ def test_decimate_keeps_a_real_mesh_under_the_budget():
 def test_markers_delete_all_first_coloured_by_status(types):
     T = make_pose(np.eye(3), np.array([0.1, 0.0, 0.8]))
     tri = np.random.default_rng(0).normal(size=(4, 3, 3))
-    objs = [ObjectMarker(3, T, "plausible", triangles=tri), ObjectMarker(7, T, "intersecting", points=tri[0]),
-            ObjectMarker(9, T, "no-such-status", points=tri[1])]
+    objs = [
+        ObjectMarker(3, T, "plausible", triangles=tri),
+        ObjectMarker(7, T, "intersecting", points=tri[0]),
+        ObjectMarker(9, T, "no-such-status", points=tri[1]),
+    ]
     msg = build_markers(types, header(types), objs)
     if types is ROSBAGS:
         msg = cdr_round_trip(msg, "visualization_msgs/msg/MarkerArray")
@@ -404,8 +447,11 @@ def test_a_detection_alone_decodes_and_its_faults_name_the_reason_and_stamp():
     assert stamp == 1_700_000_000_123_456_789 and ids.tolist() == [3, 7] and T.shape == (2, 4, 4)
     np.testing.assert_array_equal(got, labels)
     assert detection_from_messages(mask, poses, "")[2].tolist() == [3, 7]  # no depth frame_id: any is accepted
-    for args, reason in (((mask, poses, "other_cam"), "frame_mismatch"), ((mask, None, "cam"), "missing_poses"),
-                         ((mask, _pose_array(types, [(0.0, 0.0, 0.0, 1.0)]), "cam"), "pose_count_mismatch")):
+    for args, reason in (
+        ((mask, poses, "other_cam"), "frame_mismatch"),
+        ((mask, None, "cam"), "missing_poses"),
+        ((mask, _pose_array(types, [(0.0, 0.0, 0.0, 1.0)]), "cam"), "pose_count_mismatch"),
+    ):
         with pytest.raises(FrameError) as err:
             detection_from_messages(*args)
         assert err.value.reason == reason

@@ -4,6 +4,7 @@ isolated LOCALHOST graph, fed the bundled bag's frames by an in-test publisher.
 One node process serves the whole module (start-up costs seconds); tests run in file order and use strictly
 increasing stamps (:func:`next_stamp`) so that each one starts from a synchroniser in a known state.
 """
+
 from __future__ import annotations
 
 import copy
@@ -16,8 +17,19 @@ import yaml
 
 from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
-    NODE_NAME, ROOT, Harness, RefinerProcess, bag_frames, frame_msgs, now_ns, pick_domain_id, refiner_session,
-    ros_env, run_refiner, set_stamp, stamp_ns,
+    NODE_NAME,
+    ROOT,
+    Harness,
+    RefinerProcess,
+    bag_frames,
+    frame_msgs,
+    now_ns,
+    pick_domain_id,
+    refiner_session,
+    ros_env,
+    run_refiner,
+    set_stamp,
+    stamp_ns,
 )
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
@@ -45,11 +57,23 @@ def ros(tmp_path_factory, frames):
     age limit (the tests use the bag's 2023 stamps) and a reliable camera_info subscription (the QoS-mismatch
     test offers it a best-effort publisher); the other inputs keep the default, best effort."""
     h, w = int(frames[0].depth.height), int(frames[0].depth.width)
-    with refiner_session(tmp_path_factory.mktemp("node"), [
-        "-p", "refiner.backend:=icp", "-p", f"limits.max_pixels:={h * w}", "-p", "diagnostics.period_s:=0.2",
-        "-p", "watchdog.timeout_s:=2.0", "-p", "sync.max_input_age_s:=0.0",
-        "-p", "qos.camera_info.reliability:=reliable",
-    ]) as session:
+    with refiner_session(
+        tmp_path_factory.mktemp("node"),
+        [
+            "-p",
+            "refiner.backend:=icp",
+            "-p",
+            f"limits.max_pixels:={h * w}",
+            "-p",
+            "diagnostics.period_s:=0.2",
+            "-p",
+            "watchdog.timeout_s:=2.0",
+            "-p",
+            "sync.max_input_age_s:=0.0",
+            "-p",
+            "qos.camera_info.reliability:=reliable",
+        ],
+    ) as session:
         yield session
 
 
@@ -115,8 +139,10 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
         for obj_id, a, b, g in zip(ids, T_init, T_ref, T_gt):
             err_init.append(ad(a, g, registry[obj_id]))
             err_ref.append(ad(b, g, registry[obj_id]))
-    print(f"mean AD over {len(err_init)} objects: init {1e3 * np.mean(err_init):.1f} mm -> "
-          f"refined {1e3 * np.mean(err_ref):.1f} mm")
+    print(
+        f"mean AD over {len(err_init)} objects: init {1e3 * np.mean(err_init):.1f} mm -> "
+        f"refined {1e3 * np.mean(err_ref):.1f} mm"
+    )
     assert np.mean(err_ref) < np.mean(err_init)
     vals = harness.wait_counter("frames_refined", n_before + len(frames), 10)
     assert int(vals["frames_rejected"]) == rejected_before
@@ -125,9 +151,19 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
 def test_node_status_reports_rate_latency_and_counts(ros):
     harness, _ = ros
     vals = harness.node_values()
-    for key in ("input_rate_hz", "latency_ms_mean", "frames_in", "frames_refined", "frames_rejected",
-                "frames_replaced", "dropped.depth", "silent_inputs", "stamp_latency_ms_p50", "stamp_latency_ms_p99",
-                "frames_late"):
+    for key in (
+        "input_rate_hz",
+        "latency_ms_mean",
+        "frames_in",
+        "frames_refined",
+        "frames_rejected",
+        "frames_replaced",
+        "dropped.depth",
+        "silent_inputs",
+        "stamp_latency_ms_p50",
+        "stamp_latency_ms_p99",
+        "frames_late",
+    ):
         assert key in vals, key
     assert float(vals["latency_ms_mean"]) > 0
     # the bag's stamps are years old: what a user would see as stamp-to-publish latency says so
@@ -136,8 +172,9 @@ def test_node_status_reports_rate_latency_and_counts(ros):
 
 def _mask_ids(msgs) -> np.ndarray:
     m = msgs["masks"]
-    dt = np.dtype(np.uint8 if m.encoding in ("mono8", "8UC1") else np.uint16 if m.encoding in ("mono16", "16UC1")
-                  else np.int32)
+    dt = np.dtype(
+        np.uint8 if m.encoding in ("mono8", "8UC1") else np.uint16 if m.encoding in ("mono16", "16UC1") else np.int32
+    )
     dt = dt.newbyteorder(">" if m.is_bigendian else "<")
     return np.frombuffer(bytes(m.data), dt).reshape(m.height, -1)[:, : m.width]
 
@@ -275,16 +312,18 @@ def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(
     bf = frames[0]
     n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
     harness.publish(frame_msgs(bf))
-    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S,
-                 "the looped frame")
+    harness.wait(
+        lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S, "the looped frame"
+    )
 
     def balanced():
         v = harness.node_values()
         return v if int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"]) else None
 
     vals = harness.wait(balanced, 10, "every frame, stray or real, refined or rejected")
-    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, \
-        str(sorted(k for k in vals if k.startswith("rejected.")))
+    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, str(
+        sorted(k for k in vals if k.startswith("rejected."))
+    )
 
 
 def test_stamp_out_of_order_is_reported(ros, frames):
@@ -353,8 +392,15 @@ def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames)
     before = harness.wait(lambda: (v := harness.node_values()) and "received.depth" in v and v, 10, "a node status")
     stamp = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), stamp)
-    vals = harness.wait(lambda: (v := harness.node_values()) and int(v["received.initial_poses"]) >
-                        int(before["received.initial_poses"]) and v, 10, "received counts after a frame")
+    vals = harness.wait(
+        lambda: (
+            (v := harness.node_values())
+            and int(v["received.initial_poses"]) > int(before["received.initial_poses"])
+            and v
+        ),
+        10,
+        "received counts after a frame",
+    )
     assert vals["worker"] == "process"
     pid = int(vals["worker_pid"])
     assert pid > 0 and pid != proc.proc.pid  # the pipeline is not in the node process
@@ -370,8 +416,9 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
     harness, proc = ros
     ok_stamp = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), ok_stamp)  # the worker's pipeline has refined at least this one
-    ok_before = int(harness.wait(lambda: harness.frame_diagnostics(ok_stamp), 10, "its diagnostics")[0]["values"]
-                    ["frames_ok"])
+    ok_before = int(
+        harness.wait(lambda: harness.frame_diagnostics(ok_stamp), 10, "its diagnostics")[0]["values"]["frames_ok"]
+    )
     vals = harness.node_values()
     pid, deaths, starts = int(vals["worker_pid"]), int(vals["worker_deaths"]), int(vals["worker_starts"])
     died = int(vals.get("rejected.worker_died", 0))
@@ -381,8 +428,13 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
     time.sleep(0.3)  # the frame is in the worker now (ICP takes about a second)
     os.kill(pid, signal.SIGKILL)
     harness.publish(set_stamp(frame_msgs(frames[0]), next_stamp(frames)))  # finds the worker dead if stamp was done
-    after = harness.wait(lambda: (v := harness.node_values()) and int(v["worker_deaths"]) > deaths
-                         and int(v["worker_starts"]) > starts and v, 90, "the death counted and a new worker")
+    after = harness.wait(
+        lambda: (
+            (v := harness.node_values()) and int(v["worker_deaths"]) > deaths and int(v["worker_starts"]) > starts and v
+        ),
+        90,
+        "the death counted and a new worker",
+    )
     assert int(after["worker_deaths"]) == deaths + 1
     assert int(after["worker_pid"]) != pid
 
@@ -417,8 +469,9 @@ def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     try:
         proc.wait_log(r"incompatible QoS on input 'camera_info'.*RELIABILITY", 30)
         vals = harness.wait_counter("frames_in", 0, 1)
-        harness.wait(lambda: "qos_incompatible.camera_info" in harness.node_values(), 10,
-                     "qos_incompatible on /diagnostics")
+        harness.wait(
+            lambda: "qos_incompatible.camera_info" in harness.node_values(), 10, "qos_incompatible on /diagnostics"
+        )
     finally:
         harness.node.destroy_publisher(pub)
     assert vals
@@ -428,8 +481,11 @@ def test_watchdog_names_silent_inputs(ros):
     _, proc = ros
     # nothing has been published for a while: the watchdog (timeout 2 s here) names the inputs, but not
     # camera_info, which with sync.camera_info: latest may be published once (latched) and never again
-    m = proc.wait_log(r"inputs without messages: .*'/depth' silent for [0-9.]+ s since the last one: "
-                      r"(\d+) publisher\(s\)[^\n]*", 30)
+    m = proc.wait_log(
+        r"inputs without messages: .*'/depth' silent for [0-9.]+ s since the last one: "
+        r"(\d+) publisher\(s\)[^\n]*",
+        30,
+    )
     assert int(m.group(1)) >= 1 and "/camera_info" not in m.group(0)
 
 
@@ -441,8 +497,11 @@ def test_looped_replay_resets_and_keeps_refining(ros, frames):
     msgs = frame_msgs(bf)  # the bag's first stamp again: far behind everything sent so far
     n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
     harness.publish(msgs)
-    harness.wait(lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S,
-                 "the looped frame refined again")
+    harness.wait(
+        lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n,
+        RESULT_TIMEOUT_S,
+        "the looped frame refined again",
+    )
     harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, 10, "the reset counted")
 
 
@@ -460,17 +519,20 @@ def test_config_file_matches_parameter_table():
     params_from_values(flat)  # and they validate
 
 
-@pytest.mark.parametrize("values,match", [
-    ({"refiner.backend": "magic"}, "refiner.backend"),
-    ({"sync.queue_size": 0}, r"sync.queue_size must be in \[1"),
-    ({"sync.slop_s": "fast"}, "sync.slop_s must be float"),
-    ({"sync.slop_s": 0.5, "sync.reset_backwards_s": 0.1}, "reset_backwards_s"),
-    ({"qos.depth.reliability": "sometimes"}, "qos.depth.reliability"),
-    ({"sync.camera_info": "sometimes"}, "sync.camera_info"),
-    ({"sync.max_input_age_s": -1.0}, "sync.max_input_age_s"),
-    ({"objects.registry": " "}, "objects.registry"),
-    ({"no.such": 1}, "unknown parameter"),
-])
+@pytest.mark.parametrize(
+    "values,match",
+    [
+        ({"refiner.backend": "magic"}, "refiner.backend"),
+        ({"sync.queue_size": 0}, r"sync.queue_size must be in \[1"),
+        ({"sync.slop_s": "fast"}, "sync.slop_s must be float"),
+        ({"sync.slop_s": 0.5, "sync.reset_backwards_s": 0.1}, "reset_backwards_s"),
+        ({"qos.depth.reliability": "sometimes"}, "qos.depth.reliability"),
+        ({"sync.camera_info": "sometimes"}, "sync.camera_info"),
+        ({"sync.max_input_age_s": -1.0}, "sync.max_input_age_s"),
+        ({"objects.registry": " "}, "objects.registry"),
+        ({"no.such": 1}, "unknown parameter"),
+    ],
+)
 def test_bad_parameters_are_rejected_with_the_name(values, match):
     with pytest.raises(ValueError, match=match):
         params_from_values(values)
@@ -485,11 +547,16 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
 
     domain = pick_domain_id()
     harness = Harness(domain)
-    proc = RefinerProcess(tmp_path / "defaults.log", ros_env(domain),
-                          ["-p", "refiner.backend:=init", "-p", "refiner.worker:=thread",
-                           "-p", "diagnostics.period_s:=0.2"])
-    best_effort = {r: harness.node.create_publisher(type(m), r, make_qos("best_effort", 5))
-                   for r, m in frame_msgs(frames[0]).items() if r in harness.pubs}
+    proc = RefinerProcess(
+        tmp_path / "defaults.log",
+        ros_env(domain),
+        ["-p", "refiner.backend:=init", "-p", "refiner.worker:=thread", "-p", "diagnostics.period_s:=0.2"],
+    )
+    best_effort = {
+        r: harness.node.create_publisher(type(m), r, make_qos("best_effort", 5))
+        for r, m in frame_msgs(frames[0]).items()
+        if r in harness.pubs
+    }
     try:
         proc.wait_log(r"\(worker: thread\)", 90)
         harness.wait_connected(30)
@@ -504,8 +571,9 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
 
         publish_until(harness, reliable_frame, "the reliable frame")
         publish_until(harness, best_effort_frame, "the best-effort frame")
-        last = publish_until(harness, lambda t: reliable_frame(t, ("depth", "masks", "initial_poses")),
-                             "the frame without camera_info")  # camera_info: the latest one
+        last = publish_until(
+            harness, lambda t: reliable_frame(t, ("depth", "masks", "initial_poses")), "the frame without camera_info"
+        )  # camera_info: the latest one
 
         # the loop, right after: backwards by more than reset_backwards_s (1 s), yet not stale (under 5 s old)
         refine((harness, proc), frame_msgs(frames[0]), last - 3_000_000_000)
@@ -514,8 +582,9 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         vals = harness.wait_counter("rejected.stale", 1, 30)
         harness.wait(lambda: int(harness.node_values().get("lost.masks.stale", 0)) >= 1, 10, "lost.masks.stale")
         assert vals["last_rejection.reason"] == "stale" and "sync.max_input_age_s" in vals["last_rejection.detail"]
-        vals = harness.wait(lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10,
-                            "four frames counted")
+        vals = harness.wait(
+            lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10, "four frames counted"
+        )
         assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
         assert int(vals["worker_starts"]) == 0 and int(vals["sync_resets"]) >= 1
         assert int(vals["frames_in"]) == int(vals["frames_refined"]) + int(vals["frames_rejected"])
@@ -542,28 +611,34 @@ def _params_file(tmp_path, text: str):
     return path
 
 
-@pytest.mark.parametrize("case", ["typo in a params file", "wrong-typed -p over the default file",
-                                  "wrong-typed value in a params file"])
+@pytest.mark.parametrize(
+    "case", ["typo in a params file", "wrong-typed -p over the default file", "wrong-typed value in a params file"]
+)
 def test_unknown_or_wrong_typed_parameters_stop_the_node_naming_them(tmp_path, case):
     if case == "typo in a params file":
         args, name = ["--params-file", str(_params_file(tmp_path, "    sync:\n      slop_sec: 0.1\n"))], "slop_sec"
     elif case == "wrong-typed -p over the default file":  # rcl alone drops this -p without a word
         args, name = ["-p", "sync.slop_s:=fast"], "sync.slop_s"
     else:
-        args, name = ["--params-file", str(_params_file(tmp_path, "    limits:\n      max_objects: many\n"))], \
-            "limits.max_objects"
+        args, name = (
+            ["--params-file", str(_params_file(tmp_path, "    limits:\n      max_objects: many\n"))],
+            "limits.max_objects",
+        )
     res = run_refiner(ros_env(pick_domain_id()), ["-p", "refiner.backend:=init", *args])
     assert res.returncode == 2, res.stdout + res.stderr
     assert name in res.stderr and "cannot start" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
 
 
-@pytest.mark.parametrize("given,problem", [
-    ({"sync.slop_sec": 0.1}, "unknown parameter sync.slop_sec (did you mean sync.slop_s?)"),
-    ({"sync.slop_s": "fast"}, "parameter sync.slop_s must be float, got str 'fast'"),
-    ({"outputs.plane": 1}, "parameter outputs.plane must be bool"),
-    ({"sync.queue_size": 2.5}, "parameter sync.queue_size must be int"),
-])
+@pytest.mark.parametrize(
+    "given,problem",
+    [
+        ({"sync.slop_sec": 0.1}, "unknown parameter sync.slop_sec (did you mean sync.slop_s?)"),
+        ({"sync.slop_s": "fast"}, "parameter sync.slop_s must be float, got str 'fast'"),
+        ({"outputs.plane": 1}, "parameter outputs.plane must be bool"),
+        ({"sync.queue_size": 2.5}, "parameter sync.queue_size must be int"),
+    ],
+)
 def test_check_given_names_unknown_and_wrong_typed_parameters(given, problem):
     from spore_ros.params import check_given
 
@@ -574,10 +649,27 @@ def test_check_given_names_unknown_and_wrong_typed_parameters(given, problem):
 def test_check_given_allows_ros_standard_names_and_ints_for_floats():
     from spore_ros.params import check_given, command_line_problems
 
-    values, problems = check_given({"use_sim_time": True, "qos_overrides./depth.subscription.depth": 3,
-                                    "sync.slop_s": 1, "sync.camera_info": "stamp"})
+    values, problems = check_given(
+        {
+            "use_sim_time": True,
+            "qos_overrides./depth.subscription.depth": 3,
+            "sync.slop_s": 1,
+            "sync.camera_info": "stamp",
+        }
+    )
     assert problems == [] and values == {"sync.slop_s": 1.0, "sync.camera_info": "stamp"}
     assert isinstance(values["sync.slop_s"], float)
-    argv = ["refiner", "--ros-args", "-p", "sync.slop_s:=1e-2", "-p", "other_node:bogus:=1", "-p",
-            "spore_refiner:limits.max_objects:=many", "--", "-p", "not.ros:=1"]
+    argv = [
+        "refiner",
+        "--ros-args",
+        "-p",
+        "sync.slop_s:=1e-2",
+        "-p",
+        "other_node:bogus:=1",
+        "-p",
+        "spore_refiner:limits.max_objects:=many",
+        "--",
+        "-p",
+        "not.ros:=1",
+    ]
     assert command_line_problems(argv) == ["-p parameter limits.max_objects must be int, got str 'many'"]

@@ -1,5 +1,6 @@
 """The node's bookkeeping without ROS: every frame in is refined or rejected with a reason, the node status
 (level, message, values) that /diagnostics carries, the input rate, and the reasons of lost depth images."""
+
 from __future__ import annotations
 
 import threading
@@ -10,8 +11,15 @@ from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS
 from msg_bridge.diagnostics import ERROR, OK, WARN, diagnostics_to_dicts, node_status
 from msg_bridge.types import rosbags_types
 from spore_ros.node.counters import (
-    LAST_REJECTION_TTL_S, LATENCY_WINDOW_S, MAX_DETAIL_CHARS, NodeCounters, bounded, depth_rejection,
-    WorkerTotals, merge_node_values, percentile,
+    LAST_REJECTION_TTL_S,
+    LATENCY_WINDOW_S,
+    MAX_DETAIL_CHARS,
+    NodeCounters,
+    bounded,
+    depth_rejection,
+    WorkerTotals,
+    merge_node_values,
+    percentile,
 )
 from spore_ros.node.sync import SyncStats
 
@@ -27,8 +35,13 @@ class FakeClock:
 
 
 def _stats(**kw) -> SyncStats:
-    return SyncStats(matched=kw.get("matched", 0), dropped=kw.get("dropped", [0] * len(NAMES)),
-                     duplicates=[0] * len(NAMES), out_of_order=[0] * len(NAMES), resets=kw.get("resets", 0))
+    return SyncStats(
+        matched=kw.get("matched", 0),
+        dropped=kw.get("dropped", [0] * len(NAMES)),
+        duplicates=[0] * len(NAMES),
+        out_of_order=[0] * len(NAMES),
+        resets=kw.get("resets", 0),
+    )
 
 
 def _summary(c: NodeCounters, **kw):
@@ -55,13 +68,20 @@ def test_every_frame_in_is_refined_or_rejected_with_a_reason():
     assert v["frames_replaced"] == v["rejected.replaced"] == 2
     assert v["rejected.bad_encoding"] == v["rejected.worker_died"] == v["rejected.stamp_reset"] == 1
     assert (v["received.depth"], v["received.camera_info"], v["received.masks"], v["received.initial_poses"]) == (
-        7, 7, 1, 0)
+        7,
+        7,
+        1,
+        0,
+    )
     assert v["refine_ms_mean"] == "20.0" and v["latency_ms_mean"] == "25.0" and v["latency_ms_last"] == "35.0"
     assert v["worker_ms_mean"] == "22.0"  # the worker's whole time per frame, outputs included
     assert (v["worker"], v["worker_starts"], v["worker_pid"]) == ("process", 3, 4242)
     # the last rejection is reported in full and makes the status a warning
     assert (v["last_rejection.reason"], v["last_rejection.detail"], v["last_rejection.stamp_ns"]) == (
-        "stamp_reset", "looped", 5)
+        "stamp_reset",
+        "looped",
+        5,
+    )
     assert (level, message) == (WARN, "last frame rejected: stamp_reset")
 
 
@@ -69,10 +89,27 @@ def test_status_keys_and_levels():
     c = NodeCounters(NAMES, worker="thread")
     level, message, v = _summary(c, sync=_stats(matched=4, resets=1, dropped=[1, 0, 2, 0]))
     assert (level, message) == (OK, "running")
-    expected = ["frames_in", "frames_refined", "frames_rejected", "frames_replaced", "input_rate_hz",
-                "latency_ms_mean", "latency_ms_last", "refine_ms_mean", "worker_ms_mean", "stamp_latency_ms_p50", "stamp_latency_ms_p99",
-                "frames_late", "sync_matched", "sync_resets", "worker",
-                "worker_starts", "worker_pid", "worker_deaths", "frames_without_depth"]
+    expected = [
+        "frames_in",
+        "frames_refined",
+        "frames_rejected",
+        "frames_replaced",
+        "input_rate_hz",
+        "latency_ms_mean",
+        "latency_ms_last",
+        "refine_ms_mean",
+        "worker_ms_mean",
+        "stamp_latency_ms_p50",
+        "stamp_latency_ms_p99",
+        "frames_late",
+        "sync_matched",
+        "sync_resets",
+        "worker",
+        "worker_starts",
+        "worker_pid",
+        "worker_deaths",
+        "frames_without_depth",
+    ]
     expected += [f"received.{n}" for n in NAMES] + [f"dropped.{n}" for n in NAMES] + ["silent_inputs"]
     assert list(v) == expected  # the order /diagnostics shows them in
     assert (v["sync_matched"], v["sync_resets"], v["dropped.depth"], v["dropped.masks"]) == (4, 1, 1, 2)
@@ -114,22 +151,29 @@ def test_lost_inputs_and_frames_without_depth():
     c.lost(MASKS, "overflow", (DEPTH,))  # one per frame is counted on initial_poses only
     v = _summary(c)[2]
     assert v["frames_without_depth"] == 1
-    assert (v["lost.initial_poses.overflow"], v["lost.initial_poses.duplicate"], v["lost.initial_poses.passed_over"],
-            v["lost.masks.overflow"]) == (1, 1, 1, 1)
+    assert (
+        v["lost.initial_poses.overflow"],
+        v["lost.initial_poses.duplicate"],
+        v["lost.initial_poses.passed_over"],
+        v["lost.masks.overflow"],
+    ) == (1, 1, 1, 1)
     assert v["frames_in"] == 0 and v["frames_rejected"] == 0  # lost non-depth inputs are no frames
     c.worker_died()
     c.worker_died()
     assert _summary(c)[2]["worker_deaths"] == 2
 
 
-@pytest.mark.parametrize("why,missing,reason,needle", [
-    ("out_of_order", (), "stamp_out_of_order", "not newer"),
-    ("duplicate", (), "duplicate_stamp", "replaced the first"),
-    ("reset", (CAMERA_INFO,), "stamp_reset", "jumped backwards"),
-    ("overflow", (CAMERA_INFO, MASKS), "missing_camera_info", "no camera_info within 0.05 s"),
-    ("overflow", (MASKS, INITIAL_POSES), "unsynchronised", "missing: masks, initial_poses"),
-    ("passed_over", (), "unsynchronised", "none (a better match won)"),
-])
+@pytest.mark.parametrize(
+    "why,missing,reason,needle",
+    [
+        ("out_of_order", (), "stamp_out_of_order", "not newer"),
+        ("duplicate", (), "duplicate_stamp", "replaced the first"),
+        ("reset", (CAMERA_INFO,), "stamp_reset", "jumped backwards"),
+        ("overflow", (CAMERA_INFO, MASKS), "missing_camera_info", "no camera_info within 0.05 s"),
+        ("overflow", (MASKS, INITIAL_POSES), "unsynchronised", "missing: masks, initial_poses"),
+        ("passed_over", (), "unsynchronised", "none (a better match won)"),
+    ],
+)
 def test_depth_rejection_reasons(why, missing, reason, needle):
     got, detail = depth_rejection(why, missing, 123, 0.05)
     assert got == reason and needle in detail
@@ -230,17 +274,23 @@ def test_the_pipelines_lifetime_counts_go_on_over_worker_respawns():
     types = rosbags_types()
 
     def frame_status(**values):
-        return types.new("diagnostic_msgs/msg/DiagnosticArray", status=[
-            node_status(types, "spore_refiner", OK, "", {k.replace("__", "."): v for k, v in values.items()}),
-            node_status(types, "spore_refiner/object_3", OK, "", {"frames_ok": 9})])
+        return types.new(
+            "diagnostic_msgs/msg/DiagnosticArray",
+            status=[
+                node_status(types, "spore_refiner", OK, "", {k.replace("__", "."): v for k, v in values.items()}),
+                node_status(types, "spore_refiner/object_3", OK, "", {"frames_ok": 9}),
+            ],
+        )
 
     totals = WorkerTotals()
     seen = []
-    for start, values in ((1, dict(frames_ok=4, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
-                          (1, dict(frames_ok=5, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
-                          (2, dict(frames_ok=1, track__losses=0, track__tracking=3)),  # respawned
-                          (2, dict(frames_ok=2, warnings__init_outside_mask=1, track__losses=1, track__tracking=4)),
-                          (3, dict(frames_ok=1, track__tracking=0))):  # and again
+    for start, values in (
+        (1, dict(frames_ok=4, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
+        (1, dict(frames_ok=5, warnings__init_outside_mask=2, track__losses=1, track__tracking=5)),
+        (2, dict(frames_ok=1, track__losses=0, track__tracking=3)),  # respawned
+        (2, dict(frames_ok=2, warnings__init_outside_mask=1, track__losses=1, track__tracking=4)),
+        (3, dict(frames_ok=1, track__tracking=0)),
+    ):  # and again
         msg = frame_status(**values)
         totals.add_earlier(msg, "spore_refiner", start, types)
         mine, obj = diagnostics_to_dicts(msg)

@@ -3,6 +3,7 @@ an isolated LOCALHOST graph): a depth image with camera_info and nothing else, a
 the detector's frames, comes back refined from the last poses, every object with its tracking state; a later
 detection re-initialises the objects it names.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -26,10 +27,23 @@ def tracking_node(tmp_path_factory):
     """(harness, refiner process, bag frames): tracking on, the learned backend (the fastest that refines)."""
     frames = bag_frames()
     h, w = int(frames[0].depth.height), int(frames[0].depth.width)
-    with refiner_session(tmp_path_factory.mktemp("tracking_node"), [
-        "-p", "tracking.enabled:=true", "-p", "refiner.backend:=spore", "-p", f"limits.max_pixels:={h * w}",
-        "-p", "diagnostics.period_s:=0.2", "-p", "sync.max_input_age_s:=0.0", "-p", "outputs.marker_mode:=none",
-    ]) as (harness, proc):
+    with refiner_session(
+        tmp_path_factory.mktemp("tracking_node"),
+        [
+            "-p",
+            "tracking.enabled:=true",
+            "-p",
+            "refiner.backend:=spore",
+            "-p",
+            f"limits.max_pixels:={h * w}",
+            "-p",
+            "diagnostics.period_s:=0.2",
+            "-p",
+            "sync.max_input_age_s:=0.0",
+            "-p",
+            "outputs.marker_mode:=none",
+        ],
+    ) as (harness, proc):
         yield harness, proc, frames
 
 
@@ -143,8 +157,10 @@ def test_a_late_detection_the_worker_dies_with_is_counted_not_lost_silently(trac
 
     def outcome():  # killed with the frame in it (the usual case), or after it was published
         v = harness.node_values()
-        lost = [int(v.get(f"lost.{r}.late_frame_lost", 0)) - int(before.get(f"lost.{r}.late_frame_lost", 0))
-                for r in ("masks", "initial_poses")]
+        lost = [
+            int(v.get(f"lost.{r}.late_frame_lost", 0)) - int(before.get(f"lost.{r}.late_frame_lost", 0))
+            for r in ("masks", "initial_poses")
+        ]
         if any(lost):
             return "lost", lost
         return ("used", {_states(harness, s2)[i] for i in named}) if harness.poses_at(s2) is not None else None

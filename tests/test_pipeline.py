@@ -1,4 +1,5 @@
 """RefinePipeline on frames of the bundled demo bag: refinement, order/header, every rejection reason, recovery."""
+
 from __future__ import annotations
 
 import copy
@@ -44,8 +45,13 @@ class RecordingRefiner:
         poses = np.array(frame.init_poses, copy=True)
         poses[:, 0, 3] += 0.001
         m = len(frame.object_ids)
-        return RefineResult(poses=poses, chosen_iteration=np.full(m, 3), scores=np.full(m, 0.5),
-                            refined_mask=np.ones(m, bool), notes=[""] * m)
+        return RefineResult(
+            poses=poses,
+            chosen_iteration=np.full(m, 3),
+            scores=np.full(m, 0.5),
+            refined_mask=np.ones(m, bool),
+            notes=[""] * m,
+        )
 
 
 @pytest.fixture(scope="module")
@@ -193,6 +199,7 @@ def _none(i):
     def f(msgs):
         msgs[i] = None
         return msgs
+
     return f
 
 
@@ -224,7 +231,6 @@ CASES = [
 ]
 
 
-
 @pytest.mark.parametrize("reason,mangle,needle", CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(CASES)])
 def test_bad_input_is_rejected_and_the_next_frame_refined(registry, bag_frames, reason, mangle, needle):
     pipe = fast_pipeline(registry)
@@ -241,7 +247,9 @@ def test_bad_input_is_rejected_and_the_next_frame_refined(registry, bag_frames, 
     after = pipe.process(*good)
     assert after.ok, after.detail
     assert len(pipe.refiner.calls) == 1
-    np.testing.assert_allclose(after.result.poses[:, 0, 3] - after.frame.init_poses[:, 0, 3], 0.001, atol=5e-7)  # 1e-7 pose grid
+    np.testing.assert_allclose(
+        after.result.poses[:, 0, 3] - after.frame.init_poses[:, 0, 3], 0.001, atol=5e-7
+    )  # 1e-7 pose grid
     assert pipe.stats.frames_in == 2 and pipe.stats.frames_ok == 1 and pipe.stats.rejected == {reason: 1}
 
 
@@ -420,8 +428,10 @@ def test_params_validation_and_params_file(tmp_path, registry):
     with pytest.raises(ValueError, match="unknown pipeline parameter"):
         PipelineParams.from_dict({"min_mask_pixel": 3})
     path = tmp_path / "p.yaml"
-    path.write_text("/**:\n  ros__parameters:\n    refiner: {backend: init}\n    limits: {min_mask_pixels: 7}\n"
-                    "    outputs: {marker_mode: none, plane: false}\n")
+    path.write_text(
+        "/**:\n  ros__parameters:\n    refiner: {backend: init}\n    limits: {min_mask_pixels: 7}\n"
+        "    outputs: {marker_mode: none, plane: false}\n"
+    )
     p = tool_params(path)
     assert p.min_mask_pixels == 7 and p.marker_mode == "none" and not p.publish_plane
     assert p.backend == "init"
@@ -429,12 +439,15 @@ def test_params_validation_and_params_file(tmp_path, registry):
     assert (pipe.params.min_mask_pixels, pipe.params.marker_mode, pipe.params.publish_plane) == (7, "none", False)
 
 
-@pytest.mark.parametrize("body, named", [
-    ("outputs: {markers: false}", "outputs.markers"),  # a key the node does not have (was: silently mapped)
-    ("limits: {slop_s: 0.1}", "limits.slop_s"),  # a known last segment under the wrong section
-    ("refiner: {iterations: 5}", "refiner.iterations"),  # never a node parameter
-    ("sync: {slop_s: fast}", "sync.slop_s"),  # wrong type
-])
+@pytest.mark.parametrize(
+    "body, named",
+    [
+        ("outputs: {markers: false}", "outputs.markers"),  # a key the node does not have (was: silently mapped)
+        ("limits: {slop_s: 0.1}", "limits.slop_s"),  # a known last segment under the wrong section
+        ("refiner: {iterations: 5}", "refiner.iterations"),  # never a node parameter
+        ("sync: {slop_s: fast}", "sync.slop_s"),  # wrong type
+    ],
+)
 def test_params_file_with_an_unknown_or_bad_key_is_an_error_naming_it(tmp_path, body, named):
     from spore_ros.params import tool_params
 
@@ -530,8 +543,9 @@ def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_cost
     np.testing.assert_allclose(late.init_poses, pose_array_to_matrices(msgs[3]))
 
 
-def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_frame_is_still_used(registry,
-                                                                                                      bag_frames):
+def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_frame_is_still_used(
+    registry, bag_frames
+):
     """A late mask not the size of its frame's depth image is refused as an on-time frame's ``size_mismatch``
     would be (counted, nothing re-initialised); a late detection handed over with a frame that is itself rejected
     is not lost with it: the tracker takes it against the newest frame kept; with no frame kept it is counted."""
@@ -571,8 +585,9 @@ def test_an_unjudged_object_is_unknown_and_no_obstacle_of_the_others(registry, b
     statuses = lambda fr: [p.status for p in fr.result.plausibility]  # noqa: E731
     init = make_backend("init", registry)
     everyone = np.ones(len(frame.object_ids), dtype=bool)
-    assert statuses(refine_frame(frame, init, registry, unjudged=everyone)) == statuses(refine_frame(frame, init,
-                                                                                                   registry))
+    assert statuses(refine_frame(frame, init, registry, unjudged=everyone)) == statuses(
+        refine_frame(frame, init, registry)
+    )
     size = [registry[int(i)].diameter for i in frame.object_ids]
     ghost, target = int(np.argmax(size)), int(np.argmin(size))  # the largest, without a mask, put over the smallest
     labels = np.where(frame.labels == frame.object_ids[ghost], 0, frame.labels)
@@ -584,5 +599,5 @@ def test_an_unjudged_object_is_unknown_and_no_obstacle_of_the_others(registry, b
     without = refine_frame(frame.subset(~mask), init, registry).result.plausibility
     judged = refine_frame(frame, init, registry).result.plausibility
     assert left_out[ghost].status == "unknown"
-    assert left_out[:ghost] + left_out[ghost + 1:] == without  # every record, counts and margins included
+    assert left_out[:ghost] + left_out[ghost + 1 :] == without  # every record, counts and margins included
     assert judged[ghost].status == "intersecting" and judged[target] != left_out[target]  # it touches the target

@@ -1,4 +1,5 @@
 """Supporting-plane RANSAC on synthetic noisy depth with clutter, and the externally given plane."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -117,7 +118,13 @@ def test_plane_from_param_orients_towards_camera(n: tuple[float, float, float], 
 
 @pytest.mark.parametrize(
     "normal, d",
-    [((0.0, 0.0, 0.0), 1.0), ((0.0, 1.0), 1.0), ((np.nan, 0.0, 1.0), 1.0), ((0.0, 0.0, 1.0), np.inf), ((0.0, 0.0, 1.0), 0.0)],
+    [
+        ((0.0, 0.0, 0.0), 1.0),
+        ((0.0, 1.0), 1.0),
+        ((np.nan, 0.0, 1.0), 1.0),
+        ((0.0, 0.0, 1.0), np.inf),
+        ((0.0, 0.0, 1.0), 0.0),
+    ],
 )
 def test_plane_from_param_rejects_bad_input(normal, d) -> None:
     with pytest.raises(ValueError):

@@ -1,4 +1,5 @@
 """Surface distance and plausibility classes on scenes built here (boxes, cylinders on a tilted table)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,12 +34,14 @@ def on_table(x: float, y: float, z: float, R: np.ndarray | None = None) -> np.nd
 def resting_scene() -> tuple[list, np.ndarray]:
     """Three objects standing on the table, apart, and a cube lying on the box."""
     models = [BOX, CUBE, CAN, CUBE]
-    poses = np.stack([
-        on_table(0.0, 0.0, HALF_H[1], axis_angle_to_matrix(np.array([0, 0, 1.0]), 0.3)),
-        on_table(0.22, 0.0, HALF_H[2]),
-        on_table(-0.2, 0.05, HALF_H[3]),
-        on_table(0.0, 0.0, 2 * HALF_H[1] + HALF_H[2], axis_angle_to_matrix(np.array([0, 0, 1.0]), 0.3)),
-    ])
+    poses = np.stack(
+        [
+            on_table(0.0, 0.0, HALF_H[1], axis_angle_to_matrix(np.array([0, 0, 1.0]), 0.3)),
+            on_table(0.22, 0.0, HALF_H[2]),
+            on_table(-0.2, 0.05, HALF_H[3]),
+            on_table(0.0, 0.0, 2 * HALF_H[1] + HALF_H[2], axis_angle_to_matrix(np.array([0, 0, 1.0]), 0.3)),
+        ]
+    )
     return models, poses
 
 
@@ -290,8 +293,9 @@ def test_generated_stacks_are_supported_by_the_object_below(settled) -> None:
     assert stacked >= 1
 
 
-def _reference_contacts(points, normals, models, poses, plane, eps, k=10, quorum=0.8, edge_band_m=0.002,
-                        support_angle_deg=20.0):
+def _reference_contacts(
+    points, normals, models, poses, plane, eps, k=10, quorum=0.8, edge_band_m=0.002, support_angle_deg=20.0
+):
     """The documented rule, straightforwardly: every point against every other object (k-d tree, no pruning)."""
     from scipy.spatial import cKDTree
 

@@ -1,4 +1,5 @@
 """The policy network, its weight files, and the observation it reads."""
+
 from __future__ import annotations
 
 import json
@@ -57,9 +58,9 @@ def test_batched_forward_equals_per_object(policy):
     with torch.no_grad():
         lt, lr, v = policy(src, tgt)
         for i in range(4):
-            lti, lri, vi = policy(src[i:i + 1], tgt[i:i + 1])
-            torch.testing.assert_close(lt[i:i + 1], lti, rtol=1e-5, atol=1e-5)
-            torch.testing.assert_close(v[i:i + 1], vi, rtol=1e-5, atol=1e-5)
+            lti, lri, vi = policy(src[i : i + 1], tgt[i : i + 1])
+            torch.testing.assert_close(lt[i : i + 1], lti, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(v[i : i + 1], vi, rtol=1e-5, atol=1e-5)
 
 
 def test_weights_roundtrip_without_pickle(policy, tmp_path):
@@ -67,7 +68,7 @@ def test_weights_roundtrip_without_pickle(policy, tmp_path):
     save_weights(policy, path, {"note": "test"})
     raw = path.read_bytes()
     header_len = struct.unpack("<Q", raw[:8])[0]
-    header = json.loads(raw[8:8 + header_len])  # a safetensors file: JSON header + raw tensors, no pickle
+    header = json.loads(raw[8 : 8 + header_len])  # a safetensors file: JSON header + raw tensors, no pickle
     assert "embedding.0.weight" in header
     assert b"\x80\x04" not in raw[:2]  # not a pickle protocol-4 stream either
     loaded = load_policy(path)
@@ -165,7 +166,9 @@ def test_scene_distance_signs(gap_m):
     assert sd.max() <= FAR_M + 1e-6
     if gap_m < 0:  # cube 1's points with x < -0.05 - gap lie inside cube 0
         # (away from the faces cube 1 shares with cube 0: top and bottom are coplanar)
-        inside = (x_local < -0.05 - gap_m - 0.005) & (np.abs(m.points[:, 1]) < 0.045) & (z_world > 0.005) & (z_world < 0.095)
+        inside = (
+            (x_local < -0.05 - gap_m - 0.005) & (np.abs(m.points[:, 1]) < 0.045) & (z_world > 0.005) & (z_world < 0.095)
+        )
         assert inside.sum() > 20
         assert np.mean(sd[1][inside] < 0) > 0.9
     else:

@@ -13,6 +13,7 @@ What mimics the real files (docs/datasets.md, "Accepted layouts"):
 - ``YCB_Video_toolbox/results_PoseCNN_RSS2018/<k>.mat`` numbered by keyframe line: ``rois`` (N, 7) with the
   class in column 1 and the score in column 6, ``poses`` (N, 7) = quaternion w, x, y, z + translation in metres.
 """
+
 from __future__ import annotations
 
 import json
@@ -65,8 +66,9 @@ def _write_real_extras(ref_folder: Path, name: str, labels: np.ndarray, ids: np.
     (ref_folder / f"{name}-box.txt").write_text("".join(f"{YCBV_NAMES[int(i)]} 0 0 1 1\n" for i in ids))
 
 
-def _detections(rng: np.random.Generator, k: int, ids: np.ndarray, init: np.ndarray
-                ) -> tuple[list[int], list[np.ndarray], list[float], list[int]]:
+def _detections(
+    rng: np.random.Generator, k: int, ids: np.ndarray, init: np.ndarray
+) -> tuple[list[int], list[np.ndarray], list[float], list[int]]:
     """PoseCNN-like rois of key frame k: (classes, poses, scores, ids left without an init at MIN_SCORE)."""
     cls, poses, scores = [int(i) for i in ids], list(init), list(rng.uniform(0.6, 1.0, len(ids)))
     lost: list[int] = []
@@ -87,8 +89,13 @@ def build_real_layout(root: Path, seed: int = 48) -> RealLayout:
     rng = np.random.default_rng(seed)
     stand_ins = ycbv_registry()
     ds = root / "YCB_Video_Dataset"
-    lay = RealLayout(root, ds / "data", ds / "models", ds / "image_sets" / "keyframe.txt",
-                     root / "YCB_Video_toolbox" / "results_PoseCNN_RSS2018")
+    lay = RealLayout(
+        root,
+        ds / "data",
+        ds / "models",
+        ds / "image_sets" / "keyframe.txt",
+        root / "YCB_Video_toolbox" / "results_PoseCNN_RSS2018",
+    )
     keys: list[str] = []
     for seq, (ids, n) in SEQUENCES.items():
         for j, f in enumerate(generate_scene_frames(stand_ins, rng, n_views=n, object_ids=ids, noise=True)):
@@ -137,8 +144,20 @@ def test_files_look_like_the_real_ones(tmp_path: Path) -> None:
 def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     lay = build_real_layout(tmp_path)
     bags = tmp_path / "bags" / "ycbv_test"
-    convert = ["convert", "ycbv", str(lay.data), "--out", str(bags), "--keyframes", str(lay.keyframes),
-               "--posecnn", str(lay.posecnn), "--objects", str(lay.models), "--no-progress"]
+    convert = [
+        "convert",
+        "ycbv",
+        str(lay.data),
+        "--out",
+        str(bags),
+        "--keyframes",
+        str(lay.keyframes),
+        "--posecnn",
+        str(lay.posecnn),
+        "--objects",
+        str(lay.models),
+        "--no-progress",
+    ]
     # with --missing-init error, the missed object stops the conversion, naming the frame and the result file
     assert main(convert + ["--missing-init", "error"]) == 1
     err = capsys.readouterr().err
@@ -153,13 +172,30 @@ def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.Captu
     assert names == {"0048": ["0048/000001", "0048/000002"], "0049": ["0049/000001", "0049/000002"]}  # key frames
 
     out = tmp_path / "out" / "0049_refined.mcap"
-    assert main(["replay", str(bags / "0049.mcap"), "--out", str(out), "--backend", "icp",
-                 "--objects", str(lay.models)]) == 0
+    assert (
+        main(["replay", str(bags / "0049.mcap"), "--out", str(out), "--backend", "icp", "--objects", str(lay.models)])
+        == 0
+    )
     refined = [m.msg for m in iter_messages(out, ["/refined_poses"])]
     assert [len(m.poses) for m in refined] == [len(lay.kept[k][0]) for k in ("0049/000001", "0049/000002")]
 
-    assert main(["eval", str(bags), "--backend", "init", "--objects", str(lay.models), "--overlays", "0",
-                 "--out", str(tmp_path / "eval")]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                str(bags),
+                "--backend",
+                "init",
+                "--objects",
+                str(lay.models),
+                "--overlays",
+                "0",
+                "--out",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 0
+    )
     rep = json.loads((tmp_path / "eval" / "eval.json").read_text())
     init = rep["methods"]["init"]
     from spore_core.objects import model_io
@@ -169,6 +205,8 @@ def test_convert_replay_and_eval_end_to_end(tmp_path: Path, capsys: pytest.Captu
     assert rep["objects_without_init"] == lay.without_init  # the missed objects: clutter, not scored
     for k in ("add_auc", "ad_auc", "adi_auc"):
         assert init[k] == pytest.approx(direct[k], abs=1e-4), k  # bags hold the projected poses: 1e-6 apart
-    print(f"init AUC direct {direct['add_auc']:.4f} / {direct['ad_auc']:.4f} / {direct['adi_auc']:.4f}, via eval "
-          f"{init['add_auc']:.4f} / {init['ad_auc']:.4f} / {init['adi_auc']:.4f} (ADD / AD / ADI), largest difference "
-          f"{max(abs(init[k] - direct[k]) for k in ('add_auc', 'ad_auc', 'adi_auc')):.2g}")
+    print(
+        f"init AUC direct {direct['add_auc']:.4f} / {direct['ad_auc']:.4f} / {direct['adi_auc']:.4f}, via eval "
+        f"{init['add_auc']:.4f} / {init['ad_auc']:.4f} / {init['adi_auc']:.4f} (ADD / AD / ADI), largest difference "
+        f"{max(abs(init[k] - direct[k]) for k in ('add_auc', 'ad_auc', 'adi_auc')):.2g}"
+    )

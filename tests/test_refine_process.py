@@ -1,6 +1,7 @@
 """The refinement workers without a ROS graph: the spawned worker process runs its numeric libraries on the
 thread count the node asks for, and both workers (thread and process) give the same replies for the same
 frames, reset their pipeline on a new epoch, and report a dead process."""
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -16,7 +17,13 @@ from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from msg_bridge.types import RCLPY_TYPES
 from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
 from spore_ros.node.worker import (
-    ProcessWorker, ThreadWorker, WorkerConfig, WorkerDied, WorkerStopped, WorkerTimeout, make_worker,
+    ProcessWorker,
+    ThreadWorker,
+    WorkerConfig,
+    WorkerDied,
+    WorkerStopped,
+    WorkerTimeout,
+    make_worker,
 )
 from spore_ros.params import params_from_values
 
@@ -50,8 +57,9 @@ def test_make_worker_picks_the_implementation():
     assert isinstance(make_worker("process", p, "n", registry=object()), ThreadWorker)  # objects live here
     with pytest.raises(ValueError, match="refiner.worker"):
         make_worker("fork", p, "n")
-    cfg = WorkerConfig.of(params_from_values({"refiner.worker_nice": 3, "refiner.worker_threads": 2,
-                                              "refiner.frame_timeout_s": 7}), "n")
+    cfg = WorkerConfig.of(
+        params_from_values({"refiner.worker_nice": 3, "refiner.worker_threads": 2, "refiner.frame_timeout_s": 7}), "n"
+    )
     assert (cfg.nice, cfg.threads, cfg.node_name, cfg.frame_timeout_s) == (3, 2, "n", 7.0)
     assert WorkerConfig.of(params_from_values({}), "n").frame_timeout_s == 30.0  # the default budget
 

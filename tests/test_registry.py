@@ -1,4 +1,5 @@
 """The YCB-Video stand-ins and the pybullet random-mesh registry."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,8 +40,9 @@ def reg():
 def surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     """(N,) unsigned distance (m) of points to the mesh surface (exact, via open3d's BVH)."""
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32))
+    )
     return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
 
 

@@ -1,4 +1,5 @@
 """Ray-cast rendering: depth at known poses, normals, crop windows, z-buffer and the table plane."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,8 +14,7 @@ from spore_core.objects.registry import make_object_model
 from spore_core.scene.render import ObjectRaycaster, project_bbox, raycaster_for, render_scene
 
 BOX = make_object_model(1, "box", trimesh.creation.box((0.1, 0.06, 0.04)), "box", n_points=256)
-CYL = make_object_model(2, "cyl", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48), "none",
-                        n_points=256)
+CYL = make_object_model(2, "cyl", trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48), "none", n_points=256)
 
 
 def _pixel_of(p: np.ndarray) -> tuple[int, int]:
@@ -57,10 +57,12 @@ def test_normals_face_camera_and_are_unit() -> None:
 
 
 def test_crop_window_equals_full_render_region_and_batch() -> None:
-    poses = np.stack([
-        make_pose(euler_xyz_to_matrix(np.array([0.3 * i, 0.2, -0.4 * i])), np.array([0.01 * i, 0.0, 0.6 + 0.1 * i]))
-        for i in range(3)
-    ])
+    poses = np.stack(
+        [
+            make_pose(euler_xyz_to_matrix(np.array([0.3 * i, 0.2, -0.4 * i])), np.array([0.01 * i, 0.0, 0.6 + 0.1 * i]))
+            for i in range(3)
+        ]
+    )
     rc = raycaster_for(BOX)
     full_d, full_n = rc.cast(poses, YCBV_K, None, YCBV_SIZE)
     win = (150, 330, 200, 430)
@@ -98,8 +100,9 @@ def test_render_scene_zbuffer_plane_and_visibility() -> None:
     assert np.all((r.visib_fract > 0) & (r.visib_fract <= 1))
     assert np.sum(r.labels == CYL.id) == r.visible_px[0]
     # depth only (what rendered tracking masks use): the same depth, labels and pixel counts, no object normals
-    d = render_scene([CYL, BOX], np.stack([T_cyl, T_box]), YCBV_K, YCBV_SIZE, plane=plane, plane_extent=0.25,
-                     with_normals=False)
+    d = render_scene(
+        [CYL, BOX], np.stack([T_cyl, T_box]), YCBV_K, YCBV_SIZE, plane=plane, plane_extent=0.25, with_normals=False
+    )
     np.testing.assert_array_equal(d.depth, r.depth)
     np.testing.assert_array_equal(d.labels, r.labels)
     np.testing.assert_array_equal(d.full_px, r.full_px)
@@ -119,25 +122,41 @@ def test_bad_input_raises() -> None:
 
 
 @settings(max_examples=60, deadline=None)
-@given(fx=st.floats(50.0, 2000.0), fy=st.floats(50.0, 2000.0), cx=st.floats(-50.0, 700.0),
-       cy=st.floats(-50.0, 500.0), v0=st.integers(0, 60), h=st.integers(0, 70), u0=st.integers(0, 80),
-       w=st.integers(0, 90), stride=st.integers(1, 4))
+@given(
+    fx=st.floats(50.0, 2000.0),
+    fy=st.floats(50.0, 2000.0),
+    cx=st.floats(-50.0, 700.0),
+    cy=st.floats(-50.0, 500.0),
+    v0=st.integers(0, 60),
+    h=st.integers(0, 70),
+    u0=st.integers(0, 80),
+    w=st.integers(0, 90),
+    stride=st.integers(1, 4),
+)
 def test_camera_rays_are_the_back_projected_pixel_grid_bit_for_bit(fx, fy, cx, cy, v0, h, u0, w, stride):
     """The rays every renderer casts: exactly backproject_pixels of the window's (strided) pixel grid at z = 1."""
     from spore_core.frame import backproject_pixels
     from spore_core.scene.render import camera_rays
 
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    uu, vv = np.meshgrid(np.arange(u0, u0 + w, stride, dtype=np.float64),
-                         np.arange(v0, v0 + h, stride, dtype=np.float64))
+    uu, vv = np.meshgrid(
+        np.arange(u0, u0 + w, stride, dtype=np.float64), np.arange(v0, v0 + h, stride, dtype=np.float64)
+    )
     rays = camera_rays(K, (v0, v0 + h, u0, u0 + w), stride)
     assert rays.shape == uu.shape + (3,)
     np.testing.assert_array_equal(rays, backproject_pixels(uu, vv, np.ones_like(uu), K))
 
 
 @settings(max_examples=60, deadline=None)
-@given(rx=st.floats(-3.2, 3.2), ry=st.floats(-3.2, 3.2), rz=st.floats(-3.2, 3.2), x=st.floats(-0.6, 0.6),
-       y=st.floats(-0.5, 0.5), z=st.floats(-0.2, 1.5), margin=st.integers(0, 5))
+@given(
+    rx=st.floats(-3.2, 3.2),
+    ry=st.floats(-3.2, 3.2),
+    rz=st.floats(-3.2, 3.2),
+    x=st.floats(-0.6, 0.6),
+    y=st.floats(-0.5, 0.5),
+    z=st.floats(-0.2, 1.5),
+    margin=st.integers(0, 5),
+)
 def test_project_bbox_covers_every_projected_vertex_inside_the_image(rx, ry, rz, x, y, z, margin):
     """The window holds the projection of every mesh vertex that lies in front of the camera and inside the image
     (the whole image when the box reaches behind the camera), clipped to the image."""
@@ -154,8 +173,15 @@ def test_project_bbox_covers_every_projected_vertex_inside_the_image(rx, ry, rz,
 
 
 @settings(max_examples=30, deadline=None)
-@given(rx=st.floats(-3.2, 3.2), ry=st.floats(-3.2, 3.2), rz=st.floats(-3.2, 3.2), x=st.floats(-0.15, 0.15),
-       y=st.floats(-0.1, 0.1), z=st.floats(0.4, 1.2), stride=st.integers(2, 4))
+@given(
+    rx=st.floats(-3.2, 3.2),
+    ry=st.floats(-3.2, 3.2),
+    rz=st.floats(-3.2, 3.2),
+    x=st.floats(-0.15, 0.15),
+    y=st.floats(-0.1, 0.1),
+    z=st.floats(0.4, 1.2),
+    stride=st.integers(2, 4),
+)
 def test_strided_scene_render_casts_each_window_grid_and_z_buffers_the_blocks(rx, ry, rz, x, y, z, stride):
     """``render_scene(stride=s)``: an object alone is exactly the full render at the pixels (v0 + s i, u0 + s j)
     of its window (the rays the ICP's visible source casts), every pixel of the s x s block below and right of

@@ -1,4 +1,5 @@
 """`spore make-bag` and `spore replay` end to end on bags written into tmp_path and the bundled demo bag."""
+
 from __future__ import annotations
 
 import re
@@ -45,8 +46,20 @@ def test_demo_bag_is_small_and_complete():
 
 def test_replay_writes_every_topic_and_reports_auc(tmp_path, capsys):
     out = tmp_path / "out.mcap"
-    rc = main(["replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp", "--max-frames", "2",
-               "--params", str(Path(__file__).resolve().parents[1] / "config" / "refiner.yaml")])
+    rc = main(
+        [
+            "replay",
+            str(DEMO_BAG),
+            "--out",
+            str(out),
+            "--backend",
+            "icp",
+            "--max-frames",
+            "2",
+            "--params",
+            str(Path(__file__).resolve().parents[1] / "config" / "refiner.yaml"),
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0, text
     lines = [ln for ln in text.splitlines() if FRAME_LINE.match(ln)]
@@ -129,7 +142,9 @@ def test_reader_learns_unknown_types_from_the_bag_schemas():
     empty = MsgTypes("rosbags", get_typestore(Stores.EMPTY))
     frames = list(read_frames(DEMO_BAG, types=empty))
     assert frames and all(bf.complete for bf in frames)
-    np.testing.assert_array_equal(bag_frame_to_frame(frames[0]).labels, bag_frame_to_frame(next(read_frames(DEMO_BAG))).labels)
+    np.testing.assert_array_equal(
+        bag_frame_to_frame(frames[0]).labels, bag_frame_to_frame(next(read_frames(DEMO_BAG))).labels
+    )
 
 
 def test_demo_replays_the_bundled_bag_with_the_replay_defaults(tmp_path, capsys):

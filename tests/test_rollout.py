@@ -1,4 +1,5 @@
 """The one policy rollout (spore_core.agent.rollout) that the refiner, training and validation share."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,8 +29,9 @@ def _scene(use_channel: bool):
     rng = np.random.default_rng(0)
     T_cam_obj = np.stack([make_pose(np.eye(3), [x, 0.0, 0.38]) for x in (-0.05, 0.05)])
     p_cam = np.stack([m.points[:N] @ T[:3, :3].T + T[:3, 3] for T in T_cam_obj]) + rng.normal(0, 0.002, (2, N, 3))
-    targets = TargetClouds(p_cam.astype(np.float32), np.tile(m.normals[:N], (2, 1, 1)).astype(np.float32),
-                           np.array([N, N]))
+    targets = TargetClouds(
+        p_cam.astype(np.float32), np.tile(m.normals[:N], (2, 1, 1)).astype(np.float32), np.array([N, N])
+    )
     plane = np.array([0.0, 0.0, -1.0, 0.4])
     T0 = T_cam_obj @ make_pose(np.eye(3), [0.01, -0.005, 0.0])
     return build_scene_tensors(targets, [m, m], T0, plane, N, rng, use_plausibility_channel=use_channel)
@@ -53,8 +55,9 @@ def test_rollout_is_the_written_out_loop_and_records_every_step(policy, use_chan
     steps: list[RolloutStep] = []
     laps: list[str] = []
     with torch.inference_mode():
-        poses = rollout(policy, st, 3, lambda logits, T_rel: decode_actions(logits), on_step=steps.append,
-                        lap=laps.append)
+        poses = rollout(
+            policy, st, 3, lambda logits, T_rel: decode_actions(logits), on_step=steps.append, lap=laps.append
+        )
         ref = _reference(policy, st, 3)
     assert len(poses) == 4 and all(torch.equal(a, b) for a, b in zip(poses, ref))
     assert torch.equal(poses[0], st.T0)
@@ -71,8 +74,15 @@ def test_distance_every_step_and_inactive_objects(policy):
     st = _scene(use_channel=False)
     steps: list[RolloutStep] = []
     with torch.inference_mode():
-        poses = rollout(policy, st, 2, lambda logits, T_rel: decode_actions(logits), active=torch.tensor([False, True]),
-                        on_step=steps.append, distance_every_step=True)
+        poses = rollout(
+            policy,
+            st,
+            2,
+            lambda logits, T_rel: decode_actions(logits),
+            active=torch.tensor([False, True]),
+            on_step=steps.append,
+            distance_every_step=True,
+        )
     for s in steps:
         torch.testing.assert_close(s.surface_distance, st.surface_distance(s.T_rel), rtol=0, atol=0)
         assert torch.all(s.actions[0] == STAY)

@@ -1,4 +1,5 @@
 """Synthetic scenes: physical resting contact, camera ranges, visibility filtering, determinism, noise models."""
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -31,8 +32,9 @@ def frames(registry: ObjectRegistry) -> list:
 
 def _sdf(model: ObjectModel) -> o3d.t.geometry.RaycastingScene:
     s = o3d.t.geometry.RaycastingScene()
-    s.add_triangles(o3d.core.Tensor(model.mesh.vertices.astype(np.float32)),
-                    o3d.core.Tensor(model.mesh.faces.astype(np.uint32)))
+    s.add_triangles(
+        o3d.core.Tensor(model.mesh.vertices.astype(np.float32)), o3d.core.Tensor(model.mesh.faces.astype(np.uint32))
+    )
     return s
 
 
@@ -188,16 +190,16 @@ def test_depth_noise_sigma_grows_with_distance() -> None:
 def test_depth_noise_quantises_and_drops_edges_grazing_and_holes() -> None:
     H, W = 240, 320
     depth = np.full((H, W), 1.0, np.float32)
-    depth[:, W // 2:] = 0.7  # a 30 cm step
+    depth[:, W // 2 :] = 0.7  # a 30 cm step
     normals = np.zeros((H, W, 3), np.float32)
     normals[..., 2] = -1.0
     normals[:60] = [0.0, -0.995, -0.0998]  # nearly parallel to the rays: grazing
     noisy = add_depth_noise(depth, np.random.default_rng(1), normals, YCBV_K)
     valid = noisy > 0
     np.testing.assert_allclose(noisy[valid] * 1000, np.round(noisy[valid] * 1000), atol=1e-3)  # 1 mm steps
-    step_band = valid[60:, W // 2 - 1:W // 2 + 1]
+    step_band = valid[60:, W // 2 - 1 : W // 2 + 1]
     grazing = valid[:60]
-    interior = valid[100:, 20:W // 2 - 20]
+    interior = valid[100:, 20 : W // 2 - 20]
     assert step_band.mean() < 0.6 and grazing.mean() < 0.4 and interior.mean() > 0.97
     assert interior.mean() < 1.0 or (~valid[60:]).sum() > step_band.size  # holes exist somewhere
     with pytest.raises(ValueError, match="normals"):

@@ -1,4 +1,5 @@
 """Rendering-based pose scores on a table scene rendered here, and observed normals of analytic depth."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,7 +21,9 @@ def _table_scene(seed: int, pitch_deg: float = -130.0):
     """Six YCB-V stand-ins standing apart on a table seen from above; noisy depth, clean labels."""
     reg = REG
     rng = np.random.default_rng(seed)
-    T_cam_table = make_pose(axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(pitch_deg)), np.array([0, 0.05, 0.9]))
+    T_cam_table = make_pose(
+        axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(pitch_deg)), np.array([0, 0.05, 0.9])
+    )
     n = T_cam_table[:3, 2]
     plane = np.append(n, -n @ T_cam_table[:3, 3])
     models = [reg[i] for i in IDS]
@@ -73,7 +76,9 @@ def test_score_falls_with_the_error_and_object_order_is_free() -> None:
     frame, models, poses = _table_scene(2)
     obs = observe(frame)
     rng = np.random.default_rng(0)
-    scores = [score_candidates(obs, models, _perturbations(models, poses, rng, 1, trans_m=t))[0] for t in (0.0, 0.005, 0.03)]
+    scores = [
+        score_candidates(obs, models, _perturbations(models, poses, rng, 1, trans_m=t))[0] for t in (0.0, 0.005, 0.03)
+    ]
     assert np.all(scores[0] >= scores[1] - 0.02) and np.all(scores[1] > scores[2])
     perm = [3, 0, 5, 1, 4, 2]
     s_perm = score_candidates(obs, [models[i] for i in perm], poses[perm][None])
@@ -100,8 +105,11 @@ def test_occluded_pixels_do_not_penalise() -> None:
 @settings(max_examples=10, deadline=None)
 @given(ax=st.floats(-40, 40), ay=st.floats(-40, 40), dist=st.floats(0.5, 1.5))
 def test_observed_normals_of_a_plane(ax: float, ay: float, dist: float) -> None:
-    n = axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(ax)) @ axis_angle_to_matrix(
-        np.array([0, 1.0, 0]), np.deg2rad(ay)) @ np.array([0, 0, -1.0])
+    n = (
+        axis_angle_to_matrix(np.array([1.0, 0, 0]), np.deg2rad(ax))
+        @ axis_angle_to_matrix(np.array([0, 1.0, 0]), np.deg2rad(ay))
+        @ np.array([0, 0, -1.0])
+    )
     H, W = YCBV_SIZE
     uu, vv = np.meshgrid(np.arange(W), np.arange(H))
     rays = np.stack([(uu - YCBV_K[0, 2]) / YCBV_K[0, 0], (vv - YCBV_K[1, 2]) / YCBV_K[1, 1], np.ones((H, W))], -1)

@@ -1,5 +1,6 @@
 """SIGINT / SIGTERM during refinement: the node and `spore replay` exit cleanly within 2 s, and the replay's
 output MCAP is finalised (readable, with the frames written before the signal)."""
+
 from __future__ import annotations
 
 import signal
@@ -33,8 +34,18 @@ def _wait_exit(proc: subprocess.Popen, sig: int) -> tuple[int, float]:
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_replay_interrupted_while_refining_finalises_its_output(tmp_path, sig):
     out = tmp_path / "out.mcap"
-    cmd = [sys.executable, "-u", "-c", "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
-           "replay", str(DEMO_BAG), "--out", str(out), "--backend", "icp"]
+    cmd = [
+        sys.executable,
+        "-u",
+        "-c",
+        "import sys; from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))",
+        "replay",
+        str(DEMO_BAG),
+        "--out",
+        str(out),
+        "--backend",
+        "icp",
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = proc.stdout.readline()  # the first frame is done: the second one is being refined now
     assert " objects " in first, first + proc.stderr.read()
@@ -53,10 +64,17 @@ def test_replay_stops_at_the_next_frame_when_the_interrupt_itself_was_lost(tmp_p
     also records the signal and stops at the next frame boundary. Simulated: the record says SIGTERM from the
     start, no exception ever arrives, and the replay must still exit 130 with a finished, empty output bag."""
     out = tmp_path / "out.mcap"
-    code = ("import sys; import spore_ros.tools.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
-            "from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.run([sys.executable, "-c", code, "replay", str(DEMO_BAG), "--out", str(out), "--backend", "init"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    code = (
+        "import sys; import spore_ros.tools.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
+        "from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "replay", str(DEMO_BAG), "--out", str(out), "--backend", "init"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 130 and "interrupted (SIGTERM)" in proc.stderr, (proc.returncode, proc.stderr)
     assert sum(1 for _ in iter_messages(out, [OUTPUT_TOPICS["/diagnostics"]])) == 0  # readable, no frame refined
 

@@ -1,4 +1,5 @@
 """The learned refiner end to end: the shipped checkpoint on generated held-out frames."""
+
 from __future__ import annotations
 
 import json
@@ -70,10 +71,12 @@ def test_result_contract_and_best_score_choice(heldout, refiner):
 def test_ablations_and_point_counts_run(heldout, refiner):
     reg, frames = heldout
     f = frames[1]
-    for params in (RefineParams(use_scoring=False, evaluate_plausibility=False),
-                   RefineParams(use_plausibility_channel=False, iterations=2, evaluate_plausibility=False),
-                   RefineParams(n_points=512, iterations=2, evaluate_plausibility=False),
-                   RefineParams(iterations=0, evaluate_plausibility=False)):
+    for params in (
+        RefineParams(use_scoring=False, evaluate_plausibility=False),
+        RefineParams(use_plausibility_channel=False, iterations=2, evaluate_plausibility=False),
+        RefineParams(n_points=512, iterations=2, evaluate_plausibility=False),
+        RefineParams(iterations=0, evaluate_plausibility=False),
+    ):
         r = refine(f, reg, params=params, policy=refiner.policy)
         assert r.poses.shape == f.init_poses.shape and np.all(np.isfinite(r.poses))
         if params.iterations == 0:
@@ -119,8 +122,12 @@ def test_icp_polish_keeps_the_better_scoring_pose_per_object(heldout, refiner):
     f = frames[0]
     base = refine(f, reg, params=RefineParams(evaluate_plausibility=False), policy=refiner.policy)
     sel = refine(f, reg, params=RefineParams(polish_icp=True, evaluate_plausibility=False), policy=refiner.policy)
-    raw = refine(f, reg, params=RefineParams(polish_icp=True, polish_select=False, evaluate_plausibility=False),
-                 policy=refiner.policy)
+    raw = refine(
+        f,
+        reg,
+        params=RefineParams(polish_icp=True, polish_select=False, evaluate_plausibility=False),
+        policy=refiner.policy,
+    )
     assert np.all(sel.scores >= base.scores - 1e-12)
     # open3d's generalized ICP differs run to run by ~1e-13 (see the pipeline's pose snapping)
     kept = np.all(np.isclose(sel.poses, base.poses, atol=1e-9, rtol=0), axis=(1, 2))
@@ -140,8 +147,9 @@ def test_the_polish_alone_builds_no_clouds_and_refines_from_the_initial_poses(he
     labels = f.labels.copy()
     labels[labels == f.object_ids[0]] = 0  # the first object loses its mask
     g = replace(f, labels=labels)
-    params = RefineParams(iterations=0, polish_icp=True, polish_iterations=10, polish_schedule=(1.0,),
-                          evaluate_plausibility=False)
+    params = RefineParams(
+        iterations=0, polish_icp=True, polish_iterations=10, polish_schedule=(1.0,), evaluate_plausibility=False
+    )
     r = refine(g, reg, params=params, policy=refiner.policy)
     assert not {"targets", "policy", "surface_distance"} & set(r.timings_ms) and "icp_polish" in r.timings_ms
     assert not r.refined_mask[0] and "too few" in r.notes[0] and r.refined_mask[1:].all()
@@ -174,9 +182,20 @@ def test_the_normals_margin_bounds_the_observed_normals_and_the_strides_are_chec
 
     monkeypatch.setattr(ar, "observed_normal_image", spy)
     for margin in (16, 48):
-        refine(f, reg, params=RefineParams(iterations=0, polish_icp=True, polish_iterations=2, polish_schedule=(1.0,),
-                                           polish_target_normals="image", normals_margin_px=margin,
-                                           evaluate_plausibility=False), policy=refiner.policy)
+        refine(
+            f,
+            reg,
+            params=RefineParams(
+                iterations=0,
+                polish_icp=True,
+                polish_iterations=2,
+                polish_schedule=(1.0,),
+                polish_target_normals="image",
+                normals_margin_px=margin,
+                evaluate_plausibility=False,
+            ),
+            policy=refiner.policy,
+        )
     (roi, m16, n16), (_, m48, n48) = seen
     assert (m16, m48) == (16, 48)
     v0, v1, u0, u1 = mask_window(roi, 16)
@@ -220,16 +239,20 @@ class _OnThisThread:
 
 
 @pytest.mark.parametrize("iterations, polish", [(3, True), (0, True), (3, False)])
-def test_the_helper_thread_changes_nothing_and_hands_its_errors_on(heldout, refiner, monkeypatch, iterations,
-                                                                   polish):
+def test_the_helper_thread_changes_nothing_and_hands_its_errors_on(heldout, refiner, monkeypatch, iterations, polish):
     """The observed normals computed on the helper thread beside the plane fit and the polish's source casting:
     the same poses, scores and plausibility as all on one thread; an error there is raised by refine()."""
     import spore_core.agent.refiner as ar
 
     reg, frames = heldout
     f = frames[0]
-    params = RefineParams(iterations=iterations, polish_icp=polish, polish_iterations=4, polish_schedule=(1.0,),
-                          polish_target_normals="image")
+    params = RefineParams(
+        iterations=iterations,
+        polish_icp=polish,
+        polish_iterations=4,
+        polish_schedule=(1.0,),
+        polish_target_normals="image",
+    )
     threaded = refine(f, reg, params=params, policy=refiner.policy)
     monkeypatch.setattr(ar, "_second_core", _OnThisThread)
     inline = refine(f, reg, params=params, policy=refiner.policy)
@@ -273,8 +296,7 @@ def test_score_selection_keeps_the_better_pose_per_object(heldout):
     np.testing.assert_array_equal(lowered, cand)
 
 
-def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs_nothing(heldout, refiner,
-                                                                                          monkeypatch):
+def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs_nothing(heldout, refiner, monkeypatch):
     """With ``init_icp_schedule`` every object ends at a score at least that of its initial pose and of the ICP
     from it; a policy that walks away from good detector poses (here: every step 6 cm sideways, beyond the
     polish's reach) then costs nothing: the result is as close to the truth as the ICP from the inits, where
@@ -294,12 +316,18 @@ def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs
         return history
 
     monkeypatch.setattr(agent_refiner, "_policy_candidates", walking_off)
-    common = dict(polish_icp=True, use_scoring=False, evaluate_plausibility=False,
-                  init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=12)
+    common = dict(
+        polish_icp=True,
+        use_scoring=False,
+        evaluate_plausibility=False,
+        init_icp_schedule=(8.0, 4.0, 2.0, 1.0),
+        init_icp_iterations=12,
+    )
     both = refine(f, reg, params=RefineParams(**common), policy=refiner.policy)
     alone = refine(f, reg, params=RefineParams(**{**common, "init_icp_schedule": ()}), policy=refiner.policy)
-    icp_only = refine(f, reg, params=RefineParams(**{**common, "iterations": 0, "polish_icp": False}),
-                      policy=refiner.policy)
+    icp_only = refine(
+        f, reg, params=RefineParams(**{**common, "iterations": 0, "polish_icp": False}), policy=refiner.policy
+    )
     models = [reg[int(i)] for i in f.object_ids]
     obs = ObservedScene(f.depth, f.K, f.labels, observed_normal_image(f.depth, f.K))
     s_init, s_icp, s_both = score_candidates(obs, models, np.stack([f.init_poses, icp_only.poses, both.poses]))
@@ -311,8 +339,7 @@ def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs
         RefineParams(init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=3)
 
 
-def test_an_icp_from_the_initial_poses_that_turns_past_the_limit_leaves_the_policys_pose(heldout, refiner,
-                                                                                       monkeypatch):
+def test_an_icp_from_the_initial_poses_that_turns_past_the_limit_leaves_the_policys_pose(heldout, refiner, monkeypatch):
     """``init_icp_max_turn_deg``: a result of the ICP from the inits turned farther than the limit from its start
     never replaces the policy's pose, however well it scores (here: the ground truth, 20 degrees from inits turned
     off it); with a wider limit it competes and wins."""

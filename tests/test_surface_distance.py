@@ -13,6 +13,7 @@ Tolerances, on the same scene and the same reference samples (each object's full
   thin region or an edge lie within the band, i.e. within a few millimetres of a surface. Beyond 5 mm from the
   nearest surface they must agree everywhere; over all points in 90 % of the cases (as the policy test).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,8 +40,9 @@ def _on_table(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
 
 SCENES = {
     # a cube 3 mm above a box, a can beside them: nothing penetrates
-    "stacked": np.stack([_on_table(0, 0, 0.02, 0.3), _on_table(0, 0, 0.04 + 0.025 + 0.003),
-                         _on_table(0.03, 0.075, 0.05)]),
+    "stacked": np.stack(
+        [_on_table(0, 0, 0.02, 0.3), _on_table(0, 0, 0.04 + 0.025 + 0.003), _on_table(0.03, 0.075, 0.05)]
+    ),
     # the cube sunk 1 cm into the table and 4 cm into the box, the can overlapping the box's end
     "penetrating": np.stack([_on_table(0, 0, 0.02, 0.3), _on_table(0.05, 0, 0.015), _on_table(-0.07, 0.03, 0.05)]),
 }
@@ -76,8 +78,9 @@ def test_kd_tree_and_policy_kernel_agree(scene: str, dtype: torch.dtype, atol: f
 
 
 # --------------------------------------------------------------- the policy kernel against its plain definition
-def _reference_kernel(query, ref_points, ref_normals, plane, centroids=None, radii=None, far_m=FAR_M,
-                      vote_band_m=VOTE_BAND_M):
+def _reference_kernel(
+    query, ref_points, ref_normals, plane, centroids=None, radii=None, far_m=FAR_M, vote_band_m=VOTE_BAND_M
+):
     """The policy channel as one plain loop over object pairs, in the arithmetic the kernel had before issue 14
     (camera frame, float32, ``|x - y|^2 = |x|^2 + |y|^2 - 2 x.y`` from one matmul; voters within ``vote_band_m``
     of the nearest sample, inside by more than INSIDE_QUORUM of them). Kept here, not next to the kernel: it is
@@ -102,8 +105,9 @@ def _reference_kernel(query, ref_points, ref_normals, plane, centroids=None, rad
             x, y, ny = query[i, cand], ref_points[j], ref_normals[j]
             R = len(y)
             x1 = torch.cat([x, torch.ones_like(x[:, :1])], dim=-1)
-            rhs = torch.cat([torch.cat([-2.0 * y, ny], dim=0),
-                             torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)])[:, None]], dim=-1).t()  # (4, 2R)
+            rhs = torch.cat(
+                [torch.cat([-2.0 * y, ny], dim=0), torch.cat([(y * y).sum(-1), -(y * ny).sum(-1)])[:, None]], dim=-1
+            ).t()  # (4, 2R)
             both = x1 @ rhs
             d2 = both[:, :R] + (x * x).sum(-1, keepdim=True)
             dmin = d2.min(dim=-1).values.clamp(min=0.0).sqrt()
@@ -156,7 +160,8 @@ def test_policy_kernel_reproduces_its_plain_definition_on_generated_frames(kerne
     for args, _ in kernel_calls[::7]:
         q, rp, rn, plane, c, r = args
         for a in [(q, rp, rn, None), (q[:, ::3], rp, rn, plane, c, r), (q[:1], rp[:1], rn[:1], plane, c[:1], r[:1])]:
-            np.testing.assert_allclose(scene_surface_distance(*a).numpy(), _reference_kernel(*a).numpy(), rtol=0,
-                                       atol=1e-6)
+            np.testing.assert_allclose(
+                scene_surface_distance(*a).numpy(), _reference_kernel(*a).numpy(), rtol=0, atol=1e-6
+            )
     inside = sum(int((out < -0.002).sum()) for _, out in kernel_calls)
     assert inside > 0  # the vote is exercised (points inside another object or below the plane)

@@ -1,5 +1,6 @@
 """Table-driven tests of the approximate-time synchroniser (in the spirit of message_filters' ApproximateTime
 tests), plus shuffled-arrival properties and the lock discipline."""
+
 from __future__ import annotations
 
 import random
@@ -10,79 +11,186 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spore_ros.node.sync import (
-    ApproximateTimeSync, KeepLatestWorker, LatestPerKey, StaticInputSync, describe_stats, stamp_to_ns,
+    ApproximateTimeSync,
+    KeepLatestWorker,
+    LatestPerKey,
+    StaticInputSync,
+    describe_stats,
+    stamp_to_ns,
 )
 
 # Each case: (name, n_inputs, queue_size, slop_ns, reset_backwards_ns, arrivals, expected sets, expected stats).
 # An arrival is (input, stamp) or (input, stamp, tag); a message is its (input, stamp, tag) tuple, so an emitted
 # set is written as the stamps of its messages (tags only where a case checks which copy won).
 CASES = [
-    ("exact", 2, 5, 0, 10**9,
-     [(0, 0), (1, 0), (0, 10), (1, 10), (0, 20), (1, 20)],
-     [(0, 0), (10, 10), (20, 20)],
-     {"matched": 3, "dropped": [0, 0]}),
-    ("imperfect", 2, 5, 3, 10**9,
-     [(0, 0), (1, 1), (0, 10), (1, 12), (0, 20), (1, 19)],
-     [(0, 1), (10, 12), (20, 19)],
-     {"matched": 3}),
-    ("slop is inclusive", 2, 5, 3, 10**9,
-     [(0, 0), (1, 3), (0, 10), (1, 14)],
-     [(0, 3)],
-     {"matched": 1}),
-    ("smallest spread wins", 2, 5, 10, 10**9,
-     [(0, 0), (0, 8), (1, 10)],
-     [(8, 10)],
-     {"dropped": [1, 0]}),
-    ("dropped frame is passed over", 2, 5, 0, 10**9,
-     [(0, 0), (1, 0), (0, 10), (0, 20), (1, 20), (0, 30), (1, 30)],
-     [(0, 0), (20, 20), (30, 30)],
-     {"dropped": [1, 0]}),
-    ("queue overflow evicts the oldest", 2, 2, 0, 10**9,
-     [(0, 0), (0, 10), (0, 20), (1, 0), (1, 10)],
-     [(10, 10)],
-     {"dropped": [1, 1]}),
-    ("double publish before the match: newer copy wins", 2, 5, 0, 10**9,
-     [(0, 0, "first"), (0, 0, "second"), (1, 0)],
-     [((0, "second"), 0)],
-     {"duplicates": [1, 0], "matched": 1}),
-    ("double publish after the match is out of order", 2, 5, 0, 10**9,
-     [(0, 0), (1, 0), (0, 0), (1, 5), (0, 5)],
-     [(0, 0), (5, 5)],
-     {"out_of_order": [1, 0]}),
-    ("four topics", 4, 5, 10, 10**9,
-     [(0, 0), (1, 2), (2, -3), (3, 4), (0, 100), (1, 102), (2, 97), (3, 104), (0, 200), (1, 202), (2, 197),
-      (3, 204)],
-     [(0, 2, -3, 4), (100, 102, 97, 104), (200, 202, 197, 204)],
-     {"matched": 3}),
-    ("four topics, one input misses a frame", 4, 5, 10, 10**9,
-     [(0, 0), (1, 0), (2, 0), (3, 0), (0, 100), (1, 100), (2, 100), (0, 200), (1, 200), (2, 200), (3, 200)],
-     [(0, 0, 0, 0), (200, 200, 200, 200)],
-     {"dropped": [1, 1, 1, 0]}),
-    ("late arrival inside the window is used", 2, 5, 0, 10**9,
-     [(0, 10), (0, 0), (1, 0), (1, 10)],
-     [(0, 0), (10, 10)],
-     {"out_of_order": [0, 0], "dropped": [0, 0]}),
-    ("a run of three backwards stamps resets (looped bag), and the run's frame is kept", 2, 5, 0, 1000,
-     [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0), (0, 100), (1, 100)],
-     [(5000, 5000), (0, 0), (100, 100)],
-     {"resets": 1, "out_of_order": [0, 0]}),
-    ("small backwards step is rejected, not a reset", 2, 5, 0, 1000,
-     [(0, 5000), (1, 5000), (0, 4500), (1, 4500), (0, 6000), (1, 6000)],
-     [(5000, 5000), (6000, 6000)],
-     {"resets": 0, "out_of_order": [1, 1]}),
-    ("one far-backwards stamp is rejected, not a reset", 2, 5, 0, 1000,
-     [(0, 5000), (1, 5000), (0, 0), (0, 6000), (1, 6000)],
-     [(5000, 5000), (6000, 6000)],
-     {"resets": 0, "out_of_order": [1, 0]}),
-    ("two backwards stamps between real frames are no run", 2, 5, 0, 1000,
-     [(0, 5000), (1, 5000), (0, 0), (1, 0), (0, 6000), (1, 6000), (0, 1), (0, 7000), (1, 7000)],
-     [(5000, 5000), (6000, 6000), (7000, 7000)],
-     {"resets": 0, "out_of_order": [2, 1]}),
-    ("a far-future stamp before each frame neither resets nor crowds the queue out", 2, 2, 0, 1000,
-     [(0, 10**12), (0, 0), (1, 0), (0, 10**12 + 1), (0, 100), (1, 100), (0, 10**12 + 2), (0, 200), (1, 200),
-      (0, 10**12 + 3), (0, 300), (1, 300)],
-     [(0, 0), (100, 100), (200, 200), (300, 300)],
-     {"resets": 0, "matched": 4, "dropped": [3, 0]}),
+    (
+        "exact",
+        2,
+        5,
+        0,
+        10**9,
+        [(0, 0), (1, 0), (0, 10), (1, 10), (0, 20), (1, 20)],
+        [(0, 0), (10, 10), (20, 20)],
+        {"matched": 3, "dropped": [0, 0]},
+    ),
+    (
+        "imperfect",
+        2,
+        5,
+        3,
+        10**9,
+        [(0, 0), (1, 1), (0, 10), (1, 12), (0, 20), (1, 19)],
+        [(0, 1), (10, 12), (20, 19)],
+        {"matched": 3},
+    ),
+    ("slop is inclusive", 2, 5, 3, 10**9, [(0, 0), (1, 3), (0, 10), (1, 14)], [(0, 3)], {"matched": 1}),
+    ("smallest spread wins", 2, 5, 10, 10**9, [(0, 0), (0, 8), (1, 10)], [(8, 10)], {"dropped": [1, 0]}),
+    (
+        "dropped frame is passed over",
+        2,
+        5,
+        0,
+        10**9,
+        [(0, 0), (1, 0), (0, 10), (0, 20), (1, 20), (0, 30), (1, 30)],
+        [(0, 0), (20, 20), (30, 30)],
+        {"dropped": [1, 0]},
+    ),
+    (
+        "queue overflow evicts the oldest",
+        2,
+        2,
+        0,
+        10**9,
+        [(0, 0), (0, 10), (0, 20), (1, 0), (1, 10)],
+        [(10, 10)],
+        {"dropped": [1, 1]},
+    ),
+    (
+        "double publish before the match: newer copy wins",
+        2,
+        5,
+        0,
+        10**9,
+        [(0, 0, "first"), (0, 0, "second"), (1, 0)],
+        [((0, "second"), 0)],
+        {"duplicates": [1, 0], "matched": 1},
+    ),
+    (
+        "double publish after the match is out of order",
+        2,
+        5,
+        0,
+        10**9,
+        [(0, 0), (1, 0), (0, 0), (1, 5), (0, 5)],
+        [(0, 0), (5, 5)],
+        {"out_of_order": [1, 0]},
+    ),
+    (
+        "four topics",
+        4,
+        5,
+        10,
+        10**9,
+        [
+            (0, 0),
+            (1, 2),
+            (2, -3),
+            (3, 4),
+            (0, 100),
+            (1, 102),
+            (2, 97),
+            (3, 104),
+            (0, 200),
+            (1, 202),
+            (2, 197),
+            (3, 204),
+        ],
+        [(0, 2, -3, 4), (100, 102, 97, 104), (200, 202, 197, 204)],
+        {"matched": 3},
+    ),
+    (
+        "four topics, one input misses a frame",
+        4,
+        5,
+        10,
+        10**9,
+        [(0, 0), (1, 0), (2, 0), (3, 0), (0, 100), (1, 100), (2, 100), (0, 200), (1, 200), (2, 200), (3, 200)],
+        [(0, 0, 0, 0), (200, 200, 200, 200)],
+        {"dropped": [1, 1, 1, 0]},
+    ),
+    (
+        "late arrival inside the window is used",
+        2,
+        5,
+        0,
+        10**9,
+        [(0, 10), (0, 0), (1, 0), (1, 10)],
+        [(0, 0), (10, 10)],
+        {"out_of_order": [0, 0], "dropped": [0, 0]},
+    ),
+    (
+        "a run of three backwards stamps resets (looped bag), and the run's frame is kept",
+        2,
+        5,
+        0,
+        1000,
+        [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0), (0, 100), (1, 100)],
+        [(5000, 5000), (0, 0), (100, 100)],
+        {"resets": 1, "out_of_order": [0, 0]},
+    ),
+    (
+        "small backwards step is rejected, not a reset",
+        2,
+        5,
+        0,
+        1000,
+        [(0, 5000), (1, 5000), (0, 4500), (1, 4500), (0, 6000), (1, 6000)],
+        [(5000, 5000), (6000, 6000)],
+        {"resets": 0, "out_of_order": [1, 1]},
+    ),
+    (
+        "one far-backwards stamp is rejected, not a reset",
+        2,
+        5,
+        0,
+        1000,
+        [(0, 5000), (1, 5000), (0, 0), (0, 6000), (1, 6000)],
+        [(5000, 5000), (6000, 6000)],
+        {"resets": 0, "out_of_order": [1, 0]},
+    ),
+    (
+        "two backwards stamps between real frames are no run",
+        2,
+        5,
+        0,
+        1000,
+        [(0, 5000), (1, 5000), (0, 0), (1, 0), (0, 6000), (1, 6000), (0, 1), (0, 7000), (1, 7000)],
+        [(5000, 5000), (6000, 6000), (7000, 7000)],
+        {"resets": 0, "out_of_order": [2, 1]},
+    ),
+    (
+        "a far-future stamp before each frame neither resets nor crowds the queue out",
+        2,
+        2,
+        0,
+        1000,
+        [
+            (0, 10**12),
+            (0, 0),
+            (1, 0),
+            (0, 10**12 + 1),
+            (0, 100),
+            (1, 100),
+            (0, 10**12 + 2),
+            (0, 200),
+            (1, 200),
+            (0, 10**12 + 3),
+            (0, 300),
+            (1, 300),
+        ],
+        [(0, 0), (100, 100), (200, 200), (300, 300)],
+        {"resets": 0, "matched": 4, "dropped": [3, 0]},
+    ),
 ]
 
 
@@ -96,8 +204,14 @@ class FakeClock:
 
 def _run(n: int, q: int, slop: int, reset: int, arrivals: list[tuple]) -> tuple[list[tuple], ApproximateTimeSync]:
     got: list[tuple] = []
-    sync = ApproximateTimeSync(n, queue_size=q, slop_ns=slop, reset_backwards_ns=reset,
-                               callback=lambda *msgs: got.append(msgs), clock=FakeClock())  # time stands still
+    sync = ApproximateTimeSync(
+        n,
+        queue_size=q,
+        slop_ns=slop,
+        reset_backwards_ns=reset,
+        callback=lambda *msgs: got.append(msgs),
+        clock=FakeClock(),
+    )  # time stands still
     for a in arrivals:
         i, t = a[0], a[1]
         tag = a[2] if len(a) > 2 else None
@@ -138,8 +252,10 @@ def _interleave(seqs: list[list], choices) -> list:
 
 def _frames(rng: random.Random, n_inputs: int, n_frames: int, period: int, slop: int) -> list[list]:
     # jitter below slop/2 keeps a frame's messages within slop; the period keeps frames apart
-    return [[(i, k * period + rng.randint(-(slop // 2) + 1, slop // 2 - 1), k) for k in range(n_frames)]
-            for i in range(n_inputs)]
+    return [
+        [(i, k * period + rng.randint(-(slop // 2) + 1, slop // 2 - 1), k) for k in range(n_frames)]
+        for i in range(n_inputs)
+    ]
 
 
 def test_shuffled_arrival_fixed_seed_matches_every_frame_in_order():
@@ -157,8 +273,7 @@ def test_shuffled_arrival_fixed_seed_matches_every_frame_in_order():
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), n_inputs=st.integers(2, 4), n_frames=st.integers(1, 12),
-       queue=st.integers(1, 6))
+@given(seed=st.integers(0, 2**32 - 1), n_inputs=st.integers(2, 4), n_frames=st.integers(1, 12), queue=st.integers(1, 6))
 def test_shuffled_arrival_property(seed, n_inputs, n_frames, queue):
     """Any per-input-ordered interleaving: sets are whole frames, in order, and every frame is accounted for."""
     rng = random.Random(seed)
@@ -213,12 +328,15 @@ def test_concurrent_producers_lose_nothing():
     assert all(a == b for a, b in got)
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(n_inputs=1), "n_inputs"),
-    (dict(n_inputs=2, queue_size=0), "queue_size"),
-    (dict(n_inputs=2, slop_ns=-1), "slop_ns"),
-    (dict(n_inputs=2, reset_backwards_ns=-5), "reset_backwards_ns"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(n_inputs=1), "n_inputs"),
+        (dict(n_inputs=2, queue_size=0), "queue_size"),
+        (dict(n_inputs=2, slop_ns=-1), "slop_ns"),
+        (dict(n_inputs=2, reset_backwards_ns=-5), "reset_backwards_ns"),
+    ],
+)
 def test_bad_construction(kwargs, match):
     n = kwargs.pop("n_inputs")
     with pytest.raises(ValueError, match=match):
@@ -248,7 +366,9 @@ def test_stamp_and_stats_helpers():
 def test_discard_hook_names_what_was_missing():
     """A frame passed over because camera_info never came is reported with input 1 missing."""
     reports: list[tuple] = []
-    sync = ApproximateTimeSync(3, slop_ns=10, on_discard=lambda i, m, why, missing: reports.append((i, m, why, missing)))
+    sync = ApproximateTimeSync(
+        3, slop_ns=10, on_discard=lambda i, m, why, missing: reports.append((i, m, why, missing))
+    )
     for i in (0, 2):  # frame 0 without input 1
         sync.add(i, 0, f"f0-{i}")
     for i in (0, 1, 2):
@@ -274,8 +394,7 @@ def test_discard_hook_names_what_was_missing():
 def test_a_run_of_backwards_stamps_also_resets_after_reset_backwards_s_of_wall_time():
     clock = FakeClock()
     got: list[tuple] = []
-    sync = ApproximateTimeSync(2, slop_ns=0, reset_backwards_ns=10**9, callback=lambda *m: got.append(m),
-                               clock=clock)
+    sync = ApproximateTimeSync(2, slop_ns=0, reset_backwards_ns=10**9, callback=lambda *m: got.append(m), clock=clock)
     sync.add(0, 10 * 10**9, "a")
     sync.add(1, 10 * 10**9, "b")
     sync.add(0, 0, "loop0")  # backwards, held
@@ -298,8 +417,14 @@ def _node_like_frames(n: int, future_before_each: bool) -> list[tuple[int, int, 
 def test_far_future_depth_before_each_real_frame_does_not_discard_the_real_frames():
     got: list[tuple] = []
     reports: list[tuple] = []
-    sync = ApproximateTimeSync(4, queue_size=5, slop_ns=50_000_000, reset_backwards_ns=10**9,
-                               callback=lambda *m: got.append(m), on_discard=lambda *r: reports.append(r))
+    sync = ApproximateTimeSync(
+        4,
+        queue_size=5,
+        slop_ns=50_000_000,
+        reset_backwards_ns=10**9,
+        callback=lambda *m: got.append(m),
+        on_discard=lambda *r: reports.append(r),
+    )
     for i, t, tag in _node_like_frames(20, future_before_each=True):
         sync.add(i, t, tag)
     assert [s[0] for s in got] == [f"f{k}-0" for k in range(20)]  # every real frame, in order
@@ -310,8 +435,15 @@ def test_far_future_depth_before_each_real_frame_does_not_discard_the_real_frame
 def test_static_input_sync_uses_the_latest_camera_info_per_frame_id():
     got: list[tuple] = []
     reports: list[tuple] = []
-    sync = StaticInputSync(4, static=1, key=0, frame_id=lambda m: m[0], slop_ns=0,
-                           callback=lambda *m: got.append(m), on_discard=lambda *r: reports.append(r))
+    sync = StaticInputSync(
+        4,
+        static=1,
+        key=0,
+        frame_id=lambda m: m[0],
+        slop_ns=0,
+        callback=lambda *m: got.append(m),
+        on_discard=lambda *r: reports.append(r),
+    )
     depth = lambda t, fid="cam": (fid, "depth", t)  # noqa: E731
     for i in (0, 2, 3):  # a frame before any camera_info: reported, not emitted
         sync.add(i, 0, depth(0) if i == 0 else ("cam", i, 0))

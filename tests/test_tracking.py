@@ -1,5 +1,6 @@
 """Tracking between detections (spore_core.tracking): the state machine, rendered masks, re-initialisation by id,
 and the pipeline on generated sequences (spore_core.synthesis.sequence) and on the shipped sequence bag."""
+
 from __future__ import annotations
 
 import logging
@@ -13,17 +14,31 @@ from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose, pose_change
 from spore_core.tracking import (
-    LOST, REINITIALISED, TRACK_STATES, TRACKING, Evidence, Tracker, TrackingParams, exonerated_by_neighbours,
-    is_suspect, next_state, render_track_labels, render_window,
+    LOST,
+    REINITIALISED,
+    TRACK_STATES,
+    TRACKING,
+    Evidence,
+    Tracker,
+    TrackingParams,
+    exonerated_by_neighbours,
+    is_suspect,
+    next_state,
+    render_track_labels,
+    render_window,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
 SEQUENCE_BAG = ROOT / "bags" / "sequence.mcap"
 
-evidence = st.builds(Evidence, score=st.one_of(st.floats(0, 1), st.just(float("nan"))), step_m=st.floats(0, 0.2),
-                     step_deg=st.floats(0, 90), plausibility=st.sampled_from(["plausible", "unstable", "floating",
-                                                                                "intersecting", "unknown"]),
-                     observed=st.booleans())
+evidence = st.builds(
+    Evidence,
+    score=st.one_of(st.floats(0, 1), st.just(float("nan"))),
+    step_m=st.floats(0, 0.2),
+    step_deg=st.floats(0, 90),
+    plausibility=st.sampled_from(["plausible", "unstable", "floating", "intersecting", "unknown"]),
+    observed=st.booleans(),
+)
 params = st.builds(TrackingParams, min_score=st.floats(0, 1), lost_after=st.integers(1, 5))
 
 
@@ -82,8 +97,9 @@ def test_of_two_objects_refined_into_each_other_the_worse_explained_one_is_to_bl
     out = exonerated_by_neighbours([box] * 3, poses, status, np.array([sa, sb, 1.0]), lost)
     assert out[0] == (b_lost or sb < sa) and out[1] == (sa < sb) and not out[2]
     assert not exonerated_by_neighbours([box] * 2, poses[:2], status[:2], np.array([sa, np.nan]), lost[:1].repeat(2))[0]
-    assert not exonerated_by_neighbours([box] * 2, poses[:2], ["intersecting", "plausible"], np.array([sa, 0.0]),
-                                        np.zeros(2, bool)).any()  # a partner must be flagged too
+    assert not exonerated_by_neighbours(
+        [box] * 2, poses[:2], ["intersecting", "plausible"], np.array([sa, 0.0]), np.zeros(2, bool)
+    ).any()  # a partner must be flagged too
     ev = Evidence(sa, 0.0, 0.0, "intersecting", True, neighbour_to_blame=True)
     assert not is_suspect(ev, TrackingParams(min_score=0.0, lost_statuses=("intersecting",)))
 
@@ -101,8 +117,9 @@ def removal(registry):
     """A small sequence (320 x 240, 14 frames, detections every 7th) whose most exposed object is removed at 9."""
     from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
 
-    cfg = SequenceConfig(n_frames=14, detect_every=7, event="remove", event_frame=9, scale=0.5, n_objects=(4, 4),
-                         orbit_deg_s=30.0)
+    cfg = SequenceConfig(
+        n_frames=14, detect_every=7, event="remove", event_frame=9, scale=0.5, n_objects=(4, 4), orbit_deg_s=30.0
+    )
     return generate_sequence(registry, 5, cfg)
 
 
@@ -121,7 +138,7 @@ def test_rendered_mask_covers_the_object_and_is_empty_once_it_is_gone(registry, 
         assert np.sum(mine & near) >= 0.95 * np.sum(mine), i  # ... and stays within the dilation around it
     after = removal.frames[removal.event_frame]
     k = int(np.flatnonzero(f.object_ids == removal.event_id)[0])
-    gone = render_track_labels(after, registry, f.object_ids[k:k + 1], f.gt_poses[k:k + 1], p)
+    gone = render_track_labels(after, registry, f.object_ids[k : k + 1], f.gt_poses[k : k + 1], p)
     assert np.sum(gone == removal.event_id) < 50  # the table behind is beyond the depth gate
     full = render_track_labels(f, registry, f.object_ids, f.gt_poses, TrackingParams(mask_stride=1))
     for i in f.object_ids:  # every 2nd ray, each standing for a 2 x 2 block: the same masks but for their rims
@@ -146,8 +163,12 @@ def test_a_detection_reinitialises_only_the_ids_it_names(registry, removal):
 
 
 @settings(max_examples=15, deadline=None)
-@given(shift=st.tuples(st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(-0.1, 0.1)),
-       spin=st.floats(-0.15, 0.15), stride=st.integers(1, 3), dilation=st.integers(0, 9))
+@given(
+    shift=st.tuples(st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(-0.1, 0.1)),
+    spin=st.floats(-0.15, 0.15),
+    stride=st.integers(1, 3),
+    dilation=st.integers(0, 9),
+)
 def test_render_window_holds_every_pixel_the_rendered_masks_label(registry, removal, shift, spin, stride, dilation):
     """What a tracked frame's observed normals are started on before its masks exist: every labelled pixel of
     render_track_labels (objects moved off their truth, any stride and dilation) lies inside render_window. The
@@ -174,15 +195,20 @@ def test_render_window_of_a_face_on_box_is_its_dilated_silhouette(registry):
 
     box = registry[2]  # cracker box
     T = make_pose(np.eye(3), np.array([0.0, 0.0, 0.6]))
-    f = Frame(depth=np.full((480, 640), 0.6, np.float32), K=YCBV_K, labels=np.zeros((480, 640), np.int32),
-              object_ids=np.array([2]), init_poses=T[None])
+    f = Frame(
+        depth=np.full((480, 640), 0.6, np.float32),
+        K=YCBV_K,
+        labels=np.zeros((480, 640), np.int32),
+        object_ids=np.array([2]),
+        init_poses=T[None],
+    )
     p = TrackingParams(mask_dilation_px=9, mask_depth_gate_m=10.0)
     labels = render_track_labels(f, registry, f.object_ids, T[None], p)
     v0, v1, u0, u1 = render_window([box], T[None], f.K, f.size, p)
     tight = render_window([box], T[None], f.K, f.size, replace(p, mask_dilation_px=0))
     assert (tight[0] - v0, v1 - tight[1], tight[2] - u0, u1 - tight[3]) == (9, 9, 9, 9)
     outside_tight = np.ones(labels.shape, bool)
-    outside_tight[tight[0]:tight[1], tight[2]:tight[3]] = False
+    outside_tight[tight[0] : tight[1], tight[2] : tight[3]] = False
     assert labels[outside_tight].any() and not labels[:v0].any() and not labels[v1:].any()
     assert not labels[:, :u0].any() and not labels[:, u1:].any()
 
@@ -237,16 +263,25 @@ def test_prefetched_normals_are_used_where_they_hold_the_objects(registry, remov
     assert len(made) == 4 and "roi" in made[3]
 
 
-poses = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.array(a)), np.array(t)),
-                  st.tuples(*[st.floats(-3.1, 3.1)] * 3), st.tuples(*[st.floats(-0.5, 0.5)] * 3))
+poses = st.builds(
+    lambda a, t: make_pose(euler_xyz_to_matrix(np.array(a)), np.array(t)),
+    st.tuples(*[st.floats(-3.1, 3.1)] * 3),
+    st.tuples(*[st.floats(-0.5, 0.5)] * 3),
+)
 
 
 def _observation(f, stamp_ns: int):
     """The depth of frame ``f`` with no mask and no detection (a depth-only frame)."""
     from spore_core.frame import Frame
 
-    return Frame(depth=f.depth, K=f.K, labels=np.zeros_like(f.labels), object_ids=np.zeros(0, np.int64),
-                 init_poses=np.zeros((0, 4, 4)), stamp_ns=stamp_ns)
+    return Frame(
+        depth=f.depth,
+        K=f.K,
+        labels=np.zeros_like(f.labels),
+        object_ids=np.zeros(0, np.int64),
+        init_poses=np.zeros((0, 4, 4)),
+        stamp_ns=stamp_ns,
+    )
 
 
 @settings(max_examples=25, deadline=None)
@@ -264,8 +299,13 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     P = [f.gt_poses[0] @ c for c in camera]
     tracker = Tracker(registry)
     stamps = [1_000_000_000 + k * 66_666_667 for k in range(3)]
-    tracker.tracks[obj_id] = Track(obj_id, P[2] @ error, TRACKING, history=deque(
-        (t, p @ error) for t, p in zip(stamps, P)), reinit_ns=stamps[0] - 10**9)
+    tracker.tracks[obj_id] = Track(
+        obj_id,
+        P[2] @ error,
+        TRACKING,
+        history=deque((t, p @ error) for t, p in zip(stamps, P)),
+        reinit_ns=stamps[0] - 10**9,
+    )
     assert tracker.late_detection(stamps[0] + jitter, np.array([obj_id, 999]), np.stack([P[0], P[0]])) == 1
     frame, detected, _ = tracker.compose(_observation(f, stamps[2] + 66_666_667))
     k = list(frame.object_ids).index(obj_id)
@@ -275,8 +315,9 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     assert not detected.any()
 
 
-def test_the_tracker_decides_on_the_backends_scores_and_scores_only_the_objects_without_one(registry, removal,
-                                                                                             monkeypatch):
+def test_the_tracker_decides_on_the_backends_scores_and_scores_only_the_objects_without_one(
+    registry, removal, monkeypatch
+):
     """Scores the backend gave are used as they are (a low one makes the pose suspect, lost after lost_after frames);
     only the objects given NaN are scored by the tracker (track_scores)."""
     import spore_core.tracking as tracking
@@ -301,8 +342,11 @@ def test_the_tracker_decides_on_the_backends_scores_and_scores_only_the_objects_
     np.testing.assert_allclose(up.scores[1:], [0.9] * (n - 1))
 
 
-small_motions = st.builds(lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(a)), np.array(t)),
-                          st.tuples(*[st.floats(-3.0, 3.0)] * 3), st.tuples(*[st.floats(-0.02, 0.02)] * 3))
+small_motions = st.builds(
+    lambda a, t: make_pose(euler_xyz_to_matrix(np.radians(a)), np.array(t)),
+    st.tuples(*[st.floats(-3.0, 3.0)] * 3),
+    st.tuples(*[st.floats(-0.02, 0.02)] * 3),
+)
 
 
 def _detected_at_truth(tracker: Tracker, f) -> Tracker:
@@ -346,8 +390,9 @@ def test_tracked_objects_start_where_the_scenes_last_motion_takes_them(registry,
 
 @settings(max_examples=25, deadline=None)
 @given(small_motions, st.floats(5.0, 40.0), st.integers(0, 3), st.integers(1, 3))
-def test_the_scenes_motion_ignores_a_spun_object_and_the_ones_kept_at_their_start(registry, removal, camera, spin_deg,
-                                                                                  spun, kept_from):
+def test_the_scenes_motion_ignores_a_spun_object_and_the_ones_kept_at_their_start(
+    registry, removal, camera, spin_deg, spun, kept_from
+):
     """The objects move by the camera's motion M; one is also spun about its own origin (a can turned about its
     axis: depth cannot tell), and some the backend reported at their start (no motion known yet: their last
     pose). The next frame starts every object at M applied to its pose: the spun one's motion would swing the
@@ -384,7 +429,8 @@ def test_the_tracker_loses_only_the_worse_scored_of_two_objects_refined_into_eac
 
 
 def test_a_late_detection_without_a_tracked_pose_near_its_stamp_or_older_than_the_track_is_taken_as_is_or_left(
-        registry, removal):
+    registry, removal
+):
     f = removal.frames[0]
     tracker = Tracker(registry)
     n = len(f.object_ids)
@@ -417,9 +463,13 @@ def test_the_bench_counts_the_trusted_poses_that_are_wrong_and_leaves_out_the_lo
     from spore_core.metrics import add
     from spore_core.tracking import REINITIALISED, TRACKING
 
-    frames = [{"poses": {int(i): T for i, T in zip(f.object_ids, f.gt_poses)},
-               "states": {int(i): TRACKING if j else REINITIALISED for i in f.object_ids}}
-              for j, f in enumerate(removal.frames)]
+    frames = [
+        {
+            "poses": {int(i): T for i, T in zip(f.object_ids, f.gt_poses)},
+            "states": {int(i): TRACKING if j else REINITIALISED for i in f.object_ids},
+        }
+        for j, f in enumerate(removal.frames)
+    ]
     run = {"frames": frames}
     n = sum(len(f.object_ids) for f in removal.frames)
     assert trusted_wrong(removal, run, registry) == (0, 0, n)
@@ -462,9 +512,9 @@ def test_tracking_beats_holding_the_last_detection_and_flags_the_removed_object(
     a_track, a_hold = auc(add_errors(removal, track, registry)), auc(add_errors(removal, hold, registry))
     assert a_track > a_hold + 5.0, (a_track, a_hold)
     e, j = removal.event_id, removal.event_frame
-    flags = [pf["states"].get(e) for pf in track["frames"][j:j + 3]]
+    flags = [pf["states"].get(e) for pf in track["frames"][j : j + 3]]
     assert LOST in flags, flags
-    assert all(pf["states"][e] == LOST for pf in track["frames"][j + 3:])  # still reported, flagged
+    assert all(pf["states"][e] == LOST for pf in track["frames"][j + 3 :])  # still reported, flagged
     before = [s for pf in track["frames"][1:j] for s in pf["states"].values()]
     assert before.count(LOST) <= len(before) // 10
 
@@ -495,8 +545,9 @@ def test_sync_releases_a_depth_frame_nothing_matched_and_refuses_its_late_detect
     from spore_ros.node.sync import ApproximateTimeSync, StaticInputSync
 
     got, lost = [], []
-    sync = ApproximateTimeSync(4, slop_ns=10, callback=lambda *m: got.append(m),
-                               on_discard=lambda i, m, why, missing: lost.append((i, m, why)))
+    sync = ApproximateTimeSync(
+        4, slop_ns=10, callback=lambda *m: got.append(m), on_discard=lambda i, m, why, missing: lost.append((i, m, why))
+    )
     sync.add(0, 100, "d100")
     sync.add(1, 100, "i100")
     assert sync.release(0, 99, optional=(2, 3)) == []  # not old enough yet
@@ -617,8 +668,7 @@ def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_re
     assert passed[-1] == "out_of_order" and off.attach(("d",)) == ("d",)
 
 
-def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detection_brings_it_back(
-        registry, removal):
+def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detection_brings_it_back(registry, removal):
     f = removal.frames[0]
     n = len(f.object_ids)
     tracker = Tracker(registry, TrackingParams(lost_after=1, lost_timeout_s=0.5))
@@ -631,8 +681,9 @@ def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detec
     seen = []
     for dt in (0.1, 0.3, 0.6, 0.7, 0.8):
         frame, detected, _ = tracker.compose(_observation(f, t0 + int(dt * 1e9)))
-        up = tracker.update(frame, frame.init_poses, ["plausible"] * len(frame.object_ids),
-                            unseen[:len(frame.object_ids)], detected)
+        up = tracker.update(
+            frame, frame.init_poses, ["plausible"] * len(frame.object_ids), unseen[: len(frame.object_ids)], detected
+        )
         seen.append((len(frame.object_ids), set(up.states)))
     # lost at 0.1 s; reported at 0.3, 0.6 (0.5 s after the loss) and a last time at 0.7 s; then forgotten
     assert seen[:4] == [(n, {LOST})] * 4 and seen[4] == (0, set()) and tracker.expired == n
@@ -642,8 +693,9 @@ def test_a_lost_object_is_reported_until_its_time_out_then_forgotten_and_a_detec
 
 @settings(max_examples=15, deadline=None)
 @given(poses, poses)
-def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera_motion(registry, removal, camera,
-                                                                                       moved):
+def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera_motion(
+    registry, removal, camera, moved
+):
     """Three tracked objects stand still while the camera moves by ``camera`` (their tracked poses go from P to
     camera @ P), a fourth was moved by the user; a late detection of a fifth, not tracked at its stamp, is carried
     by the camera's motion (of the tracked objects' motions, the one that best moves all), whatever the moved one
@@ -675,15 +727,32 @@ def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apa
     from bench.tracking_ab import make_arm, run
     from msg_bridge.types import rosbags_types
 
-    arm = make_arm(registry, {"params": {"tracking.polish_iterations": 3}, "polish": {"polish_target_stride": 3},
-                              "tracker": {"mask_stride": 1}}, "spore_icp")
+    arm = make_arm(
+        registry,
+        {
+            "params": {"tracking.polish_iterations": 3},
+            "polish": {"polish_target_stride": 3},
+            "tracker": {"mask_stride": 1},
+        },
+        "spore_icp",
+    )
     p = arm.tracking_refiner.params
     assert (p.polish_iterations, p.polish_target_stride, arm.tracker.params.mask_stride) == (3, 3, 1)
     with pytest.raises(ValueError, match="unknown arm keys"):
         make_arm(registry, {"tracking": {}}, "spore_icp")
     same = {"tracker": {"lost_after": TrackingParams().lost_after}}  # the default, spelt out
-    out = run(registry, rosbags_types(), {"base": {}, "variant": same}, 2, 5, "spore_icp", frames=6,
-              detect_every=3, objects=3, log=lambda _: None)
+    out = run(
+        registry,
+        rosbags_types(),
+        {"base": {}, "variant": same},
+        2,
+        5,
+        "spore_icp",
+        frames=6,
+        detect_every=3,
+        objects=3,
+        log=lambda _: None,
+    )
     a, b = out["arms"]["base"], out["arms"]["variant"]
     assert a["add_auc_per_sequence"] == b["add_auc_per_sequence"] and len(a["add_auc_per_sequence"]) == 2
     assert a["loss"] == b["loss"] and a["loss"]["events"] == 1  # one of the two sequences has an event
@@ -698,8 +767,9 @@ def test_a_lost_object_is_reported_where_it_was_in_the_scene_while_the_camera_mo
     reported at its last trusted pose moved by the camera's motion, frame by frame, not held in the camera frame."""
     f = removal.frames[0]
     n, dt = len(f.object_ids), 66_666_667
-    tracker = _detected_at_truth(Tracker(registry, TrackingParams(lost_after=2, max_step_m=10.0, max_step_deg=180.0)),
-                                 f)  # the scores decide
+    tracker = _detected_at_truth(
+        Tracker(registry, TrackingParams(lost_after=2, max_step_m=10.0, max_step_deg=180.0)), f
+    )  # the scores decide
     P = f.gt_poses
     for k in range(1, 7):
         P = np.stack([camera @ T for T in P])
@@ -727,8 +797,9 @@ def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibil
     from msg_bridge.types import rosbags_types
     from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
 
-    cfg = SequenceConfig(n_frames=15, detect_every=7, event="move", event_frame=9, scale=0.5, n_objects=(4, 4),
-                         orbit_deg_s=30.0)
+    cfg = SequenceConfig(
+        n_frames=15, detect_every=7, event="move", event_frame=9, scale=0.5, n_objects=(4, 4), orbit_deg_s=30.0
+    )
     seq = generate_sequence(registry, 5, cfg)
     types = rosbags_types()
     pipe = make_pipeline_for(registry, "spore_icp", True, None)
@@ -736,8 +807,11 @@ def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibil
     for j, m in enumerate(sequence_messages(seq, types)):
         res = pipe.process(*m)
         assert res.ok, res.detail
-        objects = {int(s["values"]["object_id"]): s["values"] for s in
-                   diagnostics_to_dicts(pipe.build_outputs(res, types)["/diagnostics"]) if "object_id" in s["values"]}
+        objects = {
+            int(s["values"]["object_id"]): s["values"]
+            for s in diagnostics_to_dicts(pipe.build_outputs(res, types)["/diagnostics"])
+            if "object_id" in s["values"]
+        }
         for obj_id, state in zip(res.object_ids, res.track_states):
             v = objects[int(obj_id)]
             assert v["track_state"] == state

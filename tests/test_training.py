@@ -1,4 +1,5 @@
 """Training pieces (data cache, GAE, rewards, resume) and a short end-to-end run."""
+
 from __future__ import annotations
 
 import csv
@@ -35,8 +36,9 @@ def test_gae_matches_its_definition(seed, gamma, lam):
     adv, ret = gae(torch.as_tensor(r), torch.as_tensor(v), gamma, lam)
     v_next = np.concatenate([v[:, 1:], np.zeros((B, 1))], axis=1)
     delta = r + gamma * v_next - v
-    expected = np.array([[sum((gamma * lam) ** l * delta[b, t + l] for l in range(T - t)) for t in range(T)]
-                         for b in range(B)])
+    expected = np.array(
+        [[sum((gamma * lam) ** l * delta[b, t + l] for l in range(T - t)) for t in range(T)] for b in range(B)]
+    )
     np.testing.assert_allclose(adv.numpy(), expected, atol=1e-9)
     np.testing.assert_allclose(ret.numpy(), expected + v, atol=1e-9)
 
@@ -44,11 +46,20 @@ def test_gae_matches_its_definition(seed, gamma, lam):
 def test_records_roundtrip_without_pickle(tmp_path):
     rng = np.random.default_rng(0)
     recs = [
-        SceneRecord(np.array([3, 7]), rng.normal(size=(2, 4, 4)), rng.normal(size=4),
-                    [rng.normal(size=(50, 3)).astype(np.float32), rng.normal(size=(20, 3)).astype(np.float32)],
-                    [rng.normal(size=(50, 3)).astype(np.float32), rng.normal(size=(20, 3)).astype(np.float32)]),
-        SceneRecord(np.array([1]), rng.normal(size=(1, 4, 4)), rng.normal(size=4),
-                    [rng.normal(size=(5, 3)).astype(np.float32)], [rng.normal(size=(5, 3)).astype(np.float32)]),
+        SceneRecord(
+            np.array([3, 7]),
+            rng.normal(size=(2, 4, 4)),
+            rng.normal(size=4),
+            [rng.normal(size=(50, 3)).astype(np.float32), rng.normal(size=(20, 3)).astype(np.float32)],
+            [rng.normal(size=(50, 3)).astype(np.float32), rng.normal(size=(20, 3)).astype(np.float32)],
+        ),
+        SceneRecord(
+            np.array([1]),
+            rng.normal(size=(1, 4, 4)),
+            rng.normal(size=4),
+            [rng.normal(size=(5, 3)).astype(np.float32)],
+            [rng.normal(size=(5, 3)).astype(np.float32)],
+        ),
     ]
     path = tmp_path / "c.npz"
     save_records(path, recs)
@@ -103,10 +114,26 @@ def test_chamfer_is_zero_only_for_the_same_cloud():
 def test_short_training_improves_validation_and_resumes(tmp_path):
     """A couple of minutes of training beats the untrained policy's validation ADD AUC; a second call with more
     epochs resumes from the checkpoint instead of starting over."""
-    args = TrainArgs(out=str(tmp_path / "run"), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3,
-                     train_frames=8, views_per_scene=2, val_frames=4, epochs=1, scenes_per_epoch=8, n_points=128,
-                     widths=(32, 64, 128), head_hidden=(128,), replay_objects=32, batch_objects=16, replay_passes=2,
-                     expert_mix=1.0, lr_halve_every=100, val_decoding="greedy")
+    args = TrainArgs(
+        out=str(tmp_path / "run"),
+        cache_dir=str(tmp_path / "cache"),
+        dataset="ycbv",
+        seed=3,
+        train_frames=8,
+        views_per_scene=2,
+        val_frames=4,
+        epochs=1,
+        scenes_per_epoch=8,
+        n_points=128,
+        widths=(32, 64, 128),
+        head_hidden=(128,),
+        replay_objects=32,
+        batch_objects=16,
+        replay_passes=2,
+        expert_mix=1.0,
+        lr_halve_every=100,
+        val_decoding="greedy",
+    )
     # greedy decoding: an untrained policy then takes large random steps (the hedging "expected" decoding would
     # keep it near the init and hide what was learned)
     train(args, progress=False)
@@ -123,9 +150,21 @@ def test_short_training_improves_validation_and_resumes(tmp_path):
 
 
 def _tiny_args(tmp_path, **kw) -> TrainArgs:
-    base = dict(out=str(tmp_path / "run"), cache_dir=str(tmp_path / "cache"), dataset="ycbv", seed=3, train_frames=2,
-                views_per_scene=2, val_frames=1, epochs=1, scenes_per_epoch=2, replay_objects=4, n_points=64,
-                widths=(16, 32), head_hidden=(32,))
+    base = dict(
+        out=str(tmp_path / "run"),
+        cache_dir=str(tmp_path / "cache"),
+        dataset="ycbv",
+        seed=3,
+        train_frames=2,
+        views_per_scene=2,
+        val_frames=1,
+        epochs=1,
+        scenes_per_epoch=2,
+        replay_objects=4,
+        n_points=64,
+        widths=(16, 32),
+        head_hidden=(32,),
+    )
     return TrainArgs(**{**base, **kw})
 
 

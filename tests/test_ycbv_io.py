@@ -3,6 +3,7 @@ PoseCNN results (duplicates, scores), and bad files.
 
 :func:`imprecise` is the one way tests give poses the imprecision of real files (tests/test_convert.py and
 tests/test_real_layout.py use it too)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -71,8 +72,9 @@ def _small_frame(rng: np.random.Generator, ids: list[int], shape: tuple[int, int
     depth = rng.uniform(0.0, 6.0, shape).astype(np.float32)
     depth[0, 0] = 0.0
     gt = _random_poses(rng, len(ids))
-    return Frame(depth=depth, K=YCBV_K.copy(), labels=labels, object_ids=np.array(sorted(ids)), init_poses=gt,
-                 gt_poses=gt)
+    return Frame(
+        depth=depth, K=YCBV_K.copy(), labels=labels, object_ids=np.array(sorted(ids)), init_poses=gt, gt_poses=gt
+    )
 
 
 def test_generated_frames_round_trip_exactly(frames: list[Frame], tmp_path: Path) -> None:
@@ -96,8 +98,11 @@ def test_generated_frames_round_trip_exactly(frames: list[Frame], tmp_path: Path
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(seed=st.integers(0, 2**31), factor=st.sampled_from([1000.0, 5000.0, 10000.0, 4000.5]),
-       ids=st.lists(st.integers(1, 300), min_size=1, max_size=5, unique=True))
+@given(
+    seed=st.integers(0, 2**31),
+    factor=st.sampled_from([1000.0, 5000.0, 10000.0, 4000.5]),
+    ids=st.lists(st.integers(1, 300), min_size=1, max_size=5, unique=True),
+)
 def test_depth_factor_and_poses_round_trip(tmp_path: Path, seed: int, factor: float, ids: list[int]) -> None:
     rng = np.random.default_rng(seed)
     f = _small_frame(rng, ids)
@@ -211,20 +216,27 @@ def test_posecnn_float32_quaternions_and_bad_ones(tmp_path: Path) -> None:
 
 
 def _write_meta(path: Path, **entries: object) -> None:
-    base = {"cls_indexes": np.array([[1.0], [2.0]]), "poses": np.zeros((3, 4, 2)), "intrinsic_matrix": YCBV_K,
-            "factor_depth": np.array([[10000.0]])}
+    base = {
+        "cls_indexes": np.array([[1.0], [2.0]]),
+        "poses": np.zeros((3, 4, 2)),
+        "intrinsic_matrix": YCBV_K,
+        "factor_depth": np.array([[10000.0]]),
+    }
     base.update(entries)
     scipy.io.savemat(str(path), {k: v for k, v in base.items() if v is not None})
 
 
-@pytest.mark.parametrize("entries, needle", [
-    ({"poses": None}, "no 'poses' entry"),
-    ({"poses": np.zeros((3, 4, 3))}, "poses must be (3, 4, N=2)"),
-    ({"cls_indexes": np.array([[3.0], [3.0]])}, "repeated class ids"),
-    ({"cls_indexes": np.array([[0.0], [2.0]])}, "positive integers"),
-    ({"factor_depth": np.array([[0.0]])}, "factor_depth"),
-    ({"intrinsic_matrix": np.eye(2)}, "intrinsic_matrix"),
-])
+@pytest.mark.parametrize(
+    "entries, needle",
+    [
+        ({"poses": None}, "no 'poses' entry"),
+        ({"poses": np.zeros((3, 4, 3))}, "poses must be (3, 4, N=2)"),
+        ({"cls_indexes": np.array([[3.0], [3.0]])}, "repeated class ids"),
+        ({"cls_indexes": np.array([[0.0], [2.0]])}, "positive integers"),
+        ({"factor_depth": np.array([[0.0]])}, "factor_depth"),
+        ({"intrinsic_matrix": np.eye(2)}, "intrinsic_matrix"),
+    ],
+)
 def test_bad_meta_names_the_file(tmp_path: Path, entries: dict, needle: str) -> None:
     path = tmp_path / f"000001{META_SUFFIX}"
     _write_meta(path, **entries)

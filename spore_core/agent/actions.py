@@ -15,6 +15,7 @@ i.e. multiples of the model radius, radians for rotation). The update is disenta
 Rotating about the centroid leaves it in place, so the translation and rotation errors decouple exactly, and the
 expert can read both off the pose error directly.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,12 +36,12 @@ def _check_actions(actions: torch.Tensor | np.ndarray) -> None:
     if actions.ndim != 2 or actions.shape[1] != 6:
         raise ValueError(f"actions must have shape (B, 6), got {tuple(actions.shape)}")
     if actions.min() < 0 or actions.max() >= N_CLASSES:
-        raise ValueError(f"action classes must lie in 0..{N_CLASSES - 1}, got {int(actions.min())}..{int(actions.max())}")
+        raise ValueError(
+            f"action classes must lie in 0..{N_CLASSES - 1}, got {int(actions.min())}..{int(actions.max())}"
+        )
 
 
-def actions_to_deltas(
-    actions: torch.Tensor, dtype: torch.dtype = torch.float32
-) -> tuple[torch.Tensor, torch.Tensor]:
+def actions_to_deltas(actions: torch.Tensor, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 6) long class indices -> (B, 3) translation in normalised units and (B, 3) Euler XYZ angles (rad)."""
     _check_actions(actions)
     values = torch.as_tensor(STEP_VALUES, dtype=dtype, device=actions.device)[actions]
@@ -55,9 +56,15 @@ def euler_xyz_to_matrix_torch(angles: torch.Tensor) -> torch.Tensor:
     cx, cy, cz = c.unbind(-1)
     sx, sy, sz = s.unbind(-1)
     rows = [
-        cy * cz, cz * sx * sy - cx * sz, cx * cz * sy + sx * sz,
-        cy * sz, cx * cz + sx * sy * sz, cx * sy * sz - cz * sx,
-        -sy, cy * sx, cx * cy,
+        cy * cz,
+        cz * sx * sy - cx * sz,
+        cx * cz * sy + sx * sz,
+        cy * sz,
+        cx * cz + sx * sy * sz,
+        cx * sy * sz - cz * sx,
+        -sy,
+        cy * sx,
+        cx * cy,
     ]
     return torch.stack(rows, dim=-1).reshape(-1, 3, 3)
 

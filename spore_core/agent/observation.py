@@ -10,6 +10,7 @@ objects of any size. Channels: xyz (3), normal (3), signed surface distance to t
 - source: model surface points under the current pose; its distance channel is the signed distance of each
   point to the plane and to the other objects under *their* current poses, recomputed after every step.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -50,7 +51,10 @@ class TargetClouds:
 
 
 def observed_normal_image(
-    depth: np.ndarray, K: np.ndarray, roi: np.ndarray | None = None, margin_px: int = 48,
+    depth: np.ndarray,
+    K: np.ndarray,
+    roi: np.ndarray | None = None,
+    margin_px: int = 48,
     window: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
     """(H, W, 3) observed camera-frame normals of :mod:`spore_core.scene.observed_normals` (hole fill, blur,
@@ -227,7 +231,7 @@ def scene_surface_distance(
     parts, s = [], 0
     for j, c in enumerate(counts):
         if c:
-            parts.append(_nearest_and_vote(x1[s:s + c], xx[s:s + c], rhs[j], R, vote_band_m))
+            parts.append(_nearest_and_vote(x1[s : s + c], xx[s : s + c], rhs[j], R, vote_band_m))
             s += c
     dmin, n_in, n_vote = (torch.cat(p) if len(p) > 1 else p[0] for p in zip(*parts))
     sd = torch.where(n_in > INSIDE_QUORUM * n_vote, -dmin, dmin).clamp(max=far_m)
@@ -246,7 +250,10 @@ def scene_bounds(scene_index: torch.Tensor) -> list[tuple[int, int]]:
 
 
 def _candidates(
-    query: torch.Tensor, centroids: torch.Tensor | None, radii: torch.Tensor | None, far_m: float,
+    query: torch.Tensor,
+    centroids: torch.Tensor | None,
+    radii: torch.Tensor | None,
+    far_m: float,
     bounds: list[tuple[int, int]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
     """The (query object i, point n) rows of :func:`scene_surface_distance` that need point pairs, by obstacle j.
@@ -262,8 +269,9 @@ def _candidates(
     jj, ii = torch.meshgrid(ar, ar, indexing="ij")  # pairs ordered by the obstacle j, then i
     near = ii != jj
     if bounds is not None:
-        scene = torch.repeat_interleave(torch.arange(len(bounds), device=dev),
-                                        torch.tensor([b - a for a, b in bounds], device=dev))
+        scene = torch.repeat_interleave(
+            torch.arange(len(bounds), device=dev), torch.tensor([b - a for a, b in bounds], device=dev)
+        )
         near &= scene[ii] == scene[jj]
     pruned = centroids is not None and radii is not None
     if pruned:
@@ -328,8 +336,7 @@ def surface_distance_channel(
     rp = ref_points @ R.transpose(1, 2) + t[:, None]
     rn = ref_normals @ R.transpose(1, 2)
     c = t + (R @ centroid[:, :, None])[:, :, 0] if centroid is not None else None
-    sd = scene_surface_distance(q, rp, rn, plane, c, radius if centroid is not None else None,
-                                scene_index=scene_index)
+    sd = scene_surface_distance(q, rp, rn, plane, c, radius if centroid is not None else None, scene_index=scene_index)
     return (sd / radius[:, None]).clamp(-SD_CLAMP, SD_CLAMP)
 
 
@@ -420,8 +427,14 @@ class SceneTensors:
     def surface_distance(self, T_rel: torch.Tensor) -> torch.Tensor:
         """(M, N) source distance channel in radii under the current poses of all objects."""
         return surface_distance_channel(
-            self.poses(T_rel).float(), self.model_points, self.ref_points, self.ref_normals, self.radius, self.plane,
-            self.centroid, self.scene_index,
+            self.poses(T_rel).float(),
+            self.model_points,
+            self.ref_points,
+            self.ref_normals,
+            self.radius,
+            self.plane,
+            self.centroid,
+            self.scene_index,
         )
 
     def source(self, T_rel: torch.Tensor, sd: torch.Tensor | None = None) -> torch.Tensor:
@@ -470,10 +483,18 @@ def stack_scenes(scenes: list[SceneTensors]) -> SceneTensors:
         planes = torch.stack([no_plane if s.plane is None else s.plane.float() for s in scenes])
     channel = torch.repeat_interleave(torch.tensor([s.use_plausibility_channel for s in scenes], device=dev), counts)
     return SceneTensors(
-        T0=cat("T0"), model_points=cat("model_points"), model_normals=cat("model_normals"), ref_points=cat("ref_points"),
-        ref_normals=cat("ref_normals"), centroid=cat("centroid"), radius=cat("radius"), plane=planes,
-        target=cat("target"), use_plausibility_channel=bool(channel.any()),
-        scene_index=torch.repeat_interleave(torch.arange(len(scenes), device=dev), counts), channel_on=channel,
+        T0=cat("T0"),
+        model_points=cat("model_points"),
+        model_normals=cat("model_normals"),
+        ref_points=cat("ref_points"),
+        ref_normals=cat("ref_normals"),
+        centroid=cat("centroid"),
+        radius=cat("radius"),
+        plane=planes,
+        target=cat("target"),
+        use_plausibility_channel=bool(channel.any()),
+        scene_index=torch.repeat_interleave(torch.arange(len(scenes), device=dev), counts),
+        channel_on=channel,
     )
 
 
@@ -517,7 +538,14 @@ def build_scene_tensors(
     plane_t = None if plane is None else f32(plane)
     target = target_observation(f32(targets.points), f32(targets.normals), T0_t.float(), centroid, radius, plane_t)
     return SceneTensors(
-        T0=T0_t, model_points=f32(np.stack(mp)), model_normals=f32(np.stack(mn)), ref_points=f32(np.stack(rp)),
-        ref_normals=f32(np.stack(rn)), centroid=centroid, radius=radius, plane=plane_t, target=target,
+        T0=T0_t,
+        model_points=f32(np.stack(mp)),
+        model_normals=f32(np.stack(mn)),
+        ref_points=f32(np.stack(rp)),
+        ref_normals=f32(np.stack(rn)),
+        centroid=centroid,
+        radius=radius,
+        plane=plane_t,
+        target=target,
         use_plausibility_channel=use_plausibility_channel,
     )

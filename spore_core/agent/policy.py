@@ -4,6 +4,7 @@ Narrower than the paper's 7-64-128-256-512-1024 embedding (about 3.9 M parameter
 these CPUs) so that 6 objects x 10 iterations fit the latency budget. The target embedding does not change
 between iterations and is computed once per frame (:meth:`SporePolicy.embed`), the source embedding each step.
 """
+
 from __future__ import annotations
 
 import json

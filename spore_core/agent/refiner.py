@@ -6,6 +6,7 @@ distance to the plane and the others' *new* poses is recomputed. The pose return
 best rendering-based score over the iterations (iteration 0 = the initial pose included), optionally polished by
 a short ICP, and its physical plausibility is evaluated on the returned poses.
 """
+
 from __future__ import annotations
 
 import os
@@ -138,18 +139,24 @@ class RefineParams:
         object.__setattr__(self, "polish_schedule", tuple(float(m) for m in self.polish_schedule))
         object.__setattr__(self, "init_icp_schedule", tuple(float(m) for m in self.init_icp_schedule))
         if self.init_icp_schedule and self.init_icp_iterations < len(self.init_icp_schedule):
-            raise ValueError(f"init_icp_iterations ({self.init_icp_iterations}) must be >= the number of "
-                             f"init_icp_schedule stages ({len(self.init_icp_schedule)})")
+            raise ValueError(
+                f"init_icp_iterations ({self.init_icp_iterations}) must be >= the number of "
+                f"init_icp_schedule stages ({len(self.init_icp_schedule)})"
+            )
         if self.polish_iterations < len(self.polish_schedule):
-            raise ValueError(f"polish_iterations ({self.polish_iterations}) must be >= the number of "
-                             f"polish_schedule stages ({len(self.polish_schedule)})")
+            raise ValueError(
+                f"polish_iterations ({self.polish_iterations}) must be >= the number of "
+                f"polish_schedule stages ({len(self.polish_schedule)})"
+            )
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
         if self.plausibility_points < 3:
             raise ValueError(f"plausibility_points must be >= 3, got {self.plausibility_points}")
         if self.polish_target_stride < 1 or self.normals_margin_px < 0:
-            raise ValueError(f"need polish_target_stride >= 1 and normals_margin_px >= 0, got "
-                             f"{self.polish_target_stride} and {self.normals_margin_px}")
+            raise ValueError(
+                f"need polish_target_stride >= 1 and normals_margin_px >= 0, got "
+                f"{self.polish_target_stride} and {self.normals_margin_px}"
+            )
 
 
 _POLICY_CACHE: dict[tuple[str, str], SporePolicy] = {}
@@ -169,8 +176,9 @@ def prefetch_normals(frame: Frame, window: tuple[int, int, int, int], params: Re
     """Start the observed normals of ``frame``'s depth in ``window`` grown by ``params.normals_margin_px`` on the
     second core (:meth:`spore_core.tracking.Tracker.compose` does while it renders a tracked frame's masks)."""
     grown = grow_window(window, int(params.normals_margin_px), frame.size)
-    return PrefetchedNormals(grown, _second_core().submit(observed_normal_image, frame.depth, frame.K,
-                                                          window=grown).result)
+    return PrefetchedNormals(
+        grown, _second_core().submit(observed_normal_image, frame.depth, frame.K, window=grown).result
+    )
 
 
 def _observed_normals(frame: Frame, params: RefineParams, second_core: ThreadPoolExecutor) -> Any:
@@ -182,10 +190,16 @@ def _observed_normals(frame: Frame, params: RefineParams, second_core: ThreadPoo
         v0, v1, u0, u1 = pre.window
         if need is None or (v0 <= need[0] and need[1] <= v1 and u0 <= need[2] and need[3] <= u1):
             return pre
-    return frame.memo(("observed_normals", tuple(int(i) for i in frame.object_ids), params.normals_margin_px),
-                      lambda: second_core.submit(observed_normal_image, frame.depth, frame.K,
-                                                 roi=np.isin(frame.labels, frame.object_ids),
-                                                 margin_px=params.normals_margin_px))
+    return frame.memo(
+        ("observed_normals", tuple(int(i) for i in frame.object_ids), params.normals_margin_px),
+        lambda: second_core.submit(
+            observed_normal_image,
+            frame.depth,
+            frame.K,
+            roi=np.isin(frame.labels, frame.object_ids),
+            margin_px=params.normals_margin_px,
+        ),
+    )
 
 
 def default_policy(device: torch.device | str = "cpu", weights: str | Path | None = None) -> SporePolicy:
@@ -207,8 +221,9 @@ def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
     return np.asarray(fit.plane, dtype=np.float64) if fit.ok else None
 
 
-def keep_better_scoring(obs, models, poses: np.ndarray, candidates: np.ndarray,
-                        pose_scores: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def keep_better_scoring(
+    obs, models, poses: np.ndarray, candidates: np.ndarray, pose_scores: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]``, else ``poses[i]``.
 
     Args:
@@ -264,15 +279,25 @@ def _policy_candidates(
     dev = st.T0.device
     with torch.inference_mode():
         history = rollout(
-            policy, st, params.iterations, lambda logits, T_rel: decode_actions(logits, params.decoding),
-            active=torch.as_tensor(active, device=dev), lap=lap,
+            policy,
+            st,
+            params.iterations,
+            lambda logits, T_rel: decode_actions(logits, params.decoding),
+            active=torch.as_tensor(active, device=dev),
+            lap=lap,
         )
     return torch.stack(history).cpu().numpy()
 
 
 def _policy_stage(
-    frame: Frame, models: list[ObjectModel], T_init: np.ndarray, plane: np.ndarray | None,
-    normal_image: Callable[[], np.ndarray], params: RefineParams, policy: SporePolicy, dev: torch.device,
+    frame: Frame,
+    models: list[ObjectModel],
+    T_init: np.ndarray,
+    plane: np.ndarray | None,
+    normal_image: Callable[[], np.ndarray],
+    params: RefineParams,
+    policy: SporePolicy,
+    dev: torch.device,
     lap: _Laps,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T+1, M, 4, 4) candidate poses of the policy's rollout (index 0 = ``T_init``) and (M,) observed points per
@@ -296,8 +321,13 @@ def _policy_stage(
 
 
 def _polish(
-    frame: Frame, models: list[ObjectModel], poses: np.ndarray, active: np.ndarray, params: RefineParams,
-    normal_image: Callable[[], np.ndarray], from_init: bool = False,
+    frame: Frame,
+    models: list[ObjectModel],
+    poses: np.ndarray,
+    active: np.ndarray,
+    params: RefineParams,
+    normal_image: Callable[[], np.ndarray],
+    from_init: bool = False,
 ) -> np.ndarray:
     """(M, 4, 4) poses after the short ICP of the active objects (a failed ICP keeps its start): generalized ICP
     of all active objects at once (:meth:`spore_core.icp.refiner.IcpRefiner.refine_objects`); ``normal_image()``:
@@ -305,13 +335,20 @@ def _polish(
     from the initial poses (``params.init_icp_*``) instead of the polish."""
     from spore_core.icp.refiner import IcpRefiner
 
-    icp = IcpRefiner(iterations=params.init_icp_iterations if from_init else params.polish_iterations,
-                     schedule=params.init_icp_schedule if from_init else params.polish_schedule,
-                     estimator="generalized", threshold_frac=0.05, visible_only=True,
-                     max_source_points=params.polish_max_source_points, render_stride=params.polish_render_stride,
-                     voxel_m=params.polish_voxel_m, outlier_nb=params.polish_outlier_nb,
-                     target_normals=params.polish_target_normals, target_stride=params.polish_target_stride,
-                     source_normals=params.polish_source_normals)
+    icp = IcpRefiner(
+        iterations=params.init_icp_iterations if from_init else params.polish_iterations,
+        schedule=params.init_icp_schedule if from_init else params.polish_schedule,
+        estimator="generalized",
+        threshold_frac=0.05,
+        visible_only=True,
+        max_source_points=params.polish_max_source_points,
+        render_stride=params.polish_render_stride,
+        voxel_m=params.polish_voxel_m,
+        outlier_nb=params.polish_outlier_nb,
+        target_normals=params.polish_target_normals,
+        target_stride=params.polish_target_stride,
+        source_normals=params.polish_source_normals,
+    )
     polished = poses.copy()
     idx = np.nonzero(active)[0]
     if len(idx):
@@ -356,8 +393,15 @@ def refine(
 
 
 def _refine_models(
-    frame: Frame, registry: ObjectRegistry, models: list[ObjectModel], T_init: np.ndarray, params: RefineParams,
-    policy: SporePolicy, dev: torch.device, lap: _Laps, second_core: ThreadPoolExecutor,
+    frame: Frame,
+    registry: ObjectRegistry,
+    models: list[ObjectModel],
+    T_init: np.ndarray,
+    params: RefineParams,
+    policy: SporePolicy,
+    dev: torch.device,
+    lap: _Laps,
+    second_core: ThreadPoolExecutor,
 ) -> RefineResult:
     """:func:`refine` of the M >= 1 ``models`` from ``T_init``.
 
@@ -409,12 +453,23 @@ def _refine_models(
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame
 
-        plausibility = (evaluate_frame(frame, registry, poses, plane=plane, n_points=params.plausibility_points).objects
-                        if plane is not None else None)
+        plausibility = (
+            evaluate_frame(frame, registry, poses, plane=plane, n_points=params.plausibility_points).objects
+            if plane is not None
+            else None
+        )
         lap("plausibility")
-    return RefineResult(poses=poses, chosen_iteration=chosen, scores=scores, iteration_scores=iteration_scores,
-                        plausibility=plausibility, refined_mask=active.copy(), notes=notes, timings_ms=lap.total(),
-                        plane=plane)
+    return RefineResult(
+        poses=poses,
+        chosen_iteration=chosen,
+        scores=scores,
+        iteration_scores=iteration_scores,
+        plausibility=plausibility,
+        refined_mask=active.copy(),
+        notes=notes,
+        timings_ms=lap.total(),
+        plane=plane,
+    )
 
 
 class SporeRefiner:

@@ -10,6 +10,7 @@ What differs between the callers is passed in: how actions are chosen (decoded, 
 :class:`RolloutStep`). The rollout runs under the caller's grad mode: the refiner and validation use
 ``torch.inference_mode``, training ``torch.no_grad`` (its recorded sources are replayed under autograd later).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

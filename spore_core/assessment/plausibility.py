@@ -12,6 +12,7 @@ Per object, from the scene distances of its model samples under its pose (:mod:`
 - plausible: feasible and stable.
 Without a plausible supporting plane there is no gravity, so every object is "unknown" (flags None).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -127,7 +128,9 @@ def _main_dir(centred: np.ndarray) -> np.ndarray:
 
 def unknown_plausibility(obj_id: int, name: str) -> ObjectPlausibility:
     """The record of an object whose plausibility is not known (no plane, or not evaluated)."""
-    return ObjectPlausibility(obj_id, name, "unknown", None, None, None, None, None, 0, 0, 0, float("nan"), float("nan"))
+    return ObjectPlausibility(
+        obj_id, name, "unknown", None, None, None, None, None, 0, 0, 0, float("nan"), float("nan")
+    )
 
 
 def sample_model_points(

@@ -12,6 +12,7 @@ that occluder and is left out. A rendered pixel where the observation lies behin
 another object) stays in: the object would have hidden it, which is evidence against the pose. A mask pixel the
 rendering misses scores 0 on both terms.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

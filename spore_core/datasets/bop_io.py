@@ -19,6 +19,7 @@ R with 6 to 9 decimals, hold several instances of an object (low-score false pos
 Every rotation read (``cam_R_m2c``, ``cam_R_w2c``, the CSV's R) is projected onto SO(3) at reading
 (:mod:`spore_core.datasets.pose_files`).
 """
+
 from __future__ import annotations
 
 import csv
@@ -190,8 +191,9 @@ def read_bop_scene(
         insts = gts.get(im_key, [])
         obj_ids = np.array([int(e["obj_id"]) for e in insts], np.int64)
         if len(np.unique(obj_ids)) != len(obj_ids):
-            raise BopFormatError(f"{scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} "
-                                 "(a Frame holds each object once)")
+            raise BopFormatError(
+                f"{scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} (a Frame holds each object once)"
+            )
         order = np.argsort(obj_ids, kind="stable")
         read = [_gt_pose(gt_path, im_id, i, insts[i]) for i in order]
         gt = np.stack([T for T, _ in read]) if read else np.zeros((0, 4, 4))
@@ -216,8 +218,9 @@ def read_bop_scene(
         if labels_gt is not None:
             meta["labels_gt"] = labels_gt
         if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-            meta["T_cam_world"], dev = _pose_from(cam["cam_R_w2c"], cam["cam_t_w2c"],
-                                                  f"{scene_dir}/scene_camera.json image {im_id} camera")
+            meta["T_cam_world"], dev = _pose_from(
+                cam["cam_R_w2c"], cam["cam_t_w2c"], f"{scene_dir}/scene_camera.json image {im_id} camera"
+            )
             deviation = max(deviation, dev)
         meta["rotation_deviation"] = deviation
         if "plane_cam_mm" in cam:
@@ -234,8 +237,18 @@ def read_bop_scene(
         else:
             init = gt.copy()
             meta["init_source"] = "ground truth (no results given)"
-        frames.append(Frame(depth=depth, K=K, labels=labels, object_ids=ids_sorted, init_poses=init,
-                            gt_poses=gt if gts else None, visib_fract=visib, meta=meta))
+        frames.append(
+            Frame(
+                depth=depth,
+                K=K,
+                labels=labels,
+                object_ids=ids_sorted,
+                init_poses=init,
+                gt_poses=gt if gts else None,
+                visib_fract=visib,
+                meta=meta,
+            )
+        )
     return frames
 
 
@@ -294,8 +307,7 @@ def write_bop_results_csv(
     return rows
 
 
-def read_bop_results_csv(path: str | os.PathLike, min_score: float | None = None
-                         ) -> dict[tuple[int, int], Estimates]:
+def read_bop_results_csv(path: str | os.PathLike, min_score: float | None = None) -> dict[tuple[int, int], Estimates]:
     """Read a BOP results CSV -> {(scene_id, im_id): the image's estimates (obj_id -> (4, 4) pose in metres)}.
 
     Per object and image the highest-scoring row at or above ``min_score`` is kept (see

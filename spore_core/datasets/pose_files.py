@@ -8,6 +8,7 @@ exact rotations; how far a file's rotation was from the projected one is its *de
 conversion can report the largest, and one above :data:`MAX_ROTATION_DEVIATION` is an error naming the file,
 the row or image and the object (such a matrix is not an imprecise rotation but something else).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -24,13 +25,14 @@ MAX_ROTATION_DEVIATION = 1e-3
 def check_deviation(deviation: float, where: str, error: type[Exception]) -> float:
     """``deviation`` when it is at most :data:`MAX_ROTATION_DEVIATION`, else raise ``error`` naming ``where``."""
     if not deviation <= MAX_ROTATION_DEVIATION:
-        raise error(f"{where}: not a rotation (deviation {deviation:.3g} from the nearest one, more than "
-                    f"{MAX_ROTATION_DEVIATION:g}; rotations are projected onto SO(3) only up to that)")
+        raise error(
+            f"{where}: not a rotation (deviation {deviation:.3g} from the nearest one, more than "
+            f"{MAX_ROTATION_DEVIATION:g}; rotations are projected onto SO(3) only up to that)"
+        )
     return float(deviation)
 
 
-def rotations_from_file(R: np.ndarray, where: Callable[[int], str], error: type[Exception]
-                        ) -> tuple[np.ndarray, float]:
+def rotations_from_file(R: np.ndarray, where: Callable[[int], str], error: type[Exception]) -> tuple[np.ndarray, float]:
     """Project rotations read from a file onto SO(3).
 
     Args:

@@ -16,6 +16,7 @@ Frames hold each class at most once (class ids are label values), so objects are
 id is an error naming the file. Rotations are projected onto SO(3) at reading
 (:mod:`spore_core.datasets.pose_files`): real ``meta.mat`` rotations are orthonormal to about 1e-6 only.
 """
+
 from __future__ import annotations
 
 import os
@@ -157,7 +158,8 @@ def read_ycbv_meta(path: str | os.PathLike) -> YcbvMeta:
     T = np.tile(np.eye(4), (len(ids), 1, 1))
     T[:, :3, :4] = np.transpose(poses, (2, 0, 1))
     T[:, :3, :3], deviation = rotations_from_file(
-        T[:, :3, :3], lambda k: f"{path}: pose of class {ids[k]} (poses[:, :, {k}])", YcbvFormatError)
+        T[:, :3, :3], lambda k: f"{path}: pose of class {ids[k]} (poses[:, :, {k}])", YcbvFormatError
+    )
     return YcbvMeta(ids[order], T[order], K, float(factor[0]), deviation)
 
 
@@ -184,14 +186,20 @@ def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
     if labels.shape != png.shape:
         raise YcbvFormatError(f"{ref.path(LABEL_SUFFIX)}: size {labels.shape} differs from the depth's {png.shape}")
     depth = (png.astype(np.float64) / factor).astype(np.float32)
-    meta = {"scene_id": ref.seq, "image_id": int(ref.frame) if ref.frame.isdigit() else ref.frame,
-            "frame_name": ref.key, "factor_depth": factor, "init_source": "ground truth",
-            "rotation_deviation": deviation}
+    meta = {
+        "scene_id": ref.seq,
+        "image_id": int(ref.frame) if ref.frame.isdigit() else ref.frame,
+        "frame_name": ref.key,
+        "factor_depth": factor,
+        "init_source": "ground truth",
+        "rotation_deviation": deviation,
+    }
     return Frame(depth=depth, K=K, labels=labels, object_ids=ids, init_poses=gt.copy(), gt_poses=gt, meta=meta)
 
 
-def write_ycbv_frame(folder: str | os.PathLike, name: str, frame: Frame,
-                     factor_depth: float = YCBV_FACTOR_DEPTH) -> YcbvFrameRef:
+def write_ycbv_frame(
+    folder: str | os.PathLike, name: str, frame: Frame, factor_depth: float = YCBV_FACTOR_DEPTH
+) -> YcbvFrameRef:
     """Write ``frame`` (ground truth required) as ``<folder>/<name>-{depth.png,label.png,meta.mat}``.
 
     Depth is rounded to steps of 1 / ``factor_depth`` m; labels are uint8 when ids fit, else uint16.
@@ -217,10 +225,15 @@ def write_ycbv_frame(folder: str | os.PathLike, name: str, frame: Frame,
             raise OSError(f"could not write {ref.path(suffix)}")
     ids = np.asarray(frame.object_ids, dtype=np.float64).reshape(-1, 1)
     poses = np.transpose(np.asarray(frame.gt_poses, dtype=np.float64)[:, :3, :4], (1, 2, 0))
-    scipy.io.savemat(str(ref.path(META_SUFFIX)), {
-        "cls_indexes": ids, "poses": poses, "intrinsic_matrix": np.asarray(frame.K, dtype=np.float64),
-        "factor_depth": np.array([[float(factor_depth)]]),
-    })
+    scipy.io.savemat(
+        str(ref.path(META_SUFFIX)),
+        {
+            "cls_indexes": ids,
+            "poses": poses,
+            "intrinsic_matrix": np.asarray(frame.K, dtype=np.float64),
+            "factor_depth": np.array([[float(factor_depth)]]),
+        },
+    )
     return ref
 
 
@@ -254,14 +267,16 @@ def read_posecnn_result(path: str | os.PathLike, min_score: float | None = None)
             raise YcbvFormatError(f"{where}: degenerate pose {p.tolist()}")
         dev = check_deviation(abs(float(np.linalg.norm(q)) - 1.0), f"{where} quaternion", YcbvFormatError)
         # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w
-        T, dev_R = pose_from_file(quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]])), p[4:], where,
-                                  YcbvFormatError)
+        T, dev_R = pose_from_file(
+            quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]])), p[4:], where, YcbvFormatError
+        )
         est.offer(cls, float(roi[6]) if rois.shape[1] > 6 else 0.0, T, max(dev, dev_R))
     return est
 
 
-def write_posecnn_result(path: str | os.PathLike, object_ids: Sequence[int], poses: np.ndarray,
-                         scores: Sequence[float] | None = None) -> None:
+def write_posecnn_result(
+    path: str | os.PathLike, object_ids: Sequence[int], poses: np.ndarray, scores: Sequence[float] | None = None
+) -> None:
     """Write PoseCNN-style ``rois`` (N, 7: batch, class, x1, y1, x2, y2, score; box left 0) and ``poses`` (N, 7)."""
     poses = np.asarray(poses, dtype=np.float64)
     ids = np.asarray(object_ids, dtype=np.float64).reshape(-1)

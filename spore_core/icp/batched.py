@@ -18,6 +18,7 @@ M objects together instead of one C++ call per object:
 Results agree with Open3D's per-object calls to float round-off (and Open3D's own 2-thread summation order), not
 bit for bit: ``tests/test_icp.py`` holds the two to a tolerance.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -65,13 +66,15 @@ class SceneTargets:
         self.m = len(points)
         counts = np.array([len(p) for p in points], dtype=np.int64)
         self.start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64) if self.m else counts
-        self.points = (np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in points]) if self.m
-                       else np.zeros((0, 3)))
-        self.normals = (np.concatenate([np.asarray(n, np.float64).reshape(-1, 3) for n in normals]) if self.m
-                        else np.zeros((0, 3)))
+        self.points = (
+            np.concatenate([np.asarray(p, np.float64).reshape(-1, 3) for p in points]) if self.m else np.zeros((0, 3))
+        )
+        self.normals = (
+            np.concatenate([np.asarray(n, np.float64).reshape(-1, 3) for n in normals]) if self.m else np.zeros((0, 3))
+        )
         # one k-NN index over each object's own cloud: exact, and a few times faster here than one scipy tree
         # over all objects (kept apart along a 4th coordinate)
-        self.index = [KnnIndex(self.points[a:a + c]) if c else None for a, c in zip(self.start, counts)]
+        self.index = [KnnIndex(self.points[a : a + c]) if c else None for a, c in zip(self.start, counts)]
 
     def nearest(self, p_cam: np.ndarray, seg: np.ndarray, max_dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target point of each source point's own object (``seg``, sorted) within ``max_dist[seg]`` ->
@@ -122,8 +125,9 @@ def _segment_sums(values: np.ndarray, seg: np.ndarray, m: int) -> np.ndarray:
     return out
 
 
-def _normal_equations(p: np.ndarray, n_s: np.ndarray, n_t: np.ndarray, d: np.ndarray, seg: np.ndarray,
-                      m: int) -> tuple[np.ndarray, np.ndarray]:
+def _normal_equations(
+    p: np.ndarray, n_s: np.ndarray, n_t: np.ndarray, d: np.ndarray, seg: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray]:
     """The 6 x 6 Gauss-Newton system ``A x = -g`` of every object on ``sum d^T (C_s + C_t)^-1 d``.
 
     Args:
@@ -160,8 +164,37 @@ def _normal_equations(p: np.ndarray, n_s: np.ndarray, n_t: np.ndarray, d: np.nda
     dx, dy, dz = np.ascontiguousarray(d.T)
     g3, g4, g5 = i00 * dx + i01 * dy + i02 * dz, i01 * dx + i11 * dy + i12 * dz, i02 * dx + i12 * dy + i22 * dz
     g0, g1, g2 = y * g5 - z * g4, z * g3 - x * g5, x * g4 - y * g3  # p x (Mi d)
-    rows = np.array([r00, r01, r02, r11, r12, r22, s00, s01, s02, s10, s11, s12, s20, s21, s22,
-                     i00, i01, i02, i11, i12, i22, g0, g1, g2, g3, g4, g5])  # (27, n)
+    rows = np.array(
+        [
+            r00,
+            r01,
+            r02,
+            r11,
+            r12,
+            r22,
+            s00,
+            s01,
+            s02,
+            s10,
+            s11,
+            s12,
+            s20,
+            s21,
+            s22,
+            i00,
+            i01,
+            i02,
+            i11,
+            i12,
+            i22,
+            g0,
+            g1,
+            g2,
+            g3,
+            g4,
+            g5,
+        ]
+    )  # (27, n)
     sums = _segment_sums(rows, seg, m)  # (m, 27)
     A = np.empty((m, 6, 6))
     for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
@@ -172,8 +205,9 @@ def _normal_equations(p: np.ndarray, n_s: np.ndarray, n_t: np.ndarray, d: np.nda
     return A, sums[:, 21:27]
 
 
-def _gauss_newton_step(p: np.ndarray, n_s: np.ndarray, seg: np.ndarray, idx: np.ndarray,
-                       targets: SceneTargets, m: int) -> np.ndarray:
+def _gauss_newton_step(
+    p: np.ndarray, n_s: np.ndarray, seg: np.ndarray, idx: np.ndarray, targets: SceneTargets, m: int
+) -> np.ndarray:
     """(M, 4, 4) left updates of one Gauss-Newton step on ``sum d^T (C_s + C_t)^-1 d`` (identity for an object
     without correspondences or with a singular system)."""
     ok = idx >= 0
@@ -189,8 +223,14 @@ def _gauss_newton_step(p: np.ndarray, n_s: np.ndarray, seg: np.ndarray, idx: np.
     return vector6_to_pose(x)
 
 
-def batched_gicp(src_obj: list[np.ndarray], src_normals_obj: list[np.ndarray], targets: SceneTargets,
-                 poses: np.ndarray, max_dist: np.ndarray, iterations: int) -> StageResult:
+def batched_gicp(
+    src_obj: list[np.ndarray],
+    src_normals_obj: list[np.ndarray],
+    targets: SceneTargets,
+    poses: np.ndarray,
+    max_dist: np.ndarray,
+    iterations: int,
+) -> StageResult:
     """One generalized-ICP stage of every object together.
 
     Args:
@@ -240,4 +280,3 @@ def batched_gicp(src_obj: list[np.ndarray], src_normals_obj: list[np.ndarray], t
         rmse = np.where(running, new_rmse, rmse)
         running &= ~converged
     return StageResult(poses=T, fitness=fitness, rmse=rmse, iterations=n_iter)
-

@@ -26,6 +26,7 @@ and non-finite fits keep their initial pose with a note in :attr:`RefineResult.n
 Configuration: :class:`IcpSettings` (defaults: the setting tuned by ``bench/tune_icp.py``); the node and the tools
 take the values of ``config/backends.yaml`` through :mod:`spore_core.refine.backends`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -136,7 +137,8 @@ class IcpSettings:
         thresholds_m = tuple(float(t) for t in self.thresholds_m)
         if thresholds_m:
             if not all(np.isfinite(t) and t > 0 for t in thresholds_m) or list(thresholds_m) != sorted(
-                    thresholds_m, reverse=True):
+                thresholds_m, reverse=True
+            ):
                 raise ValueError(f"thresholds_m must be positive and coarse to fine, got {self.thresholds_m!r}")
             object.__setattr__(self, "schedule", tuple(t / thresholds_m[-1] for t in thresholds_m))
         object.__setattr__(self, "thresholds_m", thresholds_m)
@@ -148,8 +150,9 @@ class IcpSettings:
         if list(schedule) != sorted(schedule, reverse=True):
             raise ValueError(f"schedule must go from coarse to fine (non-increasing), got {schedule}")
         if int(self.iterations) < len(schedule):
-            raise ValueError(f"iterations ({self.iterations}) must be >= the number of schedule stages "
-                             f"({len(schedule)})")
+            raise ValueError(
+                f"iterations ({self.iterations}) must be >= the number of schedule stages ({len(schedule)})"
+            )
         for name in ("render_stride", "target_stride"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -162,14 +165,25 @@ class IcpSettings:
         if int(self.iterations) < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if int(self.min_points) < 3:
-            raise ValueError(f"min_points must be >= 3 (point-to-plane needs a non-degenerate fit), got "
-                             f"{self.min_points}")
+            raise ValueError(
+                f"min_points must be >= 3 (point-to-plane needs a non-degenerate fit), got {self.min_points}"
+            )
         if self.voxel_m < 0:
             raise ValueError(f"voxel_m must be >= 0, got {self.voxel_m}")
-        for name, cast in (("threshold_frac", float), ("iterations", int), ("visible_only", bool),
-                           ("min_points", int), ("voxel_m", float), ("outlier_nb", int), ("outlier_std", float),
-                           ("max_source_points", int), ("passes", int), ("centroid_init", bool),
-                           ("render_stride", int), ("target_stride", int)):
+        for name, cast in (
+            ("threshold_frac", float),
+            ("iterations", int),
+            ("visible_only", bool),
+            ("min_points", int),
+            ("voxel_m", float),
+            ("outlier_nb", int),
+            ("outlier_std", float),
+            ("max_source_points", int),
+            ("passes", int),
+            ("centroid_init", bool),
+            ("render_stride", int),
+            ("target_stride", int),
+        ):
             object.__setattr__(self, name, cast(getattr(self, name)))
         object.__setattr__(self, "schedule", schedule)
 
@@ -249,11 +263,12 @@ class IcpRefiner:
 
     def target_points(self, frame: Frame, obj_id: int) -> np.ndarray:
         """(N, 3) camera-frame observed points of ``obj_id`` at its :meth:`target_pixels`, metres."""
-        (v, u), = self.target_pixels(frame, [obj_id])
+        ((v, u),) = self.target_pixels(frame, [obj_id])
         return backproject_pixels(u, v, frame.depth[v, u], frame.K)
 
-    def target_cloud(self, frame: Frame, obj_id: int, points: np.ndarray | None = None,
-                     normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    def target_cloud(
+        self, frame: Frame, obj_id: int, points: np.ndarray | None = None, normals: np.ndarray | None = None
+    ) -> o3d.geometry.PointCloud:
         """Observed points of one object (camera frame, metres; ``points``: :meth:`target_points` when already
         known), thinned, cleaned, with camera-facing normals: ``normals`` (N, 3) of the points, averaged in the
         voxels, when given, else estimated (:data:`NORMAL_RADIUS_M`)."""
@@ -278,8 +293,9 @@ class IcpRefiner:
         """(N, 3) object-frame model points used as ICP source: visible under ``T_init`` or all samples."""
         return self.source_cloud(model, T_init, frame, with_normals=False)[0]
 
-    def source_cloud(self, model: ObjectModel, T_init: np.ndarray, frame: Frame, with_normals: bool = True
-                     ) -> tuple[np.ndarray, np.ndarray | None]:
+    def source_cloud(
+        self, model: ObjectModel, T_init: np.ndarray, frame: Frame, with_normals: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """(N, 3) object-frame source points (:meth:`source_points`) and, ``with_normals``, their (N, 3) object-frame
         unit normals: those of the model's triangles the rays hit (averaged in the voxels), or of its surface
         samples where all of it is the source."""
@@ -382,7 +398,10 @@ class IcpRefiner:
         return T, ""
 
     def refine_objects(
-        self, frame: Frame, models: Sequence[ObjectModel], poses: np.ndarray,
+        self,
+        frame: Frame,
+        models: Sequence[ObjectModel],
+        poses: np.ndarray,
         normal_image: np.ndarray | Callable[[], np.ndarray] | None = None,
     ) -> tuple[np.ndarray, list[str]]:
         """All objects of a frame at once (generalized ICP only): :meth:`refine_object`'s schedule, passes,
@@ -413,25 +432,40 @@ class IcpRefiner:
         def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:  # the same for every start
             normals = normal_image() if image_normals and callable(normal_image) else normal_image
             pixels = self.target_pixels(frame, [model.id for model in models])
-            clouds = [self.target_cloud(frame, model.id, backproject_pixels(u, v, frame.depth[v, u], frame.K),
-                                        normals[v, u] if image_normals else None)
-                      for model, (v, u) in zip(models, pixels)]
+            clouds = [
+                self.target_cloud(
+                    frame,
+                    model.id,
+                    backproject_pixels(u, v, frame.depth[v, u], frame.K),
+                    normals[v, u] if image_normals else None,
+                )
+                for model, (v, u) in zip(models, pixels)
+            ]
             ok = [len(c.points) >= self.min_points for c in clouds]
-            return clouds, SceneTargets([np.asarray(c.points) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)],
-                                        [np.asarray(c.normals) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)])
+            return clouds, SceneTargets(
+                [np.asarray(c.points) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)],
+                [np.asarray(c.normals) if k else np.zeros((0, 3)) for c, k in zip(clouds, ok)],
+            )
 
-        key = ("polish_targets", tuple(int(m.id) for m in models), self.voxel_m, self.outlier_nb, self.outlier_std,
-               self.settings.target_normals if image_normals else "pca", self.target_stride)
+        key = (
+            "polish_targets",
+            tuple(int(m.id) for m in models),
+            self.voxel_m,
+            self.outlier_nb,
+            self.outlier_std,
+            self.settings.target_normals if image_normals else "pca",
+            self.target_stride,
+        )
         clouds, scene = frame.memo(key, observed)  # a remembering frame (hypotheses): its observed normals
         n_obs = np.array([len(c.points) for c in clouds])
-        notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else ""
-                 for n in n_obs]
+        notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else "" for n in n_obs]
         live = n_obs >= self.min_points
         T = T_init.copy()
         if self.centroid_init:
             for i in np.nonzero(live)[0]:
-                T[i, :3, 3] += (np.asarray(clouds[i].points).mean(axis=0)
-                                - transform_points(T[i], self.source_points(models[i], T[i], frame)).mean(axis=0))
+                T[i, :3, 3] += np.asarray(clouds[i].points).mean(axis=0) - transform_points(
+                    T[i], self.source_points(models[i], T[i], frame)
+                ).mean(axis=0)
         matched = np.zeros(len(models), dtype=bool)
         src = src_normals = None
         if sources is not None:  # the objects without a target have no source
@@ -459,8 +493,9 @@ class IcpRefiner:
         T[~live] = T_init[~live]
         return T, notes
 
-    def _sources(self, models: Sequence[ObjectModel], poses: np.ndarray, frame: Frame, live: np.ndarray
-                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def _sources(
+        self, models: Sequence[ObjectModel], poses: np.ndarray, frame: Frame, live: np.ndarray
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The visible sources of ``models`` at ``poses`` (M, 4, 4) and their normals (:attr:`IcpSettings.source_normals`);
         empty for the objects not ``live``."""
         empty = np.zeros((0, 3))

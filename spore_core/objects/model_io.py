@@ -3,6 +3,7 @@
 Units are always explicit: BOP models are in millimetres, YCB-Video models in metres, and a YAML entry must say
 ``units: m`` or ``units: mm``. Everything returned is in metres.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -124,14 +125,14 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{where}: mesh {path} has no triangles")
     # geometry only: textured files split vertices along UV seams, which would make a closed mesh look open
-    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale, np.asarray(mesh.faces),
-                           process=True)
+    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale, np.asarray(mesh.faces), process=True)
     return mesh
 
 
 # ------------------------------------------------------------------------------------------------------ BOP
-def bop_symmetry_transforms(info: Mapping[str, Any], scale: float = 1e-3,
-                            step_deg: float = CONTINUOUS_STEP_DEG) -> np.ndarray:
+def bop_symmetry_transforms(
+    info: Mapping[str, Any], scale: float = 1e-3, step_deg: float = CONTINUOUS_STEP_DEG
+) -> np.ndarray:
     """(S, 4, 4) symmetry transforms (metres) of one models_info.json entry, identity first.
 
     As the BOP toolkit does: the discrete set (plus identity) is combined with every sample of each continuous
@@ -196,18 +197,23 @@ def load_bop_models(
         if not isinstance(sym_class, str) or sym_class not in SYMMETRY_CLASSES:
             raise ValueError(f"{where}: unknown symmetry class {short_repr(sym_class)}")
         name = (names or {}).get(obj_id, f"obj_{obj_id:06d}")
-        reg.add(make_object_model(obj_id, name, mesh, sym_class, symmetries=bop_symmetry_transforms(info, scale),
-                                  n_points=n_points))
+        reg.add(
+            make_object_model(
+                obj_id, name, mesh, sym_class, symmetries=bop_symmetry_transforms(info, scale), n_points=n_points
+            )
+        )
     return reg
 
 
 def _bop_symmetry_entries(model: ObjectModel) -> dict[str, list]:
     """models_info.json symmetry keys (mm) for a model: continuous form for the classes that have one."""
     c_mm = (np.asarray(model.mesh.bounds).mean(axis=0) * 1e3).tolist()
-    if model.symmetry in ("cylinder", "rotational") and len(model.symmetries) == len(
-            symmetry_transforms(model.symmetry, model.mesh)) and np.allclose(
-            model.symmetries, symmetry_transforms(model.symmetry, model.mesh)):
-        discrete = model.symmetries[len(model.symmetries) // 2:][:1] if model.symmetry == "cylinder" else []
+    if (
+        model.symmetry in ("cylinder", "rotational")
+        and len(model.symmetries) == len(symmetry_transforms(model.symmetry, model.mesh))
+        and np.allclose(model.symmetries, symmetry_transforms(model.symmetry, model.mesh))
+    ):
+        discrete = model.symmetries[len(model.symmetries) // 2 :][:1] if model.symmetry == "cylinder" else []
         entries: dict[str, list] = {"symmetries_continuous": [{"axis": [0.0, 0.0, 1.0], "offset": c_mm}]}
     else:
         discrete = model.symmetries[1:]
@@ -239,8 +245,12 @@ def write_bop_models(registry: Mapping[int, ObjectModel], models_dir: str | Path
         lo, hi = np.asarray(mesh_mm.bounds)
         infos[str(obj_id)] = {
             "diameter": model.diameter * 1e3,
-            "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-            "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2],
+            "min_x": lo[0],
+            "min_y": lo[1],
+            "min_z": lo[2],
+            "size_x": hi[0] - lo[0],
+            "size_y": hi[1] - lo[1],
+            "size_z": hi[2] - lo[2],
             **_bop_symmetry_entries(model),
             SYMMETRY_CLASS_KEY: model.symmetry,
         }
@@ -325,7 +335,9 @@ def load_ycbv_models(
         n_points: surface samples per model.
     Symmetry classes come from :data:`spore_core.objects.symmetry.YCBV_SYMMETRY` ("none" for other ids).
     """
-    from spore_core.objects.ycbv_models import YCBV_NAMES  # local: the stand-in module is not needed to read real models
+    from spore_core.objects.ycbv_models import (
+        YCBV_NAMES,
+    )  # local: the stand-in module is not needed to read real models
 
     models_dir = Path(models_dir)
     scale = _unit_scale(units, str(models_dir))
@@ -372,8 +384,9 @@ def _load_yaml_registry(path: Path, n_points: int) -> ObjectRegistry:
             raise ValueError(f"{where}: unknown key(s) {short_repr(sorted(map(str, unknown)))}")
         obj_id = entry["id"]
         if isinstance(obj_id, bool) or not isinstance(obj_id, int) or obj_id <= 0:
-            raise ValueError(f"{where}: id must be a positive integer (0 is the background label), "
-                             f"got {short_repr(obj_id)}")
+            raise ValueError(
+                f"{where}: id must be a positive integer (0 is the background label), got {short_repr(obj_id)}"
+            )
         where = f"{where} (id {obj_id})"
         if obj_id in reg.models:
             raise ValueError(f"{where}: duplicate id {obj_id}")

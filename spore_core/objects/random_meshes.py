@@ -6,6 +6,7 @@ Split (fixed, independent of any seed): names are sorted numerically by folder n
 i.e. index ``i`` with ``i % 10 == 9`` in that order (folders 009, 019, ..., 999), is held out; the other 90 %
 are the training split. Meshes are loaded lazily, one at a time on first access of their id.
 """
+
 from __future__ import annotations
 
 import functools
@@ -58,7 +59,7 @@ def random_mesh_split(split: str = "train") -> list[str]:
 def _mesh_path(name: str) -> Path:
     if not name.startswith(PREFIX):
         raise ValueError(f"random mesh name must look like '{PREFIX}123', got {name!r}")
-    k = name[len(PREFIX):]
+    k = name[len(PREFIX) :]
     return random_meshes_dir() / k / f"{k}.obj"
 
 

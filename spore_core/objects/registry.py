@@ -4,6 +4,7 @@ An :class:`ObjectModel` holds everything the refiner, the plausibility module an
 object: its mesh in its canonical frame (metres), sampled surface points with normals, diameter, volume
 centroid, symmetry class and the discrete set of symmetry transforms.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -97,8 +98,10 @@ def make_object_model(
     else:  # open meshes (scanned models): the hull's centroid is the best stand-in for the centre of mass
         centroid = np.asarray(mesh.convex_hull.center_mass, dtype=np.float64)
     hull = mesh.convex_hull.vertices
-    diameter = float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1))) if len(hull) < 3000 else float(
-        np.linalg.norm(mesh.extents)
+    diameter = (
+        float(np.max(np.linalg.norm(hull[:, None] - hull[None], axis=-1)))
+        if len(hull) < 3000
+        else float(np.linalg.norm(mesh.extents))
     )
     radius = float(np.max(np.linalg.norm(np.asarray(mesh.vertices) - centroid, axis=-1)))
     if symmetries is None:
@@ -147,8 +150,9 @@ class ObjectRegistry(Mapping[int, ObjectModel]):
         if model.id in self.models:
             raise ValueError(f"duplicate object id {model.id}")
         if model.id >= CLUTTER_LABEL_BASE:
-            raise ValueError(f"object id {model.id} is not below {CLUTTER_LABEL_BASE} (mask values from there on "
-                             "are clutter)")
+            raise ValueError(
+                f"object id {model.id} is not below {CLUTTER_LABEL_BASE} (mask values from there on are clutter)"
+            )
         self.models[model.id] = model
 
     def by_name(self, name: str) -> ObjectModel:

@@ -5,6 +5,7 @@ faces are normal to x, y, z, and the front-back flip is 180 degrees about z. Rot
 centre of the mesh's axis-aligned bounding box, so a model does not need to be centred on its origin.
 Continuous symmetries are sampled every 5 degrees (as the reference code does).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -125,8 +126,9 @@ def principal_axes(points: np.ndarray, symmetry: str) -> np.ndarray:
     return axes
 
 
-def distinct_axis_rotations(axes: np.ndarray, centre: np.ndarray, symmetries: np.ndarray,
-                            angles_deg: tuple[float, ...]) -> np.ndarray:
+def distinct_axis_rotations(
+    axes: np.ndarray, centre: np.ndarray, symmetries: np.ndarray, angles_deg: tuple[float, ...]
+) -> np.ndarray:
     """(n, 4, 4) object-from-object rotations by ``angles_deg`` about each of the three ``axes`` through
     ``centre``, leaving out those that change nothing a depth image can tell: a rotation R is left out when
     ``R = K S`` (within :data:`SAME_ROTATION_TOL_DEG`) for a symmetry S of the object and K the identity or an

@@ -11,6 +11,7 @@ symmetry map the polygonal mesh exactly onto itself rather than only approximate
 pitcher, drill, clamps, scissors) are boolean unions through the ``manifold3d`` backend of trimesh, which keeps
 every mesh a watertight volume (centre of mass and inside tests are meaningful).
 """
+
 from __future__ import annotations
 
 import functools
@@ -53,8 +54,12 @@ SECTIONS = 72
 
 
 # ----------------------------------------------------------------------------------------------- primitives
-def _moved(mesh: trimesh.Trimesh, t: tuple[float, float, float] = (0.0, 0.0, 0.0),
-           axis: tuple[float, float, float] | None = None, deg: float = 0.0) -> trimesh.Trimesh:
+def _moved(
+    mesh: trimesh.Trimesh,
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    axis: tuple[float, float, float] | None = None,
+    deg: float = 0.0,
+) -> trimesh.Trimesh:
     """Copy of ``mesh`` rotated by ``deg`` about ``axis`` (through the origin), then translated by ``t`` (m)."""
     R = np.eye(3) if axis is None else axis_angle_to_matrix(np.asarray(axis, dtype=np.float64), np.deg2rad(deg))
     out = mesh.copy()
@@ -62,8 +67,12 @@ def _moved(mesh: trimesh.Trimesh, t: tuple[float, float, float] = (0.0, 0.0, 0.0
     return out
 
 
-def _box(extents: tuple[float, float, float], t: tuple[float, float, float] = (0.0, 0.0, 0.0),
-         axis: tuple[float, float, float] | None = None, deg: float = 0.0) -> trimesh.Trimesh:
+def _box(
+    extents: tuple[float, float, float],
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    axis: tuple[float, float, float] | None = None,
+    deg: float = 0.0,
+) -> trimesh.Trimesh:
     return _moved(trimesh.creation.box(extents=extents), t, axis, deg)
 
 
@@ -72,15 +81,25 @@ def _revolve(profile: list[tuple[float, float]]) -> trimesh.Trimesh:
     return trimesh.creation.revolve(np.asarray(profile, dtype=np.float64), sections=SECTIONS)
 
 
-def _cylinder(radius: float, height: float, t: tuple[float, float, float] = (0.0, 0.0, 0.0),
-              axis: tuple[float, float, float] | None = None, deg: float = 0.0) -> trimesh.Trimesh:
+def _cylinder(
+    radius: float,
+    height: float,
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    axis: tuple[float, float, float] | None = None,
+    deg: float = 0.0,
+) -> trimesh.Trimesh:
     """Cylinder along z centred on the origin (before the move), 72 sections starting at angle 0."""
     h = height / 2.0
     return _moved(_revolve([(0.0, -h), (radius, -h), (radius, h), (0.0, h)]), t, axis, deg)
 
 
-def _torus(major: float, minor: float, t: tuple[float, float, float] = (0.0, 0.0, 0.0),
-           axis: tuple[float, float, float] | None = None, deg: float = 0.0) -> trimesh.Trimesh:
+def _torus(
+    major: float,
+    minor: float,
+    t: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    axis: tuple[float, float, float] | None = None,
+    deg: float = 0.0,
+) -> trimesh.Trimesh:
     """Ring about z (before the move): handles of mug, pitcher and scissors."""
     return _moved(trimesh.creation.torus(major, minor, major_sections=48, minor_sections=16), t, axis, deg)
 
@@ -102,8 +121,9 @@ def _rounded_box(extents: tuple[float, float, float], corner: float) -> trimesh.
     return _union(*parts)
 
 
-def _curved_tube(arc_radius: float, arc_deg: float, r_start: float, r_end: float, rings: int = 32,
-                 around: int = 24) -> trimesh.Trimesh:
+def _curved_tube(
+    arc_radius: float, arc_deg: float, r_start: float, r_end: float, rings: int = 32, around: int = 24
+) -> trimesh.Trimesh:
     """Closed tube along a circular arc in the x-z plane whose radius tapers from ``r_start`` to ``r_end``.
 
     Built vertex by vertex (rings plus two cap centres) so that it is watertight without a boolean.
@@ -184,8 +204,19 @@ def _bleach_bottle() -> trimesh.Trimesh:
 
 def _bowl() -> trimesh.Trimesh:
     # open-top thick shell: outer wall out to the rim, then back down the inside to the axis
-    return _revolve([(0.0, 0.0), (0.035, 0.0), (0.045, 0.006), (0.075, 0.03), (0.08, 0.055),
-                     (0.075, 0.055), (0.07, 0.032), (0.042, 0.011), (0.0, 0.008)])
+    return _revolve(
+        [
+            (0.0, 0.0),
+            (0.035, 0.0),
+            (0.045, 0.006),
+            (0.075, 0.03),
+            (0.08, 0.055),
+            (0.075, 0.055),
+            (0.07, 0.032),
+            (0.042, 0.011),
+            (0.0, 0.008),
+        ]
+    )
 
 
 def _mug() -> trimesh.Trimesh:

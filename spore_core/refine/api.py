@@ -3,6 +3,7 @@
 The ROS node, the bag replay, the benchmark and the evaluation all call a backend through :class:`Refiner`,
 so that a backend can be swapped by a parameter (``refiner.backend: spore | icp``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -8,6 +8,7 @@ A key a backend does not have is an error naming the key, never silently dropped
     settings = load_backend_settings("config/backends.yaml")
     backend = make_backend("spore_icp", registry, device="cpu", settings=settings["spore_icp"])
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
@@ -97,8 +98,9 @@ def _build_spore(settings: SporeSettings, registry: ObjectRegistry, device: str)
     try:
         return SporeRefiner(weights=settings.weights or None, device=device, params=settings.refine)
     except (FileNotFoundError, OSError) as err:
-        raise BackendError(f"cannot load the policy weights ({err}); train them (`spore train`) or use "
-                           "backend 'icp'") from err
+        raise BackendError(
+            f"cannot load the policy weights ({err}); train them (`spore train`) or use backend 'icp'"
+        ) from err
 
 
 @dataclass(frozen=True)
@@ -139,16 +141,30 @@ SPORE_ICP_INIT_SCHEDULE = (8.0, 4.0, 2.0, 1.0)
 BACKENDS: dict[str, BackendSpec] = {
     spec.name: spec
     for spec in (
-        BackendSpec("spore_icp", "the learned policy, then a short ICP polish per object, competing with an ICP "
-                    "from the initial poses (most accurate)",
-                    _spore_settings, _build_spore, {"polish_icp": True, "init_icp_schedule": SPORE_ICP_INIT_SCHEDULE}),
+        BackendSpec(
+            "spore_icp",
+            "the learned policy, then a short ICP polish per object, competing with an ICP "
+            "from the initial poses (most accurate)",
+            _spore_settings,
+            _build_spore,
+            {"polish_icp": True, "init_icp_schedule": SPORE_ICP_INIT_SCHEDULE},
+        ),
         BackendSpec("spore", "the learned SporeAgent policy alone", _spore_settings, _build_spore),
         BackendSpec("icp", "ICP per object (the tuned baseline)", _icp_parse, _build_icp),
-        BackendSpec("icp_p2pl", "single-threshold point-to-plane ICP (the paper's P2Pl-ICP baseline)",
-                    _icp_parse, _build_icp, {"estimator": "point_to_plane", "schedule": (1.0,)}),
-        BackendSpec("icp_c2f", "plain coarse-to-fine point-to-plane ICP, 4 -> 2 -> 1 cm (what a user tries first)",
-                    _icp_parse, _build_icp, {"estimator": "point_to_plane", "thresholds_m": (0.04, 0.02, 0.01),
-                                             "iterations": 90}),
+        BackendSpec(
+            "icp_p2pl",
+            "single-threshold point-to-plane ICP (the paper's P2Pl-ICP baseline)",
+            _icp_parse,
+            _build_icp,
+            {"estimator": "point_to_plane", "schedule": (1.0,)},
+        ),
+        BackendSpec(
+            "icp_c2f",
+            "plain coarse-to-fine point-to-plane ICP, 4 -> 2 -> 1 cm (what a user tries first)",
+            _icp_parse,
+            _build_icp,
+            {"estimator": "point_to_plane", "thresholds_m": (0.04, 0.02, 0.01), "iterations": 90},
+        ),
         BackendSpec("init", "pass-through: the initial poses", _no_parse, _build_init),
     )
 }
@@ -190,8 +206,15 @@ def load_backend_settings(path: str | Path) -> dict[str, Any]:
     return out
 
 
-def make_backend(name: str, registry: ObjectRegistry, *, device: str = "cpu", settings: Any = None,
-                 hypotheses: int = 1, **overrides: Any) -> Refiner:
+def make_backend(
+    name: str,
+    registry: ObjectRegistry,
+    *,
+    device: str = "cpu",
+    settings: Any = None,
+    hypotheses: int = 1,
+    **overrides: Any,
+) -> Refiner:
     """The backend ``name`` built from ``settings`` (one entry of :func:`load_backend_settings`; None = the
     defaults), with ``overrides`` (setting -> value; None values are ignored) applied on top, refining
     ``hypotheses`` starting poses per object (:mod:`spore_core.refine.hypotheses`; 1 = the backend itself, named

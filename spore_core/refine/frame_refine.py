@@ -8,6 +8,7 @@ them, merges its result back into the frame's object order (the others keep thei
 reports moved poses on a fixed grid (:func:`snap_poses`), and evaluates physical plausibility once, with the
 supporting plane. The node, ``spore replay`` and ``spore eval`` all refine through it.
 """
+
 from __future__ import annotations
 
 import logging
@@ -103,16 +104,19 @@ def _backend_result(backend: Refiner, frame: Frame, keep: np.ndarray, registry: 
     result = backend.refine(sub, registry)
     poses = np.array(result.poses, dtype=np.float64)  # a copy: snapped in place below
     if poses.shape != (len(init), 4, 4) or not np.all(np.isfinite(poses)):
-        raise ValueError(f"backend returned poses of shape {poses.shape} (finite: "
-                         f"{np.all(np.isfinite(poses))}), expected ({len(init)}, 4, 4) finite")
+        raise ValueError(
+            f"backend returned poses of shape {poses.shape} (finite: "
+            f"{np.all(np.isfinite(poses))}), expected ({len(init)}, 4, 4) finite"
+        )
     moved = ~np.all(poses == init, axis=(1, 2))  # poses a backend left alone stay bit-exact
     poses[moved] = snap_poses(poses[moved])
     result.poses = poses
     return result
 
 
-def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry
-                  ) -> tuple[RefineResult | None, np.ndarray, list[str]]:
+def _call_backend(
+    backend: Refiner, frame: Frame, keep: np.ndarray, registry: ObjectRegistry
+) -> tuple[RefineResult | None, np.ndarray, list[str]]:
     """The backend on the objects ``keep`` together; when that fails, on each alone, so that one object the
     backend cannot handle does not cost the others. Returns (result on the objects that worked or None,
     (M,) bool those objects, (M,) failure notes ("" where none))."""
@@ -123,7 +127,9 @@ def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: Ob
     except Exception as err:  # noqa: BLE001 - a backend bug must not lose the frame
         log.exception("refiner backend %s failed on frame %d; retrying object by object", name, frame.stamp_ns)
         if keep.sum() == 1:
-            failed[int(np.argmax(keep))] = bounded(f"backend {name} failed: {type(err).__name__}: {err}", MAX_NOTE_CHARS)
+            failed[int(np.argmax(keep))] = bounded(
+                f"backend {name} failed: {type(err).__name__}: {err}", MAX_NOTE_CHARS
+            )
             return None, np.zeros_like(keep), failed
     ok = keep.copy()
     for i in np.nonzero(keep)[0]:
@@ -140,8 +146,9 @@ def _call_backend(backend: Refiner, frame: Frame, keep: np.ndarray, registry: Ob
         return _backend_result(backend, frame, ok, registry), ok, failed
     except Exception as err:  # noqa: BLE001 - they fail only together: keep all of them unrefined
         log.exception("refiner backend %s failed on the objects that work alone", name)
-        note = bounded(f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}",
-                       MAX_NOTE_CHARS)
+        note = bounded(
+            f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}", MAX_NOTE_CHARS
+        )
         return None, np.zeros_like(keep), [note if k else f for k, f in zip(keep, failed)]
 
 
@@ -169,8 +176,9 @@ def init_mask_fraction(frame: Frame, registry: ObjectRegistry, n_points: int = M
     return out
 
 
-def _initial_flags(frame: Frame, known: np.ndarray, pixels: np.ndarray, min_mask_pixels: int,
-                   failed: list[str]) -> tuple[list[str], list[str]]:
+def _initial_flags(
+    frame: Frame, known: np.ndarray, pixels: np.ndarray, min_mask_pixels: int, failed: list[str]
+) -> tuple[list[str], list[str]]:
     """(M,) flags and notes of the objects not given to (or lost by) the backend; "" for the others."""
     flags, notes = [], []
     for obj_id, k, p, f in zip(frame.object_ids, known, pixels, failed):
@@ -189,8 +197,9 @@ def _initial_flags(frame: Frame, known: np.ndarray, pixels: np.ndarray, min_mask
     return flags, notes
 
 
-def _merge(frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str],
-           sub: RefineResult | None) -> RefineResult:
+def _merge(
+    frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str], sub: RefineResult | None
+) -> RefineResult:
     """All objects' RefineResult (the ones not in ``keep`` at their initial pose); ``flags`` / ``notes`` of the
     objects the backend passed through are set here."""
     m = len(frame.object_ids)
@@ -211,8 +220,14 @@ def _merge(frame: Frame, keep: np.ndarray, flags: list[str], notes: list[str],
             if not rm[j]:
                 flags[i] = FLAG_NOT_REFINED
                 notes[i] = sub_notes[j] or "backend did not refine it"
-    return RefineResult(poses=poses, chosen_iteration=chosen, scores=None if np.all(np.isnan(scores)) else scores,
-                        refined_mask=refined, notes=notes, timings_ms=dict(sub.timings_ms) if sub else {})
+    return RefineResult(
+        poses=poses,
+        chosen_iteration=chosen,
+        scores=None if np.all(np.isnan(scores)) else scores,
+        refined_mask=refined,
+        notes=notes,
+        timings_ms=dict(sub.timings_ms) if sub else {},
+    )
 
 
 def _unknown(registry: ObjectRegistry, obj_id: int) -> Any:
@@ -222,8 +237,9 @@ def _unknown(registry: ObjectRegistry, obj_id: int) -> Any:
     return unknown_plausibility(obj_id, registry[obj_id].name if obj_id in registry else "")
 
 
-def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray,
-                  plane: np.ndarray | None = None) -> tuple[list[Any] | None, np.ndarray | None]:
+def _plausibility(
+    frame: Frame, registry: ObjectRegistry, poses: np.ndarray, known: np.ndarray, plane: np.ndarray | None = None
+) -> tuple[list[Any] | None, np.ndarray | None]:
     """Plausibility records of ``poses``, the objects ``known`` judged together (the others: "unknown"), and the
     plane they were judged against (``plane`` when given: the backend's, fitted on the same frame; else fitted);
     (None, None) on failure."""
@@ -240,8 +256,15 @@ def _plausibility(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, kno
     return out, plane
 
 
-def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, min_mask_pixels: int = 50,
-                 evaluate_plausibility: bool = True, unjudged: np.ndarray | None = None) -> FrameResult:
+def refine_frame(
+    frame: Frame,
+    backend: Refiner,
+    registry: ObjectRegistry,
+    *,
+    min_mask_pixels: int = 50,
+    evaluate_plausibility: bool = True,
+    unjudged: np.ndarray | None = None,
+) -> FrameResult:
     """Refine every object of ``frame`` with ``backend``.
 
     Args:
@@ -273,15 +296,18 @@ def refine_frame(frame: Frame, backend: Refiner, registry: ObjectRegistry, *, mi
     if sub is not None and sub.plausibility is not None and (keep | ~judged).all():
         # the backend classified every object to judge (together, without the others as obstacles)
         records = iter(sub.plausibility)
-        merged.plausibility = [next(records) if k else _unknown(registry, int(i))
-                               for i, k in zip(frame.object_ids, keep)]
+        merged.plausibility = [
+            next(records) if k else _unknown(registry, int(i)) for i, k in zip(frame.object_ids, keep)
+        ]
         timings["plausibility"] = float(sub.timings_ms.get("plausibility", 0.0))  # the backend's own run
     elif evaluate_plausibility and judged.any():
-        merged.plausibility, plane = _plausibility(frame, registry, merged.poses, judged,
-                                                   None if sub is None else sub.plane)
+        merged.plausibility, plane = _plausibility(
+            frame, registry, merged.poses, judged, None if sub is None else sub.plane
+        )
     if plane is None and sub is not None and sub.plane is not None:
         plane = np.asarray(sub.plane, dtype=np.float64)
     merged.plane = plane
     timings["plausibility"] = timings.get("plausibility", 0.0) + (time.perf_counter() - t) * 1000.0
-    return FrameResult(frame, merged, flags, timings, str(getattr(backend, "name", "?")),
-                       init_mask_fraction(frame, registry))
+    return FrameResult(
+        frame, merged, flags, timings, str(getattr(backend, "name", "?")), init_mask_fraction(frame, registry)
+    )

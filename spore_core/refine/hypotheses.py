@@ -30,6 +30,7 @@ the rendering score with physical plausibility as the scene term.
    scoring 0.48-0.64 over the one at 0.86). With the pair terms confined to fixed objects the choice is one per
    object. Objects the backend did not refine keep hypothesis 0 (their initial pose), as with one hypothesis.
 """
+
 from __future__ import annotations
 
 import copy
@@ -84,19 +85,27 @@ def hypotheses(init_poses: np.ndarray, models: Sequence[ObjectModel], k: int) ->
     out = np.repeat(T0[None], k, axis=0)
     for i, model in enumerate(models):
         alt = object_alternatives(model)[: k - 1]
-        out[1: 1 + len(alt), i] = T0[i] @ alt
+        out[1 : 1 + len(alt), i] = T0[i] @ alt
     return out
 
 
 def _same_pose(a: np.ndarray, b: np.ndarray) -> bool:
     from spore_core.geometry import rotation_angle
 
-    return (float(np.linalg.norm(a[:3, 3] - b[:3, 3])) < SAME_POSE_M
-            and float(np.rad2deg(rotation_angle(a[:3, :3].T @ b[:3, :3]))) < SAME_POSE_DEG)
+    return (
+        float(np.linalg.norm(a[:3, 3] - b[:3, 3])) < SAME_POSE_M
+        and float(np.rad2deg(rotation_angle(a[:3, :3].T @ b[:3, :3]))) < SAME_POSE_DEG
+    )
 
 
-def _intersecting(models: Sequence[ObjectModel], candidates: np.ndarray, ok: np.ndarray, fixed: np.ndarray,
-                  plane: np.ndarray | None, eps: float) -> np.ndarray:
+def _intersecting(
+    models: Sequence[ObjectModel],
+    candidates: np.ndarray,
+    ok: np.ndarray,
+    fixed: np.ndarray,
+    plane: np.ndarray | None,
+    eps: float,
+) -> np.ndarray:
     """(K, M) bool: candidate a of object i intersects the table, or (i with a choice) the candidate 0 of a
     ``fixed`` object, by more than ``eps`` metres; False where ``ok`` is False.
 
@@ -120,15 +129,27 @@ def _intersecting(models: Sequence[ObjectModel], candidates: np.ndarray, ok: np.
         for j in np.nonzero(fixed)[0]:
             if hit[a, i] or np.linalg.norm(ctr[a, i] - ctr[0, j]) - rad[a, i] - rad[0, j] > 2.0 * eps:
                 continue
-            sc = scene_contacts(np.stack([pts[a, i], pts[0, j]]), [models[i], models[j]],
-                                np.stack([candidates[a, i], candidates[0, j]]), None, eps=eps, cutoff_m=2.0 * eps)
+            sc = scene_contacts(
+                np.stack([pts[a, i], pts[0, j]]),
+                [models[i], models[j]],
+                np.stack([candidates[a, i], candidates[0, j]]),
+                None,
+                eps=eps,
+                cutoff_m=2.0 * eps,
+            )
             hit[a, i] = bool((sc.object_distance < -eps).any())
     return hit & ok
 
 
-def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Sequence[ObjectModel],
-                       plane: np.ndarray | None, allowed: np.ndarray | None = None, *,
-                       eps: float | None = None) -> np.ndarray:
+def choose_combination(
+    scores: np.ndarray,
+    candidates: np.ndarray,
+    models: Sequence[ObjectModel],
+    plane: np.ndarray | None,
+    allowed: np.ndarray | None = None,
+    *,
+    eps: float | None = None,
+) -> np.ndarray:
     """(M,) candidate index per object of the best combination (see the module docstring).
 
     Args:
@@ -152,8 +173,9 @@ def choose_combination(scores: np.ndarray, candidates: np.ndarray, models: Seque
             ok[a, i] &= not any(ok[b, i] and _same_pose(candidates[a, i], candidates[b, i]) for b in range(a))
     if M > 0 and ok.sum() > M:
         fixed = refined & (ok.sum(axis=0) == 1)  # every hypothesis refined to one pose
-        S -= INTERSECTION_PENALTY * _intersecting(models, np.asarray(candidates, dtype=np.float64), ok, fixed,
-                                                  plane, DEFAULT_EPS_M if eps is None else eps)
+        S -= INTERSECTION_PENALTY * _intersecting(
+            models, np.asarray(candidates, dtype=np.float64), ok, fixed, plane, DEFAULT_EPS_M if eps is None else eps
+        )
     return np.argmax(np.where(ok, S, -np.inf), axis=0)
 
 
@@ -188,8 +210,9 @@ class MultiHypothesisRefiner:
             return first
         t0 = time.perf_counter()
         P = np.stack([np.asarray(r.poses, dtype=np.float64) for r in results])  # (K, M, 4, 4)
-        refined = np.stack([np.ones(M, bool) if r.refined_mask is None else np.asarray(r.refined_mask, bool)
-                            for r in results])  # (K, M)
+        refined = np.stack(
+            [np.ones(M, bool) if r.refined_mask is None else np.asarray(r.refined_mask, bool) for r in results]
+        )  # (K, M)
         allowed = refined & refined[0]  # an object the backend left (in its own scene or at its init) keeps row 0
         if all(r.scores is not None for r in results):  # of the poses returned (refine.api.RefineResult)
             scores = np.stack([np.asarray(r.scores, dtype=np.float64).reshape(M) for r in results])
@@ -208,9 +231,16 @@ class MultiHypothesisRefiner:
         timings["total"] = 1e3 * (time.perf_counter() - t_call)  # the K backend calls and the choice
         chosen_it = np.stack([np.asarray(r.chosen_iteration, dtype=np.int64).reshape(M) for r in results])
         notes = [results[c].notes[i] if len(results[c].notes) == M else "" for i, c in enumerate(choice)]
-        return RefineResult(poses=P[choice, idx], chosen_iteration=chosen_it[choice, idx],
-                            scores=scores[choice, idx], refined_mask=refined[choice, idx], notes=notes,
-                            timings_ms=timings, plane=first.plane, hypothesis=choice.astype(np.int64))
+        return RefineResult(
+            poses=P[choice, idx],
+            chosen_iteration=chosen_it[choice, idx],
+            scores=scores[choice, idx],
+            refined_mask=refined[choice, idx],
+            notes=notes,
+            timings_ms=timings,
+            plane=first.plane,
+            hypothesis=choice.astype(np.int64),
+        )
 
 
 def _without_plausibility(base: Refiner) -> Refiner:

@@ -26,6 +26,7 @@ its support polygon comes from the clutter visible around its footprint (a parti
 and clutter thinner than MAX_DEPTH_M along the viewing ray (a sheet seen face-on) is taken deeper than it is (an
 object touching its back is judged intersecting it).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -84,8 +85,9 @@ class ClutterSurface:
         out[on] = (z_obs > 0) & (z[on] > z_obs)
         return out
 
-    def contacts(self, points: np.ndarray, up: np.ndarray | None, *, k: int, need: int, cutoff_m: float
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def contacts(
+        self, points: np.ndarray, up: np.ndarray | None, *, k: int, need: int, cutoff_m: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance of (Q, 3) camera-frame points to the clutter and its support votes.
 
         Args:
@@ -141,8 +143,9 @@ def _edges(clutter: np.ndarray, z: np.ndarray, at_border: np.ndarray) -> np.ndar
     return edge & clutter & (z > 0)
 
 
-def clutter_surface(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, max_points: int = MAX_POINTS,
-                    max_depth_m: float = MAX_DEPTH_M) -> ClutterSurface | None:
+def clutter_surface(
+    depth: np.ndarray, K: np.ndarray, labels: np.ndarray, max_points: int = MAX_POINTS, max_depth_m: float = MAX_DEPTH_M
+) -> ClutterSurface | None:
     """The observed surface of the clutter of a frame (see the module docstring), None when it has no clutter
     pixel of valid depth.
 
@@ -177,5 +180,6 @@ def clutter_surface(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, max_po
         edge_points = backproject_pixels(eu + u0, ev + v0, z[ev, eu], K)
         reach = np.minimum(reach, cKDTree(edge_points).query(points, k=1, distance_upper_bound=max_depth_m)[0])
     normals = observed_normals(depth, K, win)[v + v0, u + u0].astype(np.float64)
-    return ClutterSurface(points=points, normals=normals, reach=reach, window=win, depth=window_depth, K=K,
-                          tree=cKDTree(points))
+    return ClutterSurface(
+        points=points, normals=normals, reach=reach, window=win, depth=window_depth, K=K, tree=cKDTree(points)
+    )

@@ -7,6 +7,7 @@ time in isolation (0.29 against 0.52 ms per query set of a tracked sequence, the
 frame took 1.01x the time with it in place (2026-12-22, both variants alternated frame by frame over 6 sequences;
 a 2026-12-19 trial found 1.07x).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ As the SporeAgent reference does for YCB-Video: inpaint the depth holes (Navier-
 9 x 9 Gaussian of sigma 10 px, take Prewitt derivatives, and cross the two image-space tangents of the
 back-projected surface. Computed once per frame and shared by every candidate pose.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -68,9 +69,7 @@ def _smooth_depth(depth: np.ndarray, max_hole_px: int = MAX_HOLE_PX) -> tuple[np
     return np.where(den > 1e-3, num / np.maximum(den, 1e-3), 0.0).astype(np.float32), big
 
 
-def observed_normals(
-    depth: np.ndarray, K: np.ndarray, window: tuple[int, int, int, int] | None = None
-) -> np.ndarray:
+def observed_normals(depth: np.ndarray, K: np.ndarray, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """Camera-frame unit normals (H, W, 3) float32 of a depth image, facing the camera; 0 where undefined.
 
     Args:

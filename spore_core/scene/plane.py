@@ -4,6 +4,7 @@ A plane is a (4,) array ``[nx, ny, nz, d]`` with ``n . x + d = 0`` for camera-fr
 normal oriented towards the camera, so ``n . x + d`` is the signed height of x above the table and ``d > 0`` (the
 camera's own height) for a camera above it. Gravity is ``-n``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -196,7 +197,9 @@ def fit_plane(
     if n_inl < min_inlier_fraction * n_pts:
         return PlaneFit(plane, n_inl, residual, False, f"inliers are {n_inl / n_pts:.0%} of the background")
     if residual > max_residual_m:
-        return PlaneFit(plane, n_inl, residual, False, f"residual {residual * 1000:.1f} mm > {max_residual_m * 1000:.1f} mm")
+        return PlaneFit(
+            plane, n_inl, residual, False, f"residual {residual * 1000:.1f} mm > {max_residual_m * 1000:.1f} mm"
+        )
     return PlaneFit(plane, n_inl, residual, True, "")
 
 

@@ -8,6 +8,7 @@ Pixel convention (the same as :func:`spore_core.frame.backproject`): pixel (v, u
 ``((u - cx) / fx, (v - cy) / fy, 1)`` in the camera frame (x right, y down, z forward), and depth is the z
 coordinate of the hit in the camera frame (not the ray length). 0 depth means no hit.
 """
+
 from __future__ import annotations
 
 import threading
@@ -150,7 +151,6 @@ class ObjectRaycaster:
         n_cam32 *= sign[..., None]
         return depth.reshape(P, h, w), n_cam32.reshape(P, h, w, 3)
 
-
     def cast_depth(
         self, T_cam_obj: np.ndarray, K: np.ndarray, window: Window | None, size: tuple[int, int], stride: int = 1
     ) -> np.ndarray:
@@ -218,9 +218,7 @@ def raycaster_for(model: ObjectModel) -> ObjectRaycaster:
 _BOX_CORNERS = np.array([[(i >> 2) & 1, (i >> 1) & 1, i & 1] for i in range(8)], dtype=bool)
 
 
-def project_bbox(
-    model: ObjectModel, T: np.ndarray, K: np.ndarray, size: tuple[int, int], margin_px: int = 2
-) -> Window:
+def project_bbox(model: ObjectModel, T: np.ndarray, K: np.ndarray, size: tuple[int, int], margin_px: int = 2) -> Window:
     """Image window (v0, v1, u0, u1) covering the projection of the model's bounding box under pose ``T``.
 
     Args:
@@ -410,7 +408,12 @@ def render_scene(
             normals[v0:v1, u0:u1][closer] = 0.0
         windows.append((v0, v1, u0, u1))
     # an object's label is only ever written inside its own window
-    visible_px = np.array([0 if w is None else int(np.count_nonzero(labels[w[0]:w[1], w[2]:w[3]] == m.id))
-                           for m, w in zip(models, windows)], np.int64)
+    visible_px = np.array(
+        [
+            0 if w is None else int(np.count_nonzero(labels[w[0] : w[1], w[2] : w[3]] == m.id))
+            for m, w in zip(models, windows)
+        ],
+        np.int64,
+    )
     zbuf[np.isinf(zbuf)] = 0.0
     return SceneRender(depth=zbuf, labels=labels, normals=normals, visible_px=visible_px, full_px=full_px)

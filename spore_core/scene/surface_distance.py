@@ -21,6 +21,7 @@ Two implementations of this rule exist, for two different jobs (tests/test_surfa
   within a band of the nearest one instead of exactly k. Same nearest-sample magnitude; the inside vote can
   differ within a few millimetres of a surface.
 """
+
 from __future__ import annotations
 
 import weakref
@@ -85,7 +86,9 @@ class SceneContacts:
         return self.distance < -self.eps
 
 
-def _check_inputs(points: np.ndarray, models: Sequence[ObjectModel], poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _check_inputs(
+    points: np.ndarray, models: Sequence[ObjectModel], poses: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     points = np.asarray(points, dtype=np.float64)
     poses = np.asarray(poses, dtype=np.float64)
     if points.ndim != 3 or points.shape[2] != 3:

@@ -8,6 +8,7 @@ Applied in this order (each step can be disabled through :class:`DepthNoiseConfi
    metres (Nguyen et al. 2012, Kinect v1), correlated over small pixel blocks as structured-light sensors are;
 4. quantisation to ``quantization_m`` (1 mm by default; a 16-bit PNG step is ``depth_scale`` mm).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,7 +55,7 @@ def discontinuity_mask(depth: np.ndarray, jump_m: float) -> np.ndarray:
     thresh = jump_m * np.maximum(d, 0.1)
     edge = np.zeros(d.shape, bool)
     for dv, du in ((0, 1), (2, 1), (1, 0), (1, 2)):
-        nb = pad[dv:dv + d.shape[0], du:du + d.shape[1]]
+        nb = pad[dv : dv + d.shape[0], du : du + d.shape[1]]
         edge |= np.abs(nb - d) > thresh
     return edge & valid
 
@@ -103,8 +104,11 @@ def add_depth_noise(
         holes = np.zeros((H, W), np.uint8)
         lo, hi = config.hole_radius_px
         for cu, cv_, a, b, ang in zip(
-            rng.integers(0, W, n_holes), rng.integers(0, H, n_holes),
-            rng.integers(lo, hi + 1, n_holes), rng.integers(lo, hi + 1, n_holes), rng.uniform(0, 180, n_holes),
+            rng.integers(0, W, n_holes),
+            rng.integers(0, H, n_holes),
+            rng.integers(lo, hi + 1, n_holes),
+            rng.integers(lo, hi + 1, n_holes),
+            rng.uniform(0, 180, n_holes),
         ):
             cv2.ellipse(holes, (int(cu), int(cv_)), (int(a), int(b)), float(ang), 0.0, 360.0, 1, -1)
         drop |= holes.astype(bool)

@@ -14,6 +14,7 @@ From generated frames (:mod:`spore_core.synthesis.scene_gen`, whose depth alread
 4. **Sensor artefacts** (:func:`add_sensor_artefacts`): flying pixels at depth discontinuities, missing depth on
    dark or shiny patches of objects, and the depth steps of a disparity sensor.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -62,8 +63,9 @@ def _quantize_disparity(depth: np.ndarray, step: float) -> np.ndarray:
     return np.where(valid & (q > 0), 1.0 / np.where(q > 0, q, 1.0), 0.0).astype(np.float32)
 
 
-def add_sensor_artefacts(depth: np.ndarray, labels: np.ndarray, rng: np.random.Generator,
-                         config: SensorArtefacts = SensorArtefacts()) -> np.ndarray:
+def add_sensor_artefacts(
+    depth: np.ndarray, labels: np.ndarray, rng: np.random.Generator, config: SensorArtefacts = SensorArtefacts()
+) -> np.ndarray:
     """Real-sensor artefacts on a (noisy) depth image.
 
     Args:
@@ -106,8 +108,14 @@ def render_masks(frame: Frame, registry: ObjectRegistry, poses: np.ndarray) -> n
     return np.where(frame.depth > 0, r.labels, 0).astype(np.int32)
 
 
-def detector_frame(frame: Frame, registry: ObjectRegistry, rng: np.random.Generator, masks: str = "noisy",
-                   miss_share: float = MISS_SHARE, artefacts: SensorArtefacts | None = SensorArtefacts()) -> Frame:
+def detector_frame(
+    frame: Frame,
+    registry: ObjectRegistry,
+    rng: np.random.Generator,
+    masks: str = "noisy",
+    miss_share: float = MISS_SHARE,
+    artefacts: SensorArtefacts | None = SensorArtefacts(),
+) -> Frame:
     """One frame of ``frame``'s scene and view as an RGB detector's output on a real sensor (module docstring)."""
     if masks not in MASK_MODES:
         raise ValueError(f"masks must be one of {MASK_MODES}, got {masks!r}")
@@ -125,13 +133,21 @@ def detector_frame(frame: Frame, registry: ObjectRegistry, rng: np.random.Genera
     if masks == "rendered":
         rendered = render_masks(replace(sub, depth=depth), registry, init)
         labels = np.where(rendered > 0, rendered, np.where(is_clutter(labels), labels, 0)).astype(labels.dtype)
-    return replace(sub, depth=depth, labels=labels, init_poses=init,
-                   meta={**frame.meta, "init_source": "detector", "masks": masks, "missed_ids": missed.astype(np.int64)})
+    return replace(
+        sub,
+        depth=depth,
+        labels=labels,
+        init_poses=init,
+        meta={**frame.meta, "init_source": "detector", "masks": masks, "missed_ids": missed.astype(np.int64)},
+    )
 
 
-def detector_frames(frames: Sequence[Frame], registry: ObjectRegistry, seed: int, masks: str = "noisy",
-                    miss_share: float = MISS_SHARE) -> list[Frame]:
+def detector_frames(
+    frames: Sequence[Frame], registry: ObjectRegistry, seed: int, masks: str = "noisy", miss_share: float = MISS_SHARE
+) -> list[Frame]:
     """:func:`detector_frame` of every frame; frame i draws from the generator seeded ``(seed, i)``, so both mask
     modes of one seed share the initial poses, the misses and the artefacts."""
-    return [detector_frame(f, registry, np.random.default_rng([int(seed), i]), masks, miss_share)
-            for i, f in enumerate(frames)]
+    return [
+        detector_frame(f, registry, np.random.default_rng([int(seed), i]), masks, miss_share)
+        for i, f in enumerate(frames)
+    ]

@@ -22,6 +22,7 @@ Profiles:
   and now and then (:data:`DETECTOR_FLIP_SHARE`) a flip the geometry can tell, as above. Missed objects are a
   property of the frame, not of a pose: :func:`spore_core.synthesis.detector.detector_frames`.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
@@ -61,9 +62,7 @@ def _unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def perturb_about_centroid(
-    T_gt: np.ndarray, centroid: np.ndarray, dR: np.ndarray, dt: np.ndarray
-) -> np.ndarray:
+def perturb_about_centroid(T_gt: np.ndarray, centroid: np.ndarray, dR: np.ndarray, dt: np.ndarray) -> np.ndarray:
     """Apply a camera-frame rotation ``dR`` (3, 3) about the object's centroid, then add ``dt`` (3,) metres.
 
     Args:
@@ -218,8 +217,9 @@ def sample_init_poses(
     return out
 
 
-def with_init_profile(frames: Sequence[Frame], models_of: Callable[[Frame], Sequence[ObjectModel]], profile: str,
-                      seed: int) -> list[Frame]:
+def with_init_profile(
+    frames: Sequence[Frame], models_of: Callable[[Frame], Sequence[ObjectModel]], profile: str, seed: int
+) -> list[Frame]:
     """Copies of ``frames`` whose initial poses are redrawn from their ground truth with ``profile``: the same
     scenes, views and noise, another initial error (``bench/refine.py --tail heavy``). Frame i draws from the
     generator seeded ``(seed, i)``; ``meta["init_source"]`` names the profile.

@@ -6,6 +6,7 @@ object only, on one side). All operations read the clean label image, so the res
 order in which objects are processed, except where two grown masks overlap (the later object in a seeded
 random order wins).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -81,7 +82,7 @@ def perturb_labels(
             # One side only: keep the half-plane facing a random direction from the mask centre.
             vv, uu = np.nonzero(mask)
             ang = rng.uniform(0, 2 * np.pi)
-            gv, gu = np.mgrid[0:labels.shape[0], 0:labels.shape[1]]
+            gv, gu = np.mgrid[0 : labels.shape[0], 0 : labels.shape[1]]
             side = (gu - uu.mean()) * np.cos(ang) + (gv - vv.mean()) * np.sin(ang) > 0
             grown.append((int(obj_id), ring & (labels == other) & side))
     for obj_id, region in grown:

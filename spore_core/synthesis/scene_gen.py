@@ -17,6 +17,7 @@ touches a plane, since the hull's extreme points are mesh vertices); for concave
 a compound of convex hulls of dense surface samples binned into slightly overlapping cells of about 2.5 cm, a
 fast deterministic stand-in for V-HACD (which takes seconds per model and prints to stdout).
 """
+
 from __future__ import annotations
 
 import logging
@@ -180,8 +181,9 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     return Rotation.random(random_state=np.random.RandomState(int(rng.integers(1 << 31)))).as_matrix()
 
 
-def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
-                   table_half_extents: np.ndarray | None = None) -> SettledScene:
+def settle_objects(
+    models: Sequence[ObjectModel], rng: np.random.Generator, table_half_extents: np.ndarray | None = None
+) -> SettledScene:
     """Drop ``models`` on a table and simulate until they rest (see the module docstring).
 
     Objects that fall off or do not come to rest are removed (the others re-settled), so the result may hold
@@ -193,12 +195,17 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
     cid = pb.connect(pb.DIRECT)
     try:
         pb.setGravity(0, 0, -9.81, physicsClientId=cid)
-        pb.setPhysicsEngineParameter(fixedTimeStep=TIME_STEP_S, numSolverIterations=SOLVER_ITERATIONS, deterministicOverlappingPairs=1,
-                                     physicsClientId=cid)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=TIME_STEP_S,
+            numSolverIterations=SOLVER_ITERATIONS,
+            deterministicOverlappingPairs=1,
+            physicsClientId=cid,
+        )
         table_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.05], physicsClientId=cid)
         table = pb.createMultiBody(0.0, table_col, basePosition=[0, 0, -0.05], physicsClientId=cid)
-        pb.changeDynamics(table, -1, lateralFriction=0.7, restitution=0.0, collisionMargin=COLLISION_MARGIN_M,
-                          physicsClientId=cid)
+        pb.changeDynamics(
+            table, -1, lateralFriction=0.7, restitution=0.0, collisionMargin=COLLISION_MARGIN_M, physicsClientId=cid
+        )
         bodies: list[int] = []
         spheres: list[tuple[np.ndarray, float]] = []
         for model in models:
@@ -218,16 +225,26 @@ def settle_objects(models: Sequence[ObjectModel], rng: np.random.Generator,
             for c, rc in spheres:  # lowest height where the bounding spheres do not overlap
                 dxy = np.hypot(*(xy - c[:2]))
                 if dxy < r + rc:
-                    z = max(z, c[2] + np.sqrt((r + rc) ** 2 - dxy ** 2) + 0.005)
+                    z = max(z, c[2] + np.sqrt((r + rc) ** 2 - dxy**2) + 0.005)
             pos = np.array([xy[0], xy[1], z])
             spheres.append((pos, r))
             quat = Rotation.from_matrix(_random_rotation(rng)).as_quat()
             mass = DENSITY_KG_M3 * (model.mesh.volume if model.mesh.is_volume else model.mesh.convex_hull.volume)
-            body = pb.createMultiBody(max(mass, 0.01), col, basePosition=pos.tolist(), baseOrientation=quat.tolist(),
-                                      physicsClientId=cid)
-            pb.changeDynamics(body, -1, lateralFriction=0.6, restitution=0.0, rollingFriction=0.002,
-                              spinningFriction=0.002, linearDamping=0.1, angularDamping=0.3,
-                              collisionMargin=COLLISION_MARGIN_M, physicsClientId=cid)
+            body = pb.createMultiBody(
+                max(mass, 0.01), col, basePosition=pos.tolist(), baseOrientation=quat.tolist(), physicsClientId=cid
+            )
+            pb.changeDynamics(
+                body,
+                -1,
+                lateralFriction=0.6,
+                restitution=0.0,
+                rollingFriction=0.002,
+                spinningFriction=0.002,
+                linearDamping=0.1,
+                angularDamping=0.3,
+                collisionMargin=COLLISION_MARGIN_M,
+                physicsClientId=cid,
+            )
             bodies.append(body)
         alive = list(range(len(models)))
         for round_ in range(MAX_SETTLE_ROUNDS):
@@ -274,16 +291,24 @@ def _simulate(cid: int, bodies: list[int], max_s: float = MAX_SETTLE_S) -> tuple
                 pb.changeDynamics(b, -1, linearDamping=damping, angularDamping=damping, physicsClientId=cid)
         for _ in range(chunk):
             pb.stepSimulation(physicsClientId=cid)
-        calm = np.array([
-            np.linalg.norm(v[0]) < REST_LIN_M_S and np.linalg.norm(v[1]) < REST_ANG_RAD_S
-            for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)
-        ], bool)
+        calm = np.array(
+            [
+                np.linalg.norm(v[0]) < REST_LIN_M_S and np.linalg.norm(v[1]) < REST_ANG_RAD_S
+                for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)
+            ],
+            bool,
+        )
         # A body below the table top has fallen off: nothing to wait for (it is rejected by the caller).
-        fallen = np.array([pb.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] < -0.05 for b in bodies],
-                          bool)
+        fallen = np.array(
+            [pb.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] < -0.05 for b in bodies], bool
+        )
         resting = (calm & calm_before) | fallen
-        speed = np.array([np.linalg.norm(v[0]) + 0.05 * np.linalg.norm(v[1])
-                          for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)])
+        speed = np.array(
+            [
+                np.linalg.norm(v[0]) + 0.05 * np.linalg.norm(v[1])
+                for v in (pb.getBaseVelocity(b, physicsClientId=cid) for b in bodies)
+            ]
+        )
         calm_before = calm
         if resting.all():
             break
@@ -306,8 +331,12 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     return make_pose(np.stack([x, y, z], axis=1), np.asarray(eye, float))
 
 
-def sample_camera(rng: np.random.Generator, distance: tuple[float, float], elevation_deg: tuple[float, float],
-                  target_jitter_m: float = 0.03) -> np.ndarray:
+def sample_camera(
+    rng: np.random.Generator,
+    distance: tuple[float, float],
+    elevation_deg: tuple[float, float],
+    target_jitter_m: float = 0.03,
+) -> np.ndarray:
     """Random (4, 4) T_world_cam looking at the table centre (jittered) from the given distance / elevation."""
     d = rng.uniform(*distance)
     el = np.deg2rad(rng.uniform(*elevation_deg))
@@ -335,8 +364,7 @@ def render_view(
     T_cam_obj = T_cam_world[None] @ scene.T_world_obj[order]
     n_cam = T_cam_world[:3, 2]
     plane_cam = np.array([*n_cam, -n_cam @ T_cam_world[:3, 3]])
-    r = render_scene(models, T_cam_obj, K, size, T_cam_plane=T_cam_world,
-                     plane_extent=tuple(scene.table_half_extents))
+    r = render_scene(models, T_cam_obj, K, size, T_cam_plane=T_cam_world, plane_extent=tuple(scene.table_half_extents))
     keep = (r.visib_fract >= MIN_VISIB_FRACT) & (r.visible_px >= MIN_VISIBLE_PX)
     ids = np.array([m.id for m in models], np.int64)
     labels_gt = np.where(np.isin(r.labels, ids[keep]), r.labels, 0).astype(np.int32)
@@ -464,7 +492,9 @@ def registry_for(objects: str = "ycbv", seed: int = 0, n_random: int = 21) -> Ob
         from spore_core.objects.ycbv_models import ycbv_registry
 
         return ycbv_registry()
-    from spore_core.objects.random_meshes import random_mesh_registry  # another module of the package; imported when needed
+    from spore_core.objects.random_meshes import (
+        random_mesh_registry,
+    )  # another module of the package; imported when needed
 
     if objects == "random":
         return random_mesh_registry("train", n_random, seed, 1)

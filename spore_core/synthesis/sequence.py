@@ -13,6 +13,7 @@ sequence), always looking at the table centre. Event "move": the object slides 8
 30-90 degrees about the vertical (resting on the table top); "remove": it is taken away (it leaves the depth,
 the labels and the ground truth).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -117,8 +118,9 @@ def moved_scene(scene: SettledScene, k: int, rng: np.random.Generator) -> Settle
         Tk[:2, 3] += dist * np.array([np.cos(ang), np.sin(ang)])
         if np.any(np.abs(Tk[:2, 3]) > scene.table_half_extents - scene.models[k].radius):
             continue
-        gaps = [np.linalg.norm(Tk[:2, 3] - T[i, :2, 3]) - scene.models[k].radius - scene.models[i].radius
-                for i in others]
+        gaps = [
+            np.linalg.norm(Tk[:2, 3] - T[i, :2, 3]) - scene.models[k].radius - scene.models[i].radius for i in others
+        ]
         gap = min(gaps) if gaps else 1.0
         if gap > best_gap:
             best, best_gap = Tk, gap
@@ -151,8 +153,9 @@ def _event_object(scene: SettledScene, visible_ids: np.ndarray) -> int:
     return max(tops)[1] if tops else 0
 
 
-def generate_sequence(registry: ObjectRegistry, seed: int, cfg: SequenceConfig = SequenceConfig(),
-                      base_stamp_ns: int = 0) -> Sequence:
+def generate_sequence(
+    registry: ObjectRegistry, seed: int, cfg: SequenceConfig = SequenceConfig(), base_stamp_ns: int = 0
+) -> Sequence:
     """One sequence from ``seed`` (same seed and config -> the same sequence)."""
     rng = np.random.default_rng([int(seed), 1601])
     ids = list(registry)
@@ -173,8 +176,11 @@ def generate_sequence(registry: ObjectRegistry, seed: int, cfg: SequenceConfig =
     detect = np.arange(cfg.n_frames) % cfg.detect_every == 0
     event_frame = -1
     if cfg.event != "none":
-        event_frame = cfg.event_frame if cfg.event_frame is not None else int(
-            next(i for i in range(cfg.n_frames // 2, cfg.n_frames) if not detect[i]))
+        event_frame = (
+            cfg.event_frame
+            if cfg.event_frame is not None
+            else int(next(i for i in range(cfg.n_frames // 2, cfg.n_frames) if not detect[i]))
+        )
     frames, event_id, current = [], 0, scene
     for i, T_world_cam in enumerate(cams):
         if i == event_frame:

@@ -16,6 +16,7 @@ actions draw from the torch generator in another order, so there they are equal 
 What does not change between epochs is kept per record (:class:`SceneStatics`: models, symmetries, centroids,
 radii, ground truth); the initial errors and the target resampling are the per-epoch augmentation.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -67,15 +68,24 @@ class BatchedEnv:
         if i not in self._statics:
             rec = self.records[i]
             models = [self.registry[int(o)] for o in rec.object_ids]
-            self._statics[i] = SceneStatics(models, [m.symmetries for m in models],
-                                            np.array([m.centroid for m in models]), np.array([m.radius for m in models]),
-                                            np.asarray(rec.gt_poses))
+            self._statics[i] = SceneStatics(
+                models,
+                [m.symmetries for m in models],
+                np.array([m.centroid for m in models]),
+                np.array([m.radius for m in models]),
+                np.asarray(rec.gt_poses),
+            )
         return self._statics[i]
 
     @torch.no_grad()
     def rollout(
-        self, policy: SporePolicy, indices: list[int] | np.ndarray, args: TrainArgs, rng: np.random.Generator,
-        gen: torch.Generator, expert_mix: float = 0.0,
+        self,
+        policy: SporePolicy,
+        indices: list[int] | np.ndarray,
+        args: TrainArgs,
+        rng: np.random.Generator,
+        gen: torch.Generator,
+        expert_mix: float = 0.0,
     ) -> list[Episode]:
         """Roll the policy out on records ``indices`` together; the expert labels every state.
 
@@ -130,8 +140,9 @@ class BatchedEnv:
             pts = np.einsum("mij,mnj->mni", T_cam[:, :3, :3], st.model_points.cpu().numpy()) + T_cam[:, None, :3, 3]
             cen_cam = np.einsum("mij,mj->mi", T_cam[:, :3, :3], cen) + T_cam[:, :3, 3]
             sd_m = (step.surface_distance * st.radius[:, None]).cpu().numpy()
-            stable = np.concatenate([stable_mask(sd_m[a:b], pts[a:b], cen_cam[a:b], planes[s])
-                                     for s, (a, b) in enumerate(bounds)])
+            stable = np.concatenate(
+                [stable_mask(sd_m[a:b], pts[a:b], cen_cam[a:b], planes[s]) for s, (a, b) in enumerate(bounds)]
+            )
             reward = (align.cpu() + 0.5 * torch.as_tensor(stable, dtype=torch.float32) - 0.5) / 2.0
             rec_src.append(step.source), rec_a.append(step.actions), rec_lp.append(lp), rec_v.append(step.value)
             rec_r.append(reward)

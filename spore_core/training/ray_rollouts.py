@@ -7,6 +7,7 @@ scenes with :func:`spore_core.training.train.collect_rollouts`, whose per-scene 
 with ``rollout_seeds="scene"`` sees, update for update. An actor whose process dies is restarted and its call
 retried (``max_restarts`` / ``max_task_retries``).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -28,8 +29,9 @@ class RolloutWorker:
         self.records, self.registry, self.args = records, registry, args
         self.policy = SporePolicy(policy_config(args))
 
-    def collect(self, weights: dict[str, torch.Tensor], scenes: list[tuple[int, int]], epoch: int,
-                expert_mix: float) -> list[Episode]:
+    def collect(
+        self, weights: dict[str, torch.Tensor], scenes: list[tuple[int, int]], epoch: int, expert_mix: float
+    ) -> list[Episode]:
         self.policy.load_state_dict(weights)
         return collect_rollouts(self.policy, self.records, self.registry, self.args, scenes, epoch, expert_mix)
 
@@ -67,18 +69,29 @@ class RayRollouts:
     def _workers(self, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs) -> list[Any]:
         key = (id(records), id(registry))
         if self._for != key:  # first call (the actors keep the scenes from then on)
-            actor = self._ray.remote(num_cpus=self.target.cpus_per_unit, max_restarts=self.target.max_retries,
-                                     max_task_retries=self.target.max_retries)(RolloutWorker)
+            actor = self._ray.remote(
+                num_cpus=self.target.cpus_per_unit,
+                max_restarts=self.target.max_retries,
+                max_task_retries=self.target.max_retries,
+            )(RolloutWorker)
             self._refs = self._ray.put(records), self._ray.put(registry)  # held: a restarted actor reads them again
             self._actors = [actor.remote(*self._refs, args) for _ in range(self.n_workers)]
             self._for = key
         return self._actors
 
-    def __call__(self, policy: Any, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs,
-                 scenes: list[tuple[int, int]], epoch: int, expert_mix: float) -> list[Episode]:
+    def __call__(
+        self,
+        policy: Any,
+        records: list[SceneRecord],
+        registry: ObjectRegistry,
+        args: TrainArgs,
+        scenes: list[tuple[int, int]],
+        epoch: int,
+        expert_mix: float,
+    ) -> list[Episode]:
         actors = self._workers(records, registry, args)
         weights = self._ray.put({k: v.detach().cpu() for k, v in policy.state_dict().items()})
         n = len(actors)
-        shares = [scenes[k * len(scenes) // n:(k + 1) * len(scenes) // n] for k in range(n)]
+        shares = [scenes[k * len(scenes) // n : (k + 1) * len(scenes) // n] for k in range(n)]
         calls = [a.collect.remote(weights, sh, epoch, expert_mix) for a, sh in zip(actors, shares) if sh]
         return [e for part in self._ray.get(calls) for e in part]

@@ -14,6 +14,7 @@ collected the buffer is replayed in batches of ``batch_objects`` objects (all th
 and reward per step ``(alignment + stable - 0.5) / 2``: alignment +0.5 / -0.1 / -0.6 when the Chamfer distance to
 the ground truth drops / stays / grows, stable +0.5 when the object is physically plausible.
 """
+
 from __future__ import annotations
 
 import csv
@@ -32,7 +33,13 @@ from safetensors.torch import load_file, save_file
 from spore_core.agent.actions import decode_actions
 from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import axis_angle_to_matrix
-from spore_core.agent.observation import SceneTensors, TargetClouds, build_scene_tensors, observed_normal_image, robust_inliers
+from spore_core.agent.observation import (
+    SceneTensors,
+    TargetClouds,
+    build_scene_tensors,
+    observed_normal_image,
+    robust_inliers,
+)
 from spore_core.agent.observation import resample_indices
 from spore_core.agent.policy import PolicyConfig, SporePolicy, action_logits, load_policy, save_weights
 from spore_core.agent.rollout import rollout
@@ -232,15 +239,20 @@ def load_records(path: Path) -> list[SceneRecord]:
                 object_ids=z["object_ids"][a:b],
                 gt_poses=z["gt_poses"][a:b],
                 plane=z["planes"][s],
-                points=[z["points"][pt_off[i]:pt_off[i + 1]] for i in range(a, b)],
-                normals=[z["normals"][pt_off[i]:pt_off[i + 1]] for i in range(a, b)],
+                points=[z["points"][pt_off[i] : pt_off[i + 1]] for i in range(a, b)],
+                normals=[z["normals"][pt_off[i] : pt_off[i + 1]] for i in range(a, b)],
             )
         )
     return out
 
 
 def make_records(
-    registry: ObjectRegistry, n_frames: int, seed: int, cache_dir: str | None, tag: str, progress: bool = False,
+    registry: ObjectRegistry,
+    n_frames: int,
+    seed: int,
+    cache_dir: str | None,
+    tag: str,
+    progress: bool = False,
     views_per_scene: int = 1,
 ) -> list[SceneRecord]:
     """Generate (or load from the cache) ``n_frames`` frames as :class:`SceneRecord`.
@@ -284,7 +296,11 @@ def make_records(
 
 # --------------------------------------------------------------------------------------------------- augmentation
 def perturb_poses(
-    gt: np.ndarray, models: list[ObjectModel], rng: np.random.Generator, max_angle_deg: float, max_trans_radii: float,
+    gt: np.ndarray,
+    models: list[ObjectModel],
+    rng: np.random.Generator,
+    max_angle_deg: float,
+    max_trans_radii: float,
     profile: str = "train",
 ) -> np.ndarray:
     """(M, 4, 4) initial poses (``init_error.sample_init_poses``): for "train" the ground truth rotated about its
@@ -292,8 +308,9 @@ def perturb_poses(
     is the evaluation's PoseCNN-like error distribution."""
     from spore_core.synthesis.init_error import sample_init_poses
 
-    return sample_init_poses(gt, models, rng, profile=profile, max_angle_deg=max_angle_deg,
-                             max_trans_radii=max_trans_radii)
+    return sample_init_poses(
+        gt, models, rng, profile=profile, max_angle_deg=max_angle_deg, max_trans_radii=max_trans_radii
+    )
 
 
 def jitter_plane(plane: np.ndarray, rng: np.random.Generator, max_deg: float, max_m: float) -> np.ndarray:
@@ -328,7 +345,11 @@ def chamfer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def stable_mask(
-    sd_m: np.ndarray, points_cam: np.ndarray, centroid_cam: np.ndarray, plane: np.ndarray, eps: float = EPS_CONTACT_M,
+    sd_m: np.ndarray,
+    points_cam: np.ndarray,
+    centroid_cam: np.ndarray,
+    plane: np.ndarray,
+    eps: float = EPS_CONTACT_M,
     n_dirs: int = 16,
 ) -> np.ndarray:
     """(M,) bool stability proxy for the reward: feasible (no point deeper than eps, some point in contact) and
@@ -382,12 +403,18 @@ def scene_setup(
     plane = jitter_plane(rec.plane, rng, args.plane_jitter_deg, args.plane_jitter_m)
     targets = augmented_targets(rec, args.n_points, rng, args.keep_min)
     use_sd = rng.random() >= args.plausibility_dropout
-    st = build_scene_tensors(targets, models, T0, plane, args.n_points, rng, args.device, use_plausibility_channel=use_sd)
+    st = build_scene_tensors(
+        targets, models, T0, plane, args.n_points, rng, args.device, use_plausibility_channel=use_sd
+    )
     return st, models
 
 
 def rollout_scene(
-    policy: SporePolicy, rec: SceneRecord, registry: ObjectRegistry, args: TrainArgs, rng: np.random.Generator,
+    policy: SporePolicy,
+    rec: SceneRecord,
+    registry: ObjectRegistry,
+    args: TrainArgs,
+    rng: np.random.Generator,
     gen: torch.Generator,
     expert_mix: float = 0.0,
 ) -> list[Episode]:
@@ -406,12 +433,21 @@ def rollout_scene(
 
 def scene_generators(seed: int, epoch: int, slot: int) -> tuple[np.random.Generator, torch.Generator]:
     """The numpy and torch generators of the rollout of scene slot ``slot`` of ``epoch`` ("scene" seeding)."""
-    return (np.random.default_rng([seed, epoch, slot, 11]),
-            torch.Generator().manual_seed(int(np.random.default_rng([seed, epoch, slot, 13]).integers(2**62))))
+    return (
+        np.random.default_rng([seed, epoch, slot, 11]),
+        torch.Generator().manual_seed(int(np.random.default_rng([seed, epoch, slot, 13]).integers(2**62))),
+    )
 
 
-def collect_rollouts(policy: SporePolicy, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs,
-                     scenes: list[tuple[int, int]], epoch: int, expert_mix: float) -> list[Episode]:
+def collect_rollouts(
+    policy: SporePolicy,
+    records: list[SceneRecord],
+    registry: ObjectRegistry,
+    args: TrainArgs,
+    scenes: list[tuple[int, int]],
+    epoch: int,
+    expert_mix: float,
+) -> list[Episode]:
     """Episodes of ``scenes`` ((slot in the epoch, record index) pairs), in order, each scene rolled out with
     its own :func:`scene_generators`: the seam where rollout workers (``spore_core.training.ray_rollouts``) take
     over, giving the same episodes."""
@@ -471,11 +507,14 @@ def update(
     T = args.iterations
     n_states = args.update_states or T
     for start in range(0, len(order), args.batch_objects):
-        idx = order[start:start + args.batch_objects].tolist()
+        idx = order[start : start + args.batch_objects].tolist()
         B = len(idx)
         # (B, n_states) states of each object: all T in order, or n_states of them at random
-        steps = (torch.arange(T).expand(B, T) if n_states >= T
-                 else torch.stack([torch.randperm(T, generator=gen)[:n_states] for _ in idx]))
+        steps = (
+            torch.arange(T).expand(B, T)
+            if n_states >= T
+            else torch.stack([torch.randperm(T, generator=gen)[:n_states] for _ in idx])
+        )
         pick = lambda name: torch.stack([getattr(buffer[i], name)[s] for i, s in zip(idx, steps)])  # noqa: E731
         tgt = torch.stack([buffer[i].target for i in idx])
         src = pick("sources").flatten(0, 1)  # (B*n_states, N, 7)
@@ -521,8 +560,9 @@ def validate(
     from spore_core.metrics import auc, pose_errors
 
     rng = np.random.default_rng(seed)
-    vargs = TrainArgs(**{**asdict(args), "plausibility_dropout": 0.0, "keep_min": 1.0, "plane_jitter_deg": 0.0,
-                         "plane_jitter_m": 0.0})
+    vargs = TrainArgs(
+        **{**asdict(args), "plausibility_dropout": 0.0, "keep_min": 1.0, "plane_jitter_deg": 0.0, "plane_jitter_m": 0.0}
+    )
     policy.eval()
     errs_init, errs_last = [], []
     for rec in records:
@@ -570,13 +610,38 @@ def _load_checkpoint(out: Path, policy: SporePolicy, optim: torch.optim.Optimize
 
 
 # ------------------------------------------------------------------------------------------------------- train
-LOG_FIELDS = ["epoch", "objects", "minutes", "lr", "loss", "il", "ppo", "value", "entropy", "expert_acc",
-              "mean_reward", "val_add_auc", "val_ad_auc", "init_add_auc", "init_ad_auc"]
+LOG_FIELDS = [
+    "epoch",
+    "objects",
+    "minutes",
+    "lr",
+    "loss",
+    "il",
+    "ppo",
+    "value",
+    "entropy",
+    "expert_acc",
+    "mean_reward",
+    "val_add_auc",
+    "val_ad_auc",
+    "init_add_auc",
+    "init_ad_auc",
+]
 
 
-def _rollouts(policy: SporePolicy, records: list[SceneRecord], registry: ObjectRegistry, args: TrainArgs,
-              order: np.ndarray, epoch: int, beta: float, rng: np.random.Generator, gen: torch.Generator,
-              collect: Callable | None, env: Any = None) -> Iterator[tuple[list[Episode], int]]:
+def _rollouts(
+    policy: SporePolicy,
+    records: list[SceneRecord],
+    registry: ObjectRegistry,
+    args: TrainArgs,
+    order: np.ndarray,
+    epoch: int,
+    beta: float,
+    rng: np.random.Generator,
+    gen: torch.Generator,
+    collect: Callable | None,
+    env: Any = None,
+) -> Iterator[tuple[list[Episode], int]]:
     """(episodes, scenes) of the epoch, lazily (each with the policy as the updates left it): scene by scene from
     the epoch's stream (``env``, a :class:`spore_core.training.batched_env.BatchedEnv`: ``env_batch`` scenes of
     it in one batched rollout), or with "scene" seeding one buffer per update from ``collect`` (default
@@ -587,7 +652,7 @@ def _rollouts(policy: SporePolicy, records: list[SceneRecord], registry: ObjectR
         return
     if env is not None:
         for i in range(0, len(order), args.env_batch):
-            chunk = order[i:i + args.env_batch]
+            chunk = order[i : i + args.env_batch]
             yield env.rollout(policy, chunk, args, rng, gen, beta), len(chunk)
         return
     for s in order:
@@ -624,15 +689,20 @@ def train(args: TrainArgs, progress: bool = True, collect: Callable | None = Non
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     registry = scene_registry(args.dataset, args.seed)
-    train_recs = make_records(registry, args.train_frames, args.seed, args.cache_dir, f"train_{args.dataset}", progress,
-                              args.views_per_scene)
-    val_recs = make_records(registry, args.val_frames, args.seed + 1000, args.cache_dir, f"val_{args.dataset}", progress)
+    train_recs = make_records(
+        registry, args.train_frames, args.seed, args.cache_dir, f"train_{args.dataset}", progress, args.views_per_scene
+    )
+    val_recs = make_records(
+        registry, args.val_frames, args.seed + 1000, args.cache_dir, f"val_{args.dataset}", progress
+    )
     policy = SporePolicy(policy_config(args)).to(torch.device(args.device))
     if args.init_weights and not (out / "checkpoint.safetensors").exists():
         start = load_policy(args.init_weights)
         if start.config.to_dict() != policy.config.to_dict():
-            raise ValueError(f"--init-weights {args.init_weights} is a {start.config.to_dict()} network, "
-                             f"the arguments ask for {policy.config.to_dict()}")
+            raise ValueError(
+                f"--init-weights {args.init_weights} is a {start.config.to_dict()} network, "
+                f"the arguments ask for {policy.config.to_dict()}"
+            )
         policy.load_state_dict(start.state_dict())
     optim = torch.optim.Adam(policy.parameters(), lr=args.lr, amsgrad=True)
     env = None
@@ -649,7 +719,9 @@ def train(args: TrainArgs, progress: bool = True, collect: Callable | None = Non
             csv.writer(f).writerow(LOG_FIELDS)
         v0 = validate(policy, val_recs, registry, args)
         with open(log_path, "a", newline="") as f:
-            csv.writer(f).writerow([0, 0, 0.0, args.lr, "", "", "", "", "", "", "", *(f"{v0[k]:.3f}" for k in LOG_FIELDS[-4:])])
+            csv.writer(f).writerow(
+                [0, 0, 0.0, args.lr, "", "", "", "", "", "", "", *(f"{v0[k]:.3f}" for k in LOG_FIELDS[-4:])]
+            )
     t_start = time.time() - 60.0 * state["minutes"]
     for epoch in range(state["epoch"] + 1, args.epochs + 1):
         lr = args.lr * 0.5 ** ((epoch - 1) // max(1, args.lr_halve_every))
@@ -669,8 +741,9 @@ def train(args: TrainArgs, progress: bool = True, collect: Callable | None = Non
         n_updates = 0
         rewards = []
         bar = tqdm(total=len(order), desc=f"epoch {epoch}/{args.epochs}", disable=not progress, leave=False)
-        for episodes, n_scenes in _rollouts(policy, train_recs, registry, args, order, epoch, beta, rng, gen, collect,
-                                            env):
+        for episodes, n_scenes in _rollouts(
+            policy, train_recs, registry, args, order, epoch, beta, rng, gen, collect, env
+        ):
             bar.update(n_scenes)
             buffer += episodes
             if len(buffer) >= args.replay_objects:
@@ -687,16 +760,27 @@ def train(args: TrainArgs, progress: bool = True, collect: Callable | None = Non
         state["epoch"] = epoch
         state["minutes"] = (time.time() - t_start) / 60.0
         means = {k: v / max(1, n_updates) for k, v in sums.items()}
-        row = [epoch, state["objects"], f"{state['minutes']:.2f}", lr,
-               *(f"{means.get(k, float('nan')):.4f}" for k in ("loss", "il", "ppo", "value", "entropy", "expert_acc")),
-               f"{np.mean(rewards) if rewards else float('nan'):.4f}", *(f"{val[k]:.3f}" for k in LOG_FIELDS[-4:])]
+        row = [
+            epoch,
+            state["objects"],
+            f"{state['minutes']:.2f}",
+            lr,
+            *(f"{means.get(k, float('nan')):.4f}" for k in ("loss", "il", "ppo", "value", "entropy", "expert_acc")),
+            f"{np.mean(rewards) if rewards else float('nan'):.4f}",
+            *(f"{val[k]:.3f}" for k in LOG_FIELDS[-4:]),
+        ]
         with open(log_path, "a", newline="") as f:
             csv.writer(f).writerow(row)
         if progress:
-            tqdm.write(f"epoch {epoch}: il {means.get('il', float('nan')):.3f} acc {means.get('expert_acc', 0):.2f} "
-                       f"val ADD AUC {val['val_add_auc']:.1f} (init {val['init_add_auc']:.1f}) AD {val['val_ad_auc']:.1f}")
-        extra = {"epoch": epoch, "validation": val, "train_args": {k: (list(v) if isinstance(v, tuple) else v)
-                                                                    for k, v in asdict(args).items()}}
+            tqdm.write(
+                f"epoch {epoch}: il {means.get('il', float('nan')):.3f} acc {means.get('expert_acc', 0):.2f} "
+                f"val ADD AUC {val['val_add_auc']:.1f} (init {val['init_add_auc']:.1f}) AD {val['val_ad_auc']:.1f}"
+            )
+        extra = {
+            "epoch": epoch,
+            "validation": val,
+            "train_args": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(args).items()},
+        }
         if val["val_add_auc"] > state["best_val_add_auc"]:
             state["best_val_add_auc"] = val["val_add_auc"]
             save_weights(policy, out / "best.safetensors", extra)

@@ -7,6 +7,7 @@ of ``/diagnostics`` (level, message, key -> value); :func:`depth_rejection` name
 that left the synchroniser without a set, :func:`merge_node_values` adds the node's values to a per-frame
 DiagnosticArray built by the pipeline.
 """
+
 from __future__ import annotations
 
 import collections
@@ -49,8 +50,12 @@ class NodeCounters:
         clock: monotonic seconds (tests pass a fake one).
     """
 
-    def __init__(self, inputs: Sequence[str] = tuple(INPUTS), worker: str = "process",
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        inputs: Sequence[str] = tuple(INPUTS),
+        worker: str = "process",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.inputs = tuple(inputs)
         self.worker = worker
         self._clock = clock
@@ -134,8 +139,14 @@ class NodeCounters:
             return (len(recent) - 1) / (recent[-1] - recent[0])
         return 0.0
 
-    def summary(self, sync_stats: Any, incidents: Mapping[str, tuple[int, str]], silent: Sequence[str],
-                worker_starts: int = 0, worker_pid: int = 0) -> tuple[int, str, dict[str, Any]]:
+    def summary(
+        self,
+        sync_stats: Any,
+        incidents: Mapping[str, tuple[int, str]],
+        silent: Sequence[str],
+        worker_starts: int = 0,
+        worker_pid: int = 0,
+    ) -> tuple[int, str, dict[str, Any]]:
         """The node status: (level, message, values).
 
         Args:
@@ -199,15 +210,22 @@ class NodeCounters:
         return values
 
 
-def depth_rejection(why: str, missing: Sequence[int], stamp_ns: int, slop_s: float,
-                    inputs: Sequence[str] = tuple(INPUTS), frame_id: str = "") -> tuple[str, str]:
+def depth_rejection(
+    why: str,
+    missing: Sequence[int],
+    stamp_ns: int,
+    slop_s: float,
+    inputs: Sequence[str] = tuple(INPUTS),
+    frame_id: str = "",
+) -> tuple[str, str]:
     """(reason, detail) of a depth image that left the synchroniser without a set (``why`` and ``missing`` as
     ``ApproximateTimeSync``'s ``on_discard``; ``why`` ``no_static``: matched, but no camera_info has been
     received for its ``frame_id``, with ``sync.camera_info: latest``)."""
     stamp = stamp_ns
     if why == "no_static":  # sync.camera_info: latest, and none received for this frame_id
-        return "missing_camera_info", bounded(f"no camera_info received yet for frame_id {frame_id!r} "
-                                              f"(depth stamp {stamp} ns; sync.camera_info: latest)")
+        return "missing_camera_info", bounded(
+            f"no camera_info received yet for frame_id {frame_id!r} (depth stamp {stamp} ns; sync.camera_info: latest)"
+        )
     if why == "out_of_order":
         return "stamp_out_of_order", f"depth stamp {stamp} ns is not newer than the last frame used"
     if why == "duplicate":

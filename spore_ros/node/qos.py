@@ -5,6 +5,7 @@ complaint users raise most about perception nodes. Everything here exists to mak
 name the topic and the disagreeing policy, and the watchdog names inputs that went quiet, with their publisher
 count, so "no publisher" and "publishers but nothing arrives (QoS?)" read differently.
 """
+
 from __future__ import annotations
 
 import threading
@@ -112,8 +113,13 @@ class InputWatchdog:
     ``sync.camera_info: latest``: drivers publish it latched or rarely): silent only until their first message.
     """
 
-    def __init__(self, topics: Iterable[str], timeout_s: float, clock: Callable[[], float] = time.monotonic,
-                 once: Iterable[str] = ()):
+    def __init__(
+        self,
+        topics: Iterable[str],
+        timeout_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        once: Iterable[str] = (),
+    ):
         if not timeout_s > 0:
             raise ValueError(f"watchdog timeout must be > 0 s, got {timeout_s}")
         self.timeout_s = float(timeout_s)
@@ -141,8 +147,11 @@ class InputWatchdog:
         """Topic -> seconds since its last message (or since start), for topics silent longer than the timeout."""
         now = self._clock()
         with self._lock:
-            return {t: now - s for t, s in self._last.items()
-                    if now - s > self.timeout_s and not (t in self._once and self._count[t] > 0)}
+            return {
+                t: now - s
+                for t, s in self._last.items()
+                if now - s > self.timeout_s and not (t in self._once and self._count[t] > 0)
+            }
 
     def counts(self) -> dict[str, int]:
         """Topic -> messages received so far."""

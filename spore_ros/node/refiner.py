@@ -23,6 +23,7 @@ Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_
 directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
 Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`).
 """
+
 from __future__ import annotations
 
 import functools
@@ -36,8 +37,18 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from msg_bridge.contract import (
-    CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS, NODE_NAME, OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_DIAGNOSTICS,
-    TOPIC_MARKERS, TOPIC_PLANE, TOPIC_REFINED_POSES,
+    CAMERA_INFO,
+    DEPTH,
+    INITIAL_POSES,
+    INPUTS,
+    MASKS,
+    NODE_NAME,
+    OPTIONAL_OUTPUTS,
+    OUTPUTS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_MARKERS,
+    TOPIC_PLANE,
+    TOPIC_REFINED_POSES,
 )
 from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
@@ -68,8 +79,9 @@ class RefinerNode(Node):
             cannot be loaded.
     """
 
-    def __init__(self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None,
-                 **node_kwargs: Any) -> None:
+    def __init__(
+        self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None, **node_kwargs: Any
+    ) -> None:
         node_kwargs["automatically_declare_parameters_from_overrides"] = True
         super().__init__(node_name, **node_kwargs)
         self.params = p = node_params.declare(self)
@@ -83,20 +95,26 @@ class RefinerNode(Node):
         log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
-        self._late = LateDetections(MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard,
-                                    enabled=p.tracking is not None)  # detections after their frame was tracked
-        self._sync = make_input_sync(p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched,
-                                     on_discard=self._late.filter)
-        self._queue = KeepLatestWorker(self._process, on_replaced=self._on_replaced,
-                                       on_error=self._on_worker_error, name="spore-refine")
+        self._late = LateDetections(
+            MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard, enabled=p.tracking is not None
+        )  # detections after their frame was tracked
+        self._sync = make_input_sync(
+            p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched, on_discard=self._late.filter
+        )
+        self._queue = KeepLatestWorker(
+            self._process, on_replaced=self._on_replaced, on_error=self._on_worker_error, name="spore-refine"
+        )
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
         self._subs = {
             name: self.create_subscription(
-                RCLPY_TYPES.cls(typename), name, functools.partial(self._on_input, i),
+                RCLPY_TYPES.cls(typename),
+                name,
+                functools.partial(self._on_input, i),
                 make_qos(p.qos[name].reliability, p.qos[name].depth),
-                event_callbacks=subscription_events(name, log.warning, self._incidents))
+                event_callbacks=subscription_events(name, log.warning, self._incidents),
+            )
             for i, (name, typename) in enumerate(INPUTS.items())
         }
         skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
@@ -105,8 +123,10 @@ class RefinerNode(Node):
         self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
         self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
         if p.tracking is not None:  # a depth frame nothing matched is tracked alone sync_wait_s after it arrived
-            self._release_timer = self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), functools.partial(
-                self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)))
+            self._release_timer = self.create_timer(
+                max(0.01, p.tracking_sync_wait_s / 2),
+                functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)),
+            )
         log.info(f"share dir {node_params.share_dir()}; module {__file__}")
         log.info(
             f"subscribed {', '.join(self._subs[n].topic_name for n in INPUTS)}; publishing "
@@ -124,8 +144,10 @@ class RefinerNode(Node):
                 raise
             self.get_logger().info(f"{typename.split('/')[0]} not installed: not publishing {topic}")
             return None
-        qos, events = make_qos("reliable", self.params.output_qos_depth), publisher_events(
-            topic, self.get_logger().warning, self._incidents)
+        qos, events = (
+            make_qos("reliable", self.params.output_qos_depth),
+            publisher_events(topic, self.get_logger().warning, self._incidents),
+        )
         return self.create_publisher(cls, topic, qos, event_callbacks=events)
 
     # ------------------------------------------------------------------------------------------ inputs
@@ -136,8 +158,10 @@ class RefinerNode(Node):
         stamp = stamp_to_ns(msg.header.stamp)
         age_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
         if 0 < self.params.max_input_age_s < age_s:  # dropped on arrival: refining it would only add latency
-            text = (f"{name} stamp {stamp} ns is {age_s:.3g} s old on arrival (sync.max_input_age_s "
-                    f"{self.params.max_input_age_s} s; a bag replayed without use_sim_time?)")
+            text = (
+                f"{name} stamp {stamp} ns is {age_s:.3g} s old on arrival (sync.max_input_age_s "
+                f"{self.params.max_input_age_s} s; a bag replayed without use_sim_time?)"
+            )
             if index == DEPTH:
                 self._reject("stale", text, stamp)
             else:
@@ -155,8 +179,9 @@ class RefinerNode(Node):
             self.counters.lost(index, why, missing)
             return
         stamp = stamp_to_ns(msg.header.stamp)
-        reason, detail = depth_rejection(why, missing, stamp, self.params.slop_s, self.counters.inputs,
-                                         frame_id=bounded(msg.header.frame_id, 64))
+        reason, detail = depth_rejection(
+            why, missing, stamp, self.params.slop_s, self.counters.inputs, frame_id=bounded(msg.header.frame_id, 64)
+        )
         self._reject(reason, detail, stamp)
 
     def _on_replaced(self, item: Any) -> None:
@@ -170,8 +195,9 @@ class RefinerNode(Node):
     def _reject(self, reason: str, detail: str, stamp_ns: int, log: bool = True) -> None:
         self.counters.rejected(reason, detail, stamp_ns)
         if log:
-            self.get_logger().warning(f"frame {stamp_ns} ns rejected [{reason}]: {bounded(detail)}",
-                                      throttle_duration_sec=1.0)
+            self.get_logger().warning(
+                f"frame {stamp_ns} ns rejected [{reason}]: {bounded(detail)}", throttle_duration_sec=1.0
+            )
 
     # ------------------------------------------------------------------------------------------ worker
     def _process(self, item: tuple[tuple[Any, ...], float, int]) -> None:
@@ -212,8 +238,9 @@ class RefinerNode(Node):
             if not worker.alive():
                 if worker.pid is not None:  # died between frames: no frame lost, but a death all the same
                     self.counters.worker_died()
-                    log.error(f"refinement worker {worker.pid} died while idle (exit code {worker.exitcode}); "
-                              "respawning it")
+                    log.error(
+                        f"refinement worker {worker.pid} died while idle (exit code {worker.exitcode}); respawning it"
+                    )
                 worker.start()  # also retries a respawn that failed after an earlier death
             return worker.process(msgs, epoch)
         except WorkerStopped:
@@ -237,8 +264,13 @@ class RefinerNode(Node):
 
     # ------------------------------------------------------------------------------------------ status
     def _node_summary(self) -> tuple[int, str, dict[str, Any]]:
-        return self.counters.summary(self._sync.stats(), self._incidents.snapshot(), list(self._watchdog.silent()),
-                                     worker_starts=self.refiner.starts, worker_pid=self.refiner.pid or 0)
+        return self.counters.summary(
+            self._sync.stats(),
+            self._incidents.snapshot(),
+            list(self._watchdog.silent()),
+            worker_starts=self.refiner.starts,
+            worker_pid=self.refiner.pid or 0,
+        )
 
     def _publish_node_status(self) -> None:
         pub = self._pubs.get(TOPIC_DIAGNOSTICS)

@@ -10,6 +10,7 @@ default (512 KiB) a large best-effort sample is lost whenever the segment is ful
 measurements). The segment belongs to the *sending* participant, so the driver that publishes the images needs
 the profile too (the launch file sets it for everything it starts).
 """
+
 from __future__ import annotations
 
 import os

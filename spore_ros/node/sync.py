@@ -37,6 +37,7 @@ frame was already tracked, and hands the newest pair to the next processed frame
 :class:`KeepLatestWorker` is the consumer side: one worker thread, one pending slot; a newer item replaces the
 pending one and the replaced item is counted and handed to a hook, never dropped silently.
 """
+
 from __future__ import annotations
 
 import bisect
@@ -53,8 +54,16 @@ MatchedSet = tuple[Any, ...]
 #: (``no_static``: :class:`StaticInputSync` matched a set but holds no message of the static input for it)
 #: (``late_unpaired``: :class:`LateDetections` let a late mask or initial_poses go without its partner)
 #: (``late_frame_lost``: the worker died with the frame a late pair went with, :meth:`LateDetections.lost_with`)
-DISCARD_REASONS = ("overflow", "passed_over", "out_of_order", "duplicate", "reset", "no_static", "late_unpaired",
-                   "late_frame_lost")
+DISCARD_REASONS = (
+    "overflow",
+    "passed_over",
+    "out_of_order",
+    "duplicate",
+    "reset",
+    "no_static",
+    "late_unpaired",
+    "late_frame_lost",
+)
 #: backwards arrivals in a row that reset the synchroniser
 RESET_RUN = 3
 
@@ -139,16 +148,13 @@ class ApproximateTimeSync:
         self._floor: list[int | None] = [None] * n_inputs  # last stamp per input that left in a set
         self._run: list[tuple[int, int, Any]] = []  # the current run of backwards arrivals (index, stamp, msg)
         self._run_start = 0.0  # clock time of the run's first arrival
-        self._stats = SyncStats(
-            dropped=[0] * n_inputs, duplicates=[0] * n_inputs, out_of_order=[0] * n_inputs
-        )
+        self._stats = SyncStats(dropped=[0] * n_inputs, duplicates=[0] * n_inputs, out_of_order=[0] * n_inputs)
 
     def stats(self) -> SyncStats:
         """A consistent copy of the counters."""
         with self._lock:
             s = self._stats
-            return SyncStats(s.matched, list(s.dropped), list(s.duplicates), list(s.out_of_order), s.resets,
-                             s.released)
+            return SyncStats(s.matched, list(s.dropped), list(s.duplicates), list(s.out_of_order), s.resets, s.released)
 
     def pending(self) -> list[int]:
         """(N,) number of queued messages per input."""
@@ -164,8 +170,10 @@ class ApproximateTimeSync:
     def _discard(self, index: int, stamp: int, msg: Any, why: str) -> None:
         """Queue the ``on_discard`` report of one message (lock held), naming the inputs without a partner."""
         missing = tuple(
-            j for j, q in enumerate(self._stamps)
-            if j != index and bisect.bisect_right(q, stamp + self.slop_ns) == bisect.bisect_left(q, stamp - self.slop_ns)
+            j
+            for j, q in enumerate(self._stamps)
+            if j != index
+            and bisect.bisect_right(q, stamp + self.slop_ns) == bisect.bisect_left(q, stamp - self.slop_ns)
         )
         self._discarded.append((index, msg, why, missing))
 
@@ -330,7 +338,8 @@ class ApproximateTimeSync:
         self._arrived_at[index].pop(stamp, None)
         if len(self._arrivals[index]) > 4 * self.queue_size + 16:  # drop stale entries now and then
             self._arrivals[index] = collections.deque(
-                (n, t) for n, t in self._arrivals[index] if self._seq[index].get(t) == n)
+                (n, t) for n, t in self._arrivals[index] if self._seq[index].get(t) == n
+            )
 
     def _best_set(self, index: int, stamp: int) -> list[int] | None:
         """Stamps (one per input) of the smallest-spread set containing ``stamp`` on ``index``, or None.
@@ -412,9 +421,18 @@ class StaticInputSync:
         callback, on_discard, **kwargs: as :class:`ApproximateTimeSync` (``queue_size``, ``slop_ns``, ...).
     """
 
-    def __init__(self, n_inputs: int, *, static: int, key: int, frame_id: Callable[[Any], str] | None = None,
-                 max_frame_ids: int = 16, callback: Callable[..., None] | None = None,
-                 on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        n_inputs: int,
+        *,
+        static: int,
+        key: int,
+        frame_id: Callable[[Any], str] | None = None,
+        max_frame_ids: int = 16,
+        callback: Callable[..., None] | None = None,
+        on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None,
+        **kwargs: Any,
+    ) -> None:
         if not (0 <= static < n_inputs and 0 <= key < n_inputs and static != key):
             raise ValueError(f"static {static} and key {key} must be distinct inputs of {n_inputs}")
         self.n_inputs, self.static, self.key = int(n_inputs), int(static), int(key)
@@ -474,8 +492,14 @@ class StaticInputSync:
 
     def stats(self) -> SyncStats:
         s = self._sync.stats()
-        return SyncStats(s.matched, self._widen(s.dropped), self._widen(s.duplicates), self._widen(s.out_of_order),
-                         s.resets, s.released)
+        return SyncStats(
+            s.matched,
+            self._widen(s.dropped),
+            self._widen(s.duplicates),
+            self._widen(s.out_of_order),
+            s.resets,
+            s.released,
+        )
 
     def pending(self) -> list[int]:
         out = self._widen(self._sync.pending())
@@ -516,9 +540,16 @@ class LateDetections:
         mask_index, poses_index: the input indices of masks and initial_poses.
     """
 
-    def __init__(self, mask_index: int, poses_index: int, slop_ns: int, *,
-                 on_discard: Callable[[int, Any, str, tuple[int, ...]], None], enabled: bool = True,
-                 keep: int = 4) -> None:
+    def __init__(
+        self,
+        mask_index: int,
+        poses_index: int,
+        slop_ns: int,
+        *,
+        on_discard: Callable[[int, Any, str, tuple[int, ...]], None],
+        enabled: bool = True,
+        keep: int = 4,
+    ) -> None:
         self.indices = (int(mask_index), int(poses_index))
         self.slop_ns, self.keep, self.enabled, self.on_discard = int(slop_ns), int(keep), bool(enabled), on_discard
         self._held: dict[int, dict[int, Any]] = {i: {} for i in self.indices}  # index -> stamp -> msg
@@ -544,8 +575,9 @@ class LateDetections:
                 return None
             tp, tm = max(pairs)
             pair = (masks.pop(tm), poses.pop(tp))
-            out = [(i, q.pop(t)) for i, q, cut in zip(self.indices, (masks, poses), (tm, tp))
-                   for t in sorted(q) if t < cut]
+            out = [
+                (i, q.pop(t)) for i, q, cut in zip(self.indices, (masks, poses), (tm, tp)) for t in sorted(q) if t < cut
+            ]
         self._unpaired(out)
         return pair
 
@@ -658,13 +690,25 @@ class KeepLatestWorker:
                     self._cv.notify_all()
 
 
-def make_input_sync(p: Any, n_inputs: int, static: int, key: int, *, callback: Callable[..., None],
-                    on_discard: Callable[[int, Any, str, tuple[int, ...]], None]) -> ApproximateTimeSync | StaticInputSync:
+def make_input_sync(
+    p: Any,
+    n_inputs: int,
+    static: int,
+    key: int,
+    *,
+    callback: Callable[..., None],
+    on_discard: Callable[[int, Any, str, tuple[int, ...]], None],
+) -> ApproximateTimeSync | StaticInputSync:
     """The node's synchroniser from its parameters ``p`` (``queue_size``, ``slop_s``, ``reset_backwards_s`` and
     ``camera_info``: ``latest`` -> :class:`StaticInputSync` with ``static`` (camera_info) picked by the frame_id of
     ``key`` (depth); ``stamp`` -> :class:`ApproximateTimeSync` over all inputs)."""
-    kwargs = dict(queue_size=p.queue_size, slop_ns=int(round(p.slop_s * 1e9)),
-                  reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)), callback=callback, on_discard=on_discard)
+    kwargs = dict(
+        queue_size=p.queue_size,
+        slop_ns=int(round(p.slop_s * 1e9)),
+        reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)),
+        callback=callback,
+        on_discard=on_discard,
+    )
     if p.camera_info == "latest":
         return StaticInputSync(n_inputs, static=static, key=key, **kwargs)
     return ApproximateTimeSync(n_inputs, **kwargs)

@@ -26,6 +26,7 @@ Protocol over one ``multiprocessing`` pipe ('spawn' context: a fresh interpreter
 The child builds its pipeline once (startup) and keeps it across frames (out-of-order checks, marker geometry
 cache).
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -146,8 +147,13 @@ class WorkerConfig:
     def of(cls, params: Any, node_name: str) -> WorkerConfig:
         """The config of node parameters ``params`` (``refiner.worker_nice`` / ``worker_threads`` /
         ``frame_timeout_s``)."""
-        return cls(params, node_name, nice=params.worker_nice, threads=params.worker_threads,
-                   frame_timeout_s=float(getattr(params, "frame_timeout_s", 0.0)))
+        return cls(
+            params,
+            node_name,
+            nice=params.worker_nice,
+            threads=params.worker_threads,
+            frame_timeout_s=float(getattr(params, "frame_timeout_s", 0.0)),
+        )
 
 
 def _torch_threads() -> int:
@@ -161,9 +167,14 @@ def _torch_threads() -> int:
 class _FrameRunner:
     """A pipeline, the epoch it last saw, and how messages get in and out (shared by both workers)."""
 
-    def __init__(self, config: WorkerConfig, registry: Any = None, backend: Any = None,
-                 decode: Callable[[Any, type], Any] | None = None,
-                 encode: Callable[[Any], Any] | None = None) -> None:
+    def __init__(
+        self,
+        config: WorkerConfig,
+        registry: Any = None,
+        backend: Any = None,
+        decode: Callable[[Any, type], Any] | None = None,
+        encode: Callable[[Any], Any] | None = None,
+    ) -> None:
         from msg_bridge.types import RCLPY_TYPES
         from spore_ros.params import resolve_registry
         from spore_ros.pipeline import make_pipeline
@@ -180,9 +191,12 @@ class _FrameRunner:
         # RefinePipeline keeps what it was built from; fall back to the parameters if that ever changes
         backend_obj = getattr(self.pipeline, "refiner", None)
         objects = getattr(self.pipeline, "registry", None)
-        self.info = {"backend": str(getattr(backend_obj, "name", p.backend)),
-                     "objects": len(objects) if objects is not None else 0,
-                     "registry": spec, "threads": _torch_threads()}
+        self.info = {
+            "backend": str(getattr(backend_obj, "name", p.backend)),
+            "objects": len(objects) if objects is not None else 0,
+            "registry": spec,
+            "threads": _torch_threads(),
+        }
 
     def run(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
         """One frame; never raises (a failure to decode or build outputs is an ``internal_error`` reply)."""
@@ -197,8 +211,11 @@ class _FrameRunner:
                 msgs = [None if m is None else self._decode(m, c) for m, c in zip(msgs, self.classes)]
             res = self.pipeline.process(*msgs)
             refine_ms = (time.monotonic() - t0) * 1e3
-            outputs = {t: m if self._encode is None else self._encode(m)
-                       for t, m in self.pipeline.build_outputs(res, self.types).items() if m is not None}
+            outputs = {
+                t: m if self._encode is None else self._encode(m)
+                for t, m in self.pipeline.build_outputs(res, self.types).items()
+                if m is not None
+            }
             return WorkerReply(bool(res.ok), res.reason, str(res.detail), int(res.stamp_ns), refine_ms, outputs)
         except Exception as err:  # noqa: BLE001 - process() never raises; decoding / building still might
             return WorkerReply(False, "internal_error", f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
@@ -312,8 +329,14 @@ class ProcessWorker:
 
     mode = "process"
 
-    def __init__(self, config: WorkerConfig, *, start_timeout_s: float = 180.0, poll_s: float = 0.05,
-                 log: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        config: WorkerConfig,
+        *,
+        start_timeout_s: float = 180.0,
+        poll_s: float = 0.05,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
         if start_timeout_s <= 0 or poll_s <= 0:
             raise ValueError(f"start_timeout_s and poll_s must be > 0, got {start_timeout_s}, {poll_s}")
         self.config = config
@@ -351,8 +374,7 @@ class ProcessWorker:
             raise WorkerStopped("closing")
         self._kill()
         parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_child_main, args=(child, self.config), name="spore-refine-worker",
-                                 daemon=True)
+        proc = self._ctx.Process(target=_child_main, args=(child, self.config), name="spore-refine-worker", daemon=True)
         proc.start()
         child.close()  # only the child holds that end now: its exit shows up as EOF here
         self._proc, self._conn = proc, parent
@@ -412,8 +434,10 @@ class ProcessWorker:
                     break
                 if time.monotonic() > deadline:
                     self._kill()
-                    raise WorkerTimeout(f"frame not refined within refiner.frame_timeout_s = {budget:g} s: worker "
-                                        f"process {proc.pid} killed")
+                    raise WorkerTimeout(
+                        f"frame not refined within refiner.frame_timeout_s = {budget:g} s: worker "
+                        f"process {proc.pid} killed"
+                    )
             _, reply = conn.recv()
         except (EOFError, OSError, BrokenPipeError) as err:
             if self._closing.is_set():
@@ -455,8 +479,15 @@ class ProcessWorker:
             proc.join(0.3)
 
 
-def make_worker(mode: str, params: Any, node_name: str, *, registry: Any = None, backend: Any = None,
-                log: Callable[[str], None] | None = None) -> Worker:
+def make_worker(
+    mode: str,
+    params: Any,
+    node_name: str,
+    *,
+    registry: Any = None,
+    backend: Any = None,
+    log: Callable[[str], None] | None = None,
+) -> Worker:
     """The worker of ``refiner.worker`` ``mode`` ("process" or "thread"); objects given (``registry``,
     ``backend``) live in this process, so either one means a :class:`ThreadWorker`. Not started yet."""
     config = WorkerConfig.of(params, node_name)

@@ -19,6 +19,7 @@ damaged file cannot exhaust memory: record and chunk sizes are checked before an
 piecewise up to the size they declare, and frames waiting for their messages are capped
 (:data:`MAX_PENDING_FRAMES`, :data:`MAX_PENDING_BYTES`).
 """
+
 from __future__ import annotations
 
 import io
@@ -51,8 +52,9 @@ FRAME_ROLES: tuple[str, ...] = REQUIRED_ROLES + (contract.GROUND_TRUTH,)
 #: role -> the message type its topic must carry
 ROLE_TYPES: dict[str, str] = {**contract.INPUTS, contract.GROUND_TRUTH: contract.BAG_EXTRAS[contract.GROUND_TRUTH]}
 #: role -> topic in bags (the node's relative input names, root namespace); /tf_static's role is "tf_static"
-BAG_TOPICS: dict[str, str] = {name.lstrip("/"): contract.bag_topic(name) for name in (*contract.INPUTS,
-                                                                                       *contract.BAG_EXTRAS)}
+BAG_TOPICS: dict[str, str] = {
+    name.lstrip("/"): contract.bag_topic(name) for name in (*contract.INPUTS, *contract.BAG_EXTRAS)
+}
 #: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
 OUTPUT_TOPICS: dict[str, str] = {t: contract.bag_topic(t) for t in (*contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS)}
 CAMERA_BODY_FRAME = "camera_link"
@@ -215,15 +217,23 @@ def write_frames(
     with BagWriter(path, types) as bag:
         bag.add_metadata(
             "spore.bag",
-            {"dataset": dataset, "scene": scene, "frames": len(frames), "init_source": init_source,
-             "generator": generator, "topics": json.dumps(BAG_TOPICS), **(extra_metadata or {})},
+            {
+                "dataset": dataset,
+                "scene": scene,
+                "frames": len(frames),
+                "init_source": init_source,
+                "generator": generator,
+                "topics": json.dumps(BAG_TOPICS),
+                **(extra_metadata or {}),
+            },
         )
         for i, frame in enumerate(frames):
             if i == 0:
                 tf_header = make_header(types, frame.stamp_ns, CAMERA_BODY_FRAME)
                 T = make_pose(R_BODY_OPTICAL, np.zeros(3))
-                bag.write(BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T),
-                          frame.stamp_ns)
+                bag.write(
+                    BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T), frame.stamp_ns
+                )
             bf = frame_messages(types, frame, depth_encoding)
             if not frame.meta.get("detection", True):  # a tracking sequence's frame between detections
                 bf.masks = bf.initial_poses = None
@@ -358,13 +368,13 @@ class _ChunkSource:
         self.left -= n
         if self.off + n <= len(self.cur):
             self.off += n
-            return self.cur[self.off - n:self.off]
+            return self.cur[self.off - n : self.off]
         out, pos = bytearray(n), 0
         while pos < n:
             if self.off == len(self.cur) and not self._next_piece():
                 raise _Damage("a chunk decompresses to fewer bytes than it declares")
             take = min(n - pos, len(self.cur) - self.off)
-            out[pos:pos + take] = memoryview(self.cur)[self.off:self.off + take]
+            out[pos : pos + take] = memoryview(self.cur)[self.off : self.off + take]
             self.off += take
             pos += take
         return out
@@ -456,8 +466,10 @@ class _McapRecords:
         if compression not in ("", "zstd", "lz4"):
             raise _Damage(f"a chunk with unsupported compression {compression!r}")
         if size > MAX_CHUNK_BYTES or data_len > MAX_CHUNK_BYTES:
-            raise _OverLimit(f"chunk declares {size} bytes uncompressed ({data_len} stored), more than the limit "
-                             f"of {MAX_CHUNK_BYTES}")
+            raise _OverLimit(
+                f"chunk declares {size} bytes uncompressed ({data_len} stored), more than the limit "
+                f"of {MAX_CHUNK_BYTES}"
+            )
         chunk = _ChunkSource(_Limited(self.src, data_len), compression, size)
         records = []
         while chunk.left:
@@ -576,10 +588,12 @@ def _too_many_pending(path: Path, pending: dict[int, Any], held: dict[int, int],
     n_bytes = sum(held.values())
     if len(pending) <= MAX_PENDING_FRAMES and n_bytes <= MAX_PENDING_BYTES:
         return None
-    return BagError(f"{path}: {len(pending)} frames wait for their messages ({n_bytes} bytes), more than the limits "
-                    f"of {MAX_PENDING_FRAMES} frames / {MAX_PENDING_BYTES} bytes (stamps going back in time, or "
-                    f"frames too large; message on {bm.topic} at log time {bm.log_time_ns} ns, "
-                    f"stamp {min(pending)} ns)")
+    return BagError(
+        f"{path}: {len(pending)} frames wait for their messages ({n_bytes} bytes), more than the limits "
+        f"of {MAX_PENDING_FRAMES} frames / {MAX_PENDING_BYTES} bytes (stamps going back in time, or "
+        f"frames too large; message on {bm.topic} at log time {bm.log_time_ns} ns, "
+        f"stamp {min(pending)} ns)"
+    )
 
 
 def read_frames(
@@ -618,8 +632,10 @@ def read_frames(
         role = role_of[bm.topic]
         if bm.typename != ROLE_TYPES[role]:  # a wrong schema would otherwise fail far from the cause
             yield from flush(None)
-            raise BagError(f"{path}: topic {bm.topic} carries {bounded(bm.typename, 200)}, expected {ROLE_TYPES[role]} "
-                           "(wrong schema)")
+            raise BagError(
+                f"{path}: topic {bm.topic} carries {bounded(bm.typename, 200)}, expected {ROLE_TYPES[role]} "
+                "(wrong schema)"
+            )
         try:
             stamp = stamp_to_ns(bm.msg.header.stamp)
         except ValueError as err:

@@ -3,6 +3,7 @@
 Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Modules
 are imported lazily so that ``spore --help`` stays fast and a broken optional command cannot break the others.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -32,6 +32,7 @@ format takes the object ids from the mask) before initial poses are looked up, a
 (missing files, unknown ids, meta without poses, no initial pose) raise :class:`ConvertError` naming the file,
 or with ``skip_bad`` are skipped and counted with their reason.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -155,7 +156,11 @@ class InitSource:
         return f"{'PoseCNN results' if self.kind == 'posecnn' else 'BOP results csv'} {self.path}"
 
     def metadata(self) -> dict[str, Any]:
-        return {"init_kind": self.kind, "init_path": self.path, "init_seed": self.seed if self.kind == "perturbed" else ""}
+        return {
+            "init_kind": self.kind,
+            "init_path": self.path,
+            "init_seed": self.seed if self.kind == "perturbed" else "",
+        }
 
 
 def perturbed_init(frame: Frame, models: Sequence[ObjectModel], seed: int, scene: str, index: int) -> np.ndarray:
@@ -205,8 +210,10 @@ def _drop_objects(frame: Frame, ids: Sequence[int], as_clutter: bool) -> int:
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
     if is_clutter(frame.labels).any():
-        raise ConvertError(f"{where}: label image holds values in [{CLUTTER_LABEL_BASE}, {CLUTTER_LABEL_MAX}], "
-                           "reserved for clutter (objects without an initial pose)")
+        raise ConvertError(
+            f"{where}: label image holds values in [{CLUTTER_LABEL_BASE}, {CLUTTER_LABEL_MAX}], "
+            "reserved for clutter (objects without an initial pose)"
+        )
     posed = set(int(i) for i in frame.object_ids)
     in_labels = set(label_ids(frame.labels).tolist())
     if known is not None:
@@ -219,7 +226,7 @@ def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> Non
 
 
 def choose_depth_encoding(frames: Iterable[Frame]) -> str:
-    """"16UC1" when every depth value is a whole number of millimetres (float32-exact), else "32FC1"."""
+    """ "16UC1" when every depth value is a whole number of millimetres (float32-exact), else "32FC1"."""
     for f in frames:
         d = np.asarray(f.depth, dtype=np.float32)
         mm = np.rint(d.astype(np.float64) * 1000.0)
@@ -263,12 +270,14 @@ def verify_bag(path: Path, frames: Sequence[Frame]) -> None:
         elif not np.array_equal(np.asarray(a.K, dtype=np.float64), b.K):
             what = "intrinsics"
         else:
-            what = (_pose_mismatch(a.init_poses, b.init_poses, a.object_ids, "initial poses")
-                    or _pose_mismatch(a.gt_poses, b.gt_poses, a.object_ids, "ground-truth poses"))
+            what = _pose_mismatch(a.init_poses, b.init_poses, a.object_ids, "initial poses") or _pose_mismatch(
+                a.gt_poses, b.gt_poses, a.object_ids, "ground-truth poses"
+            )
         if what:
             name = a.meta.get("frame_name", "")
-            raise ConvertError(f"{path}: frame {i}{f' ({name})' if name else ''} does not read back as written "
-                               f"({what})")
+            raise ConvertError(
+                f"{path}: frame {i}{f' ({name})' if name else ''} does not read back as written ({what})"
+            )
 
 
 # ---------------------------------------------------------------------------------------------------- manifest
@@ -295,7 +304,9 @@ def _write_manifest(out_dir: Path, data: dict[str, Any]) -> Path:
 
 
 def _is_done(entry: dict | None, bag: Path, options: dict[str, Any]) -> bool:
-    return bool(entry) and bag.is_file() and entry.get("bytes") == bag.stat().st_size and entry.get("options") == options
+    return (
+        bool(entry) and bag.is_file() and entry.get("bytes") == bag.stat().st_size and entry.get("options") == options
+    )
 
 
 # -------------------------------------------------------------------------------------------------- the driver
@@ -305,19 +316,27 @@ FrameLoader = Callable[[], Frame]
 MAX_FRAMES_PER_BAG = 200
 
 
-def _parts(scene: str, loaders: Sequence[tuple[str, FrameLoader]], per_bag: int
-           ) -> list[tuple[str, int, Sequence[tuple[str, FrameLoader]]]]:
+def _parts(
+    scene: str, loaders: Sequence[tuple[str, FrameLoader]], per_bag: int
+) -> list[tuple[str, int, Sequence[tuple[str, FrameLoader]]]]:
     """(bag stem, index of its first frame in the scene, loaders) of each part of a scene."""
     if len(loaders) <= per_bag:
         return [(scene, 0, loaders)]
-    return [(f"{scene}_part{k // per_bag:03d}", k, loaders[k:k + per_bag]) for k in range(0, len(loaders), per_bag)]
+    return [(f"{scene}_part{k // per_bag:03d}", k, loaders[k : k + per_bag]) for k in range(0, len(loaders), per_bag)]
 
 
 InitFunction = Callable[[Frame, str, int], tuple[float, int]]
 
 
-def _prepare_frame(load: FrameLoader, where: str, known: Mapping[int, Any] | None, init_for: InitFunction,
-                   scene: str, index: int, rep: SceneReport) -> Frame:
+def _prepare_frame(
+    load: FrameLoader,
+    where: str,
+    known: Mapping[int, Any] | None,
+    init_for: InitFunction,
+    scene: str,
+    index: int,
+    rep: SceneReport,
+) -> Frame:
     """Load one frame, check its ids, drop unseen objects, set its initial poses; counted in ``rep`` once the
     frame is good (a bad one raises and leaves ``rep`` as it was)."""
     f = load()
@@ -334,39 +353,68 @@ def _prepare_frame(load: FrameLoader, where: str, known: Mapping[int, Any] | Non
     return f
 
 
-def _write_part(bag: Path, frames: list[Frame], rep: SceneReport, dataset: str, init: InitSource,
-                options: dict[str, Any]) -> dict[str, Any]:
+def _write_part(
+    bag: Path, frames: list[Frame], rep: SceneReport, dataset: str, init: InitSource, options: dict[str, Any]
+) -> dict[str, Any]:
     """Write, verify and rename one bag; returns its manifest entry."""
     from spore_ros.tools.bag_io import write_frames
 
     part = bag.with_name(bag.name + ".part")
     encoding = choose_depth_encoding(frames)
-    write_frames(part, frames, dataset=dataset, scene=rep.scene, init_source=init.describe(),
-                 generator="spore_ros.tools.convert", depth_encoding=encoding,
-                 extra_metadata={**init.metadata(), "depth_encoding": encoding, "part": rep.name,
-                                 "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
-                                 "skipped_frames": len(rep.skipped), "missing_init": options["missing_init"],
-                                 "objects_without_init": rep.objects_without_init,
-                                 "rotation_deviation": repr(rep.rotation_deviation)})
+    write_frames(
+        part,
+        frames,
+        dataset=dataset,
+        scene=rep.scene,
+        init_source=init.describe(),
+        generator="spore_ros.tools.convert",
+        depth_encoding=encoding,
+        extra_metadata={
+            **init.metadata(),
+            "depth_encoding": encoding,
+            "part": rep.name,
+            "frame_names": json.dumps([f.meta.get("frame_name", "") for f in frames]),
+            "skipped_frames": len(rep.skipped),
+            "missing_init": options["missing_init"],
+            "objects_without_init": rep.objects_without_init,
+            "rotation_deviation": repr(rep.rotation_deviation),
+        },
+    )
     verify_bag(part, frames)
     os.replace(part, bag)
     rep.bag, rep.frames = str(bag), len(frames)
-    return {"bag": bag.name, "scene": rep.scene, "frames": rep.frames, "skipped": rep.skipped,
-            "dropped_objects": rep.dropped_objects, "objects_without_init": rep.objects_without_init,
-            "rotation_deviation": rep.rotation_deviation, "bytes": bag.stat().st_size, "options": options}
+    return {
+        "bag": bag.name,
+        "scene": rep.scene,
+        "frames": rep.frames,
+        "skipped": rep.skipped,
+        "dropped_objects": rep.dropped_objects,
+        "objects_without_init": rep.objects_without_init,
+        "rotation_deviation": rep.rotation_deviation,
+        "bytes": bag.stat().st_size,
+        "options": options,
+    }
 
 
 def _resumed(name: str, scene: str, bag: Path, entry: dict[str, Any]) -> SceneReport:
-    return SceneReport(name, scene=scene, bag=str(bag), frames=int(entry["frames"]), resumed=True,
-                       skipped=list(entry.get("skipped", [])), dropped_objects=int(entry.get("dropped_objects", 0)),
-                       objects_without_init=int(entry.get("objects_without_init", 0)),
-                       rotation_deviation=float(entry.get("rotation_deviation", 0.0)))
+    return SceneReport(
+        name,
+        scene=scene,
+        bag=str(bag),
+        frames=int(entry["frames"]),
+        resumed=True,
+        skipped=list(entry.get("skipped", [])),
+        dropped_objects=int(entry.get("dropped_objects", 0)),
+        objects_without_init=int(entry.get("objects_without_init", 0)),
+        rotation_deviation=float(entry.get("rotation_deviation", 0.0)),
+    )
 
 
 def _save_manifest(out_dir: Path, manifest: dict[str, Any]) -> str:
     """Write the manifest with its top-level ``rotation_deviation`` (largest of its scenes) and tolerance."""
-    manifest["rotation_deviation"] = max((float(e.get("rotation_deviation", 0.0))
-                                          for e in manifest["scenes"].values()), default=0.0)
+    manifest["rotation_deviation"] = max(
+        (float(e.get("rotation_deviation", 0.0)) for e in manifest["scenes"].values()), default=0.0
+    )
     manifest["rotation_tolerance"] = MAX_ROTATION_DEVIATION
     return str(_write_manifest(out_dir, manifest))
 
@@ -446,8 +494,14 @@ def _convert_scenes(
         for name, first, loaders in _parts(scene, all_loaders, max_frames_per_bag):
             bag = out_dir / f"{name}.mcap"
             done = _is_done(manifest["scenes"].get(name), bag, options)
-            order.append((len(loaders), _resumed(name, scene, bag, manifest["scenes"][name]) if done else
-                          PartUnit(name, scene, first, loaders)))
+            order.append(
+                (
+                    len(loaders),
+                    _resumed(name, scene, bag, manifest["scenes"][name])
+                    if done
+                    else PartUnit(name, scene, first, loaders),
+                )
+            )
     job = ConvertJob(dataset, out_dir, init_for, known, options, init, skip_bad)
     todo = [u for _, u in order if isinstance(u, PartUnit)]
     with contextlib.closing(map_units(convert_part, todo, job, ray)) as converted:
@@ -473,9 +527,12 @@ def _models_of(frame: Frame, registry: Mapping[int, ObjectModel] | None, where: 
     return [registry[int(i)] for i in frame.object_ids]
 
 
-def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
-                   lookup: Callable[[Frame, str, int], Estimates | None], missing_init: str = "keep"
-                   ) -> InitFunction:
+def _init_function(
+    init: InitSource,
+    registry: Mapping[int, ObjectModel] | None,
+    lookup: Callable[[Frame, str, int], Estimates | None],
+    missing_init: str = "keep",
+) -> InitFunction:
     """``init_for(frame, scene, index)``: sets the frame's ``init_poses`` and ``meta["init_source"]`` (objects
     without an estimate made clutter with ``missing_init`` "keep", dropped with "skip"); returns (rotation
     deviation of the estimates, objects without an estimate)."""
@@ -492,9 +549,11 @@ def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
         missing = [int(i) for i in frame.object_ids if int(i) not in est.poses]
         if missing and missing_init == "error":
             low = f"; {est.below_min_score} instance(s) below the minimum score ignored" if est.below_min_score else ""
-            raise ConvertError(f"{where}: {est.source or init.describe()} has no pose for objects {missing}{low} "
-                               "(--missing-init keep keeps such objects in their frames as clutter, skip drops "
-                               "them)")
+            raise ConvertError(
+                f"{where}: {est.source or init.describe()} has no pose for objects {missing}{low} "
+                "(--missing-init keep keeps such objects in their frames as clutter, skip drops "
+                "them)"
+            )
         dropped = _drop_objects(frame, missing, missing_init == "keep") if missing else 0
         ids = [int(i) for i in frame.object_ids]
         frame.init_poses = np.stack([est.poses[i] for i in ids]) if ids else np.zeros((0, 4, 4))
@@ -503,8 +562,9 @@ def _init_function(init: InitSource, registry: Mapping[int, ObjectModel] | None,
     return init_for
 
 
-def _csv_init(results_csv: str | Path, min_score: float | None = None
-              ) -> tuple[dict[tuple[int, int], Estimates], InitSource]:
+def _csv_init(
+    results_csv: str | Path, min_score: float | None = None
+) -> tuple[dict[tuple[int, int], Estimates], InitSource]:
     """Initial poses from a BOP results CSV: {(scene_id, im_id): estimates} and their source record."""
     try:
         table = read_bop_results_csv(results_csv, min_score=min_score)
@@ -574,8 +634,9 @@ def convert_ycbv(
             candidates = posecnn_result_paths(pdir, ref, key_index.get(ref.key))
             path = next((p for p in candidates if p.is_file()), None)
             if path is None:
-                raise ConvertError(f"{ref.path(META_SUFFIX)}: no PoseCNN result (looked for "
-                                   f"{', '.join(str(p) for p in candidates)})")
+                raise ConvertError(
+                    f"{ref.path(META_SUFFIX)}: no PoseCNN result (looked for {', '.join(str(p) for p in candidates)})"
+                )
             try:
                 return read_posecnn_result(path, min_score=min_score)
             except YcbvFormatError as err:
@@ -586,22 +647,39 @@ def convert_ycbv(
         def lookup(frame: Frame, scene: str, index: int) -> Estimates | None:
             sid, iid = frame.meta["scene_id"], frame.meta["image_id"]
             if not (str(sid).isdigit() and isinstance(iid, int)):
-                raise ConvertError(f"frame {frame.meta['frame_name']}: a results CSV needs numeric sequence and "
-                                   "frame names")
+                raise ConvertError(
+                    f"frame {frame.meta['frame_name']}: a results CSV needs numeric sequence and frame names"
+                )
             return table.get((int(sid), iid))
     else:
         init = InitSource("perturbed", seed=int(seed))
 
         def lookup(frame: Frame, scene: str, index: int) -> None:
             return None
+
     refs_by_key, scenes = {r.key: r for r in refs}, {}
     for r in refs:
         scenes.setdefault(r.seq or data_dir.name, []).append((str(r.path(META_SUFFIX)), lambda r=r: read_ycbv_frame(r)))
-    options = {"dataset": "ycbv", "init": asdict(init), "keyframes": str(keyframes or ""), "skip_bad": skip_bad,
-               **result_options}
-    return _convert_scenes("ycbv", list(scenes.items()), out_dir,
-                           _init_function(init, registry, lookup, missing_init), registry, options, init, skip_bad,
-                           progress, max_frames_per_bag, ray)
+    options = {
+        "dataset": "ycbv",
+        "init": asdict(init),
+        "keyframes": str(keyframes or ""),
+        "skip_bad": skip_bad,
+        **result_options,
+    }
+    return _convert_scenes(
+        "ycbv",
+        list(scenes.items()),
+        out_dir,
+        _init_function(init, registry, lookup, missing_init),
+        registry,
+        options,
+        init,
+        skip_bad,
+        progress,
+        max_frames_per_bag,
+        ray,
+    )
 
 
 def _load_bop_frame(scene_dir: Path, im_id: int) -> Frame:
@@ -618,7 +696,9 @@ def _load_bop_frame(scene_dir: Path, im_id: int) -> Frame:
 def _bop_scene_dirs(root: Path) -> list[Path]:
     if (root / "scene_camera.json").is_file():
         return [root]
-    dirs = sorted(p for p in root.iterdir() if p.is_dir() and (p / "scene_camera.json").is_file()) if root.is_dir() else []
+    dirs = (
+        sorted(p for p in root.iterdir() if p.is_dir() and (p / "scene_camera.json").is_file()) if root.is_dir() else []
+    )
     if not dirs:
         raise ConvertError(f"{root}: neither a BOP scene folder nor a split folder of them (no scene_camera.json)")
     return dirs
@@ -684,5 +764,16 @@ def convert_bop(
         loaders = [(f"{d}/depth/{i:06d}.png", lambda d=d, i=i: _load_bop_frame(d, i)) for i in im_ids]
         scenes.append((d.name, loaders))
     options = {"dataset": dataset, "init": asdict(init), "skip_bad": skip_bad, **result_options}
-    return _convert_scenes(dataset, scenes, out_dir, _init_function(init, registry, lookup, missing_init), registry,
-                           options, init, skip_bad, progress, max_frames_per_bag, ray)
+    return _convert_scenes(
+        dataset,
+        scenes,
+        out_dir,
+        _init_function(init, registry, lookup, missing_init),
+        registry,
+        options,
+        init,
+        skip_bad,
+        progress,
+        max_frames_per_bag,
+        ray,
+    )

@@ -5,6 +5,7 @@
 - :func:`plot_pose_overlay`: the depth image with model surface points projected under each method's poses
   (and the ground truth), to see at a glance where the initial and refined poses sit.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -54,8 +55,9 @@ def plot_accuracy_curves(errors: Mapping[str, PoseErrors], path: str | Path, n_t
     for ax, metric in zip(axes, METRICS):
         for name, e in errors.items():
             vals = getattr(e, metric)
-            ax.plot(th * 100.0, accuracy_curve(vals, th), label=f"{name} (AUC {auc(vals):.1f})",
-                    color=COLOURS.get(name))
+            ax.plot(
+                th * 100.0, accuracy_curve(vals, th), label=f"{name} (AUC {auc(vals):.1f})", color=COLOURS.get(name)
+            )
         ax.set_title(metric.upper())
         ax.set_xlabel("threshold [cm]")
         ax.set_xlim(0, AUC_MAX_THRESHOLD_M * 100.0)
@@ -107,8 +109,7 @@ def plot_pose_overlay(
             pts = pts[:: max(1, len(pts) // n_points)]
             uv, front = project(frame.K, transform_points(T, pts))
             ok = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-            ax.scatter(uv[ok, 0], uv[ok, 1], s=1.0, c=colour, alpha=0.6, linewidths=0,
-                       label=name if j == 0 else None)
+            ax.scatter(uv[ok, 0], uv[ok, 1], s=1.0, c=colour, alpha=0.6, linewidths=0, label=name if j == 0 else None)
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_title(title or f"frame {frame.meta.get('image_id', '')}", fontsize=9)

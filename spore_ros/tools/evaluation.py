@@ -21,6 +21,7 @@ Objects without an initial pose (clutter in the masks, :data:`spore_core.frame.C
 misses kept by ``spore convert``) are not refined and have no ground-truth pose in the bag, so they are not
 scored (not a refinement failure); the report counts them (``objects_without_init``).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -87,6 +88,7 @@ def bop_image_ids(meta: Mapping[str, str], bag_index: int, frame_index: int) -> 
             non-negative integer (e.g. ``spore make-bag``'s "generated-0").
         frame_index: the frame's place in its bag, the image id of a frame without an integer "image_id".
     """
+
     def number(text: Any, default: int) -> int:
         return int(text) if isinstance(text, str) and text.isdigit() else default
 
@@ -138,20 +140,30 @@ def _latency(values: Sequence[float]) -> dict[str, float]:
     if not values:
         return {"mean": float("nan"), "median": float("nan"), "p90": float("nan"), "max": float("nan")}
     v = np.asarray(values, dtype=np.float64)
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
-            "max": float(v.max())}
+    return {
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "p90": float(np.percentile(v, 90)),
+        "max": float(v.max()),
+    }
 
 
 def _per_class(errors: PoseErrors, registry: Mapping[int, ObjectModel]) -> dict[str, dict[str, Any]]:
     out = {}
     for c in np.unique(errors.object_ids):
         sel = errors.object_ids == c
-        out[str(int(c))] = {"name": registry[int(c)].name, "objects": int(sel.sum()),
-                            "add_auc": auc(errors.add[sel]), "ad_auc": auc(errors.ad[sel]),
-                            "adi_auc": auc(errors.adi[sel])}
+        out[str(int(c))] = {
+            "name": registry[int(c)].name,
+            "objects": int(sel.sum()),
+            "add_auc": auc(errors.add[sel]),
+            "ad_auc": auc(errors.ad[sel]),
+            "adi_auc": auc(errors.adi[sel]),
+        }
         if errors.mssd is not None and errors.mspd is not None and errors.image_widths is not None:
-            out[str(int(c))].update(ar_mssd=ar_mssd(errors.mssd[sel], errors.diameters[sel]),
-                                    ar_mspd=ar_mspd(errors.mspd[sel], errors.image_widths[sel]))
+            out[str(int(c))].update(
+                ar_mssd=ar_mssd(errors.mssd[sel], errors.diameters[sel]),
+                ar_mspd=ar_mspd(errors.mspd[sel], errors.image_widths[sel]),
+            )
     return out
 
 
@@ -167,8 +179,11 @@ def summarize_method(rec: MethodRecord, registry: Mapping[int, ObjectModel]) -> 
         out["per_class"] = _per_class(err, registry)
     counts = {s: rec.statuses.count(s) for s in sorted(set(rec.statuses))}
     known = sum(n for s, n in counts.items() if s != "unknown")
-    out["plausibility"] = {"rate": 100.0 * counts.get("plausible", 0) / known if known else None,
-                           "known": known, "counts": counts}
+    out["plausibility"] = {
+        "rate": 100.0 * counts.get("plausible", 0) / known if known else None,
+        "known": known,
+        "counts": counts,
+    }
     out["latency_ms"] = {"total": _latency(rec.total_ms), "refine": _latency(rec.refine_ms)}
     return out
 
@@ -248,8 +263,7 @@ def evaluate_bag(job: EvalJob, unit: tuple[int, str]) -> BagRecord:
     The unit of :func:`evaluate_bags`, run here or as a Ray task: it depends only on ``job`` and ``unit``."""
     from spore_ros.pipeline import make_pipeline
 
-    pipelines = {n: make_pipeline(_method_params(job.params, n), NODE_NAME, registry=job.registry)
-                 for n in job.methods}
+    pipelines = {n: make_pipeline(_method_params(job.params, n), NODE_NAME, registry=job.registry) for n in job.methods}
     index, bag = unit
     keep = job.keep_frames if index < job.keep_frames else 0
     out = BagRecord(str(bag))
@@ -299,8 +313,9 @@ def evaluate_bags(
         raise ValueError(f"max_frames and keep_frames must be >= 0, got {max_frames} and {keep_frames}")
     if isinstance(params, str):
         params = tool_params(None, params)
-    names = (METHOD_INIT,) + ((method_name(params.backend, params.hypotheses),) if params.backend != METHOD_INIT
-                              else ())
+    names = (METHOD_INIT,) + (
+        (method_name(params.backend, params.hypotheses),) if params.backend != METHOD_INIT else ()
+    )
     run = EvalRun({n: MethodRecord(n) for n in names}, [], [str(b) for b in bags])
     t0 = time.perf_counter()
     job = EvalJob(registry, params, names, max_frames, keep_frames)
@@ -365,8 +380,9 @@ def _add_frame(run: EvalRun, rec: FrameRecord, keep_frames: int) -> None:
             r.poses[run.n_frames - 1] = m.poses
 
 
-def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int, ObjectModel],
-                    keep: bool, image_ids: tuple[int, int]) -> FrameRecord:
+def _evaluate_frame(
+    bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int, ObjectModel], keep: bool, image_ids: tuple[int, int]
+) -> FrameRecord:
     """One bag frame through every method's pipeline; the frame and the poses are kept when ``keep``;
     ``image_ids``: the frame's (scene_id, im_id) in the results CSV rows."""
     from msg_bridge.poses import pose_array_to_matrices
@@ -376,13 +392,18 @@ def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int
         frame = bag_frame_to_frame(bf) if bf.complete else None
     except ValueError:  # undecodable images / poses: the pipelines below say why
         frame = None
-    out = FrameRecord({}, decoded=frame is not None, frame=frame if keep else None,
-                      without_init=0 if frame is None else len(frame.clutter_ids))
+    out = FrameRecord(
+        {},
+        decoded=frame is not None,
+        frame=frame if keep else None,
+        without_init=0 if frame is None else len(frame.clutter_ids),
+    )
     if frame is None:
         for name, pipe in pipelines.items():
             res = pipe.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
-            out.methods[name] = MethodFrame("incomplete_frame" if not bf.complete else
-                                            (res.reason or "undecodable_frame"))
+            out.methods[name] = MethodFrame(
+                "incomplete_frame" if not bf.complete else (res.reason or "undecodable_frame")
+            )
         return out
     gt = None if bf.ground_truth_poses is None else pose_array_to_matrices(bf.ground_truth_poses)
     for name, pipe in pipelines.items():
@@ -392,15 +413,25 @@ def _evaluate_frame(bf: Any, pipelines: Mapping[str, Any], registry: Mapping[int
             continue
         ids, poses = res.frame.object_ids, res.result.poses
         plaus = res.plausibility or []
-        m = MethodFrame("", float(res.timings_ms.get("total", 0.0)), float(res.timings_ms.get("refine", 0.0)),
-                        [getattr(p, "status", "unknown") for p in plaus] + ["unknown"] * (len(ids) - len(plaus)),
-                        poses=poses if keep else None)
+        m = MethodFrame(
+            "",
+            float(res.timings_ms.get("total", 0.0)),
+            float(res.timings_ms.get("refine", 0.0)),
+            [getattr(p, "status", "unknown") for p in plaus] + ["unknown"] * (len(ids) - len(plaus)),
+            poses=poses if keep else None,
+        )
         scores = np.ones(len(ids)) if res.result.scores is None else np.asarray(res.result.scores, dtype=np.float64)
-        m.result = ImageResult(*image_ids, np.asarray(ids), np.asarray(poses, dtype=np.float64),
-                               np.where(np.isfinite(scores), scores, 1.0), m.total_ms / 1000.0)
+        m.result = ImageResult(
+            *image_ids,
+            np.asarray(ids),
+            np.asarray(poses, dtype=np.float64),
+            np.where(np.isfinite(scores), scores, 1.0),
+            m.total_ms / 1000.0,
+        )
         if gt is not None and len(gt) == len(ids):
-            m.errors = pose_errors(poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS, K=frame.K,
-                                   image_width=frame.size[1])
+            m.errors = pose_errors(
+                poses, gt, ids, registry, YCBV_AD_SYMMETRIC_IDS, K=frame.K, image_width=frame.size[1]
+            )
         out.methods[name] = m
     return out
 
@@ -420,8 +451,13 @@ def write_results_csv(rec: MethodRecord, path: str | Path) -> Path:
         write_bop_results_csv(tmp, [], 0)  # the header, also for a method without a refined frame
         for scene_id, group in itertools.groupby(rec.results, key=lambda r: r.scene_id):
             images = list(group)
-            write_bop_results_csv(tmp, [(r.im_id, r.object_ids, r.poses, r.scores) for r in images], scene_id,
-                                  [r.time_s for r in images], append=True)
+            write_bop_results_csv(
+                tmp,
+                [(r.im_id, r.object_ids, r.poses, r.scores) for r in images],
+                scene_id,
+                [r.time_s for r in images],
+                append=True,
+            )
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -446,24 +482,31 @@ def _fmt(value: Any) -> str:
 
 def format_table(rep: Mapping[str, Any]) -> str:
     """Human-readable summary of :func:`report` output (one row per method, then per-class AD AUC)."""
-    lines = [f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
-             f"{rep['frames_without_ground_truth']} without ground truth, "
-             f"{rep.get('objects_without_init', 0)} objects without initial pose (not scored)"]
-    lines.append(f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
-                 f"{'ARmssd':>6} {'ARmspd':>6} {'plaus%':>7} {'ms mean':>8} {'ms p90':>7}")
+    lines = [
+        f"{rep['frames']} frames from {len(rep['bags'])} bag(s), "
+        f"{rep['frames_without_ground_truth']} without ground truth, "
+        f"{rep.get('objects_without_init', 0)} objects without initial pose (not scored)"
+    ]
+    lines.append(
+        f"{'method':<8} {'ADD':>6} {'AD':>6} {'ADI':>6} {'<0.1d':>6} {'<.05d':>6} {'<.02d':>6} "
+        f"{'ARmssd':>6} {'ARmspd':>6} {'plaus%':>7} {'ms mean':>8} {'ms p90':>7}"
+    )
     for name, m in rep["methods"].items():
         pr = m["plausibility"]["rate"]
         lat = m["latency_ms"]["total"]
-        lines.append(f"{name:<8} {_fmt(m.get('add_auc'))} {_fmt(m.get('ad_auc'))} {_fmt(m.get('adi_auc'))} "
-                     f"{_fmt(m.get('ad_recall_01d'))} {_fmt(m.get('ad_recall_005d'))} {_fmt(m.get('ad_recall_002d'))} "
-                     f"{_fmt(m.get('ar_mssd'))} {_fmt(m.get('ar_mspd'))} "
-                     f"{(f'{pr:7.1f}' if pr is not None else '      -')} {lat['mean']:8.1f} {lat['p90']:7.1f}")
+        lines.append(
+            f"{name:<8} {_fmt(m.get('add_auc'))} {_fmt(m.get('ad_auc'))} {_fmt(m.get('adi_auc'))} "
+            f"{_fmt(m.get('ad_recall_01d'))} {_fmt(m.get('ad_recall_005d'))} {_fmt(m.get('ad_recall_002d'))} "
+            f"{_fmt(m.get('ar_mssd'))} {_fmt(m.get('ar_mspd'))} "
+            f"{(f'{pr:7.1f}' if pr is not None else '      -')} {lat['mean']:8.1f} {lat['p90']:7.1f}"
+        )
     first = next(iter(rep["methods"].values()), {})
     if first.get("per_class"):
         names = list(rep["methods"])
         lines.append("per class AD AUC: " + "  ".join(names))
         for c, info in first["per_class"].items():
-            vals = "  ".join(f"{rep['methods'][n].get('per_class', {}).get(c, {}).get('ad_auc', float('nan')):5.1f}"
-                             for n in names)
+            vals = "  ".join(
+                f"{rep['methods'][n].get('per_class', {}).get(c, {}).get('ad_auc', float('nan')):5.1f}" for n in names
+            )
             lines.append(f"  {int(c):3d} {info['name']:<24} n={info['objects']:<4d} {vals}")
     return "\n".join(lines)

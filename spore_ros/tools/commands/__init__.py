@@ -1,4 +1,5 @@
 """The ``spore`` sub-commands (one module each) and what several of them share."""
+
 from __future__ import annotations
 
 import argparse
@@ -12,16 +13,32 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     node would."""
     from spore_core.refine.backends import BACKEND_NAMES
 
-    parser.add_argument("--backend", choices=BACKEND_NAMES, default=None,
-                        help="refinement backend (default: refiner.backend of --params, else the node's default)")
-    parser.add_argument("--hypotheses", type=hypothesis_count, default=None, metavar="K",
-                        help="starting poses refined per object, as the node's refiner.hypotheses (default: that of "
-                             "--params, else 1); K >= 2 names the method <backend>_mh, as bench/refine.py's rows")
-    parser.add_argument("--params", type=Path, default=None,
-                        help="ROS parameter file of the node, e.g. config/refiner.yaml (unknown names are errors)")
+    parser.add_argument(
+        "--backend",
+        choices=BACKEND_NAMES,
+        default=None,
+        help="refinement backend (default: refiner.backend of --params, else the node's default)",
+    )
+    parser.add_argument(
+        "--hypotheses",
+        type=hypothesis_count,
+        default=None,
+        metavar="K",
+        help="starting poses refined per object, as the node's refiner.hypotheses (default: that of "
+        "--params, else 1); K >= 2 names the method <backend>_mh, as bench/refine.py's rows",
+    )
+    parser.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        help="ROS parameter file of the node, e.g. config/refiner.yaml (unknown names are errors)",
+    )
     parser.add_argument("--device", default=None, help="torch device of the learned backends (default cpu)")
-    parser.add_argument("--objects", default="ycbv",
-                        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml")
+    parser.add_argument(
+        "--objects",
+        default="ycbv",
+        help="object registry: 'ycbv' (stand-ins), a YCB-V models/ folder, BOP models or .yaml",
+    )
 
 
 def hypothesis_count(text: str) -> int:
@@ -46,10 +63,12 @@ def add_sequence_arguments(parser: argparse.ArgumentParser, what: str, detect_ev
     """``--sequence`` (help ``what``), ``--detect-every`` and ``--event``: tracking sequences
     (:mod:`spore_core.synthesis.sequence`) instead of independent frames."""
     parser.add_argument("--sequence", action="store_true", help=what)
-    parser.add_argument("--detect-every", type=int, default=detect_every,
-                        help="--sequence: detector frames every N-th frame")
-    parser.add_argument("--event", choices=SEQUENCE_EVENTS, default=event,
-                        help="--sequence: one object moved or removed mid-sequence")
+    parser.add_argument(
+        "--detect-every", type=int, default=detect_every, help="--sequence: detector frames every N-th frame"
+    )
+    parser.add_argument(
+        "--event", choices=SEQUENCE_EVENTS, default=event, help="--sequence: one object moved or removed mid-sequence"
+    )
 
 
 def tool_params(tool: str, args: argparse.Namespace) -> Any:
@@ -77,12 +96,19 @@ def tool_registry(tool: str, args: argparse.Namespace) -> Any:
 def add_ray_arguments(parser: argparse.ArgumentParser, unit: str) -> None:
     """``--ray [auto|local|ADDRESS]`` and ``--ray-cpus``: run the units of a tool (``unit``: "bag", "scene") as
     Ray tasks (:mod:`spore_core.distributed`); without ``--ray`` they run here, one after the other."""
-    parser.add_argument("--ray", nargs="?", const="auto", default=None, metavar="auto|local|ADDRESS",
-                        help=f"one Ray task per {unit}, merged in order (same output as without): 'auto' (the "
-                             "default of a bare --ray) joins the running cluster (ray start / RAY_ADDRESS) or starts "
-                             "one on this machine, 'local' starts one here, ADDRESS (host:6379) joins that cluster")
-    parser.add_argument("--ray-cpus", type=int, default=None,
-                        help="CPUs of a Ray runtime started here (default: all of this machine's)")
+    parser.add_argument(
+        "--ray",
+        nargs="?",
+        const="auto",
+        default=None,
+        metavar="auto|local|ADDRESS",
+        help=f"one Ray task per {unit}, merged in order (same output as without): 'auto' (the "
+        "default of a bare --ray) joins the running cluster (ray start / RAY_ADDRESS) or starts "
+        "one on this machine, 'local' starts one here, ADDRESS (host:6379) joins that cluster",
+    )
+    parser.add_argument(
+        "--ray-cpus", type=int, default=None, help="CPUs of a Ray runtime started here (default: all of this machine's)"
+    )
 
 
 def ray_target(tool: str, args: argparse.Namespace) -> Any:

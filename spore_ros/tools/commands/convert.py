@@ -2,6 +2,7 @@
 
 See :mod:`spore_ros.tools.convert` for the bag contents, the manifest and how initial poses are chosen.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,31 +16,61 @@ HELP = "convert YCB-Video (original layout) or BOP scenes to MCAP bags, one per 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("format", choices=("ycbv", "bop"), help="source layout")
-    parser.add_argument("src", type=Path,
-                        help="ycbv: the data/ folder (<seq>/<frame>-depth.png or flat); bop: a scene folder or a "
-                             "split folder of scenes (e.g. ycbv/test)")
+    parser.add_argument(
+        "src",
+        type=Path,
+        help="ycbv: the data/ folder (<seq>/<frame>-depth.png or flat); bop: a scene folder or a "
+        "split folder of scenes (e.g. ycbv/test)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output folder (<scene>.mcap + manifest.json)")
-    parser.add_argument("--objects", default="ycbv",
-                        help="object registry (ids and models for perturbed inits): 'ycbv' (stand-ins), a YCB-V "
-                             "models/ folder, a BOP models folder or a .yaml (default ycbv)")
-    parser.add_argument("--posecnn", type=Path, default=None,
-                        help="ycbv: PoseCNN results folder (.mat per frame, e.g. results_PoseCNN_RSS2018)")
-    parser.add_argument("--keyframes", type=Path, default=None,
-                        help="ycbv: keyframe list (<seq>/<frame> per line, e.g. image_sets/keyframe.txt): only "
-                             "these frames, and PoseCNN results numbered by its lines")
+    parser.add_argument(
+        "--objects",
+        default="ycbv",
+        help="object registry (ids and models for perturbed inits): 'ycbv' (stand-ins), a YCB-V "
+        "models/ folder, a BOP models folder or a .yaml (default ycbv)",
+    )
+    parser.add_argument(
+        "--posecnn",
+        type=Path,
+        default=None,
+        help="ycbv: PoseCNN results folder (.mat per frame, e.g. results_PoseCNN_RSS2018)",
+    )
+    parser.add_argument(
+        "--keyframes",
+        type=Path,
+        default=None,
+        help="ycbv: keyframe list (<seq>/<frame> per line, e.g. image_sets/keyframe.txt): only "
+        "these frames, and PoseCNN results numbered by its lines",
+    )
     parser.add_argument("--results", type=Path, default=None, help="BOP results CSV with the initial poses")
-    parser.add_argument("--missing-init", choices=("keep", "skip", "error"), default="keep",
-                        help="an object the results (--posecnn / --results) have no pose for: keep it in its "
-                             "frame as clutter (default: its mask pixels labelled 32768 + id, an obstacle the "
-                             "refiner does not refine and eval does not score), skip it (dropped from its frame, "
-                             "its mask pixels made background) or stop with an error; counted in the manifest")
-    parser.add_argument("--min-score", type=float, default=None,
-                        help="ignore results instances scoring below this (of several instances of an object the "
-                             "highest-scoring one is kept)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)")
-    parser.add_argument("--max-frames-per-bag", type=int, default=None,
-                        help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)")
+    parser.add_argument(
+        "--missing-init",
+        choices=("keep", "skip", "error"),
+        default="keep",
+        help="an object the results (--posecnn / --results) have no pose for: keep it in its "
+        "frame as clutter (default: its mask pixels labelled 32768 + id, an obstacle the "
+        "refiner does not refine and eval does not score), skip it (dropped from its frame, "
+        "its mask pixels made background) or stop with an error; counted in the manifest",
+    )
+    parser.add_argument(
+        "--min-score",
+        type=float,
+        default=None,
+        help="ignore results instances scoring below this (of several instances of an object the "
+        "highest-scoring one is kept)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)",
+    )
+    parser.add_argument(
+        "--max-frames-per-bag",
+        type=int,
+        default=None,
+        help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)",
+    )
     parser.add_argument("--skip-bad", action="store_true", help="skip and count bad frames instead of stopping")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_ray_arguments(parser, "bag (part of a scene)")
@@ -71,15 +102,35 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         if args.format == "ycbv":
-            rep = convert_ycbv(args.src, args.out, registry=registry, posecnn_dir=args.posecnn,
-                               results_csv=args.results, keyframes=args.keyframes, seed=args.seed,
-                               skip_bad=args.skip_bad, progress=not args.no_progress,
-                               max_frames_per_bag=per_bag, missing_init=args.missing_init, min_score=args.min_score,
-                               ray=ray)
+            rep = convert_ycbv(
+                args.src,
+                args.out,
+                registry=registry,
+                posecnn_dir=args.posecnn,
+                results_csv=args.results,
+                keyframes=args.keyframes,
+                seed=args.seed,
+                skip_bad=args.skip_bad,
+                progress=not args.no_progress,
+                max_frames_per_bag=per_bag,
+                missing_init=args.missing_init,
+                min_score=args.min_score,
+                ray=ray,
+            )
         else:
-            rep = convert_bop(args.src, args.out, registry=registry, results_csv=args.results, seed=args.seed,
-                              skip_bad=args.skip_bad, progress=not args.no_progress, max_frames_per_bag=per_bag,
-                              missing_init=args.missing_init, min_score=args.min_score, ray=ray)
+            rep = convert_bop(
+                args.src,
+                args.out,
+                registry=registry,
+                results_csv=args.results,
+                seed=args.seed,
+                skip_bad=args.skip_bad,
+                progress=not args.no_progress,
+                max_frames_per_bag=per_bag,
+                missing_init=args.missing_init,
+                min_score=args.min_score,
+                ray=ray,
+            )
     except (ConvertError, BagError, DistributedError, ValueError) as err:
         print(f"spore convert: {err}", file=sys.stderr)
         return 1
@@ -92,7 +143,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
         for msg in s.skipped[:5]:
             print(f"    skipped: {msg}")
-    print(f"{rep.frames} frames in {len(rep.scenes)} bag(s) ({rep.resumed} already done), {rep.skipped} skipped; "
-          f"largest rotation deviation from SO(3) {rep.rotation_deviation:.2g} (projected; tolerance "
-          f"{MAX_ROTATION_DEVIATION:g}); manifest {rep.manifest}")
+    print(
+        f"{rep.frames} frames in {len(rep.scenes)} bag(s) ({rep.resumed} already done), {rep.skipped} skipped; "
+        f"largest rotation deviation from SO(3) {rep.rotation_deviation:.2g} (projected; tolerance "
+        f"{MAX_ROTATION_DEVIATION:g}); manifest {rep.manifest}"
+    )
     return 0

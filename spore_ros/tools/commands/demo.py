@@ -4,6 +4,7 @@ This is what `make demo` runs. It uses the learned backend with its ICP polish (
 in bench/results/refine.json) when shipped weights are present, ICP otherwise,
 and writes the refined bag (inputs + every output topic, viewable in Foxglove) to ``out/demo_refined.mcap``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,12 @@ def _default_backend() -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", type=Path, default=REPO_BAG, help="input bag (default: bags/demo.mcap)")
     parser.add_argument("--out", type=Path, default=Path("out/demo_refined.mcap"), help="output bag")
-    parser.add_argument("--backend", choices=BACKEND_NAMES, default=None,
-                        help="refinement backend (default: spore_icp when the weights ship, else icp)")
+    parser.add_argument(
+        "--backend",
+        choices=BACKEND_NAMES,
+        default=None,
+        help="refinement backend (default: spore_icp when the weights ship, else icp)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,8 +44,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"spore demo: replaying {args.bag} with backend '{backend}' -> {args.out}")
     replay_args = argparse.ArgumentParser()
     replay.add_arguments(replay_args)  # every replay option at its default but these
-    rc = replay.run(replay_args.parse_args([str(args.bag), "--out", str(args.out), "--backend", backend,
-                                            "--device", "cpu"]))
+    rc = replay.run(
+        replay_args.parse_args([str(args.bag), "--out", str(args.out), "--backend", backend, "--device", "cpu"])
+    )
     if rc == 0:
         print(f"spore demo: open {args.out} in Foxglove to see depth, masks, refined poses and plausibility markers")
     return rc

@@ -5,6 +5,7 @@ rates and latency for the initial poses and the backend; writes ``OUT/eval.json`
 and ``OUT/overlay_<k>.png`` (initial, refined and ground-truth poses over the depth of a few frames), and each
 method's poses as a BOP results CSV, ``OUT/results_<method>.csv``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,7 @@ def run(args: argparse.Namespace) -> int:
     if registry is None or not ok:
         return 2
     try:
-        result = evaluate_bags(bags, registry, params, max_frames=args.max_frames, keep_frames=args.overlays,
-                               ray=ray)
+        result = evaluate_bags(bags, registry, params, max_frames=args.max_frames, keep_frames=args.overlays, ray=ray)
     except (BagError, BackendError, DistributedError, ValueError) as err:
         print(f"spore eval: {err}", file=sys.stderr)
         return 1
@@ -79,10 +79,12 @@ def run(args: argparse.Namespace) -> int:
         poses = {n: r.poses[k] for n, r in result.methods.items() if k in r.poses}
         if poses:
             title = f"{frame.meta.get('scene_id', '')} / {frame.meta.get('image_id', k)}"
-            rep["plots"].append(str(plot_pose_overlay(frame, poses, registry, args.out / f"overlay_{k}.png",
-                                                      title=title)))
-    rep["results_csv"] = {n: str(write_results_csv(r, args.out / f"results_{n}.csv"))
-                          for n, r in result.methods.items()}
+            rep["plots"].append(
+                str(plot_pose_overlay(frame, poses, registry, args.out / f"overlay_{k}.png", title=title))
+            )
+    rep["results_csv"] = {
+        n: str(write_results_csv(r, args.out / f"results_{n}.csv")) for n, r in result.methods.items()
+    }
     json_path = args.out / "eval.json"
     json_path.write_text(json.dumps(rep, indent=1, default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
     print(f"wrote {json_path} and {len(rep['plots'])} plot(s) to {args.out}")

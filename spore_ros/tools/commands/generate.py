@@ -3,6 +3,7 @@
 Output: ``DIR/<scene_id:06d>/`` per scene (see :mod:`spore_core.datasets.bop_io`) and ``DIR/init_posecnn-like.csv``, the
 initial poses of every frame as a BOP results CSV (``spore eval`` and the refiners read it as their input).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,13 +26,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=1, help="number of scenes (>= 1)")
     parser.add_argument("--seed", type=int, default=0, help="seed: same seed -> identical scenes")
     parser.add_argument("--objects", choices=("ycbv", "random", "mixed"), default="ycbv", help="object set")
-    parser.add_argument("--frames-per-scene", type=int, default=1,
-                        help="camera views of each settled scene (>= 1)")
+    parser.add_argument("--frames-per-scene", type=int, default=1, help="camera views of each settled scene (>= 1)")
     parser.add_argument("--no-noise", action="store_true", help="clean depth and masks (init poses still noisy)")
     parser.add_argument("--first-scene-id", type=int, default=0, help="id of the first scene folder")
-    add_sequence_arguments(parser, "each scene a tracking sequence: a camera orbiting it at 15 Hz for "
-                                   "--frames-per-scene frames, init poses only every --detect-every-th frame",
-                           detect_every=10, event="none")
+    add_sequence_arguments(
+        parser,
+        "each scene a tracking sequence: a camera orbiting it at 15 Hz for "
+        "--frames-per-scene frames, init poses only every --detect-every-th frame",
+        detect_every=10,
+        event="none",
+    )
     add_ray_arguments(parser, "scene")
 
 
@@ -57,8 +61,9 @@ def _scene_frames(job: SceneJob, k: int) -> list:
     if job.sequence:
         from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
 
-        cfg = SequenceConfig(n_frames=job.frames_per_scene, detect_every=job.detect_every, event=job.event,
-                             noise=job.noise)
+        cfg = SequenceConfig(
+            n_frames=job.frames_per_scene, detect_every=job.detect_every, event=job.event, noise=job.noise
+        )
         seq = generate_sequence(job.registry, int(job.seed) * 1000 + k, cfg)
         if seq.event != "none":
             print(f"scene {k}: object {seq.event_id} {seq.event}d at frame {seq.event_frame}")
@@ -102,20 +107,32 @@ def run(args: argparse.Namespace) -> int:
     if not ok:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    job = SceneJob(args.out, registry_for(args.objects, seed=args.seed), args.seed, args.frames_per_scene,
-                   not args.no_noise, args.first_scene_id, args.sequence, args.detect_every, args.event)
+    job = SceneJob(
+        args.out,
+        registry_for(args.objects, seed=args.seed),
+        args.seed,
+        args.frames_per_scene,
+        not args.no_noise,
+        args.first_scene_id,
+        args.sequence,
+        args.detect_every,
+        args.event,
+    )
     csv_path = args.out / INIT_CSV
     n_frames = n_objects = 0
     try:
         with contextlib.closing(map_units(generate_scene, range(args.scenes), job, ray)) as scenes:
-            for k, (scene_id, rows, frames, objects) in enumerate(tqdm(scenes, total=args.scenes, desc="scenes",
-                                                                        unit="scene")):
+            for k, (scene_id, rows, frames, objects) in enumerate(
+                tqdm(scenes, total=args.scenes, desc="scenes", unit="scene")
+            ):
                 write_bop_results_csv(csv_path, rows, scene_id, append=k > 0)  # in scene order, as one pass writes
                 n_frames += frames
                 n_objects += objects
     except DistributedError as err:
         print(f"spore generate: {err}", file=sys.stderr)
         return 1
-    print(f"wrote {args.scenes} scene(s), {n_frames} frame(s), {n_objects} object instance(s) "
-          f"({args.objects} objects, seed {args.seed}) to {args.out}/<scene_id:06d>/ and init poses to {csv_path}")
+    print(
+        f"wrote {args.scenes} scene(s), {n_frames} frame(s), {n_objects} object instance(s) "
+        f"({args.objects} objects, seed {args.seed}) to {args.out}/<scene_id:06d>/ and init poses to {csv_path}"
+    )
     return 0

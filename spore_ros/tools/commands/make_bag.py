@@ -1,4 +1,5 @@
 """`spore make-bag`: write generated YCB-Video-like frames (with ground truth) to an MCAP bag."""
+
 from __future__ import annotations
 
 import argparse
@@ -23,9 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=4, help="number of frames (>= 1)")
     parser.add_argument("--seed", type=int, default=0, help="scene generator seed")
     parser.add_argument("--max-objects", type=int, default=6, help="at most this many objects per frame")
-    add_sequence_arguments(parser, "a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and "
-                                   "initial poses only every --detect-every-th frame (default --out bags/sequence.mcap)",
-                           detect_every=6, event="remove")
+    add_sequence_arguments(
+        parser,
+        "a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and "
+        "initial poses only every --detect-every-th frame (default --out bags/sequence.mcap)",
+        detect_every=6,
+        event="remove",
+    )
     parser.add_argument("--scale", type=float, default=0.5, help="--sequence: image scale (0.5 = 320 x 240)")
 
 
@@ -52,11 +57,22 @@ def make_sequence(args: argparse.Namespace) -> tuple[list, dict[str, str]]:
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
 
-    cfg = SequenceConfig(n_frames=args.frames, detect_every=args.detect_every, event=args.event, scale=args.scale,
-                         n_objects=(3, max(3, args.max_objects)))
+    cfg = SequenceConfig(
+        n_frames=args.frames,
+        detect_every=args.detect_every,
+        event=args.event,
+        scale=args.scale,
+        n_objects=(3, max(3, args.max_objects)),
+    )
     seq = generate_sequence(ycbv_registry(), args.seed, cfg, base_stamp_ns=BASE_STAMP_NS)
-    extra = {"sequence": "true", "rate_hz": str(seq.rate_hz), "detect_every": str(args.detect_every),
-             "event": seq.event, "event_frame": str(seq.event_frame), "event_id": str(seq.event_id)}
+    extra = {
+        "sequence": "true",
+        "rate_hz": str(seq.rate_hz),
+        "detect_every": str(args.detect_every),
+        "event": seq.event,
+        "event_frame": str(seq.event_frame),
+        "event_id": str(seq.event_id),
+    }
     return seq.frames, extra
 
 
@@ -76,13 +92,22 @@ def run(args: argparse.Namespace) -> int:
     init_source = frames[0].meta.get("init_source") or "generated"
     generator = "spore_core.synthesis.sequence" if args.sequence else "spore_core.synthesis.scene_gen"
     try:
-        n = write_frames(args.out, frames, dataset="ycbv-generated", scene=f"generated-{args.seed}",
-                         init_source=init_source, generator=f"{generator} seed={args.seed}", extra_metadata=extra)
+        n = write_frames(
+            args.out,
+            frames,
+            dataset="ycbv-generated",
+            scene=f"generated-{args.seed}",
+            init_source=init_source,
+            generator=f"{generator} seed={args.seed}",
+            extra_metadata=extra,
+        )
     except BagError as err:
         print(f"spore make-bag: {err}", file=sys.stderr)
         return 1
     size_mb = args.out.stat().st_size / 1e6
     ids = sorted({int(i) for f in frames for i in f.object_ids})
-    print(f"wrote {n} frames ({sum(len(f.object_ids) for f in frames)} objects, ids {ids}) to {args.out} "
-          f"({size_mb:.2f} MB)")
+    print(
+        f"wrote {n} frames ({sum(len(f.object_ids) for f in frames)} objects, ids {ids}) to {args.out} "
+        f"({size_mb:.2f} MB)"
+    )
     return 0

@@ -4,6 +4,7 @@ The output bag holds the inputs and every output the node would publish (same to
 with the input stamps), so it can be inspected in Foxglove. With ground truth in the bag, ADD / AD / ADI AUC
 of the initial and the refined poses are printed (objects pooled, YCB-V AD convention).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,11 +69,14 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     interrupted = _interrupt_on_signals()
     try:
-        n_frames, n_ok, failure = _replay_into(args, metadata, types, pipeline, registry, backend_name,
-                                               errors_init, errors_ref, interrupted)
+        n_frames, n_ok, failure = _replay_into(
+            args, metadata, types, pipeline, registry, backend_name, errors_init, errors_ref, interrupted
+        )
     except KeyboardInterrupt:  # SIGINT / SIGTERM via _interrupt_on_signals: the BagWriter has finished the file
-        print(f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed "
-              f"so far", file=sys.stderr)
+        print(
+            f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed so far",
+            file=sys.stderr,
+        )
         # exit now: the bag is finished, and interpreter teardown with Open3D / torch loaded takes 1-2 s,
         # longer than a supervisor's stop timeout should have to wait
         sys.stdout.flush()
@@ -105,9 +109,17 @@ def _interrupt_on_signals() -> Any:
     return lambda: got[-1] if got else ""
 
 
-def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: Any, registry: Any,
-                 backend_name: str, errors_init: list, errors_ref: list,
-                 interrupted: Any = lambda: "") -> tuple[int, int, Any]:
+def _replay_into(
+    args: argparse.Namespace,
+    metadata: Any,
+    types: Any,
+    pipeline: Any,
+    registry: Any,
+    backend_name: str,
+    errors_init: list,
+    errors_ref: list,
+    interrupted: Any = lambda: "",
+) -> tuple[int, int, Any]:
     """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
     from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
@@ -121,6 +133,7 @@ def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: 
                 out.add_metadata(name, rec)
         out.add_metadata("spore.replay", {"input": str(args.bag), "backend": backend_name, "params": str(args.params)})
         try:
+
             def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
                 out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
 
@@ -137,15 +150,19 @@ def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: 
                     out.write(OUTPUT_TOPICS[topic], msg, bf.stamp_ns)
                 ms = res.timings_ms.get("total", 0.0)
                 if not res.ok:
-                    print(f"{bf.stamp_ns}  objects {len(res.object_ids):2d}  REJECTED {res.reason}: {res.detail}"
-                          f"  {ms:7.1f} ms")
+                    print(
+                        f"{bf.stamp_ns}  objects {len(res.object_ids):2d}  REJECTED {res.reason}: {res.detail}"
+                        f"  {ms:7.1f} ms"
+                    )
                     continue
                 n_ok += 1
                 frame, poses = res.frame, res.result.poses
                 passed = sum(f != "" for f in res.per_object_flags)
-                print(f"{bf.stamp_ns}  objects {len(frame.object_ids):2d}  ok"
-                      f"{f' ({passed} passed through)' if passed else ''}  {ms:7.1f} ms"
-                      f"  mean AD change {_mean_ad_change_mm(frame, poses, registry):6.2f} mm")
+                print(
+                    f"{bf.stamp_ns}  objects {len(frame.object_ids):2d}  ok"
+                    f"{f' ({passed} passed through)' if passed else ''}  {ms:7.1f} ms"
+                    f"  mean AD change {_mean_ad_change_mm(frame, poses, registry):6.2f} mm"
+                )
                 if bf.ground_truth_poses is not None:
                     from msg_bridge.poses import pose_array_to_matrices
 
@@ -153,10 +170,12 @@ def _replay_into(args: argparse.Namespace, metadata: Any, types: Any, pipeline: 
                     pick = _gt_order(bf.meta.get("object_ids", ""), frame.object_ids, len(gt))
                     if pick is not None:  # tracking: the frame's objects are the tracks, matched to gt by id
                         ids = frame.object_ids[pick[0]]
-                        errors_init.append(pose_errors(frame.init_poses[pick[0]], gt[pick[1]], ids, registry,
-                                                       YCBV_AD_SYMMETRIC_IDS))
-                        errors_ref.append(pose_errors(poses[pick[0]], gt[pick[1]], ids, registry,
-                                                      YCBV_AD_SYMMETRIC_IDS))
+                        errors_init.append(
+                            pose_errors(frame.init_poses[pick[0]], gt[pick[1]], ids, registry, YCBV_AD_SYMMETRIC_IDS)
+                        )
+                        errors_ref.append(
+                            pose_errors(poses[pick[0]], gt[pick[1]], ids, registry, YCBV_AD_SYMMETRIC_IDS)
+                        )
         except BagError as err:
             failure = err
     return n_frames, n_ok, failure
@@ -180,13 +199,24 @@ def _gt_order(meta_ids: str, ids: np.ndarray, n_gt: int) -> tuple[np.ndarray, np
     return np.array(mine, dtype=np.int64), np.array([where[int(ids[i])] for i in mine], dtype=np.int64)
 
 
-def _summary(args: argparse.Namespace, pipeline: Any, backend_name: str, n_frames: int, n_ok: int, failure: Any,
-             elapsed: float, errors_init: list, errors_ref: list) -> int:
+def _summary(
+    args: argparse.Namespace,
+    pipeline: Any,
+    backend_name: str,
+    n_frames: int,
+    n_ok: int,
+    failure: Any,
+    elapsed: float,
+    errors_init: list,
+    errors_ref: list,
+) -> int:
     from spore_core.metrics import PoseErrors, summarize
 
     stats = pipeline.stats.as_dict()
-    print(f"{n_frames} frames, {n_ok} refined, rejected {stats['rejected'] or 'none'}, backend {backend_name}, "
-          f"{elapsed:.1f} s; wrote {args.out}")
+    print(
+        f"{n_frames} frames, {n_ok} refined, rejected {stats['rejected'] or 'none'}, backend {backend_name}, "
+        f"{elapsed:.1f} s; wrote {args.out}"
+    )
     if errors_ref:
         ei, er = PoseErrors.concatenate(errors_init), PoseErrors.concatenate(errors_ref)
         si, sr = summarize(ei, per_class=False), summarize(er, per_class=False)
@@ -194,7 +224,9 @@ def _summary(args: argparse.Namespace, pipeline: Any, backend_name: str, n_frame
         print(f"  init                       {si['add_auc']:5.1f}  {si['ad_auc']:5.1f}  {si['adi_auc']:5.1f}")
         print(f"  {backend_name:<26} {sr['add_auc']:5.1f}  {sr['ad_auc']:5.1f}  {sr['adi_auc']:5.1f}")
     if failure is not None:
-        print(f"spore replay: {failure}; the {n_frames} frames before the damage were processed and written",
-              file=sys.stderr)
+        print(
+            f"spore replay: {failure}; the {n_frames} frames before the damage were processed and written",
+            file=sys.stderr,
+        )
         return 1
     return 0

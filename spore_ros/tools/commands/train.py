@@ -5,6 +5,7 @@ Progress goes to a tqdm bar, losses and the validation ADD AUC per epoch to ``DI
 command again resumes from ``DIR/checkpoint.safetensors``. ``--export PATH`` copies the best weights (and their
 JSON sidecar) to PATH at the end, e.g. ``spore_core/agent/weights/spore_default.safetensors``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,8 +63,10 @@ def run(args: argparse.Namespace) -> int:
         with RayRollouts(ray, args.rollout_workers) as collect:
             state = train(targs, progress=not args.quiet, collect=collect)
     out = Path(targs.out)
-    print(f"trained {state['epoch']} epochs, {state['objects']} objects, {state['minutes']:.1f} min; "
-          f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}")
+    print(
+        f"trained {state['epoch']} epochs, {state['objects']} objects, {state['minutes']:.1f} min; "
+        f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}"
+    )
     if args.export:
         dst = Path(args.export)
         dst.parent.mkdir(parents=True, exist_ok=True)
