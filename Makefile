@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install demo test test-fast bench clean
+.PHONY: install demo lint test test-fast bench clean
 
 install: $(STAMP)
 
@@ -20,9 +20,13 @@ $(STAMP): requirements.lock setup.py
 demo: $(STAMP)
 	$(PY) -m spore_ros.tools.cli demo
 
-test: $(STAMP)
+lint: $(STAMP)
 	$(VENV)/bin/lint-imports --no-cache --no-logo .importlinter
-	$(PY) -m pytest -q $(PYTEST_ARGS) tests
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: lint
+	$(PY) -m pytest -q --durations=20 $(PYTEST_ARGS) tests
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS) tests

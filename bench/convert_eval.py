@@ -35,9 +35,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from spore_core.datasets.bop_io import write_bop_scene
-    from spore_core.synthesis.scene_gen import generate_frames
     from spore_core.datasets.ycbv_io import write_posecnn_result, write_ycbv_frame
     from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
     from spore_ros.tools.convert import convert_bop, convert_ycbv
     from spore_ros.tools.evaluation import evaluate_bags, report
 

@@ -1,7 +1,8 @@
 """Fuzz RefinePipeline.process with >= 10 000 hypothesis-generated input sets; print the tally per reason.
 
 Each case is the fuzzed frame (``tests.fuzz_strategies.fuzz_specs``), then a valid recovery frame, on a
-long-lived pipeline per backend (as in the node: stamps are judged against the last accepted frame). Counted: reasons of the fuzzed frames,
+long-lived pipeline per backend (as in the node: stamps are judged against the last accepted frame). Counted: reasons
+of the fuzzed frames,
 exceptions raised out of ``process`` or ``build_outputs`` (must be 0), ``internal_error`` results (must be 0)
 and recovery frames not refined (must be 0). Exit status 1 when any of those is non-zero.
 
@@ -40,14 +41,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--cases must be >= 1")
 
     from hypothesis import HealthCheck, Phase, given, seed, settings
-    from hypothesis import strategies as st
 
+    from msg_bridge.contract import TOPIC_DIAGNOSTICS
     from msg_bridge.types import RCLPY_TYPES, rosbags_types
     from spore_core.objects.ycbv_models import ycbv_registry
-    from tests.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
-    from msg_bridge.contract import TOPIC_DIAGNOSTICS
     from spore_core.refine.backends import make_backend
     from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs
+    from tests.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
 
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
     registry = ycbv_registry()
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     by_field: dict[str, Counter] = {}
     failures: list[dict[str, str]] = []
     counters = Counter()
-    last_ok = {n: 1_000_000_000 for n in names}  # stamp of the last frame each pipeline accepted
+    last_ok = dict.fromkeys(names, 1000000000)  # stamp of the last frame each pipeline accepted
     for n, pipe in pipes.items():  # warm-up frame (plane fit and backend imports) and the first accepted stamp
         pipe.process(*build_case(FuzzSpec(), previous_stamp_ns=last_ok[n] - 100_000_000).messages())
     t0 = time.perf_counter()
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 counters["recovery_failed"] += 1
                 failures.append({"spec": repr(spec), "detail": "recovery frame not refined"})
-        except Exception as err:  # exactly what must never happen in the node
+        except Exception as err:  # noqa: BLE001 - exactly what must never happen in the node
             counters["raised"] += 1
             failures.append({"spec": repr(spec), "detail": f"{type(err).__name__}: {err}"})
 

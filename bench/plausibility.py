@@ -29,13 +29,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
+from spore_core.assessment.plausibility import evaluate_poses  # noqa: E402
+from spore_core.assessment.scoring import observe, score_candidates  # noqa: E402
 from spore_core.geometry import axis_angle_to_matrix  # noqa: E402
+from spore_core.objects.ycbv_models import ycbv_registry  # noqa: E402
 from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
 from spore_core.scene.plane import fit_plane, plane_from_param  # noqa: E402
-from spore_core.assessment.plausibility import evaluate_poses  # noqa: E402
 from spore_core.synthesis.scene_gen import generate_frames  # noqa: E402
-from spore_core.assessment.scoring import observe, score_candidates  # noqa: E402
-from spore_core.objects.ycbv_models import ycbv_registry  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "plausibility.json"
 

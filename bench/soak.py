@@ -12,7 +12,8 @@ inputs older than ``sync.max_input_age_s``), and records
   lost before any callback ran) and the node's own estimate ``frames_without_depth`` (frames whose other inputs
   arrived but whose depth image never did),
 - latency (publish -> refined_poses received, per stamp) p50 / p99,
-- resident memory of the node process (plus its worker process) every few seconds, and its growth after warm-up (median of the last
+- resident memory of the node process (plus its worker process) every few seconds, and its growth after warm-up (median
+of the last
   quarter minus median of the first quarter; must stay < 50 MB).
 
 The pieces (graph environment, node process, the publishing and collecting rclpy node, bag frames as rclpy
@@ -74,7 +75,7 @@ def graph_env(domain: int, profile: Path | str | None = FASTDDS_PROFILE) -> dict
 
 def start_node(ros_args: list[str], env: dict[str, str], log_path: Path) -> tuple[subprocess.Popen, Any]:
     """``python -m spore_ros.node.refiner --ros-args <ros_args>``; (process, its log file handle)."""
-    log_fh = open(log_path, "wb")
+    log_fh = open(log_path, "wb")  # noqa: SIM115 - handed to the caller with the process
     proc = subprocess.Popen(
         [sys.executable, "-m", "spore_ros.node.refiner", "--ros-args", *ros_args],
         env=env,
@@ -350,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"{'dropped: replaced':<28}{replaced:>10}")
     print(f"{'dropped: rejected (all)':<28}{rejected:>10}   {result['rejected_by_reason']}")
-    print(f"{'in == refined + rejected':<28}{str(balanced):>10}")
+    print(f"{'in == refined + rejected':<28}{balanced!s:>10}")
     print(f"{'latency p50 / p99':<28}{result['latency_ms_p50']:>10} / {result['latency_ms_p99']} ms")
     print(f"{'RSS start / end':<28}{memory[0][1] if memory else 0:>10} / {memory[-1][1] if memory else 0} MiB")
     print(f"{'RSS growth after warm-up':<28}{growth:>10.1f} MiB (limit {MAX_GROWTH_MB:g}; peak +{peak:.1f})")

@@ -7,7 +7,8 @@ Same network, same process, same scenes, same recipe (stage 3 of docs/learned_re
 20 % exploration, half PoseCNN-like initial errors, update every 128 objects, 4 objects per gradient step, 2
 passes; one torch thread). Each path starts from the same weights and rolls out the same ``--scenes`` training
 records, updating whenever 128 objects are collected; rollout (environment + policy forward) and update
-(forward-backward + Adam) are timed apart. Paths run interleaved ``--repeats`` times; the best repeat is reported (load only slows a run), medians in the JSON.
+(forward-backward + Adam) are timed apart. Paths run interleaved ``--repeats`` times; the best repeat is reported (load
+only slows a run), medians in the JSON.
 Each batched path also runs with every ``--update-states`` k > 0 (``TrainArgs.update_states``: k random states of
 each object's 10 in its gradient step, ``batch_objects`` raised to 4 x 10 / k so that a step holds as many states).
 ``--profile`` adds the cProfile split of the one-scene path. Writes bench/results/train_throughput.json.
@@ -177,11 +178,13 @@ def main() -> None:
             }
         )
     print(
-        f"network widths {a.widths} heads {a.head_hidden}, {a.n_points} points, {sum(p.numel() for p in policy0.parameters())} "
+        f"network widths {a.widths} heads {a.head_hidden}, {a.n_points} points, "
+        f"{sum(p.numel() for p in policy0.parameters())} "
         f"parameters; {a.scenes} scenes per path, best of {a.repeats}; load average {min(load):.1f}-{max(load):.1f}"
     )
     print(
-        "| path | objects / min | gradient steps / min | rollout objects / min | rollout s | update s | speedup | rollout speedup |"
+        "| path | objects / min | gradient steps / min | rollout objects / min | rollout s | update s | speedup "
+        "| rollout speedup |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:

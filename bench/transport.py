@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import itertools
 import json
 import os
 import platform
@@ -168,7 +169,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
     worker_ms = float(after.get("worker_ms_mean", 0) or 0)
     period_ms = 1000.0 / cell["rate"]
     frame_ms = max(period_ms, worker_ms)
-    gaps = [(b[0] - a[0]) * 1e-6 for a, b in zip(outputs, outputs[1:])]
+    gaps = [(b[0] - a[0]) * 1e-6 for a, b in itertools.pairwise(outputs)]
     stalls = [g for g in gaps if g > 2 * frame_ms]
     share = received / raw["published"] if raw["published"] else 0.0
     p99 = soak.percentile(lat, 99)
@@ -260,7 +261,7 @@ def row(r: dict[str, Any]) -> str:
     return (
         f"{r['setup']:<24}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
         f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
-        f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{str(r['max_gap_ms']):>8}  {marks}"
+        f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{r['max_gap_ms']!s:>8}  {marks}"
     )
 
 

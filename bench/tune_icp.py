@@ -11,7 +11,8 @@ setting, so it is fixed by default) on frames generated with a seed different fr
 every setting: a schedule splits it across its stages. Picks the setting with the best ADD AUC, writes it with the
 sweep table to ``--out`` (its ``per_estimator`` section holds the best single-threshold setting of each estimator,
 the paper's P2Pl-ICP row for point-to-plane) and prints the table and the ``icp`` / ``icp_p2pl`` sections to
-paste into config/backends.yaml, the file every tool and the node read. "kept init" counts the objects a setting left unrefined
+paste into config/backends.yaml, the file every tool and the node read. "kept init" counts the objects a setting left
+unrefined
 (too few observed points, or no stage found correspondences / the fit drifted off all of them).
 """
 
@@ -19,11 +20,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import sys
 import time
 from pathlib import Path
-
-import json
 
 import yaml
 
@@ -32,10 +32,10 @@ sys.path.insert(0, str(BENCH))
 import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.refine.api import RefineResult  # noqa: E402
-from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 from spore_core.icp.refiner import ESTIMATORS, IcpRefiner, IcpSettings  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
+from spore_core.objects.registry import ObjectRegistry  # noqa: E402
+from spore_core.refine.api import RefineResult  # noqa: E402
 
 DEFAULT_FRACS = (0.02, 0.05, 0.1)
 DEFAULT_SCHEDULES = "1;4,2,1;8,4,2,1"

@@ -29,9 +29,9 @@ from pathlib import Path
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
 import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
+from tune_icp import VALIDATION_SEED  # noqa: E402  (the split bench/tune_icp.py tunes the ICP baseline on)
 
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
-from tune_icp import VALIDATION_SEED  # noqa: E402  (the split bench/tune_icp.py tunes the ICP baseline on)
 
 #: setting -> (its type, backend -> the name of its field in IcpSettings / RefineParams)
 SETTINGS = {

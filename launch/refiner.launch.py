@@ -15,12 +15,12 @@ sending participant; docs/ros_interface.md has the measurements).
 import os
 from pathlib import Path
 
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
+from launch import LaunchDescription
 from msg_bridge.contract import INPUTS  # the node's input names (installed with the package)
 from spore_ros.node.startup import use_fastdds_profile  # the rule the node itself applies
 

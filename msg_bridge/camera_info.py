@@ -8,7 +8,6 @@ import numpy as np
 
 from msg_bridge.types import MsgTypes
 
-
 #: accepted focal lengths, pixels: below 1 px a pixel spans more than 53 degrees; 1e7 px is a 1920-pixel-wide
 #: image with a 0.01 degree field of view. Outside, back-projected points reach 1e9 m and more (Open3D refuses them)
 MIN_FOCAL_PX = 1.0

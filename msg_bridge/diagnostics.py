@@ -8,8 +8,9 @@ Key names are stable (tools parse them): ``object_id``, ``name``, ``plausibility
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from msg_bridge.types import MsgTypes, byte_value
 

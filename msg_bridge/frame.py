@@ -142,8 +142,7 @@ def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
         if other and depth_frame and other != depth_frame:
             raise FrameError(
                 "frame_mismatch",
-                f"{what} frame_id {repr(bounded(other, 64))} differs from the depth "
-                f"image's {repr(bounded(depth_frame, 64))}",
+                f"{what} frame_id {bounded(other, 64)!r} differs from the depth image's {bounded(depth_frame, 64)!r}",
             )
 
 

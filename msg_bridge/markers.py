@@ -12,10 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from spore_core.geometry import axis_angle_to_matrix, make_pose
-
 from msg_bridge.poses import matrix_to_pose
 from msg_bridge.types import MsgTypes
+from spore_core.geometry import axis_angle_to_matrix, make_pose
 
 #: plausibility status -> RGBA in [0, 1]
 PLAUSIBILITY_COLORS: dict[str, tuple[float, float, float, float]] = {

@@ -11,9 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
-
 from msg_bridge.types import MsgTypes
+from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 
 QUAT_NORM_TOL = 1e-3
 

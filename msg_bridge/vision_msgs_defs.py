@@ -154,4 +154,4 @@ def _same(have: Any, want: Any) -> bool:
 def _plain(node: Any) -> Any:
     if isinstance(node, (list, tuple)):
         return tuple(_plain(n) for n in node)
-    return int(node) if hasattr(node, "value") and isinstance(getattr(node, "value"), int) else node
+    return int(node) if hasattr(node, "value") and isinstance(node.value, int) else node

@@ -20,8 +20,8 @@ All distances are metres, projected distances pixels; all summaries are percent.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -196,7 +196,7 @@ class PoseErrors:
     image_widths: np.ndarray | None = None
 
     @staticmethod
-    def concatenate(parts: Sequence["PoseErrors"]) -> "PoseErrors":
+    def concatenate(parts: Sequence[PoseErrors]) -> PoseErrors:
         """Join errors of several frames into one set (MSSD / MSPD only when every part has them)."""
         if not parts:
             empty = np.zeros(0)

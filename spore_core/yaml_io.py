@@ -11,8 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from spore_core.text import short_repr
-
 #: Largest YAML file read (bytes). The project's files are a few KB (config/refiner.yaml 1.5 KB, backends.yaml
 #: 1.5 KB; an object registry is ~100 B per object, so 1000 objects are 100 KB): 1 MiB leaves a factor of 10
 #: and keeps the parsed document (PyYAML: ~100 x the text in nodes and events at worst) far below 1 GB.

@@ -9,9 +9,10 @@ The table is the single source of truth: :func:`declare` turns it into ROS param
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from msg_bridge import contract
 from msg_bridge.outputs import MARKER_MODES

@@ -26,7 +26,6 @@ import logging
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, fields, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,7 +44,7 @@ from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK
 from msg_bridge.types import MsgTypes
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.api import FrameError, RefineResult, Refiner
+from spore_core.refine.api import FrameError, Refiner, RefineResult
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
 from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
 from spore_core.tracking import LOST, TRACK_STATES, Tracker, TrackingParams

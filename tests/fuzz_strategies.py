@@ -213,7 +213,7 @@ def _intrinsics(h: int, w: int) -> np.ndarray:
 def _scene(spec: FuzzSpec, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float64 depth in metres and int64 labels following ``spec.depth_fill`` / ``spec.mask_kind``."""
     h, w = spec.height, spec.width
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    v, _u = np.mgrid[0:h, 0:w].astype(np.float64)
     depth = 0.9 + 0.3 * (v / max(h - 1, 1))  # a table seen from above at an angle
     labels = np.zeros((h, w), dtype=np.int64)
     ids = list(spec.ids)

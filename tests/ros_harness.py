@@ -17,8 +17,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -130,7 +131,7 @@ class RefinerProcess:
         cwd: Path = ROOT,
     ) -> None:
         self.log_path = log_path
-        self._log = open(log_path, "wb")
+        self._log = open(log_path, "wb")  # noqa: SIM115 - closed by stop()
         argv = (cmd or [sys.executable, "-m", "spore_ros.node.refiner"]) + (
             ["--ros-args", *ros_args] if ros_args else []
         )

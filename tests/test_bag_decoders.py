@@ -5,7 +5,6 @@ values. Bags: ``spore make-bag``, ``spore convert ycbv`` / ``bop``, ``spore repl
 
 from __future__ import annotations
 
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -13,13 +12,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from test_convert import _ycbv_folder, frames, registry  # noqa: F401  (fixtures reused, not duplicated)
 
 from msg_bridge import contract
 from msg_bridge.diagnostics import diagnostics_to_dicts
 from spore_core.datasets.bop_io import write_bop_scene
 from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, read_frames
 from spore_ros.tools.cli import main
-from test_convert import _ycbv_folder, frames, registry  # noqa: F401  (fixtures reused, not duplicated)
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 INPUT_TOPICS = {BAG_TOPICS[r] for r in (*contract.INPUTS, contract.GROUND_TRUTH)} | {contract.TF_STATIC}
@@ -84,7 +83,7 @@ def _stamp(header: Any) -> int:
 
 def _check_inputs(path: Path, decoded: dict[str, list[tuple[Any, Any]]]) -> None:
     """The input topics hold one message per frame, stamped as :func:`read_frames` groups them."""
-    assert INPUT_TOPICS <= set(decoded), f"{path.name}: topics {sorted(decoded)}"
+    assert set(decoded) >= INPUT_TOPICS, f"{path.name}: topics {sorted(decoded)}"
     stamps = [bf.stamp_ns for bf in read_frames(path)]
     for role in (*contract.INPUTS, contract.GROUND_TRUTH):
         assert [_stamp(m.header) for m, _ in decoded[BAG_TOPICS[role]]] == stamps, role

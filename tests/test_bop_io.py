@@ -15,6 +15,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from test_ycbv_io import imprecise
 
 from spore_core.datasets.bop_io import (
     BopFormatError,
@@ -31,7 +32,6 @@ from spore_core.geometry import euler_xyz_to_matrix, make_pose, project_to_so3
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.synthesis.scene_gen import generate_scene_frames
 from spore_ros.tools.cli import main as spore_main
-from test_ycbv_io import imprecise
 
 
 @pytest.fixture(scope="module")

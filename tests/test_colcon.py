@@ -15,7 +15,6 @@ import pytest
 import rclpy
 import yaml
 from rclpy.parameter_client import AsyncParameterClient
-
 from ros_harness import NODE_NAME, ROOT, Harness, RefinerProcess, pick_domain_id, ros_env
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

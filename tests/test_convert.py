@@ -11,10 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_ycbv_io import imprecise, orthonormality_error
 
 from spore_core.datasets.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
-from spore_core.frame import CLUTTER_LABEL_BASE, Frame
 from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
+from spore_core.frame import CLUTTER_LABEL_BASE, Frame
 from spore_core.geometry import matrix_to_quaternion, project_to_so3, quaternion_to_matrix
 from spore_ros.tools.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
 from spore_ros.tools.cli import main
@@ -27,7 +28,6 @@ from spore_ros.tools.convert import (
     convert_ycbv,
     perturbed_init,
 )
-from test_ycbv_io import imprecise, orthonormality_error
 
 ATOL = 1e-9
 

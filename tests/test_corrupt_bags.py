@@ -123,7 +123,7 @@ def test_schema_that_does_not_match_the_data_is_a_corrupt_bag(tmp_path, capsys, 
         w.add_message(cid, poses.log_time_ns, data[: len(data) // 3], poses.log_time_ns)
         w.finish()
     out = tmp_path / "out.mcap"
-    rc, text, err = _replay(bad, out, capsys)
+    rc, _text, err = _replay(bad, out, capsys)
     assert rc == 1 and "corrupt" in err and str(bad) in err, err
     _assert_output_readable(out, 0)
 

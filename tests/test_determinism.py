@@ -4,7 +4,8 @@ The two replays run as separate processes with different hash seeds and thread c
 varies between runs (dict order of hashed keys, thread scheduling in BLAS / torch reductions) can leak into
 the poses. Parametrised over the backends available at collection time: icp always, spore_icp (the policy and
 both ICPs) once its weights ship (a separate test insists on them as soon as the learned backend module exists).
-With a YCB-Video models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag is the same
+With a YCB-Video models folder of points.xyz only, whose meshes each replay reconstructs itself, the whole output bag
+is the same
 but for the timings on /diagnostics.
 """
 
@@ -17,9 +18,9 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from test_model_io import write_points_only_models
 
 from spore_ros.tools.bag_io import OUTPUT_TOPICS, iter_messages
-from test_model_io import write_points_only_models
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO_BAG = ROOT / "bags" / "demo.mcap"

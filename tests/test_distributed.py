@@ -21,8 +21,16 @@ import pytest
 from spore_core.distributed import RayTarget, map_units
 from spore_ros.tools.cli import main
 from spore_ros.tools.convert import _bop_scene_dirs, _load_bop_frame, convert_bop
-from spore_ros.tools.evaluation import EvalJob, EvalRun, MethodRecord, evaluate_bag, evaluate_bags, merge_bag_records
-from spore_ros.tools.evaluation import report, without_timings
+from spore_ros.tools.evaluation import (
+    EvalJob,
+    EvalRun,
+    MethodRecord,
+    evaluate_bag,
+    evaluate_bags,
+    merge_bag_records,
+    report,
+    without_timings,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY_ENV = {"RAY_DISABLE_USAGE_STATS": "1", "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}

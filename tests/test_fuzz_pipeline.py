@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
-from fuzz_strategies import BAD_VALUES, FuzzSpec, build_case, fuzz_specs, valid_specs
-from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from spore_core.refine.backends import make_backend
 from spore_core.refine.frame_refine import FLAG_TINY_MASK, POSE_GRID
 from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs

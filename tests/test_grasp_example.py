@@ -14,13 +14,13 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
+from ros_harness import ROOT, bag_frames, pick_domain_id, ros_env
 
 from msg_bridge.types import RCLPY_TYPES
-from ros_harness import ROOT, bag_frames, pick_domain_id, ros_env
 from spore_core.objects.ycbv_models import ycbv_registry
 from spore_core.refine.backends import make_backend
-from spore_ros.pipeline import RefinePipeline
 from spore_ros.node.qos import make_qos
+from spore_ros.pipeline import RefinePipeline
 
 spec = importlib.util.spec_from_file_location("grasp_target", ROOT / "examples" / "grasp_target.py")
 grasp = importlib.util.module_from_spec(spec)

@@ -328,10 +328,10 @@ def test_the_hypothesis_scenes_share_the_observation_and_give_the_poses_of_separ
     """spore_icp with 3 hypotheses on a generated frame: the observed normals and the table plane are computed
     once for the 3 scenes (not 3 times), no scene evaluates plausibility, and every chosen pose is bit for bit the
     pose the backend gives for that hypothesis set called on its own, with the score it returned for it."""
-    import spore_core.agent.refiner as agent
-    import spore_core.scene.plane as plane_mod
     from dataclasses import replace
 
+    import spore_core.agent.refiner as agent
+    import spore_core.scene.plane as plane_mod
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.refine.backends import make_backend
     from spore_core.synthesis.scene_gen import generate_frames
@@ -366,8 +366,8 @@ def test_the_hypothesis_scenes_share_the_observation_and_give_the_poses_of_separ
 
 
 def test_a_remembering_frame_makes_a_value_once_per_key_and_again_for_new_arrays() -> None:
-    from spore_core.synthesis.scene_gen import generate_frames
     from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
 
     frame = generate_frames(ycbv_registry(), 1, 5, n_objects=(2, 2))[0]
     made = []

@@ -2,23 +2,22 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-import trimesh
-
-from spore_core.frame import YCBV_K, Frame
-from spore_core.geometry import axis_angle_to_matrix, make_pose
-import open3d as o3d
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 import pickle
 from pathlib import Path
 
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from spore_core.frame import YCBV_K, Frame
+from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.icp.refiner import OPEN3D_THREADS, IcpRefiner, IcpSettings
-from spore_core.refine.backends import BackendError, load_backend_settings, make_backend
 from spore_core.metrics import pose_errors
 from spore_core.objects.registry import ObjectRegistry, make_object_model
+from spore_core.refine.backends import BackendError, load_backend_settings, make_backend
 from spore_core.scene.render import render_scene
 
 SIZE = (240, 320)

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose, rotation_angle, transform_points
-from spore_core.synthesis.init_error import perturb_about_centroid, sample_init_poses
 from spore_core.objects.registry import make_object_model
+from spore_core.synthesis.init_error import perturb_about_centroid, sample_init_poses
 
 # Off-centre meshes, so that rotating about the origin and about the centroid differ.
 BOX = make_object_model(

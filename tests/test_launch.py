@@ -17,9 +17,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from ros_harness import ROOT, RefinerProcess, pick_domain_id, ros_env
 
 from msg_bridge.contract import INPUTS
-from ros_harness import ROOT, RefinerProcess, pick_domain_id, ros_env
 
 LAUNCH_FILE = ROOT / "launch" / "refiner.launch.py"
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")

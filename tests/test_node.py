@@ -14,8 +14,6 @@ import time
 import numpy as np
 import pytest
 import yaml
-
-from msg_bridge.poses import pose_array_to_matrices
 from ros_harness import (
     NODE_NAME,
     ROOT,
@@ -31,6 +29,8 @@ from ros_harness import (
     set_stamp,
     stamp_ns,
 )
+
+from msg_bridge.poses import pose_array_to_matrices
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
 from spore_ros.params import PARAM_SPECS, params_from_values
@@ -96,7 +96,7 @@ def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
         t = now_ns()
         publish(t)
         try:
-            harness.wait(lambda: harness.poses_at(t), min(every_s, max(0.1, deadline - time.monotonic())), what)
+            harness.wait(lambda t=t: harness.poses_at(t), min(every_s, max(0.1, deadline - time.monotonic())), what)
             return t
         except AssertionError:
             if time.monotonic() >= deadline:
@@ -104,7 +104,7 @@ def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
 
 
 def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
-    harness, proc = ros
+    harness, _proc = ros
     registry = ycbv_registry()
     # a first frame until one comes back (a best-effort sample sent before the node's subscriptions matched is
     # lost), stamped anew each time but before the bag's, which then follow in order, each sent once
@@ -113,7 +113,9 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
         t = frames[0].stamp_ns - 10_000_000_000 + k * 100_000_000
         harness.publish(set_stamp(frame_msgs(frames[0]), t))
         try:
-            harness.wait(lambda: harness.poses_at(t), min(5.0, max(0.1, deadline - time.monotonic())), "a first frame")
+            harness.wait(
+                lambda t=t: harness.poses_at(t), min(5.0, max(0.1, deadline - time.monotonic())), "a first frame"
+            )
             break
         except AssertionError:
             if time.monotonic() >= deadline:
@@ -124,10 +126,10 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
     for bf in frames:
         msgs = frame_msgs(bf)
         harness.publish(msgs)  # the bag's own stamps
-        out = harness.wait(lambda: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, f"frame {bf.stamp_ns}")
+        out = harness.wait(lambda bf=bf: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, f"frame {bf.stamp_ns}")
         assert out.header.frame_id == msgs["initial_poses"].header.frame_id
         assert len(out.poses) == len(msgs["initial_poses"].poses)
-        diag = harness.wait(lambda: harness.frame_diagnostics(bf.stamp_ns), 10, "per-frame diagnostics")
+        diag = harness.wait(lambda bf=bf: harness.frame_diagnostics(bf.stamp_ns), 10, "per-frame diagnostics")
         objects = [s for s in diag if s["name"] != NODE_NAME]
         ids = [int(i) for i in np.unique(_mask_ids(msgs)) if i != 0]
         assert [int(s["values"]["object_id"]) for s in objects] == ids  # one status per object, mask-id order
@@ -459,9 +461,9 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
 
 def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     harness, proc = ros
-    from spore_ros.node.qos import make_qos
-
     from sensor_msgs.msg import CameraInfo
+
+    from spore_ros.node.qos import make_qos
 
     # a best-effort publisher cannot serve a reliable subscription (the fixture's camera_info: the default,
     # best effort, accepts both)

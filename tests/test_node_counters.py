@@ -15,9 +15,9 @@ from spore_ros.node.counters import (
     LATENCY_WINDOW_S,
     MAX_DETAIL_CHARS,
     NodeCounters,
+    WorkerTotals,
     bounded,
     depth_rejection,
-    WorkerTotals,
     merge_node_values,
     percentile,
 )

@@ -10,11 +10,11 @@ import itertools
 
 import numpy as np
 import pytest
+from ros_harness import bag_frames, frame_msgs, refiner_session, set_stamp
 
 from msg_bridge.frame import mask_ids
 from msg_bridge.images import image_to_labels
 from msg_bridge.poses import pose_array_to_matrices
-from ros_harness import bag_frames, frame_msgs, refiner_session, set_stamp
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -70,7 +70,9 @@ def test_depth_only_frames_are_tracked_from_the_last_poses(tracking_node):
     assert set(_states(harness, stamps[0]).values()) == {"reinitialised"}
     for stamp in stamps[1:]:  # what a driver sends between detections: depth and camera_info only
         harness.publish(set_stamp(frame_msgs(bf), stamp), roles=("depth", "camera_info"))
-        tracked = harness.wait(lambda: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"tracked poses at {stamp}")
+        tracked = harness.wait(
+            lambda stamp=stamp: harness.poses_at(stamp), RESULT_TIMEOUT_S, f"tracked poses at {stamp}"
+        )
         assert len(tracked.poses) == n and tracked.header.frame_id == first.header.frame_id
         statuses = _object_statuses(harness, stamp)
         assert len(statuses) == n and {d["values"]["track_state"] for d in statuses} <= TRACK_STATES

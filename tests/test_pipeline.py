@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_REFINED_POSES
 from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.headers import ns_to_stamp, stamp_to_ns
 from msg_bridge.images import image_to_labels, labels_to_image
@@ -18,11 +19,10 @@ from msg_bridge.poses import pose_array_to_matrices
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
 from spore_core.refine.api import RefineResult
-from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
-from msg_bridge.contract import TOPIC_DIAGNOSTICS, TOPIC_MARKERS, TOPIC_REFINED_POSES
 from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
 from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
 from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs, make_pipeline
+from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 ROSBAGS = rosbags_types()

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from spore_core.frame import YCBV_K, YCBV_SIZE
 from spore_core.geometry import axis_angle_to_matrix
@@ -30,7 +31,7 @@ def _table_scene(pitch_deg: float, height: float, cover: float, noise: float, se
     H, W = YCBV_SIZE
     labels = np.zeros((H, W), np.int64)
     # clutter: random rectangles until `cover` of the pixels are objects, each a slanted surface 3-25 cm closer
-    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    uu, _vv = np.meshgrid(np.arange(W), np.arange(H))
     obj = 1
     while (labels > 0).mean() < cover:
         h, w = rng.integers(40, 160, size=2)
@@ -69,7 +70,7 @@ def test_finds_table_with_60_percent_clutter(pitch: float, height: float, seed: 
 
 def test_clutter_without_labels_still_prefers_the_table() -> None:
     # 40 % table, 60 % clutter made of many small separate surfaces: the table is still the largest consensus
-    depth, labels, n, d = _table_scene(45.0, 0.8, cover=0.6, noise=0.002, seed=3)
+    depth, _labels, n, _d = _table_scene(45.0, 0.8, cover=0.6, noise=0.002, seed=3)
     fit = fit_plane(depth, YCBV_K, None, seed=1)
     assert _angle_deg(fit.normal, n) < 1.0
 

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.scene.plane import fit_plane, plane_from_param
-from spore_core.assessment.plausibility import evaluate_poses, sample_model_points, support_margin
-from spore_core.objects.registry import make_object_model
 from spore_core.agent.observation import scene_surface_distance
+from spore_core.assessment.plausibility import evaluate_poses, sample_model_points, support_margin
+from spore_core.geometry import axis_angle_to_matrix, make_pose
+from spore_core.objects.registry import make_object_model
+from spore_core.scene.plane import fit_plane, plane_from_param
 from spore_core.scene.surface_distance import scene_contacts, surface_distance
 
 BOX = make_object_model(1, "box", trimesh.creation.box((0.10, 0.06, 0.04)), "box", n_points=2048)
@@ -184,8 +185,8 @@ def test_bad_input_raises() -> None:
 @pytest.fixture(scope="module")
 def settled():  # ~10 s of pybullet settling on an idle machine
     """Three generated frames of six settled YCB-V stand-ins (pybullet), with their models and true planes."""
-    from spore_core.synthesis.scene_gen import generate_frames
     from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
 
     reg = ycbv_registry()
     frames = generate_frames(reg, 3, seed=0, n_objects=(6, 6))

@@ -13,7 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from spore_core.agent.actions import N_CLASSES
-from spore_core.geometry import euler_xyz_to_matrix, make_pose
 from spore_core.agent.observation import (
     FAR_M,
     TargetClouds,
@@ -24,6 +23,7 @@ from spore_core.agent.observation import (
     target_observation,
 )
 from spore_core.agent.policy import PolicyConfig, SporePolicy, greedy_actions, load_policy, save_weights
+from spore_core.geometry import euler_xyz_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model
 
 
@@ -56,9 +56,9 @@ def test_batched_forward_equals_per_object(policy):
     """One batched pass over all objects gives each object what it would get alone."""
     src, tgt = torch.randn(4, 128, 7), torch.randn(4, 128, 7)
     with torch.no_grad():
-        lt, lr, v = policy(src, tgt)
+        lt, _lr, v = policy(src, tgt)
         for i in range(4):
-            lti, lri, vi = policy(src[i : i + 1], tgt[i : i + 1])
+            lti, _lri, vi = policy(src[i : i + 1], tgt[i : i + 1])
             torch.testing.assert_close(lt[i : i + 1], lti, rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(v[i : i + 1], vi, rtol=1e-5, atol=1e-5)
 

@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
+from test_model_io import write_points_only_models
+from test_ycbv_io import imprecise, orthonormality_error
 
 from spore_core.datasets.ycbv_io import DEPTH_SUFFIX, LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, summarize
@@ -31,8 +33,6 @@ from spore_core.objects.ycbv_models import YCBV_NAMES, ycbv_registry
 from spore_core.synthesis.scene_gen import generate_scene_frames
 from spore_ros.tools.bag_io import iter_messages, read_metadata
 from spore_ros.tools.cli import main
-from test_model_io import write_points_only_models
-from test_ycbv_io import imprecise, orthonormality_error
 
 #: object sets of the real test videos 0048 and 0049, frames per sequence
 SEQUENCES = {"0048": ([1, 6, 14, 19, 20], 3), "0049": ([3, 6, 9, 13], 2)}

@@ -12,10 +12,10 @@ from dataclasses import replace
 
 import pytest
 from rclpy.serialization import deserialize_message
+from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
 
 from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from msg_bridge.types import RCLPY_TYPES
-from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
 from spore_ros.node.worker import (
     ProcessWorker,
     ThreadWorker,

@@ -6,10 +6,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
-from scipy.spatial import ConvexHull
-from scipy.spatial.distance import pdist
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial import ConvexHull
+from scipy.spatial.distance import pdist
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.random_meshes import (
@@ -52,7 +52,7 @@ def apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def test_ids_names_classes_match_seed_facts(reg):
     expected = {int(i): n for i, n in (item.split() for item in SEED_NAMES.split(", "))}
-    assert YCBV_NAMES == expected
+    assert expected == YCBV_NAMES
     assert list(reg) == list(range(1, 22))
     for obj_id, model in reg.items():
         assert model.id == obj_id
@@ -113,7 +113,7 @@ def test_dimensions_are_plausible(reg):
         assert model.radius <= model.diameter
     can = reg[1].mesh.extents  # master chef can: about 10 cm wide, 14 cm tall
     assert can[0] == pytest.approx(0.102, abs=0.005) and can[2] == pytest.approx(0.14, abs=0.01)
-    for obj_id, model in reg.items():
+    for model in reg.values():
         x, y, z = model.mesh.extents
         if model.symmetry in ("cylinder", "rotational", "cuboid"):
             assert x == pytest.approx(y, abs=1e-9), model.name

@@ -188,7 +188,7 @@ def test_strided_scene_render_casts_each_window_grid_and_z_buffers_the_blocks(rx
     one taking its value; two objects take, per pixel, the nearer of their own strided renders."""
     R = euler_xyz_to_matrix(np.array([rx, ry, rz]))
     poses = np.stack([make_pose(R, np.array([x, y, z])), make_pose(R.T, np.array([x + 0.04, y - 0.02, z + 0.05]))])
-    H, W = YCBV_SIZE
+    _H, _W = YCBV_SIZE
     alone = []
     for model, T in zip((BOX, CYL), poses):
         full = render_scene([model], T[None], YCBV_K, YCBV_SIZE, with_normals=False)
@@ -226,7 +226,7 @@ def test_repeated_depth_cast_is_kept_read_only_and_equal_to_a_fresh_cast() -> No
     assert b is not a and not np.array_equal(a, b)
     assert rc.cast_depth(T, YCBV_K, win, YCBV_SIZE, 1) is not a
     np.testing.assert_array_equal(ObjectRaycaster(CYL).cast_depth(T, YCBV_K, win, YCBV_SIZE, 2), a)
-    for k in range(RECENT_CASTS):  # pushed out by as many other casts as are kept
+    for _ in range(RECENT_CASTS):  # pushed out by as many other casts as are kept
         T2[1, 3] += 1e-3
         rc.cast_depth(T2, YCBV_K, win, YCBV_SIZE, 2)
     c = rc.cast_depth(T, YCBV_K, win, YCBV_SIZE, 2)

@@ -9,13 +9,13 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from spore_core.synthesis.depth_noise import DepthNoiseConfig, add_depth_noise, kinect_axial_sigma
 from spore_core.frame import YCBV_K, YCBV_SIZE, backproject
 from spore_core.geometry import invert_pose, transform_points
-from spore_core.synthesis.mask_noise import MaskNoiseConfig, perturb_labels
 from spore_core.objects.registry import ObjectModel, ObjectRegistry, make_object_model
-from spore_core.synthesis.scene_gen import generate_frame, generate_frames, settle_objects
 from spore_core.objects.ycbv_models import ycbv_registry
+from spore_core.synthesis.depth_noise import DepthNoiseConfig, add_depth_noise, kinect_axial_sigma
+from spore_core.synthesis.mask_noise import MaskNoiseConfig, perturb_labels
+from spore_core.synthesis.scene_gen import generate_frame, generate_frames, settle_objects
 
 TOL_M = 0.002
 

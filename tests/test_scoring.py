@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from spore_core.assessment.scoring import observe, scene_score, score_candidates
 from spore_core.frame import YCBV_K, YCBV_SIZE, Frame
 from spore_core.geometry import axis_angle_to_matrix, make_pose
+from spore_core.objects.ycbv_models import ycbv_registry
 from spore_core.scene.observed_normals import observed_normals, smooth_depth
 from spore_core.scene.render import render_scene
-from spore_core.assessment.scoring import observe, scene_score, score_candidates
-from spore_core.objects.ycbv_models import ycbv_registry
 
 IDS = [1, 2, 5, 13, 15, 21]
 REG = ycbv_registry()

@@ -65,7 +65,8 @@ def test_replay_stops_at_the_next_frame_when_the_interrupt_itself_was_lost(tmp_p
     start, no exception ever arrives, and the replay must still exit 130 with a finished, empty output bag."""
     out = tmp_path / "out.mcap"
     code = (
-        "import sys; import spore_ros.tools.commands.replay as r; r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
+        "import sys; import spore_ros.tools.commands.replay as r; "
+        "r._interrupt_on_signals = lambda: (lambda: 'SIGTERM'); "
         "from spore_ros.tools.cli import main; sys.exit(main(sys.argv[1:]))"
     )
     proc = subprocess.run(

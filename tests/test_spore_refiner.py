@@ -8,9 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from spore_core.agent.refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
 from spore_core.metrics import auc, pose_errors
 from spore_core.refine.api import Refiner
-from spore_core.agent.refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
 
 
 @pytest.fixture(scope="module")

@@ -311,7 +311,7 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     k = list(frame.object_ids).index(obj_id)
     assert detected[k] and tracker.late_reinits == 1
     np.testing.assert_allclose(frame.init_poses[k], P[2], atol=1e-9)
-    again, detected, _ = tracker.compose(_observation(f, stamps[2] + 133_333_334))  # used once
+    _again, detected, _ = tracker.compose(_observation(f, stamps[2] + 133_333_334))  # used once
     assert not detected.any()
 
 

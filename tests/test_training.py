@@ -37,7 +37,7 @@ def test_gae_matches_its_definition(seed, gamma, lam):
     v_next = np.concatenate([v[:, 1:], np.zeros((B, 1))], axis=1)
     delta = r + gamma * v_next - v
     expected = np.array(
-        [[sum((gamma * lam) ** l * delta[b, t + l] for l in range(T - t)) for t in range(T)] for b in range(B)]
+        [[sum((gamma * lam) ** k * delta[b, t + k] for k in range(T - t)) for t in range(T)] for b in range(B)]
     )
     np.testing.assert_allclose(adv.numpy(), expected, atol=1e-9)
     np.testing.assert_allclose(ret.numpy(), expected + v, atol=1e-9)

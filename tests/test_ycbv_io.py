@@ -16,8 +16,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION
-from spore_core.frame import YCBV_K, Frame
-from spore_core.geometry import make_pose, project_to_so3, quaternion_to_matrix
 from spore_core.datasets.ycbv_io import (
     DEPTH_SUFFIX,
     LABEL_SUFFIX,
@@ -31,12 +29,14 @@ from spore_core.datasets.ycbv_io import (
     write_posecnn_result,
     write_ycbv_frame,
 )
+from spore_core.frame import YCBV_K, Frame
+from spore_core.geometry import make_pose, project_to_so3, quaternion_to_matrix
 
 
 @pytest.fixture(scope="module")
 def frames() -> list[Frame]:
-    from spore_core.synthesis.scene_gen import generate_frames
     from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
 
     return generate_frames(ycbv_registry(), 2, 11, n_objects=(2, 3))
 

@@ -42,7 +42,7 @@ class PolicyConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
+    def from_dict(cls, d: dict) -> PolicyConfig:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         for k in ("widths", "head_hidden"):
             if k in known:

@@ -27,8 +27,8 @@ from spore_core.agent.rollout import rollout
 from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUSIBILITY_POINTS
 from spore_core.frame import Frame, PrefetchedNormals, grow_window, mask_window
 from spore_core.geometry import rotation_angle
-from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
+from spore_core.refine.api import RefineResult
 
 #: the shipped checkpoint (safetensors + ``.json`` sidecar with its config)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "spore_default.safetensors"
@@ -61,7 +61,8 @@ class RefineParams:
             solution: 1024 points cast at every 2nd pixel (still denser than the 2.5 mm voxels) keep the bench's
             ADD AUC (93.3 against 93.4 for every pixel and 4096 points; 512 points gave 92.7) at half the work.
         polish_voxel_m: voxel size (metres) thinning the polish's observed target and visible source. 4 mm
-            instead of the ICP baseline's 2.5 mm: on the validation split (``bench/tune_polish.py --setting voxel``, seed 7) the polish
+            instead of the ICP baseline's 2.5 mm: on the validation split (``bench/tune_polish.py --setting voxel``,
+            seed 7) the polish
             is as accurate with 4 or 5 mm (ADD AUC 94.6 / 94.7 against 94.5) at 0.65 / 0.55 of the CPU time,
             while the baseline, which starts farther off, loses 1.2 AUC at 4 mm; the smaller of the two is taken.
         polish_outlier_nb: neighbours of the statistical outlier removal of the polish's observed target (0 = none).

@@ -13,8 +13,8 @@ What differs between the callers is passed in: how actions are chosen (decoded, 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 

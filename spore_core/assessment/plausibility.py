@@ -15,16 +15,16 @@ Without a plausible supporting plane there is no gravity, so every object is "un
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Iterator, Sequence
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
 from spore_core.frame import Frame
-from spore_core.scene.plane import PlaneFit, as_plane_fit, fit_plane, plane_basis
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.scene.clutter import ClutterSurface, clutter_surface
+from spore_core.scene.plane import PlaneFit, as_plane_fit, fit_plane, plane_basis
 from spore_core.scene.surface_distance import DEFAULT_EPS_M, scene_contacts
 
 STATUSES = ("intersecting", "floating", "unstable", "plausible", "unknown")

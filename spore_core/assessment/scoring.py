@@ -15,21 +15,21 @@ rendering misses scores 0 on both terms.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from spore_core.frame import Frame, mask_window
-from spore_core.scene.observed_normals import observed_normals
 from spore_core.objects.registry import ObjectModel
+from spore_core.scene.observed_normals import observed_normals
 from spore_core.scene.render import project_bbox, raycaster_for, union_window
 
 TAU_D_M = 0.02
 TAU_N = 0.7
 DEFAULT_MAX_PIXELS = 1600  # per object crop after striding; keeps 10 x 6 candidates fast on a CPU
 
-__all__ = ["ObservedScene", "observe", "observed_normals", "score_candidates", "scene_score", "TAU_D_M", "TAU_N"]
+__all__ = ["TAU_D_M", "TAU_N", "ObservedScene", "observe", "observed_normals", "scene_score", "score_candidates"]
 
 
 @dataclass

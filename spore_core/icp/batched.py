@@ -21,6 +21,7 @@ bit for bit: ``tests/test_icp.py`` holds the two to a tolerance.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,7 +85,7 @@ class SceneTargets:
         if len(seg) == 0:
             return idx, d2
         bounds = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1], True])
-        for a, b in zip(bounds[:-1], bounds[1:]):
+        for a, b in itertools.pairwise(bounds):
             o = int(seg[a])
             if self.index[o] is None:
                 continue

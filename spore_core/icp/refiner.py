@@ -32,17 +32,17 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 
 from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import invert_pose, transform_points
-from spore_core.refine.api import RefineResult
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
+from spore_core.refine.api import RefineResult
 from spore_core.scene.render import project_bbox, raycaster_for
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
@@ -496,7 +496,8 @@ class IcpRefiner:
     def _sources(
         self, models: Sequence[ObjectModel], poses: np.ndarray, frame: Frame, live: np.ndarray
     ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """The visible sources of ``models`` at ``poses`` (M, 4, 4) and their normals (:attr:`IcpSettings.source_normals`);
+        """The visible sources of ``models`` at ``poses`` (M, 4, 4) and their normals
+        (:attr:`IcpSettings.source_normals`);
         empty for the objects not ``live``."""
         empty = np.zeros((0, 3))
         if self.settings.source_normals == "render":

@@ -9,17 +9,18 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import OrderedDict
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import trimesh
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
+from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 from spore_core.text import short_repr
 from spore_core.yaml_io import read_yaml
-from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 
 #: length unit name -> metres per unit
 UNITS = {"m": 1.0, "mm": 1e-3}

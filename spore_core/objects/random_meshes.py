@@ -10,8 +10,8 @@ are the training split. Meshes are loaded lazily, one at a time on first access 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 import trimesh
@@ -67,7 +67,8 @@ def load_random_mesh(name: str, diameter: float) -> trimesh.Trimesh:
     """One random mesh as a watertight volume (metres), origin at its bounding-box centre.
 
     The OBJ's parts are merged and small holes filled; a mesh that is still not a volume is replaced by its
-    convex hull (the plausibility module needs inside tests). Scaled so that its diameter (largest distance between two hull
+    convex hull (the plausibility module needs inside tests). Scaled so that its diameter (largest distance between two
+    hull
     vertices) equals ``diameter`` (m).
     """
     if not diameter > 0:

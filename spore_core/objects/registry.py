@@ -7,8 +7,8 @@ centroid, symmetry class and the discrete set of symmetry transforms.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Iterator, Mapping
 
 import numpy as np
 import trimesh

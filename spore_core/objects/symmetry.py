@@ -26,12 +26,12 @@ SYMMETRY_CLASSES = {
 
 #: YCB-Video class id -> symmetry class (seed facts: the reference code's labels)
 YCBV_SYMMETRY = {
-    **{i: "cylinder" for i in (1, 4, 6, 18)},
-    **{i: "box" for i in (2, 3, 7, 8, 9)},
-    **{i: "front_back" for i in (5, 19, 20)},
-    **{i: "cuboid" for i in (16, 21)},
+    **dict.fromkeys((1, 4, 6, 18), "cylinder"),
+    **dict.fromkeys((2, 3, 7, 8, 9), "box"),
+    **dict.fromkeys((5, 19, 20), "front_back"),
+    **dict.fromkeys((16, 21), "cuboid"),
     13: "rotational",
-    **{i: "none" for i in (10, 11, 12, 14, 15, 17)},
+    **dict.fromkeys((10, 11, 12, 14, 15, 17), "none"),
 }
 
 

@@ -15,7 +15,7 @@ every mesh a watertight volume (centre of mass and inside tests are meaningful).
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import trimesh

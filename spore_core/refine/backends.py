@@ -11,9 +11,10 @@ A key a backend does not have is an error naming the key, never silently dropped
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.api import InitRefiner, Refiner

@@ -21,7 +21,7 @@ import numpy as np
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.api import FrameError, RefineResult, Refiner
+from spore_core.refine.api import Refiner, RefineResult
 from spore_core.text import bounded
 
 log = logging.getLogger("spore_core.refine")
@@ -124,7 +124,7 @@ def _call_backend(
     failed = [""] * len(keep)
     try:
         return _backend_result(backend, frame, keep, registry), keep, failed
-    except Exception as err:  # noqa: BLE001 - a backend bug must not lose the frame
+    except Exception as err:  # a backend bug must not lose the frame
         log.exception("refiner backend %s failed on frame %d; retrying object by object", name, frame.stamp_ns)
         if keep.sum() == 1:
             failed[int(np.argmax(keep))] = bounded(
@@ -144,7 +144,7 @@ def _call_backend(
         return None, ok, failed
     try:  # the objects that work alone, together again (the scene context of a joint refinement)
         return _backend_result(backend, frame, ok, registry), ok, failed
-    except Exception as err:  # noqa: BLE001 - they fail only together: keep all of them unrefined
+    except Exception as err:  # they fail only together: keep all of them unrefined
         log.exception("refiner backend %s failed on the objects that work alone", name)
         note = bounded(
             f"backend {name} failed on the frame's objects together: {type(err).__name__}: {err}", MAX_NOTE_CHARS

@@ -35,15 +35,15 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 import numpy as np
 
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.objects.symmetry import distinct_axis_rotations, principal_axes
-from spore_core.refine.api import RefineResult, Refiner
+from spore_core.refine.api import Refiner, RefineResult
 
 #: hypotheses per object of the ``*_mh`` benchmark rows (``bench/refine.py --hypotheses``)
 DEFAULT_HYPOTHESES = 4

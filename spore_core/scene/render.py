@@ -202,7 +202,7 @@ class ObjectRaycaster:
         return depth, normals
 
 
-_CACHE: "weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster]" = weakref.WeakKeyDictionary()
+_CACHE: weakref.WeakKeyDictionary[ObjectModel, ObjectRaycaster] = weakref.WeakKeyDictionary()
 
 
 def raycaster_for(model: ObjectModel) -> ObjectRaycaster:

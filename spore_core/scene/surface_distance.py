@@ -25,8 +25,9 @@ Two implementations of this rule exist, for two different jobs (tests/test_surfa
 from __future__ import annotations
 
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -43,7 +44,7 @@ DEFAULT_CUTOFF_M = 0.1
 DEFAULT_SUPPORT_ANGLE_DEG = 20.0
 DEFAULT_EDGE_BAND_M = 0.002
 
-_TREES: "weakref.WeakKeyDictionary[ObjectModel, cKDTree]" = weakref.WeakKeyDictionary()
+_TREES: weakref.WeakKeyDictionary[ObjectModel, cKDTree] = weakref.WeakKeyDictionary()
 
 
 def _tree_for(model: ObjectModel) -> cKDTree:

@@ -33,13 +33,13 @@ import trimesh
 from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError
 from scipy.spatial.transform import Rotation
 
-from spore_core.synthesis.depth_noise import DepthNoiseConfig, add_depth_noise
 from spore_core.frame import YCBV_K, YCBV_SIZE, Frame
 from spore_core.geometry import invert_pose, make_pose
-from spore_core.synthesis.init_error import sample_init_poses
-from spore_core.synthesis.mask_noise import MaskNoiseConfig, perturb_labels
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.scene.render import render_scene
+from spore_core.synthesis.depth_noise import DepthNoiseConfig, add_depth_noise
+from spore_core.synthesis.init_error import sample_init_poses
+from spore_core.synthesis.mask_noise import MaskNoiseConfig, perturb_labels
 
 _LOG = logging.getLogger(__name__)
 
@@ -80,7 +80,7 @@ class SettledScene:
 # --------------------------------------------------------------------------- collision shapes
 
 
-_PARTS: "weakref.WeakKeyDictionary[ObjectModel, list[np.ndarray]]" = weakref.WeakKeyDictionary()
+_PARTS: weakref.WeakKeyDictionary[ObjectModel, list[np.ndarray]] = weakref.WeakKeyDictionary()
 
 
 def collision_parts(model: ObjectModel) -> list[np.ndarray]:
@@ -148,7 +148,7 @@ def _cell_hulls(mesh: trimesh.Trimesh) -> list[np.ndarray]:
     return parts
 
 
-_OBJ_FILES: "weakref.WeakKeyDictionary[ObjectModel, str]" = weakref.WeakKeyDictionary()
+_OBJ_FILES: weakref.WeakKeyDictionary[ObjectModel, str] = weakref.WeakKeyDictionary()
 _TMP: tempfile.TemporaryDirectory | None = None
 
 

@@ -148,7 +148,7 @@ def _top_z(scene: SettledScene, k: int) -> float:
 def _event_object(scene: SettledScene, visible_ids: np.ndarray) -> int:
     """Index of the object to move / remove: of the visible ones, the one reaching highest above the table (a
     flat object taken away leaves depth within a centimetre of where it lay: no depth-only signal can tell)."""
-    seen = set(int(i) for i in visible_ids)
+    seen = {int(i) for i in visible_ids}
     tops = [(_top_z(scene, i), i) for i, m in enumerate(scene.models) if int(m.id) in seen]
     return max(tops)[1] if tops else 0
 

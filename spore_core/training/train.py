@@ -18,31 +18,32 @@ the ground truth drops / stays / grows, stable +0.5 when the object is physicall
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import os
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
 from spore_core.agent.actions import decode_actions
-from spore_core.frame import Frame, backproject_pixels
-from spore_core.geometry import axis_angle_to_matrix
 from spore_core.agent.observation import (
     SceneTensors,
     TargetClouds,
     build_scene_tensors,
     observed_normal_image,
+    resample_indices,
     robust_inliers,
 )
-from spore_core.agent.observation import resample_indices
 from spore_core.agent.policy import PolicyConfig, SporePolicy, action_logits, load_policy, save_weights
 from spore_core.agent.rollout import rollout
+from spore_core.frame import Frame, backproject_pixels
+from spore_core.geometry import axis_angle_to_matrix
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 
 #: contact / intersection tolerance of the stability reward, metres (seed facts: eps = 1 cm)
@@ -125,7 +126,8 @@ class TrainArgs:
     """initial translation error, uniform up to this many model radii"""
     posecnn_init_frac: float = 0.0
     """fraction of training scenes whose initial error follows the PoseCNN-like profile of
-    spore_core.synthesis.init_error (mostly 1-3 cm / 5-15 deg) instead of the uniform one above: the uniform 75 deg draws
+    spore_core.synthesis.init_error (mostly 1-3 cm / 5-15 deg) instead of the uniform one above: the uniform 75 deg
+    draws
     alone leave few states near the goal, where the fine steps are learnt"""
     keep_min: float = 0.8
     """foreground resampling: keep a uniform 80-100 % of each object's observed pixels"""
@@ -515,7 +517,7 @@ def update(
             if n_states >= T
             else torch.stack([torch.randperm(T, generator=gen)[:n_states] for _ in idx])
         )
-        pick = lambda name: torch.stack([getattr(buffer[i], name)[s] for i, s in zip(idx, steps)])  # noqa: E731
+        pick = lambda name, idx=idx, steps=steps: torch.stack([getattr(buffer[i], name)[s] for i, s in zip(idx, steps)])  # noqa: E731
         tgt = torch.stack([buffer[i].target for i in idx])
         src = pick("sources").flatten(0, 1)  # (B*n_states, N, 7)
         tgt_feat = policy.embed(tgt).repeat_interleave(steps.shape[1], dim=0)  # the target embedded once per object
@@ -566,7 +568,7 @@ def validate(
     policy.eval()
     errs_init, errs_last = [], []
     for rec in records:
-        st, models = scene_setup(rec, registry, vargs, rng, init_profile="posecnn")
+        st, _models = scene_setup(rec, registry, vargs, rng, init_profile="posecnn")
         poses = greedy_refine(policy, st, args.iterations, args.val_decoding)
         errs_init.append(pose_errors(poses[0].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))
         errs_last.append(pose_errors(poses[-1].cpu().numpy(), rec.gt_poses, rec.object_ids, registry))
@@ -799,7 +801,7 @@ def train_args_help() -> dict[str, str]:
     tree = ast.parse(inspect.getsource(TrainArgs))
     body = tree.body[0].body
     out = {}
-    for node, nxt in zip(body, body[1:]):
+    for node, nxt in itertools.pairwise(body):
         if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
             out[node.target.id] = str(nxt.value.value)
     return out

@@ -13,7 +13,8 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, is_lifetime_value
 from msg_bridge.diagnostics import ERROR, OK, WARN, node_status

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import (
@@ -125,8 +126,8 @@ class InputWatchdog:
         self.timeout_s = float(timeout_s)
         self._clock = clock
         start = clock()
-        self._last: dict[str, float] = {t: start for t in topics}
-        self._count: dict[str, int] = {t: 0 for t in self._last}
+        self._last: dict[str, float] = dict.fromkeys(topics, start)
+        self._count: dict[str, int] = dict.fromkeys(self._last, 0)
         self._once = frozenset(once)
         self._lock = threading.Lock()
         if not self._last:

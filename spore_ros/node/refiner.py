@@ -53,7 +53,6 @@ from msg_bridge.contract import (
 from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
-
 from spore_ros import params as node_params
 from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events

@@ -14,8 +14,8 @@ the profile too (the launch file sets it for everything it starts).
 from __future__ import annotations
 
 import os
+from collections.abc import MutableMapping
 from pathlib import Path
-from typing import MutableMapping
 
 from spore_ros import params as node_params
 

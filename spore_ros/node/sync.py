@@ -44,8 +44,9 @@ import bisect
 import collections
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 #: One emitted set: the messages in input order.
 MatchedSet = tuple[Any, ...]

@@ -34,8 +34,9 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
 

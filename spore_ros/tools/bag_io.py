@@ -23,6 +23,7 @@ piecewise up to the size they declare, and frames waiting for their messages are
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import logging
 import os
@@ -124,7 +125,7 @@ class BagWriter:
             raise ValueError("BagWriter serialises with a rosbags typestore; pass rosbags_types(...)")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "wb")
+            self._fh = open(self.path, "wb")  # noqa: SIM115 - closed by close() / __exit__
         except OSError as err:
             raise BagError(f"{self.path}: cannot create bag: {err}") from err
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
@@ -212,7 +213,7 @@ def write_frames(
     types = types or rosbags_types()
     frames = list(frames)
     stamps = [int(f.stamp_ns) for f in frames]
-    if any(b <= a for a, b in zip(stamps, stamps[1:])):
+    if any(b <= a for a, b in itertools.pairwise(stamps)):
         raise ValueError(f"frame stamps must strictly increase, got {stamps}")
     with BagWriter(path, types) as bag:
         bag.add_metadata(
@@ -484,7 +485,7 @@ class _McapRecords:
 def _open_checked(path: Path):
     if not path.is_file():
         raise BagError(f"{path}: no such bag file")
-    fh = open(path, "rb")
+    fh = open(path, "rb")  # noqa: SIM115 - returned open to the reader
     if fh.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
         fh.close()
         raise BagError(f"{path}: not an MCAP file (bad magic)")
@@ -523,7 +524,7 @@ def _register_schema(types: MsgTypes, schema: Any) -> bool:
             defs.update(get_types_from_msg(body, name))
         types.typestore.register(defs)
         return True
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure to parse a schema skips that topic only
         log.warning("cannot decode type %s of a bag topic; skipping it", bounded(schema.name, 200))
         return False
 

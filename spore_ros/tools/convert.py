@@ -48,17 +48,6 @@ import numpy as np
 
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, read_bop_scene
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION, Estimates
-from spore_core.distributed import RayTarget, map_units
-from spore_core.frame import (
-    CLUTTER_LABEL_BASE,
-    CLUTTER_LABEL_MAX,
-    Frame,
-    clutter_labels,
-    is_clutter,
-    label_ids,
-)
-from spore_core.synthesis.init_error import sample_init_poses
-from spore_core.objects.registry import ObjectModel
 from spore_core.datasets.ycbv_io import (
     META_SUFFIX,
     YcbvFormatError,
@@ -68,6 +57,17 @@ from spore_core.datasets.ycbv_io import (
     read_posecnn_result,
     read_ycbv_frame,
 )
+from spore_core.distributed import RayTarget, map_units
+from spore_core.frame import (
+    CLUTTER_LABEL_BASE,
+    CLUTTER_LABEL_MAX,
+    Frame,
+    clutter_labels,
+    is_clutter,
+    label_ids,
+)
+from spore_core.objects.registry import ObjectModel
+from spore_core.synthesis.init_error import sample_init_poses
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "spore-convert/1"
@@ -214,7 +214,7 @@ def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> Non
             f"{where}: label image holds values in [{CLUTTER_LABEL_BASE}, {CLUTTER_LABEL_MAX}], "
             "reserved for clutter (objects without an initial pose)"
         )
-    posed = set(int(i) for i in frame.object_ids)
+    posed = {int(i) for i in frame.object_ids}
     in_labels = set(label_ids(frame.labels).tolist())
     if known is not None:
         unknown = sorted(i for i in posed | in_labels if i not in known)

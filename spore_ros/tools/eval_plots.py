@@ -14,13 +14,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # before pyplot: headless machines and CI have no display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from spore_core.frame import Frame  # noqa: E402
-from spore_core.geometry import transform_points  # noqa: E402
-from spore_core.metrics import AUC_MAX_THRESHOLD_M, PoseErrors, auc  # noqa: E402
-from spore_core.objects.registry import ObjectModel  # noqa: E402
+from spore_core.frame import Frame
+from spore_core.geometry import transform_points
+from spore_core.metrics import AUC_MAX_THRESHOLD_M, PoseErrors, auc
+from spore_core.objects.registry import ObjectModel
 
 METRICS = ("add", "ad", "adi")
 #: fixed colours so that a method looks the same in every plot

@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def make_frames(n_frames: int, seed: int, max_objects: int = 6) -> list:
     """Generated frames with increasing stamps, poses restricted to the ids present in each mask."""
-    from spore_core.synthesis.scene_gen import generate_frames
     from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.synthesis.scene_gen import generate_frames
 
     frames = generate_frames(ycbv_registry(), n_frames, seed, n_objects=(3, max(3, max_objects)))
     for i, f in enumerate(frames):

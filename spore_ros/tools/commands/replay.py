@@ -8,6 +8,7 @@ of the initial and the refined poses are printed (objects pooled, YCB-V AD conve
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -102,10 +103,8 @@ def _interrupt_on_signals() -> Any:
         raise KeyboardInterrupt
 
     for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
+        with contextlib.suppress(ValueError):  # not the main thread (embedded use): keep the default
             signal.signal(sig, handler)
-        except ValueError:  # not the main thread (embedded use): keep the default
-            pass
     return lambda: got[-1] if got else ""
 
 
@@ -122,8 +121,8 @@ def _replay_into(
 ) -> tuple[int, int, Any]:
     """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
-    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
     from spore_ros.pipeline import build_outputs
+    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
 
     n_frames = n_ok = 0
     failure: BagError | None = None
