@@ -48,9 +48,9 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
 from spore_core.frame import Frame  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, share_above, summarize  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
-from spore_core.refine.api import Refiner  # noqa: E402
 from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
 from spore_core.refine.hypotheses import DEFAULT_HYPOTHESES  # noqa: E402
+from spore_core.refiner_api import Refiner  # noqa: E402
 
 #: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
 DEFAULT_FRAMES = 50

@@ -35,7 +35,7 @@ from spore_core.frame import Frame  # noqa: E402
 from spore_core.icp.refiner import ESTIMATORS, IcpRefiner, IcpSettings  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
-from spore_core.refine.api import RefineResult  # noqa: E402
+from spore_core.refiner_api import RefineResult  # noqa: E402
 
 DEFAULT_FRACS = (0.02, 0.05, 0.1)
 DEFAULT_SCHEDULES = "1;4,2,1;8,4,2,1"

@@ -1,6 +1,6 @@
 """Step 1 of a frame's path: the four synchronised input messages -> a checked :class:`spore_core.frame.Frame`.
 
-Every check of the input contract is here, and each failure is one :class:`spore_core.refine.api.FrameError`
+Every check of the input contract is here, and each failure is one :class:`spore_core.refiner_api.FrameError`
 with a stable reason code (missing_*, bad_stamp, stamp_out_of_order, frame_mismatch, the image / camera-info /
 pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info` and :mod:`msg_bridge.poses`,
 size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object registry does not know are
@@ -22,7 +22,7 @@ from msg_bridge.headers import stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.poses import PoseError, pose_array_to_matrices
 from spore_core.frame import Frame, label_ids
-from spore_core.refine.api import FrameError
+from spore_core.refiner_api import FrameError
 from spore_core.text import bounded
 
 #: builtin_interfaces/Time.sec is int32: a stamp must fit it for the outputs to be stampable

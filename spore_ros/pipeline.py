@@ -44,9 +44,9 @@ from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK
 from msg_bridge.types import MsgTypes
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.api import FrameError, Refiner, RefineResult
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
 from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
+from spore_core.refiner_api import FrameError, Refiner, RefineResult
 from spore_core.tracking import LOST, TRACK_STATES, Tracker, TrackingParams
 
 log = logging.getLogger("spore_ros.pipeline")

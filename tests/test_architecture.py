@@ -1,4 +1,4 @@
-"""Architecture rules (issue 11): the layer contracts in .importlinter and the size limits.
+"""Architecture rules: the layer contracts in .importlinter and the size limits.
 
 * Layers: spore_ros > msg_bridge > spore_core; spore_core imports nothing ROS (no msg_bridge,
   spore_ros, rclpy, rosbags, mcap_ros2 or message packages); msg_bridge never imports
@@ -80,7 +80,7 @@ def test_real_tree_keeps_the_import_contracts():
         # the core reaching ROS directly, through a namespace package's submodule
         ("spore_core/geometry.py", "from rosbags.typesys import Stores", {CORE}, {BRIDGE, LAYERS}),
         # a lazy import inside a function counts too
-        ("spore_core/refine/api.py", "def _late():\n    import rclpy\n", {CORE}, {BRIDGE, LAYERS}),
+        ("spore_core/refiner_api.py", "def _late():\n    import rclpy\n", {CORE}, {BRIDGE, LAYERS}),
         # the bridge reaching up into the node layer
         ("msg_bridge/types.py", "import spore_ros.pipeline", {BRIDGE, LAYERS}, {CORE}),
         # the core reaching up into the bridge
@@ -108,10 +108,8 @@ def _size_checked_files() -> list[Path]:
     files: list[Path] = []
     for pkg in ("spore_ros", "msg_bridge", "spore_core/refine"):
         files += sorted((REPO / pkg).rglob("*.py"))
-    for name in ("refiner.py", "rollout.py"):  # rollout.py only once it exists
-        path = REPO / "spore_core" / "agent" / name
-        if path.exists():
-            files.append(path)
+    files += [REPO / "spore_core" / "agent" / "refiner.py", REPO / "spore_core" / "agent" / "rollout.py"]
+    files.append(REPO / "spore_core" / "refiner_api.py")
     return [f for f in files if "__pycache__" not in f.parts]
 
 
@@ -132,7 +130,7 @@ def test_size_rules_cover_the_refinement_path():
     files = {f.relative_to(REPO).as_posix() for f in _size_checked_files()}
     assert "spore_ros/node/refiner.py" in files
     assert "spore_core/agent/refiner.py" in files
-    assert "spore_core/refine/api.py" in files
+    assert "spore_core/refiner_api.py" in files
 
 
 def test_no_function_longer_than_the_limit():

@@ -164,7 +164,7 @@ def test_ros_masks_carry_clutter_without_poses(frame: Frame) -> None:
     from msg_bridge.frame import detection_from_messages, frame_from_messages
     from msg_bridge.poses import matrices_to_pose_array
     from msg_bridge.types import rosbags_types
-    from spore_core.refine.api import FrameError
+    from spore_core.refiner_api import FrameError
     from spore_ros.tools.bag_io import frame_messages
 
     types = rosbags_types()

@@ -21,7 +21,7 @@ from msg_bridge.headers import make_header
 from msg_bridge.poses import pose_array_to_matrices, pose_to_matrix
 from msg_bridge.types import RCLPY_TYPES, MsgTypes, rosbags_types
 from msg_bridge.vision_msgs_defs import MSG_DEFINITIONS, register, registered
-from spore_core.refine.api import RefineResult
+from spore_core.refiner_api import RefineResult
 from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs
 from spore_ros.tools.bag_io import OUTPUT_TOPICS, bag_frame_to_frame, read_frames
 from spore_ros.tools.cli import main

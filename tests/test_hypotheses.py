@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
 from spore_core.objects.registry import ObjectRegistry, make_object_model
-from spore_core.refine.api import InitRefiner
 from spore_core.refine.hypotheses import (
     HYPOTHESIS_MARGIN,
     MAX_HYPOTHESES,
@@ -22,6 +21,7 @@ from spore_core.refine.hypotheses import (
     object_alternatives,
     with_hypotheses,
 )
+from spore_core.refiner_api import InitRefiner
 from spore_core.scene.plane import plane_from_param
 
 ELL = make_object_model(

@@ -436,7 +436,7 @@ def test_msg_types_reject_unknown_fields_and_names():
 
 def test_a_detection_alone_decodes_and_its_faults_name_the_reason_and_stamp():
     from msg_bridge.frame import detection_from_messages
-    from spore_core.refine.api import FrameError
+    from spore_core.refiner_api import FrameError
 
     types = rosbags_types()
     labels = np.zeros((4, 5), np.int32)

@@ -18,9 +18,9 @@ from msg_bridge.images import image_to_labels, labels_to_image
 from msg_bridge.poses import pose_array_to_matrices
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
-from spore_core.refine.api import RefineResult
 from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
 from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
+from spore_core.refiner_api import RefineResult
 from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs, make_pipeline
 from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
 

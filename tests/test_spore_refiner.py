@@ -10,7 +10,7 @@ import pytest
 
 from spore_core.agent.refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
 from spore_core.metrics import auc, pose_errors
-from spore_core.refine.api import Refiner
+from spore_core.refiner_api import Refiner
 
 
 @pytest.fixture(scope="module")

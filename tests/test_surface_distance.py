@@ -81,7 +81,7 @@ def test_kd_tree_and_policy_kernel_agree(scene: str, dtype: torch.dtype, atol: f
 def _reference_kernel(
     query, ref_points, ref_normals, plane, centroids=None, radii=None, far_m=FAR_M, vote_band_m=VOTE_BAND_M
 ):
-    """The policy channel as one plain loop over object pairs, in the arithmetic the kernel had before issue 14
+    """The policy channel as one plain loop over object pairs, in the plain per-pair arithmetic
     (camera frame, float32, ``|x - y|^2 = |x|^2 + |y|^2 - 2 x.y`` from one matmul; voters within ``vote_band_m``
     of the nearest sample, inside by more than INSIDE_QUORUM of them). Kept here, not next to the kernel: it is
     the reference the faster kernel must reproduce, not a second code path to maintain."""

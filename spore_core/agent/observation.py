@@ -178,7 +178,7 @@ def scene_surface_distance(
     - the voting neighbours are the reference points within ``vote_band_m`` of the nearest one instead of exactly
       k = 10, so no top-k is needed (on these CPUs top-k costs ~10x the distance matrix itself).
 
-    How it is cheap (issue 14; the same arithmetic as before, so the same numbers bit for bit:
+    How it is cheap (the same numbers, bit for bit, as the plain per-pair definition:
     tests/test_surface_distance.py checks them on generated frames against a plain per-pair loop): the candidate
     query points of all pairs (those inside the obstacle's bounding sphere grown by ``far_m``) are flattened and
     grouped by obstacle, no padding; each obstacle's block is one matmul against its reference matrix and then a

@@ -28,7 +28,7 @@ from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUS
 from spore_core.frame import Frame, PrefetchedNormals, grow_window, mask_window
 from spore_core.geometry import rotation_angle
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
-from spore_core.refine.api import RefineResult
+from spore_core.refiner_api import RefineResult
 
 #: the shipped checkpoint (safetensors + ``.json`` sidecar with its config)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "spore_default.safetensors"
@@ -474,7 +474,7 @@ def _refine_models(
 
 
 class SporeRefiner:
-    """The learned refiner as a :class:`spore_core.refine.api.Refiner` backend (name "spore", or "spore_icp"
+    """The learned refiner as a :class:`spore_core.refiner_api.Refiner` backend (name "spore", or "spore_icp"
     with the ICP polish).
 
     Args:

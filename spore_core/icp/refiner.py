@@ -42,7 +42,7 @@ import open3d as o3d
 from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import invert_pose, transform_points
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
-from spore_core.refine.api import RefineResult
+from spore_core.refiner_api import RefineResult
 from spore_core.scene.render import project_bbox, raycaster_for
 
 #: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
@@ -221,7 +221,7 @@ def _knn_normals(points: np.ndarray) -> np.ndarray:
 
 
 class IcpRefiner:
-    """Per-object ICP, point-to-plane or generalized (implements :class:`spore_core.refine.api.Refiner`).
+    """Per-object ICP, point-to-plane or generalized (implements :class:`spore_core.refiner_api.Refiner`).
 
     Args:
         settings: :class:`IcpSettings` (default: the tuned ones).

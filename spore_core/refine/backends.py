@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.api import InitRefiner, Refiner
+from spore_core.refiner_api import InitRefiner, Refiner
 
 
 class BackendError(RuntimeError):

@@ -21,7 +21,7 @@ import numpy as np
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.api import Refiner, RefineResult
+from spore_core.refiner_api import Refiner, RefineResult
 from spore_core.text import bounded
 
 log = logging.getLogger("spore_core.refine")

@@ -43,7 +43,7 @@ import numpy as np
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.objects.symmetry import distinct_axis_rotations, principal_axes
-from spore_core.refine.api import Refiner, RefineResult
+from spore_core.refiner_api import Refiner, RefineResult
 
 #: hypotheses per object of the ``*_mh`` benchmark rows (``bench/refine.py --hypotheses``)
 DEFAULT_HYPOTHESES = 4
@@ -214,7 +214,7 @@ class MultiHypothesisRefiner:
             [np.ones(M, bool) if r.refined_mask is None else np.asarray(r.refined_mask, bool) for r in results]
         )  # (K, M)
         allowed = refined & refined[0]  # an object the backend left (in its own scene or at its init) keeps row 0
-        if all(r.scores is not None for r in results):  # of the poses returned (refine.api.RefineResult)
+        if all(r.scores is not None for r in results):  # of the poses returned (refiner_api.RefineResult)
             scores = np.stack([np.asarray(r.scores, dtype=np.float64).reshape(M) for r in results])
         else:
             from spore_core.assessment.scoring import score_candidates
