@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     from msg_bridge.types import RCLPY_TYPES, rosbags_types
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.refine.backends import make_backend
-    from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs
+    from spore_core.refiner_api import RejectReason
+    from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs
     from tests.fuzz_strategies import FuzzSpec, build_case, fuzz_specs, valid_specs
 
     logging.getLogger("spore_ros.pipeline").setLevel(logging.CRITICAL)  # 10k rejection warnings are the point
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             res = pipe.process(*case.messages())
             out = build_outputs(res, types)
             reason = "ok" if res.ok else str(res.reason)
-            if reason not in REASONS and reason != "ok":
+            if not (res.ok or isinstance(res.reason, RejectReason)):
                 counters["unknown_reason"] += 1
             if TOPIC_DIAGNOSTICS not in out:
                 counters["no_diagnostics"] += 1

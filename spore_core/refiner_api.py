@@ -6,6 +6,7 @@ so that a backend can be swapped by a parameter (``refiner.backend: spore | icp`
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -47,16 +48,84 @@ class RefineResult:
     hypothesis: np.ndarray | None = None
 
 
+class RejectReason(enum.StrEnum):
+    """Why a frame was rejected: the stable code on ``/diagnostics`` (``rejected.<reason>``,
+    ``last_rejection.reason``), in the logs and in ``spore replay`` / ``eval`` outputs. The value is the code; the
+    ``description`` says what it means (docs/ros_interface.md lists them)."""
+
+    description: str
+
+    def __new__(cls, code: str, description: str) -> RejectReason:
+        member = str.__new__(cls, code)
+        member._value_ = code
+        member.description = description
+        return member
+
+    # the input checks (msg_bridge.frame), in the order a frame meets them
+    MISSING_DEPTH = "missing_depth", "no depth image message for this frame"
+    MISSING_CAMERA_INFO = (
+        "missing_camera_info",
+        "no camera_info received yet for the depth's frame_id (sync.camera_info: latest), or none within the slop "
+        "(stamp)",
+    )
+    MISSING_MASK = "missing_mask", "no mask image message for this frame"
+    MISSING_POSES = "missing_poses", "no initial_poses message for this frame"
+    BAD_STAMP = "bad_stamp", "a header stamp that is unusable: nanosec outside [0, 1e9), negative or past 2^31 s"
+    BAD_ENCODING = "bad_encoding", "unsupported image encoding"
+    BAD_DATA_LENGTH = "bad_data_length", "image data length is not step x height, or step is too small"
+    EMPTY_IMAGE = "empty_image", "an image of zero width or height"
+    TOO_MANY_PIXELS = (
+        "too_many_pixels",
+        "an image over limits.max_pixels (corrupt headers cannot make the node allocate)",
+    )
+    SIZE_MISMATCH = "size_mismatch", "depth, mask and camera_info sizes differ"
+    BAD_INTRINSICS = (
+        "bad_intrinsics",
+        "unusable K: non-finite, skew, last row not 0 0 1, fx / fy outside [1, 1e7] px, principal point outside the "
+        "image",
+    )
+    POSE_COUNT_MISMATCH = "pose_count_mismatch", "mask ids and pose count differ (the detail names both and the ids)"
+    BAD_QUATERNION = "bad_quaternion", "a quaternion of zero or non-unit norm"
+    NON_FINITE_POSE = "non_finite_pose", "NaN or inf in a position or orientation"
+    STAMP_OUT_OF_ORDER = "stamp_out_of_order", "a depth stamp not newer than the last frame used"
+    FRAME_MISMATCH = (
+        "frame_mismatch",
+        "initial_poses or camera_info carry another frame_id than the depth image (an empty one is accepted)",
+    )
+    NO_OBJECTS = "no_objects", "a mask without any object id (tracking on: nothing tracked either)"
+    TOO_MANY_OBJECTS = "too_many_objects", "more mask ids than limits.max_objects (the detail lists the first few)"
+    # the pipeline and the node
+    INTERNAL_ERROR = "internal_error", "the node failed on this frame (a bug); the next frame is processed normally"
+    STALE = "stale", "the depth image was older than sync.max_input_age_s on arrival"
+    UNSYNCHRONISED = (
+        "unsynchronised",
+        "the depth image left the synchroniser unmatched for another reason (the detail names the missing inputs)",
+    )
+    DUPLICATE_STAMP = "duplicate_stamp", "a second depth image with the same stamp replaced the first"
+    STAMP_RESET = (
+        "stamp_reset",
+        "queued when the stamps jumped back (looped replay): the synchroniser buffers were cleared",
+    )
+    REPLACED = "replaced", "a newer complete frame replaced this one while the worker was busy (keep-latest)"
+    WORKER_DIED = "worker_died", "the worker process died with this frame in it; it is respawned"
+    TIMEOUT = (
+        "timeout",
+        "the worker process was still refining this frame after refiner.frame_timeout_s: killed and respawned",
+    )
+
+
 class FrameError(ValueError):
-    """A frame that cannot be refined: ``reason`` is a stable machine-readable code (see
-    ``spore_ros.pipeline.REASONS``), the message (``detail``) names the numbers and inputs involved.
+    """A frame that cannot be refined: ``reason`` is its :class:`RejectReason`, the message (``detail``) names the
+    numbers and inputs involved.
 
     ``stamp_ns`` (depth stamp, 0 when not known yet) and ``object_ids`` (mask ids, empty when not decoded yet)
     say how far decoding got, for the rejection's report."""
 
-    def __init__(self, reason: str, detail: str, *, stamp_ns: int = 0, object_ids: np.ndarray | None = None) -> None:
+    def __init__(
+        self, reason: RejectReason, detail: str, *, stamp_ns: int = 0, object_ids: np.ndarray | None = None
+    ) -> None:
         super().__init__(detail)
-        self.reason = reason
+        self.reason = RejectReason(reason)
         self.detail = detail
         self.stamp_ns = int(stamp_ns)
         self.object_ids = np.zeros(0, dtype=np.int64) if object_ids is None else object_ids

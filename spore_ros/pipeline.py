@@ -9,12 +9,9 @@ out-of-order check, the marker cache, counters). :meth:`RefinePipeline.process` 
 becomes a :class:`PipelineResult` with ``ok=False``, a stable machine-readable ``reason`` and a human
 ``detail``; the next good frame is processed normally.
 
-Rejection reasons (stable codes, :data:`REASONS`): missing_depth, missing_camera_info, missing_mask,
-missing_poses, bad_stamp, bad_encoding, bad_data_length, empty_image, too_many_pixels, size_mismatch,
-bad_intrinsics, pose_count_mismatch, bad_quaternion, non_finite_pose, stamp_out_of_order, frame_mismatch,
-no_objects, too_many_objects, internal_error. Per-object problems (an id the registry does not know, too little
-depth, a backend failing on an object) are not rejections: those objects keep their initial pose, flagged
-(``spore_core.refine.frame_refine.FLAGS``), and the others are refined.
+Rejection reasons are the stable codes of :class:`spore_core.refiner_api.RejectReason`. Per-object problems (an
+id the registry does not know, too little depth, a backend failing on an object) are not rejections: those
+objects keep their initial pose, flagged (``spore_core.refine.frame_refine.FLAGS``), and the others are refined.
 
 No rclpy import here (nor in anything this module imports at load time).
 """
@@ -46,32 +43,10 @@ from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
 from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
-from spore_core.refiner_api import FrameError, Refiner, RefineResult
+from spore_core.refiner_api import FrameError, Refiner, RefineResult, RejectReason
 from spore_core.tracking import LOST, TRACK_STATES, Tracker, TrackingParams
 
 log = logging.getLogger("spore_ros.pipeline")
-
-REASONS = (
-    "missing_depth",
-    "missing_camera_info",
-    "missing_mask",
-    "missing_poses",
-    "bad_stamp",
-    "bad_encoding",
-    "bad_data_length",
-    "empty_image",
-    "too_many_pixels",
-    "size_mismatch",
-    "bad_intrinsics",
-    "pose_count_mismatch",
-    "bad_quaternion",
-    "non_finite_pose",
-    "stamp_out_of_order",
-    "frame_mismatch",
-    "no_objects",
-    "too_many_objects",
-    "internal_error",
-)
 
 #: decoded observations kept (tracking on) for detections that come late: 16 frames = about 1 s at 15 Hz
 RECENT_FRAMES = 16
@@ -173,7 +148,7 @@ class PipelineResult:
 
     Attributes:
         ok: True when the frame was refined (possibly with some objects passed through).
-        reason: None when ok, else one of :data:`REASONS`.
+        reason: None when ok, else its :class:`RejectReason`.
         detail: human message naming the numbers / topics involved ("" when ok and nothing to say).
         frame: the decoded :class:`Frame` (all objects), None when rejected before decoding completed.
         stamp_ns: depth header stamp in nanoseconds (0 when unknown).
@@ -291,7 +266,7 @@ class RefinePipeline:
             res.object_ids = rej.object_ids if len(rej.object_ids) else res.object_ids
         except Exception as err:  # a bug of ours must not take the node down either
             log.exception("pipeline internal error")
-            res.reason, res.detail = "internal_error", f"{type(err).__name__}: {err}"
+            res.reason, res.detail = RejectReason.INTERNAL_ERROR, f"{type(err).__name__}: {err}"
         res.timings_ms["total"] = (time.perf_counter() - t0) * 1000.0
         self._count(res)
         return res
@@ -340,7 +315,9 @@ class RefinePipeline:
                 )
             if len(frame.object_ids) == 0:
                 raise FrameError(
-                    "no_objects", "tracking: no initial poses yet and nothing tracked", stamp_ns=frame.stamp_ns
+                    RejectReason.NO_OBJECTS,
+                    "tracking: no initial poses yet and nothing tracked",
+                    stamp_ns=frame.stamp_ns,
                 )
             backend = self.refiner if detected.any() else self.tracking_refiner
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids

@@ -20,7 +20,8 @@ from msg_bridge.diagnostics import ERROR, diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.refine.backends import make_backend
 from spore_core.refine.frame_refine import FLAG_TINY_MASK, POSE_GRID
-from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs
+from spore_core.refiner_api import RejectReason
+from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs
 
 FIRST_NS = 1_000_000_000
 LATE_NS = 10**12  # later than any stamp a fuzzed case can carry: the recovery frame is never out of order
@@ -49,7 +50,7 @@ def _types(spec: FuzzSpec):
 
 def _check_result(pipe: RefinePipeline, res, spec: FuzzSpec) -> None:
     """A result is ok with usable poses, or a specific reason; the outputs build and say what happened."""
-    assert res.ok or res.reason in REASONS, (res.reason, res.detail, spec)
+    assert res.ok or isinstance(res.reason, RejectReason), (res.reason, res.detail, spec)
     assert res.reason != "internal_error", (res.detail, spec)
     out = build_outputs(res, _types(spec))
     assert TOPIC_DIAGNOSTICS in out, spec  # every frame leaves a trace, refined or not

@@ -20,8 +20,8 @@ from msg_bridge.types import RCLPY_TYPES, rosbags_types
 from spore_core.metrics import add
 from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
 from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
-from spore_core.refiner_api import RefineResult
-from spore_ros.pipeline import REASONS, PipelineParams, RefinePipeline, build_outputs, make_pipeline
+from spore_core.refiner_api import RefineResult, RejectReason
+from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs, make_pipeline
 from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
@@ -237,7 +237,7 @@ def test_bad_input_is_rejected_and_the_next_frame_refined(registry, bag_frames, 
     good = msgs_of(bag_frames[0])
     res = pipe.process(*mangle(msgs_of(bag_frames[0])))
     assert not res.ok and res.reason == reason, (res.reason, res.detail)
-    assert reason in REASONS and needle in res.detail, res.detail
+    assert isinstance(res.reason, RejectReason) and needle in res.detail, res.detail
     assert pipe.refiner.calls == []
     if res.header is not None:
         out = build_outputs(res, ROSBAGS)
@@ -414,7 +414,7 @@ def test_fuzzed_images_never_raise(registry, bag_frames, field, which, value):
     elif isinstance(value, int):
         setattr(target, field, value if field != "is_bigendian" else value % 2)
     res = pipe.process(*msgs)
-    assert res.ok or res.reason in REASONS
+    assert res.ok or isinstance(res.reason, RejectReason)
     assert pipe.process(*msgs_of(bag_frames[1])).ok
 
 
