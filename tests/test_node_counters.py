@@ -10,6 +10,7 @@ import pytest
 from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS
 from msg_bridge.diagnostics import ERROR, OK, WARN, diagnostics_to_dicts, node_status
 from msg_bridge.types import rosbags_types
+from spore_ros.node.approx_sync import SyncStats
 from spore_ros.node.counters import (
     LAST_REJECTION_TTL_S,
     LATENCY_WINDOW_S,
@@ -21,7 +22,6 @@ from spore_ros.node.counters import (
     merge_node_values,
     percentile,
 )
-from spore_ros.node.sync import SyncStats
 
 NAMES = tuple(INPUTS)
 

@@ -10,14 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_ros.node.sync import (
-    ApproximateTimeSync,
-    KeepLatestWorker,
-    LatestPerKey,
-    StaticInputSync,
-    describe_stats,
-    stamp_to_ns,
-)
+from spore_ros.node.approx_sync import ApproximateTimeSync, describe_stats, stamp_to_ns
+from spore_ros.node.keep_latest import KeepLatestWorker
+from spore_ros.node.static_sync import LatestPerKey, StaticInputSync
 
 # Each case: (name, n_inputs, queue_size, slop_ns, reset_backwards_ns, arrivals, expected sets, expected stats).
 # An arrival is (input, stamp) or (input, stamp, tag); a message is its (input, stamp, tag) tuple, so an emitted

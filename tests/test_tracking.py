@@ -542,7 +542,8 @@ def test_replay_of_the_sequence_bag_with_tracking_reports_every_frame(tmp_path):
 
 # ------------------------------------------------------------------------------------------ node wiring
 def test_sync_releases_a_depth_frame_nothing_matched_and_refuses_its_late_detection():
-    from spore_ros.node.sync import ApproximateTimeSync, StaticInputSync
+    from spore_ros.node.approx_sync import ApproximateTimeSync
+    from spore_ros.node.static_sync import StaticInputSync
 
     got, lost = [], []
     sync = ApproximateTimeSync(
@@ -566,7 +567,8 @@ def test_sync_releases_a_depth_frame_nothing_matched_and_refuses_its_late_detect
 
 def test_sync_releases_a_waiting_depth_frame_by_its_arrival_time_without_a_newer_one():
     """A paused or ended stream: nothing newer arrives, yet the last depth frame leaves after the wait."""
-    from spore_ros.node.sync import ApproximateTimeSync, StaticInputSync
+    from spore_ros.node.approx_sync import ApproximateTimeSync
+    from spore_ros.node.static_sync import StaticInputSync
 
     now = [0.0]
     got = []
@@ -638,7 +640,7 @@ def test_the_tracking_backend_takes_the_tracking_iterations(registry):
 def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_reported():
     from types import SimpleNamespace
 
-    from spore_ros.node.sync import LateDetections
+    from spore_ros.node.late_detections import LateDetections
 
     def msg(name: str, stamp: int):
         return SimpleNamespace(name=name, header=SimpleNamespace(stamp=SimpleNamespace(sec=0, nanosec=stamp)))

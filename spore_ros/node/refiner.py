@@ -3,8 +3,10 @@ per-object diagnostics and markers out (topics and types: :mod:`msg_bridge.contr
 
 The node holds no pose math and no message conversion: it wires rclpy to a refinement worker through
 
-- :func:`spore_ros.node.sync.make_input_sync` (matching by stamp, camera_info the latest per frame_id, resets),
-- :class:`spore_ros.node.sync.KeepLatestWorker` (refinement off the executor thread, one pending frame),
+- :func:`spore_ros.node.static_sync.make_input_sync` (matching by stamp, camera_info the latest per frame_id,
+  resets; :mod:`spore_ros.node.approx_sync`), :class:`spore_ros.node.late_detections.LateDetections` (tracking:
+  masks and initial_poses after their frame),
+- :class:`spore_ros.node.keep_latest.KeepLatestWorker` (refinement off the executor thread, one pending frame),
 - :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default, runs the pipeline in a spawned
   worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead
   worker is logged, its frame rejected as ``worker_died``, and the worker respawned. ``thread`` runs it here),
@@ -54,10 +56,13 @@ from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
 from spore_ros import params as node_params
+from spore_ros.node.approx_sync import stamp_to_ns
 from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
+from spore_ros.node.keep_latest import KeepLatestWorker
+from spore_ros.node.late_detections import LateDetections
 from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
 from spore_ros.node.startup import use_fastdds_profile, with_default_params
-from spore_ros.node.sync import KeepLatestWorker, LateDetections, make_input_sync, stamp_to_ns
+from spore_ros.node.static_sync import make_input_sync
 from spore_ros.node.worker import WorkerDied, WorkerReply, WorkerStopped, WorkerTimeout, make_worker
 
 
