@@ -1,14 +1,14 @@
 """Step 1 of a frame's path: the four synchronised input messages -> a checked :class:`spore_core.frame.Frame`.
 
 Every check of the input contract is here, and each failure is one :class:`spore_core.refiner_api.FrameError`
-with a stable reason code (missing_*, bad_stamp, stamp_out_of_order, frame_mismatch, the image / camera-info /
-pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info` and :mod:`msg_bridge.poses`,
-size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object registry does not know are
-not a rejection: the refinement passes those objects through, flagged. Mask values in the clutter range
-(:data:`spore_core.frame.CLUTTER_LABEL_BASE` to ``CLUTTER_LABEL_MAX``, 32768..65535) are observed clutter,
-objects without an initial pose: they take no pose, are not object ids and count against no limit. Every
-message text derived from the input is bounded (:func:`ids_text`). Messages are read by attribute only: rclpy,
-``rosbags`` and ``mcap_ros2`` messages alike.
+with a stable :class:`spore_core.refiner_api.RejectReason` (missing_*, bad_stamp, stamp_out_of_order,
+frame_mismatch, the image / camera-info / pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info`
+and :mod:`msg_bridge.poses`, size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object
+registry does not know are not a rejection: the refinement passes those objects through, flagged. Mask values in
+the clutter range (:data:`spore_core.frame.CLUTTER_LABEL_BASE` to ``CLUTTER_LABEL_MAX``, 32768..65535) are
+observed clutter, objects without an initial pose: they take no pose, are not object ids and count against no
+limit. Every message text derived from the input is bounded (:func:`ids_text`). Messages are read by attribute
+only: rclpy, ``rosbags`` and ``mcap_ros2`` messages alike.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from msg_bridge.headers import stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.poses import PoseError, pose_array_to_matrices
 from spore_core.frame import Frame, label_ids
-from spore_core.refiner_api import FrameError
+from spore_core.refiner_api import FrameError, RejectReason
 from spore_core.text import bounded
 
 #: builtin_interfaces/Time.sec is int32: a stamp must fit it for the outputs to be stampable
@@ -54,18 +54,18 @@ def checked_stamp_ns(header: Any, what: str) -> int:
     try:
         ns = stamp_to_ns(header.stamp)
     except (ValueError, TypeError, AttributeError) as err:
-        raise FrameError("bad_stamp", f"{what} header stamp is unusable: {err}") from err
+        raise FrameError(RejectReason.BAD_STAMP, f"{what} header stamp is unusable: {err}") from err
     if not 0 <= ns < MAX_STAMP_NS:
-        raise FrameError("bad_stamp", f"{what} header stamp {ns} ns is outside [0, 2^31) seconds")
+        raise FrameError(RejectReason.BAD_STAMP, f"{what} header stamp {ns} ns is outside [0, 2^31) seconds")
     return ns
 
 
 #: (reason, what) of a missing input, in the order depth, camera_info, mask, initial_poses
 _MISSING = (
-    ("missing_depth", "depth image"),
-    ("missing_camera_info", "camera info"),
-    ("missing_mask", "mask image"),
-    ("missing_poses", "initial_poses"),
+    (RejectReason.MISSING_DEPTH, "depth image"),
+    (RejectReason.MISSING_CAMERA_INFO, "camera info"),
+    (RejectReason.MISSING_MASK, "mask image"),
+    (RejectReason.MISSING_POSES, "initial_poses"),
 )
 
 
@@ -98,7 +98,7 @@ def _decode_images(
         raise FrameError(err.code, str(err)) from err
     if depth.shape != labels.shape or depth.shape != info_size:
         raise FrameError(
-            "size_mismatch",
+            RejectReason.SIZE_MISMATCH,
             f"depth is {depth.shape[1]} x {depth.shape[0]}, mask is {labels.shape[1]} x {labels.shape[0]}, "
             f"camera_info is {info_size[1]} x {info_size[0]}",
         )
@@ -116,11 +116,11 @@ mask_ids = label_ids
 def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
     """The mask ids against the object limit and the pose count."""
     if len(ids) == 0:
-        raise FrameError("no_objects", f"mask has no object ids (initial_poses has {n_poses} poses)")
+        raise FrameError(RejectReason.NO_OBJECTS, f"mask has no object ids (initial_poses has {n_poses} poses)")
     _check_object_limit(ids, max_objects)
     if n_poses != len(ids):
         raise FrameError(
-            "pose_count_mismatch",
+            RejectReason.POSE_COUNT_MISMATCH,
             f"mask has {len(ids)} object ids {ids_text(ids)} but initial_poses has {n_poses} poses",
         )
 
@@ -128,7 +128,7 @@ def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
 def _check_object_limit(ids: np.ndarray, max_objects: int) -> None:
     if len(ids) > max_objects:
         raise FrameError(
-            "too_many_objects",
+            RejectReason.TOO_MANY_OBJECTS,
             f"mask has {len(ids)} object ids {ids_text(ids)}, more than limits.max_objects {max_objects}",
         )
 
@@ -141,7 +141,7 @@ def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
         other = str(msg.header.frame_id)
         if other and depth_frame and other != depth_frame:
             raise FrameError(
-                "frame_mismatch",
+                RejectReason.FRAME_MISMATCH,
                 f"{what} frame_id {bounded(other, 64)!r} differs from the depth image's {bounded(depth_frame, 64)!r}",
             )
 
@@ -158,7 +158,8 @@ def _check_not_before(stamp_ns: int, not_before_ns: int | None) -> None:
     """FrameError ``stamp_out_of_order`` when the depth stamp is older than the last processed frame's."""
     if not_before_ns is not None and stamp_ns < not_before_ns:
         raise FrameError(
-            "stamp_out_of_order", f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns"
+            RejectReason.STAMP_OUT_OF_ORDER,
+            f"depth stamp {stamp_ns} ns is older than the last processed {not_before_ns} ns",
         )
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from msg_bridge.types import MsgTypes, uint8_buffer
 from spore_core.frame import valid_depth
+from spore_core.refiner_api import RejectReason
 
 #: default upper bound on width * height; a corrupt header must not make us allocate gigabytes
 MAX_PIXELS = 4096 * 4096
@@ -35,11 +36,11 @@ class ImageError(ValueError):
     """An image message that cannot be decoded.
 
     Attributes:
-        code: "bad_encoding" | "empty_image" | "too_many_pixels" | "bad_data_length" (data length or step
-            inconsistent with width, height and encoding).
+        code: :class:`RejectReason` bad_encoding | empty_image | too_many_pixels | bad_data_length (data
+            length or step inconsistent with width, height and encoding).
     """
 
-    def __init__(self, code: str, message: str) -> None:
+    def __init__(self, code: RejectReason, message: str) -> None:
         super().__init__(message)
         self.code = code
 
@@ -49,23 +50,27 @@ def _decode(msg: Any, encodings: dict[str, np.dtype], what: str, max_pixels: int
     encoding = str(msg.encoding)
     if encoding not in encodings:
         raise ImageError(
-            "bad_encoding", f"{what} image encoding {encoding!r} is not supported; expected one of {sorted(encodings)}"
+            RejectReason.BAD_ENCODING,
+            f"{what} image encoding {encoding!r} is not supported; expected one of {sorted(encodings)}",
         )
     dtype = encodings[encoding]
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     if h <= 0 or w <= 0:
-        raise ImageError("empty_image", f"{what} image has zero size ({w} x {h})")
+        raise ImageError(RejectReason.EMPTY_IMAGE, f"{what} image has zero size ({w} x {h})")
     if h * w > max_pixels:
-        raise ImageError("too_many_pixels", f"{what} image {w} x {h} = {h * w} pixels exceeds the limit {max_pixels}")
+        raise ImageError(
+            RejectReason.TOO_MANY_PIXELS, f"{what} image {w} x {h} = {h * w} pixels exceeds the limit {max_pixels}"
+        )
     row_bytes = w * dtype.itemsize
     if step < row_bytes:
         raise ImageError(
-            "bad_data_length", f"{what} image step {step} < width {w} x {dtype.itemsize} bytes ({encoding})"
+            RejectReason.BAD_DATA_LENGTH, f"{what} image step {step} < width {w} x {dtype.itemsize} bytes ({encoding})"
         )
     buf = uint8_buffer(msg.data)
     if buf.size != step * h:
         raise ImageError(
-            "bad_data_length", f"{what} image data has {buf.size} bytes but step {step} x height {h} = {step * h}"
+            RejectReason.BAD_DATA_LENGTH,
+            f"{what} image data has {buf.size} bytes but step {step} x height {h} = {step * h}",
         )
     rows = buf.reshape(h, step)[:, :row_bytes]
     wire = dtype.newbyteorder(">" if bool(msg.is_bigendian) else "<") if dtype.itemsize > 1 else dtype

@@ -13,6 +13,7 @@ import numpy as np
 
 from msg_bridge.types import MsgTypes
 from spore_core.geometry import make_pose, matrix_to_quaternion, quaternion_to_matrix
+from spore_core.refiner_api import RejectReason
 
 QUAT_NORM_TOL = 1e-3
 
@@ -21,11 +22,12 @@ class PoseError(ValueError):
     """A pose that cannot be used.
 
     Attributes:
-        code: "non_finite_pose" (NaN/inf position or orientation) or "bad_quaternion" (zero or non-unit norm).
+        code: :class:`RejectReason` non_finite_pose (NaN/inf position or orientation) or bad_quaternion (zero
+            or non-unit norm).
         index: index of the offending pose in the array.
     """
 
-    def __init__(self, code: str, index: int, message: str) -> None:
+    def __init__(self, code: RejectReason, index: int, message: str) -> None:
         super().__init__(message)
         self.code = code
         self.index = index
@@ -36,11 +38,13 @@ def pose_to_matrix(pose: Any, index: int = 0) -> np.ndarray:
     t = np.array([pose.position.x, pose.position.y, pose.position.z], dtype=np.float64)
     q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w], dtype=np.float64)
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-        raise PoseError("non_finite_pose", index, f"pose {index} has non-finite values: t={t.tolist()} q={q.tolist()}")
+        raise PoseError(
+            RejectReason.NON_FINITE_POSE, index, f"pose {index} has non-finite values: t={t.tolist()} q={q.tolist()}"
+        )
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         raise PoseError(
-            "bad_quaternion",
+            RejectReason.BAD_QUATERNION,
             index,
             f"pose {index} quaternion {q.tolist()} has norm {norm:.6g}, expected 1 +- {QUAT_NORM_TOL}",
         )

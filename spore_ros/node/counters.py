@@ -1,11 +1,11 @@
 """The refiner node's bookkeeping, without ROS: what came in, what was refined, what was rejected and why.
 
 Every frame in (a ``depth`` message, :meth:`NodeCounters.received`) ends as refined (:meth:`NodeCounters.refined`)
-or rejected with a reason code (:meth:`NodeCounters.rejected`), so that ``frames_in == frames_refined +
-frames_rejected`` once the node is idle. :meth:`NodeCounters.summary` turns the counters into the node status
-of ``/diagnostics`` (level, message, key -> value); :func:`depth_rejection` names the reason of a depth image
-that left the synchroniser without a set, :func:`merge_node_values` adds the node's values to a per-frame
-DiagnosticArray built by the pipeline.
+or rejected with a :class:`spore_core.refiner_api.RejectReason` (:meth:`NodeCounters.rejected`), so that
+``frames_in == frames_refined + frames_rejected`` once the node is idle. :meth:`NodeCounters.summary` turns the
+counters into the node status of ``/diagnostics`` (level, message, key -> value; the keys are
+:data:`NODE_VALUES`); :func:`depth_rejection` names the reason of a depth image that left the synchroniser without
+a set, :func:`merge_node_values` adds the node's values to a per-frame DiagnosticArray built by the pipeline.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from typing import Any
 
 from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, is_lifetime_value
 from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
+from spore_core.refiner_api import RejectReason
 from spore_core.text import MAX_TEXT_CHARS, bounded
 
 #: seconds of depth arrivals the input rate is computed over
@@ -28,6 +29,39 @@ LATENCY_WINDOW_S = 10.0
 LAST_REJECTION_TTL_S = 30.0
 #: longest text derived from an input that the node publishes or logs (``last_rejection.detail``)
 MAX_DETAIL_CHARS = MAX_TEXT_CHARS
+
+#: key -> meaning of each value of the node status (:meth:`NodeCounters.summary`); ``<input>``, ``<reason>``,
+#: ``<why>`` and ``<topic>`` stand for one key per input, rejection reason, discard reason and topic
+NODE_VALUES: dict[str, str] = {
+    "frames_in": "depth images received: every one ends refined or rejected",
+    "frames_refined": "frames refined and published",
+    "frames_rejected": "frames rejected, all reasons together (replaced included)",
+    "frames_replaced": "frames replaced by a newer one while the worker was busy (rejected.replaced)",
+    "input_rate_hz": f"depth images per second over the last {RATE_WINDOW_S:g} s",
+    "latency_ms_mean": "mean ms from a matched set to its outputs",
+    "latency_ms_last": "the same, of the last frame",
+    "refine_ms_mean": "mean ms of the pipeline per frame",
+    "worker_ms_mean": "mean ms the worker is busy per frame (frame sent, refined, outputs built and returned)",
+    "stamp_latency_ms_p50": f"median of node clock at publish minus input stamp, over the last {LATENCY_WINDOW_S:g} s",
+    "stamp_latency_ms_p99": "the same, 99th percentile",
+    "frames_late": "frames refined after refiner.frame_timeout_s (thread worker, which cannot be stopped)",
+    "sync_matched": "sets the synchroniser matched",
+    "sync_resets": "times the synchroniser cleared its buffers because stamps jumped backwards",
+    "worker": "worker mode: process or thread",
+    "worker_starts": "times the worker was started",
+    "worker_pid": "process id of the worker (0 with none)",
+    "worker_deaths": "worker processes that died, with a frame or between frames",
+    "frames_without_depth": "initial_poses that left the synchroniser with no depth image near their stamp",
+    "received.<input>": "messages the subscription delivered (a publisher's count minus it: lost in transport)",
+    "rejected.<reason>": "frames rejected for that reason",
+    "lost.<input>.<why>": "messages of a non-depth input that left the synchroniser without a set",
+    "dropped.<input>": "messages that left the synchroniser's queue without a set (overflow or passed over)",
+    "qos_incompatible.<topic>": "incompatible-QoS incidents of the topic, with the policy",
+    "silent_inputs": "inputs the watchdog finds silent, comma-separated",
+    "last_rejection.reason": f"the last rejection's reason, for {LAST_REJECTION_TTL_S:g} s after it",
+    "last_rejection.detail": f"its detail, cut to {MAX_DETAIL_CHARS} characters",
+    "last_rejection.stamp_ns": "its depth stamp, ns",
+}
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -63,8 +97,8 @@ class NodeCounters:
         self._lock = threading.Lock()
         self.frames_in = 0
         self.frames_refined = 0
-        self.rejections: collections.Counter[str] = collections.Counter()
-        self.last_rejection: tuple[str, str, int] | None = None  # reason, detail (bounded), stamp_ns
+        self.rejections: collections.Counter[RejectReason] = collections.Counter()
+        self.last_rejection: tuple[RejectReason, str, int] | None = None  # reason, detail (bounded), stamp_ns
         self.last_rejection_at = 0.0  # clock time of last_rejection
         self.frames_late = 0  # refined (thread worker) after refiner.frame_timeout_s
         self.lost_inputs: collections.Counter[str] = collections.Counter()  # non-depth inputs left unmatched
@@ -107,8 +141,10 @@ class NodeCounters:
         with self._lock:
             self.frames_late += 1
 
-    def rejected(self, reason: str, detail: str, stamp_ns: int) -> None:
+    def rejected(self, reason: RejectReason, detail: str, stamp_ns: int) -> None:
+        """A frame was rejected for ``reason`` (``detail`` is bounded to :data:`MAX_DETAIL_CHARS`)."""
         with self._lock:
+            reason = RejectReason(reason)
             self.rejections[reason] += 1
             self.last_rejection = (reason, bounded(detail, MAX_DETAIL_CHARS), int(stamp_ns))
             self.last_rejection_at = self._clock()
@@ -172,7 +208,7 @@ class NodeCounters:
             return ERROR, "incompatible QoS on " + ", ".join(sorted(incidents)), values
         if silent:
             return WARN, "no input on " + ", ".join(silent), values
-        if last is not None and last[0] != "replaced":
+        if last is not None and last[0] != RejectReason.REPLACED:
             return WARN, f"last frame rejected: {last[0]}", values
         return OK, "running", values
 
@@ -186,7 +222,7 @@ class NodeCounters:
             "frames_in": self.frames_in,
             "frames_refined": self.frames_refined,
             "frames_rejected": sum(self.rejections.values()),
-            "frames_replaced": self.rejections.get("replaced", 0),
+            "frames_replaced": self.rejections.get(RejectReason.REPLACED, 0),
             "input_rate_hz": f"{self._rate_locked():.2f}",
             "latency_ms_mean": f"{_mean(self.latency_ms):.1f}",
             "latency_ms_last": f"{self.latency_ms[-1]:.1f}" if self.latency_ms else "",
@@ -218,25 +254,25 @@ def depth_rejection(
     slop_s: float,
     inputs: Sequence[str] = tuple(INPUTS),
     frame_id: str = "",
-) -> tuple[str, str]:
+) -> tuple[RejectReason, str]:
     """(reason, detail) of a depth image that left the synchroniser without a set (``why`` and ``missing`` as
     ``ApproximateTimeSync``'s ``on_discard``; ``why`` ``no_static``: matched, but no camera_info has been
     received for its ``frame_id``, with ``sync.camera_info: latest``)."""
     stamp = stamp_ns
     if why == "no_static":  # sync.camera_info: latest, and none received for this frame_id
-        return "missing_camera_info", bounded(
+        return RejectReason.MISSING_CAMERA_INFO, bounded(
             f"no camera_info received yet for frame_id {frame_id!r} (depth stamp {stamp} ns; sync.camera_info: latest)"
         )
     if why == "out_of_order":
-        return "stamp_out_of_order", f"depth stamp {stamp} ns is not newer than the last frame used"
+        return RejectReason.STAMP_OUT_OF_ORDER, f"depth stamp {stamp} ns is not newer than the last frame used"
     if why == "duplicate":
-        return "duplicate_stamp", f"a second depth image with stamp {stamp} ns replaced the first"
+        return RejectReason.DUPLICATE_STAMP, f"a second depth image with stamp {stamp} ns replaced the first"
     if why == "reset":
-        return "stamp_reset", "stamps jumped backwards (looped replay?): synchroniser buffers cleared"
+        return RejectReason.STAMP_RESET, "stamps jumped backwards (looped replay?): synchroniser buffers cleared"
     if CAMERA_INFO in missing:
-        return "missing_camera_info", f"no camera_info within {slop_s} s of depth stamp {stamp} ns"
+        return RejectReason.MISSING_CAMERA_INFO, f"no camera_info within {slop_s} s of depth stamp {stamp} ns"
     lacking = ", ".join(inputs[j] for j in missing) or "none (a better match won)"
-    return "unsynchronised", f"depth stamp {stamp} ns left the queue ({why}); missing: {lacking}"
+    return RejectReason.UNSYNCHRONISED, f"depth stamp {stamp} ns left the queue ({why}); missing: {lacking}"
 
 
 def merge_node_values(msg: Any, node_name: str, values: Mapping[str, Any], types: Any) -> None:
