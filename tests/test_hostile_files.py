@@ -186,10 +186,11 @@ def test_frames_with_decreasing_stamps_are_not_held_without_bound(tmp_path):
 
 def test_a_few_frames_out_of_order_are_still_read():
     from spore_ros.tools import bag_io
+    from spore_ros.tools.mcap_records import MAX_RECORD_BYTES
 
     frames = list(bag_io.read_frames(DEMO_BAG))
     assert len(frames) == 4 and all(f.complete for f in frames)
-    assert bag_io.MAX_PENDING_FRAMES >= 8 and bag_io.MAX_PENDING_BYTES >= 2 * bag_io.MAX_RECORD_BYTES
+    assert bag_io.MAX_PENDING_FRAMES >= 8 and bag_io.MAX_PENDING_BYTES >= 2 * MAX_RECORD_BYTES
 
 
 # --------------------------------------------------------------------------------------------------- YAML bombs

@@ -14,21 +14,16 @@ visib_fract).
 
 Reading is a stream pass in file order (our writers write in time order), so a truncated bag yields every
 complete frame before :class:`BagError` reports the damage, naming the file. It is bounded, so that a hostile or
-damaged file cannot exhaust memory: record and chunk sizes are checked before anything is read
-(:data:`MAX_RECORD_BYTES`, :data:`MAX_SMALL_RECORD_BYTES`, :data:`MAX_CHUNK_BYTES`), chunks are decompressed
-piecewise up to the size they declare, and frames waiting for their messages are capped
-(:data:`MAX_PENDING_FRAMES`, :data:`MAX_PENDING_BYTES`).
+damaged file cannot exhaust memory: the records come from :mod:`spore_ros.tools.mcap_records` (record and chunk
+sizes checked before anything is read, chunks decompressed piecewise up to the size they declare), and frames
+waiting for their messages are capped (:data:`MAX_PENDING_FRAMES`, :data:`MAX_PENDING_BYTES`).
 """
 
 from __future__ import annotations
 
-import io
 import itertools
 import json
 import logging
-import os
-import struct
-import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,12 +34,23 @@ import numpy as np
 from msg_bridge import contract
 from msg_bridge.camera_info import K_to_camera_info, camera_info_to_K
 from msg_bridge.headers import make_header, stamp_to_ns
-from msg_bridge.images import MAX_PIXELS, depth_to_image, image_to_depth, image_to_labels, labels_to_image
+from msg_bridge.images import depth_to_image, image_to_depth, image_to_labels, labels_to_image
 from msg_bridge.poses import make_static_transform, matrices_to_pose_array, pose_array_to_matrices
 from msg_bridge.types import MsgTypes, rosbags_types
 from spore_core.frame import Frame, label_ids
 from spore_core.geometry import make_pose
 from spore_core.text import bounded
+from spore_ros.tools.mcap_records import (
+    MAX_RECORD_BYTES,
+    MCAP_MAGIC,
+    OP_CHANNEL,
+    OP_MESSAGE,
+    OP_METADATA,
+    OP_SCHEMA,
+    McapDamage,
+    McapOverLimit,
+    McapRecords,
+)
 
 #: the four roles a refiner frame needs (a bag without any of them cannot be replayed): the node's inputs
 REQUIRED_ROLES: tuple[str, ...] = tuple(contract.INPUTS)
@@ -61,7 +67,6 @@ OUTPUT_TOPICS: dict[str, str] = {t: contract.bag_topic(t) for t in (*contract.OU
 CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
 log = logging.getLogger("spore_ros.tools.bag_io")
 
 
@@ -254,16 +259,6 @@ def write_frames(
 
 
 # -------------------------------------------------------------------------------------------------------- reading
-#: Largest message record read (bytes): the largest image :mod:`msg_bridge` accepts (``MAX_PIXELS`` = 4096 x 4096
-#: as 32FC1 is 64 MiB; a 1920 x 1200 32FC1 depth image is 9.2 MB) plus 1 MiB for its header and other fields.
-MAX_RECORD_BYTES = 4 * MAX_PIXELS + (1 << 20)
-#: Largest schema, channel or metadata record (bytes): a ``ros2msg`` schema with its dependencies is ~5 KB
-#: (sensor_msgs/Image), a ``spore.frame`` metadata record ~200 B; 1 MiB leaves room for recorded bags' own.
-MAX_SMALL_RECORD_BYTES = 1 << 20
-#: Largest chunk, compressed or uncompressed (bytes). Writers cut chunks at 0.5-4 MiB (ours 512 KiB) but a chunk
-#: holds at least one whole message, so twice :data:`MAX_RECORD_BYTES`. The declared uncompressed size is
-#: checked before anything is decompressed, and decompression stops at it (a chunk inflating to more is corrupt).
-MAX_CHUNK_BYTES = 2 * MAX_RECORD_BYTES
 #: Most frames :func:`read_frames` holds waiting for their messages. Our writers write each frame's messages
 #: together (1 frame waits); recorded bags interleave the topics of a few consecutive stamps. More is a bag whose
 #: stamps go back in time, which would otherwise be held whole.
@@ -272,221 +267,13 @@ MAX_PENDING_FRAMES = 32
 #: 32FC1 depth + 32 MiB mono16 mask) with the next one begun, or 9 frames of 1920 x 1200 (14 MB each). Waiting
 #: frames are held while the caller processes the previous one, so this bounds what the reader adds to that.
 MAX_PENDING_BYTES = 2 * MAX_RECORD_BYTES
-_PIECE = 1 << 20  # bytes read or decompressed at a time
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_METADATA, _OP_DATA_END = 0x0C, 0x0F
-_RECORD_NAMES = {_OP_SCHEMA: "schema", _OP_CHANNEL: "channel", _OP_MESSAGE: "message", _OP_METADATA: "metadata"}
-
-
-class _Damage(Exception):
-    """What the bounded MCAP reader found wrong (truncated, corrupt); the caller names the file."""
-
-
-class _OverLimit(_Damage):
-    """A record or chunk larger than the reader's limits (refused before it is read)."""
-
-
-class _FileSource:
-    """Exact reads from the bag file, never past its end, with the running CRC32 of every byte read."""
-
-    def __init__(self, fh: Any) -> None:
-        self.fh, self.crc = fh, 0
-        self.left = os.fstat(fh.fileno()).st_size - fh.tell()
-
-    def read(self, n: int) -> bytes:
-        if n > self.left:
-            raise _Damage("the file ends inside a record")
-        data = self.fh.read(n)
-        if len(data) != n:
-            raise _Damage("the file ends inside a record")
-        self.left -= n
-        self.crc = zlib.crc32(data, self.crc)
-        return data
-
-    def skip(self, n: int) -> None:
-        while n > 0:
-            n -= len(self.read(min(n, _PIECE)))
-
-
-class _Limited:
-    """The next ``n`` bytes of a source as a file object (``read`` returns b"" at their end): a chunk's data."""
-
-    def __init__(self, src: Any, n: int) -> None:
-        self.src, self.left = src, n
-
-    def read(self, size: int = -1) -> bytes:
-        size = self.left if size is None or size < 0 else min(size, self.left)
-        self.left -= size
-        return self.src.read(size) if size else b""
-
-
-def _inflate(raw: _Limited, compression: str) -> Iterator[bytes]:
-    """The uncompressed bytes of a chunk's data, in pieces of at most :data:`_PIECE` bytes (a bomb is never
-    decompressed further than the caller reads)."""
-    try:
-        if compression == "":
-            while piece := raw.read(_PIECE):
-                yield piece
-        elif compression == "zstd":
-            import zstandard
-
-            reader = zstandard.ZstdDecompressor().stream_reader(raw, read_size=_PIECE)
-            while piece := reader.read(_PIECE):
-                yield piece
-        else:  # lz4
-            import lz4.frame
-
-            dec = lz4.frame.LZ4FrameDecompressor()
-            while not dec.eof:
-                data = raw.read(_PIECE) if dec.needs_input else b""
-                if dec.needs_input and not data:
-                    raise _Damage("the lz4 data of a chunk ends inside its frame")
-                if piece := dec.decompress(data, max_length=_PIECE):
-                    yield piece
-    except _Damage:
-        raise
-    except Exception as err:  # zstandard.ZstdError, lz4's RuntimeError
-        raise _Damage(f"cannot decompress a {compression} chunk: {str(err)[:200]}") from err
-
-
-class _ChunkSource:
-    """Exact reads from the records of one chunk, decompressed piecewise: never more than the ``size`` bytes the
-    chunk declares (:meth:`finish` checks that it holds exactly those, and their CRC)."""
-
-    def __init__(self, raw: _Limited, compression: str, size: int) -> None:
-        self.raw, self.pieces = raw, _inflate(raw, compression)
-        self.cur, self.off, self.left, self.crc = b"", 0, size, 0
-
-    def _next_piece(self) -> bool:
-        self.cur, self.off = next(self.pieces, b""), 0
-        self.crc = zlib.crc32(self.cur, self.crc)
-        return bool(self.cur)
-
-    def read(self, n: int) -> bytes | bytearray:
-        """The next ``n`` bytes (a bytearray filled in place when they span pieces: no second copy)."""
-        if n > self.left:
-            raise _Damage("a record overruns its chunk")
-        self.left -= n
-        if self.off + n <= len(self.cur):
-            self.off += n
-            return self.cur[self.off - n : self.off]
-        out, pos = bytearray(n), 0
-        while pos < n:
-            if self.off == len(self.cur) and not self._next_piece():
-                raise _Damage("a chunk decompresses to fewer bytes than it declares")
-            take = min(n - pos, len(self.cur) - self.off)
-            out[pos : pos + take] = memoryview(self.cur)[self.off : self.off + take]
-            self.off += take
-            pos += take
-        return out
-
-    def skip(self, n: int) -> None:
-        while n > 0:
-            n -= len(self.read(min(n, _PIECE)))
-
-    def finish(self, crc: int) -> None:
-        if self.off < len(self.cur) or self._next_piece():
-            raise _Damage("a chunk decompresses to more bytes than it declares")
-        if crc and self.crc != crc:
-            raise _Damage(f"chunk CRC mismatch (stored {crc:#010x}, computed {self.crc:#010x})")
-        while self.raw.read(_PIECE):  # whatever compressed bytes follow the end of the frame
-            pass
-
-
-class _McapRecords:
-    """The records of an MCAP file in file order, read with the limits above: every length is checked before
-    anything is allocated, chunks are decompressed piecewise, chunk and data-section CRCs are checked.
-
-    ``parse``: the opcodes to return (schema, channel, message, metadata); other records are skipped, and chunks
-    are only decompressed when one of the first three is wanted. Raises :class:`_Damage`."""
-
-    def __init__(self, fh: Any, parse: Iterable[int]) -> None:
-        self.src, self.parse = _FileSource(fh), frozenset(parse)
-
-    def __iter__(self) -> Iterator[Any]:
-        if self.src.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
-            raise _Damage("bad magic")
-        decode_chunks = bool(self.parse & {_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE})
-        while True:
-            crc_before = self.src.crc
-            opcode, length = struct.unpack("<BQ", self.src.read(9))
-            if length > self.src.left:
-                raise _Damage("the file ends inside a record")
-            if opcode == _OP_CHUNK and decode_chunks:
-                records = self._chunk(length)
-                records.reverse()
-                while records:  # handed over one by one, so that each is freed when its caller is done with it
-                    yield records.pop()
-            elif opcode == _OP_DATA_END and length >= 4:
-                (stored,) = struct.unpack("<I", self.src.read(4))
-                self.src.skip(length - 4)
-                if stored and stored != crc_before:
-                    raise _Damage(f"data section CRC mismatch (stored {stored:#010x}, computed {crc_before:#010x})")
-            elif opcode == _OP_FOOTER:
-                self.src.skip(length)
-                if self.src.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
-                    raise _Damage("bad magic at the end")
-                return
-            elif (rec := self._record(opcode, length, self.src)) is not None:
-                yield rec
-
-    def _record(self, opcode: int, length: int, src: Any) -> Any:
-        """One record's body from ``src`` (the file or a chunk): parsed when wanted, else skipped."""
-        from mcap.data_stream import ReadDataStream
-        from mcap.exceptions import EndOfFile
-        from mcap.records import Channel, Message, Metadata, Schema
-
-        if opcode == 0:
-            raise _Damage("a record with opcode 0 (zeroed or corrupt data)")
-        if opcode not in self.parse:
-            src.skip(length)
-            return None
-        limit = MAX_RECORD_BYTES if opcode == _OP_MESSAGE else MAX_SMALL_RECORD_BYTES
-        if length > limit:
-            raise _OverLimit(f"a {_RECORD_NAMES[opcode]} record of {length} bytes, more than the limit of {limit}")
-        if opcode == _OP_MESSAGE:
-            if length < 22:
-                raise _Damage(f"a message record of {length} bytes, shorter than its fields")
-            channel_id, sequence, log_time, publish_time = struct.unpack("<HIQQ", src.read(22))
-            return Message(channel_id, log_time, src.read(length - 22), publish_time, sequence)
-        cls = {_OP_SCHEMA: Schema, _OP_CHANNEL: Channel, _OP_METADATA: Metadata}[opcode]
-        try:
-            return cls.read(ReadDataStream(io.BytesIO(src.read(length))))
-        except (EndOfFile, struct.error, UnicodeDecodeError) as err:
-            raise _Damage(f"a {_RECORD_NAMES[opcode]} record shorter than its fields ({type(err).__name__})") from err
-
-    def _chunk(self, length: int) -> list[Any]:
-        """The wanted records of one chunk (its declared size checked against :data:`MAX_CHUNK_BYTES` first)."""
-        _start, _end, size, crc, name_len = struct.unpack("<QQQII", self.src.read(32))
-        if name_len > 16:
-            raise _Damage(f"a chunk whose compression name is {name_len} bytes long")
-        compression = self.src.read(name_len).decode("ascii", "replace")
-        (data_len,) = struct.unpack("<Q", self.src.read(8))
-        if data_len > length - 40 - name_len:
-            raise _Damage("a chunk whose data overruns its record")
-        if compression not in ("", "zstd", "lz4"):
-            raise _Damage(f"a chunk with unsupported compression {compression!r}")
-        if size > MAX_CHUNK_BYTES or data_len > MAX_CHUNK_BYTES:
-            raise _OverLimit(
-                f"chunk declares {size} bytes uncompressed ({data_len} stored), more than the limit "
-                f"of {MAX_CHUNK_BYTES}"
-            )
-        chunk = _ChunkSource(_Limited(self.src, data_len), compression, size)
-        records = []
-        while chunk.left:
-            opcode, rec_len = struct.unpack("<BQ", chunk.read(9))
-            if (rec := self._record(opcode, rec_len, chunk)) is not None:
-                records.append(rec)
-        chunk.finish(crc)
-        self.src.skip(length - 40 - name_len - data_len)
-        return records
 
 
 def _open_checked(path: Path):
     if not path.is_file():
         raise BagError(f"{path}: no such bag file")
     fh = open(path, "rb")  # noqa: SIM115 - returned open to the reader
-    if fh.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+    if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
         fh.close()
         raise BagError(f"{path}: not an MCAP file (bad magic)")
     fh.seek(0)
@@ -499,9 +286,9 @@ def read_metadata(path: str | Path) -> dict[str, list[dict[str, str]]]:
     out: dict[str, list[dict[str, str]]] = {}
     with _open_checked(path) as fh:
         try:
-            for rec in _McapRecords(fh, parse=(_OP_METADATA,)):
+            for rec in McapRecords(fh, parse=(OP_METADATA,)):
                 out.setdefault(rec.name, []).append(dict(rec.metadata))
-        except _Damage as err:
+        except McapDamage as err:
             if out:  # damaged after the records we have: keep them, the message reader reports the damage
                 return out
             raise BagError(f"{path}: cannot read metadata (truncated or corrupt MCAP): {err}") from err
@@ -533,8 +320,9 @@ def iter_messages(
     path: str | Path, topics: Iterable[str] | None = None, types: MsgTypes | None = None
 ) -> Iterator[BagMessage]:
     """Deserialised messages in file order; raises :class:`BagError` (naming the file) on damage, after
-    yielding everything before it. Records and chunks are read within :data:`MAX_RECORD_BYTES` and
-    :data:`MAX_CHUNK_BYTES`, so a damaged or hostile file cannot exhaust memory."""
+    yielding everything before it. Records and chunks are read within
+    :data:`spore_ros.tools.mcap_records.MAX_RECORD_BYTES` and :data:`~spore_ros.tools.mcap_records.MAX_CHUNK_BYTES`,
+    so a damaged or hostile file cannot exhaust memory."""
     from mcap.records import Channel, Schema
 
     path = Path(path)
@@ -545,18 +333,18 @@ def iter_messages(
     n = 0
     with _open_checked(path) as fh:
         try:
-            for rec in _McapRecords(fh, parse=(_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE)):
+            for rec in McapRecords(fh, parse=(OP_SCHEMA, OP_CHANNEL, OP_MESSAGE)):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec
                     continue
                 if isinstance(rec, Channel):
                     if rec.schema_id != 0 and rec.schema_id not in schemas:
-                        raise _Damage(f"no schema record found with id {rec.schema_id}")
+                        raise McapDamage(f"no schema record found with id {rec.schema_id}")
                     channels[rec.id] = rec
                     continue
                 channel = channels.get(rec.channel_id)
                 if channel is None:
-                    raise _Damage(f"no channel record found with id {rec.channel_id}")
+                    raise McapDamage(f"no channel record found with id {rec.channel_id}")
                 if wanted is not None and channel.topic not in wanted:
                     continue
                 schema = schemas.get(channel.schema_id)
@@ -569,10 +357,10 @@ def iter_messages(
                 yield BagMessage(channel.topic, schema.name, int(rec.log_time), msg, len(rec.data))
         except BagError:
             raise
-        except _OverLimit as err:
+        except McapOverLimit as err:
             raise BagError(f"{path}: MCAP beyond the reader's limits after {n} readable messages ({err})") from err
         except Exception as err:
-            why = str(err) if isinstance(err, _Damage) else f"{type(err).__name__}: {str(err)[:300]}"
+            why = str(err) if isinstance(err, McapDamage) else f"{type(err).__name__}: {str(err)[:300]}"
             raise BagError(f"{path}: truncated or corrupt MCAP after {n} readable messages ({why})") from err
 
 
