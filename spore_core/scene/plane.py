@@ -150,57 +150,81 @@ def fit_plane(
     if threshold_m <= 0 or iterations < 1 or max_points < 3:
         raise ValueError("threshold_m must be > 0, iterations >= 1, max_points >= 3")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    # a regular pixel grid first: enough candidates for the subsample at a fraction of the mask cost
-    step = max(1, int(np.sqrt(depth.size / (8.0 * max_points))))
-    d_grid = depth[::step, ::step]
-    valid = valid_depth(d_grid)
-    if labels is not None:
-        valid &= np.asarray(labels)[::step, ::step] == 0
-    v, u = np.nonzero(valid)
-    v, u = v * step, u * step
     empty = np.zeros(4)
+    v, u = _background_pixels(depth, labels, max_points)
     if len(v) < max(3, min_inliers):
         return PlaneFit(empty, 0, float("inf"), False, f"only {len(v)} background points")
     if len(v) > max_points:  # subsample pixels before back-projecting: the image has ~300k of them
         keep = rng.choice(len(v), max_points, replace=False)
         v, u = v[keep], u[keep]
     pts = backproject_pixels(u, v, depth[v, u], K)
-    n_pts = len(pts)
-
-    # All hypotheses at once: (I, 3) triples -> (I, 3) normals -> (I, N) distances.
-    tri = pts[rng.integers(0, n_pts, size=(iterations, 3))]
-    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norms = np.linalg.norm(normals, axis=1)
-    good = norms > 1e-9
-    if not np.any(good):
+    hypothesis = _ransac(pts, rng, iterations, threshold_m)
+    if hypothesis is None:
         return PlaneFit(empty, 0, float("inf"), False, "degenerate background (collinear points)")
-    normals = normals[good] / norms[good, None]
-    offsets = -np.einsum("ij,ij->i", normals, tri[good, 0])
-    counts = _consensus(pts, normals, offsets, threshold_m)
-    best = int(np.argmax(counts))
-    n, d = normals[best], float(offsets[best])
-
-    # Two LS refinements: the first pulls the 3-point hypothesis onto the consensus, the second re-collects.
-    for _ in range(2):
-        inl = np.abs(pts @ n + d) < threshold_m
-        if inl.sum() < 3:
-            break
-        n, d = _ls_plane(pts[inl])
+    n, d = _refine(pts, *hypothesis, threshold_m)
     res = pts @ n + d
     inl = np.abs(res) < threshold_m
     n_inl = int(inl.sum())
     residual = float(np.sqrt(np.mean(res[inl] ** 2))) if n_inl else float("inf")
     n, d = _orient(n, d)
-    plane = np.append(n, d)
+    reason = _rejection(n_inl, len(pts), residual, min_inliers, min_inlier_fraction, max_residual_m)
+    return PlaneFit(np.append(n, d), n_inl, residual, not reason, reason)
+
+
+def _rejection(
+    n_inl: int, n_pts: int, residual: float, min_inliers: int, min_inlier_fraction: float, max_residual_m: float
+) -> str:
+    """Why a fit of ``n_inl`` inliers among ``n_pts`` points with RMS ``residual`` (metres) is not a plane to reason
+    about gravity with ("" when it is; the limits as in :func:`fit_plane`)."""
     if n_inl < min_inliers:
-        return PlaneFit(plane, n_inl, residual, False, f"too few inliers ({n_inl} < {min_inliers})")
+        return f"too few inliers ({n_inl} < {min_inliers})"
     if n_inl < min_inlier_fraction * n_pts:
-        return PlaneFit(plane, n_inl, residual, False, f"inliers are {n_inl / n_pts:.0%} of the background")
+        return f"inliers are {n_inl / n_pts:.0%} of the background"
     if residual > max_residual_m:
-        return PlaneFit(
-            plane, n_inl, residual, False, f"residual {residual * 1000:.1f} mm > {max_residual_m * 1000:.1f} mm"
-        )
-    return PlaneFit(plane, n_inl, residual, True, "")
+        return f"residual {residual * 1000:.1f} mm > {max_residual_m * 1000:.1f} mm"
+    return ""
+
+
+def _background_pixels(depth: np.ndarray, labels: np.ndarray | None, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) rows and (n,) columns of the valid background pixels of a regular grid over the (H, W) ``depth``:
+    enough candidates for :func:`fit_plane`'s subsample of ``max_points`` at a fraction of the mask cost."""
+    step = max(1, int(np.sqrt(depth.size / (8.0 * max_points))))
+    d_grid = depth[::step, ::step]
+    valid = valid_depth(d_grid)
+    if labels is not None:
+        valid &= np.asarray(labels)[::step, ::step] == 0
+    v, u = np.nonzero(valid)
+    return v * step, u * step
+
+
+def _ransac(
+    pts: np.ndarray, rng: np.random.Generator, iterations: int, threshold_m: float
+) -> tuple[np.ndarray, float] | None:
+    """The best of ``iterations`` 3-point plane hypotheses through (N, 3) points by consensus, all scored at once:
+    (I, 3) triples -> (I, 3) normals -> inlier counts. Returns its unit normal and offset (metres), or None when
+    every triple is collinear."""
+    tri = pts[rng.integers(0, len(pts), size=(iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    good = norms > 1e-9
+    if not np.any(good):
+        return None
+    normals = normals[good] / norms[good, None]
+    offsets = -np.einsum("ij,ij->i", normals, tri[good, 0])
+    counts = _consensus(pts, normals, offsets, threshold_m)
+    best = int(np.argmax(counts))
+    return normals[best], float(offsets[best])
+
+
+def _refine(pts: np.ndarray, n: np.ndarray, d: float, threshold_m: float) -> tuple[np.ndarray, float]:
+    """Two least-squares refinements of the plane ``n . x + d`` on its inliers among (N, 3) points: the first
+    pulls the 3-point hypothesis onto the consensus, the second re-collects."""
+    for _ in range(2):
+        inl = np.abs(pts @ n + d) < threshold_m
+        if inl.sum() < 3:
+            break
+        n, d = _ls_plane(pts[inl])
+    return n, d
 
 
 def plane_basis(plane: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ Two implementations of this rule exist, for two different jobs (tests/test_surfa
   :mod:`spore_core.assessment.plausibility`. Points outside another object's bounding box grown by ``cutoff_m``
   (tested in that object's frame) skip it, so the scene distance is exact wherever it is below ``cutoff_m`` and at
   least ``cutoff_m`` elsewhere (the plane term is always exact).
-- :func:`spore_core.agent.observation.scene_surface_distance`: the policy's 7th channel, recomputed after every
+- :func:`spore_core.agent.scene_distance.scene_surface_distance`: the policy's 7th channel, recomputed after every
   one of the ~10 steps per frame for all objects at once, batched torch (float32, on the policy's device) on the
   policy's few hundred reference samples per object. A k-d tree cannot be rebuilt and queried per step on the
   GPU, and on the CPU a top-k over the distance matrix costs ~10x the matrix itself, so it votes with the samples
@@ -123,7 +123,7 @@ def scene_contacts(
 
     The plausibility path: float64, exact k nearest neighbours among all of a model's samples, support flags, once
     per frame on the CPU. The policy's channel, recomputed after every step for all objects at once on the
-    policy's device, is the batched torch kernel :func:`spore_core.agent.observation.scene_surface_distance` (no
+    policy's device, is the batched torch kernel :func:`spore_core.agent.scene_distance.scene_surface_distance` (no
     k-d tree per step there, and a band vote instead of a top-k); tests/test_surface_distance.py checks that both
     agree on the same scene.
 
@@ -153,76 +153,170 @@ def scene_contacts(
     points, poses = _check_inputs(points, models, poses)
     if k < 1 or not 0.0 <= quorum < 1.0 or eps <= 0:
         raise ValueError(f"need k >= 1, 0 <= quorum < 1, eps > 0; got k={k}, quorum={quorum}, eps={eps}")
-    M, N, _ = points.shape
     if normals is not None:
         normals = np.asarray(normals, dtype=np.float64)
         if normals.shape != points.shape:
             raise ValueError(f"normals {normals.shape} must match points {points.shape}")
-    cos_face = float(np.cos(np.deg2rad(support_angle_deg)))
     cos_obj = None if object_support_angle_deg is None else float(np.cos(np.deg2rad(object_support_angle_deg)))
-    if plane is not None:
-        plane = np.asarray(plane, dtype=np.float64)
-        if plane.shape != (4,):
-            raise ValueError(f"plane must be (4,), got {plane.shape}")
-        n_up = plane[:3] / np.linalg.norm(plane[:3])
-        d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
-        supported = np.abs(d_plane) < eps  # the table always supports
-        if normals is not None:
-            # an object's lowest samples are where it touches the table (its edge or rim when tilted); they
-            # sit up to a few mm above the true contact because the samples are a few mm apart
-            lowest = d_plane - d_plane.min(axis=1, keepdims=True) < edge_band_m
-            supported &= (normals @ n_up < -cos_face) | lowest
-    else:
-        n_up = None
-        d_plane = np.full((M, N), np.inf)
-        supported = np.zeros((M, N), dtype=bool)
-    d_obj = np.full((M, N), np.inf)
-    need = int(np.floor(quorum * k)) + 1  # "more than quorum * k"
-    # Bounding spheres of each object's query points: a pair whose spheres are apart has no point in the other's
-    # grown box, so it is skipped before any per-point work (most pairs of a scene).
-    q_ctr = 0.5 * (points.min(axis=1) + points.max(axis=1)) if N else np.zeros((M, 3))  # (M, 3)
-    q_rad = np.linalg.norm(points - q_ctr[:, None], axis=-1).max(axis=1) if N else np.zeros(M)  # (M,)
-    for j, mj in enumerate(models):
-        kk = min(k, len(mj.points))
-        R, t = poses[j, :3, :3], poses[j, :3, 3]
-        lo, hi = np.asarray(mj.mesh.bounds, dtype=np.float64)
-        lo, hi = lo - cutoff_m, hi + cutoff_m
-        box_ctr = R @ (0.5 * (lo + hi)) + t
-        box_rad = 0.5 * float(np.linalg.norm(hi - lo))
-        reach = np.linalg.norm(q_ctr - box_ctr, axis=1) - q_rad  # lower bound on a point's distance to box_ctr
-        others = [i for i in range(M) if i != j and reach[i] <= box_rad * (1.0 + 1e-9) + 1e-12]
-        if not others:
-            continue
-        # All other objects' points in object j's frame at once; only those in j's grown bounding box can be
-        # within cutoff_m of it, and in cluttered scenes that is a small fraction.
-        x_all = (points[others] - t) @ R  # (M-1, N, 3) = R^T (x - t)
-        near = np.all((x_all > lo) & (x_all < hi), axis=-1)
-        if not np.any(near):
-            continue
-        oi, pi = np.nonzero(near)
-        x = x_all[oi, pi]
-        dist, idx = _tree_for(mj).query(x, k=kk)
-        dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
-        y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
-        inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
-        d = np.where(inside, -dist[:, 0], dist[:, 0])
-        qi = np.asarray(others)[oi]
-        np.minimum.at(d_obj, (qi, pi), d)
-        if n_up is not None:
-            up = (ny @ (R.T @ n_up) > 0).sum(axis=1) >= min(need, kk)
-            ok = up & (np.abs(d) < eps)
-            if normals is not None and cos_obj is not None:  # facing the neighbours' mean normal (j frame)
-                mean_n = ny.mean(axis=1)
-                mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
-                ok &= np.einsum("nc,nc->n", normals[qi, pi] @ R, mean_n) < -cos_obj
-            supported[qi[ok], pi[ok]] = True
-    if clutter is not None and M * N:
-        d_clu, up_clu = clutter.contacts(points.reshape(-1, 3), n_up, k=k, need=need, cutoff_m=cutoff_m)
-        d_clu, up_clu = d_clu.reshape(M, N), up_clu.reshape(M, N)
-        d_obj = np.minimum(d_obj, d_clu)
-        supported |= up_clu & (np.abs(d_clu) < eps)
+    n_up, d_plane, supported = _plane_contacts(points, plane, normals, eps, support_angle_deg, edge_band_m)
+    rule = _VoteRule(eps=eps, k=k, need=int(np.floor(quorum * k)) + 1, cutoff_m=cutoff_m, cos_obj=cos_obj)
+    d_obj = np.full(points.shape[:2], np.inf)
+    spheres = _bounding_spheres(points)
+    for j in range(len(models)):
+        _add_object_contacts(j, points, spheres, models, poses, n_up, normals, rule, d_obj, supported)
+    if clutter is not None and points.shape[0] * points.shape[1]:
+        _add_clutter_contacts(clutter, points, n_up, rule, d_obj, supported)
     distance = np.minimum(d_plane, d_obj)
     return SceneContacts(distance=distance, plane_distance=d_plane, object_distance=d_obj, supported=supported, eps=eps)
+
+
+def _plane_contacts(
+    points: np.ndarray,
+    plane: np.ndarray | None,
+    normals: np.ndarray | None,
+    eps: float,
+    support_angle_deg: float,
+    edge_band_m: float,
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """The table's part of :func:`scene_contacts`.
+
+    Args:
+        points: (M, N, 3) camera-frame query points, metres; normals: (M, N, 3) their outward normals or None.
+        plane: (4,) camera-frame plane or None; eps, support_angle_deg, edge_band_m: as in :func:`scene_contacts`.
+    Returns:
+        the (3,) unit up direction (None without a plane), (M, N) signed heights above the plane in metres (+inf
+        without a plane) and (M, N) bool support by the table.
+    """
+    M, N, _ = points.shape
+    if plane is None:
+        return None, np.full((M, N), np.inf), np.zeros((M, N), dtype=bool)
+    plane = np.asarray(plane, dtype=np.float64)
+    if plane.shape != (4,):
+        raise ValueError(f"plane must be (4,), got {plane.shape}")
+    cos_face = float(np.cos(np.deg2rad(support_angle_deg)))
+    n_up = plane[:3] / np.linalg.norm(plane[:3])
+    d_plane = points @ n_up + plane[3] / np.linalg.norm(plane[:3])
+    supported = np.abs(d_plane) < eps  # the table always supports
+    if normals is not None:
+        # an object's lowest samples are where it touches the table (its edge or rim when tilted); they
+        # sit up to a few mm above the true contact because the samples are a few mm apart
+        lowest = d_plane - d_plane.min(axis=1, keepdims=True) < edge_band_m
+        supported &= (normals @ n_up < -cos_face) | lowest
+    return n_up, d_plane, supported
+
+
+@dataclass(frozen=True)
+class _VoteRule:
+    """The settings of :func:`scene_contacts` its obstacle steps share: ``need`` = the votes of the k nearest
+    samples that make "more than quorum * k"; ``cos_obj`` = the cosine of ``object_support_angle_deg`` or None."""
+
+    eps: float
+    k: int
+    need: int
+    cutoff_m: float
+    cos_obj: float | None
+
+
+def _bounding_spheres(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, N, 3) query points -> (M, 3) centres and (M,) radii (metres) of spheres around each object's points."""
+    M, N, _ = points.shape
+    q_ctr = 0.5 * (points.min(axis=1) + points.max(axis=1)) if N else np.zeros((M, 3))  # (M, 3)
+    q_rad = np.linalg.norm(points - q_ctr[:, None], axis=-1).max(axis=1) if N else np.zeros(M)  # (M,)
+    return q_ctr, q_rad
+
+
+def _near_points(
+    j: int,
+    points: np.ndarray,
+    spheres: tuple[np.ndarray, np.ndarray],
+    model: ObjectModel,
+    pose: np.ndarray,
+    cutoff_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The query points of the other objects within object ``j``'s bounding box grown by ``cutoff_m``.
+
+    The bounding spheres of each object's query points go first: a pair whose spheres are apart has no point in
+    the other's grown box, so it is skipped before any per-point work (most pairs of a scene); in cluttered scenes
+    the points in the grown box are a small fraction.
+
+    Args:
+        points: (M, N, 3) camera-frame query points, metres; spheres: their :func:`_bounding_spheres`;
+        model, pose: object j and its (4, 4) camera-from-object pose.
+    Returns:
+        (n,) object and (n,) point indices of the near points and their (n, 3) coordinates in object j's frame,
+        or None when there are none.
+    """
+    M = points.shape[0]
+    q_ctr, q_rad = spheres
+    R, t = pose[:3, :3], pose[:3, 3]
+    lo, hi = np.asarray(model.mesh.bounds, dtype=np.float64)
+    lo, hi = lo - cutoff_m, hi + cutoff_m
+    box_ctr = R @ (0.5 * (lo + hi)) + t
+    box_rad = 0.5 * float(np.linalg.norm(hi - lo))
+    reach = np.linalg.norm(q_ctr - box_ctr, axis=1) - q_rad  # lower bound on a point's distance to box_ctr
+    others = [i for i in range(M) if i != j and reach[i] <= box_rad * (1.0 + 1e-9) + 1e-12]
+    if not others:
+        return None
+    x_all = (points[others] - t) @ R  # (len(others), N, 3) = R^T (x - t)
+    near = np.all((x_all > lo) & (x_all < hi), axis=-1)
+    if not np.any(near):
+        return None
+    oi, pi = np.nonzero(near)
+    return np.asarray(others)[oi], pi, x_all[oi, pi]
+
+
+def _add_object_contacts(
+    j: int,
+    points: np.ndarray,
+    spheres: tuple[np.ndarray, np.ndarray],
+    models: Sequence[ObjectModel],
+    poses: np.ndarray,
+    n_up: np.ndarray | None,
+    normals: np.ndarray | None,
+    rule: _VoteRule,
+    d_obj: np.ndarray,
+    supported: np.ndarray,
+) -> None:
+    """Object ``j`` as an obstacle of the others' points: lowers ``d_obj`` (M, N) to the signed distances to it
+    and sets ``supported`` (M, N) where it carries a point, in place (arguments as in :func:`scene_contacts`)."""
+    mj = models[j]
+    found = _near_points(j, points, spheres, mj, poses[j], rule.cutoff_m)
+    if found is None:
+        return
+    qi, pi, x = found
+    R = poses[j, :3, :3]
+    need, eps, cos_obj = rule.need, rule.eps, rule.cos_obj
+    kk = min(rule.k, len(mj.points))
+    dist, idx = _tree_for(mj).query(x, k=kk)
+    dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
+    y, ny = mj.points[idx], mj.normals[idx]  # (n, k, 3)
+    inside = (np.einsum("nkc,nkc->nk", ny, y - x[:, None]) > 0).sum(axis=1) >= min(need, kk)
+    d = np.where(inside, -dist[:, 0], dist[:, 0])
+    np.minimum.at(d_obj, (qi, pi), d)
+    if n_up is None:
+        return
+    ok = ((ny @ (R.T @ n_up) > 0).sum(axis=1) >= min(need, kk)) & (np.abs(d) < eps)
+    if normals is not None and cos_obj is not None:  # facing the neighbours' mean normal (j frame)
+        mean_n = ny.mean(axis=1)
+        mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
+        ok &= np.einsum("nc,nc->n", normals[qi, pi] @ R, mean_n) < -cos_obj
+    supported[qi[ok], pi[ok]] = True
+
+
+def _add_clutter_contacts(
+    clutter: ClutterSurface,
+    points: np.ndarray,
+    n_up: np.ndarray | None,
+    rule: _VoteRule,
+    d_obj: np.ndarray,
+    supported: np.ndarray,
+) -> None:
+    """The observed clutter as one more obstacle: lowers ``d_obj`` (M, N) and sets ``supported`` (M, N) in place."""
+    M, N, _ = points.shape
+    d_clu, up_clu = clutter.contacts(points.reshape(-1, 3), n_up, k=rule.k, need=rule.need, cutoff_m=rule.cutoff_m)
+    d_clu, up_clu = d_clu.reshape(M, N), up_clu.reshape(M, N)
+    np.minimum(d_obj, d_clu, out=d_obj)
+    supported |= up_clu & (np.abs(d_clu) < rule.eps)
 
 
 def surface_distance(
