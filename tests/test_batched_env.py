@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from spore_core.agent.observation import scene_bounds, stack_scenes
+from spore_core.agent.observation import stack_scenes
 from spore_core.agent.policy import SporePolicy
+from spore_core.agent.scene_distance import scene_bounds
 from spore_core.training.batched_env import BatchedEnv
 from spore_core.training.train import TrainArgs, make_records, policy_config, rollout_scene, scene_registry, update
 

@@ -9,7 +9,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from spore_core.agent.observation import scene_surface_distance
+from spore_core.agent.scene_distance import scene_surface_distance
 from spore_core.assessment.plausibility import evaluate_poses, sample_model_points, support_margin
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model

@@ -14,15 +14,14 @@ from hypothesis import strategies as st
 
 from spore_core.agent.actions import N_CLASSES
 from spore_core.agent.observation import (
-    FAR_M,
     TargetClouds,
     build_scene_tensors,
     robust_inliers,
-    scene_surface_distance,
     source_observation,
     target_observation,
 )
 from spore_core.agent.policy import PolicyConfig, SporePolicy, greedy_actions, load_policy, save_weights
+from spore_core.agent.scene_distance import FAR_M, scene_surface_distance
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model
 

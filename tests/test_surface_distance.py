@@ -21,7 +21,7 @@ import pytest
 import torch
 import trimesh
 
-from spore_core.agent.observation import FAR_M, INSIDE_QUORUM, VOTE_BAND_M, scene_surface_distance
+from spore_core.agent.scene_distance import FAR_M, INSIDE_QUORUM, VOTE_BAND_M, scene_surface_distance
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model
 from spore_core.scene.surface_distance import scene_contacts

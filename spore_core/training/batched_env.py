@@ -25,9 +25,10 @@ import numpy as np
 import torch
 
 from spore_core.agent.actions import N_CLASSES, decode_actions, expert_actions
-from spore_core.agent.observation import scene_bounds, stack_scenes
+from spore_core.agent.observation import stack_scenes
 from spore_core.agent.policy import SporePolicy
 from spore_core.agent.rollout import RolloutStep, identity_T_rel, rollout
+from spore_core.agent.scene_distance import scene_bounds
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.training.train import Episode, SceneRecord, TrainArgs, chamfer, scene_setup, stable_mask
 
