@@ -38,8 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     from spore_core.datasets.ycbv_io import write_posecnn_result, write_ycbv_frame
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.synthesis.scene_gen import generate_frames
-    from spore_ros.tools.convert import convert_bop, convert_ycbv
+    from spore_ros.tools.bop_convert import convert_bop
     from spore_ros.tools.evaluation import evaluate_bags, report
+    from spore_ros.tools.ycbv_convert import convert_ycbv
 
     registry = ycbv_registry()
     frames = generate_frames(registry, args.frames, args.seed)

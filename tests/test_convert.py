@@ -18,16 +18,13 @@ from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn
 from spore_core.frame import CLUTTER_LABEL_BASE, Frame
 from spore_core.geometry import matrix_to_quaternion, project_to_so3, quaternion_to_matrix
 from spore_ros.tools.bag_io import BAG_TOPICS, bag_frame_to_frame, iter_messages, read_frames, read_metadata
+from spore_ros.tools.bop_convert import convert_bop
 from spore_ros.tools.cli import main
-from spore_ros.tools.convert import (
-    FRAME_PERIOD_NS,
-    MANIFEST,
-    ConvertError,
-    choose_depth_encoding,
-    convert_bop,
-    convert_ycbv,
-    perturbed_init,
-)
+from spore_ros.tools.convert_frames import FRAME_PERIOD_NS, choose_depth_encoding
+from spore_ros.tools.convert_init import perturbed_init
+from spore_ros.tools.convert_manifest import MANIFEST
+from spore_ros.tools.convert_report import ConvertError
+from spore_ros.tools.ycbv_convert import convert_ycbv
 
 ATOL = 1e-9
 

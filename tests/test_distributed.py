@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 from spore_core.distributed import RayTarget, map_units
+from spore_ros.tools.bop_convert import _bop_scene_dirs, _load_bop_frame, convert_bop
 from spore_ros.tools.cli import main
-from spore_ros.tools.convert import _bop_scene_dirs, _load_bop_frame, convert_bop
 from spore_ros.tools.evaluation import (
     EvalJob,
     EvalRun,
@@ -125,7 +125,7 @@ def serial_params():
 def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, dataset, bags, registry, tmp_path) -> None:
     """The second frame of scene 1 kills its worker on the first attempt: the bag part is converted again and
     every bag and the manifest equal the serial run's, byte for byte."""
-    from spore_ros.tools import convert as conv
+    from spore_ros.tools import bop_convert as conv
 
     state = tmp_path / "state"
     state.mkdir()
@@ -135,12 +135,12 @@ def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, data
         ids = sorted(int(k) for k in json.loads((d / "scene_camera.json").read_text()))
         scenes.append((d.name, [(f"{d}/depth/{i:06d}.png", lambda d=d, i=i: load(d, i)) for i in ids]))
     out = tmp_path / "bags"
-    real = conv._convert_scenes
+    real = conv.convert_scenes
     try:  # the conversion of convert_bop, with the scenes' loaders wrapped
-        conv._convert_scenes = lambda dataset_, _scenes, *a: real(dataset_, scenes, *a)
+        conv.convert_scenes = lambda dataset_, _scenes, *a: real(dataset_, scenes, *a)
         rep = convert_bop(dataset, out, registry=registry, progress=False, ray=ray_runtime)
     finally:
-        conv._convert_scenes = real
+        conv.convert_scenes = real
     assert len(list(state.glob("attempt_*"))) == 6 and len((state / "attempt_11").read_text().split()) == 2
     assert rep.frames == 6 and [s.frames for s in rep.scenes] == [2, 2, 2]
     assert sha256s(out) == sha256s(bags[0].parent)

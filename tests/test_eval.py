@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 from spore_core.datasets.bop_io import read_bop_results_csv, write_bop_results_csv, write_bop_scene
 from spore_core.frame import Frame
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, ar_mspd, ar_mssd, auc, mean_class_auc, pose_errors
+from spore_ros.tools.bop_convert import convert_bop
 from spore_ros.tools.cli import main
-from spore_ros.tools.convert import convert_bop
 from spore_ros.tools.eval_plots import accuracy_curve, project
 from spore_ros.tools.evaluation import (
     MethodRecord,

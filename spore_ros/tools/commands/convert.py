@@ -80,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.distributed import DistributedError
     from spore_core.objects.model_io import load_registry
     from spore_ros.tools.bag_io import BagError
-    from spore_ros.tools.convert import ConvertError, convert_bop, convert_ycbv
+    from spore_ros.tools.bop_convert import convert_bop
+    from spore_ros.tools.convert_report import ConvertError
+    from spore_ros.tools.ycbv_convert import convert_ycbv
 
     if args.format == "bop" and (args.posecnn or args.keyframes):
         print("spore convert: --posecnn and --keyframes apply to the ycbv layout only", file=sys.stderr)
