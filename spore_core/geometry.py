@@ -1,4 +1,4 @@
-"""Rigid-transform helpers on numpy arrays.
+"""Rigid-transform helpers on numpy arrays (the Euler rotation on torch tensors too).
 
 Conventions used everywhere in spore:
 - poses are (..., 4, 4) homogeneous matrices named by their frames: ``T_a_b`` maps frame-b coordinates to
@@ -12,7 +12,14 @@ Conventions used everywhere in spore:
 
 from __future__ import annotations
 
+import sys
+from types import ModuleType
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 
 def _check_last(a: np.ndarray, shape: tuple[int, ...], name: str) -> None:
@@ -111,29 +118,47 @@ def axis_angle_to_matrix(axis: np.ndarray, angle: np.ndarray | float) -> np.ndar
     return eye + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
-def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
+def euler_xyz_to_matrix(angles: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Rotation of extrinsic XYZ Euler angles: first about x, then the fixed y, then the fixed z axis.
+
+    One definition for both array kinds: a numpy array (or anything ``np.asarray`` takes) gives a float64 numpy
+    array; a torch tensor gives a tensor of its dtype and device (the policy's step, autograd included).
 
     Args:
         angles: (..., 3) angles (a, b, c) about x, y, z, radians.
     Returns:
-        (..., 3, 3) float64 ``Rz(c) @ Ry(b) @ Rx(a)``.
+        (..., 3, 3) ``Rz(c) @ Ry(b) @ Rx(a)``.
     """
-    a = np.asarray(angles, dtype=np.float64)
-    _check_last(a, (3,), "angles")
-    cx, cy, cz = np.cos(a[..., 0]), np.cos(a[..., 1]), np.cos(a[..., 2])
-    sx, sy, sz = np.sin(a[..., 0]), np.sin(a[..., 1]), np.sin(a[..., 2])
-    R = np.empty(a.shape[:-1] + (3, 3))
-    R[..., 0, 0] = cy * cz
-    R[..., 0, 1] = cz * sx * sy - cx * sz
-    R[..., 0, 2] = cx * cz * sy + sx * sz
-    R[..., 1, 0] = cy * sz
-    R[..., 1, 1] = cx * cz + sx * sy * sz
-    R[..., 1, 2] = cx * sy * sz - cz * sx
-    R[..., 2, 0] = -sy
-    R[..., 2, 1] = cy * sx
-    R[..., 2, 2] = cx * cy
-    return R
+    torch_module = _torch_of(angles)
+    if torch_module is not None:
+        _check_last(angles, (3,), "angles")
+        cx, cy, cz = torch_module.cos(angles).unbind(-1)
+        sx, sy, sz = torch_module.sin(angles).unbind(-1)
+    else:
+        angles = np.asarray(angles, dtype=np.float64)
+        _check_last(angles, (3,), "angles")
+        cx, cy, cz = np.cos(angles[..., 0]), np.cos(angles[..., 1]), np.cos(angles[..., 2])
+        sx, sy, sz = np.sin(angles[..., 0]), np.sin(angles[..., 1]), np.sin(angles[..., 2])
+    rows = [
+        cy * cz,
+        cz * sx * sy - cx * sz,
+        cx * cz * sy + sx * sz,
+        cy * sz,
+        cx * cz + sx * sy * sz,
+        cx * sy * sz - cz * sx,
+        -sy,
+        cy * sx,
+        cx * cy,
+    ]
+    stacked = torch_module.stack(rows, dim=-1) if torch_module is not None else np.stack(rows, axis=-1)
+    return stacked.reshape(*angles.shape[:-1], 3, 3)
+
+
+def _torch_of(a: object) -> ModuleType | None:
+    """The torch module when ``a`` is a torch tensor, else None (torch is never imported here: a tensor exists
+    only once its caller has imported torch)."""
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(a, torch.Tensor) else None
 
 
 def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:

@@ -17,7 +17,6 @@ from spore_core.agent.actions import (
     actions_to_deltas,
     apply_actions,
     deltas_to_classes,
-    euler_xyz_to_matrix_torch,
     expert_actions,
 )
 from spore_core.geometry import axis_angle_to_matrix, euler_xyz_to_matrix, make_pose, rotation_angle
@@ -135,7 +134,7 @@ def test_known_action_moves_pose_exactly(models, seed, axis, cls):
 def test_torch_euler_matches_numpy(angles):
     a = np.array(angles)
     np.testing.assert_allclose(
-        euler_xyz_to_matrix_torch(torch.as_tensor(a[None]))[0].numpy(), euler_xyz_to_matrix(a), atol=1e-12
+        euler_xyz_to_matrix(torch.as_tensor(a[None]))[0].numpy(), euler_xyz_to_matrix(a), atol=1e-12
     )
 
 

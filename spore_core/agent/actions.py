@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from spore_core.geometry import invert_pose, matrix_to_euler_xyz
+from spore_core.geometry import euler_xyz_to_matrix, invert_pose, matrix_to_euler_xyz
 from spore_core.objects.symmetry import closest_symmetric_pose
 
 #: step magnitudes per axis (normalised units / radians), smallest first
@@ -48,27 +48,6 @@ def actions_to_deltas(actions: torch.Tensor, dtype: torch.dtype = torch.float32)
     return values[:, :3], values[:, 3:]
 
 
-def euler_xyz_to_matrix_torch(angles: torch.Tensor) -> torch.Tensor:
-    """(B, 3) extrinsic XYZ angles in radians -> (B, 3, 3) ``Rz @ Ry @ Rx`` (as :mod:`spore_core.geometry`)."""
-    if angles.ndim != 2 or angles.shape[1] != 3:
-        raise ValueError(f"angles must have shape (B, 3), got {tuple(angles.shape)}")
-    c, s = torch.cos(angles), torch.sin(angles)
-    cx, cy, cz = c.unbind(-1)
-    sx, sy, sz = s.unbind(-1)
-    rows = [
-        cy * cz,
-        cz * sx * sy - cx * sz,
-        cx * cz * sy + sx * sz,
-        cy * sz,
-        cx * cz + sx * sy * sz,
-        cx * sy * sz - cz * sx,
-        -sy,
-        cy * sx,
-        cx * cy,
-    ]
-    return torch.stack(rows, dim=-1).reshape(-1, 3, 3)
-
-
 def apply_actions(
     T_rel: torch.Tensor, actions: torch.Tensor, centroid: torch.Tensor, radius: torch.Tensor
 ) -> torch.Tensor:
@@ -90,7 +69,7 @@ def apply_actions(
             f"centroid {tuple(centroid.shape)}, radius {tuple(radius.shape)}"
         )
     dt, angles = actions_to_deltas(actions, T_rel.dtype)  # float64 poses get float64 steps: exact updates
-    dR = euler_xyz_to_matrix_torch(angles)
+    dR = euler_xyz_to_matrix(angles)
     R = T_rel[:, :3, :3]
     c_now = (R @ centroid.to(T_rel.dtype)[:, :, None])[:, :, 0] + T_rel[:, :3, 3]
     R_new = dR @ R
