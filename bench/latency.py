@@ -20,7 +20,7 @@ Each frame is run once per backend to warm up (ray-caster BVHs, allocator), then
 Wall time (``perf_counter``) and process CPU time (``process_time``, all threads of this process) are recorded
 side by side: on a shared machine the wall time includes waiting for a core, the CPU time does not (but it
 counts both cores when torch runs two threads). The result is printed as a Markdown table and stored under
-``runs[--label]`` of the JSON (other labels in the file are kept, so "before" and "after" live side by side).
+``runs[--label]`` of the JSON (other labels in the file are kept, so two configurations live side by side).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
-TARGET_MS = {"spore": 100.0, "spore_icp": 250.0}  # issue 14, on these 2 CPU cores
+TARGET_MS = {"spore": 100.0, "spore_icp": 250.0}  # per 6-object frame, on 2 CPU cores
 BACKENDS = ("init", "icp", "spore", "spore_icp")
 #: row order of the table (stages a backend does not have are left blank)
 STAGES = (

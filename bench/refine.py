@@ -207,7 +207,7 @@ def _plausibility_rates(
     frames: list[Frame], registry: ObjectRegistry, poses: list[np.ndarray]
 ) -> tuple[float | None, float | None]:
     """Percent of objects whose pose is physically plausible: of all objects, and of those whose ground-truth pose
-    is plausible (issue 15's measure: the others cannot be made plausible by a correct pose)."""
+    is plausible (the others cannot be made plausible by a correct pose)."""
     from spore_core.assessment.plausibility import evaluate_frame
 
     flags, gt_flags = [], []

@@ -8,7 +8,7 @@ from the demo bag's frames, resized) publishes for --seconds at a rate, with rel
 - ``new``: the node's defaults (best-effort subscriptions, camera_info latest, the shipped Fast DDS profile), the
   driver with the profile too (as the launch file sets it);
 - ``new, driver w/o profile``: the same node, the driver at Fast DDS's defaults;
-- ``old``: today's defaults before issue 13 (reliable subscriptions, camera_info by stamp, no profile anywhere).
+- ``old``: reliable subscriptions, camera_info matched by stamp, no profile anywhere.
 
 Per cell: share of frames the node received (its ``received.depth`` / frames published), stamp-to-output p50 /
 p99 (refined_poses received minus the input stamp, the wall clock as the node's), stalls (gaps between
