@@ -43,7 +43,8 @@ def run_path(policy0, recs, reg, args, n_scenes: int, env_batch: int, update_sta
         )
     from spore_core.agent.policy import SporePolicy
     from spore_core.training.batched_env import BatchedEnv
-    from spore_core.training.train import rollout_scene, update
+    from spore_core.training.ppo import update
+    from spore_core.training.rollouts import rollout_scene
 
     policy = SporePolicy(policy0.config)
     policy.load_state_dict(policy0.state_dict())
@@ -133,7 +134,8 @@ def main() -> None:
     a = ap.parse_args()
 
     from spore_core.agent.policy import SporePolicy
-    from spore_core.training.train import TrainArgs, make_records, policy_config, scene_registry
+    from spore_core.training.config import TrainArgs, policy_config
+    from spore_core.training.records import make_records, scene_registry
 
     torch.set_num_threads(a.threads)
     args = TrainArgs(

@@ -11,7 +11,10 @@ from spore_core.agent.observation import stack_scenes
 from spore_core.agent.policy import SporePolicy
 from spore_core.agent.scene_distance import scene_bounds
 from spore_core.training.batched_env import BatchedEnv
-from spore_core.training.train import TrainArgs, make_records, policy_config, rollout_scene, scene_registry, update
+from spore_core.training.config import TrainArgs, policy_config
+from spore_core.training.ppo import update
+from spore_core.training.records import make_records, scene_registry
+from spore_core.training.rollouts import rollout_scene
 
 FIELDS = ("target", "sources", "actions", "experts", "rewards")
 
@@ -68,7 +71,7 @@ def test_stacked_scenes_do_not_see_each_other(data):
     """The same scene stacked twice: its objects coincide with their copies, which must not count as intersections
     (scene membership), so every copy's distance channel is that of the scene alone."""
     reg, recs = data
-    from spore_core.training.train import scene_setup
+    from spore_core.training.augmentation import scene_setup
 
     args = _args(plausibility_dropout=0.0)
     st, _ = scene_setup(recs[0], reg, args, np.random.default_rng(0))

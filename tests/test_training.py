@@ -13,17 +13,11 @@ from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose
 from spore_core.objects.registry import make_object_model
-from spore_core.training.train import (
-    SceneRecord,
-    TrainArgs,
-    chamfer,
-    gae,
-    load_records,
-    ppo_objective,
-    save_records,
-    stable_mask,
-    train,
-)
+from spore_core.training.config import TrainArgs
+from spore_core.training.ppo import gae, ppo_objective
+from spore_core.training.records import SceneRecord, load_records, save_records
+from spore_core.training.rewards import chamfer, stable_mask
+from spore_core.training.train import train
 
 
 @settings(max_examples=25, deadline=None)
@@ -172,7 +166,9 @@ def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
     """rollout_decoding="expected" with no exploration executes exactly what the refiner would."""
     from spore_core.agent.actions import decode_actions
     from spore_core.agent.policy import SporePolicy, action_logits
-    from spore_core.training.train import make_records, policy_config, rollout_scene, scene_registry
+    from spore_core.training.config import policy_config
+    from spore_core.training.records import make_records, scene_registry
+    from spore_core.training.rollouts import rollout_scene
 
     args = _tiny_args(tmp_path, rollout_decoding="expected", explore=0.0, expert_mix=0.0)
     reg = scene_registry(args.dataset, args.seed)
@@ -188,23 +184,23 @@ def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
 
 def test_init_weights_start_a_run_and_must_match_the_network(tmp_path):
     from spore_core.agent.policy import SporePolicy, save_weights
-    from spore_core.training.train import policy_config, train
+    from spore_core.training.config import policy_config
 
     args = _tiny_args(tmp_path, lr=0.0)  # lr 0: the checkpoint after one epoch holds the starting weights
     torch.manual_seed(1)
     start = SporePolicy(policy_config(args))
     save_weights(start, tmp_path / "start.safetensors")
     train(TrainArgs(**{**args.__dict__, "init_weights": str(tmp_path / "start.safetensors")}), progress=False)
-    from spore_core.training.train import _load_checkpoint
+    from spore_core.training.checkpoint import load_checkpoint
 
     probe = SporePolicy(policy_config(args))
-    _load_checkpoint(tmp_path / "run", probe, torch.optim.Adam(probe.parameters()))
+    load_checkpoint(tmp_path / "run", probe, torch.optim.Adam(probe.parameters()))
     for (k, a), b in zip(start.state_dict().items(), probe.state_dict().values()):
         assert torch.equal(a, b), k
     fresh = _tiny_args(tmp_path, lr=0.0)
     fresh.out = str(tmp_path / "fresh")
     train(fresh, progress=False)
-    _load_checkpoint(tmp_path / "fresh", probe, torch.optim.Adam(probe.parameters()))
+    load_checkpoint(tmp_path / "fresh", probe, torch.optim.Adam(probe.parameters()))
     assert not torch.equal(next(iter(start.state_dict().values())), next(iter(probe.state_dict().values())))
     other = _tiny_args(tmp_path, widths=(16, 48))
     other.out = str(tmp_path / "run2")

@@ -1,17 +1,18 @@
 """Batched training environment: B training scenes rolled out together, one batched step for all their objects.
 
-One scene at a time (:func:`spore_core.training.train.rollout_scene`, which is this environment with B = 1) a step
+One scene at a time (:func:`spore_core.training.rollouts.rollout_scene`, which is this environment with B = 1) a step
 is one policy forward pass over its few objects (about 4 in the training set), one surface-distance call, one expert
 call, one reward. Here the scenes of a batch are stacked into one :class:`spore_core.agent.observation.SceneTensors`
 (:func:`spore_core.agent.observation.stack_scenes`) and run through the core's one rollout
 (:func:`spore_core.agent.rollout.rollout`), so every step is one forward pass, one surface distance (pairs only
 within a scene, each scene's plane), one expert call and one reward over all objects of all B scenes.
 
-What stays per scene, in the same order as the one-scene path: the augmentation (:func:`train.scene_setup`, the same
-draws from the numpy generator, so a batch sees exactly the scenes the one-scene path would) and the stability
-proxy (its plane). With actions that do not sample (a decoding without exploration, or the expert) the episodes
-are bit-identical to those of :func:`train.rollout_scene` scene by scene (tests/test_batched_env.py); sampled
-actions draw from the torch generator in another order, so there they are equal in distribution only.
+What stays per scene, in the same order as the one-scene path: the augmentation
+(:func:`spore_core.training.augmentation.scene_setup`, the same draws from the numpy generator, so a batch sees
+exactly the scenes the one-scene path would) and the stability proxy (its plane). With actions that do not sample
+(a decoding without exploration, or the expert) the episodes are bit-identical to those of :func:`rollout_scene`
+scene by scene (tests/test_batched_env.py); sampled actions draw from the torch generator in another order, so
+there they are equal in distribution only.
 
 What does not change between epochs is kept per record (:class:`SceneStatics`: models, symmetries, centroids,
 radii, ground truth); the initial errors and the target resampling are the per-epoch augmentation.
@@ -30,7 +31,11 @@ from spore_core.agent.policy import SporePolicy
 from spore_core.agent.rollout import RolloutStep, identity_T_rel, rollout
 from spore_core.agent.scene_distance import scene_bounds
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
-from spore_core.training.train import Episode, SceneRecord, TrainArgs, chamfer, scene_setup, stable_mask
+from spore_core.training.augmentation import scene_setup
+from spore_core.training.config import TrainArgs
+from spore_core.training.episode import Episode
+from spore_core.training.records import SceneRecord
+from spore_core.training.rewards import chamfer, stable_mask
 
 #: model reference points per object in the Chamfer alignment reward (as the one-scene path)
 CHAMFER_POINTS = 128
@@ -56,7 +61,7 @@ class BatchedEnv:
     """Training scenes rolled out B at a time (:meth:`rollout`); per-record constants computed once.
 
     Args:
-        records: the training scenes (``train.make_records``); registry: their models.
+        records: the training scenes (:func:`spore_core.training.records.make_records`); registry: their models.
     """
 
     def __init__(self, records: list[SceneRecord], registry: ObjectRegistry) -> None:
@@ -90,7 +95,7 @@ class BatchedEnv:
     ) -> list[Episode]:
         """Roll the policy out on records ``indices`` together; the expert labels every state.
 
-        The same episodes, scene after scene and object after object, as ``[train.rollout_scene(r) for r in
+        The same episodes, scene after scene and object after object, as ``[rollout_scene(r) for r in
         indices]`` (actions chosen as there: sampled, or ``args.rollout_decoding`` with ``args.explore``, the
         expert executed with probability ``expert_mix``).
         """

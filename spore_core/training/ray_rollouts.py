@@ -1,8 +1,8 @@
-"""Rollout workers as Ray actors feeding the unchanged learner of :func:`spore_core.training.train.train`.
+"""Rollout workers as Ray actors feeding the learner of :func:`spore_core.training.train.train`.
 
 Each actor holds the training scenes, the registry and its own copy of the policy; for every buffer the learner
 sends its weights (once, through the object store) and each actor rolls out a contiguous share of the buffer's
-scenes with :func:`spore_core.training.train.collect_rollouts`, whose per-scene generators are seeded by
+scenes with :func:`spore_core.training.rollouts.collect_rollouts`, whose per-scene generators are seeded by
 (seed, epoch, scene slot). The episodes come back in scene order, so the learner sees what the serial trainer
 with ``rollout_seeds="scene"`` sees, update for update. An actor whose process dies is restarted and its call
 retried (``max_restarts`` / ``max_task_retries``).
@@ -16,7 +16,10 @@ import torch
 
 from spore_core.distributed import RayTarget, ray_session
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.training.train import Episode, SceneRecord, TrainArgs, collect_rollouts, policy_config
+from spore_core.training.config import TrainArgs, policy_config
+from spore_core.training.episode import Episode
+from spore_core.training.records import SceneRecord
+from spore_core.training.rollouts import collect_rollouts
 
 
 class RolloutWorker:

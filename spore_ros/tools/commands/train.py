@@ -21,7 +21,7 @@ HELP = "train the learned refiner (imitation + PPO) on generated scenes; resumab
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from spore_core.training.train import TrainArgs, train_args_help
+    from spore_core.training.config import TrainArgs, train_args_help
 
     helps = train_args_help()
     defaults = TrainArgs()
@@ -44,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from spore_core.training.train import TrainArgs, train
+    from spore_core.training.config import TrainArgs
+    from spore_core.training.train import train
 
     kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainArgs)}
     for k in ("widths", "head_hidden"):
