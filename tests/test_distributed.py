@@ -169,7 +169,8 @@ def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tm
     from safetensors.torch import load_file
 
     from spore_core.training.ray_rollouts import RayRollouts
-    from spore_core.training.train import TrainArgs, train
+    from spore_core.training.config import TrainArgs
+    from spore_core.training.train import train
 
     def args(name: str) -> TrainArgs:
         return TrainArgs(
