@@ -9,9 +9,11 @@ The node holds no pose math and no message conversion: it wires rclpy to a refin
 - :class:`spore_ros.node.keep_latest.KeepLatestWorker` (refinement off the executor thread, one pending frame),
 - :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default, runs the pipeline in a spawned
   worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead
-  worker is logged, its frame rejected as ``worker_died``, and the worker respawned. ``thread`` runs it here),
+  worker is logged, its frame rejected as ``worker_died``, and the worker respawned by
+  :class:`spore_ros.node.supervisor.WorkerSupervisor`. ``thread`` runs it here),
 - :class:`spore_ros.node.counters.NodeCounters` (what came in, was refined, was rejected and why),
-- :mod:`spore_ros.node.qos` (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
+- :mod:`spore_ros.node.topics` (subscriptions, publishers, what is published) and :mod:`spore_ros.node.qos`
+  (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
 - :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
@@ -23,7 +25,7 @@ Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_in
 
 Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_ros.node.refiner``; the share
 directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
-Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`).
+Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`, which also starts the worker).
 """
 
 from __future__ import annotations
@@ -45,25 +47,25 @@ from msg_bridge.contract import (
     INPUTS,
     MASKS,
     NODE_NAME,
-    OPTIONAL_OUTPUTS,
-    OUTPUTS,
     TOPIC_DIAGNOSTICS,
-    TOPIC_MARKERS,
-    TOPIC_PLANE,
     TOPIC_REFINED_POSES,
 )
-from msg_bridge.diagnostics import node_status
-from msg_bridge.headers import make_header
-from msg_bridge.types import RCLPY_TYPES
 from spore_ros import params as node_params
 from spore_ros.node.approx_sync import stamp_to_ns
-from spore_ros.node.counters import NodeCounters, bounded, depth_rejection, merge_node_values
+from spore_ros.node.counters import NodeCounters, bounded, depth_rejection
 from spore_ros.node.keep_latest import KeepLatestWorker
 from spore_ros.node.late_detections import LateDetections
-from spore_ros.node.qos import InputWatchdog, QosIncidents, make_qos, publisher_events, subscription_events
-from spore_ros.node.startup import use_fastdds_profile, with_default_params
+from spore_ros.node.qos import InputWatchdog, QosIncidents
+from spore_ros.node.startup import ros_args, start_worker
 from spore_ros.node.static_sync import make_input_sync
-from spore_ros.node.worker import WorkerDied, WorkerReply, WorkerStopped, WorkerTimeout, make_worker
+from spore_ros.node.supervisor import WorkerSupervisor
+from spore_ros.node.topics import (
+    describe_topics,
+    make_publishers,
+    make_subscriptions,
+    node_status_message,
+    publish_outputs,
+)
 
 
 class RefinerNode(Node):
@@ -90,15 +92,11 @@ class RefinerNode(Node):
         super().__init__(node_name, **node_kwargs)
         self.params = p = node_params.declare(self)
         log = self.get_logger()
-        t0 = time.monotonic()
-        self.refiner = make_worker(p.worker, p, self.get_name(), registry=registry, backend=backend, log=log.info)
+        self.refiner = start_worker(p, self.get_name(), log, registry=registry, backend=backend)
         self.worker_mode = self.refiner.mode
-        info = self.refiner.start()  # ValueError (bad registry / backend) -> start-up error
-        if info["registry"]:
-            log.info(f"objects.registry {p.registry!r} -> {info['registry']}: {info['objects']} object models")
-        log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {self.worker_mode})")
 
         self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
+        self._supervisor = WorkerSupervisor(self.refiner, self.counters, log, self._on_lost)
         self._late = LateDetections(
             MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard, enabled=p.tracking is not None
         )  # detections after their frame was tracked
@@ -111,19 +109,8 @@ class RefinerNode(Node):
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
-        self._subs = {
-            name: self.create_subscription(
-                RCLPY_TYPES.cls(typename),
-                name,
-                functools.partial(self._on_input, i),
-                make_qos(p.qos[name].reliability, p.qos[name].depth),
-                event_callbacks=subscription_events(name, log.warning, self._incidents),
-            )
-            for i, (name, typename) in enumerate(INPUTS.items())
-        }
-        skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
-        pubs = {t: self._publisher(t, ty) for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items() if t not in skip}
-        self._pubs = {topic: pub for topic, pub in pubs.items() if pub is not None}  # optional ones may be None
+        self._subs = make_subscriptions(self, p, self._on_input, self._incidents)
+        self._pubs = make_publishers(self, p, self._incidents)
         self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
         self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
         if p.tracking is not None:  # a depth frame nothing matched is tracked alone sync_wait_s after it arrived
@@ -132,27 +119,7 @@ class RefinerNode(Node):
                 functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)),
             )
         log.info(f"share dir {node_params.share_dir()}; module {__file__}")
-        log.info(
-            f"subscribed {', '.join(self._subs[n].topic_name for n in INPUTS)}; publishing "
-            f"{', '.join(pub.topic_name for pub in self._pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}, "
-            f"camera_info {p.camera_info}, max input age {p.max_input_age_s} s, QoS "
-            f"{', '.join(sorted({q.reliability for q in p.qos.values()}))}"
-        )
-
-    def _publisher(self, topic: str, typename: str) -> Any:
-        """A reliable publisher of ``topic``, or None (logged) for an optional output without its message package."""
-        try:
-            cls = RCLPY_TYPES.cls(typename)
-        except ImportError:
-            if topic not in OPTIONAL_OUTPUTS:
-                raise
-            self.get_logger().info(f"{typename.split('/')[0]} not installed: not publishing {topic}")
-            return None
-        qos, events = (
-            make_qos("reliable", self.params.output_qos_depth),
-            publisher_events(topic, self.get_logger().warning, self._incidents),
-        )
-        return self.create_publisher(cls, topic, qos, event_callbacks=events)
+        log.info(describe_topics(self._subs, self._pubs, p))
 
     # ------------------------------------------------------------------------------------------ inputs
     def _on_input(self, index: int, msg: Any) -> None:
@@ -208,7 +175,7 @@ class RefinerNode(Node):
         msgs, t_matched, epoch = item
         msgs = self._late.attach(msgs)  # tracking: with the newest late detection
         t0 = time.monotonic()
-        reply = self._refine(msgs, epoch)
+        reply = self._supervisor.refine(msgs, epoch)
         if reply is None:
             return
         stamp = stamp_to_ns(msgs[DEPTH].header.stamp)
@@ -223,48 +190,16 @@ class RefinerNode(Node):
             return
         if reply.ok and TOPIC_REFINED_POSES in self._pubs:  # what the user sees: stamp to publish, node clock
             self.counters.published((self.get_clock().now().nanoseconds - stamp) * 1e-6)
-        for topic, msg in reply.outputs.items():
-            pub = self._pubs.get(topic)
-            if pub is not None and msg is not None:
-                if topic == TOPIC_DIAGNOSTICS:
-                    merge_node_values(msg, self.get_name(), self._node_summary()[2], RCLPY_TYPES)
-                pub.publish(msg)  # message objects, or CDR bytes from the worker process (published raw)
+        publish_outputs(self._pubs, reply.outputs, self.get_name(), lambda: self._node_summary()[2])
         if not reply.ok and TOPIC_DIAGNOSTICS not in reply.outputs:
             self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
 
-    def _refine(self, msgs: tuple[Any, ...], epoch: int) -> WorkerReply | None:
-        """One frame through the worker, or None when there is nothing to publish: the node is shutting down (the
-        frame is dropped with its publishers), or the worker process died with the frame (rejected here as
-        ``worker_died``, and the worker respawned)."""
-        worker, log = self.refiner, self.get_logger()
-        stamp = stamp_to_ns(msgs[DEPTH].header.stamp)
-        try:
-            if not worker.alive():
-                if worker.pid is not None:  # died between frames: no frame lost, but a death all the same
-                    self.counters.worker_died()
-                    log.error(
-                        f"refinement worker {worker.pid} died while idle (exit code {worker.exitcode}); respawning it"
-                    )
-                worker.start()  # also retries a respawn that failed after an earlier death
-            return worker.process(msgs, epoch)
-        except WorkerStopped:
-            return None
-        except (WorkerDied, ValueError) as err:
-            timeout = isinstance(err, WorkerTimeout)  # killed by the frame budget, not dead of its own
-            if not timeout:
-                self.counters.worker_died()
-            log.error(f"refinement worker {'killed' if timeout else 'died'} with frame {stamp} ns ({err}); respawning")
-            self._reject("timeout" if timeout else "worker_died", str(err), stamp, log=False)  # before the respawn
-            self._late.lost_with(msgs)
-            if self.context.ok():
-                self._publish_node_status()
-        try:
-            worker.start()
-        except WorkerStopped:
-            pass
-        except Exception as start_err:  # noqa: BLE001 - retried with the next frame
-            log.error(f"refinement worker respawn failed: {start_err}")
-        return None
+    def _on_lost(self, msgs: tuple[Any, ...], reason: str, detail: str) -> None:
+        """The worker died with the frame ``msgs`` or was killed for it (:class:`WorkerSupervisor`)."""
+        self._reject(reason, detail, stamp_to_ns(msgs[DEPTH].header.stamp), log=False)
+        self._late.lost_with(msgs)
+        if self.context.ok():
+            self._publish_node_status()
 
     # ------------------------------------------------------------------------------------------ status
     def _node_summary(self) -> tuple[int, str, dict[str, Any]]:
@@ -280,11 +215,7 @@ class RefinerNode(Node):
         pub = self._pubs.get(TOPIC_DIAGNOSTICS)
         if pub is None:
             return
-        level, message, values = self._node_summary()
-        # not derived from an input frame, so the node clock is the right stamp here (as diagnostic_updater)
-        header = make_header(RCLPY_TYPES, self.get_clock().now().nanoseconds, "")
-        status = node_status(RCLPY_TYPES, self.get_name(), level, message, values)
-        pub.publish(RCLPY_TYPES.new(OUTPUTS[TOPIC_DIAGNOSTICS], header=header, status=[status]))
+        pub.publish(node_status_message(self.get_name(), self.get_clock().now().nanoseconds, self._node_summary()))
 
     def _check_inputs(self) -> None:
         text = self._watchdog.report(lambda name: self._subs[name].topic_name, self.count_publishers)
@@ -303,13 +234,11 @@ class RefinerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``refiner`` / ``python -m spore_ros.node.refiner``; returns the exit status."""
-    argv = list(sys.argv if args is None else args)
-    problems = node_params.command_line_problems(argv)  # rcl itself drops some of them without a word
-    if problems:
-        print(f"refiner: cannot start: bad parameters: {'; '.join(problems)}", file=sys.stderr)
+    prepared = ros_args(list(sys.argv if args is None else args))
+    if prepared is None:
         return 2
-    profile = use_fastdds_profile()  # before the first participant: Fast DDS reads its profile there
-    rclpy.init(args=with_default_params(argv))
+    init_args, profile = prepared
+    rclpy.init(args=init_args)
     node = None
     try:
         try:

@@ -1,5 +1,6 @@
 """What the ``refiner`` entry point sets up before ``rclpy.init``: the default parameter file, the check of the
-``-p`` overrides, and the shipped Fast DDS profile.
+``-p`` overrides, and the shipped Fast DDS profile (:func:`ros_args`); and the first thing the node starts, its
+refinement worker (:func:`start_worker`).
 
 Fast DDS reads its XML profiles (``FASTRTPS_DEFAULT_PROFILES_FILE``, the name this Fast DDS 2.14 build reads;
 ``FASTDDS_DEFAULT_PROFILES_FILE`` is Fast DDS 3's) once per process, when the first participant is created
@@ -14,10 +15,14 @@ the profile too (the launch file sets it for everything it starts).
 from __future__ import annotations
 
 import os
+import sys
+import time
 from collections.abc import MutableMapping
 from pathlib import Path
+from typing import Any
 
 from spore_ros import params as node_params
+from spore_ros.node.worker import Worker, make_worker
 
 #: environment variables that name a user's own Fast DDS configuration; any of them set: the node keeps out
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")
@@ -65,3 +70,27 @@ def with_default_params(argv: list[str]) -> list[str]:
     if not default.is_file():
         return list(argv)
     return list(argv[:1]) + ["--ros-args", "--params-file", str(default), "--"] + list(argv[1:])
+
+
+def ros_args(argv: list[str]) -> tuple[list[str], str] | None:
+    """The arguments for ``rclpy.init`` (:func:`with_default_params`) and the Fast DDS profile chosen
+    (:func:`use_fastdds_profile`, to be logged), or None (reported on stderr) when the command line has bad
+    parameters: rcl itself drops some of them without a word."""
+    problems = node_params.command_line_problems(argv)
+    if problems:
+        print(f"refiner: cannot start: bad parameters: {'; '.join(problems)}", file=sys.stderr)
+        return None
+    profile = use_fastdds_profile()  # before the first participant: Fast DDS reads its profile there
+    return with_default_params(argv), profile
+
+
+def start_worker(p: Any, node_name: str, log: Any, *, registry: Any = None, backend: Any = None) -> Worker:
+    """The refinement worker of ``refiner.worker`` for the node's parameters ``p``, started, with what it loaded
+    logged (``log``: the node's logger). Raises ValueError for a registry or backend that cannot be loaded."""
+    t0 = time.monotonic()
+    worker = make_worker(p.worker, p, node_name, registry=registry, backend=backend, log=log.info)
+    info = worker.start()  # ValueError (bad registry / backend) -> start-up error
+    if info["registry"]:
+        log.info(f"objects.registry {p.registry!r} -> {info['registry']}: {info['objects']} object models")
+    log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {worker.mode})")
+    return worker
