@@ -29,6 +29,7 @@ FRAME_PERIOD_NS = 100_000_000
 #: largest |pose difference| tolerated by the read-back check (quaternion round trip, float64)
 POSE_ATOL = 1e-9
 
+#: reads one frame when called (frames are loaded one at a time, so that a long scene never sits in memory whole)
 FrameLoader = Callable[[], Frame]
 #: ``init_for(frame, scene, index)`` (:func:`spore_ros.tools.convert_init.init_function`): sets the frame's initial
 #: poses; returns (rotation deviation of the estimates, objects without an estimate)

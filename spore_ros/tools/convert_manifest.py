@@ -40,6 +40,8 @@ def write_manifest(out_dir: Path, data: dict[str, Any]) -> Path:
 
 
 def is_done(entry: dict | None, bag: Path, options: dict[str, Any]) -> bool:
+    """The manifest ``entry`` of ``bag`` says it is complete: the file is there, of the size entered, and was made
+    with ``options``."""
     return (
         bool(entry) and bag.is_file() and entry.get("bytes") == bag.stat().st_size and entry.get("options") == options
     )
