@@ -410,6 +410,9 @@ SETUPS = {
 }
 
 
+P50_P99 = ("stamp_latency_ms_p50", "stamp_latency_ms_p99")
+
+
 def transport_tables(r: Results) -> list[str]:
     return records_table(
         r["transport"]["cells"],
@@ -421,7 +424,7 @@ def transport_tables(r: Results) -> list[str]:
             ("size", "size"),
             ("received %", lambda c: 100.0 * c["received_share"]),
             ("refined %", lambda c: 100.0 * c["refined_share"]),
-            ("latency p50 / p99 ms", lambda c: f"{fmt(c['stamp_latency_ms_p50'])} / {fmt(c['stamp_latency_ms_p99'])}"),
+            ("latency p50 / p99 ms", lambda c: " / ".join(fmt(c[k]) for k in P50_P99) if fmt(c[P50_P99[0]]) else ""),
             ("stalls", "stalls"),
             ("longest gap ms", "max_gap_ms"),
         ],
