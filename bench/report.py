@@ -240,31 +240,31 @@ def heavy_tables(r: Results) -> list[str]:
 
 #: latency run label -> what the run measured
 RUN_LABELS = {
-    ("latency_spore_icp", "before"): "spore_icp without the ICP from the inits",
-    ("latency_spore_icp", "after"): "spore_icp",
-    ("latency_hypotheses", "hypotheses"): "one observation per hypothesis scene",
-    ("latency_hypotheses", "before_shared_observation"): "one observation per hypothesis scene",
+    ("latency_spore_icp", "no_init_icp"): "spore_icp without the ICP from the inits",
+    ("latency_spore_icp", "default"): "spore_icp",
+    ("latency_hypotheses", "separate_observation_a"): "one observation per hypothesis scene",
+    ("latency_hypotheses", "separate_observation_b"): "one observation per hypothesis scene",
     ("latency_hypotheses", "shared_observation"): "one observation shared by the K scenes",
 }
 
 
 def latency_tables(r: Results) -> list[str]:
     default = r["latency_spore_icp"]["runs"]
-    four = r["latency"]["runs"]["after"]
+    four = r["latency"]["runs"]["four_backends"]
     hyp = r["latency_hypotheses"]["runs"]
     backends = list(next(iter(hyp.values()))["backends"])
     return [
-        f"The default backend on {default['after']['machine']}, {default['after']['date']}:",
+        f"The default backend on {default['default']['machine']}, {default['default']['date']}:",
         "",
         *stages_table(
             [
-                ("spore", default["after"]["backends"]["spore"]),
-                ("spore_icp", default["after"]["backends"]["spore_icp"]),
-                (RUN_LABELS["latency_spore_icp", "before"], default["before"]["backends"]["spore_icp"]),
+                ("spore", default["default"]["backends"]["spore"]),
+                ("spore_icp", default["default"]["backends"]["spore_icp"]),
+                (RUN_LABELS["latency_spore_icp", "no_init_icp"], default["no_init_icp"]["backends"]["spore_icp"]),
             ]
         ),
         "",
-        f"Every backend on {four['machine']}, {four['date']} (`latency.json`, run `after`):",
+        f"Every backend on {four['machine']}, {four['date']} (`latency.json`, run `four_backends`):",
         "",
         *stages_table([(name, entry) for name, entry in four["backends"].items()]),
         "",
@@ -771,7 +771,7 @@ backends run Open3D on one thread.""",
 def headline(r: Results) -> list[str]:
     """The README's short table: a handful of figures, each from its result file."""
     m, det = r["refine"]["methods"], r["refine_detector"]["methods"]
-    lat = r["latency_spore_icp"]["runs"]["after"]["backends"]["spore_icp"]["wall_ms"]
+    lat = r["latency_spore_icp"]["runs"]["default"]["backends"]["spore_icp"]["wall_ms"]
     trk, soak = r["tracking"], r["soak_30hz_spore_icp"]
     return table(
         ["figure (`spore_icp`, the default backend)", "value", "details"],
