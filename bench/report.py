@@ -664,7 +664,8 @@ balanced"). Refinement runs in a spawned worker process (`refiner.worker: proces
 restarted and counted when it dies. At 10 Hz with `icp` (about 1 s per frame) most losses are in DDS transport,
 not in the node: a bare rclpy subscriber with no refinement and the same publisher also loses 20-60 % of
 camera_info messages while 600 KB images are published alongside, on SHM, UDPv4 and LARGE_DATA transports alike.
-At 30 Hz with `spore_icp` and the shipped Fast DDS profile nothing is lost in transport.""",
+At 30 Hz with `spore_icp` and the shipped Fast DDS profile nothing is lost in transport (targets there: at least
+3 Hz refined, stamp-to-publish p50 at most 400 ms). Memory growth after warm-up is held to 50 MB.""",
         soak_tables,
     ),
     Section(
