@@ -2,8 +2,13 @@
 
 * Layers: spore_ros > msg_bridge > spore_core; spore_core imports nothing ROS (no msg_bridge,
   spore_ros, rclpy, rosbags, mcap_ros2 or message packages); msg_bridge never imports
-  spore_ros. `make test` runs `lint-imports` first; the tests here check that the contracts
-  hold on the real tree and that they really fail on an injected violation.
+  spore_ros. Inside spore_core the refinement path is layered too (refine > agent > icp >
+  refiner_api | assessment > scene > objects > frame | geometry, training on top) and imports
+  nothing of training, synthesis or datasets. `make test` runs `lint-imports` first; the tests
+  here check that the contracts hold on the real tree and that they really fail on an injected
+  violation.
+* No import circle: no two modules of spore_core, msg_bridge and spore_ros reach each other
+  (imports inside functions included).
 * Size: no function or method longer than MAX_FUNCTION_LINES in spore_ros/, msg_bridge/ and
   the refinement path of spore_core/; spore_ros/node/refiner.py at most MAX_NODE_LINES lines.
 """
@@ -17,6 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import grimp
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,6 +38,8 @@ NODE_FILE = REPO / "spore_ros" / "node" / "refiner.py"
 CORE = "spore_core imports neither msg_bridge, spore_ros nor any ROS package"
 BRIDGE = "msg_bridge does not import spore_ros"
 LAYERS = "Layers: spore_ros > msg_bridge > spore_core"
+CORE_LAYERS = "spore_core layers: refine > agent > icp > assessment > scene > objects"
+OFFLINE = "The refinement path imports no training, synthesis, datasets"
 
 
 def _lint_imports(root: Path) -> subprocess.CompletedProcess:
@@ -67,7 +75,7 @@ def test_real_tree_keeps_the_import_contracts():
     result = _lint_imports(REPO)
     out = result.stdout + result.stderr
     assert result.returncode == 0, out
-    for name in (CORE, BRIDGE, LAYERS):
+    for name in (CORE, BRIDGE, LAYERS, CORE_LAYERS, OFFLINE):
         assert f"{name} KEPT" in out, out
 
 
@@ -85,6 +93,19 @@ def test_real_tree_keeps_the_import_contracts():
         ("msg_bridge/types.py", "import spore_ros.pipeline", {BRIDGE, LAYERS}, {CORE}),
         # the core reaching up into the bridge
         ("spore_core/metrics.py", "import msg_bridge.poses", {CORE, LAYERS}, {BRIDGE}),
+        # the scene reaching up into the learned refiner
+        ("spore_core/scene/plane.py", "import spore_core.agent.policy", {CORE_LAYERS}, {CORE, LAYERS, OFFLINE}),
+        # the ICP reaching up into the learned refiner that polishes with it, lazily
+        (
+            "spore_core/icp/batched.py",
+            "def _late():\n    import spore_core.agent.refiner\n",
+            {CORE_LAYERS},
+            {CORE, OFFLINE},
+        ),
+        # one independent sibling importing the other
+        ("spore_core/assessment/scoring.py", "import spore_core.refiner_api", {CORE_LAYERS}, {CORE, OFFLINE}),
+        # the learned refiner reaching into training
+        ("spore_core/agent/rollout.py", "import spore_core.training.rewards", {CORE_LAYERS, OFFLINE}, {CORE}),
     ],
 )
 def test_injected_violation_is_caught(tmp_path, module, line, broken, kept):
@@ -98,6 +119,37 @@ def test_injected_violation_is_caught(tmp_path, module, line, broken, kept):
         assert f"{name} BROKEN" in out, out
     for name in kept:
         assert f"{name} KEPT" in out, out
+
+
+# ---------------------------------------------------------------------------------------------
+# import circles
+
+
+def _import_circles(graph: grimp.ImportGraph) -> list[tuple[str, ...]]:
+    """Every pair of modules of ``graph`` that reach each other, with the chains both ways."""
+    upstream = {m: graph.find_upstream_modules(m) for m in sorted(graph.modules)}
+    return [
+        graph.find_shortest_chain(a, b) + graph.find_shortest_chain(b, a)[1:]
+        for a in upstream
+        for b in sorted(upstream[a])
+        if a < b and a in upstream.get(b, ())
+    ]
+
+
+def test_no_import_circle_between_modules():
+    graph = grimp.build_graph(*PACKAGES, cache_dir=None)
+    circles = _import_circles(graph)
+    assert not circles, "modules that import each other:\n  " + "\n  ".join(" -> ".join(c) for c in circles)
+
+
+def test_import_circles_are_found_through_any_chain():
+    graph = grimp.ImportGraph()
+    for importer, imported in [("p.a", "p.b"), ("p.b", "p.c"), ("p.c", "p.a"), ("p.c", "p.d")]:
+        graph.add_import(importer=importer, imported=imported)
+    circles = _import_circles(graph)
+    assert ("p.a", "p.b", "p.c", "p.a") in circles and len(circles) == 3  # (a, b), (a, c), (b, c); d is not on it
+    graph.remove_import(importer="p.c", imported="p.a")
+    assert _import_circles(graph) == []
 
 
 # ---------------------------------------------------------------------------------------------
