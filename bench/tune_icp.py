@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,10 +28,12 @@ import yaml
 
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
-import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
+import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation)
+from results_io import write_result  # noqa: E402
 
 from spore_core.frame import Frame  # noqa: E402
-from spore_core.icp.refiner import ESTIMATORS, IcpRefiner, IcpSettings  # noqa: E402
+from spore_core.icp.refiner import IcpRefiner  # noqa: E402
+from spore_core.icp.settings import ESTIMATORS, IcpSettings  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 from spore_core.refiner_api import RefineResult  # noqa: E402
@@ -151,13 +152,11 @@ def main(argv: list[str] | None = None) -> int:
             "init_add_auc": round(float(init["add_auc"]), 2),
             "iterations_total": args.iterations,
             "iterations_note": "split across the schedule stages",
-            "machine": bench_refine.machine_description(),
         },
         "sweep": sweep,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(config, indent=1))
-    print(f"best: {best}\nwrote {args.out}")
+    write_result(args.out, config, __file__, argv)
+    print(f"best: {best}")
     p2pl = per_estimator.get("point_to_plane")
     sections = {
         "icp": {

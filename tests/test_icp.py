@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 from spore_core.frame import YCBV_K, Frame
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.icp.refiner import OPEN3D_THREADS, IcpRefiner, IcpSettings
+from spore_core.icp.refiner import OPEN3D_THREADS, IcpRefiner
+from spore_core.icp.settings import IcpSettings
 from spore_core.metrics import pose_errors
 from spore_core.objects.registry import ObjectRegistry, make_object_model
 from spore_core.refine.backends import BackendError, load_backend_settings, make_backend
@@ -205,7 +206,7 @@ def test_backend_settings_loader(tmp_path):
 def test_the_shipped_backend_settings_are_the_tuned_defaults():
     """config/backends.yaml (what the node, the tools and bench read) holds the tuned ICP settings of
     IcpSettings' defaults, and the learned backends' defaults of RefineParams (spore_icp: with its polish)."""
-    from spore_core.agent.refiner import RefineParams
+    from spore_core.agent.refine_params import RefineParams
     from spore_core.refine.backends import BACKENDS, SPORE_ICP_INIT_SCHEDULE
 
     shipped = load_backend_settings(Path(__file__).resolve().parents[1] / "config" / "backends.yaml")

@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from spore_core.agent.refiner import DEFAULT_WEIGHTS, RefineParams, SporeRefiner, keep_better_scoring, refine
+from spore_core.agent.refine_params import RefineParams
+from spore_core.agent.refiner import DEFAULT_WEIGHTS, SporeRefiner, keep_better_scoring, refine
 from spore_core.metrics import auc, pose_errors
 from spore_core.refiner_api import Refiner
 

@@ -33,27 +33,24 @@ import contextlib
 import functools
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import open3d as o3d
 
 from spore_core.frame import Frame, backproject_pixels
 from spore_core.geometry import invert_pose, transform_points
+from spore_core.icp.settings import IcpSettings
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
 from spore_core.refiner_api import RefineResult
 from spore_core.scene.render import project_bbox, raycaster_for
 
-#: Point-to-plane is the paper's baseline; generalized ICP (plane-to-plane) is offered because point-to-plane is
-#: degenerate on a single visible planar face (it slides along it), which box-shaped objects often show.
-ESTIMATORS = ("point_to_plane", "generalized")
+if TYPE_CHECKING:
+    from spore_core.icp.batched import SceneTargets
 
-MIN_OBSERVED_POINTS = 30
 NORMAL_RADIUS_M = 0.01  # paper: radius 10 mm ...
 NORMAL_MAX_NN = 30  # ... at most 30 neighbours
-TARGET_NORMALS = ("pca", "image")  #: :attr:`IcpSettings.target_normals`
-SOURCE_NORMALS = ("knn", "render")  #: :attr:`IcpSettings.source_normals`
 #: Open3D (oneTBB) threads while :meth:`IcpRefiner.refine_object` runs. Open3D's ICP sums its normal equations in
 #: a parallel reduction whose order follows thread scheduling: on several threads one input gives fits a round-off
 #: apart, which the iterations (a correspondence at the threshold, the convergence test) can grow to tenths of a
@@ -74,118 +71,6 @@ def open3d_threads(n: int = OPEN3D_THREADS) -> Iterator[None]:
     finally:
         if before != n:
             o3d.utility.set_max_threads(before)
-
-
-@dataclass(frozen=True)
-class IcpSettings:
-    """Settings of :class:`IcpRefiner`. The defaults are the setting tuned by ``bench/tune_icp.py`` on its
-    validation split (seed 7, 15 frames, 83 objects: generalized ICP, coarse to fine 8-4-2-1 x 0.05 diameter,
-    ADD AUC 92.4 against 90.4 for the best single threshold); ``config/backends.yaml`` holds the values the node
-    and the tools use.
-
-    Attributes:
-        threshold_frac: fine correspondence distance as a fraction of each model's diameter (> 0).
-        iterations: ICP iterations per object and pass, split across the schedule stages (the paper: 30).
-        visible_only: source = the model surface visible under the initial pose (True) or all of it.
-        min_points: objects with fewer observed points are passed through (>= 3).
-        voxel_m: voxel size in metres used to thin target and source (0 = no thinning); 2.5 mm keeps roughly one
-            point per 2-3 pixels at YCB-V distances, far more than point-to-plane needs.
-        outlier_nb, outlier_std: statistical outlier removal (neighbours, std ratio); outlier_nb = 0 disables it.
-        max_source_points: cap on source points (random subset, fixed seed).
-        estimator: "point_to_plane" (the paper's P2Pl-ICP) or "generalized" (Open3D generalized ICP).
-        passes: ICP runs of ``iterations`` each; every pass re-renders the visible source at the current pose.
-        schedule: multipliers of the fine threshold, coarse to fine (non-increasing, > 0); ``(1.0,)`` is the
-            single-threshold ICP of the paper.
-        centroid_init: move the translation onto the observed centroid before the first stage.
-        render_stride: the visible source is ray-cast at every ``render_stride``-th pixel row and column (1 = all;
-            2 casts a quarter of the rays, still denser than ``voxel_m`` at YCB-V distances: the polish uses it).
-        target_normals: the observed target's normals: "pca" (radius search, :data:`NORMAL_RADIUS_M`) or "image"
-            (the frame's observed-normal image at each pixel, averaged in the voxels: no search; needs the image,
-            :meth:`IcpRefiner.refine_objects`' ``normal_image``, else "pca").
-        target_stride: the observed target takes the mask's pixels on every n-th row and column only (1 = all);
-            the voxels (``voxel_m``) thin it further, so a stride whose pixels stay denser than the voxels changes
-            little but the work (the tracking polish takes 2: see ``spore_ros.pipeline.TRACKING_POLISH``).
-        thresholds_m: correspondence distances in metres of the stages, coarse to fine, the same for every object
-            (e.g. ``(0.04, 0.02, 0.01)``: the plain coarse-to-fine ICP a user writes first); when given they replace
-            ``schedule`` x ``threshold_frac`` x diameter.
-        source_normals: the visible source's normals in the batched ICP (:meth:`IcpRefiner.refine_objects`):
-            "knn" (20 nearest neighbours, what Open3D's generalized ICP estimates) or "render" (the normals of the
-            model triangles the rays hit, averaged in the voxels: exact and without a neighbour search).
-    """
-
-    threshold_frac: float = 0.05
-    iterations: int = 30
-    visible_only: bool = True
-    min_points: int = MIN_OBSERVED_POINTS
-    voxel_m: float = 0.0025
-    outlier_nb: int = 20
-    outlier_std: float = 2.0
-    max_source_points: int = 4096
-    estimator: str = "generalized"
-    passes: int = 1
-    schedule: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
-    centroid_init: bool = False
-    render_stride: int = 1
-    target_normals: str = "pca"
-    target_stride: int = 1
-    thresholds_m: tuple[float, ...] = ()
-    source_normals: str = "knn"
-
-    def __post_init__(self) -> None:
-        if self.source_normals not in SOURCE_NORMALS:
-            raise ValueError(f"source_normals must be one of {SOURCE_NORMALS}, got {self.source_normals!r}")
-        thresholds_m = tuple(float(t) for t in self.thresholds_m)
-        if thresholds_m:
-            if not all(np.isfinite(t) and t > 0 for t in thresholds_m) or list(thresholds_m) != sorted(
-                thresholds_m, reverse=True
-            ):
-                raise ValueError(f"thresholds_m must be positive and coarse to fine, got {self.thresholds_m!r}")
-            object.__setattr__(self, "schedule", tuple(t / thresholds_m[-1] for t in thresholds_m))
-        object.__setattr__(self, "thresholds_m", thresholds_m)
-        if self.target_normals not in TARGET_NORMALS:
-            raise ValueError(f"target_normals must be one of {TARGET_NORMALS}, got {self.target_normals!r}")
-        schedule = tuple(float(m) for m in self.schedule) if isinstance(self.schedule, (list, tuple)) else None
-        if not schedule or not all(np.isfinite(m) and m > 0 for m in schedule):
-            raise ValueError(f"schedule must be a non-empty list of positive multipliers, got {self.schedule!r}")
-        if list(schedule) != sorted(schedule, reverse=True):
-            raise ValueError(f"schedule must go from coarse to fine (non-increasing), got {schedule}")
-        if int(self.iterations) < len(schedule):
-            raise ValueError(
-                f"iterations ({self.iterations}) must be >= the number of schedule stages ({len(schedule)})"
-            )
-        for name in ("render_stride", "target_stride"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if int(self.passes) < 1:
-            raise ValueError(f"passes must be >= 1, got {self.passes}")
-        if self.estimator not in ESTIMATORS:
-            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
-        if not self.threshold_frac > 0:
-            raise ValueError(f"threshold_frac must be positive, got {self.threshold_frac}")
-        if int(self.iterations) < 1:
-            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
-        if int(self.min_points) < 3:
-            raise ValueError(
-                f"min_points must be >= 3 (point-to-plane needs a non-degenerate fit), got {self.min_points}"
-            )
-        if self.voxel_m < 0:
-            raise ValueError(f"voxel_m must be >= 0, got {self.voxel_m}")
-        for name, cast in (
-            ("threshold_frac", float),
-            ("iterations", int),
-            ("visible_only", bool),
-            ("min_points", int),
-            ("voxel_m", float),
-            ("outlier_nb", int),
-            ("outlier_std", float),
-            ("max_source_points", int),
-            ("passes", int),
-            ("centroid_init", bool),
-            ("render_stride", int),
-            ("target_stride", int),
-        ):
-            object.__setattr__(self, name, cast(getattr(self, name)))
-        object.__setattr__(self, "schedule", schedule)
 
 
 def _vector3d(values: np.ndarray) -> o3d.utility.Vector3dVector:
@@ -418,8 +303,6 @@ class IcpRefiner:
         Returns:
             (M, 4, 4) poses and M notes ("" when refined; a note = the start kept, as :meth:`refine_object`).
         """
-        from spore_core.icp.batched import SceneTargets, batched_gicp
-
         if self.estimator != "generalized":
             raise ValueError(f"refine_objects runs generalized ICP only, got estimator {self.estimator!r}")
         T_init = np.array(poses, dtype=np.float64, copy=True).reshape(len(models), 4, 4)
@@ -427,9 +310,45 @@ class IcpRefiner:
         sources = source_normals = None
         if not self.centroid_init:
             sources, source_normals = self._sources(models, T_init, frame, np.ones(len(models), bool))
+        clouds, scene = self._polish_targets(frame, models, normal_image)
+        n_obs = np.array([len(c.points) for c in clouds])
+        notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else "" for n in n_obs]
+        live = n_obs >= self.min_points
+        T = T_init.copy()
+        if self.centroid_init:
+            for i in np.nonzero(live)[0]:
+                T[i, :3, 3] += np.asarray(clouds[i].points).mean(axis=0) - transform_points(
+                    T[i], self.source_points(models[i], T[i], frame)
+                ).mean(axis=0)
+        src = src_normals = None
+        if sources is not None:  # the objects without a target have no source
+            src = [s if ok else np.zeros((0, 3)) for s, ok in zip(sources, live)]
+            src_normals = [n if ok else np.zeros((0, 3)) for n, ok in zip(source_normals, live)]
+        matched = self._batched_stages(frame, models, scene, T, live, src, src_normals)
+        for i in np.nonzero(live)[0]:
+            if not matched[i]:
+                notes[i] = "icp found no correspondences at any stage (or drifted off them); kept init"
+            elif not np.all(np.isfinite(T[i])) or abs(np.linalg.det(T[i, :3, :3]) - 1.0) > 1e-3:
+                notes[i] = "icp diverged (non-rigid or non-finite result); kept init"
+            else:
+                continue
+            T[i] = T_init[i]
+        T[~live] = T_init[~live]
+        return T, notes
+
+    def _polish_targets(
+        self,
+        frame: Frame,
+        models: Sequence[ObjectModel],
+        normal_image: np.ndarray | Callable[[], np.ndarray] | None,
+    ) -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:
+        """The observed targets of :meth:`refine_objects`: M Open3D clouds and their :class:`SceneTargets` (empty for
+        objects under ``min_points``), remembered by a remembering frame (hypotheses: the same for every start)."""
+        from spore_core.icp.batched import SceneTargets
+
         image_normals = normal_image is not None and self.settings.target_normals == "image"
 
-        def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:  # the same for every start
+        def observed() -> tuple[list[o3d.geometry.PointCloud], SceneTargets]:
             normals = normal_image() if image_normals and callable(normal_image) else normal_image
             pixels = self.target_pixels(frame, [model.id for model in models])
             clouds = [
@@ -456,21 +375,24 @@ class IcpRefiner:
             self.settings.target_normals if image_normals else "pca",
             self.target_stride,
         )
-        clouds, scene = frame.memo(key, observed)  # a remembering frame (hypotheses): its observed normals
-        n_obs = np.array([len(c.points) for c in clouds])
-        notes = [f"too few observed points ({n} < {self.min_points})" if n < self.min_points else "" for n in n_obs]
-        live = n_obs >= self.min_points
-        T = T_init.copy()
-        if self.centroid_init:
-            for i in np.nonzero(live)[0]:
-                T[i, :3, 3] += np.asarray(clouds[i].points).mean(axis=0) - transform_points(
-                    T[i], self.source_points(models[i], T[i], frame)
-                ).mean(axis=0)
+        return frame.memo(key, observed)
+
+    def _batched_stages(
+        self,
+        frame: Frame,
+        models: Sequence[ObjectModel],
+        scene: SceneTargets,
+        T: np.ndarray,
+        live: np.ndarray,
+        src: list[np.ndarray] | None,
+        src_normals: list[np.ndarray] | None,
+    ) -> np.ndarray:
+        """Every pass and schedule stage of :meth:`refine_objects` as one batched generalized ICP over the ``live``
+        objects, updating their (M, 4, 4) poses ``T`` in place where a stage matched; ``src`` / ``src_normals``:
+        the first stage's visible sources, or None to cast them. Returns (M,) bool: some stage matched."""
+        from spore_core.icp.batched import batched_gicp
+
         matched = np.zeros(len(models), dtype=bool)
-        src = src_normals = None
-        if sources is not None:  # the objects without a target have no source
-            src = [s if ok else np.zeros((0, 3)) for s, ok in zip(sources, live)]
-            src_normals = [n if ok else np.zeros((0, 3)) for n, ok in zip(source_normals, live)]
         for p in range(self.passes):
             for k, n_it in enumerate(self.stage_iterations()):
                 if src is None or (self.visible_only and (p > 0 or k > 0)):
@@ -482,16 +404,7 @@ class IcpRefiner:
                 matched |= hit
             if not self.visible_only:
                 break
-        for i in np.nonzero(live)[0]:
-            if not matched[i]:
-                notes[i] = "icp found no correspondences at any stage (or drifted off them); kept init"
-            elif not np.all(np.isfinite(T[i])) or abs(np.linalg.det(T[i, :3, :3]) - 1.0) > 1e-3:
-                notes[i] = "icp diverged (non-rigid or non-finite result); kept init"
-            else:
-                continue
-            T[i] = T_init[i]
-        T[~live] = T_init[~live]
-        return T, notes
+        return matched
 
     def _sources(
         self, models: Sequence[ObjectModel], poses: np.ndarray, frame: Frame, live: np.ndarray

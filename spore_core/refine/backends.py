@@ -35,7 +35,7 @@ class SporeSettings:
 
     Attributes:
         weights: safetensors checkpoint with its ``.json`` sidecar ("" = the shipped weights).
-        refine: :class:`spore_core.agent.refiner.RefineParams` (iterations, scoring, the ICP polish, ...);
+        refine: :class:`spore_core.agent.refine_params.RefineParams` (iterations, scoring, the ICP polish, ...);
             in YAML its fields stand beside ``weights``.
     """
 
@@ -44,13 +44,13 @@ class SporeSettings:
 
 
 def _icp_settings_type() -> type:
-    from spore_core.icp.refiner import IcpSettings
+    from spore_core.icp.settings import IcpSettings
 
     return IcpSettings
 
 
 def _refine_params_type() -> type:
-    from spore_core.agent.refiner import RefineParams
+    from spore_core.agent.refine_params import RefineParams
 
     return RefineParams
 
