@@ -335,6 +335,26 @@ def render_plane(
     return depth, normals
 
 
+def _object_depth(
+    model: ObjectModel, T: np.ndarray, K: np.ndarray, size: tuple[int, int], with_normals: bool, stride: int
+) -> tuple[Window, np.ndarray, np.ndarray | None] | None:
+    """One object of :func:`render_scene` cast in its window (:func:`project_bbox`) under the (4, 4) camera-from-object
+    pose ``T``: the window, its (h, w) depth in metres (0 = no hit) and (h, w, 3) normals (None without normals;
+    with ``stride`` s > 1 each ray's depth fills its s x s block). None when the window is empty."""
+    v0, v1, u0, u1 = project_bbox(model, T, K, size)
+    if v1 <= v0 or u1 <= u0:
+        return None
+    if with_normals:
+        dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), size)
+        return (v0, v1, u0, u1), dep[0], nor[0]
+    s = stride
+    dep = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), size, s)
+    if s > 1:  # each ray's depth fills its s x s block
+        h, w = dep.shape
+        dep = np.broadcast_to(dep[:, None, :, None], (h, s, w, s)).reshape(h * s, w * s)[: v1 - v0, : u1 - u0]
+    return (v0, v1, u0, u1), dep, None
+
+
 def render_scene(
     models: list[ObjectModel],
     poses: np.ndarray,
@@ -384,18 +404,11 @@ def render_scene(
         zbuf[hit] = pd[hit]
         normals[hit] = pn[hit]
     for i, (model, T) in enumerate(zip(models, poses)):
-        v0, v1, u0, u1 = project_bbox(model, T, K, (H, W))
-        if v1 <= v0 or u1 <= u0:
+        cast = _object_depth(model, T, K, (H, W), with_normals, s)
+        if cast is None:
             windows.append(None)
             continue
-        if with_normals:
-            dep, nor = raycaster_for(model).cast(T, K, (v0, v1, u0, u1), (H, W))
-            dep, nor = dep[0], nor[0]
-        else:
-            dep, nor = raycaster_for(model).cast_depth(T, K, (v0, v1, u0, u1), (H, W), s), None
-            if s > 1:  # each ray's depth fills its s x s block
-                h, w = dep.shape
-                dep = np.broadcast_to(dep[:, None, :, None], (h, s, w, s)).reshape(h * s, w * s)[: v1 - v0, : u1 - u0]
+        (v0, v1, u0, u1), dep, nor = cast
         hit = dep > 0
         full_px[i] = int(np.count_nonzero(hit))
         zb = zbuf[v0:v1, u0:u1]
