@@ -30,12 +30,13 @@ def main() -> None:
 
     from spore_core.scene import render
     from spore_core.synthesis import scene_gen
+    from spore_core.synthesis.collision import collision_parts
 
     render.DEFAULT_NTHREADS = args.threads  # benchmark on the stated core count
     t0 = time.perf_counter()
     reg = scene_gen.registry_for(args.objects, seed=args.seed)
     for i in reg:
-        scene_gen.collision_parts(reg[i])
+        collision_parts(reg[i])
         render.raycaster_for(reg[i])
     setup_s = time.perf_counter() - t0
     rows = []
