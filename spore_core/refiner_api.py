@@ -87,7 +87,7 @@ class RejectReason(enum.StrEnum):
     POSE_COUNT_MISMATCH = "pose_count_mismatch", "mask ids and pose count differ (the detail names both and the ids)"
     BAD_QUATERNION = "bad_quaternion", "a quaternion of zero or non-unit norm"
     NON_FINITE_POSE = "non_finite_pose", "NaN or inf in a position or orientation"
-    STAMP_OUT_OF_ORDER = "stamp_out_of_order", "a depth stamp not newer than the last frame used"
+    STAMP_OUT_OF_ORDER = "stamp_out_of_order", "a depth stamp not newer than the last frame used (a small step back)"
     FRAME_MISMATCH = (
         "frame_mismatch",
         "initial_poses or camera_info carry another frame_id than the depth image (an empty one is accepted)",

@@ -33,7 +33,8 @@ from ros_harness import (
 from msg_bridge.poses import pose_array_to_matrices
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
-from spore_ros.params import PARAM_SPECS, params_from_values
+from spore_ros.param_specs import PARAM_SPECS
+from spore_ros.params import params_from_values
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

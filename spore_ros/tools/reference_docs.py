@@ -1,0 +1,158 @@
+"""The generated blocks of docs/ros_interface.md: the parameter table and the reference tables (rejection reasons,
+the synchroniser's discard reasons, the node status values), each written from the code that defines it.
+
+    python -m spore_ros.tools.reference_docs            rewrites the blocks in docs/ros_interface.md
+    python -m spore_ros.tools.reference_docs --check    exits 1 when a block is stale
+
+A block lies between ``<!-- generated: NAME -->`` and ``<!-- end generated: NAME -->``; the text outside the
+markers is left as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+from spore_core.refine.backends import BACKENDS
+from spore_core.refiner_api import RejectReason
+from spore_ros.node.approx_sync import DISCARD_REASONS
+from spore_ros.node.counters import NODE_VALUES
+from spore_ros.param_specs import PARAM_SPECS, ParamSpec
+
+#: the document the blocks are written into
+DOC = Path(__file__).resolve().parents[2] / "docs" / "ros_interface.md"
+
+#: why a message left the synchroniser without a set (``lost.<input>.<why>``), one line per
+#: :data:`spore_ros.node.approx_sync.DISCARD_REASONS` code
+DISCARD_DESCRIPTIONS: dict[str, str] = {
+    "overflow": "its input's queue was full (sync.queue_size): the message that arrived first left",
+    "passed_over": "a set with newer messages was emitted: older queued messages can only match worse",
+    "out_of_order": "its stamp is not newer than the last one its input gave to a set",
+    "duplicate": "a message with the same stamp on the same input replaced it",
+    "reset": "stamps jumped backwards and the synchroniser cleared its buffers (looped replay)",
+    "no_static": "matched, but no camera_info has been received for its frame_id (sync.camera_info: latest)",
+    "late_unpaired": "tracking on: a late mask or initial_poses went without its partner",
+    "late_frame_lost": "tracking on: the worker died with the frame a late pair went with",
+}
+
+
+def _cell(text: str) -> str:
+    """``text`` safe inside a Markdown table cell."""
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def _value(value: bool | int | float | str) -> str:
+    """A parameter value as it is written in a params file: ``true``, ``5``, ``0.05``, ``"ycbv"``."""
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"
+    if isinstance(value, str):
+        return f'`"{value}"`'
+    return f"`{value!r}`"
+
+
+def _range(spec: ParamSpec) -> str:
+    """``[lo, hi]``, the choices, or empty."""
+    if spec.choices is not None:
+        return ", ".join(_value(c) for c in spec.choices)
+    if spec.lo is not None:
+        return f"[{spec.lo!r}, {spec.hi!r}]"
+    return ""
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def parameters_table(specs: Sequence[ParamSpec] = PARAM_SPECS) -> str:
+    """The parameter table: name, default, range or choices, description, in declaration order."""
+    rows = [(f"`{s.name}`", _value(s.default), _range(s), s.description) for s in specs]
+    return _table(("name", "default", "range", "description"), rows)
+
+
+def backends_table() -> str:
+    """Every refinement backend (``refiner.backend``, ``tracking.backend``): name and what it is."""
+    return _table(("backend", "what it is"), [(f"`{name}`", spec.summary) for name, spec in BACKENDS.items()])
+
+
+def parameters() -> str:
+    """The parameters block: the parameter table, then the backends."""
+    return "\n\n".join((parameters_table(), "Backends (`refiner.backend`, `tracking.backend`):", backends_table()))
+
+
+def reasons_table() -> str:
+    """Every :class:`RejectReason`: code and meaning."""
+    return _table(("reason", "meaning"), [(f"`{r.value}`", r.description) for r in RejectReason])
+
+
+def discards_table(descriptions: Mapping[str, str] = DISCARD_DESCRIPTIONS) -> str:
+    """Every synchroniser discard reason, in :data:`DISCARD_REASONS` order. Raises KeyError for a code without a
+    description."""
+    return _table(("why", "meaning"), [(f"`{why}`", descriptions[why]) for why in DISCARD_REASONS])
+
+
+def node_values_table() -> str:
+    """Every key of the node status (:data:`spore_ros.node.counters.NODE_VALUES`)."""
+    return _table(("key", "meaning"), [(f"`{key}`", text) for key, text in NODE_VALUES.items()])
+
+
+def reference() -> str:
+    """The reference block: rejection reasons, discard reasons, node status values."""
+    return "\n\n".join(
+        (
+            "### Rejection reasons (`rejected.<reason>`)",
+            reasons_table(),
+            "### Synchroniser discard reasons (`lost.<input>.<why>`)",
+            discards_table(),
+            "### Node status values",
+            node_values_table(),
+        )
+    )
+
+
+#: block name -> the function that writes it
+BLOCKS: dict[str, Callable[[], str]] = {"parameters": parameters, "reference": reference}
+
+
+def render(text: str, blocks: Mapping[str, str]) -> str:
+    """``text`` with the body of each block ``name -> body`` replaced. Raises ValueError when a block's markers
+    are missing or repeated."""
+    for name, body in blocks.items():
+        begin, end = f"<!-- generated: {name} -->", f"<!-- end generated: {name} -->"
+        pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.S)
+        if len(pattern.findall(text)) != 1:
+            raise ValueError(f"need exactly one generated block {name!r} in the document")
+        text = pattern.sub(lambda _, block=f"{begin}\n{body}\n{end}": block, text)
+    return text
+
+
+def current_blocks() -> dict[str, str]:
+    """Every block as the code writes it now."""
+    return {name: make() for name, make in BLOCKS.items()}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Rewrite the blocks of ``--doc`` (0), or with ``--check`` say whether they are current (0) or stale (1)."""
+    parser = argparse.ArgumentParser(prog="python -m spore_ros.tools.reference_docs", description=__doc__)
+    parser.add_argument("--check", action="store_true", help="exit 1 when a generated block is stale")
+    parser.add_argument("--doc", type=Path, default=DOC, help="the document (default: docs/ros_interface.md)")
+    args = parser.parse_args(argv)
+    text = args.doc.read_text(encoding="utf-8")
+    fresh = render(text, current_blocks())
+    if args.check:
+        if fresh != text:
+            print(f"{args.doc}: generated blocks are stale; run python -m spore_ros.tools.reference_docs")
+            return 1
+        return 0
+    if fresh != text:
+        args.doc.write_text(fresh, encoding="utf-8")
+        print(f"{args.doc}: generated blocks rewritten")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
