@@ -11,9 +11,6 @@ bench/results/convert_eval.json).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -22,6 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
+
+from bench.results_io import write_result  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "convert_eval.json"
 
@@ -88,11 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         "eval": {
             n: {k: m[k] for k in ("add_auc", "ad_auc", "adi_auc", "latency_ms")} for n, m in ev["methods"].items()
         },
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.out}")
+    write_result(args.out, out, __file__, argv)
     return 0
 
 

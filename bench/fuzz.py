@@ -13,7 +13,6 @@ and recovery frames not refined (must be 0). Exit status 1 when any of those is 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
@@ -22,6 +21,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.results_io import write_result  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -142,9 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "refused_by_message_class": counters["refused_by_message_class"],
         "failures": failures[:50],
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
+    write_result(args.out, result, __file__, argv)
     return 1 if any(bad.values()) else 0
 
 

@@ -1,7 +1,8 @@
 """Latency per frame of every backend, and where the time goes: wall and process CPU time per stage.
 
     python bench/latency.py [--frames 4] [--repeats 2] [--objects 6] [--backends init,icp,spore,spore_icp]
-                            [--threads 1] [--hypotheses 1,2,4] [--label after] [--out bench/results/latency.json]
+                            [--threads 1] [--hypotheses 1,2,4] [--configuration default]
+                            [--out bench/results/latency.json]
 
 Generated frames with exactly ``--objects`` YCB-V stand-ins, turned into the node's four input messages (rosbags
 types) and run through the node's own path, per backend (``make_backend`` with ``config/backends.yaml``):
@@ -20,7 +21,8 @@ Each frame is run once per backend to warm up (ray-caster BVHs, allocator), then
 Wall time (``perf_counter``) and process CPU time (``process_time``, all threads of this process) are recorded
 side by side: on a shared machine the wall time includes waiting for a core, the CPU time does not (but it
 counts both cores when torch runs two threads). The result is printed as a Markdown table and stored under
-``runs[--label]`` of the JSON (other labels in the file are kept, so two configurations live side by side).
+``runs[--configuration]`` of the JSON: the name of what the run's set-up is (``default`` for the shipped one,
+``no_init_icp``, ``shared_observation``...). The other configurations of the file are kept, side by side.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
+
+from bench.results_io import write_result  # noqa: E402
 
 TARGET_MS = {"spore": 100.0, "spore_icp": 250.0}  # per 6-object frame, on 2 CPU cores
 BACKENDS = ("init", "icp", "spore", "spore_icp")
@@ -229,7 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         "of K > 1 are named <backend>_mh<K>",
     )
     parser.add_argument("--seed", type=int, default=77)
-    parser.add_argument("--label", default="after", help="key of this run under 'runs' in the JSON")
+    parser.add_argument(
+        "--configuration",
+        default="default",
+        help="name of the configuration this run measures (default: the shipped one), its key under 'runs' in the JSON",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "latency.json")
     args = parser.parse_args(argv)
     if args.frames < 1 or args.repeats < 1 or args.objects < 1:
@@ -255,8 +263,6 @@ def main(argv: list[str] | None = None) -> int:
     load_after = os.getloadavg()
     net = network_ms(args.objects, args.threads)
 
-    from bench.refine import machine_description  # the shared machine line
-
     print(
         f"{len(frames)} frames x {args.repeats}, {args.objects} objects, {args.threads} torch threads; "
         f"load average {load_before[0]:.2f} -> {load_after[0]:.2f}"
@@ -264,8 +270,6 @@ def main(argv: list[str] | None = None) -> int:
     print(table(per_backend))
     print(f"network alone: {net:.2f} ms per batched iteration ({net / args.objects:.2f} ms per object-step)")
     run = {
-        "date": time.strftime("%Y-%m-%d %H:%M"),
-        "machine": machine_description(),
         "load_average_1min": [load_before[0], load_after[0]],
         "objects": args.objects,
         "threads": args.threads,
@@ -282,13 +286,12 @@ def main(argv: list[str] | None = None) -> int:
             data = json.loads(args.out.read_text())
         except json.JSONDecodeError:
             data = {}
-    if "runs" not in data:  # an older single-run file: not comparable (other stages), replaced
+    if "runs" not in data:  # a single-run file: not comparable (other stages), replaced
         data = {"runs": {}}
-    data["runs"][args.label] = run
-    data["table_" + args.label] = table(per_backend).splitlines()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(data, indent=2) + "\n")
-    print(f"wrote {args.out} (runs: {', '.join(data['runs'])})")
+    data["runs"][args.configuration] = run
+    data["table_" + args.configuration] = table(per_backend).splitlines()
+    write_result(args.out, data, __file__, argv, record=run)
+    print(f"runs in {args.out}: {', '.join(data['runs'])}")
     return 0
 
 

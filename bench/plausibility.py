@@ -17,7 +17,6 @@ this machine and depend on its load, which is recorded; ``cpu_ms_*`` are the pro
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -29,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
+from bench.results_io import write_result  # noqa: E402
 from spore_core.assessment.plausibility import evaluate_poses  # noqa: E402
 from spore_core.assessment.scoring import observe, score_candidates  # noqa: E402
 from spore_core.geometry import axis_angle_to_matrix  # noqa: E402
@@ -166,9 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{k:38s} {v:.3f}")
         else:
             print(f"{k:38s} {v}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_result(args.out, result, __file__, argv)
     return 0
 
 

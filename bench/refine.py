@@ -31,9 +31,6 @@ A new row is a new entry of :data:`METHODS` (name -> zero-argument factory retur
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -45,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
+from bench.results_io import write_result  # noqa: E402
 from spore_core.frame import Frame  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, share_above, summarize  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
@@ -134,25 +132,6 @@ COLUMNS = (
     "share_ad_over_01d",
 )
 DETECTOR_COLUMNS = ("mean_ad_mm", "share_worse_init_5mm", "share_worse_best_5mm")
-
-
-def machine_description() -> str:
-    """CPU model, core count and torch's intra-op thread count, e.g. "Intel Xeon (2 cores), torch 2 threads"."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        import torch
-
-        threads = f"torch {torch.get_num_threads()} threads"
-    except ImportError:
-        threads = "torch not installed"
-    return f"{cpu} ({os.cpu_count()} cores), {threads}"
 
 
 def benchmark_frames(objects: str, n_frames: int, seed: int) -> tuple[ObjectRegistry, list[Frame]]:
@@ -246,13 +225,6 @@ def evaluate_method(
     row["ms_per_object"] = 1e3 * total_s / max(len(all_errors.add), 1)
     row["share_ad_over_01d"] = share_above(all_errors.ad, all_errors.diameters, 0.1)
     return row, all_errors
-
-
-def write_result(path: Path, result: dict) -> None:
-    """Write a benchmark's JSON result (indented, the folder made) and say where."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {path}")
 
 
 def format_table(methods: dict[str, dict[str, float | None]]) -> str:
@@ -378,8 +350,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.tail == "detector":
         result_extra["missed_objects"] = int(sum(len(f.meta["missed_ids"]) for f in frames))
     result = {
-        "machine": machine_description(),
-        "date": time.strftime("%Y-%m-%d %H:%M"),
         "frames": len(frames),
         "objects": n_objects,
         **result_extra,
@@ -387,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         "hypotheses": args.hypotheses,
         "methods": rows,
     }
-    write_result(args.out, result)
+    write_result(args.out, result, __file__, argv)
     return 0
 
 

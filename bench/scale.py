@@ -13,9 +13,7 @@ Prints a table, writes bench/results/scale.json with the machine and its load (`
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -26,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 os.environ.setdefault("RAY_DISABLE_USAGE_STATS", "1")
+
+from bench.results_io import write_result  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "scale.json"
 
@@ -134,16 +134,10 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "ms_per_frame_serial": ms_frame,
         "reports_equal_except_timings": equal,
-        "machine": {
-            "platform": platform.platform(),
-            "cpus": os.cpu_count(),
-            "loadavg_before": load_before,
-            "loadavg_after": load_after,
-        },
+        "load_average_before": load_before,
+        "load_average_after": load_after,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=1))
-    print(f"wrote {args.out}")
+    write_result(args.out, out, __file__, argv)
     return 0 if equal else 1
 
 

@@ -9,13 +9,11 @@ per-frame cost; the per-frame table splits physics settling from rendering + noi
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+from results_io import write_result  # bench/results_io.py, beside this script
 
 BENCH = Path(__file__).resolve().parent
 
@@ -72,24 +70,16 @@ def main() -> None:
         )
     full = np.array([r["generate_frame_s"] for r in rows])
     print(f"generate_frame: mean {full.mean():.3f} s, median {np.median(full):.3f} s, max {full.max():.3f} s")
-    out = BENCH / "results" / "scene_gen.json"
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {
-                "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus (shared)",
-                "objects": args.objects,
-                "seed": args.seed,
-                "threads": args.threads,
-                "setup_s": setup_s,
-                "mean_frame_s": float(full.mean()),
-                "median_frame_s": float(np.median(full)),
-                "rows": rows,
-            },
-            indent=1,
-        )
-    )
-    print(f"wrote {out}")
+    result = {
+        "objects": args.objects,
+        "seed": args.seed,
+        "threads": args.threads,
+        "setup_s": setup_s,
+        "mean_frame_s": float(full.mean()),
+        "median_frame_s": float(np.median(full)),
+        "rows": rows,
+    }
+    write_result(BENCH / "results" / "scene_gen.json", result, __file__)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,6 @@ messages) are shared with bench/transport.py.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
 import signal
@@ -43,6 +42,7 @@ MAX_GROWTH_MB = 50.0
 #: the node's Fast DDS profile; the publishing side needs it too (its shared-memory segment carries the images)
 FASTDDS_PROFILE = ROOT / "config" / "fastdds.xml"
 
+from bench.results_io import write_result  # noqa: E402
 from spore_ros.node.counters import percentile  # noqa: E402  (one percentile for the node and the benches)
 
 
@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         "rss_peak_above_warmup_mb": round(peak, 1),
         "node_exit_code": node_proc.returncode,
     }
-    args.out.write_text(json.dumps(result, indent=1))
+    write_result(args.out, result, __file__, argv)
     print(f"{'input rate':<28}{result['input_rate_hz']:>10} Hz   ({n_pub} frames published)")
     print(f"{'output rate':<28}{result['output_rate_hz']:>10} Hz   ({n_out} refined_poses received)")
     print(f"{'node in / refined':<28}{n_in:>10} / {refined}   (lost in transport {n_pub - n_in})")
@@ -355,7 +355,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'latency p50 / p99':<28}{result['latency_ms_p50']:>10} / {result['latency_ms_p99']} ms")
     print(f"{'RSS start / end':<28}{memory[0][1] if memory else 0:>10} / {memory[-1][1] if memory else 0} MiB")
     print(f"{'RSS growth after warm-up':<28}{growth:>10.1f} MiB (limit {MAX_GROWTH_MB:g}; peak +{peak:.1f})")
-    print(f"wrote {args.out}")
     # transport loss is reported (per input), not a failure: the node cannot prevent it, only count it
     if not balanced or growth >= MAX_GROWTH_MB or node_proc.returncode != 0:
         rc = 1

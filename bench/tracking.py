@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a source checkout
     sys.path.insert(0, str(ROOT))
 
+from bench.results_io import write_result  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, auc, pose_errors  # noqa: E402
 from spore_core.synthesis.sequence import EVENTS, SequenceConfig, generate_sequence  # noqa: E402
 from spore_core.tracking import LOST  # noqa: E402
@@ -318,17 +319,15 @@ def main(argv: list[str] | None = None) -> int:
         "threads": args.threads,
         "detection_delay": args.detection_delay,
     }
-    report(result, args.out)
+    report(result, args.out, __file__, argv)
     return 0
 
 
-def report(result: dict, out: Path) -> None:
-    """Print ``result`` and write it to ``out``, its settings stamped with the machine and the date."""
-    from bench.refine import machine_description, write_result
-
-    result.setdefault("settings", {}).update(machine=machine_description(), date=time.strftime("%Y-%m-%d %H:%M"))
+def report(result: dict, out: Path, script: str | Path, argv: list[str] | None) -> None:
+    """Print ``result`` and write it to ``out`` with the command (``script`` and ``argv``), the machine and the
+    date (:func:`bench.results_io.write_result`)."""
     print(json.dumps(result, indent=1))
-    write_result(out, result)
+    write_result(out, result, script, argv)
 
 
 if __name__ == "__main__":

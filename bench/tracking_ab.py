@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "backend": args.backend,
         "threads": args.threads,
     }
-    report(result, args.out)
+    report(result, args.out, __file__, argv)
     return 0
 
 

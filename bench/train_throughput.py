@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import json
 import os
-import platform
 import pstats
 import statistics
 import time
@@ -28,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from results_io import write_result  # bench/results_io.py, beside this script
 
 BENCH = Path(__file__).resolve().parent
 
@@ -196,7 +195,6 @@ def main() -> None:
             f"{r['speedup_objects_per_min']:.2f} | {r['speedup_rollout']:.2f} |"
         )
     result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {a.threads} torch thread(s)",
         "load_average": [min(load), max(load)],
         "network": {"widths": a.widths, "head_hidden": a.head_hidden, "n_points": a.n_points},
         "scenes_per_path": a.scenes,
@@ -212,9 +210,7 @@ def main() -> None:
         for k, v in prof["seconds"].items():
             print(f"  {k:<50} {v:6.2f} s  {100 * v / prof['total_s']:5.1f} %")
         result["profile_one_scene"] = prof
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(result, indent=2))
-    print(f"wrote {a.out}")
+    write_result(Path(a.out), result, __file__)
 
 
 if __name__ == "__main__":

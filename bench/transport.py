@@ -3,17 +3,17 @@
 For each cell an rclpy publisher process (a camera driver: depth 32FC1 + mask + camera_info + initial_poses made
 from the demo bag's frames, resized) publishes for --seconds at a rate, with reliable or best-effort QoS, at
 640 x 480 or 1280 x 720, into the refiner (bench/soak.py's pieces: graph, node process, client), idle (backend
-``init``) or busy (backend ``spore_icp``), and collects refined_poses. Node set-ups:
+``init``) or busy (backend ``spore_icp``), and collects refined_poses. Set-ups (:data:`SETUPS`):
 
-- ``new``: the node's defaults (best-effort subscriptions, camera_info latest, the shipped Fast DDS profile), the
-  driver with the profile too (as the launch file sets it);
-- ``new, driver w/o profile``: the same node, the driver at Fast DDS's defaults;
-- ``old``: reliable subscriptions, camera_info matched by stamp, no profile anywhere.
+- ``defaults``: the node's defaults (best-effort subscriptions, camera_info latest, the shipped Fast DDS profile),
+  the driver with the profile too (as the launch file sets it);
+- ``defaults_driver_without_profile``: the same node, the driver at Fast DDS's defaults;
+- ``reliable_by_stamp``: reliable subscriptions, camera_info matched by stamp, no profile anywhere.
 
 Per cell: share of frames the node received (its ``received.depth`` / frames published), stamp-to-output p50 /
 p99 (refined_poses received minus the input stamp, the wall clock as the node's), stalls (gaps between
 consecutive outputs longer than 2 x the frame time = max(frame period, the backend's frame time)), and the
-targets: >= 95 % received when idle (new set-ups), no stalls, p99 <= 2 x the backend's frame time + one frame
+targets: >= 95 % received when idle (on the node's defaults), no stalls, p99 <= 2 x the backend's frame time + one frame
 period. The backend's frame time is the node's ``worker_ms_mean``: how long the worker is busy per frame (frame
 sent, refined, outputs built and returned), not only ``refine_ms_mean`` (the pipeline's refinement).
 
@@ -40,15 +40,18 @@ BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
 
 import soak  # noqa: E402  (graph_env, start_node, stop_node, bag_frames_rclpy, Client, percentile)
+from results_io import machine_description, write_result  # noqa: E402
 
 ROOT = soak.ROOT
 SIZES = {"640x480": (640, 480), "1280x720": (1280, 720)}
-SETUPS = {  # name -> (node QoS / sync defaults "new" | "old", node has the profile, driver has the profile)
-    "new": ("new", True, True),
-    "new, driver w/o profile": ("new", True, False),
-    "old": ("old", False, False),
+#: set-up -> (the node's QoS and sync: its defaults or reliable by stamp, node has the profile, driver has it)
+SETUPS = {
+    "defaults": ("defaults", True, True),
+    "defaults_driver_without_profile": ("defaults", True, False),
+    "reliable_by_stamp": ("reliable_by_stamp", False, False),
 }
-OLD_DEFAULTS = [
+#: the node parameters of the ``reliable_by_stamp`` node: reliable subscriptions, camera_info matched by stamp
+RELIABLE_BY_STAMP = [
     "-p",
     "sync.camera_info:=stamp",
     "-p",
@@ -62,18 +65,18 @@ def cells(kind: str) -> list[dict[str, Any]]:
     """The cells of a run, grouped by node (setup's node side, backend) so that each node starts once."""
     both, full = ("reliable", "best_effort"), kind == "full"
     rates, sizes = ((10, 30), tuple(SIZES)) if full else ((30,), ("1280x720",))
-    # busy cells at the highest rate only, today's defaults with the reliable publisher they can hear (plus one
+    # busy cells at the highest rate only, reliable by stamp with the reliable publisher it can hear (plus one
     # best-effort cell to show the mismatch): ~21 cells, about 7 minutes
     groups = [
-        ("new", "init", rates, both, sizes),
-        ("new, driver w/o profile", "init", (30,), both, ("1280x720",)),
-        ("new", "spore_icp", (30,), both, sizes),
-        ("old", "init", rates, ("reliable",), sizes),
-        ("old", "init", (10,), ("best_effort",), ("640x480",)),
-        ("old", "spore_icp", (30,), ("reliable",), sizes),
+        ("defaults", "init", rates, both, sizes),
+        ("defaults_driver_without_profile", "init", (30,), both, ("1280x720",)),
+        ("defaults", "spore_icp", (30,), both, sizes),
+        ("reliable_by_stamp", "init", rates, ("reliable",), sizes),
+        ("reliable_by_stamp", "init", (10,), ("best_effort",), ("640x480",)),
+        ("reliable_by_stamp", "spore_icp", (30,), ("reliable",), sizes),
     ]
     if not full:
-        groups = [g for g in groups if g[0] != "new, driver w/o profile"]
+        groups = [g for g in groups if g[0] != "defaults_driver_without_profile"]
     return [
         dict(setup=s, backend=b, rate=r, reliability=q, size=z)
         for s, b, rs, qs, zs in groups
@@ -197,7 +200,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         },
     )
     idle = cell["backend"] == "init"
-    out["target_received"] = (share >= 0.95) if idle and cell["setup"] != "old" else None
+    out["target_received"] = (share >= 0.95) if idle and SETUPS[cell["setup"]][0] == "defaults" else None
     out["target_no_stalls"] = not stalls and bool(outputs)
     out["target_p99"] = bool(lat) and p99 <= 2 * worker_ms + period_ms
     return out
@@ -205,7 +208,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
 
 def node_args(setup: str, backend: str) -> list[str]:
     args = ["-p", f"refiner.backend:={backend}", "-p", "diagnostics.period_s:=0.5", "-p", "watchdog.timeout_s:=60.0"]
-    return args + (OLD_DEFAULTS if SETUPS[setup][0] == "old" else [])
+    return args + (RELIABLE_BY_STAMP if SETUPS[setup][0] == "reliable_by_stamp" else [])
 
 
 def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Path) -> list[dict[str, Any]]:
@@ -249,7 +252,7 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
 
 # ---------------------------------------------------------------------------------------------- report
 HEADER = (
-    f"{'setup':<24}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
+    f"{'setup':<32}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
     f"{'p50 ms':>8}{'p99 ms':>8}{'frame ms':>9}{'stalls':>7}{'max gap':>8}  targets"
 )
 
@@ -259,26 +262,15 @@ def row(r: dict[str, Any]) -> str:
         {True: "+", False: "-", None: "."}[r[k]] for k in ("target_received", "target_no_stalls", "target_p99")
     )
     return (
-        f"{r['setup']:<24}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{r['setup']:<32}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
         f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
         f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{r['max_gap_ms']!s:>8}  {marks}"
     )
 
 
-def machine() -> str:
-    cpu = next(
-        (
-            ln.split(":", 1)[1].strip()
-            for ln in Path("/proc/cpuinfo").read_text().splitlines()
-            if ln.startswith("model name")
-        ),
-        platform.processor(),
-    )
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
-    return (
-        f"{cpu}, {os.cpu_count()} cores, load average {load} at start; Python {platform.python_version()}, "
-        f"rclpy 7.1 (Jazzy wheels), Fast DDS 2.14, rmw_fastrtps_cpp"
-    )
+def middleware() -> str:
+    """The Python and ROS stack the cells run on."""
+    return f"Python {platform.python_version()}, rclpy 7.1 (Jazzy wheels), Fast DDS 2.14, rmw_fastrtps_cpp"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -293,9 +285,8 @@ def main(argv: list[str] | None = None) -> int:
         raw = run_driver(json.loads(args.driver))
         print(json.dumps(raw))
         return 0
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    desc = machine()
-    print(desc)
+    load_start = os.getloadavg()
+    print(f"{machine_description()}, load average {', '.join(f'{x:.2f}' for x in load_start)}; {middleware()}")
     print(HEADER)
     t0 = time.monotonic()
     import tempfile
@@ -316,22 +307,19 @@ def main(argv: list[str] | None = None) -> int:
         }
         for s, b in groups
     }
-    args.out.write_text(
-        json.dumps(
-            {
-                "machine": desc,
-                "seconds_per_cell": args.seconds,
-                "took_s": round(took, 1),
-                "targets_met": summary,
-                "cells": results,
-            },
-            indent=1,
-        )
-    )
+    result = {
+        "load_average_start": load_start,
+        "middleware": middleware(),
+        "seconds_per_cell": args.seconds,
+        "took_s": round(took, 1),
+        "targets_met": summary,
+        "cells": results,
+    }
+    write_result(args.out, result, __file__, argv)
     print("targets (+ met, - missed, . n/a): received >= 95 % when idle, no stalls, p99 <= 2 x frame + period")
     for name, met in summary.items():
-        print(f"  {name:<34}{met}")
-    print(f"{took:.0f} s; wrote {args.out} (node logs in {log_dir})")
+        print(f"  {name:<42}{met}")
+    print(f"{took:.0f} s; node logs in {log_dir}")
     return 0
 
 

@@ -28,7 +28,8 @@ from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
 sys.path.insert(0, str(BENCH))
-import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation, machine string)
+import refine as bench_refine  # noqa: E402  (bench/refine.py: frames, evaluation)
+from results_io import write_result  # noqa: E402
 from tune_icp import VALIDATION_SEED  # noqa: E402  (the split bench/tune_icp.py tunes the ICP baseline on)
 
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS  # noqa: E402
@@ -79,14 +80,13 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     result = {
-        "machine": bench_refine.machine_description(),
         "seed": args.seed,
         "frames": len(frames),
         "objects": int(sum(len(f.object_ids) for f in frames)),
         "setting": args.setting,
         "rows": rows,
     }
-    bench_refine.write_result(args.out or BENCH / "results" / f"tune_{args.setting}.json", result)
+    write_result(args.out or BENCH / "results" / f"tune_{args.setting}.json", result, __file__, argv)
     return 0
 
 

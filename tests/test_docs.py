@@ -3,6 +3,7 @@ cites work history (issue numbers, commit hashes), and every relative link of th
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -89,3 +90,17 @@ def test_relative_links_lead_to_files() -> None:
             if not (doc.parent / target.split("#")[0]).exists():
                 broken.append(f"{doc.relative_to(ROOT)}: {target}")
     assert not broken, "links to missing files:\n" + "\n".join(broken)
+
+
+def test_a_written_result_records_its_command_machine_and_date(tmp_path: Path) -> None:
+    from bench.results_io import recorded, write_result
+
+    run: dict = {"backends": {}}
+    data = {"runs": {"default": run}}
+    argv = ["--backends", "spore", "--note", "a b"]
+    write_result(tmp_path / "r.json", data, ROOT / "bench" / "latency.py", argv, record=run)
+    written = json.loads((tmp_path / "r.json").read_text())
+    assert recorded(written, "command") == ["python bench/latency.py --backends spore --note 'a b'"]
+    assert re.fullmatch(r".+ \(\d+ cores\)(, torch \d+ threads)?", written["runs"]["default"]["machine"])
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00", written["runs"]["default"]["date"])
+    assert "command" not in written  # the run's, not the file's

@@ -256,7 +256,7 @@ def test_bench_refine_end_to_end(tmp_path):
     out = tmp_path / "refine.json"
     assert bench.main(["--frames", "2", "--seed", "5", "--methods", "init,icp", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert set(data) == {"machine", "date", "frames", "objects", "tail", "hypotheses", "methods"}
+    assert set(data) == {"command", "machine", "date", "frames", "objects", "tail", "hypotheses", "methods"}
     assert data["frames"] == 2 and data["objects"] >= 2 and "cores" in data["machine"] and data["tail"] == "default"
     assert list(data["methods"]) == ["init", "icp"]
     keys = {
