@@ -475,7 +475,7 @@ def main(argv: list[str] | None = None) -> int:
     outputs = {DOC: benchmarks_md(r), README: readme_with_headline(README.read_text(), r)}
     if args.check:
         stale = [str(p.relative_to(ROOT)) for p, text in outputs.items() if not p.exists() or p.read_text() != text]
-        stale += [f"bench/results/{stem}.json (in no section of bench/report.py)" for stem in unclaimed(r)]
+        stale += [f"bench/results/{stem}.json (in no section of bench/report_sections.py)" for stem in unclaimed(r)]
         for name in stale:
             print(f"stale: {name} (run python bench/report.py)", file=sys.stderr)
         return 1 if stale else 0
