@@ -1,6 +1,6 @@
 # Settings of every refinement backend: the one place the node (refiner.backend_config), `spore replay`,
-# `spore eval`, `spore demo` and bench/ read them from. Field meanings: spore_core/icp/refiner.py IcpSettings
-# and spore_core/agent/refiner.py RefineParams (+ weights). A key a backend does not have is an error.
+# `spore eval`, `spore demo` and bench/ read them from. Field meanings: spore_core/icp/settings.py IcpSettings
+# and spore_core/agent/refine_params.py RefineParams (+ weights). A key a backend does not have is an error.
 spore_icp:  # the learned policy, then a short generalized-ICP polish, competing with an ICP from the initial poses
   weights: ""  # "" = the shipped spore_core/agent/weights/spore_default.safetensors
   iterations: 10

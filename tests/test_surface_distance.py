@@ -1,6 +1,6 @@
 """The two surface-distance implementations agree: the k-d tree path of the plausibility classes
 (:func:`spore_core.scene.surface_distance.scene_contacts`, float64, exact k = 10 nearest samples) and the batched
-torch kernel of the policy's channel (:func:`spore_core.agent.observation.scene_surface_distance`, run here in the
+torch kernel of the policy's channel (:func:`spore_core.agent.scene_distance.scene_surface_distance`, run here in the
 policy's float32, voting with the samples within 1 cm of the nearest one).
 
 Tolerances, on the same scene and the same reference samples (each object's full model samples):
@@ -147,6 +147,7 @@ def kernel_calls():
     return calls
 
 
+@pytest.mark.slow
 def test_policy_kernel_reproduces_its_plain_definition_on_generated_frames(kernel_calls) -> None:
     """Within 1e-6 m (it is the same arithmetic, so in practice bit for bit) on every step of real rollouts,
     pruned as the refiner calls it and unpruned, with and without the plane, on a subset of the points."""

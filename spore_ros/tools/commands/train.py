@@ -1,6 +1,6 @@
 """`spore train --out DIR`: train the SporeAgent policy on generated scenes (CPU friendly, resumable, seeded).
 
-Every field of :class:`spore_core.training.train.TrainArgs` is an option (``--n-points 256``, ``--widths 32 64 256``).
+Every field of :class:`spore_core.training.config.TrainArgs` is an option (``--n-points 256``, ``--widths 32 64 256``).
 Progress goes to a tqdm bar, losses and the validation ADD AUC per epoch to ``DIR/log.csv``; running the same
 command again resumes from ``DIR/checkpoint.safetensors``. ``--export PATH`` copies the best weights (and their
 JSON sidecar) to PATH at the end, e.g. ``spore_core/agent/weights/spore_default.safetensors``.
