@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from test_convert import _ycbv_folder, frames, registry  # noqa: F401  (fixtures reused, not duplicated)
+from test_convert import _ycbv_folder
 
 from msg_bridge import contract
 from msg_bridge.diagnostics import diagnostics_to_dicts
@@ -114,13 +114,13 @@ def test_demo_bag_decodes_with_both() -> None:
     _check_inputs(DEMO_BAG, decoded)
 
 
-def test_convert_ycbv_and_bop_decode_with_both(frames, tmp_path: Path) -> None:  # noqa: F811
-    data, posecnn = _ycbv_folder(tmp_path / "ycbv", frames)
+def test_convert_ycbv_and_bop_decode_with_both(ycbv_frames, tmp_path: Path) -> None:
+    data, posecnn = _ycbv_folder(tmp_path / "ycbv", ycbv_frames)
     assert (
         main(["convert", "ycbv", str(data), "--out", str(tmp_path / "y"), "--posecnn", str(posecnn), "--no-progress"])
         == 0
     )
-    write_bop_scene(tmp_path / "bop" / "000048", frames)
+    write_bop_scene(tmp_path / "bop" / "000048", ycbv_frames)
     assert main(["convert", "bop", str(tmp_path / "bop"), "--out", str(tmp_path / "b"), "--no-progress"]) == 0
     bags = sorted((tmp_path / "y").glob("*.mcap")) + sorted((tmp_path / "b").glob("*.mcap"))
     assert [b.name for b in bags] == ["0001.mcap", "0002.mcap", "000048.mcap"]
@@ -129,7 +129,7 @@ def test_convert_ycbv_and_bop_decode_with_both(frames, tmp_path: Path) -> None: 
         assert set(decoded) == INPUT_TOPICS
         _check_inputs(bag, decoded)
     ((_, depth),) = decode_both(bags[1])["/depth"]  # 0002: one frame, YCB-V's 0.1 mm depth kept in 32FC1
-    assert depth.encoding == "32FC1" and (depth.height, depth.width) == frames[2].size
+    assert depth.encoding == "32FC1" and (depth.height, depth.width) == ycbv_frames[2].size
 
 
 @pytest.mark.parametrize("backend", ["icp", "init"])

@@ -16,13 +16,6 @@ SUNK, CLUTTER, OTHER = 6, 16, 3  # tuna can, wood block, sugar box (YCB-V stand-
 
 
 @pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
 def frame(registry) -> Frame:
     """A settled scene of three objects (every one plausible at its ground truth), its initial poses perturbed."""
     from spore_core.synthesis.scene_gen import generate_frames

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_ycbv_io import imprecise, orthonormality_error
+from test_ycbv_io import orthonormality_error
 
 from spore_core.datasets.bop_io import read_bop_scene, write_bop_results_csv, write_bop_scene
 from spore_core.datasets.ycbv_io import LABEL_SUFFIX, META_SUFFIX, write_posecnn_result, write_ycbv_frame
@@ -43,24 +43,6 @@ def via_quaternion(T: np.ndarray) -> np.ndarray:
     return T
 
 
-@pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
-def frames(registry) -> list[Frame]:
-    from spore_core.synthesis.scene_gen import generate_frames
-
-    frames = generate_frames(registry, 3, 5, n_objects=(2, 3), noise=False)
-    rng = np.random.default_rng(12)
-    for f in frames:  # orthonormal to about 1e-6 only, as real meta.mat rotations and inits derived from them
-        f.gt_poses, f.init_poses = imprecise(f.gt_poses, rng), imprecise(f.init_poses, rng)
-    return frames
-
-
 def _ycbv_folder(root: Path, frames: list[Frame], posecnn: bool = True) -> tuple[Path, Path]:
     """data/0001/00000{1,2}, data/0002/000001 and a PoseCNN results folder holding each frame's init poses."""
     where = [("0001", "000001"), ("0001", "000002"), ("0002", "000001")]
@@ -75,11 +57,11 @@ def _bag_frames(path: Path) -> list[Frame]:
     return [bag_frame_to_frame(bf) for bf in read_frames(path)]
 
 
-def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_path: Path) -> None:
-    data, posecnn = _ycbv_folder(tmp_path, frames)
+def test_ycbv_posecnn_round_trip_and_resume(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, ycbv_frames)
     rep = convert_ycbv(data, tmp_path / "out", registry=registry, posecnn_dir=posecnn, progress=False)
     assert [(s.name, s.frames) for s in rep.scenes] == [("0001", 2), ("0002", 1)]
-    ref_frames = {"0001": frames[:2], "0002": frames[2:]}
+    ref_frames = {"0001": ycbv_frames[:2], "0002": ycbv_frames[2:]}
     for scene, src in ref_frames.items():
         bag = tmp_path / "out" / f"{scene}.mcap"
         back = _bag_frames(bag)
@@ -100,7 +82,7 @@ def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_p
         assert json.loads(info["frame_names"])[0] == f"{scene}/000001"
         assert [m["scene_id"] for m in meta["spore.frame"]] == [scene] * len(src)
         tf = list(iter_messages(bag, [BAG_TOPICS["tf_static"]]))
-        assert len(tf) == 1 and tf[0].msg.transforms[0].child_frame_id == frames[0].frame_id
+        assert len(tf) == 1 and tf[0].msg.transforms[0].child_frame_id == ycbv_frames[0].frame_id
     manifest = json.loads((tmp_path / "out" / MANIFEST).read_text())
     assert sorted(manifest["scenes"]) == ["0001", "0002"]
     # the largest rotation deviation from SO(3), per scene and overall (the meta files' 1e-6 imprecision)
@@ -121,8 +103,8 @@ def test_ycbv_posecnn_round_trip_and_resume(frames: list[Frame], registry, tmp_p
     assert read_metadata(tmp_path / "out" / "0001.mcap")["spore.bag"][0]["init_seed"] == "4"
 
 
-def test_perturbed_init_is_seeded_and_recorded(frames: list[Frame], registry, tmp_path: Path) -> None:
-    data, _ = _ycbv_folder(tmp_path, frames[:2], posecnn=False)
+def test_perturbed_init_is_seeded_and_recorded(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, _ = _ycbv_folder(tmp_path, ycbv_frames[:2], posecnn=False)
     convert_ycbv(data, tmp_path / "a", registry=registry, seed=7, progress=False)
     convert_ycbv(data, tmp_path / "b", registry=registry, seed=7, progress=False)
     convert_ycbv(data, tmp_path / "c", registry=registry, seed=8, progress=False)
@@ -137,19 +119,19 @@ def test_perturbed_init_is_seeded_and_recorded(frames: list[Frame], registry, tm
         np.testing.assert_allclose(fa.init_poses, expect, rtol=0, atol=ATOL)
 
 
-def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_path: Path) -> None:
+def test_bop_results_csv_and_mask_fallback(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
     split = tmp_path / "test"
-    write_bop_scene(split / "000048", frames[:2])
-    write_bop_scene(split / "000049", frames[2:])
+    write_bop_scene(split / "000048", ycbv_frames[:2])
+    write_bop_scene(split / "000049", ycbv_frames[2:])
     csv = tmp_path / "init.csv"
-    write_bop_results_csv(csv, [(i, f.object_ids, f.init_poses) for i, f in enumerate(frames[:2])], 48)
-    write_bop_results_csv(csv, [(0, frames[2].object_ids, frames[2].init_poses)], 49, append=True)
+    write_bop_results_csv(csv, [(i, f.object_ids, f.init_poses) for i, f in enumerate(ycbv_frames[:2])], 48)
+    write_bop_results_csv(csv, [(0, ycbv_frames[2].object_ids, ycbv_frames[2].init_poses)], 49, append=True)
     rep = convert_bop(split, tmp_path / "out", registry=registry, results_csv=csv, progress=False)
     assert [(s.name, s.frames) for s in rep.scenes] == [("000048", 2), ("000049", 1)]
     for scene in ("000048", "000049"):
         src = read_bop_scene(split / scene)
         back = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
-        for f, b, g in zip(src, back, frames if scene == "000048" else frames[2:]):
+        for f, b, g in zip(src, back, ycbv_frames if scene == "000048" else ycbv_frames[2:]):
             np.testing.assert_array_equal(b.depth, f.depth)  # the BOP PNG at depth_scale 0.1 mm, exactly
             np.testing.assert_array_equal(b.labels, f.labels)
             np.testing.assert_array_equal(b.K, g.K)
@@ -161,7 +143,7 @@ def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_pa
     shutil.rmtree(scene / "labels")
     shutil.rmtree(scene / "mask_visib")
     (scene / "mask").mkdir()
-    full = np.zeros(frames[0].size, np.uint8)
+    full = np.zeros(ycbv_frames[0].size, np.uint8)
     full[10:30, 10:40] = 255
     gt = json.loads((scene / "scene_gt.json").read_text())
     for im in ("0", "1"):
@@ -175,8 +157,8 @@ def test_bop_results_csv_and_mask_fallback(frames: list[Frame], registry, tmp_pa
     assert rep.scenes[0].dropped_objects == sum(len(gt[im]) - 1 for im in ("0", "1"))
 
 
-def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path: Path) -> None:
-    data, posecnn = _ycbv_folder(tmp_path, frames)
+def test_bad_frames_raise_or_are_skipped(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, ycbv_frames)
     bad = data / "0001" / f"000002{LABEL_SUFFIX}"
     lab = cv2.imread(str(bad), -1)
     lab[0, :5] = 99  # an id the registry does not know
@@ -197,9 +179,9 @@ def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path
     (posecnn / "0001" / "000001.mat").unlink()
     with pytest.raises(ConvertError, match="0001/000001-meta.mat: no PoseCNN result .*0001/000001.mat"):
         convert_ycbv(data, tmp_path / "o3", registry=registry, posecnn_dir=posecnn, progress=False)
-    lab = frames[2].labels.astype(np.uint8)
-    lab[-1, -3:] = 17 if 17 not in frames[2].object_ids else 18  # a known id without a pose in meta.mat
-    write_ycbv_frame(data / "0003", "000001", frames[2])
+    lab = ycbv_frames[2].labels.astype(np.uint8)
+    lab[-1, -3:] = 17 if 17 not in ycbv_frames[2].object_ids else 18  # a known id without a pose in meta.mat
+    write_ycbv_frame(data / "0003", "000001", ycbv_frames[2])
     cv2.imwrite(str(data / "0003" / f"000001{LABEL_SUFFIX}"), lab)
     with pytest.raises(ConvertError, match="0003/000001-meta.mat: label image holds object ids .* no ground-truth"):
         convert_ycbv(data / "0003", tmp_path / "o6", registry=registry, progress=False)
@@ -209,17 +191,17 @@ def test_bad_frames_raise_or_are_skipped(frames: list[Frame], registry, tmp_path
         convert_bop(tmp_path / "data", tmp_path / "o5", registry=registry, progress=False)
 
 
-def test_bop_reader_selects_images(frames: list[Frame], tmp_path: Path) -> None:
-    write_bop_scene(tmp_path / "000003", frames)
+def test_bop_reader_selects_images(ycbv_frames: list[Frame], tmp_path: Path) -> None:
+    write_bop_scene(tmp_path / "000003", ycbv_frames)
     (f,) = read_bop_scene(tmp_path / "000003", im_ids=[2])
     assert f.meta["im_id"] == 2
-    np.testing.assert_array_equal(f.object_ids, frames[2].object_ids)
+    np.testing.assert_array_equal(f.object_ids, ycbv_frames[2].object_ids)
     with pytest.raises(ValueError, match=r"has no image ids \[7\]"):
         read_bop_scene(tmp_path / "000003", im_ids=[1, 7])
 
 
-def test_depth_encoding_choice(frames: list[Frame]) -> None:
-    f = frames[0]
+def test_depth_encoding_choice(ycbv_frames: list[Frame]) -> None:
+    f = ycbv_frames[0]
     mm = Frame(
         depth=(np.round(f.depth * 1000.0) / 1000.0).astype(np.float32),
         K=f.K,
@@ -238,8 +220,10 @@ def test_depth_encoding_choice(frames: list[Frame]) -> None:
     assert choose_depth_encoding([mm, sub]) == "32FC1"
 
 
-def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    data, posecnn = _ycbv_folder(tmp_path, frames[:1])
+def test_cli_convert_then_replay(
+    ycbv_frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    data, posecnn = _ycbv_folder(tmp_path, ycbv_frames[:1])
     assert (
         main(
             ["convert", "ycbv", str(data), "--out", str(tmp_path / "bags"), "--posecnn", str(posecnn), "--no-progress"]
@@ -262,12 +246,12 @@ def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, 
     from msg_bridge.poses import pose_array_to_matrices
 
     np.testing.assert_allclose(
-        pose_array_to_matrices(refined[0]), via_quaternion(frames[0].init_poses), rtol=0, atol=ATOL
+        pose_array_to_matrices(refined[0]), via_quaternion(ycbv_frames[0].init_poses), rtol=0, atol=ATOL
     )
     # replay with the models from a folder (as with a real download) instead of the built-in stand-ins
     from spore_core.objects.model_io import write_bop_models
 
-    write_bop_models({int(i): registry[int(i)] for i in frames[0].object_ids}, tmp_path / "models")
+    write_bop_models({int(i): registry[int(i)] for i in ycbv_frames[0].object_ids}, tmp_path / "models")
     assert (
         main(
             [
@@ -300,27 +284,27 @@ def test_cli_convert_then_replay(frames: list[Frame], registry, tmp_path: Path, 
 
 
 def test_keyframe_list_selects_frames_and_numbers_posecnn_results(
-    frames: list[Frame], registry, tmp_path: Path
+    ycbv_frames: list[Frame], registry, tmp_path: Path
 ) -> None:
-    data, _ = _ycbv_folder(tmp_path, frames, posecnn=False)
+    data, _ = _ycbv_folder(tmp_path, ycbv_frames, posecnn=False)
     kf = tmp_path / "keyframe.txt"
     kf.write_text("0002/000001\n0001/000002\n")
     # the released PoseCNN results are numbered by keyframe line: 000000.mat is 0002/000001
-    write_posecnn_result(tmp_path / "res" / "000000.mat", frames[2].object_ids, frames[2].init_poses)
-    write_posecnn_result(tmp_path / "res" / "000001.mat", frames[1].object_ids, frames[1].init_poses)
+    write_posecnn_result(tmp_path / "res" / "000000.mat", ycbv_frames[2].object_ids, ycbv_frames[2].init_poses)
+    write_posecnn_result(tmp_path / "res" / "000001.mat", ycbv_frames[1].object_ids, ycbv_frames[1].init_poses)
     rep = convert_ycbv(
         data, tmp_path / "out", registry=registry, posecnn_dir=tmp_path / "res", keyframes=kf, progress=False
     )
     assert [(s.name, s.frames) for s in rep.scenes] == [("0002", 1), ("0001", 1)]
-    for scene, f in (("0002", frames[2]), ("0001", frames[1])):
+    for scene, f in (("0002", ycbv_frames[2]), ("0001", ycbv_frames[1])):
         (b,) = _bag_frames(tmp_path / "out" / f"{scene}.mcap")
         np.testing.assert_allclose(b.init_poses, via_quaternion(f.init_poses), rtol=0, atol=ATOL)
         np.testing.assert_allclose(b.gt_poses, so3(f.gt_poses), rtol=0, atol=ATOL)
 
 
-def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: Path) -> None:
+def test_long_scenes_split_into_parts(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
     split = tmp_path / "test"
-    write_bop_scene(split / "000007", frames)
+    write_bop_scene(split / "000007", ycbv_frames)
     (split / "000007" / "depth" / "000001.png").unlink()  # a bad frame in the middle: skipped, leaves a gap
     with pytest.raises(ConvertError, match="000007/depth/000001.png"):
         convert_bop(split, tmp_path / "out", registry=registry, progress=False, max_frames_per_bag=2)
@@ -332,14 +316,14 @@ def test_long_scenes_split_into_parts(frames: list[Frame], registry, tmp_path: P
     stamps = [bf.stamp_ns for s in rep.scenes for bf in read_frames(s.bag)]
     assert stamps[1] - stamps[0] == 2 * FRAME_PERIOD_NS  # frame 2 keeps its place after the gap
     back = _bag_frames(Path(rep.scenes[1].bag))[0]
-    np.testing.assert_allclose(back.gt_poses, so3(frames[2].gt_poses), rtol=0, atol=ATOL)
+    np.testing.assert_allclose(back.gt_poses, so3(ycbv_frames[2].gt_poses), rtol=0, atol=ATOL)
     assert read_metadata(rep.scenes[1].bag)["spore.bag"][0]["part"] == "000007_part001"
 
 
 def test_real_detector_output_missing_duplicate_and_low_score(
-    frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
+    ycbv_frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
-    f = frames[0]
+    f = ycbv_frames[0]
     a, b, c = (int(i) for i in f.object_ids[:3])
     data, _ = _ycbv_folder(tmp_path, [f], posecnn=False)
     other = next(i for i in registry if i not in f.object_ids)
@@ -440,11 +424,11 @@ def test_real_detector_output_missing_duplicate_and_low_score(
 
 
 def test_missed_detections_stay_in_the_masks_as_clutter_by_default(
-    frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
+    ycbv_frames: list[Frame], registry, tmp_path: Path, capsys: pytest.CaptureFixture
 ) -> None:
     """The default --missing-init keep: an object the results miss keeps its pixels (relabelled clutter), has no
     pose and no ground truth in the bag, and is counted; a dataset label image holding clutter values is refused."""
-    f = frames[0]
+    f = ycbv_frames[0]
     a = int(f.object_ids[0])
     data, _ = _ycbv_folder(tmp_path, [f], posecnn=False)
     write_posecnn_result(tmp_path / "res" / "0001" / "000001.mat", f.object_ids[1:], f.init_poses[1:])
@@ -480,10 +464,10 @@ def test_missed_detections_stay_in_the_masks_as_clutter_by_default(
         convert_bop(tmp_path / "clash", tmp_path / "o_clash", registry=registry, progress=False)
 
 
-def test_rotation_beyond_tolerance_is_a_clear_error(frames: list[Frame], registry, tmp_path: Path) -> None:
+def test_rotation_beyond_tolerance_is_a_clear_error(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:
     import scipy.io
 
-    data, _ = _ycbv_folder(tmp_path, frames[:2], posecnn=False)
+    data, _ = _ycbv_folder(tmp_path, ycbv_frames[:2], posecnn=False)
     meta = data / "0001" / f"000002{META_SUFFIX}"
     m = {k: v for k, v in scipy.io.loadmat(str(meta)).items() if not k.startswith("__")}
     m["poses"][:, :3, 0] *= 1.01  # not an imprecise rotation: a scaled one

@@ -32,18 +32,6 @@ TOPIC = contract.bag_topic(contract.TOPIC_DETECTIONS)
 
 
 @pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
-def bag_frames():
-    return list(read_frames(DEMO_BAG))
-
-
-@pytest.fixture(scope="module")
 def replayed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("detections") / "replayed.mcap"
     assert main(["replay", str(DEMO_BAG), "--out", str(out), "--backend", "init"]) == 0

@@ -68,13 +68,6 @@ def bags(dataset: Path, registry) -> list[Path]:
     return [Path(s.bag) for s in rep.scenes]
 
 
-@pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
 def dies_once(fn, state: Path, index_of, victim: int):
     """``fn`` whose call for unit ``victim`` SIGKILLs its own process the first time (a worker killed mid-run);
     attempts are counted in files under ``state``, so the retry (another worker process) goes through."""

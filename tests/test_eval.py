@@ -30,13 +30,6 @@ from spore_ros.tools.evaluation import (
 
 
 @pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
 def frames(registry) -> list[Frame]:
     from spore_core.synthesis.scene_gen import generate_frames
 

@@ -29,13 +29,6 @@ FUZZ = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCh
 
 
 @pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
 def pipelines(registry):
     """One pipeline per fast backend, plausibility on (plane fit on fuzzed depth included), point markers."""
     return {

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,9 +21,8 @@ from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
 from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
 from spore_core.refiner_api import RefineResult, RejectReason
 from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs, make_pipeline
-from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages, read_frames
+from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages
 
-DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 ROSBAGS = rosbags_types()
 
 
@@ -52,20 +50,6 @@ class RecordingRefiner:
             refined_mask=np.ones(m, bool),
             notes=[""] * m,
         )
-
-
-@pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
-def bag_frames():
-    frames = list(read_frames(DEMO_BAG))
-    assert len(frames) >= 2 and all(f.complete for f in frames)
-    return frames
 
 
 def msgs_of(bf):

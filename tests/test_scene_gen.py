@@ -12,17 +12,11 @@ import trimesh
 from spore_core.frame import YCBV_K, YCBV_SIZE, backproject
 from spore_core.geometry import invert_pose, transform_points
 from spore_core.objects.registry import ObjectModel, ObjectRegistry, make_object_model
-from spore_core.objects.ycbv_models import ycbv_registry
 from spore_core.synthesis.depth_noise import DepthNoiseConfig, add_depth_noise, kinect_axial_sigma
 from spore_core.synthesis.mask_noise import MaskNoiseConfig, perturb_labels
 from spore_core.synthesis.scene_gen import generate_frame, generate_frames, settle_objects
 
 TOL_M = 0.002
-
-
-@pytest.fixture(scope="module")
-def registry() -> ObjectRegistry:
-    return ycbv_registry()
 
 
 @pytest.fixture(scope="module")

@@ -106,13 +106,6 @@ def test_of_two_objects_refined_into_each_other_the_worse_explained_one_is_to_bl
 
 # ------------------------------------------------------------------------------------------ on generated data
 @pytest.fixture(scope="module")
-def registry():
-    from spore_core.objects.ycbv_models import ycbv_registry
-
-    return ycbv_registry()
-
-
-@pytest.fixture(scope="module")
 def removal(registry):
     """A small sequence (320 x 240, 14 frames, detections every 7th) whose most exposed object is removed at 9."""
     from spore_core.synthesis.sequence import SequenceConfig, generate_sequence
