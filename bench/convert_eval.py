@@ -38,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.synthesis.scene_gen import generate_frames
     from spore_ros.tools.bop_convert import convert_bop
-    from spore_ros.tools.evaluation import evaluate_bags, report
+    from spore_ros.tools.eval_report import report
+    from spore_ros.tools.evaluation import evaluate_bags
     from spore_ros.tools.ycbv_convert import convert_ycbv
 
     registry = ycbv_registry()

@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_ros.tools.bag_io import write_frames
     from spore_ros.tools.commands.make_bag import make_frames
-    from spore_ros.tools.evaluation import evaluate_bags, report, without_timings
+    from spore_ros.tools.eval_report import report
+    from spore_ros.tools.evaluation import evaluate_bags, without_timings
 
     registry = ycbv_registry()
     load_before = os.getloadavg()

@@ -10,7 +10,8 @@
 * No import circle: no two modules of spore_core, msg_bridge and spore_ros reach each other
   (imports inside functions included).
 * Size: no function or method longer than MAX_FUNCTION_LINES in spore_ros/, msg_bridge/ and
-  the refinement path of spore_core/; spore_ros/node/refiner.py at most MAX_NODE_LINES lines.
+  the refinement path of spore_core/ (all of it but the offline OFFLINE_CORE packages); no product
+  file longer than MAX_FILE_LINES; spore_ros/node/refiner.py at most MAX_NODE_LINES lines.
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ PACKAGES = ("spore_core", "msg_bridge", "spore_ros")
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
 
 MAX_FUNCTION_LINES = 80
+MAX_FILE_LINES = 500
 MAX_NODE_LINES = 300
+OFFLINE_CORE = ("training", "synthesis", "datasets")  # spore_core packages run offline only
 NODE_FILE = REPO / "spore_ros" / "node" / "refiner.py"
 
 # contract names, as in .importlinter
@@ -156,13 +159,15 @@ def test_import_circles_are_found_through_any_chain():
 # size rules
 
 
-def _size_checked_files() -> list[Path]:
-    files: list[Path] = []
-    for pkg in ("spore_ros", "msg_bridge", "spore_core/refine"):
-        files += sorted((REPO / pkg).rglob("*.py"))
-    files += [REPO / "spore_core" / "agent" / "refiner.py", REPO / "spore_core" / "agent" / "rollout.py"]
-    files.append(REPO / "spore_core" / "refiner_api.py")
+def _product_files() -> list[Path]:
+    files = [f for pkg in PACKAGES for f in sorted((REPO / pkg).rglob("*.py"))]
     return [f for f in files if "__pycache__" not in f.parts]
+
+
+def _size_checked_files() -> list[Path]:
+    """The refinement path: spore_ros/, msg_bridge/ and spore_core/ without its offline packages."""
+    offline = {REPO / "spore_core" / name for name in OFFLINE_CORE}
+    return [f for f in _product_files() if not offline & set(f.parents)]
 
 
 def _long_functions(path: Path) -> list[str]:
@@ -183,6 +188,15 @@ def test_size_rules_cover_the_refinement_path():
     assert "spore_ros/node/refiner.py" in files
     assert "spore_core/agent/refiner.py" in files
     assert "spore_core/refiner_api.py" in files
+    assert "spore_core/scene/surface_distance.py" in files
+    assert not any(name.startswith("spore_core/training/") for name in files)
+
+
+def test_no_product_file_longer_than_the_limit():
+    lengths = {f.relative_to(REPO).as_posix(): len(f.read_text().splitlines()) for f in _product_files()}
+    assert "spore_core/training/train.py" in lengths
+    offenders = [f"{name} is {n} lines" for name, n in sorted(lengths.items()) if n > MAX_FILE_LINES]
+    assert not offenders, f"files longer than {MAX_FILE_LINES} lines:\n  " + "\n  ".join(offenders)
 
 
 def test_no_function_longer_than_the_limit():

@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.refine.backends import BackendError
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.eval_plots import plot_accuracy_curves, plot_pose_overlay
-    from spore_ros.tools.evaluation import evaluate_bags, format_table, report, write_results_csv
+    from spore_ros.tools.eval_report import format_table, report, write_results_csv
+    from spore_ros.tools.evaluation import evaluate_bags
 
     if args.max_frames < 0 or args.overlays < 0:
         print("spore eval: --max-frames and --overlays must be >= 0", file=sys.stderr)
