@@ -50,6 +50,7 @@ from msg_bridge.contract import (
     TOPIC_DIAGNOSTICS,
     TOPIC_REFINED_POSES,
 )
+from spore_core.refiner_api import RejectReason
 from spore_ros import params as node_params
 from spore_ros.node.approx_sync import stamp_to_ns
 from spore_ros.node.counters import NodeCounters, bounded, depth_rejection
@@ -134,7 +135,7 @@ class RefinerNode(Node):
                 f"{self.params.max_input_age_s} s; a bag replayed without use_sim_time?)"
             )
             if index == DEPTH:
-                self._reject("stale", text, stamp)
+                self._reject(RejectReason.STALE, text, stamp)
             else:
                 self.counters.lost(index, "stale", ())
                 self.get_logger().warning(text, throttle_duration_sec=1.0)
@@ -157,13 +158,15 @@ class RefinerNode(Node):
 
     def _on_replaced(self, item: Any) -> None:
         stamp = stamp_to_ns(item[0][DEPTH].header.stamp)
-        self._reject("replaced", f"frame {stamp} ns replaced by a newer one while refining", stamp, log=False)
+        self._reject(
+            RejectReason.REPLACED, f"frame {stamp} ns replaced by a newer one while refining", stamp, log=False
+        )
 
     def _on_worker_error(self, item: Any, err: BaseException) -> None:
         stamp = stamp_to_ns(item[0][DEPTH].header.stamp)
-        self._reject("internal_error", f"{type(err).__name__}: {err}", stamp)
+        self._reject(RejectReason.INTERNAL_ERROR, f"{type(err).__name__}: {err}", stamp)
 
-    def _reject(self, reason: str, detail: str, stamp_ns: int, log: bool = True) -> None:
+    def _reject(self, reason: RejectReason, detail: str, stamp_ns: int, log: bool = True) -> None:
         self.counters.rejected(reason, detail, stamp_ns)
         if log:
             self.get_logger().warning(
@@ -194,7 +197,7 @@ class RefinerNode(Node):
         if not reply.ok and TOPIC_DIAGNOSTICS not in reply.outputs:
             self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
 
-    def _on_lost(self, msgs: tuple[Any, ...], reason: str, detail: str) -> None:
+    def _on_lost(self, msgs: tuple[Any, ...], reason: RejectReason, detail: str) -> None:
         """The worker died with the frame ``msgs`` or was killed for it (:class:`WorkerSupervisor`)."""
         self._reject(reason, detail, stamp_to_ns(msgs[DEPTH].header.stamp), log=False)
         self._late.lost_with(msgs)

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from msg_bridge.contract import DEPTH
+from spore_core.refiner_api import RejectReason
 from spore_ros.node.approx_sync import stamp_to_ns
 from spore_ros.node.counters import NodeCounters
 from spore_ros.node.worker import Worker, WorkerDied, WorkerReply, WorkerStopped, WorkerTimeout
@@ -53,7 +54,8 @@ class WorkerSupervisor:
             if not timeout:
                 self.counters.worker_died()
             log.error(f"refinement worker {'killed' if timeout else 'died'} with frame {stamp} ns ({err}); respawning")
-            self.on_lost(msgs, "timeout" if timeout else "worker_died", str(err))  # before the respawn
+            reason = RejectReason.TIMEOUT if timeout else RejectReason.WORKER_DIED
+            self.on_lost(msgs, reason, str(err))  # before the respawn
         try:
             worker.start()
         except WorkerStopped:

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
+from spore_core.refiner_api import RejectReason
 
 #: environment variables the OpenMP runtime (Open3D) and the BLAS libraries read when they load
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -50,7 +51,7 @@ class WorkerReply:
 
     Attributes:
         ok: the frame was refined.
-        reason, detail: rejection reason code (``pipeline.REASONS``) and message when not ok.
+        reason, detail: rejection reason (:class:`spore_core.refiner_api.RejectReason`) and message when not ok.
         stamp_ns: depth stamp, nanoseconds (0 when unknown).
         refine_ms: wall time of ``RefinePipeline.process``, milliseconds.
         outputs: output topic -> message (``RefinePipeline.build_outputs``): message objects, or CDR bytes from
@@ -219,7 +220,7 @@ class _FrameRunner:
             }
             return WorkerReply(bool(res.ok), res.reason, str(res.detail), int(res.stamp_ns), refine_ms, outputs)
         except Exception as err:  # noqa: BLE001 - process() never raises; decoding / building still might
-            return WorkerReply(False, "internal_error", f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
+            return WorkerReply(False, RejectReason.INTERNAL_ERROR, f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
 
 
 class ThreadWorker:
