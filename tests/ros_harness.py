@@ -113,6 +113,17 @@ def run_refiner(env: dict[str, str], ros_args: list[str], timeout_s: float = 90.
     )
 
 
+def wait_until(pred: Callable[[], Any], timeout_s: float, what: str, poll_s: float = 0.05) -> Any:
+    """``pred()`` every ``poll_s`` until it is true (returned), or AssertionError after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        got = pred()
+        if got:
+            return got
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
 def now_ns() -> int:
     """The node's clock (system time, no use_sim_time) in nanoseconds: stamps that are not stale."""
     return time.time_ns()
@@ -200,14 +211,13 @@ class Harness:
         return cb
 
     def wait(self, pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        """:func:`wait_until` with ``pred`` called under the recorders' lock."""
+
+        def locked() -> Any:
             with self._lock:
-                got = pred()
-            if got:
-                return got
-            time.sleep(0.05)
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+                return pred()
+
+        return wait_until(locked, timeout_s, what)
 
     def wait_connected(self, timeout_s: float = 30.0) -> None:
         """Until our input publishers have matched the refiner's subscriptions, and our refined_poses and /diagnostics
@@ -249,14 +259,52 @@ class Harness:
     def counter(self, key: str) -> int:
         return int(self.node_values().get(key, 0))
 
-    def wait_counter(self, key: str, at_least: int, timeout_s: float) -> dict[str, str]:
+    def _node_statuses_since(self, start: int) -> int:
+        """How many node statuses (the periodic DiagnosticArray with the node's counters) have come after the first
+        ``start`` messages on /diagnostics."""
+        with self._lock:
+            msgs = self.diagnostics[start:]
+        return sum(
+            any(st["name"] == NODE_NAME and "frames_in" in st["values"] for st in diagnostics_to_dicts(m)) for m in msgs
+        )
+
+    def fresh_node_values(self, timeout_s: float) -> dict[str, str]:
+        """Values of a node status the node composed after this call: two more statuses come (the first may have
+        been on its way already), then the newest one."""
+        with self._lock:
+            start = len(self.diagnostics)
+        self.wait(lambda: self._node_statuses_since(start) >= 2, timeout_s, "two more node statuses")
+        return self.node_values()
+
+    def publish_until(
+        self, publish: Callable[[], Any], done: Callable[[], Any], what: str, every_s: float, timeout_s: float
+    ) -> Any:
+        """``publish()``, again every ``every_s`` until ``done()`` is true (returned) or ``timeout_s`` has passed.
+        For best-effort subscriptions: a sample may be lost, or sent before the node's subscription has matched
+        our publisher (which cannot be seen from this side), and a camera's stream shrugs that off by sending
+        the next frame."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while True:
+            publish()
+            try:
+                return self.wait(done, min(every_s, max(0.1, deadline - time.monotonic())), what)
+            except AssertionError:
+                if time.monotonic() >= deadline:
+                    raise
+
+    def wait_counter(self, key: str, at_least: int, timeout_s: float) -> dict[str, str]:
+        """The values of the first node status whose counter ``key`` is at least ``at_least``."""
+
+        def reached() -> dict[str, str] | None:
             vals = self.node_values()
-            if int(vals.get(key, 0)) >= at_least:
-                return vals
-            time.sleep(0.1)
-        raise AssertionError(f"{key} did not reach {at_least} within {timeout_s} s; last status {self.node_values()}")
+            return vals if vals and int(vals.get(key, 0)) >= at_least else None
+
+        try:
+            return wait_until(reached, timeout_s, key, poll_s=0.1)
+        except AssertionError:
+            raise AssertionError(
+                f"{key} did not reach {at_least} within {timeout_s} s; last status {self.node_values()}"
+            ) from None
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=2)

@@ -3,6 +3,7 @@ ROS process that hears refined_poses + /diagnostics and prints the grasp target.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib.util
 import subprocess
@@ -130,7 +131,8 @@ def test_example_process_prints_the_grasp_target(outputs, tmp_path):
             if pub_poses.get_subscription_count() and pub_diag.get_subscription_count():
                 pub_diag.publish(diag)  # diagnostics first: the example must pair by stamp, not by arrival
                 pub_poses.publish(poses)
-            time.sleep(0.5)
+            with contextlib.suppress(subprocess.TimeoutExpired):  # until it exits, the pair again every 0.5 s
+                proc.wait(0.5)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:

@@ -42,7 +42,7 @@ def run_bounded(args: list[str], log: Path, timeout_s: float = 60.0) -> tuple[in
             if not killed and (rss > RSS_LIMIT or time.monotonic() - t0 > timeout_s):
                 killed = f"killed at RSS {rss / 2**20:.0f} MiB after {time.monotonic() - t0:.1f} s"
                 proc.kill()
-            time.sleep(0.01)
+            time.sleep(0.01)  # the RSS sampling period of the bound under test, not a synchronisation
         proc.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         text = out.read()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import itertools
-import time
 
 import numpy as np
 import pytest
@@ -37,6 +36,8 @@ from spore_ros.param_specs import PARAM_SPECS
 from spore_ros.params import params_from_values
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
+#: for what the node reports within a status period or two (0.2 s here), with room for a loaded machine
+STATUS_TIMEOUT_S = 30.0
 
 RESULT_TIMEOUT_S = 60.0
 _stamps = itertools.count()
@@ -88,20 +89,16 @@ def refine(ros, msgs, stamp: int):
 
 def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
     """``publish(t)`` of a frame stamped ``t`` = now, again with a fresh stamp every ``every_s``, until refined_poses
-    at ``t`` arrive; returns that ``t``. For best-effort subscriptions: they may lose a sample, or miss it because
-    they have not matched the publisher yet (the two sides of discovery complete at different times), which a
-    camera's stream shrugs off by sending the next frame, stamped anew (a frame sent again with its old stamp would
-    soon be older than ``sync.max_input_age_s`` and rejected stale)."""
-    deadline = time.monotonic() + RESULT_TIMEOUT_S
-    while True:
-        t = now_ns()
-        publish(t)
-        try:
-            harness.wait(lambda t=t: harness.poses_at(t), min(every_s, max(0.1, deadline - time.monotonic())), what)
-            return t
-        except AssertionError:
-            if time.monotonic() >= deadline:
-                raise
+    at ``t`` arrive; returns that ``t``. For best-effort subscriptions (:meth:`Harness.publish_until`); a frame sent
+    again with its old stamp would soon be older than ``sync.max_input_age_s`` and rejected stale."""
+    sent: list[int] = []
+
+    def fresh() -> None:
+        sent.append(now_ns())
+        publish(sent[-1])
+
+    harness.publish_until(fresh, lambda: harness.poses_at(sent[-1]), what, every_s, RESULT_TIMEOUT_S)
+    return sent[-1]
 
 
 def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
@@ -109,19 +106,14 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
     registry = ycbv_registry()
     # a first frame until one comes back (a best-effort sample sent before the node's subscriptions matched is
     # lost), stamped anew each time but before the bag's, which then follow in order, each sent once
-    deadline = time.monotonic() + RESULT_TIMEOUT_S
-    for k in itertools.count():
-        t = frames[0].stamp_ns - 10_000_000_000 + k * 100_000_000
-        harness.publish(set_stamp(frame_msgs(frames[0]), t))
-        try:
-            harness.wait(
-                lambda t=t: harness.poses_at(t), min(5.0, max(0.1, deadline - time.monotonic())), "a first frame"
-            )
-            break
-        except AssertionError:
-            if time.monotonic() >= deadline:
-                raise
-    n_before = harness.wait_counter("frames_refined", 1, 10)["frames_refined"]
+    sent: list[int] = []
+
+    def first_frame() -> None:
+        sent.append(frames[0].stamp_ns - 10_000_000_000 + len(sent) * 100_000_000)
+        harness.publish(set_stamp(frame_msgs(frames[0]), sent[-1]))
+
+    harness.publish_until(first_frame, lambda: harness.poses_at(sent[-1]), "a first frame", 5.0, RESULT_TIMEOUT_S)
+    n_before = harness.wait_counter("frames_refined", 1, STATUS_TIMEOUT_S)["frames_refined"]
     n_before, rejected_before = int(n_before), harness.counter("frames_rejected")
     err_init, err_ref = [], []
     for bf in frames:
@@ -130,7 +122,9 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
         out = harness.wait(lambda bf=bf: harness.poses_at(bf.stamp_ns), RESULT_TIMEOUT_S, f"frame {bf.stamp_ns}")
         assert out.header.frame_id == msgs["initial_poses"].header.frame_id
         assert len(out.poses) == len(msgs["initial_poses"].poses)
-        diag = harness.wait(lambda bf=bf: harness.frame_diagnostics(bf.stamp_ns), 10, "per-frame diagnostics")
+        diag = harness.wait(
+            lambda bf=bf: harness.frame_diagnostics(bf.stamp_ns), STATUS_TIMEOUT_S, "per-frame diagnostics"
+        )
         objects = [s for s in diag if s["name"] != NODE_NAME]
         ids = [int(i) for i in np.unique(_mask_ids(msgs)) if i != 0]
         assert [int(s["values"]["object_id"]) for s in objects] == ids  # one status per object, mask-id order
@@ -147,7 +141,7 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
         f"refined {1e3 * np.mean(err_ref):.1f} mm"
     )
     assert np.mean(err_ref) < np.mean(err_init)
-    vals = harness.wait_counter("frames_refined", n_before + len(frames), 10)
+    vals = harness.wait_counter("frames_refined", n_before + len(frames), STATUS_TIMEOUT_S)
     assert int(vals["frames_rejected"]) == rejected_before
 
 
@@ -260,12 +254,12 @@ def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangl
     if mangle is not None:
         mangle(bad)
     harness.publish(bad, roles or tuple(harness.pubs))
-    vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
+    vals = harness.wait_counter(f"rejected.{reason}", before + 1, STATUS_TIMEOUT_S)
     assert vals["last_rejection.reason"] == reason
     assert int(vals["last_rejection.stamp_ns"]) == stamp_ns(bad["depth"])
     assert len(vals["last_rejection.detail"]) <= 256
     refine(ros, frame_msgs(good), next_stamp(frames))
-    vals = harness.wait_counter(f"rejected.{reason}", before + 1, 30)
+    vals = harness.wait_counter(f"rejected.{reason}", before + 1, STATUS_TIMEOUT_S)
     assert int(vals[f"rejected.{reason}"]) == before + 1
     assert harness.poses_at(stamp_ns(bad["depth"])) is None  # a rejected frame publishes no poses
 
@@ -323,7 +317,7 @@ def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(
         v = harness.node_values()
         return v if int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"]) else None
 
-    vals = harness.wait(balanced, 10, "every frame, stray or real, refined or rejected")
+    vals = harness.wait(balanced, STATUS_TIMEOUT_S, "every frame, stray or real, refined or rejected")
     assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, str(
         sorted(k for k in vals if k.startswith("rejected."))
     )
@@ -336,7 +330,7 @@ def test_stamp_out_of_order_is_reported(ros, frames):
     refine(ros, frame_msgs(frames[0]), t)
     late = t - 500_000_000  # half a second back: out of order, too small to be a looped replay
     harness.publish(set_stamp(frame_msgs(frames[0]), late))
-    vals = harness.wait_counter("rejected.stamp_out_of_order", before + 1, 30)
+    vals = harness.wait_counter("rejected.stamp_out_of_order", before + 1, STATUS_TIMEOUT_S)
     assert vals["last_rejection.reason"] == "stamp_out_of_order"
     refine(ros, frame_msgs(frames[0]), next_stamp(frames))
     assert harness.poses_at(late) is None
@@ -358,7 +352,7 @@ def test_tiny_mask_object_passes_through_flagged(ros, frames):
     T_in = pose_array_to_matrices(msgs["initial_poses"])
     T_out = pose_array_to_matrices(out)
     np.testing.assert_allclose(T_out[0], T_in[0], atol=1e-9)  # passed through unrefined
-    diag = harness.wait(lambda: harness.frame_diagnostics(stamp), 10, "diagnostics")
+    diag = harness.wait(lambda: harness.frame_diagnostics(stamp), STATUS_TIMEOUT_S, "diagnostics")
     status = next(s for s in diag if s["values"].get("object_id") == str(victim))
     assert status["values"]["refined"] == "false" and "min_mask_pixels" in status["values"]["note"]
     assert status["level"] == 1  # WARN
@@ -373,8 +367,8 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
         n = int(v.get("frames_in", -1))
         return v if n >= at_least and int(v["frames_refined"]) + int(v["frames_rejected"]) == n else None
 
-    time.sleep(0.5)  # > 2 status periods: the newest status postdates the previous test's last frame
-    before = harness.wait(lambda: settled(0), 30, "a settled node status")
+    harness.fresh_node_values(STATUS_TIMEOUT_S)  # the newest status postdates the previous test's last frame
+    before = harness.wait(lambda: settled(0), STATUS_TIMEOUT_S, "a settled node status")
     burst = frames + frames  # back to back: far faster than one refinement, even when the transport is slow
     stamps = [next_stamp(frames) for _ in burst]
     for bf, t in zip(burst, stamps):
@@ -382,7 +376,7 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
     harness.wait(lambda: harness.poses_at(stamps[-1]), RESULT_TIMEOUT_S, "the newest frame")  # never replaced
     n_in = int(before["frames_in"]) + len(burst)
     try:  # every frame in is refined or counted under a reason
-        vals = harness.wait(lambda: settled(n_in), 30, "every frame refined or rejected")
+        vals = harness.wait(lambda: settled(n_in), STATUS_TIMEOUT_S, "every frame refined or rejected")
     except AssertionError as err:
         raise AssertionError(f"{err}: {harness.node_values()}") from None
     assert int(vals["frames_in"]) == n_in
@@ -392,7 +386,9 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
 
 def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames):
     harness, proc = ros
-    before = harness.wait(lambda: (v := harness.node_values()) and "received.depth" in v and v, 10, "a node status")
+    before = harness.wait(
+        lambda: (v := harness.node_values()) and "received.depth" in v and v, STATUS_TIMEOUT_S, "a node status"
+    )
     stamp = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), stamp)
     vals = harness.wait(
@@ -401,7 +397,7 @@ def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames)
             and int(v["received.initial_poses"]) > int(before["received.initial_poses"])
             and v
         ),
-        10,
+        STATUS_TIMEOUT_S,
         "received counts after a frame",
     )
     assert vals["worker"] == "process"
@@ -419,16 +415,16 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
     harness, proc = ros
     ok_stamp = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), ok_stamp)  # the worker's pipeline has refined at least this one
-    ok_before = int(
-        harness.wait(lambda: harness.frame_diagnostics(ok_stamp), 10, "its diagnostics")[0]["values"]["frames_ok"]
-    )
+    ok_diag = harness.wait(lambda: harness.frame_diagnostics(ok_stamp), STATUS_TIMEOUT_S, "its diagnostics")
+    ok_before = int(ok_diag[0]["values"]["frames_ok"])
     vals = harness.node_values()
     pid, deaths, starts = int(vals["worker_pid"]), int(vals["worker_deaths"]), int(vals["worker_starts"])
     died = int(vals.get("rejected.worker_died", 0))
     stamp = next_stamp(frames)
     harness.publish(set_stamp(frame_msgs(frames[0]), stamp))
-    harness.wait_counter("frames_in", int(vals["frames_in"]) + 1, 30)
-    time.sleep(0.3)  # the frame is in the worker now (ICP takes about a second)
+    # counted in frames_in, the frame goes straight to the idle worker, which refines it for about a second (both
+    # outcomes of the kill are checked below)
+    harness.wait_counter("frames_in", int(vals["frames_in"]) + 1, STATUS_TIMEOUT_S)
     os.kill(pid, signal.SIGKILL)
     harness.publish(set_stamp(frame_msgs(frames[0]), next_stamp(frames)))  # finds the worker dead if stamp was done
     after = harness.wait(
@@ -447,16 +443,16 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
             return ("died", v)
         return ("done", v) if harness.poses_at(stamp) is not None else None
 
-    kind, vals = harness.wait(outcome, 30, "the killed frame rejected or its result")
+    kind, vals = harness.wait(outcome, STATUS_TIMEOUT_S, "the killed frame rejected or its result")
     if kind == "died":  # killed with the frame in it (the usual case): rejected, not lost
         assert int(vals["rejected.worker_died"]) == died + 1
-        proc.wait_log(rf"refinement worker died with frame {stamp} ns", 10)
+        proc.wait_log(rf"refinement worker died with frame {stamp} ns", STATUS_TIMEOUT_S)
     else:  # the frame was done before the kill: the next frame finds a dead worker, no frame is lost
-        proc.wait_log(rf"refinement worker {pid} died while idle", 10)
+        proc.wait_log(rf"refinement worker {pid} died while idle", STATUS_TIMEOUT_S)
     last = next_stamp(frames)
     refine(ros, frame_msgs(frames[0]), last)  # the respawned worker refines the next frame
     # and the pipeline's lifetime counts go on from the dead worker's (WorkerTotals), not from 0
-    node = harness.wait(lambda: harness.frame_diagnostics(last), 10, "its diagnostics")[0]["values"]
+    node = harness.wait(lambda: harness.frame_diagnostics(last), STATUS_TIMEOUT_S, "its diagnostics")[0]["values"]
     assert int(node["frames_ok"]) >= ok_before + 1, (ok_before, node["frames_ok"])
 
 
@@ -473,7 +469,9 @@ def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
         proc.wait_log(r"incompatible QoS on input 'camera_info'.*RELIABILITY", 30)
         vals = harness.wait_counter("frames_in", 0, 1)
         harness.wait(
-            lambda: "qos_incompatible.camera_info" in harness.node_values(), 10, "qos_incompatible on /diagnostics"
+            lambda: "qos_incompatible.camera_info" in harness.node_values(),
+            STATUS_TIMEOUT_S,
+            "qos_incompatible on /diagnostics",
         )
     finally:
         harness.node.destroy_publisher(pub)
@@ -505,7 +503,7 @@ def test_looped_replay_resets_and_keeps_refining(ros, frames):
         RESULT_TIMEOUT_S,
         "the looped frame refined again",
     )
-    harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, 10, "the reset counted")
+    harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, STATUS_TIMEOUT_S, "the reset counted")
 
 
 def test_config_file_matches_parameter_table():
@@ -582,11 +580,15 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         refine((harness, proc), frame_msgs(frames[0]), last - 3_000_000_000)
 
         harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
-        vals = harness.wait_counter("rejected.stale", 1, 30)
-        harness.wait(lambda: int(harness.node_values().get("lost.masks.stale", 0)) >= 1, 10, "lost.masks.stale")
+        vals = harness.wait_counter("rejected.stale", 1, STATUS_TIMEOUT_S)
+        harness.wait(
+            lambda: int(harness.node_values().get("lost.masks.stale", 0)) >= 1, STATUS_TIMEOUT_S, "lost.masks.stale"
+        )
         assert vals["last_rejection.reason"] == "stale" and "sync.max_input_age_s" in vals["last_rejection.detail"]
         vals = harness.wait(
-            lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v, 10, "four frames counted"
+            lambda: (v := harness.node_values()) and int(v["frames_refined"]) >= 4 and v,
+            STATUS_TIMEOUT_S,
+            "four frames counted",
         )
         assert vals["worker"] == "thread" and int(vals["worker_pid"]) == proc.proc.pid
         assert int(vals["worker_starts"]) == 0 and int(vals["sync_resets"]) >= 1

@@ -61,10 +61,17 @@ def test_depth_only_frames_are_tracked_from_the_last_poses(tracking_node):
     harness, _, frames = tracking_node
     bf = frames[0]
     base = max(f.stamp_ns for f in frames) + 10 * 1_000_000_000
-    stamps = [base + k * 66_666_667 for k in range(4)]  # 15 Hz
-    detection = set_stamp(frame_msgs(bf), stamps[0])
-    harness.publish(detection)
-    first = harness.wait(lambda: harness.poses_at(stamps[0]), RESULT_TIMEOUT_S, "the detection frame's poses")
+    sent: list[int] = []
+
+    def detection_frame() -> None:  # the module's first frame: the node's subscriptions may not have matched ours
+        sent.append(base + len(sent) * 66_666_667)
+        harness.publish(set_stamp(frame_msgs(bf), sent[-1]))
+
+    first = harness.publish_until(
+        detection_frame, lambda: harness.poses_at(sent[-1]), "the detection frame's poses", 5.0, RESULT_TIMEOUT_S
+    )
+    stamps = [sent[-1] + k * 66_666_667 for k in range(4)]  # 15 Hz
+    detection = frame_msgs(bf)
     n = len(first.poses)
     assert n == len(detection["initial_poses"].poses) > 1
     assert set(_states(harness, stamps[0]).values()) == {"reinitialised"}
@@ -80,7 +87,7 @@ def test_depth_only_frames_are_tracked_from_the_last_poses(tracking_node):
     T_first = pose_array_to_matrices(first)
     T_last = pose_array_to_matrices(harness.poses_at(stamps[-1]))
     assert np.abs(T_last[:, :3, 3] - T_first[:, :3, 3]).max() < 0.02
-    assert harness.wait(lambda: harness.counter("frames_refined") >= len(stamps), 10, "frames_refined")
+    assert harness.wait(lambda: harness.counter("frames_refined") >= len(stamps), 30, "frames_refined")
 
 
 def test_a_new_detection_reinitialises_the_objects_it_names(tracking_node):

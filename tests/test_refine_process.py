@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import select
 import threading
 import time
 from dataclasses import replace
 
 import pytest
 from rclpy.serialization import deserialize_message
-from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp
+from ros_harness import INPUT_CLASSES, bag_frames, frame_msgs, set_stamp, wait_until
 
 from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS, TOPIC_REFINED_POSES
 from msg_bridge.types import RCLPY_TYPES
@@ -202,10 +203,16 @@ def test_shutdown_stop_never_lands_inside_a_frame_being_sent():
 
     sender = threading.Thread(target=send_frame, daemon=True)
     sender.start()
-    time.sleep(0.2)  # the frame's send is blocked on the full pipe
+    wait_until(
+        lambda: w._send_lock.locked() and not select.select([], [parent.fileno()], [], 0)[1],
+        10.0,
+        "the frame's send blocked on the full pipe",
+    )
     closer = threading.Thread(target=w.close, kwargs={"timeout_s": 5.0}, daemon=True)
     closer.start()
-    time.sleep(0.2)  # the close is waiting too
+    wait_until(w._closing.is_set, 10.0, "the close begun")
+    closer.join(0.2)
+    assert closer.is_alive()  # the close is waiting too: for the frame's send to end, not inside it
     reader.go.set()
     for t in (closer, sender, reader):
         t.join(10.0)

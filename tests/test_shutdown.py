@@ -3,6 +3,7 @@ output MCAP is finalised (readable, with the frames written before the signal)."
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -49,7 +50,7 @@ def test_replay_interrupted_while_refining_finalises_its_output(tmp_path, sig):
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = proc.stdout.readline()  # the first frame is done: the second one is being refined now
     assert " objects " in first, first + proc.stderr.read()
-    time.sleep(0.3)
+    time.sleep(0.3)  # not a synchronisation: it puts the signal inside the second frame's ICP (about a second)
     rc, took = _wait_exit(proc, sig)
     err = proc.stderr.read()
     assert took < EXIT_WITHIN_S, f"replay took {took:.2f} s to exit after {sig!r}"
@@ -92,11 +93,15 @@ def test_node_interrupted_while_refining_exits_cleanly(tmp_path, sig):
     try:
         harness.wait_connected(60.0)
         msgs = frame_msgs(bag_frames()[0])
-        stamp = 1_900_000_000_000_000_000
-        for k in range(3):  # the first frame refines (about a second); the others queue behind it
-            harness.publish(set_stamp(msgs, stamp + k * 100_000_000))
-            time.sleep(0.1)
-        harness.wait_counter("frames_in", 1, 30.0)
+        stamps = itertools.count(1_900_000_000_000_000_000, 100_000_000)
+
+        def three_frames() -> None:  # the first frame refines (about a second); the others queue behind it
+            for _ in range(3):
+                harness.publish(set_stamp(msgs, next(stamps)))
+                time.sleep(0.1)  # a 10 Hz camera's frame period, not a synchronisation
+
+        # again until the node has one (its best-effort subscriptions may not have matched our publishers yet)
+        harness.publish_until(three_frames, lambda: harness.counter("frames_in") >= 1, "a frame in", 5.0, 60.0)
         rc, took = _wait_exit(node.proc, sig)
         assert took < EXIT_WITHIN_S, f"node took {took:.2f} s to exit after {sig!r}:\n{node.log()}"
         assert rc == 0, f"exit code {rc}:\n{node.log()}"
