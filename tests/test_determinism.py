@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -47,7 +48,11 @@ def available_backends() -> list[str]:
     return backends
 
 
-def _replay(out: Path, backend: str, hash_seed: str, threads: str, *extra: str, frames: int = MAX_FRAMES) -> None:
+def _start_replay(
+    out: Path, backend: str, hash_seed: str, threads: str, *extra: str, frames: int = MAX_FRAMES
+) -> subprocess.Popen:
+    """``spore replay`` of the demo bag into ``out`` as a separate process with its own hash seed and thread count,
+    started and not waited for (see :func:`_finish`): replays that are compared run side by side."""
     env = dict(os.environ, PYTHONHASHSEED=hash_seed, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
     cmd = [
         sys.executable,
@@ -63,8 +68,36 @@ def _replay(out: Path, backend: str, hash_seed: str, threads: str, *extra: str, 
         str(frames),
         *extra,
     ]
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _finish(*procs: subprocess.Popen) -> None:
+    """Wait for replays started by :func:`_start_replay`; each must exit 0."""
+    for proc in procs:
+        try:
+            output, _ = proc.communicate(timeout=300)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            output, _ = proc.communicate()
+        assert proc.returncode == 0, output
+
+
+@pytest.fixture(scope="module")
+def replays(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., list[Path]]:
+    """``replays((backend, hash_seed, threads), ...)`` -> the output bags of those replays of the demo bag
+    (:data:`MAX_FRAMES` frames), the missing ones run side by side; each replay runs once per module, so that the
+    test that the comparison can fail reuses the outputs that the equality tests compared."""
+    root = tmp_path_factory.mktemp("replays")
+    done: dict[tuple[str, str, str], Path] = {}
+
+    def get(*runs: tuple[str, str, str]) -> list[Path]:
+        missing = [r for r in dict.fromkeys(runs) if r not in done]
+        procs = [_start_replay(root / f"{'_'.join(r)}.mcap", *r) for r in missing]
+        _finish(*procs)
+        done.update((r, root / f"{'_'.join(r)}.mcap") for r in missing)
+        return [done[r] for r in runs]
+
+    return get
 
 
 def _refined_pose_bytes(path: Path) -> list[tuple[int, bytes]]:
@@ -78,10 +111,8 @@ def _refined_pose_bytes(path: Path) -> list[tuple[int, bytes]]:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", available_backends())
-def test_replaying_twice_gives_byte_identical_refined_poses(tmp_path, backend):
-    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
-    _replay(a, backend, hash_seed="1", threads="1")
-    _replay(b, backend, hash_seed="12345", threads="2")
+def test_replaying_twice_gives_byte_identical_refined_poses(replays, backend):
+    a, b = replays((backend, "1", "1"), (backend, "12345", "2"))  # (backend, hash seed, threads)
     pa, pb = _refined_pose_bytes(a), _refined_pose_bytes(b)
     assert len(pa) == MAX_FRAMES, pa
     assert [t for t, _ in pa] == [t for t, _ in pb]
@@ -121,8 +152,10 @@ def test_replaying_twice_with_points_only_models_gives_the_same_bag(tmp_path):
     meshes, hence the same refined poses, markers and detections."""
     models = write_points_only_models(tmp_path / "models", FIRST_FRAME_IDS)
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
-    _replay(a, "icp", "3", "1", "--objects", str(models), frames=1)
-    _replay(b, "icp", "54321", "2", "--objects", str(models), frames=1)
+    _finish(
+        _start_replay(a, "icp", "3", "1", "--objects", str(models), frames=1),
+        _start_replay(b, "icp", "54321", "2", "--objects", str(models), frames=1),
+    )
     ma, mb = _output_bag(a), _output_bag(b)
     assert {t for t, _, _ in ma} >= {OUTPUT_TOPICS[k] for k in ("refined_poses", "/diagnostics", "refined_markers")}
     assert [(t, s) for t, s, _ in ma] == [(t, s) for t, s, _ in mb]
@@ -130,11 +163,10 @@ def test_replaying_twice_with_points_only_models_gives_the_same_bag(tmp_path):
         assert x == y, f"{topic} at {t} differs between two replays with points-only models"
 
 
-def test_refined_poses_bytes_change_when_the_poses_do(tmp_path):
+@pytest.mark.slow
+def test_refined_poses_bytes_change_when_the_poses_do(replays):
     """The comparison above can fail: different backends give different bytes for the same frames."""
-    a, b = tmp_path / "init.mcap", tmp_path / "icp.mcap"
-    _replay(a, "init", hash_seed="0", threads="1")
-    _replay(b, "icp", hash_seed="0", threads="1")
+    a, b = replays(("init", "1", "1"), ("icp", "1", "1"))
     assert [x for _, x in _refined_pose_bytes(a)] != [x for _, x in _refined_pose_bytes(b)]
 
 
