@@ -7,6 +7,7 @@ the limit, so that a regression fails fast instead of exhausting the machine.
 
 from __future__ import annotations
 
+import functools
 import os
 import struct
 import subprocess
@@ -96,9 +97,10 @@ def _bomb_mcap(path: Path, compression: str, data: bytes, declared: int, crc: in
     return path
 
 
+@functools.lru_cache(maxsize=2)
 def _padding_compressed(compression: str, n_mib: int) -> bytes:
     """``n_mib`` MiB of well-formed chunk content (records of an unknown kind, 1 MiB of zeros each, which a reader
-    skips) as one zstd or lz4 frame, compressed piecewise (never all in memory)."""
+    skips) as one zstd or lz4 frame, compressed piecewise (never all in memory); compressed once per module."""
     piece = struct.pack("<BQ", 0x80, (1 << 20) - 9) + bytes((1 << 20) - 9)
     if compression == "zstd":
         import zstandard
