@@ -29,7 +29,7 @@ test: lint
 	$(PY) -m pytest -q --durations=20 $(PYTEST_ARGS) tests
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q -m "not slow and not ros" $(PYTEST_ARGS) tests
 
 bench: $(STAMP)
 	$(PY) bench/refine.py

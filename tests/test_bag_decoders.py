@@ -133,6 +133,7 @@ def test_convert_ycbv_and_bop_decode_with_both(ycbv_frames, tmp_path: Path) -> N
 
 
 @pytest.mark.parametrize("backend", ["icp", "init"])
+@pytest.mark.slow
 def test_replay_outputs_decode_with_both(made_bag: Path, backend: str, tmp_path: Path) -> None:
     out = tmp_path / f"replayed_{backend}.mcap"
     assert main(["replay", str(made_bag), "--out", str(out), "--backend", backend]) == 0

@@ -41,6 +41,7 @@ def _args(**kw) -> TrainArgs:
 
 
 @pytest.mark.parametrize("decoding,expert_mix", [("expected", 0.0), ("sample", 1.0)])
+@pytest.mark.slow
 def test_batched_rollout_gives_the_one_scene_episodes(data, decoding, expert_mix):
     """Actions that draw nothing (the refiner's decoding, or the expert's action executed): observations, executed
     actions, expert labels and rewards bit-identical; log-probabilities and values to float rounding (the heads'
@@ -67,6 +68,7 @@ def test_batched_rollout_gives_the_one_scene_episodes(data, decoding, expert_mix
     assert len({tuple(e.rewards.tolist()) for e in batched}) > 1
 
 
+@pytest.mark.slow
 def test_stacked_scenes_do_not_see_each_other(data):
     """The same scene stacked twice: its objects coincide with their copies, which must not count as intersections
     (scene membership), so every copy's distance channel is that of the scene alone."""
@@ -92,6 +94,7 @@ def test_stacked_scenes_do_not_see_each_other(data):
 
 
 @pytest.mark.parametrize("update_states,batch_objects", [(0, 4), (2, 4)])
+@pytest.mark.slow
 def test_batched_training_steps_lower_the_imitation_loss(data, update_states, batch_objects):
     """Episodes of the batched environment (the expert executed), replayed for a few updates: the cross-entropy to
     the expert on that fixed batch, all states of every episode, falls (2.40 -> 1.96 when written: assert at least

@@ -179,6 +179,7 @@ def test_malformed_inputs_raise(tmp_path: Path) -> None:
         write_bop_results_csv(bad, [(0, [1, 2], np.eye(4)[None])], scene_id=0)
 
 
+@pytest.mark.slow
 def test_generate_command_writes_two_scenes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "gen"
     rc = spore_main(["generate", "--out", str(out), "--scenes", "2", "--seed", "3", "--frames-per-scene", "2"])

@@ -93,6 +93,7 @@ def sha256s(folder: Path) -> dict[str, str]:
     }
 
 
+@pytest.mark.slow
 def test_eval_on_ray_with_a_killed_worker_equals_serial(ray_runtime, bags, registry, tmp_path) -> None:
     serial = evaluate_bags(bags, registry, BACKEND, keep_frames=1)
     job = EvalJob(registry, serial_params(), ("init", BACKEND), 0, 1)
@@ -115,6 +116,7 @@ def serial_params():
     return tool_params(None, BACKEND)
 
 
+@pytest.mark.slow
 def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, dataset, bags, registry, tmp_path) -> None:
     """The second frame of scene 1 kills its worker on the first attempt: the bag part is converted again and
     every bag and the manifest equal the serial run's, byte for byte."""
@@ -139,6 +141,7 @@ def test_convert_on_ray_with_a_killed_worker_is_byte_identical(ray_runtime, data
     assert sha256s(out) == sha256s(bags[0].parent)
 
 
+@pytest.mark.slow
 def test_a_unit_error_is_raised_as_itself_and_not_retried(ray_runtime, tmp_path) -> None:
     def bad(_shared, k):
         (tmp_path / f"ran_{k}").touch()
@@ -156,6 +159,7 @@ def test_a_unit_error_is_raised_as_itself_and_not_retried(ray_runtime, tmp_path)
     ]
 
 
+@pytest.mark.slow
 def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tmp_path) -> None:
     """Same seed, "scene" seeding: the first epoch (several updates, so the actors get new weights in between) gives
     the same losses and the same weights with 2 Ray rollout actors as with the serial trainer."""
@@ -304,6 +308,7 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
 
 def test_without_ray_the_cli_does_not_import_ray(bags, tmp_path) -> None:
     code = (
+@pytest.mark.slow
         "import sys; from spore_ros.tools.cli import main; "
         f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'init', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
         "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'"

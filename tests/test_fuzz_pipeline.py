@@ -60,6 +60,7 @@ def _check_result(pipe: RefinePipeline, res, spec: FuzzSpec) -> None:
 
 @FUZZ
 @given(spec=fuzz_specs(), good=valid_specs(), backend=st.sampled_from(("init", "icp")))
+@pytest.mark.slow
 def test_fuzzed_inputs_end_in_a_result_or_a_reason_and_the_next_frame_is_refined(pipelines, spec, good, backend):
     for pipe in [pipelines[backend]]:
         pipe.reset()

@@ -48,6 +48,7 @@ def _set(diag, obj_index: int, key: str, value: str) -> None:
     next(kv for kv in st.values if kv.key == key).value = value
 
 
+@pytest.mark.slow
 def test_choice_is_a_refined_plausible_object(outputs):
     chosen = 0
     for poses, diag in outputs:
@@ -78,6 +79,7 @@ def test_choice_is_a_refined_plausible_object(outputs):
     assert chosen > 0, "no frame of the bag had a plausible refined object"
 
 
+@pytest.mark.slow
 def test_choice_follows_plausibility_and_score(outputs):
     poses, diag = next((p, d) for p, d in outputs if len(p.poses) >= 2)
     diag = copy.deepcopy(diag)
@@ -97,6 +99,7 @@ def test_choice_follows_plausibility_and_score(outputs):
     assert grasp.choose_target(poses, diag).obj_id != int(grasp.object_statuses(diag)[0]["values"]["object_id"])
 
 
+@pytest.mark.slow
 def test_mismatched_messages_are_refused(outputs):
     (poses, diag), (poses2, _) = outputs[0], outputs[1]
     with pytest.raises(ValueError, match="stamp"):
@@ -108,6 +111,7 @@ def test_mismatched_messages_are_refused(outputs):
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_example_process_prints_the_grasp_target(outputs, tmp_path):
     poses, diag = next((p, d) for p, d in outputs if grasp.choose_target(p, d) is not None)
     want = grasp.choose_target(poses, diag)

@@ -113,6 +113,7 @@ def _padding_compressed(compression: str, n_mib: int) -> bytes:
     return b"".join([c.begin()] + [c.compress(piece) for _ in range(n_mib)] + [c.flush()])
 
 
+@pytest.mark.slow
 def test_zstd_chunk_declaring_1_5_gib_is_refused_before_decompression(tmp_path):
     bag = _bomb_mcap(tmp_path / "zstd_bomb.mcap", "zstd", _padding_compressed("zstd", 1536), 1536 << 20)
     assert bag.stat().st_size < 100_000
@@ -120,12 +121,14 @@ def test_zstd_chunk_declaring_1_5_gib_is_refused_before_decompression(tmp_path):
     _assert_bounded(rc, text, peak, bag, "chunk declares 1610612736 bytes uncompressed", "limit")
 
 
+@pytest.mark.slow
 def test_zstd_chunk_declaring_little_but_expanding_to_1_5_gib_stops_at_what_it_declares(tmp_path):
     bag = _bomb_mcap(tmp_path / "zstd_liar.mcap", "zstd", _padding_compressed("zstd", 1536), 4 << 20)
     rc, text, peak = _replay(bag, tmp_path)
     _assert_bounded(rc, text, peak, bag, "corrupt", "decompresses to more bytes than it declares")
 
 
+@pytest.mark.slow
 def test_lz4_chunk_expanding_to_1_5_gib_stops_at_what_it_declares(tmp_path):
     bag = _bomb_mcap(tmp_path / "lz4_bomb.mcap", "lz4", _padding_compressed("lz4", 1536), 4 << 20)
     assert bag.stat().st_size < 10 << 20
@@ -179,6 +182,7 @@ def _frames_going_back_in_time(path: Path, n: int, size: tuple[int, int] = (320,
     return path
 
 
+@pytest.mark.slow
 def test_frames_with_decreasing_stamps_are_not_held_without_bound(tmp_path):
     bag = _frames_going_back_in_time(tmp_path / "backwards.mcap", 3000)
     assert bag.stat().st_size < 10 << 20
@@ -280,6 +284,7 @@ def test_mesh_header_declaring_more_vertices_or_faces_than_the_limit_is_refused(
         model_io.load_registry(_registry_yaml(tmp_path / "objects.yaml", obj))
 
 
+@pytest.mark.slow
 def test_a_10_mb_mesh_of_random_overlapping_triangles_loads_within_the_bound(tmp_path):
     """Even surface sampling's neighbour search grows with the square of the samples on a mesh whose surface is
     far larger than its box (random overlapping triangles): 3 GB for a 13 MB PLY. Such meshes are sampled

@@ -205,6 +205,7 @@ def test_one_hypothesis_is_the_backend_itself_and_unrefined_objects_keep_their_i
     assert make_backend("init", registry, hypotheses=3).name == "init_mh"
 
 
+@pytest.mark.slow
 def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
     """A generated frame, one asymmetric object's init flipped: ICP alone stays flipped; with 2 hypotheses the
     flip of the flip (its ground truth) is refined and chosen; the other objects keep a good pose."""
@@ -251,6 +252,7 @@ def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_pa
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"
 
 
+@pytest.mark.slow
 def test_replay_and_eval_refine_k_hypotheses_and_name_the_method_as_the_benchmark(tmp_path, capsys) -> None:
     """``--hypotheses 2`` reaches the pipeline of `spore replay` (its diagnostics name the refiner icp_mh) and
     of `spore eval` (the method icp_mh next to init); without it the backend is the backend itself."""

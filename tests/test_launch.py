@@ -198,6 +198,7 @@ def test_fastdds_profile_argument_and_the_users_environment(description, monkeyp
 
 
 @pytest.mark.ros
+@pytest.mark.slow
 def test_the_launched_command_starts_the_node_with_the_profile(description, monkeypatch, tmp_path):
     for var in PROFILE_VARS:
         monkeypatch.delenv(var, raising=False)

@@ -214,6 +214,7 @@ np.savez(sys.argv[2], vertices=mesh.vertices, faces=mesh.faces)
 """
 
 
+@pytest.mark.slow
 def test_mesh_from_points_is_byte_identical_in_other_processes_and_thread_settings(tmp_path):
     pts, blob = egg_points(1500, seed=4)
     np.save(tmp_path / "points.npy", pts)
@@ -238,6 +239,7 @@ def test_mesh_from_points_is_byte_identical_in_other_processes_and_thread_settin
         assert a[key].tobytes() == b[key].tobytes(), f"{key} differ between two processes"
 
 
+@pytest.mark.slow
 def test_meshes_from_points_are_cached_by_content(tmp_path, monkeypatch):
     calls = []
     poisson = model_io._poisson_mesh

@@ -35,11 +35,9 @@ from spore_core.objects.ycbv_models import ycbv_registry
 from spore_ros.param_specs import PARAM_SPECS
 from spore_ros.params import params_from_values
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+RESULT_TIMEOUT_S = 60.0
 #: for what the node reports within a status period or two (0.2 s here), with room for a loaded machine
 STATUS_TIMEOUT_S = 30.0
-
-RESULT_TIMEOUT_S = 60.0
 _stamps = itertools.count()
 
 
@@ -101,6 +99,8 @@ def publish_until(harness, publish, what: str, every_s: float = 5.0) -> int:
     return sent[-1]
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, frames):
     harness, _proc = ros
     registry = ycbv_registry()
@@ -145,6 +145,8 @@ def test_every_bag_frame_comes_back_refined_and_closer_to_ground_truth(ros, fram
     assert int(vals["frames_rejected"]) == rejected_before
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_node_status_reports_rate_latency_and_counts(ros):
     harness, _ = ros
     vals = harness.node_values()
@@ -245,6 +247,8 @@ BAD_INPUTS = [
 ]
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.parametrize("reason,mangle,roles", BAD_INPUTS, ids=[c[0] for c in BAD_INPUTS])
 def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangle, roles):
     harness, _ = ros
@@ -264,6 +268,8 @@ def test_bad_input_is_reported_and_next_frame_refined(ros, frames, reason, mangl
     assert harness.poses_at(stamp_ns(bad["depth"])) is None  # a rejected frame publishes no poses
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_an_unknown_id_is_passed_through_and_the_known_objects_refined(ros, frames):
     harness, _ = ros
     good = frames[0]
@@ -281,6 +287,8 @@ def test_an_unknown_id_is_passed_through_and_the_known_objects_refined(ros, fram
     assert diag[-1]["values"]["object_id"] == "99" and diag[-1]["values"]["refined"] == "false"
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_a_frame_without_camera_info_uses_the_latest_one(ros, frames):
     harness, _ = ros
     msgs = set_stamp(frame_msgs(frames[0]), next_stamp(frames))
@@ -296,6 +304,8 @@ def _one_pixel_depth(msgs, stamp: int):
     return d
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(ros, frames):
     harness, _ = ros
     resets = harness.counter("sync_resets")
@@ -323,6 +333,8 @@ def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(
     )
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_stamp_out_of_order_is_reported(ros, frames):
     harness, _ = ros
     before = harness.counter("rejected.stamp_out_of_order")
@@ -336,6 +348,8 @@ def test_stamp_out_of_order_is_reported(ros, frames):
     assert harness.poses_at(late) is None
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_tiny_mask_object_passes_through_flagged(ros, frames):
     harness, _ = ros
     msgs = frame_msgs(frames[0])
@@ -359,6 +373,8 @@ def test_tiny_mask_object_passes_through_flagged(ros, frames):
     refine(ros, frame_msgs(frames[0]), next_stamp(frames))
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
     harness, _ = ros
 
@@ -384,6 +400,8 @@ def test_frames_arriving_while_busy_are_replaced_and_counted(ros, frames):
     assert int(vals["rejected.replaced"]) == int(vals["frames_replaced"])
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames):
     harness, proc = ros
     before = harness.wait(
@@ -408,6 +426,8 @@ def test_refinement_runs_in_a_worker_process_and_inputs_are_counted(ros, frames)
     assert int(vals["received.depth"]) == int(vals["frames_in"])
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, frames):
     import os
     import signal
@@ -456,6 +476,8 @@ def test_worker_crash_is_counted_respawned_and_the_node_keeps_refining(ros, fram
     assert int(node["frames_ok"]) >= ok_before + 1, (ok_before, node["frames_ok"])
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     harness, proc = ros
     from sensor_msgs.msg import CameraInfo
@@ -478,6 +500,8 @@ def test_qos_mismatch_is_logged_with_topic_and_policy(ros):
     assert vals
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_watchdog_names_silent_inputs(ros):
     _, proc = ros
     # nothing has been published for a while: the watchdog (timeout 2 s here) names the inputs, but not
@@ -490,6 +514,8 @@ def test_watchdog_names_silent_inputs(ros):
     assert int(m.group(1)) >= 1 and "/camera_info" not in m.group(0)
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_looped_replay_resets_and_keeps_refining(ros, frames):
     harness, _ = ros
     bf = frames[0]
@@ -539,6 +565,8 @@ def test_bad_parameters_are_rejected_with_the_name(values, match):
         params_from_values(values)
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and_reset_on_a_loop(tmp_path, frames):
     """The node at its defaults (but backend ``init`` and ``refiner.worker: thread``, the same code path as the
     process worker with the pipeline in the node): best-effort subscriptions (REP 2003) hear reliable and
@@ -616,6 +644,8 @@ def _params_file(tmp_path, text: str):
     return path
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "case", ["typo in a params file", "wrong-typed -p over the default file", "wrong-typed value in a params file"]
 )

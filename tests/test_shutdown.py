@@ -60,6 +60,7 @@ def test_replay_interrupted_while_refining_finalises_its_output(tmp_path, sig):
     assert n_written >= 1
 
 
+@pytest.mark.slow
 def test_replay_stops_at_the_next_frame_when_the_interrupt_itself_was_lost(tmp_path):
     """A KeyboardInterrupt raised inside a finaliser or a C callback is printed and dropped by Python; the replay
     also records the signal and stops at the next frame boundary. Simulated: the record says SIGTERM from the

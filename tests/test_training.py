@@ -182,6 +182,7 @@ def test_rollout_with_a_decoding_executes_that_decoding(tmp_path):
             assert torch.equal(e.actions, decode_actions(action_logits(lt, lr), "expected"))
 
 
+@pytest.mark.slow
 def test_init_weights_start_a_run_and_must_match_the_network(tmp_path):
     from spore_core.agent.policy import SporePolicy, save_weights
     from spore_core.training.config import policy_config
