@@ -207,8 +207,10 @@ def _free_port() -> int:
 @contextlib.contextmanager
 def ray_cluster():
     """A head node of 2 CPUs started by ``ray start --head --block`` (own session folder, so that no driver here
-    joins it by accident), stopped at the end even on failure by signalling its process group (``ray stop`` would
-    stop every Ray instance of the machine); yields its address once it accepts drivers."""
+    joins it by accident), stopped at the end even on failure (``ray stop`` would stop every Ray instance of the
+    machine): SIGTERM to the ``ray start`` process alone, which drains the node through its GCS and stops the
+    processes it started (a SIGTERM to the whole group stops the GCS first, and the drain then waits 30 s for it),
+    then SIGKILL to whatever of its process group is left; yields its address once it accepts drivers."""
     import tempfile
 
     port = _free_port()
@@ -236,12 +238,12 @@ def ray_cluster():
             time.sleep(0.5)
         yield address
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(head.pid, signal.SIGTERM)
+        head.terminate()
         try:
             head.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(head.pid, signal.SIGKILL)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, signal.SIGKILL)
             head.wait(timeout=30)
         shutil.rmtree(temp, ignore_errors=True)
 
