@@ -14,7 +14,7 @@ Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the
   from each last pose between;
 - ``track_late``: ``track`` with every detection ``--detection-delay`` frames late, as a detector slower than
   ``tracking.sync_wait_s`` delivers it: its frame is tracked without it, and its mask and poses come with a
-  later frame (the node's late-detection path, :meth:`spore_core.tracking.Tracker.late_detection`). Until the
+  later frame (the node's late-detection path, :meth:`spore_core.tracking.tracker.Tracker.late_detection`). Until the
   first detection arrives there is nothing to track (those frames count as misses).
 
 ADD AUC (YCB-V VOCap to 10 cm, objects pooled) over every frame and every ground-truth object of it (an object a
@@ -48,7 +48,7 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
 from bench.results_io import write_result  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, auc, pose_errors  # noqa: E402
 from spore_core.synthesis.sequence import EVENTS, SequenceConfig, generate_sequence  # noqa: E402
-from spore_core.tracking import LOST  # noqa: E402
+from spore_core.tracking.state import LOST  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "tracking.json"
 MISS_M = 1.0  #: ADD of an object a method has no pose for (beyond the AUC's 10 cm)
@@ -114,7 +114,7 @@ def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
         # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
         # reports every object it tracks (lost ones at their last trusted pose, moved by the scene's motion)
         held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
-        if pipe.tracker is not None:
+        if res.track_states is not None:
             states = {int(i): s for i, s in zip(res.object_ids, res.track_states)}
     return {
         "poses": dict(held),

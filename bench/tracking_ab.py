@@ -11,7 +11,7 @@ order, so both see the same phases of the machine. An arm is the node's defaults
 - ``"params"``: node parameter values (``{"tracking.polish_iterations": 2}``);
 - ``"polish"``: :class:`spore_core.agent.refiner.RefineParams` fields of the backend between detections (what
   ``spore_ros.pipeline.TRACKING_POLISH`` sets: ``{"polish_target_stride": 1}``);
-- ``"tracker"``: :class:`spore_core.tracking.TrackingParams` fields (``{"mask_stride": 3}``).
+- ``"tracker"``: :class:`spore_core.tracking.state.TrackingParams` fields (``{"mask_stride": 3}``).
 
 Writes ``{"arms": {"base": {...}, "variant": {...}}, "ratio_ms_mean": ..., "ratio_ms_median": ...}``: per arm its
 settings, ADD AUC over all frames and per sequence, the loss figures of ``bench/tracking.py`` ("loss"), and the
@@ -50,9 +50,9 @@ def make_arm(registry, spec: dict, backend: str):
         registry, backend, True, "", **{k.replace(".", "__"): v for k, v in spec.get("params", {}).items()}
     )
     if spec.get("polish"):
-        pipe.tracking_refiner.params = replace(pipe.tracking_refiner.params, **spec["polish"])
+        pipe.stage.tracking_refiner.params = replace(pipe.stage.tracking_refiner.params, **spec["polish"])
     if spec.get("tracker"):
-        pipe.tracker.params = replace(pipe.tracker.params, **spec["tracker"])
+        pipe.stage.tracker.params = replace(pipe.stage.tracker.params, **spec["tracker"])
     return pipe
 
 

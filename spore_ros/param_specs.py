@@ -13,7 +13,7 @@ from msg_bridge import contract
 from msg_bridge.outputs import MARKER_MODES
 from spore_core.refine.backends import BACKEND_NAMES
 from spore_core.refine.hypotheses import MAX_HYPOTHESES
-from spore_core.tracking import TrackingParams
+from spore_core.tracking.state import TrackingParams
 
 #: the four synchronised inputs, in synchroniser order (:data:`msg_bridge.contract.INPUTS`)
 INPUTS: tuple[str, ...] = tuple(contract.INPUTS)

@@ -17,7 +17,7 @@ from typing import Any
 
 from msg_bridge import contract
 from spore_core.refine.backends import BACKEND_NAMES
-from spore_core.tracking import TrackingParams
+from spore_core.tracking.state import TrackingParams
 from spore_ros.param_specs import INPUTS, PARAM_SPECS, SPEC_BY_NAME, ParamSpec
 
 PACKAGE = "spore_ros"

@@ -1,11 +1,13 @@
 """Middleware-free refinement pipeline: the one path of a frame, shared by the node and ``spore replay`` / ``eval``.
 
-    messages --msg_bridge.frame.frame_from_messages--> Frame
-             --spore_core.refine.frame_refine.refine_frame--> FrameResult
+    messages --FrameStage.decode--> Frame --FrameStage.before_refine--> RefineStep (frame, backend)
+             --spore_core.refine.frame_refine.refine_frame--> FrameResult --FrameStage.after_refine--> FrameResult
              --msg_bridge.outputs.OutputBuilder--> messages (msg_bridge.contract topics)
 
-:class:`RefinePipeline` holds what the three steps share across frames (the backend, the last stamp for the
-out-of-order check, the marker cache, counters). :meth:`RefinePipeline.process` never raises: a bad frame
+:class:`RefinePipeline` holds what the steps share across frames (its stage, the last stamp for the out-of-order
+check, the marker cache, counters). The stage (:mod:`spore_ros.stages`) decodes the input set and decides how
+its frame is refined: as decoded, by the pipeline's backend (tracking off), or composed from the tracks
+(:mod:`spore_core.tracking`, tracking on). :meth:`RefinePipeline.process` never raises: a bad frame
 becomes a :class:`PipelineResult` with ``ok=False``, a stable machine-readable ``reason`` and a human
 ``detail``; the next good frame is processed normally.
 
@@ -18,7 +20,6 @@ No rclpy import here (nor in anything this module imports at load time).
 
 from __future__ import annotations
 
-import collections
 import logging
 import time
 from collections import Counter
@@ -28,13 +29,7 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.contract import NODE_NAME
-from msg_bridge.frame import (
-    MAX_OBJECTS,
-    detection_from_messages,
-    frame_from_messages,
-    observation_from_messages,
-    output_header,
-)
+from msg_bridge.frame import MAX_OBJECTS, output_header
 from msg_bridge.images import MAX_PIXELS
 from msg_bridge.markers import MAX_TRIANGLES
 from msg_bridge.outputs import INIT_OUTSIDE_MASK, MARKER_MODES, MIN_INIT_IN_MASK, OutputBuilder
@@ -42,14 +37,12 @@ from msg_bridge.types import MsgTypes
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.backends import SporeSettings, load_backend_settings, make_backend
-from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
+from spore_core.refine.frame_refine import FrameResult, refine_frame
 from spore_core.refiner_api import FrameError, Refiner, RefineResult, RejectReason
-from spore_core.tracking import LOST, TRACK_STATES, Tracker, TrackingParams
+from spore_core.tracking.state import TrackingParams
+from spore_ros.stages import make_stage
 
 log = logging.getLogger("spore_ros.pipeline")
-
-#: decoded observations kept (tracking on) for detections that come late: 16 frames = about 1 s at 15 Hz
-RECENT_FRAMES = 16
 
 
 @dataclass
@@ -72,7 +65,8 @@ class PipelineParams:
             pose is reported ``init_outside_mask`` (a warning on its diagnostics).
         node_name: name of the node's own diagnostic status.
         tracking: tracking settings (``tracking.*``), None = tracking off. With tracking on, a frame without
-            initial_poses (and without a mask) is refined from the last poses (:mod:`spore_core.tracking`).
+            initial_poses (and without a mask) is refined from the last poses (:mod:`spore_core.tracking`, the
+            pipeline's stage: :class:`spore_ros.stages.MessageTrackingStage`).
     """
 
     min_mask_pixels: int = 50
@@ -156,8 +150,8 @@ class PipelineResult:
         object_ids: (M,) ids from the mask, ascending (empty when unknown).
         timings_ms: stage -> milliseconds ("decode", "refine", "plausibility", "total").
         backend: the backend's name.
-        track_states: (M,) tracking state of each object (:data:`spore_core.tracking.TRACK_STATES`), None with
-            tracking off.
+        track_states: (M,) tracking state of each object (:data:`spore_core.tracking.state.TRACK_STATES`), None
+            with tracking off.
         frame_result: the core step's :class:`FrameResult` when the frame was refined, else None; ``result``,
             ``per_object_flags``, ``plausibility`` and ``plane`` are views of it.
     """
@@ -208,14 +202,18 @@ class RefinePipeline:
         tracking_refiner: Refiner | None = None,
     ) -> None:
         self.registry = registry
-        self.refiner = refiner
         self.params = params or PipelineParams()
-        #: the tracker (tracking on) and the backend of frames without detections (default: ``refiner``)
-        self.tracker = None if self.params.tracking is None else Tracker(registry, self.params.tracking)
-        self.tracking_refiner = tracking_refiner or refiner
-        self._recent: collections.deque[Frame] = collections.deque(maxlen=RECENT_FRAMES)
-        self.late_unrefined = 0  # late detections whose frame was no longer kept: used as they came
         self.stats = PipelineStats()
+        #: decodes each input set and decides how its frame is refined (:mod:`spore_ros.stages`); tracking on, it
+        #: holds the tracks and ``tracking_refiner``, the backend of frames without detections (default: ``refiner``)
+        self.stage = make_stage(
+            registry,
+            refiner,
+            self.params.tracking,
+            tracking_refiner,
+            min_mask_pixels=self.params.min_mask_pixels,
+            warn=self._warn_once,
+        )
         self._last_stamp_ns: int | None = None
         p = self.params
         self.outputs = OutputBuilder(
@@ -228,12 +226,19 @@ class RefinePipeline:
             min_init_in_mask=p.min_init_in_mask,
         )
 
+    @property
+    def refiner(self) -> Refiner:
+        """The backend of frames with detections (its stage's)."""
+        return self.stage.refiner
+
+    @refiner.setter
+    def refiner(self, refiner: Refiner) -> None:
+        self.stage.refiner = refiner
+
     def reset(self) -> None:
         """Forget the last stamp and the tracks (call on a clock jump backwards, e.g. a looped bag)."""
         self._last_stamp_ns = None
-        self._recent.clear()
-        if self.tracker is not None:
-            self.tracker.reset()
+        self.stage.reset()
 
     def process(
         self,
@@ -247,8 +252,8 @@ class RefinePipeline:
         """Refine one frame: Image (16UC1/32FC1), CameraInfo, label Image, PoseArray (mask-id order). Never raises.
 
         Tracking on, ``late_mask`` / ``late_poses`` are a detection of an earlier frame that came after that frame
-        was tracked (:meth:`spore_core.tracking.Tracker.late_detection`); one that does not decode is counted as
-        ``warnings.late_detection_<reason>`` and the frame refined without it."""
+        was tracked (:meth:`spore_core.tracking.stage.TrackingStage.late_detection`); one that does not decode is
+        counted as ``warnings.late_detection_<reason>`` and the frame refined without it."""
         t0 = time.perf_counter()
         self.stats.frames_in += 1
         res = PipelineResult(
@@ -283,144 +288,22 @@ class RefinePipeline:
         t = time.perf_counter()
         not_before = self._last_stamp_ns if self.params.reject_out_of_order else None
         kw = dict(max_pixels=self.params.max_pixels, max_objects=self.params.max_objects, not_before_ns=not_before)
-        try:
-            if self.tracker is not None and poses_msg is None:
-                frame = observation_from_messages(depth_msg, info_msg, mask_msg, **kw)
-            else:
-                frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **kw)
-        except FrameError as err:
-            if late[1] is not None and self._recent:  # a detection is not lost with an unrelated bad frame
-                self._late_detection(*late, self._recent[-1])
-            elif late[1] is not None:
-                self._warn_once(
-                    "late_detection_frame_rejected",
-                    1,
-                    f"late detection ignored: the frame it came "
-                    f"with was rejected ({err.reason}) and no earlier frame is kept",
-                )
-            raise
-        backend = self.refiner
-        if self.tracker is not None:
-            if late[1] is not None:
-                self._late_detection(*late, frame)
-            self._recent.append(frame)  # the observation (depth, K), for a detection of it that comes late
-            frame, detected, ignored = self.tracker.compose(
-                frame, getattr(self.tracking_refiner, "prefetch_normals", None)
-            )
-            if ignored:
-                self._warn_once(
-                    "untracked_mask_id",
-                    ignored,
-                    f"frame {frame.stamp_ns}: {ignored} mask id(s) with neither initial poses nor a track were ignored",
-                )
-            if len(frame.object_ids) == 0:
-                raise FrameError(
-                    RejectReason.NO_OBJECTS,
-                    "tracking: no initial poses yet and nothing tracked",
-                    stamp_ns=frame.stamp_ns,
-                )
-            backend = self.refiner if detected.any() else self.tracking_refiner
+        frame = self.stage.decode(depth_msg, info_msg, mask_msg, poses_msg, late, **kw)
+        step = self.stage.before_refine(frame)
+        frame = step.frame
         res.frame, res.stamp_ns, res.object_ids = frame, frame.stamp_ns, frame.object_ids
         res.timings_ms["decode"] = (time.perf_counter() - t) * 1000.0
         fr = refine_frame(
             frame,
-            backend,
+            step.backend,
             self.registry,
             min_mask_pixels=self.params.min_mask_pixels,
-            evaluate_plausibility=self.params.evaluate_plausibility or self.tracker is not None,
-            unjudged=None if self.tracker is None else self.tracker.lost(frame.object_ids),
+            evaluate_plausibility=self.params.evaluate_plausibility or step.plausibility,
+            unjudged=step.unjudged,
         )
         res.frame_result = fr
         res.timings_ms.update(fr.timings_ms)
-        if self.tracker is not None:
-            t = time.perf_counter()
-            self._track(res, fr, detected)
-            res.timings_ms["track"] = (time.perf_counter() - t) * 1000.0
-
-    def _late_detection(self, mask_msg: Any, poses_msg: Any, frame: Frame) -> None:
-        """Hand a late detection to the tracker, refined first on its own frame's depth when that frame is one of
-        the recent ones kept (as it would have been on time: with its mask, by the detection backend); one that
-        does not decode is counted and logged once per reason."""
-        try:
-            stamp_ns, labels, ids, poses = detection_from_messages(
-                mask_msg,
-                poses_msg,
-                frame.frame_id,
-                max_pixels=self.params.max_pixels,
-                max_objects=self.params.max_objects,
-            )
-        except FrameError as err:
-            self._warn_once(
-                f"late_detection_{err.reason}",
-                1,
-                f"frame {frame.stamp_ns}: late detection ignored: {err.reason}: {err.detail}",
-            )
-            return
-        within = self.params.tracking.late_match_s * 1e9
-        then = min(self._recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
-        if then is None or abs(then.stamp_ns - stamp_ns) > within:
-            self.late_unrefined += 1  # its frame is no longer kept: the poses are used as they are
-        elif then.labels.shape != labels.shape:  # as an on-time frame's size_mismatch
-            self._warn_once(
-                "late_detection_size_mismatch",
-                1,
-                f"frame {frame.stamp_ns}: late detection ignored: "
-                f"its mask is {labels.shape[1]} x {labels.shape[0]} but its frame's depth image is "
-                f"{then.labels.shape[1]} x {then.labels.shape[0]}",
-            )
-            return
-        else:
-            det = Frame(
-                depth=then.depth,
-                K=then.K,
-                labels=labels,
-                object_ids=ids,
-                init_poses=poses,
-                stamp_ns=then.stamp_ns,
-                frame_id=then.frame_id,
-                meta=dict(then.meta),
-            )
-            poses = refine_frame(
-                det,
-                self.refiner,
-                self.registry,
-                min_mask_pixels=self.params.min_mask_pixels,
-                evaluate_plausibility=False,
-            ).result.poses
-        unknown = [int(i) for i in ids if int(i) not in self.registry]
-        if unknown:
-            self._warn_once(
-                "late_detection_unknown_id",
-                len(unknown),
-                f"frame {frame.stamp_ns}: late detection of "
-                f"ids {unknown[:8]} the object registry does not know: not tracked",
-            )
-        self.tracker.late_detection(stamp_ns, ids, poses)
-
-    def _track(self, res: PipelineResult, fr: FrameResult, detected: np.ndarray) -> None:
-        """Advance the tracks on the backend's scores (the tracker scores the objects it gave none). Lost objects
-        are reported at their last trusted pose, with score 0, flagged :data:`FLAG_LOST` (not refined: the pose
-        is not the backend's) and an "unknown" plausibility record (the classes judged another pose in the frame
-        an object is lost in, and a pose carried by the scene's motion after it, which nothing observes)."""
-        from spore_core.assessment.plausibility import unknown_plausibility
-
-        r = fr.result
-        statuses = [p.status for p in r.plausibility] if r.plausibility is not None else ["unknown"] * len(detected)
-        scores = np.full(len(detected), np.nan) if r.scores is None else np.asarray(r.scores, dtype=np.float64)
-        up = self.tracker.update(
-            fr.frame, r.poses, statuses, np.array([f == "" for f in fr.flags]), detected, scores=scores
-        )
-        lost = np.array(up.states) == LOST
-        for i in np.nonzero(lost)[0]:
-            if fr.flags[i] in ("", FLAG_TINY_MASK):  # refined and rejected, or left unlabelled by the tracker
-                fr.flags[i] = FLAG_LOST
-                r.notes[i] = "lost by tracking: reported at its last trusted pose, not refined"
-            if r.plausibility is not None:
-                r.plausibility[i] = unknown_plausibility(r.plausibility[i].obj_id, r.plausibility[i].name)
-        r.poses = up.poses
-        scores = np.where(np.isnan(scores), up.scores, scores)
-        r.scores = np.where(lost, 0.0, scores)
-        res.track_states = up.states
+        res.track_states = self.stage.after_refine(step, fr, res.timings_ms)
 
     def _count(self, res: PipelineResult) -> None:
         if res.ok:
@@ -478,32 +361,12 @@ class RefinePipeline:
             "rejected": sum(self.stats.rejected.values()),
             **{f"ms_{k}": f"{v:.1f}" for k, v in res.timings_ms.items()},
             **self.stats.values(),
-            **self._tracking_values(res),
+            **self.stage.values(res.track_states),
         }
         fr = _frame_result(res)
         if fr is None:
             return self.outputs.rejection(types, res.header, str(res.reason), res.detail, node_values)
         return self.outputs.refined(types, res.header, fr, node_values, res.track_states)
-
-    def _tracking_values(self, res: PipelineResult) -> dict[str, int]:
-        """Node status values of tracking: objects per state in this frame (``track.<state>``) and, over the
-        pipeline's life, ``track.losses`` (objects that became lost), ``track.reinits`` (of them
-        ``track.late_reinits`` from late detections), ``track.late_unrefined`` (late detections whose own frame was
-        no longer kept, used without the refinement on it) and ``track.expired`` (lost objects forgotten)."""
-        if self.tracker is None:
-            return {}
-        states = res.track_states or []
-        out = {f"track.{s}": sum(x == s for x in states) for s in TRACK_STATES}
-        out.update(
-            {
-                "track.losses": self.tracker.losses,
-                "track.reinits": self.tracker.reinits,
-                "track.late_reinits": self.tracker.late_reinits,
-                "track.late_unrefined": self.late_unrefined,
-                "track.expired": self.tracker.expired,
-            }
-        )
-        return out
 
 
 def _frame_result(res: PipelineResult) -> FrameResult | None:

@@ -184,7 +184,7 @@ def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, s
     """Tracking on: whatever a late mask + initial_poses hold (any encoding, size, ids, poses, stamp), the depth-only
     frame they come with is tracked; a late detection that does not decode, or names an id the registry does not
     know, is counted as a warning."""
-    from spore_core.tracking import TrackingParams
+    from spore_core.tracking.state import TrackingParams
 
     pipe = RefinePipeline(
         registry, make_backend("init", registry), PipelineParams(evaluate_plausibility=False, tracking=TrackingParams())
@@ -198,5 +198,5 @@ def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, s
     assert res.ok, (res.reason, res.detail, spec)
     _check_result(pipe, res, spec)
     now_warned = sum(v for k, v in pipe.stats.warnings.items() if k.startswith("late_detection_"))
-    if pipe.tracker.late_reinits == 0:  # not used: it did not decode, named unknown ids, or is older than the track
+    if pipe.stage.tracker.late_reinits == 0:  # not used: did not decode, named unknown ids, or older than the track
         assert now_warned > warned or late.stamp_ns <= first.stamp_ns or not spec.ids, (pipe.stats.warnings, spec)

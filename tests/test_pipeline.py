@@ -508,7 +508,7 @@ def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_cost
     """Tracking on: the late mask + poses of an earlier frame, given with a depth-only frame, are refined on that
     earlier frame's depth with their own mask, and re-initialise the ids they name; one whose pose count does not
     match its mask is counted as a warning and the frame is tracked all the same."""
-    from spore_core.tracking import TrackingParams
+    from spore_core.tracking.state import TrackingParams
 
     pipe = fast_pipeline(registry, tracking=TrackingParams())
     msgs = msgs_of(bag_frames[0])
@@ -520,7 +520,7 @@ def test_a_late_detection_reinitialises_and_a_broken_one_is_counted_without_cost
     assert pipe.stats.warnings["late_detection_pose_count_mismatch"] == 1
     calls = len(pipe.refiner.calls)
     res = pipe.process(*with_stamp(msgs, 1_133_333_334)[:2], None, None, *with_stamp(msgs, 1_066_666_667)[2:])
-    assert res.ok and res.track_states == ["reinitialised"] * n and pipe.tracker.late_reinits == n
+    assert res.ok and res.track_states == ["reinitialised"] * n and pipe.stage.tracker.late_reinits == n
     late, now = pipe.refiner.calls[calls:]  # the late detection on its own frame, then this frame
     assert (late.stamp_ns, now.stamp_ns) == (1_066_666_667, 1_133_333_334)
     np.testing.assert_array_equal(late.labels, image_to_labels(msgs[2]))
@@ -533,28 +533,28 @@ def test_a_late_detection_of_the_wrong_size_is_refused_and_one_with_a_rejected_f
     """A late mask not the size of its frame's depth image is refused as an on-time frame's ``size_mismatch``
     would be (counted, nothing re-initialised); a late detection handed over with a frame that is itself rejected
     is not lost with it: the tracker takes it against the newest frame kept; with no frame kept it is counted."""
-    from spore_core.tracking import TrackingParams
+    from spore_core.tracking.state import TrackingParams
 
     pipe = fast_pipeline(registry, tracking=TrackingParams())
     msgs = msgs_of(bag_frames[0])
     n = len(msgs[3].poses)
     late = with_stamp(msgs, 1_000_000_000)[2:]
     assert not pipe.process(*_depth(with_stamp(msgs, 1_033_333_333)[:2], encoding="rgb8"), None, None, *late).ok
-    assert pipe.stats.warnings["late_detection_frame_rejected"] == 1 and pipe.tracker.late_reinits == 0
+    assert pipe.stats.warnings["late_detection_frame_rejected"] == 1 and pipe.stage.tracker.late_reinits == 0
     assert pipe.process(*with_stamp(msgs, 1_066_666_667)).ok  # kept, and tracked from here
     small = with_stamp(msgs, 1_100_000_000)[2:]  # a detector that ran at half the resolution: every id in it
     small[0] = labels_to_image(ROSBAGS, image_to_labels(small[0])[::2, ::2], small[0].header)
     res = pipe.process(*with_stamp(msgs, 1_100_000_000)[:2], None, None, *small)
-    assert res.ok and pipe.stats.warnings["late_detection_size_mismatch"] == 1 and pipe.tracker.late_reinits == 0
+    assert res.ok and pipe.stats.warnings["late_detection_size_mismatch"] == 1 and pipe.stage.tracker.late_reinits == 0
     assert "reinitialised" not in res.track_states
     bad_depth = _depth(with_stamp(msgs, 1_133_333_334)[:2], encoding="rgb8")
     assert not pipe.process(*bad_depth, None, None, *with_stamp(msgs, 1_100_000_000)[2:]).ok
     assert pipe.stats.warnings["late_detection_frame_rejected"] == 1  # taken, not counted
     res = pipe.process(*with_stamp(msgs, 1_166_666_667)[:2], None, None)
-    assert res.ok and res.track_states == ["reinitialised"] * n and pipe.tracker.late_reinits == n
-    assert pipe.late_unrefined == 0  # each of them found its own frame
+    assert res.ok and res.track_states == ["reinitialised"] * n and pipe.stage.tracker.late_reinits == n
+    assert pipe.stage.late_unrefined == 0  # each of them found its own frame
     res = pipe.process(*with_stamp(msgs, 1_200_000_000)[:2], None, None, *with_stamp(msgs, 1_000)[2:])
-    assert res.ok and pipe.late_unrefined == 1  # its frame is long gone: handed over as it came, and counted
+    assert res.ok and pipe.stage.late_unrefined == 1  # its frame is long gone: handed over as it came, and counted
     values = {kv.key: kv.value for kv in build_outputs(res, ROSBAGS)[TOPIC_DIAGNOSTICS].status[0].values}
     assert values["track.late_unrefined"] == "1"
 

@@ -13,20 +13,19 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from spore_core.geometry import euler_xyz_to_matrix, make_pose, pose_change
-from spore_core.tracking import (
+from spore_core.tracking.masks import render_track_labels, render_window
+from spore_core.tracking.state import (
     LOST,
     REINITIALISED,
     TRACK_STATES,
     TRACKING,
     Evidence,
-    Tracker,
     TrackingParams,
     exonerated_by_neighbours,
     is_suspect,
     next_state,
-    render_track_labels,
-    render_window,
 )
+from spore_core.tracking.tracker import Tracker
 
 ROOT = Path(__file__).resolve().parents[1]
 SEQUENCE_BAG = ROOT / "bags" / "sequence.mcap"
@@ -285,7 +284,7 @@ def test_a_late_detection_is_carried_forward_by_the_tracked_motion(registry, rem
     within late_match_s, re-initialises the object at the next frame exactly at P2."""
     from collections import deque
 
-    from spore_core.tracking import Track
+    from spore_core.tracking.state import Track
 
     f = removal.frames[0]
     obj_id = int(f.object_ids[0])
@@ -313,7 +312,7 @@ def test_the_tracker_decides_on_the_backends_scores_and_scores_only_the_objects_
 ):
     """Scores the backend gave are used as they are (a low one makes the pose suspect, lost after lost_after frames);
     only the objects given NaN are scored by the tracker (track_scores)."""
-    import spore_core.tracking as tracking
+    import spore_core.tracking.tracker as tracking
 
     f = removal.frames[0]
     n = len(f.object_ids)
@@ -454,7 +453,7 @@ def test_the_bench_counts_the_trusted_poses_that_are_wrong_and_leaves_out_the_lo
     marker (a cylinder) turned by a symmetry of its shape is wrong by ADD only."""
     from bench.tracking import trusted_wrong
     from spore_core.metrics import add
-    from spore_core.tracking import REINITIALISED, TRACKING
+    from spore_core.tracking.state import REINITIALISED, TRACKING
 
     frames = [
         {
@@ -613,7 +612,7 @@ def test_the_tracking_backend_takes_the_tracking_iterations(registry):
 
     def tracking_refiner(**values):
         p = params_from_values({"tracking.enabled": True, "outputs.marker_mode": "none", **values})
-        return make_pipeline(p, "refiner", registry=registry).tracking_refiner
+        return make_pipeline(p, "refiner", registry=registry).stage.tracking_refiner
 
     detect = make_pipeline(params_from_values({}), "refiner", registry=registry).refiner.params
     t = tracking_refiner().params
@@ -697,7 +696,7 @@ def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera
     did."""
     from collections import deque
 
-    from spore_core.tracking import Track
+    from spore_core.tracking.state import Track
 
     f = removal.frames[0]
     ids = [int(i) for i in f.object_ids[:4]]
@@ -732,8 +731,8 @@ def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apa
         },
         "spore_icp",
     )
-    p = arm.tracking_refiner.params
-    assert (p.polish_iterations, p.polish_target_stride, arm.tracker.params.mask_stride) == (3, 3, 1)
+    p = arm.stage.tracking_refiner.params
+    assert (p.polish_iterations, p.polish_target_stride, arm.stage.tracker.params.mask_stride) == (3, 3, 1)
     with pytest.raises(ValueError, match="unknown arm keys"):
         make_arm(registry, {"tracking": {}}, "spore_icp")
     same = {"tracker": {"lost_after": TrackingParams().lost_after}}  # the default, spelt out
