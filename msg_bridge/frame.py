@@ -236,7 +236,7 @@ def observation_from_messages(
 
     Returns:
         A :class:`Frame` with no objects (``object_ids`` (0,), ``init_poses`` (0, 4, 4)): the tracker
-        (:meth:`spore_core.tracking.Tracker.compose`) adds its tracks.
+        (:meth:`spore_core.tracking.tracker.Tracker.compose`) adds its tracks.
     Raises:
         FrameError: missing_depth, missing_camera_info, bad_stamp, stamp_out_of_order, frame_mismatch, the image
         and camera-info codes, size_mismatch, too_many_objects.

@@ -183,7 +183,7 @@ OUTPUT_PARAMS: tuple[ParamSpec, ...] = (
 )
 
 _TRACKING_DEFAULTS = TrackingParams()
-#: ``tracking.*`` (spore_core.tracking.TrackingParams; docs/ros_interface.md "Tracking")
+#: ``tracking.*`` (spore_core.tracking.state.TrackingParams; docs/ros_interface.md "Tracking")
 TRACKING_PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec(
         "tracking.enabled",

@@ -47,7 +47,7 @@ def _second_core() -> ThreadPoolExecutor:
 
 def prefetch_normals(frame: Frame, window: tuple[int, int, int, int], params: RefineParams) -> PrefetchedNormals:
     """Start the observed normals of ``frame``'s depth in ``window`` grown by ``params.normals_margin_px`` on the
-    second core (:meth:`spore_core.tracking.Tracker.compose` does while it renders a tracked frame's masks)."""
+    second core (:meth:`spore_core.tracking.tracker.Tracker.compose` does while it renders a tracked frame's masks)."""
     grown = grow_window(window, int(params.normals_margin_px), frame.size)
     return PrefetchedNormals(
         grown, _second_core().submit(observed_normal_image, frame.depth, frame.K, window=grown).result

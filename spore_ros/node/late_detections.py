@@ -14,7 +14,7 @@ from spore_ros.node.approx_sync import stamp_to_ns
 class LateDetections:
     """Masks and initial_poses that came after their depth frame was processed (the synchroniser refused them out
     of order), tracking on: paired by stamp within ``slop_ns``, the newest pair goes with the next processed frame
-    as a late detection (:meth:`attach`; :meth:`spore_core.tracking.Tracker.late_detection`).
+    as a late detection (:meth:`attach`; :meth:`spore_core.tracking.tracker.Tracker.late_detection`).
 
     It sits between the synchroniser's ``on_discard`` and the owner's (:meth:`filter`): every message it does not
     hold goes on to ``on_discard``, and so does a held one that leaves unpaired (pushed out of the ``keep`` held
