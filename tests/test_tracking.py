@@ -714,8 +714,8 @@ def test_a_late_detection_of_an_object_not_tracked_then_is_carried_by_the_camera
     assert detected[k] and not detected[np.arange(len(detected)) != k].any()
     np.testing.assert_allclose(frame.init_poses[k], camera @ D, atol=1e-9)
 
-@pytest.mark.slow
 
+@pytest.mark.slow
 def test_the_tracking_ab_bench_applies_each_arms_settings_and_keeps_the_arms_apart(registry):
     """bench/tracking_ab.py: an arm's "params" / "polish" / "tracker" reach its pipeline; two arms of the same
     setting run in lockstep give the same figures (nothing leaks from one arm's pipeline to the other's)."""
@@ -780,8 +780,8 @@ def test_a_lost_object_is_reported_where_it_was_in_the_scene_while_the_camera_mo
             np.testing.assert_allclose(up.poses[0], P[0], atol=1e-9)
         np.testing.assert_allclose(up.poses[1:], P[1:], atol=1e-12)
 
-@pytest.mark.slow
 
+@pytest.mark.slow
 def test_a_lost_object_is_reported_not_refined_unscored_and_of_unknown_plausibility(registry):
     """From the frame an object is lost in on (a moved object: refined there, its pose rejected), /diagnostics
     reports it refined false (flag "lost", counted as passed_through.lost), score 0 and plausibility unknown: its
