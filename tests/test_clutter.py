@@ -176,7 +176,8 @@ def test_ros_masks_carry_clutter_without_poses(frame: Frame) -> None:
 
 def test_eval_scores_the_refined_objects_and_counts_the_clutter(frame: Frame, registry, tmp_path: Path) -> None:
     from spore_ros.tools.bag_io import write_frames
-    from spore_ros.tools.evaluation import evaluate_bags, format_table, report
+    from spore_ros.tools.eval_report import format_table, report
+    from spore_ros.tools.evaluation import evaluate_bags
 
     cl = frame.with_clutter([CLUTTER])
     write_frames(tmp_path / "clutter.mcap", [cl], dataset="test", scene="s", init_source="test")

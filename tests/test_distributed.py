@@ -21,6 +21,7 @@ import pytest
 from spore_core.distributed import RayTarget, map_units
 from spore_ros.tools.bop_convert import _bop_scene_dirs, _load_bop_frame, convert_bop
 from spore_ros.tools.cli import main
+from spore_ros.tools.eval_report import report
 from spore_ros.tools.evaluation import (
     EvalJob,
     EvalRun,
@@ -28,7 +29,6 @@ from spore_ros.tools.evaluation import (
     evaluate_bag,
     evaluate_bags,
     merge_bag_records,
-    report,
     without_timings,
 )
 
@@ -165,8 +165,8 @@ def test_train_with_ray_rollout_actors_equals_the_serial_trainer(ray_runtime, tm
     the same losses and the same weights with 2 Ray rollout actors as with the serial trainer."""
     from safetensors.torch import load_file
 
-    from spore_core.training.ray_rollouts import RayRollouts
     from spore_core.training.config import TrainArgs
+    from spore_core.training.ray_rollouts import RayRollouts
     from spore_core.training.train import train
 
     def args(name: str) -> TrainArgs:
@@ -308,9 +308,9 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
     assert without_timings(a) == without_timings(b)
 
 
+@pytest.mark.slow
 def test_without_ray_the_cli_does_not_import_ray(bags, tmp_path) -> None:
     code = (
-@pytest.mark.slow
         "import sys; from spore_ros.tools.cli import main; "
         f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'init', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
         "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'"

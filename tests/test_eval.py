@@ -19,13 +19,11 @@ from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, ar_mspd, ar_ms
 from spore_ros.tools.bop_convert import convert_bop
 from spore_ros.tools.cli import main
 from spore_ros.tools.eval_plots import accuracy_curve, project
+from spore_ros.tools.eval_report import format_table, report, write_results_csv
 from spore_ros.tools.evaluation import (
     MethodRecord,
     bop_image_ids,
     evaluate_bags,
-    format_table,
-    report,
-    write_results_csv,
 )
 
 
