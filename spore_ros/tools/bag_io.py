@@ -74,6 +74,10 @@ class BagError(RuntimeError):
     """A bag that cannot be read or written (missing, not MCAP, truncated, corrupt); the message names the file."""
 
 
+class BagWriteError(BagError):
+    """A bag that cannot be written (a folder or a device where a file is expected, no permission, no space)."""
+
+
 @dataclass
 class BagMessage:
     """One deserialised message: topic, ROS type name, log time (ns), the rosbags message and the size of its
@@ -117,22 +121,35 @@ class BagFrame:
 class BagWriter:
     """Write rosbags messages to one MCAP file (zstd chunks). Use as a context manager.
 
-    On an exception inside the ``with`` block the file is still finished (summary written), so what was
-    written stays readable.
+    The bag is written as ``<path>.tmp`` beside the target (:class:`spore_ros.tools.output_paths.AtomicFile`) and
+    renamed over it when the ``with`` block ends, so a killed writer leaves the previous file intact. On an
+    exception inside the block the temporary file is removed, unless ``keep_partial``: then it is finished
+    (summary written) and renamed too, so what was written stays readable (the writer's metadata should say it is
+    partial). A target that is a folder or not a regular file, or one that cannot be written, is a
+    :class:`BagError` naming the path and the reason.
     """
 
-    def __init__(self, path: str | Path, types: MsgTypes | None = None, chunk_size: int = 512 << 10) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        types: MsgTypes | None = None,
+        chunk_size: int = 512 << 10,
+        keep_partial: bool = False,
+    ) -> None:
         from mcap.writer import CompressionType, Writer
 
+        from spore_ros.tools.output_paths import AtomicFile, OutputError
+
         self.path = Path(path)
+        self.keep_partial = keep_partial
         self.types = types or rosbags_types()
         if self.types.kind != "rosbags":
             raise ValueError("BagWriter serialises with a rosbags typestore; pass rosbags_types(...)")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "wb")  # noqa: SIM115 - closed by close() / __exit__
-        except OSError as err:
-            raise BagError(f"{self.path}: cannot create bag: {err}") from err
+            self._out = AtomicFile(self.path)
+        except OutputError as err:
+            raise BagWriteError(str(err)) from err
+        self._fh = self._out.fh
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="ros2", library="spore_ros.tools.bag_io")
         self._schemas: dict[str, int] = {}
@@ -160,25 +177,40 @@ class BagWriter:
         if typename is None:
             raise ValueError(f"cannot tell the message type of {type(msg).__name__}; pass typename")
         data = self.types.typestore.serialize_cdr(msg, typename)
-        self._writer.add_message(self._channel(topic, typename), int(log_time_ns), bytes(data), int(log_time_ns))
+        try:
+            self._writer.add_message(self._channel(topic, typename), int(log_time_ns), bytes(data), int(log_time_ns))
+        except OSError as err:
+            raise BagWriteError(f"{self.path}: cannot write: {err.strerror or err}") from err
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """A metadata record (values converted with ``str``)."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            try:
-                self._writer.finish()
-            finally:
-                self._fh.close()
+    def close(self, keep: bool = True) -> None:
+        """Finish the bag and rename it over the target (``keep``), or remove it (the target left as it was)."""
+        from spore_ros.tools.output_paths import OutputError, os_reason
+
+        if self._closed:
+            return
+        self._closed = True
+        if not keep:
+            self._out.discard()
+            return
+        try:
+            self._writer.finish()
+        except OSError as err:
+            self._out.discard()
+            raise BagWriteError(f"{self.path}: cannot write: {os_reason(err)}") from err
+        try:
+            self._out.commit()
+        except OutputError as err:
+            raise BagWriteError(str(err)) from err
 
     def __enter__(self) -> BagWriter:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        self.close(keep=exc_type is None or self.keep_partial)
 
 
 def frame_messages(types: MsgTypes, frame: Frame, depth_encoding: str = "16UC1") -> BagFrame:

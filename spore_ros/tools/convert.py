@@ -58,6 +58,7 @@ from spore_ros.tools.convert_frames import FrameLoader, InitFunction, choose_dep
 from spore_ros.tools.convert_init import InitSource
 from spore_ros.tools.convert_manifest import is_done, manifest_entry, read_manifest, resumed_report, save_manifest
 from spore_ros.tools.convert_report import ConvertError, ConvertReport, SceneReport
+from spore_ros.tools.output_paths import contained_name
 
 #: frames per bag: a longer scene is split into ``<scene>_part<k>.mcap`` so that a part fits in memory
 #: (a 640 x 480 frame holds about 4 MB while it waits to be written and verified)
@@ -179,7 +180,7 @@ def convert_scenes(
     order: list[tuple[int, SceneReport | PartUnit]] = []  # (frames, resumed report or part to convert), in order
     for scene, all_loaders in scenes:
         for name, first, loaders in _parts(scene, all_loaders, max_frames_per_bag):
-            bag = out_dir / f"{name}.mcap"
+            bag = out_dir / contained_name(f"{name}.mcap", loaders[0][0] if loaders else scene, shown=scene)
             done = is_done(manifest["scenes"].get(name), bag, options)
             order.append(
                 (

@@ -5,13 +5,14 @@ first unfinished one (:func:`is_done`) and a bag made with other options is conv
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION
 from spore_ros.tools.convert_report import ConvertError, SceneReport
+from spore_ros.tools.output_paths import write_text_atomic
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "spore-convert/1"
@@ -32,18 +33,28 @@ def read_manifest(out_dir: Path) -> dict[str, Any]:
 
 
 def write_manifest(out_dir: Path, data: dict[str, Any]) -> Path:
-    path = out_dir / MANIFEST
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-    os.replace(tmp, path)  # atomic: a crash leaves the old or the new manifest, never half of one
-    return path
+    # atomic: a crash leaves the old or the new manifest, never half of one
+    return write_text_atomic(out_dir / MANIFEST, json.dumps(data, indent=1, sort_keys=True))
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB pieces."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def is_done(entry: dict | None, bag: Path, options: dict[str, Any]) -> bool:
-    """The manifest ``entry`` of ``bag`` says it is complete: the file is there, of the size entered, and was made
-    with ``options``."""
+    """The manifest ``entry`` of ``bag`` says it is complete: the file is there, of the size and SHA-256 entered
+    when it was written and verified, and was made with ``options`` (an entry without a SHA-256 is not)."""
     return (
-        bool(entry) and bag.is_file() and entry.get("bytes") == bag.stat().st_size and entry.get("options") == options
+        bool(entry)
+        and entry.get("options") == options
+        and bag.is_file()
+        and entry.get("bytes") == bag.stat().st_size
+        and entry.get("sha256") == file_sha256(bag)
     )
 
 
@@ -81,5 +92,6 @@ def manifest_entry(rep: SceneReport, bag: Path, options: dict[str, Any]) -> dict
         "objects_without_init": rep.objects_without_init,
         "rotation_deviation": rep.rotation_deviation,
         "bytes": bag.stat().st_size,
+        "sha256": file_sha256(bag),
         "options": options,
     }

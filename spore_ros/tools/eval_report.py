@@ -5,7 +5,6 @@ evaluation module's docstring."""
 from __future__ import annotations
 
 import itertools
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ import numpy as np
 from spore_core.metrics import PoseErrors, ar_mspd, ar_mssd, auc, summarize
 from spore_core.objects.registry import ObjectModel
 from spore_ros.tools.evaluation import EvalRun, MethodRecord
+from spore_ros.tools.output_paths import atomic_output
 
 
 def _latency(values: Sequence[float]) -> dict[str, float]:
@@ -79,8 +79,7 @@ def write_results_csv(rec: MethodRecord, path: str | Path) -> Path:
     from spore_core.datasets.bop_io import write_bop_results_csv
 
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    with atomic_output(path) as tmp:
         write_bop_results_csv(tmp, [], 0)  # the header, also for a method without a refined frame
         for scene_id, group in itertools.groupby(rec.results, key=lambda r: r.scene_id):
             images = list(group)
@@ -91,9 +90,6 @@ def write_results_csv(rec: MethodRecord, path: str | Path) -> Path:
                 [r.time_s for r in images],
                 append=True,
             )
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

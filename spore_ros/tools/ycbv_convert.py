@@ -27,6 +27,7 @@ from spore_ros.tools.convert import MAX_FRAMES_PER_BAG, convert_scenes
 from spore_ros.tools.convert_frames import FrameLoader
 from spore_ros.tools.convert_init import InitSource, csv_init, init_function, result_file_options
 from spore_ros.tools.convert_report import ConvertError, ConvertReport
+from spore_ros.tools.output_paths import contained_name
 
 
 def posecnn_result_paths(results_dir: Path, ref: YcbvFrameRef, key_index: int | None) -> list[Path]:
@@ -112,6 +113,15 @@ def _ycbv_scenes(refs: Sequence[YcbvFrameRef], data_dir: Path) -> list[tuple[str
     return list(scenes.items())
 
 
+def _check_keyframe_names(refs: Sequence[YcbvFrameRef], keyframes: Path) -> None:
+    """Each keyframe line's sequence names a bag in the output folder: one plain name (else
+    :class:`~spore_ros.tools.output_paths.OutputPathError` naming the line)."""
+    numbers = [n for n, ln in enumerate(keyframes.read_text().splitlines(), start=1) if ln.strip()]
+    for n, ref in zip(numbers, refs, strict=False):
+        if ref.seq:
+            contained_name(ref.seq, f"{keyframes} line {n}", shown=f"{ref.seq}/{ref.frame}")
+
+
 def convert_ycbv(
     data_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -152,6 +162,8 @@ def convert_ycbv(
         refs = read_keyframes(keyframes, data_dir) if keyframes is not None else list_ycbv_frames(data_dir)
     except YcbvFormatError as err:
         raise ConvertError(str(err)) from err
+    if keyframes is not None:
+        _check_keyframe_names(refs, Path(keyframes))
     init, lookup = _ycbv_init(refs, keyframes is not None, posecnn_dir, results_csv, seed, min_score)
     scenes = _ycbv_scenes(refs, data_dir)
     options = {

@@ -55,6 +55,26 @@ def hypothesis_count(text: str) -> int:
     return k
 
 
+def _int_at_least(text: str, low: int) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+    if n < low:
+        raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}")
+    return n
+
+
+def non_negative_int(text: str) -> int:
+    """An argparse type: an integer >= 0 (counts where 0 means none or all), else an argparse error."""
+    return _int_at_least(text, 0)
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1, else an argparse error."""
+    return _int_at_least(text, 1)
+
+
 #: ``--event`` choices: :data:`spore_core.synthesis.sequence.EVENTS` (not imported here: it loads pybullet)
 SEQUENCE_EVENTS = ("none", "move", "remove")
 
@@ -64,7 +84,7 @@ def add_sequence_arguments(parser: argparse.ArgumentParser, what: str, detect_ev
     (:mod:`spore_core.synthesis.sequence`) instead of independent frames."""
     parser.add_argument("--sequence", action="store_true", help=what)
     parser.add_argument(
-        "--detect-every", type=int, default=detect_every, help="--sequence: detector frames every N-th frame"
+        "--detect-every", type=positive_int, default=detect_every, help="--sequence: detector frames every N-th frame"
     )
     parser.add_argument(
         "--event", choices=SEQUENCE_EVENTS, default=event, help="--sequence: one object moved or removed mid-sequence"
@@ -107,7 +127,10 @@ def add_ray_arguments(parser: argparse.ArgumentParser, unit: str) -> None:
         "one on this machine, 'local' starts one here, ADDRESS (host:6379) joins that cluster",
     )
     parser.add_argument(
-        "--ray-cpus", type=int, default=None, help="CPUs of a Ray runtime started here (default: all of this machine's)"
+        "--ray-cpus",
+        type=positive_int,
+        default=None,
+        help="CPUs of a Ray runtime started here (default: all of this machine's)",
     )
 
 

@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from spore_ros.tools.commands import add_ray_arguments, ray_target
+from spore_ros.tools.commands import add_ray_arguments, non_negative_int, positive_int, ray_target
 
 HELP = "convert YCB-Video (original layout) or BOP scenes to MCAP bags, one per scene, resumable"
 
@@ -61,13 +61,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--seed",
-        type=int,
+        type=non_negative_int,
         default=0,
         help="seed of the PoseCNN-like perturbation of ground truth (when no results are given)",
     )
     parser.add_argument(
         "--max-frames-per-bag",
-        type=int,
+        type=positive_int,
         default=None,
         help="split longer scenes into <scene>_part<k>.mcap (default 200; bounds memory)",
     )
@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.bop_convert import convert_bop
     from spore_ros.tools.convert_report import ConvertError
+    from spore_ros.tools.output_paths import OutputPathError
     from spore_ros.tools.ycbv_convert import convert_ycbv
 
     if args.format == "bop" and (args.posecnn or args.keyframes):
@@ -91,9 +92,6 @@ def run(args: argparse.Namespace) -> int:
     from spore_ros.tools.convert import MAX_FRAMES_PER_BAG
 
     per_bag = MAX_FRAMES_PER_BAG if args.max_frames_per_bag is None else args.max_frames_per_bag
-    if per_bag < 1:
-        print(f"spore convert: --max-frames-per-bag must be >= 1, got {per_bag}", file=sys.stderr)
-        return 2
     try:
         registry = load_registry(args.objects)
     except ValueError as err:
@@ -133,7 +131,10 @@ def run(args: argparse.Namespace) -> int:
                 min_score=args.min_score,
                 ray=ray,
             )
-    except (ConvertError, BagError, DistributedError, ValueError) as err:
+    except OutputPathError as err:  # a name from the data that would leave --out
+        print(f"spore convert: {err}", file=sys.stderr)
+        return 2
+    except (ConvertError, BagError, DistributedError, ValueError, OSError) as err:
         print(f"spore convert: {err}", file=sys.stderr)
         return 1
     for s in rep.scenes:

@@ -14,7 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from spore_ros.tools.commands import add_ray_arguments, add_sequence_arguments, ray_target
+from spore_ros.tools.commands import (
+    add_ray_arguments,
+    add_sequence_arguments,
+    non_negative_int,
+    positive_int,
+    ray_target,
+)
 
 HELP = "generate synthetic table scenes (pybullet-settled, rendered, noisy) in BOP layout with init poses"
 
@@ -23,12 +29,14 @@ INIT_CSV = "init_posecnn-like.csv"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder (BOP scenes go in DIR/<scene_id>)")
-    parser.add_argument("--scenes", type=int, default=1, help="number of scenes (>= 1)")
-    parser.add_argument("--seed", type=int, default=0, help="seed: same seed -> identical scenes")
+    parser.add_argument("--scenes", type=positive_int, default=1, help="number of scenes (>= 1)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed: same seed -> identical scenes")
     parser.add_argument("--objects", choices=("ycbv", "random", "mixed"), default="ycbv", help="object set")
-    parser.add_argument("--frames-per-scene", type=int, default=1, help="camera views of each settled scene (>= 1)")
+    parser.add_argument(
+        "--frames-per-scene", type=positive_int, default=1, help="camera views of each settled scene (>= 1)"
+    )
     parser.add_argument("--no-noise", action="store_true", help="clean depth and masks (init poses still noisy)")
-    parser.add_argument("--first-scene-id", type=int, default=0, help="id of the first scene folder")
+    parser.add_argument("--first-scene-id", type=non_negative_int, default=0, help="id of the first scene folder")
     add_sequence_arguments(
         parser,
         "each scene a tracking sequence: a camera orbiting it at 15 Hz for "

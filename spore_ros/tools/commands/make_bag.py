@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from spore_core.frame import label_ids
-from spore_ros.tools.commands import add_sequence_arguments
+from spore_ros.tools.commands import add_sequence_arguments, non_negative_int, positive_int
 
 HELP = "write generated YCB-Video-like frames with ground truth to an MCAP bag (spore replay's input)"
 
@@ -21,9 +21,9 @@ FRAME_PERIOD_NS = 100_000_000  # 10 Hz
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("bags/demo.mcap"), help="output .mcap file")
-    parser.add_argument("--frames", type=int, default=4, help="number of frames (>= 1)")
-    parser.add_argument("--seed", type=int, default=0, help="scene generator seed")
-    parser.add_argument("--max-objects", type=int, default=6, help="at most this many objects per frame")
+    parser.add_argument("--frames", type=positive_int, default=4, help="number of frames (>= 1)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="scene generator seed")
+    parser.add_argument("--max-objects", type=positive_int, default=6, help="at most this many objects per frame")
     add_sequence_arguments(
         parser,
         "a tracking sequence: a camera orbiting one settled scene at 15 Hz, masks and "

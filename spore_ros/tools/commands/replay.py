@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from spore_ros.tools.commands import add_pipeline_arguments, tool_params, tool_registry
+from spore_ros.tools.commands import add_pipeline_arguments, non_negative_int, tool_params, tool_registry
 
 HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP, print per-frame lines and AUCs"
 
@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
     parser.add_argument("--out", type=Path, required=True, help="output .mcap")
     add_pipeline_arguments(parser)
-    parser.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    parser.add_argument("--max-frames", type=non_negative_int, default=0, help="stop after this many frames (0 = all)")
 
 
 def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
@@ -46,7 +46,17 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.refine.hypotheses import method_name
     from spore_ros.pipeline import make_pipeline
     from spore_ros.tools.bag_io import BagError, read_metadata
+    from spore_ros.tools.output_paths import OutputError, OutputPathError, output_target, refuse_input
 
+    try:
+        refuse_input(args.out, [args.bag, args.params])
+        output_target(args.out)  # a folder or a device where the bag should go: said before any work
+    except OutputPathError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 2
+    except OutputError as err:
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 1
     params = tool_params("replay", args)
     if params is None:
         return 2
@@ -73,9 +83,13 @@ def run(args: argparse.Namespace) -> int:
         n_frames, n_ok, failure = _replay_into(
             args, metadata, types, pipeline, registry, backend_name, errors_init, errors_ref, interrupted
         )
+    except BagError as err:  # the output cannot be written (the input's damage is ``failure``)
+        print(f"spore replay: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:  # SIGINT / SIGTERM via _interrupt_on_signals: the BagWriter has finished the file
         print(
-            f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed so far",
+            f"spore replay: interrupted ({interrupted() or 'SIGINT'}); {args.out} holds the frames processed so far "
+            "(its spore.replay record says complete: false)",
             file=sys.stderr,
         )
         # exit now: the bag is finished, and interpreter teardown with Open3D / torch loaded takes 1-2 s,
@@ -122,15 +136,13 @@ def _replay_into(
     """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
     from spore_ros.pipeline import build_outputs
-    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriter, read_frames
+    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriteError, BagWriter, read_frames
 
     n_frames = n_ok = 0
     failure: BagError | None = None
-    with BagWriter(args.out, types) as out:
-        for name, records in metadata.items():
-            for rec in records:
-                out.add_metadata(name, rec)
-        out.add_metadata("spore.replay", {"input": str(args.bag), "backend": backend_name, "params": str(args.params)})
+    stamps: set[int] = set()
+    with BagWriter(args.out, types, keep_partial=True) as out:
+        complete = False
         try:
 
             def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
@@ -142,6 +154,7 @@ def _replay_into(
                 if args.max_frames and n_frames >= args.max_frames:
                     break
                 n_frames += 1
+                stamps.add(bf.stamp_ns)
                 for role, msg in bf.messages():
                     out.write(BAG_TOPICS[role], msg, bf.stamp_ns)
                 res = pipeline.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
@@ -175,9 +188,45 @@ def _replay_into(
                         errors_ref.append(
                             pose_errors(poses[pick[0]], gt[pick[1]], ids, registry, YCBV_AD_SYMMETRIC_IDS)
                         )
+            complete = True
+        except BagWriteError:  # the output: not the input's damage
+            raise
         except BagError as err:
             failure = err
+        finally:  # also when interrupted: the records say how many frames the bag holds and whether that is all
+            _write_replay_metadata(out, args, metadata, backend_name, stamps, complete and failure is None)
     return n_frames, n_ok, failure
+
+
+def _write_replay_metadata(
+    out: Any, args: argparse.Namespace, metadata: Any, backend_name: str, stamps: set[int], complete: bool
+) -> None:
+    """The input's metadata records for the frames written (``spore.bag``'s ``frames`` the count written, the
+    input's as ``input_frames``) and ``spore.replay``: input, backend, params, frames, complete (true / false)."""
+    for name, records in metadata.items():
+        for rec in records:
+            if name == "spore.frame" and _stamp_of(rec) not in stamps:
+                continue
+            if name == "spore.bag":
+                rec = {**rec, "frames": len(stamps), "input_frames": rec.get("frames", "")}
+            out.add_metadata(name, rec)
+    out.add_metadata(
+        "spore.replay",
+        {
+            "input": str(args.bag),
+            "backend": backend_name,
+            "params": str(args.params),
+            "frames": len(stamps),
+            "complete": "true" if complete else "false",
+        },
+    )
+
+
+def _stamp_of(rec: dict[str, str]) -> int | None:
+    try:
+        return int(rec.get("stamp_ns", ""))
+    except ValueError:
+        return None
 
 
 def _gt_order(meta_ids: str, ids: np.ndarray, n_gt: int) -> tuple[np.ndarray, np.ndarray] | None:

@@ -15,7 +15,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from spore_ros.tools.commands import add_ray_arguments, ray_target
+from spore_ros.tools.commands import add_ray_arguments, non_negative_int, positive_int, ray_target
 
 HELP = "train the learned refiner (imitation + PPO) on generated scenes; resumable"
 
@@ -32,13 +32,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         if f.name == "out":
             parser.add_argument(flag, required=True, help=helps.get("out", "").replace("%", "%%"))
         elif isinstance(default, tuple):
-            parser.add_argument(flag, type=int, nargs="+", default=list(default), help=h)
+            parser.add_argument(flag, type=positive_int, nargs="+", default=list(default), help=h)
         else:
-            parser.add_argument(flag, type=type(default), default=default, help=h)
+            kind = type(default)
+            if kind is int:  # counts and seeds: >= 0; at least one epoch
+                kind = positive_int if f.name == "epochs" else non_negative_int
+            parser.add_argument(flag, type=kind, default=default, help=h)
     parser.add_argument("--export", default=None, help="copy the best weights (+ .json sidecar) here when done")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_ray_arguments(parser, "rollout worker (actor; implies --rollout-seeds scene)")
-    parser.add_argument("--rollout-workers", type=int, default=2, help="rollout actors with --ray (default 2)")
+    parser.add_argument("--rollout-workers", type=positive_int, default=2, help="rollout actors with --ray (default 2)")
 
 
 def run(args: argparse.Namespace) -> int:
