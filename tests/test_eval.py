@@ -183,7 +183,8 @@ def test_cli_eval_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> No
     (tmp_path / "x.mcap").write_bytes(b"not a bag")
     assert main(["eval", str(tmp_path / "x.mcap"), "--backend", "init", "--out", str(tmp_path / "o")]) == 1
     assert "not an MCAP file" in capsys.readouterr().err
-    assert main(["eval", str(tmp_path / "x.mcap"), "--max-frames", "-1"]) == 2
+    with pytest.raises(SystemExit, match="2"):  # refused by argparse (exit status 2)
+        main(["eval", str(tmp_path / "x.mcap"), "--max-frames", "-1"])
 
 
 @settings(max_examples=30, deadline=None)

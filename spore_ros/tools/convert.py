@@ -2,8 +2,8 @@
 
 Output folder: ``<scene>.mcap`` per scene, or ``<scene>_part<k>.mcap`` parts of at most
 :data:`MAX_FRAMES_PER_BAG` frames for longer scenes (topics and metadata of :mod:`spore_ros.tools.bag_io`), and
-``manifest.json``, which lists every finished scene with its frame counts, file size and the options that made
-it. A bag is first written as ``<scene>.mcap.part``, read back and compared with the frames it came from
+``manifest.json``, which lists every finished scene with its frame counts, file size, SHA-256 and the options
+that made it. A bag is first written as ``<scene>.mcap.part``, read back and compared with the frames it came from
 (poses, intrinsics, depth and labels), and only then renamed and entered in the manifest, so a run that is
 interrupted resumes at the first unfinished scene; a scene whose manifest entry has other options (another
 init source or seed) is converted again.

@@ -81,8 +81,9 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.objects.model_io import load_registry
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.bop_convert import convert_bop
+    from spore_ros.tools.convert_manifest import MANIFEST
     from spore_ros.tools.convert_report import ConvertError
-    from spore_ros.tools.output_paths import OutputPathError
+    from spore_ros.tools.output_paths import OutputPathError, refuse_input
     from spore_ros.tools.ycbv_convert import convert_ycbv
 
     if args.format == "bop" and (args.posecnn or args.keyframes):
@@ -99,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     ok, ray = ray_target("convert", args)
     if not ok:
+        return 2
+    try:  # the manifest and the bags may not replace an input file
+        refuse_input(args.out / MANIFEST, [args.keyframes, args.results], what="output")
+    except OutputPathError as err:
+        print(f"spore convert: {err}", file=sys.stderr)
         return 2
     try:
         if args.format == "ycbv":

@@ -72,11 +72,18 @@ def run(args: argparse.Namespace) -> int:
         f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}"
     )
     if args.export:
+        from spore_ros.tools.output_paths import OutputError, atomic_output, os_reason, write_text_atomic
+
         dst = Path(args.export)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(out / "best.safetensors", dst)
         meta = json.loads((out / "best.safetensors.json").read_text())
         meta["command"] = "spore " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
-        Path(str(dst) + ".json").write_text(json.dumps(meta, indent=2, default=str))
+        try:
+            with atomic_output(dst) as tmp:
+                shutil.copyfile(out / "best.safetensors", tmp)
+            write_text_atomic(str(dst) + ".json", json.dumps(meta, indent=2, default=str))
+        except OSError as err:
+            why = str(err) if isinstance(err, OutputError) else f"{dst}: cannot write: {os_reason(err)}"
+            print(f"spore train: --export {why}", file=sys.stderr)
+            return 1
         print(f"exported {dst}")
     return 0
