@@ -76,18 +76,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_ray_arguments(parser, "bag (part of a scene)")
 
 
+def _usage_error(args: argparse.Namespace) -> str | None:
+    """Why the options cannot be used (exit 2): ycbv-only options with bop, a manifest that is an input file."""
+    from spore_ros.tools.convert_manifest import MANIFEST
+    from spore_ros.tools.output_paths import OutputPathError, refuse_input
+
+    if args.format == "bop" and (args.posecnn or args.keyframes):
+        return "--posecnn and --keyframes apply to the ycbv layout only"
+    try:  # the manifest may not replace an input file
+        refuse_input(args.out / MANIFEST, [args.keyframes, args.results], what="output")
+    except OutputPathError as err:
+        return str(err)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     from spore_core.distributed import DistributedError
     from spore_core.objects.model_io import load_registry
     from spore_ros.tools.bag_io import BagError
     from spore_ros.tools.bop_convert import convert_bop
-    from spore_ros.tools.convert_manifest import MANIFEST
     from spore_ros.tools.convert_report import ConvertError
-    from spore_ros.tools.output_paths import OutputPathError, refuse_input
+    from spore_ros.tools.output_paths import OutputPathError
     from spore_ros.tools.ycbv_convert import convert_ycbv
 
-    if args.format == "bop" and (args.posecnn or args.keyframes):
-        print("spore convert: --posecnn and --keyframes apply to the ycbv layout only", file=sys.stderr)
+    if (why := _usage_error(args)) is not None:
+        print(f"spore convert: {why}", file=sys.stderr)
         return 2
     from spore_core.datasets.pose_files import MAX_ROTATION_DEVIATION
     from spore_ros.tools.convert import MAX_FRAMES_PER_BAG
@@ -100,11 +113,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     ok, ray = ray_target("convert", args)
     if not ok:
-        return 2
-    try:  # the manifest and the bags may not replace an input file
-        refuse_input(args.out / MANIFEST, [args.keyframes, args.results], what="output")
-    except OutputPathError as err:
-        print(f"spore convert: {err}", file=sys.stderr)
         return 2
     try:
         if args.format == "ycbv":
