@@ -7,6 +7,7 @@ between iterations and is computed once per frame (:meth:`SporePolicy.embed`), t
 
 from __future__ import annotations
 
+import itertools
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,8 +17,22 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from spore_core.agent.actions import N_CLASSES
+from spore_core.bounded_io import read_json
 
 IN_CHANNELS = 7
+#: Widest layer (and largest class count, point count) a weights sidecar may give: the shipped policy's widest
+#: is 256; a width is checked before anything of its size is allocated
+MAX_LAYER_WIDTH = 4096
+#: Most points per cloud a sidecar may give (a number the weights were trained with, not allocated here)
+MAX_CLOUD_POINTS = 1 << 20
+#: Most layers of a part of the network a sidecar may give
+MAX_LAYERS = 16
+#: Most parameters a sidecar's network may have (the shipped one: about 0.3 M; 32 M are 128 MB of float32)
+MAX_POLICY_PARAMETERS = 32_000_000
+#: Largest weights file read (bytes): the parameter limit in float32, with room for the header
+MAX_WEIGHTS_BYTES = 4 * MAX_POLICY_PARAMETERS + (1 << 20)
+#: Largest weights sidecar (JSON) read (bytes): the config and provenance are a few KB
+MAX_SIDECAR_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -128,13 +143,76 @@ def save_weights(policy: SporePolicy, path: str | Path, extra: dict | None = Non
     Path(str(path) + ".json").write_text(json.dumps(meta, indent=2, default=str))
 
 
+def _count(value: object, what: str, limit: int = MAX_LAYER_WIDTH) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= limit:
+        raise ValueError(f"{what} must be an integer in [0, {limit}], got {str(value)[:40]}")
+    return value
+
+
+def parameter_count(c: PolicyConfig) -> int:
+    """Parameters (weights and biases) of the :class:`SporePolicy` of ``c``, counted without building it."""
+
+    def mlp(sizes: list[int]) -> int:
+        return sum((a + 1) * b for a, b in itertools.pairwise(sizes))
+
+    state = 2 * c.widths[-1] + c.n_classes
+    heads = 2 * mlp([state, *c.head_hidden, 3 * N_CLASSES]) + mlp([state, c.value_hidden, 1])
+    return mlp([IN_CHANNELS, *c.widths]) + heads
+
+
+def config_from_sidecar(side: Path) -> PolicyConfig:
+    """The :class:`PolicyConfig` of a weights sidecar, every size bounded (:data:`MAX_LAYER_WIDTH`,
+    :data:`MAX_LAYERS`, :data:`MAX_POLICY_PARAMETERS`) before the network is built.
+
+    Raises:
+        ValueError: naming ``side`` and the entry.
+    """
+    doc = read_json(side, max_bytes=MAX_SIDECAR_BYTES)
+    d = doc.get("policy") if isinstance(doc, dict) else None
+    if not isinstance(d, dict):
+        raise ValueError(f"{side}: no 'policy' object (the network's configuration)")
+    known = {}
+    for k in PolicyConfig.__dataclass_fields__:
+        if k not in d:
+            continue
+        if k in ("widths", "head_hidden"):
+            least = 1 if k == "widths" else 0
+            if not isinstance(d[k], list) or not least <= len(d[k]) <= MAX_LAYERS:
+                raise ValueError(f"{side}: policy.{k} must be a list of {least} to {MAX_LAYERS} sizes")
+            known[k] = tuple(_count(x, f"{side}: policy.{k}") for x in d[k])
+            if min(known[k], default=1) < 1:
+                raise ValueError(f"{side}: policy.{k} must be positive, got {list(known[k])}")
+        else:
+            known[k] = _count(d[k], f"{side}: policy.{k}", MAX_CLOUD_POINTS if k == "n_points" else MAX_LAYER_WIDTH)
+    cfg = PolicyConfig(**known)
+    n = parameter_count(cfg)
+    if n > MAX_POLICY_PARAMETERS:
+        raise ValueError(f"{side}: the network has {n} parameters, more than the limit {MAX_POLICY_PARAMETERS}")
+    return cfg
+
+
 def load_policy(path: str | Path, device: torch.device | str = "cpu") -> SporePolicy:
-    """Load weights saved by :func:`save_weights` (safetensors: tensors only, no pickle), in eval mode."""
+    """Load weights saved by :func:`save_weights` (safetensors: tensors only, no pickle), in eval mode.
+
+    Raises:
+        FileNotFoundError: the weights or their sidecar are missing; ValueError: naming the file, a sidecar
+        out of bounds (:func:`config_from_sidecar`), weights too large, unreadable, not of that network or not
+        finite.
+    """
     path = Path(path)
     side = Path(str(path) + ".json")
     if not path.exists() or not side.exists():
         raise FileNotFoundError(f"weights {path} or their config {side} are missing")
-    cfg = PolicyConfig.from_dict(json.loads(side.read_text())["policy"])
-    policy = SporePolicy(cfg)
-    policy.load_state_dict(load_file(str(path), device="cpu"))
+    policy = SporePolicy(config_from_sidecar(side))
+    size = path.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise ValueError(f"{path}: weights file of {size} bytes, larger than the limit of {MAX_WEIGHTS_BYTES} bytes")
+    try:
+        tensors = load_file(str(path), device="cpu")
+        policy.load_state_dict(tensors)
+    except Exception as err:  # safetensors' SafetensorError, torch's RuntimeError (missing keys, other shapes)
+        raise ValueError(f"{path}: not the weights of the network of {side.name}: {str(err)[:200]}") from err
+    bad = [k for k, v in tensors.items() if not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: non-finite weights in {len(bad)} tensor(s), first {bad[0]}")
     return policy.to(torch.device(device)).eval()

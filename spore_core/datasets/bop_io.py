@@ -25,14 +25,18 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 
+from spore_core.bounded_io import pinhole_from_file, read_json, read_png, scale_from_file
 from spore_core.datasets.pose_files import Estimates, pose_from_file
 from spore_core.frame import Frame
+from spore_core.text import short_repr
 
 
 class BopFormatError(ValueError):
@@ -123,13 +127,22 @@ def write_bop_scene(scene_dir: str | os.PathLike, frames: Sequence[Frame], depth
         (scene_dir / "scene_gt_info.json").write_text(json.dumps(infos, indent=1))
 
 
-def _load_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError as err:
-        raise BopFormatError(f"missing {path}") from err
-    except json.JSONDecodeError as err:
-        raise BopFormatError(f"{path} is not valid JSON: {err}") from err
+#: image ids as BOP spells them: JSON keys of digits
+_IMAGE_ID = re.compile(r"0|[1-9][0-9]{0,8}")
+
+
+def _load_json(path: Path, entry: type) -> dict[str, Any]:
+    """A BOP per-image JSON file: an object from image ids to entries of type ``entry`` (dict or list)."""
+    doc = read_json(path, BopFormatError)
+    if not isinstance(doc, dict):
+        raise BopFormatError(f"{path}: expected a JSON object keyed by image id, got a {type(doc).__name__}")
+    for key, value in doc.items():
+        if not _IMAGE_ID.fullmatch(key):
+            raise BopFormatError(f"{path}: image id {short_repr(key)} is not a non-negative integer in canonical form")
+        if not isinstance(value, entry):
+            kind = "object" if entry is dict else "list"
+            raise BopFormatError(f"{path} image {key}: expected a JSON {kind}, got a {type(value).__name__}")
+    return doc
 
 
 def _gt_pose(gt_path: Path, im_id: int, inst: int, entry: dict) -> tuple[np.ndarray, float]:
@@ -140,6 +153,160 @@ def _gt_pose(gt_path: Path, im_id: int, inst: int, entry: dict) -> tuple[np.ndar
         if isinstance(err, BopFormatError):
             raise
         raise BopFormatError(f"{where}: needs cam_R_m2c (9 values) and cam_t_m2c (3 values)") from err
+
+
+class _SceneFiles(NamedTuple):
+    """The JSON files of a scene folder, read and checked: ``gts`` / ``infos`` None when the file is absent."""
+
+    scene_dir: Path
+    cams: dict[str, Any]
+    gts: dict[str, Any] | None
+    infos: dict[str, Any] | None
+
+    @property
+    def cam_path(self) -> Path:
+        return self.scene_dir / "scene_camera.json"
+
+    @property
+    def gt_path(self) -> Path:
+        return self.scene_dir / "scene_gt.json"
+
+    @property
+    def info_path(self) -> Path:
+        return self.scene_dir / "scene_gt_info.json"
+
+
+def _scene_files(scene_dir: Path) -> _SceneFiles:
+    files = _SceneFiles(scene_dir, {}, None, None)
+    gts = _load_json(files.gt_path, list) if files.gt_path.exists() else None
+    infos = _load_json(files.info_path, list) if gts is not None and files.info_path.exists() else None
+    return files._replace(cams=_load_json(files.cam_path, dict), gts=gts, infos=infos)
+
+
+def _instances(files: _SceneFiles, im_key: str) -> tuple[list[dict], np.ndarray, list[dict] | None]:
+    """(scene_gt entries, their object ids, scene_gt_info entries or None) of one image, checked against each other."""
+    if files.gts is None:
+        return [], np.zeros(0, np.int64), None
+    if im_key not in files.gts:
+        raise BopFormatError(f"{files.gt_path} has no image {im_key} (scene_camera.json lists it)")
+    insts = files.gts[im_key]
+    ids = []
+    for inst, e in enumerate(insts):
+        obj_id = e.get("obj_id") if isinstance(e, dict) else None
+        if isinstance(obj_id, bool) or not isinstance(obj_id, int) or obj_id < 1:
+            raise BopFormatError(f"{files.gt_path} image {im_key} instance {inst}: needs a positive integer obj_id")
+        ids.append(obj_id)
+    info = None
+    if files.infos is not None:
+        info = files.infos.get(im_key)
+        if info is None or len(info) != len(insts):
+            n = "no entry" if info is None else f"{len(info)} entries"
+            raise BopFormatError(f"{files.info_path} image {im_key}: {n}, scene_gt.json has {len(insts)} instances")
+    return insts, np.array(ids, np.int64), info
+
+
+def _visib(files: _SceneFiles, im_key: str, info: list | None, order: np.ndarray) -> np.ndarray | None:
+    if not info:
+        return None
+    try:
+        return np.array([float(info[i]["visib_fract"]) for i in order])
+    except (KeyError, TypeError, ValueError) as err:
+        raise BopFormatError(f"{files.info_path} image {im_key}: every instance needs a number visib_fract") from err
+
+
+def _image_png(files: _SceneFiles, sub: str, name: str, what: str, shape: tuple | None) -> np.ndarray | None:
+    """One PNG of the scene (None if absent, except depth); its size must be ``shape`` when given."""
+    path = files.scene_dir / sub / name
+    img = read_png(path, what, BopFormatError, missing_ok=shape is not None)
+    if img is not None and shape is not None and img.shape != shape:
+        raise BopFormatError(f"{path}: size {img.shape} differs from the depth image's {shape}")
+    return img
+
+
+def _camera(files: _SceneFiles, im_id: int) -> tuple[np.ndarray, float, dict]:
+    """K, depth_scale and the extra entries (T_cam_world, plane_cam, their rotation deviation) of one image."""
+    cam, where = files.cams[str(im_id)], f"{files.cam_path} image {im_id}"
+    if "cam_K" not in cam:
+        raise BopFormatError(f"{where}: bad camera entry (no cam_K)")
+    K = pinhole_from_file(cam["cam_K"], f"{where}: cam_K", BopFormatError)
+    depth_scale = scale_from_file(cam.get("depth_scale", 1.0), f"{where}: depth_scale", BopFormatError)
+    extra: dict[str, Any] = {"rotation_deviation": 0.0}
+    if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
+        try:
+            extra["T_cam_world"], extra["rotation_deviation"] = _pose_from(
+                cam["cam_R_w2c"], cam["cam_t_w2c"], f"{where} camera"
+            )
+        except (TypeError, ValueError) as err:
+            if isinstance(err, BopFormatError):
+                raise
+            raise BopFormatError(f"{where} camera: cam_R_w2c needs 9 and cam_t_w2c 3 numbers") from err
+    if "plane_cam_mm" in cam:
+        try:
+            p = np.asarray(cam["plane_cam_mm"], dtype=np.float64).reshape(4)
+        except (TypeError, ValueError):
+            p = np.full(4, np.nan)
+        if not np.all(np.isfinite(p)):
+            raise BopFormatError(f"{where}: plane_cam_mm needs 4 finite numbers")
+        extra["plane_cam"] = np.array([p[0], p[1], p[2], p[3] / 1000.0])
+    return K, depth_scale, extra
+
+
+def _read_image(
+    files: _SceneFiles, im_id: int, scene_id: int, init_results: dict[tuple[int, int], Estimates] | None
+) -> Frame:
+    im_key = str(im_id)
+    K, depth_scale, extra = _camera(files, im_id)
+    png = _image_png(files, "depth", f"{im_id:06d}.png", "depth", None)
+    depth = decode_depth(png, depth_scale)
+    insts, obj_ids, info = _instances(files, im_key)
+    if len(np.unique(obj_ids)) != len(obj_ids):
+        raise BopFormatError(
+            f"{files.scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} (a Frame holds each object once)"
+        )
+    order = np.argsort(obj_ids, kind="stable")
+    read = [_gt_pose(files.gt_path, im_id, i, insts[i]) for i in order]
+    gt = np.stack([T for T, _ in read]) if read else np.zeros((0, 4, 4))
+    deviation = max([d for _, d in read] + [extra.pop("rotation_deviation")])
+    labels_gt = None
+    if len(insts):
+        labels_gt = np.zeros(depth.shape, np.int32)
+        for inst in range(len(insts)):
+            m = _image_png(files, "mask_visib", f"{im_id:06d}_{inst:06d}.png", "mask", depth.shape)
+            if m is not None:
+                labels_gt[m > 0] = obj_ids[inst]
+    lab_png = _image_png(files, "labels", f"{im_id:06d}.png", "label", depth.shape)
+    if lab_png is not None:
+        labels = lab_png.astype(np.int32)
+    elif labels_gt is not None:
+        labels = labels_gt.copy()
+    else:
+        labels = np.zeros(depth.shape, np.int32)
+    meta: dict = {"scene_id": scene_id, "im_id": im_id}
+    if labels_gt is not None:
+        meta["labels_gt"] = labels_gt
+    meta.update(extra)
+    meta["rotation_deviation"] = deviation
+    ids_sorted = obj_ids[order]
+    if init_results is not None:
+        est = init_results[(scene_id, im_id)].poses if (scene_id, im_id) in init_results else {}
+        missing = [int(i) for i in ids_sorted if int(i) not in est]
+        if missing:
+            raise BopFormatError(f"scene {scene_id} image {im_id}: no initial pose for objects {missing}")
+        init = np.stack([est[int(i)] for i in ids_sorted]) if len(ids_sorted) else np.zeros((0, 4, 4))
+        meta["init_source"] = "results csv"
+    else:
+        init = gt.copy()
+        meta["init_source"] = "ground truth (no results given)"
+    return Frame(
+        depth=depth,
+        K=K,
+        labels=labels,
+        object_ids=ids_sorted,
+        init_poses=init,
+        gt_poses=gt if files.gts is not None else None,
+        visib_fract=_visib(files, im_key, info, order),
+        meta=meta,
+    )
 
 
 def read_bop_scene(
@@ -160,96 +327,22 @@ def read_bop_scene(
         frames with ``meta`` keys "scene_id", "im_id", "rotation_deviation" (largest of the image's rotations),
         "labels_gt" (merged mask_visib, when present) and, when written by :func:`write_bop_scene` from
         generated frames, "T_cam_world" and "plane_cam".
+    Raises:
+        BopFormatError: naming the file (and image): a missing or malformed file, scene_gt.json without an
+        image of scene_camera.json, scene_gt_info.json not matching scene_gt.json, an image over the size limit
+        of :func:`spore_core.bounded_io.read_png`.
     """
     scene_dir = Path(scene_dir)
-    cams = _load_json(scene_dir / "scene_camera.json")
-    gt_path = scene_dir / "scene_gt.json"
-    gts = _load_json(gt_path) if gt_path.exists() else {}
-    info_path = scene_dir / "scene_gt_info.json"
-    infos = _load_json(info_path) if info_path.exists() else {}
+    files = _scene_files(scene_dir)
     scene_id = int(scene_dir.name) if scene_dir.name.isdigit() else -1
-    frames = []
-    keys = sorted(cams, key=int)
+    keys = sorted(int(k) for k in files.cams)
     if im_ids is not None:
         wanted = sorted({int(i) for i in im_ids})
-        missing = [i for i in wanted if str(i) not in cams]
+        missing = [i for i in wanted if str(i) not in files.cams]
         if missing:
-            raise BopFormatError(f"{scene_dir}/scene_camera.json has no image ids {missing}")
-        keys = [str(i) for i in wanted]
-    for im_key in keys:
-        im_id = int(im_key)
-        cam = cams[im_key]
-        try:
-            K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-            depth_scale = float(cam.get("depth_scale", 1.0))
-        except (KeyError, ValueError) as err:
-            raise BopFormatError(f"{scene_dir}/scene_camera.json image {im_id}: bad camera entry") from err
-        png = cv2.imread(str(scene_dir / "depth" / f"{im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
-        if png is None:
-            raise BopFormatError(f"missing or unreadable depth image {scene_dir}/depth/{im_id:06d}.png")
-        depth = decode_depth(png, depth_scale)
-        insts = gts.get(im_key, [])
-        obj_ids = np.array([int(e["obj_id"]) for e in insts], np.int64)
-        if len(np.unique(obj_ids)) != len(obj_ids):
-            raise BopFormatError(
-                f"{scene_dir} image {im_id}: repeated object ids {obj_ids.tolist()} (a Frame holds each object once)"
-            )
-        order = np.argsort(obj_ids, kind="stable")
-        read = [_gt_pose(gt_path, im_id, i, insts[i]) for i in order]
-        gt = np.stack([T for T, _ in read]) if read else np.zeros((0, 4, 4))
-        deviation = max((d for _, d in read), default=0.0)
-        info = infos.get(im_key)
-        visib = np.array([float(info[i]["visib_fract"]) for i in order]) if info else None
-        labels_gt = None
-        if len(insts):
-            labels_gt = np.zeros(depth.shape, np.int32)
-            for inst in range(len(insts)):
-                m = cv2.imread(str(scene_dir / "mask_visib" / f"{im_id:06d}_{inst:06d}.png"), cv2.IMREAD_UNCHANGED)
-                if m is not None:
-                    labels_gt[m > 0] = obj_ids[inst]
-        lab_png = cv2.imread(str(scene_dir / "labels" / f"{im_id:06d}.png"), cv2.IMREAD_UNCHANGED)
-        if lab_png is not None:
-            labels = lab_png.astype(np.int32)
-        elif labels_gt is not None:
-            labels = labels_gt.copy()
-        else:
-            labels = np.zeros(depth.shape, np.int32)
-        meta: dict = {"scene_id": scene_id, "im_id": im_id}
-        if labels_gt is not None:
-            meta["labels_gt"] = labels_gt
-        if "cam_R_w2c" in cam and "cam_t_w2c" in cam:
-            meta["T_cam_world"], dev = _pose_from(
-                cam["cam_R_w2c"], cam["cam_t_w2c"], f"{scene_dir}/scene_camera.json image {im_id} camera"
-            )
-            deviation = max(deviation, dev)
-        meta["rotation_deviation"] = deviation
-        if "plane_cam_mm" in cam:
-            p = np.asarray(cam["plane_cam_mm"], dtype=np.float64)
-            meta["plane_cam"] = np.array([p[0], p[1], p[2], p[3] / 1000.0])
-        ids_sorted = obj_ids[order]
-        if init_results is not None:
-            est = init_results[(scene_id, im_id)].poses if (scene_id, im_id) in init_results else {}
-            missing = [int(i) for i in ids_sorted if int(i) not in est]
-            if missing:
-                raise BopFormatError(f"scene {scene_id} image {im_id}: no initial pose for objects {missing}")
-            init = np.stack([est[int(i)] for i in ids_sorted]) if len(ids_sorted) else np.zeros((0, 4, 4))
-            meta["init_source"] = "results csv"
-        else:
-            init = gt.copy()
-            meta["init_source"] = "ground truth (no results given)"
-        frames.append(
-            Frame(
-                depth=depth,
-                K=K,
-                labels=labels,
-                object_ids=ids_sorted,
-                init_poses=init,
-                gt_poses=gt if gts else None,
-                visib_fract=visib,
-                meta=meta,
-            )
-        )
-    return frames
+            raise BopFormatError(f"{files.cam_path} has no image ids {missing}")
+        keys = wanted
+    return [_read_image(files, im_id, scene_id, init_results) for im_id in keys]
 
 
 def _num(x: float, decimals: int | None) -> str:

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import scipy.io
 
+from spore_core.bounded_io import pinhole_from_file, read_mat, read_png, scale_from_file
 from spore_core.datasets.pose_files import Estimates, check_deviation, pose_from_file, rotations_from_file
 from spore_core.frame import Frame
 from spore_core.geometry import matrix_to_quaternion, quaternion_to_matrix
@@ -38,6 +39,8 @@ YCBV_FACTOR_DEPTH = 10000.0
 DEPTH_SUFFIX = "-depth.png"
 LABEL_SUFFIX = "-label.png"
 META_SUFFIX = "-meta.mat"
+#: the variables of a ``-meta.mat`` read (real files hold more, e.g. a vertex map: never read)
+META_VARIABLES = ("cls_indexes", "poses", "intrinsic_matrix", "factor_depth")
 
 
 class YcbvFormatError(ValueError):
@@ -107,15 +110,6 @@ def read_keyframes(path: str | os.PathLike, data_dir: str | os.PathLike) -> list
     return refs
 
 
-def _loadmat(path: Path) -> dict:
-    if not path.is_file():
-        raise YcbvFormatError(f"missing {path}")
-    try:
-        return scipy.io.loadmat(str(path))
-    except Exception as err:  # scipy raises several types (ValueError, MatReadError, OSError) for bad files
-        raise YcbvFormatError(f"{path} is not a readable .mat file: {err}") from err
-
-
 class YcbvMeta(NamedTuple):
     """A ``-meta.mat``: ids (N,) int64 ascending, poses (N, 4, 4) camera-from-object in metres (rotations
     projected onto SO(3)), K (3, 3), factor_depth, and the largest rotation deviation of the file."""
@@ -131,8 +125,8 @@ def read_ycbv_meta(path: str | os.PathLike) -> YcbvMeta:
     """Read a ``-meta.mat`` (see :class:`YcbvMeta`); a rotation further than
     :data:`~spore_core.datasets.pose_files.MAX_ROTATION_DEVIATION` from SO(3) raises, naming the object."""
     path = Path(path)
-    m = _loadmat(path)
-    for key in ("cls_indexes", "poses", "intrinsic_matrix", "factor_depth"):
+    m = read_mat(path, META_VARIABLES, YcbvFormatError)
+    for key in META_VARIABLES:
         if key not in m:
             raise YcbvFormatError(f"{path}: no {key!r} entry (has {sorted(k for k in m if not k.startswith('__'))})")
     ids = np.asarray(m["cls_indexes"]).reshape(-1)
@@ -149,27 +143,17 @@ def read_ycbv_meta(path: str | os.PathLike) -> YcbvMeta:
     if len(np.unique(ids)) != len(ids):
         raise YcbvFormatError(f"{path}: repeated class ids {ids.tolist()} (a frame holds each class once)")
     K = np.asarray(m["intrinsic_matrix"], dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise YcbvFormatError(f"{path}: intrinsic_matrix must be a (3, 3) pinhole matrix, got {K.tolist()}")
-    factor = np.asarray(m["factor_depth"], dtype=np.float64).reshape(-1)
-    if factor.size != 1 or not factor[0] > 0:
-        raise YcbvFormatError(f"{path}: factor_depth must be one positive number, got {factor.tolist()}")
+    if K.shape != (3, 3):
+        raise YcbvFormatError(f"{path}: intrinsic_matrix must be a (3, 3) pinhole matrix, got shape {K.shape}")
+    K = pinhole_from_file(K, f"{path}: intrinsic_matrix", YcbvFormatError)
+    factor = scale_from_file(m["factor_depth"], f"{path}: factor_depth", YcbvFormatError)
     order = np.argsort(ids, kind="stable")
     T = np.tile(np.eye(4), (len(ids), 1, 1))
     T[:, :3, :4] = np.transpose(poses, (2, 0, 1))
     T[:, :3, :3], deviation = rotations_from_file(
         T[:, :3, :3], lambda k: f"{path}: pose of class {ids[k]} (poses[:, :, {k}])", YcbvFormatError
     )
-    return YcbvMeta(ids[order], T[order], K, float(factor[0]), deviation)
-
-
-def _read_png(path: Path, what: str) -> np.ndarray:
-    if not path.is_file():
-        raise YcbvFormatError(f"missing {what} image {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.ndim != 2:
-        raise YcbvFormatError(f"{path}: not a one-channel {what} PNG")
-    return img
+    return YcbvMeta(ids[order], T[order], K, factor, deviation)
 
 
 def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
@@ -179,12 +163,13 @@ def read_ycbv_frame(ref: YcbvFrameRef) -> Frame:
     "factor_depth", "init_source" ("ground truth"), "rotation_deviation" (of the meta file's rotations).
     """
     ids, gt, K, factor, deviation = read_ycbv_meta(ref.path(META_SUFFIX))
-    png = _read_png(ref.path(DEPTH_SUFFIX), "depth")
+    png = read_png(ref.path(DEPTH_SUFFIX), "depth", YcbvFormatError)
     if png.dtype != np.uint16:
         raise YcbvFormatError(f"{ref.path(DEPTH_SUFFIX)}: depth PNG must be uint16, got {png.dtype}")
-    labels = _read_png(ref.path(LABEL_SUFFIX), "label").astype(np.int64)
+    labels = read_png(ref.path(LABEL_SUFFIX), "label", YcbvFormatError)
     if labels.shape != png.shape:
         raise YcbvFormatError(f"{ref.path(LABEL_SUFFIX)}: size {labels.shape} differs from the depth's {png.shape}")
+    labels = labels.astype(np.int64)
     depth = (png.astype(np.float64) / factor).astype(np.float32)
     meta = {
         "scene_id": ref.seq,
@@ -245,7 +230,7 @@ def read_posecnn_result(path: str | os.PathLike, min_score: float | None = None)
     column). A quaternion's deviation is ``| |q| - 1 |`` (it is normalised, the rotation then projected).
     """
     path = Path(path)
-    m = _loadmat(path)
+    m = read_mat(path, ("rois", "poses"), YcbvFormatError)
     if "rois" not in m or "poses" not in m:
         raise YcbvFormatError(f"{path}: a PoseCNN result needs 'rois' and 'poses'")
     rois = np.asarray(m["rois"], dtype=np.float64)

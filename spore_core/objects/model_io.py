@@ -16,8 +16,15 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from spore_core.bounded_io import read_json
 from spore_core.geometry import axis_angle_to_matrix, make_pose
-from spore_core.objects.registry import N_SURFACE_POINTS, ObjectModel, ObjectRegistry, make_object_model
+from spore_core.objects.registry import (
+    N_SURFACE_POINTS,
+    ObjectModel,
+    ObjectRegistry,
+    check_model_points,
+    make_object_model,
+)
 from spore_core.objects.symmetry import CONTINUOUS_STEP_DEG, SYMMETRY_CLASSES, YCBV_SYMMETRY, symmetry_transforms
 from spore_core.text import short_repr
 from spore_core.yaml_io import read_yaml
@@ -47,6 +54,10 @@ MAX_MESH_FACES = 4_000_000
 MAX_PLY_HEADER_BYTES = 64 << 10
 #: Largest BOP models_info.json read (30 objects with discrete symmetries: ~50 KB).
 MAX_MODELS_INFO_BYTES = 16 << 20
+#: Largest points.xyz read, bytes, and most points in it: YCB-Video's hold 2620 points (~80 KB); every point
+#: is meshed by Poisson reconstruction at start-up (100 000 points take about 8 s on one core).
+MAX_POINTS_FILE_BYTES = 16 << 20
+MAX_MODEL_POINTS = 100_000
 
 
 def _ply_counts(path: Path, head: bytes) -> dict[str, int]:
@@ -125,8 +136,9 @@ def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
         raise ValueError(f"{where}: cannot read mesh {path}: {str(err)[:300]}") from err
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ValueError(f"{where}: mesh {path} has no triangles")
+    vertices = check_model_points(np.asarray(mesh.vertices, dtype=np.float64) * scale, f"{where}: mesh {path}")
     # geometry only: textured files split vertices along UV seams, which would make a closed mesh look open
-    mesh = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64) * scale, np.asarray(mesh.faces), process=True)
+    mesh = trimesh.Trimesh(vertices, np.asarray(mesh.faces), process=True)
     return mesh
 
 
@@ -180,11 +192,10 @@ def load_bop_models(
     info_path = models_dir / "models_info.json"
     if not info_path.is_file():
         raise ValueError(f"{models_dir}: no models_info.json")
-    if info_path.stat().st_size > MAX_MODELS_INFO_BYTES:
-        raise ValueError(f"{info_path}: larger than the limit of {MAX_MODELS_INFO_BYTES} bytes")
+    doc = read_json(info_path, max_bytes=MAX_MODELS_INFO_BYTES)
     try:
-        infos = {int(k): v for k, v in json.loads(info_path.read_text()).items()}
-    except (json.JSONDecodeError, ValueError, AttributeError, RecursionError) as err:
+        infos = {int(k): v for k, v in doc.items()}
+    except (ValueError, AttributeError) as err:
         raise ValueError(f"{info_path}: not a BOP models_info.json: {str(err)[:300]}") from err
     wanted = sorted(infos) if ids is None else [int(i) for i in ids]
     reg = ObjectRegistry()
@@ -280,6 +291,8 @@ def _poisson_mesh(points: np.ndarray, poisson_depth: int) -> trimesh.Trimesh:
     # each point's normal comes from its own neighbourhood alone: the same on any thread count
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
     normals = np.asarray(pcd.normals)
+    if not np.all(np.isfinite(normals)) or len(normals) != len(points):
+        raise ValueError("normal estimation failed (points too sparse or repeated)")
     flip = np.einsum("ij,ij->i", normals, points - points.mean(0)) < 0
     normals[flip] *= -1
     pcd.normals = o3d.utility.Vector3dVector(normals)
@@ -305,8 +318,9 @@ def mesh_from_points(points: np.ndarray, poisson_depth: int = 7) -> trimesh.Trim
     modified in place (copy it first).
     """
     points = np.array(points, dtype=np.float64, order="C")  # a copy: Open3D takes writable arrays only
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20:
-        raise ValueError(f"need (N>=20, 3) points, got shape {points.shape}")
+    if points.ndim != 2 or points.shape[1] != 3 or not 20 <= len(points) <= MAX_MODEL_POINTS:
+        raise ValueError(f"need (N, 3) points, 20 <= N <= {MAX_MODEL_POINTS}, got shape {points.shape}")
+    check_model_points(points, "model points")
     key = (_points_key(points), int(poisson_depth))
     mesh = _POINT_MESHES.get(key)
     if mesh is None:
@@ -319,6 +333,25 @@ def mesh_from_points(points: np.ndarray, poisson_depth: int = 7) -> trimesh.Trim
     else:
         _POINT_MESHES.move_to_end(key)
     return mesh
+
+
+def _mesh_of_points_file(path: Path, scale: float, where: str) -> trimesh.Trimesh:
+    """The Poisson surface (:func:`mesh_from_points`) of a points.xyz (one point per line, x y z first), its size,
+    point count and values checked before it is meshed."""
+    size = path.stat().st_size
+    if size > MAX_POINTS_FILE_BYTES:
+        raise ValueError(f"{where}: {path} is {size} bytes, larger than the limit of {MAX_POINTS_FILE_BYTES} bytes")
+    try:
+        pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise ValueError(f"{where}: cannot read {path}: {str(err)[:300]}") from None
+    if pts.shape[1] < 3 or not 20 <= len(pts) <= MAX_MODEL_POINTS:
+        raise ValueError(f"{where}: {path} must hold 20 to {MAX_MODEL_POINTS} points of x y z, got shape {pts.shape}")
+    pts = check_model_points(pts[:, :3] * scale, f"{where}: {path}")
+    try:
+        return mesh_from_points(pts)
+    except ValueError as err:
+        raise ValueError(f"{where}: {path}: {err}") from None
 
 
 def load_ycbv_models(
@@ -355,12 +388,7 @@ def load_ycbv_models(
         if (folder / "textured.obj").is_file():
             mesh = _load_mesh(folder / "textured.obj", scale, where)
         elif (folder / "points.xyz").is_file():
-            try:
-                check_mesh_file(folder / "points.xyz")  # the file size limit (no header to check)
-                pts = np.loadtxt(folder / "points.xyz", dtype=np.float64, ndmin=2)[:, :3] * scale
-            except ValueError as err:
-                raise ValueError(f"{where}: cannot read points.xyz: {str(err)[:300]}") from err
-            mesh = mesh_from_points(pts)
+            mesh = _mesh_of_points_file(folder / "points.xyz", scale, where)
         else:
             raise ValueError(f"{where}: neither textured.obj nor points.xyz in {folder}")
         reg.add(make_object_model(obj_id, name, mesh, YCBV_SYMMETRY.get(obj_id, "none"), n_points=n_points))

@@ -18,6 +18,44 @@ from spore_core.objects.symmetry import SYMMETRY_CLASSES, symmetry_transforms
 N_SURFACE_POINTS = 4096  # as the reference code samples each model
 
 
+#: Largest coordinate of a model in its own frame, metres: the objects a refiner sees are well under a metre
+MAX_MODEL_COORDINATE_M = 10.0
+#: Smallest extent of a model (its bounding box's longest side), metres
+MIN_MODEL_EXTENT_M = 1e-3
+#: Smallest thickness of a model's points about their plane of best fit (RMS distance, metres): below it the
+#: points are taken as coplanar (or fewer than 4 distinct), which surface reconstruction cannot close
+MIN_MODEL_THICKNESS_M = 1e-6
+
+
+def check_model_points(points: np.ndarray, where: str) -> np.ndarray:
+    """(N, 3) float64 model points or mesh vertices (metres), checked in numpy before a mesh library sees them:
+    every value finite, within :data:`MAX_MODEL_COORDINATE_M`, spanning at least :data:`MIN_MODEL_EXTENT_M` and
+    not coplanar (:data:`MIN_MODEL_THICKNESS_M`).
+
+    Raises:
+        ValueError: ``where`` and the reason, in one line.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4:
+        raise ValueError(f"{where}: need at least 4 points of 3 coordinates, got shape {p.shape}")
+    bad = ~np.isfinite(p).all(axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise ValueError(f"{where}: point {k} has a non-finite coordinate {p[k].tolist()}")
+    far = np.abs(p).max(axis=1) >= MAX_MODEL_COORDINATE_M
+    if far.any():
+        k = int(np.argmax(far))
+        raise ValueError(f"{where}: point {k} {p[k].tolist()} lies beyond {MAX_MODEL_COORDINATE_M:g} m of the origin")
+    extent = float(np.max(p.max(axis=0) - p.min(axis=0)))
+    if extent < MIN_MODEL_EXTENT_M:
+        raise ValueError(f"{where}: the points span {extent:.3g} m, less than {MIN_MODEL_EXTENT_M:g} m")
+    centred = p - p.mean(axis=0)
+    thickness = float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / len(p))[0], 0.0)))
+    if thickness < MIN_MODEL_THICKNESS_M:
+        raise ValueError(f"{where}: the points are coplanar (or fewer than 4 distinct), no closed surface")
+    return p
+
+
 @dataclass(frozen=True, eq=False)
 class ObjectModel:
     """One rigid object.
