@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spore_core.bounded_io import read_json
 from spore_core.datasets.bop_io import read_bop_scene
 from spore_core.datasets.pose_files import Estimates
 from spore_core.distributed import RayTarget
@@ -98,7 +99,7 @@ def convert_bop(
     scenes = []
     for d in dirs:
         try:
-            cams = json.loads((d / "scene_camera.json").read_text())
+            cams = read_json(d / "scene_camera.json")
             im_ids = sorted(int(k) for k in cams)
         except (OSError, ValueError) as err:
             raise ConvertError(f"{d}/scene_camera.json: cannot read the image list ({err})") from err
