@@ -37,7 +37,8 @@ SCALE_RANGE = (1e-9, 1e9)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOURS = {0: "grey", 2: "RGB", 3: "palette", 4: "grey + alpha", 6: "RGBA"}
 _NUMERIC_MAT_CLASSES = {"double", "single", "logical"} | {f"{s}int{b}" for s in ("", "u") for b in (8, 16, 32, 64)}
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
 
 
 def read_limited(path: str | Path, limit: int, what: str, error: type[Exception]) -> bytes:
@@ -57,8 +58,8 @@ def read_limited(path: str | Path, limit: int, what: str, error: type[Exception]
 
 def _json_depth(raw: bytes) -> int:
     """Deepest nesting of ``[`` / ``{`` in JSON text (string contents left out), found without parsing."""
-    codes = np.frombuffer(_JSON_STRING.sub(b'""', raw), dtype=np.uint8)
-    step = np.isin(codes, (ord("["), ord("{"))).astype(np.int32) - np.isin(codes, (ord("]"), ord("}")))
+    brackets = np.frombuffer(_JSON_STRING.sub(b'""', raw).translate(None, _NOT_BRACKETS), dtype=np.uint8)
+    step = 1 - 2 * ((brackets == ord("]")) | (brackets == ord("}"))).astype(np.int32)
     return int(np.cumsum(step).max(initial=0))
 
 

@@ -317,9 +317,10 @@ def _weights(tmp_path: Path):
 
 
 def test_weights_sidecar_sizes_are_bounded_before_allocation(tmp_path):
-    from spore_core.agent.policy import MAX_POLICY_PARAMETERS, load_policy
+    from spore_core.agent.policy import MAX_POLICY_PARAMETERS, load_policy, parameter_count
 
-    _, path = _weights(tmp_path)
+    policy, path = _weights(tmp_path)
+    assert parameter_count(policy.config) == sum(p.numel() for p in policy.parameters())
     side = Path(str(path) + ".json")
     meta = json.loads(side.read_text())
     for value, reason in (

@@ -27,7 +27,7 @@ MAX_LAYER_WIDTH = 4096
 MAX_CLOUD_POINTS = 1 << 20
 #: Most layers of a part of the network a sidecar may give
 MAX_LAYERS = 16
-#: Most parameters a sidecar's network may have (the shipped one: about 0.3 M; 32 M are 128 MB of float32)
+#: Most parameters a sidecar's network may have (the shipped one: 0.44 M; 32 M are 128 MB of float32)
 MAX_POLICY_PARAMETERS = 32_000_000
 #: Largest weights file read (bytes): the parameter limit in float32, with room for the header
 MAX_WEIGHTS_BYTES = 4 * MAX_POLICY_PARAMETERS + (1 << 20)
