@@ -1,7 +1,7 @@
 """Step 1 of a frame's path: the four synchronised input messages -> a checked :class:`spore_core.frame.Frame`.
 
 Every check of the input contract is here, and each failure is one :class:`spore_core.refiner_api.FrameError`
-with a stable :class:`spore_core.refiner_api.RejectReason` (missing_*, bad_stamp, stamp_out_of_order,
+with a stable :class:`spore_core.refiner_api.RejectReason` (missing_*, bad_stamp, bad_frame_id, stamp_out_of_order,
 frame_mismatch, the image / camera-info / pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info`
 and :mod:`msg_bridge.poses`, size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object
 registry does not know are not a rejection: the refinement passes those objects through, flagged. Mask values in
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from msg_bridge.camera_info import CameraInfoError, camera_info_to_K, validate_intrinsics
-from msg_bridge.headers import stamp_to_ns
+from msg_bridge.headers import MAX_FRAME_ID_CHARS, stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.poses import PoseError, pose_array_to_matrices
 from spore_core.frame import Frame, label_ids
@@ -67,6 +67,10 @@ _MISSING = (
     (RejectReason.MISSING_MASK, "mask image"),
     (RejectReason.MISSING_POSES, "initial_poses"),
 )
+
+
+#: the inputs as messages name them, in the order depth, camera_info, mask, initial_poses
+_INPUT_NAMES = ("depth", "camera_info", "mask", "initial_poses")
 
 
 def _require(*msgs: Any, first: int = 0) -> None:
@@ -133,6 +137,19 @@ def _check_object_limit(ids: np.ndarray, max_objects: int) -> None:
         )
 
 
+def _check_frame_id_lengths(*named: tuple[Any, str]) -> None:
+    """``bad_frame_id`` for the first message of ``named`` ((message or None, what) pairs) whose header frame_id is
+    longer than :data:`msg_bridge.headers.MAX_FRAME_ID_CHARS`: the outputs copy it."""
+    for msg, what in named:
+        frame_id = "" if msg is None else str(msg.header.frame_id)
+        if len(frame_id) > MAX_FRAME_ID_CHARS:
+            raise FrameError(
+                RejectReason.BAD_FRAME_ID,
+                f"{what} frame_id {bounded(frame_id, MAX_FRAME_ID_CHARS)!r} is {len(frame_id)} characters long, more "
+                f"than {MAX_FRAME_ID_CHARS}",
+            )
+
+
 def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
     """The messages of ``others`` ((message, what) pairs: camera_info, initial_poses) must be in the depth image's
     frame ``depth_frame`` (an empty frame_id is accepted): poses in another frame would be refined as camera-frame
@@ -142,7 +159,8 @@ def _check_frame_ids(depth_frame: str, *others: tuple[Any, str]) -> None:
         if other and depth_frame and other != depth_frame:
             raise FrameError(
                 RejectReason.FRAME_MISMATCH,
-                f"{what} frame_id {bounded(other, 64)!r} differs from the depth image's {bounded(depth_frame, 64)!r}",
+                f"{what} frame_id {bounded(other, MAX_FRAME_ID_CHARS)!r} differs from the depth image's "
+                f"{bounded(depth_frame, MAX_FRAME_ID_CHARS)!r}",
             )
 
 
@@ -196,6 +214,7 @@ def frame_from_messages(
     ids = None
     try:
         checked_stamp_ns(poses_msg.header, "initial_poses")
+        _check_frame_id_lengths(*zip((depth_msg, info_msg, mask_msg, poses_msg), _INPUT_NAMES))
         _check_frame_ids(str(depth_msg.header.frame_id), (info_msg, "camera_info"), (poses_msg, "initial_poses"))
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
@@ -238,14 +257,15 @@ def observation_from_messages(
         A :class:`Frame` with no objects (``object_ids`` (0,), ``init_poses`` (0, 4, 4)): the tracker
         (:meth:`spore_core.tracking.tracker.Tracker.compose`) adds its tracks.
     Raises:
-        FrameError: missing_depth, missing_camera_info, bad_stamp, stamp_out_of_order, frame_mismatch, the image
-        and camera-info codes, size_mismatch, too_many_objects.
+        FrameError: missing_depth, missing_camera_info, bad_stamp, bad_frame_id, stamp_out_of_order, frame_mismatch,
+        the image and camera-info codes, size_mismatch, too_many_objects.
     """
     _require(depth_msg, info_msg)
     stamp_ns = checked_stamp_ns(depth_msg.header, "depth")
     try:
         if mask_msg is not None:
             checked_stamp_ns(mask_msg.header, "mask")
+        _check_frame_id_lengths(*zip((depth_msg, info_msg, mask_msg), _INPUT_NAMES))
         _check_frame_ids(str(depth_msg.header.frame_id), (info_msg, "camera_info"))
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
@@ -274,13 +294,14 @@ def detection_from_messages(
     Returns:
         (stamp_ns of initial_poses, labels (H, W), ids (M,) ascending, poses (M, 4, 4) T_cam_obj).
     Raises:
-        FrameError: missing_mask, missing_poses, bad_stamp, frame_mismatch, the image codes, no_objects,
+        FrameError: missing_mask, missing_poses, bad_stamp, bad_frame_id, frame_mismatch, the image codes, no_objects,
         too_many_objects, pose_count_mismatch and the pose codes.
     """
     _require(mask_msg, poses_msg, first=2)
     stamp_ns = checked_stamp_ns(poses_msg.header, "initial_poses")
     checked_stamp_ns(mask_msg.header, "mask")
     try:
+        _check_frame_id_lengths((mask_msg, "mask"), (poses_msg, "initial_poses"))
         _check_frame_ids(frame_id, (poses_msg, "initial_poses"))
         labels = image_to_labels(mask_msg, max_pixels)
         ids = mask_ids(labels)

@@ -1,4 +1,4 @@
-"""``std_msgs/Header`` and ``builtin_interfaces/Time`` <-> integer nanoseconds."""
+"""``std_msgs/Header`` and ``builtin_interfaces/Time`` <-> integer nanoseconds; the bound on frame ids."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ from msg_bridge.types import MsgTypes
 
 _NS = 1_000_000_000
 _INT32_MAX = 2**31 - 1
+#: longest header frame_id accepted from an input (:mod:`msg_bridge.frame` rejects a longer one ``bad_frame_id``):
+#: the outputs copy it, and TF frame names are short
+MAX_FRAME_ID_CHARS = 64
 
 
 def stamp_to_ns(stamp: Any) -> int:
@@ -28,8 +31,12 @@ def ns_to_stamp(types: MsgTypes, stamp_ns: int) -> Any:
 
 
 def make_header(types: MsgTypes, stamp_ns: int, frame_id: str) -> Any:
-    """A ``std_msgs/Header`` with the given stamp (ns) and frame id."""
-    return types.new("std_msgs/msg/Header", stamp=ns_to_stamp(types, stamp_ns), frame_id=str(frame_id))
+    """A ``std_msgs/Header`` with the given stamp (ns) and frame id; a frame id longer than
+    :data:`MAX_FRAME_ID_CHARS` becomes "" (only a rejected frame's diagnostics can still carry one, and a cut one
+    would name another frame)."""
+    frame_id = str(frame_id)
+    frame_id = frame_id if len(frame_id) <= MAX_FRAME_ID_CHARS else ""
+    return types.new("std_msgs/msg/Header", stamp=ns_to_stamp(types, stamp_ns), frame_id=frame_id)
 
 
 def copy_header(types: MsgTypes, header: Any) -> Any:

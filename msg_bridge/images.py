@@ -17,6 +17,7 @@ import numpy as np
 from msg_bridge.types import MsgTypes, uint8_buffer
 from spore_core.frame import valid_depth
 from spore_core.refiner_api import RejectReason
+from spore_core.text import bounded
 
 #: default upper bound on width * height; a corrupt header must not make us allocate gigabytes
 MAX_PIXELS = 4096 * 4096
@@ -45,15 +46,14 @@ class ImageError(ValueError):
         self.code = code
 
 
-def _decode(msg: Any, encodings: dict[str, np.dtype], what: str, max_pixels: int) -> np.ndarray:
-    """Decode one-channel ``msg`` into an (H, W) array of ``encodings[msg.encoding]`` in native byte order."""
-    encoding = str(msg.encoding)
-    if encoding not in encodings:
-        raise ImageError(
-            RejectReason.BAD_ENCODING,
-            f"{what} image encoding {encoding!r} is not supported; expected one of {sorted(encodings)}",
-        )
-    dtype = encodings[encoding]
+def check_image_header(msg: Any, what: str, max_pixels: int, itemsize: int | None = None) -> None:
+    """What an image's header says before its data is touched: raise :class:`ImageError` ``empty_image`` (zero
+    width or height), ``too_many_pixels`` (``width x height`` over ``max_pixels``) or ``bad_data_length`` (``step``
+    under ``width x itemsize`` when the pixel size is known, or the data not ``step x height`` bytes).
+
+    The node runs it in its subscription callback (an oversized image is dropped before it is stored or sent to the
+    worker); the decoders below run it again, with the encoding's pixel size.
+    """
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     if h <= 0 or w <= 0:
         raise ImageError(RejectReason.EMPTY_IMAGE, f"{what} image has zero size ({w} x {h})")
@@ -61,18 +61,31 @@ def _decode(msg: Any, encodings: dict[str, np.dtype], what: str, max_pixels: int
         raise ImageError(
             RejectReason.TOO_MANY_PIXELS, f"{what} image {w} x {h} = {h * w} pixels exceeds the limit {max_pixels}"
         )
-    row_bytes = w * dtype.itemsize
-    if step < row_bytes:
-        raise ImageError(
-            RejectReason.BAD_DATA_LENGTH, f"{what} image step {step} < width {w} x {dtype.itemsize} bytes ({encoding})"
-        )
-    buf = uint8_buffer(msg.data)
-    if buf.size != step * h:
+    if itemsize is not None and step < w * itemsize:
         raise ImageError(
             RejectReason.BAD_DATA_LENGTH,
-            f"{what} image data has {buf.size} bytes but step {step} x height {h} = {step * h}",
+            f"{what} image step {step} < width {w} x {itemsize} bytes ({bounded(msg.encoding, 32)})",
         )
-    rows = buf.reshape(h, step)[:, :row_bytes]
+    size = uint8_buffer(msg.data).size
+    if size != step * h:
+        raise ImageError(
+            RejectReason.BAD_DATA_LENGTH,
+            f"{what} image data has {size} bytes but step {step} x height {h} = {step * h}",
+        )
+
+
+def _decode(msg: Any, encodings: dict[str, np.dtype], what: str, max_pixels: int) -> np.ndarray:
+    """Decode one-channel ``msg`` into an (H, W) array of ``encodings[msg.encoding]`` in native byte order."""
+    encoding = str(msg.encoding)
+    if encoding not in encodings:
+        raise ImageError(
+            RejectReason.BAD_ENCODING,
+            f"{what} image encoding {bounded(encoding, 32)!r} is not supported; expected one of {sorted(encodings)}",
+        )
+    dtype = encodings[encoding]
+    check_image_header(msg, what, max_pixels, dtype.itemsize)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    rows = uint8_buffer(msg.data).reshape(h, step)[:, : w * dtype.itemsize]
     wire = dtype.newbyteorder(">" if bool(msg.is_bigendian) else "<") if dtype.itemsize > 1 else dtype
     return np.ascontiguousarray(rows).view(wire).reshape(h, w).astype(dtype, copy=False)
 

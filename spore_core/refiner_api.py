@@ -71,6 +71,10 @@ class RejectReason(enum.StrEnum):
     MISSING_MASK = "missing_mask", "no mask image message for this frame"
     MISSING_POSES = "missing_poses", "no initial_poses message for this frame"
     BAD_STAMP = "bad_stamp", "a header stamp that is unusable: nanosec outside [0, 1e9), negative or past 2^31 s"
+    BAD_FRAME_ID = (
+        "bad_frame_id",
+        "a header frame_id longer than 64 characters (the outputs copy it; a cut one would name another frame)",
+    )
     BAD_ENCODING = "bad_encoding", "unsupported image encoding"
     BAD_DATA_LENGTH = "bad_data_length", "image data length is not step x height, or step is too small"
     EMPTY_IMAGE = "empty_image", "an image of zero width or height"

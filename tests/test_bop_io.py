@@ -4,6 +4,7 @@ duplicates and low scores), and the `spore generate` command."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -160,8 +161,9 @@ def test_six_decimal_csv_and_imprecise_scene_gt_are_projected(tmp_path: Path, bo
     cells[4] = " ".join(["1.1", "0", "0", "0", "1", "0", "0", "0", "1"])
     lines[2] = ",".join(cells)
     path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(BopFormatError, match=rf"res.csv:3: scene 2 image \d+ object {cells[2]}: not a rotation"):
-        read_bop_results_csv(path)
+    est = read_bop_results_csv(path)[(2, int(cells[1]))]  # dropped and counted, naming the line and the object
+    assert int(cells[2]) not in est.poses and est.rejected == 1
+    assert re.search(rf"res.csv:3: scene 2 image \d+ object {cells[2]}: not a rotation", est.first_rejected)
     assert MAX_ROTATION_DEVIATION == 1e-3
 
 

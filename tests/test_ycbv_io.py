@@ -6,6 +6,7 @@ tests/test_real_layout.py use it too)."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -211,8 +212,9 @@ def test_posecnn_float32_quaternions_and_bad_ones(tmp_path: Path) -> None:
     bad = m["poses"].copy()
     bad[1, :4] *= 1.01  # a quaternion of norm 1.01 is not a rotation written imprecisely
     scipy.io.savemat(str(tmp_path / "b.mat"), {"rois": m["rois"], "poses": bad})
-    with pytest.raises(YcbvFormatError, match=r"b.mat: roi 1 \(class 5\) quaternion: not a rotation"):
-        read_posecnn_result(tmp_path / "b.mat")
+    dropped = read_posecnn_result(tmp_path / "b.mat")  # dropped and counted, naming the roi
+    assert sorted(dropped.poses) == [1, 9] and dropped.rejected == 1
+    assert re.search(r"b.mat: roi 1 \(class 5\): not a rotation", dropped.first_rejected)
 
 
 def _write_meta(path: Path, **entries: object) -> None:

@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from spore_core.datasets.pose_files import Estimates, pose_from_file
+from spore_core.datasets.pose_files import Estimates, pose_from_file, results_csv_rows, warn_rejected
 from spore_core.frame import Frame
 
 
@@ -311,25 +311,27 @@ def read_bop_results_csv(path: str | os.PathLike, min_score: float | None = None
     """Read a BOP results CSV -> {(scene_id, im_id): the image's estimates (obj_id -> (4, 4) pose in metres)}.
 
     Per object and image the highest-scoring row at or above ``min_score`` is kept (see
-    :class:`~spore_core.datasets.pose_files.Estimates`); every R is projected onto SO(3), and one further than
-    :data:`~spore_core.datasets.pose_files.MAX_ROTATION_DEVIATION` from it raises, naming the line and object.
+    :class:`~spore_core.datasets.pose_files.Estimates`); every R is projected onto SO(3). A row with a non-finite
+    score or pose, an R that is no rotation or a translation beyond ``MAX_TRANSLATION_M`` is dropped, counted in
+    its image's ``rejected`` and warned about once per file; a malformed row, an overlong line or file raise
+    (:func:`~spore_core.datasets.pose_files.results_csv_rows`), naming the line.
     """
     out: dict[tuple[int, int], Estimates] = {}
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        need = {"scene_id", "im_id", "obj_id", "score", "R", "t"}
-        if reader.fieldnames is None or not need <= set(reader.fieldnames):
-            raise BopFormatError(f"{path}: header must contain {sorted(need)}, got {reader.fieldnames}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                key = (int(row["scene_id"]), int(row["im_id"]))
-                obj_id = int(row["obj_id"])
-                score = float(row["score"])
-                R = [float(x) for x in row["R"].split()]
-                t = [float(x) for x in row["t"].split()]
-            except (AttributeError, TypeError, ValueError) as err:
-                raise BopFormatError(f"{path}:{line}: malformed row") from err
-            where = f"{path}:{line}: scene {key[0]} image {key[1]} object {obj_id}"
-            T, dev = _pose_from(R, t, where)
-            out.setdefault(key, Estimates(source=str(path), min_score=min_score)).offer(obj_id, score, T, dev)
+    rejected, first = 0, ""
+    for line, row in results_csv_rows(path, ("scene_id", "im_id", "obj_id", "score", "R", "t"), BopFormatError):
+        try:
+            key = (int(row["scene_id"]), int(row["im_id"]))
+            obj_id = int(row["obj_id"])
+            score = float(row["score"])
+            R = np.array([float(x) for x in row["R"].split()])
+            t = np.array([float(x) for x in row["t"].split()])
+        except (AttributeError, TypeError, ValueError) as err:
+            raise BopFormatError(f"{path}:{line}: malformed row") from err
+        where = f"{path}:{line}: scene {key[0]} image {key[1]} object {obj_id}"
+        if R.size != 9 or t.size != 3:
+            raise BopFormatError(f"{where}: R needs 9 and t 3 values, got {R.size} and {t.size}")
+        est = out.setdefault(key, Estimates(source=str(path), min_score=min_score))
+        problem = est.offer_read(obj_id, score, R.reshape(3, 3), t / 1000.0, where)
+        rejected, first = rejected + (problem is not None), first or problem or ""
+    warn_rejected(str(path), rejected, first)
     return out

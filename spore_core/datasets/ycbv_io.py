@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 import scipy.io
 
-from spore_core.datasets.pose_files import Estimates, check_deviation, pose_from_file, rotations_from_file
+from spore_core.datasets.pose_files import Estimates, rotations_from_file, warn_rejected
 from spore_core.frame import Frame
 from spore_core.geometry import matrix_to_quaternion, quaternion_to_matrix
 
@@ -260,17 +260,15 @@ def read_posecnn_result(path: str | os.PathLike, min_score: float | None = None)
     if min_score is not None and rois.shape[1] < 7:
         raise YcbvFormatError(f"{path}: rois {rois.shape} have no score column (6), so no minimum score applies")
     for k, (roi, p) in enumerate(zip(rois, poses)):
-        cls = int(round(roi[1]))
-        where = f"{path}: roi {k} (class {cls})"
-        q = np.asarray(p[:4])
-        if not np.all(np.isfinite(p)) or np.linalg.norm(q) < 1e-9:
-            raise YcbvFormatError(f"{where}: degenerate pose {p.tolist()}")
-        dev = check_deviation(abs(float(np.linalg.norm(q)) - 1.0), f"{where} quaternion", YcbvFormatError)
-        # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w
-        T, dev_R = pose_from_file(
-            quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]])), p[4:], where, YcbvFormatError
-        )
-        est.offer(cls, float(roi[6]) if rois.shape[1] > 6 else 0.0, T, max(dev, dev_R))
+        cls = int(round(roi[1])) if np.isfinite(roi[1]) else -1
+        q, norm = np.asarray(p[:4]), float(np.linalg.norm(p[:4]))
+        # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w. A zero or non-finite
+        # quaternion is no rotation: the row is dropped (Estimates.offer_read), as one too far from unit norm
+        usable = np.isfinite(norm) and norm >= 1e-9
+        R = quaternion_to_matrix(np.array([q[1], q[2], q[3], q[0]])) if usable else np.full((3, 3), np.nan)
+        score = float(roi[6]) if rois.shape[1] > 6 else 0.0
+        est.offer_read(cls, score, R, p[4:], f"{path}: roi {k} (class {cls})", abs(norm - 1.0) if usable else 0.0)
+    warn_rejected(str(path), est.rejected, est.first_rejected)
     return est
 
 

@@ -4,8 +4,9 @@ Every frame in (a ``depth`` message, :meth:`NodeCounters.received`) ends as refi
 or rejected with a :class:`spore_core.refiner_api.RejectReason` (:meth:`NodeCounters.rejected`), so that
 ``frames_in == frames_refined + frames_rejected`` once the node is idle. :meth:`NodeCounters.summary` turns the
 counters into the node status of ``/diagnostics`` (level, message, key -> value; the keys are
-:data:`NODE_VALUES`); :func:`depth_rejection` names the reason of a depth image that left the synchroniser without
-a set, :func:`merge_node_values` adds the node's values to a per-frame DiagnosticArray built by the pipeline.
+:data:`NODE_VALUES`); :func:`arrival_problem` says why a message is dropped on arrival (stale, or an image its
+header already rejects), :func:`depth_rejection` names the reason of a depth image that left the synchroniser
+without a set, :func:`merge_node_values` adds the node's values to a per-frame DiagnosticArray built by the pipeline.
 """
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, is_lifetime_value
+from msg_bridge.contract import CAMERA_INFO, DEPTH, INITIAL_POSES, INPUTS, MASKS, is_lifetime_value
 from msg_bridge.diagnostics import ERROR, OK, WARN, node_status
+from msg_bridge.headers import stamp_to_ns
+from msg_bridge.images import ImageError, check_image_header
 from spore_core.refiner_api import RejectReason
 from spore_core.text import MAX_TEXT_CHARS, bounded
 
@@ -245,6 +248,32 @@ class NodeCounters:
         for key, n in sorted(self.lost_inputs.items()):
             values[f"lost.{key}"] = n
         return values
+
+
+#: image inputs whose header is checked on arrival (:func:`arrival_problem`), with the name messages give them
+_IMAGE_INPUTS = {DEPTH: "depth", MASKS: "mask"}
+
+
+def arrival_problem(
+    index: int, msg: Any, age_s: float, max_input_age_s: float, max_pixels: int, inputs: Sequence[str] = tuple(INPUTS)
+) -> tuple[RejectReason, str] | None:
+    """Why a message of input ``index`` is dropped on arrival, before it is stored or sent to the worker, or None.
+
+    ``stale``: older than ``max_input_age_s`` (s, 0 = no limit; ``age_s`` = node clock minus its stamp). An image
+    whose header alone rejects it (:func:`msg_bridge.images.check_image_header`: ``too_many_pixels`` over
+    ``max_pixels``, ``empty_image``, ``bad_data_length``), the check the bridge makes again when decoding, so
+    that an oversized image is never copied to the worker."""
+    if 0 < max_input_age_s < age_s:  # refining it would only add latency
+        return RejectReason.STALE, (
+            f"{inputs[index]} stamp {stamp_to_ns(msg.header.stamp)} ns is {age_s:.3g} s old on arrival "
+            f"(sync.max_input_age_s {max_input_age_s} s; a bag replayed without use_sim_time?)"
+        )
+    if index in _IMAGE_INPUTS:
+        try:
+            check_image_header(msg, _IMAGE_INPUTS[index], max_pixels)
+        except ImageError as err:
+            return err.code, str(err)
+    return None
 
 
 def depth_rejection(

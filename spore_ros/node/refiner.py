@@ -21,7 +21,8 @@ reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined +
 (``tracking.enabled``: a depth frame nothing matched is refined alone ``tracking.sync_wait_s`` after it arrived).
 ``received.<input>`` counts every message each subscription delivered (a publisher's count minus it was lost).
 Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
-(``rejected.stale``); ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
+(``rejected.stale``), and an image whose header already rejects it (``too_many_pixels``) before it is stored or
+copied to the worker; ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
 
 Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_ros.node.refiner``; the share
 directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
@@ -53,7 +54,7 @@ from msg_bridge.contract import (
 from spore_core.refiner_api import RejectReason
 from spore_ros import params as node_params
 from spore_ros.node.approx_sync import stamp_to_ns
-from spore_ros.node.counters import NodeCounters, bounded, depth_rejection
+from spore_ros.node.counters import NodeCounters, arrival_problem, bounded, depth_rejection
 from spore_ros.node.keep_latest import KeepLatestWorker
 from spore_ros.node.late_detections import LateDetections
 from spore_ros.node.qos import InputWatchdog, QosIncidents
@@ -129,16 +130,14 @@ class RefinerNode(Node):
         self.counters.received(index)
         stamp = stamp_to_ns(msg.header.stamp)
         age_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        if 0 < self.params.max_input_age_s < age_s:  # dropped on arrival: refining it would only add latency
-            text = (
-                f"{name} stamp {stamp} ns is {age_s:.3g} s old on arrival (sync.max_input_age_s "
-                f"{self.params.max_input_age_s} s; a bag replayed without use_sim_time?)"
-            )
+        p = self.params  # stale, or an image its header rejects (too_many_pixels): dropped before it is stored
+        problem = arrival_problem(index, msg, age_s, p.max_input_age_s, p.max_pixels, self.counters.inputs)
+        if problem is not None:
             if index == DEPTH:
-                self._reject(RejectReason.STALE, text, stamp)
+                self._reject(*problem, stamp)
             else:
-                self.counters.lost(index, "stale", ())
-                self.get_logger().warning(text, throttle_duration_sec=1.0)
+                self.counters.lost(index, str(problem[0]), ())
+                self.get_logger().warning(bounded(problem[1]), throttle_duration_sec=1.0)
             return
         self._sync.add(index, stamp, msg)
 

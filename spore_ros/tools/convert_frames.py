@@ -1,5 +1,6 @@
 """The frame preparation shared by every dataset conversion (:mod:`spore_ros.tools.convert`): a frame loaded, its
-object ids checked against the registry and the label image, objects without a label pixel dropped, its initial
+intrinsics checked as the node checks them (:func:`check_intrinsics`), its object ids checked against the registry
+and the label image, objects without a label pixel dropped, its initial
 poses set and its stamp taken from its place in the scene (:func:`prepare_frame`); the depth encoding that keeps
 the dataset's depth exact (:func:`choose_depth_encoding`), and the read-back check of a written bag
 (:func:`verify_bag`).
@@ -13,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from msg_bridge.camera_info import CameraInfoError, validate_intrinsics
 from spore_core.frame import (
     CLUTTER_LABEL_BASE,
     CLUTTER_LABEL_MAX,
@@ -62,6 +64,15 @@ def drop_objects(frame: Frame, ids: Sequence[int], as_clutter: bool) -> int:
         gone = np.isin(frame.labels, np.asarray(ids, dtype=np.int64))
         frame.labels = np.where(gone, 0, frame.labels).astype(np.asarray(frame.labels).dtype)
     return _keep_objects(frame, ~np.isin(frame.object_ids, np.asarray(ids, dtype=np.int64)))
+
+
+def check_intrinsics(frame: Frame, where: str) -> None:
+    """The frame's K checked as the node checks camera_info (:func:`msg_bridge.camera_info.validate_intrinsics`,
+    for an image of the depth's size): a K the node would reject ``bad_intrinsics`` stops the frame here."""
+    try:
+        validate_intrinsics(frame.K, np.shape(frame.depth)[:2])
+    except CameraInfoError as err:
+        raise ConvertError(f"{where}: {err.code}: {err}") from err
 
 
 def _check_ids(frame: Frame, known: Mapping[int, Any] | None, where: str) -> None:
@@ -145,14 +156,16 @@ def prepare_frame(
     index: int,
     rep: SceneReport,
 ) -> Frame:
-    """Load one frame, check its ids, drop unseen objects, set its initial poses; counted in ``rep`` once the
-    frame is good (a bad one raises and leaves ``rep`` as it was)."""
+    """Load one frame, check its intrinsics and ids, drop unseen objects, set its initial poses; counted in ``rep``
+    once the frame is good (a bad one raises and leaves ``rep`` as it was)."""
     f = load()
+    check_intrinsics(f, where)
     _check_ids(f, known, where)
     dropped = _keep_visible(f)
     deviation, without_init = init_for(f, scene, index)
     rep.dropped_objects += dropped
     rep.objects_without_init += without_init
+    rep.rejected_estimates += int(f.meta.pop("rejected_estimates", 0))
     rep.rotation_deviation = max(rep.rotation_deviation, float(f.meta.get("rotation_deviation", 0.0)), deviation)
     # stamps from the frame's place in the scene: parts of a scene replay in order, and a skipped frame leaves
     # a gap instead of shifting the rest

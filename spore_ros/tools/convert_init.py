@@ -78,6 +78,7 @@ def init_function(
             frame.init_poses = perturbed_init(frame, _models_of(frame, registry, where), init.seed, scene, index)
             return 0.0, 0
         est = lookup(frame, scene, index) or Estimates(source=init.path)
+        frame.meta["rejected_estimates"] = est.rejected  # counted in the scene's report by prepare_frame
         missing = [int(i) for i in frame.object_ids if int(i) not in est.poses]
         if missing and missing_init == "error":
             low = f"; {est.below_min_score} instance(s) below the minimum score ignored" if est.below_min_score else ""

@@ -22,6 +22,8 @@ class SceneReport:
         frames: frames written; skipped: the error message of each frame left out (``skip_bad``).
         dropped_objects: annotated objects without a label pixel, dropped from their frames.
         objects_without_init: objects the results file has no pose for (kept as clutter or dropped).
+        rejected_estimates: results rows of the scene's images dropped at reading (a non-finite score or pose, no
+            rotation, a translation too far: :meth:`spore_core.datasets.pose_files.Estimates.offer_read`).
         rotation_deviation: largest deviation of the rotations read (ground truth and inits) from SO(3).
         resumed: True when the manifest already had the scene complete (nothing rewritten).
     """
@@ -33,6 +35,7 @@ class SceneReport:
     skipped: list[str] = field(default_factory=list)
     dropped_objects: int = 0
     objects_without_init: int = 0
+    rejected_estimates: int = 0
     rotation_deviation: float = 0.0
     resumed: bool = False
 
@@ -61,6 +64,10 @@ class ConvertReport:
     @property
     def objects_without_init(self) -> int:
         return sum(s.objects_without_init for s in self.scenes)
+
+    @property
+    def rejected_estimates(self) -> int:
+        return sum(s.rejected_estimates for s in self.scenes)
 
     @property
     def rotation_deviation(self) -> float:

@@ -142,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         extra += f", {s.dropped_objects} unseen objects dropped" if s.dropped_objects else ""
         kept = "kept as clutter" if args.missing_init == "keep" else "dropped"
         extra += f", {s.objects_without_init} objects without initial pose {kept}" if s.objects_without_init else ""
+        extra += f", {s.rejected_estimates} results rows dropped at reading" if s.rejected_estimates else ""
         print(f"  {s.name}: {s.frames} frames{extra} ({state}) {s.bag}")
         for msg in s.skipped[:5]:
             print(f"    skipped: {msg}")
