@@ -114,21 +114,24 @@ def test_results_csv_is_streamed_with_row_and_line_limits(tmp_path: Path) -> Non
 @pytest.mark.slow
 def test_an_endless_line_is_refused_in_bounded_memory(tmp_path: Path) -> None:
     """A 64 MB results "line" without a newline: refused after its first 4096 characters (a child process's peak
-    memory grows by less than 16 MB; the whole line as a string alone would be 64 MB)."""
+    memory grows by less than 16 MB; the whole line as a string alone would be 64 MB). The peak is the child's
+    own ``VmHWM``: ``getrusage``'s ``ru_maxrss`` starts at the parent's size after a fork."""
     path = tmp_path / "endless.csv"
     with open(path, "w") as fh:
         fh.write(HEADER + "\n")
         for _ in range(64):
             fh.write("7" * (1 << 20))
     code = (
-        "import resource, sys\n"
+        "import re, sys\n"
         "from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv\n"
-        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "def peak_kb():\n"
+        "    return int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1))\n"
+        "before = peak_kb()\n"
         "try:\n"
         "    read_bop_results_csv(sys.argv[1])\n"
         "except BopFormatError as err:\n"
         "    print(err)\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)\n"
+        "print(peak_kb() - before)\n"
     )
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, timeout=120)
