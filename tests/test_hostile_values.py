@@ -30,6 +30,8 @@ from msg_bridge.images import ImageError, image_to_depth
 from msg_bridge.types import rosbags_types
 from spore_core.datasets.bop_io import BopFormatError, read_bop_results_csv, write_bop_results_csv, write_bop_scene
 from spore_core.datasets.pose_files import MAX_RESULTS_LINE_CHARS, MAX_TRANSLATION_M, results_csv_rows
+from spore_core.datasets.ycbv_io import read_posecnn_result
+from spore_core.geometry import make_pose
 from spore_core.refiner_api import FrameError, InitRefiner, RejectReason
 from spore_ros.node.counters import NodeCounters, arrival_problem
 from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs
@@ -79,6 +81,30 @@ def test_bad_results_rows_are_dropped_counted_and_warned_once(tmp_path: Path, ca
     _one_line(warning)
     assert warning.startswith(f"{path}: 5 results row(s) dropped") and f"{path}:3:" in warning
     assert _digest(path) == before
+
+
+def test_bad_posecnn_rois_are_dropped_and_counted(tmp_path: Path, caplog) -> None:
+    import scipy.io
+
+    rois = np.zeros((6, 7))
+    rois[:, 1] = [4, 4, 5, 6, 7, 8]
+    rois[:, 6] = [0.9, np.nan, np.inf, 0.5, 0.5, 0.5]
+    poses = np.tile([1.0, 0, 0, 0, 0, 0, 0.5], (6, 1))  # w x y z, t metres
+    poses[1, 4:] = [0, 0, 5]  # the NaN-score roi after the good one, 5 m away
+    poses[3, 4:] = [0, 0, 1e300]
+    poses[4, :4] = 0.0  # a zero quaternion
+    poses[5, :4] = [1.0, 0, 0, np.nan]
+    path = tmp_path / "000001.mat"
+    scipy.io.savemat(str(path), {"rois": rois, "poses": poses})
+    before = _digest(path)
+    with caplog.at_level(logging.WARNING, logger="spore_core.datasets"):
+        est = read_posecnn_result(path)
+    assert sorted(est.poses) == [4] and est.scores == {4: 0.9} and est.rejected == 5
+    np.testing.assert_allclose(est.poses[4], make_pose(np.eye(3), np.array([0, 0, 0.5])))
+    assert est.first_rejected == f"{path}: roi 1 (class 4): non-finite score nan"
+    (warning,) = [r.getMessage() for r in caplog.records if r.name == "spore_core.datasets"]
+    _one_line(warning)
+    assert warning.startswith(f"{path}: 5 results row(s) dropped") and _digest(path) == before
 
 
 def test_results_csv_is_streamed_with_row_and_line_limits(tmp_path: Path) -> None:

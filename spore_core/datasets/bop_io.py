@@ -332,6 +332,7 @@ def read_bop_results_csv(path: str | os.PathLike, min_score: float | None = None
             raise BopFormatError(f"{where}: R needs 9 and t 3 values, got {R.size} and {t.size}")
         est = out.setdefault(key, Estimates(source=str(path), min_score=min_score))
         problem = est.offer_read(obj_id, score, R.reshape(3, 3), t / 1000.0, where)
-        rejected, first = rejected + (problem is not None), first or problem or ""
+        if problem is not None:
+            rejected, first = rejected + 1, first or problem
     warn_rejected(str(path), rejected, first)
     return out

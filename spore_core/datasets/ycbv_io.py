@@ -260,7 +260,9 @@ def read_posecnn_result(path: str | os.PathLike, min_score: float | None = None)
     if min_score is not None and rois.shape[1] < 7:
         raise YcbvFormatError(f"{path}: rois {rois.shape} have no score column (6), so no minimum score applies")
     for k, (roi, p) in enumerate(zip(rois, poses)):
-        cls = int(round(roi[1])) if np.isfinite(roi[1]) else -1
+        if not np.isfinite(roi[1]):
+            raise YcbvFormatError(f"{path}: roi {k}: class id {roi[1]} is not a number")
+        cls = int(round(roi[1]))
         q, norm = np.asarray(p[:4]), float(np.linalg.norm(p[:4]))
         # PoseCNN stores w, x, y, z; spore_core.geometry (ROS order) takes x, y, z, w. A zero or non-finite
         # quaternion is no rotation: the row is dropped (Estimates.offer_read), as one too far from unit norm
