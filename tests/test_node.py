@@ -201,6 +201,10 @@ def _poses_in_another_frame(msgs):
     msgs["initial_poses"].header.frame_id = "base_link"  # camera-frame values labelled base_link
 
 
+def _long_frame_id(msgs):
+    msgs["initial_poses"].header.frame_id = "f" * 1000  # the outputs would copy it
+
+
 def _crop_mask(msgs):
     _set_mask(msgs, _mask_ids(msgs)[: msgs["masks"].height // 2, : msgs["masks"].width // 2].copy())
 
@@ -237,6 +241,7 @@ def _camera_never_seen(msgs):
 BAD_INPUTS = [
     ("pose_count_mismatch", _drop_pose, None),
     ("frame_mismatch", _poses_in_another_frame, None),
+    ("bad_frame_id", _long_frame_id, None),
     ("size_mismatch", _crop_mask, None),
     ("bad_encoding", _bad_encoding, None),
     ("bad_data_length", _short_data, None),
