@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from msg_bridge.types import rosbags_types
     from spore_core.synthesis.scene_gen import generate_frames, registry_for
-    from spore_ros.tools.bag_io import frame_messages
+    from spore_ros.tools.bag_writer import frame_messages
 
     registry = registry_for("ycbv", 0)
     frames = generate_frames(registry, args.frames, args.seed, n_objects=(args.objects, args.objects))

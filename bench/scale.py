@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from spore_core.distributed import LOCAL_OBJECT_STORE_MB, RayTarget
     from spore_core.objects.ycbv_models import ycbv_registry
-    from spore_ros.tools.bag_io import write_frames
+    from spore_ros.tools.bag_writer import write_frames
     from spore_ros.tools.commands.make_bag import make_frames
     from spore_ros.tools.eval_report import report
     from spore_ros.tools.evaluation import evaluate_bags, without_timings

@@ -57,7 +57,7 @@ FLAG_WITHIN = 3  #: an event counts as detected when flagged lost within this ma
 
 def sequence_messages(seq, types) -> list[tuple]:
     """(depth, camera_info, masks or None, initial_poses or None) per frame of ``seq``."""
-    from spore_ros.tools.bag_io import frame_messages
+    from spore_ros.tools.bag_writer import frame_messages
 
     out = []
     for f in seq.frames:

@@ -158,7 +158,7 @@ def test_ros_masks_carry_clutter_without_poses(frame: Frame) -> None:
     from msg_bridge.poses import matrices_to_pose_array
     from msg_bridge.types import rosbags_types
     from spore_core.refiner_api import FrameError
-    from spore_ros.tools.bag_io import frame_messages
+    from spore_ros.tools.bag_writer import frame_messages
 
     types = rosbags_types()
     cl = frame.with_clutter([CLUTTER])
@@ -175,7 +175,7 @@ def test_ros_masks_carry_clutter_without_poses(frame: Frame) -> None:
 
 
 def test_eval_scores_the_refined_objects_and_counts_the_clutter(frame: Frame, registry, tmp_path: Path) -> None:
-    from spore_ros.tools.bag_io import write_frames
+    from spore_ros.tools.bag_writer import write_frames
     from spore_ros.tools.eval_report import format_table, report
     from spore_ros.tools.evaluation import evaluate_bags
 

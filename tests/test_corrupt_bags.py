@@ -11,14 +11,8 @@ from pathlib import Path
 import pytest
 from mcap.writer import Writer
 
-from spore_ros.tools.bag_io import (
-    BAG_TOPICS,
-    OUTPUT_TOPICS,
-    BagError,
-    BagWriter,
-    iter_messages,
-    read_frames,
-)
+from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, iter_messages, read_frames
+from spore_ros.tools.bag_writer import BagWriter
 from spore_ros.tools.cli import main
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"

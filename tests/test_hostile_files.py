@@ -162,7 +162,8 @@ def _frames_going_back_in_time(path: Path, n: int, size: tuple[int, int] = (320,
     from msg_bridge.images import depth_to_image, labels_to_image
     from msg_bridge.poses import matrices_to_pose_array
     from msg_bridge.types import rosbags_types
-    from spore_ros.tools.bag_io import BAG_TOPICS, BagWriter
+    from spore_ros.tools.bag_io import BAG_TOPICS
+    from spore_ros.tools.bag_writer import BagWriter
 
     types = rosbags_types()
     w, h = size
@@ -308,3 +309,69 @@ def test_a_10_mb_mesh_of_random_overlapping_triangles_loads_within_the_bound(tmp
     )
     assert peak < RSS_LIMIT, f"peak RSS {peak / 2**20:.0f} MiB\n{text[-2000:]}"
     assert rc == 0 and text.strip().splitlines()[-1] == "4096", text[-2000:]
+
+
+# ------------------------------------------------------------------------------- MCAP: topics nobody reads
+def _flood_mcap(path: Path, n_flood: int) -> Path:
+    """An MCAP with two std_msgs/String topics: ``/wanted`` (three good messages, one before and two after the
+    flood) and ``/flood``: one zstd chunk of ``n_flood`` one-byte messages, none of which deserialises."""
+    import zstandard
+    from rosbags.typesys.stores.ros2_jazzy import std_msgs__msg__String as String
+
+    from msg_bridge.types import rosbags_types
+
+    store = rosbags_types().typestore
+    good = bytes(store.serialize_cdr(String(data="kept"), "std_msgs/msg/String"))
+    schema = _record(
+        0x03, struct.pack("<H", 1) + _string("std_msgs/msg/String") + _string("ros2msg") + _string("string data")
+    )
+
+    def channel(cid: int, topic: str) -> bytes:
+        return _record(0x04, struct.pack("<HH", cid, 1) + _string(topic) + _string("cdr") + struct.pack("<I", 0))
+
+    def message(cid: int, seq: int, data: bytes) -> bytes:
+        return _record(0x05, struct.pack("<HIQQ", cid, seq, seq, seq) + data)
+
+    flood = b"".join(message(2, i, b"\x01") for i in range(n_flood))
+    packed = zstandard.ZstdCompressor().compress(flood)
+    chunk = _record(
+        0x06, struct.pack("<QQQI", 0, 0, len(flood), 0) + _string("zstd") + struct.pack("<Q", len(packed)) + packed
+    )
+    header = _record(0x01, _string("ros2") + _string("hostile"))
+    body = schema + channel(1, "/wanted") + channel(2, "/flood") + message(1, 0, good) + chunk
+    body += message(1, 1, good) + message(1, 2, good)
+    data_end = _record(0x0F, struct.pack("<I", 0))
+    footer = _record(0x02, struct.pack("<QQI", 0, 0, 0))
+    path.write_bytes(_MAGIC + header + body + data_end + footer + _MAGIC)
+    return path
+
+
+@pytest.mark.slow
+def test_a_chunk_of_tiny_records_on_an_unread_topic_is_streamed_not_held(tmp_path):
+    """The records of a chunk are handed over one at a time and a message of a topic not asked for is skipped
+    unread: 100 000 records (over 20 MiB as message objects held at once) cost under 8 MiB."""
+    import tracemalloc
+
+    from spore_ros.tools.bag_io import iter_messages
+
+    bag = _flood_mcap(tmp_path / "flood.mcap", 100_000)
+    assert bag.stat().st_size < 10 << 20
+    tracemalloc.start()
+    try:
+        got = [bm.msg.data for bm in iter_messages(bag, topics={"/wanted"})]
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert got == ["kept"] * 3
+    assert peak < 8 << 20, f"peak {peak / 2**20:.0f} MiB"
+
+
+def test_a_bad_message_on_a_topic_not_required_is_skipped_not_the_bag(tmp_path, caplog):
+    from spore_ros.tools.bag_io import BagError, iter_messages
+
+    bag = _flood_mcap(tmp_path / "flood.mcap", 3)
+    got = [(bm.topic, bm.msg.data) for bm in iter_messages(bag, required={"/wanted"})]
+    assert got == [("/wanted", "kept")] * 3
+    assert sum("/flood" in r.getMessage() for r in caplog.records) == 1  # one warning for the topic
+    with pytest.raises(BagError, match="flood.mcap"):  # where it is required, it is damage
+        list(iter_messages(bag))

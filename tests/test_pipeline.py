@@ -21,7 +21,8 @@ from spore_core.refine.backends import BACKEND_NAMES, BackendError, make_backend
 from spore_core.refine.frame_refine import FLAG_BACKEND_FAILED, FLAG_TINY_MASK, FLAG_UNKNOWN_ID
 from spore_core.refiner_api import RefineResult, RejectReason
 from spore_ros.pipeline import PipelineParams, RefinePipeline, build_outputs, make_pipeline
-from spore_ros.tools.bag_io import bag_frame_to_frame, frame_messages
+from spore_ros.tools.bag_io import bag_frame_to_frame
+from spore_ros.tools.bag_writer import frame_messages
 
 ROSBAGS = rosbags_types()
 

@@ -19,8 +19,8 @@ from spore_ros.tools.bag_io import (
     iter_messages,
     read_frames,
     read_metadata,
-    write_frames,
 )
+from spore_ros.tools.bag_writer import write_frames
 from spore_ros.tools.cli import main
 
 DEMO_BAG = Path(__file__).resolve().parents[1] / "bags" / "demo.mcap"

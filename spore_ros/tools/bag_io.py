@@ -12,7 +12,7 @@ replays into a running node without remapping. Per frame: ``/depth`` (16UC1 mm),
 init source, generator) and one ``spore.frame`` per frame (stamp_ns, scene_id, image_id, object_ids,
 visib_fract).
 
-Reading is a stream pass in file order (our writers write in time order), so a truncated bag yields every
+Writing: :mod:`spore_ros.tools.bag_writer`. Reading is a stream pass in file order (our writers write in time order), so a truncated bag yields every
 complete frame before :class:`BagError` reports the damage, naming the file. It is bounded, so that a hostile or
 damaged file cannot exhaust memory: the records come from :mod:`spore_ros.tools.mcap_records` (record and chunk
 sizes checked before anything is read, chunks decompressed piecewise up to the size they declare), and frames
@@ -21,8 +21,6 @@ waiting for their messages are capped (:data:`MAX_PENDING_FRAMES`, :data:`MAX_PE
 
 from __future__ import annotations
 
-import itertools
-import json
 import logging
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -32,13 +30,12 @@ from typing import Any
 import numpy as np
 
 from msg_bridge import contract
-from msg_bridge.camera_info import K_to_camera_info, camera_info_to_K
-from msg_bridge.headers import make_header, stamp_to_ns
-from msg_bridge.images import depth_to_image, image_to_depth, image_to_labels, labels_to_image
-from msg_bridge.poses import make_static_transform, matrices_to_pose_array, pose_array_to_matrices
+from msg_bridge.camera_info import camera_info_to_K
+from msg_bridge.headers import stamp_to_ns
+from msg_bridge.images import image_to_depth, image_to_labels
+from msg_bridge.poses import pose_array_to_matrices
 from msg_bridge.types import MsgTypes, rosbags_types
 from spore_core.frame import Frame, label_ids
-from spore_core.geometry import make_pose
 from spore_core.text import bounded
 from spore_ros.tools.mcap_records import (
     MAX_RECORD_BYTES,
@@ -64,9 +61,6 @@ BAG_TOPICS: dict[str, str] = {
 }
 #: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
 OUTPUT_TOPICS: dict[str, str] = {t: contract.bag_topic(t) for t in (*contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS)}
-CAMERA_BODY_FRAME = "camera_link"
-# REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
-R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 log = logging.getLogger("spore_ros.tools.bag_io")
 
 
@@ -118,179 +112,6 @@ class BagFrame:
         return [(r, getattr(self, r)) for r in FRAME_ROLES if getattr(self, r) is not None]
 
 
-class BagWriter:
-    """Write rosbags messages to one MCAP file (zstd chunks). Use as a context manager.
-
-    The bag is written as ``<path>.tmp`` beside the target (:class:`spore_ros.tools.output_paths.AtomicFile`) and
-    renamed over it when the ``with`` block ends, so a killed writer leaves the previous file intact. On an
-    exception inside the block the temporary file is removed, unless ``keep_partial``: then it is finished
-    (summary written) and renamed too, so what was written stays readable (the writer's metadata should say it is
-    partial). A target that is a folder or not a regular file, or one that cannot be written, is a
-    :class:`BagError` naming the path and the reason.
-    """
-
-    def __init__(
-        self,
-        path: str | Path,
-        types: MsgTypes | None = None,
-        chunk_size: int = 512 << 10,
-        keep_partial: bool = False,
-    ) -> None:
-        from mcap.writer import CompressionType, Writer
-
-        from spore_ros.tools.output_paths import AtomicFile, OutputError
-
-        self.path = Path(path)
-        self.keep_partial = keep_partial
-        self.types = types or rosbags_types()
-        if self.types.kind != "rosbags":
-            raise ValueError("BagWriter serialises with a rosbags typestore; pass rosbags_types(...)")
-        try:
-            self._out = AtomicFile(self.path)
-        except OutputError as err:
-            raise BagWriteError(str(err)) from err
-        self._fh = self._out.fh
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="ros2", library="spore_ros.tools.bag_io")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}
-        self._closed = False
-
-    def _channel(self, topic: str, typename: str) -> int:
-        if topic in self._channels:
-            cid, known = self._channels[topic]
-            if known != typename:
-                raise BagError(f"{self.path}: topic {topic} already has type {known}, not {typename}")
-            return cid
-        if typename not in self._schemas:
-            # ros_version=2: ROS 2 ``ros2msg`` text (builtin_interfaces/Time, not ROS 1 ``time``), as mcap_ros2,
-            # Foxglove and ros2 bag expect; rosbags' default is the ROS 1 spelling
-            msgdef, _ = self.types.typestore.generate_msgdef(typename, ros_version=2)
-            self._schemas[typename] = self._writer.register_schema(typename, "ros2msg", msgdef.encode())
-        cid = self._writer.register_channel(topic, "cdr", self._schemas[typename])
-        self._channels[topic] = (cid, typename)
-        return cid
-
-    def write(self, topic: str, msg: Any, log_time_ns: int, typename: str | None = None) -> None:
-        """Serialise ``msg`` (a rosbags message; type from ``msg.__msgtype__`` unless given) at ``log_time_ns``."""
-        typename = typename or getattr(msg, "__msgtype__", None)
-        if typename is None:
-            raise ValueError(f"cannot tell the message type of {type(msg).__name__}; pass typename")
-        data = self.types.typestore.serialize_cdr(msg, typename)
-        try:
-            self._writer.add_message(self._channel(topic, typename), int(log_time_ns), bytes(data), int(log_time_ns))
-        except OSError as err:
-            raise BagWriteError(f"{self.path}: cannot write: {err.strerror or err}") from err
-
-    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
-        """A metadata record (values converted with ``str``)."""
-        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
-
-    def close(self, keep: bool = True) -> None:
-        """Finish the bag and rename it over the target (``keep``), or remove it (the target left as it was)."""
-        from spore_ros.tools.output_paths import OutputError, os_reason
-
-        if self._closed:
-            return
-        self._closed = True
-        if not keep:
-            self._out.discard()
-            return
-        try:
-            self._writer.finish()
-        except OSError as err:
-            self._out.discard()
-            raise BagWriteError(f"{self.path}: cannot write: {os_reason(err)}") from err
-        try:
-            self._out.commit()
-        except OutputError as err:
-            raise BagWriteError(str(err)) from err
-
-    def __enter__(self) -> BagWriter:
-        return self
-
-    def __exit__(self, exc_type: Any, *exc: Any) -> None:
-        self.close(keep=exc_type is None or self.keep_partial)
-
-
-def frame_messages(types: MsgTypes, frame: Frame, depth_encoding: str = "16UC1") -> BagFrame:
-    """The bag messages of a :class:`Frame` (depth 16UC1 mm or 32FC1 m, masks mono16, poses, ground truth
-    when known)."""
-    h = make_header(types, frame.stamp_ns, frame.frame_id)
-    return BagFrame(
-        stamp_ns=int(frame.stamp_ns),
-        depth=depth_to_image(types, frame.depth, h, depth_encoding),
-        camera_info=K_to_camera_info(types, frame.K, frame.size, h),
-        masks=labels_to_image(types, frame.labels, h, "mono16"),
-        initial_poses=matrices_to_pose_array(types, frame.init_poses, h),
-        ground_truth_poses=None if frame.gt_poses is None else matrices_to_pose_array(types, frame.gt_poses, h),
-    )
-
-
-def write_frames(
-    path: str | Path,
-    frames: Iterable[Frame],
-    *,
-    dataset: str,
-    scene: str,
-    init_source: str,
-    generator: str = "",
-    types: MsgTypes | None = None,
-    depth_encoding: str = "16UC1",
-    extra_metadata: dict[str, Any] | None = None,
-) -> int:
-    """Write frames (stamps must increase) with /tf_static and metadata records; returns the frame count.
-
-    A frame whose ``meta["detection"]`` is False (a tracking sequence between detections) gets depth, camera_info
-    and ground truth only: no masks, no initial_poses.
-
-    ``depth_encoding`` "32FC1" keeps depth finer than 1 mm (e.g. YCB-Video's 0.1 mm PNG steps) exactly;
-    ``extra_metadata`` entries are added to the ``spore.bag`` record (e.g. a converter's seed and options).
-    """
-    types = types or rosbags_types()
-    frames = list(frames)
-    stamps = [int(f.stamp_ns) for f in frames]
-    if any(b <= a for a, b in itertools.pairwise(stamps)):
-        raise ValueError(f"frame stamps must strictly increase, got {stamps}")
-    with BagWriter(path, types) as bag:
-        bag.add_metadata(
-            "spore.bag",
-            {
-                "dataset": dataset,
-                "scene": scene,
-                "frames": len(frames),
-                "init_source": init_source,
-                "generator": generator,
-                "topics": json.dumps(BAG_TOPICS),
-                **(extra_metadata or {}),
-            },
-        )
-        for i, frame in enumerate(frames):
-            if i == 0:
-                tf_header = make_header(types, frame.stamp_ns, CAMERA_BODY_FRAME)
-                T = make_pose(R_BODY_OPTICAL, np.zeros(3))
-                bag.write(
-                    BAG_TOPICS["tf_static"], make_static_transform(types, tf_header, frame.frame_id, T), frame.stamp_ns
-                )
-            bf = frame_messages(types, frame, depth_encoding)
-            if not frame.meta.get("detection", True):  # a tracking sequence's frame between detections
-                bf.masks = bf.initial_poses = None
-            for role, msg in bf.messages():
-                bag.write(BAG_TOPICS[role], msg, frame.stamp_ns)
-            meta = {
-                "stamp_ns": frame.stamp_ns,
-                "scene_id": frame.meta.get("scene_id", scene),
-                "image_id": frame.meta.get("image_id", i),
-                "object_ids": ",".join(str(int(x)) for x in frame.object_ids),
-                "init_source": init_source,
-            }
-            if frame.visib_fract is not None:
-                meta["visib_fract"] = ",".join(f"{v:.4f}" for v in frame.visib_fract)
-            bag.add_metadata("spore.frame", meta)
-    return len(frames)
-
-
-# -------------------------------------------------------------------------------------------------------- reading
 #: Most frames :func:`read_frames` holds waiting for their messages. Our writers write each frame's messages
 #: together (1 frame waits); recorded bags interleave the topics of a few consecutive stamps. More is a bag whose
 #: stamps go back in time, which would otherwise be held whole.
@@ -349,23 +170,34 @@ def _register_schema(types: MsgTypes, schema: Any) -> bool:
 
 
 def iter_messages(
-    path: str | Path, topics: Iterable[str] | None = None, types: MsgTypes | None = None
+    path: str | Path,
+    topics: Iterable[str] | None = None,
+    types: MsgTypes | None = None,
+    required: Iterable[str] | None = None,
 ) -> Iterator[BagMessage]:
-    """Deserialised messages in file order; raises :class:`BagError` (naming the file) on damage, after
-    yielding everything before it. Records and chunks are read within
+    """Deserialised messages of ``topics`` (None = all) in file order; raises :class:`BagError` (naming the file)
+    on damage, after yielding everything before it. Records and chunks are read within
     :data:`spore_ros.tools.mcap_records.MAX_RECORD_BYTES` and :data:`~spore_ros.tools.mcap_records.MAX_CHUNK_BYTES`,
-    so a damaged or hostile file cannot exhaust memory."""
+    one record at a time, and messages of other topics are skipped unread, so a damaged or hostile file cannot
+    exhaust memory. A message that does not deserialise is damage on the ``required`` topics (None = all); on the
+    others it is skipped, with one warning per topic."""
     from mcap.records import Channel, Schema
 
     path = Path(path)
     types = types or rosbags_types()
     wanted = None if topics is None else set(topics)
+    strict = None if required is None else set(required)
     schemas: dict[int, Any] = {}
     channels: dict[int, Any] = {}
+    skipped: set[str] = set()  # topics with a message that did not deserialise (not required)
+
+    def read(channel_id: int) -> bool:  # an unknown channel is read, to be reported below
+        return wanted is None or channel_id not in channels or channels[channel_id].topic in wanted
+
     n = 0
     with _open_checked(path) as fh:
         try:
-            for rec in McapRecords(fh, parse=(OP_SCHEMA, OP_CHANNEL, OP_MESSAGE)):
+            for rec in McapRecords(fh, parse=(OP_SCHEMA, OP_CHANNEL, OP_MESSAGE), messages_of=read):
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec
                     continue
@@ -384,7 +216,20 @@ def iter_messages(
                     raise BagError(f"{path}: topic {bounded(channel.topic, 200)} is not CDR with a ros2msg schema")
                 if schema.name not in types.typestore.types and not _register_schema(types, schema):
                     continue  # a foreign type we cannot decode: not one of ours, skip it
-                msg = types.typestore.deserialize_cdr(rec.data, schema.name)
+                try:
+                    msg = types.typestore.deserialize_cdr(rec.data, schema.name)
+                except Exception as err:
+                    if strict is None or channel.topic in strict:
+                        raise
+                    if channel.topic not in skipped:
+                        skipped.add(channel.topic)
+                        log.warning(
+                            "%s: a message on %s does not deserialise (%s); skipping such messages of that topic",
+                            path,
+                            bounded(channel.topic, 200),
+                            type(err).__name__,
+                        )
+                    continue
                 n += 1
                 yield BagMessage(channel.topic, schema.name, int(rec.log_time), msg, len(rec.data))
         except BagError:
@@ -445,7 +290,7 @@ def read_frames(
                 yield pending.pop(stamp)
 
     seen: set[str] = set()
-    for bm in iter_messages(path, None if on_other is not None else role_of, types):
+    for bm in iter_messages(path, None if on_other is not None else role_of, types, required=role_of):
         if bm.topic not in role_of:
             if on_other is not None:
                 on_other(bm)

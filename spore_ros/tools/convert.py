@@ -78,7 +78,7 @@ def _write_part(
     bag: Path, frames: list[Frame], rep: SceneReport, dataset: str, init: InitSource, options: dict[str, Any]
 ) -> dict[str, Any]:
     """Write, verify and rename one bag; returns its manifest entry."""
-    from spore_ros.tools.bag_io import write_frames
+    from spore_ros.tools.bag_writer import write_frames
 
     part = bag.with_name(bag.name + ".part")
     encoding = choose_depth_encoding(frames)

@@ -11,7 +11,7 @@ import io
 import os
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from msg_bridge.images import MAX_PIXELS
@@ -154,10 +154,13 @@ class McapRecords:
     anything is allocated, chunks are decompressed piecewise, chunk and data-section CRCs are checked.
 
     ``parse``: the opcodes to return (schema, channel, message, metadata); other records are skipped, and chunks
-    are only decompressed when one of the first three is wanted. Raises :class:`McapDamage`."""
+    are only decompressed when one of the first three is wanted. ``messages_of``: called with a message record's
+    channel id before its data is read; a message of a channel it refuses is skipped. Records are handed over one
+    at a time, also from inside a chunk, so memory does not grow with the records of a chunk. Raises
+    :class:`McapDamage`."""
 
-    def __init__(self, fh: Any, parse: Iterable[int]) -> None:
-        self.src, self.parse = _FileSource(fh), frozenset(parse)
+    def __init__(self, fh: Any, parse: Iterable[int], messages_of: Callable[[int], bool] | None = None) -> None:
+        self.src, self.parse, self.messages_of = _FileSource(fh), frozenset(parse), messages_of
 
     def __iter__(self) -> Iterator[Any]:
         if self.src.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
@@ -169,10 +172,7 @@ class McapRecords:
             if length > self.src.left:
                 raise McapDamage("the file ends inside a record")
             if opcode == _OP_CHUNK and decode_chunks:
-                records = self._chunk(length)
-                records.reverse()
-                while records:  # handed over one by one, so that each is freed when its caller is done with it
-                    yield records.pop()
+                yield from self._chunk(length)
             elif opcode == _OP_DATA_END and length >= 4:
                 (stored,) = struct.unpack("<I", self.src.read(4))
                 self.src.skip(length - 4)
@@ -204,6 +204,9 @@ class McapRecords:
             if length < 22:
                 raise McapDamage(f"a message record of {length} bytes, shorter than its fields")
             channel_id, sequence, log_time, publish_time = struct.unpack("<HIQQ", src.read(22))
+            if self.messages_of is not None and not self.messages_of(channel_id):
+                src.skip(length - 22)
+                return None
             return Message(channel_id, log_time, src.read(length - 22), publish_time, sequence)
         cls = {OP_SCHEMA: Schema, OP_CHANNEL: Channel, OP_METADATA: Metadata}[opcode]
         try:
@@ -213,8 +216,9 @@ class McapRecords:
                 f"a {_RECORD_NAMES[opcode]} record shorter than its fields ({type(err).__name__})"
             ) from err
 
-    def _chunk(self, length: int) -> list[Any]:
-        """The wanted records of one chunk (its declared size checked against :data:`MAX_CHUNK_BYTES` first)."""
+    def _chunk(self, length: int) -> Iterator[Any]:
+        """The wanted records of one chunk, one at a time (its declared size checked against :data:`MAX_CHUNK_BYTES`
+        first)."""
         _start, _end, size, crc, name_len = struct.unpack("<QQQII", self.src.read(32))
         if name_len > 16:
             raise McapDamage(f"a chunk whose compression name is {name_len} bytes long")
@@ -230,11 +234,9 @@ class McapRecords:
                 f"of {MAX_CHUNK_BYTES}"
             )
         chunk = _ChunkSource(_Limited(self.src, data_len), compression, size)
-        records = []
         while chunk.left:
             opcode, rec_len = struct.unpack("<BQ", chunk.read(9))
             if (rec := self._record(opcode, rec_len, chunk)) is not None:
-                records.append(rec)
+                yield rec
         chunk.finish(crc)
         self.src.skip(length - 40 - name_len - data_len)
-        return records

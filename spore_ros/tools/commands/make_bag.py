@@ -77,7 +77,8 @@ def make_sequence(args: argparse.Namespace) -> tuple[list, dict[str, str]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from spore_ros.tools.bag_io import BagError, write_frames
+    from spore_ros.tools.bag_io import BagError
+    from spore_ros.tools.bag_writer import write_frames
 
     if args.frames < 1 or (args.sequence and args.frames < 2):
         print(f"spore make-bag: --frames must be >= {2 if args.sequence else 1}, got {args.frames}", file=sys.stderr)

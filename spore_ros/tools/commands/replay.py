@@ -136,7 +136,8 @@ def _replay_into(
     """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
     from spore_ros.pipeline import build_outputs
-    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriteError, BagWriter, read_frames
+    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriteError, read_frames
+    from spore_ros.tools.bag_writer import BagWriter
 
     n_frames = n_ok = 0
     failure: BagError | None = None
