@@ -21,6 +21,7 @@ from spore_core.frame import Frame
 from spore_core.geometry import transform_points
 from spore_core.metrics import AUC_MAX_THRESHOLD_M, PoseErrors, auc
 from spore_core.objects.registry import ObjectModel
+from spore_ros.tools.output_paths import atomic_output
 
 METRICS = ("add", "ad", "adi")
 #: fixed colours so that a method looks the same in every plot
@@ -28,13 +29,14 @@ COLOURS = {"ground truth": "#2ca02c", "init": "#d62728", "icp": "#1f77b4", "spor
 
 
 def _save(fig: plt.Figure, path: str | Path) -> Path:
-    """Lay out, write (creating the folder) and close a figure; returns the PNG path."""
+    """Lay out, write atomically (creating the folder) and close a figure; returns the PNG path."""
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
+    return Path(path)
 
 
 def accuracy_curve(errors_m: np.ndarray, thresholds_m: np.ndarray) -> np.ndarray:
