@@ -169,3 +169,16 @@ def test_resume_converts_a_zeroed_bag_of_the_right_size_again(ycbv_frames, regis
     assert (out / "0002.mcap").read_bytes() == good
     entry = json.loads((out / MANIFEST).read_text())["scenes"]["0002"]
     assert len(entry["sha256"]) == 64 and not list(out.glob("*.tmp")) and not list(out.glob("*.part"))
+
+
+def test_ctrl_c_in_any_command_exits_130_with_one_line(monkeypatch, capsys, tmp_path):
+    import spore_ros.tools.commands.generate as generate
+    from spore_ros.tools.cli import main
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(generate, "run", interrupted)
+    assert main(["generate", "--out", str(tmp_path / "g"), "--scenes", "1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "spore generate: interrupted"

@@ -41,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sub.add_parser(name, help=f"see `spore {name} --help`", add_help=False)
     args = parser.parse_args(argv)
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:  # Ctrl-C: outputs are atomic, so what was there before is intact
+        print(f"spore {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
