@@ -155,6 +155,10 @@ def test_bop_results_csv_and_mask_fallback(ycbv_frames: list[Frame], registry, t
     assert np.all(back[0].labels[10:30, 10:40] == nearest) and np.all(back[0].labels[:10] == 0)
     # objects hidden behind the nearest one have no pixel left: dropped from the frame and counted
     assert rep.scenes[0].dropped_objects == sum(len(gt[im]) - 1 for im in ("0", "1"))
+    # a full mask of another size than its depth image (read through the bounded PNG reader) names its file
+    cv2.imwrite(str(scene / "mask" / "000001_000000.png"), full[:-1])
+    with pytest.raises(ConvertError, match=r"000001_000000.png: mask of \d+ x \d+ pixels"):
+        convert_bop(scene, tmp_path / "out_small", registry=registry, progress=False, seed=1)
 
 
 def test_bad_frames_raise_or_are_skipped(ycbv_frames: list[Frame], registry, tmp_path: Path) -> None:

@@ -5,7 +5,6 @@ initial poses from a BOP results CSV or perturbed ground truth; bags, manifest a
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from dataclasses import asdict
@@ -13,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spore_core.bounded_io import read_json
+from spore_core.bounded_io import read_json, read_png
 from spore_core.datasets.bop_io import read_bop_scene
 from spore_core.datasets.pose_files import Estimates
 from spore_core.distributed import RayTarget
@@ -49,17 +48,18 @@ def _bop_scene_dirs(root: Path) -> list[Path]:
 def _merge_full_masks(scene_dir: Path, frame: Frame) -> None:
     """Labels from ``mask/`` (full, overlapping instance masks) when the scene has no visible masks: nearer
     objects (smaller z) painted last, so that they win where masks overlap, as they would in the image."""
-    import cv2
-
     if frame.gt_poses is None or not (scene_dir / "mask").is_dir():
         return
     labels = np.zeros(frame.size, np.int64)
-    gt = json.loads((scene_dir / "scene_gt.json").read_text())[str(frame.meta["im_id"])]
+    gt = read_json(scene_dir / "scene_gt.json", ConvertError)[str(frame.meta["im_id"])]
     for inst in sorted(range(len(gt)), key=lambda k: -float(gt[k]["cam_t_m2c"][2])):
         path = scene_dir / "mask" / f"{frame.meta['im_id']:06d}_{inst:06d}.png"
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if m is None:
-            raise ConvertError(f"missing mask {path}")
+        m = read_png(path, "mask", ConvertError)
+        if m.shape != frame.size:
+            raise ConvertError(
+                f"{path}: mask of {m.shape[1]} x {m.shape[0]} pixels, the depth image's are "
+                f"{frame.size[1]} x {frame.size[0]}"
+            )
         labels[m > 0] = int(gt[inst]["obj_id"])
     frame.labels = labels
 
