@@ -12,8 +12,9 @@ replays into a running node without remapping. Per frame: ``/depth`` (16UC1 mm),
 init source, generator) and one ``spore.frame`` per frame (stamp_ns, scene_id, image_id, object_ids,
 visib_fract).
 
-Writing: :mod:`spore_ros.tools.bag_writer`. Reading is a stream pass in file order (our writers write in time order), so a truncated bag yields every
-complete frame before :class:`BagError` reports the damage, naming the file. It is bounded, so that a hostile or
+Writing: :mod:`spore_ros.tools.bag_writer`. Reading is a stream pass in file order (our writers write in time
+order), so a truncated bag yields every complete frame before :class:`BagError` reports the damage, naming the
+file. It is bounded, so that a hostile or
 damaged file cannot exhaust memory: the records come from :mod:`spore_ros.tools.mcap_records` (record and chunk
 sizes checked before anything is read, chunks decompressed piecewise up to the size they declare), and frames
 waiting for their messages are capped (:data:`MAX_PENDING_FRAMES`, :data:`MAX_PENDING_BYTES`).
