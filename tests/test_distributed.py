@@ -322,7 +322,9 @@ def test_without_ray_the_cli_does_not_import_ray(bags, tmp_path) -> None:
 
 
 def test_bad_ray_arguments(tmp_path, capsys) -> None:
-    assert main(["generate", "--out", str(tmp_path), "--ray", "local", "--ray-cpus", "0"]) == 2
-    assert "num_cpus must be >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # refused by the option's type, before anything runs
+        main(["generate", "--out", str(tmp_path), "--ray", "local", "--ray-cpus", "0"])
+    assert exit_.value.code == 2
+    assert "argument --ray-cpus: expected an integer >= 1, got '0'" in capsys.readouterr().err
     with pytest.raises(ValueError):
         RayTarget("local", cpus_per_unit=0)
