@@ -20,7 +20,7 @@ from msg_bridge.types import MsgTypes, rosbags_types
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose
 from spore_ros.tools.bag_io import BAG_TOPICS, BagError, BagFrame, BagWriteError
-from spore_ros.tools.output_paths import AtomicFile
+from spore_ros.tools.output_paths import AtomicFile, OutputError, os_reason
 
 CAMERA_BODY_FRAME = "camera_link"
 # REP 103: optical z forward, x right, y down, expressed in the body frame (x forward, y left, z up)
@@ -46,8 +46,6 @@ class BagWriter:
         keep_partial: bool = False,
     ) -> None:
         from mcap.writer import CompressionType, Writer
-
-        from spore_ros.tools.output_paths import OutputError
 
         self.path = Path(path)
         self.keep_partial = keep_partial
@@ -97,7 +95,6 @@ class BagWriter:
 
     def close(self, keep: bool = True) -> None:
         """Finish the bag and rename it over the target (``keep``), or remove it (the target left as it was)."""
-        from spore_ros.tools.output_paths import OutputError, os_reason
 
         if self._closed:
             return
