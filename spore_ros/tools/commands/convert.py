@@ -115,36 +115,21 @@ def run(args: argparse.Namespace) -> int:
     if not ok:
         return 2
     try:
+        common = dict(
+            registry=registry,
+            results_csv=args.results,
+            seed=args.seed,
+            skip_bad=args.skip_bad,
+            progress=not args.no_progress,
+            max_frames_per_bag=per_bag,
+            missing_init=args.missing_init,
+            min_score=args.min_score,
+            ray=ray,
+        )
         if args.format == "ycbv":
-            rep = convert_ycbv(
-                args.src,
-                args.out,
-                registry=registry,
-                posecnn_dir=args.posecnn,
-                results_csv=args.results,
-                keyframes=args.keyframes,
-                seed=args.seed,
-                skip_bad=args.skip_bad,
-                progress=not args.no_progress,
-                max_frames_per_bag=per_bag,
-                missing_init=args.missing_init,
-                min_score=args.min_score,
-                ray=ray,
-            )
+            rep = convert_ycbv(args.src, args.out, posecnn_dir=args.posecnn, keyframes=args.keyframes, **common)
         else:
-            rep = convert_bop(
-                args.src,
-                args.out,
-                registry=registry,
-                results_csv=args.results,
-                seed=args.seed,
-                skip_bad=args.skip_bad,
-                progress=not args.no_progress,
-                max_frames_per_bag=per_bag,
-                missing_init=args.missing_init,
-                min_score=args.min_score,
-                ray=ray,
-            )
+            rep = convert_bop(args.src, args.out, **common)
     except OutputPathError as err:  # a name from the data that would leave --out
         print(f"spore convert: {err}", file=sys.stderr)
         return 2
