@@ -19,6 +19,23 @@ INPUTS: dict[str, str] = {
 }
 #: indices of the inputs in synchroniser order
 DEPTH, CAMERA_INFO, MASKS, INITIAL_POSES = range(4)
+#: where the objects come from, the fourth input (parameter ``inputs.objects``): ``initial_poses`` (one pose per
+#: mask id, ascending) or ``detections`` (one Detection3D per instance: its mask label as ``id``, class hypotheses
+#: with poses and scores; any number of instances of a class)
+OBJECT_INPUTS: dict[str, str] = {
+    "initial_poses": INPUTS["initial_poses"],
+    "detections": "vision_msgs/msg/Detection3DArray",
+}
+
+
+def inputs(objects: str = "initial_poses") -> dict[str, str]:
+    """The four synchronised inputs (name -> message type, synchroniser order) with the objects from ``objects``
+    (a key of :data:`OBJECT_INPUTS`)."""
+    if objects not in OBJECT_INPUTS:
+        raise ValueError(f"objects input must be one of {list(OBJECT_INPUTS)}, got {objects!r}")
+    names = [*list(INPUTS)[:INITIAL_POSES], objects]
+    return {n: INPUTS.get(n) or OBJECT_INPUTS[n] for n in names}
+
 
 TOPIC_REFINED_POSES = "refined_poses"
 TOPIC_DIAGNOSTICS = "/diagnostics"
@@ -34,11 +51,14 @@ OUTPUTS: dict[str, str] = {
 }
 
 TOPIC_DETECTIONS = "refined_detections"
-#: outputs whose message package may be missing (vision_msgs has no wheel; a ROS install has
-#: ros-jazzy-vision-msgs): the node publishes them when the type imports and says once at start when it cannot;
-#: bags always carry them (the types are defined for rosbags from the message definitions)
+#: one transform per refined object, camera frame -> ``<class>_<id>`` (parameter ``outputs.tf``)
+TOPIC_TF = "/tf"
+#: outputs whose message package may be missing (vision_msgs and tf2_msgs have no wheel: ``make install`` builds
+#: them, a ROS install has ros-jazzy-vision-msgs and ros-jazzy-tf2-msgs): the node publishes them when the type
+#: imports and says once at start when it cannot; bags always carry them (rosbags stores define the types)
 OPTIONAL_OUTPUTS: dict[str, str] = {
     TOPIC_DETECTIONS: "vision_msgs/msg/Detection3DArray",
+    TOPIC_TF: "tf2_msgs/msg/TFMessage",
 }
 
 #: bag-only topics (recordings and replays): ground truth and the static camera transform

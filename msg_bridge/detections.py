@@ -1,5 +1,6 @@
-"""``vision_msgs/Detection3DArray`` of the refined objects (the ``refined_detections`` output), as peers publish
-it (the FoundationPose node): one detection per object with its class, score, pose and mesh bounding box.
+"""``vision_msgs/Detection3DArray`` both ways: the ``detections`` input (:func:`detections_to_instances`: instance
+ids, classes, scores and starting poses) and the ``refined_detections`` output (:func:`detections_message`), as peers
+publish it (the FoundationPose node): one detection per object with its class, score, pose and mesh bounding box.
 
 vision_msgs has no wheel: rosbags stores get the types from :mod:`msg_bridge.vision_msgs_defs` (always
 available); rclpy needs ``ros-jazzy-vision-msgs`` installed, so callers ask :func:`available` first.
@@ -7,14 +8,19 @@ available); rclpy needs ``ros-jazzy-vision-msgs`` installed, so callers ask :fun
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from msg_bridge.poses import matrix_to_pose
+from msg_bridge.poses import PoseError, matrix_to_pose, pose_to_matrix
 from msg_bridge.types import MsgTypes
 from msg_bridge.vision_msgs_defs import MSG_DEFINITIONS, registered
+from spore_core.frame import CLUTTER_LABEL_BASE
+from spore_core.refine.hypotheses import MAX_HYPOTHESES
+from spore_core.refiner_api import FrameError, RejectReason
+from spore_core.text import bounded
 
 DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
 _BASE, _NAME = 1, 2  # rosbags Nodetype.BASE / NAME (compared by value, as in msg_bridge.types)
@@ -126,3 +132,98 @@ def detections_message(
             )
         )
     return types.new(DETECTION3D_ARRAY, header=header, detections=detections)
+
+
+@dataclass(frozen=True)
+class Detections:
+    """The objects of a ``vision_msgs/Detection3DArray`` input, ascending by instance id.
+
+    Attributes:
+        instance_ids: (M,) int64 instance ids (``Detection3D.id``, the object's label in the mask).
+        class_ids: (M,) int64 registry id of each instance's class, -1 for a class the registry does not know.
+        class_names: (M,) the ``class_id`` strings as sent.
+        scores: (M,) the detector's score of each instance's chosen result.
+        poses: (M, 4, 4) camera-from-object pose of each instance's best-scoring result, metres.
+        alternatives: (M, J, 4, 4) the poses of its further results of the same class, best first, NaN where an
+            instance has fewer; None when no instance has any.
+    """
+
+    instance_ids: np.ndarray
+    class_ids: np.ndarray
+    class_names: tuple[str, ...]
+    scores: np.ndarray
+    poses: np.ndarray
+    alternatives: np.ndarray | None
+
+
+def _instance_id(detection: Any, index: int) -> int:
+    text = str(detection.id).strip()
+    if not (text.isdigit() and 0 < int(text) < CLUTTER_LABEL_BASE):
+        raise FrameError(
+            RejectReason.BAD_DETECTION,
+            f"detection {index} has id {bounded(text, 32)!r}: expected its integer label in the mask, "
+            f"1..{CLUTTER_LABEL_BASE - 1}",
+        )
+    return int(text)
+
+
+def _ranked_results(detection: Any, index: int) -> list[tuple[str, float, np.ndarray]]:
+    """(class_id, score, pose (4, 4)) of a detection's results, best score first (ties keep their order)."""
+    out = []
+    for j, result in enumerate(detection.results):
+        try:
+            T = pose_to_matrix(result.pose.pose, j)
+        except PoseError as err:
+            raise FrameError(err.code, f"detection {index} result {j}: {err}") from err
+        score = float(result.hypothesis.score)
+        out.append((str(result.hypothesis.class_id), score if np.isfinite(score) else 0.0, T))
+    if not out:
+        raise FrameError(RejectReason.BAD_DETECTION, f"detection {index} (id {detection.id}) has no results")
+    return sorted(out, key=lambda r: -r[1])
+
+
+def detections_to_instances(
+    msg: Any, resolve_class: Callable[[str], int | None], max_objects: int, max_alternatives: int = MAX_HYPOTHESES - 1
+) -> Detections:
+    """Decode a ``vision_msgs/Detection3DArray`` input: one object per ``Detection3D`` (``id`` = its mask label),
+    its class and pose from its best-scoring result; further results of that class are alternatives (at most
+    ``max_alternatives``); ``resolve_class`` maps a ``class_id`` string to a registry id (None: unknown).
+
+    Raises:
+        FrameError: bad_detection (an id that is not a mask label, a repeated id, no results), too_many_objects,
+        the pose codes of :mod:`msg_bridge.poses`.
+    """
+    detections = list(msg.detections)
+    if len(detections) > max_objects:
+        raise FrameError(
+            RejectReason.TOO_MANY_OBJECTS,
+            f"{len(detections)} detections, more than limits.max_objects {max_objects}",
+        )
+    rows = []
+    for i, d in enumerate(detections):
+        inst = _instance_id(d, i)
+        ranked = _ranked_results(d, i)
+        name = ranked[0][0]
+        alts = [T for c, _, T in ranked[1:] if c == name][:max_alternatives]
+        rows.append((inst, name, ranked[0][1], ranked[0][2], alts))
+    rows.sort(key=lambda r: r[0])
+    ids = np.array([r[0] for r in rows], dtype=np.int64)
+    repeated = ids[1:][ids[1:] == ids[:-1]]
+    if len(repeated):
+        raise FrameError(RejectReason.BAD_DETECTION, f"detection id {int(repeated[0])} is given more than once")
+    width = max((len(r[4]) for r in rows), default=0)
+    alternatives = None
+    if width:
+        alternatives = np.full((len(rows), width, 4, 4), np.nan)
+        for i, r in enumerate(rows):
+            if r[4]:
+                alternatives[i, : len(r[4])] = np.stack(r[4])
+    classes = [resolve_class(r[1]) for r in rows]
+    return Detections(
+        instance_ids=ids,
+        class_ids=np.array([-1 if c is None else c for c in classes], dtype=np.int64),
+        class_names=tuple(r[1] for r in rows),
+        scores=np.array([r[2] for r in rows], dtype=np.float64),
+        poses=np.stack([r[3] for r in rows]) if rows else np.zeros((0, 4, 4)),
+        alternatives=alternatives,
+    )

@@ -13,15 +13,17 @@ only: rclpy, ``rosbags`` and ``mcap_ros2`` messages alike.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from msg_bridge.camera_info import CameraInfoError, camera_info_to_K, validate_intrinsics
+from msg_bridge.detections import Detections, detections_to_instances
 from msg_bridge.headers import MAX_FRAME_ID_CHARS, stamp_to_ns
 from msg_bridge.images import MAX_PIXELS, ImageError, image_to_depth, image_to_labels
 from msg_bridge.poses import PoseError, pose_array_to_matrices
-from spore_core.frame import Frame, label_ids
+from spore_core.frame import CLUTTER_LABEL_BASE, Frame, label_ids
 from spore_core.refiner_api import FrameError, RejectReason
 from spore_core.text import bounded
 
@@ -118,9 +120,7 @@ mask_ids = label_ids
 
 
 def _check_ids(ids: np.ndarray, n_poses: int, max_objects: int) -> None:
-    """The mask ids against the object limit and the pose count."""
-    if len(ids) == 0:
-        raise FrameError(RejectReason.NO_OBJECTS, f"mask has no object ids (initial_poses has {n_poses} poses)")
+    """The mask ids against the object limit and the pose count (no ids and no poses: a frame of no objects)."""
     _check_object_limit(ids, max_objects)
     if n_poses != len(ids):
         raise FrameError(
@@ -181,6 +181,27 @@ def _check_not_before(stamp_ns: int, not_before_ns: int | None) -> None:
         )
 
 
+def is_detections(msg: Any) -> bool:
+    """Whether an initial-poses message is a ``vision_msgs/Detection3DArray`` (else a ``geometry_msgs/PoseArray``)."""
+    return hasattr(msg, "detections")
+
+
+def _instances_frame(labels: np.ndarray, det: Detections) -> tuple[np.ndarray, dict[str, Any]]:
+    """The labels of a detections frame (mask labels without a detection turned into clutter of no known id) and
+    the Frame fields of its instances."""
+    extra = np.setdiff1d(mask_ids(labels), det.instance_ids)
+    if len(extra):
+        labels = labels.astype(np.int32, copy=True) if labels.dtype.itemsize < 4 else labels.copy()
+        labels[np.isin(labels, extra)] = CLUTTER_LABEL_BASE
+    fields = dict(
+        object_ids=det.instance_ids,
+        init_poses=det.poses,
+        class_ids=det.class_ids,
+        init_alternatives=det.alternatives,
+    )
+    return labels, fields
+
+
 def frame_from_messages(
     depth_msg: Any,
     info_msg: Any,
@@ -190,6 +211,7 @@ def frame_from_messages(
     max_pixels: int = MAX_PIXELS,
     max_objects: int = MAX_OBJECTS,
     not_before_ns: int | None = None,
+    resolve_class: Callable[[str], int | None] | None = None,
 ) -> Frame:
     """Decode and check one synchronised input set.
 
@@ -198,12 +220,19 @@ def frame_from_messages(
         mask_msg: sensor_msgs/Image label image (pixel value = object id, 0 = background, 32768..65535 =
             clutter: :data:`spore_core.frame.CLUTTER_LABEL_BASE`);
         poses_msg: geometry_msgs/PoseArray of camera-from-object poses, one per mask (object) id in ascending id
-            order; clutter takes none.
+            order, clutter taking none; or vision_msgs/Detection3DArray (:func:`is_detections`), one detection per
+            instance (``id`` its mask label; class and pose from its results: :func:`detections_to_instances`);
+            an instance without mask pixels is an object with no depth (passed through), a mask label without a
+            detection observed clutter.
         max_pixels: largest accepted width x height of an image.
         max_objects: most object ids accepted in the mask.
         not_before_ns: reject a depth stamp older than this (``stamp_out_of_order``); None = no check.
+        resolve_class: a detection's ``class_id`` -> registry id or None (e.g.
+            :meth:`spore_core.objects.registry.ObjectRegistry.resolve_class`); None: numbers only.
     Returns:
-        The :class:`Frame` (depth metres, K, labels, ascending object ids, init poses (M, 4, 4) T_cam_obj);
+        The :class:`Frame` (depth metres, K, labels, ascending object ids, init poses (M, 4, 4) T_cam_obj; from
+        detections also ``class_ids``, ``init_alternatives`` and ``meta`` ``class_names`` / ``detection_scores``
+        by instance id). No object at all (an empty mask and no poses) is a frame with none;
         ``meta["distortion"]`` holds non-zero distortion coefficients the pinhole model ignores.
     Raises:
         FrameError: the reason code and a message naming the inputs and numbers; ``stamp_ns`` / ``object_ids``
@@ -218,12 +247,19 @@ def frame_from_messages(
         _check_frame_ids(str(depth_msg.header.frame_id), (info_msg, "camera_info"), (poses_msg, "initial_poses"))
         _check_not_before(stamp_ns, not_before_ns)
         depth, labels, K = _decode_images(depth_msg, info_msg, mask_msg, max_pixels)
-        ids = mask_ids(labels)
-        _check_ids(ids, len(poses_msg.poses), max_objects)
-        try:
-            init = pose_array_to_matrices(poses_msg)
-        except PoseError as err:
-            raise FrameError(err.code, f"initial_poses: {err}") from err
+        meta = _frame_meta(info_msg)
+        if is_detections(poses_msg):
+            det = detections_to_instances(poses_msg, resolve_class or _numeric_class, max_objects)
+            ids = det.instance_ids
+            labels, objects = _instances_frame(labels, det)
+            meta.update(
+                class_names=dict(zip(ids.tolist(), det.class_names)),
+                detection_scores=dict(zip(ids.tolist(), det.scores.tolist())),
+            )
+        else:
+            ids = mask_ids(labels)
+            _check_ids(ids, len(poses_msg.poses), max_objects)
+            objects = dict(object_ids=ids, init_poses=_pose_array(poses_msg))
     except FrameError as err:
         err.stamp_ns = stamp_ns
         if ids is not None:
@@ -233,12 +269,24 @@ def frame_from_messages(
         depth=depth,
         K=K,
         labels=labels,
-        object_ids=ids,
-        init_poses=init,
         stamp_ns=stamp_ns,
         frame_id=str(depth_msg.header.frame_id),
-        meta=_frame_meta(info_msg),
+        meta=meta,
+        **objects,
     )
+
+
+def _numeric_class(class_id: str) -> int | None:
+    text = class_id.strip()
+    return int(text) if text.isdigit() and len(text) <= 6 else None
+
+
+def _pose_array(poses_msg: Any) -> np.ndarray:
+    """(M, 4, 4) poses of an initial_poses PoseArray; a pose error is a FrameError with its code."""
+    try:
+        return pose_array_to_matrices(poses_msg)
+    except PoseError as err:
+        raise FrameError(err.code, f"initial_poses: {err}") from err
 
 
 def observation_from_messages(

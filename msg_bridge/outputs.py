@@ -16,18 +16,22 @@ from msg_bridge.contract import (
     TOPIC_MARKERS,
     TOPIC_PLANE,
     TOPIC_REFINED_POSES,
+    TOPIC_TF,
 )
 from msg_bridge.detections import available, detections_message
 from msg_bridge.diagnostics import ERROR, OK, WARN, ObjectDiagnostic, build_diagnostics
 from msg_bridge.headers import copy_header, make_header
 from msg_bridge.markers import MAX_TRIANGLES, ObjectMarker, build_markers, decimate_mesh, plane_marker
-from msg_bridge.poses import matrices_to_pose_array
+from msg_bridge.poses import matrices_to_pose_array, object_frame, transforms_message
 from msg_bridge.types import MsgTypes
 from spore_core.geometry import pose_change as geometry_pose_change
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.refine.frame_refine import FrameResult
 
 MARKER_MODES = ("mesh", "points", "none")
+#: which objects get a transform on /tf (:meth:`OutputBuilder.transforms`)
+TF_MODES = ("refined", "plausible", "none")
+PLAUSIBLE = "plausible"
 #: default share of a model that must project into its own mask under the initial pose (below: a warning). A
 #: correct pose of an object occluded by 80 % still puts about 0.2 there; a pose given to the wrong object ~0.
 MIN_INIT_IN_MASK = 0.1
@@ -62,6 +66,8 @@ class OutputBuilder:
         publish_plane: build the supporting-plane marker when a plausible plane is known.
         min_init_in_mask: an object whose initial pose puts less of its model inside its mask than this share
             is reported with the warning ``init_outside_mask`` (poses sent in the wrong order, or far off).
+        tf_mode: which objects get a transform on /tf: "refined", "plausible" (refined and judged plausible) or
+            "none".
     """
 
     def __init__(
@@ -74,9 +80,13 @@ class OutputBuilder:
         marker_points: int = 512,
         publish_plane: bool = True,
         min_init_in_mask: float = MIN_INIT_IN_MASK,
+        tf_mode: str = "refined",
     ) -> None:
         if marker_mode not in MARKER_MODES:
             raise ValueError(f"marker_mode must be one of {MARKER_MODES}, got {marker_mode!r}")
+        if tf_mode not in TF_MODES:
+            raise ValueError(f"tf_mode must be one of {TF_MODES}, got {tf_mode!r}")
+        self.tf_mode = tf_mode
         self.registry = registry
         self.node_name = node_name
         self.marker_mode = marker_mode
@@ -86,7 +96,7 @@ class OutputBuilder:
         self.min_init_in_mask = float(min_init_in_mask)
         self._geometry: dict[int, tuple[np.ndarray | None, np.ndarray | None]] = {}
         self._boxes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._can_detect: dict[int, tuple[MsgTypes, bool]] = {}
+        self._can_build: dict[tuple[int, str], tuple[MsgTypes, bool]] = {}
 
     def _marker_geometry(self, obj_id: int) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(triangles or None, points or None) of the object's marker, object frame, metres."""
@@ -113,22 +123,35 @@ class OutputBuilder:
                 self._boxes[obj_id] = ((lo + hi) / 2.0, hi - lo)
         return self._boxes[obj_id]
 
-    def detections_available(self, types: MsgTypes) -> bool:
-        """Whether ``types`` can build ``refined_detections`` (always for rosbags stores from
-        :func:`msg_bridge.types.rosbags_types`; for rclpy only when vision_msgs imports), asked once per types."""
-        known = self._can_detect.get(id(types))
+    def can_build(self, types: MsgTypes, topic: str) -> bool:
+        """Whether ``types`` can build the optional output ``topic`` (:data:`msg_bridge.contract.OPTIONAL_OUTPUTS`:
+        always for rosbags stores from :func:`msg_bridge.types.rosbags_types`; for rclpy only when its message
+        package imports), asked once per types."""
+        known = self._can_build.get((id(types), topic))
         if known is None or known[0] is not types:
-            known = (types, available(types, OPTIONAL_OUTPUTS[TOPIC_DETECTIONS]))
-            self._can_detect[id(types)] = known
+            known = (types, available(types, OPTIONAL_OUTPUTS[topic]))
+            self._can_build[(id(types), topic)] = known
         return known[1]
 
+    def transforms(self, types: MsgTypes, header: Any, fr: FrameResult, objs: list[ObjectDiagnostic]) -> Any:
+        """/tf of a refined frame: camera frame -> :func:`msg_bridge.poses.object_frame` of each refined object
+        (``tf_mode`` "plausible": refined and plausible), stamped with ``header``; None when there is none."""
+        pick = [
+            i for i, o in enumerate(objs) if o.refined and (self.tf_mode == "refined" or o.plausibility == PLAUSIBLE)
+        ]
+        if not pick:
+            return None
+        children = [object_frame(self.class_name(fr, i), objs[i].obj_id) for i in pick]
+        return transforms_message(types, header, children, fr.result.poses[pick])
+
     def detections(self, types: MsgTypes, header: Any, fr: FrameResult) -> Any:
-        """``refined_detections`` (vision_msgs/Detection3DArray) of a refined frame: class_id the registry name
-        (``str(id)`` when unknown), score the rendering score (0.0 when not scored; with tracking on every object
-        is scored and 0.0 marks a lost object), the refined pose, the mesh bounding box."""
+        """``refined_detections`` (vision_msgs/Detection3DArray) of a refined frame: id the object's id (the
+        instance id of a detections input), class_id as the detections input named it, else the registry name
+        (``str(id)`` when unknown), score the rendering score (0.0 when not scored: passed through; with tracking
+        on every object is scored and 0.0 marks a lost object), the refined pose, the mesh bounding box."""
         ids = [int(i) for i in fr.frame.object_ids]
-        names = [m.name if (m := self.registry.get(i)) is not None else str(i) for i in ids]
-        boxes = [self._box(i) for i in ids]
+        names = [self.class_name(fr, i) for i in range(len(ids))]
+        boxes = [self._box(int(c)) for c in fr.frame.model_ids]
         return detections_message(
             types,
             header,
@@ -140,6 +163,15 @@ class OutputBuilder:
             np.array([b[1] for b in boxes]).reshape(-1, 3),
         )
 
+    def class_name(self, fr: FrameResult, i: int) -> str:
+        """The class of object ``i`` of ``fr``: as a detections input named it, else the registry name of its
+        class, else its class id as a number."""
+        sent = fr.frame.meta.get("class_names", {}).get(int(fr.frame.object_ids[i]))
+        if sent is not None:
+            return str(sent)
+        model = self.registry.get(int(fr.frame.model_ids[i]))
+        return model.name if model is not None else str(int(fr.frame.model_ids[i]))
+
     def object_diagnostics(self, fr: FrameResult, track_states: list[str] | None = None) -> list[ObjectDiagnostic]:
         """Per-object diagnostics, in ``fr.frame.object_ids`` order (``track_states``: (M,) with tracking on)."""
         r = fr.result
@@ -150,7 +182,7 @@ class OutputBuilder:
             status = r.plausibility[i].status if r.plausibility is not None else "unknown"
             score = None if r.scores is None or np.isnan(r.scores[i]) else float(r.scores[i])
             frac = None if np.isnan(in_mask[i]) else float(in_mask[i])
-            model = self.registry.get(int(obj_id))
+            model = self.registry.get(int(fr.frame.model_ids[i]))
             out.append(
                 ObjectDiagnostic(
                     obj_id=int(obj_id),
@@ -188,9 +220,9 @@ class OutputBuilder:
         track_states: list[str] | None = None,
     ) -> dict[str, Any]:
         """A refined frame's outputs: refined_poses (the input header and order), /diagnostics, refined_markers
-        (unless marker_mode is "none"), plane (when known and enabled) and refined_detections (when ``types``
-        can build vision_msgs: :meth:`detections_available`); ``track_states`` (tracking on) go to the per-object
-        diagnostics."""
+        (unless marker_mode is "none"), plane (when known and enabled), refined_detections and /tf (when ``types``
+        can build them: :meth:`can_build`; /tf as ``tf_mode`` says, left out with no object to give a frame);
+        ``track_states`` (tracking on) go to the per-object diagnostics."""
         header = output_header_copy(types, header)
         objs = self.object_diagnostics(fr, track_states)
         passed = sum(not o.refined for o in objs)
@@ -205,14 +237,18 @@ class OutputBuilder:
         }
         if self.marker_mode != "none":
             markers = []
-            for o, T in zip(objs, poses):
-                if o.obj_id not in self.registry:  # an unknown id has no model to draw
+            for o, T, cls in zip(objs, poses, fr.frame.model_ids):
+                if int(cls) not in self.registry:  # an unknown class has no model to draw
                     continue
-                tri, pts = self._marker_geometry(o.obj_id)
+                tri, pts = self._marker_geometry(int(cls))
                 markers.append(ObjectMarker(o.obj_id, T, o.plausibility, triangles=tri, points=pts))
             out[TOPIC_MARKERS] = build_markers(types, header, markers)
         if self.publish_plane and fr.result.plane is not None:
             out[TOPIC_PLANE] = plane_marker(types, header, fr.result.plane, poses[:, :3, 3].mean(axis=0))
-        if self.detections_available(types):
+        if self.can_build(types, TOPIC_DETECTIONS):
             out[TOPIC_DETECTIONS] = self.detections(types, header, fr)
+        if self.tf_mode != "none" and self.can_build(types, TOPIC_TF):
+            tf = self.transforms(types, header, fr, objs)
+            if tf is not None:
+                out[TOPIC_TF] = tf
         return out

@@ -7,6 +7,7 @@ rescaling, because it usually means a wrong field order or garbage.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -88,20 +89,39 @@ def matrices_to_pose_array(types: MsgTypes, T: np.ndarray, header: Any) -> Any:
     return types.new("geometry_msgs/msg/PoseArray", header=header, poses=[matrix_to_pose(types, t) for t in T])
 
 
+def transforms_message(types: MsgTypes, header: Any, child_frame_ids: list[str], T_parent_child: np.ndarray) -> Any:
+    """``tf2_msgs/TFMessage`` with one transform ``header.frame_id`` <- ``child_frame_ids[i]`` per (M, 4, 4) pose,
+    each stamped with ``header``."""
+    T = _check_poses(T_parent_child) if len(child_frame_ids) else np.zeros((0, 4, 4))
+    if len(T) != len(child_frame_ids):
+        raise ValueError(f"{len(child_frame_ids)} child frames for {len(T)} poses")
+    transforms = []
+    for child, pose in zip(child_frame_ids, T):
+        q = matrix_to_quaternion(pose[:3, :3])
+        t = pose[:3, 3]
+        transforms.append(
+            types.new(
+                "geometry_msgs/msg/TransformStamped",
+                header=header,
+                child_frame_id=child,
+                transform=types.new(
+                    "geometry_msgs/msg/Transform",
+                    translation=types.new("geometry_msgs/msg/Vector3", x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                    rotation=types.new(
+                        "geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+                    ),
+                ),
+            )
+        )
+    return types.new("tf2_msgs/msg/TFMessage", transforms=transforms)
+
+
 def make_static_transform(types: MsgTypes, header: Any, child_frame_id: str, T_parent_child: np.ndarray) -> Any:
     """``tf2_msgs/TFMessage`` with one transform ``header.frame_id`` <- ``child_frame_id`` (for /tf_static)."""
-    T = _check_poses(T_parent_child)[0]
-    q = matrix_to_quaternion(T[:3, :3])
-    tf = types.new(
-        "geometry_msgs/msg/TransformStamped",
-        header=header,
-        child_frame_id=child_frame_id,
-        transform=types.new(
-            "geometry_msgs/msg/Transform",
-            translation=types.new("geometry_msgs/msg/Vector3", x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-            rotation=types.new(
-                "geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
-            ),
-        ),
-    )
-    return types.new("tf2_msgs/msg/TFMessage", transforms=[tf])
+    return transforms_message(types, header, [child_frame_id], T_parent_child)
+
+
+def object_frame(class_name: str, obj_id: int) -> str:
+    """The TF frame of an object: ``<class>_<id>`` (``002_master_chef_can_1001``), characters other than letters,
+    digits, ``_``, ``-`` and ``.`` in the class replaced by ``_``."""
+    return f"{re.sub(r'[^A-Za-z0-9_.-]', '_', str(class_name))[:64]}_{int(obj_id)}"

@@ -42,7 +42,8 @@ class Frame:
         K: (3, 3) float64 pinhole intrinsics of the depth camera, pixels (:func:`backproject_pixels`).
         labels: (H, W) integer label image, pixel value = object id, 0 = background, values in the clutter
             range (:data:`CLUTTER_LABEL_BASE`) = observed clutter (:attr:`clutter_ids`, :meth:`with_clutter`).
-        object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array); never clutter.
+        object_ids: (M,) int64 ids of the objects, ascending (the order of every pose array); never clutter. With
+            :attr:`class_ids` they are instance ids (two of one class have two), else each is its registry id.
         init_poses: (M, 4, 4) float64 initial poses ``T_cam_obj`` (camera from object, the optical frame
             ``frame_id``), translation in metres.
         gt_poses: (M, 4, 4) ground-truth ``T_cam_obj`` when known, else None.
@@ -52,6 +53,12 @@ class Frame:
         meta: free-form provenance (scene id, image id, init source...).
         normals: observed normals already started for this depth and K (:class:`PrefetchedNormals`), or None;
             a refiner uses them where their window holds its objects' pixels grown by its margin.
+        class_ids: (M,) int64 registry id (class) of each object when the labels are instance ids (a detections
+            input), -1 for a class the registry does not know; None: every object id is its own registry id
+            (:attr:`model_ids`).
+        init_alternatives: (M, J, 4, 4) further starting poses per object (a detector's other hypotheses), NaN
+            rows where an object has fewer than J; None when there are none. Multi-hypothesis refinement starts
+            from them first (:func:`spore_core.refine.hypotheses.hypotheses`).
 
     The labelled pixels of valid depth are found once per (depth, labels) pair (:meth:`pixels_by_id`) and shared
     by :meth:`subset`; those two arrays are made read-only then, so a change in place raises instead of leaving
@@ -69,11 +76,19 @@ class Frame:
     frame_id: str = "camera_depth_optical_frame"
     meta: dict = field(default_factory=dict)
     normals: PrefetchedNormals | None = field(default=None, repr=False, compare=False)
+    class_ids: np.ndarray | None = None
+    init_alternatives: np.ndarray | None = None
     #: (depth, labels, flat indices, their labels) of :meth:`_labelled_pixels`, for the arrays it was found on
     _pixels: tuple | None = field(default=None, init=False, repr=False, compare=False)
     #: key -> (depth, labels, K, value) of :meth:`memo` (None: nothing is kept), shared by :meth:`subset` and
     #: :meth:`with_poses` copies
     _memo: dict | None = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def model_ids(self) -> np.ndarray:
+        """(M,) int64 registry id of each object: :attr:`class_ids` when the objects are instances, else the object
+        ids themselves."""
+        return self.object_ids if self.class_ids is None else self.class_ids
 
     @property
     def size(self) -> tuple[int, int]:
@@ -96,6 +111,8 @@ class Frame:
             frame_id=self.frame_id,
             meta=self.meta,
             normals=self.normals,
+            class_ids=pick(self.class_ids),
+            init_alternatives=pick(self.init_alternatives),
         )
         sub._pixels, sub._memo = self._pixels, self._memo
         return sub

@@ -96,7 +96,12 @@ class RejectReason(enum.StrEnum):
         "frame_mismatch",
         "initial_poses or camera_info carry another frame_id than the depth image (an empty one is accepted)",
     )
-    NO_OBJECTS = "no_objects", "a mask without any object id (tracking on: nothing tracked either)"
+    NO_OBJECTS = "no_objects", "tracking on: no initial poses yet and nothing tracked"
+    BAD_DETECTION = (
+        "bad_detection",
+        "a detection without a usable id (an integer instance id, the mask label, below 32768, once per frame) or "
+        "without a result",
+    )
     TOO_MANY_OBJECTS = "too_many_objects", "more mask ids than limits.max_objects (the detail lists the first few)"
     # the pipeline and the node
     INTERNAL_ERROR = "internal_error", "the node failed on this frame (a bug); the next frame is processed normally"

@@ -10,13 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from msg_bridge import contract
-from msg_bridge.outputs import MARKER_MODES
+from msg_bridge.outputs import MARKER_MODES, TF_MODES
 from spore_core.refine.backends import BACKEND_NAMES
 from spore_core.refine.hypotheses import MAX_HYPOTHESES
 from spore_core.tracking.state import TrackingParams
 
-#: the four synchronised inputs, in synchroniser order (:data:`msg_bridge.contract.INPUTS`)
-INPUTS: tuple[str, ...] = tuple(contract.INPUTS)
+#: every input topic: the four synchronised inputs (:data:`msg_bridge.contract.INPUTS`) and the alternative objects
+#: input (:data:`msg_bridge.contract.OBJECT_INPUTS`)
+INPUTS: tuple[str, ...] = tuple(dict.fromkeys((*contract.INPUTS, *contract.OBJECT_INPUTS)))
 
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
 WORKER_MODES: tuple[str, ...] = ("process", "thread")
@@ -108,8 +109,16 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
     ),
 )
 
-#: ``sync.*``: the approximate-time synchroniser
+#: ``inputs.*`` and ``sync.*``: what the node subscribes to, and the approximate-time synchroniser
 SYNC_PARAMS: tuple[ParamSpec, ...] = (
+    ParamSpec(
+        "inputs.objects",
+        "initial_poses",
+        "where the objects come from: 'initial_poses' (geometry_msgs/PoseArray, one pose per mask id in "
+        "ascending order) or 'detections' (vision_msgs/Detection3DArray: one Detection3D per instance, its id "
+        "the instance's mask label, its results class hypotheses with poses and scores)",
+        choices=tuple(contract.OBJECT_INPUTS),
+    ),
     ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
     ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
     ParamSpec(
@@ -179,6 +188,13 @@ OUTPUT_PARAMS: tuple[ParamSpec, ...] = (
         choices=MARKER_MODES,
     ),
     ParamSpec("outputs.plane", True, "publish the support plane marker on 'plane'"),
+    ParamSpec(
+        "outputs.tf",
+        "refined",
+        "transforms on /tf, from the depth image's frame to '<class>_<id>' per object, stamped with the input "
+        "stamp: of every refined object ('refined'), of the refined ones judged plausible ('plausible'), or none",
+        choices=TF_MODES,
+    ),
     ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
 )
 

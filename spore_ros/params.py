@@ -85,12 +85,19 @@ class NodeParams:
     publish_plane: bool
     output_qos_depth: int
     qos: dict[str, InputQos]
+    objects_input: str = "initial_poses"
+    tf: str = "refined"
     hypotheses: int = 1
     tracking: TrackingParams | None = None  #: None = tracking off
     tracking_backend: str = ""  #: "" = backend
     tracking_iterations: int = -1  #: -1 = the backend's own
     tracking_polish_iterations: int = 0  #: 0 = the backend's own
     tracking_sync_wait_s: float = 0.1
+
+    @property
+    def inputs(self) -> dict[str, str]:
+        """The four synchronised inputs, name -> message type, with the objects from ``inputs.objects``."""
+        return contract.inputs(self.objects_input)
 
 
 def _check(spec: ParamSpec, value: Any) -> Any:
@@ -147,6 +154,8 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         marker_mode=v["outputs.marker_mode"],
         publish_plane=v["outputs.plane"],
         output_qos_depth=v["outputs.qos_depth"],
+        objects_input=v["inputs.objects"],
+        tf=v["outputs.tf"],
         qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
         hypotheses=v["refiner.hypotheses"],
         tracking=tracking_params(v),

@@ -61,6 +61,8 @@ class PipelineParams:
         max_marker_triangles: mesh markers are decimated to at most this many triangles per object.
         marker_points: surface points per object in "points" mode.
         publish_plane: build the supporting-plane marker when a plausible plane is known.
+        tf: which objects get a transform on /tf: "refined", "plausible" or "none"
+            (:class:`msg_bridge.outputs.OutputBuilder`).
         min_init_in_mask: below this share of its model projected inside its own mask, an object's initial
             pose is reported ``init_outside_mask`` (a warning on its diagnostics).
         node_name: name of the node's own diagnostic status.
@@ -78,6 +80,7 @@ class PipelineParams:
     max_marker_triangles: int = MAX_TRIANGLES
     marker_points: int = 512
     publish_plane: bool = True
+    tf: str = "refined"
     min_init_in_mask: float = MIN_INIT_IN_MASK
     node_name: str = NODE_NAME
     tracking: TrackingParams | None = None
@@ -224,6 +227,7 @@ class RefinePipeline:
             marker_points=p.marker_points,
             publish_plane=p.publish_plane,
             min_init_in_mask=p.min_init_in_mask,
+            tf_mode=p.tf,
         )
 
     @property
@@ -462,6 +466,7 @@ def make_pipeline(
         min_init_in_mask=p.min_init_in_mask,
         marker_mode=p.marker_mode,
         publish_plane=p.publish_plane,
+        tf=p.tf,
         node_name=node_name,
         tracking=tracking,
     )

@@ -50,16 +50,20 @@ class FrameStage(Protocol):
 
 
 class DetectionStage:
-    """Each input set with its own detection: decoded with its mask and initial_poses, refined by ``refiner``."""
+    """Each input set with its own detection: decoded with its mask and initial_poses (or detections: classes
+    named as ``registry`` names them), refined by ``refiner``."""
 
-    def __init__(self, refiner: Refiner) -> None:
+    def __init__(self, refiner: Refiner, registry: ObjectRegistry) -> None:
         self.refiner = refiner
+        self.registry = registry
 
     def decode(
         self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, late: tuple[Any, Any], **limits: Any
     ) -> Frame:
         """The set's frame (:func:`msg_bridge.frame.frame_from_messages`); ``late`` is not used."""
-        return frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **limits)
+        return frame_from_messages(
+            depth_msg, info_msg, mask_msg, poses_msg, resolve_class=self.registry.resolve_class, **limits
+        )
 
     def before_refine(self, frame: Frame) -> RefineStep:
         """``frame`` as it is, by :attr:`refiner`."""
@@ -90,7 +94,9 @@ class MessageTrackingStage(TrackingStage):
             if poses_msg is None:
                 frame = observation_from_messages(depth_msg, info_msg, mask_msg, **limits)
             else:
-                frame = frame_from_messages(depth_msg, info_msg, mask_msg, poses_msg, **limits)
+                frame = frame_from_messages(
+                    depth_msg, info_msg, mask_msg, poses_msg, resolve_class=self.registry.resolve_class, **limits
+                )
         except FrameError as err:
             if late[1] is not None and self.recent:  # a detection is not lost with an unrelated bad frame
                 self._late_messages(*late, self.recent[-1], limits)
@@ -136,7 +142,7 @@ def make_stage(
     (``tracking_refiner``: the backend of frames without detections, default ``refiner``; ``min_mask_pixels`` and
     ``warn`` as :class:`spore_core.tracking.stage.TrackingStage`'s)."""
     if tracking is None:
-        return DetectionStage(refiner)
+        return DetectionStage(refiner, registry)
     return MessageTrackingStage(
         registry, tracking, refiner, tracking_refiner, min_mask_pixels=min_mask_pixels, warn=warn
     )

@@ -248,7 +248,7 @@ def test_rclpy_without_vision_msgs_has_no_detections_topic(registry: Any, bag_fr
     out = build_outputs(res, RCLPY_TYPES)  # no exception, no detections; the rest as for rosbags
     with_detections = set(build_outputs(res, ROSBAGS))
     assert contract.TOPIC_DETECTIONS in with_detections and contract.TOPIC_REFINED_POSES in out
-    assert set(out) == with_detections - {contract.TOPIC_DETECTIONS}
+    assert set(out) == with_detections - {contract.TOPIC_DETECTIONS, contract.TOPIC_TF}
 
 
 def test_a_store_with_another_vision_msgs_keeps_it_and_builds_no_detections(registry: Any, bag_frames: list) -> None:

@@ -212,7 +212,6 @@ CASES = [
     ("bad_quaternion", lambda m: _quat(m, 2.0), "pose 1"),
     ("bad_quaternion", _zero_quat, "pose 1"),
     ("non_finite_pose", _nan_position, "pose 0"),
-    ("no_objects", _no_objects, "no object ids"),
 ]
 
 
@@ -479,7 +478,7 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
     marker is the plane the plausibility was judged against (the learned backends once lost it: their result
     type had no plane, so 'plane' was never published). rosbags types also build the optional outputs
     (refined_detections: vision_msgs is defined for rosbags)."""
-    from msg_bridge.contract import OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_PLANE
+    from msg_bridge.contract import OPTIONAL_OUTPUTS, OUTPUTS, TOPIC_PLANE, TOPIC_TF
     from spore_ros.params import tool_params
 
     pipe = make_pipeline(tool_params(None, name), "spore_refiner", registry=registry)
@@ -490,10 +489,13 @@ def test_every_backend_publishes_every_output_topic_of_the_contract(registry, ba
     assert res.plausibility is not None and len(res.plausibility) == len(res.object_ids)
     out = build_outputs(res, ROSBAGS)
     expected = {**OUTPUTS, **OPTIONAL_OUTPUTS}
+    if "" not in res.per_object_flags:  # /tf carries the refined objects only ('init' refines none)
+        expected.pop(TOPIC_TF)
     assert set(out) == set(expected)
     for topic, msg in out.items():
         assert msg.__msgtype__ == expected[topic], topic
-        header = msg.header if hasattr(msg, "header") else msg.markers[0].header
+        header = msg.header if hasattr(msg, "header") else getattr(msg, "markers", None) or msg.transforms
+        header = header if hasattr(header, "stamp") else header[0].header
         assert stamp_to_ns(header.stamp) == stamp_to_ns(bf.initial_poses.header.stamp), topic
         assert header.frame_id == bf.initial_poses.header.frame_id, topic
     centre = out[TOPIC_PLANE].pose.position  # the marker lies on the plane the objects were judged against

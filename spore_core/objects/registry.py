@@ -7,8 +7,9 @@ centroid, symmetry class and the discrete set of symmetry transforms.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+import re
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -16,6 +17,10 @@ import trimesh
 from spore_core.objects.symmetry import SYMMETRY_CLASSES, symmetry_transforms
 
 N_SURFACE_POINTS = 4096  # as the reference code samples each model
+#: a BOP-style class name, as pose estimators publish it ("ycbv-obj_000002", "obj_000002"): the number is the id
+BOP_CLASS_NAME = re.compile(r"^(?:[A-Za-z0-9]+-)?obj_(\d{1,6})$")
+#: instance models kept per registry (:meth:`ObjectRegistry.instances`), beyond which the oldest are dropped
+MAX_INSTANCE_MODELS = 1024
 
 
 #: Largest coordinate of a model in its own frame, metres: the objects a refiner sees are well under a metre
@@ -167,6 +172,9 @@ class ObjectRegistry(Mapping[int, ObjectModel]):
     """Ids -> :class:`ObjectModel`. Behaves as a read-only mapping."""
 
     models: dict[int, ObjectModel] = field(default_factory=dict)
+    #: (class id, instance id) -> the class's model under the instance id, kept so that what is cached per model
+    #: (ray casters, k-d trees) is made once per instance, not once per frame
+    _instance_models: dict[tuple[int, int], ObjectModel] = field(default_factory=dict, repr=False, compare=False)
 
     def __getitem__(self, obj_id: int) -> ObjectModel:
         try:
@@ -198,3 +206,34 @@ class ObjectRegistry(Mapping[int, ObjectModel]):
             if m.name == name:
                 return m
         raise KeyError(f"no object named {name!r}")
+
+    def resolve_class(self, class_id: str) -> int | None:
+        """The registry id a detector's class names: a registry name ("002_master_chef_can"), a BOP name
+        ("ycbv-obj_000002", "obj_000002") or a number ("2"); None when it names no object of this registry."""
+        text = str(class_id).strip()
+        bop = BOP_CLASS_NAME.match(text)
+        number = bop.group(1) if bop else text if text.isdigit() and len(text) <= 6 else None
+        if number is not None:
+            return int(number) if int(number) in self else None
+        try:
+            return self.by_name(text).id
+        except KeyError:
+            return None
+
+    def instances(self, instance_ids: Sequence[int], class_ids: Sequence[int]) -> ObjectRegistry:
+        """A registry of the instances: instance id -> its class's model under the instance id (``model.id`` is
+        what the labels hold), geometry shared; instances of a class this registry does not know are left out."""
+        out = ObjectRegistry()
+        for inst, cls in zip(instance_ids, class_ids):
+            inst, cls = int(inst), int(cls)
+            if cls not in self:
+                continue
+            model = self._instance_models.get((cls, inst))
+            if model is None:
+                if len(self._instance_models) >= MAX_INSTANCE_MODELS:
+                    self._instance_models.pop(next(iter(self._instance_models)))
+                base = self[cls]
+                model = base if inst == cls else replace(base, id=inst)
+                self._instance_models[(cls, inst)] = model
+            out.models[inst] = model
+        return out

@@ -256,6 +256,12 @@ def _plausibility(
     return out, plane
 
 
+def frame_registry(registry: ObjectRegistry, frame: Frame) -> ObjectRegistry:
+    """The registry the frame's objects are looked up in: ``registry`` itself, or, when the objects are instances
+    (``frame.class_ids``), instance id -> its class's model (:meth:`ObjectRegistry.instances`)."""
+    return registry if frame.class_ids is None else registry.instances(frame.object_ids, frame.class_ids)
+
+
 def refine_frame(
     frame: Frame,
     backend: Refiner,
@@ -268,9 +274,10 @@ def refine_frame(
     """Refine every object of ``frame`` with ``backend``.
 
     Args:
-        frame: decoded frame; every ``frame.object_ids`` entry must be in ``registry``.
+        frame: decoded frame.
         backend: the :class:`Refiner` (see :mod:`spore_core.refine.backends`).
-        registry: id -> object model.
+        registry: id -> object model; the objects of a frame of instances are looked up by their class
+            (:func:`frame_registry`), and the backend is given the instances' registry.
         min_mask_pixels: objects with fewer mask pixels of valid depth keep their initial pose, flagged
             :data:`FLAG_TINY_MASK` (a flag, not a rejection).
         evaluate_plausibility: classify the returned poses (plane fit + contacts) when the backend did not
@@ -282,6 +289,7 @@ def refine_frame(
     (it raises or returns unusable poses: the backend is then retried object by object) keep their initial pose,
     flagged; the others are refined. Never raises for a backend failure.
     """
+    registry = frame_registry(registry, frame)
     known = np.array([int(i) in registry for i in frame.object_ids], dtype=bool)
     pixels = frame.valid_pixel_counts()
     keep = known & (pixels >= min_mask_pixels)

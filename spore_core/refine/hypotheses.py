@@ -70,12 +70,17 @@ def object_alternatives(model: ObjectModel) -> np.ndarray:
     return distinct_axis_rotations(axes, model.centroid, model.symmetries, HYPOTHESIS_ANGLES_DEG)
 
 
-def hypotheses(init_poses: np.ndarray, models: Sequence[ObjectModel], k: int) -> np.ndarray:
-    """(k, M, 4, 4) starting poses: row 0 = ``init_poses`` exactly, row j the j-th alternative of each object
-    (``T_init @ F_j``, :func:`object_alternatives`) or its initial pose where it has fewer.
+def hypotheses(
+    init_poses: np.ndarray, models: Sequence[ObjectModel], k: int, given: np.ndarray | None = None
+) -> np.ndarray:
+    """(k, M, 4, 4) starting poses: row 0 = ``init_poses`` exactly, then each object's ``given`` poses (a detector's
+    other hypotheses), then its alternatives (``T_init @ F_j``, :func:`object_alternatives`), then its initial
+    pose where it has fewer.
 
     Args:
         init_poses: (M, 4, 4) camera-from-object initial poses, metres; models: the M objects; k >= 1.
+        given: (M, J, 4, 4) further starting poses, NaN where an object has fewer (``Frame.init_alternatives``),
+            or None.
     """
     if not 1 <= k <= MAX_HYPOTHESES:
         raise ValueError(f"hypotheses must be in [1, {MAX_HYPOTHESES}], got {k}")
@@ -84,8 +89,10 @@ def hypotheses(init_poses: np.ndarray, models: Sequence[ObjectModel], k: int) ->
         raise ValueError(f"init_poses must be (M={len(models)}, 4, 4), got {T0.shape}")
     out = np.repeat(T0[None], k, axis=0)
     for i, model in enumerate(models):
-        alt = object_alternatives(model)[: k - 1]
-        out[1 : 1 + len(alt), i] = T0[i] @ alt
+        own = [] if given is None else [T for T in np.asarray(given[i], dtype=np.float64) if np.isfinite(T).all()]
+        starts = (own + list(T0[i] @ object_alternatives(model)))[: k - 1]
+        if starts:
+            out[1 : 1 + len(starts), i] = np.stack(starts)
     return out
 
 
@@ -202,7 +209,7 @@ class MultiHypothesisRefiner:
         t_call = time.perf_counter()
         models = [registry[int(i)] for i in frame.object_ids]
         M = len(models)
-        H = hypotheses(frame.init_poses, models, self.k)
+        H = hypotheses(frame.init_poses, models, self.k, frame.init_alternatives)
         shared = frame.remembering()
         results = [self._scenes.refine(shared.with_poses(H[k]), registry) for k in range(self.k)]
         first = results[0]

@@ -45,7 +45,6 @@ from msg_bridge.contract import (
     CAMERA_INFO,
     DEPTH,
     INITIAL_POSES,
-    INPUTS,
     MASKS,
     NODE_NAME,
     TOPIC_DIAGNOSTICS,
@@ -97,19 +96,19 @@ class RefinerNode(Node):
         self.refiner = start_worker(p, self.get_name(), log, registry=registry, backend=backend)
         self.worker_mode = self.refiner.mode
 
-        self.counters = NodeCounters(tuple(INPUTS), worker=self.worker_mode)
+        self.counters = NodeCounters(tuple(p.inputs), worker=self.worker_mode)
         self._supervisor = WorkerSupervisor(self.refiner, self.counters, log, self._on_lost)
         self._late = LateDetections(
             MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard, enabled=p.tracking is not None
         )  # detections after their frame was tracked
         self._sync = make_input_sync(
-            p, len(INPUTS), CAMERA_INFO, DEPTH, callback=self._on_matched, on_discard=self._late.filter
+            p, len(p.inputs), CAMERA_INFO, DEPTH, callback=self._on_matched, on_discard=self._late.filter
         )
         self._queue = KeepLatestWorker(
             self._process, on_replaced=self._on_replaced, on_error=self._on_worker_error, name="spore-refine"
         )
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
-        self._watchdog = InputWatchdog(INPUTS, p.watchdog_timeout_s, once=once)
+        self._watchdog = InputWatchdog(p.inputs, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
         self._subs = make_subscriptions(self, p, self._on_input, self._incidents)
         self._pubs = make_publishers(self, p, self._incidents)

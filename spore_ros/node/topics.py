@@ -14,12 +14,12 @@ from typing import Any
 from rclpy.node import Node
 
 from msg_bridge.contract import (
-    INPUTS,
     OPTIONAL_OUTPUTS,
     OUTPUTS,
     TOPIC_DIAGNOSTICS,
     TOPIC_MARKERS,
     TOPIC_PLANE,
+    TOPIC_TF,
 )
 from msg_bridge.diagnostics import node_status
 from msg_bridge.headers import make_header
@@ -27,12 +27,15 @@ from msg_bridge.types import RCLPY_TYPES
 from spore_ros.node.counters import merge_node_values
 from spore_ros.node.qos import QosIncidents, make_qos, publisher_events, subscription_events
 
+#: history depth of the /tf publisher, as tf2_ros's TransformBroadcaster (reliable, volatile)
+TF_QOS_DEPTH = 100
+
 
 def make_subscriptions(
     node: Node, p: Any, callback: Callable[[int, Any], None], incidents: QosIncidents
 ) -> dict[str, Any]:
-    """Input name -> subscription of ``node`` for every input of :data:`msg_bridge.contract.INPUTS`, delivering
-    ``callback(index, msg)`` (index in input order), with the QoS of ``p.qos[name]``."""
+    """Input name -> subscription of ``node`` for every input of ``p.inputs`` (:func:`msg_bridge.contract.inputs`),
+    delivering ``callback(index, msg)`` (index in input order), with the QoS of ``p.qos[name]``."""
     log = node.get_logger()
     return {
         name: node.create_subscription(
@@ -42,16 +45,17 @@ def make_subscriptions(
             make_qos(p.qos[name].reliability, p.qos[name].depth),
             event_callbacks=subscription_events(name, log.warning, incidents),
         )
-        for i, (name, typename) in enumerate(INPUTS.items())
+        for i, (name, typename) in enumerate(p.inputs.items())
     }
 
 
 def make_publishers(node: Node, p: Any, incidents: QosIncidents) -> dict[str, Any]:
     """Topic -> publisher of ``node`` for the outputs ``p`` asks for (markers unless ``marker_mode`` "none", the
-    plane with ``publish_plane``) whose message package is installed."""
+    plane with ``publish_plane``, /tf unless ``tf`` "none") whose message package is installed."""
     skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
+    skip |= {TOPIC_TF} if p.tf == "none" else set()
     pubs = {
-        t: _publisher(node, t, ty, p.output_qos_depth, incidents)
+        t: _publisher(node, t, ty, TF_QOS_DEPTH if t == TOPIC_TF else p.output_qos_depth, incidents)
         for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items()
         if t not in skip
     }
@@ -96,7 +100,7 @@ def node_status_message(node_name: str, now_ns: int, summary: tuple[int, str, Ma
 def describe_topics(subs: Mapping[str, Any], pubs: Mapping[str, Any], p: Any) -> str:
     """The start-up line naming the resolved input and output topics and the matching settings."""
     return (
-        f"subscribed {', '.join(subs[n].topic_name for n in INPUTS)}; publishing "
+        f"subscribed {', '.join(subs[n].topic_name for n in p.inputs)}; publishing "
         f"{', '.join(pub.topic_name for pub in pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}, "
         f"camera_info {p.camera_info}, max input age {p.max_input_age_s} s, QoS "
         f"{', '.join(sorted({q.reliability for q in p.qos.values()}))}"

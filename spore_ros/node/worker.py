@@ -19,7 +19,7 @@ Protocol over one ``multiprocessing`` pipe ('spawn' context: a fresh interpreter
 
 - child -> parent once at start: ``("ready", info)`` (see :meth:`Worker.start`) or ``("error", text)``;
 - parent -> child per frame: ``("frame", epoch, [cdr_depth, cdr_info, cdr_masks, cdr_poses])`` (the four
-  input messages of :data:`msg_bridge.contract.INPUTS` serialised to CDR bytes by rclpy);
+  input messages of ``params.inputs`` (:func:`msg_bridge.contract.inputs`) serialised to CDR bytes by rclpy);
 - child -> parent per frame: ``("result", WorkerReply)``, whose outputs are CDR bytes per output topic;
 - parent -> child ``("stop",)`` or a closed pipe ends the child.
 
@@ -38,7 +38,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from msg_bridge.contract import INPUTS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
+from msg_bridge.contract import INITIAL_POSES, MASKS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
 from spore_core.refiner_api import RejectReason
 
 #: environment variables the OpenMP runtime (Open3D) and the BLAS libraries read when they load
@@ -185,8 +185,8 @@ class _FrameRunner:
         spec = resolve_registry(p.registry) if registry is None else ""
         self.pipeline = make_pipeline(p, config.node_name, registry=registry, backend=backend)
         self.types = RCLPY_TYPES
-        # the inputs, then a late detection's mask and initial_poses (tracking on)
-        self.classes = [RCLPY_TYPES.cls(t) for t in (*INPUTS.values(), INPUTS["masks"], INPUTS["initial_poses"])]
+        inputs = list(p.inputs.values())  # then a late detection's mask and objects (tracking on)
+        self.classes = [RCLPY_TYPES.cls(t) for t in (*inputs, inputs[MASKS], inputs[INITIAL_POSES])]
         self._decode = decode
         self._encode = encode
         self.epoch = 0
