@@ -39,7 +39,7 @@ def make_subscriptions(
     log = node.get_logger()
     return {
         name: node.create_subscription(
-            RCLPY_TYPES.cls(typename),
+            _input_class(name, typename),
             name,
             functools.partial(callback, i),
             make_qos(p.qos[name].reliability, p.qos[name].depth),
@@ -47,6 +47,18 @@ def make_subscriptions(
         )
         for i, (name, typename) in enumerate(p.inputs.items())
     }
+
+
+def _input_class(name: str, typename: str) -> type:
+    """The message class of input ``name``; a missing message package is a ValueError saying what to install."""
+    try:
+        return RCLPY_TYPES.cls(typename)
+    except ImportError as err:
+        package = typename.split("/")[0]
+        raise ValueError(
+            f"input '{name}' is {typename}, but {package} does not import ({err}): run 'make install' (builds it "
+            f"into the venv) or install ros-jazzy-{package.replace('_', '-')}"
+        ) from None
 
 
 def make_publishers(node: Node, p: Any, incidents: QosIncidents) -> dict[str, Any]:
