@@ -7,6 +7,8 @@ take their topic names and types from here; ``MsgTypes.cls(type_name)`` gives th
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 #: the node's default name, also the name of its own status on /diagnostics (replays use it too)
 NODE_NAME = "spore_refiner"
 
@@ -47,6 +49,35 @@ TF_STATIC = "/tf_static"
 BAG_EXTRAS: dict[str, str] = {
     GROUND_TRUTH: "geometry_msgs/msg/PoseArray",
     TF_STATIC: "tf2_msgs/msg/TFMessage",
+}
+
+
+class TopicQos(NamedTuple):
+    """The QoS a topic is offered with: ``reliability`` "reliable" | "best_effort" (the spellings of the node's
+    ``qos.*`` parameters), ``durability`` "volatile" | "transient_local", keep-last history of ``depth`` messages."""
+
+    reliability: str
+    durability: str
+    depth: int
+
+
+#: camera drivers' sensor-data QoS (REP 2003, rclpy's ``qos_profile_sensor_data``): images and camera_info
+SENSOR_DATA_QOS = TopicQos("best_effort", "volatile", 5)
+#: what the node's publishers offer (reliable, volatile, depth = the ``outputs.qos_depth`` default); detectors'
+#: pose arrays and the bag-only ground truth likewise
+RELIABLE_QOS = TopicQos("reliable", "volatile", 5)
+#: tf2's static broadcaster: reliable, transient-local (latched), depth 1
+TF_STATIC_QOS = TopicQos("reliable", "transient_local", 1)
+
+#: every topic of the contract -> the QoS bags record for it (rosbag2's ``offered_qos_profiles``: what
+#: ``ros2 bag play`` offers when it republishes the topic); the node's default best-effort subscriptions accept
+#: every one of them
+TOPIC_QOS: dict[str, TopicQos] = {
+    **dict.fromkeys(("depth", "camera_info", "masks"), SENSOR_DATA_QOS),
+    "initial_poses": RELIABLE_QOS,
+    **dict.fromkeys((*OUTPUTS, *OPTIONAL_OUTPUTS), RELIABLE_QOS),
+    GROUND_TRUTH: RELIABLE_QOS,
+    TF_STATIC: TF_STATIC_QOS,
 }
 
 

@@ -53,8 +53,6 @@ def read_yaml(path: str | Path) -> Any:
         OSError: the file cannot be read; ValueError: it is larger than :data:`MAX_YAML_BYTES`, not UTF-8, not
         valid YAML, uses aliases or nests too deeply (the message names the file).
     """
-    import yaml
-
     with open(path, "rb") as fh:
         raw = fh.read(MAX_YAML_BYTES + 1)  # not the whole file: it may be huge, or endless (a FIFO, /dev/zero)
     if len(raw) > MAX_YAML_BYTES:
@@ -63,10 +61,20 @@ def read_yaml(path: str | Path) -> Any:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ValueError(f"{path}: not UTF-8 text (byte {err.start})") from err
+    return load_yaml_text(text, str(path))
+
+
+def load_yaml_text(text: str, what: str) -> Any:
+    """The document of YAML ``text`` read as :func:`read_yaml` reads a file (safe loading, no aliases, bounded
+    nesting; at most :data:`MAX_YAML_BYTES` characters); ValueError naming ``what`` otherwise."""
+    import yaml
+
+    if len(text) > MAX_YAML_BYTES:
+        raise ValueError(f"{what}: YAML text longer than the limit of {MAX_YAML_BYTES} characters")
     loader = _bounded_loader(text)
     try:
         return loader.get_single_data()
     except yaml.YAMLError as err:
-        raise ValueError(f"{path}: invalid YAML: {err}") from err
+        raise ValueError(f"{what}: invalid YAML: {err}") from err
     finally:
         loader.dispose()

@@ -132,6 +132,9 @@ def test_make_bag_command(tmp_path, capsys):
     f = bag_frame_to_frame(bf)
     assert len(f.object_ids) >= 1 and f.gt_poses is not None
     assert set(np.unique(f.labels)) - {0} == set(f.object_ids.tolist())
+    from test_rosbag2_bags import check_mcap
+
+    check_mcap(out, frame_topics=6)  # every channel with rosbag2's QoS and type hash, a full summary
 
 
 def test_reader_learns_unknown_types_from_the_bag_schemas():

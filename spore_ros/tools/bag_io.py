@@ -75,14 +75,16 @@ class BagWriteError(BagError):
 
 @dataclass
 class BagMessage:
-    """One deserialised message: topic, ROS type name, log time (ns), the rosbags message and the size of its
-    serialised form (bytes)."""
+    """One deserialised message: topic, ROS type name, log time (ns), the rosbags message, the size of its
+    serialised form (bytes) and its channel's metadata (rosbag2's ``offered_qos_profiles``, ...; shared by the
+    messages of a channel, not to be changed)."""
 
     topic: str
     typename: str
     log_time_ns: int
     msg: Any
     nbytes: int = 0
+    channel_metadata: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -232,7 +234,7 @@ def iter_messages(
                         )
                     continue
                 n += 1
-                yield BagMessage(channel.topic, schema.name, int(rec.log_time), msg, len(rec.data))
+                yield BagMessage(channel.topic, schema.name, int(rec.log_time), msg, len(rec.data), channel.metadata)
         except BagError:
             raise
         except McapOverLimit as err:

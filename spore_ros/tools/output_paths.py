@@ -7,6 +7,9 @@
 - Every output file is written as ``<name>.tmp`` beside its target and renamed over it when complete
   (:class:`AtomicFile`, :func:`atomic_output`, :func:`write_text_atomic`), so a killed run leaves the previous
   output intact. A target that exists and is not a regular file (a folder, ``/dev/full``) is refused.
+- An output folder (a rosbag2 bag folder: :func:`is_folder_output`) is written as ``<name>.tmp/`` beside it and
+  renamed into place when complete (:class:`AtomicFolder`); an existing folder is replaced only when it is empty
+  or holds a ``metadata.yaml`` (a previous bag), and never when an input lies inside it.
 
 :class:`OutputPathError` is a usage error (the tools exit 2); :class:`OutputError` is an output that cannot be
 written (exit 1); both carry a one-line message naming the path.
@@ -16,11 +19,16 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
 
 TMP_SUFFIX = ".tmp"
+#: the suffix of an output folder moved aside while its replacement is renamed in (removed right after)
+OLD_SUFFIX = ".old"
+#: the file that marks a folder as a rosbag2 bag (one :class:`AtomicFolder` may replace)
+BAG_FOLDER_MARK = "metadata.yaml"
 
 
 class OutputPathError(ValueError):
@@ -42,14 +50,17 @@ def contained_name(name: str, where: str, shown: str | None = None) -> str:
     return name
 
 
-def refuse_input(out: str | os.PathLike, inputs: Iterable[str | os.PathLike | None], what: str = "--out") -> None:
+def refuse_input(
+    out: str | os.PathLike, inputs: Iterable[str | os.PathLike | None], what: str = "--out", folder: bool = False
+) -> None:
     """:class:`OutputPathError` when ``out`` is one of ``inputs`` (same resolved path, or the same file through a
-    hard link); ``None`` inputs are ignored."""
+    hard link), or, for an output ``folder``, when an input lies inside it; ``None`` inputs are ignored."""
     out_real = os.path.realpath(out)
     for src in inputs:
         if src is None:
             continue
-        same = os.path.realpath(src) == out_real
+        src_real = os.path.realpath(src)
+        same = src_real == out_real or (folder and src_real.startswith(out_real.rstrip(os.sep) + os.sep))
         with contextlib.suppress(OSError):  # either may not exist: then they are not the same file
             same = same or os.path.samefile(src, out)
         if same:
@@ -68,6 +79,77 @@ def output_target(path: str | os.PathLike) -> Path:
         why = "is a directory" if target.is_dir() else "is not a regular file"
         raise OutputError(f"{path}: cannot write: {why}")
     return target
+
+
+def is_folder_output(path: str | os.PathLike) -> bool:
+    """Whether an output named ``path`` is a folder: the name ends with a path separator, or it is a directory."""
+    text = os.fspath(path)
+    return text.endswith(tuple({os.sep, os.altsep} - {None})) or os.path.isdir(text)
+
+
+def folder_target(path: str | os.PathLike) -> Path:
+    """The folder an output folder at ``path`` replaces (symlinks followed), checked: absent, empty, or a previous
+    bag (holds :data:`BAG_FOLDER_MARK`); else :class:`OutputError` naming ``path``."""
+    target = Path(os.path.realpath(path))
+    if target.exists() and not target.is_dir():
+        raise OutputError(f"{path}: cannot write a bag folder: is not a directory")
+    if target.is_dir() and any(target.iterdir()) and not (target / BAG_FOLDER_MARK).is_file():
+        raise OutputError(
+            f"{path}: cannot write a bag folder: is a directory that holds other files and no {BAG_FOLDER_MARK} "
+            "(not a rosbag2 bag); name a new or empty folder"
+        )
+    return target
+
+
+def _remove_leftover(folder: Path, path: Path) -> None:
+    """Remove ``folder``, the temporary or moved-aside folder of an earlier run, when it holds plain files only;
+    :class:`OutputError` naming ``path`` when it is something else (a file, a link, a tree of folders)."""
+    if not os.path.lexists(folder):
+        return
+    if folder.is_symlink() or not folder.is_dir() or any(not p.is_file() or p.is_symlink() for p in folder.iterdir()):
+        raise OutputError(f"{path}: cannot write: {folder} exists and is not a folder this tool left; move it away")
+    shutil.rmtree(folder)
+
+
+class AtomicFolder:
+    """An output folder written as ``<target>.tmp/`` (:attr:`tmp`, created empty), renamed to the target by
+    :meth:`commit` (a previous one moved aside to ``<target>.old`` first and removed after); :meth:`discard`
+    removes the temporary folder and leaves the target as it was."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.target = folder_target(path)
+        self.tmp = self.target.with_name(self.target.name + TMP_SUFFIX)
+        try:
+            self.target.parent.mkdir(parents=True, exist_ok=True)
+            _remove_leftover(self.tmp, self.path)  # a killed run's: written over, as AtomicFile does
+            self.tmp.mkdir()
+        except OutputError:
+            raise
+        except OSError as err:
+            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+
+    def commit(self) -> None:
+        """Rename the temporary folder to the target; :class:`OutputError` (the temporary folder removed) on
+        failure."""
+        old = self.target.with_name(self.target.name + OLD_SUFFIX)
+        try:
+            if self.target.is_dir() and any(self.target.iterdir()):  # a previous bag (folder_target checked)
+                _remove_leftover(old, self.path)
+                os.replace(self.target, old)
+            os.replace(self.tmp, self.target)  # onto an absent or empty folder
+        except OutputError:
+            self.discard()
+            raise
+        except OSError as err:
+            self.discard()
+            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+        with contextlib.suppress(OSError):
+            shutil.rmtree(old)
+
+    def discard(self) -> None:
+        with contextlib.suppress(OSError):
+            shutil.rmtree(self.tmp)
 
 
 class AtomicFile:

@@ -1,8 +1,13 @@
-"""`spore replay IN.mcap --out OUT.mcap`: run the refinement pipeline on every frame of a bag.
+"""`spore replay IN.mcap --out OUT.mcap` (or `--out DIR/`): run the refinement pipeline on every frame of a bag.
 
 The output bag holds the inputs and every output the node would publish (same topics and types, stamped
-with the input stamps), so it can be inspected in Foxglove. With ground truth in the bag, ADD / AD / ADI AUC
-of the initial and the refined poses are printed (objects pooled, YCB-V AD convention).
+with the input stamps, each with the QoS of the node's contract), so it can be inspected in Foxglove or played
+with ``ros2 bag play``. With ground truth in the bag, ADD / AD / ADI AUC of the initial and the refined poses
+are printed (objects pooled, YCB-V AD convention).
+
+``--out`` names a file (one ``.mcap``), or, ending in ``/`` or naming an existing directory, a rosbag2 bag folder
+(``DIR/DIR_0.mcap`` + ``metadata.yaml``). An existing folder is replaced only when it is empty or a previous bag
+(holds ``metadata.yaml``), and never when the input bag or the parameter file lies inside it.
 """
 
 from __future__ import annotations
@@ -24,7 +29,12 @@ HELP = "refine every frame of an MCAP bag, write inputs + outputs to a new MCAP,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", type=Path, help="input .mcap (as written by `spore make-bag` or recorded)")
-    parser.add_argument("--out", type=Path, required=True, help="output .mcap")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="output .mcap, or a rosbag2 bag folder (a path ending in / or an existing directory: DIR/DIR_0.mcap + "
+        "metadata.yaml, for `ros2 bag play DIR`)",
+    )
     add_pipeline_arguments(parser)
     parser.add_argument("--max-frames", type=non_negative_int, default=0, help="stop after this many frames (0 = all)")
 
@@ -46,11 +56,24 @@ def run(args: argparse.Namespace) -> int:
     from spore_core.refine.hypotheses import method_name
     from spore_ros.pipeline import make_pipeline
     from spore_ros.tools.bag_io import BagError, read_metadata
-    from spore_ros.tools.output_paths import OutputError, OutputPathError, output_target, refuse_input
+    from spore_ros.tools.output_paths import (
+        OutputError,
+        OutputPathError,
+        folder_target,
+        is_folder_output,
+        output_target,
+        refuse_input,
+    )
 
+    args.folder = is_folder_output(args.out)  # before Path() drops a trailing separator
+    args.out = Path(args.out)
     try:
-        refuse_input(args.out, [args.bag, args.params])
-        output_target(args.out)  # a folder or a device where the bag should go: said before any work
+        refuse_input(args.out, [args.bag, args.params], folder=args.folder)
+        # a folder or a device where the bag should go, or a folder that is not a bag: said before any work
+        if args.folder:
+            folder_target(args.out)
+        else:
+            output_target(args.out)
     except OutputPathError as err:
         print(f"spore replay: {err}", file=sys.stderr)
         return 2
@@ -142,12 +165,12 @@ def _replay_into(
     n_frames = n_ok = 0
     failure: BagError | None = None
     stamps: set[int] = set()
-    with BagWriter(args.out, types, keep_partial=True) as out:
+    with BagWriter(args.out, types, keep_partial=True, folder=args.folder) as out:
         complete = False
         try:
 
             def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
-                out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename)
+                out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename, recorded=bm.channel_metadata)
 
             for bf in read_frames(args.bag, types=types, on_other=copy_other):
                 if interrupted():  # a signal whose KeyboardInterrupt was swallowed (see _interrupt_on_signals)
@@ -203,8 +226,13 @@ def _write_replay_metadata(
     out: Any, args: argparse.Namespace, metadata: Any, backend_name: str, stamps: set[int], complete: bool
 ) -> None:
     """The input's metadata records for the frames written (``spore.bag``'s ``frames`` the count written, the
-    input's as ``input_frames``) and ``spore.replay``: input, backend, params, frames, complete (true / false)."""
+    input's as ``input_frames``) and ``spore.replay``: input, backend, params, frames, complete (true / false).
+    The input's ``rosbag2`` record is not copied: the writer writes its own."""
+    from spore_ros.tools.rosbag2_meta import ROSBAG2_RECORD
+
     for name, records in metadata.items():
+        if name == ROSBAG2_RECORD[0]:
+            continue
         for rec in records:
             if name == "spore.frame" and _stamp_of(rec) not in stamps:
                 continue
