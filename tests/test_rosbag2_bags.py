@@ -171,3 +171,27 @@ def test_recorded_qos_that_is_not_a_profile_list_is_not_kept(text):
     assert recorded_profiles(text) is None
     good = yaml.safe_dump([qos_profile(DEFAULT_QOS)])
     assert recorded_profiles(good) == [qos_profile(DEFAULT_QOS)]
+
+
+def test_a_bag_folder_is_replaced_only_when_complete(tmp_path):
+    from spore_ros.tools.output_paths import AtomicFolder, OutputError
+
+    target = tmp_path / "bag"
+    target.mkdir()
+    (target / "metadata.yaml").write_text("previous")
+    leftover = tmp_path / "bag.tmp"  # a killed run's temporary folder: plain files, written over
+    leftover.mkdir()
+    (leftover / "bag_0.mcap.tmp").write_bytes(b"partial")
+    out = AtomicFolder(target)
+    (out.tmp / "metadata.yaml").write_text("new")
+    out.discard()  # an aborted write leaves the previous bag as it was
+    assert (target / "metadata.yaml").read_text() == "previous" and not leftover.exists()
+    out = AtomicFolder(target)
+    (out.tmp / "metadata.yaml").write_text("new")
+    out.commit()
+    assert (target / "metadata.yaml").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+    (tmp_path / "bag.tmp" / "sub").mkdir(parents=True)  # not something this tool leaves: refused, kept
+    with pytest.raises(OutputError, match="bag.tmp exists and is not a folder this tool left"):
+        AtomicFolder(target)
+    assert (tmp_path / "bag.tmp" / "sub").is_dir()
