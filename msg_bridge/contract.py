@@ -88,14 +88,17 @@ SENSOR_DATA_QOS = TopicQos("best_effort", "volatile", 5)
 RELIABLE_QOS = TopicQos("reliable", "volatile", 5)
 #: tf2's static broadcaster: reliable, transient-local (latched), depth 1
 TF_STATIC_QOS = TopicQos("reliable", "transient_local", 1)
+#: tf2's broadcaster (and the node's /tf): reliable, volatile, depth 100
+TF_QOS = TopicQos("reliable", "volatile", 100)
 
 #: every topic of the contract -> the QoS bags record for it (rosbag2's ``offered_qos_profiles``: what
 #: ``ros2 bag play`` offers when it republishes the topic); the node's default best-effort subscriptions accept
 #: every one of them
 TOPIC_QOS: dict[str, TopicQos] = {
     **dict.fromkeys(("depth", "camera_info", "masks"), SENSOR_DATA_QOS),
-    "initial_poses": RELIABLE_QOS,
+    **dict.fromkeys(OBJECT_INPUTS, RELIABLE_QOS),
     **dict.fromkeys((*OUTPUTS, *OPTIONAL_OUTPUTS), RELIABLE_QOS),
+    TOPIC_TF: TF_QOS,
     GROUND_TRUTH: RELIABLE_QOS,
     TF_STATIC: TF_STATIC_QOS,
 }

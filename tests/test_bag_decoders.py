@@ -139,6 +139,8 @@ def test_replay_outputs_decode_with_both(made_bag: Path, backend: str, tmp_path:
     assert main(["replay", str(made_bag), "--out", str(out), "--backend", backend]) == 0
     decoded = decode_both(out)
     every_output = {**contract.OUTPUTS, **contract.OPTIONAL_OUTPUTS}  # replays build the optional ones too
+    if backend == "init":  # /tf carries refined objects only
+        every_output.pop(contract.TOPIC_TF)
     outputs = {OUTPUT_TOPICS[t] for t in every_output}
     assert set(decoded) == INPUT_TOPICS | outputs, sorted(decoded)
     _check_inputs(out, decoded)

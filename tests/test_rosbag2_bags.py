@@ -33,10 +33,12 @@ EXPECTED_QOS = {
     "/camera_info": (BE, VOL, 5),
     "/masks": (BE, VOL, 5),
     "/initial_poses": (REL, VOL, 5),
+    "/detections": (REL, VOL, 5),
     "/ground_truth_poses": (REL, VOL, 5),
     "/tf_static": (REL, TL, 1),
     "/diagnostics": (REL, VOL, 5),
     **dict.fromkeys(OUTPUT_TOPICS.values(), (REL, VOL, 5)),
+    "/tf": (REL, VOL, 100),
 }
 #: sensor_msgs/msg/Image's hash as a Jazzy system reports it (`ros2 topic info -v`)
 IMAGE_HASH = "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"
@@ -74,13 +76,15 @@ def check_mcap(path: Path, frame_topics: int) -> dict[str, int]:
 
 
 def test_contract_qos_covers_every_topic_as_the_node_offers_it():
-    topics = {*contract.INPUTS, *contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS, *contract.BAG_EXTRAS}
+    topics = {*contract.INPUTS, *contract.OBJECT_INPUTS, *contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS}
+    topics |= set(contract.BAG_EXTRAS)
     assert set(contract.TOPIC_QOS) == topics
     assert {contract.bag_topic(t) for t in topics} == set(EXPECTED_QOS)
     assert {q.reliability for q in contract.TOPIC_QOS.values()} <= set(RELIABILITIES)
     depth = SPEC_BY_NAME["outputs.qos_depth"].default  # the node's publishers: reliable, volatile, this depth
     for t in (*contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS):
-        assert contract.TOPIC_QOS[t] == ("reliable", "volatile", depth)
+        want = ("reliable", "volatile", 100 if t == contract.TOPIC_TF else depth)  # /tf as tf2's broadcaster
+        assert contract.TOPIC_QOS[t] == want, t
 
 
 def test_written_bags_carry_rosbag2_channel_metadata_and_a_full_summary(bag_frames, tmp_path):
@@ -107,13 +111,14 @@ def test_replay_into_a_folder_writes_a_rosbag2_bag(tmp_path, capsys):
     argv = ["replay", str(DEMO_BAG), "--backend", "init", "--max-frames", "2", "--out"]
     assert main([*argv, f"{folder}/"]) == 0, capsys.readouterr().err
     assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", "rb_0.mcap"]
-    counts = check_mcap(folder / "rb_0.mcap", frame_topics=len(EXPECTED_QOS))
+    # every topic but the other objects input and /tf ('init' refines nothing, so no object gets a frame)
+    counts = check_mcap(folder / "rb_0.mcap", frame_topics=len(EXPECTED_QOS) - 2)
     topics = _rosbag2_topics(folder)
     typestore = rosbags_types().typestore
     for topic, (typename, n, rel, dur, depth) in topics.items():
         assert (n, rel, dur, depth) == (counts[topic], *EXPECTED_QOS[topic]), topic
         assert typename in typestore.types
-    assert set(topics) == set(EXPECTED_QOS) and topics["/tf_static"][1] == 1 and topics["/depth"][1] == 2
+    assert set(topics) == set(EXPECTED_QOS) - {"/detections", "/tf"} and topics["/tf_static"][1] == 1 and topics["/depth"][1] == 2
     info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["ros_distro"] == "jazzy"
     assert info["relative_file_paths"] == ["rb_0.mcap"] and info["files"][0]["path"] == "rb_0.mcap"

@@ -16,6 +16,7 @@ from rclpy.node import Node
 from msg_bridge.contract import (
     OPTIONAL_OUTPUTS,
     OUTPUTS,
+    TF_QOS,
     TOPIC_DIAGNOSTICS,
     TOPIC_MARKERS,
     TOPIC_PLANE,
@@ -26,9 +27,6 @@ from msg_bridge.headers import make_header
 from msg_bridge.types import RCLPY_TYPES
 from spore_ros.node.counters import merge_node_values
 from spore_ros.node.qos import QosIncidents, make_qos, publisher_events, subscription_events
-
-#: history depth of the /tf publisher, as tf2_ros's TransformBroadcaster (reliable, volatile)
-TF_QOS_DEPTH = 100
 
 
 def make_subscriptions(
@@ -67,7 +65,7 @@ def make_publishers(node: Node, p: Any, incidents: QosIncidents) -> dict[str, An
     skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
     skip |= {TOPIC_TF} if p.tf == "none" else set()
     pubs = {
-        t: _publisher(node, t, ty, TF_QOS_DEPTH if t == TOPIC_TF else p.output_qos_depth, incidents)
+        t: _publisher(node, t, ty, TF_QOS.depth if t == TOPIC_TF else p.output_qos_depth, incidents)
         for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items()
         if t not in skip
     }
