@@ -28,11 +28,11 @@ from rclpy.serialization import deserialize_message
 from msg_bridge.contract import (
     BAG_EXTRAS,
     GROUND_TRUTH,
-    INPUTS,
     NODE_NAME,
     OUTPUTS,
     TOPIC_DIAGNOSTICS,
     TOPIC_REFINED_POSES,
+    inputs,
 )
 from msg_bridge.diagnostics import diagnostics_to_dicts
 from msg_bridge.types import RCLPY_TYPES
@@ -47,8 +47,15 @@ BAG = Path(os.environ.get("SPORE_DEMO_BAG", ROOT / "bags" / "demo.mcap"))
 #: inherit it through ros_env().
 FASTDDS_PROFILE = ROOT / "config" / "fastdds.xml"
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(FASTDDS_PROFILE))
-#: input name -> rclpy message class, in synchroniser order (from the topic contract)
-INPUT_CLASSES: dict[str, type] = {name: RCLPY_TYPES.cls(typename) for name, typename in INPUTS.items()}
+
+
+def input_classes(objects: str = "initial_poses") -> dict[str, type]:
+    """Input name -> rclpy message class, in synchroniser order, the objects from ``objects`` (``inputs.objects``)."""
+    return {name: RCLPY_TYPES.cls(typename) for name, typename in inputs(objects).items()}
+
+
+#: input name -> rclpy message class of the default inputs, in synchroniser order (from the topic contract)
+INPUT_CLASSES: dict[str, type] = input_classes()
 
 
 def pick_domain_id() -> int:
@@ -184,16 +191,18 @@ class RefinerProcess:
 class Harness:
     """In-test ROS node on its own context: input publishers and output recorders."""
 
-    def __init__(self, domain_id: int, namespace: str = "") -> None:
+    def __init__(self, domain_id: int, namespace: str = "", objects: str = "initial_poses") -> None:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.node = rclpy.create_node("spore_test_harness", namespace=namespace or None, context=self.ctx)
         qos = make_qos("reliable", 10)
-        self.pubs = {r: self.node.create_publisher(c, r, qos) for r, c in INPUT_CLASSES.items()}
+        self.inputs = input_classes(objects)
+        self.pubs = {r: self.node.create_publisher(c, r, qos) for r, c in self.inputs.items()}
         self._lock = threading.RLock()  # wait() predicates call the accessors below, which take it again
         self.poses: list[Any] = []
         self.diagnostics: list[Any] = []
+        self.recorded: dict[str, list[Any]] = {}  # topic -> messages of the outputs :meth:`record` was asked for
         self.subs = [
             self.node.create_subscription(RCLPY_TYPES.cls(OUTPUTS[topic]), topic, self._rec(into), qos)
             for topic, into in ((TOPIC_REFINED_POSES, self.poses), (TOPIC_DIAGNOSTICS, self.diagnostics))
@@ -202,6 +211,13 @@ class Harness:
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()
+
+    def record(self, topic: str, typename: str, depth: int = 10) -> list[Any]:
+        """Record ``topic`` (message type ``typename``) with a reliable subscription of ``depth``: the list it fills."""
+        into: list[Any] = []
+        qos = make_qos("reliable", depth)
+        self.subs.append(self.node.create_subscription(RCLPY_TYPES.cls(typename), topic, self._rec(into), qos))
+        return into
 
     def _rec(self, into: list) -> Callable[[Any], None]:
         def cb(msg: Any) -> None:
@@ -232,8 +248,8 @@ class Harness:
 
         self.wait(ready, timeout_s, "the refiner's subscriptions")
 
-    def publish(self, msgs: dict[str, Any], roles: tuple[str, ...] = tuple(INPUT_CLASSES)) -> None:
-        for r in roles:
+    def publish(self, msgs: dict[str, Any], roles: tuple[str, ...] | None = None) -> None:
+        for r in self.inputs if roles is None else roles:
             self.pubs[r].publish(msgs[r])
 
     def poses_at(self, stamp: int) -> Any:
@@ -313,11 +329,15 @@ class Harness:
 
 
 @contextlib.contextmanager
-def refiner_session(log_dir: Path, ros_args: list[str]) -> Iterator[tuple[Harness, RefinerProcess]]:
-    """A refiner process (``ros_args``) on a fresh isolated graph and a :class:`Harness` connected to it; at the end
-    both are stopped, and the node must have exited 0 without a traceback."""
+def refiner_session(
+    log_dir: Path, ros_args: list[str], objects: str = "initial_poses", record: dict[str, str] | None = None
+) -> Iterator[tuple[Harness, RefinerProcess]]:
+    """A refiner process (``ros_args``) on a fresh isolated graph and a :class:`Harness` connected to it (inputs with
+    the objects from ``objects``; ``record``: topic -> type of further outputs recorded, in ``harness.recorded``); at
+    the end both are stopped, and the node must have exited 0 without a traceback."""
     domain = pick_domain_id()
-    harness = Harness(domain)
+    harness = Harness(domain, objects=objects)
+    harness.recorded.update({t: harness.record(t, ty, 100) for t, ty in (record or {}).items()})
     proc = RefinerProcess(log_dir / "refiner.log", ros_env(domain), ros_args)
     try:
         proc.wait_log(r"subscribed /depth", 90)

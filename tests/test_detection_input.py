@@ -205,9 +205,7 @@ def test_further_results_are_starting_hypotheses_and_the_best_score_is_the_init(
 def test_refined_poses_of_a_detections_frame_follow_its_object_order(registry: Any, scene: Any) -> None:
     res = _pipeline(registry, "init").process(*_messages(scene, ["006_mustard_bottle"] + ["003_cracker_box"] * 2))
     out = build_outputs(res, ROSBAGS)
-    np.testing.assert_allclose(
-        pose_array_to_matrices(out[contract.TOPIC_REFINED_POSES]), scene.init_poses, atol=1e-9
-    )
+    np.testing.assert_allclose(pose_array_to_matrices(out[contract.TOPIC_REFINED_POSES]), scene.init_poses, atol=1e-9)
 
 
 @settings(max_examples=60, deadline=None)

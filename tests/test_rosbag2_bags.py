@@ -118,7 +118,8 @@ def test_replay_into_a_folder_writes_a_rosbag2_bag(tmp_path, capsys):
     for topic, (typename, n, rel, dur, depth) in topics.items():
         assert (n, rel, dur, depth) == (counts[topic], *EXPECTED_QOS[topic]), topic
         assert typename in typestore.types
-    assert set(topics) == set(EXPECTED_QOS) - {"/detections", "/tf"} and topics["/tf_static"][1] == 1 and topics["/depth"][1] == 2
+    assert set(topics) == set(EXPECTED_QOS) - {"/detections", "/tf"}
+    assert topics["/tf_static"][1] == 1 and topics["/depth"][1] == 2
     info = yaml.safe_load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["ros_distro"] == "jazzy"
     assert info["relative_file_paths"] == ["rb_0.mcap"] and info["files"][0]["path"] == "rb_0.mcap"
