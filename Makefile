@@ -3,11 +3,14 @@ SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# vision_msgs / tf2_msgs built into the venv (nothing built where a ROS install provides them)
+MSGS_STAMP := $(VENV)/.interfaces
+MSGS_SOURCES := $(wildcard msg_bridge/interfaces/*.py msg_bridge/interfaces/*/msg/*.msg)
 PYTEST_ARGS ?=
 
 .PHONY: install demo lint test test-fast bench clean
 
-install: $(STAMP)
+install: $(STAMP) $(MSGS_STAMP)
 
 $(STAMP): requirements.lock setup.py
 	@# open3d's CPU wheel links libusb; install the Debian library when it is missing
@@ -17,10 +20,16 @@ $(STAMP): requirements.lock setup.py
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $@
 
-demo: $(STAMP)
+$(MSGS_STAMP): $(STAMP) $(MSGS_SOURCES)
+	@# rosidl_generate_interfaces compiles C / C++: CMake and g++ from Debian when missing
+	@command -v cmake >/dev/null && command -v g++ >/dev/null || { apt-get update -qq && apt-get install -y -qq cmake g++; }
+	$(PY) -m msg_bridge.interfaces.build
+	@touch $@
+
+demo: install
 	$(PY) -m spore_ros.tools.cli demo
 
-lint: $(STAMP)
+lint: install
 	$(VENV)/bin/lint-imports --no-cache --no-logo .importlinter
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
@@ -28,10 +37,10 @@ lint: $(STAMP)
 test: lint
 	$(PY) -m pytest -q --durations=20 $(PYTEST_ARGS) tests
 
-test-fast: $(STAMP)
+test-fast: install
 	$(PY) -m pytest -q -m "not slow and not ros" $(PYTEST_ARGS) tests
 
-bench: $(STAMP)
+bench: install
 	$(PY) bench/refine.py
 
 clean:

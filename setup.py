@@ -10,7 +10,11 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["spore_core*", "msg_bridge*", "spore_ros*"]),
-    package_data={"spore_core.agent": ["weights/*.safetensors", "weights/*.json"]},
+    package_data={
+        "spore_core.agent": ["weights/*.safetensors", "weights/*.json"],
+        # the vision_msgs / tf2_msgs definitions (rosbags typestores and the venv's message build read them)
+        "msg_bridge.interfaces": ["*/msg/*.msg"],
+    },
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -6,6 +6,7 @@ where the types cannot be built (rclpy without vision_msgs, a store with another
 from __future__ import annotations
 
 import copy
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -235,20 +236,28 @@ def test_unknown_id_in_a_frame_is_published_with_its_number(registry: Any, bag_f
     assert [d.results[0].hypothesis.class_id for d in msg.detections[1:]] == [registry[int(i)].name for i in ids[1:]]
 
 
-def test_rclpy_without_vision_msgs_has_no_detections_topic(registry: Any, bag_frames: list) -> None:
-    try:
-        import vision_msgs.msg  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("vision_msgs is installed here: rclpy can build the detections")
-    assert not available(RCLPY_TYPES)
+def test_rclpy_without_vision_msgs_has_no_detections_topic(registry: Any, bag_frames: list, monkeypatch) -> None:
+    """rclpy where vision_msgs does not import (a ROS install without ros-jazzy-vision-msgs, a venv whose message
+    build did not run): the outputs lack the detections topic only."""
+    for name in ("vision_msgs", "vision_msgs.msg"):
+        monkeypatch.setitem(sys.modules, name, None)  # importing it raises ImportError, as where it is missing
+    rclpy_types = MsgTypes("rclpy")  # a fresh source: RCLPY_TYPES may hold the class already
+    assert not available(rclpy_types)
     assert available(ROSBAGS)
     res = _process(registry, bag_frames[0])
-    out = build_outputs(res, RCLPY_TYPES)  # no exception, no detections; the rest as for rosbags
+    out = build_outputs(res, rclpy_types)  # no exception, no detections; the rest as for rosbags
     with_detections = set(build_outputs(res, ROSBAGS))
     assert contract.TOPIC_DETECTIONS in with_detections and contract.TOPIC_REFINED_POSES in out
     assert set(out) == with_detections - {contract.TOPIC_DETECTIONS}
+
+
+def test_rclpy_builds_the_detections_with_the_venv_vision_msgs(registry: Any, bag_frames: list) -> None:
+    """make install builds vision_msgs into the venv: rclpy outputs carry the detections, one per object."""
+    out = build_outputs(_process(registry, bag_frames[0]), RCLPY_TYPES)
+    msg = out[contract.TOPIC_DETECTIONS]
+    assert type(msg).__module__.startswith("vision_msgs.msg")
+    assert len(msg.detections) == len(out[contract.TOPIC_REFINED_POSES].poses) > 0
+    assert msg.header == out[contract.TOPIC_REFINED_POSES].header
 
 
 def test_a_store_with_another_vision_msgs_keeps_it_and_builds_no_detections(registry: Any, bag_frames: list) -> None:

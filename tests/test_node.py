@@ -29,7 +29,9 @@ from ros_harness import (
     stamp_ns,
 )
 
+from msg_bridge.contract import OPTIONAL_OUTPUTS, TOPIC_DETECTIONS
 from msg_bridge.poses import pose_array_to_matrices
+from msg_bridge.types import RCLPY_TYPES
 from spore_core.metrics import ad
 from spore_core.objects.ycbv_models import ycbv_registry
 from spore_ros.param_specs import PARAM_SPECS
@@ -591,6 +593,10 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         for r, m in frame_msgs(frames[0]).items()
         if r in harness.pubs
     }
+    detections: list = []  # vision_msgs is built into the venv by make install (or a ROS install's)
+    harness.node.create_subscription(
+        RCLPY_TYPES.cls(OPTIONAL_OUTPUTS[TOPIC_DETECTIONS]), TOPIC_DETECTIONS, harness._rec(detections), 10
+    )
     try:
         proc.wait_log(r"\(worker: thread\)", 90)
         harness.wait_connected(30)
@@ -629,17 +635,18 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         assert not any(k.startswith("qos_incompatible.") for k in vals)
         assert float(vals["stamp_latency_ms_p50"]) < 5000.0
         assert harness.poses_at(frames[0].stamp_ns) is None  # the stale frame published nothing
+        det, poses = harness.wait(
+            lambda: next(((d, p) for d in detections for p in harness.poses if stamp_ns(d) == stamp_ns(p)), None),
+            RESULT_TIMEOUT_S,
+            "refined_detections of a refined frame",
+        )
+        assert len(det.detections) == len(poses.poses) > 0 and det.header == poses.header
     finally:
         harness.close()
         code = proc.stop()
     log = proc.log()
     assert code == 0 and "Traceback" not in log, log
-    import importlib.util
-
-    if importlib.util.find_spec("vision_msgs") is None:  # no wheel: said once, at start
-        assert log.count("vision_msgs not installed: not publishing refined_detections") == 1, log
-    else:
-        assert "/refined_detections" in log
+    assert "/refined_detections" in log and "not publishing refined_detections" not in log
     assert "camera_info latest" in log and "QoS best_effort" in log and "Fast DDS" in log
 
 

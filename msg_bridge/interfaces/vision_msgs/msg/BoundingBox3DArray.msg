@@ -1,0 +1,4 @@
+# A list of 3D bounding boxes.
+
+std_msgs/Header header
+vision_msgs/BoundingBox3D[] boxes

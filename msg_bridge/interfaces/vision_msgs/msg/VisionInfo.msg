@@ -1,0 +1,6 @@
+# Meta-information about a vision pipeline: its method and where its class database lives.
+
+std_msgs/Header header
+string method
+string database_location
+int32 database_version
