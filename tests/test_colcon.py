@@ -17,6 +17,8 @@ import yaml
 from rclpy.parameter_client import AsyncParameterClient
 from ros_harness import NODE_NAME, ROOT, Harness, RefinerProcess, pick_domain_id, ros_env
 
+from msg_bridge.interfaces import PACKAGES
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 SOURCES = (
@@ -78,6 +80,10 @@ def test_install_layout(workspace):
         if isinstance(kw.value, ast.Constant)
     }
     assert calls["package"] == "spore_ros" and calls["executable"] == "refiner"
+    site = next(prefix.glob("lib/python3*/site-packages"))  # the message definitions ship as package data
+    for pkg in PACKAGES.values():
+        installed = site / "msg_bridge" / "interfaces" / pkg.name / "msg"
+        assert sorted(p.name for p in installed.glob("*.msg")) == [p.name for p in pkg.msg_files()], pkg.name
 
 
 def _start(workspace: Path, tmp_path: Path, domain: int, name: str, ros_args: list[str]) -> RefinerProcess:

@@ -159,3 +159,52 @@ def test_detections_and_tf_round_trip_between_two_processes(tmp_path):
         harness.close()
         code = echo.stop()
     assert code == 0, echo.log()
+
+
+def test_up_to_date_compares_the_installed_msg_files_with_ours(tmp_path):
+    pkg = PACKAGES["vision_msgs"]
+    installed = tmp_path / "share" / pkg.name / "msg"
+    assert not msgs_build.up_to_date(pkg, tmp_path)  # nothing installed
+    installed.mkdir(parents=True)
+    for p in pkg.msg_files():
+        (installed / p.name).write_bytes(p.read_bytes())
+    assert msgs_build.up_to_date(pkg, tmp_path)
+    (installed / "Point2D.msg").write_text("float32 x\nfloat32 y\n")  # built from other definitions: rebuilt
+    assert not msgs_build.up_to_date(pkg, tmp_path)
+
+
+def test_export_paths_of_the_wheels_point_at_this_interpreter_once(tmp_path):
+    import sysconfig
+
+    import numpy
+
+    export = tmp_path / "share" / "geometry_msgs" / "cmake" / "export_geometry_msgs__rosidl_generator_pyExport.cmake"
+    export.parent.mkdir(parents=True)
+    wheel = "/opt/python/cp311-cp311"
+    export.write_text(
+        f'  INTERFACE_INCLUDE_DIRECTORIES "{wheel}/include/python3.11;'
+        f'{wheel}/lib/python3.11/site-packages/numpy/_core/include;${{_IMPORT_PREFIX}}/include/geometry_msgs"\n'
+    )
+    assert msgs_build.fix_export_paths(tmp_path) == [export]
+    want = f'"{sysconfig.get_paths()["include"]};{numpy.get_include()};${{_IMPORT_PREFIX}}/include/geometry_msgs"'
+    assert want in export.read_text()
+    assert msgs_build.fix_export_paths(tmp_path) == []  # idempotent: nothing left to fix
+
+
+def test_generated_package_is_an_interface_package_of_all_messages(tmp_path):
+    pkg = PACKAGES["vision_msgs"]
+    msgs_build.write_sources(pkg, tmp_path / "src")
+    xml = (tmp_path / "src" / "package.xml").read_text()
+    assert "<member_of_group>rosidl_interface_packages</member_of_group>" in xml
+    assert "<build_type>ament_cmake</build_type>" in xml and "<depend>geometry_msgs</depend>" in xml
+    cmake = (tmp_path / "src" / "CMakeLists.txt").read_text()
+    assert all(f'"msg/{p.name}"' in cmake for p in pkg.msg_files()) and "DEPENDENCIES std_msgs geometry_msgs" in cmake
+    assert sorted(p.name for p in (tmp_path / "src" / "msg").iterdir()) == [p.name for p in pkg.msg_files()]
+
+
+def test_a_failed_build_is_one_line_naming_the_step_and_the_log(tmp_path):
+    """Against a prefix without the ROS wheels CMake cannot find ament_cmake: the step and the kept log named."""
+    with pytest.raises(msgs_build.BuildError, match="tf2_msgs: cmake configure exited with status") as err:
+        msgs_build.build(PACKAGES["tf2_msgs"], tmp_path / "prefix", tmp_path / "work")
+    assert "\n" not in str(err.value)
+    assert "ament_cmake" in (tmp_path / "work" / "tf2_msgs.log").read_text()
