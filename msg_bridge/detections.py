@@ -3,7 +3,8 @@ ids, classes, scores and starting poses) and the ``refined_detections`` output (
 publish it (the FoundationPose node): one detection per object with its class, score, pose and mesh bounding box.
 
 vision_msgs has no wheel: rosbags stores get the types from :mod:`msg_bridge.vision_msgs_defs` (always
-available); rclpy needs ``ros-jazzy-vision-msgs`` installed, so callers ask :func:`available` first.
+available); rclpy needs the package, ``ros-jazzy-vision-msgs`` or the venv's build (``make install``:
+:mod:`msg_bridge.interfaces.build`), so callers ask :func:`available` first.
 """
 
 from __future__ import annotations

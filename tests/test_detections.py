@@ -248,7 +248,7 @@ def test_rclpy_without_vision_msgs_has_no_detections_topic(registry: Any, bag_fr
     out = build_outputs(res, rclpy_types)  # no exception, no detections; the rest as for rosbags
     with_detections = set(build_outputs(res, ROSBAGS))
     assert contract.TOPIC_DETECTIONS in with_detections and contract.TOPIC_REFINED_POSES in out
-    assert set(out) == with_detections - {contract.TOPIC_DETECTIONS, contract.TOPIC_TF}
+    assert set(out) == with_detections - {contract.TOPIC_DETECTIONS}
 
 
 def test_rclpy_builds_the_detections_with_the_venv_vision_msgs(registry: Any, bag_frames: list) -> None:
