@@ -21,6 +21,7 @@ messages) are shared with bench/transport.py.
 
     .venv/bin/python bench/soak.py                 # 10 minutes, bench/results/soak.json
     .venv/bin/python bench/soak.py --seconds 20 --out /tmp/soak.json
+    .venv/bin/python bench/soak.py --backend spore_icp --rate 15 --threads 1 --hog 1   # cores shared with a hog
 """
 
 from __future__ import annotations
@@ -227,6 +228,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=("process", "thread"),
         help="refiner.worker of the node (default process)",
     )
+    ap.add_argument(
+        "--threads", type=int, default=None, help="refiner.worker_threads of the node (default: the node's default)"
+    )
+    ap.add_argument(
+        "--hog", type=int, default=0, help="CPU-bound processes spinning beside the node all along (default 0)"
+    )
     ap.add_argument("--warmup", type=float, default=None, help="seconds before the memory baseline (default 20%%)")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
@@ -243,9 +250,11 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTRTPS_DEFAULT_PROFILES_FILE=str(FASTDDS_PROFILE))
     log_path = args.out.with_suffix(".node.log")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    node_proc, log_fh = start_node(
-        ["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"], env, log_path
-    )
+    node_args = ["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"]
+    if args.threads is not None:
+        node_args += ["-p", f"refiner.worker_threads:={args.threads}"]
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, args.hog))]
+    node_proc, log_fh = start_node(node_args, env, log_path)
     client = Client(domain, "spore_soak")
     rc = 0
     memory: list[tuple[float, float]] = []
@@ -287,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
             (round(time.monotonic() - t0, 1), round(tree_rss_mb(node_proc.pid, int(v.get("worker_pid", 0))), 1))
         )
     finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
         rc = 0 if stop_node(node_proc) else 1
         with client.lock:
             outputs = list(client.outputs)
@@ -313,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": args.seconds,
         "backend": args.backend,
         "worker": args.worker,
+        "worker_threads": "default" if args.threads is None else args.threads,
+        "cpu_hogs": args.hog,
         "rate_hz_target": args.rate,
         "frames_published": n_pub,
         "input_rate_hz": round(n_pub / t_pub, 2),
