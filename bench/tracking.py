@@ -1,10 +1,13 @@
 """Benchmark tracking between detections on generated sequences (a camera orbiting a settled scene at 15 Hz).
 
-    nice -n 10 python bench/tracking.py [--sequences N] [--frames F] [--detect-every K] [--seed S] [--out FILE]
+    nice -n 10 python bench/tracking.py [--sequences N] [--frames F] [--detect-every K] [--swap-every J] [--seed S]
+        [--out FILE]
 
 Sequences are generated at run time from ``--seed`` (spore_core.synthesis.sequence; never stored): a third each
 with no event, one object moved, one object removed mid-sequence. Detector inits (the PoseCNN-like error model)
 come every K-th frame; the other frames carry depth and camera_info only, as ``spore make-bag --sequence`` writes.
+With ``--swap-every J`` every J-th detection (the J-th, 2J-th...) swaps the identities of the two objects in view
+nearest each other (their masks and poses: :func:`spore_core.synthesis.sequence.swap_identities`).
 Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the SAME messages:
 
 - ``track``: tracking on (spore_core.tracking) with the node's tracking defaults (``--backend`` between
@@ -23,7 +26,9 @@ removed object is reported ``lost`` within 3 frames of it (recall); ``false_rate
 objects' tracked frames reported lost; ``frames_to_flag_p90`` the 90th percentile of frames from the event to
 the flag (events never flagged count as the frames left); ``trusted_wrong_rate`` the share of object-frames
 reported tracking or reinitialised whose ADD is at least 10 % of the diameter (``trusted_wrong_adi_rate``: and
-whose ADI is too, i.e. not a turn the shape maps onto itself). ``ms_per_tracked_frame``: mean
+whose ADI is too, i.e. not a turn the shape maps onto itself); ``ok_off_100mm``: the object-frames in view
+reported OK (diagnostics level OK: refined, plausible, not lost nor in doubt) whose ADD is 10 cm or more, of
+``reported_ok``. ``ms_per_tracked_frame``: mean
 pipeline time of the frames without detections (``track``; also its median and the process CPU time, which a
 loaded machine inflates less).
 
@@ -47,7 +52,13 @@ if str(ROOT) not in sys.path:  # run as a script from a source checkout
 
 from bench.results_io import write_result  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, auc, pose_errors  # noqa: E402
-from spore_core.synthesis.sequence import EVENTS, SequenceConfig, generate_sequence  # noqa: E402
+from spore_core.synthesis.sequence import (  # noqa: E402
+    EVENTS,
+    SequenceConfig,
+    generate_sequence,
+    nearest_pair,
+    swap_identities,
+)
 from spore_core.tracking.state import LOST  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "tracking.json"
@@ -55,14 +66,17 @@ MISS_M = 1.0  #: ADD of an object a method has no pose for (beyond the AUC's 10 
 FLAG_WITHIN = 3  #: an event counts as detected when flagged lost within this many frames (event frame included)
 
 
-def sequence_messages(seq, types) -> list[tuple]:
-    """(depth, camera_info, masks or None, initial_poses or None) per frame of ``seq``."""
+def sequence_messages(seq, types, swap_every: int = 0) -> list[tuple]:
+    """(depth, camera_info, masks or None, initial_poses or None) per frame of ``seq``; every ``swap_every``-th
+    detection (0: none) swaps the identities of its two nearest objects."""
     from spore_ros.tools.bag_writer import frame_messages
 
-    out = []
+    out, n_det = [], 0
     for f in seq.frames:
-        bf = frame_messages(types, f)
         det = bool(f.meta.get("detection", True))
+        n_det += det
+        pair = nearest_pair(f) if det and swap_every > 0 and n_det % swap_every == 0 else None
+        bf = frame_messages(types, f if pair is None else swap_identities(f, *pair))
         out.append((bf.depth, bf.camera_info, bf.masks if det else None, bf.initial_poses if det else None))
     return out
 
@@ -106,11 +120,15 @@ def run_method(pipe, seq, msgs) -> dict:
 def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
     """One frame's messages ``m`` through ``pipe`` -> its record in :func:`run_method`; ``held`` (id -> the last
     pose reported) is updated."""
+    from msg_bridge.diagnostics import OK, object_level
+
     c0 = time.process_time()
     res = pipe.process(*m)
     cpu_ms = (time.process_time() - c0) * 1000.0
-    states = {}
+    states, ok_ids = {}, set()
     if res.ok:
+        objs = pipe.outputs.object_diagnostics(res.frame_result, res.track_states)
+        ok_ids = {o.obj_id for o in objs if object_level(o) == OK}
         # hold: a detection updates the objects it names, the others keep their last pose; track: the tracker
         # reports every object it tracks (lost ones at their last trusted pose, moved by the scene's motion)
         held.update({int(i): T for i, T in zip(res.object_ids, res.result.poses)})
@@ -119,6 +137,7 @@ def step(pipe, m: tuple, held: dict[int, np.ndarray]) -> dict:
     return {
         "poses": dict(held),
         "states": states,
+        "ok_ids": ok_ids,
         "ms": res.timings_ms.get("total", 0.0),
         "cpu_ms": cpu_ms,
         "detection": m[3] is not None,
@@ -197,6 +216,27 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
     return wrong, wrong_adi, trusted
 
 
+def reported_ok_off(seq, run, registry, off_m: float = 0.1) -> tuple[int, int]:
+    """(object-frames in view reported OK (``ok_ids``) whose ADD is ``off_m`` or more, object-frames reported OK)
+    of one sequence."""
+    off = ok = 0
+    for f, pf in zip(seq.frames, run["frames"]):
+        ids = [int(i) for i in f.object_ids if int(i) in pf.get("ok_ids", ())]
+        if not ids:
+            continue
+        gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
+        e = pose_errors(
+            np.stack([pf["poses"][i] for i in ids]),
+            np.stack([gt[i] for i in ids]),
+            ids,
+            registry,
+            YCBV_AD_SYMMETRIC_IDS,
+        )
+        off += int(np.sum(e.add >= off_m))
+        ok += len(ids)
+    return off, ok
+
+
 class LossTally:
     """Loss detection over sequences: add each sequence's run, then :meth:`figures`."""
 
@@ -204,6 +244,7 @@ class LossTally:
         self.flags: list[int] = []  # frames from each event to its flag (the frames left when never flagged)
         self.false_lost = self.n_other = 0
         self.wrong = self.wrong_adi = self.trusted = 0
+        self.ok_off = self.ok = 0
 
     def add(self, seq, run, registry) -> int | None:
         """Count one sequence's run (:func:`loss_events`, :func:`trusted_wrong`) -> frames from its event to the
@@ -213,13 +254,15 @@ class LossTally:
         wrong, wrong_adi, trusted = trusted_wrong(seq, run, registry)
         self.wrong, self.wrong_adi = self.wrong + wrong, self.wrong_adi + wrong_adi
         self.trusted += trusted
+        ok_off, ok = reported_ok_off(seq, run, registry)
+        self.ok_off, self.ok = self.ok_off + ok_off, self.ok + ok
         if seq.event != "none":
             self.flags.append(flag if flag is not None else len(seq.frames) - seq.event_frame)
         return flag
 
     def figures(self) -> dict:
         """``{"recall", "false_rate", "frames_to_flag_p90", "events", "trusted_wrong_rate",
-        "trusted_wrong_adi_rate"}`` (None where nothing was counted)."""
+        "trusted_wrong_adi_rate", "ok_off_100mm", "reported_ok"}`` (None where nothing was counted)."""
         f = np.array(self.flags, dtype=float)
         return {
             "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
@@ -228,6 +271,8 @@ class LossTally:
             "events": len(f),
             "trusted_wrong_rate": self.wrong / self.trusted if self.trusted else None,
             "trusted_wrong_adi_rate": self.wrong_adi / self.trusted if self.trusted else None,
+            "ok_off_100mm": self.ok_off,
+            "reported_ok": self.ok,
         }
 
 
@@ -237,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=30, help="frames per sequence (15 Hz)")
     ap.add_argument("--detect-every", type=int, default=10, help="detector inits every N-th frame")
     ap.add_argument("--objects", type=int, default=6, help="objects dropped per scene")
+    ap.add_argument(
+        "--swap-every", type=int, default=0, help="every N-th detection swaps two objects' identities (0: none)"
+    )
     ap.add_argument("--seed", type=int, default=1600)
     ap.add_argument("--backend", default="spore_icp", help="backend of detection frames (the node's default)")
     ap.add_argument("--track-backend", default="", help="backend between detections ('' = --backend)")
@@ -281,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             n_frames=args.frames, detect_every=args.detect_every, event=event, n_objects=(args.objects, args.objects)
         )
         seq = generate_sequence(registry, args.seed + k, cfg)
-        msgs = sequence_messages(seq, types)
+        msgs = sequence_messages(seq, types, args.swap_every)
         line = [
             f"seq {k} ({event:6s} id {seq.event_id:2d} @ {seq.event_frame:3d}, "
             f"{np.mean([len(f.object_ids) for f in seq.frames]):.1f} obj)"
@@ -318,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         "rate_hz": 15.0,
         "threads": args.threads,
         "detection_delay": args.detection_delay,
+        "swap_every": args.swap_every,
     }
     report(result, args.out, __file__, argv)
     return 0

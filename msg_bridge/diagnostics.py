@@ -60,11 +60,16 @@ def _kv(types: MsgTypes, key: str, value: Any) -> Any:
     return types.new("diagnostic_msgs/msg/KeyValue", key=str(key), value=str(value))
 
 
-def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any:
-    """One ``DiagnosticStatus`` named "<node_name>: object <id> <name>"; WARN unless refined, plausible and
-    without warnings."""
+def object_level(obj: ObjectDiagnostic) -> int:
+    """An object's diagnostic level: OK when refined, plausible (or not judged), without warnings and not lost,
+    else WARN."""
     fine = obj.refined and obj.plausibility in ("plausible", "unknown") and not obj.warnings
-    level = OK if fine and obj.track_state != "lost" else WARN
+    return OK if fine and obj.track_state != "lost" else WARN
+
+
+def object_status(types: MsgTypes, obj: ObjectDiagnostic, node_name: str) -> Any:
+    """One ``DiagnosticStatus`` named "<node_name>: object <id> <name>"; level :func:`object_level`."""
+    level = object_level(obj)
     message = ("lost, " if obj.track_state == "lost" else "") + f"{obj.plausibility}"
     message += "" if obj.refined else f", not refined ({obj.note})"
     message += "".join(f", {w}" for w in obj.warnings)

@@ -334,16 +334,25 @@ def observation_from_messages(
 
 
 def detection_from_messages(
-    mask_msg: Any, poses_msg: Any, frame_id: str = "", *, max_pixels: int = MAX_PIXELS, max_objects: int = MAX_OBJECTS
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    mask_msg: Any,
+    poses_msg: Any,
+    frame_id: str = "",
+    *,
+    max_pixels: int = MAX_PIXELS,
+    max_objects: int = MAX_OBJECTS,
+    resolve_class: Callable[[str], int | None] | None = None,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Decode a detection without its depth frame (a late one, ``tracking.enabled``): the mask's ids and the
-    poses, checked as :func:`frame_from_messages` checks them (``frame_id``: the depth frame's, "" = any).
+    poses, checked as :func:`frame_from_messages` checks them (``frame_id``: the depth frame's, "" = any);
+    ``poses_msg`` a PoseArray or a Detection3DArray (classes named by ``resolve_class``, as there).
 
     Returns:
-        (stamp_ns of initial_poses, labels (H, W), ids (M,) ascending, poses (M, 4, 4) T_cam_obj).
+        (stamp_ns of initial_poses, labels (H, W), ids (M,) ascending, poses (M, 4, 4) T_cam_obj, class ids (M,)
+        of the instances of a Detection3DArray (-1: unknown) or None); a Detection3DArray's mask labels without a
+        detection become clutter.
     Raises:
-        FrameError: missing_mask, missing_poses, bad_stamp, bad_frame_id, frame_mismatch, the image codes, no_objects,
-        too_many_objects, pose_count_mismatch and the pose codes.
+        FrameError: missing_mask, missing_poses, bad_stamp, bad_frame_id, frame_mismatch, the image codes,
+        too_many_objects, pose_count_mismatch, bad_detection and the pose codes.
     """
     _require(mask_msg, poses_msg, first=2)
     stamp_ns = checked_stamp_ns(poses_msg.header, "initial_poses")
@@ -352,9 +361,13 @@ def detection_from_messages(
         _check_frame_id_lengths((mask_msg, "mask"), (poses_msg, "initial_poses"))
         _check_frame_ids(frame_id, (poses_msg, "initial_poses"))
         labels = image_to_labels(mask_msg, max_pixels)
+        if is_detections(poses_msg):
+            det = detections_to_instances(poses_msg, resolve_class or _numeric_class, max_objects)
+            labels, _ = _instances_frame(labels, det)
+            return stamp_ns, labels, det.instance_ids, det.poses, det.class_ids
         ids = mask_ids(labels)
         _check_ids(ids, len(poses_msg.poses), max_objects)
-        return stamp_ns, labels, ids, pose_array_to_matrices(poses_msg)
+        return stamp_ns, labels, ids, pose_array_to_matrices(poses_msg), None
     except ImageError as err:
         raise FrameError(err.code, str(err), stamp_ns=stamp_ns) from err
     except PoseError as err:

@@ -116,8 +116,13 @@ class MessageTrackingStage(TrackingStage):
         """Decode a late detection in ``now``'s camera frame and hand it over; one that does not decode is
         reported."""
         try:
-            stamp_ns, labels, ids, poses = detection_from_messages(
-                mask_msg, poses_msg, now.frame_id, max_pixels=limits["max_pixels"], max_objects=limits["max_objects"]
+            stamp_ns, labels, ids, poses, class_ids = detection_from_messages(
+                mask_msg,
+                poses_msg,
+                now.frame_id,
+                max_pixels=limits["max_pixels"],
+                max_objects=limits["max_objects"],
+                resolve_class=self.registry.resolve_class,
             )
         except FrameError as err:
             self.warn(
@@ -126,7 +131,7 @@ class MessageTrackingStage(TrackingStage):
                 f"frame {now.stamp_ns}: late detection ignored: {err.reason}: {err.detail}",
             )
             return
-        self.late_detection(now, stamp_ns, labels, ids, poses)
+        self.late_detection(now, stamp_ns, labels, ids, poses, class_ids)
 
 
 def make_stage(

@@ -443,8 +443,8 @@ def test_a_detection_alone_decodes_and_its_faults_name_the_reason_and_stamp():
     labels[1, 1], labels[2, 3] = 7, 3
     mask = labels_to_image(types, labels, header(types))
     poses = _pose_array(types, [(0.0, 0.0, 0.0, 1.0)] * 2)
-    stamp, got, ids, T = detection_from_messages(mask, poses, "cam")
-    assert stamp == 1_700_000_000_123_456_789 and ids.tolist() == [3, 7] and T.shape == (2, 4, 4)
+    stamp, got, ids, T, classes = detection_from_messages(mask, poses, "cam")
+    assert stamp == 1_700_000_000_123_456_789 and ids.tolist() == [3, 7] and T.shape == (2, 4, 4) and classes is None
     np.testing.assert_array_equal(got, labels)
     assert detection_from_messages(mask, poses, "")[2].tolist() == [3, 7]  # no depth frame_id: any is accepted
     for args, reason in (

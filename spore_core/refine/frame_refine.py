@@ -32,7 +32,9 @@ FLAG_NOT_REFINED = "not_refined"  # the backend left it (e.g. too few observed p
 FLAG_UNKNOWN_ID = "unknown_id"  # its id is not in the object registry
 FLAG_BACKEND_FAILED = "backend_failed"  # the backend raised or returned unusable poses for it
 FLAG_LOST = "lost"  # tracking reports it lost: at its last trusted pose, not the refined one (spore_core.tracking)
-FLAGS = ("", FLAG_TINY_MASK, FLAG_NOT_REFINED, FLAG_UNKNOWN_ID, FLAG_BACKEND_FAILED, FLAG_LOST)
+#: tracking: a detection put its id, or another id, at another tracked object's place (spore_core.tracking.identity)
+FLAG_IDENTITY_SWAP = "identity_swap"
+FLAGS = ("", FLAG_TINY_MASK, FLAG_NOT_REFINED, FLAG_UNKNOWN_ID, FLAG_BACKEND_FAILED, FLAG_LOST, FLAG_IDENTITY_SWAP)
 #: model surface points projected per object for :func:`init_mask_fraction`
 MASK_FRACTION_POINTS = 256
 #: longest text of an exception kept in a note (a backend's message can hold whole arrays)

@@ -16,7 +16,7 @@ the labels and the ground truth).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -192,3 +192,28 @@ def generate_sequence(
         f.meta.update(detection=bool(detect[i]), image_id=i, scene_id=f"sequence-{seed}")
         frames.append(f)
     return Sequence(frames, detect, cfg.event, event_frame, event_id, cfg.rate_hz, scene)
+
+
+def nearest_pair(frame: Frame) -> tuple[int, int] | None:
+    """The two object ids of ``frame`` whose ground-truth origins are nearest each other (ascending), None with
+    fewer than two objects or no ground truth."""
+    if frame.gt_poses is None or len(frame.object_ids) < 2:
+        return None
+    t = frame.gt_poses[:, :3, 3]
+    d = np.linalg.norm(t[:, None] - t[None], axis=-1) + np.diag(np.full(len(t), np.inf))
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    a, b = sorted((int(frame.object_ids[i]), int(frame.object_ids[j])))
+    return a, b
+
+
+def swap_identities(frame: Frame, a: int, b: int) -> Frame:
+    """A copy of detection frame ``frame`` whose detector output swaps objects ``a`` and ``b``: each one's mask
+    pixels and initial pose carry the other's id (an identity swap of the detector); depth and ground truth are
+    unchanged."""
+    ids = [int(i) for i in frame.object_ids]
+    ia, ib = ids.index(int(a)), ids.index(int(b))
+    init = frame.init_poses.copy()
+    init[[ia, ib]] = init[[ib, ia]]
+    labels = np.asarray(frame.labels).copy()
+    labels[frame.labels == a], labels[frame.labels == b] = b, a
+    return replace(frame, labels=labels, init_poses=init, meta=dict(frame.meta))

@@ -9,8 +9,10 @@ A late detection (:meth:`TrackingStage.late_detection`) is refined on its own fr
 of the :data:`RECENT_FRAMES` observations kept (as it would have been on time: with its mask, by the detection
 backend) and handed to the tracker (:meth:`spore_core.tracking.tracker.Tracker.late_detection`).
 
-Input that is used but looks wrong (mask ids without a track, late detections the stage cannot use) is reported
-through ``warn(code, count, text)``: the pipeline counts it as ``warnings.<code>``.
+Input that is used but looks wrong (mask ids without a track, late detections the stage cannot use, detections
+that swap identities) is reported through ``warn(code, count, text)``: the pipeline counts it as
+``warnings.<code>``. Objects whose identity is in doubt (:meth:`spore_core.tracking.tracker.Tracker.in_doubt`) are
+flagged :data:`FLAG_IDENTITY_SWAP` (reported not refined: their diagnostics are not OK and /tf leaves them out).
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ import numpy as np
 
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectRegistry
-from spore_core.refine.frame_refine import FLAG_LOST, FLAG_TINY_MASK, FrameResult, refine_frame
+from spore_core.refine.frame_refine import (
+    FLAG_IDENTITY_SWAP,
+    FLAG_LOST,
+    FLAG_TINY_MASK,
+    FrameResult,
+    refine_frame,
+)
 from spore_core.refine.step import RefineStep
 from spore_core.refiner_api import FrameError, Refiner, RejectReason
 from spore_core.tracking.state import LOST, TRACK_STATES, TrackingParams
@@ -34,6 +42,8 @@ RECENT_FRAMES = 16
 
 #: ``warn(code, count, text)``: input used but looking wrong, counted under ``code``
 Warn = Callable[[str, int, str], None]
+#: warning code of detections that put an id at another tracked object's place
+IDENTITY_SWAP = "identity_swap"
 
 
 def _ignore(code: str, n: int, text: str) -> None:
@@ -77,10 +87,19 @@ class TrackingStage:
         self.recent.clear()
         self.tracker.reset()
 
-    def late_detection(self, now: Frame, stamp_ns: int, labels: np.ndarray, ids: np.ndarray, poses: np.ndarray) -> None:
+    def late_detection(
+        self,
+        now: Frame,
+        stamp_ns: int,
+        labels: np.ndarray,
+        ids: np.ndarray,
+        poses: np.ndarray,
+        class_ids: np.ndarray | None = None,
+    ) -> None:
         """Hand the tracker a detection of an earlier frame stamped ``stamp_ns``: ``labels`` (H, W) its mask, ``ids``
-        (K,) and ``poses`` (K, 4, 4) its objects and detector poses, metres; ``now`` the frame it came with (named
-        in the warnings). Refined first on its frame when that frame is kept; a mask not the size of that frame is
+        (K,) and ``poses`` (K, 4, 4) its objects and detector poses, metres, ``class_ids`` (K,) their classes when
+        they are instances (None: each id its registry id); ``now`` the frame it came with (named in the
+        warnings). Refined first on its frame when that frame is kept; a mask not the size of that frame is
         refused (as an on-time frame's ``size_mismatch``)."""
         within = self.params.late_match_s * 1e9
         then = min(self.recent, key=lambda f: abs(f.stamp_ns - stamp_ns), default=None)
@@ -105,11 +124,13 @@ class TrackingStage:
                 stamp_ns=then.stamp_ns,
                 frame_id=then.frame_id,
                 meta=dict(then.meta),
+                class_ids=class_ids,
             )
             poses = refine_frame(
                 det, self.refiner, self.registry, min_mask_pixels=self.min_mask_pixels, evaluate_plausibility=False
             ).result.poses
-        unknown = [int(i) for i in ids if int(i) not in self.registry]
+        known = self.registry if class_ids is None else self.registry.instances(ids, class_ids)
+        unknown = [int(i) for i in ids if int(i) not in known]
         if unknown:
             self.warn(
                 "late_detection_unknown_id",
@@ -117,7 +138,7 @@ class TrackingStage:
                 f"frame {now.stamp_ns}: late detection of "
                 f"ids {unknown[:8]} the object registry does not know: not tracked",
             )
-        self.tracker.late_detection(stamp_ns, ids, poses)
+        self.tracker.late_detection(stamp_ns, ids, poses, class_ids)
 
     def before_refine(self, obs: Frame) -> RefineStep:
         """The step of observation ``obs`` (kept for a late detection of it): the frame the tracker composes
@@ -135,6 +156,14 @@ class TrackingStage:
                 ignored,
                 f"frame {frame.stamp_ns}: {ignored} mask id(s) with neither initial poses nor a track were ignored",
             )
+        swaps = self.tracker.swaps
+        if swaps:
+            self.warn(
+                IDENTITY_SWAP,
+                len(swaps),
+                f"frame {frame.stamp_ns}: the detection puts ids {sorted(swaps)[:8]} at the places of tracked ids "
+                f"{[swaps[i] for i in sorted(swaps)][:8]}: identities in doubt, not reported refined",
+            )
         if len(frame.object_ids) == 0:
             raise FrameError(
                 RejectReason.NO_OBJECTS, "tracking: no initial poses yet and nothing tracked", stamp_ns=frame.stamp_ns
@@ -151,7 +180,7 @@ class TrackingStage:
         Lost objects are reported in ``fr`` at their last trusted pose, with score 0, flagged :data:`FLAG_LOST`
         (not refined: the pose is not the backend's) and an "unknown" plausibility record (the classes judged
         another pose in the frame an object is lost in, and a pose carried by the scene's motion after it, which
-        nothing observes)."""
+        nothing observes). The other objects whose identity is in doubt are flagged :data:`FLAG_IDENTITY_SWAP`."""
         t = time.perf_counter()
         from spore_core.assessment.plausibility import unknown_plausibility
 
@@ -168,6 +197,10 @@ class TrackingStage:
                 r.notes[i] = "lost by tracking: reported at its last trusted pose, not refined"
             if r.plausibility is not None:
                 r.plausibility[i] = unknown_plausibility(r.plausibility[i].obj_id, r.plausibility[i].name)
+        for i in np.nonzero(self.tracker.in_doubt(fr.frame.object_ids))[0]:
+            if fr.flags[i] == "":
+                fr.flags[i] = FLAG_IDENTITY_SWAP
+                r.notes[i] = "identity in doubt: a detection put this id, or another, at another tracked object's place"
         r.poses = up.poses
         scores = np.where(np.isnan(scores), up.scores, scores)
         r.scores = np.where(lost, 0.0, scores)

@@ -115,6 +115,8 @@ class Track:
         history: (stamp_ns, (4, 4) pose) of the frames it was not lost in, oldest first (late detections).
         reinit_ns: stamp of the frame whose detection started it.
         lost_ns: stamp of the frame it became lost in (0 while not lost).
+        class_id: registry id of its class when it is an instance (a detections input), None: ``obj_id`` itself.
+        class_name: its class as the detector named it (``Frame.meta["class_names"]``), None when not named.
     """
 
     obj_id: int
@@ -126,6 +128,13 @@ class Track:
     history: collections.deque = field(default_factory=collections.deque)
     reinit_ns: int = 0
     lost_ns: int = 0
+    class_id: int | None = None
+    class_name: str | None = None
+
+    @property
+    def model_id(self) -> int:
+        """The registry id of its model: its class, or its own id."""
+        return self.obj_id if self.class_id is None else self.class_id
 
     def pose_near(self, stamp_ns: int, within_ns: int) -> np.ndarray | None:
         """The kept pose of the frame nearest ``stamp_ns`` when at most ``within_ns`` away, else None."""

@@ -14,6 +14,13 @@ is what the detection corrects, and it moves with the object). An object without
 lost since) is moved by the scene's motion instead: that of the other objects' motions which best moves all their
 origins (:func:`spore_core.tracking.motion.scene_motion`), i.e. the camera's when most objects stand still; with
 nothing tracked at t the detection's pose is used as it is.
+
+Instances (a detections input: ``Frame.class_ids``): each track keeps its class, every model is looked up under
+the instance id (:meth:`spore_core.objects.registry.ObjectRegistry.instances`), and the composed frame carries the
+classes. A detection that puts an id at another tracked object's place (:mod:`spore_core.tracking.identity`) is not
+taken the first time: those ids are tracked on, and they and the objects whose place they took are in doubt
+(:meth:`Tracker.in_doubt`) until a detection agrees with their tracks; a second such detection of an id in doubt
+in a row is taken (the tracks may be the wrong ones).
 """
 
 from __future__ import annotations
@@ -27,7 +34,9 @@ import numpy as np
 from spore_core.frame import Frame, label_ids, mask_window
 from spore_core.geometry import invert_pose, pose_change
 from spore_core.objects.registry import ObjectRegistry
+from spore_core.refine.frame_refine import frame_registry
 from spore_core.scene.render import union_window
+from spore_core.tracking.identity import identity_swaps
 from spore_core.tracking.masks import render_track_labels, render_window
 from spore_core.tracking.motion import scaled_motion, scene_motion
 from spore_core.tracking.state import (
@@ -45,8 +54,11 @@ class Tracker:
     """Tracks of the objects of one camera stream (see the module docstring).
 
     Args:
-        registry: id -> model (only ids it knows are tracked).
+        registry: id -> model (only ids it knows are tracked, or instances of the classes it knows).
         params: :class:`TrackingParams`.
+
+    Attributes:
+        swaps: the last composed frame's identity swaps, detected id -> the tracked id whose place it took.
     """
 
     def __init__(self, registry: ObjectRegistry, params: TrackingParams | None = None) -> None:
@@ -57,13 +69,20 @@ class Tracker:
         self.reinits = 0  # objects re-initialised by a detection
         self.late_reinits = 0  # of those, from a late detection
         self.expired = 0  # lost objects forgotten after lost_timeout_s
+        self.identity_swaps = 0  # detected ids put at another tracked object's place
+        self.swaps: dict[int, int] = {}
         self._late: dict[int, np.ndarray] = {}  # id -> pose for the next frame, from late detections
+        self._late_class: dict[int, int] = {}  # id -> its class, of the late detections of instances
+        self._doubt: set[int] = set()  # ids whose identity is in doubt (in_doubt)
         self._motion: tuple[np.ndarray, int] | None = None  # the scene's last frame-to-frame motion, over ns
 
     def reset(self) -> None:
         """Forget every track (a clock jump: the scene may have changed)."""
         self.tracks.clear()
         self._late.clear()
+        self._late_class.clear()
+        self._doubt.clear()
+        self.swaps = {}
         self._motion = None
 
     def predicted(self, track: Track, stamp_ns: int) -> np.ndarray:
@@ -76,8 +95,11 @@ class Tracker:
         r = (stamp_ns - track.stamp_ns) / dt
         return scaled_motion(M, r) @ track.T_cam_obj if 0.0 < r <= 3.0 else track.T_cam_obj
 
-    def late_detection(self, stamp_ns: int, ids: np.ndarray, poses: np.ndarray) -> int:
-        """Detector poses ``poses`` (K, 4, 4) of ids ``ids`` (K,) for an earlier frame stamped ``stamp_ns``: each
+    def late_detection(
+        self, stamp_ns: int, ids: np.ndarray, poses: np.ndarray, class_ids: np.ndarray | None = None
+    ) -> int:
+        """Detector poses ``poses`` (K, 4, 4) of ids ``ids`` (K,) (instances of classes ``class_ids`` (K,), None:
+        each id its own registry id) for an earlier frame stamped ``stamp_ns``: each
         known id is re-initialised at the next :meth:`compose` (a detection of that frame itself wins) from its pose
         carried forward by the track's motion since ``stamp_ns`` (module docstring). An id whose track a detection
         of a frame at or after ``stamp_ns`` started is left alone (that detection is newer). Returns the number of
@@ -95,12 +117,17 @@ class Tracker:
         )
         scene = None if k is None else list(motion.values())[k]
         taken = 0
-        for obj_id, D in zip((int(i) for i in ids), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)):
+        classes = ids if class_ids is None else class_ids
+        known = self.registry.instances(ids, classes)
+        for obj_id, cls, D in zip(
+            (int(i) for i in ids), (int(c) for c in classes), np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        ):
             tr = self.tracks.get(obj_id)
-            if obj_id not in self.registry or (tr is not None and tr.reinit_ns >= stamp_ns):
+            if obj_id not in known or (tr is not None and tr.reinit_ns >= stamp_ns):
                 continue
             M = motion.get(obj_id, scene)
             self._late[obj_id] = D.copy() if M is None else M @ D
+            self._late_class[obj_id] = cls
             taken += 1
         return taken
 
@@ -124,57 +151,98 @@ class Tracker:
             carried-forward pose, which count as detected); ``ignored`` counts mask ids
             with neither a detection nor a track (their pixels are cleared).
         """
-        det = {int(i): T for i, T in zip(obs.object_ids, obs.init_poses)}
-        late = {i: T for i, T in self._late.items() if i not in det}  # this frame's own detection wins
-        self._late.clear()
-        self.late_reinits += len(late)
-        det.update(late)
+        det, late, classes = self._detections(obs)
         labels = np.asarray(obs.labels).astype(np.int32, copy=True)
+        rejected = [i for i in self.swaps if i not in det]  # their mask pixels are another object's
+        if rejected:
+            labels[np.isin(labels, rejected)] = 0
         given = set(label_ids(labels).tolist())
         tracked = {i: t for i, t in self.tracks.items() if i not in det}
         stray = [i for i in given if i not in det and (i not in tracked or tracked[i].state == LOST)]
         if stray:
             labels[np.isin(labels, stray)] = 0
         start = {**{i: self.predicted(t, obs.stamp_ns) for i, t in tracked.items() if t.state != LOST}, **late}
-        render = [i for i in sorted(start) if i not in given and i in self.registry]
-        normals = self._label_tracks(obs, labels, render, start, None if det else prefetch)
         ids = np.array(sorted(set(det) | set(tracked)), dtype=np.int64)
-        init = (
-            np.stack(
-                [
-                    det[i] if i in det else start[i] if i in start else self.predicted(tracked[i], obs.stamp_ns)
-                    for i in ids
-                ]
-            )
-            if len(ids)
-            else np.zeros((0, 4, 4))
-        )
-        detected = np.array([int(i) in det for i in ids], dtype=bool)
+        cls = np.array([classes[i] if i in classes else tracked[i].model_id for i in ids], dtype=np.int64)
+        models = self.registry.instances(ids, cls)
+        render = [i for i in sorted(start) if i not in given and i in models]
+        normals = self._label_tracks(obs, labels, models, render, start, None if det else prefetch)
+        init = [det[i] if i in det else start.get(i, self.predicted(tracked[i], obs.stamp_ns)) for i in ids]
         frame = Frame(
             depth=obs.depth,
             K=obs.K,
             labels=labels,
             object_ids=ids,
-            init_poses=init,
+            init_poses=np.stack(init) if init else np.zeros((0, 4, 4)),
             stamp_ns=obs.stamp_ns,
             frame_id=obs.frame_id,
-            meta=dict(obs.meta),
+            meta=self._meta(obs, det, tracked),
             normals=normals,
+            class_ids=cls if np.any(cls != ids) else None,
         )
-        n_ignored = sum(1 for i in stray if i not in tracked)
-        return frame, detected, n_ignored
+        detected = np.array([int(i) in det for i in ids], dtype=bool)
+        return frame, detected, sum(1 for i in stray if i not in tracked)
+
+    def _detections(self, obs: Frame) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict[int, int]]:
+        """(detected id -> start pose (4, 4), of them the late detections' ids -> pose, detected id -> class) of
+        observation ``obs``: its own detections, less those an identity swap holds back (:meth:`_check_identities`),
+        and the late detections of ids it does not name."""
+        det = {int(i): T for i, T in zip(obs.object_ids, obs.init_poses)}
+        classes = {int(i): int(c) for i, c in zip(obs.object_ids, obs.model_ids)}
+        self._check_identities(det, classes, obs.stamp_ns)
+        late = {i: T for i, T in self._late.items() if i not in det and i not in self.swaps}  # this frame's own wins
+        classes.update({i: self._late_class.get(i, i) for i in late})
+        self._late.clear()
+        self._late_class.clear()
+        self.late_reinits += len(late)
+        det.update(late)
+        return det, late, classes
+
+    def _check_identities(self, det: dict[int, np.ndarray], classes: dict[int, int], stamp_ns: int) -> None:
+        """Find this frame's identity swaps (:attr:`swaps`, :func:`identity_swaps`) among the detections ``det``
+        (id -> (4, 4), of classes ``classes``) against the tracks not lost at their predicted poses, and drop from
+        ``det`` (in place) those of ids not yet in doubt; the ids of a swap are put in doubt, those of the other
+        detections cleared."""
+        live = {i: t for i, t in self.tracks.items() if t.state != LOST}
+        pred = {i: self.predicted(t, stamp_ns) for i, t in live.items()}
+        ids = sorted(set(det) | set(live))
+        models = self.registry.instances(ids, [classes[i] if i in classes else live[i].model_id for i in ids])
+        self.swaps = identity_swaps(det, pred, models)
+        self._doubt -= set(det) - set(self.swaps)  # a detection agreeing with the tracks
+        doubted = set(self._doubt)
+        for a, b in self.swaps.items():
+            if a not in doubted:  # the tracks are kept against one detection; a second in a row is taken
+                del det[a]
+            self._doubt |= {a, b}
+        self.identity_swaps += len(self.swaps)
+
+    def in_doubt(self, ids: np.ndarray) -> np.ndarray:
+        """(M,) bool: which of the object ``ids`` (M,) have an identity in doubt (the module docstring)."""
+        return np.array([int(i) in self._doubt for i in ids], dtype=bool)
+
+    def _meta(self, obs: Frame, det: dict[int, np.ndarray], tracked: dict[int, Track]) -> dict:
+        """The composed frame's meta: ``obs``'s, with ``class_names`` of the tracks that have one and of the
+        detections ``det`` (the detector's, by instance id)."""
+        meta = dict(obs.meta)
+        names = {i: t.class_name for i, t in tracked.items() if t.class_name is not None}
+        names.update({i: n for i, n in obs.meta.get("class_names", {}).items() if int(i) in det})
+        if names:
+            meta["class_names"] = names
+        return meta
 
     def _label_tracks(
         self,
         obs: Frame,
         labels: np.ndarray,
+        models: ObjectRegistry,
         ids: list[int],
         start: dict[int, np.ndarray],
         prefetch: Callable[[Frame, tuple[int, int, int, int]], Any] | None,
     ) -> Any:
-        """Label the pixels of ``labels`` (H, W) that are 0 with the masks of objects ``ids`` rendered at their
-        ``start`` poses (:func:`render_track_labels`), in place. Returns what ``prefetch`` gave for the window the
-        rendered masks and the given ones cover (:meth:`compose`), None without ``ids``, ``prefetch`` or window."""
+        """Label the pixels of ``labels`` (H, W) that are 0 with the masks of objects ``ids`` (their models in
+        ``models``, by id) rendered at their ``start`` poses (:func:`render_track_labels`), in place. Returns what
+        ``prefetch`` gave for the window the rendered masks and the given ones cover (:meth:`compose`), None without
+        ``ids``, ``prefetch`` or window."""
         if not ids:
             return None
         normals = None
@@ -182,13 +250,13 @@ class Tracker:
         if prefetch is not None:  # the rendered masks and the given ones kept
             win = union_window(
                 [
-                    render_window([self.registry[i] for i in ids], poses, obs.K, obs.size, self.params),
+                    render_window([models[i] for i in ids], poses, obs.K, obs.size, self.params),
                     mask_window(labels > 0),
                 ]
             )
             if win is not None:
                 normals = prefetch(obs, win)
-        r = render_track_labels(obs, self.registry, np.array(ids), poses, self.params)
+        r = render_track_labels(obs, models, np.array(ids), poses, self.params)
         free = labels == 0
         labels[free] = r[free]
         return normals
@@ -220,6 +288,7 @@ class Tracker:
             rendering scores of the tracked objects.
         """
         p = self.params
+        models = frame_registry(self.registry, frame)
         out_poses = np.array(poses, dtype=np.float64, copy=True)
         live = np.array(
             [
@@ -228,16 +297,16 @@ class Tracker:
             ],
             dtype=bool,
         )
-        scores = self._scores(frame, out_poses, live, scores)
-        evidence = self._evidence(frame, out_poses, statuses, refined, scores)
+        scores = self._scores(frame, models, out_poses, live, scores)
+        evidence = self._evidence(frame, models, out_poses, statuses, refined, scores)
         states, motions = [], []
         for i, obj_id in enumerate(int(x) for x in frame.object_ids):
             tr = self.tracks.get(obj_id)
             if detected[i] or tr is None:
-                if obj_id not in self.registry:
+                if obj_id not in models:
                     states.append(REINITIALISED)
                     continue
-                tr = self._restart(obj_id, out_poses[i], frame.stamp_ns)
+                tr = self._restart(frame, i, out_poses[i])
                 state, run = next_state(tr.state, 0, None, p, reinit=True)
             else:
                 state, run = self._follow(tr, frame.init_poses[i], out_poses, i, evidence[i], frame.stamp_ns)
@@ -256,27 +325,36 @@ class Tracker:
         self._keep_motion(motions)
         return TrackUpdate(states, out_poses, scores)
 
-    def _scores(self, frame: Frame, poses: np.ndarray, live: np.ndarray, given: np.ndarray | None) -> np.ndarray:
-        """(M,) rendering scores of the ``live`` (M,) bool objects at ``poses`` (M, 4, 4), NaN for the others: the
+    def _scores(
+        self, frame: Frame, models: ObjectRegistry, poses: np.ndarray, live: np.ndarray, given: np.ndarray | None
+    ) -> np.ndarray:
+        """(M,) rendering scores of the ``live`` (M,) bool objects (``models``: the frame's, by object id) at
+        ``poses`` (M, 4, 4), NaN for the others: the
         ``given`` ones (the backend's, NaN or None where it has none), the missing ones by :func:`track_scores`."""
         given = np.full(len(live), np.nan) if given is None else np.asarray(given, dtype=np.float64)
         scores = np.where(live, given, np.nan)
         missing = live & np.isnan(scores)
         if missing.any():
-            scores[missing] = track_scores(frame, self.registry, poses, missing)[missing]
+            scores[missing] = track_scores(frame, models, poses, missing)[missing]
         return scores
 
     def _evidence(
-        self, frame: Frame, poses: np.ndarray, statuses: list[str], refined: np.ndarray, scores: np.ndarray
+        self,
+        frame: Frame,
+        models: ObjectRegistry,
+        poses: np.ndarray,
+        statuses: list[str],
+        refined: np.ndarray,
+        scores: np.ndarray,
     ) -> list[Evidence]:
         """(M,) what this frame says about each object's refined pose ``poses`` (M, 4, 4), from its start
         ``frame.init_poses``: score, step, plausibility status, observed, neighbour to blame."""
         step_m, step_deg = pose_change(frame.init_poses, poses)
         lost = self.lost(frame.object_ids)
         exonerated = np.zeros(len(frame.object_ids), dtype=bool)
-        if all(int(i) in self.registry for i in frame.object_ids):
+        if all(int(i) in models for i in frame.object_ids):
             exonerated = exonerated_by_neighbours(
-                [self.registry[int(i)] for i in frame.object_ids], poses, [str(x) for x in statuses], scores, lost
+                [models[int(i)] for i in frame.object_ids], poses, [str(x) for x in statuses], scores, lost
             )
         return [
             Evidence(
@@ -290,9 +368,18 @@ class Tracker:
             for i in range(len(frame.object_ids))
         ]
 
-    def _restart(self, obj_id: int, pose: np.ndarray, stamp_ns: int) -> Track:
-        """A track of ``obj_id`` started by a detection at ``pose`` (4, 4) in the frame stamped ``stamp_ns``."""
-        tr = self.tracks[obj_id] = Track(obj_id, pose.copy(), T_trusted=pose.copy(), reinit_ns=int(stamp_ns))
+    def _restart(self, frame: Frame, i: int, pose: np.ndarray) -> Track:
+        """A track of ``frame``'s object ``i`` (its class and the detector's name of it kept) started by a
+        detection at ``pose`` (4, 4)."""
+        obj_id = int(frame.object_ids[i])
+        tr = self.tracks[obj_id] = Track(
+            obj_id,
+            pose.copy(),
+            T_trusted=pose.copy(),
+            reinit_ns=int(frame.stamp_ns),
+            class_id=None if frame.class_ids is None else int(frame.class_ids[i]),
+            class_name=frame.meta.get("class_names", {}).get(obj_id),
+        )
         self.reinits += 1
         return tr
 
@@ -325,6 +412,7 @@ class Tracker:
                 tr.history.popleft()
         elif p.lost_timeout_s > 0 and stamp_ns - tr.lost_ns > p.lost_timeout_s * 1e9:
             del self.tracks[tr.obj_id]  # reported lost in this frame, then forgotten
+            self._doubt.discard(tr.obj_id)
             self.expired += 1
 
     def _keep_motion(self, motions: list[tuple[np.ndarray, np.ndarray, int]]) -> None:
@@ -354,7 +442,8 @@ class TrackUpdate:
 
 def track_scores(frame: Frame, registry: ObjectRegistry, poses: np.ndarray, which: np.ndarray) -> np.ndarray:
     """(M,) rendering scores (:func:`spore_core.assessment.scoring.score_candidates`) of ``poses`` (M, 4, 4) for
-    the objects ``which`` (M,) bool, NaN for the others: the same score whatever the backend."""
+    the objects ``which`` (M,) bool, NaN for the others: the same score whatever the backend. ``registry``: the
+    frame's models by object id (:func:`spore_core.refine.frame_refine.frame_registry`)."""
     from spore_core.assessment.scoring import score_candidates
 
     out = np.full(len(frame.object_ids), np.nan)
