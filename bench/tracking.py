@@ -7,7 +7,8 @@ Sequences are generated at run time from ``--seed`` (spore_core.synthesis.sequen
 with no event, one object moved, one object removed mid-sequence. Detector inits (the PoseCNN-like error model)
 come every K-th frame; the other frames carry depth and camera_info only, as ``spore make-bag --sequence`` writes.
 With ``--swap-every J`` every J-th detection (the J-th, 2J-th...) swaps the identities of the two objects in view
-nearest each other (their masks and poses: :func:`spore_core.synthesis.sequence.swap_identities`).
+nearest each other of those at least :data:`SWAP_MIN_M` apart (their masks and poses:
+:func:`spore_core.synthesis.sequence.swap_identities`), so that a swap taken puts both more than 10 cm off.
 Every method runs the node's pipeline (spore_ros.pipeline.RefinePipeline) on the SAME messages:
 
 - ``track``: tracking on (spore_core.tracking) with the node's tracking defaults (``--backend`` between
@@ -63,19 +64,20 @@ from spore_core.tracking.state import LOST  # noqa: E402
 
 DEFAULT_OUT = ROOT / "bench" / "results" / "tracking.json"
 MISS_M = 1.0  #: ADD of an object a method has no pose for (beyond the AUC's 10 cm)
+SWAP_MIN_M = 0.1  #: the objects a swap exchanges are at least this far apart, metres
 FLAG_WITHIN = 3  #: an event counts as detected when flagged lost within this many frames (event frame included)
 
 
 def sequence_messages(seq, types, swap_every: int = 0) -> list[tuple]:
     """(depth, camera_info, masks or None, initial_poses or None) per frame of ``seq``; every ``swap_every``-th
-    detection (0: none) swaps the identities of its two nearest objects."""
+    detection (0: none) swaps the identities of its two nearest objects at least :data:`SWAP_MIN_M` apart."""
     from spore_ros.tools.bag_writer import frame_messages
 
     out, n_det = [], 0
     for f in seq.frames:
         det = bool(f.meta.get("detection", True))
         n_det += det
-        pair = nearest_pair(f) if det and swap_every > 0 and n_det % swap_every == 0 else None
+        pair = nearest_pair(f, SWAP_MIN_M) if det and swap_every > 0 and n_det % swap_every == 0 else None
         bf = frame_messages(types, f if pair is None else swap_identities(f, *pair))
         out.append((bf.depth, bf.camera_info, bf.masks if det else None, bf.initial_poses if det else None))
     return out

@@ -194,13 +194,16 @@ def generate_sequence(
     return Sequence(frames, detect, cfg.event, event_frame, event_id, cfg.rate_hz, scene)
 
 
-def nearest_pair(frame: Frame) -> tuple[int, int] | None:
-    """The two object ids of ``frame`` whose ground-truth origins are nearest each other (ascending), None with
-    fewer than two objects or no ground truth."""
+def nearest_pair(frame: Frame, min_distance_m: float = 0.0) -> tuple[int, int] | None:
+    """The two object ids of ``frame`` whose ground-truth origins are nearest each other (ascending) of those at
+    least ``min_distance_m`` apart, None with no such pair or no ground truth."""
     if frame.gt_poses is None or len(frame.object_ids) < 2:
         return None
     t = frame.gt_poses[:, :3, 3]
     d = np.linalg.norm(t[:, None] - t[None], axis=-1) + np.diag(np.full(len(t), np.inf))
+    d[d < min_distance_m] = np.inf
+    if not np.isfinite(d).any():
+        return None
     i, j = np.unravel_index(int(np.argmin(d)), d.shape)
     a, b = sorted((int(frame.object_ids[i]), int(frame.object_ids[j])))
     return a, b
