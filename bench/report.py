@@ -180,6 +180,23 @@ def tracking_tables(r: Results) -> list[str]:
         "",
         f"Time ratio variant / base: {r['tracking_ab']['ratio_ms_mean']:.2f} (mean), "
         f"{r['tracking_ab']['ratio_ms_median']:.2f} (median).",
+        "",
+        *swaps_table(r["tracking_swaps"]),
+    ]
+
+
+def swaps_table(s: dict[str, Any]) -> list[str]:
+    """Tracking with swapped detections (``bench/tracking.py --swap-every``): what is reported OK, and how far off."""
+    cfg, loss = s["settings"], s["loss"]
+    return [
+        f"Swapped detections (`tracking_swaps.json`): detections every {cfg['detect_every']}th frame, every "
+        f"{cfg['swap_every']}nd of them exchanging the masks and poses of two objects 10 cm or more apart; an "
+        "object-frame is reported OK when its diagnostics level is OK (tracking or reinitialised, plausible, no flag):",
+        "",
+        *table(
+            ["method", "ADD AUC", "object-frames reported OK", "of them 100 mm or more off by ADD"],
+            [["track", s["methods"]["track"]["add_auc"], loss["reported_ok"], loss["ok_off_100mm"]]],
+        ),
     ]
 
 

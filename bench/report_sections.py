@@ -184,6 +184,7 @@ K backend calls on one observation, so the time grows with K: K = 1 is the K tha
         {
             "tracking": "nice -n 10 python bench/tracking.py",
             "tracking_ab": 'python bench/tracking_ab.py --base \'{"polish": {"polish_target_stride": 1, ...}}\'',
+            "tracking_swaps": "python bench/tracking.py --detect-every 4 --swap-every 2 --methods track",
         },
         """
 6 generated sequences (seed 1600; 30 frames at 15 Hz, 640 x 480, 6 objects dropped, camera orbiting at
