@@ -28,6 +28,7 @@ setup(
     entry_points={
         "console_scripts": [
             "refiner = spore_ros.node.refiner:main",
+            "refiner_lifecycle = spore_ros.node.lifecycle:main",
             "spore = spore_ros.tools.cli:main",
         ],
     },

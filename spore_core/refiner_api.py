@@ -121,6 +121,10 @@ class RejectReason(enum.StrEnum):
         "timeout",
         "the worker process was still refining this frame after refiner.frame_timeout_s: killed and respawned",
     )
+    INACTIVE = (
+        "inactive",
+        "the managed node was deactivated while this frame was waiting or being refined: dropped, nothing published",
+    )
 
 
 class FrameError(ValueError):

@@ -1,8 +1,10 @@
-"""The refiner node's parameter table: one :class:`ParamSpec` (name, default, description, range or choices) per
-parameter, grouped by prefix, in declaration order. :data:`PARAM_SPECS` is the whole table.
+"""The refiner node's parameter table: one :class:`ParamSpec` (name, default, description, range or choices, dynamic
+or not, the settings field it fills) per parameter, grouped by prefix, in declaration order. :data:`PARAM_SPECS` is
+the whole table, and the one place a parameter is written:
 
-``spore_ros.params`` validates values against it and declares it on a node; ``spore_ros.tools.reference_docs``
-writes it into docs/ros_interface.md.
+- ``spore_ros.params`` builds :class:`~spore_ros.params.NodeParams` from it, validates values against it, declares
+  it on a node and checks changes at run time (``dynamic`` ones only);
+- ``spore_ros.tools.reference_docs`` writes it into docs/ros_interface.md and config/refiner.yaml.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ class ParamSpec:
         description: shown by ``ros2 param describe``.
         lo, hi: inclusive numeric range, or None.
         choices: allowed string values, or None.
+        dynamic: a running node takes a new value (``ros2 param set``) from its next frame on; False: read at start
+            only (the node refuses a change, naming the parameter).
+        field: the :class:`~spore_ros.params.NodeParams` attribute that holds the value; None for the parameters
+            composed into one (``qos.*`` into ``qos``, the tracking thresholds into ``tracking``).
     """
 
     name: str
@@ -42,6 +48,8 @@ class ParamSpec:
     lo: float | None = None
     hi: float | None = None
     choices: tuple[str, ...] | None = None
+    dynamic: bool = False
+    field: str | None = None
 
 
 #: ``objects.registry`` and ``refiner.*``: what is refined, by which backend, where
@@ -51,13 +59,15 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "ycbv",
         "object set: 'ycbv' (built-in YCB-Video models) or a path to an objects YAML (ids, names, mesh "
         "files, units, symmetry classes); relative paths are resolved against the package share dir",
+        field="registry",
     ),
-    ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKEND_NAMES),
+    ParamSpec("refiner.backend", "spore_icp", "refinement backend", choices=BACKEND_NAMES, field="backend"),
     ParamSpec(
         "refiner.backend_config",
         "config/backends.yaml",
         "settings of every backend (YAML: backend name -> settings); relative paths are resolved "
         "against the package share dir",
+        field="backend_config",
     ),
     ParamSpec(
         "refiner.hypotheses",
@@ -68,10 +78,14 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "hypotheses agree losing (spore_core/refine/hypotheses.py); each one more backend call per frame",
         1,
         MAX_HYPOTHESES,
+        field="hypotheses",
     ),
-    ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'"),
+    ParamSpec("refiner.device", "cpu", "torch device of the learned backend, e.g. 'cpu' or 'cuda:0'", field="device"),
     ParamSpec(
-        "refiner.weights", "", "safetensors weights of the learned backends ('' = those of refiner.backend_config)"
+        "refiner.weights",
+        "",
+        "safetensors weights of the learned backends ('' = those of refiner.backend_config)",
+        field="weights",
     ),
     ParamSpec(
         "refiner.worker",
@@ -79,6 +93,7 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "where refinement runs: a spawned worker process (the executor keeps taking messages while a "
         "CPU-heavy backend holds the GIL) or a thread of the node process (debugging)",
         choices=WORKER_MODES,
+        field="worker",
     ),
     ParamSpec(
         "refiner.worker_nice",
@@ -87,6 +102,7 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "taking (and acknowledging) input messages ahead of refinement",
         0,
         19,
+        field="worker_nice",
     ),
     ParamSpec(
         "refiner.worker_threads",
@@ -97,6 +113,7 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "them",
         0,
         256,
+        field="worker_threads",
     ),
     ParamSpec(
         "refiner.frame_timeout_s",
@@ -106,6 +123,8 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "counted in frames_late",
         0.0,
         86400.0,
+        dynamic=True,
+        field="frame_timeout_s",
     ),
 )
 
@@ -118,9 +137,18 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         "ascending order) or 'detections' (vision_msgs/Detection3DArray: one Detection3D per instance, its id "
         "the instance's mask label, its results class hypotheses with poses and scores)",
         choices=tuple(contract.OBJECT_INPUTS),
+        field="objects_input",
     ),
-    ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
-    ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
+    ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100, field="queue_size"),
+    ParamSpec(
+        "sync.slop_s",
+        0.05,
+        "largest stamp spread of a synchronised set, seconds (inclusive)",
+        0.0,
+        10.0,
+        dynamic=True,
+        field="slop_s",
+    ),
     ParamSpec(
         "sync.reset_backwards_s",
         1.0,
@@ -129,6 +157,7 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         "as out of order",
         0.0,
         86400.0,
+        field="reset_backwards_s",
     ),
     ParamSpec(
         "sync.max_input_age_s",
@@ -138,6 +167,8 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         "use_sim_time)",
         0.0,
         86400.0,
+        dynamic=True,
+        field="max_input_age_s",
     ),
     ParamSpec(
         "sync.camera_info",
@@ -145,6 +176,7 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         "'latest': the newest camera_info received for the depth image's frame_id is used (static or "
         "slower camera_info); 'stamp': camera_info is matched by stamp like the other inputs",
         choices=CAMERA_INFO_MODES,
+        field="camera_info",
     ),
 )
 
@@ -156,6 +188,8 @@ LIMITS_PARAMS: tuple[ParamSpec, ...] = (
         "images with more pixels than this are rejected (default: 1920 x 1200 depth cameras)",
         1,
         1 << 30,
+        dynamic=True,
+        field="max_pixels",
     ),
     ParamSpec(
         "limits.min_mask_pixels",
@@ -163,9 +197,17 @@ LIMITS_PARAMS: tuple[ParamSpec, ...] = (
         "objects with fewer valid mask pixels pass through unrefined and flagged",
         0,
         1 << 24,
+        dynamic=True,
+        field="min_mask_pixels",
     ),
     ParamSpec(
-        "limits.max_objects", 64, "frames whose mask holds more object ids are rejected (too_many_objects)", 1, 4096
+        "limits.max_objects",
+        64,
+        "frames whose mask holds more object ids are rejected (too_many_objects)",
+        1,
+        4096,
+        dynamic=True,
+        field="max_objects",
     ),
     ParamSpec(
         "limits.min_init_in_mask",
@@ -174,28 +216,52 @@ LIMITS_PARAMS: tuple[ParamSpec, ...] = (
         "reported init_outside_mask (poses in the wrong order, or far off)",
         0.0,
         1.0,
+        dynamic=True,
+        field="min_init_in_mask",
     ),
 )
 
 #: ``watchdog.*``, ``diagnostics.*``, ``outputs.*``: what the node reports and publishes
 OUTPUT_PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("watchdog.timeout_s", 3.0, "warn when an input has had no message for this long, seconds", 0.1, 3600.0),
-    ParamSpec("diagnostics.period_s", 1.0, "period of the node status on /diagnostics, seconds", 0.05, 60.0),
+    ParamSpec(
+        "watchdog.timeout_s",
+        3.0,
+        "warn when an input has had no message for this long, seconds",
+        0.1,
+        3600.0,
+        field="watchdog_timeout_s",
+    ),
+    ParamSpec(
+        "diagnostics.period_s",
+        1.0,
+        "period of the node status on /diagnostics, seconds",
+        0.05,
+        60.0,
+        field="diagnostics_period_s",
+    ),
     ParamSpec(
         "outputs.marker_mode",
         "mesh",
         "refined_markers: each object as a mesh (TRIANGLE_LIST), its surface points, or not at all",
         choices=MARKER_MODES,
+        dynamic=True,
+        field="marker_mode",
     ),
-    ParamSpec("outputs.plane", True, "publish the support plane marker on 'plane'"),
+    ParamSpec(
+        "outputs.plane", True, "publish the support plane marker on 'plane'", dynamic=True, field="publish_plane"
+    ),
     ParamSpec(
         "outputs.tf",
         "refined",
         "transforms on /tf, from the depth image's frame to '<class>_<id>' per object, stamped with the input "
         "stamp: of every refined object ('refined'), of the refined ones judged plausible ('plausible'), or none",
         choices=TF_MODES,
+        dynamic=True,
+        field="tf",
     ),
-    ParamSpec("outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000),
+    ParamSpec(
+        "outputs.qos_depth", 5, "QoS history depth of the publishers (reliable)", 1, 1000, field="output_qos_depth"
+    ),
 )
 
 _TRACKING_DEFAULTS = TrackingParams()
@@ -213,6 +279,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "",
         "backend of frames without detections ('' = refiner.backend)",
         choices=("",) + tuple(BACKEND_NAMES),
+        field="tracking_backend",
     ),
     ParamSpec(
         "tracking.iterations",
@@ -222,6 +289,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "frame is close already",
         -1,
         1000,
+        field="tracking_iterations",
     ),
     ParamSpec(
         "tracking.polish_iterations",
@@ -230,6 +298,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "backend's own iterations and stages)",
         0,
         1000,
+        field="tracking_polish_iterations",
     ),
     ParamSpec(
         "tracking.mask_dilation_px",
@@ -237,6 +306,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "pixels each silhouette rendered from the last poses grows by",
         0,
         100,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.mask_depth_gate_m",
@@ -244,6 +314,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "rendered-mask pixels are kept where the observed depth is within this of the rendering, metres",
         0.001,
         10.0,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.min_score",
@@ -251,6 +322,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "a tracked pose with a lower rendering score is suspect",
         0.0,
         1.0,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.max_step_m",
@@ -259,6 +331,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "last pose moved by the scene's motion) is suspect, metres",
         0.001,
         10.0,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.max_step_deg",
@@ -266,12 +339,14 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "a larger rotation of a tracked object from its start is suspect, degrees",
         0.1,
         180.0,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.lost_statuses",
         ",".join(_TRACKING_DEFAULTS.lost_statuses),
         "comma-separated plausibility statuses that make a tracked pose suspect (intersecting, floating, "
         "unstable; '' = none)",
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.lost_after",
@@ -279,6 +354,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "suspect frames in a row after which an object is lost",
         1,
         1000,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.lost_timeout_s",
@@ -287,6 +363,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "forgotten (counted in track.expired); 0 = never",
         0.0,
         86400.0,
+        dynamic=True,
     ),
     ParamSpec(
         "tracking.sync_wait_s",
@@ -295,6 +372,7 @@ TRACKING_PARAMS: tuple[ParamSpec, ...] = (
         "arrived when nothing matched it",
         0.0,
         10.0,
+        field="tracking_sync_wait_s",
     ),
 )
 

@@ -1,24 +1,26 @@
 """Parameters of the refiner node: the validated :class:`NodeParams` that the table of
-:mod:`spore_ros.param_specs` (name, default, description, range or choices) produces, and where
-``config/refiner.yaml`` lives.
+:mod:`spore_ros.param_specs` (name, default, description, range or choices, dynamic or not, field) produces, and
+where ``config/refiner.yaml`` lives.
 
-The table is the single source of truth: :func:`declare` turns it into ROS parameters with descriptors (so
-``ros2 param describe`` shows ranges and rclpy rejects out-of-range overrides at start), and
-:func:`params_from_values` validates a plain mapping, which keeps the rules testable without ROS.
+The table is the single source of truth: :class:`NodeParams` has an attribute per entry with a ``field``;
+:func:`declare` turns it into ROS parameters with descriptors (so ``ros2 param describe`` shows ranges, choices and
+whether a running node takes a change), :func:`validate` / :func:`params_from_values` check a plain mapping and
+list every problem at once, and :func:`change_problems` judges a change at run time (the node's on-set callback),
+which keeps the rules testable without ROS.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, make_dataclass
 from pathlib import Path
 from typing import Any
 
 from msg_bridge import contract
 from spore_core.refine.backends import BACKEND_NAMES
 from spore_core.tracking.state import TrackingParams
-from spore_ros.param_specs import INPUTS, PARAM_SPECS, SPEC_BY_NAME, ParamSpec
+from spore_ros.param_specs import INPUTS, PARAM_SPECS, SPEC_BY_NAME, TRACKING_PARAMS, ParamSpec
 
 PACKAGE = "spore_ros"
 
@@ -28,25 +30,20 @@ ROS_STANDARD_PREFIXES: tuple[str, ...] = ("qos_overrides.",)
 
 
 def tracking_params(v: Mapping[str, Any]) -> TrackingParams | None:
-    """TrackingParams of validated ``tracking.*`` values; None when ``tracking.enabled`` is false."""
+    """TrackingParams of validated ``tracking.*`` values (each threshold of :data:`TRACKING_PARAMS` without a
+    ``field`` fills the TrackingParams attribute of its name; ``limits.min_mask_pixels`` too); None when
+    ``tracking.enabled`` is false."""
     if not v["tracking.enabled"]:
         return None
-    statuses = tuple(x.strip() for x in v["tracking.lost_statuses"].split(",") if x.strip())
-    bad = sorted(set(statuses) - {"intersecting", "floating", "unstable"})
-    if bad:
-        raise ValueError(
-            f"parameter tracking.lost_statuses: unknown status(es) {bad}; use intersecting, floating, unstable"
-        )
-    return TrackingParams(
-        mask_dilation_px=v["tracking.mask_dilation_px"],
-        mask_depth_gate_m=v["tracking.mask_depth_gate_m"],
-        min_score=v["tracking.min_score"],
-        max_step_m=v["tracking.max_step_m"],
-        max_step_deg=v["tracking.max_step_deg"],
-        lost_statuses=statuses,
-        lost_after=v["tracking.lost_after"],
-        lost_timeout_s=v["tracking.lost_timeout_s"],
-    )
+    given = {s.name.removeprefix("tracking."): v[s.name] for s in TRACKING_PARAMS if s.field is None}
+    given.pop("enabled")
+    given["lost_statuses"] = _statuses(given["lost_statuses"])
+    return TrackingParams(**given, min_mask_pixels=v["limits.min_mask_pixels"])
+
+
+def _statuses(text: str) -> tuple[str, ...]:
+    """``tracking.lost_statuses`` as a tuple of names."""
+    return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
 @dataclass(frozen=True)
@@ -57,47 +54,32 @@ class InputQos:
     depth: int
 
 
-@dataclass(frozen=True)
-class NodeParams:
-    """Validated node parameters (SI units: seconds)."""
+def _inputs(self: Any) -> dict[str, str]:
+    """The four synchronised inputs, name -> message type, with the objects from ``inputs.objects``."""
+    return contract.inputs(self.objects_input)
 
-    registry: str
-    backend: str
-    backend_config: str
-    device: str
-    weights: str
-    worker: str
-    worker_nice: int
-    worker_threads: int
-    frame_timeout_s: float
-    queue_size: int
-    slop_s: float
-    reset_backwards_s: float
-    max_input_age_s: float
-    camera_info: str
-    max_pixels: int
-    min_mask_pixels: int
-    max_objects: int
-    min_init_in_mask: float
-    watchdog_timeout_s: float
-    diagnostics_period_s: float
-    marker_mode: str
-    publish_plane: bool
-    output_qos_depth: int
-    qos: dict[str, InputQos]
-    objects_input: str = "initial_poses"
-    tf: str = "refined"
-    hypotheses: int = 1
-    tracking: TrackingParams | None = None  #: None = tracking off
-    tracking_backend: str = ""  #: "" = backend
-    tracking_iterations: int = -1  #: -1 = the backend's own
-    tracking_polish_iterations: int = 0  #: 0 = the backend's own
-    tracking_sync_wait_s: float = 0.1
 
-    @property
-    def inputs(self) -> dict[str, str]:
-        """The four synchronised inputs, name -> message type, with the objects from ``inputs.objects``."""
-        return contract.inputs(self.objects_input)
+def _node_params_class() -> type:
+    """:class:`NodeParams`, made from the table: one attribute per :attr:`ParamSpec.field`, typed as its default."""
+    specs = [s for s in PARAM_SPECS if s.field is not None]
+    listed = "\n".join(f"        {s.field}: ``{s.name}``" for s in specs)
+    doc = f"""Validated node parameters (SI units: seconds), made from :data:`spore_ros.param_specs.PARAM_SPECS`.
+
+    Attributes:
+{listed}
+        qos: input name -> :class:`InputQos` (``qos.<input>.*``).
+        tracking: :class:`TrackingParams` of the ``tracking.*`` thresholds, None = tracking off.
+        values: every parameter by its ROS name (what :func:`with_values` starts from).
+    """
+    fields = [(s.field, type(s.default)) for s in specs]
+    fields += [("qos", dict[str, InputQos]), ("tracking", TrackingParams | None), ("values", dict[str, Any])]
+    namespace = {"__module__": __name__, "__doc__": doc, "inputs": property(_inputs)}
+    return make_dataclass("NodeParams", fields, frozen=True, namespace=namespace)
+
+
+#: the validated node parameters (a frozen dataclass): an attribute per table entry with a ``field``, plus ``qos``,
+#: ``tracking``, ``values`` and the ``inputs`` property (``params.inputs``: name -> message type)
+NodeParams = _node_params_class()
 
 
 def _check(spec: ParamSpec, value: Any) -> Any:
@@ -105,7 +87,7 @@ def _check(spec: ParamSpec, value: Any) -> Any:
     if want is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)  # YAML writes 1 for 1.0
     if type(value) is not want:
-        raise ValueError(f"parameter {spec.name} must be {want.__name__}, got {type(value).__name__} {value!r}")
+        raise ValueError(f"parameter {spec.name} must be {want.__name__}, got {type(value).__name__} {_short(value)}")
     if spec.choices is not None and value not in spec.choices:
         raise ValueError(f"parameter {spec.name} must be one of {list(spec.choices)}, got {value!r}")
     if spec.lo is not None and not spec.lo <= value <= spec.hi:
@@ -113,57 +95,84 @@ def _check(spec: ParamSpec, value: Any) -> Any:
     return value
 
 
-def params_from_values(values: Mapping[str, Any]) -> NodeParams:
-    """Validate ``{name: value}`` (missing names take their defaults) -> :class:`NodeParams`.
-
-    Raises ValueError naming the parameter for an unknown name, a wrong type, a value out of range or a bad
-    combination.
-    """
-    unknown = sorted(set(values) - set(SPEC_BY_NAME))
-    if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown}; known: {sorted(SPEC_BY_NAME)}")
-    v = {s.name: _check(s, values.get(s.name, s.default)) for s in PARAM_SPECS}
-    if not v["objects.registry"].strip():
-        raise ValueError("parameter objects.registry must be 'ycbv' or a path to an objects YAML, got ''")
-    if v["sync.reset_backwards_s"] < v["sync.slop_s"]:
-        raise ValueError(
+def _combination_problems(v: Mapping[str, Any]) -> list[str]:
+    """What is wrong with values that are each valid, taken together (names missing from ``v`` are skipped)."""
+    problems = []
+    if "objects.registry" in v and not v["objects.registry"].strip():
+        problems.append("parameter objects.registry must be 'ycbv' or a path to an objects YAML, got ''")
+    if {"sync.reset_backwards_s", "sync.slop_s"} <= set(v) and v["sync.reset_backwards_s"] < v["sync.slop_s"]:
+        problems.append(
             f"sync.reset_backwards_s ({v['sync.reset_backwards_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): "
             "otherwise an ordinary late message inside the slop window would reset the synchroniser"
         )
-    return NodeParams(
-        registry=v["objects.registry"],
-        backend=v["refiner.backend"],
-        backend_config=v["refiner.backend_config"],
-        device=v["refiner.device"],
-        weights=v["refiner.weights"],
-        worker=v["refiner.worker"],
-        worker_nice=v["refiner.worker_nice"],
-        worker_threads=v["refiner.worker_threads"],
-        frame_timeout_s=v["refiner.frame_timeout_s"],
-        queue_size=v["sync.queue_size"],
-        slop_s=v["sync.slop_s"],
-        reset_backwards_s=v["sync.reset_backwards_s"],
-        max_input_age_s=v["sync.max_input_age_s"],
-        camera_info=v["sync.camera_info"],
-        max_pixels=v["limits.max_pixels"],
-        min_mask_pixels=v["limits.min_mask_pixels"],
-        max_objects=v["limits.max_objects"],
-        min_init_in_mask=v["limits.min_init_in_mask"],
-        watchdog_timeout_s=v["watchdog.timeout_s"],
-        diagnostics_period_s=v["diagnostics.period_s"],
-        marker_mode=v["outputs.marker_mode"],
-        publish_plane=v["outputs.plane"],
-        output_qos_depth=v["outputs.qos_depth"],
-        objects_input=v["inputs.objects"],
-        tf=v["outputs.tf"],
-        qos={t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS},
-        hypotheses=v["refiner.hypotheses"],
-        tracking=tracking_params(v),
-        tracking_backend=v["tracking.backend"],
-        tracking_iterations=v["tracking.iterations"],
-        tracking_polish_iterations=v["tracking.polish_iterations"],
-        tracking_sync_wait_s=v["tracking.sync_wait_s"],
-    )
+    bad = sorted(set(_statuses(v.get("tracking.lost_statuses", ""))) - {"intersecting", "floating", "unstable"})
+    if bad:
+        problems.append(
+            f"parameter tracking.lost_statuses: unknown status(es) {bad}; use intersecting, floating, unstable"
+        )
+    return problems
+
+
+def validate(values: Mapping[str, Any]) -> tuple[Any, list[str]]:
+    """``{name: value}`` (missing names take their defaults) -> (:class:`NodeParams` or None, problems): every
+    unknown name, wrong type, value out of range or off its choices, and bad combination, each naming its
+    parameter."""
+    problems = [f"unknown parameter {name}{_near(name)}" for name in values if name not in SPEC_BY_NAME]
+    v: dict[str, Any] = {}
+    for s in PARAM_SPECS:
+        try:
+            v[s.name] = _check(s, values.get(s.name, s.default))
+        except ValueError as err:
+            problems.append(str(err))
+    problems += _combination_problems(v)
+    if problems:
+        return None, problems
+    simple = {s.field: v[s.name] for s in PARAM_SPECS if s.field is not None}
+    qos = {t: InputQos(v[f"qos.{t}.reliability"], v[f"qos.{t}.depth"]) for t in INPUTS}
+    return NodeParams(**simple, qos=qos, tracking=tracking_params(v), values=v), []
+
+
+def params_from_values(values: Mapping[str, Any]) -> Any:
+    """Validate ``{name: value}`` (missing names take their defaults) -> :class:`NodeParams`.
+
+    Raises ValueError listing every problem (:func:`validate`), each naming its parameter.
+    """
+    p, problems = validate(values)
+    if problems:
+        raise ValueError("bad parameters: " + "; ".join(problems))
+    return p
+
+
+def with_values(p: Any, changes: Mapping[str, Any]) -> Any:
+    """:class:`NodeParams` ``p`` with the parameters ``changes`` (ROS name -> value) changed; ValueError as
+    :func:`params_from_values`."""
+    return params_from_values({**p.values, **changes})
+
+
+def change_problems(current: Mapping[str, Any], changes: Mapping[str, Any], *, live: bool, restart: str) -> list[str]:
+    """Why the parameter ``changes`` (name -> value) cannot be made on top of the ``current`` values (ROS name ->
+    value), [] when they can: an unknown name (with the nearest known one), a read-only parameter while ``live``
+    (the node runs: ``restart`` says what takes a new value, e.g. "restart the node"), a wrong type, a value out of
+    range or off its choices, a bad combination. ROS-standard names (``use_sim_time``) are left to rclpy."""
+    problems = []
+    for name in changes:
+        spec = SPEC_BY_NAME.get(name)
+        if spec is None and not _standard(name):
+            problems.append(f"unknown parameter {name}{_near(name)}")
+        elif spec is not None and live and not spec.dynamic:
+            problems.append(f"read-only: {restart} to change {name}")
+    if problems:
+        return problems
+    ours = {k: x for k, x in changes.items() if k in SPEC_BY_NAME}
+    return validate({**current, **ours})[1]
+
+
+def _near(name: str) -> str:
+    """`` (did you mean X?)`` for the known parameter nearest ``name``, or ""."""
+    import difflib
+
+    near = difflib.get_close_matches(name, list(SPEC_BY_NAME), n=1)
+    return f" (did you mean {near[0]}?)" if near else ""
 
 
 def _type_ok(spec: ParamSpec, value: Any) -> bool:
@@ -182,17 +191,13 @@ def check_given(given: Mapping[str, Any], source: str = "") -> tuple[dict[str, A
     the int that YAML writes for a whole float turned into that float, and the problems: names the refiner does not
     declare (with the nearest known name) and values of the wrong type. ROS-standard names (``use_sim_time``,
     ``qos_overrides.*``) are left to rclpy. ``source`` prefixes each problem (e.g. ``"-p "``)."""
-    import difflib
-
     values: dict[str, Any] = {}
     problems: list[str] = []
     for name, value in given.items():
         spec = SPEC_BY_NAME.get(name)
         if spec is None:
             if not _standard(name):
-                near = difflib.get_close_matches(name, list(SPEC_BY_NAME), n=1)
-                hint = f" (did you mean {near[0]}?)" if near else ""
-                problems.append(f"{source}unknown parameter {name}{hint}")
+                problems.append(f"{source}unknown parameter {name}{_near(name)}")
             continue
         if not _type_ok(spec, value):
             problems.append(
@@ -253,35 +258,69 @@ def command_line_problems(argv: list[str], node_name: str = contract.NODE_NAME) 
     return check_given(given, "-p ")[1]
 
 
-def declare(node: Any) -> NodeParams:
-    """Declare every parameter of :data:`PARAM_SPECS` on an rclpy ``node`` (read-only, with descriptors) and
-    return the validated values.
+#: what is said about a parameter's dynamics (``ros2 param describe``: additional constraints)
+DYNAMIC_NOTE = "dynamic: a new value (ros2 param set) takes effect on the next frame"
+READ_ONLY_NOTE = "read-only while the node runs: set it at start (params file, -p)"
 
-    The node must be created with ``automatically_declare_parameters_from_overrides=True``, so that every
-    parameter it was given (params files, ``-p``, ``parameter_overrides``) is visible through the public
-    ``get_parameters_by_prefix``: names the refiner does not know, wrong types, values out of range and bad
-    combinations all raise one ValueError naming every offending parameter. The given values are then declared
-    again with their descriptors (typed, ranged, read-only)."""
+
+def descriptor(spec: ParamSpec) -> Any:
+    """The ``rcl_interfaces/ParameterDescriptor`` of ``spec``: description, choices and dynamics (additional
+    constraints), numeric range (rclpy refuses a value outside it, naming it), the type of its default (rclpy
+    refuses another). Not ``read_only``: the node's on-set callback refuses a change to a parameter that is not
+    dynamic itself, saying how to change it (rclpy would only say 'Trying to set a read-only parameter')."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
+    desc = spec.description + (f" (one of: {', '.join(spec.choices)})" if spec.choices is not None else "")
+    d = ParameterDescriptor(description=desc, additional_constraints=DYNAMIC_NOTE if spec.dynamic else READ_ONLY_NOTE)
+    if spec.lo is not None and isinstance(spec.default, int) and not isinstance(spec.default, bool):
+        d.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=0)]
+    elif spec.lo is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.lo), to_value=float(spec.hi), step=0.0)]
+    return d
+
+
+def declare_specs(node: Any) -> list[str]:
+    """Declare every parameter of :data:`PARAM_SPECS` on an rclpy ``node`` with its :func:`descriptor`, at the value
+    the node was given or its default; returns the problems of what it was given (unknown names, wrong types, values
+    out of range or off their choices: each one declared at its default instead), all of them.
+
+    The node must be created with ``automatically_declare_parameters_from_overrides=True``, so that every parameter
+    it was given (params files, ``-p``, ``parameter_overrides``) is visible through ``get_parameters_by_prefix``;
+    they are declared again here, typed."""
     given = {name: param.value for name, param in node.get_parameters_by_prefix("").items()}
     values, problems = check_given(given)
-    if problems:
-        raise ValueError("bad parameters: " + "; ".join(problems))
-    result = params_from_values(values)
     for s in PARAM_SPECS:
-        desc = s.description
-        if s.choices is not None:
-            desc += f" (one of: {', '.join(s.choices)})"
-        d = ParameterDescriptor(description=desc, read_only=True)
-        if s.lo is not None and isinstance(s.default, int) and not isinstance(s.default, bool):
-            d.integer_range = [IntegerRange(from_value=int(s.lo), to_value=int(s.hi), step=0)]
-        elif s.lo is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(s.lo), to_value=float(s.hi), step=0.0)]
+        value = values.get(s.name, s.default)
+        try:
+            value = _check(s, value)
+        except ValueError as err:
+            problems.append(str(err))
+            value = s.default
         if node.has_parameter(s.name):
             node.undeclare_parameter(s.name)  # declared from the overrides, untyped: declared again, typed
-        node.declare_parameter(s.name, values.get(s.name, s.default), d, ignore_override=True)
-    return result
+        node.declare_parameter(s.name, value, descriptor(s), ignore_override=True)
+    return problems
+
+
+def current_values(node: Any) -> dict[str, Any]:
+    """The node's values of every parameter of :data:`PARAM_SPECS` (declared: :func:`declare_specs`)."""
+    return {s.name: node.get_parameter(s.name).value for s in PARAM_SPECS}
+
+
+def node_params(node: Any, given_problems: list[str] = ()) -> Any:
+    """The validated :class:`NodeParams` of the node's current values. Raises one ValueError listing
+    ``given_problems`` (:func:`declare_specs`) and every problem of the values together."""
+    p, problems = validate(current_values(node))
+    problems = list(dict.fromkeys([*given_problems, *problems]))
+    if problems:
+        raise ValueError("bad parameters: " + "; ".join(problems))
+    return p
+
+
+def declare(node: Any) -> Any:
+    """:func:`declare_specs`, then :func:`node_params`: the validated values, or one ValueError naming every
+    offending parameter."""
+    return node_params(node, declare_specs(node))
 
 
 def share_dir() -> Path:
@@ -353,7 +392,7 @@ def read_params_file(path: str | Path) -> dict[str, Any]:
 
 def tool_params(
     params_file: str | Path | None, backend: str | None = None, device: str | None = None, hypotheses: int | None = None
-) -> NodeParams:
+) -> Any:
     """Node parameters for a command-line tool (``spore replay`` / ``eval`` / ``demo``): ``params_file`` (a node
     parameter file such as config/refiner.yaml, so that a bag is refined exactly as the node would; validated
     like the node's: an unknown or wrong-typed name is a ValueError naming it), then the explicit ``backend`` /
@@ -362,12 +401,8 @@ def tool_params(
     Raises:
         OSError: the file cannot be read; ValueError: invalid values.
     """
-    from dataclasses import replace
-
-    p = params_from_values(read_params_file(params_file) if params_file is not None else {})
-    overrides = {k: v for k, v in (("backend", backend), ("device", device)) if v is not None}
-    if "backend" in overrides and overrides["backend"] not in BACKEND_NAMES:
+    if backend is not None and backend not in BACKEND_NAMES:
         raise ValueError(f"unknown backend {backend!r}; expected one of {list(BACKEND_NAMES)}")
-    if hypotheses is not None:
-        overrides["hypotheses"] = _check(SPEC_BY_NAME["refiner.hypotheses"], hypotheses)
-    return replace(p, **overrides)
+    values = read_params_file(params_file) if params_file is not None else {}
+    explicit = {"refiner.backend": backend, "refiner.device": device, "refiner.hypotheses": hypotheses}
+    return params_from_values({**values, **{k: v for k, v in explicit.items() if v is not None}})

@@ -218,9 +218,12 @@ class RefinePipeline:
             warn=self._warn_once,
         )
         self._last_stamp_ns: int | None = None
+        self.outputs = self._output_builder()
+
+    def _output_builder(self) -> OutputBuilder:
         p = self.params
-        self.outputs = OutputBuilder(
-            registry,
+        return OutputBuilder(
+            self.registry,
             node_name=p.node_name,
             marker_mode=p.marker_mode,
             max_marker_triangles=p.max_marker_triangles,
@@ -229,6 +232,18 @@ class RefinePipeline:
             min_init_in_mask=p.min_init_in_mask,
             tf_mode=p.tf,
         )
+
+    def set_params(self, params: PipelineParams) -> None:
+        """Refine the next frame with ``params``: the limits, the tracking thresholds (tracking itself cannot be
+        switched here: the stage and its backends stay), the output settings (the output builder is made again
+        when one changed, its marker geometry cache with it). Call between frames."""
+        if (params.tracking is None) != (self.params.tracking is None):
+            raise ValueError("tracking cannot be switched on or off in a running pipeline")
+        old, self.params = self.params, params
+        self.stage.retune(params.tracking, params.min_mask_pixels)
+        builder = ("node_name", "marker_mode", "max_marker_triangles", "marker_points", "publish_plane")
+        if any(getattr(old, k) != getattr(params, k) for k in (*builder, "min_init_in_mask", "tf")):
+            self.outputs = self._output_builder()
 
     @property
     def refiner(self) -> Refiner:
@@ -459,7 +474,14 @@ def make_pipeline(
         )
     tracking = getattr(p, "tracking", None)
     tracking_backend = None if tracking is None else _tracking_backend(p, registry)
-    params = PipelineParams(
+    return RefinePipeline(registry, backend, pipeline_params(p, node_name), tracking_refiner=tracking_backend)
+
+
+def pipeline_params(p: Any, node_name: str) -> PipelineParams:
+    """The :class:`PipelineParams` of node parameters ``p`` (``limits.*``, ``outputs.*``, the tracking thresholds):
+    what :func:`make_pipeline` builds with, and what a running pipeline takes again (:meth:`RefinePipeline.set_params`)
+    when a dynamic parameter changes."""
+    return PipelineParams(
         max_pixels=p.max_pixels,
         min_mask_pixels=p.min_mask_pixels,
         max_objects=p.max_objects,
@@ -468,6 +490,5 @@ def make_pipeline(
         publish_plane=p.publish_plane,
         tf=p.tf,
         node_name=node_name,
-        tracking=tracking,
+        tracking=getattr(p, "tracking", None),
     )
-    return RefinePipeline(registry, backend, params, tracking_refiner=tracking_backend)

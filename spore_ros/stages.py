@@ -48,6 +48,8 @@ class FrameStage(Protocol):
 
     def reset(self) -> None: ...
 
+    def retune(self, tracking: TrackingParams | None, min_mask_pixels: int) -> None: ...
+
 
 class DetectionStage:
     """Each input set with its own detection: decoded with its mask and initial_poses (or detections: classes
@@ -79,9 +81,19 @@ class DetectionStage:
     def reset(self) -> None:
         """Nothing kept between sets."""
 
+    def retune(self, tracking: TrackingParams | None, min_mask_pixels: int) -> None:
+        """Nothing to tune: no tracks (``min_mask_pixels`` is the pipeline's own)."""
+
 
 class MessageTrackingStage(TrackingStage):
     """:class:`spore_core.tracking.stage.TrackingStage` decoding its input sets and late detections."""
+
+    def retune(self, tracking: TrackingParams | None, min_mask_pixels: int) -> None:
+        """Judge the next frame's tracks by ``tracking`` (thresholds; the tracks stay) and refine late detections
+        with ``min_mask_pixels``."""
+        if tracking is not None:
+            self.params = self.tracker.params = tracking
+        self.min_mask_pixels = min_mask_pixels
 
     def decode(
         self, depth_msg: Any, info_msg: Any, mask_msg: Any, poses_msg: Any, late: tuple[Any, Any], **limits: Any

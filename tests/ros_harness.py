@@ -322,6 +322,28 @@ class Harness:
                 f"{key} did not reach {at_least} within {timeout_s} s; last status {self.node_values()}"
             ) from None
 
+    def call(self, srv_type: type, name: str, request: Any, timeout_s: float = 30.0) -> Any:
+        """The response of service ``name`` (type ``srv_type``) to ``request``, waiting for the service first."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                raise AssertionError(f"no service {name} within {timeout_s} s")
+            future = client.call_async(request)
+            self.wait(future.done, timeout_s, f"the response of {name}")
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, node_name: str, values: dict[str, Any]) -> list[Any]:
+        """``ros2 param set`` of each of ``values`` on the node ``node_name``: the SetParametersResult of each."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request(
+            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        )
+        return list(self.call(SetParameters, f"/{node_name}/set_parameters", request).results)
+
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=2)
         self.node.destroy_node()

@@ -318,6 +318,7 @@ def test_the_node_callback_rejects_an_oversized_image_before_storing_it() -> Non
 
     stored: list = []
     node = pytypes.SimpleNamespace(
+        _active=True,
         counters=NodeCounters(("depth", "camera_info", "masks", "initial_poses")),
         _watchdog=pytypes.SimpleNamespace(note=lambda name: None),
         params=pytypes.SimpleNamespace(max_input_age_s=0.0, max_pixels=640 * 480),

@@ -537,6 +537,36 @@ def test_looped_replay_resets_and_keeps_refining(ros, frames):
     harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, STATUS_TIMEOUT_S, "the reset counted")
 
 
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_dynamic_parameter_set_at_run_time_takes_effect_on_the_next_frame_the_others_are_refused(ros, frames):
+    """From this process, as ``ros2 param set`` does (the SetParameters service), on the running node with its
+    worker process: limits.min_mask_pixels huge -> the next frame's objects pass through flagged; out of range,
+    read-only and unknown names refused, each reason naming the parameter (and the range, the nearest name)."""
+    harness, proc = ros
+    [ok] = harness.set_parameters(NODE_NAME, {"limits.min_mask_pixels": 1 << 24})
+    assert ok.successful, ok.reason
+    try:
+        stamp = next_stamp(frames)
+        refine(ros, frame_msgs(frames[0]), stamp)
+        objects = harness.wait(lambda: harness.frame_diagnostics(stamp), STATUS_TIMEOUT_S, "diagnostics")[1:]
+        assert objects and all(o["values"]["refined"] == "false" for o in objects), objects
+        assert all("min_mask_pixels" in o["values"]["note"] for o in objects), objects
+        bad = {"limits.min_init_in_mask": 2.0, "refiner.backend": "init", "limits.min_mask_pixel": 5}
+        ranged, read_only, unknown = harness.set_parameters(NODE_NAME, bad)
+        assert not ranged.successful and "limits.min_init_in_mask" in ranged.reason and "Max: 1.0" in ranged.reason
+        assert not read_only.successful and read_only.reason == "read-only: restart the node to change refiner.backend"
+        assert not unknown.successful and "did you mean limits.min_mask_pixels?" in unknown.reason, unknown.reason
+    finally:
+        [back] = harness.set_parameters(NODE_NAME, {"limits.min_mask_pixels": 50})
+    assert back.successful, back.reason
+    stamp = next_stamp(frames)
+    refine(ros, frame_msgs(frames[0]), stamp)
+    objects = harness.wait(lambda: harness.frame_diagnostics(stamp), STATUS_TIMEOUT_S, "diagnostics")[1:]
+    assert any(o["values"]["refined"] == "true" for o in objects), objects
+    assert "parameters set: limits.min_mask_pixels=16777216" in proc.log()
+
+
 def test_config_file_matches_parameter_table():
     """config/refiner.yaml (loaded by default) holds exactly the declared parameters, at their defaults."""
     doc = yaml.safe_load((ROOT / "config" / "refiner.yaml").read_text())
@@ -652,22 +682,31 @@ def _params_file(tmp_path, text: str):
 @pytest.mark.ros
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "case", ["typo in a params file", "wrong-typed -p over the default file", "wrong-typed value in a params file"]
+    "case",
+    [
+        "typo in a params file",
+        "wrong-typed -p over the default file",
+        "wrong-typed value in a params file",
+        "two errors in a params file",
+    ],
 )
 def test_unknown_or_wrong_typed_parameters_stop_the_node_naming_them(tmp_path, case):
     if case == "typo in a params file":
-        args, name = ["--params-file", str(_params_file(tmp_path, "    sync:\n      slop_sec: 0.1\n"))], "slop_sec"
+        args, names = ["--params-file", str(_params_file(tmp_path, "    sync:\n      slop_sec: 0.1\n"))], ["slop_sec"]
     elif case == "wrong-typed -p over the default file":  # rcl alone drops this -p without a word
-        args, name = ["-p", "sync.slop_s:=fast"], "sync.slop_s"
-    else:
-        args, name = (
+        args, names = ["-p", "sync.slop_s:=fast"], ["sync.slop_s"]
+    elif case == "wrong-typed value in a params file":
+        args, names = (
             ["--params-file", str(_params_file(tmp_path, "    limits:\n      max_objects: many\n"))],
-            "limits.max_objects",
+            ["limits.max_objects"],
         )
+    else:  # an unknown name and a value out of range: one error names both
+        text = "    sync:\n      slop_sec: 0.1\n    limits:\n      max_objects: 0\n"
+        args, names = ["--params-file", str(_params_file(tmp_path, text))], ["sync.slop_sec", "limits.max_objects"]
     res = run_refiner(ros_env(pick_domain_id()), ["-p", "refiner.backend:=init", *args])
     assert res.returncode == 2, res.stdout + res.stderr
-    assert name in res.stderr and "cannot start" in res.stderr, res.stderr
-    assert "Traceback" not in res.stderr
+    assert all(name in res.stderr for name in names) and "cannot start" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr and "undeclared" not in res.stderr
 
 
 @pytest.mark.parametrize(

@@ -22,9 +22,9 @@ def test_the_generated_blocks_are_current():
 
 
 def test_a_parameter_added_to_the_table_makes_the_doc_stale(tmp_path, monkeypatch):
-    knob = ParamSpec("tracking.new_knob", 3, "a knob | with a pipe", 0, 9)
+    knob = ParamSpec("tracking.new_knob", 3, "a knob | with a pipe", 0, 9, dynamic=True)
     table = rd.parameters_table((*PARAM_SPECS, knob))
-    assert table.splitlines()[-1] == "| `tracking.new_knob` | `3` | [0, 9] | a knob \\| with a pipe |"
+    assert table.splitlines()[-1] == "| `tracking.new_knob` | `3` | [0, 9] | yes | a knob \\| with a pipe |"
     doc = tmp_path / "ros_interface.md"
     doc.write_text(rd.DOC.read_text(encoding="utf-8"), encoding="utf-8")
     monkeypatch.setitem(rd.BLOCKS, "parameters", lambda: table)
@@ -41,6 +41,20 @@ def test_every_parameter_is_a_row_with_its_default_and_range():
     assert slop.startswith("| `sync.slop_s` | `0.05` | [0.0, 10.0] | ")
     camera_info = next(r for r in rows if r.startswith("| `sync.camera_info`"))
     assert '| `"latest"` | `"latest"`, `"stamp"` |' in camera_info
+
+
+def test_the_parameter_file_is_the_table_at_its_defaults_and_a_new_entry_makes_it_stale(tmp_path):
+    """config/refiner.yaml is written from the table (tests/test_node.py reads it back: exactly the defaults)."""
+    assert rd.CONFIG.read_text(encoding="utf-8") == rd.config_yaml()
+    text = rd.config_yaml((*PARAM_SPECS, ParamSpec("outputs.new_knob", 0.5, "a knob", 0.0, 1.0, dynamic=True)))
+    assert (
+        "      qos_depth: 5  # [1, 1000]\n      new_knob: 0.5  # [0.0, 1.0], dynamic\n    tracking:" in text
+    )  # its group
+    assert '      marker_mode: "mesh"  # "mesh" | "points" | "none", dynamic\n' in text
+    config = tmp_path / "refiner.yaml"
+    config.write_text(text, encoding="utf-8")
+    assert rd.main(["--check", "--config", str(config)]) == 1
+    assert rd.main(["--config", str(config)]) == 0 and config.read_text(encoding="utf-8") == rd.config_yaml()
 
 
 def test_a_block_without_its_markers_is_an_error():

@@ -7,14 +7,17 @@ The node holds no pose math and no message conversion: it wires rclpy to a refin
   resets; :mod:`spore_ros.node.approx_sync`), :class:`spore_ros.node.late_detections.LateDetections` (tracking:
   masks and initial_poses after their frame),
 - :class:`spore_ros.node.keep_latest.KeepLatestWorker` (refinement off the executor thread, one pending frame),
-- :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default, runs the pipeline in a spawned
-  worker process with its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead
-  worker is logged, its frame rejected as ``worker_died``, and the worker respawned by
-  :class:`spore_ros.node.supervisor.WorkerSupervisor`. ``thread`` runs it here),
+- :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default: a spawned worker process with
+  its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead one is logged, its frame
+  rejected ``worker_died``, the worker respawned, :class:`spore_ros.node.supervisor.WorkerSupervisor`),
 - :class:`spore_ros.node.counters.NodeCounters` (what came in, was refined, was rejected and why),
 - :mod:`spore_ros.node.topics` (subscriptions, publishers, what is published) and :mod:`spore_ros.node.qos`
   (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
-- :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``).
+- :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``) and
+  :mod:`spore_ros.node.live_params` (dynamic ones changed at run time, the others refused naming them).
+
+:class:`RefinerParts` is all of it, shared with the managed node (:mod:`spore_ros.node.lifecycle`);
+:class:`RefinerNode` configures and activates it at once.
 
 Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
 reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined + frames_rejected`` once idle
@@ -24,9 +27,9 @@ Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_in
 (``rejected.stale``), and an image whose header already rejects it (``too_many_pixels``) before it is stored or
 copied to the worker; ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
 
-Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_ros.node.refiner``; the share
-directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
-Fast DDS profile unless the environment names one (:mod:`spore_ros.node.startup`, which also starts the worker).
+Run: ``ros2 run spore_ros refiner`` or ``python -m spore_ros.node.refiner``; the share directory's
+``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the Fast DDS
+profile unless the environment names one (:mod:`spore_ros.node.startup`, which also starts the worker).
 """
 
 from __future__ import annotations
@@ -34,11 +37,10 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import threading
 import time
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from msg_bridge.contract import (
@@ -52,12 +54,13 @@ from msg_bridge.contract import (
 )
 from spore_core.refiner_api import RejectReason
 from spore_ros import params as node_params
+from spore_ros.node import live_params
 from spore_ros.node.approx_sync import stamp_to_ns
 from spore_ros.node.counters import NodeCounters, arrival_problem, bounded, depth_rejection
 from spore_ros.node.keep_latest import KeepLatestWorker
 from spore_ros.node.late_detections import LateDetections
 from spore_ros.node.qos import InputWatchdog, QosIncidents
-from spore_ros.node.startup import ros_args, start_worker
+from spore_ros.node.startup import run_node, start_worker
 from spore_ros.node.static_sync import make_input_sync
 from spore_ros.node.supervisor import WorkerSupervisor
 from spore_ros.node.topics import (
@@ -69,33 +72,32 @@ from spore_ros.node.topics import (
 )
 
 
-class RefinerNode(Node):
-    """The refiner node; parameters as in :data:`spore_ros.params.PARAM_SPECS`.
+class RefinerParts:
+    """The node, as a mixin of an rclpy node class: parameters (:meth:`_declare`, :meth:`_on_params_set`), the
+    worker and what frames go through (:meth:`_configure` / :meth:`_cleanup`), topics and timers (:meth:`_activate`),
+    and every callback."""
 
-    Args:
-        node_name: ROS node name (remappable with ``-r __node:=...``).
-        registry: object registry to use instead of loading ``objects.registry`` (tests, embedding).
-        backend: refinement backend to use instead of building ``refiner.backend``. Objects given here live in
-            this process, so either one implies ``refiner.worker: thread``.
-        **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``); the overrides are
-            always declared (``automatically_declare_parameters_from_overrides``) so that unknown names and wrong
-            types are found.
+    params: Any = None  #: :class:`spore_ros.params.NodeParams` of the configured node
+    refiner: Any = None  #: its worker (:mod:`spore_ros.node.worker`); None: not configured
+    _active = False  #: subscribed and publishing; False: input ignored, frames in flight dropped (inactive)
 
-    Raises:
-        ValueError: unknown or wrong-typed parameters, bad values or combinations, or an object registry that
-            cannot be loaded.
-    """
+    def _declare(self, restart: str) -> list[str]:
+        """Declare the parameters and judge their changes (:mod:`spore_ros.node.live_params`); returns the
+        problems of what the node was given (:func:`spore_ros.params.declare_specs`)."""
+        self._publish_lock = threading.RLock()  # a publisher is not destroyed while a frame is being published
+        self._subs: dict[str, Any] = {}
+        self._pubs: dict[str, Any] = {}
+        self._timers: list[Any] = []
+        problems = node_params.declare_specs(self)
+        live_params.install(self, live=lambda: self.refiner is not None, restart=restart, apply=self._on_params_set)
+        return problems
 
-    def __init__(
-        self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None, **node_kwargs: Any
-    ) -> None:
-        node_kwargs["automatically_declare_parameters_from_overrides"] = True
-        super().__init__(node_name, **node_kwargs)
-        self.params = p = node_params.declare(self)
-        log = self.get_logger()
+    def _configure(self, *, registry: Any = None, backend: Any = None) -> None:
+        """Start the worker (registry, backend) and what frames go through, for :attr:`params`. Raises ValueError
+        for a registry or backend that cannot be loaded."""
+        p, log = self.params, self.get_logger()
         self.refiner = start_worker(p, self.get_name(), log, registry=registry, backend=backend)
         self.worker_mode = self.refiner.mode
-
         self.counters = NodeCounters(tuple(p.inputs), worker=self.worker_mode)
         self._supervisor = WorkerSupervisor(self.refiner, self.counters, log, self._on_lost)
         self._late = LateDetections(
@@ -107,23 +109,52 @@ class RefinerNode(Node):
         self._queue = KeepLatestWorker(
             self._process, on_replaced=self._on_replaced, on_error=self._on_worker_error, name="spore-refine"
         )
+        self._incidents = QosIncidents()
+
+    def _activate(self) -> None:
+        """Subscribe, publish, start the timers."""
+        p = self.params
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(p.inputs, p.watchdog_timeout_s, once=once)
-        self._incidents = QosIncidents()
         self._subs = make_subscriptions(self, p, self._on_input, self._incidents)
         self._pubs = make_publishers(self, p, self._incidents)
-        self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
-        self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
+        self._timers = [
+            self.create_timer(p.diagnostics_period_s, self._publish_node_status),
+            self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs),
+        ]
         if p.tracking is not None:  # a depth frame nothing matched is tracked alone sync_wait_s after it arrived
-            self._release_timer = self.create_timer(
-                max(0.01, p.tracking_sync_wait_s / 2),
-                functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)),
-            )
-        log.info(f"share dir {node_params.share_dir()}; module {__file__}")
-        log.info(describe_topics(self._subs, self._pubs, p))
+            wait = functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES))
+            self._timers.append(self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), wait))
+        self._active = True
+        self.get_logger().info(f"share dir {node_params.share_dir()}; module {__file__}")
+        self.get_logger().info(describe_topics(self._subs, self._pubs, p))
 
-    # ------------------------------------------------------------------------------------------ inputs
+    def _cleanup(self) -> None:
+        """Free the worker without waiting for a refinement that can take seconds (SIGINT / SIGTERM): the process
+        is told to stop and killed after 0.3 s, the thread is a daemon, a frame still refining is dropped."""
+        if self.refiner is None:
+            return
+        self.refiner.close(timeout_s=0.3)
+        self._queue.stop(timeout_s=0.5)
+        if not self._queue.idle():
+            self.get_logger().warning("shutting down while a frame is being refined: its result is dropped")
+        self.refiner = None
+
+    def _on_params_set(self, changes: dict[str, Any]) -> None:
+        """Accepted changes (name -> value): from the next frame on (the worker's: between two frames)."""
+        if self.refiner is None:
+            return
+        self.params = p = node_params.with_values(self.params, changes)
+        self.refiner.set_params(p, changes)
+        live_params.retune_sync(self._sync, self._late, p.slop_s)
+        with self._publish_lock:
+            if self._active and live_params.outputs_changed(changes):
+                self._pubs = make_publishers(self, p, self._incidents, self._pubs)
+        self.get_logger().info(f"parameters set: {', '.join(f'{k}={v!r}' for k, v in changes.items())}")
+
     def _on_input(self, index: int, msg: Any) -> None:
+        if not self._active:  # taken before the subscriptions were destroyed
+            return
         name = self.counters.inputs[index]
         self._watchdog.note(name)
         self.counters.received(index)
@@ -140,8 +171,7 @@ class RefinerNode(Node):
             return
         self._sync.add(index, stamp, msg)
 
-    def _on_matched(self, *msgs: Any) -> None:
-        # runs on the executor thread, outside the synchroniser's lock; the worker does the refinement
+    def _on_matched(self, *msgs: Any) -> None:  # executor thread, outside the synchroniser's lock
         self._queue.submit((msgs, time.monotonic(), self._sync.stats().resets))
 
     def _on_discard(self, index: int, msg: Any, why: str, missing: tuple[int, ...]) -> None:
@@ -171,7 +201,6 @@ class RefinerNode(Node):
                 f"frame {stamp_ns} ns rejected [{reason}]: {bounded(detail)}", throttle_duration_sec=1.0
             )
 
-    # ------------------------------------------------------------------------------------------ worker
     def _process(self, item: tuple[tuple[Any, ...], float, int]) -> None:
         msgs, t_matched, epoch = item
         msgs = self._late.attach(msgs)  # tracking: with the newest late detection
@@ -180,20 +209,24 @@ class RefinerNode(Node):
         if reply is None:
             return
         stamp = stamp_to_ns(msgs[DEPTH].header.stamp)
-        if reply.late:
-            self.counters.late()
-        if reply.ok:
-            now = time.monotonic()
-            self.counters.refined(reply.refine_ms, (now - t_matched) * 1e3, worker_ms=(now - t0) * 1e3)
-        else:
-            self._reject(str(reply.reason), str(reply.detail), stamp)
-        if not self.context.ok():  # shut down while refining: nothing can be published any more
-            return
-        if reply.ok and TOPIC_REFINED_POSES in self._pubs:  # what the user sees: stamp to publish, node clock
-            self.counters.published((self.get_clock().now().nanoseconds - stamp) * 1e-6)
-        publish_outputs(self._pubs, reply.outputs, self.get_name(), lambda: self._node_summary()[2])
-        if not reply.ok and TOPIC_DIAGNOSTICS not in reply.outputs:
-            self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
+        with self._publish_lock:
+            if not self._active:  # deactivated meanwhile: nothing is published
+                self._reject(RejectReason.INACTIVE, f"frame {stamp} ns dropped: the node was deactivated", stamp)
+                return
+            if reply.late:
+                self.counters.late()
+            if reply.ok:
+                now = time.monotonic()
+                self.counters.refined(reply.refine_ms, (now - t_matched) * 1e3, worker_ms=(now - t0) * 1e3)
+            else:
+                self._reject(str(reply.reason), str(reply.detail), stamp)
+            if not self.context.ok():  # shut down while refining: nothing can be published any more
+                return
+            if reply.ok and TOPIC_REFINED_POSES in self._pubs:  # what the user sees: stamp to publish, node clock
+                self.counters.published((self.get_clock().now().nanoseconds - stamp) * 1e-6)
+            publish_outputs(self._pubs, reply.outputs, self.get_name(), lambda: self._node_summary()[2])
+            if not reply.ok and TOPIC_DIAGNOSTICS not in reply.outputs:
+                self._publish_node_status()  # the rejection reaches /diagnostics now, not a period later
 
     def _on_lost(self, msgs: tuple[Any, ...], reason: RejectReason, detail: str) -> None:
         """The worker died with the frame ``msgs`` or was killed for it (:class:`WorkerSupervisor`)."""
@@ -202,7 +235,6 @@ class RefinerNode(Node):
         if self.context.ok():
             self._publish_node_status()
 
-    # ------------------------------------------------------------------------------------------ status
     def _node_summary(self) -> tuple[int, str, dict[str, Any]]:
         return self.counters.summary(
             self._sync.stats(),
@@ -213,10 +245,11 @@ class RefinerNode(Node):
         )
 
     def _publish_node_status(self) -> None:
-        pub = self._pubs.get(TOPIC_DIAGNOSTICS)
-        if pub is None:
-            return
-        pub.publish(node_status_message(self.get_name(), self.get_clock().now().nanoseconds, self._node_summary()))
+        with self._publish_lock:
+            pub = self._pubs.get(TOPIC_DIAGNOSTICS)
+            if pub is not None:
+                now = self.get_clock().now().nanoseconds
+                pub.publish(node_status_message(self.get_name(), now, self._node_summary()))
 
     def _check_inputs(self) -> None:
         text = self._watchdog.report(lambda name: self._subs[name].topic_name, self.count_publishers)
@@ -224,38 +257,39 @@ class RefinerNode(Node):
             self.get_logger().warning(text, throttle_duration_sec=self.params.watchdog_timeout_s)
 
     def destroy_node(self) -> None:
-        # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker process is
-        # told to stop and killed after 0.3 s, the thread is a daemon, a frame still refining is dropped
-        self.refiner.close(timeout_s=0.3)
-        self._queue.stop(timeout_s=0.5)
-        if not self._queue.idle():
-            self.get_logger().warning("shutting down while a frame is being refined: its result is dropped")
+        self._cleanup()
         super().destroy_node()
+
+
+class RefinerNode(RefinerParts, Node):
+    """The refiner node, configured and active from its start; parameters: :data:`spore_ros.params.PARAM_SPECS`.
+
+    Args:
+        node_name: ROS node name (remappable with ``-r __node:=...``).
+        registry, backend: objects to use instead of loading ``objects.registry`` / building ``refiner.backend``
+            (tests, embedding); either one implies ``refiner.worker: thread``.
+        **node_kwargs: passed to :class:`rclpy.node.Node` (e.g. ``parameter_overrides``); the overrides are
+            always declared (``automatically_declare_parameters_from_overrides``) so that unknown names and wrong
+            types are found, and undeclared names allowed, so that the node itself refuses a change to one.
+
+    Raises:
+        ValueError: every bad parameter (unknown, wrong type or value, combination: one error), or a registry or
+            backend that cannot be loaded.
+    """
+
+    def __init__(
+        self, node_name: str = NODE_NAME, *, registry: Any = None, backend: Any = None, **node_kwargs: Any
+    ) -> None:
+        node_kwargs.update(automatically_declare_parameters_from_overrides=True, allow_undeclared_parameters=True)
+        super().__init__(node_name, **node_kwargs)
+        self.params = node_params.node_params(self, self._declare("restart the node"))
+        self._configure(registry=registry, backend=backend)
+        self._activate()
 
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``refiner`` / ``python -m spore_ros.node.refiner``; returns the exit status."""
-    prepared = ros_args(list(sys.argv if args is None else args))
-    if prepared is None:
-        return 2
-    init_args, profile = prepared
-    rclpy.init(args=init_args)
-    node = None
-    try:
-        try:
-            node = RefinerNode()
-        except Exception as err:  # noqa: BLE001 - any start-up failure is a configuration error to the user
-            print(f"refiner: cannot start: {type(err).__name__}: {err}", file=sys.stderr)
-            return 2
-        node.get_logger().info(profile)
-        rclpy.spin(node)  # callbacks only queue work: refinement runs in the worker process (or thread)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(RefinerNode, args, "refiner")
 
 
 if __name__ == "__main__":

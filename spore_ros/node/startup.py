@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import MutableMapping
+from collections.abc import Callable, MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -72,13 +72,13 @@ def with_default_params(argv: list[str]) -> list[str]:
     return list(argv[:1]) + ["--ros-args", "--params-file", str(default), "--"] + list(argv[1:])
 
 
-def ros_args(argv: list[str]) -> tuple[list[str], str] | None:
+def ros_args(argv: list[str], prog: str = "refiner") -> tuple[list[str], str] | None:
     """The arguments for ``rclpy.init`` (:func:`with_default_params`) and the Fast DDS profile chosen
-    (:func:`use_fastdds_profile`, to be logged), or None (reported on stderr) when the command line has bad
-    parameters: rcl itself drops some of them without a word."""
+    (:func:`use_fastdds_profile`, to be logged), or None (reported on stderr, as ``prog``) when the command line has
+    bad parameters: rcl itself drops some of them without a word."""
     problems = node_params.command_line_problems(argv)
     if problems:
-        print(f"refiner: cannot start: bad parameters: {'; '.join(problems)}", file=sys.stderr)
+        print(f"{prog}: cannot start: bad parameters: {'; '.join(problems)}", file=sys.stderr)
         return None
     profile = use_fastdds_profile()  # before the first participant: Fast DDS reads its profile there
     return with_default_params(argv), profile
@@ -94,3 +94,33 @@ def start_worker(p: Any, node_name: str, log: Any, *, registry: Any = None, back
         log.info(f"objects.registry {p.registry!r} -> {info['registry']}: {info['objects']} object models")
     log.info(f"backend {info['backend']!r} ready in {time.monotonic() - t0:.1f} s (worker: {worker.mode})")
     return worker
+
+
+def run_node(make_node: Callable[[], Any], args: list[str] | None, prog: str) -> int:
+    """Run the node ``make_node()`` makes until SIGINT / SIGTERM / shutdown, with :func:`ros_args` of ``args``
+    (default ``sys.argv``); returns the exit status: 0, or 2 for a start-up failure (reported on stderr as ``prog``:
+    any exception making the node is a configuration error to the user)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    prepared = ros_args(list(sys.argv if args is None else args), prog)
+    if prepared is None:
+        return 2
+    init_args, profile = prepared
+    rclpy.init(args=init_args)
+    node = None
+    try:
+        try:
+            node = make_node()
+        except Exception as err:  # noqa: BLE001 - any start-up failure is a configuration error to the user
+            print(f"{prog}: cannot start: {type(err).__name__}: {err}", file=sys.stderr)
+            return 2
+        node.get_logger().info(profile)
+        rclpy.spin(node)  # callbacks only queue work: refinement runs in the worker process (or thread)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

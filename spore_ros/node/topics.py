@@ -59,17 +59,22 @@ def _input_class(name: str, typename: str) -> type:
         ) from None
 
 
-def make_publishers(node: Node, p: Any, incidents: QosIncidents) -> dict[str, Any]:
+def make_publishers(
+    node: Node, p: Any, incidents: QosIncidents, have: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """Topic -> publisher of ``node`` for the outputs ``p`` asks for (markers unless ``marker_mode`` "none", the
-    plane with ``publish_plane``, /tf unless ``tf`` "none") whose message package is installed."""
+    plane with ``publish_plane``, /tf unless ``tf`` "none") whose message package is installed. ``have``: publishers
+    made before, kept, and not made again (an output parameter changed at run time: only the missing ones are
+    made; one no longer asked for stays, idle)."""
     skip = ({TOPIC_MARKERS} if p.marker_mode == "none" else set()) | (set() if p.publish_plane else {TOPIC_PLANE})
-    skip |= {TOPIC_TF} if p.tf == "none" else set()
+    have = have or {}
+    skip |= ({TOPIC_TF} if p.tf == "none" else set()) | set(have)
     pubs = {
         t: _publisher(node, t, ty, TF_QOS.depth if t == TOPIC_TF else p.output_qos_depth, incidents)
         for t, ty in {**OUTPUTS, **OPTIONAL_OUTPUTS}.items()
         if t not in skip
     }
-    return {topic: pub for topic, pub in pubs.items() if pub is not None}  # optional ones may be None
+    return {**have, **{topic: pub for topic, pub in pubs.items() if pub is not None}}  # optional ones may be None
 
 
 def _publisher(node: Node, topic: str, typename: str, depth: int, incidents: QosIncidents) -> Any:

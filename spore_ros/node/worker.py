@@ -21,6 +21,8 @@ Protocol over one ``multiprocessing`` pipe ('spawn' context: a fresh interpreter
 - parent -> child per frame: ``("frame", epoch, [cdr_depth, cdr_info, cdr_masks, cdr_poses])`` (the four
   input messages of ``params.inputs`` (:func:`msg_bridge.contract.inputs`) serialised to CDR bytes by rclpy);
 - child -> parent per frame: ``("result", WorkerReply)``, whose outputs are CDR bytes per output topic;
+- parent -> child, between any two frames: ``("params", values)``, dynamic parameters changed at run time (ROS name
+  -> value, :func:`spore_ros.params.with_values`), taken from the next frame on (no reply);
 - parent -> child ``("stop",)`` or a closed pipe ends the child.
 
 The child builds its pipeline once (startup) and keeps it across frames (out-of-order checks, marker geometry
@@ -29,43 +31,23 @@ cache).
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import replace
 from typing import Any, Protocol
 
-from msg_bridge.contract import INITIAL_POSES, MASKS, NODE_NAME, OUTPUTS, TOPIC_DIAGNOSTICS
-from spore_core.refiner_api import RejectReason
+from msg_bridge.contract import OUTPUTS, TOPIC_DIAGNOSTICS
+from spore_ros.node.frame_runner import FrameRunner, WorkerConfig, WorkerReply
+
+__all__ = ["ProcessWorker", "ThreadWorker", "Worker", "WorkerConfig", "WorkerDied", "WorkerReply", "make_worker"]
 
 #: environment variables the OpenMP runtime (Open3D) and the BLAS libraries read when they load
 THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@dataclass
-class WorkerReply:
-    """Outcome of one frame.
-
-    Attributes:
-        ok: the frame was refined.
-        reason, detail: rejection reason (:class:`spore_core.refiner_api.RejectReason`) and message when not ok.
-        stamp_ns: depth stamp, nanoseconds (0 when unknown).
-        refine_ms: wall time of ``RefinePipeline.process``, milliseconds.
-        outputs: output topic -> message (``RefinePipeline.build_outputs``): message objects, or CDR bytes from
-            the worker process (``/diagnostics`` always a message object once it reaches the node).
-        late: the frame took longer than the frame budget (thread worker: it could not be stopped).
-    """
-
-    ok: bool
-    reason: str | None
-    detail: str
-    stamp_ns: int
-    refine_ms: float
-    outputs: dict[str, Any]
-    late: bool = False
 
 
 class WorkerDied(RuntimeError):
@@ -120,107 +102,12 @@ class Worker(Protocol):
             WorkerDied: the worker process died with the frame. WorkerStopped: :meth:`close` was called.
         """
 
+    def set_params(self, params: Any, changes: dict[str, Any]) -> None:
+        """From the next frame on, refine with node parameters ``params``: those before with the dynamic parameters
+        ``changes`` (ROS name -> value) changed. A respawned worker process starts with them too."""
+
     def close(self, timeout_s: float = 0.5) -> None:
         """Stop: a running :meth:`process` is abandoned (WorkerStopped) within ``timeout_s`` or so."""
-
-
-@dataclass(frozen=True)
-class WorkerConfig:
-    """What a worker builds (picklable: the worker process gets it).
-
-    Attributes:
-        params: the node's parameters (registry, backend, device, weights, limits, outputs).
-        node_name: name of the node's own diagnostic status.
-        nice: added to the child's scheduling niceness (0..19): on a saturated machine the node's middleware
-            threads, which must keep acknowledging incoming messages, win over refinement.
-        threads: threads of the child's numeric libraries (0 = their defaults): torch.set_num_threads, and the
-            OpenMP / BLAS environment, which Open3D's OpenMP runtime reads when the backend loads it.
-        frame_timeout_s: per-frame budget, seconds (0 = none): a process worker past it is killed
-            (:class:`WorkerTimeout`); a thread worker's reply is marked ``late``.
-    """
-
-    params: Any  # spore_ros.params.NodeParams (not imported here: the child's environment is set up first)
-    node_name: str = NODE_NAME
-    nice: int = 0
-    threads: int = 0
-    frame_timeout_s: float = 0.0
-
-    @classmethod
-    def of(cls, params: Any, node_name: str) -> WorkerConfig:
-        """The config of node parameters ``params`` (``refiner.worker_nice`` / ``worker_threads`` /
-        ``frame_timeout_s``)."""
-        return cls(
-            params,
-            node_name,
-            nice=params.worker_nice,
-            threads=params.worker_threads,
-            frame_timeout_s=float(getattr(params, "frame_timeout_s", 0.0)),
-        )
-
-
-def _torch_threads() -> int:
-    """torch's intra-op thread count in this process (0 when torch is not loaded)."""
-    import sys
-
-    torch = sys.modules.get("torch")
-    return int(torch.get_num_threads()) if torch is not None else 0
-
-
-class _FrameRunner:
-    """A pipeline, the epoch it last saw, and how messages get in and out (shared by both workers)."""
-
-    def __init__(
-        self,
-        config: WorkerConfig,
-        registry: Any = None,
-        backend: Any = None,
-        decode: Callable[[Any, type], Any] | None = None,
-        encode: Callable[[Any], Any] | None = None,
-    ) -> None:
-        from msg_bridge.types import RCLPY_TYPES
-        from spore_ros.params import resolve_registry
-        from spore_ros.pipeline import make_pipeline
-
-        p = config.params
-        spec = resolve_registry(p.registry) if registry is None else ""
-        self.pipeline = make_pipeline(p, config.node_name, registry=registry, backend=backend)
-        self.types = RCLPY_TYPES
-        inputs = list(p.inputs.values())  # then a late detection's mask and objects (tracking on)
-        self.classes = [RCLPY_TYPES.cls(t) for t in (*inputs, inputs[MASKS], inputs[INITIAL_POSES])]
-        self._decode = decode
-        self._encode = encode
-        self.epoch = 0
-        # RefinePipeline keeps what it was built from; fall back to the parameters if that ever changes
-        backend_obj = getattr(self.pipeline, "refiner", None)
-        objects = getattr(self.pipeline, "registry", None)
-        self.info = {
-            "backend": str(getattr(backend_obj, "name", p.backend)),
-            "objects": len(objects) if objects is not None else 0,
-            "registry": spec,
-            "threads": _torch_threads(),
-        }
-
-    def run(self, msgs: Sequence[Any], epoch: int) -> WorkerReply:
-        """One frame; never raises (a failure to decode or build outputs is an ``internal_error`` reply)."""
-        if epoch != self.epoch:
-            # stamps jumped back (looped bag): the pipeline must forget the old last stamp, and only the
-            # worker may tell it, after the frame of the old epoch it may still have been refining
-            self.pipeline.reset()
-            self.epoch = epoch
-        t0 = time.monotonic()
-        try:
-            if self._decode is not None:
-                msgs = [None if m is None else self._decode(m, c) for m, c in zip(msgs, self.classes)]
-            res = self.pipeline.process(*msgs)
-            refine_ms = (time.monotonic() - t0) * 1e3
-            outputs = {
-                t: m if self._encode is None else self._encode(m)
-                for t, m in self.pipeline.build_outputs(res, self.types).items()
-                if m is not None
-            }
-            return WorkerReply(bool(res.ok), res.reason, str(res.detail), int(res.stamp_ns), refine_ms, outputs)
-        except Exception as err:  # noqa: BLE001 - process() never raises; decoding / building still might
-            return WorkerReply(False, RejectReason.INTERNAL_ERROR, f"worker: {type(err).__name__}: {err}", 0, 0.0, {})
 
 
 class ThreadWorker:
@@ -237,7 +124,7 @@ class ThreadWorker:
     def __init__(self, config: WorkerConfig, *, registry: Any = None, backend: Any = None) -> None:
         self.config = config
         self._registry, self._backend = registry, backend
-        self._runner: _FrameRunner | None = None
+        self._runner: FrameRunner | None = None
         self._closing = threading.Event()
         self.info: dict[str, Any] = {}
 
@@ -256,7 +143,7 @@ class ThreadWorker:
         if self._closing.is_set():
             raise WorkerStopped("closing")
         if self._runner is None:
-            self._runner = _FrameRunner(self.config, self._registry, self._backend)
+            self._runner = FrameRunner(self.config, self._registry, self._backend)
             self.info = dict(self._runner.info)
         return self.info
 
@@ -271,6 +158,11 @@ class ThreadWorker:
         budget = self.config.frame_timeout_s
         reply.late = budget > 0 and reply.refine_ms > budget * 1e3  # a thread cannot be killed: counted late
         return reply
+
+    def set_params(self, params: Any, changes: dict[str, Any]) -> None:
+        self.config = replace(self.config, params=params, frame_timeout_s=float(params.frame_timeout_s))
+        if self._runner is not None:
+            self._runner.set_params(changes)
 
     def close(self, timeout_s: float = 0.5) -> None:
         self._closing.set()
@@ -295,7 +187,7 @@ def _child_main(conn: Any, config: WorkerConfig) -> None:
         _child_setup(config)
         from rclpy.serialization import deserialize_message, serialize_message
 
-        runner = _FrameRunner(config, decode=deserialize_message, encode=serialize_message)
+        runner = FrameRunner(config, decode=deserialize_message, encode=serialize_message)
     except Exception as err:  # noqa: BLE001 - reported to the parent, which turns it into a start-up error
         conn.send(("error", f"{type(err).__name__}: {err}"))
         conn.close()
@@ -308,6 +200,9 @@ def _child_main(conn: Any, config: WorkerConfig) -> None:
             return
         if msg[0] == "stop":
             return
+        if msg[0] == "params":
+            runner.set_params(msg[1])
+            continue
         _, epoch, blobs = msg
         try:
             conn.send(("result", runner.run(blobs, epoch)))
@@ -375,11 +270,13 @@ class ProcessWorker:
         if self._closing.is_set():
             raise WorkerStopped("closing")
         self._kill()
-        parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_child_main, args=(child, self.config), name="spore-refine-worker", daemon=True)
-        proc.start()
-        child.close()  # only the child holds that end now: its exit shows up as EOF here
-        self._proc, self._conn = proc, parent
+        with self._send_lock:  # a set_params meanwhile reaches this child: in its config, or sent on its pipe
+            parent, child = self._ctx.Pipe(duplex=True)
+            args = (child, self.config)
+            proc = self._ctx.Process(target=_child_main, args=args, name="spore-refine-worker", daemon=True)
+            proc.start()
+            child.close()  # only the child holds that end now: its exit shows up as EOF here
+            self._proc, self._conn = proc, parent
         self.starts += 1
         deadline = time.monotonic() + self.start_timeout_s
         while not parent.poll(self.poll_s):
@@ -421,6 +318,16 @@ class ProcessWorker:
             diag = reply.outputs[TOPIC_DIAGNOSTICS] = deserialize_message(reply.outputs[TOPIC_DIAGNOSTICS], cls)
             self._totals.add_earlier(diag, self.config.node_name, self.starts, RCLPY_TYPES)
         return reply
+
+    def set_params(self, params: Any, changes: dict[str, Any]) -> None:
+        """Sent as ``("params", changes)``, queued behind a frame being refined; a child that is not running gets
+        them with its config when it is (re)started."""
+        self.config = replace(self.config, params=params, frame_timeout_s=float(params.frame_timeout_s))
+        with self._send_lock:
+            conn = self._conn
+            if conn is not None:
+                with contextlib.suppress(OSError):  # died (BrokenPipeError): the respawn takes the new config
+                    conn.send(("params", dict(changes)))
 
     def _exchange(self, blobs: list[bytes | None], epoch: int) -> WorkerReply:
         proc, conn = self._proc, self._conn

@@ -1,8 +1,9 @@
 """The generated blocks of docs/ros_interface.md: the parameter table and the reference tables (rejection reasons,
-the synchroniser's discard reasons, the node status values), each written from the code that defines it.
+the synchroniser's discard reasons, the node status values), each written from the code that defines it; and the
+node's default parameter file, config/refiner.yaml, written from the parameter table.
 
-    python -m spore_ros.tools.reference_docs            rewrites the blocks in docs/ros_interface.md
-    python -m spore_ros.tools.reference_docs --check    exits 1 when a block is stale
+    python -m spore_ros.tools.reference_docs            rewrites the blocks in docs/ros_interface.md, and the file
+    python -m spore_ros.tools.reference_docs --check    exits 1 when a block or the file is stale
 
 A block lies between ``<!-- generated: NAME -->`` and ``<!-- end generated: NAME -->``; the text outside the
 markers is left as it is.
@@ -24,6 +25,8 @@ from spore_ros.param_specs import PARAM_SPECS, ParamSpec
 
 #: the document the blocks are written into
 DOC = Path(__file__).resolve().parents[2] / "docs" / "ros_interface.md"
+#: the node's default parameter file (source tree), written whole
+CONFIG = Path(__file__).resolve().parents[2] / "config" / "refiner.yaml"
 
 #: why a message left the synchroniser without a set (``lost.<input>.<why>``), one line per
 #: :data:`spore_ros.node.approx_sync.DISCARD_REASONS` code
@@ -69,9 +72,57 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 def parameters_table(specs: Sequence[ParamSpec] = PARAM_SPECS) -> str:
-    """The parameter table: name, default, range or choices, description, in declaration order."""
-    rows = [(f"`{s.name}`", _value(s.default), _range(s), s.description) for s in specs]
-    return _table(("name", "default", "range", "description"), rows)
+    """The parameter table: name, default, range or choices, dynamic (a running node takes a change), description,
+    in declaration order."""
+    rows = [(f"`{s.name}`", _value(s.default), _range(s), "yes" if s.dynamic else "", s.description) for s in specs]
+    return _table(("name", "default", "range", "dynamic", "description"), rows)
+
+
+CONFIG_HEADER = """\
+# Parameters of the spore refiner node, at their defaults: written by python -m spore_ros.tools.reference_docs from
+# the parameter table (spore_ros/param_specs.py, which holds their descriptions; `ros2 param describe` shows them).
+# The node loads this file from its share directory unless another --params-file is given; `-p name:=value`
+# overrides either. "dynamic": a running node takes a change (ros2 param set) from its next frame on.
+/**:
+  ros__parameters:
+"""
+
+
+def _yaml_scalar(value: bool | int | float | str) -> str:
+    """``value`` as YAML reads it back with its type: ``true``, ``5``, ``0.05``, ``"ycbv"``."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    text = repr(value)
+    return text.replace("e", ".0e") if isinstance(value, float) and "e" in text and "." not in text else text
+
+
+def _yaml_note(spec: ParamSpec) -> str:
+    """The comment after a parameter in config/refiner.yaml: its range or choices, and "dynamic"."""
+    what = " | ".join(_yaml_scalar(c) for c in spec.choices) if spec.choices is not None else _range(spec)
+    return ", ".join(x for x in (what, "dynamic" if spec.dynamic else "") if x)
+
+
+def config_yaml(specs: Sequence[ParamSpec] = PARAM_SPECS) -> str:
+    """config/refiner.yaml: every parameter at its default, nested by its dotted name (in table order, each group
+    where its first parameter stands, its other parameters after it), commented by :func:`_yaml_note`."""
+    first: dict[tuple[str, ...], int] = {}
+    for i, s in enumerate(specs):
+        parts = s.name.split(".")
+        for k in range(1, len(parts) + 1):
+            first.setdefault(tuple(parts[:k]), i)
+    grouped = sorted(
+        specs, key=lambda s: [first[tuple(s.name.split(".")[:k])] for k in range(1, s.name.count(".") + 2)]
+    )
+    lines, opened = [CONFIG_HEADER.rstrip("\n")], []
+    for s in grouped:
+        *groups, key = s.name.split(".")
+        same = next((i for i, (a, b) in enumerate(zip(opened, groups)) if a != b), min(len(opened), len(groups)))
+        lines += [f"{'  ' * (depth + 2)}{group}:" for depth, group in enumerate(groups[same:], start=same)]
+        opened, note = groups, _yaml_note(s)
+        lines.append(f"{'  ' * (len(groups) + 2)}{key}: {_yaml_scalar(s.default)}" + (f"  # {note}" if note else ""))
+    return "\n".join(lines) + "\n"
 
 
 def backends_table() -> str:
@@ -140,18 +191,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m spore_ros.tools.reference_docs", description=__doc__)
     parser.add_argument("--check", action="store_true", help="exit 1 when a generated block is stale")
     parser.add_argument("--doc", type=Path, default=DOC, help="the document (default: docs/ros_interface.md)")
+    parser.add_argument("--config", type=Path, default=CONFIG, help="the parameter file (default: config/refiner.yaml)")
     args = parser.parse_args(argv)
-    text = args.doc.read_text(encoding="utf-8")
-    fresh = render(text, current_blocks())
-    if args.check:
-        if fresh != text:
-            print(f"{args.doc}: generated blocks are stale; run python -m spore_ros.tools.reference_docs")
-            return 1
-        return 0
-    if fresh != text:
-        args.doc.write_text(fresh, encoding="utf-8")
-        print(f"{args.doc}: generated blocks rewritten")
-    return 0
+    stale = 0
+    for path, fresh_of in (
+        (args.doc, lambda text: render(text, current_blocks())),
+        (args.config, lambda _: config_yaml()),
+    ):
+        text = path.read_text(encoding="utf-8") if path.is_file() else ""
+        fresh = fresh_of(text)
+        if fresh == text:
+            continue
+        if args.check:
+            print(f"{path}: generated text is stale; run python -m spore_ros.tools.reference_docs")
+            stale = 1
+        else:
+            path.write_text(fresh, encoding="utf-8")
+            print(f"{path}: generated text rewritten")
+    return stale
 
 
 if __name__ == "__main__":
