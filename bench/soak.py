@@ -13,19 +13,26 @@ inputs older than ``sync.max_input_age_s``), and records
   arrived but whose depth image never did),
 - latency (publish -> refined_poses received, per stamp) p50 / p99,
 - resident memory of the node process (plus its worker process) every few seconds, and its growth after warm-up (median
-of the last
-  quarter minus median of the first quarter; must stay < 50 MB).
+  of the last quarter minus median of the first quarter; must stay < 50 MB).
+
+``--detector-delay-ms LO,HI`` plays a late detector: depth and camera_info go out on time, each frame's masks and
+initial_poses LO..HI ms later (uniform per frame, both at once and in frame order, as one detector thread publishes
+them), still carrying the depth's stamp; the result adds the share of depth frames rejected ``unsynchronised`` and
+the late-detection counters (``lost.*``). ``--node-param name:=value`` passes a parameter to the node (repeatable).
 
 The pieces (graph environment, node process, the publishing and collecting rclpy node, bag frames as rclpy
 messages) are shared with bench/transport.py.
 
     .venv/bin/python bench/soak.py                 # 10 minutes, bench/results/soak.json
     .venv/bin/python bench/soak.py --seconds 20 --out /tmp/soak.json
+    .venv/bin/python bench/soak.py --seconds 30 --rate 30 --detector-delay-ms 100,300 \
+        --out bench/results/soak_late_detector.json
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import random
 import signal
@@ -189,12 +196,14 @@ class Client:
                 raise RuntimeError(f"the refiner did not come up; see {what}")
             time.sleep(0.2)
 
-    def publish(self, msgs: dict[str, Any], stamp_ns: int) -> None:
-        """Stamp every message of a frame with ``stamp_ns`` and publish it on its input."""
-        for m in msgs.values():
-            m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-        for r, pub in self.pubs.items():
-            pub.publish(msgs[r])
+    def publish(self, msgs: dict[str, Any], stamp_ns: int, inputs: tuple[str, ...] | None = None) -> None:
+        """Stamp the messages of a frame on ``inputs`` (None: every input) with ``stamp_ns`` and publish each on its
+        input (stamped right before publishing: a message object may be shared by frames in flight)."""
+        names = tuple(self.pubs) if inputs is None else inputs
+        for r in names:
+            msgs[r].header.stamp.sec, msgs[r].header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        for r in names:
+            self.pubs[r].publish(msgs[r])
 
     def wait_settled(self, timeout_s: float, done: Any = None) -> dict[str, str]:
         """The node status once two statuses in a row are equal (and ``done(values)``, if given, holds), or the
@@ -216,6 +225,43 @@ class Client:
         self._rclpy.try_shutdown(context=self.ctx)
 
 
+def _delay_range(text: str) -> tuple[float, float]:
+    """``"LO,HI"`` (ms) -> (lo, hi); ValueError unless 0 <= lo <= hi."""
+    lo, hi = (float(x) for x in text.split(","))
+    if not 0 <= lo <= hi:
+        raise ValueError(f"--detector-delay-ms needs 0 <= LO <= HI, got {text!r}")
+    return lo, hi
+
+
+class LateDetector:
+    """Publishes frames through ``client``: with ``delay_ms`` (lo, hi) None, every input at once; else depth and
+    camera_info at once and masks + initial_poses of each frame lo..hi ms later (uniform, seeded), in frame order."""
+
+    DETECTIONS = ("masks", "initial_poses")
+
+    def __init__(self, client: Client, delay_ms: tuple[float, float] | None, seed: int = 0) -> None:
+        self.client, self.delay_ms = client, delay_ms
+        self._rng = random.Random(seed)
+        # (monotonic s it is due, frame, stamp) per frame whose detections are still to be published
+        self._due: collections.deque[tuple[float, dict[str, Any], int]] = collections.deque()
+
+    def publish(self, msgs: dict[str, Any], stamp_ns: int, now: float) -> None:
+        """Publish frame ``msgs`` stamped ``stamp_ns`` at monotonic time ``now`` (its detections later, if late)."""
+        if self.delay_ms is None:
+            self.client.publish(msgs, stamp_ns)
+            return
+        self.client.publish(msgs, stamp_ns, tuple(r for r in msgs if r not in self.DETECTIONS))
+        due = now + self._rng.uniform(*self.delay_ms) * 1e-3
+        self._due.append((max(due, self._due[-1][0]) if self._due else due, msgs, stamp_ns))
+
+    def publish_due(self, until: float) -> None:
+        """Publish, each at its time, the detections due before monotonic ``until`` (inf: all of them)."""
+        while self._due and self._due[0][0] < until:
+            time.sleep(max(0.0, self._due[0][0] - time.monotonic()))
+            _, msgs, stamp = self._due.popleft()
+            self.client.publish(msgs, stamp, self.DETECTIONS)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=600.0, help="publishing time (default 600 = 10 minutes)")
@@ -228,11 +274,18 @@ def main(argv: list[str] | None = None) -> int:
         help="refiner.worker of the node (default process)",
     )
     ap.add_argument("--warmup", type=float, default=None, help="seconds before the memory baseline (default 20%%)")
+    ap.add_argument(
+        "--detector-delay-ms",
+        default="",
+        help="LO,HI: masks and initial_poses published LO..HI ms after their depth (a late detector; default: with it)",
+    )
+    ap.add_argument("--node-param", action="append", default=[], help="name:=value passed to the node (repeatable)")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
     args = ap.parse_args(argv)
     if args.seconds <= 0 or args.rate <= 0:
         ap.error("--seconds and --rate must be > 0")
+    delay = _delay_range(args.detector_delay_ms) if args.detector_delay_ms else None
     warmup = args.warmup if args.warmup is not None else 0.2 * args.seconds
 
     from msg_bridge.contract import INPUTS
@@ -243,9 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTRTPS_DEFAULT_PROFILES_FILE=str(FASTDDS_PROFILE))
     log_path = args.out.with_suffix(".node.log")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    node_proc, log_fh = start_node(
-        ["-p", f"refiner.backend:={args.backend}", "-p", f"refiner.worker:={args.worker}"], env, log_path
-    )
+    node_params = [f"refiner.backend:={args.backend}", f"refiner.worker:={args.worker}", *args.node_param]
+    node_proc, log_fh = start_node([a for p in node_params for a in ("-p", p)], env, log_path)
     client = Client(domain, "spore_soak")
     rc = 0
     memory: list[tuple[float, float]] = []
@@ -261,9 +313,10 @@ def main(argv: list[str] | None = None) -> int:
         stamp = 0
         period = 1.0 / args.rate
         next_mem = t0
+        late = LateDetector(client, delay)
         while (now := time.monotonic()) - t0 < args.seconds:
             stamp = max(stamp + 1, time.time_ns())  # the publish time (wall clock, as the node's clock)
-            client.publish(frames[n_pub % len(frames)], stamp)
+            late.publish(frames[n_pub % len(frames)], stamp, now)
             n_pub += 1
             if now >= next_mem:
                 worker_pid = int(client.node_values().get("worker_pid", 0))
@@ -271,7 +324,9 @@ def main(argv: list[str] | None = None) -> int:
                 next_mem = now + max(2.0, args.seconds / 100.0)
             if node_proc.poll() is not None:
                 raise RuntimeError(f"the refiner died (exit {node_proc.returncode}); see {log_path}")
+            late.publish_due(t0 + n_pub * period)
             time.sleep(max(0.0, t0 + n_pub * period - time.monotonic()))
+        late.publish_due(float("inf"))
         t_pub = time.monotonic() - t0
 
         def drained(v: dict[str, str]) -> bool:  # the frame being refined finished, the status caught up
@@ -340,6 +395,11 @@ def main(argv: list[str] | None = None) -> int:
         "rss_growth_after_warmup_mb": round(growth, 1),
         "rss_peak_above_warmup_mb": round(peak, 1),
         "node_exit_code": node_proc.returncode,
+        "node_params": node_params,
+        "detector_delay_ms": list(delay) if delay else None,
+        "unsynchronised_share": round(int(v.get("rejected.unsynchronised", 0)) / max(1, n_in), 4),
+        "lost_by_why": {k.split(".", 1)[1]: int(x) for k, x in v.items() if k.startswith("lost.")},
+        "sync_matched": int(v.get("sync_matched", 0)),
     }
     write_result(args.out, result, __file__, argv)
     print(f"{'input rate':<28}{result['input_rate_hz']:>10} Hz   ({n_pub} frames published)")
@@ -352,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'dropped: replaced':<28}{replaced:>10}")
     print(f"{'dropped: rejected (all)':<28}{rejected:>10}   {result['rejected_by_reason']}")
     print(f"{'in == refined + rejected':<28}{balanced!s:>10}")
+    if delay:
+        print(f"{'unsynchronised share':<28}{result['unsynchronised_share']:>10}   lost: {result['lost_by_why']}")
     print(f"{'latency p50 / p99':<28}{result['latency_ms_p50']:>10} / {result['latency_ms_p99']} ms")
     print(f"{'RSS start / end':<28}{memory[0][1] if memory else 0:>10} / {memory[-1][1] if memory else 0} MiB")
     print(f"{'RSS growth after warm-up':<28}{growth:>10.1f} MiB (limit {MAX_GROWTH_MB:g}; peak +{peak:.1f})")
