@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import random
 import signal
@@ -225,6 +226,16 @@ class Client:
         self._rclpy.try_shutdown(context=self.ctx)
 
 
+def _stored(path: Path, run: str, result: dict[str, Any]) -> dict[str, Any]:
+    """What to write: ``result`` alone, or with ``run`` the file at ``path`` with ``runs[run]`` set to it."""
+    if not run:
+        return result
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data = data if "runs" in data else {"runs": {}}
+    data["runs"][run] = result
+    return data
+
+
 def _delay_range(text: str) -> tuple[float, float]:
     """``"LO,HI"`` (ms) -> (lo, hi); ValueError unless 0 <= lo <= hi."""
     lo, hi = (float(x) for x in text.split(","))
@@ -280,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         help="LO,HI: masks and initial_poses published LO..HI ms after their depth (a late detector; default: with it)",
     )
     ap.add_argument("--node-param", action="append", default=[], help="name:=value passed to the node (repeatable)")
+    ap.add_argument("--run", default="", help="store the result as runs.<RUN> of --out, next to the other runs")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "soak.json")
     args = ap.parse_args(argv)
@@ -291,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     from msg_bridge.contract import INPUTS
 
     frames = bag_frames_rclpy(args.bag)
+    load_before = os.getloadavg()[0]  # the machine is shared: say how busy it was
     domain = random.SystemRandom().randint(101, 200)
     env = graph_env(domain)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTRTPS_DEFAULT_PROFILES_FILE=str(FASTDDS_PROFILE))
@@ -401,7 +414,8 @@ def main(argv: list[str] | None = None) -> int:
         "lost_by_why": {k.split(".", 1)[1]: int(x) for k, x in v.items() if k.startswith("lost.")},
         "sync_matched": int(v.get("sync_matched", 0)),
     }
-    write_result(args.out, result, __file__, argv)
+    result["load_average_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
+    write_result(args.out, _stored(args.out, args.run, result), __file__, argv, record=result)
     print(f"{'input rate':<28}{result['input_rate_hz']:>10} Hz   ({n_pub} frames published)")
     print(f"{'output rate':<28}{result['output_rate_hz']:>10} Hz   ({n_out} refined_poses received)")
     print(f"{'node in / refined':<28}{n_in:>10} / {refined}   (lost in transport {n_pub - n_in})")

@@ -16,9 +16,11 @@
       worker_threads: 0  # [0, 256], 0 = the libraries' defaults
       frame_timeout_s: 30.0  # [0.0, 86400.0], per-frame budget (0 = none): the worker process is killed past it
     sync:
-      queue_size: 5  # [1, 100]
-      slop_s: 0.05  # [0.0, 10.0]
+      queue_s: 1.0  # [0.0, 60.0], seconds of stamps held per input (a detector up to 0.5 s late)
+      queue_max_messages: 50  # [1, 1000], memory cap per input
+      slop_s: 0.0  # [0.0, 10.0], 0 = automatic: half the depth stamp period, at most 0.05
       reset_backwards_s: 1.0  # [0.0, 86400.0]
+      max_future_s: 1.0  # [0.0, 86400.0], inputs stamped further ahead of the node clock are dropped (0 = off)
       max_input_age_s: 5.0  # [0.0, 86400.0], inputs older on arrival are dropped (0 = off: bags without sim time)
       camera_info: "latest"  # latest (newest per frame_id) | stamp (matched by stamp)
     limits:

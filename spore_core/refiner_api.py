@@ -91,7 +91,11 @@ class RejectReason(enum.StrEnum):
     POSE_COUNT_MISMATCH = "pose_count_mismatch", "mask ids and pose count differ (the detail names both and the ids)"
     BAD_QUATERNION = "bad_quaternion", "a quaternion of zero or non-unit norm"
     NON_FINITE_POSE = "non_finite_pose", "NaN or inf in a position or orientation"
-    STAMP_OUT_OF_ORDER = "stamp_out_of_order", "a depth stamp not newer than the last frame used (a small step back)"
+    STAMP_OUT_OF_ORDER = (
+        "stamp_out_of_order",
+        "a depth stamp not newer than the last frame used, however far back (a single frame; a run of them is "
+        "stamp_reset): outputs never go back in time",
+    )
     FRAME_MISMATCH = (
         "frame_mismatch",
         "initial_poses or camera_info carry another frame_id than the depth image (an empty one is accepted)",
@@ -106,6 +110,11 @@ class RejectReason(enum.StrEnum):
     # the pipeline and the node
     INTERNAL_ERROR = "internal_error", "the node failed on this frame (a bug); the next frame is processed normally"
     STALE = "stale", "the depth image was older than sync.max_input_age_s on arrival"
+    FUTURE_STAMP = (
+        "future_stamp",
+        "the depth image was stamped more than sync.max_future_s ahead of the node clock on arrival (a clock off, "
+        "or a bad stamp); kept out of the latency figures",
+    )
     UNSYNCHRONISED = (
         "unsynchronised",
         "the depth image left the synchroniser unmatched for another reason (the detail names the missing inputs)",

@@ -119,14 +119,45 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         "the instance's mask label, its results class hypotheses with poses and scores)",
         choices=tuple(contract.OBJECT_INPUTS),
     ),
-    ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100),
-    ParamSpec("sync.slop_s", 0.05, "largest stamp spread of a synchronised set, seconds (inclusive)", 0.0, 10.0),
+    ParamSpec(
+        "sync.queue_s",
+        1.0,
+        "seconds of stamps the synchroniser holds per input: a depth image waits this long (in stamps) for masks "
+        "and initial_poses that come late (a detector up to 500 ms behind, with margin)",
+        0.0,
+        60.0,
+    ),
+    ParamSpec(
+        "sync.queue_max_messages",
+        50,
+        "most messages the synchroniser holds per input whatever sync.queue_s (memory: 50 depth images of "
+        "1920 x 1200 float32 are 460 MB); beyond it the one that arrived first leaves",
+        1,
+        1000,
+    ),
+    ParamSpec(
+        "sync.slop_s",
+        0.0,
+        "largest stamp spread of a synchronised set, seconds (inclusive); 0 = automatic: half the depth images' "
+        "stamp period (median of the last 15 steps; 30 Hz until measured), at most 0.05",
+        0.0,
+        10.0,
+    ),
     ParamSpec(
         "sync.reset_backwards_s",
         1.0,
         "stamps this far (s) behind the last matched frame are backwards: a run of them (3 in a row, or "
         "lasting this long in wall time) clears the buffers (looped bag replay); a single one is dropped "
         "as out of order",
+        0.0,
+        86400.0,
+    ),
+    ParamSpec(
+        "sync.max_future_s",
+        1.0,
+        "inputs stamped further than this ahead of the node clock on arrival (stamp - now, seconds) are dropped "
+        "and counted (rejected.future_stamp, lost.<input>.future_stamp): published, they would hold every later "
+        "frame out of order; 0 = no limit",
         0.0,
         86400.0,
     ),
@@ -324,3 +355,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     *QOS_PARAMS,
 )
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+
+#: parameters that are no longer declared -> what replaced them (a params file naming one is told)
+RETIRED: dict[str, str] = {
+    "sync.queue_size": "sync.queue_s (seconds of stamps per input, default 1.0) and sync.queue_max_messages "
+    "(a memory cap, default 50): a count of messages is 167 ms at 30 Hz, too short for a late detector",
+}

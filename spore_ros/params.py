@@ -18,7 +18,7 @@ from typing import Any
 from msg_bridge import contract
 from spore_core.refine.backends import BACKEND_NAMES
 from spore_core.tracking.state import TrackingParams
-from spore_ros.param_specs import INPUTS, PARAM_SPECS, SPEC_BY_NAME, ParamSpec
+from spore_ros.param_specs import INPUTS, PARAM_SPECS, RETIRED, SPEC_BY_NAME, ParamSpec
 
 PACKAGE = "spore_ros"
 
@@ -70,8 +70,9 @@ class NodeParams:
     worker_nice: int
     worker_threads: int
     frame_timeout_s: float
-    queue_size: int
-    slop_s: float
+    queue_s: float
+    queue_max_messages: int
+    slop_s: float  #: 0 = automatic (:data:`spore_ros.node.approx_sync.AUTO_SLOP_FRACTION`)
     reset_backwards_s: float
     max_input_age_s: float
     camera_info: str
@@ -93,6 +94,7 @@ class NodeParams:
     tracking_iterations: int = -1  #: -1 = the backend's own
     tracking_polish_iterations: int = 0  #: 0 = the backend's own
     tracking_sync_wait_s: float = 0.1
+    max_future_s: float = 1.0  #: 0 = no limit
 
     @property
     def inputs(self) -> dict[str, str]:
@@ -119,6 +121,9 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
     Raises ValueError naming the parameter for an unknown name, a wrong type, a value out of range or a bad
     combination.
     """
+    retired = [f"{name} was replaced by {RETIRED[name]}" for name in sorted(set(values) & set(RETIRED))]
+    if retired:
+        raise ValueError("; ".join(retired))
     unknown = sorted(set(values) - set(SPEC_BY_NAME))
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown}; known: {sorted(SPEC_BY_NAME)}")
@@ -130,6 +135,11 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
             f"sync.reset_backwards_s ({v['sync.reset_backwards_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): "
             "otherwise an ordinary late message inside the slop window would reset the synchroniser"
         )
+    if v["sync.queue_s"] < v["sync.slop_s"]:
+        raise ValueError(
+            f"sync.queue_s ({v['sync.queue_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): a queue shorter "
+            "than the slop drops messages that would match"
+        )
     return NodeParams(
         registry=v["objects.registry"],
         backend=v["refiner.backend"],
@@ -140,7 +150,9 @@ def params_from_values(values: Mapping[str, Any]) -> NodeParams:
         worker_nice=v["refiner.worker_nice"],
         worker_threads=v["refiner.worker_threads"],
         frame_timeout_s=v["refiner.frame_timeout_s"],
-        queue_size=v["sync.queue_size"],
+        queue_s=v["sync.queue_s"],
+        queue_max_messages=v["sync.queue_max_messages"],
+        max_future_s=v["sync.max_future_s"],
         slop_s=v["sync.slop_s"],
         reset_backwards_s=v["sync.reset_backwards_s"],
         max_input_age_s=v["sync.max_input_age_s"],
@@ -188,6 +200,9 @@ def check_given(given: Mapping[str, Any], source: str = "") -> tuple[dict[str, A
     problems: list[str] = []
     for name, value in given.items():
         spec = SPEC_BY_NAME.get(name)
+        if spec is None and name in RETIRED:
+            problems.append(f"{source}parameter {name} was replaced by {RETIRED[name]}")
+            continue
         if spec is None:
             if not _standard(name):
                 near = difflib.get_close_matches(name, list(SPEC_BY_NAME), n=1)

@@ -107,7 +107,7 @@ def test_installed_node_comes_up_with_default_parameters(workspace, tmp_path):
         assert "objects.registry 'ycbv'" in log
         client = AsyncParameterClient(harness.node, NODE_NAME)
         assert client.wait_for_services(timeout_sec=30)
-        names = ["objects.registry", "refiner.backend", "sync.slop_s", "sync.queue_size", "qos.depth.reliability"]
+        names = ["objects.registry", "refiner.backend", "sync.slop_s", "sync.queue_s", "qos.depth.reliability"]
         future = client.get_parameters(names)
         harness.wait(future.done, 30, "get_parameters")
         got = [rclpy.parameter.parameter_value_to_python(v) for v in future.result().values]
@@ -116,7 +116,7 @@ def test_installed_node_comes_up_with_default_parameters(workspace, tmp_path):
             doc["objects"]["registry"],
             doc["refiner"]["backend"],
             doc["sync"]["slop_s"],
-            doc["sync"]["queue_size"],
+            doc["sync"]["queue_s"],
             doc["qos"]["depth"]["reliability"],
         ]
         assert got == want

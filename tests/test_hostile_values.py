@@ -320,7 +320,7 @@ def test_the_node_callback_rejects_an_oversized_image_before_storing_it() -> Non
     node = pytypes.SimpleNamespace(
         counters=NodeCounters(("depth", "camera_info", "masks", "initial_poses")),
         _watchdog=pytypes.SimpleNamespace(note=lambda name: None),
-        params=pytypes.SimpleNamespace(max_input_age_s=0.0, max_pixels=640 * 480),
+        params=pytypes.SimpleNamespace(max_input_age_s=0.0, max_future_s=0.0, max_pixels=640 * 480),
         get_clock=lambda: pytypes.SimpleNamespace(now=lambda: pytypes.SimpleNamespace(nanoseconds=2_000_000_000)),
         get_logger=lambda: pytypes.SimpleNamespace(warning=lambda *a, **k: None),
         _sync=pytypes.SimpleNamespace(add=lambda *a: stored.append(a)),

@@ -311,31 +311,19 @@ def _one_pixel_depth(msgs, stamp: int):
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_far_future_depth_before_each_frame_neither_resets_nor_loses_the_frames(ros, frames):
+def test_far_future_depth_before_each_frame_is_rejected_on_arrival_and_the_frames_refined(ros, frames):
     harness, _ = ros
     resets = harness.counter("sync_resets")
-    future = 2_100_000_000 * 1_000_000_000  # the year 2036 (stamp seconds are int32)
-    for k in range(8):  # more than sync.queue_size (5): the strays must not crowd the real frames out
+    future_before = harness.counter("rejected.future_stamp")
+    future = 2_100_000_000 * 1_000_000_000  # the year 2036 (stamp seconds are int32): beyond sync.max_future_s
+    for k in range(8):
         msgs = frame_msgs(frames[0])
         harness.pubs["depth"].publish(_one_pixel_depth(msgs, future + k))
         refine(ros, msgs, next_stamp(frames))
-    assert harness.counter("sync_resets") == resets
-    # the strays still queued leave with the next reset (a looped frame), each counted as a rejection
-    bf = frames[0]
-    n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
-    harness.publish(frame_msgs(bf))
-    harness.wait(
-        lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n, RESULT_TIMEOUT_S, "the looped frame"
-    )
-
-    def balanced():
-        v = harness.node_values()
-        return v if int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"]) else None
-
-    vals = harness.wait(balanced, STATUS_TIMEOUT_S, "every frame, stray or real, refined or rejected")
-    assert int(vals["sync_resets"]) == resets + 1 and int(vals.get("rejected.stamp_reset", 0)) >= 4, str(
-        sorted(k for k in vals if k.startswith("rejected."))
-    )
+    vals = harness.wait_counter("rejected.future_stamp", future_before + 8, STATUS_TIMEOUT_S)
+    assert int(vals["sync_resets"]) == resets and vals["last_rejection.reason"] in ("future_stamp", "replaced")
+    assert all(harness.poses_at(future + k) is None for k in range(8))  # never published, so never in the latency
+    assert float(vals["stamp_latency_ms_p50"]) > 0.0
 
 
 @pytest.mark.ros
@@ -349,8 +337,13 @@ def test_stamp_out_of_order_is_reported(ros, frames):
     harness.publish(set_stamp(frame_msgs(frames[0]), late))
     vals = harness.wait_counter("rejected.stamp_out_of_order", before + 1, STATUS_TIMEOUT_S)
     assert vals["last_rejection.reason"] == "stamp_out_of_order"
-    refine(ros, frame_msgs(frames[0]), next_stamp(frames))
-    assert harness.poses_at(late) is None
+    resets = int(vals["sync_resets"])
+    far = t - 1_500_000_000  # further back than sync.reset_backwards_s, but a single frame: rejected all the same
+    harness.publish(set_stamp(frame_msgs(frames[0]), far))
+    refine(ros, frame_msgs(frames[0]), next_stamp(frames))  # the next frame ends the backwards run: one frame long
+    vals = harness.wait_counter("rejected.stamp_out_of_order", before + 2, STATUS_TIMEOUT_S)
+    assert harness.poses_at(late) is None and harness.poses_at(far) is None
+    assert int(vals["sync_resets"]) == resets
 
 
 @pytest.mark.ros
@@ -526,13 +519,14 @@ def test_looped_replay_resets_and_keeps_refining(ros, frames):
     bf = frames[0]
     refine(ros, frame_msgs(bf), next_stamp(frames))
     resets = harness.counter("sync_resets")
-    msgs = frame_msgs(bf)  # the bag's first stamp again: far behind everything sent so far
-    n = sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses)
-    harness.publish(msgs)
+    loop = [bf.stamp_ns + k * 100_000_000 for k in range(3)]  # the bag's first stamp again, far behind: a run
+    n = sum(stamp_ns(m) == loop[-1] for m in harness.poses)
+    for t in loop:
+        harness.publish(set_stamp(frame_msgs(bf), t))
     harness.wait(
-        lambda: sum(stamp_ns(m) == bf.stamp_ns for m in harness.poses) > n,
+        lambda: sum(stamp_ns(m) == loop[-1] for m in harness.poses) > n,
         RESULT_TIMEOUT_S,
-        "the looped frame refined again",
+        "the looped frames refined again",
     )
     harness.wait(lambda: harness.counter("sync_resets") >= resets + 1, STATUS_TIMEOUT_S, "the reset counted")
 
@@ -555,7 +549,9 @@ def test_config_file_matches_parameter_table():
     "values,match",
     [
         ({"refiner.backend": "magic"}, "refiner.backend"),
-        ({"sync.queue_size": 0}, r"sync.queue_size must be in \[1"),
+        ({"sync.queue_max_messages": 0}, r"sync.queue_max_messages must be in \[1"),
+        ({"sync.queue_size": 5}, "sync.queue_size was replaced by sync.queue_s"),
+        ({"sync.max_future_s": -1.0}, "sync.max_future_s"),
         ({"sync.slop_s": "fast"}, "sync.slop_s must be float"),
         ({"sync.slop_s": 0.5, "sync.reset_backwards_s": 0.1}, "reset_backwards_s"),
         ({"qos.depth.reliability": "sometimes"}, "qos.depth.reliability"),
@@ -609,8 +605,11 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
             harness, lambda t: reliable_frame(t, ("depth", "masks", "initial_poses")), "the frame without camera_info"
         )  # camera_info: the latest one
 
-        # the loop, right after: backwards by more than reset_backwards_s (1 s), yet not stale (under 5 s old)
-        refine((harness, proc), frame_msgs(frames[0]), last - 3_000_000_000)
+        # the loop, right after: three frames backwards by more than reset_backwards_s (1 s), yet not stale (under
+        # 5 s old); one alone would be rejected out of order
+        for k in range(2):
+            harness.publish(set_stamp(frame_msgs(frames[0]), last - 3_000_000_000 + k * 100_000_000))
+        refine((harness, proc), frame_msgs(frames[0]), last - 2_800_000_000)
 
         harness.publish(frame_msgs(frames[0]))  # the bag's 2023 stamps: stale on arrival
         vals = harness.wait_counter("rejected.stale", 1, STATUS_TIMEOUT_S)
@@ -676,7 +675,8 @@ def test_unknown_or_wrong_typed_parameters_stop_the_node_naming_them(tmp_path, c
         ({"sync.slop_sec": 0.1}, "unknown parameter sync.slop_sec (did you mean sync.slop_s?)"),
         ({"sync.slop_s": "fast"}, "parameter sync.slop_s must be float, got str 'fast'"),
         ({"outputs.plane": 1}, "parameter outputs.plane must be bool"),
-        ({"sync.queue_size": 2.5}, "parameter sync.queue_size must be int"),
+        ({"sync.queue_max_messages": 2.5}, "parameter sync.queue_max_messages must be int"),
+        ({"sync.queue_size": 5}, "parameter sync.queue_size was replaced by sync.queue_s"),
     ],
 )
 def test_check_given_names_unknown_and_wrong_typed_parameters(given, problem):

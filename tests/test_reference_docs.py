@@ -38,7 +38,7 @@ def test_every_parameter_is_a_row_with_its_default_and_range():
     rows = rd.parameters_table().splitlines()[2:]
     assert [r.split(" | ")[0] for r in rows] == [f"| `{s.name}`" for s in PARAM_SPECS]
     slop = next(r for r in rows if r.startswith("| `sync.slop_s`"))
-    assert slop.startswith("| `sync.slop_s` | `0.05` | [0.0, 10.0] | ")
+    assert slop.startswith("| `sync.slop_s` | `0.0` | [0.0, 10.0] | ")
     camera_info = next(r for r in rows if r.startswith("| `sync.camera_info`"))
     assert '| `"latest"` | `"latest"`, `"stamp"` |' in camera_info
 

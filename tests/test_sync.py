@@ -124,14 +124,24 @@ CASES = [
         {"out_of_order": [0, 0], "dropped": [0, 0]},
     ),
     (
-        "a run of three backwards stamps resets (looped bag), and the run's frame is kept",
+        "a run of three backwards frames resets (looped bag), and the run's frames are kept",
         2,
         5,
         0,
         1000,
-        [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0), (0, 100), (1, 100)],
-        [(5000, 5000), (0, 0), (100, 100)],
+        [(0, 5000), (1, 5000), (0, 6000), (0, 0), (1, 0), (0, 100), (1, 100), (0, 200), (1, 200)],
+        [(5000, 5000), (0, 0), (100, 100), (200, 200)],
         {"resets": 1, "out_of_order": [0, 0]},
+    ),
+    (
+        "one far-backwards frame of every input is rejected, not a reset (nor published)",
+        3,
+        5,
+        0,
+        1000,
+        [(0, 5000), (1, 5000), (2, 5000), (0, 0), (1, 0), (2, 0), (0, 6000), (1, 6000), (2, 6000)],
+        [(5000, 5000, 5000), (6000, 6000, 6000)],
+        {"resets": 0, "out_of_order": [1, 1, 1]},
     ),
     (
         "small backwards step is rejected, not a reset",
@@ -201,7 +211,7 @@ def _run(n: int, q: int, slop: int, reset: int, arrivals: list[tuple]) -> tuple[
     got: list[tuple] = []
     sync = ApproximateTimeSync(
         n,
-        queue_size=q,
+        max_messages=q,
         slop_ns=slop,
         reset_backwards_ns=reset,
         callback=lambda *msgs: got.append(msgs),
@@ -259,7 +269,9 @@ def test_shuffled_arrival_fixed_seed_matches_every_frame_in_order():
     seqs = _frames(rng, n_inputs, n_frames, period, slop)
     arrivals = _interleave(seqs, lambda k: rng.randrange(k))
     got: list[tuple] = []
-    sync = ApproximateTimeSync(n_inputs, queue_size=n_frames, slop_ns=slop, callback=lambda *m: got.append(m))
+    sync = ApproximateTimeSync(
+        n_inputs, queue_ns=n_frames * period, max_messages=n_frames, slop_ns=slop, callback=lambda *m: got.append(m)
+    )  # one input may run all frames ahead of another: the queues span them all
     for i, t, k in arrivals:
         sync.add(i, t, (i, t, k))
     assert [[m[2] for m in s] for s in got] == [[k] * n_inputs for k in range(n_frames)]
@@ -276,7 +288,7 @@ def test_shuffled_arrival_property(seed, n_inputs, n_frames, queue):
     seqs = _frames(rng, n_inputs, n_frames, period, slop)
     arrivals = _interleave(seqs, lambda k: rng.randrange(k))
     got: list[tuple] = []
-    sync = ApproximateTimeSync(n_inputs, queue_size=queue, slop_ns=slop, callback=lambda *m: got.append(m))
+    sync = ApproximateTimeSync(n_inputs, max_messages=queue, slop_ns=slop, callback=lambda *m: got.append(m))
     for i, t, k in arrivals:
         sync.add(i, t, (i, t, k))
     frames = [s[0][2] for s in got]
@@ -303,7 +315,7 @@ def test_callback_runs_outside_the_lock():
 
 
 def test_concurrent_producers_lose_nothing():
-    sync = ApproximateTimeSync(2, queue_size=1000, slop_ns=0)
+    sync = ApproximateTimeSync(2, max_messages=1000, slop_ns=0)
     got: list[tuple] = []
     lock = threading.Lock()
 
@@ -327,7 +339,7 @@ def test_concurrent_producers_lose_nothing():
     "kwargs,match",
     [
         (dict(n_inputs=1), "n_inputs"),
-        (dict(n_inputs=2, queue_size=0), "queue_size"),
+        (dict(n_inputs=2, max_messages=0), "max_messages"),
         (dict(n_inputs=2, slop_ns=-1), "slop_ns"),
         (dict(n_inputs=2, reset_backwards_ns=-5), "reset_backwards_ns"),
     ],
@@ -380,10 +392,11 @@ def test_discard_hook_names_what_was_missing():
     assert reports == [(0, "late", "out_of_order", (1, 2))]
     reports.clear()
     sync.add(2, 300, "z")  # input 2's floor is 100: a set (300, 300, ...) needs input 0
-    for i, tag in ((0, "l0"), (1, "l1"), (2, "l2")):  # stamp 0: looped far behind? no: 100 ns is not > 1 s
-        sync.add(i, -2 * 10**9, tag)  # two seconds before the floor: backwards; the third in a row resets
+    for k in range(3):  # two seconds before the floor: backwards; the third frame of the run resets
+        for i in range(3):
+            sync.add(i, -2 * 10**9 + k, f"l{k}{i}")
     assert {r[1] for r in reports} == {"y", "far", "z"} and {r[2] for r in reports} == {"reset"}
-    assert sync.stats().resets == 1 and sync.pending() == [0, 0, 0]  # the run's frame matched afresh
+    assert sync.stats().resets == 1 and sync.pending() == [0, 0, 0]  # the run's frames matched afresh
 
 
 def test_a_run_of_backwards_stamps_also_resets_after_reset_backwards_s_of_wall_time():
@@ -414,7 +427,7 @@ def test_far_future_depth_before_each_real_frame_does_not_discard_the_real_frame
     reports: list[tuple] = []
     sync = ApproximateTimeSync(
         4,
-        queue_size=5,
+        max_messages=5,
         slop_ns=50_000_000,
         reset_backwards_ns=10**9,
         callback=lambda *m: got.append(m),

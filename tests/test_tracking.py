@@ -629,7 +629,7 @@ def test_the_tracking_backend_takes_the_tracking_iterations(registry):
         params_from_values({"tracking.enabled": True, "tracking.iterations": -2})
 
 
-def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_reported():
+def test_late_masks_and_poses_are_paired_by_stamp_and_the_unused_ones_still_reported():
     from types import SimpleNamespace
 
     from spore_ros.node.late_detections import LateDetections
@@ -645,18 +645,29 @@ def test_late_masks_and_poses_are_paired_by_stamp_and_the_unpaired_ones_still_re
     late.filter(0, msg("d10", 10), "out_of_order", ())  # a late depth frame is not a detection
     assert passed == [("p50", "passed_over"), ("d10", "out_of_order")]
     late.filter(2, msg("m200", 200), "out_of_order", ())
-    late.filter(2, msg("m300", 300), "out_of_order", ())  # three masks held, keep = 2: m100 leaves unpaired
-    assert passed[-1] == ("m100", "late_unpaired")
+    late.filter(2, msg("m300", 300), "out_of_order", ())  # three masks held, keep = 2: m100 leaves, with p95
+    assert sorted(passed[-2:]) == [("m100", "late_superseded"), ("p95", "late_superseded")]
     late.filter(3, msg("p205", 205), "out_of_order", ())
     late.filter(3, msg("p305", 305), "out_of_order", ())
     assert [m.name for m in late.take()] == ["m300", "p305"]  # the newest pair; the older ones leave
-    assert sorted(passed[-3:]) == [("m200", "late_unpaired"), ("p205", "late_unpaired"), ("p95", "late_unpaired")]
+    assert sorted(passed[-2:]) == [("m200", "late_superseded"), ("p205", "late_superseded")]
     assert late.take() is None
+    late.filter(2, msg("m400", 400), "out_of_order", ())  # its initial_poses never comes
+    late.filter(2, msg("m500", 500), "out_of_order", ())
+    late.filter(3, msg("p500", 500), "out_of_order", ())
+    assert [m.name for m in late.take()] == ["m500", "p500"] and passed[-1] == ("m400", "late_unpaired")
     assert late.attach(("d", "i", None, None)) == ("d", "i", None, None, None, None)
-    late.lost_with(("d", "i", None, None, msg("m400", 400), msg("p400", 400)))  # the worker died with the frame
-    assert passed[-2:] == [("m400", "late_frame_lost"), ("p400", "late_frame_lost")]
+    late.lost_with(("d", "i", None, None, msg("m600", 600), msg("p600", 600)))  # the worker died with the frame
+    assert passed[-2:] == [("m600", "late_frame_lost"), ("p600", "late_frame_lost")]
     late.lost_with(("d", "i", None, None, None, None))  # no pair went with it
-    assert len(passed) == 8
+    assert len(passed) == 9
+    slop = [10]  # the synchroniser's automatic slop, read when pairing
+    moving = LateDetections(2, 3, slop_ns=lambda: slop[0], on_discard=lambda i, m, why, miss: passed.append(why))
+    moving.filter(2, msg("m1000", 1000), "out_of_order", ())
+    moving.filter(3, msg("p1020", 1020), "out_of_order", ())
+    assert moving.take() is None
+    slop[0] = 20
+    assert [m.name for m in moving.take()] == ["m1000", "p1020"]
     off = LateDetections(2, 3, slop_ns=10, enabled=False, on_discard=lambda *a: passed.append(a[2]))
     off.filter(2, msg("m400", 400), "out_of_order", ())
     assert passed[-1] == "out_of_order" and off.attach(("d",)) == ("d",)

@@ -2,9 +2,15 @@
 
 Policy (close to message_filters' ApproximateTime, with the failure modes of its Python version fixed):
 
-- each input keeps a queue of at most ``queue_size`` messages ordered by stamp (nanoseconds); overflow evicts
-  the one that arrived first (as a KEEP_LAST history does), counted as ``dropped`` for that input, so that a
-  stray far-future stamp leaves the queue after ``queue_size`` arrivals instead of crowding out real frames;
+- each input keeps a queue ordered by stamp (nanoseconds) that spans ``queue_ns`` of stamps: an arrival evicts
+  the queued messages of its input stamped more than ``queue_ns`` before it (a detector 300 ms late still finds
+  its depth frame, whatever the camera's rate). ``max_messages`` caps a queue (memory): beyond it the message that
+  arrived first leaves (as a KEEP_LAST history does), so that a stray far-future stamp leaves the queue after
+  ``max_messages`` arrivals instead of crowding out real frames. Both are ``overflow``, counted as ``dropped``;
+- ``slop_ns`` None is automatic: :data:`AUTO_SLOP_FRACTION` of the median stamp period of input
+  ``period_input`` (:class:`spore_ros.node.stamp_period.StampPeriod`), at most :data:`AUTO_SLOP_MAX_NS`, so that
+  a stamp lies within the slop of one frame of that input at most (a slop over the frame period pairs a late
+  message with the wrong frame);
 - matching is tried on every arrival, over sets that contain the arriving message: among all sets with one
   message per input and spread ``max(stamp) - min(stamp) <= slop_ns`` (inclusive, so that equal slop matches),
   the one with the smallest spread wins (ties: the earliest set). At most one set is emitted per arrival;
@@ -15,9 +21,10 @@ Policy (close to message_filters' ApproximateTime, with the failure modes of its
 - a message not newer than the last stamp its input contributed to a set (its floor) can never be matched
   without publishing stamps out of order: it is rejected (``out_of_order``). Late messages newer than that are
   queued normally, so arrival order within an input does not matter inside the queue window;
-- a message further than ``reset_backwards_ns`` behind its floor is *backwards*. One alone is rejected as out of
-  order (a single bad stamp must not throw away the frames queued around it); a run of :data:`RESET_RUN`
-  backwards arrivals in a row, or a run lasting ``reset_backwards_ns`` of wall time, clears all buffers and
+- a message further than ``reset_backwards_ns`` behind its floor is *backwards*. One frame alone is rejected as out
+  of order (a single bad stamp must not throw away the frames queued around it, nor be published after newer
+  ones); a run of backwards arrivals with no forward one between, holding :data:`RESET_RUN` of one input, or
+  lasting ``reset_backwards_ns`` of wall time, clears all buffers and
   histories (looped bag replay, simulated clock reset; counted in ``resets``) and the run's messages are queued
   afresh. The reference is the floor, i.e. stamps that made a set, never the newest stamp seen: an unmatched
   far-future stamp cannot make the real stream look backwards;
@@ -43,6 +50,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from spore_ros.node.stamp_period import StampPeriod
+
 #: One emitted set: the messages in input order.
 MatchedSet = tuple[Any, ...]
 
@@ -50,7 +59,7 @@ MatchedSet = tuple[Any, ...]
 #: (``no_static``: :class:`spore_ros.node.static_sync.StaticInputSync` matched a set but holds no message of the
 #: static input for it)
 #: (``late_unpaired``: :class:`spore_ros.node.late_detections.LateDetections` let a late mask or initial_poses go
-#: without its partner)
+#: without its partner; ``late_superseded``: with its partner, but a newer late pair went to the tracker)
 #: (``late_frame_lost``: the worker died with the frame a late pair went with,
 #: :meth:`spore_ros.node.late_detections.LateDetections.lost_with`)
 DISCARD_REASONS = (
@@ -61,10 +70,16 @@ DISCARD_REASONS = (
     "reset",
     "no_static",
     "late_unpaired",
+    "late_superseded",
     "late_frame_lost",
 )
-#: backwards arrivals in a row that reset the synchroniser
+#: backwards arrivals of one input in a run (no forward arrival between) that reset the synchroniser: one frame
+#: of every input stamped far back is a bad frame, rejected; three frames back are a clock that jumped
 RESET_RUN = 3
+#: automatic slop (``slop_ns`` None): this fraction of the measured stamp period of ``period_input``
+AUTO_SLOP_FRACTION = 0.5
+#: automatic slop at most this, ns (a slow camera's half period would pair frames seconds apart)
+AUTO_SLOP_MAX_NS = 50_000_000
 
 
 @dataclass
@@ -99,8 +114,10 @@ class ApproximateTimeSync:
         self,
         n_inputs: int,
         *,
-        queue_size: int = 5,
-        slop_ns: int = 50_000_000,
+        queue_ns: int = 1_000_000_000,
+        max_messages: int = 50,
+        slop_ns: int | None = 50_000_000,
+        period_input: int = 0,
         reset_backwards_ns: int = 1_000_000_000,
         callback: Callable[..., None] | None = None,
         on_discard: Callable[[int, Any, str, tuple[int, ...]], None] | None = None,
@@ -108,11 +125,15 @@ class ApproximateTimeSync:
     ) -> None:
         """Args:
         n_inputs: number of streams (>= 2).
-        queue_size: per-input queue length (>= 1).
-        slop_ns: largest accepted spread of a set, nanoseconds (>= 0).
+        queue_ns: stamps each queue spans, nanoseconds (>= 0): an arrival evicts the messages of its input stamped
+            further back than this.
+        max_messages: most messages per queue (>= 1), a memory cap.
+        slop_ns: largest accepted spread of a set, nanoseconds (>= 0); None: automatic, from the stamp period of
+            ``period_input`` (:attr:`slop_ns` is the current value).
+        period_input: the input whose stamp period sets the automatic slop (the depth images).
         reset_backwards_ns: stamps further back than this (ns, >= 0) behind their input's floor are backwards: a
-            run of them resets all buffers (:data:`RESET_RUN` in a row, or lasting this long in seconds of
-            ``clock``); smaller backward steps, and a lone backwards stamp, are rejected as out of order.
+            run of them resets all buffers (:data:`RESET_RUN` of one input, or lasting this long in seconds of
+            ``clock``); smaller backward steps, and a lone backwards frame, are rejected as out of order.
         callback: called as ``callback(*messages)`` for each emitted set, outside the lock.
         on_discard: called as ``on_discard(index, msg, why, missing)`` for each message leaving without a set,
             outside the lock, before ``callback`` of the same arrival; ``missing`` are the inputs that had no
@@ -121,15 +142,22 @@ class ApproximateTimeSync:
         """
         if n_inputs < 2:
             raise ValueError(f"n_inputs must be >= 2, got {n_inputs}")
-        if queue_size < 1:
-            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
-        if slop_ns < 0:
-            raise ValueError(f"slop_ns must be >= 0, got {slop_ns}")
+        if max_messages < 1:
+            raise ValueError(f"max_messages must be >= 1, got {max_messages}")
+        if queue_ns < 0:
+            raise ValueError(f"queue_ns must be >= 0, got {queue_ns}")
+        if slop_ns is not None and slop_ns < 0:
+            raise ValueError(f"slop_ns must be >= 0 or None (automatic), got {slop_ns}")
+        if not 0 <= period_input < n_inputs:
+            raise ValueError(f"period_input {period_input} out of range [0, {n_inputs})")
         if reset_backwards_ns < 0:
             raise ValueError(f"reset_backwards_ns must be >= 0, got {reset_backwards_ns}")
         self.n_inputs = int(n_inputs)
-        self.queue_size = int(queue_size)
-        self.slop_ns = int(slop_ns)
+        self.queue_ns, self.max_messages = int(queue_ns), int(max_messages)
+        self.auto_slop = slop_ns is None
+        self.period_input = int(period_input)
+        self._period = StampPeriod()
+        self.slop_ns = self._auto_slop_ns() if slop_ns is None else int(slop_ns)  # the current value
         self.reset_backwards_ns = int(reset_backwards_ns)
         self.callback = callback
         self.on_discard = on_discard
@@ -148,6 +176,9 @@ class ApproximateTimeSync:
         self._run: list[tuple[int, int, Any]] = []  # the current run of backwards arrivals (index, stamp, msg)
         self._run_start = 0.0  # clock time of the run's first arrival
         self._stats = SyncStats(dropped=[0] * n_inputs, duplicates=[0] * n_inputs, out_of_order=[0] * n_inputs)
+
+    def _auto_slop_ns(self) -> int:
+        return min(AUTO_SLOP_MAX_NS, int(AUTO_SLOP_FRACTION * self._period.period_ns()))
 
     def stats(self) -> SyncStats:
         """A consistent copy of the counters."""
@@ -264,7 +295,8 @@ class ApproximateTimeSync:
         if not self._run:
             self._run_start = now
         self._run.append((index, stamp, msg))
-        if len(self._run) < RESET_RUN and now - self._run_start < self.reset_backwards_ns * 1e-9:
+        longest = max(collections.Counter(i for i, _, _ in self._run).values())
+        if longest < RESET_RUN and now - self._run_start < self.reset_backwards_ns * 1e-9:
             return []
         run, self._run = self._run, []
         self._clear("reset")
@@ -273,7 +305,7 @@ class ApproximateTimeSync:
         return [m for m in sets if m is not None]
 
     def _end_run(self) -> None:
-        """A forward arrival ends a run of backwards ones: those were lone bad stamps, rejected out of order."""
+        """A forward arrival ends a run of backwards ones: those were a lone bad frame, rejected out of order."""
         for i, t, m in self._run:
             self._stats.out_of_order[i] += 1
             self._discard(i, t, m, "out_of_order")
@@ -285,6 +317,10 @@ class ApproximateTimeSync:
         self._seq[index][stamp] = self._n_arrivals
         self._arrivals[index].append((self._n_arrivals, stamp))
         self._arrived_at[index][stamp] = self._clock()
+        if index == self.period_input:
+            self._period.add(stamp)
+            if self.auto_slop:
+                self.slop_ns = self._auto_slop_ns()
         if stamp in msgs:
             self._stats.duplicates[index] += 1
             self._discard(index, stamp, msgs[stamp], "duplicate")
@@ -292,18 +328,27 @@ class ApproximateTimeSync:
         else:
             bisect.insort(stamps, stamp)
             msgs[stamp] = msg
-            if len(stamps) > self.queue_size:
-                first = self._first_arrival(index)
-                self._discard(index, first, msgs[first], "overflow")
-                self._remove(index, first)
-                self._stats.dropped[index] += 1
-                if first == stamp:  # the new message itself arrived first (cannot happen: it is the newest)
-                    return None
+            self._evict(index, stamp)
         chosen = self._best_set(index, stamp)
         if chosen is None:
             return None
         self._stats.matched += 1
         return self._take(chosen)
+
+    def _evict(self, index: int, stamp: int) -> None:
+        """Overflow of input ``index`` after ``stamp`` arrived: its messages stamped more than ``queue_ns`` before
+        ``stamp``, then, beyond ``max_messages``, the ones that arrived first (never ``stamp`` itself: it is the
+        newest arrival)."""
+        stamps = self._stamps[index]
+        for t in stamps[: bisect.bisect_left(stamps, stamp - self.queue_ns)]:
+            self._overflow(index, t)
+        while len(stamps) > self.max_messages:
+            self._overflow(index, self._first_arrival(index))
+
+    def _overflow(self, index: int, stamp: int) -> None:
+        self._discard(index, stamp, self._msgs[index][stamp], "overflow")
+        self._remove(index, stamp)
+        self._stats.dropped[index] += 1
 
     def _take(self, chosen: Sequence[int | None], at: int | None = None) -> MatchedSet:
         """The set of stamps ``chosen`` (None: that input left out, cut at ``at`` instead); its messages and every
@@ -335,7 +380,7 @@ class ApproximateTimeSync:
         del self._msgs[index][stamp]
         del self._seq[index][stamp]
         self._arrived_at[index].pop(stamp, None)
-        if len(self._arrivals[index]) > 4 * self.queue_size + 16:  # drop stale entries now and then
+        if len(self._arrivals[index]) > 4 * self.max_messages + 16:  # drop stale entries now and then
             self._arrivals[index] = collections.deque(
                 (n, t) for n, t in self._arrivals[index] if self._seq[index].get(t) == n
             )

@@ -255,11 +255,18 @@ _IMAGE_INPUTS = {DEPTH: "depth", MASKS: "mask"}
 
 
 def arrival_problem(
-    index: int, msg: Any, age_s: float, max_input_age_s: float, max_pixels: int, inputs: Sequence[str] = tuple(INPUTS)
+    index: int,
+    msg: Any,
+    age_s: float,
+    max_input_age_s: float,
+    max_pixels: int,
+    inputs: Sequence[str] = tuple(INPUTS),
+    max_future_s: float = 0.0,
 ) -> tuple[RejectReason, str] | None:
     """Why a message of input ``index`` is dropped on arrival, before it is stored or sent to the worker, or None.
 
-    ``stale``: older than ``max_input_age_s`` (s, 0 = no limit; ``age_s`` = node clock minus its stamp). An image
+    ``stale``: older than ``max_input_age_s`` (s, 0 = no limit; ``age_s`` = node clock minus its stamp);
+    ``future_stamp``: stamped more than ``max_future_s`` ahead of the node clock (s, 0 = no limit). An image
     whose header alone rejects it (:func:`msg_bridge.images.check_image_header`: ``too_many_pixels`` over
     ``max_pixels``, ``empty_image``, ``bad_data_length``), the check the bridge makes again when decoding, so
     that an oversized image is never copied to the worker."""
@@ -267,6 +274,11 @@ def arrival_problem(
         return RejectReason.STALE, (
             f"{inputs[index]} stamp {stamp_to_ns(msg.header.stamp)} ns is {age_s:.3g} s old on arrival "
             f"(sync.max_input_age_s {max_input_age_s} s; a bag replayed without use_sim_time?)"
+        )
+    if 0 < max_future_s < -age_s:  # refined, it would make every later frame out of order
+        return RejectReason.FUTURE_STAMP, (
+            f"{inputs[index]} stamp {stamp_to_ns(msg.header.stamp)} ns is {-age_s:.3g} s ahead of the node clock "
+            f"on arrival (sync.max_future_s {max_future_s} s; the publisher's clock is off?)"
         )
     if index in _IMAGE_INPUTS:
         try:

@@ -13,30 +13,35 @@ from spore_ros.node.approx_sync import stamp_to_ns
 
 class LateDetections:
     """Masks and initial_poses that came after their depth frame was processed (the synchroniser refused them out
-    of order), tracking on: paired by stamp within ``slop_ns``, the newest pair goes with the next processed frame
+    of order), tracking on: paired by stamp within ``slop_ns()``, the newest pair goes with the next processed frame
     as a late detection (:meth:`attach`; :meth:`spore_core.tracking.tracker.Tracker.late_detection`).
 
     It sits between the synchroniser's ``on_discard`` and the owner's (:meth:`filter`): every message it does not
-    hold goes on to ``on_discard``, and so does a held one that leaves unpaired (pushed out of the ``keep`` held
-    per input, or older than the pair taken), as ``late_unpaired``. ``enabled`` False (tracking off) holds
-    nothing. Thread-safe.
+    hold goes on to ``on_discard``, and so does a held one that leaves unused: ``late_superseded`` when it had its
+    partner but a newer pair went to the tracker instead (a detector faster than the worker: the tracker takes one
+    detection per frame, the newest one, which knows everything an older one knew), ``late_unpaired`` when its
+    partner never came (pushed out of the ``keep`` held per input, or older than the pair taken). ``enabled`` False
+    (tracking off) holds nothing. Thread-safe.
 
     Args:
         mask_index, poses_index: the input indices of masks and initial_poses.
+        slop_ns: the largest stamp difference of a pair, ns: a number, or a callable giving the current one (the
+            synchroniser's automatic slop).
     """
 
     def __init__(
         self,
         mask_index: int,
         poses_index: int,
-        slop_ns: int,
+        slop_ns: int | Callable[[], int],
         *,
         on_discard: Callable[[int, Any, str, tuple[int, ...]], None],
         enabled: bool = True,
         keep: int = 4,
     ) -> None:
         self.indices = (int(mask_index), int(poses_index))
-        self.slop_ns, self.keep, self.enabled, self.on_discard = int(slop_ns), int(keep), bool(enabled), on_discard
+        self.slop_ns = slop_ns if callable(slop_ns) else (lambda n=int(slop_ns): n)
+        self.keep, self.enabled, self.on_discard = int(keep), bool(enabled), on_discard
         self._held: dict[int, dict[int, Any]] = {i: {} for i in self.indices}  # index -> stamp -> msg
         self._lock = threading.Lock()
 
@@ -48,22 +53,22 @@ class LateDetections:
         with self._lock:
             held = self._held[index]
             held[stamp_to_ns(msg.header.stamp)] = msg
-            out = [(index, held.pop(min(held)))] if len(held) > self.keep else []
-        self._unpaired(out)
+            out = []
+            if len(held) > self.keep:  # the oldest leaves, and whatever of the other input could pair only with it
+                other = self.indices[1 - self.indices.index(index)]
+                out = self._leave_locked({index: min(held), other: min(held) + self.slop_ns()})
+        self._report(out)
 
     def take(self) -> tuple[Any, Any] | None:
-        """The newest held (mask, initial_poses) pair, or None; held messages older than it leave unpaired."""
+        """The newest held (mask, initial_poses) pair, or None; held messages older than it leave unused."""
         masks, poses = (self._held[i] for i in self.indices)
         with self._lock:
-            pairs = [(tp, tm) for tp in poses for tm in masks if abs(tp - tm) <= self.slop_ns]
-            if not pairs:
+            tp, tm = self._newest_pair_locked()
+            if tp is None:
                 return None
-            tp, tm = max(pairs)
             pair = (masks.pop(tm), poses.pop(tp))
-            out = [
-                (i, q.pop(t)) for i, q, cut in zip(self.indices, (masks, poses), (tm, tp)) for t in sorted(q) if t < cut
-            ]
-        self._unpaired(out)
+            out = self._leave_locked({self.indices[0]: tm - 1, self.indices[1]: tp - 1})
+        self._report(out)
         return pair
 
     def attach(self, msgs: tuple[Any, ...]) -> tuple[Any, ...]:
@@ -79,6 +84,26 @@ class LateDetections:
                 if msg is not None:
                     self.on_discard(index, msg, "late_frame_lost", ())
 
-    def _unpaired(self, out: list[tuple[int, Any]]) -> None:
-        for index, msg in out:
-            self.on_discard(index, msg, "late_unpaired", ())
+    def _newest_pair_locked(self) -> tuple[int | None, int | None]:
+        """(poses stamp, mask stamp) of the newest held pair, (None, None) without one."""
+        masks, poses = (self._held[i] for i in self.indices)
+        slop = self.slop_ns()
+        pairs = [(tp, tm) for tp in poses for tm in masks if abs(tp - tm) <= slop]
+        return max(pairs) if pairs else (None, None)
+
+    def _leave_locked(self, upto: dict[int, int]) -> list[tuple[int, Any, str]]:
+        """The held messages of each input stamped at most ``upto[input]`` leave: (input, message, why) each, why
+        ``late_superseded`` for one with its partner among those leaving (or held), else ``late_unpaired``."""
+        slop = self.slop_ns()
+        leaving = {i: [t for t in sorted(self._held[i]) if t <= upto.get(i, -1)] for i in self.indices}
+        out = []
+        for i, other in (self.indices, self.indices[::-1]):
+            partners = set(leaving[other]) | set(self._held[other])
+            for t in leaving[i]:
+                why = "late_superseded" if any(abs(t - u) <= slop for u in partners) else "late_unpaired"
+                out.append((i, t, why))
+        return [(i, self._held[i].pop(t), why) for i, t, why in out]
+
+    def _report(self, out: list[tuple[int, Any, str]]) -> None:
+        for index, msg, why in out:
+            self.on_discard(index, msg, why, ())

@@ -21,8 +21,9 @@ reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined +
 (``tracking.enabled``: a depth frame nothing matched is refined alone ``tracking.sync_wait_s`` after it arrived).
 ``received.<input>`` counts every message each subscription delivered (a publisher's count minus it was lost).
 Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
-(``rejected.stale``), and an image whose header already rejects it (``too_many_pixels``) before it is stored or
-copied to the worker; ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
+(``rejected.stale``), so are inputs stamped more than ``sync.max_future_s`` ahead (``rejected.future_stamp``), and
+an image whose header already rejects it (``too_many_pixels``), before it is stored or copied to the worker;
+``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp, of published frames only.
 
 Run: ``ros2 run spore_ros refiner``, ``.venv/bin/refiner`` or ``python -m spore_ros.node.refiner``; the share
 directory's ``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the
@@ -98,9 +99,9 @@ class RefinerNode(Node):
 
         self.counters = NodeCounters(tuple(p.inputs), worker=self.worker_mode)
         self._supervisor = WorkerSupervisor(self.refiner, self.counters, log, self._on_lost)
-        self._late = LateDetections(
-            MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard, enabled=p.tracking is not None
-        )  # detections after their frame was tracked
+        self._late = LateDetections(  # detections after their frame was tracked, paired within the current slop
+            MASKS, INITIAL_POSES, self._slop_ns, on_discard=self._on_discard, enabled=p.tracking is not None
+        )
         self._sync = make_input_sync(
             p, len(p.inputs), CAMERA_INFO, DEPTH, callback=self._on_matched, on_discard=self._late.filter
         )
@@ -129,8 +130,10 @@ class RefinerNode(Node):
         self.counters.received(index)
         stamp = stamp_to_ns(msg.header.stamp)
         age_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        p = self.params  # stale, or an image its header rejects (too_many_pixels): dropped before it is stored
-        problem = arrival_problem(index, msg, age_s, p.max_input_age_s, p.max_pixels, self.counters.inputs)
+        p = self.params  # stale, future, or an image its header rejects (too_many_pixels): dropped before stored
+        problem = arrival_problem(
+            index, msg, age_s, p.max_input_age_s, p.max_pixels, self.counters.inputs, max_future_s=p.max_future_s
+        )
         if problem is not None:
             if index == DEPTH:
                 self._reject(*problem, stamp)
@@ -150,9 +153,13 @@ class RefinerNode(Node):
             return
         stamp = stamp_to_ns(msg.header.stamp)
         reason, detail = depth_rejection(
-            why, missing, stamp, self.params.slop_s, self.counters.inputs, frame_id=bounded(msg.header.frame_id, 64)
+            why, missing, stamp, self._slop_ns() * 1e-9, self.counters.inputs, frame_id=bounded(msg.header.frame_id, 64)
         )
         self._reject(reason, detail, stamp)
+
+    def _slop_ns(self) -> int:
+        """The synchroniser's current slop, ns (automatic with ``sync.slop_s: 0``)."""
+        return self._sync.slop_ns
 
     def _on_replaced(self, item: Any) -> None:
         stamp = stamp_to_ns(item[0][DEPTH].header.stamp)

@@ -61,7 +61,8 @@ class StaticInputSync:
         n_inputs, static, key: number of inputs, the static input, the input whose frame_id picks it.
         frame_id: ``frame_id(msg)`` of a message (default ``msg.header.frame_id``).
         max_frame_ids: frame_ids remembered (:class:`LatestPerKey`).
-        callback, on_discard, **kwargs: as :class:`ApproximateTimeSync` (``queue_size``, ``slop_ns``, ...).
+        callback, on_discard, **kwargs: as :class:`ApproximateTimeSync` (``queue_ns``, ``slop_ns``, ...;
+            ``period_input``, default ``key``, in this class's index space).
     """
 
     def __init__(
@@ -84,7 +85,13 @@ class StaticInputSync:
         self.latest = LatestPerKey(max_frame_ids)
         self.callback, self.on_discard = callback, on_discard
         self._local = threading.local()  # the set add() returns, per calling thread
+        kwargs["period_input"] = self._others.index(kwargs.get("period_input", key))
         self._sync = ApproximateTimeSync(n_inputs - 1, callback=self._on_set, on_discard=self._discarded, **kwargs)
+
+    @property
+    def slop_ns(self) -> int:
+        """The current slop, ns (:attr:`ApproximateTimeSync.slop_ns`)."""
+        return self._sync.slop_ns
 
     def add(self, index: int, stamp_ns: int, msg: Any) -> MatchedSet | None:
         """As :meth:`ApproximateTimeSync.add`; a ``static`` message is only remembered."""
@@ -162,12 +169,15 @@ def make_input_sync(
     callback: Callable[..., None],
     on_discard: Callable[[int, Any, str, tuple[int, ...]], None],
 ) -> ApproximateTimeSync | StaticInputSync:
-    """The node's synchroniser from its parameters ``p`` (``queue_size``, ``slop_s``, ``reset_backwards_s`` and
-    ``camera_info``: ``latest`` -> :class:`StaticInputSync` with ``static`` (camera_info) picked by the frame_id of
-    ``key`` (depth); ``stamp`` -> :class:`ApproximateTimeSync` over all inputs)."""
+    """The node's synchroniser from its parameters ``p`` (``queue_s``, ``queue_max_messages``, ``slop_s`` (0:
+    automatic, from the stamp period of ``key``), ``reset_backwards_s`` and ``camera_info``: ``latest`` ->
+    :class:`StaticInputSync` with ``static`` (camera_info) picked by the frame_id of ``key`` (depth); ``stamp`` ->
+    :class:`ApproximateTimeSync` over all inputs)."""
     kwargs = dict(
-        queue_size=p.queue_size,
-        slop_ns=int(round(p.slop_s * 1e9)),
+        queue_ns=int(round(p.queue_s * 1e9)),
+        max_messages=p.queue_max_messages,
+        slop_ns=int(round(p.slop_s * 1e9)) if p.slop_s > 0 else None,
+        period_input=key,
         reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)),
         callback=callback,
         on_discard=on_discard,

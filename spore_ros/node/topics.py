@@ -111,7 +111,7 @@ def describe_topics(subs: Mapping[str, Any], pubs: Mapping[str, Any], p: Any) ->
     """The start-up line naming the resolved input and output topics and the matching settings."""
     return (
         f"subscribed {', '.join(subs[n].topic_name for n in p.inputs)}; publishing "
-        f"{', '.join(pub.topic_name for pub in pubs.values())}; slop {p.slop_s} s, queue {p.queue_size}, "
+        f"{', '.join(pub.topic_name for pub in pubs.values())}; slop {p.slop_s or 'auto'} (s), queue {p.queue_s} s, "
         f"camera_info {p.camera_info}, max input age {p.max_input_age_s} s, QoS "
         f"{', '.join(sorted({q.reliability for q in p.qos.values()}))}"
     )

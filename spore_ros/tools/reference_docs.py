@@ -28,13 +28,15 @@ DOC = Path(__file__).resolve().parents[2] / "docs" / "ros_interface.md"
 #: why a message left the synchroniser without a set (``lost.<input>.<why>``), one line per
 #: :data:`spore_ros.node.approx_sync.DISCARD_REASONS` code
 DISCARD_DESCRIPTIONS: dict[str, str] = {
-    "overflow": "its input's queue was full (sync.queue_size): the message that arrived first left",
+    "overflow": "stamped more than sync.queue_s before a newer message of its input, or its input's queue held "
+    "sync.queue_max_messages (it arrived first)",
     "passed_over": "a set with newer messages was emitted: older queued messages can only match worse",
     "out_of_order": "its stamp is not newer than the last one its input gave to a set",
     "duplicate": "a message with the same stamp on the same input replaced it",
     "reset": "stamps jumped backwards and the synchroniser cleared its buffers (looped replay)",
     "no_static": "matched, but no camera_info has been received for its frame_id (sync.camera_info: latest)",
     "late_unpaired": "tracking on: a late mask or initial_poses went without its partner",
+    "late_superseded": "tracking on: a late pair whose newer pair went to the tracker instead (one per frame)",
     "late_frame_lost": "tracking on: the worker died with the frame a late pair went with",
 }
 
