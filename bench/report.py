@@ -252,6 +252,23 @@ def soak_tables(r: Results) -> list[str]:
             ),
             ("worker deaths", "worker_deaths"),
         ],
+    ) + ["", *late_detector_table(r)]
+
+
+def late_detector_table(r: Results) -> list[str]:
+    runs = r["soak_late_detector"]["runs"]
+    lost = lambda *whys: lambda x: " / ".join(str(x["lost_by_why"].get(f"masks.{w}", 0)) for w in whys)  # noqa: E731
+    return quantities_table(
+        [f"`{n}`" for n in runs],
+        list(runs.values()),
+        [
+            ("depth frames in", "node_frames_in"),
+            ("rejected unsynchronised", lambda x: f"{100 * x['unsynchronised_share']:.1f} %"),
+            ("masks lost: queue overflow / passed over", lost("overflow", "passed_over")),
+            ("late masks: unpaired / superseded", lost("late_unpaired", "late_superseded")),
+            ("output rate Hz", "output_rate_hz"),
+            ("load average before / after", lambda x: " / ".join(str(v) for v in x["load_average_1min"])),
+        ],
     )
 
 

@@ -223,6 +223,8 @@ sequence bag flags an object lost that the inpainting keeps tracked, so the inpa
             "soak_30hz_spore_icp": "python bench/soak.py --rate 30 --backend spore_icp --seconds 60",
             "soak_60s_thread": "python bench/soak.py --seconds 60 --worker thread",
             "soak_60s_process": "python bench/soak.py --seconds 60 --worker process",
+            "soak_late_detector": "python bench/soak.py --rate 30 --backend init --seconds 30 "
+            "--detector-delay-ms 100,300 --run <run>",
         },
         """
 The node fed through rclpy with the demo bag's 640 x 480, 6-object frames; every frame the node received is
@@ -232,7 +234,13 @@ restarted and counted when it dies. At 10 Hz with `icp` (about 1 s per frame) mo
 not in the node: a bare rclpy subscriber with no refinement and the same publisher also loses 20-60 % of
 camera_info messages while 600 KB images are published alongside, on SHM, UDPv4 and LARGE_DATA transports alike.
 At 30 Hz with `spore_icp` and the shipped Fast DDS profile nothing is lost in transport (targets there: at least
-3 Hz refined, stamp-to-publish p50 at most 400 ms). Memory growth after warm-up is held to 50 MB.""",
+3 Hz refined, stamp-to-publish p50 at most 400 ms). Memory growth after warm-up is held to 50 MB.
+
+A late detector (second table, `--detector-delay-ms 100,300`): depth and camera_info on time at 30 Hz, masks and
+initial_poses 100-300 ms later. `before_*` ran the bench against the synchroniser of a queue of 5 messages and a
+50 ms slop; `after_*` at today's defaults (`sync.queue_s` 1 s, automatic slop). Target: at most 5 % of the depth
+frames rejected `unsynchronised` with tracking off. With tracking on, the worker takes one late pair per frame it
+refines, the newest: the others are superseded, counted apart from pairs that never found their partner.""",
     ),
     Section(
         "transport",
