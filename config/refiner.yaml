@@ -19,9 +19,11 @@
     inputs:
       objects: "initial_poses"  # "initial_poses" | "detections"
     sync:
-      queue_size: 5  # [1, 100]
-      slop_s: 0.05  # [0.0, 10.0], dynamic
+      queue_s: 1.0  # [0.0, 60.0]
+      queue_max_messages: 50  # [1, 1000]
+      slop_s: 0.0  # [0.0, 10.0], dynamic
       reset_backwards_s: 1.0  # [0.0, 86400.0]
+      max_future_s: 1.0  # [0.0, 86400.0]
       max_input_age_s: 5.0  # [0.0, 86400.0], dynamic
       camera_info: "latest"  # "latest" | "stamp"
     limits:

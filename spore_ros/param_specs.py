@@ -139,11 +139,29 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         choices=tuple(contract.OBJECT_INPUTS),
         field="objects_input",
     ),
-    ParamSpec("sync.queue_size", 5, "approximate-time synchroniser queue length per input", 1, 100, field="queue_size"),
+    ParamSpec(
+        "sync.queue_s",
+        1.0,
+        "seconds of stamps the synchroniser holds per input: a depth image waits this long (in stamps) for masks "
+        "and initial_poses that come late (a detector up to 500 ms behind, with margin)",
+        0.0,
+        60.0,
+        field="queue_s",
+    ),
+    ParamSpec(
+        "sync.queue_max_messages",
+        50,
+        "most messages the synchroniser holds per input whatever sync.queue_s (memory: 50 depth images of "
+        "1920 x 1200 float32 are 460 MB); beyond it the one that arrived first leaves",
+        1,
+        1000,
+        field="queue_max_messages",
+    ),
     ParamSpec(
         "sync.slop_s",
-        0.05,
-        "largest stamp spread of a synchronised set, seconds (inclusive)",
+        0.0,
+        "largest stamp spread of a synchronised set, seconds (inclusive); 0 = automatic: half the depth images' "
+        "stamp period (median of the last 15 steps; 30 Hz until measured), at most 0.05",
         0.0,
         10.0,
         dynamic=True,
@@ -158,6 +176,16 @@ SYNC_PARAMS: tuple[ParamSpec, ...] = (
         0.0,
         86400.0,
         field="reset_backwards_s",
+    ),
+    ParamSpec(
+        "sync.max_future_s",
+        1.0,
+        "inputs stamped further than this ahead of the node clock on arrival (stamp - now, seconds) are dropped "
+        "and counted (rejected.future_stamp, lost.<input>.future_stamp): published, they would hold every later "
+        "frame out of order; 0 = no limit",
+        0.0,
+        86400.0,
+        field="max_future_s",
     ),
     ParamSpec(
         "sync.max_input_age_s",
@@ -402,3 +430,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     *QOS_PARAMS,
 )
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+
+#: parameters that are no longer declared -> what replaced them (a params file naming one is told)
+RETIRED: dict[str, str] = {
+    "sync.queue_size": "sync.queue_s (seconds of stamps per input, default 1.0) and sync.queue_max_messages "
+    "(a memory cap, default 50): a count of messages is 167 ms at 30 Hz, too short for a late detector",
+}

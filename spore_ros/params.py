@@ -20,7 +20,7 @@ from typing import Any
 from msg_bridge import contract
 from spore_core.refine.backends import BACKEND_NAMES
 from spore_core.tracking.state import TrackingParams
-from spore_ros.param_specs import INPUTS, PARAM_SPECS, SPEC_BY_NAME, TRACKING_PARAMS, ParamSpec
+from spore_ros.param_specs import INPUTS, PARAM_SPECS, RETIRED, SPEC_BY_NAME, TRACKING_PARAMS, ParamSpec
 
 PACKAGE = "spore_ros"
 
@@ -105,6 +105,11 @@ def _combination_problems(v: Mapping[str, Any]) -> list[str]:
             f"sync.reset_backwards_s ({v['sync.reset_backwards_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): "
             "otherwise an ordinary late message inside the slop window would reset the synchroniser"
         )
+    if {"sync.queue_s", "sync.slop_s"} <= set(v) and v["sync.queue_s"] < v["sync.slop_s"]:
+        problems.append(
+            f"sync.queue_s ({v['sync.queue_s']}) must be >= sync.slop_s ({v['sync.slop_s']}): a queue shorter "
+            "than the slop drops messages that would match"
+        )
     bad = sorted(set(_statuses(v.get("tracking.lost_statuses", ""))) - {"intersecting", "floating", "unstable"})
     if bad:
         problems.append(
@@ -117,7 +122,10 @@ def validate(values: Mapping[str, Any]) -> tuple[Any, list[str]]:
     """``{name: value}`` (missing names take their defaults) -> (:class:`NodeParams` or None, problems): every
     unknown name, wrong type, value out of range or off its choices, and bad combination, each naming its
     parameter."""
-    problems = [f"unknown parameter {name}{_near(name)}" for name in values if name not in SPEC_BY_NAME]
+    problems = [f"parameter {name} was replaced by {RETIRED[name]}" for name in values if name in RETIRED]
+    problems += [
+        f"unknown parameter {name}{_near(name)}" for name in values if name not in SPEC_BY_NAME and name not in RETIRED
+    ]
     v: dict[str, Any] = {}
     for s in PARAM_SPECS:
         try:
@@ -195,6 +203,9 @@ def check_given(given: Mapping[str, Any], source: str = "") -> tuple[dict[str, A
     problems: list[str] = []
     for name, value in given.items():
         spec = SPEC_BY_NAME.get(name)
+        if spec is None and name in RETIRED:
+            problems.append(f"{source}parameter {name} was replaced by {RETIRED[name]}")
+            continue
         if spec is None:
             if not _standard(name):
                 problems.append(f"{source}unknown parameter {name}{_near(name)}")

@@ -52,6 +52,7 @@ def test_every_problem_of_a_set_of_values_is_named_at_once():
         ({"limits.min_mask_pixels": -1}, True, "limits.min_mask_pixels must be in [0, 16777216], got -1"),
         ({"outputs.marker_mode": "cubes"}, True, "outputs.marker_mode must be one of ['mesh', 'points', 'none']"),
         ({"sync.slop_s": 2.0}, True, "sync.reset_backwards_s (1.0) must be >= sync.slop_s (2.0)"),
+        ({"sync.slop_s": 2.0}, True, "sync.queue_s (1.0) must be >= sync.slop_s (2.0)"),
         ({"tracking.lost_statuses": "wobbly"}, True, "tracking.lost_statuses: unknown status(es) ['wobbly']"),
         ({"limits.min_mask_pixel": 5}, True, "unknown parameter limits.min_mask_pixel (did you mean"),
         ({"use_sim_time": True}, True, None),  # rclpy's own
@@ -59,7 +60,7 @@ def test_every_problem_of_a_set_of_values_is_named_at_once():
 )
 def test_a_change_at_run_time_is_judged_by_the_table(changes, live, problem):
     problems = change_problems(params_from_values({}).values, changes, live=live, restart=RESTART)
-    assert (problems == []) if problem is None else (len(problems) == 1 and problem in problems[0]), problems
+    assert (problems == []) if problem is None else any(problem in text for text in problems), problems
 
 
 def test_a_dynamic_change_reaches_the_next_frame_of_the_thread_worker():
@@ -95,7 +96,8 @@ def test_a_new_slop_matches_the_next_arrivals(static):
         else None
     )
     sync = kind or ApproximateTimeSync(2, callback=lambda *m: got.append(m))
-    late = LateDetections(2, 3, 0, on_discard=lambda *a: None)
+    inner = getattr(sync, "_sync", sync)
+    late = LateDetections(2, 3, lambda: inner.slop_ns, on_discard=lambda *a: None)  # as the node pairs them
     others = (0, 2) if static else (0, 1)
     if static:
         sync.add(1, 0, "info")
@@ -104,8 +106,10 @@ def test_a_new_slop_matches_the_next_arrivals(static):
         sync.add(others[0], t, "depth")
         sync.add(others[1], t + dt, "mask")
 
-    pair(10**9, 80_000_000)  # 80 ms apart: beyond the default slop (50 ms)
+    pair(10**9, 80_000_000)  # 80 ms apart: beyond the automatic slop (at most 50 ms)
     assert got == []
-    retune_sync(sync, late, 0.1)
+    retune_sync(sync, 0.1)
     pair(3 * 10**9, 80_000_000)
-    assert len(got) == 1 and late.slop_ns == 100_000_000
+    assert len(got) == 1 and late.slop_ns() == 100_000_000 and not inner.auto_slop
+    retune_sync(sync, 0.0)  # back to automatic
+    assert inner.auto_slop and inner.slop_ns <= 50_000_000

@@ -60,13 +60,11 @@ def _apply(params: list[Parameter], apply: Callable[[dict[str, Any]], None]) -> 
         apply(ours)
 
 
-def retune_sync(sync: Any, late: Any, slop_s: float) -> None:
-    """A new ``sync.slop_s`` for the synchroniser ``sync`` (:func:`spore_ros.node.static_sync.make_input_sync`: an
-    ApproximateTimeSync, or a StaticInputSync around one) and the late detections ``late``: from the next arrival on
-    (an int attribute set at once; the synchroniser reads it under its lock)."""
-    slop_ns = int(round(slop_s * 1e9))
-    getattr(sync, "_sync", sync).slop_ns = slop_ns
-    late.slop_ns = slop_ns
+def retune_sync(sync: Any, slop_s: float) -> None:
+    """A new ``sync.slop_s`` (0 = automatic) for the synchroniser ``sync`` (:func:`spore_ros.node.static_sync.
+    make_input_sync`: an ApproximateTimeSync, or a StaticInputSync around one), from the next arrival on; the late
+    detections read the synchroniser's current slop."""
+    getattr(sync, "_sync", sync).set_slop(int(round(slop_s * 1e9)) if slop_s > 0 else None)
 
 
 #: the parameters whose change can ask for a publisher the node did not make at start

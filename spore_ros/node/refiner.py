@@ -1,35 +1,19 @@
-"""The ``refiner`` ROS 2 node: synchronised depth + camera_info + masks + initial_poses in, refined poses,
-per-object diagnostics and markers out (topics and types: :mod:`msg_bridge.contract`).
+"""The ``refiner`` ROS 2 node: synchronised depth + camera_info + masks + objects in, refined poses, detections,
+TF, per-object diagnostics and markers out (topics and types: :mod:`msg_bridge.contract`).
 
-The node holds no pose math and no message conversion: it wires rclpy to a refinement worker through
-
-- :func:`spore_ros.node.static_sync.make_input_sync` (matching by stamp, camera_info the latest per frame_id,
-  resets; :mod:`spore_ros.node.approx_sync`), :class:`spore_ros.node.late_detections.LateDetections` (tracking:
-  masks and initial_poses after their frame),
-- :class:`spore_ros.node.keep_latest.KeepLatestWorker` (refinement off the executor thread, one pending frame),
-- :class:`spore_ros.node.worker.Worker` (``refiner.worker: process``, the default: a spawned worker process with
-  its own GIL, so a CPU-heavy backend cannot keep the executor from taking messages; a dead one is logged, its frame
-  rejected ``worker_died``, the worker respawned, :class:`spore_ros.node.supervisor.WorkerSupervisor`),
-- :class:`spore_ros.node.counters.NodeCounters` (what came in, was refined, was rejected and why),
-- :mod:`spore_ros.node.topics` (subscriptions, publishers, what is published) and :mod:`spore_ros.node.qos`
-  (per-input QoS from parameters, incompatible-QoS warnings, silent-input watchdog),
-- :mod:`spore_ros.params` (declared parameters with descriptions and ranges, ``config/refiner.yaml``) and
-  :mod:`spore_ros.node.live_params` (dynamic ones changed at run time, the others refused naming them).
-
+The node holds no pose math and no message conversion: it wires rclpy to a refinement worker through the
+synchroniser (:mod:`spore_ros.node.static_sync`, :mod:`spore_ros.node.approx_sync`; late detections:
+:mod:`spore_ros.node.late_detections`), the keep-latest slot (:mod:`spore_ros.node.keep_latest`), the worker
+(:mod:`spore_ros.node.worker`, respawned by :mod:`spore_ros.node.supervisor`), the counters
+(:mod:`spore_ros.node.counters`), the topics and QoS (:mod:`spore_ros.node.topics`, :mod:`spore_ros.node.qos`) and
+the parameters (:mod:`spore_ros.params`; changed at run time: :mod:`spore_ros.node.live_params`).
 :class:`RefinerParts` is all of it, shared with the managed node (:mod:`spore_ros.node.lifecycle`);
 :class:`RefinerNode` configures and activates it at once.
 
-Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose
-reason code appears on ``/diagnostics``, so that ``frames_in == frames_refined + frames_rejected`` once idle
-(``tracking.enabled``: a depth frame nothing matched is refined alone ``tracking.sync_wait_s`` after it arrived).
-``received.<input>`` counts every message each subscription delivered (a publisher's count minus it was lost).
-Outputs carry the input header, never ``now()``. Inputs older than ``sync.max_input_age_s`` on arrival are dropped
-(``rejected.stale``), and an image whose header already rejects it (``too_many_pixels``) before it is stored or
-copied to the worker; ``stamp_latency_ms_p50`` / ``_p99``: node clock at publish minus input stamp.
-
-Run: ``ros2 run spore_ros refiner`` or ``python -m spore_ros.node.refiner``; the share directory's
-``config/refiner.yaml`` loads first unless ``--params-file`` is given, ``config/fastdds.xml`` is the Fast DDS
-profile unless the environment names one (:mod:`spore_ros.node.startup`, which also starts the worker).
+Every frame in (a ``depth`` message) ends as a published result or as a counted, logged rejection whose reason code
+appears on ``/diagnostics``, so that ``frames_in == frames_refined + frames_rejected`` once idle. Inputs stale,
+stamped too far ahead or with a header that already rejects them are dropped on arrival, before they are stored.
+Run: ``ros2 run spore_ros refiner`` or ``python -m spore_ros.node.refiner`` (:mod:`spore_ros.node.startup`).
 """
 
 from __future__ import annotations
@@ -100,9 +84,9 @@ class RefinerParts:
         self.worker_mode = self.refiner.mode
         self.counters = NodeCounters(tuple(p.inputs), worker=self.worker_mode)
         self._supervisor = WorkerSupervisor(self.refiner, self.counters, log, self._on_lost)
-        self._late = LateDetections(
-            MASKS, INITIAL_POSES, int(p.slop_s * 1e9), on_discard=self._on_discard, enabled=p.tracking is not None
-        )  # detections after their frame was tracked
+        self._late = LateDetections(  # detections after their frame was tracked, paired within the current slop
+            MASKS, INITIAL_POSES, self._slop_ns, on_discard=self._on_discard, enabled=p.tracking is not None
+        )
         self._sync = make_input_sync(
             p, len(p.inputs), CAMERA_INFO, DEPTH, callback=self._on_matched, on_discard=self._late.filter
         )
@@ -146,7 +130,7 @@ class RefinerParts:
             return
         self.params = p = node_params.with_values(self.params, changes)
         self.refiner.set_params(p, changes)
-        live_params.retune_sync(self._sync, self._late, p.slop_s)
+        live_params.retune_sync(self._sync, p.slop_s)
         with self._publish_lock:
             if self._active and live_params.outputs_changed(changes):
                 self._pubs = make_publishers(self, p, self._incidents, self._pubs)
@@ -160,8 +144,10 @@ class RefinerParts:
         self.counters.received(index)
         stamp = stamp_to_ns(msg.header.stamp)
         age_s = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        p = self.params  # stale, or an image its header rejects (too_many_pixels): dropped before it is stored
-        problem = arrival_problem(index, msg, age_s, p.max_input_age_s, p.max_pixels, self.counters.inputs)
+        p = self.params  # stale, future, or an image its header rejects (too_many_pixels): dropped before stored
+        problem = arrival_problem(
+            index, msg, age_s, p.max_input_age_s, p.max_pixels, self.counters.inputs, max_future_s=p.max_future_s
+        )
         if problem is not None:
             if index == DEPTH:
                 self._reject(*problem, stamp)
@@ -180,9 +166,13 @@ class RefinerParts:
             return
         stamp = stamp_to_ns(msg.header.stamp)
         reason, detail = depth_rejection(
-            why, missing, stamp, self.params.slop_s, self.counters.inputs, frame_id=bounded(msg.header.frame_id, 64)
+            why, missing, stamp, self._slop_ns() * 1e-9, self.counters.inputs, frame_id=bounded(msg.header.frame_id, 64)
         )
         self._reject(reason, detail, stamp)
+
+    def _slop_ns(self) -> int:
+        """The synchroniser's current slop, ns (automatic with ``sync.slop_s: 0``)."""
+        return self._sync.slop_ns
 
     def _on_replaced(self, item: Any) -> None:
         stamp = stamp_to_ns(item[0][DEPTH].header.stamp)
