@@ -158,3 +158,35 @@ def test_a_second_swapped_detection_in_a_row_is_taken(registry, mugs):
         tracker.update(frame, frame.init_poses, ["plausible"] * 3, np.ones(3, bool), detected, np.full(3, 0.9))
     frame, detected, _ = tracker.compose(_detection(mugs.frames[11], swap=True))
     assert detected.all() and not tracker.in_doubt(INSTANCES).any()
+
+
+def test_a_late_detection_given_as_detections_reinitialises_its_instances(registry, mugs):
+    """The node's path with tracking on: a Detection3DArray (and its mask) of an earlier frame that comes with a
+    later one is decoded with its classes and re-initialises its instances, which keep their classes."""
+    from msg_bridge.detections import detections_message
+    from msg_bridge.types import rosbags_types
+    from spore_ros.pipeline import PipelineParams, RefinePipeline
+    from spore_ros.tools.bag_writer import frame_messages
+
+    types = rosbags_types()
+    refiner = TruthRefiner()
+    pipe = RefinePipeline(registry, refiner, PipelineParams(tracking=TrackingParams(), evaluate_plausibility=False))
+
+    def messages(f: Frame) -> tuple:
+        bf = frame_messages(types, replace(f, init_poses=f.gt_poses))
+        names = [registry[int(c)].name for c in CLASSES]  # as the registry names them
+        z = np.zeros((len(names), 3))
+        det = detections_message(types, bf.masks.header, f.object_ids, names, f.gt_poses, None, z, z)
+        return bf.depth, bf.camera_info, bf.masks, det
+
+    for j, late in ((0, None), (1, None), (2, 1)):
+        f = mugs.frames[j]
+        refiner.truth = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
+        depth, info, mask, det = messages(f)
+        late_msgs = messages(mugs.frames[late])[2:] if late is not None else (None, None)
+        res = pipe.process(depth, info, mask if j == 0 else None, det if j == 0 else None, *late_msgs)
+        assert res.ok, (j, res.reason, res.detail)
+        assert res.frame.class_ids.tolist() == CLASSES.tolist(), j
+    assert not [k for k in pipe.stats.warnings if k.startswith("late_detection")], pipe.stats.warnings
+    values = pipe.stage.values(res.track_states)
+    assert values["track.late_reinits"] == 3, values  # the three instances of the late detection
