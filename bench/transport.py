@@ -7,7 +7,10 @@ from the demo bag's frames, resized) publishes for --seconds at a rate, with rel
 
 - ``defaults``: the node's defaults (best-effort subscriptions, camera_info latest, the shipped Fast DDS profile),
   the driver with the profile too (as the launch file sets it);
-- ``defaults_driver_without_profile``: the same node, the driver at Fast DDS's defaults;
+- ``defaults_driver_without_profile``: the same node, the driver at Fast DDS's defaults (what drivers ship): with
+  ``auto`` reliability a reliable driver is subscribed reliable, and its lost fragments are sent again;
+- ``best_effort_driver_without_profile``: best-effort subscriptions fixed (``qos.*.reliability: best_effort``, the
+  default before ``auto``), the driver at Fast DDS's defaults: what ``auto`` changes;
 - ``reliable_by_stamp``: reliable subscriptions, camera_info matched by stamp, no profile anywhere.
 
 Per cell: share of frames the node received (its ``received.depth`` / frames published), stamp-to-output p50 /
@@ -19,6 +22,7 @@ sent, refined, outputs built and returned), not only ``refine_ms_mean`` (the pip
 
     .venv/bin/python bench/transport.py                        # ~7 minutes, bench/results/transport.json
     .venv/bin/python bench/transport.py --cells quick --seconds 5
+    .venv/bin/python bench/transport.py --cells qos --seconds 10   # 640 x 480 at 15 Hz, drivers without the profile
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ SIZES = {"640x480": (640, 480), "1280x720": (1280, 720)}
 SETUPS = {
     "defaults": ("defaults", True, True),
     "defaults_driver_without_profile": ("defaults", True, False),
+    "best_effort_driver_without_profile": ("best_effort", True, False),
     "reliable_by_stamp": ("reliable_by_stamp", False, False),
 }
 #: the node parameters of the ``reliable_by_stamp`` node: reliable subscriptions, camera_info matched by stamp
@@ -59,11 +64,25 @@ RELIABLE_BY_STAMP = [
     "-p",
     "limits.max_pixels:=16777216",
 ] + [a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=reliable")]
+#: the node parameters of the ``best_effort`` node: every input subscription fixed best effort
+BEST_EFFORT = [
+    a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=best_effort")
+]
 
 
 def cells(kind: str) -> list[dict[str, Any]]:
     """The cells of a run, grouped by node (setup's node side, backend) so that each node starts once."""
     both, full = ("reliable", "best_effort"), kind == "full"
+    if kind == "qos":  # a camera driver at 640 x 480, 15 Hz, with and without the profile, idle node
+        return [
+            dict(setup=s, backend="init", rate=15, reliability=q, size="640x480")
+            for s, qs in (
+                ("defaults", both),
+                ("defaults_driver_without_profile", both),
+                ("best_effort_driver_without_profile", ("reliable",)),
+            )
+            for q in qs
+        ]
     rates, sizes = ((10, 30), tuple(SIZES)) if full else ((30,), ("1280x720",))
     # busy cells at the highest rate only, reliable by stamp with the reliable publisher it can hear (plus one
     # best-effort cell to show the mismatch): ~21 cells, about 7 minutes
@@ -144,6 +163,7 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
             n += 1
             time.sleep(max(0.0, t0 + n * period - time.monotonic()))
         rate = n / (time.monotonic() - t0)
+        during = client.node_values()  # the node status at the end of the stream (short_inputs: a 5 s window)
         after = client.wait_settled(
             8.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"])
         )
@@ -158,6 +178,7 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
         "outputs": outputs,
         "stamps": stamps,
         "before": before,
+        "during": during,
         "after": after,
     }
 
@@ -193,6 +214,10 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         frame_ms=round(frame_ms, 1),
         stalls=len(stalls),
         max_gap_ms=round(max(gaps), 1) if gaps else None,
+        qos_depth=after.get("qos.depth", ""),
+        transport_lost_depth=int(after.get("transport_lost.depth", 0) or 0)
+        - int(before.get("transport_lost.depth", 0) or 0),
+        short_inputs=after.get("short_inputs", ""),
         rejected={
             k.split(".", 1)[1]: int(after[k]) - int(before.get(k, 0))
             for k in after
@@ -208,7 +233,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
 
 def node_args(setup: str, backend: str) -> list[str]:
     args = ["-p", f"refiner.backend:={backend}", "-p", "diagnostics.period_s:=0.5", "-p", "watchdog.timeout_s:=60.0"]
-    return args + (RELIABLE_BY_STAMP if SETUPS[setup][0] == "reliable_by_stamp" else [])
+    return args + {"reliable_by_stamp": RELIABLE_BY_STAMP, "best_effort": BEST_EFFORT}.get(SETUPS[setup][0], [])
 
 
 def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Path) -> list[dict[str, Any]]:
@@ -276,7 +301,7 @@ def middleware() -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0, help="publishing time per cell (default 6)")
-    ap.add_argument("--cells", choices=("full", "quick"), default="full")
+    ap.add_argument("--cells", choices=("full", "quick", "qos"), default="full")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "transport.json")
     ap.add_argument("--driver", help=argparse.SUPPRESS)  # internal: one cell's publisher process

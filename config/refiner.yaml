@@ -50,14 +50,17 @@
       sync_wait_s: 0.1  # [0.0, 10.0]
     qos:
       depth:
-        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
+        reliability: "auto"  # auto (what the publishers offer) | best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       camera_info:
-        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
+        reliability: "auto"  # auto (what the publishers offer) | best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       masks:
-        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
+        reliability: "auto"  # auto (what the publishers offer) | best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]
       initial_poses:
-        reliability: "best_effort"  # best_effort (REP 2003 sensor data) | reliable
+        reliability: "auto"  # auto (what the publishers offer) | best_effort (REP 2003 sensor data) | reliable
+        depth: 5  # [1, 1000]
+      detections:
+        reliability: "auto"  # auto (what the publishers offer) | best_effort (REP 2003 sensor data) | reliable
         depth: 5  # [1, 1000]

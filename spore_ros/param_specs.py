@@ -20,6 +20,8 @@ from spore_core.tracking.state import TrackingParams
 INPUTS: tuple[str, ...] = tuple(dict.fromkeys((*contract.INPUTS, *contract.OBJECT_INPUTS)))
 
 RELIABILITIES: tuple[str, ...] = ("reliable", "best_effort")
+#: ``qos.<input>.reliability``: ``auto`` follows what the publishers offer (spore_ros.node.qos.adapt_reliability)
+INPUT_RELIABILITIES: tuple[str, ...] = ("auto", *RELIABILITIES)
 WORKER_MODES: tuple[str, ...] = ("process", "thread")
 CAMERA_INFO_MODES: tuple[str, ...] = ("latest", "stamp")
 
@@ -305,10 +307,11 @@ QOS_PARAMS: tuple[ParamSpec, ...] = tuple(
     for spec in (
         ParamSpec(
             f"qos.{topic}.reliability",
-            "best_effort",
-            f"QoS reliability of the '{topic}' input (best_effort, as REP 2003's sensor-data QoS, "
-            "accepts reliable and best-effort publishers)",
-            choices=RELIABILITIES,
+            "auto",
+            f"QoS reliability of the '{topic}' input: auto = reliable while every publisher of the topic offers "
+            "reliable (retransmitted fragments: large images arrive), else best effort (REP 2003's sensor-data "
+            "QoS, hears both), re-checked as publishers come and go; reliable and best_effort stay fixed",
+            choices=INPUT_RELIABILITIES,
         ),
         ParamSpec(f"qos.{topic}.depth", 5, f"QoS history depth of the '{topic}' input", 1, 1000),
     )

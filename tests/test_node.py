@@ -640,7 +640,7 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
         assert log.count("vision_msgs not installed: not publishing refined_detections") == 1, log
     else:
         assert "/refined_detections" in log
-    assert "camera_info latest" in log and "QoS best_effort" in log and "Fast DDS" in log
+    assert "camera_info latest" in log and "QoS depth auto (" in log and "Fast DDS" in log
 
 
 def _params_file(tmp_path, text: str):

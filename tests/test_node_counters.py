@@ -110,7 +110,7 @@ def test_status_keys_and_levels():
         "worker_deaths",
         "frames_without_depth",
     ]
-    expected += [f"received.{n}" for n in NAMES] + [f"dropped.{n}" for n in NAMES] + ["silent_inputs"]
+    expected += [f"received.{n}" for n in NAMES] + [f"dropped.{n}" for n in NAMES] + ["silent_inputs", "short_inputs"]
     assert list(v) == expected  # the order /diagnostics shows them in
     assert (v["sync_matched"], v["sync_resets"], v["dropped.depth"], v["dropped.masks"]) == (4, 1, 1, 2)
     assert v["latency_ms_last"] == "" and v["input_rate_hz"] == "0.00" and v["worker"] == "thread"

@@ -74,7 +74,10 @@ def test_node_values_describe_every_key_of_the_node_status():
     c.rejected(RejectReason.BAD_ENCODING, "rgb8", 3)
     c.lost(MASKS, "overflow", (DEPTH,))
     sync = types.SimpleNamespace(matched=1, resets=0, dropped=[0, 0, 0, 0])
-    _, _, values = c.summary(sync, {"depth": (1, "RELIABILITY")}, ["masks"], worker_starts=1, worker_pid=7)
+    transport = {"qos.depth": "reliable (auto)", "transport_lost.depth": 0}
+    _, _, values = c.summary(
+        sync, {"depth": (1, "RELIABILITY")}, ["masks"], worker_starts=1, worker_pid=7, transport=transport
+    )
     patterns = {key: _pattern(key) for key in NODE_VALUES}
     for key in values:
         assert any(p.fullmatch(key) for p in patterns.values()), f"{key} has no entry in NODE_VALUES"

@@ -61,6 +61,11 @@ NODE_VALUES: dict[str, str] = {
     "dropped.<input>": "messages that left the synchroniser's queue without a set (overflow or passed over)",
     "qos_incompatible.<topic>": "incompatible-QoS incidents of the topic, with the policy",
     "silent_inputs": "inputs the watchdog finds silent, comma-separated",
+    "short_inputs": "image inputs with a publisher that delivered under 90 % of the messages expected over the last "
+    "5 s (what the middleware reported lost, or the small inputs of the same frames), comma-separated",
+    "qos.<input>": "the input subscription's reliability now, '(auto)' when it follows the publishers",
+    "transport_lost.<input>": "messages the middleware reported lost on the input (a best-effort gap: a large image "
+    "the publisher's shared-memory segment could not hold, or fragments dropped)",
     "last_rejection.reason": f"the last rejection's reason, for {LAST_REJECTION_TTL_S:g} s after it",
     "last_rejection.detail": f"its detail, cut to {MAX_DETAIL_CHARS} characters",
     "last_rejection.stamp_ns": "its depth stamp, ns",
@@ -186,6 +191,8 @@ class NodeCounters:
         silent: Sequence[str],
         worker_starts: int = 0,
         worker_pid: int = 0,
+        short: Sequence[str] = (),
+        transport: Mapping[str, Any] | None = None,
     ) -> tuple[int, str, dict[str, Any]]:
         """The node status: (level, message, values).
 
@@ -194,6 +201,8 @@ class NodeCounters:
             incidents: incompatible-QoS incidents, topic -> (count, policy) (``QosIncidents.snapshot``).
             silent: inputs the watchdog finds silent.
             worker_starts, worker_pid: of the refinement worker (0 when there is none).
+            short: one line per input losing messages, ``"<topic>: ... <fix>"`` (``InputSubscriptions.short``).
+            transport: ``qos.<input>`` and ``transport_lost.<input>`` values (``InputSubscriptions.values``).
         """
         with self._lock:
             values = self._values_locked(sync_stats, worker_starts, worker_pid)
@@ -203,12 +212,16 @@ class NodeCounters:
             values[f"dropped.{name}"] = n
         for topic, (n, policy) in sorted(incidents.items()):
             values[f"qos_incompatible.{topic}"] = f"{n} ({policy})"
+        values.update(transport or {})
         silent = sorted(silent)
         values["silent_inputs"] = ",".join(silent)
+        values["short_inputs"] = ",".join(line.split(":", 1)[0] for line in short)
         if last is not None:
             values["last_rejection.reason"], values["last_rejection.detail"], values["last_rejection.stamp_ns"] = last
         if incidents:
             return ERROR, "incompatible QoS on " + ", ".join(sorted(incidents)), values
+        if short:  # the loss and the fix: before "no input", which it explains
+            return WARN, bounded("inputs losing messages: " + "; ".join(short), 2 * MAX_DETAIL_CHARS), values
         if silent:
             return WARN, "no input on " + ", ".join(silent), values
         if last is not None and last[0] != RejectReason.REPLACED:

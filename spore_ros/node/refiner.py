@@ -61,9 +61,9 @@ from spore_ros.node.startup import ros_args, start_worker
 from spore_ros.node.static_sync import make_input_sync
 from spore_ros.node.supervisor import WorkerSupervisor
 from spore_ros.node.topics import (
+    InputSubscriptions,
     describe_topics,
     make_publishers,
-    make_subscriptions,
     node_status_message,
     publish_outputs,
 )
@@ -110,7 +110,8 @@ class RefinerNode(Node):
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(p.inputs, p.watchdog_timeout_s, once=once)
         self._incidents = QosIncidents()
-        self._subs = make_subscriptions(self, p, self._on_input, self._incidents)
+        self._inputs = InputSubscriptions(self, p, self._on_input, self._incidents)  # qos auto: re-subscribes
+        self._subs = self._inputs.subs
         self._pubs = make_publishers(self, p, self._incidents)
         self._diag_timer = self.create_timer(p.diagnostics_period_s, self._publish_node_status)
         self._watchdog_timer = self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs)
@@ -120,7 +121,7 @@ class RefinerNode(Node):
                 functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES)),
             )
         log.info(f"share dir {node_params.share_dir()}; module {__file__}")
-        log.info(describe_topics(self._subs, self._pubs, p))
+        log.info(describe_topics(self._inputs, self._pubs, p))
 
     # ------------------------------------------------------------------------------------------ inputs
     def _on_input(self, index: int, msg: Any) -> None:
@@ -210,6 +211,8 @@ class RefinerNode(Node):
             list(self._watchdog.silent()),
             worker_starts=self.refiner.starts,
             worker_pid=self.refiner.pid or 0,
+            short=self._inputs.short(),
+            transport=self._inputs.values(),
         )
 
     def _publish_node_status(self) -> None:
@@ -222,6 +225,9 @@ class RefinerNode(Node):
         text = self._watchdog.report(lambda name: self._subs[name].topic_name, self.count_publishers)
         if text is not None:
             self.get_logger().warning(text, throttle_duration_sec=self.params.watchdog_timeout_s)
+        short = self._inputs.short()
+        if short:
+            self.get_logger().warning("inputs losing messages: " + "; ".join(short), throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
         # a shutdown (SIGINT / SIGTERM) must not wait for a refinement that can take seconds: the worker process is
