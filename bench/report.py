@@ -258,22 +258,36 @@ def soak_tables(r: Results) -> list[str]:
 P50_P99 = ("stamp_latency_ms_p50", "stamp_latency_ms_p99")
 
 
+#: the columns of a transport cell
+TRANSPORT_COLUMNS = [
+    ("set-up", lambda c: SETUPS.get(c["setup"], c["setup"])),
+    ("backend", "backend"),
+    ("Hz", "rate"),
+    ("QoS", "reliability"),
+    ("size", "size"),
+    ("received %", lambda c: 100.0 * c["received_share"]),
+    ("refined %", lambda c: 100.0 * c["refined_share"]),
+    ("latency p50 / p99 ms", lambda c: " / ".join(fmt(c[k]) for k in P50_P99) if fmt(c[P50_P99[0]]) else ""),
+    ("stalls", "stalls"),
+    ("longest gap ms", "max_gap_ms"),
+]
+
+
 def transport_tables(r: Results) -> list[str]:
-    return records_table(
-        r["transport"]["cells"],
-        [
-            ("set-up", lambda c: SETUPS.get(c["setup"], c["setup"])),
-            ("backend", "backend"),
-            ("Hz", "rate"),
-            ("QoS", "reliability"),
-            ("size", "size"),
-            ("received %", lambda c: 100.0 * c["received_share"]),
-            ("refined %", lambda c: 100.0 * c["refined_share"]),
-            ("latency p50 / p99 ms", lambda c: " / ".join(fmt(c[k]) for k in P50_P99) if fmt(c[P50_P99[0]]) else ""),
-            ("stalls", "stalls"),
-            ("longest gap ms", "max_gap_ms"),
-        ],
-    )
+    out = records_table(r["transport"]["cells"], TRANSPORT_COLUMNS)
+    if "transport_qos" in r:  # drivers at 640 x 480, 15 Hz, with and without the profile: the node's input QoS
+        q = r["transport_qos"]
+        columns = TRANSPORT_COLUMNS[:4] + [
+            ("size", lambda c: f"{c['size']} {c['encoding']}"),
+            TRANSPORT_COLUMNS[5],
+            ("node's depth QoS", "qos_depth"),
+            ("reported lost", "transport_lost_depth"),
+            ("short_inputs on the node status", lambda c: c.get("short_inputs_during") or "-"),
+        ]
+        load = ", ".join(f"{x:.2f}" for x in q["load_average_start"])
+        out += ["", f"`transport_qos` (load average {load} at start):", ""]
+        out += records_table(q["cells"], columns)
+    return out
 
 
 def scale_tables(r: Results) -> list[str]:

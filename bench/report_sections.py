@@ -70,6 +70,7 @@ RUN_LABELS = {
 SETUPS = {
     "defaults": "defaults",
     "defaults_driver_without_profile": "defaults, driver without the profile",
+    "best_effort_driver_without_profile": "best-effort inputs, driver without the profile",
     "reliable_by_stamp": "reliable, camera_info by stamp, no profile",
 }
 
@@ -239,6 +240,8 @@ At 30 Hz with `spore_icp` and the shipped Fast DDS profile nothing is lost in tr
         "Transport: what a camera driver and a consumer see",
         {
             "transport": "python bench/transport.py",
+            "transport_qos": "python bench/transport.py --cells qos --seconds 10 --out "
+            "bench/results/transport_qos.json",
         },
         """
 An rclpy publisher (a camera driver: depth 32FC1, masks, camera_info, initial_poses from the demo bag, resized)
@@ -247,7 +250,13 @@ node's defaults (best-effort subscriptions, the latest camera_info, the shipped 
 on the profile too, as the launch file sets it; "defaults, driver without the profile" = the driver at Fast DDS's
 defaults; "reliable, camera_info by stamp, no profile" = reliable subscriptions matching camera_info by stamp and
 no profile anywhere. A stall is a gap between outputs longer than twice the frame time; latency is stamp to
-refined_poses. [ros_interface.md](ros_interface.md) explains the QoS choice.""",
+refined_poses. [ros_interface.md](ros_interface.md) explains the QoS choice. The first table was measured with
+best-effort input subscriptions, the default before `auto`. `transport_qos` has the node at today's defaults
+(`qos.*.reliability: auto`, which subscribes reliable while every publisher offers reliable) against a driver at
+640 x 480, 15 Hz, with and without the profile, and "best-effort inputs, driver without the profile" (the former
+default) for comparison; each cell starts once the node's subscription has followed the new driver (about a
+second). "reported lost" is the middleware's lost-message count on depth; "short_inputs" the node status's
+inputs losing messages at the end of the stream.""",
     ),
     Section(
         "scale",

@@ -75,13 +75,14 @@ def cells(kind: str) -> list[dict[str, Any]]:
     both, full = ("reliable", "best_effort"), kind == "full"
     if kind == "qos":  # a camera driver at 640 x 480, 15 Hz, with and without the profile, idle node
         return [
-            dict(setup=s, backend="init", rate=15, reliability=q, size="640x480")
-            for s, qs in (
-                ("defaults", both),
-                ("defaults_driver_without_profile", both),
-                ("best_effort_driver_without_profile", ("reliable",)),
+            dict(setup=s, backend="init", rate=15, reliability=q, size="640x480", encoding=e)
+            for s, qs, encodings in (
+                ("defaults", both, ("16UC1",)),
+                ("defaults_driver_without_profile", both, ("16UC1", "32FC1")),
+                ("best_effort_driver_without_profile", ("reliable",), ("16UC1",)),
             )
             for q in qs
+            for e in (encodings if q == "reliable" else encodings[:1])
         ]
     rates, sizes = ((10, 30), tuple(SIZES)) if full else ((30,), ("1280x720",))
     # busy cells at the highest rate only, reliable by stamp with the reliable publisher it can hear (plus one
@@ -106,9 +107,10 @@ def cells(kind: str) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------------- the driver
-def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
-    """The bag's frames at ``width`` x ``height`` (nearest neighbour): depth as 32FC1 metres, the mask as it is,
-    camera_info with K / P scaled, initial_poses unchanged."""
+def resized_frames(width: int, height: int, bag: Path, encoding: str = "32FC1") -> list[dict[str, Any]]:
+    """The bag's frames at ``width`` x ``height`` (nearest neighbour): depth as 32FC1 metres (or ``encoding``
+    ``16UC1``, millimetres: half the bytes), the mask as it is, camera_info with K / P scaled, initial_poses
+    unchanged."""
     import numpy as np
 
     out = []
@@ -116,9 +118,13 @@ def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
         d, m, info = msgs["depth"], msgs["masks"], msgs["camera_info"]
         rows = (np.arange(height) * d.height // height)[:, None]
         cols = (np.arange(width) * d.width // width)[None, :]
-        depth_m = np.frombuffer(bytes(d.data), np.uint16).reshape(d.height, d.width)[rows, cols] * np.float32(1e-3)
-        d.encoding, d.is_bigendian, d.height, d.width, d.step = "32FC1", 0, height, width, 4 * width
-        d.data = array.array("B", depth_m.astype("<f4").tobytes())
+        depth_mm = np.frombuffer(bytes(d.data), np.uint16).reshape(d.height, d.width)[rows, cols]
+        if encoding == "16UC1":
+            d.encoding, d.is_bigendian, d.height, d.width, d.step = "16UC1", 0, height, width, 2 * width
+            d.data = array.array("B", depth_mm.astype("<u2").tobytes())
+        else:
+            d.encoding, d.is_bigendian, d.height, d.width, d.step = "32FC1", 0, height, width, 4 * width
+            d.data = array.array("B", (depth_mm * np.float32(1e-3)).astype("<f4").tobytes())
         mask = np.frombuffer(bytes(m.data), np.uint16).reshape(m.height, m.width)[rows, cols]
         m.height, m.width, m.step, m.data = height, width, 2 * width, array.array("B", mask.astype("<u2").tobytes())
         sx, sy = width / info.width, height / info.height
@@ -133,7 +139,7 @@ def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
 def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
     """One cell's publisher + collector (runs in its own process: its Fast DDS profile is the cell's)."""
     width, height = SIZES[cfg["size"]]
-    frames = resized_frames(width, height, Path(cfg["bag"]))
+    frames = resized_frames(width, height, Path(cfg["bag"]), cfg.get("encoding", "32FC1"))
     client = soak.Client(cfg["domain"], "spore_transport_driver", reliability=cfg["reliability"], depth=5)
     try:
         deadline = time.monotonic() + 30.0
@@ -146,6 +152,7 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
         while not matched and time.monotonic() < t_match:  # an incompatible QoS never matches
             time.sleep(0.1)
             matched = all(p.get_subscription_count() > 0 for p in client.pubs.values())
+        adapt_s = wait_adapted(client, cfg["reliability"]) if cfg.get("auto") else None
         time.sleep(0.5)
         if cfg.get("warmup"):  # a node's first frames load and compile (seconds): not what a cell measures
             for k in range(3):
@@ -175,12 +182,32 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
         "published": n,
         "rate_hz": round(rate, 2),
         "matched": matched,
+        "qos_adapt_s": adapt_s,
         "outputs": outputs,
         "stamps": stamps,
         "before": before,
         "during": during,
         "after": after,
     }
+
+
+def wait_adapted(client: Any, reliability: str, timeout_s: float = 15.0) -> float:
+    """Seconds until the node's /depth subscription has ``reliability`` (``qos.*.reliability: auto`` follows the
+    publishers: a new one is looked at within a second) and has matched every publisher again; RuntimeError after
+    ``timeout_s``. A cell measures the steady state: the switch costs about a second of frames, once."""
+    from rclpy.qos import ReliabilityPolicy
+
+    from msg_bridge.contract import NODE_NAME
+
+    want = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        subs = [s for s in client.node.get_subscriptions_info_by_topic("/depth") if s.node_name == NODE_NAME]
+        adapted = bool(subs) and all(s.qos_profile.reliability == want for s in subs)
+        if adapted and all(p.get_subscription_count() > 0 for p in client.pubs.values()):
+            return round(time.monotonic() - t0, 2)
+        time.sleep(0.05)
+    raise RuntimeError(f"the node's /depth subscription is not {reliability} after {timeout_s} s")
 
 
 # ---------------------------------------------------------------------------------------------- one cell
@@ -202,6 +229,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         published=raw["published"],
         rate_hz=raw["rate_hz"],
         qos_matched=raw["matched"],
+        qos_adapt_s=raw.get("qos_adapt_s"),
         received_share=round(share, 3),
         outputs=len(outputs),
         refined_share=round(len(outputs) / raw["published"], 3) if raw["published"] else 0.0,
@@ -217,7 +245,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         qos_depth=after.get("qos.depth", ""),
         transport_lost_depth=int(after.get("transport_lost.depth", 0) or 0)
         - int(before.get("transport_lost.depth", 0) or 0),
-        short_inputs=after.get("short_inputs", ""),
+        short_inputs_during=raw.get("during", {}).get("short_inputs", ""),
         rejected={
             k.split(".", 1)[1]: int(after[k]) - int(before.get(k, 0))
             for k in after
@@ -253,7 +281,7 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
                 env = soak.graph_env(domain, soak.FASTDDS_PROFILE if node_profile else None)
                 node = soak.start_node(node_args(cell["setup"], cell["backend"]), env, log)
                 warmup = True
-            cfg = dict(cell, seconds=seconds, domain=domain, bag=str(bag), warmup=warmup)
+            cfg = dict(cell, seconds=seconds, domain=domain, bag=str(bag), warmup=warmup, auto=node_side == "defaults")
             warmup = False
             env = soak.graph_env(domain, soak.FASTDDS_PROFILE if driver_profile else None)
             proc = subprocess.run(
@@ -277,7 +305,7 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
 
 # ---------------------------------------------------------------------------------------------- report
 HEADER = (
-    f"{'setup':<32}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
+    f"{'setup':<35}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'':<6}{'recv %':>7}{'out':>5}"
     f"{'p50 ms':>8}{'p99 ms':>8}{'frame ms':>9}{'stalls':>7}{'max gap':>8}  targets"
 )
 
@@ -287,7 +315,8 @@ def row(r: dict[str, Any]) -> str:
         {True: "+", False: "-", None: "."}[r[k]] for k in ("target_received", "target_no_stalls", "target_p99")
     )
     return (
-        f"{r['setup']:<32}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{r['setup']:<35}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{r.get('encoding', ''):<6}"
         f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
         f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{r['max_gap_ms']!s:>8}  {marks}"
     )

@@ -61,8 +61,9 @@ NODE_VALUES: dict[str, str] = {
     "dropped.<input>": "messages that left the synchroniser's queue without a set (overflow or passed over)",
     "qos_incompatible.<topic>": "incompatible-QoS incidents of the topic, with the policy",
     "silent_inputs": "inputs the watchdog finds silent, comma-separated",
-    "short_inputs": "image inputs with a publisher that delivered under 90 % of the messages expected over the last "
-    "5 s (what the middleware reported lost, or the small inputs of the same frames), comma-separated",
+    "short_inputs": "inputs with a publisher that delivered under 90 % of the messages expected over the last 5 s "
+    "(what arrived plus what the middleware reported lost; for depth and masks at least the small inputs of the same "
+    "frames), comma-separated topics",
     "qos.<input>": "the input subscription's reliability now, '(auto)' when it follows the publishers",
     "transport_lost.<input>": "messages the middleware reported lost on the input (a best-effort gap: a large image "
     "the publisher's shared-memory segment could not hold, or fragments dropped)",

@@ -48,7 +48,7 @@ OVERRIDE_POLICIES: dict[str, tuple[str, ...] | None] = {
 }
 #: seconds between two looks at what the publishers of an ``auto`` input offer
 ADAPT_PERIOD_S = 1.0
-#: image inputs whose lost messages are named (:class:`DeliveryCheck`), with the small inputs of the same frames
+#: image inputs, with the small inputs of the same frames: as many images are expected (:class:`DeliveryCheck`)
 _IMAGE_COMPANIONS = {"depth": ("camera_info", "initial_poses", "detections"), "masks": ("initial_poses", "detections")}
 
 
@@ -60,8 +60,8 @@ class InputSubscriptions:
 
     An ``auto`` input (reliability ``auto`` and no reliability override) is subscribed with
     :func:`spore_ros.node.qos.adapt_reliability` of its publishers' offers, looked at every :data:`ADAPT_PERIOD_S`;
-    when the answer changes the subscription is made again (one log line). :meth:`short` names the image inputs
-    that receive far fewer messages than their publishers send (:class:`spore_ros.node.qos.DeliveryCheck`).
+    when the answer changes the subscription is made again (one log line). :meth:`short` names the inputs that
+    receive far fewer messages than their publishers send (:class:`spore_ros.node.qos.DeliveryCheck`).
     """
 
     def __init__(self, node: Node, p: Any, callback: Callable[[int, Any], None], incidents: QosIncidents) -> None:
@@ -124,9 +124,9 @@ class InputSubscriptions:
         want = self._offered(name)
         if want != self.reliability[name]:
             n_pub = self._node.count_publishers(self.topics[name])
+            offers = "all reliable" if want == "reliable" else "not all reliable" if n_pub else "none yet"
             self._node.get_logger().info(
-                f"input '{self.topics[name]}': {n_pub} publisher(s), "
-                f"{'all reliable' if want == 'reliable' else 'not all reliable'}: subscribing {want} "
+                f"input '{self.topics[name]}': {n_pub} publisher(s), {offers}: subscribing {want} "
                 f"(qos.{name}.reliability auto)"
             )
             self._node.destroy_subscription(self.subs[name])
@@ -135,7 +135,7 @@ class InputSubscriptions:
             self.subs[name] = self._subscribe(name)
 
     def short(self) -> list[str]:
-        """One line per image input with a publisher that delivers under the expected share: the topic, what
+        """One line per input with a publisher that delivers under the expected share: the topic, what
         arrived of what was expected, and the fix (the node status and the log say it)."""
         lines = []
         for name, (got, expected) in sorted(self.delivery.short().items()):
@@ -143,7 +143,9 @@ class InputSubscriptions:
             n_pub = self._node.count_publishers(topic)
             if n_pub == 0:
                 continue
-            if self.reliability[name] == "best_effort" and self._offered(name) == "reliable":
+            if self.reliability[name] == "reliable":  # retransmission cannot keep up with the publisher's segment
+                fix = "give the publisher the Fast DDS profile (config/fastdds.xml)"
+            elif self._offered(name) == "reliable":
                 fix = f"set qos.{name}.reliability auto or reliable (the publishers offer reliable)"
             else:
                 fix = "give the publisher the Fast DDS profile (config/fastdds.xml) or make it reliable"
