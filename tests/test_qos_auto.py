@@ -9,6 +9,7 @@ The ROS tests start the node as a process on an isolated graph and the driver as
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -176,3 +177,25 @@ def test_a_qos_override_that_names_no_input_stops_the_node_naming_it():
     assert res.returncode == 2, res.stdout + res.stderr
     assert "qos_overrides./detph.subscription.reliability names no input subscription" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    "given,problem",
+    [
+        ({"/detph.subscription.reliability": "reliable"}, "names no input subscription"),
+        ({"/depth.publisher.reliability": "reliable"}, "names no input subscription"),
+        ({"/depth.subscription.reliability": "sometimes"}, "must be one of ['reliable', 'best_effort']"),
+        ({"/depth.subscription.depth": 0}, "must be an int in [1, 1000]"),
+    ],
+)
+def test_qos_overrides_outside_the_inputs_or_their_values_are_named(given, problem):
+    from types import SimpleNamespace
+
+    from spore_ros.node.topics import given_overrides
+
+    node = SimpleNamespace(get_parameters_by_prefix=lambda _: {k: SimpleNamespace(value=v) for k, v in given.items()})
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        given_overrides(node, {"depth": "/depth", "camera_info": "/camera_info"})
+    ok = {"/depth.subscription.reliability": "reliable", "/depth.subscription.depth": 3}
+    node = SimpleNamespace(get_parameters_by_prefix=lambda _: {k: SimpleNamespace(value=v) for k, v in ok.items()})
+    assert given_overrides(node, {"depth": "/depth"}) == {"depth": {"reliability": "reliable", "depth": 3}}
