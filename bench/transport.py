@@ -7,7 +7,10 @@ from the demo bag's frames, resized) publishes for --seconds at a rate, with rel
 
 - ``defaults``: the node's defaults (best-effort subscriptions, camera_info latest, the shipped Fast DDS profile),
   the driver with the profile too (as the launch file sets it);
-- ``defaults_driver_without_profile``: the same node, the driver at Fast DDS's defaults;
+- ``defaults_driver_without_profile``: the same node, the driver at Fast DDS's defaults (what drivers ship): with
+  ``auto`` reliability a reliable driver is subscribed reliable, and its lost fragments are sent again;
+- ``best_effort_driver_without_profile``: best-effort subscriptions fixed (``qos.*.reliability: best_effort``, the
+  default before ``auto``), the driver at Fast DDS's defaults: what ``auto`` changes;
 - ``reliable_by_stamp``: reliable subscriptions, camera_info matched by stamp, no profile anywhere.
 
 Per cell: share of frames the node received (its ``received.depth`` / frames published), stamp-to-output p50 /
@@ -19,6 +22,7 @@ sent, refined, outputs built and returned), not only ``refine_ms_mean`` (the pip
 
     .venv/bin/python bench/transport.py                        # ~7 minutes, bench/results/transport.json
     .venv/bin/python bench/transport.py --cells quick --seconds 5
+    .venv/bin/python bench/transport.py --cells qos --seconds 10   # 640 x 480 at 15 Hz, drivers without the profile
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ SIZES = {"640x480": (640, 480), "1280x720": (1280, 720)}
 SETUPS = {
     "defaults": ("defaults", True, True),
     "defaults_driver_without_profile": ("defaults", True, False),
+    "best_effort_driver_without_profile": ("best_effort", True, False),
     "reliable_by_stamp": ("reliable_by_stamp", False, False),
 }
 #: the node parameters of the ``reliable_by_stamp`` node: reliable subscriptions, camera_info matched by stamp
@@ -59,11 +64,26 @@ RELIABLE_BY_STAMP = [
     "-p",
     "limits.max_pixels:=16777216",
 ] + [a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=reliable")]
+#: the node parameters of the ``best_effort`` node: every input subscription fixed best effort
+BEST_EFFORT = [
+    a for t in ("depth", "camera_info", "masks", "initial_poses") for a in ("-p", f"qos.{t}.reliability:=best_effort")
+]
 
 
 def cells(kind: str) -> list[dict[str, Any]]:
     """The cells of a run, grouped by node (setup's node side, backend) so that each node starts once."""
     both, full = ("reliable", "best_effort"), kind == "full"
+    if kind == "qos":  # a camera driver at 640 x 480, 15 Hz, with and without the profile, idle node
+        return [
+            dict(setup=s, backend="init", rate=15, reliability=q, size="640x480", encoding=e)
+            for s, qs, encodings in (
+                ("defaults", both, ("16UC1",)),
+                ("defaults_driver_without_profile", both, ("16UC1", "32FC1")),
+                ("best_effort_driver_without_profile", ("reliable",), ("16UC1",)),
+            )
+            for q in qs
+            for e in (encodings if q == "reliable" else encodings[:1])
+        ]
     rates, sizes = ((10, 30), tuple(SIZES)) if full else ((30,), ("1280x720",))
     # busy cells at the highest rate only, reliable by stamp with the reliable publisher it can hear (plus one
     # best-effort cell to show the mismatch): ~21 cells, about 7 minutes
@@ -87,9 +107,10 @@ def cells(kind: str) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------------- the driver
-def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
-    """The bag's frames at ``width`` x ``height`` (nearest neighbour): depth as 32FC1 metres, the mask as it is,
-    camera_info with K / P scaled, initial_poses unchanged."""
+def resized_frames(width: int, height: int, bag: Path, encoding: str = "32FC1") -> list[dict[str, Any]]:
+    """The bag's frames at ``width`` x ``height`` (nearest neighbour): depth as 32FC1 metres (or ``encoding``
+    ``16UC1``, millimetres: half the bytes), the mask as it is, camera_info with K / P scaled, initial_poses
+    unchanged."""
     import numpy as np
 
     out = []
@@ -97,9 +118,13 @@ def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
         d, m, info = msgs["depth"], msgs["masks"], msgs["camera_info"]
         rows = (np.arange(height) * d.height // height)[:, None]
         cols = (np.arange(width) * d.width // width)[None, :]
-        depth_m = np.frombuffer(bytes(d.data), np.uint16).reshape(d.height, d.width)[rows, cols] * np.float32(1e-3)
-        d.encoding, d.is_bigendian, d.height, d.width, d.step = "32FC1", 0, height, width, 4 * width
-        d.data = array.array("B", depth_m.astype("<f4").tobytes())
+        depth_mm = np.frombuffer(bytes(d.data), np.uint16).reshape(d.height, d.width)[rows, cols]
+        if encoding == "16UC1":
+            d.encoding, d.is_bigendian, d.height, d.width, d.step = "16UC1", 0, height, width, 2 * width
+            d.data = array.array("B", depth_mm.astype("<u2").tobytes())
+        else:
+            d.encoding, d.is_bigendian, d.height, d.width, d.step = "32FC1", 0, height, width, 4 * width
+            d.data = array.array("B", (depth_mm * np.float32(1e-3)).astype("<f4").tobytes())
         mask = np.frombuffer(bytes(m.data), np.uint16).reshape(m.height, m.width)[rows, cols]
         m.height, m.width, m.step, m.data = height, width, 2 * width, array.array("B", mask.astype("<u2").tobytes())
         sx, sy = width / info.width, height / info.height
@@ -114,7 +139,7 @@ def resized_frames(width: int, height: int, bag: Path) -> list[dict[str, Any]]:
 def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
     """One cell's publisher + collector (runs in its own process: its Fast DDS profile is the cell's)."""
     width, height = SIZES[cfg["size"]]
-    frames = resized_frames(width, height, Path(cfg["bag"]))
+    frames = resized_frames(width, height, Path(cfg["bag"]), cfg.get("encoding", "32FC1"))
     client = soak.Client(cfg["domain"], "spore_transport_driver", reliability=cfg["reliability"], depth=5)
     try:
         deadline = time.monotonic() + 30.0
@@ -127,6 +152,7 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
         while not matched and time.monotonic() < t_match:  # an incompatible QoS never matches
             time.sleep(0.1)
             matched = all(p.get_subscription_count() > 0 for p in client.pubs.values())
+        adapt_s = wait_adapted(client, cfg["reliability"]) if cfg.get("auto") else None
         time.sleep(0.5)
         if cfg.get("warmup"):  # a node's first frames load and compile (seconds): not what a cell measures
             for k in range(3):
@@ -144,6 +170,7 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
             n += 1
             time.sleep(max(0.0, t0 + n * period - time.monotonic()))
         rate = n / (time.monotonic() - t0)
+        during = client.node_values()  # the node status at the end of the stream (short_inputs: a 5 s window)
         after = client.wait_settled(
             8.0, lambda v: int(v["frames_in"]) == int(v["frames_refined"]) + int(v["frames_rejected"])
         )
@@ -155,11 +182,32 @@ def run_driver(cfg: dict[str, Any]) -> dict[str, Any]:
         "published": n,
         "rate_hz": round(rate, 2),
         "matched": matched,
+        "qos_adapt_s": adapt_s,
         "outputs": outputs,
         "stamps": stamps,
         "before": before,
+        "during": during,
         "after": after,
     }
+
+
+def wait_adapted(client: Any, reliability: str, timeout_s: float = 15.0) -> float:
+    """Seconds until the node's /depth subscription has ``reliability`` (``qos.*.reliability: auto`` follows the
+    publishers: a new one is looked at within a second) and has matched every publisher again; RuntimeError after
+    ``timeout_s``. A cell measures the steady state: the switch costs about a second of frames, once."""
+    from rclpy.qos import ReliabilityPolicy
+
+    from msg_bridge.contract import NODE_NAME
+
+    want = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        subs = [s for s in client.node.get_subscriptions_info_by_topic("/depth") if s.node_name == NODE_NAME]
+        adapted = bool(subs) and all(s.qos_profile.reliability == want for s in subs)
+        if adapted and all(p.get_subscription_count() > 0 for p in client.pubs.values()):
+            return round(time.monotonic() - t0, 2)
+        time.sleep(0.05)
+    raise RuntimeError(f"the node's /depth subscription is not {reliability} after {timeout_s} s")
 
 
 # ---------------------------------------------------------------------------------------------- one cell
@@ -181,6 +229,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         published=raw["published"],
         rate_hz=raw["rate_hz"],
         qos_matched=raw["matched"],
+        qos_adapt_s=raw.get("qos_adapt_s"),
         received_share=round(share, 3),
         outputs=len(outputs),
         refined_share=round(len(outputs) / raw["published"], 3) if raw["published"] else 0.0,
@@ -193,6 +242,10 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
         frame_ms=round(frame_ms, 1),
         stalls=len(stalls),
         max_gap_ms=round(max(gaps), 1) if gaps else None,
+        qos_depth=after.get("qos.depth", ""),
+        transport_lost_depth=int(after.get("transport_lost.depth", 0) or 0)
+        - int(before.get("transport_lost.depth", 0) or 0),
+        short_inputs_during=raw.get("during", {}).get("short_inputs", ""),
         rejected={
             k.split(".", 1)[1]: int(after[k]) - int(before.get(k, 0))
             for k in after
@@ -208,7 +261,7 @@ def measure(cell: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
 
 def node_args(setup: str, backend: str) -> list[str]:
     args = ["-p", f"refiner.backend:={backend}", "-p", "diagnostics.period_s:=0.5", "-p", "watchdog.timeout_s:=60.0"]
-    return args + (RELIABLE_BY_STAMP if SETUPS[setup][0] == "reliable_by_stamp" else [])
+    return args + {"reliable_by_stamp": RELIABLE_BY_STAMP, "best_effort": BEST_EFFORT}.get(SETUPS[setup][0], [])
 
 
 def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Path) -> list[dict[str, Any]]:
@@ -228,7 +281,7 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
                 env = soak.graph_env(domain, soak.FASTDDS_PROFILE if node_profile else None)
                 node = soak.start_node(node_args(cell["setup"], cell["backend"]), env, log)
                 warmup = True
-            cfg = dict(cell, seconds=seconds, domain=domain, bag=str(bag), warmup=warmup)
+            cfg = dict(cell, seconds=seconds, domain=domain, bag=str(bag), warmup=warmup, auto=node_side == "defaults")
             warmup = False
             env = soak.graph_env(domain, soak.FASTDDS_PROFILE if driver_profile else None)
             proc = subprocess.run(
@@ -252,7 +305,7 @@ def run_cells(todo: list[dict[str, Any]], seconds: float, bag: Path, log_dir: Pa
 
 # ---------------------------------------------------------------------------------------------- report
 HEADER = (
-    f"{'setup':<32}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'recv %':>7}{'out':>5}"
+    f"{'setup':<35}{'backend':<10}{'Hz':>4} {'QoS pub':<12}{'size':<9}{'':<6}{'recv %':>7}{'out':>5}"
     f"{'p50 ms':>8}{'p99 ms':>8}{'frame ms':>9}{'stalls':>7}{'max gap':>8}  targets"
 )
 
@@ -262,7 +315,8 @@ def row(r: dict[str, Any]) -> str:
         {True: "+", False: "-", None: "."}[r[k]] for k in ("target_received", "target_no_stalls", "target_p99")
     )
     return (
-        f"{r['setup']:<32}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{r['setup']:<35}{r['backend']:<10}{r['rate']:>4} {r['reliability']:<12}{r['size']:<9}"
+        f"{r.get('encoding', ''):<6}"
         f"{100 * r['received_share']:>7.1f}{r['outputs']:>5}{r['stamp_latency_ms_p50']:>8}"
         f"{r['stamp_latency_ms_p99']:>8}{r['frame_ms']:>9}{r['stalls']:>7}{r['max_gap_ms']!s:>8}  {marks}"
     )
@@ -276,7 +330,7 @@ def middleware() -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0, help="publishing time per cell (default 6)")
-    ap.add_argument("--cells", choices=("full", "quick"), default="full")
+    ap.add_argument("--cells", choices=("full", "quick", "qos"), default="full")
     ap.add_argument("--bag", type=Path, default=ROOT / "bags" / "demo.mcap")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "transport.json")
     ap.add_argument("--driver", help=argparse.SUPPRESS)  # internal: one cell's publisher process

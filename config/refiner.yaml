@@ -56,17 +56,17 @@
       sync_wait_s: 0.1  # [0.0, 10.0]
     qos:
       depth:
-        reliability: "best_effort"  # "reliable" | "best_effort"
+        reliability: "auto"  # "auto" | "reliable" | "best_effort"
         depth: 5  # [1, 1000]
       camera_info:
-        reliability: "best_effort"  # "reliable" | "best_effort"
+        reliability: "auto"  # "auto" | "reliable" | "best_effort"
         depth: 5  # [1, 1000]
       masks:
-        reliability: "best_effort"  # "reliable" | "best_effort"
+        reliability: "auto"  # "auto" | "reliable" | "best_effort"
         depth: 5  # [1, 1000]
       initial_poses:
-        reliability: "best_effort"  # "reliable" | "best_effort"
+        reliability: "auto"  # "auto" | "reliable" | "best_effort"
         depth: 5  # [1, 1000]
       detections:
-        reliability: "best_effort"  # "reliable" | "best_effort"
+        reliability: "auto"  # "auto" | "reliable" | "best_effort"
         depth: 5  # [1, 1000]

@@ -676,7 +676,7 @@ def test_defaults_take_reliable_and_best_effort_publishers_drop_stale_inputs_and
     log = proc.log()
     assert code == 0 and "Traceback" not in log, log
     assert "/refined_detections" in log and "not publishing refined_detections" not in log
-    assert "camera_info latest" in log and "QoS best_effort" in log and "Fast DDS" in log
+    assert "camera_info latest" in log and "QoS depth auto (" in log and "Fast DDS" in log
 
 
 def _params_file(tmp_path, text: str):

@@ -85,8 +85,7 @@ class RefinerLifecycleNode(RefinerParts, LifecycleNode):
             pubs, self._pubs = self._pubs, {}
         for timer in self._timers:
             self.destroy_timer(timer)
-        for sub in self._subs.values():
-            self.destroy_subscription(sub)
+        self._inputs.close()
         for pub in pubs.values():
             self.destroy_publisher(pub)
         self._timers, self._subs = [], {}

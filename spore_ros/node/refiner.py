@@ -48,9 +48,9 @@ from spore_ros.node.startup import run_node, start_worker
 from spore_ros.node.static_sync import make_input_sync
 from spore_ros.node.supervisor import WorkerSupervisor
 from spore_ros.node.topics import (
+    InputSubscriptions,
     describe_topics,
     make_publishers,
-    make_subscriptions,
     node_status_message,
     publish_outputs,
 )
@@ -100,7 +100,8 @@ class RefinerParts:
         p = self.params
         once = ("camera_info",) if p.camera_info == "latest" else ()  # static camera_info may stay silent
         self._watchdog = InputWatchdog(p.inputs, p.watchdog_timeout_s, once=once)
-        self._subs = make_subscriptions(self, p, self._on_input, self._incidents)
+        self._inputs = InputSubscriptions(self, p, self._on_input, self._incidents)  # qos auto: re-subscribes
+        self._subs = self._inputs.subs
         self._pubs = make_publishers(self, p, self._incidents)
         self._timers = [
             self.create_timer(p.diagnostics_period_s, self._publish_node_status),
@@ -111,7 +112,7 @@ class RefinerParts:
             self._timers.append(self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), wait))
         self._active = True
         self.get_logger().info(f"share dir {node_params.share_dir()}; module {__file__}")
-        self.get_logger().info(describe_topics(self._subs, self._pubs, p))
+        self.get_logger().info(describe_topics(self._inputs, self._pubs, p))
 
     def _cleanup(self) -> None:
         """Free the worker without waiting for a refinement that can take seconds (SIGINT / SIGTERM): the process
@@ -232,6 +233,8 @@ class RefinerParts:
             list(self._watchdog.silent()),
             worker_starts=self.refiner.starts,
             worker_pid=self.refiner.pid or 0,
+            short=self._inputs.short(),
+            transport=self._inputs.values(),
         )
 
     def _publish_node_status(self) -> None:
@@ -245,6 +248,9 @@ class RefinerParts:
         text = self._watchdog.report(lambda name: self._subs[name].topic_name, self.count_publishers)
         if text is not None:
             self.get_logger().warning(text, throttle_duration_sec=self.params.watchdog_timeout_s)
+        short = self._inputs.short()
+        if short:
+            self.get_logger().warning("inputs losing messages: " + "; ".join(short), throttle_duration_sec=5.0)
 
     def destroy_node(self) -> None:
         self._cleanup()
