@@ -97,7 +97,7 @@ def expected_reason(spec: FuzzSpec, field: str) -> str | None:
     if field == "stamp":
         return {"backward": "stamp_out_of_order", "zero": "stamp_out_of_order", "same": None}.get(value, "bad_stamp")
     if field == "mask_kind":
-        return "no_objects" if value == "empty" else None
+        return "pose_count_mismatch" if value == "empty" else None  # its poses (1 or 2) name no mask id
     if field == "ids":
         return None  # an unknown id is passed through, flagged: not a rejection
     return None  # depth_fill (any values: unusable depth only flags objects), tiny images
