@@ -269,7 +269,25 @@ def soak_tables(r: Results) -> list[str]:
             ),
             ("worker deaths", "worker_deaths"),
         ],
-    ) + ["", *late_detector_table(r)]
+    ) + ["", *late_detector_table(r), "", *threads_table(r)]
+
+
+def threads_table(r: Results) -> list[str]:
+    """``refiner.worker_threads`` alone and beside a busy process (``soak_threads.json``)."""
+    runs = r["soak_threads"]["runs"]
+    return quantities_table(
+        [f"`{n}`" for n in runs],
+        list(runs.values()),
+        [
+            ("refiner.worker_threads, CPU hogs", lambda x: f"{x['worker_threads']}, {x['cpu_hogs']}"),
+            ("input rate / output rate Hz", lambda x: f"{x['input_rate_hz']:g} / {x['output_rate_hz']:g}"),
+            (
+                "latency publish -> refined_poses p50 / p99 ms",
+                lambda x: f"{x['latency_ms_p50']} / {x['latency_ms_p99']}",
+            ),
+            ("books balanced", "balanced"),
+        ],
+    )
 
 
 def late_detector_table(r: Results) -> list[str]:

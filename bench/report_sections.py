@@ -227,6 +227,8 @@ sequence bag flags an object lost that the inpainting keeps tracked, so the inpa
             "soak_60s_process": "python bench/soak.py --seconds 60 --worker process",
             "soak_late_detector": "python bench/soak.py --rate 30 --backend init --seconds 30 "
             "--detector-delay-ms 100,300 --run <run>",
+            "soak_threads": "python bench/soak.py --backend spore_icp --rate 15 --seconds 60 --threads N --hog H "
+            "--run <run>",
         },
         """
 The node fed through rclpy with the demo bag's 640 x 480, 6-object frames; every frame the node received is
@@ -242,7 +244,12 @@ A late detector (second table, `--detector-delay-ms 100,300`): depth and camera_
 initial_poses 100-300 ms later. `before_*` ran the bench against the synchroniser of a queue of 5 messages and a
 50 ms slop; `after_*` at today's defaults (`sync.queue_s` 1 s, automatic slop). Target: at most 5 % of the depth
 frames rejected `unsynchronised` with tracking off. With tracking on, the worker takes one late pair per frame it
-refines, the newest: the others are superseded, counted apart from pairs that never found their partner.""",
+refines, the newest: the others are superseded, counted apart from pairs that never found their partner.
+
+The worker's threads (third table, `spore_icp` at 15 Hz): all cores (`refiner.worker_threads: -1`) against one
+thread, alone and with one CPU-bound process (`--hog 1`) beside the node on the 2 cores. Threads that wait for each
+other at every parallel loop lose most of their time when a core is taken, so the default (0) is half the cores,
+at least one.""",
     ),
     Section(
         "transport",

@@ -14,7 +14,7 @@
       weights: ""
       worker: "process"  # "process" | "thread"
       worker_nice: 10  # [0, 19]
-      worker_threads: 0  # [0, 256]
+      worker_threads: 0  # [-1, 256]
       frame_timeout_s: 30.0  # [0.0, 86400.0], dynamic
     inputs:
       objects: "initial_poses"  # "initial_poses" | "detections"

@@ -110,10 +110,10 @@ REFINER_PARAMS: tuple[ParamSpec, ...] = (
         "refiner.worker_threads",
         0,
         "CPU threads of the worker process's numeric libraries (torch intra-op, OpenMP of Open3D and "
-        "BLAS; refiner.worker 'process' only); 0 = the libraries' defaults (all cores). On a machine "
-        "shared with the camera driver and the middleware, 1 can refine faster than all cores fighting "
-        "them",
-        0,
+        "BLAS; refiner.worker 'process' only); 0 = automatic: half the cores, at least 1 (threads that wait "
+        "for each other on cores the camera driver and the middleware also use refine far slower: 4.6 times on "
+        "2 shared cores); -1 = the libraries' defaults (all cores)",
+        -1,
         256,
         field="worker_threads",
     ),

@@ -4,6 +4,7 @@ two frames. No ROS graph (tests/test_node.py and tests/test_lifecycle.py run the
 
 from __future__ import annotations
 
+import os
 from dataclasses import fields
 
 import pytest
@@ -113,3 +114,12 @@ def test_a_new_slop_matches_the_next_arrivals(static):
     assert len(got) == 1 and late.slop_ns() == 100_000_000 and not inner.auto_slop
     retune_sync(sync, 0.0)  # back to automatic
     assert inner.auto_slop and inner.slop_ns <= 50_000_000
+
+
+def test_worker_threads_default_to_half_the_cores_and_minus_one_to_the_libraries_own():
+    from spore_ros.node.frame_runner import library_threads
+
+    cores = len(os.sched_getaffinity(0))
+    assert library_threads(0) == max(1, cores // 2) and library_threads(3) == 3 and library_threads(-1) == 0
+    assert WorkerConfig.of(params_from_values({}), "n").threads == max(1, cores // 2)
+    assert WorkerConfig.of(params_from_values({"refiner.worker_threads": -1}), "n").threads == 0  # as they are

@@ -6,6 +6,7 @@ are taken between two frames.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -68,9 +69,21 @@ class WorkerConfig:
             params,
             node_name,
             nice=params.worker_nice,
-            threads=params.worker_threads,
+            threads=library_threads(params.worker_threads),
             frame_timeout_s=float(getattr(params, "frame_timeout_s", 0.0)),
         )
+
+
+def library_threads(worker_threads: int) -> int:
+    """The numeric libraries' thread count of ``refiner.worker_threads``: N > 0 as given; 0 (automatic) half the
+    cores this process may run on, at least 1 (bench/results/soak_threads.json: on 2 cores shared with a busy
+    process, 2 threads refined 0.48 frames/s, 1 thread 2.2; alone 3.1 and 3.0); -1 the libraries' own default (all
+    cores), given as 0 (:attr:`WorkerConfig.threads`)."""
+    if worker_threads > 0:
+        return int(worker_threads)
+    if worker_threads < 0:
+        return 0
+    return max(1, len(os.sched_getaffinity(0)) // 2)
 
 
 def _torch_threads() -> int:
