@@ -203,14 +203,7 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
         ids = [int(i) for i in f.object_ids if pf["states"].get(int(i)) not in (None, LOST)]
         if not ids:
             continue
-        gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
-        e = pose_errors(
-            np.stack([pf["poses"][i] for i in ids]),
-            np.stack([gt[i] for i in ids]),
-            ids,
-            registry,
-            YCBV_AD_SYMMETRIC_IDS,
-        )
+        e = _frame_errors(f, pf, ids, registry)
         off = e.add >= 0.1 * e.diameters
         wrong += int(np.sum(off))
         wrong_adi += int(np.sum(off & (e.adi >= 0.1 * e.diameters)))
@@ -226,17 +219,17 @@ def reported_ok_off(seq, run, registry, off_m: float = 0.1) -> tuple[int, int]:
         ids = [int(i) for i in f.object_ids if int(i) in pf.get("ok_ids", ())]
         if not ids:
             continue
-        gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
-        e = pose_errors(
-            np.stack([pf["poses"][i] for i in ids]),
-            np.stack([gt[i] for i in ids]),
-            ids,
-            registry,
-            YCBV_AD_SYMMETRIC_IDS,
-        )
-        off += int(np.sum(e.add >= off_m))
+        off += int(np.sum(_frame_errors(f, pf, ids, registry).add >= off_m))
         ok += len(ids)
     return off, ok
+
+
+def _frame_errors(f, pf: dict, ids: list[int], registry):
+    """Pose errors (:func:`spore_core.metrics.pose_errors`) of the objects ``ids`` of frame ``f`` as the method's
+    frame record ``pf`` reports them."""
+    gt = {int(i): T for i, T in zip(f.object_ids, f.gt_poses)}
+    poses = np.stack([pf["poses"][i] for i in ids])
+    return pose_errors(poses, np.stack([gt[i] for i in ids]), ids, registry, YCBV_AD_SYMMETRIC_IDS)
 
 
 class LossTally:

@@ -9,6 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_tracking import _observation
 
 from spore_core.frame import Frame
 from spore_core.geometry import make_pose
@@ -44,22 +45,10 @@ def _detection(f: Frame, swap: bool = False) -> Frame:
     f = replace(f, init_poses=f.gt_poses.copy())
     if swap:
         f = swap_identities(f, 1001, 1002)
-    out = _observation(f)
+    out = _observation(f, f.stamp_ns)
     out.labels, out.object_ids, out.init_poses = f.labels, f.object_ids, f.init_poses
     out.class_ids, out.meta = CLASSES.copy(), {"class_names": dict(NAMES)}
     return out
-
-
-def _observation(f: Frame) -> Frame:
-    """The depth of ``f`` only (a frame between detections)."""
-    return Frame(
-        depth=f.depth,
-        K=f.K,
-        labels=np.zeros_like(f.labels),
-        object_ids=np.zeros(0, np.int64),
-        init_poses=np.zeros((0, 4, 4)),
-        stamp_ns=f.stamp_ns,
-    )
 
 
 class TruthRefiner:
@@ -87,7 +76,7 @@ def test_two_instances_of_one_class_keep_their_ids_class_and_masks_across_depth_
     frame, detected, _ = tracker.compose(_detection(f0))
     tracker.update(frame, f0.gt_poses, ["plausible"] * 3, np.ones(3, bool), detected, scores=np.full(3, 0.9))
     for f in mugs.frames[1:4]:
-        frame, detected, _ = tracker.compose(_observation(f))
+        frame, detected, _ = tracker.compose(_observation(f, f.stamp_ns))
         assert frame.object_ids.tolist() == INSTANCES.tolist() and not detected.any()
         assert frame.class_ids.tolist() == CLASSES.tolist() and frame.meta["class_names"] == NAMES
         truth = f.meta["labels_gt"]
@@ -133,7 +122,7 @@ def test_a_swapped_detection_is_flagged_until_a_detection_agrees_with_the_tracks
     stage = TrackingStage(registry, TrackingParams(), refiner, warn=lambda code, n, text: warned.append((code, n)))
     flagged = {}
     for j, f in enumerate(mugs.frames):
-        obs = _observation(f) if j % 4 else _detection(f, swap=j == 4)
+        obs = _observation(f, f.stamp_ns) if j % 4 else _detection(f, swap=j == 4)
         fr, states, ok = _step(stage, refiner, f, obs)
         flagged[j] = [i for i, flag in zip(fr.frame.object_ids.tolist(), fr.flags) if flag == FLAG_IDENTITY_SWAP]
         assert [ok[i] for i in flagged[j]] == [False] * len(flagged[j]), (j, fr.flags, fr.result.notes)
