@@ -207,3 +207,32 @@ def test_no_function_longer_than_the_limit():
 def test_node_module_size():
     lines = len(NODE_FILE.read_text().splitlines())
     assert lines <= MAX_NODE_LINES, f"{NODE_FILE.relative_to(REPO)} is {lines} lines (limit {MAX_NODE_LINES})"
+
+
+def test_the_node_classes_set_no_attribute_rclpy_keeps_for_itself():
+    """RefinerParts is mixed into rclpy's Node and LifecycleNode: an attribute of theirs assigned by ours (``_timers``
+    once) silently replaces what rclpy's executor reads (that node's timers stopped firing)."""
+    import ast
+    import inspect
+    import re
+
+    import rclpy.lifecycle.node
+    import rclpy.node
+
+    def assigned(source: str) -> set[str]:
+        return set(re.findall(r"\bself\.(\w+)\s*(?::[^=\n]+)?=", source))
+
+    theirs = assigned(inspect.getsource(rclpy.node)) | assigned(inspect.getsource(rclpy.lifecycle.node))
+    ours: set[str] = set()
+    for path in ("spore_ros/node/refiner.py", "spore_ros/node/lifecycle.py"):
+        tree = ast.parse((REPO / path).read_text())
+        ours |= {
+            t.attr
+            for node in ast.walk(tree)
+            if isinstance(node, (ast.Assign, ast.AnnAssign))
+            for t in (node.targets if isinstance(node, ast.Assign) else [node.target])
+            for t in (t.elts if isinstance(t, ast.Tuple) else [t])
+            if isinstance(t, ast.Attribute) and isinstance(t.value, ast.Name) and t.value.id == "self"
+        }
+    assert "_timers" in theirs and "params" not in theirs
+    assert not ours & theirs, sorted(ours & theirs)

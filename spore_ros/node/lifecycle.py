@@ -83,12 +83,12 @@ class RefinerLifecycleNode(RefinerParts, LifecycleNode):
         with self._publish_lock:
             self._active = False
             pubs, self._pubs = self._pubs, {}
-        for timer in self._timers:
+        for timer in self._own_timers:
             self.destroy_timer(timer)
         self._inputs.close()
         for pub in pubs.values():
             self.destroy_publisher(pub)
-        self._timers, self._subs = [], {}
+        self._own_timers, self._subs = [], {}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -71,7 +71,7 @@ class RefinerParts:
         self._publish_lock = threading.RLock()  # a publisher is not destroyed while a frame is being published
         self._subs: dict[str, Any] = {}
         self._pubs: dict[str, Any] = {}
-        self._timers: list[Any] = []
+        self._own_timers: list[Any] = []  # not ``_timers``: rclpy's Node keeps every timer of the node there
         problems = node_params.declare_specs(self)
         live_params.install(self, live=lambda: self.refiner is not None, restart=restart, apply=self._on_params_set)
         return problems
@@ -103,13 +103,13 @@ class RefinerParts:
         self._inputs = InputSubscriptions(self, p, self._on_input, self._incidents)  # qos auto: re-subscribes
         self._subs = self._inputs.subs
         self._pubs = make_publishers(self, p, self._incidents)
-        self._timers = [
+        self._own_timers = [
             self.create_timer(p.diagnostics_period_s, self._publish_node_status),
             self.create_timer(max(0.1, p.watchdog_timeout_s / 2), self._check_inputs),
         ]
         if p.tracking is not None:  # a depth frame nothing matched is tracked alone sync_wait_s after it arrived
             wait = functools.partial(self._sync.release_waited, DEPTH, p.tracking_sync_wait_s, (MASKS, INITIAL_POSES))
-            self._timers.append(self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), wait))
+            self._own_timers.append(self.create_timer(max(0.01, p.tracking_sync_wait_s / 2), wait))
         self._active = True
         self.get_logger().info(f"share dir {node_params.share_dir()}; module {__file__}")
         self.get_logger().info(describe_topics(self._inputs, self._pubs, p))
