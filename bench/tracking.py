@@ -29,9 +29,9 @@ the flag (events never flagged count as the frames left); ``trusted_wrong_rate``
 reported tracking or reinitialised whose ADD is at least 10 % of the diameter (``trusted_wrong_adi_rate``: and
 whose ADI is too, i.e. not a turn the shape maps onto itself); ``ok_off_100mm``: the object-frames in view
 reported OK (diagnostics level OK: refined, plausible, not lost nor in doubt) whose ADD is 10 cm or more, of
-``reported_ok``. ``ms_per_tracked_frame``: mean
-pipeline time of the frames without detections (``track``; also its median and the process CPU time, which a
-loaded machine inflates less).
+``reported_ok`` (``ok_off_100mm_adi``: whose ADI is too, i.e. not a turn the shape maps onto itself).
+``ms_per_tracked_frame``: mean pipeline time of the frames without detections (``track``; also its median and the
+process CPU time, which a loaded machine inflates less).
 
 Writes ``{"methods": {"track": {"add_auc": ...}, "hold": {...}, "icp_track": {...}}, "loss": {"recall": ...,
 "false_rate": ..., "frames_to_flag_p90": ...}, "ms_per_tracked_frame": ...}`` (plus the run's settings).
@@ -211,17 +211,19 @@ def trusted_wrong(seq, run, registry) -> tuple[int, int, int]:
     return wrong, wrong_adi, trusted
 
 
-def reported_ok_off(seq, run, registry, off_m: float = 0.1) -> tuple[int, int]:
-    """(object-frames in view reported OK (``ok_ids``) whose ADD is ``off_m`` or more, object-frames reported OK)
-    of one sequence."""
-    off = ok = 0
+def reported_ok_off(seq, run, registry, off_m: float = 0.1) -> tuple[int, int, int]:
+    """(object-frames in view reported OK (``ok_ids``) whose ADD is ``off_m`` or more, those whose ADI is too,
+    object-frames reported OK) of one sequence."""
+    off = off_adi = ok = 0
     for f, pf in zip(seq.frames, run["frames"]):
         ids = [int(i) for i in f.object_ids if int(i) in pf.get("ok_ids", ())]
         if not ids:
             continue
-        off += int(np.sum(_frame_errors(f, pf, ids, registry).add >= off_m))
+        e = _frame_errors(f, pf, ids, registry)
+        off += int(np.sum(e.add >= off_m))
+        off_adi += int(np.sum((e.add >= off_m) & (e.adi >= off_m)))
         ok += len(ids)
-    return off, ok
+    return off, off_adi, ok
 
 
 def _frame_errors(f, pf: dict, ids: list[int], registry):
@@ -239,7 +241,7 @@ class LossTally:
         self.flags: list[int] = []  # frames from each event to its flag (the frames left when never flagged)
         self.false_lost = self.n_other = 0
         self.wrong = self.wrong_adi = self.trusted = 0
-        self.ok_off = self.ok = 0
+        self.ok_off = self.ok_off_adi = self.ok = 0
 
     def add(self, seq, run, registry) -> int | None:
         """Count one sequence's run (:func:`loss_events`, :func:`trusted_wrong`) -> frames from its event to the
@@ -249,15 +251,16 @@ class LossTally:
         wrong, wrong_adi, trusted = trusted_wrong(seq, run, registry)
         self.wrong, self.wrong_adi = self.wrong + wrong, self.wrong_adi + wrong_adi
         self.trusted += trusted
-        ok_off, ok = reported_ok_off(seq, run, registry)
-        self.ok_off, self.ok = self.ok_off + ok_off, self.ok + ok
+        ok_off, ok_off_adi, ok = reported_ok_off(seq, run, registry)
+        self.ok_off, self.ok_off_adi, self.ok = self.ok_off + ok_off, self.ok_off_adi + ok_off_adi, self.ok + ok
         if seq.event != "none":
             self.flags.append(flag if flag is not None else len(seq.frames) - seq.event_frame)
         return flag
 
     def figures(self) -> dict:
         """``{"recall", "false_rate", "frames_to_flag_p90", "events", "trusted_wrong_rate",
-        "trusted_wrong_adi_rate", "ok_off_100mm", "reported_ok"}`` (None where nothing was counted)."""
+        "trusted_wrong_adi_rate", "ok_off_100mm", "ok_off_100mm_adi", "reported_ok"}`` (None where nothing was
+        counted)."""
         f = np.array(self.flags, dtype=float)
         return {
             "recall": float(np.mean(f < FLAG_WITHIN)) if len(f) else None,
@@ -267,6 +270,7 @@ class LossTally:
             "trusted_wrong_rate": self.wrong / self.trusted if self.trusted else None,
             "trusted_wrong_adi_rate": self.wrong_adi / self.trusted if self.trusted else None,
             "ok_off_100mm": self.ok_off,
+            "ok_off_100mm_adi": self.ok_off_adi,
             "reported_ok": self.ok,
         }
 
