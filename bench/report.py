@@ -191,11 +191,20 @@ def swaps_table(s: dict[str, Any]) -> list[str]:
     return [
         f"Swapped detections (`tracking_swaps.json`): detections every {cfg['detect_every']}th frame, every "
         f"{cfg['swap_every']}nd of them exchanging the masks and poses of two objects 10 cm or more apart; an "
-        "object-frame is reported OK when its diagnostics level is OK (tracking or reinitialised, plausible, no flag):",
+        "object-frame is reported OK when its diagnostics level is OK (tracking or reinitialised, plausible, no flag). "
+        "Those off by ADD but not by ADI are turns the shape maps onto itself, which depth cannot tell:",
         "",
         *table(
-            ["method", "ADD AUC", "object-frames reported OK", "of them 100 mm or more off by ADD"],
-            [["track", s["methods"]["track"]["add_auc"], loss["reported_ok"], loss["ok_off_100mm"]]],
+            ["method", "ADD AUC", "object-frames reported OK", "of them 100 mm or more off by ADD", "... and by ADI"],
+            [
+                [
+                    "track",
+                    s["methods"]["track"]["add_auc"],
+                    loss["reported_ok"],
+                    loss["ok_off_100mm"],
+                    loss["ok_off_100mm_adi"],
+                ]
+            ],
         ),
     ]
 
