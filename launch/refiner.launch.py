@@ -1,8 +1,13 @@
 """Launch the spore refiner node on a ROS 2 install: ``ros2 launch spore_ros refiner.launch.py``.
 
 Arguments: ``params_file`` (default: the installed config/refiner.yaml), ``backend`` (spore_icp | spore | icp | init),
-``registry`` (ycbv or an objects YAML), ``namespace``, ``fastdds_profile`` and the four input topics to remap
-(``depth``, ``camera_info``, ``masks``, ``initial_poses``), e.g. ``depth:=/camera/depth/image_rect_raw``.
+``registry`` (ycbv or an objects YAML), ``namespace``, ``fastdds_profile``, ``managed`` and the input topics to
+remap (``depth``, ``camera_info``, ``masks``, ``initial_poses``, ``detections``), e.g.
+``depth:=/camera/depth/image_rect_raw``.
+
+``managed``: ``false`` (default) = the ``refiner`` node, refining from its start; ``true`` = the managed
+``refiner_lifecycle`` (a launch_ros LifecycleNode, unconfigured until a launch event or ``ros2 lifecycle set``
+configures and activates it).
 
 ``fastdds_profile``: ``""`` (default) = the installed config/fastdds.xml unless the environment already names a
 Fast DDS configuration (``FASTRTPS_DEFAULT_PROFILES_FILE``, ``FASTDDS_DEFAULT_PROFILES_FILE``,
@@ -17,14 +22,16 @@ from pathlib import Path
 
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
 from launch_ros.substitutions import FindPackageShare
 
 from launch import LaunchDescription
-from msg_bridge.contract import INPUTS  # the node's input names (installed with the package)
+from msg_bridge.contract import INPUTS, OBJECT_INPUTS  # the node's input names (installed with the package)
 from spore_ros.node.startup import use_fastdds_profile  # the rule the node itself applies
 
 PROFILE_VAR = "FASTRTPS_DEFAULT_PROFILES_FILE"  # the variable Jazzy's Fast DDS (2.14) reads
+#: every input topic a remap argument names: the four inputs and the other objects input
+TOPICS = tuple(dict.fromkeys((*INPUTS, *OBJECT_INPUTS)))
 
 
 def _fastdds_environment(context):
@@ -61,18 +68,37 @@ def generate_launch_description() -> LaunchDescription:
             description="Fast DDS profile of every process of this launch: '' = the installed config/fastdds.xml "
             "unless the environment names one, a path, or 'none' (Fast DDS defaults)",
         ),
-    ] + [DeclareLaunchArgument(t, default_value=t, description=f"topic of the '{t}' input") for t in INPUTS]
-    node = Node(
-        package="spore_ros",
-        executable="refiner",
-        name="spore_refiner",
-        namespace=LaunchConfiguration("namespace"),
-        output="screen",
-        # the file first, then the arguments: later entries override earlier ones
-        parameters=[
-            LaunchConfiguration("params_file"),
-            {"refiner.backend": LaunchConfiguration("backend"), "objects.registry": LaunchConfiguration("registry")},
-        ],
-        remappings=[(t, LaunchConfiguration(t)) for t in INPUTS],
+        DeclareLaunchArgument(
+            "managed",
+            default_value="false",
+            description="true: the managed refiner_lifecycle node (unconfigured until configured and activated)",
+        ),
+    ] + [DeclareLaunchArgument(t, default_value=t, description=f"topic of the '{t}' input") for t in TOPICS]
+    return LaunchDescription(
+        args + [OpaqueFunction(function=_fastdds_environment), OpaqueFunction(function=_refiner_node)]
     )
-    return LaunchDescription(args + [OpaqueFunction(function=_fastdds_environment), node])
+
+
+def _refiner_node(context):
+    """The node action: ``refiner`` as a launch_ros Node, or with ``managed:=true`` ``refiner_lifecycle`` as a
+    LifecycleNode (an OpaqueFunction: it reads the argument)."""
+    managed = LaunchConfiguration("managed").perform(context).lower() in ("true", "1", "yes")
+    kind, executable = (LifecycleNode, "refiner_lifecycle") if managed else (Node, "refiner")
+    return [
+        kind(
+            package="spore_ros",
+            executable=executable,
+            name="spore_refiner",
+            namespace=LaunchConfiguration("namespace"),
+            output="screen",
+            # the file first, then the arguments: later entries override earlier ones
+            parameters=[
+                LaunchConfiguration("params_file"),
+                {
+                    "refiner.backend": LaunchConfiguration("backend"),
+                    "objects.registry": LaunchConfiguration("registry"),
+                },
+            ],
+            remappings=[(t, LaunchConfiguration(t)) for t in TOPICS],
+        )
+    ]

@@ -72,14 +72,16 @@ def test_install_layout(workspace):
         assert (share / "config" / entry["mesh"]).is_file(), entry["mesh"]
     launch = share / "launch" / "refiner.launch.py"
     tree = ast.parse(launch.read_text())
-    calls = {
+    calls = {  # the node action's constant keywords (a launch_ros Node or, managed, a LifecycleNode)
         kw.arg: kw.value.value
         for node in ast.walk(tree)
-        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "Node"
+        if isinstance(node, ast.Call) and any(kw.arg == "executable" for kw in node.keywords)
         for kw in node.keywords
         if isinstance(kw.value, ast.Constant)
     }
-    assert calls["package"] == "spore_ros" and calls["executable"] == "refiner"
+    constants = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant)}
+    assert calls["package"] == "spore_ros" and {"refiner", "refiner_lifecycle"} <= constants
+    assert launch.read_text() == (ROOT / "launch" / "refiner.launch.py").read_text()
     site = next(prefix.glob("lib/python3*/site-packages"))  # the message definitions ship as package data
     for pkg in PACKAGES.values():
         installed = site / "msg_bridge" / "interfaces" / pkg.name / "msg"

@@ -19,10 +19,11 @@ from typing import Any
 import pytest
 from ros_harness import ROOT, RefinerProcess, pick_domain_id, ros_env
 
-from msg_bridge.contract import INPUTS
+from msg_bridge.contract import INPUTS, OBJECT_INPUTS
 
 LAUNCH_FILE = ROOT / "launch" / "refiner.launch.py"
 PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE", "FASTDDS_BUILTIN_TRANSPORTS")
+TOPICS = tuple(dict.fromkeys((*INPUTS, *OBJECT_INPUTS)))  # every input a remap argument names
 
 
 class Context:
@@ -85,6 +86,7 @@ def _stub_modules() -> dict[str, types.ModuleType]:
     mods["launch.substitutions"].LaunchConfiguration = LaunchConfiguration
     mods["launch.substitutions"].PathJoinSubstitution = PathJoinSubstitution
     mods["launch_ros.actions"].Node = type("Node", (_Entity,), {})
+    mods["launch_ros.actions"].LifecycleNode = type("LifecycleNode", (_Entity,), {})
     mods["launch_ros.substitutions"].FindPackageShare = FindPackageShare
     return mods
 
@@ -113,7 +115,7 @@ def launch(description: LaunchDescription, arguments: dict[str, str], environ: d
             pending[:0] = e.kwargs["function"](ctx) or []
         elif kind == "SetEnvironmentVariable":
             ctx.environment[e.args[0]] = perform(e.args[1], ctx)
-        elif kind == "Node":
+        elif kind in ("Node", "LifecycleNode"):
             commands.append(_node_command(e.kwargs, ctx))
     assert len(commands) == 1
     return commands[0], ctx.environment
@@ -143,7 +145,7 @@ def _clean_env() -> dict[str, str]:
 
 def test_launch_declares_its_arguments_with_defaults(description):
     declared = {e.args[0]: e.kwargs for e in description.args[0] if type(e).__name__ == "DeclareLaunchArgument"}
-    assert list(declared) == ["params_file", "backend", "registry", "namespace", "fastdds_profile", *INPUTS]
+    assert list(declared) == ["params_file", "backend", "registry", "namespace", "fastdds_profile", "managed", *TOPICS]
     assert all(kw["description"] for kw in declared.values())
     ctx = Context({}, {})
     defaults = {name: perform(kw["default_value"], ctx) for name, kw in declared.items()}
@@ -154,7 +156,8 @@ def test_launch_declares_its_arguments_with_defaults(description):
         "",
         "",
     )
-    assert all(defaults[t] == t for t in INPUTS)  # remap with depth:=/camera/...
+    assert defaults["managed"] == "false"
+    assert all(defaults[t] == t for t in TOPICS)  # remap with depth:=/camera/...
 
 
 def test_the_command_is_the_installed_refiner_with_the_shipped_params_and_fastdds_profile(description, monkeypatch):
@@ -172,6 +175,15 @@ def test_the_command_is_the_installed_refiner_with_the_shipped_params_and_fastdd
     setup = (ROOT / "setup.py").read_text()
     assert 'glob("config/*.yaml")' in setup and 'glob("config/*.xml")' in setup
     assert re.search(r'"console_scripts".*"refiner = spore_ros\.node\.refiner:main"', setup, re.S)
+
+
+def test_managed_launches_the_lifecycle_node_with_the_same_parameters_and_topics(description):
+    plain, _ = launch(description, {}, _clean_env())
+    managed, _ = launch(description, {"managed": "true", "detections": "/detector/detections"}, _clean_env())
+    exe = Path(managed[0])
+    assert exe.name == "refiner_lifecycle" and exe.is_file()
+    assert "from spore_ros.node.lifecycle import main" in exe.read_text()
+    assert managed[1:] == [*plain[1:-2], "-r", "detections:=/detector/detections"]  # the same arguments
 
 
 @pytest.mark.parametrize(
