@@ -21,6 +21,8 @@ INPUTS: dict[str, str] = {
 }
 #: indices of the inputs in synchroniser order
 DEPTH, CAMERA_INFO, MASKS, INITIAL_POSES = range(4)
+#: the name of the objects' role (the fourth input) in bags and bag frames, whichever input carries them
+INITIAL_POSES_ROLE = "initial_poses"
 #: where the objects come from, the fourth input (parameter ``inputs.objects``): ``initial_poses`` (one pose per
 #: mask id, ascending) or ``detections`` (one Detection3D per instance: its mask label as ``id``, class hypotheses
 #: with poses and scores; any number of instances of a class)

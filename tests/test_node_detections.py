@@ -15,7 +15,8 @@ from ros_harness import now_ns, refiner_session, stamp_ns
 
 from msg_bridge import contract
 from msg_bridge.detections import detections_message
-from msg_bridge.images import labels_to_image
+from msg_bridge.frame import mask_ids
+from msg_bridge.images import image_to_labels, labels_to_image
 from msg_bridge.poses import pose_to_matrix
 from msg_bridge.types import RCLPY_TYPES
 from spore_core.metrics import add
@@ -174,3 +175,48 @@ def test_replay_bags_carry_refined_detections_and_tf(tmp_path: Path) -> None:
             p, q = position[tr.child_frame_id.rsplit("_", 1)[1]], tr.transform.translation
             assert (p.x, p.y, p.z) == (q.x, q.y, q.z)
             assert (tr.header.stamp.sec, tr.header.stamp.nanosec) == (d.header.stamp.sec, d.header.stamp.nanosec)
+
+
+def test_a_recording_of_detections_replays_with_inputs_objects_detections(tmp_path: Path, bag_frames: list) -> None:
+    """A bag recorded from a detector that publishes vision_msgs/Detection3DArray on /detections (no
+    /initial_poses): `spore replay --params` with inputs.objects: detections refines it, writes the detections back
+    under /detections and the refined ones beside them, and scores against its ground truth."""
+    from mcap.reader import make_reader
+
+    from msg_bridge.poses import pose_array_to_matrices
+    from msg_bridge.types import rosbags_types
+    from spore_ros.tools.bag_writer import BagWriter
+    from spore_ros.tools.cli import main
+
+    types = rosbags_types()
+    recorded = tmp_path / "detector.mcap"
+    with BagWriter(recorded, types) as out:
+        for bf in bag_frames[:2]:
+            ids = mask_ids(image_to_labels(bf.masks))
+            m = len(ids)
+            det = detections_message(
+                types,
+                bf.initial_poses.header,
+                ids.tolist(),
+                [str(i) for i in ids],
+                pose_array_to_matrices(bf.initial_poses),
+                np.full(m, 0.7),
+                np.zeros((m, 3)),
+                np.zeros((m, 3)),
+            )
+            for topic, msg in (("/depth", bf.depth), ("/camera_info", bf.camera_info), ("/masks", bf.masks)):
+                out.write(topic, msg, bf.stamp_ns)
+            out.write("/detections", det, bf.stamp_ns)
+            out.write("/ground_truth_poses", bf.ground_truth_poses, bf.stamp_ns)
+    params = tmp_path / "detections.yaml"
+    params.write_text("spore_refiner:\n  ros__parameters:\n    inputs.objects: detections\n")
+    replayed = tmp_path / "replayed.mcap"
+    argv = ["replay", str(recorded), "--out", str(replayed), "--backend", "icp", "--params", str(params)]
+    assert main(argv) == 0
+    counts: dict[str, int] = {}
+    with open(replayed, "rb") as fh:
+        for _, channel, _ in make_reader(fh).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts["/detections"] == counts["/refined_detections"] == counts["/refined_poses"] == 2, counts
+    assert "/initial_poses" not in counts
+    assert main(["replay", str(recorded), "--out", str(tmp_path / "wrong.mcap"), "--backend", "init"]) == 1

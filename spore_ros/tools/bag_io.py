@@ -60,6 +60,19 @@ ROLE_TYPES: dict[str, str] = {**contract.INPUTS, contract.GROUND_TRUTH: contract
 BAG_TOPICS: dict[str, str] = {
     name.lstrip("/"): contract.bag_topic(name) for name in (*contract.INPUTS, *contract.BAG_EXTRAS)
 }
+
+
+def bag_topics(objects: str = "initial_poses") -> dict[str, str]:
+    """:data:`BAG_TOPICS` with the objects' role (``initial_poses``) on the topic of the objects input ``objects``
+    (``inputs.objects``: ``/detections`` for a recording of a detector publishing vision_msgs/Detection3DArray)."""
+    return {**BAG_TOPICS, contract.INITIAL_POSES_ROLE: contract.bag_topic(objects)}
+
+
+def role_type(role: str, objects: str = "initial_poses") -> str:
+    """The message type the topic of ``role`` carries when the objects come from ``objects``."""
+    return contract.OBJECT_INPUTS[objects] if role == contract.INITIAL_POSES_ROLE else ROLE_TYPES[role]
+
+
 #: node output topic (``pipeline.build_outputs`` key) -> topic in replay output bags
 OUTPUT_TOPICS: dict[str, str] = {t: contract.bag_topic(t) for t in (*contract.OUTPUTS, *contract.OPTIONAL_OUTPUTS)}
 log = logging.getLogger("spore_ros.tools.bag_io")
@@ -270,8 +283,10 @@ def read_frames(
     topics: dict[str, str] | None = None,
     types: MsgTypes | None = None,
     on_other: Callable[[BagMessage], None] | None = None,
+    objects: str = "initial_poses",
 ) -> Iterator[BagFrame]:
-    """Input frames grouped by header stamp, in stamp order of completion.
+    """Input frames grouped by header stamp, in stamp order of completion; ``objects`` is the objects input
+    (``inputs.objects``): the ``initial_poses`` role is read from its topic and type (:func:`bag_topics`).
 
     A frame is yielded once a message with a later stamp arrives (or at the end), complete or not: a frame
     missing e.g. its camera_info is still yielded so that the caller can report it. Messages of other
@@ -280,7 +295,7 @@ def read_frames(
     :data:`MAX_PENDING_FRAMES` frames (or :data:`MAX_PENDING_BYTES`) would wait for their messages.
     """
     path = Path(path)
-    topics = topics or BAG_TOPICS
+    topics = topics or bag_topics(objects)
     role_of = {topics[r]: r for r in FRAME_ROLES if r in topics}
     metas = {_int_or(m.get("stamp_ns"), -1): m for m in read_metadata(path).get("spore.frame", [])}
     pending: dict[int, BagFrame] = {}
@@ -299,10 +314,10 @@ def read_frames(
                 on_other(bm)
             continue
         role = role_of[bm.topic]
-        if bm.typename != ROLE_TYPES[role]:  # a wrong schema would otherwise fail far from the cause
+        if bm.typename != role_type(role, objects):  # a wrong schema would otherwise fail far from the cause
             yield from flush(None)
             raise BagError(
-                f"{path}: topic {bm.topic} carries {bounded(bm.typename, 200)}, expected {ROLE_TYPES[role]} "
+                f"{path}: topic {bm.topic} carries {bounded(bm.typename, 200)}, expected {role_type(role, objects)} "
                 "(wrong schema)"
             )
         try:
@@ -321,7 +336,10 @@ def read_frames(
     yield from flush(None)
     missing = [topics[r] for r in REQUIRED_ROLES if r in topics and r not in seen]
     if missing:
-        raise BagError(f"{path}: no messages on required topic(s) {missing} (every frame lacks them)")
+        other = next(o for o in contract.OBJECT_INPUTS if o != objects)
+        no_objects = topics.get(contract.INITIAL_POSES_ROLE) in missing
+        hint = f"; objects on /{other}? set inputs.objects: {other}" if no_objects else ""
+        raise BagError(f"{path}: no messages on required topic(s) {missing} (every frame lacks them){hint}")
 
 
 def bag_frame_to_frame(bf: BagFrame) -> Frame:

@@ -40,11 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _mean_ad_change_mm(frame: Any, poses: np.ndarray, registry: Any) -> float:
+    """Mean AD between the initial and the returned poses of the objects whose class the registry knows, mm."""
     from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, ad
 
     changes = [
-        ad(poses[i], frame.init_poses[i], registry[int(o)], symmetric=int(o) in YCBV_AD_SYMMETRIC_IDS)
-        for i, o in enumerate(frame.object_ids)
+        ad(poses[i], frame.init_poses[i], registry[int(c)], symmetric=int(c) in YCBV_AD_SYMMETRIC_IDS)
+        for i, c in enumerate(frame.model_ids)
+        if int(c) in registry
     ]
     return float(np.mean(changes)) * 1000.0 if changes else 0.0
 
@@ -103,9 +105,9 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     interrupted = _interrupt_on_signals()
     try:
-        n_frames, n_ok, failure = _replay_into(
-            args, metadata, types, pipeline, registry, backend_name, errors_init, errors_ref, interrupted
-        )
+        errors, objects = (errors_init, errors_ref), params.objects_input
+        what = (args, metadata, types, pipeline, registry, backend_name, errors, interrupted, objects)
+        n_frames, n_ok, failure = _replay_into(*what)
     except BagError as err:  # the output cannot be written (the input's damage is ``failure``)
         print(f"spore replay: {err}", file=sys.stderr)
         return 1
@@ -152,14 +154,14 @@ def _replay_into(
     pipeline: Any,
     registry: Any,
     backend_name: str,
-    errors_init: list,
-    errors_ref: list,
+    errors: tuple[list, list],
     interrupted: Any = lambda: "",
+    objects: str = "initial_poses",
 ) -> tuple[int, int, Any]:
-    """Process every frame of ``args.bag`` into ``args.out``; returns (frames, refined, BagError or None)."""
-    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
+    """Process every frame of ``args.bag`` into ``args.out``, the objects read from the topic of the objects input
+    ``objects`` (``inputs.objects``); returns (frames, refined, BagError or None)."""
     from spore_ros.pipeline import build_outputs
-    from spore_ros.tools.bag_io import BAG_TOPICS, OUTPUT_TOPICS, BagError, BagWriteError, read_frames
+    from spore_ros.tools.bag_io import OUTPUT_TOPICS, BagError, BagWriteError, bag_topics, read_frames
     from spore_ros.tools.bag_writer import BagWriter
 
     n_frames = n_ok = 0
@@ -172,7 +174,8 @@ def _replay_into(
             def copy_other(bm: Any) -> None:  # /tf_static and whatever else was recorded alongside
                 out.write(bm.topic, bm.msg, bm.log_time_ns, bm.typename, recorded=bm.channel_metadata)
 
-            for bf in read_frames(args.bag, types=types, on_other=copy_other):
+            topics = bag_topics(objects)
+            for bf in read_frames(args.bag, types=types, on_other=copy_other, objects=objects):
                 if interrupted():  # a signal whose KeyboardInterrupt was swallowed (see _interrupt_on_signals)
                     raise KeyboardInterrupt
                 if args.max_frames and n_frames >= args.max_frames:
@@ -180,7 +183,7 @@ def _replay_into(
                 n_frames += 1
                 stamps.add(bf.stamp_ns)
                 for role, msg in bf.messages():
-                    out.write(BAG_TOPICS[role], msg, bf.stamp_ns)
+                    out.write(topics[role], msg, bf.stamp_ns)
                 res = pipeline.process(bf.depth, bf.camera_info, bf.masks, bf.initial_poses)
                 for topic, msg in build_outputs(res, types).items():
                     out.write(OUTPUT_TOPICS[topic], msg, bf.stamp_ns)
@@ -200,18 +203,7 @@ def _replay_into(
                     f"  mean AD change {_mean_ad_change_mm(frame, poses, registry):6.2f} mm"
                 )
                 if bf.ground_truth_poses is not None:
-                    from msg_bridge.poses import pose_array_to_matrices
-
-                    gt = pose_array_to_matrices(bf.ground_truth_poses)
-                    pick = _gt_order(bf.meta.get("object_ids", ""), frame.object_ids, len(gt))
-                    if pick is not None:  # tracking: the frame's objects are the tracks, matched to gt by id
-                        ids = frame.object_ids[pick[0]]
-                        errors_init.append(
-                            pose_errors(frame.init_poses[pick[0]], gt[pick[1]], ids, registry, YCBV_AD_SYMMETRIC_IDS)
-                        )
-                        errors_ref.append(
-                            pose_errors(poses[pick[0]], gt[pick[1]], ids, registry, YCBV_AD_SYMMETRIC_IDS)
-                        )
+                    _score(bf, frame, poses, registry, *errors)
             complete = True
         except BagWriteError:  # the output: not the input's damage
             raise
@@ -220,6 +212,25 @@ def _replay_into(
         finally:  # also when interrupted: the records say how many frames the bag holds and whether that is all
             _write_replay_metadata(out, args, metadata, backend_name, stamps, complete and failure is None)
     return n_frames, n_ok, failure
+
+
+def _score(bf: Any, frame: Any, poses: np.ndarray, registry: Any, errors_init: list, errors_ref: list) -> None:
+    """The pose errors of the initial and returned ``poses`` of ``frame`` against the bag frame's ground truth (the
+    objects both hold whose class the registry knows), appended to ``errors_init`` / ``errors_ref``."""
+    from msg_bridge.poses import pose_array_to_matrices
+    from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, pose_errors
+
+    gt = pose_array_to_matrices(bf.ground_truth_poses)
+    pick = _gt_order(bf.meta.get("object_ids", ""), frame.object_ids, len(gt))
+    if pick is None:
+        return
+    known = np.array([int(frame.model_ids[i]) in registry for i in pick[0]], dtype=bool)
+    if not known.any():  # objects of a class the registry does not know have no error
+        return
+    mine, theirs = pick[0][known], pick[1][known]  # tracking: the frame's objects are the tracks, matched by id
+    ids = frame.model_ids[mine]  # the classes (of a detections input's instances)
+    errors_init.append(pose_errors(frame.init_poses[mine], gt[theirs], ids, registry, YCBV_AD_SYMMETRIC_IDS))
+    errors_ref.append(pose_errors(poses[mine], gt[theirs], ids, registry, YCBV_AD_SYMMETRIC_IDS))
 
 
 def _write_replay_metadata(
