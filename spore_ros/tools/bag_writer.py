@@ -30,7 +30,7 @@ from spore_ros.tools.output_paths import (
     AtomicFile,
     AtomicFolder,
     OutputError,
-    os_reason,
+    cannot_write,
     write_text_atomic,
 )
 from spore_ros.tools.rosbag2_meta import ROSBAG2_RECORD, TopicRecord, metadata_yaml, topic_profiles, type_hash
@@ -156,7 +156,7 @@ class BagWriter:
             self._writer.finish()
         except OSError as err:
             self._discard()
-            raise BagWriteError(f"{self.path}: cannot write: {os_reason(err)}") from err
+            raise BagWriteError(cannot_write(self.path, err)) from err
         try:
             self._out.commit()
             if self._folder is not None:

@@ -67,9 +67,9 @@ def refuse_input(
             raise OutputPathError(f"{what} {out}: is the input {src}; write the output elsewhere")
 
 
-def os_reason(err: OSError) -> str:
-    """The OS's words for ``err`` (e.g. "No space left on device")."""
-    return err.strerror or str(err)
+def cannot_write(path: str | os.PathLike, err: OSError) -> str:
+    """The one-line error of an output ``path`` the OS refused: ``<path>: cannot write: <the OS's words>``."""
+    return f"{path}: cannot write: {err.strerror or err}"
 
 
 def output_target(path: str | os.PathLike) -> Path:
@@ -127,7 +127,7 @@ class AtomicFolder:
         except OutputError:
             raise
         except OSError as err:
-            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+            raise OutputError(cannot_write(self.path, err)) from err
 
     def commit(self) -> None:
         """Rename the temporary folder to the target; :class:`OutputError` (the temporary folder removed) on
@@ -143,7 +143,7 @@ class AtomicFolder:
             raise
         except OSError as err:
             self.discard()
-            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+            raise OutputError(cannot_write(self.path, err)) from err
         with contextlib.suppress(OSError):
             shutil.rmtree(old)
 
@@ -164,7 +164,7 @@ class AtomicFile:
             self.target.parent.mkdir(parents=True, exist_ok=True)
             self.fh: IO[bytes] = open(self.tmp, "wb")  # noqa: SIM115 - closed by commit() / discard()
         except OSError as err:
-            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+            raise OutputError(cannot_write(self.path, err)) from err
 
     def commit(self) -> None:
         """Flush, close and rename over the target; :class:`OutputError` (the temporary file removed) on failure."""
@@ -175,7 +175,7 @@ class AtomicFile:
             os.replace(self.tmp, self.target)
         except OSError as err:
             self.discard()
-            raise OutputError(f"{self.path}: cannot write: {os_reason(err)}") from err
+            raise OutputError(cannot_write(self.path, err)) from err
 
     def discard(self) -> None:
         with contextlib.suppress(OSError):
@@ -195,7 +195,7 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         try:
             os.replace(out.tmp, out.target)
         except OSError as err:
-            raise OutputError(f"{out.path}: cannot write: {os_reason(err)}") from err
+            raise OutputError(cannot_write(out.path, err)) from err
     finally:
         with contextlib.suppress(OSError):
             out.tmp.unlink(missing_ok=True)
@@ -208,6 +208,6 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
         out.fh.write(text.encode())
     except OSError as err:
         out.discard()
-        raise OutputError(f"{path}: cannot write: {os_reason(err)}") from err
+        raise OutputError(cannot_write(path, err)) from err
     out.commit()
     return Path(path)

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         f"best validation ADD AUC {state['best_val_add_auc']:.1f}; log {out / 'log.csv'}"
     )
     if args.export:
-        from spore_ros.tools.output_paths import OutputError, atomic_output, os_reason, write_text_atomic
+        from spore_ros.tools.output_paths import OutputError, atomic_output, cannot_write, write_text_atomic
 
         dst = Path(args.export)
         meta = json.loads((out / "best.safetensors.json").read_text())
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
                 shutil.copyfile(out / "best.safetensors", tmp)
             write_text_atomic(str(dst) + ".json", json.dumps(meta, indent=2, default=str))
         except OSError as err:
-            why = str(err) if isinstance(err, OutputError) else f"{dst}: cannot write: {os_reason(err)}"
+            why = str(err) if isinstance(err, OutputError) else cannot_write(dst, err)
             print(f"spore train: --export {why}", file=sys.stderr)
             return 1
         print(f"exported {dst}")
