@@ -22,6 +22,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.parameter import Parameter
 
 from spore_ros import params as node_params
+from spore_ros.node.static_sync import slop_of
 from spore_ros.param_specs import SPEC_BY_NAME
 
 
@@ -64,7 +65,7 @@ def retune_sync(sync: Any, slop_s: float) -> None:
     """A new ``sync.slop_s`` (0 = automatic) for the synchroniser ``sync`` (:func:`spore_ros.node.static_sync.
     make_input_sync`: an ApproximateTimeSync, or a StaticInputSync around one), from the next arrival on; the late
     detections read the synchroniser's current slop."""
-    getattr(sync, "_sync", sync).set_slop(int(round(slop_s * 1e9)) if slop_s > 0 else None)
+    sync.set_slop(slop_of(slop_s))
 
 
 #: the parameters whose change can ask for a publisher the node did not make at start

@@ -93,6 +93,10 @@ class StaticInputSync:
         """The current slop, ns (:attr:`ApproximateTimeSync.slop_ns`)."""
         return self._sync.slop_ns
 
+    def set_slop(self, slop_ns: int | None) -> None:
+        """:meth:`ApproximateTimeSync.set_slop` of the inputs matched by stamp."""
+        self._sync.set_slop(slop_ns)
+
     def add(self, index: int, stamp_ns: int, msg: Any) -> MatchedSet | None:
         """As :meth:`ApproximateTimeSync.add`; a ``static`` message is only remembered."""
         if not 0 <= index < self.n_inputs:
@@ -160,6 +164,11 @@ class StaticInputSync:
         self._sync.reset()
 
 
+def slop_of(slop_s: float) -> int | None:
+    """The synchroniser's ``slop_ns`` of the parameter ``sync.slop_s``: nanoseconds, or None for 0 (automatic)."""
+    return int(round(slop_s * 1e9)) if slop_s > 0 else None
+
+
 def make_input_sync(
     p: Any,
     n_inputs: int,
@@ -176,7 +185,7 @@ def make_input_sync(
     kwargs = dict(
         queue_ns=int(round(p.queue_s * 1e9)),
         max_messages=p.queue_max_messages,
-        slop_ns=int(round(p.slop_s * 1e9)) if p.slop_s > 0 else None,
+        slop_ns=slop_of(p.slop_s),
         period_input=key,
         reset_backwards_ns=int(round(p.reset_backwards_s * 1e9)),
         callback=callback,
