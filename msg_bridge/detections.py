@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from msg_bridge.poses import PoseError, matrix_to_pose, pose_to_matrix
+from msg_bridge.poses import PoseError, matrix_to_pose, pose_to_matrix, vector3
 from msg_bridge.types import MsgTypes
 from msg_bridge.vision_msgs_defs import MSG_DEFINITIONS, registered
 from spore_core.frame import CLUTTER_LABEL_BASE
@@ -119,9 +119,7 @@ def detections_message(
         bbox = types.new(
             "vision_msgs/msg/BoundingBox3D",
             center=matrix_to_pose(types, T_box),
-            size=types.new(
-                "geometry_msgs/msg/Vector3", x=float(sizes[i, 0]), y=float(sizes[i, 1]), z=float(sizes[i, 2])
-            ),
+            size=vector3(types, sizes[i]),
         )
         detections.append(
             types.new(

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from msg_bridge.poses import matrix_to_pose
+from msg_bridge.poses import matrix_to_pose, vector3
 from msg_bridge.types import MsgTypes
 from spore_core.geometry import axis_angle_to_matrix, make_pose
 
@@ -104,10 +104,6 @@ def _color(types: MsgTypes, rgba: tuple[float, float, float, float]) -> Any:
     return types.new("std_msgs/msg/ColorRGBA", r=float(r), g=float(g), b=float(b), a=float(a))
 
 
-def _vec(types: MsgTypes, x: float, y: float, z: float) -> Any:
-    return types.new("geometry_msgs/msg/Vector3", x=float(x), y=float(y), z=float(z))
-
-
 def object_marker(types: MsgTypes, header: Any, obj: ObjectMarker, point_size_m: float = 0.004) -> Any:
     """One Marker: TRIANGLE_LIST when ``obj.triangles`` is given, else POINTS."""
     if obj.triangles is not None:
@@ -124,7 +120,7 @@ def object_marker(types: MsgTypes, header: Any, obj: ObjectMarker, point_size_m:
         type=kind,
         action=MARKER_ADD,
         pose=matrix_to_pose(types, obj.T_cam_obj),
-        scale=_vec(types, *scale),
+        scale=vector3(types, scale),
         color=_color(types, color_of(obj.status)),
         points=_points(types, xyz),
     )
@@ -161,6 +157,6 @@ def plane_marker(
         type=MARKER_CUBE,
         action=MARKER_ADD,
         pose=matrix_to_pose(types, make_pose(R, centre)),
-        scale=_vec(types, size_m, size_m, thickness_m),
+        scale=vector3(types, (size_m, size_m, thickness_m)),
         color=_color(types, (0.3, 0.4, 0.9, 0.35)),
     )

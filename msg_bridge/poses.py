@@ -70,16 +70,25 @@ def _check_poses(T: np.ndarray) -> np.ndarray:
     return T
 
 
+def vector3(types: MsgTypes, xyz: Any) -> Any:
+    """(3,) -> ``geometry_msgs/Vector3``."""
+    x, y, z = (float(v) for v in xyz)
+    return types.new("geometry_msgs/msg/Vector3", x=x, y=y, z=z)
+
+
+def _quaternion(types: MsgTypes, R: np.ndarray) -> Any:
+    """(3, 3) rotation -> ``geometry_msgs/Quaternion`` (x, y, z, w)."""
+    q = matrix_to_quaternion(R)
+    return types.new("geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))
+
+
 def matrix_to_pose(types: MsgTypes, T: np.ndarray) -> Any:
     """(4, 4) rigid transform -> ``geometry_msgs/Pose``."""
     T = _check_poses(T)[0]
-    q = matrix_to_quaternion(T[:3, :3])
     return types.new(
         "geometry_msgs/msg/Pose",
         position=types.new("geometry_msgs/msg/Point", x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-        orientation=types.new(
-            "geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
-        ),
+        orientation=_quaternion(types, T[:3, :3]),
     )
 
 
@@ -95,24 +104,19 @@ def transforms_message(types: MsgTypes, header: Any, child_frame_ids: list[str],
     T = _check_poses(T_parent_child) if len(child_frame_ids) else np.zeros((0, 4, 4))
     if len(T) != len(child_frame_ids):
         raise ValueError(f"{len(child_frame_ids)} child frames for {len(T)} poses")
-    transforms = []
-    for child, pose in zip(child_frame_ids, T):
-        q = matrix_to_quaternion(pose[:3, :3])
-        t = pose[:3, 3]
-        transforms.append(
-            types.new(
-                "geometry_msgs/msg/TransformStamped",
-                header=header,
-                child_frame_id=child,
-                transform=types.new(
-                    "geometry_msgs/msg/Transform",
-                    translation=types.new("geometry_msgs/msg/Vector3", x=float(t[0]), y=float(t[1]), z=float(t[2])),
-                    rotation=types.new(
-                        "geometry_msgs/msg/Quaternion", x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
-                    ),
-                ),
-            )
+    transforms = [
+        types.new(
+            "geometry_msgs/msg/TransformStamped",
+            header=header,
+            child_frame_id=child,
+            transform=types.new(
+                "geometry_msgs/msg/Transform",
+                translation=vector3(types, pose[:3, 3]),
+                rotation=_quaternion(types, pose[:3, :3]),
+            ),
         )
+        for child, pose in zip(child_frame_ids, T)
+    ]
     return types.new("tf2_msgs/msg/TFMessage", transforms=transforms)
 
 
