@@ -3,7 +3,7 @@
 Every check of the input contract is here, and each failure is one :class:`spore_core.refiner_api.FrameError`
 with a stable :class:`spore_core.refiner_api.RejectReason` (missing_*, bad_stamp, bad_frame_id, stamp_out_of_order,
 frame_mismatch, the image / camera-info / pose codes of :mod:`msg_bridge.images`, :mod:`msg_bridge.camera_info`
-and :mod:`msg_bridge.poses`, size_mismatch, no_objects, too_many_objects, pose_count_mismatch). Ids the object
+and :mod:`msg_bridge.poses`, size_mismatch, too_many_objects, pose_count_mismatch, bad_detection). Ids the object
 registry does not know are not a rejection: the refinement passes those objects through, flagged. Mask values in
 the clutter range (:data:`spore_core.frame.CLUTTER_LABEL_BASE` to ``CLUTTER_LABEL_MAX``, 32768..65535) are
 observed clutter, objects without an initial pose: they take no pose, are not object ids and count against no
