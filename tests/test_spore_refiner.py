@@ -340,6 +340,32 @@ def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs
         RefineParams(init_icp_schedule=(8.0, 4.0, 2.0, 1.0), init_icp_iterations=3)
 
 
+def test_a_refined_pose_replaces_the_initial_one_only_by_the_margin(heldout, refiner):
+    """``init_margin``: an object keeps its initial pose exactly unless its refined pose (the one returned without
+    a margin) scores at least the margin above it, and then that pose is returned; the scores returned are those
+    of the returned poses. The margin is set between the objects' gains so that both cases occur."""
+    from spore_core.agent.observation import observed_normal_image
+    from spore_core.assessment.scoring import ObservedScene, score_candidates
+    from spore_core.synthesis.detector import detector_frame
+
+    reg, frames = heldout
+    f = detector_frame(frames[1], reg, np.random.default_rng(5), miss_share=0.0)
+    params = dict(polish_icp=True, evaluate_plausibility=False, init_icp_schedule=(8.0, 4.0, 2.0, 1.0))
+    free = refine(f, reg, params=RefineParams(**params), policy=refiner.policy)
+    models = [reg[int(i)] for i in f.object_ids]
+    obs = ObservedScene(f.depth, f.K, f.labels, observed_normal_image(f.depth, f.K))
+    s_init, s_free = score_candidates(obs, models, np.stack([f.init_poses, free.poses]))
+    gain = np.sort(s_free - s_init)
+    assert len(gain) >= 2 and gain[-1] > gain[0] + 1e-3, "the frame must give the objects different gains"
+    margin = 0.5 * (gain[0] + gain[-1])
+    held = refine(f, reg, params=RefineParams(**params, init_margin=margin), policy=refiner.policy)
+    kept = s_free < s_init + margin
+    assert kept.any() and not kept.all()
+    np.testing.assert_array_equal(held.poses[kept], f.init_poses[kept])
+    np.testing.assert_array_equal(held.poses[~kept], free.poses[~kept])
+    np.testing.assert_allclose(held.scores, np.where(kept, s_init, s_free), atol=1e-9)
+
+
 def test_an_icp_from_the_initial_poses_that_turns_past_the_limit_leaves_the_policys_pose(heldout, refiner, monkeypatch):
     """``init_icp_max_turn_deg``: a result of the ICP from the inits turned farther than the limit from its start
     never replaces the policy's pose, however well it scores (here: the ground truth, 20 degrees from inits turned

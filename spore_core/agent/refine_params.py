@@ -63,6 +63,13 @@ class RefineParams:
         init_icp_max_turn_deg: the ICP from the initial poses competes only where it turned its start by at most
             this many degrees (0 = no limit): a detector-grade init is a few degrees off, and from a gross one
             (45-75 degrees, a flip) the ICP reaches a pose that may score well and still be wrong.
+        init_margin: rendering score a refined pose must gain over the initial pose's to replace it (0 = any gain;
+            applied where the ICP from the initial poses competes). A detector's pose that the depth cannot
+            clearly improve is returned as given: on the validation seed's detector set (``bench/refine.py --tail
+            detector --seed 7``) every object that ended more than 5 mm worse than its init had gained less than
+            0.06, and margins of 0.08-0.12 left the fewest objects worse than their init or a plain ICP's result
+            (noisy masks 4 -> 3 of 259, masks rendered at the inits 10 -> 5, none worse than its init), the ADD
+            AUC slightly up on both and on the PoseCNN-like set; 0.1 is the middle of that range.
         normals_margin_px: the observed normals are computed in the bounding box of the objects' masks grown by
             this many pixels (zeros beyond it). 48 reaches past the scoring windows of the objects' masks; a
             tracked frame's masks are rendered at the start poses, whose candidates stay within a few pixels of
@@ -98,6 +105,7 @@ class RefineParams:
     init_icp_schedule: tuple[float, ...] = ()
     init_icp_iterations: int = 12
     init_icp_max_turn_deg: float = 10.0
+    init_margin: float = 0.0
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS

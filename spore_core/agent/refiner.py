@@ -116,6 +116,32 @@ def keep_better_scoring(
     return np.where(take[:, None, None], candidates, poses), np.where(take, new, pose_scores)
 
 
+def _final_choice(
+    obs,
+    models: list[ObjectModel],
+    T_init: np.ndarray,
+    init_scores: np.ndarray | None,
+    candidates: np.ndarray,
+    scores: np.ndarray | None,
+    margin: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per object, the best-scoring of the C refined ``candidates`` (C, M, 4, 4) (:func:`keep_better_scoring` of
+    each in turn; row 0's (M,) ``scores`` may be known), or the initial pose ``T_init`` (M, 4, 4) where that one
+    does not score at least ``margin`` above it (``init_scores``: its (M,) scores, when known). Returns the
+    (M, 4, 4) poses and their (M,) scores."""
+    from spore_core.assessment.scoring import score_candidates
+
+    poses = candidates[0]
+    for cand in candidates[1:]:
+        poses, scores = keep_better_scoring(obs, models, poses, cand, scores)
+    if margin <= 0:
+        return poses, scores
+    if init_scores is None:
+        init_scores = score_candidates(obs, models, T_init)[0]
+    keep = scores < init_scores + margin
+    return np.where(keep[:, None, None], T_init, poses), np.where(keep, init_scores, scores)
+
+
 class _Laps:
     """Per-stage wall times in milliseconds: ``lap(name)`` adds the time since the previous lap to ``name``."""
 
@@ -320,8 +346,11 @@ def _refine_models(
         if params.init_icp_max_turn_deg > 0:  # a turn past the limit leaves the policy's pose
             turn = np.rad2deg(rotation_angle(from_init[:, :3, :3] @ np.swapaxes(T_init[:, :3, :3], 1, 2)))
             from_init = np.where((turn <= params.init_icp_max_turn_deg)[:, None, None], from_init, poses)
-        poses, scores = keep_better_scoring(observed(), models, poses, from_init, scores)
         lap("init_icp")
+        init_scores = None if iteration_scores is None else iteration_scores[0]
+        poses, scores = _final_choice(
+            observed(), models, T_init, init_scores, np.stack([poses, from_init]), scores, params.init_margin
+        )
     plausibility = None
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame
