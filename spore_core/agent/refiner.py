@@ -116,29 +116,37 @@ def keep_better_scoring(
     return np.where(take[:, None, None], candidates, poses), np.where(take, new, pose_scores)
 
 
-def _final_choice(
+def _with_init_icp(
     obs,
     models: list[ObjectModel],
     T_init: np.ndarray,
     init_scores: np.ndarray | None,
-    candidates: np.ndarray,
+    poses: np.ndarray,
     scores: np.ndarray | None,
-    margin: float,
+    from_init: np.ndarray,
+    params: RefineParams,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per object, the best-scoring of the C refined ``candidates`` (C, M, 4, 4) (:func:`keep_better_scoring` of
-    each in turn; row 0's (M,) ``scores`` may be known), or the initial pose ``T_init`` (M, 4, 4) where that one
-    does not score at least ``margin`` above it (``init_scores``: its (M,) scores, when known). Returns the
-    (M, 4, 4) poses and their (M,) scores."""
+    """Per object, the better-scoring (:func:`keep_better_scoring`) of the policy's (polished) pose and the ICP from
+    the initial pose, the latter only where it turned its start by at most ``params.init_icp_max_turn_deg``; then
+    the initial pose itself where that one does not score ``params.init_margin`` above it.
+
+    Args:
+        T_init, poses, from_init: (M, 4, 4) the initial poses, the policy's and the ICP's from the initial poses.
+        init_scores, scores: (M,) the rendering scores of ``T_init`` and ``poses`` when known (else None).
+    Returns:
+        (M, 4, 4) poses and their (M,) scores.
+    """
     from spore_core.assessment.scoring import score_candidates
 
-    poses = candidates[0]
-    for cand in candidates[1:]:
-        poses, scores = keep_better_scoring(obs, models, poses, cand, scores)
-    if margin <= 0:
+    if params.init_icp_max_turn_deg > 0:  # a turn past the limit leaves the policy's pose
+        turn = np.rad2deg(rotation_angle(from_init[:, :3, :3] @ np.swapaxes(T_init[:, :3, :3], 1, 2)))
+        from_init = np.where((turn <= params.init_icp_max_turn_deg)[:, None, None], from_init, poses)
+    poses, scores = keep_better_scoring(obs, models, poses, from_init, scores)
+    if params.init_margin <= 0:
         return poses, scores
     if init_scores is None:
         init_scores = score_candidates(obs, models, T_init)[0]
-    keep = scores < init_scores + margin
+    keep = scores < init_scores + params.init_margin
     return np.where(keep[:, None, None], T_init, poses), np.where(keep, init_scores, scores)
 
 
@@ -343,14 +351,9 @@ def _refine_models(
         lap("icp_polish")
     if params.init_icp_schedule and (T > 0 or not params.polish_icp):  # without steps the polish started there
         from_init = _polish(frame, models, T_init, active, params, normals.result, from_init=True)
-        if params.init_icp_max_turn_deg > 0:  # a turn past the limit leaves the policy's pose
-            turn = np.rad2deg(rotation_angle(from_init[:, :3, :3] @ np.swapaxes(T_init[:, :3, :3], 1, 2)))
-            from_init = np.where((turn <= params.init_icp_max_turn_deg)[:, None, None], from_init, poses)
         lap("init_icp")
         init_scores = None if iteration_scores is None else iteration_scores[0]
-        poses, scores = _final_choice(
-            observed(), models, T_init, init_scores, np.stack([poses, from_init]), scores, params.init_margin
-        )
+        poses, scores = _with_init_icp(observed(), models, T_init, init_scores, poses, scores, from_init, params)
     plausibility = None
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame
