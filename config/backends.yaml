@@ -19,6 +19,7 @@ spore_icp:  # the learned policy, then a short generalized-ICP polish, competing
   init_icp_schedule: [8.0, 4.0, 2.0, 1.0]  # an ICP from the initial poses (bench/refine.py --tail detector)
   init_icp_iterations: 12
   init_icp_max_turn_deg: 10.0  # it competes only where it turned its start by at most this (gross inits: the policy's)
+  init_icp_tolerance: 0.005  # where it competes it wins a tie: it may score this much lower than the policy's pose (bench/refine.py --tail detector --seed 7, 8)
   init_margin: 0.1  # a refined pose replaces the initial one only when it scores this much higher (bench/refine.py --tail detector --seed 7)
 spore:  # the learned policy alone
   weights: ""

@@ -207,13 +207,21 @@ def test_the_shipped_backend_settings_are_the_tuned_defaults():
     """config/backends.yaml (what the node, the tools and bench read) holds the tuned ICP settings of
     IcpSettings' defaults, and the learned backends' defaults of RefineParams (spore_icp: with its polish)."""
     from spore_core.agent.refine_params import RefineParams
-    from spore_core.refine.backends import BACKENDS, SPORE_ICP_INIT_MARGIN, SPORE_ICP_INIT_SCHEDULE
+    from spore_core.refine.backends import (
+        BACKENDS,
+        SPORE_ICP_INIT_MARGIN,
+        SPORE_ICP_INIT_SCHEDULE,
+        SPORE_ICP_INIT_TOLERANCE,
+    )
 
     shipped = load_backend_settings(Path(__file__).resolve().parents[1] / "config" / "backends.yaml")
     assert shipped["icp"] == IcpSettings()
     assert shipped["spore"].refine == RefineParams() and shipped["spore"].weights == ""
     assert shipped["spore_icp"].refine == RefineParams(
-        polish_icp=True, init_icp_schedule=SPORE_ICP_INIT_SCHEDULE, init_margin=SPORE_ICP_INIT_MARGIN
+        polish_icp=True,
+        init_icp_schedule=SPORE_ICP_INIT_SCHEDULE,
+        init_icp_tolerance=SPORE_ICP_INIT_TOLERANCE,
+        init_margin=SPORE_ICP_INIT_MARGIN,
     )
     assert BACKENDS["spore_icp"].settings().refine == shipped["spore_icp"].refine  # the file and the registry agree
 

@@ -295,6 +295,14 @@ def test_score_selection_keeps_the_better_pose_per_object(heldout):
     np.testing.assert_array_equal(again_scores, scores)
     lowered, _ = keep_better_scoring(obs, models, f.init_poses, cand, start - 1.0)  # the given scores are used
     np.testing.assert_array_equal(lowered, cand)
+    # a tolerance keeps a candidate that scores less by at most that much: object 1's move, and no worse one
+    loss = start[1] - score_candidates(obs, models, cand)[0][1]
+    assert loss > 0
+    tolerant, tolerant_scores = keep_better_scoring(obs, models, f.init_poses, cand, start, tolerance=loss + 1e-9)
+    np.testing.assert_array_equal(tolerant[1], cand[1])
+    assert tolerant_scores[1] == pytest.approx(start[1] - loss)
+    strict, _ = keep_better_scoring(obs, models, f.init_poses, cand, start, tolerance=0.5 * loss)
+    np.testing.assert_array_equal(strict[1], f.init_poses[1])
 
 
 def test_an_icp_from_the_initial_poses_competes_so_a_policy_that_moves_off_costs_nothing(heldout, refiner, monkeypatch):

@@ -63,6 +63,12 @@ class RefineParams:
         init_icp_max_turn_deg: the ICP from the initial poses competes only where it turned its start by at most
             this many degrees (0 = no limit): a detector-grade init is a few degrees off, and from a gross one
             (45-75 degrees, a flip) the ICP reaches a pose that may score well and still be wrong.
+        init_icp_tolerance: the ICP from the initial pose is kept over the policy's (polished) pose unless that one
+            scores more than this above it: of two poses the depth explains as well, the one refined from the
+            detector's own. 0.005: on two validation seeds' detector sets (7 and 8, noisy masks) one object fewer
+            ended more than 5 mm worse than the better of its init and a plain ICP's result (3 -> 2 and 5 -> 4;
+            on a pitcher base the two poses were 20 mm apart and 0.003 apart in score), the ADD AUC within 0.06
+            on every set.
         init_margin: rendering score a refined pose must gain over the initial pose's to replace it (0 = any gain;
             applied where the ICP from the initial poses competes). A detector's pose that the depth cannot
             clearly improve is returned as given: on the validation seed's detector set (``bench/refine.py --tail
@@ -106,6 +112,7 @@ class RefineParams:
     init_icp_iterations: int = 12
     init_icp_max_turn_deg: float = 10.0
     init_margin: float = 0.0
+    init_icp_tolerance: float = 0.0
     normals_margin_px: int = 48
     evaluate_plausibility: bool = True
     plausibility_points: int = DEFAULT_PLAUSIBILITY_POINTS

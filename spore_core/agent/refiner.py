@@ -95,14 +95,21 @@ def _frame_plane(frame: Frame, params: RefineParams) -> np.ndarray | None:
 
 
 def keep_better_scoring(
-    obs, models, poses: np.ndarray, candidates: np.ndarray, pose_scores: np.ndarray | None = None
+    obs,
+    models,
+    poses: np.ndarray,
+    candidates: np.ndarray,
+    pose_scores: np.ndarray | None = None,
+    tolerance: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]``, else ``poses[i]``.
+    """Per object, ``candidates[i]`` where its rendering score is at least that of ``poses[i]`` less ``tolerance``,
+    else ``poses[i]``.
 
     Args:
         obs: :class:`spore_core.assessment.scoring.ObservedScene` of the frame; models: the M objects.
         poses, candidates: (M, 4, 4) camera-from-object poses (each set scored as a whole scene).
         pose_scores: (M,) scores of ``poses`` when already known (only the candidates are scored then).
+        tolerance: how much lower a candidate may score and still be kept (0: at least as high).
     Returns:
         (M, 4, 4) kept poses and their (M,) scores.
     """
@@ -112,7 +119,7 @@ def keep_better_scoring(
         pose_scores, new = score_candidates(obs, models, np.stack([poses, candidates]))  # (2, M)
     else:
         new = score_candidates(obs, models, candidates)[0]
-    take = new >= pose_scores
+    take = new >= pose_scores - tolerance
     return np.where(take[:, None, None], candidates, poses), np.where(take, new, pose_scores)
 
 
@@ -141,7 +148,7 @@ def _with_init_icp(
     if params.init_icp_max_turn_deg > 0:  # a turn past the limit leaves the policy's pose
         turn = np.rad2deg(rotation_angle(from_init[:, :3, :3] @ np.swapaxes(T_init[:, :3, :3], 1, 2)))
         from_init = np.where((turn <= params.init_icp_max_turn_deg)[:, None, None], from_init, poses)
-    poses, scores = keep_better_scoring(obs, models, poses, from_init, scores)
+    poses, scores = keep_better_scoring(obs, models, poses, from_init, scores, params.init_icp_tolerance)
     if params.init_margin <= 0:
         return poses, scores
     if init_scores is None:

@@ -140,6 +140,9 @@ def _no_parse(backend: str, values: Mapping[str, Any]) -> NoSettings:
 SPORE_ICP_INIT_SCHEDULE = (8.0, 4.0, 2.0, 1.0)
 #: the score a refined pose of ``spore_icp`` must gain over its initial pose's (``RefineParams.init_margin``)
 SPORE_ICP_INIT_MARGIN = 0.1
+#: how much lower the ICP from the initial poses of ``spore_icp`` may score and still win
+#: (``RefineParams.init_icp_tolerance``)
+SPORE_ICP_INIT_TOLERANCE = 0.005
 #: name -> backend, most accurate first (bench/results/refine.json)
 BACKENDS: dict[str, BackendSpec] = {
     spec.name: spec
@@ -150,7 +153,12 @@ BACKENDS: dict[str, BackendSpec] = {
             "from the initial poses (most accurate)",
             _spore_settings,
             _build_spore,
-            {"polish_icp": True, "init_icp_schedule": SPORE_ICP_INIT_SCHEDULE, "init_margin": SPORE_ICP_INIT_MARGIN},
+            {
+                "polish_icp": True,
+                "init_icp_schedule": SPORE_ICP_INIT_SCHEDULE,
+                "init_icp_tolerance": SPORE_ICP_INIT_TOLERANCE,
+                "init_margin": SPORE_ICP_INIT_MARGIN,
+            },
         ),
         BackendSpec("spore", "the learned SporeAgent policy alone", _spore_settings, _build_spore),
         BackendSpec("icp", "ICP per object (the tuned baseline)", _icp_parse, _build_icp),
