@@ -372,6 +372,8 @@ def test_a_refined_pose_replaces_the_initial_one_only_by_the_margin(heldout, ref
     np.testing.assert_array_equal(held.poses[kept], f.init_poses[kept])
     np.testing.assert_array_equal(held.poses[~kept], free.poses[~kept])
     np.testing.assert_allclose(held.scores, np.where(kept, s_init, s_free), atol=1e-9)
+    with pytest.raises(ValueError, match="init_margin"):
+        RefineParams(init_margin=-0.1)
 
 
 def test_an_icp_from_the_initial_poses_that_turns_past_the_limit_leaves_the_policys_pose(heldout, refiner, monkeypatch):

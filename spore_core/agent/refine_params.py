@@ -140,6 +140,10 @@ class RefineParams:
                 f"polish_iterations ({self.polish_iterations}) must be >= the number of "
                 f"polish_schedule stages ({len(self.polish_schedule)})"
             )
+        if not (self.init_margin >= 0 and self.init_icp_tolerance >= 0):
+            raise ValueError(
+                f"init_margin and init_icp_tolerance must be >= 0, got {self.init_margin} and {self.init_icp_tolerance}"
+            )
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
         if self.plausibility_points < 3:

@@ -134,8 +134,9 @@ def _with_init_icp(
     params: RefineParams,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per object, the better-scoring (:func:`keep_better_scoring`) of the policy's (polished) pose and the ICP from
-    the initial pose, the latter only where it turned its start by at most ``params.init_icp_max_turn_deg``; then
-    the initial pose itself where that one does not score ``params.init_margin`` above it.
+    the initial pose, the latter only where it turned its start by at most ``params.init_icp_max_turn_deg`` and
+    winning ties within ``params.init_icp_tolerance``; then the initial pose itself where the chosen pose does not
+    score ``params.init_margin`` above it.
 
     Args:
         T_init, poses, from_init: (M, 4, 4) the initial poses, the policy's and the ICP's from the initial poses.
