@@ -10,6 +10,7 @@ from spore_core import geometry as g
 from spore_core.objects.symmetry import (
     SYMMETRY_CLASSES,
     closest_symmetric_pose,
+    closest_symmetric_poses,
     symmetry_rotations,
     symmetry_transforms,
 )
@@ -93,6 +94,28 @@ def test_closest_symmetric_pose_picks_nearest_equivalent():
     T_sym = closest_symmetric_pose(T_est, T_gt, S)
     np.testing.assert_allclose(T_sym, T_gt @ S[1], atol=1e-12)
     assert g.rotation_angle(T_sym[:3, :3].T @ T_est[:3, :3]) == pytest.approx(0.05, abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.tuples(st.sampled_from(sorted(SYMMETRY_CLASSES)), angles, angles), min_size=1, max_size=4),
+    arrays(np.float64, (3,), elements=st.floats(-0.5, 0.5)),
+)
+def test_closest_symmetric_poses_give_each_objects_own_nearest_equivalent(objects, t):
+    """Objects of different symmetry sets at once: each result is the pose times one of its own symmetries, none
+    of whose equivalents is nearer its reference; an object without symmetry keeps its pose."""
+    sets = [symmetry_transforms(cls) for cls, _, _ in objects]
+    T = np.stack([g.make_pose(g.euler_xyz_to_matrix(a), t) for _, a, _ in objects])
+    T_ref = np.stack([g.make_pose(g.euler_xyz_to_matrix(b), t) for _, _, b in objects])
+    out = closest_symmetric_poses(T_ref, T, sets)
+    for i, S in enumerate(sets):
+        equivalents = T[i] @ S
+        assert np.abs(equivalents - out[i]).max(axis=(1, 2)).min() < 1e-12
+        angle = g.rotation_angle(T_ref[i, :3, :3].T @ out[i, :3, :3])
+        assert angle <= g.rotation_angle(np.swapaxes(equivalents[:, :3, :3], 1, 2) @ T_ref[i, :3, :3]).min() + 1e-9
+        if len(S) == 1:
+            np.testing.assert_array_equal(out[i], T[i])
+    assert closest_symmetric_poses(T_ref[:0], T[:0], []).shape == (0, 4, 4)
 
 
 rotations = angles.map(g.euler_xyz_to_matrix)

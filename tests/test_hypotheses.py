@@ -230,6 +230,37 @@ def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
     assert multi.hypothesis[i] == 1 and np.all(err[1] < 0.1)
 
 
+def test_the_chosen_hypothesis_comes_back_as_the_equivalent_nearest_the_init() -> None:
+    """Depth cannot tell a can's turn about its axis, the detector's pose can: a hypothesis scene that ended at the
+    ground truth turned 90 deg about the can's axis wins by its score and comes back turned as the init is; an
+    object without symmetry comes back as refined."""
+    from spore_core.objects.ycbv_models import ycbv_registry
+    from spore_core.refiner_api import RefineResult
+    from spore_core.synthesis.scene_gen import generate_frames
+
+    registry = ycbv_registry()
+    frame = generate_frames(registry, 1, 3, n_objects=(2, 2), object_ids=[1, 14])[0]  # master chef can, mug
+    frame.init_poses = frame.gt_poses.copy()
+    quarter = int(np.nonzero(np.isclose(np.rad2deg(rotation_angle(registry[1].symmetries[:, :3, :3])), 90.0))[0][0])
+    ended = frame.gt_poses @ np.stack([registry[1].symmetries[quarter], make_pose(np.eye(3), [0.0, 0.0, 0.002])])
+
+    class Ended:
+        name = "ended"
+
+        def refine(self, f, reg) -> RefineResult:
+            first = np.array_equal(f.init_poses, frame.init_poses)
+            poses = f.init_poses.copy() if first else ended.copy()
+            return RefineResult(
+                poses=poses, chosen_iteration=np.zeros(2, np.int64), scores=np.full(2, 0.5 + 0.4 * (not first))
+            )
+
+    result = MultiHypothesisRefiner(Ended(), 2).refine(frame, registry)
+    np.testing.assert_array_equal(result.hypothesis, [1, 1])
+    np.testing.assert_allclose(result.poses[0], frame.gt_poses[0], atol=1e-9)
+    np.testing.assert_allclose(result.poses[1], ended[1], atol=1e-12)
+    np.testing.assert_allclose(result.scores, [0.9, 0.9])
+
+
 def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_path) -> None:
     from spore_ros.params import tool_params
     from spore_ros.pipeline import make_pipeline

@@ -69,6 +69,25 @@ def test_result_contract_and_best_score_choice(heldout, refiner):
     assert {"policy", "surface_distance", "scoring", "total"} <= set(r.timings_ms)
 
 
+def test_each_pose_comes_back_as_its_symmetric_equivalent_nearest_the_initial_pose(heldout, refiner):
+    """Depth cannot tell symmetric equivalents apart, the initial pose can: no equivalent of a returned pose
+    (``pose @ S``, the same geometry) is nearer its initial pose in rotation, so a box or a can keeps the turn its
+    detector gave it. Heavy-tail inits: from gross rotations the policy reaches the geometry at any equivalent."""
+    from spore_core.geometry import rotation_angle
+    from spore_core.synthesis.init_error import with_init_profile
+
+    reg, frames = heldout
+    symmetric = 0
+    for f in with_init_profile(frames, lambda f: [reg[int(i)] for i in f.object_ids], "heavy", 5):
+        r = refiner.refine(f, reg)
+        for T, T0, i in zip(r.poses, f.init_poses, f.object_ids):
+            equivalents = T @ reg[int(i)].symmetries
+            angles = rotation_angle(np.swapaxes(equivalents[:, :3, :3], 1, 2) @ T0[:3, :3])
+            assert angles[0] <= angles.min() + 1e-9, (int(i), np.rad2deg(angles[0]), np.rad2deg(angles.min()))
+            symmetric += len(equivalents) > 1
+    assert symmetric >= 3
+
+
 def test_ablations_and_point_counts_run(heldout, refiner):
     reg, frames = heldout
     f = frames[1]

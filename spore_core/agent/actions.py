@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from spore_core.geometry import euler_xyz_to_matrix, invert_pose, matrix_to_euler_xyz
-from spore_core.objects.symmetry import closest_symmetric_pose
+from spore_core.objects.symmetry import closest_symmetric_poses
 
 #: step magnitudes per axis (normalised units / radians), smallest first
 STEPS: tuple[float, ...] = (0.0033, 0.01, 0.03, 0.09, 0.27)
@@ -135,11 +135,7 @@ def expert_actions(
     T_cam = T0 @ T_rel
     if B == 0:
         return np.zeros((0, 6), dtype=np.int64)
-    # all objects at once: each object's symmetries padded to the longest set with its first (the identity),
-    # which never wins over it (argmax takes the first of equal cosines)
-    S = max(len(sym) for sym in symmetries)
-    padded = np.stack([np.concatenate([sym, np.repeat(sym[:1], S - len(sym), axis=0)]) for sym in symmetries])
-    target = closest_symmetric_pose(T_cam, T_gt, padded)
+    target = closest_symmetric_poses(T_cam, T_gt, symmetries)
     target_rel = invert_pose(T0) @ target
     dt, dr = pose_error_deltas(T_rel, target_rel, centroid, radius)
     return np.concatenate([deltas_to_classes(dt), deltas_to_classes(dr)], axis=-1)

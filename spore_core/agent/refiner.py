@@ -28,6 +28,7 @@ from spore_core.agent.rollout import rollout
 from spore_core.frame import Frame, PrefetchedNormals, grow_window, mask_window
 from spore_core.geometry import rotation_angle
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
+from spore_core.objects.symmetry import closest_symmetric_poses
 from spore_core.refiner_api import RefineResult
 
 #: the shipped checkpoint (safetensors + ``.json`` sidecar with its config)
@@ -362,6 +363,8 @@ def _refine_models(
         lap("init_icp")
         init_scores = None if iteration_scores is None else iteration_scores[0]
         poses, scores = _with_init_icp(observed(), models, T_init, init_scores, poses, scores, from_init, params)
+    # depth cannot tell a pose from its symmetric equivalents; the initial pose (a detector saw the texture) can
+    poses = closest_symmetric_poses(T_init, poses, [m.symmetries for m in models])
     plausibility = None
     if params.evaluate_plausibility:
         from spore_core.assessment.plausibility import evaluate_frame

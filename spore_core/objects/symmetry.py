@@ -8,6 +8,8 @@ Continuous symmetries are sampled every 5 degrees (as the reference code does).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from spore_core.geometry import axis_angle_to_matrix, make_pose, rotation_angle
@@ -78,21 +80,39 @@ def symmetry_transforms(symmetry: str, mesh=None, step_deg: float = CONTINUOUS_S
     return make_pose(R, t)
 
 
-def closest_symmetric_pose(T_est: np.ndarray, T_gt: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
-    """Among the symmetric equivalents ``T_gt @ S`` of the ground truth, the one nearest ``T_est`` in rotation.
+def closest_symmetric_pose(T_ref: np.ndarray, T: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
+    """Among the symmetric equivalents ``T @ S`` of ``T`` (poses of the same geometry), the one nearest ``T_ref`` in
+    rotation: the ground truth an estimate is measured against, or the refined pose a detector's would give.
 
     Args:
-        T_est: (..., 4, 4) current estimates.
-        T_gt: (..., 4, 4) ground truth.
-        symmetries: (S, 4, 4) symmetry transforms of the object, or (..., S, 4, 4) one set per estimate.
+        T_ref: (..., 4, 4) the poses to be near (an estimate, or the initial pose).
+        T: (..., 4, 4) the poses whose equivalents are searched (the ground truth, or the refined pose).
+        symmetries: (S, 4, 4) symmetry transforms of the object, or (..., S, 4, 4) one set per pose.
     Returns:
-        (..., 4, 4) symmetric ground truth with the smallest rotation angle to ``T_est``.
+        (..., 4, 4) the equivalent of ``T`` with the smallest rotation angle to ``T_ref`` (``T`` itself on a tie).
     """
-    cands = T_gt[..., None, :, :] @ symmetries  # (..., S, 4, 4)
-    Rrel = np.swapaxes(T_est[..., None, :3, :3], -1, -2) @ cands[..., :3, :3]
+    cands = T[..., None, :, :] @ symmetries  # (..., S, 4, 4)
+    Rrel = np.swapaxes(T_ref[..., None, :3, :3], -1, -2) @ cands[..., :3, :3]
     cos = (np.trace(Rrel, axis1=-2, axis2=-1) - 1.0) / 2.0
     best = np.argmax(cos, axis=-1)
     return np.take_along_axis(cands, best[..., None, None, None], axis=-3)[..., 0, :, :]
+
+
+def closest_symmetric_poses(T_ref: np.ndarray, T: np.ndarray, symmetries: Sequence[np.ndarray]) -> np.ndarray:
+    """:func:`closest_symmetric_pose` of B objects of different symmetry sets at once.
+
+    Args:
+        T_ref, T: (B, 4, 4); symmetries: B arrays (S_b, 4, 4), identity first.
+    Returns:
+        (B, 4, 4).
+    """
+    if len(T) == 0:
+        return np.asarray(T, dtype=np.float64).copy()
+    # each set padded to the longest with its first (the identity), which never wins over it (argmax takes the
+    # first of equal cosines)
+    S = max(len(sym) for sym in symmetries)
+    padded = np.stack([np.concatenate([sym, np.repeat(sym[:1], S - len(sym), axis=0)]) for sym in symmetries])
+    return closest_symmetric_pose(T_ref, T, padded)
 
 
 #: two rotations closer than this (degrees) map the object onto the same geometry for the purpose of

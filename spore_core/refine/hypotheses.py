@@ -29,6 +29,11 @@ the rendering score with physical plausibility as the scene term.
    YCB-V cracker box that intersected a neighbour at its init and after every refinement was flipped to a pose
    scoring 0.48-0.64 over the one at 0.86). With the pair terms confined to fixed objects the choice is one per
    object. Objects the backend did not refine keep hypothesis 0 (their initial pose), as with one hypothesis.
+4. **Return**: each chosen pose as its symmetric equivalent nearest the initial pose
+   (:func:`spore_core.objects.symmetry.closest_symmetric_poses`). A hypothesis is a gross rotation of the init, so
+   one that converged to the object's geometry often ends at an equivalent of the detector's pose far from it
+   (a can standing up from a quarter turn, turned about its axis by whatever the ICP left): the same geometry, but
+   not the pose the detector, which saw the texture, would give.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ import numpy as np
 
 from spore_core.frame import Frame
 from spore_core.objects.registry import ObjectModel, ObjectRegistry
-from spore_core.objects.symmetry import distinct_axis_rotations, principal_axes
+from spore_core.objects.symmetry import closest_symmetric_poses, distinct_axis_rotations, principal_axes
 from spore_core.refiner_api import Refiner, RefineResult
 
 #: hypotheses per object of the ``*_mh`` benchmark rows (``bench/refine.py --hypotheses``)
@@ -239,7 +244,7 @@ class MultiHypothesisRefiner:
         chosen_it = np.stack([np.asarray(r.chosen_iteration, dtype=np.int64).reshape(M) for r in results])
         notes = [results[c].notes[i] if len(results[c].notes) == M else "" for i, c in enumerate(choice)]
         return RefineResult(
-            poses=P[choice, idx],
+            poses=closest_symmetric_poses(frame.init_poses, P[choice, idx], [m.symmetries for m in models]),
             chosen_iteration=chosen_it[choice, idx],
             scores=scores[choice, idx],
             refined_mask=refined[choice, idx],
