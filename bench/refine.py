@@ -47,7 +47,7 @@ from spore_core.frame import Frame  # noqa: E402
 from spore_core.metrics import YCBV_AD_SYMMETRIC_IDS, PoseErrors, pose_errors, share_above, summarize  # noqa: E402
 from spore_core.objects.registry import ObjectRegistry  # noqa: E402
 from spore_core.refine.backends import load_backend_settings, make_backend  # noqa: E402
-from spore_core.refine.hypotheses import DEFAULT_HYPOTHESES  # noqa: E402
+from spore_core.refine.hypotheses import DEFAULT_HYPOTHESES, method_name  # noqa: E402
 from spore_core.refiner_api import Refiner  # noqa: E402
 
 #: the benchmark's defaults: 50 frames, at least 250 objects, a seed no tuning script uses
@@ -102,7 +102,8 @@ METHODS: dict[str, Callable[[], Refiner]] = {
 
 #: the backends that refine, each with ``--hypotheses`` starting poses per object
 MH_METHODS: dict[str, Callable[..., Refiner]] = {
-    f"{name}_mh": backend(name, multi=True) for name in ("icp", "icp_p2pl", "spore", "spore_icp")
+    method_name(name, DEFAULT_HYPOTHESES): backend(name, multi=True)
+    for name in ("icp", "icp_p2pl", "spore", "spore_icp")
 }
 #: the default rows of ``--tail heavy``: every backend with and without hypotheses
 HEAVY_METHODS = ("init", "icp", "icp_p2pl", "spore", "spore_icp", *MH_METHODS)

@@ -232,8 +232,9 @@ def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
 
 def test_the_chosen_hypothesis_comes_back_as_the_equivalent_nearest_the_init() -> None:
     """Depth cannot tell a can's turn about its axis, the detector's pose can: a hypothesis scene that ended at the
-    ground truth turned 90 deg about the can's axis wins by its score and comes back turned as the init is; an
-    object without symmetry comes back as refined."""
+    ground truth turned 90 deg about the can's axis wins by its score and comes back turned as the init is, or as
+    the detector's own further hypothesis is where that one was chosen; an object without symmetry comes back as
+    refined."""
     from spore_core.objects.ycbv_models import ycbv_registry
     from spore_core.refiner_api import RefineResult
     from spore_core.synthesis.scene_gen import generate_frames
@@ -259,6 +260,12 @@ def test_the_chosen_hypothesis_comes_back_as_the_equivalent_nearest_the_init() -
     np.testing.assert_allclose(result.poses[0], frame.gt_poses[0], atol=1e-9)
     np.testing.assert_allclose(result.poses[1], ended[1], atol=1e-12)
     np.testing.assert_allclose(result.scores, [0.9, 0.9])
+    # a hypothesis the detector gave itself (its second result) keeps the detector's turn of that one
+    frame.init_alternatives = np.full((2, 1, 4, 4), np.nan)
+    frame.init_alternatives[0, 0] = ended[0]
+    given = MultiHypothesisRefiner(Ended(), 2).refine(frame, registry)
+    np.testing.assert_array_equal(given.hypothesis, [1, 1])
+    np.testing.assert_allclose(given.poses, ended, atol=1e-12)
 
 
 def test_refiner_hypotheses_reaches_the_pipeline_the_node_and_tools_build(tmp_path) -> None:

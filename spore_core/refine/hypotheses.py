@@ -29,11 +29,11 @@ the rendering score with physical plausibility as the scene term.
    YCB-V cracker box that intersected a neighbour at its init and after every refinement was flipped to a pose
    scoring 0.48-0.64 over the one at 0.86). With the pair terms confined to fixed objects the choice is one per
    object. Objects the backend did not refine keep hypothesis 0 (their initial pose), as with one hypothesis.
-4. **Return**: each chosen pose as its symmetric equivalent nearest the initial pose
-   (:func:`spore_core.objects.symmetry.closest_symmetric_poses`). A hypothesis is a gross rotation of the init, so
-   one that converged to the object's geometry often ends at an equivalent of the detector's pose far from it
-   (a can standing up from a quarter turn, turned about its axis by whatever the ICP left): the same geometry, but
-   not the pose the detector, which saw the texture, would give.
+4. **Return**: each chosen pose as its symmetric equivalent nearest the initial pose, or nearest the detector's
+   own hypothesis where one of those was chosen (:func:`spore_core.objects.symmetry.closest_symmetric_poses`). A
+   flip or quarter turn of the init that converged to the object's geometry often ends at an equivalent far from
+   the detector's pose (a can standing up from a quarter turn, turned about its axis by whatever the ICP left):
+   the same geometry, but not the pose the detector, which saw the texture, would give.
 """
 
 from __future__ import annotations
@@ -244,7 +244,9 @@ class MultiHypothesisRefiner:
         chosen_it = np.stack([np.asarray(r.chosen_iteration, dtype=np.int64).reshape(M) for r in results])
         notes = [results[c].notes[i] if len(results[c].notes) == M else "" for i, c in enumerate(choice)]
         return RefineResult(
-            poses=closest_symmetric_poses(frame.init_poses, P[choice, idx], [m.symmetries for m in models]),
+            poses=closest_symmetric_poses(
+                _detector_starts(frame, H, choice), P[choice, idx], [m.symmetries for m in models]
+            ),
             chosen_iteration=chosen_it[choice, idx],
             scores=scores[choice, idx],
             refined_mask=refined[choice, idx],
@@ -253,6 +255,20 @@ class MultiHypothesisRefiner:
             plane=first.plane,
             hypothesis=choice.astype(np.int64),
         )
+
+
+def _detector_starts(frame: Frame, H: np.ndarray, choice: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) per object the detector's own start of its chosen hypothesis: the start itself where it is one of
+    the detector's further hypotheses (``frame.init_alternatives``, rows 1.. of :func:`hypotheses`), else the
+    initial pose (a flip or quarter turn of it is no pose the detector gave).
+
+    Args:
+        H: (K, M, 4, 4) the starting poses; choice: (M,) the chosen row per object.
+    """
+    given = frame.init_alternatives
+    n_given = np.zeros(H.shape[1], np.int64) if given is None else np.isfinite(given).all(axis=(-2, -1)).sum(axis=1)
+    idx = np.arange(H.shape[1])
+    return np.where(((choice >= 1) & (choice <= n_given))[:, None, None], H[choice, idx], H[0])
 
 
 def _without_plausibility(base: Refiner) -> Refiner:
