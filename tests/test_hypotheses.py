@@ -230,6 +230,7 @@ def test_a_flipped_init_is_recovered_by_its_flip_hypothesis() -> None:
     assert multi.hypothesis[i] == 1 and np.all(err[1] < 0.1)
 
 
+@pytest.mark.slow
 def test_the_chosen_hypothesis_comes_back_as_the_equivalent_nearest_the_init() -> None:
     """Depth cannot tell a can's turn about its axis, the detector's pose can: a hypothesis scene that ended at the
     ground truth turned 90 deg about the can's axis wins by its score and comes back turned as the init is, or as
