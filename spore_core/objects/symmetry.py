@@ -82,7 +82,7 @@ def symmetry_transforms(symmetry: str, mesh=None, step_deg: float = CONTINUOUS_S
 
 def closest_symmetric_pose(T_ref: np.ndarray, T: np.ndarray, symmetries: np.ndarray) -> np.ndarray:
     """Among the symmetric equivalents ``T @ S`` of ``T`` (poses of the same geometry), the one nearest ``T_ref`` in
-    rotation: the ground truth an estimate is measured against, or the refined pose a detector's would give.
+    rotation: the ground truth nearest an estimate, or a refined pose's equivalent nearest its initial pose.
 
     Args:
         T_ref: (..., 4, 4) the poses to be near (an estimate, or the initial pose).
