@@ -309,11 +309,13 @@ def test_cli_on_a_ray_cluster_by_address_equals_serial(dataset, bags, tmp_path) 
 
 
 @pytest.mark.slow
-def test_without_ray_the_cli_does_not_import_ray(bags, tmp_path) -> None:
+def test_without_ray_the_cli_does_not_import_ray_nor_without_a_learned_backend_torch(bags, tmp_path) -> None:
+    """Ray is imported only for --ray, torch only for the learned backends (about 2 s of every start otherwise)."""
     code = (
         "import sys; from spore_ros.tools.cli import main; "
-        f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'init', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
-        "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'"
+        f"rc = main(['eval', {str(bags[0])!r}, '--backend', 'icp', '--out', {str(tmp_path)!r}, '--overlays', '0']); "
+        "assert rc == 0, rc; assert 'ray' not in sys.modules, 'ray imported'; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
     )
     done = subprocess.run(
         [sys.executable, "-c", code], env={**os.environ, **RAY_ENV}, capture_output=True, text=True, timeout=120

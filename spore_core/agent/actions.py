@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from spore_core.agent.refine_params import DECODINGS
 from spore_core.geometry import euler_xyz_to_matrix, invert_pose, matrix_to_euler_xyz
 from spore_core.objects.symmetry import closest_symmetric_poses
 
@@ -139,10 +140,6 @@ def expert_actions(
     target_rel = invert_pose(T0) @ target
     dt, dr = pose_error_deltas(T_rel, target_rel, centroid, radius)
     return np.concatenate([deltas_to_classes(dt), deltas_to_classes(dr)], axis=-1)
-
-
-#: how per-axis class probabilities become actions at inference
-DECODINGS = ("greedy", "confident", "expected")
 
 
 def decode_actions(logits: torch.Tensor, mode: str = "expected", threshold: float = 0.5) -> torch.Tensor:

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from spore_core.agent.actions import DECODINGS
 from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUSIBILITY_POINTS
 
+#: how per-axis class probabilities become actions at inference (:func:`spore_core.agent.actions.decode_actions`);
+#: named here, not beside it, so that reading the options (every backend's settings) does not import torch
+DECODINGS = ("greedy", "confident", "expected")
 #: objects with fewer observed points than this are passed through unrefined
 MIN_OBSERVED_POINTS = 20
 

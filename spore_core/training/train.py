@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from spore_core.agent.actions import DECODINGS
 from spore_core.agent.policy import SporePolicy, load_policy, save_weights
+from spore_core.agent.refine_params import DECODINGS
 from spore_core.objects.registry import ObjectRegistry
 from spore_core.training.batched_env import BatchedEnv
 from spore_core.training.checkpoint import load_checkpoint, save_checkpoint
