@@ -7,6 +7,8 @@ STAMP := $(VENV)/.installed
 MSGS_STAMP := $(VENV)/.interfaces
 MSGS_SOURCES := $(wildcard msg_bridge/interfaces/*.py msg_bridge/interfaces/*/msg/*.msg)
 PYTEST_ARGS ?=
+# test processes: each takes whole test modules (their fixtures built once); 0 = the suite in this process
+TEST_WORKERS ?= 2
 
 .PHONY: install demo lint test test-fast bench clean
 
@@ -35,10 +37,10 @@ lint: install
 	$(VENV)/bin/ruff format --check .
 
 test: lint
-	$(PY) -m pytest -q --durations=20 $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=20 $(PYTEST_ARGS) tests
 
 test-fast: install
-	$(PY) -m pytest -q -m "not slow and not ros" $(PYTEST_ARGS) tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow and not ros" $(PYTEST_ARGS) tests
 
 bench: install
 	$(PY) bench/refine.py

@@ -59,8 +59,15 @@ INPUT_CLASSES: dict[str, type] = input_classes()
 
 
 def pick_domain_id() -> int:
-    """A random ROS domain id (1..100) so that concurrent test runs on this machine do not hear each other."""
-    return random.SystemRandom().randint(1, 100)
+    """A random ROS domain id (1..100) so that concurrent test runs on this machine do not hear each other; under
+    pytest-xdist each test process draws from its own share of the range, so the suite's workers never meet."""
+    lo, hi = 1, 100
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")  # "gw0", "gw1", ...
+    if worker.startswith("gw"):
+        share = max(1, (hi - lo + 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+        lo += share * int(worker[2:])
+        hi = lo + share - 1
+    return random.SystemRandom().randint(lo, hi)
 
 
 def ros_env(domain_id: int) -> dict[str, str]:
