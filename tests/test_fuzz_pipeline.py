@@ -180,6 +180,10 @@ def test_snapped_poses_are_rigid_close_and_idempotent(axis, angle, t):
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(spec=fuzz_specs(), good=valid_specs())
+@example(  # an empty mask and no pose: a detection of nothing
+    spec=FuzzSpec(height=24, width=24, ids=(1,), mask_kind="empty", pose_count_delta=-1),
+    good=FuzzSpec(height=24, width=24, ids=(1,)),
+)
 def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, spec, good):
     """Tracking on: whatever a late mask + initial_poses hold (any encoding, size, ids, poses, stamp), the depth-only
     frame they come with is tracked; a late detection that does not decode, or names an id the registry does not
@@ -198,5 +202,7 @@ def test_a_fuzzed_late_detection_never_costs_the_frame_it_comes_with(registry, s
     assert res.ok, (res.reason, res.detail, spec)
     _check_result(pipe, res, spec)
     now_warned = sum(v for k, v in pipe.stats.warnings.items() if k.startswith("late_detection_"))
+    # a detection of nothing (no id in its mask, no pose) is what a detector that saw nothing sends: no warning
+    of_nothing = not late.poses.poses and (spec.mask_kind == "empty" or not spec.ids)
     if pipe.stage.tracker.late_reinits == 0:  # not used: did not decode, named unknown ids, or older than the track
-        assert now_warned > warned or late.stamp_ns <= first.stamp_ns or not spec.ids, (pipe.stats.warnings, spec)
+        assert now_warned > warned or late.stamp_ns <= first.stamp_ns or of_nothing, (pipe.stats.warnings, spec)
