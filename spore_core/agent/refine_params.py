@@ -10,6 +10,7 @@ from spore_core.assessment.plausibility import DEFAULT_N_POINTS as DEFAULT_PLAUS
 #: how per-axis class probabilities become actions at inference (:func:`spore_core.agent.actions.decode_actions`);
 #: named here, not beside it, so that reading the options (every backend's settings) does not import torch
 DECODINGS = ("greedy", "confident", "expected")
+
 #: objects with fewer observed points than this are passed through unrefined
 MIN_OBSERVED_POINTS = 20
 
