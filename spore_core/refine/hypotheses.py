@@ -75,6 +75,12 @@ def object_alternatives(model: ObjectModel) -> np.ndarray:
     return distinct_axis_rotations(axes, model.centroid, model.symmetries, HYPOTHESIS_ANGLES_DEG)
 
 
+def _given_rows(given: np.ndarray | None, m: int) -> np.ndarray:
+    """(M, J) bool: which of the detector's further hypotheses ``given`` (M, J, 4, 4) are poses (finite; NaN rows
+    pad an object that has fewer); (M, 0) for None."""
+    return np.zeros((m, 0), bool) if given is None else np.isfinite(given).all(axis=(-2, -1))
+
+
 def hypotheses(
     init_poses: np.ndarray, models: Sequence[ObjectModel], k: int, given: np.ndarray | None = None
 ) -> np.ndarray:
@@ -93,8 +99,10 @@ def hypotheses(
     if T0.shape != (len(models), 4, 4):
         raise ValueError(f"init_poses must be (M={len(models)}, 4, 4), got {T0.shape}")
     out = np.repeat(T0[None], k, axis=0)
+    given = None if given is None else np.asarray(given, dtype=np.float64)
+    finite = _given_rows(given, len(models))
     for i, model in enumerate(models):
-        own = [] if given is None else [T for T in np.asarray(given[i], dtype=np.float64) if np.isfinite(T).all()]
+        own = [] if given is None else list(given[i][finite[i]])
         starts = (own + list(T0[i] @ object_alternatives(model)))[: k - 1]
         if starts:
             out[1 : 1 + len(starts), i] = np.stack(starts)
@@ -265,8 +273,7 @@ def _detector_starts(frame: Frame, H: np.ndarray, choice: np.ndarray) -> np.ndar
     Args:
         H: (K, M, 4, 4) the starting poses; choice: (M,) the chosen row per object.
     """
-    given = frame.init_alternatives
-    n_given = np.zeros(H.shape[1], np.int64) if given is None else np.isfinite(given).all(axis=(-2, -1)).sum(axis=1)
+    n_given = _given_rows(frame.init_alternatives, H.shape[1]).sum(axis=1)
     idx = np.arange(H.shape[1])
     return np.where(((choice >= 1) & (choice <= n_given))[:, None, None], H[choice, idx], H[0])
 
